@@ -1,0 +1,173 @@
+"""Array kernels for Bernstein polynomials (thesis Appendix A.2, Properties 1-8).
+
+Coefficients (control points) of a d-dimensional polynomial of degree N are an array of
+shape (d, N+1); time is normalised to tau in [0, 1] unless a duration T is passed. The
+linear operations are returned as matrices so that `cpts @ M` works on numpy arrays and on
+CasADi SX/MX expressions alike (the planner builds its NLP with them).
+
+Nothing here validates user input: `planner.bernstein.Bernstein` does that.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from functools import lru_cache
+from math import comb
+
+import numpy as np
+
+
+def binom(n: int, k: int) -> int:
+    """Binomial coefficient C(n, k); 0 outside 0 <= k <= n."""
+    return comb(n, k) if 0 <= k <= n else 0
+
+
+@lru_cache(maxsize=256)
+def _binom_row(n: int) -> np.ndarray:
+    row = np.array([comb(n, k) for k in range(n + 1)], dtype=float)
+    row.flags.writeable = False
+    return row
+
+
+def _basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
+    """Basis values as rows, shape (N+1, k); powers by repeated products (fast, exact)."""
+    k = tau.shape[0]
+    up = np.empty((N + 1, k))
+    down = np.empty((N + 1, k))
+    up[0] = 1.0
+    down[0] = 1.0
+    one_minus = 1.0 - tau
+    for j in range(1, N + 1):
+        np.multiply(up[j - 1], tau, out=up[j])
+        np.multiply(down[j - 1], one_minus, out=down[j])
+    up *= _binom_row(N)[:, None]
+    up *= down[::-1]
+    return up
+
+
+def basis_matrix(N: int, tau: np.ndarray) -> np.ndarray:
+    """Bernstein basis B_{j,N}(tau) = C(N,j) tau^j (1-tau)^(N-j) (A.2), shape (len(tau), N+1)."""
+    return _basis_rows(N, np.asarray(tau, dtype=float).ravel()).T
+
+
+def evaluate(cpts: np.ndarray, tau: np.ndarray) -> np.ndarray:
+    """Values at normalised times tau (k,), shape (d, k), via the basis matrix."""
+    return cpts @ _basis_rows(cpts.shape[1] - 1, np.asarray(tau, dtype=float).ravel())
+
+
+def de_casteljau(cpts: np.ndarray, tau: float) -> np.ndarray:
+    """Value at one normalised time tau by de Casteljau's algorithm (Property 3), shape (d,)."""
+    c = np.array(cpts, dtype=float)
+    for _ in range(c.shape[1] - 1):
+        c = (1.0 - tau) * c[:, :-1] + tau * c[:, 1:]
+    return c[:, 0]
+
+
+def split(cpts: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
+    """Control points of the pieces on [0, tau] and [tau, 1] (Property 3), each (d, N+1)."""
+    c = np.array(cpts, dtype=float)
+    n1 = c.shape[1]
+    left = np.empty_like(c)
+    right = np.empty_like(c)
+    for level in range(n1):
+        left[:, level] = c[:, 0]
+        right[:, n1 - 1 - level] = c[:, -1]
+        c = (1.0 - tau) * c[:, :-1] + tau * c[:, 1:]
+    return left, right
+
+
+@lru_cache(maxsize=256)
+def split_matrices(N: int, tau: float = 0.5) -> tuple[np.ndarray, np.ndarray]:
+    """Matrices (L, R), each (N+1, N+1), with `cpts @ L`, `cpts @ R` the two split pieces."""
+    left, right = split(np.eye(N + 1), tau)
+    left.flags.writeable = False
+    right.flags.writeable = False
+    return left, right
+
+
+@lru_cache(maxsize=1024)
+def _derivative_matrix_unit(N: int, r: int) -> np.ndarray:
+    D = np.eye(N + 1)
+    for n in range(N, N - r, -1):
+        step = np.zeros((n + 1, n))
+        idx = np.arange(n)
+        step[idx, idx] = -n
+        step[idx + 1, idx] = n
+        D = D @ step
+    D.flags.writeable = False
+    return D
+
+
+def derivative_matrix(N: int, T: float = 1.0, r: int = 1) -> np.ndarray:
+    """(N+1, N+1-r) matrix: `cpts @ D` are the coefficients of the r-th time derivative
+    (Property 6) of a degree-N polynomial on an interval of length T (seconds)."""
+    return _derivative_matrix_unit(N, r) / float(T) ** r
+
+
+@lru_cache(maxsize=1024)
+def elevation_matrix(N: int, r: int) -> np.ndarray:
+    """(N+1, N+r+1) matrix: `cpts @ E` are the coefficients after degree elevation by r
+    (Property 4): c'_k = sum_j C(N,j) C(r,k-j) / C(N+r,k) c_j."""
+    E = np.zeros((N + 1, N + r + 1))
+    for k in range(N + r + 1):
+        for j in range(max(0, k - r), min(N, k) + 1):
+            E[j, k] = comb(N, j) * comb(r, k - j) / comb(N + r, k)
+    E.flags.writeable = False
+    return E
+
+
+def same_degree_derivative_matrix(N: int, T: float = 1.0, r: int = 1) -> np.ndarray:
+    """(N+1, N+1) matrix: r-th derivative written as a degree-N polynomial (Remark 16)."""
+    return derivative_matrix(N, T, r) @ elevation_matrix(N - r, r)
+
+
+@lru_cache(maxsize=1024)
+def product_matrix(N: int, M: int) -> np.ndarray:
+    """((N+1)(M+1), N+M+1) matrix P for the product property (Property 5).
+
+    With a (N+1,) and b (M+1,) coefficient vectors, `np.outer(a, b).ravel() @ P` are the
+    N+M+1 coefficients of the product: c_k = sum_{i+j=k} C(N,i) C(M,j) / C(N+M,k) a_i b_j.
+    Row index is i*(M+1) + j (row-major ravel of the outer product).
+    """
+    P = np.zeros(((N + 1) * (M + 1), N + M + 1))
+    for i in range(N + 1):
+        for j in range(M + 1):
+            P[i * (M + 1) + j, i + j] = comb(N, i) * comb(M, j) / comb(N + M, i + j)
+    P.flags.writeable = False
+    return P
+
+
+def product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """Coefficients of the row-wise product of a (d, N+1) and b (d, M+1) (Property 5).
+
+    Either operand may have one row, broadcast against the other's rows. Result
+    (d, N+M+1). Computed as a scaled convolution.
+    """
+    a = np.atleast_2d(np.asarray(a, dtype=float))
+    b = np.atleast_2d(np.asarray(b, dtype=float))
+    N, M = a.shape[1] - 1, b.shape[1] - 1
+    sa = a * _binom_row(N)
+    sb = b * _binom_row(M)
+    rows = max(sa.shape[0], sb.shape[0])
+    sa = np.broadcast_to(sa, (rows, N + 1))
+    sb = np.broadcast_to(sb, (rows, M + 1))
+    out = np.empty((rows, N + M + 1))
+    for i in range(rows):
+        out[i] = np.convolve(sa[i], sb[i])
+    return out / _binom_row(N + M)
+
+
+def integral_weights(N: int, T: float = 1.0) -> np.ndarray:
+    """(N+1,) weights w with `cpts @ w` the definite integral over the interval (Property 7)."""
+    return np.full(N + 1, float(T) / (N + 1))
+
+
+def approximation_coefficients(
+    f: Callable[[float], np.ndarray], N: int, t0: float, tf: float
+) -> np.ndarray:
+    """Bernstein approximation of f on [t0, tf] (A.7): c_k = f(t0 + k (tf - t0) / N).
+
+    `f` maps a time in seconds to a value of shape (d,) (or a scalar); result (d, N+1).
+    """
+    times = t0 + (tf - t0) * np.arange(N + 1) / N if N > 0 else np.array([t0])
+    return np.column_stack([np.atleast_1d(np.asarray(f(float(t)), dtype=float)) for t in times])
