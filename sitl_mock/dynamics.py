@@ -1,0 +1,449 @@
+"""Quadrotor dynamics for the mock PX4 SITL — numeric core, no I/O, NED/FRD like PX4.
+
+Model (thesis eq. 5.1, plus what the thesis leaves to the autopilot):
+
+    ṗ = v
+    m v̇ = m g e3 − T R e3 − k_d (v − w)          (NED, thrust along −z of FRD)
+    Ṙ = R ω^                                      (R = R_ned_frd maps FRD vectors to NED)
+    ω̇ = (sat(ω_sp) − ω) / τ_ω                     (first-order closed rate loop)
+    Ṫ = (T_sp − T) / τ_T                           (motor / thrust lag)
+
+with the PX4 thrust curve ``T_sp = T_max ((1 − a) u + a u²)`` for normalised collective
+thrust ``u ∈ [0, 1]`` (``a`` = ``THR_MDL_FAC``) and ``T_max`` chosen so that ``u =
+hover_thrust_norm`` (PX4 ``MPC_THR_HOVER``) balances gravity. Linear drag ``k_d`` acts on the
+air-relative velocity (wind ``w`` = constant + Ornstein–Uhlenbeck gusts), as PX4's SIH model
+does (``SIH_KDV``). Ground contact: the vehicle cannot sink below z = 0; on the ground it
+rests level with zero velocity and rates until the thrust lifts it. A configurable input
+delay holds commands back by a whole number of physics steps; optional Gaussian noise is
+applied only to the *observed* state (``observe``), never to the truth.
+
+Integration is fixed-step RK4 at ``1 / dt_max_s`` ≥ 250 Hz, vectorised over ``n``
+vehicles; wind and noise come from ``numpy.random.default_rng(seed)`` so runs are
+deterministic for a given seed.
+
+Public API::
+
+    QuadrotorParams(...)                       frozen physical/inner-loop parameters
+    VehicleState                               frozen truth record of one vehicle
+    QuadrotorSim(n, params=None, seed=0, ideal_inner_loop=False, dt_max_s=1/250)
+        .reset(i, p_ned=(0, 0, 0), yaw_rad=0.0)    place vehicle i at rest
+        .set_params(i, params)                      per-vehicle parameters
+        .step(dt_s, omega_sp_frd (n, 3), thrust_norm (n,))   advance all vehicles
+        .state(i) -> VehicleState                   truth
+        .observe(i) -> VehicleState                 truth + sensor noise
+        .t_s, .p_ned, .v_ned, .R_ned_frd, .omega_frd, .thrust_n, .on_ground  (arrays)
+
+With ``ideal_inner_loop=True`` the commanded body rates and thrust are applied instantly
+(no rate/thrust lag, no delay): the plant becomes exactly eq. 5.1 with ω and T as inputs,
+which is what controller proofs assume.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, fields
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+G_MPS2 = 9.80665
+"""Standard gravity, m/s² (PX4 ``CONSTANTS_ONE_G``)."""
+
+_E3 = np.array([0.0, 0.0, 1.0])
+_HAT_DST = np.array([1, 2, 3, 5, 6, 7])
+_HAT_SRC = np.array([2, 1, 2, 0, 1, 0])
+_HAT_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+
+
+def _vec3(name: str, value: ArrayLike) -> tuple[float, float, float]:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != (3,) or not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be 3 finite numbers, got {value!r}")
+    return (float(arr[0]), float(arr[1]), float(arr[2]))
+
+
+@dataclass(frozen=True)
+class QuadrotorParams:
+    """Physical and inner-loop parameters of one quadrotor (SI units, FRD body axes).
+
+    Defaults reproduce the PX4 SIH quadrotor figures in ``shared/px4-facts.md``: hover at
+    ``hover_thrust_norm`` = 0.5, and type_mask 128 / zero rates / thrust 0.75 from the ground
+    climbs to ≈ 5 m/s in ≈ 3 s (net 0.5 g against linear drag 0.9 N·s/m on 1 kg).
+    """
+
+    mass_kg: float = 1.0
+    hover_thrust_norm: float = 0.5
+    """Normalised thrust that balances gravity (physical twin of PX4 ``MPC_THR_HOVER``)."""
+    thrust_model_factor: float = 0.0
+    """PX4 ``THR_MDL_FAC``: 0 = linear thrust curve, 1 = quadratic."""
+    linear_drag_n_s_per_m: float = 0.9
+    rate_time_constant_s: float = 0.05
+    """Time constant of the closed body-rate loop (first-order response)."""
+    thrust_time_constant_s: float = 0.03
+    max_rate_frd: tuple[float, float, float] = (
+        math.radians(220.0),
+        math.radians(220.0),
+        math.radians(200.0),
+    )
+    """Saturation of commanded body rates, rad/s (PX4 MC_ROLLRATE_MAX/PITCHRATE/YAWRATE)."""
+    input_delay_s: float = 0.0
+    """Transport delay of rate/thrust commands, rounded to whole physics steps."""
+    wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    """Constant wind velocity in NED, m/s."""
+    gust_std_mps: float = 0.0
+    """Standard deviation of each NED gust component (Ornstein–Uhlenbeck), m/s."""
+    gust_time_constant_s: float = 2.0
+    noise_p_m: float = 0.0
+    """Std of position noise on observed states, m (per axis)."""
+    noise_v_mps: float = 0.0
+    noise_att_rad: float = 0.0
+    noise_omega_radps: float = 0.0
+
+    def __post_init__(self) -> None:
+        positive = ("mass_kg", "rate_time_constant_s", "thrust_time_constant_s",
+                    "gust_time_constant_s")
+        non_negative = ("linear_drag_n_s_per_m", "input_delay_s", "gust_std_mps",
+                        "noise_p_m", "noise_v_mps", "noise_att_rad", "noise_omega_radps")
+        for f in fields(self):
+            if f.name in positive + non_negative:
+                value = getattr(self, f.name)
+                if not isinstance(value, (int, float)) or not math.isfinite(value):
+                    raise ValueError(f"QuadrotorParams.{f.name} must be a finite number")
+                if f.name in positive and value <= 0.0:
+                    raise ValueError(f"QuadrotorParams.{f.name} must be > 0, got {value}")
+                if value < 0.0:
+                    raise ValueError(f"QuadrotorParams.{f.name} must be >= 0, got {value}")
+        if not 0.0 < self.hover_thrust_norm < 1.0:
+            raise ValueError("QuadrotorParams.hover_thrust_norm must be in (0, 1)")
+        if not 0.0 <= self.thrust_model_factor <= 1.0:
+            raise ValueError("QuadrotorParams.thrust_model_factor must be in [0, 1]")
+        rates = _vec3("QuadrotorParams.max_rate_frd", self.max_rate_frd)
+        if min(rates) <= 0.0:
+            raise ValueError("QuadrotorParams.max_rate_frd must be > 0 on every axis")
+        object.__setattr__(self, "max_rate_frd", rates)
+        object.__setattr__(self, "wind_ned", _vec3("QuadrotorParams.wind_ned", self.wind_ned))
+
+    def thrust_curve(self, thrust_norm: ArrayLike) -> NDArray[np.float64]:
+        """Normalised thrust in [0, 1] → thrust in N (PX4 THR_MDL_FAC curve), shape kept."""
+        u = np.clip(np.asarray(thrust_norm, dtype=float), 0.0, 1.0)
+        a = self.thrust_model_factor
+        return self.max_thrust_n * ((1.0 - a) * u + a * u * u)
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Thrust at u = 1, N, such that u = hover_thrust_norm gives m g."""
+        a, uh = self.thrust_model_factor, self.hover_thrust_norm
+        return self.mass_kg * G_MPS2 / ((1.0 - a) * uh + a * uh * uh)
+
+
+@dataclass(frozen=True)
+class VehicleState:
+    """Truth (or observed) state of one vehicle at time ``t_s`` (seconds of sim time).
+
+    ``R_ned_frd`` (3, 3) is the attitude of FRD relative to NED, mapping FRD vectors to NED;
+    ``q_wxyz`` is the same attitude as a MAVLink-order quaternion. ``omega_frd`` is the angular
+    velocity of FRD relative to NED, expressed in FRD (rad/s). ``specific_force_frd`` is what
+    an accelerometer measures (m/s², ≈ (0, 0, −g) at rest).
+    """
+
+    t_s: float
+    p_ned: NDArray[np.float64]
+    v_ned: NDArray[np.float64]
+    R_ned_frd: NDArray[np.float64]
+    omega_frd: NDArray[np.float64]
+    thrust_n: float
+    specific_force_frd: NDArray[np.float64]
+    on_ground: bool
+
+    @property
+    def q_wxyz(self) -> NDArray[np.float64]:
+        """Attitude quaternion (w, x, y, z) of FRD relative to NED."""
+        x, y, z, w = Rotation.from_matrix(self.R_ned_frd).as_quat()
+        return np.array([w, x, y, z]) if w >= 0.0 else -np.array([w, x, y, z])
+
+
+def _level_with_yaw(R: NDArray[np.float64]) -> NDArray[np.float64]:
+    """Rotation matrices (n, 3, 3) with the same heading as ``R`` but zero roll/pitch."""
+    yaw = np.arctan2(R[..., 1, 0], R[..., 0, 0])
+    c, s = np.cos(yaw), np.sin(yaw)
+    out = np.zeros_like(R)
+    out[..., 0, 0], out[..., 0, 1] = c, -s
+    out[..., 1, 0], out[..., 1, 1] = s, c
+    out[..., 2, 2] = 1.0
+    return out
+
+
+class QuadrotorSim:
+    """``n`` quadrotors integrated together by fixed-step RK4 (NED/FRD, SI units).
+
+    ``step(dt_s, omega_sp_frd, thrust_norm)`` advances every vehicle by ``dt_s`` using
+    ``ceil(dt_s / dt_max_s)`` equal RK4 sub-steps, holding the commands (shape (n, 3) rad/s in
+    FRD, and (n,) in [0, 1]; a (3,) / scalar command broadcasts to all vehicles) constant.
+    """
+
+    def __init__(
+        self,
+        n: int,
+        params: QuadrotorParams | Sequence[QuadrotorParams] | None = None,
+        *,
+        seed: int = 0,
+        ideal_inner_loop: bool = False,
+        dt_max_s: float = 1.0 / 250.0,
+    ) -> None:
+        if not isinstance(n, int) or n < 1:
+            raise ValueError(f"n must be a positive int, got {n!r}")
+        if not (0.0 < dt_max_s <= 1.0 / 250.0):
+            raise ValueError(f"dt_max_s must be in (0, 1/250] (RK4 at >= 250 Hz), got {dt_max_s}")
+        if params is None:
+            plist = [QuadrotorParams() for _ in range(n)]
+        elif isinstance(params, QuadrotorParams):
+            plist = [params] * n
+        else:
+            plist = list(params)
+            if len(plist) != n or not all(isinstance(p, QuadrotorParams) for p in plist):
+                raise ValueError(f"params must be one QuadrotorParams or {n} of them")
+        self.n = n
+        self.dt_max_s = float(dt_max_s)
+        self.ideal_inner_loop = bool(ideal_inner_loop)
+        self._rng = np.random.default_rng(seed)
+        self._noise_rng = np.random.default_rng([seed, 1])
+        self.t_s = 0.0
+        # Packed state, one row per vehicle: p_ned 0:3, v_ned 3:6, R_ned_frd 6:15 (row-major),
+        # omega_frd 15:18, thrust_n 18.
+        self._x = np.zeros((n, 19))
+        self._x[:, 6:15] = np.eye(3).ravel()
+        self.on_ground = np.ones(n, dtype=bool)
+        self.gust_ned = np.zeros((n, 3))
+        self._params: list[QuadrotorParams] = []
+        self._mass = np.zeros(n)
+        self._tau_w = np.zeros(n)
+        self._tau_t = np.zeros(n)
+        self._max_rate = np.zeros((n, 3))
+        self._wind = np.zeros((n, 3))
+        self._gust_std = np.zeros(n)
+        self._gust_tau = np.ones(n)
+        self._delay_steps = np.zeros(n, dtype=int)
+        self._drag_per_kg = np.zeros(n)
+        self._rows = np.arange(n)
+        self._k = np.zeros((4, n, 19))
+        self._hat = np.zeros((n, 3, 3))
+        self._hat_flat = self._hat.reshape(n, 9)
+        self._has_gusts = False
+        self._max_thrust = np.zeros(n)
+        self._thr_fac = np.zeros(n)
+        self._params = list(plist)
+        for i, p in enumerate(plist):
+            self._load_params(i, p)
+        self._cmd_hist = np.zeros((1, n, 4))
+        self._hist_head = 0
+        self._resize_history()
+
+    # ----------------------------------------------------------------- configuration
+    def params(self, i: int) -> QuadrotorParams:
+        """Parameters of vehicle ``i``."""
+        return self._params[self._index(i)]
+
+    def set_params(self, i: int, params: QuadrotorParams) -> None:
+        """Replace vehicle ``i``'s parameters (takes effect at the next step)."""
+        if not isinstance(params, QuadrotorParams):
+            raise ValueError("params must be a QuadrotorParams")
+        i = self._index(i)
+        self._params[i] = params
+        self._load_params(i, params)
+        self._resize_history()
+
+    def _load_params(self, i: int, p: QuadrotorParams) -> None:
+        self._mass[i] = p.mass_kg
+        self._tau_w[i] = p.rate_time_constant_s
+        self._tau_t[i] = p.thrust_time_constant_s
+        self._max_rate[i] = p.max_rate_frd
+        self._wind[i] = p.wind_ned
+        self._gust_std[i] = p.gust_std_mps
+        self._gust_tau[i] = p.gust_time_constant_s
+        self._delay_steps[i] = round(p.input_delay_s / self.dt_max_s)
+        self._max_thrust[i] = p.max_thrust_n
+        self._thr_fac[i] = p.thrust_model_factor
+        self._drag_per_kg[i] = p.linear_drag_n_s_per_m / p.mass_kg
+        self._has_gusts = bool(np.any(self._gust_std > 0.0))
+
+    def _resize_history(self) -> None:
+        length = int(self._delay_steps.max()) + 1
+        if length != self._cmd_hist.shape[0]:
+            self._cmd_hist = np.zeros((length, self.n, 4))
+            self._hist_head = 0
+
+    def _index(self, i: int) -> int:
+        if not isinstance(i, (int, np.integer)) or not 0 <= i < self.n:
+            raise ValueError(f"vehicle index must be in [0, {self.n}), got {i!r}")
+        return int(i)
+
+    def reset(self, i: int, p_ned: ArrayLike = (0.0, 0.0, 0.0), yaw_rad: float = 0.0) -> None:
+        """Put vehicle ``i`` at rest at ``p_ned`` (m; z ≤ 0 is above ground) facing ``yaw_rad``."""
+        i = self._index(i)
+        p = np.asarray(_vec3("p_ned", p_ned))
+        if p[2] > 0.0:
+            raise ValueError(f"p_ned z must be <= 0 (NED, ground at 0), got {p[2]}")
+        if not math.isfinite(yaw_rad):
+            raise ValueError("yaw_rad must be finite")
+        hover_n = self._mass[i] * G_MPS2
+        self.on_ground[i] = p[2] >= 0.0
+        self._x[i] = 0.0
+        self._x[i, 0:3] = p
+        self._x[i, 6:15] = Rotation.from_euler("z", yaw_rad).as_matrix().ravel()
+        self._x[i, 18] = 0.0 if self.on_ground[i] else hover_n
+        self._cmd_hist[:, i, :3] = 0.0
+        self._cmd_hist[:, i, 3] = self._x[i, 18]
+
+    @property
+    def p_ned(self) -> NDArray[np.float64]:
+        """Positions (n, 3), m, NED relative to the simulation origin (read-only view)."""
+        return self._view(0, 3)
+
+    @property
+    def v_ned(self) -> NDArray[np.float64]:
+        """Velocities (n, 3), m/s, NED."""
+        return self._view(3, 6)
+
+    @property
+    def R_ned_frd(self) -> NDArray[np.float64]:
+        """Attitudes (n, 3, 3): FRD relative to NED, mapping FRD vectors to NED."""
+        return self._view(6, 15).reshape(self.n, 3, 3)
+
+    @property
+    def omega_frd(self) -> NDArray[np.float64]:
+        """Body rates (n, 3), rad/s, of FRD relative to NED expressed in FRD."""
+        return self._view(15, 18)
+
+    @property
+    def thrust_n(self) -> NDArray[np.float64]:
+        """Collective thrust (n,), N, along −z of FRD."""
+        return self._view(18, 19)[:, 0]
+
+    def _view(self, a: int, b: int) -> NDArray[np.float64]:
+        v = self._x[:, a:b]
+        v.flags.writeable = False
+        return v
+
+    # ----------------------------------------------------------------- dynamics
+    def _deriv(self, x, omega_sp, thrust_sp, wind, out):
+        """Right-hand side of eq. 5.1 + inner loops on packed states (n, 19), into ``out``."""
+        n = self.n
+        v, R, omega, thrust = x[:, 3:6], x[:, 6:15].reshape(n, 3, 3), x[:, 15:18], x[:, 18]
+        out[:, 0:3] = v
+        acc = out[:, 3:6]
+        np.multiply(R[:, :, 2], (-thrust / self._mass)[:, None], out=acc)
+        acc -= self._drag_per_kg[:, None] * (v - wind)
+        acc[:, 2] += G_MPS2
+        # Ṙ = R ω^ (eq. 5.1), ω^ filled in place: entries (0,1)(0,2)(1,0)(1,2)(2,0)(2,1).
+        self._hat_flat[:, _HAT_DST] = omega[:, _HAT_SRC] * _HAT_SIGN
+        out[:, 6:15] = np.matmul(R, self._hat).reshape(n, 9)
+        if self.ideal_inner_loop:
+            out[:, 15:19] = 0.0
+        else:
+            out[:, 15:18] = (omega_sp - omega) / self._tau_w[:, None]
+            out[:, 18] = (thrust_sp - thrust) / self._tau_t
+        return out
+
+    def _commands(self, omega_sp_frd: ArrayLike, thrust_norm: ArrayLike):
+        w = np.asarray(omega_sp_frd, dtype=float)
+        u = np.asarray(thrust_norm, dtype=float)
+        if w.shape not in ((3,), (self.n, 3)):
+            raise ValueError(f"omega_sp_frd must have shape ({self.n}, 3) or (3,), got {w.shape}")
+        if u.shape not in ((), (self.n,)):
+            raise ValueError(f"thrust_norm must have shape ({self.n},) or (), got {u.shape}")
+        if not np.isfinite(w).all():
+            raise ValueError("omega_sp_frd contains NaN or inf")
+        if not np.isfinite(u).all():
+            raise ValueError("thrust_norm contains NaN or inf")
+        w = np.minimum(np.maximum(w, -self._max_rate), self._max_rate)
+        u = np.minimum(np.maximum(u, 0.0), 1.0)
+        a = self._thr_fac
+        return w, self._max_thrust * ((1.0 - a) * u + a * u * u)
+
+    def step(self, dt_s: float, omega_sp_frd: ArrayLike, thrust_norm: ArrayLike) -> None:
+        """Advance all vehicles by ``dt_s`` seconds holding the commands constant."""
+        if not (isinstance(dt_s, (int, float)) and math.isfinite(dt_s) and dt_s > 0.0):
+            raise ValueError(f"dt_s must be a positive finite number, got {dt_s!r}")
+        omega_cmd, thrust_cmd = self._commands(omega_sp_frd, thrust_norm)
+        n_sub = max(1, math.ceil(dt_s / self.dt_max_s - 1e-9))
+        h = dt_s / n_sub
+        for _ in range(n_sub):
+            self._substep(h, omega_cmd, thrust_cmd)
+
+    def _substep(self, h: float, omega_cmd, thrust_cmd) -> None:
+        x0 = self._x
+        if self.ideal_inner_loop:
+            omega_sp, thrust_sp = omega_cmd, thrust_cmd
+            x0[:, 15:18] = omega_sp
+            x0[:, 18] = thrust_sp
+        else:
+            hist = self._cmd_hist
+            self._hist_head = (self._hist_head + 1) % hist.shape[0]
+            hist[self._hist_head, :, :3] = omega_cmd
+            hist[self._hist_head, :, 3] = thrust_cmd
+            delayed = hist[(self._hist_head - self._delay_steps) % hist.shape[0], self._rows]
+            omega_sp, thrust_sp = delayed[:, :3], delayed[:, 3]
+        if self._has_gusts:
+            decay = np.exp(-h / self._gust_tau)[:, None]
+            kick = (self._gust_std * np.sqrt(1.0 - decay[:, 0] ** 2))[:, None]
+            self.gust_ned = decay * self.gust_ned + kick * self._rng.standard_normal((self.n, 3))
+        wind = self._wind + self.gust_ned
+        k1 = self._deriv(x0, omega_sp, thrust_sp, wind, self._k[0])
+        k2 = self._deriv(x0 + (0.5 * h) * k1, omega_sp, thrust_sp, wind, self._k[1])
+        k3 = self._deriv(x0 + (0.5 * h) * k2, omega_sp, thrust_sp, wind, self._k[2])
+        k4 = self._deriv(x0 + h * k3, omega_sp, thrust_sp, wind, self._k[3])
+        x = x0 + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        # One Newton step of the polar decomposition keeps R orthonormal: R ← R (3I − RᵀR) / 2.
+        R = x[:, 6:15].reshape(self.n, 3, 3)
+        R[:] = R @ (1.5 * np.eye(3) - 0.5 * (np.swapaxes(R, 1, 2) @ R))
+        ground = x[:, 2] >= 0.0
+        if ground.any():
+            x[ground, 2] = 0.0
+            x[ground, 3:6] = 0.0
+            x[ground, 15:18] = 0.0
+            R[ground] = _level_with_yaw(R[ground])
+        self._x = x
+        self.on_ground = ground
+        self.t_s += h
+
+    # ----------------------------------------------------------------- read-out
+    def specific_force_frd(self) -> NDArray[np.float64]:
+        """Accelerometer reading of every vehicle, (n, 3) m/s² in FRD (normal force on ground)."""
+        wind = self._wind + self.gust_ned
+        f_ned = (-(self.thrust_n / self._mass)[:, None] * self.R_ned_frd[:, :, 2]
+                 - self._drag_per_kg[:, None] * (self.v_ned - wind))
+        f_ned[self.on_ground] = -G_MPS2 * _E3
+        return np.einsum("nji,nj->ni", self.R_ned_frd, f_ned)
+
+    def state(self, i: int) -> VehicleState:
+        """Truth state of vehicle ``i`` (copies; safe to keep)."""
+        i = self._index(i)
+        return VehicleState(
+            t_s=self.t_s,
+            p_ned=self.p_ned[i].copy(),
+            v_ned=self.v_ned[i].copy(),
+            R_ned_frd=self.R_ned_frd[i].copy(),
+            omega_frd=self.omega_frd[i].copy(),
+            thrust_n=float(self.thrust_n[i]),
+            specific_force_frd=self.specific_force_frd()[i],
+            on_ground=bool(self.on_ground[i]),
+        )
+
+    def observe(self, i: int) -> VehicleState:
+        """State of vehicle ``i`` with the Gaussian sensor noise of its parameters."""
+        s = self.state(i)
+        p = self._params[self._index(i)]
+        rng = self._noise_rng
+        dR = Rotation.from_rotvec(p.noise_att_rad * rng.standard_normal(3)).as_matrix()
+        return VehicleState(
+            t_s=s.t_s,
+            p_ned=s.p_ned + p.noise_p_m * rng.standard_normal(3),
+            v_ned=s.v_ned + p.noise_v_mps * rng.standard_normal(3),
+            R_ned_frd=s.R_ned_frd @ dR,
+            omega_frd=s.omega_frd + p.noise_omega_radps * rng.standard_normal(3),
+            thrust_n=s.thrust_n,
+            specific_force_frd=s.specific_force_frd,
+            on_ground=s.on_ground,
+        )
