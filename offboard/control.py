@@ -1,0 +1,451 @@
+"""Virtual-target (VT) tracking law for a multirotor: collective thrust + body rates (ch. 5).
+
+Pure numpy, no I/O, local ENU world frame and FLU body frame (`offboard.frames` converts at
+the MAVLink boundary). Model of the outer loop (thesis eq. 5.1, ENU, gravity −g e3)::
+
+    ṗ = v,   m v̇ = −m g e3 + T R e3,   Ṙ = R ω^
+
+with R = R_enu_flu, thrust T ≥ 0 along b̂3 = R e3 and ω = omega_flu (body rates, the inputs
+PX4 accepts in OFFBOARD). This is the Lee–Leok–McClamroch geometric controller on SE(3)
+with the attitude loop closed at the kinematic (rate) level, as in Cichella's thesis ch. 5:
+
+Virtual target (2.13)/(2.14), `VirtualTarget`: the plan's curve p_d(·) is evaluated at the
+virtual time γ(t), so with ' = d/dγ::
+
+    p_d = p_d(γ),  ṗ_d = p_d' γ̇,  p̈_d = p_d'' γ̇² + p_d' γ̈,  p⃛_d = p_d''' γ̇³ + 3 p_d'' γ̇ γ̈ + p_d' γ⃛
+
+Errors (5.3)/(5.4): e_p = p − p_d, e_v = v − ṗ_d.  Desired frame (5.5)::
+
+    F = m (−k_p σ_{s_p}(e_p) − k_v σ_{s_v}(e_v) + g e3 + p̈_d),   b̂3D = F / ‖F‖
+    b̂2D = b̂3D × b̂1r / ‖b̂3D × b̂1r‖,   b̂1D = b̂2D × b̂3D,   R_c = [b̂1D b̂2D b̂3D]
+
+σ_s(x) = x min(1, s/‖x‖) is the vector saturation of Lemma 1: if ‖p̈_d‖ ≤ a_max and
+k_p s_p + k_v s_v < g − a_max then ‖F‖ ≥ m (g − a_max − k_p s_p − k_v s_v) > 0 and F·e3 > 0,
+so b̂3D is always defined and points up (`ControllerConfig.accel_margin_mps2` is that bound).
+b̂1r comes from a heading policy (`offboard.yaw`). The gains k_p, k_v are per unit mass
+(1/s², 1/s) — "scaled by mass" — so the translational error dynamics do not depend on m.
+
+Thrust (5.11): T_c = F · (R e3), clamped to [0, T_max] and mapped to thrust_norm with PX4's
+thrust curve T = T_max ((1 − a) u + a u²), a = THR_MDL_FAC, T_max fixed by MPC_THR_HOVER.
+
+Body rates (5.12), with the attitude error R̃ = R_cᵀ R, Ψ(R̃) = ½ tr(I − R̃),
+e_R̃ = ½ (R̃ − R̃ᵀ)^∨ and ω_D the desired angular velocity (Ṙ_c = R_c ω_D^)::
+
+    ω_c = R̃ᵀ ω_D − 2 k_R e_R̃      ⇒   Ψ̇ = −2 k_R ‖e_R̃‖² = −2 k_R Ψ (2 − Ψ)
+
+ω_D is the analytic derivative of R_c: Ḟ = m (−k_p σ̇(e_p) − k_v σ̇(e_v) + p⃛_d) with
+ė_p = e_v and ė_v = −g e3 + (T/m) R e3 − p̈_d (the model, using the applied thrust), then
+ḃ3D = (Ḟ − b̂3D (b̂3D·Ḟ)) / ‖F‖, the same normalisation rule for b̂2D, ḃ1D = ḃ2D × b̂3D +
+b̂2D × ḃ3D, and ω_D = (b̂3D·ḃ2D, b̂1D·ḃ3D, b̂2D·ḃ1D) = (R_cᵀ Ṙ_c)^∨ (in the R_c frame).
+
+Commanded rates are clamped per axis; any non-finite input or intermediate yields a safe
+hold command (zero rates, hover thrust, level desired attitude) and increments
+`VTController.error_count` — a NaN never reaches a setpoint.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Protocol
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from offboard.yaw import FaceVelocity, YawPolicy, current_heading
+from planner import bernstein_ops as ops
+
+G_MPS2 = 9.80665
+"""Standard gravity, m/s² (PX4 ``CONSTANTS_ONE_G``)."""
+
+Array = NDArray[np.float64]
+
+
+def _array(owner: str, name: str, value: ArrayLike, shape: tuple[int, ...]) -> Array:
+    arr = np.asarray(value, dtype=float)
+    if arr.shape != shape:
+        raise ValueError(f"{owner}.{name} must have shape {shape}, got {arr.shape}")
+    return arr
+
+
+# --------------------------------------------------------------------------- records
+@dataclass(frozen=True)
+class VehicleState:
+    """Measured state in the mission frame: position p_enu (3,) m, velocity v_enu (3,) m/s,
+    attitude R_enu_flu (3, 3) of FLU relative to ENU (maps FLU vectors to ENU), body rates
+    omega_flu (3,) rad/s of FLU relative to ENU expressed in FLU, at mission time t (s).
+
+    Shapes are checked; values are not (a non-finite state makes the controller hold)."""
+
+    p_enu: Array
+    v_enu: Array
+    R_enu_flu: Array
+    omega_flu: Array
+    t: float
+
+    def __post_init__(self) -> None:
+        for name, shape in (("p_enu", (3,)), ("v_enu", (3,)), ("R_enu_flu", (3, 3)),
+                            ("omega_flu", (3,))):
+            object.__setattr__(self, name, _array("VehicleState", name, getattr(self, name),
+                                                  shape))
+        object.__setattr__(self, "t", float(self.t))
+
+
+@dataclass(frozen=True)
+class TargetState:
+    """Virtual target in ENU: position (m), velocity (m/s), acceleration (m/s²), jerk (m/s³),
+    all (3,) and all time derivatives along mission time t (eqs. 2.13/2.14)."""
+
+    p_enu: Array
+    v_enu: Array
+    a_enu: Array
+    j_enu: Array
+
+    def __post_init__(self) -> None:
+        for name in ("p_enu", "v_enu", "a_enu", "j_enu"):
+            object.__setattr__(self, name, _array("TargetState", name, getattr(self, name),
+                                                  (3,)))
+
+    @classmethod
+    def hover(cls, p_enu: ArrayLike) -> TargetState:
+        """A target at rest at p_enu."""
+        z = np.zeros(3)
+        return cls(np.asarray(p_enu, dtype=float), z, z, z)
+
+
+@dataclass(frozen=True)
+class TrackingErrors:
+    """VT errors (5.3)/(5.4) e_p_enu (m), e_v_enu (m/s) and attitude error Ψ(R̃) ∈ [0, 2]
+    with its vector form e_R (½ (R̃ − R̃ᵀ)^∨, ‖e_R‖² = Ψ(2 − Ψ)). NaN when undefined (hold)."""
+
+    e_p_enu: Array
+    e_v_enu: Array
+    psi_R: float
+    e_R: Array
+
+
+@dataclass(frozen=True)
+class RateThrustCommand:
+    """One OFFBOARD setpoint (its setpoint fields are always finite).
+
+    omega_flu (3,): body rates, rad/s, of FLU relative to ENU, expressed in FLU.
+    thrust_n: collective thrust along +z of FLU, N; thrust_norm ∈ [0, 1] the same on PX4's
+    normalised scale (what SET_ATTITUDE_TARGET carries). R_enu_flu_c (3, 3): the desired
+    attitude R_c of (5.5), or level at the current heading when holding. t: mission time (s)
+    of the state answered. hold: True for the safe hold command. errors: for logging.
+    """
+
+    t: float
+    omega_flu: Array
+    thrust_n: float
+    thrust_norm: float
+    R_enu_flu_c: Array
+    hold: bool
+    errors: TrackingErrors
+
+
+# --------------------------------------------------------------------------- configuration
+@dataclass(frozen=True)
+class ControllerConfig:
+    """Per-vehicle parameters and gains of the VT law (SI units, rad).
+
+    mass_kg: vehicle mass. hover_thrust_norm: PX4 ``MPC_THR_HOVER`` (normalised thrust that
+    balances gravity). thrust_model_factor: PX4 ``THR_MDL_FAC`` (0 linear, 1 quadratic
+    thrust curve). kp (1/s²), kv (1/s): translational gains per unit mass (thesis: 3, 3).
+    kR (1/s): attitude gain (thesis: 5). s_p (m), s_v (m/s): Lemma 1 saturation levels.
+    max_rate_flu: per-axis body-rate limits, rad/s (default PX4 MC_ROLLRATE_MAX /
+    MC_PITCHRATE_MAX 220°/s, MC_YAWRATE_MAX 200°/s). g_mps2: gravity.
+    """
+
+    mass_kg: float
+    hover_thrust_norm: float = 0.5
+    thrust_model_factor: float = 0.0
+    kp: float = 3.0
+    kv: float = 3.0
+    kR: float = 5.0
+    s_p: float = 1.0
+    s_v: float = 1.0
+    max_rate_flu: tuple[float, float, float] = (
+        math.radians(220.0), math.radians(220.0), math.radians(200.0))
+    g_mps2: float = G_MPS2
+
+    def __post_init__(self) -> None:
+        for name in ("mass_kg", "kp", "kv", "kR", "s_p", "s_v", "g_mps2"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+                raise ValueError(f"ControllerConfig.{name} must be a finite number > 0, "
+                                 f"got {value!r}")
+        if not 0.0 < self.hover_thrust_norm < 1.0:
+            raise ValueError("ControllerConfig.hover_thrust_norm (MPC_THR_HOVER) must be in "
+                             f"(0, 1), got {self.hover_thrust_norm!r}")
+        if not 0.0 <= self.thrust_model_factor <= 1.0:
+            raise ValueError("ControllerConfig.thrust_model_factor (THR_MDL_FAC) must be in "
+                             f"[0, 1], got {self.thrust_model_factor!r}")
+        rates = np.asarray(self.max_rate_flu, dtype=float)
+        if rates.shape != (3,) or not np.all(np.isfinite(rates)) or np.any(rates <= 0):
+            raise ValueError("ControllerConfig.max_rate_flu must be 3 finite numbers > 0, "
+                             f"got {self.max_rate_flu!r}")
+        object.__setattr__(self, "max_rate_flu", tuple(float(r) for r in rates))
+        if self.accel_margin_mps2 <= 0.0:
+            raise ValueError(
+                "ControllerConfig violates Lemma 1: kp*s_p + kv*s_v must be < g "
+                f"(got {self.kp * self.s_p + self.kv * self.s_v:.3g} >= {self.g_mps2:.3g})")
+
+    @property
+    def accel_margin_mps2(self) -> float:
+        """Lemma 1 bound a_max = g − k_p s_p − k_v s_v on ‖p̈_d‖ keeping b̂3D defined, m/s²."""
+        return self.g_mps2 - self.kp * self.s_p - self.kv * self.s_v
+
+    @property
+    def max_thrust_n(self) -> float:
+        """Thrust at thrust_norm = 1, N: T_max ((1 − a) u_h + a u_h²) = m g."""
+        a, uh = self.thrust_model_factor, self.hover_thrust_norm
+        return self.mass_kg * self.g_mps2 / ((1.0 - a) * uh + a * uh * uh)
+
+    def thrust_norm_from_n(self, thrust_n: float) -> float:
+        """Invert T = T_max ((1 − a) u + a u²) for u ∈ [0, 1]; thrust_n is clamped first."""
+        x = min(max(thrust_n / self.max_thrust_n, 0.0), 1.0)
+        a = self.thrust_model_factor
+        if a < 1e-9:
+            return x
+        return (math.sqrt((1.0 - a) ** 2 + 4.0 * a * x) - (1.0 - a)) / (2.0 * a)
+
+
+# --------------------------------------------------------------------------- virtual target
+class Curve(Protocol):
+    """What `VirtualTarget` needs of a plan curve (e.g. `planner.bernstein.Bernstein`):
+    control points (3, N+1) in ENU metres on the interval [t0, tf] of virtual time (s)."""
+
+    cpts: np.ndarray
+    t0: float
+    tf: float
+
+
+class VirtualTarget:
+    """The virtual target p_d(γ) of a vehicle's plan: joined Bernstein segments in ENU.
+
+    ``segments`` must be contiguous in virtual time (each tf equals the next t0 within
+    1e-9 s). Before the first t0 / after the last tf the target rests at the end point.
+    Each segment's value and first three derivatives are stored as one (12, N+1) matrix of
+    same-degree coefficients (Remark 16), so one basis evaluation gives all four.
+    """
+
+    def __init__(self, segments: Sequence[Curve]) -> None:
+        segments = list(segments)
+        if not segments:
+            raise ValueError("segments must hold at least one curve")
+        self._t0: list[float] = []
+        self._dt: list[float] = []
+        self._stack: list[Array] = []
+        self._degree: list[int] = []
+        for k, seg in enumerate(segments):
+            cpts = np.asarray(seg.cpts, dtype=float)
+            if cpts.ndim != 2 or cpts.shape[0] != 3 or not np.all(np.isfinite(cpts)):
+                raise ValueError(f"segments[{k}].cpts must be finite with shape (3, N+1), "
+                                 f"got {cpts.shape}")
+            t0, tf = float(seg.t0), float(seg.tf)
+            if not tf > t0:
+                raise ValueError(f"segments[{k}] has tf <= t0 ({tf} <= {t0})")
+            if k and abs(t0 - (self._t0[-1] + self._dt[-1])) > 1e-9:
+                raise ValueError(f"segments[{k}].t0 = {t0} does not continue segments[{k - 1}]"
+                                 f" (tf = {self._t0[-1] + self._dt[-1]})")
+            N = cpts.shape[1] - 1
+            rows = [cpts]
+            for r in (1, 2, 3):
+                rows.append(cpts @ ops.same_degree_derivative_matrix(N, tf - t0, r)
+                            if r <= N else np.zeros_like(cpts))
+            self._t0.append(t0)
+            self._dt.append(tf - t0)
+            self._stack.append(np.vstack(rows))
+            self._degree.append(N)
+        self.t_start = self._t0[0]
+        self.t_end = self._t0[-1] + self._dt[-1]
+        self._p_start = self._stack[0][0:3, 0].copy()
+        self._p_end = self._stack[-1][0:3, -1].copy()
+
+    def at(
+        self,
+        gamma: float,
+        gamma_dot: float = 1.0,
+        gamma_ddot: float = 0.0,
+        gamma_dddot: float = 0.0,
+    ) -> TargetState:
+        """Target at virtual time γ with γ̇, γ̈, γ⃛ (2.13)/(2.14); outside the plan it rests."""
+        if not (math.isfinite(gamma) and math.isfinite(gamma_dot)
+                and math.isfinite(gamma_ddot) and math.isfinite(gamma_dddot)):
+            raise ValueError("gamma and its derivatives must be finite, got "
+                             f"{(gamma, gamma_dot, gamma_ddot, gamma_dddot)!r}")
+        z = np.zeros(3)
+        if gamma <= self.t_start:
+            return TargetState(self._p_start.copy(), z, z, z)
+        if gamma >= self.t_end:
+            return TargetState(self._p_end.copy(), z, z, z)
+        k = bisect_right(self._t0, gamma) - 1
+        tau = (gamma - self._t0[k]) / self._dt[k]
+        d = self._stack[k] @ ops.basis_matrix(self._degree[k], tau)[0]
+        d1, d2, d3 = d[3:6], d[6:9], d[9:12]
+        return TargetState(
+            d[0:3],
+            d1 * gamma_dot,
+            d2 * gamma_dot**2 + d1 * gamma_ddot,
+            d3 * gamma_dot**3 + 3.0 * d2 * gamma_dot * gamma_ddot + d1 * gamma_dddot,
+        )
+
+
+# --------------------------------------------------------------------------- the law
+# The per-cycle arithmetic is on 3-tuples of Python floats: for 3-vectors this is several
+# times faster than numpy's per-call overhead, and keeps `step` well under 50 µs.
+Vec3 = tuple[float, float, float]
+
+
+def _dot(a: Vec3, b: Vec3) -> float:
+    return a[0] * b[0] + a[1] * b[1] + a[2] * b[2]
+
+
+def _cross(a: Vec3, b: Vec3) -> Vec3:
+    return (a[1] * b[2] - a[2] * b[1], a[2] * b[0] - a[0] * b[2], a[0] * b[1] - a[1] * b[0])
+
+
+def _lin(ka: float, a: Vec3, kb: float, b: Vec3) -> Vec3:
+    """ka a + kb b."""
+    return (ka * a[0] + kb * b[0], ka * a[1] + kb * b[1], ka * a[2] + kb * b[2])
+
+
+def _unit_and_rate(x: Vec3, x_dot: Vec3) -> tuple[Vec3, Vec3, float]:
+    """u = x/‖x‖, u̇ = (ẋ − u (u·ẋ))/‖x‖ and ‖x‖ (0 → NaN, caught by the caller)."""
+    n = math.sqrt(_dot(x, x))
+    inv = 1.0 / n if n > 0.0 else math.nan
+    u = (x[0] * inv, x[1] * inv, x[2] * inv)
+    along = _dot(u, x_dot)
+    return u, _lin(inv, x_dot, -along * inv, u), n
+
+
+def _sat(x: Vec3, s: float) -> Vec3:
+    """Vector saturation σ_s(x) = x min(1, s/‖x‖) of Lemma 1."""
+    n2 = _dot(x, x)
+    if n2 <= s * s:
+        return x
+    k = s / math.sqrt(n2)
+    return (k * x[0], k * x[1], k * x[2])
+
+
+def _sat_dot(x: Vec3, x_dot: Vec3, s: float) -> Vec3:
+    """d/dt σ_s(x): ẋ inside the ball, (s/‖x‖)(ẋ − x (x·ẋ)/‖x‖²) outside."""
+    n2 = _dot(x, x)
+    if n2 <= s * s:
+        return x_dot
+    k = s / math.sqrt(n2)
+    return _lin(k, x_dot, -k * _dot(x, x_dot) / n2, x)
+
+
+def _level(R_enu_flu: Array) -> Array:
+    """Level attitude (zero roll/pitch) with the heading of R_enu_flu; identity if undefined."""
+    if np.all(np.isfinite(R_enu_flu)):
+        c, s = R_enu_flu[0, 0], R_enu_flu[1, 0]
+        n = math.hypot(c, s)
+        if n > 1e-6:
+            c, s = c / n, s / n
+            return np.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+    return np.eye(3)
+
+
+@dataclass
+class VTController:
+    """The VT tracking law (5.11)/(5.12) for one vehicle; `step` is the per-cycle call.
+
+    ``error_count`` counts hold commands caused by non-finite values and ``last_error``
+    says why; ``yaw`` is the heading policy (default: face the target's velocity).
+    """
+
+    config: ControllerConfig
+    yaw: YawPolicy = field(default_factory=FaceVelocity)
+    error_count: int = 0
+    last_error: str | None = None
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.config, ControllerConfig):
+            raise ValueError("config must be a ControllerConfig")
+        self._t_max = self.config.max_thrust_n
+
+    def hold(self, state: VehicleState, reason: str) -> RateThrustCommand:
+        """Safe hold: zero rates, hover thrust, level desired attitude; counts the error."""
+        self.error_count += 1
+        self.last_error = reason
+        c = self.config
+        nan3 = np.full(3, np.nan)
+        return RateThrustCommand(
+            t=state.t,
+            omega_flu=np.zeros(3),
+            thrust_n=c.mass_kg * c.g_mps2,
+            thrust_norm=c.hover_thrust_norm,
+            R_enu_flu_c=_level(state.R_enu_flu),
+            hold=True,
+            errors=TrackingErrors(nan3, nan3, math.nan, nan3),
+        )
+
+    def step(self, state: VehicleState, target: TargetState) -> RateThrustCommand:
+        """One evaluation of (5.3)–(5.12): state and target (ENU/FLU) → rate/thrust command."""
+        p, v, w = state.p_enu.tolist(), state.v_enu.tolist(), state.omega_flu.tolist()
+        R = state.R_enu_flu.tolist()
+        if not math.isfinite(sum(p) + sum(v) + sum(w) + sum(R[0]) + sum(R[1]) + sum(R[2])
+                             + state.t):
+            return self.hold(state, "non-finite vehicle state")
+        p_d, v_d = target.p_enu.tolist(), target.v_enu.tolist()
+        a_d, j_d = target.a_enu.tolist(), target.j_enu.tolist()
+        if not math.isfinite(sum(p_d) + sum(v_d) + sum(a_d) + sum(j_d)):
+            return self.hold(state, "non-finite target")
+        c = self.config
+        m, g, kp, kv = c.mass_kg, c.g_mps2, c.kp, c.kv
+        # (5.3)/(5.4) errors; (5.5) desired thrust vector F with the Lemma 1 saturation.
+        e_p = _lin(1.0, p, -1.0, p_d)
+        e_v = _lin(1.0, v, -1.0, v_d)
+        F = _lin(m, a_d, -m, _lin(kp, _sat(e_p, c.s_p), kv, _sat(e_v, c.s_v)))
+        F = (F[0], F[1], F[2] + m * g)
+        # (5.11) thrust along the current b̂3, clamped to what the rotors can give.
+        b3 = (R[0][2], R[1][2], R[2][2])
+        thrust_n = min(max(_dot(F, b3), 0.0), self._t_max)
+        # Analytic Ḟ: ė_p = e_v, ė_v = −g e3 + (T/m) b̂3 − p̈_d (the model with the applied T).
+        e_v_dot = _lin(thrust_n / m, b3, -1.0, a_d)
+        e_v_dot = (e_v_dot[0], e_v_dot[1], e_v_dot[2] - g)
+        F_dot = _lin(m, j_d, -m, _lin(kp, _sat_dot(e_p, e_v, c.s_p),
+                                      kv, _sat_dot(e_v, e_v_dot, c.s_v)))
+        b3c, b3c_dot, n_F = _unit_and_rate(F, F_dot)
+        if not n_F > 1e-9 * m:
+            return self.hold(state, "desired thrust vector vanished (Lemma 1 bound exceeded)")
+        # Heading: b̂2D = b̂3D × b̂1r / ‖·‖, b̂1D = b̂2D × b̂3D, and their derivatives.
+        b1r, b1r_dot = self.yaw.heading(state, target)
+        cv = _cross(b3c, b1r)
+        if _dot(cv, cv) < 1e-6:  # heading reference along the thrust axis: use the body x axis
+            b1r, b1r_dot = current_heading(state)
+            cv = _cross(b3c, b1r)
+            if not _dot(cv, cv) > 1e-18:
+                return self.hold(state, "heading undefined: body x axis along desired thrust")
+        cv_dot = _lin(1.0, _cross(b3c_dot, b1r), 1.0, _cross(b3c, b1r_dot))
+        b2c, b2c_dot, _ = _unit_and_rate(cv, cv_dot)
+        b1c = _cross(b2c, b3c)
+        b1c_dot = _lin(1.0, _cross(b2c_dot, b3c), 1.0, _cross(b2c, b3c_dot))
+        omega_d = (_dot(b3c, b2c_dot), _dot(b1c, b3c_dot), _dot(b2c, b1c_dot))
+        # (5.12) rates from the attitude error R̃ = R_cᵀ R (R̃_ij = b̂iD · R e_j).
+        cols = ((R[0][0], R[1][0], R[2][0]), (R[0][1], R[1][1], R[2][1]), b3)
+        Rt = [[_dot(bi, cj) for cj in cols] for bi in (b1c, b2c, b3c)]
+        e_R = (0.5 * (Rt[2][1] - Rt[1][2]), 0.5 * (Rt[0][2] - Rt[2][0]),
+               0.5 * (Rt[1][0] - Rt[0][1]))
+        psi = 0.5 * (3.0 - Rt[0][0] - Rt[1][1] - Rt[2][2])
+        k2 = 2.0 * c.kR
+        omega_c = [Rt[0][i] * omega_d[0] + Rt[1][i] * omega_d[1] + Rt[2][i] * omega_d[2]
+                   - k2 * e_R[i] for i in range(3)]
+        if not math.isfinite(sum(omega_c) + thrust_n):
+            return self.hold(state, "non-finite command")
+        lim = c.max_rate_flu
+        omega_c = [min(max(omega_c[i], -lim[i]), lim[i]) for i in range(3)]
+        return RateThrustCommand(
+            t=state.t,
+            omega_flu=np.array(omega_c),
+            thrust_n=thrust_n,
+            thrust_norm=c.thrust_norm_from_n(thrust_n),
+            R_enu_flu_c=np.array((b1c, b2c, b3c)).T,
+            hold=False,
+            errors=TrackingErrors(np.array(e_p), np.array(e_v), psi, np.array(e_R)),
+        )

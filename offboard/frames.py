@@ -1,0 +1,271 @@
+"""Frame, attitude and geodetic conversions at the MAVLink boundary — the only place for them.
+
+coopmav works in local ENU (x east, y north, z up) with FLU bodies (forward, left, up);
+PX4/MAVLink work in NED with FRD bodies. Both pairs are related by fixed, self-inverse
+permutation/sign matrices::
+
+    v_ned = T_NED_ENU v_enu,   T_NED_ENU = [[0, 1, 0], [1, 0, 0], [0, 0, -1]]
+    v_frd = T_FRD_FLU v_flu,   T_FRD_FLU = diag(1, -1, -1)
+
+so an attitude R_enu_flu (maps FLU vectors to ENU) is R_ned_frd = T_NED_ENU R_enu_flu T_FRD_FLU.
+Quaternions appear only here: MAVLink orders them (w, x, y, z), SciPy (x, y, z, w). The
+MAVLink attitude quaternion (ATTITUDE_QUATERNION.q, SET_ATTITUDE_TARGET.q) is the attitude of
+FRD relative to NED, i.e. it rotates FRD vectors into NED.
+
+Geodetic positions map to a local tangent plane by the spherical azimuthal equidistant
+projection PX4 uses (``map_projection_project`` / ``_reproject`` in PX4 ``lib/geo``, Earth
+radius 6 371 000 m); altitudes are differences along the local up axis. This is how each
+vehicle's own EKF origin is placed in the mission frame (`local_ned_to_mission_enu`).
+
+Vector functions accept one vector (3,) or a stack (..., 3); rotation functions accept (3, 3)
+or (..., 3, 3). Non-finite or mis-shaped input raises ValueError naming the argument.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+from scipy.spatial.transform import Rotation
+
+EARTH_RADIUS_M = 6_371_000.0
+"""Spherical Earth radius of PX4's map projection (``CONSTANTS_RADIUS_OF_EARTH``), m."""
+
+T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
+"""Maps ENU vector components to NED (and, being its own inverse, NED to ENU)."""
+T_NED_ENU.flags.writeable = False
+
+T_FRD_FLU = np.diag([1.0, -1.0, -1.0])
+"""Maps FLU vector components to FRD (and FRD to FLU)."""
+T_FRD_FLU.flags.writeable = False
+
+Array = NDArray[np.float64]
+
+
+def _vectors(name: str, value: ArrayLike) -> Array:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim == 0 or arr.shape[-1] != 3:
+        raise ValueError(f"{name} must have shape (3,) or (..., 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+def _rotations(name: str, value: ArrayLike) -> Array:
+    arr = np.asarray(value, dtype=float)
+    if arr.ndim < 2 or arr.shape[-2:] != (3, 3):
+        raise ValueError(f"{name} must have shape (3, 3) or (..., 3, 3), got {arr.shape}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} contains NaN or inf")
+    return arr
+
+
+# --------------------------------------------------------------------------- vectors
+def enu_to_ned(v_enu: ArrayLike) -> Array:
+    """World vector(s) ENU → NED: (e, n, u) → (n, e, −u). Shape (3,) or (..., 3)."""
+    v = _vectors("v_enu", v_enu)
+    return v @ T_NED_ENU.T
+
+
+def ned_to_enu(v_ned: ArrayLike) -> Array:
+    """World vector(s) NED → ENU: (n, e, d) → (e, n, −d). Shape (3,) or (..., 3)."""
+    v = _vectors("v_ned", v_ned)
+    return v @ T_NED_ENU.T
+
+
+def flu_to_frd(v_flu: ArrayLike) -> Array:
+    """Body vector(s) FLU → FRD: (f, l, u) → (f, −l, −u); also angular rates. (3,) or (..., 3)."""
+    v = _vectors("v_flu", v_flu)
+    return v @ T_FRD_FLU.T
+
+
+def frd_to_flu(v_frd: ArrayLike) -> Array:
+    """Body vector(s) FRD → FLU: (f, r, d) → (f, −r, −d); also angular rates. (3,) or (..., 3)."""
+    v = _vectors("v_frd", v_frd)
+    return v @ T_FRD_FLU.T
+
+
+def omega_flu_to_frd(omega_flu: ArrayLike) -> Array:
+    """Angular velocity of the body relative to the world, FLU components → FRD, rad/s.
+
+    A positive (counter-clockwise seen from above) yaw rate in FLU is a negative yaw rate
+    in FRD; roll rates are equal. Shape (3,) or (..., 3).
+    """
+    return flu_to_frd(omega_flu)
+
+
+def omega_frd_to_flu(omega_frd: ArrayLike) -> Array:
+    """Angular velocity of the body relative to the world, FRD components → FLU, rad/s."""
+    return frd_to_flu(omega_frd)
+
+
+# --------------------------------------------------------------------------- attitudes
+def R_ned_frd_from_R_enu_flu(R_enu_flu: ArrayLike) -> Array:
+    """Attitude of FLU relative to ENU (maps FLU → ENU) → attitude of FRD relative to NED."""
+    R = _rotations("R_enu_flu", R_enu_flu)
+    return T_NED_ENU @ R @ T_FRD_FLU
+
+
+def R_enu_flu_from_R_ned_frd(R_ned_frd: ArrayLike) -> Array:
+    """Attitude of FRD relative to NED (maps FRD → NED) → attitude of FLU relative to ENU."""
+    R = _rotations("R_ned_frd", R_ned_frd)
+    return T_NED_ENU @ R @ T_FRD_FLU
+
+
+def quat_wxyz_to_xyzw(q_wxyz: ArrayLike) -> Array:
+    """Quaternion(s) in MAVLink order (w, x, y, z) → SciPy order (x, y, z, w). (4,) or (..., 4)."""
+    q = _quaternions("q_wxyz", q_wxyz)
+    return np.concatenate([q[..., 1:], q[..., :1]], axis=-1)
+
+
+def quat_xyzw_to_wxyz(q_xyzw: ArrayLike) -> Array:
+    """Quaternion(s) in SciPy order (x, y, z, w) → MAVLink order (w, x, y, z). (4,) or (..., 4)."""
+    q = _quaternions("q_xyzw", q_xyzw)
+    return np.concatenate([q[..., 3:], q[..., :3]], axis=-1)
+
+
+def _quaternions(name: str, value: ArrayLike) -> Array:
+    q = np.asarray(value, dtype=float)
+    if q.ndim == 0 or q.shape[-1] != 4:
+        raise ValueError(f"{name} must have shape (4,) or (..., 4), got {q.shape}")
+    if not np.all(np.isfinite(q)):
+        raise ValueError(f"{name} contains NaN or inf")
+    if np.any(np.linalg.norm(q, axis=-1) < 1e-6):
+        raise ValueError(f"{name} has (near) zero norm: not an attitude")
+    return q
+
+
+def q_ned_frd_from_R_enu_flu(R_enu_flu: ArrayLike) -> Array:
+    """Attitude R_enu_flu → MAVLink quaternion (w, x, y, z) of FRD relative to NED, w ≥ 0."""
+    R_ned_frd = R_ned_frd_from_R_enu_flu(R_enu_flu)
+    q = Rotation.from_matrix(R_ned_frd).as_quat(canonical=True, scalar_first=True)
+    return q
+
+
+def R_enu_flu_from_q_ned_frd(q_ned_frd_wxyz: ArrayLike) -> Array:
+    """MAVLink quaternion (w, x, y, z) of FRD relative to NED (normalised here) → R_enu_flu."""
+    q = _quaternions("q_ned_frd_wxyz", q_ned_frd_wxyz)
+    R_ned_frd = Rotation.from_quat(q, scalar_first=True).as_matrix()
+    return R_enu_flu_from_R_ned_frd(R_ned_frd)
+
+
+def R_enu_flu_from_euler_ned_frd(roll: float, pitch: float, yaw: float) -> Array:
+    """MAVLink ATTITUDE Euler angles (rad; FRD relative to NED, yaw–pitch–roll intrinsic
+    z-y'-x'', yaw 0 = north, positive clockwise seen from above) → R_enu_flu (3, 3)."""
+    angles = _vectors("euler (roll, pitch, yaw)", [yaw, pitch, roll])
+    R_ned_frd = Rotation.from_euler("ZYX", angles).as_matrix()
+    return R_enu_flu_from_R_ned_frd(R_ned_frd)
+
+
+def euler_ned_frd_from_R_enu_flu(R_enu_flu: ArrayLike) -> tuple[float, float, float]:
+    """R_enu_flu (3, 3) → (roll, pitch, yaw) of FRD relative to NED in rad, as MAVLink ATTITUDE."""
+    R_ned_frd = R_ned_frd_from_R_enu_flu(R_enu_flu)
+    yaw, pitch, roll = Rotation.from_matrix(R_ned_frd).as_euler("ZYX")
+    return float(roll), float(pitch), float(yaw)
+
+
+def _wrap_pi(angle: float) -> float:
+    """Angle wrapped to [−π, π)."""
+    return (angle + math.pi) % (2.0 * math.pi) - math.pi
+
+
+def yaw_ned_from_yaw_enu(yaw_enu: float) -> float:
+    """Heading of the body x axis: ENU yaw (from east, counter-clockwise) → NED yaw (from
+    north, clockwise), rad in [−π, π). Facing east: ENU 0 ↔ NED π/2."""
+    if not math.isfinite(yaw_enu):
+        raise ValueError("yaw_enu must be finite")
+    return _wrap_pi(0.5 * math.pi - yaw_enu)
+
+
+def yaw_enu_from_yaw_ned(yaw_ned: float) -> float:
+    """Heading of the body x axis: NED yaw → ENU yaw, rad in [−π, π) (the map is an involution)."""
+    if not math.isfinite(yaw_ned):
+        raise ValueError("yaw_ned must be finite")
+    return _wrap_pi(0.5 * math.pi - yaw_ned)
+
+
+# --------------------------------------------------------------------------- geodetic
+@dataclass(frozen=True)
+class GeodeticPoint:
+    """A WGS-84 position: latitude/longitude in degrees (as MAVLink's ``lat``·1e−7), altitude
+    AMSL in metres. Used for mission origins and for each vehicle's EKF origin."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+    def __post_init__(self) -> None:
+        for name in ("lat_deg", "lon_deg", "alt_m"):
+            value = getattr(self, name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"GeodeticPoint.{name} must be a finite number, got {value!r}")
+            object.__setattr__(self, name, float(value))
+        if not -90.0 <= self.lat_deg <= 90.0:
+            raise ValueError(f"GeodeticPoint.lat_deg must be in [-90, 90], got {self.lat_deg}")
+        if not -180.0 <= self.lon_deg <= 180.0:
+            raise ValueError(f"GeodeticPoint.lon_deg must be in [-180, 180], got {self.lon_deg}")
+
+    @classmethod
+    def from_mavlink(cls, lat_e7: int, lon_e7: int, alt_mm: int) -> GeodeticPoint:
+        """From MAVLink integer fields (GPS_GLOBAL_ORIGIN, HOME_POSITION): degE7, degE7, mm."""
+        return cls(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
+
+
+def geodetic_to_enu(point: GeodeticPoint, origin: GeodeticPoint) -> Array:
+    """Position of ``point`` in the local ENU frame about ``origin`` (PX4 map_projection_project:
+    azimuthal equidistant on a sphere), m, shape (3,)."""
+    lat, lon = math.radians(point.lat_deg), math.radians(point.lon_deg)
+    lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+    sin_lat, cos_lat = math.sin(lat), math.cos(lat)
+    sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
+    cos_dlon = math.cos(lon - lon0)
+    c = math.acos(min(1.0, max(-1.0, sin_lat0 * sin_lat + cos_lat0 * cos_lat * cos_dlon)))
+    k = c / math.sin(c) if c > 0.0 else 1.0
+    north = k * (cos_lat0 * sin_lat - sin_lat0 * cos_lat * cos_dlon) * EARTH_RADIUS_M
+    east = k * cos_lat * math.sin(lon - lon0) * EARTH_RADIUS_M
+    return np.array([east, north, point.alt_m - origin.alt_m])
+
+
+def enu_to_geodetic(p_enu: ArrayLike, origin: GeodeticPoint) -> GeodeticPoint:
+    """Inverse of `geodetic_to_enu` (PX4 map_projection_reproject): p_enu (3,) m → point."""
+    east, north, up = _vectors("p_enu", p_enu).reshape(3)
+    x, y = north / EARTH_RADIUS_M, east / EARTH_RADIUS_M
+    c = math.hypot(x, y)
+    lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+    if c > 0.0:
+        sin_c, cos_c = math.sin(c), math.cos(c)
+        sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
+        lat = math.asin(cos_c * sin_lat0 + x * sin_c * cos_lat0 / c)
+        lon = lon0 + math.atan2(y * sin_c, c * cos_lat0 * cos_c - x * sin_lat0 * sin_c)
+    else:
+        lat, lon = lat0, lon0
+    lon_deg = (math.degrees(lon) + 180.0) % 360.0 - 180.0
+    return GeodeticPoint(math.degrees(lat), lon_deg, origin.alt_m + float(up))
+
+
+def local_ned_to_mission_enu(
+    p_local_ned: ArrayLike, ekf_origin: GeodeticPoint, mission_origin: GeodeticPoint
+) -> Array:
+    """A vehicle's LOCAL_POSITION_NED (relative to its own EKF origin) → mission ENU, m (3,).
+
+    The local point is reprojected to latitude/longitude about ``ekf_origin`` and projected
+    about ``mission_origin``, so vehicles with different EKF origins share one frame.
+    Velocities need only `ned_to_enu` (the two tangent planes differ by a rotation of
+    order distance / Earth radius, < 2e-6 rad for origins 10 km apart).
+    """
+    p_local_enu = ned_to_enu(p_local_ned)
+    if p_local_enu.shape != (3,):
+        raise ValueError(f"p_local_ned must have shape (3,), got {p_local_enu.shape}")
+    return geodetic_to_enu(enu_to_geodetic(p_local_enu, ekf_origin), mission_origin)
+
+
+def mission_enu_to_local_ned(
+    p_mission_enu: ArrayLike, ekf_origin: GeodeticPoint, mission_origin: GeodeticPoint
+) -> Array:
+    """Inverse of `local_ned_to_mission_enu`: mission ENU → the vehicle's local NED, m (3,)."""
+    p = _vectors("p_mission_enu", p_mission_enu)
+    if p.shape != (3,):
+        raise ValueError(f"p_mission_enu must have shape (3,), got {p.shape}")
+    return enu_to_ned(geodetic_to_enu(enu_to_geodetic(p, mission_origin), ekf_origin))
