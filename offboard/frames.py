@@ -160,10 +160,19 @@ def R_enu_flu_from_euler_ned_frd(roll: float, pitch: float, yaw: float) -> Array
 
 
 def euler_ned_frd_from_R_enu_flu(R_enu_flu: ArrayLike) -> tuple[float, float, float]:
-    """R_enu_flu (3, 3) → (roll, pitch, yaw) of FRD relative to NED in rad, as MAVLink ATTITUDE."""
-    R_ned_frd = R_ned_frd_from_R_enu_flu(R_enu_flu)
-    yaw, pitch, roll = Rotation.from_matrix(R_ned_frd).as_euler("ZYX")
-    return float(roll), float(pitch), float(yaw)
+    """R_enu_flu (3, 3) → (roll, pitch, yaw) of FRD relative to NED in rad, as MAVLink ATTITUDE.
+
+    Pitch is in [−π/2, π/2]; at gimbal lock (pitch = ±π/2) roll is set to 0 and the whole
+    rotation about the vertical goes into yaw.
+    """
+    R = R_ned_frd_from_R_enu_flu(R_enu_flu)
+    if R.shape != (3, 3):
+        raise ValueError(f"R_enu_flu must have shape (3, 3), got {R.shape}")
+    cos_pitch = math.hypot(R[0, 0], R[1, 0])
+    pitch = math.atan2(-R[2, 0], cos_pitch)
+    if cos_pitch > 1e-9:
+        return math.atan2(R[2, 1], R[2, 2]), pitch, math.atan2(R[1, 0], R[0, 0])
+    return 0.0, pitch, math.atan2(-R[0, 1], R[1, 1])
 
 
 def _wrap_pi(angle: float) -> float:
