@@ -1,0 +1,424 @@
+"""Mission schema: a typed, validated description of a multi-vehicle planning problem.
+
+A mission (thesis chapter 2, Problem 1) says who starts where, goes where, under which
+dynamics (integrator, unicycle eq. 3.15/4.13, multirotor flat output eq. 2.3), limits, with
+which obstacles, which separation (temporal eq. 2.4 or spatial eq. 2.5), which timing
+(simultaneous arrival eq. 2.7, a schedule of arrival offsets, or a fixed t_f) and which cost.
+Positions are local ENU metres (x east, y north, z up) relative to `origin`.
+
+`load_mission(path)` / `mission_from_dict(data)` validate; errors are `ValueError`s naming
+the field path (``vehicles[3].goal``). Unknown keys are rejected. Every default lives in
+`DEFAULTS` below and nowhere else.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+MODELS = ("integrator", "unicycle", "multirotor")
+SEPARATIONS = ("none", "temporal", "spatial")
+TIMINGS = ("simultaneous", "schedule", "fixed")
+
+#: The one place mission defaults are documented (section -> key -> value).
+DEFAULTS: dict[str, dict[str, Any]] = {
+    "mission": {
+        "order": 5,  # Bernstein degree N of every vehicle's flat output
+        "altitude": None,  # ENU z (m) given to 2-D start/goal positions of 3-D models
+        "obstacle_clearance": 0.0,  # extra margin (m) added to every obstacle radius
+        "obstacles": [],
+    },
+    "origin": {"lat_deg": 0.0, "lon_deg": 0.0, "alt_m": 0.0},
+    "dynamics": {"model": "integrator", "dim": 2, "order": 1},  # multirotor: dim 3, order 2
+    "limits": {"v_min": 0.0, "v_max": math.inf, "a_max": math.inf, "omega_max": math.inf},
+    "separation": {"kind": "none", "distance": 0.0},
+    "timing": {"kind": "simultaneous", "t_final": None, "offsets": None},
+    "cost": {"time": 1.0, "energy": 0.0},
+    "solver": {
+        "max_iter": 500,  # IPOPT iteration cap
+        "tol": 1e-7,  # IPOPT convergence tolerance
+        "constr_tol": 1e-7,  # IPOPT constraint violation tolerance
+        "subdivisions": 2,  # pieces each constraint polynomial is split into (less conservative)
+        "elevation": 0,  # extra degree elevation of constraint polynomials
+        "prune_margin": 3.0,  # pair constraints kept if guess distance < E * prune_margin + sweep
+        "t_guess": None,  # initial guess of t_f (s); None: straight line at the speed bound
+        "verbose": False,  # print IPOPT's own log
+    },
+    "vehicle": {"url": None, "start_velocity": None, "goal_velocity": None, "heading": None},
+}
+
+
+def _fail(path: str, why: str) -> ValueError:
+    return ValueError(f"mission: {path}: {why}")
+
+
+def _check_keys(data: Any, path: str, allowed: set[str], required: set[str] = frozenset()):
+    if not isinstance(data, Mapping):
+        raise _fail(path or "<root>", f"expected a mapping, got {type(data).__name__}")
+    unknown = sorted(set(data) - allowed)
+    if unknown:
+        raise _fail(f"{path}.{unknown[0]}" if path else unknown[0],
+                    f"unknown key (allowed: {', '.join(sorted(allowed))})")
+    for key in sorted(required):
+        if key not in data:
+            raise _fail(f"{path}.{key}" if path else key, "required key missing")
+
+
+def _num(value: Any, path: str, *, lo: float | None = None, allow_inf: bool = False,
+         strict: bool = False) -> float:
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        if isinstance(value, str) and value.strip().lower() in ("inf", ".inf", "infinity"):
+            value = math.inf
+        else:
+            raise _fail(path, f"expected a number, got {value!r}")
+    value = float(value)
+    if math.isnan(value) or (math.isinf(value) and not allow_inf):
+        raise _fail(path, f"must be finite, got {value}")
+    if lo is not None and (value < lo or (strict and value == lo)):
+        raise _fail(path, f"must be {'>' if strict else '>='} {lo}, got {value}")
+    return value
+
+
+def _int(value: Any, path: str, lo: int) -> int:
+    if isinstance(value, bool) or not isinstance(value, int):
+        raise _fail(path, f"expected an integer, got {value!r}")
+    if value < lo:
+        raise _fail(path, f"must be >= {lo}, got {value}")
+    return value
+
+
+def _choice(value: Any, path: str, options: tuple[str, ...]) -> str:
+    if value not in options:
+        raise _fail(path, f"expected one of {', '.join(options)}, got {value!r}")
+    return value
+
+
+def _vec(value: Any, path: str, dims: tuple[int, ...]) -> tuple[float, ...]:
+    if not isinstance(value, list | tuple) or len(value) not in dims:
+        want = " or ".join(str(d) for d in dims)
+        raise _fail(path, f"expected a list of {want} numbers, got {value!r}")
+    return tuple(_num(v, f"{path}[{i}]") for i, v in enumerate(value))
+
+
+def _sec(data: Mapping, key: str) -> dict:
+    """Section `key` of `data` merged over its defaults."""
+    raw = data.get(key, {})
+    if raw is None:
+        raw = {}
+    _check_keys(raw, key, set(DEFAULTS[key]))
+    return {**DEFAULTS[key], **raw}
+
+
+@dataclass(frozen=True)
+class Origin:
+    """Geodetic origin of the local ENU frame (WGS-84 degrees, metres above MSL)."""
+
+    lat_deg: float
+    lon_deg: float
+    alt_m: float
+
+
+@dataclass(frozen=True)
+class Dynamics:
+    """Vehicle model: `integrator` (order 1 single / 2 double, dim 2 or 3), `unicycle`
+    (2-D flat output (x, y), eq. 3.15/4.13) or `multirotor` (3-D flat output, eq. 2.3)."""
+
+    model: str
+    dim: int
+    order: int
+
+
+@dataclass(frozen=True)
+class Limits:
+    """Bounds along the whole curve: speed v_min <= ||v|| <= v_max (m/s), ||a|| <= a_max
+    (m/s^2), |omega| <= omega_max (rad/s, unicycle turn rate eq. 3.18). inf = unbounded."""
+
+    v_min: float
+    v_max: float
+    a_max: float
+    omega_max: float
+
+
+@dataclass(frozen=True)
+class Obstacle:
+    """A circle (2-D) or sphere (3-D) obstacle, ENU metres."""
+
+    center: tuple[float, ...]
+    radius: float
+
+
+@dataclass(frozen=True)
+class Separation:
+    """Inter-vehicle separation: `temporal` ||p_i(t) - p_j(t)|| >= E (eq. 2.4), `spatial`
+    ||p_i(t_i) - p_j(t_j)|| >= E for all t_i, t_j (eq. 2.5), or `none`. E in metres."""
+
+    kind: str
+    distance: float
+
+
+@dataclass(frozen=True)
+class Timing:
+    """`simultaneous` arrival at a common free t_f (eq. 2.7); `schedule`: vehicle k arrives at
+    t_f + offsets[k]; `fixed`: everyone arrives at the given t_final (s)."""
+
+    kind: str
+    t_final: float | None
+    offsets: tuple[float, ...] | None
+
+
+@dataclass(frozen=True)
+class Cost:
+    """Objective: time * t_f + energy * sum_i int ||accel_i||^2 dt."""
+
+    time: float
+    energy: float
+
+
+@dataclass(frozen=True)
+class SolverOptions:
+    """IPOPT and transcription options (see `DEFAULTS['solver']` for meanings)."""
+
+    max_iter: int
+    tol: float
+    constr_tol: float
+    subdivisions: int
+    elevation: int
+    prune_margin: float
+    t_guess: float | None
+    verbose: bool
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One vehicle: id (MAVLink system id), start/goal position (ENU m, shape (dim,)),
+    optional boundary velocities (ENU m/s) and MAVLink connection URL."""
+
+    id: int
+    start: tuple[float, ...]
+    goal: tuple[float, ...]
+    start_velocity: tuple[float, ...] | None = None
+    goal_velocity: tuple[float, ...] | None = None
+    url: str | None = None
+
+
+@dataclass(frozen=True)
+class Mission:
+    """A validated mission (see the module docstring and `DEFAULTS`)."""
+
+    name: str
+    origin: Origin
+    dynamics: Dynamics
+    limits: Limits
+    separation: Separation
+    timing: Timing
+    cost: Cost
+    order: int
+    vehicles: tuple[VehicleSpec, ...]
+    obstacles: tuple[Obstacle, ...] = ()
+    obstacle_clearance: float = 0.0
+    altitude: float | None = None
+    solver: SolverOptions = field(default_factory=lambda: _solver({}))
+
+    @property
+    def dim(self) -> int:
+        """Dimension d of every vehicle's position (2 or 3)."""
+        return self.dynamics.dim
+
+    def arrival_offsets(self) -> np.ndarray:
+        """(n,) arrival time offsets (s) of each vehicle relative to the common t_f."""
+        if self.timing.kind == "schedule":
+            return np.asarray(self.timing.offsets, dtype=float)
+        return np.zeros(len(self.vehicles))
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain-data form accepted back by `mission_from_dict` (used in plan.json)."""
+
+        def inf_safe(x):
+            return "inf" if isinstance(x, float) and math.isinf(x) else x
+
+        def vec(v):
+            return None if v is None else list(v)
+
+        return {
+            "name": self.name,
+            "origin": vars(self.origin).copy(),
+            "dynamics": vars(self.dynamics).copy(),
+            "limits": {k: inf_safe(v) for k, v in vars(self.limits).items()},
+            "separation": vars(self.separation).copy(),
+            "timing": {"kind": self.timing.kind, "t_final": self.timing.t_final,
+                       "offsets": vec(self.timing.offsets)},
+            "cost": vars(self.cost).copy(),
+            "order": self.order,
+            "altitude": self.altitude,
+            "obstacle_clearance": self.obstacle_clearance,
+            "obstacles": [{"center": list(o.center), "radius": o.radius}
+                          for o in self.obstacles],
+            "solver": vars(self.solver).copy(),
+            "vehicles": [
+                {"id": v.id, "start": list(v.start), "goal": list(v.goal),
+                 "start_velocity": vec(v.start_velocity), "goal_velocity": vec(v.goal_velocity),
+                 "url": v.url}
+                for v in self.vehicles
+            ],
+        }
+
+
+def _solver(raw: Mapping) -> SolverOptions:
+    s = {**DEFAULTS["solver"], **raw}
+    t_guess = s["t_guess"]
+    if not isinstance(s["verbose"], bool):
+        raise _fail("solver.verbose", f"expected true/false, got {s['verbose']!r}")
+    return SolverOptions(
+        max_iter=_int(s["max_iter"], "solver.max_iter", 1),
+        tol=_num(s["tol"], "solver.tol", lo=0.0, strict=True),
+        constr_tol=_num(s["constr_tol"], "solver.constr_tol", lo=0.0, strict=True),
+        subdivisions=_int(s["subdivisions"], "solver.subdivisions", 1),
+        elevation=_int(s["elevation"], "solver.elevation", 0),
+        prune_margin=_num(s["prune_margin"], "solver.prune_margin", lo=0.0),
+        t_guess=None if t_guess is None else _num(t_guess, "solver.t_guess", lo=0.0, strict=True),
+        verbose=s["verbose"],
+    )
+
+
+def _dynamics(data: Mapping) -> Dynamics:
+    raw = _sec(data, "dynamics")
+    model = _choice(raw["model"], "dynamics.model", MODELS)
+    if model in ("unicycle", "multirotor"):
+        fixed = {"dim": 2, "order": 1} if model == "unicycle" else {"dim": 3, "order": 2}
+        for key, value in fixed.items():
+            if key in (data.get("dynamics") or {}) and raw[key] != value:
+                raise _fail(f"dynamics.{key}", f"fixed to {value} for {model}")
+        return Dynamics(model, fixed["dim"], fixed["order"])
+    dim = _int(raw["dim"], "dynamics.dim", 2)
+    order = _int(raw["order"], "dynamics.order", 1)
+    if dim not in (2, 3):
+        raise _fail("dynamics.dim", f"must be 2 or 3, got {dim}")
+    if order not in (1, 2):
+        raise _fail("dynamics.order", f"must be 1 (single) or 2 (double integrator), got {order}")
+    return Dynamics(model, dim, order)
+
+
+def _vehicle(raw: Any, k: int, dim: int, altitude: float | None) -> VehicleSpec:
+    path = f"vehicles[{k}]"
+    _check_keys(raw, path, {"id", "start", "goal"} | set(DEFAULTS["vehicle"]),
+                {"id", "start", "goal"})
+    v = {**DEFAULTS["vehicle"], **raw}
+
+    def position(key: str) -> tuple[float, ...]:
+        p = _vec(v[key], f"{path}.{key}", (dim, 2) if dim == 3 else (dim,))
+        if len(p) == 2 and dim == 3:
+            if altitude is None:
+                raise _fail(f"{path}.{key}", "2-D position for a 3-D model needs `altitude`")
+            p = (*p, altitude)
+        return p
+
+    def velocity(key: str) -> tuple[float, ...] | None:
+        return None if v[key] is None else _vec(v[key], f"{path}.{key}", (dim,))
+
+    start_velocity, goal_velocity = velocity("start_velocity"), velocity("goal_velocity")
+    if v["heading"] is not None:
+        raise _fail(f"{path}.heading", "not supported by the planner; give start_velocity")
+    if v["url"] is not None and not isinstance(v["url"], str):
+        raise _fail(f"{path}.url", f"expected a string, got {v['url']!r}")
+    return VehicleSpec(id=_int(v["id"], f"{path}.id", 1), start=position("start"),
+                       goal=position("goal"), start_velocity=start_velocity,
+                       goal_velocity=goal_velocity, url=v["url"])
+
+
+def mission_from_dict(data: Mapping[str, Any]) -> Mission:
+    """Validate plain data (as parsed from YAML) into a `Mission`; ValueError names the field."""
+    top = set(DEFAULTS["mission"]) | {"name", "origin", "dynamics", "limits", "separation",
+                                      "timing", "cost", "solver", "vehicles"}
+    _check_keys(data, "", top, {"name", "vehicles"})
+    m = {**DEFAULTS["mission"], **data}
+    if not isinstance(m["name"], str) or not m["name"]:
+        raise _fail("name", f"expected a non-empty string, got {m['name']!r}")
+    o = _sec(data, "origin")
+    origin = Origin(_num(o["lat_deg"], "origin.lat_deg"), _num(o["lon_deg"], "origin.lon_deg"),
+                    _num(o["alt_m"], "origin.alt_m"))
+    if not -90.0 <= origin.lat_deg <= 90.0:
+        raise _fail("origin.lat_deg", f"must be within [-90, 90], got {origin.lat_deg}")
+    dynamics = _dynamics(data)
+    li = _sec(data, "limits")
+    limits = Limits(
+        v_min=_num(li["v_min"], "limits.v_min", lo=0.0),
+        v_max=_num(li["v_max"], "limits.v_max", lo=0.0, strict=True, allow_inf=True),
+        a_max=_num(li["a_max"], "limits.a_max", lo=0.0, strict=True, allow_inf=True),
+        omega_max=_num(li["omega_max"], "limits.omega_max", lo=0.0, strict=True, allow_inf=True),
+    )
+    if limits.v_min >= limits.v_max:
+        raise _fail("limits.v_min", f"must be < v_max ({limits.v_max}), got {limits.v_min}")
+    if dynamics.model == "unicycle" and limits.v_min <= 0.0:
+        raise _fail("limits.v_min", "a unicycle needs v_min > 0 (turn rate eq. 3.18)")
+    se = _sec(data, "separation")
+    separation = Separation(_choice(se["kind"], "separation.kind", SEPARATIONS),
+                            _num(se["distance"], "separation.distance", lo=0.0))
+    if separation.kind != "none" and separation.distance <= 0.0:
+        raise _fail("separation.distance", f"must be > 0 for {separation.kind} separation")
+    raw_vehicles = m["vehicles"]
+    if not isinstance(raw_vehicles, list) or not raw_vehicles:
+        raise _fail("vehicles", "expected a non-empty list of vehicles")
+    altitude = None if m["altitude"] is None else _num(m["altitude"], "altitude")
+    vehicles = tuple(_vehicle(v, k, dynamics.dim, altitude) for k, v in enumerate(raw_vehicles))
+    seen: dict[int, int] = {}
+    for k, v in enumerate(vehicles):
+        if v.id in seen:
+            raise _fail(f"vehicles[{k}].id", f"duplicate id {v.id} (also vehicles[{seen[v.id]}])")
+        seen[v.id] = k
+    ti = _sec(data, "timing")
+    kind = _choice(ti["kind"], "timing.kind", TIMINGS)
+    t_final = offsets = None
+    if kind == "fixed":
+        if ti["t_final"] is None:
+            raise _fail("timing.t_final", "required for fixed timing")
+        t_final = _num(ti["t_final"], "timing.t_final", lo=0.0, strict=True)
+    elif ti["t_final"] is not None:
+        raise _fail("timing.t_final", f"only allowed with fixed timing, not {kind}")
+    if kind == "schedule":
+        raw_off = ti["offsets"]
+        if not isinstance(raw_off, list) or len(raw_off) != len(vehicles):
+            raise _fail("timing.offsets", f"expected a list of {len(vehicles)} offsets (s)")
+        offsets = tuple(_num(x, f"timing.offsets[{i}]", lo=0.0) for i, x in enumerate(raw_off))
+    elif ti["offsets"] is not None:
+        raise _fail("timing.offsets", f"only allowed with schedule timing, not {kind}")
+    timing = Timing(kind, t_final, offsets)
+    co = _sec(data, "cost")
+    cost = Cost(_num(co["time"], "cost.time", lo=0.0), _num(co["energy"], "cost.energy", lo=0.0))
+    if cost.time == 0.0 and cost.energy == 0.0:
+        raise _fail("cost", "time and energy weights are both zero")
+    if cost.time == 0.0 and kind != "fixed" and limits.v_min == 0.0:
+        raise _fail("cost.time", "an energy-only cost needs fixed timing (or v_min > 0)")
+    order = _int(m["order"], "order", 1)
+    if dynamics.order == 2 and order < 3:
+        raise _fail("order", "a double integrator/multirotor needs order >= 3 (velocity BCs)")
+    if not isinstance(m["obstacles"], list):
+        raise _fail("obstacles", "expected a list")
+    obstacles = []
+    for k, ob in enumerate(m["obstacles"]):
+        _check_keys(ob, f"obstacles[{k}]", {"center", "radius"}, {"center", "radius"})
+        center = _vec(ob["center"], f"obstacles[{k}].center", (dynamics.dim,))
+        obstacles.append(Obstacle(center, _num(ob["radius"], f"obstacles[{k}].radius", lo=0.0)))
+    raw_solver = data.get("solver") or {}
+    _check_keys(raw_solver, "solver", set(DEFAULTS["solver"]))
+    return Mission(
+        name=m["name"], origin=origin, dynamics=dynamics, limits=limits, separation=separation,
+        timing=timing, cost=cost, order=order, vehicles=vehicles, obstacles=tuple(obstacles),
+        obstacle_clearance=_num(m["obstacle_clearance"], "obstacle_clearance", lo=0.0),
+        altitude=altitude, solver=_solver(raw_solver),
+    )
+
+
+def load_mission(path: str | Path) -> Mission:
+    """Read and validate a mission YAML file."""
+    path = Path(path)
+    try:
+        data = yaml.safe_load(path.read_text())
+    except yaml.YAMLError as exc:
+        raise ValueError(f"mission: {path}: not valid YAML: {exc}") from exc
+    return mission_from_dict(data)
