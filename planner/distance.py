@@ -1,0 +1,414 @@
+"""Certified minimum distances for Bernstein curves (thesis Property 8, Appendix A.2).
+
+All answers are `MinDistance` records with an attained distance (an upper bound, realised
+by the returned points) and a certified lower bound, upper - lower <= tol (metres for
+position curves). Curves are `Bernstein` polynomials of any dimension d (2-D and 3-D in
+practice; polytopes need d in {2, 3} for GJK).
+
+- curve-point, curve-sphere and curve-curve *temporal* distances minimise the squared
+  norm |c(t) - x|^2, a scalar Bernstein polynomial of degree 2N (Property 5), with the
+  subdivision branch and bound of `planner.extrema` (hull bounds, de Casteljau splits);
+- curve-polytope distance bounds each sub-curve by the GJK distance between its
+  control-point hull and the polytope (Property 2 + `planner.gjk`);
+- curve-curve *spatial* distance (independent times t_a, t_b) is a branch and bound over
+  pairs of sub-curves, bounded below by separating axes of their control-point hulls
+  (box gaps, the current best normal, and the centroid direction);
+- `collides` answers "closer than clearance?" with early exit: a bounding-box rejection,
+  a GJK test on the whole control polygons, then the search stopped at the first
+  violating sample or as soon as every box is certified clear.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from math import sqrt
+
+import numpy as np
+
+from planner import bernstein_ops as ops
+from planner.bernstein import Bernstein
+from planner.extrema import (
+    MIN_WIDTH,
+    check_tol,
+    minimize_coefficients,
+    norm_sq_coefficients,
+    norm_threshold,
+    uniform_split,
+)
+from planner.gjk import gjk_distance
+
+#: Pieces per curve at each level of the spatial (two-time) search.
+SPATIAL_BRANCHING = 4
+#: Samples per degree per curve seeding the spatial search.
+SPATIAL_SEED_PER_DEGREE = 3
+
+
+def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
+    arr = np.array(value, dtype=float)
+    if arr.ndim != 1 or arr.size < 1:
+        raise ValueError(f"{name} must be a vector of shape (d,), got shape {np.shape(value)}")
+    if dim is not None and arr.size != dim:
+        raise ValueError(f"{name} has dimension {arr.size}, expected {dim}")
+    if not np.all(np.isfinite(arr)):
+        raise ValueError(f"{name} must be finite (found NaN or inf)")
+    arr.flags.writeable = False
+    return arr
+
+
+@dataclass(frozen=True)
+class Sphere:
+    """Ball obstacle (a disc in 2-D): center (d,) in metres, radius >= 0 in metres."""
+
+    center: np.ndarray
+    radius: float
+
+    def __post_init__(self):
+        object.__setattr__(self, "center", _frozen_vector(self.center, "Sphere.center"))
+        radius = float(self.radius)
+        if not (np.isfinite(radius) and radius >= 0.0):
+            raise ValueError(f"Sphere.radius must be finite and >= 0, got {self.radius!r}")
+        object.__setattr__(self, "radius", radius)
+
+    @property
+    def dim(self) -> int:
+        return self.center.size
+
+
+@dataclass(frozen=True)
+class Polytope:
+    """Convex polytope obstacle given by its vertices (m, d), d in {2, 3}, metres.
+
+    Any point set is accepted; the obstacle is its convex hull.
+    """
+
+    vertices: np.ndarray
+
+    def __post_init__(self):
+        arr = np.array(self.vertices, dtype=float)
+        if arr.ndim != 2 or arr.shape[0] < 1 or arr.shape[1] not in (2, 3):
+            raise ValueError(
+                f"Polytope.vertices must have shape (m, 2) or (m, 3), got {np.shape(self.vertices)}"
+            )
+        if not np.all(np.isfinite(arr)):
+            raise ValueError("Polytope.vertices must be finite (found NaN or inf)")
+        arr.flags.writeable = False
+        object.__setattr__(self, "vertices", arr)
+
+    @property
+    def dim(self) -> int:
+        return self.vertices.shape[1]
+
+
+@dataclass(frozen=True)
+class MinDistance:
+    """Certified minimum distance between a curve and another set.
+
+    distance: |point_a - point_b| (attained, equals `upper`); lower <= true min <= upper,
+    upper - lower <= tol. t_a: time (s) on the first curve where point_a = a(t_a);
+    t_b: time on the second curve (equal to t_a for temporal distance, None when the
+    other set is a point or an obstacle). point_a, point_b: shape (d,).
+    """
+
+    distance: float
+    lower: float
+    upper: float
+    t_a: float
+    t_b: float | None
+    point_a: np.ndarray = field(repr=False)
+    point_b: np.ndarray = field(repr=False)
+
+
+@dataclass(frozen=True)
+class PairwiseDistance:
+    """All-pairs temporal separation of n curves: arrays of shape (n, n), symmetric.
+
+    lower, upper: certified bracket of min_t |c_i(t) - c_j(t)|; t: the time attaining
+    `upper`. Diagonal entries are +inf (a curve is not compared with itself).
+    """
+
+    lower: np.ndarray
+    upper: np.ndarray
+    t: np.ndarray
+
+
+def _check_curve(curve, name: str) -> Bernstein:
+    if not isinstance(curve, Bernstein):
+        raise ValueError(f"{name} must be a Bernstein polynomial, got {type(curve).__name__}")
+    return curve
+
+
+def _check_same_dim(a: Bernstein, other_dim: int, name: str) -> None:
+    if a.dim != other_dim:
+        raise ValueError(f"{name} has dimension {other_dim}, expected {a.dim} (the curve's)")
+
+
+def _time(curve: Bernstein, tau: float) -> float:
+    return curve.t0 + float(tau) * curve.duration
+
+
+def _point_search(cpts: np.ndarray, tol: float, radius: float = 0.0):
+    """min over tau of max(|c(tau)| - radius, 0) for control points cpts (d, N+1):
+    returns (tau, certified lower, attained upper) of |c| (before subtracting radius)."""
+    res = minimize_coefficients(norm_sq_coefficients(cpts)[None], norm_threshold(tol, radius))
+    return float(res.tau[0]), sqrt(max(float(res.lower[0]), 0.0)), sqrt(float(res.value[0]))
+
+
+def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
+    """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
+    curve = _check_curve(curve, "curve")
+    point = _frozen_vector(point, "point", curve.dim)
+    tol = check_tol(tol)
+    tau, lower, upper = _point_search(curve.cpts - point[:, None], tol)
+    t = _time(curve, tau)
+    point_a = curve(t)
+    return MinDistance(upper, lower, upper, t, None, point_a, point.copy())
+
+
+def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
+    _check_same_dim(curve, sphere.dim, "obstacle")
+    r = sphere.radius
+    tau, lower, upper = _point_search(curve.cpts - sphere.center[:, None], tol, r)
+    t = _time(curve, tau)
+    point_a = curve(t)
+    offset = point_a - sphere.center
+    norm = float(np.linalg.norm(offset))
+    point_b = sphere.center + offset * (r / norm) if norm > r else point_a.copy()
+    dist = max(upper - r, 0.0)
+    return MinDistance(dist, max(lower - r, 0.0), dist, t, None, point_a, point_b)
+
+
+def _polytope_search(curve: Bernstein, V: np.ndarray, threshold, stop_below=None):
+    """Subdivision search for min_t dist(curve(t), conv(V)): each sub-curve is bounded
+    below by the GJK distance of its control-point hull to the polytope (Property 2)."""
+
+    def box_lower(boxes: np.ndarray) -> np.ndarray:
+        return np.array([gjk_distance(b.T, V).lower_bound for b in boxes])
+
+    def point_value(x: np.ndarray) -> np.ndarray:
+        flat = x.reshape(-1, x.shape[-1])
+        vals = [gjk_distance(p[None, :], V).distance for p in flat]
+        return np.array(vals).reshape(x.shape[:-1])
+
+    # one problem whose coefficient rows are the curve's d coordinates
+    return minimize_coefficients(
+        curve.cpts[None],
+        threshold,
+        stop_below=stop_below,
+        box_lower=box_lower,
+        point_value=point_value,
+        branching=2,
+    )
+
+
+def _polytope_distance(curve: Bernstein, poly: Polytope, tol: float) -> MinDistance:
+    _check_same_dim(curve, poly.dim, "obstacle")
+    res = _polytope_search(curve, poly.vertices, lambda best: best - tol)
+    t = _time(curve, res.tau[0])
+    point_a = curve(t)
+    g = gjk_distance(point_a[None, :], poly.vertices)
+    upper = min(float(res.value[0]), g.distance)
+    return MinDistance(upper, min(float(res.lower[0]), upper), upper, t, None, point_a, g.point_b)
+
+
+def curve_obstacle_distance(
+    curve: Bernstein, obstacle: Sphere | Polytope, tol: float = 1e-6
+) -> MinDistance:
+    """Certified distance from a curve to a `Sphere` or convex `Polytope` (0 if it enters).
+
+    point_b is the closest point on the obstacle (on the surface for a sphere).
+    """
+    curve = _check_curve(curve, "curve")
+    tol = check_tol(tol)
+    if isinstance(obstacle, Sphere):
+        return _sphere_distance(curve, obstacle, tol)
+    if isinstance(obstacle, Polytope):
+        return _polytope_distance(curve, obstacle, tol)
+    raise ValueError(f"obstacle must be a Sphere or a Polytope, got {type(obstacle).__name__}")
+
+
+def _common_interval(a: Bernstein, b: Bernstein) -> tuple[Bernstein, Bernstein]:
+    """Both curves restricted to their common time interval, at a common degree."""
+    t0, tf = max(a.t0, b.t0), min(a.tf, b.tf)
+    if not tf > t0:
+        raise ValueError(
+            f"a on [{a.t0}, {a.tf}] and b on [{b.t0}, {b.tf}] share no time interval"
+        )
+    if (a.t0, a.tf) != (t0, tf):
+        a = a.segment(t0, tf)
+    if (b.t0, b.tf) != (t0, tf):
+        b = b.segment(t0, tf)
+    n = max(a.degree, b.degree)
+    return a.elevate(n - a.degree), b.elevate(n - b.degree)
+
+
+def _check_pair(a, b) -> tuple[Bernstein, Bernstein]:
+    a, b = _check_curve(a, "a"), _check_curve(b, "b")
+    _check_same_dim(a, b.dim, "b")
+    return a, b
+
+
+def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistance:
+    """min_t |a(t) - b(t)| over the common time interval (temporal separation, Property 8
+    applied to the difference polynomial a - b), with a certified bracket."""
+    a, b = _check_pair(a, b)
+    tol = check_tol(tol)
+    a_c, b_c = _common_interval(a, b)
+    tau, lower, upper = _point_search(a_c.cpts - b_c.cpts, tol)
+    t = _time(a_c, tau)
+    return MinDistance(upper, lower, upper, t, t, a(t), b(t))
+
+
+def _aabb_gap(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
+    """Distance between the bounding boxes of control points pa (..., d, n1), pb (..., d, n2)."""
+    gap = np.maximum(pa.min(-1) - pb.max(-1), pb.min(-1) - pa.max(-1))
+    return np.sqrt(np.square(np.maximum(gap, 0.0)).sum(-1))
+
+
+def _axis_gap(pa: np.ndarray, pb: np.ndarray, u: np.ndarray) -> np.ndarray:
+    """Separating-axis lower bound min_i a_i.u - max_j b_j.u for unit u (k, d) or (d,)."""
+    if u.ndim == 1:
+        return (u @ pa).min(-1) - (u @ pb).max(-1)
+    return np.einsum("kd,kdn->kn", u, pa).min(-1) - np.einsum("kd,kdn->kn", u, pb).max(-1)
+
+
+def _unit(v: np.ndarray) -> np.ndarray:
+    norm = np.linalg.norm(v, axis=-1, keepdims=True)
+    return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0.0)
+
+
+def _pair_lower(pa: np.ndarray, pb: np.ndarray, u_best: np.ndarray) -> np.ndarray:
+    """Certified lower bounds (k,) on the distance between sub-curve pairs (Property 2)."""
+    lb = np.maximum(_aabb_gap(pa, pb), _axis_gap(pa, pb, u_best))
+    centroid_dir = _unit(pa.mean(-1) - pb.mean(-1))
+    return np.maximum(lb, _axis_gap(pa, pb, centroid_dir))
+
+
+def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float | None = None):
+    """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|.
+
+    A (d, na+1), B (d, nb+1) control points. Returns (best, tau_a, tau_b, lower, hit).
+    """
+    K = SPATIAL_BRANCHING
+    na1, nb1 = A.shape[1], B.shape[1]
+    d = A.shape[0]
+    ga = np.linspace(0.0, 1.0, SPATIAL_SEED_PER_DEGREE * max(na1 - 1, 1) + 1)
+    gb = np.linspace(0.0, 1.0, SPATIAL_SEED_PER_DEGREE * max(nb1 - 1, 1) + 1)
+    sa, sb = ops.evaluate(A, ga), ops.evaluate(B, gb)
+    dist = np.sqrt(np.square(sa[:, :, None] - sb[:, None, :]).sum(0))
+    i, j = np.unravel_index(int(dist.argmin()), dist.shape)
+    best, tau_a, tau_b = float(dist[i, j]), float(ga[i]), float(gb[j])
+    u_best = _unit(sa[:, i] - sb[:, j])
+    if stop_below is not None and best < stop_below:
+        return best, tau_a, tau_b, 0.0, True
+    split_a, split_b = uniform_split(na1 - 1, K), uniform_split(nb1 - 1, K)
+    offsets = np.arange(K) / K
+    pa, pb = A[None], B[None]
+    lo_a, lo_b = np.zeros(1), np.zeros(1)
+    width = 1.0
+    lower = np.inf
+    while True:
+        lb = _pair_lower(pa, pb, u_best)
+        thr = best - tol if stop_below is None else stop_below
+        keep = lb < thr
+        if not keep.all():
+            lower = min(lower, float(lb[~keep].min()))
+        if not keep.any():
+            break
+        if width <= MIN_WIDTH:
+            lower = min(lower, float(lb[keep].min()))
+            break
+        pa, pb, lo_a, lo_b = pa[keep], pb[keep], lo_a[keep], lo_b[keep]
+        k = len(pa)
+        ca = (pa @ split_a).reshape(k, d, K, na1).transpose(0, 2, 1, 3)  # (k, K, d, na1)
+        cb = (pb @ split_b).reshape(k, d, K, nb1).transpose(0, 2, 1, 3)
+        pa = np.broadcast_to(ca[:, :, None], (k, K, K, d, na1)).reshape(-1, d, na1)
+        pb = np.broadcast_to(cb[:, None, :], (k, K, K, d, nb1)).reshape(-1, d, nb1)
+        step = width * offsets
+        lo_a = np.broadcast_to((lo_a[:, None] + step)[:, :, None], (k, K, K)).ravel()
+        lo_b = np.broadcast_to((lo_b[:, None] + step)[:, None, :], (k, K, K)).ravel()
+        width /= K
+        diff = pa[:, :, 0] - pb[:, :, 0]  # children's corner samples a(lo_a) - b(lo_b)
+        corner = np.sqrt(np.square(diff).sum(-1))
+        c = int(corner.argmin())
+        if corner[c] < best:
+            best, tau_a, tau_b = float(corner[c]), float(lo_a[c]), float(lo_b[c])
+            u_best = _unit(diff[c])
+            if stop_below is not None and best < stop_below:
+                return best, tau_a, tau_b, 0.0, True
+    return best, tau_a, tau_b, min(lower, best), False
+
+
+def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistance:
+    """min over t_a, t_b (independently) of |a(t_a) - b(t_b)|: spatial separation of the
+    two paths (Property 8), with a certified bracket upper - lower <= tol."""
+    a, b = _check_pair(a, b)
+    tol = check_tol(tol)
+    best, tau_a, tau_b, lower, _ = _spatial_search(a.cpts, b.cpts, tol)
+    t_a, t_b = _time(a, tau_a), _time(b, tau_b)
+    pa, pb = a(t_a), b(t_b)
+    upper = float(np.linalg.norm(pa - pb))
+    return MinDistance(upper, min(lower, upper), upper, t_a, t_b, pa, pb)
+
+
+def _check_clearance(clearance: float) -> float:
+    try:
+        clearance = float(clearance)
+    except (TypeError, ValueError):
+        raise ValueError(f"clearance must be a number, got {clearance!r}") from None
+    if not (np.isfinite(clearance) and clearance >= 0.0):
+        raise ValueError(f"clearance must be finite and >= 0, got {clearance!r}")
+    return clearance
+
+
+def _point_collides(cpts: np.ndarray, reach: float) -> bool:
+    """True iff min_tau |c(tau)| < reach, for control points cpts (d, N+1)."""
+    if not reach > 0.0:
+        return False
+    if float(_aabb_gap(cpts, np.zeros((cpts.shape[0], 1)))) >= reach:
+        return False  # bounding box of the control points is clear (Property 2)
+    ends = np.square(cpts[:, [0, -1]]).sum(0)
+    if ends.min() < reach * reach:
+        return True  # an end point (Property 1) is already too close
+    reach_sq = np.array([reach * reach])
+    res = minimize_coefficients(
+        norm_sq_coefficients(cpts)[None], lambda best: reach_sq, stop_below=reach_sq
+    )
+    return bool(res.hit[0])
+
+
+def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False) -> bool:
+    """True iff `curve` comes closer than `clearance` (metres) to `other`.
+
+    other: a point (d,), a `Sphere`, a `Polytope`, or another `Bernstein` curve; for a
+    curve the comparison is temporal (same t) unless `spatial=True` (any t_a, t_b).
+    Exits early: bounding boxes and hulls first, then the subdivision search stops at the
+    first sample closer than `clearance` or when every piece is certified clear.
+    """
+    curve = _check_curve(curve, "curve")
+    clearance = _check_clearance(clearance)
+    if isinstance(other, Bernstein):
+        _check_same_dim(curve, other.dim, "other")
+        if not spatial:
+            a, b = _common_interval(curve, other)
+            return _point_collides(a.cpts - b.cpts, clearance)
+        if not clearance > 0.0:
+            return False
+        A, B = curve.cpts, other.cpts
+        if float(_aabb_gap(A, B)) >= clearance:
+            return False
+        if gjk_distance(A.T, B.T).lower_bound >= clearance:
+            return False
+        return _spatial_search(A, B, 0.0, stop_below=clearance)[4]
+    if spatial:
+        raise ValueError("spatial=True needs other to be a Bernstein curve")
+    if isinstance(other, Sphere):
+        _check_same_dim(curve, other.dim, "other")
+        return _point_collides(curve.cpts - other.center[:, None], clearance + other.radius)
+    if isinstance(other, Polytope):
+        _check_same_dim(curve, other.dim, "other")
+        if gjk_distance(curve.cpts.T, other.vertices).lower_bound >= clearance:
+            return False
+        reach = np.array([clearance])
+        return bool(_polytope_search(curve, other.vertices, lambda b: reach, reach).hit[0])
+    point = _frozen_vector(other, "other", curve.dim)
+    return _point_collides(curve.cpts - point[:, None], clearance)

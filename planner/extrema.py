@@ -1,0 +1,282 @@
+"""Certified extrema of Bernstein polynomials by subdivision (thesis Appendix A.2).
+
+Branch and bound on the convex-hull property (Property 2: on any sub-interval the
+polynomial lies between its smallest and largest control point) with de Casteljau
+subdivision (Property 3). Every box's lower bound is its smallest coefficient; every
+split point's value is an exact sample (the shared end coefficient, Property 1), so the
+best sample is an upper bound of the minimum. A box is discarded once its lower bound
+cannot beat the best sample by more than the tolerance, which leaves a certified bracket
+[lower, upper] of width <= tol around the true minimum.
+
+The engine `minimize_coefficients` works on normalised time tau in [0, 1], on many
+problems of the same degree at once (one frontier of boxes, split together by the
+precomputed midpoint matrices of `bernstein_ops.split_matrices`), with a pluggable box
+bound so `planner.rational` and `planner.distance` reuse it.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+from functools import lru_cache
+from math import sqrt
+
+import numpy as np
+
+from planner import bernstein_ops as ops
+from planner.bernstein import Bernstein
+
+#: Boxes narrower than this (in normalised time) are not split further.
+MIN_WIDTH = 2.0**-50
+#: Samples per degree used to seed the best value before branching.
+SEED_SAMPLES_PER_DEGREE = 2
+#: Children per box at each branching step (a K-way de Casteljau split).
+BRANCHING = 16
+
+
+@dataclass(frozen=True)
+class Extremum:
+    """A certified extremum of a scalar quantity over an interval.
+
+    value: the quantity at time t (an attained value).
+    t: time (s) where `value` is attained.
+    lower, upper: certified bracket of the true extremum, upper - lower <= tol; for a
+    minimum `upper == value`, for a maximum `lower == value`.
+    """
+
+    value: float
+    t: float
+    lower: float
+    upper: float
+
+
+@dataclass(frozen=True)
+class BatchMinimum:
+    """Per-problem result of `minimize_coefficients`, each field of shape (p,).
+
+    value: best sampled value (an upper bound of the minimum), attained at `tau`.
+    tau: normalised time in [0, 1]. lower: certified lower bound of the minimum.
+    hit: True where the problem stopped early because `value` fell below `stop_below`.
+    """
+
+    value: np.ndarray
+    tau: np.ndarray
+    lower: np.ndarray
+    hit: np.ndarray
+
+
+def check_tol(tol: float, name: str = "tol") -> float:
+    """A positive finite tolerance as float, else ValueError naming it."""
+    try:
+        tol = float(tol)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name} must be a positive number, got {tol!r}") from None
+    if not (np.isfinite(tol) and tol > 0.0):
+        raise ValueError(f"{name} must be a positive finite number, got {tol!r}")
+    return tol
+
+
+def check_scalar(poly: Bernstein, name: str = "poly") -> Bernstein:
+    """`poly` if it is a 1-D Bernstein polynomial, else ValueError naming it."""
+    if not isinstance(poly, Bernstein):
+        raise ValueError(f"{name} must be a Bernstein polynomial, got {type(poly).__name__}")
+    if poly.dim != 1:
+        raise ValueError(f"{name} must be scalar (dim 1), got dim {poly.dim}")
+    return poly
+
+
+@lru_cache(maxsize=128)
+def _seed_grid(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Seed sample times (G,) and the transposed basis (n+1, G) to evaluate them."""
+    tau = np.linspace(0.0, 1.0, SEED_SAMPLES_PER_DEGREE * max(n, 1) + 1)
+    basis_t = np.ascontiguousarray(ops.basis_matrix(n, tau).T)
+    basis_t.flags.writeable = False
+    return tau, basis_t
+
+
+@lru_cache(maxsize=128)
+def uniform_split(n: int, pieces: int) -> np.ndarray:
+    """(n+1, pieces*(n+1)) matrix: `c @ M` gives the coefficients of the polynomial on
+    [j/pieces, (j+1)/pieces], j = 0..pieces-1, side by side (repeated Property 3)."""
+    blocks = []
+    rest = np.eye(n + 1)
+    for j in range(pieces - 1):
+        left, rest = ops.split(rest, 1.0 / (pieces - j))
+        blocks.append(left)
+    blocks.append(rest)
+    out = np.hstack(blocks)
+    out.flags.writeable = False
+    return out
+
+
+def _scalar_lower(coef: np.ndarray) -> np.ndarray:
+    return coef[:, 0, :].min(axis=1)
+
+
+def _scalar_value(point: np.ndarray) -> np.ndarray:
+    return point[..., 0]
+
+
+def minimize_coefficients(
+    coef: np.ndarray,
+    threshold: Callable[[np.ndarray], np.ndarray],
+    *,
+    stop_below: np.ndarray | None = None,
+    box_lower: Callable[[np.ndarray], np.ndarray] = _scalar_lower,
+    point_value: Callable[[np.ndarray], np.ndarray] = _scalar_value,
+    branching: int = BRANCHING,
+) -> BatchMinimum:
+    """Branch-and-bound minimum of p functions given by Bernstein data on tau in [0, 1].
+
+    coef: (p, m, n+1) coefficient rows per problem (m = 1 for a scalar polynomial; m > 1
+      when a box's value is built from several polynomials, e.g. a ratio).
+    threshold(best) -> (p,): a box whose lower bound is >= threshold[problem] cannot
+      improve the answer enough and is discarded (for a plain tolerance: best - tol).
+    stop_below: optional (p,); a problem stops as soon as its best value is below it.
+    box_lower(coef (k, m, n+1)) -> (k,): certified lower bound of the function on a box.
+    point_value(x (..., m)) -> (...): exact function value from the coefficient rows'
+      values at a point (np.inf where undefined).
+    branching: children per split box.
+    """
+    p, m, n1 = coef.shape
+    n = n1 - 1
+    tau_seed, basis_t = _seed_grid(n)
+    seed_vals = point_value(np.moveaxis(coef @ basis_t, 1, -1))  # (p, G)
+    idx = seed_vals.argmin(axis=1)
+    rows = np.arange(p)
+    best = seed_vals[rows, idx].astype(float)
+    best_tau = tau_seed[idx].astype(float)
+    hit = np.zeros(p, dtype=bool) if stop_below is None else best < stop_below
+    if n == 0:
+        return BatchMinimum(best, best_tau, np.minimum(best, box_lower(coef)), hit)
+
+    split = uniform_split(n, branching)
+    offsets = np.arange(branching) / branching
+    boxes = coef[~hit]
+    pid = rows[~hit]
+    lo = np.zeros(len(pid))
+    width = 1.0
+    lb = box_lower(boxes)
+    dropped_pid, dropped_lb = [], []
+    while width > MIN_WIDTH:
+        keep = lb < threshold(best)[pid]
+        if stop_below is not None:
+            keep &= ~hit[pid]
+        dropped_pid.append(pid[~keep])
+        dropped_lb.append(lb[~keep])
+        boxes, pid, lo, lb = boxes[keep], pid[keep], lo[keep], lb[keep]
+        k = len(pid)
+        if k == 0:
+            break
+        # children (k, K, m, n+1): piece j of the K-way split of each kept box
+        children = (boxes @ split).reshape(k, m, branching, n1).transpose(0, 2, 1, 3)
+        lo = (lo[:, None] + width * offsets).ravel()
+        width /= branching
+        pid = np.repeat(pid, branching)
+        boxes = children.reshape(k * branching, m, n1)
+        vals = point_value(boxes[..., 0])  # exact values at the children's left ends
+        improved = vals < best[pid]
+        if improved.any():
+            cand_pid, cand_val, cand_tau = pid[improved], vals[improved], lo[improved]
+            np.minimum.at(best, cand_pid, cand_val)
+            winner = cand_val == best[cand_pid]
+            best_tau[cand_pid[winner]] = cand_tau[winner]
+            if stop_below is not None:
+                hit |= best < stop_below
+        lb = box_lower(boxes)
+    dropped_pid.append(pid)  # boxes left at the resolution limit keep their bounds
+    dropped_lb.append(lb)
+    lower = np.full(p, np.inf)
+    np.minimum.at(lower, np.concatenate(dropped_pid), np.concatenate(dropped_lb))
+    return BatchMinimum(best, best_tau, np.minimum(lower, best), hit)
+
+
+def _plain_threshold(tol: float) -> Callable[[np.ndarray], np.ndarray]:
+    return lambda best: best - tol
+
+
+def _scalar_minimum(poly: Bernstein, tol: float, sign: float) -> Extremum:
+    coef = sign * poly.cpts[None, :, :]
+    res = minimize_coefficients(coef, _plain_threshold(tol))
+    value, lower = float(res.value[0]), float(res.lower[0])
+    t = poly.t0 + float(res.tau[0]) * poly.duration
+    if sign > 0:
+        return Extremum(value=value, t=t, lower=lower, upper=value)
+    return Extremum(value=-value, t=t, lower=-value, upper=-lower)
+
+
+def minimize(poly: Bernstein, tol: float = 1e-9) -> Extremum:
+    """Certified minimum of a scalar polynomial over [t0, tf]: upper - lower <= tol."""
+    return _scalar_minimum(check_scalar(poly), check_tol(tol), 1.0)
+
+
+def maximize(poly: Bernstein, tol: float = 1e-9) -> Extremum:
+    """Certified maximum of a scalar polynomial over [t0, tf]: upper - lower <= tol."""
+    return _scalar_minimum(check_scalar(poly), check_tol(tol), -1.0)
+
+
+def norm_sq_coefficients(cpts: np.ndarray) -> np.ndarray:
+    """(1, 2N+1) coefficients of |c(tau)|^2 from control points (d, N+1) (Property 5),
+    via the Gram matrix of the control points and `bernstein_ops.product_matrix`."""
+    n = cpts.shape[1] - 1
+    return (cpts.T @ cpts).reshape(1, -1) @ ops.product_matrix(n, n)
+
+
+def norm_threshold(tol: float, radius: np.ndarray | float = 0.0):
+    """Threshold for minimising h(s) = max(sqrt(s) - radius, 0) over squared norms s.
+
+    A box with squared-norm lower bound lb is discarded when h(lb) >= h(best) - tol,
+    i.e. lb >= (h(best) - tol + radius)^2, or always once h(best) <= tol.
+    """
+
+    def threshold(best: np.ndarray) -> np.ndarray:
+        h = np.maximum(np.sqrt(np.maximum(best, 0.0)) - radius, 0.0)
+        return np.where(h > tol, np.square(h - tol + radius), -np.inf)
+
+    return threshold
+
+
+def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:
+    if not isinstance(curve, Bernstein):
+        raise ValueError(f"{name} must be a Bernstein polynomial, got {type(curve).__name__}")
+    return curve
+
+
+def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
+    """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol."""
+    curve, tol = _curve(curve), check_tol(tol)
+    res = minimize_coefficients(norm_sq_coefficients(curve.cpts)[None], norm_threshold(tol))
+    value = sqrt(max(float(res.value[0]), 0.0))
+    lower = sqrt(max(float(res.lower[0]), 0.0))
+    t = curve.t0 + float(res.tau[0]) * curve.duration
+    return Extremum(value=value, t=t, lower=lower, upper=value)
+
+
+def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
+    """Certified max over t of |curve(t)| (Euclidean norm), upper - lower <= tol."""
+    curve, tol = _curve(curve), check_tol(tol)
+    neg_sq = -norm_sq_coefficients(curve.cpts)[None]
+
+    def threshold(best: np.ndarray) -> np.ndarray:
+        return -np.square(np.sqrt(np.maximum(-best, 0.0)) + tol)
+
+    res = minimize_coefficients(neg_sq, threshold)
+    value = sqrt(max(-float(res.value[0]), 0.0))
+    upper = sqrt(max(-float(res.lower[0]), 0.0))
+    t = curve.t0 + float(res.tau[0]) * curve.duration
+    return Extremum(value=value, t=t, lower=value, upper=upper)
+
+
+def max_speed(curve: Bernstein, tol: float = 1e-9) -> Extremum:
+    """Certified max over t of |d curve/dt| (units of the curve per second)."""
+    return max_norm(_curve(curve).diff(), tol)
+
+
+def min_speed(curve: Bernstein, tol: float = 1e-9) -> Extremum:
+    """Certified min over t of |d curve/dt| (units of the curve per second)."""
+    return min_norm(_curve(curve).diff(), tol)
+
+
+def max_acceleration(curve: Bernstein, tol: float = 1e-9) -> Extremum:
+    """Certified max over t of |d^2 curve/dt^2| (units of the curve per second^2)."""
+    return max_norm(_curve(curve).diff(2), tol)
