@@ -5,7 +5,7 @@ law and its heading from a reference direction b̂1r (ENU, unit) that must not b
 b̂3D; the law needs b̂1r's time derivative too, for ω_D (no finite differences). Every
 policy returns ``(b1r_enu (3,), b1r_dot_enu (3,))``. Policies are stateless; when their
 geometric reference degenerates (speed or distance below a threshold) they fall back to the
-vehicle's current horizontal heading with zero derivative, i.e. they stop commanding yaw.
+vehicle's current body x axis with zero derivative, i.e. they stop commanding yaw.
 
 - `FixedHeading(yaw_enu)` — constant heading (ENU yaw: 0 = east, counter-clockwise).
 - `FaceVelocity()` — face the horizontal velocity of the virtual target.
@@ -48,13 +48,12 @@ def _horizontal_unit(h_x: float, h_y: float, hd_x: float, hd_y: float) -> Headin
 
 
 def current_heading(state: VehicleState) -> HeadingRef:
-    """The vehicle's own horizontal heading (body x axis projected on the ground), zero rate.
+    """The vehicle's own body x axis R e1 as the reference, with zero rate.
 
-    If the body x axis is (nearly) vertical the body x axis itself is returned.
+    With R = R_c this reproduces R_c exactly (b̂3D × b̂1D ∥ b̂2D), so the fallback commands no
+    yaw motion of its own.
     """
     bx, by, bz = state.R_enu_flu[:, 0].tolist()
-    if math.hypot(bx, by) > 1e-6:
-        return _horizontal_unit(bx, by, 0.0, 0.0)[0], _ZERO3
     return (bx, by, bz), _ZERO3
 
 
@@ -74,7 +73,7 @@ class FixedHeading:
 class FaceVelocity:
     """b̂1r along the virtual target's horizontal velocity ṗ_d; its derivative from p̈_d.
 
-    Below ``min_speed_mps`` of horizontal target speed the vehicle keeps its current heading.
+    Below ``min_speed_mps`` of horizontal target speed it falls back to `current_heading`.
     """
 
     def __init__(self, min_speed_mps: float = 0.3) -> None:
@@ -94,8 +93,8 @@ class PointAt:
 
     ``track(t) -> (p_enu (3,), v_enu (3,))`` gives the point's position and velocity at
     mission time t (s). b̂1r = h/‖h‖ with h the horizontal part of p_track − p, and
-    ḣ the horizontal part of v_track − v. Closer than ``min_distance_m`` horizontally the
-    vehicle keeps its current heading.
+    ḣ the horizontal part of v_track − v. Closer than ``min_distance_m`` horizontally it
+    falls back to `current_heading`.
     """
 
     def __init__(

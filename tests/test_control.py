@@ -1,0 +1,394 @@
+"""VT tracking law (offboard.control, offboard.yaw): algebra, derivatives, limits, guards."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.spatial.transform import Rotation
+
+from offboard.control import (
+    ControllerConfig,
+    RateThrustCommand,
+    TargetState,
+    VehicleState,
+    VirtualTarget,
+    VTController,
+)
+from offboard.yaw import FaceVelocity, FixedHeading, PointAt
+from planner.bernstein import Bernstein
+from sitl_mock.dynamics import QuadrotorParams
+
+E3 = np.array([0.0, 0.0, 1.0])
+BIG_RATES = (1e6, 1e6, 1e6)
+
+
+def vee(S):
+    return np.array([S[2, 1], S[0, 2], S[1, 0]])
+
+
+def state(p=(0.0, 0.0, 1.0), v=(0.0, 0.0, 0.0), R=None, w=(0.0, 0.0, 0.0), t=0.0):
+    return VehicleState(np.array(p, float), np.array(v, float),
+                        np.eye(3) if R is None else np.asarray(R, float), np.array(w, float), t)
+
+
+def random_curve(rng, N=7, t0=0.0, tf=6.0, scale=3.0):
+    return Bernstein(scale * rng.standard_normal((3, N + 1)), t0, tf)
+
+
+# --------------------------------------------------------------------------- virtual target
+@pytest.mark.parametrize("seed", [0, 1, 2])
+def test_virtual_target_chain_rule_matches_finite_differences(seed):
+    """(2.13)/(2.14): the target's v, a, j are the t-derivatives of p_d(γ(t))."""
+    rng = np.random.default_rng(seed)
+    vt = VirtualTarget([random_curve(rng)])
+    # γ(t) = 0.8 t + 0.3 sin(1.3 t): smooth, monotone, with all derivatives non-zero.
+    def gam(t):
+        return (0.8 * t + 0.3 * math.sin(1.3 * t), 0.8 + 0.39 * math.cos(1.3 * t),
+                -0.507 * math.sin(1.3 * t), -0.6591 * math.cos(1.3 * t))
+    h = 1e-3
+    for t in (0.7, 2.0, 4.1):
+        target = vt.at(*gam(t))
+        p = [vt.at(gam(t + k * h)[0]).p_enu for k in (-2, -1, 0, 1, 2)]
+        v_fd = (p[3] - p[1]) / (2 * h)
+        a_fd = (p[3] - 2 * p[2] + p[1]) / h**2
+        j_fd = (p[4] - 2 * p[3] + 2 * p[1] - p[0]) / (2 * h**3)
+        np.testing.assert_allclose(target.p_enu, p[2], atol=1e-12)
+        np.testing.assert_allclose(target.v_enu, v_fd, atol=1e-5)
+        np.testing.assert_allclose(target.a_enu, a_fd, atol=1e-3)
+        np.testing.assert_allclose(target.j_enu, j_fd, atol=5e-2)
+
+
+def test_virtual_target_joined_segments_and_rest_outside():
+    rng = np.random.default_rng(3)
+    full = random_curve(rng, N=6, t0=0.0, tf=4.0)
+    left, right = full.split(1.5)
+    vt = VirtualTarget([left, right])
+    for g in (0.3, 1.4999, 1.5, 1.5001, 3.9):
+        a, b = vt.at(g, 1.2, 0.1), VirtualTarget([full]).at(g, 1.2, 0.1)
+        for name in ("p_enu", "v_enu", "a_enu", "j_enu"):
+            np.testing.assert_allclose(getattr(a, name), getattr(b, name), atol=1e-8)
+    before, after = vt.at(-1.0), vt.at(10.0)
+    np.testing.assert_allclose(before.p_enu, full(0.0))
+    np.testing.assert_allclose(after.p_enu, full(4.0))
+    for s in (before, after):
+        assert not s.v_enu.any() and not s.a_enu.any() and not s.j_enu.any()
+
+
+def test_virtual_target_low_degree_has_zero_high_derivatives():
+    line = Bernstein(np.array([[0.0, 2.0], [0.0, 0.0], [1.0, 1.0]]), 0.0, 2.0)
+    s = VirtualTarget([line]).at(1.0, 2.0)
+    np.testing.assert_allclose(s.v_enu, [2.0, 0.0, 0.0])
+    assert not s.a_enu.any() and not s.j_enu.any()
+
+
+@pytest.mark.parametrize(
+    ("segments", "needle"),
+    [
+        ([], "at least one"),
+        ([Bernstein(np.zeros((2, 3)), 0, 1)], r"segments\[0\]"),
+        ([Bernstein(np.zeros((3, 3)), 0, 1), Bernstein(np.zeros((3, 3)), 1.5, 2)],
+         r"segments\[1\]\.t0"),
+    ],
+)
+def test_virtual_target_rejects_bad_segments(segments, needle):
+    with pytest.raises(ValueError, match=needle):
+        VirtualTarget(segments)
+
+
+def test_virtual_target_rejects_non_finite_gamma():
+    vt = VirtualTarget([Bernstein(np.zeros((3, 3)), 0, 1)])
+    with pytest.raises(ValueError, match="gamma"):
+        vt.at(float("nan"))
+
+
+# --------------------------------------------------------------------------- the law
+def test_hover_at_target_commands_hover():
+    c = ControllerConfig(mass_kg=1.7, hover_thrust_norm=0.42)
+    cmd = VTController(c, FixedHeading(0.0)).step(state(), TargetState.hover([0.0, 0.0, 1.0]))
+    assert isinstance(cmd, RateThrustCommand) and not cmd.hold
+    assert cmd.thrust_n == pytest.approx(1.7 * c.g_mps2)
+    assert cmd.thrust_norm == pytest.approx(0.42)
+    np.testing.assert_allclose(cmd.omega_flu, 0.0, atol=1e-12)
+    np.testing.assert_allclose(cmd.R_enu_flu_c, np.eye(3), atol=1e-12)
+    assert cmd.errors.psi_R == pytest.approx(0.0, abs=1e-12)
+
+
+def test_feedforward_on_a_perfectly_tracked_accelerating_target():
+    """Zero errors and R = R_c: thrust m‖g e3 + p̈_d‖ (5.11), b̂3D ∥ g e3 + p̈_d (5.5)."""
+    c = ControllerConfig(mass_kg=1.2, max_rate_flu=BIG_RATES)
+    ctl = VTController(c, FixedHeading(0.4))
+    a = np.array([1.0, -0.5, 0.7])
+    target = TargetState(np.array([1.0, 2.0, 3.0]), np.array([0.5, 0.2, 0.0]), a, np.zeros(3))
+    s0 = state(p=target.p_enu, v=target.v_enu)
+    R_c = ctl.step(s0, target).R_enu_flu_c
+    cmd = ctl.step(state(p=target.p_enu, v=target.v_enu, R=R_c), target)
+    f = c.g_mps2 * E3 + a
+    assert cmd.thrust_n == pytest.approx(1.2 * np.linalg.norm(f))
+    np.testing.assert_allclose(cmd.R_enu_flu_c[:, 2], f / np.linalg.norm(f), atol=1e-12)
+    np.testing.assert_allclose(cmd.R_enu_flu_c.T @ cmd.R_enu_flu_c, np.eye(3), atol=1e-12)
+    assert np.linalg.det(cmd.R_enu_flu_c) == pytest.approx(1.0)
+    # heading: b̂1D is b̂1r projected on the plane normal to b̂3D (b̂2D ⟂ b̂1r)
+    b1r = np.array([math.cos(0.4), math.sin(0.4), 0.0])
+    b1, b2, b3 = cmd.R_enu_flu_c.T
+    assert b2 @ b1r == pytest.approx(0.0, abs=1e-12) and b1 @ b1r > 0.0
+    np.testing.assert_allclose(b1, (b1r - (b1r @ b3) * b3) / np.linalg.norm(b1r - (b1r @ b3) * b3))
+    # zero jerk, constant heading and zero errors → constant R_c → zero rates
+    np.testing.assert_allclose(cmd.omega_flu, 0.0, atol=1e-12)
+
+
+def policies():
+    return [
+        FixedHeading(-2.0),
+        FaceVelocity(),
+        PointAt.constant_velocity([5.0, -3.0, 0.0], [0.4, 0.4, 0.0]),
+    ]
+
+
+def omega_d_by_differences(ctl, p, v, R, t, target_at, h=1e-4):
+    """(R_cᵀ Ṙ_c)^∨ by central differences of R_c along a motion consistent with the model
+    m v̇ = −m g e3 + T R e3 (R held: F and b̂1r do not depend on it, Ṙ does not enter ω_D)."""
+    c = ctl.config
+    cmd = ctl.step(state(p, v, R=R, t=t), target_at(0.0))
+    v_dot = cmd.thrust_n / c.mass_kg * R[:, 2] - c.g_mps2 * E3
+    R_pm = []
+    for k in (1.0, -1.0):
+        s = state(p + k * h * v + 0.5 * h * h * v_dot, v + k * h * v_dot, R=R, t=t + k * h)
+        R_pm.append(ctl.step(s, target_at(k * h)).R_enu_flu_c)
+    return vee(cmd.R_enu_flu_c.T @ (R_pm[0] - R_pm[1]) / (2 * h))
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 2**31 - 1), st.sampled_from([0, 1, 2]), st.floats(0.05, 4.0))
+def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale):
+    """ω_D from the jerk and the model (5.12) equals (R_cᵀ Ṙ_c)^∨ by central differences of R_c
+    — for every heading policy, inside and outside the Lemma 1 saturation balls."""
+    rng = np.random.default_rng(seed)
+    c = ControllerConfig(mass_kg=1.3, max_rate_flu=BIG_RATES)
+    ctl = VTController(c, policies()[policy_index])
+    vt = VirtualTarget([random_curve(rng, scale=1.0)])
+    t = float(rng.uniform(1.0, 5.0))
+
+    def target_at(dt):  # γ(t + dt) = t + 1.1 dt + 0.1 dt² − dt³/60 and its derivatives
+        return vt.at(t + 1.1 * dt + 0.1 * dt**2 - dt**3 / 60, 1.1 + 0.2 * dt - dt**2 / 20,
+                     0.2 - dt / 10, -0.1)
+
+    target = target_at(0.0)
+    p = target.p_enu + err_scale * rng.standard_normal(3)
+    v = target.v_enu + err_scale * rng.standard_normal(3)
+    R_c = ctl.step(state(p, v, t=t), target).R_enu_flu_c
+    cmd = ctl.step(state(p, v, R=R_c, t=t), target)       # R = R_c ⇒ ω_c = ω_D
+    np.testing.assert_allclose(cmd.R_enu_flu_c, R_c, atol=1e-12)
+    assert cmd.errors.psi_R == pytest.approx(0.0, abs=1e-12)
+    assert 0.0 < cmd.thrust_n < c.max_thrust_n
+    omega_fd = omega_d_by_differences(ctl, p, v, R_c, t, target_at)
+    np.testing.assert_allclose(cmd.omega_flu, omega_fd, atol=1e-5 * (1 + np.abs(omega_fd).max()))
+
+
+@pytest.mark.parametrize("rotvec", [(0.3, -0.2, 0.5), (1.2, 0.4, -2.0), (0.0, 0.0, 3.0)])
+def test_commanded_rates_decrease_the_attitude_error(rotvec):
+    """Ψ̇ = e_R̃ · (ω − R̃ᵀ ω_D) = −2 k_R ‖e_R̃‖² for the commanded ω (5.12)."""
+    c = ControllerConfig(mass_kg=1.0, max_rate_flu=BIG_RATES)
+    ctl = VTController(c, PointAt.constant_velocity([4.0, 1.0, 0.0], [0.4, 0.4, 0.0]))
+    R = Rotation.from_rotvec(rotvec).as_matrix()
+    p, v = np.array([0.2, -0.1, 1.3]), np.array([0.3, 0.2, -0.1])
+    p0, v0 = np.array([0.0, 0.0, 1.0]), np.array([0.5, 0.0, 0.0])
+    a0, j0 = np.array([0.0, 0.3, 0.0]), np.array([0.1, 0.0, 0.0])
+
+    def target_at(dt):  # a target with constant jerk
+        return TargetState(p0 + dt * v0 + dt**2 / 2 * a0 + dt**3 / 6 * j0,
+                           v0 + dt * a0 + dt**2 / 2 * j0, a0 + dt * j0, j0)
+
+    cmd = ctl.step(state(p, v, R=R), target_at(0.0))
+    R_t = cmd.R_enu_flu_c.T @ R
+    e_R = 0.5 * vee(R_t - R_t.T)
+    np.testing.assert_allclose(cmd.errors.e_R, e_R, atol=1e-12)
+    assert cmd.errors.psi_R == pytest.approx(0.5 * np.trace(np.eye(3) - R_t))
+    assert e_R @ e_R == pytest.approx(cmd.errors.psi_R * (2 - cmd.errors.psi_R))
+    omega_d = omega_d_by_differences(ctl, p, v, R, 0.0, target_at)
+    psi_dot = e_R @ (cmd.omega_flu - R_t.T @ omega_d)
+    assert psi_dot == pytest.approx(-2 * c.kR * (e_R @ e_R), rel=1e-5, abs=1e-9)
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(*[st.floats(-1e4, 1e4)] * 3), st.tuples(*[st.floats(-1e3, 1e3)] * 3),
+       st.floats(0.0, 1.0), st.floats(0.0, 2 * math.pi), st.floats(0.0, math.pi))
+def test_lemma1_thrust_vector_points_up_for_any_error(e_p, e_v, a_frac, az, el):
+    """With ‖p̈_d‖ ≤ g − k_p s_p − k_v s_v the desired thrust axis has b̂3D·e3 > 0 (Lemma 1)."""
+    c = ControllerConfig(mass_kg=2.0)
+    a = a_frac * c.accel_margin_mps2 * np.array(
+        [math.sin(el) * math.cos(az), math.sin(el) * math.sin(az), math.cos(el)])
+    target = TargetState(np.zeros(3), np.zeros(3), a * 0.999, np.zeros(3))
+    cmd = VTController(c).step(state(p=e_p, v=e_v), target)    # level vehicle, R = I
+    assert not cmd.hold
+    assert cmd.R_enu_flu_c[2, 2] > 0.0
+    # F·e3 ≥ m (g − ‖p̈_d‖ − k_p s_p − k_v s_v), and with R = I the thrust (5.11) is F·e3
+    lower = c.mass_kg * (c.g_mps2 - np.linalg.norm(target.a_enu) - c.kp * c.s_p - c.kv * c.s_v)
+    assert cmd.thrust_n >= min(lower, c.max_thrust_n) - 1e-9
+
+
+def test_translational_gains_scale_with_mass():
+    target = TargetState.hover([0.0, 0.0, 2.0])
+    s = state(p=(0.3, -0.2, 1.6), v=(0.1, 0.0, -0.2))
+    light = VTController(ControllerConfig(mass_kg=1.0), FixedHeading(0.0)).step(s, target)
+    heavy = VTController(ControllerConfig(mass_kg=3.0), FixedHeading(0.0)).step(s, target)
+    assert heavy.thrust_n == pytest.approx(3.0 * light.thrust_n)
+    assert heavy.thrust_norm == pytest.approx(light.thrust_norm)
+    np.testing.assert_allclose(heavy.omega_flu, light.omega_flu, atol=1e-12)
+    np.testing.assert_allclose(heavy.R_enu_flu_c, light.R_enu_flu_c, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- thrust and limits
+@pytest.mark.parametrize("factor", [0.0, 0.4, 1.0])
+@pytest.mark.parametrize("hover", [0.3, 0.5, 0.71])
+def test_thrust_norm_inverts_the_px4_thrust_curve(factor, hover):
+    """thrust_norm is the inverse of the mock's THR_MDL_FAC curve with the same MPC_THR_HOVER."""
+    mock = QuadrotorParams(mass_kg=1.4, hover_thrust_norm=hover, thrust_model_factor=factor)
+    c = ControllerConfig(mass_kg=1.4, hover_thrust_norm=hover, thrust_model_factor=factor)
+    assert c.max_thrust_n == pytest.approx(mock.max_thrust_n)
+    assert c.thrust_norm_from_n(1.4 * c.g_mps2) == pytest.approx(hover)
+    for u in np.linspace(0.0, 1.0, 11):
+        assert c.thrust_norm_from_n(float(mock.thrust_curve(u))) == pytest.approx(u, abs=1e-12)
+    assert c.thrust_norm_from_n(-5.0) == 0.0
+    assert c.thrust_norm_from_n(10 * c.max_thrust_n) == pytest.approx(1.0, abs=1e-12)
+
+
+def test_thrust_and_rates_are_clamped():
+    c = ControllerConfig(mass_kg=1.0, max_rate_flu=(1.0, 1.5, 0.5))
+    ctl = VTController(c, FixedHeading(math.pi))
+    R = Rotation.from_euler("xyz", [2.5, -1.0, 0.3]).as_matrix()   # far from R_c
+    cmd = ctl.step(state(p=(0, 0, -50.0), v=(0, 0, -30.0), R=R), TargetState.hover([0, 0, 10]))
+    assert np.all(np.abs(cmd.omega_flu) <= np.array(c.max_rate_flu) + 1e-15)
+    assert np.any(np.isclose(np.abs(cmd.omega_flu), c.max_rate_flu))
+    assert 0.0 <= cmd.thrust_norm <= 1.0 and 0.0 <= cmd.thrust_n <= c.max_thrust_n
+    upside_down = Rotation.from_euler("x", math.pi).as_matrix()
+    cmd = ctl.step(state(R=upside_down), TargetState.hover([0, 0, 1.0]))
+    assert cmd.thrust_n == 0.0 and cmd.thrust_norm == 0.0   # no thrust pushing it down
+    big = ctl.step(state(p=(0, 0, -50.0), v=(0, 0, -30.0)), TargetState.hover([0, 0, 10]))
+    assert big.thrust_norm <= 1.0
+
+
+# --------------------------------------------------------------------------- guards
+def _finite_command(cmd):
+    return (np.isfinite(cmd.omega_flu).all() and math.isfinite(cmd.thrust_n)
+            and math.isfinite(cmd.thrust_norm) and np.isfinite(cmd.R_enu_flu_c).all())
+
+
+@pytest.mark.parametrize("field", ["p_enu", "v_enu", "R_enu_flu", "omega_flu", "t",
+                                   "target.p_enu", "target.v_enu", "target.a_enu",
+                                   "target.j_enu"])
+@pytest.mark.parametrize("bad", [math.nan, math.inf, -math.inf])
+def test_non_finite_inputs_give_a_safe_hold(field, bad):
+    c = ControllerConfig(mass_kg=1.5, hover_thrust_norm=0.45)
+    ctl = VTController(c, FaceVelocity())
+    yaw = 0.7
+    R = Rotation.from_euler("ZYX", [yaw, 0.2, 0.1]).as_matrix()
+    kwargs = dict(p=np.array([1.0, 2.0, 3.0]), v=np.array([0.1, 0.0, 0.0]), R=R.copy(),
+                  w=np.zeros(3), t=1.0)
+    tgt = {k: np.zeros(3) for k in ("p_enu", "v_enu", "a_enu", "j_enu")}
+    if field.startswith("target."):
+        tgt[field.split(".")[1]][1] = bad
+    elif field == "t":
+        kwargs["t"] = bad
+    else:
+        key = {"p_enu": "p", "v_enu": "v", "R_enu_flu": "R", "omega_flu": "w"}[field]
+        kwargs[key].flat[1] = bad
+    cmd = ctl.step(state(**kwargs), TargetState(**tgt))
+    assert cmd.hold and ctl.error_count == 1 and ctl.last_error
+    assert _finite_command(cmd)
+    assert cmd.thrust_norm == 0.45 and cmd.thrust_n == pytest.approx(1.5 * c.g_mps2)
+    np.testing.assert_array_equal(cmd.omega_flu, 0.0)
+    R_level = cmd.R_enu_flu_c
+    assert R_level[2, 2] == 1.0
+    if field != "R_enu_flu":      # level at the current heading
+        assert math.atan2(R_level[1, 0], R_level[0, 0]) == pytest.approx(yaw)
+    ok = ctl.step(state(), TargetState.hover([0, 0, 1.0]))
+    assert not ok.hold and ctl.error_count == 1
+
+
+def test_point_at_tracked_point_returning_nan_holds():
+    ctl = VTController(ControllerConfig(mass_kg=1.0),
+                       PointAt(lambda t: (np.array([np.nan, 0, 0]), np.zeros(3))))
+    cmd = ctl.step(state(), TargetState.hover([0, 0, 1.0]))
+    assert cmd.hold and ctl.error_count == 1 and _finite_command(cmd)
+
+
+@pytest.mark.parametrize(
+    ("kwargs", "needle"),
+    [
+        (dict(mass_kg=0.0), "mass_kg"),
+        (dict(mass_kg=1.0, kp=-1.0), "kp"),
+        (dict(mass_kg=1.0, hover_thrust_norm=1.2), "hover_thrust_norm"),
+        (dict(mass_kg=1.0, thrust_model_factor=2.0), "thrust_model_factor"),
+        (dict(mass_kg=1.0, s_p=3.0), "Lemma 1"),
+        (dict(mass_kg=1.0, max_rate_flu=(1.0, 0.0, 1.0)), "max_rate_flu"),
+    ],
+)
+def test_config_validation(kwargs, needle):
+    with pytest.raises(ValueError, match=needle):
+        ControllerConfig(**kwargs)
+
+
+def test_record_shapes_are_checked():
+    with pytest.raises(ValueError, match="VehicleState.R_enu_flu"):
+        VehicleState(np.zeros(3), np.zeros(3), np.eye(2), np.zeros(3), 0.0)
+    with pytest.raises(ValueError, match="TargetState.j_enu"):
+        TargetState(np.zeros(3), np.zeros(3), np.zeros(3), np.zeros(4))
+
+
+def test_default_config_matches_thesis_gains():
+    c = ControllerConfig(mass_kg=1.0)
+    assert (c.kp, c.kv, c.kR) == (3.0, 3.0, 5.0)
+    assert c.accel_margin_mps2 > 3.0   # room for the planned acceleration
+
+
+# --------------------------------------------------------------------------- heading policies
+def test_fixed_heading_north():
+    cmd = VTController(ControllerConfig(mass_kg=1.0), FixedHeading(math.pi / 2)).step(
+        state(), TargetState.hover([0, 0, 1.0]))
+    np.testing.assert_allclose(cmd.R_enu_flu_c[:, 0], [0, 1, 0], atol=1e-12)
+
+
+def test_face_velocity_and_its_fallback():
+    ctl = VTController(ControllerConfig(mass_kg=1.0), FaceVelocity(min_speed_mps=0.2))
+    moving = TargetState(np.zeros(3), np.array([0.0, -2.0, 0.5]), np.zeros(3), np.zeros(3))
+    cmd = ctl.step(state(p=(0, 0, 0), v=(0, -2.0, 0.5)), moving)
+    b1 = cmd.R_enu_flu_c[:, 0]
+    assert math.atan2(b1[1], b1[0]) == pytest.approx(-math.pi / 2)
+    R_yawed = Rotation.from_euler("z", 2.0).as_matrix()
+    still = ctl.step(state(R=R_yawed), TargetState.hover([0, 0, 1.0]))
+    b1 = still.R_enu_flu_c[:, 0]
+    assert math.atan2(b1[1], b1[0]) == pytest.approx(2.0)
+    np.testing.assert_allclose(still.omega_flu, 0.0, atol=1e-12)
+
+
+def test_point_at_faces_the_target_and_falls_back_when_overhead():
+    ctl = VTController(ControllerConfig(mass_kg=1.0),
+                       PointAt.constant_velocity([3.0, 3.0, 0.0], [0.4, 0.4, 0.0], t0=0.0))
+    cmd = ctl.step(state(p=(0, 0, 1), t=5.0), TargetState.hover([0, 0, 1.0]))
+    b1 = cmd.R_enu_flu_c[:, 0]           # target now at (5, 5, 0): bearing 45°
+    assert math.atan2(b1[1], b1[0]) == pytest.approx(math.pi / 4)
+    # the line of sight turns as the target passes: ω_D's yaw component is non-zero
+    cmd = ctl.step(state(p=(5.0, 0.0, 1.0), t=0.0), TargetState.hover([5.0, 0.0, 1.0]))
+    assert abs(cmd.omega_flu[2]) > 1e-3
+    R_yawed = Rotation.from_euler("z", -1.0).as_matrix()
+    over = ctl.step(state(p=(5.0, 5.0, 3.0), R=R_yawed, t=5.0), TargetState.hover([5, 5, 3.0]))
+    b1 = over.R_enu_flu_c[:, 0]
+    assert math.atan2(b1[1], b1[0]) == pytest.approx(-1.0)
+
+
+@pytest.mark.parametrize(
+    ("call", "needle"),
+    [
+        (lambda: FixedHeading(math.nan), "yaw_enu"),
+        (lambda: FaceVelocity(0.0), "min_speed_mps"),
+        (lambda: PointAt(42), "track"),
+        (lambda: PointAt.constant_velocity([0, 0], [0, 0, 0]), "p0_enu"),
+    ],
+)
+def test_policy_validation(call, needle):
+    with pytest.raises(ValueError, match=needle):
+        call()
