@@ -1,0 +1,103 @@
+"""Clocks: the one source of mission time for links and agents.
+
+Control and protocol logic never read the wall clock; they take a `Clock`, so the same
+agent runs in real time against PX4, faster than real time against `sitl_mock` with a
+`speed_factor`, or step by step in unit tests (`ManualClock`).
+
+All times are seconds. `now()` is monotonic (never goes back) and starts near 0 when the
+clock is made; only differences and the clock's own scale carry meaning.
+"""
+
+from __future__ import annotations
+
+import math
+import threading
+import time
+from typing import Protocol, runtime_checkable
+
+
+@runtime_checkable
+class Clock(Protocol):
+    """Mission time source: `now()` in seconds, `sleep_until(t)` blocks until `now() >= t`."""
+
+    def now(self) -> float: ...
+
+    def sleep_until(self, t: float) -> None: ...
+
+
+def _check_time(name: str, t: float) -> float:
+    t = float(t)
+    if math.isnan(t):
+        raise ValueError(f"{name} must be a number, got NaN")
+    return t
+
+
+class ScaledClock:
+    """Monotonic clock running `speed_factor` times faster than real time.
+
+    `now() = speed_factor * (monotonic() - monotonic_at_creation)`; with the mock started at
+    the same `speed_factor`, mission seconds equal simulated seconds. `speed_factor = 1` is
+    real time (see `MonotonicClock`).
+    """
+
+    # Sleeps shorter than this (real seconds) are finished by spinning: the OS timer slack
+    # (~50-100 us on Linux) would otherwise become loop jitter.
+    _SPIN_S = 200e-6
+
+    def __init__(self, speed_factor: float = 1.0) -> None:
+        speed_factor = float(speed_factor)
+        if not (math.isfinite(speed_factor) and speed_factor > 0.0):
+            raise ValueError(f"speed_factor must be finite and > 0, got {speed_factor}")
+        self.speed_factor = speed_factor
+        self._origin = time.monotonic()
+
+    def now(self) -> float:
+        """Mission time in seconds since the clock was made."""
+        return (time.monotonic() - self._origin) * self.speed_factor
+
+    def sleep_until(self, t: float) -> None:
+        """Block until `now() >= t` (returns at once if `t` is past)."""
+        t = _check_time("t", t)
+        deadline = self._origin + t / self.speed_factor  # in monotonic seconds
+        while True:
+            remaining = deadline - time.monotonic()
+            if remaining <= 0.0:
+                return
+            if remaining > self._SPIN_S:
+                time.sleep(remaining - self._SPIN_S)
+
+
+class MonotonicClock(ScaledClock):
+    """Real-time monotonic clock (`time.monotonic`), zero at creation."""
+
+    def __init__(self) -> None:
+        super().__init__(1.0)
+
+
+class ManualClock:
+    """Clock that moves only when told: for deterministic unit tests.
+
+    `sleep_until(t)` jumps the time forward to `t` (a simulated sleep); `advance(dt)` moves
+    it by `dt`. Thread-safe.
+    """
+
+    def __init__(self, t0: float = 0.0) -> None:
+        self._t = _check_time("t0", t0)
+        self._lock = threading.Lock()
+
+    def now(self) -> float:
+        with self._lock:
+            return self._t
+
+    def sleep_until(self, t: float) -> None:
+        t = _check_time("t", t)
+        with self._lock:
+            self._t = max(self._t, t)
+
+    def advance(self, dt: float) -> None:
+        """Move time forward by `dt` >= 0 seconds."""
+        dt = _check_time("dt", dt)
+        if dt < 0.0:
+            raise ValueError(f"dt must be >= 0, got {dt}")
+        with self._lock:
+            self._t += dt

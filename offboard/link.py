@@ -1,0 +1,965 @@
+"""The MAVLink link to one PX4 vehicle (pymavlink), in the mission's ENU/FLU frames.
+
+`VehicleLink(url)` opens nothing; `connect()` opens the port, waits for the autopilot's
+HEARTBEAT (component 1), requests position/attitude streams, reads the parameters the
+controller needs and the vehicle's EKF origin, and from then on keeps a thread-safe latest
+state. Every PX4 reports LOCAL_POSITION_NED from its own EKF origin; the link maps it into
+the mission's shared ENU frame through the origin's geodetic position (GPS_GLOBAL_ORIGIN, or
+HOME_POSITION minus home's local position) and the mission origin, so vehicles started 10 m
+apart come out 10 m apart.
+
+Processing is explicit: `poll()` drains the socket, updates the state, sends our 1 Hz
+HEARTBEAT, resends unanswered commands and detects heartbeat loss. Call it from a loop
+(one thread can serve many links), or let `start()` run it in a background thread. All
+times come from the injected `Clock`.
+
+PX4 behaviour followed here (see docs in the module-level constants): modes are
+`custom_mode = main << 16 | sub << 24` with base_mode bit 0; DO_SET_MODE needs param1 bit 0;
+SET_ATTITUDE_TARGET type_mask 128 (attitude ignored, body rates + thrust used) — never
+THROTTLE_IGNORE (bit 6), which makes PX4 apply zero thrust; commands are resent with an
+incremented `confirmation` until a COMMAND_ACK arrives.
+
+This module and `sitl_mock.endpoint` are the only importers of `pymavlink.mavutil`.
+"""
+
+from __future__ import annotations
+
+import collections
+import enum
+import math
+import os
+import select
+import struct
+import threading
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+
+import numpy as np
+
+# MAVLink 2 from the first byte (signing needs it; pymavlink otherwise starts in v1 and
+# replaces its parser, dropping the signing setup, when it first hears a v2 frame).
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+
+if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil was imported earlier in v1
+    mavutil.set_dialect(mavutil.current_dialect)
+
+from offboard import frames  # noqa: E402
+from offboard.clock import Clock, MonotonicClock  # noqa: E402
+from offboard.frames import GeodeticPoint  # noqa: E402
+
+mavlink = mavutil.mavlink
+
+AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1: the only component treated as the autopilot
+_NON_VEHICLE_TYPES = frozenset(
+    {mavlink.MAV_TYPE_GCS, mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GIMBAL}
+)
+# SET_ATTITUDE_TARGET type_mask: bit 7 = attitude ignored; bits 0-2 clear = body rates used;
+# bit 6 (THROTTLE_IGNORE) clear = thrust used.
+RATES_THRUST_TYPE_MASK = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
+_INT_PARAM_TYPES = {
+    mavlink.MAV_PARAM_TYPE_UINT8: "<I",
+    mavlink.MAV_PARAM_TYPE_INT8: "<i",
+    mavlink.MAV_PARAM_TYPE_UINT16: "<I",
+    mavlink.MAV_PARAM_TYPE_INT16: "<i",
+    mavlink.MAV_PARAM_TYPE_UINT32: "<I",
+    mavlink.MAV_PARAM_TYPE_INT32: "<i",
+}
+DEFAULT_PARAMS = ("MPC_THR_HOVER", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
+
+
+class Px4Mode(enum.Enum):
+    """PX4 flight modes as (main, sub) custom-mode pairs (px4_custom_mode.h)."""
+
+    UNKNOWN = (0, 0)
+    MANUAL = (1, 0)
+    ALTCTL = (2, 0)
+    POSCTL = (3, 0)
+    AUTO_READY = (4, 1)
+    TAKEOFF = (4, 2)
+    HOLD = (4, 3)  # AUTO.LOITER
+    MISSION = (4, 4)
+    RTL = (4, 5)
+    LAND = (4, 6)
+    PRECLAND = (4, 9)
+    ACRO = (5, 0)
+    OFFBOARD = (6, 0)
+    STABILIZED = (7, 0)
+    TERMINATION = (10, 0)
+
+    @classmethod
+    def from_custom_mode(cls, custom_mode: int) -> Px4Mode:
+        """Decode HEARTBEAT.custom_mode = main << 16 | sub << 24."""
+        main = (custom_mode >> 16) & 0xFF
+        sub = (custom_mode >> 24) & 0xFF
+        for mode in cls:
+            if mode.value == (main, sub):
+                return mode
+        if main in (1, 2, 3, 5, 6, 7, 10):  # non-AUTO modes carry no sub mode
+            return cls((main, 0))
+        return cls.UNKNOWN
+
+
+class LandedState(enum.IntEnum):
+    """MAV_LANDED_STATE from EXTENDED_SYS_STATE."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class LinkError(RuntimeError):
+    """A MAVLink link failure a user can act on (the message names the URL / command)."""
+
+
+class ConnectTimeout(LinkError):
+    """No autopilot heartbeat (or origin/parameter) within the connect timeout."""
+
+
+class CommandRejected(LinkError):
+    """The vehicle answered a command with a result other than ACCEPTED."""
+
+    def __init__(self, url: str, command: str, result: str) -> None:
+        super().__init__(f"{url}: {command} rejected by the vehicle: {result}")
+        self.command = command
+        self.result = result
+
+
+class CommandTimeout(LinkError):
+    """No COMMAND_ACK after all retries."""
+
+
+@dataclass(frozen=True)
+class LinkEvent:
+    """Something the vehicle or link did: `kind` in {"connected", "lost", "regained",
+    "mode", "armed", "disarmed", "landed_state", "origin", "statustext", "warning"};
+    `t` is clock time, `detail` human-readable."""
+
+    t: float
+    kind: str
+    detail: str
+
+
+@dataclass(frozen=True)
+class LinkStats:
+    """Counters since `open()`."""
+
+    rx_messages: int
+    rx_bad: int
+    rx_foreign: int
+    tx_setpoints: int
+    tx_commands: int
+    tx_heartbeats: int
+
+
+@dataclass(frozen=True)
+class LinkState:
+    """Latest vehicle state. Times `t_*` are clock seconds of receipt (NaN = never).
+
+    Raw PX4 values: `p_ned`, `v_ned` (m, m/s, local NED of the vehicle's own EKF origin),
+    `q_ned_frd` (w, x, y, z: attitude of FRD relative to NED), `omega_frd` (rad/s, FRD body
+    rates relative to NED, expressed in FRD). Mission frame: `p_enu`, `v_enu` (shared
+    mission ENU), `R_enu_flu` (maps FLU vectors to ENU), `omega_flu`; `p_enu` is valid only
+    when `origin_known` (or no mission origin was given: then ENU of the vehicle's origin).
+    """
+
+    sysid: int
+    compid: int
+    autopilot: int
+    armed: bool
+    mode: Px4Mode
+    custom_mode: int
+    system_status: int
+    landed_state: LandedState
+    lost: bool
+    origin_known: bool
+    t_heartbeat: float
+    t_position: float
+    t_attitude: float
+    time_boot_ms: int
+    p_ned: np.ndarray
+    v_ned: np.ndarray
+    q_ned_frd: np.ndarray
+    omega_frd: np.ndarray
+    p_enu: np.ndarray
+    v_enu: np.ndarray
+    R_enu_flu: np.ndarray
+    omega_flu: np.ndarray
+
+    def position_age(self, now: float) -> float:
+        """Seconds since the last LOCAL_POSITION_NED (inf if never)."""
+        return _age(now, self.t_position)
+
+    def attitude_age(self, now: float) -> float:
+        """Seconds since the last ATTITUDE_QUATERNION (inf if never)."""
+        return _age(now, self.t_attitude)
+
+    def heartbeat_age(self, now: float) -> float:
+        """Seconds since the last autopilot HEARTBEAT (inf if never)."""
+        return _age(now, self.t_heartbeat)
+
+
+def _age(now: float, t: float) -> float:
+    return math.inf if math.isnan(t) else now - t
+
+
+def parse_url(url: str) -> tuple[str, int]:
+    """`udpin://host:port`, `udpout://host:port`, `tcp://host:port`, `serial:///dev/X:baud`
+    → (pymavlink device string, baud). Raises ValueError naming the URL."""
+    scheme, sep, rest = url.partition("://")
+    if not sep or not rest:
+        raise ValueError(f"url {url!r}: expected scheme://address (udpin, udpout, tcp, serial)")
+    if scheme in ("udpin", "udpout", "tcp"):
+        host, _, port = rest.rpartition(":")
+        if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
+            raise ValueError(f"url {url!r}: expected {scheme}://host:port")
+        return f"{scheme}:{host}:{port}", 0
+    if scheme == "serial":
+        device, _, baud = rest.rpartition(":")
+        if not device.startswith("/") or not baud.isdigit() or int(baud) <= 0:
+            raise ValueError(f"url {url!r}: expected serial:///dev/ttyX:baud")
+        return device, int(baud)
+    raise ValueError(f"url {url!r}: unknown scheme {scheme!r} (udpin, udpout, tcp, serial)")
+
+
+def decode_param_value(value: float, param_type: int) -> float:
+    """PARAM_VALUE.param_value → number; integer types are bit-cast into the float field."""
+    fmt = _INT_PARAM_TYPES.get(param_type)
+    if fmt is None:
+        return float(value)
+    return float(struct.unpack(fmt, struct.pack("<f", value))[0])
+
+
+@dataclass
+class _Pending:
+    """A command awaiting COMMAND_ACK (internal, mutated only under the link lock)."""
+
+    command: int
+    name: str
+    params: tuple[float, ...]
+    attempts: int = 0
+    t_sent: float = -math.inf
+    result: int | None = None
+    done: bool = False
+    failed: str = ""
+
+
+class PendingCommand:
+    """Handle on a command sent with `send_command()`; poll `done`/`check()` from a loop."""
+
+    def __init__(self, link: VehicleLink, pending: _Pending) -> None:
+        self._link = link
+        self._pending = pending
+
+    @property
+    def name(self) -> str:
+        return self._pending.name
+
+    @property
+    def done(self) -> bool:
+        """True once ACKed (any result) or out of retries."""
+        return self._pending.done
+
+    def check(self) -> bool:
+        """True if accepted, False while waiting; raises CommandRejected/CommandTimeout."""
+        p = self._pending
+        if not p.done:
+            return False
+        if p.failed:
+            raise CommandTimeout(p.failed)
+        if p.result != mavlink.MAV_RESULT_ACCEPTED:
+            raise CommandRejected(self._link.url, p.name, _result_name(p.result))
+        return True
+
+
+def _result_name(result: int | None) -> str:
+    entry = mavlink.enums["MAV_RESULT"].get(result)
+    return entry.name if entry is not None else f"result {result}"
+
+
+def _command_name(command: int) -> str:
+    entry = mavlink.enums["MAV_CMD"].get(command)
+    return entry.name if entry is not None else f"command {command}"
+
+
+@dataclass
+class _Telemetry:
+    """Mutable latest values (internal, guarded by the link lock)."""
+
+    sysid: int = 0
+    compid: int = 0
+    autopilot: int = 0
+    base_mode: int = 0
+    custom_mode: int = 0
+    system_status: int = 0
+    landed_state: LandedState = LandedState.UNDEFINED
+    lost: bool = False
+    t_heartbeat: float = math.nan
+    t_position: float = math.nan
+    t_attitude: float = math.nan
+    time_boot_ms: int = 0
+    p_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    v_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
+    q_ned_frd: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
+    omega_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    origin: GeodeticPoint | None = None
+    origin_from_home: bool = False
+
+
+class VehicleLink:
+    """MAVLink link to one PX4 autopilot; the constructor does no I/O.
+
+    Args:
+        url: `udpin://127.0.0.1:14540` (PX4 SITL instance 0), `udpout://host:port`,
+            `tcp://host:port` or `serial:///dev/ttyACM0:921600`.
+        clock: time source for timestamps, timeouts and heartbeat rate.
+        mission_origin: geodetic origin of the shared mission ENU frame; None → the
+            vehicle's own EKF origin (single-vehicle use).
+        target_system: expected vehicle system id (None → first autopilot heard).
+        source_system, source_component: our ids (defaults: 245, MAV_COMP_ID_ONBOARD_COMPUTER).
+        heartbeat_type: MAV_TYPE of our heartbeat (ONBOARD_CONTROLLER or GCS).
+        signing_key: 32-byte MAVLink 2 signing key; outgoing frames are signed and unsigned
+            incoming frames rejected (PX4 always accepts unsigned HEARTBEAT).
+        telemetry_hz: requested LOCAL_POSITION_NED and ATTITUDE_QUATERNION rate (≥ 50).
+        heartbeat_timeout_s: silence after which the vehicle is `lost` (MAVSDK uses 3 s).
+        ack_timeout_s, retries: command resend period and number of sends (MAVSDK: 0.5, 4).
+        params: parameters read at connect (missing ones are reported as warnings).
+        on_event: callback for every `LinkEvent` (called from the polling thread).
+    """
+
+    def __init__(
+        self,
+        url: str,
+        *,
+        clock: Clock | None = None,
+        mission_origin: GeodeticPoint | None = None,
+        target_system: int | None = None,
+        source_system: int = 245,
+        source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
+        heartbeat_type: int = mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+        signing_key: bytes | None = None,
+        signing_link_id: int = 0,
+        telemetry_hz: float = 50.0,
+        heartbeat_timeout_s: float = 3.0,
+        ack_timeout_s: float = 0.5,
+        retries: int = 4,
+        params: Sequence[str] = DEFAULT_PARAMS,
+        on_event: Callable[[LinkEvent], None] | None = None,
+    ) -> None:
+        self._device, self._baud = parse_url(url)
+        self.url = url
+        if target_system is not None and not 1 <= target_system <= 255:
+            raise ValueError(f"target_system must be in 1..255, got {target_system}")
+        if not 1 <= source_system <= 255 or not 0 <= source_component <= 255:
+            raise ValueError("source_system must be in 1..255 and source_component in 0..255")
+        if heartbeat_type not in (mavlink.MAV_TYPE_ONBOARD_CONTROLLER, mavlink.MAV_TYPE_GCS):
+            raise ValueError("heartbeat_type must be MAV_TYPE_ONBOARD_CONTROLLER or MAV_TYPE_GCS")
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError(f"signing_key must be 32 bytes, got {len(signing_key)}")
+        if not 0 <= signing_link_id <= 255:
+            raise ValueError(f"signing_link_id must be in 0..255, got {signing_link_id}")
+        if not (math.isfinite(telemetry_hz) and telemetry_hz >= 50.0):
+            raise ValueError(f"telemetry_hz must be >= 50, got {telemetry_hz}")
+        for name, value in (("heartbeat_timeout_s", heartbeat_timeout_s),
+                            ("ack_timeout_s", ack_timeout_s)):
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{name} must be finite and > 0, got {value}")
+        if retries < 1:
+            raise ValueError(f"retries must be >= 1, got {retries}")
+        self.clock: Clock = clock if clock is not None else MonotonicClock()
+        self.mission_origin = mission_origin
+        self.target_system = target_system
+        self.source_system = source_system
+        self.source_component = source_component
+        self.heartbeat_type = heartbeat_type
+        self.telemetry_hz = float(telemetry_hz)
+        self.heartbeat_timeout_s = float(heartbeat_timeout_s)
+        self.ack_timeout_s = float(ack_timeout_s)
+        self.retries = int(retries)
+        self.param_names = tuple(params)
+        self._signing_key = signing_key
+        self._signing_link_id = signing_link_id
+        self._on_event = on_event
+
+        self._conn = None
+        self._lock = threading.RLock()  # state, counters, pending commands
+        self._tx_lock = threading.Lock()  # pymavlink's sequence numbers / signing state
+        self._tm = _Telemetry()
+        self._identified = False
+        self._params: dict[str, float] = {}
+        self._param_waiting: set[str] = set()
+        self._next_param_request = math.inf
+        self._pending: dict[int, collections.deque[_Pending]] = {}  # per command id, FIFO
+        self._events: collections.deque[LinkEvent] = collections.deque(maxlen=256)
+        self._statustext: collections.deque[tuple[float, int, str]] = collections.deque(
+            maxlen=64
+        )
+        self._next_heartbeat = -math.inf
+        self._t_open = 0.0
+        self._counts = dict.fromkeys(
+            ("rx_messages", "rx_bad", "rx_foreign", "tx_setpoints", "tx_commands",
+             "tx_heartbeats"), 0)
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+
+    # ------------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        """Open the port (binds/connects the socket). Idempotent."""
+        if self._conn is not None:
+            return
+        try:
+            conn = mavutil.mavlink_connection(
+                self._device,
+                baud=self._baud or 115200,
+                source_system=self.source_system,
+                source_component=self.source_component,
+                autoreconnect=False,
+            )
+        except (OSError, ValueError) as exc:
+            raise LinkError(f"{self.url}: cannot open: {exc}") from exc
+        conn.first_byte = False  # already MAVLink 2; never let pymavlink swap the parser
+        conn.mav.robust_parsing = True
+        if self._signing_key is not None:
+            conn.setup_signing(
+                self._signing_key,
+                sign_outgoing=True,
+                allow_unsigned_callback=_allow_unsigned_heartbeat,
+                link_id=self._signing_link_id,
+            )
+        self._conn = conn
+        self._t_open = self.clock.now()
+        self._next_heartbeat = self._t_open
+
+    @property
+    def local_address(self) -> tuple[str, int] | None:
+        """(host, port) our UDP/TCP socket is bound to, once open (useful with port 0)."""
+        port = getattr(self._conn, "port", None)
+        if port is None or not hasattr(port, "getsockname"):
+            return None
+        return port.getsockname()
+
+    def connect(self, timeout: float = 10.0, *, background: bool = True) -> VehicleLink:
+        """Open, wait for the autopilot heartbeat, request streams, read parameters and the
+        vehicle origin. `timeout` (clock seconds) bounds each stage; raises ConnectTimeout
+        naming the URL. With `background`, a daemon thread keeps polling afterwards."""
+        self.open()
+        deadline = self.clock.now() + timeout
+        self._wait(lambda: self._identified, deadline,
+                   f"no autopilot heartbeat within {timeout:g} s")
+        self._event("connected", f"sysid {self._tm.sysid} autopilot {self._tm.autopilot}")
+        interval_us = 1e6 / self.telemetry_hz
+        requests = [
+            self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                              (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED, interval_us)),
+            self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
+                              (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, interval_us)),
+        ]
+        if self.mission_origin is not None:
+            requests += [
+                self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                  (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,)),
+                self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                                  (mavlink.MAVLINK_MSG_ID_HOME_POSITION,)),
+            ]
+        self._request_params(self.param_names)
+        deadline = self.clock.now() + timeout
+        self._wait(lambda: all(r.done for r in requests) and not self._param_waiting
+                   and (self.mission_origin is None or self._tm.origin is not None),
+                   deadline, self._connect_missing)
+        for r in requests:
+            try:
+                r.check()
+            except LinkError as exc:
+                self._event("warning", str(exc))
+        if background:
+            self.start()
+        return self
+
+    def _connect_missing(self) -> str:
+        missing = []
+        if self.mission_origin is not None and self._tm.origin is None:
+            missing.append("vehicle origin (GPS_GLOBAL_ORIGIN / HOME_POSITION)")
+        if self._param_waiting:
+            missing.append("parameters " + ", ".join(sorted(self._param_waiting)))
+        return "no " + " and ".join(missing) if missing else "no answer to stream requests"
+
+    def start(self) -> None:
+        """Run `poll()` in a daemon thread until `close()`."""
+        if self._thread is not None:
+            return
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run, name=f"link {self.url}", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            self.poll(0.02)
+
+    def close(self) -> None:
+        """Stop the background thread and close the port. Idempotent."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=2.0)
+            self._thread = None
+        if self._conn is not None:
+            self._conn.close()
+            self._conn = None
+
+    def __enter__(self) -> VehicleLink:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    # ------------------------------------------------------------------ polling
+    def fileno(self) -> int:
+        """The port's file descriptor (for `select` over many links)."""
+        self._require_open()
+        return self._conn.fd
+
+    def poll(self, timeout: float = 0.0) -> int:
+        """Process everything received, then housekeeping (heartbeat out, command resends,
+        loss detection). Waits up to `timeout` real seconds for the first datagram.
+        Returns the number of messages processed."""
+        conn = self._require_open()
+        if timeout > 0.0:
+            try:
+                select.select([conn.fd], [], [], timeout)
+            except (OSError, ValueError):  # closed under us by close()
+                return 0
+        n = 0
+        with self._lock:
+            if self._conn is None:
+                return 0
+            while True:
+                try:
+                    msg = conn.recv_msg()
+                except OSError:
+                    break
+                if msg is None:
+                    break
+                n += 1
+                self._handle(msg)
+            self._housekeeping()
+        return n
+
+    def _require_open(self):
+        if self._conn is None:
+            raise LinkError(f"{self.url}: link is not open (call connect())")
+        return self._conn
+
+    def _wait(self, predicate: Callable[[], bool], deadline: float, why) -> None:
+        while True:
+            with self._lock:
+                if predicate():
+                    return
+            if self.clock.now() >= deadline:
+                text = why() if callable(why) else why
+                raise ConnectTimeout(f"{self.url}: {text}")
+            if self._thread is not None:
+                time.sleep(0.002)
+            else:
+                self.poll(0.01)
+
+    # ------------------------------------------------------------------ receive side
+    def _handle(self, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "BAD_DATA":
+            self._counts["rx_bad"] += 1
+            return
+        self._counts["rx_messages"] += 1
+        src = (msg.get_srcSystem(), msg.get_srcComponent())
+        if mtype == "HEARTBEAT" and not self._identified:
+            self._identify(msg, src)
+        tm = self._tm
+        if not self._identified or src != (tm.sysid, tm.compid):
+            self._counts["rx_foreign"] += 1
+            return
+        now = self.clock.now()
+        handler = _HANDLERS.get(mtype)
+        if handler is not None:
+            handler(self, msg, now)
+
+    def _identify(self, msg, src: tuple[int, int]) -> None:
+        if src[1] != AUTOPILOT_COMPID or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
+            return
+        if msg.type in _NON_VEHICLE_TYPES:
+            return
+        if self.target_system is not None and src[0] != self.target_system:
+            return
+        self._tm.sysid, self._tm.compid = src
+        self._tm.autopilot = msg.autopilot
+        self._identified = True
+
+    def _on_heartbeat(self, msg, now: float) -> None:
+        tm = self._tm
+        was_armed = bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        old_mode = self._mode()
+        first = math.isnan(tm.t_heartbeat)
+        tm.base_mode, tm.custom_mode = msg.base_mode, msg.custom_mode
+        tm.system_status = msg.system_status
+        tm.t_heartbeat = now
+        if tm.lost:
+            tm.lost = False
+            self._event("regained", f"heartbeat after {self.heartbeat_timeout_s:g} s silence")
+        armed = bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+        if armed != was_armed or first:
+            self._event("armed" if armed else "disarmed", "")
+        mode = self._mode()
+        if mode != old_mode or first:
+            self._event("mode", mode.name)
+
+    def _mode(self) -> Px4Mode:
+        tm = self._tm
+        if not tm.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
+            return Px4Mode.UNKNOWN
+        return Px4Mode.from_custom_mode(tm.custom_mode)
+
+    def _on_local_position(self, msg, now: float) -> None:
+        tm = self._tm
+        tm.p_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
+        tm.v_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        tm.time_boot_ms = msg.time_boot_ms
+        tm.t_position = now
+
+    def _on_attitude_quaternion(self, msg, now: float) -> None:
+        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
+        norm = float(np.linalg.norm(q))
+        if not (math.isfinite(norm) and norm > 0.5):
+            self._counts["rx_bad"] += 1
+            return
+        tm = self._tm
+        tm.q_ned_frd = q / norm
+        tm.omega_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+        tm.t_attitude = now
+
+    def _on_extended_sys_state(self, msg, now: float) -> None:
+        try:
+            landed = LandedState(msg.landed_state)
+        except ValueError:
+            landed = LandedState.UNDEFINED
+        if landed != self._tm.landed_state:
+            self._tm.landed_state = landed
+            self._event("landed_state", landed.name)
+
+    def _on_gps_global_origin(self, msg, now: float) -> None:
+        self._set_origin(lambda: GeodeticPoint.from_mavlink(msg.latitude, msg.longitude,
+                                                            msg.altitude), from_home=False)
+
+    def _on_home_position(self, msg, now: float) -> None:
+        """Origin = home minus home's local NED position (used if no GPS_GLOBAL_ORIGIN)."""
+        if self._tm.origin is not None and not self._tm.origin_from_home:
+            return
+        def origin() -> GeodeticPoint:
+            home = GeodeticPoint.from_mavlink(msg.latitude, msg.longitude, msg.altitude)
+            home_enu = frames.ned_to_enu([msg.x, msg.y, msg.z])
+            return frames.enu_to_geodetic(-home_enu, home)
+
+        self._set_origin(origin, from_home=True)
+
+    def _set_origin(self, make: Callable[[], GeodeticPoint], *, from_home: bool) -> None:
+        try:
+            origin = make()
+        except ValueError:  # out-of-range or non-finite fields: a malformed packet
+            self._counts["rx_bad"] += 1
+            return
+        if origin != self._tm.origin:
+            self._tm.origin = origin
+            self._tm.origin_from_home = from_home
+            src = "HOME_POSITION" if from_home else "GPS_GLOBAL_ORIGIN"
+            self._event("origin", f"{src} {origin.lat_deg:.7f} {origin.lon_deg:.7f} "
+                                  f"{origin.alt_m:.2f}")
+
+    def _on_command_ack(self, msg, now: float) -> None:
+        queue = self._pending.get(msg.command)
+        if not queue:
+            return
+        p = queue[0]
+        if msg.result == mavlink.MAV_RESULT_IN_PROGRESS:
+            p.t_sent = now  # progress: keep waiting without resending
+            return
+        p.result = msg.result
+        p.done = True
+        self._next_in_queue(queue, now)
+
+    def _next_in_queue(self, queue: collections.deque[_Pending], now: float) -> None:
+        """Drop the finished head; transmit the next command with the same id, if any."""
+        queue.popleft()
+        if queue:
+            self._transmit_command(queue[0], now)
+
+    def _on_param_value(self, msg, now: float) -> None:
+        name = msg.param_id
+        if isinstance(name, bytes):
+            name = name.decode("ascii", "replace")
+        name = name.rstrip("\x00")
+        value = decode_param_value(msg.param_value, msg.param_type)
+        if math.isfinite(value):
+            self._params[name] = value
+            self._param_waiting.discard(name)
+
+    def _on_statustext(self, msg, now: float) -> None:
+        text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else msg.text
+        text = text.rstrip("\x00")
+        self._statustext.append((now, int(msg.severity), text))
+        self._event("statustext", f"[{msg.severity}] {text}")
+
+    # ------------------------------------------------------------------ housekeeping
+    def _housekeeping(self) -> None:
+        now = self.clock.now()
+        if now >= self._next_heartbeat:
+            self._send_heartbeat()
+            self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
+        tm = self._tm
+        if (self._identified and not tm.lost
+                and now - tm.t_heartbeat > self.heartbeat_timeout_s):
+            tm.lost = True
+            self._event("lost", f"no heartbeat for {now - tm.t_heartbeat:.2f} s")
+        for queue in self._pending.values():
+            if not queue or now - queue[0].t_sent < self.ack_timeout_s:
+                continue
+            p = queue[0]
+            if p.attempts >= self.retries:
+                p.done = True
+                p.failed = (f"{self.url}: no COMMAND_ACK for {p.name} after {p.attempts} "
+                            f"tries ({self.ack_timeout_s:g} s apart)")
+                self._next_in_queue(queue, now)
+            else:
+                self._transmit_command(p, now)
+        if self._param_waiting and now >= self._next_param_request:
+            for name in self._param_waiting:
+                self._send_param_request(name)
+            self._next_param_request = now + self.ack_timeout_s
+
+    def _event(self, kind: str, detail: str) -> None:
+        event = LinkEvent(self.clock.now(), kind, detail)
+        self._events.append(event)
+        if self._on_event is not None:
+            self._on_event(event)
+
+    def _send_heartbeat(self) -> None:
+        with self._tx_lock:
+            self._conn.mav.heartbeat_send(
+                self.heartbeat_type, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
+                mavlink.MAV_STATE_ACTIVE)
+        self._counts["tx_heartbeats"] += 1
+
+    # ------------------------------------------------------------------ parameters
+    def _request_params(self, names: Sequence[str]) -> None:
+        with self._lock:
+            for name in names:
+                if len(name) > 16:
+                    raise ValueError(f"parameter name {name!r} is longer than 16 characters")
+                self._param_waiting.add(name)
+                self._send_param_request(name)
+            self._next_param_request = self.clock.now() + self.ack_timeout_s
+
+    def _send_param_request(self, name: str) -> None:
+        with self._tx_lock:
+            self._conn.mav.param_request_read_send(
+                self._tm.sysid, AUTOPILOT_COMPID, name.encode("ascii"), -1)
+
+    @property
+    def params(self) -> Mapping[str, float]:
+        """Parameters read so far (name → value; integers as float)."""
+        with self._lock:
+            return dict(self._params)
+
+    def read_param(self, name: str, timeout: float = 3.0) -> float:
+        """Read one parameter by name (PARAM_REQUEST_READ, index −1), blocking."""
+        with self._lock:
+            self._params.pop(name, None)
+        self._request_params([name])
+        self._wait(lambda: name in self._params, self.clock.now() + timeout,
+                   f"no PARAM_VALUE for {name} within {timeout:g} s")
+        with self._lock:
+            return self._params[name]
+
+    # ------------------------------------------------------------------ state
+    def state(self) -> LinkState:
+        """Snapshot of the latest state, with mission-frame (ENU/FLU) values."""
+        with self._lock:
+            tm = self._tm
+            p_ned, v_ned = tm.p_ned.copy(), tm.v_ned.copy()
+            q, omega_frd = tm.q_ned_frd.copy(), tm.omega_frd.copy()
+            origin = tm.origin
+            snapshot = dict(
+                sysid=tm.sysid, compid=tm.compid, autopilot=tm.autopilot,
+                armed=bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
+                mode=self._mode(), custom_mode=tm.custom_mode,
+                system_status=tm.system_status, landed_state=tm.landed_state, lost=tm.lost,
+                t_heartbeat=tm.t_heartbeat, t_position=tm.t_position,
+                t_attitude=tm.t_attitude, time_boot_ms=tm.time_boot_ms,
+            )
+        origin_known = self.mission_origin is None or origin is not None
+        has_position = bool(np.all(np.isfinite(p_ned)))
+        if not (has_position and origin_known):
+            p_enu = np.full(3, np.nan)
+        elif self.mission_origin is None:
+            p_enu = frames.ned_to_enu(p_ned)
+        else:
+            p_enu = frames.local_ned_to_mission_enu(p_ned, origin, self.mission_origin)
+        return LinkState(
+            **snapshot, origin_known=origin_known,
+            p_ned=p_ned, v_ned=v_ned, q_ned_frd=q, omega_frd=omega_frd, p_enu=p_enu,
+            v_enu=frames.ned_to_enu(v_ned) if has_position else np.full(3, np.nan),
+            R_enu_flu=frames.R_enu_flu_from_q_ned_frd(q),
+            omega_flu=frames.omega_frd_to_flu(omega_frd),
+        )
+
+    @property
+    def vehicle_origin(self) -> GeodeticPoint | None:
+        with self._lock:
+            return self._tm.origin
+
+    def events(self) -> list[LinkEvent]:
+        """Remove and return the events recorded since the last call."""
+        with self._lock:
+            out = list(self._events)
+            self._events.clear()
+            return out
+
+    def statustexts(self) -> list[tuple[float, int, str]]:
+        """The last STATUSTEXT messages as (t, severity, text)."""
+        with self._lock:
+            return list(self._statustext)
+
+    def stats(self) -> LinkStats:
+        with self._lock:
+            return LinkStats(**self._counts)
+
+    # ------------------------------------------------------------------ setpoints
+    def send_rates_thrust(self, omega_flu: np.ndarray, thrust_norm: float) -> None:
+        """SET_ATTITUDE_TARGET with body rates (rad/s, FLU relative to ENU, expressed in FLU,
+        sent as FRD) and collective thrust in [0, 1]; type_mask 128 (attitude ignored),
+        addressed to the vehicle's sysid/compid. Raises ValueError on NaN/inf or range."""
+        omega_flu = np.asarray(omega_flu, dtype=float)
+        if omega_flu.shape != (3,) or not np.all(np.isfinite(omega_flu)):
+            raise ValueError(f"omega_flu must be a finite (3,) vector, got {omega_flu!r}")
+        thrust_norm = float(thrust_norm)
+        if not (math.isfinite(thrust_norm) and 0.0 <= thrust_norm <= 1.0):
+            raise ValueError(f"thrust_norm must be in [0, 1], got {thrust_norm}")
+        conn = self._require_open()
+        if not self._identified:
+            raise LinkError(f"{self.url}: no vehicle identified yet (call connect())")
+        omega_frd = frames.omega_flu_to_frd(omega_flu)
+        time_boot_ms = int((self.clock.now() - self._t_open) * 1000.0) & 0xFFFFFFFF
+        with self._tx_lock:
+            conn.mav.set_attitude_target_send(
+                time_boot_ms, self._tm.sysid, self._tm.compid, RATES_THRUST_TYPE_MASK,
+                [1.0, 0.0, 0.0, 0.0], float(omega_frd[0]), float(omega_frd[1]),
+                float(omega_frd[2]), thrust_norm)
+        with self._lock:
+            self._counts["tx_setpoints"] += 1
+
+    # ------------------------------------------------------------------ commands
+    def send_command(self, command: int, params: Sequence[float] = ()) -> PendingCommand:
+        """Send COMMAND_LONG (params padded with 0 to 7) without blocking; `poll()` resends
+        it every `ack_timeout_s` up to `retries` times. COMMAND_ACK names only the command
+        id, so commands with the same id are queued and sent one after another."""
+        params = tuple(float(x) for x in params) + (0.0,) * (7 - len(params))
+        if len(params) != 7:
+            raise ValueError(f"command {_command_name(command)}: at most 7 params")
+        self._require_open()
+        if not self._identified:
+            raise LinkError(f"{self.url}: no vehicle identified yet (call connect())")
+        with self._lock:
+            p = _Pending(command, _command_name(command), params)
+            queue = self._pending.setdefault(command, collections.deque())
+            queue.append(p)
+            if len(queue) == 1:
+                self._transmit_command(p, self.clock.now())
+        return PendingCommand(self, p)
+
+    def _transmit_command(self, p: _Pending, now: float) -> None:
+        with self._tx_lock:
+            self._conn.mav.command_long_send(
+                self._tm.sysid, AUTOPILOT_COMPID, p.command, min(p.attempts, 255), *p.params)
+        p.attempts += 1
+        p.t_sent = now
+        self._counts["tx_commands"] += 1
+
+    def command(self, command: int, params: Sequence[float] = ()) -> None:
+        """Send a command and block until ACCEPTED; raises CommandRejected (naming the
+        command and MAV_RESULT) or CommandTimeout."""
+        pending = self.send_command(command, params)
+        self._wait(lambda: pending.done, math.inf, "")
+        pending.check()
+
+    def set_mode_command(self, mode: Px4Mode) -> PendingCommand:
+        """Non-blocking DO_SET_MODE(1, main, sub) (PX4 reads the mode only if param1 bit 0)."""
+        if mode is Px4Mode.UNKNOWN:
+            raise ValueError("mode must be a concrete Px4Mode, not UNKNOWN")
+        main, sub = mode.value
+        return self.send_command(
+            mavlink.MAV_CMD_DO_SET_MODE,
+            (mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub))
+
+    def set_mode(self, mode: Px4Mode, confirm_timeout: float = 3.0) -> None:
+        """Switch mode, blocking until ACCEPTED and the heartbeat shows it."""
+        pending = self.set_mode_command(mode)
+        self._wait(lambda: pending.done, math.inf, "")
+        pending.check()
+        self._wait(lambda: self._mode() == mode, self.clock.now() + confirm_timeout,
+                   f"{mode.name} accepted but not shown in HEARTBEAT within "
+                   f"{confirm_timeout:g} s")
+
+    def arm_command(self, arm: bool = True, *, force: bool = False) -> PendingCommand:
+        """Non-blocking MAV_CMD_COMPONENT_ARM_DISARM (force → param2 = 21196)."""
+        return self.send_command(
+            mavlink.MAV_CMD_COMPONENT_ARM_DISARM,
+            (1.0 if arm else 0.0, FORCE_DISARM_MAGIC if force else 0.0))
+
+    def arm(self) -> None:
+        """Arm, blocking until ACCEPTED."""
+        pending = self.arm_command(True)
+        self._wait(lambda: pending.done, math.inf, "")
+        pending.check()
+
+    def disarm(self, *, force: bool = False) -> None:
+        """Disarm (force: even in the air — the vehicle falls), blocking until ACCEPTED."""
+        pending = self.arm_command(False, force=force)
+        self._wait(lambda: pending.done, math.inf, "")
+        pending.check()
+
+    def takeoff(self, height_m: float) -> None:
+        """MAV_CMD_NAV_TAKEOFF to `height_m` above the vehicle's origin (param7 is AMSL)."""
+        if not (math.isfinite(height_m) and height_m > 0.0):
+            raise ValueError(f"height_m must be finite and > 0, got {height_m}")
+        with self._lock:
+            origin = self._tm.origin
+        if origin is None:
+            raise LinkError(f"{self.url}: takeoff needs the vehicle origin (not received)")
+        nan = math.nan  # PX4: NaN = keep current (yaw, lat, lon)
+        self.command(mavlink.MAV_CMD_NAV_TAKEOFF,
+                     (0.0, 0.0, 0.0, nan, nan, nan, origin.alt_m + height_m))
+
+    def land(self) -> None:
+        """Switch to AUTO.LAND (1, 4, 6)."""
+        self.set_mode(Px4Mode.LAND)
+
+    def hold(self) -> None:
+        """Switch to AUTO.LOITER / hold (1, 4, 3)."""
+        self.set_mode(Px4Mode.HOLD)
+
+
+def _allow_unsigned_heartbeat(mav, msg_id: int) -> bool:
+    """Signed links still accept unsigned HEARTBEAT/RADIO_STATUS, as PX4 does."""
+    return msg_id in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
+
+
+_HANDLERS = {
+    "HEARTBEAT": VehicleLink._on_heartbeat,
+    "LOCAL_POSITION_NED": VehicleLink._on_local_position,
+    "ATTITUDE_QUATERNION": VehicleLink._on_attitude_quaternion,
+    "EXTENDED_SYS_STATE": VehicleLink._on_extended_sys_state,
+    "GPS_GLOBAL_ORIGIN": VehicleLink._on_gps_global_origin,
+    "HOME_POSITION": VehicleLink._on_home_position,
+    "COMMAND_ACK": VehicleLink._on_command_ack,
+    "PARAM_VALUE": VehicleLink._on_param_value,
+    "STATUSTEXT": VehicleLink._on_statustext,
+}

@@ -1,0 +1,451 @@
+"""VehicleLink against a tiny scripted MAVLink 2 peer on loopback (ephemeral ports).
+
+The peer (`FakeVehicle`) speaks raw MAVLink through pymavlink's generated dialect (no
+mavutil) and behaves as px4-facts.md records for PX4: HEARTBEAT from component 1 with
+custom_mode = main << 16 | sub << 24, COMMAND_ACK to the requester, PARAM_VALUE by name,
+replies to the last peer heard from. Each test scripts the answers it needs (NACKs,
+silence, IN_PROGRESS) and checks what the link put on the wire.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import struct
+import threading
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import all as mavlink
+
+from offboard import frames
+from offboard.clock import ManualClock, MonotonicClock, ScaledClock
+from offboard.frames import GeodeticPoint
+from offboard.link import (
+    RATES_THRUST_TYPE_MASK,
+    CommandRejected,
+    CommandTimeout,
+    ConnectTimeout,
+    LandedState,
+    Px4Mode,
+    VehicleLink,
+    decode_param_value,
+    parse_url,
+)
+
+MISSION_ORIGIN = GeodeticPoint(47.397742, 8.545594, 488.0)
+
+
+class _Out:
+    """File-like sink for pymavlink: sends each packed frame to the last peer heard."""
+
+    def __init__(self, sock: socket.socket) -> None:
+        self.sock = sock
+        self.addr: tuple[str, int] | None = None
+
+    def write(self, buf: bytes) -> None:
+        if self.addr is not None:
+            self.sock.sendto(buf, self.addr)
+
+
+class FakeVehicle:
+    """Scripted PX4-like MAVLink peer bound to 127.0.0.1 on an ephemeral port.
+
+    `results[cmd]` is a list of MAV_RESULTs (None = stay silent) consumed per received
+    COMMAND_LONG, last entry repeated; unscripted commands are ACCEPTED. An accepted
+    DO_SET_MODE / ARM changes the heartbeat like PX4.
+    """
+
+    def __init__(self, sysid: int = 1, *, origin: GeodeticPoint = MISSION_ORIGIN,
+                 p_ned=(0.0, 0.0, 0.0), key: bytes | None = None,
+                 hb_period: float = 0.05, send_to: tuple[str, int] | None = None) -> None:
+        self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.sock.bind(("127.0.0.1", 0))
+        self.sock.settimeout(0.01)
+        self.port = self.sock.getsockname()[1]
+        self.out = _Out(self.sock)
+        self.out.addr = send_to
+        self.mav = mavlink.MAVLink(self.out, srcSystem=sysid, srcComponent=1)
+        self.mav.robust_parsing = True
+        if key is not None:
+            self.mav.signing.secret_key = key
+            self.mav.signing.sign_outgoing = True
+            self.mav.signing.link_id = 1
+            self.mav.signing.timestamp = int((time.time() - 1420070400) * 1e5)
+        self.sysid = sysid
+        self.origin = origin
+        self.p_ned = np.asarray(p_ned, dtype=float)
+        self.hb_period = hb_period
+        self.heartbeats = True
+        self.custom_mode = Px4Mode.HOLD.value[1] << 24 | Px4Mode.HOLD.value[0] << 16
+        self.armed = False
+        self.params = {"MPC_THR_HOVER": (0.42, mavlink.MAV_PARAM_TYPE_REAL32),
+                       "COM_OF_LOSS_T": (1.0, mavlink.MAV_PARAM_TYPE_REAL32),
+                       "COM_OBL_RC_ACT": (_int_as_float(4), mavlink.MAV_PARAM_TYPE_INT32)}
+        self.results: dict[int, list[int | None]] = {}
+        self.received: list = []
+        self.bad = 0
+        self.mode_refused_after_ack = False
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+
+    def __enter__(self) -> FakeVehicle:
+        self._thread.start()
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.sock.close()
+
+    def of_type(self, mtype: str) -> list:
+        return [m for m in list(self.received) if m.get_type() == mtype]
+
+    def _run(self) -> None:
+        next_hb = 0.0
+        next_pos = 0.0
+        while not self._stop.is_set():
+            now = time.monotonic()
+            if self.heartbeats and now >= next_hb:
+                base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED | (
+                    mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
+                self.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                        base, self.custom_mode, mavlink.MAV_STATE_STANDBY)
+                next_hb = now + self.hb_period
+            if now >= next_pos:
+                n, e, d = self.p_ned
+                self.mav.local_position_ned_send(int(now * 1000) & 0xFFFFFFFF, n, e, d,
+                                                 0.5, 0.0, -0.25)
+                self.mav.attitude_quaternion_send(0, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3)
+                self.mav.extended_sys_state_send(0, mavlink.MAV_LANDED_STATE_ON_GROUND)
+                next_pos = now + 0.02
+            try:
+                data, addr = self.sock.recvfrom(4096)
+            except (TimeoutError, OSError):
+                continue
+            self.out.addr = addr
+            for msg in self.mav.parse_buffer(data) or []:
+                if msg.get_type() == "BAD_DATA":
+                    self.bad += 1
+                    continue
+                self.received.append(msg)
+                self._answer(msg)
+
+    def _answer(self, msg) -> None:
+        mtype = msg.get_type()
+        if mtype == "COMMAND_LONG":
+            script = self.results.get(msg.command, [mavlink.MAV_RESULT_ACCEPTED])
+            result = script.pop(0) if len(script) > 1 else script[0]
+            if result is None:
+                return
+            if result == mavlink.MAV_RESULT_ACCEPTED:
+                self._apply(msg)
+            self.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
+                                      msg.get_srcComponent())
+        elif mtype == "PARAM_REQUEST_READ":
+            name = msg.param_id
+            if name in self.params:
+                value, ptype = self.params[name]
+                self.mav.param_value_send(name.encode(), value, ptype, len(self.params), 0)
+
+    def _apply(self, msg) -> None:
+        if msg.command == mavlink.MAV_CMD_DO_SET_MODE and int(msg.param1) & 1:
+            if not self.mode_refused_after_ack:
+                self.custom_mode = int(msg.param2) << 16 | int(msg.param3) << 24
+        elif msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
+            self.armed = msg.param1 == 1.0
+        elif msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
+            o = self.origin
+            if int(msg.param1) == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+                self.mav.gps_global_origin_send(round(o.lat_deg * 1e7), round(o.lon_deg * 1e7),
+                                                round(o.alt_m * 1e3))
+
+
+def _int_as_float(i: int) -> float:
+    return struct.unpack("<f", struct.pack("<i", i))[0]
+
+
+def _link(peer: FakeVehicle, **kw) -> VehicleLink:
+    kw.setdefault("ack_timeout_s", 0.1)
+    kw.setdefault("mission_origin", MISSION_ORIGIN)
+    return VehicleLink(f"udpout://127.0.0.1:{peer.port}", **kw)
+
+
+def _until(predicate, timeout: float = 2.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        if predicate():
+            return True
+        time.sleep(0.005)
+    return predicate()
+
+
+# ---------------------------------------------------------------------------- pure parts
+def test_parse_url_forms_and_errors():
+    assert parse_url("udpin://127.0.0.1:14540") == ("udpin:127.0.0.1:14540", 0)
+    assert parse_url("udpout://10.0.0.2:14580") == ("udpout:10.0.0.2:14580", 0)
+    assert parse_url("tcp://localhost:5760") == ("tcp:localhost:5760", 0)
+    assert parse_url("serial:///dev/ttyACM0:921600") == ("/dev/ttyACM0", 921600)
+    for bad in ("127.0.0.1:14540", "udp://1.2.3.4:5", "udpin://host", "serial:///dev/x",
+                "udpin://h:99999", "tcp://:5760"):
+        with pytest.raises(ValueError, match="url"):
+            parse_url(bad)
+
+
+@pytest.mark.parametrize("word, mode", [
+    (0x00060000, Px4Mode.OFFBOARD), (0x00030000, Px4Mode.POSCTL),
+    (0x03040000, Px4Mode.HOLD), (0x06040000, Px4Mode.LAND), (0x02040000, Px4Mode.TAKEOFF),
+    (0x00070000, Px4Mode.STABILIZED), (0x0F040000, Px4Mode.UNKNOWN)])
+def test_px4_custom_mode_words(word, mode):
+    assert Px4Mode.from_custom_mode(word) is mode
+
+
+def test_int_params_are_bit_cast():
+    assert decode_param_value(_int_as_float(4), mavlink.MAV_PARAM_TYPE_INT32) == 4.0
+    assert decode_param_value(_int_as_float(-7), mavlink.MAV_PARAM_TYPE_INT32) == -7.0
+    assert decode_param_value(0.42, mavlink.MAV_PARAM_TYPE_REAL32) == pytest.approx(0.42)
+
+
+def test_constructor_does_no_io_and_validates():
+    link = VehicleLink("udpin://127.0.0.1:0")
+    assert link.local_address is None  # nothing opened
+    with pytest.raises(ValueError, match="telemetry_hz"):
+        VehicleLink("udpin://127.0.0.1:0", telemetry_hz=10)
+    with pytest.raises(ValueError, match="signing_key"):
+        VehicleLink("udpin://127.0.0.1:0", signing_key=b"short")
+
+
+# ---------------------------------------------------------------------------- connect
+def test_no_heartbeat_times_out_naming_the_url():
+    link = VehicleLink("udpin://127.0.0.1:0")
+    t0 = time.monotonic()
+    with pytest.raises(ConnectTimeout, match=r"udpin://127\.0\.0\.1:0.*heartbeat"):
+        link.connect(timeout=0.3)
+    assert time.monotonic() - t0 < 1.5
+    link.close()
+
+
+def test_connect_identifies_autopilot_reads_params_origin_and_requests_streams():
+    origin = frames.enu_to_geodetic([10.0, -4.0, 2.0], MISSION_ORIGIN)
+    with FakeVehicle(sysid=3, origin=origin, p_ned=(1.0, 2.0, -3.0)) as peer:
+        # A GCS on another component of the same system must not be taken for the autopilot.
+        gcs = mavlink.MAVLink(peer.out, srcSystem=3, srcComponent=190)
+        link = _link(peer)
+        link.open()
+        link.poll()  # our first heartbeat tells the peer where we are
+        assert _until(lambda: peer.out.addr is not None)
+        gcs.heartbeat_send(mavlink.MAV_TYPE_GCS, mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 0)
+        with link.connect(timeout=3.0):
+            st = link.state()
+            assert (st.sysid, st.compid, st.autopilot) == (3, 1, mavlink.MAV_AUTOPILOT_PX4)
+            assert link.params["MPC_THR_HOVER"] == pytest.approx(0.42)
+            assert link.params["COM_OBL_RC_ACT"] == 4.0
+            intervals = {int(m.param1): m.param2 for m in peer.of_type("COMMAND_LONG")
+                         if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+            for msg_id in (mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED,
+                           mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION):
+                assert 0 < intervals[msg_id] <= 1e6 / 50  # at least 50 Hz
+            assert _until(lambda: link.state().landed_state is LandedState.ON_GROUND)
+            st = link.state()
+            assert st.mode is Px4Mode.HOLD and not st.armed and not st.lost
+            assert st.origin_known
+            # local NED (1, 2, -3) about an origin at ENU (10, -4, 2) → (12, -3, 5).
+            np.testing.assert_allclose(st.p_enu, [12.0, -3.0, 5.0], atol=0.01)
+            np.testing.assert_allclose(st.v_enu, [0.0, 0.5, 0.25])
+            np.testing.assert_allclose(st.omega_flu, [0.1, -0.2, -0.3])  # FRD → FLU
+            # identity q (FRD aligned with NED): FLU x = ENU y (north), FLU z = ENU −z... no:
+            # FLU up is NED up, so R_enu_flu maps body-forward (north) to ENU y.
+            np.testing.assert_allclose(st.R_enu_flu @ [1.0, 0.0, 0.0], [0.0, 1.0, 0.0],
+                                       atol=1e-12)
+            np.testing.assert_allclose(st.R_enu_flu @ [0.0, 0.0, 1.0], [0.0, 0.0, 1.0],
+                                       atol=1e-12)
+            assert st.position_age(link.clock.now()) < 0.5
+
+
+def test_two_vehicles_started_10_m_apart_come_out_10_m_apart():
+    east = frames.enu_to_geodetic([10.0, 0.0, 0.0], MISSION_ORIGIN)
+    with FakeVehicle(1) as a, FakeVehicle(2, origin=east) as b:
+        with _link(a).connect(3.0) as la, _link(b).connect(3.0) as lb:
+            pa, pb = la.state().p_enu, lb.state().p_enu
+            # GPS_GLOBAL_ORIGIN carries degE7: 1e-7° ≈ 1.1 cm of latitude.
+            np.testing.assert_allclose(pb - pa, [10.0, 0.0, 0.0], atol=0.011)
+
+
+def test_udpin_link_hears_a_vehicle_that_sends_first():
+    link = VehicleLink("udpin://127.0.0.1:0", mission_origin=None, params=())
+    link.open()
+    with FakeVehicle(5, send_to=link.local_address, p_ned=(1.0, 0.0, -2.0)):
+        with link.connect(3.0):
+            assert link.state().sysid == 5
+            np.testing.assert_allclose(link.state().p_enu, [0.0, 1.0, 2.0])
+
+
+# ---------------------------------------------------------------------------- setpoints
+def test_setpoint_wire_format_and_our_heartbeat():
+    clock = ScaledClock(10.0)  # 1 Hz heartbeats in clock time, 10 per real second
+    with FakeVehicle(7) as peer, _link(peer, clock=clock).connect(3.0) as link:
+        for k in range(3):
+            link.send_rates_thrust(np.array([0.1, 0.2, 0.3]), 0.6 + 0.1 * k)
+            time.sleep(0.01)
+        assert _until(lambda: len(peer.of_type("SET_ATTITUDE_TARGET")) == 3)
+        sps = peer.of_type("SET_ATTITUDE_TARGET")
+        for sp in sps:
+            assert sp.type_mask == RATES_THRUST_TYPE_MASK == 128
+            assert not sp.type_mask & mavlink.ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE
+            assert (sp.target_system, sp.target_component) == (7, 1)
+            # FLU (0.1, 0.2, 0.3) is FRD (0.1, −0.2, −0.3): a left yaw is negative in FRD.
+            np.testing.assert_allclose([sp.body_roll_rate, sp.body_pitch_rate,
+                                        sp.body_yaw_rate], [0.1, -0.2, -0.3], rtol=1e-6)
+        np.testing.assert_allclose([s.thrust for s in sps], [0.6, 0.7, 0.8], rtol=1e-6)
+        boots = [s.time_boot_ms for s in sps]
+        assert boots == sorted(boots) and boots[-1] > boots[0]
+        assert _until(lambda: len(peer.of_type("HEARTBEAT")) >= 4, 1.5)
+        hb = peer.of_type("HEARTBEAT")[0]
+        assert hb.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+        assert hb.autopilot == mavlink.MAV_AUTOPILOT_INVALID
+        assert link.stats().tx_setpoints == 3
+
+
+def test_non_finite_or_out_of_range_setpoints_never_reach_the_wire():
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        with pytest.raises(ValueError, match="omega_flu"):
+            link.send_rates_thrust(np.array([0.0, math.nan, 0.0]), 0.5)
+        with pytest.raises(ValueError, match="thrust_norm"):
+            link.send_rates_thrust(np.zeros(3), math.inf)
+        with pytest.raises(ValueError, match="thrust_norm"):
+            link.send_rates_thrust(np.zeros(3), 1.2)
+        time.sleep(0.05)
+        assert peer.of_type("SET_ATTITUDE_TARGET") == []
+
+
+# ---------------------------------------------------------------------------- commands
+def test_nack_raises_naming_command_and_result():
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        peer.results[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = [
+            mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
+        with pytest.raises(CommandRejected) as err:
+            link.arm()
+        assert err.value.command == "MAV_CMD_COMPONENT_ARM_DISARM"
+        assert err.value.result == "MAV_RESULT_TEMPORARILY_REJECTED"
+        assert "udpout://" in str(err.value)
+        assert not link.state().armed
+
+
+def test_lost_commands_are_resent_with_confirmation_and_mode_is_confirmed():
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        peer.results[mavlink.MAV_CMD_DO_SET_MODE] = [None, None, mavlink.MAV_RESULT_ACCEPTED]
+        link.set_mode(Px4Mode.OFFBOARD)
+        sent = [m for m in peer.of_type("COMMAND_LONG")
+                if m.command == mavlink.MAV_CMD_DO_SET_MODE]
+        assert [m.confirmation for m in sent] == [0, 1, 2]
+        assert all((m.param1, m.param2, m.param3) == (1.0, 6.0, 0.0) for m in sent)
+        assert link.state().mode is Px4Mode.OFFBOARD
+        link.hold()
+        link.land()
+        modes = [(m.param2, m.param3) for m in peer.of_type("COMMAND_LONG")
+                 if m.command == mavlink.MAV_CMD_DO_SET_MODE][-2:]
+        assert modes == [(4.0, 3.0), (4.0, 6.0)]
+        assert link.state().mode is Px4Mode.LAND
+        link.disarm(force=True)
+        arm = [m for m in peer.of_type("COMMAND_LONG")
+               if m.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM][-1]
+        assert (arm.param1, arm.param2) == (0.0, 21196.0)
+
+
+def test_silent_vehicle_gives_command_timeout_after_retries():
+    with FakeVehicle() as peer, _link(peer, retries=3, ack_timeout_s=0.05).connect(3.0) as link:
+        peer.results[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = [None]
+        with pytest.raises(CommandTimeout, match="MAV_CMD_COMPONENT_ARM_DISARM after 3 tries"):
+            link.arm()
+
+
+def test_in_progress_ack_waits_without_resending():
+    with FakeVehicle() as peer, _link(peer, ack_timeout_s=0.15).connect(3.0) as link:
+        peer.results[mavlink.MAV_CMD_NAV_TAKEOFF] = [mavlink.MAV_RESULT_IN_PROGRESS,
+                                                     mavlink.MAV_RESULT_ACCEPTED]
+        pending = link.send_command(mavlink.MAV_CMD_NAV_TAKEOFF)
+        assert _until(lambda: peer.results[mavlink.MAV_CMD_NAV_TAKEOFF] == [
+            mavlink.MAV_RESULT_ACCEPTED])
+        time.sleep(0.05)
+        assert not pending.done  # IN_PROGRESS keeps it open
+        assert _until(lambda: pending.done, 2.0) and pending.check()
+
+
+def test_accepted_mode_that_never_shows_raises():
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        peer.mode_refused_after_ack = True
+        with pytest.raises(ConnectTimeout, match="OFFBOARD accepted but not shown"):
+            link.set_mode(Px4Mode.OFFBOARD, confirm_timeout=0.3)
+
+
+# ---------------------------------------------------------------------------- liveness
+def test_heartbeat_loss_is_reported_at_once_and_recovery_too():
+    seen = []
+    with FakeVehicle() as peer:
+        link = _link(peer, heartbeat_timeout_s=0.3, on_event=seen.append)
+        with link.connect(3.0):
+            peer.heartbeats = False
+            t_stop = time.monotonic()
+            assert _until(lambda: link.state().lost, 1.5)
+            assert time.monotonic() - t_stop < 0.3 + 0.2
+            assert any(e.kind == "lost" for e in seen)
+            peer.heartbeats = True
+            assert _until(lambda: not link.state().lost, 1.0)
+            kinds = [e.kind for e in link.events()]
+            assert kinds.index("lost") < kinds.index("regained")
+
+
+def test_manual_clock_drives_loss_detection_without_a_thread():
+    clock = ManualClock()
+    with FakeVehicle() as peer:
+        link = _link(peer, clock=clock, mission_origin=None, params=())
+        link.open()
+        while not link.state().sysid:  # connect needs time to pass only on timeouts
+            link.poll(0.01)
+        link.connect(5.0, background=False)
+        peer.heartbeats = False
+        link.poll(0.05)
+        assert not link.state().lost
+        clock.advance(3.5)
+        link.poll()
+        assert link.state().lost
+        link.close()
+
+
+# ---------------------------------------------------------------------------- signing
+def test_signed_link_signs_setpoints_and_rejects_unsigned_acks():
+    key = bytes(range(32))
+    with FakeVehicle(key=key) as peer, _link(peer, signing_key=key).connect(3.0) as link:
+        link.send_rates_thrust(np.zeros(3), 0.5)
+        assert _until(lambda: peer.of_type("SET_ATTITUDE_TARGET"))
+        assert peer.of_type("SET_ATTITUDE_TARGET")[0].get_signed()
+        assert peer.bad == 0
+    with FakeVehicle() as unsigned_peer:  # heartbeats pass, an unsigned ACK must not
+        link = _link(unsigned_peer, signing_key=key, params=(), mission_origin=None,
+                     retries=2, ack_timeout_s=0.05)
+        with link.connect(3.0):
+            with pytest.raises(CommandTimeout):
+                link.arm()
+            assert link.stats().rx_bad > 0
+
+
+def test_clocks():
+    c = ManualClock(1.0)
+    c.sleep_until(3.0)
+    c.sleep_until(2.0)
+    assert c.now() == 3.0
+    c.advance(0.5)
+    assert c.now() == 3.5
+    with pytest.raises(ValueError, match="dt"):
+        c.advance(-1.0)
+    fast = ScaledClock(50.0)
+    t0 = time.monotonic()
+    fast.sleep_until(fast.now() + 1.0)  # one clock second = 20 ms
+    assert 0.015 < time.monotonic() - t0 < 0.2
+    real = MonotonicClock()
+    a = real.now()
+    real.sleep_until(a + 0.01)
+    assert real.now() - a >= 0.01
+    with pytest.raises(ValueError, match="speed_factor"):
+        ScaledClock(0.0)
