@@ -4,7 +4,8 @@ Conventions: an adjacency matrix ``A`` (n, n) has A[i, j] = True when vehicle i 
 receives vehicle j (j ∈ N_i); the diagonal is ignored. The Laplacian is L = D − A with D the
 in-degrees, so (L ξ)_i = Σ_{j∈N_i}(ξ_i − ξ_j), exactly the consensus term of (6.5). Packet
 loss makes links one-way, so A need not be symmetric; the QoS estimate then uses the
-symmetric part of Q L Qᵀ (for undirected graphs the two coincide).
+Laplacian of the mirror graph W = (A + Aᵀ)/2 (a one-way link counts as half an edge; it is
+positive semi-definite, and for undirected graphs it is L itself).
 
 QoS (Assumption 1): (1/(nT)) ∫_{t−T}^{t} Q L(τ) Qᵀ dτ ≥ μ I_{n−1}; ``QosEstimator`` computes
 μ̂(t) as the smallest eigenvalue of that window average. ``lambda_cd`` is the guaranteed
@@ -97,6 +98,7 @@ def lambda_cd(a: float, b: float, mu: float, window_s: float, n: int) -> float:
 class QosEstimator:
     """Sliding-window estimate μ̂(t) = λ_min((1/(nT)) ∫_{t−T}^{t} Q L(τ) Qᵀ dτ) (Assumption 1).
 
+    L is the mirror-graph Laplacian (module docstring), so μ̂ ≥ 0 for any graph sequence.
     ``update(t, adjacency)`` records the graph that holds from t on (zero-order hold until
     the next update). Before a full window has elapsed the average is taken over the
     history available, so μ̂ is defined from the second update on.
@@ -115,11 +117,11 @@ class QosEstimator:
         """Record that ``adjacency`` (n, n) holds from time t (s, non-decreasing)."""
         if not np.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
-        lap = laplacian(adjacency)
-        if lap.shape != (self.n, self.n):
-            raise ValueError(f"adjacency must be ({self.n}, {self.n}), got {lap.shape}")
-        m = self._q @ lap @ self._q.T
-        m = 0.5 * (m + m.T)
+        a = _adjacency(adjacency).astype(np.float64)
+        if a.shape != (self.n, self.n):
+            raise ValueError(f"adjacency must be ({self.n}, {self.n}), got {a.shape}")
+        w = 0.5 * (a + a.T)
+        m = self._q @ (np.diag(w.sum(axis=1)) - w) @ self._q.T
         if self._last is not None:
             t_prev, m_prev = self._last
             if t < t_prev:
