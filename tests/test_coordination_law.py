@@ -228,7 +228,9 @@ def test_offsets_hold_a_schedule_and_can_change_on_line():
     np.testing.assert_allclose(state.gamma_dot, 1.0, atol=1e-3)
     offsets = np.array([0.0, -2.0, -1.0, -6.0])  # vehicle 2 is rescheduled in flight
     state = _run(law, lap, state, offsets, 25.0)
-    np.testing.assert_allclose(state.gamma - state.gamma.mean(), offsets - offsets.mean(), atol=1e-3)
+    np.testing.assert_allclose(
+        state.gamma - state.gamma.mean(), offsets - offsets.mean(), atol=1e-3
+    )
 
 
 @pytest.mark.parametrize(
