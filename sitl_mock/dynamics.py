@@ -31,6 +31,7 @@ Public API::
         .step(dt_s, omega_sp_frd (n, 3), thrust_norm (n,))   advance all vehicles
         .state(i) -> VehicleState                   truth
         .observe(i) -> VehicleState                 truth + sensor noise
+        .observe_all() -> FleetObservation          the same for every vehicle (arrays)
         .t_s, .p_ned, .v_ned, .R_ned_frd, .omega_frd, .thrust_n, .on_ground  (arrays)
 
 With ``ideal_inner_loop=True`` the commanded body rates and thrust are applied instantly
@@ -162,6 +163,22 @@ class VehicleState:
         """Attitude quaternion (w, x, y, z) of FRD relative to NED."""
         x, y, z, w = Rotation.from_matrix(self.R_ned_frd).as_quat()
         return np.array([w, x, y, z]) if w >= 0.0 else -np.array([w, x, y, z])
+
+
+@dataclass(frozen=True)
+class FleetObservation:
+    """Observed states of all ``n`` vehicles (arrays with a leading vehicle axis, as in
+    ``VehicleState``): p_ned (n, 3), v_ned (n, 3), R_ned_frd (n, 3, 3), omega_frd (n, 3),
+    thrust_n (n,), specific_force_frd (n, 3), on_ground (n,)."""
+
+    t_s: float
+    p_ned: NDArray[np.float64]
+    v_ned: NDArray[np.float64]
+    R_ned_frd: NDArray[np.float64]
+    omega_frd: NDArray[np.float64]
+    thrust_n: NDArray[np.float64]
+    specific_force_frd: NDArray[np.float64]
+    on_ground: NDArray[np.bool_]
 
 
 def _level_with_yaw(R: NDArray[np.float64]) -> NDArray[np.float64]:
@@ -431,19 +448,29 @@ class QuadrotorSim:
             on_ground=bool(self.on_ground[i]),
         )
 
-    def observe(self, i: int) -> VehicleState:
-        """State of vehicle ``i`` with the Gaussian sensor noise of its parameters."""
-        s = self.state(i)
-        p = self._params[self._index(i)]
-        rng = self._noise_rng
-        dR = Rotation.from_rotvec(p.noise_att_rad * rng.standard_normal(3)).as_matrix()
-        return VehicleState(
-            t_s=s.t_s,
-            p_ned=s.p_ned + p.noise_p_m * rng.standard_normal(3),
-            v_ned=s.v_ned + p.noise_v_mps * rng.standard_normal(3),
-            R_ned_frd=s.R_ned_frd @ dR,
-            omega_frd=s.omega_frd + p.noise_omega_radps * rng.standard_normal(3),
-            thrust_n=s.thrust_n,
-            specific_force_frd=s.specific_force_frd,
-            on_ground=s.on_ground,
+    def observe_all(self) -> FleetObservation:
+        """Every vehicle's state with the Gaussian sensor noise of its parameters."""
+        rng, n = self._noise_rng, self.n
+        sp = np.array([[p.noise_p_m, p.noise_v_mps, p.noise_att_rad, p.noise_omega_radps]
+                       for p in self._params])
+        R = self.R_ned_frd
+        if sp[:, 2].any():
+            dR = Rotation.from_rotvec(sp[:, 2:3] * rng.standard_normal((n, 3))).as_matrix()
+            R = R @ dR
+        return FleetObservation(
+            t_s=self.t_s,
+            p_ned=self.p_ned + sp[:, 0:1] * rng.standard_normal((n, 3)),
+            v_ned=self.v_ned + sp[:, 1:2] * rng.standard_normal((n, 3)),
+            R_ned_frd=R.copy(),
+            omega_frd=self.omega_frd + sp[:, 3:4] * rng.standard_normal((n, 3)),
+            thrust_n=self.thrust_n.copy(),
+            specific_force_frd=self.specific_force_frd(),
+            on_ground=self.on_ground.copy(),
         )
+
+    def observe(self, i: int) -> VehicleState:
+        """State of vehicle ``i`` with sensor noise (a row of ``observe_all``)."""
+        i = self._index(i)
+        o = self.observe_all()
+        return VehicleState(o.t_s, o.p_ned[i], o.v_ned[i], o.R_ned_frd[i], o.omega_frd[i],
+                            float(o.thrust_n[i]), o.specific_force_frd[i], bool(o.on_ground[i]))

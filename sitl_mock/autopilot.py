@@ -1,0 +1,698 @@
+"""PX4-like commander and flight control for the mock SITL — pure logic, no I/O.
+
+``Commander`` is one vehicle's state machine (arming, PX4 main/sub modes, offboard rules,
+offboard-loss failsafe, takeoff/hold/land/RTL, auto-disarm, parameters, battery). It takes
+sim time ``t_s`` as an argument (never reads a clock) and writes the vehicle's current
+setpoint into one row of a shared ``SetpointTable``; ``FlightControl`` turns the whole table
+into body-rate and normalised-thrust commands for ``dynamics.QuadrotorSim`` in one
+vectorised call (PX4's cascaded position → velocity → attitude → rate structure, P/PI gains
+from PX4 defaults). Everything is NED/FRD in the vehicle's *local* frame (origin = its home).
+
+Behaviour follows ``shared/px4-facts.md`` and PX4 ``src/modules/commander`` (Commander.cpp,
+px4_custom_mode.h) and ``src/modules/mavlink/mavlink_receiver.cpp``; where the mock
+simplifies PX4 it says so next to the code.
+"""
+
+from __future__ import annotations
+
+import math
+import struct
+from collections.abc import Iterator
+from dataclasses import dataclass
+from enum import IntEnum
+
+import numpy as np
+from numpy.typing import NDArray
+from scipy.spatial.transform import Rotation
+
+from sitl_mock.dynamics import G_MPS2
+
+# --------------------------------------------------------------------------- MAVLink enums
+MAV_RESULT_ACCEPTED = 0
+MAV_RESULT_TEMPORARILY_REJECTED = 1
+MAV_RESULT_DENIED = 2
+MAV_RESULT_UNSUPPORTED = 3
+MAV_RESULT_FAILED = 4
+
+MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
+MAV_CMD_NAV_LAND = 21
+MAV_CMD_NAV_TAKEOFF = 22
+MAV_CMD_DO_SET_MODE = 176
+MAV_CMD_DO_FLIGHTTERMINATION = 185
+MAV_CMD_COMPONENT_ARM_DISARM = 400
+
+MAV_SEVERITY_CRITICAL = 2
+MAV_SEVERITY_WARNING = 4
+MAV_SEVERITY_INFO = 6
+
+MAV_LANDED_STATE_ON_GROUND = 1
+MAV_LANDED_STATE_IN_AIR = 2
+MAV_LANDED_STATE_TAKEOFF = 3
+MAV_LANDED_STATE_LANDING = 4
+
+MAV_PARAM_TYPE_INT32 = 6
+MAV_PARAM_TYPE_REAL32 = 9
+
+FORCE_DISARM_MAGIC = 21196
+"""param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air (PX4)."""
+
+
+class MainMode(IntEnum):
+    """PX4 main modes (px4_custom_mode.h)."""
+
+    MANUAL = 1
+    ALTCTL = 2
+    POSCTL = 3
+    AUTO = 4
+    ACRO = 5
+    OFFBOARD = 6
+    STABILIZED = 7
+    TERMINATION = 10
+
+
+class AutoSubMode(IntEnum):
+    """PX4 AUTO sub modes (px4_custom_mode.h)."""
+
+    READY = 1
+    TAKEOFF = 2
+    LOITER = 3
+    MISSION = 4
+    RTL = 5
+    LAND = 6
+    PRECLAND = 9
+
+
+_MANUAL_INPUT = {MainMode.MANUAL, MainMode.ALTCTL, MainMode.POSCTL, MainMode.ACRO,
+                 MainMode.STABILIZED}
+_STABILIZE = {MainMode.ALTCTL, MainMode.POSCTL, MainMode.STABILIZED}
+
+
+def custom_mode_word(main: int, sub: int) -> int:
+    """PX4 ``custom_mode`` of HEARTBEAT: ``main << 16 | sub << 24``."""
+    return (main << 16) | (sub << 24)
+
+
+# --------------------------------------------------------------------------- parameters
+@dataclass(frozen=True)
+class ParamSpec:
+    """One parameter: PX4 name (≤ 16 chars), default, MAVLink type, and its valid range."""
+
+    name: str
+    default: float
+    type: int = MAV_PARAM_TYPE_REAL32
+    lo: float = -math.inf
+    hi: float = math.inf
+
+
+PARAM_SPECS: tuple[ParamSpec, ...] = (
+    ParamSpec("COM_DISARM_LAND", 2.0, lo=-1.0, hi=20.0),
+    ParamSpec("COM_DISARM_PRFLT", 10.0, lo=-1.0, hi=90.0),
+    ParamSpec("COM_OBL_RC_ACT", 0, MAV_PARAM_TYPE_INT32, 0, 7),
+    ParamSpec("COM_OF_LOSS_T", 1.0, lo=0.0, hi=60.0),
+    ParamSpec("MAV_FWDEXTSP", 1, MAV_PARAM_TYPE_INT32, 0, 1),
+    ParamSpec("MAV_SYS_ID", 1, MAV_PARAM_TYPE_INT32, 1, 250),
+    ParamSpec("MIS_TAKEOFF_ALT", 2.5, lo=0.0, hi=80.0),
+    ParamSpec("MPC_LAND_SPEED", 0.7, lo=0.3, hi=4.0),
+    ParamSpec("MPC_THR_HOVER", 0.5, lo=0.1, hi=0.8),
+    ParamSpec("MPC_TKO_SPEED", 1.5, lo=0.5, hi=5.0),
+    ParamSpec("SIH_KDV", 0.9, lo=0.0, hi=10.0),
+    ParamSpec("SIH_MASS", 1.0, lo=0.05, hi=50.0),
+    ParamSpec("SIM_DELAY", 0.0, lo=0.0, hi=1.0),
+    ParamSpec("SIM_NOISE_P", 0.0, lo=0.0, hi=10.0),
+    ParamSpec("SIM_NOISE_V", 0.0, lo=0.0, hi=10.0),
+    ParamSpec("SIM_RATE_TAU", 0.05, lo=0.001, hi=1.0),
+    ParamSpec("SIM_THR_TAU", 0.03, lo=0.001, hi=1.0),
+)
+"""Parameters the mock models. ``SIH_*`` as PX4's SIH simulator; ``SIM_*`` are mock-only
+physics knobs (inner-loop time constants, command delay, observation noise)."""
+
+PHYSICS_PARAMS = {
+    "SIH_MASS": "mass_kg",
+    "SIH_KDV": "linear_drag_n_s_per_m",
+    "SIM_DELAY": "input_delay_s",
+    "SIM_NOISE_P": "noise_p_m",
+    "SIM_NOISE_V": "noise_v_mps",
+    "SIM_RATE_TAU": "rate_time_constant_s",
+    "SIM_THR_TAU": "thrust_time_constant_s",
+}
+"""Parameter name → ``QuadrotorParams`` field it drives."""
+
+
+def param_to_wire(value: float, param_type: int) -> float:
+    """Value for PARAM_VALUE.param_value: INT32 is bit-cast into the float (PX4 does so)."""
+    if param_type == MAV_PARAM_TYPE_INT32:
+        return struct.unpack("<f", struct.pack("<i", int(value)))[0]
+    return float(value)
+
+
+def param_from_wire(raw: float, param_type: int) -> float:
+    """Inverse of ``param_to_wire`` for PARAM_SET."""
+    if param_type == MAV_PARAM_TYPE_INT32:
+        return float(struct.unpack("<i", struct.pack("<f", raw))[0])
+    return float(raw)
+
+
+class ParamStore:
+    """Ordered parameter table with PX4 semantics (index = position in ``PARAM_SPECS``)."""
+
+    def __init__(self, overrides: dict[str, float] | None = None) -> None:
+        self._specs = {s.name: s for s in PARAM_SPECS}
+        self._names = [s.name for s in PARAM_SPECS]
+        self._values = {s.name: float(s.default) for s in PARAM_SPECS}
+        for name, value in (overrides or {}).items():
+            self.set(name, value)
+
+    def __len__(self) -> int:
+        return len(self._names)
+
+    def __getitem__(self, name: str) -> float:
+        return self._values[name]
+
+    def __iter__(self) -> Iterator[str]:
+        return iter(self._names)
+
+    def index(self, name: str) -> int:
+        """Position of ``name`` in the table (KeyError if unknown)."""
+        return self._names.index(name)
+
+    def name_at(self, index: int) -> str:
+        return self._names[index]
+
+    def type_of(self, name: str) -> int:
+        return self._specs[name].type
+
+    def set(self, name: str, value: float) -> float:
+        """Set ``name`` (ValueError if unknown, out of range or not finite); returns it."""
+        spec = self._specs.get(name)
+        if spec is None:
+            raise ValueError(f"unknown parameter {name!r}")
+        if not math.isfinite(value) or not spec.lo <= value <= spec.hi:
+            raise ValueError(f"parameter {name} = {value} outside [{spec.lo}, {spec.hi}]")
+        if spec.type == MAV_PARAM_TYPE_INT32:
+            value = float(round(value))
+        self._values[name] = float(value)
+        return self._values[name]
+
+
+# --------------------------------------------------------------------------- setpoints
+class SetpointKind(IntEnum):
+    """What a row of the ``SetpointTable`` asks of ``FlightControl``."""
+
+    IDLE = 0
+    RATES = 1
+    ATTITUDE = 2
+    POSITION = 3
+
+
+class SetpointTable:
+    """Per-vehicle setpoints, one row per vehicle, written by each ``Commander``.
+
+    ``omega_frd`` (n, 3) rad/s and ``thrust_norm`` (n,) for RATES; ``q_wxyz`` (n, 4) attitude
+    of FRD relative to NED plus ``thrust_norm`` for ATTITUDE; ``p_ned`` / ``v_ned`` (n, 3)
+    local NED (NaN component = not controlled) and ``yaw_rad`` (n,) for POSITION.
+    ``hover_thrust_norm`` (n,) is each vehicle's ``MPC_THR_HOVER``.
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self.kind = np.zeros(n, dtype=int)
+        self.omega_frd = np.zeros((n, 3))
+        self.thrust_norm = np.zeros(n)
+        self.q_wxyz = np.tile([1.0, 0.0, 0.0, 0.0], (n, 1))
+        self.p_ned = np.full((n, 3), np.nan)
+        self.v_ned = np.full((n, 3), np.nan)
+        self.yaw_rad = np.zeros(n)
+        self.hover_thrust_norm = np.full(n, 0.5)
+
+
+# PX4 multicopter defaults (mc_pos_control / mc_att_control params).
+_KP_POS = np.array([0.95, 0.95, 1.0])          # MPC_XY_P, MPC_Z_P, 1/s
+_KP_VEL = np.array([1.8, 1.8, 4.0])            # MPC_XY_VEL_P_ACC, MPC_Z_VEL_P_ACC, 1/s
+_KI_VEL = np.array([0.4, 0.4, 2.0])            # MPC_XY_VEL_I_ACC, MPC_Z_VEL_I_ACC, 1/s²
+_KP_ATT = np.array([6.5, 6.5, 2.8])            # MC_ROLL_P, MC_PITCH_P, MC_YAW_P, 1/s
+_VEL_XY_MAX = 12.0                             # MPC_XY_VEL_MAX, m/s
+_VEL_UP_MAX, _VEL_DN_MAX = 3.0, 1.5            # MPC_Z_VEL_MAX_UP / _DN, m/s
+_TILT_MAX = math.radians(45.0)                 # MPC_TILTMAX_AIR
+_THR_MIN = 0.12                                # MPC_THR_MIN
+_INTEG_MAX = 0.5 * G_MPS2                      # integrator clamp, m/s²
+
+
+def _rotation_from_b3_yaw(b3: NDArray, yaw: NDArray) -> NDArray:
+    """R_ned_frd (n, 3, 3) whose body z is ``b3`` (n, 3, unit) and heading is ``yaw`` (n,)."""
+    x_c = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=-1)
+    b2 = np.cross(b3, x_c)
+    b2 /= np.linalg.norm(b2, axis=-1, keepdims=True)
+    b1 = np.cross(b2, b3)
+    return np.stack([b1, b2, b3], axis=-1)
+
+
+def _rotation_from_q_wxyz(q: NDArray) -> NDArray:
+    """Rotation matrices (n, 3, 3) from unit quaternions (n, 4) in MAVLink order."""
+    return Rotation.from_quat(q[:, [1, 2, 3, 0]]).as_matrix()
+
+
+class FlightControl:
+    """Vectorised PX4-style cascade: position P → velocity PI → thrust vector → attitude P.
+
+    ``compute`` maps a ``SetpointTable`` and the local states (``p_ned``, ``v_ned`` (n, 3),
+    ``R_ned_frd`` (n, 3, 3), ``on_ground`` (n,)) to ``omega_sp_frd`` (n, 3) rad/s and
+    ``thrust_norm`` (n,) in [0, 1]. The attitude law is ω = −K_R e_R with
+    e_R = ½ (R_dᵀR − RᵀR_d)^∨ (the geometric error of thesis eq. 5.11).
+    """
+
+    def __init__(self, n: int) -> None:
+        self.n = n
+        self._integ = np.zeros((n, 3))
+
+    def compute(self, table: SetpointTable, p_ned, v_ned, R_ned_frd, on_ground, dt_s: float):
+        kind = table.kind
+        omega = np.zeros((self.n, 3))
+        thrust = np.zeros(self.n)
+        rates = kind == SetpointKind.RATES
+        omega[rates] = table.omega_frd[rates]
+        thrust[rates] = table.thrust_norm[rates]
+        pos = kind == SetpointKind.POSITION
+        att = kind == SetpointKind.ATTITUDE
+        self._integ[~pos] = 0.0
+        if pos.any() or att.any():
+            R_des = np.tile(np.eye(3), (self.n, 1, 1))
+            if att.any():
+                R_des[att] = _rotation_from_q_wxyz(table.q_wxyz[att])
+                thrust[att] = table.thrust_norm[att]
+            if pos.any():
+                R_des[pos], thrust[pos] = self._position(table, pos, p_ned, v_ned, R_ned_frd,
+                                                         on_ground, dt_s)
+            sel = pos | att
+            R, Rd = R_ned_frd[sel], R_des[sel]
+            S = np.swapaxes(Rd, 1, 2) @ R - np.swapaxes(R, 1, 2) @ Rd
+            e_R = 0.5 * np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], axis=-1)
+            omega[sel] = -_KP_ATT * e_R
+        return omega, np.clip(thrust, 0.0, 1.0)
+
+    def _position(self, table, sel, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
+        p_sp, v_ff = table.p_ned[sel], table.v_ned[sel]
+        p, v = p_ned[sel], v_ned[sel]
+        v_sp = np.where(np.isnan(p_sp), 0.0, _KP_POS * (p_sp - p)) + np.nan_to_num(v_ff)
+        speed_xy = np.linalg.norm(v_sp[:, :2], axis=-1, keepdims=True)
+        v_sp[:, :2] *= np.minimum(1.0, _VEL_XY_MAX / np.maximum(speed_xy, 1e-9))
+        v_sp[:, 2] = np.clip(v_sp[:, 2], -_VEL_UP_MAX, _VEL_DN_MAX)
+        err = v_sp - v
+        flying = ~on_ground[sel]
+        integ = self._integ[sel]
+        integ[flying] = np.clip(integ[flying] + _KI_VEL * err[flying] * dt_s,
+                                -_INTEG_MAX, _INTEG_MAX)
+        self._integ[sel] = integ
+        a_sp = _KP_VEL * err + integ
+        f = a_sp - G_MPS2 * np.array([0.0, 0.0, 1.0])      # desired specific force, NED
+        f[:, 2] = np.minimum(f[:, 2], -0.1 * G_MPS2)        # thrust must point up
+        f_xy = np.linalg.norm(f[:, :2], axis=-1, keepdims=True)
+        f_xy_max = -f[:, 2:3] * math.tan(_TILT_MAX)
+        f[:, :2] *= np.minimum(1.0, f_xy_max / np.maximum(f_xy, 1e-9))
+        b3 = -f / np.linalg.norm(f, axis=-1, keepdims=True)
+        R_des = _rotation_from_b3_yaw(b3, table.yaw_rad[sel])
+        hover = table.hover_thrust_norm[sel]
+        thrust = hover * np.einsum("ni,ni->n", -f, R_ned_frd[sel][:, :, 2]) / G_MPS2
+        return R_des, np.clip(thrust, _THR_MIN, 1.0)
+
+
+# --------------------------------------------------------------------------- commander
+@dataclass(frozen=True)
+class StatusText:
+    """A STATUSTEXT the vehicle wants to send (severity per MAV_SEVERITY)."""
+
+    severity: int
+    text: str
+
+
+@dataclass(frozen=True)
+class Battery:
+    """Battery reading: voltage V, current A, consumed mAh, remaining fraction [0, 1]."""
+
+    voltage_v: float
+    current_a: float
+    consumed_mah: float
+    remaining: float
+
+
+_BATTERY_CELLS = 4
+_BATTERY_CAPACITY_MAH = 5000.0
+
+
+class Commander:
+    """PX4-like commander of one vehicle (instance ``i``, system id ``i + 1``).
+
+    Feed it commands/setpoints with the sim time of arrival, call ``update`` once per
+    physics step with the vehicle's local state, and read ``base_mode``/``custom_mode``/
+    ``system_status``/``landed_state``; queued STATUSTEXTs come from ``pop_status_texts``.
+    """
+
+    def __init__(self, instance: int, table: SetpointTable,
+                 params: dict[str, float] | None = None) -> None:
+        if not 0 <= instance < table.n:
+            raise ValueError(f"instance must be in [0, {table.n}), got {instance}")
+        self.instance = instance
+        self.sysid = instance + 1
+        self.params = ParamStore({"MAV_SYS_ID": self.sysid, **(params or {})})
+        self._table = table
+        self.armed = False
+        self.main_mode = MainMode.AUTO
+        self.sub_mode = AutoSubMode.LOITER
+        self.failsafe = False
+        self.landed = True
+        self._texts: list[StatusText] = []
+        self._t_s = 0.0
+        self._armed_at = 0.0
+        self._landed_at = 0.0
+        self._flown = False
+        self._last_offboard_t: float | None = None
+        self._offboard_kind = SetpointKind.IDLE
+        self._of_rates = np.zeros(3)
+        self._of_q = np.array([1.0, 0.0, 0.0, 0.0])
+        self._of_thrust = 0.0
+        self._of_p = np.full(3, np.nan)
+        self._of_v = np.full(3, np.nan)
+        self._of_yaw: float | None = None
+        self._hold_p = np.zeros(3)
+        self._hold_yaw = 0.0
+        self._takeoff_z = -2.5
+        self._mode_t0 = 0.0
+        self._rtl_landing = False
+        self._p = np.zeros(3)
+        self._yaw = 0.0
+        self._consumed_mah = 0.0
+        self._current_a = 0.0
+        table.hover_thrust_norm[instance] = self.params["MPC_THR_HOVER"]
+
+    # ------------------------------------------------------------ status words
+    @property
+    def custom_mode(self) -> int:
+        sub = self.sub_mode if self.main_mode == MainMode.AUTO else 0
+        return custom_mode_word(int(self.main_mode), int(sub))
+
+    @property
+    def base_mode(self) -> int:
+        """HEARTBEAT base_mode as PX4 composes it (px4-facts: LOITER 0x1d, OFFBOARD 0x01)."""
+        mode = 0x01
+        if self.armed:
+            mode |= 0x80
+        if self.main_mode in _MANUAL_INPUT:
+            mode |= 0x40
+        if self.main_mode in _STABILIZE:
+            mode |= 0x10
+        if self.main_mode == MainMode.AUTO:
+            mode |= 0x1C
+        return mode
+
+    @property
+    def system_status(self) -> int:
+        """MAV_STATE: 3 standby, 4 active, 5 critical (armed in failsafe)."""
+        if not self.armed:
+            return 3
+        return 5 if self.failsafe else 4
+
+    @property
+    def landed_state(self) -> int:
+        if self.landed:
+            return MAV_LANDED_STATE_ON_GROUND
+        if self.armed and self.main_mode == MainMode.AUTO:
+            if self.sub_mode == AutoSubMode.TAKEOFF:
+                return MAV_LANDED_STATE_TAKEOFF
+            if self.sub_mode == AutoSubMode.LAND or self._rtl_landing:
+                return MAV_LANDED_STATE_LANDING
+        return MAV_LANDED_STATE_IN_AIR
+
+    def mode_name(self) -> str:
+        if self.main_mode == MainMode.AUTO:
+            return f"AUTO.{self.sub_mode.name}"
+        return self.main_mode.name
+
+    def pop_status_texts(self) -> list[StatusText]:
+        texts, self._texts = self._texts, []
+        return texts
+
+    def battery(self) -> Battery:
+        remaining = max(0.0, 1.0 - self._consumed_mah / _BATTERY_CAPACITY_MAH)
+        voltage = _BATTERY_CELLS * (3.5 + 0.7 * remaining) - 0.01 * self._current_a
+        return Battery(voltage, self._current_a, self._consumed_mah, remaining)
+
+    def offboard_signal(self, t_s: float) -> bool:
+        """True while the last accepted offboard setpoint is younger than COM_OF_LOSS_T."""
+        return (self._last_offboard_t is not None
+                and t_s - self._last_offboard_t <= self.params["COM_OF_LOSS_T"])
+
+    def _say(self, severity: int, text: str) -> None:
+        self._texts.append(StatusText(severity, text))
+
+    # ------------------------------------------------------------ parameters
+    def set_param(self, name: str, value: float) -> float:
+        """PARAM_SET: stores and applies the value (ValueError if invalid)."""
+        if name == "MAV_SYS_ID" and value != self.sysid:
+            raise ValueError("MAV_SYS_ID is fixed by the instance number in the mock")
+        stored = self.params.set(name, value)
+        if name == "MPC_THR_HOVER":
+            self._table.hover_thrust_norm[self.instance] = stored
+        return stored
+
+    # ------------------------------------------------------------ commands
+    def command(self, command_id: int, p: tuple[float, ...], t_s: float) -> int | None:
+        """Handle a COMMAND_LONG/INT (NaN params read as 0); returns MAV_RESULT or None if
+        the commander does not know the command (the endpoint answers it then)."""
+        p = tuple(0.0 if not math.isfinite(x) else float(x) for x in p) + (0.0,) * (7 - len(p))
+        p7 = tuple(p[:7])
+        if command_id == MAV_CMD_COMPONENT_ARM_DISARM:
+            return self._arm_disarm(p7, t_s)
+        if command_id == MAV_CMD_DO_SET_MODE:
+            if not int(p7[0]) & 1:
+                return MAV_RESULT_DENIED  # PX4 reads custom modes only with bit 0 set
+            try:
+                main = MainMode(int(p7[1]))
+                sub = AutoSubMode(int(p7[2])) if main == MainMode.AUTO else AutoSubMode.READY
+            except ValueError:
+                return MAV_RESULT_DENIED
+            return self._set_mode(main, sub, t_s)
+        if command_id == MAV_CMD_NAV_TAKEOFF:
+            # PX4 takes param7 as AMSL altitude; NaN (MAVSDK) means MIS_TAKEOFF_ALT.
+            return self._set_mode(MainMode.AUTO, AutoSubMode.TAKEOFF, t_s)
+        if command_id == MAV_CMD_NAV_LAND:
+            return self._set_mode(MainMode.AUTO, AutoSubMode.LAND, t_s)
+        if command_id == MAV_CMD_NAV_RETURN_TO_LAUNCH:
+            return self._set_mode(MainMode.AUTO, AutoSubMode.RTL, t_s)
+        if command_id == MAV_CMD_DO_FLIGHTTERMINATION:
+            if p7[0] > 0.5:
+                self._say(MAV_SEVERITY_CRITICAL, "Flight termination active")
+                self._disarm()
+            return MAV_RESULT_ACCEPTED
+        return None
+
+    def _arm_disarm(self, p: tuple[float, ...], t_s: float) -> int:
+        if p[0] > 0.5:
+            if self.armed:
+                return MAV_RESULT_ACCEPTED
+            if self.main_mode == MainMode.OFFBOARD and not self.offboard_signal(t_s):
+                self._say(MAV_SEVERITY_CRITICAL, "Arming denied: no offboard signal")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            if self.main_mode == MainMode.AUTO and self.sub_mode == AutoSubMode.LAND:
+                self._say(MAV_SEVERITY_CRITICAL, "Arming denied: not in a takeoff-capable mode")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            self.armed = True
+            self._armed_at = t_s
+            self._flown = not self.landed
+            self.failsafe = False
+            self._enter_mode_setpoints(t_s)
+            self._say(MAV_SEVERITY_INFO, "Armed by external command")
+            return MAV_RESULT_ACCEPTED
+        if not self.armed:
+            return MAV_RESULT_ACCEPTED
+        if not self.landed and int(p[1]) != FORCE_DISARM_MAGIC:
+            self._say(MAV_SEVERITY_CRITICAL, "Disarming denied: not landed")
+            return MAV_RESULT_DENIED
+        self._disarm()
+        self._say(MAV_SEVERITY_INFO, "Disarmed by external command")
+        return MAV_RESULT_ACCEPTED
+
+    def _disarm(self) -> None:
+        self.armed = False
+        self.failsafe = False
+
+    def _set_mode(self, main: MainMode, sub: AutoSubMode, t_s: float) -> int:
+        if self.armed:
+            if main == MainMode.OFFBOARD and not self.offboard_signal(t_s):
+                self._say(MAV_SEVERITY_CRITICAL,
+                          "Switching to Offboard is currently not available: no offboard signal")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            if main in (MainMode.MANUAL, MainMode.ACRO, MainMode.STABILIZED):
+                self._say(MAV_SEVERITY_CRITICAL, "Switching mode denied: no manual control")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+            if main == MainMode.AUTO and sub == AutoSubMode.MISSION:
+                self._say(MAV_SEVERITY_CRITICAL, "Switching to Mission denied: no mission")
+                return MAV_RESULT_TEMPORARILY_REJECTED
+        if main == self.main_mode and (main != MainMode.AUTO or sub == self.sub_mode):
+            return MAV_RESULT_ACCEPTED  # duplicates (MAVSDK retries) are idempotent
+        self.main_mode, self.sub_mode = main, sub
+        self.failsafe = False
+        self._enter_mode_setpoints(t_s)
+        return MAV_RESULT_ACCEPTED
+
+    def _enter_mode_setpoints(self, t_s: float) -> None:
+        self._mode_t0 = t_s
+        self._hold_p = self._p.copy()
+        self._hold_yaw = self._yaw
+        self._rtl_landing = False
+        self._takeoff_z = self._p[2] - self.params["MIS_TAKEOFF_ALT"]
+
+    # ------------------------------------------------------------ offboard setpoints
+    def attitude_target(self, type_mask: int, q_wxyz, rates_frd, thrust: float, t_s: float) -> bool:
+        """SET_ATTITUDE_TARGET (PX4 mavlink_receiver rules); False = ignored as invalid."""
+        if not self.params["MAV_FWDEXTSP"]:
+            return False
+        use_rates = not (type_mask & 0b11)
+        use_att = not (type_mask & 0x80)
+        thrust = 0.0 if type_mask & 0x40 else thrust  # THROTTLE_IGNORE: PX4 applies zero
+        if not math.isfinite(thrust):
+            return False
+        if use_rates:
+            yaw_rate = 0.0 if type_mask & 0x04 else rates_frd[2]
+            rates = (rates_frd[0], rates_frd[1], yaw_rate)
+            if not all(math.isfinite(r) for r in rates):
+                return False
+            self._offboard_kind = SetpointKind.RATES
+            self._of_rates = np.array(rates, dtype=float)
+        elif use_att:
+            q = np.asarray(q_wxyz, dtype=float)
+            norm = float(np.linalg.norm(q))
+            if not np.all(np.isfinite(q)) or norm < 1e-6:
+                return False
+            self._offboard_kind = SetpointKind.ATTITUDE
+            self._of_q = q / norm
+        else:
+            return False
+        self._of_thrust = min(max(float(thrust), 0.0), 1.0)
+        self._last_offboard_t = t_s
+        return True
+
+    def position_target(self, type_mask: int, p_ned, v_ned, yaw: float, t_s: float) -> bool:
+        """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED (position/velocity/yaw)."""
+        if not self.params["MAV_FWDEXTSP"]:
+            return False
+        p = np.where([type_mask & 1, type_mask & 2, type_mask & 4], np.nan, p_ned).astype(float)
+        v = np.where([type_mask & 8, type_mask & 16, type_mask & 32], np.nan, v_ned).astype(float)
+        if np.isinf(p).any() or np.isinf(v).any() or (np.isnan(p) & np.isnan(v)).all():
+            return False
+        self._offboard_kind = SetpointKind.POSITION
+        self._of_p, self._of_v = p, v
+        self._of_yaw = yaw if not type_mask & 0x400 and math.isfinite(yaw) else None
+        self._last_offboard_t = t_s
+        return True
+
+    # ------------------------------------------------------------ periodic update
+    def update(self, t_s: float, dt_s: float, p_ned, v_ned, yaw_rad: float, on_ground: bool,
+               thrust_frac: float) -> None:
+        """Advance the state machine to ``t_s`` and write this vehicle's setpoint row.
+
+        ``p_ned``/``v_ned`` local NED (m, m/s), ``yaw_rad`` heading, ``on_ground`` from the
+        land detector, ``thrust_frac`` = thrust / max thrust (drives the battery model).
+        """
+        self._t_s = t_s
+        self._p = np.asarray(p_ned, dtype=float)
+        self._yaw = yaw_rad
+        if on_ground != self.landed:
+            self.landed = on_ground
+            self._landed_at = t_s
+        if self.armed and not on_ground:
+            self._flown = True
+        self._current_a = (1.0 + 30.0 * thrust_frac) if self.armed else 0.3
+        self._consumed_mah += self._current_a * dt_s / 3.6
+        self._auto_disarm(t_s)
+        self._offboard_failsafe(t_s)
+        self._write_setpoint(t_s)
+
+    def _auto_disarm(self, t_s: float) -> None:
+        if not (self.armed and self.landed):
+            return
+        if self._flown:
+            limit, why = self.params["COM_DISARM_LAND"], "landing"
+            since = self._landed_at
+        else:
+            limit, why = self.params["COM_DISARM_PRFLT"], "no takeoff"
+            since = self._armed_at
+            if self.main_mode == MainMode.AUTO and self.sub_mode == AutoSubMode.TAKEOFF:
+                return
+        if limit > 0.0 and t_s - since > limit:
+            self._disarm()
+            self._say(MAV_SEVERITY_INFO, f"Disarmed by auto disarm after {why}")
+
+    def _offboard_failsafe(self, t_s: float) -> None:
+        if not (self.armed and self.main_mode == MainMode.OFFBOARD) or self.offboard_signal(t_s):
+            return
+        action = int(self.params["COM_OBL_RC_ACT"])
+        self._say(MAV_SEVERITY_CRITICAL, "Failsafe activated: offboard signal lost")
+        # COM_OBL_RC_ACT: 0 position, 1 altitude, 2 stabilized (both held like position here,
+        # there is no RC), 3 return, 4 land, 5 hold, 6 terminate, 7 disarm.
+        if action in (6, 7):
+            self._disarm()
+            return
+        main, sub = {
+            0: (MainMode.POSCTL, AutoSubMode.READY), 1: (MainMode.ALTCTL, AutoSubMode.READY),
+            2: (MainMode.POSCTL, AutoSubMode.READY), 3: (MainMode.AUTO, AutoSubMode.RTL),
+            4: (MainMode.AUTO, AutoSubMode.LAND), 5: (MainMode.AUTO, AutoSubMode.LOITER),
+        }[action]
+        self.main_mode, self.sub_mode = main, sub
+        self._enter_mode_setpoints(t_s)
+        self.failsafe = True
+
+    def _write_setpoint(self, t_s: float) -> None:
+        tab, i = self._table, self.instance
+        if not self.armed:
+            tab.kind[i] = SetpointKind.IDLE
+            return
+        if self.main_mode == MainMode.OFFBOARD:
+            kind = self._offboard_kind
+            tab.kind[i] = kind
+            if kind == SetpointKind.RATES:
+                tab.omega_frd[i] = self._of_rates
+                tab.thrust_norm[i] = self._of_thrust
+            elif kind == SetpointKind.ATTITUDE:
+                tab.q_wxyz[i] = self._of_q
+                tab.thrust_norm[i] = self._of_thrust
+            elif kind == SetpointKind.POSITION:
+                yaw = self._hold_yaw if self._of_yaw is None else self._of_yaw
+                self._position(self._of_p, self._of_v, yaw)
+            return
+        sub = self.sub_mode if self.main_mode == MainMode.AUTO else None
+        nan = math.nan
+        if sub == AutoSubMode.TAKEOFF:
+            # Smooth climb at MPC_TKO_SPEED to MIS_TAKEOFF_ALT, then AUTO.LOITER (PX4).
+            speed = self.params["MPC_TKO_SPEED"]
+            z_ref = max(self._takeoff_z, self._hold_p[2] - speed * (t_s - self._mode_t0))
+            climbing = z_ref > self._takeoff_z
+            self._position((self._hold_p[0], self._hold_p[1], z_ref),
+                           (nan, nan, -speed if climbing else 0.0), self._hold_yaw)
+            if not climbing and abs(self._p[2] - self._takeoff_z) < 0.2:
+                self.sub_mode = AutoSubMode.LOITER
+                self._hold_p = np.array([self._hold_p[0], self._hold_p[1], self._takeoff_z])
+                self._say(MAV_SEVERITY_INFO, "Takeoff complete")
+            return
+        if sub == AutoSubMode.RTL and not self._rtl_landing:
+            self._position((0.0, 0.0, self._hold_p[2]), (nan, nan, nan), self._hold_yaw)
+            if math.hypot(self._p[0], self._p[1]) < 1.0:
+                self._rtl_landing = True
+                self._hold_p = np.array([0.0, 0.0, self._p[2]])
+            return
+        if sub in (AutoSubMode.LAND, AutoSubMode.RTL):
+            if self.landed and self._flown:
+                tab.kind[i] = SetpointKind.IDLE   # touched down: spool down, wait auto-disarm
+                return
+            self._position((self._hold_p[0], self._hold_p[1], nan),
+                           (nan, nan, self.params["MPC_LAND_SPEED"]), self._hold_yaw)
+            return
+        if self.landed and not self._flown:
+            tab.kind[i] = SetpointKind.IDLE   # hold/position on the ground: stay idle
+            return
+        self._position(self._hold_p, (nan, nan, nan), self._hold_yaw)
+
+    def _position(self, p, v, yaw: float) -> None:
+        tab, i = self._table, self.instance
+        tab.kind[i] = SetpointKind.POSITION
+        tab.p_ned[i] = p
+        tab.v_ned[i] = v
+        tab.yaw_rad[i] = yaw

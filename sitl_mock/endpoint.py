@@ -1,0 +1,634 @@
+"""MAVLink 2 over UDP for one mock vehicle, where and how PX4 SITL speaks it.
+
+``PortPlan`` holds PX4's SITL port conventions (``ROMFS/px4fmu_common/init.d-posix/
+px4-rc.mavlink``): instance i binds its offboard/API link to 14580 + i and sends to
+14540 + i (14549 for i > 9), and its GCS link binds 18570 + i and sends to 14550; every
+socket is on 127.0.0.1. Bases are configurable so tests can use ephemeral ports.
+
+``MavLink`` is one such UDP link (pymavlink ``MAVLink`` codec, peer = whoever sent last, as
+PX4 does, optional MAVLink 2 signing). Messages queued during a tick are packed into as few
+datagrams as possible and sent at ``flush`` (PX4 also batches into its network buffer).
+Each datagram is parsed on its own; undecodable, truncated or wrongly signed bytes are
+counted in ``LinkCounters`` and dropped.
+
+``VehicleEndpoint`` binds a ``Commander`` to its links: it dispatches received messages
+(commands → COMMAND_ACK, offboard setpoints, parameters, PING, TIMESYNC, mission
+protocol stubs) and emits telemetry at PX4's default rates, changeable per link with
+SET_MESSAGE_INTERVAL; ``time_boot_ms`` is simulation time.
+"""
+
+from __future__ import annotations
+
+import errno
+import math
+import socket
+from collections.abc import Callable
+from dataclasses import dataclass
+
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_mock.autopilot import (
+    MAV_PARAM_TYPE_INT32,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_UNSUPPORTED,
+    Commander,
+    param_from_wire,
+    param_to_wire,
+)
+
+HOST = "127.0.0.1"
+_MAX_DATAGRAM = 1400
+_SIGNING_EPOCH_UNIX_S = 1420070400.0   # 2015-01-01, MAVLink 2 signing timestamps
+_SIGNED_EXEMPT = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS}
+
+MAV_PROTOCOL_CAPABILITY_PX4_SITL = 59647
+"""AUTOPILOT_VERSION.capabilities of PX4 SITL (px4-facts)."""
+FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255
+"""PX4 v1.16.0 release build: maj << 24 | min << 16 | patch << 8 | type."""
+
+MAV_CMD_REQUEST_MESSAGE = 512
+MAV_CMD_SET_MESSAGE_INTERVAL = 511
+MAV_CMD_GET_MESSAGE_INTERVAL = 510
+MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
+MAV_CMD_GET_HOME_POSITION = 410
+
+
+@dataclass(frozen=True)
+class PortPlan:
+    """UDP ports of a fleet; instance ``i`` uses ``*_base + i``. Defaults are PX4 SITL's.
+
+    ``api_send_max_offset`` reproduces PX4's clamp (instances above 9 all send to 14549);
+    ``None`` gives every instance its own port. ``gcs_link=False`` drops the GCS link.
+    """
+
+    api_bind_base: int = 14580
+    api_send_base: int = 14540
+    gcs_bind_base: int = 18570
+    gcs_send_port: int = 14550
+    api_send_max_offset: int | None = 9
+    gcs_link: bool = True
+
+    def __post_init__(self) -> None:
+        for name in ("api_bind_base", "api_send_base", "gcs_bind_base", "gcs_send_port"):
+            value = getattr(self, name)
+            if not isinstance(value, int) or not 0 <= value <= 65535:
+                raise ValueError(f"PortPlan.{name} must be a port number, got {value!r}")
+
+    def api_bind(self, i: int) -> int:
+        return self.api_bind_base + i
+
+    def api_send(self, i: int) -> int:
+        offset = i if self.api_send_max_offset is None else min(i, self.api_send_max_offset)
+        return self.api_send_base + offset
+
+    def gcs_bind(self, i: int) -> int:
+        return self.gcs_bind_base + i
+
+    def client_url(self, i: int) -> str:
+        """What a client (MAVSDK/pymavlink) of instance ``i`` connects with."""
+        return f"udpin://{HOST}:{self.api_send(i)}"
+
+
+@dataclass
+class LinkCounters:
+    """What a link received: datagrams, decoded messages and the dropped rest."""
+
+    datagrams: int = 0
+    messages: int = 0
+    malformed: int = 0
+    truncated: int = 0
+    bad_signature: int = 0
+    wrong_target: int = 0
+    rejected_setpoints: int = 0
+    send_errors: int = 0
+
+    @property
+    def dropped(self) -> int:
+        return self.malformed + self.truncated + self.bad_signature
+
+
+# Default stream rates (Hz) on the offboard/API link and the GCS link (px4-facts).
+API_RATES_HZ = {
+    "HEARTBEAT": 1.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "HIGHRES_IMU": 50.0,
+    "LOCAL_POSITION_NED": 30.0, "GLOBAL_POSITION_INT": 50.0, "SYS_STATUS": 5.0,
+    "EXTENDED_SYS_STATE": 5.0, "TIMESYNC": 10.0, "ALTITUDE": 10.0, "VFR_HUD": 10.0,
+    "GPS_RAW_INT": 8.0, "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 0.5, "BATTERY_STATUS": 0.5,
+}
+GCS_RATES_HZ = {
+    "HEARTBEAT": 1.0, "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 50.0,
+    "LOCAL_POSITION_NED": 50.0, "GLOBAL_POSITION_INT": 50.0, "SYS_STATUS": 1.0,
+    "EXTENDED_SYS_STATE": 1.0, "ALTITUDE": 1.0, "VFR_HUD": 4.0, "GPS_RAW_INT": 5.0,
+    "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 0.5, "BATTERY_STATUS": 0.5,
+}
+
+
+class MavLink:
+    """One UDP MAVLink 2 link bound to ``HOST:bind_port``, default peer ``HOST:send_port``."""
+
+    def __init__(self, sysid: int, bind_port: int, send_port: int, rates_hz: dict[str, float],
+                 *, signing_key: bytes | None = None, link_id: int = 0,
+                 unix_time: Callable[[], float] | None = None) -> None:
+        if signing_key is not None and len(signing_key) != 32:
+            raise ValueError("signing_key must be 32 bytes")
+        self.bind_port = bind_port
+        self.peer: tuple[str, int] = (HOST, send_port)
+        self.counters = LinkCounters()
+        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.mav.robust_parsing = True
+        if signing_key is not None:
+            if unix_time is None:
+                raise ValueError("unix_time is required with a signing_key")
+            sig = self.mav.signing
+            sig.secret_key = signing_key
+            sig.sign_outgoing = True
+            sig.link_id = link_id
+            sig.timestamp = int((unix_time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
+            sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id in _SIGNED_EXEMPT
+        self.default_intervals_s = {name: 1.0 / hz for name, hz in rates_hz.items()}
+        self.intervals_s: dict[str, float] = dict(self.default_intervals_s)
+        self.next_due: dict[str, float] = dict.fromkeys(self.intervals_s, 0.0)
+        self.next_any = 0.0
+        self.sock: socket.socket | None = None
+        self._out = bytearray()
+        self._chunks: list[bytes] = []
+
+    def open(self) -> None:
+        """Bind the socket (non-blocking)."""
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind((HOST, self.bind_port))
+        except OSError:
+            sock.close()
+            raise
+        sock.setblocking(False)
+        self.bind_port = sock.getsockname()[1]
+        self.sock = sock
+
+    def close(self) -> None:
+        if self.sock is not None:
+            self.sock.close()
+            self.sock = None
+
+    # ------------------------------------------------------------ receive
+    def receive(self) -> list:
+        """Drain the socket; returns decoded messages (bad bytes counted and dropped)."""
+        out: list = []
+        if self.sock is None:
+            return out
+        while True:
+            try:
+                data, addr = self.sock.recvfrom(65535)
+            except (BlockingIOError, InterruptedError):
+                return out
+            except OSError:   # e.g. ICMP-induced ECONNREFUSED: keep serving
+                return out
+            msgs = self.decode_datagram(data)
+            if msgs:
+                self.peer = (addr[0], addr[1])
+                out.extend(msgs)
+
+    def decode_datagram(self, data: bytes) -> list:
+        """Decode one datagram on its own (a stream parser would glue truncated frames)."""
+        c = self.counters
+        c.datagrams += 1
+        mav = self.mav
+        good = []
+        try:
+            msgs = mav.parse_buffer(data) or []
+        except Exception:   # pymavlink raises assorted errors on hostile bytes
+            msgs = []
+            c.malformed += 1
+        for m in msgs:
+            if m.get_type() == "BAD_DATA":
+                if "signature" in str(getattr(m, "reason", "")).lower():
+                    c.bad_signature += 1
+                else:
+                    c.malformed += 1
+            else:
+                good.append(m)
+        if mav.buf_len() > 0:
+            c.truncated += 1
+        mav.buf = bytearray()
+        mav.buf_index = 0
+        mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        c.messages += len(good)
+        return good
+
+    # ------------------------------------------------------------ send
+    def queue(self, msg) -> None:
+        """Pack ``msg`` (signed if a key is set) into the outgoing buffer."""
+        buf = msg.pack(self.mav)
+        if len(self._out) + len(buf) > _MAX_DATAGRAM:
+            self._chunks.append(bytes(self._out))
+            self._out = bytearray()
+        self._out += buf
+
+    def flush(self) -> None:
+        """Send everything queued to the current peer."""
+        if self._out:
+            self._chunks.append(bytes(self._out))
+            self._out = bytearray()
+        if not self._chunks or self.sock is None:
+            self._chunks.clear()
+            return
+        for chunk in self._chunks:
+            try:
+                self.sock.sendto(chunk, self.peer)
+            except OSError as exc:
+                if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
+                    raise
+                self.counters.send_errors += 1
+        self._chunks.clear()
+
+    def set_interval(self, name: str, interval_us: float, now_s: float) -> None:
+        """SET_MESSAGE_INTERVAL semantics: −1 off, 0 default, else µs."""
+        if interval_us < 0:
+            self.intervals_s.pop(name, None)
+            self.next_due.pop(name, None)
+        else:
+            if interval_us == 0:
+                if name not in self.default_intervals_s:
+                    self.intervals_s.pop(name, None)
+                    self.next_due.pop(name, None)
+                    return
+                self.intervals_s[name] = self.default_intervals_s[name]
+            else:
+                self.intervals_s[name] = interval_us * 1e-6
+            self.next_due[name] = now_s
+        self.next_any = min(self.next_due.values(), default=math.inf)
+
+
+@dataclass(frozen=True)
+class TelemetryFrame:
+    """Telemetry-ready observed states of a whole fleet at sim time ``t_s`` (SI units).
+
+    Every field is a per-vehicle Python list (row ``i`` = instance ``i``): ``p_ned``/``v_ned``
+    local NED relative to the vehicle's home; ``q_wxyz`` and ``euler_rad`` (roll, pitch, yaw)
+    of FRD relative to NED; ``omega_frd`` rad/s; ``accel_frd`` specific force m/s²;
+    ``mag_frd`` gauss; geodetic position and home in degrees / metres AMSL; ``thrust_frac``
+    = thrust / max thrust.
+    """
+
+    t_s: float
+    p_ned: list
+    v_ned: list
+    q_wxyz: list
+    euler_rad: list
+    omega_frd: list
+    accel_frd: list
+    mag_frd: list
+    lat_deg: list
+    lon_deg: list
+    alt_m: list
+    home_lat_deg: list
+    home_lon_deg: list
+    home_alt_m: list
+    thrust_frac: list
+
+
+class VehicleEndpoint:
+    """The MAVLink face of one mock vehicle: API link (+ optional GCS link) and dispatch."""
+
+    def __init__(self, commander: Commander, ports: PortPlan, *,
+                 signing_key: bytes | None = None,
+                 unix_time: Callable[[], float] | None = None,
+                 on_param_set: Callable[[str, float], None] | None = None) -> None:
+        self.commander = commander
+        i = commander.instance
+        kw = {"signing_key": signing_key, "unix_time": unix_time}
+        self.api = MavLink(commander.sysid, ports.api_bind(i), ports.api_send(i), API_RATES_HZ,
+                           link_id=0, **kw)
+        self.links = [self.api]
+        if ports.gcs_link:
+            self.links.append(MavLink(commander.sysid, ports.gcs_bind(i), ports.gcs_send_port,
+                                      GCS_RATES_HZ, link_id=1, **kw))
+        self._on_param_set = on_param_set
+        self._frame: TelemetryFrame | None = None
+        self._i = i
+        self._builders = {
+            "HEARTBEAT": self._heartbeat, "ATTITUDE": self._attitude,
+            "ATTITUDE_QUATERNION": self._attitude_quaternion, "HIGHRES_IMU": self._highres_imu,
+            "LOCAL_POSITION_NED": self._local_position, "GLOBAL_POSITION_INT": self._global_pos,
+            "SYS_STATUS": self._sys_status, "EXTENDED_SYS_STATE": self._ext_sys_state,
+            "TIMESYNC": self._timesync, "ALTITUDE": self._altitude, "VFR_HUD": self._vfr_hud,
+            "GPS_RAW_INT": self._gps_raw, "HOME_POSITION": self._home_position,
+            "GPS_GLOBAL_ORIGIN": self._gps_origin, "BATTERY_STATUS": self._battery_status,
+            "AUTOPILOT_VERSION": self._autopilot_version,
+        }
+        self._ids = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name for name in self._builders}
+        self._handlers = {
+            "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
+            "SET_ATTITUDE_TARGET": self._on_attitude_target,
+            "SET_POSITION_TARGET_LOCAL_NED": self._on_position_target,
+            "PARAM_REQUEST_LIST": self._on_param_request_list,
+            "PARAM_REQUEST_READ": self._on_param_request_read, "PARAM_SET": self._on_param_set,
+            "PING": self._on_ping, "TIMESYNC": self._on_timesync,
+            "MISSION_REQUEST_LIST": self._on_mission_request_list,
+        }
+
+    def open(self) -> None:
+        opened = []
+        try:
+            for link in self.links:
+                link.open()
+                opened.append(link)
+        except OSError:
+            for link in opened:
+                link.close()
+            raise
+
+    def close(self) -> None:
+        for link in self.links:
+            link.close()
+
+    @property
+    def sysid(self) -> int:
+        return self.commander.sysid
+
+    # ------------------------------------------------------------ receive / dispatch
+    def handle(self, link: MavLink, msg, frame: TelemetryFrame) -> None:
+        """Act on one decoded message that arrived on ``link`` at ``frame.t_s``."""
+        self._frame = frame
+        handler = self._handlers.get(msg.get_type())
+        if handler is not None:
+            handler(link, msg)
+
+    def _targets_me(self, link: MavLink, msg) -> bool:
+        ok = (msg.target_system in (0, self.sysid) and msg.target_component in (0, 1))
+        if not ok:
+            link.counters.wrong_target += 1
+        return ok
+
+    def _ack(self, link: MavLink, msg, command: int, result: int) -> None:
+        link.queue(mavlink.MAVLink_command_ack_message(
+            command, result, 0, 0, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _on_command_long(self, link, msg) -> None:
+        if self._targets_me(link, msg):
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.param5, msg.param6,
+                 msg.param7)
+            self._command(link, msg, msg.command, p)
+
+    def _on_command_int(self, link, msg) -> None:
+        if self._targets_me(link, msg):
+            p = (msg.param1, msg.param2, msg.param3, msg.param4, msg.x, msg.y, msg.z)
+            self._command(link, msg, msg.command, p)
+
+    def _command(self, link, msg, command: int, p) -> None:
+        t_s = self._frame.t_s
+        result = self.commander.command(command, p, t_s)
+        if result is None:
+            result = self._endpoint_command(link, msg, command, p)
+        self._ack(link, msg, command, result)
+        for text in self.commander.pop_status_texts():
+            self._status_text(text.severity, text.text)
+
+    def _endpoint_command(self, link, msg, command: int, p) -> int:
+        t_s = self._frame.t_s
+        if command == MAV_CMD_SET_MESSAGE_INTERVAL:
+            name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
+            if name is None or name == "AUTOPILOT_VERSION":
+                return MAV_RESULT_DENIED
+            link.set_interval(name, p[1] if math.isfinite(p[1]) else 0.0, t_s)
+            return MAV_RESULT_ACCEPTED
+        if command == MAV_CMD_GET_MESSAGE_INTERVAL:
+            name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
+            interval = link.intervals_s.get(name) if name else None
+            link.queue(mavlink.MAVLink_message_interval_message(
+                int(p[0]) if math.isfinite(p[0]) else 0,
+                -1 if interval is None else round(interval * 1e6)))
+            return MAV_RESULT_ACCEPTED
+        if command in (MAV_CMD_REQUEST_MESSAGE, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                       MAV_CMD_GET_HOME_POSITION):
+            if command == MAV_CMD_REQUEST_MESSAGE:
+                name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
+            elif command == MAV_CMD_GET_HOME_POSITION:
+                name = "HOME_POSITION"
+            else:
+                name = "AUTOPILOT_VERSION"
+            if name is None:
+                return MAV_RESULT_UNSUPPORTED
+            link.queue(self._builders[name]())   # PX4 sends the message, then the ACK
+            return MAV_RESULT_ACCEPTED
+        return MAV_RESULT_UNSUPPORTED
+
+    def _on_attitude_target(self, link, msg) -> None:
+        if not self._targets_me(link, msg):
+            return
+        ok = self.commander.attitude_target(
+            msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
+            msg.thrust, self._frame.t_s)
+        if not ok:
+            link.counters.rejected_setpoints += 1
+
+    def _on_position_target(self, link, msg) -> None:
+        if not self._targets_me(link, msg):
+            return
+        ok = msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and self.commander.position_target(
+            msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.yaw,
+            self._frame.t_s)
+        if not ok:
+            link.counters.rejected_setpoints += 1
+
+    def _param_value(self, name: str):
+        store = self.commander.params
+        ptype = store.type_of(name)
+        return mavlink.MAVLink_param_value_message(
+            name.encode(), param_to_wire(store[name], ptype), ptype, len(store), store.index(name))
+
+    def _on_param_request_list(self, link, msg) -> None:
+        if self._targets_me(link, msg):
+            for name in self.commander.params:
+                link.queue(self._param_value(name))
+
+    def _on_param_request_read(self, link, msg) -> None:
+        if not self._targets_me(link, msg):
+            return
+        store = self.commander.params
+        try:
+            if msg.param_index >= 0:
+                name = store.name_at(msg.param_index)
+            else:
+                name = _param_name(msg.param_id)
+                store.index(name)
+        except (IndexError, ValueError):
+            return   # PX4 stays silent about unknown parameters
+        link.queue(self._param_value(name))
+
+    def _on_param_set(self, link, msg) -> None:
+        if not self._targets_me(link, msg):
+            return
+        name = _param_name(msg.param_id)
+        store = self.commander.params
+        try:
+            store.index(name)
+        except ValueError:
+            return
+        stype = store.type_of(name)
+        value = param_from_wire(msg.param_value, stype) if msg.param_type == MAV_PARAM_TYPE_INT32 \
+            or stype == MAV_PARAM_TYPE_INT32 else float(msg.param_value)
+        try:
+            stored = self.commander.set_param(name, value)
+        except ValueError as exc:
+            self._status_text(4, str(exc)[:50])
+        else:
+            if self._on_param_set is not None:
+                self._on_param_set(name, stored)
+        link.queue(self._param_value(name))
+
+    def _on_ping(self, link, msg) -> None:
+        if msg.target_system == 0:   # a request, not someone's answer
+            link.queue(mavlink.MAVLink_ping_message(
+                msg.time_usec, msg.seq, msg.get_srcSystem(), msg.get_srcComponent()))
+
+    def _on_timesync(self, link, msg) -> None:
+        if msg.tc1 == 0:
+            link.queue(mavlink.MAVLink_timesync_message(self._time_ns(), msg.ts1))
+
+    def _on_mission_request_list(self, link, msg) -> None:
+        if self._targets_me(link, msg):
+            link.queue(mavlink.MAVLink_mission_count_message(
+                msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
+
+    def _status_text(self, severity: int, text: str) -> None:
+        for link in self.links:
+            link.queue(mavlink.MAVLink_statustext_message(severity, text.encode()[:50]))
+
+    # ------------------------------------------------------------ telemetry
+    def emit(self, t_s: float, get_frame: Callable[[], TelemetryFrame]) -> None:
+        """Queue pending STATUSTEXTs and every stream due at ``t_s`` (building the frame
+        only if something is due), then flush all links."""
+        for text in self.commander.pop_status_texts():
+            self._status_text(text.severity, text.text)
+        for link in self.links:
+            if t_s + 1e-9 >= link.next_any:
+                self._frame = get_frame()
+                due = link.next_due
+                for name, t_next in due.items():
+                    if t_s + 1e-9 >= t_next:
+                        link.queue(self._builders[name]())
+                        interval = link.intervals_s[name]
+                        due[name] = max(t_next + interval, t_s - interval)
+                link.next_any = min(due.values(), default=math.inf)
+            link.flush()
+
+    def _time_ms(self) -> int:
+        return int(self._frame.t_s * 1000.0)
+
+    def _time_us(self) -> int:
+        return int(self._frame.t_s * 1e6)
+
+    def _time_ns(self) -> int:
+        return int(self._frame.t_s * 1e9)
+
+    def _heartbeat(self):
+        c = self.commander
+        return mavlink.MAVLink_heartbeat_message(
+            mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, c.base_mode, c.custom_mode,
+            c.system_status, 3)
+
+    def _attitude(self):
+        f, i = self._frame, self._i
+        r, p, y = f.euler_rad[i]
+        w = f.omega_frd[i]
+        return mavlink.MAVLink_attitude_message(self._time_ms(), r, p, y, w[0], w[1], w[2])
+
+    def _attitude_quaternion(self):
+        f, i = self._frame, self._i
+        q, w = f.q_wxyz[i], f.omega_frd[i]
+        return mavlink.MAVLink_attitude_quaternion_message(
+            self._time_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2], (0, 0, 0, 0))
+
+    def _highres_imu(self):
+        f, i = self._frame, self._i
+        a, w, m = f.accel_frd[i], f.omega_frd[i], f.mag_frd[i]
+        alt = f.alt_m[i]
+        pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588   # ISA troposphere
+        return mavlink.MAVLink_highres_imu_message(
+            self._time_us(), a[0], a[1], a[2], w[0], w[1], w[2], m[0], m[1], m[2],
+            pressure_hpa, 0.0, alt, 20.0, 0x1FFF, 0)
+
+    def _local_position(self):
+        f, i = self._frame, self._i
+        p, v = f.p_ned[i], f.v_ned[i]
+        return mavlink.MAVLink_local_position_ned_message(
+            self._time_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+
+    def _global_pos(self):
+        f, i = self._frame, self._i
+        v, alt = f.v_ned[i], f.alt_m[i]
+        hdg = round(math.degrees(f.euler_rad[i][2]) * 100.0) % 36000
+        return mavlink.MAVLink_global_position_int_message(
+            self._time_ms(), round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
+            round(alt * 1000.0), round((alt - f.home_alt_m[i]) * 1000.0),
+            round(v[0] * 100.0), round(v[1] * 100.0), round(v[2] * 100.0), hdg)
+
+    def _sys_status(self):
+        b = self.commander.battery()
+        return mavlink.MAVLink_sys_status_message(
+            0x0300402F, 0x0301402F, 0x1320C83F, 250, round(b.voltage_v * 1000.0),
+            round(b.current_a * 100.0), round(b.remaining * 100.0), 0, 0, 0, 0, 0, 0)
+
+    def _ext_sys_state(self):
+        return mavlink.MAVLink_extended_sys_state_message(
+            mavlink.MAV_VTOL_STATE_UNDEFINED, self.commander.landed_state)
+
+    def _timesync(self):
+        return mavlink.MAVLink_timesync_message(0, self._time_ns())
+
+    def _altitude(self):
+        f, i = self._frame, self._i
+        alt = f.alt_m[i]
+        rel = alt - f.home_alt_m[i]
+        return mavlink.MAVLink_altitude_message(
+            self._time_us(), alt, alt, -f.p_ned[i][2], rel, math.nan, rel)
+
+    def _vfr_hud(self):
+        f, i = self._frame, self._i
+        v = f.v_ned[i]
+        ground_speed = math.hypot(v[0], v[1])
+        heading = round(math.degrees(f.euler_rad[i][2])) % 360
+        return mavlink.MAVLink_vfr_hud_message(
+            ground_speed, ground_speed, heading, round(100.0 * f.thrust_frac[i]), f.alt_m[i],
+            -v[2])
+
+    def _gps_raw(self):
+        f, i = self._frame, self._i
+        v = f.v_ned[i]
+        vel = math.hypot(v[0], v[1])
+        cog = round(math.degrees(math.atan2(v[1], v[0])) * 100.0) % 36000
+        return mavlink.MAVLink_gps_raw_int_message(
+            self._time_us(), 3, round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
+            round(f.alt_m[i] * 1000.0), 70, 90, round(vel * 100.0), cog, 12)
+
+    def _home_position(self):
+        f, i = self._frame, self._i
+        return mavlink.MAVLink_home_position_message(
+            round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
+            round(f.home_alt_m[i] * 1e3), 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
+            self._time_us())
+
+    def _gps_origin(self):
+        f, i = self._frame, self._i
+        return mavlink.MAVLink_gps_global_origin_message(
+            round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
+            round(f.home_alt_m[i] * 1e3), self._time_us())
+
+    def _battery_status(self):
+        b = self.commander.battery()
+        cells = [round(b.voltage_v * 1000.0 / 4)] * 4 + [65535] * 6
+        return mavlink.MAVLink_battery_status_message(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells,
+            round(b.current_a * 100.0), round(b.consumed_mah), -1, round(b.remaining * 100.0))
+
+    def _autopilot_version(self):
+        return mavlink.MAVLink_autopilot_version_message(
+            MAV_PROTOCOL_CAPABILITY_PX4_SITL, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
+            [0] * 8, 0, 0, self.sysid)
+
+
+def _param_name(raw) -> str:
+    if isinstance(raw, bytes):
+        raw = raw.decode("ascii", errors="replace")
+    return raw.split("\x00", 1)[0]

@@ -1,0 +1,295 @@
+"""Start and stop a fleet of mock PX4 vehicles from Python (and, via ``cli``, from a shell).
+
+One ``Fleet`` steps every vehicle together in one thread: each physics tick (250 Hz of sim
+time) it drains the UDP links, advances every ``Commander``, computes the vectorised
+``FlightControl`` commands, integrates ``QuadrotorSim`` and emits due telemetry.
+Simulation time drives ``time_boot_ms``; ``speed_factor`` > 1 runs faster than real time
+and ``math.inf`` runs as fast as the CPU allows. Wall time comes from an injected clock.
+
+    with Fleet(FleetConfig(n_vehicles=2, ports=PortPlan(...), speed_factor=5.0)) as fleet:
+        fleet.urls()      # ["udpin://127.0.0.1:14540", ...]
+
+Every vehicle has its own home: ``layout`` puts spawn points (metres north/east of the
+fleet ``origin``) on a line, a square perimeter, a circle or a grid; LOCAL_POSITION_NED of
+vehicle i is relative to its own home (its GPS_GLOBAL_ORIGIN), GLOBAL_POSITION_INT is
+absolute, as with PX4 SITL instances spawned apart.
+"""
+
+from __future__ import annotations
+
+import math
+import selectors
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field, replace
+
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from sitl_mock.autopilot import PHYSICS_PARAMS, Commander, FlightControl, SetpointTable
+from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
+from sitl_mock.endpoint import PortPlan, TelemetryFrame, VehicleEndpoint
+from sitl_mock.geo import GeoOrigin
+
+DEFAULT_ORIGIN = GeoOrigin(47.397742, 8.545594, 488.0)
+"""PX4 SITL's default home (PX4_HOME_LAT/LON/ALT, Zürich)."""
+
+_MAG_NED_GAUSS = np.array([0.21, 0.01, 0.42])
+
+
+def layout_offsets(spec: str, n: int) -> list[tuple[float, float]]:
+    """Spawn points (north_m, east_m) for ``n`` vehicles from ``"kind:size"``.
+
+    ``line:d`` — along east, ``d`` m apart; ``square:s`` — evenly on the perimeter of an
+    ``s`` × ``s`` square centred on the origin (corners first, as in thesis ch. 6);
+    ``circle:r`` — evenly on a circle of radius ``r``; ``grid:d`` — square grid, pitch ``d``.
+    """
+    kind, _, size_text = spec.partition(":")
+    try:
+        size = float(size_text)
+    except ValueError:
+        raise ValueError(f"layout {spec!r}: expected kind:metres, e.g. square:40") from None
+    if not (math.isfinite(size) and size > 0.0):
+        raise ValueError(f"layout {spec!r}: size must be a positive number of metres")
+    if n < 1:
+        raise ValueError(f"layout needs at least one vehicle, got {n}")
+    if kind == "line":
+        return [(0.0, size * i) for i in range(n)]
+    if kind == "circle":
+        return [(size * math.cos(2 * math.pi * i / n), size * math.sin(2 * math.pi * i / n))
+                for i in range(n)]
+    if kind == "grid":
+        cols = math.ceil(math.sqrt(n))
+        return [(size * (i // cols), size * (i % cols)) for i in range(n)]
+    if kind == "square":
+        h = size / 2.0
+        corners = [(h, -h), (h, h), (-h, h), (-h, -h)]
+        out = []
+        for i in range(n):
+            s = 4.0 * i / n
+            edge, frac = int(s) % 4, s - int(s)
+            (n0, e0), (n1, e1) = corners[edge], corners[(edge + 1) % 4]
+            out.append((n0 + frac * (n1 - n0), e0 + frac * (e1 - e0)))
+        return out
+    raise ValueError(f"layout {spec!r}: kind must be line, square, circle or grid")
+
+
+@dataclass(frozen=True)
+class FleetConfig:
+    """Everything a fleet needs; every field has a PX4-SITL-like default.
+
+    ``spawn_ne`` (north_m, east_m per vehicle) overrides ``layout``; ``params`` are PX4
+    parameter overrides applied to every vehicle; ``speed_factor`` may be ``math.inf``.
+    """
+
+    n_vehicles: int = 1
+    layout: str = "line:2"
+    spawn_ne: tuple[tuple[float, float], ...] | None = None
+    origin: GeoOrigin = DEFAULT_ORIGIN
+    ports: PortPlan = field(default_factory=PortPlan)
+    speed_factor: float = 1.0
+    seed: int = 0
+    physics: QuadrotorParams = field(default_factory=QuadrotorParams)
+    params: tuple[tuple[str, float], ...] = ()
+    signing_key: bytes | None = None
+    physics_rate_hz: float = 250.0
+
+    def __post_init__(self) -> None:
+        if not isinstance(self.n_vehicles, int) or not 1 <= self.n_vehicles <= 250:
+            raise ValueError(f"n_vehicles must be an int in [1, 250], got {self.n_vehicles!r}")
+        if not (self.speed_factor > 0.0):
+            raise ValueError(f"speed_factor must be > 0 (inf = unbounded), got {self.speed_factor}")
+        if not (math.isfinite(self.physics_rate_hz) and self.physics_rate_hz >= 250.0):
+            raise ValueError("physics_rate_hz must be >= 250 (RK4 at >= 250 Hz)")
+        if self.spawn_ne is not None and len(self.spawn_ne) != self.n_vehicles:
+            raise ValueError(f"spawn_ne must have {self.n_vehicles} (north, east) pairs")
+        if self.signing_key is not None and len(self.signing_key) != 32:
+            raise ValueError("signing_key must be 32 bytes")
+        layout_offsets(self.layout, self.n_vehicles)   # validates the spec
+
+
+class Fleet:
+    """``n`` mock PX4 vehicles stepped together; see the module docstring.
+
+    Constructing does no I/O; ``start()`` binds the sockets and runs the loop in a thread,
+    ``stop()`` ends it (also ``with Fleet(...)``). ``open()`` + ``tick()`` step it by hand.
+    """
+
+    def __init__(self, config: FleetConfig | None = None, *,
+                 wall_clock: Callable[[], float] = time.monotonic,
+                 unix_time: Callable[[], float] = time.time) -> None:
+        self.config = cfg = config if config is not None else FleetConfig()
+        n = cfg.n_vehicles
+        self.n = n
+        self.dt_s = 1.0 / cfg.physics_rate_hz
+        self._wall_clock = wall_clock
+        spawn = cfg.spawn_ne if cfg.spawn_ne is not None else layout_offsets(cfg.layout, n)
+        self.spawn_ned = np.array([[float(a), float(b), 0.0] for a, b in spawn])
+        if not np.all(np.isfinite(self.spawn_ned)):
+            raise ValueError("spawn_ne must be finite")
+        self.sim = QuadrotorSim(n, cfg.physics, seed=cfg.seed, dt_max_s=self.dt_s)
+        for i in range(n):
+            self.sim.reset(i, self.spawn_ned[i])
+        self.table = SetpointTable(n)
+        self.control = FlightControl(n)
+        p = cfg.physics
+        base = {"MPC_THR_HOVER": p.hover_thrust_norm, "SIH_MASS": p.mass_kg,
+                "SIH_KDV": p.linear_drag_n_s_per_m, "SIM_DELAY": p.input_delay_s,
+                "SIM_NOISE_P": p.noise_p_m, "SIM_NOISE_V": p.noise_v_mps,
+                "SIM_RATE_TAU": p.rate_time_constant_s, "SIM_THR_TAU": p.thrust_time_constant_s}
+        overrides = {**base, **dict(cfg.params)}
+        self.commanders = [Commander(i, self.table, overrides) for i in range(n)]
+        self.endpoints = [
+            VehicleEndpoint(c, cfg.ports, signing_key=cfg.signing_key, unix_time=unix_time,
+                            on_param_set=self._physics_setter(c.instance))
+            for c in self.commanders
+        ]
+        home_lat, home_lon, _ = cfg.origin.to_geodetic(self.spawn_ned)
+        self._home_lat = home_lat.tolist()
+        self._home_lon = home_lon.tolist()
+        self._home_alt = [cfg.origin.alt_m] * n
+        self._max_thrust = np.array([self.sim.params(i).max_thrust_n for i in range(n)])
+        self._selector: selectors.BaseSelector | None = None
+        self._thread: threading.Thread | None = None
+        self._stop = threading.Event()
+        self._frame: TelemetryFrame | None = None
+        self.error: BaseException | None = None
+
+    # ------------------------------------------------------------ lifecycle
+    def open(self) -> None:
+        """Bind every vehicle's UDP links (127.0.0.1 only)."""
+        if self._selector is not None:
+            return
+        opened = []
+        try:
+            for ep in self.endpoints:
+                ep.open()
+                opened.append(ep)
+        except OSError:
+            for ep in opened:
+                ep.close()
+            raise
+        self._selector = selectors.DefaultSelector()
+        for ep in self.endpoints:
+            for link in ep.links:
+                self._selector.register(link.sock, selectors.EVENT_READ, (ep, link))
+
+    def close(self) -> None:
+        if self._selector is not None:
+            self._selector.close()
+            self._selector = None
+        for ep in self.endpoints:
+            ep.close()
+
+    def start(self) -> Fleet:
+        """Open the links and run the loop in a background thread."""
+        self.open()
+        self._stop.clear()
+        self._thread = threading.Thread(target=self._run_guarded, name="sitl_mock", daemon=True)
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """Stop the loop thread and close every socket."""
+        self._stop.set()
+        if self._thread is not None:
+            self._thread.join(timeout=5.0)
+            self._thread = None
+        self.close()
+
+    def __enter__(self) -> Fleet:
+        return self.start()
+
+    def __exit__(self, *exc) -> None:
+        self.stop()
+
+    def urls(self) -> list[str]:
+        """Client connection URL of each vehicle (MAVSDK/pymavlink ``udpin://``)."""
+        return [self.config.ports.client_url(i) for i in range(self.n)]
+
+    @property
+    def t_s(self) -> float:
+        return self.sim.t_s
+
+    def _physics_setter(self, i: int) -> Callable[[str, float], None]:
+        def apply(name: str, value: float) -> None:
+            field_name = PHYSICS_PARAMS.get(name)
+            if field_name is not None:
+                self.sim.set_params(i, replace(self.sim.params(i), **{field_name: value}))
+                self._max_thrust[i] = self.sim.params(i).max_thrust_n
+        return apply
+
+    # ------------------------------------------------------------ loop
+    def _run_guarded(self) -> None:
+        try:
+            self.run(self._stop)
+        except BaseException as exc:   # surfaced to the owner through .error
+            self.error = exc
+            raise
+
+    def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
+        """Tick until ``stop`` is set (or ``duration_s`` of sim time passed), paced at
+        ``speed_factor`` × real time; if the CPU falls > 0.5 s behind, pacing restarts."""
+        speed = self.config.speed_factor
+        wall0, sim0 = self._wall_clock(), self.sim.t_s
+        end = math.inf if duration_s is None else sim0 + duration_s
+        while not stop.is_set() and self.sim.t_s < end - 1e-9:
+            self.tick()
+            if math.isinf(speed):
+                continue
+            ahead = (self.sim.t_s - sim0) / speed - (self._wall_clock() - wall0)
+            if ahead > 0.0:
+                stop.wait(ahead)
+            elif ahead < -0.5:
+                wall0, sim0 = self._wall_clock(), self.sim.t_s
+
+    def tick(self) -> None:
+        """One physics step of the whole fleet, with MAVLink I/O."""
+        sim, dt = self.sim, self.dt_s
+        self._frame = None
+        if self._selector is not None:
+            events = self._selector.select(0)
+            if events:
+                frame = self.frame()
+                for key, _ in events:
+                    ep, link = key.data
+                    for msg in link.receive():
+                        ep.handle(link, msg, frame)
+        t = sim.t_s
+        p_loc = sim.p_ned - self.spawn_ned
+        v = sim.v_ned
+        R = sim.R_ned_frd
+        yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0]).tolist()
+        on_ground = sim.on_ground.tolist()
+        thrust_frac = (sim.thrust_n / self._max_thrust).tolist()
+        p_list, v_list = p_loc.tolist(), v.tolist()
+        for i, c in enumerate(self.commanders):
+            c.update(t, dt, p_list[i], v_list[i], yaw[i], on_ground[i], thrust_frac[i])
+        omega_sp, thrust_sp = self.control.compute(self.table, p_loc, v, R, sim.on_ground, dt)
+        sim.step(dt, omega_sp, thrust_sp)
+        self._frame = None
+        t_new = sim.t_s
+        for ep in self.endpoints:
+            ep.emit(t_new, self.frame)
+
+    def frame(self) -> TelemetryFrame:
+        """Observed states of the fleet now, built once per tick on first use."""
+        if self._frame is not None:
+            return self._frame
+        obs = self.sim.observe_all()
+        rot = Rotation.from_matrix(obs.R_ned_frd)
+        q = rot.as_quat()[:, [3, 0, 1, 2]]
+        q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
+        euler = rot.as_euler("ZYX")[:, ::-1]
+        lat, lon, alt = self.config.origin.to_geodetic(obs.p_ned)
+        mag = np.einsum("nji,j->ni", obs.R_ned_frd, _MAG_NED_GAUSS)
+        self._frame = TelemetryFrame(
+            t_s=obs.t_s, p_ned=(obs.p_ned - self.spawn_ned).tolist(), v_ned=obs.v_ned.tolist(),
+            q_wxyz=q.tolist(), euler_rad=euler.tolist(), omega_frd=obs.omega_frd.tolist(),
+            accel_frd=obs.specific_force_frd.tolist(), mag_frd=mag.tolist(),
+            lat_deg=lat.tolist(), lon_deg=lon.tolist(), alt_m=alt.tolist(),
+            home_lat_deg=self._home_lat, home_lon_deg=self._home_lon, home_alt_m=self._home_alt,
+            thrust_frac=(obs.thrust_n / self._max_thrust).tolist(),
+        )
+        return self._frame
