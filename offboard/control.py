@@ -3,11 +3,15 @@
 Pure numpy, no I/O, local ENU world frame and FLU body frame (`offboard.frames` converts at
 the MAVLink boundary). Model of the outer loop (thesis eq. 5.1, ENU, gravity −g e3)::
 
-    ṗ = v,   m v̇ = −m g e3 + T R e3,   Ṙ = R ω^
+    ṗ = v,   m v̇ = −m g e3 + T R e3 − k_d v,   Ṙ = R ω^
 
 with R = R_enu_flu, thrust T ≥ 0 along b̂3 = R e3 and ω = omega_flu (body rates, the inputs
-PX4 accepts in OFFBOARD). This is the Lee–Leok–McClamroch geometric controller on SE(3)
-with the attitude loop closed at the kinematic (rate) level, as in Cichella's thesis ch. 5:
+PX4 accepts in OFFBOARD). The linear drag k_d is an optional extension (default 0, the
+thesis model): with k_d > 0 the term k_d v is added to F below and cancels the drag exactly,
+as PX4's SIH and the mock model it; the thesis law itself leaves an offset ≈ k_d‖v‖/(m k_p).
+
+This is the Lee–Leok–McClamroch geometric controller on SE(3) with the attitude loop closed
+at the kinematic (rate) level, as in Cichella's thesis ch. 5:
 
 Virtual target (2.13)/(2.14), `VirtualTarget`: the plan's curve p_d(·) is evaluated at the
 virtual time γ(t), so with ' = d/dγ::
@@ -16,12 +20,13 @@ virtual time γ(t), so with ' = d/dγ::
 
 Errors (5.3)/(5.4): e_p = p − p_d, e_v = v − ṗ_d.  Desired frame (5.5)::
 
-    F = m (−k_p σ_{s_p}(e_p) − k_v σ_{s_v}(e_v) + g e3 + p̈_d),   b̂3D = F / ‖F‖
+    F = m (−k_p σ_{s_p}(e_p) − k_v σ_{s_v}(e_v) + g e3 + p̈_d) + k_d v,   b̂3D = F / ‖F‖
     b̂2D = b̂3D × b̂1r / ‖b̂3D × b̂1r‖,   b̂1D = b̂2D × b̂3D,   R_c = [b̂1D b̂2D b̂3D]
 
 σ_s(x) = x min(1, s/‖x‖) is the vector saturation of Lemma 1: if ‖p̈_d‖ ≤ a_max and
 k_p s_p + k_v s_v < g − a_max then ‖F‖ ≥ m (g − a_max − k_p s_p − k_v s_v) > 0 and F·e3 > 0,
-so b̂3D is always defined and points up (`ControllerConfig.accel_margin_mps2` is that bound).
+so b̂3D is always defined and points up (`ControllerConfig.accel_margin_mps2` is that bound;
+with drag compensation the margin shrinks by k_d‖v‖/m).
 b̂1r comes from a heading policy (`offboard.yaw`). The gains k_p, k_v are per unit mass
 (1/s², 1/s) — "scaled by mass" — so the translational error dynamics do not depend on m.
 
@@ -33,8 +38,9 @@ e_R̃ = ½ (R̃ − R̃ᵀ)^∨ and ω_D the desired angular velocity (Ṙ_c = R
 
     ω_c = R̃ᵀ ω_D − 2 k_R e_R̃      ⇒   Ψ̇ = −2 k_R ‖e_R̃‖² = −2 k_R Ψ (2 − Ψ)
 
-ω_D is the analytic derivative of R_c: Ḟ = m (−k_p σ̇(e_p) − k_v σ̇(e_v) + p⃛_d) with
-ė_p = e_v and ė_v = −g e3 + (T/m) R e3 − p̈_d (the model, using the applied thrust), then
+ω_D is the analytic derivative of R_c: Ḟ = m (−k_p σ̇(e_p) − k_v σ̇(e_v) + p⃛_d) + k_d v̇ with
+ė_p = e_v, v̇ = −g e3 + (T/m) R e3 − (k_d/m) v (the model, using the applied thrust) and
+ė_v = v̇ − p̈_d, then
 ḃ3D = (Ḟ − b̂3D (b̂3D·Ḟ)) / ‖F‖, the same normalisation rule for b̂2D, ḃ1D = ḃ2D × b̂3D +
 b̂2D × ḃ3D, and ω_D = (b̂3D·ḃ2D, b̂1D·ḃ3D, b̂2D·ḃ1D) = (R_cᵀ Ṙ_c)^∨ (in the R_c frame).
 
@@ -157,6 +163,8 @@ class ControllerConfig:
     kR (1/s): attitude gain (thesis: 5). s_p (m), s_v (m/s): Lemma 1 saturation levels.
     max_rate_flu: per-axis body-rate limits, rad/s (default PX4 MC_ROLLRATE_MAX /
     MC_PITCHRATE_MAX 220°/s, MC_YAWRATE_MAX 200°/s). g_mps2: gravity.
+    drag_n_s_per_m: linear drag coefficient k_d to compensate (N·s/m; 0 = the thesis law;
+    PX4 SIH ``SIH_KDV``).
     """
 
     mass_kg: float
@@ -170,6 +178,7 @@ class ControllerConfig:
     max_rate_flu: tuple[float, float, float] = (
         math.radians(220.0), math.radians(220.0), math.radians(200.0))
     g_mps2: float = G_MPS2
+    drag_n_s_per_m: float = 0.0
 
     def __post_init__(self) -> None:
         for name in ("mass_kg", "kp", "kv", "kR", "s_p", "s_v", "g_mps2"):
@@ -177,6 +186,10 @@ class ControllerConfig:
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"ControllerConfig.{name} must be a finite number > 0, "
                                  f"got {value!r}")
+        k_d = self.drag_n_s_per_m
+        if not isinstance(k_d, (int, float)) or not math.isfinite(k_d) or k_d < 0:
+            raise ValueError(f"ControllerConfig.drag_n_s_per_m must be finite and >= 0, "
+                             f"got {k_d!r}")
         if not 0.0 < self.hover_thrust_norm < 1.0:
             raise ValueError("ControllerConfig.hover_thrust_norm (MPC_THR_HOVER) must be in "
                              f"(0, 1), got {self.hover_thrust_norm!r}")
@@ -227,7 +240,8 @@ class VirtualTarget:
     """The virtual target p_d(γ) of a vehicle's plan: joined Bernstein segments in ENU.
 
     ``segments`` must be contiguous in virtual time (each tf equals the next t0 within
-    1e-9 s). Before the first t0 / after the last tf the target rests at the end point.
+    1e-9 s). Before the first t0 / after the last tf the target rests at the end point
+    (the derivatives jump to zero there unless the plan starts and ends at rest).
     Each segment's value and first three derivatives are stored as one (12, N+1) matrix of
     same-degree coefficients (Remark 16), so one basis evaluation gives all four.
     """
@@ -278,9 +292,9 @@ class VirtualTarget:
             raise ValueError("gamma and its derivatives must be finite, got "
                              f"{(gamma, gamma_dot, gamma_ddot, gamma_dddot)!r}")
         z = np.zeros(3)
-        if gamma <= self.t_start:
+        if gamma < self.t_start:
             return TargetState(self._p_start.copy(), z, z, z)
-        if gamma >= self.t_end:
+        if gamma > self.t_end:
             return TargetState(self._p_end.copy(), z, z, z)
         k = bisect_right(self._t0, gamma) - 1
         tau = (gamma - self._t0[k]) / self._dt[k]
@@ -401,16 +415,20 @@ class VTController:
         # (5.3)/(5.4) errors; (5.5) desired thrust vector F with the Lemma 1 saturation.
         e_p = _lin(1.0, p, -1.0, p_d)
         e_v = _lin(1.0, v, -1.0, v_d)
+        k_d = c.drag_n_s_per_m
         F = _lin(m, a_d, -m, _lin(kp, _sat(e_p, c.s_p), kv, _sat(e_v, c.s_v)))
-        F = (F[0], F[1], F[2] + m * g)
+        F = (F[0] + k_d * v[0], F[1] + k_d * v[1], F[2] + m * g + k_d * v[2])
         # (5.11) thrust along the current b̂3, clamped to what the rotors can give.
         b3 = (R[0][2], R[1][2], R[2][2])
         thrust_n = min(max(_dot(F, b3), 0.0), self._t_max)
-        # Analytic Ḟ: ė_p = e_v, ė_v = −g e3 + (T/m) b̂3 − p̈_d (the model with the applied T).
-        e_v_dot = _lin(thrust_n / m, b3, -1.0, a_d)
-        e_v_dot = (e_v_dot[0], e_v_dot[1], e_v_dot[2] - g)
+        # Analytic Ḟ: ė_p = e_v, v̇ = −g e3 + (T/m) b̂3 − (k_d/m) v (the model with the
+        # applied T), ė_v = v̇ − p̈_d.
+        v_dot = _lin(thrust_n / m, b3, -k_d / m, v)
+        v_dot = (v_dot[0], v_dot[1], v_dot[2] - g)
+        e_v_dot = _lin(1.0, v_dot, -1.0, a_d)
         F_dot = _lin(m, j_d, -m, _lin(kp, _sat_dot(e_p, e_v, c.s_p),
                                       kv, _sat_dot(e_v, e_v_dot, c.s_v)))
+        F_dot = _lin(1.0, F_dot, k_d, v_dot)
         b3c, b3c_dot, n_F = _unit_and_rate(F, F_dot)
         if not n_F > 1e-9 * m:
             return self.hold(state, "desired thrust vector vanished (Lemma 1 bound exceeded)")

@@ -150,10 +150,11 @@ def policies():
 
 def omega_d_by_differences(ctl, p, v, R, t, target_at, h=1e-4):
     """(R_cᵀ Ṙ_c)^∨ by central differences of R_c along a motion consistent with the model
-    m v̇ = −m g e3 + T R e3 (R held: F and b̂1r do not depend on it, Ṙ does not enter ω_D)."""
+    m v̇ = −m g e3 + T R e3 − k_d v (R held: F and b̂1r do not depend on it, Ṙ does not enter
+    ω_D)."""
     c = ctl.config
     cmd = ctl.step(state(p, v, R=R, t=t), target_at(0.0))
-    v_dot = cmd.thrust_n / c.mass_kg * R[:, 2] - c.g_mps2 * E3
+    v_dot = (cmd.thrust_n * R[:, 2] - c.drag_n_s_per_m * v) / c.mass_kg - c.g_mps2 * E3
     R_pm = []
     for k in (1.0, -1.0):
         s = state(p + k * h * v + 0.5 * h * h * v_dot, v + k * h * v_dot, R=R, t=t + k * h)
@@ -162,12 +163,14 @@ def omega_d_by_differences(ctl, p, v, R, t, target_at, h=1e-4):
 
 
 @settings(max_examples=40, deadline=None)
-@given(st.integers(0, 2**31 - 1), st.sampled_from([0, 1, 2]), st.floats(0.05, 4.0))
-def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale):
+@given(st.integers(0, 2**31 - 1), st.sampled_from([0, 1, 2]), st.floats(0.05, 4.0),
+       st.sampled_from([0.0, 0.9]))
+def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale, drag):
     """ω_D from the jerk and the model (5.12) equals (R_cᵀ Ṙ_c)^∨ by central differences of R_c
-    — for every heading policy, inside and outside the Lemma 1 saturation balls."""
+    — for every heading policy, inside and outside the Lemma 1 saturation balls, with and
+    without drag compensation."""
     rng = np.random.default_rng(seed)
-    c = ControllerConfig(mass_kg=1.3, max_rate_flu=BIG_RATES)
+    c = ControllerConfig(mass_kg=1.3, max_rate_flu=BIG_RATES, drag_n_s_per_m=drag)
     ctl = VTController(c, policies()[policy_index])
     vt = VirtualTarget([random_curve(rng, scale=1.0)])
     t = float(rng.uniform(1.0, 5.0))
@@ -228,6 +231,20 @@ def test_lemma1_thrust_vector_points_up_for_any_error(e_p, e_v, a_frac, az, el):
     # F·e3 ≥ m (g − ‖p̈_d‖ − k_p s_p − k_v s_v), and with R = I the thrust (5.11) is F·e3
     lower = c.mass_kg * (c.g_mps2 - np.linalg.norm(target.a_enu) - c.kp * c.s_p - c.kv * c.s_v)
     assert cmd.thrust_n >= min(lower, c.max_thrust_n) - 1e-9
+
+
+def test_drag_compensation_cancels_linear_drag():
+    """With k_d set, F gains k_d v: a perfectly tracked target moving at constant velocity
+    needs thrust m g e3 + k_d v, i.e. the drag force is fed forward."""
+    c = ControllerConfig(mass_kg=1.0, drag_n_s_per_m=0.9)
+    v = np.array([1.0, -0.5, 0.2])
+    target = TargetState(np.zeros(3), v, np.zeros(3), np.zeros(3))
+    ctl = VTController(c, FixedHeading(0.0))
+    R_c = ctl.step(state(p=(0, 0, 0), v=v), target).R_enu_flu_c
+    cmd = ctl.step(state(p=(0, 0, 0), v=v, R=R_c), target)
+    f = c.mass_kg * c.g_mps2 * E3 + 0.9 * v
+    assert cmd.thrust_n == pytest.approx(np.linalg.norm(f))
+    np.testing.assert_allclose(R_c[:, 2], f / np.linalg.norm(f), atol=1e-12)
 
 
 def test_translational_gains_scale_with_mass():
@@ -325,6 +342,7 @@ def test_point_at_tracked_point_returning_nan_holds():
         (dict(mass_kg=1.0, thrust_model_factor=2.0), "thrust_model_factor"),
         (dict(mass_kg=1.0, s_p=3.0), "Lemma 1"),
         (dict(mass_kg=1.0, max_rate_flu=(1.0, 0.0, 1.0)), "max_rate_flu"),
+        (dict(mass_kg=1.0, drag_n_s_per_m=-0.1), "drag_n_s_per_m"),
     ],
 )
 def test_config_validation(kwargs, needle):

@@ -1,0 +1,242 @@
+"""Closed-loop flights of the VT law against `sitl_mock.dynamics` in-process (thesis ch. 5).
+
+The controller works in ENU/FLU and the mock in NED/FRD, like PX4: every cycle goes through
+`offboard.frames` both ways, so these flights also exercise the frame boundary. No sockets.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+import pytest
+
+from offboard import frames
+from offboard.control import ControllerConfig, VehicleState, VirtualTarget, VTController
+from offboard.yaw import FaceVelocity, FixedHeading, PointAt, YawPolicy
+from planner.bernstein import Bernstein
+from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
+
+
+@dataclass(frozen=True)
+class Flight:
+    """Per-cycle log: time t (s), true errors ‖e_p‖ (m), ‖e_v‖ (m/s), Ψ(R̃), heading error to
+    a tracked point (rad, NaN if none), and whether the command was a hold."""
+
+    t: np.ndarray
+    e_p: np.ndarray
+    e_v: np.ndarray
+    psi: np.ndarray
+    heading_err: np.ndarray
+    holds: int
+
+    def window(self, t_from: float, t_to: float = math.inf) -> np.ndarray:
+        return (self.t >= t_from) & (self.t <= t_to)
+
+
+def measured_state(s) -> VehicleState:
+    """A sitl_mock NED/FRD state → the controller's ENU/FLU VehicleState."""
+    return VehicleState(frames.ned_to_enu(s.p_ned), frames.ned_to_enu(s.v_ned),
+                        frames.R_enu_flu_from_R_ned_frd(s.R_ned_frd),
+                        frames.omega_frd_to_flu(s.omega_frd), s.t_s)
+
+
+def fly(sim: QuadrotorSim, ctl: VTController, vt: VirtualTarget, duration_s: float,
+        rate_hz: float, noisy: bool = False, look_at=None) -> Flight:
+    """Run the loop: observe → VehicleState (ENU) → step → rates FRD + thrust_norm → sim."""
+    dt = 1.0 / rate_hz
+    rows = []
+    holds = 0
+    for _ in range(int(round(duration_s * rate_hz))):
+        truth = measured_state(sim.state(0))
+        seen = measured_state(sim.observe(0)) if noisy else truth
+        target = vt.at(truth.t)
+        cmd = ctl.step(seen, target)
+        holds += cmd.hold
+        R_t = cmd.R_enu_flu_c.T @ truth.R_enu_flu
+        heading_err = math.nan
+        if look_at is not None:
+            los = look_at(truth.t)[0] - truth.p_enu
+            b1 = truth.R_enu_flu[:, 0]
+            heading_err = abs(math.remainder(math.atan2(los[1], los[0])
+                                             - math.atan2(b1[1], b1[0]), 2 * math.pi))
+        rows.append((truth.t, np.linalg.norm(truth.p_enu - target.p_enu),
+                     np.linalg.norm(truth.v_enu - target.v_enu),
+                     0.5 * (3.0 - np.trace(R_t)), heading_err))
+        sim.step(dt, frames.omega_flu_to_frd(cmd.omega_flu)[None, :], [cmd.thrust_norm])
+    log = np.array(rows)
+    return Flight(*log.T, holds=holds)
+
+
+def start_sim(params: QuadrotorParams, p_enu, yaw_enu: float, ideal: bool, seed: int = 0):
+    sim = QuadrotorSim(1, params, seed=seed, ideal_inner_loop=ideal)
+    sim.reset(0, frames.enu_to_ned(p_enu), frames.yaw_ned_from_yaw_enu(yaw_enu))
+    return sim
+
+
+def smooth_curve(rng: np.random.Generator, duration_s: float, N: int = 6) -> Bernstein:
+    """A random degree-N curve at 1.5–3.5 m altitude whose acceleration (hull bound, P2)
+    respects the Lemma 1 margin of the default gains."""
+    cpts = np.vstack([rng.uniform(-2.0, 2.0, (2, N + 1)), rng.uniform(1.5, 3.5, (1, N + 1))])
+    curve = Bernstein(cpts, 0.0, duration_s)
+    lo, hi = curve.diff(2).hull_bounds()
+    assert np.linalg.norm(np.maximum(abs(lo), abs(hi))) < ControllerConfig(1.0).accel_margin_mps2
+    return curve
+
+
+def decay_rate(t: np.ndarray, x: np.ndarray, hi: float, lo: float) -> float:
+    """Least-squares exponential rate λ of x ≈ C e^{−λ t} over the samples with lo < x < hi
+    after x first drops below hi."""
+    start = np.argmax(x < hi)
+    keep = (np.arange(len(x)) >= start) & (x > lo) & (x < hi)
+    assert keep.sum() > 20, "too few samples in the fitting window"
+    return -np.polyfit(t[keep], np.log(x[keep]), 1)[0]
+
+
+# --------------------------------------------------------------------------- ideal inner loop
+def test_ideal_inner_loop_errors_converge_exponentially():
+    """With ω and T applied exactly (the plant of eq. 5.1, no drag), e_p, e_v decay at the
+    rate of ë = −k_p e − k_v ė (slowest Re λ = k_v/2 for k_v² < 4 k_p) once the attitude has
+    converged, and Ψ(R̃) decays as Ψ̇ = −2 k_R Ψ (2 − Ψ) (rate → 4 k_R). Fitted rates must be
+    positive and the same across random trajectories, start offsets and headings."""
+    cfg = ControllerConfig(mass_kg=1.0)
+    params = QuadrotorParams(linear_drag_n_s_per_m=0.0)
+    rates_pv, rates_psi = [], []
+    for seed in range(4):
+        rng = np.random.default_rng(seed)
+        curve = smooth_curve(rng, 12.0)
+        start = curve(0.0) + rng.uniform(0.3, 0.8, 3) * rng.choice([-1, 1], 3)
+        yaw: YawPolicy = FaceVelocity() if seed % 2 else FixedHeading(rng.uniform(-3, 3))
+        sim = start_sim(params, start, rng.uniform(-math.pi, math.pi), ideal=True)
+        flight = fly(sim, VTController(cfg, yaw), VirtualTarget([curve]), 9.0, 250.0)
+        assert flight.holds == 0
+        w = flight.e_p + flight.e_v
+        rates_pv.append(decay_rate(flight.t, w, hi=0.1 * w.max(), lo=1e-4))
+        rates_psi.append(decay_rate(flight.t, flight.psi, hi=1e-2, lo=1e-8))
+        # converged to (numerically) zero, not just bounded
+        late = flight.window(8.0)
+        assert flight.e_p[late].max() < 1e-3 and flight.psi[late].max() < 1e-6
+    rates_pv, rates_psi = np.array(rates_pv), np.array(rates_psi)
+    expected_pv, expected_psi = cfg.kv / 2.0, 4.0 * cfg.kR
+    msg = f"fitted rates: e_p+e_v {rates_pv.round(3)}, Ψ {rates_psi.round(2)}"
+    assert np.all(rates_pv > 0) and np.all(rates_psi > 0), msg
+    assert rates_pv.max() / rates_pv.min() < 1.2, msg                 # stable across seeds
+    assert np.all(abs(rates_pv - expected_pv) < 0.2 * expected_pv), msg
+    assert np.all(rates_psi > 0.5 * expected_psi), msg
+
+
+# --------------------------------------------------------------------------- non-ideal loop
+@pytest.mark.parametrize("gust_std_mps", [0.0, 0.3], ids=["calm", "gusts"])
+def test_non_ideal_inner_loop_with_noise_and_delay_is_ultimately_bounded(gust_std_mps):
+    """Rate/thrust lags (50/30 ms), a 20 ms command delay and sensor noise at a 100 Hz control
+    rate, with the mock's drag compensated: errors shrink from the initial offset and stay
+    bounded (Lemma 3). With gusts the unmodelled gust drag k_d w adds a steady-state error of
+    order k_d ‖w‖ / (m k_p); the bound is that budget at 4σ of the gust speed. The measured
+    bounds are printed and reported in the assertion message."""
+    params = QuadrotorParams(input_delay_s=0.02, gust_std_mps=gust_std_mps, noise_p_m=0.01,
+                             noise_v_mps=0.03, noise_att_rad=0.005, noise_omega_radps=0.01)
+    cfg = ControllerConfig(mass_kg=params.mass_kg, drag_n_s_per_m=params.linear_drag_n_s_per_m)
+    budget_p = 0.05 + params.linear_drag_n_s_per_m * 4 * gust_std_mps / (cfg.mass_kg * cfg.kp)
+    for seed in range(2):
+        rng = np.random.default_rng(10 + seed)
+        curve = smooth_curve(rng, 16.0)
+        sim = start_sim(params, curve(0.0) + [1.0, -1.0, -0.5], 0.0, ideal=False, seed=seed)
+        flight = fly(sim, VTController(cfg, FixedHeading(0.3)), VirtualTarget([curve]), 16.0,
+                     100.0, noisy=True)
+        assert flight.holds == 0
+        middle, late = flight.window(5.0, 10.5), flight.window(10.5)
+        settled = flight.window(5.0)
+        bound_p, bound_v = flight.e_p[settled].max(), flight.e_v[settled].max()
+        msg = (f"seed {seed}: ultimate bounds ‖e_p‖ ≤ {bound_p:.3f} m (budget {budget_p:.3f}),"
+               f" ‖e_v‖ ≤ {bound_v:.3f} m/s, Ψ ≤ {flight.psi[settled].max():.2e}"
+               f" (initial ‖e_p‖ {flight.e_p[0]:.2f} m)")
+        print(msg)
+        assert bound_p < budget_p and bound_v < 2 * cfg.kp * budget_p, msg
+        assert bound_p < 0.25 * flight.e_p[0], msg
+        # bounded, not drifting: the late window is no worse than the middle one (+ budget)
+        assert flight.e_p[late].max() < flight.e_p[middle].max() + 0.5 * budget_p, msg
+
+
+# --------------------------------------------------------------------------- thesis §5.3
+@pytest.mark.parametrize("ideal", [True, False], ids=["ideal", "mock-inner-loop"])
+def test_thesis_5_3_point_at_ground_vehicle(ideal):
+    """§5.3: the UAS starts at (1, 0, 0.5) facing −x, follows its trajectory while pointing b̂1
+    at a ground vehicle moving at (0.4, 0.4, 0) m/s; errors reach a neighbourhood of zero by
+    t ≈ 8 s with the thesis gains kp = kv = 3, kR = 5."""
+    cfg = ControllerConfig(mass_kg=1.0)
+    ugv = PointAt.constant_velocity([3.0, 1.0, 0.0], [0.4, 0.4, 0.0])
+    # the UAS's trajectory: a climbing arc, approximated by a Bernstein polynomial (A.7)
+    curve = Bernstein.approximate(
+        lambda t: np.array([1.5 * math.cos(0.25 * t), 1.5 * math.sin(0.25 * t), 1.0 + 0.05 * t]),
+        12, 0.0, 20.0)
+    params = QuadrotorParams() if not ideal else QuadrotorParams(linear_drag_n_s_per_m=0.0)
+    sim = start_sim(params, [1.0, 0.0, 0.5], math.pi, ideal=ideal)
+    flight = fly(sim, VTController(cfg, ugv), VirtualTarget([curve]), 14.0, 100.0,
+                 look_at=ugv.track)
+    assert flight.holds == 0
+    after = flight.window(8.0)
+    e_p, e_v = flight.e_p[after].max(), flight.e_v[after].max()
+    psi, head = flight.psi[after].max(), np.degrees(flight.heading_err[after].max())
+    msg = (f"after 8 s: ‖e_p‖ ≤ {e_p:.4f} m, ‖e_v‖ ≤ {e_v:.4f} m/s, Ψ ≤ {psi:.2e}, "
+           f"heading error to the UGV ≤ {head:.2f}° (initially ‖e_p‖ = {flight.e_p[0]:.2f} m, "
+           f"{np.degrees(flight.heading_err[0]):.0f}°)")
+    assert flight.e_p[0] > 0.5 and np.degrees(flight.heading_err[0]) > 120, msg
+    if ideal:
+        assert e_p < 0.01 and e_v < 0.01 and psi < 1e-4 and head < 1.0, msg
+    else:
+        # the mock adds drag (0.9 N s/m) the law does not model: e_p ≈ k_d |v| / (m k_p)
+        drag_offset = params.linear_drag_n_s_per_m * 0.5 / (cfg.mass_kg * cfg.kp)
+        assert e_p < 1.5 * drag_offset + 0.02 and e_v < 0.1 and head < 5.0, msg
+
+
+# --------------------------------------------------------------------------- Bézier drawing
+def bezier_drawing(duration_per_segment_s: float) -> list[Bernstein]:
+    """A "3"-shaped pen drawing in the vertical plane y = 0: four cubic Bézier segments joined
+    with matching velocities (C¹ only: the acceleration jumps at the joins), starting and
+    ending at rest. Knot velocities V_k give the inner control points a + V_a T/3, b − V_b T/3."""
+    knots = np.array([[0.0, 0.0, 4.0], [2.0, 0.0, 3.5], [0.5, 0.0, 2.5], [2.0, 0.0, 1.5],
+                      [0.0, 0.0, 1.0]])
+    velocities = np.array([[0.0, 0.0, 0.0], [0.0, 0.0, -0.6], [0.0, 0.0, 0.0],
+                           [0.0, 0.0, -0.6], [0.0, 0.0, 0.0]])
+    T = duration_per_segment_s
+    segments = []
+    for k in range(4):
+        a, b = knots[k], knots[k + 1]
+        cpts = np.column_stack([a, a + velocities[k] * T / 3, b - velocities[k + 1] * T / 3, b])
+        segments.append(Bernstein(cpts, k * T, (k + 1) * T))
+    return segments
+
+
+@pytest.mark.parametrize("drag_compensation", [False, True], ids=["thesis-law", "drag-comp"])
+def test_bezier_drawing_is_tracked_with_bounded_error(drag_compensation):
+    """The law tracks the whole drawing — including the acceleration jumps at the joins — with
+    bounded error on the mock's non-ideal inner loop. The thesis law leaves the drag offset
+    k_d ‖v‖ / (m k_p); compensating the drag removes it."""
+    params = QuadrotorParams()
+    k_d = params.linear_drag_n_s_per_m if drag_compensation else 0.0
+    cfg = ControllerConfig(mass_kg=params.mass_kg, drag_n_s_per_m=k_d)
+    segments = bezier_drawing(3.0)
+    vt = VirtualTarget(segments)
+    v_max = jump = 0.0
+    for k, seg in enumerate(segments):   # Lemma 1 acceleration bound on every segment (P2)
+        lo, hi = seg.diff(2).hull_bounds()
+        assert np.linalg.norm(np.maximum(abs(lo), abs(hi))) < cfg.accel_margin_mps2
+        v_max = max(v_max, *np.linalg.norm(seg.diff()(np.linspace(seg.t0, seg.tf, 50)), axis=0))
+        if k:
+            prev = segments[k - 1]
+            np.testing.assert_allclose(seg.diff()(seg.t0), prev.diff()(seg.t0))
+            jump = max(jump, np.linalg.norm(seg.diff(2)(seg.t0) - prev.diff(2)(seg.t0)))
+    assert jump > 0.5   # the joins really are only C¹
+    sim = start_sim(params, segments[0](0.0), 0.0, ideal=False)
+    flight = fly(sim, VTController(cfg, FixedHeading(math.pi / 2)), vt, 16.0, 100.0)
+    assert flight.holds == 0
+    # error budget: the drag left uncompensated, plus the response of ë + k_v ė + k_p e = Δa
+    # to the acceleration jumps (peak ≈ Δa / k_p), plus 2 cm for the inner-loop lags
+    drag_offset = (params.linear_drag_n_s_per_m - k_d) * v_max / (cfg.mass_kg * cfg.kp)
+    bound = drag_offset + jump / cfg.kp + 0.02
+    msg = (f"max ‖e_p‖ {flight.e_p.max():.3f} m (bound {bound:.3f}), max ‖e_v‖ "
+           f"{flight.e_v.max():.3f} m/s, rms ‖e_p‖ {np.sqrt(np.mean(flight.e_p ** 2)):.3f} m")
+    print(msg)
+    assert flight.e_p.max() < bound and flight.e_v.max() < 0.3, msg
+    assert flight.e_p[flight.window(15.9)].max() < 0.02, msg   # settles at the end point
