@@ -314,7 +314,7 @@ class GammaTransport:
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
                 sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-                self._peers = [(address, port)]
+                self._peers = [sock.getsockname()]
             sock.setblocking(False)
         except OSError:
             sock.close()

@@ -1,0 +1,336 @@
+"""The GAMMA transport: wire format, resolution, counters, signing, multicast, real sockets."""
+
+import os
+import socket
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import common as mavlink2
+
+from coordination.coordinator import NetworkCoordinator
+from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState
+from coordination.simulate import CH6_GAMMA0
+from coordination.transport import (
+    SEQ_MODULO,
+    GammaCodec,
+    GammaMessage,
+    GammaTransport,
+    PacketError,
+    TransportStats,
+    signing_timestamp_from_unix,
+)
+
+KEY = bytes(range(32))
+WALL_S = 1.8e9  # injected Unix time: seeds the signing timestamps deterministically
+SIGN_TS = signing_timestamp_from_unix(WALL_S)
+
+
+class _Clock:
+    """Mission time that moves only when the test says so."""
+
+    def __init__(self, t: float = 0.0) -> None:
+        self.t = t
+
+    def now(self) -> float:
+        return self.t
+
+
+def _pair(clock, **kwargs):
+    """Two open transports (ids 1 and 2) on ephemeral loopback ports, peered."""
+    a = GammaTransport(1, clock.now, wall_time=lambda: WALL_S, **kwargs).open()
+    b = GammaTransport(2, clock.now, wall_time=lambda: WALL_S, **kwargs).open()
+    a.set_peers([b.address])
+    b.set_peers([a.address])
+    return a, b
+
+
+def _raw_sender():
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    return s
+
+
+# --- wire format ----------------------------------------------------------------------
+
+
+@settings(max_examples=200, deadline=None)
+@given(
+    vehicle=st.integers(1, 255),
+    mission=st.integers(0, 255),
+    seq=st.integers(0, SEQ_MODULO - 1),
+    t=st.floats(0.0, 1e6),
+    lead=st.floats(-10.0, 10.0),
+    gamma_dot=st.floats(-5.0, 5.0),
+)
+def test_roundtrip_keeps_every_field(vehicle, mission, seq, t, lead, gamma_dot):
+    msg = GammaMessage(vehicle, mission, seq, t, t + lead, gamma_dot)
+    out = GammaCodec(vehicle, mission).decode(GammaCodec(vehicle, mission).encode(msg))
+    assert (out.vehicle_id, out.mission_id, out.seq) == (vehicle, mission, seq)
+    assert out.t == pytest.approx(t, abs=0.5e-6)  # µs timestamp
+    # γ rides as float32 lead over the exact µs clock: error ≤ half an ulp of the lead
+    assert abs(out.gamma - msg.gamma) <= np.spacing(np.float32(abs(lead) + 1e-6)) + 1e-9
+    assert out.gamma_dot == pytest.approx(float(np.float32(gamma_dot)), rel=0, abs=0)
+
+
+@pytest.mark.parametrize("gamma", [10.0, 100.0, 1000.0, 10000.0])
+def test_gamma_resolution_does_not_degrade_with_mission_length(gamma):
+    """float32(γ) alone resolves 2⁻²⁴γ (61 µs at 1000 s); our encoding stays sub-µs."""
+    rng = np.random.default_rng(7)
+    codec = GammaCodec(3)
+    errors, naive = [], []
+    for g in gamma + rng.uniform(-1.0, 1.0, 200):
+        t = g - rng.uniform(-2.0, 2.0)  # coordinated: γ within a couple of s of the clock
+        out = codec.decode(codec.encode(GammaMessage(3, 0, 0, t, g, 1.0)))
+        errors.append(abs(out.gamma - g))
+        naive.append(abs(float(np.float32(g)) - g))
+    assert max(errors) <= 2.0 * 2.0**-24 + 1e-9  # |lead| ≤ 2 s → ≤ 1.2e-7 s
+    if gamma >= 1000.0:
+        assert max(naive) > 100 * max(errors)
+
+
+def test_frame_is_a_standard_debug_vect_any_mavlink_parser_reads():
+    frame = GammaCodec(7, mission_id=9).encode(GammaMessage(7, 9, 42, 12.5, 13.0, 0.98))
+    parser = mavlink2.MAVLink(None)
+    (m,) = parser.parse_buffer(frame)
+    assert m.get_type() == "DEBUG_VECT" and m.name == "GAMMA"
+    assert m.get_srcSystem() == 7 and m.time_usec == 12_500_000
+    assert m.x == pytest.approx(0.5) and m.y == pytest.approx(0.98)
+    assert m.z == 9 * SEQ_MODULO + 42
+    assert frame[0] == mavlink2.PROTOCOL_MARKER_V2
+
+
+def test_bad_messages_name_the_field():
+    with pytest.raises(ValueError, match="gamma"):
+        GammaMessage(1, 0, 0, 1.0, float("nan"), 1.0)
+    with pytest.raises(ValueError, match="vehicle_id"):
+        GammaMessage(0, 0, 0, 1.0, 1.0, 1.0)
+    with pytest.raises(ValueError, match="key"):
+        GammaCodec(1, key=b"short")
+    with pytest.raises(ValueError, match="t must"):
+        GammaMessage(1, 0, 0, -1.0, 1.0, 1.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(data=st.binary(max_size=80), signed=st.booleans())
+def test_arbitrary_bytes_are_classified_never_raised(data, signed):
+    clock = _Clock(1.0)
+    tr = GammaTransport(5, clock.now, key=KEY if signed else None).open()
+    try:
+        for datagram in (data, b"\xfd" + data, b"\xfe" + data):
+            assert tr.ingest(datagram) is None
+        st_ = tr.stats
+        ignored = sum(
+            getattr(st_, k)
+            for k in ("malformed", "unsigned", "forged", "other", "duplicate", "stale")
+        )
+        assert st_.received == 3 and st_.accepted == 0 and ignored + st_.wrong_mission == 3
+    finally:
+        tr.close()
+
+
+# --- counters over real sockets -------------------------------------------------------
+
+
+def test_each_kind_of_bad_packet_is_counted_and_ignored():
+    clock = _Clock(10.0)
+    a, b = _pair(clock, mission_id=4, timeout_s=0.5)
+    raw = _raw_sender()
+    try:
+        codec = GammaCodec(1, mission_id=4)
+        good = codec.encode(GammaMessage(1, 4, 100, 10.0, 10.2, 1.0))
+        older = codec.encode(GammaMessage(1, 4, 99, 10.0, 10.1, 1.0))
+        stale = codec.encode(GammaMessage(1, 4, 101, 8.0, 8.0, 1.0))
+        other_mission = GammaCodec(1, mission_id=5).encode(GammaMessage(1, 5, 102, 10.0, 9, 1))
+        mav = mavlink2.MAVLink(None, srcSystem=1, srcComponent=1)
+        heartbeat = mavlink2.MAVLink_heartbeat_message(2, 12, 0, 0, 3, 3).pack(mav)
+        corrupt = bytearray(good)
+        corrupt[14] ^= 0xFF  # payload byte: CRC no longer matches
+        own = GammaCodec(2, mission_id=4).encode(GammaMessage(2, 4, 0, 10.0, 10.0, 1.0))
+        for datagram in (
+            good,
+            good,
+            older,
+            stale,
+            other_mission,
+            heartbeat,
+            bytes(corrupt),
+            good[:-3],
+            os.urandom(30),
+            own,
+        ):
+            raw.sendto(datagram, b.address)
+        accepted = b.receive_all()
+        assert [m.seq for m in accepted] == [100]
+        s = b.stats
+        assert (s.duplicate, s.out_of_order, s.stale, s.wrong_mission) == (1, 1, 1, 1)
+        assert (s.other, s.own) == (1, 1)
+        assert s.malformed == 3
+        assert s.received == 10
+        nb = b.neighbours()[1]
+        assert nb.message.gamma == pytest.approx(10.2, abs=1e-6)
+        assert nb.message.predicted_gamma(10.5) == pytest.approx(10.7, abs=1e-6)
+    finally:
+        a.close(), b.close(), raw.close()
+
+
+def test_sequence_wraps_without_false_out_of_order():
+    clock = _Clock(1.0)
+    tr = GammaTransport(2, clock.now).open()
+    try:
+        codec = GammaCodec(1)
+        for seq in (SEQ_MODULO - 2, SEQ_MODULO - 1, 0, 1):
+            assert tr.ingest(codec.encode(GammaMessage(1, 0, seq, 1.0, 1.0, 1.0))) is not None
+        assert tr.stats.out_of_order == 0 and tr.stats.gaps == 0
+        tr.ingest(codec.encode(GammaMessage(1, 0, 5, 1.0, 1.0, 1.0)))
+        assert tr.stats.gaps == 3
+    finally:
+        tr.close()
+
+
+def test_silent_neighbour_expires_after_the_timeout():
+    clock = _Clock(0.0)
+    a, b = _pair(clock, timeout_s=0.3)
+    try:
+        a.send(0.0, 1.0)
+        assert set(b.poll()) == {1}
+        clock.t = 0.29
+        assert set(b.poll()) == {1}
+        clock.t = 0.31
+        assert b.poll() == {}
+        assert b.stats.expired == 1
+    finally:
+        a.close(), b.close()
+
+
+def test_stats_partition_received_datagrams():
+    names = set(TransportStats.__dataclass_fields__)
+    assert {"stale", "duplicate", "out_of_order", "wrong_mission", "malformed"} <= names
+    assert {"unsigned", "forged"} <= names
+
+
+# --- signing --------------------------------------------------------------------------
+
+
+def test_signed_link_rejects_unsigned_and_forged_frames():
+    clock = _Clock(1.0)
+    a, b = _pair(clock, key=KEY)
+    raw = _raw_sender()
+    try:
+        a.send(1.0, 1.0)
+        assert [m.vehicle_id for m in b.receive_all()] == [1]
+        unsigned = GammaCodec(1).encode(GammaMessage(1, 0, 50, 1.0, 1.0, 1.0))
+        future = SIGN_TS + 10**9  # forged frame claims a timestamp hours ahead
+        wrong_key = GammaCodec(1, key=bytes(32), signing_timestamp=future, link_id=1).encode(
+            GammaMessage(1, 0, 51, 1.0, 1.0, 1.0)
+        )
+        raw.sendto(unsigned, b.address)
+        raw.sendto(wrong_key, b.address)
+        assert b.receive_all() == []
+        assert (b.stats.unsigned, b.stats.forged) == (1, 1)
+        # the forged frame's far-future timestamp did not lock the real sender out
+        a.send(1.01, 1.0)
+        assert len(b.receive_all()) == 1
+    finally:
+        a.close(), b.close(), raw.close()
+
+
+def test_replayed_signed_frame_is_rejected():
+    clock = _Clock(1.0)
+    tr = GammaTransport(2, clock.now, key=KEY, wall_time=lambda: WALL_S).open()
+    try:
+        codec = GammaCodec(1, key=KEY, signing_timestamp=SIGN_TS)
+        frame = codec.encode(GammaMessage(1, 0, 0, 1.0, 1.0, 1.0))
+        assert tr.ingest(frame) is not None
+        assert tr.ingest(frame) is None  # same signing timestamp: a replay
+        assert tr.stats.forged == 1
+        stale_stream = GammaCodec(3, key=KEY, signing_timestamp=SIGN_TS - 10**8)  # 1000 s old
+        assert tr.ingest(stale_stream.encode(GammaMessage(3, 0, 0, 1.0, 1.0, 1.0))) is None
+        assert tr.stats.forged == 2
+    finally:
+        tr.close()
+
+
+def test_codec_without_key_accepts_signed_frames_from_the_fleet():
+    frame = GammaCodec(1, key=KEY).encode(GammaMessage(1, 0, 0, 1.0, 1.0, 1.0))
+    assert GammaCodec(2).decode(frame).vehicle_id == 1
+    with pytest.raises(PacketError) as info:
+        GammaCodec(2, key=KEY).decode(GammaCodec(1).encode(GammaMessage(1, 0, 0, 1, 1, 1)))
+    assert info.value.kind == "unsigned"
+
+
+# --- multicast ------------------------------------------------------------------------
+
+
+def test_multicast_group_on_loopback_reaches_every_member():
+    clock = _Clock(2.0)
+    group = f"239.255.{np.random.default_rng().integers(0, 255)}.{os.getpid() % 250 + 1}"
+    first = GammaTransport(1, clock.now, group=(group, 0)).open()
+    port = first.address[1]
+    members = [first] + [GammaTransport(k, clock.now, group=(group, port)).open() for k in (2, 3)]
+    try:
+        for k, m in enumerate(members):
+            m.send(2.0 + 0.1 * k, 1.0)
+        for k, m in enumerate(members, start=1):
+            assert set(m.poll()) == {1, 2, 3} - {k}
+            assert m.stats.own == 1
+    finally:
+        for m in members:
+            m.close()
+
+
+# --- the law through real sockets -----------------------------------------------------
+
+
+def test_eight_agents_over_udp_with_30_percent_drop_coordinate_and_survive_a_silent_peer():
+    """Chapter 6 initial γ, all-to-all unicast on loopback, 30 % of datagrams dropped at
+    each receiver; then vehicle 8 goes silent: the others drop it and stay coordinated."""
+    clock = _Clock(0.0)
+    law = CoordinationLaw(CoordinationGains(1.5, 3.6, 3.0))
+    transports = [
+        GammaTransport(k + 1, clock.now, mission_id=6, rx_drop_probability=0.3, seed=k).open()
+        for k in range(8)
+    ]
+    try:
+        for k, tr in enumerate(transports):
+            tr.set_peers([o.address for j, o in enumerate(transports) if j != k])
+        agents = [
+            NetworkCoordinator(law, tr, state0=CoordinationState.initial([g]))
+            for tr, g in zip(transports, CH6_GAMMA0, strict=True)
+        ]
+        dt = 0.01
+        history = []
+        for step in range(900):
+            clock.t = step * dt
+            active = agents if clock.t < 6.0 else agents[:7]
+            for agent in active:
+                agent.update(clock.t, dt)
+            history.append(
+                (
+                    clock.t,
+                    [a.state.gamma[0] for a in agents],
+                    [a.state.gamma_dot[0] for a in agents],
+                )
+            )
+        t = np.array([h[0] for h in history])
+        g = np.array([h[1] for h in history])
+        gd = np.array([h[2] for h in history])
+        coordinated = (np.ptp(g, axis=1) < 0.05) & (np.abs(gd - 1).max(axis=1) < 0.05)
+        t_c = t[np.flatnonzero(~coordinated[t < 6.0])[-1] + 1]
+        assert t_c < 4.0  # all-to-all without loss: < 3 s
+        # after vehicle 8 stops, the other seven drop it and keep agreeing
+        assert all(8 not in a.neighbour_ids for a in agents[:7])
+        assert all(
+            a.neighbour_ids == tuple(k for k in range(1, 8) if k != i + 1)
+            for i, a in enumerate(agents[:7])
+        )
+        late = t >= 6.0
+        assert np.ptp(g[late][:, :7], axis=1).max() < 0.05
+        assert np.abs(gd[late][:, :7] - 1.0).max() < 0.05
+        s = transports[0].stats
+        assert s.dropped_injected / s.received == pytest.approx(0.3, abs=0.03)
+        assert s.malformed == s.forged == s.unsigned == 0
+    finally:
+        for tr in transports:
+            tr.close()
