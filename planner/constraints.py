@@ -1,14 +1,18 @@
 """Whole-curve constraints as CasADi expressions of Bernstein coefficients (thesis ch. 3).
 
-Every builder returns a column of expressions `g` with the convention g >= 0. Each entry is
-a Bernstein coefficient of a polynomial h(t) (after an optional degree elevation, P4, and a
-fixed subdivision into K pieces, P3), so by the convex-hull property (P2) g >= 0 implies
-h(t) >= 0 for *every* t, not only at nodes. Products of polynomials use the product
-property (P5), derivatives the differentiation matrix (P6).
+Each constraint h(t) >= 0 is written in two parts:
 
-Curves are on the unit interval tau in [0, 1]; a time scale T (the duration, possibly a
-decision variable) enters as powers of T on the bound side, so nothing is divided by T.
-Inputs are CasADi SX/MX (or numpy) arrays of control points with shape (d, N+1).
+* a *core*: the Bernstein coefficients of h (or of the polynomials h is built from) as a
+  polynomial of the control points — products by the product property (P5), derivatives
+  by the differentiation matrix (P6). Cores are small SX expressions, mapped over vehicles
+  and pairs by the transcription;
+* a constant sparse *refinement* matrix: degree elevation (P4) and a fixed subdivision
+  into K pieces (P3) of the core's coefficients, which reduces the conservatism.
+
+Coefficients >= 0 after refinement imply h(t) >= 0 for *every* t by the convex-hull
+property (P2), not only at nodes. Curves live on tau in [0, 1]; the duration T enters as
+powers of T on the bound side, so nothing is divided by T. Control points: (d, N+1)
+arrays (CasADi SX/MX or numpy).
 """
 
 from __future__ import annotations
@@ -23,32 +27,42 @@ import scipy.sparse as sp
 from planner.bernstein_ops import derivative_matrix, elevation_matrix, product_matrix, split
 
 
-def sparse_dm(matrix: np.ndarray) -> ca.DM:
-    """A constant matrix as a sparse CasADi DM (zeros are structural, so SX products skip them)."""
-    m = np.where(np.abs(matrix) < 1e-15, 0.0, matrix)
-    return ca.DM(sp.csc_matrix(m))
+def sparse_dm(matrix) -> ca.DM:
+    """A constant (numpy or scipy.sparse) matrix as a sparse CasADi DM (zeros structural)."""
+    m = sp.csc_matrix(matrix)
+    m.data[np.abs(m.data) < 1e-15] = 0.0
+    m.eliminate_zeros()
+    return ca.DM(m)
+
+
+def segment_matrix(M: int, a: float, b: float) -> np.ndarray:
+    """(M+1, M+1) matrix: `c @ S` are the coefficients of the piece on [a, b] (P3)."""
+    _, right = split(np.eye(M + 1), a)
+    left, _ = split(right, (b - a) / (1.0 - a))
+    return left
+
+
+@lru_cache(maxsize=256)
+def piece_matrices(M: int, pieces: int) -> tuple[np.ndarray, ...]:
+    """`pieces` matrices (M+1, M+1): `c @ S[k]` = coefficients on [k/pieces, (k+1)/pieces]."""
+    return tuple(segment_matrix(M, k / pieces, (k + 1) / pieces) for k in range(pieces))
 
 
 @lru_cache(maxsize=512)
-def _refine_np(M: int, pieces: int, elevation: int, interior: bool) -> np.ndarray:
-    E = elevation_matrix(M, elevation)
-    Me = M + elevation
-    blocks = []
-    for k in range(pieces):
-        left = _segment_np(Me, k / pieces, (k + 1) / pieces)
-        blocks.append(left if k == pieces - 1 else left[:, :-1])  # shared end points once
-    R = E @ np.hstack(blocks)
-    return R[:, 1:-1] if interior else R
-
-
-@lru_cache(maxsize=512)
-def refine_matrix(M: int, pieces: int = 1, elevation: int = 0, interior: bool = False) -> ca.DM:
+def refine_matrix(M: int, pieces: int = 1, elevation: int = 0, interior: bool = False
+                  ) -> np.ndarray:
     """(M+1, m) matrix: `c @ R` are the coefficients of a degree-M polynomial after degree
-    elevation by `elevation` (P4) and subdivision into `pieces` equal pieces (P3), with
-    the coefficients shared by adjacent pieces listed once. `interior=True` drops the two
-    end coefficients (the values at tau = 0 and 1), for polynomials whose end values are
-    fixed by boundary conditions and checked separately."""
-    return sparse_dm(_refine_np(M, pieces, elevation, interior))
+    elevation by `elevation` (P4) and subdivision into `pieces` equal pieces (P3), the
+    coefficients shared by adjacent pieces listed once. `interior=True` drops the two end
+    coefficients (the values at tau = 0 and 1), for polynomials whose end values are fixed
+    by boundary conditions and checked separately. Every column is a convex combination."""
+    Me = M + elevation
+    blocks = [S if k == pieces - 1 else S[:, :-1]
+              for k, S in enumerate(piece_matrices(Me, pieces))]
+    R = elevation_matrix(M, elevation) @ np.hstack(blocks)
+    R = R[:, 1:-1] if interior else R
+    R.flags.writeable = False
+    return R
 
 
 @lru_cache(maxsize=256)
@@ -79,87 +93,56 @@ def squared_norm(Q):
     return ca.vec(Q.T @ Q).T @ _product(M, M)
 
 
-def _column(row):
-    return ca.vec(row)
+def speed_core(P):
+    """(1, 2N-1) coefficients of ||y'(tau)||^2; ||v(t)|| = ||y'|| / T (eq. 2.3 speed)."""
+    return squared_norm(P @ unit_derivative(P.shape[1] - 1, 1))
 
 
-def upper_norm(Q, bound_sq, pieces: int, elevation: int):
-    """Coefficients of bound_sq - ||q||^2 (>= 0 means ||q(tau)|| <= sqrt(bound_sq) for all tau).
-
-    Used for speed (Q = P D1, bound_sq = v_max^2 T^2) and acceleration
-    (Q = P D2, bound_sq = a_max^2 T^4) bounds, eq. 2.3 / 3.16.
-    """
-    h = squared_norm(Q)
-    M = h.shape[1] - 1
-    return _column(bound_sq - h @ refine_matrix(M, pieces, elevation))
+def accel_core(P):
+    """(1, 2N-3) coefficients of ||y''(tau)||^2; ||a(t)|| = ||y''|| / T^2 (eq. 2.3)."""
+    return squared_norm(P @ unit_derivative(P.shape[1] - 1, 2))
 
 
-def lower_norm(Q, bound_sq, pieces: int, elevation: int):
-    """Coefficients of ||q||^2 - bound_sq (>= 0 means ||q(tau)|| >= sqrt(bound_sq)): v_min."""
-    h = squared_norm(Q)
-    M = h.shape[1] - 1
-    return _column(h @ refine_matrix(M, pieces, elevation) - bound_sq)
-
-
-def obstacle_clearance(P, center: np.ndarray, clearance: float, pieces: int, elevation: int,
-                       interior: bool = True):
-    """Coefficients of ||y - c||^2 - R^2 for a sphere/circle of radius R = r + E around c
-    (thesis ch. 3 obstacle avoidance); P (d, N+1), center (d,)."""
-    rel = P - ca.DM(np.asarray(center, dtype=float).reshape(-1, 1)) @ ca.DM.ones(1, P.shape[1])
-    h = squared_norm(rel)
-    M = h.shape[1] - 1
-    return _column(h @ refine_matrix(M, pieces, elevation, interior) - clearance**2)
-
-
-def temporal_separation(Pa, Pb, distance: float, pieces: int, elevation: int,
-                        interior: bool = True):
-    """Coefficients of ||y_a(t) - y_b(t)||^2 - E^2 (eq. 2.4) for curves on the same interval."""
-    h = squared_norm(Pa - Pb)
-    M = h.shape[1] - 1
-    return _column(h @ refine_matrix(M, pieces, elevation, interior) - distance**2)
-
-
-@lru_cache(maxsize=256)
-def _piece_matrices(M: int, pieces: int) -> tuple[ca.DM, ...]:
-    return tuple(sparse_dm(_segment_np(M, k / pieces, (k + 1) / pieces)) for k in range(pieces))
-
-
-def _segment_np(M: int, a: float, b: float) -> np.ndarray:
-    """(M+1, M+1) matrix: `c @ S` are the coefficients of the piece on [a, b] (P3)."""
-    _, right = split(np.eye(M + 1), a)
-    left, _ = split(right, (b - a) / (1.0 - a))
-    return left
-
-
-def spatial_separation(Pa, Pb, distance: float, pieces: int,
-                       blocks: Sequence[tuple[int, int]]):
-    """Coefficients of the tensor-product polynomial g(s, u) = ||y_a(s) - y_b(u)||^2 - E^2
-    of bidegree (2N, 2N) (eq. 2.5) on the sub-squares `blocks` of a `pieces` x `pieces`
-    subdivision of [0, 1]^2 (P3 in each parameter): g >= 0 at every coefficient of a block
-    implies separation E for all (t_a, t_b) in it. g = ||y_a(s)||^2 + ||y_b(u)||^2
-    - 2 y_a(s).y_b(u); the cross term has bidegree (N, N) with coefficients Pa^T Pb and is
-    elevated to (2N, 2N) (P4). Pa, Pb: (d, N+1)."""
-    N = Pa.shape[1] - 1
-    if Pb.shape[1] - 1 != N:
-        raise ValueError("spatial_separation: Pa and Pb must have the same degree")
-    E = _elevate(N, N)
-    A = squared_norm(Pa)  # (1, 2N+1)
-    B = squared_norm(Pb)
-    ones = ca.DM.ones(1, 2 * N + 1)
-    G = A.T @ ones + ones.T @ B - 2.0 * (E.T @ (Pa.T @ Pb) @ E) - distance**2
-    S = _piece_matrices(2 * N, pieces)
-    return ca.vertcat(*(ca.vec(S[p].T @ G @ S[q]) for p, q in blocks))
-
-
-def turn_rate(P, omega_T, pieces: int, elevation: int):
-    """Coefficients of omega_max T s -+ c, with c = x'y'' - x''y' and s = x'^2 + y'^2
-    (tau-derivatives): both >= 0 imply |omega(t)| = |c| / (T s) <= omega_max (eq. 3.18) for
-    all t when s > 0. P (2, N+1); omega_T = omega_max * T."""
+def turn_core(P):
+    """Rows (s, c), each (1, 2N-1): s = x'^2 + y'^2 and c = x'y'' - x''y' (elevated by 1,
+    P4) for a planar curve P (2, N+1). The turn rate is omega = c / (T s) (eq. 3.18), so
+    omega_max T s - c >= 0 and omega_max T s + c >= 0 give |omega(t)| <= omega_max."""
     N = P.shape[1] - 1
     d1 = P @ unit_derivative(N, 1)
     d2 = P @ unit_derivative(N, 2)
     c = product_row(d1[0, :], d2[1, :]) - product_row(d2[0, :], d1[1, :])  # degree 2N-3
-    c = c @ _elevate(2 * N - 3, 1)
-    s = squared_norm(d1)  # degree 2N-2
-    R = refine_matrix(2 * N - 2, pieces, elevation)
-    return ca.vertcat(_column((omega_T * s - c) @ R), _column((omega_T * s + c) @ R))
+    return squared_norm(d1), c @ _elevate(2 * N - 3, 1)
+
+
+def obstacle_core(P, center: np.ndarray, clearance: float):
+    """(1, 2N+1) coefficients of ||y - c||^2 - R^2, R = obstacle radius + margin."""
+    rel = P - ca.DM(np.asarray(center, dtype=float).reshape(-1, 1)) @ ca.DM.ones(1, P.shape[1])
+    return squared_norm(rel) - clearance**2
+
+
+def temporal_core(Pa, Pb, distance: float):
+    """(1, 2N+1) coefficients of ||y_a(t) - y_b(t)||^2 - E^2 (eq. 2.4), same interval."""
+    return squared_norm(Pa - Pb) - distance**2
+
+
+def spatial_core(Pa, Pb, distance: float):
+    """(2N+1, 2N+1) coefficients of the tensor-product polynomial
+    g(s, u) = ||y_a(s) - y_b(u)||^2 - E^2 of bidegree (2N, 2N) (eq. 2.5):
+    g = ||y_a(s)||^2 + ||y_b(u)||^2 - 2 y_a(s).y_b(u), where the cross term has bidegree
+    (N, N) with coefficients Pa^T Pb, elevated to (2N, 2N) (P4). Pa, Pb: (d, N+1)."""
+    N = Pa.shape[1] - 1
+    if Pb.shape[1] - 1 != N:
+        raise ValueError("spatial_core: Pa and Pb must have the same degree")
+    E = _elevate(N, N)
+    ones = ca.DM.ones(1, 2 * N + 1)
+    return (squared_norm(Pa).T @ ones + ones.T @ squared_norm(Pb)
+            - 2.0 * (E.T @ (Pa.T @ Pb) @ E) - distance**2)
+
+
+def spatial_selector(N: int, pieces: int, blocks: Sequence[tuple[int, int]]) -> sp.csr_matrix:
+    """Sparse (len(blocks) (2N+1)^2, (2N+1)^2) matrix mapping vec(G) of `spatial_core`
+    (column-major) to the coefficients of G on the sub-squares `blocks` (p, q) of a
+    `pieces` x `pieces` grid (P3 in each parameter): vec(Sp^T G Sq) = (Sq^T kron Sp^T) vec(G).
+    g >= 0 on a block's coefficients implies separation for all (t_a, t_b) in it."""
+    S = piece_matrices(2 * N, pieces)
+    return sp.vstack([sp.csr_matrix(np.kron(S[q].T, S[p].T)) for p, q in blocks]).tocsr()

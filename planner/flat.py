@@ -14,6 +14,7 @@ travel so that symmetric crossings (swaps) do not start in a saddle; or a warm s
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Sequence
@@ -21,14 +22,21 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
+import scipy.sparse as sp
 
 from planner import constraints as cons
 from planner.bernstein import Bernstein
-from planner.bernstein_ops import approximation_coefficients
+from planner.bernstein_ops import approximation_coefficients, basis_matrix
+from planner.certify import DEFAULT_TOL, certify_curves
+from planner.constraints import sparse_dm
 from planner.mission import Mission
+from planner.plan import Plan
 
 #: progress(iteration, objective, constraint violation) called at every IPOPT iteration.
 Progress = Callable[[int, float, float], None]
+#: Separation constraints to impose: vehicle index pair (a < b) -> spatial sub-squares
+#: (p, q) of the `spatial_pieces` x `spatial_pieces` grid (empty for temporal separation).
+Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
 
 
 @dataclass(frozen=True)
@@ -196,8 +204,9 @@ class FlatProblem:
                                  f"vehicles[{min(a, b)}].{key}, closer than separation {E} m")
 
     # -- building ------------------------------------------------------------------------
-    def _vehicle_cpts(self, k: int, T):
-        """Symbolic (d, N+1) scaled control points of vehicle k and its free-variable block."""
+    def _vehicle_cpts(self, k: int, T, sym):
+        """Symbolic (d, N+1) scaled control points of vehicle k, its free-variable block
+        (a `sym` SX/MX matrix) and the number of fixed leading columns."""
         m, N = self.mission, self.mission.order
         v = m.vehicles[k]
         s, g = self._scale_point(v.start), self._scale_point(v.goal)
@@ -212,60 +221,111 @@ class FlatProblem:
         if n_free < 0:
             raise ValueError(f"mission: order: {N} too low for the boundary conditions of "
                              f"vehicles[{k}]")
-        free = ca.SX.sym(f"p{k}", m.dim, n_free)
+        free = sym.sym(f"p{k}", m.dim, n_free)
         P = ca.horzcat(*cols_head, free, *cols_tail)
         return P, free, len(cols_head)
 
-    def build(self, pairs: Sequence[tuple[int, int]]):
-        """Build the SX NLP for the given vehicle pairs; returns a dict used by `solve`."""
+    def _vehicle_core(self) -> tuple[ca.Function, list[str]]:
+        """SX Function P (d, N+1) -> the per-vehicle constraint cores (`planner.constraints`)
+        that this mission needs, and their names."""
         m, N = self.mission, self.mission.order
-        opt = m.solver
-        K, r = opt.subdivisions, opt.elevation
-        Tv = ca.SX.sym("T") if not self.fixed_T else ca.DM(1.0)
         lim = m.limits
-        Ts, L = self.Ts, self.L
-        v_max, v_min = lim.v_max * Ts / L, lim.v_min * Ts / L
-        a_max = lim.a_max * Ts**2 / L
-        D1, D2 = cons.unit_derivative(N, 1), cons.unit_derivative(N, 2) if N >= 2 else None
-        Ps, frees, heads, g = [], [], [], []
-        energy = 0
-        for k in range(len(m.vehicles)):
-            Tk = Tv + self.offsets[k] / Ts
-            P, free, head = self._vehicle_cpts(k, Tk)
+        P = ca.SX.sym("P", m.dim, N + 1)
+        outs = {"speed": cons.speed_core(P)}
+        if N >= 2 and (math.isfinite(lim.a_max) or m.cost.energy > 0.0):
+            outs["accel"] = cons.accel_core(P)
+        if m.dynamics.model == "unicycle" and math.isfinite(lim.omega_max):
+            outs["turn_s"], outs["turn_c"] = cons.turn_core(P)
+        obstacles = [cons.obstacle_core(P, self._scale_point(ob.center),
+                                        (ob.radius + m.obstacle_clearance) / self.L)
+                     for ob in m.obstacles if ob.radius + m.obstacle_clearance > 0.0]
+        if obstacles:
+            outs["obstacles"] = ca.horzcat(*obstacles)
+        return ca.Function("vehicle_core", [P], list(outs.values())), list(outs)
+
+    def _pair_core(self) -> ca.Function | None:
+        """SX Function (Pa, Pb) -> separation core: temporal (1, 2N+1) row or vec of the
+        spatial (2N+1, 2N+1) tensor-product coefficients."""
+        m, N = self.mission, self.mission.order
+        E = m.separation.distance / self.L
+        Pa, Pb = ca.SX.sym("Pa", m.dim, N + 1), ca.SX.sym("Pb", m.dim, N + 1)
+        if m.separation.kind == "temporal":
+            return ca.Function("temporal_core", [Pa, Pb], [cons.temporal_core(Pa, Pb, E)])
+        if m.separation.kind == "spatial":
+            return ca.Function("spatial_core", [Pa, Pb],
+                               [ca.vec(cons.spatial_core(Pa, Pb, E))])
+        return None
+
+    def build(self, selection: Selection):
+        """Build the NLP with separation constraints for the pairs (and, for spatial
+        separation, the (t_i, t_j) sub-squares) in `selection`. The graph is MX: SX cores
+        mapped over vehicles and pairs, then constant sparse refinement matrices, so the
+        building cost grows with the number of vehicles/pairs, not of expressions."""
+        m, N, opt = self.mission, self.mission.order, self.mission.solver
+        K, r = opt.subdivisions, opt.elevation
+        lim, Ts, L = m.limits, self.Ts, self.L
+        n = len(m.vehicles)
+        Tv = ca.MX.sym("T") if not self.fixed_T else ca.DM(1.0)
+        T_list = [Tv + self.offsets[k] / Ts for k in range(n)]
+        T_row = ca.horzcat(*T_list)  # (1, n) scaled durations
+        Ps, frees, heads = [], [], []
+        for k in range(n):
+            P, free, head = self._vehicle_cpts(k, T_list[k], ca.MX)
             Ps.append(P)
             frees.append(free)
             heads.append(head)
-            d1 = P @ D1
-            if math.isfinite(v_max):
-                g.append(cons.upper_norm(d1, (v_max * Tk) ** 2, K, r))
-            if v_min > 0.0:
-                g.append(cons.lower_norm(d1, (v_min * Tk) ** 2, K, r))
-            if D2 is not None and (math.isfinite(a_max) or m.cost.energy > 0.0):
-                d2 = P @ D2
-                if math.isfinite(a_max):
-                    g.append(cons.upper_norm(d2, (a_max * Tk**2) ** 2, K, r))
-                if m.cost.energy > 0.0:
-                    h = cons.squared_norm(d2)
-                    energy += ca.sum2(h) / h.shape[1] / Tk**3
-            if m.dynamics.model == "unicycle" and math.isfinite(lim.omega_max):
-                g.append(cons.turn_rate(P, lim.omega_max * Ts * Tk, K, r))
-            for ob in m.obstacles:
-                radius = (ob.radius + m.obstacle_clearance) / L
-                if radius > 0.0:
-                    g.append(cons.obstacle_clearance(P, self._scale_point(ob.center), radius,
-                                                     K, r))
-        E = m.separation.distance / L
-        for a, b in pairs:
+        F, names = self._vehicle_core()
+        res = F.map(n)(ca.horzcat(*Ps))
+        res = dict(zip(names, [res] if len(names) == 1 else res, strict=True))
+
+        def per_vehicle(h, length):  # mapped (1, length n) -> (length, n)
+            return ca.reshape(h, length, n)
+
+        def refined(h, length, interior=False):
+            R = sparse_dm(cons.refine_matrix(length - 1, K, r, interior))
+            return R.T @ per_vehicle(h, length)
+
+        def bound(row, rows):
+            return ca.DM.ones(rows, 1) @ row
+
+        g, energy = [], 0
+        v_max, v_min = lim.v_max * Ts / L, lim.v_min * Ts / L
+        a_max = lim.a_max * Ts**2 / L
+        V = refined(res["speed"], 2 * N - 1)
+        if math.isfinite(v_max):
+            g.append(ca.vec(bound((v_max * T_row) ** 2, V.shape[0]) - V))
+        if v_min > 0.0:
+            g.append(ca.vec(V - bound((v_min * T_row) ** 2, V.shape[0])))
+        if "accel" in res:
+            if math.isfinite(a_max):
+                A = refined(res["accel"], 2 * N - 3)
+                g.append(ca.vec(bound((a_max * T_row**2) ** 2, A.shape[0]) - A))
+            # int_0^1 ||y''||^2 dtau (P7) / T^3, summed over vehicles
+            energy = ca.sum2(ca.sum1(per_vehicle(res["accel"], 2 * N - 3))
+                             / (2 * N - 3) / T_row**3)
+        if "turn_s" in res:
+            S, C = refined(res["turn_s"], 2 * N - 1), refined(res["turn_c"], 2 * N - 1)
+            wT = bound(lim.omega_max * Ts * T_row, S.shape[0])
+            g += [ca.vec(wT * S - C), ca.vec(wT * S + C)]
+        if "obstacles" in res:
+            R = sparse_dm(cons.refine_matrix(2 * N, K, r, True))
+            g.append(ca.vec(R.T @ ca.reshape(res["obstacles"], 2 * N + 1, -1)))
+        G = self._pair_core()
+        pairs = sorted(selection)
+        if G is not None and pairs:
+            out = G.map(len(pairs))(ca.horzcat(*(Ps[a] for a, _ in pairs)),
+                                    ca.horzcat(*(Ps[b] for _, b in pairs)))
             if m.separation.kind == "temporal":
-                g.append(cons.temporal_separation(Ps[a], Ps[b], E, K, r))
-            elif m.separation.kind == "spatial":
-                g.append(cons.spatial_separation(Ps[a], Ps[b], E, K))
+                R = sparse_dm(cons.refine_matrix(2 * N, K, r, True))
+                g.append(ca.vec(R.T @ ca.reshape(out, 2 * N + 1, len(pairs))))
+            else:
+                sel = sp.block_diag([cons.spatial_selector(N, opt.spatial_pieces, selection[p])
+                                     for p in pairs])
+                g.append(sparse_dm(sel) @ ca.vec(out))
         x = ca.vertcat(*(ca.vec(f) for f in frees), *([Tv] if not self.fixed_T else []))
-        gg = ca.vertcat(*g) if g else ca.SX(0, 1)
         w_e = m.cost.energy * L**2 / Ts**4
         f = m.cost.time * (Tv if not self.fixed_T else 0) + w_e * energy
-        return {"x": x, "g": gg, "f": f, "frees": frees, "heads": heads, "P": Ps,
-                "pairs": tuple(pairs)}
+        return {"x": x, "g": ca.vertcat(*g), "f": f, "frees": frees, "heads": heads, "P": Ps}
 
     # -- solving -------------------------------------------------------------------------
     def _x0(self, built, guess: Sequence[np.ndarray], T_guess: float) -> np.ndarray:
@@ -278,13 +338,13 @@ class FlatProblem:
             parts.append([T_guess / self.Ts])
         return np.concatenate(parts) if parts else np.zeros(0)
 
-    def solve(self, pairs: Sequence[tuple[int, int]], guess: Sequence[np.ndarray] | None = None,
+    def solve(self, selection: Selection, guess: Sequence[np.ndarray] | None = None,
               t_guess: float | None = None, progress: Progress | None = None) -> FlatSolution:
         """Solve with IPOPT from `guess` (per-vehicle (d, N+1) ENU coefficients, default the
         bent straight line) and `t_guess` (s)."""
         m = self.mission
         t_build = time.perf_counter()
-        built = self.build(pairs)
+        built = self.build(selection)
         nx, ng = built["x"].shape[0], built["g"].shape[0]
         lbg, ubg = np.full(ng, 10.0 * m.solver.constr_tol), np.full(ng, np.inf)
         opts = {
@@ -319,7 +379,7 @@ class FlatProblem:
             status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
             iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
             build_time_s=build_time, n_variables=nx, n_constraints=ng,
-            objective=float(sol["f"]), n_pairs=len(pairs))
+            objective=float(sol["f"]), n_pairs=len(selection))
         del callback
         return FlatSolution(curves=curves, t_final=float(T), stats=stats)
 
@@ -333,3 +393,117 @@ class FlatProblem:
             tf = (T_val + self.offsets[k] / self.Ts) * self.Ts
             curves.append(Bernstein(cp, 0.0, float(tf)))
         return tuple(curves)
+
+
+def select_pairs(mission: Mission, curves: Sequence[np.ndarray]) -> Selection:
+    """The separation constraints that can matter near `curves` (per-vehicle (d, N+1) ENU
+    coefficients on a common interval): a pair (and a spatial sub-square) is kept when
+    its distance on these curves is below E (1 + prune_margin). Pruned constraints are
+    re-checked by certification after the solve (`plan_mission`)."""
+    kind, E = mission.separation.kind, mission.separation.distance
+    n = len(curves)
+    if kind == "none" or n < 2:
+        return {}
+    reach = E * (1.0 + mission.solver.prune_margin)
+    C = np.stack([np.asarray(c, dtype=float) for c in curves])  # (n, d, N+1)
+    N = C.shape[2] - 1
+    a_idx, b_idx = np.triu_indices(n, 1)
+    if kind == "temporal":
+        tau = np.linspace(0.0, 1.0, 8 * N + 1)
+        Y = C @ basis_matrix(N, tau).T  # (n, d, S)
+        dist = np.linalg.norm(Y[a_idx] - Y[b_idx], axis=1).min(axis=1)
+        return {(int(a), int(b)): () for a, b in zip(a_idx[dist < reach], b_idx[dist < reach],
+                                                       strict=True)}
+    K = mission.solver.spatial_pieces
+    pieces = np.stack([C @ S for S in cons.piece_matrices(N, K)], 1)
+    lo, hi = pieces.min(axis=3), pieces.max(axis=3)  # (n, K, d) boxes of the pieces' hulls
+    gap = np.maximum(0.0, np.maximum(lo[a_idx][:, :, None] - hi[b_idx][:, None],
+                                     lo[b_idx][:, None] - hi[a_idx][:, :, None]))
+    box_dist = np.linalg.norm(gap, axis=3)  # (pairs, K, K) lower bound of the hull distance
+    out: Selection = {}
+    for k, (a, b) in enumerate(zip(a_idx, b_idx, strict=True)):
+        blocks = tuple((int(p), int(q)) for p, q in zip(*np.nonzero(box_dist[k] < reach),
+                                                        strict=True))
+        if blocks:
+            out[(int(a), int(b))] = blocks
+    return out
+
+
+def _merge(a: Selection, b: Selection) -> Selection:
+    return {k: tuple(sorted(set(a.get(k, ())) | set(b.get(k, ())))) for k in a.keys() | b.keys()}
+
+
+def _failed_blocks(mission: Mission, curves: Sequence[Bernstein], failures) -> Selection:
+    """Selection entries for failed separation certificates: the pair, and for spatial
+    separation the 3 x 3 sub-squares around the certified argmin (t_i, t_j)."""
+    index = {v.id: k for k, v in enumerate(mission.vehicles)}
+    K = mission.solver.spatial_pieces
+    out: Selection = {}
+    for c in failures:
+        a, b = index[c.ids[0]], index[c.ids[1]]
+        if c.kind == "temporal":
+            out[(min(a, b), max(a, b))] = ()
+            continue
+        cells = [min(int(K * (t - curves[k].t0) / curves[k].duration), K - 1)
+                 for k, t in zip((a, b), c.t, strict=True)]
+        if a > b:
+            a, b, cells = b, a, cells[::-1]
+        out[(a, b)] = tuple((p, q) for p in range(cells[0] - 1, cells[0] + 2)
+                            for q in range(cells[1] - 1, cells[1] + 2)
+                            if 0 <= p < K and 0 <= q < K)
+    return out
+
+
+def _warm_guess(mission: Mission, warm: Sequence[Bernstein]) -> list[np.ndarray]:
+    if len(warm) != len(mission.vehicles):
+        raise ValueError(f"warm_start: {len(warm)} curves for {len(mission.vehicles)} vehicles")
+    out = []
+    for k, c in enumerate(warm):
+        if c.dim != mission.dim or c.degree > mission.order:
+            raise ValueError(f"warm_start: curve {k} has dim {c.dim} / degree {c.degree}; "
+                             f"mission needs dim {mission.dim}, degree <= {mission.order}")
+        out.append(c.elevate(mission.order - c.degree).cpts if c.degree < mission.order
+                   else c.cpts)
+    return out
+
+
+def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
+                 progress: Progress | None = None, tol: float = DEFAULT_TOL) -> Plan:
+    """Solve Problem 7 for `mission` and certify the result (see `planner.certify`).
+
+    Separation constraints start with the pairs that can matter near the initial guess
+    (`select_pairs`); after each solve the plan is certified on all pairs and pruned pairs
+    found violated are added, then the problem is re-solved warm-started, for at most
+    `solver.max_rounds` rounds. `warm_start`: a previous plan (degree <= order; elevated,
+    P4). The returned plan carries solver stats and certificates; check `plan.certified`.
+    """
+    problem = FlatProblem(mission)
+    if warm_start is not None:
+        guess = _warm_guess(mission, warm_start.curves)
+        t_guess = warm_start.t_final if mission.timing.kind != "fixed" else None
+    else:
+        guess, t_guess = straight_line_guess(mission), None
+    selection = select_pairs(mission, guess)
+    total_build = total_solve = total_cert = 0.0
+    iterations = rounds = 0
+    while rounds < mission.solver.max_rounds:
+        rounds += 1
+        sol = problem.solve(selection, guess, t_guess, progress)
+        total_build += sol.stats.build_time_s
+        total_solve += sol.stats.solve_time_s
+        iterations += sol.stats.iterations
+        t0 = time.perf_counter()
+        certs = certify_curves(mission, sol.curves, tol=tol)
+        total_cert += time.perf_counter() - t0
+        failed = [c for c in certs if not c.ok and c.kind in ("temporal", "spatial")]
+        if not failed or not sol.stats.success:
+            break
+        grown = _merge(_merge(selection, select_pairs(mission, [c.cpts for c in sol.curves])),
+                       _failed_blocks(mission, sol.curves, failed))
+        if grown == selection:
+            break
+        selection, guess, t_guess = grown, [c.cpts for c in sol.curves], sol.t_final
+    stats = dataclasses.replace(sol.stats, build_time_s=total_build, solve_time_s=total_solve,
+                                iterations=iterations, rounds=rounds)
+    return Plan(mission=mission, curves=sol.curves, t_final=sol.t_final, certificates=certs,
+                solver=stats.to_dict(), certify_time_s=total_cert)

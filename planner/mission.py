@@ -46,7 +46,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "constr_tol": 1e-7,  # IPOPT constraint violation tolerance
         "subdivisions": 2,  # pieces each constraint polynomial is split into (less conservative)
         "elevation": 0,  # extra degree elevation of constraint polynomials
-        "prune_margin": 3.0,  # pair constraints kept if guess distance < E * prune_margin + sweep
+        "spatial_pieces": 8,  # pieces per parameter of the spatial (t_i, t_j) subdivision
+        "max_rounds": 4,  # solve-certify rounds adding pair constraints that were pruned
+        "prune_margin": 0.5,  # separation constraints kept where the guess is < E (1 + this) apart
         "t_guess": None,  # initial guess of t_f (s); None: straight line at the speed bound
         "verbose": False,  # print IPOPT's own log
     },
@@ -189,6 +191,8 @@ class SolverOptions:
     constr_tol: float
     subdivisions: int
     elevation: int
+    spatial_pieces: int
+    max_rounds: int
     prune_margin: float
     t_guess: float | None
     verbose: bool
@@ -280,6 +284,8 @@ def _solver(raw: Mapping) -> SolverOptions:
         constr_tol=_num(s["constr_tol"], "solver.constr_tol", lo=0.0, strict=True),
         subdivisions=_int(s["subdivisions"], "solver.subdivisions", 1),
         elevation=_int(s["elevation"], "solver.elevation", 0),
+        spatial_pieces=_int(s["spatial_pieces"], "solver.spatial_pieces", 1),
+        max_rounds=_int(s["max_rounds"], "solver.max_rounds", 1),
         prune_margin=_num(s["prune_margin"], "solver.prune_margin", lo=0.0),
         t_guess=None if t_guess is None else _num(t_guess, "solver.t_guess", lo=0.0, strict=True),
         verbose=s["verbose"],
