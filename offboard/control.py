@@ -369,14 +369,15 @@ def _level(R_enu_flu: Array) -> Array:
 class VTController:
     """The VT tracking law (5.11)/(5.12) for one vehicle; `step` is the per-cycle call.
 
-    ``error_count`` counts hold commands caused by non-finite values and ``last_error``
-    says why; ``yaw`` is the heading policy (default: face the target's velocity).
+    ``error_count`` counts hold commands (non-finite values, or a desired frame that is
+    undefined) and ``last_error`` says why; ``yaw`` is the heading policy (default: face the
+    target's velocity).
     """
 
     config: ControllerConfig
     yaw: YawPolicy = field(default_factory=FaceVelocity)
-    error_count: int = 0
-    last_error: str | None = None
+    error_count: int = field(default=0, init=False)
+    last_error: str | None = field(default=None, init=False)
 
     def __post_init__(self) -> None:
         if not isinstance(self.config, ControllerConfig):

@@ -120,6 +120,7 @@ def test_ideal_inner_loop_errors_converge_exponentially():
     rates_pv, rates_psi = np.array(rates_pv), np.array(rates_psi)
     expected_pv, expected_psi = cfg.kv / 2.0, 4.0 * cfg.kR
     msg = f"fitted rates: e_p+e_v {rates_pv.round(3)}, Ψ {rates_psi.round(2)}"
+    print(msg, f"(theory: {expected_pv}, {expected_psi})")
     assert np.all(rates_pv > 0) and np.all(rates_psi > 0), msg
     assert rates_pv.max() / rates_pv.min() < 1.2, msg                 # stable across seeds
     assert np.all(abs(rates_pv - expected_pv) < 0.2 * expected_pv), msg
@@ -181,6 +182,7 @@ def test_thesis_5_3_point_at_ground_vehicle(ideal):
     msg = (f"after 8 s: ‖e_p‖ ≤ {e_p:.4f} m, ‖e_v‖ ≤ {e_v:.4f} m/s, Ψ ≤ {psi:.2e}, "
            f"heading error to the UGV ≤ {head:.2f}° (initially ‖e_p‖ = {flight.e_p[0]:.2f} m, "
            f"{np.degrees(flight.heading_err[0]):.0f}°)")
+    print(msg)
     assert flight.e_p[0] > 0.5 and np.degrees(flight.heading_err[0]) > 120, msg
     if ideal:
         assert e_p < 0.01 and e_v < 0.01 and psi < 1e-4 and head < 1.0, msg
