@@ -253,7 +253,7 @@ class VirtualTarget:
         self._t0: list[float] = []
         self._dt: list[float] = []
         self._stack: list[Array] = []
-        self._degree: list[int] = []
+        self._basis: list[tuple[Array, Array, Array]] = []
         for k, seg in enumerate(segments):
             cpts = np.asarray(seg.cpts, dtype=float)
             if cpts.ndim != 2 or cpts.shape[0] != 3 or not np.all(np.isfinite(cpts)):
@@ -273,7 +273,9 @@ class VirtualTarget:
             self._t0.append(t0)
             self._dt.append(tf - t0)
             self._stack.append(np.vstack(rows))
-            self._degree.append(N)
+            j = np.arange(N + 1, dtype=float)
+            self._basis.append((np.array([ops.binom(N, i) for i in range(N + 1)], dtype=float),
+                                j, N - j))
         self.t_start = self._t0[0]
         self.t_end = self._t0[-1] + self._dt[-1]
         self._p_start = self._stack[0][0:3, 0].copy()
@@ -298,7 +300,8 @@ class VirtualTarget:
             return TargetState(self._p_end.copy(), z, z, z)
         k = bisect_right(self._t0, gamma) - 1
         tau = (gamma - self._t0[k]) / self._dt[k]
-        d = self._stack[k] @ ops.basis_matrix(self._degree[k], tau)[0]
+        binom, j, n_j = self._basis[k]   # B_{j,N}(τ) = C(N,j) τ^j (1−τ)^(N−j) (A.2)
+        d = self._stack[k] @ (binom * tau**j * (1.0 - tau) ** n_j)
         d1, d2, d3 = d[3:6], d[6:9], d[9:12]
         return TargetState(
             d[0:3],
