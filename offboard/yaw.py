@@ -3,7 +3,7 @@
 The desired frame R_c of thesis eq. (5.5) takes its thrust axis b̂3D from the translational
 law and its heading from a reference direction b̂1r (ENU, unit) that must not be parallel to
 b̂3D; the law needs b̂1r's time derivative too, for ω_D (no finite differences). Every
-policy returns ``(b1r_enu (3,), b1r_dot_enu (3,))``. Policies are stateless; when their
+policy returns ``(b1r_enu, b1r_dot_enu)`` as 3-tuples of floats. Policies are stateless; when their
 geometric reference degenerates (speed or distance below a threshold) they fall back to the
 vehicle's current body x axis with zero derivative, i.e. they stop commanding yaw.
 
