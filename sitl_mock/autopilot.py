@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import math
 import struct
+from collections import deque
 from collections.abc import Iterator
 from dataclasses import dataclass
 from enum import IntEnum
@@ -238,11 +239,14 @@ _INTEG_MAX = 0.5 * G_MPS2                      # integrator clamp, m/s²
 
 
 def _rotation_from_b3_yaw(b3: NDArray, yaw: NDArray) -> NDArray:
-    """R_ned_frd (n, 3, 3) whose body z is ``b3`` (n, 3, unit) and heading is ``yaw`` (n,)."""
-    x_c = np.stack([np.cos(yaw), np.sin(yaw), np.zeros_like(yaw)], axis=-1)
-    b2 = np.cross(b3, x_c)
-    b2 /= np.linalg.norm(b2, axis=-1, keepdims=True)
-    b1 = np.cross(b2, b3)
+    """R_ned_frd (n, 3, 3) whose body z is ``b3`` (n, 3, unit) and heading is ``yaw`` (n,):
+    b2 = b3 × x_c / ‖·‖ with x_c = (cos ψ, sin ψ, 0), b1 = b2 × b3."""
+    c, s = np.cos(yaw), np.sin(yaw)
+    x, y, z = b3[:, 0], b3[:, 1], b3[:, 2]
+    b2 = np.stack([-z * s, z * c, x * s - y * c], axis=-1)
+    b2 /= np.sqrt(np.einsum("ni,ni->n", b2, b2))[:, None]
+    b1 = np.stack([b2[:, 1] * z - b2[:, 2] * y, b2[:, 2] * x - b2[:, 0] * z,
+                   b2[:, 0] * y - b2[:, 1] * x], axis=-1)
     return np.stack([b1, b2, b3], axis=-1)
 
 
@@ -260,34 +264,54 @@ class FlightControl:
     e_R = ½ (R_dᵀR − RᵀR_d)^∨ (the geometric error of thesis eq. 5.11).
     """
 
-    def __init__(self, n: int) -> None:
+    def __init__(self, n: int, decimation: int = 5) -> None:
+        if decimation < 1:
+            raise ValueError(f"decimation must be >= 1, got {decimation}")
         self.n = n
+        self.decimation = decimation
         self._integ = np.zeros((n, 3))
+        self._count = 0
+        self._kind = np.full(n, -1)
+        self._omega_hold = np.zeros((n, 3))
+        self._thrust_hold = np.zeros(n)
 
     def compute(self, table: SetpointTable, p_ned, v_ned, R_ned_frd, on_ground, dt_s: float):
+        """Commands for every vehicle; position/attitude rows are recomputed every
+        ``decimation`` calls (PX4 runs mc_pos_control at ≈ 50 Hz) or when a row's kind
+        changes, and held in between; RATES rows pass straight through."""
         kind = table.kind
-        omega = np.zeros((self.n, 3))
-        thrust = np.zeros(self.n)
         rates = kind == SetpointKind.RATES
-        omega[rates] = table.omega_frd[rates]
-        thrust[rates] = table.thrust_norm[rates]
         pos = kind == SetpointKind.POSITION
         att = kind == SetpointKind.ATTITUDE
-        self._integ[~pos] = 0.0
-        if pos.any() or att.any():
-            R_des = np.tile(np.eye(3), (self.n, 1, 1))
-            if att.any():
-                R_des[att] = _rotation_from_q_wxyz(table.q_wxyz[att])
-                thrust[att] = table.thrust_norm[att]
-            if pos.any():
-                R_des[pos], thrust[pos] = self._position(table, pos, p_ned, v_ned, R_ned_frd,
-                                                         on_ground, dt_s)
-            sel = pos | att
-            R, Rd = R_ned_frd[sel], R_des[sel]
-            S = np.swapaxes(Rd, 1, 2) @ R - np.swapaxes(R, 1, 2) @ Rd
-            e_R = 0.5 * np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], axis=-1)
-            omega[sel] = -_KP_ATT * e_R
+        if self._count % self.decimation == 0 or not np.array_equal(kind, self._kind):
+            self._count = 0
+            self._kind = kind.copy()
+            self._integ[~pos] = 0.0
+            self._omega_hold[:] = 0.0
+            self._thrust_hold[:] = 0.0
+            if pos.any() or att.any():
+                self._slow(table, pos, att, p_ned, v_ned, R_ned_frd, on_ground,
+                           dt_s * self.decimation)
+        self._count += 1
+        omega = self._omega_hold.copy()
+        thrust = self._thrust_hold.copy()
+        omega[rates] = table.omega_frd[rates]
+        thrust[rates] = table.thrust_norm[rates]
         return omega, np.clip(thrust, 0.0, 1.0)
+
+    def _slow(self, table, pos, att, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
+        R_des = np.tile(np.eye(3), (self.n, 1, 1))
+        if att.any():
+            R_des[att] = _rotation_from_q_wxyz(table.q_wxyz[att])
+            self._thrust_hold[att] = table.thrust_norm[att]
+        if pos.any():
+            R_des[pos], self._thrust_hold[pos] = self._position(
+                table, pos, p_ned, v_ned, R_ned_frd, on_ground, dt_s)
+        sel = pos | att
+        R, Rd = R_ned_frd[sel], R_des[sel]
+        S = np.swapaxes(Rd, 1, 2) @ R - np.swapaxes(R, 1, 2) @ Rd
+        e_R = 0.5 * np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], axis=-1)
+        self._omega_hold[sel] = -_KP_ATT * e_R
 
     def _position(self, table, sel, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
         p_sp, v_ff = table.p_ned[sel], table.v_ned[sel]
@@ -308,7 +332,7 @@ class FlightControl:
         f_xy = np.linalg.norm(f[:, :2], axis=-1, keepdims=True)
         f_xy_max = -f[:, 2:3] * math.tan(_TILT_MAX)
         f[:, :2] *= np.minimum(1.0, f_xy_max / np.maximum(f_xy, 1e-9))
-        b3 = -f / np.linalg.norm(f, axis=-1, keepdims=True)
+        b3 = -f / np.sqrt(np.einsum("ni,ni->n", f, f))[:, None]
         R_des = _rotation_from_b3_yaw(b3, table.yaw_rad[sel])
         hover = table.hover_thrust_norm[sel]
         thrust = hover * np.einsum("ni,ni->n", -f, R_ned_frd[sel][:, :, 2]) / G_MPS2
@@ -360,6 +384,8 @@ class Commander:
         self.failsafe = False
         self.landed = True
         self._texts: list[StatusText] = []
+        self.status_history: deque[StatusText] = deque(maxlen=64)
+        """The most recent STATUSTEXTs, for inspection (sending drains ``pop_status_texts``)."""
         self._t_s = 0.0
         self._armed_at = 0.0
         self._landed_at = 0.0
@@ -442,6 +468,7 @@ class Commander:
 
     def _say(self, severity: int, text: str) -> None:
         self._texts.append(StatusText(severity, text))
+        self.status_history.append(self._texts[-1])
 
     # ------------------------------------------------------------ parameters
     def set_param(self, name: str, value: float) -> float:

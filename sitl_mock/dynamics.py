@@ -248,6 +248,8 @@ class QuadrotorSim:
         self._hat = np.zeros((n, 3, 3))
         self._hat_flat = self._hat.reshape(n, 9)
         self._has_gusts = False
+        self._noise = np.zeros((n, 4))
+        self._has_noise = False
         self._max_thrust = np.zeros(n)
         self._thr_fac = np.zeros(n)
         self._params = list(plist)
@@ -284,6 +286,8 @@ class QuadrotorSim:
         self._thr_fac[i] = p.thrust_model_factor
         self._drag_per_kg[i] = p.linear_drag_n_s_per_m / p.mass_kg
         self._has_gusts = bool(np.any(self._gust_std > 0.0))
+        self._noise[i] = (p.noise_p_m, p.noise_v_mps, p.noise_att_rad, p.noise_omega_radps)
+        self._has_noise = bool(self._noise.any())
 
     def _resize_history(self) -> None:
         length = int(self._delay_steps.max()) + 1
@@ -450,19 +454,19 @@ class QuadrotorSim:
 
     def observe_all(self) -> FleetObservation:
         """Every vehicle's state with the Gaussian sensor noise of its parameters."""
-        rng, n = self._noise_rng, self.n
-        sp = np.array([[p.noise_p_m, p.noise_v_mps, p.noise_att_rad, p.noise_omega_radps]
-                       for p in self._params])
-        R = self.R_ned_frd
-        if sp[:, 2].any():
-            dR = Rotation.from_rotvec(sp[:, 2:3] * rng.standard_normal((n, 3))).as_matrix()
-            R = R @ dR
+        rng, n, sp = self._noise_rng, self.n, self._noise
+        p, v, R, w = self.p_ned.copy(), self.v_ned.copy(), self.R_ned_frd.copy(), self.omega_frd
+        if self._has_noise:
+            p += sp[:, 0:1] * rng.standard_normal((n, 3))
+            v += sp[:, 1:2] * rng.standard_normal((n, 3))
+            R = R @ Rotation.from_rotvec(sp[:, 2:3] * rng.standard_normal((n, 3))).as_matrix()
+            w = w + sp[:, 3:4] * rng.standard_normal((n, 3))
         return FleetObservation(
             t_s=self.t_s,
-            p_ned=self.p_ned + sp[:, 0:1] * rng.standard_normal((n, 3)),
-            v_ned=self.v_ned + sp[:, 1:2] * rng.standard_normal((n, 3)),
-            R_ned_frd=R.copy(),
-            omega_frd=self.omega_frd + sp[:, 3:4] * rng.standard_normal((n, 3)),
+            p_ned=p,
+            v_ned=v,
+            R_ned_frd=R,
+            omega_frd=w.copy(),
             thrust_n=self.thrust_n.copy(),
             specific_force_frd=self.specific_force_frd(),
             on_ground=self.on_ground.copy(),

@@ -21,11 +21,15 @@ from __future__ import annotations
 
 import errno
 import math
+import random
 import socket
 from collections.abc import Callable
 from dataclasses import dataclass
+from functools import cached_property
 
+import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
+from scipy.spatial.transform import Rotation
 
 from sitl_mock.autopilot import (
     MAV_PARAM_TYPE_INT32,
@@ -36,6 +40,8 @@ from sitl_mock.autopilot import (
     param_from_wire,
     param_to_wire,
 )
+from sitl_mock.dynamics import FleetObservation
+from sitl_mock.geo import GeoOrigin
 
 HOST = "127.0.0.1"
 _MAX_DATAGRAM = 1400
@@ -75,19 +81,52 @@ class PortPlan:
             if not isinstance(value, int) or not 0 <= value <= 65535:
                 raise ValueError(f"PortPlan.{name} must be a port number, got {value!r}")
 
+    @classmethod
+    def random_free(cls, n: int, *, gcs_link: bool = False, rng: random.Random | None = None,
+                    lo: int = 20000, hi: int = 60000) -> PortPlan:
+        """A plan for ``n`` instances whose ports are all free on 127.0.0.1 right now, with
+        random bases in [lo, hi) (for tests that run beside other fleets)."""
+        rng = rng if rng is not None else random.Random()
+        for _ in range(200):
+            bases = [rng.randrange(lo, hi - n) for _ in range(3)]
+            plan = cls(api_bind_base=bases[0], api_send_base=bases[1], gcs_bind_base=bases[2],
+                       gcs_send_port=rng.randrange(lo, hi), api_send_max_offset=None,
+                       gcs_link=gcs_link)
+            ports = [p for i in range(n) for p in (plan.api_bind(i), plan.api_send(i),
+                                                  plan.gcs_bind(i))]
+            if len(set(ports) | {plan.gcs_send_port}) == len(ports) + 1 and _all_free(ports):
+                return plan
+        raise OSError("no free block of UDP ports found on 127.0.0.1")
+
     def api_bind(self, i: int) -> int:
-        return self.api_bind_base + i
+        """Bind port of instance ``i``'s API link (0 = ephemeral when the base is 0)."""
+        return self.api_bind_base + i if self.api_bind_base else 0
 
     def api_send(self, i: int) -> int:
         offset = i if self.api_send_max_offset is None else min(i, self.api_send_max_offset)
         return self.api_send_base + offset
 
     def gcs_bind(self, i: int) -> int:
-        return self.gcs_bind_base + i
+        return self.gcs_bind_base + i if self.gcs_bind_base else 0
 
     def client_url(self, i: int) -> str:
         """What a client (MAVSDK/pymavlink) of instance ``i`` connects with."""
         return f"udpin://{HOST}:{self.api_send(i)}"
+
+
+def _all_free(ports: list[int]) -> bool:
+    socks = []
+    try:
+        for port in ports:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind((HOST, port))
+        return True
+    except OSError:
+        return False
+    finally:
+        for s in socks:
+            s.close()
 
 
 @dataclass
@@ -259,32 +298,83 @@ class MavLink:
         self.next_any = min(self.next_due.values(), default=math.inf)
 
 
-@dataclass(frozen=True)
-class TelemetryFrame:
-    """Telemetry-ready observed states of a whole fleet at sim time ``t_s`` (SI units).
+_MAG_NED_GAUSS = np.array([0.21, 0.01, 0.42])
+"""Earth magnetic field at the default home, gauss, NED (published by HIGHRES_IMU)."""
 
-    Every field is a per-vehicle Python list (row ``i`` = instance ``i``): ``p_ned``/``v_ned``
-    local NED relative to the vehicle's home; ``q_wxyz`` and ``euler_rad`` (roll, pitch, yaw)
-    of FRD relative to NED; ``omega_frd`` rad/s; ``accel_frd`` specific force m/s²;
-    ``mag_frd`` gauss; geodetic position and home in degrees / metres AMSL; ``thrust_frac``
+
+class TelemetryFrame:
+    """Telemetry-ready observed states of a whole fleet at one instant (SI units).
+
+    Built from a ``dynamics.FleetObservation``; every attribute is a per-vehicle Python list
+    (row ``i`` = instance ``i``), computed on first use only: ``p_ned``/``v_ned`` local NED
+    relative to each vehicle's home; ``q_wxyz`` and ``euler_rad`` (roll, pitch, yaw) of FRD
+    relative to NED; ``omega_frd`` rad/s; ``accel_frd`` specific force m/s²; ``mag_frd``
+    gauss; ``lat_deg``/``lon_deg``/``alt_m`` geodetic; ``home_*`` the homes; ``thrust_frac``
     = thrust / max thrust.
     """
 
-    t_s: float
-    p_ned: list
-    v_ned: list
-    q_wxyz: list
-    euler_rad: list
-    omega_frd: list
-    accel_frd: list
-    mag_frd: list
-    lat_deg: list
-    lon_deg: list
-    alt_m: list
-    home_lat_deg: list
-    home_lon_deg: list
-    home_alt_m: list
-    thrust_frac: list
+    def __init__(self, obs: FleetObservation, spawn_ned: np.ndarray, origin: GeoOrigin,
+                 max_thrust_n: np.ndarray, homes: tuple[list, list, list]) -> None:
+        self.t_s = obs.t_s
+        self._obs = obs
+        self._spawn = spawn_ned
+        self._origin = origin
+        self._max_thrust = max_thrust_n
+        self.home_lat_deg, self.home_lon_deg, self.home_alt_m = homes
+
+    @cached_property
+    def p_ned(self) -> list:
+        return (self._obs.p_ned - self._spawn).tolist()
+
+    @cached_property
+    def v_ned(self) -> list:
+        return self._obs.v_ned.tolist()
+
+    @cached_property
+    def q_wxyz(self) -> list:
+        q = Rotation.from_matrix(self._obs.R_ned_frd).as_quat()[:, [3, 0, 1, 2]]
+        return (q * np.where(q[:, :1] < 0.0, -1.0, 1.0)).tolist()
+
+    @cached_property
+    def euler_rad(self) -> list:
+        R = self._obs.R_ned_frd   # ZYX (yaw-pitch-roll) angles of R_ned_frd
+        roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+        pitch = -np.arcsin(np.clip(R[:, 2, 0], -1.0, 1.0))
+        yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        return np.stack([roll, pitch, yaw], axis=-1).tolist()
+
+    @cached_property
+    def omega_frd(self) -> list:
+        return self._obs.omega_frd.tolist()
+
+    @cached_property
+    def accel_frd(self) -> list:
+        return self._obs.specific_force_frd.tolist()
+
+    @cached_property
+    def mag_frd(self) -> list:
+        return np.einsum("nji,j->ni", self._obs.R_ned_frd, _MAG_NED_GAUSS).tolist()
+
+    @cached_property
+    def _geodetic(self) -> tuple[list, list, list]:
+        lat, lon, alt = self._origin.to_geodetic(self._obs.p_ned)
+        return lat.tolist(), lon.tolist(), alt.tolist()
+
+    @property
+    def lat_deg(self) -> list:
+        return self._geodetic[0]
+
+    @property
+    def lon_deg(self) -> list:
+        return self._geodetic[1]
+
+    @property
+    def alt_m(self) -> list:
+        return self._geodetic[2]
+
+    @cached_property
+    def thrust_frac(self) -> list:
+        return (self._obs.thrust_n / self._max_thrust).tolist()
 
 
 class VehicleEndpoint:

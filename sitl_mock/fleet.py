@@ -25,7 +25,6 @@ from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
-from scipy.spatial.transform import Rotation
 
 from sitl_mock.autopilot import PHYSICS_PARAMS, Commander, FlightControl, SetpointTable
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
@@ -34,9 +33,6 @@ from sitl_mock.geo import GeoOrigin
 
 DEFAULT_ORIGIN = GeoOrigin(47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (PX4_HOME_LAT/LON/ALT, Zürich)."""
-
-_MAG_NED_GAUSS = np.array([0.21, 0.01, 0.42])
-
 
 def layout_offsets(spec: str, n: int) -> list[tuple[float, float]]:
     """Spawn points (north_m, east_m) for ``n`` vehicles from ``"kind:size"``.
@@ -146,9 +142,7 @@ class Fleet:
             for c in self.commanders
         ]
         home_lat, home_lon, _ = cfg.origin.to_geodetic(self.spawn_ned)
-        self._home_lat = home_lat.tolist()
-        self._home_lon = home_lon.tolist()
-        self._home_alt = [cfg.origin.alt_m] * n
+        self._homes = (home_lat.tolist(), home_lon.tolist(), [cfg.origin.alt_m] * n)
         self._max_thrust = np.array([self.sim.params(i).max_thrust_n for i in range(n)])
         self._selector: selectors.BaseSelector | None = None
         self._thread: threading.Thread | None = None
@@ -275,21 +269,7 @@ class Fleet:
 
     def frame(self) -> TelemetryFrame:
         """Observed states of the fleet now, built once per tick on first use."""
-        if self._frame is not None:
-            return self._frame
-        obs = self.sim.observe_all()
-        rot = Rotation.from_matrix(obs.R_ned_frd)
-        q = rot.as_quat()[:, [3, 0, 1, 2]]
-        q *= np.where(q[:, :1] < 0.0, -1.0, 1.0)
-        euler = rot.as_euler("ZYX")[:, ::-1]
-        lat, lon, alt = self.config.origin.to_geodetic(obs.p_ned)
-        mag = np.einsum("nji,j->ni", obs.R_ned_frd, _MAG_NED_GAUSS)
-        self._frame = TelemetryFrame(
-            t_s=obs.t_s, p_ned=(obs.p_ned - self.spawn_ned).tolist(), v_ned=obs.v_ned.tolist(),
-            q_wxyz=q.tolist(), euler_rad=euler.tolist(), omega_frd=obs.omega_frd.tolist(),
-            accel_frd=obs.specific_force_frd.tolist(), mag_frd=mag.tolist(),
-            lat_deg=lat.tolist(), lon_deg=lon.tolist(), alt_m=alt.tolist(),
-            home_lat_deg=self._home_lat, home_lon_deg=self._home_lon, home_alt_m=self._home_alt,
-            thrust_frac=(obs.thrust_n / self._max_thrust).tolist(),
-        )
+        if self._frame is None:
+            self._frame = TelemetryFrame(self.sim.observe_all(), self.spawn_ned,
+                                         self.config.origin, self._max_thrust, self._homes)
         return self._frame
