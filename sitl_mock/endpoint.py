@@ -393,7 +393,7 @@ class VehicleEndpoint:
         if ports.gcs_link:
             self.links.append(MavLink(commander.sysid, ports.gcs_bind(i), ports.gcs_send_port,
                                       GCS_RATES_HZ, link_id=1, **kw))
-        self._on_param_set = on_param_set
+        self._param_set_hook = on_param_set
         self._frame: TelemetryFrame | None = None
         self._i = i
         self._builders = {
@@ -563,8 +563,8 @@ class VehicleEndpoint:
         except ValueError as exc:
             self._status_text(4, str(exc)[:50])
         else:
-            if self._on_param_set is not None:
-                self._on_param_set(name, stored)
+            if self._param_set_hook is not None:
+                self._param_set_hook(name, stored)
         link.queue(self._param_value(name))
 
     def _on_ping(self, link, msg) -> None:
