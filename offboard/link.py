@@ -67,7 +67,7 @@ _INT_PARAM_TYPES = {
     mavlink.MAV_PARAM_TYPE_UINT32: "<I",
     mavlink.MAV_PARAM_TYPE_INT32: "<i",
 }
-DEFAULT_PARAMS = ("MPC_THR_HOVER", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
+DEFAULT_PARAMS = ("MPC_THR_HOVER", "THR_MDL_FAC", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 
 
 class Px4Mode(enum.Enum):
@@ -327,7 +327,8 @@ class VehicleLink:
         telemetry_hz: requested LOCAL_POSITION_NED and ATTITUDE_QUATERNION rate (≥ 50).
         heartbeat_timeout_s: silence after which the vehicle is `lost` (MAVSDK uses 3 s).
         ack_timeout_s, retries: command resend period and number of sends (MAVSDK: 0.5, 4).
-        params: parameters read at connect (missing ones are reported as warnings).
+        params: parameters read at connect; ones not answered after `retries` requests are
+            reported as a "warning" event and left out of `params` (callers use defaults).
         on_event: callback for every `LinkEvent` (called from the polling thread).
     """
 
@@ -393,6 +394,7 @@ class VehicleLink:
         self._params: dict[str, float] = {}
         self._param_waiting: set[str] = set()
         self._next_param_request = math.inf
+        self._param_tries = 0
         self._pending: dict[int, collections.deque[_Pending]] = {}  # per command id, FIFO
         self._events: collections.deque[LinkEvent] = collections.deque(maxlen=256)
         self._statustext: collections.deque[tuple[float, int, str]] = collections.deque(
@@ -731,9 +733,15 @@ class VehicleLink:
             else:
                 self._transmit_command(p, now)
         if self._param_waiting and now >= self._next_param_request:
-            for name in self._param_waiting:
-                self._send_param_request(name)
-            self._next_param_request = now + self.ack_timeout_s
+            self._param_tries += 1
+            if self._param_tries >= self.retries:  # e.g. THR_MDL_FAC on a vehicle without it
+                self._event("warning", "parameters not answered: "
+                            + ", ".join(sorted(self._param_waiting)))
+                self._param_waiting.clear()
+            else:
+                for name in self._param_waiting:
+                    self._send_param_request(name)
+                self._next_param_request = now + self.ack_timeout_s
 
     def _event(self, kind: str, detail: str) -> None:
         event = LinkEvent(self.clock.now(), kind, detail)
@@ -757,6 +765,7 @@ class VehicleLink:
                 self._param_waiting.add(name)
                 self._send_param_request(name)
             self._next_param_request = self.clock.now() + self.ack_timeout_s
+            self._param_tries = 0
 
     def _send_param_request(self, name: str) -> None:
         with self._tx_lock:
@@ -774,9 +783,12 @@ class VehicleLink:
         with self._lock:
             self._params.pop(name, None)
         self._request_params([name])
-        self._wait(lambda: name in self._params, self.clock.now() + timeout,
-                   f"no PARAM_VALUE for {name} within {timeout:g} s")
+        self._wait(lambda: name in self._params or name not in self._param_waiting,
+                   self.clock.now() + timeout, f"no PARAM_VALUE for {name} within {timeout:g} s")
         with self._lock:
+            if name not in self._params:
+                raise LinkError(f"{self.url}: no PARAM_VALUE for {name} after "
+                                f"{self.retries} requests")
             return self._params[name]
 
     # ------------------------------------------------------------------ state

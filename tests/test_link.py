@@ -81,6 +81,7 @@ class FakeVehicle:
         self.custom_mode = Px4Mode.HOLD.value[1] << 24 | Px4Mode.HOLD.value[0] << 16
         self.armed = False
         self.params = {"MPC_THR_HOVER": (0.42, mavlink.MAV_PARAM_TYPE_REAL32),
+                       "THR_MDL_FAC": (0.0, mavlink.MAV_PARAM_TYPE_REAL32),
                        "COM_OF_LOSS_T": (1.0, mavlink.MAV_PARAM_TYPE_REAL32),
                        "COM_OBL_RC_ACT": (_int_as_float(4), mavlink.MAV_PARAM_TYPE_INT32)}
         self.results: dict[int, list[int | None]] = {}

@@ -1,0 +1,557 @@
+"""The per-vehicle agent: stage, fly p_d(γ) with the VT law over MAVLink, hold, land.
+
+One `VehicleAgent` drives one `VehicleLink` through phases::
+
+    PRESTREAM → OFFBOARD → ARMING → TRANSIT → TRACK → HOLD → LANDING → DONE
+                                     (any phase) → FAILSAFE | ABORTED
+
+- PRESTREAM: stream setpoints (the VT law holding the current position) for `prestream_s`
+  before asking for OFFBOARD, as PX4 requires a live setpoint stream to enter it.
+- OFFBOARD / ARMING: DO_SET_MODE(1, 6, 0), then arm, both awaited without blocking the
+  setpoint stream (PX4 refuses OFFBOARD/arming without it: px4-facts).
+- TRANSIT: a quintic Bernstein segment from where the vehicle is (at rest) to the plan's
+  start, matching the plan's position, velocity and acceleration there; its duration is
+  the smallest that keeps speed and acceleration under the limits by the convex-hull
+  property (P2) of its derivative curves, tracked by the same law with γ = t.
+- TRACK: the virtual target p_d(γ) of the plan (2.13)/(2.14) with γ, γ̇, γ̈ from the
+  `Coordinator` (open loop γ̇ ≡ 1 until the consensus law plugs in), to γ ≥ tf.
+- HOLD: hover at the plan's end for `hold_s`, then AUTO.LAND; setpoints stop once PX4
+  shows LAND; LANDING waits for the ground.
+- FAILSAFE: once in OFFBOARD, if the vehicle leaves it on its own (failsafe, pilot), is
+  disarmed, or its heartbeat is lost, the agent stops sending at once, records why and
+  ends — it never fights the autopilot. ABORTED: a staging command was refused or stale
+  telemetry; setpoints stop and the autopilot's own offboard-loss failsafe takes over.
+
+`step(t)` runs one cycle and never blocks, so one thread can serve many agents
+(`run_agents`); `run()` paces a single agent on its `Clock`. Every cycle is logged (see
+`CycleLog`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import enum
+import json
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import IO, Protocol
+
+import numpy as np
+
+from offboard.clock import Clock
+from offboard.control import (
+    ControllerConfig,
+    RateThrustCommand,
+    TargetState,
+    VehicleState,
+    VirtualTarget,
+    VTController,
+)
+from offboard.link import LandedState, LinkError, LinkEvent, LinkState, PendingCommand, Px4Mode
+from planner.bernstein import Bernstein
+
+
+# ------------------------------------------------------------------------------ γ source
+@dataclass(frozen=True)
+class GammaState:
+    """Virtual time γ (s) and its rates γ̇ (–), γ̈ (1/s)."""
+
+    gamma: float
+    gamma_dot: float
+    gamma_ddot: float
+
+
+class Coordinator(Protocol):
+    """Source of γ for one vehicle (the consensus law (6.5) implements this).
+
+    `start(t, gamma0)` is called once when tracking begins; `update(t, e_p_enu,
+    pd_prime_enu)` once per cycle with the last cycle's position error e_p = p − p_d
+    (ENU, m; the thesis's (2.15) sign) and p_d'(γ) = dp_d/dγ (ENU, m/s), the ingredients
+    of the ᾱ term of (6.5).
+    """
+
+    def start(self, t: float, gamma0: float) -> None: ...
+
+    def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState: ...
+
+
+class OpenLoopCoordinator:
+    """γ̇ ≡ 1: γ(t) = γ0 + (t − t_start), the null coordinator (no neighbours)."""
+
+    def __init__(self) -> None:
+        self._t0 = math.nan
+        self._gamma0 = 0.0
+
+    def start(self, t: float, gamma0: float) -> None:
+        self._t0, self._gamma0 = float(t), float(gamma0)
+
+    def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState:
+        if math.isnan(self._t0):
+            raise RuntimeError("OpenLoopCoordinator.update called before start")
+        return GammaState(self._gamma0 + (t - self._t0), 1.0, 0.0)
+
+
+# ------------------------------------------------------------------------------ config
+class Phase(enum.Enum):
+    PRESTREAM = "prestream"
+    OFFBOARD = "offboard"
+    ARMING = "arming"
+    TRANSIT = "transit"
+    TRACK = "track"
+    HOLD = "hold"
+    LANDING = "landing"
+    DONE = "done"
+    FAILSAFE = "failsafe"
+    ABORTED = "aborted"
+
+
+_TERMINAL = frozenset({Phase.DONE, Phase.FAILSAFE, Phase.ABORTED})
+_STREAMING = frozenset({Phase.PRESTREAM, Phase.OFFBOARD, Phase.ARMING, Phase.TRANSIT,
+                        Phase.TRACK, Phase.HOLD})
+_IN_OFFBOARD = frozenset({Phase.TRANSIT, Phase.TRACK, Phase.HOLD})
+
+
+@dataclass(frozen=True)
+class AgentConfig:
+    """Agent timing and limits (SI units).
+
+    rate_hz: control/setpoint rate (PX4 offboard needs > 2 Hz; thesis flights 50 Hz).
+    prestream_s: setpoints streamed before OFFBOARD is requested.
+    command_timeout_s: how long OFFBOARD/arm/LAND may take to show in the heartbeat.
+    transit_speed_mps, transit_accel_mps2: bounds on the transit segment (checked on its
+    Bernstein derivative control points, P2); transit_min_s: shortest transit.
+    hold_s: hover at the plan's end before landing. land_timeout_s: landing must finish.
+    telemetry_timeout_s: position/attitude older than this aborts (stops setpoints).
+    """
+
+    rate_hz: float = 50.0
+    prestream_s: float = 1.0
+    command_timeout_s: float = 3.0
+    transit_speed_mps: float = 2.0
+    transit_accel_mps2: float = 2.0
+    transit_min_s: float = 2.0
+    hold_s: float = 2.0
+    land_timeout_s: float = 60.0
+    telemetry_timeout_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
+                     "transit_accel_mps2", "transit_min_s", "hold_s", "land_timeout_s",
+                     "telemetry_timeout_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
+                raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
+        if not 2.0 < self.rate_hz <= 250.0:
+            raise ValueError(f"AgentConfig.rate_hz must be in (2, 250], got {self.rate_hz}")
+
+
+# ------------------------------------------------------------------------------ log
+class CycleLog:
+    """Structured per-cycle log as JSON lines, one object per line.
+
+    Cycle lines have ``"kind": "cycle"`` and fields t, phase, gamma, gamma_dot,
+    gamma_ddot, mode, armed, p_enu, v_enu, p_d_enu, v_d_enu, e_p_enu, e_v_enu, psi_R,
+    omega_flu, thrust_norm, hold, latency_s (cycle start → setpoint sent), jitter_s (cycle
+    start lateness), pos_age_s (telemetry age when the setpoint left); event lines have
+    ``"kind": "event"`` and t, event, detail. `read_cycle_log` loads it as arrays.
+    """
+
+    def __init__(self, path: str | Path) -> None:
+        self.path = Path(path)
+        self._file: IO[str] | None = None
+
+    def write(self, record: dict) -> None:
+        if self._file is None:
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._file = self.path.open("w", encoding="utf-8")
+        self._file.write(json.dumps(record, allow_nan=True) + "\n")
+
+    def close(self) -> None:
+        if self._file is not None:
+            self._file.close()
+            self._file = None
+
+
+def read_cycle_log(path: str | Path) -> tuple[dict[str, np.ndarray], list[dict]]:
+    """Load a `CycleLog`: (cycle fields as arrays (k,) or (k, 3), event records)."""
+    cycles: list[dict] = []
+    events: list[dict] = []
+    with Path(path).open(encoding="utf-8") as f:
+        for line in f:
+            rec = json.loads(line)
+            (cycles if rec.pop("kind") == "cycle" else events).append(rec)
+    if not cycles:
+        return {}, events
+    arrays = {key: np.array([c[key] for c in cycles]) for key in cycles[0]}
+    return arrays, events
+
+
+def _vec(x: np.ndarray) -> list[float]:
+    return [float(v) for v in x]
+
+
+# ------------------------------------------------------------------------------ link port
+class Link(Protocol):
+    """What the agent needs of `offboard.link.VehicleLink`."""
+
+    url: str
+    params: dict[str, float]
+
+    def state(self) -> LinkState: ...
+
+    def events(self) -> list[LinkEvent]: ...
+
+    def send_rates_thrust(self, omega_flu: np.ndarray, thrust_norm: float) -> None: ...
+
+    def set_mode_command(self, mode: Px4Mode) -> PendingCommand: ...
+
+    def arm_command(self, arm: bool = True, *, force: bool = False) -> PendingCommand: ...
+
+
+def transit_segment(p0_enu: np.ndarray, start: TargetState, t0: float,
+                    config: AgentConfig) -> Bernstein:
+    """Quintic Bernstein segment on [t0, t0 + T] from rest at p0_enu to the plan start.
+
+    End conditions (P1, P6): p(t0) = p0, ṗ = p̈ = 0; p(t0+T) = start.p, ṗ = start.v,
+    p̈ = start.a. T is the smallest of transit_min_s · 1.25^k whose derivative control
+    points keep ‖ṗ‖ ≤ transit_speed_mps and ‖p̈‖ ≤ transit_accel_mps2 (convex hull, P2;
+    the plan's own start speed/acceleration are admitted if they exceed them).
+    """
+    p0 = np.asarray(p0_enu, dtype=float)
+    p1, v1, a1 = start.p_enu, start.v_enu, start.a_enu
+    best, best_ratio = None, math.inf
+    T = config.transit_min_s
+    for _ in range(40):
+        cpts = np.column_stack([p0, p0, p0, p1 - 2.0 * v1 * T / 5.0 + a1 * T * T / 20.0,
+                                p1 - v1 * T / 5.0, p1])
+        seg = Bernstein(cpts, t0, t0 + T)
+        ratio = max(np.linalg.norm(seg.diff(1).cpts, axis=0).max() / config.transit_speed_mps,
+                    np.linalg.norm(seg.diff(2).cpts, axis=0).max() / config.transit_accel_mps2)
+        if ratio <= 1.0:
+            return seg
+        if ratio < best_ratio:
+            best, best_ratio = seg, ratio
+        T *= 1.25
+    return best
+
+
+# ------------------------------------------------------------------------------ the agent
+@dataclass(frozen=True)
+class AgentReport:
+    """How an agent ended: final phase, why, and what it saw."""
+
+    phase: Phase
+    reason: str
+    cycles: int
+    max_error_track_m: float
+    events: tuple[LinkEvent, ...]
+
+
+class VehicleAgent:
+    """One vehicle's mission loop (see module docstring).
+
+    Args:
+        link: a connected `VehicleLink` (polled by its own thread or by `run_agents`).
+        curve: the plan's position curve p_d(·), ENU metres over virtual time [t0, tf],
+            or a sequence of joined segments.
+        clock: the mission clock (same one the link uses).
+        coordinator: γ source for TRACK (default `OpenLoopCoordinator`).
+        controller: the VT law; default gains (5.11)/(5.12) with the vehicle's
+            MPC_THR_HOVER and THR_MDL_FAC as read by the link.
+        config: `AgentConfig`. log: optional `CycleLog`. start_t: clock time at which
+            TRACK must begin (the transit is stretched to end then), None = when ready.
+    """
+
+    def __init__(self, link: Link, curve: Bernstein | Sequence[Bernstein], clock: Clock, *,
+                 coordinator: Coordinator | None = None, controller: VTController | None = None,
+                 config: AgentConfig | None = None, log: CycleLog | None = None,
+                 start_t: float | None = None) -> None:
+        segments = [curve] if isinstance(curve, Bernstein) else list(curve)
+        for k, seg in enumerate(segments):
+            if seg.dim != 3:
+                raise ValueError(f"curve segment {k} must be 3-D (ENU), got dim {seg.dim}")
+        self.target = VirtualTarget(segments)
+        self.link = link
+        self.clock = clock
+        self.coordinator = coordinator if coordinator is not None else OpenLoopCoordinator()
+        if controller is None:
+            params = link.params
+            controller = VTController(ControllerConfig(
+                mass_kg=1.0,  # thrust_norm depends on m only through m g / MPC_THR_HOVER
+                hover_thrust_norm=params.get("MPC_THR_HOVER", 0.5),
+                thrust_model_factor=params.get("THR_MDL_FAC", 0.0)))
+        self.controller = controller
+        self.config = config if config is not None else AgentConfig()
+        self.log = log
+        self.start_t = start_t
+        self.phase = Phase.PRESTREAM
+        self.reason = ""
+        self.cycles = 0
+        self._t_phase = math.nan
+        self._pending: PendingCommand | None = None
+        self._hover_p: np.ndarray | None = None
+        self._transit: VirtualTarget | None = None
+        self._gamma = GammaState(math.nan, 0.0, 0.0)
+        self._last_e_p = np.zeros(3)
+        self._last_pd_prime = np.zeros(3)
+        self._max_error_track = 0.0
+        self._events: list[LinkEvent] = []
+        self._t_next = math.nan
+        self._t_land = math.nan
+        self._pending_land = False  # LAND requested: that mode change is ours
+
+    # -------------------------------------------------------------- public
+    @property
+    def done(self) -> bool:
+        return self.phase in _TERMINAL
+
+    @property
+    def next_cycle_t(self) -> float:
+        """Clock time the next `step` is due (NaN before the first)."""
+        return self._t_next
+
+    def report(self) -> AgentReport:
+        return AgentReport(self.phase, self.reason, self.cycles, self._max_error_track,
+                           tuple(self._events))
+
+    def run(self, timeout_s: float = math.inf) -> AgentReport:
+        """Step at `config.rate_hz` on the clock until a terminal phase (or timeout)."""
+        t_end = self.clock.now() + timeout_s
+        while not self.done:
+            if self.clock.now() >= t_end:
+                self.abort(f"agent timeout after {timeout_s:g} s")
+                break
+            self.step()
+            self.clock.sleep_until(self._t_next)
+        self.close()
+        return self.report()
+
+    def abort(self, reason: str) -> None:
+        """Stop sending setpoints now (the autopilot's offboard-loss failsafe takes over)."""
+        if not self.done:
+            self._stop(Phase.ABORTED, reason)
+
+    def close(self) -> None:
+        if self.log is not None:
+            self.log.close()
+
+    def step(self, t_sched: float | None = None) -> None:
+        """One cycle: read events and state, advance the phase, send a setpoint, log.
+        `t_sched` is when the cycle was due (for the jitter record)."""
+        if self.done:
+            return
+        t = self.clock.now()
+        period = 1.0 / self.config.rate_hz
+        if math.isnan(self._t_next):
+            self._t_next = t
+        jitter = t - (self._t_next if t_sched is None else t_sched)
+        self._t_next += period
+        if self._t_next < t:  # fell behind by more than a period: do not burst
+            self._t_next = t + period
+        if math.isnan(self._t_phase):
+            self._t_phase = t
+        state = self.link.state()
+        for event in self.link.events():
+            self._events.append(event)
+            self._log_event(event.t, event.kind, event.detail)
+        self._check_vehicle(t, state)
+        if self.done:
+            return
+        self._advance(t, state)
+        if self.done or self.phase not in _STREAMING:
+            return
+        if (state.position_age(t) > self.config.telemetry_timeout_s
+                or state.attitude_age(t) > self.config.telemetry_timeout_s):
+            self._stop(Phase.ABORTED, "telemetry stale: position/attitude older than "
+                       f"{self.config.telemetry_timeout_s:g} s")
+            return
+        vs = VehicleState(state.p_enu, state.v_enu, state.R_enu_flu, state.omega_flu, t)
+        target = self._target(t, state)
+        cmd = self.controller.step(vs, target)
+        try:
+            self.link.send_rates_thrust(cmd.omega_flu, cmd.thrust_norm)
+        except LinkError as exc:
+            self._stop(Phase.ABORTED, f"setpoint not sent: {exc}")
+            return
+        t_sent = self.clock.now()
+        self.cycles += 1
+        e_p = cmd.errors.e_p_enu
+        if not cmd.hold:
+            self._last_e_p = e_p
+        if self.phase is Phase.TRACK and not cmd.hold:
+            self._max_error_track = max(self._max_error_track, float(np.linalg.norm(e_p)))
+        if self.log is not None:
+            self._log_cycle(t, state, target, cmd, t_sent - t, jitter, t_sent)
+
+    # -------------------------------------------------------------- phases
+    def _check_vehicle(self, t: float, state: LinkState) -> None:
+        """Never fight the autopilot: leave at once if it took the vehicle from us."""
+        if state.lost:
+            self._stop(Phase.FAILSAFE, "heartbeat lost")
+        elif (self.phase in _IN_OFFBOARD and state.mode is not Px4Mode.OFFBOARD
+              and not (self._pending_land and state.mode is Px4Mode.LAND)):
+            self._stop(Phase.FAILSAFE, f"vehicle left OFFBOARD on its own (now {state.mode.name})")
+        elif self.phase in _IN_OFFBOARD and not state.armed:
+            self._stop(Phase.FAILSAFE, "vehicle disarmed during the mission")
+
+    def _advance(self, t: float, state: LinkState) -> None:
+        c = self.config
+        if self._hover_p is None:
+            if not np.all(np.isfinite(state.p_enu)):
+                return
+            self._hover_p = state.p_enu.copy()
+        if self.phase is Phase.PRESTREAM:
+            if t - self._t_phase >= c.prestream_s:
+                self._pending = self.link.set_mode_command(Px4Mode.OFFBOARD)
+                self._enter(Phase.OFFBOARD, t)
+        elif self.phase is Phase.OFFBOARD:
+            if self._command_done(t, "OFFBOARD") and state.mode is Px4Mode.OFFBOARD:
+                if state.armed:
+                    self._begin_transit(t, state)
+                else:
+                    self._pending = self.link.arm_command(True)
+                    self._enter(Phase.ARMING, t)
+            elif not self.done and t - self._t_phase > c.command_timeout_s:
+                self._stop(Phase.ABORTED, f"OFFBOARD not entered within {c.command_timeout_s:g}"
+                           f" s (mode {state.mode.name})")
+        elif self.phase is Phase.ARMING:
+            if state.mode is not Px4Mode.OFFBOARD:
+                self._stop(Phase.FAILSAFE,
+                           f"vehicle left OFFBOARD while arming ({state.mode.name})")
+            elif self._command_done(t, "arm") and state.armed:
+                self._begin_transit(t, state)
+            elif not self.done and t - self._t_phase > c.command_timeout_s:
+                self._stop(Phase.ABORTED, f"not armed within {c.command_timeout_s:g} s")
+        elif self.phase is Phase.TRANSIT:
+            if t >= self._transit.t_end:
+                self.coordinator.start(t, self.target.t_start)
+                self._enter(Phase.TRACK, t)
+        elif self.phase is Phase.TRACK:
+            if self._gamma.gamma >= self.target.t_end:
+                self._hover_p = self.target.at(self.target.t_end).p_enu
+                self._enter(Phase.HOLD, t)
+        elif self.phase is Phase.HOLD:
+            if not self._pending_land and t - self._t_phase >= c.hold_s:
+                self._pending = self.link.set_mode_command(Px4Mode.LAND)
+                self._pending_land = True
+                self._t_land = t
+            elif self._pending_land:
+                if self._command_done(t, "LAND") and state.mode is Px4Mode.LAND:
+                    self._enter(Phase.LANDING, t)  # PX4 flies now: setpoints stop here
+                elif not self.done and t - self._t_land > c.command_timeout_s:
+                    self._stop(Phase.ABORTED, f"LAND not entered within "
+                               f"{c.command_timeout_s:g} s")
+        elif self.phase is Phase.LANDING:
+            if not state.armed or state.landed_state is LandedState.ON_GROUND:
+                self._stop(Phase.DONE, "landed")
+            elif t - self._t_phase > c.land_timeout_s:
+                self._stop(Phase.ABORTED, f"not landed within {c.land_timeout_s:g} s")
+
+    def _command_done(self, t: float, what: str) -> bool:
+        """True once the pending command was ACCEPTED; stops the agent on NACK/timeout."""
+        if self._pending is None:
+            return True
+        try:
+            accepted = self._pending.check()
+        except LinkError as exc:
+            self._pending = None
+            self._stop(Phase.ABORTED, f"{what} refused: {exc}")
+            return False
+        if accepted:
+            self._pending = None
+        return accepted
+
+    def _begin_transit(self, t: float, state: LinkState) -> None:
+        start = self.target.at(self.target.t_start + 1e-9)
+        seg = transit_segment(self._hover_p, start, t, self.config)
+        if self.start_t is not None and self.start_t > seg.tf:
+            seg = transit_segment(self._hover_p, start, t, dataclasses.replace(
+                self.config, transit_min_s=self.start_t - t))
+        self._transit = VirtualTarget([seg])
+        self._enter(Phase.TRANSIT, t)
+
+    def _target(self, t: float, state: LinkState) -> TargetState:
+        if self.phase is Phase.TRANSIT:
+            return self._transit.at(t)
+        if self.phase is Phase.TRACK:
+            self._gamma = self.coordinator.update(t, self._last_e_p, self._last_pd_prime)
+            g = self._gamma
+            target = self.target.at(g.gamma, g.gamma_dot, g.gamma_ddot)
+            self._last_pd_prime = (target.v_enu / g.gamma_dot if abs(g.gamma_dot) > 1e-9
+                                   else self.target.at(g.gamma).v_enu)
+            return target
+        return TargetState.hover(self._hover_p)
+
+    def _enter(self, phase: Phase, t: float) -> None:
+        self._log_event(t, "phase", phase.value)
+        self.phase = phase
+        self._t_phase = t
+
+    def _stop(self, phase: Phase, reason: str) -> None:
+        """Terminal phase: no more setpoints from this agent."""
+        t = self.clock.now()
+        self.reason = reason
+        self._enter(phase, t)
+        self._log_event(t, "stop", reason)
+        self.close()  # nothing more is logged: the file is complete now
+
+    # -------------------------------------------------------------- logging
+    def _log_event(self, t: float, kind: str, detail: str) -> None:
+        if self.log is not None:
+            self.log.write({"kind": "event", "t": t, "event": kind, "detail": detail})
+
+    def _log_cycle(self, t: float, state: LinkState, target: TargetState,
+                   cmd: RateThrustCommand, latency: float, jitter: float,
+                   t_sent: float) -> None:
+        g = self._gamma
+        e = cmd.errors
+        self.log.write({
+            "kind": "cycle", "t": t, "phase": self.phase.value, "gamma": g.gamma,
+            "gamma_dot": g.gamma_dot, "gamma_ddot": g.gamma_ddot, "mode": state.mode.name,
+            "armed": state.armed, "p_enu": _vec(state.p_enu), "v_enu": _vec(state.v_enu),
+            "p_d_enu": _vec(target.p_enu), "v_d_enu": _vec(target.v_enu),
+            "e_p_enu": _vec(e.e_p_enu), "e_v_enu": _vec(e.e_v_enu), "psi_R": float(e.psi_R),
+            "omega_flu": _vec(cmd.omega_flu), "thrust_norm": cmd.thrust_norm,
+            "hold": cmd.hold, "latency_s": latency, "jitter_s": jitter,
+            "pos_age_s": state.position_age(t_sent),
+        })
+
+
+def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float | None = None,
+               timeout_s: float = math.inf) -> list[AgentReport]:
+    """Serve many agents from one thread: each cycle polls every agent's link (links
+    connected with `background=False`) and steps it, at `rate_hz` (default: the first
+    agent's) on `clock`, until all are done or `timeout_s` passes."""
+    if not agents:
+        return []
+    period = 1.0 / (rate_hz if rate_hz is not None else agents[0].config.rate_hz)
+    t_next = clock.now()
+    t_end = t_next + timeout_s
+    while not all(a.done for a in agents):
+        if clock.now() >= t_end:
+            for a in agents:
+                if not a.done:
+                    a.abort(f"agent timeout after {timeout_s:g} s")
+            break
+        for a in agents:
+            poll = getattr(a.link, "poll", None)
+            if poll is not None:
+                poll()
+            a.step(t_next)
+        t_next += period
+        now = clock.now()
+        if t_next < now:
+            t_next = now
+        clock.sleep_until(t_next)
+    for a in agents:
+        a.close()
+    return [a.report() for a in agents]
+
+
+__all__ = [
+    "AgentConfig", "AgentReport", "Coordinator", "CycleLog", "GammaState",
+    "OpenLoopCoordinator", "Phase", "VehicleAgent", "read_cycle_log", "run_agents",
+    "transit_segment",
+]

@@ -1,0 +1,177 @@
+"""Acceptance: VehicleAgent flies sitl_mock over real MAVLink/UDP on loopback.
+
+One mock vehicle (in-process `sitl_mock.Fleet`, random free ports) takes off, flies a 3-D
+Bernstein figure, holds, lands; and a mid-flight mode change from a second (GCS) client
+plays the autopilot failsafe the agent must not fight.
+"""
+
+from __future__ import annotations
+
+import math
+import socket
+import time
+
+import numpy as np
+import pytest
+from pymavlink.dialects.v20 import all as mavlink
+
+from offboard.agent import AgentConfig, CycleLog, Phase, VehicleAgent, read_cycle_log
+from offboard.clock import ScaledClock
+from offboard.frames import GeodeticPoint
+from offboard.link import Px4Mode, VehicleLink
+from planner.bernstein import Bernstein
+from sitl_mock.dynamics import QuadrotorParams
+from sitl_mock.endpoint import PortPlan
+from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
+
+MISSION_ORIGIN = GeodeticPoint(DEFAULT_ORIGIN.lat_deg, DEFAULT_ORIGIN.lon_deg, DEFAULT_ORIGIN.alt_m)
+PHYSICS = QuadrotorParams()  # linear drag 0.9 N s/m on 1 kg, 50 ms rate loop, 30 ms thrust lag
+SPAWN_NE = (3.0, -2.0)  # the vehicle's home: 3 m north, 2 m west of the mission origin
+
+
+def figure(center_enu, radius: float, period: float, climb: float) -> Bernstein:
+    """A circle-ish 3-D loop: the Bernstein approximation (A.7, N = 14) of a circle of
+    `radius` about `center_enu` with a vertical wave of ± climb/2, over [0, period]."""
+    c = np.asarray(center_enu, dtype=float)
+
+    def f(t: float) -> np.ndarray:
+        w = 2.0 * math.pi * t / period
+        return c + np.array([radius * math.sin(w), radius * (1.0 - math.cos(w)),
+                             0.5 * climb * math.sin(2.0 * w)])
+
+    return Bernstein.approximate(f, 14, 0.0, period)
+
+
+def _start(speed: float, gcs_port: int | None = None):
+    plan = PortPlan.random_free(1, gcs_link=gcs_port is not None)
+    if gcs_port is not None:
+        plan = PortPlan(api_bind_base=plan.api_bind_base, api_send_base=plan.api_send_base,
+                        gcs_bind_base=plan.gcs_bind_base, gcs_send_port=gcs_port,
+                        api_send_max_offset=None, gcs_link=True)
+    fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=plan,
+                              speed_factor=speed, physics=PHYSICS, origin=DEFAULT_ORIGIN))
+    clock = ScaledClock(speed)
+    link = VehicleLink(fleet.urls()[0], clock=clock, mission_origin=MISSION_ORIGIN)
+    link.open()  # bind our udpin port before the vehicle starts sending to it
+    fleet.start()
+    return fleet, link, clock
+
+
+@pytest.mark.slow
+def test_flies_a_bernstein_figure_from_takeoff_to_landing_at_1x(tmp_path):
+    fleet, link, clock = _start(1.0)
+    try:
+        link.connect(5.0)
+        home = link.state().p_enu
+        # The vehicle's own local origin is its home: it must appear at its spawn point.
+        np.testing.assert_allclose(home[:2], [SPAWN_NE[1], SPAWN_NE[0]], atol=0.05)
+        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=14.0, climb=1.0)
+        log = CycleLog(tmp_path / "cycles.jsonl")
+        agent = VehicleAgent(link, curve, clock, log=log,
+                             config=AgentConfig(rate_hz=50.0, hold_s=1.0))
+        report = agent.run(timeout_s=60.0)
+        assert report.phase is Phase.DONE, report.reason
+        st = link.state()
+        assert not st.armed or st.landed_state.name == "ON_GROUND"
+    finally:
+        link.close()
+        fleet.stop()
+
+    cycles, events = read_cycle_log(tmp_path / "cycles.jsonl")
+    phases = [e["detail"] for e in events if e["event"] == "phase"]
+    assert phases == ["offboard", "arming", "transit", "track", "hold", "landing", "done"]
+    t, phase = cycles["t"], cycles["phase"]
+    track = phase == "track"
+    assert track.sum() > 0.9 * 14.0 * 50.0  # the whole figure at ≈ 50 Hz
+    # γ̇ ≡ 1 (open loop): γ advanced with the clock over the figure.
+    np.testing.assert_allclose(np.diff(cycles["gamma"][track]), np.diff(t[track]), atol=1e-9)
+    # The figure was flown: the path spans what the curve spans, on every axis.
+    p = cycles["p_enu"][track]
+    p_curve = curve(np.linspace(0.0, 14.0, 200))
+    np.testing.assert_allclose(np.ptp(p, axis=0), np.ptp(p_curve, axis=1), atol=0.25)
+    # Tracking error after convergence (the transit already ends on the plan's start state,
+    # so allow 2 s). The law (5.11) has no integral action; the mock's linear drag c_d v is
+    # an unmodelled force, so by Lemma 3 the error is ultimately bounded by about
+    # c_d v_max / (m k_p) (plus the inner-loop lag) — the figure keeps v_max < 0.8 m/s.
+    v_max = float(np.linalg.norm(curve.diff()(np.linspace(0.0, 14.0, 200)), axis=0).max())
+    drag_bound = PHYSICS.linear_drag_n_s_per_m * v_max / (PHYSICS.mass_kg * 3.0)
+    settled = track & (t > t[track][0] + 2.0)
+    err = np.linalg.norm(cycles["e_p_enu"][settled], axis=1)
+    assert err.max() <= 0.3
+    assert err.max() <= drag_bound + 0.1
+    assert not cycles["hold"].any()  # the law never fell back to its NaN hold
+    # Setpoints stopped once PX4 flew the landing itself.
+    assert not (phase == "landing").any()
+    # Loop health at 50 Hz on loopback.
+    assert np.percentile(cycles["jitter_s"], 99) < 0.01
+    assert np.median(cycles["pos_age_s"]) < 0.05
+
+
+@pytest.mark.slow
+def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
+    """A GCS switches the vehicle to LAND mid-figure (as a failsafe or pilot would): the
+    agent must stop streaming within a cycle, report why, and let PX4 land."""
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    gcs.settimeout(0.05)
+    speed = 2.0  # faster than real time: this test is about the protocol, not accuracy
+    fleet, link, clock = _start(speed, gcs_port=gcs.getsockname()[1])
+    try:
+        link.connect(5.0)
+        home = link.state().p_enu
+        curve = figure(home + [0.0, 0.0, 2.0], radius=1.0, period=20.0, climb=0.0)
+        agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"))
+        while agent.phase is not Phase.TRACK:
+            agent.step()
+            clock.sleep_until(agent.next_cycle_t)
+            assert not agent.done, agent.reason
+        for _ in range(100):  # 2 s of the figure
+            agent.step()
+            clock.sleep_until(agent.next_cycle_t)
+        _gcs_set_mode(gcs, Px4Mode.LAND)
+        sent_at_switch = link.stats().tx_setpoints
+        t_switch = clock.now()
+        while not agent.done and clock.now() - t_switch < 5.0:
+            agent.step()
+            clock.sleep_until(agent.next_cycle_t)
+        assert agent.phase is Phase.FAILSAFE
+        assert "left OFFBOARD" in agent.reason and "LAND" in agent.reason
+        sent_at_stop = link.stats().tx_setpoints
+        # Heartbeats are 1 Hz: at most ~1 s (50 cycles) passes before the mode is seen.
+        assert sent_at_stop - sent_at_switch <= 1.2 * 50
+        agent.step()  # a finished agent sends nothing more
+        # PX4 (the mock) lands the vehicle on its own; nobody fights it.
+        deadline = clock.now() + 20.0
+        while clock.now() < deadline and link.state().landed_state.name != "ON_GROUND":
+            time.sleep(0.05)
+        assert link.state().landed_state.name == "ON_GROUND"
+        assert link.stats().tx_setpoints == sent_at_stop
+        assert link.state().mode is Px4Mode.LAND
+    finally:
+        link.close()
+        fleet.stop()
+        gcs.close()
+    _, events = read_cycle_log(tmp_path / "c.jsonl")
+    assert any(e["event"] == "stop" and "LAND" in e["detail"] for e in events)
+
+
+def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> None:
+    """Send DO_SET_MODE from a ground station on the vehicle's GCS link; wait for the ACK."""
+    data, addr = sock.recvfrom(65535)  # the GCS link streams to us from boot
+    out = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    main, sub = mode.value
+    msg = out.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, main, sub, 0, 0, 0, 0)
+    sock.sendto(msg.pack(out), addr)
+    parser = mavlink.MAVLink(None)
+    parser.robust_parsing = True
+    deadline = time.monotonic() + 3.0
+    while time.monotonic() < deadline:
+        try:
+            data, _ = sock.recvfrom(65535)
+        except TimeoutError:
+            continue
+        for m in parser.parse_buffer(data) or []:
+            if m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_DO_SET_MODE:
+                assert m.result == mavlink.MAV_RESULT_ACCEPTED
+                return
+    raise AssertionError("no COMMAND_ACK for the GCS mode switch")
