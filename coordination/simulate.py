@@ -202,8 +202,10 @@ class FleetRun:
         return float(d.min())
 
 
-#: Tracking model hook: (t, dt, p_d (n,3), v_d (n,3), a_d (n,3)) -> actual p_enu (n, 3).
-Tracker = Callable[[float, float, FloatArray, FloatArray, FloatArray], FloatArray]
+#: Tracking model hook: (t, dt, coordination state at t) -> actual p_enu (n, 3) at t. It is
+#: called once per step and may advance its own dynamics by dt after answering; the
+#: targets are p_d,i(γ_i) with the rates γ̇_i, γ̈_i of the state (2.13)/(2.14).
+Tracker = Callable[[float, float, CoordinationState], FloatArray]
 
 
 def simulate_fleet(
@@ -237,17 +239,11 @@ def simulate_fleet(
     qos = QosEstimator(n, qos_window_s)
     rec: dict[str, list] = {k: [] for k in ("t", "g", "gd", "gdd", "sat", "p", "mu", "nc")}
     state = state0
-    p_enu = trajectories.position(state.gamma)
     for k in range(steps + 1):
         t = k * dt
         p_d = trajectories.position(state.gamma)
         v_d = trajectories.velocity(state.gamma) * state.gamma_dot[:, None]
-        if tracker is not None:
-            # a_d from the straight-line model: p_d'' = 0, so p̈_d = p_d' γ̈ (2.14).
-            a_d = trajectories.velocity(state.gamma) * state.gamma_ddot[:, None]
-            p_enu = tracker(t, dt, p_d, v_d, a_d)
-        else:
-            p_enu = p_d
+        p_enu = p_d if tracker is None else tracker(t, dt, state)
         xi = state.gamma - off
         nbrs = network.exchange(t, xi, state.gamma_dot, p_enu)
         qos.update(t, nbrs)
