@@ -21,17 +21,19 @@ practice; polytopes need d in {2, 3} for GJK).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from math import sqrt
 
 import numpy as np
 
 from planner import bernstein_ops as ops
 from planner.bernstein import Bernstein
 from planner.extrema import (
+    MAX_BOXES,
     MIN_WIDTH,
     check_tol,
+    min_norm_search,
     minimize_coefficients,
     norm_sq_coefficients,
+    norm_sq_rounding,
     norm_threshold,
     uniform_split,
 )
@@ -146,35 +148,29 @@ def _time(curve: Bernstein, tau: float) -> float:
     return curve.t0 + float(tau) * curve.duration
 
 
-def _point_search(cpts: np.ndarray, tol: float, radius: float = 0.0):
-    """min over tau of max(|c(tau)| - radius, 0) for control points cpts (d, N+1):
-    returns (tau, certified lower, attained upper) of |c| (before subtracting radius)."""
-    res = minimize_coefficients(norm_sq_coefficients(cpts)[None], norm_threshold(tol, radius))
-    return float(res.tau[0]), sqrt(max(float(res.lower[0]), 0.0)), sqrt(float(res.value[0]))
-
-
 def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
     """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
     curve = _check_curve(curve, "curve")
     point = _frozen_vector(point, "point", curve.dim)
     tol = check_tol(tol)
-    tau, lower, upper = _point_search(curve.cpts - point[:, None], tol)
+    tau, lower = min_norm_search(curve.cpts - point[:, None], tol)
     t = _time(curve, tau)
     point_a = curve(t)
-    return MinDistance(upper, lower, upper, t, None, point_a, point.copy())
+    upper = float(np.linalg.norm(point_a - point))
+    return MinDistance(upper, min(lower, upper), upper, t, None, point_a, point.copy())
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
     _check_same_dim(curve, sphere.dim, "obstacle")
     r = sphere.radius
-    tau, lower, upper = _point_search(curve.cpts - sphere.center[:, None], tol, r)
+    tau, lower = min_norm_search(curve.cpts - sphere.center[:, None], tol, r)
     t = _time(curve, tau)
     point_a = curve(t)
     offset = point_a - sphere.center
     norm = float(np.linalg.norm(offset))
     point_b = sphere.center + offset * (r / norm) if norm > r else point_a.copy()
-    dist = max(upper - r, 0.0)
-    return MinDistance(dist, max(lower - r, 0.0), dist, t, None, point_a, point_b)
+    dist = max(norm - r, 0.0)
+    return MinDistance(dist, min(max(lower - r, 0.0), dist), dist, t, None, point_a, point_b)
 
 
 def _polytope_search(curve: Bernstein, V: np.ndarray, threshold, stop_below=None):
@@ -253,9 +249,11 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
-    tau, lower, upper = _point_search(a_c.cpts - b_c.cpts, tol)
+    tau, lower = min_norm_search(a_c.cpts - b_c.cpts, tol)
     t = _time(a_c, tau)
-    return MinDistance(upper, lower, upper, t, t, a(t), b(t))
+    point_a, point_b = a(t), b(t)
+    upper = float(np.linalg.norm(point_a - point_b))
+    return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
 
 
 def _aabb_gap(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
@@ -314,7 +312,7 @@ def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float 
             lower = min(lower, float(lb[~keep].min()))
         if not keep.any():
             break
-        if width <= MIN_WIDTH:
+        if width <= MIN_WIDTH or keep.sum() > MAX_BOXES:
             lower = min(lower, float(lb[keep].min()))
             break
         pa, pb, lo_a, lo_b = pa[keep], pb[keep], lo_a[keep], lo_b[keep]
@@ -370,10 +368,11 @@ def _point_collides(cpts: np.ndarray, reach: float) -> bool:
     if ends.min() < reach * reach:
         return True  # an end point (Property 1) is already too close
     reach_sq = np.array([reach * reach])
+    clear = reach_sq + norm_sq_rounding(cpts)  # certified clear above this
     res = minimize_coefficients(
-        norm_sq_coefficients(cpts)[None], lambda best: reach_sq, stop_below=reach_sq
+        norm_sq_coefficients(cpts)[None], lambda best: clear, stop_below=reach_sq
     )
-    return bool(res.hit[0])
+    return bool(res.hit[0] or res.lower[0] < clear[0])
 
 
 def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False) -> bool:
@@ -412,3 +411,78 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         return bool(_polytope_search(curve, other.vertices, lambda b: reach, reach).hit[0])
     point = _frozen_vector(other, "other", curve.dim)
     return _point_collides(curve.cpts - point[:, None], clearance)
+
+
+def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bernstein]:
+    """Pairs (i, j), i < j, and control points (P, d, N+1) of c_i - c_j at a common degree."""
+    curves = list(curves)
+    if len(curves) < 2:
+        raise ValueError(f"curves must hold at least two curves, got {len(curves)}")
+    for k, c in enumerate(curves):
+        _check_curve(c, f"curves[{k}]")
+        if c.dim != curves[0].dim:
+            raise ValueError(f"curves[{k}] has dimension {c.dim}, expected {curves[0].dim}")
+        if (c.t0, c.tf) != (curves[0].t0, curves[0].tf):
+            raise ValueError(
+                f"curves[{k}] is defined on [{c.t0}, {c.tf}], "
+                f"expected [{curves[0].t0}, {curves[0].tf}] like curves[0]"
+            )
+    n = max(c.degree for c in curves)
+    stacked = np.stack([c.elevate(n - c.degree).cpts for c in curves])
+    i, j = np.triu_indices(len(curves), 1)
+    return i, j, stacked[i] - stacked[j], curves[0]
+
+
+def _norm_sq_batch(diff: np.ndarray) -> np.ndarray:
+    """(P, 1, 2N+1) coefficients of |c_p(tau)|^2 for control points diff (P, d, N+1)."""
+    n = diff.shape[2] - 1
+    gram = np.swapaxes(diff, 1, 2) @ diff
+    return (gram.reshape(len(diff), -1) @ ops.product_matrix(n, n))[:, None, :]
+
+
+def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
+    """Certified min_t |c_i(t) - c_j(t)| for every pair of curves sharing one interval.
+
+    All pairs are searched together in one vectorised branch and bound.
+    """
+    tol = check_tol(tol)
+    i, j, diff, ref = _fleet_differences(curves)
+    rounding = norm_sq_rounding(diff)
+    res = minimize_coefficients(_norm_sq_batch(diff), norm_threshold(tol, 0.0, rounding))
+    basis = ops.basis_matrix(diff.shape[2] - 1, res.tau)  # (P, N+1): row p at tau_p
+    attained = np.linalg.norm(np.einsum("pdn,pn->pd", diff, basis), axis=1)
+    n = int(j.max()) + 1
+    lower, upper, times = (np.full((n, n), np.inf) for _ in range(3))
+    for out, vals in (
+        (lower, np.minimum(np.sqrt(np.maximum(res.lower - rounding, 0.0)), attained)),
+        (upper, attained),
+        (times, ref.t0 + res.tau * ref.duration),
+    ):
+        out[i, j] = vals
+        out[j, i] = vals
+    return PairwiseDistance(lower=lower, upper=upper, t=times)
+
+
+def pairwise_collisions(curves, clearance: float) -> np.ndarray:
+    """(n, n) boolean matrix: True where curves i and j come closer than `clearance` at
+    the same time (temporal separation check of a fleet), False on the diagonal."""
+    clearance = _check_clearance(clearance)
+    i, j, diff, _ = _fleet_differences(curves)
+    n = int(j.max()) + 1
+    hit = np.zeros(len(i), dtype=bool)
+    if clearance > 0.0:
+        reach_sq = clearance * clearance
+        ends = np.square(diff[:, :, [0, -1]]).sum(1).min(1) < reach_sq
+        open_ = ~ends & (_aabb_gap(diff, np.zeros(diff.shape[:2] + (1,))) < clearance)
+        hit |= ends
+        if open_.any():
+            reach = np.full(int(open_.sum()), reach_sq)
+            clear = reach + norm_sq_rounding(diff[open_])  # certified clear above this
+            res = minimize_coefficients(
+                _norm_sq_batch(diff[open_]), lambda best: clear, stop_below=reach
+            )
+            hit[open_] = res.hit | (res.lower < clear)
+    out = np.zeros((n, n), dtype=bool)
+    out[i, j] = hit
+    out[j, i] = hit
+    return out

@@ -28,6 +28,9 @@ from planner.bernstein import Bernstein
 
 #: Boxes narrower than this (in normalised time) are not split further.
 MIN_WIDTH = 2.0**-50
+#: Frontier size at which subdivision stops (a tolerance below rounding resolution);
+#: the bracket stays certified but may be wider than asked.
+MAX_BOXES = 4096
 #: Samples per degree used to seed the best value before branching.
 SEED_SAMPLES_PER_DEGREE = 2
 #: Children per box at each branching step (a K-way de Casteljau split).
@@ -158,7 +161,7 @@ def minimize_coefficients(
     width = 1.0
     lb = box_lower(boxes)
     dropped_pid, dropped_lb = [], []
-    while width > MIN_WIDTH:
+    while width > MIN_WIDTH and len(pid) <= MAX_BOXES:
         keep = lb < threshold(best)[pid]
         if stop_below is not None:
             keep &= ~hit[pid]
@@ -222,16 +225,29 @@ def norm_sq_coefficients(cpts: np.ndarray) -> np.ndarray:
     return (cpts.T @ cpts).reshape(1, -1) @ ops.product_matrix(n, n)
 
 
-def norm_threshold(tol: float, radius: np.ndarray | float = 0.0):
+def norm_sq_rounding(cpts: np.ndarray) -> np.ndarray:
+    """Rounding margin of `norm_sq_coefficients`: 4 (N+1) eps max_i |c_i|^2, per leading
+    index of cpts (..., d, N+1). Squared norms lose absolute precision at this level, so
+    certified distances near zero are resolved to about its square root."""
+    n1 = cpts.shape[-1]
+    return 4.0 * n1 * np.finfo(float).eps * np.square(cpts).sum(-2).max(-1)
+
+
+def norm_threshold(tol: float, radius: np.ndarray | float = 0.0,
+                   rounding: np.ndarray | float = 0.0):
     """Threshold for minimising h(s) = max(sqrt(s) - radius, 0) over squared norms s.
 
-    A box with squared-norm lower bound lb is discarded when h(lb) >= h(best) - tol,
-    i.e. lb >= (h(best) - tol + radius)^2, or always once h(best) <= tol.
+    Squared norms are known to +-rounding. A box with lower bound lb is discarded when
+    h(lb - rounding) >= h(best + rounding) - tol, i.e.
+    lb >= (h(best + rounding) - tol + radius)^2 + rounding, or always once
+    h(best + rounding) <= max(tol, 2 sqrt(rounding)) (the resolution floor).
     """
 
+    resolved = np.maximum(tol, 2.0 * np.sqrt(rounding))  # below this |c| is noise
+
     def threshold(best: np.ndarray) -> np.ndarray:
-        h = np.maximum(np.sqrt(np.maximum(best, 0.0)) - radius, 0.0)
-        return np.where(h > tol, np.square(h - tol + radius), -np.inf)
+        h = np.maximum(np.sqrt(np.maximum(best + rounding, 0.0)) - radius, 0.0)
+        return np.where(h > resolved, np.square(h - tol + radius) + rounding, -np.inf)
 
     return threshold
 
@@ -242,29 +258,46 @@ def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:
     return curve
 
 
+def min_norm_search(cpts: np.ndarray, tol: float, radius: float = 0.0) -> tuple[float, float]:
+    """min over tau of max(|c(tau)| - radius, 0) for control points cpts (d, N+1).
+
+    Returns (tau, lower) with `lower` a certified lower bound of min |c| (before the
+    radius is subtracted); evaluate the curve at tau for the attained value.
+    """
+    rounding = float(norm_sq_rounding(cpts))
+    res = minimize_coefficients(
+        norm_sq_coefficients(cpts)[None], norm_threshold(tol, radius, rounding)
+    )
+    return float(res.tau[0]), sqrt(max(float(res.lower[0]) - rounding, 0.0))
+
+
+def _norm_at(curve: Bernstein, tau: float) -> tuple[float, float]:
+    t = curve.t0 + tau * curve.duration
+    return t, float(np.linalg.norm(ops.evaluate(curve.cpts, np.array([tau]))))
+
+
 def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
-    """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol."""
+    """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol
+    (to the resolution of `norm_sq_rounding` for minima near zero)."""
     curve, tol = _curve(curve), check_tol(tol)
-    res = minimize_coefficients(norm_sq_coefficients(curve.cpts)[None], norm_threshold(tol))
-    value = sqrt(max(float(res.value[0]), 0.0))
-    lower = sqrt(max(float(res.lower[0]), 0.0))
-    t = curve.t0 + float(res.tau[0]) * curve.duration
-    return Extremum(value=value, t=t, lower=lower, upper=value)
+    tau, lower = min_norm_search(curve.cpts, tol)
+    t, value = _norm_at(curve, tau)
+    return Extremum(value=value, t=t, lower=min(lower, value), upper=value)
 
 
 def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     """Certified max over t of |curve(t)| (Euclidean norm), upper - lower <= tol."""
     curve, tol = _curve(curve), check_tol(tol)
-    neg_sq = -norm_sq_coefficients(curve.cpts)[None]
+    rounding = float(norm_sq_rounding(curve.cpts))
 
     def threshold(best: np.ndarray) -> np.ndarray:
-        return -np.square(np.sqrt(np.maximum(-best, 0.0)) + tol)
+        attained = np.sqrt(np.maximum(-best - rounding, 0.0))
+        return rounding - np.square(attained + tol)
 
-    res = minimize_coefficients(neg_sq, threshold)
-    value = sqrt(max(-float(res.value[0]), 0.0))
-    upper = sqrt(max(-float(res.lower[0]), 0.0))
-    t = curve.t0 + float(res.tau[0]) * curve.duration
-    return Extremum(value=value, t=t, lower=value, upper=upper)
+    res = minimize_coefficients(-norm_sq_coefficients(curve.cpts)[None], threshold)
+    t, value = _norm_at(curve, float(res.tau[0]))
+    upper = sqrt(max(rounding - float(res.lower[0]), 0.0))
+    return Extremum(value=value, t=t, lower=value, upper=max(upper, value))
 
 
 def max_speed(curve: Bernstein, tol: float = 1e-9) -> Extremum:

@@ -1,0 +1,157 @@
+"""Certified extrema by subdivision: brackets against a fine grid + scipy refinement."""
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from scipy.optimize import minimize_scalar
+
+from planner.bernstein import Bernstein
+from planner.extrema import (
+    max_acceleration,
+    max_norm,
+    max_speed,
+    maximize,
+    min_norm,
+    min_speed,
+    minimize,
+    minimize_coefficients,
+    norm_sq_rounding,
+)
+
+settings.register_profile("coopmav", max_examples=40, deadline=None)
+settings.load_profile("coopmav")
+
+
+def refined_min(f, t0: float, tf: float, k: int = 4001) -> float:
+    """Global min of a smooth f on [t0, tf] (f maps times (k,) to values (k,)): fine
+    grid, then bounded Brent refinement around every grid local minimum."""
+    ts = np.linspace(t0, tf, k)
+    vals = f(ts)
+    best = float(vals.min())
+    interior = np.flatnonzero((vals[1:-1] < vals[:-2]) & (vals[1:-1] <= vals[2:])) + 1
+    for i in interior:
+        res = minimize_scalar(lambda t: float(f(np.array([t]))[0]), bounds=(ts[i - 1], ts[i + 1]),
+                              method="bounded", options={"xatol": 1e-13})
+        best = min(best, float(res.fun))
+    return best
+
+
+@st.composite
+def polys(draw, dims=(1,), max_degree=20):
+    d = draw(st.sampled_from(dims))
+    n = draw(st.integers(1, max_degree))
+    rng = np.random.default_rng(draw(st.integers(0, 2**32 - 1)))
+    t0 = draw(st.floats(-5, 5))
+    return Bernstein(rng.uniform(-10, 10, size=(d, n + 1)), t0, t0 + draw(st.floats(0.1, 10)))
+
+
+TOLS = st.sampled_from([1e-3, 1e-6, 1e-9])
+
+
+def assert_bracket(ext, true: float, tol: float, scale: float, floor: float = 0.0):
+    """lower <= true <= upper (to rounding) and a gap within tol (or the resolution floor
+    of squared norms, `norm_sq_rounding`)."""
+    eps = 1e-10 * max(scale, 1.0)
+    assert ext.lower <= true + eps
+    assert ext.upper >= true - eps
+    assert ext.upper - ext.lower <= max(tol, 2.0 * np.sqrt(floor)) + eps
+    assert np.isfinite([ext.value, ext.t, ext.lower, ext.upper]).all()
+
+
+@given(polys(), TOLS)
+def test_minimum_bracket_contains_true_minimum(p, tol):
+    ext = minimize(p, tol)
+    true = refined_min(lambda t: p(t)[0], p.t0, p.tf)
+    assert_bracket(ext, true, tol, np.abs(p.cpts).max())
+    assert ext.value == ext.upper
+    assert p(ext.t)[0] == pytest.approx(ext.value, abs=1e-9)
+    assert p.t0 <= ext.t <= p.tf
+
+
+@given(polys(), TOLS)
+def test_maximum_bracket_contains_true_maximum(p, tol):
+    ext = maximize(p, tol)
+    true = -refined_min(lambda t: -p(t)[0], p.t0, p.tf)
+    assert_bracket(ext, true, tol, np.abs(p.cpts).max())
+    assert ext.value == ext.lower
+    assert p(ext.t)[0] == pytest.approx(ext.value, abs=1e-9)
+
+
+@given(polys(dims=(1, 2, 3)), TOLS)
+def test_norm_extrema(c, tol):
+    lo, hi = min_norm(c, tol), max_norm(c, tol)
+    norm = lambda t: np.linalg.norm(c(t), axis=0)  # noqa: E731
+    scale, floor = np.abs(c.cpts).max(), norm_sq_rounding(c.cpts)
+    assert_bracket(lo, refined_min(norm, c.t0, c.tf), tol, scale, floor)
+    assert_bracket(hi, -refined_min(lambda t: -norm(t), c.t0, c.tf), tol, scale, floor)
+    assert lo.upper <= hi.upper
+
+
+@settings(max_examples=15)
+@given(polys(dims=(2, 3), max_degree=10))
+def test_speed_and_acceleration_bounds(c):
+    vel, acc = c.diff(), c.diff(2)
+    speed = lambda t: np.linalg.norm(vel(t), axis=0)  # noqa: E731
+    accel = lambda t: np.linalg.norm(acc(t), axis=0)  # noqa: E731
+    s1, f1 = np.abs(vel.cpts).max(), norm_sq_rounding(vel.cpts)
+    s2, f2 = np.abs(acc.cpts).max(), norm_sq_rounding(acc.cpts)
+    assert_bracket(max_speed(c, 1e-6), -refined_min(lambda t: -speed(t), c.t0, c.tf), 1e-6, s1, f1)
+    assert_bracket(min_speed(c, 1e-6), refined_min(speed, c.t0, c.tf), 1e-6, s1, f1)
+    assert_bracket(max_acceleration(c, 1e-6), -refined_min(lambda t: -accel(t), c.t0, c.tf),
+                   1e-6, s2, f2)
+
+
+def test_linear_and_constant_polynomials_are_exact():
+    line = Bernstein([3.0, -1.0], 2.0, 4.0)
+    lo, hi = minimize(line), maximize(line)
+    assert (lo.value, lo.t, lo.lower) == (-1.0, 4.0, -1.0)
+    assert (hi.value, hi.t, hi.upper) == (3.0, 2.0, 3.0)
+    const = Bernstein([[2.5, 2.5, 2.5]])
+    assert minimize(const).lower == minimize(const).upper == 2.5
+    single = Bernstein([[7.0]])
+    assert maximize(single).value == 7.0
+
+
+def test_double_minimum_finds_the_lower_one():
+    # (2 tau - 1)^2 ((2 tau - 1)^2 - 1) + 0.1 tau: two wells, the left one deeper
+    p = Bernstein.approximate(lambda t: (2 * t - 1) ** 4 - (2 * t - 1) ** 2 + 0.1 * t, 40)
+    ext = minimize(p, 1e-10)
+    true = refined_min(lambda t: p(t)[0], 0.0, 1.0)
+    assert_bracket(ext, true, 1e-10, 1.0)
+    assert ext.t < 0.5
+
+
+def test_batch_engine_matches_single_problems():
+    rng = np.random.default_rng(4)
+    coef = rng.normal(size=(6, 1, 12))
+    batch = minimize_coefficients(coef, lambda best: best - 1e-8)
+    for k in range(6):
+        single = minimize(Bernstein(coef[k]), 1e-8)
+        assert batch.lower[k] <= single.upper + 1e-12
+        assert single.lower <= batch.value[k] + 1e-12
+        assert batch.value[k] - batch.lower[k] <= 1e-8
+
+
+def test_stop_below_exits_early():
+    coef = np.array([[[1.0, -1.0, 1.0]]])  # min 0 at tau = 0.5
+    threshold = np.array([0.5])
+    res = minimize_coefficients(coef, lambda best: threshold, stop_below=threshold)
+    assert res.hit[0] and res.value[0] < 0.5
+    clear = minimize_coefficients(coef + 1.0, lambda best: threshold, stop_below=threshold)
+    assert not clear.hit[0] and clear.lower[0] >= 0.5
+
+
+@pytest.mark.parametrize("tol", [0.0, -1.0, float("nan"), float("inf"), "abc"])
+def test_invalid_tolerance_names_tol(tol):
+    with pytest.raises(ValueError, match="tol"):
+        minimize(Bernstein([0.0, 1.0]), tol)
+
+
+def test_invalid_polynomials_name_the_argument():
+    with pytest.raises(ValueError, match="poly"):
+        minimize(Bernstein([[0.0, 1.0], [1.0, 2.0]]))
+    with pytest.raises(ValueError, match="poly"):
+        maximize(np.array([0.0, 1.0]))
+    with pytest.raises(ValueError, match="curve"):
+        max_norm([[0.0, 1.0]])
