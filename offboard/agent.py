@@ -359,6 +359,17 @@ class VehicleAgent:
         self._check_vehicle(t, state)
         if self.done:
             return
+        if self._hover_p is None:  # waiting for the first position and attitude
+            if (math.isfinite(state.t_attitude) and np.all(np.isfinite(state.p_enu))
+                    and np.all(np.isfinite(state.v_enu))):
+                self._hover_p = state.p_enu.copy()
+                self._t_phase = t  # the pre-stream starts with the first setpoint
+            elif t - self._t_phase > self.config.command_timeout_s:
+                self._stop(Phase.ABORTED, "no position/attitude telemetry within "
+                           f"{self.config.command_timeout_s:g} s")
+                return
+            else:
+                return
         self._advance(t, state)
         if self.done or self.phase not in _STREAMING:
             return
@@ -398,10 +409,6 @@ class VehicleAgent:
 
     def _advance(self, t: float, state: LinkState) -> None:
         c = self.config
-        if self._hover_p is None:
-            if not np.all(np.isfinite(state.p_enu)):
-                return
-            self._hover_p = state.p_enu.copy()
         if self.phase is Phase.PRESTREAM:
             if t - self._t_phase >= c.prestream_s:
                 self._pending = self.link.set_mode_command(Px4Mode.OFFBOARD)

@@ -78,6 +78,7 @@ class FakeVehicle:
         self.p_ned = np.asarray(p_ned, dtype=float)
         self.hb_period = hb_period
         self.heartbeats = True
+        self.telemetry = True
         self.custom_mode = Px4Mode.HOLD.value[1] << 24 | Px4Mode.HOLD.value[0] << 16
         self.armed = False
         self.params = {"MPC_THR_HOVER": (0.42, mavlink.MAV_PARAM_TYPE_REAL32),
@@ -114,7 +115,7 @@ class FakeVehicle:
                 self.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
                                         base, self.custom_mode, mavlink.MAV_STATE_STANDBY)
                 next_hb = now + self.hb_period
-            if now >= next_pos:
+            if self.telemetry and now >= next_pos:
                 n, e, d = self.p_ned
                 self.mav.local_position_ned_send(int(now * 1000) & 0xFFFFFFFF, n, e, d,
                                                  0.5, 0.0, -0.25)
@@ -130,6 +131,7 @@ class FakeVehicle:
                 if msg.get_type() == "BAD_DATA":
                     self.bad += 1
                     continue
+                msg.t_rx = time.monotonic()
                 self.received.append(msg)
                 self._answer(msg)
 

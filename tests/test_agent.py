@@ -1,0 +1,198 @@
+"""VehicleAgent staging and safety logic against the scripted MAVLink peer of test_link.
+
+Fast (real sockets, short phases): refused OFFBOARD, arm NACK, an OFFBOARD that never
+shows, heartbeat loss and stale telemetry mid-flight, the pre-stream rule, the transit
+segment's boundary conditions and bounds, and one thread serving several agents.
+"""
+
+from __future__ import annotations
+
+import math
+import time
+
+import numpy as np
+import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
+from pymavlink.dialects.v20 import all as mavlink
+from test_link import MISSION_ORIGIN, FakeVehicle
+
+from offboard.agent import (
+    AgentConfig,
+    CycleLog,
+    OpenLoopCoordinator,
+    Phase,
+    VehicleAgent,
+    read_cycle_log,
+    run_agents,
+    transit_segment,
+)
+from offboard.clock import MonotonicClock
+from offboard.control import TargetState
+from offboard.link import VehicleLink
+from planner.bernstein import Bernstein
+
+FAST = AgentConfig(prestream_s=0.3, command_timeout_s=1.0, transit_min_s=2.0)
+
+
+def _line() -> Bernstein:
+    return Bernstein(np.array([[0.0, 1.0, 2.0], [0.0, 0.0, 0.0], [2.0, 2.0, 2.0]]), 0.0, 4.0)
+
+
+def _agent(peer: FakeVehicle, tmp_path=None, *, background: bool = True,
+           config: AgentConfig = FAST, **link_kw) -> VehicleAgent:
+    clock = MonotonicClock()
+    link = VehicleLink(f"udpout://127.0.0.1:{peer.port}", clock=clock,
+                       mission_origin=MISSION_ORIGIN, ack_timeout_s=0.1, **link_kw)
+    link.connect(3.0, background=background)
+    log = CycleLog(tmp_path / f"agent{peer.sysid}.jsonl") if tmp_path is not None else None
+    return VehicleAgent(link, _line(), clock, config=config, log=log)
+
+
+def _commands(peer: FakeVehicle, command: int) -> list:
+    return [m for m in peer.of_type("COMMAND_LONG") if m.command == command]
+
+
+def test_refused_offboard_aborts_before_arming_and_stops_streaming(tmp_path):
+    with FakeVehicle() as peer:
+        peer.results[mavlink.MAV_CMD_DO_SET_MODE] = [mavlink.MAV_RESULT_TEMPORARILY_REJECTED]
+        agent = _agent(peer, tmp_path)
+        report = agent.run(timeout_s=5.0)
+        agent.link.close()
+        assert report.phase is Phase.ABORTED
+        assert "OFFBOARD refused" in report.reason
+        assert "MAV_RESULT_TEMPORARILY_REJECTED" in report.reason
+        assert _commands(peer, mavlink.MAV_CMD_COMPONENT_ARM_DISARM) == []
+        # PX4 needs a live stream before OFFBOARD: setpoints flowed for prestream_s first.
+        sps = peer.of_type("SET_ATTITUDE_TARGET")
+        mode_cmd = _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)[0]
+        before = [m for m in sps if m.t_rx < mode_cmd.t_rx]
+        assert mode_cmd.t_rx - before[0].t_rx >= FAST.prestream_s - 0.02
+        assert len(before) >= 0.8 * FAST.prestream_s * FAST.rate_hz
+        # Nothing is sent once the agent has given up.
+        n = len(peer.of_type("SET_ATTITUDE_TARGET"))
+        time.sleep(0.1)
+        assert len(peer.of_type("SET_ATTITUDE_TARGET")) == n
+    _, events = read_cycle_log(tmp_path / "agent1.jsonl")
+    assert events[-1]["event"] == "stop" and "TEMPORARILY_REJECTED" in events[-1]["detail"]
+
+
+def test_arm_nack_aborts_naming_the_result():
+    with FakeVehicle() as peer:
+        peer.results[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = [mavlink.MAV_RESULT_DENIED]
+        agent = _agent(peer)
+        report = agent.run(timeout_s=5.0)
+        agent.link.close()
+        assert report.phase is Phase.ABORTED
+        assert "arm refused" in report.reason and "MAV_RESULT_DENIED" in report.reason
+
+
+def test_offboard_accepted_but_never_shown_aborts():
+    with FakeVehicle() as peer:
+        peer.mode_refused_after_ack = True
+        agent = _agent(peer)
+        report = agent.run(timeout_s=5.0)
+        agent.link.close()
+        assert report.phase is Phase.ABORTED
+        assert "OFFBOARD not entered" in report.reason
+
+
+def _fly_to(agent: VehicleAgent, phase: Phase, timeout: float = 5.0) -> None:
+    deadline = time.monotonic() + timeout
+    while agent.phase is not phase:
+        assert not agent.done, agent.reason
+        assert time.monotonic() < deadline, f"stuck in {agent.phase}"
+        agent.step()
+        agent.clock.sleep_until(agent.next_cycle_t)
+
+
+def test_heartbeat_loss_in_flight_is_a_failsafe_and_setpoints_stop():
+    with FakeVehicle() as peer:
+        agent = _agent(peer, heartbeat_timeout_s=0.3)
+        _fly_to(agent, Phase.TRANSIT)
+        peer.heartbeats = False
+        t0 = time.monotonic()
+        _fly_to_end(agent)
+        assert agent.phase is Phase.FAILSAFE and agent.reason == "heartbeat lost"
+        assert time.monotonic() - t0 < 0.3 + 0.15
+        n = agent.link.stats().tx_setpoints
+        agent.step()
+        assert agent.link.stats().tx_setpoints == n
+        agent.link.close()
+
+
+def test_stale_telemetry_aborts_instead_of_flying_blind():
+    with FakeVehicle() as peer:
+        agent = _agent(peer)
+        _fly_to(agent, Phase.TRANSIT)
+        peer.telemetry = False
+        _fly_to_end(agent)
+        agent.link.close()
+        assert agent.phase is Phase.ABORTED and "telemetry stale" in agent.reason
+
+
+def _fly_to_end(agent: VehicleAgent, timeout: float = 3.0) -> None:
+    deadline = time.monotonic() + timeout
+    while not agent.done and time.monotonic() < deadline:
+        agent.step()
+        agent.clock.sleep_until(agent.next_cycle_t)
+
+
+def test_one_thread_serves_several_agents(tmp_path):
+    with FakeVehicle(1) as a, FakeVehicle(2) as b:
+        agents = [_agent(a, tmp_path, background=False), _agent(b, tmp_path, background=False)]
+        reports = run_agents(agents, agents[0].clock, timeout_s=1.5)
+        for agent in agents:
+            agent.link.close()
+    for r in reports:
+        assert r.phase is Phase.ABORTED and "timeout" in r.reason
+    for sysid in (1, 2):
+        cycles, events = read_cycle_log(tmp_path / f"agent{sysid}.jsonl")
+        phases = [e["detail"] for e in events if e["event"] == "phase"]
+        assert phases[:3] == ["offboard", "arming", "transit"]
+        # ≈ 50 Hz for 1.5 s, each agent, from one thread.
+        assert len(cycles["t"]) >= 0.8 * 1.5 * 50
+        assert np.median(np.diff(cycles["t"])) == pytest.approx(0.02, abs=0.003)
+    assert {m.target_system for m in a.of_type("SET_ATTITUDE_TARGET")} == {1}
+    assert {m.target_system for m in b.of_type("SET_ATTITUDE_TARGET")} == {2}
+
+
+vec3 = st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3).map(np.array)
+
+
+@settings(max_examples=40, deadline=None)
+@given(p0=vec3, p1=vec3, v1=st.lists(st.floats(-1.5, 1.5), min_size=3, max_size=3),
+       a1=st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3))
+def test_transit_segment_joins_rest_to_the_plan_start_within_limits(p0, p1, v1, a1):
+    start = TargetState(p1, np.array(v1), np.array(a1), np.zeros(3))
+    cfg = AgentConfig(transit_speed_mps=2.0, transit_accel_mps2=2.0, transit_min_s=2.0)
+    seg = transit_segment(p0, start, 10.0, cfg)
+    assert seg.t0 == 10.0 and seg.duration >= 2.0
+    d1, d2 = seg.diff(1), seg.diff(2)
+    np.testing.assert_allclose(seg(seg.t0), p0, atol=1e-9)
+    np.testing.assert_allclose(d1(seg.t0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(d2(seg.t0), 0.0, atol=1e-9)
+    np.testing.assert_allclose(seg(seg.tf), p1, atol=1e-9)
+    np.testing.assert_allclose(d1(seg.tf), v1, atol=1e-9)
+    np.testing.assert_allclose(d2(seg.tf), a1, atol=1e-9)
+    # Sampled speed/acceleration respect what the hull certified (≤ limits when feasible).
+    ts = np.linspace(seg.t0, seg.tf, 400)
+    speed = np.linalg.norm(d1(ts), axis=0).max()
+    accel = np.linalg.norm(d2(ts), axis=0).max()
+    assert speed <= np.linalg.norm(d1.cpts, axis=0).max() + 1e-9
+    assert accel <= np.linalg.norm(d2.cpts, axis=0).max() + 1e-9
+    if np.linalg.norm(v1) < 0.4 and np.linalg.norm(a1) < 0.2:  # a slow start: feasible
+        assert speed <= 2.0 + 1e-9 and accel <= 2.0 + 1e-9
+
+
+def test_open_loop_coordinator_and_config_validation():
+    c = OpenLoopCoordinator()
+    with pytest.raises(RuntimeError):
+        c.update(0.0, np.zeros(3), np.zeros(3))
+    c.start(5.0, 2.0)
+    g = c.update(7.5, np.ones(3), np.ones(3))
+    assert (g.gamma, g.gamma_dot, g.gamma_ddot) == (4.5, 1.0, 0.0)
+    with pytest.raises(ValueError, match="rate_hz"):
+        AgentConfig(rate_hz=300.0)
+    with pytest.raises(ValueError, match="hold_s"):
+        AgentConfig(hold_s=math.nan)
