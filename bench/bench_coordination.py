@@ -153,16 +153,15 @@ def convergence_udp(loss: float, seed: int, seconds: float = 8.0) -> float:
         for k, tr in enumerate(transports):
             tr.set_peers([o.address for j, o in enumerate(transports) if j != k])
         law = CoordinationLaw(GAINS)
-        agents = [
-            NetworkCoordinator(law, tr, state0=CoordinationState.initial([g]))
-            for tr, g in zip(transports, CH6_GAMMA0, strict=True)
-        ]
+        agents = [NetworkCoordinator(law, tr) for tr in transports]
+        for agent, g in zip(agents, CH6_GAMMA0, strict=True):
+            agent.start(0.0, g)
         dt = 0.01
         ts, gs, gds = [], [], []
         for step in range(int(seconds / dt)):
             clock[0] = step * dt
             for agent in agents:
-                agent.update(clock[0], dt)
+                agent.update(clock[0])
             ts.append(clock[0])
             gs.append([a.state.gamma[0] for a in agents])
             gds.append([a.state.gamma_dot[0] for a in agents])

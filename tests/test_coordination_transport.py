@@ -10,7 +10,7 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
 from coordination.coordinator import NetworkCoordinator
-from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState
+from coordination.law import CoordinationGains, CoordinationLaw
 from coordination.simulate import CH6_GAMMA0
 from coordination.transport import (
     SEQ_MODULO,
@@ -295,17 +295,16 @@ def test_eight_agents_over_udp_with_30_percent_drop_coordinate_and_survive_a_sil
     try:
         for k, tr in enumerate(transports):
             tr.set_peers([o.address for j, o in enumerate(transports) if j != k])
-        agents = [
-            NetworkCoordinator(law, tr, state0=CoordinationState.initial([g]))
-            for tr, g in zip(transports, CH6_GAMMA0, strict=True)
-        ]
+        agents = [NetworkCoordinator(law, tr) for tr in transports]
+        for agent, g in zip(agents, CH6_GAMMA0, strict=True):
+            agent.start(0.0, g)
         dt = 0.01
         history = []
         for step in range(900):
             clock.t = step * dt
             active = agents if clock.t < 6.0 else agents[:7]
             for agent in active:
-                agent.update(clock.t, dt)
+                agent.update(clock.t)
             history.append(
                 (
                     clock.t,
@@ -334,3 +333,49 @@ def test_eight_agents_over_udp_with_30_percent_drop_coordinate_and_survive_a_sil
     finally:
         for tr in transports:
             tr.close()
+
+
+def test_coordinator_follows_the_agent_protocol_and_the_alpha_sign():
+    """``update(t, e_p_enu = p − p_d, pd_prime_enu)`` as offboard.agent calls it: a vehicle
+    behind its target (p − p_d against p_d') slows γ; one ahead speeds it up."""
+    clock = _Clock(0.0)
+    law = CoordinationLaw(CoordinationGains(1.5, 3.6, 3.0))
+    with GammaTransport(1, clock.now) as tr_a, GammaTransport(2, clock.now) as tr_b:
+        behind, ahead = NetworkCoordinator(law, tr_a), NetworkCoordinator(law, tr_b)
+        with pytest.raises(RuntimeError, match="before start"):
+            behind.update(0.0)
+        pd_prime = np.array([4.0, 0.0, 0.0])
+        for c in (behind, ahead):
+            c.start(0.0, 5.0)
+        g_behind = behind.update(0.02, -0.5 * pd_prime, pd_prime)
+        g_ahead = ahead.update(0.02, 0.5 * pd_prime, pd_prime)
+        assert g_behind.gamma_dot < 1.0 < g_ahead.gamma_dot
+        assert g_behind.gamma_ddot < 0.0 < g_ahead.gamma_ddot
+        assert g_behind.gamma == pytest.approx(5.0 + 0.02 * g_behind.gamma_dot)
+        with pytest.raises(ValueError, match="both"):
+            behind.update(0.04, e_p_enu=np.zeros(3))
+
+
+def test_coordinators_keep_an_offset_schedule_changed_on_line():
+    """Two vehicles over UDP hold γ_2 − γ_1 = offset_2 − offset_1; a new offset is taken up."""
+    clock = _Clock(0.0)
+    law = CoordinationLaw(CoordinationGains(1.5, 3.6, 3.0))
+    a, b = _pair(clock)
+    try:
+        first, second = NetworkCoordinator(law, a), NetworkCoordinator(law, b, offset=2.0)
+        first.start(0.0, 0.0)
+        second.start(0.0, 0.0)
+        dt = 0.02
+        for k in range(1, 751):
+            clock.t = k * dt
+            if k == 400:
+                second.set_offset(-1.0)  # e.g. a phase change commanded in flight
+            for c in (first, second):
+                c.update(clock.t)
+            if k == 399:
+                lead = second.state.gamma[0] - first.state.gamma[0]
+                assert lead == pytest.approx(2.0, abs=0.01)
+        lead = second.state.gamma[0] - first.state.gamma[0]
+        assert lead == pytest.approx(-1.0, abs=0.01)
+    finally:
+        a.close(), b.close()
