@@ -577,20 +577,21 @@ class Commander:
         thrust = 0.0 if type_mask & 0x40 else thrust  # THROTTLE_IGNORE: PX4 applies zero
         if not math.isfinite(thrust):
             return False
-        if use_rates:
-            yaw_rate = 0.0 if type_mask & 0x04 else rates_frd[2]
-            rates = (rates_frd[0], rates_frd[1], yaw_rate)
-            if not all(math.isfinite(r) for r in rates):
-                return False
-            self._offboard_kind = SetpointKind.RATES
-            self._of_rates = np.array(rates, dtype=float)
-        elif use_att:
+        # Attitude wins when bit 7 is clear (PX4 mavlink_receiver: attitude before rates).
+        if use_att:
             q = np.asarray(q_wxyz, dtype=float)
             norm = float(np.linalg.norm(q))
             if not np.all(np.isfinite(q)) or norm < 1e-6:
                 return False
             self._offboard_kind = SetpointKind.ATTITUDE
             self._of_q = q / norm
+        elif use_rates:
+            yaw_rate = 0.0 if type_mask & 0x04 else rates_frd[2]
+            rates = (rates_frd[0], rates_frd[1], yaw_rate)
+            if not all(math.isfinite(r) for r in rates):
+                return False
+            self._offboard_kind = SetpointKind.RATES
+            self._of_rates = np.array(rates, dtype=float)
         else:
             return False
         self._of_thrust = min(max(float(thrust), 0.0), 1.0)

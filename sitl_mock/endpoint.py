@@ -231,6 +231,7 @@ class MavLink:
         """Decode one datagram on its own (a stream parser would glue truncated frames)."""
         c = self.counters
         c.datagrams += 1
+        dropped_before = c.dropped
         mav = self.mav
         good = []
         try:
@@ -251,6 +252,8 @@ class MavLink:
         mav.buf = bytearray()
         mav.buf_index = 0
         mav.expected_length = mavlink.HEADER_LEN_V1 + 2
+        if not good and c.dropped == dropped_before:
+            c.malformed += 1   # e.g. an empty datagram: nothing usable, still counted
         c.messages += len(good)
         return good
 

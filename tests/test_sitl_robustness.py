@@ -1,0 +1,134 @@
+"""Hostile input to the mock's MAVLink endpoint: garbage is counted and dropped, never fatal."""
+
+import math
+import random
+import socket
+import time
+
+import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
+
+from sitl_mock.endpoint import HOST, PortPlan
+from sitl_mock.fleet import Fleet, FleetConfig
+
+N_DATAGRAMS = 10_000
+
+
+def _valid_frames(sysid=1):
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    msgs = [
+        mav.command_long_encode(sysid, 1, 176, 0, 1, 3, 0, 0, 0, 0, 0),
+        mav.set_attitude_target_encode(0, sysid, 1, 128, [1, 0, 0, 0], 0.1, 0.0, 0.0, 0.5),
+        mav.param_set_encode(sysid, 1, b"MPC_THR_HOVER", 0.5, 9),
+        mav.ping_encode(1, 2, 0, 0),
+        mav.heartbeat_encode(6, 8, 0, 0, 0),
+    ]
+    return [m.pack(mav) for m in msgs]
+
+
+def _hostile_datagrams(rng: random.Random, n: int):
+    """Random bytes, truncated / bit-flipped / glued valid frames, and a few intact ones.
+
+    Returns the datagrams, how many are intact frames, and how many are a truncated frame
+    glued to an intact one (the decoder may or may not resynchronise on those)."""
+    frames = _valid_frames()
+    out, n_valid, n_glued = [], 0, 0
+    for k in range(n):
+        kind = k % 5
+        frame = rng.choice(frames)
+        if kind == 0:
+            data = bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 300)))
+        elif kind == 1:
+            data = frame[: rng.randrange(0, len(frame))]
+        elif kind == 2:
+            b = bytearray(frame)
+            b[rng.randrange(1, len(b))] ^= 1 << rng.randrange(8)
+            data = bytes(b)
+        elif kind == 3:
+            data = bytes([0xFD]) + bytes(rng.getrandbits(8) for _ in range(rng.randrange(0, 40)))
+        elif k % 50 == 4:
+            data = frame
+            n_valid += 1
+        else:
+            data = frame[: len(frame) // 2] + frame
+            n_glued += 1
+        out.append(data)
+    return out, n_valid, n_glued
+
+
+def test_decoder_counts_every_bad_datagram_and_recovers():
+    fleet = Fleet(FleetConfig())
+    link = fleet.endpoints[0].api
+    datagrams, n_valid, n_glued = _hostile_datagrams(random.Random(1), N_DATAGRAMS)
+    good = 0
+    for data in datagrams:
+        good += len(link.decode_datagram(data))
+        assert len(link.decode_datagram(_valid_frames()[3])) == 1   # parser state never leaks
+    c = link.counters
+    assert c.datagrams == 2 * N_DATAGRAMS
+    assert good == c.messages - N_DATAGRAMS
+    assert n_valid <= good <= n_valid + n_glued
+    assert c.dropped >= N_DATAGRAMS - n_valid   # every other datagram left a count
+
+
+def test_valid_but_absurd_messages_never_reach_the_physics():
+    fleet = Fleet(FleetConfig())
+    ep, link = fleet.endpoints[0], fleet.endpoints[0].api
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    nan, inf = math.nan, math.inf
+    msgs = [
+        mav.set_attitude_target_encode(0, 1, 1, 128, [1, 0, 0, 0], nan, 0, 0, 0.5),
+        mav.set_attitude_target_encode(0, 1, 1, 128, [1, 0, 0, 0], 0, 0, 0, nan),
+        mav.set_attitude_target_encode(0, 1, 1, 0, [nan, 0, 0, 0], 0, 0, 0, 0.5),
+        mav.set_position_target_local_ned_encode(0, 1, 1, 1, 0, inf, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                                 0),
+        mav.command_long_encode(1, 1, 511, 0, nan, nan, 0, 0, 0, 0, 0),
+        mav.command_long_encode(1, 1, 512, 0, 1e30, 0, 0, 0, 0, 0, 0),
+        mav.command_long_encode(1, 1, 176, 0, nan, inf, -inf, 0, 0, 0, 0),
+        mav.command_long_encode(1, 1, 400, 0, nan, nan, nan, nan, nan, nan, nan),
+        mav.param_set_encode(1, 1, b"MPC_THR_HOVER", nan, 9),
+        mav.param_set_encode(1, 1, b"SIH_MASS", -5.0, 9),
+        mav.param_set_encode(1, 1, b"NOT_A_PARAM", 1.0, 9),
+        mav.param_request_read_encode(1, 1, b"", 10_000),
+        mav.command_long_encode(7, 1, 400, 0, 1, 0, 0, 0, 0, 0, 0),   # another vehicle
+    ]
+    for m in msgs:
+        for decoded in link.decode_datagram(m.pack(mav)):
+            ep.handle(link, decoded, fleet.frame())
+    for _ in range(250):
+        fleet.tick()
+    assert np.isfinite(fleet.sim.p_ned).all() and np.isfinite(fleet.sim.R_ned_frd).all()
+    assert not fleet.commanders[0].armed
+    assert fleet.commanders[0].params["MPC_THR_HOVER"] == 0.5
+    assert link.counters.rejected_setpoints == 4 and link.counters.wrong_target == 1
+
+
+def test_ten_thousand_hostile_datagrams_over_udp():
+    plan = PortPlan.random_free(1)
+    fleet = Fleet(FleetConfig(ports=plan, speed_factor=math.inf))
+    datagrams, n_valid, _ = _hostile_datagrams(random.Random(2), N_DATAGRAMS)
+    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    with fleet:
+        link = fleet.endpoints[0].api
+        target = (HOST, link.bind_port)
+        for start in range(0, N_DATAGRAMS, 100):
+            for data in datagrams[start:start + 100]:
+                sender.sendto(data, target)
+            deadline = time.monotonic() + 10.0
+            while link.counters.datagrams < start + 100:   # keep within the socket buffer
+                assert time.monotonic() < deadline and fleet.error is None
+                time.sleep(0.001)
+        mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+        sender.sendto(mav.ping_encode(5, 99, 0, 0).pack(mav), target)   # still answers
+        sender.settimeout(10.0)
+        answers = mavlink.MAVLink(None)
+        while True:
+            data, _ = sender.recvfrom(65535)
+            msgs = answers.parse_buffer(data) or []
+            if any(m.get_type() == "PING" and m.seq == 99 for m in msgs):
+                break
+    sender.close()
+    assert fleet.error is None
+    c = link.counters
+    assert c.datagrams == N_DATAGRAMS + 1
+    assert c.dropped >= N_DATAGRAMS - n_valid
