@@ -1,0 +1,134 @@
+"""``coopmav sim`` / ``python -m sitl_mock``: run a mock PX4 fleet until Ctrl-C.
+
+    coopmav sim --vehicles 8 --layout square:40 --speed-factor 1.0 --seed 0
+
+prints each vehicle's connection URL (``udpin://127.0.0.1:14540+i``, PX4 SITL's) and
+serves until interrupted (SIGINT or SIGTERM), then closes every socket and exits 0.
+``register(subparsers)`` adds the ``sim`` subcommand to another argparse CLI.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import signal
+import sys
+import threading
+from collections.abc import Sequence
+
+from sitl_mock.endpoint import PortPlan
+from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
+from sitl_mock.geo import GeoOrigin
+
+
+def _speed(text: str) -> float:
+    if text.lower() in ("inf", "max", "unbounded"):
+        return math.inf
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--speed-factor: not a number: {text!r}") from None
+    if not value > 0.0:
+        raise argparse.ArgumentTypeError("--speed-factor must be > 0 (or 'inf')")
+    return value
+
+
+def _origin(text: str) -> GeoOrigin:
+    try:
+        lat, lon, alt = (float(x) for x in text.split(","))
+        return GeoOrigin(lat, lon, alt)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(f"--origin: expected LAT,LON,ALT ({exc})") from None
+
+
+def _param(text: str) -> tuple[str, float]:
+    name, sep, value = text.partition("=")
+    try:
+        if not sep:
+            raise ValueError
+        return name.strip(), float(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--param: expected NAME=VALUE, got {text!r}") from None
+
+
+def _key(text: str) -> bytes:
+    try:
+        key = bytes.fromhex(text)
+    except ValueError:
+        key = b""
+    if len(key) != 32:
+        raise argparse.ArgumentTypeError("--signing-key: expected 64 hex digits (32 bytes)")
+    return key
+
+
+def add_arguments(parser: argparse.ArgumentParser) -> None:
+    """The ``sim`` options (shared by ``coopmav sim`` and ``python -m sitl_mock``)."""
+    parser.add_argument("--vehicles", type=int, default=1, help="number of vehicles (1)")
+    parser.add_argument("--layout", default="line:2",
+                        help="spawn layout: line:D, square:S, circle:R or grid:D metres")
+    parser.add_argument("--speed-factor", type=_speed, default=1.0,
+                        help="sim seconds per wall second; 'inf' = as fast as possible")
+    parser.add_argument("--seed", type=int, default=0, help="seed for wind and noise")
+    parser.add_argument("--origin", type=_origin, default=DEFAULT_ORIGIN,
+                        help="fleet origin LAT,LON,ALT (PX4 default home)")
+    parser.add_argument("--api-bind-base", type=int, default=14580)
+    parser.add_argument("--api-send-base", type=int, default=14540,
+                        help="clients listen on this port + instance")
+    parser.add_argument("--gcs-bind-base", type=int, default=18570)
+    parser.add_argument("--gcs-port", type=int, default=14550)
+    parser.add_argument("--no-gcs", action="store_true", help="no GCS link")
+    parser.add_argument("--param", type=_param, action="append", default=[],
+                        metavar="NAME=VALUE", help="PX4 parameter override (repeatable)")
+    parser.add_argument("--signing-key", type=_key, default=None,
+                        help="MAVLink 2 signing key, 64 hex digits")
+    parser.add_argument("--duration", type=float, default=None,
+                        help="stop after this many seconds of sim time")
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the ``sim`` subcommand to an argparse ``subparsers`` object."""
+    parser = subparsers.add_parser("sim", help="run a mock PX4 SITL fleet on 127.0.0.1",
+                                   description=__doc__.split("\n\n")[0])
+    add_arguments(parser)
+    parser.set_defaults(func=run)
+    return parser
+
+
+def config_from_args(args: argparse.Namespace) -> FleetConfig:
+    ports = PortPlan(api_bind_base=args.api_bind_base, api_send_base=args.api_send_base,
+                     gcs_bind_base=args.gcs_bind_base, gcs_send_port=args.gcs_port,
+                     gcs_link=not args.no_gcs)
+    return FleetConfig(n_vehicles=args.vehicles, layout=args.layout, origin=args.origin,
+                       ports=ports, speed_factor=args.speed_factor, seed=args.seed,
+                       params=tuple(args.param), signing_key=args.signing_key)
+
+
+def run(args: argparse.Namespace) -> int:
+    """Start the fleet, print the URLs, serve until Ctrl-C / SIGTERM / --duration."""
+    try:
+        fleet = Fleet(config_from_args(args))
+        fleet.open()
+    except (ValueError, OSError) as exc:
+        print(f"coopmav sim: {exc}", file=sys.stderr)
+        return 2
+    stop = threading.Event()
+    previous = signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    try:
+        for i, url in enumerate(fleet.urls()):
+            print(f"vehicle {i} (sysid {i + 1}): {url}", flush=True)
+        print("serving; Ctrl-C to stop", flush=True)
+        fleet.run(stop, args.duration)
+    except KeyboardInterrupt:
+        pass
+    finally:
+        signal.signal(signal.SIGTERM, previous)
+        fleet.close()
+    print(f"stopped at t = {fleet.t_s:.2f} s of sim time", flush=True)
+    return 0
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m sitl_mock", description=__doc__.split(
+        "\n\n")[0])
+    add_arguments(parser)
+    return run(parser.parse_args(argv))
