@@ -273,13 +273,16 @@ class CoordinationLaw:
         return CoordinationState(state.gamma + dt * gamma_dot, gamma_dot, applied, saturated)
 
 
-def coordination_error(gamma: ArrayLike, gamma_dot: ArrayLike, offset: ArrayLike = 0.0) -> float:
-    """‖x_cd‖ with x_cd = [Q ξ; γ̇ − 1] (chapter 6), ξ = γ − offset; Q from Remark 4.
+def coordination_error(
+    gamma: ArrayLike, gamma_dot: ArrayLike, offset: ArrayLike = 0.0
+) -> float | FloatArray:
+    """‖x_cd‖ with x_cd = [Q ξ; γ̇ − 1] (chapter 6), ξ = γ − offset, over the last axis.
 
-    ‖Qξ‖ = ‖ξ − mean(ξ)‖ because QᵀQ = I − 11ᵀ/n, so Q itself is not needed here.
+    gamma, gamma_dot: (n,) for one instant (returns a float) or (K, n) histories (returns
+    (K,)). ‖Qξ‖ = ‖ξ − mean(ξ)‖ because QᵀQ = I − 11ᵀ/n (Remark 4), so Q is not formed.
     """
-    g = np.asarray(gamma, dtype=np.float64)
-    xi = g - np.asarray(offset, dtype=np.float64)
+    xi = np.asarray(gamma, dtype=np.float64) - np.asarray(offset, dtype=np.float64)
     dev = xi - xi.mean(axis=-1, keepdims=True)
     rate = np.asarray(gamma_dot, dtype=np.float64) - 1.0
-    return float(np.sqrt(np.sum(dev**2) + np.sum(rate**2)))
+    norm = np.sqrt(np.sum(dev**2, axis=-1) + np.sum(rate**2, axis=-1))
+    return float(norm) if norm.ndim == 0 else norm

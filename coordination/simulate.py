@@ -19,7 +19,7 @@ from typing import Protocol
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from coordination.law import CoordinationLaw, CoordinationState, alpha_bar
+from coordination.law import CoordinationLaw, CoordinationState, alpha_bar, coordination_error
 from coordination.topology import AllToAll, LinkModel, QosEstimator
 
 FloatArray = NDArray[np.float64]
@@ -182,9 +182,8 @@ class FleetRun:
 
     @property
     def x_cd_norm(self) -> FloatArray:
-        """‖x_cd‖ = ‖[Qξ; γ̇ − 1]‖ at each sample, (K,) (‖Qξ‖ = ‖ξ − mean ξ‖, Remark 4)."""
-        dev = self.xi - self.xi.mean(axis=1, keepdims=True)
-        return np.sqrt((dev**2).sum(axis=1) + ((self.gamma_dot - 1.0) ** 2).sum(axis=1))
+        """‖x_cd‖ = ‖[Qξ; γ̇ − 1]‖ at each sample, (K,)."""
+        return coordination_error(self.gamma, self.gamma_dot, self.offsets)
 
     def coordination_time(self, tol: float = 0.05) -> float:
         """First t after which spread and rate error both stay below tol; inf if never."""

@@ -22,10 +22,15 @@ stale (|now − t_sent| > timeout_s: the mission clock is shared by the fleet), 
 out of order, from another mission, malformed, unsigned or forged (MAVLink 2 signing with a
 32-byte fleet key, on by default when a key is given; replayed frames count as forged).
 Time comes from the injected ``now()`` (mission clock, s); the caller drives the send rate.
+
+Fan-out: unicast to a peer list, or one shared "group" address every agent binds (with
+SO_REUSEADDR) and sends to: a multicast group joined on the loopback interface (TTL 0, so
+nothing leaves the host) or the loopback broadcast address 127.255.255.255 (SO_BROADCAST).
 """
 
 from __future__ import annotations
 
+import ipaddress
 import socket
 import struct
 import time
@@ -238,8 +243,9 @@ class GammaTransport:
 
     vehicle_id / mission_id: our identity. bind: local (host, port), port 0 = ephemeral;
     host must be loopback unless you know why. peers: (host, port) list for unicast;
-    group: (multicast address, port) instead of bind/peers — every member hears every
-    other (TTL 0 and the loopback interface keep it on this host). now: mission clock (s).
+    group: (address, port) instead of bind/peers, a multicast group (e.g. 239.255.0.1) or
+    127.255.255.255 — every member hears every other; port 0 lets the first member pick
+    one (read it from ``address``) for the others. now: mission clock (s).
     timeout_s: neighbour expiry and stale-packet age. key/sign: see ``GammaCodec``.
     rx_drop_probability/seed: fault injection, drop incoming datagrams at random.
     wall_time: Unix time source, read once in ``open()`` to seed the signing timestamp.
@@ -265,8 +271,15 @@ class GammaTransport:
             raise ValueError(f"timeout_s must be finite and > 0, got {timeout_s}")
         if not 0.0 <= rx_drop_probability <= 1.0:
             raise ValueError(f"rx_drop_probability must be in [0, 1], got {rx_drop_probability}")
-        if group is not None and peers:
-            raise ValueError("give either peers (unicast) or group (multicast), not both")
+        if group is not None:
+            if peers:
+                raise ValueError("give either peers (unicast) or group, not both")
+            try:
+                ip = ipaddress.IPv4Address(group[0])
+            except (ipaddress.AddressValueError, IndexError, TypeError) as exc:
+                raise ValueError(f"group address {group!r} is not an IPv4 address") from exc
+            if not (ip.is_multicast or str(ip) == "127.255.255.255"):
+                raise ValueError(f"group address {group[0]} must be multicast or 127.255.255.255")
         GammaCodec(vehicle_id, mission_id, key, sign)  # validate identity and key now
         self.vehicle_id = vehicle_id
         self.mission_id = mission_id
@@ -308,12 +321,15 @@ class GammaTransport:
                 address, port = self._group
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
                 sock.bind((address, port))
-                loopback = socket.inet_aton("127.0.0.1")
-                membership = socket.inet_aton(address) + loopback
-                sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
-                sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
-                sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-                sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+                if ipaddress.IPv4Address(address).is_multicast:
+                    loopback = socket.inet_aton("127.0.0.1")
+                    membership = socket.inet_aton(address) + loopback
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+                else:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
                 self._peers = [sock.getsockname()]
             sock.setblocking(False)
         except OSError:
@@ -343,7 +359,7 @@ class GammaTransport:
     def set_peers(self, peers: Sequence[tuple[str, int]]) -> None:
         """Replace the unicast peer list (e.g. once every endpoint knows its port)."""
         if self._group is not None:
-            raise ValueError("a multicast transport sends to its group, not to peers")
+            raise ValueError("a group transport sends to its group, not to peers")
         self._peers = list(peers)
 
     # --- traffic -----------------------------------------------------------------------

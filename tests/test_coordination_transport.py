@@ -263,9 +263,14 @@ def test_codec_without_key_accepts_signed_frames_from_the_fleet():
 # --- multicast ------------------------------------------------------------------------
 
 
-def test_multicast_group_on_loopback_reaches_every_member():
+@pytest.mark.parametrize("kind", ["multicast", "broadcast"])
+def test_group_on_loopback_reaches_every_member(kind):
     clock = _Clock(2.0)
-    group = f"239.255.{np.random.default_rng().integers(0, 255)}.{os.getpid() % 250 + 1}"
+    rng = np.random.default_rng()
+    if kind == "multicast":
+        group = f"239.255.{rng.integers(0, 255)}.{os.getpid() % 250 + 1}"
+    else:
+        group = "127.255.255.255"
     first = GammaTransport(1, clock.now, group=(group, 0)).open()
     port = first.address[1]
     members = [first] + [GammaTransport(k, clock.now, group=(group, port)).open() for k in (2, 3)]
@@ -278,6 +283,13 @@ def test_multicast_group_on_loopback_reaches_every_member():
     finally:
         for m in members:
             m.close()
+
+
+def test_group_must_be_multicast_or_loopback_broadcast():
+    with pytest.raises(ValueError, match="group"):
+        GammaTransport(1, lambda: 0.0, group=("127.0.0.1", 0))
+    with pytest.raises(ValueError, match="group"):
+        GammaTransport(1, lambda: 0.0, group=("239.1.1.1", 0), peers=[("127.0.0.1", 9)])
 
 
 # --- the law through real sockets -----------------------------------------------------
