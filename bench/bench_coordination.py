@@ -133,8 +133,10 @@ def _coordination_time(t: np.ndarray, g: np.ndarray, gd: np.ndarray, tol: float 
     return float(t[last + 1]) if last + 1 < t.size else float("inf")
 
 
-def convergence_sim(loss: float, seed: int) -> float:
-    network = SimulatedNetwork(8, AllToAll(), loss_probability=loss, seed=seed)
+def convergence_sim(loss: float, seed: int, send_period_s: float = 0.01) -> float:
+    network = SimulatedNetwork(
+        8, AllToAll(), loss_probability=loss, send_period_s=send_period_s, seed=seed
+    )
     run = simulate_fleet(
         CoordinationLaw(GAINS), square_swap(), network, CoordinationState.initial(CH6_GAMMA0), 10.0
     )
@@ -192,15 +194,22 @@ def main() -> None:
     for n, t_vec, t_agents in law_rows:
         print(f"{n:5d} {t_vec:14.1f} {t_agents:12.1f} {t_agents / t_vec:9.1f}")
 
-    print("\n3. Convergence time vs packet loss (8 vehicles, ch. 6 γ(0), 100 Hz, tol 0.05)")
+    print("\n3. Convergence time vs packet loss (8 vehicles, ch. 6 γ(0), tol 0.05, timeout 0.5 s)")
     losses = [0.0, 0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
     sim = [[convergence_sim(p, s) for s in range(seeds)] for p in losses]
+    sim10 = [[convergence_sim(p, s, 0.1) for s in range(seeds)] for p in losses]
     udp = [[convergence_udp(p, s) for s in range(min(seeds, 2))] for p in losses]
     base_sim = statistics.median(sim[0])
-    print(f"{'loss':>5s} {'sim median s':>13s} {'vs 0 %':>7s} {'UDP median s':>13s}")
-    for p, ts_sim, ts_udp in zip(losses, sim, udp, strict=True):
-        m_sim, m_udp = statistics.median(ts_sim), statistics.median(ts_udp)
-        print(f"{p:5.0%} {m_sim:13.2f} {m_sim / base_sim:7.2f} {m_udp:13.2f}")
+    print(
+        f"{'loss':>5s} {'sim 100 Hz s':>13s} {'vs 0 %':>7s} {'sim 10 Hz s':>12s} "
+        f"{'UDP 100 Hz s':>13s}"
+    )
+    for p, ts_sim, ts_10, ts_udp in zip(losses, sim, sim10, udp, strict=True):
+        m_sim = statistics.median(ts_sim)
+        print(
+            f"{p:5.0%} {m_sim:13.2f} {m_sim / base_sim:7.2f} {statistics.median(ts_10):12.2f} "
+            f"{statistics.median(ts_udp):13.2f}"
+        )
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
@@ -209,8 +218,14 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     fig, ax = plt.subplots(figsize=(6, 4))
     pct = 100 * np.array(losses)
-    ax.plot(pct, [statistics.median(x) for x in sim], "o-", label="in-process network")
-    ax.plot(pct, [statistics.median(x) for x in udp], "s--", label="UDP loopback, drop at receiver")
+    ax.plot(pct, [statistics.median(x) for x in sim], "o-", label="in-process, 100 Hz")
+    ax.plot(pct, [statistics.median(x) for x in sim10], "^-", label="in-process, 10 Hz")
+    ax.plot(
+        pct,
+        [statistics.median(x) for x in udp],
+        "s--",
+        label="UDP loopback 100 Hz, drop at receiver",
+    )
     ax.set_xlabel("packet loss (%)")
     ax.set_ylabel("time to coordinate (s)")
     ax.set_title("Chapter 6 swap, 8 vehicles, a = 1.5, b = 3.6")
