@@ -193,6 +193,8 @@ def alpha_bar(p_d_dot_enu: ArrayLike, e_p_enu: ArrayLike, delta: float) -> Float
         raise ValueError(f"delta must be finite and > 0, got {delta}")
     v = np.atleast_2d(np.asarray(p_d_dot_enu, dtype=np.float64))
     e = np.atleast_2d(np.asarray(e_p_enu, dtype=np.float64))
+    if v.ndim != 2 or v.shape[1] != 3:
+        raise ValueError(f"p_d_dot_enu must be (n, 3) or (3,), got shape {v.shape}")
     if v.shape != e.shape:
         raise ValueError(f"p_d_dot_enu {v.shape} and e_p_enu {e.shape} must have the same shape")
     if not (np.all(np.isfinite(v)) and np.all(np.isfinite(e))):

@@ -391,3 +391,15 @@ def test_coordinators_keep_an_offset_schedule_changed_on_line():
         assert lead == pytest.approx(-1.0, abs=0.01)
     finally:
         a.close(), b.close()
+
+
+def test_constructor_opens_nothing_and_closed_transport_refuses_traffic():
+    tr = GammaTransport(1, lambda: 0.0, bind=("127.0.0.1", 0))
+    with pytest.raises(RuntimeError, match="not open"):
+        tr.address  # noqa: B018
+    with pytest.raises(RuntimeError, match="not open"):
+        tr.send(0.0, 1.0)
+    with tr:
+        assert tr.address[0] == "127.0.0.1"
+    with pytest.raises(RuntimeError, match="not open"):
+        tr.receive_all()
