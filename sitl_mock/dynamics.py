@@ -53,9 +53,11 @@ G_MPS2 = 9.80665
 """Standard gravity, m/s² (PX4 ``CONSTANTS_ONE_G``)."""
 
 _E3 = np.array([0.0, 0.0, 1.0])
-_HAT_DST = np.array([1, 2, 3, 5, 6, 7])
-_HAT_SRC = np.array([2, 1, 2, 0, 1, 0])
-_HAT_SIGN = np.array([-1.0, 1.0, 1.0, -1.0, -1.0, 1.0])
+_N_FEAT = 19 + 27 + 3
+_R_COL2 = np.array([8, 11, 14])   # packed indices of R[:, 2] (body z in NED)
+# ω^[k, c] = sign · ω_d for these (k, c, d, sign): the skew matrix of eq. 5.1.
+_HAT_TERMS = ((0, 1, 2, -1.0), (0, 2, 1, 1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0),
+              (2, 0, 1, -1.0), (2, 1, 0, 1.0))
 
 
 def _vec3(name: str, value: ArrayLike) -> tuple[float, float, float]:
@@ -227,6 +229,7 @@ class QuadrotorSim:
         self._rng = np.random.default_rng(seed)
         self._noise_rng = np.random.default_rng([seed, 1])
         self.t_s = 0.0
+        self._steps = 0
         # Packed state, one row per vehicle: p_ned 0:3, v_ned 3:6, R_ned_frd 6:15 (row-major),
         # omega_frd 15:18, thrust_n 18.
         self._x = np.zeros((n, 19))
@@ -244,9 +247,8 @@ class QuadrotorSim:
         self._delay_steps = np.zeros(n, dtype=int)
         self._drag_per_kg = np.zeros(n)
         self._rows = np.arange(n)
-        self._k = np.zeros((4, n, 19))
-        self._hat = np.zeros((n, 3, 3))
-        self._hat_flat = self._hat.reshape(n, 9)
+        self._M = np.zeros((n, _N_FEAT, 19))
+        self._M_shared: NDArray[np.float64] | None = None
         self._has_gusts = False
         self._noise = np.zeros((n, 4))
         self._has_noise = False
@@ -288,6 +290,10 @@ class QuadrotorSim:
         self._has_gusts = bool(np.any(self._gust_std > 0.0))
         self._noise[i] = (p.noise_p_m, p.noise_v_mps, p.noise_att_rad, p.noise_omega_radps)
         self._has_noise = bool(self._noise.any())
+        self._M[i] = self._system_matrix(p)
+        same = all(q == self._params[0] for q in self._params)
+        self._M_shared = self._M[0] if same else None
+        self._linear_thrust = not self._thr_fac.any()
 
     def _resize_history(self) -> None:
         length = int(self._delay_steps.max()) + 1
@@ -348,24 +354,32 @@ class QuadrotorSim:
         return v
 
     # ----------------------------------------------------------------- dynamics
-    def _deriv(self, x, omega_sp, thrust_sp, wind, out):
-        """Right-hand side of eq. 5.1 + inner loops on packed states (n, 19), into ``out``."""
+    def _system_matrix(self, p: QuadrotorParams) -> NDArray[np.float64]:
+        """(49, 19) matrix M with ẋ = φ(x) M + c for one vehicle (see ``_deriv``)."""
+        M = np.zeros((_N_FEAT, 19))
+        for j in range(3):
+            M[3 + j, j] = 1.0                                         # ṗ = v
+            M[3 + j, 3 + j] = -p.linear_drag_n_s_per_m / p.mass_kg    # −k_d v / m
+            M[46 + j, 3 + j] = -1.0 / p.mass_kg                       # −(T/m) R e3
+            if not self.ideal_inner_loop:
+                M[15 + j, 15 + j] = -1.0 / p.rate_time_constant_s     # −ω / τ_ω
+        if not self.ideal_inner_loop:
+            M[18, 18] = -1.0 / p.thrust_time_constant_s               # −T / τ_T
+        for r in range(3):                                            # Ṙ = R ω^
+            for k, c, d, sign in _HAT_TERMS:
+                M[19 + 3 * (3 * r + k) + d, 6 + 3 * r + c] += sign
+        return M
+
+    def _deriv(self, x, c):
+        """ẋ for packed states x (n, 19): eq. 5.1 + inner loops as ẋ = φ(x) M + c, with
+        features φ = [x, R ⊗ ω (27), T R e3 (3)] and c the constant inputs (gravity, wind drag,
+        ω_sp/τ_ω, T_sp/τ_T); one (batched) matrix product instead of many small array ops."""
         n = self.n
-        v, R, omega, thrust = x[:, 3:6], x[:, 6:15].reshape(n, 3, 3), x[:, 15:18], x[:, 18]
-        out[:, 0:3] = v
-        acc = out[:, 3:6]
-        np.multiply(R[:, :, 2], (-thrust / self._mass)[:, None], out=acc)
-        acc -= self._drag_per_kg[:, None] * (v - wind)
-        acc[:, 2] += G_MPS2
-        # Ṙ = R ω^ (eq. 5.1), ω^ filled in place: entries (0,1)(0,2)(1,0)(1,2)(2,0)(2,1).
-        self._hat_flat[:, _HAT_DST] = omega[:, _HAT_SRC] * _HAT_SIGN
-        out[:, 6:15] = np.matmul(R, self._hat).reshape(n, 9)
-        if self.ideal_inner_loop:
-            out[:, 15:19] = 0.0
-        else:
-            out[:, 15:18] = (omega_sp - omega) / self._tau_w[:, None]
-            out[:, 18] = (thrust_sp - thrust) / self._tau_t
-        return out
+        outer = (x[:, 6:15, None] * x[:, None, 15:18]).reshape(n, 27)
+        phi = np.concatenate((x, outer, x[:, _R_COL2] * x[:, 18:19]), axis=1)
+        if self._M_shared is not None:
+            return phi @ self._M_shared + c
+        return np.matmul(phi[:, None, :], self._M)[:, 0, :] + c
 
     def _commands(self, omega_sp_frd: ArrayLike, thrust_norm: ArrayLike):
         w = np.asarray(omega_sp_frd, dtype=float)
@@ -380,6 +394,8 @@ class QuadrotorSim:
             raise ValueError("thrust_norm contains NaN or inf")
         w = np.minimum(np.maximum(w, -self._max_rate), self._max_rate)
         u = np.minimum(np.maximum(u, 0.0), 1.0)
+        if self._linear_thrust:
+            return w, self._max_thrust * u
         a = self._thr_fac
         return w, self._max_thrust * ((1.0 - a) * u + a * u * u)
 
@@ -411,14 +427,23 @@ class QuadrotorSim:
             kick = (self._gust_std * np.sqrt(1.0 - decay[:, 0] ** 2))[:, None]
             self.gust_ned = decay * self.gust_ned + kick * self._rng.standard_normal((self.n, 3))
         wind = self._wind + self.gust_ned
-        k1 = self._deriv(x0, omega_sp, thrust_sp, wind, self._k[0])
-        k2 = self._deriv(x0 + (0.5 * h) * k1, omega_sp, thrust_sp, wind, self._k[1])
-        k3 = self._deriv(x0 + (0.5 * h) * k2, omega_sp, thrust_sp, wind, self._k[2])
-        k4 = self._deriv(x0 + h * k3, omega_sp, thrust_sp, wind, self._k[3])
+        c = np.zeros((self.n, 19))
+        c[:, 3:6] = self._drag_per_kg[:, None] * wind
+        c[:, 5] += G_MPS2
+        if not self.ideal_inner_loop:
+            c[:, 15:18] = omega_sp / self._tau_w[:, None]
+            c[:, 18] = thrust_sp / self._tau_t
+        k1 = self._deriv(x0, c)
+        k2 = self._deriv(x0 + (0.5 * h) * k1, c)
+        k3 = self._deriv(x0 + (0.5 * h) * k2, c)
+        k4 = self._deriv(x0 + h * k3, c)
         x = x0 + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
-        # One Newton step of the polar decomposition keeps R orthonormal: R ← R (3I − RᵀR) / 2.
+        # Every 25 steps one Newton step of the polar decomposition, R ← R (3I − RᵀR) / 2,
+        # removes the O(h⁵) drift of RK4 from orthonormality (it stays below 1e-10).
         R = x[:, 6:15].reshape(self.n, 3, 3)
-        R[:] = R @ (1.5 * np.eye(3) - 0.5 * (np.swapaxes(R, 1, 2) @ R))
+        self._steps += 1
+        if self._steps % 25 == 0:
+            R[:] = R @ (1.5 * np.eye(3) - 0.5 * (np.swapaxes(R, 1, 2) @ R))
         ground = x[:, 2] >= 0.0
         if ground.any():
             x[ground, 2] = 0.0
