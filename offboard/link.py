@@ -203,6 +203,11 @@ class LinkState:
         return _age(now, self.t_heartbeat)
 
 
+def _frozen(a: np.ndarray) -> np.ndarray:
+    a.flags.writeable = False
+    return a
+
+
 def _age(now: float, t: float) -> float:
     return math.inf if math.isnan(t) else now - t
 
@@ -308,6 +313,8 @@ class _Telemetry:
     omega_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
     origin: GeodeticPoint | None = None
     origin_from_home: bool = False
+    pos_seq: int = 0  # LOCAL_POSITION_NED / ATTITUDE_QUATERNION counters (cache keys)
+    att_seq: int = 0
 
 
 class VehicleLink:
@@ -407,6 +414,8 @@ class VehicleLink:
              "tx_heartbeats"), 0)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._pos_cache: tuple = (None, None, None)  # (key, p_enu, v_enu)
+        self._att_cache: tuple = (None, None, None)  # (key, R_enu_flu, omega_flu)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -623,10 +632,11 @@ class VehicleLink:
 
     def _on_local_position(self, msg, now: float) -> None:
         tm = self._tm
-        tm.p_ned = np.array([msg.x, msg.y, msg.z], dtype=float)
-        tm.v_ned = np.array([msg.vx, msg.vy, msg.vz], dtype=float)
+        tm.p_ned = _frozen(np.array([msg.x, msg.y, msg.z], dtype=float))
+        tm.v_ned = _frozen(np.array([msg.vx, msg.vy, msg.vz], dtype=float))
         tm.time_boot_ms = msg.time_boot_ms
         tm.t_position = now
+        tm.pos_seq += 1
 
     def _on_attitude_quaternion(self, msg, now: float) -> None:
         q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
@@ -635,9 +645,11 @@ class VehicleLink:
             self._counts["rx_bad"] += 1
             return
         tm = self._tm
-        tm.q_ned_frd = q / norm
-        tm.omega_frd = np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed], dtype=float)
+        tm.q_ned_frd = _frozen(q / norm)
+        tm.omega_frd = _frozen(np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed],
+                                        dtype=float))
         tm.t_attitude = now
+        tm.att_seq += 1
 
     def _on_extended_sys_state(self, msg, now: float) -> None:
         try:
@@ -793,12 +805,16 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ state
     def state(self) -> LinkState:
-        """Snapshot of the latest state, with mission-frame (ENU/FLU) values."""
+        """Snapshot of the latest state, with mission-frame (ENU/FLU) values.
+
+        Arrays are read-only and shared between snapshots; the frame conversions run once
+        per received sample, not once per call."""
         with self._lock:
             tm = self._tm
-            p_ned, v_ned = tm.p_ned.copy(), tm.v_ned.copy()
-            q, omega_frd = tm.q_ned_frd.copy(), tm.omega_frd.copy()
+            # Handlers replace these arrays on every message, never mutate them.
+            p_ned, v_ned, q, omega_frd = tm.p_ned, tm.v_ned, tm.q_ned_frd, tm.omega_frd
             origin = tm.origin
+            pos_key, att_key = (tm.pos_seq, origin), tm.att_seq
             snapshot = dict(
                 sysid=tm.sysid, compid=tm.compid, autopilot=tm.autopilot,
                 armed=bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
@@ -808,20 +824,28 @@ class VehicleLink:
                 t_attitude=tm.t_attitude, time_boot_ms=tm.time_boot_ms,
             )
         origin_known = self.mission_origin is None or origin is not None
-        has_position = bool(np.all(np.isfinite(p_ned)))
-        if not (has_position and origin_known):
-            p_enu = np.full(3, np.nan)
-        elif self.mission_origin is None:
+        if self._pos_cache[0] != pos_key:
+            self._pos_cache = (pos_key, *self._to_mission(p_ned, v_ned, origin, origin_known))
+        if self._att_cache[0] != att_key:
+            self._att_cache = (att_key, _frozen(frames.R_enu_flu_from_q_ned_frd(q)),
+                               _frozen(frames.omega_frd_to_flu(omega_frd)))
+        return LinkState(
+            **snapshot, origin_known=origin_known,
+            p_ned=p_ned, v_ned=v_ned, q_ned_frd=q, omega_frd=omega_frd,
+            p_enu=self._pos_cache[1], v_enu=self._pos_cache[2],
+            R_enu_flu=self._att_cache[1], omega_flu=self._att_cache[2],
+        )
+
+    def _to_mission(self, p_ned, v_ned, origin, origin_known) -> tuple[np.ndarray, np.ndarray]:
+        """Local NED of the vehicle's EKF origin → mission ENU (position, velocity)."""
+        if not (np.all(np.isfinite(p_ned)) and np.all(np.isfinite(v_ned)) and origin_known):
+            nan = _frozen(np.full(3, np.nan))
+            return nan, nan
+        if self.mission_origin is None:
             p_enu = frames.ned_to_enu(p_ned)
         else:
             p_enu = frames.local_ned_to_mission_enu(p_ned, origin, self.mission_origin)
-        return LinkState(
-            **snapshot, origin_known=origin_known,
-            p_ned=p_ned, v_ned=v_ned, q_ned_frd=q, omega_frd=omega_frd, p_enu=p_enu,
-            v_enu=frames.ned_to_enu(v_ned) if has_position else np.full(3, np.nan),
-            R_enu_flu=frames.R_enu_flu_from_q_ned_frd(q),
-            omega_flu=frames.omega_frd_to_flu(omega_frd),
-        )
+        return _frozen(p_enu), _frozen(frames.ned_to_enu(v_ned))
 
     @property
     def vehicle_origin(self) -> GeodeticPoint | None:
