@@ -20,9 +20,11 @@ SET_MESSAGE_INTERVAL; ``time_boot_ms`` is simulation time.
 from __future__ import annotations
 
 import errno
+import inspect
 import math
 import random
 import socket
+import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
@@ -147,6 +149,51 @@ class LinkCounters:
         return self.malformed + self.truncated + self.bad_signature
 
 
+_HEADER_V2 = struct.Struct("<BBBBBBBHB")
+_CRC = struct.Struct("<H")
+
+
+class _Framer:
+    """Pre-compiled unsigned MAVLink 2 framing of one pymavlink message class.
+
+    Produces exactly ``cls(*args).pack(mav)`` (payload in wire order, trailing zeros trimmed,
+    CRC-16/MCRF4XX with CRC_EXTRA, via pymavlink's own ``fastcrc`` binding) without building
+    a message object; ``tests/test_sitl_robustness.py`` checks byte equality. Telemetry is
+    ~90 % of the mock's CPU, hence this fast path; signed links use pymavlink itself.
+    """
+
+    def __init__(self, cls) -> None:
+        self.cls = cls
+        self.msg_id = cls.id
+        self.crc_extra = bytes([cls.crc_extra])
+        self.struct = cls.unpacker
+        params = list(inspect.signature(cls.__init__).parameters.values())[1:]
+        self.defaults = tuple(p.default for p in params)
+        self.plan = []
+        for k, name in enumerate(cls.ordered_fieldnames):
+            i = cls.fieldnames.index(name)
+            flat = cls.array_lengths[k] if cls.fieldtypes[i] != "char" else 0
+            self.plan.append((i, flat))
+
+    def frame(self, args: tuple, seq: int, sysid: int, compid: int) -> bytes:
+        if len(args) < len(self.defaults):
+            args = tuple(args) + self.defaults[len(args):]
+        values = []
+        for i, flat in self.plan:
+            if flat:
+                values.extend(args[i])
+            else:
+                values.append(args[i])
+        payload = self.struct.pack(*values).rstrip(b"\0") or b"\0"
+        msg_id = self.msg_id
+        body = _HEADER_V2.pack(253, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF,
+                               msg_id >> 16) + payload
+        return body + _CRC.pack(mavlink.mcrf4xx(body[1:] + self.crc_extra, 0xFFFF))
+
+
+_FRAMERS: dict[type, _Framer] = {}
+
+
 # Default stream rates (Hz) on the offboard/API link and the GCS link (px4-facts).
 API_RATES_HZ = {
     "HEARTBEAT": 1.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "HIGHRES_IMU": 50.0,
@@ -260,7 +307,21 @@ class MavLink:
     # ------------------------------------------------------------ send
     def queue(self, msg) -> None:
         """Pack ``msg`` (signed if a key is set) into the outgoing buffer."""
-        buf = msg.pack(self.mav)
+        self._append(msg.pack(self.mav))
+
+    def queue_fields(self, cls, args: tuple) -> None:
+        """Queue ``cls(*args)``; unsigned links frame it without a message object."""
+        if self.mav.signing.sign_outgoing or mavlink.mcrf4xx is None:
+            self.queue(cls(*args))
+            return
+        framer = _FRAMERS.get(cls)
+        if framer is None:
+            framer = _FRAMERS[cls] = _Framer(cls)
+        mav = self.mav
+        self._append(framer.frame(args, mav.seq, mav.srcSystem, mav.srcComponent))
+        mav.seq = (mav.seq + 1) % 256
+
+    def _append(self, buf: bytes) -> None:
         if len(self._out) + len(buf) > _MAX_DATAGRAM:
             self._chunks.append(bytes(self._out))
             self._out = bytearray()
@@ -502,7 +563,7 @@ class VehicleEndpoint:
                 name = "AUTOPILOT_VERSION"
             if name is None:
                 return MAV_RESULT_UNSUPPORTED
-            link.queue(self._builders[name]())   # PX4 sends the message, then the ACK
+            link.queue_fields(*self._builders[name]())   # PX4 sends the message, then the ACK
             return MAV_RESULT_ACCEPTED
         return MAV_RESULT_UNSUPPORTED
 
@@ -600,7 +661,7 @@ class VehicleEndpoint:
                 due = link.next_due
                 for name, t_next in due.items():
                     if t_s + 1e-9 >= t_next:
-                        link.queue(self._builders[name]())
+                        link.queue_fields(*self._builders[name]())
                         interval = link.intervals_s[name]
                         due[name] = max(t_next + interval, t_s - interval)
                 link.next_any = min(due.values(), default=math.inf)
@@ -617,7 +678,7 @@ class VehicleEndpoint:
 
     def _heartbeat(self):
         c = self.commander
-        return mavlink.MAVLink_heartbeat_message(
+        return mavlink.MAVLink_heartbeat_message, (
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, c.base_mode, c.custom_mode,
             c.system_status, 3)
 
@@ -625,12 +686,12 @@ class VehicleEndpoint:
         f, i = self._frame, self._i
         r, p, y = f.euler_rad[i]
         w = f.omega_frd[i]
-        return mavlink.MAVLink_attitude_message(self._time_ms(), r, p, y, w[0], w[1], w[2])
+        return mavlink.MAVLink_attitude_message, (self._time_ms(), r, p, y, w[0], w[1], w[2])
 
     def _attitude_quaternion(self):
         f, i = self._frame, self._i
         q, w = f.q_wxyz[i], f.omega_frd[i]
-        return mavlink.MAVLink_attitude_quaternion_message(
+        return mavlink.MAVLink_attitude_quaternion_message, (
             self._time_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2], (0, 0, 0, 0))
 
     def _highres_imu(self):
@@ -638,43 +699,43 @@ class VehicleEndpoint:
         a, w, m = f.accel_frd[i], f.omega_frd[i], f.mag_frd[i]
         alt = f.alt_m[i]
         pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588   # ISA troposphere
-        return mavlink.MAVLink_highres_imu_message(
+        return mavlink.MAVLink_highres_imu_message, (
             self._time_us(), a[0], a[1], a[2], w[0], w[1], w[2], m[0], m[1], m[2],
             pressure_hpa, 0.0, alt, 20.0, 0x1FFF, 0)
 
     def _local_position(self):
         f, i = self._frame, self._i
         p, v = f.p_ned[i], f.v_ned[i]
-        return mavlink.MAVLink_local_position_ned_message(
+        return mavlink.MAVLink_local_position_ned_message, (
             self._time_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
 
     def _global_pos(self):
         f, i = self._frame, self._i
         v, alt = f.v_ned[i], f.alt_m[i]
         hdg = round(math.degrees(f.euler_rad[i][2]) * 100.0) % 36000
-        return mavlink.MAVLink_global_position_int_message(
+        return mavlink.MAVLink_global_position_int_message, (
             self._time_ms(), round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
             round(alt * 1000.0), round((alt - f.home_alt_m[i]) * 1000.0),
             round(v[0] * 100.0), round(v[1] * 100.0), round(v[2] * 100.0), hdg)
 
     def _sys_status(self):
         b = self.commander.battery()
-        return mavlink.MAVLink_sys_status_message(
+        return mavlink.MAVLink_sys_status_message, (
             0x0300402F, 0x0301402F, 0x1320C83F, 250, round(b.voltage_v * 1000.0),
             round(b.current_a * 100.0), round(b.remaining * 100.0), 0, 0, 0, 0, 0, 0)
 
     def _ext_sys_state(self):
-        return mavlink.MAVLink_extended_sys_state_message(
+        return mavlink.MAVLink_extended_sys_state_message, (
             mavlink.MAV_VTOL_STATE_UNDEFINED, self.commander.landed_state)
 
     def _timesync(self):
-        return mavlink.MAVLink_timesync_message(0, self._time_ns())
+        return mavlink.MAVLink_timesync_message, (0, self._time_ns())
 
     def _altitude(self):
         f, i = self._frame, self._i
         alt = f.alt_m[i]
         rel = alt - f.home_alt_m[i]
-        return mavlink.MAVLink_altitude_message(
+        return mavlink.MAVLink_altitude_message, (
             self._time_us(), alt, alt, -f.p_ned[i][2], rel, math.nan, rel)
 
     def _vfr_hud(self):
@@ -682,7 +743,7 @@ class VehicleEndpoint:
         v = f.v_ned[i]
         ground_speed = math.hypot(v[0], v[1])
         heading = round(math.degrees(f.euler_rad[i][2])) % 360
-        return mavlink.MAVLink_vfr_hud_message(
+        return mavlink.MAVLink_vfr_hud_message, (
             ground_speed, ground_speed, heading, round(100.0 * f.thrust_frac[i]), f.alt_m[i],
             -v[2])
 
@@ -691,32 +752,32 @@ class VehicleEndpoint:
         v = f.v_ned[i]
         vel = math.hypot(v[0], v[1])
         cog = round(math.degrees(math.atan2(v[1], v[0])) * 100.0) % 36000
-        return mavlink.MAVLink_gps_raw_int_message(
+        return mavlink.MAVLink_gps_raw_int_message, (
             self._time_us(), 3, round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
             round(f.alt_m[i] * 1000.0), 70, 90, round(vel * 100.0), cog, 12)
 
     def _home_position(self):
         f, i = self._frame, self._i
-        return mavlink.MAVLink_home_position_message(
+        return mavlink.MAVLink_home_position_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
             round(f.home_alt_m[i] * 1e3), 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
             self._time_us())
 
     def _gps_origin(self):
         f, i = self._frame, self._i
-        return mavlink.MAVLink_gps_global_origin_message(
+        return mavlink.MAVLink_gps_global_origin_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
             round(f.home_alt_m[i] * 1e3), self._time_us())
 
     def _battery_status(self):
         b = self.commander.battery()
         cells = [round(b.voltage_v * 1000.0 / 4)] * 4 + [65535] * 6
-        return mavlink.MAVLink_battery_status_message(
+        return mavlink.MAVLink_battery_status_message, (
             0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, 32767, cells,
             round(b.current_a * 100.0), round(b.consumed_mah), -1, round(b.remaining * 100.0))
 
     def _autopilot_version(self):
-        return mavlink.MAVLink_autopilot_version_message(
+        return mavlink.MAVLink_autopilot_version_message, (
             MAV_PROTOCOL_CAPABILITY_PX4_SITL, FLIGHT_SW_VERSION, 0, 0, 0, [0] * 8, [0] * 8,
             [0] * 8, 0, 0, self.sysid)
 

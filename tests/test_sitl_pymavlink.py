@@ -207,13 +207,16 @@ class HoverLaw:
         self.v = [0.0, 0.0, 0.0]
         self.att = (0.0, 0.0, 0.0)
         self.worst = 0.0
+        self.drained = []
 
     def observe(self):
         c = self.client
+        self.drained = []
         while True:
             msg = c.conn.recv_match(blocking=False)
             if msg is None:
                 return
+            self.drained.append(msg)
             if msg.get_type() == "LOCAL_POSITION_NED":
                 self.p, self.v = [msg.x, msg.y, msg.z], [msg.vx, msg.vy, msg.vz]
             elif msg.get_type() == "ATTITUDE":
@@ -242,7 +245,15 @@ def test_raw_flow_takeoff_offboard_hover_land(fleet_factory):
     law = HoverLaw(client, [lpn.x, lpn.y, lpn.z])
     _stream_for(client, 0.5, law=law)                          # pre-stream ≈ 1 s of sim time
     assert client.command(CMD_SET_MODE, 1, 6, 0) == ACCEPTED
-    client.recv("HEARTBEAT", cond=lambda m: m.custom_mode == MODE_OFFBOARD and m.base_mode & 0x80)
+    deadline = time.monotonic() + 10.0
+    while True:   # keep streaming while waiting for the heartbeat that shows OFFBOARD
+        rates, u = law()
+        client.attitude_rates(rates, u)
+        if any(m.get_type() == "HEARTBEAT" and m.custom_mode == MODE_OFFBOARD
+               and m.base_mode & 0x80 for m in law.drained):
+            break
+        assert time.monotonic() < deadline
+        time.sleep(0.01)
     law.worst = 0.0
     t0 = client.sim_time()
     while client.sim_time() - t0 < 5.0:

@@ -8,6 +8,7 @@ import time
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
+from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import HOST, PortPlan
 from sitl_mock.fleet import Fleet, FleetConfig
 
@@ -132,3 +133,22 @@ def test_ten_thousand_hostile_datagrams_over_udp():
     c = link.counters
     assert c.datagrams == N_DATAGRAMS + 1
     assert c.dropped >= N_DATAGRAMS - n_valid
+
+
+def test_fast_framing_is_byte_identical_to_pymavlink():
+    """Every telemetry message, framed by the endpoint's fast path, equals pymavlink's pack."""
+    fleet = Fleet(FleetConfig(physics=QuadrotorParams(noise_p_m=0.3, noise_att_rad=0.1)))
+    fleet.commanders[0].command(400, (1.0,), 0.0)
+    for _ in range(300):
+        fleet.tick()
+    ep = fleet.endpoints[0]
+    ep._frame = fleet.frame()
+    ours, theirs = ep.api, mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+    for name, build in ep._builders.items():
+        cls, args = build()
+        theirs.seq = ours.mav.seq
+        expected = cls(*args).pack(theirs)
+        ours._out.clear()
+        ours.queue_fields(cls, args)
+        assert bytes(ours._out) == expected, name
+        assert ours.decode_datagram(expected)[0].get_type() == name
