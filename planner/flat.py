@@ -36,6 +36,9 @@ from planner.plan import Plan
 Progress = Callable[[int, float, float], None]
 #: Separation constraints to impose: vehicle index pair (a < b) -> spatial sub-squares
 #: (p, q) of the `spatial_pieces` x `spatial_pieces` grid (empty for temporal separation).
+#: Above this (constraints x variables) the NLP stays an MX graph instead of being expanded
+#: to SX: slower derivative evaluation, but building cost independent of expression size.
+EXPAND_LIMIT = 2_000_000
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
 
 
@@ -132,25 +135,34 @@ def _time_guess(mission: Mission) -> float:
     return 1.3 * lb
 
 
-def straight_line_guess(mission: Mission) -> list[np.ndarray]:
-    """Per vehicle (d, N+1) coefficients: A.7 approximation of the straight start-goal line,
-    bent to the right of travel (peak ~ nE/(2 pi), at most a quarter of the length)."""
+def straight_line_guess(mission: Mission, bend: bool = True) -> list[np.ndarray]:
+    """Per vehicle (d, N+1) coefficients: A.7 approximation of the cubic Hermite motion
+    along the straight start-goal line that matches the boundary velocities (over the
+    t_f guess; a missing velocity means constant speed), bent to the right of travel by
+    about n E / pi (a roundabout of n vehicles E apart, with room), at most a quarter of
+    the length, so symmetric crossings do not start in a saddle."""
     N, n = mission.order, len(mission.vehicles)
     E = mission.separation.distance if mission.separation.kind != "none" else 0.0
+    T = _time_guess(mission)
     out = []
-    for v in mission.vehicles:
+    for k, v in enumerate(mission.vehicles):
         s, g = np.asarray(v.start), np.asarray(v.goal)
         delta = g - s
         length = float(np.linalg.norm(delta))
+        Tk = T + mission.arrival_offsets()[k]
+        m0 = delta if v.start_velocity is None else np.asarray(v.start_velocity) * Tk
+        m1 = delta if v.goal_velocity is None else np.asarray(v.goal_velocity) * Tk
         right = np.zeros_like(s)
         if length > 0.0 and np.hypot(delta[0], delta[1]) > 1e-9 * length:
             right[:2] = np.array([delta[1], -delta[0]]) / np.hypot(delta[0], delta[1])
-        bend = min(max(E, n * E / (2.0 * math.pi)), 0.25 * length)
+        amp = min(max(E, n * E / math.pi), 0.25 * length) if bend else 0.0
 
-        def line(t, s=s, delta=delta, right=right, bend=bend):
-            return s + t * delta + bend * math.sin(math.pi * t) * right
+        def motion(t, s=s, g=g, m0=m0, m1=m1, right=right, amp=amp):
+            h = ((2 * t - 3) * t * t + 1, ((t - 2) * t + 1) * t, (3 - 2 * t) * t * t,
+                 (t - 1) * t * t)
+            return h[0] * s + h[1] * m0 + h[2] * g + h[3] * m1 + amp * math.sin(math.pi * t) * right
 
-        out.append(approximation_coefficients(line, N, 0.0, 1.0))
+        out.append(approximation_coefficients(motion, N, 0.0, 1.0))
     return out
 
 
@@ -221,8 +233,13 @@ class FlatProblem:
         if n_free < 0:
             raise ValueError(f"mission: order: {N} too low for the boundary conditions of "
                              f"vehicles[{k}]")
-        free = sym.sym(f"p{k}", m.dim, n_free)
-        P = ca.horzcat(*cols_head, free, *cols_tail)
+        if m.dynamics.fixed_altitude:  # z row constant: only x, y are free
+            free = sym.sym(f"p{k}", 2, n_free)
+            z = ca.DM.ones(1, n_free) * s[2]
+            P = ca.horzcat(*cols_head, ca.vertcat(free, z), *cols_tail)
+        else:
+            free = sym.sym(f"p{k}", m.dim, n_free)
+            P = ca.horzcat(*cols_head, free, *cols_tail)
         return P, free, len(cols_head)
 
     def _vehicle_core(self) -> tuple[ca.Function, list[str]]:
@@ -232,7 +249,7 @@ class FlatProblem:
         lim = m.limits
         P = ca.SX.sym("P", m.dim, N + 1)
         outs = {"speed": cons.speed_core(P)}
-        if N >= 2 and (math.isfinite(lim.a_max) or m.cost.energy > 0.0):
+        if N >= 2:
             outs["accel"] = cons.accel_core(P)
         if m.dynamics.model == "unicycle" and math.isfinite(lim.omega_max):
             outs["turn_s"], outs["turn_c"] = cons.turn_core(P)
@@ -288,7 +305,7 @@ class FlatProblem:
         def bound(row, rows):
             return ca.DM.ones(rows, 1) @ row
 
-        g, energy = [], 0
+        g, energy, regular = [], 0, 0
         v_max, v_min = lim.v_max * Ts / L, lim.v_min * Ts / L
         a_max = lim.a_max * Ts**2 / L
         V = refined(res["speed"], 2 * N - 1)
@@ -300,9 +317,10 @@ class FlatProblem:
             if math.isfinite(a_max):
                 A = refined(res["accel"], 2 * N - 3)
                 g.append(ca.vec(bound((a_max * T_row**2) ** 2, A.shape[0]) - A))
-            # int_0^1 ||y''||^2 dtau (P7) / T^3, summed over vehicles
-            energy = ca.sum2(ca.sum1(per_vehicle(res["accel"], 2 * N - 3))
-                             / (2 * N - 3) / T_row**3)
+            # int_0^1 ||y''(tau)||^2 dtau (P7) per vehicle
+            smooth = ca.sum1(per_vehicle(res["accel"], 2 * N - 3)) / (2 * N - 3)
+            energy = ca.sum2(smooth / T_row**3)  # sum_i int ||a_i||^2 dt, scaled
+            regular = ca.sum2(smooth) / n
         if "turn_s" in res:
             S, C = refined(res["turn_s"], 2 * N - 1), refined(res["turn_c"], 2 * N - 1)
             wT = bound(lim.omega_max * Ts * T_row, S.shape[0])
@@ -324,7 +342,8 @@ class FlatProblem:
                 g.append(sparse_dm(sel) @ ca.vec(out))
         x = ca.vertcat(*(ca.vec(f) for f in frees), *([Tv] if not self.fixed_T else []))
         w_e = m.cost.energy * L**2 / Ts**4
-        f = m.cost.time * (Tv if not self.fixed_T else 0) + w_e * energy
+        f = (m.cost.time * (Tv if not self.fixed_T else 0) + w_e * energy
+             + opt.regularization * regular)
         return {"x": x, "g": ca.vertcat(*g), "f": f, "frees": frees, "heads": heads, "P": Ps}
 
     # -- solving -------------------------------------------------------------------------
@@ -332,8 +351,9 @@ class FlatProblem:
         parts = []
         for k, cp in enumerate(guess):
             scaled = (np.asarray(cp, dtype=float) - self.c0[:, None]) / self.L
-            head, n_free = built["heads"][k], built["frees"][k].shape[1]
-            parts.append(scaled[:, head:head + n_free].ravel(order="F"))
+            free = built["frees"][k]
+            head, rows, n_free = built["heads"][k], free.shape[0], free.shape[1]
+            parts.append(scaled[:rows, head:head + n_free].ravel(order="F"))
         if not self.fixed_T:
             parts.append([T_guess / self.Ts])
         return np.concatenate(parts) if parts else np.zeros(0)
@@ -353,8 +373,9 @@ class FlatProblem:
             "ipopt.constr_viol_tol": m.solver.constr_tol,
             "ipopt.print_level": 5 if m.solver.verbose else 0,
             "ipopt.sb": "yes",
-            "ipopt.mu_strategy": "adaptive",
             "print_time": False,
+            # SX-expand the mapped graph (fast exact Hessians) unless it is very large
+            "expand": ng * nx < EXPAND_LIMIT,
         }
         callback = None
         if progress is not None:
@@ -484,6 +505,8 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
     else:
         guess, t_guess = straight_line_guess(mission), None
     selection = select_pairs(mission, guess)
+    if warm_start is None and mission.separation.kind == "temporal":
+        selection = _merge(selection, select_pairs(mission, straight_line_guess(mission, False)))
     total_build = total_solve = total_cert = 0.0
     iterations = rounds = 0
     while rounds < mission.solver.max_rounds:
@@ -496,7 +519,7 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
         certs = certify_curves(mission, sol.curves, tol=tol)
         total_cert += time.perf_counter() - t0
         failed = [c for c in certs if not c.ok and c.kind in ("temporal", "spatial")]
-        if not failed or not sol.stats.success:
+        if not failed:
             break
         grown = _merge(_merge(selection, select_pairs(mission, [c.cpts for c in sol.curves])),
                        _failed_blocks(mission, sol.curves, failed))

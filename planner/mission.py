@@ -35,7 +35,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "obstacles": [],
     },
     "origin": {"lat_deg": 0.0, "lon_deg": 0.0, "alt_m": 0.0},
-    "dynamics": {"model": "integrator", "dim": 2, "order": 1},  # multirotor: dim 3, order 2
+    # multirotor: dim 3, order 2; fixed_altitude (3-D only): z stays at the start altitude
+    "dynamics": {"model": "integrator", "dim": 2, "order": 1, "fixed_altitude": False},
     "limits": {"v_min": 0.0, "v_max": math.inf, "a_max": math.inf, "omega_max": math.inf},
     "separation": {"kind": "none", "distance": 0.0},
     "timing": {"kind": "simultaneous", "t_final": None, "offsets": None},
@@ -48,6 +49,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "elevation": 0,  # extra degree elevation of constraint polynomials
         "spatial_pieces": 8,  # pieces per parameter of the spatial (t_i, t_j) subdivision
         "max_rounds": 4,  # solve-certify rounds adding pair constraints that were pruned
+        "regularization": 1e-4,  # weight of sum_i int ||y_i''(tau)||^2 dtau (unique, smooth)
         "prune_margin": 0.5,  # separation constraints kept where the guess is < E (1 + this) apart
         "t_guess": None,  # initial guess of t_f (s); None: straight line at the speed bound
         "verbose": False,  # print IPOPT's own log
@@ -129,11 +131,13 @@ class Origin:
 @dataclass(frozen=True)
 class Dynamics:
     """Vehicle model: `integrator` (order 1 single / 2 double, dim 2 or 3), `unicycle`
-    (2-D flat output (x, y), eq. 3.15/4.13) or `multirotor` (3-D flat output, eq. 2.3)."""
+    (2-D flat output (x, y), eq. 3.15/4.13) or `multirotor` (3-D flat output, eq. 2.3).
+    `fixed_altitude`: 3-D paths keep z at the start altitude (planned in the x-y plane)."""
 
     model: str
     dim: int
     order: int
+    fixed_altitude: bool = False
 
 
 @dataclass(frozen=True)
@@ -193,6 +197,7 @@ class SolverOptions:
     elevation: int
     spatial_pieces: int
     max_rounds: int
+    regularization: float
     prune_margin: float
     t_guess: float | None
     verbose: bool
@@ -286,6 +291,7 @@ def _solver(raw: Mapping) -> SolverOptions:
         elevation=_int(s["elevation"], "solver.elevation", 0),
         spatial_pieces=_int(s["spatial_pieces"], "solver.spatial_pieces", 1),
         max_rounds=_int(s["max_rounds"], "solver.max_rounds", 1),
+        regularization=_num(s["regularization"], "solver.regularization", lo=0.0),
         prune_margin=_num(s["prune_margin"], "solver.prune_margin", lo=0.0),
         t_guess=None if t_guess is None else _num(t_guess, "solver.t_guess", lo=0.0, strict=True),
         verbose=s["verbose"],
@@ -295,19 +301,26 @@ def _solver(raw: Mapping) -> SolverOptions:
 def _dynamics(data: Mapping) -> Dynamics:
     raw = _sec(data, "dynamics")
     model = _choice(raw["model"], "dynamics.model", MODELS)
+    fixed_alt = raw["fixed_altitude"]
+    if not isinstance(fixed_alt, bool):
+        raise _fail("dynamics.fixed_altitude", f"expected true/false, got {fixed_alt!r}")
     if model in ("unicycle", "multirotor"):
         fixed = {"dim": 2, "order": 1} if model == "unicycle" else {"dim": 3, "order": 2}
         for key, value in fixed.items():
             if key in (data.get("dynamics") or {}) and raw[key] != value:
                 raise _fail(f"dynamics.{key}", f"fixed to {value} for {model}")
-        return Dynamics(model, fixed["dim"], fixed["order"])
-    dim = _int(raw["dim"], "dynamics.dim", 2)
-    order = _int(raw["order"], "dynamics.order", 1)
-    if dim not in (2, 3):
-        raise _fail("dynamics.dim", f"must be 2 or 3, got {dim}")
-    if order not in (1, 2):
-        raise _fail("dynamics.order", f"must be 1 (single) or 2 (double integrator), got {order}")
-    return Dynamics(model, dim, order)
+        dim, order = fixed["dim"], fixed["order"]
+    else:
+        dim = _int(raw["dim"], "dynamics.dim", 2)
+        order = _int(raw["order"], "dynamics.order", 1)
+        if dim not in (2, 3):
+            raise _fail("dynamics.dim", f"must be 2 or 3, got {dim}")
+        if order not in (1, 2):
+            raise _fail("dynamics.order",
+                        f"must be 1 (single) or 2 (double integrator), got {order}")
+    if fixed_alt and dim != 3:
+        raise _fail("dynamics.fixed_altitude", "only meaningful for 3-D models")
+    return Dynamics(model, dim, order, fixed_alt)
 
 
 def _vehicle(raw: Any, k: int, dim: int, altitude: float | None) -> VehicleSpec:
@@ -372,6 +385,14 @@ def mission_from_dict(data: Mapping[str, Any]) -> Mission:
         raise _fail("vehicles", "expected a non-empty list of vehicles")
     altitude = None if m["altitude"] is None else _num(m["altitude"], "altitude")
     vehicles = tuple(_vehicle(v, k, dynamics.dim, altitude) for k, v in enumerate(raw_vehicles))
+    if dynamics.fixed_altitude:
+        for k, v in enumerate(vehicles):
+            for key in ("goal", "start_velocity", "goal_velocity"):
+                val = getattr(v, key)
+                want = v.start[2] if key == "goal" else 0.0
+                if val is not None and val[2] != want:
+                    raise _fail(f"vehicles[{k}].{key}",
+                                f"z must be {want} with dynamics.fixed_altitude")
     seen: dict[int, int] = {}
     for k, v in enumerate(vehicles):
         if v.id in seen:
