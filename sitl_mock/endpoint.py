@@ -421,7 +421,8 @@ class TelemetryFrame:
 
     @cached_property
     def _geodetic(self) -> tuple[list, list, list]:
-        lat, lon, alt = self._origin.to_geodetic(self._obs.p_ned)
+        lat, lon, _ = self._origin.to_geodetic(self._obs.p_ned)
+        alt = np.asarray(self.home_alt_m) - self._obs.p_ned[:, 2]   # ground = own home alt
         return lat.tolist(), lon.tolist(), alt.tolist()
 
     @property

@@ -75,13 +75,17 @@ def layout_offsets(spec: str, n: int) -> list[tuple[float, float]]:
 class FleetConfig:
     """Everything a fleet needs; every field has a PX4-SITL-like default.
 
-    ``spawn_ne`` (north_m, east_m per vehicle) overrides ``layout``; ``params`` are PX4
-    parameter overrides applied to every vehicle; ``speed_factor`` may be ``math.inf``.
+    ``spawn_ne`` (north_m, east_m per vehicle) overrides ``layout``; ``homes_lla`` (lat_deg,
+    lon_deg, alt_m AMSL per vehicle) overrides both: the spawn point is the home projected
+    into the origin's plane and the vehicle's ground sits at its own home altitude.
+    ``params`` are PX4 parameter overrides applied to every vehicle; ``speed_factor`` may be
+    ``math.inf``.
     """
 
     n_vehicles: int = 1
     layout: str = "line:2"
     spawn_ne: tuple[tuple[float, float], ...] | None = None
+    homes_lla: tuple[tuple[float, float, float], ...] | None = None
     origin: GeoOrigin = DEFAULT_ORIGIN
     ports: PortPlan = field(default_factory=PortPlan)
     speed_factor: float = 1.0
@@ -100,6 +104,11 @@ class FleetConfig:
             raise ValueError("physics_rate_hz must be >= 250 (RK4 at >= 250 Hz)")
         if self.spawn_ne is not None and len(self.spawn_ne) != self.n_vehicles:
             raise ValueError(f"spawn_ne must have {self.n_vehicles} (north, east) pairs")
+        if self.homes_lla is not None and (
+                len(self.homes_lla) != self.n_vehicles
+                or not all(len(h) == 3 and all(math.isfinite(x) for x in h)
+                           for h in self.homes_lla)):
+            raise ValueError(f"homes_lla must have {self.n_vehicles} finite (lat, lon, alt)")
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError("signing_key must be 32 bytes")
         layout_offsets(self.layout, self.n_vehicles)   # validates the spec
@@ -120,7 +129,13 @@ class Fleet:
         self.n = n
         self.dt_s = 1.0 / cfg.physics_rate_hz
         self._wall_clock = wall_clock
-        spawn = cfg.spawn_ne if cfg.spawn_ne is not None else layout_offsets(cfg.layout, n)
+        if cfg.homes_lla is not None:
+            lla = np.array(cfg.homes_lla, dtype=float)
+            spawn = cfg.origin.to_ned(lla[:, 0], lla[:, 1], cfg.origin.alt_m)[:, :2]
+        elif cfg.spawn_ne is not None:
+            spawn = cfg.spawn_ne
+        else:
+            spawn = layout_offsets(cfg.layout, n)
         self.spawn_ned = np.array([[float(a), float(b), 0.0] for a, b in spawn])
         if not np.all(np.isfinite(self.spawn_ned)):
             raise ValueError("spawn_ne must be finite")
@@ -142,7 +157,9 @@ class Fleet:
             for c in self.commanders
         ]
         home_lat, home_lon, _ = cfg.origin.to_geodetic(self.spawn_ned)
-        self._homes = (home_lat.tolist(), home_lon.tolist(), [cfg.origin.alt_m] * n)
+        home_alt = ([h[2] for h in cfg.homes_lla] if cfg.homes_lla is not None
+                    else [cfg.origin.alt_m] * n)
+        self._homes = (home_lat.tolist(), home_lon.tolist(), [float(a) for a in home_alt])
         self._max_thrust = np.array([self.sim.params(i).max_thrust_n for i in range(n)])
         self._selector: selectors.BaseSelector | None = None
         self._thread: threading.Thread | None = None

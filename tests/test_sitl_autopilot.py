@@ -282,3 +282,15 @@ def test_layouts():
         layout_offsets("hexagon:3", 2)
     with pytest.raises(ValueError, match="layout"):
         layout_offsets("line:-1", 2)
+
+
+def test_homes_given_as_lat_lon_alt():
+    homes = ((47.3980, 8.5460, 500.0), (47.3975, 8.5450, 480.0))
+    fleet = make_fleet(2, homes_lla=homes)
+    frame = fleet.frame()
+    for i, (lat, lon, alt) in enumerate(homes):
+        assert frame.home_lat_deg[i] == pytest.approx(lat, abs=1e-9)
+        assert frame.home_lon_deg[i] == pytest.approx(lon, abs=1e-9)
+        assert frame.alt_m[i] == pytest.approx(alt) and frame.p_ned[i] == [0.0, 0.0, 0.0]
+    with pytest.raises(ValueError, match="homes_lla"):
+        make_fleet(2, homes_lla=homes[:1])
