@@ -262,29 +262,40 @@ def _aabb_gap(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
     return np.sqrt(np.square(np.maximum(gap, 0.0)).sum(-1))
 
 
-def _axis_gap(pa: np.ndarray, pb: np.ndarray, u: np.ndarray) -> np.ndarray:
-    """Separating-axis lower bound min_i a_i.u - max_j b_j.u for unit u (k, d) or (d,)."""
-    if u.ndim == 1:
-        return (u @ pa).min(-1) - (u @ pb).max(-1)
-    return np.einsum("kd,kdn->kn", u, pa).min(-1) - np.einsum("kd,kdn->kn", u, pb).max(-1)
+def _children_lower(qa, qb, u_parent, u_best) -> np.ndarray:
+    """Certified lower bounds (K, K, k) on the distance between child pieces i of a and
+    j of b of each parent pair: qa (K, na+1, k, d), qb (K, nb+1, k, d) (Property 2).
+
+    Separating-axis bounds computed per piece and combined per pair: the gap between
+    bounding boxes, and the gaps along the parent pair's centroid direction u_parent
+    (k, d) and along the best normal found so far u_best (d,).
+    """
+    amin, amax, bmin, bmax = qa.min(1), qa.max(1), qb.min(1), qb.max(1)  # (K, k, d)
+    gap = np.maximum(amin[:, None] - bmax[None, :], bmin[None, :] - amax[:, None])
+    lb = np.sqrt(np.square(np.maximum(gap, 0.0)).sum(-1))
+    projections = (
+        (qa @ u_best, qb @ u_best),  # (K, n+1, k)
+        (np.einsum("inkd,kd->ink", qa, u_parent), np.einsum("inkd,kd->ink", qb, u_parent)),
+    )
+    for pa, pb in projections:
+        lb = np.maximum(lb, pa.min(1)[:, None] - pb.max(1)[None, :])
+    return lb
 
 
 def _unit(v: np.ndarray) -> np.ndarray:
-    norm = np.linalg.norm(v, axis=-1, keepdims=True)
-    return np.divide(v, norm, out=np.zeros_like(v), where=norm > 0.0)
-
-
-def _pair_lower(pa: np.ndarray, pb: np.ndarray, u_best: np.ndarray) -> np.ndarray:
-    """Certified lower bounds (k,) on the distance between sub-curve pairs (Property 2)."""
-    lb = np.maximum(_aabb_gap(pa, pb), _axis_gap(pa, pb, u_best))
-    centroid_dir = _unit(pa.mean(-1) - pb.mean(-1))
-    return np.maximum(lb, _axis_gap(pa, pb, centroid_dir))
+    norm = np.sqrt(np.square(v).sum(-1, keepdims=True))
+    return v / np.where(norm > 0.0, norm, 1.0)
 
 
 def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float | None = None):
     """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|.
 
-    A (d, na+1), B (d, nb+1) control points. Returns (best, tau_a, tau_b, lower, hit).
+    A (d, na+1), B (d, nb+1) control points. Each level splits both pieces of every open
+    pair into K sub-curves (K^2 child pairs), samples the children's corners (exact
+    values) and keeps the pairs whose lower bound can still beat the best sample by tol.
+    Pieces are stored control-point index first, (n+1, k, d), so that one matrix product
+    splits them all and the hull reductions run over a leading axis.
+    Returns (best, tau_a, tau_b, lower, hit).
     """
     K = SPATIAL_BRANCHING
     na1, nb1 = A.shape[1], B.shape[1]
@@ -298,41 +309,44 @@ def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float 
     u_best = _unit(sa[:, i] - sb[:, j])
     if stop_below is not None and best < stop_below:
         return best, tau_a, tau_b, 0.0, True
-    split_a, split_b = uniform_split(na1 - 1, K), uniform_split(nb1 - 1, K)
+    split_a = np.ascontiguousarray(uniform_split(na1 - 1, K).T)  # (K (na+1), na+1)
+    split_b = np.ascontiguousarray(uniform_split(nb1 - 1, K).T)
     offsets = np.arange(K) / K
-    pa, pb = A[None], B[None]
+    pa, pb = A.T[:, None, :], B.T[:, None, :]  # (n+1, k, d)
     lo_a, lo_b = np.zeros(1), np.zeros(1)
     width = 1.0
     lower = np.inf
-    while True:
-        lb = _pair_lower(pa, pb, u_best)
-        thr = best - tol if stop_below is None else stop_below
-        keep = lb < thr
-        if not keep.all():
-            lower = min(lower, float(lb[~keep].min()))
-        if not keep.any():
-            break
-        if width <= MIN_WIDTH or keep.sum() > MAX_BOXES:
-            lower = min(lower, float(lb[keep].min()))
-            break
-        pa, pb, lo_a, lo_b = pa[keep], pb[keep], lo_a[keep], lo_b[keep]
-        k = len(pa)
-        ca = (pa @ split_a).reshape(k, d, K, na1).transpose(0, 2, 1, 3)  # (k, K, d, na1)
-        cb = (pb @ split_b).reshape(k, d, K, nb1).transpose(0, 2, 1, 3)
-        pa = np.broadcast_to(ca[:, :, None], (k, K, K, d, na1)).reshape(-1, d, na1)
-        pb = np.broadcast_to(cb[:, None, :], (k, K, K, d, nb1)).reshape(-1, d, nb1)
-        step = width * offsets
-        lo_a = np.broadcast_to((lo_a[:, None] + step)[:, :, None], (k, K, K)).ravel()
-        lo_b = np.broadcast_to((lo_b[:, None] + step)[:, None, :], (k, K, K)).ravel()
+    lb_open = np.zeros(1)
+    while width > MIN_WIDTH and pa.shape[1] <= MAX_BOXES:
+        k = pa.shape[1]
+        qa = (split_a @ pa.reshape(na1, -1)).reshape(K, na1, k, d)
+        qb = (split_b @ pb.reshape(nb1, -1)).reshape(K, nb1, k, d)
+        child_a = offsets[:, None] * width + lo_a  # (K, k) start times of the pieces
+        child_b = offsets[:, None] * width + lo_b
         width /= K
-        diff = pa[:, :, 0] - pb[:, :, 0]  # children's corner samples a(lo_a) - b(lo_b)
+        # exact corner samples a(child_a) - b(child_b) of every child pair (K, K, k, d)
+        diff = qa[:, None, 0] - qb[None, :, 0]
         corner = np.sqrt(np.square(diff).sum(-1))
-        c = int(corner.argmin())
+        c = np.unravel_index(int(corner.argmin()), corner.shape)
         if corner[c] < best:
-            best, tau_a, tau_b = float(corner[c]), float(lo_a[c]), float(lo_b[c])
+            best = float(corner[c])
+            tau_a, tau_b = float(child_a[c[0], c[2]]), float(child_b[c[1], c[2]])
             u_best = _unit(diff[c])
             if stop_below is not None and best < stop_below:
                 return best, tau_a, tau_b, 0.0, True
+        u_parent = _unit(pa.sum(0) / na1 - pb.sum(0) / nb1)  # centroid directions (k, d)
+        lb = _children_lower(qa, qb, u_parent, u_best)
+        keep = lb < (best - tol if stop_below is None else stop_below)
+        if not keep.all():
+            lower = min(lower, float(lb[~keep].min()))
+        ia, ib, kk = np.nonzero(keep)
+        if len(kk) == 0:
+            return best, tau_a, tau_b, min(lower, best), False
+        pa = np.ascontiguousarray(qa.transpose(1, 0, 2, 3)[:, ia, kk])  # (na+1, k', d)
+        pb = np.ascontiguousarray(qb.transpose(1, 0, 2, 3)[:, ib, kk])
+        lo_a, lo_b = child_a[ia, kk], child_b[ib, kk]
+        lb_open = lb[ia, ib, kk]
+    lower = min(lower, float(lb_open.min()))  # pieces left at the resolution limit
     return best, tau_a, tau_b, min(lower, best), False
 
 
