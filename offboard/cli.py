@@ -1,0 +1,341 @@
+"""`coopmav` — the command line of the ground station.
+
+    coopmav plan MISSION.yaml ...            (planner.cli)   plan and certify a mission
+    coopmav sim ...                          (sitl_mock.cli) serve mock PX4 vehicles
+    coopmav fly MISSION.yaml [--plan P] (--connect URL ... | --sim) [--out DIR]
+    coopmav agent --plan P --vehicle K --connect URL --bind H:P --peers H:P ... --epoch T
+    coopmav simulate MISSION.yaml [--plan P] [--out DIR] [faults]
+    coopmav demo [--out out/demo]            8 mock vehicles fly the square swap over MAVLink
+    coopmav report RUN_DIR                   rebuild report.md / PNGs / summary.json
+
+Errors a user can act on (bad files, wrong URL, vehicle not answering) are printed as one
+line and exit with status 2 before anything arms.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import json
+import math
+import sys
+from collections.abc import Sequence
+from pathlib import Path
+
+#: Subcommands other packages provide through `register(subparsers)`.
+EXTERNAL_COMMANDS = ("planner.cli", "sitl_mock.cli")
+DEMO_MISSION = Path(__file__).resolve().parent.parent / "scenarios" / "square_swap_8.yaml"
+
+
+def _host_port(text: str) -> tuple[str, int]:
+    host, _, port = text.rpartition(":")
+    try:
+        value = int(port)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}") from None
+    if not host or not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
+    return host, value
+
+
+def _id_value(text: str) -> tuple[int, str]:
+    vid, sep, value = text.partition(":")
+    if not sep or not vid.isdigit():
+        raise argparse.ArgumentTypeError(f"expected ID:VALUE, got {text!r}")
+    return int(vid), value
+
+
+def _positive(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value > 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number > 0, got {text!r}")
+    return value
+
+
+def _fraction(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 1.0:
+        raise argparse.ArgumentTypeError(f"expected a fraction in [0, 1], got {text!r}")
+    return value
+
+
+def _add_flight_options(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--out", type=Path, default=Path("out/run"), help="run directory")
+    p.add_argument("--rate", type=_positive, default=50.0, help="control rate, Hz (50)")
+    p.add_argument("--hold", type=_positive, default=2.0, help="hover at the end, s (2)")
+    p.add_argument("--gamma-loss", type=_fraction, default=0.0,
+                   help="drop this fraction of received γ packets (fault injection)")
+
+
+def _flight_config(args, live: bool):
+    from offboard.agent import AgentConfig
+    from offboard.groundstation import FlyConfig
+
+    return FlyConfig(agent=AgentConfig(rate_hz=args.rate, hold_s=args.hold),
+                     gamma_drop=args.gamma_loss, live=live)
+
+
+def _print_summary(summary: dict) -> None:
+    keys = ("vehicles", "vehicles_arrived", "arrival_spread_s", "min_separation_m",
+            "max_tracking_error_m", "max_coordination_error", "gamma_packets_sent",
+            "gamma_packets_lost")
+    print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
+
+
+# ---------------------------------------------------------------------- fly / demo
+def cmd_fly(args) -> int:
+    import dataclasses
+
+    from offboard.groundstation import GroundStation, fly_sim, load_flight_plan
+
+    fp = load_flight_plan(args.mission, args.plan)
+    cfg = dataclasses.replace(_flight_config(args, live=not args.no_live),
+                              schedules=fp.schedules)
+    if args.sim:
+        result = fly_sim(fp.plan, args.out, speed_factor=args.speed_factor, config=cfg,
+                         free_ports=False)
+    else:
+        urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
+        if any(u is None for u in urls):
+            raise ValueError("fly: give --connect URL once per vehicle (or url: in the "
+                             "mission's vehicles), or --sim")
+        if args.tlog_port:
+            cfg = dataclasses.replace(cfg, tlog_port=args.tlog_port)
+        from offboard.clock import ScaledClock
+
+        gs = GroundStation(fp.plan, urls, args.out, config=cfg,
+                           clock=ScaledClock(args.speed_factor))
+        try:
+            gs.preflight()
+            result = gs.run()
+        finally:
+            gs.close()
+    _print_summary(result.summary)
+    print(f"report: {result.run_dir / 'report.md'}")
+    if result.interrupted:
+        return 130
+    return 0 if result.summary.get("vehicles_arrived") == result.summary.get("vehicles") else 1
+
+
+def cmd_demo(args) -> int:
+    args.mission, args.plan, args.sim, args.connect, args.tlog_port = (
+        str(DEMO_MISSION), None, True, None, None)
+    print(f"planning {DEMO_MISSION.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
+    code = cmd_fly(args)
+    summary = json.loads((args.out / "summary.json").read_text())
+    ok = (summary.get("vehicles_arrived") == 8 and summary.get("arrival_spread_s") is not None
+          and summary["arrival_spread_s"] <= 0.5 and summary.get("min_separation_m") is not None
+          and summary["min_separation_m"] >= 1.0)
+    print("demo: " + ("PASS" if ok else "FAIL") + " (8 arrive, spread <= 0.5 s, "
+          "separation >= 1 m)")
+    return code if code else (0 if ok else 1)
+
+
+# ---------------------------------------------------------------------- agent
+def cmd_agent(args) -> int:
+    from coordination.law import CoordinationLaw
+    from coordination.transport import GammaTransport
+    from offboard.agent import AgentConfig, CycleLog, VehicleAgent
+    from offboard.coordinator import ConsensusCoordinator, VehicleCapability, gamma_limits_for_plan
+    from offboard.groundstation import (
+        AIRFRAME_PARAMS,
+        EpochClock,
+        controller_for,
+        load_flight_plan,
+        mission_origin,
+    )
+    from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
+    from offboard.report import RunInfo, write_run_info
+    from offboard.simulate import FLIGHT_GAINS
+
+    fp = load_flight_plan(args.mission, args.plan)
+    plan = fp.plan
+    if args.vehicle not in plan.ids:
+        raise ValueError(f"agent: --vehicle {args.vehicle}: not in the plan (ids {plan.ids})")
+    k = plan.ids.index(args.vehicle)
+    clock = EpochClock(args.epoch, args.speed_factor)
+    link = VehicleLink(args.connect, clock=clock, mission_origin=mission_origin(plan),
+                       target_system=args.vehicle, params=DEFAULT_PARAMS + AIRFRAME_PARAMS)
+    transport = GammaTransport(args.vehicle, clock.now, bind=args.bind, peers=args.peers,
+                               rx_drop_probability=args.gamma_loss, seed=args.vehicle)
+    law = CoordinationLaw(FLIGHT_GAINS, gamma_limits_for_plan(plan.curves, VehicleCapability()))
+    coord = ConsensusCoordinator(law, transport, schedule=fp.schedules.get(args.vehicle))
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        try:
+            link.connect(10.0)
+        except LinkError as exc:
+            raise ValueError(f"agent: vehicle {args.vehicle} ({args.connect}) not answering: "
+                             f"{exc}") from exc
+        transport.open()
+        agent = VehicleAgent(link, plan.curves[k], clock, coordinator=coord,
+                             controller=controller_for(link.params),
+                             config=AgentConfig(rate_hz=args.rate, hold_s=args.hold),
+                             log=CycleLog(out / f"vehicle_{args.vehicle}.jsonl"),
+                             start_t=args.start_at)
+        try:
+            report = agent.run(timeout_s=args.start_at - clock.now() + 3 * plan.t_final + 90)
+        except KeyboardInterrupt:
+            from offboard.link import Px4Mode
+
+            agent.abort("interrupted (Ctrl-C)")
+            link.set_mode_command(Px4Mode.LAND)
+            clock.sleep_until(clock.now() + 1.0)
+            raise
+    finally:
+        coord.write_history(out / f"gamma_{args.vehicle}.jsonl")
+        transport.close()
+        link.close()
+    s = transport.stats
+    write_run_info(out, RunInfo(
+        kind="agent", mission=plan.mission.name, vehicle_ids=(args.vehicle,),
+        separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
+        gamma_packets_sent=s.sent, gamma_packets_lost=max(s.sent - s.accepted, 0),
+        outcomes={args.vehicle: {"phase": report.phase.value, "reason": report.reason}}))
+    print(f"vehicle {args.vehicle}: {report.phase.value} ({report.reason})")
+    return 0 if report.phase.value == "done" else 1
+
+
+# ---------------------------------------------------------------------- simulate / report
+def cmd_simulate(args) -> int:
+    from offboard.groundstation import load_flight_plan
+    from offboard.report import build_report
+    from offboard.simulate import SimConfig, Wind, simulate_plan, write_run
+
+    fp = load_flight_plan(args.mission, args.plan, require_certified=False)
+    winds = []
+    for vid, text in args.wind:
+        try:
+            e, n, u = (float(x) for x in text.split(","))
+        except ValueError:
+            raise ValueError(f"--wind {vid}:{text}: expected ID:E,N,U (m/s)") from None
+        winds.append(Wind(vid, (e, n, u)))
+
+    def floats(pairs, what):
+        try:
+            return {vid: float(v) for vid, v in pairs}
+        except ValueError:
+            raise ValueError(f"--{what}: expected ID:SECONDS") from None
+
+    cfg = SimConfig(rate_hz=args.rate, loss_probability=args.loss, range_m=args.range,
+                    late_start_s=floats(args.late, "late"),
+                    link_loss_s=floats(args.link_loss, "link-loss"),
+                    gamma0=floats(args.gamma0, "gamma0"), wind=tuple(winds),
+                    schedules=fp.schedules, hold_s=args.hold, seed=args.seed)
+    result = simulate_plan(fp.plan, cfg)
+    write_run(result, args.out)
+    summary = build_report(args.out)
+    _print_summary(summary)
+    print(f"report: {args.out / 'report.md'}")
+    return 0
+
+
+def cmd_report(args) -> int:
+    from offboard.report import build_report
+
+    summary = build_report(args.run_dir)
+    _print_summary(summary)
+    print(f"report: {Path(args.run_dir) / 'report.md'}")
+    return 0
+
+
+# ---------------------------------------------------------------------- parser
+def build_parser() -> argparse.ArgumentParser:
+    parser = argparse.ArgumentParser(prog="coopmav", description=__doc__.split("\n\n")[0])
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    for name in EXTERNAL_COMMANDS:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name != name:
+                raise
+            continue  # that package's CLI has not landed: its subcommand is absent
+        module.register(sub)
+
+    p = sub.add_parser("fly", help="fly a coordinated mission over MAVLink")
+    p.add_argument("mission", help="mission YAML (planned) or prescribed-path scenario")
+    p.add_argument("--plan", help="fly this plan.json instead of planning")
+    target = p.add_mutually_exclusive_group()
+    target.add_argument("--connect", action="append", metavar="URL",
+                        help="vehicle URL, once per vehicle in mission order "
+                             "(udpin://127.0.0.1:14540, udpout://, tcp://, serial://)")
+    target.add_argument("--sim", action="store_true",
+                        help="start bundled mock vehicles at the mission's start positions")
+    p.add_argument("--speed-factor", type=_positive, default=1.0,
+                   help="mission clock (and --sim mock) speed vs real time (1)")
+    p.add_argument("--tlog-port", type=int, default=None,
+                   help="record the vehicles' GCS stream arriving on this UDP port as .tlog")
+    p.add_argument("--no-live", action="store_true", help="no live table")
+    _add_flight_options(p)
+    p.set_defaults(func=cmd_fly)
+
+    p = sub.add_parser("agent", help="one vehicle's agent (companion computer)")
+    p.add_argument("--plan", required=True, help="plan.json")
+    p.add_argument("--mission", default=None,
+                   help="prescribed-path scenario (for its on-line phase changes)")
+    p.add_argument("--vehicle", type=int, required=True, help="vehicle id (MAVLink sysid)")
+    p.add_argument("--connect", required=True, metavar="URL", help="vehicle URL")
+    p.add_argument("--bind", type=_host_port, default=("127.0.0.1", 0),
+                   help="γ transport bind HOST:PORT")
+    p.add_argument("--peers", type=_host_port, nargs="*", default=[],
+                   help="other agents' γ HOST:PORT")
+    p.add_argument("--epoch", type=float, required=True,
+                   help="Unix time of mission clock zero, shared by every agent")
+    p.add_argument("--start-at", type=float, required=True,
+                   help="mission-clock time (s) at which tracking starts, shared")
+    p.add_argument("--speed-factor", type=_positive, default=1.0)
+    _add_flight_options(p)
+    p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("simulate", help="closed loop in process (dynamics, VT, γ law)")
+    p.add_argument("mission")
+    p.add_argument("--plan")
+    p.add_argument("--out", type=Path, default=Path("out/simulate"))
+    p.add_argument("--rate", type=_positive, default=50.0)
+    p.add_argument("--hold", type=float, default=2.0)
+    p.add_argument("--loss", type=_fraction, default=0.0, help="γ packet loss probability")
+    p.add_argument("--range", type=_positive, default=None, help="link range, m")
+    p.add_argument("--late", type=_id_value, action="append", default=[], metavar="ID:S")
+    p.add_argument("--link-loss", type=_id_value, action="append", default=[], metavar="ID:S")
+    p.add_argument("--gamma0", type=_id_value, action="append", default=[], metavar="ID:S")
+    p.add_argument("--wind", type=_id_value, action="append", default=[], metavar="ID:E,N,U")
+    p.add_argument("--seed", type=int, default=0)
+    p.set_defaults(func=cmd_simulate)
+
+    p = sub.add_parser("demo", help="8 mock vehicles fly the square swap (make demo)")
+    p.add_argument("--speed-factor", type=_positive, default=1.0)
+    p.add_argument("--no-live", action="store_true")
+    _add_flight_options(p)
+    p.set_defaults(func=cmd_demo, out=Path("out/demo"))
+
+    p = sub.add_parser("report", help="rebuild a run's report from its logs")
+    p.add_argument("run_dir", type=Path)
+    p.set_defaults(func=cmd_report)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of the `coopmav` console script."""
+    from offboard.link import LinkError
+
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    try:
+        return int(args.func(args) or 0)
+    except (ValueError, LinkError, OSError) as exc:
+        print(f"coopmav {args.command}: {exc}", file=sys.stderr)
+        return 2
+    except KeyboardInterrupt:
+        print(f"coopmav {args.command}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,406 @@
+"""Run report from logs: report.md + PNG figures + summary.json (`coopmav report RUN_DIR`).
+
+A run directory (written by `offboard.groundstation` for a flight or `offboard.simulate`
+for an in-process run) holds::
+
+    run.json              RunInfo: kind, mission, vehicle ids, E, rate, γ packet counts,
+                          per-vehicle outcome
+    plan.json             the plan flown
+    vehicle_<id>.jsonl    the agent's CycleLog (cycles + events)
+    gamma_<id>.jsonl      the coordinator's history (γ, γ̇, γ̈, neighbours, ‖e_p‖, offset)
+    telemetry.tlog        MAVLink telemetry (flights only)
+
+Figures (thesis Figs. 6.1–6.7): desired vs actual paths in 3-D and 2-D; γ, γ̇, γ̈ per
+vehicle; ‖x_cd‖ = ‖[Qξ; γ̇ − 1]‖ (chapter 6, ξ = γ − offset); ‖e_p‖; minimum
+inter-vehicle distance against E; μ̂(t) (Assumption 1, window 1 s) from the neighbour sets.
+
+Metrics are computed on a common time grid (the run's control period), each vehicle's
+series interpolated inside its own logged span and NaN outside it.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import warnings
+from collections.abc import Mapping
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+
+import numpy as np
+
+from coordination.law import coordination_error
+from coordination.topology import QosEstimator
+
+#: A vehicle counts as converged once |ξ_i − ξ_j| and |γ̇_i − 1| are all below this.
+CONVERGED_TOL = 0.1
+#: Phases in which the vehicle flies the mission (separation and paths are taken there).
+FLYING = ("transit", "track", "hold")
+
+
+@dataclass(frozen=True)
+class RunInfo:
+    """run.json: what ran. kind "fly" | "simulate"; outcomes: id → {"phase", "reason"};
+    notes: free-text lines for the report (faults, warnings)."""
+
+    kind: str
+    mission: str
+    vehicle_ids: tuple[int, ...]
+    separation_m: float
+    rate_hz: float
+    gamma_packets_sent: int
+    gamma_packets_lost: int
+    outcomes: Mapping[int, Mapping[str, str]] = field(default_factory=dict)
+    notes: tuple[str, ...] = ()
+
+
+def write_run_info(run_dir: str | Path, info: RunInfo) -> None:
+    d = asdict(info)
+    d["outcomes"] = {str(k): dict(v) for k, v in info.outcomes.items()}
+    Path(run_dir, "run.json").write_text(json.dumps(d, indent=1))
+
+
+def read_run_info(run_dir: str | Path) -> RunInfo:
+    path = Path(run_dir, "run.json")
+    try:
+        d = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"report: {path}: missing (not a coopmav run directory)") from None
+    except json.JSONDecodeError as exc:
+        raise ValueError(f"report: {path}: not valid JSON: {exc}") from exc
+    try:
+        return RunInfo(kind=d["kind"], mission=d["mission"],
+                       vehicle_ids=tuple(int(v) for v in d["vehicle_ids"]),
+                       separation_m=float(d["separation_m"]), rate_hz=float(d["rate_hz"]),
+                       gamma_packets_sent=int(d["gamma_packets_sent"]),
+                       gamma_packets_lost=int(d["gamma_packets_lost"]),
+                       outcomes={int(k): v for k, v in d.get("outcomes", {}).items()},
+                       notes=tuple(d.get("notes", ())))
+    except (KeyError, TypeError, ValueError) as exc:
+        raise ValueError(f"report: {path}: bad field: {exc}") from exc
+
+
+@dataclass(frozen=True)
+class VehicleSeries:
+    """One vehicle's logs: cycle arrays (k,) / (k, 3), events, γ history arrays."""
+
+    vehicle_id: int
+    cycles: dict[str, np.ndarray]
+    events: list[dict]
+    gamma: dict[str, np.ndarray]
+
+    def phase_time(self, phase: str) -> float:
+        """Clock time the vehicle entered `phase` (NaN if never)."""
+        for e in self.events:
+            if e["event"] == "phase" and e["detail"] == phase:
+                return float(e["t"])
+        return math.nan
+
+    def stop_reason(self) -> str:
+        for e in self.events:
+            if e["event"] == "stop":
+                return str(e["detail"])
+        return ""
+
+
+def _read_jsonl(path: Path) -> list[dict]:
+    if not path.exists():
+        return []
+    with path.open(encoding="utf-8") as f:
+        return [json.loads(line) for line in f if line.strip()]
+
+
+def load_vehicle(run_dir: Path, vid: int) -> VehicleSeries:
+    """Read vehicle_<vid>.jsonl and gamma_<vid>.jsonl (missing files give empty series)."""
+    recs = _read_jsonl(run_dir / f"vehicle_{vid}.jsonl")
+    cycles = [r for r in recs if r.get("kind") == "cycle"]
+    events = [r for r in recs if r.get("kind") == "event"]
+    arrays = {key: np.array([c[key] for c in cycles]) for key in (cycles[0] if cycles else {})}
+    grecs = _read_jsonl(run_dir / f"gamma_{vid}.jsonl")
+    gamma = {key: np.array([g[key] for g in grecs], dtype=float)
+             for key in ("t", "gamma", "gamma_dot", "gamma_ddot", "e_p_norm", "offset")}
+    gamma["neighbours"] = [tuple(g["neighbours"]) for g in grecs]
+    return VehicleSeries(vid, arrays, events, gamma)
+
+
+def _interp(t_grid: np.ndarray, t: np.ndarray, y: np.ndarray) -> np.ndarray:
+    """y(t) on t_grid inside [t[0], t[-1]], NaN outside; y (k,) or (k, d)."""
+    if t.size == 0:
+        shape = (t_grid.size,) + y.shape[1:]
+        return np.full(shape, np.nan)
+    y2 = y.reshape(t.size, -1)
+    out = np.column_stack([np.interp(t_grid, t, y2[:, j]) for j in range(y2.shape[1])])
+    out[(t_grid < t[0]) | (t_grid > t[-1])] = np.nan
+    return out.reshape((t_grid.size,) + y.shape[1:])
+
+
+@dataclass(frozen=True)
+class Timeline:
+    """Fleet series on a common grid t (K,): p, p_d (K, n, 3) where flying, γ, γ̇, γ̈,
+    offset (K, n) while coordinating, e_p (K, n), mu_hat (K,)."""
+
+    t: np.ndarray
+    p_enu: np.ndarray
+    p_d_enu: np.ndarray
+    gamma: np.ndarray
+    gamma_dot: np.ndarray
+    gamma_ddot: np.ndarray
+    offset: np.ndarray
+    e_p: np.ndarray
+    mu_hat: np.ndarray
+
+
+def build_timeline(series: list[VehicleSeries], rate_hz: float) -> Timeline:
+    """Resample every vehicle onto one grid spanning all flying cycles."""
+    spans = []
+    for s in series:
+        if s.cycles:
+            fly = np.isin(s.cycles["phase"], FLYING)
+            if fly.any():
+                spans.append((s.cycles["t"][fly][0], s.cycles["t"][fly][-1]))
+    if not spans:
+        raise ValueError("report: no vehicle logged a flying cycle (transit/track/hold)")
+    t0, t1 = min(a for a, _ in spans), max(b for _, b in spans)
+    t = np.arange(t0, t1 + 0.5 / rate_hz, 1.0 / rate_hz)
+    n, K = len(series), t.size
+    p, pd = np.full((K, n, 3), np.nan), np.full((K, n, 3), np.nan)
+    g, gd, gdd, off, ep = (np.full((K, n), np.nan) for _ in range(5))
+    for i, s in enumerate(series):
+        if s.cycles:
+            fly = np.isin(s.cycles["phase"], FLYING)
+            tc = s.cycles["t"][fly]
+            p[:, i] = _interp(t, tc, s.cycles["p_enu"][fly])
+            pd[:, i] = _interp(t, tc, s.cycles["p_d_enu"][fly])
+        tg = s.gamma["t"]
+        for dst, key in ((g, "gamma"), (gd, "gamma_dot"), (gdd, "gamma_ddot"), (off, "offset"),
+                         (ep, "e_p_norm")):
+            dst[:, i] = _interp(t, tg, s.gamma[key])
+    # μ̂ from the neighbour sets: i hears j at t if j is in i's latest record (zero-order hold).
+    ids = [s.vehicle_id for s in series]
+    qos = QosEstimator(n, 1.0) if n > 1 else None
+    mu = np.full(K, np.nan)
+    for k in range(K):
+        if qos is None:
+            break
+        adj = np.zeros((n, n), dtype=bool)
+        for i, s in enumerate(series):
+            tg = s.gamma["t"]
+            j = int(np.searchsorted(tg, t[k], side="right")) - 1
+            if j >= 0 and t[k] - tg[j] <= 0.5:
+                for vid in s.gamma["neighbours"][j]:
+                    if vid in ids:
+                        adj[i, ids.index(vid)] = True
+        qos.update(float(t[k]), adj)
+        mu[k] = qos.mu_hat()
+    return Timeline(t, p, pd, g, gd, gdd, off, ep, mu)
+
+
+def _pairwise_min(p: np.ndarray) -> np.ndarray:
+    """Minimum inter-vehicle distance at each sample of p (K, n, 3), NaN-aware, (K,)."""
+    d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)
+    n = p.shape[1]
+    d[:, np.arange(n), np.arange(n)] = np.nan
+    with warnings.catch_warnings():
+        warnings.simplefilter("ignore", RuntimeWarning)
+        valid = ~np.all(np.isnan(d.reshape(d.shape[0], -1)), axis=1)
+        out = np.full(d.shape[0], np.nan)
+        out[valid] = np.nanmin(d[valid].reshape(valid.sum(), -1), axis=1)
+    return out
+
+
+def _x_cd(tl: Timeline) -> np.ndarray:
+    """‖x_cd‖ over the vehicles coordinating at each sample (NaN with fewer than 2)."""
+    out = np.full(tl.t.size, np.nan)
+    for k in range(tl.t.size):
+        m = ~np.isnan(tl.gamma[k])
+        if m.sum() >= 2:
+            out[k] = coordination_error(tl.gamma[k, m], tl.gamma_dot[k, m], tl.offset[k, m])
+    return out
+
+
+def _spread(tl: Timeline) -> tuple[np.ndarray, np.ndarray]:
+    """max_ij |ξ_i − ξ_j| and max_i |γ̇_i − 1| per sample (NaN with fewer than 2)."""
+    xi = tl.gamma - tl.offset
+    with warnings.catch_warnings():  # rows with < 2 vehicles are all-NaN: masked below
+        warnings.simplefilter("ignore", RuntimeWarning)
+        cnt = np.sum(~np.isnan(xi), axis=1)
+        spread = np.where(cnt >= 2, np.nanmax(xi, axis=1) - np.nanmin(xi, axis=1), np.nan)
+        rate = np.where(cnt >= 2, np.nanmax(np.abs(tl.gamma_dot - 1.0), axis=1), np.nan)
+    return spread, rate
+
+
+def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
+    """The summary.json figures (see module docstring)."""
+    arrivals = {s.vehicle_id: s.phase_time("hold") for s in series}
+    arrived = [t for t in arrivals.values() if not math.isnan(t)]
+    track_e = []
+    for s in series:
+        if s.cycles:
+            m = (s.cycles["phase"] == "track") & ~np.asarray(s.cycles["hold"], dtype=bool)
+            if m.any():
+                track_e.append(float(np.max(np.linalg.norm(s.cycles["e_p_enu"][m], axis=1))))
+    spread, rate = _spread(tl)
+    ok = (spread < CONVERGED_TOL) & (rate < CONVERGED_TOL)
+    t_conv = float(tl.t[np.argmax(ok)]) if ok.any() else math.nan
+    after = tl.t >= t_conv if ok.any() else np.zeros(tl.t.size, bool)
+    max_coord = float(np.nanmax(spread[after])) if np.any(after & ~np.isnan(spread)) else None
+    sep = _pairwise_min(tl.p_enu)
+    rates, jitters = [], []
+    for s in series:
+        if s.cycles and s.cycles["t"].size > 2:
+            rates.append(1.0 / float(np.median(np.diff(s.cycles["t"]))))
+            jitters.append(float(np.percentile(np.abs(s.cycles["jitter_s"]), 99)))
+    sent, lost = info.gamma_packets_sent, info.gamma_packets_lost
+
+    def num(x):
+        return None if x is None or not math.isfinite(x) else float(x)
+
+    return {
+        "kind": info.kind,
+        "mission": info.mission,
+        "vehicles": len(info.vehicle_ids),
+        "vehicles_arrived": len(arrived),
+        "arrival_times_s": {str(k): num(v) for k, v in arrivals.items()},
+        "arrival_spread_s": num(max(arrived) - min(arrived)) if arrived else None,
+        "coordination_time_s": num(t_conv - tl.t[0]) if ok.any() else None,
+        "max_coordination_error": num(max_coord),
+        "min_separation_m": num(float(np.nanmin(sep))) if np.any(~np.isnan(sep)) else None,
+        "separation_required_m": info.separation_m,
+        "max_tracking_error_m": num(max(track_e)) if track_e else None,
+        "loop_rate_hz": num(float(np.median(rates))) if rates else None,
+        "loop_jitter_p99_s": num(max(jitters)) if jitters else None,
+        "gamma_packets_sent": sent,
+        "gamma_packets_lost": lost,
+        "gamma_loss_fraction": num(lost / sent) if sent else None,
+        "min_mu_hat": num(float(np.nanmin(tl.mu_hat))) if np.any(~np.isnan(tl.mu_hat)) else None,
+        "outcomes": {str(s.vehicle_id): {
+            "phase": info.outcomes.get(s.vehicle_id, {}).get("phase", "unknown"),
+            "reason": info.outcomes.get(s.vehicle_id, {}).get("reason", s.stop_reason())}
+            for s in series},
+    }
+
+
+def _figures(run_dir: Path, info: RunInfo, tl: Timeline) -> list[tuple[str, str]]:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ids = info.vehicle_ids
+    t = tl.t - tl.t[0]
+    out: list[tuple[str, str]] = []
+
+    def save(fig, name: str, title: str) -> None:
+        fig.tight_layout()
+        fig.savefig(run_dir / name, dpi=90)
+        plt.close(fig)
+        out.append((name, title))
+
+    fig = plt.figure(figsize=(7, 6))
+    ax = fig.add_subplot(projection="3d")
+    for i, vid in enumerate(ids):
+        (line,) = ax.plot(*tl.p_enu[:, i].T, label=f"{vid}")
+        ax.plot(*tl.p_d_enu[:, i].T, "--", color=line.get_color(), lw=0.8)
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.set_zlabel("z up (m)")
+    ax.legend(fontsize=7, ncol=2)
+    save(fig, "paths_3d.png", "Desired (dashed) vs actual paths, 3-D")
+    fig, ax = plt.subplots(figsize=(6, 6))
+    for i, vid in enumerate(ids):
+        (line,) = ax.plot(tl.p_enu[:, i, 0], tl.p_enu[:, i, 1], label=f"{vid}")
+        ax.plot(tl.p_d_enu[:, i, 0], tl.p_d_enu[:, i, 1], "--", color=line.get_color(), lw=0.8)
+    ax.set_aspect("equal")
+    ax.set_xlabel("x east (m)")
+    ax.set_ylabel("y north (m)")
+    ax.legend(fontsize=7, ncol=2)
+    save(fig, "paths_2d.png", "Desired (dashed) vs actual paths, top view")
+    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    for i, vid in enumerate(ids):
+        for ax, y in zip(axes, (tl.gamma, tl.gamma_dot, tl.gamma_ddot), strict=True):
+            ax.plot(t, y[:, i], label=f"{vid}")
+    for ax, lab in zip(axes, ("γ (s)", "γ̇", "γ̈ (1/s)"), strict=True):
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+    axes[0].legend(fontsize=7, ncol=4)
+    axes[-1].set_xlabel("t (s)")
+    save(fig, "gamma.png", "Virtual time γ and its rates (Figs. 6.2/6.3)")
+    for name, y, lab, title in (
+        ("coordination_error.png", _x_cd(tl), "‖x_cd‖", "Coordination error ‖x_cd‖ (Fig. 6.4)"),
+        ("tracking_error.png", tl.e_p, "‖e_p‖ (m)", "Path-following error ‖e_p‖ (Fig. 6.6)"),
+        ("mu_hat.png", tl.mu_hat, "μ̂", "QoS estimate μ̂(t), T = 1 s (Assumption 1)"),
+    ):
+        fig, ax = plt.subplots(figsize=(7, 3))
+        if y.ndim == 2:
+            for i, vid in enumerate(ids):
+                ax.plot(t, y[:, i], label=f"{vid}")
+            ax.legend(fontsize=7, ncol=4)
+        else:
+            ax.plot(t, y)
+        ax.set_xlabel("t (s)")
+        ax.set_ylabel(lab)
+        ax.grid(alpha=0.3)
+        save(fig, name, title)
+    fig, ax = plt.subplots(figsize=(7, 3))
+    ax.plot(t, _pairwise_min(tl.p_enu), label="min ‖p_i − p_j‖")
+    ax.axhline(info.separation_m, color="r", ls="--", label=f"E = {info.separation_m:g} m")
+    ax.set_xlabel("t (s)")
+    ax.set_ylabel("m")
+    ax.legend()
+    ax.grid(alpha=0.3)
+    save(fig, "separation.png", "Minimum inter-vehicle distance vs E (Fig. 6.5)")
+    return out
+
+
+def _fmt(x, unit: str = "") -> str:
+    if x is None:
+        return "—"
+    if isinstance(x, float):
+        return f"{x:.3g}{unit}"
+    return f"{x}{unit}"
+
+
+def build_report(run_dir: str | Path) -> dict:
+    """Read the logs in `run_dir`, write report.md, the PNGs and summary.json; return the
+    summary dict. ValueError when run_dir is not a run directory or holds no flight."""
+    run_dir = Path(run_dir)
+    if not run_dir.is_dir():
+        raise ValueError(f"report: {run_dir}: not a directory")
+    info = read_run_info(run_dir)
+    series = [load_vehicle(run_dir, vid) for vid in info.vehicle_ids]
+    tl = build_timeline(series, info.rate_hz)
+    summary = summarize(info, series, tl)
+    Path(run_dir, "summary.json").write_text(json.dumps(summary, indent=1))
+    figures = _figures(run_dir, info, tl)
+    s = summary
+    rows = [
+        ("vehicles arrived", f"{s['vehicles_arrived']} / {s['vehicles']}"),
+        ("arrival-time spread", _fmt(s["arrival_spread_s"], " s")),
+        ("coordination reached after", _fmt(s["coordination_time_s"], " s")),
+        ("max coordination error after convergence (max |ξ_i − ξ_j|)",
+         _fmt(s["max_coordination_error"], " s")),
+        ("min separation", f"{_fmt(s['min_separation_m'], ' m')} (E = {info.separation_m:g} m)"),
+        ("max tracking error ‖e_p‖ (track)", _fmt(s["max_tracking_error_m"], " m")),
+        ("loop rate (median)", _fmt(s["loop_rate_hz"], " Hz")),
+        ("loop jitter p99", _fmt(s["loop_jitter_p99_s"], " s")),
+        ("γ packets sent / lost", f"{s['gamma_packets_sent']} / {s['gamma_packets_lost']}"),
+        ("min μ̂", _fmt(s["min_mu_hat"])),
+    ]
+    lines = [f"# coopmav {info.kind} report: {info.mission}", "",
+             "| figure | value |", "| --- | --- |"]
+    lines += [f"| {a} | {b} |" for a, b in rows]
+    lines += ["", "## Vehicles", "", "| id | arrival (s) | outcome | reason |",
+              "| --- | --- | --- | --- |"]
+    t0 = tl.t[0]
+    for vid in info.vehicle_ids:
+        arr = s["arrival_times_s"][str(vid)]
+        o = s["outcomes"][str(vid)]
+        lines.append(f"| {vid} | {_fmt(None if arr is None else arr - t0)} | {o['phase']} | "
+                     f"{o['reason']} |")
+    if info.notes:
+        lines += ["", "## Notes", ""] + [f"- {n}" for n in info.notes]
+    lines += ["", "## Figures", ""]
+    for name, title in figures:
+        lines += [f"### {title}", "", f"![{title}]({name})", ""]
+    Path(run_dir, "report.md").write_text("\n".join(lines))
+    return summary
