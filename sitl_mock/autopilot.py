@@ -562,7 +562,7 @@ class Commander:
 
     def _enter_mode_setpoints(self, t_s: float) -> None:
         self._mode_t0 = t_s
-        self._hold_p = self._p.copy()
+        self._hold_p = np.array(self._p, dtype=float)
         self._hold_yaw = self._yaw
         self._rtl_landing = False
         self._takeoff_z = self._p[2] - self.params["MIS_TAKEOFF_ALT"]
@@ -621,7 +621,7 @@ class Commander:
         land detector, ``thrust_frac`` = thrust / max thrust (drives the battery model).
         """
         self._t_s = t_s
-        self._p = np.asarray(p_ned, dtype=float)
+        self._p = p_ned
         self._yaw = yaw_rad
         if on_ground != self.landed:
             self.landed = on_ground

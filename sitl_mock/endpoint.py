@@ -22,6 +22,7 @@ from __future__ import annotations
 import errno
 import inspect
 import math
+import operator
 import random
 import socket
 import struct
@@ -143,6 +144,8 @@ class LinkCounters:
     wrong_target: int = 0
     rejected_setpoints: int = 0
     send_errors: int = 0
+    handler_errors: int = 0
+    last_error: str = ""
 
     @property
     def dropped(self) -> int:
@@ -174,16 +177,21 @@ class _Framer:
             i = cls.fieldnames.index(name)
             flat = cls.array_lengths[k] if cls.fieldtypes[i] != "char" else 0
             self.plan.append((i, flat))
+        self.has_arrays = any(flat for _, flat in self.plan)
+        self.getter = operator.itemgetter(*(i for i, _ in self.plan))
 
     def frame(self, args: tuple, seq: int, sysid: int, compid: int) -> bytes:
         if len(args) < len(self.defaults):
             args = tuple(args) + self.defaults[len(args):]
-        values = []
-        for i, flat in self.plan:
-            if flat:
-                values.extend(args[i])
-            else:
-                values.append(args[i])
+        if self.has_arrays:
+            values = []
+            for i, flat in self.plan:
+                if flat:
+                    values.extend(args[i])
+                else:
+                    values.append(args[i])
+        else:
+            values = self.getter(args)
         payload = self.struct.pack(*values).rstrip(b"\0") or b"\0"
         msg_id = self.msg_id
         body = _HEADER_V2.pack(253, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF,
@@ -460,6 +468,7 @@ class VehicleEndpoint:
                                       GCS_RATES_HZ, link_id=1, **kw))
         self._param_set_hook = on_param_set
         self._frame: TelemetryFrame | None = None
+        self._t_ms = self._t_us = self._t_ns = 0
         self._i = i
         self._builders = {
             "HEARTBEAT": self._heartbeat, "ATTITUDE": self._attitude,
@@ -504,7 +513,7 @@ class VehicleEndpoint:
     # ------------------------------------------------------------ receive / dispatch
     def handle(self, link: MavLink, msg, frame: TelemetryFrame) -> None:
         """Act on one decoded message that arrived on ``link`` at ``frame.t_s``."""
-        self._frame = frame
+        self._use_frame(frame)
         handler = self._handlers.get(msg.get_type())
         if handler is not None:
             handler(link, msg)
@@ -639,7 +648,7 @@ class VehicleEndpoint:
 
     def _on_timesync(self, link, msg) -> None:
         if msg.tc1 == 0:
-            link.queue(mavlink.MAVLink_timesync_message(self._time_ns(), msg.ts1))
+            link.queue(mavlink.MAVLink_timesync_message(self._t_ns, msg.ts1))
 
     def _on_mission_request_list(self, link, msg) -> None:
         if self._targets_me(link, msg):
@@ -658,7 +667,7 @@ class VehicleEndpoint:
             self._status_text(text.severity, text.text)
         for link in self.links:
             if t_s + 1e-9 >= link.next_any:
-                self._frame = get_frame()
+                self._use_frame(get_frame())
                 due = link.next_due
                 for name, t_next in due.items():
                     if t_s + 1e-9 >= t_next:
@@ -668,14 +677,12 @@ class VehicleEndpoint:
                 link.next_any = min(due.values(), default=math.inf)
             link.flush()
 
-    def _time_ms(self) -> int:
-        return int(self._frame.t_s * 1000.0)
-
-    def _time_us(self) -> int:
-        return int(self._frame.t_s * 1e6)
-
-    def _time_ns(self) -> int:
-        return int(self._frame.t_s * 1e9)
+    def _use_frame(self, frame: TelemetryFrame) -> None:
+        if frame is not self._frame:
+            self._frame = frame
+            self._t_ms = int(frame.t_s * 1000.0)
+            self._t_us = int(frame.t_s * 1e6)
+            self._t_ns = int(frame.t_s * 1e9)
 
     def _heartbeat(self):
         c = self.commander
@@ -687,13 +694,13 @@ class VehicleEndpoint:
         f, i = self._frame, self._i
         r, p, y = f.euler_rad[i]
         w = f.omega_frd[i]
-        return mavlink.MAVLink_attitude_message, (self._time_ms(), r, p, y, w[0], w[1], w[2])
+        return mavlink.MAVLink_attitude_message, (self._t_ms, r, p, y, w[0], w[1], w[2])
 
     def _attitude_quaternion(self):
         f, i = self._frame, self._i
         q, w = f.q_wxyz[i], f.omega_frd[i]
         return mavlink.MAVLink_attitude_quaternion_message, (
-            self._time_ms(), q[0], q[1], q[2], q[3], w[0], w[1], w[2], (0, 0, 0, 0))
+            self._t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], (0, 0, 0, 0))
 
     def _highres_imu(self):
         f, i = self._frame, self._i
@@ -701,21 +708,21 @@ class VehicleEndpoint:
         alt = f.alt_m[i]
         pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588   # ISA troposphere
         return mavlink.MAVLink_highres_imu_message, (
-            self._time_us(), a[0], a[1], a[2], w[0], w[1], w[2], m[0], m[1], m[2],
+            self._t_us, a[0], a[1], a[2], w[0], w[1], w[2], m[0], m[1], m[2],
             pressure_hpa, 0.0, alt, 20.0, 0x1FFF, 0)
 
     def _local_position(self):
         f, i = self._frame, self._i
         p, v = f.p_ned[i], f.v_ned[i]
         return mavlink.MAVLink_local_position_ned_message, (
-            self._time_ms(), p[0], p[1], p[2], v[0], v[1], v[2])
+            self._t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
 
     def _global_pos(self):
         f, i = self._frame, self._i
         v, alt = f.v_ned[i], f.alt_m[i]
         hdg = round(math.degrees(f.euler_rad[i][2]) * 100.0) % 36000
         return mavlink.MAVLink_global_position_int_message, (
-            self._time_ms(), round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
+            self._t_ms, round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
             round(alt * 1000.0), round((alt - f.home_alt_m[i]) * 1000.0),
             round(v[0] * 100.0), round(v[1] * 100.0), round(v[2] * 100.0), hdg)
 
@@ -730,14 +737,14 @@ class VehicleEndpoint:
             mavlink.MAV_VTOL_STATE_UNDEFINED, self.commander.landed_state)
 
     def _timesync(self):
-        return mavlink.MAVLink_timesync_message, (0, self._time_ns())
+        return mavlink.MAVLink_timesync_message, (0, self._t_ns)
 
     def _altitude(self):
         f, i = self._frame, self._i
         alt = f.alt_m[i]
         rel = alt - f.home_alt_m[i]
         return mavlink.MAVLink_altitude_message, (
-            self._time_us(), alt, alt, -f.p_ned[i][2], rel, math.nan, rel)
+            self._t_us, alt, alt, -f.p_ned[i][2], rel, math.nan, rel)
 
     def _vfr_hud(self):
         f, i = self._frame, self._i
@@ -754,7 +761,7 @@ class VehicleEndpoint:
         vel = math.hypot(v[0], v[1])
         cog = round(math.degrees(math.atan2(v[1], v[0])) * 100.0) % 36000
         return mavlink.MAVLink_gps_raw_int_message, (
-            self._time_us(), 3, round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
+            self._t_us, 3, round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
             round(f.alt_m[i] * 1000.0), 70, 90, round(vel * 100.0), cog, 12)
 
     def _home_position(self):
@@ -762,13 +769,13 @@ class VehicleEndpoint:
         return mavlink.MAVLink_home_position_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
             round(f.home_alt_m[i] * 1e3), 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
-            self._time_us())
+            self._t_us)
 
     def _gps_origin(self):
         f, i = self._frame, self._i
         return mavlink.MAVLink_gps_global_origin_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
-            round(f.home_alt_m[i] * 1e3), self._time_us())
+            round(f.home_alt_m[i] * 1e3), self._t_us)
 
     def _battery_status(self):
         b = self.commander.battery()

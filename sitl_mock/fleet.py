@@ -266,7 +266,11 @@ class Fleet:
                 for key, _ in events:
                     ep, link = key.data
                     for msg in link.receive():
-                        ep.handle(link, msg, frame)
+                        try:
+                            ep.handle(link, msg, frame)
+                        except Exception as exc:   # a hostile message must not stop the fleet
+                            link.counters.handler_errors += 1
+                            link.counters.last_error = f"{msg.get_type()}: {exc!r}"
         t = sim.t_s
         p_loc = sim.p_ned - self.spawn_ned
         v = sim.v_ned

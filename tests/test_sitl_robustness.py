@@ -131,6 +131,7 @@ def test_ten_thousand_hostile_datagrams_over_udp():
     sender.close()
     assert fleet.error is None
     c = link.counters
+    assert c.handler_errors == 0, c.last_error
     assert c.datagrams == N_DATAGRAMS + 1
     assert c.dropped >= N_DATAGRAMS - n_valid
 
