@@ -67,6 +67,11 @@ _INT_PARAM_TYPES = {
     mavlink.MAV_PARAM_TYPE_UINT32: "<I",
     mavlink.MAV_PARAM_TYPE_INT32: "<i",
 }
+# Streams PX4 sends on its offboard link by default that the link does not use: turned off
+# at connect (SET_MESSAGE_INTERVAL −1) so a process serving many vehicles does not spend
+# its time parsing them (ATTITUDE alone is 100 Hz).
+DEFAULT_QUIET_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ALTITUDE",
+                         "VFR_HUD", "GPS_RAW_INT", "ODOMETRY", "ATTITUDE_TARGET")
 DEFAULT_PARAMS = ("MPC_THR_HOVER", "THR_MDL_FAC", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 
 
@@ -94,12 +99,13 @@ class Px4Mode(enum.Enum):
         """Decode HEARTBEAT.custom_mode = main << 16 | sub << 24."""
         main = (custom_mode >> 16) & 0xFF
         sub = (custom_mode >> 24) & 0xFF
-        for mode in cls:
-            if mode.value == (main, sub):
-                return mode
-        if main in (1, 2, 3, 5, 6, 7, 10):  # non-AUTO modes carry no sub mode
-            return cls((main, 0))
-        return cls.UNKNOWN
+        mode = _MODES_BY_VALUE.get((main, sub))
+        if mode is None and main != 4:  # non-AUTO modes carry no sub mode
+            mode = _MODES_BY_VALUE.get((main, 0))
+        return mode if mode is not None else cls.UNKNOWN
+
+
+_MODES_BY_VALUE = {m.value: m for m in Px4Mode}
 
 
 class LandedState(enum.IntEnum):
@@ -334,6 +340,7 @@ class VehicleLink:
         telemetry_hz: requested LOCAL_POSITION_NED and ATTITUDE_QUATERNION rate (≥ 50).
         heartbeat_timeout_s: silence after which the vehicle is `lost` (MAVSDK uses 3 s).
         ack_timeout_s, retries: command resend period and number of sends (MAVSDK: 0.5, 4).
+        quiet_streams: message names whose streams are switched off at connect.
         params: parameters read at connect; ones not answered after `retries` requests are
             reported as a "warning" event and left out of `params` (callers use defaults).
         on_event: callback for every `LinkEvent` (called from the polling thread).
@@ -356,6 +363,7 @@ class VehicleLink:
         ack_timeout_s: float = 0.5,
         retries: int = 4,
         params: Sequence[str] = DEFAULT_PARAMS,
+        quiet_streams: Sequence[str] = DEFAULT_QUIET_STREAMS,
         on_event: Callable[[LinkEvent], None] | None = None,
     ) -> None:
         self._device, self._baud = parse_url(url)
@@ -389,6 +397,12 @@ class VehicleLink:
         self.ack_timeout_s = float(ack_timeout_s)
         self.retries = int(retries)
         self.param_names = tuple(params)
+        self.quiet_stream_ids = []
+        for name in quiet_streams:
+            msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+            if msg_id is None:
+                raise ValueError(f"quiet_streams: unknown MAVLink message {name!r}")
+            self.quiet_stream_ids.append(msg_id)
         self._signing_key = signing_key
         self._signing_link_id = signing_link_id
         self._on_event = on_event
@@ -469,6 +483,8 @@ class VehicleLink:
             self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
                               (mavlink.MAVLINK_MSG_ID_ATTITUDE_QUATERNION, interval_us)),
         ]
+        requests += [self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0))
+                     for msg_id in self.quiet_stream_ids]
         if self.mission_origin is not None:
             requests += [
                 self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,

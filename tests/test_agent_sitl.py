@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import socket
+import threading
 import time
 
 import numpy as np
@@ -42,7 +43,7 @@ def figure(center_enu, radius: float, period: float, climb: float) -> Bernstein:
     return Bernstein.approximate(f, 14, 0.0, period)
 
 
-def _start(speed: float, gcs_port: int | None = None):
+def _start(speed: float, gcs_port: int | None = None, **link_kw):
     plan = PortPlan.random_free(1, gcs_link=gcs_port is not None)
     if gcs_port is not None:
         plan = PortPlan(api_bind_base=plan.api_bind_base, api_send_base=plan.api_send_base,
@@ -51,7 +52,7 @@ def _start(speed: float, gcs_port: int | None = None):
     fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=plan,
                               speed_factor=speed, physics=PHYSICS, origin=DEFAULT_ORIGIN))
     clock = ScaledClock(speed)
-    link = VehicleLink(fleet.urls()[0], clock=clock, mission_origin=MISSION_ORIGIN)
+    link = VehicleLink(fleet.urls()[0], clock=clock, mission_origin=MISSION_ORIGIN, **link_kw)
     link.open()  # bind our udpin port before the vehicle starts sending to it
     fleet.start()
     return fleet, link, clock
@@ -113,35 +114,40 @@ def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
     agent must stop streaming within a cycle, report why, and let PX4 land."""
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
-    gcs.settimeout(0.05)
-    speed = 2.0  # faster than real time: this test is about the protocol, not accuracy
-    fleet, link, clock = _start(speed, gcs_port=gcs.getsockname()[1])
+    # The mock has no THR_MDL_FAC: skip asking for it (the flight test above covers that).
+    fleet, link, clock = _start(1.0, gcs_port=gcs.getsockname()[1],
+                                params=("MPC_THR_HOVER", "COM_OF_LOSS_T"))
     try:
         link.connect(5.0)
         home = link.state().p_enu
-        curve = figure(home + [0.0, 0.0, 2.0], radius=1.0, period=20.0, climb=0.0)
-        agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"))
+        curve = figure(home + [0.0, 0.0, 1.5], radius=1.0, period=20.0, climb=0.0)
+        agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"),
+                             config=AgentConfig(prestream_s=0.5, transit_min_s=1.5))
         while agent.phase is not Phase.TRACK:
             agent.step()
             clock.sleep_until(agent.next_cycle_t)
             assert not agent.done, agent.reason
-        for _ in range(100):  # 2 s of the figure
+        for _ in range(50):  # 1 s of the figure
             agent.step()
             clock.sleep_until(agent.next_cycle_t)
-        _gcs_set_mode(gcs, Px4Mode.LAND)
-        sent_at_switch = link.stats().tx_setpoints
+        acked: list[float] = []  # the GCS switches mode while the agent keeps streaming
+        switch = threading.Thread(target=lambda: acked.append(_gcs_set_mode(gcs, Px4Mode.LAND)))
+        switch.start()
         t_switch = clock.now()
         while not agent.done and clock.now() - t_switch < 5.0:
             agent.step()
             clock.sleep_until(agent.next_cycle_t)
+        switch.join()
+        assert acked, "the GCS mode switch was not acknowledged"
         assert agent.phase is Phase.FAILSAFE
         assert "left OFFBOARD" in agent.reason and "LAND" in agent.reason
         sent_at_stop = link.stats().tx_setpoints
-        # Heartbeats are 1 Hz: at most ~1 s (50 cycles) passes before the mode is seen.
-        assert sent_at_stop - sent_at_switch <= 1.2 * 50
+        # Heartbeats are 1 Hz: at most ~1 s passes between the switch and the agent seeing it.
+        assert agent.report().events[-1].kind == "mode"
+        assert clock.now() - t_switch < 1.5
         agent.step()  # a finished agent sends nothing more
         # PX4 (the mock) lands the vehicle on its own; nobody fights it.
-        deadline = clock.now() + 20.0
+        deadline = clock.now() + 15.0
         while clock.now() < deadline and link.state().landed_state.name != "ON_GROUND":
             time.sleep(0.05)
         assert link.state().landed_state.name == "ON_GROUND"
@@ -155,9 +161,18 @@ def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
     assert any(e["event"] == "stop" and "LAND" in e["detail"] for e in events)
 
 
-def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> None:
-    """Send DO_SET_MODE from a ground station on the vehicle's GCS link; wait for the ACK."""
+def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> float:
+    """Send DO_SET_MODE from a ground station on the vehicle's GCS link; return the time
+    (monotonic) its ACCEPTED COMMAND_ACK arrived."""
+    sock.settimeout(0.05)
     data, addr = sock.recvfrom(65535)  # the GCS link streams to us from boot
+    sock.setblocking(False)
+    try:  # drain the backlog so the ACK cannot be dropped by a full socket buffer
+        while True:
+            sock.recvfrom(65535)
+    except BlockingIOError:
+        pass
+    sock.settimeout(0.05)
     out = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
     main, sub = mode.value
     msg = out.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, main, sub, 0, 0, 0, 0)
@@ -173,5 +188,5 @@ def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> None:
         for m in parser.parse_buffer(data) or []:
             if m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_DO_SET_MODE:
                 assert m.result == mavlink.MAV_RESULT_ACCEPTED
-                return
+                return time.monotonic()
     raise AssertionError("no COMMAND_ACK for the GCS mode switch")
