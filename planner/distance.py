@@ -177,8 +177,9 @@ def _polytope_search(curve: Bernstein, V: np.ndarray, threshold, stop_below=None
     """Subdivision search for min_t dist(curve(t), conv(V)): each sub-curve is bounded
     below by the GJK distance of its control-point hull to the polytope (Property 2)."""
 
-    def box_lower(boxes: np.ndarray) -> np.ndarray:
-        return np.array([gjk_distance(b.T, V).lower_bound for b in boxes])
+    def box_lower(boxes: np.ndarray) -> np.ndarray:  # (N+1, d, k): sub-curve control points
+        return np.array([gjk_distance(boxes[:, :, i], V).lower_bound
+                         for i in range(boxes.shape[2])])
 
     def point_value(x: np.ndarray) -> np.ndarray:
         flat = x.reshape(-1, x.shape[-1])
@@ -324,13 +325,16 @@ def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float 
         child_a = offsets[:, None] * width + lo_a  # (K, k) start times of the pieces
         child_b = offsets[:, None] * width + lo_b
         width /= K
-        # exact corner samples a(child_a) - b(child_b) of every child pair (K, K, k, d)
-        diff = qa[:, None, 0] - qb[None, :, 0]
+        # exact corner samples (end control points, Property 1) of every child pair:
+        # a's piece i end ea, b's piece j end eb -> diff (K, 2, K, 2, k, d)
+        diff = qa[:, [0, -1], None, None] - qb[None, None, :, [0, -1]]
         corner = np.sqrt(np.square(diff).sum(-1))
         c = np.unravel_index(int(corner.argmin()), corner.shape)
         if corner[c] < best:
             best = float(corner[c])
-            tau_a, tau_b = float(child_a[c[0], c[2]]), float(child_b[c[1], c[2]])
+            ia, ea, ib, eb, kk = c
+            tau_a = float(child_a[ia, kk]) + ea * width
+            tau_b = float(child_b[ib, kk]) + eb * width
             u_best = _unit(diff[c])
             if stop_below is not None and best < stop_below:
                 return best, tau_a, tau_b, 0.0, True

@@ -112,12 +112,19 @@ def uniform_split(n: int, pieces: int) -> np.ndarray:
     return out
 
 
-def _scalar_lower(coef: np.ndarray) -> np.ndarray:
-    return coef[:, 0, :].min(axis=1)
+def _scalar_lower(boxes: np.ndarray) -> np.ndarray:
+    return boxes[:, 0, :].min(axis=0)
 
 
 def _scalar_value(point: np.ndarray) -> np.ndarray:
     return point[..., 0]
+
+
+def _split_boxes(boxes: np.ndarray, split_t: np.ndarray, branching: int) -> np.ndarray:
+    """Children (n+1, m, K k) of boxes (n+1, m, k); child j*k + i is piece j of box i."""
+    n1, m, k = boxes.shape
+    out = (split_t @ boxes.reshape(n1, m * k)).reshape(branching, n1, m, k)
+    return out.transpose(1, 2, 0, 3).reshape(n1, m, branching * k)
 
 
 def minimize_coefficients(
@@ -136,7 +143,8 @@ def minimize_coefficients(
     threshold(best) -> (p,): a box whose lower bound is >= threshold[problem] cannot
       improve the answer enough and is discarded (for a plain tolerance: best - tol).
     stop_below: optional (p,); a problem stops as soon as its best value is below it.
-    box_lower(coef (k, m, n+1)) -> (k,): certified lower bound of the function on a box.
+    box_lower(boxes (n+1, m, k)) -> (k,): certified lower bound of the function on each
+      box (boxes are stored coefficient index first, so hull reductions run over axis 0).
     point_value(x (..., m)) -> (...): exact function value from the coefficient rows'
       values at a point (np.inf where undefined).
     branching: children per split box.
@@ -145,17 +153,21 @@ def minimize_coefficients(
     n = n1 - 1
     tau_seed, basis_t = _seed_grid(n)
     seed_vals = point_value(np.moveaxis(coef @ basis_t, 1, -1))  # (p, G)
+    if p == 1 and n > 0:
+        return _minimize_one(coef, seed_vals[0], threshold, stop_below, box_lower,
+                             point_value, branching)
     idx = seed_vals.argmin(axis=1)
     rows = np.arange(p)
     best = seed_vals[rows, idx].astype(float)
     best_tau = tau_seed[idx].astype(float)
     hit = np.zeros(p, dtype=bool) if stop_below is None else best < stop_below
+    boxes = np.ascontiguousarray(coef.transpose(2, 1, 0))  # (n+1, m, p)
     if n == 0:
-        return BatchMinimum(best, best_tau, np.minimum(best, box_lower(coef)), hit)
+        return BatchMinimum(best, best_tau, np.minimum(best, box_lower(boxes)), hit)
 
-    split = uniform_split(n, branching)
+    split_t = np.ascontiguousarray(uniform_split(n, branching).T)
     offsets = np.arange(branching) / branching
-    boxes = coef[~hit]
+    boxes = boxes[:, :, ~hit]
     pid = rows[~hit]
     lo = np.zeros(len(pid))
     width = 1.0
@@ -167,17 +179,14 @@ def minimize_coefficients(
             keep &= ~hit[pid]
         dropped_pid.append(pid[~keep])
         dropped_lb.append(lb[~keep])
-        boxes, pid, lo, lb = boxes[keep], pid[keep], lo[keep], lb[keep]
-        k = len(pid)
-        if k == 0:
+        boxes, pid, lo, lb = boxes[:, :, keep], pid[keep], lo[keep], lb[keep]
+        if len(pid) == 0:
             break
-        # children (k, K, m, n+1): piece j of the K-way split of each kept box
-        children = (boxes @ split).reshape(k, m, branching, n1).transpose(0, 2, 1, 3)
-        lo = (lo[:, None] + width * offsets).ravel()
+        boxes = _split_boxes(boxes, split_t, branching)
+        lo = (offsets[:, None] * width + lo).ravel()
         width /= branching
-        pid = np.repeat(pid, branching)
-        boxes = children.reshape(k * branching, m, n1)
-        vals = point_value(boxes[..., 0])  # exact values at the children's left ends
+        pid = np.tile(pid, branching)
+        vals = point_value(boxes[0].T)  # exact values at the children's left ends
         improved = vals < best[pid]
         if improved.any():
             cand_pid, cand_val, cand_tau = pid[improved], vals[improved], lo[improved]
@@ -192,6 +201,53 @@ def minimize_coefficients(
     lower = np.full(p, np.inf)
     np.minimum.at(lower, np.concatenate(dropped_pid), np.concatenate(dropped_lb))
     return BatchMinimum(best, best_tau, np.minimum(lower, best), hit)
+
+
+def _as_float(x) -> float:
+    return float(np.asarray(x).reshape(-1)[0])
+
+
+def _minimize_one(coef, seed_vals, threshold, stop_below, box_lower, point_value, branching):
+    """`minimize_coefficients` for a single problem (p = 1) with scalar bookkeeping: the
+    same algorithm without the per-problem scatter operations that dominate at p = 1."""
+    _, m, n1 = coef.shape
+    tau_seed, _ = _seed_grid(n1 - 1)
+    i = int(seed_vals.argmin())
+    best, best_tau = float(seed_vals[i]), float(tau_seed[i])
+    stop = -np.inf if stop_below is None else float(stop_below[0])
+
+    def result(lower: float) -> BatchMinimum:
+        return BatchMinimum(np.array([best]), np.array([best_tau]),
+                            np.array([min(lower, best)]), np.array([best < stop]))
+
+    if best < stop:
+        return result(-np.inf)
+    split_t = uniform_split(n1 - 1, branching).T
+    offsets = np.arange(branching) / branching
+    thr = _as_float(threshold(best))
+    boxes = coef.transpose(2, 1, 0)  # (n+1, m, 1)
+    lo, lb = np.zeros(1), box_lower(boxes)
+    width, lower = 1.0, np.inf
+    while width > MIN_WIDTH and len(lo) <= MAX_BOXES:
+        keep = lb < thr
+        n_keep = int(np.count_nonzero(keep))
+        if n_keep < len(lo):
+            lower = min(lower, float(lb[~keep].min()))
+            if n_keep == 0:
+                return result(lower)
+            boxes, lo = boxes[:, :, keep], lo[keep]
+        boxes = _split_boxes(boxes, split_t, branching)
+        lo = (offsets[:, None] * width + lo).ravel()
+        width /= branching
+        vals = point_value(boxes[0].T)  # exact values at the children's left ends
+        c = int(vals.argmin())
+        if vals[c] < best:
+            best, best_tau = float(vals[c]), float(lo[c])
+            if best < stop:
+                return result(-np.inf)
+            thr = _as_float(threshold(best))
+        lb = box_lower(boxes)
+    return result(min(lower, float(lb.min())))  # boxes left at the resolution limit
 
 
 def _plain_threshold(tol: float) -> Callable[[np.ndarray], np.ndarray]:
@@ -244,6 +300,16 @@ def norm_threshold(tol: float, radius: np.ndarray | float = 0.0,
     """
 
     resolved = np.maximum(tol, 2.0 * np.sqrt(rounding))  # below this |c| is noise
+    if np.ndim(radius) == 0 and np.ndim(rounding) == 0:
+        radius, rounding, resolved = float(radius), float(rounding), float(resolved)
+
+        def scalar_threshold(best):
+            if np.ndim(best) > 0:
+                return threshold(best)
+            h = max(sqrt(max(best + rounding, 0.0)) - radius, 0.0)
+            return (h - tol + radius) ** 2 + rounding if h > resolved else -np.inf
+
+        return scalar_threshold
 
     def threshold(best: np.ndarray) -> np.ndarray:
         h = np.maximum(np.sqrt(np.maximum(best + rounding, 0.0)) - radius, 0.0)

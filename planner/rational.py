@@ -25,11 +25,11 @@ DEN_RELATIVE_FLOOR = 1e-12
 
 
 def _ratio_lower(boxes: np.ndarray) -> np.ndarray:
-    """Rational hull lower bound per box (k, 2, N+1): min_i n_i / q_i, -inf unless q > 0."""
+    """Rational hull lower bound per box (N+1, 2, k): min_i n_i / q_i, -inf unless q > 0."""
     num, den = boxes[:, 0, :], boxes[:, 1, :]
-    ok = (den > 0.0).all(axis=1)
+    ok = (den > 0.0).all(axis=0)
     ratios = np.divide(num, den, out=np.zeros_like(num), where=den > 0.0)
-    return np.where(ok, ratios.min(axis=1), -np.inf)
+    return np.where(ok, ratios.min(axis=0), -np.inf)
 
 
 def _ratio_value(x: np.ndarray) -> np.ndarray:

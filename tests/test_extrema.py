@@ -29,9 +29,10 @@ def refined_min(f, t0: float, tf: float, k: int = 4001) -> float:
     ts = np.linspace(t0, tf, k)
     vals = f(ts)
     best = float(vals.min())
-    interior = np.flatnonzero((vals[1:-1] < vals[:-2]) & (vals[1:-1] <= vals[2:])) + 1
-    for i in interior:
-        res = minimize_scalar(lambda t: float(f(np.array([t]))[0]), bounds=(ts[i - 1], ts[i + 1]),
+    padded = np.concatenate([[np.inf], vals, [np.inf]])  # end points count too
+    for i in np.flatnonzero((padded[1:-1] < padded[:-2]) & (padded[1:-1] <= padded[2:])):
+        bounds = (ts[max(i - 1, 0)], ts[min(i + 1, k - 1)])
+        res = minimize_scalar(lambda t: float(f(np.array([t]))[0]), bounds=bounds,
                               method="bounded", options={"xatol": 1e-13})
         best = min(best, float(res.fun))
     return best
@@ -49,14 +50,26 @@ def polys(draw, dims=(1,), max_degree=20):
 TOLS = st.sampled_from([1e-3, 1e-6, 1e-9])
 
 
-def assert_bracket(ext, true: float, tol: float, scale: float, floor: float = 0.0):
-    """lower <= true <= upper (to rounding) and a gap within tol (or the resolution floor
-    of squared norms, `norm_sq_rounding`)."""
+def assert_bracket(ext, ref: float, tol: float, scale: float, floor: float = 0.0,
+                   kind: str = "exact"):
+    """The bracket holds the reference extremum `ref` and its gap is within tol (or the
+    resolution floor of squared norms, `norm_sq_rounding`).
+
+    kind "exact": ref is accurate (smooth polynomial), so lower <= ref <= upper;
+    "min" / "max": ref is only an attained value (a norm has a kink at zero), so it is on
+    the far side of the true extremum: lower <= ref (min) or upper >= ref (max), and the
+    attained value of ours may beat ref but not lose to it by more than the gap.
+    """
     eps = 1e-10 * max(scale, 1.0)
-    assert ext.lower <= true + eps
-    assert ext.upper >= true - eps
-    assert ext.upper - ext.lower <= max(tol, 2.0 * np.sqrt(floor)) + eps
+    gap = max(tol, 2.0 * np.sqrt(floor)) + eps
+    assert ext.upper - ext.lower <= gap
     assert np.isfinite([ext.value, ext.t, ext.lower, ext.upper]).all()
+    if kind in ("exact", "min"):
+        assert ext.lower <= ref + eps
+        assert ext.upper >= ref - eps if kind == "exact" else ext.upper <= ref + gap + eps
+    if kind in ("exact", "max"):
+        assert ext.upper >= ref - eps
+        assert ext.lower <= ref + eps if kind == "exact" else ext.lower >= ref - gap - eps
 
 
 @given(polys(), TOLS)
@@ -83,8 +96,8 @@ def test_norm_extrema(c, tol):
     lo, hi = min_norm(c, tol), max_norm(c, tol)
     norm = lambda t: np.linalg.norm(c(t), axis=0)  # noqa: E731
     scale, floor = np.abs(c.cpts).max(), norm_sq_rounding(c.cpts)
-    assert_bracket(lo, refined_min(norm, c.t0, c.tf), tol, scale, floor)
-    assert_bracket(hi, -refined_min(lambda t: -norm(t), c.t0, c.tf), tol, scale, floor)
+    assert_bracket(lo, refined_min(norm, c.t0, c.tf), tol, scale, floor, "min")
+    assert_bracket(hi, -refined_min(lambda t: -norm(t), c.t0, c.tf), tol, scale, floor, "max")
     assert lo.upper <= hi.upper
 
 
@@ -96,10 +109,11 @@ def test_speed_and_acceleration_bounds(c):
     accel = lambda t: np.linalg.norm(acc(t), axis=0)  # noqa: E731
     s1, f1 = np.abs(vel.cpts).max(), norm_sq_rounding(vel.cpts)
     s2, f2 = np.abs(acc.cpts).max(), norm_sq_rounding(acc.cpts)
-    assert_bracket(max_speed(c, 1e-6), -refined_min(lambda t: -speed(t), c.t0, c.tf), 1e-6, s1, f1)
-    assert_bracket(min_speed(c, 1e-6), refined_min(speed, c.t0, c.tf), 1e-6, s1, f1)
-    assert_bracket(max_acceleration(c, 1e-6), -refined_min(lambda t: -accel(t), c.t0, c.tf),
-                   1e-6, s2, f2)
+    top_speed = -refined_min(lambda t: -speed(t), c.t0, c.tf)
+    assert_bracket(max_speed(c, 1e-6), top_speed, 1e-6, s1, f1, "max")
+    assert_bracket(min_speed(c, 1e-6), refined_min(speed, c.t0, c.tf), 1e-6, s1, f1, "min")
+    top_acc = -refined_min(lambda t: -accel(t), c.t0, c.tf)
+    assert_bracket(max_acceleration(c, 1e-6), top_acc, 1e-6, s2, f2, "max")
 
 
 def test_linear_and_constant_polynomials_are_exact():

@@ -19,8 +19,10 @@ def refined_min(f, t0: float, tf: float, k: int = 4001) -> float:
     ts = np.linspace(t0, tf, k)
     vals = f(ts)
     best = float(vals.min())
-    for i in np.flatnonzero((vals[1:-1] < vals[:-2]) & (vals[1:-1] <= vals[2:])) + 1:
-        res = minimize_scalar(lambda t: float(f(np.array([t]))[0]), bounds=(ts[i - 1], ts[i + 1]),
+    padded = np.concatenate([[np.inf], vals, [np.inf]])  # end points count too
+    for i in np.flatnonzero((padded[1:-1] < padded[:-2]) & (padded[1:-1] <= padded[2:])):
+        bounds = (ts[max(i - 1, 0)], ts[min(i + 1, k - 1)])
+        res = minimize_scalar(lambda t: float(f(np.array([t]))[0]), bounds=bounds,
                               method="bounded", options={"xatol": 1e-13})
         best = min(best, float(res.fun))
     return best
