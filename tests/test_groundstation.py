@@ -1,0 +1,117 @@
+"""Ground station end to end over real MAVLink/UDP on loopback (in-process mock fleet).
+
+A short 3-vehicle abreast mission flown at 2× real time: staging (pre-stream, OFFBOARD,
+arm, transit), coordinated tracking with γ over UDP, hold, landing; then the run directory
+(report, PNGs, summary.json, cycle logs, a .tlog pymavlink can read) and a clean shutdown.
+"""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+
+import numpy as np
+import pytest
+from rich.console import Console
+from test_simulate import abreast_plan
+
+from offboard.agent import AgentConfig, Phase
+from offboard.coordinator import OffsetSchedule
+from offboard.groundstation import (
+    EpochClock,
+    FlyConfig,
+    PreflightError,
+    check_transits,
+    fly_sim,
+    staging_transits,
+)
+from offboard.live import LiveView
+
+PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=6.0, altitude=3.0)
+FAST = FlyConfig(agent=AgentConfig(hold_s=1.0))
+
+
+def ports_free(ports: list[int]) -> bool:
+    socks = []
+    try:
+        for p in ports:
+            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+            socks.append(s)
+            s.bind(("127.0.0.1", p))
+        return True
+    except OSError:
+        return False
+    finally:
+        for s in socks:
+            s.close()
+
+
+@pytest.mark.slow
+def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
+    seen = {}
+
+    def on_start(gs, fleet):
+        seen["gs"], seen["fleet"] = gs, fleet
+        seen["threads"] = {t.name for t in threading.enumerate()}
+
+    result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=FAST, on_start=on_start)
+    assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
+    s = result.summary
+    assert s["vehicles_arrived"] == 3
+    assert s["arrival_spread_s"] < 0.1
+    assert s["min_separation_m"] >= PLAN.mission.separation.distance
+    assert s["max_tracking_error_m"] < 1.0
+    assert s["gamma_packets_sent"] > 0 and s["gamma_packets_lost"] >= 0
+    for name in ("report.md", "summary.json", "run.json", "plan.json", "paths_3d.png",
+                 "paths_2d.png", "gamma.png", "coordination_error.png", "tracking_error.png",
+                 "separation.png", "mu_hat.png", "vehicle_1.jsonl", "gamma_3.jsonl"):
+        assert (tmp_path / name).stat().st_size > 0, name
+    # The telemetry log is a real MAVLink tlog: pymavlink reads heartbeats of every vehicle.
+    from pymavlink import mavutil
+
+    mlog = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
+    sysids = set()
+    while (msg := mlog.recv_match(type="HEARTBEAT")) is not None:
+        sysids.add(msg.get_srcSystem())
+    mlog.close()
+    assert sysids == {1, 2, 3}
+    # The live table renders every vehicle from the ground station's state.
+    console = Console(record=True, width=120)
+    console.print(LiveView(seen["gs"]).table())
+    text = console.export_text()
+    assert all(f" {vid} " in text for vid in (1, 2, 3)) and "done" in text
+    # Nothing is left behind: threads ended, every port can be bound again.
+    time.sleep(0.2)
+    left = {t.name for t in threading.enumerate()} - {"MainThread"}
+    assert not {n for n in left if n.startswith(("sitl_mock", "link", "tlog", "live"))}
+    ports = seen["fleet"].config.ports
+    assert ports_free([ports.api_send(i) for i in range(3)] + [ports.api_bind(i) for i in range(3)]
+                      + [ports.gcs_send_port])
+
+
+def test_staging_refuses_transits_that_cross():
+    starts = np.array([c.start for c in PLAN.curves])
+    swapped = starts[[1, 0, 2]] - [0.0, 0.0, 3.0]  # on the ground under each other's start
+    transits = staging_transits(PLAN, swapped, 0.0, 30.0, AgentConfig())
+    with pytest.raises(PreflightError, match="transits of vehicles 1 and 2"):
+        check_transits(PLAN, transits)
+    ok = staging_transits(PLAN, starts - [0.0, 0.0, 3.0], 0.0, 30.0, AgentConfig())
+    check_transits(PLAN, ok)
+    assert all(abs(s.tf - 30.0) < 1e-9 for s in ok)  # all end at the common start time
+
+
+def test_epoch_clock_is_shared_by_construction():
+    epoch = time.time() - 5.0
+    a, b = EpochClock(epoch), EpochClock(epoch, 2.0)
+    assert a.now() == pytest.approx(5.0, abs=0.05)
+    assert b.now() == pytest.approx(10.0, abs=0.1)
+    with pytest.raises(ValueError, match="epoch_unix"):
+        EpochClock(float("nan"))
+
+
+def test_offset_schedule_is_piecewise_constant_and_validated():
+    s = OffsetSchedule((0.0, 2.0, 5.0), (0.0, -1.5, 1.0))
+    assert [s.at(t) for t in (-1.0, 0.0, 1.9, 2.0, 4.0, 9.0)] == [0.0, 0.0, 0.0, -1.5, -1.5, 1.0]
+    with pytest.raises(ValueError, match="increase"):
+        OffsetSchedule((0.0, 0.0), (0.0, 1.0))
