@@ -300,22 +300,23 @@ def norm_threshold(tol: float, radius: np.ndarray | float = 0.0,
     """
 
     resolved = np.maximum(tol, 2.0 * np.sqrt(rounding))  # below this |c| is noise
-    if np.ndim(radius) == 0 and np.ndim(rounding) == 0:
-        radius, rounding, resolved = float(radius), float(rounding), float(resolved)
-
-        def scalar_threshold(best):
-            if np.ndim(best) > 0:
-                return threshold(best)
-            h = max(sqrt(max(best + rounding, 0.0)) - radius, 0.0)
-            return (h - tol + radius) ** 2 + rounding if h > resolved else -np.inf
-
-        return scalar_threshold
 
     def threshold(best: np.ndarray) -> np.ndarray:
         h = np.maximum(np.sqrt(np.maximum(best + rounding, 0.0)) - radius, 0.0)
         return np.where(h > resolved, np.square(h - tol + radius) + rounding, -np.inf)
 
-    return threshold
+    if np.ndim(radius) > 0 or np.ndim(rounding) > 0:
+        return threshold
+    r, rho, res = float(radius), float(rounding), float(resolved)
+
+    def scalar_or_vector(best):
+        """Plain float arithmetic for the single-problem engine, numpy for batches."""
+        if np.ndim(best) > 0:
+            return threshold(best)
+        h = max(sqrt(max(best + rho, 0.0)) - r, 0.0)
+        return (h - tol + r) ** 2 + rho if h > res else -np.inf
+
+    return scalar_or_vector
 
 
 def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:

@@ -16,7 +16,9 @@ from planner.extrema import (
     min_speed,
     minimize,
     minimize_coefficients,
+    norm_sq_coefficients,
     norm_sq_rounding,
+    norm_threshold,
 )
 
 settings.register_profile("coopmav", max_examples=40, deadline=None)
@@ -145,6 +147,17 @@ def test_batch_engine_matches_single_problems():
         assert batch.lower[k] <= single.upper + 1e-12
         assert single.lower <= batch.value[k] + 1e-12
         assert batch.value[k] - batch.lower[k] <= 1e-8
+
+
+def test_batch_norm_search_matches_min_norm():
+    rng = np.random.default_rng(6)
+    cpts = rng.normal(size=(5, 3, 7))
+    coef = np.stack([norm_sq_coefficients(c) for c in cpts])
+    batch = minimize_coefficients(coef, norm_threshold(1e-7))
+    for k in range(5):
+        single = min_norm(Bernstein(cpts[k]), 1e-7)
+        assert np.sqrt(batch.value[k]) == pytest.approx(single.value, abs=1e-6)
+        assert np.sqrt(max(batch.lower[k], 0.0)) <= single.upper + 1e-12
 
 
 def test_stop_below_exits_early():
