@@ -4,7 +4,8 @@ Runs 1, 8, 32 and 100 vehicles at 250 Hz physics with full PX4 telemetry on both
 (offboard/API + GCS, default rates) and ``speed_factor`` unbounded, all vehicles armed and
 holding a hover after an AUTO.TAKEOFF, and prints a table: median over repeats of the
 real-time factor (sim seconds per wall second), CPU milliseconds per vehicle per sim second,
-and the ratio against a physics-only baseline (``QuadrotorSim.step`` alone, same process).
+the same with the API link only (no GCS link), and the ratio against a physics-only baseline
+(``QuadrotorSim.step`` alone, same process).
 Targets (issue 4): 8 vehicles ≥ 20× real time, 32 vehicles ≥ 1× on one core.
 
     .venv/bin/python bench/bench_sitl.py [--sim-seconds 4] [--repeats 3] [--vehicles 1 8 32 100]
@@ -27,10 +28,11 @@ from sitl_mock.fleet import Fleet, FleetConfig
 TARGETS = {8: 20.0, 32: 1.0}
 
 
-def _airborne_fleet(n: int, rng: random.Random) -> Fleet:
+def _airborne_fleet(n: int, rng: random.Random, gcs_link: bool = True) -> Fleet:
     send = rng.randrange(20000, 60000 - n)
     plan = PortPlan(api_bind_base=0, gcs_bind_base=0, api_send_base=send,
-                    gcs_send_port=rng.randrange(20000, 60000), api_send_max_offset=None)
+                    gcs_send_port=rng.randrange(20000, 60000), api_send_max_offset=None,
+                    gcs_link=gcs_link)
     fleet = Fleet(FleetConfig(n_vehicles=n, layout="grid:5", ports=plan,
                               speed_factor=math.inf))
     fleet.open()
@@ -42,9 +44,10 @@ def _airborne_fleet(n: int, rng: random.Random) -> Fleet:
     return fleet
 
 
-def measure_fleet(n: int, sim_seconds: float, rng: random.Random) -> tuple[float, float]:
-    """(real-time factor, CPU ms per vehicle per sim second) of one full-telemetry run."""
-    fleet = _airborne_fleet(n, rng)
+def measure_fleet(n: int, sim_seconds: float, rng: random.Random,
+                  gcs_link: bool = True) -> tuple[float, float]:
+    """(real-time factor, CPU ms per vehicle per sim second) of one run."""
+    fleet = _airborne_fleet(n, rng, gcs_link)
     try:
         ticks = round(sim_seconds / fleet.dt_s)
         wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -78,7 +81,7 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     rng = random.Random(0)
     header = (f"{'vehicles':>8} | {'RTF full':>9} | {'target':>6} | {'CPU ms/veh/s':>12} | "
-              f"{'RTF physics':>11} | {'full/physics':>12}")
+              f"{'RTF API-only':>12} | {'RTF physics':>11} | {'full/physics':>12}")
     print(header)
     print("-" * len(header))
     for n in args.vehicles:
@@ -86,10 +89,12 @@ def main(argv=None) -> None:
         runs = [measure_fleet(n, seconds, rng) for _ in range(args.repeats)]
         rtf = statistics.median(r[0] for r in runs)
         cpu = statistics.median(r[1] for r in runs)
+        api = statistics.median(measure_fleet(n, seconds, rng, gcs_link=False)[0]
+                                for _ in range(args.repeats))
         phys = statistics.median(measure_physics(n, seconds) for _ in range(args.repeats))
         target = f"{TARGETS[n]:.0f}x" if n in TARGETS else "-"
-        print(f"{n:>8} | {rtf:>8.1f}x | {target:>6} | {cpu:>12.1f} | {phys:>10.1f}x | "
-              f"{rtf / phys:>12.3f}", flush=True)
+        print(f"{n:>8} | {rtf:>8.1f}x | {target:>6} | {cpu:>12.1f} | {api:>11.1f}x | "
+              f"{phys:>10.1f}x | {rtf / phys:>12.3f}", flush=True)
 
 
 if __name__ == "__main__":

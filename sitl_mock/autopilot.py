@@ -274,30 +274,34 @@ class FlightControl:
         self._kind = np.full(n, -1)
         self._omega_hold = np.zeros((n, 3))
         self._thrust_hold = np.zeros(n)
+        self._rates = np.zeros(0, dtype=int)
 
     def compute(self, table: SetpointTable, p_ned, v_ned, R_ned_frd, on_ground, dt_s: float):
         """Commands for every vehicle; position/attitude rows are recomputed every
         ``decimation`` calls (PX4 runs mc_pos_control at ≈ 50 Hz) or when a row's kind
-        changes, and held in between; RATES rows pass straight through."""
+        changes, and held in between; RATES rows pass straight through. The returned
+        arrays must not be modified."""
         kind = table.kind
-        rates = kind == SetpointKind.RATES
-        pos = kind == SetpointKind.POSITION
-        att = kind == SetpointKind.ATTITUDE
         if self._count % self.decimation == 0 or not np.array_equal(kind, self._kind):
             self._count = 0
             self._kind = kind.copy()
+            pos = kind == SetpointKind.POSITION
+            att = kind == SetpointKind.ATTITUDE
+            self._rates = np.flatnonzero(kind == SetpointKind.RATES)
             self._integ[~pos] = 0.0
-            self._omega_hold[:] = 0.0
-            self._thrust_hold[:] = 0.0
+            self._omega_hold = np.zeros((self.n, 3))
+            self._thrust_hold = np.zeros(self.n)
             if pos.any() or att.any():
                 self._slow(table, pos, att, p_ned, v_ned, R_ned_frd, on_ground,
                            dt_s * self.decimation)
         self._count += 1
+        if not self._rates.size:
+            return self._omega_hold, self._thrust_hold
         omega = self._omega_hold.copy()
         thrust = self._thrust_hold.copy()
-        omega[rates] = table.omega_frd[rates]
-        thrust[rates] = table.thrust_norm[rates]
-        return omega, np.clip(thrust, 0.0, 1.0)
+        omega[self._rates] = table.omega_frd[self._rates]
+        thrust[self._rates] = np.clip(table.thrust_norm[self._rates], 0.0, 1.0)
+        return omega, thrust
 
     def _slow(self, table, pos, att, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
         R_des = np.tile(np.eye(3), (self.n, 1, 1))
@@ -613,12 +617,12 @@ class Commander:
         return True
 
     # ------------------------------------------------------------ periodic update
-    def update(self, t_s: float, dt_s: float, p_ned, v_ned, yaw_rad: float, on_ground: bool,
+    def update(self, t_s: float, dt_s: float, p_ned, yaw_rad: float, on_ground: bool,
                thrust_frac: float) -> None:
         """Advance the state machine to ``t_s`` and write this vehicle's setpoint row.
 
-        ``p_ned``/``v_ned`` local NED (m, m/s), ``yaw_rad`` heading, ``on_ground`` from the
-        land detector, ``thrust_frac`` = thrust / max thrust (drives the battery model).
+        ``p_ned`` local NED position (m, 3 numbers), ``yaw_rad`` heading, ``on_ground`` from
+        the land detector, ``thrust_frac`` = thrust / max thrust (drives the battery model).
         """
         self._t_s = t_s
         self._p = p_ned

@@ -278,9 +278,9 @@ class Fleet:
         yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0]).tolist()
         on_ground = sim.on_ground.tolist()
         thrust_frac = (sim.thrust_n / self._max_thrust).tolist()
-        p_list, v_list = p_loc.tolist(), v.tolist()
+        p_list = p_loc.tolist()
         for i, c in enumerate(self.commanders):
-            c.update(t, dt, p_list[i], v_list[i], yaw[i], on_ground[i], thrust_frac[i])
+            c.update(t, dt, p_list[i], yaw[i], on_ground[i], thrust_frac[i])
         omega_sp, thrust_sp = self.control.compute(self.table, p_loc, v, R, sim.on_ground, dt)
         sim.step(dt, omega_sp, thrust_sp)
         self._frame = None
