@@ -9,18 +9,20 @@ One `VehicleAgent` drives one `VehicleLink` through phases::
   before asking for OFFBOARD, as PX4 requires a live setpoint stream to enter it.
 - OFFBOARD / ARMING: DO_SET_MODE(1, 6, 0), then arm, both awaited without blocking the
   setpoint stream (PX4 refuses OFFBOARD/arming without it: px4-facts).
-- TRANSIT: a quintic Bernstein segment from where the vehicle is (at rest) to the plan's
-  start, matching the plan's position, velocity and acceleration there; its duration is
-  the smallest that keeps speed and acceleration under the limits by the convex-hull
-  property (P2) of its derivative curves, tracked by the same law with γ = t.
+- TRANSIT: quintic Bernstein segments from where the vehicle is (at rest) to the plan's
+  start — from the ground a vertical climb first — matching the plan's position,
+  velocity and acceleration there; each duration is the smallest that keeps speed and
+  acceleration under the limits by the convex-hull property (P2) of its derivative
+  curves; tracked by the same law with γ = t.
 - TRACK: the virtual target p_d(γ) of the plan (2.13)/(2.14) with γ, γ̇, γ̈ from the
   `Coordinator` (open loop γ̇ ≡ 1 until the consensus law plugs in), to γ ≥ tf.
 - HOLD: hover at the plan's end for `hold_s`, then AUTO.LAND; setpoints stop once PX4
   shows LAND; LANDING waits for the ground.
 - FAILSAFE: once in OFFBOARD, if the vehicle leaves it on its own (failsafe, pilot), is
   disarmed, or its heartbeat is lost, the agent stops sending at once, records why and
-  ends — it never fights the autopilot. ABORTED: a staging command was refused or stale
-  telemetry; setpoints stop and the autopilot's own offboard-loss failsafe takes over.
+  ends — it never fights the autopilot. ABORTED: a staging command was refused, stale
+  telemetry, a timeout or Ctrl-C; setpoints stop and, if flying, PX4 is asked to HOLD
+  (its own offboard-loss failsafe covers a lost command).
 
 `step(t)` runs one cycle and never blocks, so one thread can serve many agents
 (`run_agents`); `run()` paces a single agent on its `Clock`. Every cycle is logged (see
@@ -215,9 +217,10 @@ def transit_segment(p0_enu: np.ndarray, start: TargetState, t0: float,
     """Quintic Bernstein segment on [t0, t0 + T] from rest at p0_enu to the plan start.
 
     End conditions (P1, P6): p(t0) = p0, ṗ = p̈ = 0; p(t0+T) = start.p, ṗ = start.v,
-    p̈ = start.a. T is the smallest of transit_min_s · 1.25^k whose derivative control
-    points keep ‖ṗ‖ ≤ transit_speed_mps and ‖p̈‖ ≤ transit_accel_mps2 (convex hull, P2;
-    the plan's own start speed/acceleration are admitted if they exceed them).
+    p̈ = start.a. T is the smallest of transit_min_s · 1.25^k (k < 40) whose derivative
+    control points keep ‖ṗ‖ ≤ transit_speed_mps and ‖p̈‖ ≤ transit_accel_mps2 (convex
+    hull, P2); if none does (a fast plan start: the hull of ṗ then spans about 2‖ṗ(T)‖),
+    the T with the smallest worst bound ratio.
     """
     p0 = np.asarray(p0_enu, dtype=float)
     p1, v1, a1 = start.p_enu, start.v_enu, start.a_enu
@@ -235,6 +238,28 @@ def transit_segment(p0_enu: np.ndarray, start: TargetState, t0: float,
             best, best_ratio = seg, ratio
         T *= 1.25
     return best
+
+
+def staging_segments(p0_enu: np.ndarray, start: TargetState, t0: float, config: AgentConfig,
+                     *, climb_first: bool, start_t: float | None = None) -> list[Bernstein]:
+    """Joined segments from rest at p0_enu to the plan start (see `transit_segment`).
+
+    From the ground (`climb_first`) with the start above and aside, climb vertically to the
+    start's altitude first, so the vehicle never moves sideways at ground level. With
+    `start_t`, the last segment is stretched to end then (if that is later).
+    """
+    p0 = np.asarray(p0_enu, dtype=float)
+    p1 = start.p_enu
+    segments = []
+    if climb_first and p1[2] - p0[2] > 0.3 and math.hypot(*(p1[:2] - p0[:2])) > 0.5:
+        top = np.array([p0[0], p0[1], p1[2]])
+        segments.append(transit_segment(p0, TargetState.hover(top), t0, config))
+        p0, t0 = top, segments[-1].tf
+    last = transit_segment(p0, start, t0, config)
+    if start_t is not None and start_t > last.tf:
+        last = transit_segment(p0, start, t0,
+                               dataclasses.replace(config, transit_min_s=start_t - t0))
+    return [*segments, last]
 
 
 # ------------------------------------------------------------------------------ the agent
@@ -319,17 +344,22 @@ class VehicleAgent:
     def run(self, timeout_s: float = math.inf) -> AgentReport:
         """Step at `config.rate_hz` on the clock until a terminal phase (or timeout)."""
         t_end = self.clock.now() + timeout_s
-        while not self.done:
-            if self.clock.now() >= t_end:
-                self.abort(f"agent timeout after {timeout_s:g} s")
-                break
-            self.step()
-            self.clock.sleep_until(self._t_next)
-        self.close()
+        try:
+            while not self.done:
+                if self.clock.now() >= t_end:
+                    self.abort(f"agent timeout after {timeout_s:g} s")
+                    break
+                self.step()
+                self.clock.sleep_until(self._t_next)
+        except KeyboardInterrupt:
+            self.abort("interrupted")  # in the air: PX4 is asked to HOLD
+            raise
+        finally:
+            self.close()
         return self.report()
 
     def abort(self, reason: str) -> None:
-        """Stop sending setpoints now (the autopilot's offboard-loss failsafe takes over)."""
+        """Stop sending setpoints now; in the air, ask PX4 to HOLD."""
         if not self.done:
             self._stop(Phase.ABORTED, reason)
 
@@ -472,11 +502,9 @@ class VehicleAgent:
 
     def _begin_transit(self, t: float, state: LinkState) -> None:
         start = self.target.at(self.target.t_start + 1e-9)
-        seg = transit_segment(self._hover_p, start, t, self.config)
-        if self.start_t is not None and self.start_t > seg.tf:
-            seg = transit_segment(self._hover_p, start, t, dataclasses.replace(
-                self.config, transit_min_s=self.start_t - t))
-        self._transit = VirtualTarget([seg])
+        self._transit = VirtualTarget(staging_segments(
+            self._hover_p, start, t, self.config, start_t=self.start_t,
+            climb_first=state.landed_state is not LandedState.IN_AIR))
         self._enter(Phase.TRANSIT, t)
 
     def _target(self, t: float, state: LinkState) -> TargetState:
@@ -497,11 +525,20 @@ class VehicleAgent:
         self._t_phase = t
 
     def _stop(self, phase: Phase, reason: str) -> None:
-        """Terminal phase: no more setpoints from this agent."""
+        """Terminal phase: no more setpoints from this agent. An abort in the air asks PX4
+        to HOLD (best effort) rather than wait for its offboard-loss failsafe; a FAILSAFE
+        sends nothing at all — the autopilot is in charge."""
         t = self.clock.now()
+        flying = self.phase in _IN_OFFBOARD
         self.reason = reason
         self._enter(phase, t)
         self._log_event(t, "stop", reason)
+        if phase is Phase.ABORTED and flying:
+            try:
+                self.link.set_mode_command(Px4Mode.HOLD)
+                self._log_event(t, "command", "HOLD")
+            except LinkError as exc:
+                self._log_event(t, "warning", f"HOLD not sent: {exc}")
         self.close()  # nothing more is logged: the file is complete now
 
     # -------------------------------------------------------------- logging
@@ -560,5 +597,5 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
 __all__ = [
     "AgentConfig", "AgentReport", "Coordinator", "CycleLog", "GammaState",
     "OpenLoopCoordinator", "Phase", "VehicleAgent", "read_cycle_log", "run_agents",
-    "transit_segment",
+    "staging_segments", "transit_segment",
 ]

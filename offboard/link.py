@@ -705,6 +705,9 @@ class VehicleLink:
                                   f"{origin.alt_m:.2f}")
 
     def _on_command_ack(self, msg, now: float) -> None:
+        sysid, compid = getattr(msg, "target_system", 0), getattr(msg, "target_component", 0)
+        if (sysid and sysid != self.source_system) or (compid and compid != self.source_component):
+            return  # PX4 ACKs the requester: this one answers another client's command
         queue = self._pending.get(msg.command)
         if not queue:
             return

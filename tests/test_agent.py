@@ -25,6 +25,7 @@ from offboard.agent import (
     VehicleAgent,
     read_cycle_log,
     run_agents,
+    staging_segments,
     transit_segment,
 )
 from offboard.clock import MonotonicClock
@@ -121,14 +122,22 @@ def test_heartbeat_loss_in_flight_is_a_failsafe_and_setpoints_stop():
         agent.link.close()
 
 
-def test_stale_telemetry_aborts_instead_of_flying_blind():
+def test_stale_telemetry_aborts_instead_of_flying_blind_and_asks_for_hold():
     with FakeVehicle() as peer:
         agent = _agent(peer)
         _fly_to(agent, Phase.TRANSIT)
         peer.telemetry = False
         _fly_to_end(agent)
-        agent.link.close()
         assert agent.phase is Phase.ABORTED and "telemetry stale" in agent.reason
+        # In the air an abort hands the vehicle to PX4's HOLD at once.
+        deadline = time.monotonic() + 1.0
+        while time.monotonic() < deadline and not any(
+                (m.param2, m.param3) == (4.0, 3.0)
+                for m in _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)):
+            time.sleep(0.01)
+        last = _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)[-1]
+        assert (last.param1, last.param2, last.param3) == (1.0, 4.0, 3.0)
+        agent.link.close()
 
 
 def _fly_to_end(agent: VehicleAgent, timeout: float = 3.0) -> None:
@@ -183,6 +192,23 @@ def test_transit_segment_joins_rest_to_the_plan_start_within_limits(p0, p1, v1, 
     assert accel <= np.linalg.norm(d2.cpts, axis=0).max() + 1e-9
     if np.linalg.norm(v1) < 0.4 and np.linalg.norm(a1) < 0.2:  # a slow start: feasible
         assert speed <= 2.0 + 1e-9 and accel <= 2.0 + 1e-9
+
+
+def test_staging_from_the_ground_climbs_before_moving_sideways():
+    start = TargetState(np.array([10.0, -4.0, 3.0]), np.array([0.5, 0.0, 0.0]), np.zeros(3),
+                        np.zeros(3))
+    cfg = AgentConfig()
+    climb, move = staging_segments(np.zeros(3), start, 1.0, cfg, climb_first=True)
+    assert climb.t0 == 1.0 and move.t0 == climb.tf
+    ts = np.linspace(climb.t0, climb.tf, 50)
+    np.testing.assert_allclose(climb(ts)[:2], 0.0, atol=1e-12)  # straight up
+    np.testing.assert_allclose(climb.end, [0.0, 0.0, 3.0])
+    np.testing.assert_allclose(move.end, start.p_enu)
+    (direct,) = staging_segments(np.zeros(3), start, 1.0, cfg, climb_first=False)
+    np.testing.assert_allclose(direct.start, 0.0)
+    (late,) = staging_segments(np.array([0.0, 0.0, 3.0]), start, 1.0, cfg,
+                               climb_first=True, start_t=60.0)
+    assert late.tf == pytest.approx(60.0)  # stretched to begin the plan on time
 
 
 def test_open_loop_coordinator_and_config_validation():

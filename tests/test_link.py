@@ -89,6 +89,7 @@ class FakeVehicle:
         self.received: list = []
         self.bad = 0
         self.mode_refused_after_ack = False
+        self.foreign_ack_first = False  # first an ACK (DENIED) meant for another client
         self._stop = threading.Event()
         self._thread = threading.Thread(target=self._run, daemon=True)
 
@@ -144,6 +145,8 @@ class FakeVehicle:
                 return
             if result == mavlink.MAV_RESULT_ACCEPTED:
                 self._apply(msg)
+            if self.foreign_ack_first:
+                self.mav.command_ack_send(msg.command, mavlink.MAV_RESULT_DENIED, 0, 0, 99, 1)
             self.mav.command_ack_send(msg.command, result, 0, 0, msg.get_srcSystem(),
                                       msg.get_srcComponent())
         elif mtype == "PARAM_REQUEST_READ":
@@ -333,6 +336,13 @@ def test_nack_raises_naming_command_and_result():
         assert err.value.result == "MAV_RESULT_TEMPORARILY_REJECTED"
         assert "udpout://" in str(err.value)
         assert not link.state().armed
+
+
+def test_acks_for_another_client_are_ignored():
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        peer.foreign_ack_first = True
+        link.arm()  # the DENIED addressed to system 99 must not fail our command
+        assert _until(lambda: link.state().armed)
 
 
 def test_lost_commands_are_resent_with_confirmation_and_mode_is_confirmed():
