@@ -126,7 +126,6 @@ def test_default_rates_and_set_message_interval(fleet_factory):
         assert rates.get(name, 0) == pytest.approx(hz, rel=0.15, abs=1.0), name
     assert client.command(CMD_SET_INTERVAL, 32, 100_000) == ACCEPTED   # LOCAL_POSITION_NED
     assert client.command(CMD_SET_INTERVAL, 30, -1) == ACCEPTED         # ATTITUDE off
-    rates = {}
     client.recv("HEARTBEAT")
     counts, t0 = {}, None
     while True:   # window on ATTITUDE_QUATERNION now that ATTITUDE is off
@@ -307,13 +306,11 @@ def test_throttle_ignore_gives_zero_thrust(fleet_factory):
     _fly_offboard(client, seconds_wall=1.5)
     lpn = client.recv("LOCAL_POSITION_NED")
     t0, vz0 = lpn.time_boot_ms, lpn.vz
-    end = time.monotonic() + 0.4
-    while time.monotonic() < end:
+    while client.last_ms - t0 < 500:            # 0.5 s of sim time with THROTTLE_IGNORE
         client.attitude_rates((0.0, 0.0, 0.0), 0.9, type_mask=128 | 64)
         client.recv("ATTITUDE")
     lpn = client.recv("LOCAL_POSITION_NED")
     dt = (lpn.time_boot_ms - t0) / 1000.0
-    assert dt > 0.3
     accel = (lpn.vz - vz0) / dt          # NED: positive = accelerating downwards
     assert accel > 0.6 * G               # falling (drag 0.9/s slows it a little)
 
