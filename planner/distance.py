@@ -148,15 +148,19 @@ def _time(curve: Bernstein, tau: float) -> float:
     return curve.t0 + float(tau) * curve.duration
 
 
+def _point_at(curve: Bernstein, tau: float) -> tuple[float, np.ndarray]:
+    """(t, curve(t)) at normalised time tau, without re-validating the time."""
+    return _time(curve, tau), ops.evaluate(curve.cpts, np.array([float(tau)]))[:, 0]
+
+
 def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
     """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
     curve = _check_curve(curve, "curve")
     point = _frozen_vector(point, "point", curve.dim)
     tol = check_tol(tol)
     tau, lower = min_norm_search(curve.cpts - point[:, None], tol)
-    t = _time(curve, tau)
-    point_a = curve(t)
-    upper = float(np.linalg.norm(point_a - point))
+    t, point_a = _point_at(curve, tau)
+    upper = float(np.sqrt(np.square(point_a - point).sum()))
     return MinDistance(upper, min(lower, upper), upper, t, None, point_a, point.copy())
 
 
@@ -164,8 +168,7 @@ def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistanc
     _check_same_dim(curve, sphere.dim, "obstacle")
     r = sphere.radius
     tau, lower = min_norm_search(curve.cpts - sphere.center[:, None], tol, r)
-    t = _time(curve, tau)
-    point_a = curve(t)
+    t, point_a = _point_at(curve, tau)
     offset = point_a - sphere.center
     norm = float(np.linalg.norm(offset))
     point_b = sphere.center + offset * (r / norm) if norm > r else point_a.copy()
@@ -251,8 +254,7 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
     tau, lower = min_norm_search(a_c.cpts - b_c.cpts, tol)
-    t = _time(a_c, tau)
-    point_a, point_b = a(t), b(t)
+    (t, point_a), (_, point_b) = _point_at(a_c, tau), _point_at(b_c, tau)
     upper = float(np.linalg.norm(point_a - point_b))
     return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
 
@@ -360,8 +362,7 @@ def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistan
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     best, tau_a, tau_b, lower, _ = _spatial_search(a.cpts, b.cpts, tol)
-    t_a, t_b = _time(a, tau_a), _time(b, tau_b)
-    pa, pb = a(t_a), b(t_b)
+    (t_a, pa), (t_b, pb) = _point_at(a, tau_a), _point_at(b, tau_b)
     upper = float(np.linalg.norm(pa - pb))
     return MinDistance(upper, min(lower, upper), upper, t_a, t_b, pa, pb)
 

@@ -152,7 +152,7 @@ def minimize_coefficients(
     p, m, n1 = coef.shape
     n = n1 - 1
     tau_seed, basis_t = _seed_grid(n)
-    seed_vals = point_value(np.moveaxis(coef @ basis_t, 1, -1))  # (p, G)
+    seed_vals = point_value((coef @ basis_t).transpose(0, 2, 1))  # (p, G)
     if p == 1 and n > 0:
         return _minimize_one(coef, seed_vals[0], threshold, stop_below, box_lower,
                              point_value, branching)
@@ -311,7 +311,7 @@ def norm_threshold(tol: float, radius: np.ndarray | float = 0.0,
 
     def scalar_or_vector(best):
         """Plain float arithmetic for the single-problem engine, numpy for batches."""
-        if np.ndim(best) > 0:
+        if isinstance(best, np.ndarray):
             return threshold(best)
         h = max(sqrt(max(best + rho, 0.0)) - r, 0.0)
         return (h - tol + r) ** 2 + rho if h > res else -np.inf
@@ -340,7 +340,7 @@ def min_norm_search(cpts: np.ndarray, tol: float, radius: float = 0.0) -> tuple[
 
 def _norm_at(curve: Bernstein, tau: float) -> tuple[float, float]:
     t = curve.t0 + tau * curve.duration
-    return t, float(np.linalg.norm(ops.evaluate(curve.cpts, np.array([tau]))))
+    return t, float(np.sqrt(np.square(ops.evaluate(curve.cpts, np.array([tau]))).sum()))
 
 
 def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:

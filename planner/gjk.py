@@ -235,6 +235,8 @@ def gjk_distance(points_a, points_b, *, tol: float = 1e-12, max_iter: int = 200)
         total = sum(cand_lam[i] for i in keep)
         lam = [cand_lam[i] / total for i in keep]
         v = _combo(pts, lam)
+        if len(pts) == 4:
+            break  # positive weights on a tetrahedron: the origin is inside, hulls overlap
 
     weights_a = np.zeros(len(A))
     weights_b = np.zeros(len(B))
