@@ -485,13 +485,14 @@ class VehicleLink:
         ]
         requests += [self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0))
                      for msg_id in self.quiet_stream_ids]
-        if self.mission_origin is not None:
-            requests += [
-                self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
-                                  (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,)),
-                self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
-                                  (mavlink.MAVLINK_MSG_ID_HOME_POSITION,)),
-            ]
+        # The origin is always asked for (takeoff needs it); connect waits for it only
+        # when positions must be mapped into a mission frame.
+        requests += [
+            self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                              (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,)),
+            self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE,
+                              (mavlink.MAVLINK_MSG_ID_HOME_POSITION,)),
+        ]
         self._request_params(self.param_names)
         deadline = self.clock.now() + timeout
         self._wait(lambda: all(r.done for r in requests) and not self._param_waiting

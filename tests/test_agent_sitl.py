@@ -190,3 +190,25 @@ def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> float:
                 assert m.result == mavlink.MAV_RESULT_ACCEPTED
                 return time.monotonic()
     raise AssertionError("no COMMAND_ACK for the GCS mode switch")
+
+
+def test_two_mock_vehicles_spawned_10_m_apart_are_10_m_apart_in_the_mission_frame():
+    """Each mock vehicle reports LOCAL_POSITION_NED from its own home, like PX4 SITL
+    instances; the links map both into the one mission frame."""
+    fleet = Fleet(FleetConfig(n_vehicles=2, spawn_ne=((0.0, 0.0), (0.0, 10.0)),
+                              ports=PortPlan.random_free(2), origin=DEFAULT_ORIGIN))
+    links = [VehicleLink(url, mission_origin=MISSION_ORIGIN, params=()) for url in fleet.urls()]
+    for link in links:
+        link.open()
+    fleet.start()
+    try:
+        for link in links:
+            link.connect(5.0)
+        a, b = (link.state() for link in links)
+        assert (a.sysid, b.sysid) == (1, 2)
+        np.testing.assert_allclose(a.p_ned, b.p_ned, atol=0.05)  # both at their own origin
+        np.testing.assert_allclose(b.p_enu - a.p_enu, [10.0, 0.0, 0.0], atol=0.05)
+    finally:
+        for link in links:
+            link.close()
+        fleet.stop()

@@ -366,6 +366,19 @@ def test_lost_commands_are_resent_with_confirmation_and_mode_is_confirmed():
         assert (arm.param1, arm.param2) == (0.0, 21196.0)
 
 
+def test_takeoff_asks_for_an_amsl_altitude_above_the_vehicle_origin():
+    origin = GeodeticPoint(47.0, 8.0, 500.0)
+    with FakeVehicle(origin=origin) as peer, _link(peer, mission_origin=None).connect(3.0) as link:
+        assert _until(lambda: link.vehicle_origin is not None)
+        link.takeoff(2.5)
+        (cmd,) = [m for m in peer.of_type("COMMAND_LONG")
+                  if m.command == mavlink.MAV_CMD_NAV_TAKEOFF]
+        assert cmd.param7 == pytest.approx(502.5, abs=1e-3)  # param7 is AMSL in PX4
+        assert math.isnan(cmd.param4)  # yaw: keep current
+        with pytest.raises(ValueError, match="height_m"):
+            link.takeoff(-1.0)
+
+
 def test_silent_vehicle_gives_command_timeout_after_retries():
     with FakeVehicle() as peer, _link(peer, retries=3, ack_timeout_s=0.05).connect(3.0) as link:
         peer.results[mavlink.MAV_CMD_COMPONENT_ARM_DISARM] = [None]
