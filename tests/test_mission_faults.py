@@ -1,0 +1,176 @@
+"""Faults the ground station must survive, flown over MAVLink/UDP on loopback (mock fleet).
+
+- one vehicle's link dies mid-mission (a relay between it and the ground station is cut):
+  its autopilot fails safe, the ground station reports it, the others drop it and finish;
+- 30 % of γ packets lost: the mission completes and reports the loss and arrival spread;
+- a vehicle pushed back by wind: the others slow down (ᾱ through consensus), separation ≥ E;
+- Ctrl-C during the flight: every vehicle is commanded to LAND, nothing is left running.
+"""
+
+from __future__ import annotations
+
+import _thread
+import dataclasses
+import selectors
+import socket
+import threading
+
+import numpy as np
+import pytest
+from test_simulate import abreast_plan
+
+from offboard.agent import AgentConfig, Phase
+from offboard.clock import ScaledClock
+from offboard.frames import enu_to_ned
+from offboard.groundstation import FlyConfig, GroundStation, fly_sim
+from offboard.report import load_vehicle
+from sitl_mock.endpoint import PortPlan
+from sitl_mock.fleet import Fleet, FleetConfig
+from sitl_mock.geo import GeoOrigin
+
+PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=6.0, altitude=3.0)
+FAST = FlyConfig(agent=AgentConfig(hold_s=1.0))
+SPEED = 2.0
+
+
+class Relay:
+    """A UDP cable between one mock vehicle and the ground station's link that can be cut.
+
+    The vehicle sends to `vehicle_side` (its API send port); the relay forwards to the
+    link's udpin port from `gs_side`, and the link's replies back to the vehicle."""
+
+    def __init__(self, vehicle_port: int) -> None:
+        self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vehicle_side.bind(("127.0.0.1", vehicle_port))
+        self.gs_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.gs_side.bind(("127.0.0.1", 0))
+        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        probe.bind(("127.0.0.1", 0))
+        self.link_port = probe.getsockname()[1]
+        probe.close()
+        self.cut = threading.Event()
+        self._stop = threading.Event()
+        self._vehicle_addr = None
+        self._thread = threading.Thread(target=self._run, name="relay", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        sel = selectors.DefaultSelector()
+        sel.register(self.vehicle_side, selectors.EVENT_READ)
+        sel.register(self.gs_side, selectors.EVENT_READ)
+        while not self._stop.is_set():
+            for key, _ in sel.select(0.05):
+                data, addr = key.fileobj.recvfrom(65535)
+                if self.cut.is_set():
+                    continue
+                if key.fileobj is self.vehicle_side:
+                    self._vehicle_addr = addr
+                    self.gs_side.sendto(data, ("127.0.0.1", self.link_port))
+                elif self._vehicle_addr is not None:
+                    self.vehicle_side.sendto(data, self._vehicle_addr)
+        sel.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.vehicle_side.close()
+        self.gs_side.close()
+
+
+def arrivals(result) -> dict[int, float]:
+    return {int(k): v for k, v in result.summary["arrival_times_s"].items()}
+
+
+@pytest.mark.slow
+def test_link_dies_mid_mission_vehicle_fails_safe_others_finish(tmp_path):
+    n = len(PLAN.curves)
+    ports = PortPlan.random_free(n, gcs_link=False)
+    o = PLAN.mission.origin
+    fleet = Fleet(FleetConfig(n_vehicles=n, spawn_ne=tuple((c.start[1], c.start[0])
+                                                          for c in PLAN.curves),
+                              origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m), ports=ports,
+                              speed_factor=SPEED))
+    relay = Relay(ports.api_send(1))  # vehicle 2 talks to us through the relay
+    urls = fleet.urls()
+    urls[1] = f"udpin://127.0.0.1:{relay.link_port}"
+    clock = ScaledClock(SPEED)
+    gs = GroundStation(PLAN, urls, tmp_path, config=FAST, clock=clock)
+    try:
+        gs.open_links()
+        fleet.start()
+        gs.preflight()
+        cut_at = gs.start_t + 2.0  # two seconds into tracking
+        timer = threading.Timer((cut_at - clock.now()) / SPEED, relay.cut.set)
+        timer.start()
+        result = gs.run()
+        timer.cancel()
+        mode_after = fleet.commanders[1].mode_name()
+    finally:
+        gs.close()
+        fleet.stop()
+        relay.close()
+    phases = [r.phase for r in result.reports]
+    assert phases[0] is Phase.DONE and phases[2] is Phase.DONE
+    assert phases[1] in (Phase.ABORTED, Phase.FAILSAFE)
+    # The vehicle's own autopilot took over (offboard-loss failsafe), not us.
+    assert mode_after != "OFFBOARD"
+    s = result.summary
+    assert s["vehicles_arrived"] == 2
+    assert s["outcomes"]["2"]["phase"] in ("aborted", "failsafe")
+    assert "vehicle 2" in (tmp_path / "report.md").read_text()
+    # The others dropped it from coordination within the neighbour timeout.
+    v1 = load_vehicle(tmp_path, 1)
+    t_cut = cut_at + FAST.gamma_timeout_s + 0.6  # + telemetry timeout of the dead agent
+    late = [nb for t, nb in zip(v1.gamma["t"], v1.gamma["neighbours"], strict=True)
+            if t > t_cut]
+    assert late and all(2 not in nb for nb in late)
+
+
+@pytest.mark.slow
+def test_thirty_percent_gamma_loss_completes(tmp_path):
+    cfg = dataclasses.replace(FAST, gamma_drop=0.3)
+    result = fly_sim(PLAN, tmp_path, speed_factor=SPEED, config=cfg)
+    s = result.summary
+    assert s["vehicles_arrived"] == 3
+    assert s["arrival_spread_s"] is not None and s["arrival_spread_s"] < 0.2
+    assert 0.25 < s["gamma_packets_lost"] / s["gamma_packets_sent"] < 0.4
+    assert "γ packets sent / lost" in (tmp_path / "report.md").read_text()
+
+
+@pytest.mark.slow
+def test_vehicle_pushed_by_wind_makes_the_others_slow_down(tmp_path):
+    wind_enu = np.array([-6.0, 0.0, 0.0])  # against the direction of travel
+
+    def gust(gs, fleet):
+        def on() -> None:
+            p = fleet.sim.params(0)
+            fleet.sim.set_params(0, dataclasses.replace(p, wind_ned=tuple(enu_to_ned(wind_enu))))
+        delay = (gs.start_t + 1.0 - gs.clock.now()) / SPEED
+        threading.Timer(max(delay, 0.0), on).start()
+
+    result = fly_sim(PLAN, tmp_path, speed_factor=SPEED, config=FAST, on_start=gust)
+    s = result.summary
+    assert s["vehicles_arrived"] == 3
+    assert s["min_separation_m"] >= PLAN.mission.separation.distance
+    others = [load_vehicle(tmp_path, vid).gamma["gamma_dot"] for vid in (2, 3)]
+    assert min(g.min() for g in others) < 0.97  # they waited for vehicle 1
+    assert s["arrival_spread_s"] < 0.2
+
+
+@pytest.mark.slow
+def test_ctrl_c_lands_every_vehicle_and_leaves_nothing_running(tmp_path):
+    seen = {}
+
+    def interrupt_later(gs, fleet):
+        seen["fleet"] = fleet
+        delay = (gs.start_t + 1.0 - gs.clock.now()) / SPEED
+        threading.Timer(max(delay, 0.0), _thread.interrupt_main).start()
+
+    result = fly_sim(PLAN, tmp_path, speed_factor=SPEED, config=FAST, on_start=interrupt_later)
+    assert result.interrupted
+    modes = [c.mode_name() for c in seen["fleet"].commanders]
+    assert modes == ["AUTO.LAND"] * 3
+    assert all(r.phase is Phase.ABORTED for r in result.reports)
+    assert "interrupted" in (tmp_path / "report.md").read_text()
+    left = {t.name for t in threading.enumerate()}
+    assert not {n for n in left if n.startswith(("sitl_mock", "link", "tlog", "live"))}
