@@ -610,7 +610,10 @@ class VehicleLink:
         now = self.clock.now()
         handler = _HANDLERS.get(mtype)
         if handler is not None:
-            handler(self, msg, now)
+            try:
+                handler(self, msg, now)
+            except (ValueError, TypeError, OverflowError, UnicodeError):
+                self._counts["rx_bad"] += 1  # a malformed field: count, drop, keep serving
 
     def _identify(self, msg, src: tuple[int, int]) -> None:
         if src[1] != AUTOPILOT_COMPID or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:

@@ -439,6 +439,20 @@ def test_manual_clock_drives_loss_detection_without_a_thread():
         link.close()
 
 
+def test_garbage_and_malformed_messages_are_counted_not_fatal():
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        bad0 = link.stats().rx_bad
+        for junk in (b"\xfd\x09garbage", bytes(range(256)), b"\xfe" * 40):
+            peer.sock.sendto(junk, peer.out.addr)
+        # A zero quaternion is not an attitude: dropped, the last good one is kept.
+        peer.mav.attitude_quaternion_send(0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        assert _until(lambda: link.stats().rx_bad > bad0)
+        time.sleep(0.1)
+        assert link.state().t_position > 0 and not link.state().lost
+        np.testing.assert_allclose(np.linalg.det(link.state().R_enu_flu), 1.0)
+        link.send_rates_thrust(np.zeros(3), 0.5)  # still serving
+
+
 # ---------------------------------------------------------------------------- signing
 def test_signed_link_signs_setpoints_and_rejects_unsigned_acks():
     key = bytes(range(32))
