@@ -21,6 +21,7 @@ practice; polytopes need d in {2, 3} for GJK).
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from math import isfinite
 
 import numpy as np
 
@@ -259,12 +260,6 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
 
 
-def _aabb_gap(pa: np.ndarray, pb: np.ndarray) -> np.ndarray:
-    """Distance between the bounding boxes of control points pa (..., d, n1), pb (..., d, n2)."""
-    gap = np.maximum(pa.min(-1) - pb.max(-1), pb.min(-1) - pa.max(-1))
-    return np.sqrt(np.square(np.maximum(gap, 0.0)).sum(-1))
-
-
 def _children_lower(qa, qb, u_parent, u_best) -> np.ndarray:
     """Certified lower bounds (K, K, k) on the distance between child pieces i of a and
     j of b of each parent pair: qa (K, na+1, k, d), qb (K, nb+1, k, d) (Property 2).
@@ -372,24 +367,29 @@ def _check_clearance(clearance: float) -> float:
         clearance = float(clearance)
     except (TypeError, ValueError):
         raise ValueError(f"clearance must be a number, got {clearance!r}") from None
-    if not (np.isfinite(clearance) and clearance >= 0.0):
+    if not (isfinite(clearance) and clearance >= 0.0):
         raise ValueError(f"clearance must be finite and >= 0, got {clearance!r}")
     return clearance
 
 
-def _point_collides(cpts: np.ndarray, reach: float) -> bool:
-    """True iff min_tau |c(tau)| < reach, for control points cpts (d, N+1)."""
-    if not reach > 0.0:
+def _boxes_apart(cpts: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float) -> bool:
+    """True when the bounding box of cpts (d, N+1) is at least `reach` from the box
+    [lo, hi] (d,): then so is the curve (Property 2)."""
+    gap = np.maximum(np.maximum(cpts.min(axis=1) - hi, lo - cpts.max(axis=1)), 0.0)
+    return float(gap @ gap) >= reach * reach
+
+
+def _point_collides(cpts: np.ndarray, center: np.ndarray, reach: float) -> bool:
+    """True iff min_tau |c(tau) - center| < reach, for control points cpts (d, N+1)."""
+    if not reach > 0.0 or _boxes_apart(cpts, center, center, reach):
         return False
-    if float(_aabb_gap(cpts, np.zeros((cpts.shape[0], 1)))) >= reach:
-        return False  # bounding box of the control points is clear (Property 2)
-    ends = np.square(cpts[:, [0, -1]]).sum(0)
-    if ends.min() < reach * reach:
+    rel = cpts - center[:, None]
+    if np.square(rel[:, [0, -1]]).sum(0).min() < reach * reach:
         return True  # an end point (Property 1) is already too close
     reach_sq = np.array([reach * reach])
-    clear = reach_sq + norm_sq_rounding(cpts)  # certified clear above this
+    clear = reach_sq + norm_sq_rounding(rel)  # certified clear above this
     res = minimize_coefficients(
-        norm_sq_coefficients(cpts)[None], lambda best: clear, stop_below=reach_sq
+        norm_sq_coefficients(rel)[None], lambda best: clear, stop_below=reach_sq
     )
     return bool(res.hit[0] or res.lower[0] < clear[0])
 
@@ -408,11 +408,11 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         _check_same_dim(curve, other.dim, "other")
         if not spatial:
             a, b = _common_interval(curve, other)
-            return _point_collides(a.cpts - b.cpts, clearance)
+            return _point_collides(a.cpts - b.cpts, np.zeros(curve.dim), clearance)
         if not clearance > 0.0:
             return False
         A, B = curve.cpts, other.cpts
-        if float(_aabb_gap(A, B)) >= clearance:
+        if _boxes_apart(A, B.min(axis=1), B.max(axis=1), clearance):
             return False
         if gjk_distance(A.T, B.T).lower_bound >= clearance:
             return False
@@ -421,15 +421,18 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         raise ValueError("spatial=True needs other to be a Bernstein curve")
     if isinstance(other, Sphere):
         _check_same_dim(curve, other.dim, "other")
-        return _point_collides(curve.cpts - other.center[:, None], clearance + other.radius)
+        return _point_collides(curve.cpts, other.center, clearance + other.radius)
     if isinstance(other, Polytope):
         _check_same_dim(curve, other.dim, "other")
-        if gjk_distance(curve.cpts.T, other.vertices).lower_bound >= clearance:
+        V = other.vertices
+        if _boxes_apart(curve.cpts, V.min(axis=0), V.max(axis=0), clearance):
+            return False
+        if gjk_distance(curve.cpts.T, V).lower_bound >= clearance:
             return False
         reach = np.array([clearance])
         return bool(_polytope_search(curve, other.vertices, lambda b: reach, reach).hit[0])
     point = _frozen_vector(other, "other", curve.dim)
-    return _point_collides(curve.cpts - point[:, None], clearance)
+    return _point_collides(curve.cpts, point, clearance)
 
 
 def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bernstein]:
@@ -492,7 +495,8 @@ def pairwise_collisions(curves, clearance: float) -> np.ndarray:
     if clearance > 0.0:
         reach_sq = clearance * clearance
         ends = np.square(diff[:, :, [0, -1]]).sum(1).min(1) < reach_sq
-        open_ = ~ends & (_aabb_gap(diff, np.zeros(diff.shape[:2] + (1,))) < clearance)
+        box_gap = np.maximum(np.maximum(diff.min(2), -diff.max(2)), 0.0)  # (P, d)
+        open_ = ~ends & (np.square(box_gap).sum(1) < reach_sq)  # boxes reach the origin
         hit |= ends
         if open_.any():
             reach = np.full(int(open_.sum()), reach_sq)
