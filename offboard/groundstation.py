@@ -500,12 +500,28 @@ def _path_function(spec: Mapping, where: str) -> tuple[Callable[[float], np.ndar
             a = np.asarray(spec["start"], dtype=float)
             b = np.asarray(spec["goal"], dtype=float)
             T = float(spec["duration"])
+            profile = spec.get("profile", "linear")
             if a.shape != (3,) or b.shape != (3,) or T <= 0:
                 raise ValueError("start/goal must be [x, y, z] and duration > 0")
+            if profile not in ("linear", "cosine"):
+                raise ValueError(f"profile must be linear or cosine, got {profile!r}")
+            if profile == "cosine":  # rest to rest: the projection of a uniform semicircle
+                return (lambda t: a + (b - a) * 0.5 * (1.0 - np.cos(np.pi * t / T))), T
             return (lambda t: a + (b - a) * t / T), T
+        if kind == "polyline":
+            pts = np.asarray(spec["points"], dtype=float)
+            if pts.ndim != 2 or pts.shape[1] != 3 or len(pts) < 2:
+                raise ValueError("points must be >= 2 [x, y, z]")
+            times = np.asarray(spec["times"], dtype=float)
+            if times.shape != (len(pts),) or times[0] != 0.0 or np.any(np.diff(times) <= 0):
+                raise ValueError("times must start at 0, increase, one per point")
+            # piecewise constant velocity between timed points; the fit rounds the corners
+            return (lambda t: np.array([np.interp(t, times, pts[:, j]) for j in range(3)]),
+                    float(times[-1]))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"scenario: {where}: {exc}") from exc
-    raise ValueError(f"scenario: {where}.kind: expected circle, arc or line, got {kind!r}")
+    raise ValueError(f"scenario: {where}.kind: expected circle, arc, line or polyline, "
+                     f"got {kind!r}")
 
 
 def fit_path(f: Callable[[float], np.ndarray], N: int, duration: float) -> Bernstein:
@@ -527,7 +543,9 @@ def plan_from_paths(data: Mapping, source: str = "scenario") -> FlightPlan:
 
     Keys: name, origin, separation (E, m), order (degree N), vehicles [{id, path}], with
     path kinds circle {center, radius, period, turns, phase_deg}, arc {center, radius,
-    start_deg, sweep_deg, duration} and line {start, goal, duration}; optional
+    start_deg, sweep_deg, duration}, line {start, goal, duration, profile linear|cosine}
+    and polyline {points, times} (reach point k at times[k]; corners rounded by the fit);
+    optional
     phase_changes [{t, phase_deg: {id: deg}}] for circles: from t seconds after tracking
     began, vehicle id keeps that phase relative to its nominal one (offset = Δφ P / 360°).
     """

@@ -240,7 +240,10 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
             if m.any():
                 track_e.append(float(np.max(np.linalg.norm(s.cycles["e_p_enu"][m], axis=1))))
     spread, rate = _spread(tl)
-    ok = (spread < CONVERGED_TOL) & (rate < CONVERGED_TOL)
+    # On-line offset changes (phase changes) restart convergence: look after the last one.
+    changed = np.any(np.abs(np.diff(np.nan_to_num(tl.offset), axis=0)) > 1e-9, axis=1)
+    t_change = tl.t[1:][changed][-1] if changed.any() else -math.inf
+    ok = (spread < CONVERGED_TOL) & (rate < CONVERGED_TOL) & (tl.t >= t_change)
     t_conv = float(tl.t[np.argmax(ok)]) if ok.any() else math.nan
     after = tl.t >= t_conv if ok.any() else np.zeros(tl.t.size, bool)
     max_coord = float(np.nanmax(spread[after])) if np.any(after & ~np.isnan(spread)) else None
