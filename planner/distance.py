@@ -15,7 +15,13 @@ practice; polytopes need d in {2, 3} for GJK).
   (box gaps, the current best normal, and the centroid direction);
 - `collides` answers "closer than clearance?" with early exit: a bounding-box rejection,
   a GJK test on the whole control polygons, then the search stopped at the first
-  violating sample or as soon as every box is certified clear.
+  violating sample or as soon as every box is certified clear;
+- `pairwise_temporal_distance` / `pairwise_collisions` do all pairs of a fleet in one
+  vectorised search (the separation check of eqs. 2.4/2.5).
+
+Precision: squared norms carry a rounding margin `extrema.norm_sq_rounding` (about
+1e-15 x size^2), so for minima within ~1e-7 x size of zero (touching or crossing) the
+certified gap is that resolution rather than tol; the bracket itself stays valid.
 """
 
 from __future__ import annotations
