@@ -10,8 +10,9 @@
    N-vehicle `sitl_mock` fleet running in a child process (so it does not share our GIL),
    with per-vehicle setpoint period jitter |Δt − 10 ms| (p99 target ≤ 2 ms) and cycle-start
    lateness, beside an empty loop on the same clock (the OS scheduler's jitter right now,
-   the floor for any loop on a shared machine). `busy` is the share of each 10 ms period
-   spent in agent cycles. Targets: controller step ≤ 50 µs median; 32 vehicles at 100 Hz.
+   the floor for any loop on a shared machine), and the process CPU time per vehicle-cycle
+   (poll + parse + law + send + log), which gives the capacity of one free core.
+   Targets: controller step ≤ 50 µs median; 32 vehicles at 100 Hz.
 
 Run: .venv/bin/python bench/bench_offboard.py [--quick] [--max-vehicles 48]
 """
@@ -226,32 +227,34 @@ def bench_capacity(n: int, duration_s: float, rate_hz: float = 100.0) -> dict:
             curve = Bernstein(np.column_stack([hover, hover + [1.0, 0.0, 0.0]]), 0.0, 60.0)
             agents.append(VehicleAgent(link, curve, clock, config=cfg,
                                        log=CycleLog(tmp / f"v{i}.jsonl")))
+        cpu0 = time.process_time()
         reports = run_agents(agents, clock, rate_hz=rate_hz, timeout_s=duration_s)
+        cpu_s = time.process_time() - cpu0
     finally:
         for link in links:
             link.close()
         child.stdin.close()
         child.wait(timeout=20)
-    period_jitter, lateness, phases, busy_s = [], [], [], 0.0
+    period_jitter, lateness, phases, n_cycles = [], [], [], 0
     for i in range(n):
         cycles, _ = read_cycle_log(tmp / f"v{i}.jsonl")
         t = cycles["t"]
         keep = t > t[0] + 1.0  # skip the first second (connect and staging transients)
         period_jitter.extend(np.abs(np.diff(t[keep]) - 1.0 / rate_hz))
         lateness.extend(cycles["jitter_s"][keep])
-        busy_s += float(cycles["latency_s"][keep].sum())
-        span = float(t[keep][-1] - t[keep][0])
+        n_cycles += len(t)
         phases.append(cycles["phase"][-1])
-    return _row(n, period_jitter, lateness, busy_s / span,
+    return _row(n, period_jitter, lateness, cpu_s / max(n_cycles, 1),
                 sum(p in ("transit", "track") for p in phases), [r.phase for r in reports])
 
 
-def _row(n, period_jitter, lateness, busy, flying, reports) -> dict:
+def _row(n, period_jitter, lateness, cpu_per_cycle_s, flying, reports) -> dict:
     pj = np.asarray(period_jitter) * 1e3
     late = np.asarray(lateness) * 1e3
     return {"n": n, "period_p50_ms": float(np.median(pj)),
             "period_p99_ms": float(np.percentile(pj, 99)),
-            "late_p99_ms": float(np.percentile(late, 99)), "busy": busy, "flying": flying,
+            "late_p99_ms": float(np.percentile(late, 99)),
+            "cpu_us": cpu_per_cycle_s * 1e6, "flying": flying,
             "ok": float(np.percentile(pj, 99)) <= 2.0, "reports": reports}
 
 
@@ -292,25 +295,28 @@ def main() -> None:
 
     print("\n3. vehicles served by one process at 100 Hz (sitl_mock fleet in a child process)")
     print(f"{'vehicles':>8s} {'|Δt−10ms| p50':>14s} {'p99 (ms)':>9s} {'late p99':>9s} "
-          f"{'busy':>6s} {'flying':>7s} {'p99 ≤ 2 ms':>10s}")
+          f"{'CPU µs/veh·cycle':>17s} {'flying':>7s} {'p99 ≤ 2 ms':>10s}")
     sizes = [n for n in (1, 8, 16, 32, 48, 64) if n <= (16 if args.quick else args.max_vehicles)]
     duration = 6.0 if args.quick else 10.0
     floor = bench_sleep_floor(duration)
     print(f"{'0 (idle)':>8s} {floor['period_p50_ms']:14.3f} {floor['period_p99_ms']:9.3f} "
-          f"{floor['late_p99_ms']:9.3f} {'':>6s} {'':>7s} {'yes' if floor['ok'] else 'no':>10s}"
+          f"{floor['late_p99_ms']:9.3f} {'':>17s} {'':>7s} {'yes' if floor['ok'] else 'no':>10s}"
           "   <- baseline: empty loop on the same clock")
-    best = 0
+    best, costs = 0, []
     for n in sizes:
         r = bench_capacity(n, duration_s=duration)
         print(f"{r['n']:8d} {r['period_p50_ms']:14.3f} {r['period_p99_ms']:9.3f} "
-              f"{r['late_p99_ms']:9.3f} {r['busy']:6.0%} {r['flying']:4d}/{n:<2d} "
+              f"{r['late_p99_ms']:9.3f} {r['cpu_us']:17.0f} {r['flying']:4d}/{n:<2d} "
               f"{'yes' if r['ok'] else 'no':>10s}")
+        costs.append(r["cpu_us"])
         if r["ok"]:
             best = n
-        elif r["busy"] > 0.8:  # the loop is out of time: more vehicles cannot fit
+        elif r["period_p50_ms"] > 2.0:  # the loop is out of time: more vehicles cannot fit
             break
     print(f"target: 32 vehicles at 100 Hz with p99 jitter ≤ 2 ms -> "
-          f"{'met' if best >= 32 else 'NOT met'} (largest passing: {best})")
+          f"{'met' if best >= 32 else 'NOT met'} (largest passing: {best}); at the median "
+          f"measured {np.median(costs):.0f} µs per vehicle-cycle one free core fits "
+          f"{int(0.8 * 10_000 / np.median(costs))} vehicles at 100 Hz within 80 % load")
 
 
 if __name__ == "__main__":

@@ -201,6 +201,8 @@ class Link(Protocol):
     url: str
     params: dict[str, float]
 
+    def poll(self, timeout: float = 0.0) -> int: ...
+
     def state(self) -> LinkState: ...
 
     def events(self) -> list[LinkEvent]: ...
@@ -573,24 +575,27 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
     period = 1.0 / (rate_hz if rate_hz is not None else agents[0].config.rate_hz)
     t_next = clock.now()
     t_end = t_next + timeout_s
-    while not all(a.done for a in agents):
-        if clock.now() >= t_end:
-            for a in agents:
-                if not a.done:
+    try:
+        while not all(a.done for a in agents):
+            if clock.now() >= t_end:
+                for a in agents:
                     a.abort(f"agent timeout after {timeout_s:g} s")
-            break
+                break
+            for a in agents:
+                a.link.poll()  # finished agents' links too: heartbeats, HOLD resends
+                a.step(t_next)
+            t_next += period
+            now = clock.now()
+            if t_next < now:
+                t_next = now
+            clock.sleep_until(t_next)
+    except KeyboardInterrupt:
         for a in agents:
-            poll = getattr(a.link, "poll", None)
-            if poll is not None:
-                poll()
-            a.step(t_next)
-        t_next += period
-        now = clock.now()
-        if t_next < now:
-            t_next = now
-        clock.sleep_until(t_next)
-    for a in agents:
-        a.close()
+            a.abort("interrupted")  # those in the air are asked to HOLD
+        raise
+    finally:
+        for a in agents:
+            a.close()
     return [a.report() for a in agents]
 
 

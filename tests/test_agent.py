@@ -41,8 +41,8 @@ def _line() -> Bernstein:
 
 
 def _agent(peer: FakeVehicle, tmp_path=None, *, background: bool = True,
-           config: AgentConfig = FAST, **link_kw) -> VehicleAgent:
-    clock = MonotonicClock()
+           config: AgentConfig = FAST, clock=None, **link_kw) -> VehicleAgent:
+    clock = clock if clock is not None else MonotonicClock()
     link = VehicleLink(f"udpout://127.0.0.1:{peer.port}", clock=clock,
                        mission_origin=MISSION_ORIGIN, ack_timeout_s=0.1, **link_kw)
     link.connect(3.0, background=background)
@@ -145,6 +145,35 @@ def _fly_to_end(agent: VehicleAgent, timeout: float = 3.0) -> None:
     while not agent.done and time.monotonic() < deadline:
         agent.step()
         agent.clock.sleep_until(agent.next_cycle_t)
+
+
+class _InterruptingClock(MonotonicClock):
+    """Real time, but the n-th sleep raises KeyboardInterrupt (a Ctrl-C mid-flight)."""
+
+    def __init__(self, n: int) -> None:
+        super().__init__()
+        self.n = n
+
+    def sleep_until(self, t: float) -> None:
+        self.n -= 1
+        if self.n == 0:
+            raise KeyboardInterrupt
+        super().sleep_until(t)
+
+
+def test_ctrl_c_in_flight_hands_the_vehicle_to_hold():
+    with FakeVehicle() as peer:
+        clock = _InterruptingClock(10**9)
+        agent = _agent(peer, clock=clock)
+        _fly_to(agent, Phase.TRANSIT)
+        clock.n = 10  # Ctrl-C 0.2 s later
+        with pytest.raises(KeyboardInterrupt):
+            agent.run()
+        assert agent.phase is Phase.ABORTED and agent.reason == "interrupted"
+        assert time.sleep(0.2) is None and any(
+            (m.param2, m.param3) == (4.0, 3.0) for m in _commands(
+                peer, mavlink.MAV_CMD_DO_SET_MODE))
+        agent.link.close()
 
 
 def test_one_thread_serves_several_agents(tmp_path):
