@@ -3,7 +3,9 @@
 Runs 1, 8, 32 and 100 vehicles at 250 Hz physics with full PX4 telemetry on both links
 (offboard/API + GCS, default rates) and ``speed_factor`` unbounded, all vehicles armed and
 holding a hover after an AUTO.TAKEOFF, and prints a table: median over repeats of the
-real-time factor (sim seconds per wall second), CPU milliseconds per vehicle per sim second,
+real-time factor (sim seconds per wall second), CPU milliseconds per vehicle per sim second
+and the real-time factor that CPU time allows on one free core (``RTF/CPU``: sim seconds per
+CPU second; on a shared machine the wall figure is lower),
 the same with the API link only (no GCS link), and the ratio against a physics-only baseline
 (``QuadrotorSim.step`` alone, same process).
 Targets (issue 4): 8 vehicles ≥ 20× real time, 32 vehicles ≥ 1× on one core.
@@ -81,7 +83,8 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     rng = random.Random(0)
     header = (f"{'vehicles':>8} | {'RTF full':>9} | {'target':>6} | {'CPU ms/veh/s':>12} | "
-              f"{'RTF API-only':>12} | {'RTF physics':>11} | {'full/physics':>12}")
+              f"{'RTF/CPU':>8} | {'RTF API-only':>12} | {'RTF physics':>11} | "
+              f"{'full/physics':>12}")
     print(header)
     print("-" * len(header))
     for n in args.vehicles:
@@ -93,8 +96,9 @@ def main(argv=None) -> None:
                                 for _ in range(args.repeats))
         phys = statistics.median(measure_physics(n, seconds) for _ in range(args.repeats))
         target = f"{TARGETS[n]:.0f}x" if n in TARGETS else "-"
-        print(f"{n:>8} | {rtf:>8.1f}x | {target:>6} | {cpu:>12.1f} | {api:>11.1f}x | "
-              f"{phys:>10.1f}x | {rtf / phys:>12.3f}", flush=True)
+        print(f"{n:>8} | {rtf:>8.1f}x | {target:>6} | {cpu:>12.1f} | "
+              f"{1e3 / (cpu * n):>7.1f}x | {api:>11.1f}x | {phys:>10.1f}x | "
+              f"{rtf / phys:>12.3f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -3,7 +3,8 @@
 ``PortPlan`` holds PX4's SITL port conventions (``ROMFS/px4fmu_common/init.d-posix/
 px4-rc.mavlink``): instance i binds its offboard/API link to 14580 + i and sends to
 14540 + i (14549 for i > 9), and its GCS link binds 18570 + i and sends to 14550; every
-socket is on 127.0.0.1. Bases are configurable so tests can use ephemeral ports.
+socket is on 127.0.0.1. Bases are configurable (``PortPlan.random_free`` for tests; a bind
+base of 0 binds ephemeral ports).
 
 ``MavLink`` is one such UDP link (pymavlink ``MAVLink`` codec, peer = whoever sent last, as
 PX4 does, optional MAVLink 2 signing). Messages queued during a tick are packed into as few
@@ -35,7 +36,6 @@ from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
 from sitl_mock.autopilot import (
-    MAV_PARAM_TYPE_INT32,
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
     MAV_RESULT_UNSUPPORTED,
@@ -629,9 +629,8 @@ class VehicleEndpoint:
             store.index(name)
         except ValueError:
             return
-        stype = store.type_of(name)
-        value = param_from_wire(msg.param_value, stype) if msg.param_type == MAV_PARAM_TYPE_INT32 \
-            or stype == MAV_PARAM_TYPE_INT32 else float(msg.param_value)
+        # PX4 reads the 4 raw bytes as the parameter's own type, whatever param_type says.
+        value = param_from_wire(msg.param_value, store.type_of(name))
         try:
             stored = self.commander.set_param(name, value)
         except ValueError as exc:
