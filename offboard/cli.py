@@ -78,7 +78,8 @@ def _flight_config(args, live: bool):
     from offboard.groundstation import FlyConfig
 
     return FlyConfig(agent=AgentConfig(rate_hz=args.rate, hold_s=args.hold),
-                     gamma_drop=args.gamma_loss, live=live)
+                     gamma_drop=args.gamma_loss, live=live,
+                     connect_timeout_s=getattr(args, "connect_timeout", 10.0))
 
 
 def _print_summary(summary: dict) -> None:
@@ -272,6 +273,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mission clock (and --sim mock) speed vs real time (1)")
     p.add_argument("--tlog-port", type=int, default=None,
                    help="record the vehicles' GCS stream arriving on this UDP port as .tlog")
+    p.add_argument("--connect-timeout", type=_positive, default=10.0,
+                   help="seconds each vehicle has to answer (10)")
     p.add_argument("--no-live", action="store_true", help="no live table")
     _add_flight_options(p)
     p.set_defaults(func=cmd_fly)

@@ -1,0 +1,129 @@
+"""The `coopmav` command line: subcommands, scenario missions, clear errors before arming,
+and the library-API example run as a user runs it."""
+
+from __future__ import annotations
+
+import json
+import socket
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from offboard.cli import main
+from offboard.report import load_vehicle
+
+ROOT = Path(__file__).resolve().parents[1]
+SCENARIOS = ROOT / "scenarios"
+
+
+def free_udp_port() -> int:
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    port = s.getsockname()[1]
+    s.close()
+    return port
+
+
+def test_help_lists_every_subcommand(capsys):
+    with pytest.raises(SystemExit) as exc:
+        main(["--help"])
+    assert exc.value.code == 0
+    out = capsys.readouterr().out
+    for name in ("fly", "agent", "simulate", "demo", "report", "sim"):
+        assert name in out
+
+
+def simulate(tmp_path, scenario: str, *extra: str) -> dict:
+    assert main(["simulate", str(SCENARIOS / scenario), "--out", str(tmp_path), *extra]) == 0
+    return json.loads((tmp_path / "summary.json").read_text())
+
+
+def test_ch7_line_and_semicircle_stay_abreast(tmp_path):
+    s = simulate(tmp_path, "ch7_line_semicircle.yaml", "--gamma0", "2:1.0")
+    assert s["vehicles_arrived"] == 2 and s["min_separation_m"] >= 1.0
+    v1, v2 = load_vehicle(tmp_path, 1), load_vehicle(tmp_path, 2)
+    x1, x2 = v1.cycles["p_enu"][:, 0], v2.cycles["p_enu"][:, 0]
+    t = v1.cycles["t"]
+    settled = t > t[0] + 4.0  # after γ coordination removed the initial 1 s lead
+    assert np.abs(x1 - x2)[settled].max() < 0.5  # abreast along y: the same x
+    y2 = v2.cycles["p_enu"][:, 1]
+    assert y2.max() - y2.min() > 2.0  # the semicircle really bulged 2.5 m out
+
+
+def test_ch7_phase_on_orbit_follows_the_commanded_phases(tmp_path):
+    s = simulate(tmp_path, "ch7_phase_on_orbit.yaml")
+    assert s["vehicles_arrived"] == 2 and s["min_separation_m"] >= 1.0
+    p1 = load_vehicle(tmp_path, 1).cycles["p_enu"]
+    p2 = load_vehicle(tmp_path, 2).cycles["p_enu"]
+    t = load_vehicle(tmp_path, 1).cycles["t"]
+    phase = np.degrees(np.arctan2(p2[:, 1], p2[:, 0]) - np.arctan2(p1[:, 1], p1[:, 0])) % 360
+    for t_check, want in ((5.5, 180.0), (12.5, 90.0), (19.5, 180.0), (27.0, 270.0)):
+        k = int(np.searchsorted(t, t[0] + t_check))
+        assert abs((phase[k] - want + 180.0) % 360.0 - 180.0) < 8.0, (t_check, phase[k])
+
+
+def test_road_search_lanes_are_searched_abreast(tmp_path):
+    s = simulate(tmp_path, "road_search.yaml", "--loss", "0.3")
+    assert s["vehicles_arrived"] == 3
+    assert s["min_separation_m"] >= 1.5
+    assert s["arrival_spread_s"] < 0.1
+    xs = [load_vehicle(tmp_path, v).cycles["p_enu"][:, 0] for v in (1, 2, 3)]
+    t = load_vehicle(tmp_path, 1).cycles["t"]
+    search = t > t[0] + 10.0
+    spread = np.ptp(np.array([x[search] for x in xs]), axis=0)
+    assert spread.max() < 0.5
+
+
+def test_report_rebuilds_from_logs(tmp_path, capsys):
+    simulate(tmp_path, "ch7_line_semicircle.yaml")
+    (tmp_path / "summary.json").unlink()
+    assert main(["report", str(tmp_path)]) == 0
+    assert json.loads((tmp_path / "summary.json").read_text())["vehicles"] == 2
+
+
+@pytest.mark.parametrize("content, message", [
+    ("name: x\nvehicles: [{id: 1, start: [0, 0], goal: [1, 1]}]\nbogus: 1\n", "bogus"),
+    ("name: x\nvehicles: [{id: 1, start: [0, 0]}]\n", "vehicles[0].goal"),
+    ("name: [unclosed\n", "not valid YAML"),
+])
+def test_bad_mission_file_is_a_clear_error(tmp_path, capsys, content, message):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(content)
+    assert main(["fly", str(bad), "--sim", "--out", str(tmp_path / "run")]) == 2
+    assert message in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()  # nothing started
+
+
+def test_bad_plan_file_is_a_clear_error(tmp_path, capsys):
+    bad = tmp_path / "plan.json"
+    bad.write_text('{"format": "something-else"}')
+    mission = str(SCENARIOS / "ch7_line_semicircle.yaml")
+    assert main(["fly", mission, "--plan", str(bad), "--sim"]) == 2
+    assert "format" in capsys.readouterr().err
+
+
+def test_wrong_url_and_silent_vehicle_fail_before_arming(tmp_path, capsys):
+    mission = str(SCENARIOS / "ch7_line_semicircle.yaml")
+    assert main(["fly", mission, "--connect", "bogus://x", "--connect", "bogus://y",
+                 "--out", str(tmp_path), "--no-live"]) == 2
+    assert "bogus://x" in capsys.readouterr().err
+    assert main(["fly", mission, "--connect", "udpin://127.0.0.1:1"]) == 2
+    assert "one --connect per vehicle" in capsys.readouterr().err
+    silent = [f"udpin://127.0.0.1:{free_udp_port()}" for _ in range(2)]
+    assert main(["fly", mission, "--connect", silent[0], "--connect", silent[1],
+                 "--connect-timeout", "0.3", "--out", str(tmp_path), "--no-live"]) == 2
+    err = capsys.readouterr().err
+    assert "vehicle 1" in err and "not answering" in err
+    assert not list(tmp_path.glob("vehicle_*.jsonl"))  # no agent ever ran
+
+
+def test_library_example_runs(tmp_path):
+    proc = subprocess.run([sys.executable, str(ROOT / "examples" / "mission_api.py"),
+                           "--out", str(tmp_path)], cwd=ROOT, capture_output=True, text=True,
+                          timeout=120)
+    assert proc.returncode == 0, proc.stderr
+    s = json.loads((tmp_path / "simulate" / "summary.json").read_text())
+    assert s["vehicles_arrived"] == 2 and s["min_separation_m"] >= 1.5
