@@ -10,7 +10,7 @@ One `VehicleAgent` drives one `VehicleLink` through phases::
 - OFFBOARD / ARMING: DO_SET_MODE(1, 6, 0), then arm, both awaited without blocking the
   setpoint stream (PX4 refuses OFFBOARD/arming without it: px4-facts).
 - TRANSIT: quintic Bernstein segments from where the vehicle is (at rest) to the plan's
-  start — from the ground a vertical climb first — matching the plan's position,
+  start — from the ground optionally a vertical climb first — matching the plan's position,
   velocity and acceleration there; each duration is the smallest that keeps speed and
   acceleration under the limits by the convex-hull property (P2) of its derivative
   curves; tracked by the same law with γ = t.
@@ -126,6 +126,9 @@ class AgentConfig:
     Bernstein derivative control points, P2); transit_min_s: shortest transit.
     hold_s: hover at the plan's end before landing. land_timeout_s: landing must finish.
     telemetry_timeout_s: position/attitude older than this aborts (stops setpoints).
+    climb_first: from the ground, climb vertically to the plan start's altitude before
+    moving sideways (`staging_segments`); off, one `transit_segment` — what a ground
+    station that certifies the staging transits beforehand assumes.
     """
 
     rate_hz: float = 50.0
@@ -137,6 +140,7 @@ class AgentConfig:
     hold_s: float = 2.0
     land_timeout_s: float = 60.0
     telemetry_timeout_s: float = 0.5
+    climb_first: bool = False
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
@@ -506,7 +510,8 @@ class VehicleAgent:
         start = self.target.at(self.target.t_start + 1e-9)
         self._transit = VirtualTarget(staging_segments(
             self._hover_p, start, t, self.config, start_t=self.start_t,
-            climb_first=state.landed_state is not LandedState.IN_AIR))
+            climb_first=(self.config.climb_first
+                         and state.landed_state is not LandedState.IN_AIR)))
         self._enter(Phase.TRANSIT, t)
 
     def _target(self, t: float, state: LinkState) -> TargetState:

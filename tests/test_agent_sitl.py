@@ -69,7 +69,7 @@ def test_flies_a_bernstein_figure_from_takeoff_to_landing_at_1x(tmp_path):
         curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=14.0, climb=1.0)
         log = CycleLog(tmp_path / "cycles.jsonl")
         agent = VehicleAgent(link, curve, clock, log=log,
-                             config=AgentConfig(rate_hz=50.0, hold_s=1.0))
+                             config=AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True))
         report = agent.run(timeout_s=60.0)
         assert report.phase is Phase.DONE, report.reason
         st = link.state()
