@@ -411,6 +411,7 @@ class Commander:
         self._yaw = 0.0
         self._consumed_mah = 0.0
         self._current_a = 0.0
+        self._last_position: tuple | None = None
         table.hover_thrust_norm[instance] = self.params["MPC_THR_HOVER"]
 
     # ------------------------------------------------------------ status words
@@ -455,6 +456,10 @@ class Commander:
         if self.main_mode == MainMode.AUTO:
             return f"AUTO.{self.sub_mode.name}"
         return self.main_mode.name
+
+    @property
+    def has_status_texts(self) -> bool:
+        return bool(self._texts)
 
     def pop_status_texts(self) -> list[StatusText]:
         texts, self._texts = self._texts, []
@@ -724,6 +729,10 @@ class Commander:
 
     def _position(self, p, v, yaw: float) -> None:
         tab, i = self._table, self.instance
+        key = (tuple(p), tuple(v), yaw)
+        if tab.kind[i] == SetpointKind.POSITION and key == self._last_position:
+            return   # unchanged (hold): skip the row writes
+        self._last_position = key
         tab.kind[i] = SetpointKind.POSITION
         tab.p_ned[i] = p
         tab.v_ned[i] = v

@@ -293,6 +293,7 @@ class QuadrotorSim:
         self._M[i] = self._system_matrix(p)
         same = all(q == self._params[0] for q in self._params)
         self._M_shared = self._M[0] if same else None
+        self._c_base = None   # constant inputs (gravity, wind drag), rebuilt on next step
         self._linear_thrust = not self._thr_fac.any()
 
     def _resize_history(self) -> None:
@@ -415,6 +416,8 @@ class QuadrotorSim:
             omega_sp, thrust_sp = omega_cmd, thrust_cmd
             x0[:, 15:18] = omega_sp
             x0[:, 18] = thrust_sp
+        elif self._cmd_hist.shape[0] == 1:   # no input delay anywhere
+            omega_sp, thrust_sp = omega_cmd, thrust_cmd
         else:
             hist = self._cmd_hist
             self._hist_head = (self._hist_head + 1) % hist.shape[0]
@@ -426,10 +429,11 @@ class QuadrotorSim:
             decay = np.exp(-h / self._gust_tau)[:, None]
             kick = (self._gust_std * np.sqrt(1.0 - decay[:, 0] ** 2))[:, None]
             self.gust_ned = decay * self.gust_ned + kick * self._rng.standard_normal((self.n, 3))
-        wind = self._wind + self.gust_ned
-        c = np.zeros((self.n, 19))
-        c[:, 3:6] = self._drag_per_kg[:, None] * wind
-        c[:, 5] += G_MPS2
+        if self._has_gusts or self._c_base is None:
+            self._c_base = np.zeros((self.n, 19))
+            self._c_base[:, 3:6] = self._drag_per_kg[:, None] * (self._wind + self.gust_ned)
+            self._c_base[:, 5] += G_MPS2
+        c = self._c_base.copy()
         if not self.ideal_inner_loop:
             c[:, 15:18] = omega_sp / self._tau_w[:, None]
             c[:, 18] = thrust_sp / self._tau_t

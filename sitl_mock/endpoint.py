@@ -335,6 +335,11 @@ class MavLink:
             self._out = bytearray()
         self._out += buf
 
+    @property
+    def pending(self) -> bool:
+        """True if something is queued for ``flush``."""
+        return bool(self._out or self._chunks)
+
     def flush(self) -> None:
         """Send everything queued to the current peer."""
         if self._out:
@@ -662,19 +667,23 @@ class VehicleEndpoint:
     def emit(self, t_s: float, get_frame: Callable[[], TelemetryFrame]) -> None:
         """Queue pending STATUSTEXTs and every stream due at ``t_s`` (building the frame
         only if something is due), then flush all links."""
-        for text in self.commander.pop_status_texts():
-            self._status_text(text.severity, text.text)
+        if self.commander.has_status_texts:
+            for text in self.commander.pop_status_texts():
+                self._status_text(text.severity, text.text)
+        t_due = t_s + 1e-9
         for link in self.links:
-            if t_s + 1e-9 >= link.next_any:
+            if t_due >= link.next_any:
                 self._use_frame(get_frame())
                 due = link.next_due
+                builders = self._builders
                 for name, t_next in due.items():
-                    if t_s + 1e-9 >= t_next:
-                        link.queue_fields(*self._builders[name]())
+                    if t_due >= t_next:
+                        link.queue_fields(*builders[name]())
                         interval = link.intervals_s[name]
                         due[name] = max(t_next + interval, t_s - interval)
                 link.next_any = min(due.values(), default=math.inf)
-            link.flush()
+            if link.pending:
+                link.flush()
 
     def _use_frame(self, frame: TelemetryFrame) -> None:
         if frame is not self._frame:
