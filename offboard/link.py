@@ -476,6 +476,9 @@ class VehicleLink:
         self._wait(lambda: self._identified, deadline,
                    f"no autopilot heartbeat within {timeout:g} s")
         self._event("connected", f"sysid {self._tm.sysid} autopilot {self._tm.autopilot}")
+        if self._tm.autopilot != mavlink.MAV_AUTOPILOT_PX4:
+            self._event("warning", f"autopilot {self._tm.autopilot} is not PX4 (12): modes "
+                                   "are sent as PX4 custom modes")
         interval_us = 1e6 / self.telemetry_hz
         requests = [
             self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL,
