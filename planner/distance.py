@@ -42,6 +42,7 @@ from planner.extrema import (
     norm_sq_coefficients,
     norm_sq_rounding,
     norm_threshold,
+    time_at,
     uniform_split,
 )
 from planner.gjk import gjk_distance
@@ -152,7 +153,7 @@ def _check_same_dim(a: Bernstein, other_dim: int, name: str) -> None:
 
 
 def _time(curve: Bernstein, tau: float) -> float:
-    return curve.t0 + float(tau) * curve.duration
+    return float(time_at(curve.t0, curve.tf, tau))
 
 
 def _point_at(curve: Bernstein, tau: float) -> tuple[float, np.ndarray]:
@@ -484,7 +485,7 @@ def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
     for out, vals in (
         (lower, np.minimum(np.sqrt(np.maximum(res.lower - rounding, 0.0)), attained)),
         (upper, attained),
-        (times, ref.t0 + res.tau * ref.duration),
+        (times, time_at(ref.t0, ref.tf, res.tau)),
     ):
         out[i, j] = vals
         out[j, i] = vals

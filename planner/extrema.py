@@ -68,6 +68,11 @@ class BatchMinimum:
     hit: np.ndarray
 
 
+def time_at(t0: float, tf: float, tau):
+    """Time in [t0, tf] (s) of normalised time(s) tau in [0, 1], clamped against rounding."""
+    return np.clip(t0 + np.asarray(tau, dtype=float) * (tf - t0), t0, tf)
+
+
 def check_tol(tol: float, name: str = "tol") -> float:
     """A positive finite tolerance as float, else ValueError naming it."""
     try:
@@ -258,7 +263,7 @@ def _scalar_minimum(poly: Bernstein, tol: float, sign: float) -> Extremum:
     coef = sign * poly.cpts[None, :, :]
     res = minimize_coefficients(coef, _plain_threshold(tol))
     value, lower = float(res.value[0]), float(res.lower[0])
-    t = poly.t0 + float(res.tau[0]) * poly.duration
+    t = float(time_at(poly.t0, poly.tf, res.tau[0]))
     if sign > 0:
         return Extremum(value=value, t=t, lower=lower, upper=value)
     return Extremum(value=-value, t=t, lower=-value, upper=-lower)
@@ -339,7 +344,7 @@ def min_norm_search(cpts: np.ndarray, tol: float, radius: float = 0.0) -> tuple[
 
 
 def _norm_at(curve: Bernstein, tau: float) -> tuple[float, float]:
-    t = curve.t0 + tau * curve.duration
+    t = float(time_at(curve.t0, curve.tf, tau))
     return t, float(np.sqrt(np.square(ops.evaluate(curve.cpts, np.array([tau]))).sum()))
 
 

@@ -18,7 +18,13 @@ from dataclasses import dataclass
 import numpy as np
 
 from planner.bernstein import Bernstein
-from planner.extrema import Extremum, check_scalar, check_tol, minimize_coefficients
+from planner.extrema import (
+    Extremum,
+    check_scalar,
+    check_tol,
+    minimize_coefficients,
+    time_at,
+)
 
 #: Relative size below which the denominator counts as vanishing.
 DEN_RELATIVE_FLOOR = 1e-12
@@ -95,7 +101,7 @@ class Rational:
         # certified positivity of sign * den: every box clears the floor, or a sample is below
         res = minimize_coefficients((sign * q)[None, None], lambda best: floor, stop_below=floor)
         if res.hit[0] or not float(res.lower[0]) > 0.0:
-            t = self.t0 + float(res.tau[0]) * (self.tf - self.t0)
+            t = float(time_at(self.t0, self.tf, res.tau[0]))
             raise ValueError(
                 f"den must not vanish on [{self.t0}, {self.tf}]: "
                 f"|den| falls to {float(res.value[0]):g} near t={t:g}"
@@ -112,7 +118,7 @@ class Rational:
             point_value=_ratio_value,
         )
         value, lower = float(res.value[0]), float(res.lower[0])
-        t = self.t0 + float(res.tau[0]) * (self.tf - self.t0)
+        t = float(time_at(self.t0, self.tf, res.tau[0]))
         if sign > 0:
             return Extremum(value=value, t=t, lower=lower, upper=value)
         return Extremum(value=-value, t=t, lower=-value, upper=-lower)

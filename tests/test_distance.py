@@ -111,7 +111,7 @@ def test_temporal_bracket_on_the_common_interval(a, b, tol, shift):
     assert res.t_a == res.t_b and t0 <= res.t_a <= tf
 
 
-@settings(max_examples=12)
+@settings(max_examples=25)
 @given(curves(dims=(2, 3), max_degree=10), curves(dims=(2, 3), max_degree=10), TOLS)
 def test_spatial_bracket(a, b, tol):
     b = Bernstein(np.resize(b.cpts, (a.dim, b.degree + 1)), b.t0, b.tf)
@@ -137,7 +137,7 @@ def test_sphere_distance_is_centre_distance_minus_radius(c, radius, seed):
         assert np.linalg.norm(res.point_b - center) == pytest.approx(radius, abs=1e-9)
 
 
-@settings(max_examples=8)
+@settings(max_examples=12)
 @given(curves(dims=(2, 3), max_degree=8), st.integers(0, 2**32 - 1))
 def test_polytope_distance_against_dense_gjk(c, seed):
     rng = np.random.default_rng(seed)

@@ -92,6 +92,16 @@ def test_touching_cubes_and_containment():
     assert apart.lower_bound == pytest.approx(1.5, abs=1e-12)
 
 
+def test_point_inside_and_outside_a_tetrahedron():
+    tet = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]])
+    inside = gjk_distance(tet, [[0.2, 0.2, 0.2]])
+    assert inside.intersecting
+    check_witness(inside, tet, np.array([[0.2, 0.2, 0.2]]))
+    outside = gjk_distance(tet, [[1.0, 1.0, 1.0]])  # nearest face x + y + z = 1
+    assert outside.distance == pytest.approx(2.0 / np.sqrt(3.0), abs=1e-12)
+    np.testing.assert_allclose(outside.point_a, [1 / 3, 1 / 3, 1 / 3], atol=1e-12)
+
+
 def test_segments_parallel_skew_and_collinear():
     seg = np.array([[0.0, 0.0, 0.0], [1.0, 0.0, 0.0]])
     parallel = seg + [0.3, 2.0, 0.0]
