@@ -74,10 +74,9 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
 
 
 def _flight_config(args, live: bool):
-    from offboard.agent import AgentConfig
-    from offboard.groundstation import FlyConfig
+    from offboard.groundstation import FlyConfig, default_agent_config
 
-    return FlyConfig(agent=AgentConfig(rate_hz=args.rate, hold_s=args.hold),
+    return FlyConfig(agent=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                      gamma_drop=args.gamma_loss, live=live,
                      connect_timeout_s=getattr(args, "connect_timeout", 10.0))
 
@@ -142,12 +141,14 @@ def cmd_demo(args) -> int:
 def cmd_agent(args) -> int:
     from coordination.law import CoordinationLaw
     from coordination.transport import GammaTransport
-    from offboard.agent import AgentConfig, CycleLog, VehicleAgent
+    from offboard.agent import CycleLog, VehicleAgent
     from offboard.coordinator import ConsensusCoordinator, VehicleCapability, gamma_limits_for_plan
     from offboard.groundstation import (
         AIRFRAME_PARAMS,
         EpochClock,
+        agent_segments,
         controller_for,
+        default_agent_config,
         load_flight_plan,
         mission_origin,
     )
@@ -176,9 +177,9 @@ def cmd_agent(args) -> int:
             raise ValueError(f"agent: vehicle {args.vehicle} ({args.connect}) not answering: "
                              f"{exc}") from exc
         transport.open()
-        agent = VehicleAgent(link, plan.curves[k], clock, coordinator=coord,
+        agent = VehicleAgent(link, agent_segments(plan.curves[k]), clock, coordinator=coord,
                              controller=controller_for(link.params),
-                             config=AgentConfig(rate_hz=args.rate, hold_s=args.hold),
+                             config=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                              log=CycleLog(out / f"vehicle_{args.vehicle}.jsonl"),
                              start_t=args.start_at)
         try:

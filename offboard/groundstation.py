@@ -81,6 +81,14 @@ class EpochClock(ScaledClock):
         self._origin -= unix_time() - epoch_unix  # ScaledClock counts from _origin
 
 
+def default_agent_config(**overrides) -> AgentConfig:
+    """Agent settings of the ground station: `AgentConfig` with faster transits. The agent
+    checks transit bounds on the Bernstein hull of the derivatives (P2), which for a
+    rest-to-rest quintic over-estimates the peak speed 5/1.875 = 2.7 times and the peak
+    acceleration ≈ 1.7 times, so hull bounds 5 m/s, 3 m/s² fly at ≤ 1.9 m/s, 1.8 m/s²."""
+    return AgentConfig(**{"transit_speed_mps": 5.0, "transit_accel_mps2": 3.0, **overrides})
+
+
 class PreflightError(ValueError):
     """A vehicle or the staging is not fit to fly; the message names the vehicle and URL."""
 
@@ -97,7 +105,7 @@ class FlyConfig:
     vehicles' GCS stream to record as telemetry.tlog (None: no tlog). live: rich table.
     """
 
-    agent: AgentConfig = field(default_factory=AgentConfig)
+    agent: AgentConfig = field(default_factory=default_agent_config)
     gains: CoordinationGains = FLIGHT_GAINS
     capability: VehicleCapability = field(default_factory=VehicleCapability)
     gamma_timeout_s: float = 0.5
@@ -177,13 +185,34 @@ def mission_origin(plan: Plan) -> GeodeticPoint:
     return GeodeticPoint(o.lat_deg, o.lon_deg, o.alt_m)
 
 
+#: Hover (s of virtual time) put before a plan that leaves rest with non-zero acceleration.
+LEAD_S = 1.0
+
+
+def agent_segments(curve: Bernstein) -> list[Bernstein]:
+    """What the agent tracks for one plan curve: the curve itself, preceded by a LEAD_S
+    hover at its start when the curve leaves rest with non-zero acceleration.
+
+    The agent's transit ends on the target's start state (p, ṗ, p̈); arriving at rest with
+    p̈ = a ≠ 0 forces the quintic to approach from the side of a, an excursion of a T²/20
+    (metres: 18 m for a = 4 m/s² over a 9.5 s climb). Ending the transit on a hover
+    instead leaves only a step of a in p̈_d at the plan's start, which the VT law absorbs.
+    """
+    d = VirtualTarget([curve]).at(curve.t0)
+    if np.linalg.norm(d.v_enu) > 1e-9 or np.linalg.norm(d.a_enu) < 1e-9:
+        return [curve]
+    p = curve.start
+    return [Bernstein(np.column_stack([p, p]), curve.t0 - LEAD_S, curve.t0), curve]
+
+
 def staging_transits(plan: Plan, p0_enu: np.ndarray, t0: float, t_start: float,
                      config: AgentConfig) -> list[Bernstein]:
     """The transit each agent will fly (`transit_segment`), from p0_enu (n, 3) at t0 to
-    its plan start, all stretched to end at t_start when that is later."""
+    the start of its `agent_segments`, all stretched to end at t_start when that is later."""
     out = []
     for i, c in enumerate(plan.curves):
-        start = VirtualTarget([c]).at(c.t0 + 1e-9)
+        target = VirtualTarget(agent_segments(c))
+        start = target.at(target.t_start + 1e-9)
         seg = transit_segment(p0_enu[i], start, t0, config)
         if t_start > seg.tf:
             seg = transit_segment(p0_enu[i], start, t0,
@@ -303,7 +332,7 @@ class GroundStation:
                                          schedule=cfg.schedules.get(vid))
             self.coordinators.append(coord)
             self.agents.append(VehicleAgent(
-                link, self.plan.curves[k], self.clock, coordinator=coord,
+                link, agent_segments(self.plan.curves[k]), self.clock, coordinator=coord,
                 controller=controller_for(link.params), config=cfg.agent,
                 log=CycleLog(self.out_dir / f"vehicle_{vid}.jsonl"), start_t=self.start_t))
 

@@ -245,6 +245,10 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
     t_change = tl.t[1:][changed][-1] if changed.any() else -math.inf
     ok = (spread < CONVERGED_TOL) & (rate < CONVERGED_TOL) & (tl.t >= t_change)
     t_conv = float(tl.t[np.argmax(ok)]) if ok.any() else math.nan
+    starts = [s.phase_time("track") for s in series]
+    t_ref = min((t for t in starts if not math.isnan(t)), default=float(tl.t[0]))
+    coordinating = np.sum(~np.isnan(tl.gamma), axis=1) >= 2
+    mu_window = coordinating & (tl.t >= t_ref + 1.0) & ~np.isnan(tl.mu_hat)
     after = tl.t >= t_conv if ok.any() else np.zeros(tl.t.size, bool)
     max_coord = float(np.nanmax(spread[after])) if np.any(after & ~np.isnan(spread)) else None
     sep = _pairwise_min(tl.p_enu)
@@ -265,7 +269,8 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
         "vehicles_arrived": len(arrived),
         "arrival_times_s": {str(k): num(v) for k, v in arrivals.items()},
         "arrival_spread_s": num(max(arrived) - min(arrived)) if arrived else None,
-        "coordination_time_s": num(t_conv - tl.t[0]) if ok.any() else None,
+        "track_start_s": num(t_ref),
+        "coordination_time_s": num(t_conv - t_ref) if ok.any() else None,
         "max_coordination_error": num(max_coord),
         "min_separation_m": num(float(np.nanmin(sep))) if np.any(~np.isnan(sep)) else None,
         "separation_required_m": info.separation_m,
@@ -275,7 +280,7 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
         "gamma_packets_sent": sent,
         "gamma_packets_lost": lost,
         "gamma_loss_fraction": num(lost / sent) if sent else None,
-        "min_mu_hat": num(float(np.nanmin(tl.mu_hat))) if np.any(~np.isnan(tl.mu_hat)) else None,
+        "min_mu_hat": num(float(tl.mu_hat[mu_window].min())) if mu_window.any() else None,
         "outcomes": {str(s.vehicle_id): {
             "phase": info.outcomes.get(s.vehicle_id, {}).get("phase", "unknown"),
             "reason": info.outcomes.get(s.vehicle_id, {}).get("reason", s.stop_reason())}
@@ -379,7 +384,7 @@ def build_report(run_dir: str | Path) -> dict:
     rows = [
         ("vehicles arrived", f"{s['vehicles_arrived']} / {s['vehicles']}"),
         ("arrival-time spread", _fmt(s["arrival_spread_s"], " s")),
-        ("coordination reached after", _fmt(s["coordination_time_s"], " s")),
+        ("coordination reached (after tracking began)", _fmt(s["coordination_time_s"], " s")),
         ("max coordination error after convergence (max |ξ_i − ξ_j|)",
          _fmt(s["max_coordination_error"], " s")),
         ("min separation", f"{_fmt(s['min_separation_m'], ' m')} (E = {info.separation_m:g} m)"),
@@ -387,14 +392,14 @@ def build_report(run_dir: str | Path) -> dict:
         ("loop rate (median)", _fmt(s["loop_rate_hz"], " Hz")),
         ("loop jitter p99", _fmt(s["loop_jitter_p99_s"], " s")),
         ("γ packets sent / lost", f"{s['gamma_packets_sent']} / {s['gamma_packets_lost']}"),
-        ("min μ̂", _fmt(s["min_mu_hat"])),
+        ("min μ̂ (while coordinating, T = 1 s)", _fmt(s["min_mu_hat"])),
     ]
     lines = [f"# coopmav {info.kind} report: {info.mission}", "",
              "| figure | value |", "| --- | --- |"]
     lines += [f"| {a} | {b} |" for a, b in rows]
-    lines += ["", "## Vehicles", "", "| id | arrival (s) | outcome | reason |",
+    lines += ["", "## Vehicles", "", "| id | arrival (s after tracking began) | outcome | reason |",
               "| --- | --- | --- | --- |"]
-    t0 = tl.t[0]
+    t0 = s["track_start_s"]
     for vid in info.vehicle_ids:
         arr = s["arrival_times_s"][str(vid)]
         o = s["outcomes"][str(vid)]
