@@ -457,7 +457,8 @@ def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bern
                 f"expected [{curves[0].t0}, {curves[0].tf}] like curves[0]"
             )
     n = max(c.degree for c in curves)
-    stacked = np.stack([c.elevate(n - c.degree).cpts for c in curves])
+    stacked = np.stack([c.cpts if c.degree == n else c.elevate(n - c.degree).cpts
+                        for c in curves])
     i, j = np.triu_indices(len(curves), 1)
     return i, j, stacked[i] - stacked[j], curves[0]
 
