@@ -567,14 +567,17 @@ class VehicleLink:
             if self._conn is None:
                 return 0
             while True:
+                # The port's own recv (it keeps udpin's reply address) + the dialect's
+                # parser, without mavutil's per-message bookkeeping we do not use.
                 try:
-                    msg = conn.recv_msg()
+                    data = conn.recv()
                 except OSError:
                     break
-                if msg is None:
+                if not data:
                     break
-                n += 1
-                self._handle(msg)
+                for msg in conn.mav.parse_buffer(data) or ():
+                    n += 1
+                    self._handle(msg)
             self._housekeeping()
         return n
 
