@@ -195,7 +195,7 @@ def read_cycle_log(path: str | Path) -> tuple[dict[str, np.ndarray], list[dict]]
 
 
 def _vec(x: np.ndarray) -> list[float]:
-    return [float(v) for v in x]
+    return np.asarray(x, dtype=float).tolist()
 
 
 # ------------------------------------------------------------------------------ link port
