@@ -65,7 +65,7 @@ def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
     return arr
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: identity equality
 class Sphere:
     """Ball obstacle (a disc in 2-D): center (d,) in metres, radius >= 0 in metres."""
 
@@ -84,7 +84,7 @@ class Sphere:
         return self.center.size
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: identity equality
 class Polytope:
     """Convex polytope obstacle given by its vertices (m, d), d in {2, 3}, metres.
 
@@ -109,7 +109,7 @@ class Polytope:
         return self.vertices.shape[1]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: identity equality
 class MinDistance:
     """Certified minimum distance between a curve and another set.
 
@@ -128,7 +128,7 @@ class MinDistance:
     point_b: np.ndarray = field(repr=False)
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: identity equality
 class PairwiseDistance:
     """All-pairs temporal separation of n curves: arrays of shape (n, n), symmetric.
 

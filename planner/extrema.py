@@ -9,9 +9,15 @@ cannot beat the best sample by more than the tolerance, which leaves a certified
 [lower, upper] of width <= tol around the true minimum.
 
 The engine `minimize_coefficients` works on normalised time tau in [0, 1], on many
-problems of the same degree at once (one frontier of boxes, split together by the
-precomputed midpoint matrices of `bernstein_ops.split_matrices`), with a pluggable box
-bound so `planner.rational` and `planner.distance` reuse it.
+problems of the same degree at once (one frontier of boxes, each split into K pieces by
+one product with a precomputed K-way split matrix built from `bernstein_ops.split`),
+with a pluggable box bound so `planner.rational` and `planner.distance` reuse it. A
+single problem takes a scalar-bookkeeping path with the same algorithm. Boxes are stored
+coefficient index first, (N+1, m, k), so hull reductions run over the leading axis.
+
+Squared norms (`min_norm`, `max_norm`, distances) carry a rounding margin
+(`norm_sq_rounding`): the brackets stay certified, and for a minimum norm within
+~sqrt(margin) of zero the bracket width is that resolution rather than tol.
 """
 
 from __future__ import annotations
@@ -53,7 +59,7 @@ class Extremum:
     upper: float
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: identity equality
 class BatchMinimum:
     """Per-problem result of `minimize_coefficients`, each field of shape (p,).
 

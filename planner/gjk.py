@@ -27,7 +27,7 @@ import numpy as np
 Vec = tuple[float, float, float]
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, eq=False)  # array fields: identity equality
 class GJKResult:
     """Distance between conv(points_a) and conv(points_b).
 
