@@ -8,6 +8,7 @@ plays the autopilot failsafe the agent must not fight.
 from __future__ import annotations
 
 import math
+import select
 import socket
 import threading
 import time
@@ -159,6 +160,83 @@ def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
         gcs.close()
     _, events = read_cycle_log(tmp_path / "c.jsonl")
     assert any(e["event"] == "stop" and "LAND" in e["detail"] for e in events)
+
+
+class _UplinkCut:
+    """UDP relay between a link and a vehicle whose uplink (link → vehicle) can be cut
+    while telemetry keeps flowing: a one-way radio fault."""
+
+    def __init__(self, vehicle_port: int) -> None:
+        self.near = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.near.bind(("127.0.0.1", 0))
+        self.far = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.far.bind(("127.0.0.1", 0))
+        self.vehicle = ("127.0.0.1", vehicle_port)
+        self.port = self.near.getsockname()[1]
+        self.cut = False
+        self._client = None
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            ready, _, _ = select.select([self.near, self.far], [], [], 0.02)
+            for sock in ready:
+                data, addr = sock.recvfrom(65535)
+                if sock is self.near:
+                    self._client = addr
+                    if not self.cut:
+                        self.far.sendto(data, self.vehicle)
+                elif self._client is not None:
+                    self.near.sendto(data, self._client)
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(2.0)
+        self.near.close()
+        self.far.close()
+
+
+@pytest.mark.slow
+def test_offboard_loss_failsafe_mid_flight_is_detected_and_not_fought():
+    """The uplink dies mid-figure (telemetry still arrives): PX4's offboard-loss failsafe
+    fires after COM_OF_LOSS_T and switches mode; the agent sees it, reports and stops."""
+    fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=PortPlan.random_free(1),
+                              physics=PHYSICS, origin=DEFAULT_ORIGIN))
+    fleet.start()
+    relay = _UplinkCut(fleet.endpoints[0].api.bind_port)
+    clock = ScaledClock(1.0)
+    link = VehicleLink(f"udpout://127.0.0.1:{relay.port}", clock=clock,
+                       mission_origin=MISSION_ORIGIN, params=("MPC_THR_HOVER", "COM_OF_LOSS_T"))
+    try:
+        link.connect(5.0)
+        loss_s = link.params["COM_OF_LOSS_T"]
+        home = link.state().p_enu
+        agent = VehicleAgent(link, figure(home + [0.0, 0.0, 1.5], 1.0, 20.0, 0.0), clock,
+                             config=AgentConfig(prestream_s=0.5, transit_min_s=1.5))
+        while agent.phase is not Phase.TRACK:
+            agent.step()
+            clock.sleep_until(agent.next_cycle_t)
+            assert not agent.done, agent.reason
+        relay.cut = True
+        t_cut = clock.now()
+        while not agent.done and clock.now() - t_cut < loss_s + 4.0:
+            agent.step()
+            clock.sleep_until(agent.next_cycle_t)
+        assert agent.phase is Phase.FAILSAFE, agent.reason
+        assert "left OFFBOARD" in agent.reason  # COM_OBL_RC_ACT 0: position mode
+        # PX4 waits COM_OF_LOSS_T, then the 1 Hz heartbeat tells us.
+        assert loss_s - 0.1 < clock.now() - t_cut < loss_s + 1.5
+        texts = [e.detail for e in agent.report().events if e.kind == "statustext"]
+        assert any("Failsafe" in text for text in texts)
+        n = link.stats().tx_setpoints
+        time.sleep(0.2)
+        assert link.stats().tx_setpoints == n
+    finally:
+        link.close()
+        relay.close()
+        fleet.stop()
 
 
 def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> float:
