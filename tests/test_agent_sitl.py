@@ -1,8 +1,11 @@
 """Acceptance: VehicleAgent flies sitl_mock over real MAVLink/UDP on loopback.
 
-One mock vehicle (in-process `sitl_mock.Fleet`, random free ports) takes off, flies a 3-D
-Bernstein figure, holds, lands; and a mid-flight mode change from a second (GCS) client
-plays the autopilot failsafe the agent must not fight.
+In-process `sitl_mock.Fleet`s on random free ports, all at 1× speed:
+- one vehicle takes off, flies a 3-D Bernstein figure, holds and lands (error ≤ 0.3 m);
+- a GCS switches the vehicle to LAND mid-flight: the agent stops at once, PX4 lands it;
+- the uplink is cut mid-flight: PX4's offboard-loss failsafe fires after COM_OF_LOSS_T,
+  the agent sees the mode change, reports it and sends nothing more;
+- two vehicles spawned 10 m apart come out 10 m apart in the mission frame.
 """
 
 from __future__ import annotations
