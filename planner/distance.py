@@ -407,7 +407,8 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
     other: a point (d,), a `Sphere`, a `Polytope`, or another `Bernstein` curve; for a
     curve the comparison is temporal (same t) unless `spatial=True` (any t_a, t_b).
     Exits early: bounding boxes and hulls first, then the subdivision search stops at the
-    first sample closer than `clearance` or when every piece is certified clear.
+    first sample closer than `clearance` or when every piece is certified clear. A curve
+    that cannot be certified clear to floating-point resolution counts as colliding.
     """
     curve = _check_curve(curve, "curve")
     clearance = _check_clearance(clearance)
@@ -423,7 +424,8 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
             return False
         if gjk_distance(A.T, B.T).lower_bound >= clearance:
             return False
-        return _spatial_search(A, B, 0.0, stop_below=clearance)[4]
+        _, _, _, lower, hit = _spatial_search(A, B, 0.0, stop_below=clearance)
+        return hit or lower < clearance  # not certified clear counts as a collision
     if spatial:
         raise ValueError("spatial=True needs other to be a Bernstein curve")
     if isinstance(other, Sphere):
@@ -437,7 +439,8 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         if gjk_distance(curve.cpts.T, V).lower_bound >= clearance:
             return False
         reach = np.array([clearance])
-        return bool(_polytope_search(curve, other.vertices, lambda b: reach, reach).hit[0])
+        res = _polytope_search(curve, V, lambda b: reach, reach)
+        return bool(res.hit[0] or res.lower[0] < clearance)
     point = _frozen_vector(other, "other", curve.dim)
     return _point_collides(curve.cpts, point, clearance)
 
