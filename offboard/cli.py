@@ -99,14 +99,15 @@ def cmd_fly(args) -> int:
                               schedules=fp.schedules)
     if args.sim:
         result = fly_sim(fp.plan, args.out, speed_factor=args.speed_factor, config=cfg,
-                         free_ports=False)
+                         free_ports=False, gcs_forward=args.gcs_forward)
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
         if any(u is None for u in urls):
             raise ValueError("fly: give --connect URL once per vehicle (or url: in the "
                              "mission's vehicles), or --sim")
         if args.tlog_port:
-            cfg = dataclasses.replace(cfg, tlog_port=args.tlog_port)
+            cfg = dataclasses.replace(cfg, tlog_port=args.tlog_port,
+                                      gcs_forward=args.gcs_forward)
         from offboard.clock import ScaledClock
 
         gs = GroundStation(fp.plan, urls, args.out, config=cfg,
@@ -126,6 +127,7 @@ def cmd_fly(args) -> int:
 def cmd_demo(args) -> int:
     args.mission, args.plan, args.sim, args.connect, args.tlog_port = (
         str(DEMO_MISSION), None, True, None, None)
+    args.gcs_forward = ("127.0.0.1", 14550)
     print(f"planning {DEMO_MISSION.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
     code = cmd_fly(args)
     summary = json.loads((args.out / "summary.json").read_text())
@@ -274,6 +276,8 @@ def build_parser() -> argparse.ArgumentParser:
                    help="mission clock (and --sim mock) speed vs real time (1)")
     p.add_argument("--tlog-port", type=int, default=None,
                    help="record the vehicles' GCS stream arriving on this UDP port as .tlog")
+    p.add_argument("--gcs-forward", type=_host_port, default=("127.0.0.1", 14550),
+                   help="relay the recorded GCS stream to a GCS here (127.0.0.1:14550)")
     p.add_argument("--connect-timeout", type=_positive, default=10.0,
                    help="seconds each vehicle has to answer (10)")
     p.add_argument("--no-live", action="store_true", help="no live table")

@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import selectors
 import socket
 import struct
 import threading
@@ -102,7 +103,8 @@ class FlyConfig:
     loss of received γ packets (fault tests). connect_timeout_s: per vehicle.
     start_margin_s: added to the slowest staging estimate to fix the common start time.
     schedules: vehicle id → `OffsetSchedule` (on-line offsets). tlog_port: UDP port of the
-    vehicles' GCS stream to record as telemetry.tlog (None: no tlog). live: rich table.
+    vehicles' GCS stream to record as telemetry.tlog (None: no tlog); gcs_forward: relay
+    that stream to a GCS there (`TlogRecorder`). live: rich table.
     """
 
     agent: AgentConfig = field(default_factory=default_agent_config)
@@ -114,24 +116,37 @@ class FlyConfig:
     start_margin_s: float = 2.0
     schedules: Mapping[int, OffsetSchedule] = field(default_factory=dict)
     tlog_port: int | None = None
+    gcs_forward: tuple[str, int] | None = None
     live: bool = False
     seed: int = 0
 
 
 class TlogRecorder:
-    """Records every datagram arriving on a UDP port as a MAVLink .tlog (what
+    """Records the vehicles' GCS stream arriving on a UDP port as a MAVLink .tlog (what
     mavlogdump/MAVExplorer read: per frame a big-endian uint64 Unix time in µs, then the
-    raw MAVLink bytes). Binds in `start()`; a daemon thread drains the socket."""
+    raw MAVLink bytes), optionally relaying it to a GCS at `forward` (MAVSDK, MAVProxy,
+    QGroundControl on 14550): each vehicle gets its own relay socket, so the GCS's replies
+    go back to the vehicle they answer and are recorded too. Binds in `start()`; a daemon
+    thread does the I/O."""
 
     def __init__(self, path: str | Path, port: int, host: str = "127.0.0.1",
+                 forward: tuple[str, int] | None = None,
                  unix_time: Callable[[], float] = time.time) -> None:
         self.path = Path(path)
         self.address = (host, port)
+        self.forward = forward
         self.unix_time = unix_time
         self.frames = 0
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+
+    @property
+    def port(self) -> int:
+        """The bound port (useful with port 0)."""
+        if self._sock is None:
+            raise RuntimeError("TlogRecorder is not started")
+        return self._sock.getsockname()[1]
 
     def start(self) -> TlogRecorder:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -140,7 +155,6 @@ class TlogRecorder:
         except OSError:
             sock.close()
             raise
-        sock.settimeout(0.1)
         self._sock = sock
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._thread = threading.Thread(target=self._run, name="tlog", daemon=True)
@@ -148,16 +162,36 @@ class TlogRecorder:
         return self
 
     def _run(self) -> None:
-        with self.path.open("wb") as f:
-            while not self._stop.is_set():
-                try:
-                    data = self._sock.recv(65535)
-                except TimeoutError:
-                    continue
-                except OSError:
-                    break
-                f.write(struct.pack(">Q", int(self.unix_time() * 1e6)) + data)
-                self.frames += 1
+        sel = selectors.DefaultSelector()
+        sel.register(self._sock, selectors.EVENT_READ, None)
+        relays: dict[tuple[str, int], socket.socket] = {}
+        try:
+            with self.path.open("wb") as f:
+                while not self._stop.is_set():
+                    for key, _ in sel.select(0.1):
+                        try:
+                            data, addr = key.fileobj.recvfrom(65535)
+                        except OSError:  # e.g. ICMP unreachable from an absent GCS
+                            continue
+                        f.write(struct.pack(">Q", int(self.unix_time() * 1e6)) + data)
+                        self.frames += 1
+                        try:
+                            if key.data is not None:  # GCS reply → its vehicle
+                                self._sock.sendto(data, key.data)
+                            elif self.forward is not None:
+                                relay = relays.get(addr)
+                                if relay is None:
+                                    relay = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                                    relay.bind((self.address[0], 0))
+                                    relays[addr] = relay
+                                    sel.register(relay, selectors.EVENT_READ, addr)
+                                relay.sendto(data, self.forward)
+                        except OSError:
+                            continue
+        finally:
+            sel.close()
+            for relay in relays.values():
+                relay.close()
 
     def stop(self) -> None:
         self._stop.set()
@@ -284,7 +318,8 @@ class GroundStation:
         if self.config.tlog_port is not None:
             try:
                 self._tlog = TlogRecorder(self.out_dir / "telemetry.tlog",
-                                          self.config.tlog_port).start()
+                                          self.config.tlog_port,
+                                          forward=self.config.gcs_forward).start()
             except OSError as exc:
                 self._notes.append(f"no telemetry.tlog: GCS port {self.config.tlog_port} "
                                    f"busy ({exc})")
@@ -443,15 +478,22 @@ def controller_for(params: Mapping[str, float]) -> VTController:
         drag_n_s_per_m=max(drag, 0.0)))
 
 
+def _free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.bind(("127.0.0.1", 0))
+        return sock.getsockname()[1]
+
+
 def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
-            config: FlyConfig | None = None, physics=None, gcs_port: int | None = None,
-            free_ports: bool = True,
+            config: FlyConfig | None = None, physics=None,
+            gcs_forward: tuple[str, int] | None = None, free_ports: bool = True,
             on_start: Callable[[GroundStation, object], None] | None = None) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
-    speed_factor: mock and mission clock rate (1 = real time). gcs_port: where the mock
-    sends its GCS stream (recorded as telemetry.tlog; default 14550 when free_ports is
-    False, else a free port). free_ports: random free API ports (tests) instead of PX4's.
+    speed_factor: mock and mission clock rate (1 = real time). The mock's GCS stream goes
+    to the ground station's `TlogRecorder` (telemetry.tlog), which relays it to
+    gcs_forward when given (e.g. ("127.0.0.1", 14550) for MAVSDK/MAVProxy/QGC).
+    free_ports: random free API ports (tests) instead of PX4's 14540 + i.
     on_start(gs, fleet): called after preflight (fault injection in tests).
     """
     from sitl_mock.dynamics import QuadrotorParams
@@ -463,18 +505,14 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     n = len(plan.curves)
     o = plan.mission.origin
     spawn = tuple((float(c.start[1]), float(c.start[0])) for c in plan.curves)  # (north, east)
-    if free_ports:
-        ports = PortPlan.random_free(n, gcs_link=True)
-        if gcs_port is not None:
-            ports = PortPlan(api_bind_base=ports.api_bind_base, api_send_base=ports.api_send_base,
-                             gcs_bind_base=ports.gcs_bind_base, gcs_send_port=gcs_port,
-                             api_send_max_offset=None, gcs_link=True)
-    else:
-        ports = PortPlan(api_send_max_offset=None, gcs_send_port=gcs_port or 14550)
+    base = PortPlan.random_free(n, gcs_link=True) if free_ports else PortPlan()
+    ports = PortPlan(api_bind_base=base.api_bind_base, api_send_base=base.api_send_base,
+                     gcs_bind_base=base.gcs_bind_base, gcs_send_port=_free_udp_port(),
+                     api_send_max_offset=None, gcs_link=True)
     fleet = Fleet(FleetConfig(n_vehicles=n, spawn_ne=spawn, origin=GeoOrigin(
         o.lat_deg, o.lon_deg, o.alt_m), ports=ports, speed_factor=speed_factor,
         physics=physics if physics is not None else QuadrotorParams()))
-    cfg = dataclasses.replace(cfg, tlog_port=ports.gcs_send_port)
+    cfg = dataclasses.replace(cfg, tlog_port=ports.gcs_send_port, gcs_forward=gcs_forward)
     gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg,
                        clock=ScaledClock(speed_factor))
     try:
@@ -487,7 +525,6 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     finally:
         gs.close()
         fleet.stop()
-
 
 
 # ---------------------------------------------------------------------- mission files

@@ -55,7 +55,21 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
         seen["gs"], seen["fleet"] = gs, fleet
         seen["threads"] = {t.name for t in threading.enumerate()}
 
-    result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=FAST, on_start=on_start)
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a GCS watching the flight
+    gcs.bind(("127.0.0.1", 0))
+    gcs.setblocking(False)
+    try:
+        result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=FAST, on_start=on_start,
+                         gcs_forward=gcs.getsockname())
+        relayed = 0
+        while True:
+            try:
+                relayed += len(gcs.recv(65535)) > 0
+            except BlockingIOError:
+                break
+    finally:
+        gcs.close()
+    assert relayed > 100  # the GCS saw the vehicles' stream through the recorder
     assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
     s = result.summary
     assert s["vehicles_arrived"] == 3

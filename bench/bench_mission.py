@@ -1,0 +1,87 @@
+"""Mission benchmark: n = 8, 16, 32 mock vehicles served by one ground-station process.
+
+Each row flies a real-time mission over MAVLink/UDP on loopback (in-process mock fleet,
+one thread stepping all agents at 50 Hz, γ over UDP): n vehicles abreast, 3 m apart,
+fly a 10 m rest-to-rest line in 6 s at 3 m altitude, then hold 1 s and land. Printed per
+n: achieved loop rate (median over vehicles of 1/median cycle period), p99 loop jitter,
+CPU use of the process (CPU seconds per wall second: 1.0 = one core), mission success
+(arrived, arrival spread, min separation, max tracking error), and the ratio of rate and
+CPU to the n = 8 baseline run in the same process.
+
+    .venv/bin/python bench/bench_mission.py [--sizes 8 16 32] [--out out/bench_mission]
+"""
+
+from __future__ import annotations
+
+import argparse
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+from offboard.groundstation import FlyConfig, default_agent_config, fly_sim
+from planner.bernstein import Bernstein
+from planner.mission import mission_from_dict
+from planner.plan import Plan
+
+
+def abreast(n: int, spacing: float = 3.0, length: float = 10.0, duration: float = 6.0,
+            altitude: float = 3.0) -> Plan:
+    curves = []
+    for k in range(n):
+        a = np.array([0.0, spacing * k, altitude])
+        b = a + [length, 0.0, 0.0]
+        curves.append(Bernstein(np.column_stack([a, a, a, b, b, b]), 0.0, duration))
+    mission = mission_from_dict({
+        "name": f"abreast_{n}", "dynamics": {"model": "multirotor"},
+        "separation": {"kind": "temporal", "distance": 1.0},
+        "timing": {"kind": "fixed", "t_final": duration}, "cost": {"time": 0.0, "energy": 1.0},
+        "vehicles": [{"id": k + 1, "start": c.start.tolist(), "goal": c.end.tolist()}
+                     for k, c in enumerate(curves)]})
+    return Plan(mission=mission, curves=tuple(curves), t_final=duration)
+
+
+def run(n: int, out: Path) -> dict:
+    cfg = FlyConfig(agent=default_agent_config(hold_s=1.0))
+    wall0, cpu0 = time.perf_counter(), time.process_time()
+    result = fly_sim(abreast(n), out / f"n{n}", speed_factor=1.0, config=cfg)
+    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    s = result.summary
+    return {"n": n, "wall_s": wall, "cpu": cpu / wall, "rate": s["loop_rate_hz"],
+            "jitter": s["loop_jitter_p99_s"], "arrived": s["vehicles_arrived"],
+            "spread": s["arrival_spread_s"], "sep": s["min_separation_m"],
+            "err": s["max_tracking_error_m"],
+            "lost": s["gamma_packets_lost"] / max(s["gamma_packets_sent"], 1)}
+
+
+def fmt(x, spec: str) -> str:
+    return "—" if x is None else format(x, spec)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--sizes", type=int, nargs="+", default=[8, 16, 32])
+    ap.add_argument("--out", type=Path, default=None)
+    args = ap.parse_args()
+    out = args.out or Path(tempfile.mkdtemp(prefix="bench_mission_"))
+    rows = [run(n, out) for n in args.sizes]
+    base = rows[0]
+    print(f"mission benchmark (runs in {out}); ratios vs n = {base['n']}")
+    head = ("n", "rate Hz", "rate ratio", "jitter p99 ms", "CPU cores", "CPU ratio",
+            "arrived", "spread s", "min sep m", "max e_p m", "γ lost", "wall s")
+    print(" | ".join(head))
+    print(" | ".join("---" for _ in head))
+    for r in rows:
+        print(" | ".join([
+            str(r["n"]), fmt(r["rate"], ".1f"),
+            fmt(r["rate"] / base["rate"] if r["rate"] and base["rate"] else None, ".2f"),
+            fmt(None if r["jitter"] is None else 1e3 * r["jitter"], ".1f"),
+            fmt(r["cpu"], ".2f"), fmt(r["cpu"] / base["cpu"], ".2f"),
+            f"{r['arrived']}/{r['n']}", fmt(r["spread"], ".3f"), fmt(r["sep"], ".2f"),
+            fmt(r["err"], ".2f"), fmt(r["lost"], ".3f"), fmt(r["wall_s"], ".1f")]))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,74 @@
+"""`coopmav agent` × 2 processes fly the same mission as `coopmav fly`: each process has
+its own MAVLink link and γ transport, a shared mission clock (common Unix epoch) and a
+common tracking start; they coordinate only through UDP."""
+
+from __future__ import annotations
+
+import socket
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+from test_simulate import abreast_plan
+
+from offboard.report import RunInfo, build_report, write_run_info
+from sitl_mock.endpoint import PortPlan
+from sitl_mock.fleet import Fleet, FleetConfig
+from sitl_mock.geo import GeoOrigin
+
+ROOT = Path(__file__).resolve().parents[1]
+SPEED = 2.0
+
+
+def free_ports(n: int) -> list[int]:
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    for s in socks:
+        s.bind(("127.0.0.1", 0))
+    ports = [s.getsockname()[1] for s in socks]
+    for s in socks:
+        s.close()
+    return ports
+
+
+@pytest.mark.slow
+def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
+    plan = abreast_plan(n=2, spacing=3.0, length=8.0, duration=6.0, altitude=3.0)
+    plan.save(tmp_path / "plan.json")
+    o = plan.mission.origin
+    fleet = Fleet(FleetConfig(n_vehicles=2, spawn_ne=tuple((c.start[1], c.start[0])
+                                                          for c in plan.curves),
+                              origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
+                              ports=PortPlan.random_free(2), speed_factor=SPEED))
+    gamma_ports = free_ports(2)
+    epoch = time.time()
+    procs = []
+    fleet.start()
+    try:
+        for k, vid in enumerate(plan.ids):
+            cmd = [sys.executable, "-m", "offboard.cli", "agent", "--plan",
+                   str(tmp_path / "plan.json"), "--vehicle", str(vid),
+                   "--connect", fleet.urls()[k], "--bind", f"127.0.0.1:{gamma_ports[k]}",
+                   "--peers", f"127.0.0.1:{gamma_ports[1 - k]}", "--epoch", repr(epoch),
+                   "--start-at", "20", "--speed-factor", str(SPEED), "--hold", "1",
+                   "--out", str(tmp_path)]
+            procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
+                                          stderr=subprocess.PIPE, text=True))
+        outs = [p.communicate(timeout=120) for p in procs]
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+                p.wait()
+        fleet.stop()
+    for p, (out, err) in zip(procs, outs, strict=True):
+        assert p.returncode == 0, out + err
+        assert "done" in out
+    write_run_info(tmp_path, RunInfo("agents", plan.mission.name, plan.ids,
+                                     plan.mission.separation.distance, 50.0, 0, 0))
+    s = build_report(tmp_path)
+    assert s["vehicles_arrived"] == 2
+    assert s["arrival_spread_s"] < 0.1
+    assert s["min_separation_m"] >= plan.mission.separation.distance
+    assert s["min_mu_hat"] > 0.5  # they heard each other while coordinating
