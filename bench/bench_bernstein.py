@@ -4,7 +4,7 @@ Prints, per operation, the median time per call of our algorithm and of a dense
 baseline run in the same process (10^4 samples per curve), their ratio, and both errors
 against a reference minimum (the tighter of our result at tol 1e-12 and a scipy
 refinement of the dense minimum), so "faster at equal or better accuracy" can be read
-off the table. Run: python bench/bench_bernstein.py
+off the table. Pure numpy (numba is not used). Run: python bench/bench_bernstein.py
 """
 
 from __future__ import annotations
@@ -115,9 +115,9 @@ def main() -> None:
                  median_us(dense_spatial, repeat=5), f"{res.upper - ref:.1e}",
                  f"{d_dense - ref:.1e}", "10^4 x 10^4 samples, k-d tree", 500.0))
 
-    # 4. all-pairs temporal separation, 11 vehicles, N = 8, E = 50 m
+    # 4. all-pairs temporal separation, 11 vehicles, N = 8; E = 60 m (two pairs violate it)
     vehicles = fleet(rng)
-    E = 50.0
+    E = 60.0
     basis = ops.basis_matrix(8, np.linspace(0.0, 1.0, DENSE))
     iu = np.triu_indices(len(vehicles), 1)
 
