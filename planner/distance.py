@@ -186,11 +186,23 @@ def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistanc
 
 def _polytope_search(curve: Bernstein, V: np.ndarray, threshold, stop_below=None):
     """Subdivision search for min_t dist(curve(t), conv(V)): each sub-curve is bounded
-    below by the GJK distance of its control-point hull to the polytope (Property 2)."""
+    below by the gap between its control-point bounding box and the polytope's, and,
+    where that cheap bound could still matter, by the GJK distance of its control-point
+    hull to the polytope (Property 2)."""
+    v_lo, v_hi = V.min(axis=0)[:, None], V.max(axis=0)[:, None]
+    current = {"threshold": np.inf}
+
+    def tracked(best):
+        thr = threshold(best)
+        current["threshold"] = float(np.max(thr))
+        return thr
 
     def box_lower(boxes: np.ndarray) -> np.ndarray:  # (N+1, d, k): sub-curve control points
-        return np.array([gjk_distance(boxes[:, :, i], V).lower_bound
-                         for i in range(boxes.shape[2])])
+        gap = np.maximum(np.maximum(boxes.min(axis=0) - v_hi, v_lo - boxes.max(axis=0)), 0.0)
+        lb = np.sqrt(np.square(gap).sum(axis=0))
+        for i in np.flatnonzero(lb < current["threshold"]):
+            lb[i] = max(lb[i], gjk_distance(boxes[:, :, i], V).lower_bound)
+        return lb
 
     def point_value(x: np.ndarray) -> np.ndarray:
         flat = x.reshape(-1, x.shape[-1])
@@ -200,7 +212,7 @@ def _polytope_search(curve: Bernstein, V: np.ndarray, threshold, stop_below=None
     # one problem whose coefficient rows are the curve's d coordinates
     return minimize_coefficients(
         curve.cpts[None],
-        threshold,
+        tracked,
         stop_below=stop_below,
         box_lower=box_lower,
         point_value=point_value,
