@@ -41,6 +41,7 @@ MAX_BOXES = 4096
 SEED_SAMPLES_PER_DEGREE = 2
 #: Children per box at each branching step (a K-way de Casteljau split).
 BRANCHING = 16
+EPS = float(np.finfo(float).eps)
 
 
 @dataclass(frozen=True)
@@ -297,7 +298,7 @@ def norm_sq_rounding(cpts: np.ndarray) -> np.ndarray:
     index of cpts (..., d, N+1). Squared norms lose absolute precision at this level, so
     certified distances near zero are resolved to about its square root."""
     n1 = cpts.shape[-1]
-    return 4.0 * n1 * np.finfo(float).eps * np.square(cpts).sum(-2).max(-1)
+    return 4.0 * n1 * EPS * np.square(cpts).sum(-2).max(-1)
 
 
 def norm_threshold(tol: float, radius: np.ndarray | float = 0.0,
@@ -310,13 +311,17 @@ def norm_threshold(tol: float, radius: np.ndarray | float = 0.0,
     h(best + rounding) <= max(tol, 2 sqrt(rounding)) (the resolution floor).
     """
 
-    resolved = np.maximum(tol, 2.0 * np.sqrt(rounding))  # below this |c| is noise
+    scalar = isinstance(radius, float | int) and isinstance(rounding, float | int)
+    if scalar:
+        resolved = max(tol, 2.0 * sqrt(rounding))  # below this |c| is noise
+    else:
+        resolved = np.maximum(tol, 2.0 * np.sqrt(rounding))
 
     def threshold(best: np.ndarray) -> np.ndarray:
         h = np.maximum(np.sqrt(np.maximum(best + rounding, 0.0)) - radius, 0.0)
         return np.where(h > resolved, np.square(h - tol + radius) + rounding, -np.inf)
 
-    if np.ndim(radius) > 0 or np.ndim(rounding) > 0:
+    if not scalar:
         return threshold
     r, rho, res = float(radius), float(rounding), float(resolved)
 
@@ -342,10 +347,11 @@ def min_norm_search(cpts: np.ndarray, tol: float, radius: float = 0.0) -> tuple[
     Returns (tau, lower) with `lower` a certified lower bound of min |c| (before the
     radius is subtracted); evaluate the curve at tau for the attained value.
     """
-    rounding = float(norm_sq_rounding(cpts))
-    res = minimize_coefficients(
-        norm_sq_coefficients(cpts)[None], norm_threshold(tol, radius, rounding)
-    )
+    n = cpts.shape[1] - 1
+    gram = cpts.T @ cpts  # its diagonal holds |c_i|^2: the rounding margin for free
+    rounding = 4.0 * (n + 1) * EPS * float(gram.diagonal().max())
+    coef = (gram.reshape(1, 1, -1) @ ops.product_matrix(n, n))  # (1, 1, 2N+1), Property 5
+    res = minimize_coefficients(coef, norm_threshold(tol, float(radius), rounding))
     return float(res.tau[0]), sqrt(max(float(res.lower[0]) - rounding, 0.0))
 
 
