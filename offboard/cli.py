@@ -144,7 +144,12 @@ def cmd_agent(args) -> int:
     from coordination.law import CoordinationLaw
     from coordination.transport import GammaTransport
     from offboard.agent import CycleLog, VehicleAgent
-    from offboard.coordinator import ConsensusCoordinator, VehicleCapability, gamma_limits_for_plan
+    from offboard.coordinator import (
+        FLIGHT_GAINS,
+        ConsensusCoordinator,
+        VehicleCapability,
+        gamma_limits_for_plan,
+    )
     from offboard.groundstation import (
         AIRFRAME_PARAMS,
         EpochClock,
@@ -156,7 +161,6 @@ def cmd_agent(args) -> int:
     )
     from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
     from offboard.report import RunInfo, write_run_info
-    from offboard.simulate import FLIGHT_GAINS
 
     fp = load_flight_plan(args.mission, args.plan)
     plan = fp.plan

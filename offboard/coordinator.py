@@ -27,11 +27,14 @@ from pathlib import Path
 import numpy as np
 
 from coordination.coordinator import NetworkCoordinator
-from coordination.law import CoordinationLaw, CoordinationState, GammaLimits
+from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState, GammaLimits
 from coordination.transport import GammaTransport
 from offboard.agent import GammaState
 from planner import extrema
 from planner.bernstein import Bernstein
+
+#: Flight-test coordination gains of the thesis (a = 3, b = 5, δ = 5), the default here.
+FLIGHT_GAINS = CoordinationGains(a=3.0, b=5.0, delta=5.0)
 
 
 @dataclass(frozen=True)

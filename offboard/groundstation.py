@@ -51,6 +51,7 @@ from offboard.agent import (
 from offboard.clock import Clock, ScaledClock
 from offboard.control import ControllerConfig, VirtualTarget, VTController
 from offboard.coordinator import (
+    FLIGHT_GAINS,
     ConsensusCoordinator,
     OffsetSchedule,
     VehicleCapability,
@@ -59,7 +60,6 @@ from offboard.coordinator import (
 from offboard.frames import GeodeticPoint
 from offboard.link import DEFAULT_PARAMS, LinkError, Px4Mode, VehicleLink
 from offboard.report import RunInfo, build_report, write_run_info
-from offboard.simulate import FLIGHT_GAINS
 from planner.bernstein import Bernstein
 from planner.distance import pairwise_temporal_distance
 from planner.plan import Plan

@@ -40,7 +40,7 @@ class LiveView:
         tab = Table(title=f"coopmav — {gs.plan.mission.name}   t = {t:7.2f} s")
         for col in ("id", "phase", "mode", "armed", "γ", "γ̇", "‖e_p‖ m", "link age s",
                     "γ lost", "nbrs"):
-            tab.add_column(col, justify="right")
+            tab.add_column(col, justify="right", no_wrap=True)
         lows = []
         for vid, agent, link, coord in zip(gs.plan.ids, gs.agents, gs.links, gs.coordinators,
                                            strict=False):

@@ -48,6 +48,7 @@ from offboard.control import (
     VTController,
 )
 from offboard.coordinator import (
+    FLIGHT_GAINS,
     GammaRecord,
     OffsetSchedule,
     VehicleCapability,
@@ -59,10 +60,6 @@ from planner.plan import Plan
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
 
 FloatArray = NDArray[np.float64]
-
-#: Flight-test coordination gains of the thesis (a = 3, b = 5, δ = 5), used by default.
-FLIGHT_GAINS = CoordinationGains(a=3.0, b=5.0, delta=5.0)
-
 
 @dataclass(frozen=True)
 class Wind:

@@ -23,13 +23,14 @@ from offboard.groundstation import (
     FlyConfig,
     PreflightError,
     check_transits,
+    default_agent_config,
     fly_sim,
     staging_transits,
 )
 from offboard.live import LiveView
 
-PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=6.0, altitude=3.0)
-FAST = FlyConfig(agent=AgentConfig(hold_s=1.0))
+PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0)
+FAST = FlyConfig(agent=default_agent_config(hold_s=0.5))
 
 
 def ports_free(ports: list[int]) -> bool:

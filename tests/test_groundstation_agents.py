@@ -34,7 +34,7 @@ def free_ports(n: int) -> list[int]:
 
 @pytest.mark.slow
 def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
-    plan = abreast_plan(n=2, spacing=3.0, length=8.0, duration=6.0, altitude=3.0)
+    plan = abreast_plan(n=2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0)
     plan.save(tmp_path / "plan.json")
     o = plan.mission.origin
     fleet = Fleet(FleetConfig(n_vehicles=2, spawn_ne=tuple((c.start[1], c.start[0])
@@ -51,7 +51,7 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
                    str(tmp_path / "plan.json"), "--vehicle", str(vid),
                    "--connect", fleet.urls()[k], "--bind", f"127.0.0.1:{gamma_ports[k]}",
                    "--peers", f"127.0.0.1:{gamma_ports[1 - k]}", "--epoch", repr(epoch),
-                   "--start-at", "20", "--speed-factor", str(SPEED), "--hold", "1",
+                   "--start-at", "14", "--speed-factor", str(SPEED), "--hold", "0.5",
                    "--out", str(tmp_path)]
             procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
                                           stderr=subprocess.PIPE, text=True))
