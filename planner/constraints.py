@@ -146,3 +146,14 @@ def spatial_selector(N: int, pieces: int, blocks: Sequence[tuple[int, int]]) -> 
     g >= 0 on a block's coefficients implies separation for all (t_a, t_b) in it."""
     S = piece_matrices(2 * N, pieces)
     return sp.vstack([sp.csr_matrix(np.kron(S[q].T, S[p].T)) for p, q in blocks]).tocsr()
+
+
+def hyperplane_core(Pa, Pb, normal, offset, distance: float):
+    """Column of g >= 0 for a separating hyperplane {x : n.x = c}, ||n|| <= 1, between the
+    control-point hulls of two curve pieces Pa, Pb ((d, N+1), pieces by P3):
+    n.Pa_i - c - E/2, c - n.Pb_j - E/2 (all i, j) and 1 - ||n||^2. Then
+    n.(y_a(s) - y_b(u)) >= E for all (s, u) in the sub-square by the convex hull
+    property (P2), hence ||y_a(s) - y_b(u)|| >= E (spatial separation, eq. 2.5)."""
+    half = distance / 2.0
+    return ca.vertcat(ca.vec(normal.T @ Pa - offset - half),
+                      ca.vec(offset - normal.T @ Pb - half), 1.0 - normal.T @ normal)

@@ -184,6 +184,8 @@ class FlatProblem:
         self.Ts = _time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
         self.offsets = mission.arrival_offsets()
+        self._hyperplanes = (mission.separation.kind == "spatial"
+                             and mission.solver.spatial_method == "hyperplane")
         if (mission.separation.kind == "temporal" and mission.timing.kind == "schedule"
                 and np.ptp(self.offsets) > 0.0):
             raise ValueError("mission: timing.offsets: temporal separation with distinct "
@@ -268,7 +270,7 @@ class FlatProblem:
         Pa, Pb = ca.SX.sym("Pa", m.dim, N + 1), ca.SX.sym("Pb", m.dim, N + 1)
         if m.separation.kind == "temporal":
             return ca.Function("temporal_core", [Pa, Pb], [cons.temporal_core(Pa, Pb, E)])
-        if m.separation.kind == "spatial":
+        if m.separation.kind == "spatial" and not self._hyperplanes:
             return ca.Function("spatial_core", [Pa, Pb],
                                [ca.vec(cons.spatial_core(Pa, Pb, E))])
         return None
@@ -340,11 +342,25 @@ class FlatProblem:
                 sel = sp.block_diag([cons.spatial_selector(N, opt.spatial_pieces, selection[p])
                                      for p in pairs])
                 g.append(sparse_dm(sel) @ ca.vec(out))
-        x = ca.vertcat(*(ca.vec(f) for f in frees), *([Tv] if not self.fixed_T else []))
+        items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
+        H = ca.MX.sym("h", m.dim + 1, len(items) if self._hyperplanes else 0)
+        if items and self._hyperplanes:
+            S = [ca.DM(Sk) for Sk in cons.piece_matrices(N, opt.spatial_pieces)]
+            E = m.separation.distance / L
+            a_, b_ = ca.SX.sym("Pa", m.dim, N + 1), ca.SX.sym("Pb", m.dim, N + 1)
+            h_ = ca.SX.sym("h", m.dim + 1)
+            F = ca.Function("hyperplane", [a_, b_, h_],
+                            [cons.hyperplane_core(a_, b_, h_[:m.dim], h_[m.dim], E)])
+            out = F.map(len(items))(ca.horzcat(*(Ps[a] @ S[p] for a, _, p, _ in items)),
+                                    ca.horzcat(*(Ps[b] @ S[q] for _, b, _, q in items)), H)
+            g.append(ca.vec(out))
+        x = ca.vertcat(*(ca.vec(f) for f in frees), ca.vec(H),
+                       *([Tv] if not self.fixed_T else []))
         w_e = m.cost.energy * L**2 / Ts**4
         f = (m.cost.time * (Tv if not self.fixed_T else 0) + w_e * energy
              + opt.regularization * regular)
-        return {"x": x, "g": ca.vertcat(*g), "f": f, "frees": frees, "heads": heads, "P": Ps}
+        return {"x": x, "g": ca.vertcat(*g), "f": f, "frees": frees, "heads": heads, "P": Ps,
+                "items": items}
 
     # -- solving -------------------------------------------------------------------------
     def _x0(self, built, guess: Sequence[np.ndarray], T_guess: float) -> np.ndarray:
@@ -354,9 +370,27 @@ class FlatProblem:
             free = built["frees"][k]
             head, rows, n_free = built["heads"][k], free.shape[0], free.shape[1]
             parts.append(scaled[:rows, head:head + n_free].ravel(order="F"))
+        if self._hyperplanes and built["items"]:
+            parts.append(self._hyperplane_guess(built["items"], guess))
         if not self.fixed_T:
             parts.append([T_guess / self.Ts])
         return np.concatenate(parts) if parts else np.zeros(0)
+
+    def _hyperplane_guess(self, items, guess: Sequence[np.ndarray]) -> np.ndarray:
+        """Initial (n, c) of each separating hyperplane: the unit vector between the
+        centroids of the two pieces' control points and their midpoint's offset."""
+        K, N = self.mission.solver.spatial_pieces, self.mission.order
+        S = cons.piece_matrices(N, K)
+        scaled = [(np.asarray(c, dtype=float) - self.c0[:, None]) / self.L for c in guess]
+        out = np.zeros((len(items), self.mission.dim + 1))
+        for i, (a, b, p, q) in enumerate(items):
+            ca_, cb_ = (scaled[a] @ S[p]).mean(axis=1), (scaled[b] @ S[q]).mean(axis=1)
+            delta = ca_ - cb_
+            norm = np.linalg.norm(delta)
+            nvec = delta / norm if norm > 0.0 else np.eye(self.mission.dim)[0]
+            out[i, :-1] = nvec
+            out[i, -1] = nvec @ (ca_ + cb_) / 2.0
+        return out.ravel()
 
     def solve(self, selection: Selection, guess: Sequence[np.ndarray] | None = None,
               t_guess: float | None = None, progress: Progress | None = None) -> FlatSolution:

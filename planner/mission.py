@@ -47,10 +47,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "constr_tol": 1e-7,  # IPOPT constraint violation tolerance
         "subdivisions": 2,  # pieces each constraint polynomial is split into (less conservative)
         "elevation": 0,  # extra degree elevation of constraint polynomials
+        "spatial_method": "hyperplane",  # or "tensor": (2N+1)^2 coefficients per sub-square
         "spatial_pieces": 8,  # pieces per parameter of the spatial (t_i, t_j) subdivision
         "max_rounds": 4,  # solve-certify rounds adding pair constraints that were pruned
         "regularization": 1e-4,  # weight of sum_i int ||y_i''(tau)||^2 dtau (unique, smooth)
-        "prune_margin": 0.5,  # separation constraints kept where the guess is < E (1 + this) apart
+        "prune_margin": 2.0,  # separation constraints kept where the guess is < E (1 + this) apart
         "t_guess": None,  # initial guess of t_f (s); None: straight line at the speed bound
         "verbose": False,  # print IPOPT's own log
     },
@@ -195,6 +196,7 @@ class SolverOptions:
     constr_tol: float
     subdivisions: int
     elevation: int
+    spatial_method: str
     spatial_pieces: int
     max_rounds: int
     regularization: float
@@ -289,6 +291,8 @@ def _solver(raw: Mapping) -> SolverOptions:
         constr_tol=_num(s["constr_tol"], "solver.constr_tol", lo=0.0, strict=True),
         subdivisions=_int(s["subdivisions"], "solver.subdivisions", 1),
         elevation=_int(s["elevation"], "solver.elevation", 0),
+        spatial_method=_choice(s["spatial_method"], "solver.spatial_method",
+                               ("hyperplane", "tensor")),
         spatial_pieces=_int(s["spatial_pieces"], "solver.spatial_pieces", 1),
         max_rounds=_int(s["max_rounds"], "solver.max_rounds", 1),
         regularization=_num(s["regularization"], "solver.regularization", lo=0.0),
