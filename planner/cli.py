@@ -1,0 +1,138 @@
+"""`coopmav plan MISSION.yaml -o plan.json [--plot DIR] [--allow-uncertified]`.
+
+Plans the mission (flat Bernstein planner, Problem 7), shows IPOPT's progress as it runs,
+certifies the result and prints a summary table. Exit status: 0 when the plan is
+certified (or kept with --allow-uncertified), 1 when it is not certified (the failing
+constraints are named with their margins and no plan is written), 2 for a bad mission.
+`register(subparsers)` adds the subcommand to the `coopmav` CLI; `main(argv)` runs it
+alone (`python -m planner`).
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+from rich.console import Console
+from rich.table import Table
+
+from planner.flat import plan_mission
+from planner.mission import load_mission
+from planner.plan import Plan
+
+
+def register(subparsers) -> argparse.ArgumentParser:
+    """Add the `plan` subcommand to an argparse subparsers object."""
+    p = subparsers.add_parser("plan", help="plan and certify a mission (writes plan.json)",
+                              description=__doc__.split("\n\n")[0])
+    p.add_argument("mission", type=Path, help="mission YAML file")
+    p.add_argument("-o", "--output", type=Path, default=Path("plan.json"),
+                   help="plan file to write (default: plan.json)")
+    p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR")
+    p.add_argument("--warm-start", type=Path, metavar="PLAN",
+                   help="start from a previous plan.json (same vehicles)")
+    p.add_argument("--allow-uncertified", action="store_true",
+                   help="write the plan even if some constraint is not certified")
+    p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    p.set_defaults(func=run)
+    return p
+
+
+def _summary(plan: Plan) -> Table:
+    st = plan.solver or {}
+    table = Table(title=f"plan {plan.mission.name}", show_header=False)
+    table.add_column("item", style="bold")
+    table.add_column("value")
+
+    def worst(kind: str) -> str:
+        certs = [c for c in plan.certificates if c.kind == kind]
+        if not certs:
+            return "-"
+        c = min(certs, key=lambda c: c.margin)
+        value = c.lower if c.sense == "min" else c.upper
+        return f"{value:.4g} (bound {c.bound:.4g}, margin {c.margin:+.3g}, {c.subject})"
+
+    table.add_row("vehicles / order", f"{len(plan.curves)} / {plan.mission.order}")
+    table.add_row("t_f", f"{plan.t_final:.3f} s")
+    for kind, label in (("obstacle", "min obstacle distance"), ("temporal", "min separation"),
+                        ("spatial", "min spatial separation"), ("speed_max", "max speed"),
+                        ("speed_min", "min speed"), ("accel_max", "max accel"),
+                        ("turn_rate", "max |turn rate|")):
+        text = worst(kind)
+        if text != "-":
+            table.add_row(label, text)
+    table.add_row("certified", "[green]yes[/]" if plan.certified else "[red]NO[/]")
+    table.add_row("IPOPT", f"{st.get('status')} after {st.get('iterations')} iterations, "
+                           f"{st.get('rounds')} round(s)")
+    table.add_row("size", f"{st.get('n_variables')} variables, "
+                          f"{st.get('n_constraints')} constraints")
+    table.add_row("time", f"build {st.get('build_time_s', 0):.3f} s, solve "
+                          f"{st.get('solve_time_s', 0):.3f} s, certify "
+                          f"{plan.certify_time_s:.3f} s")
+    return table
+
+
+def run(args: argparse.Namespace) -> int:
+    """Execute `coopmav plan` with parsed arguments; returns the exit status."""
+    out = Console(stderr=False, highlight=False)
+    err = Console(stderr=True, highlight=False)
+    try:
+        mission = load_mission(args.mission)
+        warm = Plan.load(args.warm_start) if args.warm_start else None
+    except (OSError, ValueError) as exc:
+        err.print(f"[red]error:[/] {exc}")
+        return 2
+    try:
+        if args.quiet:
+            plan = plan_mission(mission, warm_start=warm)
+        else:
+            with err.status(f"planning {mission.name} ...") as status:
+                def progress(k: int, f: float, viol: float) -> None:
+                    status.update(f"planning {mission.name}: IPOPT iteration {k:4d}  "
+                                  f"objective {f:.6g}  violation {viol:.2e}")
+
+                plan = plan_mission(mission, warm_start=warm, progress=progress)
+    except ValueError as exc:
+        err.print(f"[red]error:[/] {exc}")
+        return 2
+    out.print(_summary(plan))
+    if not (plan.solver or {}).get("success", False):
+        err.print(f"[yellow]warning:[/] IPOPT did not converge ({plan.solver.get('status')})"
+                  + ("; the problem looks infeasible: relax limits, separation or timing"
+                     if "nfeasible" in str(plan.solver.get("status")) else ""))
+    if not plan.certified:
+        failures = plan.failures()
+        err.print(f"[red]not certified:[/] {len(failures)} constraint(s) fail:")
+        for c in failures[:20]:
+            err.print(f"  {c.describe()}")
+        if len(failures) > 20:
+            err.print(f"  ... and {len(failures) - 20} more")
+        if not args.allow_uncertified:
+            err.print("no plan written (use --allow-uncertified to keep it)")
+            return 1
+    plan.save(args.output)
+    out.print(f"wrote {args.output}")
+    if args.plot:
+        for f in write_plots_lazy(plan, args.plot):
+            out.print(f"wrote {f}")
+    return 0
+
+
+def write_plots_lazy(plan: Plan, out_dir: Path) -> list[Path]:
+    """Import matplotlib only when plots are asked for (it is slow to import)."""
+    from planner.plots import write_plots  # noqa: PLC0415
+
+    return write_plots(plan, out_dir)
+
+
+def main(argv: list[str] | None = None) -> int:
+    """Stand-alone entry point: `python -m planner plan MISSION.yaml ...`."""
+    ap = argparse.ArgumentParser(prog="python -m planner")
+    register(ap.add_subparsers(dest="command", required=True))
+    args = ap.parse_args(argv)
+    return args.func(args)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
