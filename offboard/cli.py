@@ -24,6 +24,7 @@ from pathlib import Path
 
 #: Subcommands other packages provide through `register(subparsers)`.
 EXTERNAL_COMMANDS = ("planner.cli", "sitl_mock.cli")
+GCS_PORT = 14550  # where PX4 sends its GCS stream and where GCS software listens
 DEMO_MISSION = Path(__file__).resolve().parent.parent / "scenarios" / "square_swap_8.yaml"
 
 
@@ -99,15 +100,15 @@ def cmd_fly(args) -> int:
                               schedules=fp.schedules)
     if args.sim:
         result = fly_sim(fp.plan, args.out, speed_factor=args.speed_factor, config=cfg,
-                         free_ports=False, gcs_forward=args.gcs_forward)
+                         free_ports=False,
+                         gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT))
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
         if any(u is None for u in urls):
             raise ValueError("fly: give --connect URL once per vehicle (or url: in the "
                              "mission's vehicles), or --sim")
-        if args.tlog_port:
-            cfg = dataclasses.replace(cfg, tlog_port=args.tlog_port,
-                                      gcs_forward=args.gcs_forward)
+        cfg = dataclasses.replace(cfg, tlog_port=args.tlog_port or None,
+                                  gcs_forward=args.gcs_forward)
         from offboard.clock import ScaledClock
 
         gs = GroundStation(fp.plan, urls, args.out, config=cfg,
@@ -127,7 +128,7 @@ def cmd_fly(args) -> int:
 def cmd_demo(args) -> int:
     args.mission, args.plan, args.sim, args.connect, args.tlog_port = (
         str(DEMO_MISSION), None, True, None, None)
-    args.gcs_forward = ("127.0.0.1", 14550)
+    args.gcs_forward = None
     print(f"planning {DEMO_MISSION.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
     code = cmd_fly(args)
     summary = json.loads((args.out / "summary.json").read_text())
@@ -278,10 +279,12 @@ def build_parser() -> argparse.ArgumentParser:
                         help="start bundled mock vehicles at the mission's start positions")
     p.add_argument("--speed-factor", type=_positive, default=1.0,
                    help="mission clock (and --sim mock) speed vs real time (1)")
-    p.add_argument("--tlog-port", type=int, default=None,
-                   help="record the vehicles' GCS stream arriving on this UDP port as .tlog")
-    p.add_argument("--gcs-forward", type=_host_port, default=("127.0.0.1", 14550),
-                   help="relay the recorded GCS stream to a GCS here (127.0.0.1:14550)")
+    p.add_argument("--tlog-port", type=int, default=GCS_PORT,
+                   help="with --connect: record the vehicles' GCS stream arriving on this "
+                        f"UDP port as telemetry.tlog ({GCS_PORT}, PX4's; 0 = none)")
+    p.add_argument("--gcs-forward", type=_host_port, default=None,
+                   help="relay the recorded GCS stream to a GCS at HOST:PORT (with --sim "
+                        f"the default is 127.0.0.1:{GCS_PORT}, where MAVSDK/MAVProxy listen)")
     p.add_argument("--connect-timeout", type=_positive, default=10.0,
                    help="seconds each vehicle has to answer (10)")
     p.add_argument("--no-live", action="store_true", help="no live table")

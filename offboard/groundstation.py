@@ -32,6 +32,7 @@ import struct
 import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -323,11 +324,17 @@ class GroundStation:
             except OSError as exc:
                 self._notes.append(f"no telemetry.tlog: GCS port {self.config.tlog_port} "
                                    f"busy ({exc})")
-        for vid, link in zip(self.plan.ids, self.links, strict=True):
-            try:
-                link.connect(self.config.connect_timeout_s, background=False)
-            except LinkError as exc:
+        # Connect all vehicles at once (each waits for its heartbeat, origin, parameters).
+        with ThreadPoolExecutor(max_workers=min(len(self.links), 32)) as pool:
+            futures = [pool.submit(link.connect, self.config.connect_timeout_s,
+                                   background=False) for link in self.links]
+            errors = [f.exception() for f in futures]
+        for vid, link, exc in zip(self.plan.ids, self.links, errors, strict=True):
+            if isinstance(exc, LinkError):
                 raise PreflightError(f"vehicle {vid} ({link.url}) not answering: {exc}") from exc
+            if exc is not None:
+                raise exc
+        for vid, link in zip(self.plan.ids, self.links, strict=True):
             st = link.state()
             if st.system_status == 0:
                 raise PreflightError(f"vehicle {vid} ({link.url}): pre-flight checks failed "

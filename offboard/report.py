@@ -288,14 +288,14 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
     }
 
 
-def _figures(run_dir: Path, info: RunInfo, tl: Timeline) -> list[tuple[str, str]]:
+def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[tuple[str, str]]:
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
     ids = info.vehicle_ids
-    t = tl.t - tl.t[0]
+    t = tl.t - t_ref  # seconds since tracking began (negative: staging)
     out: list[tuple[str, str]] = []
 
     def save(fig, name: str, title: str) -> None:
@@ -331,7 +331,7 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline) -> list[tuple[str, str]
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, ncol=4)
-    axes[-1].set_xlabel("t (s)")
+    axes[-1].set_xlabel("t since tracking began (s)")
     save(fig, "gamma.png", "Virtual time γ and its rates (Figs. 6.2/6.3)")
     for name, y, lab, title in (
         ("coordination_error.png", _x_cd(tl), "‖x_cd‖", "Coordination error ‖x_cd‖ (Fig. 6.4)"),
@@ -345,14 +345,14 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline) -> list[tuple[str, str]
             ax.legend(fontsize=7, ncol=4)
         else:
             ax.plot(t, y)
-        ax.set_xlabel("t (s)")
+        ax.set_xlabel("t since tracking began (s)")
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
         save(fig, name, title)
     fig, ax = plt.subplots(figsize=(7, 3))
     ax.plot(t, _pairwise_min(tl.p_enu), label="min ‖p_i − p_j‖")
     ax.axhline(info.separation_m, color="r", ls="--", label=f"E = {info.separation_m:g} m")
-    ax.set_xlabel("t (s)")
+    ax.set_xlabel("t since tracking began (s)")
     ax.set_ylabel("m")
     ax.legend()
     ax.grid(alpha=0.3)
@@ -379,7 +379,7 @@ def build_report(run_dir: str | Path) -> dict:
     tl = build_timeline(series, info.rate_hz)
     summary = summarize(info, series, tl)
     Path(run_dir, "summary.json").write_text(json.dumps(summary, indent=1))
-    figures = _figures(run_dir, info, tl)
+    figures = _figures(run_dir, info, tl, summary["track_start_s"])
     s = summary
     rows = [
         ("vehicles arrived", f"{s['vehicles_arrived']} / {s['vehicles']}"),

@@ -108,13 +108,14 @@ def test_bad_plan_file_is_a_clear_error(tmp_path, capsys):
 def test_wrong_url_and_silent_vehicle_fail_before_arming(tmp_path, capsys):
     mission = str(SCENARIOS / "ch7_line_semicircle.yaml")
     assert main(["fly", mission, "--connect", "bogus://x", "--connect", "bogus://y",
-                 "--out", str(tmp_path), "--no-live"]) == 2
+                 "--tlog-port", "0", "--out", str(tmp_path), "--no-live"]) == 2
     assert "bogus://x" in capsys.readouterr().err
     assert main(["fly", mission, "--connect", "udpin://127.0.0.1:1"]) == 2
     assert "one --connect per vehicle" in capsys.readouterr().err
     silent = [f"udpin://127.0.0.1:{free_udp_port()}" for _ in range(2)]
     assert main(["fly", mission, "--connect", silent[0], "--connect", silent[1],
-                 "--connect-timeout", "0.3", "--out", str(tmp_path), "--no-live"]) == 2
+                 "--connect-timeout", "0.3", "--tlog-port", "0", "--out", str(tmp_path),
+                 "--no-live"]) == 2
     err = capsys.readouterr().err
     assert "vehicle 1" in err and "not answering" in err
     assert not list(tmp_path.glob("vehicle_*.jsonl"))  # no agent ever ran
