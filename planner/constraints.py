@@ -17,7 +17,6 @@ arrays (CasADi SX/MX or numpy).
 
 from __future__ import annotations
 
-from collections.abc import Sequence
 from functools import lru_cache
 
 import casadi as ca
@@ -123,29 +122,6 @@ def obstacle_core(P, center: np.ndarray, clearance: float):
 def temporal_core(Pa, Pb, distance: float):
     """(1, 2N+1) coefficients of ||y_a(t) - y_b(t)||^2 - E^2 (eq. 2.4), same interval."""
     return squared_norm(Pa - Pb) - distance**2
-
-
-def spatial_core(Pa, Pb, distance: float):
-    """(2N+1, 2N+1) coefficients of the tensor-product polynomial
-    g(s, u) = ||y_a(s) - y_b(u)||^2 - E^2 of bidegree (2N, 2N) (eq. 2.5):
-    g = ||y_a(s)||^2 + ||y_b(u)||^2 - 2 y_a(s).y_b(u), where the cross term has bidegree
-    (N, N) with coefficients Pa^T Pb, elevated to (2N, 2N) (P4). Pa, Pb: (d, N+1)."""
-    N = Pa.shape[1] - 1
-    if Pb.shape[1] - 1 != N:
-        raise ValueError("spatial_core: Pa and Pb must have the same degree")
-    E = _elevate(N, N)
-    ones = ca.DM.ones(1, 2 * N + 1)
-    return (squared_norm(Pa).T @ ones + ones.T @ squared_norm(Pb)
-            - 2.0 * (E.T @ (Pa.T @ Pb) @ E) - distance**2)
-
-
-def spatial_selector(N: int, pieces: int, blocks: Sequence[tuple[int, int]]) -> sp.csr_matrix:
-    """Sparse (len(blocks) (2N+1)^2, (2N+1)^2) matrix mapping vec(G) of `spatial_core`
-    (column-major) to the coefficients of G on the sub-squares `blocks` (p, q) of a
-    `pieces` x `pieces` grid (P3 in each parameter): vec(Sp^T G Sq) = (Sq^T kron Sp^T) vec(G).
-    g >= 0 on a block's coefficients implies separation for all (t_a, t_b) in it."""
-    S = piece_matrices(2 * N, pieces)
-    return sp.vstack([sp.csr_matrix(np.kron(S[q].T, S[p].T)) for p, q in blocks]).tocsr()
 
 
 def hyperplane_core(Pa, Pb, normal, offset, distance: float):

@@ -22,7 +22,6 @@ from dataclasses import dataclass
 
 import casadi as ca
 import numpy as np
-import scipy.sparse as sp
 
 from planner import constraints as cons
 from planner.bernstein import Bernstein
@@ -39,6 +38,8 @@ Progress = Callable[[int, float, float], None]
 #: Above this (constraints x variables) the NLP stays an MX graph instead of being expanded
 #: to SX: slower derivative evaluation, but building cost independent of expression size.
 EXPAND_LIMIT = 2_000_000
+#: IPOPT's initial barrier parameter when warm-starting from a previous solution.
+WARM_MU_INIT = 1e-5
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
 
 
@@ -184,8 +185,6 @@ class FlatProblem:
         self.Ts = _time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
         self.offsets = mission.arrival_offsets()
-        self._hyperplanes = (mission.separation.kind == "spatial"
-                             and mission.solver.spatial_method == "hyperplane")
         if (mission.separation.kind == "temporal" and mission.timing.kind == "schedule"
                 and np.ptp(self.offsets) > 0.0):
             raise ValueError("mission: timing.offsets: temporal separation with distinct "
@@ -262,19 +261,6 @@ class FlatProblem:
             outs["obstacles"] = ca.horzcat(*obstacles)
         return ca.Function("vehicle_core", [P], list(outs.values())), list(outs)
 
-    def _pair_core(self) -> ca.Function | None:
-        """SX Function (Pa, Pb) -> separation core: temporal (1, 2N+1) row or vec of the
-        spatial (2N+1, 2N+1) tensor-product coefficients."""
-        m, N = self.mission, self.mission.order
-        E = m.separation.distance / self.L
-        Pa, Pb = ca.SX.sym("Pa", m.dim, N + 1), ca.SX.sym("Pb", m.dim, N + 1)
-        if m.separation.kind == "temporal":
-            return ca.Function("temporal_core", [Pa, Pb], [cons.temporal_core(Pa, Pb, E)])
-        if m.separation.kind == "spatial" and not self._hyperplanes:
-            return ca.Function("spatial_core", [Pa, Pb],
-                               [ca.vec(cons.spatial_core(Pa, Pb, E))])
-        return None
-
     def build(self, selection: Selection):
         """Build the NLP with separation constraints for the pairs (and, for spatial
         separation, the (t_i, t_j) sub-squares) in `selection`. The graph is MX: SX cores
@@ -330,24 +316,20 @@ class FlatProblem:
         if "obstacles" in res:
             R = sparse_dm(cons.refine_matrix(2 * N, K, r, True))
             g.append(ca.vec(R.T @ ca.reshape(res["obstacles"], 2 * N + 1, -1)))
-        G = self._pair_core()
         pairs = sorted(selection)
-        if G is not None and pairs:
-            out = G.map(len(pairs))(ca.horzcat(*(Ps[a] for a, _ in pairs)),
+        E = m.separation.distance / L
+        a_, b_ = ca.SX.sym("Pa", m.dim, N + 1), ca.SX.sym("Pb", m.dim, N + 1)
+        if m.separation.kind == "temporal" and pairs:
+            F = ca.Function("temporal_core", [a_, b_], [cons.temporal_core(a_, b_, E)])
+            out = F.map(len(pairs))(ca.horzcat(*(Ps[a] for a, _ in pairs)),
                                     ca.horzcat(*(Ps[b] for _, b in pairs)))
-            if m.separation.kind == "temporal":
-                R = sparse_dm(cons.refine_matrix(2 * N, K, r, True))
-                g.append(ca.vec(R.T @ ca.reshape(out, 2 * N + 1, len(pairs))))
-            else:
-                sel = sp.block_diag([cons.spatial_selector(N, opt.spatial_pieces, selection[p])
-                                     for p in pairs])
-                g.append(sparse_dm(sel) @ ca.vec(out))
+            R = sparse_dm(cons.refine_matrix(2 * N, K, r, True))
+            g.append(ca.vec(R.T @ ca.reshape(out, 2 * N + 1, len(pairs))))
+        # spatial: one separating hyperplane (n, c) per selected sub-square (a, b, p, q)
         items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
-        H = ca.MX.sym("h", m.dim + 1, len(items) if self._hyperplanes else 0)
-        if items and self._hyperplanes:
+        H = ca.MX.sym("h", m.dim + 1, len(items))
+        if items:
             S = [ca.DM(Sk) for Sk in cons.piece_matrices(N, opt.spatial_pieces)]
-            E = m.separation.distance / L
-            a_, b_ = ca.SX.sym("Pa", m.dim, N + 1), ca.SX.sym("Pb", m.dim, N + 1)
             h_ = ca.SX.sym("h", m.dim + 1)
             F = ca.Function("hyperplane", [a_, b_, h_],
                             [cons.hyperplane_core(a_, b_, h_[:m.dim], h_[m.dim], E)])
@@ -370,7 +352,7 @@ class FlatProblem:
             free = built["frees"][k]
             head, rows, n_free = built["heads"][k], free.shape[0], free.shape[1]
             parts.append(scaled[:rows, head:head + n_free].ravel(order="F"))
-        if self._hyperplanes and built["items"]:
+        if built["items"]:
             parts.append(self._hyperplane_guess(built["items"], guess))
         if not self.fixed_T:
             parts.append([T_guess / self.Ts])
@@ -393,9 +375,10 @@ class FlatProblem:
         return out.ravel()
 
     def solve(self, selection: Selection, guess: Sequence[np.ndarray] | None = None,
-              t_guess: float | None = None, progress: Progress | None = None) -> FlatSolution:
+              t_guess: float | None = None, progress: Progress | None = None,
+              warm: bool = False) -> FlatSolution:
         """Solve with IPOPT from `guess` (per-vehicle (d, N+1) ENU coefficients, default the
-        bent straight line) and `t_guess` (s)."""
+        bent straight line) and `t_guess` (s); `warm`: the guess is a previous solution."""
         m = self.mission
         t_build = time.perf_counter()
         built = self.build(selection)
@@ -411,6 +394,8 @@ class FlatProblem:
             # SX-expand the mapped graph (fast exact Hessians) unless it is very large
             "expand": ng * nx < EXPAND_LIMIT,
         }
+        if warm:  # start near the optimum: a small barrier keeps IPOPT there
+            opts["ipopt.mu_init"] = WARM_MU_INIT
         callback = None
         if progress is not None:
             callback = _IterationCallback(nx, ng, lbg, ubg, progress)
@@ -545,7 +530,8 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
     iterations = rounds = 0
     while rounds < mission.solver.max_rounds:
         rounds += 1
-        sol = problem.solve(selection, guess, t_guess, progress)
+        sol = problem.solve(selection, guess, t_guess, progress,
+                            warm=warm_start is not None or rounds > 1)
         total_build += sol.stats.build_time_s
         total_solve += sol.stats.solve_time_s
         iterations += sol.stats.iterations

@@ -47,7 +47,6 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "constr_tol": 1e-7,  # IPOPT constraint violation tolerance
         "subdivisions": 2,  # pieces each constraint polynomial is split into (less conservative)
         "elevation": 0,  # extra degree elevation of constraint polynomials
-        "spatial_method": "hyperplane",  # or "tensor": (2N+1)^2 coefficients per sub-square
         "spatial_pieces": 8,  # pieces per parameter of the spatial (t_i, t_j) subdivision
         "max_rounds": 4,  # solve-certify rounds adding pair constraints that were pruned
         "regularization": 1e-4,  # weight of sum_i int ||y_i''(tau)||^2 dtau (unique, smooth)
@@ -77,11 +76,13 @@ def _check_keys(data: Any, path: str, allowed: set[str], required: set[str] = fr
 
 def _num(value: Any, path: str, *, lo: float | None = None, allow_inf: bool = False,
          strict: bool = False) -> float:
+    if isinstance(value, str):  # PyYAML reads 1e-6 (no dot) and "inf" as strings
+        try:
+            value = float(value.strip().lower().replace(".inf", "inf"))
+        except ValueError:
+            raise _fail(path, f"expected a number, got {value!r}") from None
     if isinstance(value, bool) or not isinstance(value, int | float):
-        if isinstance(value, str) and value.strip().lower() in ("inf", ".inf", "infinity"):
-            value = math.inf
-        else:
-            raise _fail(path, f"expected a number, got {value!r}")
+        raise _fail(path, f"expected a number, got {value!r}")
     value = float(value)
     if math.isnan(value) or (math.isinf(value) and not allow_inf):
         raise _fail(path, f"must be finite, got {value}")
@@ -196,7 +197,6 @@ class SolverOptions:
     constr_tol: float
     subdivisions: int
     elevation: int
-    spatial_method: str
     spatial_pieces: int
     max_rounds: int
     regularization: float
@@ -291,8 +291,6 @@ def _solver(raw: Mapping) -> SolverOptions:
         constr_tol=_num(s["constr_tol"], "solver.constr_tol", lo=0.0, strict=True),
         subdivisions=_int(s["subdivisions"], "solver.subdivisions", 1),
         elevation=_int(s["elevation"], "solver.elevation", 0),
-        spatial_method=_choice(s["spatial_method"], "solver.spatial_method",
-                               ("hyperplane", "tensor")),
         spatial_pieces=_int(s["spatial_pieces"], "solver.spatial_pieces", 1),
         max_rounds=_int(s["max_rounds"], "solver.max_rounds", 1),
         regularization=_num(s["regularization"], "solver.regularization", lo=0.0),

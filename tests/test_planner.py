@@ -1,0 +1,221 @@
+"""Flat Bernstein planner (Problem 7): every scenario plans and certifies; physics bounds.
+
+Checks are against the mission's own bounds and physics (straight-line / bang-coast-bang
+time bounds, feasibility inclusion temporal ⊇ spatial, degree elevation), and against an
+independent dense sampling of the returned curves — never against numbers from a run.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner.cli import main as cli_main
+from planner.flat import plan_mission, time_lower_bound
+from planner.mission import load_mission, mission_from_dict
+from planner.plan import Plan
+from planner.scenarios import circle_swap
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def load(name: str, **changes):
+    m = load_mission(SCENARIOS / f"{name}.yaml")
+    data = m.to_dict()
+    for key, value in changes.items():
+        section, _, field = key.partition("__")
+        if field:
+            data[section] = {**data[section], field: value}
+        else:
+            data[section] = value
+    return mission_from_dict(data)
+
+
+def dense_checks(plan: Plan, samples: int = 4001) -> None:
+    """Independent check of every constraint on a dense time grid (tolerance 1e-6)."""
+    m, lim = plan.mission, plan.mission.limits
+    t = np.linspace(0.0, plan.t_final, samples)
+    Y = np.stack([plan.sample(v.id, t).p_enu for v in m.vehicles])
+    V = np.stack([plan.sample(v.id, t).v_enu for v in m.vehicles])
+    A = np.stack([plan.sample(v.id, t).a_enu for v in m.vehicles])
+    speed = np.linalg.norm(V, axis=1)
+    assert speed.max() <= lim.v_max + 1e-6
+    assert speed.min() >= lim.v_min - 1e-6
+    if math.isfinite(lim.a_max):
+        assert np.linalg.norm(A, axis=1).max() <= lim.a_max + 1e-6
+    if m.dynamics.model == "unicycle":
+        omega = (V[:, 0] * A[:, 1] - A[:, 0] * V[:, 1]) / speed**2
+        assert np.abs(omega).max() <= lim.omega_max + 1e-6
+    for ob in m.obstacles:
+        clear = np.linalg.norm(Y - np.asarray(ob.center)[None, :, None], axis=1).min()
+        assert clear >= ob.radius + m.obstacle_clearance - 1e-6
+    if m.separation.kind == "temporal":
+        a, b = np.triu_indices(len(m.vehicles), 1)
+        assert np.linalg.norm(Y[a] - Y[b], axis=1).min() >= m.separation.distance - 1e-6
+    for v, c in zip(m.vehicles, plan.curves, strict=True):
+        np.testing.assert_allclose(c.start, v.start, atol=1e-9)
+        np.testing.assert_allclose(c.end, v.goal, atol=1e-9)
+        if v.start_velocity is not None:
+            np.testing.assert_allclose(c.diff().start, v.start_velocity, atol=1e-6)
+        if v.goal_velocity is not None:
+            np.testing.assert_allclose(c.diff().end, v.goal_velocity, atol=1e-6)
+
+
+def assert_certified(plan: Plan) -> None:
+    assert plan.certified, [c.describe() for c in plan.failures()]
+    dense_checks(plan)
+
+
+@pytest.fixture(scope="module")
+def ch4_plan():
+    return plan_mission(load("ch4_single_integrator"))
+
+
+def test_ch4_bernstein_keeps_clearance_for_all_t(ch4_plan):
+    assert_certified(ch4_plan)
+    obstacles = [c for c in ch4_plan.certificates if c.kind == "obstacle"]
+    assert len(obstacles) == 3 and min(c.lower for c in obstacles) >= 50.0
+    # minimum time is bounded below by the straight line at full speed: 2022 m / 32 m/s
+    straight = math.dist((-500, -900), (1500, -600)) / 32.0
+    assert ch4_plan.t_final >= straight
+
+
+def test_ch4_final_time_does_not_grow_with_order(ch4_plan):
+    """A degree-5 plan elevated to degree 8 (P4) is feasible for the degree-8 problem, so
+    the warm-started degree-8 optimum is no longer; both stay above the straight-line bound."""
+    m8 = load("ch4_single_integrator", order=8)
+    p8 = plan_mission(m8, warm_start=ch4_plan)
+    assert_certified(p8)
+    assert p8.t_final <= ch4_plan.t_final * (1 + 1e-4)
+    assert p8.t_final >= time_lower_bound(m8)
+
+
+@pytest.fixture(scope="module")
+def five_spatial():
+    return plan_mission(load("five_unicycles_spatial"))
+
+
+def test_five_unicycles_temporal_certified():
+    plan = plan_mission(load("five_unicycles_temporal"))
+    assert_certified(plan)
+    kinds = {c.kind for c in plan.certificates}
+    assert {"turn_rate", "speed_min", "speed_max", "obstacle", "temporal"} <= kinds
+
+
+def test_five_unicycles_spatial_certified_and_not_faster_than_temporal(five_spatial):
+    assert_certified(five_spatial)
+    spatial = [c for c in five_spatial.certificates if c.kind == "spatial"]
+    assert len(spatial) == 10 and min(c.lower for c in spatial) >= 50.0
+    # a spatially separated plan is temporally separated: the temporal problem warm-started
+    # there ends no later (temporal feasible set contains the spatial one); the tolerance
+    # covers the tiny smoothing term of the objective (solver.regularization)
+    temporal = plan_mission(load("five_unicycles_temporal"), warm_start=five_spatial)
+    assert_certified(temporal)
+    assert temporal.t_final <= five_spatial.t_final * (1 + 1e-4)
+
+
+def test_square_swap_8_simultaneous_near_thesis_time():
+    plan = plan_mission(load("square_swap_8"))
+    assert_certified(plan)
+    # corners travel the 56.6 m diagonal from rest to rest: at least d/v + v/a
+    # (bang-coast-bang); the thesis reports about 8.8 s for this mission
+    d, v, a = math.hypot(40.0, 40.0), 10.0, 4.0
+    assert d / v + v / a <= plan.t_final <= 1.1 * 8.8
+    assert all(c.tf == plan.t_final for c in plan.curves)
+    for c in plan.curves:
+        np.testing.assert_allclose(c.cpts[2], 10.0)
+
+
+def test_cluttered_3_certified():
+    plan = plan_mission(load("cluttered_3"))
+    assert_certified(plan)
+    assert plan.mission.order == 7 and len(plan.mission.obstacles) == 6
+
+
+@pytest.mark.parametrize("kind", ["temporal", "spatial"])
+def test_v_formation_11_certified(kind):
+    plan = plan_mission(load("v_formation_11", separation__kind=kind))
+    assert_certified(plan)
+    assert plan.mission.order == 8 and len(plan.curves) == 11
+
+
+def test_circle_swap_certifies_and_warm_start_is_cheap():
+    m = mission_from_dict(circle_swap(6))
+    cold = plan_mission(m)
+    assert_certified(cold)
+    warm = plan_mission(m, warm_start=cold)
+    assert_certified(warm)
+    assert warm.solver["iterations"] <= cold.solver["iterations"]
+    assert warm.t_final == pytest.approx(cold.t_final, rel=1e-4)
+
+
+def infeasible_ch4():
+    return load("ch4_single_integrator", timing={"kind": "fixed", "t_final": 40.0})
+
+
+def test_infeasible_mission_is_not_certified_and_says_why():
+    """2022 m in 40 s needs 50 m/s > v_max = 32 m/s: no plan can be certified."""
+    plan = plan_mission(infeasible_ch4())
+    assert not plan.certified and not plan.solver["success"]
+    assert any(c.kind == "speed_max" for c in plan.failures())
+
+
+def test_plan_json_shape_round_trip_and_sampling(ch4_plan, tmp_path):
+    path = tmp_path / "plan.json"
+    ch4_plan.save(path)
+    raw = json.loads(path.read_text())
+    assert raw["format"] == "coopmav-plan" and raw["version"] == 1 and raw["frame"] == "ENU"
+    assert raw["t_final"] == ch4_plan.t_final
+    (veh,) = raw["vehicles"]
+    assert veh["id"] == 1 and veh["t0"] == 0.0 and veh["tf"] == ch4_plan.t_final
+    assert len(veh["control_points"]) == 6 and all(len(p) == 2 for p in veh["control_points"])
+    assert {"certificates", "solver", "mission"} <= raw.keys()
+    back = Plan.load(path)
+    np.testing.assert_array_equal(back.curves[0].cpts, ch4_plan.curves[0].cpts)
+    assert back.certified and back.mission == ch4_plan.mission
+    # p, v, a, j are consistent derivatives; outside [t0, tf] the vehicle holds still
+    t, h = 20.0, 1e-4
+    s, sp, sm = (back.sample(1, x) for x in (t, t + h, t - h))
+    np.testing.assert_allclose(s.v_enu, (sp.p_enu - sm.p_enu) / (2 * h), rtol=1e-6)
+    np.testing.assert_allclose(s.a_enu, (sp.v_enu - sm.v_enu) / (2 * h), rtol=1e-5, atol=1e-9)
+    np.testing.assert_allclose(s.j_enu, (sp.a_enu - sm.a_enu) / (2 * h), rtol=1e-4, atol=1e-9)
+    late = back.sample(1, back.t_final + 5.0)
+    np.testing.assert_allclose(late.p_enu, back.curves[0].end)
+    assert not late.v_enu.any()
+    with pytest.raises(ValueError, match="vehicle_id"):
+        back.sample(99, 1.0)
+
+
+def test_plan_file_errors_name_the_field(ch4_plan, tmp_path):
+    data = ch4_plan.to_dict()
+    data["format"] = "other"
+    with pytest.raises(ValueError, match="format"):
+        Plan.from_dict(data)
+    data = ch4_plan.to_dict()
+    data["vehicles"][0]["control_points"][2][0] = "x"
+    with pytest.raises(ValueError, match=r"vehicles\[0\]"):
+        Plan.from_dict(data)
+
+
+def test_cli_plans_writes_plots_and_fails_uncertified(tmp_path, capsys):
+    out = tmp_path / "plan.json"
+    rc = cli_main(["plan", str(SCENARIOS / "ch4_single_integrator.yaml"), "-o", str(out),
+                   "--plot", str(tmp_path / "plots"), "-q"])
+    assert rc == 0 and Plan.load(out).certified
+    assert {p.name for p in (tmp_path / "plots").iterdir()} == {"paths.png", "profiles.png"}
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(json.dumps(infeasible_ch4().to_dict()))  # JSON is YAML
+    out2 = tmp_path / "bad.json"
+    rc = cli_main(["plan", str(bad), "-o", str(out2), "-q"])
+    err = capsys.readouterr().err
+    assert rc == 1 and not out2.exists()
+    assert "speed_max vehicle 1" in err and "VIOLATED by" in err
+    rc = cli_main(["plan", str(bad), "-o", str(out2), "-q", "--allow-uncertified"])
+    assert rc == 0 and not Plan.load(out2).certified
+    bad.write_text("name: x\nvehicles: [{id: 1, start: [0, 0], goal: [1]}]\n")
+    assert cli_main(["plan", str(bad), "-o", str(out2), "-q"]) == 2
+    assert "vehicles[0].goal" in capsys.readouterr().err
