@@ -83,9 +83,17 @@ class AutoSubMode(IntEnum):
     PRECLAND = 9
 
 
-_MANUAL_INPUT = {MainMode.MANUAL, MainMode.ALTCTL, MainMode.POSCTL, MainMode.ACRO,
-                 MainMode.STABILIZED}
-_STABILIZE = {MainMode.ALTCTL, MainMode.POSCTL, MainMode.STABILIZED}
+# Module-level aliases of enum members: attribute lookups on an Enum class are slow
+# (EnumType.__getattr__ in Python 3.11) and these sit on the per-tick path.
+_M_MANUAL, _M_ALTCTL, _M_POSCTL, _M_AUTO = (MainMode.MANUAL, MainMode.ALTCTL, MainMode.POSCTL,
+                                            MainMode.AUTO)
+_M_ACRO, _M_OFFBOARD, _M_STABILIZED = MainMode.ACRO, MainMode.OFFBOARD, MainMode.STABILIZED
+_S_READY, _S_TAKEOFF, _S_LOITER = AutoSubMode.READY, AutoSubMode.TAKEOFF, AutoSubMode.LOITER
+_S_MISSION, _S_RTL, _S_LAND = AutoSubMode.MISSION, AutoSubMode.RTL, AutoSubMode.LAND
+
+_MANUAL_INPUT = {_M_MANUAL, _M_ALTCTL, _M_POSCTL, _M_ACRO,
+                 _M_STABILIZED}
+_STABILIZE = {_M_ALTCTL, _M_POSCTL, _M_STABILIZED}
 
 
 def custom_mode_word(main: int, sub: int) -> int:
@@ -205,6 +213,10 @@ class SetpointKind(IntEnum):
     POSITION = 3
 
 
+_K_IDLE, _K_RATES = SetpointKind.IDLE, SetpointKind.RATES
+_K_ATTITUDE, _K_POSITION = SetpointKind.ATTITUDE, SetpointKind.POSITION
+
+
 class SetpointTable:
     """Per-vehicle setpoints, one row per vehicle, written by each ``Commander``.
 
@@ -285,9 +297,9 @@ class FlightControl:
         if self._count % self.decimation == 0 or not np.array_equal(kind, self._kind):
             self._count = 0
             self._kind = kind.copy()
-            pos = kind == SetpointKind.POSITION
-            att = kind == SetpointKind.ATTITUDE
-            self._rates = np.flatnonzero(kind == SetpointKind.RATES)
+            pos = kind == _K_POSITION
+            att = kind == _K_ATTITUDE
+            self._rates = np.flatnonzero(kind == _K_RATES)
             self._integ[~pos] = 0.0
             self._omega_hold = np.zeros((self.n, 3))
             self._thrust_hold = np.zeros(self.n)
@@ -383,8 +395,8 @@ class Commander:
         self.params = ParamStore({"MAV_SYS_ID": self.sysid, **(params or {})})
         self._table = table
         self.armed = False
-        self.main_mode = MainMode.AUTO
-        self.sub_mode = AutoSubMode.LOITER
+        self.main_mode = _M_AUTO
+        self.sub_mode = _S_LOITER
         self.failsafe = False
         self.landed = True
         self._texts: list[StatusText] = []
@@ -395,19 +407,19 @@ class Commander:
         self._landed_at = 0.0
         self._flown = False
         self._last_offboard_t: float | None = None
-        self._offboard_kind = SetpointKind.IDLE
+        self._offboard_kind = _K_IDLE
         self._of_rates = np.zeros(3)
         self._of_q = np.array([1.0, 0.0, 0.0, 0.0])
         self._of_thrust = 0.0
         self._of_p = np.full(3, np.nan)
         self._of_v = np.full(3, np.nan)
         self._of_yaw: float | None = None
-        self._hold_p = np.zeros(3)
+        self._hold_p = (0.0, 0.0, 0.0)
         self._hold_yaw = 0.0
         self._takeoff_z = -2.5
         self._mode_t0 = 0.0
         self._rtl_landing = False
-        self._p = np.zeros(3)
+        self._p = [0.0, 0.0, 0.0]
         self._yaw = 0.0
         self._consumed_mah = 0.0
         self._current_a = 0.0
@@ -417,7 +429,7 @@ class Commander:
     # ------------------------------------------------------------ status words
     @property
     def custom_mode(self) -> int:
-        sub = self.sub_mode if self.main_mode == MainMode.AUTO else 0
+        sub = self.sub_mode if self.main_mode == _M_AUTO else 0
         return custom_mode_word(int(self.main_mode), int(sub))
 
     @property
@@ -430,7 +442,7 @@ class Commander:
             mode |= 0x40
         if self.main_mode in _STABILIZE:
             mode |= 0x10
-        if self.main_mode == MainMode.AUTO:
+        if self.main_mode == _M_AUTO:
             mode |= 0x1C
         return mode
 
@@ -445,15 +457,15 @@ class Commander:
     def landed_state(self) -> int:
         if self.landed:
             return MAV_LANDED_STATE_ON_GROUND
-        if self.armed and self.main_mode == MainMode.AUTO:
-            if self.sub_mode == AutoSubMode.TAKEOFF:
+        if self.armed and self.main_mode == _M_AUTO:
+            if self.sub_mode == _S_TAKEOFF:
                 return MAV_LANDED_STATE_TAKEOFF
-            if self.sub_mode == AutoSubMode.LAND or self._rtl_landing:
+            if self.sub_mode == _S_LAND or self._rtl_landing:
                 return MAV_LANDED_STATE_LANDING
         return MAV_LANDED_STATE_IN_AIR
 
     def mode_name(self) -> str:
-        if self.main_mode == MainMode.AUTO:
+        if self.main_mode == _M_AUTO:
             return f"AUTO.{self.sub_mode.name}"
         return self.main_mode.name
 
@@ -502,17 +514,17 @@ class Commander:
                 return MAV_RESULT_DENIED  # PX4 reads custom modes only with bit 0 set
             try:
                 main = MainMode(int(p7[1]))
-                sub = AutoSubMode(int(p7[2])) if main == MainMode.AUTO else AutoSubMode.READY
+                sub = AutoSubMode(int(p7[2])) if main == _M_AUTO else _S_READY
             except ValueError:
                 return MAV_RESULT_DENIED
             return self._set_mode(main, sub, t_s)
         if command_id == MAV_CMD_NAV_TAKEOFF:
             # PX4 takes param7 as AMSL altitude; NaN (MAVSDK) means MIS_TAKEOFF_ALT.
-            return self._set_mode(MainMode.AUTO, AutoSubMode.TAKEOFF, t_s)
+            return self._set_mode(_M_AUTO, _S_TAKEOFF, t_s)
         if command_id == MAV_CMD_NAV_LAND:
-            return self._set_mode(MainMode.AUTO, AutoSubMode.LAND, t_s)
+            return self._set_mode(_M_AUTO, _S_LAND, t_s)
         if command_id == MAV_CMD_NAV_RETURN_TO_LAUNCH:
-            return self._set_mode(MainMode.AUTO, AutoSubMode.RTL, t_s)
+            return self._set_mode(_M_AUTO, _S_RTL, t_s)
         if command_id == MAV_CMD_DO_FLIGHTTERMINATION:
             if p7[0] > 0.5:
                 self._say(MAV_SEVERITY_CRITICAL, "Flight termination active")
@@ -524,10 +536,10 @@ class Commander:
         if p[0] > 0.5:
             if self.armed:
                 return MAV_RESULT_ACCEPTED
-            if self.main_mode == MainMode.OFFBOARD and not self.offboard_signal(t_s):
+            if self.main_mode == _M_OFFBOARD and not self.offboard_signal(t_s):
                 self._say(MAV_SEVERITY_CRITICAL, "Arming denied: no offboard signal")
                 return MAV_RESULT_TEMPORARILY_REJECTED
-            if self.main_mode == MainMode.AUTO and self.sub_mode == AutoSubMode.LAND:
+            if self.main_mode == _M_AUTO and self.sub_mode == _S_LAND:
                 self._say(MAV_SEVERITY_CRITICAL, "Arming denied: not in a takeoff-capable mode")
                 return MAV_RESULT_TEMPORARILY_REJECTED
             self.armed = True
@@ -552,17 +564,17 @@ class Commander:
 
     def _set_mode(self, main: MainMode, sub: AutoSubMode, t_s: float) -> int:
         if self.armed:
-            if main == MainMode.OFFBOARD and not self.offboard_signal(t_s):
+            if main == _M_OFFBOARD and not self.offboard_signal(t_s):
                 self._say(MAV_SEVERITY_CRITICAL,
                           "Switching to Offboard is currently not available: no offboard signal")
                 return MAV_RESULT_TEMPORARILY_REJECTED
-            if main in (MainMode.MANUAL, MainMode.ACRO, MainMode.STABILIZED):
+            if main in (_M_MANUAL, _M_ACRO, _M_STABILIZED):
                 self._say(MAV_SEVERITY_CRITICAL, "Switching mode denied: no manual control")
                 return MAV_RESULT_TEMPORARILY_REJECTED
-            if main == MainMode.AUTO and sub == AutoSubMode.MISSION:
+            if main == _M_AUTO and sub == _S_MISSION:
                 self._say(MAV_SEVERITY_CRITICAL, "Switching to Mission denied: no mission")
                 return MAV_RESULT_TEMPORARILY_REJECTED
-        if main == self.main_mode and (main != MainMode.AUTO or sub == self.sub_mode):
+        if main == self.main_mode and (main != _M_AUTO or sub == self.sub_mode):
             return MAV_RESULT_ACCEPTED  # duplicates (MAVSDK retries) are idempotent
         self.main_mode, self.sub_mode = main, sub
         self.failsafe = False
@@ -571,7 +583,7 @@ class Commander:
 
     def _enter_mode_setpoints(self, t_s: float) -> None:
         self._mode_t0 = t_s
-        self._hold_p = np.array(self._p, dtype=float)
+        self._hold_p = tuple(self._p)
         self._hold_yaw = self._yaw
         self._rtl_landing = False
         self._takeoff_z = self._p[2] - self.params["MIS_TAKEOFF_ALT"]
@@ -592,14 +604,14 @@ class Commander:
             norm = float(np.linalg.norm(q))
             if not np.all(np.isfinite(q)) or norm < 1e-6:
                 return False
-            self._offboard_kind = SetpointKind.ATTITUDE
+            self._offboard_kind = _K_ATTITUDE
             self._of_q = q / norm
         elif use_rates:
             yaw_rate = 0.0 if type_mask & 0x04 else rates_frd[2]
             rates = (rates_frd[0], rates_frd[1], yaw_rate)
             if not all(math.isfinite(r) for r in rates):
                 return False
-            self._offboard_kind = SetpointKind.RATES
+            self._offboard_kind = _K_RATES
             self._of_rates = np.array(rates, dtype=float)
         else:
             return False
@@ -615,7 +627,7 @@ class Commander:
         v = np.where([type_mask & 8, type_mask & 16, type_mask & 32], np.nan, v_ned).astype(float)
         if np.isinf(p).any() or np.isinf(v).any() or (np.isnan(p) & np.isnan(v)).all():
             return False
-        self._offboard_kind = SetpointKind.POSITION
+        self._offboard_kind = _K_POSITION
         self._of_p, self._of_v = p, v
         self._of_yaw = yaw if not type_mask & 0x400 and math.isfinite(yaw) else None
         self._last_offboard_t = t_s
@@ -652,14 +664,14 @@ class Commander:
         else:
             limit, why = self.params["COM_DISARM_PRFLT"], "no takeoff"
             since = self._armed_at
-            if self.main_mode == MainMode.AUTO and self.sub_mode == AutoSubMode.TAKEOFF:
+            if self.main_mode == _M_AUTO and self.sub_mode == _S_TAKEOFF:
                 return
         if limit > 0.0 and t_s - since > limit:
             self._disarm()
             self._say(MAV_SEVERITY_INFO, f"Disarmed by auto disarm after {why}")
 
     def _offboard_failsafe(self, t_s: float) -> None:
-        if not (self.armed and self.main_mode == MainMode.OFFBOARD) or self.offboard_signal(t_s):
+        if not (self.armed and self.main_mode == _M_OFFBOARD) or self.offboard_signal(t_s):
             return
         action = int(self.params["COM_OBL_RC_ACT"])
         self._say(MAV_SEVERITY_CRITICAL, "Failsafe activated: offboard signal lost")
@@ -669,9 +681,9 @@ class Commander:
             self._disarm()
             return
         main, sub = {
-            0: (MainMode.POSCTL, AutoSubMode.READY), 1: (MainMode.ALTCTL, AutoSubMode.READY),
-            2: (MainMode.POSCTL, AutoSubMode.READY), 3: (MainMode.AUTO, AutoSubMode.RTL),
-            4: (MainMode.AUTO, AutoSubMode.LAND), 5: (MainMode.AUTO, AutoSubMode.LOITER),
+            0: (_M_POSCTL, _S_READY), 1: (_M_ALTCTL, _S_READY),
+            2: (_M_POSCTL, _S_READY), 3: (_M_AUTO, _S_RTL),
+            4: (_M_AUTO, _S_LAND), 5: (_M_AUTO, _S_LOITER),
         }[action]
         self.main_mode, self.sub_mode = main, sub
         self._enter_mode_setpoints(t_s)
@@ -680,24 +692,24 @@ class Commander:
     def _write_setpoint(self, t_s: float) -> None:
         tab, i = self._table, self.instance
         if not self.armed:
-            tab.kind[i] = SetpointKind.IDLE
+            tab.kind[i] = _K_IDLE
             return
-        if self.main_mode == MainMode.OFFBOARD:
+        if self.main_mode == _M_OFFBOARD:
             kind = self._offboard_kind
             tab.kind[i] = kind
-            if kind == SetpointKind.RATES:
+            if kind == _K_RATES:
                 tab.omega_frd[i] = self._of_rates
                 tab.thrust_norm[i] = self._of_thrust
-            elif kind == SetpointKind.ATTITUDE:
+            elif kind == _K_ATTITUDE:
                 tab.q_wxyz[i] = self._of_q
                 tab.thrust_norm[i] = self._of_thrust
-            elif kind == SetpointKind.POSITION:
+            elif kind == _K_POSITION:
                 yaw = self._hold_yaw if self._of_yaw is None else self._of_yaw
                 self._position(self._of_p, self._of_v, yaw)
             return
-        sub = self.sub_mode if self.main_mode == MainMode.AUTO else None
+        sub = self.sub_mode if self.main_mode == _M_AUTO else None
         nan = math.nan
-        if sub == AutoSubMode.TAKEOFF:
+        if sub == _S_TAKEOFF:
             # Smooth climb at MPC_TKO_SPEED to MIS_TAKEOFF_ALT, then AUTO.LOITER (PX4).
             speed = self.params["MPC_TKO_SPEED"]
             z_ref = max(self._takeoff_z, self._hold_p[2] - speed * (t_s - self._mode_t0))
@@ -705,35 +717,35 @@ class Commander:
             self._position((self._hold_p[0], self._hold_p[1], z_ref),
                            (nan, nan, -speed if climbing else 0.0), self._hold_yaw)
             if not climbing and abs(self._p[2] - self._takeoff_z) < 0.2:
-                self.sub_mode = AutoSubMode.LOITER
-                self._hold_p = np.array([self._hold_p[0], self._hold_p[1], self._takeoff_z])
+                self.sub_mode = _S_LOITER
+                self._hold_p = (self._hold_p[0], self._hold_p[1], self._takeoff_z)
                 self._say(MAV_SEVERITY_INFO, "Takeoff complete")
             return
-        if sub == AutoSubMode.RTL and not self._rtl_landing:
+        if sub == _S_RTL and not self._rtl_landing:
             self._position((0.0, 0.0, self._hold_p[2]), (nan, nan, nan), self._hold_yaw)
             if math.hypot(self._p[0], self._p[1]) < 1.0:
                 self._rtl_landing = True
-                self._hold_p = np.array([0.0, 0.0, self._p[2]])
+                self._hold_p = (0.0, 0.0, self._p[2])
             return
-        if sub in (AutoSubMode.LAND, AutoSubMode.RTL):
+        if sub in (_S_LAND, _S_RTL):
             if self.landed and self._flown:
-                tab.kind[i] = SetpointKind.IDLE   # touched down: spool down, wait auto-disarm
+                tab.kind[i] = _K_IDLE   # touched down: spool down, wait auto-disarm
                 return
             self._position((self._hold_p[0], self._hold_p[1], nan),
                            (nan, nan, self.params["MPC_LAND_SPEED"]), self._hold_yaw)
             return
         if self.landed and not self._flown:
-            tab.kind[i] = SetpointKind.IDLE   # hold/position on the ground: stay idle
+            tab.kind[i] = _K_IDLE   # hold/position on the ground: stay idle
             return
         self._position(self._hold_p, (nan, nan, nan), self._hold_yaw)
 
     def _position(self, p, v, yaw: float) -> None:
         tab, i = self._table, self.instance
         key = (tuple(p), tuple(v), yaw)
-        if tab.kind[i] == SetpointKind.POSITION and key == self._last_position:
+        if tab.kind[i] == _K_POSITION and key == self._last_position:
             return   # unchanged (hold): skip the row writes
         self._last_position = key
-        tab.kind[i] = SetpointKind.POSITION
+        tab.kind[i] = _K_POSITION
         tab.p_ned[i] = p
         tab.v_ned[i] = v
         tab.yaw_rad[i] = yaw

@@ -156,13 +156,21 @@ _HEADER_V2 = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
 
 
+def _wrap_v2(msg_id: int, crc_extra: bytes, payload: bytes, seq: int, sysid: int,
+             compid: int) -> bytes:
+    """Unsigned MAVLink 2 frame around an already trimmed payload (pymavlink's ``_pack``)."""
+    body = _HEADER_V2.pack(253, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF,
+                           msg_id >> 16) + payload
+    return body + _CRC.pack(mavlink.mcrf4xx(body[1:] + crc_extra, 0xFFFF))
+
+
 class _Framer:
     """Pre-compiled unsigned MAVLink 2 framing of one pymavlink message class.
 
     Produces exactly ``cls(*args).pack(mav)`` (payload in wire order, trailing zeros trimmed,
     CRC-16/MCRF4XX with CRC_EXTRA, via pymavlink's own ``fastcrc`` binding) without building
     a message object; ``tests/test_sitl_robustness.py`` checks byte equality. Telemetry is
-    ~90 % of the mock's CPU, hence this fast path; signed links use pymavlink itself.
+    most of the mock's CPU, hence this fast path; signed links use pymavlink itself.
     """
 
     def __init__(self, cls) -> None:
@@ -179,6 +187,7 @@ class _Framer:
             self.plan.append((i, flat))
         self.has_arrays = any(flat for _, flat in self.plan)
         self.getter = operator.itemgetter(*(i for i, _ in self.plan))
+        self.dtype = _wire_dtype(cls)
 
     def frame(self, args: tuple, seq: int, sysid: int, compid: int) -> bytes:
         if len(args) < len(self.defaults):
@@ -193,10 +202,37 @@ class _Framer:
         else:
             values = self.getter(args)
         payload = self.struct.pack(*values).rstrip(b"\0") or b"\0"
-        msg_id = self.msg_id
-        body = _HEADER_V2.pack(253, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF,
-                               msg_id >> 16) + payload
-        return body + _CRC.pack(mavlink.mcrf4xx(body[1:] + self.crc_extra, 0xFFFF))
+        return _wrap_v2(self.msg_id, self.crc_extra, payload, seq, sysid, compid)
+
+
+_CTYPES = {"uint8_t": "u1", "int8_t": "i1", "uint16_t": "u2", "int16_t": "i2",
+           "uint32_t": "u4", "int32_t": "i4", "uint64_t": "u8", "int64_t": "i8",
+           "float": "f4", "double": "f8"}
+
+
+def _wire_dtype(cls) -> np.dtype:
+    """Packed little-endian numpy dtype of ``cls``'s payload, fields in wire order."""
+    fields = []
+    for k, name in enumerate(cls.ordered_fieldnames):
+        ctype = cls.fieldtypes[cls.fieldnames.index(name)]
+        length = cls.array_lengths[k]
+        if ctype == "char":
+            fields.append((name, f"S{max(length, 1)}"))
+        elif length:
+            fields.append((name, "<" + _CTYPES[ctype], (length,)))
+        else:
+            fields.append((name, "<" + _CTYPES[ctype]))
+    dtype = np.dtype(fields)
+    if dtype.itemsize != cls.unpacker.size:
+        raise ValueError(f"{cls.msgname}: numpy layout {dtype.itemsize} B != wire size")
+    return dtype
+
+
+def _framer(cls) -> _Framer:
+    framer = _FRAMERS.get(cls)
+    if framer is None:
+        framer = _FRAMERS[cls] = _Framer(cls)
+    return framer
 
 
 _FRAMERS: dict[type, _Framer] = {}
@@ -319,15 +355,25 @@ class MavLink:
 
     def queue_fields(self, cls, args: tuple) -> None:
         """Queue ``cls(*args)``; unsigned links frame it without a message object."""
-        if self.mav.signing.sign_outgoing or mavlink.mcrf4xx is None:
+        if not self.fast:
             self.queue(cls(*args))
             return
-        framer = _FRAMERS.get(cls)
-        if framer is None:
-            framer = _FRAMERS[cls] = _Framer(cls)
         mav = self.mav
-        self._append(framer.frame(args, mav.seq, mav.srcSystem, mav.srcComponent))
+        self._append(_framer(cls).frame(args, mav.seq, mav.srcSystem, mav.srcComponent))
         mav.seq = (mav.seq + 1) % 256
+
+    def queue_payload(self, cls, payload: bytes) -> None:
+        """Queue a trimmed wire payload of ``cls`` (only on ``fast`` links)."""
+        mav = self.mav
+        f = _framer(cls)
+        self._append(_wrap_v2(f.msg_id, f.crc_extra, payload, mav.seq, mav.srcSystem,
+                              mav.srcComponent))
+        mav.seq = (mav.seq + 1) % 256
+
+    @property
+    def fast(self) -> bool:
+        """Unsigned link with pymavlink's C CRC available: frames are built directly."""
+        return not self.mav.signing.sign_outgoing and mavlink.mcrf4xx is not None
 
     def _append(self, buf: bytes) -> None:
         if len(self._out) + len(buf) > _MAX_DATAGRAM:
@@ -380,79 +426,189 @@ _MAG_NED_GAUSS = np.array([0.21, 0.01, 0.42])
 
 
 class TelemetryFrame:
-    """Telemetry-ready observed states of a whole fleet at one instant (SI units).
+    """Observed states of a whole fleet at one instant, ready for telemetry (SI units).
 
-    Built from a ``dynamics.FleetObservation``; every attribute is a per-vehicle Python list
-    (row ``i`` = instance ``i``), computed on first use only: ``p_ned``/``v_ned`` local NED
-    relative to each vehicle's home; ``q_wxyz`` and ``euler_rad`` (roll, pitch, yaw) of FRD
-    relative to NED; ``omega_frd`` rad/s; ``accel_frd`` specific force m/s²; ``mag_frd``
-    gauss; ``lat_deg``/``lon_deg``/``alt_m`` geodetic; ``home_*`` the homes; ``thrust_frac``
-    = thrust / max thrust.
+    Built from a ``dynamics.FleetObservation``; attributes are arrays with a leading vehicle
+    axis, computed on first use only: ``p_ned``/``v_ned`` local NED relative to each
+    vehicle's home; ``q_wxyz`` and ``euler_rad`` (roll, pitch, yaw) of FRD relative to NED;
+    ``omega_frd`` rad/s; ``accel_frd`` specific force m/s²; ``mag_frd`` gauss;
+    ``lat_deg``/``lon_deg``/``alt_m`` geodetic; ``thrust_frac`` = thrust / max thrust;
+    ``home_*`` are lists. ``payloads(name)`` packs one stream for every vehicle at once.
     """
 
     def __init__(self, obs: FleetObservation, spawn_ned: np.ndarray, origin: GeoOrigin,
                  max_thrust_n: np.ndarray, homes: tuple[list, list, list]) -> None:
         self.t_s = obs.t_s
+        self.n = obs.p_ned.shape[0]
+        self.t_ms = int(obs.t_s * 1000.0)
+        self.t_us = int(obs.t_s * 1e6)
+        self.t_ns = int(obs.t_s * 1e9)
         self._obs = obs
         self._spawn = spawn_ned
         self._origin = origin
         self._max_thrust = max_thrust_n
         self.home_lat_deg, self.home_lon_deg, self.home_alt_m = homes
+        self._payloads: dict[str, tuple[np.ndarray, list[bytes]]] = {}
 
     @cached_property
-    def p_ned(self) -> list:
-        return (self._obs.p_ned - self._spawn).tolist()
+    def p_ned(self) -> np.ndarray:
+        return self._obs.p_ned - self._spawn
+
+    @property
+    def v_ned(self) -> np.ndarray:
+        return self._obs.v_ned
 
     @cached_property
-    def v_ned(self) -> list:
-        return self._obs.v_ned.tolist()
-
-    @cached_property
-    def q_wxyz(self) -> list:
+    def q_wxyz(self) -> np.ndarray:
         q = Rotation.from_matrix(self._obs.R_ned_frd).as_quat()[:, [3, 0, 1, 2]]
-        return (q * np.where(q[:, :1] < 0.0, -1.0, 1.0)).tolist()
+        return q * np.where(q[:, :1] < 0.0, -1.0, 1.0)
 
     @cached_property
-    def euler_rad(self) -> list:
+    def euler_rad(self) -> np.ndarray:
         R = self._obs.R_ned_frd   # ZYX (yaw-pitch-roll) angles of R_ned_frd
         roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
         pitch = -np.arcsin(np.clip(R[:, 2, 0], -1.0, 1.0))
         yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
-        return np.stack([roll, pitch, yaw], axis=-1).tolist()
-
-    @cached_property
-    def omega_frd(self) -> list:
-        return self._obs.omega_frd.tolist()
-
-    @cached_property
-    def accel_frd(self) -> list:
-        return self._obs.specific_force_frd.tolist()
-
-    @cached_property
-    def mag_frd(self) -> list:
-        return np.einsum("nji,j->ni", self._obs.R_ned_frd, _MAG_NED_GAUSS).tolist()
-
-    @cached_property
-    def _geodetic(self) -> tuple[list, list, list]:
-        lat, lon, _ = self._origin.to_geodetic(self._obs.p_ned)
-        alt = np.asarray(self.home_alt_m) - self._obs.p_ned[:, 2]   # ground = own home alt
-        return lat.tolist(), lon.tolist(), alt.tolist()
+        return np.stack([roll, pitch, yaw], axis=-1)
 
     @property
-    def lat_deg(self) -> list:
+    def omega_frd(self) -> np.ndarray:
+        return self._obs.omega_frd
+
+    @property
+    def accel_frd(self) -> np.ndarray:
+        return self._obs.specific_force_frd
+
+    @cached_property
+    def mag_frd(self) -> np.ndarray:
+        return np.einsum("nji,j->ni", self._obs.R_ned_frd, _MAG_NED_GAUSS)
+
+    @cached_property
+    def _geodetic(self) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        lat, lon, _ = self._origin.to_geodetic(self._obs.p_ned)
+        alt = np.asarray(self.home_alt_m) - self._obs.p_ned[:, 2]   # ground = own home alt
+        return lat, lon, alt
+
+    @property
+    def lat_deg(self) -> np.ndarray:
         return self._geodetic[0]
 
     @property
-    def lon_deg(self) -> list:
+    def lon_deg(self) -> np.ndarray:
         return self._geodetic[1]
 
     @property
-    def alt_m(self) -> list:
+    def alt_m(self) -> np.ndarray:
         return self._geodetic[2]
 
     @cached_property
-    def thrust_frac(self) -> list:
-        return (self._obs.thrust_n / self._max_thrust).tolist()
+    def thrust_frac(self) -> np.ndarray:
+        return self._obs.thrust_n / self._max_thrust
+
+    def payloads(self, name: str) -> tuple[np.ndarray, list[bytes]]:
+        """Stream ``name`` of ``VECTOR_STREAMS`` for every vehicle: the wire-layout records
+        (n,) and each vehicle's trimmed payload bytes (cached per frame)."""
+        cached = self._payloads.get(name)
+        if cached is None:
+            cls, fields = VECTOR_STREAMS[name]
+            records = np.zeros(self.n, _framer(cls).dtype)
+            for field_name, value in fields(self).items():
+                records[field_name] = value
+            size, raw = records.dtype.itemsize, records.tobytes()
+            cached = (records, [raw[k:k + size].rstrip(b"\0") or b"\0"
+                                for k in range(0, size * self.n, size)])
+            self._payloads[name] = cached
+        return cached
+
+    def message_args(self, name: str, i: int) -> tuple:
+        """Constructor arguments of vehicle ``i``'s ``name`` message (for pymavlink)."""
+        cls = VECTOR_STREAMS[name][0]
+        row = self.payloads(name)[0][i]
+        return tuple(row[f].tolist() for f in cls.fieldnames)
+
+
+def _attitude_fields(f: TelemetryFrame) -> dict:
+    e, w = f.euler_rad, f.omega_frd
+    return {"time_boot_ms": f.t_ms, "roll": e[:, 0], "pitch": e[:, 1], "yaw": e[:, 2],
+            "rollspeed": w[:, 0], "pitchspeed": w[:, 1], "yawspeed": w[:, 2]}
+
+
+def _attitude_quaternion_fields(f: TelemetryFrame) -> dict:
+    q, w = f.q_wxyz, f.omega_frd
+    return {"time_boot_ms": f.t_ms, "q1": q[:, 0], "q2": q[:, 1], "q3": q[:, 2],
+            "q4": q[:, 3], "rollspeed": w[:, 0], "pitchspeed": w[:, 1], "yawspeed": w[:, 2]}
+
+
+def _highres_imu_fields(f: TelemetryFrame) -> dict:
+    a, w, m, alt = f.accel_frd, f.omega_frd, f.mag_frd, f.alt_m
+    return {"time_usec": f.t_us, "xacc": a[:, 0], "yacc": a[:, 1], "zacc": a[:, 2],
+            "xgyro": w[:, 0], "ygyro": w[:, 1], "zgyro": w[:, 2],
+            "xmag": m[:, 0], "ymag": m[:, 1], "zmag": m[:, 2],
+            "abs_pressure": 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588,   # ISA, hPa
+            "pressure_alt": alt, "temperature": 20.0, "fields_updated": 0x1FFF}
+
+
+def _local_position_fields(f: TelemetryFrame) -> dict:
+    p, v = f.p_ned, f.v_ned
+    return {"time_boot_ms": f.t_ms, "x": p[:, 0], "y": p[:, 1], "z": p[:, 2],
+            "vx": v[:, 0], "vy": v[:, 1], "vz": v[:, 2]}
+
+
+def _global_position_fields(f: TelemetryFrame) -> dict:
+    v, alt = f.v_ned, f.alt_m
+    return {"time_boot_ms": f.t_ms, "lat": np.rint(f.lat_deg * 1e7),
+            "lon": np.rint(f.lon_deg * 1e7), "alt": np.rint(alt * 1e3),
+            "relative_alt": np.rint((alt - np.asarray(f.home_alt_m)) * 1e3),
+            "vx": np.rint(v[:, 0] * 100.0), "vy": np.rint(v[:, 1] * 100.0),
+            "vz": np.rint(v[:, 2] * 100.0),
+            "hdg": np.rint(np.degrees(f.euler_rad[:, 2]) * 100.0) % 36000}
+
+
+def _timesync_fields(f: TelemetryFrame) -> dict:
+    return {"tc1": 0, "ts1": f.t_ns}
+
+
+def _altitude_fields(f: TelemetryFrame) -> dict:
+    alt = f.alt_m
+    rel = alt - np.asarray(f.home_alt_m)
+    return {"time_usec": f.t_us, "altitude_monotonic": alt, "altitude_amsl": alt,
+            "altitude_local": -f.p_ned[:, 2], "altitude_relative": rel,
+            "altitude_terrain": np.nan, "bottom_clearance": rel}
+
+
+def _vfr_hud_fields(f: TelemetryFrame) -> dict:
+    v = f.v_ned
+    speed = np.hypot(v[:, 0], v[:, 1])
+    return {"airspeed": speed, "groundspeed": speed,
+            "heading": np.rint(np.degrees(f.euler_rad[:, 2])) % 360,
+            "throttle": np.rint(100.0 * f.thrust_frac), "alt": f.alt_m, "climb": -v[:, 2]}
+
+
+def _gps_raw_fields(f: TelemetryFrame) -> dict:
+    v = f.v_ned
+    return {"time_usec": f.t_us, "fix_type": 3, "lat": np.rint(f.lat_deg * 1e7),
+            "lon": np.rint(f.lon_deg * 1e7), "alt": np.rint(f.alt_m * 1e3), "eph": 70,
+            "epv": 90, "vel": np.rint(np.hypot(v[:, 0], v[:, 1]) * 100.0),
+            "cog": np.rint(np.degrees(np.arctan2(v[:, 1], v[:, 0])) * 100.0) % 36000,
+            "satellites_visible": 12}
+
+
+VECTOR_STREAMS = {
+    "ATTITUDE": (mavlink.MAVLink_attitude_message, _attitude_fields),
+    "ATTITUDE_QUATERNION": (mavlink.MAVLink_attitude_quaternion_message,
+                            _attitude_quaternion_fields),
+    "HIGHRES_IMU": (mavlink.MAVLink_highres_imu_message, _highres_imu_fields),
+    "LOCAL_POSITION_NED": (mavlink.MAVLink_local_position_ned_message,
+                           _local_position_fields),
+    "GLOBAL_POSITION_INT": (mavlink.MAVLink_global_position_int_message,
+                            _global_position_fields),
+    "TIMESYNC": (mavlink.MAVLink_timesync_message, _timesync_fields),
+    "ALTITUDE": (mavlink.MAVLink_altitude_message, _altitude_fields),
+    "VFR_HUD": (mavlink.MAVLink_vfr_hud_message, _vfr_hud_fields),
+    "GPS_RAW_INT": (mavlink.MAVLink_gps_raw_int_message, _gps_raw_fields),
+}
+"""High-rate streams computed from the fleet's states for all vehicles at once:
+name → (pymavlink class, fields(frame) → {field: value or (n,) array})."""
 
 
 class VehicleEndpoint:
@@ -473,19 +629,15 @@ class VehicleEndpoint:
                                       GCS_RATES_HZ, link_id=1, **kw))
         self._param_set_hook = on_param_set
         self._frame: TelemetryFrame | None = None
-        self._t_ms = self._t_us = self._t_ns = 0
         self._i = i
         self._builders = {
-            "HEARTBEAT": self._heartbeat, "ATTITUDE": self._attitude,
-            "ATTITUDE_QUATERNION": self._attitude_quaternion, "HIGHRES_IMU": self._highres_imu,
-            "LOCAL_POSITION_NED": self._local_position, "GLOBAL_POSITION_INT": self._global_pos,
-            "SYS_STATUS": self._sys_status, "EXTENDED_SYS_STATE": self._ext_sys_state,
-            "TIMESYNC": self._timesync, "ALTITUDE": self._altitude, "VFR_HUD": self._vfr_hud,
-            "GPS_RAW_INT": self._gps_raw, "HOME_POSITION": self._home_position,
+            "HEARTBEAT": self._heartbeat, "SYS_STATUS": self._sys_status,
+            "EXTENDED_SYS_STATE": self._ext_sys_state, "HOME_POSITION": self._home_position,
             "GPS_GLOBAL_ORIGIN": self._gps_origin, "BATTERY_STATUS": self._battery_status,
             "AUTOPILOT_VERSION": self._autopilot_version,
         }
-        self._ids = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name for name in self._builders}
+        self._ids = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name
+                     for name in (*self._builders, *VECTOR_STREAMS)}
         self._handlers = {
             "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
             "SET_ATTITUDE_TARGET": self._on_attitude_target,
@@ -578,7 +730,7 @@ class VehicleEndpoint:
                 name = "AUTOPILOT_VERSION"
             if name is None:
                 return MAV_RESULT_UNSUPPORTED
-            link.queue_fields(*self._builders[name]())   # PX4 sends the message, then the ACK
+            self._queue_stream(link, name)   # PX4 sends the message, then the ACK
             return MAV_RESULT_ACCEPTED
         return MAV_RESULT_UNSUPPORTED
 
@@ -652,7 +804,7 @@ class VehicleEndpoint:
 
     def _on_timesync(self, link, msg) -> None:
         if msg.tc1 == 0:
-            link.queue(mavlink.MAVLink_timesync_message(self._t_ns, msg.ts1))
+            link.queue(mavlink.MAVLink_timesync_message(self._frame.t_ns, msg.ts1))
 
     def _on_mission_request_list(self, link, msg) -> None:
         if self._targets_me(link, msg):
@@ -675,10 +827,9 @@ class VehicleEndpoint:
             if t_due >= link.next_any:
                 self._use_frame(get_frame())
                 due = link.next_due
-                builders = self._builders
                 for name, t_next in due.items():
                     if t_due >= t_next:
-                        link.queue_fields(*builders[name]())
+                        self._queue_stream(link, name)
                         interval = link.intervals_s[name]
                         due[name] = max(t_next + interval, t_s - interval)
                 link.next_any = min(due.values(), default=math.inf)
@@ -686,53 +837,23 @@ class VehicleEndpoint:
                 link.flush()
 
     def _use_frame(self, frame: TelemetryFrame) -> None:
-        if frame is not self._frame:
-            self._frame = frame
-            self._t_ms = int(frame.t_s * 1000.0)
-            self._t_us = int(frame.t_s * 1e6)
-            self._t_ns = int(frame.t_s * 1e9)
+        self._frame = frame
+
+    def _queue_stream(self, link: MavLink, name: str) -> None:
+        """Queue this vehicle's ``name`` message on ``link`` from the current frame."""
+        vec = VECTOR_STREAMS.get(name)
+        if vec is None:
+            link.queue_fields(*self._builders[name]())
+        elif link.fast:
+            link.queue_payload(vec[0], self._frame.payloads(name)[1][self._i])
+        else:
+            link.queue(vec[0](*self._frame.message_args(name, self._i)))
 
     def _heartbeat(self):
         c = self.commander
         return mavlink.MAVLink_heartbeat_message, (
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, c.base_mode, c.custom_mode,
             c.system_status, 3)
-
-    def _attitude(self):
-        f, i = self._frame, self._i
-        r, p, y = f.euler_rad[i]
-        w = f.omega_frd[i]
-        return mavlink.MAVLink_attitude_message, (self._t_ms, r, p, y, w[0], w[1], w[2])
-
-    def _attitude_quaternion(self):
-        f, i = self._frame, self._i
-        q, w = f.q_wxyz[i], f.omega_frd[i]
-        return mavlink.MAVLink_attitude_quaternion_message, (
-            self._t_ms, q[0], q[1], q[2], q[3], w[0], w[1], w[2], (0, 0, 0, 0))
-
-    def _highres_imu(self):
-        f, i = self._frame, self._i
-        a, w, m = f.accel_frd[i], f.omega_frd[i], f.mag_frd[i]
-        alt = f.alt_m[i]
-        pressure_hpa = 1013.25 * (1.0 - 2.25577e-5 * alt) ** 5.25588   # ISA troposphere
-        return mavlink.MAVLink_highres_imu_message, (
-            self._t_us, a[0], a[1], a[2], w[0], w[1], w[2], m[0], m[1], m[2],
-            pressure_hpa, 0.0, alt, 20.0, 0x1FFF, 0)
-
-    def _local_position(self):
-        f, i = self._frame, self._i
-        p, v = f.p_ned[i], f.v_ned[i]
-        return mavlink.MAVLink_local_position_ned_message, (
-            self._t_ms, p[0], p[1], p[2], v[0], v[1], v[2])
-
-    def _global_pos(self):
-        f, i = self._frame, self._i
-        v, alt = f.v_ned[i], f.alt_m[i]
-        hdg = round(math.degrees(f.euler_rad[i][2]) * 100.0) % 36000
-        return mavlink.MAVLink_global_position_int_message, (
-            self._t_ms, round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
-            round(alt * 1000.0), round((alt - f.home_alt_m[i]) * 1000.0),
-            round(v[0] * 100.0), round(v[1] * 100.0), round(v[2] * 100.0), hdg)
 
     def _sys_status(self):
         b = self.commander.battery()
@@ -744,46 +865,18 @@ class VehicleEndpoint:
         return mavlink.MAVLink_extended_sys_state_message, (
             mavlink.MAV_VTOL_STATE_UNDEFINED, self.commander.landed_state)
 
-    def _timesync(self):
-        return mavlink.MAVLink_timesync_message, (0, self._t_ns)
-
-    def _altitude(self):
-        f, i = self._frame, self._i
-        alt = f.alt_m[i]
-        rel = alt - f.home_alt_m[i]
-        return mavlink.MAVLink_altitude_message, (
-            self._t_us, alt, alt, -f.p_ned[i][2], rel, math.nan, rel)
-
-    def _vfr_hud(self):
-        f, i = self._frame, self._i
-        v = f.v_ned[i]
-        ground_speed = math.hypot(v[0], v[1])
-        heading = round(math.degrees(f.euler_rad[i][2])) % 360
-        return mavlink.MAVLink_vfr_hud_message, (
-            ground_speed, ground_speed, heading, round(100.0 * f.thrust_frac[i]), f.alt_m[i],
-            -v[2])
-
-    def _gps_raw(self):
-        f, i = self._frame, self._i
-        v = f.v_ned[i]
-        vel = math.hypot(v[0], v[1])
-        cog = round(math.degrees(math.atan2(v[1], v[0])) * 100.0) % 36000
-        return mavlink.MAVLink_gps_raw_int_message, (
-            self._t_us, 3, round(f.lat_deg[i] * 1e7), round(f.lon_deg[i] * 1e7),
-            round(f.alt_m[i] * 1000.0), 70, 90, round(vel * 100.0), cog, 12)
-
     def _home_position(self):
         f, i = self._frame, self._i
         return mavlink.MAVLink_home_position_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
             round(f.home_alt_m[i] * 1e3), 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
-            self._t_us)
+            self._frame.t_us)
 
     def _gps_origin(self):
         f, i = self._frame, self._i
         return mavlink.MAVLink_gps_global_origin_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
-            round(f.home_alt_m[i] * 1e3), self._t_us)
+            round(f.home_alt_m[i] * 1e3), self._frame.t_us)
 
     def _battery_status(self):
         b = self.commander.battery()

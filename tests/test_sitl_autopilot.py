@@ -291,6 +291,7 @@ def test_homes_given_as_lat_lon_alt():
     for i, (lat, lon, alt) in enumerate(homes):
         assert frame.home_lat_deg[i] == pytest.approx(lat, abs=1e-9)
         assert frame.home_lon_deg[i] == pytest.approx(lon, abs=1e-9)
-        assert frame.alt_m[i] == pytest.approx(alt) and frame.p_ned[i] == [0.0, 0.0, 0.0]
+        assert frame.alt_m[i] == pytest.approx(alt)
+        np.testing.assert_array_equal(frame.p_ned[i], 0.0)
     with pytest.raises(ValueError, match="homes_lla"):
         make_fleet(2, homes_lla=homes[:1])

@@ -2,6 +2,7 @@
 
 import asyncio
 import math
+import time
 
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
@@ -96,7 +97,9 @@ async def _fly(url: str, fleet: Fleet):
             await _first(tel.subscribe_flight_mode(), lambda m: m == FlightMode.OFFBOARD)
             assert fleet.commanders[0].mode_name() == "OFFBOARD"
             worst, t_end = 0.0, fleet.t_s + 5.0
+            wall_end = time.monotonic() + 60.0
             while fleet.t_s < t_end:                             # 5 s of vehicle time
+                assert fleet.error is None and time.monotonic() < wall_end
                 sp, err = hover_law(latest, p0)
                 worst = max(worst, err)
                 await offboard.set_attitude_rate(sp)

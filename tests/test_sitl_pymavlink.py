@@ -103,9 +103,10 @@ def test_heartbeat_identity_and_default_mode(fleet_factory):
 def _rates(client, window_s=2.0):
     """Messages per second of sim time over ``window_s`` s of sim time."""
     counts, t0 = {}, None
+    deadline = time.monotonic() + 30.0
     while True:
         msg = client.conn.recv_match(blocking=True, timeout=2.0)
-        assert msg is not None
+        assert msg is not None and time.monotonic() < deadline
         if msg.get_type() == "ATTITUDE":
             t = msg.time_boot_ms / 1000.0
             t0 = t if t0 is None else t0
@@ -128,9 +129,10 @@ def test_default_rates_and_set_message_interval(fleet_factory):
     assert client.command(CMD_SET_INTERVAL, 30, -1) == ACCEPTED         # ATTITUDE off
     client.recv("HEARTBEAT")
     counts, t0 = {}, None
+    deadline = time.monotonic() + 30.0
     while True:   # window on ATTITUDE_QUATERNION now that ATTITUDE is off
         msg = client.conn.recv_match(blocking=True, timeout=2.0)
-        assert msg is not None and msg.get_type() != "ATTITUDE"
+        assert msg is not None and msg.get_type() != "ATTITUDE" and time.monotonic() < deadline
         if msg.get_type() == "ATTITUDE_QUATERNION":
             t0 = msg.time_boot_ms if t0 is None else t0
             if msg.time_boot_ms - t0 >= 2000:

@@ -9,7 +9,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_mock.dynamics import QuadrotorParams
-from sitl_mock.endpoint import HOST, PortPlan
+from sitl_mock.endpoint import API_RATES_HZ, HOST, VECTOR_STREAMS, PortPlan
 from sitl_mock.fleet import Fleet, FleetConfig
 
 N_DATAGRAMS = 10_000
@@ -106,7 +106,7 @@ def test_valid_but_absurd_messages_never_reach_the_physics():
 
 def test_ten_thousand_hostile_datagrams_over_udp():
     plan = PortPlan.random_free(1)
-    fleet = Fleet(FleetConfig(ports=plan, speed_factor=math.inf))
+    fleet = Fleet(FleetConfig(ports=plan, speed_factor=4.0))
     datagrams, n_valid, _ = _hostile_datagrams(random.Random(2), N_DATAGRAMS)
     sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     with fleet:
@@ -120,36 +120,67 @@ def test_ten_thousand_hostile_datagrams_over_udp():
                 assert time.monotonic() < deadline and fleet.error is None
                 time.sleep(0.001)
         mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-        sender.sendto(mav.ping_encode(5, 99, 0, 0).pack(mav), target)   # still answers
-        sender.settimeout(10.0)
-        answers = mavlink.MAVLink(None)
-        while True:
-            data, _ = sender.recvfrom(65535)
-            msgs = answers.parse_buffer(data) or []
-            if any(m.get_type() == "PING" and m.seq == 99 for m in msgs):
-                break
+        ping = mav.ping_encode(5, 99, 0, 0).pack(mav)
+        sender.sendto(ping, target)                    # it still answers (telemetry follows
+        sender.settimeout(1.0)                         # us too, so bound the wait and retry)
+        deadline, answered = time.monotonic() + 20.0, False
+        while not answered:
+            assert time.monotonic() < deadline, "no PING answer"
+            try:
+                data, _ = sender.recvfrom(65535)
+            except TimeoutError:
+                sender.sendto(ping, target)
+                continue
+            answered = any(m.get_type() == "PING" and m.seq == 99
+                           for m in mavlink.MAVLink(None).parse_buffer(data) or [])
     sender.close()
     assert fleet.error is None
     c = link.counters
     assert c.handler_errors == 0, c.last_error
-    assert c.datagrams == N_DATAGRAMS + 1
+    assert c.datagrams >= N_DATAGRAMS + 1
     assert c.dropped >= N_DATAGRAMS - n_valid
 
 
 def test_fast_framing_is_byte_identical_to_pymavlink():
-    """Every telemetry message, framed by the endpoint's fast path, equals pymavlink's pack."""
-    fleet = Fleet(FleetConfig(physics=QuadrotorParams(noise_p_m=0.3, noise_att_rad=0.1)))
-    fleet.commanders[0].command(400, (1.0,), 0.0)
+    """Every telemetry message, framed by the endpoint's fast paths (scalar and fleet-wide
+    vectorised), equals pymavlink's own pack of the same values."""
+    fleet = Fleet(FleetConfig(n_vehicles=3, physics=QuadrotorParams(noise_p_m=0.3,
+                                                                    noise_att_rad=0.1)))
+    fleet.commanders[1].command(400, (1.0,), 0.0)
+    fleet.commanders[1].command(22, (0.0,) * 7, 0.0)
     for _ in range(300):
         fleet.tick()
-    ep = fleet.endpoints[0]
-    ep._frame = fleet.frame()
-    ours, theirs = ep.api, mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
-    for name, build in ep._builders.items():
-        cls, args = build()
-        theirs.seq = ours.mav.seq
-        expected = cls(*args).pack(theirs)
-        ours._out.clear()
-        ours.queue_fields(cls, args)
-        assert bytes(ours._out) == expected, name
-        assert ours.decode_datagram(expected)[0].get_type() == name
+    frame = fleet.frame()
+    names = set(API_RATES_HZ) | {"AUTOPILOT_VERSION"}
+    assert names == set(VECTOR_STREAMS) | set(fleet.endpoints[0]._builders)
+    for ep in fleet.endpoints:
+        ep._use_frame(frame)
+        ours, theirs = ep.api, mavlink.MAVLink(None, srcSystem=ep.sysid, srcComponent=1)
+        for name in sorted(names):
+            if name in VECTOR_STREAMS:
+                msg = VECTOR_STREAMS[name][0](*frame.message_args(name, ep.commander.instance))
+            else:
+                cls, args = ep._builders[name]()
+                msg = cls(*args)
+            theirs.seq = ours.mav.seq
+            expected = msg.pack(theirs)
+            ours._out.clear()
+            ep._queue_stream(ours, name)
+            assert bytes(ours._out) == expected, name
+            assert ours.decode_datagram(expected)[0].get_type() == name
+
+
+def test_vectorised_fields_match_the_states():
+    fleet = Fleet(FleetConfig(n_vehicles=2, layout="line:10"))
+    fleet.commanders[1].command(400, (1.0,), 0.0)
+    fleet.commanders[1].command(22, (0.0,) * 7, 0.0)
+    for _ in range(500):
+        fleet.tick()
+    frame = fleet.frame()
+    lpn = mavlink.MAVLink_local_position_ned_message(*frame.message_args("LOCAL_POSITION_NED", 1))
+    np.testing.assert_allclose([lpn.x, lpn.y, lpn.z], fleet.sim.p_ned[1] - fleet.spawn_ned[1],
+                               atol=1e-5)
+    gpi = mavlink.MAVLink_global_position_int_message(
+        *frame.message_args("GLOBAL_POSITION_INT", 1))
+    assert gpi.relative_alt == round(-fleet.sim.p_ned[1, 2] * 1000)
+    assert gpi.time_boot_ms == int(fleet.t_s * 1000)
