@@ -109,7 +109,7 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
             R = ob.radius + m.obstacle_clearance
             if R > 0.0:
                 add(ca.sum1((Xk - ca.DM(ob.center) @ ca.DM.ones(1, M + 1)) ** 2), R**2, np.inf)
-        weights = ca.DM(_lgl_weights(x)).T
+        weights = ca.DM(lgl_weights(x)).T
         energy += ca.sum2(ca.sum1(A**2) * weights) * T / 2.0
     E = m.separation.distance
     for a in range(n):
@@ -150,7 +150,7 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
     return PSSolution(times=tau * tf, positions=pos, t_final=tf, stats=stats)
 
 
-def _lgl_weights(x: np.ndarray) -> np.ndarray:
+def lgl_weights(x: np.ndarray) -> np.ndarray:
     """(M+1,) LGL quadrature weights on [-1, 1]: 2 / (M (M+1) P_M(x_i)^2)."""
     M = len(x) - 1
     return 2.0 / (M * (M + 1) * legendre.Legendre.basis(M)(x) ** 2)
