@@ -213,8 +213,9 @@ class SetpointKind(IntEnum):
     POSITION = 3
 
 
-_K_IDLE, _K_RATES = SetpointKind.IDLE, SetpointKind.RATES
-_K_ATTITUDE, _K_POSITION = SetpointKind.ATTITUDE, SetpointKind.POSITION
+# Plain ints: numpy compares/assigns them without probing the Enum for array protocols.
+_K_IDLE, _K_RATES = int(SetpointKind.IDLE), int(SetpointKind.RATES)
+_K_ATTITUDE, _K_POSITION = int(SetpointKind.ATTITUDE), int(SetpointKind.POSITION)
 
 
 class SetpointTable:
