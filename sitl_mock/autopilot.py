@@ -403,7 +403,6 @@ class Commander:
         self._texts: list[StatusText] = []
         self.status_history: deque[StatusText] = deque(maxlen=64)
         """The most recent STATUSTEXTs, for inspection (sending drains ``pop_status_texts``)."""
-        self._t_s = 0.0
         self._armed_at = 0.0
         self._landed_at = 0.0
         self._flown = False
@@ -642,7 +641,6 @@ class Commander:
         ``p_ned`` local NED position (m, 3 numbers), ``yaw_rad`` heading, ``on_ground`` from
         the land detector, ``thrust_frac`` = thrust / max thrust (drives the battery model).
         """
-        self._t_s = t_s
         self._p = p_ned
         self._yaw = yaw_rad
         if on_ground != self.landed:
