@@ -6,6 +6,7 @@ import os
 import struct
 import time
 
+import numpy as np
 import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
@@ -352,3 +353,23 @@ def test_signing_rejects_unsigned_and_wrong_key(fleet_factory):
     client.conn.setup_signing(key, sign_outgoing=True)
     assert client.command(CMD_SET_MODE, 1, 3, 0) == ACCEPTED
     assert counters.bad_signature >= 2
+
+
+def test_fleet_each_vehicle_on_its_port_with_own_home(fleet_factory):
+    """Three vehicles on a 40 m square: own sysid and port, LOCAL_POSITION_NED relative to the
+    own home, GLOBAL_POSITION_INT absolute (maps back to the spawn point via PX4's projection)."""
+    fleet, first = fleet_factory(n=3, layout="square:40")
+    clients = [first] + [Client(fleet.config.ports.api_send(i), i + 1) for i in (1, 2)]
+    try:
+        for i, client in enumerate(clients):
+            hb = client.recv("HEARTBEAT")
+            assert hb.get_srcSystem() == i + 1
+            lpn = client.recv("LOCAL_POSITION_NED")
+            assert max(abs(lpn.x), abs(lpn.y)) < 1e-3
+            gpi = client.recv("GLOBAL_POSITION_INT")
+            p = fleet.config.origin.to_ned(gpi.lat * 1e-7, gpi.lon * 1e-7, gpi.alt * 1e-3)
+            np.testing.assert_allclose(p[:2], fleet.spawn_ned[i, :2], atol=0.02)
+        assert len({tuple(s) for s in fleet.spawn_ned}) == 3
+    finally:
+        for client in clients[1:]:
+            client.close()
