@@ -32,11 +32,12 @@ def test_help_lists_every_subcommand(capsys):
         main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for name in ("fly", "agent", "simulate", "demo", "report", "sim"):
+    for name in ("plan", "sim", "fly", "agent", "simulate", "demo", "report"):
         assert name in out
 
 
 def simulate(tmp_path, scenario: str, *extra: str) -> dict:
+    """Run `coopmav simulate` (scenario: a file in scenarios/ or a path) into tmp_path."""
     assert main(["simulate", str(SCENARIOS / scenario), "--out", str(tmp_path), *extra]) == 0
     return json.loads((tmp_path / "summary.json").read_text())
 
@@ -75,6 +76,19 @@ def test_road_search_lanes_are_searched_abreast(tmp_path):
     search = t > t[0] + 10.0
     spread = np.ptp(np.array([x[search] for x in xs]), axis=0)
     assert spread.max() < 0.5
+
+
+def test_plan_then_simulate_the_saved_plan(tmp_path):
+    import yaml
+
+    sys.path.insert(0, str(ROOT / "examples"))
+    from mission_api import MISSION
+
+    mission = tmp_path / "m.yaml"
+    mission.write_text(yaml.safe_dump(MISSION))
+    assert main(["plan", str(mission), "-o", str(tmp_path / "plan.json"), "-q"]) == 0
+    s = simulate(tmp_path / "run", str(mission), "--plan", str(tmp_path / "plan.json"))
+    assert s["vehicles_arrived"] == 2 and s["min_separation_m"] >= 1.5
 
 
 def test_report_rebuilds_from_logs(tmp_path, capsys):
