@@ -15,7 +15,10 @@ counted in ``LinkCounters`` and dropped.
 ``VehicleEndpoint`` binds a ``Commander`` to its links: it dispatches received messages
 (commands → COMMAND_ACK, offboard setpoints, parameters, PING, TIMESYNC, mission
 protocol stubs) and emits telemetry at PX4's default rates, changeable per link with
-SET_MESSAGE_INTERVAL; ``time_boot_ms`` is simulation time.
+SET_MESSAGE_INTERVAL; ``time_boot_ms`` is simulation time. High-rate streams
+(``VECTOR_STREAMS``) are computed and packed for the whole fleet at once from a
+``TelemetryFrame``; the rest come from per-vehicle builders. Both paths are byte-identical
+to pymavlink's own packing (tested).
 """
 
 from __future__ import annotations
