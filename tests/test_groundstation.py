@@ -7,6 +7,7 @@ arm, transit), coordinated tracking with γ over UDP, hold, landing; then the ru
 
 from __future__ import annotations
 
+import asyncio
 import socket
 import threading
 import time
@@ -33,6 +34,56 @@ PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0)
 FAST = FlyConfig(agent=default_agent_config(hold_s=0.5))
 
 
+def free_udp_port() -> int:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+class MavsdkWatcher(threading.Thread):
+    """MAVSDK as a GCS in its own thread/event loop: records the flight modes and armed
+    state it sees of the first autopilot on `url` until `stop` is set."""
+
+    def __init__(self, url: str) -> None:
+        super().__init__(name="mavsdk-watch", daemon=True)
+        self.url = url
+        self.stop = threading.Event()
+        self.modes: set[str] = set()
+        self.armed_seen = False
+        self.error: BaseException | None = None
+
+    def run(self) -> None:
+        try:
+            asyncio.run(self._watch())
+        except BaseException as exc:  # reported to the test
+            self.error = exc
+
+    async def _watch(self) -> None:
+        from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
+        from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+
+        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        async with Mavsdk(config) as mavsdk:
+            await mavsdk.add_any_connection(self.url)
+            system = await mavsdk.first_autopilot(timeout_s=20.0)
+            if system is None:
+                raise AssertionError("MAVSDK saw no autopilot on the relayed GCS stream")
+            tel = TelemetryAsync(system)
+
+            async def modes() -> None:
+                async for mode in tel.subscribe_flight_mode():
+                    self.modes.add(mode.name)
+
+            async def armed() -> None:
+                async for a in tel.subscribe_armed():
+                    self.armed_seen |= bool(a)
+
+            tasks = [asyncio.create_task(modes()), asyncio.create_task(armed())]
+            await asyncio.to_thread(self.stop.wait)
+            for task in tasks:
+                task.cancel()
+
+
 def ports_free(ports: list[int]) -> bool:
     socks = []
     try:
@@ -56,21 +107,20 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
         seen["gs"], seen["fleet"] = gs, fleet
         seen["threads"] = {t.name for t in threading.enumerate()}
 
-    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)  # a GCS watching the flight
-    gcs.bind(("127.0.0.1", 0))
-    gcs.setblocking(False)
+    watch_port = free_udp_port()
+    watcher = MavsdkWatcher(f"udpin://127.0.0.1:{watch_port}")
+    watcher.start()
     try:
         result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=FAST, on_start=on_start,
-                         gcs_forward=gcs.getsockname())
-        relayed = 0
-        while True:
-            try:
-                relayed += len(gcs.recv(65535)) > 0
-            except BlockingIOError:
-                break
+                         gcs_forward=("127.0.0.1", watch_port))
     finally:
-        gcs.close()
-    assert relayed > 100  # the GCS saw the vehicles' stream through the recorder
+        watcher.stop.set()
+        watcher.join(timeout=10.0)
+    # MAVSDK, listening where a GCS would, watched a vehicle through the ground station's
+    # relay: it saw the vehicle armed in OFFBOARD, then landing.
+    assert watcher.error is None, watcher.error
+    assert {"OFFBOARD", "LAND"} <= watcher.modes, watcher.modes
+    assert watcher.armed_seen
     assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
     s = result.summary
     assert s["vehicles_arrived"] == 3
@@ -82,15 +132,17 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
                  "paths_2d.png", "gamma.png", "coordination_error.png", "tracking_error.png",
                  "separation.png", "mu_hat.png", "vehicle_1.jsonl", "gamma_3.jsonl"):
         assert (tmp_path / name).stat().st_size > 0, name
-    # The telemetry log is a real MAVLink tlog: pymavlink reads heartbeats of every vehicle.
+    # The telemetry log is a real MAVLink tlog: pymavlink reads every vehicle's heartbeats.
     from pymavlink import mavutil
 
     mlog = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
-    sysids = set()
+    autopilots, others = set(), set()
     while (msg := mlog.recv_match(type="HEARTBEAT")) is not None:
-        sysids.add(msg.get_srcSystem())
+        is_px4 = msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
+        (autopilots if is_px4 else others).add(msg.get_srcSystem())
     mlog.close()
-    assert sysids == {1, 2, 3}
+    assert autopilots == {1, 2, 3}
+    assert others  # the GCS's own heartbeats, relayed back to the vehicles, are logged too
     # The live table renders every vehicle from the ground station's state.
     console = Console(record=True, width=120)
     console.print(LiveView(seen["gs"]).table())
