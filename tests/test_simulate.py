@@ -149,3 +149,21 @@ def test_written_run_rebuilds_the_same_figures(tmp_path):
     assert s["gamma_packets_lost"] == r.packets_sent - r.packets_delivered
     assert s["max_tracking_error_m"] == pytest.approx(r.e_p_norm.max(), rel=1e-6)
     assert 0.9 < s["min_mu_hat"] <= 1.0 + 1e-9  # all-to-all, no loss: μ̂ = 1
+
+
+def test_range_limited_links_form_a_chain_and_still_converge():
+    # 3 m spacing, 4 m range: each vehicle hears only its lane neighbours (a path graph).
+    chain = simulate_plan(PLAN, SimConfig(range_m=4.0, gamma0={1: 1.0}))
+    full = simulate_plan(PLAN, SimConfig(gamma0={1: 1.0}))
+    np.testing.assert_array_equal(chain.neighbours[-1].sum(axis=1), [1, 2, 2, 1])
+    assert 0.0 < chain.mu_hat[-1] < 0.5 < full.mu_hat[-1]  # worse connected (Assumption 1)
+
+    def spread(r, t):
+        k = int(np.searchsorted(r.t, t))
+        xi = r.gamma[k] - r.offsets[k]
+        return float(xi.max() - xi.min())
+
+    # Exponential convergence in both, slower with the smaller μ (rate (6.8), Remark 13).
+    assert spread(chain, 7.0) < 0.15 * spread(chain, 1.0)
+    assert all(spread(chain, a) > spread(chain, a + 1.0) for a in range(1, 7))
+    assert spread(full, 3.0) < 0.5 * spread(chain, 3.0)
