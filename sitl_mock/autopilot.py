@@ -253,14 +253,17 @@ _INTEG_MAX = 0.5 * G_MPS2                      # integrator clamp, m/s²
 
 def _rotation_from_b3_yaw(b3: NDArray, yaw: NDArray) -> NDArray:
     """R_ned_frd (n, 3, 3) whose body z is ``b3`` (n, 3, unit) and heading is ``yaw`` (n,):
-    b2 = b3 × x_c / ‖·‖ with x_c = (cos ψ, sin ψ, 0), b1 = b2 × b3."""
+    b2 = b3 × x_c / ‖·‖ with x_c = (cos ψ, sin ψ, 0), b1 = b2 × b3 (columns of R)."""
     c, s = np.cos(yaw), np.sin(yaw)
     x, y, z = b3[:, 0], b3[:, 1], b3[:, 2]
-    b2 = np.stack([-z * s, z * c, x * s - y * c], axis=-1)
-    b2 /= np.sqrt(np.einsum("ni,ni->n", b2, b2))[:, None]
-    b1 = np.stack([b2[:, 1] * z - b2[:, 2] * y, b2[:, 2] * x - b2[:, 0] * z,
-                   b2[:, 0] * y - b2[:, 1] * x], axis=-1)
-    return np.stack([b1, b2, b3], axis=-1)
+    R = np.empty((b3.shape[0], 3, 3))
+    b2x, b2y, b2z = -z * s, z * c, x * s - y * c
+    norm = np.sqrt(b2x * b2x + b2y * b2y + b2z * b2z)
+    b2x, b2y, b2z = b2x / norm, b2y / norm, b2z / norm
+    R[:, 0, 1], R[:, 1, 1], R[:, 2, 1] = b2x, b2y, b2z
+    R[:, 0, 0], R[:, 1, 0], R[:, 2, 0] = b2y * z - b2z * y, b2z * x - b2x * z, b2x * y - b2y * x
+    R[:, :, 2] = b3
+    return R
 
 
 def _rotation_from_q_wxyz(q: NDArray) -> NDArray:
@@ -317,43 +320,53 @@ class FlightControl:
         return omega, thrust
 
     def _slow(self, table, pos, att, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
-        R_des = np.tile(np.eye(3), (self.n, 1, 1))
+        R_des = np.repeat(np.eye(3)[None], self.n, axis=0)
         if att.any():
             R_des[att] = _rotation_from_q_wxyz(table.q_wxyz[att])
             self._thrust_hold[att] = table.thrust_norm[att]
-        if pos.any():
+        if pos.all():    # the common case: no fancy indexing
+            R_des, self._thrust_hold = self._position(table, None, p_ned, v_ned, R_ned_frd,
+                                                      on_ground, dt_s)
+        elif pos.any():
             R_des[pos], self._thrust_hold[pos] = self._position(
                 table, pos, p_ned, v_ned, R_ned_frd, on_ground, dt_s)
         sel = pos | att
-        R, Rd = R_ned_frd[sel], R_des[sel]
-        S = np.swapaxes(Rd, 1, 2) @ R - np.swapaxes(R, 1, 2) @ Rd
-        e_R = 0.5 * np.stack([S[:, 2, 1], S[:, 0, 2], S[:, 1, 0]], axis=-1)
-        self._omega_hold[sel] = -_KP_ATT * e_R
+        R, Rd = (R_ned_frd, R_des) if sel.all() else (R_ned_frd[sel], R_des[sel])
+        A = np.swapaxes(Rd, 1, 2) @ R                  # S = R_dᵀR − RᵀR_d = A − Aᵀ
+        e_R = np.empty((A.shape[0], 3))
+        e_R[:, 0] = A[:, 2, 1] - A[:, 1, 2]
+        e_R[:, 1] = A[:, 0, 2] - A[:, 2, 0]
+        e_R[:, 2] = A[:, 1, 0] - A[:, 0, 1]
+        self._omega_hold[sel] = (-0.5 * _KP_ATT) * e_R
 
     def _position(self, table, sel, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
-        p_sp, v_ff = table.p_ned[sel], table.v_ned[sel]
-        p, v = p_ned[sel], v_ned[sel]
-        v_sp = np.where(np.isnan(p_sp), 0.0, _KP_POS * (p_sp - p)) + np.nan_to_num(v_ff)
-        speed_xy = np.linalg.norm(v_sp[:, :2], axis=-1, keepdims=True)
+        """Rows ``sel`` (None = all) → (R_des (m, 3, 3), thrust_norm (m,))."""
+        def take(a):
+            return a if sel is None else a[sel]
+        p_sp, v_ff, p, v = take(table.p_ned), take(table.v_ned), take(p_ned), take(v_ned)
+        v_sp = np.where(np.isnan(p_sp), 0.0, _KP_POS * (p_sp - p))
+        v_sp += np.where(np.isnan(v_ff), 0.0, v_ff)
+        speed_xy = np.sqrt(v_sp[:, 0] ** 2 + v_sp[:, 1] ** 2)[:, None]
         v_sp[:, :2] *= np.minimum(1.0, _VEL_XY_MAX / np.maximum(speed_xy, 1e-9))
-        v_sp[:, 2] = np.clip(v_sp[:, 2], -_VEL_UP_MAX, _VEL_DN_MAX)
+        v_sp[:, 2] = np.minimum(np.maximum(v_sp[:, 2], -_VEL_UP_MAX), _VEL_DN_MAX)
         err = v_sp - v
-        flying = ~on_ground[sel]
-        integ = self._integ[sel]
-        integ[flying] = np.clip(integ[flying] + _KI_VEL * err[flying] * dt_s,
-                                -_INTEG_MAX, _INTEG_MAX)
-        self._integ[sel] = integ
-        a_sp = _KP_VEL * err + integ
-        f = a_sp - G_MPS2 * np.array([0.0, 0.0, 1.0])      # desired specific force, NED
-        f[:, 2] = np.minimum(f[:, 2], -0.1 * G_MPS2)        # thrust must point up
-        f_xy = np.linalg.norm(f[:, :2], axis=-1, keepdims=True)
-        f_xy_max = -f[:, 2:3] * math.tan(_TILT_MAX)
-        f[:, :2] *= np.minimum(1.0, f_xy_max / np.maximum(f_xy, 1e-9))
-        b3 = -f / np.sqrt(np.einsum("ni,ni->n", f, f))[:, None]
-        R_des = _rotation_from_b3_yaw(b3, table.yaw_rad[sel])
-        hover = table.hover_thrust_norm[sel]
-        thrust = hover * np.einsum("ni,ni->n", -f, R_ned_frd[sel][:, :, 2]) / G_MPS2
-        return R_des, np.clip(thrust, _THR_MIN, 1.0)
+        flying = ~take(on_ground)
+        integ = take(self._integ).copy()
+        integ[flying] = np.minimum(np.maximum(integ[flying] + _KI_VEL * err[flying] * dt_s,
+                                              -_INTEG_MAX), _INTEG_MAX)
+        if sel is None:
+            self._integ = integ
+        else:
+            self._integ[sel] = integ
+        f = _KP_VEL * err + integ                           # desired acceleration, NED
+        f[:, 2] = np.minimum(f[:, 2] - G_MPS2, -0.1 * G_MPS2)   # specific force; thrust up
+        f_xy = np.sqrt(f[:, 0] ** 2 + f[:, 1] ** 2)[:, None]
+        f[:, :2] *= np.minimum(1.0, -f[:, 2:3] * math.tan(_TILT_MAX) / np.maximum(f_xy, 1e-9))
+        b3 = f / -np.sqrt((f * f).sum(axis=1))[:, None]
+        R_des = _rotation_from_b3_yaw(b3, take(table.yaw_rad))
+        thrust = take(table.hover_thrust_norm) * (
+            (f * take(R_ned_frd)[:, :, 2]).sum(axis=1) / -G_MPS2)
+        return R_des, np.minimum(np.maximum(thrust, _THR_MIN), 1.0)
 
 
 # --------------------------------------------------------------------------- commander
