@@ -154,6 +154,7 @@ def cmd_agent(args) -> int:
     from offboard.groundstation import (
         AIRFRAME_PARAMS,
         EpochClock,
+        TlogRecorder,
         agent_segments,
         controller_for,
         default_agent_config,
@@ -177,6 +178,9 @@ def cmd_agent(args) -> int:
     coord = ConsensusCoordinator(law, transport, schedule=fp.schedules.get(args.vehicle))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    tlog = None
+    if args.tlog_port:
+        tlog = TlogRecorder(out / f"telemetry_{args.vehicle}.tlog", args.tlog_port).start()
     try:
         try:
             link.connect(10.0)
@@ -202,6 +206,8 @@ def cmd_agent(args) -> int:
         coord.write_history(out / f"gamma_{args.vehicle}.jsonl")
         transport.close()
         link.close()
+        if tlog is not None:
+            tlog.stop()
     s = transport.stats
     write_run_info(out, RunInfo(
         kind="agent", mission=plan.mission.name, vehicle_ids=(args.vehicle,),
@@ -306,6 +312,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--start-at", type=float, required=True,
                    help="mission-clock time (s) at which tracking starts, shared")
     p.add_argument("--speed-factor", type=_positive, default=1.0)
+    p.add_argument("--tlog-port", type=int, default=0,
+                   help="record the autopilot's GCS stream arriving here as .tlog (0 = none)")
     _add_flight_options(p)
     p.set_defaults(func=cmd_agent)
 
