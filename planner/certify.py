@@ -2,8 +2,8 @@
 
 After every solve each constraint is re-checked on the continuous curves — not on
 coefficients, not on samples — with certified brackets [lower, upper] from
-`planner.extrema` (speed/acceleration extrema, batched temporal distances),
-`planner.distance` (curve-point, temporal and spatial curve-curve distances, eq. 2.4/2.5)
+`planner.extrema` (speed/acceleration extrema), `planner.distance` (curve-point, all-pairs
+temporal and spatial curve-curve distances, eq. 2.4/2.5)
 and `planner.rational` (unicycle turn rate, eq. 3.18). A certificate's `margin` is the
 worst case over its bracket: margin >= 0 proves the constraint for all t; margin < 0 means
 it may fail (by at most |margin|).
@@ -116,21 +116,6 @@ def _turn_rate(curve: Bernstein, tol: float) -> extrema.Extremum:
                             lower=max(hi.lower, -lo.upper), upper=b.max_abs)
 
 
-def _temporal_batch(curves: tuple[Bernstein, ...], pairs: list[tuple[int, int]],
-                    tol: float) -> list[extrema.Extremum]:
-    """Certified temporal distances of many pairs of curves on one common interval, solved
-    as one batch of squared-norm minimisations (Property 8 by subdivision)."""
-    if not pairs:
-        return []
-    coef = np.stack([extrema.norm_sq_coefficients(curves[a].cpts - curves[b].cpts)
-                     for a, b in pairs])
-    res = extrema.minimize_coefficients(coef, extrema.norm_threshold(tol))
-    c = curves[0]
-    return [extrema.Extremum(value=math.sqrt(max(v, 0.0)), t=c.t0 + tau * c.duration,
-                             lower=math.sqrt(max(lo, 0.0)), upper=math.sqrt(max(v, 0.0)))
-            for v, tau, lo in zip(res.value, res.tau, res.lower, strict=True)]
-
-
 def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
                    pairs: bool = True, tol: float = DEFAULT_TOL) -> tuple[Certificate, ...]:
     """Certificates of every constraint of `mission` on `curves` (one per vehicle): speed
@@ -161,7 +146,9 @@ def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
     all_pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
     same = all(c.t0 == curves[0].t0 and c.tf == curves[0].tf for c in curves)
     if mission.separation.kind == "temporal" and same:
-        results = _temporal_batch(curves, all_pairs, tol)
+        pw = distance.pairwise_temporal_distance(curves, tol)
+        results = [extrema.Extremum(pw.upper[a, b], pw.t[a, b], pw.lower[a, b], pw.upper[a, b])
+                   for a, b in all_pairs]
     elif mission.separation.kind == "temporal":
         results = [temporal_distance(curves[a], curves[b], tol) for a, b in all_pairs]
     else:
