@@ -463,7 +463,8 @@ class TelemetryFrame:
 
     @cached_property
     def q_wxyz(self) -> np.ndarray:
-        q = Rotation.from_matrix(self._obs.R_ned_frd).as_quat()[:, [3, 0, 1, 2]]
+        # QuadrotorSim keeps R orthonormal to < 1e-10, so SciPy's projection can be skipped.
+        q = Rotation.from_matrix(self._obs.R_ned_frd, assume_valid=True).as_quat()[:, [3, 0, 1, 2]]
         return q * np.where(q[:, :1] < 0.0, -1.0, 1.0)
 
     @cached_property
