@@ -470,10 +470,11 @@ class TelemetryFrame:
     @cached_property
     def euler_rad(self) -> np.ndarray:
         R = self._obs.R_ned_frd   # ZYX (yaw-pitch-roll) angles of R_ned_frd
-        roll = np.arctan2(R[:, 2, 1], R[:, 2, 2])
-        pitch = -np.arcsin(np.clip(R[:, 2, 0], -1.0, 1.0))
-        yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0])
-        return np.stack([roll, pitch, yaw], axis=-1)
+        out = np.empty((self.n, 3))
+        out[:, 0] = np.arctan2(R[:, 2, 1], R[:, 2, 2])
+        out[:, 1] = -np.arcsin(np.minimum(np.maximum(R[:, 2, 0], -1.0), 1.0))
+        out[:, 2] = np.arctan2(R[:, 1, 0], R[:, 0, 0])
+        return out
 
     @property
     def omega_frd(self) -> np.ndarray:
