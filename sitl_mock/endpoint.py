@@ -278,6 +278,8 @@ class MavLink:
             sig.link_id = link_id
             sig.timestamp = int((unix_time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
             sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id in _SIGNED_EXEMPT
+        self.fast = signing_key is None and mavlink.mcrf4xx is not None
+        """Unsigned link with pymavlink's C CRC available: frames are built directly."""
         self.default_intervals_s = {name: 1.0 / hz for name, hz in rates_hz.items()}
         self.intervals_s: dict[str, float] = dict(self.default_intervals_s)
         self.next_due: dict[str, float] = dict.fromkeys(self.intervals_s, 0.0)
@@ -365,18 +367,14 @@ class MavLink:
         self._append(_framer(cls).frame(args, mav.seq, mav.srcSystem, mav.srcComponent))
         mav.seq = (mav.seq + 1) % 256
 
-    def queue_payload(self, cls, payload: bytes) -> None:
-        """Queue a trimmed wire payload of ``cls`` (only on ``fast`` links)."""
+    def queue_payload(self, framer: _Framer, payload: bytes) -> None:
+        """Queue a trimmed wire payload of ``framer.cls`` (only on ``fast`` links)."""
         mav = self.mav
-        f = _framer(cls)
-        self._append(_wrap_v2(f.msg_id, f.crc_extra, payload, mav.seq, mav.srcSystem,
-                              mav.srcComponent))
+        buf = _wrap_v2(framer.msg_id, framer.crc_extra, payload, mav.seq, mav.srcSystem,
+                       mav.srcComponent)
         mav.seq = (mav.seq + 1) % 256
+        self._append(buf)
 
-    @property
-    def fast(self) -> bool:
-        """Unsigned link with pymavlink's C CRC available: frames are built directly."""
-        return not self.mav.signing.sign_outgoing and mavlink.mcrf4xx is not None
 
     def _append(self, buf: bytes) -> None:
         if len(self._out) + len(buf) > _MAX_DATAGRAM:
@@ -850,7 +848,7 @@ class VehicleEndpoint:
         if vec is None:
             link.queue_fields(*self._builders[name]())
         elif link.fast:
-            link.queue_payload(vec[0], self._frame.payloads(name)[1][self._i])
+            link.queue_payload(_framer(vec[0]), self._frame.payloads(name)[1][self._i])
         else:
             link.queue(vec[0](*self._frame.message_args(name, self._i)))
 
