@@ -23,6 +23,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
+from planner import blocknlp
 from planner import constraints as cons
 from planner.bernstein import Bernstein
 from planner.bernstein_ops import approximation_coefficients, basis_matrix
@@ -35,9 +36,6 @@ from planner.plan import Plan
 Progress = Callable[[int, float, float], None]
 #: Separation constraints to impose: vehicle index pair (a < b) -> spatial sub-squares
 #: (p, q) of the `spatial_pieces` x `spatial_pieces` grid (empty for temporal separation).
-#: Above this (constraints x variables) the NLP stays an MX graph instead of being expanded
-#: to SX: slower derivative evaluation, but building cost independent of expression size.
-EXPAND_LIMIT = 2_000_000
 #: IPOPT's initial barrier parameter when warm-starting from a previous solution.
 WARM_MU_INIT = 1e-5
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
@@ -217,146 +215,164 @@ class FlatProblem:
                                  f"vehicles[{min(a, b)}].{key}, closer than separation {E} m")
 
     # -- building ------------------------------------------------------------------------
-    def _vehicle_cpts(self, k: int, T, sym):
-        """Symbolic (d, N+1) scaled control points of vehicle k, its free-variable block
-        (a `sym` SX/MX matrix) and the number of fixed leading columns."""
-        m, N = self.mission, self.mission.order
-        v = m.vehicles[k]
-        s, g = self._scale_point(v.start), self._scale_point(v.goal)
-        vel_scale = self.Ts / self.L
-        cols_head = [ca.DM(s)]
-        cols_tail = [ca.DM(g)]
-        if v.start_velocity is not None:
-            cols_head.append(ca.DM(s) + ca.DM(np.asarray(v.start_velocity) * vel_scale) * T / N)
-        if v.goal_velocity is not None:
-            cols_tail.insert(0, ca.DM(g) - ca.DM(np.asarray(v.goal_velocity) * vel_scale) * T / N)
-        n_free = N + 1 - len(cols_head) - len(cols_tail)
-        if n_free < 0:
-            raise ValueError(f"mission: order: {N} too low for the boundary conditions of "
-                             f"vehicles[{k}]")
-        if m.dynamics.fixed_altitude:  # z row constant: only x, y are free
-            free = sym.sym(f"p{k}", 2, n_free)
-            z = ca.DM.ones(1, n_free) * s[2]
-            P = ca.horzcat(*cols_head, ca.vertcat(free, z), *cols_tail)
-        else:
-            free = sym.sym(f"p{k}", m.dim, n_free)
-            P = ca.horzcat(*cols_head, free, *cols_tail)
-        return P, free, len(cols_head)
+    # -- building ------------------------------------------------------------------------
+    def _signature(self, k: int) -> tuple[bool, bool]:
+        v = self.mission.vehicles[k]
+        return v.start_velocity is not None, v.goal_velocity is not None
 
-    def _vehicle_core(self) -> tuple[ca.Function, list[str]]:
-        """SX Function P (d, N+1) -> the per-vehicle constraint cores (`planner.constraints`)
-        that this mission needs, and their names."""
+    def _free_shape(self, sig: tuple[bool, bool]) -> tuple[int, int]:
+        """(rows, columns) of a vehicle's free control points for a BC signature."""
         m, N = self.mission, self.mission.order
-        lim = m.limits
-        P = ca.SX.sym("P", m.dim, N + 1)
-        outs = {"speed": cons.speed_core(P)}
+        n_free = N - 1 - sum(sig)
+        if n_free < 0:
+            raise ValueError(f"mission: order: {N} too low for the boundary conditions")
+        return (2 if m.dynamics.fixed_altitude else m.dim), n_free
+
+    def _constants(self, k: int) -> np.ndarray:
+        """Vehicle k's constants c = [start, goal, v_start, v_goal (scaled), offset / Ts]."""
+        v, d = self.mission.vehicles[k], self.mission.dim
+        scale = self.Ts / self.L
+        vel = [np.zeros(d) if w is None else np.asarray(w) * scale
+               for w in (v.start_velocity, v.goal_velocity)]
+        return np.concatenate([self._scale_point(v.start), self._scale_point(v.goal), *vel,
+                               [self.offsets[k] / self.Ts]])
+
+    def _cpts(self, sig, z, T, c):
+        """Scaled control points (d, N+1) from free variables z, scaled t_f T and constants c
+        (P1: end points fixed; P6: P_1 = P_0 + v T_k / N, P_{N-1} = P_N - v T_k / N)."""
+        d, N = self.mission.dim, self.mission.order
+        s, g, v0, vf, off = c[0:d], c[d:2 * d], c[2 * d:3 * d], c[3 * d:4 * d], c[4 * d]
+        Tk = T + off
+        rows, n_free = self._free_shape(sig)
+        free = ca.reshape(z, rows, n_free)
+        if rows < d:  # fixed altitude: the z row stays at the start altitude
+            free = ca.vertcat(free, ca.repmat(s[2], 1, n_free))
+        head = [s] + ([s + v0 * Tk / N] if sig[0] else [])
+        tail = ([g - vf * Tk / N] if sig[1] else []) + [g]
+        return ca.horzcat(*head, free, *tail), Tk
+
+    def _vehicle_block_fn(self, sig) -> ca.Function:
+        """Block (u = [z; T], c) -> (g, f): one vehicle's speed, acceleration, turn-rate and
+        obstacle constraints (g >= 0 on refined coefficients) and its cost terms."""
+        m, N = self.mission, self.mission.order
+        K, r = m.solver.subdivisions, m.solver.elevation
+        lim, Ts, L = m.limits, self.Ts, self.L
+        nz = int(np.prod(self._free_shape(sig)))
+        u, c = ca.SX.sym("u", nz + 1), ca.SX.sym("c", 4 * m.dim + 1)
+        P, Tk = self._cpts(sig, u[:nz], u[nz], c)
+
+        def refined(h, interior=False):
+            return ca.vec(h @ sparse_dm(cons.refine_matrix(h.shape[1] - 1, K, r, interior)))
+
+        g = []
+        V = refined(cons.speed_core(P))
+        if math.isfinite(lim.v_max):
+            g.append((lim.v_max * Ts / L * Tk) ** 2 - V)
+        if lim.v_min > 0.0:
+            g.append(V - (lim.v_min * Ts / L * Tk) ** 2)
+        f = 0
         if N >= 2:
-            outs["accel"] = cons.accel_core(P)
+            h = cons.accel_core(P)
+            if math.isfinite(lim.a_max):
+                g.append((lim.a_max * Ts**2 / L * Tk**2) ** 2 - refined(h))
+            smooth = ca.sum2(h) / h.shape[1]  # int_0^1 ||y''(tau)||^2 dtau (P7)
+            w_e = m.cost.energy * L**2 / Ts**4  # sum_i int ||a_i||^2 dt, scaled
+            f = w_e * smooth / Tk**3 + m.solver.regularization * smooth / len(m.vehicles)
         if m.dynamics.model == "unicycle" and math.isfinite(lim.omega_max):
-            outs["turn_s"], outs["turn_c"] = cons.turn_core(P)
-        obstacles = [cons.obstacle_core(P, self._scale_point(ob.center),
-                                        (ob.radius + m.obstacle_clearance) / self.L)
-                     for ob in m.obstacles if ob.radius + m.obstacle_clearance > 0.0]
-        if obstacles:
-            outs["obstacles"] = ca.horzcat(*obstacles)
-        return ca.Function("vehicle_core", [P], list(outs.values())), list(outs)
+            sq, cross = cons.turn_core(P)
+            wT = lim.omega_max * Ts * Tk
+            g += [wT * refined(sq) - refined(cross), wT * refined(sq) + refined(cross)]
+        for ob in m.obstacles:
+            R = (ob.radius + m.obstacle_clearance) / L
+            if R > 0.0:
+                g.append(refined(cons.obstacle_core(P, self._scale_point(ob.center), R), True))
+        return ca.Function("vehicle_block", [u, c], [ca.vertcat(*g) if g else ca.SX(0, 1), f])
+
+    def _pair_block_fn(self, sa, sb, hyperplane: bool) -> ca.Function:
+        """Block of one separation item: temporal (u = [z_a; z_b; T]) or one spatial
+        sub-square's separating hyperplane (u = [z_a; z_b; h; T], c also holds S_p, S_q)."""
+        m, N, d = self.mission, self.mission.order, self.mission.dim
+        E = m.separation.distance / self.L
+        na, nb = (int(np.prod(self._free_shape(x))) for x in (sa, sb))
+        nh = d + 1 if hyperplane else 0
+        nc = 2 * (4 * d + 1) + (2 * (N + 1) ** 2 if hyperplane else 0)
+        u, c = ca.SX.sym("u", na + nb + nh + 1), ca.SX.sym("c", nc)
+        T = u[-1]
+        Pa, _ = self._cpts(sa, u[:na], T, c[:4 * d + 1])
+        Pb, _ = self._cpts(sb, u[na:na + nb], T, c[4 * d + 1:8 * d + 2])
+        if not hyperplane:
+            R = sparse_dm(cons.refine_matrix(2 * N, m.solver.subdivisions, m.solver.elevation,
+                                             True))
+            g = ca.vec(cons.temporal_core(Pa, Pb, E) @ R)
+        else:
+            off = 8 * d + 2
+            Sp = ca.reshape(c[off:off + (N + 1) ** 2], N + 1, N + 1)
+            Sq = ca.reshape(c[off + (N + 1) ** 2:], N + 1, N + 1)
+            h = u[na + nb:na + nb + nh]
+            g = cons.hyperplane_core(Pa @ Sp, Pb @ Sq, h[:d], h[d], E)
+        return ca.Function("pair_block", [u, c], [g, 0])
 
     def build(self, selection: Selection):
-        """Build the NLP with separation constraints for the pairs (and, for spatial
-        separation, the (t_i, t_j) sub-squares) in `selection`. The graph is MX: SX cores
-        mapped over vehicles and pairs, then constant sparse refinement matrices, so the
-        building cost grows with the number of vehicles/pairs, not of expressions."""
-        m, N, opt = self.mission, self.mission.order, self.mission.solver
-        K, r = opt.subdivisions, opt.elevation
-        lim, Ts, L = m.limits, self.Ts, self.L
+        """Block-structured NLP (`planner.blocknlp`) for the separation items in `selection`.
+
+        x = [z_0 ... z_{n-1} (free control points), h (one (n, c) per spatial sub-square),
+        T (t_f / Ts)]; T is fixed at 1 for fixed timing."""
+        m, N, d = self.mission, self.mission.order, self.mission.dim
         n = len(m.vehicles)
-        Tv = ca.MX.sym("T") if not self.fixed_T else ca.DM(1.0)
-        T_list = [Tv + self.offsets[k] / Ts for k in range(n)]
-        T_row = ca.horzcat(*T_list)  # (1, n) scaled durations
-        Ps, frees, heads = [], [], []
-        for k in range(n):
-            P, free, head = self._vehicle_cpts(k, T_list[k], ca.MX)
-            Ps.append(P)
-            frees.append(free)
-            heads.append(head)
-        F, names = self._vehicle_core()
-        res = F.map(n)(ca.horzcat(*Ps))
-        res = dict(zip(names, [res] if len(names) == 1 else res, strict=True))
-
-        def per_vehicle(h, length):  # mapped (1, length n) -> (length, n)
-            return ca.reshape(h, length, n)
-
-        def refined(h, length, interior=False):
-            R = sparse_dm(cons.refine_matrix(length - 1, K, r, interior))
-            return R.T @ per_vehicle(h, length)
-
-        def bound(row, rows):
-            return ca.DM.ones(rows, 1) @ row
-
-        g, energy, regular = [], 0, 0
-        v_max, v_min = lim.v_max * Ts / L, lim.v_min * Ts / L
-        a_max = lim.a_max * Ts**2 / L
-        V = refined(res["speed"], 2 * N - 1)
-        if math.isfinite(v_max):
-            g.append(ca.vec(bound((v_max * T_row) ** 2, V.shape[0]) - V))
-        if v_min > 0.0:
-            g.append(ca.vec(V - bound((v_min * T_row) ** 2, V.shape[0])))
-        if "accel" in res:
-            if math.isfinite(a_max):
-                A = refined(res["accel"], 2 * N - 3)
-                g.append(ca.vec(bound((a_max * T_row**2) ** 2, A.shape[0]) - A))
-            # int_0^1 ||y''(tau)||^2 dtau (P7) per vehicle
-            smooth = ca.sum1(per_vehicle(res["accel"], 2 * N - 3)) / (2 * N - 3)
-            energy = ca.sum2(smooth / T_row**3)  # sum_i int ||a_i||^2 dt, scaled
-            regular = ca.sum2(smooth) / n
-        if "turn_s" in res:
-            S, C = refined(res["turn_s"], 2 * N - 1), refined(res["turn_c"], 2 * N - 1)
-            wT = bound(lim.omega_max * Ts * T_row, S.shape[0])
-            g += [ca.vec(wT * S - C), ca.vec(wT * S + C)]
-        if "obstacles" in res:
-            R = sparse_dm(cons.refine_matrix(2 * N, K, r, True))
-            g.append(ca.vec(R.T @ ca.reshape(res["obstacles"], 2 * N + 1, -1)))
+        sigs = [self._signature(k) for k in range(n)]
+        sizes = [int(np.prod(self._free_shape(sg))) for sg in sigs]
+        z_off = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
+        consts = [self._constants(k) for k in range(n)]
         pairs = sorted(selection)
-        E = m.separation.distance / L
-        a_, b_ = ca.SX.sym("Pa", m.dim, N + 1), ca.SX.sym("Pb", m.dim, N + 1)
-        if m.separation.kind == "temporal" and pairs:
-            F = ca.Function("temporal_core", [a_, b_], [cons.temporal_core(a_, b_, E)])
-            out = F.map(len(pairs))(ca.horzcat(*(Ps[a] for a, _ in pairs)),
-                                    ca.horzcat(*(Ps[b] for _, b in pairs)))
-            R = sparse_dm(cons.refine_matrix(2 * N, K, r, True))
-            g.append(ca.vec(R.T @ ca.reshape(out, 2 * N + 1, len(pairs))))
-        # spatial: one separating hyperplane (n, c) per selected sub-square (a, b, p, q)
         items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
-        H = ca.MX.sym("h", m.dim + 1, len(items))
-        if items:
-            S = [ca.DM(Sk) for Sk in cons.piece_matrices(N, opt.spatial_pieces)]
-            h_ = ca.SX.sym("h", m.dim + 1)
-            F = ca.Function("hyperplane", [a_, b_, h_],
-                            [cons.hyperplane_core(a_, b_, h_[:m.dim], h_[m.dim], E)])
-            out = F.map(len(items))(ca.horzcat(*(Ps[a] @ S[p] for a, _, p, _ in items)),
-                                    ca.horzcat(*(Ps[b] @ S[q] for _, b, _, q in items)), H)
-            g.append(ca.vec(out))
-        x = ca.vertcat(*(ca.vec(f) for f in frees), ca.vec(H),
-                       *([Tv] if not self.fixed_T else []))
-        w_e = m.cost.energy * L**2 / Ts**4
-        f = (m.cost.time * (Tv if not self.fixed_T else 0) + w_e * energy
-             + opt.regularization * regular)
-        return {"x": x, "g": ca.vertcat(*g), "f": f, "frees": frees, "heads": heads, "P": Ps,
-                "items": items}
+        h_off = int(z_off[-1])
+        nx = h_off + len(items) * (d + 1) + 1
+        t_idx = nx - 1
+
+        def zidx(k):
+            return np.arange(z_off[k], z_off[k + 1])
+
+        groups: dict = {}
+        for k in range(n):
+            groups.setdefault(("v", sigs[k]), []).append(
+                (np.concatenate([zidx(k), [t_idx]]), consts[k]))
+        if m.separation.kind == "temporal":
+            for a, b in pairs:
+                groups.setdefault(("t", sigs[a], sigs[b]), []).append(
+                    (np.concatenate([zidx(a), zidx(b), [t_idx]]),
+                     np.concatenate([consts[a], consts[b]])))
+        S = cons.piece_matrices(N, m.solver.spatial_pieces)
+        for i, (a, b, p, q) in enumerate(items):
+            hidx = h_off + i * (d + 1) + np.arange(d + 1)
+            groups.setdefault(("h", sigs[a], sigs[b]), []).append(
+                (np.concatenate([zidx(a), zidx(b), hidx, [t_idx]]),
+                 np.concatenate([consts[a], consts[b], S[p].ravel(order="F"),
+                                 S[q].ravel(order="F")])))
+        blocks = []
+        for key, rows in groups.items():
+            fn = (self._vehicle_block_fn(key[1]) if key[0] == "v"
+                  else self._pair_block_fn(key[1], key[2], key[0] == "h"))
+            blocks.append(blocknlp.Block(fn, np.stack([r[0] for r in rows]).astype(int),
+                                         np.stack([r[1] for r in rows])))
+        cost = np.zeros(nx)
+        cost[t_idx] = m.cost.time if not self.fixed_T else 0.0
+        nlp = blocknlp.build(nx, blocks, cost)
+        nlp.update(sigs=sigs, z_off=z_off, consts=consts, items=items, t_idx=t_idx)
+        return nlp
 
     # -- solving -------------------------------------------------------------------------
     def _x0(self, built, guess: Sequence[np.ndarray], T_guess: float) -> np.ndarray:
-        parts = []
+        x0 = np.zeros(built["x"].shape[0])
         for k, cp in enumerate(guess):
             scaled = (np.asarray(cp, dtype=float) - self.c0[:, None]) / self.L
-            free = built["frees"][k]
-            head, rows, n_free = built["heads"][k], free.shape[0], free.shape[1]
-            parts.append(scaled[:rows, head:head + n_free].ravel(order="F"))
+            rows, n_free = self._free_shape(built["sigs"][k])
+            head = 1 + built["sigs"][k][0]
+            x0[built["z_off"][k]:built["z_off"][k + 1]] = \
+                scaled[:rows, head:head + n_free].ravel(order="F")
         if built["items"]:
-            parts.append(self._hyperplane_guess(built["items"], guess))
-        if not self.fixed_T:
-            parts.append([T_guess / self.Ts])
-        return np.concatenate(parts) if parts else np.zeros(0)
+            x0[built["z_off"][-1]:built["t_idx"]] = self._hyperplane_guess(built["items"], guess)
+        x0[built["t_idx"]] = 1.0 if self.fixed_T else T_guess / self.Ts
+        return x0
 
     def _hyperplane_guess(self, items, guess: Sequence[np.ndarray]) -> np.ndarray:
         """Initial (n, c) of each separating hyperplane: the unit vector between the
@@ -391,8 +407,8 @@ class FlatProblem:
             "ipopt.print_level": 5 if m.solver.verbose else 0,
             "ipopt.sb": "yes",
             "print_time": False,
-            # SX-expand the mapped graph (fast exact Hessians) unless it is very large
-            "expand": ng * nx < EXPAND_LIMIT,
+            "jac_g": built["jac_g"],
+            "hess_lag": built["hess_lag"],
         }
         if warm:  # start near the optimum: a small barrier keeps IPOPT there
             opts["ipopt.mu_init"] = WARM_MU_INIT
@@ -400,11 +416,15 @@ class FlatProblem:
         if progress is not None:
             callback = _IterationCallback(nx, ng, lbg, ubg, progress)
             opts["iteration_callback"] = callback
-        nlp = {"x": built["x"], "f": built["f"], "g": built["g"]}
-        solver = ca.nlpsol("coopmav_flat", "ipopt", nlp, opts)
+        solver = ca.nlpsol("coopmav_flat", "ipopt",
+                           {"x": built["x"], "f": built["f"], "g": built["g"]}, opts)
         lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
-        if not self.fixed_T:
-            lbx[-1] = 1e-3 * time_lower_bound(m) / self.Ts if time_lower_bound(m) > 0 else 1e-6
+        t_idx = built["t_idx"]
+        if self.fixed_T:
+            lbx[t_idx] = ubx[t_idx] = 1.0
+        else:
+            lb = time_lower_bound(m)
+            lbx[t_idx] = 1e-3 * lb / self.Ts if lb > 0 else 1e-6
         guess = straight_line_guess(m) if guess is None else guess
         x0 = self._x0(built, guess, self.Ts if t_guess is None else t_guess)
         build_time = time.perf_counter() - t_build
@@ -413,25 +433,23 @@ class FlatProblem:
         solve_time = time.perf_counter() - t0
         st = solver.stats()
         xs = np.asarray(sol["x"]).ravel()
-        T = self.Ts * (xs[-1] if not self.fixed_T else 1.0)
-        curves = self._curves(built, xs)
         stats = SolverStats(
             status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
             iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
             build_time_s=build_time, n_variables=nx, n_constraints=ng,
             objective=float(sol["f"]), n_pairs=len(selection))
         del callback
-        return FlatSolution(curves=curves, t_final=float(T), stats=stats)
+        return FlatSolution(curves=self._curves(built, xs), t_final=float(self.Ts * xs[t_idx]),
+                            stats=stats)
 
     def _curves(self, built, xs: np.ndarray) -> tuple[Bernstein, ...]:
-        values = ca.Function("coopmav_cpts", [built["x"]], built["P"])(xs)
-        values = [values] if isinstance(values, ca.DM) else values
-        T_val = xs[-1] if not self.fixed_T else 1.0
+        T = xs[built["t_idx"]]
         curves = []
-        for k, P in enumerate(values):
+        for k, sig in enumerate(built["sigs"]):
+            z = xs[built["z_off"][k]:built["z_off"][k + 1]]
+            P, Tk = self._cpts(sig, ca.DM(z), ca.DM(T), ca.DM(built["consts"][k]))
             cp = np.asarray(P) * self.L + self.c0[:, None]
-            tf = (T_val + self.offsets[k] / self.Ts) * self.Ts
-            curves.append(Bernstein(cp, 0.0, float(tf)))
+            curves.append(Bernstein(cp, 0.0, float(Tk) * self.Ts))
         return tuple(curves)
 
 

@@ -1,0 +1,111 @@
+"""Block-structured NLPs with exact derivatives assembled block by block (for many vehicles).
+
+An NLP of many vehicles is a sum of small identical pieces: per-vehicle constraints, per
+pair separation constraints. Each *block* is one small SX Function `fn(u, c) -> (g, f)`
+of local variables u (a selection x[index] of the decision vector) and constants c,
+applied to many items. Generic automatic differentiation of the whole problem costs
+O(n_x x graph) for the Jacobian (all vehicles interact, so no column compression); here
+the local Jacobian and Lagrangian Hessian of each block are derived once, evaluated per
+item, and scattered into the global sparse matrices, so building and evaluating cost
+grow linearly with the number of items. The Functions follow CasADi's `nlpsol` option
+signatures: jac_g (x, p) -> (g, jac_g_x), hess_lag (x, p, lam_f, lam_g) -> triu(H).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+import scipy.sparse as sp
+
+
+@dataclass(frozen=True)
+class Block:
+    """fn: SX Function (u (nu,), c (nc,)) -> (g (m,), f scalar); index (items, nu) int
+    positions of u in x; consts (items, nc)."""
+
+    fn: ca.Function
+    index: np.ndarray
+    consts: np.ndarray
+
+
+def _local_derivatives(fn: ca.Function) -> tuple[ca.Function, ca.Function]:
+    u = ca.SX.sym("u", fn.size1_in(0))
+    c = ca.SX.sym("c", fn.size1_in(1))
+    g, f = fn(u, c)
+    lam_f, lam_g = ca.SX.sym("lam_f"), ca.SX.sym("lam_g", g.shape[0])
+    jac = ca.Function("block_jac", [u, c], [ca.jacobian(g, u)])
+    hess = ca.Function("block_hess", [u, c, lam_f, lam_g],
+                       [ca.hessian(lam_f * f + ca.dot(lam_g, g), u)[0]])
+    return jac, hess
+
+
+def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
+    """SX expressions and derivative Functions of the NLP
+    min linear_cost.x + sum_items f(x[index], c) s.t. g(x[index], c) stacked block by block.
+
+    Returns {"x", "f", "g", "jac_g", "hess_lag"}; pass the last two as nlpsol options.
+    """
+    x, lam_f = ca.SX.sym("x", nx), ca.SX.sym("lam_f")
+    g_parts, f = [], ca.dot(ca.DM(linear_cost), x)
+    rows, cols, jvals, hrows, hcols, hvals = [], [], [], [], [], []
+    lam_parts, n_g = [], 0
+    for blk in blocks:
+        items = blk.index.shape[0]
+        if items == 0:
+            continue
+        m = blk.fn.size1_out(0)
+        jac, hess = _local_derivatives(blk.fn)
+        U = ca.horzcat(*[x[idx] for idx in blk.index.tolist()])  # (nu, items)
+        C = ca.DM(blk.consts.T)
+        gv, fv = blk.fn.map(items)(U, C)
+        g_parts.append(ca.vec(gv))
+        f += ca.sum2(fv)
+        lam = ca.SX.sym("lam", m, items)
+        lam_parts.append(ca.vec(lam))
+        # Jacobian: local (m, nu) blocks -> global rows n_g + k m + r, columns index[k, c]
+        J = jac.map(items)(U, C)
+        r, c = jac.sparsity_out(0).get_triplet()
+        r, c = np.asarray(r, dtype=int), np.asarray(c, dtype=int)
+        k = np.repeat(np.arange(items), len(r))
+        rows.append(n_g + k * m + np.tile(r, items))
+        cols.append(blk.index[k, np.tile(c, items)])
+        jvals.append(J.nz[:] if J.nnz() else ca.SX(0, 1))
+        # Lagrangian Hessian: local (nu, nu) blocks scattered to (index[k, r], index[k, c])
+        H = hess.map(items)(U, C, ca.repmat(lam_f, 1, items), lam)
+        r, c = hess.sparsity_out(0).get_triplet()
+        r, c = np.asarray(r, dtype=int), np.asarray(c, dtype=int)
+        k = np.repeat(np.arange(items), len(r))
+        hrows.append(blk.index[k, np.tile(r, items)])
+        hcols.append(blk.index[k, np.tile(c, items)])
+        hvals.append(H.nz[:] if H.nnz() else ca.SX(0, 1))
+        n_g += m * items
+    g = ca.vertcat(*g_parts) if g_parts else ca.SX(0, 1)
+    lam_g = ca.vertcat(*lam_parts) if lam_parts else ca.SX(0, 1)
+    p = ca.SX.sym("p", 0)
+    Jg = _scatter(rows, cols, jvals, n_g, nx)
+    H = _scatter(hrows, hcols, hvals, nx, nx)
+    H = ca.triu(H)
+    return {
+        "x": x, "f": f, "g": g,
+        "jac_g": ca.Function("nlp_jac_g", [x, p], [g, Jg], ["x", "p"], ["g", "jac_g_x"]),
+        "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H],
+                                ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
+    }
+
+
+def _scatter(rows, cols, vals, n_rows: int, n_cols: int):
+    """Sparse SX (n_rows, n_cols) summing values at (row, col) triplets (duplicates add),
+    via one constant sparse summation matrix (no per-entry Python work on SX)."""
+    if not rows:
+        return ca.SX(n_rows, n_cols)
+    r, c = np.concatenate(rows), np.concatenate(cols)
+    v = ca.vertcat(*vals)
+    key = c.astype(np.int64) * n_rows + r
+    uniq, inverse = np.unique(key, return_inverse=True)  # sorted: column-major order
+    S = sp.csc_matrix((np.ones(len(key)), (inverse, np.arange(len(key)))),
+                      shape=(len(uniq), len(key)))
+    pattern = ca.Sparsity.triplet(n_rows, n_cols, (uniq % n_rows).tolist(),
+                                  (uniq // n_rows).tolist())
+    return ca.SX(pattern, ca.DM(S) @ v)

@@ -1,0 +1,37 @@
+"""Block-assembled exact derivatives equal CasADi's whole-problem AD (planner.blocknlp)."""
+
+from __future__ import annotations
+
+import casadi as ca
+import numpy as np
+import pytest
+
+from planner.blocknlp import Block, build
+
+
+@pytest.mark.parametrize("seed", range(3))
+def test_block_jacobian_and_hessian_match_plain_ad(seed):
+    rng = np.random.default_rng(seed)
+    u, c = ca.SX.sym("u", 3), ca.SX.sym("c", 2)
+    g = ca.vertcat(u[0] * u[1] - c[0], ca.sin(u[2]) * u[0] ** 2 + c[1], u[1] ** 3)
+    fn = ca.Function("f", [u, c], [g, u[0] ** 2 * u[2] + c[0] * u[1]])
+    vg = ca.Function("v", [u, c], [u[:2] ** 2 - c, ca.exp(u[2])])
+    nx = 6
+    # repeated indices make blocks overlap, so scattered entries must add up
+    idx = rng.integers(0, nx, size=(5, 3))
+    idx2 = rng.integers(0, nx, size=(4, 3))
+    blocks = [Block(fn, idx, rng.normal(size=(5, 2))), Block(vg, idx2, rng.normal(size=(4, 2)))]
+    cost = rng.normal(size=nx)
+    nlp = build(nx, blocks, cost)
+    x = nlp["x"]
+    lam_f, lam_g = ca.SX.sym("lf"), ca.SX.sym("lg", nlp["g"].shape[0])
+    J_ref = ca.Function("j", [x], [ca.jacobian(nlp["g"], x)])
+    H_ref = ca.Function("h", [x, lam_f, lam_g],
+                        [ca.triu(ca.hessian(lam_f * nlp["f"] + ca.dot(lam_g, nlp["g"]), x)[0])])
+    xv, lv = rng.normal(size=nx), rng.normal(size=nlp["g"].shape[0])
+    g_val, J = nlp["jac_g"](xv, [])
+    np.testing.assert_allclose(np.array(J), np.array(J_ref(xv)), atol=1e-12)
+    np.testing.assert_allclose(np.array(g_val).ravel(),
+                               np.array(ca.Function("g", [x], [nlp["g"]])(xv)).ravel())
+    H = nlp["hess_lag"](xv, [], 0.7, lv)
+    np.testing.assert_allclose(np.array(H), np.array(H_ref(xv, 0.7, lv)), atol=1e-12)
