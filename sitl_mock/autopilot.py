@@ -131,6 +131,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("SIM_NOISE_V", 0.0, lo=0.0, hi=10.0),
     ParamSpec("SIM_RATE_TAU", 0.05, lo=0.001, hi=1.0),
     ParamSpec("SIM_THR_TAU", 0.03, lo=0.001, hi=1.0),
+    ParamSpec("THR_MDL_FAC", 0.0, lo=0.0, hi=1.0),
 )
 """Parameters the mock models. ``SIH_*`` as PX4's SIH simulator; ``SIM_*`` are mock-only
 physics knobs (inner-loop time constants, command delay, observation noise)."""
@@ -143,6 +144,7 @@ PHYSICS_PARAMS = {
     "SIM_NOISE_V": "noise_v_mps",
     "SIM_RATE_TAU": "rate_time_constant_s",
     "SIM_THR_TAU": "thrust_time_constant_s",
+    "THR_MDL_FAC": "thrust_model_factor",
 }
 """Parameter name → ``QuadrotorParams`` field it drives."""
 

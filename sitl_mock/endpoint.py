@@ -711,7 +711,10 @@ class VehicleEndpoint:
     def _endpoint_command(self, link, msg, command: int, p) -> int:
         t_s = self._frame.t_s
         if command == MAV_CMD_SET_MESSAGE_INTERVAL:
-            name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
+            msg_id = int(p[0]) if math.isfinite(p[0]) else -1
+            name = self._ids.get(msg_id)
+            if name is None and p[1] == -1 and msg_id in mavlink.mavlink_map:
+                return MAV_RESULT_ACCEPTED  # disabling a stream the mock never sends
             if name is None or name == "AUTOPILOT_VERSION":
                 return MAV_RESULT_DENIED
             link.set_interval(name, p[1] if math.isfinite(p[1]) else 0.0, t_s)

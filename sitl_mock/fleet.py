@@ -145,10 +145,8 @@ class Fleet:
         self.table = SetpointTable(n)
         self.control = FlightControl(n)
         p = cfg.physics
-        base = {"MPC_THR_HOVER": p.hover_thrust_norm, "SIH_MASS": p.mass_kg,
-                "SIH_KDV": p.linear_drag_n_s_per_m, "SIM_DELAY": p.input_delay_s,
-                "SIM_NOISE_P": p.noise_p_m, "SIM_NOISE_V": p.noise_v_mps,
-                "SIM_RATE_TAU": p.rate_time_constant_s, "SIM_THR_TAU": p.thrust_time_constant_s}
+        base = {"MPC_THR_HOVER": p.hover_thrust_norm,
+                **{name: getattr(p, field) for name, field in PHYSICS_PARAMS.items()}}
         overrides = {**base, **dict(cfg.params)}
         self.commanders = [Commander(i, self.table, overrides) for i in range(n)]
         self.endpoints = [

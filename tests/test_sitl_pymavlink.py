@@ -142,6 +142,10 @@ def test_default_rates_and_set_message_interval(fleet_factory):
             counts[msg.get_type()] = counts.get(msg.get_type(), 0) + 1
     assert counts["LOCAL_POSITION_NED"] / 2.0 == pytest.approx(10, abs=1.0)
     assert client.command(CMD_SET_INTERVAL, 99999, 1000) != ACCEPTED
+    # Turning off a stream the mock never sends (ODOMETRY, 331) is accepted, as on PX4:
+    # the client's quiet-streams request must not look like a refusal.
+    assert client.command(CMD_SET_INTERVAL, 331, -1) == ACCEPTED
+    assert client.command(CMD_SET_INTERVAL, 331, 20_000) != ACCEPTED
 
 
 def test_commands_answered_like_px4(fleet_factory):
@@ -180,6 +184,7 @@ def test_parameter_protocol(fleet_factory):
     names = {m.param_id: m for m in seen.values()}
     assert names["MPC_THR_HOVER"].param_value == pytest.approx(0.5)
     assert names["COM_OF_LOSS_T"].param_value == pytest.approx(1.0)
+    assert names["THR_MDL_FAC"].param_value == pytest.approx(0.0)   # linear thrust curve
     client.conn.mav.param_set_send(1, 1, b"MPC_THR_HOVER", 0.45, 9)
     assert client.recv("PARAM_VALUE", cond=lambda m: m.param_id == "MPC_THR_HOVER") \
         .param_value == pytest.approx(0.45)
