@@ -27,16 +27,19 @@ certified gap is that resolution rather than tol; the bracket itself stays valid
 from __future__ import annotations
 
 from dataclasses import dataclass, field
-from math import isfinite
+from functools import lru_cache
+from math import inf, isfinite, sqrt
 
 import numpy as np
 
+from planner import _search_kernels as kernels
 from planner import bernstein_ops as ops
 from planner.bernstein import Bernstein
 from planner.extrema import (
     MAX_BOXES,
     MIN_WIDTH,
     check_tol,
+    fixed_threshold,
     min_norm_search,
     minimize_coefficients,
     norm_sq_coefficients,
@@ -184,50 +187,65 @@ def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistanc
     return MinDistance(dist, min(max(lower - r, 0.0), dist), dist, t, None, point_a, point_b)
 
 
-def _polytope_search(curve: Bernstein, V: np.ndarray, threshold, stop_below=None):
-    """Subdivision search for min_t dist(curve(t), conv(V)): each sub-curve is bounded
-    below by the gap between its control-point bounding box and the polytope's, and,
-    where that cheap bound could still matter, by the GJK distance of its control-point
-    hull to the polytope (Property 2)."""
-    v_lo, v_hi = V.min(axis=0)[:, None], V.max(axis=0)[:, None]
-    current = {"threshold": np.inf}
+def _polytope_search(cpts: np.ndarray, V: np.ndarray, threshold, stop: float = -inf):
+    """Subdivision search for min_tau dist(c(tau), conv(V)), control points cpts (d, N+1).
 
-    def tracked(best):
-        thr = threshold(best)
-        current["threshold"] = float(np.max(thr))
-        return thr
+    Each sub-curve is bounded below by the gap between its control-point bounding box and
+    the polytope's, and, where that cheap bound could still matter, by the GJK distance of
+    its control-point hull to the polytope (Property 2); pieces are halved (Property 3) and
+    their end control points are exact samples (Property 1). threshold(best) -> discard
+    level (float); stop: return as soon as a sample is below it.
+    Returns (best, tau, lower, hit); lower is -inf when hit.
+    """
+    v_lo, v_hi = V.min(axis=0), V.max(axis=0)
+    n = cpts.shape[1] - 1
+    left, right = ops.split_matrices(n, 0.5)
 
-    def box_lower(boxes: np.ndarray) -> np.ndarray:  # (N+1, d, k): sub-curve control points
-        gap = np.maximum(np.maximum(boxes.min(axis=0) - v_hi, v_lo - boxes.max(axis=0)), 0.0)
-        lb = np.sqrt(np.square(gap).sum(axis=0))
-        for i in np.flatnonzero(lb < current["threshold"]):
-            lb[i] = max(lb[i], gjk_distance(boxes[:, :, i], V).lower_bound)
-        return lb
+    def bound(piece: np.ndarray, thr: float) -> float:
+        gap = np.maximum(np.maximum(piece.min(axis=1) - v_hi, v_lo - piece.max(axis=1)), 0.0)
+        lb = sqrt(float(gap @ gap))
+        return max(lb, gjk_distance(piece.T, V).lower_bound) if lb < thr else lb
 
-    def point_value(x: np.ndarray) -> np.ndarray:
-        flat = x.reshape(-1, x.shape[-1])
-        vals = [gjk_distance(p[None, :], V).distance for p in flat]
-        return np.array(vals).reshape(x.shape[:-1])
+    def value(x: np.ndarray) -> float:
+        return gjk_distance(x[None, :], V).distance
 
-    # one problem whose coefficient rows are the curve's d coordinates
-    return minimize_coefficients(
-        curve.cpts[None],
-        tracked,
-        stop_below=stop_below,
-        box_lower=box_lower,
-        point_value=point_value,
-        branching=2,
-    )
+    seed = np.linspace(0.0, 1.0, 2 * max(n, 1) + 1)
+    best, tau = min((value(x), t) for x, t in zip(ops.evaluate(cpts, seed).T, seed,
+                                                    strict=True))
+    if best < stop:
+        return best, tau, -inf, True
+    thr = float(threshold(best))
+    frontier = [(cpts, 0.0, bound(cpts, thr))]
+    width, lower = 1.0, inf
+    while frontier and width > MIN_WIDTH and len(frontier) <= MAX_BOXES:
+        width /= 2.0
+        children = []
+        for piece, start, lb in frontier:
+            if lb >= thr:
+                lower = min(lower, lb)
+                continue
+            children += [(piece @ left, start), (piece @ right, start + width)]
+        for piece, start in children:
+            v = value(piece[:, 0])
+            if v < best:
+                best, tau = v, start
+                if best < stop:
+                    return best, tau, -inf, True
+                thr = float(threshold(best))
+        frontier = [(piece, start, bound(piece, thr)) for piece, start in children]
+    for _, _, lb in frontier:  # pieces left at the resolution limit
+        lower = min(lower, lb)
+    return best, tau, min(lower, best), False
 
 
 def _polytope_distance(curve: Bernstein, poly: Polytope, tol: float) -> MinDistance:
     _check_same_dim(curve, poly.dim, "obstacle")
-    res = _polytope_search(curve, poly.vertices, lambda best: best - tol)
-    t = _time(curve, res.tau[0])
+    best, tau, lower, _ = _polytope_search(curve.cpts, poly.vertices, lambda b: b - tol)
+    t = _time(curve, tau)
     point_a = curve(t)
     g = gjk_distance(point_a[None, :], poly.vertices)
-    upper = min(float(res.value[0]), g.distance)
-    return MinDistance(upper, min(float(res.lower[0]), upper), upper, t, None, point_a, g.point_b)
+    upper = min(best, g.distance)
+    return MinDistance(upper, min(lower, upper), upper, t, None, point_a, g.point_b)
 
 
 def curve_obstacle_distance(
@@ -279,95 +297,28 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
 
 
-def _children_lower(qa, qb, u_parent, u_best) -> np.ndarray:
-    """Certified lower bounds (K, K, k) on the distance between child pieces i of a and
-    j of b of each parent pair: qa (K, na+1, k, d), qb (K, nb+1, k, d) (Property 2).
-
-    Separating-axis bounds computed per piece and combined per pair: the gap between
-    bounding boxes, and the gaps along the parent pair's centroid direction u_parent
-    (k, d) and along the best normal found so far u_best (d,).
-    """
-    amin, amax, bmin, bmax = qa.min(1), qa.max(1), qb.min(1), qb.max(1)  # (K, k, d)
-    gap = np.maximum(amin[:, None] - bmax[None, :], bmin[None, :] - amax[:, None])
-    lb = np.sqrt(np.square(np.maximum(gap, 0.0)).sum(-1))
-    projections = (
-        (qa @ u_best, qb @ u_best),  # (K, n+1, k)
-        (np.einsum("inkd,kd->ink", qa, u_parent), np.einsum("inkd,kd->ink", qb, u_parent)),
-    )
-    for pa, pb in projections:
-        lb = np.maximum(lb, pa.min(1)[:, None] - pb.max(1)[None, :])
-    return lb
+@lru_cache(maxsize=128)
+def _spatial_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Stacked K-way split matrix (K (n+1), n+1), seed basis (n+1, G) and seed times (G,)
+    of the spatial search for degree n."""
+    tau = np.linspace(0.0, 1.0, SPATIAL_SEED_PER_DEGREE * max(n, 1) + 1)
+    out = (np.ascontiguousarray(uniform_split(n, SPATIAL_BRANCHING).T),
+           np.ascontiguousarray(ops.basis_matrix(n, tau).T), tau)
+    for arr in out:
+        arr.flags.writeable = False
+    return out
 
 
-def _unit(v: np.ndarray) -> np.ndarray:
-    norm = np.sqrt(np.square(v).sum(-1, keepdims=True))
-    return v / np.where(norm > 0.0, norm, 1.0)
-
-
-def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float | None = None):
-    """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|.
-
-    A (d, na+1), B (d, nb+1) control points. Each level splits both pieces of every open
-    pair into K sub-curves (K^2 child pairs), samples the children's corners (exact
-    values) and keeps the pairs whose lower bound can still beat the best sample by tol.
-    Pieces are stored control-point index first, (n+1, k, d), so that one matrix product
-    splits them all and the hull reductions run over a leading axis.
-    Returns (best, tau_a, tau_b, lower, hit).
-    """
-    K = SPATIAL_BRANCHING
-    na1, nb1 = A.shape[1], B.shape[1]
-    d = A.shape[0]
-    ga = np.linspace(0.0, 1.0, SPATIAL_SEED_PER_DEGREE * max(na1 - 1, 1) + 1)
-    gb = np.linspace(0.0, 1.0, SPATIAL_SEED_PER_DEGREE * max(nb1 - 1, 1) + 1)
-    sa, sb = ops.evaluate(A, ga), ops.evaluate(B, gb)
-    dist = np.sqrt(np.square(sa[:, :, None] - sb[:, None, :]).sum(0))
-    i, j = np.unravel_index(int(dist.argmin()), dist.shape)
-    best, tau_a, tau_b = float(dist[i, j]), float(ga[i]), float(gb[j])
-    u_best = _unit(sa[:, i] - sb[:, j])
-    if stop_below is not None and best < stop_below:
-        return best, tau_a, tau_b, 0.0, True
-    split_a = np.ascontiguousarray(uniform_split(na1 - 1, K).T)  # (K (na+1), na+1)
-    split_b = np.ascontiguousarray(uniform_split(nb1 - 1, K).T)
-    offsets = np.arange(K) / K
-    pa, pb = A.T[:, None, :], B.T[:, None, :]  # (n+1, k, d)
-    lo_a, lo_b = np.zeros(1), np.zeros(1)
-    width = 1.0
-    lower = np.inf
-    lb_open = np.zeros(1)
-    while width > MIN_WIDTH and pa.shape[1] <= MAX_BOXES:
-        k = pa.shape[1]
-        qa = (split_a @ pa.reshape(na1, -1)).reshape(K, na1, k, d)
-        qb = (split_b @ pb.reshape(nb1, -1)).reshape(K, nb1, k, d)
-        child_a = offsets[:, None] * width + lo_a  # (K, k) start times of the pieces
-        child_b = offsets[:, None] * width + lo_b
-        width /= K
-        # exact corner samples (end control points, Property 1) of every child pair:
-        # a's piece i end ea, b's piece j end eb -> diff (K, 2, K, 2, k, d)
-        diff = qa[:, [0, -1], None, None] - qb[None, None, :, [0, -1]]
-        corner = np.sqrt(np.square(diff).sum(-1))
-        c = np.unravel_index(int(corner.argmin()), corner.shape)
-        if corner[c] < best:
-            best = float(corner[c])
-            ia, ea, ib, eb, kk = c
-            tau_a = float(child_a[ia, kk]) + ea * width
-            tau_b = float(child_b[ib, kk]) + eb * width
-            u_best = _unit(diff[c])
-            if stop_below is not None and best < stop_below:
-                return best, tau_a, tau_b, 0.0, True
-        u_parent = _unit(pa.sum(0) / na1 - pb.sum(0) / nb1)  # centroid directions (k, d)
-        lb = _children_lower(qa, qb, u_parent, u_best)
-        keep = lb < (best - tol if stop_below is None else stop_below)
-        if not keep.all():
-            lower = min(lower, float(lb[~keep].min()))
-        ia, ib, kk = np.nonzero(keep)
-        if len(kk) == 0:
-            return best, tau_a, tau_b, min(lower, best), False
-        pa = np.ascontiguousarray(qa.transpose(1, 0, 2, 3)[:, ia, kk])  # (na+1, k', d)
-        pb = np.ascontiguousarray(qb.transpose(1, 0, 2, 3)[:, ib, kk])
-        lo_a, lo_b = child_a[ia, kk], child_b[ib, kk]
-        lb_open = lb[ia, ib, kk]
-    lower = min(lower, float(lb_open.min()))  # pieces left at the resolution limit
-    return best, tau_a, tau_b, min(lower, best), False
+def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float = -inf):
+    """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|, for
+    control points A (d, na+1), B (d, nb+1); the compiled `_search_kernels.spatial_search`.
+    Returns (best, tau_a, tau_b, lower, hit)."""
+    split_a, basis_a, seed_a = _spatial_tables(A.shape[1] - 1)
+    split_b, basis_b, seed_b = _spatial_tables(B.shape[1] - 1)
+    return kernels.spatial_search(
+        np.array(A.T, dtype=float, order="C"), np.array(B.T, dtype=float, order="C"),
+        split_a, split_b, basis_a, seed_a, basis_b, seed_b, float(tol), float(stop_below),
+        MIN_WIDTH, MAX_BOXES)
 
 
 def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistance:
@@ -408,7 +359,7 @@ def _point_collides(cpts: np.ndarray, center: np.ndarray, reach: float) -> bool:
     reach_sq = np.array([reach * reach])
     clear = reach_sq + norm_sq_rounding(rel)  # certified clear above this
     res = minimize_coefficients(
-        norm_sq_coefficients(rel)[None], lambda best: clear, stop_below=reach_sq
+        norm_sq_coefficients(rel)[None], fixed_threshold(clear), stop_below=reach_sq
     )
     return bool(res.hit[0] or res.lower[0] < clear[0])
 
@@ -450,9 +401,8 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
             return False
         if gjk_distance(curve.cpts.T, V).lower_bound >= clearance:
             return False
-        reach = np.array([clearance])
-        res = _polytope_search(curve, V, lambda b: reach, reach)
-        return bool(res.hit[0] or res.lower[0] < clearance)
+        _, _, lower, hit = _polytope_search(curve.cpts, V, lambda b: clearance, clearance)
+        return hit or lower < clearance
     point = _frozen_vector(other, "other", curve.dim)
     return _point_collides(curve.cpts, point, clearance)
 
@@ -525,7 +475,7 @@ def pairwise_collisions(curves, clearance: float) -> np.ndarray:
             reach = np.full(int(open_.sum()), reach_sq)
             clear = reach + norm_sq_rounding(diff[open_])  # certified clear above this
             res = minimize_coefficients(
-                _norm_sq_batch(diff[open_]), lambda best: clear, stop_below=reach
+                _norm_sq_batch(diff[open_]), fixed_threshold(clear), stop_below=reach
             )
             hit[open_] = res.hit | (res.lower < clear)
     out = np.zeros((n, n), dtype=bool)

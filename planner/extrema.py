@@ -9,11 +9,11 @@ cannot beat the best sample by more than the tolerance, which leaves a certified
 [lower, upper] of width <= tol around the true minimum.
 
 The engine `minimize_coefficients` works on normalised time tau in [0, 1], on many
-problems of the same degree at once (one frontier of boxes, each split into K pieces by
-one product with a precomputed K-way split matrix built from `bernstein_ops.split`),
-with a pluggable box bound so `planner.rational` and `planner.distance` reuse it. A
-single problem takes a scalar-bookkeeping path with the same algorithm. Boxes are stored
-coefficient index first, (N+1, m, k), so hull reductions run over the leading axis.
+problems of the same degree at once, each box split into K pieces by one product with a
+precomputed K-way split matrix built from `bernstein_ops.split`. The loop itself is the
+compiled kernel `planner._search_kernels.scalar_search`; this module validates, builds
+the coefficients and the discard rule (`Threshold`), and returns records. Box bounds are
+the scalar hull or, for `planner.rational`, the rational hull.
 
 Squared norms (`min_norm`, `max_norm`, distances) carry a rounding margin
 (`norm_sq_rounding`): the brackets stay certified, and for a minimum norm within
@@ -22,13 +22,13 @@ Squared norms (`min_norm`, `max_norm`, distances) carry a rounding margin
 
 from __future__ import annotations
 
-from collections.abc import Callable
 from dataclasses import dataclass
 from functools import lru_cache
 from math import sqrt
 
 import numpy as np
 
+from planner import _search_kernels as kernels
 from planner import bernstein_ops as ops
 from planner.bernstein import Bernstein
 
@@ -124,151 +124,88 @@ def uniform_split(n: int, pieces: int) -> np.ndarray:
     return out
 
 
-def _scalar_lower(boxes: np.ndarray) -> np.ndarray:
-    return boxes[:, 0, :].min(axis=0)
+@lru_cache(maxsize=128)
+def _split_rows(n: int, pieces: int) -> np.ndarray:
+    """`uniform_split(n, pieces).T` as a C-contiguous (pieces (n+1), n+1) array."""
+    out = np.ascontiguousarray(uniform_split(n, pieces).T)
+    out.flags.writeable = False
+    return out
 
 
-def _scalar_value(point: np.ndarray) -> np.ndarray:
-    return point[..., 0]
+@dataclass(frozen=True, eq=False)  # array field: identity equality
+class Threshold:
+    """Discard rule of `minimize_coefficients`: a box whose lower bound is
+    >= threshold(best) cannot improve the answer enough and is dropped.
+
+    kind: one of the `_search_kernels.THR_*` rules; params (p, 3) or (1, 3) per problem:
+    (tol or fixed level, radius, rounding). Build with `plain_threshold`,
+    `fixed_threshold`, `norm_threshold` or `max_norm_threshold`.
+    """
+
+    kind: int
+    params: np.ndarray
+
+    def __call__(self, best) -> np.ndarray:
+        """Threshold per problem for best values (p,) (or a scalar for p = 1)."""
+        best = np.atleast_1d(np.asarray(best, dtype=float))
+        par = np.broadcast_to(self.params, (best.size, 3))
+        return np.array([kernels.threshold_value(self.kind, par[q], float(best[q]))
+                         for q in range(best.size)])
 
 
-def _split_boxes(boxes: np.ndarray, split_t: np.ndarray, branching: int) -> np.ndarray:
-    """Children (n+1, m, K k) of boxes (n+1, m, k); child j*k + i is piece j of box i."""
-    n1, m, k = boxes.shape
-    out = (split_t @ boxes.reshape(n1, m * k)).reshape(branching, n1, m, k)
-    return out.transpose(1, 2, 0, 3).reshape(n1, m, branching * k)
+def _threshold(kind: int, *columns) -> Threshold:
+    cols = np.broadcast_arrays(*(np.asarray(c, dtype=float).reshape(-1) for c in columns))
+    return Threshold(kind, np.ascontiguousarray(np.stack(cols, axis=1)))
+
+
+def plain_threshold(tol: float) -> Threshold:
+    """Discard boxes that cannot beat the best sample by more than tol: best - tol."""
+    return _threshold(kernels.THR_PLAIN, tol, 0.0, 0.0)
+
+
+def fixed_threshold(level) -> Threshold:
+    """Discard boxes whose lower bound is >= level (scalar or (p,)): certified-clear tests."""
+    return _threshold(kernels.THR_FIXED, level, 0.0, 0.0)
+
+
+def max_norm_threshold(tol: float, rounding) -> Threshold:
+    """Rule for minimising -|c|^2 (a maximum norm) known to +-rounding: discard a box
+    once its bound cannot beat the attained norm by tol, rounding - (|c|best + tol)^2."""
+    return _threshold(kernels.THR_MAX_NORM, tol, 0.0, rounding)
 
 
 def minimize_coefficients(
     coef: np.ndarray,
-    threshold: Callable[[np.ndarray], np.ndarray],
+    threshold: Threshold,
     *,
     stop_below: np.ndarray | None = None,
-    box_lower: Callable[[np.ndarray], np.ndarray] = _scalar_lower,
-    point_value: Callable[[np.ndarray], np.ndarray] = _scalar_value,
+    bound: int = kernels.BOUND_HULL,
     branching: int = BRANCHING,
 ) -> BatchMinimum:
     """Branch-and-bound minimum of p functions given by Bernstein data on tau in [0, 1].
 
-    coef: (p, m, n+1) coefficient rows per problem (m = 1 for a scalar polynomial; m > 1
-      when a box's value is built from several polynomials, e.g. a ratio).
-    threshold(best) -> (p,): a box whose lower bound is >= threshold[problem] cannot
-      improve the answer enough and is discarded (for a plain tolerance: best - tol).
+    coef: (p, m, n+1) coefficient rows per problem (m = 1 for a scalar polynomial with
+      `bound=BOUND_HULL`; m = 2, rows (num, den), for a ratio with `bound=BOUND_RATIO`).
+    threshold: the discard rule (a `Threshold`).
     stop_below: optional (p,); a problem stops as soon as its best value is below it.
-    box_lower(boxes (n+1, m, k)) -> (k,): certified lower bound of the function on each
-      box (boxes are stored coefficient index first, so hull reductions run over axis 0).
-    point_value(x (..., m)) -> (...): exact function value from the coefficient rows'
-      values at a point (np.inf where undefined).
-    branching: children per split box.
+    branching: children per split box (K-way de Casteljau split, Property 3).
+    Runs the compiled kernel `_search_kernels.scalar_search`.
     """
+    coef = np.array(coef, dtype=float, order="C")
     p, m, n1 = coef.shape
-    n = n1 - 1
-    tau_seed, basis_t = _seed_grid(n)
-    seed_vals = point_value((coef @ basis_t).transpose(0, 2, 1))  # (p, G)
-    if p == 1 and n > 0:
-        return _minimize_one(coef, seed_vals[0], threshold, stop_below, box_lower,
-                             point_value, branching)
-    idx = seed_vals.argmin(axis=1)
-    rows = np.arange(p)
-    best = seed_vals[rows, idx].astype(float)
-    best_tau = tau_seed[idx].astype(float)
-    hit = np.zeros(p, dtype=bool) if stop_below is None else best < stop_below
-    boxes = np.ascontiguousarray(coef.transpose(2, 1, 0))  # (n+1, m, p)
-    if n == 0:
-        return BatchMinimum(best, best_tau, np.minimum(best, box_lower(boxes)), hit)
-
-    split_t = np.ascontiguousarray(uniform_split(n, branching).T)
-    offsets = np.arange(branching) / branching
-    boxes = boxes[:, :, ~hit]
-    pid = rows[~hit]
-    lo = np.zeros(len(pid))
-    width = 1.0
-    lb = box_lower(boxes)
-    dropped_pid, dropped_lb = [], []
-    while width > MIN_WIDTH and len(pid) <= MAX_BOXES:
-        keep = lb < threshold(best)[pid]
-        if stop_below is not None:
-            keep &= ~hit[pid]
-        dropped_pid.append(pid[~keep])
-        dropped_lb.append(lb[~keep])
-        boxes, pid, lo, lb = boxes[:, :, keep], pid[keep], lo[keep], lb[keep]
-        if len(pid) == 0:
-            break
-        boxes = _split_boxes(boxes, split_t, branching)
-        lo = (offsets[:, None] * width + lo).ravel()
-        width /= branching
-        pid = np.tile(pid, branching)
-        vals = point_value(boxes[0].T)  # exact values at the children's left ends
-        improved = vals < best[pid]
-        if improved.any():
-            cand_pid, cand_val, cand_tau = pid[improved], vals[improved], lo[improved]
-            np.minimum.at(best, cand_pid, cand_val)
-            winner = cand_val == best[cand_pid]
-            best_tau[cand_pid[winner]] = cand_tau[winner]
-            if stop_below is not None:
-                hit |= best < stop_below
-        lb = box_lower(boxes)
-    dropped_pid.append(pid)  # boxes left at the resolution limit keep their bounds
-    dropped_lb.append(lb)
-    lower = np.full(p, np.inf)
-    np.minimum.at(lower, np.concatenate(dropped_pid), np.concatenate(dropped_lb))
-    return BatchMinimum(best, best_tau, np.minimum(lower, best), hit)
-
-
-def _as_float(x) -> float:
-    return float(np.asarray(x).reshape(-1)[0])
-
-
-def _minimize_one(coef, seed_vals, threshold, stop_below, box_lower, point_value, branching):
-    """`minimize_coefficients` for a single problem (p = 1) with scalar bookkeeping: the
-    same algorithm without the per-problem scatter operations that dominate at p = 1."""
-    _, m, n1 = coef.shape
-    tau_seed, _ = _seed_grid(n1 - 1)
-    i = int(seed_vals.argmin())
-    best, best_tau = float(seed_vals[i]), float(tau_seed[i])
-    stop = -np.inf if stop_below is None else float(stop_below[0])
-
-    def result(lower: float) -> BatchMinimum:
-        return BatchMinimum(np.array([best]), np.array([best_tau]),
-                            np.array([min(lower, best)]), np.array([best < stop]))
-
-    if best < stop:
-        return result(-np.inf)
-    split_t = uniform_split(n1 - 1, branching).T
-    offsets = np.arange(branching) / branching
-    thr = _as_float(threshold(best))
-    boxes = coef.transpose(2, 1, 0)  # (n+1, m, 1)
-    lo, lb = np.zeros(1), box_lower(boxes)
-    width, lower = 1.0, np.inf
-    while width > MIN_WIDTH and len(lo) <= MAX_BOXES:
-        keep = lb < thr
-        n_keep = int(np.count_nonzero(keep))
-        if n_keep < len(lo):
-            lower = min(lower, float(lb[~keep].min()))
-            if n_keep == 0:
-                return result(lower)
-            boxes, lo = boxes[:, :, keep], lo[keep]
-        boxes = _split_boxes(boxes, split_t, branching)
-        lo = (offsets[:, None] * width + lo).ravel()
-        width /= branching
-        vals = point_value(boxes[0].T)  # exact values at the children's left ends
-        c = int(vals.argmin())
-        if vals[c] < best:
-            best, best_tau = float(vals[c]), float(lo[c])
-            if best < stop:
-                return result(-np.inf)
-            thr = _as_float(threshold(best))
-        lb = box_lower(boxes)
-    return result(min(lower, float(lb.min())))  # boxes left at the resolution limit
-
-
-def _plain_threshold(tol: float) -> Callable[[np.ndarray], np.ndarray]:
-    return lambda best: best - tol
+    tau_seed, basis_t = _seed_grid(n1 - 1)
+    stop = np.full(p, -np.inf) if stop_below is None else np.array(
+        np.broadcast_to(np.asarray(stop_below, dtype=float), (p,)))
+    par = np.ascontiguousarray(np.broadcast_to(threshold.params, (p, 3)))
+    value, tau, lower, hit = kernels.scalar_search(
+        coef, bound, threshold.kind, par, stop, _split_rows(n1 - 1, branching), basis_t,
+        tau_seed, MIN_WIDTH, MAX_BOXES)
+    return BatchMinimum(value, tau, lower, hit)
 
 
 def _scalar_minimum(poly: Bernstein, tol: float, sign: float) -> Extremum:
     coef = sign * poly.cpts[None, :, :]
-    res = minimize_coefficients(coef, _plain_threshold(tol))
+    res = minimize_coefficients(coef, plain_threshold(tol))
     value, lower = float(res.value[0]), float(res.lower[0])
     t = float(time_at(poly.t0, poly.tf, res.tau[0]))
     if sign > 0:
@@ -301,38 +238,16 @@ def norm_sq_rounding(cpts: np.ndarray) -> np.ndarray:
     return 4.0 * n1 * EPS * np.square(cpts).sum(-2).max(-1)
 
 
-def norm_threshold(tol: float, radius: np.ndarray | float = 0.0,
-                   rounding: np.ndarray | float = 0.0):
+def norm_threshold(tol: float, radius=0.0, rounding=0.0) -> Threshold:
     """Threshold for minimising h(s) = max(sqrt(s) - radius, 0) over squared norms s.
 
     Squared norms are known to +-rounding. A box with lower bound lb is discarded when
     h(lb - rounding) >= h(best + rounding) - tol, i.e.
     lb >= (h(best + rounding) - tol + radius)^2 + rounding, or always once
     h(best + rounding) <= max(tol, 2 sqrt(rounding)) (the resolution floor).
+    radius, rounding: scalars or (p,) per problem.
     """
-
-    scalar = isinstance(radius, float | int) and isinstance(rounding, float | int)
-    if scalar:
-        resolved = max(tol, 2.0 * sqrt(rounding))  # below this |c| is noise
-    else:
-        resolved = np.maximum(tol, 2.0 * np.sqrt(rounding))
-
-    def threshold(best: np.ndarray) -> np.ndarray:
-        h = np.maximum(np.sqrt(np.maximum(best + rounding, 0.0)) - radius, 0.0)
-        return np.where(h > resolved, np.square(h - tol + radius) + rounding, -np.inf)
-
-    if not scalar:
-        return threshold
-    r, rho, res = float(radius), float(rounding), float(resolved)
-
-    def scalar_or_vector(best):
-        """Plain float arithmetic for the single-problem engine, numpy for batches."""
-        if isinstance(best, np.ndarray):
-            return threshold(best)
-        h = max(sqrt(max(best + rho, 0.0)) - r, 0.0)
-        return (h - tol + r) ** 2 + rho if h > res else -np.inf
-
-    return scalar_or_vector
+    return _threshold(kernels.THR_NORM, tol, radius, rounding)
 
 
 def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:
@@ -373,12 +288,8 @@ def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     """Certified max over t of |curve(t)| (Euclidean norm), upper - lower <= tol."""
     curve, tol = _curve(curve), check_tol(tol)
     rounding = float(norm_sq_rounding(curve.cpts))
-
-    def threshold(best: np.ndarray) -> np.ndarray:
-        attained = np.sqrt(np.maximum(-best - rounding, 0.0))
-        return rounding - np.square(attained + tol)
-
-    res = minimize_coefficients(-norm_sq_coefficients(curve.cpts)[None], threshold)
+    res = minimize_coefficients(-norm_sq_coefficients(curve.cpts)[None],
+                                max_norm_threshold(tol, rounding))
     t, value = _norm_at(curve, float(res.tau[0]))
     upper = sqrt(max(rounding - float(res.lower[0]), 0.0))
     return Extremum(value=value, t=t, lower=value, upper=max(upper, value))

@@ -17,33 +17,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from planner._search_kernels import BOUND_RATIO
 from planner.bernstein import Bernstein
 from planner.extrema import (
     Extremum,
     check_scalar,
     check_tol,
+    fixed_threshold,
     minimize_coefficients,
+    plain_threshold,
     time_at,
 )
 
 #: Relative size below which the denominator counts as vanishing.
 DEN_RELATIVE_FLOOR = 1e-12
-
-
-def _ratio_lower(boxes: np.ndarray) -> np.ndarray:
-    """Rational hull lower bound per box (N+1, 2, k): min_i n_i / q_i, -inf unless q > 0."""
-    num, den = boxes[:, 0, :], boxes[:, 1, :]
-    ok = (den > 0.0).all(axis=0)
-    ratios = np.divide(num, den, out=np.zeros_like(num), where=den > 0.0)
-    return np.where(ok, ratios.min(axis=0), -np.inf)
-
-
-def _ratio_value(x: np.ndarray) -> np.ndarray:
-    """n / q from point values x (..., 2); +inf where q <= 0 (not a usable sample)."""
-    num, den = x[..., 0], x[..., 1]
-    out = np.full(num.shape, np.inf)
-    np.divide(num, den, out=out, where=den > 0.0)
-    return out
 
 
 class Rational:
@@ -99,7 +86,8 @@ class Rational:
         sign = 1.0 if q[0] > 0.0 else -1.0
         floor = np.array([DEN_RELATIVE_FLOOR * float(np.abs(q).max())])
         # certified positivity of sign * den: every box clears the floor, or a sample is below
-        res = minimize_coefficients((sign * q)[None, None], lambda best: floor, stop_below=floor)
+        res = minimize_coefficients((sign * q)[None, None], fixed_threshold(floor),
+                                    stop_below=floor)
         if res.hit[0] or not float(res.lower[0]) > 0.0:
             t = float(time_at(self.t0, self.tf, res.tau[0]))
             raise ValueError(
@@ -111,12 +99,7 @@ class Rational:
     def _extremum(self, tol: float, sign: float) -> Extremum:
         num, den = self._positive_form()
         coef = np.stack([sign * num, den])[None]  # (1, 2, N+1)
-        res = minimize_coefficients(
-            coef,
-            lambda best: best - tol,
-            box_lower=_ratio_lower,
-            point_value=_ratio_value,
-        )
+        res = minimize_coefficients(coef, plain_threshold(tol), bound=BOUND_RATIO)
         value, lower = float(res.value[0]), float(res.lower[0])
         t = float(time_at(self.t0, self.tf, res.tau[0]))
         if sign > 0:

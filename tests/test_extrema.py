@@ -8,6 +8,7 @@ from scipy.optimize import minimize_scalar
 
 from planner.bernstein import Bernstein
 from planner.extrema import (
+    fixed_threshold,
     max_acceleration,
     max_norm,
     max_speed,
@@ -19,6 +20,7 @@ from planner.extrema import (
     norm_sq_coefficients,
     norm_sq_rounding,
     norm_threshold,
+    plain_threshold,
 )
 
 settings.register_profile("coopmav", max_examples=40, deadline=None)
@@ -141,7 +143,7 @@ def test_double_minimum_finds_the_lower_one():
 def test_batch_engine_matches_single_problems():
     rng = np.random.default_rng(4)
     coef = rng.normal(size=(6, 1, 12))
-    batch = minimize_coefficients(coef, lambda best: best - 1e-8)
+    batch = minimize_coefficients(coef, plain_threshold(1e-8))
     for k in range(6):
         single = minimize(Bernstein(coef[k]), 1e-8)
         assert batch.lower[k] <= single.upper + 1e-12
@@ -163,9 +165,10 @@ def test_batch_norm_search_matches_min_norm():
 def test_stop_below_exits_early():
     coef = np.array([[[1.0, -1.0, 1.0]]])  # min 0 at tau = 0.5
     threshold = np.array([0.5])
-    res = minimize_coefficients(coef, lambda best: threshold, stop_below=threshold)
+    res = minimize_coefficients(coef, fixed_threshold(threshold), stop_below=threshold)
     assert res.hit[0] and res.value[0] < 0.5
-    clear = minimize_coefficients(coef + 1.0, lambda best: threshold, stop_below=threshold)
+    clear = minimize_coefficients(coef + 1.0, fixed_threshold(threshold),
+                                  stop_below=threshold)
     assert not clear.hit[0] and clear.lower[0] >= 0.5
 
 

@@ -1,0 +1,382 @@
+"""Compiled (numba) kernels of the Bernstein branch-and-bound searches (Appendix A.2).
+
+Low-level: no validation, no records; `planner.extrema` and `planner.distance` own the
+public API and call these. Arrays are C-contiguous float64. All kernels are
+`@njit(cache=True)`: the first call in a fresh environment compiles them (seconds) and
+stores the machine code next to this file; later processes load it from the cache.
+
+Bounds used (thesis Property 2, convex hull; Property 3, de Casteljau subdivision by a
+precomputed K-way split matrix; Property 1, end coefficients are exact samples):
+
+- scalar hull: a box's lower bound is its smallest coefficient;
+- rational hull: rows (num, den), lower bound min_i num_i / den_i where den > 0.
+
+Threshold rules (a box whose lower bound is >= threshold(best) is discarded):
+THR_PLAIN best - tol; THR_FIXED a constant; THR_NORM the squared-norm rule of
+`extrema.norm_threshold`; THR_MAX_NORM the rule of `extrema.max_norm`.
+"""
+
+from __future__ import annotations
+
+from math import inf, sqrt
+
+import numpy as np
+from numba import njit
+
+BOUND_HULL = 0
+BOUND_RATIO = 1
+
+THR_PLAIN = 0
+THR_FIXED = 1
+THR_NORM = 2
+THR_MAX_NORM = 3
+
+
+@njit(cache=True)
+def threshold_value(kind: int, par: np.ndarray, best: float) -> float:
+    """Discard level for one problem; par = (tol or level, radius, rounding)."""
+    if kind == THR_PLAIN:
+        return best - par[0]
+    if kind == THR_FIXED:
+        return par[0]
+    tol, radius, rounding = par[0], par[1], par[2]
+    if kind == THR_NORM:
+        h = max(sqrt(max(best + rounding, 0.0)) - radius, 0.0)
+        if h > max(tol, 2.0 * sqrt(rounding)):  # below the resolution |c| is noise
+            return (h - tol + radius) ** 2 + rounding
+        return -inf
+    attained = sqrt(max(-best - rounding, 0.0))  # THR_MAX_NORM
+    return rounding - (attained + tol) ** 2
+
+
+@njit(cache=True)
+def _box_lower(bound: int, box: np.ndarray) -> float:
+    """Certified lower bound of the function on one box (m, n+1)."""
+    n1 = box.shape[1]
+    lb = inf
+    if bound == BOUND_HULL:
+        for c in range(n1):
+            lb = min(lb, box[0, c])
+        return lb
+    for c in range(n1):
+        if not box[1, c] > 0.0:
+            return -inf
+        lb = min(lb, box[0, c] / box[1, c])
+    return lb
+
+
+@njit(cache=True)
+def _value(bound: int, box: np.ndarray, c: int) -> float:
+    """Exact function value from column c of a box (m, n+1); inf where undefined."""
+    if bound == BOUND_HULL:
+        return box[0, c]
+    if box[1, c] > 0.0:
+        return box[0, c] / box[1, c]
+    return inf
+
+
+@njit(cache=True)
+def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_seed, tau_seed,
+                  min_width, max_boxes):
+    """Branch-and-bound minimum of p functions on tau in [0, 1].
+
+    coef (p, m, n+1) coefficient rows; thr_par (p, 3); stop_below (p,) (-inf: never);
+    split_t (K (n+1), n+1) stacked K-way split matrix (child j's coefficient c is row
+    j (n+1) + c); basis_seed (n+1, G) and tau_seed (G,) the seed samples.
+    Returns value, tau, lower, hit, each (p,); lower is -inf for a stopped problem.
+    """
+    p, m, n1 = coef.shape
+    K = split_t.shape[0] // n1
+    value = np.empty(p)
+    tau_out = np.empty(p)
+    lower_out = np.empty(p)
+    hit = np.zeros(p, dtype=np.bool_)
+    vals = np.empty(tau_seed.size)
+    for q in range(p):
+        # seed: exact samples on a grid
+        for g in range(tau_seed.size):
+            x0 = 0.0
+            x1 = 0.0
+            for c in range(n1):
+                x0 += coef[q, 0, c] * basis_seed[c, g]
+                if m > 1:
+                    x1 += coef[q, 1, c] * basis_seed[c, g]
+            if bound == BOUND_HULL:
+                vals[g] = x0
+            else:
+                vals[g] = x0 / x1 if x1 > 0.0 else inf
+        g = np.argmin(vals)
+        best, best_tau = vals[g], tau_seed[g]
+        stop = stop_below[q]
+        par = thr_par[q]
+        if best < stop:
+            value[q], tau_out[q], lower_out[q], hit[q] = best, best_tau, -inf, True
+            continue
+        boxes = coef[q:q + 1].copy()
+        lo = np.zeros(1)
+        lb = np.array([_box_lower(bound, boxes[0])])
+        width = 1.0
+        lower = inf
+        stopped = False
+        while n1 > 1 and width > min_width and lo.size <= max_boxes:
+            thr = threshold_value(thr_kind, par, best)
+            n_keep = 0
+            for b in range(lo.size):
+                if lb[b] < thr:
+                    n_keep += 1
+                else:
+                    lower = min(lower, lb[b])
+            if n_keep == 0:
+                break
+            children = np.empty((n_keep * K, m, n1))
+            child_lo = np.empty(n_keep * K)
+            step = width / K
+            k = 0
+            for b in range(lo.size):
+                if not lb[b] < thr:
+                    continue
+                for j in range(K):
+                    for r in range(m):
+                        for c in range(n1):
+                            s = 0.0
+                            row = j * n1 + c
+                            for i in range(n1):
+                                s += split_t[row, i] * boxes[b, r, i]
+                            children[k, r, c] = s
+                    child_lo[k] = lo[b] + j * step
+                    k += 1
+            width = step
+            boxes, lo = children, child_lo
+            lb = np.empty(lo.size)
+            c_best = -1
+            v_best = best
+            for b in range(lo.size):
+                v = _value(bound, boxes[b], 0)  # exact value at the child's left end
+                if v < v_best:
+                    v_best, c_best = v, b
+                lb[b] = _box_lower(bound, boxes[b])
+            if c_best >= 0:
+                best, best_tau = v_best, lo[c_best]
+                if best < stop:
+                    stopped = True
+                    break
+        if stopped:
+            value[q], tau_out[q], lower_out[q], hit[q] = best, best_tau, -inf, True
+            continue
+        for b in range(lo.size):  # boxes left at the resolution limit keep their bounds
+            lower = min(lower, lb[b])
+        value[q], tau_out[q], lower_out[q] = best, best_tau, min(lower, best)
+    return value, tau_out, lower_out, hit
+
+
+@njit(cache=True)
+def _unit_into(out, v):
+    """out <- v / |v| (v unchanged when |v| = 0)."""
+    s = 0.0
+    for x in range(v.size):
+        s += v[x] * v[x]
+    norm = sqrt(s) if s > 0.0 else 1.0
+    for x in range(v.size):
+        out[x] = v[x] / norm
+
+
+@njit(cache=True)
+def _split_pieces(pieces, split_t, K):
+    """Children (k, K, n+1, d) of pieces (k, n+1, d) by the stacked split matrix."""
+    k, n1, d = pieces.shape
+    out = np.empty((k, K, n1, d))
+    for b in range(k):
+        for j in range(K):
+            for c in range(n1):
+                row = j * n1 + c
+                for x in range(d):
+                    s = 0.0
+                    for i in range(n1):
+                        s += split_t[row, i] * pieces[b, i, x]
+                    out[b, j, c, x] = s
+    return out
+
+
+@njit(cache=True)
+def _project_extremes(q, u):
+    """min over control points of q (k, K, n+1, d) . u (d,) and the max, each (k, K)."""
+    k, K, n1, d = q.shape
+    lo = np.full((k, K), inf)
+    hi = np.full((k, K), -inf)
+    for b in range(k):
+        for j in range(K):
+            for c in range(n1):
+                s = 0.0
+                for x in range(d):
+                    s += q[b, j, c, x] * u[x]
+                lo[b, j] = min(lo[b, j], s)
+                hi[b, j] = max(hi[b, j], s)
+    return lo, hi
+
+
+@njit(cache=True)
+def _piece_boxes(q):
+    """Bounding boxes (lo, hi), each (k, K, d), of the control points of q (k, K, n+1, d)."""
+    k, K, n1, d = q.shape
+    lo = np.empty((k, K, d))
+    hi = np.empty((k, K, d))
+    for b in range(k):
+        for j in range(K):
+            for x in range(d):
+                mn = mx = q[b, j, 0, x]
+                for c in range(1, n1):
+                    mn = min(mn, q[b, j, c, x])
+                    mx = max(mx, q[b, j, c, x])
+                lo[b, j, x] = mn
+                hi[b, j, x] = mx
+    return lo, hi
+
+
+@njit(cache=True)
+def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_seed, tol,
+                   stop_below, min_width, max_boxes):
+    """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|.
+
+    A (na+1, d), B (nb+1, d) control points (one per row); split_a (K (na+1), na+1),
+    split_b stacked K-way split matrices; basis_* (n+1, G), tau_*_seed (G,) seed grids.
+    Each level splits both pieces of every open pair into K (K^2 child pairs), samples
+    the children's corners (end control points are exact, Property 1) and keeps the pairs
+    whose separating-axis lower bound (box gap, the parent pair's centroid direction and
+    the best normal so far, Property 2) can still beat the best sample by tol, or, with
+    stop_below > -inf, is below stop_below. Returns (best, tau_a, tau_b, lower, hit).
+    """
+    na1, d = A.shape
+    nb1 = B.shape[0]
+    K = split_a.shape[0] // na1
+    ga, gb = tau_a_seed.size, tau_b_seed.size
+    sa = np.zeros((ga, d))
+    sb = np.zeros((gb, d))
+    for g in range(ga):
+        for c in range(na1):
+            for x in range(d):
+                sa[g, x] += basis_a[c, g] * A[c, x]
+    for g in range(gb):
+        for c in range(nb1):
+            for x in range(d):
+                sb[g, x] += basis_b[c, g] * B[c, x]
+    best = inf
+    tau_a = tau_b = 0.0
+    u_best = np.zeros(d)
+    diff = np.empty(d)
+    for i in range(ga):
+        for j in range(gb):
+            s = 0.0
+            for x in range(d):
+                s += (sa[i, x] - sb[j, x]) ** 2
+            if s < best:
+                best, tau_a, tau_b = s, tau_a_seed[i], tau_b_seed[j]
+                for x in range(d):
+                    diff[x] = sa[i, x] - sb[j, x]
+    best = sqrt(best)
+    _unit_into(u_best, diff)
+    if best < stop_below:
+        return best, tau_a, tau_b, 0.0, True
+    limit_stop = stop_below > -inf
+    pa = A.reshape(1, na1, d).copy()
+    pb = B.reshape(1, nb1, d).copy()
+    lo_a = np.zeros(1)
+    lo_b = np.zeros(1)
+    lb_open = np.zeros(1)
+    width = 1.0
+    lower = inf
+    u_par = np.empty(d)
+    while width > min_width and pa.shape[0] <= max_boxes:
+        k = pa.shape[0]
+        qa = _split_pieces(pa, split_a, K)
+        qb = _split_pieces(pb, split_b, K)
+        step = width / K
+        # exact corner samples of every child pair
+        improved = False
+        for b in range(k):
+            for i in range(K):
+                for ea in range(2):
+                    ca = ea * (na1 - 1)
+                    for j in range(K):
+                        for eb in range(2):
+                            cb = eb * (nb1 - 1)
+                            s = 0.0
+                            for x in range(d):
+                                s += (qa[b, i, ca, x] - qb[b, j, cb, x]) ** 2
+                            s = sqrt(s)
+                            if s < best:
+                                best = s
+                                tau_a = lo_a[b] + i * step + ea * step
+                                tau_b = lo_b[b] + j * step + eb * step
+                                for x in range(d):
+                                    diff[x] = qa[b, i, ca, x] - qb[b, j, cb, x]
+                                improved = True
+        if improved:
+            _unit_into(u_best, diff)
+            if best < stop_below:
+                return best, tau_a, tau_b, 0.0, True
+        thr = stop_below if limit_stop else best - tol
+        a_best_lo, _ = _project_extremes(qa, u_best)
+        a_min, a_max = _piece_boxes(qa)
+        b_min, b_max = _piece_boxes(qb)
+        _, b_best_hi = _project_extremes(qb, u_best)
+        lb = np.empty((k, K, K))
+        n_keep = 0
+        for b in range(k):
+            for x in range(d):
+                ma = 0.0
+                for c in range(na1):
+                    ma += pa[b, c, x]
+                mb = 0.0
+                for c in range(nb1):
+                    mb += pb[b, c, x]
+                diff[x] = ma / na1 - mb / nb1
+            _unit_into(u_par, diff)
+            for i in range(K):
+                a_par_lo = inf
+                for c in range(na1):
+                    s = 0.0
+                    for x in range(d):
+                        s += qa[b, i, c, x] * u_par[x]
+                    a_par_lo = min(a_par_lo, s)
+                for j in range(K):
+                    gap_sq = 0.0
+                    for x in range(d):
+                        g = max(a_min[b, i, x] - b_max[b, j, x], b_min[b, j, x] - a_max[b, i, x],
+                                0.0)
+                        gap_sq += g * g
+                    b_par_hi = -inf
+                    for c in range(nb1):
+                        s = 0.0
+                        for x in range(d):
+                            s += qb[b, j, c, x] * u_par[x]
+                        b_par_hi = max(b_par_hi, s)
+                    v = max(sqrt(gap_sq), a_best_lo[b, i] - b_best_hi[b, j],
+                            a_par_lo - b_par_hi)
+                    lb[b, i, j] = v
+                    if v < thr:
+                        n_keep += 1
+                    else:
+                        lower = min(lower, v)
+        if n_keep == 0:
+            return best, tau_a, tau_b, min(lower, best), False
+        new_pa = np.empty((n_keep, na1, d))
+        new_pb = np.empty((n_keep, nb1, d))
+        lo_a_new = np.empty(n_keep)
+        lo_b_new = np.empty(n_keep)
+        lb_open = np.empty(n_keep)
+        r = 0
+        for b in range(k):
+            for i in range(K):
+                for j in range(K):
+                    if lb[b, i, j] < thr:
+                        new_pa[r] = qa[b, i]
+                        new_pb[r] = qb[b, j]
+                        lo_a_new[r] = lo_a[b] + i * step
+                        lo_b_new[r] = lo_b[b] + j * step
+                        lb_open[r] = lb[b, i, j]
+                        r += 1
+        pa, pb, lo_a, lo_b = new_pa, new_pb, lo_a_new, lo_b_new
+        width = step
+    for r in range(lb_open.size):  # pieces left at the resolution limit
+        lower = min(lower, lb_open[r])
+    return best, tau_a, tau_b, min(lower, best), False
