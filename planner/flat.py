@@ -26,7 +26,7 @@ import numpy as np
 from planner import blocknlp
 from planner import constraints as cons
 from planner.bernstein import Bernstein
-from planner.bernstein_ops import approximation_coefficients, basis_matrix
+from planner.bernstein_ops import approximation_coefficients, basis_matrix, derivative_matrix
 from planner.certify import DEFAULT_TOL, certify_curves
 from planner.constraints import sparse_dm
 from planner.mission import Mission
@@ -132,6 +132,23 @@ def _time_guess(mission: Mission) -> float:
         raise ValueError(
             "mission: limits: a free final time needs a finite v_max (or a_max) to be bounded")
     return 1.3 * lb
+
+
+def guess_time(mission: Mission, guess: Sequence[np.ndarray]) -> float | None:
+    """t_f (s) at which the guess curves' control polygons already respect v_max and
+    a_max (convex hull, P2), at least the default guess; None for fixed timing."""
+    if mission.timing.kind == "fixed":
+        return None
+    T = _time_guess(mission)
+    lim, N = mission.limits, mission.order
+    for cp, off in zip(guess, mission.arrival_offsets(), strict=True):
+        if math.isfinite(lim.v_max):
+            speed = np.linalg.norm(cp @ derivative_matrix(N, 1.0, 1), axis=0).max()
+            T = max(T, speed / lim.v_max - off)
+        if math.isfinite(lim.a_max) and N >= 2:
+            acc = np.linalg.norm(cp @ derivative_matrix(N, 1.0, 2), axis=0).max()
+            T = max(T, math.sqrt(acc / lim.a_max) - off)
+    return T
 
 
 def straight_line_guess(mission: Mission, bend: bool = True) -> list[np.ndarray]:
@@ -540,7 +557,8 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
         guess = _warm_guess(mission, warm_start.curves)
         t_guess = warm_start.t_final if mission.timing.kind != "fixed" else None
     else:
-        guess, t_guess = straight_line_guess(mission), None
+        guess = straight_line_guess(mission)
+        t_guess = guess_time(mission, guess)
     selection = select_pairs(mission, guess)
     if warm_start is None and mission.separation.kind == "temporal":
         selection = _merge(selection, select_pairs(mission, straight_line_guess(mission, False)))
