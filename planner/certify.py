@@ -66,9 +66,10 @@ class Certificate:
 
     def to_dict(self) -> dict[str, Any]:
         return {"kind": self.kind, "subject": self.subject, "sense": self.sense,
-                "lower": self.lower, "upper": self.upper, "bound": self.bound,
-                "t": list(self.t), "ids": list(self.ids), "margin": self.margin,
-                "ok": self.ok}
+                "lower": float(self.lower), "upper": float(self.upper),
+                "bound": float(self.bound), "t": [float(x) for x in self.t],
+                "ids": [int(x) for x in self.ids], "margin": float(self.margin),
+                "ok": bool(self.ok)}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> Certificate:
@@ -147,7 +148,8 @@ def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
     same = all(c.t0 == curves[0].t0 and c.tf == curves[0].tf for c in curves)
     if mission.separation.kind == "temporal" and same:
         pw = distance.pairwise_temporal_distance(curves, tol)
-        results = [extrema.Extremum(pw.upper[a, b], pw.t[a, b], pw.lower[a, b], pw.upper[a, b])
+        results = [extrema.Extremum(float(pw.upper[a, b]), float(pw.t[a, b]),
+                                    float(pw.lower[a, b]), float(pw.upper[a, b]))
                    for a, b in all_pairs]
     elif mission.separation.kind == "temporal":
         results = [temporal_distance(curves[a], curves[b], tol) for a, b in all_pairs]

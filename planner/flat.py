@@ -5,11 +5,15 @@ position, (d, N+1) per vehicle) and the common final time t_f. Boundary conditio
 the end coefficients (P1): P_0 = start, P_N = goal, and with a boundary velocity v,
 P_1 = P_0 + v T / N, P_{N-1} = P_N - v T / N (P6). Speed, acceleration, turn-rate,
 obstacle and separation constraints are whole-curve constraints on coefficients
-(`planner.constraints`). The problem is built in scaled units (length L, time Ts) as one SX
-NLP with exact derivatives and solved by IPOPT (sparse MUMPS).
+(`planner.constraints`); spatial separation uses one separating hyperplane per sub-square
+of (t_i, t_j). The problem is built in scaled units (length L, time Ts) as a
+block-structured SX NLP (`planner.blocknlp`: exact Jacobians and Hessians assembled per
+vehicle / pair) and solved by IPOPT (sparse MUMPS). Pairs that cannot matter are pruned;
+certification on all pairs adds back any that do (`plan_mission`).
 
-Initial guess: the A.7 approximation of the straight line, bent slightly to the right of
-travel so that symmetric crossings (swaps) do not start in a saddle; or a warm start.
+Initial guess: the A.7 approximation of a cubic Hermite motion along the straight line,
+bent to the right of travel so that symmetric crossings (swaps) do not start in a saddle;
+or a warm start from a previous plan.
 """
 
 from __future__ import annotations

@@ -105,9 +105,10 @@ class Plan:
             "format": FORMAT,
             "version": VERSION,
             "frame": "ENU",
-            "t_final": self.t_final,
+            "t_final": float(self.t_final),
             "vehicles": [
-                {"id": v.id, "t0": c.t0, "tf": c.tf, "control_points": c.cpts.T.tolist()}
+                {"id": v.id, "t0": float(c.t0), "tf": float(c.tf),
+                 "control_points": c.cpts.T.tolist()}
                 for v, c in zip(self.mission.vehicles, self.curves, strict=True)
             ],
             "certificates": {

@@ -18,6 +18,7 @@ from planner.cli import main as cli_main
 from planner.flat import plan_mission, time_lower_bound
 from planner.mission import load_mission, mission_from_dict
 from planner.plan import Plan
+from planner.plots import write_plots
 from planner.scenarios import circle_swap
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -118,9 +119,15 @@ def test_five_unicycles_spatial_certified_and_not_faster_than_temporal(five_spat
     assert temporal.t_final <= five_spatial.t_final * (1 + 1e-4)
 
 
-def test_square_swap_8_simultaneous_near_thesis_time():
+def test_square_swap_8_simultaneous_near_thesis_time(tmp_path):
     plan = plan_mission(load("square_swap_8"))
     assert_certified(plan)
+    plan.save(tmp_path / "plan.json")
+    back = Plan.load(tmp_path / "plan.json")
+    assert back.certified and back.certificates == plan.certificates
+    files = write_plots(back, tmp_path / "plots")
+    assert {f.name for f in files} == {"paths.png", "profiles.png", "separation.png"}
+    assert all(f.stat().st_size > 10_000 for f in files)
     # corners travel the 56.6 m diagonal from rest to rest: at least d/v + v/a
     # (bang-coast-bang); the thesis reports about 8.8 s for this mission
     d, v, a = math.hypot(40.0, 40.0), 10.0, 4.0
