@@ -23,6 +23,13 @@ from math import inf, sqrt
 import numpy as np
 from numba import njit
 
+#: Boxes narrower than this (in normalised time) are not split further.
+MIN_WIDTH = 2.0**-50
+#: Frontier size at which subdivision stops (a tolerance below rounding resolution);
+#: the bracket stays certified but may be wider than asked.
+MAX_BOXES = 4096
+EPS = float(np.finfo(np.float64).eps)
+
 BOUND_HULL = 0
 BOUND_RATIO = 1
 
@@ -76,8 +83,78 @@ def _value(bound: int, box: np.ndarray, c: int) -> float:
 
 
 @njit(cache=True)
-def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_seed, tau_seed,
-                  min_width, max_boxes):
+def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed):
+    """Branch-and-bound minimum of one function given by coefficient rows coef (m, n+1);
+    par (3,) threshold parameters, stop: return once a sample is below it (-inf: never).
+    Returns (value, tau, lower, hit); lower is -inf when hit."""
+    m, n1 = coef.shape
+    K = split_t.shape[0] // n1
+    best, best_tau = inf, 0.0
+    for g in range(tau_seed.size):  # seed: exact samples on a grid
+        x0 = 0.0
+        x1 = 0.0
+        for c in range(n1):
+            x0 += coef[0, c] * basis_seed[c, g]
+            if m > 1:
+                x1 += coef[1, c] * basis_seed[c, g]
+        v = x0 if bound == BOUND_HULL else (x0 / x1 if x1 > 0.0 else inf)
+        if v < best:
+            best, best_tau = v, tau_seed[g]
+    if best < stop:
+        return best, best_tau, -inf, True
+    boxes = coef.copy().reshape(1, m, n1)
+    lo = np.zeros(1)
+    lb = np.array([_box_lower(bound, boxes[0])])
+    width = 1.0
+    lower = inf
+    while n1 > 1 and width > MIN_WIDTH and lo.size <= MAX_BOXES:
+        thr = threshold_value(thr_kind, par, best)
+        n_keep = 0
+        for b in range(lo.size):
+            if lb[b] < thr:
+                n_keep += 1
+            else:
+                lower = min(lower, lb[b])
+        if n_keep == 0:
+            break
+        children = np.empty((n_keep * K, m, n1))
+        child_lo = np.empty(n_keep * K)
+        step = width / K
+        k = 0
+        for b in range(lo.size):
+            if not lb[b] < thr:
+                continue
+            for j in range(K):
+                for r in range(m):
+                    for c in range(n1):
+                        s = 0.0
+                        row = j * n1 + c
+                        for i in range(n1):
+                            s += split_t[row, i] * boxes[b, r, i]
+                        children[k, r, c] = s
+                child_lo[k] = lo[b] + j * step
+                k += 1
+        width = step
+        boxes, lo = children, child_lo
+        lb = np.empty(lo.size)
+        c_best = -1
+        v_best = best
+        for b in range(lo.size):
+            v = _value(bound, boxes[b], 0)  # exact value at the child's left end
+            if v < v_best:
+                v_best, c_best = v, b
+            lb[b] = _box_lower(bound, boxes[b])
+        if c_best >= 0:
+            best, best_tau = v_best, lo[c_best]
+            if best < stop:
+                return best, best_tau, -inf, True
+    for b in range(lo.size):  # boxes left at the resolution limit keep their bounds
+        lower = min(lower, lb[b])
+    return best, best_tau, min(lower, best), False
+
+
+@njit(cache=True)
+def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_seed, tau_seed):
     """Branch-and-bound minimum of p functions on tau in [0, 1].
 
     coef (p, m, n+1) coefficient rows; thr_par (p, 3); stop_below (p,) (-inf: never);
@@ -85,88 +162,53 @@ def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_see
     j (n+1) + c); basis_seed (n+1, G) and tau_seed (G,) the seed samples.
     Returns value, tau, lower, hit, each (p,); lower is -inf for a stopped problem.
     """
-    p, m, n1 = coef.shape
-    K = split_t.shape[0] // n1
+    p = coef.shape[0]
     value = np.empty(p)
-    tau_out = np.empty(p)
-    lower_out = np.empty(p)
+    tau = np.empty(p)
+    lower = np.empty(p)
     hit = np.zeros(p, dtype=np.bool_)
-    vals = np.empty(tau_seed.size)
     for q in range(p):
-        # seed: exact samples on a grid
-        for g in range(tau_seed.size):
-            x0 = 0.0
-            x1 = 0.0
-            for c in range(n1):
-                x0 += coef[q, 0, c] * basis_seed[c, g]
-                if m > 1:
-                    x1 += coef[q, 1, c] * basis_seed[c, g]
-            if bound == BOUND_HULL:
-                vals[g] = x0
-            else:
-                vals[g] = x0 / x1 if x1 > 0.0 else inf
-        g = np.argmin(vals)
-        best, best_tau = vals[g], tau_seed[g]
-        stop = stop_below[q]
-        par = thr_par[q]
-        if best < stop:
-            value[q], tau_out[q], lower_out[q], hit[q] = best, best_tau, -inf, True
-            continue
-        boxes = coef[q:q + 1].copy()
-        lo = np.zeros(1)
-        lb = np.array([_box_lower(bound, boxes[0])])
-        width = 1.0
-        lower = inf
-        stopped = False
-        while n1 > 1 and width > min_width and lo.size <= max_boxes:
-            thr = threshold_value(thr_kind, par, best)
-            n_keep = 0
-            for b in range(lo.size):
-                if lb[b] < thr:
-                    n_keep += 1
-                else:
-                    lower = min(lower, lb[b])
-            if n_keep == 0:
-                break
-            children = np.empty((n_keep * K, m, n1))
-            child_lo = np.empty(n_keep * K)
-            step = width / K
-            k = 0
-            for b in range(lo.size):
-                if not lb[b] < thr:
-                    continue
-                for j in range(K):
-                    for r in range(m):
-                        for c in range(n1):
-                            s = 0.0
-                            row = j * n1 + c
-                            for i in range(n1):
-                                s += split_t[row, i] * boxes[b, r, i]
-                            children[k, r, c] = s
-                    child_lo[k] = lo[b] + j * step
-                    k += 1
-            width = step
-            boxes, lo = children, child_lo
-            lb = np.empty(lo.size)
-            c_best = -1
-            v_best = best
-            for b in range(lo.size):
-                v = _value(bound, boxes[b], 0)  # exact value at the child's left end
-                if v < v_best:
-                    v_best, c_best = v, b
-                lb[b] = _box_lower(bound, boxes[b])
-            if c_best >= 0:
-                best, best_tau = v_best, lo[c_best]
-                if best < stop:
-                    stopped = True
-                    break
-        if stopped:
-            value[q], tau_out[q], lower_out[q], hit[q] = best, best_tau, -inf, True
-            continue
-        for b in range(lo.size):  # boxes left at the resolution limit keep their bounds
-            lower = min(lower, lb[b])
-        value[q], tau_out[q], lower_out[q] = best, best_tau, min(lower, best)
-    return value, tau_out, lower_out, hit
+        value[q], tau[q], lower[q], hit[q] = _search_one(
+            coef[q], bound, thr_kind, thr_par[q], stop_below[q], split_t, basis_seed, tau_seed)
+    return value, tau, lower, hit
+
+
+@njit(cache=True)
+def norm_search(cpts, center, tol, radius, product, split_t, basis_seed, tau_seed):
+    """min over tau of max(|c(tau) - center| - radius, 0), control points cpts (d, N+1).
+
+    Minimises the squared norm, a degree-2N polynomial with coefficients
+    vec(G) @ product (G the Gram matrix of cpts - center, Property 5), under the rule
+    THR_NORM with the rounding margin 4 (N+1) eps max_i |c_i - center|^2.
+    Returns (tau, lower, point): `lower` a certified lower bound of min |c - center|
+    (radius not subtracted), point = c(tau) (d,) by de Casteljau (Property 3).
+    """
+    d, n1 = cpts.shape
+    rel = np.empty((d, n1))
+    for x in range(d):
+        for c in range(n1):
+            rel[x, c] = cpts[x, c] - center[x]
+    coef = np.zeros((1, product.shape[1]))
+    diag = 0.0
+    for i in range(n1):
+        for j in range(n1):
+            g = 0.0
+            for x in range(d):
+                g += rel[x, i] * rel[x, j]
+            if i == j:
+                diag = max(diag, g)
+            for c in range(product.shape[1]):
+                coef[0, c] += g * product[i * n1 + j, c]
+    rounding = 4.0 * n1 * EPS * diag
+    par = np.array([tol, radius, rounding])
+    _, tau, lower_sq, _ = _search_one(coef, BOUND_HULL, THR_NORM, par, -inf, split_t,
+                                      basis_seed, tau_seed)
+    work = cpts.copy()
+    for level in range(n1 - 1, 0, -1):
+        for c in range(level):
+            for x in range(d):
+                work[x, c] = (1.0 - tau) * work[x, c] + tau * work[x, c + 1]
+    return tau, sqrt(max(lower_sq - rounding, 0.0)), work[:, 0].copy()
 
 
 @njit(cache=True)
@@ -234,7 +276,7 @@ def _piece_boxes(q):
 
 @njit(cache=True)
 def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_seed, tol,
-                   stop_below, min_width, max_boxes):
+                   stop_below):
     """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|.
 
     A (na+1, d), B (nb+1, d) control points (one per row); split_a (K (na+1), na+1),
@@ -285,7 +327,7 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
     width = 1.0
     lower = inf
     u_par = np.empty(d)
-    while width > min_width and pa.shape[0] <= max_boxes:
+    while width > MIN_WIDTH and pa.shape[0] <= MAX_BOXES:
         k = pa.shape[0]
         qa = _split_pieces(pa, split_a, K)
         qb = _split_pieces(pb, split_b, K)

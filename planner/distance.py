@@ -34,10 +34,9 @@ import numpy as np
 
 from planner import _search_kernels as kernels
 from planner import bernstein_ops as ops
+from planner._search_kernels import MAX_BOXES, MIN_WIDTH
 from planner.bernstein import Bernstein
 from planner.extrema import (
-    MAX_BOXES,
-    MIN_WIDTH,
     check_tol,
     fixed_threshold,
     min_norm_search,
@@ -45,6 +44,7 @@ from planner.extrema import (
     norm_sq_coefficients,
     norm_sq_rounding,
     norm_threshold,
+    scalar_time,
     time_at,
     uniform_split,
 )
@@ -156,7 +156,7 @@ def _check_same_dim(a: Bernstein, other_dim: int, name: str) -> None:
 
 
 def _time(curve: Bernstein, tau: float) -> float:
-    return float(time_at(curve.t0, curve.tf, tau))
+    return scalar_time(curve.t0, curve.tf, float(tau))
 
 
 def _point_at(curve: Bernstein, tau: float) -> tuple[float, np.ndarray]:
@@ -169,17 +169,17 @@ def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDista
     curve = _check_curve(curve, "curve")
     point = _frozen_vector(point, "point", curve.dim)
     tol = check_tol(tol)
-    tau, lower = min_norm_search(curve.cpts - point[:, None], tol)
-    t, point_a = _point_at(curve, tau)
-    upper = float(np.sqrt(np.square(point_a - point).sum()))
-    return MinDistance(upper, min(lower, upper), upper, t, None, point_a, point.copy())
+    tau, lower, point_a = min_norm_search(curve.cpts, point, tol)
+    upper = float(np.linalg.norm(point_a - point))
+    return MinDistance(upper, min(lower, upper), upper, _time(curve, tau), None, point_a,
+                       point.copy())
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
     _check_same_dim(curve, sphere.dim, "obstacle")
     r = sphere.radius
-    tau, lower = min_norm_search(curve.cpts - sphere.center[:, None], tol, r)
-    t, point_a = _point_at(curve, tau)
+    tau, lower, point_a = min_norm_search(curve.cpts, sphere.center, tol, r)
+    t = _time(curve, tau)
     offset = point_a - sphere.center
     norm = float(np.linalg.norm(offset))
     point_b = sphere.center + offset * (r / norm) if norm > r else point_a.copy()
@@ -291,7 +291,7 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
-    tau, lower = min_norm_search(a_c.cpts - b_c.cpts, tol)
+    tau, lower, _ = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
     (t, point_a), (_, point_b) = _point_at(a_c, tau), _point_at(b_c, tau)
     upper = float(np.linalg.norm(point_a - point_b))
     return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
@@ -317,8 +317,7 @@ def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float 
     split_b, basis_b, seed_b = _spatial_tables(B.shape[1] - 1)
     return kernels.spatial_search(
         np.array(A.T, dtype=float, order="C"), np.array(B.T, dtype=float, order="C"),
-        split_a, split_b, basis_a, seed_a, basis_b, seed_b, float(tol), float(stop_below),
-        MIN_WIDTH, MAX_BOXES)
+        split_a, split_b, basis_a, seed_a, basis_b, seed_b, float(tol), float(stop_below))
 
 
 def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistance:

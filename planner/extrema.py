@@ -32,16 +32,11 @@ from planner import _search_kernels as kernels
 from planner import bernstein_ops as ops
 from planner.bernstein import Bernstein
 
-#: Boxes narrower than this (in normalised time) are not split further.
-MIN_WIDTH = 2.0**-50
-#: Frontier size at which subdivision stops (a tolerance below rounding resolution);
-#: the bracket stays certified but may be wider than asked.
-MAX_BOXES = 4096
 #: Samples per degree used to seed the best value before branching.
 SEED_SAMPLES_PER_DEGREE = 2
 #: Children per box at each branching step (a K-way de Casteljau split).
-BRANCHING = 16
-EPS = float(np.finfo(float).eps)
+BRANCHING = 4
+EPS = kernels.EPS
 
 
 @dataclass(frozen=True)
@@ -199,7 +194,7 @@ def minimize_coefficients(
     par = np.ascontiguousarray(np.broadcast_to(threshold.params, (p, 3)))
     value, tau, lower, hit = kernels.scalar_search(
         coef, bound, threshold.kind, par, stop, _split_rows(n1 - 1, branching), basis_t,
-        tau_seed, MIN_WIDTH, MAX_BOXES)
+        tau_seed)
     return BatchMinimum(value, tau, lower, hit)
 
 
@@ -256,32 +251,42 @@ def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:
     return curve
 
 
-def min_norm_search(cpts: np.ndarray, tol: float, radius: float = 0.0) -> tuple[float, float]:
-    """min over tau of max(|c(tau)| - radius, 0) for control points cpts (d, N+1).
+@lru_cache(maxsize=128)
+def _product_rows(n: int) -> np.ndarray:
+    """`bernstein_ops.product_matrix(n, n)` ((n+1)^2, 2n+1), C-contiguous and read-only."""
+    out = np.array(ops.product_matrix(n, n), dtype=float, order="C")
+    out.flags.writeable = False
+    return out
 
-    Returns (tau, lower) with `lower` a certified lower bound of min |c| (before the
-    radius is subtracted); evaluate the curve at tau for the attained value.
+
+def min_norm_search(cpts: np.ndarray, center: np.ndarray, tol: float,
+                    radius: float = 0.0) -> tuple[float, float, np.ndarray]:
+    """min over tau of max(|c(tau) - center| - radius, 0), control points cpts (d, N+1),
+    center (d,), by the compiled `_search_kernels.norm_search` (Properties 2, 3, 5).
+
+    Returns (tau, lower, point): `lower` a certified lower bound of min |c - center|
+    (before the radius is subtracted), point = c(tau) (d,), the attained point.
     """
     n = cpts.shape[1] - 1
-    gram = cpts.T @ cpts  # its diagonal holds |c_i|^2: the rounding margin for free
-    rounding = 4.0 * (n + 1) * EPS * float(gram.diagonal().max())
-    coef = (gram.reshape(1, 1, -1) @ ops.product_matrix(n, n))  # (1, 1, 2N+1), Property 5
-    res = minimize_coefficients(coef, norm_threshold(tol, float(radius), rounding))
-    return float(res.tau[0]), sqrt(max(float(res.lower[0]) - rounding, 0.0))
+    tau_seed, basis_t = _seed_grid(2 * n)
+    return kernels.norm_search(
+        np.array(cpts, dtype=float, order="C"), np.array(center, dtype=float), float(tol),
+        float(radius), _product_rows(n), _split_rows(2 * n, BRANCHING), basis_t, tau_seed)
 
 
-def _norm_at(curve: Bernstein, tau: float) -> tuple[float, float]:
-    t = float(time_at(curve.t0, curve.tf, tau))
-    return t, float(np.sqrt(np.square(ops.evaluate(curve.cpts, np.array([tau]))).sum()))
+def scalar_time(t0: float, tf: float, tau: float) -> float:
+    """`time_at` for one tau, in plain float arithmetic."""
+    return min(max(t0 + tau * (tf - t0), t0), tf)
 
 
 def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol
     (to the resolution of `norm_sq_rounding` for minima near zero)."""
     curve, tol = _curve(curve), check_tol(tol)
-    tau, lower = min_norm_search(curve.cpts, tol)
-    t, value = _norm_at(curve, tau)
-    return Extremum(value=value, t=t, lower=min(lower, value), upper=value)
+    tau, lower, point = min_norm_search(curve.cpts, np.zeros(curve.dim), tol)
+    value = float(np.linalg.norm(point))
+    return Extremum(value=value, t=scalar_time(curve.t0, curve.tf, tau),
+                    lower=min(lower, value), upper=value)
 
 
 def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
@@ -290,7 +295,9 @@ def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     rounding = float(norm_sq_rounding(curve.cpts))
     res = minimize_coefficients(-norm_sq_coefficients(curve.cpts)[None],
                                 max_norm_threshold(tol, rounding))
-    t, value = _norm_at(curve, float(res.tau[0]))
+    tau = float(res.tau[0])
+    value = float(np.linalg.norm(ops.evaluate(curve.cpts, np.array([tau]))))
+    t = scalar_time(curve.t0, curve.tf, tau)
     upper = sqrt(max(rounding - float(res.lower[0]), 0.0))
     return Extremum(value=value, t=t, lower=value, upper=max(upper, value))
 

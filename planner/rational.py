@@ -20,6 +20,7 @@ import numpy as np
 from planner._search_kernels import BOUND_RATIO
 from planner.bernstein import Bernstein
 from planner.extrema import (
+    EPS,
     Extremum,
     check_scalar,
     check_tol,
@@ -100,7 +101,10 @@ class Rational:
         num, den = self._positive_form()
         coef = np.stack([sign * num, den])[None]  # (1, 2, N+1)
         res = minimize_coefficients(coef, plain_threshold(tol), bound=BOUND_RATIO)
-        value, lower = float(res.value[0]), float(res.lower[0])
+        # subdivided coefficients and their ratios carry rounding of relative size
+        # ~ (N+1) eps; |r| <= max |num_i / den_i| (Property 2), so widen by that much
+        margin = 4.0 * len(num) * EPS * float(np.abs(num / den).max())
+        value, lower = float(res.value[0]), float(res.lower[0]) - margin
         t = float(time_at(self.t0, self.tf, res.tau[0]))
         if sign > 0:
             return Extremum(value=value, t=t, lower=lower, upper=value)
