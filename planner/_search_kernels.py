@@ -180,8 +180,9 @@ def norm_search(cpts, center, tol, radius, product, split_t, basis_seed, tau_see
     Minimises the squared norm, a degree-2N polynomial with coefficients
     vec(G) @ product (G the Gram matrix of cpts - center, Property 5), under the rule
     THR_NORM with the rounding margin 4 (N+1) eps max_i |c_i - center|^2.
-    Returns (tau, lower, point): `lower` a certified lower bound of min |c - center|
-    (radius not subtracted), point = c(tau) (d,) by de Casteljau (Property 3).
+    Returns (tau, lower, point, dist): `lower` a certified lower bound of
+    min |c - center| (radius not subtracted), point = c(tau) (d,) by de Casteljau
+    (Property 3), dist = |point - center| (attained).
     """
     d, n1 = cpts.shape
     rel = np.empty((d, n1))
@@ -208,7 +209,11 @@ def norm_search(cpts, center, tol, radius, product, split_t, basis_seed, tau_see
         for c in range(level):
             for x in range(d):
                 work[x, c] = (1.0 - tau) * work[x, c] + tau * work[x, c + 1]
-    return tau, sqrt(max(lower_sq - rounding, 0.0)), work[:, 0].copy()
+    point = work[:, 0].copy()
+    dist_sq = 0.0
+    for x in range(d):
+        dist_sq += (point[x] - center[x]) ** 2
+    return tau, sqrt(max(lower_sq - rounding, 0.0)), point, sqrt(dist_sq)
 
 
 @njit(cache=True)
@@ -422,3 +427,18 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
     for r in range(lb_open.size):  # pieces left at the resolution limit
         lower = min(lower, lb_open[r])
     return best, tau_a, tau_b, min(lower, best), False
+
+
+@njit(cache=True)
+def norm_search_batch(cpts, tol, product, split_t, basis_seed, tau_seed):
+    """`norm_search` about the origin (radius 0) for each of P control polygons
+    cpts (P, d, N+1). Returns tau, lower, dist, each (P,)."""
+    p, d, _ = cpts.shape
+    origin = np.zeros(d)
+    tau = np.empty(p)
+    lower = np.empty(p)
+    dist = np.empty(p)
+    for q in range(p):
+        tau[q], lower[q], _, dist[q] = norm_search(cpts[q], origin, tol, 0.0, product,
+                                                   split_t, basis_seed, tau_seed)
+    return tau, lower, dist

@@ -40,10 +40,10 @@ from planner.extrema import (
     check_tol,
     fixed_threshold,
     min_norm_search,
+    min_norm_search_batch,
     minimize_coefficients,
     norm_sq_coefficients,
     norm_sq_rounding,
-    norm_threshold,
     scalar_time,
     time_at,
     uniform_split,
@@ -62,7 +62,7 @@ def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
         raise ValueError(f"{name} must be a vector of shape (d,), got shape {np.shape(value)}")
     if dim is not None and arr.size != dim:
         raise ValueError(f"{name} has dimension {arr.size}, expected {dim}")
-    if not np.all(np.isfinite(arr)):
+    if not np.isfinite(arr).all():
         raise ValueError(f"{name} must be finite (found NaN or inf)")
     arr.flags.writeable = False
     return arr
@@ -169,8 +169,7 @@ def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDista
     curve = _check_curve(curve, "curve")
     point = _frozen_vector(point, "point", curve.dim)
     tol = check_tol(tol)
-    tau, lower, point_a = min_norm_search(curve.cpts, point, tol)
-    upper = float(np.linalg.norm(point_a - point))
+    tau, lower, point_a, upper = min_norm_search(curve.cpts, point, tol)
     return MinDistance(upper, min(lower, upper), upper, _time(curve, tau), None, point_a,
                        point.copy())
 
@@ -178,10 +177,9 @@ def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDista
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
     _check_same_dim(curve, sphere.dim, "obstacle")
     r = sphere.radius
-    tau, lower, point_a = min_norm_search(curve.cpts, sphere.center, tol, r)
+    tau, lower, point_a, norm = min_norm_search(curve.cpts, sphere.center, tol, r)
     t = _time(curve, tau)
     offset = point_a - sphere.center
-    norm = float(np.linalg.norm(offset))
     point_b = sphere.center + offset * (r / norm) if norm > r else point_a.copy()
     dist = max(norm - r, 0.0)
     return MinDistance(dist, min(max(lower - r, 0.0), dist), dist, t, None, point_a, point_b)
@@ -291,7 +289,7 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
-    tau, lower, _ = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
+    tau, lower, _, _ = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
     (t, point_a), (_, point_b) = _point_at(a_c, tau), _point_at(b_c, tau)
     upper = float(np.linalg.norm(point_a - point_b))
     return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
@@ -437,20 +435,17 @@ def _norm_sq_batch(diff: np.ndarray) -> np.ndarray:
 def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
     """Certified min_t |c_i(t) - c_j(t)| for every pair of curves sharing one interval.
 
-    All pairs are searched together in one vectorised branch and bound.
+    All pairs are searched in one compiled call (`extrema.min_norm_search_batch`).
     """
     tol = check_tol(tol)
     i, j, diff, ref = _fleet_differences(curves)
-    rounding = norm_sq_rounding(diff)
-    res = minimize_coefficients(_norm_sq_batch(diff), norm_threshold(tol, 0.0, rounding))
-    basis = ops.basis_matrix(diff.shape[2] - 1, res.tau)  # (P, N+1): row p at tau_p
-    attained = np.linalg.norm(np.einsum("pdn,pn->pd", diff, basis), axis=1)
+    tau, lower_p, attained = min_norm_search_batch(diff, tol)
     n = int(j.max()) + 1
     lower, upper, times = (np.full((n, n), np.inf) for _ in range(3))
     for out, vals in (
-        (lower, np.minimum(np.sqrt(np.maximum(res.lower - rounding, 0.0)), attained)),
+        (lower, np.minimum(lower_p, attained)),
         (upper, attained),
-        (times, time_at(ref.t0, ref.tf, res.tau)),
+        (times, time_at(ref.t0, ref.tf, tau)),
     ):
         out[i, j] = vals
         out[j, i] = vals

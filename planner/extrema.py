@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from math import sqrt
+from math import isfinite, sqrt
 
 import numpy as np
 
@@ -81,7 +81,7 @@ def check_tol(tol: float, name: str = "tol") -> float:
         tol = float(tol)
     except (TypeError, ValueError):
         raise ValueError(f"{name} must be a positive number, got {tol!r}") from None
-    if not (np.isfinite(tol) and tol > 0.0):
+    if not (isfinite(tol) and tol > 0.0):
         raise ValueError(f"{name} must be a positive finite number, got {tol!r}")
     return tol
 
@@ -260,18 +260,30 @@ def _product_rows(n: int) -> np.ndarray:
 
 
 def min_norm_search(cpts: np.ndarray, center: np.ndarray, tol: float,
-                    radius: float = 0.0) -> tuple[float, float, np.ndarray]:
+                    radius: float = 0.0) -> tuple[float, float, np.ndarray, float]:
     """min over tau of max(|c(tau) - center| - radius, 0), control points cpts (d, N+1),
     center (d,), by the compiled `_search_kernels.norm_search` (Properties 2, 3, 5).
 
-    Returns (tau, lower, point): `lower` a certified lower bound of min |c - center|
-    (before the radius is subtracted), point = c(tau) (d,), the attained point.
+    Returns (tau, lower, point, dist): `lower` a certified lower bound of
+    min |c - center| (before the radius is subtracted), point = c(tau) (d,) the attained
+    point and dist = |point - center|.
     """
     n = cpts.shape[1] - 1
     tau_seed, basis_t = _seed_grid(2 * n)
     return kernels.norm_search(
         np.array(cpts, dtype=float, order="C"), np.array(center, dtype=float), float(tol),
         float(radius), _product_rows(n), _split_rows(2 * n, BRANCHING), basis_t, tau_seed)
+
+
+def min_norm_search_batch(cpts: np.ndarray, tol: float
+                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """`min_norm_search` about the origin for P control polygons cpts (P, d, N+1) in one
+    compiled call. Returns (tau, lower, dist), each (P,)."""
+    n = cpts.shape[2] - 1
+    tau_seed, basis_t = _seed_grid(2 * n)
+    return kernels.norm_search_batch(
+        np.array(cpts, dtype=float, order="C"), float(tol), _product_rows(n),
+        _split_rows(2 * n, BRANCHING), basis_t, tau_seed)
 
 
 def scalar_time(t0: float, tf: float, tau: float) -> float:
@@ -283,8 +295,7 @@ def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol
     (to the resolution of `norm_sq_rounding` for minima near zero)."""
     curve, tol = _curve(curve), check_tol(tol)
-    tau, lower, point = min_norm_search(curve.cpts, np.zeros(curve.dim), tol)
-    value = float(np.linalg.norm(point))
+    tau, lower, _, value = min_norm_search(curve.cpts, np.zeros(curve.dim), tol)
     return Extremum(value=value, t=scalar_time(curve.t0, curve.tf, tau),
                     lower=min(lower, value), upper=value)
 
