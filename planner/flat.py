@@ -431,8 +431,10 @@ class FlatProblem:
             "jac_g": built["jac_g"],
             "hess_lag": built["hess_lag"],
         }
-        if warm:  # start near the optimum: a small barrier keeps IPOPT there
+        if warm:  # start near the optimum: a small fixed barrier keeps IPOPT there
             opts["ipopt.mu_init"] = WARM_MU_INIT
+        else:  # cold start: the adaptive barrier update copes far better with swaps
+            opts["ipopt.mu_strategy"] = "adaptive"
         callback = None
         if progress is not None:
             callback = _IterationCallback(nx, ng, lbg, ubg, progress)
