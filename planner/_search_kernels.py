@@ -442,3 +442,220 @@ def norm_search_batch(cpts, tol, product, split_t, basis_seed, tau_seed):
         tau[q], lower[q], _, dist[q] = norm_search(cpts[q], origin, tol, 0.0, product,
                                                    split_t, basis_seed, tau_seed)
     return tau, lower, dist
+
+
+# ---------------------------------------------------------------- GJK (planner.gjk)
+
+
+@njit(cache=True)
+def _dot3(p, q):
+    return p[0] * q[0] + p[1] * q[1] + p[2] * q[2]
+
+
+@njit(cache=True)
+def _ratio(num, den):
+    """num / den clamped to [0, 1]; 0 for a non-positive denominator."""
+    if den <= 0.0:
+        return 0.0
+    return min(max(num / den, 0.0), 1.0)
+
+
+@njit(cache=True)
+def _closest_segment(a, b):
+    """Barycentric weights (2,) of the point of segment ab closest to the origin."""
+    ab = b - a
+    t = _ratio(-_dot3(a, ab), _dot3(ab, ab))
+    return np.array([1.0 - t, t])
+
+
+@njit(cache=True)
+def _sq_norm_of(pts, lam):
+    s = 0.0
+    for x in range(3):
+        v = 0.0
+        for i in range(lam.size):
+            v += lam[i] * pts[i, x]
+        s += v * v
+    return s
+
+
+@njit(cache=True)
+def _closest_triangle(a, b, c):
+    """Barycentric weights (3,) of the point of triangle abc closest to the origin
+    (Ericson, Real-Time Collision Detection, 5.1.5); a degenerate (collinear or
+    coincident) triangle falls back to its best edge."""
+    ab, ac = b - a, c - a
+    d1, d2 = -_dot3(ab, a), -_dot3(ac, a)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return np.array([1.0, 0.0, 0.0])
+    d3, d4 = -_dot3(ab, b), -_dot3(ac, b)
+    if d3 >= 0.0 and d4 <= d3:
+        return np.array([0.0, 1.0, 0.0])
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = _ratio(d1, d1 - d3)
+        return np.array([1.0 - v, v, 0.0])
+    d5, d6 = -_dot3(ab, c), -_dot3(ac, c)
+    if d6 >= 0.0 and d5 <= d6:
+        return np.array([0.0, 0.0, 1.0])
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = _ratio(d2, d2 - d6)
+        return np.array([1.0 - w, 0.0, w])
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0:
+        w = _ratio(d4 - d3, (d4 - d3) + (d5 - d6))
+        return np.array([0.0, 1.0 - w, w])
+    if va > 0.0 and vb > 0.0 and vc > 0.0:
+        denom = va + vb + vc
+        return np.array([va / denom, vb / denom, vc / denom])
+    pts = np.empty((3, 3))
+    pts[0], pts[1], pts[2] = a, b, c
+    best_lam = np.zeros(3)
+    best_sq = inf
+    for i, j in ((0, 1), (0, 2), (1, 2)):
+        local = _closest_segment(pts[i], pts[j])
+        lam = np.zeros(3)
+        lam[i], lam[j] = local[0], local[1]
+        sq = _sq_norm_of(pts, lam)
+        if sq < best_sq:
+            best_sq, best_lam = sq, lam
+    return best_lam
+
+
+@njit(cache=True)
+def _closest_tetrahedron(pts):
+    """Barycentric weights (4,) of the point of a tetrahedron pts (4, 3) closest to the
+    origin: Cramer's rule when the origin is inside, else the best face."""
+    a = pts[0]
+    ab, ac, ad = pts[1] - a, pts[2] - a, pts[3] - a
+    n = np.cross(ac, ad)
+    det = _dot3(ab, n)
+    scale = sqrt(_dot3(ab, ab) * _dot3(ac, ac) * _dot3(ad, ad))
+    if abs(det) > 1e-12 * scale:
+        m = -a
+        mu1 = _dot3(m, n) / det
+        mu2 = _dot3(ab, np.cross(m, ad)) / det
+        mu3 = _dot3(ab, np.cross(ac, m)) / det
+        lam = np.array([1.0 - mu1 - mu2 - mu3, mu1, mu2, mu3])
+        if lam.min() >= 0.0:
+            return lam
+    best_lam = np.zeros(4)
+    best_sq = inf
+    for i, j, k in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
+        local = _closest_triangle(pts[i], pts[j], pts[k])
+        lam = np.zeros(4)
+        lam[i], lam[j], lam[k] = local[0], local[1], local[2]
+        sq = _sq_norm_of(pts, lam)
+        if sq < best_sq:
+            best_sq, best_lam = sq, lam
+    return best_lam
+
+
+@njit(cache=True)
+def _closest_simplex(pts):
+    """Barycentric weights of the point of conv(pts) (1 to 4 points, rows) closest to 0."""
+    k = pts.shape[0]
+    if k == 1:
+        return np.ones(1)
+    if k == 2:
+        return _closest_segment(pts[0], pts[1])
+    if k == 3:
+        return _closest_triangle(pts[0], pts[1], pts[2])
+    return _closest_tetrahedron(pts)
+
+
+@njit(cache=True)
+def gjk(A, B, abs_tol, max_iter):
+    """Gilbert-Johnson-Keerthi distance between conv(A) (m, 3) and conv(B) (n, 3).
+
+    Support map s(v) = a_argmin(a.v) - b_argmax(b.v) on the Minkowski difference; stops
+    when |v| - lower <= abs_tol, when the support point is already in the simplex, when
+    |v| stops decreasing, or on a full tetrahedron (overlap). Every division is guarded.
+    Returns (weights_a (m,), weights_b (n,), distance, lower, iterations): closest points
+    weights_a @ A and weights_b @ B, certified 0 <= lower <= distance (the separating
+    direction's gap), both 0 when the distance is within abs_tol of zero.
+    """
+    m, n = A.shape[0], B.shape[0]
+    s_ia = np.zeros(4, dtype=np.int64)
+    s_ib = np.zeros(4, dtype=np.int64)
+    pts = np.empty((4, 3))
+    lam = np.zeros(4)
+    pts[0] = A[0] - B[0]
+    lam[0] = 1.0
+    k = 1
+    v = pts[0].copy()
+    lower = 0.0
+    iterations = 0
+    while iterations < max_iter:
+        vv = _dot3(v, v)
+        if vv <= abs_tol * abs_tol:
+            break
+        iterations += 1
+        ia, ib = 0, 0
+        lo_a, hi_b = inf, -inf
+        for i in range(m):
+            s = _dot3(A[i], v)
+            if s < lo_a:
+                lo_a, ia = s, i
+        for j in range(n):
+            s = _dot3(B[j], v)
+            if s > hi_b:
+                hi_b, ib = s, j
+        w = A[ia] - B[ib]
+        norm_v = sqrt(vv)
+        lower = max(lower, _dot3(v, w) / norm_v)
+        if norm_v - lower <= abs_tol:
+            break
+        seen = False
+        for r in range(k):
+            if s_ia[r] == ia and s_ib[r] == ib:
+                seen = True
+        if seen:
+            break
+        cand = np.empty((k + 1, 3))
+        cand[:k] = pts[:k]
+        cand[k] = w
+        cand_lam = _closest_simplex(cand)
+        if _sq_norm_of(cand, cand_lam) >= vv:
+            break  # no strict progress: the current point is optimal to rounding
+        s_ia[k], s_ib[k] = ia, ib
+        total = 0.0
+        for r in range(k + 1):
+            if cand_lam[r] > 0.0:
+                total += cand_lam[r]
+        kept = 0
+        for r in range(k + 1):
+            if cand_lam[r] > 0.0:
+                s_ia[kept], s_ib[kept] = s_ia[r], s_ib[r]
+                pts[kept] = cand[r]
+                lam[kept] = cand_lam[r] / total
+                kept += 1
+        k = kept
+        for x in range(3):
+            v[x] = 0.0
+            for r in range(k):
+                v[x] += lam[r] * pts[r, x]
+        if k == 4:
+            break  # positive weights on a tetrahedron: the origin is inside, hulls overlap
+    weights_a = np.zeros(m)
+    weights_b = np.zeros(n)
+    for r in range(k):
+        weights_a[s_ia[r]] += lam[r]
+        weights_b[s_ib[r]] += lam[r]
+    sep = np.zeros(3)
+    for x in range(3):
+        for i in range(m):
+            sep[x] += weights_a[i] * A[i, x]
+        for j in range(n):
+            sep[x] -= weights_b[j] * B[j, x]
+    distance = sqrt(_dot3(sep, sep))
+    if distance <= abs_tol:
+        return weights_a, weights_b, 0.0, 0.0, iterations
+    lo_a, hi_b = inf, -inf
+    for i in range(m):
+        lo_a = min(lo_a, _dot3(A[i], sep))
+    for j in range(n):
+        hi_b = max(hi_b, _dot3(B[j], sep))
+    lower = max(lower, (lo_a - hi_b) / distance)
+    return weights_a, weights_b, distance, min(max(lower, 0.0), distance), iterations
