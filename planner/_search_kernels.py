@@ -9,7 +9,10 @@ Bounds used (thesis Property 2, convex hull; Property 3, de Casteljau subdivisio
 precomputed K-way split matrix; Property 1, end coefficients are exact samples):
 
 - scalar hull: a box's lower bound is its smallest coefficient;
-- rational hull: rows (num, den), lower bound min_i num_i / den_i where den > 0.
+- rational hull: rows (num, den), lower bound min_i num_i / den_i where den > 0;
+- polytope: rows = a curve's d coordinates; lower bound the gap between the control
+  points' bounding box and the polytope's, raised to the GJK distance between their
+  hulls where the gap alone does not discard the box (values: GJK point distance).
 
 Threshold rules (a box whose lower bound is >= threshold(best) is discarded):
 THR_PLAIN best - tol; THR_FIXED a constant; THR_NORM the squared-norm rule of
@@ -32,6 +35,7 @@ EPS = float(np.finfo(np.float64).eps)
 
 BOUND_HULL = 0
 BOUND_RATIO = 1
+BOUND_POLYTOPE = 2
 
 THR_PLAIN = 0
 THR_FIXED = 1
@@ -57,54 +61,85 @@ def threshold_value(kind: int, par: np.ndarray, best: float) -> float:
 
 
 @njit(cache=True)
-def _box_lower(bound: int, box: np.ndarray) -> float:
-    """Certified lower bound of the function on one box (m, n+1)."""
-    n1 = box.shape[1]
+def _padded(points_rows):
+    """Points given as coordinate rows (d, k), d in {2, 3}, as (k, 3) rows (z = 0 in 2-D)."""
+    d, k = points_rows.shape
+    out = np.zeros((k, 3))
+    for x in range(d):
+        for c in range(k):
+            out[c, x] = points_rows[x, c]
+    return out
+
+
+@njit(cache=True)
+def _box_lower(bound, box, thr, V, abs_tol):
+    """Certified lower bound of the function on one box (m, n+1); thr: the current
+    discard level (the polytope bound skips GJK when the box gap already reaches it)."""
+    m, n1 = box.shape
     lb = inf
     if bound == BOUND_HULL:
         for c in range(n1):
             lb = min(lb, box[0, c])
         return lb
-    for c in range(n1):
-        if not box[1, c] > 0.0:
-            return -inf
-        lb = min(lb, box[0, c] / box[1, c])
+    if bound == BOUND_RATIO:
+        for c in range(n1):
+            if not box[1, c] > 0.0:
+                return -inf
+            lb = min(lb, box[0, c] / box[1, c])
+        return lb
+    gap_sq = 0.0  # BOUND_POLYTOPE: bounding-box gap, then GJK on the control hull
+    for x in range(m):
+        lo, hi = box[x].min(), box[x].max()
+        v_lo, v_hi = V[:, x].min(), V[:, x].max()
+        g = max(lo - v_hi, v_lo - hi, 0.0)
+        gap_sq += g * g
+    lb = sqrt(gap_sq)
+    if lb < thr:
+        lb = max(lb, gjk(_padded(box), V, abs_tol, 200)[3])
     return lb
 
 
 @njit(cache=True)
-def _value(bound: int, box: np.ndarray, c: int) -> float:
-    """Exact function value from column c of a box (m, n+1); inf where undefined."""
+def _value(bound, x, V, abs_tol):
+    """Exact function value from the coefficient rows' values x (m,) at a point; inf
+    where undefined."""
     if bound == BOUND_HULL:
-        return box[0, c]
-    if box[1, c] > 0.0:
-        return box[0, c] / box[1, c]
-    return inf
+        return x[0]
+    if bound == BOUND_RATIO:
+        return x[0] / x[1] if x[1] > 0.0 else inf
+    point = np.zeros((1, 3))
+    point[0, : x.size] = x
+    return gjk(point, V, abs_tol, 200)[2]
 
 
 @njit(cache=True)
-def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed):
+def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed, V):
     """Branch-and-bound minimum of one function given by coefficient rows coef (m, n+1);
-    par (3,) threshold parameters, stop: return once a sample is below it (-inf: never).
+    par (3,) threshold parameters, stop: return once a sample is below it (-inf: never);
+    V (v, 3) polytope vertices for BOUND_POLYTOPE (unused otherwise).
     Returns (value, tau, lower, hit); lower is -inf when hit."""
     m, n1 = coef.shape
     K = split_t.shape[0] // n1
+    abs_tol = 0.0
+    if bound == BOUND_POLYTOPE:  # GJK tolerance as `gjk.gjk_distance`'s default
+        abs_tol = 1e-12 * max(1.0, np.abs(coef).max(), np.abs(V).max())
     best, best_tau = inf, 0.0
+    x = np.empty(m)
     for g in range(tau_seed.size):  # seed: exact samples on a grid
-        x0 = 0.0
-        x1 = 0.0
-        for c in range(n1):
-            x0 += coef[0, c] * basis_seed[c, g]
-            if m > 1:
-                x1 += coef[1, c] * basis_seed[c, g]
-        v = x0 if bound == BOUND_HULL else (x0 / x1 if x1 > 0.0 else inf)
+        for r in range(m):
+            s = 0.0
+            for c in range(n1):
+                s += coef[r, c] * basis_seed[c, g]
+            x[r] = s
+        v = _value(bound, x, V, abs_tol)
         if v < best:
             best, best_tau = v, tau_seed[g]
     if best < stop:
         return best, best_tau, -inf, True
     boxes = coef.copy().reshape(1, m, n1)
     lo = np.zeros(1)
-    lb = np.array([_box_lower(bound, boxes[0])])
+    thr = threshold_value(thr_kind, par, best)
+    lb = np.array([_box_lower(bound, boxes[0], thr, V, abs_tol)])
     width = 1.0
     lower = inf
     while n1 > 1 and width > MIN_WIDTH and lo.size <= MAX_BOXES:
@@ -136,25 +171,28 @@ def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed)
                 k += 1
         width = step
         boxes, lo = children, child_lo
-        lb = np.empty(lo.size)
         c_best = -1
         v_best = best
         for b in range(lo.size):
-            v = _value(bound, boxes[b], 0)  # exact value at the child's left end
+            v = _value(bound, boxes[b, :, 0], V, abs_tol)  # exact: the child's left end
             if v < v_best:
                 v_best, c_best = v, b
-            lb[b] = _box_lower(bound, boxes[b])
         if c_best >= 0:
             best, best_tau = v_best, lo[c_best]
             if best < stop:
                 return best, best_tau, -inf, True
+            thr = threshold_value(thr_kind, par, best)
+        lb = np.empty(lo.size)
+        for b in range(lo.size):
+            lb[b] = _box_lower(bound, boxes[b], thr, V, abs_tol)
     for b in range(lo.size):  # boxes left at the resolution limit keep their bounds
         lower = min(lower, lb[b])
     return best, best_tau, min(lower, best), False
 
 
 @njit(cache=True)
-def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_seed, tau_seed):
+def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_seed, tau_seed,
+                  V):
     """Branch-and-bound minimum of p functions on tau in [0, 1].
 
     coef (p, m, n+1) coefficient rows; thr_par (p, 3); stop_below (p,) (-inf: never);
@@ -169,7 +207,8 @@ def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_see
     hit = np.zeros(p, dtype=np.bool_)
     for q in range(p):
         value[q], tau[q], lower[q], hit[q] = _search_one(
-            coef[q], bound, thr_kind, thr_par[q], stop_below[q], split_t, basis_seed, tau_seed)
+            coef[q], bound, thr_kind, thr_par[q], stop_below[q], split_t, basis_seed, tau_seed,
+            V)
     return value, tau, lower, hit
 
 
@@ -203,7 +242,7 @@ def norm_search(cpts, center, tol, radius, product, split_t, basis_seed, tau_see
     rounding = 4.0 * n1 * EPS * diag
     par = np.array([tol, radius, rounding])
     _, tau, lower_sq, _ = _search_one(coef, BOUND_HULL, THR_NORM, par, -inf, split_t,
-                                      basis_seed, tau_seed)
+                                      basis_seed, tau_seed, np.empty((0, 3)))
     work = cpts.copy()
     for level in range(n1 - 1, 0, -1):
         for c in range(level):

@@ -28,15 +28,15 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-from math import inf, isfinite, sqrt
+from math import inf, isfinite
 
 import numpy as np
 
 from planner import _search_kernels as kernels
 from planner import bernstein_ops as ops
-from planner._search_kernels import MAX_BOXES, MIN_WIDTH
 from planner.bernstein import Bernstein
 from planner.extrema import (
+    Threshold,
     check_tol,
     fixed_threshold,
     min_norm_search,
@@ -44,6 +44,7 @@ from planner.extrema import (
     minimize_coefficients,
     norm_sq_coefficients,
     norm_sq_rounding,
+    plain_threshold,
     scalar_time,
     time_at,
     uniform_split,
@@ -185,60 +186,20 @@ def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistanc
     return MinDistance(dist, min(max(lower - r, 0.0), dist), dist, t, None, point_a, point_b)
 
 
-def _polytope_search(cpts: np.ndarray, V: np.ndarray, threshold, stop: float = -inf):
-    """Subdivision search for min_tau dist(c(tau), conv(V)), control points cpts (d, N+1).
-
-    Each sub-curve is bounded below by the gap between its control-point bounding box and
-    the polytope's, and, where that cheap bound could still matter, by the GJK distance of
-    its control-point hull to the polytope (Property 2); pieces are halved (Property 3) and
-    their end control points are exact samples (Property 1). threshold(best) -> discard
-    level (float); stop: return as soon as a sample is below it.
-    Returns (best, tau, lower, hit); lower is -inf when hit.
-    """
-    v_lo, v_hi = V.min(axis=0), V.max(axis=0)
-    n = cpts.shape[1] - 1
-    left, right = ops.split_matrices(n, 0.5)
-
-    def bound(piece: np.ndarray, thr: float) -> float:
-        gap = np.maximum(np.maximum(piece.min(axis=1) - v_hi, v_lo - piece.max(axis=1)), 0.0)
-        lb = sqrt(float(gap @ gap))
-        return max(lb, gjk_distance(piece.T, V).lower_bound) if lb < thr else lb
-
-    def value(x: np.ndarray) -> float:
-        return gjk_distance(x[None, :], V).distance
-
-    seed = np.linspace(0.0, 1.0, 2 * max(n, 1) + 1)
-    best, tau = min((value(x), t) for x, t in zip(ops.evaluate(cpts, seed).T, seed,
-                                                    strict=True))
-    if best < stop:
-        return best, tau, -inf, True
-    thr = float(threshold(best))
-    frontier = [(cpts, 0.0, bound(cpts, thr))]
-    width, lower = 1.0, inf
-    while frontier and width > MIN_WIDTH and len(frontier) <= MAX_BOXES:
-        width /= 2.0
-        children = []
-        for piece, start, lb in frontier:
-            if lb >= thr:
-                lower = min(lower, lb)
-                continue
-            children += [(piece @ left, start), (piece @ right, start + width)]
-        for piece, start in children:
-            v = value(piece[:, 0])
-            if v < best:
-                best, tau = v, start
-                if best < stop:
-                    return best, tau, -inf, True
-                thr = float(threshold(best))
-        frontier = [(piece, start, bound(piece, thr)) for piece, start in children]
-    for _, _, lb in frontier:  # pieces left at the resolution limit
-        lower = min(lower, lb)
-    return best, tau, min(lower, best), False
+def _polytope_search(cpts: np.ndarray, V: np.ndarray, threshold: Threshold,
+                     stop: float = -inf) -> tuple[float, float, float, bool]:
+    """Compiled subdivision search for min_tau dist(c(tau), conv(V)), control points
+    cpts (d, N+1), V (v, d): sub-curves bounded below by their bounding-box gap and the
+    GJK distance of their control-point hull to the polytope (Property 2), halved by de
+    Casteljau (Property 3). Returns (best, tau, lower, hit); lower is -inf when hit."""
+    res = minimize_coefficients(cpts[None], threshold, stop_below=np.array([stop]),
+                                bound=kernels.BOUND_POLYTOPE, obstacle=V, branching=2)
+    return float(res.value[0]), float(res.tau[0]), float(res.lower[0]), bool(res.hit[0])
 
 
 def _polytope_distance(curve: Bernstein, poly: Polytope, tol: float) -> MinDistance:
     _check_same_dim(curve, poly.dim, "obstacle")
-    best, tau, lower, _ = _polytope_search(curve.cpts, poly.vertices, lambda b: b - tol)
+    best, tau, lower, _ = _polytope_search(curve.cpts, poly.vertices, plain_threshold(tol))
     t = _time(curve, tau)
     point_a = curve(t)
     g = gjk_distance(point_a[None, :], poly.vertices)
@@ -398,7 +359,8 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
             return False
         if gjk_distance(curve.cpts.T, V).lower_bound >= clearance:
             return False
-        _, _, lower, hit = _polytope_search(curve.cpts, V, lambda b: clearance, clearance)
+        _, _, lower, hit = _polytope_search(curve.cpts, V, fixed_threshold(clearance),
+                                            clearance)
         return hit or lower < clearance
     point = _frozen_vector(other, "other", curve.dim)
     return _point_collides(curve.cpts, point, clearance)

@@ -175,6 +175,7 @@ def minimize_coefficients(
     *,
     stop_below: np.ndarray | None = None,
     bound: int = kernels.BOUND_HULL,
+    obstacle: np.ndarray | None = None,
     branching: int = BRANCHING,
 ) -> BatchMinimum:
     """Branch-and-bound minimum of p functions given by Bernstein data on tau in [0, 1].
@@ -183,6 +184,7 @@ def minimize_coefficients(
       `bound=BOUND_HULL`; m = 2, rows (num, den), for a ratio with `bound=BOUND_RATIO`).
     threshold: the discard rule (a `Threshold`).
     stop_below: optional (p,); a problem stops as soon as its best value is below it.
+    obstacle: polytope vertices (v, d) for `BOUND_POLYTOPE`.
     branching: children per split box (K-way de Casteljau split, Property 3).
     Runs the compiled kernel `_search_kernels.scalar_search`.
     """
@@ -192,9 +194,13 @@ def minimize_coefficients(
     stop = np.full(p, -np.inf) if stop_below is None else np.array(
         np.broadcast_to(np.asarray(stop_below, dtype=float), (p,)))
     par = np.ascontiguousarray(np.broadcast_to(threshold.params, (p, 3)))
+    V = np.zeros((0, 3))
+    if obstacle is not None:
+        V = np.zeros((len(obstacle), 3))
+        V[:, : obstacle.shape[1]] = obstacle
     value, tau, lower, hit = kernels.scalar_search(
         coef, bound, threshold.kind, par, stop, _split_rows(n1 - 1, branching), basis_t,
-        tau_seed)
+        tau_seed, V)
     return BatchMinimum(value, tau, lower, hit)
 
 
