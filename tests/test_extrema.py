@@ -11,9 +11,11 @@ from planner.extrema import (
     fixed_threshold,
     max_acceleration,
     max_norm,
+    max_norm_threshold,
     max_speed,
     maximize,
     min_norm,
+    min_norm_search_batch,
     min_speed,
     minimize,
     minimize_coefficients,
@@ -185,3 +187,58 @@ def test_invalid_polynomials_name_the_argument():
         maximize(np.array([0.0, 1.0]))
     with pytest.raises(ValueError, match="curve"):
         max_norm([[0.0, 1.0]])
+
+
+def _h(s: float, radius: float) -> float:
+    return max(np.sqrt(max(s, 0.0)) - radius, 0.0)
+
+
+@given(st.floats(0.0, 1e4), st.sampled_from([1e-3, 1e-6, 1e-9]), st.floats(0.0, 5.0),
+       st.sampled_from([0.0, 1e-14, 1e-8]))
+def test_norm_threshold_discards_only_boxes_that_cannot_improve(best, tol, radius, rounding):
+    # a box with squared-norm bound lb >= threshold cannot beat the attained distance
+    # h(best + rounding) by more than tol, even with lb off by the rounding margin
+    thr = float(norm_threshold(tol, radius, rounding)(best)[0])
+    attained = _h(best + rounding, radius)
+    if thr == -np.inf:
+        assert attained <= max(tol, 2.0 * np.sqrt(rounding)) + 1e-12
+    else:
+        for lb in (thr, thr * (1 + 1e-9) + 1e-12, thr + 10.0):
+            assert _h(lb - rounding, radius) >= attained - tol - 1e-9 * max(1.0, attained)
+
+
+@given(st.floats(0.0, 1e4), st.sampled_from([1e-3, 1e-6]), st.sampled_from([0.0, 1e-12]))
+def test_max_norm_threshold_discards_only_boxes_that_cannot_improve(norm, tol, rounding):
+    # minimising -|c|^2: a box with bound lb >= threshold has |c| <= attained + tol
+    best = -(norm**2) - rounding
+    thr = float(max_norm_threshold(tol, rounding)(best)[0])
+    assert np.sqrt(max(rounding - thr, 0.0)) <= norm + tol + 1e-9 * max(1.0, norm)
+    assert np.sqrt(max(rounding - (thr - 1.0), 0.0)) > norm + tol - 1e-9 * max(1.0, norm)
+
+
+def test_plain_and_fixed_thresholds_per_problem():
+    best = np.array([1.0, -2.0, 5.0])
+    np.testing.assert_array_equal(plain_threshold(0.25)(best), best - 0.25)
+    levels = np.array([3.0, 4.0, 5.0])
+    np.testing.assert_array_equal(fixed_threshold(levels)(best), levels)
+
+
+def test_batch_norm_search_matches_single_searches():
+    rng = np.random.default_rng(11)
+    cpts = rng.normal(size=(7, 3, 9)) * 3.0
+    tau, lower, dist = min_norm_search_batch(cpts, 1e-7)
+    for k in range(7):
+        single = min_norm(Bernstein(cpts[k]), 1e-7)
+        attained = float(np.linalg.norm(Bernstein(cpts[k])(float(tau[k]))))
+        assert dist[k] == pytest.approx(attained, abs=1e-12)
+        assert lower[k] <= single.upper + 1e-12 and single.lower <= dist[k] + 1e-12
+        assert dist[k] - lower[k] <= 1e-7 + 1e-12
+
+
+def test_stop_below_reports_no_lower_bound_for_a_stopped_problem():
+    coef = np.array([[[1.0, -1.0, 1.0]], [[2.0, 1.5, 2.0]]])  # minima 0 and 1.75
+    level = np.array([0.5, 0.5])
+    res = minimize_coefficients(coef, fixed_threshold(level), stop_below=level)
+    assert res.hit.tolist() == [True, False]
+    assert res.lower[0] == -np.inf and res.value[0] < 0.5
+    assert 0.5 <= res.lower[1] <= 1.75 + 1e-12
