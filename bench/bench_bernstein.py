@@ -4,12 +4,20 @@ Prints, per operation, the median time per call of our algorithm and of a dense
 baseline run in the same process (10^4 samples per curve), their ratio, and both errors
 against a reference minimum (the tighter of our result at tol 1e-12 and a scipy
 refinement of the dense minimum), so "faster at equal or better accuracy" can be read
-off the table. Pure numpy (numba is not used). Run: python bench/bench_bernstein.py
+off the table. The search loops are numba kernels (`planner._search_kernels`): every
+timed function is called once before timing, so JIT compilation is excluded from the
+medians; the last two rows report it instead, from fresh subprocesses that make the
+first call of every kernel with an empty numba cache (compile) and again with that
+cache filled (load). Run: python bench/bench_bernstein.py
 """
 
 from __future__ import annotations
 
+import os
 import statistics
+import subprocess
+import sys
+import tempfile
 import timeit
 
 import numpy as np
@@ -30,6 +38,28 @@ from planner.distance import (
 DENSE = 10_000
 TOL = 1e-6
 
+#: Run in a fresh interpreter: first call of every compiled search kernel, timed.
+FIRST_CALLS = """
+import time
+import numpy as np
+from planner.bernstein import Bernstein
+from planner.distance import (Sphere, collides, curve_point_distance, pairwise_collisions,
+                              pairwise_temporal_distance, spatial_distance)
+from planner.extrema import max_speed
+from planner.rational import turn_rate_bounds
+c = Bernstein(np.array([[0.0, 1.0, 3.0, 4.0], [0.0, 2.0, 2.0, 0.0], [0.0, 1.0, 1.0, 0.0]]))
+o = Bernstein(c.cpts + 3.0)
+start = time.perf_counter()
+curve_point_distance(c, np.zeros(3))
+spatial_distance(c, o)
+pairwise_temporal_distance([c, o])
+pairwise_collisions([c, o], 1.0)
+collides(c, Sphere([0.0, 0.0, 9.0], 1.0), 1.0)
+max_speed(c)
+turn_rate_bounds(Bernstein(c.cpts[:2]))
+print(time.perf_counter() - start)
+"""
+
 
 def median_us(fn, repeat: int = 15) -> float:
     """Median wall time of fn() in microseconds (auto-scaled inner loop, warm-up first)."""
@@ -38,6 +68,15 @@ def median_us(fn, repeat: int = 15) -> float:
     number, _ = timer.autorange()
     number = max(1, number // 5)
     return statistics.median(timer.repeat(repeat=repeat, number=number)) / number * 1e6
+
+
+def first_call_us(cache_dir: str) -> float:
+    """Wall time (us) of the first call of every kernel in a fresh interpreter whose
+    numba cache lives in cache_dir (empty: compile; filled: load from the cache)."""
+    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+    out = subprocess.run([sys.executable, "-c", FIRST_CALLS], env=env, check=True,
+                         capture_output=True, text=True)
+    return float(out.stdout.split()[-1]) * 1e6
 
 
 def dense_samples(curve: Bernstein) -> np.ndarray:
@@ -150,13 +189,23 @@ def main() -> None:
     rows.append(("collides, clear by a wide margin", median_us(lambda: collides(c10, far, 1.0)),
                  median_us(dense_collides), "exact", "sampled", "10^4 samples", 20.0))
 
+    with tempfile.TemporaryDirectory() as cache_dir:
+        compile_us = first_call_us(cache_dir)
+        load_us = first_call_us(cache_dir)
+    rows.append(("first calls, JIT compile (empty cache)", compile_us, None, "-", "-",
+                 "all kernels, fresh process", None))
+    rows.append(("first calls, load from numba cache", load_us, None, "-", "-",
+                 "all kernels, fresh process", None))
+
     head = (f"{'operation':40s} {'ours us':>9s} {'dense us':>10s} {'ratio':>7s} "
             f"{'err ours':>10s} {'err dense':>10s} {'target us':>9s}  baseline")
     print(head)
     print("-" * len(head))
     for name, ours_us, base_us, e_ours, e_dense, baseline, target in rows:
         tgt = "-" if target is None else (f"{target:g} " + ("ok" if ours_us <= target else "MISS"))
-        print(f"{name:40s} {ours_us:9.1f} {base_us:10.1f} {base_us / ours_us:6.1f}x "
+        base = "-" if base_us is None else f"{base_us:.1f}"
+        ratio = "-" if base_us is None else f"{base_us / ours_us:.1f}x"
+        print(f"{name:40s} {ours_us:9.1f} {base:>10s} {ratio:>7s} "
               f"{e_ours:>10s} {e_dense:>10s} {tgt:>9s}  {baseline}")
 
 

@@ -17,7 +17,10 @@ practice; polytopes need d in {2, 3} for GJK).
   a GJK test on the whole control polygons, then the search stopped at the first
   violating sample or as soon as every box is certified clear;
 - `pairwise_temporal_distance` / `pairwise_collisions` do all pairs of a fleet in one
-  vectorised search (the separation check of eqs. 2.4/2.5).
+  compiled call (the separation check of eqs. 2.4/2.5).
+
+The search loops (and GJK) are numba kernels in `planner._search_kernels`; this module
+validates input, prepares control points and builds the result records.
 
 Precision: squared norms carry a rounding margin `extrema.norm_sq_rounding` (about
 1e-15 x size^2), so for minima within ~1e-7 x size of zero (touching or crossing) the
@@ -63,7 +66,7 @@ def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
         raise ValueError(f"{name} must be a vector of shape (d,), got shape {np.shape(value)}")
     if dim is not None and arr.size != dim:
         raise ValueError(f"{name} has dimension {arr.size}, expected {dim}")
-    if not np.isfinite(arr).all():
+    if not all(map(isfinite, arr.tolist())):  # cheaper than np.isfinite for short vectors
         raise ValueError(f"{name} must be finite (found NaN or inf)")
     arr.flags.writeable = False
     return arr

@@ -193,7 +193,7 @@ def minimize_coefficients(
     tau_seed, basis_t = _seed_grid(n1 - 1)
     stop = np.full(p, -np.inf) if stop_below is None else np.array(
         np.broadcast_to(np.asarray(stop_below, dtype=float), (p,)))
-    par = np.ascontiguousarray(np.broadcast_to(threshold.params, (p, 3)))
+    par = np.array(np.broadcast_to(threshold.params, (p, 3)), order="C")
     V = np.zeros((0, 3))
     if obstacle is not None:
         V = np.zeros((len(obstacle), 3))
