@@ -61,13 +61,19 @@ print(time.perf_counter() - start)
 """
 
 
-def median_us(fn, repeat: int = 15) -> float:
-    """Median wall time of fn() in microseconds (auto-scaled inner loop, warm-up first)."""
-    fn()
-    timer = timeit.Timer(fn)
-    number, _ = timer.autorange()
-    number = max(1, number // 5)
-    return statistics.median(timer.repeat(repeat=repeat, number=number)) / number * 1e6
+def paired_median_us(ours, base, repeat: int = 15) -> tuple[float, float]:
+    """Median wall time (us) per call of ours() and of base(), warmed up first (so JIT
+    compilation is excluded), with their repeats interleaved so that both see the same
+    machine load (auto-scaled inner loops)."""
+    samples = []
+    for fn in (ours, base):
+        fn()
+        timer = timeit.Timer(fn)
+        samples.append((timer, max(1, timer.autorange()[0] // 5), []))
+    for _ in range(repeat):
+        for timer, number, out in samples:
+            out.append(timer.timeit(number) / number)
+    return tuple(statistics.median(out) * 1e6 for _, _, out in samples)
 
 
 def first_call_us(cache_dir: str) -> float:
@@ -117,8 +123,8 @@ def main() -> None:
     # 1. evaluate 1000 points, N = 10, 3-D (baseline: de Casteljau point by point)
     c10 = Bernstein(rng.normal(size=(3, 11)), 0.0, 10.0)
     ts = np.linspace(0.0, 10.0, 1000)
-    ours = median_us(lambda: c10(ts))
-    base = median_us(lambda: [c10.de_casteljau(t) for t in ts], repeat=5)
+    ours, base = paired_median_us(lambda: c10(ts), lambda: [c10.de_casteljau(t) for t in ts],
+                                  repeat=5)
     err = np.abs(c10(ts) - np.array([c10.de_casteljau(t) for t in ts]).T).max()
     rows.append(("evaluate 1000 pts (N=10, 3-D)", ours, base, f"{err:.1e}", "-",
                  "de Casteljau per point", 100.0))
@@ -132,8 +138,9 @@ def main() -> None:
 
     ref = min(curve_point_distance(c5, p, 1e-12).upper, dense_point())
     res = curve_point_distance(c5, p, TOL)
-    rows.append(("curve-point (2-D, N=5)", median_us(lambda: curve_point_distance(c5, p, TOL)),
-                 median_us(dense_point), f"{res.upper - ref:.1e}", f"{dense_point() - ref:.1e}",
+    rows.append(("curve-point (2-D, N=5)",
+                 *paired_median_us(lambda: curve_point_distance(c5, p, TOL), dense_point),
+                 f"{res.upper - ref:.1e}", f"{dense_point() - ref:.1e}",
                  "10^4 samples", 50.0))
 
     # 3. curve-curve spatial distance, 3-D, N = 10, tol 1e-6
@@ -150,8 +157,9 @@ def main() -> None:
     grid = np.linspace(0.0, 10.0, DENSE)
     ref = min(spatial_distance(a, b, 1e-12).upper, refine_pair(a, b, grid[i], grid[j]), d_dense)
     res = spatial_distance(a, b, TOL)
-    rows.append(("curve-curve spatial (3-D, N=10)", median_us(lambda: spatial_distance(a, b, TOL)),
-                 median_us(dense_spatial, repeat=5), f"{res.upper - ref:.1e}",
+    rows.append(("curve-curve spatial (3-D, N=10)",
+                 *paired_median_us(lambda: spatial_distance(a, b, TOL), dense_spatial, repeat=5),
+                 f"{res.upper - ref:.1e}",
                  f"{d_dense - ref:.1e}", "10^4 x 10^4 samples, k-d tree", 500.0))
 
     # 4. all-pairs temporal separation, 11 vehicles, N = 8; E = 60 m (two pairs violate it)
@@ -169,12 +177,12 @@ def main() -> None:
     exact = pairwise_temporal_distance(vehicles, 1e-12).upper[iu]
     pw = pairwise_temporal_distance(vehicles, TOL)
     rows.append(("11-vehicle all-pairs min separation",
-                 median_us(lambda: pairwise_temporal_distance(vehicles, TOL)),
-                 median_us(dense_pairs), f"{np.abs(pw.upper[iu] - exact).max():.1e}",
+                 *paired_median_us(lambda: pairwise_temporal_distance(vehicles, TOL), dense_pairs),
+                 f"{np.abs(pw.upper[iu] - exact).max():.1e}",
                  f"{np.abs(sep_dense - exact).max():.1e}", "10^4 samples x 55 pairs", None))
     hits = pairwise_collisions(vehicles, E)[iu]
     rows.append((f"11-vehicle separation check (E={E:g} m)",
-                 median_us(lambda: pairwise_collisions(vehicles, E)), median_us(dense_pairs),
+                 *paired_median_us(lambda: pairwise_collisions(vehicles, E), dense_pairs),
                  f"{int(hits.sum())} hits", f"{int((sep_dense < E).sum())} hits",
                  "10^4 samples x 55 pairs", None))
 
@@ -186,8 +194,9 @@ def main() -> None:
                     < far.radius + 1.0)
 
     assert collides(c10, far, 1.0) == dense_collides()
-    rows.append(("collides, clear by a wide margin", median_us(lambda: collides(c10, far, 1.0)),
-                 median_us(dense_collides), "exact", "sampled", "10^4 samples", 20.0))
+    rows.append(("collides, clear by a wide margin",
+                 *paired_median_us(lambda: collides(c10, far, 1.0), dense_collides),
+                 "exact", "sampled", "10^4 samples", 20.0))
 
     with tempfile.TemporaryDirectory() as cache_dir:
         compile_us = first_call_us(cache_dir)
