@@ -213,12 +213,13 @@ def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_see
 
 
 @njit(cache=True)
-def norm_search(cpts, center, tol, radius, product, split_t, basis_seed, tau_seed):
+def norm_search(cpts, center, tol, radius, weights, split_t, basis_seed, tau_seed):
     """min over tau of max(|c(tau) - center| - radius, 0), control points cpts (d, N+1).
 
     Minimises the squared norm, a degree-2N polynomial with coefficients
-    vec(G) @ product (G the Gram matrix of cpts - center, Property 5), under the rule
-    THR_NORM with the rounding margin 4 (N+1) eps max_i |c_i - center|^2.
+    s_k = sum_{i+j=k} weights[i, j] G_ij (G the Gram matrix of cpts - center,
+    weights[i, j] = C(N,i) C(N,j) / C(2N,i+j): Property 5), under the rule THR_NORM with
+    the rounding margin 4 (N+1) eps max_i |c_i - center|^2.
     Returns (tau, lower, point, dist): `lower` a certified lower bound of
     min |c - center| (radius not subtracted), point = c(tau) (d,) by de Casteljau
     (Property 3), dist = |point - center| (attained).
@@ -228,7 +229,7 @@ def norm_search(cpts, center, tol, radius, product, split_t, basis_seed, tau_see
     for x in range(d):
         for c in range(n1):
             rel[x, c] = cpts[x, c] - center[x]
-    coef = np.zeros((1, product.shape[1]))
+    coef = np.zeros((1, 2 * n1 - 1))
     diag = 0.0
     for i in range(n1):
         for j in range(n1):
@@ -237,8 +238,7 @@ def norm_search(cpts, center, tol, radius, product, split_t, basis_seed, tau_see
                 g += rel[x, i] * rel[x, j]
             if i == j:
                 diag = max(diag, g)
-            for c in range(product.shape[1]):
-                coef[0, c] += g * product[i * n1 + j, c]
+            coef[0, i + j] += g * weights[i, j]
     rounding = 4.0 * n1 * EPS * diag
     par = np.array([tol, radius, rounding])
     _, tau, lower_sq, _ = _search_one(coef, BOUND_HULL, THR_NORM, par, -inf, split_t,
@@ -469,7 +469,7 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
 
 
 @njit(cache=True)
-def norm_search_batch(cpts, tol, product, split_t, basis_seed, tau_seed):
+def norm_search_batch(cpts, tol, weights, split_t, basis_seed, tau_seed):
     """`norm_search` about the origin (radius 0) for each of P control polygons
     cpts (P, d, N+1). Returns tau, lower, dist, each (P,)."""
     p, d, _ = cpts.shape
@@ -478,7 +478,7 @@ def norm_search_batch(cpts, tol, product, split_t, basis_seed, tau_seed):
     lower = np.empty(p)
     dist = np.empty(p)
     for q in range(p):
-        tau[q], lower[q], _, dist[q] = norm_search(cpts[q], origin, tol, 0.0, product,
+        tau[q], lower[q], _, dist[q] = norm_search(cpts[q], origin, tol, 0.0, weights,
                                                    split_t, basis_seed, tau_seed)
     return tau, lower, dist
 

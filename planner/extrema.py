@@ -258,11 +258,17 @@ def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:
 
 
 @lru_cache(maxsize=128)
-def _product_rows(n: int) -> np.ndarray:
-    """`bernstein_ops.product_matrix(n, n)` ((n+1)^2, 2n+1), C-contiguous and read-only."""
-    out = np.array(ops.product_matrix(n, n), dtype=float, order="C")
-    out.flags.writeable = False
-    return out
+def _norm_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Read-only tables of `_search_kernels.norm_search` for degree n: product weights
+    (n+1, n+1) (the nonzeros of `bernstein_ops.product_matrix(n, n)`, Property 5), the
+    split matrix, seed basis and seed times of the degree-2n squared norm."""
+    idx = np.arange(n + 1)
+    weights = np.ascontiguousarray(
+        ops.product_matrix(n, n).reshape(n + 1, n + 1, 2 * n + 1)[
+            idx[:, None], idx[None, :], idx[:, None] + idx[None, :]])
+    weights.flags.writeable = False
+    tau_seed, basis_t = _seed_grid(2 * n)
+    return weights, _split_rows(2 * n, BRANCHING), basis_t, tau_seed
 
 
 def min_norm_search(cpts: np.ndarray, center: np.ndarray, tol: float,
@@ -274,22 +280,17 @@ def min_norm_search(cpts: np.ndarray, center: np.ndarray, tol: float,
     min |c - center| (before the radius is subtracted), point = c(tau) (d,) the attained
     point and dist = |point - center|.
     """
-    n = cpts.shape[1] - 1
-    tau_seed, basis_t = _seed_grid(2 * n)
     return kernels.norm_search(
         np.array(cpts, dtype=float, order="C"), np.array(center, dtype=float), float(tol),
-        float(radius), _product_rows(n), _split_rows(2 * n, BRANCHING), basis_t, tau_seed)
+        float(radius), *_norm_tables(cpts.shape[1] - 1))
 
 
 def min_norm_search_batch(cpts: np.ndarray, tol: float
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`min_norm_search` about the origin for P control polygons cpts (P, d, N+1) in one
     compiled call. Returns (tau, lower, dist), each (P,)."""
-    n = cpts.shape[2] - 1
-    tau_seed, basis_t = _seed_grid(2 * n)
     return kernels.norm_search_batch(
-        np.array(cpts, dtype=float, order="C"), float(tol), _product_rows(n),
-        _split_rows(2 * n, BRANCHING), basis_t, tau_seed)
+        np.array(cpts, dtype=float, order="C"), float(tol), *_norm_tables(cpts.shape[2] - 1))
 
 
 def scalar_time(t0: float, tf: float, tau: float) -> float:
