@@ -157,3 +157,27 @@ def test_invalid_input_names_the_argument(a, b, name):
 def test_invalid_tolerance():
     with pytest.raises(ValueError, match="tol"):
         gjk_distance(np.zeros((1, 2)), np.ones((1, 2)), tol=0.0)
+
+
+@given(hull_pairs(), st.integers(1, 3))
+def test_early_stop_keeps_a_certified_bracket(pair, max_iter):
+    # stopped after a few iterations, the witness and lower bound stay valid:
+    # lower_bound <= true distance <= distance
+    A, B = pair
+    res = gjk_distance(A, B, max_iter=max_iter)
+    check_witness(res, A, B)
+    assert res.iterations <= max_iter
+    true = qp_distance(A, B)
+    assert res.lower_bound <= true + 1e-6 and true <= res.distance + 1e-6
+
+
+@given(hull_pairs())
+def test_planar_sets_equal_their_embedding_in_space(pair):
+    A, B = pair
+    if A.shape[1] == 3:
+        A, B = A[:, :2], B[:, :2]
+    flat, lifted = gjk_distance(A, B), gjk_distance(np.c_[A, np.zeros(len(A))],
+                                                     np.c_[B, np.zeros(len(B))])
+    assert flat.point_a.shape == (2,)
+    assert flat.distance == lifted.distance and flat.lower_bound == lifted.lower_bound
+    np.testing.assert_array_equal(flat.weights_a, lifted.weights_a)
