@@ -1,0 +1,412 @@
+"""General Bernstein transcription (thesis chapter 4, Problem 9) solved with CasADi/IPOPT.
+
+Unlike Problem 7 (`planner.flat`), states AND inputs are Bernstein polynomials of order N,
+x_N(t) = sum_k xbar_k B_{k,N}(t), u_N(t) = sum_k ubar_k B_{k,N}(t); the decision variables
+are their coefficients and t_f. The dynamics x' = f(x, u) are imposed only at the N+1
+equidistant nodes t_j = j t_f / N (A.7 nodes) as the relaxed equality of Problem 9,
+
+    || x_N'(t_j) - f(x_N(t_j), u_N(t_j)) || <= N^(-delta_P),   j = 0..N,
+
+in SI units of x' (m/s for positions, rad/s for heading, m/s^2 for velocity). Models:
+
+* ``integrator`` order 1: x = p (d), u = v (d), f = u;
+* ``integrator`` order 2: x = (p, v) (2d), u = a (d), f = (v, a);
+* ``unicycle`` (eq. 4.13): x = (x, y, psi), u = (V, omega),
+  f = (V cos psi, V sin psi, omega); 15 <= V <= 32, |omega| <= 0.3 are bounds on the input
+  coefficients, hence for all t (convex hull, P2).
+
+Boundary conditions sit on end coefficients (P1): positions (start/goal); a boundary
+velocity pins the input (single integrator), the velocity state (double integrator) or the
+heading psi and speed V (unicycle). The position part of x_N gets exactly the flat
+planner's whole-curve constraints (its per-vehicle and temporal pair blocks are reused:
+speed / acceleration / turn rate / obstacles / temporal separation by coefficient products,
+P5, P6, refined by P3/P4) so that the position polynomials certify with
+`planner.certify.certify_curves` like flat plans. Input norm bounds of the integrators are
+whole-curve constraints on the (refined) coefficients of ||u_N||^2.
+
+"Dynamics at nodes only" has a price: between nodes x_N' differs from f(x_N, u_N). The max
+of that residual on a dense grid is reported in the solver stats
+(`dynamics_residual_max`, next to `dynamics_residual_nodes` and the bound).
+"""
+
+from __future__ import annotations
+
+import math
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import casadi as ca
+import numpy as np
+
+from planner import blocknlp
+from planner import constraints as cons
+from planner.bernstein import Bernstein
+from planner.bernstein_ops import basis_matrix
+from planner.certify import DEFAULT_TOL, certify_curves
+from planner.constraints import sparse_dm
+from planner.flat import (
+    WARM_MU_INIT,
+    FlatProblem,
+    Progress,
+    SolverStats,
+    _IterationCallback,
+    _warm_guess,
+    guess_time,
+    straight_line_guess,
+    time_lower_bound,
+)
+from planner.mission import Mission
+from planner.plan import Plan
+
+#: Default delta_P of the node residual bound N^(-delta_P) (Problem 9); the mission schema
+#: has no field for it yet (proposed: `solver.delta_p`).
+DEFAULT_DELTA_P = 0.5
+#: Dense samples per polynomial degree used to report the between-node residual.
+RESIDUAL_SAMPLES_PER_DEGREE = 64
+
+
+@dataclass(frozen=True)
+class GeneralSolution:
+    """Problem 9 result. curves: position polynomials (ENU m, (d, N+1)) over [0, t_k];
+    states: full state polynomials (SI, (n_x, N+1)); inputs: input polynomials (SI,
+    (n_u, N+1)); t_final (s); residual_nodes / residual_max: max over vehicles of
+    ||x_N' - f(x_N, u_N)|| at the nodes / on a dense grid (SI); bound = N^(-delta_P)."""
+
+    curves: tuple[Bernstein, ...]
+    states: tuple[Bernstein, ...]
+    inputs: tuple[Bernstein, ...]
+    t_final: float
+    stats: SolverStats
+    residual_nodes: float
+    residual_max: float
+    bound: float
+
+
+@dataclass(frozen=True)
+class _Model:
+    """State/input layout: x = (p (d), extra (n_extra)), u (n_u); scale factors map scaled
+    to SI values (SI = scale * scaled) with lengths / L, times / Ts."""
+
+    n_extra: int
+    n_u: int
+    x_scale: np.ndarray
+    u_scale: np.ndarray
+
+
+def rhs(model: str, x, u):
+    """f(x, u) of the model (4.13 for the unicycle), column-wise on (n_x, k) / (n_u, k)
+    CasADi or numpy arrays; the same form holds in SI and in scaled units."""
+    if model == "unicycle":
+        return ca.vertcat(u[0, :] * ca.cos(x[2, :]), u[0, :] * ca.sin(x[2, :]), u[1, :])
+    n_u = u.shape[0]
+    if x.shape[0] == n_u:  # single integrator
+        return u
+    return ca.vertcat(x[n_u:, :], u)  # double integrator
+
+
+def dynamics_residual(model: str, state: Bernstein, inp: Bernstein, t) -> np.ndarray:
+    """||x'(t) - f(x(t), u(t))|| (SI) of state/input polynomials at times t (k,), shape (k,)."""
+    t = np.atleast_1d(np.asarray(t, dtype=float))
+    r = state.diff()(t) - np.asarray(rhs(model, ca.DM(state(t)), ca.DM(inp(t))))
+    return np.linalg.norm(r, axis=0)
+
+
+class GeneralProblem:
+    """Problem 9 for one mission. Reuses `FlatProblem` for validation, scaling (c0, L, Ts)
+    and its per-vehicle / temporal-pair whole-curve constraint blocks on the positions."""
+
+    def __init__(self, mission: Mission, delta_p: float = DEFAULT_DELTA_P):
+        if not (isinstance(delta_p, int | float) and math.isfinite(delta_p) and delta_p > 0):
+            raise ValueError(f"delta_p: must be a finite number > 0, got {delta_p!r}")
+        dyn = mission.dynamics
+        if dyn.model not in ("integrator", "unicycle"):
+            raise ValueError(f"mission: dynamics.model: {dyn.model!r} is not supported by the "
+                             "general planner (integrator, unicycle); use the flat planner")
+        if mission.separation.kind == "spatial":
+            raise ValueError("mission: separation.kind: spatial separation is not supported "
+                             "by the general planner (temporal, none)")
+        for k, v in enumerate(mission.vehicles):
+            for key in ("start_acceleration", "goal_acceleration"):
+                if getattr(v, key, None) is not None:
+                    raise ValueError(f"mission: vehicles[{k}].{key}: not supported by the "
+                                     "general planner")
+        self.mission, self.delta_p = mission, float(delta_p)
+        self.flat = FlatProblem(mission)
+        self.N, self.d = mission.order, mission.dim
+        self.bound = float(self.N) ** (-self.delta_p)
+        L, Ts, d = self.flat.L, self.flat.Ts, self.d
+        if dyn.model == "unicycle":
+            self.model = _Model(1, 2, np.array([L, L, 1.0]), np.array([L / Ts, 1.0 / Ts]))
+        elif dyn.order == 1:
+            self.model = _Model(0, d, np.full(d, L), np.full(d, L / Ts))
+        else:
+            self.model = _Model(d, d, np.r_[np.full(d, L), np.full(d, L / Ts)],
+                                np.full(d, L / Ts**2))
+        # all position columns 1..N-1 free: velocity BCs live on states / inputs here
+        self.sig = tuple(False for _ in self.flat._signature(0))
+        self.nz = int(np.prod(self.flat._free_shape(self.sig)))
+        self.nw = self.nz + (self.model.n_extra + self.model.n_u) * (self.N + 1)
+        self._check_boundary_speeds()
+
+    # -- boundary conditions and bounds (SI) -------------------------------------------
+    def _check_boundary_speeds(self) -> None:
+        lim = self.mission.limits
+        if self.mission.dynamics.model != "unicycle":
+            return
+        for k, v in enumerate(self.mission.vehicles):
+            for key in ("start_velocity", "goal_velocity"):
+                w = getattr(v, key)
+                if w is not None and not lim.v_min <= float(np.linalg.norm(w)) <= lim.v_max:
+                    raise ValueError(f"mission: vehicles[{k}].{key}: speed "
+                                     f"{np.linalg.norm(w):.4g} m/s outside limits "
+                                     f"[{lim.v_min}, {lim.v_max}]")
+
+    def _bounds(self, k: int) -> tuple[np.ndarray, np.ndarray]:
+        """SI bounds (lo, hi) of vehicle k's extra-state and input coefficients, each
+        (n_extra + n_u, N+1): boundary conditions (P1) and unicycle input bounds."""
+        m, N, d = self.mission, self.N, self.d
+        v, lim = m.vehicles[k], m.limits
+        rows = self.model.n_extra + self.model.n_u
+        lo, hi = np.full((rows, N + 1), -np.inf), np.full((rows, N + 1), np.inf)
+
+        def pin(r, col, value):
+            lo[r, col] = hi[r, col] = value
+
+        if m.dynamics.model == "unicycle":
+            lo[1], hi[1] = lim.v_min, lim.v_max
+            lo[2], hi[2] = -lim.omega_max, lim.omega_max
+            psi0 = None
+            if v.start_velocity is not None:
+                psi0 = math.atan2(v.start_velocity[1], v.start_velocity[0])
+                pin(0, 0, psi0)
+                pin(1, 0, float(np.linalg.norm(v.start_velocity)))
+            if v.goal_velocity is not None:
+                psif = math.atan2(v.goal_velocity[1], v.goal_velocity[0])
+                if psi0 is not None:  # unwrapped: the goal heading nearest the start one
+                    psif = psi0 + math.remainder(psif - psi0, 2.0 * math.pi)
+                pin(0, N, psif)
+                pin(1, N, float(np.linalg.norm(v.goal_velocity)))
+            return lo, hi
+        # integrators: the velocity rows are the input (order 1) or the velocity state
+        for col, w in ((0, v.start_velocity), (N, v.goal_velocity)):
+            if w is not None:
+                for i in range(d):
+                    pin(i, col, w[i])
+        if m.dynamics.fixed_altitude:  # no vertical motion: z velocity (and accel) zero
+            for r in range(2, rows, d):
+                pin(r, slice(None), 0.0)
+        return lo, hi
+
+    # -- blocks ------------------------------------------------------------------------
+    def _flatten(self, a: np.ndarray) -> np.ndarray:
+        """(n_extra + n_u, N+1) extra-state and input rows -> their slice of w (`_split`)."""
+        ne = self.model.n_extra
+        return np.r_[a[:ne].ravel(order="F"), a[ne:].ravel(order="F")]
+
+    def _split(self, w):
+        """(z, X_extra (n_extra, N+1), U (n_u, N+1)) views of one vehicle's variables."""
+        N, ne, nu = self.N, self.model.n_extra, self.model.n_u
+        z = w[:self.nz]
+        xe = ca.reshape(w[self.nz:self.nz + ne * (N + 1)], ne, N + 1)
+        u = ca.reshape(w[self.nz + ne * (N + 1):], nu, N + 1)
+        return z, xe, u
+
+    def _dynamics_block_fn(self) -> ca.Function:
+        """Block (u = [w; T], c) -> (g, 0), g >= 0: the node residual bound of Problem 9,
+        T_k^2 - ||diag(x_scale / (Ts delta)) (X'(tau_j) - T_k f(X(tau_j), U(tau_j)))||^2
+        (scaled, tau = t / t_k; equivalent to ||x_N'(t_j) - f|| <= delta in SI), and for
+        integrators the input norm bounds on refined coefficients of ||U||^2 (P5, P3)."""
+        m, N = self.mission, self.N
+        lim, Ts = m.limits, self.flat.Ts
+        uu = ca.SX.sym("u", self.nw + 1)
+        c = ca.SX.sym("c", self.flat._constants(0).shape[0])
+        z, xe, U = self._split(uu[:self.nw])
+        P, Tk = self.flat._cpts(self.sig, z, uu[self.nw], c)
+        X = ca.vertcat(P, xe) if self.model.n_extra else P
+        tau = np.arange(N + 1) / N
+        Xn = X @ ca.DM(basis_matrix(N, tau).T)
+        dXn = X @ cons.unit_derivative(N, 1) @ ca.DM(basis_matrix(N - 1, tau).T)
+        Un = U @ ca.DM(basis_matrix(N, tau).T)
+        w = ca.DM(self.model.x_scale / (Ts * self.bound))
+        res = ca.diag(w) @ (dXn - Tk * rhs(m.dynamics.model, Xn, Un))
+        g = [(Tk**2 - ca.sum1(res**2)).T]
+        if m.dynamics.model == "integrator":
+            R = sparse_dm(cons.refine_matrix(2 * N, m.solver.subdivisions, m.solver.elevation))
+            sq = ca.vec(cons.squared_norm(U) @ R)
+            top = lim.v_max if m.dynamics.order == 1 else lim.a_max
+            bottom = lim.v_min if m.dynamics.order == 1 else 0.0
+            scale = self.model.u_scale[0]  # SI per scaled unit of the input
+            if math.isfinite(top):
+                g.append((top / scale) ** 2 - sq)
+            if bottom > 0.0:
+                g.append(sq - (bottom / scale) ** 2)
+        return ca.Function("dynamics_block", [uu, c], [ca.vertcat(*g), 0])
+
+    def build(self) -> dict:
+        """Block NLP: x = [w_0 .. w_{n-1}, T], w_k = [z_k (free position columns), X_extra,
+        U (column-major)]; blocks: flat vehicle constraints on [z_k; T], dynamics on
+        [w_k; T], temporal separation on [z_a; z_b; T] for every pair."""
+        m = self.mission
+        n = len(m.vehicles)
+        nx = n * self.nw + 1
+        t_idx = nx - 1
+        consts = [self.flat._constants(k) for k in range(n)]
+        w_idx = [k * self.nw + np.arange(self.nw) for k in range(n)]
+        z_idx = [w[:self.nz] for w in w_idx]
+        blocks = [
+            blocknlp.Block(self.flat._vehicle_block_fn(self.sig),
+                           np.stack([np.r_[z, t_idx] for z in z_idx]), np.stack(consts)),
+            blocknlp.Block(self._dynamics_block_fn(),
+                           np.stack([np.r_[w, t_idx] for w in w_idx]), np.stack(consts)),
+        ]
+        pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
+        if m.separation.kind == "temporal" and pairs:
+            blocks.append(blocknlp.Block(
+                self.flat._pair_block_fn(self.sig, self.sig, False),
+                np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b in pairs]),
+                np.stack([np.r_[consts[a], consts[b]] for a, b in pairs])))
+        cost = np.zeros(nx)
+        cost[t_idx] = 0.0 if self.flat.fixed_T else m.cost.time
+        nlp = blocknlp.build(nx, blocks, cost)
+        nlp.update(consts=consts, t_idx=t_idx, n_pairs=len(pairs) if blocks[2:] else 0)
+        return nlp
+
+    # -- initial guess -----------------------------------------------------------------
+    def _guess_w(self, k: int, cpts: np.ndarray, t_guess: float) -> np.ndarray:
+        """Scaled variables of vehicle k from a position guess (d, N+1, ENU m) flown over
+        [0, t_guess]: derivatives (P6, elevated P4) for the integrators; for the unicycle
+        psi = heading and V = speed of the guess at the nodes (A.7), omega = psi'."""
+        m, N = self.mission, self.N
+        p = Bernstein(np.asarray(cpts, dtype=float), 0.0, t_guess)
+        if m.dynamics.model == "unicycle":
+            tn = np.linspace(0.0, t_guess, N + 1)
+            vel = p.diff()(tn)
+            psi = Bernstein(np.unwrap(np.arctan2(vel[1], vel[0]))[None, :], 0.0, t_guess)
+            extra_u = np.vstack([psi.cpts, np.linalg.norm(vel, axis=0),
+                                 psi.diff().elevate(1).cpts])
+        elif m.dynamics.order == 1:
+            extra_u = p.diff().elevate(1).cpts
+        else:
+            extra_u = np.vstack([p.diff().elevate(1).cpts, p.diff(2).elevate(2).cpts])
+        lo, hi = self._bounds(k)
+        extra_u = np.clip(extra_u, lo, hi)
+        scale = np.r_[self.model.x_scale[self.d:], self.model.u_scale][:, None]
+        rows, _ = self.flat._free_shape(self.sig)
+        z = ((p.cpts - self.flat.c0[:, None]) / self.flat.L)[:rows, 1:N].ravel(order="F")
+        return np.r_[z, self._flatten(extra_u / scale)]
+
+    # -- solving -----------------------------------------------------------------------
+    def solve(self, guess: Sequence[np.ndarray], t_guess: float,
+              progress: Progress | None = None, warm: bool = False) -> GeneralSolution:
+        """Solve with IPOPT from per-vehicle position guesses (d, N+1, ENU m) flown over
+        [0, t_guess] (s); `warm`: the guess is a previous solution."""
+        m, Ts = self.mission, self.flat.Ts
+        t_build = time.perf_counter()
+        built = self.build()
+        nx, ng = built["x"].shape[0], built["g"].shape[0]
+        t_idx = built["t_idx"]
+        lbg, ubg = np.full(ng, 10.0 * m.solver.constr_tol), np.full(ng, np.inf)
+        lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
+        scale = np.r_[self.model.x_scale[self.d:], self.model.u_scale][:, None]
+        x0 = np.zeros(nx)
+        for k in range(len(m.vehicles)):
+            lo, hi = self._bounds(k)
+            sl = slice(k * self.nw + self.nz, (k + 1) * self.nw)
+            lbx[sl], ubx[sl] = self._flatten(lo / scale), self._flatten(hi / scale)
+            x0[k * self.nw:(k + 1) * self.nw] = self._guess_w(k, guess[k], t_guess)
+        if self.flat.fixed_T:
+            lbx[t_idx] = ubx[t_idx] = x0[t_idx] = 1.0
+        else:
+            lb = time_lower_bound(m)
+            lbx[t_idx] = 1e-3 * lb / Ts if lb > 0 else 1e-6
+            x0[t_idx] = t_guess / Ts
+        opts = {
+            "ipopt.max_iter": m.solver.max_iter, "ipopt.tol": m.solver.tol,
+            "ipopt.constr_viol_tol": m.solver.constr_tol,
+            "ipopt.print_level": 5 if m.solver.verbose else 0, "ipopt.sb": "yes",
+            "print_time": False, "jac_g": built["jac_g"], "hess_lag": built["hess_lag"],
+        }
+        if warm:
+            opts["ipopt.mu_init"] = WARM_MU_INIT
+        else:
+            opts["ipopt.mu_strategy"] = "adaptive"
+        callback = None
+        if progress is not None:
+            callback = _IterationCallback(nx, ng, lbg, ubg, progress)
+            opts["iteration_callback"] = callback
+        solver = ca.nlpsol("coopmav_general", "ipopt",
+                           {"x": built["x"], "f": built["f"], "g": built["g"]}, opts)
+        build_time = time.perf_counter() - t_build
+        t0 = time.perf_counter()
+        sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        solve_time = time.perf_counter() - t0
+        st = solver.stats()
+        xs = np.asarray(sol["x"]).ravel()
+        stats = SolverStats(
+            status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
+            iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
+            build_time_s=build_time, n_variables=nx, n_constraints=ng,
+            objective=float(sol["f"]), n_pairs=built["n_pairs"])
+        del callback
+        return self._solution(built, xs, stats)
+
+    def _solution(self, built, xs: np.ndarray, stats: SolverStats) -> GeneralSolution:
+        L, c0, Ts, N = self.flat.L, self.flat.c0, self.flat.Ts, self.N
+        T = xs[built["t_idx"]]
+        curves, states, inputs = [], [], []
+        node_res = dense_res = 0.0
+        for k, c in enumerate(built["consts"]):
+            z, xe, u = self._split(ca.DM(xs[k * self.nw:(k + 1) * self.nw]))
+            P, Tk = self.flat._cpts(self.sig, z, ca.DM(T), ca.DM(c))
+            tk = float(Tk) * Ts
+            p = np.asarray(P) * L + c0[:, None]
+            x = np.vstack([p, np.asarray(xe) * self.model.x_scale[self.d:, None]])
+            state = Bernstein(x, 0.0, tk)
+            inp = Bernstein(np.asarray(u) * self.model.u_scale[:, None], 0.0, tk)
+            curves.append(Bernstein(p, 0.0, tk))
+            states.append(state)
+            inputs.append(inp)
+            model = self.mission.dynamics.model
+            nodes = np.linspace(0.0, tk, N + 1)
+            dense = np.linspace(0.0, tk, RESIDUAL_SAMPLES_PER_DEGREE * N + 1)
+            node_res = max(node_res, float(dynamics_residual(model, state, inp, nodes).max()))
+            dense_res = max(dense_res, float(dynamics_residual(model, state, inp, dense).max()))
+        return GeneralSolution(tuple(curves), tuple(states), tuple(inputs), float(T * Ts),
+                               stats, node_res, dense_res, self.bound)
+
+
+def solve_general(mission: Mission, *, warm_start: Plan | None = None,
+                  progress: Progress | None = None,
+                  delta_p: float = DEFAULT_DELTA_P) -> GeneralSolution:
+    """Solve Problem 9 for `mission` (uncertified; see `plan_mission_general`).
+    `warm_start`: a previous plan whose position curves (degree <= order, elevated P4)
+    seed the positions; states and inputs are derived from them."""
+    problem = GeneralProblem(mission, delta_p)
+    if warm_start is not None:
+        guess = _warm_guess(mission, warm_start.curves)
+        t_guess = (warm_start.t_final if mission.timing.kind != "fixed"
+                   else float(mission.timing.t_final))
+    else:
+        guess = straight_line_guess(mission)
+        t_guess = guess_time(mission, guess)
+        if t_guess is None:
+            t_guess = float(mission.timing.t_final)
+    return problem.solve(guess, t_guess, progress, warm=warm_start is not None)
+
+
+def plan_mission_general(mission: Mission, *, warm_start: Plan | None = None,
+                         progress: Progress | None = None, tol: float = DEFAULT_TOL,
+                         delta_p: float = DEFAULT_DELTA_P) -> Plan:
+    """Solve Problem 9 and certify the position polynomials (`certify_curves`, bracket
+    width `tol`) exactly like flat plans; check `plan.certified`. The solver stats add
+    method "general", delta_p, the node bound N^(-delta_P) and the max dynamics residual
+    at the nodes and between them (dense grid), SI units."""
+    sol = solve_general(mission, warm_start=warm_start, progress=progress, delta_p=delta_p)
+    t0 = time.perf_counter()
+    certs = certify_curves(mission, sol.curves, tol=tol)
+    stats = {**sol.stats.to_dict(), "method": "general", "delta_p": float(delta_p),
+             "dynamics_bound": sol.bound, "dynamics_residual_nodes": sol.residual_nodes,
+             "dynamics_residual_max": sol.residual_max}
+    return Plan(mission=mission, curves=sol.curves, t_final=sol.t_final, certificates=certs,
+                solver=stats, certify_time_s=time.perf_counter() - t0)
