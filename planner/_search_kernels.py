@@ -37,6 +37,9 @@ BOUND_HULL = 0
 BOUND_RATIO = 1
 BOUND_POLYTOPE = 2
 
+#: GJK iteration cap inside the polytope bound (`gjk.gjk_distance`'s default).
+GJK_MAX_ITER = 200
+
 THR_PLAIN = 0
 THR_FIXED = 1
 THR_NORM = 2
@@ -95,7 +98,7 @@ def _box_lower(bound, box, thr, V, abs_tol):
         gap_sq += g * g
     lb = sqrt(gap_sq)
     if lb < thr:
-        lb = max(lb, gjk(_padded(box), V, abs_tol, 200)[3])
+        lb = max(lb, gjk(_padded(box), V, abs_tol, np.int64(GJK_MAX_ITER))[3])
     return lb
 
 
@@ -109,7 +112,7 @@ def _value(bound, x, V, abs_tol):
         return x[0] / x[1] if x[1] > 0.0 else inf
     point = np.zeros((1, 3))
     point[0, : x.size] = x
-    return gjk(point, V, abs_tol, 200)[2]
+    return gjk(point, V, abs_tol, np.int64(GJK_MAX_ITER))[2]
 
 
 @njit(cache=True)
@@ -174,7 +177,9 @@ def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed,
         c_best = -1
         v_best = best
         for b in range(lo.size):
-            v = _value(bound, boxes[b, :, 0], V, abs_tol)  # exact: the child's left end
+            for r in range(m):
+                x[r] = boxes[b, r, 0]
+            v = _value(bound, x, V, abs_tol)  # exact: the child's left end
             if v < v_best:
                 v_best, c_best = v, b
         if c_best >= 0:
@@ -241,8 +246,9 @@ def norm_search(cpts, center, tol, radius, weights, split_t, basis_seed, tau_see
             coef[0, i + j] += g * weights[i, j]
     rounding = 4.0 * n1 * EPS * diag
     par = np.array([tol, radius, rounding])
-    _, tau, lower_sq, _ = _search_one(coef, BOUND_HULL, THR_NORM, par, -inf, split_t,
-                                      basis_seed, tau_seed, np.empty((0, 3)))
+    # np.int64(...): plain (non-literal) ints, so `_search_one` compiles once for all callers
+    _, tau, lower_sq, _ = _search_one(coef, np.int64(BOUND_HULL), np.int64(THR_NORM), par, -inf,
+                                      split_t, basis_seed, tau_seed, np.empty((0, 3)))
     work = cpts.copy()
     for level in range(n1 - 1, 0, -1):
         for c in range(level):

@@ -68,7 +68,8 @@ def _as_points(points, name: str) -> np.ndarray:
     return arr
 
 
-def gjk_distance(points_a, points_b, *, tol: float = 1e-12, max_iter: int = 200) -> GJKResult:
+def gjk_distance(points_a, points_b, *, tol: float = 1e-12,
+                 max_iter: int = kernels.GJK_MAX_ITER) -> GJKResult:
     """Distance between conv(points_a) (m, d) and conv(points_b) (n, d), d in {2, 3}.
 
     Gilbert-Johnson-Keerthi on the Minkowski difference A - B with the support map
