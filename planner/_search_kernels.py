@@ -14,6 +14,11 @@ precomputed K-way split matrix; Property 1, end coefficients are exact samples):
   points' bounding box and the polytope's, raised to the GJK distance between their
   hulls where the gap alone does not discard the box (values: GJK point distance).
 
+Kernels: `scalar_search` (p problems, any of those bounds), `norm_search` /
+`norm_search_batch` (min |c(tau) - center|: Gram matrix -> squared-norm coefficients,
+Property 5, search and the attained point in one call), `spatial_search` (two
+independent times, separating-axis bounds) and `gjk` (hull distance, `planner.gjk`).
+
 Threshold rules (a box whose lower bound is >= threshold(best) is discarded):
 THR_PLAIN best - tol; THR_FIXED a constant; THR_NORM the squared-norm rule of
 `extrema.norm_threshold`; THR_MAX_NORM the rule of `extrema.max_norm`.
@@ -263,7 +268,7 @@ def norm_search(cpts, center, tol, radius, weights, split_t, basis_seed, tau_see
 
 @njit(cache=True)
 def _unit_into(out, v):
-    """out <- v / |v| (v unchanged when |v| = 0)."""
+    """out <- v / |v| (out <- v when |v| = 0)."""
     s = 0.0
     for x in range(v.size):
         s += v[x] * v[x]
