@@ -43,7 +43,7 @@ from planner import blocknlp
 from planner import constraints as cons
 from planner.bernstein import Bernstein
 from planner.bernstein_ops import basis_matrix
-from planner.certify import DEFAULT_TOL, certify_curves
+from planner.certify import DEFAULT_TOL, Certificate, certify_curves
 from planner.constraints import sparse_dm
 from planner.flat import (
     WARM_MU_INIT,
@@ -59,8 +59,9 @@ from planner.flat import (
 from planner.mission import Mission
 from planner.plan import Plan
 
-#: Default delta_P of the node residual bound N^(-delta_P) (Problem 9); the mission schema
-#: has no field for it yet (proposed: `solver.delta_p`).
+#: Default delta_P of the node residual bound N^(-delta_P) (Problem 9): 1/2 matches the
+#: N^(-1/2) rate at which Bernstein approximations (A.7) of Lipschitz functions converge.
+#: The mission schema has no field for it yet (proposed: `solver.delta_p`).
 DEFAULT_DELTA_P = 0.5
 #: Dense samples per polynomial degree used to report the between-node residual.
 RESIDUAL_SAMPLES_PER_DEGREE = 64
@@ -71,7 +72,8 @@ class GeneralSolution:
     """Problem 9 result. curves: position polynomials (ENU m, (d, N+1)) over [0, t_k];
     states: full state polynomials (SI, (n_x, N+1)); inputs: input polynomials (SI,
     (n_u, N+1)); t_final (s); residual_nodes / residual_max: max over vehicles of
-    ||x_N' - f(x_N, u_N)|| at the nodes / on a dense grid (SI); bound = N^(-delta_P)."""
+    ||x_N' - f(x_N, u_N)|| at the nodes / on a dense grid (SI); bound = N^(-delta_P);
+    node_residuals: per vehicle (max node residual, node time (s))."""
 
     curves: tuple[Bernstein, ...]
     states: tuple[Bernstein, ...]
@@ -81,6 +83,7 @@ class GeneralSolution:
     residual_nodes: float
     residual_max: float
     bound: float
+    node_residuals: tuple[tuple[float, float], ...]
 
 
 @dataclass(frozen=True)
@@ -95,8 +98,8 @@ class _Model:
 
 
 def rhs(model: str, x, u):
-    """f(x, u) of the model (4.13 for the unicycle), column-wise on (n_x, k) / (n_u, k)
-    CasADi or numpy arrays; the same form holds in SI and in scaled units."""
+    """f(x, u) of the model (4.13 for the unicycle), column-wise on x (n_x, k), u (n_u, k)
+    CasADi SX/DM matrices; the same form holds in SI and in the scaled units."""
     if model == "unicycle":
         return ca.vertcat(u[0, :] * ca.cos(x[2, :]), u[0, :] * ca.sin(x[2, :]), u[1, :])
     n_u = u.shape[0]
@@ -276,9 +279,17 @@ class GeneralProblem:
     def _guess_w(self, k: int, cpts: np.ndarray, t_guess: float) -> np.ndarray:
         """Scaled variables of vehicle k from a position guess (d, N+1, ENU m) flown over
         [0, t_guess]: derivatives (P6, elevated P4) for the integrators; for the unicycle
-        psi = heading and V = speed of the guess at the nodes (A.7), omega = psi'."""
+        psi = heading and V = speed of the guess at the nodes (A.7), omega = psi'. Given
+        boundary velocities v first set P_1 = P_0 + v t / N, P_{N-1} = P_N - v t / N (P6)
+        so that the derived states meet the pinned boundary conditions."""
         m, N = self.mission, self.N
-        p = Bernstein(np.asarray(cpts, dtype=float), 0.0, t_guess)
+        v = m.vehicles[k]
+        cp = np.array(cpts, dtype=float)
+        if v.start_velocity is not None and N >= 2:
+            cp[:, 1] = cp[:, 0] + np.asarray(v.start_velocity) * t_guess / N
+        if v.goal_velocity is not None and N >= 2:
+            cp[:, N - 1] = cp[:, N] - np.asarray(v.goal_velocity) * t_guess / N
+        p = Bernstein(cp, 0.0, t_guess)
         if m.dynamics.model == "unicycle":
             tn = np.linspace(0.0, t_guess, N + 1)
             vel = p.diff()(tn)
@@ -355,7 +366,7 @@ class GeneralProblem:
         L, c0, Ts, N = self.flat.L, self.flat.c0, self.flat.Ts, self.N
         T = xs[built["t_idx"]]
         curves, states, inputs = [], [], []
-        node_res = dense_res = 0.0
+        dense_res, per_vehicle = 0.0, []
         for k, c in enumerate(built["consts"]):
             z, xe, u = self._split(ca.DM(xs[k * self.nw:(k + 1) * self.nw]))
             P, Tk = self.flat._cpts(self.sig, z, ca.DM(T), ca.DM(c))
@@ -370,10 +381,13 @@ class GeneralProblem:
             model = self.mission.dynamics.model
             nodes = np.linspace(0.0, tk, N + 1)
             dense = np.linspace(0.0, tk, RESIDUAL_SAMPLES_PER_DEGREE * N + 1)
-            node_res = max(node_res, float(dynamics_residual(model, state, inp, nodes).max()))
+            at_nodes = dynamics_residual(model, state, inp, nodes)
+            j = int(np.argmax(at_nodes))
+            per_vehicle.append((float(at_nodes[j]), float(nodes[j])))
             dense_res = max(dense_res, float(dynamics_residual(model, state, inp, dense).max()))
         return GeneralSolution(tuple(curves), tuple(states), tuple(inputs), float(T * Ts),
-                               stats, node_res, dense_res, self.bound)
+                               stats, max(r for r, _ in per_vehicle), dense_res, self.bound,
+                               tuple(per_vehicle))
 
 
 def solve_general(mission: Mission, *, warm_start: Plan | None = None,
@@ -399,12 +413,16 @@ def plan_mission_general(mission: Mission, *, warm_start: Plan | None = None,
                          progress: Progress | None = None, tol: float = DEFAULT_TOL,
                          delta_p: float = DEFAULT_DELTA_P) -> Plan:
     """Solve Problem 9 and certify the position polynomials (`certify_curves`, bracket
-    width `tol`) exactly like flat plans; check `plan.certified`. The solver stats add
-    method "general", delta_p, the node bound N^(-delta_P) and the max dynamics residual
-    at the nodes and between them (dense grid), SI units."""
+    width `tol`) exactly like flat plans, plus one "dynamics" certificate per vehicle: the
+    node residual max_j ||x_N'(t_j) - f|| (evaluated exactly at the N+1 nodes) against
+    N^(-delta_P), so a solve that missed the dynamics does not pass as certified; check
+    `plan.certified`. The solver stats add method "general", delta_p, the node bound and
+    the max dynamics residual at the nodes and between them (dense grid), SI units."""
     sol = solve_general(mission, warm_start=warm_start, progress=progress, delta_p=delta_p)
     t0 = time.perf_counter()
-    certs = certify_curves(mission, sol.curves, tol=tol)
+    certs = certify_curves(mission, sol.curves, tol=tol) + tuple(
+        Certificate("dynamics", f"vehicle {v.id}", "max", r, r, sol.bound, (t,), (v.id,))
+        for v, (r, t) in zip(mission.vehicles, sol.node_residuals, strict=True))
     stats = {**sol.stats.to_dict(), "method": "general", "delta_p": float(delta_p),
              "dynamics_bound": sol.bound, "dynamics_residual_nodes": sol.residual_nodes,
              "dynamics_residual_max": sol.residual_max}

@@ -92,7 +92,7 @@ def test_five_unicycles_plan_and_certify(five):
     plan = plan_mission_general(five)
     assert_certified(plan)
     kinds = {c.kind for c in plan.certificates}
-    assert {"turn_rate", "speed_min", "speed_max", "obstacle", "temporal"} <= kinds
+    assert {"turn_rate", "speed_min", "speed_max", "obstacle", "temporal", "dynamics"} <= kinds
     assert min(c.lower for c in plan.certificates if c.kind == "temporal") >= 50.0
     stats = plan.solver
     assert stats["dynamics_residual_nodes"] <= stats["dynamics_bound"] * (1 + 1e-6)
@@ -172,3 +172,37 @@ def test_bad_model_and_boundary_speed_name_the_field(ch4, five, ch4_general):
         plan_mission_general(mission_from_dict(data))
     with pytest.raises(ValueError, match="warm_start"):
         plan_mission_general(five, warm_start=ch4_general)
+
+
+def test_fixed_time_minimum_energy_double_integrator():
+    """Fixed t_f, energy cost (int ||a||^2 dt): rest to rest over 100 m in 20 s. The
+    minimum-energy profile is the cubic with peak |a| = 6 D / t_f^2 = 1.5 m/s^2 < a_max."""
+    m = mission_from_dict({
+        "name": "energy", "dynamics": {"model": "integrator", "dim": 2, "order": 2},
+        "limits": {"a_max": 2.0}, "order": 5, "timing": {"kind": "fixed", "t_final": 20.0},
+        "cost": {"time": 0.0, "energy": 1.0},
+        "vehicles": [{"id": 1, "start": [0.0, 0.0], "goal": [100.0, 0.0],
+                      "start_velocity": [0.0, 0.0], "goal_velocity": [0.0, 0.0]}]})
+    plan = plan_mission_general(m)
+    assert_certified(plan)
+    assert plan.solver["success"]
+    assert plan.t_final == pytest.approx(20.0)
+    t = np.linspace(0.0, 20.0, 41)
+    s = plan.sample(1, t)
+    cubic = 100.0 * (3 * (t / 20.0) ** 2 - 2 * (t / 20.0) ** 3)
+    # dynamics only within N^(-1/2) at the nodes: the path matches the cubic to a few m
+    assert np.abs(s.p_enu[0] - cubic).max() <= 5.0
+    assert np.abs(s.p_enu[1]).max() <= 1.0
+
+
+def test_missed_dynamics_is_not_certified(five):
+    """A solve stopped after 2 iterations leaves the unicycle node residual above
+    N^(-delta_P) (the guess's heading is sampled, not integrated): the "dynamics"
+    certificates say so and the plan is not certified."""
+    data = five.to_dict()
+    stopped = mission_from_dict({**data, "solver": {**data["solver"], "max_iter": 2}})
+    plan = plan_mission_general(stopped, delta_p=3.0)
+    assert not plan.solver["success"]
+    dyn = [c for c in plan.certificates if c.kind == "dynamics"]
+    assert len(dyn) == 5 and dyn[0].bound == pytest.approx(5.0**-3.0)
+    assert not all(c.ok for c in dyn) and not plan.certified
