@@ -18,19 +18,24 @@ in SI units of x' (m/s for positions, rad/s for heading, m/s^2 for velocity). Mo
 Boundary conditions sit on end coefficients (P1): positions (start/goal); a boundary
 velocity pins the input (single integrator), the velocity state (double integrator) or the
 heading psi and speed V (unicycle). The position part of x_N gets exactly the flat
-planner's whole-curve constraints (its per-vehicle and temporal pair blocks are reused:
+planner's whole-curve constraints (its per-vehicle and pair blocks are reused:
 speed / acceleration / turn rate / obstacles / temporal separation by coefficient products,
-P5, P6, refined by P3/P4) so that the position polynomials certify with
-`planner.certify.certify_curves` like flat plans. Input norm bounds of the integrators are
+P5, P6, refined by P3/P4; spatial separation by separating hyperplanes per sub-square)
+so that the position polynomials certify with `planner.certify.certify_curves` like flat
+plans. Separation items are pruned and re-added by solve-certify rounds as in
+`planner.flat.plan_mission`. Input norm bounds of the integrators are
 whole-curve constraints on the (refined) coefficients of ||u_N||^2.
 
 "Dynamics at nodes only" has a price: between nodes x_N' differs from f(x_N, u_N). The max
 of that residual on a dense grid is reported in the solver stats
-(`dynamics_residual_max`, next to `dynamics_residual_nodes` and the bound).
+(`dynamics_residual_max`, next to `dynamics_residual_nodes` and the bound). The position
+polynomials may also use the slack N^(-delta_P): with pinned boundary velocities a general
+plan can end slightly earlier than the flat one, which pins P_1, P_{N-1} exactly.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -49,10 +54,14 @@ from planner.flat import (
     WARM_MU_INIT,
     FlatProblem,
     Progress,
+    Selection,
     SolverStats,
+    _failed_blocks,
     _IterationCallback,
+    _merge,
     _warm_guess,
     guess_time,
+    select_pairs,
     straight_line_guess,
     time_lower_bound,
 )
@@ -126,9 +135,6 @@ class GeneralProblem:
         if dyn.model not in ("integrator", "unicycle"):
             raise ValueError(f"mission: dynamics.model: {dyn.model!r} is not supported by the "
                              "general planner (integrator, unicycle); use the flat planner")
-        if mission.separation.kind == "spatial":
-            raise ValueError("mission: separation.kind: spatial separation is not supported "
-                             "by the general planner (temporal, none)")
         for k, v in enumerate(mission.vehicles):
             for key in ("start_acceleration", "goal_acceleration"):
                 if getattr(v, key, None) is not None:
@@ -246,13 +252,18 @@ class GeneralProblem:
                 g.append(sq - (bottom / scale) ** 2)
         return ca.Function("dynamics_block", [uu, c], [ca.vertcat(*g), 0])
 
-    def build(self) -> dict:
-        """Block NLP: x = [w_0 .. w_{n-1}, T], w_k = [z_k (free position columns), X_extra,
-        U (column-major)]; blocks: flat vehicle constraints on [z_k; T], dynamics on
-        [w_k; T], temporal separation on [z_a; z_b; T] for every pair."""
-        m = self.mission
+    def build(self, selection: Selection) -> dict:
+        """Block NLP: x = [w_0 .. w_{n-1}, h (one (n, c) per spatial sub-square), T], w_k =
+        [z_k (free position columns), X_extra, U (column-major)]; blocks: the flat vehicle
+        constraints on [z_k; T], the dynamics on [w_k; T], and the flat separation blocks
+        of the pairs / sub-squares in `selection` (temporal: [z_a; z_b; T], spatial:
+        [z_a; z_b; h; T] with the sub-square matrices as constants)."""
+        m, d = self.mission, self.d
         n = len(m.vehicles)
-        nx = n * self.nw + 1
+        pairs = sorted(selection)
+        items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
+        h_off = n * self.nw
+        nx = h_off + len(items) * (d + 1) + 1
         t_idx = nx - 1
         consts = [self.flat._constants(k) for k in range(n)]
         w_idx = [k * self.nw + np.arange(self.nw) for k in range(n)]
@@ -263,16 +274,23 @@ class GeneralProblem:
             blocknlp.Block(self._dynamics_block_fn(),
                            np.stack([np.r_[w, t_idx] for w in w_idx]), np.stack(consts)),
         ]
-        pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
         if m.separation.kind == "temporal" and pairs:
             blocks.append(blocknlp.Block(
                 self.flat._pair_block_fn(self.sig, self.sig, False),
                 np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b in pairs]),
                 np.stack([np.r_[consts[a], consts[b]] for a, b in pairs])))
+        if items:
+            S = cons.piece_matrices(self.N, m.solver.spatial_pieces)
+            blocks.append(blocknlp.Block(
+                self.flat._pair_block_fn(self.sig, self.sig, True),
+                np.stack([np.r_[z_idx[a], z_idx[b], h_off + i * (d + 1) + np.arange(d + 1),
+                                t_idx] for i, (a, b, _, _) in enumerate(items)]),
+                np.stack([np.r_[consts[a], consts[b], S[p].ravel(order="F"),
+                                S[q].ravel(order="F")] for a, b, p, q in items])))
         cost = np.zeros(nx)
         cost[t_idx] = 0.0 if self.flat.fixed_T else m.cost.time
         nlp = blocknlp.build(nx, blocks, cost)
-        nlp.update(consts=consts, t_idx=t_idx, n_pairs=len(pairs) if blocks[2:] else 0)
+        nlp.update(consts=consts, t_idx=t_idx, items=items, h_off=h_off)
         return nlp
 
     # -- initial guess -----------------------------------------------------------------
@@ -308,13 +326,14 @@ class GeneralProblem:
         return np.r_[z, self._flatten(extra_u / scale)]
 
     # -- solving -----------------------------------------------------------------------
-    def solve(self, guess: Sequence[np.ndarray], t_guess: float,
+    def solve(self, selection: Selection, guess: Sequence[np.ndarray], t_guess: float,
               progress: Progress | None = None, warm: bool = False) -> GeneralSolution:
-        """Solve with IPOPT from per-vehicle position guesses (d, N+1, ENU m) flown over
-        [0, t_guess] (s); `warm`: the guess is a previous solution."""
+        """Solve with IPOPT the separation items of `selection` (`planner.flat.Selection`)
+        from per-vehicle position guesses (d, N+1, ENU m) flown over [0, t_guess] (s);
+        `warm`: the guess is a previous solution."""
         m, Ts = self.mission, self.flat.Ts
         t_build = time.perf_counter()
-        built = self.build()
+        built = self.build(selection)
         nx, ng = built["x"].shape[0], built["g"].shape[0]
         t_idx = built["t_idx"]
         lbg, ubg = np.full(ng, 10.0 * m.solver.constr_tol), np.full(ng, np.inf)
@@ -326,6 +345,8 @@ class GeneralProblem:
             sl = slice(k * self.nw + self.nz, (k + 1) * self.nw)
             lbx[sl], ubx[sl] = self._flatten(lo / scale), self._flatten(hi / scale)
             x0[k * self.nw:(k + 1) * self.nw] = self._guess_w(k, guess[k], t_guess)
+        if built["items"]:
+            x0[built["h_off"]:t_idx] = self.flat._hyperplane_guess(built["items"], guess)
         if self.flat.fixed_T:
             lbx[t_idx] = ubx[t_idx] = x0[t_idx] = 1.0
         else:
@@ -358,7 +379,7 @@ class GeneralProblem:
             status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
             iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
             build_time_s=build_time, n_variables=nx, n_constraints=ng,
-            objective=float(sol["f"]), n_pairs=built["n_pairs"])
+            objective=float(sol["f"]), n_pairs=len(selection))
         del callback
         return self._solution(built, xs, stats)
 
@@ -390,23 +411,57 @@ class GeneralProblem:
                                tuple(per_vehicle))
 
 
-def solve_general(mission: Mission, *, warm_start: Plan | None = None,
-                  progress: Progress | None = None,
-                  delta_p: float = DEFAULT_DELTA_P) -> GeneralSolution:
-    """Solve Problem 9 for `mission` (uncertified; see `plan_mission_general`).
-    `warm_start`: a previous plan whose position curves (degree <= order, elevated P4)
-    seed the positions; states and inputs are derived from them."""
+def _solve_rounds(mission: Mission, warm_start: Plan | None, progress: Progress | None,
+                  delta_p: float, tol: float):
+    """Solve-certify rounds as `planner.flat.plan_mission`: separation items start with
+    those that can matter near the guess (`select_pairs`); pruned ones found violated by
+    certification on all pairs are added and the problem re-solved warm-started, for at
+    most `solver.max_rounds` rounds. Returns (solution, certificates, certify time s)."""
     problem = GeneralProblem(mission, delta_p)
     if warm_start is not None:
         guess = _warm_guess(mission, warm_start.curves)
-        t_guess = (warm_start.t_final if mission.timing.kind != "fixed"
-                   else float(mission.timing.t_final))
+        t_guess = warm_start.t_final
     else:
         guess = straight_line_guess(mission)
         t_guess = guess_time(mission, guess)
-        if t_guess is None:
-            t_guess = float(mission.timing.t_final)
-    return problem.solve(guess, t_guess, progress, warm=warm_start is not None)
+    if mission.timing.kind == "fixed":
+        t_guess = float(mission.timing.t_final)
+    selection = select_pairs(mission, guess)
+    if warm_start is None and mission.separation.kind == "temporal":
+        selection = _merge(selection, select_pairs(mission, straight_line_guess(mission, False)))
+    build = solve = cert = 0.0
+    iterations = rounds = 0
+    while True:
+        rounds += 1
+        sol = problem.solve(selection, guess, t_guess, progress,
+                            warm=warm_start is not None or rounds > 1)
+        build += sol.stats.build_time_s
+        solve += sol.stats.solve_time_s
+        iterations += sol.stats.iterations
+        t0 = time.perf_counter()
+        certs = certify_curves(mission, sol.curves, tol=tol)
+        cert += time.perf_counter() - t0
+        failed = [c for c in certs if not c.ok and c.kind in ("temporal", "spatial")]
+        if not failed or rounds >= mission.solver.max_rounds:
+            break
+        grown = _merge(_merge(selection, select_pairs(mission, [c.cpts for c in sol.curves])),
+                       _failed_blocks(mission, sol.curves, failed))
+        if grown == selection:
+            break
+        selection, guess, t_guess = grown, [c.cpts for c in sol.curves], sol.t_final
+    stats = dataclasses.replace(sol.stats, build_time_s=build, solve_time_s=solve,
+                                iterations=iterations, rounds=rounds)
+    return dataclasses.replace(sol, stats=stats), certs, cert
+
+
+def solve_general(mission: Mission, *, warm_start: Plan | None = None,
+                  progress: Progress | None = None, delta_p: float = DEFAULT_DELTA_P,
+                  tol: float = DEFAULT_TOL) -> GeneralSolution:
+    """Solve Problem 9 for `mission` with its states and inputs (solve-certify rounds of
+    the separation items; see `plan_mission_general` for the certified Plan).
+    `warm_start`: a previous plan whose position curves (degree <= order, elevated P4)
+    seed the positions; states and inputs are derived from them."""
+    return _solve_rounds(mission, warm_start, progress, delta_p, tol)[0]
 
 
 def plan_mission_general(mission: Mission, *, warm_start: Plan | None = None,
@@ -418,13 +473,12 @@ def plan_mission_general(mission: Mission, *, warm_start: Plan | None = None,
     N^(-delta_P), so a solve that missed the dynamics does not pass as certified; check
     `plan.certified`. The solver stats add method "general", delta_p, the node bound and
     the max dynamics residual at the nodes and between them (dense grid), SI units."""
-    sol = solve_general(mission, warm_start=warm_start, progress=progress, delta_p=delta_p)
-    t0 = time.perf_counter()
-    certs = certify_curves(mission, sol.curves, tol=tol) + tuple(
+    sol, certs, cert_time = _solve_rounds(mission, warm_start, progress, delta_p, tol)
+    certs += tuple(
         Certificate("dynamics", f"vehicle {v.id}", "max", r, r, sol.bound, (t,), (v.id,))
         for v, (r, t) in zip(mission.vehicles, sol.node_residuals, strict=True))
     stats = {**sol.stats.to_dict(), "method": "general", "delta_p": float(delta_p),
              "dynamics_bound": sol.bound, "dynamics_residual_nodes": sol.residual_nodes,
              "dynamics_residual_max": sol.residual_max}
     return Plan(mission=mission, curves=sol.curves, t_final=sol.t_final, certificates=certs,
-                solver=stats, certify_time_s=time.perf_counter() - t0)
+                solver=stats, certify_time_s=cert_time)

@@ -101,6 +101,13 @@ def test_five_unicycles_plan_and_certify(five):
     json.dumps(plan.to_dict(), allow_nan=False)
 
 
+def test_five_unicycles_spatial_certified():
+    plan = plan_mission_general(load("five_unicycles_spatial"))
+    assert_certified(plan)
+    spatial = [c for c in plan.certificates if c.kind == "spatial"]
+    assert len(spatial) == 10 and min(c.lower for c in spatial) >= 50.0
+
+
 def test_five_unicycles_node_residual_inputs_and_boundaries(five, five_solution):
     sol = five_solution
     N = five.order
@@ -152,7 +159,6 @@ def test_progress_reports_iterations(ch4):
 
 
 @pytest.mark.parametrize(("mission", "kwargs", "field"), [
-    ("five_unicycles_spatial", {}, "separation.kind"),
     ("ch4_single_integrator", {"delta_p": 0.0}, "delta_p"),
     ("ch4_single_integrator", {"delta_p": math.nan}, "delta_p"),
 ])
