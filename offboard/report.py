@@ -34,6 +34,8 @@ from coordination.topology import QosEstimator
 
 #: A vehicle counts as converged once |ξ_i − ξ_j| and |γ̇_i − 1| are all below this.
 CONVERGED_TOL = 0.1
+#: Window T (s) of the QoS estimate μ̂ (thesis chapter 6 uses T = 1 s).
+QOS_WINDOW_S = 1.0
 #: Phases in which the vehicle flies the mission (separation and paths are taken there).
 FLYING = ("transit", "track", "hold")
 
@@ -177,7 +179,7 @@ def build_timeline(series: list[VehicleSeries], rate_hz: float) -> Timeline:
             dst[:, i] = _interp(t, tg, s.gamma[key])
     # μ̂ from the neighbour sets: i hears j at t if j is in i's latest record (zero-order hold).
     ids = [s.vehicle_id for s in series]
-    qos = QosEstimator(n, 1.0) if n > 1 else None
+    qos = QosEstimator(n, QOS_WINDOW_S) if n > 1 else None
     mu = np.full(K, np.nan)
     for k in range(K):
         if qos is None:
@@ -246,9 +248,13 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
     ok = (spread < CONVERGED_TOL) & (rate < CONVERGED_TOL) & (tl.t >= t_change)
     t_conv = float(tl.t[np.argmax(ok)]) if ok.any() else math.nan
     starts = [s.phase_time("track") for s in series]
-    t_ref = min((t for t in starts if not math.isnan(t)), default=float(tl.t[0]))
+    started = [t for t in starts if not math.isnan(t)]
+    t_ref = min(started, default=float(tl.t[0]))
+    # μ̂ is a sliding-window mean: it speaks for the fleet one window after the last
+    # vehicle began tracking (a late starter is a fault the γ law handles, not a lost link).
+    t_all = max(started, default=float(tl.t[0]))
     coordinating = np.sum(~np.isnan(tl.gamma), axis=1) >= 2
-    mu_window = coordinating & (tl.t >= t_ref + 1.0) & ~np.isnan(tl.mu_hat)
+    mu_window = coordinating & (tl.t >= t_all + QOS_WINDOW_S) & ~np.isnan(tl.mu_hat)
     after = tl.t >= t_conv if ok.any() else np.zeros(tl.t.size, bool)
     max_coord = float(np.nanmax(spread[after])) if np.any(after & ~np.isnan(spread)) else None
     sep = _pairwise_min(tl.p_enu)
