@@ -126,7 +126,7 @@ def dynamics_residual(model: str, state: Bernstein, inp: Bernstein, t) -> np.nda
 
 class GeneralProblem:
     """Problem 9 for one mission. Reuses `FlatProblem` for validation, scaling (c0, L, Ts)
-    and its per-vehicle / temporal-pair whole-curve constraint blocks on the positions."""
+    and its per-vehicle / pair whole-curve constraint blocks on the positions."""
 
     def __init__(self, mission: Mission, delta_p: float = DEFAULT_DELTA_P):
         if not (isinstance(delta_p, int | float) and math.isfinite(delta_p) and delta_p > 0):
@@ -160,8 +160,10 @@ class GeneralProblem:
 
     # -- boundary conditions and bounds (SI) -------------------------------------------
     def _check_boundary_speeds(self) -> None:
-        lim = self.mission.limits
-        if self.mission.dynamics.model != "unicycle":
+        """Boundary velocities pinned on a speed input (unicycle V, single-integrator u)
+        must respect the speed limits, or the input bounds are infeasible."""
+        lim, dyn = self.mission.limits, self.mission.dynamics
+        if dyn.model == "integrator" and dyn.order == 2:
             return
         for k, v in enumerate(self.mission.vehicles):
             for key in ("start_velocity", "goal_velocity"):

@@ -176,6 +176,10 @@ def test_bad_model_and_boundary_speed_name_the_field(ch4, five, ch4_general):
     data["vehicles"][2]["start_velocity"] = [40.0, 0.0]
     with pytest.raises(ValueError, match=r"vehicles\[2\]\.start_velocity"):
         plan_mission_general(mission_from_dict(data))
+    ch4_data = ch4.to_dict()
+    ch4_data["vehicles"][0]["goal_velocity"] = [10.0, 0.0]  # below v_min = 15 m/s
+    with pytest.raises(ValueError, match=r"vehicles\[0\]\.goal_velocity"):
+        plan_mission_general(mission_from_dict(ch4_data))
     with pytest.raises(ValueError, match="warm_start"):
         plan_mission_general(five, warm_start=ch4_general)
 
