@@ -210,6 +210,10 @@ class GeneralProblem:
         return lo, hi
 
     # -- blocks ------------------------------------------------------------------------
+    def _extra_u_scale(self) -> np.ndarray:
+        """(n_extra + n_u, 1) SI value of one scaled unit of each extra-state / input row."""
+        return np.r_[self.model.x_scale[self.d:], self.model.u_scale][:, None]
+
     def _flatten(self, a: np.ndarray) -> np.ndarray:
         """(n_extra + n_u, N+1) extra-state and input rows -> their slice of w (`_split`)."""
         ne = self.model.n_extra
@@ -322,10 +326,9 @@ class GeneralProblem:
             extra_u = np.vstack([p.diff().elevate(1).cpts, p.diff(2).elevate(2).cpts])
         lo, hi = self._bounds(k)
         extra_u = np.clip(extra_u, lo, hi)
-        scale = np.r_[self.model.x_scale[self.d:], self.model.u_scale][:, None]
         rows, _ = self.flat._free_shape(self.sig)
         z = ((p.cpts - self.flat.c0[:, None]) / self.flat.L)[:rows, 1:N].ravel(order="F")
-        return np.r_[z, self._flatten(extra_u / scale)]
+        return np.r_[z, self._flatten(extra_u / self._extra_u_scale())]
 
     # -- solving -----------------------------------------------------------------------
     def solve(self, selection: Selection, guess: Sequence[np.ndarray], t_guess: float,
@@ -340,13 +343,14 @@ class GeneralProblem:
         t_idx = built["t_idx"]
         lbg, ubg = np.full(ng, 10.0 * m.solver.constr_tol), np.full(ng, np.inf)
         lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
-        scale = np.r_[self.model.x_scale[self.d:], self.model.u_scale][:, None]
+        scale = self._extra_u_scale()
         x0 = np.zeros(nx)
         for k in range(len(m.vehicles)):
             lo, hi = self._bounds(k)
             sl = slice(k * self.nw + self.nz, (k + 1) * self.nw)
             lbx[sl], ubx[sl] = self._flatten(lo / scale), self._flatten(hi / scale)
-            x0[k * self.nw:(k + 1) * self.nw] = self._guess_w(k, guess[k], t_guess)
+            x0[k * self.nw:(k + 1) * self.nw] = self._guess_w(
+                k, guess[k], t_guess + self.flat.offsets[k])
         if built["items"]:
             x0[built["h_off"]:t_idx] = self.flat._hyperplane_guess(built["items"], guess)
         if self.flat.fixed_T:

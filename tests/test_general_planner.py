@@ -216,3 +216,24 @@ def test_missed_dynamics_is_not_certified(five):
     dyn = [c for c in plan.certificates if c.kind == "dynamics"]
     assert len(dyn) == 5 and dyn[0].bound == pytest.approx(5.0**-3.0)
     assert not all(c.ok for c in dyn) and not plan.certified
+
+
+def test_fixed_altitude_and_schedule():
+    """3-D single integrator with fixed altitude keeps z (and the z input) at rest; with a
+    schedule vehicle 2 arrives 2 s after vehicle 1, both at the speed bound (20 m, 5 m/s)."""
+    m = mission_from_dict({
+        "name": "alt", "dynamics": {"model": "integrator", "dim": 3, "order": 1,
+                                    "fixed_altitude": True},
+        "limits": {"v_max": 5.0}, "order": 4, "separation": {"kind": "spatial", "distance": 1.0},
+        "timing": {"kind": "schedule", "offsets": [0.0, 2.0]},
+        "vehicles": [{"id": 1, "start": [0.0, 0.0, 3.0], "goal": [20.0, 0.0, 3.0]},
+                     {"id": 2, "start": [20.0, 5.0, 3.0], "goal": [0.0, 5.0, 3.0]}]})
+    sol = solve_general(m)
+    assert sol.stats.success
+    for x, u in zip(sol.states, sol.inputs, strict=True):
+        np.testing.assert_allclose(x.cpts[2], 3.0, atol=1e-12)
+        np.testing.assert_allclose(u.cpts[2], 0.0, atol=1e-12)
+    assert sol.t_final == pytest.approx(20.0 / 5.0, rel=1e-4)
+    assert sol.curves[1].tf - sol.curves[0].tf == pytest.approx(2.0)
+    plan = plan_mission_general(m, warm_start=plan_mission(m))
+    assert_certified(plan)
