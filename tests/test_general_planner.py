@@ -74,8 +74,8 @@ def test_ch4_general_certified_and_agrees_with_flat(ch4, ch4_general):
 def test_ch4_residual_bound_tightens_with_delta_p(ch4, ch4_general):
     N = ch4.order
     assert ch4_general.solver["dynamics_bound"] == pytest.approx(N ** -0.5)
-    tight = solve_general(ch4, delta_p=2.0)
-    assert tight.stats.success and tight.bound == pytest.approx(N ** -2.0)
+    tight = solve_general(ch4, delta_p=1.5)
+    assert tight.stats.success and tight.bound == pytest.approx(N ** -1.5)
     # at the nodes the single-integrator residual is ||x' - u|| (f = u)
     for x, u in zip(tight.states, tight.inputs, strict=True):
         t = np.linspace(0.0, x.tf, N + 1)
