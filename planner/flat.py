@@ -38,11 +38,24 @@ from planner.plan import Plan
 
 #: progress(iteration, objective, constraint violation) called at every IPOPT iteration.
 Progress = Callable[[int, float, float], None]
-#: Separation constraints to impose: vehicle index pair (a < b) -> spatial sub-squares
-#: (p, q) of the `spatial_pieces` x `spatial_pieces` grid (empty for temporal separation).
 #: IPOPT's initial barrier parameter when warm-starting from a previous solution.
 WARM_MU_INIT = 1e-5
+#: Separation constraints to impose: vehicle index pair (a < b) -> spatial sub-squares
+#: (p, q) of the `spatial_pieces` x `spatial_pieces` grid (empty for temporal separation).
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
+#: Per-vehicle constant vectors hold 6 d-vectors (start, goal, 2 velocities, 2 accelerations).
+_N_CONST = 6
+
+
+def end_accelerations(mission: Mission, k: int) -> tuple[np.ndarray | None, np.ndarray | None]:
+    """Vehicle k's pinned (start, goal) accelerations (ENU m/s^2, (d,)) or None (free).
+
+    A multirotor without given ones starts and ends at hover: zero acceleration, since
+    at rest it cannot accelerate horizontally before tilting (eq. 2.3 flat output)."""
+    v = mission.vehicles[k]
+    hover = np.zeros(mission.dim) if mission.dynamics.model == "multirotor" else None
+    return tuple(hover if a is None else np.asarray(a, dtype=float)
+                 for a in (v.start_acceleration, v.goal_acceleration))
 
 
 @dataclass(frozen=True)
@@ -156,11 +169,12 @@ def guess_time(mission: Mission, guess: Sequence[np.ndarray]) -> float | None:
 
 
 def straight_line_guess(mission: Mission, bend: bool = True) -> list[np.ndarray]:
-    """Per vehicle (d, N+1) coefficients: A.7 approximation of the cubic Hermite motion
-    along the straight start-goal line that matches the boundary velocities (over the
-    t_f guess; a missing velocity means constant speed), bent to the right of travel by
-    about n E / pi (a roundabout of n vehicles E apart, with room), at most a quarter of
-    the length, so symmetric crossings do not start in a saddle."""
+    """Per vehicle (d, N+1) coefficients: A.7 approximation of the Hermite motion along
+    the straight start-goal line that matches the boundary velocities (over the t_f guess;
+    a missing velocity means constant speed) — cubic, or quintic where end accelerations
+    are pinned (`end_accelerations`) — bent to the right of travel by about n E / pi (a
+    roundabout of n vehicles E apart, with room), at most a quarter of the length, so
+    symmetric crossings do not start in a saddle."""
     N, n = mission.order, len(mission.vehicles)
     E = mission.separation.distance if mission.separation.kind != "none" else 0.0
     T = _time_guess(mission)
@@ -172,15 +186,21 @@ def straight_line_guess(mission: Mission, bend: bool = True) -> list[np.ndarray]
         Tk = T + mission.arrival_offsets()[k]
         m0 = delta if v.start_velocity is None else np.asarray(v.start_velocity) * Tk
         m1 = delta if v.goal_velocity is None else np.asarray(v.goal_velocity) * Tk
+        a0, af = end_accelerations(mission, k)
+        if a0 is None and af is None:  # cubic Hermite as Bernstein coefficients (P6)
+            line = Bernstein(np.column_stack([s, s + m0 / 3, g - m1 / 3, g]))
+        else:  # quintic: also y''(0) = a0 Tk^2, y''(1) = af Tk^2 (P6); free ends: line's
+            a0 = np.zeros_like(s) if a0 is None else a0 * Tk**2
+            af = np.zeros_like(s) if af is None else af * Tk**2
+            line = Bernstein(np.column_stack([s, s + m0 / 5, s + 2 * m0 / 5 + a0 / 20,
+                                              g - 2 * m1 / 5 + af / 20, g - m1 / 5, g]))
         right = np.zeros_like(s)
         if length > 0.0 and np.hypot(delta[0], delta[1]) > 1e-9 * length:
             right[:2] = np.array([delta[1], -delta[0]]) / np.hypot(delta[0], delta[1])
         amp = min(max(E, n * E / math.pi), 0.25 * length) if bend else 0.0
 
-        def motion(t, s=s, g=g, m0=m0, m1=m1, right=right, amp=amp):
-            h = ((2 * t - 3) * t * t + 1, ((t - 2) * t + 1) * t, (3 - 2 * t) * t * t,
-                 (t - 1) * t * t)
-            return h[0] * s + h[1] * m0 + h[2] * g + h[3] * m1 + amp * math.sin(math.pi * t) * right
+        def motion(t, line=line, right=right, amp=amp):
+            return line(t) + amp * math.sin(math.pi * t) * right
 
         out.append(approximation_coefficients(motion, N, 0.0, 1.0))
     return out
@@ -209,6 +229,8 @@ class FlatProblem:
             raise ValueError("mission: timing.offsets: temporal separation with distinct "
                              "arrival offsets is not supported; use spatial separation")
         self._check_boundaries()
+        for k in range(len(mission.vehicles)):
+            self._free_columns(self._signature(k))
 
     # -- scaled data -------------------------------------------------------------------
     def _scale_point(self, p) -> np.ndarray:
@@ -237,40 +259,63 @@ class FlatProblem:
 
     # -- building ------------------------------------------------------------------------
     # -- building ------------------------------------------------------------------------
-    def _signature(self, k: int) -> tuple[bool, bool]:
+    def _signature(self, k: int) -> tuple[bool, bool, bool, bool]:
+        """Which end conditions vehicle k pins: (v_start, v_goal, a_start, a_goal)."""
         v = self.mission.vehicles[k]
-        return v.start_velocity is not None, v.goal_velocity is not None
+        a0, af = end_accelerations(self.mission, k)
+        return (v.start_velocity is not None, v.goal_velocity is not None,
+                a0 is not None, af is not None)
 
-    def _free_shape(self, sig: tuple[bool, bool]) -> tuple[int, int]:
-        """(rows, columns) of a vehicle's free control points for a BC signature."""
-        m, N = self.mission, self.mission.order
-        n_free = N - 1 - sum(sig)
-        if n_free < 0:
+    def _free_columns(self, sig) -> list[int]:
+        """Indices of the control points left free by the end conditions `sig` (P1, P6)."""
+        N = self.mission.order
+        head = [j for j, on in ((1, sig[0]), (2, sig[2])) if on]
+        tail = [j for j, on in ((N - 1, sig[1]), (N - 2, sig[3])) if on]
+        if max(head, default=0) >= min(tail, default=N):
             raise ValueError(f"mission: order: {N} too low for the boundary conditions")
-        return (2 if m.dynamics.fixed_altitude else m.dim), n_free
+        return [j for j in range(1, N) if j not in head + tail]
+
+    def _free_shape(self, sig) -> tuple[int, int]:
+        """(rows, columns) of a vehicle's free control points for a BC signature."""
+        m = self.mission
+        return (2 if m.dynamics.fixed_altitude else m.dim), len(self._free_columns(sig))
 
     def _constants(self, k: int) -> np.ndarray:
-        """Vehicle k's constants c = [start, goal, v_start, v_goal (scaled), offset / Ts]."""
+        """Vehicle k's constants c = [start, goal, v_start, v_goal, a_start, a_goal (scaled),
+        offset / Ts] (length `_N_CONST` d + 1)."""
         v, d = self.mission.vehicles[k], self.mission.dim
-        scale = self.Ts / self.L
-        vel = [np.zeros(d) if w is None else np.asarray(w) * scale
+        vel = [np.zeros(d) if w is None else np.asarray(w) * self.Ts / self.L
                for w in (v.start_velocity, v.goal_velocity)]
+        acc = [np.zeros(d) if w is None else np.asarray(w) * self.Ts**2 / self.L
+               for w in end_accelerations(self.mission, k)]
         return np.concatenate([self._scale_point(v.start), self._scale_point(v.goal), *vel,
-                               [self.offsets[k] / self.Ts]])
+                               *acc, [self.offsets[k] / self.Ts]])
 
     def _cpts(self, sig, z, T, c):
         """Scaled control points (d, N+1) from free variables z, scaled t_f T and constants c
-        (P1: end points fixed; P6: P_1 = P_0 + v T_k / N, P_{N-1} = P_N - v T_k / N)."""
+        (P1: end points fixed; P6: P_1 = P_0 + v T_k / N, P_{N-1} = P_N - v T_k / N and,
+        with w = T_k^2 / (N (N-1)), P_2 = 2 P_1 - P_0 + a w, P_{N-2} = 2 P_{N-1} - P_N + a w)."""
         d, N = self.mission.dim, self.mission.order
-        s, g, v0, vf, off = c[0:d], c[d:2 * d], c[2 * d:3 * d], c[3 * d:4 * d], c[4 * d]
-        Tk = T + off
+        s, g, v0, vf, a0, af = (c[i * d:(i + 1) * d] for i in range(6))
+        Tk = T + c[6 * d]
         rows, n_free = self._free_shape(sig)
         free = ca.reshape(z, rows, n_free)
         if rows < d:  # fixed altitude: the z row stays at the start altitude
             free = ca.vertcat(free, ca.repmat(s[2], 1, n_free))
-        head = [s] + ([s + v0 * Tk / N] if sig[0] else [])
-        tail = ([g - vf * Tk / N] if sig[1] else []) + [g]
-        return ca.horzcat(*head, free, *tail), Tk
+        cols: list = [None] * (N + 1)
+        for i, j in enumerate(self._free_columns(sig)):
+            cols[j] = free[:, i]
+        cols[0], cols[N] = s, g
+        if sig[0]:
+            cols[1] = s + v0 * Tk / N
+        if sig[1]:
+            cols[N - 1] = g - vf * Tk / N
+        w = Tk**2 / (N * (N - 1))
+        if sig[2]:
+            cols[2] = 2 * cols[1] - s + a0 * w
+        if sig[3]:
+            cols[N - 2] = 2 * cols[N - 1] - g + af * w
+        return ca.horzcat(*cols), Tk
 
     def _vehicle_block_fn(self, sig) -> ca.Function:
         """Block (u = [z; T], c) -> (g, f): one vehicle's speed, acceleration, turn-rate and
@@ -279,7 +324,7 @@ class FlatProblem:
         K, r = m.solver.subdivisions, m.solver.elevation
         lim, Ts, L = m.limits, self.Ts, self.L
         nz = int(np.prod(self._free_shape(sig)))
-        u, c = ca.SX.sym("u", nz + 1), ca.SX.sym("c", 4 * m.dim + 1)
+        u, c = ca.SX.sym("u", nz + 1), ca.SX.sym("c", _N_CONST * m.dim + 1)
         P, Tk = self._cpts(sig, u[:nz], u[nz], c)
 
         def refined(h, interior=False):
@@ -316,17 +361,18 @@ class FlatProblem:
         E = m.separation.distance / self.L
         na, nb = (int(np.prod(self._free_shape(x))) for x in (sa, sb))
         nh = d + 1 if hyperplane else 0
-        nc = 2 * (4 * d + 1) + (2 * (N + 1) ** 2 if hyperplane else 0)
+        nv = _N_CONST * d + 1
+        nc = 2 * nv + (2 * (N + 1) ** 2 if hyperplane else 0)
         u, c = ca.SX.sym("u", na + nb + nh + 1), ca.SX.sym("c", nc)
         T = u[-1]
-        Pa, _ = self._cpts(sa, u[:na], T, c[:4 * d + 1])
-        Pb, _ = self._cpts(sb, u[na:na + nb], T, c[4 * d + 1:8 * d + 2])
+        Pa, _ = self._cpts(sa, u[:na], T, c[:nv])
+        Pb, _ = self._cpts(sb, u[na:na + nb], T, c[nv:2 * nv])
         if not hyperplane:
             R = sparse_dm(cons.refine_matrix(2 * N, m.solver.subdivisions, m.solver.elevation,
                                              True))
             g = ca.vec(cons.temporal_core(Pa, Pb, E) @ R)
         else:
-            off = 8 * d + 2
+            off = 2 * nv
             Sp = ca.reshape(c[off:off + (N + 1) ** 2], N + 1, N + 1)
             Sq = ca.reshape(c[off + (N + 1) ** 2:], N + 1, N + 1)
             h = u[na + nb:na + nb + nh]
@@ -386,10 +432,9 @@ class FlatProblem:
         x0 = np.zeros(built["x"].shape[0])
         for k, cp in enumerate(guess):
             scaled = (np.asarray(cp, dtype=float) - self.c0[:, None]) / self.L
-            rows, n_free = self._free_shape(built["sigs"][k])
-            head = 1 + built["sigs"][k][0]
+            rows, _ = self._free_shape(built["sigs"][k])
             x0[built["z_off"][k]:built["z_off"][k + 1]] = \
-                scaled[:rows, head:head + n_free].ravel(order="F")
+                scaled[:rows, self._free_columns(built["sigs"][k])].ravel(order="F")
         if built["items"]:
             x0[built["z_off"][-1]:built["t_idx"]] = self._hyperplane_guess(built["items"], guess)
         x0[built["t_idx"]] = 1.0 if self.fixed_T else T_guess / self.Ts

@@ -54,7 +54,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "t_guess": None,  # initial guess of t_f (s); None: straight line at the speed bound
         "verbose": False,  # print IPOPT's own log
     },
-    "vehicle": {"url": None, "start_velocity": None, "goal_velocity": None, "heading": None},
+    # start/goal_acceleration (ENU m/s^2): pinned end accelerations; a multirotor without
+    # them starts and ends at hover (zero acceleration: it cannot accelerate before tilting)
+    "vehicle": {"url": None, "start_velocity": None, "goal_velocity": None,
+                "start_acceleration": None, "goal_acceleration": None, "heading": None},
 }
 
 
@@ -208,7 +211,8 @@ class SolverOptions:
 @dataclass(frozen=True)
 class VehicleSpec:
     """One vehicle: id (MAVLink system id), start/goal position (ENU m, shape (dim,)),
-    optional boundary velocities (ENU m/s) and MAVLink connection URL."""
+    optional boundary velocities (ENU m/s), boundary accelerations (ENU m/s^2) and
+    MAVLink connection URL."""
 
     id: int
     start: tuple[float, ...]
@@ -216,6 +220,8 @@ class VehicleSpec:
     start_velocity: tuple[float, ...] | None = None
     goal_velocity: tuple[float, ...] | None = None
     url: str | None = None
+    start_acceleration: tuple[float, ...] | None = None
+    goal_acceleration: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -274,7 +280,8 @@ class Mission:
             "vehicles": [
                 {"id": v.id, "start": list(v.start), "goal": list(v.goal),
                  "start_velocity": vec(v.start_velocity), "goal_velocity": vec(v.goal_velocity),
-                 "url": v.url}
+                 "start_acceleration": vec(v.start_acceleration),
+                 "goal_acceleration": vec(v.goal_acceleration), "url": v.url}
                 for v in self.vehicles
             ],
         }
@@ -343,13 +350,15 @@ def _vehicle(raw: Any, k: int, dim: int, altitude: float | None) -> VehicleSpec:
         return None if v[key] is None else _vec(v[key], f"{path}.{key}", (dim,))
 
     start_velocity, goal_velocity = velocity("start_velocity"), velocity("goal_velocity")
+    start_accel, goal_accel = velocity("start_acceleration"), velocity("goal_acceleration")
     if v["heading"] is not None:
         raise _fail(f"{path}.heading", "not supported by the planner; give start_velocity")
     if v["url"] is not None and not isinstance(v["url"], str):
         raise _fail(f"{path}.url", f"expected a string, got {v['url']!r}")
     return VehicleSpec(id=_int(v["id"], f"{path}.id", 1), start=position("start"),
                        goal=position("goal"), start_velocity=start_velocity,
-                       goal_velocity=goal_velocity, url=v["url"])
+                       goal_velocity=goal_velocity, url=v["url"],
+                       start_acceleration=start_accel, goal_acceleration=goal_accel)
 
 
 def mission_from_dict(data: Mapping[str, Any]) -> Mission:
@@ -389,7 +398,8 @@ def mission_from_dict(data: Mapping[str, Any]) -> Mission:
     vehicles = tuple(_vehicle(v, k, dynamics.dim, altitude) for k, v in enumerate(raw_vehicles))
     if dynamics.fixed_altitude:
         for k, v in enumerate(vehicles):
-            for key in ("goal", "start_velocity", "goal_velocity"):
+            for key in ("goal", "start_velocity", "goal_velocity", "start_acceleration",
+                        "goal_acceleration"):
                 val = getattr(v, key)
                 want = v.start[2] if key == "goal" else 0.0
                 if val is not None and val[2] != want:

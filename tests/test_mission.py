@@ -64,6 +64,7 @@ def test_defaults_apply_and_are_documented_once():
         (["vehicles", 1, "start", 0], float("nan"), "vehicles[1].start[0]"),
         (["vehicles", 2, "colour"], "red", "vehicles[2].colour"),
         (["vehicles", 2, "id"], 1, "vehicles[2].id"),
+        (["vehicles", 0, "start_acceleration"], [1.0], "vehicles[0].start_acceleration"),
         (["limits", "v_max"], -1.0, "limits.v_max"),
         (["limits", "speed"], 3.0, "limits.speed"),
         (["separation", "kind"], "sideways", "separation.kind"),
@@ -102,6 +103,10 @@ def test_multirotor_altitude_fills_z_and_fixed_altitude_is_checked():
     with pytest.raises(ValueError, match=r"vehicles\[0\]\.goal"):
         mission_from_dict(data)
     data["vehicles"][0]["goal"] = [5.0, 0.0]
+    data["vehicles"][0]["goal_acceleration"] = [0.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match=r"vehicles\[0\]\.goal_acceleration"):
+        mission_from_dict(data)
+    del data["vehicles"][0]["goal_acceleration"]
     data["dynamics"]["dim"] = 2
     with pytest.raises(ValueError, match=r"dynamics\.dim"):
         mission_from_dict(data)

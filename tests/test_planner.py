@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from planner.cli import main as cli_main
-from planner.flat import plan_mission, time_lower_bound
+from planner.flat import FlatProblem, end_accelerations, plan_mission, time_lower_bound
 from planner.mission import load_mission, mission_from_dict
 from planner.plan import Plan
 from planner.plots import write_plots
@@ -57,7 +57,12 @@ def dense_checks(plan: Plan, samples: int = 4001) -> None:
     if m.separation.kind == "temporal":
         a, b = np.triu_indices(len(m.vehicles), 1)
         assert np.linalg.norm(Y[a] - Y[b], axis=1).min() >= m.separation.distance - 1e-6
-    for v, c in zip(m.vehicles, plan.curves, strict=True):
+    for k, (v, c) in enumerate(zip(m.vehicles, plan.curves, strict=True)):
+        a0, af = end_accelerations(m, k)
+        if a0 is not None:
+            np.testing.assert_allclose(c.diff(2).start, a0, atol=1e-6)
+        if af is not None:
+            np.testing.assert_allclose(c.diff(2).end, af, atol=1e-6)
         np.testing.assert_allclose(c.start, v.start, atol=1e-9)
         np.testing.assert_allclose(c.end, v.goal, atol=1e-9)
         if v.start_velocity is not None:
@@ -135,6 +140,29 @@ def test_square_swap_8_simultaneous_near_thesis_time(tmp_path):
     assert all(c.tf == plan.t_final for c in plan.curves)
     for c in plan.curves:
         np.testing.assert_allclose(c.cpts[2], 10.0)
+
+
+def multirotor_hop(**vehicle):
+    return mission_from_dict({
+        "name": "hop", "dynamics": {"model": "multirotor"}, "order": 6,
+        "limits": {"v_max": 5.0, "a_max": 3.0},
+        "vehicles": [{"id": 1, "start": [0.0, 0.0, 5.0], "goal": [20.0, 5.0, 8.0],
+                      "start_velocity": [0.0, 0.0, 0.0], "goal_velocity": [0.0, 0.0, 0.0],
+                      **vehicle}]})
+
+
+def test_multirotor_starts_and_ends_at_hover_unless_given_an_acceleration():
+    """At rest a multirotor must tilt before it accelerates horizontally: its plan starts
+    and ends with zero acceleration (P1 on y''); a given end acceleration is pinned."""
+    hover = plan_mission(multirotor_hop())
+    assert_certified(hover)  # dense_checks asserts the end accelerations
+    np.testing.assert_allclose(hover.curves[0].diff(2).cpts[:, [0, -1]], 0.0, atol=1e-9)
+    given = plan_mission(multirotor_hop(start_acceleration=[1.0, 0.5, 0.0]))
+    assert_certified(given)
+    np.testing.assert_allclose(given.curves[0].diff(2).start, [1.0, 0.5, 0.0], atol=1e-9)
+    # four end conditions per side need N + 1 >= 6 control points
+    with pytest.raises(ValueError, match="order"):
+        FlatProblem(mission_from_dict({**multirotor_hop().to_dict(), "order": 4}))
 
 
 def test_cluttered_3_certified():
