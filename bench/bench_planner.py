@@ -6,9 +6,11 @@
    its true worst violation measured on the continuous interpolant.
 2. ch4 quality: Bernstein t_f for N = 5, 8, 12, 20 against the straight-line bound.
 3. Circle-swap scaling, n = 2, 4, 8, 16, 32 at N = 8 (and 100 with --big).
+With --big the scenario table also has five_unicycles_spatial at N = 40 (issue: certified).
 
 Targets (issue 3): ch4 (N = 5) <= 0.1 s, cluttered_3 <= 1 s, square_swap_8 <= 1 s,
-v_formation_11 <= 3 s, 32-vehicle swap <= 60 s, 100-vehicle joint solve <= 10 min.
+v_formation_11 <= 3 s, 32-vehicle swap <= 60 s, 100-vehicle joint solve <= 10 min;
+five_unicycles_spatial at N = 40 <= 60 s (ours).
 Usage: python bench/bench_planner.py [--quick] [--big]
 """
 
@@ -34,7 +36,8 @@ from planner.scenarios import circle_swap  # noqa: E402
 
 SCEN = ROOT / "scenarios"
 TARGETS = {"ch4_single_integrator": 0.1, "cluttered_3": 1.0, "square_swap_8": 1.0,
-           "v_formation_11": 3.0, "v_formation_11 (spatial)": 3.0}
+           "v_formation_11": 3.0, "v_formation_11 (spatial)": 3.0,
+           "five_unicycles_spatial (N = 40)": 60.0}
 PS_NODES = 20
 
 
@@ -45,10 +48,12 @@ def variant(name: str, **changes):
     return m
 
 
-def scenarios():
+def scenarios(big: bool):
     yield "ch4_single_integrator", variant("ch4_single_integrator")
     yield "five_unicycles_temporal", variant("five_unicycles_temporal")
     yield "five_unicycles_spatial", variant("five_unicycles_spatial")
+    if big:
+        yield "five_unicycles_spatial (N = 40)", variant("five_unicycles_spatial", order=40)
     yield "v_formation_11", variant("v_formation_11")
     m = variant("v_formation_11")
     yield "v_formation_11 (spatial)", dataclasses.replace(
@@ -73,14 +78,14 @@ def margin(plan, kinds) -> str:
     return f"{min(c.margin for c in certs):+.3g}" if certs else "-"
 
 
-def scenario_table(console: Console, reps: int) -> None:
+def scenario_table(console: Console, reps: int, big: bool) -> None:
     table = Table(title=f"Bernstein planner vs LGL pseudospectral ({PS_NODES} nodes), "
                         f"median of {reps}")
     for col in ("scenario", "solve s", "target", "cert s", "iter", "vars/cons", "t_f s",
                 "certified", "sep margin m", "obst margin m", "PS s", "PS t_f",
                 "PS true viol m"):
         table.add_column(col, justify="right" if col != "scenario" else "left")
-    for name, m in scenarios():
+    for name, m in scenarios(big):
         solve, plan = timed_plans(m, reps)
         st = plan.solver
         target = TARGETS.get(name)
@@ -144,10 +149,11 @@ def scaling_table(console: Console, sizes) -> None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--quick", action="store_true", help="1 repetition, scaling up to n = 8")
-    ap.add_argument("--big", action="store_true", help="add the 100-vehicle swap")
+    ap.add_argument("--big", action="store_true",
+                    help="add the 100-vehicle swap and the N = 40 spatial row")
     args = ap.parse_args()
     console = Console(highlight=False, width=200)
-    scenario_table(console, 1 if args.quick else 3)
+    scenario_table(console, 1 if args.quick else 3, args.big)
     ch4_table(console)
     sizes = [2, 4, 8] if args.quick else [2, 4, 8, 16, 32]
     scaling_table(console, sizes + ([100] if args.big else []))

@@ -41,28 +41,38 @@ def _local_derivatives(fn: ca.Function) -> tuple[ca.Function, ca.Function]:
     return jac, hess
 
 
+#: Above this many SX instructions (local derivatives x items) the blocks' Functions are
+#: called from an MX graph instead of being inlined into one SX graph, whose construction
+#: and compilation then dominate (high orders: N = 40 spatial).
+INLINE_LIMIT = 4_000_000
+
+
 def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
-    """SX expressions and derivative Functions of the NLP
+    """Expressions and derivative Functions of the NLP
     min linear_cost.x + sum_items f(x[index], c) s.t. g(x[index], c) stacked block by block.
 
-    Returns {"x", "f", "g", "jac_g", "hess_lag"}; pass the last two as nlpsol options.
+    SX (blocks inlined) unless the blocks' derivatives exceed `INLINE_LIMIT` instructions,
+    then MX (one mapped call per block). Returns {"x", "f", "g", "jac_g", "hess_lag"};
+    pass the last two as nlpsol options.
     """
-    x, lam_f = ca.SX.sym("x", nx), ca.SX.sym("lam_f")
+    blocks = [b for b in blocks if b.index.shape[0] > 0]
+    derivs = [_local_derivatives(b.fn) for b in blocks]
+    size = sum(b.index.shape[0] * (j.n_instructions() + h.n_instructions())
+               for b, (j, h) in zip(blocks, derivs, strict=True))
+    X = ca.MX if size > INLINE_LIMIT else ca.SX
+    x, lam_f = X.sym("x", nx), X.sym("lam_f")
     g_parts, f = [], ca.dot(ca.DM(linear_cost), x)
     rows, cols, jvals, hrows, hcols, hvals = [], [], [], [], [], []
     lam_parts, n_g = [], 0
-    for blk in blocks:
-        items = blk.index.shape[0]
-        if items == 0:
-            continue
+    for blk, (jac, hess) in zip(blocks, derivs, strict=True):
+        items, nu = blk.index.shape
         m = blk.fn.size1_out(0)
-        jac, hess = _local_derivatives(blk.fn)
-        U = ca.horzcat(*[x[idx] for idx in blk.index.tolist()])  # (nu, items)
+        U = ca.reshape(x[blk.index.ravel().tolist()], nu, items)  # (nu, items)
         C = ca.DM(blk.consts.T)
         gv, fv = blk.fn.map(items)(U, C)
         g_parts.append(ca.vec(gv))
         f += ca.sum2(fv)
-        lam = ca.SX.sym("lam", m, items)
+        lam = X.sym("lam", m, items)
         lam_parts.append(ca.vec(lam))
         # Jacobian: local (m, nu) blocks -> global rows n_g + k m + r, columns index[k, c]
         J = jac.map(items)(U, C)
@@ -71,7 +81,7 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         k = np.repeat(np.arange(items), len(r))
         rows.append(n_g + k * m + np.tile(r, items))
         cols.append(blk.index[k, np.tile(c, items)])
-        jvals.append(J.nz[:] if J.nnz() else ca.SX(0, 1))
+        jvals.append(J.nz[:] if J.nnz() else X(0, 1))
         # Lagrangian Hessian: local (nu, nu) blocks scattered to (index[k, r], index[k, c])
         H = hess.map(items)(U, C, ca.repmat(lam_f, 1, items), lam)
         r, c = hess.sparsity_out(0).get_triplet()
@@ -79,13 +89,13 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         k = np.repeat(np.arange(items), len(r))
         hrows.append(blk.index[k, np.tile(r, items)])
         hcols.append(blk.index[k, np.tile(c, items)])
-        hvals.append(H.nz[:] if H.nnz() else ca.SX(0, 1))
+        hvals.append(H.nz[:] if H.nnz() else X(0, 1))
         n_g += m * items
-    g = ca.vertcat(*g_parts) if g_parts else ca.SX(0, 1)
-    lam_g = ca.vertcat(*lam_parts) if lam_parts else ca.SX(0, 1)
-    p = ca.SX.sym("p", 0)
-    Jg = _scatter(rows, cols, jvals, n_g, nx)
-    H = _scatter(hrows, hcols, hvals, nx, nx)
+    g = ca.vertcat(*g_parts) if g_parts else X(0, 1)
+    lam_g = ca.vertcat(*lam_parts) if lam_parts else X(0, 1)
+    p = X.sym("p", 0)
+    Jg = _scatter(X, rows, cols, jvals, n_g, nx)
+    H = _scatter(X, hrows, hcols, hvals, nx, nx)
     H = ca.triu(H)
     return {
         "x": x, "f": f, "g": g,
@@ -95,11 +105,11 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
     }
 
 
-def _scatter(rows, cols, vals, n_rows: int, n_cols: int):
-    """Sparse SX (n_rows, n_cols) summing values at (row, col) triplets (duplicates add),
-    via one constant sparse summation matrix (no per-entry Python work on SX)."""
+def _scatter(X, rows, cols, vals, n_rows: int, n_cols: int):
+    """Sparse X = SX or MX (n_rows, n_cols) summing values at (row, col) triplets (duplicates
+    add), via one constant sparse summation matrix (no per-entry Python work on X)."""
     if not rows:
-        return ca.SX(n_rows, n_cols)
+        return X(n_rows, n_cols)
     r, c = np.concatenate(rows), np.concatenate(cols)
     v = ca.vertcat(*vals)
     key = c.astype(np.int64) * n_rows + r
@@ -108,4 +118,4 @@ def _scatter(rows, cols, vals, n_rows: int, n_cols: int):
                       shape=(len(uniq), len(key)))
     pattern = ca.Sparsity.triplet(n_rows, n_cols, (uniq % n_rows).tolist(),
                                   (uniq // n_rows).tolist())
-    return ca.SX(pattern, ca.DM(S) @ v)
+    return X(pattern, ca.DM(S) @ v)

@@ -602,8 +602,15 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
     found violated are added, then the problem is re-solved warm-started, for at most
     `solver.max_rounds` rounds. `warm_start`: a previous plan (degree <= order; elevated,
     P4). The returned plan carries solver stats and certificates; check `plan.certified`.
+    A cold start of order > 2 `solver.coarse_order` is warm-started from the plan at
+    `coarse_order` (when that plan certifies); its time is included in the stats.
     """
     problem = FlatProblem(mission)
+    coarse = None
+    if warm_start is None and mission.order > 2 * mission.solver.coarse_order:
+        coarse = plan_mission(dataclasses.replace(mission, order=mission.solver.coarse_order),
+                              progress=progress, tol=tol)
+        warm_start = coarse if coarse.certified else None
     if warm_start is not None:
         guess = _warm_guess(mission, warm_start.curves)
         t_guess = warm_start.t_final if mission.timing.kind != "fixed" else None
@@ -633,6 +640,12 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
         if grown == selection:
             break
         selection, guess, t_guess = grown, [c.cpts for c in sol.curves], sol.t_final
+    if coarse is not None:
+        total_build += coarse.solver["build_time_s"]
+        total_solve += coarse.solver["solve_time_s"]
+        total_cert += coarse.certify_time_s
+        iterations += coarse.solver["iterations"]
+        rounds += coarse.solver["rounds"]
     stats = dataclasses.replace(sol.stats, build_time_s=total_build, solve_time_s=total_solve,
                                 iterations=iterations, rounds=rounds)
     return Plan(mission=mission, curves=sol.curves, t_final=sol.t_final, certificates=certs,

@@ -53,6 +53,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "prune_margin": 2.0,  # separation constraints kept where the guess is < E (1 + this) apart
         "t_guess": None,  # initial guess of t_f (s); None: straight line at the speed bound
         "verbose": False,  # print IPOPT's own log
+        # a cold start of order > 2 coarse_order first solves at coarse_order and warm-starts
+        # from it, elevated (P4): high-order cold starts wander (spatial N = 40)
+        "coarse_order": 5,
     },
     # start/goal_acceleration (ENU m/s^2): pinned end accelerations; a multirotor without
     # them starts and ends at hover (zero acceleration: it cannot accelerate before tilting)
@@ -206,6 +209,7 @@ class SolverOptions:
     prune_margin: float
     t_guess: float | None
     verbose: bool
+    coarse_order: int
 
 
 @dataclass(frozen=True)
@@ -304,6 +308,7 @@ def _solver(raw: Mapping) -> SolverOptions:
         prune_margin=_num(s["prune_margin"], "solver.prune_margin", lo=0.0),
         t_guess=None if t_guess is None else _num(t_guess, "solver.t_guess", lo=0.0, strict=True),
         verbose=s["verbose"],
+        coarse_order=_int(s["coarse_order"], "solver.coarse_order", 2),
     )
 
 

@@ -6,11 +6,16 @@ import casadi as ca
 import numpy as np
 import pytest
 
+from planner import blocknlp
 from planner.blocknlp import Block, build
 
 
+@pytest.mark.parametrize("symbolic", ["SX", "MX"])
 @pytest.mark.parametrize("seed", range(3))
-def test_block_jacobian_and_hessian_match_plain_ad(seed):
+def test_block_jacobian_and_hessian_match_plain_ad(seed, symbolic, monkeypatch):
+    """Inlined (SX) and called (MX, for large blocks) assemblies are both exact."""
+    if symbolic == "MX":
+        monkeypatch.setattr(blocknlp, "INLINE_LIMIT", 0)
     rng = np.random.default_rng(seed)
     u, c = ca.SX.sym("u", 3), ca.SX.sym("c", 2)
     g = ca.vertcat(u[0] * u[1] - c[0], ca.sin(u[2]) * u[0] ** 2 + c[1], u[1] ** 3)
@@ -24,7 +29,9 @@ def test_block_jacobian_and_hessian_match_plain_ad(seed):
     cost = rng.normal(size=nx)
     nlp = build(nx, blocks, cost)
     x = nlp["x"]
-    lam_f, lam_g = ca.SX.sym("lf"), ca.SX.sym("lg", nlp["g"].shape[0])
+    X = getattr(ca, symbolic)
+    assert isinstance(x, X)
+    lam_f, lam_g = X.sym("lf"), X.sym("lg", nlp["g"].shape[0])
     J_ref = ca.Function("j", [x], [ca.jacobian(nlp["g"], x)])
     H_ref = ca.Function("h", [x, lam_f, lam_g],
                         [ca.triu(ca.hessian(lam_f * nlp["f"] + ca.dot(lam_g, nlp["g"]), x)[0])])
