@@ -21,7 +21,7 @@ from numpy.polynomial import legendre
 from scipy.interpolate import BarycentricInterpolator
 
 from planner.bernstein import Bernstein
-from planner.flat import SolverStats, straight_line_guess, time_lower_bound
+from planner.flat import SolverStats, end_accelerations, straight_line_guess, time_lower_bound
 from planner.mission import Mission
 
 
@@ -94,6 +94,9 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
             add(V[:, 0] - ca.DM(v.start_velocity), 0.0, 0.0)
         if v.goal_velocity is not None:
             add(V[:, -1] - ca.DM(v.goal_velocity), 0.0, 0.0)
+        for node, acc in zip((0, -1), end_accelerations(m, k), strict=True):
+            if acc is not None:  # same end conditions as the Bernstein problem (hover)
+                add(A[:, node] - ca.DM(acc), 0.0, 0.0)
         if m.dynamics.fixed_altitude:
             add(Xk[2, :] - v.start[2], 0.0, 0.0)
         speed_sq = ca.sum1(V**2)
