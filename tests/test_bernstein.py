@@ -2,15 +2,12 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from numpy.polynomial import Polynomial as P
 
 from planner import bernstein_ops as ops
 from planner.bernstein import Bernstein
-
-settings.register_profile("coopmav", max_examples=40, deadline=None)
-settings.load_profile("coopmav")
 
 
 @st.composite

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize, minimize_scalar
+from reference import refined_min
+from scipy.optimize import minimize
 
 from planner.bernstein import Bernstein
 from planner.distance import (
@@ -22,23 +23,6 @@ from planner.distance import (
 )
 from planner.extrema import norm_sq_rounding
 from planner.gjk import gjk_distance
-
-settings.register_profile("coopmav", max_examples=40, deadline=None)
-settings.load_profile("coopmav")
-
-
-def refined_min_1d(f, t0: float, tf: float, k: int = 4001) -> float:
-    """Global min of f (vectorised over times) on [t0, tf]: grid + bounded Brent."""
-    ts = np.linspace(t0, tf, k)
-    vals = f(ts)
-    best = float(vals.min())
-    padded = np.concatenate([[np.inf], vals, [np.inf]])  # end points count too
-    for i in np.flatnonzero((padded[1:-1] < padded[:-2]) & (padded[1:-1] <= padded[2:])):
-        bounds = (ts[max(i - 1, 0)], ts[min(i + 1, k - 1)])
-        res = minimize_scalar(lambda t: float(f(np.array([t]))[0]), bounds=bounds,
-                              method="bounded", options={"xatol": 1e-13})
-        best = min(best, float(res.fun))
-    return best
 
 
 def refined_min_2d(a: Bernstein, b: Bernstein, k: int = 201) -> float:
@@ -91,7 +75,7 @@ TOLS = st.sampled_from([1e-3, 1e-6, 1e-9])
 def test_curve_point_bracket(c, tol, seed):
     point = np.random.default_rng(seed).uniform(-12, 12, size=c.dim)
     res = curve_point_distance(c, point, tol)
-    true = refined_min_1d(lambda t: np.linalg.norm(c(t) - point[:, None], axis=0), c.t0, c.tf)
+    true = refined_min(lambda t: np.linalg.norm(c(t) - point[:, None], axis=0), c.t0, c.tf)
     assert_bracket(res, true, tol, float(norm_sq_rounding(c.cpts - point[:, None])))
     np.testing.assert_allclose(res.point_a, c(res.t_a), atol=1e-12)
     assert res.t_b is None
@@ -104,7 +88,7 @@ def test_temporal_bracket_on_the_common_interval(a, b, tol, shift):
                   a.t0 + shift * a.duration, a.tf + shift * a.duration)
     res = temporal_distance(a, b, tol)
     t0, tf = max(a.t0, b.t0), min(a.tf, b.tf)
-    true = refined_min_1d(lambda t: np.linalg.norm(a(t) - b(t), axis=0), t0, tf)
+    true = refined_min(lambda t: np.linalg.norm(a(t) - b(t), axis=0), t0, tf)
     scale = np.abs(a.cpts).max() + np.abs(b.cpts).max()
     floor = 4 * (max(a.degree, b.degree) + 1) * np.finfo(float).eps * a.dim * scale**2
     assert_bracket(res, true, tol, floor)
@@ -128,7 +112,7 @@ def test_spatial_bracket(a, b, tol):
 def test_sphere_distance_is_centre_distance_minus_radius(c, radius, seed):
     center = np.random.default_rng(seed).uniform(-10, 10, size=c.dim)
     res = curve_obstacle_distance(c, Sphere(center, radius), 1e-6)
-    ref = max(refined_min_1d(lambda t: np.linalg.norm(c(t) - center[:, None], axis=0),
+    ref = max(refined_min(lambda t: np.linalg.norm(c(t) - center[:, None], axis=0),
                              c.t0, c.tf) - radius, 0.0)
     gap = max(1e-6, 2 * np.sqrt(float(norm_sq_rounding(c.cpts - center[:, None])))) + 1e-12
     assert res.lower <= ref + 1e-9 and res.upper <= ref + gap + 1e-9

@@ -2,14 +2,11 @@
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import given
 from hypothesis import strategies as st
 from scipy.optimize import minimize
 
 from planner.gjk import gjk_distance
-
-settings.register_profile("coopmav", max_examples=40, deadline=None)
-settings.load_profile("coopmav")
 
 
 def qp_distance(A: np.ndarray, B: np.ndarray) -> float:

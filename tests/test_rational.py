@@ -5,27 +5,10 @@ import numpy as np
 import pytest
 from hypothesis import assume, given, settings
 from hypothesis import strategies as st
-from scipy.optimize import minimize_scalar
+from reference import refined_min
 
 from planner.bernstein import Bernstein
 from planner.rational import Rational, turn_rate, turn_rate_bounds
-
-settings.register_profile("coopmav", max_examples=40, deadline=None)
-settings.load_profile("coopmav")
-
-
-def refined_min(f, t0: float, tf: float, k: int = 4001) -> float:
-    """Global min of f (vectorised over times) on [t0, tf]: grid + bounded Brent."""
-    ts = np.linspace(t0, tf, k)
-    vals = f(ts)
-    best = float(vals.min())
-    padded = np.concatenate([[np.inf], vals, [np.inf]])  # end points count too
-    for i in np.flatnonzero((padded[1:-1] < padded[:-2]) & (padded[1:-1] <= padded[2:])):
-        bounds = (ts[max(i - 1, 0)], ts[min(i + 1, k - 1)])
-        res = minimize_scalar(lambda t: float(f(np.array([t]))[0]), bounds=bounds,
-                              method="bounded", options={"xatol": 1e-13})
-        best = min(best, float(res.fun))
-    return best
 
 
 @st.composite
