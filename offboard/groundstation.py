@@ -672,8 +672,9 @@ def load_flight_plan(mission_path: str | Path | None, plan_path: str | Path | No
                      *, require_certified: bool = True, progress=None) -> FlightPlan:
     """The plan to fly: plan.json if given (checked against the mission file's vehicles
     when both are given), else a prescribed-path scenario, else the planner's solution of
-    the mission (`planner.flat.plan_mission`). With require_certified, a planned mission
-    whose certificates fail raises ValueError naming the worst constraint."""
+    the mission (`planner.planning.plan`: flat or general per `solver.method`). With
+    require_certified, a planned mission whose certificates fail raises ValueError naming
+    the worst constraint."""
     import yaml
 
     from planner.mission import load_mission
@@ -706,7 +707,7 @@ def load_flight_plan(mission_path: str | Path | None, plan_path: str | Path | No
         raise ValueError("mission: give a mission file or --plan plan.json")
     if isinstance(data, Mapping) and data.get("format") == PATHS_FORMAT:
         return plan_from_paths(data, str(mission_path))
-    from planner.flat import plan_mission
+    from planner.planning import plan as plan_mission
 
     plan = plan_mission(load_mission(mission_path), progress=progress)
     if require_certified and not plan.certified:

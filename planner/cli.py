@@ -17,9 +17,9 @@ from pathlib import Path
 from rich.console import Console
 from rich.table import Table
 
-from planner.flat import plan_mission
 from planner.mission import load_mission
 from planner.plan import Plan
+from planner.planning import plan as plan_mission
 
 
 def register(subparsers) -> argparse.ArgumentParser:

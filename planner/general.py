@@ -65,13 +65,13 @@ from planner.flat import (
     straight_line_guess,
     time_lower_bound,
 )
-from planner.mission import Mission
+from planner.mission import DEFAULTS, Mission
 from planner.plan import Plan
 
 #: Default delta_P of the node residual bound N^(-delta_P) (Problem 9): 1/2 matches the
 #: N^(-1/2) rate at which Bernstein approximations (A.7) of Lipschitz functions converge.
-#: The mission schema has no field for it yet (proposed: `solver.delta_p`).
-DEFAULT_DELTA_P = 0.5
+#: Missions set it with `solver.delta_p`.
+DEFAULT_DELTA_P = DEFAULTS["solver"]["delta_p"]
 #: Dense samples per polynomial degree used to report the between-node residual.
 RESIDUAL_SAMPLES_PER_DEGREE = 64
 

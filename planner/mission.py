@@ -56,6 +56,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         # a cold start of order > 2 coarse_order first solves at coarse_order and warm-starts
         # from it, elevated (P4): high-order cold starts wander (spatial N = 40)
         "coarse_order": 5,
+        # transcription: "flat" (Problem 7, flat outputs) or "general" (Problem 9: states and
+        # inputs as Bernstein polynomials, dynamics enforced at the nodes)
+        "method": "flat",
+        "delta_p": 0.5,  # general: dynamics residual <= N^(-delta_p) at the nodes
     },
     # start/goal_acceleration (ENU m/s^2): pinned end accelerations; a multirotor without
     # them starts and ends at hover (zero acceleration: it cannot accelerate before tilting)
@@ -210,6 +214,8 @@ class SolverOptions:
     t_guess: float | None
     verbose: bool
     coarse_order: int
+    method: str
+    delta_p: float
 
 
 @dataclass(frozen=True)
@@ -309,6 +315,8 @@ def _solver(raw: Mapping) -> SolverOptions:
         t_guess=None if t_guess is None else _num(t_guess, "solver.t_guess", lo=0.0, strict=True),
         verbose=s["verbose"],
         coarse_order=_int(s["coarse_order"], "solver.coarse_order", 2),
+        method=_choice(s["method"], "solver.method", ("flat", "general")),
+        delta_p=_num(s["delta_p"], "solver.delta_p", lo=0.0, strict=True),
     )
 
 

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from planner import planning
 from planner.flat import plan_mission, time_lower_bound
 from planner.general import plan_mission_general, solve_general
 from planner.mission import load_mission, mission_from_dict
@@ -237,3 +238,19 @@ def test_fixed_altitude_and_schedule():
     assert sol.curves[1].tf - sol.curves[0].tf == pytest.approx(2.0)
     plan = plan_mission_general(m, warm_start=plan_mission(m))
     assert_certified(plan)
+
+
+@pytest.mark.parametrize("method", ["flat", "general"])
+def test_solver_method_selects_the_transcription(ch4, method):
+    mission = load("ch4_single_integrator",
+                   solver={**ch4.to_dict()["solver"], "method": method, "delta_p": 1.0})
+    plan = planning.plan(mission)
+    assert_certified(plan)
+    assert (plan.solver.get("method") == "general") == (method == "general")
+    if method == "general":
+        assert plan.solver["delta_p"] == 1.0
+
+
+def test_unknown_solver_method_names_the_field(ch4):
+    with pytest.raises(ValueError, match=r"solver\.method"):
+        load("ch4_single_integrator", solver={**ch4.to_dict()["solver"], "method": "pseudo"})
