@@ -100,7 +100,7 @@ class PortPlan:
                        gcs_link=gcs_link)
             ports = [p for i in range(n) for p in (plan.api_bind(i), plan.api_send(i),
                                                   plan.gcs_bind(i))]
-            if len(set(ports) | {plan.gcs_send_port}) == len(ports) + 1 and _all_free(ports):
+            if len(set(ports) | {plan.gcs_send_port}) == len(ports) + 1 and ports_free(ports):
                 return plan
         raise OSError("no free block of UDP ports found on 127.0.0.1")
 
@@ -120,7 +120,8 @@ class PortPlan:
         return f"udpin://{HOST}:{self.api_send(i)}"
 
 
-def _all_free(ports: list[int]) -> bool:
+def ports_free(ports: list[int]) -> bool:
+    """True when every UDP port in ``ports`` can be bound on 127.0.0.1 right now."""
     socks = []
     try:
         for port in ports:

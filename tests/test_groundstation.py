@@ -29,6 +29,7 @@ from offboard.groundstation import (
     staging_transits,
 )
 from offboard.live import LiveView
+from sitl_mock.endpoint import ports_free
 
 PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0)
 FAST = FlyConfig(agent=default_agent_config(hold_s=0.5))
@@ -84,19 +85,6 @@ class MavsdkWatcher(threading.Thread):
                 task.cancel()
 
 
-def ports_free(ports: list[int]) -> bool:
-    socks = []
-    try:
-        for p in ports:
-            s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-            socks.append(s)
-            s.bind(("127.0.0.1", p))
-        return True
-    except OSError:
-        return False
-    finally:
-        for s in socks:
-            s.close()
 
 
 @pytest.mark.slow
