@@ -52,9 +52,8 @@ from scipy.spatial.transform import Rotation
 G_MPS2 = 9.80665
 """Standard gravity, m/s² (PX4 ``CONSTANTS_ONE_G``)."""
 
-_E3 = np.array([0.0, 0.0, 1.0])
 _N_FEAT = 19 + 27 + 3
-_R_COL2 = np.array([8, 11, 14])   # packed indices of R[:, 2] (body z in NED)
+_R_COL2 = slice(8, 15, 3)   # packed columns of R[:, 2] (body z in NED)
 # ω^[k, c] = sign · ω_d for these (k, c, d, sign): the skew matrix of eq. 5.1.
 _HAT_TERMS = ((0, 1, 2, -1.0), (0, 2, 1, 1.0), (1, 0, 2, 1.0), (1, 2, 0, -1.0),
               (2, 0, 1, -1.0), (2, 1, 0, 1.0))
@@ -248,6 +247,8 @@ class QuadrotorSim:
         self._drag_per_kg = np.zeros(n)
         self._rows = np.arange(n)
         self._M = np.zeros((n, _N_FEAT, 19))
+        self._phi = np.zeros((n, _N_FEAT))
+        self._phi_outer = self._phi[:, 19:46].reshape(n, 9, 3)   # a view: R ⊗ ω block
         self._M_shared: NDArray[np.float64] | None = None
         self._has_gusts = False
         self._noise = np.zeros((n, 4))
@@ -375,12 +376,16 @@ class QuadrotorSim:
         """ẋ for packed states x (n, 19): eq. 5.1 + inner loops as ẋ = φ(x) M + c, with
         features φ = [x, R ⊗ ω (27), T R e3 (3)] and c the constant inputs (gravity, wind drag,
         ω_sp/τ_ω, T_sp/τ_T); one (batched) matrix product instead of many small array ops."""
-        n = self.n
-        outer = (x[:, 6:15, None] * x[:, None, 15:18]).reshape(n, 27)
-        phi = np.concatenate((x, outer, x[:, _R_COL2] * x[:, 18:19]), axis=1)
+        phi = self._phi   # preallocated (n, 49); every column is overwritten here
+        phi[:, :19] = x
+        np.multiply(x[:, 6:15, None], x[:, None, 15:18], out=self._phi_outer)
+        np.multiply(x[:, _R_COL2], x[:, 18:19], out=phi[:, 46:])
         if self._M_shared is not None:
-            return phi @ self._M_shared + c
-        return np.matmul(phi[:, None, :], self._M)[:, 0, :] + c
+            out = phi @ self._M_shared
+        else:
+            out = np.matmul(phi[:, None, :], self._M)[:, 0, :]
+        out += c
+        return out
 
     def _commands(self, omega_sp_frd: ArrayLike, thrust_norm: ArrayLike):
         w = np.asarray(omega_sp_frd, dtype=float)
@@ -461,11 +466,22 @@ class QuadrotorSim:
     # ----------------------------------------------------------------- read-out
     def specific_force_frd(self) -> NDArray[np.float64]:
         """Accelerometer reading of every vehicle, (n, 3) m/s² in FRD (normal force on ground)."""
-        wind = self._wind + self.gust_ned
-        f_ned = (-(self.thrust_n / self._mass)[:, None] * self.R_ned_frd[:, :, 2]
-                 - self._drag_per_kg[:, None] * (self.v_ned - wind))
-        f_ned[self.on_ground] = -G_MPS2 * _E3
-        return np.einsum("nji,nj->ni", self.R_ned_frd, f_ned)
+        return self._specific_force(self._x)
+
+    def _specific_force(self, x: NDArray[np.float64]) -> NDArray[np.float64]:
+        """Specific force in FRD for packed states ``x``: Rᵀ(−T R e3 − k_d (v − w)) / m =
+        −(T/m) e3 − (k_d/m) Rᵀ(v − w); on the ground the normal force, −g e3."""
+        n = self.n
+        v_air = x[:, 3:6] - self._wind
+        if self._has_gusts:
+            v_air -= self.gust_ned
+        f = np.matmul(v_air[:, None, :], x[:, 6:15].reshape(n, 3, 3))[:, 0, :]
+        f *= -self._drag_per_kg[:, None]
+        f[:, 2] -= x[:, 18] / self._mass
+        ground = self.on_ground
+        if ground.any():
+            f[ground] = (0.0, 0.0, -G_MPS2)
+        return f
 
     def state(self, i: int) -> VehicleState:
         """Truth state of vehicle ``i`` (copies; safe to keep)."""
@@ -484,22 +500,17 @@ class QuadrotorSim:
     def observe_all(self) -> FleetObservation:
         """Every vehicle's state with the Gaussian sensor noise of its parameters."""
         rng, n, sp = self._noise_rng, self.n, self._noise
-        p, v, R, w = self.p_ned.copy(), self.v_ned.copy(), self.R_ned_frd.copy(), self.omega_frd
+        x = self._x.copy()
+        p, v, R, w = x[:, 0:3], x[:, 3:6], x[:, 6:15].reshape(n, 3, 3), x[:, 15:18]
+        force = self._specific_force(x)
         if self._has_noise:
             p += sp[:, 0:1] * rng.standard_normal((n, 3))
             v += sp[:, 1:2] * rng.standard_normal((n, 3))
             R = R @ Rotation.from_rotvec(sp[:, 2:3] * rng.standard_normal((n, 3))).as_matrix()
-            w = w + sp[:, 3:4] * rng.standard_normal((n, 3))
-        return FleetObservation(
-            t_s=self.t_s,
-            p_ned=p,
-            v_ned=v,
-            R_ned_frd=R,
-            omega_frd=w.copy(),
-            thrust_n=self.thrust_n.copy(),
-            specific_force_frd=self.specific_force_frd(),
-            on_ground=self.on_ground.copy(),
-        )
+            w += sp[:, 3:4] * rng.standard_normal((n, 3))
+        return FleetObservation(t_s=self.t_s, p_ned=p, v_ned=v, R_ned_frd=R, omega_frd=w,
+                                thrust_n=x[:, 18], specific_force_frd=force,
+                                on_ground=self.on_ground.copy())
 
     def observe(self, i: int) -> VehicleState:
         """State of vehicle ``i`` with sensor noise (a row of ``observe_all``)."""
