@@ -44,11 +44,18 @@ T_FRD_FLU.flags.writeable = False
 Array = NDArray[np.float64]
 
 
+def _all_finite(arr: Array) -> bool:
+    """No NaN/inf in arr (one vector on Python floats: several times faster than numpy)."""
+    if arr.ndim == 1:
+        return all(map(math.isfinite, arr.tolist()))
+    return bool(np.all(np.isfinite(arr)))
+
+
 def _vectors(name: str, value: ArrayLike) -> Array:
     arr = np.asarray(value, dtype=float)
     if arr.ndim == 0 or arr.shape[-1] != 3:
         raise ValueError(f"{name} must have shape (3,) or (..., 3), got {arr.shape}")
-    if not np.all(np.isfinite(arr)):
+    if not _all_finite(arr):
         raise ValueError(f"{name} contains NaN or inf")
     return arr
 
@@ -130,25 +137,62 @@ def _quaternions(name: str, value: ArrayLike) -> Array:
     q = np.asarray(value, dtype=float)
     if q.ndim == 0 or q.shape[-1] != 4:
         raise ValueError(f"{name} must have shape (4,) or (..., 4), got {q.shape}")
-    if not np.all(np.isfinite(q)):
+    if not _all_finite(q):
         raise ValueError(f"{name} contains NaN or inf")
-    if np.any(np.linalg.norm(q, axis=-1) < 1e-6):
+    if (float(q @ q) < 1e-12 if q.ndim == 1
+            else bool(np.any(np.einsum("...i,...i", q, q) < 1e-12))):
         raise ValueError(f"{name} has (near) zero norm: not an attitude")
     return q
 
 
 def q_ned_frd_from_R_enu_flu(R_enu_flu: ArrayLike) -> Array:
-    """Attitude R_enu_flu → MAVLink quaternion (w, x, y, z) of FRD relative to NED, w ≥ 0."""
-    R_ned_frd = R_ned_frd_from_R_enu_flu(R_enu_flu)
-    q = Rotation.from_matrix(R_ned_frd).as_quat(canonical=True, scalar_first=True)
-    return q
+    """Attitude R_enu_flu → MAVLink quaternion (w, x, y, z) of FRD relative to NED, unit, in
+    SciPy's canonical sign (w > 0, or the first non-zero of x, y, z > 0 when w = 0).
+
+    Closed form (Shepperd): for R = R_ned_frd the symmetric matrix K with rows
+    (1 + tr R, R21 − R12, R02 − R20, R10 − R01), (R21 − R12, 1 + R00 − R11 − R22, R01 + R10,
+    R02 + R20), ... is 4 q qᵀ, so the row of its largest diagonal entry, normalised, is ±q
+    without cancellation. (3, 3) or (..., 3, 3) → (4,) or (..., 4).
+    """
+    m = R_ned_frd_from_R_enu_flu(R_enu_flu)
+    m00, m01, m02 = m[..., 0, 0], m[..., 0, 1], m[..., 0, 2]
+    m10, m11, m12 = m[..., 1, 0], m[..., 1, 1], m[..., 1, 2]
+    m20, m21, m22 = m[..., 2, 0], m[..., 2, 1], m[..., 2, 2]
+    a, b, c = m21 - m12, m02 - m20, m10 - m01
+    d, e, f = m01 + m10, m02 + m20, m12 + m21
+    K = np.stack([np.stack([1.0 + m00 + m11 + m22, a, b, c], -1),
+                  np.stack([a, 1.0 + m00 - m11 - m22, d, e], -1),
+                  np.stack([b, d, 1.0 - m00 + m11 - m22, f], -1),
+                  np.stack([c, e, f, 1.0 - m00 - m11 + m22], -1)], -2)
+    k = np.argmax(np.diagonal(K, axis1=-2, axis2=-1), axis=-1)
+    q = np.take_along_axis(K, k[..., None, None], axis=-2)[..., 0, :]
+    q = q / np.linalg.norm(q, axis=-1, keepdims=True)
+    lead = np.where(q[..., :1] != 0.0, q[..., :1],
+                    np.take_along_axis(q, np.argmax(q[..., 1:] != 0.0, axis=-1)[..., None] + 1,
+                                       axis=-1))
+    return np.where(lead < 0.0, -q, q)
 
 
 def R_enu_flu_from_q_ned_frd(q_ned_frd_wxyz: ArrayLike) -> Array:
-    """MAVLink quaternion (w, x, y, z) of FRD relative to NED (normalised here) → R_enu_flu."""
+    """MAVLink quaternion (w, x, y, z) of FRD relative to NED (normalised here) → R_enu_flu.
+
+    Closed form: with s = 2/‖q‖², R_ned_frd = I + s (w [v]× + [v]×²) for v = (x, y, z), i.e.
+    R00 = 1 − s(y² + z²), R01 = s(xy − wz), ...; R_enu_flu = T_NED_ENU R_ned_frd T_FRD_FLU
+    swaps its first two rows and flips the signs of row 3 and columns 2, 3.
+    (4,) → (3, 3); (..., 4) → (..., 3, 3).
+    """
     q = _quaternions("q_ned_frd_wxyz", q_ned_frd_wxyz)
-    R_ned_frd = Rotation.from_quat(q, scalar_first=True).as_matrix()
-    return R_enu_flu_from_R_ned_frd(R_ned_frd)
+    w, x, y, z = q.tolist() if q.ndim == 1 else np.moveaxis(q, -1, 0)
+    s = 2.0 / (w * w + x * x + y * y + z * z)
+    xx, yy, zz = s * x * x, s * y * y, s * z * z
+    xy, xz, yz = s * x * y, s * x * z, s * y * z
+    wx, wy, wz = s * w * x, s * w * y, s * w * z
+    rows = ((xy + wz, xx + zz - 1.0, wx - yz),  # row 1 of R_ned_frd, columns 2 and 3 negated
+            (1.0 - yy - zz, wz - xy, -xz - wy),  # row 0
+            (wy - xz, yz + wx, 1.0 - xx - yy))  # −row 2, columns 2 and 3 negated
+    if q.ndim == 1:
+        return np.array(rows)
+    return np.stack([np.stack(r, -1) for r in rows], -2)
 
 
 def R_enu_flu_from_euler_ned_frd(roll: float, pitch: float, yaw: float) -> Array:
@@ -222,34 +266,45 @@ class GeodeticPoint:
         return cls(lat_e7 * 1e-7, lon_e7 * 1e-7, alt_mm * 1e-3)
 
 
-def geodetic_to_enu(point: GeodeticPoint, origin: GeodeticPoint) -> Array:
-    """Position of ``point`` in the local ENU frame about ``origin`` (PX4 map_projection_project:
-    azimuthal equidistant on a sphere), m, shape (3,)."""
-    lat, lon = math.radians(point.lat_deg), math.radians(point.lon_deg)
-    lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
+def _project(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """PX4 map_projection_project: (lat, lon) about (lat0, lon0), radians → (north, east) m."""
     sin_lat, cos_lat = math.sin(lat), math.cos(lat)
     sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
     cos_dlon = math.cos(lon - lon0)
     c = math.acos(min(1.0, max(-1.0, sin_lat0 * sin_lat + cos_lat0 * cos_lat * cos_dlon)))
     k = c / math.sin(c) if c > 0.0 else 1.0
-    north = k * (cos_lat0 * sin_lat - sin_lat0 * cos_lat * cos_dlon) * EARTH_RADIUS_M
-    east = k * cos_lat * math.sin(lon - lon0) * EARTH_RADIUS_M
+    return (k * (cos_lat0 * sin_lat - sin_lat0 * cos_lat * cos_dlon) * EARTH_RADIUS_M,
+            k * cos_lat * math.sin(lon - lon0) * EARTH_RADIUS_M)
+
+
+def _reproject(north: float, east: float, lat0: float, lon0: float) -> tuple[float, float]:
+    """PX4 map_projection_reproject: (north, east) m about (lat0, lon0) → (lat, lon) radians
+    (longitude not wrapped)."""
+    x, y = north / EARTH_RADIUS_M, east / EARTH_RADIUS_M
+    c = math.hypot(x, y)
+    if c == 0.0:
+        return lat0, lon0
+    sin_c, cos_c = math.sin(c), math.cos(c)
+    sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
+    return (math.asin(cos_c * sin_lat0 + x * sin_c * cos_lat0 / c),
+            lon0 + math.atan2(y * sin_c, c * cos_lat0 * cos_c - x * sin_lat0 * sin_c))
+
+
+def _radians(point: GeodeticPoint) -> tuple[float, float]:
+    return math.radians(point.lat_deg), math.radians(point.lon_deg)
+
+
+def geodetic_to_enu(point: GeodeticPoint, origin: GeodeticPoint) -> Array:
+    """Position of ``point`` in the local ENU frame about ``origin`` (PX4 map_projection_project:
+    azimuthal equidistant on a sphere), m, shape (3,)."""
+    north, east = _project(*_radians(point), *_radians(origin))
     return np.array([east, north, point.alt_m - origin.alt_m])
 
 
 def enu_to_geodetic(p_enu: ArrayLike, origin: GeodeticPoint) -> GeodeticPoint:
     """Inverse of `geodetic_to_enu` (PX4 map_projection_reproject): p_enu (3,) m → point."""
     east, north, up = _vectors("p_enu", p_enu).reshape(3)
-    x, y = north / EARTH_RADIUS_M, east / EARTH_RADIUS_M
-    c = math.hypot(x, y)
-    lat0, lon0 = math.radians(origin.lat_deg), math.radians(origin.lon_deg)
-    if c > 0.0:
-        sin_c, cos_c = math.sin(c), math.cos(c)
-        sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
-        lat = math.asin(cos_c * sin_lat0 + x * sin_c * cos_lat0 / c)
-        lon = lon0 + math.atan2(y * sin_c, c * cos_lat0 * cos_c - x * sin_lat0 * sin_c)
-    else:
-        lat, lon = lat0, lon0
+    lat, lon = _reproject(north, east, *_radians(origin))
     lon_deg = (math.degrees(lon) + 180.0) % 360.0 - 180.0
     return GeodeticPoint(math.degrees(lat), lon_deg, origin.alt_m + float(up))
 
@@ -264,10 +319,13 @@ def local_ned_to_mission_enu(
     Velocities need only `ned_to_enu` (the two tangent planes differ by a rotation of
     order distance / Earth radius, < 2e-6 rad for origins 10 km apart).
     """
-    p_local_enu = ned_to_enu(p_local_ned)
-    if p_local_enu.shape != (3,):
-        raise ValueError(f"p_local_ned must have shape (3,), got {p_local_enu.shape}")
-    return geodetic_to_enu(enu_to_geodetic(p_local_enu, ekf_origin), mission_origin)
+    p = _vectors("p_local_ned", p_local_ned)
+    if p.shape != (3,):
+        raise ValueError(f"p_local_ned must have shape (3,), got {p.shape}")
+    north, east, down = p.tolist()
+    lat, lon = _reproject(north, east, *_radians(ekf_origin))
+    north, east = _project(lat, lon, *_radians(mission_origin))
+    return np.array([east, north, ekf_origin.alt_m - down - mission_origin.alt_m])
 
 
 def mission_enu_to_local_ned(

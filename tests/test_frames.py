@@ -214,3 +214,53 @@ def test_stacks_of_vectors_and_rotations():
     Rs = Rotation.random(5, random_state=1).as_matrix()
     np.testing.assert_allclose(frames.R_enu_flu_from_R_ned_frd(frames.R_ned_frd_from_R_enu_flu(Rs)),
                                Rs, atol=1e-12)
+
+
+# --------------------------------------------------------------------------- closed forms vs SciPy
+def _scipy_R_enu_flu(q_wxyz):
+    R_ned_frd = Rotation.from_quat(q_wxyz, scalar_first=True).as_matrix()
+    return frames.R_enu_flu_from_R_ned_frd(R_ned_frd)
+
+
+@given(unit_quat, st.floats(0.2, 5.0))
+def test_closed_form_quaternion_to_matrix_matches_scipy(q, scale):
+    np.testing.assert_allclose(frames.R_enu_flu_from_q_ned_frd(scale * q), _scipy_R_enu_flu(q),
+                               rtol=0, atol=1e-14)
+
+
+@given(rotation)
+def test_closed_form_matrix_to_quaternion_matches_scipy(R_enu_flu):
+    expected = Rotation.from_matrix(frames.R_ned_frd_from_R_enu_flu(R_enu_flu)).as_quat(
+        canonical=True, scalar_first=True)
+    np.testing.assert_allclose(frames.q_ned_frd_from_R_enu_flu(R_enu_flu), expected, atol=1e-12)
+
+
+@pytest.mark.parametrize("rotvec", [(0, 0, 0), (math.pi, 0, 0), (0, math.pi, 0), (0, 0, math.pi),
+                                    (0, -math.pi, 0), (2.0, -1.0, 0.5), (0, 0, -3.1)])
+def test_closed_form_quaternion_special_rotations_match_scipy(rotvec):
+    """Identity and half turns (w = 0: every Shepperd branch and the canonical sign rule)."""
+    R_ned_frd = Rotation.from_rotvec(rotvec).as_matrix()
+    R_enu_flu = frames.R_enu_flu_from_R_ned_frd(R_ned_frd)
+    expected = Rotation.from_matrix(R_ned_frd).as_quat(canonical=True, scalar_first=True)
+    q = frames.q_ned_frd_from_R_enu_flu(R_enu_flu)
+    np.testing.assert_allclose(q, expected, atol=1e-12)
+    np.testing.assert_allclose(frames.R_enu_flu_from_q_ned_frd(q), R_enu_flu, atol=1e-12)
+
+
+def test_closed_form_quaternions_on_stacks():
+    rots = Rotation.random(7, random_state=3)
+    q = rots.as_quat(canonical=True, scalar_first=True)
+    R_enu_flu = frames.R_enu_flu_from_R_ned_frd(rots.as_matrix())
+    np.testing.assert_allclose(frames.R_enu_flu_from_q_ned_frd(q.reshape(7, 1, 4)),
+                               R_enu_flu.reshape(7, 1, 3, 3), atol=1e-14)
+    np.testing.assert_allclose(frames.q_ned_frd_from_R_enu_flu(R_enu_flu), q, atol=1e-12)
+
+
+@given(geo, offset, offset)
+def test_local_to_mission_equals_reproject_then_project(ekf_origin, p_local_enu, base_enu):
+    mission_origin = frames.enu_to_geodetic(base_enu, ekf_origin)
+    p_ned = frames.enu_to_ned(p_local_enu)
+    expected = frames.geodetic_to_enu(frames.enu_to_geodetic(p_local_enu, ekf_origin),
+                                      mission_origin)
+    np.testing.assert_allclose(frames.local_ned_to_mission_enu(p_ned, ekf_origin, mission_origin),
+                               expected, rtol=0, atol=1e-8)
