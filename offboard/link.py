@@ -58,6 +58,7 @@ _NON_VEHICLE_TYPES = frozenset(
 # SET_ATTITUDE_TARGET type_mask: bit 7 = attitude ignored; bits 0-2 clear = body rates used;
 # bit 6 (THROTTLE_IGNORE) clear = thrust used.
 RATES_THRUST_TYPE_MASK = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
+_IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)  # SET_ATTITUDE_TARGET.q, ignored with type_mask bit 7
 FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
 _INT_PARAM_TYPES = {
     mavlink.MAV_PARAM_TYPE_UINT8: "<I",
@@ -152,11 +153,15 @@ class LinkEvent:
 
 @dataclass(frozen=True)
 class LinkStats:
-    """Counters since `open()`."""
+    """Counters since `open()`: decoded messages (`rx_messages`, of which `rx_foreign`
+    came from another system/component), malformed or badly signed frames (`rx_bad`), UDP
+    frames of messages the link does not use, dropped undecoded (`rx_skipped`), and what was
+    sent."""
 
     rx_messages: int
     rx_bad: int
     rx_foreign: int
+    rx_skipped: int
     tx_setpoints: int
     tx_commands: int
     tx_heartbeats: int
@@ -424,7 +429,7 @@ class VehicleLink:
         self._next_heartbeat = -math.inf
         self._t_open = 0.0
         self._counts = dict.fromkeys(
-            ("rx_messages", "rx_bad", "rx_foreign", "tx_setpoints", "tx_commands",
+            ("rx_messages", "rx_bad", "rx_foreign", "rx_skipped", "tx_setpoints", "tx_commands",
              "tx_heartbeats"), 0)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -566,6 +571,7 @@ class VehicleLink:
         with self._lock:
             if self._conn is None:
                 return 0
+            datagrams = isinstance(conn, mavutil.mavudp)
             while True:
                 # The port's own recv (it keeps udpin's reply address) + the dialect's
                 # parser, without mavutil's per-message bookkeeping we do not use.
@@ -575,11 +581,48 @@ class VehicleLink:
                     break
                 if not data:
                     break
-                for msg in conn.mav.parse_buffer(data) or ():
-                    n += 1
-                    self._handle(msg)
+                n += self._receive_datagram(data) if datagrams else self._parse(data)
             self._housekeeping()
         return n
+
+    def _parse(self, data: bytes) -> int:
+        """Bytes of a stream (TCP, serial) or a datagram's remainder → pymavlink's parser."""
+        n = 0
+        for msg in self._conn.mav.parse_buffer(data) or ():
+            n += 1
+            self._handle(msg)
+        return n
+
+    def _receive_datagram(self, data: bytes) -> int:
+        """One UDP datagram, which carries whole frames. A MAVLink 2 frame of a message the
+        link has no handler for is counted (`rx_skipped`) and dropped from its header alone
+        (PX4 streams a dozen kinds; parsing them all would cost more than the control law);
+        the others go through pymavlink's `decode` (CRC, signature, fields). MAVLink 1,
+        garbage or a truncated frame go to pymavlink's parser with the rest of the datagram."""
+        mav = self._conn.mav
+        i, size, n = 0, len(data), 0
+        while size - i >= _V2_MIN_FRAME_LEN and data[i] == mavlink.PROTOCOL_MARKER_V2:
+            flags = data[i + 2]
+            end = i + _V2_MIN_FRAME_LEN + data[i + 1]
+            if flags & mavlink.MAVLINK_IFLAG_SIGNED:
+                end += mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+            if end > size:
+                break
+            msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
+            frame, i = data[i:end], end
+            n += 1
+            if msg_id not in _HANDLED_IDS:
+                self._counts["rx_skipped"] += 1
+            elif flags & ~mavlink.MAVLINK_IFLAG_SIGNED:  # unknown incompat flag: refused
+                self._counts["rx_bad"] += 1
+            else:
+                try:
+                    msg = mav.decode(bytearray(frame))
+                except mavlink.MAVError:  # CRC, length or signature
+                    self._counts["rx_bad"] += 1
+                else:
+                    self._handle(msg)
+        return n + (self._parse(data[i:]) if i < size else 0)
 
     def _require_open(self):
         if self._conn is None:
@@ -665,13 +708,13 @@ class VehicleLink:
         tm.pos_seq += 1
 
     def _on_attitude_quaternion(self, msg, now: float) -> None:
-        q = np.array([msg.q1, msg.q2, msg.q3, msg.q4], dtype=float)
-        norm = float(np.linalg.norm(q))
+        q = (msg.q1, msg.q2, msg.q3, msg.q4)
+        norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
         if not (math.isfinite(norm) and norm > 0.5):
             self._counts["rx_bad"] += 1
             return
         tm = self._tm
-        tm.q_ned_frd = _frozen(q / norm)
+        tm.q_ned_frd = _frozen(np.array(q, dtype=float) / norm)
         tm.omega_frd = _frozen(np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed],
                                         dtype=float))
         tm.t_attitude = now
@@ -867,7 +910,7 @@ class VehicleLink:
 
     def _to_mission(self, p_ned, v_ned, origin, origin_known) -> tuple[np.ndarray, np.ndarray]:
         """Local NED of the vehicle's EKF origin → mission ENU (position, velocity)."""
-        if not (np.all(np.isfinite(p_ned)) and np.all(np.isfinite(v_ned)) and origin_known):
+        if not (origin_known and all(map(math.isfinite, [*p_ned.tolist(), *v_ned.tolist()]))):
             nan = _frozen(np.full(3, np.nan))
             return nan, nan
         if self.mission_origin is None:
@@ -903,7 +946,7 @@ class VehicleLink:
         sent as FRD) and collective thrust in [0, 1]; type_mask 128 (attitude ignored),
         addressed to the vehicle's sysid/compid. Raises ValueError on NaN/inf or range."""
         omega_flu = np.asarray(omega_flu, dtype=float)
-        if omega_flu.shape != (3,) or not np.all(np.isfinite(omega_flu)):
+        if omega_flu.shape != (3,) or not all(map(math.isfinite, omega_flu.tolist())):
             raise ValueError(f"omega_flu must be a finite (3,) vector, got {omega_flu!r}")
         thrust_norm = float(thrust_norm)
         if not (math.isfinite(thrust_norm) and 0.0 <= thrust_norm <= 1.0):
@@ -911,13 +954,12 @@ class VehicleLink:
         conn = self._require_open()
         if not self._identified:
             raise LinkError(f"{self.url}: no vehicle identified yet (call connect())")
-        omega_frd = frames.omega_flu_to_frd(omega_flu)
+        roll, pitch, yaw = frames.omega_flu_to_frd(omega_flu).tolist()
         time_boot_ms = int((self.clock.now() - self._t_open) * 1000.0) & 0xFFFFFFFF
         with self._tx_lock:
             conn.mav.set_attitude_target_send(
                 time_boot_ms, self._tm.sysid, self._tm.compid, RATES_THRUST_TYPE_MASK,
-                [1.0, 0.0, 0.0, 0.0], float(omega_frd[0]), float(omega_frd[1]),
-                float(omega_frd[2]), thrust_norm)
+                _IDENTITY_Q, roll, pitch, yaw, thrust_norm)
         with self._lock:
             self._counts["tx_setpoints"] += 1
 
@@ -1028,3 +1070,5 @@ _HANDLERS = {
     "PARAM_VALUE": VehicleLink._on_param_value,
     "STATUSTEXT": VehicleLink._on_statustext,
 }
+_HANDLED_IDS = frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in _HANDLERS)
+_V2_MIN_FRAME_LEN = 12  # MAVLink 2 header (10) + CRC (2), empty payload

@@ -453,6 +453,35 @@ def test_garbage_and_malformed_messages_are_counted_not_fatal():
         link.send_rates_thrust(np.zeros(3), 0.5)  # still serving
 
 
+
+def test_one_datagram_unused_frames_skipped_bad_counted_v1_parsed():
+    """Frames of one datagram: unused kinds dropped undecoded, a bad CRC counted, the used
+    ones handled in order, and a MAVLink 1 tail left to pymavlink's parser."""
+    with FakeVehicle() as peer, _link(peer).connect(3.0, background=False) as link:
+        peer.telemetry = False
+        link.poll(0.05)
+        s0 = link.stats()
+        vmav = mavlink.MAVLink(None, srcSystem=1, srcComponent=1)
+        hud = vmav.vfr_hud_encode(1.0, 2.0, 90, 50, 10.0, 0.5).pack(vmav)
+        bad = bytearray(vmav.local_position_ned_encode(0, 9.0, 9.0, -9.0, 0, 0, 0).pack(vmav))
+        bad[-1] ^= 0xFF
+        pos = vmav.local_position_ned_encode(0, 3.0, 4.0, -5.0, 0, 0, 0).pack(vmav)
+        pos_v1 = vmav.local_position_ned_encode(0, 6.0, 7.0, -8.0, 0, 0, 0).pack(
+            vmav, force_mavlink1=True)
+
+        def north_is(x: float) -> bool:
+            link.poll()
+            return link.state().p_ned[0] == x
+
+        peer.sock.sendto(hud + bytes(bad) + hud + pos, peer.out.addr)
+        assert _until(lambda: north_is(3.0))
+        s1 = link.stats()
+        assert (s1.rx_skipped - s0.rx_skipped, s1.rx_bad - s0.rx_bad) == (2, 1)
+        peer.sock.sendto(pos + pos_v1, peer.out.addr)
+        assert _until(lambda: north_is(6.0))
+        np.testing.assert_array_equal(link.state().p_ned, [6.0, 7.0, -8.0])
+        assert link.stats().rx_bad == s1.rx_bad
+
 # ---------------------------------------------------------------------------- signing
 def test_signed_link_signs_setpoints_and_rejects_unsigned_acks():
     key = bytes(range(32))
