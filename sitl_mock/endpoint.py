@@ -8,17 +8,23 @@ base of 0 binds ephemeral ports).
 
 ``MavLink`` is one such UDP link (pymavlink ``MAVLink`` codec, peer = whoever sent last, as
 PX4 does, optional MAVLink 2 signing). Messages queued during a tick are packed into as few
-datagrams as possible and sent at ``flush`` (PX4 also batches into its network buffer).
-Each datagram is parsed on its own; undecodable, truncated or wrongly signed bytes are
-counted in ``LinkCounters`` and dropped.
+datagrams (≤ 1400 bytes) as possible and sent when the fleet flushes at the end of the tick.
+That is a deliberate difference from PX4, which sends one datagram per message: its
+``Mavlink::send_start``/``send_bytes``/``send_finish`` (``src/modules/mavlink/
+mavlink_main.cpp``) wrap every single message, and ``_buf`` holds exactly one frame. MAVLink
+is a byte stream, so pymavlink and MAVSDK parse concatenated frames exactly as separate ones;
+only a receiver that assumes one message per datagram would notice. Each received datagram is
+parsed on its own; undecodable, truncated or wrongly signed bytes are counted in
+``LinkCounters`` and dropped.
 
 ``VehicleEndpoint`` binds a ``Commander`` to its links: it dispatches received messages
 (commands → COMMAND_ACK, offboard setpoints, parameters, PING, TIMESYNC, mission
-protocol stubs) and emits telemetry at PX4's default rates, changeable per link with
-SET_MESSAGE_INTERVAL; ``time_boot_ms`` is simulation time. High-rate streams
-(``VECTOR_STREAMS``) are computed and packed for the whole fleet at once from a
-``TelemetryFrame``; the rest come from per-vehicle builders. Both paths are byte-identical
-to pymavlink's own packing (tested).
+protocol stubs) and builds its messages. ``StreamSchedule`` holds when each stream is due on
+every link of the fleet (PX4's default rates, changeable per link with
+SET_MESSAGE_INTERVAL) and queues what is due each tick; ``time_boot_ms`` is simulation time.
+High-rate streams (``VECTOR_STREAMS``) are computed and packed for the whole fleet at once
+from a ``TelemetryFrame``; the rest come from per-vehicle builders. Both paths are
+byte-identical to pymavlink's own packing (tested).
 """
 
 from __future__ import annotations
@@ -261,8 +267,10 @@ class MavLink:
     """One UDP MAVLink 2 link bound to ``HOST:bind_port``, default peer ``HOST:send_port``."""
 
     def __init__(self, sysid: int, bind_port: int, send_port: int, rates_hz: dict[str, float],
-                 *, signing_key: bytes | None = None, link_id: int = 0,
-                 unix_time: Callable[[], float] | None = None) -> None:
+                 schedule: StreamSchedule, *, signing_key: bytes | None = None,
+                 link_id: int = 0, unix_time: Callable[[], float] | None = None,
+                 owner: VehicleEndpoint | None = None,
+                 outbox: list[MavLink] | None = None) -> None:
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("signing_key must be 32 bytes")
         self.bind_port = bind_port
@@ -282,12 +290,13 @@ class MavLink:
         self.fast = signing_key is None and mavlink.mcrf4xx is not None
         """Unsigned link with pymavlink's C CRC available: frames are built directly."""
         self.default_intervals_s = {name: 1.0 / hz for name, hz in rates_hz.items()}
-        self.intervals_s: dict[str, float] = dict(self.default_intervals_s)
-        self.next_due: dict[str, float] = dict.fromkeys(self.intervals_s, 0.0)
-        self.next_any = 0.0
         self.sock: socket.socket | None = None
         self._out = bytearray()
         self._chunks: list[bytes] = []
+        self.outbox: list[MavLink] = [] if outbox is None else outbox
+        """Links with queued bytes register here once; the owner ``flush``es them."""
+        self._schedule = schedule
+        self._column = schedule.add(self, owner)
 
     def open(self) -> None:
         """Bind the socket (non-blocking)."""
@@ -371,17 +380,19 @@ class MavLink:
     def queue_payload(self, framer: _Framer, payload: bytes) -> None:
         """Queue a trimmed wire payload of ``framer.cls`` (only on ``fast`` links)."""
         mav = self.mav
-        buf = _wrap_v2(framer.msg_id, framer.crc_extra, payload, mav.seq, mav.srcSystem,
-                       mav.srcComponent)
-        mav.seq = (mav.seq + 1) % 256
-        self._append(buf)
-
+        self._append(_wrap_v2(framer.msg_id, framer.crc_extra, payload, mav.seq,
+                              mav.srcSystem, mav.srcComponent))
+        mav.seq = (mav.seq + 1) & 0xFF
 
     def _append(self, buf: bytes) -> None:
-        if len(self._out) + len(buf) > _MAX_DATAGRAM:
-            self._chunks.append(bytes(self._out))
-            self._out = bytearray()
-        self._out += buf
+        out = self._out
+        if not out:
+            if not self._chunks:
+                self.outbox.append(self)
+        elif len(out) + len(buf) > _MAX_DATAGRAM:
+            self._chunks.append(bytes(out))
+            out = self._out = bytearray()
+        out += buf
 
     @property
     def pending(self) -> bool:
@@ -406,21 +417,17 @@ class MavLink:
         self._chunks.clear()
 
     def set_interval(self, name: str, interval_us: float, now_s: float) -> None:
-        """SET_MESSAGE_INTERVAL semantics: −1 off, 0 default, else µs."""
-        if interval_us < 0:
-            self.intervals_s.pop(name, None)
-            self.next_due.pop(name, None)
+        """SET_MESSAGE_INTERVAL semantics: −1 off, 0 default, else µs; a stream switched on
+        is sent at the next emission."""
+        if interval_us == 0:
+            interval = self.default_intervals_s.get(name)
         else:
-            if interval_us == 0:
-                if name not in self.default_intervals_s:
-                    self.intervals_s.pop(name, None)
-                    self.next_due.pop(name, None)
-                    return
-                self.intervals_s[name] = self.default_intervals_s[name]
-            else:
-                self.intervals_s[name] = interval_us * 1e-6
-            self.next_due[name] = now_s
-        self.next_any = min(self.next_due.values(), default=math.inf)
+            interval = interval_us * 1e-6 if interval_us > 0 else None
+        self._schedule.set(self._column, name, interval, now_s)
+
+    def interval_s(self, name: str) -> float | None:
+        """Current interval of stream ``name`` on this link (None = not streaming)."""
+        return self._schedule.interval_s(self._column, name)
 
 
 _MAG_NED_GAUSS = np.array([0.21, 0.01, 0.42])
@@ -615,32 +622,101 @@ VECTOR_STREAMS = {
 name → (pymavlink class, fields(frame) → {field: value or (n,) array})."""
 
 
+class StreamSchedule:
+    """When each periodic stream is next due on each link of a fleet, as (stream, link)
+    arrays, so that one comparison per tick finds everything due however many vehicles fly.
+
+    Each link streams at its own intervals (PX4's per-link defaults, changed by
+    SET_MESSAGE_INTERVAL); a stream due at ``t`` is next due one interval later (never
+    more than one interval behind ``t``, so a slow tick does not cause a burst). Links
+    register with ``add``; ``emit`` queues every due message, fleet-wide vectorised payloads
+    for ``VECTOR_STREAMS`` on unsigned links and the owner's builders otherwise.
+    """
+
+    NAMES = tuple(dict.fromkeys((*API_RATES_HZ, *GCS_RATES_HZ)))
+    """Every periodic stream, in the order messages are queued within a tick."""
+
+    def __init__(self) -> None:
+        self._row = {name: k for k, name in enumerate(self.NAMES)}
+        self._vector = [VECTOR_STREAMS.get(name) for name in self.NAMES]
+        self._links: list[tuple[MavLink, VehicleEndpoint | None]] = []
+        self.instancenterval = np.empty((len(self.NAMES), 0))   # s; inf = not streaming
+        self._next = np.empty((len(self.NAMES), 0))       # sim s; inf = not streaming
+
+    def add(self, link: MavLink, owner: VehicleEndpoint | None) -> int:
+        """Register ``link`` (built by ``owner``) with its default intervals, all due at
+        once; returns its column."""
+        interval = np.full((len(self.NAMES), 1), math.inf)
+        for name, value in link.default_intervals_s.items():
+            interval[self._row[name], 0] = value
+        self.instancenterval = np.hstack((self.instancenterval, interval))
+        self._next = np.hstack((self._next, np.where(np.isinf(interval), math.inf, 0.0)))
+        self._links.append((link, owner))
+        return len(self._links) - 1
+
+    def set(self, column: int, name: str, interval_s: float | None, now_s: float) -> None:
+        """Stream ``name`` on link ``column`` every ``interval_s`` from ``now_s`` (None = off)."""
+        k = self._row[name]
+        on = interval_s is not None
+        self.instancenterval[k, column] = interval_s if on else math.inf
+        self._next[k, column] = now_s if on else math.inf
+
+    def interval_s(self, column: int, name: str) -> float | None:
+        k = self._row.get(name)
+        value = math.inf if k is None else float(self.instancenterval[k, column])
+        return None if math.isinf(value) else value
+
+    def emit(self, t_s: float, get_frame: Callable[[], TelemetryFrame]) -> None:
+        """Queue every stream due at ``t_s`` on its link (building the frame only if
+        something is due) and advance the due times."""
+        nxt = self._next
+        due = nxt <= t_s + 1e-9
+        if not due.any():
+            return
+        rows, cols = np.nonzero(due)
+        interval = self.instancenterval[rows, cols]
+        nxt[rows, cols] = np.maximum(nxt[rows, cols] + interval, t_s - interval)
+        frame = get_frame()
+        links, names, vectors = self._links, self.NAMES, self._vector
+        last = -1
+        for k, col in zip(rows.tolist(), cols.tolist(), strict=True):
+            if k != last:   # rows come sorted: one payload lookup per stream
+                last, vec = k, vectors[k]
+                if vec is not None:
+                    framer, payloads = _framer(vec[0]), frame.payloads(names[k])[1]
+            link, owner = links[col]
+            if vec is not None and link.fast:
+                link.queue_payload(framer, payloads[owner.instance])
+            else:
+                owner.queue_stream(link, names[k], frame)
+
+
 class VehicleEndpoint:
     """The MAVLink face of one mock vehicle: API link (+ optional GCS link) and dispatch."""
 
-    def __init__(self, commander: Commander, ports: PortPlan, *,
-                 signing_key: bytes | None = None,
+    def __init__(self, commander: Commander, ports: PortPlan, schedule: StreamSchedule, *,
+                 outbox: list[MavLink] | None = None, signing_key: bytes | None = None,
                  unix_time: Callable[[], float] | None = None,
                  on_param_set: Callable[[str, float], None] | None = None) -> None:
         self.commander = commander
-        i = commander.instance
-        kw = {"signing_key": signing_key, "unix_time": unix_time}
+        self.instance = i = commander.instance
+        kw = {"signing_key": signing_key, "unix_time": unix_time, "owner": self,
+              "outbox": outbox}
         self.api = MavLink(commander.sysid, ports.api_bind(i), ports.api_send(i), API_RATES_HZ,
-                           link_id=0, **kw)
+                           schedule, link_id=0, **kw)
         self.links = [self.api]
         if ports.gcs_link:
             self.links.append(MavLink(commander.sysid, ports.gcs_bind(i), ports.gcs_send_port,
-                                      GCS_RATES_HZ, link_id=1, **kw))
+                                      GCS_RATES_HZ, schedule, link_id=1, **kw))
         self._param_set_hook = on_param_set
         self._frame: TelemetryFrame | None = None
-        self._i = i
         self._builders = {
             "HEARTBEAT": self._heartbeat, "SYS_STATUS": self._sys_status,
             "EXTENDED_SYS_STATE": self._ext_sys_state, "HOME_POSITION": self._home_position,
             "GPS_GLOBAL_ORIGIN": self._gps_origin, "BATTERY_STATUS": self._battery_status,
             "AUTOPILOT_VERSION": self._autopilot_version,
         }
-        self._ids = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name
+        self.instanceds = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name
                      for name in (*self._builders, *VECTOR_STREAMS)}
         self._handlers = {
             "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
@@ -706,14 +782,13 @@ class VehicleEndpoint:
         if result is None:
             result = self._endpoint_command(link, msg, command, p)
         self._ack(link, msg, command, result)
-        for text in self.commander.pop_status_texts():
-            self._status_text(text.severity, text.text)
+        self.queue_status_texts()
 
     def _endpoint_command(self, link, msg, command: int, p) -> int:
         t_s = self._frame.t_s
         if command == MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
-            name = self._ids.get(msg_id)
+            name = self.instanceds.get(msg_id)
             if name is None and p[1] == -1 and msg_id in mavlink.mavlink_map:
                 return MAV_RESULT_ACCEPTED  # disabling a stream the mock never sends
             if name is None or name == "AUTOPILOT_VERSION":
@@ -721,8 +796,8 @@ class VehicleEndpoint:
             link.set_interval(name, p[1] if math.isfinite(p[1]) else 0.0, t_s)
             return MAV_RESULT_ACCEPTED
         if command == MAV_CMD_GET_MESSAGE_INTERVAL:
-            name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
-            interval = link.intervals_s.get(name) if name else None
+            name = self.instanceds.get(int(p[0]) if math.isfinite(p[0]) else -1)
+            interval = link.interval_s(name) if name else None
             link.queue(mavlink.MAVLink_message_interval_message(
                 int(p[0]) if math.isfinite(p[0]) else 0,
                 -1 if interval is None else round(interval * 1e6)))
@@ -730,7 +805,7 @@ class VehicleEndpoint:
         if command in (MAV_CMD_REQUEST_MESSAGE, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
                        MAV_CMD_GET_HOME_POSITION):
             if command == MAV_CMD_REQUEST_MESSAGE:
-                name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
+                name = self.instanceds.get(int(p[0]) if math.isfinite(p[0]) else -1)
             elif command == MAV_CMD_GET_HOME_POSITION:
                 name = "HOME_POSITION"
             else:
@@ -823,25 +898,15 @@ class VehicleEndpoint:
             link.queue(mavlink.MAVLink_statustext_message(severity, text.encode()[:50]))
 
     # ------------------------------------------------------------ telemetry
-    def emit(self, t_s: float, get_frame: Callable[[], TelemetryFrame]) -> None:
-        """Queue pending STATUSTEXTs and every stream due at ``t_s`` (building the frame
-        only if something is due), then flush all links."""
-        if self.commander.has_status_texts:
-            for text in self.commander.pop_status_texts():
-                self._status_text(text.severity, text.text)
-        t_due = t_s + 1e-9
-        for link in self.links:
-            if t_due >= link.next_any:
-                self._use_frame(get_frame())
-                due = link.next_due
-                for name, t_next in due.items():
-                    if t_due >= t_next:
-                        self._queue_stream(link, name)
-                        interval = link.intervals_s[name]
-                        due[name] = max(t_next + interval, t_s - interval)
-                link.next_any = min(due.values(), default=math.inf)
-            if link.pending:
-                link.flush()
+    def queue_status_texts(self) -> None:
+        """Queue the commander's pending STATUSTEXTs on every link."""
+        for text in self.commander.pop_status_texts():
+            self._status_text(text.severity, text.text)
+
+    def queue_stream(self, link: MavLink, name: str, frame: TelemetryFrame) -> None:
+        """Queue this vehicle's ``name`` message on ``link``, built from ``frame``."""
+        self._use_frame(frame)
+        self._queue_stream(link, name)
 
     def _use_frame(self, frame: TelemetryFrame) -> None:
         self._frame = frame
@@ -852,9 +917,9 @@ class VehicleEndpoint:
         if vec is None:
             link.queue_fields(*self._builders[name]())
         elif link.fast:
-            link.queue_payload(_framer(vec[0]), self._frame.payloads(name)[1][self._i])
+            link.queue_payload(_framer(vec[0]), self._frame.payloads(name)[1][self.instance])
         else:
-            link.queue(vec[0](*self._frame.message_args(name, self._i)))
+            link.queue(vec[0](*self._frame.message_args(name, self.instance)))
 
     def _heartbeat(self):
         c = self.commander
@@ -873,14 +938,14 @@ class VehicleEndpoint:
             mavlink.MAV_VTOL_STATE_UNDEFINED, self.commander.landed_state)
 
     def _home_position(self):
-        f, i = self._frame, self._i
+        f, i = self._frame, self.instance
         return mavlink.MAVLink_home_position_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
             round(f.home_alt_m[i] * 1e3), 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
             self._frame.t_us)
 
     def _gps_origin(self):
-        f, i = self._frame, self._i
+        f, i = self._frame, self.instance
         return mavlink.MAVLink_gps_global_origin_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
             round(f.home_alt_m[i] * 1e3), self._frame.t_us)

@@ -28,7 +28,7 @@ import numpy as np
 
 from sitl_mock.autopilot import PHYSICS_PARAMS, Commander, FlightControl, SetpointTable
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
-from sitl_mock.endpoint import PortPlan, TelemetryFrame, VehicleEndpoint
+from sitl_mock.endpoint import MavLink, PortPlan, StreamSchedule, TelemetryFrame, VehicleEndpoint
 from sitl_mock.geo import GeoOrigin
 
 DEFAULT_ORIGIN = GeoOrigin(47.397742, 8.545594, 488.0)
@@ -149,8 +149,11 @@ class Fleet:
                 **{name: getattr(p, field) for name, field in PHYSICS_PARAMS.items()}}
         overrides = {**base, **dict(cfg.params)}
         self.commanders = [Commander(i, self.table, overrides) for i in range(n)]
+        self.schedule = StreamSchedule()
+        self._outbox: list[MavLink] = []
         self.endpoints = [
-            VehicleEndpoint(c, cfg.ports, signing_key=cfg.signing_key, unix_time=unix_time,
+            VehicleEndpoint(c, cfg.ports, self.schedule, outbox=self._outbox,
+                            signing_key=cfg.signing_key, unix_time=unix_time,
                             on_param_set=self._physics_setter(c.instance))
             for c in self.commanders
         ]
@@ -282,9 +285,14 @@ class Fleet:
         omega_sp, thrust_sp = self.control.compute(self.table, p_loc, v, R, sim.on_ground, dt)
         sim.step(dt, omega_sp, thrust_sp)
         self._frame = None
-        t_new = sim.t_s
         for ep in self.endpoints:
-            ep.emit(t_new, self.frame)
+            if ep.commander.has_status_texts:
+                ep.queue_status_texts()
+        self.schedule.emit(sim.t_s, self.frame)
+        outbox = self._outbox
+        for link in outbox:   # one datagram per link and tick, more only past the MTU
+            link.flush()
+        outbox.clear()
 
     def frame(self) -> TelemetryFrame:
         """Observed states of the fleet now, built once per tick on first use."""
