@@ -162,16 +162,7 @@ class LinkCounters:
         return self.malformed + self.truncated + self.bad_signature
 
 
-_HEADER_V2 = struct.Struct("<BBBBBBBHB")
 _CRC = struct.Struct("<H")
-
-
-def _wrap_v2(msg_id: int, crc_extra: bytes, payload: bytes, seq: int, sysid: int,
-             compid: int) -> bytes:
-    """Unsigned MAVLink 2 frame around an already trimmed payload (pymavlink's ``_pack``)."""
-    body = _HEADER_V2.pack(253, len(payload), 0, 0, seq, sysid, compid, msg_id & 0xFFFF,
-                           msg_id >> 16) + payload
-    return body + _CRC.pack(mavlink.mcrf4xx(body[1:] + crc_extra, 0xFFFF))
 
 
 class _Framer:
@@ -186,6 +177,7 @@ class _Framer:
     def __init__(self, cls) -> None:
         self.cls = cls
         self.msg_id = cls.id
+        self.id_bytes = cls.id.to_bytes(3, "little")
         self.crc_extra = bytes([cls.crc_extra])
         self.struct = cls.unpacker
         params = list(inspect.signature(cls.__init__).parameters.values())[1:]
@@ -199,7 +191,8 @@ class _Framer:
         self.getter = operator.itemgetter(*(i for i, _ in self.plan))
         self.dtype = _wire_dtype(cls)
 
-    def frame(self, args: tuple, seq: int, sysid: int, compid: int) -> bytes:
+    def payload(self, args: tuple) -> bytes:
+        """Trimmed wire payload of ``cls(*args)``."""
         if len(args) < len(self.defaults):
             args = tuple(args) + self.defaults[len(args):]
         if self.has_arrays:
@@ -211,8 +204,7 @@ class _Framer:
                     values.append(args[i])
         else:
             values = self.getter(args)
-        payload = self.struct.pack(*values).rstrip(b"\0") or b"\0"
-        return _wrap_v2(self.msg_id, self.crc_extra, payload, seq, sysid, compid)
+        return self.struct.pack(*values).rstrip(b"\0") or b"\0"
 
 
 _CTYPES = {"uint8_t": "u1", "int8_t": "i1", "uint16_t": "u2", "int16_t": "i2",
@@ -277,6 +269,7 @@ class MavLink:
         self.peer: tuple[str, int] = (HOST, send_port)
         self.counters = LinkCounters()
         self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self._src = bytes((sysid, 1))
         self.mav.robust_parsing = True
         if signing_key is not None:
             if unix_time is None:
@@ -373,16 +366,19 @@ class MavLink:
         if not self.fast:
             self.queue(cls(*args))
             return
-        mav = self.mav
-        self._append(_framer(cls).frame(args, mav.seq, mav.srcSystem, mav.srcComponent))
-        mav.seq = (mav.seq + 1) % 256
+        framer = _framer(cls)
+        self.queue_payload(framer, framer.payload(args))
 
     def queue_payload(self, framer: _Framer, payload: bytes) -> None:
-        """Queue a trimmed wire payload of ``framer.cls`` (only on ``fast`` links)."""
+        """Queue a trimmed wire payload of ``framer.cls`` as an unsigned MAVLink 2 frame
+        (pymavlink's ``_pack``: header, payload, CRC-16/MCRF4XX over all but the magic byte
+        plus CRC_EXTRA); only on ``fast`` links."""
         mav = self.mav
-        self._append(_wrap_v2(framer.msg_id, framer.crc_extra, payload, mav.seq,
-                              mav.srcSystem, mav.srcComponent))
-        mav.seq = (mav.seq + 1) & 0xFF
+        seq = mav.seq
+        mav.seq = (seq + 1) & 0xFF
+        core = bytes((len(payload), 0, 0, seq)) + self._src + framer.id_bytes + payload
+        crc = mavlink.mcrf4xx(framer.crc_extra, mavlink.mcrf4xx(core, 0xFFFF))
+        self._append(b"\xfd" + core + _CRC.pack(crc))
 
     def _append(self, buf: bytes) -> None:
         out = self._out
