@@ -2,7 +2,8 @@
 
 Each row flies a real-time mission over MAVLink/UDP on loopback (in-process mock fleet,
 one thread stepping all agents at 50 Hz, γ over UDP): n vehicles abreast, 3 m apart,
-fly a 10 m rest-to-rest line in 6 s at 3 m altitude, then hold 1 s and land. Printed per
+fly a 10 m rest-to-rest line in 6 s at 3 m altitude (`planner.scenarios.abreast` with its
+defaults), then hold 1 s and land. Printed per
 n: achieved loop rate (median over vehicles of 1/median cycle period), p99 loop jitter,
 CPU use of the process (CPU seconds per wall second: 1.0 = one core), mission success
 (arrived, arrival spread, min separation, max tracking error), and the ratio of rate and
@@ -18,34 +19,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
-
 from offboard.groundstation import FlyConfig, default_agent_config, fly_sim
-from planner.bernstein import Bernstein
-from planner.mission import mission_from_dict
-from planner.plan import Plan
-
-
-def abreast(n: int, spacing: float = 3.0, length: float = 10.0, duration: float = 6.0,
-            altitude: float = 3.0) -> Plan:
-    curves = []
-    for k in range(n):
-        a = np.array([0.0, spacing * k, altitude])
-        b = a + [length, 0.0, 0.0]
-        curves.append(Bernstein(np.column_stack([a, a, a, b, b, b]), 0.0, duration))
-    mission = mission_from_dict({
-        "name": f"abreast_{n}", "dynamics": {"model": "multirotor"},
-        "separation": {"kind": "temporal", "distance": 1.0},
-        "timing": {"kind": "fixed", "t_final": duration}, "cost": {"time": 0.0, "energy": 1.0},
-        "vehicles": [{"id": k + 1, "start": c.start.tolist(), "goal": c.end.tolist()}
-                     for k, c in enumerate(curves)]})
-    return Plan(mission=mission, curves=tuple(curves), t_final=duration)
+from planner.scenarios import abreast, straight_plan
 
 
 def run(n: int, out: Path) -> dict:
     cfg = FlyConfig(agent=default_agent_config(hold_s=1.0))
     wall0, cpu0 = time.perf_counter(), time.process_time()
-    result = fly_sim(abreast(n), out / f"n{n}", speed_factor=1.0, config=cfg)
+    result = fly_sim(straight_plan(abreast(n)), out / f"n{n}", speed_factor=1.0, config=cfg)
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     s = result.summary
     return {"n": n, "wall_s": wall, "cpu": cpu / wall, "rate": s["loop_rate_hz"],

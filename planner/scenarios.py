@@ -1,4 +1,4 @@
-"""Generated scenarios: the antipodal circle swap for n = 2 ... 128 vehicles (scaling runs).
+"""Generated scenarios: the antipodal circle swap (scaling runs) and the abreast line.
 
 `circle_swap(n)` returns the mission dict (the YAML schema of `planner.mission`): n
 multirotors evenly spaced on a circle at a fixed altitude fly rest to rest to the
@@ -6,6 +6,10 @@ antipodal point, all crossing the centre, with temporal separation E and simulta
 arrival. The radius grows with n so that neighbours start at least 2 E apart.
 `python -m planner.scenarios N [-o FILE]` writes it as YAML (`scenarios/circle_swap_8.yaml`
 was produced this way).
+
+`abreast(n)` returns the `Mission` of n multirotors side by side flying parallel straight
+lines in a fixed time, and `straight_plan(mission)` its plan without a solve (rest-to-rest
+straight lines): the short missions of the closed-loop tests and the mission benchmark.
 """
 
 from __future__ import annotations
@@ -14,7 +18,12 @@ import argparse
 import math
 from typing import Any
 
+import numpy as np
 import yaml
+
+from planner.bernstein import Bernstein
+from planner.mission import Mission, mission_from_dict
+from planner.plan import Plan
 
 #: Defaults of the generated circle swap (metres, m/s, m/s^2).
 CIRCLE_SWAP = {"separation": 1.0, "order": 8, "altitude": 10.0, "v_max": 10.0, "a_max": 4.0,
@@ -52,6 +61,45 @@ def circle_swap(n: int, order: int = CIRCLE_SWAP["order"],
         "cost": {"time": 1.0},
         "vehicles": vehicles,
     }
+
+
+#: Defaults of the abreast line (metres, seconds): lanes `spacing` apart along y, each
+#: `length` along +x at `altitude`, flown in `duration`, temporal separation `separation`.
+ABREAST = {"spacing": 3.0, "length": 10.0, "duration": 6.0, "altitude": 3.0,
+           "separation": 1.0}
+
+
+def abreast(n: int, spacing: float = ABREAST["spacing"], length: float = ABREAST["length"],
+            duration: float = ABREAST["duration"], altitude: float = ABREAST["altitude"],
+            separation: float = ABREAST["separation"]) -> Mission:
+    """Mission of n multirotors abreast: vehicle k (id k + 1) flies from (0, spacing·k,
+    altitude) to (length, spacing·k, altitude) (ENU m), all arriving at the fixed t_final =
+    duration (s), temporal separation E = separation (m). Fly it with `straight_plan`."""
+    if n < 1:
+        raise ValueError(f"n: need at least 1 vehicle, got {n}")
+    starts = [[0.0, spacing * k, altitude] for k in range(n)]
+    return mission_from_dict({
+        "name": f"abreast_{n}", "dynamics": {"model": "multirotor"},
+        "separation": {"kind": "temporal", "distance": separation},
+        "timing": {"kind": "fixed", "t_final": duration}, "cost": {"time": 0.0, "energy": 1.0},
+        "vehicles": [{"id": k + 1, "start": a, "goal": [a[0] + length, a[1], a[2]]}
+                     for k, a in enumerate(starts)]})
+
+
+def straight_plan(mission: Mission) -> Plan:
+    """The mission's plan without a solve: each vehicle on the straight line start → goal
+    over [0, t_final], rest to rest — a quintic whose triple end control points give zero
+    velocity and acceleration at both ends (P1, P6). It carries no certificates, so
+    `Plan.certified` is False; it needs `timing.kind: fixed`."""
+    if mission.timing.kind != "fixed":
+        raise ValueError(f"timing.kind: a straight plan needs 'fixed' (a given t_final), "
+                         f"got {mission.timing.kind!r}")
+    t_final = float(mission.timing.t_final)
+    curves = []
+    for v in mission.vehicles:
+        a, b = np.asarray(v.start, dtype=float), np.asarray(v.goal, dtype=float)
+        curves.append(Bernstein(np.column_stack([a, a, a, b, b, b]), 0.0, t_final))
+    return Plan(mission=mission, curves=tuple(curves), t_final=t_final)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -15,7 +15,6 @@ import time
 import numpy as np
 import pytest
 from rich.console import Console
-from test_simulate import abreast_plan
 
 from offboard.agent import AgentConfig, Phase
 from offboard.coordinator import OffsetSchedule
@@ -29,9 +28,10 @@ from offboard.groundstation import (
     staging_transits,
 )
 from offboard.live import LiveView
+from planner.scenarios import abreast, straight_plan
 from sitl_mock.endpoint import ports_free
 
-PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0)
+PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
 FAST = FlyConfig(agent=default_agent_config(hold_s=0.5))
 
 

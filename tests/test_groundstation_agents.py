@@ -11,9 +11,9 @@ import time
 from pathlib import Path
 
 import pytest
-from test_simulate import abreast_plan
 
 from offboard.report import RunInfo, build_report, write_run_info
+from planner.scenarios import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan
 from sitl_mock.fleet import Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
@@ -34,7 +34,7 @@ def free_ports(n: int) -> list[int]:
 
 @pytest.mark.slow
 def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
-    plan = abreast_plan(n=2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0)
+    plan = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
     plan.save(tmp_path / "plan.json")
     o = plan.mission.origin
     fleet = Fleet(FleetConfig(n_vehicles=2, spawn_ne=tuple((c.start[1], c.start[0])

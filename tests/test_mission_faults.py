@@ -17,18 +17,18 @@ import threading
 
 import numpy as np
 import pytest
-from test_simulate import abreast_plan
 
 from offboard.agent import Phase
 from offboard.clock import ScaledClock
 from offboard.frames import enu_to_ned
 from offboard.groundstation import FlyConfig, GroundStation, default_agent_config, fly_sim
 from offboard.report import load_vehicle
+from planner.scenarios import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan
 from sitl_mock.fleet import Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
 
-PLAN = abreast_plan(n=3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0)
+PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
 FAST = FlyConfig(agent=default_agent_config(hold_s=0.5))
 SPEED = 2.0
 

@@ -1,6 +1,7 @@
 """In-process closed loop (offboard.simulate): mock dynamics + VT law + γ law (6.5) + network.
 
-Missions are short abreast lines (rest to rest, quintic Bernstein) so every run takes well
+Missions are short abreast lines (`planner.scenarios.abreast`, rest to rest, quintic
+Bernstein) so every run takes well
 under a second; the assertions are the thesis's claims: coordination converges (ch. 6),
 the ᾱ term slows the fleet for a disturbed vehicle (Fig. 6.7), separation is kept, the
 tracking error stays near the drag/lag bound of the VT law (Lemma 3), faults are survived.
@@ -8,38 +9,38 @@ tracking error stays near the drag/lag bound of the VT law (Lemma 3), faults are
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import numpy as np
 import pytest
 
+from offboard.control import VirtualTarget
 from offboard.coordinator import OffsetSchedule
 from offboard.report import build_report
 from offboard.simulate import SimConfig, Wind, simulate_plan, write_run
-from planner.bernstein import Bernstein
-from planner.mission import mission_from_dict
-from planner.plan import Plan
+from planner.mission import Timing
+from planner.scenarios import abreast, straight_plan
+
+PLAN = straight_plan(abreast(4))  # 3 m apart, 10 m in 6 s at 3 m altitude
 
 
-def abreast_plan(n: int = 4, spacing: float = 3.0, length: float = 10.0, duration: float = 6.0,
-                 altitude: float = 3.0, separation: float = 1.0) -> Plan:
-    """n vehicles side by side (y = spacing·k) flying +x, rest to rest (P1/P6: the triple
-    end control points give zero velocity and acceleration at both ends)."""
-    curves = []
-    for k in range(n):
-        a = np.array([0.0, spacing * k, altitude])
-        b = a + [length, 0.0, 0.0]
-        curves.append(Bernstein(np.column_stack([a, a, a, b, b, b]), 0.0, duration))
-    mission = mission_from_dict({
-        "name": "abreast", "dynamics": {"model": "multirotor"},
-        "separation": {"kind": "temporal", "distance": separation},
-        "timing": {"kind": "fixed", "t_final": duration}, "cost": {"time": 0.0, "energy": 1.0},
-        "vehicles": [{"id": k + 1, "start": c.start.tolist(), "goal": c.end.tolist()}
-                     for k, c in enumerate(curves)]})
-    return Plan(mission=mission, curves=tuple(curves), t_final=duration)
-
-
-PLAN = abreast_plan()
+def test_abreast_straight_plan_flies_its_lanes_rest_to_rest():
+    plan = straight_plan(abreast(3, spacing=2.0, length=5.0, duration=4.0, altitude=1.5))
+    assert plan.ids == (1, 2, 3) and plan.t_final == 4.0 and not plan.certified
+    for k, c in enumerate(plan.curves):
+        np.testing.assert_allclose(c.start, [0.0, 2.0 * k, 1.5])
+        np.testing.assert_allclose(c.end, [5.0, 2.0 * k, 1.5])
+        vt = VirtualTarget([c])
+        for t in (0.0, 4.0):  # hover at both ends (P1, P6)
+            np.testing.assert_allclose(vt.at(t).v_enu, 0.0, atol=1e-12)
+            np.testing.assert_allclose(vt.at(t).a_enu, 0.0, atol=1e-12)
+        y, z = c(np.linspace(0.0, 4.0, 9))[1:]  # straight along +x, in its lane
+        np.testing.assert_allclose(y, 2.0 * k)
+        np.testing.assert_allclose(z, 1.5)
+    free = dataclasses.replace(plan.mission, timing=Timing("simultaneous", None, None))
+    with pytest.raises(ValueError, match="timing.kind"):
+        straight_plan(free)
 
 
 def spread_at_arrival(r) -> float:
