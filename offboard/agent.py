@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import dataclasses
 import enum
+import gc
 import json
 import math
 from collections.abc import Sequence
@@ -154,6 +155,9 @@ class AgentConfig:
 
 
 # ------------------------------------------------------------------------------ log
+LOG_FLUSH_ROUNDS = 10
+"""`run_agents` writes the queued log lines every this many rounds (0.1 s at 100 Hz)."""
+
 class CycleLog:
     """Structured per-cycle log as JSON lines, one object per line.
 
@@ -162,19 +166,39 @@ class CycleLog:
     omega_flu, thrust_norm, hold, latency_s (cycle start → setpoint sent), jitter_s (cycle
     start lateness), pos_age_s (telemetry age when the setpoint left); event lines have
     ``"kind": "event"`` and t, event, detail. `read_cycle_log` loads it as arrays.
+
+    `write` only queues the record: encoding (≈ 10 µs a cycle line, mostly float repr) and
+    the write are done by `flush` — called by `run_agents` every `LOG_FLUSH_ROUNDS` rounds
+    once every agent of the round has sent its setpoint, so no vehicle's setpoint waits
+    for another's log line — or when `chunk` records are queued, and by `close`.
     """
 
-    def __init__(self, path: str | Path) -> None:
+    def __init__(self, path: str | Path, *, chunk: int = 256) -> None:
+        if chunk < 1:
+            raise ValueError(f"CycleLog chunk must be >= 1, got {chunk}")
         self.path = Path(path)
+        self.chunk = chunk
         self._file: IO[str] | None = None
+        self._queue: list[dict] = []
 
     def write(self, record: dict) -> None:
+        self._queue.append(record)
+        if len(self._queue) >= self.chunk:
+            self.flush()
+
+    def flush(self) -> None:
+        """Encode the queued records and hand them to the OS (one write)."""
+        if not self._queue:
+            return
         if self._file is None:
             self.path.parent.mkdir(parents=True, exist_ok=True)
             self._file = self.path.open("w", encoding="utf-8")
-        self._file.write(json.dumps(record, allow_nan=True) + "\n")
+        self._file.write("".join(json.dumps(r, allow_nan=True) + "\n" for r in self._queue))
+        self._file.flush()
+        self._queue.clear()
 
     def close(self) -> None:
+        self.flush()
         if self._file is not None:
             self._file.close()
             self._file = None
@@ -578,8 +602,14 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
     if not agents:
         return []
     period = 1.0 / (rate_hz if rate_hz is not None else agents[0].config.rate_hz)
+    # Everything built so far (plans, links, solvers) goes to the permanent generation, so
+    # the collector's passes in the loop scan only what the loop allocates: an untouched
+    # full collection of a planner-sized heap is tens of ms, many periods of jitter.
+    gc.collect()
+    gc.freeze()
     t_next = clock.now()
     t_end = t_next + timeout_s
+    rounds = 0
     try:
         while not all(a.done for a in agents):
             if clock.now() >= t_end:
@@ -589,6 +619,11 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
             for a in agents:
                 a.link.poll()  # finished agents' links too: heartbeats, HOLD resends
                 a.step(t_next)
+            rounds += 1
+            if rounds % LOG_FLUSH_ROUNDS == 0:  # every setpoint of the round is out
+                for a in agents:
+                    if a.log is not None:
+                        a.log.flush()
             t_next += period
             now = clock.now()
             if t_next < now:
@@ -599,6 +634,7 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
             a.abort("interrupted")  # those in the air are asked to HOLD
         raise
     finally:
+        gc.unfreeze()
         for a in agents:
             a.close()
     return [a.report() for a in agents]

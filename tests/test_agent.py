@@ -251,3 +251,23 @@ def test_open_loop_coordinator_and_config_validation():
         AgentConfig(rate_hz=300.0)
     with pytest.raises(ValueError, match="hold_s"):
         AgentConfig(hold_s=math.nan)
+
+
+def test_cycle_log_queues_records_until_flush_chunk_or_close(tmp_path):
+    path = tmp_path / "c.jsonl"
+    log = CycleLog(path, chunk=3)
+    log.write({"kind": "event", "t": 0.0, "event": "phase", "detail": "prestream"})
+    log.write({"kind": "cycle", "t": 0.01, "gamma": math.nan, "p_enu": [1.0, 2.0, 3.0]})
+    assert not path.exists()  # queued, nothing encoded yet
+    log.flush()
+    cycles, events = read_cycle_log(path)
+    assert math.isnan(cycles["gamma"][0]) and cycles["p_enu"].shape == (1, 3)
+    assert events == [{"t": 0.0, "event": "phase", "detail": "prestream"}]
+    for k in range(3):  # the third queued record fills the chunk: written without a flush
+        log.write({"kind": "cycle", "t": 0.02 + 0.01 * k, "gamma": 0.0, "p_enu": [0.0] * 3})
+    assert len(read_cycle_log(path)[0]["t"]) == 4
+    log.write({"kind": "cycle", "t": 0.05, "gamma": 0.0, "p_enu": [0.0] * 3})
+    log.close()
+    np.testing.assert_allclose(read_cycle_log(path)[0]["t"], [0.01, 0.02, 0.03, 0.04, 0.05])
+    with pytest.raises(ValueError, match="chunk"):
+        CycleLog(path, chunk=0)
