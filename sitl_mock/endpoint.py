@@ -636,7 +636,7 @@ class StreamSchedule:
         self._row = {name: k for k, name in enumerate(self.NAMES)}
         self._vector = [VECTOR_STREAMS.get(name) for name in self.NAMES]
         self._links: list[tuple[MavLink, VehicleEndpoint | None]] = []
-        self.instancenterval = np.empty((len(self.NAMES), 0))   # s; inf = not streaming
+        self._interval = np.empty((len(self.NAMES), 0))   # s; inf = not streaming
         self._next = np.empty((len(self.NAMES), 0))       # sim s; inf = not streaming
 
     def add(self, link: MavLink, owner: VehicleEndpoint | None) -> int:
@@ -645,7 +645,7 @@ class StreamSchedule:
         interval = np.full((len(self.NAMES), 1), math.inf)
         for name, value in link.default_intervals_s.items():
             interval[self._row[name], 0] = value
-        self.instancenterval = np.hstack((self.instancenterval, interval))
+        self._interval = np.hstack((self._interval, interval))
         self._next = np.hstack((self._next, np.where(np.isinf(interval), math.inf, 0.0)))
         self._links.append((link, owner))
         return len(self._links) - 1
@@ -654,12 +654,12 @@ class StreamSchedule:
         """Stream ``name`` on link ``column`` every ``interval_s`` from ``now_s`` (None = off)."""
         k = self._row[name]
         on = interval_s is not None
-        self.instancenterval[k, column] = interval_s if on else math.inf
+        self._interval[k, column] = interval_s if on else math.inf
         self._next[k, column] = now_s if on else math.inf
 
     def interval_s(self, column: int, name: str) -> float | None:
         k = self._row.get(name)
-        value = math.inf if k is None else float(self.instancenterval[k, column])
+        value = math.inf if k is None else float(self._interval[k, column])
         return None if math.isinf(value) else value
 
     def emit(self, t_s: float, get_frame: Callable[[], TelemetryFrame]) -> None:
@@ -670,7 +670,7 @@ class StreamSchedule:
         if not due.any():
             return
         rows, cols = np.nonzero(due)
-        interval = self.instancenterval[rows, cols]
+        interval = self._interval[rows, cols]
         nxt[rows, cols] = np.maximum(nxt[rows, cols] + interval, t_s - interval)
         frame = get_frame()
         links, names, vectors = self._links, self.NAMES, self._vector
@@ -712,7 +712,7 @@ class VehicleEndpoint:
             "GPS_GLOBAL_ORIGIN": self._gps_origin, "BATTERY_STATUS": self._battery_status,
             "AUTOPILOT_VERSION": self._autopilot_version,
         }
-        self.instanceds = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name
+        self._ids = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name
                      for name in (*self._builders, *VECTOR_STREAMS)}
         self._handlers = {
             "COMMAND_LONG": self._on_command_long, "COMMAND_INT": self._on_command_int,
@@ -784,7 +784,7 @@ class VehicleEndpoint:
         t_s = self._frame.t_s
         if command == MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
-            name = self.instanceds.get(msg_id)
+            name = self._ids.get(msg_id)
             if name is None and p[1] == -1 and msg_id in mavlink.mavlink_map:
                 return MAV_RESULT_ACCEPTED  # disabling a stream the mock never sends
             if name is None or name == "AUTOPILOT_VERSION":
@@ -792,7 +792,7 @@ class VehicleEndpoint:
             link.set_interval(name, p[1] if math.isfinite(p[1]) else 0.0, t_s)
             return MAV_RESULT_ACCEPTED
         if command == MAV_CMD_GET_MESSAGE_INTERVAL:
-            name = self.instanceds.get(int(p[0]) if math.isfinite(p[0]) else -1)
+            name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
             interval = link.interval_s(name) if name else None
             link.queue(mavlink.MAVLink_message_interval_message(
                 int(p[0]) if math.isfinite(p[0]) else 0,
@@ -801,7 +801,7 @@ class VehicleEndpoint:
         if command in (MAV_CMD_REQUEST_MESSAGE, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
                        MAV_CMD_GET_HOME_POSITION):
             if command == MAV_CMD_REQUEST_MESSAGE:
-                name = self.instanceds.get(int(p[0]) if math.isfinite(p[0]) else -1)
+                name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
             elif command == MAV_CMD_GET_HOME_POSITION:
                 name = "HOME_POSITION"
             else:
