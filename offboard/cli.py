@@ -188,7 +188,8 @@ def cmd_agent(args) -> int:
             raise ValueError(f"agent: vehicle {args.vehicle} ({args.connect}) not answering: "
                              f"{exc}") from exc
         transport.open()
-        agent = VehicleAgent(link, agent_segments(plan.curves[k]), clock, coordinator=coord,
+        agent = VehicleAgent(link, agent_segments(plan.curves[k], args.rate), clock,
+                             coordinator=coord,
                              controller=controller_for(link.params),
                              config=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                              log=CycleLog(out / f"vehicle_{args.vehicle}.jsonl"),

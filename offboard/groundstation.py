@@ -220,24 +220,34 @@ def mission_origin(plan: Plan) -> GeodeticPoint:
     return GeodeticPoint(o.lat_deg, o.lon_deg, o.alt_m)
 
 
-#: Hover (s of virtual time) put before a plan that leaves rest with non-zero acceleration.
-LEAD_S = 1.0
+def agent_segments(curve: Bernstein, rate_hz: float) -> list[Bernstein]:
+    """What the agent tracks for one plan curve: the curve itself, preceded by a hover of
+    one setpoint period (1/rate_hz s of virtual time) at its start when the curve leaves
+    rest with non-zero acceleration.
 
+    Why a hover: the agent's transit (`offboard.agent.transit_segment`) ends on its target's
+    start state (p, ṗ, p̈). Arriving at rest with p̈ = a ≠ 0 forces the quintic to approach
+    from the side of a, an excursion of a T²/20 (metres: 18 m for a = 4 m/s² over a 9.5 s
+    climb); any path into (p, 0, a) passes p + a τ²/2 just before, so no transit avoids it.
+    Ending the transit on a hover instead leaves only a step of a in p̈_d at the plan's
+    start, which the VT law absorbs.
 
-def agent_segments(curve: Bernstein) -> list[Bernstein]:
-    """What the agent tracks for one plan curve: the curve itself, preceded by a LEAD_S
-    hover at its start when the curve leaves rest with non-zero acceleration.
-
-    The agent's transit ends on the target's start state (p, ṗ, p̈); arriving at rest with
-    p̈ = a ≠ 0 forces the quintic to approach from the side of a, an excursion of a T²/20
-    (metres: 18 m for a = 4 m/s² over a 9.5 s climb). Ending the transit on a hover
-    instead leaves only a step of a in p̈_d at the plan's start, which the VT law absorbs.
+    Why one period: the transit needs the hover as the target's start *state*; its length
+    does nothing for the transit. What the length does is start this vehicle's virtual
+    time that much before the plan, while curves needing no hover start at their t0, so
+    the fleet begins TRACK with γ disagreeing by it and law (6.5) spends the start of the
+    mission removing that coordination error (targets at unequal γ are not E apart). One
+    period is the least the setpoint stream resolves — the first TRACK setpoint is the
+    hover, the next is on the plan — and no more than the one-cycle spread of TRACK
+    starts among agents that run on their own cycles (`coopmav agent`).
     """
+    if not (math.isfinite(rate_hz) and rate_hz > 0.0):
+        raise ValueError(f"rate_hz must be finite and > 0, got {rate_hz}")
     d = VirtualTarget([curve]).at(curve.t0)
     if np.linalg.norm(d.v_enu) > 1e-9 or np.linalg.norm(d.a_enu) < 1e-9:
         return [curve]
     p = curve.start
-    return [Bernstein(np.column_stack([p, p]), curve.t0 - LEAD_S, curve.t0), curve]
+    return [Bernstein(np.column_stack([p, p]), curve.t0 - 1.0 / rate_hz, curve.t0), curve]
 
 
 def staging_transits(plan: Plan, p0_enu: np.ndarray, t0: float, t_start: float,
@@ -246,7 +256,7 @@ def staging_transits(plan: Plan, p0_enu: np.ndarray, t0: float, t_start: float,
     the start of its `agent_segments`, all stretched to end at t_start when that is later."""
     out = []
     for i, c in enumerate(plan.curves):
-        target = VirtualTarget(agent_segments(c))
+        target = VirtualTarget(agent_segments(c, config.rate_hz))
         start = target.at(target.t_start + 1e-9)
         seg = transit_segment(p0_enu[i], start, t0, config)
         if t_start > seg.tf:
@@ -374,7 +384,8 @@ class GroundStation:
                                          schedule=cfg.schedules.get(vid))
             self.coordinators.append(coord)
             self.agents.append(VehicleAgent(
-                link, agent_segments(self.plan.curves[k]), self.clock, coordinator=coord,
+                link, agent_segments(self.plan.curves[k], cfg.agent.rate_hz), self.clock,
+                coordinator=coord,
                 controller=controller_for(link.params), config=cfg.agent,
                 log=CycleLog(self.out_dir / f"vehicle_{vid}.jsonl"), start_t=self.start_t))
 

@@ -8,6 +8,7 @@ arm, transit), coordinated tracking with γ over UDP, hold, landing; then the ru
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import socket
 import threading
 import time
@@ -17,17 +18,20 @@ import pytest
 from rich.console import Console
 
 from offboard.agent import AgentConfig, Phase
+from offboard.control import VirtualTarget
 from offboard.coordinator import OffsetSchedule
 from offboard.groundstation import (
     EpochClock,
     FlyConfig,
     PreflightError,
+    agent_segments,
     check_transits,
     default_agent_config,
     fly_sim,
     staging_transits,
 )
 from offboard.live import LiveView
+from planner.bernstein import Bernstein
 from planner.scenarios import abreast, straight_plan
 from sitl_mock.endpoint import ports_free
 
@@ -154,6 +158,39 @@ def test_staging_refuses_transits_that_cross():
     ok = staging_transits(PLAN, starts - [0.0, 0.0, 3.0], 0.0, 30.0, AgentConfig())
     check_transits(PLAN, ok)
     assert all(abs(s.tf - 30.0) < 1e-9 for s in ok)  # all end at the common start time
+
+
+def test_transit_to_a_plan_leaving_rest_with_acceleration_ends_on_a_hover():
+    """Vehicle 1's curve leaves rest with p̈ = 20 (b − a)/T² ≠ 0 (control points a, a, b, …),
+    vehicle 2's at hover. Both transits from the ground below must stay on the straight line
+    to the start (no excursion a T²/20 past it) and end at rest with p̈ = 0, and the fleet
+    must begin tracking with virtual times at most one setpoint period apart."""
+    straight = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
+    a, b = straight.curves[0].start, straight.curves[0].end
+    plan = dataclasses.replace(straight, curves=(
+        Bernstein(np.column_stack([a, a, b, b, b, b]), 0.0, 5.0), straight.curves[1]))
+    cfg = default_agent_config()
+    assert np.linalg.norm(VirtualTarget(plan.curves[:1]).at(0.0).a_enu) > 1.0
+    starts = np.array([c.start for c in plan.curves])
+    p0 = starts - [0.0, 0.0, 2.0]
+    for seg, lo, hi in zip(staging_transits(plan, p0, 0.0, 10.0, cfg), p0, starts,
+                           strict=True):
+        u = (hi - lo) / np.linalg.norm(hi - lo)
+        rel = seg.cpts - lo[:, None]
+        along = u @ rel  # the hull of the control points is the curve's bound (P2)
+        np.testing.assert_allclose(rel - np.outer(u, along), 0.0, atol=1e-6)  # µm
+        assert along.min() >= -1e-6 and along.max() <= np.linalg.norm(hi - lo) + 1e-6
+        np.testing.assert_allclose(seg.diff(1)(seg.tf), 0.0, atol=1e-6)
+        np.testing.assert_allclose(seg.diff(2)(seg.tf), 0.0, atol=1e-6)
+    targets = [VirtualTarget(agent_segments(c, cfg.rate_hz)) for c in plan.curves]
+    t_starts = [vt.t_start for vt in targets]
+    assert t_starts[0] < 0.0 == t_starts[1]  # only vehicle 1 needs the hover
+    assert max(t_starts) - min(t_starts) <= 1.0 / cfg.rate_hz + 1e-12
+    hover = targets[0].at(t_starts[0])
+    np.testing.assert_allclose(hover.p_enu, a)
+    assert not hover.v_enu.any() and not hover.a_enu.any()
+    with pytest.raises(ValueError, match="rate_hz"):
+        agent_segments(plan.curves[0], 0.0)
 
 
 def test_epoch_clock_is_shared_by_construction():
