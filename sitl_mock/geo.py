@@ -8,6 +8,7 @@ Altitude is AMSL metres, NED down = −(alt − ref_alt). No I/O.
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 
 import numpy as np
@@ -54,16 +55,13 @@ class GeoOrigin:
         if p.shape[-1:] != (3,):
             raise ValueError(f"p_ned must have shape (..., 3), got {p.shape}")
         x, y = p[..., 0] / EARTH_RADIUS_M, p[..., 1] / EARTH_RADIUS_M
-        lat0, lon0 = np.radians(self.lat_deg), np.radians(self.lon_deg)
+        lat0, lon0 = math.radians(self.lat_deg), math.radians(self.lon_deg)
+        sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
         c = np.hypot(x, y)
-        safe_c = np.where(c > 0.0, c, 1.0)
         sin_c, cos_c = np.sin(c), np.cos(c)
-        lat = np.where(
-            c > 0.0, np.arcsin(cos_c * np.sin(lat0) + x * sin_c * np.cos(lat0) / safe_c), lat0
-        )
-        lon = np.where(
-            c > 0.0,
-            lon0 + np.arctan2(y * sin_c, c * np.cos(lat0) * cos_c - x * np.sin(lat0) * sin_c),
-            lon0,
-        )
+        # At c = 0 (x = y = 0) every term with x or y vanishes: asin(sin lat0) = lat0 and
+        # atan2(0, 0) = 0 give the origin without a branch.
+        sinc = sin_c / np.where(c > 0.0, c, 1.0)
+        lat = np.arcsin(cos_c * sin_lat0 + (x * cos_lat0) * sinc)
+        lon = lon0 + np.arctan2(y * sin_c, (c * cos_lat0) * cos_c - (x * sin_lat0) * sin_c)
         return np.degrees(lat), np.degrees(lon), self.alt_m - p[..., 2]
