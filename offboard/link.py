@@ -433,6 +433,8 @@ class VehicleLink:
              "tx_heartbeats"), 0)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
+        self._version = 0  # bumped by every message from the vehicle and by its loss
+        self._snapshot: tuple[int, LinkState] | None = None  # (version, state())
         self._pos_cache: tuple = (None, None, None)  # (key, p_enu, v_enu)
         self._att_cache: tuple = (None, None, None)  # (key, R_enu_flu, omega_flu)
 
@@ -656,6 +658,7 @@ class VehicleLink:
         if not self._identified or src != (tm.sysid, tm.compid):
             self._counts["rx_foreign"] += 1
             return
+        self._version += 1
         now = self.clock.now()
         handler = _HANDLERS.get(mtype)
         if handler is not None:
@@ -804,6 +807,7 @@ class VehicleLink:
         if (self._identified and not tm.lost
                 and now - tm.t_heartbeat > self.heartbeat_timeout_s):
             tm.lost = True
+            self._version += 1
             self._event("lost", f"no heartbeat for {now - tm.t_heartbeat:.2f} s")
         for queue in self._pending.values():
             if not queue or now - queue[0].t_sent < self.ack_timeout_s:
@@ -879,34 +883,36 @@ class VehicleLink:
     def state(self) -> LinkState:
         """Snapshot of the latest state, with mission-frame (ENU/FLU) values.
 
-        Arrays are read-only and shared between snapshots; the frame conversions run once
-        per received sample, not once per call."""
+        Snapshots are immutable and shared: a new one is made only after a message from
+        the vehicle (or its loss); the frame conversions run once per received sample."""
         with self._lock:
+            if self._snapshot is not None and self._snapshot[0] == self._version:
+                return self._snapshot[1]
             tm = self._tm
             # Handlers replace these arrays on every message, never mutate them.
-            p_ned, v_ned, q, omega_frd = tm.p_ned, tm.v_ned, tm.q_ned_frd, tm.omega_frd
             origin = tm.origin
-            pos_key, att_key = (tm.pos_seq, origin), tm.att_seq
-            snapshot = dict(
+            origin_known = self.mission_origin is None or origin is not None
+            if self._pos_cache[0] != (tm.pos_seq, origin):
+                self._pos_cache = ((tm.pos_seq, origin),
+                                   *self._to_mission(tm.p_ned, tm.v_ned, origin, origin_known))
+            if self._att_cache[0] != tm.att_seq:
+                self._att_cache = (tm.att_seq,
+                                   _frozen(frames.R_enu_flu_from_q_ned_frd(tm.q_ned_frd)),
+                                   _frozen(frames.omega_frd_to_flu(tm.omega_frd)))
+            state = LinkState(
                 sysid=tm.sysid, compid=tm.compid, autopilot=tm.autopilot,
                 armed=bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
                 mode=self._mode(), custom_mode=tm.custom_mode,
                 system_status=tm.system_status, landed_state=tm.landed_state, lost=tm.lost,
-                t_heartbeat=tm.t_heartbeat, t_position=tm.t_position,
-                t_attitude=tm.t_attitude, time_boot_ms=tm.time_boot_ms,
+                origin_known=origin_known, t_heartbeat=tm.t_heartbeat,
+                t_position=tm.t_position, t_attitude=tm.t_attitude,
+                time_boot_ms=tm.time_boot_ms, p_ned=tm.p_ned, v_ned=tm.v_ned,
+                q_ned_frd=tm.q_ned_frd, omega_frd=tm.omega_frd,
+                p_enu=self._pos_cache[1], v_enu=self._pos_cache[2],
+                R_enu_flu=self._att_cache[1], omega_flu=self._att_cache[2],
             )
-        origin_known = self.mission_origin is None or origin is not None
-        if self._pos_cache[0] != pos_key:
-            self._pos_cache = (pos_key, *self._to_mission(p_ned, v_ned, origin, origin_known))
-        if self._att_cache[0] != att_key:
-            self._att_cache = (att_key, _frozen(frames.R_enu_flu_from_q_ned_frd(q)),
-                               _frozen(frames.omega_frd_to_flu(omega_frd)))
-        return LinkState(
-            **snapshot, origin_known=origin_known,
-            p_ned=p_ned, v_ned=v_ned, q_ned_frd=q, omega_frd=omega_frd,
-            p_enu=self._pos_cache[1], v_enu=self._pos_cache[2],
-            R_enu_flu=self._att_cache[1], omega_flu=self._att_cache[2],
-        )
+            self._snapshot = (self._version, state)
+            return state
 
     def _to_mission(self, p_ned, v_ned, origin, origin_known) -> tuple[np.ndarray, np.ndarray]:
         """Local NED of the vehicle's EKF origin → mission ENU (position, velocity)."""
