@@ -446,7 +446,13 @@ class QuadrotorSim:
         k2 = self._deriv(x0 + (0.5 * h) * k1, c)
         k3 = self._deriv(x0 + (0.5 * h) * k2, c)
         k4 = self._deriv(x0 + h * k3, c)
-        x = x0 + (h / 6.0) * (k1 + 2.0 * (k2 + k3) + k4)
+        k2 += k3   # x = x0 + h/6 (k1 + 2 (k2 + k3) + k4), in place
+        k2 *= 2.0
+        k2 += k1
+        k2 += k4
+        k2 *= h / 6.0
+        x = k2
+        x += x0
         # Every 25 steps one Newton step of the polar decomposition, R ← R (3I − RᵀR) / 2,
         # removes the O(h⁵) drift of RK4 from orthonormality (it stays below 1e-10).
         R = x[:, 6:15].reshape(self.n, 3, 3)
