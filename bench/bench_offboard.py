@@ -1,8 +1,9 @@
 """Benchmark of the offboard loop; prints three tables.
 
 1. Per-cycle compute: VT law step (5.11)/(5.12), virtual-target evaluation (2.13)/(2.14),
-   the link's state snapshot (NED/FRD → mission ENU/FLU), against packing one
-   SET_ATTITUDE_TARGET with pymavlink (the floor of any setpoint sent), median/p99 µs.
+   the link's state snapshot, and receiving one telemetry datagram (poll, parse, snapshot
+   converted NED/FRD → mission ENU/FLU), against packing one SET_ATTITUDE_TARGET with
+   pymavlink (the floor of any setpoint sent), median/p99 µs.
 2. Telemetry-in → setpoint-out latency over UDP loopback: a peer sends LOCAL_POSITION_NED +
    ATTITUDE_QUATERNION, the link parses them, the law runs, the setpoint goes back and the
    peer timestamps it; against a raw UDP ping-pong of the same datagrams (socket floor).
@@ -91,7 +92,7 @@ def bench_compute(n: int) -> list[tuple[str, float, float]]:
     rows = [("pack SET_ATTITUDE_TARGET (baseline)", pack),
             ("VT law step (5.11)/(5.12)", lambda: ctrl.step(state, target)),
             ("virtual target p_d(γ) (2.13)/(2.14)", lambda: vt.at(7.3, 1.02, 0.01)),
-            ("link state snapshot (→ mission ENU/FLU)", link.state),
+            ("link state snapshot (nothing new)", link.state),
             ("cycle compute: snapshot + target + law",
              lambda: ctrl.step(_vs(link.state()), vt.at(7.3, 1.02, 0.01)))]
     out = []
@@ -99,8 +100,25 @@ def bench_compute(n: int) -> list[tuple[str, float, float]]:
         _time_calls(fn, n // 10)  # warm up
         med, p99 = _stats_us(_time_calls(fn, n))
         out.append((name, med, p99))
+    out.append(("poll + parse LPOS + ATT_Q, snapshot → ENU/FLU",
+                *_stats_us(_time_received(peer, max(n // 10, 100)))))
     peer.close()
     return out
+
+
+def _time_received(peer: _Peer, n: int) -> list[float]:
+    """Time `poll()` + `state()` for one datagram of LOCAL_POSITION_NED +
+    ATTITUDE_QUATERNION already waiting in the socket (decode, frame conversions)."""
+    fd = peer.link.fileno()
+    out = []
+    for _ in range(n + 20):
+        peer.send(peer.telemetry)
+        select.select([fd], [], [], 1.0)
+        t0 = time.perf_counter()
+        peer.link.poll()
+        peer.link.state()
+        out.append(time.perf_counter() - t0)
+    return out[20:]
 
 
 def _vs(s) -> VehicleState:
@@ -274,7 +292,8 @@ def bench_sleep_floor(duration_s: float, rate_hz: float = 100.0) -> dict:
 
 def main() -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="fewer samples, up to 16 vehicles")
+    parser.add_argument("--quick", action="store_true",
+                        help="fewer samples, shorter runs, up to 32 vehicles")
     parser.add_argument("--max-vehicles", type=int, default=48)
     args = parser.parse_args()
     n_calls = 2000 if args.quick else 20000
@@ -296,7 +315,7 @@ def main() -> None:
     print("\n3. vehicles served by one process at 100 Hz (sitl_mock fleet in a child process)")
     print(f"{'vehicles':>8s} {'|Δt−10ms| p50':>14s} {'p99 (ms)':>9s} {'late p99':>9s} "
           f"{'CPU µs/veh·cycle':>17s} {'flying':>7s} {'p99 ≤ 2 ms':>10s}")
-    sizes = [n for n in (1, 8, 16, 32, 48, 64) if n <= (16 if args.quick else args.max_vehicles)]
+    sizes = [n for n in (1, 8, 16, 32, 48, 64) if n <= (32 if args.quick else args.max_vehicles)]
     duration = 6.0 if args.quick else 10.0
     floor = bench_sleep_floor(duration)
     print(f"{'0 (idle)':>8s} {floor['period_p50_ms']:14.3f} {floor['period_p99_ms']:9.3f} "

@@ -156,7 +156,8 @@ class AgentConfig:
 
 # ------------------------------------------------------------------------------ log
 LOG_FLUSH_ROUNDS = 10
-"""`run_agents` writes the queued log lines every this many rounds (0.1 s at 100 Hz)."""
+"""`run_agents` writes each agent's queued log lines every this many rounds (0.1 s at
+100 Hz), a different 1/LOG_FLUSH_ROUNDS of the agents each round."""
 
 class CycleLog:
     """Structured per-cycle log as JSON lines, one object per line.
@@ -169,7 +170,7 @@ class CycleLog:
 
     `write` only queues the record: encoding (≈ 10 µs a cycle line, mostly float repr) and
     the write are done by `flush` — called by `run_agents` every `LOG_FLUSH_ROUNDS` rounds
-    once every agent of the round has sent its setpoint, so no vehicle's setpoint waits
+    after every agent of the round has sent its setpoint, so no vehicle's setpoint waits
     for another's log line — or when `chunk` records are queued, and by `close`.
     """
 
@@ -346,7 +347,7 @@ class VehicleAgent:
         self.cycles = 0
         self._t_phase = math.nan
         self._pending: PendingCommand | None = None
-        self._hover_p: np.ndarray | None = None
+        self._hover: TargetState | None = None  # the target at rest in PRESTREAM .. ARMING, HOLD
         self._transit: VirtualTarget | None = None
         self._gamma = GammaState(math.nan, 0.0, 0.0)
         self._last_e_p = np.zeros(3)
@@ -419,10 +420,10 @@ class VehicleAgent:
         self._check_vehicle(t, state)
         if self.done:
             return
-        if self._hover_p is None:  # waiting for the first position and attitude
+        if self._hover is None:  # waiting for the first position and attitude
             if (math.isfinite(state.t_attitude) and np.all(np.isfinite(state.p_enu))
                     and np.all(np.isfinite(state.v_enu))):
-                self._hover_p = state.p_enu.copy()
+                self._hover = TargetState.hover(state.p_enu.copy())
                 self._t_phase = t  # the pre-stream starts with the first setpoint
             elif t - self._t_phase > self.config.command_timeout_s:
                 self._stop(Phase.ABORTED, "no position/attitude telemetry within "
@@ -497,7 +498,7 @@ class VehicleAgent:
                 self._enter(Phase.TRACK, t)
         elif self.phase is Phase.TRACK:
             if self._gamma.gamma >= self.target.t_end:
-                self._hover_p = self.target.at(self.target.t_end).p_enu
+                self._hover = TargetState.hover(self.target.at(self.target.t_end).p_enu)
                 self._enter(Phase.HOLD, t)
         elif self.phase is Phase.HOLD:
             if not self._pending_land and t - self._t_phase >= c.hold_s:
@@ -533,7 +534,7 @@ class VehicleAgent:
     def _begin_transit(self, t: float, state: LinkState) -> None:
         start = self.target.at(self.target.t_start + 1e-9)
         self._transit = VirtualTarget(staging_segments(
-            self._hover_p, start, t, self.config, start_t=self.start_t,
+            self._hover.p_enu, start, t, self.config, start_t=self.start_t,
             climb_first=(self.config.climb_first
                          and state.landed_state is not LandedState.IN_AIR)))
         self._enter(Phase.TRANSIT, t)
@@ -548,7 +549,7 @@ class VehicleAgent:
             self._last_pd_prime = (target.v_enu / g.gamma_dot if abs(g.gamma_dot) > 1e-9
                                    else self.target.at(g.gamma).v_enu)
             return target
-        return TargetState.hover(self._hover_p)
+        return self._hover
 
     def _enter(self, phase: Phase, t: float) -> None:
         self._log_event(t, "phase", phase.value)
@@ -619,11 +620,12 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
             for a in agents:
                 a.link.poll()  # finished agents' links too: heartbeats, HOLD resends
                 a.step(t_next)
+            # Every setpoint of the round is out: write the log lines of a tenth of the
+            # agents (each agent's every LOG_FLUSH_ROUNDS rounds, the work spread evenly).
             rounds += 1
-            if rounds % LOG_FLUSH_ROUNDS == 0:  # every setpoint of the round is out
-                for a in agents:
-                    if a.log is not None:
-                        a.log.flush()
+            for a in agents[rounds % LOG_FLUSH_ROUNDS::LOG_FLUSH_ROUNDS]:
+                if a.log is not None:
+                    a.log.flush()
             t_next += period
             now = clock.now()
             if t_next < now:
