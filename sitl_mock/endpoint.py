@@ -358,8 +358,11 @@ class MavLink:
 
     # ------------------------------------------------------------ send
     def queue(self, msg) -> None:
-        """Pack ``msg`` (signed if a key is set) into the outgoing buffer."""
-        self._append(msg.pack(self.mav))
+        """Pack ``msg`` (signed if a key is set) into the outgoing buffer. ``pack`` uses but
+        does not advance the sequence number (pymavlink's ``send`` does), so do it here."""
+        mav = self.mav
+        self._append(msg.pack(mav))
+        mav.seq = (mav.seq + 1) & 0xFF
 
     def queue_fields(self, cls, args: tuple) -> None:
         """Queue ``cls(*args)``; unsigned links frame it without a message object."""
