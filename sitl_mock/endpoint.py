@@ -8,12 +8,13 @@ base of 0 binds ephemeral ports).
 
 ``MavLink`` is one such UDP link (pymavlink ``MAVLink`` codec, peer = whoever sent last, as
 PX4 does, optional MAVLink 2 signing). Messages queued during a tick are packed into as few
-datagrams (≤ 1400 bytes) as possible and sent when the fleet flushes at the end of the tick.
-That is a deliberate difference from PX4, which sends one datagram per message: its
-``Mavlink::send_start``/``send_bytes``/``send_finish`` (``src/modules/mavlink/
-mavlink_main.cpp``) wrap every single message, and ``_buf`` holds exactly one frame. MAVLink
-is a byte stream, so pymavlink and MAVSDK parse concatenated frames exactly as separate ones;
-only a receiver that assumes one message per datagram would notice. Each received datagram is
+datagrams (≤ ``datagram_bytes``, default 1400) as possible and sent when the fleet flushes at
+the end of the tick. That is a deliberate difference from PX4, which sends one datagram per
+message: its ``Mavlink::send_start``/``send_bytes``/``send_finish`` (``src/modules/mavlink/
+mavlink_main.cpp``) wrap every single message, and ``_buf`` holds exactly one frame.
+``datagram_bytes=0`` does that too (about 10 % more CPU at 8 vehicles). MAVLink is a byte
+stream, so pymavlink and MAVSDK parse concatenated frames exactly as separate ones; only a
+receiver that assumes one message per datagram would notice. Each received datagram is
 parsed on its own; undecodable, truncated or wrongly signed bytes are counted in
 ``LinkCounters`` and dropped.
 
@@ -56,7 +57,8 @@ from sitl_mock.dynamics import FleetObservation
 from sitl_mock.geo import GeoOrigin
 
 HOST = "127.0.0.1"
-_MAX_DATAGRAM = 1400
+PACKED_DATAGRAM_BYTES = 1400
+"""Default datagram budget: frames queued in one tick share datagrams up to this size."""
 _SIGNING_EPOCH_UNIX_S = 1420070400.0   # 2015-01-01, MAVLink 2 signing timestamps
 _SIGNED_EXEMPT = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS}
 
@@ -261,8 +263,8 @@ class MavLink:
     def __init__(self, sysid: int, bind_port: int, send_port: int, rates_hz: dict[str, float],
                  schedule: StreamSchedule, *, signing_key: bytes | None = None,
                  link_id: int = 0, unix_time: Callable[[], float] | None = None,
-                 owner: VehicleEndpoint | None = None,
-                 outbox: list[MavLink] | None = None) -> None:
+                 owner: VehicleEndpoint | None = None, outbox: list[MavLink] | None = None,
+                 datagram_bytes: int = PACKED_DATAGRAM_BYTES) -> None:
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("signing_key must be 32 bytes")
         self.bind_port = bind_port
@@ -288,6 +290,8 @@ class MavLink:
         self._chunks: list[bytes] = []
         self.outbox: list[MavLink] = [] if outbox is None else outbox
         """Links with queued bytes register here once; the owner ``flush``es them."""
+        self.datagram_bytes = datagram_bytes
+        """Frames share a datagram up to this many bytes; 0 = one frame each, as PX4."""
         self._schedule = schedule
         self._column = schedule.add(self, owner)
 
@@ -388,7 +392,7 @@ class MavLink:
         if not out:
             if not self._chunks:
                 self.outbox.append(self)
-        elif len(out) + len(buf) > _MAX_DATAGRAM:
+        elif len(out) + len(buf) > self.datagram_bytes:
             self._chunks.append(bytes(out))
             out = self._out = bytearray()
         out += buf
@@ -695,12 +699,13 @@ class VehicleEndpoint:
 
     def __init__(self, commander: Commander, ports: PortPlan, schedule: StreamSchedule, *,
                  outbox: list[MavLink] | None = None, signing_key: bytes | None = None,
+                 datagram_bytes: int = PACKED_DATAGRAM_BYTES,
                  unix_time: Callable[[], float] | None = None,
                  on_param_set: Callable[[str, float], None] | None = None) -> None:
         self.commander = commander
         self.instance = i = commander.instance
         kw = {"signing_key": signing_key, "unix_time": unix_time, "owner": self,
-              "outbox": outbox}
+              "outbox": outbox, "datagram_bytes": datagram_bytes}
         self.api = MavLink(commander.sysid, ports.api_bind(i), ports.api_send(i), API_RATES_HZ,
                            schedule, link_id=0, **kw)
         self.links = [self.api]

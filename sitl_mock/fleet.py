@@ -28,7 +28,14 @@ import numpy as np
 
 from sitl_mock.autopilot import PHYSICS_PARAMS, Commander, FlightControl, SetpointTable
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
-from sitl_mock.endpoint import MavLink, PortPlan, StreamSchedule, TelemetryFrame, VehicleEndpoint
+from sitl_mock.endpoint import (
+    PACKED_DATAGRAM_BYTES,
+    MavLink,
+    PortPlan,
+    StreamSchedule,
+    TelemetryFrame,
+    VehicleEndpoint,
+)
 from sitl_mock.geo import GeoOrigin
 
 DEFAULT_ORIGIN = GeoOrigin(47.397742, 8.545594, 488.0)
@@ -79,7 +86,8 @@ class FleetConfig:
     lon_deg, alt_m AMSL per vehicle) overrides both: the spawn point is the home projected
     into the origin's plane and the vehicle's ground sits at its own home altitude.
     ``params`` are PX4 parameter overrides applied to every vehicle; ``speed_factor`` may be
-    ``math.inf``.
+    ``math.inf``. ``datagram_bytes`` is how far messages of one tick share a UDP datagram
+    (0 = one message per datagram, as PX4 sends them; see ``endpoint``).
     """
 
     n_vehicles: int = 1
@@ -93,6 +101,7 @@ class FleetConfig:
     physics: QuadrotorParams = field(default_factory=QuadrotorParams)
     params: tuple[tuple[str, float], ...] = ()
     signing_key: bytes | None = None
+    datagram_bytes: int = PACKED_DATAGRAM_BYTES
     physics_rate_hz: float = 250.0
 
     def __post_init__(self) -> None:
@@ -111,6 +120,9 @@ class FleetConfig:
             raise ValueError(f"homes_lla must have {self.n_vehicles} finite (lat, lon, alt)")
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError("signing_key must be 32 bytes")
+        if not isinstance(self.datagram_bytes, int) or not 0 <= self.datagram_bytes <= 65507:
+            raise ValueError("datagram_bytes must be an int in [0, 65507] (0 = one message "
+                             f"per datagram, as PX4), got {self.datagram_bytes!r}")
         layout_offsets(self.layout, self.n_vehicles)   # validates the spec
 
 
@@ -153,7 +165,8 @@ class Fleet:
         self._outbox: list[MavLink] = []
         self.endpoints = [
             VehicleEndpoint(c, cfg.ports, self.schedule, outbox=self._outbox,
-                            signing_key=cfg.signing_key, unix_time=unix_time,
+                            signing_key=cfg.signing_key, datagram_bytes=cfg.datagram_bytes,
+                            unix_time=unix_time,
                             on_param_set=self._physics_setter(c.instance))
             for c in self.commanders
         ]

@@ -49,14 +49,17 @@ class Listener:
         self.sock.close()
 
 
-@pytest.fixture(params=[None, bytes(range(32))], ids=["unsigned", "signed"])
+@pytest.fixture(params=[(None, 1400), (bytes(range(32)), 1400), (None, 0)],
+                ids=["unsigned", "signed", "one-message-per-datagram"])
 def fleet_and_listeners(request):
+    key, datagram_bytes = request.param
     plan = PortPlan.random_free(N, gcs_link=True)
     plan = PortPlan(api_bind_base=0, api_send_base=plan.api_send_base, gcs_bind_base=0,
                     gcs_send_port=plan.gcs_send_port, api_send_max_offset=None)
     api = [Listener(plan.api_send(i)) for i in range(N)]
     gcs = Listener(plan.gcs_send_port)
-    fleet = Fleet(FleetConfig(n_vehicles=N, ports=plan, signing_key=request.param))
+    fleet = Fleet(FleetConfig(n_vehicles=N, ports=plan, signing_key=key,
+                              datagram_bytes=datagram_bytes))
     fleet.open()
     yield fleet, api, gcs
     fleet.close()
@@ -84,7 +87,10 @@ def test_datagrams_parse_completely_with_px4_rates_and_no_gaps(fleet_and_listene
         for name, n in _expected(API_RATES_HZ, SECONDS).items():
             assert counts[name] == pytest.approx(n, abs=1), (i, name)
         assert sum(counts.values()) == len(listener.msgs)   # only its own vehicle
-        assert listener.datagrams < len(listener.msgs)      # frames share datagrams
+        if fleet.config.datagram_bytes:   # frames share datagrams, or one each as PX4
+            assert listener.datagrams < len(listener.msgs)
+        else:
+            assert listener.datagrams == len(listener.msgs)
     for i in range(N):
         counts = gcs.counts(i + 1)
         for name, n in _expected(GCS_RATES_HZ, SECONDS).items():
@@ -117,7 +123,7 @@ def test_set_message_interval_changes_only_the_link_that_asked(fleet_and_listene
     assert [(a.command, a.result) for a in acks] == [(511, 0)]
     values = [m for m in api[1].msgs if m.get_type() == "PARAM_VALUE"]
     assert len(values) == 3 * values[0].param_count
-    assert 1000 < api[1].largest <= 1400
+    assert 1000 < api[1].largest <= 1400 if fleet.config.datagram_bytes else api[1].largest < 100
     seqs = [m.get_seq() for m in api[1].msgs]
     assert all((b - a) % 256 == 1 for a, b in zip(seqs, seqs[1:], strict=False))
     for listener in (*api, gcs):
@@ -128,3 +134,9 @@ def test_set_message_interval_changes_only_the_link_that_asked(fleet_and_listene
     assert gcs.counts(2)["ATTITUDE"] == pytest.approx(SECONDS * GCS_RATES_HZ["ATTITUDE"], abs=1)
     assert fleet.endpoints[1].api.interval_s("ATTITUDE") == pytest.approx(0.05)
     assert fleet.endpoints[1].links[1].interval_s("ATTITUDE") == pytest.approx(0.02)
+
+
+@pytest.mark.parametrize("bad", [-1, 70000, 1.5])
+def test_datagram_budget_is_validated(bad):
+    with pytest.raises(ValueError, match="datagram_bytes"):
+        FleetConfig(datagram_bytes=bad)
