@@ -6,8 +6,9 @@ holding a hover after an AUTO.TAKEOFF, and prints a table: median over repeats o
 real-time factor (sim seconds per wall second), CPU milliseconds per vehicle per sim second
 and the real-time factor that CPU time allows on one free core (``RTF/CPU``: sim seconds per
 CPU second; on a shared machine the wall figure is lower),
-the same with the API link only (no GCS link), and the ratio against a physics-only baseline
-(``QuadrotorSim.step`` alone, same process).
+the same with the API link only (no GCS link), the same with one message per datagram as
+PX4 sends them (``datagram_bytes=0``; the default packs a tick's messages up to 1400 bytes),
+and the ratio against a physics-only baseline (``QuadrotorSim.step`` alone, same process).
 Targets (issue 4): 8 vehicles ≥ 20× real time, 32 vehicles ≥ 1× on one core.
 
     .venv/bin/python bench/bench_sitl.py [--sim-seconds 4] [--repeats 3] [--vehicles 1 8 32 100]
@@ -24,19 +25,20 @@ import time
 import numpy as np
 
 from sitl_mock.dynamics import QuadrotorSim
-from sitl_mock.endpoint import PortPlan
+from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
 from sitl_mock.fleet import Fleet, FleetConfig
 
 TARGETS = {8: 20.0, 32: 1.0}
 
 
-def _airborne_fleet(n: int, rng: random.Random, gcs_link: bool = True) -> Fleet:
+def _airborne_fleet(n: int, rng: random.Random, gcs_link: bool = True,
+                    datagram_bytes: int = PACKED_DATAGRAM_BYTES) -> Fleet:
     send = rng.randrange(20000, 60000 - n)
     plan = PortPlan(api_bind_base=0, gcs_bind_base=0, api_send_base=send,
                     gcs_send_port=rng.randrange(20000, 60000), api_send_max_offset=None,
                     gcs_link=gcs_link)
     fleet = Fleet(FleetConfig(n_vehicles=n, layout="grid:5", ports=plan,
-                              speed_factor=math.inf))
+                              speed_factor=math.inf, datagram_bytes=datagram_bytes))
     fleet.open()
     for c in fleet.commanders:
         c.command(400, (1.0,), 0.0)        # arm
@@ -46,10 +48,10 @@ def _airborne_fleet(n: int, rng: random.Random, gcs_link: bool = True) -> Fleet:
     return fleet
 
 
-def measure_fleet(n: int, sim_seconds: float, rng: random.Random,
-                  gcs_link: bool = True) -> tuple[float, float]:
+def measure_fleet(n: int, sim_seconds: float, rng: random.Random, gcs_link: bool = True,
+                  datagram_bytes: int = PACKED_DATAGRAM_BYTES) -> tuple[float, float]:
     """(real-time factor, CPU ms per vehicle per sim second) of one run."""
-    fleet = _airborne_fleet(n, rng, gcs_link)
+    fleet = _airborne_fleet(n, rng, gcs_link, datagram_bytes)
     try:
         ticks = round(sim_seconds / fleet.dt_s)
         wall0, cpu0 = time.perf_counter(), time.process_time()
@@ -83,8 +85,8 @@ def main(argv=None) -> None:
     args = ap.parse_args(argv)
     rng = random.Random(0)
     header = (f"{'vehicles':>8} | {'RTF full':>9} | {'target':>6} | {'CPU ms/veh/s':>12} | "
-              f"{'RTF/CPU':>8} | {'RTF API-only':>12} | {'RTF physics':>11} | "
-              f"{'full/physics':>12}")
+              f"{'RTF/CPU':>8} | {'RTF API-only':>12} | {'RTF 1 msg/dgram':>15} | "
+              f"{'RTF physics':>11} | {'full/physics':>12}")
     print(header)
     print("-" * len(header))
     for n in args.vehicles:
@@ -94,10 +96,12 @@ def main(argv=None) -> None:
         cpu = statistics.median(r[1] for r in runs)
         api = statistics.median(measure_fleet(n, seconds, rng, gcs_link=False)[0]
                                 for _ in range(args.repeats))
+        single = statistics.median(measure_fleet(n, seconds, rng, datagram_bytes=0)[0]
+                                   for _ in range(args.repeats))
         phys = statistics.median(measure_physics(n, seconds) for _ in range(args.repeats))
         target = f"{TARGETS[n]:.0f}x" if n in TARGETS else "-"
         print(f"{n:>8} | {rtf:>8.1f}x | {target:>6} | {cpu:>12.1f} | "
-              f"{1e3 / (cpu * n):>7.1f}x | {api:>11.1f}x | {phys:>10.1f}x | "
+              f"{1e3 / (cpu * n):>7.1f}x | {api:>11.1f}x | {single:>14.1f}x | {phys:>10.1f}x | "
               f"{rtf / phys:>12.3f}", flush=True)
 
 
