@@ -322,24 +322,30 @@ class FlightControl:
         return omega, thrust
 
     def _slow(self, table, pos, att, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
-        R_des = np.repeat(np.eye(3)[None], self.n, axis=0)
-        if att.any():
-            R_des[att] = _rotation_from_q_wxyz(table.q_wxyz[att])
-            self._thrust_hold[att] = table.thrust_norm[att]
         if pos.all():    # the common case: no fancy indexing
-            R_des, self._thrust_hold = self._position(table, None, p_ned, v_ned, R_ned_frd,
-                                                      on_ground, dt_s)
-        elif pos.any():
-            R_des[pos], self._thrust_hold[pos] = self._position(
-                table, pos, p_ned, v_ned, R_ned_frd, on_ground, dt_s)
-        sel = pos | att
-        R, Rd = (R_ned_frd, R_des) if sel.all() else (R_ned_frd[sel], R_des[sel])
+            Rd, self._thrust_hold = self._position(table, None, p_ned, v_ned, R_ned_frd,
+                                                   on_ground, dt_s)
+            R, sel = R_ned_frd, None
+        else:
+            R_des = np.repeat(np.eye(3)[None], self.n, axis=0)
+            if att.any():
+                R_des[att] = _rotation_from_q_wxyz(table.q_wxyz[att])
+                self._thrust_hold[att] = table.thrust_norm[att]
+            if pos.any():
+                R_des[pos], self._thrust_hold[pos] = self._position(
+                    table, pos, p_ned, v_ned, R_ned_frd, on_ground, dt_s)
+            sel = pos | att
+            R, Rd = R_ned_frd[sel], R_des[sel]
         A = np.swapaxes(Rd, 1, 2) @ R                  # S = R_dᵀR − RᵀR_d = A − Aᵀ
         e_R = np.empty((A.shape[0], 3))
         e_R[:, 0] = A[:, 2, 1] - A[:, 1, 2]
         e_R[:, 1] = A[:, 0, 2] - A[:, 2, 0]
         e_R[:, 2] = A[:, 1, 0] - A[:, 0, 1]
-        self._omega_hold[sel] = (-0.5 * _KP_ATT) * e_R
+        e_R *= -0.5 * _KP_ATT
+        if sel is None:
+            self._omega_hold = e_R
+        else:
+            self._omega_hold[sel] = e_R
 
     def _position(self, table, sel, p_ned, v_ned, R_ned_frd, on_ground, dt_s):
         """Rows ``sel`` (None = all) → (R_des (m, 3, 3), thrust_norm (m,))."""
@@ -353,9 +359,13 @@ class FlightControl:
         v_sp[:, 2] = np.minimum(np.maximum(v_sp[:, 2], -_VEL_UP_MAX), _VEL_DN_MAX)
         err = v_sp - v
         flying = ~take(on_ground)
-        integ = take(self._integ).copy()
-        integ[flying] = np.minimum(np.maximum(integ[flying] + _KI_VEL * err[flying] * dt_s,
-                                              -_INTEG_MAX), _INTEG_MAX)
+        if flying.all():
+            integ = np.minimum(np.maximum(take(self._integ) + _KI_VEL * err * dt_s,
+                                          -_INTEG_MAX), _INTEG_MAX)
+        else:
+            integ = take(self._integ).copy()
+            integ[flying] = np.minimum(np.maximum(integ[flying] + _KI_VEL * err[flying] * dt_s,
+                                                  -_INTEG_MAX), _INTEG_MAX)
         if sel is None:
             self._integ = integ
         else:

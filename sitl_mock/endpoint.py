@@ -641,7 +641,8 @@ class StreamSchedule:
 
     def __init__(self) -> None:
         self._row = {name: k for k, name in enumerate(self.NAMES)}
-        self._vector = [VECTOR_STREAMS.get(name) for name in self.NAMES]
+        self._framers = [_framer(VECTOR_STREAMS[name][0]) if name in VECTOR_STREAMS else None
+                         for name in self.NAMES]
         self._links: list[tuple[MavLink, VehicleEndpoint | None]] = []
         self._interval = np.empty((len(self.NAMES), 0))   # s; inf = not streaming
         self._next = np.empty((len(self.NAMES), 0))       # sim s; inf = not streaming
@@ -680,15 +681,15 @@ class StreamSchedule:
         interval = self._interval[rows, cols]
         nxt[rows, cols] = np.maximum(nxt[rows, cols] + interval, t_s - interval)
         frame = get_frame()
-        links, names, vectors = self._links, self.NAMES, self._vector
+        links, names, framers = self._links, self.NAMES, self._framers
         last = -1
         for k, col in zip(rows.tolist(), cols.tolist(), strict=True):
             if k != last:   # rows come sorted: one payload lookup per stream
-                last, vec = k, vectors[k]
-                if vec is not None:
-                    framer, payloads = _framer(vec[0]), frame.payloads(names[k])[1]
+                last, framer = k, framers[k]
+                if framer is not None:
+                    payloads = frame.payloads(names[k])[1]
             link, owner = links[col]
-            if vec is not None and link.fast:
+            if framer is not None and link.fast:
                 link.queue_payload(framer, payloads[owner.instance])
             else:
                 owner.queue_stream(link, names[k], frame)
