@@ -16,7 +16,8 @@ Modules (numeric cores first, I/O last):
   failsafe, takeoff/hold/land/RTL, auto-disarm, ``ParamStore``) and the vectorised
   ``FlightControl`` cascade; pure logic, sim time passed in.
 - ``endpoint`` — ``PortPlan`` (PX4 SITL ports), ``MavLink`` (one UDP link, signing,
-  counters), ``VehicleEndpoint`` (dispatch, COMMAND_ACKs, telemetry at PX4 rates).
+  counters), ``VehicleEndpoint`` (dispatch, COMMAND_ACKs, message builders),
+  ``StreamSchedule`` (telemetry of every link at PX4 rates, fleet-wide).
 - ``fleet`` — ``FleetConfig``, ``Fleet`` (start/stop N vehicles from Python),
   ``layout_offsets``.
 - ``cli`` — ``register(subparsers)`` for ``coopmav sim`` and ``main`` for
