@@ -11,7 +11,10 @@ apart come out 10 m apart.
 Processing is explicit: `poll()` drains the socket, updates the state, sends our 1 Hz
 HEARTBEAT, resends unanswered commands and detects heartbeat loss. Call it from a loop
 (one thread can serve many links), or let `start()` run it in a background thread. All
-times come from the injected `Clock`.
+times come from the injected `Clock`. On UDP only the messages the link uses are decoded
+(by pymavlink); the others are recognised from the frame header and dropped, and the
+streams it does not use are switched off at connect (SET_MESSAGE_INTERVAL −1, which PX4's
+`MavlinkReceiver::set_message_interval` takes as "stop the stream").
 
 PX4 behaviour followed here (see docs in the module-level constants): modes are
 `custom_mode = main << 16 | sub << 24` with base_mode bit 0; DO_SET_MODE needs param1 bit 0;
