@@ -287,7 +287,7 @@ class MavLink:
         self.default_intervals_s = {name: 1.0 / hz for name, hz in rates_hz.items()}
         self.sock: socket.socket | None = None
         self._out = bytearray()
-        self._chunks: list[bytes] = []
+        self._chunks: list[bytearray] = []
         self.outbox: list[MavLink] = [] if outbox is None else outbox
         """Links with queued bytes register here once; the owner ``flush``es them."""
         self.datagram_bytes = datagram_bytes
@@ -393,7 +393,7 @@ class MavLink:
             if not self._chunks:
                 self.outbox.append(self)
         elif len(out) + len(buf) > self.datagram_bytes:
-            self._chunks.append(bytes(out))
+            self._chunks.append(out)   # a full datagram, never written again
             out = self._out = bytearray()
         out += buf
 
@@ -404,20 +404,20 @@ class MavLink:
 
     def flush(self) -> None:
         """Send everything queued to the current peer."""
+        chunks = self._chunks
         if self._out:
-            self._chunks.append(bytes(self._out))
+            chunks.append(self._out)
             self._out = bytearray()
-        if not self._chunks or self.sock is None:
-            self._chunks.clear()
-            return
-        for chunk in self._chunks:
-            try:
-                self.sock.sendto(chunk, self.peer)
-            except OSError as exc:
-                if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
-                    raise
-                self.counters.send_errors += 1
-        self._chunks.clear()
+        sock = self.sock
+        if sock is not None:
+            for chunk in chunks:
+                try:
+                    sock.sendto(chunk, self.peer)
+                except OSError as exc:
+                    if exc.errno not in (errno.ECONNREFUSED, errno.EAGAIN, errno.ENOBUFS):
+                        raise
+                    self.counters.send_errors += 1
+        chunks.clear()
 
     def set_interval(self, name: str, interval_us: float, now_s: float) -> None:
         """SET_MESSAGE_INTERVAL semantics: −1 off, 0 default, else µs; a stream switched on
