@@ -178,7 +178,6 @@ class _Framer:
 
     def __init__(self, cls) -> None:
         self.cls = cls
-        self.msg_id = cls.id
         self.id_bytes = cls.id.to_bytes(3, "little")
         self.crc_extra = bytes([cls.crc_extra])
         self.struct = cls.unpacker
@@ -261,9 +260,10 @@ class MavLink:
     """One UDP MAVLink 2 link bound to ``HOST:bind_port``, default peer ``HOST:send_port``."""
 
     def __init__(self, sysid: int, bind_port: int, send_port: int, rates_hz: dict[str, float],
-                 schedule: StreamSchedule, *, signing_key: bytes | None = None,
-                 link_id: int = 0, unix_time: Callable[[], float] | None = None,
-                 owner: VehicleEndpoint | None = None, outbox: list[MavLink] | None = None,
+                 schedule: StreamSchedule, owner: VehicleEndpoint, *,
+                 signing_key: bytes | None = None, link_id: int = 0,
+                 unix_time: Callable[[], float] | None = None,
+                 outbox: list[MavLink] | None = None,
                  datagram_bytes: int = PACKED_DATAGRAM_BYTES) -> None:
         if signing_key is not None and len(signing_key) != 32:
             raise ValueError("signing_key must be 32 bytes")
@@ -396,11 +396,6 @@ class MavLink:
             self._chunks.append(out)   # a full datagram, never written again
             out = self._out = bytearray()
         out += buf
-
-    @property
-    def pending(self) -> bool:
-        """True if something is queued for ``flush``."""
-        return bool(self._out or self._chunks)
 
     def flush(self) -> None:
         """Send everything queued to the current peer."""
@@ -643,11 +638,11 @@ class StreamSchedule:
         self._row = {name: k for k, name in enumerate(self.NAMES)}
         self._framers = [_framer(VECTOR_STREAMS[name][0]) if name in VECTOR_STREAMS else None
                          for name in self.NAMES]
-        self._links: list[tuple[MavLink, VehicleEndpoint | None]] = []
+        self._links: list[tuple[MavLink, VehicleEndpoint]] = []
         self._interval = np.empty((len(self.NAMES), 0))   # s; inf = not streaming
         self._next = np.empty((len(self.NAMES), 0))       # sim s; inf = not streaming
 
-    def add(self, link: MavLink, owner: VehicleEndpoint | None) -> int:
+    def add(self, link: MavLink, owner: VehicleEndpoint) -> int:
         """Register ``link`` (built by ``owner``) with its default intervals, all due at
         once; returns its column."""
         interval = np.full((len(self.NAMES), 1), math.inf)
@@ -666,6 +661,7 @@ class StreamSchedule:
         self._next[k, column] = now_s if on else math.inf
 
     def interval_s(self, column: int, name: str) -> float | None:
+        """Interval of ``name`` on link ``column``, s (None = not streaming)."""
         k = self._row.get(name)
         value = math.inf if k is None else float(self._interval[k, column])
         return None if math.isinf(value) else value
@@ -705,14 +701,14 @@ class VehicleEndpoint:
                  on_param_set: Callable[[str, float], None] | None = None) -> None:
         self.commander = commander
         self.instance = i = commander.instance
-        kw = {"signing_key": signing_key, "unix_time": unix_time, "owner": self,
-              "outbox": outbox, "datagram_bytes": datagram_bytes}
+        kw = {"signing_key": signing_key, "unix_time": unix_time, "outbox": outbox,
+              "datagram_bytes": datagram_bytes}
         self.api = MavLink(commander.sysid, ports.api_bind(i), ports.api_send(i), API_RATES_HZ,
-                           schedule, link_id=0, **kw)
+                           schedule, self, link_id=0, **kw)
         self.links = [self.api]
         if ports.gcs_link:
             self.links.append(MavLink(commander.sysid, ports.gcs_bind(i), ports.gcs_send_port,
-                                      GCS_RATES_HZ, schedule, link_id=1, **kw))
+                                      GCS_RATES_HZ, schedule, self, link_id=1, **kw))
         self._param_set_hook = on_param_set
         self._frame: TelemetryFrame | None = None
         self._builders = {
