@@ -30,7 +30,12 @@ import numpy as np
 from planner import blocknlp
 from planner import constraints as cons
 from planner.bernstein import Bernstein
-from planner.bernstein_ops import approximation_coefficients, basis_matrix, derivative_matrix
+from planner.bernstein_ops import (
+    approximation_coefficients,
+    basis_matrix,
+    derivative_matrix,
+    elevation_matrix,
+)
 from planner.certify import DEFAULT_TOL, certify_curves
 from planner.constraints import sparse_dm
 from planner.mission import Mission
@@ -43,6 +48,12 @@ WARM_MU_INIT = 1e-5
 #: Separation constraints to impose: vehicle index pair (a < b) -> spatial sub-squares
 #: (p, q) of the `spatial_pieces` x `spatial_pieces` grid (empty for temporal separation).
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
+#: Fixed-point passes of `initial_guess` between the guess curves and their t_f.
+GUESS_TIME_PASSES = 4
+#: Initial-guess roundabout: vehicles bend right so that at mid-time n of them would sit
+#: on a circle this many E apart (radius spacing * n E / (2 pi)), at most this fraction
+#: of their start-goal length sideways.
+GUESS_RING_SPACING, GUESS_BEND_CAP = 2.0, 0.25
 #: Per-vehicle constant vectors hold 6 d-vectors (start, goal, 2 velocities, 2 accelerations).
 _N_CONST = 6
 
@@ -56,6 +67,14 @@ def end_accelerations(mission: Mission, k: int) -> tuple[np.ndarray | None, np.n
     hover = np.zeros(mission.dim) if mission.dynamics.model == "multirotor" else None
     return tuple(hover if a is None else np.asarray(a, dtype=float)
                  for a in (v.start_acceleration, v.goal_acceleration))
+
+
+def boundary_signature(mission: Mission, k: int) -> tuple[bool, bool, bool, bool]:
+    """Which end conditions vehicle k pins: (v_start, v_goal, a_start, a_goal)."""
+    v = mission.vehicles[k]
+    a0, af = end_accelerations(mission, k)
+    return (v.start_velocity is not None, v.goal_velocity is not None,
+            a0 is not None, af is not None)
 
 
 @dataclass(frozen=True)
@@ -86,7 +105,7 @@ class FlatSolution:
     stats: SolverStats
 
 
-class _IterationCallback(ca.Callback):
+class IterationCallback(ca.Callback):
     """Forwards IPOPT iterations to a `Progress` function (objective, max violation)."""
 
     def __init__(self, nx: int, ng: int, lbg: np.ndarray, ubg: np.ndarray, fn: Progress):
@@ -126,6 +145,46 @@ class _IterationCallback(ca.Callback):
         return [0]
 
 
+def solve_nlp(name: str, mission: Mission, built: dict, x0: np.ndarray, lbx: np.ndarray,
+              ubx: np.ndarray, *, progress: Progress | None, warm: bool, n_pairs: int,
+              t_build: float) -> tuple[np.ndarray, SolverStats]:
+    """Solve a `blocknlp.build` NLP (constraints g >= 10 constr_tol) with IPOPT: exact
+    block Jacobian and Hessian, sparse MUMPS, the mission's solver options; `warm`: x0 is a
+    previous solution (small fixed barrier), else the adaptive barrier update (copes far
+    better with swaps). `t_build`: perf_counter() when building began. Returns (x, stats)."""
+    sv = mission.solver
+    nx, ng = built["x"].shape[0], built["g"].shape[0]
+    lbg, ubg = np.full(ng, 10.0 * sv.constr_tol), np.full(ng, np.inf)
+    opts = {
+        "ipopt.max_iter": sv.max_iter, "ipopt.tol": sv.tol,
+        "ipopt.constr_viol_tol": sv.constr_tol,
+        "ipopt.print_level": 5 if sv.verbose else 0, "ipopt.sb": "yes",
+        "print_time": False, "jac_g": built["jac_g"], "hess_lag": built["hess_lag"],
+    }
+    if warm:
+        opts["ipopt.mu_init"] = WARM_MU_INIT
+    else:
+        opts["ipopt.mu_strategy"] = "adaptive"
+    callback = None
+    if progress is not None:
+        callback = IterationCallback(nx, ng, lbg, ubg, progress)
+        opts["iteration_callback"] = callback
+    solver = ca.nlpsol(name, "ipopt", {"x": built["x"], "f": built["f"], "g": built["g"]},
+                       opts)
+    build_time = time.perf_counter() - t_build
+    t0 = time.perf_counter()
+    sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+    solve_time = time.perf_counter() - t0
+    st = solver.stats()
+    stats = SolverStats(
+        status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
+        iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
+        build_time_s=build_time, n_variables=nx, n_constraints=ng,
+        objective=float(sol["f"]), n_pairs=n_pairs)
+    del callback
+    return np.asarray(sol["x"]).ravel(), stats
+
+
 def time_lower_bound(mission: Mission) -> float:
     """A lower bound on t_f (s) from the straight-line distances and v_max / a_max."""
     lengths = [float(np.linalg.norm(np.subtract(v.goal, v.start))) for v in mission.vehicles]
@@ -139,7 +198,8 @@ def time_lower_bound(mission: Mission) -> float:
     return max(bounds)
 
 
-def _time_guess(mission: Mission) -> float:
+def time_guess(mission: Mission) -> float:
+    """Default t_f guess (s): the fixed t_f, `solver.t_guess`, or 1.3 `time_lower_bound`."""
     if mission.timing.kind == "fixed":
         return float(mission.timing.t_final)
     if mission.solver.t_guess is not None:
@@ -151,12 +211,14 @@ def _time_guess(mission: Mission) -> float:
     return 1.3 * lb
 
 
-def guess_time(mission: Mission, guess: Sequence[np.ndarray]) -> float | None:
+def guess_time(mission: Mission, guess: Sequence[np.ndarray],
+               t_min: float | None = None) -> float | None:
     """t_f (s) at which the guess curves' control polygons already respect v_max and
-    a_max (convex hull, P2), at least the default guess; None for fixed timing."""
+    a_max (convex hull, P2), at least `t_min` (default `time_guess`); None for fixed
+    timing."""
     if mission.timing.kind == "fixed":
         return None
-    T = _time_guess(mission)
+    T = time_guess(mission) if t_min is None else t_min
     lim, N = mission.limits, mission.order
     for cp, off in zip(guess, mission.arrival_offsets(), strict=True):
         if math.isfinite(lim.v_max):
@@ -168,19 +230,38 @@ def guess_time(mission: Mission, guess: Sequence[np.ndarray]) -> float | None:
     return T
 
 
-def straight_line_guess(mission: Mission, bend: bool = True) -> list[np.ndarray]:
-    """Per vehicle (d, N+1) coefficients: A.7 approximation of the Hermite motion along
-    the straight start-goal line that matches the boundary velocities (over the t_f guess;
-    a missing velocity means constant speed) — cubic, or quintic where end accelerations
-    are pinned (`end_accelerations`) — bent to the right of travel by about n E / pi (a
-    roundabout of n vehicles E apart, with room), at most a quarter of the length, so
-    symmetric crossings do not start in a saddle."""
+def _bump(N: int, a: int, b: int) -> np.ndarray | None:
+    """(N+1,) Bernstein coefficients of tau^a (1 - tau)^b / its peak (1 at tau = a/(a+b)):
+    B_a^(a+b) / C(a+b, a) (P1) elevated to degree N (P4); None when a + b > N. Its
+    first a-1 (b-1) derivatives vanish at tau = 0 (1), so adding it keeps pinned ends."""
+    M = a + b
+    if M > N:
+        return None
+    c = np.zeros(M + 1)
+    c[a] = 1.0 / (math.comb(M, a) * (a / M) ** a * (b / M) ** b)
+    return c @ elevation_matrix(M, N - M)
+
+
+def straight_line_guess(mission: Mission, bend: bool = True,
+                        t_final: float | None = None) -> list[np.ndarray]:
+    """Per vehicle (d, N+1) coefficients of the Hermite motion along the straight
+    start-goal line over [0, t_final + offset] (default t_f: `time_guess`), cubic, or
+    quintic where end accelerations are pinned (`end_accelerations`), matching the
+    boundary velocities (a missing one means constant speed) — exact Bernstein
+    coefficients, elevated to N (P4; A.7 approximation if N is lower) — bent to the right
+    of travel by `GUESS_RING_SPACING` n E / (2 pi) (a roundabout of n vehicles a little
+    more than E apart), at most `GUESS_BEND_CAP` of the length, so that symmetric
+    crossings do not start in a saddle.
+
+    The bend is a multiple of `_bump`, flat to the pinned order at both ends, so the
+    guess meets every boundary condition of `FlatProblem` exactly (P1, P6): the solver
+    starts from this very curve, and pair selection, hyperplanes and `guess_time` see it."""
     N, n = mission.order, len(mission.vehicles)
     E = mission.separation.distance if mission.separation.kind != "none" else 0.0
-    T = _time_guess(mission)
+    T = time_guess(mission) if t_final is None else t_final
     out = []
     for k, v in enumerate(mission.vehicles):
-        s, g = np.asarray(v.start), np.asarray(v.goal)
+        s, g = np.asarray(v.start, dtype=float), np.asarray(v.goal, dtype=float)
         delta = g - s
         length = float(np.linalg.norm(delta))
         Tk = T + mission.arrival_offsets()[k]
@@ -188,22 +269,43 @@ def straight_line_guess(mission: Mission, bend: bool = True) -> list[np.ndarray]
         m1 = delta if v.goal_velocity is None else np.asarray(v.goal_velocity) * Tk
         a0, af = end_accelerations(mission, k)
         if a0 is None and af is None:  # cubic Hermite as Bernstein coefficients (P6)
-            line = Bernstein(np.column_stack([s, s + m0 / 3, g - m1 / 3, g]))
+            line = np.column_stack([s, s + m0 / 3, g - m1 / 3, g])
         else:  # quintic: also y''(0) = a0 Tk^2, y''(1) = af Tk^2 (P6); free ends: line's
             a0 = np.zeros_like(s) if a0 is None else a0 * Tk**2
             af = np.zeros_like(s) if af is None else af * Tk**2
-            line = Bernstein(np.column_stack([s, s + m0 / 5, s + 2 * m0 / 5 + a0 / 20,
-                                              g - 2 * m1 / 5 + af / 20, g - m1 / 5, g]))
-        right = np.zeros_like(s)
-        if length > 0.0 and np.hypot(delta[0], delta[1]) > 1e-9 * length:
+            line = np.column_stack([s, s + m0 / 5, s + 2 * m0 / 5 + a0 / 20,
+                                    g - 2 * m1 / 5 + af / 20, g - m1 / 5, g])
+        deg = line.shape[1] - 1
+        cp = (line @ elevation_matrix(deg, N - deg) if N >= deg
+              else approximation_coefficients(Bernstein(line), N, 0.0, 1.0))
+        sig = boundary_signature(mission, k)
+        bump = _bump(N, 1 + sig[0] + sig[2], 1 + sig[1] + sig[3])
+        if bend and bump is not None and length > 0.0 and np.hypot(*delta[:2]) > 1e-9 * length:
+            right = np.zeros_like(s)
             right[:2] = np.array([delta[1], -delta[0]]) / np.hypot(delta[0], delta[1])
-        amp = min(max(E, n * E / math.pi), 0.25 * length) if bend else 0.0
-
-        def motion(t, line=line, right=right, amp=amp):
-            return line(t) + amp * math.sin(math.pi * t) * right
-
-        out.append(approximation_coefficients(motion, N, 0.0, 1.0))
+            amp = min(max(E, GUESS_RING_SPACING * n * E / (2.0 * math.pi)),
+                      GUESS_BEND_CAP * length)
+            cp = cp + amp * np.outer(right, bump)
+        out.append(cp)
     return out
+
+
+def initial_guess(mission: Mission) -> tuple[list[np.ndarray], float | None]:
+    """Cold-start guess: (`straight_line_guess` curves, t_f guess (s) or None for fixed
+    timing). t_f is raised until the curves' control polygons respect v_max and a_max
+    (`guess_time`); pinned boundary velocities scale the curves with t_f, hence a few
+    fixed-point passes (the curves returned are those of the t_f returned)."""
+    T = time_guess(mission)
+    guess = straight_line_guess(mission, t_final=T)
+    if mission.timing.kind == "fixed":
+        return guess, None
+    for _ in range(GUESS_TIME_PASSES):
+        T_new = guess_time(mission, guess, T)
+        if T_new <= T * (1.0 + 1e-3):
+            break
+        T = T_new
+        guess = straight_line_guess(mission, t_final=T)
+    return guess, T
 
 
 class FlatProblem:
@@ -221,7 +323,7 @@ class FlatProblem:
         self.c0 = pts.mean(axis=0)
         lengths = [np.linalg.norm(np.subtract(v.goal, v.start)) for v in mission.vehicles]
         self.L = float(max(max(lengths), mission.separation.distance, 1e-3))
-        self.Ts = _time_guess(mission)
+        self.Ts = time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
         self.offsets = mission.arrival_offsets()
         if (mission.separation.kind == "temporal" and mission.timing.kind == "schedule"
@@ -230,7 +332,7 @@ class FlatProblem:
                              "arrival offsets is not supported; use spatial separation")
         self._check_boundaries()
         for k in range(len(mission.vehicles)):
-            self._free_columns(self._signature(k))
+            self._free_columns(self.signature(k))
 
     # -- scaled data -------------------------------------------------------------------
     def _scale_point(self, p) -> np.ndarray:
@@ -258,13 +360,9 @@ class FlatProblem:
                                  f"vehicles[{min(a, b)}].{key}, closer than separation {E} m")
 
     # -- building ------------------------------------------------------------------------
-    # -- building ------------------------------------------------------------------------
-    def _signature(self, k: int) -> tuple[bool, bool, bool, bool]:
-        """Which end conditions vehicle k pins: (v_start, v_goal, a_start, a_goal)."""
-        v = self.mission.vehicles[k]
-        a0, af = end_accelerations(self.mission, k)
-        return (v.start_velocity is not None, v.goal_velocity is not None,
-                a0 is not None, af is not None)
+    def signature(self, k: int) -> tuple[bool, bool, bool, bool]:
+        """Which end conditions vehicle k pins (`boundary_signature`)."""
+        return boundary_signature(self.mission, k)
 
     def _free_columns(self, sig) -> list[int]:
         """Indices of the control points left free by the end conditions `sig` (P1, P6)."""
@@ -275,12 +373,12 @@ class FlatProblem:
             raise ValueError(f"mission: order: {N} too low for the boundary conditions")
         return [j for j in range(1, N) if j not in head + tail]
 
-    def _free_shape(self, sig) -> tuple[int, int]:
+    def free_shape(self, sig) -> tuple[int, int]:
         """(rows, columns) of a vehicle's free control points for a BC signature."""
         m = self.mission
         return (2 if m.dynamics.fixed_altitude else m.dim), len(self._free_columns(sig))
 
-    def _constants(self, k: int) -> np.ndarray:
+    def constants(self, k: int) -> np.ndarray:
         """Vehicle k's constants c = [start, goal, v_start, v_goal, a_start, a_goal (scaled),
         offset / Ts] (length `_N_CONST` d + 1)."""
         v, d = self.mission.vehicles[k], self.mission.dim
@@ -291,14 +389,14 @@ class FlatProblem:
         return np.concatenate([self._scale_point(v.start), self._scale_point(v.goal), *vel,
                                *acc, [self.offsets[k] / self.Ts]])
 
-    def _cpts(self, sig, z, T, c):
+    def control_points(self, sig, z, T, c):
         """Scaled control points (d, N+1) from free variables z, scaled t_f T and constants c
         (P1: end points fixed; P6: P_1 = P_0 + v T_k / N, P_{N-1} = P_N - v T_k / N and,
         with w = T_k^2 / (N (N-1)), P_2 = 2 P_1 - P_0 + a w, P_{N-2} = 2 P_{N-1} - P_N + a w)."""
         d, N = self.mission.dim, self.mission.order
         s, g, v0, vf, a0, af = (c[i * d:(i + 1) * d] for i in range(6))
         Tk = T + c[6 * d]
-        rows, n_free = self._free_shape(sig)
+        rows, n_free = self.free_shape(sig)
         free = ca.reshape(z, rows, n_free)
         if rows < d:  # fixed altitude: the z row stays at the start altitude
             free = ca.vertcat(free, ca.repmat(s[2], 1, n_free))
@@ -317,15 +415,15 @@ class FlatProblem:
             cols[N - 2] = 2 * cols[N - 1] - g + af * w
         return ca.horzcat(*cols), Tk
 
-    def _vehicle_block_fn(self, sig) -> ca.Function:
+    def vehicle_block_fn(self, sig) -> ca.Function:
         """Block (u = [z; T], c) -> (g, f): one vehicle's speed, acceleration, turn-rate and
         obstacle constraints (g >= 0 on refined coefficients) and its cost terms."""
         m, N = self.mission, self.mission.order
         K, r = m.solver.subdivisions, m.solver.elevation
         lim, Ts, L = m.limits, self.Ts, self.L
-        nz = int(np.prod(self._free_shape(sig)))
+        nz = int(np.prod(self.free_shape(sig)))
         u, c = ca.SX.sym("u", nz + 1), ca.SX.sym("c", _N_CONST * m.dim + 1)
-        P, Tk = self._cpts(sig, u[:nz], u[nz], c)
+        P, Tk = self.control_points(sig, u[:nz], u[nz], c)
 
         def refined(h, interior=False):
             return ca.vec(h @ sparse_dm(cons.refine_matrix(h.shape[1] - 1, K, r, interior)))
@@ -354,19 +452,19 @@ class FlatProblem:
                 g.append(refined(cons.obstacle_core(P, self._scale_point(ob.center), R), True))
         return ca.Function("vehicle_block", [u, c], [ca.vertcat(*g) if g else ca.SX(0, 1), f])
 
-    def _pair_block_fn(self, sa, sb, hyperplane: bool) -> ca.Function:
+    def pair_block_fn(self, sa, sb, hyperplane: bool) -> ca.Function:
         """Block of one separation item: temporal (u = [z_a; z_b; T]) or one spatial
         sub-square's separating hyperplane (u = [z_a; z_b; h; T], c also holds S_p, S_q)."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
         E = m.separation.distance / self.L
-        na, nb = (int(np.prod(self._free_shape(x))) for x in (sa, sb))
+        na, nb = (int(np.prod(self.free_shape(x))) for x in (sa, sb))
         nh = d + 1 if hyperplane else 0
         nv = _N_CONST * d + 1
         nc = 2 * nv + (2 * (N + 1) ** 2 if hyperplane else 0)
         u, c = ca.SX.sym("u", na + nb + nh + 1), ca.SX.sym("c", nc)
         T = u[-1]
-        Pa, _ = self._cpts(sa, u[:na], T, c[:nv])
-        Pb, _ = self._cpts(sb, u[na:na + nb], T, c[nv:2 * nv])
+        Pa, _ = self.control_points(sa, u[:na], T, c[:nv])
+        Pb, _ = self.control_points(sb, u[na:na + nb], T, c[nv:2 * nv])
         if not hyperplane:
             R = sparse_dm(cons.refine_matrix(2 * N, m.solver.subdivisions, m.solver.elevation,
                                              True))
@@ -386,10 +484,10 @@ class FlatProblem:
         T (t_f / Ts)]; T is fixed at 1 for fixed timing."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
         n = len(m.vehicles)
-        sigs = [self._signature(k) for k in range(n)]
-        sizes = [int(np.prod(self._free_shape(sg))) for sg in sigs]
+        sigs = [self.signature(k) for k in range(n)]
+        sizes = [int(np.prod(self.free_shape(sg))) for sg in sigs]
         z_off = np.concatenate([[0], np.cumsum(sizes)]).astype(int)
-        consts = [self._constants(k) for k in range(n)]
+        consts = [self.constants(k) for k in range(n)]
         pairs = sorted(selection)
         items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
         h_off = int(z_off[-1])
@@ -417,8 +515,8 @@ class FlatProblem:
                                  S[q].ravel(order="F")])))
         blocks = []
         for key, rows in groups.items():
-            fn = (self._vehicle_block_fn(key[1]) if key[0] == "v"
-                  else self._pair_block_fn(key[1], key[2], key[0] == "h"))
+            fn = (self.vehicle_block_fn(key[1]) if key[0] == "v"
+                  else self.pair_block_fn(key[1], key[2], key[0] == "h"))
             blocks.append(blocknlp.Block(fn, np.stack([r[0] for r in rows]).astype(int),
                                          np.stack([r[1] for r in rows])))
         cost = np.zeros(nx)
@@ -432,15 +530,15 @@ class FlatProblem:
         x0 = np.zeros(built["x"].shape[0])
         for k, cp in enumerate(guess):
             scaled = (np.asarray(cp, dtype=float) - self.c0[:, None]) / self.L
-            rows, _ = self._free_shape(built["sigs"][k])
+            rows, _ = self.free_shape(built["sigs"][k])
             x0[built["z_off"][k]:built["z_off"][k + 1]] = \
                 scaled[:rows, self._free_columns(built["sigs"][k])].ravel(order="F")
         if built["items"]:
-            x0[built["z_off"][-1]:built["t_idx"]] = self._hyperplane_guess(built["items"], guess)
+            x0[built["z_off"][-1]:built["t_idx"]] = self.hyperplane_guess(built["items"], guess)
         x0[built["t_idx"]] = 1.0 if self.fixed_T else T_guess / self.Ts
         return x0
 
-    def _hyperplane_guess(self, items, guess: Sequence[np.ndarray]) -> np.ndarray:
+    def hyperplane_guess(self, items, guess: Sequence[np.ndarray]) -> np.ndarray:
         """Initial (n, c) of each separating hyperplane: the unit vector between the
         centroids of the two pieces' control points and their midpoint's offset."""
         K, N = self.mission.solver.spatial_pieces, self.mission.order
@@ -464,28 +562,7 @@ class FlatProblem:
         m = self.mission
         t_build = time.perf_counter()
         built = self.build(selection)
-        nx, ng = built["x"].shape[0], built["g"].shape[0]
-        lbg, ubg = np.full(ng, 10.0 * m.solver.constr_tol), np.full(ng, np.inf)
-        opts = {
-            "ipopt.max_iter": m.solver.max_iter,
-            "ipopt.tol": m.solver.tol,
-            "ipopt.constr_viol_tol": m.solver.constr_tol,
-            "ipopt.print_level": 5 if m.solver.verbose else 0,
-            "ipopt.sb": "yes",
-            "print_time": False,
-            "jac_g": built["jac_g"],
-            "hess_lag": built["hess_lag"],
-        }
-        if warm:  # start near the optimum: a small fixed barrier keeps IPOPT there
-            opts["ipopt.mu_init"] = WARM_MU_INIT
-        else:  # cold start: the adaptive barrier update copes far better with swaps
-            opts["ipopt.mu_strategy"] = "adaptive"
-        callback = None
-        if progress is not None:
-            callback = _IterationCallback(nx, ng, lbg, ubg, progress)
-            opts["iteration_callback"] = callback
-        solver = ca.nlpsol("coopmav_flat", "ipopt",
-                           {"x": built["x"], "f": built["f"], "g": built["g"]}, opts)
+        nx = built["x"].shape[0]
         lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
         t_idx = built["t_idx"]
         if self.fixed_T:
@@ -493,20 +570,11 @@ class FlatProblem:
         else:
             lb = time_lower_bound(m)
             lbx[t_idx] = 1e-3 * lb / self.Ts if lb > 0 else 1e-6
-        guess = straight_line_guess(m) if guess is None else guess
+        if guess is None:
+            guess, t_guess = initial_guess(m)
         x0 = self._x0(built, guess, self.Ts if t_guess is None else t_guess)
-        build_time = time.perf_counter() - t_build
-        t0 = time.perf_counter()
-        sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-        solve_time = time.perf_counter() - t0
-        st = solver.stats()
-        xs = np.asarray(sol["x"]).ravel()
-        stats = SolverStats(
-            status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
-            iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
-            build_time_s=build_time, n_variables=nx, n_constraints=ng,
-            objective=float(sol["f"]), n_pairs=len(selection))
-        del callback
+        xs, stats = solve_nlp("coopmav_flat", m, built, x0, lbx, ubx, progress=progress,
+                              warm=warm, n_pairs=len(selection), t_build=t_build)
         return FlatSolution(curves=self._curves(built, xs), t_final=float(self.Ts * xs[t_idx]),
                             stats=stats)
 
@@ -515,7 +583,7 @@ class FlatProblem:
         curves = []
         for k, sig in enumerate(built["sigs"]):
             z = xs[built["z_off"][k]:built["z_off"][k + 1]]
-            P, Tk = self._cpts(sig, ca.DM(z), ca.DM(T), ca.DM(built["consts"][k]))
+            P, Tk = self.control_points(sig, ca.DM(z), ca.DM(T), ca.DM(built["consts"][k]))
             cp = np.asarray(P) * self.L + self.c0[:, None]
             curves.append(Bernstein(cp, 0.0, float(Tk) * self.Ts))
         return tuple(curves)
@@ -555,11 +623,12 @@ def select_pairs(mission: Mission, curves: Sequence[np.ndarray]) -> Selection:
     return out
 
 
-def _merge(a: Selection, b: Selection) -> Selection:
+def merge_selections(a: Selection, b: Selection) -> Selection:
+    """Union of two selections (pairs and their spatial sub-squares)."""
     return {k: tuple(sorted(set(a.get(k, ())) | set(b.get(k, ())))) for k in a.keys() | b.keys()}
 
 
-def _failed_blocks(mission: Mission, curves: Sequence[Bernstein], failures) -> Selection:
+def failed_blocks(mission: Mission, curves: Sequence[Bernstein], failures) -> Selection:
     """Selection entries for failed separation certificates: the pair, and for spatial
     separation the 3 x 3 sub-squares around the certified argmin (t_i, t_j)."""
     index = {v.id: k for k, v in enumerate(mission.vehicles)}
@@ -580,7 +649,8 @@ def _failed_blocks(mission: Mission, curves: Sequence[Bernstein], failures) -> S
     return out
 
 
-def _warm_guess(mission: Mission, warm: Sequence[Bernstein]) -> list[np.ndarray]:
+def warm_guess(mission: Mission, warm: Sequence[Bernstein]) -> list[np.ndarray]:
+    """A previous plan's curves as (d, N+1) coefficients of the mission's order (P4)."""
     if len(warm) != len(mission.vehicles):
         raise ValueError(f"warm_start: {len(warm)} curves for {len(mission.vehicles)} vehicles")
     out = []
@@ -593,17 +663,66 @@ def _warm_guess(mission: Mission, warm: Sequence[Bernstein]) -> list[np.ndarray]
     return out
 
 
+def start_guess(mission: Mission, warm_start: Plan | None
+                ) -> tuple[list[np.ndarray], float]:
+    """(per-vehicle (d, N+1) ENU coefficients, t_f guess s): a previous plan's curves and
+    t_f (`warm_guess`), or the cold `initial_guess`; fixed timing: its t_f."""
+    if warm_start is not None:
+        guess, t_guess = warm_guess(mission, warm_start.curves), warm_start.t_final
+    else:
+        guess, t_guess = initial_guess(mission)
+    if mission.timing.kind == "fixed":
+        t_guess = float(mission.timing.t_final)
+    return guess, t_guess
+
+
+#: solve(selection, guess, t_guess, warm) -> a solution with .curves, .t_final, .stats.
+RoundSolve = Callable[[Selection, Sequence[np.ndarray], float, bool], object]
+
+
+def solve_certify_rounds(mission: Mission, solve: RoundSolve, warm_start: Plan | None,
+                         tol: float = DEFAULT_TOL):
+    """Coarse-to-fine solve-certify rounds, shared by Problems 7 and 9: separation items
+    start with those that can matter near the guess (`start_guess`, `select_pairs`); after
+    each solve the curves are certified on ALL pairs and the failed separation items
+    (`failed_blocks`) are added, then the problem is re-solved from the last solution,
+    for at most `solver.max_rounds` rounds. The first round is warm (small barrier) only
+    from `warm_start`: later rounds start outside the added constraints, where the
+    adaptive barrier does far better. Returns (solution with summed build / solve times,
+    iterations and rounds in its stats, certificates, certification time s)."""
+    guess, t_guess = start_guess(mission, warm_start)
+    selection = select_pairs(mission, guess)
+    build = solve_time = cert = 0.0
+    iterations = rounds = 0
+    while True:
+        rounds += 1
+        sol = solve(selection, guess, t_guess, warm_start is not None and rounds == 1)
+        build += sol.stats.build_time_s
+        solve_time += sol.stats.solve_time_s
+        iterations += sol.stats.iterations
+        t0 = time.perf_counter()
+        certs = certify_curves(mission, sol.curves, tol=tol)
+        cert += time.perf_counter() - t0
+        failed = [c for c in certs if not c.ok and c.kind in ("temporal", "spatial")]
+        if not failed or rounds >= mission.solver.max_rounds:
+            break
+        grown = merge_selections(selection, failed_blocks(mission, sol.curves, failed))
+        if grown == selection:
+            break
+        selection, guess, t_guess = grown, [c.cpts for c in sol.curves], sol.t_final
+    stats = dataclasses.replace(sol.stats, build_time_s=build, solve_time_s=solve_time,
+                                iterations=iterations, rounds=rounds)
+    return dataclasses.replace(sol, stats=stats), certs, cert
+
+
 def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
                  progress: Progress | None = None, tol: float = DEFAULT_TOL) -> Plan:
-    """Solve Problem 7 for `mission` and certify the result (see `planner.certify`).
-
-    Separation constraints start with the pairs that can matter near the initial guess
-    (`select_pairs`); after each solve the plan is certified on all pairs and pruned pairs
-    found violated are added, then the problem is re-solved warm-started, for at most
-    `solver.max_rounds` rounds. `warm_start`: a previous plan (degree <= order; elevated,
-    P4). The returned plan carries solver stats and certificates; check `plan.certified`.
-    A cold start of order > 2 `solver.coarse_order` is warm-started from the plan at
-    `coarse_order` (when that plan certifies); its time is included in the stats.
+    """Solve Problem 7 for `mission` and certify the result (see `planner.certify`) in
+    solve-certify rounds (`solve_certify_rounds`). `warm_start`: a previous plan (degree
+    <= order; elevated, P4). The returned plan carries solver stats and certificates;
+    check `plan.certified`. A cold start of order > 2 `solver.coarse_order` is
+    warm-started from the plan at `coarse_order` (when that plan certifies); its time is
+    included in the stats.
     """
     problem = FlatProblem(mission)
     coarse = None
@@ -611,42 +730,18 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
         coarse = plan_mission(dataclasses.replace(mission, order=mission.solver.coarse_order),
                               progress=progress, tol=tol)
         warm_start = coarse if coarse.certified else None
-    if warm_start is not None:
-        guess = _warm_guess(mission, warm_start.curves)
-        t_guess = warm_start.t_final if mission.timing.kind != "fixed" else None
-    else:
-        guess = straight_line_guess(mission)
-        t_guess = guess_time(mission, guess)
-    selection = select_pairs(mission, guess)
-    if warm_start is None and mission.separation.kind == "temporal":
-        selection = _merge(selection, select_pairs(mission, straight_line_guess(mission, False)))
-    total_build = total_solve = total_cert = 0.0
-    iterations = rounds = 0
-    while rounds < mission.solver.max_rounds:
-        rounds += 1
-        sol = problem.solve(selection, guess, t_guess, progress,
-                            warm=warm_start is not None or rounds > 1)
-        total_build += sol.stats.build_time_s
-        total_solve += sol.stats.solve_time_s
-        iterations += sol.stats.iterations
-        t0 = time.perf_counter()
-        certs = certify_curves(mission, sol.curves, tol=tol)
-        total_cert += time.perf_counter() - t0
-        failed = [c for c in certs if not c.ok and c.kind in ("temporal", "spatial")]
-        if not failed:
-            break
-        grown = _merge(_merge(selection, select_pairs(mission, [c.cpts for c in sol.curves])),
-                       _failed_blocks(mission, sol.curves, failed))
-        if grown == selection:
-            break
-        selection, guess, t_guess = grown, [c.cpts for c in sol.curves], sol.t_final
+
+    def solve(selection, guess, t_guess, warm):
+        return problem.solve(selection, guess, t_guess, progress, warm=warm)
+
+    sol, certs, total_cert = solve_certify_rounds(mission, solve, warm_start, tol)
+    stats = sol.stats
     if coarse is not None:
-        total_build += coarse.solver["build_time_s"]
-        total_solve += coarse.solver["solve_time_s"]
+        stats = dataclasses.replace(
+            stats, build_time_s=stats.build_time_s + coarse.solver["build_time_s"],
+            solve_time_s=stats.solve_time_s + coarse.solver["solve_time_s"],
+            iterations=stats.iterations + coarse.solver["iterations"],
+            rounds=stats.rounds + coarse.solver["rounds"])
         total_cert += coarse.certify_time_s
-        iterations += coarse.solver["iterations"]
-        rounds += coarse.solver["rounds"]
-    stats = dataclasses.replace(sol.stats, build_time_s=total_build, solve_time_s=total_solve,
-                                iterations=iterations, rounds=rounds)
     return Plan(mission=mission, curves=sol.curves, t_final=sol.t_final, certificates=certs,
                 solver=stats.to_dict(), certify_time_s=total_cert)

@@ -35,7 +35,6 @@ plan can end slightly earlier than the flat one, which pins P_1, P_{N-1} exactly
 
 from __future__ import annotations
 
-import dataclasses
 import math
 import time
 from collections.abc import Sequence
@@ -48,21 +47,15 @@ from planner import blocknlp
 from planner import constraints as cons
 from planner.bernstein import Bernstein
 from planner.bernstein_ops import basis_matrix
-from planner.certify import DEFAULT_TOL, Certificate, certify_curves
+from planner.certify import DEFAULT_TOL, Certificate
 from planner.constraints import sparse_dm
 from planner.flat import (
-    WARM_MU_INIT,
     FlatProblem,
     Progress,
     Selection,
     SolverStats,
-    _failed_blocks,
-    _IterationCallback,
-    _merge,
-    _warm_guess,
-    guess_time,
-    select_pairs,
-    straight_line_guess,
+    solve_certify_rounds,
+    solve_nlp,
     time_lower_bound,
 )
 from planner.mission import DEFAULTS, Mission
@@ -153,8 +146,8 @@ class GeneralProblem:
             self.model = _Model(d, d, np.r_[np.full(d, L), np.full(d, L / Ts)],
                                 np.full(d, L / Ts**2))
         # all position columns 1..N-1 free: velocity BCs live on states / inputs here
-        self.sig = tuple(False for _ in self.flat._signature(0))
-        self.nz = int(np.prod(self.flat._free_shape(self.sig)))
+        self.sig = tuple(False for _ in self.flat.signature(0))
+        self.nz = int(np.prod(self.flat.free_shape(self.sig)))
         self.nw = self.nz + (self.model.n_extra + self.model.n_u) * (self.N + 1)
         self._check_boundary_speeds()
 
@@ -235,9 +228,9 @@ class GeneralProblem:
         m, N = self.mission, self.N
         lim, Ts = m.limits, self.flat.Ts
         uu = ca.SX.sym("u", self.nw + 1)
-        c = ca.SX.sym("c", self.flat._constants(0).shape[0])
+        c = ca.SX.sym("c", self.flat.constants(0).shape[0])
         z, xe, U = self._split(uu[:self.nw])
-        P, Tk = self.flat._cpts(self.sig, z, uu[self.nw], c)
+        P, Tk = self.flat.control_points(self.sig, z, uu[self.nw], c)
         X = ca.vertcat(P, xe) if self.model.n_extra else P
         tau = np.arange(N + 1) / N
         Xn = X @ ca.DM(basis_matrix(N, tau).T)
@@ -271,24 +264,24 @@ class GeneralProblem:
         h_off = n * self.nw
         nx = h_off + len(items) * (d + 1) + 1
         t_idx = nx - 1
-        consts = [self.flat._constants(k) for k in range(n)]
+        consts = [self.flat.constants(k) for k in range(n)]
         w_idx = [k * self.nw + np.arange(self.nw) for k in range(n)]
         z_idx = [w[:self.nz] for w in w_idx]
         blocks = [
-            blocknlp.Block(self.flat._vehicle_block_fn(self.sig),
+            blocknlp.Block(self.flat.vehicle_block_fn(self.sig),
                            np.stack([np.r_[z, t_idx] for z in z_idx]), np.stack(consts)),
             blocknlp.Block(self._dynamics_block_fn(),
                            np.stack([np.r_[w, t_idx] for w in w_idx]), np.stack(consts)),
         ]
         if m.separation.kind == "temporal" and pairs:
             blocks.append(blocknlp.Block(
-                self.flat._pair_block_fn(self.sig, self.sig, False),
+                self.flat.pair_block_fn(self.sig, self.sig, False),
                 np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b in pairs]),
                 np.stack([np.r_[consts[a], consts[b]] for a, b in pairs])))
         if items:
             S = cons.piece_matrices(self.N, m.solver.spatial_pieces)
             blocks.append(blocknlp.Block(
-                self.flat._pair_block_fn(self.sig, self.sig, True),
+                self.flat.pair_block_fn(self.sig, self.sig, True),
                 np.stack([np.r_[z_idx[a], z_idx[b], h_off + i * (d + 1) + np.arange(d + 1),
                                 t_idx] for i, (a, b, _, _) in enumerate(items)]),
                 np.stack([np.r_[consts[a], consts[b], S[p].ravel(order="F"),
@@ -326,7 +319,7 @@ class GeneralProblem:
             extra_u = np.vstack([p.diff().elevate(1).cpts, p.diff(2).elevate(2).cpts])
         lo, hi = self._bounds(k)
         extra_u = np.clip(extra_u, lo, hi)
-        rows, _ = self.flat._free_shape(self.sig)
+        rows, _ = self.flat.free_shape(self.sig)
         z = ((p.cpts - self.flat.c0[:, None]) / self.flat.L)[:rows, 1:N].ravel(order="F")
         return np.r_[z, self._flatten(extra_u / self._extra_u_scale())]
 
@@ -339,9 +332,7 @@ class GeneralProblem:
         m, Ts = self.mission, self.flat.Ts
         t_build = time.perf_counter()
         built = self.build(selection)
-        nx, ng = built["x"].shape[0], built["g"].shape[0]
-        t_idx = built["t_idx"]
-        lbg, ubg = np.full(ng, 10.0 * m.solver.constr_tol), np.full(ng, np.inf)
+        nx, t_idx = built["x"].shape[0], built["t_idx"]
         lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
         scale = self._extra_u_scale()
         x0 = np.zeros(nx)
@@ -352,41 +343,15 @@ class GeneralProblem:
             x0[k * self.nw:(k + 1) * self.nw] = self._guess_w(
                 k, guess[k], t_guess + self.flat.offsets[k])
         if built["items"]:
-            x0[built["h_off"]:t_idx] = self.flat._hyperplane_guess(built["items"], guess)
+            x0[built["h_off"]:t_idx] = self.flat.hyperplane_guess(built["items"], guess)
         if self.flat.fixed_T:
             lbx[t_idx] = ubx[t_idx] = x0[t_idx] = 1.0
         else:
             lb = time_lower_bound(m)
             lbx[t_idx] = 1e-3 * lb / Ts if lb > 0 else 1e-6
             x0[t_idx] = t_guess / Ts
-        opts = {
-            "ipopt.max_iter": m.solver.max_iter, "ipopt.tol": m.solver.tol,
-            "ipopt.constr_viol_tol": m.solver.constr_tol,
-            "ipopt.print_level": 5 if m.solver.verbose else 0, "ipopt.sb": "yes",
-            "print_time": False, "jac_g": built["jac_g"], "hess_lag": built["hess_lag"],
-        }
-        if warm:
-            opts["ipopt.mu_init"] = WARM_MU_INIT
-        else:
-            opts["ipopt.mu_strategy"] = "adaptive"
-        callback = None
-        if progress is not None:
-            callback = _IterationCallback(nx, ng, lbg, ubg, progress)
-            opts["iteration_callback"] = callback
-        solver = ca.nlpsol("coopmav_general", "ipopt",
-                           {"x": built["x"], "f": built["f"], "g": built["g"]}, opts)
-        build_time = time.perf_counter() - t_build
-        t0 = time.perf_counter()
-        sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
-        solve_time = time.perf_counter() - t0
-        st = solver.stats()
-        xs = np.asarray(sol["x"]).ravel()
-        stats = SolverStats(
-            status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
-            iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
-            build_time_s=build_time, n_variables=nx, n_constraints=ng,
-            objective=float(sol["f"]), n_pairs=len(selection))
-        del callback
+        xs, stats = solve_nlp("coopmav_general", m, built, x0, lbx, ubx, progress=progress,
+                              warm=warm, n_pairs=len(selection), t_build=t_build)
         return self._solution(built, xs, stats)
 
     def _solution(self, built, xs: np.ndarray, stats: SolverStats) -> GeneralSolution:
@@ -396,7 +361,7 @@ class GeneralProblem:
         dense_res, per_vehicle = 0.0, []
         for k, c in enumerate(built["consts"]):
             z, xe, u = self._split(ca.DM(xs[k * self.nw:(k + 1) * self.nw]))
-            P, Tk = self.flat._cpts(self.sig, z, ca.DM(T), ca.DM(c))
+            P, Tk = self.flat.control_points(self.sig, z, ca.DM(T), ca.DM(c))
             tk = float(Tk) * Ts
             p = np.asarray(P) * L + c0[:, None]
             x = np.vstack([p, np.asarray(xe) * self.model.x_scale[self.d:, None]])
@@ -419,45 +384,14 @@ class GeneralProblem:
 
 def _solve_rounds(mission: Mission, warm_start: Plan | None, progress: Progress | None,
                   delta_p: float, tol: float):
-    """Solve-certify rounds as `planner.flat.plan_mission`: separation items start with
-    those that can matter near the guess (`select_pairs`); pruned ones found violated by
-    certification on all pairs are added and the problem re-solved warm-started, for at
-    most `solver.max_rounds` rounds. Returns (solution, certificates, certify time s)."""
+    """`planner.flat.solve_certify_rounds` with Problem 9. Returns (solution, certificates,
+    certify time s)."""
     problem = GeneralProblem(mission, delta_p)
-    if warm_start is not None:
-        guess = _warm_guess(mission, warm_start.curves)
-        t_guess = warm_start.t_final
-    else:
-        guess = straight_line_guess(mission)
-        t_guess = guess_time(mission, guess)
-    if mission.timing.kind == "fixed":
-        t_guess = float(mission.timing.t_final)
-    selection = select_pairs(mission, guess)
-    if warm_start is None and mission.separation.kind == "temporal":
-        selection = _merge(selection, select_pairs(mission, straight_line_guess(mission, False)))
-    build = solve = cert = 0.0
-    iterations = rounds = 0
-    while True:
-        rounds += 1
-        sol = problem.solve(selection, guess, t_guess, progress,
-                            warm=warm_start is not None or rounds > 1)
-        build += sol.stats.build_time_s
-        solve += sol.stats.solve_time_s
-        iterations += sol.stats.iterations
-        t0 = time.perf_counter()
-        certs = certify_curves(mission, sol.curves, tol=tol)
-        cert += time.perf_counter() - t0
-        failed = [c for c in certs if not c.ok and c.kind in ("temporal", "spatial")]
-        if not failed or rounds >= mission.solver.max_rounds:
-            break
-        grown = _merge(_merge(selection, select_pairs(mission, [c.cpts for c in sol.curves])),
-                       _failed_blocks(mission, sol.curves, failed))
-        if grown == selection:
-            break
-        selection, guess, t_guess = grown, [c.cpts for c in sol.curves], sol.t_final
-    stats = dataclasses.replace(sol.stats, build_time_s=build, solve_time_s=solve,
-                                iterations=iterations, rounds=rounds)
-    return dataclasses.replace(sol, stats=stats), certs, cert
+
+    def solve(selection, guess, t_guess, warm):
+        return problem.solve(selection, guess, t_guess, progress, warm=warm)
+
+    return solve_certify_rounds(mission, solve, warm_start, tol)
 
 
 def solve_general(mission: Mission, *, warm_start: Plan | None = None,

@@ -188,6 +188,27 @@ def test_circle_swap_certifies_and_warm_start_is_cheap():
     assert warm.t_final == pytest.approx(cold.t_final, rel=1e-4)
 
 
+def test_circle_swap_8_as_fast_as_two_vehicles():
+    """Eight hovering multirotors fit through the centre in a roundabout about as fast as
+    two: the same bang-coast-bang bound binds, so t_f stays near the two-vehicle one (a
+    guess that broke the pinned hover conditions once sent IPOPT to its iteration cap,
+    t_f about 6 x larger). The initial guess meets every boundary condition exactly."""
+    from planner.flat import initial_guess
+
+    m8 = mission_from_dict(circle_swap(8))
+    guess, t_guess = initial_guess(m8)
+    problem = FlatProblem(m8)
+    built = problem.build({})
+    start = problem._curves(built, problem._x0(built, guess, t_guess))
+    for cp, curve in zip(guess, start, strict=True):
+        np.testing.assert_allclose(curve.cpts, cp, atol=1e-9)
+    two, eight = plan_mission(mission_from_dict(circle_swap(2))), plan_mission(m8)
+    assert_certified(two)
+    assert_certified(eight)
+    assert eight.solver["success"]
+    assert (1.0 - 1e-3) * two.t_final <= eight.t_final <= 1.3 * two.t_final
+
+
 def infeasible_ch4():
     return load("ch4_single_integrator", timing={"kind": "fixed", "t_final": 40.0})
 
