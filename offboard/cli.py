@@ -125,6 +125,24 @@ def cmd_fly(args) -> int:
     return 0 if result.summary.get("vehicles_arrived") == result.summary.get("vehicles") else 1
 
 
+#: Largest tracking error (m) the demo accepts: the mock flies with the thesis gains.
+DEMO_MAX_TRACKING_M = 0.3
+
+
+def demo_passed(summary: dict) -> bool:
+    """The demo's pass rule on a run summary: every vehicle arrives, within 0.5 s of each
+    other, tracking within DEMO_MAX_TRACKING_M, and flown separation at least what the plan
+    guarantees: its targets keep E, each vehicle is within e_max of its target, so
+    ||p_i - p_j|| >= E - 2 e_max (m)."""
+    need = ("arrival_spread_s", "min_separation_m", "max_tracking_error_m")
+    if summary.get("vehicles_arrived") != summary.get("vehicles") or any(
+            summary.get(k) is None for k in need):
+        return False
+    e_max = summary["max_tracking_error_m"]
+    return (summary["arrival_spread_s"] <= 0.5 and e_max <= DEMO_MAX_TRACKING_M
+            and summary["min_separation_m"] >= summary["separation_required_m"] - 2 * e_max)
+
+
 def cmd_demo(args) -> int:
     args.mission, args.plan, args.sim, args.connect, args.tlog_port = (
         str(DEMO_MISSION), None, True, None, None)
@@ -132,11 +150,9 @@ def cmd_demo(args) -> int:
     print(f"planning {DEMO_MISSION.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
     code = cmd_fly(args)
     summary = json.loads((args.out / "summary.json").read_text())
-    ok = (summary.get("vehicles_arrived") == 8 and summary.get("arrival_spread_s") is not None
-          and summary["arrival_spread_s"] <= 0.5 and summary.get("min_separation_m") is not None
-          and summary["min_separation_m"] >= 1.0)
-    print("demo: " + ("PASS" if ok else "FAIL") + " (8 arrive, spread <= 0.5 s, "
-          "separation >= 1 m)")
+    ok = demo_passed(summary)
+    print("demo: " + ("PASS" if ok else "FAIL") + f" (8 arrive, spread <= 0.5 s, tracking error "
+          f"<= {DEMO_MAX_TRACKING_M} m, separation >= E - 2 max tracking error)")
     return code if code else (0 if ok else 1)
 
 

@@ -12,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard.cli import main
+from offboard.cli import DEMO_MAX_TRACKING_M, demo_passed, main
 from offboard.report import load_vehicle
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -34,6 +34,22 @@ def test_help_lists_every_subcommand(capsys):
     out = capsys.readouterr().out
     for name in ("plan", "sim", "fly", "agent", "simulate", "demo", "report"):
         assert name in out
+
+
+DEMO_OK = {"vehicles": 8, "vehicles_arrived": 8, "arrival_spread_s": 0.02,
+           "min_separation_m": 0.9, "separation_required_m": 1.0, "max_tracking_error_m": 0.1}
+
+
+@pytest.mark.parametrize("change, passes", [
+    ({}, True),
+    ({"min_separation_m": 0.79}, False),  # below E - 2 e_max = 0.8 m
+    ({"vehicles_arrived": 7}, False),
+    ({"arrival_spread_s": 0.6}, False),
+    ({"max_tracking_error_m": DEMO_MAX_TRACKING_M + 0.01, "min_separation_m": 1.0}, False),
+    ({"min_separation_m": None}, False),
+])
+def test_demo_pass_rule_is_the_plan_guarantee(change, passes):
+    assert demo_passed({**DEMO_OK, **change}) is passes
 
 
 def simulate(tmp_path, scenario: str, *extra: str) -> dict:
