@@ -30,7 +30,9 @@ class Certificate:
     """One certified constraint.
 
     kind: speed_max | speed_min | accel_max | turn_rate | obstacle | temporal | spatial.
-    subject: what it is about ("vehicle 3", "vehicle 3 / obstacle 1", "vehicles 2-5").
+    subject: what it is about ("vehicle 3", "vehicle 3 / obstacle 1" (a circle/sphere,
+    distance from its centre), "vehicle 3 / polytope 0" (distance from its hull),
+    "vehicles 2-5").
     sense: "max" (quantity <= bound) or "min" (quantity >= bound).
     lower, upper: certified bracket of the extreme value of the quantity (SI units).
     bound: the limit. t: time(s) (s) where the extreme value is attained.
@@ -120,7 +122,8 @@ def _turn_rate(curve: Bernstein, tol: float) -> extrema.Extremum:
 def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
                    pairs: bool = True, tol: float = DEFAULT_TOL) -> tuple[Certificate, ...]:
     """Certificates of every constraint of `mission` on `curves` (one per vehicle): speed
-    and acceleration bounds (eq. 2.3), turn rate (eq. 3.18), obstacle clearance, and with
+    and acceleration bounds (eq. 2.3), turn rate (eq. 3.18), obstacle clearance (circles and
+    spheres from their centre, polytopes from their hull by GJK), and with
     `pairs` the separation of every vehicle pair (eq. 2.4 / 2.5)."""
     lim = mission.limits
     out: list[Certificate] = []
@@ -140,6 +143,12 @@ def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
             ext = extrema.Extremum(res.distance, res.t_a, res.lower, res.upper)
             out.append(_min("obstacle", f"{who} / obstacle {j}", ext,
                             ob.radius + mission.obstacle_clearance, ids))
+        for j, poly in enumerate(mission.polytopes):
+            res = distance.curve_obstacle_distance(c, distance.Polytope(poly.vertex_array().T),
+                                                   tol)
+            ext = extrema.Extremum(res.distance, res.t_a, res.lower, res.upper)
+            out.append(_min("obstacle", f"{who} / polytope {j}", ext,
+                            mission.obstacle_clearance, ids))
     if not pairs or mission.separation.kind == "none":
         return tuple(out)
     E = mission.separation.distance

@@ -31,7 +31,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "mission": {
         "order": 5,  # Bernstein degree N of every vehicle's flat output
         "altitude": None,  # ENU z (m) given to 2-D start/goal positions of 3-D models
-        "obstacle_clearance": 0.0,  # extra margin (m) added to every obstacle radius
+        "obstacle_clearance": 0.0,  # extra margin (m) kept from every obstacle
+        # each {center, radius} (circle/sphere), {vertices: [[x, y(, z)], ...]} (a convex
+        # polygon/polyhedron: their convex hull) or {box: {min: [...], max: [...]}}
         "obstacles": [],
     },
     "origin": {"lat_deg": 0.0, "lon_deg": 0.0, "alt_m": 0.0},
@@ -172,6 +174,18 @@ class Obstacle:
 
 
 @dataclass(frozen=True)
+class PolytopeObstacle:
+    """A convex polygon (2-D) or polyhedron (3-D) obstacle: the convex hull of `vertices`
+    (ENU metres, each of length dim; only the hull's extreme points are kept)."""
+
+    vertices: tuple[tuple[float, ...], ...]
+
+    def vertex_array(self) -> np.ndarray:
+        """(dim, m) vertices, ENU metres, one column per vertex."""
+        return np.asarray(self.vertices, dtype=float).T
+
+
+@dataclass(frozen=True)
 class Separation:
     """Inter-vehicle separation: `temporal` ||p_i(t) - p_j(t)|| >= E (eq. 2.4), `spatial`
     ||p_i(t_i) - p_j(t_j)|| >= E for all t_i, t_j (eq. 2.5), or `none`. E in metres."""
@@ -249,6 +263,7 @@ class Mission:
     vehicles: tuple[VehicleSpec, ...]
     obstacles: tuple[Obstacle, ...] = ()
     obstacle_clearance: float = 0.0
+    polytopes: tuple[PolytopeObstacle, ...] = ()
     altitude: float | None = None
     solver: SolverOptions = field(default_factory=lambda: _solver({}))
 
@@ -285,7 +300,8 @@ class Mission:
             "altitude": self.altitude,
             "obstacle_clearance": self.obstacle_clearance,
             "obstacles": [{"center": list(o.center), "radius": o.radius}
-                          for o in self.obstacles],
+                          for o in self.obstacles]
+                         + [{"vertices": [list(v) for v in o.vertices]} for o in self.polytopes],
             "solver": vars(self.solver).copy(),
             "vehicles": [
                 {"id": v.id, "start": list(v.start), "goal": list(v.goal),
@@ -451,19 +467,56 @@ def mission_from_dict(data: Mapping[str, Any]) -> Mission:
         raise _fail("order", "a double integrator/multirotor needs order >= 3 (velocity BCs)")
     if not isinstance(m["obstacles"], list):
         raise _fail("obstacles", "expected a list")
-    obstacles = []
+    obstacles, polytopes = [], []
     for k, ob in enumerate(m["obstacles"]):
-        _check_keys(ob, f"obstacles[{k}]", {"center", "radius"}, {"center", "radius"})
-        center = _vec(ob["center"], f"obstacles[{k}].center", (dynamics.dim,))
-        obstacles.append(Obstacle(center, _num(ob["radius"], f"obstacles[{k}].radius", lo=0.0)))
+        path = f"obstacles[{k}]"
+        if isinstance(ob, Mapping) and ("vertices" in ob or "box" in ob):
+            polytopes.append(_polytope(ob, path, dynamics.dim))
+            continue
+        _check_keys(ob, path, {"center", "radius", "vertices", "box"}, {"center", "radius"})
+        center = _vec(ob["center"], f"{path}.center", (dynamics.dim,))
+        obstacles.append(Obstacle(center, _num(ob["radius"], f"{path}.radius", lo=0.0)))
+    clearance = _num(m["obstacle_clearance"], "obstacle_clearance", lo=0.0)
+    if polytopes and clearance == 0.0:
+        raise _fail("obstacle_clearance", "polytope obstacles need a clearance > 0 (m), the "
+                    "distance every vehicle keeps from them")
     raw_solver = data.get("solver") or {}
     _check_keys(raw_solver, "solver", set(DEFAULTS["solver"]))
     return Mission(
         name=m["name"], origin=origin, dynamics=dynamics, limits=limits, separation=separation,
         timing=timing, cost=cost, order=order, vehicles=vehicles, obstacles=tuple(obstacles),
-        obstacle_clearance=_num(m["obstacle_clearance"], "obstacle_clearance", lo=0.0),
+        polytopes=tuple(polytopes),
+        obstacle_clearance=clearance,
         altitude=altitude, solver=_solver(raw_solver),
     )
+
+
+def _polytope(ob: Mapping, path: str, dim: int) -> PolytopeObstacle:
+    """A `PolytopeObstacle` from {vertices: [...]} or {box: {min, max}} (ENU m)."""
+    from scipy.spatial import ConvexHull, QhullError
+
+    _check_keys(ob, path, {"vertices", "box"})
+    if "vertices" in ob and "box" in ob:
+        raise _fail(path, "give vertices or box, not both")
+    if "box" in ob:
+        _check_keys(ob["box"], f"{path}.box", {"min", "max"}, {"min", "max"})
+        lo = np.array(_vec(ob["box"]["min"], f"{path}.box.min", (dim,)))
+        hi = np.array(_vec(ob["box"]["max"], f"{path}.box.max", (dim,)))
+        if np.any(hi <= lo):
+            raise _fail(f"{path}.box", f"max {hi.tolist()} must exceed min {lo.tolist()} "
+                        "in every coordinate")
+        corners = np.array(np.meshgrid(*zip(lo, hi, strict=True), indexing="ij"))
+        return PolytopeObstacle(tuple(map(tuple, corners.reshape(dim, -1).T.tolist())))
+    raw = ob["vertices"]
+    if not isinstance(raw, list) or len(raw) < dim + 1:
+        raise _fail(f"{path}.vertices", f"expected a list of at least {dim + 1} points")
+    pts = np.array([_vec(v, f"{path}.vertices[{i}]", (dim,)) for i, v in enumerate(raw)])
+    try:
+        hull = ConvexHull(pts)
+    except QhullError:
+        raise _fail(f"{path}.vertices", f"the points span no {dim}-D volume (collinear or "
+                    "coplanar)") from None
+    return PolytopeObstacle(tuple(map(tuple, pts[np.sort(hull.vertices)].tolist())))
 
 
 def load_mission(path: str | Path) -> Mission:

@@ -13,7 +13,8 @@ from pathlib import Path
 
 import numpy as np
 from matplotlib.figure import Figure
-from matplotlib.patches import Circle
+from matplotlib.patches import Circle, Polygon
+from scipy.spatial import ConvexHull
 
 from planner.plan import Plan
 
@@ -41,6 +42,9 @@ def plot_paths(plan: Plan, path: Path) -> Path:
         if m.obstacle_clearance > 0.0:
             ax.add_patch(Circle(ob.center[:2], ob.radius + m.obstacle_clearance, fill=False,
                                 ls="--", color="0.3"))
+    for poly in m.polytopes:
+        xy = poly.vertex_array()[:2].T
+        ax.add_patch(Polygon(xy[ConvexHull(xy).vertices], color="0.4", alpha=0.6))
     ax.set_aspect("equal", adjustable="datalim")
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")

@@ -72,6 +72,9 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
     fixed_T = m.timing.kind == "fixed"
     if m.timing.kind == "schedule" and np.ptp(m.arrival_offsets()) > 0.0:
         raise ValueError("pseudospectral: distinct arrival offsets are not supported")
+    if mission.polytopes:
+        raise ValueError("pseudospectral: polytope obstacles are not transcribed by the "
+                         "baseline (circles/spheres only)")
     T = ca.SX.sym("T") if not fixed_T else ca.DM(m.timing.t_final)
     X = [ca.SX.sym(f"x{k}", d, M + 1) for k in range(n)]
     g, lbg, ubg = [], [], []

@@ -87,6 +87,20 @@ def test_a_line_through_an_obstacle_fails_by_the_right_amount():
     assert "VIOLATED by 0.75" in bad.describe()
 
 
+def test_polytope_clearance_is_the_distance_from_the_hull():
+    # box [4, 6] x [1, 2], clearance 0.25: y = 0 passes 1 m below it, y = 1.5 goes through
+    box = {"box": {"min": [4.0, 1.0], "max": [6.0, 2.0]}}
+    m = mission(separation={"kind": "none"}, obstacles=[box])
+    line = Bernstein(np.stack([np.linspace(0.0, 10.0, 6), np.zeros(6)]), 0.0, 10.0)
+    through = Bernstein(np.stack([np.linspace(0.0, 10.0, 6), np.full(6, 1.5)]), 0.0, 10.0)
+    certs = certify_curves(m, (line, through), tol=TOL)
+    (ok,) = [c for c in certs if c.kind == "obstacle" and c.ids == (1,)]
+    (bad,) = [c for c in certs if c.kind == "obstacle" and c.ids == (2,)]
+    assert ok.subject == "vehicle 1 / polytope 0" and ok.ok
+    assert ok.margin == pytest.approx(1.0 - 0.25, abs=2 * TOL)
+    assert not bad.ok and bad.margin == pytest.approx(-0.25, abs=2 * TOL)
+
+
 def test_temporal_distance_measures_the_hold_after_an_early_arrival():
     """a reaches (10, 0) at t = 5 and waits there; b passes 0.3 m from it at t = 8."""
     a = Bernstein(np.array([[0.0, 10.0], [0.0, 0.0]]), 0.0, 5.0)

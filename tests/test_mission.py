@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 from pathlib import Path
 
 import pytest
@@ -135,3 +136,36 @@ def test_circle_swap_generator_is_valid_and_antipodal(n):
 def test_circle_swap_8_file_is_the_generator_output():
     on_disk = yaml.safe_load((SCENARIOS / "circle_swap_8.yaml").read_text())
     assert mission_from_dict(on_disk) == mission_from_dict(circle_swap(8))
+
+
+def test_polytope_obstacles_box_and_vertex_hull():
+    data = with_change(["obstacles"], [
+        {"center": [5.0, 2.0], "radius": 0.5},
+        {"box": {"min": [2.0, 6.0], "max": [3.0, 8.0]}},
+        {"vertices": [[6.0, 6.0], [8.0, 6.0], [7.0, 8.0], [7.0, 7.0]]},  # (7, 7) is inside
+    ])
+    data["obstacle_clearance"] = 0.2
+    m = mission_from_dict(data)
+    assert len(m.obstacles) == 1 and len(m.polytopes) == 2
+    box, tri = m.polytopes
+    assert sorted(box.vertices) == [(2.0, 6.0), (2.0, 8.0), (3.0, 6.0), (3.0, 8.0)]
+    assert sorted(tri.vertices) == [(6.0, 6.0), (7.0, 8.0), (8.0, 6.0)]
+    assert tri.vertex_array().shape == (2, 3)
+    assert mission_from_dict(m.to_dict()) == m
+
+
+@pytest.mark.parametrize("obstacle, clearance, path", [
+    ({"vertices": [[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]]}, 0.1, "obstacles[0].vertices"),
+    ({"vertices": [[0.0, 0.0], [1.0, 1.0]]}, 0.1, "obstacles[0].vertices"),
+    ({"vertices": [[0.0, 0.0], [1.0, 0.0], [0.0, "x"]]}, 0.1, "obstacles[0].vertices[2][1]"),
+    ({"box": {"min": [0.0, 0.0], "max": [1.0, 0.0]}}, 0.1, "obstacles[0].box"),
+    ({"box": {"min": [0.0, 0.0]}}, 0.1, "obstacles[0].box.max"),
+    ({"box": {"min": [0.0, 0.0], "max": [1.0, 1.0]}, "radius": 1.0}, 0.1,
+     "obstacles[0].radius"),
+    ({"box": {"min": [0.0, 0.0], "max": [1.0, 1.0]}}, 0.0, "obstacle_clearance"),
+])
+def test_bad_polytope_names_the_field(obstacle, clearance, path):
+    data = with_change(["obstacles"], [obstacle])
+    data["obstacle_clearance"] = clearance
+    with pytest.raises(ValueError, match=rf"mission: {re.escape(path)}:"):
+        mission_from_dict(data)
