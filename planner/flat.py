@@ -27,7 +27,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from planner import blocknlp
+from planner import blocknlp, polytopes
 from planner import constraints as cons
 from planner.bernstein import Bernstein
 from planner.bernstein_ops import (
@@ -349,6 +349,7 @@ class FlatProblem:
                     if gap < 0.0:
                         raise ValueError(f"mission: vehicles[{k}].{key}: inside obstacles[{j}] "
                                          f"(clearance short by {-gap:.3g} m)")
+        polytopes.check_endpoints(m)
         if m.separation.kind == "none":
             return
         for key in ("start", "goal"):
@@ -481,7 +482,8 @@ class FlatProblem:
         """Block-structured NLP (`planner.blocknlp`) for the separation items in `selection`.
 
         x = [z_0 ... z_{n-1} (free control points), h (one (n, c) per spatial sub-square),
-        T (t_f / Ts)]; T is fixed at 1 for fixed timing."""
+        o (one (n, c) per `planner.polytopes` item), T (t_f / Ts)]; T is fixed at 1 for fixed
+        timing."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
         n = len(m.vehicles)
         sigs = [self.signature(k) for k in range(n)]
@@ -491,7 +493,8 @@ class FlatProblem:
         pairs = sorted(selection)
         items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
         h_off = int(z_off[-1])
-        nx = h_off + len(items) * (d + 1) + 1
+        o_off = h_off + len(items) * (d + 1)
+        nx = o_off + len(polytopes.items(m)) * (d + 1) + 1
         t_idx = nx - 1
 
         def zidx(k):
@@ -513,7 +516,7 @@ class FlatProblem:
                 (np.concatenate([zidx(a), zidx(b), hidx, [t_idx]]),
                  np.concatenate([consts[a], consts[b], S[p].ravel(order="F"),
                                  S[q].ravel(order="F")])))
-        blocks = []
+        blocks = polytopes.blocks(self, sigs, [zidx(k) for k in range(n)], consts, o_off, t_idx)
         for key, rows in groups.items():
             fn = (self.vehicle_block_fn(key[1]) if key[0] == "v"
                   else self.pair_block_fn(key[1], key[2], key[0] == "h"))
@@ -522,7 +525,8 @@ class FlatProblem:
         cost = np.zeros(nx)
         cost[t_idx] = m.cost.time if not self.fixed_T else 0.0
         nlp = blocknlp.build(nx, blocks, cost)
-        nlp.update(sigs=sigs, z_off=z_off, consts=consts, items=items, t_idx=t_idx)
+        nlp.update(sigs=sigs, z_off=z_off, consts=consts, items=items, o_off=o_off,
+                   t_idx=t_idx)
         return nlp
 
     # -- solving -------------------------------------------------------------------------
@@ -534,7 +538,8 @@ class FlatProblem:
             x0[built["z_off"][k]:built["z_off"][k + 1]] = \
                 scaled[:rows, self._free_columns(built["sigs"][k])].ravel(order="F")
         if built["items"]:
-            x0[built["z_off"][-1]:built["t_idx"]] = self.hyperplane_guess(built["items"], guess)
+            x0[built["z_off"][-1]:built["o_off"]] = self.hyperplane_guess(built["items"], guess)
+        x0[built["o_off"]:built["t_idx"]] = polytopes.hyperplane_guess(self, guess)
         x0[built["t_idx"]] = 1.0 if self.fixed_T else T_guess / self.Ts
         return x0
 

@@ -43,7 +43,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from planner import blocknlp
+from planner import blocknlp, polytopes
 from planner import constraints as cons
 from planner.bernstein import Bernstein
 from planner.bernstein_ops import basis_matrix
@@ -252,7 +252,8 @@ class GeneralProblem:
         return ca.Function("dynamics_block", [uu, c], [ca.vertcat(*g), 0])
 
     def build(self, selection: Selection) -> dict:
-        """Block NLP: x = [w_0 .. w_{n-1}, h (one (n, c) per spatial sub-square), T], w_k =
+        """Block NLP: x = [w_0 .. w_{n-1}, h (one (n, c) per spatial sub-square), o (one
+        (n, c) per `planner.polytopes` item), T], w_k =
         [z_k (free position columns), X_extra, U (column-major)]; blocks: the flat vehicle
         constraints on [z_k; T], the dynamics on [w_k; T], and the flat separation blocks
         of the pairs / sub-squares in `selection` (temporal: [z_a; z_b; T], spatial:
@@ -262,7 +263,8 @@ class GeneralProblem:
         pairs = sorted(selection)
         items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
         h_off = n * self.nw
-        nx = h_off + len(items) * (d + 1) + 1
+        o_off = h_off + len(items) * (d + 1)
+        nx = o_off + len(polytopes.items(m)) * (d + 1) + 1
         t_idx = nx - 1
         consts = [self.flat.constants(k) for k in range(n)]
         w_idx = [k * self.nw + np.arange(self.nw) for k in range(n)]
@@ -273,6 +275,7 @@ class GeneralProblem:
             blocknlp.Block(self._dynamics_block_fn(),
                            np.stack([np.r_[w, t_idx] for w in w_idx]), np.stack(consts)),
         ]
+        blocks += polytopes.blocks(self.flat, [self.sig] * n, z_idx, consts, o_off, t_idx)
         if m.separation.kind == "temporal" and pairs:
             blocks.append(blocknlp.Block(
                 self.flat.pair_block_fn(self.sig, self.sig, False),
@@ -289,7 +292,7 @@ class GeneralProblem:
         cost = np.zeros(nx)
         cost[t_idx] = 0.0 if self.flat.fixed_T else m.cost.time
         nlp = blocknlp.build(nx, blocks, cost)
-        nlp.update(consts=consts, t_idx=t_idx, items=items, h_off=h_off)
+        nlp.update(consts=consts, t_idx=t_idx, items=items, h_off=h_off, o_off=o_off)
         return nlp
 
     # -- initial guess -----------------------------------------------------------------
@@ -343,7 +346,8 @@ class GeneralProblem:
             x0[k * self.nw:(k + 1) * self.nw] = self._guess_w(
                 k, guess[k], t_guess + self.flat.offsets[k])
         if built["items"]:
-            x0[built["h_off"]:t_idx] = self.flat.hyperplane_guess(built["items"], guess)
+            x0[built["h_off"]:built["o_off"]] = self.flat.hyperplane_guess(built["items"], guess)
+        x0[built["o_off"]:t_idx] = polytopes.hyperplane_guess(self.flat, guess)
         if self.flat.fixed_T:
             lbx[t_idx] = ubx[t_idx] = x0[t_idx] = 1.0
         else:

@@ -50,6 +50,7 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "subdivisions": 2,  # pieces each constraint polynomial is split into (less conservative)
         "elevation": 0,  # extra degree elevation of constraint polynomials
         "spatial_pieces": 8,  # pieces per parameter of the spatial (t_i, t_j) subdivision
+        "obstacle_pieces": 8,  # curve pieces, each with its own hyperplane per polytope
         "max_rounds": 4,  # solve-certify rounds adding pair constraints that were pruned
         "regularization": 1e-4,  # weight of sum_i int ||y_i''(tau)||^2 dtau (unique, smooth)
         "prune_margin": 2.0,  # separation constraints kept where the guess is < E (1 + this) apart
@@ -222,6 +223,7 @@ class SolverOptions:
     subdivisions: int
     elevation: int
     spatial_pieces: int
+    obstacle_pieces: int
     max_rounds: int
     regularization: float
     prune_margin: float
@@ -325,6 +327,7 @@ def _solver(raw: Mapping) -> SolverOptions:
         subdivisions=_int(s["subdivisions"], "solver.subdivisions", 1),
         elevation=_int(s["elevation"], "solver.elevation", 0),
         spatial_pieces=_int(s["spatial_pieces"], "solver.spatial_pieces", 1),
+        obstacle_pieces=_int(s["obstacle_pieces"], "solver.obstacle_pieces", 1),
         max_rounds=_int(s["max_rounds"], "solver.max_rounds", 1),
         regularization=_num(s["regularization"], "solver.regularization", lo=0.0),
         prune_margin=_num(s["prune_margin"], "solver.prune_margin", lo=0.0),

@@ -16,7 +16,7 @@ from planner.scenarios import circle_swap, circle_swap_radius
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 #: The planner's missions (other scenario files, e.g. prescribed paths, have other formats).
 MISSIONS = ["ch4_single_integrator", "five_unicycles_temporal", "five_unicycles_spatial",
-            "v_formation_11", "square_swap_8", "cluttered_3", "circle_swap_8"]
+            "v_formation_11", "square_swap_8", "cluttered_3", "circle_swap_8", "warehouse_3"]
 
 BASE = {
     "name": "t",
