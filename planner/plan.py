@@ -151,8 +151,10 @@ class Plan:
                    certify_time_s=float(certs.get("certify_time_s", 0.0)))
 
     def save(self, path: str | Path) -> None:
-        """Write plan.json (indented, UTF-8)."""
-        Path(path).write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
+        """Write plan.json (indented, UTF-8), creating its directory if needed."""
+        path = Path(path)
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(json.dumps(self.to_dict(), indent=1, allow_nan=False))
 
     @classmethod
     def load(cls, path: str | Path) -> Plan:

@@ -102,8 +102,9 @@ def test_plan_then_simulate_the_saved_plan(tmp_path):
 
     mission = tmp_path / "m.yaml"
     mission.write_text(yaml.safe_dump(MISSION))
-    assert main(["plan", str(mission), "-o", str(tmp_path / "plan.json"), "-q"]) == 0
-    s = simulate(tmp_path / "run", str(mission), "--plan", str(tmp_path / "plan.json"))
+    plan = tmp_path / "new" / "plan.json"  # a directory that does not exist yet
+    assert main(["plan", str(mission), "-o", str(plan), "-q"]) == 0
+    s = simulate(tmp_path / "run", str(mission), "--plan", str(plan))
     assert s["vehicles_arrived"] == 2
     # The plan keeps E = 1.5 m between the targets; flown, each vehicle may be off its
     # target by the tracking error, so |p_i - p_j| >= E - 2 max ||e_p||.
