@@ -292,20 +292,20 @@ def straight_line_guess(mission: Mission, bend: bool = True,
 
 def initial_guess(mission: Mission) -> tuple[list[np.ndarray], float | None]:
     """Cold-start guess: (`straight_line_guess` curves, t_f guess (s) or None for fixed
-    timing). t_f is raised until the curves' control polygons respect v_max and a_max
-    (`guess_time`); pinned boundary velocities scale the curves with t_f, hence a few
-    fixed-point passes (the curves returned are those of the t_f returned)."""
+    timing). t_f is raised until the unbent curves' control polygons respect v_max and
+    a_max (`guess_time`); the bend is a detour for deconfliction the solver shortens, and
+    timing the guess by it starts IPOPT far too slow. Pinned boundary velocities scale
+    the curves with t_f, hence a few fixed-point passes (the curves returned are those of
+    the t_f returned)."""
     T = time_guess(mission)
-    guess = straight_line_guess(mission, t_final=T)
     if mission.timing.kind == "fixed":
-        return guess, None
+        return straight_line_guess(mission, t_final=T), None
     for _ in range(GUESS_TIME_PASSES):
-        T_new = guess_time(mission, guess, T)
+        T_new = guess_time(mission, straight_line_guess(mission, False, T), T)
         if T_new <= T * (1.0 + 1e-3):
             break
         T = T_new
-        guess = straight_line_guess(mission, t_final=T)
-    return guess, T
+    return straight_line_guess(mission, t_final=T), T
 
 
 class FlatProblem:
