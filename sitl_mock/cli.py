@@ -16,7 +16,7 @@ import sys
 import threading
 from collections.abc import Sequence
 
-from sitl_mock.endpoint import PortPlan
+from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
 from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
 
@@ -83,6 +83,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                         help="MAVLink 2 signing key, 64 hex digits")
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds of sim time")
+    parser.add_argument("--px4-framing", action="store_true",
+                        help="one MAVLink message per UDP datagram, as PX4 sends (default: "
+                             "a tick's messages share datagrams up to 1400 bytes, faster)")
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -100,7 +103,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                      gcs_link=not args.no_gcs)
     return FleetConfig(n_vehicles=args.vehicles, layout=args.layout, origin=args.origin,
                        ports=ports, speed_factor=args.speed_factor, seed=args.seed,
-                       params=tuple(args.param), signing_key=args.signing_key)
+                       params=tuple(args.param), signing_key=args.signing_key,
+                       datagram_bytes=0 if args.px4_framing else PACKED_DATAGRAM_BYTES)
 
 
 def run(args: argparse.Namespace) -> int:

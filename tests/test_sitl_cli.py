@@ -12,7 +12,7 @@ import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_mock.cli import config_from_args, register, run
-from sitl_mock.endpoint import PortPlan
+from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
 
 
 def _parser():
@@ -32,6 +32,8 @@ def test_register_adds_sim_subcommand():
     assert cfg.ports.client_url(3) == "udpin://127.0.0.1:14543"      # PX4 SITL ports
     assert config_from_args(_parser().parse_args(["sim", "--speed-factor", "inf"])) \
         .speed_factor == math.inf
+    assert cfg.datagram_bytes == PACKED_DATAGRAM_BYTES
+    assert config_from_args(_parser().parse_args(["sim", "--px4-framing"])).datagram_bytes == 0
 
 
 @pytest.mark.parametrize("bad", [["--speed-factor", "0"], ["--signing-key", "abc"],
