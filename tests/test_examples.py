@@ -24,3 +24,16 @@ def test_bernstein_tour_writes_a_nontrivial_png(tmp_path):
     rgb = image[..., :3].reshape(-1, 3)
     assert len(np.unique(np.round(rgb, 2), axis=0)) > 50
     assert (rgb.min(axis=1) < 0.9).mean() > 0.02
+
+
+def test_readme_mission_plans_and_certifies(tmp_path):
+    """The README's mission snippet is a valid mission that `coopmav plan` certifies."""
+    import yaml
+
+    from planner import planning
+    from planner.mission import mission_from_dict
+
+    text = (ROOT / "README.md").read_text()
+    block = text.split("```yaml\n", 1)[1].split("```", 1)[0]
+    plan = planning.plan(mission_from_dict(yaml.safe_load(block)))
+    assert plan.certified and len(plan.mission.polytopes) == 2
