@@ -9,11 +9,13 @@ obstacle and separation constraints are whole-curve constraints on coefficients
 of (t_i, t_j). The problem is built in scaled units (length L, time Ts) as a
 block-structured SX NLP (`planner.blocknlp`: exact Jacobians and Hessians assembled per
 vehicle / pair) and solved by IPOPT (sparse MUMPS). Pairs that cannot matter are pruned;
-certification on all pairs adds back any that do (`plan_mission`).
+certification on all pairs adds back those that fail (`solve_certify_rounds`, shared with
+the general planner of `planner.general`).
 
-Initial guess: the A.7 approximation of a cubic Hermite motion along the straight line,
-bent to the right of travel so that symmetric crossings (swaps) do not start in a saddle;
-or a warm start from a previous plan.
+Initial guess: the cubic (quintic with pinned end accelerations) Hermite motion along
+the straight line as exact Bernstein coefficients, bent to the right of travel so that
+symmetric crossings (swaps) do not start in a saddle; it meets every boundary condition,
+so IPOPT starts from it exactly. Or a warm start from a previous plan.
 """
 
 from __future__ import annotations
