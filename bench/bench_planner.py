@@ -60,6 +60,7 @@ def scenarios(big: bool):
         m, separation=dataclasses.replace(m.separation, kind="spatial"))
     yield "square_swap_8", variant("square_swap_8")
     yield "cluttered_3", variant("cluttered_3")
+    yield "warehouse_3", variant("warehouse_3")  # polytopes: no PS baseline
 
 
 def timed_plans(m, reps: int):
@@ -94,8 +95,8 @@ def scenario_table(console: Console, reps: int, big: bool) -> None:
             viol = continuous_violations(m, ps)
             ps_cols = (f"{ps.stats.solve_time_s + ps.stats.build_time_s:.3f}",
                        f"{ps.t_final:.2f}", f"{max(viol.values()):.3g}")
-        except ValueError as exc:  # pragma: no cover - reported, not hidden
-            ps_cols = ("-", "-", str(exc)[:20])
+        except ValueError as exc:  # the baseline does not transcribe this mission
+            ps_cols = ("-", "-", "n/a: " + str(exc).split(": ", 1)[-1][:28])
         table.add_row(
             name, f"{solve:.3f}", f"{target:g}" if target else "-", f"{plan.certify_time_s:.3f}",
             str(st["iterations"]), f"{st['n_variables']}/{st['n_constraints']}",
@@ -151,8 +152,13 @@ def main() -> int:
     ap.add_argument("--quick", action="store_true", help="1 repetition, scaling up to n = 8")
     ap.add_argument("--big", action="store_true",
                     help="add the 100-vehicle swap and the N = 40 spatial row")
+    ap.add_argument("--scaling-only", type=int, nargs="+", metavar="N",
+                    help="only the circle-swap scaling table, for these fleet sizes")
     args = ap.parse_args()
     console = Console(highlight=False, width=200)
+    if args.scaling_only:
+        scaling_table(console, args.scaling_only)
+        return 0
     scenario_table(console, 1 if args.quick else 3, args.big)
     ch4_table(console)
     sizes = [2, 4, 8] if args.quick else [2, 4, 8, 16, 32]
