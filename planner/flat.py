@@ -431,17 +431,20 @@ class FlatProblem:
         def refined(h, interior=False):
             return ca.vec(h @ sparse_dm(cons.refine_matrix(h.shape[1] - 1, K, r, interior)))
 
+        # speed / acceleration rows divided by their bound's scale, O(1) in T (unit
+        # bounds: ||y'||^2 <= T^2, ||y''||^2 <= T^4): unscaled, the acceleration rows
+        # outweighed the rest by (a_max Ts^2 / L)^2 and IPOPT stalled on straight missions
         g = []
         V = refined(cons.speed_core(P))
         if math.isfinite(lim.v_max):
-            g.append((lim.v_max * Ts / L * Tk) ** 2 - V)
+            g.append(Tk**2 - V / (lim.v_max * Ts / L) ** 2)
         if lim.v_min > 0.0:
-            g.append(V - (lim.v_min * Ts / L * Tk) ** 2)
+            g.append(V / (lim.v_min * Ts / L) ** 2 - Tk**2)
         f = 0
         if N >= 2:
             h = cons.accel_core(P)
             if math.isfinite(lim.a_max):
-                g.append((lim.a_max * Ts**2 / L * Tk**2) ** 2 - refined(h))
+                g.append(Tk**4 - refined(h) / (lim.a_max * Ts**2 / L) ** 2)
             smooth = ca.sum2(h) / h.shape[1]  # int_0^1 ||y''(tau)||^2 dtau (P7)
             w_e = m.cost.energy * L**2 / Ts**4  # sum_i int ||a_i||^2 dt, scaled
             f = w_e * smooth / Tk**3 + m.solver.regularization * smooth / len(m.vehicles)

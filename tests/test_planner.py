@@ -209,6 +209,29 @@ def test_circle_swap_8_as_fast_as_two_vehicles():
     assert (1.0 - 1e-3) * two.t_final <= eight.t_final <= 1.3 * two.t_final
 
 
+def straight_dash(goal, **solver):
+    """One double integrator, rest to rest from the origin to `goal`, free space."""
+    return mission_from_dict({
+        "name": "dash", "dynamics": {"model": "integrator", "dim": 2, "order": 2}, "order": 7,
+        "limits": {"v_max": 5.0, "a_max": 3.0}, "solver": solver,
+        "vehicles": [{"id": 1, "start": [0.0, 0.0], "goal": goal,
+                      "start_velocity": [0.0, 0.0], "goal_velocity": [0.0, 0.0]}]})
+
+
+@pytest.mark.parametrize("goal", [[16.0, 0.0], [16.0, 1.0]])
+def test_straight_double_integrator_dash_converges_near_best_time(goal):
+    """A trivial mission once ran IPOPT into its iteration cap at t_f 5.97 s (unscaled
+    acceleration rows, (a_max Ts^2 / L)^2 ~ 45 times the rest): it must converge within
+    2 % of the t_f found with a strong regularisation (which converges, but is biased
+    upwards) and not beat the bang-coast-bang bound 16 / v_max + v_max / a_max."""
+    plan = plan_mission(straight_dash(goal))
+    assert plan.solver["status"] == "Solve_Succeeded"
+    assert_certified(plan)
+    best = plan_mission(straight_dash(goal, regularization=1e-2))
+    assert best.certified
+    assert 16.0 / 5.0 + 5.0 / 3.0 <= plan.t_final <= 1.02 * best.t_final
+
+
 def infeasible_ch4():
     return load("ch4_single_integrator", timing={"kind": "fixed", "t_final": 40.0})
 
