@@ -124,6 +124,15 @@ def temporal_core(Pa, Pb, distance: float):
     return squared_norm(Pa - Pb) - distance**2
 
 
+def centroid_plane(centroid_a: np.ndarray, centroid_b: np.ndarray) -> np.ndarray:
+    """(d+1,) initial guess (n, c) of a separating hyperplane {x : n.x = c}: the unit vector
+    from centroid_b to centroid_a (the first axis if they coincide) through their midpoint."""
+    delta = centroid_a - centroid_b
+    norm = np.linalg.norm(delta)
+    n = delta / norm if norm > 0.0 else np.eye(delta.shape[0])[0]
+    return np.r_[n, n @ (centroid_a + centroid_b) / 2.0]
+
+
 def hyperplane_core(Pa, Pb, normal, offset, distance: float):
     """Column of g >= 0 for a separating hyperplane {x : n.x = c}, ||n|| <= 1, between the
     control-point hulls of two curve pieces Pa, Pb ((d, N+1), pieces by P3):

@@ -556,12 +556,8 @@ class FlatProblem:
         scaled = [(np.asarray(c, dtype=float) - self.c0[:, None]) / self.L for c in guess]
         out = np.zeros((len(items), self.mission.dim + 1))
         for i, (a, b, p, q) in enumerate(items):
-            ca_, cb_ = (scaled[a] @ S[p]).mean(axis=1), (scaled[b] @ S[q]).mean(axis=1)
-            delta = ca_ - cb_
-            norm = np.linalg.norm(delta)
-            nvec = delta / norm if norm > 0.0 else np.eye(self.mission.dim)[0]
-            out[i, :-1] = nvec
-            out[i, -1] = nvec @ (ca_ + cb_) / 2.0
+            out[i] = cons.centroid_plane((scaled[a] @ S[p]).mean(axis=1),
+                                         (scaled[b] @ S[q]).mean(axis=1))
         return out.ravel()
 
     def solve(self, selection: Selection, guess: Sequence[np.ndarray] | None = None,

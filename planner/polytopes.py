@@ -98,9 +98,6 @@ def hyperplane_guess(problem, guess: Sequence[np.ndarray]) -> np.ndarray:
     out = []
     for k, j, p in items(m):
         piece = ((np.asarray(guess[k], dtype=float) - problem.c0[:, None]) / problem.L) @ S[p]
-        a, b = piece.mean(axis=1), _scaled_vertices(problem, j).mean(axis=1)
-        delta = a - b
-        norm = np.linalg.norm(delta)
-        n = delta / norm if norm > 0.0 else np.eye(m.dim)[0]
-        out.append(np.r_[n, n @ (a + b) / 2.0])
+        out.append(cons.centroid_plane(piece.mean(axis=1),
+                                       _scaled_vertices(problem, j).mean(axis=1)))
     return np.concatenate(out) if out else np.zeros(0)
