@@ -64,8 +64,9 @@ class ScaledClock:
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
                 return
-            if remaining > self._SPIN_S:
-                time.sleep(remaining - self._SPIN_S)
+            # sleep(0) in the spin releases the GIL: threads of the same process (an
+            # in-process mock fleet, link readers) keep running while this one waits
+            time.sleep(remaining - self._SPIN_S if remaining > self._SPIN_S else 0.0)
 
 
 class MonotonicClock(ScaledClock):
