@@ -40,10 +40,9 @@ class ScaledClock:
     real time (see `MonotonicClock`).
     """
 
-    # Sleeps shorter than this (real seconds) are finished by spinning, or the OS timer's
-    # overshoot becomes loop jitter: measured here (2-core VM) time.sleep overshoots by
-    # 135 us at the median and 740 us at p99, so 1 ms (10 % of a core at 100 Hz).
-    _SPIN_S = 1e-3
+    # Sleeps shorter than this (real seconds) are finished by spinning: the OS timer slack
+    # (~50-100 us on Linux) would otherwise become loop jitter.
+    _SPIN_S = 200e-6
 
     def __init__(self, speed_factor: float = 1.0) -> None:
         speed_factor = float(speed_factor)
@@ -64,9 +63,8 @@ class ScaledClock:
             remaining = deadline - time.monotonic()
             if remaining <= 0.0:
                 return
-            # sleep(0) in the spin releases the GIL: threads of the same process (an
-            # in-process mock fleet, link readers) keep running while this one waits
-            time.sleep(remaining - self._SPIN_S if remaining > self._SPIN_S else 0.0)
+            if remaining > self._SPIN_S:
+                time.sleep(remaining - self._SPIN_S)
 
 
 class MonotonicClock(ScaledClock):
