@@ -213,10 +213,8 @@ def cmd_agent(args) -> int:
         try:
             report = agent.run(timeout_s=args.start_at - clock.now() + 3 * plan.t_final + 90)
         except KeyboardInterrupt:
-            from offboard.link import Px4Mode
-
             agent.abort("interrupted (Ctrl-C)")
-            link.set_mode_command(Px4Mode.LAND)
+            link.land_now()
             clock.sleep_until(clock.now() + 1.0)
             raise
     finally:

@@ -419,7 +419,8 @@ class GroundStation:
         return FlightResult(tuple(reports), self.out_dir, summary, self.interrupted)
 
     def emergency_land(self, timeout_s: float = 3.0) -> None:
-        """Stop every agent and command LAND on every vehicle still armed; wait for ACKs."""
+        """Stop every agent and land every vehicle still armed where it is; wait (mission
+        time) for the ACKs. The agents' own HOLD requests are superseded (`land_now`)."""
         pending = []
         for agent in self.agents:
             agent.abort("ground station: emergency land")
@@ -427,9 +428,9 @@ class GroundStation:
             try:
                 link.poll()
                 if link.state().armed:
-                    pending.append(link.set_mode_command(Px4Mode.LAND))
-            except LinkError:
-                continue
+                    pending.append(link.land_now())
+            except LinkError as exc:
+                self._notes.append(f"LAND not sent: {exc}")
         deadline = self.clock.now() + timeout_s
         while pending and self.clock.now() < deadline:
             for link in self.links:
@@ -445,6 +446,7 @@ class GroundStation:
                 except LinkError as exc:
                     self._notes.append(f"LAND: {exc}")
             pending = still
+        self._notes.extend(f"LAND: no answer within {timeout_s:g} s ({p.name})" for p in pending)
 
     def close(self) -> None:
         """Close logs, transports, links and the tlog recorder (idempotent)."""

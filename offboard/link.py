@@ -29,9 +29,11 @@ from __future__ import annotations
 
 import collections
 import enum
+import ipaddress
 import math
 import os
 import select
+import socket
 import struct
 import threading
 import time
@@ -456,6 +458,16 @@ class VehicleLink:
             )
         except (OSError, ValueError) as exc:
             raise LinkError(f"{self.url}: cannot open: {exc}") from exc
+        if self._device.startswith("udpout:"):
+            host = self._device[len("udpout:"):].rpartition(":")[0]
+            try:
+                if ipaddress.ip_address(socket.gethostbyname(host)).is_loopback:
+                    # pymavlink leaves a udpout socket unbound (0.0.0.0 once it sends): to
+                    # a vehicle on this machine, listen on loopback only.
+                    conn.port.bind((host, 0))
+            except OSError as exc:
+                conn.close()
+                raise LinkError(f"{self.url}: cannot open: {exc}") from exc
         conn.first_byte = False  # already MAVLink 2; never let pymavlink swap the parser
         conn.mav.robust_parsing = True
         if self._signing_key is not None:
@@ -1057,6 +1069,28 @@ class VehicleLink:
     def land(self) -> None:
         """Switch to AUTO.LAND (1, 4, 6)."""
         self.set_mode(Px4Mode.LAND)
+
+    def cancel_commands(self, command: int, reason: str) -> int:
+        """Stop waiting for (and resending) every queued `command`; their handles raise
+        CommandTimeout(reason). A late ACK for one of them is then ignored. Returns how
+        many were cancelled."""
+        with self._lock:
+            queue = self._pending.pop(command, None) or ()
+            for p in queue:
+                p.done = True
+                p.failed = f"{self.url}: {p.name} cancelled: {reason}"
+        return len(queue)
+
+    def land_now(self) -> PendingCommand:
+        """Emergency landing at the current position, superseding any mode change in flight.
+
+        A HOLD or other DO_SET_MODE still awaiting its ACK is cancelled first — resent
+        after the landing, it would undo it — and the landing goes out as MAV_CMD_NAV_LAND
+        (yaw, lat, lon, alt NaN: PX4 lands where it is), a command id of its own, so its
+        ACK cannot be mistaken for the cancelled command's."""
+        self.cancel_commands(mavlink.MAV_CMD_DO_SET_MODE, "superseded by an emergency landing")
+        nan = math.nan
+        return self.send_command(mavlink.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan))
 
     def hold(self) -> None:
         """Switch to AUTO.LOITER / hold (1, 4, 3)."""

@@ -159,6 +159,8 @@ class FakeVehicle:
         if msg.command == mavlink.MAV_CMD_DO_SET_MODE and int(msg.param1) & 1:
             if not self.mode_refused_after_ack:
                 self.custom_mode = int(msg.param2) << 16 | int(msg.param3) << 24
+        elif msg.command == mavlink.MAV_CMD_NAV_LAND:
+            self.custom_mode = Px4Mode.LAND.value[0] << 16 | Px4Mode.LAND.value[1] << 24
         elif msg.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             self.armed = msg.param1 == 1.0
         elif msg.command == mavlink.MAV_CMD_REQUEST_MESSAGE:
@@ -396,6 +398,26 @@ def test_in_progress_ack_waits_without_resending():
         time.sleep(0.05)
         assert not pending.done  # IN_PROGRESS keeps it open
         assert _until(lambda: pending.done, 2.0) and pending.check()
+
+
+def test_emergency_landing_supersedes_an_unanswered_hold():
+    # The Ctrl-C race: an agent's HOLD is still awaiting its ACK when the ground station
+    # lands the vehicle. Resent after the landing, HOLD would switch it back to loiter.
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        peer.results[mavlink.MAV_CMD_DO_SET_MODE] = [None]   # HOLD is never answered
+        hold = link.set_mode_command(Px4Mode.HOLD)
+        assert _until(lambda: peer.of_type("COMMAND_LONG"))
+        land = link.land_now()
+        assert _until(lambda: land.done) and land.check()
+        with pytest.raises(CommandTimeout, match="cancelled: superseded"):
+            hold.check()
+        time.sleep(5 * 0.1)  # ≥ the link's whole HOLD retry budget (4 sends, 0.1 s apart)
+        cmds = peer.of_type("COMMAND_LONG")
+        i_land = [m.command for m in cmds].index(mavlink.MAV_CMD_NAV_LAND)
+        assert [m.command for m in cmds[i_land:]] == [mavlink.MAV_CMD_NAV_LAND]
+        assert math.isnan(cmds[i_land].param5) and math.isnan(cmds[i_land].param6)
+        assert _until(lambda: link.state().mode is Px4Mode.LAND)
+        assert link.cancel_commands(mavlink.MAV_CMD_DO_SET_MODE, "nothing queued") == 0
 
 
 def test_accepted_mode_that_never_shows_raises():
