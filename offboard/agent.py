@@ -126,7 +126,9 @@ class AgentConfig:
     transit_speed_mps, transit_accel_mps2: bounds on the transit segment (checked on its
     Bernstein derivative control points, P2); transit_min_s: shortest transit.
     hold_s: hover at the plan's end before landing. land_timeout_s: landing must finish.
-    telemetry_timeout_s: position/attitude older than this aborts (stops setpoints).
+    telemetry_timeout_s: no new position/attitude for this long aborts (stops setpoints);
+    counted from the agent's first cycle at the earliest (what arrived while nobody polled
+    the link — staging, a collector pause — is not held against the vehicle).
     climb_first: from the ground, climb vertically to the plan start's altitude before
     moving sideways (`staging_segments`); off, one `transit_segment` — what a ground
     station that certifies the staging transits beforehand assumes.
@@ -346,6 +348,7 @@ class VehicleAgent:
         self.reason = ""
         self.cycles = 0
         self._t_phase = math.nan
+        self._t_first = math.nan  # the first cycle: telemetry ages count from here
         self._pending: PendingCommand | None = None
         self._hover: TargetState | None = None  # the target at rest in PRESTREAM .. ARMING, HOLD
         self._transit: VirtualTarget | None = None
@@ -412,7 +415,7 @@ class VehicleAgent:
         if self._t_next < t:  # fell behind by more than a period: do not burst
             self._t_next = t + period
         if math.isnan(self._t_phase):
-            self._t_phase = t
+            self._t_phase = self._t_first = t
         state = self.link.state()
         for event in self.link.events():
             self._events.append(event)
@@ -434,8 +437,9 @@ class VehicleAgent:
         self._advance(t, state)
         if self.done or self.phase not in _STREAMING:
             return
-        if (state.position_age(t) > self.config.telemetry_timeout_s
-                or state.attitude_age(t) > self.config.telemetry_timeout_s):
+        listened = t - self._t_first
+        if (min(state.position_age(t), listened) > self.config.telemetry_timeout_s
+                or min(state.attitude_age(t), listened) > self.config.telemetry_timeout_s):
             self._stop(Phase.ABORTED, "telemetry stale: position/attitude older than "
                        f"{self.config.telemetry_timeout_s:g} s")
             return

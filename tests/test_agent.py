@@ -122,6 +122,49 @@ def test_heartbeat_loss_in_flight_is_a_failsafe_and_setpoints_stop():
         agent.link.close()
 
 
+def _poll_until_position(link: VehicleLink) -> None:
+    deadline = time.monotonic() + 2.0
+    while not math.isfinite(link.state().t_position) or not math.isfinite(
+            link.state().t_attitude):
+        assert time.monotonic() < deadline, "no telemetry from the peer"
+        link.poll(0.01)
+
+
+def test_telemetry_age_counts_from_the_first_cycle_not_from_before_it():
+    # A link nobody polled for a while (staging work, a collector pause) holds no fresh
+    # position at the agent's first cycle: that is not yet staleness. Fresh telemetry
+    # within telemetry_timeout_s of the first cycle keeps the agent going ...
+    with FakeVehicle() as peer:
+        agent = _agent(peer, background=False)
+        _poll_until_position(agent.link)
+        peer.telemetry = False
+        time.sleep(2 * FAST.telemetry_timeout_s)
+        agent.link.poll()
+        assert agent.link.state().position_age(agent.clock.now()) > FAST.telemetry_timeout_s
+        peer.telemetry = True
+        for _ in range(10):
+            agent.link.poll()
+            agent.step()
+            assert not agent.done, agent.reason
+            agent.clock.sleep_until(agent.next_cycle_t)
+        assert agent.cycles >= 9  # streaming setpoints, not waiting for a first position
+        agent.link.close()
+    # ... and none aborts it telemetry_timeout_s after that first cycle.
+    with FakeVehicle() as peer:
+        agent = _agent(peer, background=False)
+        _poll_until_position(agent.link)
+        peer.telemetry = False
+        time.sleep(2 * FAST.telemetry_timeout_s)
+        t_first = agent.clock.now()
+        while not agent.done:
+            agent.link.poll()
+            agent.step()
+            agent.clock.sleep_until(agent.next_cycle_t)
+        assert "telemetry stale" in agent.reason
+        assert agent.clock.now() - t_first == pytest.approx(FAST.telemetry_timeout_s, abs=0.1)
+        agent.link.close()
+
+
 def test_stale_telemetry_aborts_instead_of_flying_blind_and_asks_for_hold():
     with FakeVehicle() as peer:
         agent = _agent(peer)
