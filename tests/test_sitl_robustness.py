@@ -108,8 +108,8 @@ def test_ten_thousand_hostile_datagrams_over_udp():
     plan = PortPlan.random_free(1)
     fleet = Fleet(FleetConfig(ports=plan, speed_factor=4.0))
     datagrams, n_valid, _ = _hostile_datagrams(random.Random(2), N_DATAGRAMS)
-    sender = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    with fleet:
+    with fleet, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sender:
+        sender.bind((HOST, 0))
         link = fleet.endpoints[0].api
         target = (HOST, link.bind_port)
         for start in range(0, N_DATAGRAMS, 100):
@@ -119,21 +119,30 @@ def test_ten_thousand_hostile_datagrams_over_udp():
             while link.counters.datagrams < start + 100:   # keep within the socket buffer
                 assert time.monotonic() < deadline and fleet.error is None
                 time.sleep(0.001)
+        # It still answers. Telemetry follows us too and has filled our receive buffer
+        # meanwhile (the kernel drops what does not fit, maybe the answer): drain, then
+        # ask every 0.5 s until a PING answer is among what arrives.
+        sender.setblocking(False)
+        while True:
+            try:
+                sender.recvfrom(65535)
+            except BlockingIOError:
+                break
+        sender.settimeout(0.05)
         mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         ping = mav.ping_encode(5, 99, 0, 0).pack(mav)
-        sender.sendto(ping, target)                    # it still answers (telemetry follows
-        sender.settimeout(1.0)                         # us too, so bound the wait and retry)
-        deadline, answered = time.monotonic() + 20.0, False
+        deadline, next_ping, answered = time.monotonic() + 20.0, 0.0, False
         while not answered:
             assert time.monotonic() < deadline, "no PING answer"
+            if time.monotonic() >= next_ping:
+                sender.sendto(ping, target)
+                next_ping = time.monotonic() + 0.5
             try:
                 data, _ = sender.recvfrom(65535)
             except TimeoutError:
-                sender.sendto(ping, target)
                 continue
             answered = any(m.get_type() == "PING" and m.seq == 99
                            for m in mavlink.MAVLink(None).parse_buffer(data) or [])
-    sender.close()
     assert fleet.error is None
     c = link.counters
     assert c.handler_errors == 0, c.last_error
