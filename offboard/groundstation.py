@@ -59,7 +59,7 @@ from offboard.coordinator import (
     gamma_limits_for_plan,
 )
 from offboard.frames import GeodeticPoint
-from offboard.link import DEFAULT_PARAMS, LinkError, Px4Mode, VehicleLink
+from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
 from offboard.report import RunInfo, build_report, write_run_info
 from planner.bernstein import Bernstein
 from planner.distance import pairwise_temporal_distance
