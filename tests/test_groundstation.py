@@ -47,13 +47,16 @@ def free_udp_port() -> int:
 
 class MavsdkWatcher(threading.Thread):
     """MAVSDK as a GCS in its own thread/event loop: records the flight modes and armed
-    state it sees of the first autopilot on `url` until `stop` is set."""
+    state it sees of the first autopilot on `url` until `stop` is set; `listening` is set
+    once MAVSDK is up and listening."""
 
     def __init__(self, url: str) -> None:
         super().__init__(name="mavsdk-watch", daemon=True)
         self.url = url
         self.stop = threading.Event()
+        self.listening = threading.Event()
         self.modes: set[str] = set()
+        self.seen: list[tuple[float, str]] = []  # (monotonic s, what) for failure messages
         self.armed_seen = False
         self.error: BaseException | None = None
 
@@ -70,7 +73,9 @@ class MavsdkWatcher(threading.Thread):
         config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
         async with Mavsdk(config) as mavsdk:
             await mavsdk.add_any_connection(self.url)
+            self.listening.set()
             system = await mavsdk.first_autopilot(timeout_s=20.0)
+            self.seen.append((time.monotonic(), "autopilot found"))
             if system is None:
                 raise AssertionError("MAVSDK saw no autopilot on the relayed GCS stream")
             tel = TelemetryAsync(system)
@@ -78,6 +83,7 @@ class MavsdkWatcher(threading.Thread):
             async def modes() -> None:
                 async for mode in tel.subscribe_flight_mode():
                     self.modes.add(mode.name)
+                    self.seen.append((time.monotonic(), mode.name))
 
             async def armed() -> None:
                 async for a in tel.subscribe_armed():
@@ -102,6 +108,9 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     watch_port = free_udp_port()
     watcher = MavsdkWatcher(f"udpin://127.0.0.1:{watch_port}")
     watcher.start()
+    # The flight starts once MAVSDK listens (its start-up time must not decide what it sees).
+    assert watcher.listening.wait(30.0), watcher.error
+    t_fly = time.monotonic()
     try:
         result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=FAST, on_start=on_start,
                          gcs_forward=("127.0.0.1", watch_port))
@@ -111,7 +120,8 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     # MAVSDK, listening where a GCS would, watched a vehicle through the ground station's
     # relay: it saw the vehicle armed in OFFBOARD, then landing.
     assert watcher.error is None, watcher.error
-    assert {"OFFBOARD", "LAND"} <= watcher.modes, watcher.modes
+    assert {"OFFBOARD", "LAND"} <= watcher.modes, (
+        [(round(t - t_fly, 2), what) for t, what in watcher.seen], time.monotonic() - t_fly)
     assert watcher.armed_seen
     assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
     s = result.summary
