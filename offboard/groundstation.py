@@ -59,7 +59,7 @@ from offboard.coordinator import (
     gamma_limits_for_plan,
 )
 from offboard.frames import GeodeticPoint
-from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
+from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink, split_frames
 from offboard.report import RunInfo, build_report, write_run_info
 from planner.bernstein import Bernstein
 from planner.distance import pairwise_temporal_distance
@@ -174,8 +174,10 @@ class TlogRecorder:
                             data, addr = key.fileobj.recvfrom(65535)
                         except OSError:  # e.g. ICMP unreachable from an absent GCS
                             continue
-                        f.write(struct.pack(">Q", int(self.unix_time() * 1e6)) + data)
-                        self.frames += 1
+                        stamp = struct.pack(">Q", int(self.unix_time() * 1e6))
+                        for frame in split_frames(data):  # a tlog stamps every frame
+                            f.write(stamp + frame)
+                            self.frames += 1
                         try:
                             if key.data is not None:  # GCS reply → its vehicle
                                 self._sock.sendto(data, key.data)

@@ -1097,6 +1097,31 @@ class VehicleLink:
         self.set_mode(Px4Mode.HOLD)
 
 
+def split_frames(data: bytes) -> list[bytes]:
+    """A datagram's MAVLink frames, by their headers (v1 and v2, signed or not; no CRC
+    check). One datagram may carry several (PX4 sends one per datagram; sitl_mock packs
+    them by default). Bytes that do not start a complete frame are returned as one last
+    piece, so nothing is lost."""
+    frames, i, size = [], 0, len(data)
+    while i < size:
+        marker = data[i]
+        if marker == mavlink.PROTOCOL_MARKER_V2 and size - i >= _V2_MIN_FRAME_LEN:
+            end = i + _V2_MIN_FRAME_LEN + data[i + 1]
+            if data[i + 2] & mavlink.MAVLINK_IFLAG_SIGNED:
+                end += mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
+        elif marker == mavlink.PROTOCOL_MARKER_V1 and size - i >= _V1_MIN_FRAME_LEN:
+            end = i + _V1_MIN_FRAME_LEN + data[i + 1]
+        else:
+            break
+        if end > size:
+            break
+        frames.append(data[i:end])
+        i = end
+    if i < size:
+        frames.append(data[i:])
+    return frames
+
+
 def _allow_unsigned_heartbeat(mav, msg_id: int) -> bool:
     """Signed links still accept unsigned HEARTBEAT/RADIO_STATUS, as PX4 does."""
     return msg_id in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
@@ -1115,3 +1140,4 @@ _HANDLERS = {
 }
 _HANDLED_IDS = frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in _HANDLERS)
 _V2_MIN_FRAME_LEN = 12  # MAVLink 2 header (10) + CRC (2), empty payload
+_V1_MIN_FRAME_LEN = 8  # MAVLink 1 header (6) + CRC (2), empty payload

@@ -139,10 +139,12 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
 
     mlog = mavutil.mavlink_connection(str(tmp_path / "telemetry.tlog"))
     autopilots, others = set(), set()
-    while (msg := mlog.recv_match(type="HEARTBEAT")) is not None:
-        is_px4 = msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
-        (autopilots if is_px4 else others).add(msg.get_srcSystem())
-    mlog.close()
+    try:
+        while (msg := mlog.recv_match(type="HEARTBEAT")) is not None:
+            is_px4 = msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4
+            (autopilots if is_px4 else others).add(msg.get_srcSystem())
+    finally:
+        mlog.close()
     assert autopilots == {1, 2, 3}
     assert others  # the GCS's own heartbeats, relayed back to the vehicles, are logged too
     # The live table renders every vehicle from the ground station's state.
