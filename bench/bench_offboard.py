@@ -11,8 +11,10 @@
    N-vehicle `sitl_mock` fleet running in a child process (so it does not share our GIL),
    with per-vehicle setpoint period jitter |Δt − 10 ms| (p99 target ≤ 2 ms) and cycle-start
    lateness, beside an empty loop on the same clock (the OS scheduler's jitter right now,
-   the floor for any loop on a shared machine), and the process CPU time per vehicle-cycle
-   (poll + parse + law + send + log), which gives the capacity of one free core.
+   the floor for any loop on a shared machine), the loop's work per vehicle-cycle (poll +
+   parse + law + send + log: wall time outside the clock's waits), which gives the capacity
+   of one free core, and the process CPU time per vehicle-cycle (work + the clock's final
+   spin before each slot).
    Targets: controller step ≤ 50 µs median; 32 vehicles at 100 Hz.
 
 Run: .venv/bin/python bench/bench_offboard.py [--quick] [--max-vehicles 48]
@@ -214,6 +216,19 @@ fleet.stop()
 """
 
 
+class _MeteredClock(MonotonicClock):
+    """MonotonicClock that adds up the real time spent in `sleep_until` (sleep + spin)."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.waited_s = 0.0
+
+    def sleep_until(self, t: float) -> None:
+        t0 = time.perf_counter()
+        super().sleep_until(t)
+        self.waited_s += time.perf_counter() - t0
+
+
 def bench_capacity(n: int, duration_s: float, rate_hz: float = 100.0) -> dict:
     from sitl_mock.endpoint import PortPlan
     from sitl_mock.fleet import DEFAULT_ORIGIN
@@ -223,7 +238,7 @@ def bench_capacity(n: int, duration_s: float, rate_hz: float = 100.0) -> dict:
              "gcs_bind_base": plan.gcs_bind_base, "gcs_send_port": plan.gcs_send_port,
              "api_send_max_offset": None, "gcs_link": False}
     origin = GeodeticPoint(DEFAULT_ORIGIN.lat_deg, DEFAULT_ORIGIN.lon_deg, DEFAULT_ORIGIN.alt_m)
-    clock = MonotonicClock()
+    clock = _MeteredClock()
     links = [VehicleLink(f"udpin://127.0.0.1:{plan.api_send(i)}", clock=clock,
                          mission_origin=origin) for i in range(n)]
     for link in links:
@@ -245,9 +260,10 @@ def bench_capacity(n: int, duration_s: float, rate_hz: float = 100.0) -> dict:
             curve = Bernstein(np.column_stack([hover, hover + [1.0, 0.0, 0.0]]), 0.0, 60.0)
             agents.append(VehicleAgent(link, curve, clock, config=cfg,
                                        log=CycleLog(tmp / f"v{i}.jsonl")))
-        cpu0 = time.process_time()
+        cpu0, wall0, waited0 = time.process_time(), time.perf_counter(), clock.waited_s
         reports = run_agents(agents, clock, rate_hz=rate_hz, timeout_s=duration_s)
         cpu_s = time.process_time() - cpu0
+        work_s = time.perf_counter() - wall0 - (clock.waited_s - waited0)
     finally:
         for link in links:
             link.close()
@@ -262,17 +278,19 @@ def bench_capacity(n: int, duration_s: float, rate_hz: float = 100.0) -> dict:
         lateness.extend(cycles["jitter_s"][keep])
         n_cycles += len(t)
         phases.append(cycles["phase"][-1])
-    return _row(n, period_jitter, lateness, cpu_s / max(n_cycles, 1),
+    return _row(n, period_jitter, lateness, work_s / max(n_cycles, 1), cpu_s / max(n_cycles, 1),
                 sum(p in ("transit", "track") for p in phases), [r.phase for r in reports])
 
 
-def _row(n, period_jitter, lateness, cpu_per_cycle_s, flying, reports) -> dict:
+def _row(n, period_jitter, lateness, work_per_cycle_s, cpu_per_cycle_s, flying,
+         reports) -> dict:
     pj = np.asarray(period_jitter) * 1e3
     late = np.asarray(lateness) * 1e3
     return {"n": n, "period_p50_ms": float(np.median(pj)),
             "period_p99_ms": float(np.percentile(pj, 99)),
             "late_p99_ms": float(np.percentile(late, 99)),
-            "cpu_us": cpu_per_cycle_s * 1e6, "flying": flying,
+            "work_us": work_per_cycle_s * 1e6, "cpu_us": cpu_per_cycle_s * 1e6,
+            "flying": flying,
             "ok": float(np.percentile(pj, 99)) <= 2.0, "reports": reports}
 
 
@@ -287,7 +305,7 @@ def bench_sleep_floor(duration_s: float, rate_hz: float = 100.0) -> dict:
         now = clock.now()
         starts.append(now)
         late.append(now - t_sched)
-    return _row(0, np.abs(np.diff(starts) - 1.0 / rate_hz), late, 0.0, 0, [])
+    return _row(0, np.abs(np.diff(starts) - 1.0 / rate_hz), late, 0.0, 0.0, 0, [])
 
 
 def main() -> None:
@@ -314,27 +332,27 @@ def main() -> None:
 
     print("\n3. vehicles served by one process at 100 Hz (sitl_mock fleet in a child process)")
     print(f"{'vehicles':>8s} {'|Δt−10ms| p50':>14s} {'p99 (ms)':>9s} {'late p99':>9s} "
-          f"{'CPU µs/veh·cycle':>17s} {'flying':>7s} {'p99 ≤ 2 ms':>10s}")
+          f"{'work µs/veh·cyc':>16s} {'CPU µs':>7s} {'flying':>7s} {'p99 ≤ 2 ms':>10s}")
     sizes = [n for n in (1, 8, 16, 32, 48, 64) if n <= (32 if args.quick else args.max_vehicles)]
     duration = 6.0 if args.quick else 10.0
     floor = bench_sleep_floor(duration)
     print(f"{'0 (idle)':>8s} {floor['period_p50_ms']:14.3f} {floor['period_p99_ms']:9.3f} "
-          f"{floor['late_p99_ms']:9.3f} {'':>17s} {'':>7s} {'yes' if floor['ok'] else 'no':>10s}"
-          "   <- baseline: empty loop on the same clock")
+          f"{floor['late_p99_ms']:9.3f} {'':>16s} {'':>7s} {'':>7s} "
+          f"{'yes' if floor['ok'] else 'no':>10s}   <- baseline: empty loop on the same clock")
     best, costs = 0, []
     for n in sizes:
         r = bench_capacity(n, duration_s=duration)
         print(f"{r['n']:8d} {r['period_p50_ms']:14.3f} {r['period_p99_ms']:9.3f} "
-              f"{r['late_p99_ms']:9.3f} {r['cpu_us']:17.0f} {r['flying']:4d}/{n:<2d} "
-              f"{'yes' if r['ok'] else 'no':>10s}")
-        costs.append(r["cpu_us"])
+              f"{r['late_p99_ms']:9.3f} {r['work_us']:16.0f} {r['cpu_us']:7.0f} "
+              f"{r['flying']:4d}/{n:<2d} {'yes' if r['ok'] else 'no':>10s}")
+        costs.append(r["work_us"])
         if r["ok"]:
             best = n
         elif r["period_p50_ms"] > 2.0:  # the loop is out of time: more vehicles cannot fit
             break
     print(f"target: 32 vehicles at 100 Hz with p99 jitter ≤ 2 ms -> "
           f"{'met' if best >= 32 else 'NOT met'} (largest passing: {best}); at the median "
-          f"measured {np.median(costs):.0f} µs per vehicle-cycle one free core fits "
+          f"measured work of {np.median(costs):.0f} µs per vehicle-cycle one free core fits "
           f"{int(0.8 * 10_000 / np.median(costs))} vehicles at 100 Hz within 80 % load")
 
 

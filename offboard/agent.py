@@ -257,20 +257,20 @@ def transit_segment(p0_enu: np.ndarray, start: TargetState, t0: float,
     """
     p0 = np.asarray(p0_enu, dtype=float)
     p1, v1, a1 = start.p_enu, start.v_enu, start.a_enu
-    best, best_ratio = None, math.inf
-    T = config.transit_min_s
-    for _ in range(40):
-        cpts = np.column_stack([p0, p0, p0, p1 - 2.0 * v1 * T / 5.0 + a1 * T * T / 20.0,
-                                p1 - v1 * T / 5.0, p1])
-        seg = Bernstein(cpts, t0, t0 + T)
-        ratio = max(np.linalg.norm(seg.diff(1).cpts, axis=0).max() / config.transit_speed_mps,
-                    np.linalg.norm(seg.diff(2).cpts, axis=0).max() / config.transit_accel_mps2)
-        if ratio <= 1.0:
-            return seg
-        if ratio < best_ratio:
-            best, best_ratio = seg, ratio
-        T *= 1.25
-    return best
+    # All 40 candidate durations at once (one staging step must not stall the loop).
+    T = config.transit_min_s * 1.25 ** np.arange(40)[:, None, None]         # (40, 1, 1)
+    cpts = np.empty((40, p0.size, 6))
+    cpts[:, :, :3] = p0[None, :, None]
+    cpts[:, :, 3] = p1 - 2.0 * v1 * T[:, :, 0] / 5.0 + a1 * T[:, :, 0] ** 2 / 20.0
+    cpts[:, :, 4] = p1 - v1 * T[:, :, 0] / 5.0
+    cpts[:, :, 5] = p1
+    d1 = 5.0 / T * np.diff(cpts, axis=2)             # derivative control points (P3)
+    d2 = 4.0 / T * np.diff(d1, axis=2)
+    ratio = np.maximum(np.linalg.norm(d1, axis=1).max(axis=1) / config.transit_speed_mps,
+                       np.linalg.norm(d2, axis=1).max(axis=1) / config.transit_accel_mps2)
+    fits = np.flatnonzero(ratio <= 1.0)
+    k = int(fits[0]) if fits.size else int(np.argmin(ratio))
+    return Bernstein(cpts[k], t0, t0 + float(T[k, 0, 0]))
 
 
 def staging_segments(p0_enu: np.ndarray, start: TargetState, t0: float, config: AgentConfig,
@@ -615,20 +615,26 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
     t_next = clock.now()
     t_end = t_next + timeout_s
     rounds = 0
+    # Time-triggered rounds: agent k is served in its own slot, k·period/n after the round
+    # starts, so its setpoint period does not depend on how long the agents before it took
+    # this round (their cost varies with what arrived); the setpoints are spread evenly.
+    slot = period / len(agents)
     try:
         while not all(a.done for a in agents):
             if clock.now() >= t_end:
                 for a in agents:
                     a.abort(f"agent timeout after {timeout_s:g} s")
                 break
-            for a in agents:
-                a.link.poll()  # finished agents' links too: heartbeats, HOLD resends
-                a.step(t_next)
-            # Every setpoint of the round is out: write the log lines of a tenth of the
-            # agents (each agent's every LOG_FLUSH_ROUNDS rounds, the work spread evenly).
             rounds += 1
-            for a in agents[rounds % LOG_FLUSH_ROUNDS::LOG_FLUSH_ROUNDS]:
-                if a.log is not None:
+            for k, a in enumerate(agents):
+                t_slot = t_next + k * slot
+                if k:
+                    clock.sleep_until(t_slot)
+                a.link.poll()  # finished agents' links too: heartbeats, HOLD resends
+                a.step(t_slot)
+                # Its setpoint is out: every LOG_FLUSH_ROUNDS rounds, in its own slot,
+                # write its log lines (agents staggered, a tenth of them each round).
+                if a.log is not None and (rounds + k) % LOG_FLUSH_ROUNDS == 0:
                     a.log.flush()
             t_next += period
             now = clock.now()

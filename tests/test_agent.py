@@ -28,7 +28,7 @@ from offboard.agent import (
     staging_segments,
     transit_segment,
 )
-from offboard.clock import MonotonicClock
+from offboard.clock import ManualClock, MonotonicClock
 from offboard.control import TargetState
 from offboard.link import VehicleLink
 from planner.bernstein import Bernstein
@@ -236,6 +236,54 @@ def test_one_thread_serves_several_agents(tmp_path):
         assert np.median(np.diff(cycles["t"])) == pytest.approx(0.02, abs=0.003)
     assert {m.target_system for m in a.of_type("SET_ATTITUDE_TARGET")} == {1}
     assert {m.target_system for m in b.of_type("SET_ATTITUDE_TARGET")} == {2}
+
+
+class _StubLink:
+    def poll(self) -> int:
+        return 0
+
+
+class _TimedAgent:
+    """Just what run_agents uses; each step takes `costs[round % len(costs)]` s of a
+    ManualClock and records (clock time, scheduled time)."""
+
+    def __init__(self, clock: ManualClock, costs: list[float], rounds: int) -> None:
+        self.clock, self.costs, self.rounds = clock, costs, rounds
+        self.link, self.log, self.seen = _StubLink(), None, []
+        self.done = False
+
+    def step(self, t_sched: float) -> None:
+        self.seen.append((self.clock.now(), t_sched))
+        self.clock.advance(self.costs[len(self.seen) % len(self.costs)])
+        self.done = len(self.seen) >= self.rounds
+
+    def abort(self, reason: str) -> None:
+        self.done = True
+
+    def close(self) -> None:
+        pass
+
+    def report(self) -> list:
+        return self.seen
+
+
+def test_run_agents_serves_each_agent_in_its_own_slot():
+    # 4 agents at 50 Hz: slots 5 ms apart. Agent 0's cost swings between 1 and 4 ms; the
+    # others still start exactly on their slots, so their setpoint periods stay 20 ms.
+    clock = ManualClock(100.0)
+    agents = [_TimedAgent(clock, [0.001, 0.004], 20)] + [
+        _TimedAgent(clock, [0.001], 20) for _ in range(3)]
+    seen = run_agents(agents, clock, rate_hz=50.0)
+    for k, s in enumerate(seen):
+        t, t_sched = np.array(s).T
+        np.testing.assert_allclose(t, t_sched, atol=1e-9)       # on time
+        np.testing.assert_allclose(t - t[0], 0.02 * np.arange(20), atol=1e-9)
+        assert t[0] == pytest.approx(100.0 + 0.005 * k)
+    # An agent that overruns its slot delays the next one, which then starts at once.
+    clock = ManualClock(0.0)
+    agents = [_TimedAgent(clock, [0.012], 3), _TimedAgent(clock, [0.001], 3)]
+    t1 = np.array(run_agents(agents, clock, rate_hz=50.0)[1])[:, 0]
+    np.testing.assert_allclose(t1, [0.012, 0.032, 0.052], atol=1e-9)
 
 
 vec3 = st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3).map(np.array)
