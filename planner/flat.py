@@ -54,8 +54,10 @@ Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
 GUESS_TIME_PASSES = 4
 #: Initial-guess roundabout: vehicles bend right so that at mid-time n of them would sit
 #: on a circle this many E apart (radius spacing * n E / (2 pi)), at most this fraction
-#: of their start-goal length sideways.
-GUESS_RING_SPACING, GUESS_BEND_CAP = 2.0, 0.25
+#: of their start-goal length sideways. Half the length lets an antipodal swap's ring be as
+#: wide as its start circle (n E / pi); a quarter left 100 vehicles E apart, every
+#: separation constraint nearly active from the start, and IPOPT crawling (> 10 min).
+GUESS_RING_SPACING, GUESS_BEND_CAP = 2.0, 0.5
 #: Per-vehicle constant vectors hold 6 d-vectors (start, goal, 2 velocities, 2 accelerations).
 _N_CONST = 6
 

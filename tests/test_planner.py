@@ -209,6 +209,23 @@ def test_circle_swap_8_as_fast_as_two_vehicles():
     assert (1.0 - 1e-3) * two.t_final <= eight.t_final <= 1.3 * two.t_final
 
 
+@pytest.mark.parametrize("n", [8, 32, 100])
+def test_circle_swap_guess_is_a_roundabout_with_room(n):
+    """The cold-start guess of an antipodal swap keeps every pair > 1.5 E apart at every
+    common time: a roundabout whose ring has room for n vehicles. Capping the bend at a
+    quarter of the path length left 100 vehicles about E apart on the ring (every
+    separation constraint nearly active), and IPOPT crawled: > 10 min instead of < 1."""
+    from planner.bernstein_ops import basis_matrix
+    from planner.flat import initial_guess
+
+    m = mission_from_dict(circle_swap(n))
+    guess, _ = initial_guess(m)
+    C = np.stack(guess)
+    Y = C @ basis_matrix(C.shape[2] - 1, np.linspace(0.0, 1.0, 401)).T  # (n, d, samples)
+    a, b = np.triu_indices(n, 1)
+    assert np.linalg.norm(Y[a] - Y[b], axis=1).min() > 1.5 * m.separation.distance
+
+
 def straight_dash(goal, **solver):
     """One double integrator, rest to rest from the origin to `goal`, free space."""
     return mission_from_dict({
