@@ -350,10 +350,13 @@ def main() -> None:
             best = n
         elif r["period_p50_ms"] > 2.0:  # the loop is out of time: more vehicles cannot fit
             break
+    # The busiest run's cost: with few vehicles the core idles between cycles (cold caches,
+    # lower clock), so a lone vehicle's cycle costs several times more.
     print(f"target: 32 vehicles at 100 Hz with p99 jitter ≤ 2 ms -> "
-          f"{'met' if best >= 32 else 'NOT met'} (largest passing: {best}); at the median "
-          f"measured work of {np.median(costs):.0f} µs per vehicle-cycle one free core fits "
-          f"{int(0.8 * 10_000 / np.median(costs))} vehicles at 100 Hz within 80 % load")
+          f"{'met' if best >= 32 else 'NOT met'} (largest passing: {best}); at the work "
+          f"measured with {sizes[len(costs) - 1]} vehicles, {costs[-1]:.0f} µs per "
+          f"vehicle-cycle, one free core fits {int(0.8 * 10_000 / costs[-1])} vehicles at "
+          "100 Hz within 80 % load")
 
 
 if __name__ == "__main__":
