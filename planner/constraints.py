@@ -17,6 +17,7 @@ arrays (CasADi SX/MX or numpy).
 
 from __future__ import annotations
 
+import math
 from functools import lru_cache
 
 import casadi as ca
@@ -39,6 +40,20 @@ def segment_matrix(M: int, a: float, b: float) -> np.ndarray:
     _, right = split(np.eye(M + 1), a)
     left, _ = split(right, (b - a) / (1.0 - a))
     return left
+
+
+def split_matrices(M: int, rho) -> tuple[ca.SX, ca.SX]:
+    """(L, R), each (M+1, M+1): `P @ L` and `P @ R` are the control points of the pieces of
+    a degree-M curve on [0, rho] and [rho, 1] (de Casteljau subdivision, P3), written out
+    as Bernstein polynomials in rho, so rho may be a CasADi expression (a ratio of free
+    durations): L[j, i] = B_j^i(rho), R[i+k, i] = B_k^(M-i)(rho)."""
+    L, R = ca.SX(M + 1, M + 1), ca.SX(M + 1, M + 1)
+    for i in range(M + 1):
+        for j in range(i + 1):
+            L[j, i] = math.comb(i, j) * rho**j * (1 - rho) ** (i - j)
+        for k in range(M - i + 1):
+            R[i + k, i] = math.comb(M - i, k) * rho**k * (1 - rho) ** (M - i - k)
+    return L, R
 
 
 @lru_cache(maxsize=256)

@@ -330,10 +330,6 @@ class FlatProblem:
         self.Ts = time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
         self.offsets = mission.arrival_offsets()
-        if (mission.separation.kind == "temporal" and mission.timing.kind == "schedule"
-                and np.ptp(self.offsets) > 0.0):
-            raise ValueError("mission: timing.offsets: temporal separation with distinct "
-                             "arrival offsets is not supported; use spatial separation")
         self._check_boundaries()
         for k in range(len(mission.vehicles)):
             self._free_columns(self.signature(k))
@@ -460,9 +456,21 @@ class FlatProblem:
                 g.append(refined(cons.obstacle_core(P, self._scale_point(ob.center), R), True))
         return ca.Function("vehicle_block", [u, c], [ca.vertcat(*g) if g else ca.SX(0, 1), f])
 
-    def pair_block_fn(self, sa, sb, hyperplane: bool) -> ca.Function:
+    def temporal_order(self, a: int, b: int) -> tuple[int, int, bool]:
+        """(first, second, staggered): the pair with the earlier arrival first (schedule
+        offsets), and whether their arrivals differ (`pair_block_fn(staggered=True)`)."""
+        first, second = (a, b) if self.offsets[a] <= self.offsets[b] else (b, a)
+        return first, second, bool(self.offsets[first] != self.offsets[second])
+
+    def pair_block_fn(self, sa, sb, hyperplane: bool, staggered: bool = False) -> ca.Function:
         """Block of one separation item: temporal (u = [z_a; z_b; T]) or one spatial
-        sub-square's separating hyperplane (u = [z_a; z_b; h; T], c also holds S_p, S_q)."""
+        sub-square's separating hyperplane (u = [z_a; z_b; h; T], c also holds S_p, S_q).
+
+        Temporal, `staggered` (a arrives at T_a before b at T_b, schedule offsets; eq. 2.4
+        at equal times t): while both fly, a's curve against b's piece on [0, rho], rho =
+        T_a / T_b; then a holds its goal, against b's piece on [rho, 1] (`split_matrices`,
+        P3, symbolic in T) — both pieces on the same time interval, so the product property
+        (P5) applies. Their shared end (b at T_a) is kept; the fixed ends are dropped."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
         E = m.separation.distance / self.L
         na, nb = (int(np.prod(self.free_shape(x))) for x in (sa, sb))
@@ -471,9 +479,16 @@ class FlatProblem:
         nc = 2 * nv + (2 * (N + 1) ** 2 if hyperplane else 0)
         u, c = ca.SX.sym("u", na + nb + nh + 1), ca.SX.sym("c", nc)
         T = u[-1]
-        Pa, _ = self.control_points(sa, u[:na], T, c[:nv])
-        Pb, _ = self.control_points(sb, u[na:na + nb], T, c[nv:2 * nv])
-        if not hyperplane:
+        Pa, Ta = self.control_points(sa, u[:na], T, c[:nv])
+        Pb, Tb = self.control_points(sb, u[na:na + nb], T, c[nv:2 * nv])
+        if not hyperplane and staggered:
+            Rf = cons.refine_matrix(2 * N, m.solver.subdivisions, m.solver.elevation)
+            left, right = cons.split_matrices(N, Ta / Tb)
+            held = ca.repmat(Pa[:, N], 1, N + 1)
+            g = ca.vertcat(ca.vec(cons.temporal_core(Pa, Pb @ left, E) @ sparse_dm(Rf[:, 1:])),
+                           ca.vec(cons.temporal_core(held, Pb @ right, E)
+                                  @ sparse_dm(Rf[:, :-1])))
+        elif not hyperplane:
             R = sparse_dm(cons.refine_matrix(2 * N, m.solver.subdivisions, m.solver.elevation,
                                              True))
             g = ca.vec(cons.temporal_core(Pa, Pb, E) @ R)
@@ -512,8 +527,9 @@ class FlatProblem:
             groups.setdefault(("v", sigs[k]), []).append(
                 (np.concatenate([zidx(k), [t_idx]]), consts[k]))
         if m.separation.kind == "temporal":
-            for a, b in pairs:
-                groups.setdefault(("t", sigs[a], sigs[b]), []).append(
+            for pair in pairs:
+                a, b, staggered = self.temporal_order(*pair)
+                groups.setdefault(("t", sigs[a], sigs[b], staggered), []).append(
                     (np.concatenate([zidx(a), zidx(b), [t_idx]]),
                      np.concatenate([consts[a], consts[b]])))
         S = cons.piece_matrices(N, m.solver.spatial_pieces)
@@ -526,7 +542,8 @@ class FlatProblem:
         blocks = polytopes.blocks(self, sigs, [zidx(k) for k in range(n)], consts, o_off, t_idx)
         for key, rows in groups.items():
             fn = (self.vehicle_block_fn(key[1]) if key[0] == "v"
-                  else self.pair_block_fn(key[1], key[2], key[0] == "h"))
+                  else self.pair_block_fn(key[1], key[2], key[0] == "h",
+                                          staggered=key[0] == "t" and key[3]))
             blocks.append(blocknlp.Block(fn, np.stack([r[0] for r in rows]).astype(int),
                                          np.stack([r[1] for r in rows])))
         cost = np.zeros(nx)
@@ -597,11 +614,13 @@ class FlatProblem:
         return tuple(curves)
 
 
-def select_pairs(mission: Mission, curves: Sequence[np.ndarray]) -> Selection:
+def select_pairs(mission: Mission, curves: Sequence[np.ndarray],
+                 t_final: float | None = None) -> Selection:
     """The separation constraints that can matter near `curves` (per-vehicle (d, N+1) ENU
-    coefficients on a common interval): a pair (and a spatial sub-square) is kept when
-    its distance on these curves is below E (1 + prune_margin). Pruned constraints are
-    re-checked by certification after the solve (`plan_mission`)."""
+    coefficients, vehicle k's over [0, t_final + offset_k]; t_final default `time_guess`):
+    a pair (and a spatial sub-square) is kept when its distance on these curves (temporal:
+    at equal times, an early arrival holding its goal) is below E (1 + prune_margin).
+    Pruned constraints are re-checked by certification after the solve (`plan_mission`)."""
     kind, E = mission.separation.kind, mission.separation.distance
     n = len(curves)
     if kind == "none" or n < 2:
@@ -611,8 +630,11 @@ def select_pairs(mission: Mission, curves: Sequence[np.ndarray]) -> Selection:
     N = C.shape[2] - 1
     a_idx, b_idx = np.triu_indices(n, 1)
     if kind == "temporal":
-        tau = np.linspace(0.0, 1.0, 8 * N + 1)
-        Y = C @ basis_matrix(N, tau).T  # (n, d, S)
+        durations = (time_guess(mission) if t_final is None else t_final) \
+            + mission.arrival_offsets()
+        t = np.linspace(0.0, durations.max(), 8 * N + 1)
+        Y = np.stack([C[k] @ basis_matrix(N, np.minimum(t / durations[k], 1.0)).T
+                      for k in range(n)])  # (n, d, S)
         dist = np.linalg.norm(Y[a_idx] - Y[b_idx], axis=1).min(axis=1)
         return {(int(a), int(b)): () for a, b in zip(a_idx[dist < reach], b_idx[dist < reach],
                                                        strict=True)}
@@ -699,7 +721,7 @@ def solve_certify_rounds(mission: Mission, solve: RoundSolve, warm_start: Plan |
     adaptive barrier does far better. Returns (solution with summed build / solve times,
     iterations and rounds in its stats, certificates, certification time s)."""
     guess, t_guess = start_guess(mission, warm_start)
-    selection = select_pairs(mission, guess)
+    selection = select_pairs(mission, guess, t_guess)
     build = solve_time = cert = 0.0
     iterations = rounds = 0
     while True:

@@ -277,10 +277,14 @@ class GeneralProblem:
         ]
         blocks += polytopes.blocks(self.flat, [self.sig] * n, z_idx, consts, o_off, t_idx)
         if m.separation.kind == "temporal" and pairs:
-            blocks.append(blocknlp.Block(
-                self.flat.pair_block_fn(self.sig, self.sig, False),
-                np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b in pairs]),
-                np.stack([np.r_[consts[a], consts[b]] for a, b in pairs])))
+            ordered = [self.flat.temporal_order(a, b) for a, b in pairs]
+            for staggered in (False, True):
+                group = [(a, b) for a, b, s in ordered if s == staggered]
+                if group:
+                    blocks.append(blocknlp.Block(
+                        self.flat.pair_block_fn(self.sig, self.sig, False, staggered),
+                        np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b in group]),
+                        np.stack([np.r_[consts[a], consts[b]] for a, b in group])))
         if items:
             S = cons.piece_matrices(self.N, m.solver.spatial_pieces)
             blocks.append(blocknlp.Block(

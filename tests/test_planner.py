@@ -37,9 +37,10 @@ def load(name: str, **changes):
 
 
 def dense_checks(plan: Plan, samples: int = 4001) -> None:
-    """Independent check of every constraint on a dense time grid (tolerance 1e-6)."""
+    """Independent check of every constraint on a dense time grid (tolerance 1e-6), up to
+    the last arrival (an early arrival holds its goal)."""
     m, lim = plan.mission, plan.mission.limits
-    t = np.linspace(0.0, plan.t_final, samples)
+    t = np.linspace(0.0, max(c.tf for c in plan.curves), samples)
     Y = np.stack([plan.sample(v.id, t).p_enu for v in m.vehicles])
     V = np.stack([plan.sample(v.id, t).v_enu for v in m.vehicles])
     A = np.stack([plan.sample(v.id, t).a_enu for v in m.vehicles])
@@ -224,6 +225,54 @@ def test_circle_swap_guess_is_a_roundabout_with_room(n):
     Y = C @ basis_matrix(C.shape[2] - 1, np.linspace(0.0, 1.0, 401)).T  # (n, d, samples)
     a, b = np.triu_indices(n, 1)
     assert np.linalg.norm(Y[a] - Y[b], axis=1).min() > 1.5 * m.separation.distance
+
+
+def test_schedule_with_temporal_separation_keeps_e_at_equal_times():
+    """A 4-vehicle swap arriving one second apart (schedule, eq. 2.7 offsets) with temporal
+    separation (eq. 2.4 at equal times t): each pair is constrained on a common time
+    interval by splitting the later curve at the earlier arrival (symbolic in t_f)."""
+    data = circle_swap(4)
+    data["timing"] = {"kind": "schedule", "offsets": [0.0, 1.0, 2.0, 3.0]}
+    plan = plan_mission(mission_from_dict(data))
+    assert_certified(plan)
+    np.testing.assert_allclose([c.tf for c in plan.curves], plan.t_final + np.arange(4.0))
+    assert min(c.lower for c in plan.certificates if c.kind == "temporal") >= 1.0 - 1e-6
+
+
+PARK = {
+    "name": "park", "dynamics": {"model": "multirotor", "fixed_altitude": True},
+    "altitude": 5.0, "limits": {"v_max": 3.0, "a_max": 2.0}, "order": 8,
+    "separation": {"kind": "temporal", "distance": 2.0},
+    "timing": {"kind": "schedule", "offsets": [0.0, 12.0]},
+    "vehicles": [
+        {"id": 1, "start": [0.0, -15.0], "goal": [0.0, 0.0], "start_velocity": [0, 0, 0],
+         "goal_velocity": [0, 0, 0]},
+        {"id": 2, "start": [-15.0, 0.0], "goal": [15.0, 0.0], "start_velocity": [0, 0, 0],
+         "goal_velocity": [0, 0, 0]}],
+}
+
+
+@pytest.mark.parametrize("method", ["flat", "general"])
+def test_early_arrival_holds_its_goal_and_the_later_vehicle_goes_round(method):
+    """Vehicle 1 parks at (0, 0), on vehicle 2's straight path, 12 s before vehicle 2
+    arrives: vehicle 2 must pass the parked vehicle E away (without the hold constraint
+    the plan drives through it: distance 0)."""
+    from planner.planning import plan as plan_any
+
+    data = dict(PARK, solver={"method": method})
+    if method == "general":  # the general planner has no multirotor model
+        data["dynamics"] = {"model": "integrator", "dim": 2, "order": 2}
+        data["vehicles"] = [dict(v, start_velocity=[0.0, 0.0], goal_velocity=[0.0, 0.0])
+                            for v in PARK["vehicles"]]
+    plan = plan_any(mission_from_dict(data))
+    assert plan.certified, [c.describe() for c in plan.failures()]
+    if method == "flat":  # Problem 9 meets the boundary velocities only at its nodes
+        dense_checks(plan)
+    first, second = plan.curves
+    (cert,) = [c for c in plan.certificates if c.kind == "temporal"]
+    assert cert.t[0] > first.tf and cert.lower >= 2.0 - 1e-6  # closest while 1 is parked
+    t = np.linspace(first.tf, second.tf, 2001)
+    assert np.linalg.norm(second(t) - first.end[:, None], axis=0).min() >= 2.0 - 1e-6
 
 
 def straight_dash(goal, **solver):
