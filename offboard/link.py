@@ -1086,8 +1086,9 @@ class VehicleLink:
 
         A HOLD or other DO_SET_MODE still awaiting its ACK is cancelled first — resent
         after the landing, it would undo it — and the landing goes out as MAV_CMD_NAV_LAND
-        (yaw, lat, lon, alt NaN: PX4 lands where it is), a command id of its own, so its
-        ACK cannot be mistaken for the cancelled command's."""
+        (PX4's Commander switches to AUTO.LAND "at current position"; yaw, lat, lon, alt
+        sent as NaN), a command id of its own, so its ACK cannot be mistaken for the
+        cancelled command's."""
         self.cancel_commands(mavlink.MAV_CMD_DO_SET_MODE, "superseded by an emergency landing")
         nan = math.nan
         return self.send_command(mavlink.MAV_CMD_NAV_LAND, (0.0, 0.0, 0.0, nan, nan, nan, nan))

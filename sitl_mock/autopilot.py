@@ -547,7 +547,11 @@ class Commander:
             # PX4 takes param7 as AMSL altitude; NaN (MAVSDK) means MIS_TAKEOFF_ALT.
             return self._set_mode(_M_AUTO, _S_TAKEOFF, t_s)
         if command_id == MAV_CMD_NAV_LAND:
-            return self._set_mode(_M_AUTO, _S_LAND, t_s)
+            # PX4 Commander.cpp: AUTO.LAND where the vehicle is (params unused), with this text.
+            result = self._set_mode(_M_AUTO, _S_LAND, t_s)
+            if result == MAV_RESULT_ACCEPTED:
+                self._say(MAV_SEVERITY_INFO, "Landing at current position")
+            return result
         if command_id == MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self._set_mode(_M_AUTO, _S_RTL, t_s)
         if command_id == MAV_CMD_DO_FLIGHTTERMINATION:

@@ -186,6 +186,7 @@ def test_takeoff_hold_land_and_auto_disarm():
     assert max(worst) < 0.1
     assert fleet.commanders[0].landed and not fleet.commanders[0].armed   # the other one idles
     assert cmd.command(MAV_CMD_NAV_LAND, (0,) * 7, fleet.t_s) == MAV_RESULT_ACCEPTED
+    assert "Landing at current position" in texts(cmd)   # PX4's words
     run(fleet, 6.0)
     assert cmd.landed and cmd.landed_state == MAV_LANDED_STATE_ON_GROUND
     np.testing.assert_allclose(fleet.sim.p_ned[1], fleet.spawn_ned[1], atol=0.05)
