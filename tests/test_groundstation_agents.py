@@ -4,6 +4,7 @@ common tracking start; they coordinate only through UDP."""
 
 from __future__ import annotations
 
+import signal
 import socket
 import subprocess
 import sys
@@ -72,3 +73,41 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
     assert s["arrival_spread_s"] < 0.1
     assert s["min_separation_m"] >= plan.mission.separation.distance
     assert s["min_mu_hat"] > 0.5  # they heard each other while coordinating
+
+
+@pytest.mark.slow
+def test_ctrl_c_in_an_agent_process_lands_its_vehicle(tmp_path):
+    """SIGINT to `coopmav agent` mid-flight: the agent stops streaming and lands the vehicle
+    where it is (NAV_LAND superseding its own HOLD), and the process exits with 130."""
+    plan = straight_plan(abreast(1, length=8.0, duration=5.0, altitude=2.0))
+    plan.save(tmp_path / "plan.json")
+    o = plan.mission.origin
+    fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=((plan.curves[0].start[1],
+                                                       plan.curves[0].start[0]),),
+                              origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
+                              ports=PortPlan.random_free(1), speed_factor=SPEED))
+    (gamma_port,) = free_ports(1)
+    cmd = [sys.executable, "-m", "offboard.cli", "agent", "--plan", str(tmp_path / "plan.json"),
+           "--vehicle", str(plan.ids[0]), "--connect", fleet.urls()[0],
+           "--bind", f"127.0.0.1:{gamma_port}", "--epoch", repr(time.time()),
+           "--start-at", "14", "--speed-factor", str(SPEED), "--out", str(tmp_path)]
+    commander = fleet.commanders[0]
+    fleet.start()
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (commander.mode_name() == "OFFBOARD" and commander.armed
+                   and -fleet.sim.p_ned[0, 2] > 0.5):
+            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
+            time.sleep(0.02)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+        assert proc.returncode == 130, out + err
+        assert commander.mode_name() == "AUTO.LAND"
+        assert "Landing at current position" in [t.text for t in commander.status_history]
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+        fleet.stop()
