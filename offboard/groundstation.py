@@ -500,12 +500,6 @@ def controller_for(params: Mapping[str, float]) -> VTController:
         drag_n_s_per_m=max(drag, 0.0)))
 
 
-def _free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
-        sock.bind(("127.0.0.1", 0))
-        return sock.getsockname()[1]
-
-
 def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             config: FlyConfig | None = None, physics=None,
             gcs_forward: tuple[str, int] | None = None, free_ports: bool = True,
@@ -519,7 +513,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     on_start(gs, fleet): called after preflight (fault injection in tests).
     """
     from sitl_mock.dynamics import QuadrotorParams
-    from sitl_mock.endpoint import PortPlan
+    from sitl_mock.endpoint import PortPlan, free_udp_ports
     from sitl_mock.fleet import Fleet, FleetConfig
     from sitl_mock.geo import GeoOrigin
 
@@ -529,7 +523,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     spawn = tuple((float(c.start[1]), float(c.start[0])) for c in plan.curves)  # (north, east)
     base = PortPlan.random_free(n, gcs_link=True) if free_ports else PortPlan()
     ports = PortPlan(api_bind_base=base.api_bind_base, api_send_base=base.api_send_base,
-                     gcs_bind_base=base.gcs_bind_base, gcs_send_port=_free_udp_port(),
+                     gcs_bind_base=base.gcs_bind_base, gcs_send_port=free_udp_ports(1)[0],
                      api_send_max_offset=None, gcs_link=True)
     fleet = Fleet(FleetConfig(n_vehicles=n, spawn_ne=spawn, origin=GeoOrigin(
         o.lat_deg, o.lon_deg, o.alt_m), ports=ports, speed_factor=speed_factor,

@@ -128,6 +128,18 @@ class PortPlan:
         return f"udpin://{HOST}:{self.api_send(i)}"
 
 
+def free_udp_ports(n: int) -> list[int]:
+    """``n`` distinct UDP ports free on 127.0.0.1 right now (the OS's ephemeral choice)."""
+    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
+    try:
+        for s in socks:
+            s.bind((HOST, 0))
+        return [s.getsockname()[1] for s in socks]
+    finally:
+        for s in socks:
+            s.close()
+
+
 def ports_free(ports: list[int]) -> bool:
     """True when every UDP port in ``ports`` can be bound on 127.0.0.1 right now."""
     socks = []

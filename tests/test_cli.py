@@ -4,7 +4,6 @@ and the library-API example run as a user runs it."""
 from __future__ import annotations
 
 import json
-import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -14,17 +13,10 @@ import pytest
 
 from offboard.cli import DEMO_MAX_TRACKING_M, demo_passed, main
 from offboard.report import load_vehicle
+from sitl_mock.endpoint import free_udp_ports
 
 ROOT = Path(__file__).resolve().parents[1]
 SCENARIOS = ROOT / "scenarios"
-
-
-def free_udp_port() -> int:
-    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-    s.bind(("127.0.0.1", 0))
-    port = s.getsockname()[1]
-    s.close()
-    return port
 
 
 def test_help_lists_every_subcommand(capsys):
@@ -147,7 +139,7 @@ def test_wrong_url_and_silent_vehicle_fail_before_arming(tmp_path, capsys):
     assert "bogus://x" in capsys.readouterr().err
     assert main(["fly", mission, "--connect", "udpin://127.0.0.1:1"]) == 2
     assert "one --connect per vehicle" in capsys.readouterr().err
-    silent = [f"udpin://127.0.0.1:{free_udp_port()}" for _ in range(2)]
+    silent = [f"udpin://127.0.0.1:{port}" for port in free_udp_ports(2)]
     assert main(["fly", mission, "--connect", silent[0], "--connect", silent[1],
                  "--connect-timeout", "0.3", "--tlog-port", "0", "--out", str(tmp_path),
                  "--no-live"]) == 2

@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
-import socket
 import threading
 import time
 
@@ -33,16 +32,10 @@ from offboard.groundstation import (
 from offboard.live import LiveView
 from planner.bernstein import Bernstein
 from planner.scenarios import abreast, straight_plan
-from sitl_mock.endpoint import ports_free
+from sitl_mock.endpoint import free_udp_ports, ports_free
 
 PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
 FAST = FlyConfig(agent=default_agent_config(hold_s=0.5))
-
-
-def free_udp_port() -> int:
-    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
 class MavsdkWatcher(threading.Thread):
@@ -105,7 +98,7 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
         seen["gs"], seen["fleet"] = gs, fleet
         seen["threads"] = {t.name for t in threading.enumerate()}
 
-    watch_port = free_udp_port()
+    (watch_port,) = free_udp_ports(1)
     watcher = MavsdkWatcher(f"udpin://127.0.0.1:{watch_port}")
     watcher.start()
     # The flight starts once MAVSDK listens (its start-up time must not decide what it sees).

@@ -5,7 +5,6 @@ common tracking start; they coordinate only through UDP."""
 from __future__ import annotations
 
 import signal
-import socket
 import subprocess
 import sys
 import time
@@ -15,22 +14,12 @@ import pytest
 
 from offboard.report import RunInfo, build_report, write_run_info
 from planner.scenarios import abreast, straight_plan
-from sitl_mock.endpoint import PortPlan
+from sitl_mock.endpoint import PortPlan, free_udp_ports
 from sitl_mock.fleet import Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
 
 ROOT = Path(__file__).resolve().parents[1]
 SPEED = 2.0
-
-
-def free_ports(n: int) -> list[int]:
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    for s in socks:
-        s.bind(("127.0.0.1", 0))
-    ports = [s.getsockname()[1] for s in socks]
-    for s in socks:
-        s.close()
-    return ports
 
 
 @pytest.mark.slow
@@ -42,7 +31,7 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
                                                           for c in plan.curves),
                               origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
                               ports=PortPlan.random_free(2), speed_factor=SPEED))
-    gamma_ports = free_ports(2)
+    gamma_ports = free_udp_ports(2)
     epoch = time.time()
     procs = []
     fleet.start()
@@ -86,7 +75,7 @@ def test_ctrl_c_in_an_agent_process_lands_its_vehicle(tmp_path):
                                                        plan.curves[0].start[0]),),
                               origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
                               ports=PortPlan.random_free(1), speed_factor=SPEED))
-    (gamma_port,) = free_ports(1)
+    (gamma_port,) = free_udp_ports(1)
     cmd = [sys.executable, "-m", "offboard.cli", "agent", "--plan", str(tmp_path / "plan.json"),
            "--vehicle", str(plan.ids[0]), "--connect", fleet.urls()[0],
            "--bind", f"127.0.0.1:{gamma_port}", "--epoch", repr(time.time()),
