@@ -172,8 +172,8 @@ class CycleLog:
 
     `write` only queues the record: encoding (≈ 10 µs a cycle line, mostly float repr) and
     the write are done by `flush` — called by `run_agents` every `LOG_FLUSH_ROUNDS` rounds
-    after every agent of the round has sent its setpoint, so no vehicle's setpoint waits
-    for another's log line — or when `chunk` records are queued, and by `close`.
+    in the agent's own slot after its setpoint is out, so no vehicle's setpoint waits for
+    a log line — or when `chunk` records are queued, and by `close`.
     """
 
     def __init__(self, path: str | Path, *, chunk: int = 256) -> None:
@@ -264,7 +264,7 @@ def transit_segment(p0_enu: np.ndarray, start: TargetState, t0: float,
     cpts[:, :, 3] = p1 - 2.0 * v1 * T[:, :, 0] / 5.0 + a1 * T[:, :, 0] ** 2 / 20.0
     cpts[:, :, 4] = p1 - v1 * T[:, :, 0] / 5.0
     cpts[:, :, 5] = p1
-    d1 = 5.0 / T * np.diff(cpts, axis=2)             # derivative control points (P3)
+    d1 = 5.0 / T * np.diff(cpts, axis=2)             # derivative control points (P6)
     d2 = 4.0 / T * np.diff(d1, axis=2)
     ratio = np.maximum(np.linalg.norm(d1, axis=1).max(axis=1) / config.transit_speed_mps,
                        np.linalg.norm(d2, axis=1).max(axis=1) / config.transit_accel_mps2)
