@@ -175,7 +175,8 @@ class TlogRecorder:
                         except OSError:  # e.g. ICMP unreachable from an absent GCS
                             continue
                         stamp = struct.pack(">Q", int(self.unix_time() * 1e6))
-                        for frame in split_frames(data):  # a tlog stamps every frame
+                        frames, rest = split_frames(data)  # a tlog stamps every frame
+                        for frame in frames + ([rest] if rest else []):
                             f.write(stamp + frame)
                             self.frames += 1
                         try:

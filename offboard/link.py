@@ -614,21 +614,17 @@ class VehicleLink:
         """One UDP datagram, which carries whole frames. A MAVLink 2 frame of a message the
         link has no handler for is counted (`rx_skipped`) and dropped from its header alone
         (PX4 streams a dozen kinds; parsing them all would cost more than the control law);
-        the others go through pymavlink's `decode` (CRC, signature, fields). MAVLink 1,
-        garbage or a truncated frame go to pymavlink's parser with the rest of the datagram."""
+        the others go through pymavlink's `decode` (CRC, signature, fields). MAVLink 1
+        frames, garbage and a truncated frame go to pymavlink's parser."""
         mav = self._conn.mav
-        i, size, n = 0, len(data), 0
-        while size - i >= _V2_MIN_FRAME_LEN and data[i] == mavlink.PROTOCOL_MARKER_V2:
-            flags = data[i + 2]
-            end = i + _V2_MIN_FRAME_LEN + data[i + 1]
-            if flags & mavlink.MAVLINK_IFLAG_SIGNED:
-                end += mavlink.MAVLINK_SIGNATURE_BLOCK_LEN
-            if end > size:
-                break
-            msg_id = data[i + 7] | data[i + 8] << 8 | data[i + 9] << 16
-            frame, i = data[i:end], end
-            n += 1
-            if msg_id not in _HANDLED_IDS:
+        frames, rest = split_frames(data)
+        n = len(frames)
+        for frame in frames:
+            if frame[0] != mavlink.PROTOCOL_MARKER_V2:
+                n += self._parse(frame) - 1
+                continue
+            flags = frame[2]
+            if frame[7] | frame[8] << 8 | frame[9] << 16 not in _HANDLED_IDS:
                 self._counts["rx_skipped"] += 1
             elif flags & ~mavlink.MAVLINK_IFLAG_SIGNED:  # unknown incompat flag: refused
                 self._counts["rx_bad"] += 1
@@ -639,7 +635,7 @@ class VehicleLink:
                     self._counts["rx_bad"] += 1
                 else:
                     self._handle(msg)
-        return n + (self._parse(data[i:]) if i < size else 0)
+        return n + (self._parse(rest) if rest else 0)
 
     def _require_open(self):
         if self._conn is None:
@@ -1098,11 +1094,11 @@ class VehicleLink:
         self.set_mode(Px4Mode.HOLD)
 
 
-def split_frames(data: bytes) -> list[bytes]:
-    """A datagram's MAVLink frames, by their headers (v1 and v2, signed or not; no CRC
-    check). One datagram may carry several (PX4 sends one per datagram; sitl_mock packs
-    them by default). Bytes that do not start a complete frame are returned as one last
-    piece, so nothing is lost."""
+def split_frames(data: bytes) -> tuple[list[bytes], bytes]:
+    """(complete MAVLink frames, rest) of a datagram, walked by their headers (v1 and v2,
+    signed or not; no CRC check). One datagram may carry several frames (PX4 sends one per
+    datagram; sitl_mock packs them by default); the rest, from the first bytes that do not
+    start a complete frame (garbage, a truncated frame), is returned whole."""
     frames, i, size = [], 0, len(data)
     while i < size:
         marker = data[i]
@@ -1118,9 +1114,7 @@ def split_frames(data: bytes) -> list[bytes]:
             break
         frames.append(data[i:end])
         i = end
-    if i < size:
-        frames.append(data[i:])
-    return frames
+    return frames, data[i:]
 
 
 def _allow_unsigned_heartbeat(mav, msg_id: int) -> bool:

@@ -31,11 +31,11 @@ def test_split_frames_walks_v1_v2_and_signed_headers_and_keeps_the_rest():
     v1 = mavlink1.MAVLink(None, srcSystem=7, srcComponent=1)
     old = v1.heartbeat_encode(2, 12, 0, 0, 3).pack(v1)
     frames = _frames() + _frames(key=b"k" * 32) + [old]
-    assert split_frames(b"".join(frames)) == frames
+    assert split_frames(b"".join(frames)) == (frames, b"")
     truncated = frames[0] + frames[1][:-3]
-    assert split_frames(truncated) == [frames[0], frames[1][:-3]]
-    assert split_frames(b"\x00garbage" + frames[0]) == [b"\x00garbage" + frames[0]]
-    assert split_frames(b"") == []
+    assert split_frames(truncated) == ([frames[0]], frames[1][:-3])
+    assert split_frames(b"\x00garbage" + frames[0]) == ([], b"\x00garbage" + frames[0])
+    assert split_frames(b"") == ([], b"")
 
 
 def test_recorder_stamps_every_frame_of_packed_datagrams(tmp_path):
