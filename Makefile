@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(PY) -m offboard.cli demo --out out/demo
+	$(PY) -m groundstation demo --out out/demo
 
 test: $(STAMP)
 	$(PY) -m pytest -q

@@ -21,14 +21,14 @@ from pathlib import Path
 import matplotlib
 import numpy as np
 
-from coordination.coordinator import NetworkCoordinator
-from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState
-from coordination.simulate import (
+from coordination.coordinator import ConsensusCoordinator
+from coordination.gamma_sim import (
     CH6_GAMMA0,
     SimulatedNetwork,
     simulate_fleet,
     square_swap,
 )
+from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState
 from coordination.topology import AllToAll, laplacian
 from coordination.transport import GammaCodec, GammaMessage, GammaTransport
 
@@ -155,7 +155,7 @@ def convergence_udp(loss: float, seed: int, seconds: float = 8.0) -> float:
         for k, tr in enumerate(transports):
             tr.set_peers([o.address for j, o in enumerate(transports) if j != k])
         law = CoordinationLaw(GAINS)
-        agents = [NetworkCoordinator(law, tr) for tr in transports]
+        agents = [ConsensusCoordinator(law, tr) for tr in transports]
         for agent, g in zip(agents, CH6_GAMMA0, strict=True):
             agent.start(0.0, g)
         dt = 0.01

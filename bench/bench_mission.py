@@ -19,8 +19,8 @@ import tempfile
 import time
 from pathlib import Path
 
-from offboard.groundstation import FlyConfig, default_agent_config, fly_sim
-from planner.scenarios import abreast, straight_plan
+from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+from scenarios.generate import abreast, straight_plan
 
 
 def run(n: int, out: Path) -> dict:

@@ -37,7 +37,7 @@ from pathlib import Path
 import numpy as np
 from pymavlink.dialects.v20 import all as mavlink
 
-from offboard.agent import AgentConfig, CycleLog, VehicleAgent, read_cycle_log, run_agents
+from offboard.agent import AgentConfig, VehicleAgent, run_agents
 from offboard.clock import MonotonicClock
 from offboard.control import (
     ControllerConfig,
@@ -46,6 +46,7 @@ from offboard.control import (
     VirtualTarget,
     VTController,
 )
+from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.frames import GeodeticPoint
 from offboard.link import VehicleLink
 from planner.bernstein import Bernstein

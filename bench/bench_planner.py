@@ -32,7 +32,7 @@ sys.path.insert(0, str(ROOT))
 from planner.flat import plan_mission  # noqa: E402
 from planner.mission import load_mission, mission_from_dict  # noqa: E402
 from planner.pseudospectral import continuous_violations, solve_pseudospectral  # noqa: E402
-from planner.scenarios import circle_swap  # noqa: E402
+from scenarios.generate import circle_swap  # noqa: E402
 
 SCEN = ROOT / "scenarios"
 TARGETS = {"ch4_single_integrator": 0.1, "cluttered_3": 1.0, "square_swap_8": 1.0,

@@ -1,86 +1,172 @@
-"""One vehicle's virtual time, coordinated over the γ transport: law (6.5) + UDP.
+"""One vehicle's source of virtual time γ: the `Coordinator` protocol the agent calls, the
+null `OpenLoopCoordinator`, and `ConsensusCoordinator` — law (6.5) over the γ transport.
 
-``NetworkCoordinator`` is the ``Coordinator`` the per-vehicle agent loop calls once per
-cycle (``offboard.agent.Coordinator``: ``start(t, gamma0)``, then ``update(t, e_p_enu,
-pd_prime_enu)``). On the wire each vehicle reports its schedule-aligned virtual time
-ξ = γ − offset, so a vehicle can change its own offset on line (phase changes, chapter 7)
-without the others knowing offsets at all.
+The agent calls `start(t, gamma0)` once when tracking begins, then `update(t, e_p_enu,
+pd_prime_enu)` once per cycle with its last tracking error e_p = p_d − p ((5.3); the one
+sign of `e_p_enu` in every package) and p_d'(γ) = dp_d/dγ, the ingredients of ᾱ in (6.5).
+
+On the wire each vehicle reports its schedule-aligned virtual time ξ = γ − offset, so a
+vehicle can change its own offset on line (phase changes, chapter 7, `OffsetSchedule`)
+without the others knowing offsets at all. Every update is recorded in `history` (t, γ, γ̇,
+γ̈, neighbour ids, ‖e_p‖, offset) for the run report's γ plots and the μ̂(t) estimate.
+
+`gamma_limits_for_plan` gives the bounds (2.16) from the vehicle's own speed/acceleration
+capability and the plan's certified maxima via (2.19).
 """
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import json
+import math
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike
 
-from coordination.law import CoordinationLaw, CoordinationState, alpha_bar, disagreement
+from coordination.law import (
+    CoordinationGains,
+    CoordinationLaw,
+    CoordinationState,
+    GammaLimits,
+    alpha_bar,
+    disagreement,
+)
 from coordination.transport import GammaTransport
+from planner import extrema
+from planner.bernstein import Bernstein
+
+#: Flight-test coordination gains of the thesis (a = 3, b = 5, δ = 5), the default here.
+FLIGHT_GAINS = CoordinationGains(a=3.0, b=5.0, delta=5.0)
 
 
 @dataclass(frozen=True)
-class GammaSample:
-    """Virtual time γ (s) and its rates γ̇ (—), γ̈ (1/s) at one instant."""
+class GammaState:
+    """Virtual time γ (s) and its rates γ̇ (–), γ̈ (1/s) at one instant."""
 
     gamma: float
     gamma_dot: float
     gamma_ddot: float
 
 
-class NetworkCoordinator:
-    """Steps (6.5) for one vehicle with neighbours taken from a ``GammaTransport``.
+class Coordinator(Protocol):
+    """Source of γ for one vehicle (see the module docstring for the call order and signs)."""
 
-    offset: schedule offset (s); the vehicle agrees on ξ = γ − offset with the others.
-    gamma_ref: optional commanded virtual time γ_ref(t) for the absolute-time term (its
-    gain is ``law.gains.leader_gain``). The transport must be open before ``update``.
+    def start(self, t: float, gamma0: float) -> None: ...
+
+    def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState: ...
+
+
+class OpenLoopCoordinator:
+    """γ̇ ≡ 1: γ(t) = γ0 + (t − t_start), the null coordinator (no neighbours)."""
+
+    def __init__(self) -> None:
+        self._t0 = math.nan
+        self._gamma0 = 0.0
+
+    def start(self, t: float, gamma0: float) -> None:
+        self._t0, self._gamma0 = float(t), float(gamma0)
+
+    def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState:
+        if math.isnan(self._t0):
+            raise RuntimeError("OpenLoopCoordinator.update called before start")
+        return GammaState(self._gamma0 + (t - self._t0), 1.0, 0.0)
+
+
+@dataclass(frozen=True)
+class OffsetSchedule:
+    """Piecewise-constant schedule offsets of one vehicle: from virtual-clock time
+    `times[k]` (s since tracking began) on, the offset is `offsets[k]` (s). Phase-on-orbit
+    (thesis ch. 7): offset = phase / ω of the orbit."""
+
+    times: tuple[float, ...]
+    offsets: tuple[float, ...]
+
+    def __post_init__(self) -> None:
+        if len(self.times) != len(self.offsets) or not self.times:
+            raise ValueError("OffsetSchedule: times and offsets must be non-empty and equal "
+                             "in length")
+        if not all(math.isfinite(x) for x in (*self.times, *self.offsets)):
+            raise ValueError("OffsetSchedule: times and offsets must be finite")
+        if any(b <= a for a, b in zip(self.times, self.times[1:], strict=False)):
+            raise ValueError("OffsetSchedule: times must increase")
+
+    def at(self, t_rel: float) -> float:
+        """Offset (s) in force t_rel seconds after tracking began (first one before)."""
+        k = int(np.searchsorted(np.asarray(self.times), t_rel, side="right")) - 1
+        return self.offsets[max(k, 0)]
+
+
+@dataclass(frozen=True)
+class GammaRecord:
+    """One coordinator update: clock time t (s), γ (s), γ̇, γ̈ (1/s), the neighbours heard
+    (vehicle ids), the position error norm ‖e_p‖ (m) and the offset in force (s)."""
+
+    t: float
+    gamma: float
+    gamma_dot: float
+    gamma_ddot: float
+    neighbours: tuple[int, ...]
+    e_p_norm: float
+    offset: float
+
+
+class ConsensusCoordinator:
+    """Steps (6.5) for one vehicle with neighbours taken from a `GammaTransport`.
+
+    law: gains and bounds; transport: an open `GammaTransport` whose peers are set.
+    offset: constant schedule offset (s), or schedule: an `OffsetSchedule` (on-line
+    offsets; overrides offset). gamma_ref: optional commanded virtual time γ_ref(t) for the
+    absolute-time term (its gain is ``law.gains.leader_gain``).
     """
 
-    def __init__(
-        self,
-        law: CoordinationLaw,
-        transport: GammaTransport,
-        offset: float = 0.0,
-        gamma_ref: Callable[[float], float] | None = None,
-    ) -> None:
+    def __init__(self, law: CoordinationLaw, transport: GammaTransport, *,
+                 offset: float = 0.0, schedule: OffsetSchedule | None = None,
+                 gamma_ref: Callable[[float], float] | None = None) -> None:
         self.law = law
         self.transport = transport
-        self.offset = 0.0
-        self.set_offset(offset)
+        self.schedule = schedule
         self.gamma_ref = gamma_ref
+        self.offset = 0.0
+        self.set_offset(schedule.at(0.0) if schedule is not None else offset)
         self.state: CoordinationState | None = None
         self.neighbour_ids: tuple[int, ...] = ()
+        self.history: list[GammaRecord] = []
         self._t_last = 0.0
+        self._t_start = math.nan
 
     def set_offset(self, offset: float) -> None:
-        """Change the schedule offset (s); takes effect at the next ``update``."""
+        """Change the schedule offset (s); takes effect at the next `update`."""
         if not np.isfinite(offset):
             raise ValueError(f"offset must be finite, got {offset}")
         self.offset = float(offset)
 
     def start(self, t: float, gamma0: float) -> None:
-        """Begin at time t (s) with γ = gamma0 and γ̇ = 1 (thesis: γ(0) = 0, γ̇(0) = 1)."""
+        """Begin at clock time t (s) with γ = gamma0 and γ̇ = 1 (thesis: γ(0) = 0, γ̇(0) = 1)."""
         if not np.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
         self.state = CoordinationState.initial([gamma0], 1.0)
-        self._t_last = float(t)
+        self._t_last = self._t_start = float(t)
 
-    def update(
-        self,
-        t: float,
-        e_p_enu: ArrayLike | None = None,
-        pd_prime_enu: ArrayLike | None = None,
-    ) -> GammaSample:
+    def update(self, t: float, e_p_enu: ArrayLike | None = None,
+               pd_prime_enu: ArrayLike | None = None) -> GammaState:
         """Read neighbours, step the law from the previous update to t (s), send ξ(t), γ̇(t).
 
-        e_p_enu = p − p_d (3,) m, the (2.15) sign the agent reports, and pd_prime_enu =
-        p_d'(γ) (3,) m/s feed ᾱ (converted here to (5.3)'s p_d − p, so a vehicle behind its
-        target slows it); omit both for ideal tracking. Returns γ, γ̇, γ̈ at t.
+        e_p_enu = p_d − p (3,) m (5.3) and pd_prime_enu = p_d'(γ) (3,) m/s feed ᾱ, so a
+        vehicle behind its target slows it; omit both (or pass a non-finite pair, as the
+        agent does after a hold cycle) for ideal tracking: no ᾱ. Returns γ, γ̇, γ̈ at t.
         """
         if self.state is None:
-            raise RuntimeError("NetworkCoordinator.update called before start")
+            raise RuntimeError("ConsensusCoordinator.update called before start")
         if (e_p_enu is None) != (pd_prime_enu is None):
             raise ValueError("give both e_p_enu and pd_prime_enu, or neither")
+        if self.schedule is not None:
+            self.set_offset(self.schedule.at(t - self._t_start))
+        e_p = None if e_p_enu is None else np.asarray(e_p_enu, dtype=np.float64)
+        pd_prime = None if pd_prime_enu is None else np.asarray(pd_prime_enu, dtype=np.float64)
+        ideal = e_p is None or not (np.all(np.isfinite(e_p)) and np.all(np.isfinite(pd_prime)))
         state = self.state
         neighbours = self.transport.poll()
         self.neighbour_ids = tuple(sorted(neighbours))
@@ -88,16 +174,72 @@ class NetworkCoordinator:
         if dt > 0.0:
             xi_self = float(state.gamma[0]) - self.offset
             xi_others = [nb.message.predicted_gamma(self._t_last) for nb in neighbours.values()]
-            alpha = 0.0
-            if e_p_enu is not None:
-                v_d = np.asarray(pd_prime_enu, dtype=np.float64) * state.gamma_dot[0]
-                e_p = -np.asarray(e_p_enu, dtype=np.float64)
-                alpha = alpha_bar(v_d, e_p, self.law.gains.delta)
+            alpha = 0.0 if ideal else alpha_bar(pd_prime * state.gamma_dot[0], e_p,
+                                                self.law.gains.delta)
             ref = self.gamma_ref(self._t_last) if self.gamma_ref is not None else None
             dis = disagreement(xi_self, xi_others)
             state = self.law.step(state, dt, dis, alpha, self.offset, ref)
             self.state = state
             self._t_last = float(t)
-        gamma, gamma_dot = float(state.gamma[0]), float(state.gamma_dot[0])
-        self.transport.send(gamma - self.offset, gamma_dot, self._t_last)
-        return GammaSample(gamma, gamma_dot, float(state.gamma_ddot[0]))
+        g = GammaState(float(state.gamma[0]), float(state.gamma_dot[0]),
+                       float(state.gamma_ddot[0]))
+        self.transport.send(g.gamma - self.offset, g.gamma_dot, self._t_last)
+        self.history.append(GammaRecord(
+            float(t), g.gamma, g.gamma_dot, g.gamma_ddot, self.neighbour_ids,
+            float(np.linalg.norm(e_p)) if e_p is not None else 0.0, self.offset))
+        return g
+
+    def write_history(self, path: str | Path) -> None:
+        """Write `history` as JSON lines (fields of `GammaRecord`)."""
+        write_gamma_history(path, self.history)
+
+
+def write_gamma_history(path: str | Path, records: Sequence[GammaRecord]) -> None:
+    """JSON-lines file of `GammaRecord`s (one object per line)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w", encoding="utf-8") as f:
+        for r in records:
+            f.write(json.dumps({"t": r.t, "gamma": r.gamma, "gamma_dot": r.gamma_dot,
+                                "gamma_ddot": r.gamma_ddot, "neighbours": list(r.neighbours),
+                                "e_p_norm": r.e_p_norm, "offset": r.offset}) + "\n")
+
+
+def read_gamma_history(path: str | Path) -> list[GammaRecord]:
+    """Inverse of `write_gamma_history`."""
+    out = []
+    with Path(path).open(encoding="utf-8") as f:
+        for line in f:
+            d = json.loads(line)
+            out.append(GammaRecord(d["t"], d["gamma"], d["gamma_dot"], d["gamma_ddot"],
+                                   tuple(d["neighbours"]), d["e_p_norm"], d["offset"]))
+    return out
+
+
+@dataclass(frozen=True)
+class VehicleCapability:
+    """What the airframe can do beyond the plan (m/s, m/s²) and the largest γ̇ we allow:
+    γ̇_max = min(v_max / v_d_max, gamma_dot_cap)."""
+
+    v_max_mps: float = 15.0
+    a_max_mps2: float = 10.0
+    gamma_dot_cap: float = 1.25
+
+    def __post_init__(self) -> None:
+        for name in ("v_max_mps", "a_max_mps2", "gamma_dot_cap"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"VehicleCapability.{name} must be finite and > 0, got {value}")
+        if self.gamma_dot_cap < 1.0:
+            raise ValueError("VehicleCapability.gamma_dot_cap must be >= 1 (nominal rate)")
+
+
+def gamma_limits_for_plan(curves: Sequence[Bernstein],
+                          capability: VehicleCapability) -> GammaLimits:
+    """Bounds (2.16) valid for every curve, from (2.19): v_d_max, a_d_max are the certified
+    maxima of ‖p_d'‖ and ‖p_d''‖ over all curves (`planner.extrema`)."""
+    v_d = max(extrema.max_speed(c, 1e-6).upper for c in curves)
+    a_d = max(extrema.max_acceleration(c, 1e-6).upper if c.degree >= 2 else 0.0
+              for c in curves)
+    v_max = min(capability.v_max_mps, capability.gamma_dot_cap * v_d)
+    return GammaLimits.from_vehicle_limits(v_max, capability.a_max_mps2, v_d, a_d)

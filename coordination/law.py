@@ -13,8 +13,8 @@ the fleet to a commanded clock so it finishes at a commanded time.
 
 Sign of ᾱ: we use the tracking error of (5.3), e_p = p_d − p (metres, ENU). A vehicle that
 lags behind its virtual target has e_p along ṗ_d, so ᾱ > 0 and −ᾱ *slows* that target
-(§6.3.3). With the (2.15) convention e_p = p − p_d the sign would flip; callers must pass
-p_d − p.
+(§6.3.3). (2.15) writes the opposite sign, e_p = p − p_d, with which ᾱ would speed a lagging
+target up; coopmav's `e_p_enu` is p_d − p in every package (the VT law reports it so).
 
 Integration: semi-implicit (symplectic) Euler with a fixed step dt,
 γ̇⁺ = clip(γ̇ + dt·sat(γ̈)), γ⁺ = γ + dt·γ̇⁺. Saturation (2.16) bounds γ̈ to ±γ̈_max and γ̇ to

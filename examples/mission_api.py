@@ -13,9 +13,9 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from offboard.groundstation import FlyConfig, fly_sim
-from offboard.report import build_report
-from offboard.simulate import SimConfig, simulate_plan, write_run
+from groundstation.fly import FlyConfig, fly_sim
+from groundstation.report import build_report
+from groundstation.simulate import SimConfig, simulate_plan, write_run
 from planner.flat import plan_mission
 from planner.mission import mission_from_dict
 

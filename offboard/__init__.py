@@ -1,8 +1,10 @@
-"""coopmav.offboard — virtual-target tracking and the MAVLink link to PX4.
+"""coopmav.offboard — the vehicle side: virtual-target tracking and the MAVLink link to PX4.
 
-Owns: the VT tracking law (thesis eqs. 5.11/5.12), all ENU/NED and FLU/FRD conversions
-(`frames`), the MAVLink vehicle link (pymavlink), the per-vehicle agent loop, the ground
-station and the `coopmav` command line.
+Owns: the VT tracking law (thesis eqs. 5.11/5.12, `control`, heading policies in `yaw`),
+all ENU/NED and FLU/FRD conversions (`frames`), the MAVLink vehicle link (`link`,
+pymavlink), mission clocks (`clock`), the per-vehicle agent loop (`agent`) and its cycle log
+(`cycle_log`) — everything a companion computer runs for one vehicle.
 
-Must not hold dynamics models beyond what the controller needs.
+Must not hold dynamics models beyond what the controller needs, nor the ground-station
+application (`groundstation`).
 """

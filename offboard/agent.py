@@ -34,15 +34,14 @@ from __future__ import annotations
 import dataclasses
 import enum
 import gc
-import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from pathlib import Path
-from typing import IO, Protocol
+from typing import Protocol
 
 import numpy as np
 
+from coordination.coordinator import Coordinator, GammaState, OpenLoopCoordinator
 from offboard.clock import Clock
 from offboard.control import (
     ControllerConfig,
@@ -52,48 +51,9 @@ from offboard.control import (
     VirtualTarget,
     VTController,
 )
+from offboard.cycle_log import LOG_FLUSH_ROUNDS, CycleLog
 from offboard.link import LandedState, LinkError, LinkEvent, LinkState, PendingCommand, Px4Mode
 from planner.bernstein import Bernstein
-
-
-# ------------------------------------------------------------------------------ γ source
-@dataclass(frozen=True)
-class GammaState:
-    """Virtual time γ (s) and its rates γ̇ (–), γ̈ (1/s)."""
-
-    gamma: float
-    gamma_dot: float
-    gamma_ddot: float
-
-
-class Coordinator(Protocol):
-    """Source of γ for one vehicle (the consensus law (6.5) implements this).
-
-    `start(t, gamma0)` is called once when tracking begins; `update(t, e_p_enu,
-    pd_prime_enu)` once per cycle with the last cycle's position error e_p = p − p_d
-    (ENU, m; the thesis's (2.15) sign) and p_d'(γ) = dp_d/dγ (ENU, m/s), the ingredients
-    of the ᾱ term of (6.5).
-    """
-
-    def start(self, t: float, gamma0: float) -> None: ...
-
-    def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState: ...
-
-
-class OpenLoopCoordinator:
-    """γ̇ ≡ 1: γ(t) = γ0 + (t − t_start), the null coordinator (no neighbours)."""
-
-    def __init__(self) -> None:
-        self._t0 = math.nan
-        self._gamma0 = 0.0
-
-    def start(self, t: float, gamma0: float) -> None:
-        self._t0, self._gamma0 = float(t), float(gamma0)
-
-    def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState:
-        if math.isnan(self._t0):
-            raise RuntimeError("OpenLoopCoordinator.update called before start")
-        return GammaState(self._gamma0 + (t - self._t0), 1.0, 0.0)
 
 
 # ------------------------------------------------------------------------------ config
@@ -155,74 +115,6 @@ class AgentConfig:
         if not 2.0 < self.rate_hz <= 250.0:
             raise ValueError(f"AgentConfig.rate_hz must be in (2, 250], got {self.rate_hz}")
 
-
-# ------------------------------------------------------------------------------ log
-LOG_FLUSH_ROUNDS = 10
-"""`run_agents` writes each agent's queued log lines every this many rounds (0.1 s at
-100 Hz), a different 1/LOG_FLUSH_ROUNDS of the agents each round."""
-
-class CycleLog:
-    """Structured per-cycle log as JSON lines, one object per line.
-
-    Cycle lines have ``"kind": "cycle"`` and fields t, phase, gamma, gamma_dot,
-    gamma_ddot, mode, armed, p_enu, v_enu, p_d_enu, v_d_enu, e_p_enu, e_v_enu, psi_R,
-    omega_flu, thrust_norm, hold, latency_s (cycle start → setpoint sent), jitter_s (cycle
-    start lateness), pos_age_s (telemetry age when the setpoint left); event lines have
-    ``"kind": "event"`` and t, event, detail. `read_cycle_log` loads it as arrays.
-
-    `write` only queues the record: encoding (≈ 10 µs a cycle line, mostly float repr) and
-    the write are done by `flush` — called by `run_agents` every `LOG_FLUSH_ROUNDS` rounds
-    in the agent's own slot after its setpoint is out, so no vehicle's setpoint waits for
-    a log line — or when `chunk` records are queued, and by `close`.
-    """
-
-    def __init__(self, path: str | Path, *, chunk: int = 256) -> None:
-        if chunk < 1:
-            raise ValueError(f"CycleLog chunk must be >= 1, got {chunk}")
-        self.path = Path(path)
-        self.chunk = chunk
-        self._file: IO[str] | None = None
-        self._queue: list[dict] = []
-
-    def write(self, record: dict) -> None:
-        self._queue.append(record)
-        if len(self._queue) >= self.chunk:
-            self.flush()
-
-    def flush(self) -> None:
-        """Encode the queued records and hand them to the OS (one write)."""
-        if not self._queue:
-            return
-        if self._file is None:
-            self.path.parent.mkdir(parents=True, exist_ok=True)
-            self._file = self.path.open("w", encoding="utf-8")
-        self._file.write("".join(json.dumps(r, allow_nan=True) + "\n" for r in self._queue))
-        self._file.flush()
-        self._queue.clear()
-
-    def close(self) -> None:
-        self.flush()
-        if self._file is not None:
-            self._file.close()
-            self._file = None
-
-
-def read_cycle_log(path: str | Path) -> tuple[dict[str, np.ndarray], list[dict]]:
-    """Load a `CycleLog`: (cycle fields as arrays (k,) or (k, 3), event records)."""
-    cycles: list[dict] = []
-    events: list[dict] = []
-    with Path(path).open(encoding="utf-8") as f:
-        for line in f:
-            rec = json.loads(line)
-            (cycles if rec.pop("kind") == "cycle" else events).append(rec)
-    if not cycles:
-        return {}, events
-    arrays = {key: np.array([c[key] for c in cycles]) for key in cycles[0]}
-    return arrays, events
-
-
-def _vec(x: np.ndarray) -> list[float]:
-    return np.asarray(x, dtype=float).tolist()
 
 
 # ------------------------------------------------------------------------------ link port
@@ -580,23 +472,20 @@ class VehicleAgent:
     # -------------------------------------------------------------- logging
     def _log_event(self, t: float, kind: str, detail: str) -> None:
         if self.log is not None:
-            self.log.write({"kind": "event", "t": t, "event": kind, "detail": detail})
+            self.log.event(t, kind, detail)
 
     def _log_cycle(self, t: float, state: LinkState, target: TargetState,
                    cmd: RateThrustCommand, latency: float, jitter: float,
                    t_sent: float) -> None:
         g = self._gamma
         e = cmd.errors
-        self.log.write({
-            "kind": "cycle", "t": t, "phase": self.phase.value, "gamma": g.gamma,
-            "gamma_dot": g.gamma_dot, "gamma_ddot": g.gamma_ddot, "mode": state.mode.name,
-            "armed": state.armed, "p_enu": _vec(state.p_enu), "v_enu": _vec(state.v_enu),
-            "p_d_enu": _vec(target.p_enu), "v_d_enu": _vec(target.v_enu),
-            "e_p_enu": _vec(e.e_p_enu), "e_v_enu": _vec(e.e_v_enu), "psi_R": float(e.psi_R),
-            "omega_flu": _vec(cmd.omega_flu), "thrust_norm": cmd.thrust_norm,
-            "hold": cmd.hold, "latency_s": latency, "jitter_s": jitter,
-            "pos_age_s": state.position_age(t_sent),
-        })
+        self.log.cycle(
+            t=t, phase=self.phase.value, gamma=g.gamma, gamma_dot=g.gamma_dot,
+            gamma_ddot=g.gamma_ddot, mode=state.mode.name, armed=state.armed,
+            p_enu=state.p_enu, v_enu=state.v_enu, p_d_enu=target.p_enu, v_d_enu=target.v_enu,
+            e_p_enu=e.e_p_enu, e_v_enu=e.e_v_enu, psi_R=float(e.psi_R), omega_flu=cmd.omega_flu,
+            thrust_norm=cmd.thrust_norm, hold=cmd.hold, latency_s=latency, jitter_s=jitter,
+            pos_age_s=state.position_age(t_sent))
 
 
 def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float | None = None,
@@ -653,7 +542,6 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
 
 
 __all__ = [
-    "AgentConfig", "AgentReport", "Coordinator", "CycleLog", "GammaState",
-    "OpenLoopCoordinator", "Phase", "VehicleAgent", "read_cycle_log", "run_agents",
-    "staging_segments", "transit_segment",
+    "AgentConfig", "AgentReport", "Phase", "VehicleAgent", "run_agents", "staging_segments",
+    "transit_segment",
 ]

@@ -13,6 +13,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections.abc import Callable
 from typing import Protocol, runtime_checkable
 
 
@@ -101,3 +102,16 @@ class ManualClock:
             raise ValueError(f"dt must be >= 0, got {dt}")
         with self._lock:
             self._t += dt
+
+
+class EpochClock(ScaledClock):
+    """Mission clock shared by processes or hosts: now() = speed_factor × (Unix time −
+    epoch_unix), read from the monotonic clock after one Unix-time reading at creation
+    (hosts need NTP-synchronised clocks; agents on one machine agree exactly)."""
+
+    def __init__(self, epoch_unix: float, speed_factor: float = 1.0,
+                 unix_time: Callable[[], float] = time.time) -> None:
+        if not math.isfinite(epoch_unix):
+            raise ValueError(f"epoch_unix must be finite, got {epoch_unix}")
+        super().__init__(speed_factor)
+        self._origin -= unix_time() - epoch_unix  # ScaledClock counts from _origin

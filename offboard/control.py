@@ -18,9 +18,10 @@ virtual time γ(t), so with ' = d/dγ::
 
     p_d = p_d(γ),  ṗ_d = p_d' γ̇,  p̈_d = p_d'' γ̇² + p_d' γ̈,  p⃛_d = p_d''' γ̇³ + 3 p_d'' γ̇ γ̈ + p_d' γ⃛
 
-Errors (5.3)/(5.4): e_p = p − p_d, e_v = v − ṗ_d.  Desired frame (5.5)::
+Errors (5.3)/(5.4): e_p = p_d − p, e_v = ṗ_d − v (the one sign convention of every package:
+`e_p_enu` is always p_d − p; (2.15) writes the opposite).  Desired frame (5.5)::
 
-    F = m (−k_p σ_{s_p}(e_p) − k_v σ_{s_v}(e_v) + g e3 + p̈_d) + k_d v,   b̂3D = F / ‖F‖
+    F = m (k_p σ_{s_p}(e_p) + k_v σ_{s_v}(e_v) + g e3 + p̈_d) + k_d v,   b̂3D = F / ‖F‖
     b̂2D = b̂3D × b̂1r / ‖b̂3D × b̂1r‖,   b̂1D = b̂2D × b̂3D,   R_c = [b̂1D b̂2D b̂3D]
 
 σ_s(x) = x min(1, s/‖x‖) is the vector saturation of Lemma 1: if ‖p̈_d‖ ≤ a_max and
@@ -38,9 +39,9 @@ e_R̃ = ½ (R̃ − R̃ᵀ)^∨ and ω_D the desired angular velocity (Ṙ_c = R
 
     ω_c = R̃ᵀ ω_D − 2 k_R e_R̃      ⇒   Ψ̇ = −2 k_R ‖e_R̃‖² = −2 k_R Ψ (2 − Ψ)
 
-ω_D is the analytic derivative of R_c: Ḟ = m (−k_p σ̇(e_p) − k_v σ̇(e_v) + p⃛_d) + k_d v̇ with
+ω_D is the analytic derivative of R_c: Ḟ = m (k_p σ̇(e_p) + k_v σ̇(e_v) + p⃛_d) + k_d v̇ with
 ė_p = e_v, v̇ = −g e3 + (T/m) R e3 − (k_d/m) v (the model, using the applied thrust) and
-ė_v = v̇ − p̈_d, then
+ė_v = p̈_d − v̇, then
 ḃ3D = (Ḟ − b̂3D (b̂3D·Ḟ)) / ‖F‖, the same normalisation rule for b̂2D, ḃ1D = ḃ2D × b̂3D +
 b̂2D × ḃ3D, and ω_D = (b̂3D·ḃ2D, b̂1D·ḃ3D, b̂2D·ḃ1D) = (R_cᵀ Ṙ_c)^∨ (in the R_c frame).
 
@@ -417,20 +418,20 @@ class VTController:
         c = self.config
         m, g, kp, kv = c.mass_kg, c.g_mps2, c.kp, c.kv
         # (5.3)/(5.4) errors; (5.5) desired thrust vector F with the Lemma 1 saturation.
-        e_p = _lin(1.0, p, -1.0, p_d)
-        e_v = _lin(1.0, v, -1.0, v_d)
+        e_p = _lin(1.0, p_d, -1.0, p)
+        e_v = _lin(1.0, v_d, -1.0, v)
         k_d = c.drag_n_s_per_m
-        F = _lin(m, a_d, -m, _lin(kp, _sat(e_p, c.s_p), kv, _sat(e_v, c.s_v)))
+        F = _lin(m, a_d, m, _lin(kp, _sat(e_p, c.s_p), kv, _sat(e_v, c.s_v)))
         F = (F[0] + k_d * v[0], F[1] + k_d * v[1], F[2] + m * g + k_d * v[2])
         # (5.11) thrust along the current b̂3, clamped to what the rotors can give.
         b3 = (R[0][2], R[1][2], R[2][2])
         thrust_n = min(max(_dot(F, b3), 0.0), self._t_max)
         # Analytic Ḟ: ė_p = e_v, v̇ = −g e3 + (T/m) b̂3 − (k_d/m) v (the model with the
-        # applied T), ė_v = v̇ − p̈_d.
+        # applied T), ė_v = p̈_d − v̇.
         v_dot = _lin(thrust_n / m, b3, -k_d / m, v)
         v_dot = (v_dot[0], v_dot[1], v_dot[2] - g)
-        e_v_dot = _lin(1.0, v_dot, -1.0, a_d)
-        F_dot = _lin(m, j_d, -m, _lin(kp, _sat_dot(e_p, e_v, c.s_p),
+        e_v_dot = _lin(1.0, a_d, -1.0, v_dot)
+        F_dot = _lin(m, j_d, m, _lin(kp, _sat_dot(e_p, e_v, c.s_p),
                                       kv, _sat_dot(e_v, e_v_dot, c.s_v)))
         F_dot = _lin(1.0, F_dot, k_d, v_dot)
         b3c, b3c_dot, n_F = _unit_and_rate(F, F_dot)

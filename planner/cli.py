@@ -19,14 +19,14 @@ from rich.table import Table
 
 from planner.mission import load_mission
 from planner.plan import Plan
-from planner.planning import plan as plan_mission
+from planner.solve import plan as plan_mission
 
 
 def register(subparsers) -> argparse.ArgumentParser:
     """Add the `plan` subcommand to an argparse subparsers object."""
     p = subparsers.add_parser("plan", help="plan and certify a mission (writes plan.json)",
                               description=__doc__.split("\n\n")[0])
-    p.add_argument("mission", type=Path, help="mission YAML file")
+    p.add_argument("mission", type=Path, help="mission YAML file or a bundled scenario name")
     p.add_argument("-o", "--output", type=Path, default=Path("plan.json"),
                    help="plan file to write (default: plan.json)")
     p.add_argument("--plot", type=Path, metavar="DIR", help="write PNG plots into DIR")
@@ -78,7 +78,9 @@ def run(args: argparse.Namespace) -> int:
     out = Console(stderr=False, highlight=False)
     err = Console(stderr=True, highlight=False)
     try:
-        mission = load_mission(args.mission)
+        import scenarios
+
+        mission = load_mission(scenarios.resolve(args.mission))
         warm = Plan.load(args.warm_start) if args.warm_start else None
     except (OSError, ValueError) as exc:
         err.print(f"[red]error:[/] {exc}")

@@ -17,19 +17,18 @@ from hypothesis import strategies as st
 from pymavlink.dialects.v20 import all as mavlink
 from test_link import MISSION_ORIGIN, FakeVehicle
 
+from coordination.coordinator import OpenLoopCoordinator
 from offboard.agent import (
     AgentConfig,
-    CycleLog,
-    OpenLoopCoordinator,
     Phase,
     VehicleAgent,
-    read_cycle_log,
     run_agents,
     staging_segments,
     transit_segment,
 )
 from offboard.clock import ManualClock, MonotonicClock
 from offboard.control import TargetState
+from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.link import VehicleLink
 from planner.bernstein import Bernstein
 
@@ -344,20 +343,28 @@ def test_open_loop_coordinator_and_config_validation():
         AgentConfig(hold_s=math.nan)
 
 
+def _cycle(log: CycleLog, t: float, gamma: float, p_enu) -> None:
+    zero = [0.0, 0.0, 0.0]
+    log.cycle(t=t, phase="track", gamma=gamma, gamma_dot=1.0, gamma_ddot=0.0, mode="OFFBOARD",
+              armed=True, p_enu=p_enu, v_enu=zero, p_d_enu=zero, v_d_enu=zero, e_p_enu=zero,
+              e_v_enu=zero, psi_R=0.0, omega_flu=zero, thrust_norm=0.5, hold=False,
+              latency_s=0.0, jitter_s=0.0, pos_age_s=0.0)
+
+
 def test_cycle_log_queues_records_until_flush_chunk_or_close(tmp_path):
     path = tmp_path / "c.jsonl"
     log = CycleLog(path, chunk=3)
-    log.write({"kind": "event", "t": 0.0, "event": "phase", "detail": "prestream"})
-    log.write({"kind": "cycle", "t": 0.01, "gamma": math.nan, "p_enu": [1.0, 2.0, 3.0]})
+    log.event(0.0, "phase", "prestream")
+    _cycle(log, 0.01, math.nan, np.array([1.0, 2.0, 3.0]))
     assert not path.exists()  # queued, nothing encoded yet
     log.flush()
     cycles, events = read_cycle_log(path)
     assert math.isnan(cycles["gamma"][0]) and cycles["p_enu"].shape == (1, 3)
     assert events == [{"t": 0.0, "event": "phase", "detail": "prestream"}]
     for k in range(3):  # the third queued record fills the chunk: written without a flush
-        log.write({"kind": "cycle", "t": 0.02 + 0.01 * k, "gamma": 0.0, "p_enu": [0.0] * 3})
+        _cycle(log, 0.02 + 0.01 * k, 0.0, [0.0] * 3)
     assert len(read_cycle_log(path)[0]["t"]) == 4
-    log.write({"kind": "cycle", "t": 0.05, "gamma": 0.0, "p_enu": [0.0] * 3})
+    _cycle(log, 0.05, 0.0, [0.0] * 3)
     log.close()
     np.testing.assert_allclose(read_cycle_log(path)[0]["t"], [0.01, 0.02, 0.03, 0.04, 0.05])
     with pytest.raises(ValueError, match="chunk"):

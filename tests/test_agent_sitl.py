@@ -20,8 +20,9 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import all as mavlink
 
-from offboard.agent import AgentConfig, CycleLog, Phase, VehicleAgent, read_cycle_log
+from offboard.agent import AgentConfig, Phase, VehicleAgent
 from offboard.clock import ScaledClock
+from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.frames import GeodeticPoint
 from offboard.link import Px4Mode, VehicleLink
 from planner.bernstein import Bernstein

@@ -11,8 +11,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from offboard.cli import DEMO_MAX_TRACKING_M, demo_passed, main
-from offboard.report import load_vehicle
+from groundstation.cli import DEMO_MAX_TRACKING_M, demo_passed, main
+from groundstation.report import load_vehicle
 from sitl_mock.endpoint import free_udp_ports
 
 ROOT = Path(__file__).resolve().parents[1]

@@ -8,7 +8,7 @@ per vehicle, and `sitl_mock.dynamics.QuadrotorSim` (rate and thrust lags, linear
 NED/FRD, going through `offboard.frames` both ways.
 
 The plan is the planner's own solution of `scenarios/square_swap_8.yaml`
-(`planner.planning.plan`, under a second): certified temporal separation E between the
+(`planner.solve.plan`, under a second): certified temporal separation E between the
 *targets*, hover to hover. The assertions are the thesis's claims checked on measured
 quantities, not figures of one plan:
 
@@ -38,12 +38,12 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from coordination.gamma_sim import CH6_GAMMA0, FleetRun, SimulatedNetwork, simulate_fleet
 from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState
-from coordination.simulate import CH6_GAMMA0, FleetRun, SimulatedNetwork, simulate_fleet
 from offboard import frames
 from offboard.control import ControllerConfig, VehicleState, VirtualTarget, VTController
 from planner.mission import load_mission
-from planner.planning import plan as plan_mission
+from planner.solve import plan as plan_mission
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
 
 SCENARIO = Path(__file__).parents[1] / "scenarios" / "square_swap_8.yaml"

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
+from coordination.gamma_sim import CH6_GAMMA0, SimulatedNetwork, simulate_fleet, square_swap
 from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState, GammaLimits
-from coordination.simulate import CH6_GAMMA0, SimulatedNetwork, simulate_fleet, square_swap
 from coordination.topology import (
     AllToAll,
     RandomGraphs,

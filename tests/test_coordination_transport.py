@@ -9,9 +9,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
-from coordination.coordinator import NetworkCoordinator
+from coordination.coordinator import ConsensusCoordinator
+from coordination.gamma_sim import CH6_GAMMA0
 from coordination.law import CoordinationGains, CoordinationLaw
-from coordination.simulate import CH6_GAMMA0
 from coordination.transport import (
     SEQ_MODULO,
     GammaCodec,
@@ -307,7 +307,7 @@ def test_eight_agents_over_udp_with_30_percent_drop_coordinate_and_survive_a_sil
     try:
         for k, tr in enumerate(transports):
             tr.set_peers([o.address for j, o in enumerate(transports) if j != k])
-        agents = [NetworkCoordinator(law, tr) for tr in transports]
+        agents = [ConsensusCoordinator(law, tr) for tr in transports]
         for agent, g in zip(agents, CH6_GAMMA0, strict=True):
             agent.start(0.0, g)
         dt = 0.01
@@ -348,19 +348,19 @@ def test_eight_agents_over_udp_with_30_percent_drop_coordinate_and_survive_a_sil
 
 
 def test_coordinator_follows_the_agent_protocol_and_the_alpha_sign():
-    """``update(t, e_p_enu = p − p_d, pd_prime_enu)`` as offboard.agent calls it: a vehicle
-    behind its target (p − p_d against p_d') slows γ; one ahead speeds it up."""
+    """``update(t, e_p_enu = p_d − p, pd_prime_enu)`` as offboard.agent calls it: a vehicle
+    behind its target (p_d − p along p_d') slows γ; one ahead speeds it up."""
     clock = _Clock(0.0)
     law = CoordinationLaw(CoordinationGains(1.5, 3.6, 3.0))
     with GammaTransport(1, clock.now) as tr_a, GammaTransport(2, clock.now) as tr_b:
-        behind, ahead = NetworkCoordinator(law, tr_a), NetworkCoordinator(law, tr_b)
+        behind, ahead = ConsensusCoordinator(law, tr_a), ConsensusCoordinator(law, tr_b)
         with pytest.raises(RuntimeError, match="before start"):
             behind.update(0.0)
         pd_prime = np.array([4.0, 0.0, 0.0])
         for c in (behind, ahead):
             c.start(0.0, 5.0)
-        g_behind = behind.update(0.02, -0.5 * pd_prime, pd_prime)
-        g_ahead = ahead.update(0.02, 0.5 * pd_prime, pd_prime)
+        g_behind = behind.update(0.02, 0.5 * pd_prime, pd_prime)
+        g_ahead = ahead.update(0.02, -0.5 * pd_prime, pd_prime)
         assert g_behind.gamma_dot < 1.0 < g_ahead.gamma_dot
         assert g_behind.gamma_ddot < 0.0 < g_ahead.gamma_ddot
         assert g_behind.gamma == pytest.approx(5.0 + 0.02 * g_behind.gamma_dot)
@@ -374,7 +374,7 @@ def test_coordinators_keep_an_offset_schedule_changed_on_line():
     law = CoordinationLaw(CoordinationGains(1.5, 3.6, 3.0))
     a, b = _pair(clock)
     try:
-        first, second = NetworkCoordinator(law, a), NetworkCoordinator(law, b, offset=2.0)
+        first, second = ConsensusCoordinator(law, a), ConsensusCoordinator(law, b, offset=2.0)
         first.start(0.0, 0.0)
         second.start(0.0, 0.0)
         dt = 0.02

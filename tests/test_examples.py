@@ -30,10 +30,10 @@ def test_readme_mission_plans_and_certifies(tmp_path):
     """The README's mission snippet is a valid mission that `coopmav plan` certifies."""
     import yaml
 
-    from planner import planning
+    from planner import solve
     from planner.mission import mission_from_dict
 
     text = (ROOT / "README.md").read_text()
     block = text.split("```yaml\n", 1)[1].split("```", 1)[0]
-    plan = planning.plan(mission_from_dict(yaml.safe_load(block)))
+    plan = solve.plan(mission_from_dict(yaml.safe_load(block)))
     assert plan.certified and len(plan.mission.polytopes) == 2

@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner import planning
+from planner import solve
 from planner.flat import plan_mission, time_lower_bound
 from planner.general import plan_mission_general, solve_general
 from planner.mission import load_mission, mission_from_dict
@@ -244,7 +244,7 @@ def test_fixed_altitude_and_schedule():
 def test_solver_method_selects_the_transcription(ch4, method):
     mission = load("ch4_single_integrator",
                    solver={**ch4.to_dict()["solver"], "method": method, "delta_p": 1.0})
-    plan = planning.plan(mission)
+    plan = solve.plan(mission)
     assert_certified(plan)
     assert (plan.solver.get("method") == "general") == (method == "general")
     if method == "general":

@@ -16,22 +16,15 @@ import numpy as np
 import pytest
 from rich.console import Console
 
+from coordination.coordinator import OffsetSchedule
+from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+from groundstation.live import LiveView
+from groundstation.staging import PreflightError, agent_segments, check_transits, staging_transits
 from offboard.agent import AgentConfig, Phase
+from offboard.clock import EpochClock
 from offboard.control import VirtualTarget
-from offboard.coordinator import OffsetSchedule
-from offboard.groundstation import (
-    EpochClock,
-    FlyConfig,
-    PreflightError,
-    agent_segments,
-    check_transits,
-    default_agent_config,
-    fly_sim,
-    staging_transits,
-)
-from offboard.live import LiveView
 from planner.bernstein import Bernstein
-from planner.scenarios import abreast, straight_plan
+from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import free_udp_ports, ports_free
 
 PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))

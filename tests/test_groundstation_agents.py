@@ -12,8 +12,8 @@ from pathlib import Path
 
 import pytest
 
-from offboard.report import RunInfo, build_report, write_run_info
-from planner.scenarios import abreast, straight_plan
+from groundstation.report import RunInfo, build_report, write_run_info
+from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan, free_udp_ports
 from sitl_mock.fleet import Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
@@ -37,7 +37,7 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
     fleet.start()
     try:
         for k, vid in enumerate(plan.ids):
-            cmd = [sys.executable, "-m", "offboard.cli", "agent", "--plan",
+            cmd = [sys.executable, "-m", "groundstation", "agent", "--plan",
                    str(tmp_path / "plan.json"), "--vehicle", str(vid),
                    "--connect", fleet.urls()[k], "--bind", f"127.0.0.1:{gamma_ports[k]}",
                    "--peers", f"127.0.0.1:{gamma_ports[1 - k]}", "--epoch", repr(epoch),
@@ -76,7 +76,7 @@ def test_ctrl_c_in_an_agent_process_lands_its_vehicle(tmp_path):
                               origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
                               ports=PortPlan.random_free(1), speed_factor=SPEED))
     (gamma_port,) = free_udp_ports(1)
-    cmd = [sys.executable, "-m", "offboard.cli", "agent", "--plan", str(tmp_path / "plan.json"),
+    cmd = [sys.executable, "-m", "groundstation", "agent", "--plan", str(tmp_path / "plan.json"),
            "--vehicle", str(plan.ids[0]), "--connect", fleet.urls()[0],
            "--bind", f"127.0.0.1:{gamma_port}", "--epoch", repr(time.time()),
            "--start-at", "14", "--speed-factor", str(SPEED), "--out", str(tmp_path)]

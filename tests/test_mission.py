@@ -11,7 +11,7 @@ import pytest
 import yaml
 
 from planner.mission import DEFAULTS, load_mission, mission_from_dict
-from planner.scenarios import circle_swap, circle_swap_radius
+from scenarios.generate import circle_swap, circle_swap_radius
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 #: The planner's missions (other scenario files, e.g. prescribed paths, have other formats).

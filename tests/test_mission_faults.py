@@ -18,12 +18,12 @@ import threading
 import numpy as np
 import pytest
 
+from groundstation.fly import FlyConfig, GroundStation, default_agent_config, fly_sim
+from groundstation.report import load_vehicle
 from offboard.agent import Phase
 from offboard.clock import ScaledClock
 from offboard.frames import enu_to_ned
-from offboard.groundstation import FlyConfig, GroundStation, default_agent_config, fly_sim
-from offboard.report import load_vehicle
-from planner.scenarios import abreast, straight_plan
+from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan
 from sitl_mock.fleet import Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin

@@ -19,7 +19,7 @@ from planner.flat import FlatProblem, end_accelerations, plan_mission, time_lowe
 from planner.mission import load_mission, mission_from_dict
 from planner.plan import Plan
 from planner.plots import write_plots
-from planner.scenarios import circle_swap
+from scenarios.generate import circle_swap
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
 
@@ -257,7 +257,7 @@ def test_early_arrival_holds_its_goal_and_the_later_vehicle_goes_round(method):
     """Vehicle 1 parks at (0, 0), on vehicle 2's straight path, 12 s before vehicle 2
     arrives: vehicle 2 must pass the parked vehicle E away (without the hold constraint
     the plan drives through it: distance 0)."""
-    from planner.planning import plan as plan_any
+    from planner.solve import plan as plan_any
 
     data = dict(PARK, solver={"method": method})
     if method == "general":  # the general planner has no multirotor model

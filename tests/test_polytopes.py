@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner import planning
+from planner import solve
 from planner.certify import certify_curves
 from planner.distance import Polytope, curve_obstacle_distance
 from planner.mission import load_mission, mission_from_dict
@@ -49,11 +49,11 @@ def sampled_clearance(plan, poly) -> float:
 @pytest.mark.parametrize("method", ["flat", "general"])
 def test_a_box_across_the_line_is_avoided_by_the_clearance(method):
     m = corridor(method)
-    plan = planning.plan(m)
+    plan = solve.plan(m)
     assert plan.certified, "\n".join(c.describe() for c in plan.failures())
     (cert,) = [c for c in plan.certificates if c.subject == "vehicle 1 / polytope 0"]
     assert cert.margin >= -1e-6
-    free = planning.plan(corridor(method, obstacles=[], obstacle_clearance=0.0))
+    free = solve.plan(corridor(method, obstacles=[], obstacle_clearance=0.0))
     # the obstacle-free optimum goes through the box: certification must say so
     (bad,) = [c for c in certify_curves(m, free.curves, pairs=False) if c.kind == "obstacle"]
     assert not bad.ok and bad.margin == pytest.approx(-0.5)  # distance 0: it enters the box
@@ -64,7 +64,7 @@ def test_a_box_across_the_line_is_avoided_by_the_clearance(method):
 def test_more_pieces_are_less_conservative(method):
     """The hull of a shorter piece is tighter (P3): with more pieces the detour shrinks
     towards the clearance itself and t_f does not grow."""
-    coarse, fine = (planning.plan(corridor(method, pieces=K)) for K in (2, 16))
+    coarse, fine = (solve.plan(corridor(method, pieces=K)) for K in (2, 16))
     clear = [min(c.lower for c in p.certificates if "polytope" in c.subject)
              for p in (coarse, fine)]
     assert coarse.certified and fine.certified
@@ -75,7 +75,7 @@ def test_more_pieces_are_less_conservative(method):
 def test_warehouse_3_scenario_is_certified_with_active_clearance():
     m = load_mission(SCENARIOS / "warehouse_3.yaml")
     assert len(m.polytopes) == 5 and not m.obstacles
-    plan = planning.plan(m)
+    plan = solve.plan(m)
     assert plan.certified, "\n".join(c.describe() for c in plan.failures())
     margins = [c.margin for c in plan.certificates if "polytope" in c.subject]
     assert len(margins) == 3 * 5 and min(margins) >= -1e-6
@@ -86,4 +86,4 @@ def test_a_start_inside_the_clearance_is_refused():
     m = corridor(vehicles=[{"id": 1, "start": [5.8, 0.0], "goal": [16.0, 0.0]}])
     with pytest.raises(ValueError, match=r"vehicles\[0\]\.start: within the clearance of "
                                          r"polytope obstacle 0 \(short by 0\.3 m\)"):
-        planning.plan(m)
+        solve.plan(m)

@@ -8,9 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from offboard.agent import CycleLog
-from offboard.coordinator import GammaRecord, write_gamma_history
-from offboard.report import RunInfo, build_report, write_run_info
+from coordination.coordinator import GammaRecord, write_gamma_history
+from groundstation.report import RunInfo, build_report, write_run_info
+from offboard.cycle_log import CycleLog
 
 RATE = 50.0
 
@@ -24,22 +24,21 @@ def write_logs(run_dir, one_way: bool = False):
     err = {1: 0.1, 2: 0.3}
     for vid in (1, 2):
         log = CycleLog(run_dir / f"vehicle_{vid}.jsonl")
-        log.write({"kind": "event", "t": 0.0, "event": "phase", "detail": "track"})
+        log.event(0.0, "phase", "track")
         hist = []
         phase = "track"
         for k, tk in enumerate(t):
             if phase == "track" and tk >= arrival[vid] - 1e-9:
                 phase = "hold"
-                log.write({"kind": "event", "t": float(tk), "event": "phase", "detail": phase})
+                log.event(float(tk), "phase", phase)
             p = [float(tk), 0.0 if vid == 1 else float(y2[k]), 3.0]
             e = [err[vid] * math.sin(tk), 0.0, 0.0]
-            log.write({"kind": "cycle", "t": float(tk), "phase": phase, "gamma": float(tk),
-                       "gamma_dot": 1.0, "gamma_ddot": 0.0, "mode": "OFFBOARD", "armed": True,
-                       "p_enu": p, "v_enu": [1.0, 0.0, 0.0],
-                       "p_d_enu": [p[0] - e[0], p[1], p[2]], "v_d_enu": [1.0, 0.0, 0.0],
-                       "e_p_enu": e, "e_v_enu": [0.0, 0.0, 0.0], "psi_R": 0.0,
-                       "omega_flu": [0.0, 0.0, 0.0], "thrust_norm": 0.5, "hold": False,
-                       "latency_s": 0.001, "jitter_s": 0.002 * (k % 2), "pos_age_s": 0.01})
+            log.cycle(t=float(tk), phase=phase, gamma=float(tk), gamma_dot=1.0, gamma_ddot=0.0,
+                      mode="OFFBOARD", armed=True, p_enu=p, v_enu=[1.0, 0.0, 0.0],
+                      p_d_enu=[p[0] + e[0], p[1], p[2]], v_d_enu=[1.0, 0.0, 0.0],
+                      e_p_enu=e, e_v_enu=[0.0, 0.0, 0.0], psi_R=0.0,
+                      omega_flu=[0.0, 0.0, 0.0], thrust_norm=0.5, hold=False,
+                      latency_s=0.001, jitter_s=0.002 * (k % 2), pos_age_s=0.01)
             lag = 0.5 * math.exp(-2.0 * tk) if vid == 2 else 0.0
             heard = (2,) if vid == 1 else (() if one_way else (1,))
             hist.append(GammaRecord(float(tk), float(tk) - lag, 1.0 + lag, 0.0, heard,

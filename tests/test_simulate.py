@@ -15,12 +15,12 @@ import math
 import numpy as np
 import pytest
 
+from coordination.coordinator import OffsetSchedule
+from groundstation.report import build_report
+from groundstation.simulate import SimConfig, Wind, simulate_plan, write_run
 from offboard.control import VirtualTarget
-from offboard.coordinator import OffsetSchedule
-from offboard.report import build_report
-from offboard.simulate import SimConfig, Wind, simulate_plan, write_run
 from planner.mission import Timing
-from planner.scenarios import abreast, straight_plan
+from scenarios.generate import abreast, straight_plan
 
 PLAN = straight_plan(abreast(4))  # 3 m apart, 10 m in 6 s at 3 m altitude
 

@@ -11,7 +11,7 @@ from pymavlink import mavutil
 from pymavlink.dialects.v10 import common as mavlink1
 from pymavlink.dialects.v20 import all as mavlink
 
-from offboard.groundstation import TlogRecorder
+from groundstation.tlog import TlogRecorder
 from offboard.link import split_frames
 
 

@@ -1,6 +1,6 @@
 """Run report from logs: report.md + PNG figures + summary.json (`coopmav report RUN_DIR`).
 
-A run directory (written by `offboard.groundstation` for a flight or `offboard.simulate`
+A run directory (written by `groundstation.fly` for a flight or `groundstation.simulate`
 for an in-process run) holds::
 
     run.json              RunInfo: kind, mission, vehicle ids, E, rate, γ packet counts,
@@ -29,8 +29,10 @@ from pathlib import Path
 
 import numpy as np
 
+from coordination.coordinator import read_gamma_history
 from coordination.law import coordination_error
 from coordination.topology import QosEstimator
+from offboard.cycle_log import read_cycle_log
 
 #: A vehicle counts as converged once |ξ_i − ξ_j| and |γ̇_i − 1| are all below this.
 CONVERGED_TOL = 0.1
@@ -105,23 +107,14 @@ class VehicleSeries:
         return ""
 
 
-def _read_jsonl(path: Path) -> list[dict]:
-    if not path.exists():
-        return []
-    with path.open(encoding="utf-8") as f:
-        return [json.loads(line) for line in f if line.strip()]
-
-
 def load_vehicle(run_dir: Path, vid: int) -> VehicleSeries:
     """Read vehicle_<vid>.jsonl and gamma_<vid>.jsonl (missing files give empty series)."""
-    recs = _read_jsonl(run_dir / f"vehicle_{vid}.jsonl")
-    cycles = [r for r in recs if r.get("kind") == "cycle"]
-    events = [r for r in recs if r.get("kind") == "event"]
-    arrays = {key: np.array([c[key] for c in cycles]) for key in (cycles[0] if cycles else {})}
-    grecs = _read_jsonl(run_dir / f"gamma_{vid}.jsonl")
-    gamma = {key: np.array([g[key] for g in grecs], dtype=float)
+    arrays, events = read_cycle_log(run_dir / f"vehicle_{vid}.jsonl")
+    path = run_dir / f"gamma_{vid}.jsonl"
+    grecs = read_gamma_history(path) if path.exists() else []
+    gamma = {key: np.array([getattr(g, key) for g in grecs], dtype=float)
              for key in ("t", "gamma", "gamma_dot", "gamma_ddot", "e_p_norm", "offset")}
-    gamma["neighbours"] = [tuple(g["neighbours"]) for g in grecs]
+    gamma["neighbours"] = [g.neighbours for g in grecs]
     return VehicleSeries(vid, arrays, events, gamma)
 
 

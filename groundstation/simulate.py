@@ -35,19 +35,7 @@ from pathlib import Path
 import numpy as np
 from numpy.typing import NDArray
 
-from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState, alpha_bar
-from coordination.simulate import SimulatedNetwork
-from coordination.topology import AllToAll, LinkModel, QosEstimator, RangeLimited
-from offboard import frames
-from offboard.agent import CycleLog
-from offboard.control import (
-    ControllerConfig,
-    TargetState,
-    VehicleState,
-    VirtualTarget,
-    VTController,
-)
-from offboard.coordinator import (
+from coordination.coordinator import (
     FLIGHT_GAINS,
     GammaRecord,
     OffsetSchedule,
@@ -55,7 +43,19 @@ from offboard.coordinator import (
     gamma_limits_for_plan,
     write_gamma_history,
 )
-from offboard.report import RunInfo, write_run_info
+from coordination.gamma_sim import SimulatedNetwork
+from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState, alpha_bar
+from coordination.topology import AllToAll, LinkModel, QosEstimator, RangeLimited
+from groundstation.report import RunInfo, write_run_info
+from offboard import frames
+from offboard.control import (
+    ControllerConfig,
+    TargetState,
+    VehicleState,
+    VirtualTarget,
+    VTController,
+)
+from offboard.cycle_log import CycleLog
 from planner.plan import Plan
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
 
@@ -294,29 +294,26 @@ def write_run(result: SimulationResult, run_dir: str | Path) -> Path:
         log = CycleLog(run_dir / f"vehicle_{vid}.jsonl")
         history: list[GammaRecord] = []
         phase = "track"
-        log.write({"kind": "event", "t": float(r.t[0]), "event": "phase", "detail": phase})
+        log.event(float(r.t[0]), "phase", phase)
         for k in range(r.t.size):
             t = float(r.t[k])
             if not r.alive[k, i]:
-                log.write({"kind": "event", "t": t, "event": "stop",
-                           "detail": "link lost (simulated): hovering, out of coordination"})
+                log.event(t, "stop", "link lost (simulated): hovering, out of coordination")
                 phase = "failsafe"
-                log.write({"kind": "event", "t": t, "event": "phase", "detail": phase})
+                log.event(t, "phase", phase)
                 break
             if phase == "track" and t >= r.arrival_t[i]:
                 phase = "hold"
-                log.write({"kind": "event", "t": t, "event": "phase", "detail": phase})
-            e_p = r.p_enu[k, i] - r.p_d_enu[k, i]
-            e_v = r.v_enu[k, i] - r.v_d_enu[k, i]
-            log.write({
-                "kind": "cycle", "t": t, "phase": phase, "gamma": float(r.gamma[k, i]),
-                "gamma_dot": float(r.gamma_dot[k, i]), "gamma_ddot": float(r.gamma_ddot[k, i]),
-                "mode": "OFFBOARD", "armed": True, "p_enu": r.p_enu[k, i].tolist(),
-                "v_enu": r.v_enu[k, i].tolist(), "p_d_enu": r.p_d_enu[k, i].tolist(),
-                "v_d_enu": r.v_d_enu[k, i].tolist(), "e_p_enu": e_p.tolist(),
-                "e_v_enu": e_v.tolist(), "psi_R": 0.0, "omega_flu": zero3,
-                "thrust_norm": 0.0, "hold": False, "latency_s": 0.0, "jitter_s": 0.0,
-                "pos_age_s": 0.0})
+                log.event(t, "phase", phase)
+            e_p = r.p_d_enu[k, i] - r.p_enu[k, i]
+            e_v = r.v_d_enu[k, i] - r.v_enu[k, i]
+            log.cycle(
+                t=t, phase=phase, gamma=float(r.gamma[k, i]), gamma_dot=float(r.gamma_dot[k, i]),
+                gamma_ddot=float(r.gamma_ddot[k, i]), mode="OFFBOARD", armed=True,
+                p_enu=r.p_enu[k, i], v_enu=r.v_enu[k, i], p_d_enu=r.p_d_enu[k, i],
+                v_d_enu=r.v_d_enu[k, i], e_p_enu=e_p, e_v_enu=e_v, psi_R=0.0,
+                omega_flu=zero3, thrust_norm=0.0, hold=False, latency_s=0.0, jitter_s=0.0,
+                pos_age_s=0.0)
             heard = tuple(int(r.ids[j]) for j in np.flatnonzero(r.neighbours[k, i]))
             history.append(GammaRecord(t, float(r.gamma[k, i]), float(r.gamma_dot[k, i]),
                                        float(r.gamma_ddot[k, i]), heard,

@@ -22,10 +22,11 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-#: Subcommands other packages provide through `register(subparsers)`.
+#: Subcommands other packages provide through `register(subparsers)`: the one registry of
+#: the command line besides the commands below (an import error here is a bug, not absence).
 EXTERNAL_COMMANDS = ("planner.cli", "sitl_mock.cli")
 GCS_PORT = 14550  # where PX4 sends its GCS stream and where GCS software listens
-DEMO_MISSION = Path(__file__).resolve().parent.parent / "scenarios" / "square_swap_8.yaml"
+DEMO_SCENARIO = "square_swap_8"  # bundled with the package (`scenarios`)
 
 
 def _host_port(text: str) -> tuple[str, int]:
@@ -75,7 +76,7 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
 
 
 def _flight_config(args, live: bool):
-    from offboard.groundstation import FlyConfig, default_agent_config
+    from groundstation.fly import FlyConfig, default_agent_config
 
     return FlyConfig(agent=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                      gamma_drop=args.gamma_loss, live=live,
@@ -93,7 +94,8 @@ def _print_summary(summary: dict) -> None:
 def cmd_fly(args) -> int:
     import dataclasses
 
-    from offboard.groundstation import GroundStation, fly_sim, load_flight_plan
+    from groundstation.flight_plan import load_flight_plan
+    from groundstation.fly import GroundStation, fly_sim
 
     fp = load_flight_plan(args.mission, args.plan)
     cfg = dataclasses.replace(_flight_config(args, live=not args.no_live),
@@ -144,10 +146,13 @@ def demo_passed(summary: dict) -> bool:
 
 
 def cmd_demo(args) -> int:
+    import scenarios
+
+    mission = scenarios.path(DEMO_SCENARIO)
     args.mission, args.plan, args.sim, args.connect, args.tlog_port = (
-        str(DEMO_MISSION), None, True, None, None)
+        str(mission), None, True, None, None)
     args.gcs_forward = None
-    print(f"planning {DEMO_MISSION.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
+    print(f"planning {mission.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
     code = cmd_fly(args)
     summary = json.loads((args.out / "summary.json").read_text())
     ok = demo_passed(summary)
@@ -158,27 +163,23 @@ def cmd_demo(args) -> int:
 
 # ---------------------------------------------------------------------- agent
 def cmd_agent(args) -> int:
-    from coordination.law import CoordinationLaw
-    from coordination.transport import GammaTransport
-    from offboard.agent import CycleLog, VehicleAgent
-    from offboard.coordinator import (
+    from coordination.coordinator import (
         FLIGHT_GAINS,
         ConsensusCoordinator,
         VehicleCapability,
         gamma_limits_for_plan,
     )
-    from offboard.groundstation import (
-        AIRFRAME_PARAMS,
-        EpochClock,
-        TlogRecorder,
-        agent_segments,
-        controller_for,
-        default_agent_config,
-        load_flight_plan,
-        mission_origin,
-    )
+    from coordination.law import CoordinationLaw
+    from coordination.transport import GammaTransport
+    from groundstation.flight_plan import load_flight_plan
+    from groundstation.fly import AIRFRAME_PARAMS, controller_for, default_agent_config
+    from groundstation.report import RunInfo, write_run_info
+    from groundstation.staging import agent_segments, mission_origin
+    from groundstation.tlog import TlogRecorder
+    from offboard.agent import VehicleAgent
+    from offboard.clock import EpochClock
+    from offboard.cycle_log import CycleLog
     from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
-    from offboard.report import RunInfo, write_run_info
 
     fp = load_flight_plan(args.mission, args.plan)
     plan = fp.plan
@@ -235,9 +236,9 @@ def cmd_agent(args) -> int:
 
 # ---------------------------------------------------------------------- simulate / report
 def cmd_simulate(args) -> int:
-    from offboard.groundstation import load_flight_plan
-    from offboard.report import build_report
-    from offboard.simulate import SimConfig, Wind, simulate_plan, write_run
+    from groundstation.flight_plan import load_flight_plan
+    from groundstation.report import build_report
+    from groundstation.simulate import SimConfig, Wind, simulate_plan, write_run
 
     fp = load_flight_plan(args.mission, args.plan, require_certified=False)
     winds = []
@@ -268,7 +269,7 @@ def cmd_simulate(args) -> int:
 
 
 def cmd_report(args) -> int:
-    from offboard.report import build_report
+    from groundstation.report import build_report
 
     summary = build_report(args.run_dir)
     _print_summary(summary)
@@ -281,13 +282,7 @@ def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coopmav", description=__doc__.split("\n\n")[0])
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in EXTERNAL_COMMANDS:
-        try:
-            module = importlib.import_module(name)
-        except ModuleNotFoundError as exc:
-            if exc.name != name:
-                raise
-            continue  # that package's CLI has not landed: its subcommand is absent
-        module.register(sub)
+        importlib.import_module(name).register(sub)
 
     p = sub.add_parser("fly", help="fly a coordinated mission over MAVLink")
     p.add_argument("mission", help="mission YAML (planned) or prescribed-path scenario")
