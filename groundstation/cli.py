@@ -7,6 +7,7 @@
     coopmav simulate MISSION.yaml [--plan P] [--out DIR] [faults]
     coopmav demo [--out out/demo]            8 mock vehicles fly the square swap over MAVLink
     coopmav report RUN_DIR                   rebuild report.md / PNGs / summary.json
+    coopmav export PLAN --format F [--out D] plan.json as geojson, kml or qgc-plan files
 
 Errors a user can act on (bad files, wrong URL, vehicle not answering) are printed as one
 line and exit with status 2 before anything arms.
@@ -277,6 +278,19 @@ def cmd_report(args) -> int:
     return 0
 
 
+def cmd_export(args) -> int:
+    from groundstation.export import write_exports
+    from planner.plan import Plan
+
+    try:
+        plan = Plan.load(args.plan)
+    except OSError as exc:
+        raise ValueError(f"export: {args.plan}: cannot read: {exc}") from exc
+    for path in write_exports(plan, args.format, args.out, samples=args.samples):
+        print(f"wrote {path}")
+    return 0
+
+
 # ---------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coopmav", description=__doc__.split("\n\n")[0])
@@ -347,6 +361,14 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-live", action="store_true")
     _add_flight_options(p)
     p.set_defaults(func=cmd_demo, out=Path("out/demo"))
+
+    p = sub.add_parser("export", help="a plan as GeoJSON, KML or QGroundControl .plan files")
+    p.add_argument("plan", type=Path, help="plan.json (from coopmav plan or a run directory)")
+    p.add_argument("--format", required=True, choices=("geojson", "kml", "qgc-plan"),
+                   help="geojson / kml: one file of the fleet; qgc-plan: one .plan per vehicle")
+    p.add_argument("--out", type=Path, default=Path("."), help="directory to write into (.)")
+    p.add_argument("--samples", type=int, default=200, help="points per curve (200)")
+    p.set_defaults(func=cmd_export)
 
     p = sub.add_parser("report", help="rebuild a run's report from its logs")
     p.add_argument("run_dir", type=Path)
