@@ -8,9 +8,10 @@ into body-rate and normalised-thrust commands for ``dynamics.QuadrotorSim`` in o
 vectorised call (PX4's cascaded position → velocity → attitude → rate structure, P/PI gains
 from PX4 defaults). Everything is NED/FRD in the vehicle's *local* frame (origin = its home).
 
-Behaviour follows ``shared/px4-facts.md`` and PX4 ``src/modules/commander`` (Commander.cpp,
-px4_custom_mode.h) and ``src/modules/mavlink/mavlink_receiver.cpp``; where the mock
-simplifies PX4 it says so next to the code.
+Behaviour follows PX4 ``src/modules/commander`` (Commander.cpp, px4_custom_mode.h),
+``src/modules/mavlink/mavlink_receiver.cpp`` and ``src/modules/mavlink/streams/
+HEARTBEAT.hpp``, and what PX4 SITL (SIH) was observed to send; where the mock simplifies PX4
+it says so next to the code.
 """
 
 from __future__ import annotations
@@ -24,42 +25,61 @@ from enum import IntEnum
 
 import numpy as np
 from numpy.typing import NDArray
+from pymavlink.dialects.v20.common import (
+    ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE,
+    ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE,
+    ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE,
+    ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE,
+    ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE,
+    MAV_CMD_COMPONENT_ARM_DISARM,
+    MAV_CMD_DO_FLIGHTTERMINATION,
+    MAV_CMD_DO_SET_MODE,
+    MAV_CMD_NAV_LAND,
+    MAV_CMD_NAV_RETURN_TO_LAUNCH,
+    MAV_CMD_NAV_TAKEOFF,
+    MAV_LANDED_STATE_IN_AIR,
+    MAV_LANDED_STATE_LANDING,
+    MAV_LANDED_STATE_ON_GROUND,
+    MAV_LANDED_STATE_TAKEOFF,
+    MAV_MODE_FLAG_AUTO_ENABLED,
+    MAV_MODE_FLAG_CUSTOM_MODE_ENABLED,
+    MAV_MODE_FLAG_GUIDED_ENABLED,
+    MAV_MODE_FLAG_MANUAL_INPUT_ENABLED,
+    MAV_MODE_FLAG_SAFETY_ARMED,
+    MAV_MODE_FLAG_STABILIZE_ENABLED,
+    MAV_PARAM_TYPE_INT32,
+    MAV_PARAM_TYPE_REAL32,
+    MAV_RESULT_ACCEPTED,
+    MAV_RESULT_DENIED,
+    MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_SEVERITY_CRITICAL,
+    MAV_SEVERITY_INFO,
+    MAV_STATE_ACTIVE,
+    MAV_STATE_CRITICAL,
+    MAV_STATE_STANDBY,
+    POSITION_TARGET_TYPEMASK_VX_IGNORE,
+    POSITION_TARGET_TYPEMASK_VY_IGNORE,
+    POSITION_TARGET_TYPEMASK_VZ_IGNORE,
+    POSITION_TARGET_TYPEMASK_X_IGNORE,
+    POSITION_TARGET_TYPEMASK_Y_IGNORE,
+    POSITION_TARGET_TYPEMASK_YAW_IGNORE,
+    POSITION_TARGET_TYPEMASK_Z_IGNORE,
+)
 from scipy.spatial.transform import Rotation
 
 from sitl_mock.dynamics import G_MPS2
 
-# --------------------------------------------------------------------------- MAVLink enums
-MAV_RESULT_ACCEPTED = 0
-MAV_RESULT_TEMPORARILY_REJECTED = 1
-MAV_RESULT_DENIED = 2
-MAV_RESULT_UNSUPPORTED = 3
-MAV_RESULT_FAILED = 4
-
-MAV_CMD_NAV_RETURN_TO_LAUNCH = 20
-MAV_CMD_NAV_LAND = 21
-MAV_CMD_NAV_TAKEOFF = 22
-MAV_CMD_DO_SET_MODE = 176
-MAV_CMD_DO_FLIGHTTERMINATION = 185
-MAV_CMD_COMPONENT_ARM_DISARM = 400
-
-MAV_SEVERITY_CRITICAL = 2
-MAV_SEVERITY_WARNING = 4
-MAV_SEVERITY_INFO = 6
-
-MAV_LANDED_STATE_ON_GROUND = 1
-MAV_LANDED_STATE_IN_AIR = 2
-MAV_LANDED_STATE_TAKEOFF = 3
-MAV_LANDED_STATE_LANDING = 4
-
-MAV_PARAM_TYPE_INT32 = 6
-MAV_PARAM_TYPE_REAL32 = 9
-
+# --------------------------------------------------------------------------- PX4 numbers
+# MAVLink's own enums are the common dialect's plain ints imported above; what only PX4
+# defines is here.
 FORCE_DISARM_MAGIC = 21196
-"""param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air (PX4)."""
+"""param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air (MAVLink
+``common.xml`` MAV_CMD_COMPONENT_ARM_DISARM; PX4 ``src/modules/commander/Commander.cpp``
+compares ``param2`` with 21196)."""
 
 
 class MainMode(IntEnum):
-    """PX4 main modes (px4_custom_mode.h)."""
+    """PX4 main modes (``src/modules/commander/px4_custom_mode.h``)."""
 
     MANUAL = 1
     ALTCTL = 2
@@ -72,7 +92,7 @@ class MainMode(IntEnum):
 
 
 class AutoSubMode(IntEnum):
-    """PX4 AUTO sub modes (px4_custom_mode.h)."""
+    """PX4 AUTO sub modes (``src/modules/commander/px4_custom_mode.h``)."""
 
     READY = 1
     TAKEOFF = 2
@@ -94,6 +114,16 @@ _S_MISSION, _S_RTL, _S_LAND = AutoSubMode.MISSION, AutoSubMode.RTL, AutoSubMode.
 _MANUAL_INPUT = {_M_MANUAL, _M_ALTCTL, _M_POSCTL, _M_ACRO,
                  _M_STABILIZED}
 _STABILIZE = {_M_ALTCTL, _M_POSCTL, _M_STABILIZED}
+
+
+_AUTO_MODE_FLAGS = (MAV_MODE_FLAG_AUTO_ENABLED | MAV_MODE_FLAG_GUIDED_ENABLED
+                    | MAV_MODE_FLAG_STABILIZE_ENABLED)
+_ROLL_PITCH_RATE_IGNORE = (ATTITUDE_TARGET_TYPEMASK_BODY_ROLL_RATE_IGNORE
+                           | ATTITUDE_TARGET_TYPEMASK_BODY_PITCH_RATE_IGNORE)
+_POSITION_IGNORE = (POSITION_TARGET_TYPEMASK_X_IGNORE, POSITION_TARGET_TYPEMASK_Y_IGNORE,
+                    POSITION_TARGET_TYPEMASK_Z_IGNORE)
+_VELOCITY_IGNORE = (POSITION_TARGET_TYPEMASK_VX_IGNORE, POSITION_TARGET_TYPEMASK_VY_IGNORE,
+                    POSITION_TARGET_TYPEMASK_VZ_IGNORE)
 
 
 def custom_mode_word(main: int, sub: int) -> int:
@@ -459,24 +489,27 @@ class Commander:
 
     @property
     def base_mode(self) -> int:
-        """HEARTBEAT base_mode as PX4 composes it (px4-facts: LOITER 0x1d, OFFBOARD 0x01)."""
-        mode = 0x01
+        """HEARTBEAT base_mode as PX4 composes it (``src/modules/mavlink/streams/
+        HEARTBEAT.hpp`` from vehicle_control_mode; observed: AUTO.LOITER 0x1d, OFFBOARD with
+        body rates 0x01)."""
+        mode = MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if self.armed:
-            mode |= 0x80
+            mode |= MAV_MODE_FLAG_SAFETY_ARMED
         if self.main_mode in _MANUAL_INPUT:
-            mode |= 0x40
+            mode |= MAV_MODE_FLAG_MANUAL_INPUT_ENABLED
         if self.main_mode in _STABILIZE:
-            mode |= 0x10
+            mode |= MAV_MODE_FLAG_STABILIZE_ENABLED
         if self.main_mode == _M_AUTO:
-            mode |= 0x1C
+            mode |= _AUTO_MODE_FLAGS
         return mode
 
     @property
     def system_status(self) -> int:
-        """MAV_STATE: 3 standby, 4 active, 5 critical (armed in failsafe)."""
+        """MAV_STATE: standby, active, or critical when armed in failsafe (PX4
+        ``HEARTBEAT.hpp``)."""
         if not self.armed:
-            return 3
-        return 5 if self.failsafe else 4
+            return MAV_STATE_STANDBY
+        return MAV_STATE_CRITICAL if self.failsafe else MAV_STATE_ACTIVE
 
     @property
     def landed_state(self) -> int:
@@ -622,9 +655,10 @@ class Commander:
         """SET_ATTITUDE_TARGET (PX4 mavlink_receiver rules); False = ignored as invalid."""
         if not self.params["MAV_FWDEXTSP"]:
             return False
-        use_rates = not (type_mask & 0b11)
-        use_att = not (type_mask & 0x80)
-        thrust = 0.0 if type_mask & 0x40 else thrust  # THROTTLE_IGNORE: PX4 applies zero
+        use_rates = not (type_mask & _ROLL_PITCH_RATE_IGNORE)
+        use_att = not (type_mask & ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE)
+        # THROTTLE_IGNORE: PX4 applies zero thrust.
+        thrust = 0.0 if type_mask & ATTITUDE_TARGET_TYPEMASK_THROTTLE_IGNORE else thrust
         if not math.isfinite(thrust):
             return False
         # Attitude wins when bit 7 is clear (PX4 mavlink_receiver: attitude before rates).
@@ -636,7 +670,8 @@ class Commander:
             self._offboard_kind = _K_ATTITUDE
             self._of_q = q / norm
         elif use_rates:
-            yaw_rate = 0.0 if type_mask & 0x04 else rates_frd[2]
+            yaw_rate = (0.0 if type_mask & ATTITUDE_TARGET_TYPEMASK_BODY_YAW_RATE_IGNORE
+                        else rates_frd[2])
             rates = (rates_frd[0], rates_frd[1], yaw_rate)
             if not all(math.isfinite(r) for r in rates):
                 return False
@@ -652,13 +687,14 @@ class Commander:
         """SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED (position/velocity/yaw)."""
         if not self.params["MAV_FWDEXTSP"]:
             return False
-        p = np.where([type_mask & 1, type_mask & 2, type_mask & 4], np.nan, p_ned).astype(float)
-        v = np.where([type_mask & 8, type_mask & 16, type_mask & 32], np.nan, v_ned).astype(float)
+        p = np.where([type_mask & bit for bit in _POSITION_IGNORE], np.nan, p_ned).astype(float)
+        v = np.where([type_mask & bit for bit in _VELOCITY_IGNORE], np.nan, v_ned).astype(float)
         if np.isinf(p).any() or np.isinf(v).any() or (np.isnan(p) & np.isnan(v)).all():
             return False
         self._offboard_kind = _K_POSITION
         self._of_p, self._of_v = p, v
-        self._of_yaw = yaw if not type_mask & 0x400 and math.isfinite(yaw) else None
+        self._of_yaw = (yaw if not type_mask & POSITION_TARGET_TYPEMASK_YAW_IGNORE
+                        and math.isfinite(yaw) else None)
         self._last_offboard_t = t_s
         return True
 

@@ -45,14 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 from scipy.spatial.transform import Rotation
 
-from sitl_mock.autopilot import (
-    MAV_RESULT_ACCEPTED,
-    MAV_RESULT_DENIED,
-    MAV_RESULT_UNSUPPORTED,
-    Commander,
-    param_from_wire,
-    param_to_wire,
-)
+from sitl_mock.autopilot import Commander, param_from_wire, param_to_wire
 from sitl_mock.dynamics import FleetObservation
 from sitl_mock.geo import GeoOrigin
 
@@ -62,16 +55,18 @@ PACKED_DATAGRAM_BYTES = 1400
 _SIGNING_EPOCH_UNIX_S = 1420070400.0   # 2015-01-01, MAVLink 2 signing timestamps
 _SIGNED_EXEMPT = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS}
 
-MAV_PROTOCOL_CAPABILITY_PX4_SITL = 59647
-"""AUTOPILOT_VERSION.capabilities of PX4 SITL (px4-facts)."""
+MAV_PROTOCOL_CAPABILITY_PX4_SITL = (
+    mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE | mavlink.MAV_PROTOCOL_CAPABILITY_FTP
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_ATTITUDE_TARGET
+    | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_RALLY
+    | mavlink.MAV_PROTOCOL_CAPABILITY_FLIGHT_TERMINATION | mavlink.MAV_PROTOCOL_CAPABILITY_MAVLINK2)
+"""AUTOPILOT_VERSION.capabilities of PX4 SITL, 59647 as observed (PX4
+``src/modules/mavlink/mavlink_main.cpp`` ``Mavlink::send_autopilot_capabilities``)."""
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255
 """PX4 v1.16.0 release build: maj << 24 | min << 16 | patch << 8 | type."""
-
-MAV_CMD_REQUEST_MESSAGE = 512
-MAV_CMD_SET_MESSAGE_INTERVAL = 511
-MAV_CMD_GET_MESSAGE_INTERVAL = 510
-MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES = 520
-MAV_CMD_GET_HOME_POSITION = 410
 
 
 @dataclass(frozen=True)
@@ -253,7 +248,9 @@ def _framer(cls) -> _Framer:
 _FRAMERS: dict[type, _Framer] = {}
 
 
-# Default stream rates (Hz) on the offboard/API link and the GCS link (px4-facts).
+# Default stream rates (Hz) on the offboard/API link and the GCS link: PX4's
+# ``src/modules/mavlink/mavlink_main.cpp`` ``Mavlink::configure_streams_to_default``
+# (MAVLINK_MODE_ONBOARD and MAVLINK_MODE_NORMAL), as observed from PX4 SITL.
 API_RATES_HZ = {
     "HEARTBEAT": 1.0, "ATTITUDE": 100.0, "ATTITUDE_QUATERNION": 50.0, "HIGHRES_IMU": 50.0,
     "LOCAL_POSITION_NED": 30.0, "GLOBAL_POSITION_INT": 50.0, "SYS_STATUS": 5.0,
@@ -799,35 +796,36 @@ class VehicleEndpoint:
 
     def _endpoint_command(self, link, msg, command: int, p) -> int:
         t_s = self._frame.t_s
-        if command == MAV_CMD_SET_MESSAGE_INTERVAL:
+        if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             name = self._ids.get(msg_id)
             if name is None and p[1] == -1 and msg_id in mavlink.mavlink_map:
-                return MAV_RESULT_ACCEPTED  # disabling a stream the mock never sends
+                return mavlink.MAV_RESULT_ACCEPTED  # disabling a stream the mock never sends
             if name is None or name == "AUTOPILOT_VERSION":
-                return MAV_RESULT_DENIED
+                return mavlink.MAV_RESULT_DENIED
             link.set_interval(name, p[1] if math.isfinite(p[1]) else 0.0, t_s)
-            return MAV_RESULT_ACCEPTED
-        if command == MAV_CMD_GET_MESSAGE_INTERVAL:
+            return mavlink.MAV_RESULT_ACCEPTED
+        if command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
             name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
             interval = link.interval_s(name) if name else None
             link.queue(mavlink.MAVLink_message_interval_message(
                 int(p[0]) if math.isfinite(p[0]) else 0,
                 -1 if interval is None else round(interval * 1e6)))
-            return MAV_RESULT_ACCEPTED
-        if command in (MAV_CMD_REQUEST_MESSAGE, MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
-                       MAV_CMD_GET_HOME_POSITION):
-            if command == MAV_CMD_REQUEST_MESSAGE:
+            return mavlink.MAV_RESULT_ACCEPTED
+        if command in (mavlink.MAV_CMD_REQUEST_MESSAGE,
+                       mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES,
+                       mavlink.MAV_CMD_GET_HOME_POSITION):
+            if command == mavlink.MAV_CMD_REQUEST_MESSAGE:
                 name = self._ids.get(int(p[0]) if math.isfinite(p[0]) else -1)
-            elif command == MAV_CMD_GET_HOME_POSITION:
+            elif command == mavlink.MAV_CMD_GET_HOME_POSITION:
                 name = "HOME_POSITION"
             else:
                 name = "AUTOPILOT_VERSION"
             if name is None:
-                return MAV_RESULT_UNSUPPORTED
+                return mavlink.MAV_RESULT_UNSUPPORTED
             self._queue_stream(link, name)   # PX4 sends the message, then the ACK
-            return MAV_RESULT_ACCEPTED
-        return MAV_RESULT_UNSUPPORTED
+            return mavlink.MAV_RESULT_ACCEPTED
+        return mavlink.MAV_RESULT_UNSUPPORTED
 
     def _on_attitude_target(self, link, msg) -> None:
         if not self._targets_me(link, msg):
@@ -886,7 +884,7 @@ class VehicleEndpoint:
         try:
             stored = self.commander.set_param(name, value)
         except ValueError as exc:
-            self._status_text(4, str(exc)[:50])
+            self._status_text(mavlink.MAV_SEVERITY_WARNING, str(exc)[:50])
         else:
             if self._param_set_hook is not None:
                 self._param_set_hook(name, stored)
