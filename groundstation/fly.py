@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
+from pymavlink.dialects.v20.common import MAV_STATE_UNINIT
 
 from coordination.coordinator import (
     FLIGHT_GAINS,
@@ -173,9 +174,9 @@ class GroundStation:
                 raise exc
         for vid, link in zip(self.plan.ids, self.links, strict=True):
             st = link.state()
-            if st.system_status == 0:
+            if st.system_status == MAV_STATE_UNINIT:
                 raise PreflightError(f"vehicle {vid} ({link.url}): pre-flight checks failed "
-                                     "(system_status 0)")
+                                     "(system_status MAV_STATE_UNINIT)")
             if st.armed:
                 raise PreflightError(f"vehicle {vid} ({link.url}): already armed")
             if not st.origin_known:

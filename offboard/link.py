@@ -64,7 +64,9 @@ _NON_VEHICLE_TYPES = frozenset(
 # bit 6 (THROTTLE_IGNORE) clear = thrust used.
 RATES_THRUST_TYPE_MASK = mavlink.ATTITUDE_TARGET_TYPEMASK_ATTITUDE_IGNORE
 _IDENTITY_Q = (1.0, 0.0, 0.0, 0.0)  # SET_ATTITUDE_TARGET.q, ignored with type_mask bit 7
-FORCE_DISARM_MAGIC = 21196.0  # MAV_CMD_COMPONENT_ARM_DISARM param2: disarm even in the air
+# MAV_CMD_COMPONENT_ARM_DISARM param2 that disarms even in the air (MAVLink common.xml; PX4
+# src/modules/commander/Commander.cpp compares param2 with 21196).
+FORCE_DISARM_MAGIC = 21196.0
 _INT_PARAM_TYPES = {
     mavlink.MAV_PARAM_TYPE_UINT8: "<I",
     mavlink.MAV_PARAM_TYPE_INT8: "<i",
@@ -82,7 +84,8 @@ DEFAULT_PARAMS = ("MPC_THR_HOVER", "THR_MDL_FAC", "COM_OF_LOSS_T", "COM_OBL_RC_A
 
 
 class Px4Mode(enum.Enum):
-    """PX4 flight modes as (main, sub) custom-mode pairs (px4_custom_mode.h)."""
+    """PX4 flight modes as (main, sub) custom-mode pairs (PX4
+    ``src/modules/commander/px4_custom_mode.h``)."""
 
     UNKNOWN = (0, 0)
     MANUAL = (1, 0)
@@ -117,11 +120,11 @@ _MODES_BY_VALUE = {m.value: m for m in Px4Mode}
 class LandedState(enum.IntEnum):
     """MAV_LANDED_STATE from EXTENDED_SYS_STATE."""
 
-    UNDEFINED = 0
-    ON_GROUND = 1
-    IN_AIR = 2
-    TAKEOFF = 3
-    LANDING = 4
+    UNDEFINED = mavlink.MAV_LANDED_STATE_UNDEFINED
+    ON_GROUND = mavlink.MAV_LANDED_STATE_ON_GROUND
+    IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
+    TAKEOFF = mavlink.MAV_LANDED_STATE_TAKEOFF
+    LANDING = mavlink.MAV_LANDED_STATE_LANDING
 
 
 class LinkError(RuntimeError):
