@@ -13,9 +13,12 @@ MAVLink attitude quaternion (ATTITUDE_QUATERNION.q, SET_ATTITUDE_TARGET.q) is th
 FRD relative to NED, i.e. it rotates FRD vectors into NED.
 
 Geodetic positions map to a local tangent plane by the spherical azimuthal equidistant
-projection PX4 uses (``map_projection_project`` / ``_reproject`` in PX4 ``lib/geo``, Earth
-radius 6 371 000 m); altitudes are differences along the local up axis. This is how each
-vehicle's own EKF origin is placed in the mission frame (`local_ned_to_mission_enu`).
+projection PX4 uses (``MapProjection::project`` / ``reproject`` in PX4 ``src/lib/geo/geo.cpp``,
+Earth radius ``CONSTANTS_RADIUS_OF_EARTH`` = 6 371 000 m); altitudes are differences along the
+local up axis. This is how each vehicle's own EKF origin is placed in the mission frame
+(`local_ned_to_mission_enu`). ``sitl_mock.geo`` holds the mock's copy (the other side of the
+wire imports nothing of this package); both are checked against what a real PX4 SITL reported
+(``tests/data/px4_projection.json``, ``tests/test_px4_projection.py``).
 
 Vector functions accept one vector (3,) or a stack (..., 3); rotation functions accept (3, 3)
 or (..., 3, 3). Non-finite or mis-shaped input raises ValueError naming the argument.
@@ -31,7 +34,8 @@ from numpy.typing import ArrayLike, NDArray
 from scipy.spatial.transform import Rotation
 
 EARTH_RADIUS_M = 6_371_000.0
-"""Spherical Earth radius of PX4's map projection (``CONSTANTS_RADIUS_OF_EARTH``), m."""
+"""Spherical Earth radius of PX4's map projection (``CONSTANTS_RADIUS_OF_EARTH``,
+``src/lib/geo/geo.h``), m."""
 
 T_NED_ENU = np.array([[0.0, 1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, -1.0]])
 """Maps ENU vector components to NED (and, being its own inverse, NED to ENU)."""
@@ -243,7 +247,9 @@ def yaw_enu_from_yaw_ned(yaw_ned: float) -> float:
 @dataclass(frozen=True)
 class GeodeticPoint:
     """A WGS-84 position: latitude/longitude in degrees (as MAVLink's ``lat``·1e−7), altitude
-    AMSL in metres. Used for mission origins and for each vehicle's EKF origin."""
+    AMSL in metres. Used for mission origins and for each vehicle's EKF origin. Latitude in
+    [−90, 90] and longitude in [−180, 180], the origins PX4's EKF accepts
+    (``checkLatLonValidity``, ``src/modules/ekf2/EKF/ekf_helper.cpp``)."""
 
     lat_deg: float
     lon_deg: float
@@ -267,7 +273,7 @@ class GeodeticPoint:
 
 
 def _project(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, float]:
-    """PX4 map_projection_project: (lat, lon) about (lat0, lon0), radians → (north, east) m."""
+    """PX4 ``MapProjection::project``: (lat, lon) about (lat0, lon0), radians → (north, east) m."""
     sin_lat, cos_lat = math.sin(lat), math.cos(lat)
     sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
     cos_dlon = math.cos(lon - lon0)
@@ -278,15 +284,15 @@ def _project(lat: float, lon: float, lat0: float, lon0: float) -> tuple[float, f
 
 
 def _reproject(north: float, east: float, lat0: float, lon0: float) -> tuple[float, float]:
-    """PX4 map_projection_reproject: (north, east) m about (lat0, lon0) → (lat, lon) radians
-    (longitude not wrapped)."""
+    """PX4 ``MapProjection::reproject``: (north, east) m about (lat0, lon0) → (lat, lon)
+    radians (longitude not wrapped)."""
     x, y = north / EARTH_RADIUS_M, east / EARTH_RADIUS_M
     c = math.hypot(x, y)
     if c == 0.0:
         return lat0, lon0
     sin_c, cos_c = math.sin(c), math.cos(c)
     sin_lat0, cos_lat0 = math.sin(lat0), math.cos(lat0)
-    return (math.asin(cos_c * sin_lat0 + x * sin_c * cos_lat0 / c),
+    return (math.asin(min(1.0, max(-1.0, cos_c * sin_lat0 + x * sin_c * cos_lat0 / c))),
             lon0 + math.atan2(y * sin_c, c * cos_lat0 * cos_c - x * sin_lat0 * sin_c))
 
 
@@ -295,14 +301,15 @@ def _radians(point: GeodeticPoint) -> tuple[float, float]:
 
 
 def geodetic_to_enu(point: GeodeticPoint, origin: GeodeticPoint) -> Array:
-    """Position of ``point`` in the local ENU frame about ``origin`` (PX4 map_projection_project:
-    azimuthal equidistant on a sphere), m, shape (3,)."""
+    """Position of ``point`` in the local ENU frame about ``origin`` (PX4
+    ``MapProjection::project``: azimuthal equidistant on a sphere), m, shape (3,)."""
     north, east = _project(*_radians(point), *_radians(origin))
     return np.array([east, north, point.alt_m - origin.alt_m])
 
 
 def enu_to_geodetic(p_enu: ArrayLike, origin: GeodeticPoint) -> GeodeticPoint:
-    """Inverse of `geodetic_to_enu` (PX4 map_projection_reproject): p_enu (3,) m → point."""
+    """Inverse of `geodetic_to_enu` (PX4 ``MapProjection::reproject``, longitude wrapped to
+    [−180, 180)): p_enu (3,) m → point."""
     east, north, up = _vectors("p_enu", p_enu).reshape(3)
     lat, lon = _reproject(north, east, *_radians(origin))
     lon_deg = (math.degrees(lon) + 180.0) % 360.0 - 180.0
