@@ -304,7 +304,8 @@ def build_parser() -> argparse.ArgumentParser:
     target = p.add_mutually_exclusive_group()
     target.add_argument("--connect", action="append", metavar="URL",
                         help="vehicle URL, once per vehicle in mission order "
-                             "(udpin://127.0.0.1:14540, udpout://, tcp://, serial://)")
+                             "(udpin://127.0.0.1:14540, udp://:14540, udpout://, tcp://, "
+                             "serial:///dev/X[:BAUD], MAVProxy's udpin:H:P or /dev/X,BAUD)")
     target.add_argument("--sim", action="store_true",
                         help="start bundled mock vehicles at the mission's start positions")
     p.add_argument("--speed-factor", type=_positive, default=1.0,

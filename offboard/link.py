@@ -51,6 +51,7 @@ if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil was imported earli
     mavutil.set_dialect(mavutil.current_dialect)
 
 from offboard import frames  # noqa: E402
+from offboard.address import parse_address  # noqa: E402
 from offboard.clock import Clock, MonotonicClock  # noqa: E402
 from offboard.frames import GeodeticPoint  # noqa: E402
 
@@ -231,25 +232,6 @@ def _age(now: float, t: float) -> float:
     return math.inf if math.isnan(t) else now - t
 
 
-def parse_url(url: str) -> tuple[str, int]:
-    """`udpin://host:port`, `udpout://host:port`, `tcp://host:port`, `serial:///dev/X:baud`
-    → (pymavlink device string, baud). Raises ValueError naming the URL."""
-    scheme, sep, rest = url.partition("://")
-    if not sep or not rest:
-        raise ValueError(f"url {url!r}: expected scheme://address (udpin, udpout, tcp, serial)")
-    if scheme in ("udpin", "udpout", "tcp"):
-        host, _, port = rest.rpartition(":")
-        if not host or not port.isdigit() or not 0 <= int(port) <= 65535:
-            raise ValueError(f"url {url!r}: expected {scheme}://host:port")
-        return f"{scheme}:{host}:{port}", 0
-    if scheme == "serial":
-        device, _, baud = rest.rpartition(":")
-        if not device.startswith("/") or not baud.isdigit() or int(baud) <= 0:
-            raise ValueError(f"url {url!r}: expected serial:///dev/ttyX:baud")
-        return device, int(baud)
-    raise ValueError(f"url {url!r}: unknown scheme {scheme!r} (udpin, udpout, tcp, serial)")
-
-
 def decode_param_value(value: float, param_type: int) -> float:
     """PARAM_VALUE.param_value → number; integer types are bit-cast into the float field."""
     fmt = _INT_PARAM_TYPES.get(param_type)
@@ -341,7 +323,8 @@ class VehicleLink:
 
     Args:
         url: `udpin://127.0.0.1:14540` (PX4 SITL instance 0), `udpout://host:port`,
-            `tcp://host:port` or `serial:///dev/ttyACM0:921600`.
+            `tcp://host:port`, `serial:///dev/ttyACM0:921600`, or any other form
+            `offboard.address.parse_address` accepts (MAVSDK's and MAVProxy's).
         clock: time source for timestamps, timeouts and heartbeat rate.
         mission_origin: geodetic origin of the shared mission ENU frame; None → the
             vehicle's own EKF origin (single-vehicle use).
@@ -379,7 +362,8 @@ class VehicleLink:
         quiet_streams: Sequence[str] = DEFAULT_QUIET_STREAMS,
         on_event: Callable[[LinkEvent], None] | None = None,
     ) -> None:
-        self._device, self._baud = parse_url(url)
+        self.address = parse_address(url)
+        self._device, self._baud = self.address.pymavlink_device, self.address.baud
         self.url = url
         if target_system is not None and not 1 <= target_system <= 255:
             raise ValueError(f"target_system must be in 1..255, got {target_system}")

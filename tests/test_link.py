@@ -31,7 +31,6 @@ from offboard.link import (
     Px4Mode,
     VehicleLink,
     decode_param_value,
-    parse_url,
 )
 
 MISSION_ORIGIN = GeodeticPoint(47.397742, 8.545594, 488.0)
@@ -190,17 +189,6 @@ def _until(predicate, timeout: float = 2.0) -> bool:
 
 
 # ---------------------------------------------------------------------------- pure parts
-def test_parse_url_forms_and_errors():
-    assert parse_url("udpin://127.0.0.1:14540") == ("udpin:127.0.0.1:14540", 0)
-    assert parse_url("udpout://10.0.0.2:14580") == ("udpout:10.0.0.2:14580", 0)
-    assert parse_url("tcp://localhost:5760") == ("tcp:localhost:5760", 0)
-    assert parse_url("serial:///dev/ttyACM0:921600") == ("/dev/ttyACM0", 921600)
-    for bad in ("127.0.0.1:14540", "udp://1.2.3.4:5", "udpin://host", "serial:///dev/x",
-                "udpin://h:99999", "tcp://:5760"):
-        with pytest.raises(ValueError, match="url"):
-            parse_url(bad)
-
-
 @pytest.mark.parametrize("word, mode", [
     (0x00060000, Px4Mode.OFFBOARD), (0x00030000, Px4Mode.POSCTL),
     (0x03040000, Px4Mode.HOLD), (0x06040000, Px4Mode.LAND), (0x02040000, Px4Mode.TAKEOFF),
