@@ -8,7 +8,8 @@ One `VehicleAgent` drives one `VehicleLink` through phases::
 - PRESTREAM: stream setpoints (the VT law holding the current position) for `prestream_s`
   before asking for OFFBOARD, as PX4 requires a live setpoint stream to enter it.
 - OFFBOARD / ARMING: DO_SET_MODE(1, 6, 0), then arm, both awaited without blocking the
-  setpoint stream (PX4 refuses OFFBOARD/arming without it: px4-facts).
+  setpoint stream (PX4 refuses OFFBOARD/arming without it: ``src/modules/commander/
+  HealthAndArmingChecks/checks/offboardCheck.cpp``, timeout ``COM_OF_LOSS_T``).
 - TRANSIT: quintic Bernstein segments from where the vehicle is (at rest) to the plan's
   start — from the ground optionally a vertical climb first — matching the plan's position,
   velocity and acceleration there; each duration is the smallest that keeps speed and

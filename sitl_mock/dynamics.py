@@ -70,9 +70,11 @@ def _vec3(name: str, value: ArrayLike) -> tuple[float, float, float]:
 class QuadrotorParams:
     """Physical and inner-loop parameters of one quadrotor (SI units, FRD body axes).
 
-    Defaults reproduce the PX4 SIH quadrotor figures in ``shared/px4-facts.md``: hover at
-    ``hover_thrust_norm`` = 0.5, and type_mask 128 / zero rates / thrust 0.75 from the ground
-    climbs to ≈ 5 m/s in ≈ 3 s (net 0.5 g against linear drag 0.9 N·s/m on 1 kg).
+    Defaults reproduce what PX4 SITL with its SIH quadrotor (``src/modules/simulation/
+    simulator_sih/sih.cpp``, ``sih_params.yaml``) was observed to do: hover at
+    ``hover_thrust_norm`` = 0.5 (``MPC_THR_HOVER``), and type_mask 128 / zero rates / thrust
+    0.75 from the ground climbs to ≈ 5 m/s in ≈ 3 s (net 0.5 g against linear drag
+    0.9 N·s/m on 1 kg).
     """
 
     mass_kg: float = 1.0

@@ -1,10 +1,11 @@
 """VehicleLink against a tiny scripted MAVLink 2 peer on loopback (ephemeral ports).
 
 The peer (`FakeVehicle`) speaks raw MAVLink through pymavlink's generated dialect (no
-mavutil) and behaves as px4-facts.md records for PX4: HEARTBEAT from component 1 with
-custom_mode = main << 16 | sub << 24, COMMAND_ACK to the requester, PARAM_VALUE by name,
-replies to the last peer heard from. Each test scripts the answers it needs (NACKs,
-silence, IN_PROGRESS) and checks what the link put on the wire.
+mavutil) and behaves as PX4 does: HEARTBEAT from component 1 with custom_mode = main << 16 |
+sub << 24 (``src/modules/commander/px4_custom_mode.h``, ``src/modules/mavlink/streams/
+HEARTBEAT.hpp``), COMMAND_ACK to the requester, PARAM_VALUE by name, replies to the last
+peer heard from (``src/modules/mavlink/mavlink_receiver.cpp``). Each test scripts the
+answers it needs (NACKs, silence, IN_PROGRESS) and checks what the link put on the wire.
 """
 
 from __future__ import annotations

@@ -1,4 +1,6 @@
-"""PX4 commander rules of sitl_mock, stepped in-process (no sockets), against px4-facts.md."""
+"""PX4 commander rules of sitl_mock, stepped in-process (no sockets): PX4's own
+(``src/modules/commander/Commander.cpp``, ``src/modules/mavlink/mavlink_receiver.cpp``) and
+what PX4 SITL (SIH) was observed to do."""
 
 import math
 
@@ -158,7 +160,8 @@ def test_throttle_ignore_gives_zero_thrust_and_falls():
 
 
 def test_rates_thrust_075_climbs_like_px4():
-    """px4-facts: type_mask 128, zero rates, thrust 0.75 from the ground: ≈ 5 m/s in ≈ 3 s."""
+    """As PX4 SITL (SIH) was observed: type_mask 128, zero rates, thrust 0.75 from the ground
+    climbs at ≈ 5 m/s after ≈ 3 s."""
     fleet = make_fleet()
     cmd = fleet.commanders[0]
     send = stream_rates(cmd, thrust=0.75)

@@ -32,7 +32,8 @@ def test_hover_at_hover_thrust_keeps_altitude(factor):
 
 
 def test_default_climb_matches_px4_figure_and_drag_solution():
-    """Thrust 0.75 from the ground: ≈ 5 m/s after ≈ 3 s (px4-facts); v = a/k (1 − e^{−kt})."""
+    """Thrust 0.75 from the ground: ≈ 5 m/s after ≈ 3 s (as PX4 SITL with SIH was observed);
+    v = a/k (1 − e^{−kt})."""
     p = QuadrotorParams()
     sim = QuadrotorSim(1, p)
     sim.reset(0)
