@@ -19,6 +19,7 @@ import argparse
 import importlib
 import json
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -159,7 +160,23 @@ def cmd_demo(args) -> int:
     ok = demo_passed(summary)
     print("demo: " + ("PASS" if ok else "FAIL") + f" (8 arrive, spread <= 0.5 s, tracking error "
           f"<= {DEMO_MAX_TRACKING_M} m, separation >= E - 2 max tracking error)")
+    if not ok:
+        print("demo: ran under " + run_load(summary))
     return code if code else (0 if ok else 1)
+
+
+def run_load(summary: dict) -> str:
+    """How busy the machine was during a run, from what the run measured of itself: the
+    mock's real-time factor, the agents' loop rate and jitter, and the load average."""
+    def fmt(key: str, spec: str, scale: float = 1.0) -> str:
+        value = summary.get(key)
+        return "n/a" if value is None else format(value * scale, spec)
+
+    load1, _, _ = os.getloadavg()
+    return (f"mock real-time factor {fmt('mock_realtime_factor', '.2f')}, agent loop "
+            f"{fmt('loop_rate_hz', '.1f')} Hz with p99 jitter "
+            f"{fmt('loop_jitter_p99_s', '.1f', 1e3)} ms, load average {load1:.1f} on "
+            f"{os.cpu_count()} cores")
 
 
 # ---------------------------------------------------------------------- agent

@@ -25,6 +25,7 @@ spawned at the plan's start positions (the `--sim` of `coopmav fly` and `coopmav
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
@@ -332,7 +333,8 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             on_start: Callable[[GroundStation, object], None] | None = None) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
-    speed_factor: mock and mission clock rate (1 = real time). The mock's GCS stream goes
+    speed_factor: mock rate (1 = real time); the mission clock is the mock's simulated
+    time (`sitl_mock.fleet.SimClock`). The mock's GCS stream goes
     to the ground station's `TlogRecorder` (telemetry.tlog), which relays it to
     gcs_forward when given (e.g. ("127.0.0.1", 14550) for MAVSDK/MAVProxy/QGC).
     free_ports: random free API ports (tests) instead of PX4's 14540 + i.
@@ -355,15 +357,20 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
         o.lat_deg, o.lon_deg, o.alt_m), ports=ports, speed_factor=speed_factor,
         physics=physics if physics is not None else QuadrotorParams()))
     cfg = dataclasses.replace(cfg, tlog_port=ports.gcs_send_port, gcs_forward=gcs_forward)
-    gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg,
-                       clock=ScaledClock(speed_factor))
+    # Mission time is the mock's simulated time: a machine too busy to keep the mock at
+    # speed_factor × real time slows the mission with it (loop jitter still shows).
+    gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg, clock=fleet.clock())
     try:
         gs.open_links()
         fleet.start()
         gs.preflight()
         if on_start is not None:
             on_start(gs, fleet)
-        return gs.run()
+        result = gs.run()
     finally:
         gs.close()
         fleet.stop()
+    # How well the machine kept the mock at speed_factor (the run's load, for its reader).
+    result.summary["mock_realtime_factor"] = fleet.realtime_factor
+    (result.run_dir / "summary.json").write_text(json.dumps(result.summary, indent=1))
+    return result

@@ -179,6 +179,8 @@ class Fleet:
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._frame: TelemetryFrame | None = None
+        self._ticked = threading.Condition()
+        self._run_span: tuple[float, float, float, float] | None = None
         self.error: BaseException | None = None
 
     # ------------------------------------------------------------ lifecycle
@@ -237,6 +239,28 @@ class Fleet:
     def t_s(self) -> float:
         return self.sim.t_s
 
+    @property
+    def realtime_factor(self) -> float | None:
+        """Simulated seconds per wall second over the last ``run``, divided by
+        ``speed_factor``: 1 when the fleet kept its pace, below 1 when the CPU could not
+        (None before it ran, and for an unbounded fleet)."""
+        if self._run_span is None or math.isinf(self.config.speed_factor):
+            return None
+        wall0, sim0, wall1, sim1 = self._run_span
+        if wall1 <= wall0:
+            return None
+        return (sim1 - sim0) / (wall1 - wall0) / self.config.speed_factor
+
+    @property
+    def running(self) -> bool:
+        """The loop thread is stepping the simulation."""
+        return (self._thread is not None and self._thread.is_alive()
+                and not self._stop.is_set())
+
+    def clock(self) -> SimClock:
+        """A mission clock that runs on this fleet's simulation time (see `SimClock`)."""
+        return SimClock(self)
+
     def _physics_setter(self, i: int) -> Callable[[str, float], None]:
         def apply(name: str, value: float) -> None:
             field_name = PHYSICS_PARAMS.get(name)
@@ -258,12 +282,15 @@ class Fleet:
         ``speed_factor`` × real time; if the CPU falls > 0.5 s behind, pacing restarts."""
         speed = self.config.speed_factor
         wall0, sim0 = self._wall_clock(), self.sim.t_s
+        self._run_span = (wall0, sim0, wall0, sim0)
         end = math.inf if duration_s is None else sim0 + duration_s
         while not stop.is_set() and self.sim.t_s < end - 1e-9:
             self.tick()
+            wall = self._wall_clock()
+            self._run_span = (*self._run_span[:2], wall, self.sim.t_s)
             if math.isinf(speed):
                 continue
-            ahead = (self.sim.t_s - sim0) / speed - (self._wall_clock() - wall0)
+            ahead = (self.sim.t_s - sim0) / speed - (wall - wall0)
             if ahead > 0.0:
                 stop.wait(ahead)
             elif ahead < -0.5:
@@ -306,6 +333,8 @@ class Fleet:
         for link in outbox:   # one datagram per link and tick, more only past the MTU
             link.flush()
         outbox.clear()
+        with self._ticked:
+            self._ticked.notify_all()
 
     def frame(self) -> TelemetryFrame:
         """Observed states of the fleet now, built once per tick on first use."""
@@ -313,3 +342,54 @@ class Fleet:
             self._frame = TelemetryFrame(self.sim.observe_all(), self.spawn_ned,
                                          self.config.origin, self._max_thrust, self._homes)
         return self._frame
+
+
+class SimClock:
+    """A fleet's simulation time as a mission clock: ``now()`` in simulated seconds,
+    ``sleep_until(t)`` returns once the fleet's loop has stepped to ``t``.
+
+    It has the shape of the bridge's ``Clock`` protocol (``now``/``sleep_until``; the mock
+    imports nothing of the bridge). A ground station flying the mock on it keeps mission
+    time and vehicle time one: when the machine is too busy for the mock to keep up with
+    the wall clock, the mission slows with the vehicles instead of running ahead of them.
+    While the loop is not stepping (before ``start``, after ``stop``, or if it failed),
+    time goes on at ``speed_factor`` × wall time (real time for an unbounded fleet), so
+    every wait still ends. Thread-safe; ``now()`` never goes back.
+    """
+
+    # Longest wait between two looks at the fleet, wall seconds.
+    _POLL_S = 0.05
+
+    def __init__(self, fleet: Fleet) -> None:
+        self._fleet = fleet
+        speed = fleet.config.speed_factor
+        self._wall_speed = speed if math.isfinite(speed) else 1.0
+        self._lock = threading.Lock()
+        self._offset = 0.0
+        self._last = 0.0
+        self._last_wall = fleet._wall_clock()
+
+    def now(self) -> float:
+        fleet = self._fleet
+        with self._lock:
+            t_sim, wall = fleet.sim.t_s, fleet._wall_clock()
+            if fleet.running:
+                t = t_sim + self._offset
+            else:
+                t = self._last + (wall - self._last_wall) * self._wall_speed
+                self._offset = t - t_sim
+            self._last, self._last_wall = max(t, self._last), wall
+            return self._last
+
+    def sleep_until(self, t: float) -> None:
+        t = float(t)
+        if math.isnan(t):
+            raise ValueError("t must be a number, got NaN")
+        fleet = self._fleet
+        while (remaining := t - self.now()) > 0.0:
+            wait = min(remaining / self._wall_speed, self._POLL_S)
+            if fleet.running:
+                with fleet._ticked:
+                    fleet._ticked.wait(wait)
+            else:
+                time.sleep(wait)
