@@ -30,6 +30,7 @@ from coordination.law import (
     CoordinationGains,
     CoordinationLaw,
     CoordinationState,
+    FloatArray,
     GammaLimits,
     alpha_bar,
     disagreement,
@@ -166,7 +167,9 @@ class ConsensusCoordinator:
             self.set_offset(self.schedule.at(t - self._t_start))
         e_p = None if e_p_enu is None else np.asarray(e_p_enu, dtype=np.float64)
         pd_prime = None if pd_prime_enu is None else np.asarray(pd_prime_enu, dtype=np.float64)
-        ideal = e_p is None or not (np.all(np.isfinite(e_p)) and np.all(np.isfinite(pd_prime)))
+        # (e_p, p_d') when they can feed ᾱ; None for ideal tracking.
+        tracking = ((e_p, pd_prime) if e_p is not None and pd_prime is not None
+                    and np.all(np.isfinite(e_p)) and np.all(np.isfinite(pd_prime)) else None)
         state = self.state
         neighbours = self.transport.poll()
         self.neighbour_ids = tuple(sorted(neighbours))
@@ -174,8 +177,11 @@ class ConsensusCoordinator:
         if dt > 0.0:
             xi_self = float(state.gamma[0]) - self.offset
             xi_others = [nb.message.predicted_gamma(self._t_last) for nb in neighbours.values()]
-            alpha = 0.0 if ideal else alpha_bar(pd_prime * state.gamma_dot[0], e_p,
-                                                self.law.gains.delta)
+            alpha: float | FloatArray = 0.0
+            if tracking is not None:
+                e_p_track, pd_prime_track = tracking
+                alpha = alpha_bar(pd_prime_track * state.gamma_dot[0], e_p_track,
+                                  self.law.gains.delta)
             ref = self.gamma_ref(self._t_last) if self.gamma_ref is not None else None
             dis = disagreement(xi_self, xi_others)
             state = self.law.step(state, dt, dis, alpha, self.offset, ref)

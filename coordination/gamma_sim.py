@@ -183,7 +183,7 @@ class FleetRun:
     @property
     def x_cd_norm(self) -> FloatArray:
         """‖x_cd‖ = ‖[Qξ; γ̇ − 1]‖ at each sample, (K,)."""
-        return coordination_error(self.gamma, self.gamma_dot, self.offsets)
+        return np.asarray(coordination_error(self.gamma, self.gamma_dot, self.offsets))
 
     def coordination_time(self, tol: float = 0.05) -> float:
         """First t after which spread and rate error both stay below tol; inf if never."""

@@ -179,7 +179,8 @@ class CoordinationState:
     def initial(cls, gamma0: ArrayLike, gamma_dot0: ArrayLike = 1.0) -> CoordinationState:
         """State with γ(0) = gamma0 and γ̇(0) = gamma_dot0 (thesis: γ(0) = 0, γ̇(0) = 1)."""
         gamma = _finite_array("gamma0", gamma0)
-        return cls(gamma, _finite_array("gamma_dot0", gamma_dot0, gamma.size), 0.0, False)
+        return cls(gamma, _finite_array("gamma_dot0", gamma_dot0, gamma.size),
+                   np.zeros(gamma.size), np.zeros(gamma.size, dtype=bool))
 
 
 def alpha_bar(p_d_dot_enu: ArrayLike, e_p_enu: ArrayLike, delta: float) -> FloatArray:
