@@ -36,7 +36,7 @@ import dataclasses
 import enum
 import gc
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -123,7 +123,9 @@ class Link(Protocol):
     """What the agent needs of `offboard.link.VehicleLink`."""
 
     url: str
-    params: dict[str, float]
+
+    @property
+    def params(self) -> Mapping[str, float]: ...
 
     def poll(self, timeout: float = 0.0) -> int: ...
 
@@ -352,7 +354,7 @@ class VehicleAgent:
         if self.phase is Phase.TRACK and not cmd.hold:
             self._max_error_track = max(self._max_error_track, float(np.linalg.norm(e_p)))
         if self.log is not None:
-            self._log_cycle(t, state, target, cmd, t_sent - t, jitter, t_sent)
+            self._log_cycle(self.log, t, state, target, cmd, t_sent - t, jitter, t_sent)
 
     # -------------------------------------------------------------- phases
     def _check_vehicle(self, t: float, state: LinkState) -> None:
@@ -390,7 +392,7 @@ class VehicleAgent:
             elif not self.done and t - self._t_phase > c.command_timeout_s:
                 self._stop(Phase.ABORTED, f"not armed within {c.command_timeout_s:g} s")
         elif self.phase is Phase.TRANSIT:
-            if t >= self._transit.t_end:
+            if t >= self._planned_transit().t_end:
                 self.coordinator.start(t, self.target.t_start)
                 self._enter(Phase.TRACK, t)
         elif self.phase is Phase.TRACK:
@@ -431,14 +433,14 @@ class VehicleAgent:
     def _begin_transit(self, t: float, state: LinkState) -> None:
         start = self.target.at(self.target.t_start + 1e-9)
         self._transit = VirtualTarget(staging_segments(
-            self._hover.p_enu, start, t, self.config, start_t=self.start_t,
+            self._rest().p_enu, start, t, self.config, start_t=self.start_t,
             climb_first=(self.config.climb_first
                          and state.landed_state is not LandedState.IN_AIR)))
         self._enter(Phase.TRANSIT, t)
 
     def _target(self, t: float, state: LinkState) -> TargetState:
         if self.phase is Phase.TRANSIT:
-            return self._transit.at(t)
+            return self._planned_transit().at(t)
         if self.phase is Phase.TRACK:
             self._gamma = self.coordinator.update(t, self._last_e_p, self._last_pd_prime)
             g = self._gamma
@@ -446,6 +448,18 @@ class VehicleAgent:
             self._last_pd_prime = (target.v_enu / g.gamma_dot if abs(g.gamma_dot) > 1e-9
                                    else self.target.at(g.gamma).v_enu)
             return target
+        return self._rest()
+
+    def _planned_transit(self) -> VirtualTarget:
+        """The staging transit (planned when TRANSIT begins)."""
+        if self._transit is None:
+            raise RuntimeError(f"agent: no transit planned in phase {self.phase.value}")
+        return self._transit
+
+    def _rest(self) -> TargetState:
+        """The target at rest (set once the first position and attitude arrived)."""
+        if self._hover is None:
+            raise RuntimeError(f"agent: no rest target yet in phase {self.phase.value}")
         return self._hover
 
     def _enter(self, phase: Phase, t: float) -> None:
@@ -475,12 +489,12 @@ class VehicleAgent:
         if self.log is not None:
             self.log.event(t, kind, detail)
 
-    def _log_cycle(self, t: float, state: LinkState, target: TargetState,
+    def _log_cycle(self, log: CycleLog, t: float, state: LinkState, target: TargetState,
                    cmd: RateThrustCommand, latency: float, jitter: float,
                    t_sent: float) -> None:
         g = self._gamma
         e = cmd.errors
-        self.log.cycle(
+        log.cycle(
             t=t, phase=self.phase.value, gamma=g.gamma, gamma_dot=g.gamma_dot,
             gamma_ddot=g.gamma_ddot, mode=state.mode.name, armed=state.armed,
             p_enu=state.p_enu, v_enu=state.v_enu, p_d_enu=target.p_enu, v_d_enu=target.v_enu,

@@ -232,9 +232,14 @@ class Curve(Protocol):
     """What `VirtualTarget` needs of a plan curve (e.g. `planner.bernstein.Bernstein`):
     control points (3, N+1) in ENU metres on the interval [t0, tf] of virtual time (s)."""
 
-    cpts: np.ndarray
-    t0: float
-    tf: float
+    @property
+    def cpts(self) -> np.ndarray: ...
+
+    @property
+    def t0(self) -> float: ...
+
+    @property
+    def tf(self) -> float: ...
 
 
 class VirtualTarget:

@@ -39,6 +39,7 @@ import threading
 import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 
@@ -404,7 +405,7 @@ class VehicleLink:
         self._signing_link_id = signing_link_id
         self._on_event = on_event
 
-        self._conn = None
+        self._conn: Any = None  # the pymavlink port (untyped) once open
         self._lock = threading.RLock()  # state, counters, pending commands
         self._tx_lock = threading.Lock()  # pymavlink's sequence numbers / signing state
         self._tm = _Telemetry()

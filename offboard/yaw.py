@@ -126,7 +126,8 @@ class PointAt:
         return cls(lambda t: (p0 + v * (t - t0), v), min_distance_m)
 
     def heading(self, state: VehicleState, target: TargetState) -> HeadingRef:
-        p_track, v_track = self.track(state.t)
+        track_p, track_v = self.track(state.t)
+        p_track, v_track = np.asarray(track_p, dtype=float), np.asarray(track_v, dtype=float)
         p, v = state.p_enu.tolist(), state.v_enu.tolist()
         hx, hy = float(p_track[0]) - p[0], float(p_track[1]) - p[1]
         if math.hypot(hx, hy) < self.min_distance_m:
