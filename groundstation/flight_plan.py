@@ -173,17 +173,18 @@ def load_flight_plan(mission_path: str | Path | None, plan_path: str | Path | No
             plan = Plan.load(plan_path)
         except OSError as exc:
             raise ValueError(f"plan: {plan_path}: cannot read: {exc}") from exc
-        if isinstance(data, Mapping) and data.get("format") != PATHS_FORMAT:
+        if (mission_path is not None and isinstance(data, Mapping)
+                and data.get("format") != PATHS_FORMAT):
             ids = tuple(load_mission(mission_path).vehicles[k].id
                         for k in range(len(plan.curves)))
             if ids != plan.ids:
                 raise ValueError(f"plan: {plan_path}: vehicles {plan.ids} do not match the "
                                  f"mission's {ids}")
-        schedules = {}
+        schedules: Mapping[int, OffsetSchedule] = {}
         if isinstance(data, Mapping) and data.get("format") == PATHS_FORMAT:
             schedules = plan_from_paths(data, str(mission_path)).schedules
         return FlightPlan(plan, schedules)
-    if data is None:
+    if data is None or mission_path is None:
         raise ValueError("mission: give a mission file or --plan plan.json")
     if isinstance(data, Mapping) and data.get("format") == PATHS_FORMAT:
         return plan_from_paths(data, str(mission_path))

@@ -168,11 +168,12 @@ class GroundStation:
             futures = [pool.submit(link.connect, self.config.connect_timeout_s,
                                    background=False) for link in self.links]
             errors = [f.exception() for f in futures]
-        for vid, link, exc in zip(self.plan.ids, self.links, errors, strict=True):
-            if isinstance(exc, LinkError):
-                raise PreflightError(f"vehicle {vid} ({link.url}) not answering: {exc}") from exc
-            if exc is not None:
-                raise exc
+        for vid, link, error in zip(self.plan.ids, self.links, errors, strict=True):
+            if isinstance(error, LinkError):
+                raise PreflightError(f"vehicle {vid} ({link.url}) not answering: "
+                                     f"{error}") from error
+            if error is not None:
+                raise error
         for vid, link in zip(self.plan.ids, self.links, strict=True):
             st = link.state()
             if st.system_status == MAV_STATE_UNINIT:

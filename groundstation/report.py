@@ -26,6 +26,7 @@ import warnings
 from collections.abc import Mapping
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -91,7 +92,8 @@ class VehicleSeries:
     vehicle_id: int
     cycles: dict[str, np.ndarray]
     events: list[dict]
-    gamma: dict[str, np.ndarray]
+    gamma: dict[str, Any]
+    """γ history: arrays by field, and "neighbours", the heard ids (a tuple per record)."""
 
     def phase_time(self, phase: str) -> float:
         """Clock time the vehicle entered `phase` (NaN if never)."""
@@ -112,7 +114,7 @@ def load_vehicle(run_dir: Path, vid: int) -> VehicleSeries:
     arrays, events = read_cycle_log(run_dir / f"vehicle_{vid}.jsonl")
     path = run_dir / f"gamma_{vid}.jsonl"
     grecs = read_gamma_history(path) if path.exists() else []
-    gamma = {key: np.array([getattr(g, key) for g in grecs], dtype=float)
+    gamma: dict[str, Any] = {key: np.array([getattr(g, key) for g in grecs], dtype=float)
              for key in ("t", "gamma", "gamma_dot", "gamma_ddot", "e_p_norm", "offset")}
     gamma["neighbours"] = [g.neighbours for g in grecs]
     return VehicleSeries(vid, arrays, events, gamma)

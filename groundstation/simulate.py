@@ -31,6 +31,7 @@ import math
 from collections.abc import Mapping
 from dataclasses import dataclass, field, replace
 from pathlib import Path
+from typing import TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -166,9 +167,12 @@ class _DeadLinks:
         return a & ~self.dead[None, :] & ~self.dead[:, None]
 
 
-def _index_map(plan: Plan, mapping: Mapping[int, object], what: str) -> dict[int, object]:
+T = TypeVar("T")
+
+
+def _index_map(plan: Plan, mapping: Mapping[int, T], what: str) -> dict[int, T]:
     ids = plan.ids
-    out = {}
+    out: dict[int, T] = {}
     for vid, value in mapping.items():
         if vid not in ids:
             raise ValueError(f"SimConfig.{what}: no vehicle {vid} in the plan (ids {ids})")

@@ -10,6 +10,7 @@ import threading
 import time
 from collections.abc import Callable
 from pathlib import Path
+from typing import cast
 
 from offboard.link import split_frames
 
@@ -55,15 +56,18 @@ class TlogRecorder:
         return self
 
     def _run(self) -> None:
+        sock = self._sock
+        if sock is None:
+            return
         sel = selectors.DefaultSelector()
-        sel.register(self._sock, selectors.EVENT_READ, None)
+        sel.register(sock, selectors.EVENT_READ, None)
         relays: dict[tuple[str, int], socket.socket] = {}
         try:
             with self.path.open("wb") as f:
                 while not self._stop.is_set():
                     for key, _ in sel.select(0.1):
                         try:
-                            data, addr = key.fileobj.recvfrom(65535)
+                            data, addr = cast(socket.socket, key.fileobj).recvfrom(65535)
                         except OSError:  # e.g. ICMP unreachable from an absent GCS
                             continue
                         stamp = struct.pack(">Q", int(self.unix_time() * 1e6))
@@ -73,7 +77,7 @@ class TlogRecorder:
                             self.frames += 1
                         try:
                             if key.data is not None:  # GCS reply → its vehicle
-                                self._sock.sendto(data, key.data)
+                                sock.sendto(data, key.data)
                             elif self.forward is not None:
                                 relay = relays.get(addr)
                                 if relay is None:
