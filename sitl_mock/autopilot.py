@@ -645,7 +645,7 @@ class Commander:
 
     def _enter_mode_setpoints(self, t_s: float) -> None:
         self._mode_t0 = t_s
-        self._hold_p = tuple(self._p)
+        self._hold_p = (self._p[0], self._p[1], self._p[2])
         self._hold_yaw = self._yaw
         self._rtl_landing = False
         self._takeoff_z = self._p[2] - self.params["MIS_TAKEOFF_ALT"]

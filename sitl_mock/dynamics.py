@@ -296,7 +296,8 @@ class QuadrotorSim:
         self._M[i] = self._system_matrix(p)
         same = all(q == self._params[0] for q in self._params)
         self._M_shared = self._M[0] if same else None
-        self._c_base = None   # constant inputs (gravity, wind drag), rebuilt on next step
+        # Constant inputs (gravity, wind drag), rebuilt on the next step.
+        self._c_base: NDArray[np.float64] | None = None
         self._linear_thrust = not self._thr_fac.any()
 
     def _resize_history(self) -> None:
@@ -436,11 +437,13 @@ class QuadrotorSim:
             decay = np.exp(-h / self._gust_tau)[:, None]
             kick = (self._gust_std * np.sqrt(1.0 - decay[:, 0] ** 2))[:, None]
             self.gust_ned = decay * self.gust_ned + kick * self._rng.standard_normal((self.n, 3))
-        if self._has_gusts or self._c_base is None:
-            self._c_base = np.zeros((self.n, 19))
-            self._c_base[:, 3:6] = self._drag_per_kg[:, None] * (self._wind + self.gust_ned)
-            self._c_base[:, 5] += G_MPS2
-        c = self._c_base.copy()
+        c_base = self._c_base
+        if self._has_gusts or c_base is None:
+            c_base = np.zeros((self.n, 19))
+            c_base[:, 3:6] = self._drag_per_kg[:, None] * (self._wind + self.gust_ned)
+            c_base[:, 5] += G_MPS2
+            self._c_base = c_base
+        c = c_base.copy()
         if not self.ideal_inner_loop:
             c[:, 15:18] = omega_sp / self._tau_w[:, None]
             c[:, 18] = thrust_sp / self._tau_t

@@ -40,6 +40,7 @@ import struct
 from collections.abc import Callable
 from dataclasses import dataclass
 from functools import cached_property
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
@@ -222,7 +223,7 @@ _CTYPES = {"uint8_t": "u1", "int8_t": "i1", "uint16_t": "u2", "int16_t": "i2",
 
 def _wire_dtype(cls) -> np.dtype:
     """Packed little-endian numpy dtype of ``cls``'s payload, fields in wire order."""
-    fields = []
+    fields: list[tuple[Any, ...]] = []
     for k, name in enumerate(cls.ordered_fieldnames):
         ctype = cls.fieldtypes[cls.fieldnames.index(name)]
         length = cls.array_lengths[k]
@@ -710,14 +711,16 @@ class VehicleEndpoint:
                  on_param_set: Callable[[str, float], None] | None = None) -> None:
         self.commander = commander
         self.instance = i = commander.instance
-        kw = {"signing_key": signing_key, "unix_time": unix_time, "outbox": outbox,
-              "datagram_bytes": datagram_bytes}
-        self.api = MavLink(commander.sysid, ports.api_bind(i), ports.api_send(i), API_RATES_HZ,
-                           schedule, self, link_id=0, **kw)
+        def link(bind_port: int, send_port: int, rates_hz: dict[str, float],
+                 link_id: int) -> MavLink:
+            return MavLink(commander.sysid, bind_port, send_port, rates_hz, schedule, self,
+                           signing_key=signing_key, link_id=link_id, unix_time=unix_time,
+                           outbox=outbox, datagram_bytes=datagram_bytes)
+
+        self.api = link(ports.api_bind(i), ports.api_send(i), API_RATES_HZ, 0)
         self.links = [self.api]
         if ports.gcs_link:
-            self.links.append(MavLink(commander.sysid, ports.gcs_bind(i), ports.gcs_send_port,
-                                      GCS_RATES_HZ, schedule, self, link_id=1, **kw))
+            self.links.append(link(ports.gcs_bind(i), ports.gcs_send_port, GCS_RATES_HZ, 1))
         self._param_set_hook = on_param_set
         self._frame: TelemetryFrame | None = None
         self._builders = {
@@ -787,7 +790,7 @@ class VehicleEndpoint:
             self._command(link, msg, msg.command, p)
 
     def _command(self, link, msg, command: int, p) -> None:
-        t_s = self._frame.t_s
+        t_s = self._current_frame.t_s
         result = self.commander.command(command, p, t_s)
         if result is None:
             result = self._endpoint_command(link, msg, command, p)
@@ -795,7 +798,7 @@ class VehicleEndpoint:
         self.queue_status_texts()
 
     def _endpoint_command(self, link, msg, command: int, p) -> int:
-        t_s = self._frame.t_s
+        t_s = self._current_frame.t_s
         if command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL:
             msg_id = int(p[0]) if math.isfinite(p[0]) else -1
             name = self._ids.get(msg_id)
@@ -832,7 +835,7 @@ class VehicleEndpoint:
             return
         ok = self.commander.attitude_target(
             msg.type_mask, msg.q, (msg.body_roll_rate, msg.body_pitch_rate, msg.body_yaw_rate),
-            msg.thrust, self._frame.t_s)
+            msg.thrust, self._current_frame.t_s)
         if not ok:
             link.counters.rejected_setpoints += 1
 
@@ -841,7 +844,7 @@ class VehicleEndpoint:
             return
         ok = msg.coordinate_frame == mavlink.MAV_FRAME_LOCAL_NED and self.commander.position_target(
             msg.type_mask, (msg.x, msg.y, msg.z), (msg.vx, msg.vy, msg.vz), msg.yaw,
-            self._frame.t_s)
+            self._current_frame.t_s)
         if not ok:
             link.counters.rejected_setpoints += 1
 
@@ -897,7 +900,7 @@ class VehicleEndpoint:
 
     def _on_timesync(self, link, msg) -> None:
         if msg.tc1 == 0:
-            link.queue(mavlink.MAVLink_timesync_message(self._frame.t_ns, msg.ts1))
+            link.queue(mavlink.MAVLink_timesync_message(self._current_frame.t_ns, msg.ts1))
 
     def _on_mission_request_list(self, link, msg) -> None:
         if self._targets_me(link, msg):
@@ -922,15 +925,24 @@ class VehicleEndpoint:
     def _use_frame(self, frame: TelemetryFrame) -> None:
         self._frame = frame
 
+    @property
+    def _current_frame(self) -> TelemetryFrame:
+        """The frame of the tick being handled (set by `handle` / `queue_stream`)."""
+        if self._frame is None:
+            raise RuntimeError("VehicleEndpoint: no telemetry frame yet (handle or "
+                               "queue_stream sets it)")
+        return self._frame
+
     def _queue_stream(self, link: MavLink, name: str) -> None:
         """Queue this vehicle's ``name`` message on ``link`` from the current frame."""
         vec = VECTOR_STREAMS.get(name)
         if vec is None:
             link.queue_fields(*self._builders[name]())
         elif link.fast:
-            link.queue_payload(_framer(vec[0]), self._frame.payloads(name)[1][self.instance])
+            payloads = self._current_frame.payloads(name)[1]
+            link.queue_payload(_framer(vec[0]), payloads[self.instance])
         else:
-            link.queue(vec[0](*self._frame.message_args(name, self.instance)))
+            link.queue(vec[0](*self._current_frame.message_args(name, self.instance)))
 
     def _heartbeat(self):
         c = self.commander
@@ -953,13 +965,13 @@ class VehicleEndpoint:
         return mavlink.MAVLink_home_position_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
             round(f.home_alt_m[i] * 1e3), 0.0, 0.0, 0.0, (1.0, 0.0, 0.0, 0.0), 0.0, 0.0, 0.0,
-            self._frame.t_us)
+            self._current_frame.t_us)
 
     def _gps_origin(self):
         f, i = self._frame, self.instance
         return mavlink.MAVLink_gps_global_origin_message, (
             round(f.home_lat_deg[i] * 1e7), round(f.home_lon_deg[i] * 1e7),
-            round(f.home_alt_m[i] * 1e3), self._frame.t_us)
+            round(f.home_alt_m[i] * 1e3), self._current_frame.t_us)
 
     def _battery_status(self):
         b = self.commander.battery()

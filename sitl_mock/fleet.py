@@ -21,8 +21,9 @@ import math
 import selectors
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field, replace
+from typing import Any
 
 import numpy as np
 
@@ -141,9 +142,10 @@ class Fleet:
         self.n = n
         self.dt_s = 1.0 / cfg.physics_rate_hz
         self._wall_clock = wall_clock
+        spawn: Sequence[Sequence[float]]
         if cfg.homes_lla is not None:
             lla = np.array(cfg.homes_lla, dtype=float)
-            spawn = cfg.origin.to_ned(lla[:, 0], lla[:, 1], cfg.origin.alt_m)[:, :2]
+            spawn = cfg.origin.to_ned(lla[:, 0], lla[:, 1], cfg.origin.alt_m)[:, :2].tolist()
         elif cfg.spawn_ne is not None:
             spawn = cfg.spawn_ne
         else:
@@ -200,7 +202,8 @@ class Fleet:
         self._selector = selectors.DefaultSelector()
         for ep in self.endpoints:
             for link in ep.links:
-                self._selector.register(link.sock, selectors.EVENT_READ, (ep, link))
+                if link.sock is not None:   # each is bound once its endpoint opened
+                    self._selector.register(link.sock, selectors.EVENT_READ, (ep, link))
 
     def close(self) -> None:
         if self._selector is not None:
@@ -265,7 +268,8 @@ class Fleet:
         def apply(name: str, value: float) -> None:
             field_name = PHYSICS_PARAMS.get(name)
             if field_name is not None:
-                self.sim.set_params(i, replace(self.sim.params(i), **{field_name: value}))
+                change: dict[str, Any] = {field_name: value}
+                self.sim.set_params(i, replace(self.sim.params(i), **change))
                 self._max_thrust[i] = self.sim.params(i).max_thrust_n
         return apply
 
