@@ -14,6 +14,7 @@ signatures: jac_g (x, p) -> (g, jac_g_x), hess_lag (x, p, lam_f, lam_g) -> triu(
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -59,7 +60,8 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
     derivs = [_local_derivatives(b.fn) for b in blocks]
     size = sum(b.index.shape[0] * (j.n_instructions() + h.n_instructions())
                for b, (j, h) in zip(blocks, derivs, strict=True))
-    X = ca.MX if size > INLINE_LIMIT else ca.SX
+    # The symbol class is chosen at run time (MX past the inline limit), so typed as Any.
+    X: Any = ca.MX if size > INLINE_LIMIT else ca.SX
     x, lam_f = X.sym("x", nx), X.sym("lam_f")
     g_parts, f = [], ca.dot(ca.DM(linear_cost), x)
     rows, cols, jvals, hrows, hcols, hvals = [], [], [], [], [], []
@@ -76,16 +78,14 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         lam_parts.append(ca.vec(lam))
         # Jacobian: local (m, nu) blocks -> global rows n_g + k m + r, columns index[k, c]
         J = jac.map(items)(U, C)
-        r, c = jac.sparsity_out(0).get_triplet()
-        r, c = np.asarray(r, dtype=int), np.asarray(c, dtype=int)
+        r, c = (np.asarray(v, dtype=int) for v in jac.sparsity_out(0).get_triplet())
         k = np.repeat(np.arange(items), len(r))
         rows.append(n_g + k * m + np.tile(r, items))
         cols.append(blk.index[k, np.tile(c, items)])
         jvals.append(J.nz[:] if J.nnz() else X(0, 1))
         # Lagrangian Hessian: local (nu, nu) blocks scattered to (index[k, r], index[k, c])
         H = hess.map(items)(U, C, ca.repmat(lam_f, 1, items), lam)
-        r, c = hess.sparsity_out(0).get_triplet()
-        r, c = np.asarray(r, dtype=int), np.asarray(c, dtype=int)
+        r, c = (np.asarray(v, dtype=int) for v in hess.sparsity_out(0).get_triplet())
         k = np.repeat(np.arange(items), len(r))
         hrows.append(blk.index[k, np.tile(r, items)])
         hcols.append(blk.index[k, np.tile(c, items)])

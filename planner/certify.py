@@ -155,21 +155,25 @@ def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
     n = len(curves)
     all_pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
     same = all(c.t0 == curves[0].t0 and c.tf == curves[0].tf for c in curves)
-    if mission.separation.kind == "temporal" and same:
-        pw = distance.pairwise_temporal_distance(curves, tol)
-        results = [extrema.Extremum(float(pw.upper[a, b]), float(pw.t[a, b]),
-                                    float(pw.lower[a, b]), float(pw.upper[a, b]))
-                   for a, b in all_pairs]
-    elif mission.separation.kind == "temporal":
-        results = [temporal_distance(curves[a], curves[b], tol) for a, b in all_pairs]
-    else:
-        results = [distance.spatial_distance(curves[a], curves[b], tol) for a, b in all_pairs]
-    for (a, b), res in zip(all_pairs, results, strict=True):
+    def pair(a: int, b: int) -> tuple[str, tuple[int, int]]:
         ids = (mission.vehicles[a].id, mission.vehicles[b].id)
-        who = f"vehicles {ids[0]}-{ids[1]}"
-        if mission.separation.kind == "temporal":
-            out.append(_min("temporal", who, res, E, ids))
+        return f"vehicles {ids[0]}-{ids[1]}", ids
+
+    if mission.separation.kind == "temporal":
+        if same:
+            pw = distance.pairwise_temporal_distance(curves, tol)
+            extremes = [extrema.Extremum(float(pw.upper[a, b]), float(pw.t[a, b]),
+                                         float(pw.lower[a, b]), float(pw.upper[a, b]))
+                        for a, b in all_pairs]
         else:
-            out.append(Certificate("spatial", who, "min", res.lower, res.upper, E,
-                                   (res.t_a, res.t_b), ids))
+            extremes = [temporal_distance(curves[a], curves[b], tol) for a, b in all_pairs]
+        for (a, b), ext in zip(all_pairs, extremes, strict=True):
+            who, pair_ids = pair(a, b)
+            out.append(_min("temporal", who, ext, E, pair_ids))
+    else:
+        for a, b in all_pairs:
+            res = distance.spatial_distance(curves[a], curves[b], tol)
+            t = (res.t_a,) if res.t_b is None else (res.t_a, res.t_b)
+            who, pair_ids = pair(a, b)
+            out.append(Certificate("spatial", who, "min", res.lower, res.upper, E, t, pair_ids))
     return tuple(out)

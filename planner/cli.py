@@ -99,10 +99,11 @@ def run(args: argparse.Namespace) -> int:
         err.print(f"[red]error:[/] {exc}")
         return 2
     out.print(_summary(plan))
-    if not (plan.solver or {}).get("success", False):
-        err.print(f"[yellow]warning:[/] IPOPT did not converge ({plan.solver.get('status')})"
+    solver = plan.solver or {}
+    if not solver.get("success", False):
+        err.print(f"[yellow]warning:[/] IPOPT did not converge ({solver.get('status')})"
                   + ("; the problem looks infeasible: relax limits, separation or timing"
-                     if "nfeasible" in str(plan.solver.get("status")) else ""))
+                     if "nfeasible" in str(solver.get("status")) else ""))
     if not plan.certified:
         failures = plan.failures()
         err.print(f"[red]not certified:[/] {len(failures)} constraint(s) fail:")

@@ -25,6 +25,7 @@ import math
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING, TypeVar
 
 import casadi as ca
 import numpy as np
@@ -38,10 +39,13 @@ from planner.bernstein_ops import (
     derivative_matrix,
     elevation_matrix,
 )
-from planner.certify import DEFAULT_TOL, certify_curves
+from planner.certify import DEFAULT_TOL, Certificate, certify_curves
 from planner.constraints import sparse_dm
 from planner.mission import Mission
 from planner.plan import Plan
+
+if TYPE_CHECKING:
+    from planner.general import GeneralSolution
 
 #: progress(iteration, objective, constraint violation) called at every IPOPT iteration.
 Progress = Callable[[int, float, float], None]
@@ -69,8 +73,11 @@ def end_accelerations(mission: Mission, k: int) -> tuple[np.ndarray | None, np.n
     at rest it cannot accelerate horizontally before tilting (eq. 2.3 flat output)."""
     v = mission.vehicles[k]
     hover = np.zeros(mission.dim) if mission.dynamics.model == "multirotor" else None
-    return tuple(hover if a is None else np.asarray(a, dtype=float)
-                 for a in (v.start_acceleration, v.goal_acceleration))
+
+    def pinned(a) -> np.ndarray | None:
+        return hover if a is None else np.asarray(a, dtype=float)
+
+    return pinned(v.start_acceleration), pinned(v.goal_acceleration)
 
 
 def boundary_signature(mission: Mission, k: int) -> tuple[bool, bool, bool, bool]:
@@ -204,7 +211,7 @@ def time_lower_bound(mission: Mission) -> float:
 
 def time_guess(mission: Mission) -> float:
     """Default t_f guess (s): the fixed t_f, `solver.t_guess`, or 1.3 `time_lower_bound`."""
-    if mission.timing.kind == "fixed":
+    if mission.timing.kind == "fixed" and mission.timing.t_final is not None:
         return float(mission.timing.t_final)
     if mission.solver.t_guess is not None:
         return mission.solver.t_guess
@@ -306,7 +313,7 @@ def initial_guess(mission: Mission) -> tuple[list[np.ndarray], float | None]:
         return straight_line_guess(mission, t_final=T), None
     for _ in range(GUESS_TIME_PASSES):
         T_new = guess_time(mission, straight_line_guess(mission, False, T), T)
-        if T_new <= T * (1.0 + 1e-3):
+        if T_new is None or T_new <= T * (1.0 + 1e-3):
             break
         T = T_new
     return straight_line_guess(mission, t_final=T), T
@@ -325,7 +332,8 @@ class FlatProblem:
             raise ValueError("mission: order: turn-rate constraints need order >= 2")
         pts = np.array([p for v in mission.vehicles for p in (v.start, v.goal)], dtype=float)
         self.c0 = pts.mean(axis=0)
-        lengths = [np.linalg.norm(np.subtract(v.goal, v.start)) for v in mission.vehicles]
+        lengths = [float(np.linalg.norm(np.subtract(v.goal, v.start)))
+                   for v in mission.vehicles]
         self.L = float(max(max(lengths), mission.separation.distance, 1e-3))
         self.Ts = time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
@@ -697,21 +705,25 @@ def start_guess(mission: Mission, warm_start: Plan | None
                 ) -> tuple[list[np.ndarray], float]:
     """(per-vehicle (d, N+1) ENU coefficients, t_f guess s): a previous plan's curves and
     t_f (`warm_guess`), or the cold `initial_guess`; fixed timing: its t_f."""
+    t_guess: float | None
     if warm_start is not None:
         guess, t_guess = warm_guess(mission, warm_start.curves), warm_start.t_final
     else:
         guess, t_guess = initial_guess(mission)
-    if mission.timing.kind == "fixed":
-        t_guess = float(mission.timing.t_final)
+    if mission.timing.kind == "fixed" or t_guess is None:   # None only for fixed timing
+        t_guess = time_guess(mission)
     return guess, t_guess
 
 
-#: solve(selection, guess, t_guess, warm) -> a solution with .curves, .t_final, .stats.
-RoundSolve = Callable[[Selection, Sequence[np.ndarray], float, bool], object]
+#: A round's solution: Problem 7's or Problem 9's (both have .curves, .t_final, .stats).
+RoundSolution = TypeVar("RoundSolution", "FlatSolution", "GeneralSolution")
 
 
-def solve_certify_rounds(mission: Mission, solve: RoundSolve, warm_start: Plan | None,
-                         tol: float = DEFAULT_TOL):
+def solve_certify_rounds(
+    mission: Mission,
+    solve: Callable[[Selection, Sequence[np.ndarray], float, bool], RoundSolution],
+    warm_start: Plan | None, tol: float = DEFAULT_TOL,
+) -> tuple[RoundSolution, tuple[Certificate, ...], float]:
     """Coarse-to-fine solve-certify rounds, shared by Problems 7 and 9: separation items
     start with those that can matter near the guess (`start_guess`, `select_pairs`); after
     each solve the curves are certified on ALL pairs and the failed separation items
@@ -767,11 +779,12 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
     sol, certs, total_cert = solve_certify_rounds(mission, solve, warm_start, tol)
     stats = sol.stats
     if coarse is not None:
+        coarse_stats = coarse.solver or {}   # plan_mission always records its solver stats
         stats = dataclasses.replace(
-            stats, build_time_s=stats.build_time_s + coarse.solver["build_time_s"],
-            solve_time_s=stats.solve_time_s + coarse.solver["solve_time_s"],
-            iterations=stats.iterations + coarse.solver["iterations"],
-            rounds=stats.rounds + coarse.solver["rounds"])
+            stats, build_time_s=stats.build_time_s + coarse_stats["build_time_s"],
+            solve_time_s=stats.solve_time_s + coarse_stats["solve_time_s"],
+            iterations=stats.iterations + coarse_stats["iterations"],
+            rounds=stats.rounds + coarse_stats["rounds"])
         total_cert += coarse.certify_time_s
     return Plan(mission=mission, curves=sol.curves, t_final=sol.t_final, certificates=certs,
                 solver=stats.to_dict(), certify_time_s=total_cert)

@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping
+from collections.abc import Set as AbstractSet
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -75,7 +76,8 @@ def _fail(path: str, why: str) -> ValueError:
     return ValueError(f"mission: {path}: {why}")
 
 
-def _check_keys(data: Any, path: str, allowed: set[str], required: set[str] = frozenset()):
+def _check_keys(data: Any, path: str, allowed: AbstractSet[str],
+                required: AbstractSet[str] = frozenset()):
     if not isinstance(data, Mapping):
         raise _fail(path or "<root>", f"expected a mapping, got {type(data).__name__}")
     unknown = sorted(set(data) - allowed)
@@ -393,8 +395,9 @@ def _vehicle(raw: Any, k: int, dim: int, altitude: float | None) -> VehicleSpec:
                        start_acceleration=start_accel, goal_acceleration=goal_accel)
 
 
-def mission_from_dict(data: Mapping[str, Any]) -> Mission:
-    """Validate plain data (as parsed from YAML) into a `Mission`; ValueError names the field."""
+def mission_from_dict(data: Any) -> Mission:
+    """Validate plain data (as parsed from YAML; anything but a mapping is refused) into a
+    `Mission`; ValueError names the field."""
     top = set(DEFAULTS["mission"]) | {"name", "origin", "dynamics", "limits", "separation",
                                       "timing", "cost", "solver", "vehicles"}
     _check_keys(data, "", top, {"name", "vehicles"})

@@ -38,9 +38,10 @@ def plot_paths(plan: Plan, path: Path) -> Path:
         ax.plot(*c.start[:2], "s", color=line.get_color())
         ax.plot(*c.end[:2], "*", ms=10, color=line.get_color())
     for ob in m.obstacles:
-        ax.add_patch(Circle(ob.center[:2], ob.radius, color="0.4", alpha=0.6))
+        center_xy = (ob.center[0], ob.center[1])
+        ax.add_patch(Circle(center_xy, ob.radius, color="0.4", alpha=0.6))
         if m.obstacle_clearance > 0.0:
-            ax.add_patch(Circle(ob.center[:2], ob.radius + m.obstacle_clearance, fill=False,
+            ax.add_patch(Circle(center_xy, ob.radius + m.obstacle_clearance, fill=False,
                                 ls="--", color="0.3"))
     for poly in m.polytopes:
         xy = poly.vertex_array()[:2].T

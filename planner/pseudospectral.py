@@ -14,6 +14,7 @@ from __future__ import annotations
 import math
 import time
 from dataclasses import dataclass
+from typing import Any
 
 import casadi as ca
 import numpy as np
@@ -70,12 +71,13 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
     lim = m.limits
     t_build = time.perf_counter()
     fixed_T = m.timing.kind == "fixed"
+    t_fixed = float(m.timing.t_final) if fixed_T and m.timing.t_final is not None else math.nan
     if m.timing.kind == "schedule" and np.ptp(m.arrival_offsets()) > 0.0:
         raise ValueError("pseudospectral: distinct arrival offsets are not supported")
     if mission.polytopes:
         raise ValueError("pseudospectral: polytope obstacles are not transcribed by the "
                          "baseline (circles/spheres only)")
-    T = ca.SX.sym("T") if not fixed_T else ca.DM(m.timing.t_final)
+    T = ca.SX.sym("T") if not fixed_T else ca.DM(t_fixed)
     X = [ca.SX.sym(f"x{k}", d, M + 1) for k in range(n)]
     g, lbg, ubg = [], [], []
 
@@ -86,7 +88,7 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
         ubg.append(np.full(expr.shape[0], hi))
 
     Dt = ca.DM(D.T)
-    energy = 0
+    energy: Any = 0  # a CasADi expression once terms are added
     for k, v in enumerate(m.vehicles):
         Xk = X[k]
         V = Xk @ Dt * (2.0 / T)  # (d, M+1) velocities at nodes
@@ -133,7 +135,7 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
         "ipopt.max_iter": m.solver.max_iter, "ipopt.tol": m.solver.tol,
         "ipopt.print_level": 5 if m.solver.verbose else 0, "ipopt.sb": "yes",
         "print_time": False})
-    T0 = 1.3 * time_lower_bound(m) if not fixed_T else float(m.timing.t_final)
+    T0 = 1.3 * time_lower_bound(m) if not fixed_T else t_fixed
     tau = (x + 1.0) / 2.0
     guess = [Bernstein(c)(tau) for c in straight_line_guess(m)]
     x0 = np.concatenate([gk.ravel(order="F") for gk in guess] + ([[T0]] if not fixed_T else []))
@@ -146,7 +148,7 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
     solve = time.perf_counter() - t0
     st = solver.stats()
     xv = np.asarray(sol["x"]).ravel()
-    tf = float(xv[-1]) if not fixed_T else float(m.timing.t_final)
+    tf = float(xv[-1]) if not fixed_T else t_fixed
     pos = xv[: n * d * (M + 1)].reshape(n, M + 1, d).transpose(0, 2, 1)
     stats = SolverStats(status=str(st.get("return_status")), success=bool(st.get("success")),
                         iterations=int(st.get("iter_count", -1)), solve_time_s=solve,
