@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import os
 import re
+import shutil
 import site
 import subprocess
 import sys
@@ -38,9 +39,15 @@ def _clean_env() -> dict[str, str]:
 def installed(tmp_path_factory) -> Path:
     """bin/ of a fresh venv with the coopmav wheel installed."""
     tmp = tmp_path_factory.mktemp("wheel")
+    # Build from a copy: setuptools writes build/ and *.egg-info next to the sources, and
+    # another run of the suite may be building at the same time.
+    src = tmp / "src"
+    shutil.copytree(ROOT, src, ignore=shutil.ignore_patterns(
+        ".git", ".venv", "out", "build", "*.egg-info", "__pycache__", ".pytest_cache",
+        ".hypothesis", ".mypy_cache", ".ruff_cache"))
     build = subprocess.run(
         [sys.executable, "-m", "pip", "wheel", "--no-deps", "--verbose", "-w", str(tmp), "."],
-        cwd=ROOT, env=_clean_env(), capture_output=True, text=True, timeout=600)
+        cwd=src, env=_clean_env(), capture_output=True, text=True, timeout=600)
     assert build.returncode == 0, build.stdout[-3000:] + build.stderr[-3000:]
     warnings = [line for line in (build.stdout + build.stderr).splitlines()
                 if re.search(r"warn", line, re.IGNORECASE)]
