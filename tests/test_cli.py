@@ -4,6 +4,7 @@ and the library-API example run as a user runs it."""
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundstation.cli import DEMO_MAX_TRACKING_M, demo_passed, main
+from groundstation.cli import DEMO_MAX_TRACKING_M, demo_passed, main, run_load
 from groundstation.report import load_vehicle
 from sitl_mock.endpoint import free_udp_ports
 
@@ -42,6 +43,15 @@ DEMO_OK = {"vehicles": 8, "vehicles_arrived": 8, "arrival_spread_s": 0.02,
 ])
 def test_demo_pass_rule_is_the_plan_guarantee(change, passes):
     assert demo_passed({**DEMO_OK, **change}) is passes
+
+
+def test_a_failed_demo_says_how_busy_the_machine_was():
+    text = run_load({**DEMO_OK, "mock_realtime_factor": 0.47, "loop_rate_hz": 35.7,
+                     "loop_jitter_p99_s": 0.0825})
+    assert text.startswith("mock real-time factor 0.47, agent loop 35.7 Hz with p99 jitter "
+                           "82.5 ms, load average ")
+    assert text.endswith(f"on {os.cpu_count()} cores")
+    assert run_load({}).startswith("mock real-time factor n/a, agent loop n/a Hz")
 
 
 def simulate(tmp_path, scenario: str, *extra: str) -> dict:
