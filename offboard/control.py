@@ -19,28 +19,69 @@ virtual time γ(t), so with ' = d/dγ::
     p_d = p_d(γ),  ṗ_d = p_d' γ̇,  p̈_d = p_d'' γ̇² + p_d' γ̈,  p⃛_d = p_d''' γ̇³ + 3 p_d'' γ̇ γ̈ + p_d' γ⃛
 
 Errors (5.3)/(5.4): e_p = p_d − p, e_v = ṗ_d − v (the one sign convention of every package:
-`e_p_enu` is always p_d − p; (2.15) writes the opposite).  Desired frame (5.5)::
+`e_p_enu` is always p_d − p; (2.15) writes the opposite).  Desired frame (5.5), as printed
+(``ControllerConfig.law = "printed"``, the default)::
 
-    F = m (k_p σ_{s_p}(e_p) + k_v σ_{s_v}(e_v) + g e3 + p̈_d) + k_d v,   b̂3D = F / ‖F‖
+    F = (k_p + s_p) e_p + (k_v + s_v) e_v + m g e3 + m p̈_d + k_d v,   b̂3D = F / ‖F‖
     b̂2D = b̂3D × b̂1r / ‖b̂3D × b̂1r‖,   b̂1D = b̂2D × b̂3D,   R_c = [b̂1D b̂2D b̂3D]
 
-σ_s(x) = x min(1, s/‖x‖) is the vector saturation of Lemma 1: if ‖p̈_d‖ ≤ a_max and
-k_p s_p + k_v s_v < g − a_max then ‖F‖ ≥ m (g − a_max − k_p s_p − k_v s_v) > 0 and F·e3 > 0,
-so b̂3D is always defined and points up (`ControllerConfig.accel_margin_mps2` is that bound;
-with drag compensation the margin shrinks by k_d‖v‖/m).
-b̂1r comes from a heading policy (`offboard.yaw`). The gains k_p, k_v are per unit mass
-(1/s², 1/s) — "scaled by mass" — so the translational error dynamics do not depend on m.
+with the thesis's force gains k_p = m·kp (N/m), k_v = m·kv (N·s/m): `ControllerConfig` holds
+the gains per unit mass so that one tuning carries across airframes; for any thesis pair
+(k_p, k_v) the config kp = k_p/m, kv = k_v/m gives the same commands (at m = 1 kg the
+numbers coincide). s_p, s_v are the sign terms of (5.5) / Lemma 1: zero, except when
+F₀ = k_p e_p + k_v e_v + m g e3 + m p̈_d (+ k_d v) vanishes, where s_p = sign(e_p·e3),
+s_v = sign(e_v·e3) make F·e3 = |e_p·e3| + |e_v·e3| > 0 whenever ‖p̈_d‖ < g (Appendix B.3.1;
+(2.18) is that hypothesis, `ControllerConfig.accel_margin_mps2` = g). In floating point
+"vanishes" is ‖F₀‖ ≤ 1e-9 m g: below that b̂3D = F₀/‖F₀‖ carries no information.
 
-Thrust (5.11): T_c = F · (R e3), clamped to [0, T_max] and mapped to thrust_norm with PX4's
-thrust curve T = T_max ((1 − a) u + a u²), a = THR_MDL_FAC, T_max fixed by MPC_THR_HOVER.
+The law as printed has no bound on F: for large errors it tilts and pulls hard (11 m of
+position error with the thesis gains asks for ‖F‖ ≈ 3.5 m g at 73° tilt), and whatever the
+rotors cannot give is cut by the thrust clamp below, so the vertical component is lost first.
+``law = "saturated"`` is coopmav's earlier variant, kept as a named option::
+
+    F = m (k_p σ_{s_p}(e_p) + k_v σ_{s_v}(e_v) + g e3 + p̈_d) + k_d v,   σ_s(x) = x min(1, s/‖x‖)
+
+where ControllerConfig.s_p (m), s_v (m/s) are saturation *radii* (not the thesis's sign terms).
+If ‖p̈_d‖ ≤ a_max and k_p s_p + k_v s_v < g − a_max then ‖F‖ ≥ m (g − a_max − k_p s_p −
+k_v s_v) > 0 and F·e3 > 0 for every error, and the tilt and thrust stay bounded (≤ 2 m g with
+the defaults): it never trades altitude for a far target. What it costs is convergence from
+large errors: beyond the radii the feedback is constant, the vehicle approaches at
+k_p s_p / k_v = 1 m/s, so a target hovering 11 m away is reached (‖e_p‖ < 0.1 m) after
+≈ 12.0 s instead of ≈ 3.0 s with the printed law (ideal inner loop, thesis gains; the printed
+law peaks at 7.5 m/s and 62° of tilt there). Inside the radii (‖e_p‖ ≤ 1 m, ‖e_v‖ ≤ 1 m/s)
+both laws are identical.
+
+Which flies: the printed law, everywhere (agent, ground station, `groundstation.simulate`).
+Staging flies planned transits to the plan's start points, so tracking starts with errors of
+centimetres, inside the radii where the two laws agree; large errors only arise from faults
+(γ offsets, a vehicle pushed away by wind). There the printed law asks for the tilt and
+thrust of a fast recovery: with PX4's rotor limit (thrust_norm ≤ 1, SIH: T_max = 2 m g) the
+thrust clamps while the vehicle tilts over and the 11 m case loses 3 mm of altitude; on a
+real airframe with little thrust margin or near the ground, fly ``law="saturated"``.
+
+b̂1r comes from a heading policy (`offboard.yaw`).
+
+Thrust (5.11): T_c = F · (R e3), delivered within what the rotors can give, [0, T_max] (the
+thesis's model (5.1) has no limit; PX4 takes thrust_norm ∈ [0, 1]), mapped to thrust_norm
+with PX4's thrust curve T = T_max ((1 − a) u + a u²), a = THR_MDL_FAC, T_max fixed by
+MPC_THR_HOVER.
 
 Body rates (5.12), with the attitude error R̃ = R_cᵀ R, Ψ(R̃) = ½ tr(I − R̃),
 e_R̃ = ½ (R̃ − R̃ᵀ)^∨ and ω_D the desired angular velocity (Ṙ_c = R_c ω_D^)::
 
-    ω_c = R̃ᵀ ω_D − 2 k_R e_R̃      ⇒   Ψ̇ = −2 k_R ‖e_R̃‖² = −2 k_R Ψ (2 − Ψ)
+    ω_c = R̃ᵀ ω_D − k_R e_R̃      ⇒   Ψ̇ = e_R̃ · ω̃ (5.9) = −k_R ‖e_R̃‖² = −k_R Ψ (2 − Ψ)
 
-ω_D is the analytic derivative of R_c: Ḟ = m (k_p σ̇(e_p) + k_v σ̇(e_v) + p⃛_d) + k_d v̇ with
-ė_p = e_v, v̇ = −g e3 + (T/m) R e3 − (k_d/m) v (the model, using the applied thrust) and
+The gain is the one printed in (5.12). The thesis contradicts itself here: its proof of
+Lemma 3 (Appendix B.3.4) substitutes "−2 k_R e_R̃" for (5.12); but its proof of Lemma 2
+(Appendix B.3.2) writes Ψ̇ as ½ e_R̃·ω̃ — half of (5.9), which follows from (5.7)/(5.8) —
+and with that slip the two cancel to the −k_R ‖e_R̃‖² that (B.23) and the matrix Q of (B.24)
+use. (5.12) with −k_R and the correct (5.9) give exactly that −k_R ‖e_R̃‖², so the printed
+law is the one the Lyapunov matrices describe; the B.3.4 reading is the printed law with
+k_R doubled (ControllerConfig(kR=10) flies it with the thesis's k_R = 5).
+
+ω_D is the analytic derivative of R_c: Ḟ = (k_p + s_p) ė_p + (k_v + s_v) ė_v + m p⃛_d + k_d v̇
+(printed; the saturated variant differentiates σ) with ė_p = e_v,
+v̇ = −g e3 + (T/m) R e3 − (k_d/m) v (the model, using the applied thrust) and
 ė_v = p̈_d − v̇, then
 ḃ3D = (Ḟ − b̂3D (b̂3D·Ḟ)) / ‖F‖, the same normalisation rule for b̂2D, ḃ1D = ḃ2D × b̂3D +
 b̂2D × ḃ3D, and ω_D = (b̂3D·ḃ2D, b̂1D·ḃ3D, b̂2D·ḃ1D) = (R_cᵀ Ṙ_c)^∨ (in the R_c frame).
@@ -56,7 +97,7 @@ import math
 from bisect import bisect_right
 from collections.abc import Sequence
 from dataclasses import dataclass, field
-from typing import Protocol
+from typing import Literal, Protocol
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -66,6 +107,14 @@ from planner import bernstein_ops as ops
 
 G_MPS2 = 9.80665
 """Standard gravity, m/s² (PX4 ``CONSTANTS_ONE_G``)."""
+
+VTLaw = Literal["printed", "saturated"]
+"""Which form of (5.5) the controller evaluates (module docstring): the thesis's, with the
+sign terms of Lemma 1, or coopmav's variant with saturation radii."""
+LAWS: tuple[str, ...] = ("printed", "saturated")
+
+_LEMMA1_GUARD = 1e-9
+"""‖F₀‖ ≤ this × m g counts as the vanishing thrust vector of Lemma 1 (s_p, s_v switch on)."""
 
 Array = NDArray[np.float64]
 
@@ -160,8 +209,11 @@ class ControllerConfig:
 
     mass_kg: vehicle mass. hover_thrust_norm: PX4 ``MPC_THR_HOVER`` (normalised thrust that
     balances gravity). thrust_model_factor: PX4 ``THR_MDL_FAC`` (0 linear, 1 quadratic
-    thrust curve). kp (1/s²), kv (1/s): translational gains per unit mass (thesis: 3, 3).
-    kR (1/s): attitude gain (thesis: 5). s_p (m), s_v (m/s): Lemma 1 saturation levels.
+    thrust curve). kp (1/s²), kv (1/s): translational gains per unit mass; the thesis's
+    force gains are k_p = m kp, k_v = m kv (thesis: 3, 3 at m = 1 kg). kR (1/s): attitude
+    gain of (5.12) as printed (thesis: 5). law: "printed" (5.5) with Lemma 1's sign terms, or
+    "saturated" (module docstring). s_p (m), s_v (m/s): saturation radii of the "saturated"
+    law only (the printed law's s_p, s_v are sign terms, not parameters).
     max_rate_flu: per-axis body-rate limits, rad/s (default PX4 MC_ROLLRATE_MAX /
     MC_PITCHRATE_MAX 220°/s, MC_YAWRATE_MAX 200°/s). g_mps2: gravity.
     drag_n_s_per_m: linear drag coefficient k_d to compensate (N·s/m; 0 = the thesis law;
@@ -180,8 +232,11 @@ class ControllerConfig:
         math.radians(220.0), math.radians(220.0), math.radians(200.0))
     g_mps2: float = G_MPS2
     drag_n_s_per_m: float = 0.0
+    law: VTLaw = "printed"
 
     def __post_init__(self) -> None:
+        if self.law not in LAWS:
+            raise ValueError(f"ControllerConfig.law must be one of {LAWS}, got {self.law!r}")
         for name in ("mass_kg", "kp", "kv", "kR", "s_p", "s_v", "g_mps2"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
@@ -204,13 +259,27 @@ class ControllerConfig:
         object.__setattr__(self, "max_rate_flu", tuple(float(r) for r in rates))
         if self.accel_margin_mps2 <= 0.0:
             raise ValueError(
-                "ControllerConfig violates Lemma 1: kp*s_p + kv*s_v must be < g "
-                f"(got {self.kp * self.s_p + self.kv * self.s_v:.3g} >= {self.g_mps2:.3g})")
+                "ControllerConfig violates Lemma 1 (law 'saturated'): kp*s_p + kv*s_v must "
+                f"be < g (got {self.kp * self.s_p + self.kv * self.s_v:.3g} >= "
+                f"{self.g_mps2:.3g})")
 
     @property
     def accel_margin_mps2(self) -> float:
-        """Lemma 1 bound a_max = g − k_p s_p − k_v s_v on ‖p̈_d‖ keeping b̂3D defined, m/s²."""
+        """Lemma 1's bound on ‖p̈_d‖ keeping b̂3D defined, m/s²: g for the printed law
+        (Appendix B.3.1 with (2.18)), g − k_p s_p − k_v s_v for the saturated one."""
+        if self.law == "printed":
+            return self.g_mps2
         return self.g_mps2 - self.kp * self.s_p - self.kv * self.s_v
+
+    @property
+    def kp_n_per_m(self) -> float:
+        """The thesis's position gain k_p of (5.5), N/m: m · kp."""
+        return self.mass_kg * self.kp
+
+    @property
+    def kv_n_s_per_m(self) -> float:
+        """The thesis's velocity gain k_v of (5.5), N·s/m: m · kv."""
+        return self.mass_kg * self.kv
 
     @property
     def max_thrust_n(self) -> float:
@@ -371,7 +440,8 @@ def _level(R_enu_flu: Array) -> Array:
 
 @dataclass
 class VTController:
-    """The VT tracking law (5.11)/(5.12) for one vehicle; `step` is the per-cycle call.
+    """The VT tracking law (5.5)/(5.11)/(5.12) for one vehicle (``config.law`` selects the
+    printed (5.5) or the saturated variant); `step` is the per-cycle call.
 
     ``error_count`` counts hold commands (non-finite values, or a desired frame that is
     undefined) and ``last_error`` says why; ``yaw`` is the heading policy (default: face the
@@ -417,12 +487,23 @@ class VTController:
             return self.hold(state, "non-finite target")
         c = self.config
         m, g, kp, kv = c.mass_kg, c.g_mps2, c.kp, c.kv
-        # (5.3)/(5.4) errors; (5.5) desired thrust vector F with the Lemma 1 saturation.
+        # (5.3)/(5.4) errors; (5.5) desired thrust vector F.
         e_p = _lin(1.0, p_d, -1.0, p)
         e_v = _lin(1.0, v_d, -1.0, v)
         k_d = c.drag_n_s_per_m
-        F = _lin(m, a_d, m, _lin(kp, _sat(e_p, c.s_p), kv, _sat(e_v, c.s_v)))
-        F = (F[0] + k_d * v[0], F[1] + k_d * v[1], F[2] + m * g + k_d * v[2])
+        printed = c.law == "printed"
+        if printed:  # force gains k_p = m kp, k_v = m kv, plus Lemma 1's sign terms
+            k_pe, k_ve = m * kp, m * kv
+            F = _lin(m, a_d, 1.0, _lin(k_pe, e_p, k_ve, e_v))
+            F = (F[0] + k_d * v[0], F[1] + k_d * v[1], F[2] + m * g + k_d * v[2])
+            if _dot(F, F) <= (_LEMMA1_GUARD * m * g) ** 2:
+                s_p = math.copysign(1.0, e_p[2]) if e_p[2] else 0.0
+                s_v = math.copysign(1.0, e_v[2]) if e_v[2] else 0.0
+                k_pe, k_ve = k_pe + s_p, k_ve + s_v
+                F = _lin(1.0, F, 1.0, _lin(s_p, e_p, s_v, e_v))
+        else:
+            F = _lin(m, a_d, m, _lin(kp, _sat(e_p, c.s_p), kv, _sat(e_v, c.s_v)))
+            F = (F[0] + k_d * v[0], F[1] + k_d * v[1], F[2] + m * g + k_d * v[2])
         # (5.11) thrust along the current b̂3, clamped to what the rotors can give.
         b3 = (R[0][2], R[1][2], R[2][2])
         thrust_n = min(max(_dot(F, b3), 0.0), self._t_max)
@@ -431,11 +512,14 @@ class VTController:
         v_dot = _lin(thrust_n / m, b3, -k_d / m, v)
         v_dot = (v_dot[0], v_dot[1], v_dot[2] - g)
         e_v_dot = _lin(1.0, a_d, -1.0, v_dot)
-        F_dot = _lin(m, j_d, m, _lin(kp, _sat_dot(e_p, e_v, c.s_p),
-                                      kv, _sat_dot(e_v, e_v_dot, c.s_v)))
+        if printed:
+            F_dot = _lin(m, j_d, 1.0, _lin(k_pe, e_v, k_ve, e_v_dot))
+        else:
+            F_dot = _lin(m, j_d, m, _lin(kp, _sat_dot(e_p, e_v, c.s_p),
+                                          kv, _sat_dot(e_v, e_v_dot, c.s_v)))
         F_dot = _lin(1.0, F_dot, k_d, v_dot)
         b3c, b3c_dot, n_F = _unit_and_rate(F, F_dot)
-        if not n_F > 1e-9 * m:
+        if not n_F > _LEMMA1_GUARD * m * g:
             return self.hold(state, "desired thrust vector vanished (Lemma 1 bound exceeded)")
         # Heading: b̂2D = b̂3D × b̂1r / ‖·‖, b̂1D = b̂2D × b̂3D, and their derivatives.
         b1r, b1r_dot = self.yaw.heading(state, target)
@@ -450,15 +534,15 @@ class VTController:
         b1c = _cross(b2c, b3c)
         b1c_dot = _lin(1.0, _cross(b2c_dot, b3c), 1.0, _cross(b2c, b3c_dot))
         omega_d = (_dot(b3c, b2c_dot), _dot(b1c, b3c_dot), _dot(b2c, b1c_dot))
-        # (5.12) rates from the attitude error R̃ = R_cᵀ R (R̃_ij = b̂iD · R e_j).
+        # (5.12) as printed: rates from the attitude error R̃ = R_cᵀ R (R̃_ij = b̂iD · R e_j).
         cols = ((R[0][0], R[1][0], R[2][0]), (R[0][1], R[1][1], R[2][1]), b3)
         Rt = [[_dot(bi, cj) for cj in cols] for bi in (b1c, b2c, b3c)]
         e_R = (0.5 * (Rt[2][1] - Rt[1][2]), 0.5 * (Rt[0][2] - Rt[2][0]),
                0.5 * (Rt[1][0] - Rt[0][1]))
         psi = 0.5 * (3.0 - Rt[0][0] - Rt[1][1] - Rt[2][2])
-        k2 = 2.0 * c.kR
+        kR = c.kR
         omega_c = [Rt[0][i] * omega_d[0] + Rt[1][i] * omega_d[1] + Rt[2][i] * omega_d[2]
-                   - k2 * e_R[i] for i in range(3)]
+                   - kR * e_R[i] for i in range(3)]
         if not math.isfinite(sum(omega_c) + thrust_n):
             return self.hold(state, "non-finite command")
         lim = c.max_rate_flu

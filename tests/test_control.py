@@ -162,15 +162,17 @@ def omega_d_by_differences(ctl, p, v, R, t, target_at, h=1e-4):
     return vee(cmd.R_enu_flu_c.T @ (R_pm[0] - R_pm[1]) / (2 * h))
 
 
-@settings(max_examples=40, deadline=None)
+@settings(max_examples=60, deadline=None)
 @given(st.integers(0, 2**31 - 1), st.sampled_from([0, 1, 2]), st.floats(0.05, 4.0),
-       st.sampled_from([0.0, 0.9]))
-def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale, drag):
+       st.sampled_from([0.0, 0.9]), st.sampled_from(["printed", "saturated"]))
+def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale, drag, law):
     """ω_D from the jerk and the model (5.12) equals (R_cᵀ Ṙ_c)^∨ by central differences of R_c
-    — for every heading policy, inside and outside the Lemma 1 saturation balls, with and
-    without drag compensation."""
+    — for every heading policy, both forms of (5.5) (for the saturated one inside and outside
+    its saturation balls), with and without drag compensation. The rotors are sized (hover at
+    20 % thrust) so that the printed law's thrust is not clamped at these errors."""
     rng = np.random.default_rng(seed)
-    c = ControllerConfig(mass_kg=1.3, max_rate_flu=BIG_RATES, drag_n_s_per_m=drag)
+    c = ControllerConfig(mass_kg=1.3, hover_thrust_norm=0.2, max_rate_flu=BIG_RATES,
+                         drag_n_s_per_m=drag, law=law)
     ctl = VTController(c, policies()[policy_index])
     vt = VirtualTarget([random_curve(rng, scale=1.0)])
     t = float(rng.uniform(1.0, 5.0))
@@ -191,10 +193,14 @@ def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale, drag):
     np.testing.assert_allclose(cmd.omega_flu, omega_fd, atol=1e-5 * (1 + np.abs(omega_fd).max()))
 
 
+@pytest.mark.parametrize("kR", [5.0, 10.0], ids=["printed-5.12", "B.3.4-reading"])
 @pytest.mark.parametrize("rotvec", [(0.3, -0.2, 0.5), (1.2, 0.4, -2.0), (0.0, 0.0, 3.0)])
-def test_commanded_rates_decrease_the_attitude_error(rotvec):
-    """Ψ̇ = e_R̃ · (ω − R̃ᵀ ω_D) = −2 k_R ‖e_R̃‖² for the commanded ω (5.12)."""
-    c = ControllerConfig(mass_kg=1.0, max_rate_flu=BIG_RATES)
+def test_commanded_rates_decrease_the_attitude_error(rotvec, kR):
+    """Ψ̇ = e_R̃ · (ω − R̃ᵀ ω_D) (5.9) = −k_R ‖e_R̃‖² for the commanded ω of (5.12) as printed,
+    the rate (B.23)/(B.24) use. The proof of Lemma 3 (B.3.4) substitutes −2 k_R e_R̃ instead:
+    that reading is the printed law with k_R doubled, so kR = 10 flies it for the thesis's
+    k_R = 5, and its Ψ̇ is −2·5 ‖e_R̃‖²."""
+    c = ControllerConfig(mass_kg=1.0, max_rate_flu=BIG_RATES, kR=kR)
     ctl = VTController(c, PointAt.constant_velocity([4.0, 1.0, 0.0], [0.4, 0.4, 0.0]))
     R = Rotation.from_rotvec(rotvec).as_matrix()
     p, v = np.array([0.2, -0.1, 1.3]), np.array([0.3, 0.2, -0.1])
@@ -213,15 +219,16 @@ def test_commanded_rates_decrease_the_attitude_error(rotvec):
     assert e_R @ e_R == pytest.approx(cmd.errors.psi_R * (2 - cmd.errors.psi_R))
     omega_d = omega_d_by_differences(ctl, p, v, R, 0.0, target_at)
     psi_dot = e_R @ (cmd.omega_flu - R_t.T @ omega_d)
-    assert psi_dot == pytest.approx(-2 * c.kR * (e_R @ e_R), rel=1e-5, abs=1e-9)
+    assert psi_dot == pytest.approx(-c.kR * (e_R @ e_R), rel=1e-5, abs=1e-9)
 
 
 @settings(max_examples=60, deadline=None)
 @given(st.tuples(*[st.floats(-1e4, 1e4)] * 3), st.tuples(*[st.floats(-1e3, 1e3)] * 3),
        st.floats(0.0, 1.0), st.floats(0.0, 2 * math.pi), st.floats(0.0, math.pi))
-def test_lemma1_thrust_vector_points_up_for_any_error(e_p, e_v, a_frac, az, el):
-    """With ‖p̈_d‖ ≤ g − k_p s_p − k_v s_v the desired thrust axis has b̂3D·e3 > 0 (Lemma 1)."""
-    c = ControllerConfig(mass_kg=2.0)
+def test_saturated_law_thrust_vector_points_up_for_any_error(e_p, e_v, a_frac, az, el):
+    """The saturated variant: with ‖p̈_d‖ ≤ g − k_p s_p − k_v s_v the desired thrust axis has
+    b̂3D·e3 > 0 for every error (its version of Lemma 1)."""
+    c = ControllerConfig(mass_kg=2.0, law="saturated")
     a = a_frac * c.accel_margin_mps2 * np.array(
         [math.sin(el) * math.cos(az), math.sin(el) * math.sin(az), math.cos(el)])
     target = TargetState(np.zeros(3), np.zeros(3), a * 0.999, np.zeros(3))
@@ -231,6 +238,58 @@ def test_lemma1_thrust_vector_points_up_for_any_error(e_p, e_v, a_frac, az, el):
     # F·e3 ≥ m (g − ‖p̈_d‖ − k_p s_p − k_v s_v), and with R = I the thrust (5.11) is F·e3
     lower = c.mass_kg * (c.g_mps2 - np.linalg.norm(target.a_enu) - c.kp * c.s_p - c.kv * c.s_v)
     assert cmd.thrust_n >= min(lower, c.max_thrust_n) - 1e-9
+
+
+@settings(max_examples=60, deadline=None)
+@given(st.tuples(*[st.floats(-50.0, 50.0)] * 3), st.floats(0.0, 0.999),
+       st.floats(0.0, 2 * math.pi), st.floats(0.0, math.pi), st.floats(0.5, 3.0))
+def test_printed_law_lemma1_sign_terms_act_only_where_the_thrust_vector_vanishes(
+        e_p, a_frac, az, el, mass):
+    """(5.5) as printed: e_v is chosen so that F₀ = k_p e_p + k_v e_v + m g e3 + m p̈_d = 0
+    (k_p = m kp, k_v = m kv). Then s_p = sign(e_p·e3), s_v = sign(e_v·e3) switch on and
+    (Appendix B.3.1, ‖p̈_d‖ < g) F = s_p e_p + s_v e_v has F·e3 = |e_p·e3| + |e_v·e3| > 0: the
+    frame is defined and no hold is needed. A nudge of e_v off that point switches them off:
+    b̂3D is then F₀/‖F₀‖ exactly."""
+    c = ControllerConfig(mass_kg=mass, hover_thrust_norm=0.05, max_rate_flu=BIG_RATES)
+    e_p = np.array(e_p)
+    a = a_frac * c.g_mps2 * np.array(
+        [math.sin(el) * math.cos(az), math.sin(el) * math.sin(az), math.cos(el)])
+    e_v = -(c.kp_n_per_m * e_p + c.mass_kg * (c.g_mps2 * E3 + a)) / c.kv_n_s_per_m
+    target = TargetState(np.zeros(3), np.zeros(3), a, np.zeros(3))
+    ctl = VTController(c, FixedHeading(0.0))
+    cmd = ctl.step(state(p=-e_p, v=-e_v), target)            # e_p = p_d − p with p_d = 0
+    assert not cmd.hold, ctl.last_error
+    F = np.sign(e_p[2]) * e_p + np.sign(e_v[2]) * e_v
+    assert F[2] == pytest.approx(abs(e_p[2]) + abs(e_v[2])) and F[2] > 0.0
+    np.testing.assert_allclose(cmd.R_enu_flu_c[:, 2], F / np.linalg.norm(F), atol=1e-9)
+    nudge = e_v + np.array([0.0, 0.0, 1e-3])
+    cmd = ctl.step(state(p=-e_p, v=-nudge), target)
+    F0 = c.kp_n_per_m * e_p + c.kv_n_s_per_m * nudge + c.mass_kg * (c.g_mps2 * E3 + a)
+    np.testing.assert_allclose(cmd.R_enu_flu_c[:, 2], F0 / np.linalg.norm(F0), atol=1e-9)
+
+
+@pytest.mark.parametrize("law", ["printed", "saturated"])
+def test_laws_agree_inside_the_saturation_radii_and_differ_outside(law):
+    """For ‖e_p‖ ≤ s_p and ‖e_v‖ ≤ s_v the saturated variant is the printed law; outside, the
+    printed feedback grows linearly with the error while the saturated one stays at
+    m (k_p s_p + k_v s_v) at most."""
+    other = "saturated" if law == "printed" else "printed"
+
+    def mk(name):
+        return VTController(ControllerConfig(mass_kg=1.4, hover_thrust_norm=0.1, law=name),
+                            FixedHeading(0.3))
+
+    target = TargetState.hover([0.0, 0.0, 5.0])
+    near = state(p=(0.3, -0.4, 5.2), v=(0.2, 0.1, -0.3))
+    a, b = mk(law).step(near, target), mk(other).step(near, target)
+    np.testing.assert_allclose(a.R_enu_flu_c, b.R_enu_flu_c, atol=1e-12)
+    np.testing.assert_allclose(a.omega_flu, b.omega_flu, atol=1e-12)
+    assert a.thrust_n == pytest.approx(b.thrust_n)
+    far = state(p=(-11.0, 0.0, 5.0))
+    tilt = {name: math.degrees(math.acos(mk(name).step(far, target).R_enu_flu_c[2, 2]))
+            for name in ("printed", "saturated")}
+    assert tilt["printed"] == pytest.approx(math.degrees(math.atan2(3.0 * 11.0, 9.80665)))
+    assert tilt["saturated"] == pytest.approx(math.degrees(math.atan2(3.0, 9.80665)))
 
 
 def test_drag_compensation_cancels_linear_drag():
@@ -340,7 +399,8 @@ def test_point_at_tracked_point_returning_nan_holds():
         (dict(mass_kg=1.0, kp=-1.0), "kp"),
         (dict(mass_kg=1.0, hover_thrust_norm=1.2), "hover_thrust_norm"),
         (dict(mass_kg=1.0, thrust_model_factor=2.0), "thrust_model_factor"),
-        (dict(mass_kg=1.0, s_p=3.0), "Lemma 1"),
+        (dict(mass_kg=1.0, s_p=3.0, law="saturated"), "Lemma 1"),
+        (dict(mass_kg=1.0, law="bounded"), "law"),
         (dict(mass_kg=1.0, max_rate_flu=(1.0, 0.0, 1.0)), "max_rate_flu"),
         (dict(mass_kg=1.0, drag_n_s_per_m=-0.1), "drag_n_s_per_m"),
     ],
@@ -359,8 +419,12 @@ def test_record_shapes_are_checked():
 
 def test_default_config_matches_thesis_gains():
     c = ControllerConfig(mass_kg=1.0)
-    assert (c.kp, c.kv, c.kR) == (3.0, 3.0, 5.0)
-    assert c.accel_margin_mps2 > 3.0   # room for the planned acceleration
+    assert (c.kp, c.kv, c.kR) == (3.0, 3.0, 5.0) and c.law == "printed"
+    assert (c.kp_n_per_m, c.kv_n_s_per_m) == (3.0, 3.0)   # (5.5)'s k_p, k_v at m = 1 kg
+    assert c.accel_margin_mps2 == c.g_mps2                # Lemma 1: ‖p̈_d‖ < g
+    # s_p = 3 m is only a radius of the saturated variant: the printed law accepts it
+    assert ControllerConfig(mass_kg=1.0, s_p=3.0).law == "printed"
+    assert ControllerConfig(mass_kg=1.0, law="saturated").accel_margin_mps2 > 3.0
 
 
 # --------------------------------------------------------------------------- heading policies

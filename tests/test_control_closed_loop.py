@@ -13,7 +13,13 @@ import numpy as np
 import pytest
 
 from offboard import frames
-from offboard.control import ControllerConfig, VehicleState, VirtualTarget, VTController
+from offboard.control import (
+    ControllerConfig,
+    TargetState,
+    VehicleState,
+    VirtualTarget,
+    VTController,
+)
 from offboard.yaw import FaceVelocity, FixedHeading, PointAt, YawPolicy
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
@@ -98,7 +104,7 @@ def decay_rate(t: np.ndarray, x: np.ndarray, hi: float, lo: float) -> float:
 def test_ideal_inner_loop_errors_converge_exponentially():
     """With ω and T applied exactly (the plant of eq. 5.1, no drag), e_p, e_v decay at the
     rate of ë = −k_p e − k_v ė (slowest Re λ = k_v/2 for k_v² < 4 k_p) once the attitude has
-    converged, and Ψ(R̃) decays as Ψ̇ = −2 k_R Ψ (2 − Ψ) (rate → 4 k_R). Fitted rates must be
+    converged, and Ψ(R̃) decays as Ψ̇ = −k_R Ψ (2 − Ψ) (5.12) (rate → 2 k_R). Fitted rates must be
     positive and the same across random trajectories, start offsets and headings."""
     cfg = ControllerConfig(mass_kg=1.0)
     params = QuadrotorParams(linear_drag_n_s_per_m=0.0)
@@ -118,13 +124,13 @@ def test_ideal_inner_loop_errors_converge_exponentially():
         late = flight.window(8.0)
         assert flight.e_p[late].max() < 1e-3 and flight.psi[late].max() < 1e-6
     rates_pv, rates_psi = np.array(rates_pv), np.array(rates_psi)
-    expected_pv, expected_psi = cfg.kv / 2.0, 4.0 * cfg.kR
+    expected_pv, expected_psi = cfg.kv / 2.0, 2.0 * cfg.kR
     msg = f"fitted rates: e_p+e_v {rates_pv.round(3)}, Ψ {rates_psi.round(2)}"
     print(msg, f"(theory: {expected_pv}, {expected_psi})")
     assert np.all(rates_pv > 0) and np.all(rates_psi > 0), msg
     assert rates_pv.max() / rates_pv.min() < 1.2, msg                 # stable across seeds
     assert np.all(abs(rates_pv - expected_pv) < 0.2 * expected_pv), msg
-    assert np.all(rates_psi > 0.5 * expected_psi), msg
+    assert np.all(abs(rates_psi - expected_psi) < 0.2 * expected_psi), msg
 
 
 # --------------------------------------------------------------------------- non-ideal loop
@@ -160,36 +166,129 @@ def test_non_ideal_inner_loop_with_noise_and_delay_is_ultimately_bounded(gust_st
 
 
 # --------------------------------------------------------------------------- thesis §5.3
-@pytest.mark.parametrize("ideal", [True, False], ids=["ideal", "mock-inner-loop"])
-def test_thesis_5_3_point_at_ground_vehicle(ideal):
-    """§5.3: the UAS starts at (1, 0, 0.5) facing −x, follows its trajectory while pointing b̂1
-    at a ground vehicle moving at (0.4, 0.4, 0) m/s; errors reach a neighbourhood of zero by
-    t ≈ 8 s with the thesis gains kp = kv = 3, kR = 5."""
-    cfg = ControllerConfig(mass_kg=1.0)
-    ugv = PointAt.constant_velocity([3.0, 1.0, 0.0], [0.4, 0.4, 0.0])
-    # the UAS's trajectory: a climbing arc, approximated by a Bernstein polynomial (A.7)
+def _thesis_5_3_flight(ideal: bool, kR: float = 5.0) -> Flight:
+    """§5.3 from the thesis's own initial condition: the UAS at p = (1, 0, 0.5) with
+    R = diag(−1, −1, 1) (b̂1 along −x, b̂3 up), a ground vehicle from p_t = (0, 0, 0) at
+    v_t = (0.4, 0.4, 0) m/s, b̂1D* = (p_t − p)/‖p_t − p‖ (Remark 10, `PointAt`), gains
+    k_p = k_v = 3, k_R = 5 (m = 1 kg). The thesis does not print the UAS's trajectory (only
+    Fig. 5.3): ours circles the moving ground vehicle at 2 m, climbing slowly, approximated
+    by a Bernstein polynomial (A.7); it starts 1.12 m from the UAS, outside the radii where
+    the printed and the saturated forms of (5.5) coincide."""
+    cfg = ControllerConfig(mass_kg=1.0, kR=kR)
+    ugv = PointAt.constant_velocity([0.0, 0.0, 0.0], [0.4, 0.4, 0.0])
     curve = Bernstein.approximate(
-        lambda t: np.array([1.5 * math.cos(0.25 * t), 1.5 * math.sin(0.25 * t), 1.0 + 0.05 * t]),
-        12, 0.0, 20.0)
-    params = QuadrotorParams() if not ideal else QuadrotorParams(linear_drag_n_s_per_m=0.0)
+        lambda t: np.array([0.4 * t + 2.0 * math.cos(0.3 * t), 0.4 * t + 2.0 * math.sin(0.3 * t),
+                            1.0 + 0.05 * t]), 14, 0.0, 20.0)
+    if ideal:   # model (5.1): no drag ("atmospheric forces are negligible", §5.1.1)
+        params = QuadrotorParams(linear_drag_n_s_per_m=0.0)
+    else:   # "a simple inner-loop autopilot ... measurement noise and transmission delays"
+        params = QuadrotorParams(linear_drag_n_s_per_m=0.0, input_delay_s=0.02,
+                                 noise_p_m=0.01, noise_v_mps=0.03, noise_att_rad=0.005,
+                                 noise_omega_radps=0.01)
     sim = start_sim(params, [1.0, 0.0, 0.5], math.pi, ideal=ideal)
-    flight = fly(sim, VTController(cfg, ugv), VirtualTarget([curve]), 14.0, 100.0,
-                 look_at=ugv.track)
-    assert flight.holds == 0
-    after = flight.window(8.0)
-    e_p, e_v = flight.e_p[after].max(), flight.e_v[after].max()
-    psi, head = flight.psi[after].max(), np.degrees(flight.heading_err[after].max())
-    msg = (f"after 8 s: ‖e_p‖ ≤ {e_p:.4f} m, ‖e_v‖ ≤ {e_v:.4f} m/s, Ψ ≤ {psi:.2e}, "
-           f"heading error to the UGV ≤ {head:.2f}° (initially ‖e_p‖ = {flight.e_p[0]:.2f} m, "
-           f"{np.degrees(flight.heading_err[0]):.0f}°)")
+    np.testing.assert_allclose(measured_state(sim.state(0)).R_enu_flu,
+                               np.diag([-1.0, -1.0, 1.0]), atol=1e-12)
+    return fly(sim, VTController(cfg, ugv), VirtualTarget([curve]), 14.0, 100.0,
+               noisy=not ideal, look_at=ugv.track)
+
+
+def _settling_time(flight: Flight, tol_m: float) -> float:
+    """First t after which ‖e_p‖ stays below tol_m."""
+    bad = np.flatnonzero(flight.e_p >= tol_m)
+    if not bad.size:
+        return float(flight.t[0])
+    return float(flight.t[bad[-1] + 1]) if bad[-1] + 1 < flight.t.size else math.inf
+
+
+@pytest.mark.parametrize("kR", [5.0, 10.0], ids=["printed-5.12", "B.3.4-reading"])
+def test_thesis_5_3_point_at_ground_vehicle(kR):
+    """§5.3 / Figs. 5.3–5.8: the errors reach a neighbourhood of zero at t ≈ 8 s while b̂1
+    keeps pointing at the ground vehicle (Fig. 5.4), with both readings of (5.12) (k_R e_R̃
+    as printed, 2 k_R e_R̃ as in B.3.4); with the non-ideal inner loop, noise and delay the
+    error converges more slowly and to a larger neighbourhood (Fig. 5.8a vs 5.5a)."""
+    ideal, real = _thesis_5_3_flight(True, kR), _thesis_5_3_flight(False, kR)
+    for flight in (ideal, real):
+        assert flight.holds == 0
+        assert flight.e_p[0] > 1.0 and np.degrees(flight.heading_err[0]) < 1e-6
+    after_i, after_r = ideal.window(8.0), real.window(8.0)
+    heading_i, heading_r = np.degrees(ideal.heading_err), np.degrees(real.heading_err)
+    msg = (f"after 8 s: ideal ‖e_p‖ ≤ {ideal.e_p[after_i].max():.2e} m, Ψ ≤ "
+           f"{ideal.psi[after_i].max():.1e}; non-ideal ‖e_p‖ ≤ "
+           f"{real.e_p[after_r].max():.4f} m; heading to the UGV ≤ {heading_i.max():.2f}° / "
+           f"{heading_r.max():.2f}° throughout, ≤ {heading_i[after_i].max():.3f}° / "
+           f"{heading_r[after_r].max():.3f}° after 8 s; settling to 5 cm "
+           f"{_settling_time(ideal, 0.05):.2f} s vs {_settling_time(real, 0.05):.2f} s")
     print(msg)
-    assert flight.e_p[0] > 0.5 and np.degrees(flight.heading_err[0]) > 120, msg
-    if ideal:
-        assert e_p < 0.01 and e_v < 0.01 and psi < 1e-4 and head < 1.0, msg
-    else:
-        # the mock adds drag (0.9 N s/m) the law does not model: e_p ≈ k_d |v| / (m k_p)
-        drag_offset = params.linear_drag_n_s_per_m * 0.5 / (cfg.mass_kg * cfg.kp)
-        assert e_p < 1.5 * drag_offset + 0.02 and e_v < 0.1 and head < 5.0, msg
+    assert ideal.e_p[after_i].max() < 1e-3 and ideal.e_v[after_i].max() < 1e-3, msg
+    assert ideal.psi[after_i].max() < 1e-6, msg
+    assert heading_i.max() < 5.0 and heading_i[after_i].max() < 0.01, msg
+    assert real.e_p[after_r].max() < 0.02 and real.e_v[after_r].max() < 0.05, msg
+    assert heading_r.max() < 10.0 and heading_r[after_r].max() < 1.0, msg
+    assert real.e_p[after_r].max() > 10 * ideal.e_p[after_i].max(), msg     # Fig. 5.8a
+    assert _settling_time(real, 0.05) >= _settling_time(ideal, 0.05), msg
+    assert _settling_time(ideal, 0.05) < 8.0, msg
+
+
+# --------------------------------------------------------------------------- large errors
+def _hover_step(law: str, hover_thrust_norm: float, distance_m: float = 11.0):
+    """A target hovering distance_m east of a vehicle at rest (ideal inner loop, no drag,
+    thesis gains, m = 1 kg). hover_thrust_norm sets the rotors: 0.5 gives T_max = 2 m g as
+    PX4's SIH and the mock, 0.05 gives 20 m g, i.e. the unbounded thrust of model (5.1).
+    Returns (time after which ‖e_p‖ < 0.1 m, peak speed, peak tilt (deg), altitude lost)."""
+    params = QuadrotorParams(linear_drag_n_s_per_m=0.0, hover_thrust_norm=hover_thrust_norm)
+    cfg = ControllerConfig(mass_kg=1.0, hover_thrust_norm=hover_thrust_norm, law=law)
+    sim = start_sim(params, [0.0, 0.0, 20.0], 0.0, ideal=True)
+    ctl = VTController(cfg, FixedHeading(0.0))
+    target = TargetState.hover([distance_m, 0.0, 20.0])
+    rate = 250.0
+    t_ok, v_max, tilt, z_min = math.nan, 0.0, 0.0, 20.0
+    for _ in range(int(20.0 * rate)):
+        s = measured_state(sim.state(0))
+        cmd = ctl.step(s, target)
+        assert not cmd.hold, ctl.last_error
+        e = np.linalg.norm(target.p_enu - s.p_enu)
+        t_ok = (s.t if math.isnan(t_ok) else t_ok) if e < 0.1 else math.nan
+        v_max = max(v_max, float(np.linalg.norm(s.v_enu)))
+        tilt = max(tilt, math.degrees(math.acos(min(1.0, s.R_enu_flu[2, 2]))))
+        z_min = min(z_min, float(s.p_enu[2]))
+        sim.step(1.0 / rate, frames.omega_flu_to_frd(cmd.omega_flu)[None, :],
+                 [cmd.thrust_norm])
+    return t_ok, v_max, tilt, 20.0 - z_min
+
+
+def test_large_error_printed_law_converges_as_its_linear_error_dynamics():
+    """Once R = R_c the printed law makes T b̂3 = F, so m ë_p = −k_p e_p − k_v ė_p exactly
+    (B.22 with X = 0): from 11 m at rest, ‖e_p‖ < 0.1 m after the time that linear system
+    takes (2.71 s for k_p = k_v = 3, m = 1), plus the attitude loop's lag. With the rotors of
+    PX4's SIH (T_max = 2 m g) the thrust clamps only while the vehicle tilts over, and the
+    altitude lost stays below 5 cm."""
+    w = math.sqrt(3.0 - 1.5**2)
+    t = np.linspace(0.0, 10.0, 100001)
+    e_lin = 11.0 * np.exp(-1.5 * t) * (np.cos(w * t) + 1.5 / w * np.sin(w * t))
+    t_lin = float(t[np.flatnonzero(np.abs(e_lin) >= 0.1)[-1] + 1])
+    assert t_lin == pytest.approx(2.71, abs=0.01)
+    for hover in (0.05, 0.5):
+        t_ok, v_max, tilt, sink = _hover_step("printed", hover)
+        msg = (f"T_max = {1 / hover:.0f} m g: ‖e_p‖ < 0.1 m after {t_ok:.2f} s (linear "
+               f"{t_lin:.2f} s), peak speed {v_max:.2f} m/s, peak tilt {tilt:.0f}°, "
+               f"altitude lost {sink * 100:.1f} cm")
+        print(msg)
+        assert t_lin < t_ok < 1.15 * t_lin, msg
+        assert v_max > 5.0 and tilt > 55.0 and sink < 0.05, msg
+
+
+def test_large_error_saturated_variant_approaches_at_its_saturation_speed():
+    """The named option law="saturated": beyond the radii the feedback is constant, so the
+    vehicle approaches at k_p s_p / k_v = 1 m/s and needs ≈ (11 − 1) m / (1 m/s) plus the
+    final linear transient — about four times as long as the printed law."""
+    t_sat, v_sat, tilt, sink = _hover_step("saturated", 0.5)
+    t_pr = _hover_step("printed", 0.5)[0]
+    msg = (f"saturated: ‖e_p‖ < 0.1 m after {t_sat:.2f} s (printed {t_pr:.2f} s), peak speed "
+           f"{v_sat:.3f} m/s, tilt {tilt:.1f}°")
+    print(msg)
+    assert v_sat == pytest.approx(1.0, abs=1e-3), msg
+    assert t_sat > 10.0 and t_sat > 3.5 * t_pr, msg
+    assert tilt < math.degrees(math.atan(2 * 3.0 / 9.80665)) and sink < 1e-3, msg
 
 
 # --------------------------------------------------------------------------- Bézier drawing
