@@ -12,7 +12,7 @@ by its age and the fleet settles at γ̇ < 1 (a bias of a·Σ age / b).
 
 from __future__ import annotations
 
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Protocol
 
@@ -21,6 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 
 from coordination.law import CoordinationLaw, CoordinationState, alpha_bar, coordination_error
 from coordination.topology import AllToAll, LinkModel, QosEstimator
+from planner.bernstein import Bernstein
 
 FloatArray = NDArray[np.float64]
 BoolArray = NDArray[np.bool_]
@@ -71,6 +72,32 @@ class StraightLines:
         g = np.asarray(gamma, dtype=np.float64)[:, None]
         inside = (g >= 0.0) & (g <= self.t_final)
         return np.where(inside, (self.goal_enu - self.start_enu) / self.t_final, 0.0)
+
+
+class CurvePaths:
+    """The planner's curves p_d,i(γ) (3-D Bernstein, ENU m) as `Trajectories`, one per vehicle.
+
+    Outside a curve's [t0, tf] its vehicle rests at the end point (p_d' = 0), as the agents'
+    virtual targets do (`offboard.control.VirtualTarget`).
+    """
+
+    def __init__(self, curves: Sequence[Bernstein]) -> None:
+        curves = list(curves)
+        if not curves:
+            raise ValueError("curves must hold at least one curve")
+        for k, c in enumerate(curves):
+            if c.dim != 3:
+                raise ValueError(f"curves[{k}] must be 3-D (ENU), got dim {c.dim}")
+        self.curves = curves
+        self._velocity = [c.diff() for c in curves]
+
+    def position(self, gamma: FloatArray) -> FloatArray:
+        return np.array([c(min(max(float(g), c.t0), c.tf))
+                         for c, g in zip(self.curves, gamma, strict=True)])
+
+    def velocity(self, gamma: FloatArray) -> FloatArray:
+        return np.array([v(float(g)) if c.t0 <= g <= c.tf else np.zeros(3)
+                         for c, v, g in zip(self.curves, self._velocity, gamma, strict=True)])
 
 
 def square_swap(
@@ -278,6 +305,7 @@ def simulate_fleet(
 
 __all__ = [
     "CH6_GAMMA0",
+    "CurvePaths",
     "FleetRun",
     "SimulatedNetwork",
     "StraightLines",

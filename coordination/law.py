@@ -21,6 +21,13 @@ Integration: semi-implicit (symplectic) Euler with a fixed step dt,
 [γ̇_min, γ̇_max]; γ̇ is the law's only integrator state, and it is clamped *inside* the
 integration (conditional integration), so the law cannot wind up: while saturated γ̇ sits
 exactly on its bound, and the first step whose command points back inside leaves it.
+
+Three kinds of `GammaLimits`: `unbounded()` is (6.5) as analysed in chapter 6 and simulated
+in §6.3.1 — no bound at all, γ̇ may go negative (with the §6.3 initial γ it spans about
+[−2.8, 2.7]: the targets that started ahead run *backwards* along their paths to wait);
+`monotone()` is the one bound γ̇ ≥ 0 — (2.16) with γ̇_min = 0, the (2.19) value for a vehicle
+with v_min = 0 — so a virtual target never reverses along its path, it at most stops;
+`from_vehicle_limits(...)` is (2.16)/(2.19) in full, what the ground station flies.
 """
 
 from __future__ import annotations
@@ -54,6 +61,7 @@ class GammaLimits:
     """Admissible virtual-time rate and acceleration (2.16).
 
     gamma_dot_min ≤ γ̇ ≤ gamma_dot_max (dimensionless), |γ̈| ≤ gamma_ddot_max (1/s).
+    gamma_dot_min is ≥ 0 as (2.16) requires, or −inf for no lower bound (`unbounded`).
     """
 
     gamma_dot_min: float
@@ -64,8 +72,10 @@ class GammaLimits:
         for name in ("gamma_dot_min", "gamma_dot_max", "gamma_ddot_max"):
             if np.isnan(getattr(self, name)):
                 raise ValueError(f"{name} must not be NaN")
-        if not (np.isfinite(self.gamma_dot_min) and self.gamma_dot_min >= 0.0):
-            raise ValueError(f"gamma_dot_min must be finite and >= 0, got {self.gamma_dot_min}")
+        if not (self.gamma_dot_min == -np.inf
+                or (np.isfinite(self.gamma_dot_min) and self.gamma_dot_min >= 0.0)):
+            raise ValueError("gamma_dot_min must be finite and >= 0 (or -inf: no bound), "
+                             f"got {self.gamma_dot_min}")
         if not self.gamma_dot_min <= 1.0 <= self.gamma_dot_max:
             raise ValueError(
                 "limits must admit the nominal rate 1: need gamma_dot_min <= 1 <= gamma_dot_max, "
@@ -76,7 +86,14 @@ class GammaLimits:
 
     @classmethod
     def unbounded(cls) -> GammaLimits:
-        """No saturation (γ̇ ≥ 0 only): the law of (6.5) as analysed in chapter 6."""
+        """No saturation at all: (6.5) as analysed in chapter 6 (Theorem 5) and simulated in
+        §6.3.1; γ̇ may become negative (the target then moves back along its path)."""
+        return cls(-np.inf, np.inf, np.inf)
+
+    @classmethod
+    def monotone(cls) -> GammaLimits:
+        """Only γ̇ ≥ 0: virtual time never runs backwards (a target stops rather than
+        reverse); (2.16) with γ̇_min = 0 and no upper or acceleration bound."""
         return cls(0.0, np.inf, np.inf)
 
     @classmethod
@@ -188,6 +205,12 @@ def alpha_bar(p_d_dot_enu: ArrayLike, e_p_enu: ArrayLike, delta: float) -> Float
     p_d_dot_enu: (n, 3) or (3,) virtual-target velocity ṗ_d = p_d'(γ)γ̇ (m/s, ENU).
     e_p_enu: same shape, tracking error p_d − p (m, ENU; (5.3) sign, see module docstring).
     Returns (n,) ᾱ in metres; (6.5) adds it to γ̈ with an implicit unit gain of 1/(m·s).
+
+    ṗ_d,i(γ_i) is read as the target's velocity, as in (5.4) and in Appendix B.4.1, which
+    bounds ‖ṗ_d‖ by the vehicles' speed limits v_min, v_max — which (2.16) keeps it within,
+    γ̇ ≥ 0. Under the unbounded law γ̇ can turn negative (§6.3's initial γ does it); ṗ_d then
+    points back along the path and ᾱ changes sign: it brakes the target's reversal instead
+    of pulling the target towards its vehicle.
     """
     if not (np.isfinite(delta) and delta > 0.0):
         raise ValueError(f"delta must be finite and > 0, got {delta}")
@@ -211,10 +234,11 @@ def disagreement(xi_self: float, xi_neighbours: ArrayLike) -> float:
 
 
 class CoordinationLaw:
-    """The saturated law (6.5) for n vehicles, stepped with semi-implicit Euler.
+    """The law (6.5) for n vehicles under `GammaLimits`, stepped with semi-implicit Euler.
 
     One instance may serve a whole simulated fleet (vectorised over n) or a single agent
     (n = 1); it holds only configuration, the state lives in ``CoordinationState``.
+    limits None means `GammaLimits.unbounded()`, (6.5) exactly as printed.
     """
 
     def __init__(self, gains: CoordinationGains, limits: GammaLimits | None = None) -> None:

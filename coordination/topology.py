@@ -9,7 +9,7 @@ positive semi-definite, and for undirected graphs it is L itself).
 
 QoS (Assumption 1): (1/(nT)) ∫_{t−T}^{t} Q L(τ) Qᵀ dτ ≥ μ I_{n−1}; ``QosEstimator`` computes
 μ̂(t) as the smallest eigenvalue of that window average. ``lambda_cd`` is the guaranteed
-convergence rate (6.8) for a given μ.
+convergence rate (6.8) for a given μ, ``lambda_cd_max`` its maximum over a/b (Remark 13).
 """
 
 from __future__ import annotations
@@ -76,23 +76,40 @@ def is_connected(adjacency: ArrayLike) -> bool:
     return bool(seen.all())
 
 
-def lambda_cd(a: float, b: float, mu: float, window_s: float, n: int) -> float:
-    """Guaranteed rate λ_cd (1/s) of ‖x_cd(t)‖ ≤ κ‖x_cd(0)‖e^{−λ_cd t} (6.8).
-
-    With k = a/b, λ_cd = k n μ / (1 + k n T)²: the rate of the reduced consensus dynamics
-    χ̇ = −k Q L Qᵀ χ under the PE condition of Assumption 1 (μ dimensionless, T = window_s).
-    It is largest, μ/(4T), at a/b = 1/(nT) (Remark 13; with μ measured in seconds,
-    μ_s = μT, this is the thesis's μ_s/(4T²)).
-    """
+def _rate_args(a: float, b: float, mu: float, window_s: float, delta_lambda: float) -> None:
     for name, value in (("a", a), ("b", b), ("window_s", window_s)):
         if not (np.isfinite(value) and value > 0.0):
             raise ValueError(f"{name} must be finite and > 0, got {value}")
     if not (np.isfinite(mu) and mu >= 0.0):
         raise ValueError(f"mu must be finite and >= 0, got {mu}")
+    if not 0.0 < delta_lambda < 1.0:
+        raise ValueError(f"delta_lambda must be in (0, 1), got {delta_lambda}")
+
+
+def lambda_cd(a: float, b: float, mu: float, window_s: float, n: int, *,
+              delta_lambda: float) -> float:
+    """Guaranteed rate λ_cd of ‖x_cd(t)‖ ≤ κ₁‖x_cd(0)‖e^{−λ_cd t} + … (6.7), as (6.8) prints it:
+
+        λ_cd = (a/b) n μ δ_λ̄ / (T (1 + (a/b) n T)²),   0 < δ_λ̄ < 1,
+
+    i.e. δ_λ̄ times the rate λ̄_cd of the reduced consensus dynamics φ̇ = −(a/b) Q L Qᵀ φ
+    (B.32) that Appendix B.4.1 takes from its reference [162, Lemma 5] under the PE condition
+    (2.23) of Assumption 1 (μ dimensionless, T = window_s in s). The expression is not
+    dimensionally homogeneous — (a/b) is 1/s, so the value is in 1/s²; read with T in
+    seconds it is a rate in 1/s, and its T-dependence is the thesis's (the 1/T factor makes
+    short windows count for more than a homogeneous μ/T scaling would).
+    """
+    _rate_args(a, b, mu, window_s, delta_lambda)
     if n < 2:
         raise ValueError(f"n must be >= 2, got {n}")
-    knt = (a / b) * n * window_s
-    return float((a / b) * n * mu / (1.0 + knt) ** 2)
+    k = a / b
+    return float(k * n * mu * delta_lambda / (window_s * (1.0 + k * n * window_s) ** 2))
+
+
+def lambda_cd_max(mu: float, window_s: float, *, delta_lambda: float) -> float:
+    """max over a, b > 0 of λ_cd (6.8): μ δ_λ̄ / (4 T²), reached at a/b = 1/(nT) (Remark 13)."""
+    _rate_args(1.0, 1.0, mu, window_s, delta_lambda)
+    return float(mu * delta_lambda / (4.0 * window_s**2))
 
 
 class QosEstimator:
@@ -146,7 +163,8 @@ class QosEstimator:
             if dt > 0.0:
                 total += dt * m
                 covered += dt
-        return float(np.linalg.eigvalsh(total / (self.n * covered))[0])
+        # the average is positive semi-definite; clip eigvalsh's rounding (−1e-17) at 0
+        return max(0.0, float(np.linalg.eigvalsh(total / (self.n * covered))[0]))
 
 
 # --- simulated links -------------------------------------------------------------------
@@ -169,7 +187,8 @@ class AllToAll:
 
 @dataclass(frozen=True)
 class RangeLimited:
-    """Vehicles hear each other when closer than range_m (metres, ENU distance)."""
+    """Vehicles hear each other when at most range_m apart (metres, ENU distance): §6.3.2
+    links UAS_i and UAS_j "only if ‖p_i(t) − p_j(t)‖ ≤ 20 m"."""
 
     range_m: float = 20.0
 
@@ -179,7 +198,7 @@ class RangeLimited:
 
     def adjacency(self, t: float, p_enu: FloatArray, rng: np.random.Generator) -> BoolArray:
         d = np.linalg.norm(p_enu[:, None, :] - p_enu[None, :, :], axis=-1)
-        a = d < self.range_m
+        a = d <= self.range_m
         np.fill_diagonal(a, False)
         return a
 

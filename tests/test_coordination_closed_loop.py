@@ -2,66 +2,53 @@
 
 Thesis §6.3.3 / Fig. 6.7: the 8-vehicle square swap with initial γ = (2, 0, 0, 3, 0, 1, 0,
 1.5), the vehicles starting at rest at their plan start points, so every virtual target
-with γ_i(0) > 0 starts metres ahead of its vehicle. The loop runs in-process at 50 Hz: the
-coordination law over the simulated all-to-all network, one `offboard.control.VTController`
-per vehicle, and `sitl_mock.dynamics.QuadrotorSim` (rate and thrust lags, linear drag) in
+with γ_i(0) > 0 starts metres ahead of its vehicle (up to 11 m). The loop runs in-process at
+50 Hz: the coordination law over the simulated network, one `offboard.control.VTController`
+per vehicle (the printed law (5.5)/(5.11)/(5.12), thesis gains), and
+`sitl_mock.dynamics.QuadrotorSim` (rate and thrust lags, linear drag, compensated) in
 NED/FRD, going through `offboard.frames` both ways.
 
-The plan is the planner's own solution of `scenarios/square_swap_8.yaml`
-(`planner.solve.plan`, under a second): certified temporal separation E between the
-*targets*, hover to hover. The assertions are the thesis's claims checked on measured
-quantities, not figures of one plan:
+The plan is the planner's own solution of `scenarios/square_swap_8.yaml` (the session
+fixture `square_swap_plan`): certified temporal separation E = 1 m between the *targets*,
+hover to hover. The assertions are the thesis's claims checked on measured quantities:
 
 - coordination error converges and the tracking errors vanish, with and without ᾱ;
-- ᾱ slows the targets that ran ahead and so reduces the tracking error (Fig. 6.7);
+- ᾱ slows the targets that ran ahead and so reduces the tracking error (Remark 14);
+- Fig. 6.7, minimum distance (6.11) with and without ᾱ, under the thesis's range-limited
+  links (≤ 20 m, as in §6.3.2–6.3.3) and all-to-all (`test_fig_6_7_*`);
 - separation: a minimum-time plan keeps the *targets* only E apart where its separation
   constraint is active, so all it can guarantee for the flown distance is (triangle
   inequality on the certified target distance, plus how far a target moves between two
   virtual times; it holds for every γ since targets rest outside [0, t_f])
 
-      ‖p_i − p_j‖ ≥ E − e_i − e_j − L·|γ_i − γ_j|,   L ≥ max ‖p_d'‖ (hull of p_d', P2).
+      ‖p_i − p_j‖ ≥ E − e_i − e_j − L·|γ_i − γ_j|,   L ≥ max ‖p_d'‖ (hull of p_d', P2),
 
-  With the γ offsets of Fig. 6.7 the errors are metres and ξ still spread by tenths of a
-  second when the vehicles cross the centre (the VT law closes a gap at about s_v = 1 m/s,
-  its Lemma 1 saturation), so the bound is void there: the flown minimum (0.25 to 0.5 m
-  with two versions of the optimal plan, with ᾱ once larger and once smaller than without)
-  is luck, not a claim, and is not asserted — nor is "more than E", which the stale plan
-  of an older planner happened to give. The bound itself is asserted at every sample of
-  every flight (it fails if the plan does not keep E between targets), and a flight
-  without offsets shows the regime the guarantee is for: e_max ≪ E/2, so
+  asserted at every sample of every flight (it fails if the plan does not keep E between
+  targets). With the γ offsets of Fig. 6.7 that bound is void while the errors are metres;
+  a flight without offsets shows the regime the guarantee is for: e_max ≪ E/2, so
   E − 2 e_max − L·max spread > 0 is a real guarantee, and it is kept.
 """
 
 from dataclasses import dataclass
-from pathlib import Path
 
 import numpy as np
 import pytest
 
-from coordination.gamma_sim import CH6_GAMMA0, FleetRun, SimulatedNetwork, simulate_fleet
+from coordination.gamma_sim import (
+    CH6_GAMMA0,
+    CurvePaths,
+    FleetRun,
+    SimulatedNetwork,
+    simulate_fleet,
+)
 from coordination.law import CoordinationGains, CoordinationLaw, CoordinationState
+from coordination.topology import AllToAll, RangeLimited
 from offboard import frames
 from offboard.control import ControllerConfig, VehicleState, VirtualTarget, VTController
-from planner.mission import load_mission
-from planner.solve import plan as plan_mission
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
 
-SCENARIO = Path(__file__).parents[1] / "scenarios" / "square_swap_8.yaml"
 DT = 0.02  # 50 Hz, the flight tests' setpoint rate
 CONVERGED_S = 0.05  # coordination error (s) below which the fleet counts as coordinated
-
-
-class _PlanPaths:
-    """`coordination.simulate.Trajectories` over the plan's virtual targets."""
-
-    def __init__(self, targets: list[VirtualTarget]) -> None:
-        self.targets = targets
-
-    def position(self, gamma):
-        return np.array([vt.at(g).p_enu for vt, g in zip(self.targets, gamma, strict=True)])
-
-    def velocity(self, gamma):
-        return np.array([vt.at(g).v_enu for vt, g in zip(self.targets, gamma, strict=True)])
 
 
 def _quadrotor_tracker(targets: list[VirtualTarget]):
@@ -114,34 +101,44 @@ def _pairwise(p: np.ndarray) -> np.ndarray:
     return d
 
 
-def _fly(plan, gamma0, use_alpha: bool) -> _Flight:
+def _fly(plan, gamma0, use_alpha: bool | None, links=None) -> _Flight:
+    """Fly the plan closed loop; use_alpha None means ideal tracking (p = p_d(γ))."""
     targets = [VirtualTarget([c]) for c in plan.curves]
-    paths = _PlanPaths(targets)
+    paths = CurvePaths(plan.curves)
     run = simulate_fleet(
         CoordinationLaw(CoordinationGains(a=1.5, b=3.6, delta=3.0)),
         paths,
-        SimulatedNetwork(len(targets), send_period_s=DT),
+        SimulatedNetwork(len(targets), AllToAll() if links is None else links,
+                         send_period_s=DT),
         CoordinationState.initial(gamma0),
         plan.t_final + 3.0,
         dt=DT,
-        tracker=_quadrotor_tracker(targets),
-        use_alpha=use_alpha,
+        tracker=None if use_alpha is None else _quadrotor_tracker(targets),
+        use_alpha=bool(use_alpha),
     )
     p_d = np.array([paths.position(g) for g in run.gamma])
     return _Flight(run, np.linalg.norm(run.p_enu - p_d, axis=2), _pairwise(run.p_enu))
 
 
 @pytest.fixture(scope="module")
-def plan():
-    p = plan_mission(load_mission(SCENARIO))
-    assert p.certified, p.failures()
-    return p
+def plan(square_swap_plan):
+    return square_swap_plan
 
 
 @pytest.fixture(scope="module")
 def flights(plan):
-    """The Fig. 6.7 pair: initial γ offsets, with and without the ᾱ term of (6.5)."""
+    """The Fig. 6.7 pair over all-to-all links: initial γ offsets, with and without ᾱ."""
     return {"alpha": _fly(plan, CH6_GAMMA0, True), "no_alpha": _fly(plan, CH6_GAMMA0, False)}
+
+
+@pytest.fixture(scope="module")
+def ranged(plan):
+    """Fig. 6.7 as the thesis flies it: range-limited links (≤ 20 m, §6.3.2–6.3.3) — ideal
+    tracking (blue line), tracking errors with ᾱ (green) and without (red)."""
+    links = RangeLimited(20.0)
+    return {"ideal": _fly(plan, CH6_GAMMA0, None, links),
+            "alpha": _fly(plan, CH6_GAMMA0, True, links),
+            "no_alpha": _fly(plan, CH6_GAMMA0, False, links)}
 
 
 @pytest.fixture(scope="module")
@@ -183,10 +180,15 @@ def test_coordination_converges_and_tracking_errors_vanish(flights):
 
 
 def test_alpha_term_slows_the_targets_that_ran_ahead(flights):
-    """VTs ahead of their vehicles (γ_i(0) > 0) decelerate more with ᾱ (§6.3.3)."""
+    """§6.3.3: "when the mission starts" the targets ahead of their vehicles (γ_i(0) > 0)
+    decelerate harder with ᾱ than by consensus alone. Only at the start: the unbounded law
+    drives their γ̇ below 0 within 0.1 s (the consensus term is −a Σ(γ_i − γ_j) ≈ −25/s for
+    γ_4), and once a target runs backwards ṗ_d = p_d' γ̇ flips the sign of ᾱ, which then
+    brakes the reversal instead."""
     run_a, run_n = flights["alpha"].run, flights["no_alpha"].run
-    k = int(round(1.0 / DT))
+    k = int(round(0.1 / DT))
     ahead = np.asarray(CH6_GAMMA0) > 0.0
+    assert np.all(run_a.gamma_ddot[1, ahead] < run_n.gamma_ddot[1, ahead])
     assert np.all(run_a.gamma[k, ahead] < run_n.gamma[k, ahead])
 
 
@@ -215,3 +217,54 @@ def test_coordinated_fleet_is_guaranteed_and_keeps_separation(nominal, plan):
     guaranteed = E - 2.0 * nominal.e_p.max() - L * nominal.run.spread.max()
     assert guaranteed > 0.5 * E, f"e_max {nominal.e_p.max():.3f} m"
     assert nominal.d.min() >= guaranteed
+
+
+def _closest(flight: _Flight) -> tuple[float, float, float]:
+    """(min over the run of (6.11), when, the γ spread max|ξ_i − ξ_j| at that time)."""
+    d = flight.d.min(axis=(1, 2))
+    k = int(np.argmin(d))
+    return float(d[k]), float(flight.run.t[k]), float(flight.run.spread[k])
+
+
+def test_fig_6_7_all_to_all_alpha_keeps_the_ideal_separation(flights, plan):
+    """Over all-to-all links Fig. 6.7's claim holds: with ᾱ the vehicles stay close enough
+    to their targets that the flown minimum distance (6.11) is that of the targets (within
+    5 %), above E; without ᾱ the targets coordinate "without accounting for the actual
+    position of the UASs" and the minimum shrinks (measured 1.72 m with ᾱ, 1.07 m without,
+    E = 1 m)."""
+    E = plan.mission.separation.distance
+    ideal = _fly(plan, CH6_GAMMA0, None)
+    (d_a, t_a, _), (d_n, t_n, _) = _closest(flights["alpha"]), _closest(flights["no_alpha"])
+    d_i = _closest(ideal)[0]
+    msg = (f"min distance: ideal tracking {d_i:.3f} m, with ᾱ {d_a:.3f} m (t = {t_a:.2f} s), "
+           f"without {d_n:.3f} m (t = {t_n:.2f} s), E = {E} m")
+    print(msg)
+    assert d_a >= E and d_a > 0.95 * d_i, msg
+    assert d_n < d_a - 0.2, msg
+
+
+def test_fig_6_7_range_limited_alpha_costs_coordination_and_separation(ranged, plan):
+    """Fig. 6.7 in the thesis's setting (range ≤ 20 m). The thesis: ideal tracking keeps the
+    planned separation; with ᾱ the vehicles keep it despite tracking errors; without ᾱ they
+    "would keep coordinating ... without accounting for the actual position of the UASs,
+    thus leading to potential collisions". Measured with the printed laws: E is kept in all
+    three cases, but ᾱ does *not* help here — 1.52 m with ᾱ against 1.69 m without. ᾱ is an
+    input to the consensus dynamics (Theorem 5: ‖x_cd‖ ≤ κ₁e^{−λ_cd t}‖x_cd(0)‖ +
+    κ₂ sup‖e_p‖); with the sparse graph of the first seconds (μ̂ ≈ 0.05) the coordination
+    error it injects is not removed before the fleet meets at the centre, so the ᾱ run
+    crosses less coordinated (γ spread at the closest approach 0.06 s against 0.006 s,
+    coordination 4.3 s against 3.2 s), and the spread costs more distance there than ᾱ
+    gains in tracking (mean ‖e_p‖ 0.415 m in both runs). The thesis's claim does not hold in
+    this set-up: ᾱ helps over all-to-all links only."""
+    E = plan.mission.separation.distance
+    (d_i, _, _), (d_a, t_a, sp_a), (d_n, t_n, sp_n) = (
+        _closest(ranged["ideal"]), _closest(ranged["alpha"]), _closest(ranged["no_alpha"]))
+    tc_a = ranged["alpha"].run.coordination_time(CONVERGED_S)
+    tc_n = ranged["no_alpha"].run.coordination_time(CONVERGED_S)
+    msg = (f"min distance: ideal {d_i:.3f} m, with ᾱ {d_a:.3f} m (t = {t_a:.2f} s, spread "
+           f"{sp_a:.3f} s), without {d_n:.3f} m (t = {t_n:.2f} s, spread {sp_n:.3f} s); "
+           f"coordinated at {tc_a:.2f} s / {tc_n:.2f} s; E = {E} m")
+    print(msg)
+    assert min(d_i, d_a, d_n) >= E, msg                       # E is kept in all three
+    assert d_a < d_n, msg                                     # ... but ᾱ does not help
+    assert sp_a > 3 * sp_n and tc_a > tc_n, msg               # it costs coordination

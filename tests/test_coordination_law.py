@@ -155,6 +155,27 @@ def test_saturated_law_does_not_wind_up():
     assert after.gamma_dot[0] == lim.gamma_dot_min
 
 
+def test_unbounded_is_unbounded_and_monotone_is_the_named_clamp():
+    """`unbounded()` is (6.5) with no bound: a target far ahead of its neighbours is driven to
+    γ̇ < 0 (it runs back along its path). `monotone()` is the clamp γ̇ ≥ 0 — (2.16) with
+    γ̇_min = 0 — and holds it at rest instead, flagged as saturated. The default is
+    unbounded."""
+    state = CoordinationState.initial([0.0])
+    results = {}
+    for name, law in (("default", CoordinationLaw(GAINS)),
+                      ("unbounded", CoordinationLaw(GAINS, GammaLimits.unbounded())),
+                      ("monotone", CoordinationLaw(GAINS, GammaLimits.monotone()))):
+        s = state
+        for _ in range(100):  # neighbours 3 s behind for 1 s
+            s = law.step(s, 0.01, [3.0])
+        results[name] = s
+    assert results["default"].gamma_dot[0] == results["unbounded"].gamma_dot[0] < 0.0
+    assert not results["unbounded"].saturated[0]
+    assert results["monotone"].gamma_dot[0] == 0.0 and results["monotone"].saturated[0]
+    with pytest.raises(ValueError, match="gamma_dot_min"):
+        GammaLimits(-1.0, 2.0, 1.0)
+
+
 def test_saturation_flags_only_when_a_bound_is_active():
     lim = GammaLimits(0.0, 2.0, 1.0)
     law = CoordinationLaw(GAINS, lim)

@@ -15,6 +15,7 @@ from coordination.topology import (
     adjacency_from_neighbours,
     is_connected,
     lambda_cd,
+    lambda_cd_max,
     laplacian,
     path_edges,
     q_matrix,
@@ -94,18 +95,34 @@ def test_window_forgets_old_graphs():
         qos.update(0.0, empty)
 
 
-def test_lambda_cd_is_best_at_remark_13_ratio():
-    """λ_cd (6.8) peaks at a/b = 1/(nT) with value μ/(4T), grows with μ, vanishes at μ = 0."""
-    n, window, mu, b = 8, 1.0, 0.6, 3.0
-    ratios = np.linspace(0.005, 1.0, 2000)
-    rates = [lambda_cd(r * b, b, mu, window, n) for r in ratios]
-    best = ratios[int(np.argmax(rates))]
-    assert best == pytest.approx(1.0 / (n * window), rel=0.05)
-    assert max(rates) == pytest.approx(mu / (4 * window), rel=1e-3)
-    assert lambda_cd(1.5, 3.6, 0.0, 1.0, 8) == 0.0
-    assert lambda_cd(1.5, 3.6, 0.5, 1.0, 8) < lambda_cd(1.5, 3.6, 0.9, 1.0, 8)
+def test_lambda_cd_is_6_8_as_printed():
+    """(6.8): λ_cd = (a/b) n μ δ_λ̄ / (T (1 + (a/b) n T)²), i.e. δ_λ̄ λ̄_cd of Appendix B.4.1.
+    By hand for a = 1.5, b = 3.6, n = 8, μ = 0.5, T = 2 s, δ_λ̄ = 0.9: a/b = 5/12,
+    (a/b) n T = 20/3, so λ_cd = (5/12 · 8 · 0.5 · 0.9 / 2) / (23/3)² = 0.75 · 9/529."""
+    assert lambda_cd(1.5, 3.6, 0.5, 2.0, 8, delta_lambda=0.9) == pytest.approx(0.75 * 9 / 529)
+    # linear in δ_λ̄ and in μ; at T = 1 s the 1/T factor is invisible
+    one = lambda_cd(1.5, 3.6, 0.5, 1.0, 8, delta_lambda=0.5)
+    assert lambda_cd(1.5, 3.6, 0.5, 1.0, 8, delta_lambda=0.25) == pytest.approx(one / 2)
+    assert lambda_cd(1.5, 3.6, 0.25, 1.0, 8, delta_lambda=0.5) == pytest.approx(one / 2)
+    assert lambda_cd(1.5, 3.6, 0.0, 1.0, 8, delta_lambda=0.5) == 0.0
+    for bad in (0.0, 1.0):
+        with pytest.raises(ValueError, match="delta_lambda"):
+            lambda_cd(1.5, 3.6, 0.5, 1.0, 8, delta_lambda=bad)
     with pytest.raises(ValueError, match="mu"):
-        lambda_cd(1.5, 3.6, -0.1, 1.0, 8)
+        lambda_cd(1.5, 3.6, -0.1, 1.0, 8, delta_lambda=0.5)
+
+
+@pytest.mark.parametrize("window", [0.5, 1.0, 2.0])
+def test_lambda_cd_is_best_at_remark_13_ratio(window):
+    """Remark 13: λ_cd peaks at a/b = 1/(nT) with value μ δ_λ̄ / (4 T²)."""
+    n, mu, b, delta = 8, 0.6, 3.0, 0.7
+    ratios = np.linspace(0.002, 1.0, 5000)
+    rates = [lambda_cd(r * b, b, mu, window, n, delta_lambda=delta) for r in ratios]
+    best = ratios[int(np.argmax(rates))]
+    assert best == pytest.approx(1.0 / (n * window), rel=0.02)
+    assert max(rates) == pytest.approx(mu * delta / (4 * window**2), rel=1e-3)
+    assert lambda_cd_max(mu, window, delta_lambda=delta) == pytest.approx(
+        lambda_cd(b / (n * window), b, mu, window, n, delta_lambda=delta))
 
 
 def test_link_models():
@@ -113,6 +130,10 @@ def test_link_models():
     p = np.array([[0.0, 0.0, 0.0], [10.0, 0.0, 0.0], [25.0, 0.0, 0.0]])
     adj = RangeLimited(20.0).adjacency(0.0, p, rng)
     np.testing.assert_array_equal(adj, [[0, 1, 0], [1, 0, 1], [0, 1, 0]])
+    # §6.3.2: "only if ‖p_i − p_j‖ ≤ 20 m" — exactly 20 m apart is a link
+    edge = np.array([[-20.0, -20.0, 10.0], [0.0, -20.0, 10.0], [20.0, -20.0, 10.0]])
+    np.testing.assert_array_equal(RangeLimited(20.0).adjacency(0.0, edge, rng),
+                                  [[0, 1, 0], [1, 0, 1], [0, 1, 0]])
     lossy = RandomLoss(AllToAll(), 0.3)
     kept = np.mean([lossy.adjacency(0.0, np.zeros((10, 3)), rng).sum() / 90 for _ in range(200)])
     assert kept == pytest.approx(0.7, abs=0.02)
