@@ -10,9 +10,11 @@ for an in-process run) holds::
     gamma_<id>.jsonl      the coordinator's history (γ, γ̇, γ̈, neighbours, ‖e_p‖, offset)
     telemetry.tlog        MAVLink telemetry (flights only)
 
-Figures (thesis Figs. 6.1–6.7): desired vs actual paths in 3-D and 2-D; γ, γ̇, γ̈ per
-vehicle; ‖x_cd‖ = ‖[Qξ; γ̇ − 1]‖ (chapter 6, ξ = γ − offset); ‖e_p‖; minimum
-inter-vehicle distance against E; μ̂(t) (Assumption 1, window 1 s) from the neighbour sets.
+Figures, each titled with the thesis figure it corresponds to: desired vs actual paths in
+3-D and 2-D (Figs. 5.3, 6.1); γ, γ̇, γ̈ per vehicle (Figs. 6.3–6.5); ‖x_cd‖ = ‖[Qξ; γ̇ − 1]‖
+(Fig. 6.6, ξ = γ − offset); the VT tracking error ‖e_p‖ (Figs. 5.5a, 5.8a); μ̂(t) from the
+neighbour sets (Assumption 1, window 1 s, Fig. 6.2); minimum inter-vehicle distance (6.11)
+against E (Fig. 6.7).
 
 Metrics are computed on a common time grid (the run's control period), each vehicle's
 series interpolated inside its own logged span and NaN outside it.
@@ -312,7 +314,7 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     ax.set_ylabel("y north (m)")
     ax.set_zlabel("z up (m)")
     ax.legend(fontsize=7, ncol=2)
-    save(fig, "paths_3d.png", "Desired (dashed) vs actual paths, 3-D")
+    save(fig, "paths_3d.png", "Desired (dashed) vs actual paths, 3-D (Fig. 5.3b)")
     fig, ax = plt.subplots(figsize=(6, 6))
     for i, vid in enumerate(ids):
         (line,) = ax.plot(tl.p_enu[:, i, 0], tl.p_enu[:, i, 1], label=f"{vid}")
@@ -321,7 +323,7 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     ax.set_xlabel("x east (m)")
     ax.set_ylabel("y north (m)")
     ax.legend(fontsize=7, ncol=2)
-    save(fig, "paths_2d.png", "Desired (dashed) vs actual paths, top view")
+    save(fig, "paths_2d.png", "Desired (dashed) vs actual paths, top view (Fig. 6.1)")
     fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
     for i, vid in enumerate(ids):
         for ax, y in zip(axes, (tl.gamma, tl.gamma_dot, tl.gamma_ddot), strict=True):
@@ -331,11 +333,11 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
         ax.grid(alpha=0.3)
     axes[0].legend(fontsize=7, ncol=4)
     axes[-1].set_xlabel("t since tracking began (s)")
-    save(fig, "gamma.png", "Virtual time γ and its rates (Figs. 6.2/6.3)")
+    save(fig, "gamma.png", "Virtual time γ and its rates (Figs. 6.3–6.5)")
     for name, y, lab, title in (
-        ("coordination_error.png", _x_cd(tl), "‖x_cd‖", "Coordination error ‖x_cd‖ (Fig. 6.4)"),
-        ("tracking_error.png", tl.e_p, "‖e_p‖ (m)", "Path-following error ‖e_p‖ (Fig. 6.6)"),
-        ("mu_hat.png", tl.mu_hat, "μ̂", "QoS estimate μ̂(t), T = 1 s (Assumption 1)"),
+        ("coordination_error.png", _x_cd(tl), "‖x_cd‖", "Coordination error ‖x_cd‖ (Fig. 6.6)"),
+        ("tracking_error.png", tl.e_p, "‖e_p‖ (m)", "VT tracking error ‖e_p‖ (Figs. 5.5a, 5.8a)"),
+        ("mu_hat.png", tl.mu_hat, "μ̂", "QoS estimate μ̂(t), T = 1 s (Assumption 1, Fig. 6.2)"),
     ):
         fig, ax = plt.subplots(figsize=(7, 3))
         if y.ndim == 2:
@@ -355,7 +357,7 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     ax.set_ylabel("m")
     ax.legend()
     ax.grid(alpha=0.3)
-    save(fig, "separation.png", "Minimum inter-vehicle distance vs E (Fig. 6.5)")
+    save(fig, "separation.png", "Minimum inter-vehicle distance (6.11) vs E (Fig. 6.7)")
     return out
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import json
 import math
+import re
 
 import numpy as np
 import pytest
@@ -71,6 +72,23 @@ def test_summary_figures_match_the_logs(tmp_path):
     assert "a note" in md and "![" in md
     for png in ("paths_3d.png", "gamma.png", "separation.png", "mu_hat.png"):
         assert (tmp_path / png).stat().st_size > 5000
+
+
+def test_figures_cite_the_thesis_figures_they_reproduce(tmp_path):
+    """Each figure names its counterpart in the thesis: γ, γ̇, γ̈ are Figs. 6.3–6.5 (a–c),
+    ‖x_cd‖ Fig. 6.6, μ̂ Fig. 6.2, the minimum distance (6.11) Fig. 6.7, ‖e_p‖ Figs. 5.5a/5.8a,
+    the paths Figs. 5.3b / 6.1."""
+    write_logs(tmp_path)
+    build_report(tmp_path)
+    titles = dict(re.findall(r"!\[(.*?)\]\((.*?)\)", (tmp_path / "report.md").read_text()))
+    figure_of = {png: title for title, png in titles.items()}
+    expected = {"paths_3d.png": "Fig. 5.3b", "paths_2d.png": "Fig. 6.1",
+                "gamma.png": "Figs. 6.3–6.5", "coordination_error.png": "Fig. 6.6",
+                "tracking_error.png": "Figs. 5.5a, 5.8a", "mu_hat.png": "Fig. 6.2",
+                "separation.png": "Fig. 6.7"}
+    assert set(figure_of) == set(expected)
+    for png, fig in expected.items():
+        assert f"({fig})" in figure_of[png] or f", {fig})" in figure_of[png], figure_of[png]
 
 
 def test_one_way_link_halves_mu_hat(tmp_path):
