@@ -1,8 +1,10 @@
-"""Shared test configuration: one Hypothesis profile for the whole suite, and the chapter 6
-plan as a session fixture (several modules fly it; planning it once saves seconds)."""
+"""Shared test configuration: one Hypothesis profile for the whole suite, the chapter 6
+plan as a session fixture (several modules fly it; planning it once saves seconds), and the
+real PX4 SITL fleet of the `px4` tests (`px4_sitl`)."""
 
 import pytest
 from hypothesis import settings
+from px4_sitl import Px4Fleet, locate_launcher, unavailable_reason
 
 import scenarios
 from planner.mission import load_mission
@@ -19,3 +21,19 @@ def square_swap_plan():
     plan = plan_mission(load_mission(scenarios.path("square_swap_8")))
     assert plan.certified, plan.failures()
     return plan
+
+
+@pytest.fixture(scope="module")
+def px4_fleet(request, tmp_path_factory):
+    """One PX4 SITL fleet per test module, booted at the module's `PX4_HOMES_ENU` ((east,
+    north) metres from `px4_sitl.PX4_HOME`, one per vehicle) in a network namespace of its
+    own, stopped and removed after the module; skipped where PX4 SITL cannot run
+    (`px4_sitl.unavailable_reason`). PX4's console logs land in the module's tmp dir."""
+    reason = unavailable_reason()
+    if reason is not None:
+        pytest.skip(reason)
+    homes = getattr(request.module, "PX4_HOMES_ENU", None)
+    if not homes:
+        raise pytest.UsageError(f"{request.module.__name__}: set PX4_HOMES_ENU to use px4_fleet")
+    with Px4Fleet(locate_launcher(), homes, tmp_path_factory.mktemp("px4-logs")) as fleet:
+        yield fleet
