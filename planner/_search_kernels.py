@@ -1,9 +1,19 @@
 """Compiled (numba) kernels of the Bernstein branch-and-bound searches (Appendix A.2).
 
-Low-level: no validation, no records; `planner.extrema` and `planner.distance` own the
-public API and call these. Arrays are C-contiguous float64. All kernels are
-`@njit(cache=True)`: the first call in a fresh environment compiles them (seconds) and
-stores the machine code next to this file; later processes load it from the cache.
+Low-level: no validation, no records, no I/O; `planner.extrema` and `planner.distance` own
+the public API and call these. Arrays are C-contiguous float64. All kernels are
+`@njit(cache=True)`: the first call in a fresh environment compiles them and stores the
+machine code in numba's cache (`planner.jit` picks a writable cache directory before
+this module is imported, announces a compile on stderr, and compiles everything ahead of
+time: `python -m planner.jit`); later processes load it from the cache.
+
+Written for a short cold compile as much as for speed (each compiled function costs a
+numba pipeline and an LLVM module of its own, and every caller re-optimises the callees
+linked into it): few compiled functions, GJK's simplex helpers take and return scalars
+(index arguments would be specialised per integer literal), no array-into-slice
+assignment (its shape check formats an error message), and numpy's error model
+(divisions are guarded here, so no zero-division checks). Entry points:
+`scalar_search`, `norm_search`, `spatial_search`, `gjk` and `threshold_value`.
 
 Bounds used (thesis Property 2, convex hull; Property 3, de Casteljau subdivision by a
 precomputed K-way split matrix; Property 1, end coefficients are exact samples):
@@ -13,11 +23,6 @@ precomputed K-way split matrix; Property 1, end coefficients are exact samples):
 - polytope: rows = a curve's d coordinates; lower bound the gap between the control
   points' bounding box and the polytope's, raised to the GJK distance between their
   hulls where the gap alone does not discard the box (values: GJK point distance).
-
-Kernels: `scalar_search` (p problems, any of those bounds), `norm_search` /
-`norm_search_batch` (min |c(tau) - center|: Gram matrix -> squared-norm coefficients,
-Property 5, search and the attained point in one call), `spatial_search` (two
-independent times, separating-axis bounds) and `gjk` (hull distance, `planner.gjk`).
 
 Threshold rules (a box whose lower bound is >= threshold(best) is discarded):
 THR_PLAIN best - tol; THR_FIXED a constant; THR_NORM the squared-norm rule of
@@ -29,7 +34,12 @@ from __future__ import annotations
 from math import inf, sqrt
 
 import numpy as np
-from numba import njit
+
+from planner import jit
+
+jit.configure()
+
+from numba import njit  # noqa: E402  (after the cache directory is chosen)
 
 #: Boxes narrower than this (in normalised time) are not split further.
 MIN_WIDTH = 2.0**-50
@@ -44,15 +54,19 @@ BOUND_POLYTOPE = 2
 
 #: GJK iteration cap inside the polytope bound (`gjk.gjk_distance`'s default).
 GJK_MAX_ITER = 200
+#: GJK tolerance relative to the largest coordinate magnitude (`gjk.gjk_distance`'s default).
+GJK_REL_TOL = 1e-12
 
 THR_PLAIN = 0
 THR_FIXED = 1
 THR_NORM = 2
 THR_MAX_NORM = 3
 
+kernel = njit(cache=True, error_model="numpy")
 
-@njit(cache=True)
-def threshold_value(kind: int, par: np.ndarray, best: float) -> float:
+
+@kernel
+def threshold_value(kind, par, best):
     """Discard level for one problem; par = (tol or level, radius, rounding)."""
     if kind == THR_PLAIN:
         return best - par[0]
@@ -68,7 +82,240 @@ def threshold_value(kind: int, par: np.ndarray, best: float) -> float:
     return rounding - (attained + tol) ** 2
 
 
-@njit(cache=True)
+@kernel
+def _abs_max(a):
+    """Largest |entry| of a 2-D array (0 when empty)."""
+    out = 0.0
+    for i in range(a.shape[0]):
+        for j in range(a.shape[1]):
+            out = max(out, abs(a[i, j]))
+    return out
+
+
+# ---------------------------------------------------------------- GJK (planner.gjk)
+
+
+@kernel
+def _segment(ax, ay, az, bx, by, bz):
+    """(t, |p|^2) of the point p = (1 - t) a + t b of segment ab closest to the origin,
+    t in [0, 1] (0 for a degenerate segment)."""
+    ex, ey, ez = bx - ax, by - ay, bz - az
+    den = ex * ex + ey * ey + ez * ez
+    t = 0.0
+    if den > 0.0:
+        t = min(max(-(ax * ex + ay * ey + az * ez) / den, 0.0), 1.0)
+    px, py, pz = ax + t * ex, ay + t * ey, az + t * ez
+    return t, px * px + py * py + pz * pz
+
+
+@kernel
+def _triangle(ax, ay, az, bx, by, bz, cx, cy, cz):
+    """Barycentric weights (wa, wb, wc) of the point of triangle abc closest to the origin
+    (Ericson, Real-Time Collision Detection, 5.1.5); a degenerate (collinear or
+    coincident) triangle falls back to its best edge."""
+    abx, aby, abz = bx - ax, by - ay, bz - az
+    acx, acy, acz = cx - ax, cy - ay, cz - az
+    d1 = -(abx * ax + aby * ay + abz * az)
+    d2 = -(acx * ax + acy * ay + acz * az)
+    if d1 <= 0.0 and d2 <= 0.0:
+        return 1.0, 0.0, 0.0
+    d3 = -(abx * bx + aby * by + abz * bz)
+    d4 = -(acx * bx + acy * by + acz * bz)
+    if d3 >= 0.0 and d4 <= d3:
+        return 0.0, 1.0, 0.0
+    vc = d1 * d4 - d3 * d2
+    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
+        v = min(d1 / (d1 - d3), 1.0) if d1 - d3 > 0.0 else 0.0
+        return 1.0 - v, v, 0.0
+    d5 = -(abx * cx + aby * cy + abz * cz)
+    d6 = -(acx * cx + acy * cy + acz * cz)
+    if d6 >= 0.0 and d5 <= d6:
+        return 0.0, 0.0, 1.0
+    vb = d5 * d2 - d1 * d6
+    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
+        w = min(d2 / (d2 - d6), 1.0) if d2 - d6 > 0.0 else 0.0
+        return 1.0 - w, 0.0, w
+    va = d3 * d6 - d5 * d4
+    if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0:
+        den = (d4 - d3) + (d5 - d6)
+        w = min((d4 - d3) / den, 1.0) if den > 0.0 else 0.0
+        return 0.0, 1.0 - w, w
+    if va > 0.0 and vb > 0.0 and vc > 0.0:
+        denom = va + vb + vc
+        return va / denom, vb / denom, vc / denom
+    t_ab, s_ab = _segment(ax, ay, az, bx, by, bz)
+    t_ac, s_ac = _segment(ax, ay, az, cx, cy, cz)
+    t_bc, s_bc = _segment(bx, by, bz, cx, cy, cz)
+    if s_ab <= s_ac and s_ab <= s_bc:
+        return 1.0 - t_ab, t_ab, 0.0
+    if s_ac <= s_bc:
+        return 1.0 - t_ac, 0.0, t_ac
+    return 0.0, 1.0 - t_bc, t_bc
+
+
+@kernel
+def _closest_simplex(P, k, lam):
+    """lam[0..k-1] <- barycentric weights of the point of conv(P[0..k-1]) (1 to 4 rows of
+    P (4, 3)) closest to the origin, lam[k..3] <- 0. Returns that point's |.|^2.
+    A tetrahedron: Cramer's rule when the origin is inside, else its best face."""
+    for r in range(4):
+        lam[r] = 0.0
+    if k == 1:
+        lam[0] = 1.0
+    elif k == 2:
+        t, _ = _segment(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1], P[1, 2])
+        lam[0], lam[1] = 1.0 - t, t
+    elif k == 3:
+        lam[0], lam[1], lam[2] = _triangle(P[0, 0], P[0, 1], P[0, 2], P[1, 0], P[1, 1],
+                                           P[1, 2], P[2, 0], P[2, 1], P[2, 2])
+    else:
+        inside = False
+        e1x, e1y, e1z = P[1, 0] - P[0, 0], P[1, 1] - P[0, 1], P[1, 2] - P[0, 2]
+        e2x, e2y, e2z = P[2, 0] - P[0, 0], P[2, 1] - P[0, 1], P[2, 2] - P[0, 2]
+        e3x, e3y, e3z = P[3, 0] - P[0, 0], P[3, 1] - P[0, 1], P[3, 2] - P[0, 2]
+        mx, my, mz = -P[0, 0], -P[0, 1], -P[0, 2]
+        # n = e2 x e3; det = e1 . n; mu_1 = m . n / det, mu_2 = e1 . (m x e3) / det,
+        # mu_3 = e1 . (e2 x m) / det (Cramer's rule for m = mu_1 e1 + mu_2 e2 + mu_3 e3)
+        nx, ny, nz = e2y * e3z - e2z * e3y, e2z * e3x - e2x * e3z, e2x * e3y - e2y * e3x
+        det = e1x * nx + e1y * ny + e1z * nz
+        scale = sqrt((e1x * e1x + e1y * e1y + e1z * e1z) * (e2x * e2x + e2y * e2y + e2z * e2z)
+                     * (e3x * e3x + e3y * e3y + e3z * e3z))
+        if abs(det) > 1e-12 * scale:
+            mu1 = (mx * nx + my * ny + mz * nz) / det
+            mu2 = (e1x * (my * e3z - mz * e3y) + e1y * (mz * e3x - mx * e3z)
+                   + e1z * (mx * e3y - my * e3x)) / det
+            mu3 = (e1x * (e2y * mz - e2z * my) + e1y * (e2z * mx - e2x * mz)
+                   + e1z * (e2x * my - e2y * mx)) / det
+            mu0 = 1.0 - mu1 - mu2 - mu3
+            if mu0 >= 0.0 and mu1 >= 0.0 and mu2 >= 0.0 and mu3 >= 0.0:
+                lam[0], lam[1], lam[2], lam[3] = mu0, mu1, mu2, mu3
+                inside = True
+        if not inside:
+            best_sq = inf
+            for skip in range(3, -1, -1):  # faces (0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)
+                i = 1 if skip == 0 else 0
+                j = i + 1 if i + 1 != skip else i + 2
+                l = 2 if skip == 3 else 3
+                wi, wj, wl = _triangle(P[i, 0], P[i, 1], P[i, 2], P[j, 0], P[j, 1], P[j, 2],
+                                       P[l, 0], P[l, 1], P[l, 2])
+                sq = 0.0
+                for x in range(3):
+                    sq += (wi * P[i, x] + wj * P[j, x] + wl * P[l, x]) ** 2
+                if sq < best_sq:
+                    best_sq = sq
+                    for r in range(4):
+                        lam[r] = 0.0
+                    lam[i], lam[j], lam[l] = wi, wj, wl
+    sq = 0.0
+    for x in range(3):
+        v = 0.0
+        for r in range(k):
+            v += lam[r] * P[r, x]
+        sq += v * v
+    return sq
+
+
+@kernel
+def gjk(A, B, abs_tol, max_iter):
+    """Gilbert-Johnson-Keerthi distance between conv(A) (m, 3) and conv(B) (n, 3).
+
+    Support map s(v) = a_argmin(a.v) - b_argmax(b.v) on the Minkowski difference; stops
+    when |v| - lower <= abs_tol, when the support point is already in the simplex, when
+    |v| stops decreasing, or on a full tetrahedron (overlap). Every division is guarded.
+    Returns (weights_a (m,), weights_b (n,), distance, lower, iterations): closest points
+    weights_a @ A and weights_b @ B, certified 0 <= lower <= distance (the separating
+    direction's gap), both 0 when the distance is within abs_tol of zero.
+    """
+    m, n = A.shape[0], B.shape[0]
+    s_ia = np.zeros(4, dtype=np.int64)
+    s_ib = np.zeros(4, dtype=np.int64)
+    pts = np.zeros((4, 3))  # simplex points in rows 0..k-1, a candidate in row k
+    lam = np.zeros(4)
+    cand_lam = np.zeros(4)
+    v = np.empty(3)
+    for x in range(3):
+        pts[0, x] = A[0, x] - B[0, x]
+        v[x] = pts[0, x]
+    lam[0] = 1.0
+    k = 1
+    lower = 0.0
+    iterations = 0
+    while iterations < max_iter:
+        vv = v[0] * v[0] + v[1] * v[1] + v[2] * v[2]
+        if vv <= abs_tol * abs_tol:
+            break
+        iterations += 1
+        ia, ib = 0, 0
+        lo_a, hi_b = inf, -inf
+        for i in range(m):
+            s = A[i, 0] * v[0] + A[i, 1] * v[1] + A[i, 2] * v[2]
+            if s < lo_a:
+                lo_a, ia = s, i
+        for j in range(n):
+            s = B[j, 0] * v[0] + B[j, 1] * v[1] + B[j, 2] * v[2]
+            if s > hi_b:
+                hi_b, ib = s, j
+        norm_v = sqrt(vv)
+        lower = max(lower, (lo_a - hi_b) / norm_v)  # v . (a - b) / |v|
+        if norm_v - lower <= abs_tol:
+            break
+        seen = False
+        for r in range(k):
+            if s_ia[r] == ia and s_ib[r] == ib:
+                seen = True
+        if seen:
+            break
+        for x in range(3):
+            pts[k, x] = A[ia, x] - B[ib, x]
+        if _closest_simplex(pts, k + 1, cand_lam) >= vv:
+            break  # no strict progress: the current point is optimal to rounding
+        s_ia[k], s_ib[k] = ia, ib
+        total = 0.0
+        for r in range(k + 1):
+            if cand_lam[r] > 0.0:
+                total += cand_lam[r]
+        kept = 0
+        for r in range(k + 1):
+            if cand_lam[r] > 0.0:
+                s_ia[kept], s_ib[kept] = s_ia[r], s_ib[r]
+                for x in range(3):
+                    pts[kept, x] = pts[r, x]
+                lam[kept] = cand_lam[r] / total
+                kept += 1
+        k = kept
+        for x in range(3):
+            v[x] = 0.0
+            for r in range(k):
+                v[x] += lam[r] * pts[r, x]
+        if k == 4:
+            break  # positive weights on a tetrahedron: the origin is inside, hulls overlap
+    weights_a = np.zeros(m)
+    weights_b = np.zeros(n)
+    for r in range(k):
+        weights_a[s_ia[r]] += lam[r]
+        weights_b[s_ib[r]] += lam[r]
+    sep = np.zeros(3)
+    for x in range(3):
+        for i in range(m):
+            sep[x] += weights_a[i] * A[i, x]
+        for j in range(n):
+            sep[x] -= weights_b[j] * B[j, x]
+    distance = sqrt(sep[0] * sep[0] + sep[1] * sep[1] + sep[2] * sep[2])
+    if distance <= abs_tol:
+        return weights_a, weights_b, 0.0, 0.0, iterations
+    lo_a, hi_b = inf, -inf
+    for i in range(m):
+        lo_a = min(lo_a, A[i, 0] * sep[0] + A[i, 1] * sep[1] + A[i, 2] * sep[2])
+    for j in range(n):
+        hi_b = max(hi_b, B[j, 0] * sep[0] + B[j, 1] * sep[1] + B[j, 2] * sep[2])
+    lower = max(lower, (lo_a - hi_b) / distance)
+    return weights_a, weights_b, distance, min(max(lower, 0.0), distance), iterations
+
+
+# ---------------------------------------------------------------- scalar searches
+
+
+@kernel
 def _padded(points_rows):
     """Points given as coordinate rows (d, k), d in {2, 3}, as (k, 3) rows (z = 0 in 2-D)."""
     d, k = points_rows.shape
@@ -79,7 +326,7 @@ def _padded(points_rows):
     return out
 
 
-@njit(cache=True)
+@kernel
 def _box_lower(bound, box, thr, V, abs_tol):
     """Certified lower bound of the function on one box (m, n+1); thr: the current
     discard level (the polytope bound skips GJK when the box gap already reaches it)."""
@@ -97,8 +344,12 @@ def _box_lower(bound, box, thr, V, abs_tol):
         return lb
     gap_sq = 0.0  # BOUND_POLYTOPE: bounding-box gap, then GJK on the control hull
     for x in range(m):
-        lo, hi = box[x].min(), box[x].max()
-        v_lo, v_hi = V[:, x].min(), V[:, x].max()
+        lo, hi = inf, -inf
+        for c in range(n1):
+            lo, hi = min(lo, box[x, c]), max(hi, box[x, c])
+        v_lo, v_hi = inf, -inf
+        for r in range(V.shape[0]):
+            v_lo, v_hi = min(v_lo, V[r, x]), max(v_hi, V[r, x])
         g = max(lo - v_hi, v_lo - hi, 0.0)
         gap_sq += g * g
     lb = sqrt(gap_sq)
@@ -107,7 +358,7 @@ def _box_lower(bound, box, thr, V, abs_tol):
     return lb
 
 
-@njit(cache=True)
+@kernel
 def _value(bound, x, V, abs_tol):
     """Exact function value from the coefficient rows' values x (m,) at a point; inf
     where undefined."""
@@ -116,11 +367,12 @@ def _value(bound, x, V, abs_tol):
     if bound == BOUND_RATIO:
         return x[0] / x[1] if x[1] > 0.0 else inf
     point = np.zeros((1, 3))
-    point[0, : x.size] = x
+    for r in range(x.size):
+        point[0, r] = x[r]
     return gjk(point, V, abs_tol, np.int64(GJK_MAX_ITER))[2]
 
 
-@njit(cache=True)
+@kernel
 def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed, V):
     """Branch-and-bound minimum of one function given by coefficient rows coef (m, n+1);
     par (3,) threshold parameters, stop: return once a sample is below it (-inf: never);
@@ -130,7 +382,7 @@ def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed,
     K = split_t.shape[0] // n1
     abs_tol = 0.0
     if bound == BOUND_POLYTOPE:  # GJK tolerance as `gjk.gjk_distance`'s default
-        abs_tol = 1e-12 * max(1.0, np.abs(coef).max(), np.abs(V).max())
+        abs_tol = GJK_REL_TOL * max(1.0, _abs_max(coef), _abs_max(V))
     best, best_tau = inf, 0.0
     x = np.empty(m)
     for g in range(tau_seed.size):  # seed: exact samples on a grid
@@ -147,7 +399,8 @@ def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed,
     boxes = coef.copy().reshape(1, m, n1)
     lo = np.zeros(1)
     thr = threshold_value(thr_kind, par, best)
-    lb = np.array([_box_lower(bound, boxes[0], thr, V, abs_tol)])
+    lb = np.empty(1)
+    lb[0] = _box_lower(bound, boxes[0], thr, V, abs_tol)
     width = 1.0
     lower = inf
     while n1 > 1 and width > MIN_WIDTH and lo.size <= MAX_BOXES:
@@ -200,7 +453,7 @@ def _search_one(coef, bound, thr_kind, par, stop, split_t, basis_seed, tau_seed,
     return best, best_tau, min(lower, best), False
 
 
-@njit(cache=True)
+@kernel
 def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_seed, tau_seed,
                   V):
     """Branch-and-bound minimum of p functions on tau in [0, 1].
@@ -222,51 +475,70 @@ def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_see
     return value, tau, lower, hit
 
 
-@njit(cache=True)
+@kernel
 def norm_search(cpts, center, tol, radius, weights, split_t, basis_seed, tau_seed):
-    """min over tau of max(|c(tau) - center| - radius, 0), control points cpts (d, N+1).
+    """For each control polygon cpts[q] (d, N+1) of cpts (P, d, N+1): min over tau of
+    max(|c(tau) - center| - radius, 0).
 
     Minimises the squared norm, a degree-2N polynomial with coefficients
-    s_k = sum_{i+j=k} weights[i, j] G_ij (G the Gram matrix of cpts - center,
+    s_k = sum_{i+j=k} weights[i, j] G_ij (G the Gram matrix of c - center,
     weights[i, j] = C(N,i) C(N,j) / C(2N,i+j): Property 5), under the rule THR_NORM with
     the rounding margin 4 (N+1) eps max_i |c_i - center|^2.
-    Returns (tau, lower, point, dist): `lower` a certified lower bound of
-    min |c - center| (radius not subtracted), point = c(tau) (d,) by de Casteljau
-    (Property 3), dist = |point - center| (attained).
+    Returns tau (P,), lower (P,): a certified lower bound of min |c - center| (radius
+    not subtracted), point (P, d) = c(tau) by de Casteljau (Property 3), and
+    dist (P,) = |point - center| (attained).
     """
-    d, n1 = cpts.shape
+    p, d, n1 = cpts.shape
+    tau = np.empty(p)
+    lower = np.empty(p)
+    point = np.empty((p, d))
+    dist = np.empty(p)
     rel = np.empty((d, n1))
-    for x in range(d):
-        for c in range(n1):
-            rel[x, c] = cpts[x, c] - center[x]
-    coef = np.zeros((1, 2 * n1 - 1))
-    diag = 0.0
-    for i in range(n1):
-        for j in range(n1):
-            g = 0.0
-            for x in range(d):
-                g += rel[x, i] * rel[x, j]
-            if i == j:
-                diag = max(diag, g)
-            coef[0, i + j] += g * weights[i, j]
-    rounding = 4.0 * n1 * EPS * diag
-    par = np.array([tol, radius, rounding])
-    # np.int64(...): plain (non-literal) ints, so `_search_one` compiles once for all callers
-    _, tau, lower_sq, _ = _search_one(coef, np.int64(BOUND_HULL), np.int64(THR_NORM), par, -inf,
-                                      split_t, basis_seed, tau_seed, np.empty((0, 3)))
-    work = cpts.copy()
-    for level in range(n1 - 1, 0, -1):
-        for c in range(level):
-            for x in range(d):
-                work[x, c] = (1.0 - tau) * work[x, c] + tau * work[x, c + 1]
-    point = work[:, 0].copy()
-    dist_sq = 0.0
-    for x in range(d):
-        dist_sq += (point[x] - center[x]) ** 2
-    return tau, sqrt(max(lower_sq - rounding, 0.0)), point, sqrt(dist_sq)
+    work = np.empty((d, n1))
+    coef = np.empty((1, 2 * n1 - 1))
+    par = np.empty(3)
+    no_obstacle = np.empty((0, 3))
+    for q in range(p):
+        for x in range(d):
+            for c in range(n1):
+                rel[x, c] = cpts[q, x, c] - center[x]
+        for c in range(2 * n1 - 1):
+            coef[0, c] = 0.0
+        diag = 0.0
+        for i in range(n1):
+            for j in range(n1):
+                g = 0.0
+                for x in range(d):
+                    g += rel[x, i] * rel[x, j]
+                if i == j:
+                    diag = max(diag, g)
+                coef[0, i + j] += g * weights[i, j]
+        rounding = 4.0 * n1 * EPS * diag
+        par[0], par[1], par[2] = tol, radius, rounding
+        # np.int64(...): plain (non-literal) ints, so `_search_one` compiles once for all
+        _, t, lower_sq, _ = _search_one(coef, np.int64(BOUND_HULL), np.int64(THR_NORM), par,
+                                        -inf, split_t, basis_seed, tau_seed, no_obstacle)
+        for x in range(d):
+            for c in range(n1):
+                work[x, c] = cpts[q, x, c]
+        for level in range(n1 - 1, 0, -1):
+            for c in range(level):
+                for x in range(d):
+                    work[x, c] = (1.0 - t) * work[x, c] + t * work[x, c + 1]
+        dist_sq = 0.0
+        for x in range(d):
+            point[q, x] = work[x, 0]
+            dist_sq += (work[x, 0] - center[x]) ** 2
+        tau[q] = t
+        lower[q] = sqrt(max(lower_sq - rounding, 0.0))
+        dist[q] = sqrt(dist_sq)
+    return tau, lower, point, dist
 
 
-@njit(cache=True)
+# ---------------------------------------------------------------- spatial search
+
+
+@kernel
 def _unit_into(out, v):
     """out <- v / |v| (out <- v when |v| = 0)."""
     s = 0.0
@@ -277,7 +549,7 @@ def _unit_into(out, v):
         out[x] = v[x] / norm
 
 
-@njit(cache=True)
+@kernel
 def _split_pieces(pieces, split_t, K):
     """Children (k, K, n+1, d) of pieces (k, n+1, d) by the stacked split matrix."""
     k, n1, d = pieces.shape
@@ -294,24 +566,25 @@ def _split_pieces(pieces, split_t, K):
     return out
 
 
-@njit(cache=True)
+@kernel
 def _project_extremes(q, u):
     """min over control points of q (k, K, n+1, d) . u (d,) and the max, each (k, K)."""
     k, K, n1, d = q.shape
-    lo = np.full((k, K), inf)
-    hi = np.full((k, K), -inf)
+    lo = np.empty((k, K))
+    hi = np.empty((k, K))
     for b in range(k):
         for j in range(K):
+            mn, mx = inf, -inf
             for c in range(n1):
                 s = 0.0
                 for x in range(d):
                     s += q[b, j, c, x] * u[x]
-                lo[b, j] = min(lo[b, j], s)
-                hi[b, j] = max(hi[b, j], s)
+                mn, mx = min(mn, s), max(mx, s)
+            lo[b, j], hi[b, j] = mn, mx
     return lo, hi
 
 
-@njit(cache=True)
+@kernel
 def _piece_boxes(q):
     """Bounding boxes (lo, hi), each (k, K, d), of the control points of q (k, K, n+1, d)."""
     k, K, n1, d = q.shape
@@ -329,7 +602,7 @@ def _piece_boxes(q):
     return lo, hi
 
 
-@njit(cache=True)
+@kernel
 def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_seed, tol,
                    stop_below):
     """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|.
@@ -340,7 +613,8 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
     the children's corners (end control points are exact, Property 1) and keeps the pairs
     whose separating-axis lower bound (box gap, the parent pair's centroid direction and
     the best normal so far, Property 2) can still beat the best sample by tol, or, with
-    stop_below > -inf, is below stop_below. Returns (best, tau_a, tau_b, lower, hit).
+    stop_below > -inf, is below stop_below. Returns (best, tau_a, tau_b, lower, hit,
+    point_a, point_b): point_a = a(tau_a), point_b = b(tau_b) (d,) the attained pair.
     """
     na1, d = A.shape
     nb1 = B.shape[0]
@@ -358,6 +632,8 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
                 sb[g, x] += basis_b[c, g] * B[c, x]
     best = inf
     tau_a = tau_b = 0.0
+    point_a = np.empty(d)
+    point_b = np.empty(d)
     u_best = np.zeros(d)
     diff = np.empty(d)
     for i in range(ga):
@@ -368,11 +644,13 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
             if s < best:
                 best, tau_a, tau_b = s, tau_a_seed[i], tau_b_seed[j]
                 for x in range(d):
-                    diff[x] = sa[i, x] - sb[j, x]
+                    point_a[x], point_b[x] = sa[i, x], sb[j, x]
     best = sqrt(best)
+    for x in range(d):
+        diff[x] = point_a[x] - point_b[x]
     _unit_into(u_best, diff)
     if best < stop_below:
-        return best, tau_a, tau_b, 0.0, True
+        return best, tau_a, tau_b, 0.0, True, point_a, point_b
     limit_stop = stop_below > -inf
     pa = A.reshape(1, na1, d).copy()
     pb = B.reshape(1, nb1, d).copy()
@@ -405,12 +683,14 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
                                 tau_a = lo_a[b] + i * step + ea * step
                                 tau_b = lo_b[b] + j * step + eb * step
                                 for x in range(d):
-                                    diff[x] = qa[b, i, ca, x] - qb[b, j, cb, x]
+                                    point_a[x], point_b[x] = qa[b, i, ca, x], qb[b, j, cb, x]
                                 improved = True
         if improved:
+            for x in range(d):
+                diff[x] = point_a[x] - point_b[x]
             _unit_into(u_best, diff)
             if best < stop_below:
-                return best, tau_a, tau_b, 0.0, True
+                return best, tau_a, tau_b, 0.0, True, point_a, point_b
         thr = stop_below if limit_stop else best - tol
         a_best_lo, _ = _project_extremes(qa, u_best)
         a_min, a_max = _piece_boxes(qa)
@@ -455,7 +735,7 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
                     else:
                         lower = min(lower, v)
         if n_keep == 0:
-            return best, tau_a, tau_b, min(lower, best), False
+            return best, tau_a, tau_b, min(lower, best), False, point_a, point_b
         new_pa = np.empty((n_keep, na1, d))
         new_pb = np.empty((n_keep, nb1, d))
         lo_a_new = np.empty(n_keep)
@@ -466,8 +746,12 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
             for i in range(K):
                 for j in range(K):
                     if lb[b, i, j] < thr:
-                        new_pa[r] = qa[b, i]
-                        new_pb[r] = qb[b, j]
+                        for c in range(na1):
+                            for x in range(d):
+                                new_pa[r, c, x] = qa[b, i, c, x]
+                        for c in range(nb1):
+                            for x in range(d):
+                                new_pb[r, c, x] = qb[b, j, c, x]
                         lo_a_new[r] = lo_a[b] + i * step
                         lo_b_new[r] = lo_b[b] + j * step
                         lb_open[r] = lb[b, i, j]
@@ -476,236 +760,4 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
         width = step
     for r in range(lb_open.size):  # pieces left at the resolution limit
         lower = min(lower, lb_open[r])
-    return best, tau_a, tau_b, min(lower, best), False
-
-
-@njit(cache=True)
-def norm_search_batch(cpts, tol, weights, split_t, basis_seed, tau_seed):
-    """`norm_search` about the origin (radius 0) for each of P control polygons
-    cpts (P, d, N+1). Returns tau, lower, dist, each (P,)."""
-    p, d, _ = cpts.shape
-    origin = np.zeros(d)
-    tau = np.empty(p)
-    lower = np.empty(p)
-    dist = np.empty(p)
-    for q in range(p):
-        tau[q], lower[q], _, dist[q] = norm_search(cpts[q], origin, tol, 0.0, weights,
-                                                   split_t, basis_seed, tau_seed)
-    return tau, lower, dist
-
-
-# ---------------------------------------------------------------- GJK (planner.gjk)
-
-
-@njit(cache=True)
-def _dot3(p, q):
-    return p[0] * q[0] + p[1] * q[1] + p[2] * q[2]
-
-
-@njit(cache=True)
-def _ratio(num, den):
-    """num / den clamped to [0, 1]; 0 for a non-positive denominator."""
-    if den <= 0.0:
-        return 0.0
-    return min(max(num / den, 0.0), 1.0)
-
-
-@njit(cache=True)
-def _closest_segment(a, b):
-    """Barycentric weights (2,) of the point of segment ab closest to the origin."""
-    ab = b - a
-    t = _ratio(-_dot3(a, ab), _dot3(ab, ab))
-    return np.array([1.0 - t, t])
-
-
-@njit(cache=True)
-def _sq_norm_of(pts, lam):
-    s = 0.0
-    for x in range(3):
-        v = 0.0
-        for i in range(lam.size):
-            v += lam[i] * pts[i, x]
-        s += v * v
-    return s
-
-
-@njit(cache=True)
-def _closest_triangle(a, b, c):
-    """Barycentric weights (3,) of the point of triangle abc closest to the origin
-    (Ericson, Real-Time Collision Detection, 5.1.5); a degenerate (collinear or
-    coincident) triangle falls back to its best edge."""
-    ab, ac = b - a, c - a
-    d1, d2 = -_dot3(ab, a), -_dot3(ac, a)
-    if d1 <= 0.0 and d2 <= 0.0:
-        return np.array([1.0, 0.0, 0.0])
-    d3, d4 = -_dot3(ab, b), -_dot3(ac, b)
-    if d3 >= 0.0 and d4 <= d3:
-        return np.array([0.0, 1.0, 0.0])
-    vc = d1 * d4 - d3 * d2
-    if vc <= 0.0 and d1 >= 0.0 and d3 <= 0.0:
-        v = _ratio(d1, d1 - d3)
-        return np.array([1.0 - v, v, 0.0])
-    d5, d6 = -_dot3(ab, c), -_dot3(ac, c)
-    if d6 >= 0.0 and d5 <= d6:
-        return np.array([0.0, 0.0, 1.0])
-    vb = d5 * d2 - d1 * d6
-    if vb <= 0.0 and d2 >= 0.0 and d6 <= 0.0:
-        w = _ratio(d2, d2 - d6)
-        return np.array([1.0 - w, 0.0, w])
-    va = d3 * d6 - d5 * d4
-    if va <= 0.0 and d4 - d3 >= 0.0 and d5 - d6 >= 0.0:
-        w = _ratio(d4 - d3, (d4 - d3) + (d5 - d6))
-        return np.array([0.0, 1.0 - w, w])
-    if va > 0.0 and vb > 0.0 and vc > 0.0:
-        denom = va + vb + vc
-        return np.array([va / denom, vb / denom, vc / denom])
-    pts = np.empty((3, 3))
-    pts[0], pts[1], pts[2] = a, b, c
-    best_lam = np.zeros(3)
-    best_sq = inf
-    for i, j in ((0, 1), (0, 2), (1, 2)):
-        local = _closest_segment(pts[i], pts[j])
-        lam = np.zeros(3)
-        lam[i], lam[j] = local[0], local[1]
-        sq = _sq_norm_of(pts, lam)
-        if sq < best_sq:
-            best_sq, best_lam = sq, lam
-    return best_lam
-
-
-@njit(cache=True)
-def _closest_tetrahedron(pts):
-    """Barycentric weights (4,) of the point of a tetrahedron pts (4, 3) closest to the
-    origin: Cramer's rule when the origin is inside, else the best face."""
-    a = pts[0]
-    ab, ac, ad = pts[1] - a, pts[2] - a, pts[3] - a
-    n = np.cross(ac, ad)
-    det = _dot3(ab, n)
-    scale = sqrt(_dot3(ab, ab) * _dot3(ac, ac) * _dot3(ad, ad))
-    if abs(det) > 1e-12 * scale:
-        m = -a
-        mu1 = _dot3(m, n) / det
-        mu2 = _dot3(ab, np.cross(m, ad)) / det
-        mu3 = _dot3(ab, np.cross(ac, m)) / det
-        lam = np.array([1.0 - mu1 - mu2 - mu3, mu1, mu2, mu3])
-        if lam.min() >= 0.0:
-            return lam
-    best_lam = np.zeros(4)
-    best_sq = inf
-    for i, j, k in ((0, 1, 2), (0, 1, 3), (0, 2, 3), (1, 2, 3)):
-        local = _closest_triangle(pts[i], pts[j], pts[k])
-        lam = np.zeros(4)
-        lam[i], lam[j], lam[k] = local[0], local[1], local[2]
-        sq = _sq_norm_of(pts, lam)
-        if sq < best_sq:
-            best_sq, best_lam = sq, lam
-    return best_lam
-
-
-@njit(cache=True)
-def _closest_simplex(pts):
-    """Barycentric weights of the point of conv(pts) (1 to 4 points, rows) closest to 0."""
-    k = pts.shape[0]
-    if k == 1:
-        return np.ones(1)
-    if k == 2:
-        return _closest_segment(pts[0], pts[1])
-    if k == 3:
-        return _closest_triangle(pts[0], pts[1], pts[2])
-    return _closest_tetrahedron(pts)
-
-
-@njit(cache=True)
-def gjk(A, B, abs_tol, max_iter):
-    """Gilbert-Johnson-Keerthi distance between conv(A) (m, 3) and conv(B) (n, 3).
-
-    Support map s(v) = a_argmin(a.v) - b_argmax(b.v) on the Minkowski difference; stops
-    when |v| - lower <= abs_tol, when the support point is already in the simplex, when
-    |v| stops decreasing, or on a full tetrahedron (overlap). Every division is guarded.
-    Returns (weights_a (m,), weights_b (n,), distance, lower, iterations): closest points
-    weights_a @ A and weights_b @ B, certified 0 <= lower <= distance (the separating
-    direction's gap), both 0 when the distance is within abs_tol of zero.
-    """
-    m, n = A.shape[0], B.shape[0]
-    s_ia = np.zeros(4, dtype=np.int64)
-    s_ib = np.zeros(4, dtype=np.int64)
-    pts = np.empty((4, 3))
-    lam = np.zeros(4)
-    pts[0] = A[0] - B[0]
-    lam[0] = 1.0
-    k = 1
-    v = pts[0].copy()
-    lower = 0.0
-    iterations = 0
-    while iterations < max_iter:
-        vv = _dot3(v, v)
-        if vv <= abs_tol * abs_tol:
-            break
-        iterations += 1
-        ia, ib = 0, 0
-        lo_a, hi_b = inf, -inf
-        for i in range(m):
-            s = _dot3(A[i], v)
-            if s < lo_a:
-                lo_a, ia = s, i
-        for j in range(n):
-            s = _dot3(B[j], v)
-            if s > hi_b:
-                hi_b, ib = s, j
-        w = A[ia] - B[ib]
-        norm_v = sqrt(vv)
-        lower = max(lower, _dot3(v, w) / norm_v)
-        if norm_v - lower <= abs_tol:
-            break
-        seen = False
-        for r in range(k):
-            if s_ia[r] == ia and s_ib[r] == ib:
-                seen = True
-        if seen:
-            break
-        cand = np.empty((k + 1, 3))
-        cand[:k] = pts[:k]
-        cand[k] = w
-        cand_lam = _closest_simplex(cand)
-        if _sq_norm_of(cand, cand_lam) >= vv:
-            break  # no strict progress: the current point is optimal to rounding
-        s_ia[k], s_ib[k] = ia, ib
-        total = 0.0
-        for r in range(k + 1):
-            if cand_lam[r] > 0.0:
-                total += cand_lam[r]
-        kept = 0
-        for r in range(k + 1):
-            if cand_lam[r] > 0.0:
-                s_ia[kept], s_ib[kept] = s_ia[r], s_ib[r]
-                pts[kept] = cand[r]
-                lam[kept] = cand_lam[r] / total
-                kept += 1
-        k = kept
-        for x in range(3):
-            v[x] = 0.0
-            for r in range(k):
-                v[x] += lam[r] * pts[r, x]
-        if k == 4:
-            break  # positive weights on a tetrahedron: the origin is inside, hulls overlap
-    weights_a = np.zeros(m)
-    weights_b = np.zeros(n)
-    for r in range(k):
-        weights_a[s_ia[r]] += lam[r]
-        weights_b[s_ib[r]] += lam[r]
-    sep = np.zeros(3)
-    for x in range(3):
-        for i in range(m):
-            sep[x] += weights_a[i] * A[i, x]
-        for j in range(n):
-            sep[x] -= weights_b[j] * B[j, x]
-    distance = sqrt(_dot3(sep, sep))
-    if distance <= abs_tol:
-        return weights_a, weights_b, 0.0, 0.0, iterations
-    lo_a, hi_b = inf, -inf
-    for i in range(m):
-        lo_a = min(lo_a, _dot3(A[i], sep))
-    for j in range(n):
-        hi_b = max(hi_b, _dot3(B[j], sep))
-    lower = max(lower, (lo_a - hi_b) / distance)
-    return weights_a, weights_b, distance, min(max(lower, 0.0), distance), iterations
+    return best, tau_a, tau_b, min(lower, best), False, point_a, point_b

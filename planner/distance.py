@@ -274,7 +274,7 @@ def _spatial_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float = -inf):
     """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|, for
     control points A (d, na+1), B (d, nb+1); the compiled `_search_kernels.spatial_search`.
-    Returns (best, tau_a, tau_b, lower, hit)."""
+    Returns (best, tau_a, tau_b, lower, hit, point_a, point_b)."""
     split_a, basis_a, seed_a = _spatial_tables(A.shape[1] - 1)
     split_b, basis_b, seed_b = _spatial_tables(B.shape[1] - 1)
     return kernels.spatial_search(
@@ -287,10 +287,8 @@ def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistan
     two paths (Property 8), with a certified bracket upper - lower <= tol."""
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
-    best, tau_a, tau_b, lower, _ = _spatial_search(a.cpts, b.cpts, tol)
-    (t_a, pa), (t_b, pb) = _point_at(a, tau_a), _point_at(b, tau_b)
-    upper = float(np.linalg.norm(pa - pb))
-    return MinDistance(upper, min(lower, upper), upper, t_a, t_b, pa, pb)
+    upper, tau_a, tau_b, lower, _, pa, pb = _spatial_search(a.cpts, b.cpts, tol)
+    return MinDistance(upper, min(lower, upper), upper, _time(a, tau_a), _time(b, tau_b), pa, pb)
 
 
 def _check_clearance(clearance: float) -> float:
@@ -348,7 +346,7 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
             return False
         if gjk_distance(A.T, B.T).lower_bound >= clearance:
             return False
-        _, _, _, lower, hit = _spatial_search(A, B, 0.0, stop_below=clearance)
+        _, _, _, lower, hit, _, _ = _spatial_search(A, B, 0.0, stop_below=clearance)
         return hit or lower < clearance  # not certified clear counts as a collision
     if spatial:
         raise ValueError("spatial=True needs other to be a Bernstein curve")

@@ -100,6 +100,7 @@ def _seed_grid(n: int) -> tuple[np.ndarray, np.ndarray]:
     """Seed sample times (G,) and the transposed basis (n+1, G) to evaluate them."""
     tau = np.linspace(0.0, 1.0, SEED_SAMPLES_PER_DEGREE * max(n, 1) + 1)
     basis_t = np.ascontiguousarray(ops.basis_matrix(n, tau).T)
+    tau.flags.writeable = False
     basis_t.flags.writeable = False
     return tau, basis_t
 
@@ -280,17 +281,20 @@ def min_norm_search(cpts: np.ndarray, center: np.ndarray, tol: float,
     min |c - center| (before the radius is subtracted), point = c(tau) (d,) the attained
     point and dist = |point - center|.
     """
-    return kernels.norm_search(
-        np.array(cpts, dtype=float, order="C"), np.array(center, dtype=float), float(tol),
-        float(radius), *_norm_tables(cpts.shape[1] - 1))
+    tau, lower, point, dist = kernels.norm_search(
+        np.array(cpts, dtype=float, order="C")[None], np.array(center, dtype=float),
+        float(tol), float(radius), *_norm_tables(cpts.shape[1] - 1))
+    return float(tau[0]), float(lower[0]), point[0], float(dist[0])
 
 
 def min_norm_search_batch(cpts: np.ndarray, tol: float
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """`min_norm_search` about the origin for P control polygons cpts (P, d, N+1) in one
     compiled call. Returns (tau, lower, dist), each (P,)."""
-    return kernels.norm_search_batch(
-        np.array(cpts, dtype=float, order="C"), float(tol), *_norm_tables(cpts.shape[2] - 1))
+    tau, lower, _, dist = kernels.norm_search(
+        np.array(cpts, dtype=float, order="C"), np.zeros(cpts.shape[1]), float(tol), 0.0,
+        *_norm_tables(cpts.shape[2] - 1))
+    return tau, lower, dist
 
 
 def scalar_time(t0: float, tf: float, tau: float) -> float:

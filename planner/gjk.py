@@ -68,7 +68,7 @@ def _as_points(points, name: str) -> np.ndarray:
     return arr
 
 
-def gjk_distance(points_a, points_b, *, tol: float = 1e-12,
+def gjk_distance(points_a, points_b, *, tol: float = kernels.GJK_REL_TOL,
                  max_iter: int = kernels.GJK_MAX_ITER) -> GJKResult:
     """Distance between conv(points_a) (m, d) and conv(points_b) (n, d), d in {2, 3}.
 

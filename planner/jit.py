@@ -1,0 +1,184 @@
+"""Where the planner's compiled kernels are cached, and compiling them ahead of time.
+
+The branch-and-bound kernels (`planner._search_kernels`) are numba functions cached on
+disk: the first process compiles them (see `COMPILE_ESTIMATE_S`), later ones load the
+machine code (a fraction of a second). This module
+
+- picks a writable cache directory before numba is imported (`configure`): the user's
+  NUMBA_CACHE_DIR if set; else numba's default, the package's own __pycache__, when it is
+  writable (a source checkout, an editable install); else the user cache directory
+  $XDG_CACHE_HOME/coopmav/numba (~/.cache/coopmav/numba) for a read-only install, or a
+  per-user directory under the system temp dir if that is not writable either. The last
+  two are set as NUMBA_CACHE_DIR, numba's documented switch, for this process;
+- says so on stderr whenever a planner kernel really compiles (a cache miss): one line
+  "compiling planner kernels (first run, ~N s)..." per process, then one per kernel as it
+  finishes. A warm cache prints nothing;
+- compiles every kernel ahead of time: `python -m planner.jit` (`make` runs it right after
+  installing), so that no planning run waits for the compiler.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+#: Cold compile of all kernels, seconds, measured by `bench/bench_bernstein.py` on the
+#: project's 2-core reference machine (the figure quoted in the first-run notice).
+COMPILE_ESTIMATE_S = 15
+
+_KERNELS_MODULE = "planner._search_kernels"
+_PACKAGE_CACHE = Path(__file__).resolve().parent / "__pycache__"
+
+
+def _writable(directory: Path) -> bool:
+    """True if directory exists or can be made, and a file can be written in it (numba's
+    own test of a cache location)."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        tempfile.TemporaryFile(dir=directory).close()
+    except OSError:
+        return False
+    return True
+
+
+def user_cache_dir() -> Path:
+    """$XDG_CACHE_HOME/coopmav/numba, ~/.cache/coopmav/numba when XDG_CACHE_HOME is unset."""
+    base = os.environ.get("XDG_CACHE_HOME") or os.path.join(os.path.expanduser("~"), ".cache")
+    return Path(base) / "coopmav" / "numba"
+
+
+def choose_cache_dir(package_cache: Path = _PACKAGE_CACHE) -> Path | None:
+    """The directory NUMBA_CACHE_DIR must name for the kernels to be cached, or None when
+    numba's default (package_cache, next to the source) is writable or NUMBA_CACHE_DIR is
+    already set. Raises OSError if no candidate is writable."""
+    if os.environ.get("NUMBA_CACHE_DIR") or _writable(package_cache):
+        return None
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    for candidate in (user_cache_dir(), Path(tempfile.gettempdir()) / f"coopmav-numba-{uid}"):
+        if _writable(candidate):
+            return candidate
+    raise OSError(
+        f"no writable directory for the compiled planner kernels: {package_cache} is "
+        f"read-only and so are {user_cache_dir()} and the temp dir; set NUMBA_CACHE_DIR"
+    )
+
+
+def cache_dir() -> Path:
+    """Root of the directory the kernels are cached in (after `configure`)."""
+    return Path(os.environ.get("NUMBA_CACHE_DIR") or _PACKAGE_CACHE)
+
+
+class _CompileNotice:
+    """numba 'numba:compile' listener: a stderr line when a planner kernel compiles."""
+
+    def __init__(self) -> None:
+        self._depth = 0
+        self._announced = False
+        self._start = 0.0
+
+    @staticmethod
+    def _ours(event) -> bool:
+        return getattr(event.data["dispatcher"].py_func, "__module__", "") == _KERNELS_MODULE
+
+    def notify(self, event) -> None:
+        if not self._ours(event):
+            return
+        if event.is_start:
+            self._depth += 1
+            if self._depth == 1:
+                if not self._announced:
+                    self._announced = True
+                    print(f"compiling planner kernels (first run, ~{COMPILE_ESTIMATE_S} s; "
+                          f"cached in {cache_dir()})...", file=sys.stderr, flush=True)
+                self._start = time.perf_counter()
+            return
+        self._depth -= 1
+        if self._depth == 0:
+            name = event.data["dispatcher"].py_func.__name__
+            print(f"  compiled {name} in {time.perf_counter() - self._start:.1f} s",
+                  file=sys.stderr, flush=True)
+
+
+_configured = False
+
+
+def configure() -> None:
+    """Choose the cache directory (set NUMBA_CACHE_DIR if numba's default is read-only)
+    and register the compile notice. Called by `planner._search_kernels` before it
+    imports numba; idempotent."""
+    global _configured
+    if _configured:
+        return
+    chosen = choose_cache_dir()
+    if chosen is not None:
+        os.environ["NUMBA_CACHE_DIR"] = str(chosen)
+        if "numba" in sys.modules:  # imported by someone else first: re-read the variable
+            from numba.core import config
+
+            config.reload_config()
+    from numba.core import event
+
+    notice = _CompileNotice()
+
+    class Listener(event.Listener):
+        def on_start(self, ev):
+            notice.notify(ev)
+
+        def on_end(self, ev):
+            notice.notify(ev)
+
+    event.register("numba:compile", Listener())
+    _configured = True
+
+
+def warm_up() -> None:
+    """Make the first call of every kernel, with the argument types the public API uses,
+    so that each is compiled (or loaded from the cache) now."""
+    import numpy as np
+
+    from planner.bernstein import Bernstein
+    from planner.distance import (
+        Polytope,
+        Sphere,
+        collides,
+        curve_obstacle_distance,
+        curve_point_distance,
+        pairwise_collisions,
+        pairwise_temporal_distance,
+        spatial_distance,
+        temporal_distance,
+    )
+    from planner.extrema import max_speed, min_speed, plain_threshold
+    from planner.gjk import gjk_distance
+    from planner.rational import turn_rate_bounds
+
+    c = Bernstein(np.array([[0.0, 1.0, 3.0, 4.0], [0.0, 2.0, 2.0, 0.0], [0.0, 1.0, 1.0, 0.0]]))
+    o = Bernstein(c.cpts + 3.0)
+    curve_point_distance(c, np.zeros(3))  # norm_search
+    temporal_distance(c, o)
+    max_speed(c)  # scalar_search (hull)
+    min_speed(c)
+    turn_rate_bounds(Bernstein(c.cpts[:2]))  # scalar_search (ratio)
+    curve_obstacle_distance(c, Polytope(np.eye(3) + 5.0))  # scalar_search (polytope), gjk
+    collides(c, Sphere([0.0, 0.0, 9.0], 1.0), 1.0)
+    spatial_distance(c, o)  # spatial_search
+    collides(c, o, 0.5, spatial=True)
+    pairwise_temporal_distance([c, o])
+    pairwise_collisions([c, o], 1.0)
+    gjk_distance(c.cpts.T, o.cpts.T)
+    plain_threshold(1e-6)(0.0)  # threshold_value
+
+
+def main() -> None:
+    """`python -m planner.jit`: compile (or load) every kernel and say how long it took."""
+    start = time.perf_counter()
+    warm_up()
+    print(f"planner kernels ready in {time.perf_counter() - start:.1f} s (cache: {cache_dir()})",
+          file=sys.stderr)
+
+
+if __name__ == "__main__":
+    main()
