@@ -1,9 +1,10 @@
-"""Compiled (numba) kernels of the Bernstein branch-and-bound searches (Appendix A.2).
+"""Compiled (numba) kernels of the Bernstein toolbox (Appendix A.2): de Casteljau
+subdivision and the branch-and-bound searches.
 
-Low-level: no validation, no records, no I/O; `planner.extrema` and `planner.distance` own
-the public API and call these. Arrays are C-contiguous float64. All kernels are
-`@njit(cache=True)`: the first call in a fresh environment compiles them and stores the
-machine code in numba's cache (`planner.jit` picks a writable cache directory before
+Low-level: no validation, no records, no I/O; `planner.bernstein_ops`, `planner.extrema`
+and `planner.distance` own the public API and call these. Arrays are C-contiguous float64.
+All kernels are `@njit(cache=True)`: the first call in a fresh environment compiles them
+and stores the machine code in numba's cache (`planner.jit` picks a writable cache directory before
 this module is imported, announces a compile on stderr, and compiles everything ahead of
 time: `python -m planner.jit`); later processes load it from the cache.
 
@@ -13,7 +14,7 @@ linked into it): few compiled functions, GJK's simplex helpers take and return s
 (index arguments would be specialised per integer literal), no array-into-slice
 assignment (its shape check formats an error message), and numpy's error model
 (divisions are guarded here, so no zero-division checks). Entry points:
-`scalar_search`, `norm_search`, `spatial_search`, `gjk` and `threshold_value`.
+`split`, `scalar_search`, `norm_search`, `spatial_search`, `gjk` and `threshold_value`.
 
 Bounds used (thesis Property 2, convex hull; Property 3, de Casteljau subdivision by a
 precomputed K-way split matrix; Property 1, end coefficients are exact samples):
@@ -80,6 +81,27 @@ def threshold_value(kind, par, best):
         return -inf
     attained = sqrt(max(-best - rounding, 0.0))  # THR_MAX_NORM
     return rounding - (attained + tol) ** 2
+
+
+@kernel
+def split(cpts, tau):
+    """Control points (left, right), each (d, N+1), of the pieces on [0, tau] and [tau, 1]
+    of the polynomial with control points cpts (d, N+1): de Casteljau's algorithm
+    (Property 3), left[:, r] and right[:, N-r] the end points of its r-th level."""
+    d, n1 = cpts.shape
+    left = np.empty((d, n1))
+    right = np.empty((d, n1))
+    work = np.empty(n1)
+    for x in range(d):
+        for c in range(n1):
+            work[c] = cpts[x, c]
+        for level in range(n1):
+            last = n1 - 1 - level
+            left[x, level] = work[0]
+            right[x, last] = work[last]
+            for i in range(last):
+                work[i] = (1.0 - tau) * work[i] + tau * work[i + 1]
+    return left, right
 
 
 @kernel

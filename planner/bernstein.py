@@ -8,21 +8,73 @@ distances live in `planner.extrema` and `planner.distance`.
 
 from __future__ import annotations
 
+import threading
+from collections import OrderedDict
 from collections.abc import Callable
+from math import isfinite
 from numbers import Real
 
 import numpy as np
 
 from planner import bernstein_ops as ops
 
+#: Bases kept by the evaluation cache (most recently used first out last), and their
+#: total size cap in bytes; a basis larger than the cap is computed but not kept.
+BASIS_CACHE_ENTRIES = 64
+BASIS_CACHE_BYTES = 32 * 2**20
+
 
 def _check_interval(t0: float, tf: float) -> tuple[float, float]:
     t0, tf = float(t0), float(tf)
-    if not (np.isfinite(t0) and np.isfinite(tf)):
+    if not (isfinite(t0) and isfinite(tf)):
         raise ValueError(f"interval [t0, tf] must be finite, got t0={t0}, tf={tf}")
     if not tf > t0:
         raise ValueError(f"tf must be greater than t0, got t0={t0}, tf={tf}")
     return t0, tf
+
+
+def _check_scalar(value, name: str) -> float:
+    value = float(value)
+    if not isfinite(value):
+        raise ValueError(f"{name} must be finite, got {value}")
+    return value
+
+
+class _BasisCache:
+    """Basis rows (N+1, k) of degree N at times t (k,) on [t0, tf], kept per
+    (N, t0, tf, t): a hit needs the very same times (compared byte for byte), so a
+    changed array never reuses a stale basis. LRU, bounded in entries and bytes."""
+
+    def __init__(self) -> None:
+        self._entries: OrderedDict[tuple, tuple[bytes, np.ndarray]] = OrderedDict()
+        self._bytes = 0
+        self._lock = threading.Lock()
+
+    def rows(self, N: int, t0: float, tf: float, t: np.ndarray) -> np.ndarray:
+        key = (N, t0, tf, t.size, float(t[0]), float(t[-1])) if t.size else None
+        raw = t.tobytes()
+        with self._lock:
+            entry = self._entries.get(key)
+            if entry is not None and entry[0] == raw:
+                self._entries.move_to_end(key)
+                return entry[1]
+        if not np.isfinite(t).all():
+            raise ValueError("t must be finite")
+        basis = ops.basis_rows(N, (t - t0) / (tf - t0))
+        basis.flags.writeable = False
+        if key is not None and basis.nbytes <= BASIS_CACHE_BYTES:
+            with self._lock:
+                old = self._entries.pop(key, None)
+                if old is not None:
+                    self._bytes -= old[1].nbytes
+                self._entries[key] = (raw, basis)
+                self._bytes += basis.nbytes
+                while len(self._entries) > BASIS_CACHE_ENTRIES or self._bytes > BASIS_CACHE_BYTES:
+                    self._bytes -= self._entries.popitem(last=False)[1][1].nbytes
+        return basis
+
+
+_BASES = _BasisCache()
 
 
 class Bernstein:
@@ -38,7 +90,7 @@ class Bernstein:
     __slots__ = ("_cpts", "_t0", "_tf")
 
     def __init__(self, cpts: np.ndarray, t0: float = 0.0, tf: float = 1.0):
-        arr = np.array(cpts, dtype=float)
+        arr = np.array(cpts, dtype=float, order="C")
         if arr.ndim == 1:
             arr = arr.reshape(1, -1)
         if arr.ndim != 2 or arr.shape[1] < 1 or arr.shape[0] < 1:
@@ -48,6 +100,23 @@ class Bernstein:
         arr.flags.writeable = False
         self._cpts = arr
         self._t0, self._tf = _check_interval(t0, tf)
+
+    @classmethod
+    def _trusted(cls, cpts: np.ndarray, t0: float, tf: float) -> Bernstein:
+        """Unchecked constructor for the results of this class's own operations.
+
+        cpts: a C-contiguous float64 array (d, N+1), d, N+1 >= 1, that nothing else
+        writes to (a fresh result, or a view of another curve's read-only control points),
+        finite because it was computed from finite control points and checked scalars;
+        t0 < tf finite floats. It is made read-only here. User input never comes this way:
+        it goes through `Bernstein(...)`.
+        """
+        curve = object.__new__(cls)
+        cpts.flags.writeable = False
+        curve._cpts = cpts
+        curve._t0 = t0
+        curve._tf = tf
+        return curve
 
     # --- basic attributes -------------------------------------------------------------
     @property
@@ -82,8 +151,9 @@ class Bernstein:
             f"interval=[{self._t0:g}, {self._tf:g}])"
         )
 
-    def _new(self, cpts: np.ndarray, t0: float | None = None, tf: float | None = None):
-        return Bernstein(cpts, self._t0 if t0 is None else t0, self._tf if tf is None else tf)
+    def _new(self, cpts: np.ndarray) -> Bernstein:
+        """A curve on the same interval from an internally computed cpts (`_trusted`)."""
+        return Bernstein._trusted(cpts, self._t0, self._tf)
 
     def _tau(self, t) -> np.ndarray:
         t = np.asarray(t, dtype=float)
@@ -93,7 +163,13 @@ class Bernstein:
 
     # --- evaluation (A.1, Properties 1 and 3) -----------------------------------------
     def __call__(self, t):
-        """Value at time(s) t: scalar t -> (d,), array t of shape (k,) -> (d, k)."""
+        """Value at time(s) t: scalar t -> (d,), array t of shape (k,) -> (d, k).
+
+        For a 1-D float array the basis matrix is cached per (degree, interval, times):
+        sampling at the same times again costs one matrix product `cpts @ B`.
+        """
+        if type(t) is np.ndarray and t.ndim == 1 and t.dtype == np.float64:
+            return self._cpts @ _BASES.rows(self._cpts.shape[1] - 1, self._t0, self._tf, t)
         tau = self._tau(t)
         values = ops.evaluate(self._cpts, tau.ravel())
         return values[:, 0] if tau.ndim == 0 else values
@@ -142,25 +218,32 @@ class Bernstein:
     def elevate(self, r: int) -> Bernstein:
         """The same polynomial written with degree N + r (Property 4)."""
         r = self._check_order(r)
+        if r == 0:
+            return self
         return self._new(self._cpts @ ops.elevation_matrix(self.degree, r))
 
-    def _aligned(self, other: Bernstein, name: str = "other") -> tuple[np.ndarray, np.ndarray]:
-        """Coefficients of self and other at a common degree, after checks."""
+    def _check_compatible(self, other: Bernstein, name: str = "other") -> None:
+        """TypeError/ValueError unless other is a polynomial on the same interval whose
+        dimension matches (or one of the two is 1)."""
         if not isinstance(other, Bernstein):
             raise TypeError(f"{name} must be a Bernstein polynomial, got {type(other).__name__}")
-        if other.t0 != self._t0 or other.tf != self._tf:
+        if other._t0 != self._t0 or other._tf != self._tf:
             raise ValueError(
                 f"{name} is defined on [{other.t0}, {other.tf}], "
                 f"expected [{self._t0}, {self._tf}]"
             )
         if other.dim != self.dim and 1 not in (other.dim, self.dim):
             raise ValueError(f"{name} has dimension {other.dim}, expected {self.dim} (or 1)")
+
+    def _aligned(self, other: Bernstein, name: str = "other") -> tuple[np.ndarray, np.ndarray]:
+        """Coefficients of self and other at a common degree, after checks."""
+        self._check_compatible(other, name)
         n = max(self.degree, other.degree)
-        return self.elevate(n - self.degree).cpts, other.elevate(n - other.degree).cpts
+        return self.elevate(n - self.degree)._cpts, other.elevate(n - other.degree)._cpts
 
     def __add__(self, other):
-        if isinstance(other, Real):
-            return self._new(self._cpts + float(other))  # partition of unity (Property 2)
+        if isinstance(other, Real):  # partition of unity (Property 2)
+            return self._new(self._cpts + _check_scalar(other, "other"))
         a, b = self._aligned(other)
         return self._new(a + b)
 
@@ -179,9 +262,9 @@ class Bernstein:
         """Product by a scalar, or by another polynomial (Property 5): row-wise for equal
         dimensions, broadcast when one of them is 1-D. Degree N + M."""
         if isinstance(other, Real):
-            return self._new(self._cpts * float(other))
-        self._aligned(other)  # interval and dimension checks
-        return self._new(ops.product(self._cpts, other.cpts))
+            return self._new(self._cpts * _check_scalar(other, "other"))
+        self._check_compatible(other)
+        return self._new(ops.product(self._cpts, other._cpts))
 
     __rmul__ = __mul__
 
@@ -197,8 +280,10 @@ class Bernstein:
 
     def __getitem__(self, i) -> Bernstein:
         """Row(s) i as a polynomial: an int gives a 1-D polynomial."""
-        rows = self._cpts[i]
-        return self._new(rows.reshape(-1, self._cpts.shape[1]))
+        rows = self._cpts[i].reshape(-1, self._cpts.shape[1])
+        if rows.shape[0] < 1:
+            raise ValueError(f"index {i!r} selects no row of a {self.dim}-D polynomial")
+        return self._new(np.ascontiguousarray(rows))
 
     # --- subdivision and re-parameterisation (Property 3) --------------------------------
     def split(self, t: float) -> tuple[Bernstein, Bernstein]:
@@ -206,12 +291,12 @@ class Bernstein:
         t = float(t)
         if not self._t0 < t < self._tf:
             raise ValueError(f"t must lie strictly inside ({self._t0}, {self._tf}), got {t}")
-        left, right = ops.split(self._cpts, float(self._tau(t)))
-        return self._new(left, tf=t), self._new(right, t0=t)
+        left, right = ops.split(self._cpts, (t - self._t0) / (self._tf - self._t0))
+        return Bernstein._trusted(left, self._t0, t), Bernstein._trusted(right, t, self._tf)
 
     def reparam(self, t0: float, tf: float) -> Bernstein:
         """The same control points (same geometric curve) on a new interval [t0, tf]."""
-        return Bernstein(self._cpts, t0, tf)
+        return Bernstein._trusted(self._cpts, *_check_interval(t0, tf))
 
     def segment(self, ta: float, tb: float) -> Bernstein:
         """The piece on [ta, tb] as a polynomial of the same degree on that interval."""
@@ -220,10 +305,10 @@ class Bernstein:
             raise ValueError(f"[ta, tb] = [{ta}, {tb}] must lie in [{self._t0}, {self._tf}]")
         cpts = self._cpts
         if ta > self._t0:
-            cpts = ops.split(cpts, float(self._tau(ta)))[1]
+            cpts = ops.split(cpts, (ta - self._t0) / (self._tf - self._t0))[1]
         if tb < self._tf:
             cpts = ops.split(cpts, (tb - ta) / (self._tf - ta))[0]
-        return Bernstein(cpts, ta, tb)
+        return Bernstein._trusted(cpts, ta, tb)
 
     # --- bounds (Property 2) ----------------------------------------------------------
     def hull_bounds(self) -> tuple[np.ndarray, np.ndarray]:

@@ -16,6 +16,8 @@ from math import comb
 
 import numpy as np
 
+from planner import _search_kernels as kernels
+
 
 def binom(n: int, k: int) -> int:
     """Binomial coefficient C(n, k); 0 outside 0 <= k <= n."""
@@ -29,17 +31,18 @@ def _binom_row(n: int) -> np.ndarray:
     return row
 
 
-def _basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
-    """Basis values as rows, shape (N+1, k); powers by repeated products (fast, exact)."""
+def basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
+    """Basis values as rows, shape (N+1, k): powers by running products (np.cumprod down
+    the rows, so a handful of array operations whatever N and k)."""
     k = tau.shape[0]
     up = np.empty((N + 1, k))
     down = np.empty((N + 1, k))
     up[0] = 1.0
     down[0] = 1.0
-    one_minus = 1.0 - tau
-    for j in range(1, N + 1):
-        np.multiply(up[j - 1], tau, out=up[j])
-        np.multiply(down[j - 1], one_minus, out=down[j])
+    up[1:] = tau
+    down[1:] = 1.0 - tau
+    np.cumprod(up, axis=0, out=up)
+    np.cumprod(down, axis=0, out=down)
     up *= _binom_row(N)[:, None]
     up *= down[::-1]
     return up
@@ -47,12 +50,12 @@ def _basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
 
 def basis_matrix(N: int, tau: np.ndarray) -> np.ndarray:
     """Bernstein basis B_{j,N}(tau) = C(N,j) tau^j (1-tau)^(N-j) (A.2), shape (len(tau), N+1)."""
-    return _basis_rows(N, np.asarray(tau, dtype=float).ravel()).T
+    return basis_rows(N, np.asarray(tau, dtype=float).ravel()).T
 
 
 def evaluate(cpts: np.ndarray, tau: np.ndarray) -> np.ndarray:
     """Values at normalised times tau (k,), shape (d, k), via the basis matrix."""
-    return cpts @ _basis_rows(cpts.shape[1] - 1, np.asarray(tau, dtype=float).ravel())
+    return cpts @ basis_rows(cpts.shape[1] - 1, np.asarray(tau, dtype=float).ravel())
 
 
 def de_casteljau(cpts: np.ndarray, tau: float) -> np.ndarray:
@@ -64,16 +67,9 @@ def de_casteljau(cpts: np.ndarray, tau: float) -> np.ndarray:
 
 
 def split(cpts: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
-    """Control points of the pieces on [0, tau] and [tau, 1] (Property 3), each (d, N+1)."""
-    c = np.array(cpts, dtype=float)
-    n1 = c.shape[1]
-    left = np.empty_like(c)
-    right = np.empty_like(c)
-    for level in range(n1):
-        left[:, level] = c[:, 0]
-        right[:, n1 - 1 - level] = c[:, -1]
-        c = (1.0 - tau) * c[:, :-1] + tau * c[:, 1:]
-    return left, right
+    """Control points of the pieces on [0, tau] and [tau, 1] (Property 3), each (d, N+1),
+    by de Casteljau's algorithm (the compiled `_search_kernels.split`)."""
+    return kernels.split(np.array(cpts, dtype=float, order="C"), float(tau))
 
 
 @lru_cache(maxsize=256)
@@ -141,20 +137,12 @@ def product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     """Coefficients of the row-wise product of a (d, N+1) and b (d, M+1) (Property 5).
 
     Either operand may have one row, broadcast against the other's rows. Result
-    (d, N+M+1). Computed as a scaled convolution.
+    (d, N+M+1): the row-wise outer products a_i b_j times `product_matrix(N, M)`.
     """
     a = np.atleast_2d(np.asarray(a, dtype=float))
     b = np.atleast_2d(np.asarray(b, dtype=float))
-    N, M = a.shape[1] - 1, b.shape[1] - 1
-    sa = a * _binom_row(N)
-    sb = b * _binom_row(M)
-    rows = max(sa.shape[0], sb.shape[0])
-    sa = np.broadcast_to(sa, (rows, N + 1))
-    sb = np.broadcast_to(sb, (rows, M + 1))
-    out = np.empty((rows, N + M + 1))
-    for i in range(rows):
-        out[i] = np.convolve(sa[i], sb[i])
-    return out / _binom_row(N + M)
+    outer = a[:, :, None] * b[:, None, :]
+    return outer.reshape(outer.shape[0], -1) @ product_matrix(a.shape[1] - 1, b.shape[1] - 1)
 
 
 def integral_weights(N: int, T: float = 1.0) -> np.ndarray:

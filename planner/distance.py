@@ -13,9 +13,10 @@ practice; polytopes need d in {2, 3} for GJK).
 - curve-curve *spatial* distance (independent times t_a, t_b) is a branch and bound over
   pairs of sub-curves, bounded below by separating axes of their control-point hulls
   (box gaps, the current best normal, and the centroid direction);
-- `collides` answers "closer than clearance?" with early exit: a bounding-box rejection,
-  a GJK test on the whole control polygons, then the search stopped at the first
-  violating sample or as soon as every box is certified clear;
+- `collides` answers "within clearance?" (touching counts: with clearance 0 a touching
+  curve collides) with early exit: a bounding-box rejection, a GJK test on the whole
+  control polygons, then the search stopped at the first violating sample or as soon as
+  every box is certified clear;
 - `pairwise_temporal_distance` / `pairwise_collisions` do all pairs of a fleet in one
   compiled call (the separation check of eqs. 2.4/2.5).
 
@@ -31,7 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-from math import inf, isfinite
+from math import inf, isfinite, nextafter, sqrt
 
 import numpy as np
 
@@ -163,9 +164,9 @@ def _time(curve: Bernstein, tau: float) -> float:
     return scalar_time(curve.t0, curve.tf, float(tau))
 
 
-def _point_at(curve: Bernstein, tau: float) -> tuple[float, np.ndarray]:
-    """(t, curve(t)) at normalised time tau, without re-validating the time."""
-    return _time(curve, tau), ops.evaluate(curve.cpts, np.array([float(tau)]))[:, 0]
+def _basis_at(n: int, tau: float) -> np.ndarray:
+    """Basis values B_{j,n}(tau) (n+1,) at one normalised time (A.2)."""
+    return ops.basis_rows(n, np.array([tau]))[:, 0]
 
 
 def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
@@ -174,8 +175,7 @@ def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDista
     point = _frozen_vector(point, "point", curve.dim)
     tol = check_tol(tol)
     tau, lower, point_a, upper = min_norm_search(curve.cpts, point, tol)
-    return MinDistance(upper, min(lower, upper), upper, _time(curve, tau), None, point_a,
-                       point.copy())
+    return MinDistance(upper, min(lower, upper), upper, _time(curve, tau), None, point_a, point)
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
@@ -254,8 +254,11 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
     tau, lower, _, _ = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
-    (t, point_a), (_, point_b) = _point_at(a_c, tau), _point_at(b_c, tau)
-    upper = float(np.linalg.norm(point_a - point_b))
+    basis = _basis_at(a_c.degree, tau)
+    point_a, point_b = a_c.cpts @ basis, b_c.cpts @ basis
+    gap = point_a - point_b
+    upper = sqrt(float(gap @ gap))
+    t = _time(a_c, tau)
     return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
 
 
@@ -301,36 +304,54 @@ def _check_clearance(clearance: float) -> float:
     return clearance
 
 
-def _boxes_apart(cpts: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float) -> bool:
-    """True when the bounding box of cpts (d, N+1) is at least `reach` from the box
-    [lo, hi] (d,): then so is the curve (Property 2)."""
+def _clear_level(level: float) -> float:
+    """The smallest float above level: a lower bound >= it proves the value > level."""
+    return nextafter(level, inf)
+
+
+def _boxes_apart(cpts: np.ndarray, lo: np.ndarray, hi: np.ndarray, level_sq: float) -> bool:
+    """True when the squared gap between the bounding box of cpts (d, N+1) and the box
+    [lo, hi] (d,) is at least level_sq: then so is the curve's (Property 2)."""
     gap = np.maximum(np.maximum(cpts.min(axis=1) - hi, lo - cpts.max(axis=1)), 0.0)
-    return float(gap @ gap) >= reach * reach
+    return float(gap @ gap) >= level_sq
 
 
 def _point_collides(cpts: np.ndarray, center: np.ndarray, reach: float) -> bool:
-    """True iff min_tau |c(tau) - center| < reach, for control points cpts (d, N+1)."""
-    if not reach > 0.0 or _boxes_apart(cpts, center, center, reach):
-        return False
+    """True unless min_tau |c(tau) - center| > reach is certified, for control points
+    cpts (d, N+1): touching (distance = reach) and distances within the squared-norm
+    resolution of reach count as collisions."""
     rel = cpts - center[:, None]
-    if np.square(rel[:, [0, -1]]).sum(0).min() < reach * reach:
+    # squared norms are known to +-rounding: certified clear once a box's lower bound
+    # reaches reach^2 + 2 rounding (strictly above), a collision once a sample falls below
+    clear = _clear_level(reach * reach + 2.0 * float(norm_sq_rounding(rel)))
+    if _boxes_apart(rel, np.zeros(len(center)), np.zeros(len(center)), clear):
+        return False
+    if np.square(rel[:, [0, -1]]).sum(0).min() < clear:
         return True  # an end point (Property 1) is already too close
-    reach_sq = np.array([reach * reach])
-    clear = reach_sq + norm_sq_rounding(rel)  # certified clear above this
-    res = minimize_coefficients(
-        norm_sq_coefficients(rel)[None], fixed_threshold(clear), stop_below=reach_sq
-    )
-    return bool(res.hit[0] or res.lower[0] < clear[0])
+    level = np.array([clear])
+    res = minimize_coefficients(norm_sq_coefficients(rel)[None], fixed_threshold(level),
+                                stop_below=level)
+    return bool(res.hit[0] or res.lower[0] < clear)
+
+
+def _spatial_resolution(A: np.ndarray, B: np.ndarray) -> float:
+    """Rounding margin (metres) of the spatial search's samples and separating-axis bounds
+    for control points A, B (d, n+1): 4 (n+1) eps times the largest coordinate."""
+    n1 = max(A.shape[1], B.shape[1])
+    return 4.0 * n1 * kernels.EPS * max(float(np.abs(A).max()), float(np.abs(B).max()))
 
 
 def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False) -> bool:
-    """True iff `curve` comes closer than `clearance` (metres) to `other`.
+    """True iff `curve` comes within `clearance` (metres) of `other`: touching counts.
 
     other: a point (d,), a `Sphere`, a `Polytope`, or another `Bernstein` curve; for a
     curve the comparison is temporal (same t) unless `spatial=True` (any t_a, t_b).
+    With clearance 0 a curve that touches `other` collides: a distance <= the
+    floating-point resolution of the certificate (about 1e-7 x the coordinates' size for
+    squared norms, 1e-12 x for polytopes) is a collision; so is any curve that cannot be
+    certified farther than `clearance` at that resolution.
     Exits early: bounding boxes and hulls first, then the subdivision search stops at the
-    first sample closer than `clearance` or when every piece is certified clear. A curve
-    that cannot be certified clear to floating-point resolution counts as colliding.
+    first sample within the clearance or when every piece is certified clear.
     """
     curve = _check_curve(curve, "curve")
     clearance = _check_clearance(clearance)
@@ -339,15 +360,14 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         if not spatial:
             a, b = _common_interval(curve, other)
             return _point_collides(a.cpts - b.cpts, np.zeros(curve.dim), clearance)
-        if not clearance > 0.0:
-            return False
         A, B = curve.cpts, other.cpts
-        if _boxes_apart(A, B.min(axis=1), B.max(axis=1), clearance):
+        clear = _clear_level(clearance + 2.0 * _spatial_resolution(A, B))
+        if _boxes_apart(A, B.min(axis=1), B.max(axis=1), clear * clear):
             return False
-        if gjk_distance(A.T, B.T).lower_bound >= clearance:
+        if gjk_distance(A.T, B.T).lower_bound >= clear:
             return False
-        _, _, _, lower, hit, _, _ = _spatial_search(A, B, 0.0, stop_below=clearance)
-        return hit or lower < clearance  # not certified clear counts as a collision
+        _, _, _, lower, hit, _, _ = _spatial_search(A, B, 0.0, stop_below=clear)
+        return hit or lower < clear  # not certified clear counts as a collision
     if spatial:
         raise ValueError("spatial=True needs other to be a Bernstein curve")
     if isinstance(other, Sphere):
@@ -356,13 +376,15 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
     if isinstance(other, Polytope):
         _check_same_dim(curve, other.dim, "other")
         V = other.vertices
-        if _boxes_apart(curve.cpts, V.min(axis=0), V.max(axis=0), clearance):
+        # GJK values and bounds are known to +-its tolerance (`gjk.gjk_distance`)
+        scale = max(1.0, float(np.abs(curve.cpts).max()), float(np.abs(V).max()))
+        clear = _clear_level(clearance + 2.0 * kernels.GJK_REL_TOL * scale)
+        if _boxes_apart(curve.cpts, V.min(axis=0), V.max(axis=0), clear * clear):
             return False
-        if gjk_distance(curve.cpts.T, V).lower_bound >= clearance:
+        if gjk_distance(curve.cpts.T, V).lower_bound >= clear:
             return False
-        _, _, lower, hit = _polytope_search(curve.cpts, V, fixed_threshold(clearance),
-                                            clearance)
-        return hit or lower < clearance
+        _, _, lower, hit = _polytope_search(curve.cpts, V, fixed_threshold(clear), clear)
+        return hit or lower < clear
     point = _frozen_vector(other, "other", curve.dim)
     return _point_collides(curve.cpts, point, clearance)
 
@@ -416,25 +438,23 @@ def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
 
 
 def pairwise_collisions(curves, clearance: float) -> np.ndarray:
-    """(n, n) boolean matrix: True where curves i and j come closer than `clearance` at
-    the same time (temporal separation check of a fleet), False on the diagonal."""
+    """(n, n) boolean matrix: True where curves i and j come within `clearance` of each
+    other at the same time (temporal separation check of a fleet; touching counts, as in
+    `collides`), False on the diagonal."""
     clearance = _check_clearance(clearance)
     i, j, diff, _ = _fleet_differences(curves)
     n = int(j.max()) + 1
-    hit = np.zeros(len(i), dtype=bool)
-    if clearance > 0.0:
-        reach_sq = clearance * clearance
-        ends = np.square(diff[:, :, [0, -1]]).sum(1).min(1) < reach_sq
-        box_gap = np.maximum(np.maximum(diff.min(2), -diff.max(2)), 0.0)  # (P, d)
-        open_ = ~ends & (np.square(box_gap).sum(1) < reach_sq)  # boxes reach the origin
-        hit |= ends
-        if open_.any():
-            reach = np.full(int(open_.sum()), reach_sq)
-            clear = reach + norm_sq_rounding(diff[open_])  # certified clear above this
-            res = minimize_coefficients(
-                _norm_sq_batch(diff[open_]), fixed_threshold(clear), stop_below=reach
-            )
-            hit[open_] = res.hit | (res.lower < clear)
+    # per pair as `_point_collides`: certified clear strictly above reach^2 + 2 rounding
+    clear = np.nextafter(clearance * clearance + 2.0 * norm_sq_rounding(diff), inf)  # (P,)
+    ends = np.square(diff[:, :, [0, -1]]).sum(1).min(1) < clear
+    box_gap = np.maximum(np.maximum(diff.min(2), -diff.max(2)), 0.0)  # (P, d)
+    open_ = ~ends & (np.square(box_gap).sum(1) < clear)  # boxes reach the origin
+    hit = ends.copy()
+    if open_.any():
+        level = clear[open_]
+        res = minimize_coefficients(_norm_sq_batch(diff[open_]), fixed_threshold(level),
+                                    stop_below=level)
+        hit[open_] = res.hit | (res.lower < level)
     out = np.zeros((n, n), dtype=bool)
     out[i, j] = hit
     out[j, i] = hit

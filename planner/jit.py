@@ -157,6 +157,7 @@ def warm_up() -> None:
 
     c = Bernstein(np.array([[0.0, 1.0, 3.0, 4.0], [0.0, 2.0, 2.0, 0.0], [0.0, 1.0, 1.0, 0.0]]))
     o = Bernstein(c.cpts + 3.0)
+    c.split(0.5)  # split
     curve_point_distance(c, np.zeros(3))  # norm_search
     temporal_distance(c, o)
     max_speed(c)  # scalar_search (hull)

@@ -218,7 +218,7 @@ def test_collides_far_obstacles_and_zero_clearance():
     c = Bernstein(np.random.default_rng(3).normal(size=(3, 9)))
     assert not collides(c, Sphere([100.0, 0.0, 0.0], 1.0), 5.0)
     assert not collides(c, Polytope(np.eye(3) * 50.0), 5.0)
-    assert not collides(c, c, 0.0)
+    assert collides(c, c, 0.0)  # coincident: touching everywhere
 
 
 def test_pairwise_matches_single_pairs():
