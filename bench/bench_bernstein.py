@@ -1,14 +1,29 @@
-"""Benchmark of the Bernstein toolbox against brute-force dense sampling (issue 2).
+"""Benchmark of the Bernstein toolbox: against brute-force dense sampling (issue 2), and
+against the limits of each operation and BeBOT's algorithms (issue 16).
 
-Prints, per operation, the median time per call of our algorithm and of a dense
-baseline run in the same process (10^4 samples per curve), their ratio, and both errors
-against a reference minimum (the tighter of our result at tol 1e-12 and a scipy
-refinement of the dense minimum), so "faster at equal or better accuracy" can be read
-off the table. The search loops are numba kernels (`planner._search_kernels`): every
-timed function is called once before timing, so JIT compilation is excluded from the
-medians; the last two rows report it instead, from fresh subprocesses that make the
-first call of every kernel with an empty numba cache (compile) and again with that
-cache filled (load). Run: python bench/bench_bernstein.py
+Prints, per operation, the median time per call of ours and of a baseline run in the same
+process, their ratio, both errors where they apply, and the target with its status:
+"ok" when the target holds with at least 30 % headroom, "tight" when it holds without,
+"MISS" otherwise. Headroom is taken on the quantity the target bounds: a time (ours <=
+0.7 x target), a speed ratio to the baseline (ours / base <= 0.7 x target ratio), or, for
+the wrappers compared with their bare compiled kernel, the overhead above the kernel
+(ours / kernel - 1 <= 0.7 x allowed overhead). Baselines:
+
+- dense: 10^4 samples per curve (errors against a reference minimum, the tighter of our
+  result at tol 1e-12 and a scipy refinement of the dense minimum);
+- limit: the same work with nothing around it: `cpts @ B` with the basis B precomputed
+  for evaluation, the compiled kernel called on prepared arguments for the wrappers;
+- BeBOT: the algorithms of BeBOT's `polynomial/bernstein.py` (github.com/caslabuiowa/BeBOT)
+  re-implemented here: its plain constructor (no checks), per-row compiled de Casteljau
+  split (in place, without BeBOT's per-level allocations: a stronger baseline), per-row
+  outer product times the cached product matrix.
+
+The search loops are numba kernels (`planner._search_kernels`): every timed function is
+called once before timing, so JIT compilation is excluded from the medians; the last rows
+report it instead, from fresh subprocesses that make the first call of every kernel
+(`planner.jit.warm_up`) with an empty numba cache (compile) and again with that cache
+filled (load), wall and CPU time. The machine's load average is printed with the table.
+Run: python bench/bench_bernstein.py
 """
 
 from __future__ import annotations
@@ -19,12 +34,17 @@ import subprocess
 import sys
 import tempfile
 import timeit
+from dataclasses import dataclass
+from math import comb, inf
 
 import numpy as np
+from numba import njit
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
+from planner import _search_kernels as kernels
 from planner import bernstein_ops as ops
+from planner import distance, extrema
 from planner.bernstein import Bernstein
 from planner.distance import (
     Sphere,
@@ -33,32 +53,101 @@ from planner.distance import (
     pairwise_collisions,
     pairwise_temporal_distance,
     spatial_distance,
+    temporal_distance,
 )
 
 DENSE = 10_000
 TOL = 1e-6
+HEADROOM = 0.3
 
-#: Run in a fresh interpreter: first call of every compiled search kernel, timed.
+#: Run in a fresh interpreter: the first call of every compiled kernel, timed (wall, CPU).
 FIRST_CALLS = """
 import time
-import numpy as np
-from planner.bernstein import Bernstein
-from planner.distance import (Sphere, collides, curve_point_distance, pairwise_collisions,
-                              pairwise_temporal_distance, spatial_distance)
-from planner.extrema import max_speed
-from planner.rational import turn_rate_bounds
-c = Bernstein(np.array([[0.0, 1.0, 3.0, 4.0], [0.0, 2.0, 2.0, 0.0], [0.0, 1.0, 1.0, 0.0]]))
-o = Bernstein(c.cpts + 3.0)
-start = time.perf_counter()
-curve_point_distance(c, np.zeros(3))
-spatial_distance(c, o)
-pairwise_temporal_distance([c, o])
-pairwise_collisions([c, o], 1.0)
-collides(c, Sphere([0.0, 0.0, 9.0], 1.0), 1.0)
-max_speed(c)
-turn_rate_bounds(Bernstein(c.cpts[:2]))
-print(time.perf_counter() - start)
+from planner import jit
+wall, cpu = time.perf_counter(), time.process_time()
+jit.warm_up()
+print(time.perf_counter() - wall, time.process_time() - cpu)
 """
+
+
+@dataclass(frozen=True)
+class Target:
+    """What a row must meet: `us` a time per call, `ratio` ours / baseline at most this,
+    `overhead` ours / baseline - 1 at most this (a wrapper against its kernel)."""
+
+    kind: str
+    value: float
+
+    def describe(self) -> str:
+        unit = {"us": " us", "ratio": "x base", "overhead": "x kernel"}[self.kind]
+        value = 1.0 + self.value if self.kind == "overhead" else self.value
+        return f"<= {value:g}{unit}"
+
+    def status(self, ours: float, base: float | None) -> str:
+        measured = {"us": lambda: ours, "ratio": lambda: ours / base,
+                    "overhead": lambda: ours / base - 1.0}[self.kind]()
+        if measured <= (1.0 - HEADROOM) * self.value:
+            return "ok"
+        return "tight" if measured <= self.value else "MISS"
+
+
+# --- BeBOT's algorithms (re-implemented; see the module docstring) ----------------------
+
+
+class BebotCurve:
+    """BeBOT's Bernstein object as its base class builds it: fields set, nothing checked."""
+
+    def __init__(self, cpts, t0=0.0, tf=1.0):
+        self._curve = None
+        self._tau = None
+        self._t0 = float(t0)
+        self._tf = float(tf)
+        if cpts.ndim == 1:
+            self._cpts = np.atleast_2d(cpts)
+            self._dim, self._deg = 1, cpts.size - 1
+        else:
+            self._cpts = cpts
+            self._dim, self._deg = cpts.shape[0], cpts.shape[1] - 1
+
+    def split(self, t):
+        """Per-row compiled de Casteljau split at time t, then two new objects."""
+        left, right = [], []
+        for row in self._cpts:
+            lo, hi = _bebot_split_row(row, (t - self._t0) / (self._tf - self._t0))
+            left.append(lo)
+            right.append(hi)
+        return (BebotCurve(np.array(left), self._t0, t),
+                BebotCurve(np.array(right), t, self._tf))
+
+    def mul(self, other):
+        """Per-row product: the flattened outer product times the cached product matrix."""
+        m, n = self._deg, other._deg
+        coef = _BEBOT_PRODUCT.get((m, n))
+        if coef is None:
+            coef = _BEBOT_PRODUCT.setdefault((m, n), np.zeros(((m + 1) * (n + 1), m + n + 1)))
+            for j in range(m + 1):
+                for k in range(n + 1):
+                    coef[j * (n + 1) + k, j + k] = comb(m, j) * comb(n, k) / comb(m + n, j + k)
+        out = np.empty((self._dim, m + n + 1))
+        for d in range(self._dim):
+            out[d] = np.dot(np.outer(self._cpts[d], other._cpts[d]).reshape(1, -1), coef)
+        return BebotCurve(out, self._t0, self._tf)
+
+
+_BEBOT_PRODUCT: dict = {}
+
+
+@njit(cache=False)
+def _bebot_split_row(c, tau):
+    """De Casteljau on one row: the first and last entries of every level."""
+    n1 = c.size
+    left, right, work = np.empty(n1), np.empty(n1), c.copy()
+    for level in range(n1):
+        left[level] = work[0]
+        right[n1 - 1 - level] = work[n1 - 1 - level]
+        for i in range(n1 - 1 - level):
+            work[i] = (1.0 - tau) * work[i] + tau * work[i + 1]
+    return left, right
 
 
 def paired_median_us(ours, base, repeat: int = 15) -> tuple[float, float]:
@@ -76,13 +165,14 @@ def paired_median_us(ours, base, repeat: int = 15) -> tuple[float, float]:
     return tuple(statistics.median(out) * 1e6 for _, _, out in samples)
 
 
-def first_call_us(cache_dir: str) -> float:
-    """Wall time (us) of the first call of every kernel in a fresh interpreter whose
+def first_calls_s(cache_dir: str) -> tuple[float, float]:
+    """(wall, CPU) seconds of the first call of every kernel in a fresh interpreter whose
     numba cache lives in cache_dir (empty: compile; filled: load from the cache)."""
     env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
     out = subprocess.run([sys.executable, "-c", FIRST_CALLS], env=env, check=True,
                          capture_output=True, text=True)
-    return float(out.stdout.split()[-1]) * 1e6
+    wall, cpu = out.stdout.split()[-2:]
+    return float(wall), float(cpu)
 
 
 def dense_samples(curve: Bernstein) -> np.ndarray:
@@ -116,8 +206,75 @@ def fleet(rng: np.random.Generator, n: int = 11, degree: int = 8) -> list[Bernst
     return out
 
 
-def main() -> None:
-    rng = np.random.default_rng(7)
+def limit_rows(rng: np.random.Generator) -> list[tuple]:
+    """Rows against the limit of each operation and against BeBOT (issue 16)."""
+    rows = []
+    c10 = Bernstein(rng.normal(size=(3, 11)), 0.0, 10.0)
+    o10 = Bernstein(rng.normal(size=(3, 11)), 0.0, 10.0)
+    ts = np.linspace(0.0, 10.0, 1000)
+    basis = ops.basis_rows(10, ts / 10.0)
+    cpts = np.array(c10.cpts)
+    err = np.abs(c10(ts) - cpts @ basis).max()
+    rows.append(("evaluate 1000 pts, repeated times", *paired_median_us(
+        lambda: c10(ts), lambda: cpts @ basis), f"{err:.1e}", "-",
+        "limit: cpts @ B, B precomputed", Target("ratio", 2.0)))
+
+    bb, bo = BebotCurve(np.array(c10.cpts), 0.0, 10.0), BebotCurve(np.array(o10.cpts), 0.0, 10.0)
+    err = max(np.abs(c10.split(3.0)[k].cpts - bb.split(3.0)[k]._cpts).max() for k in (0, 1))
+    rows.append(("split (N=10, 3-D)", *paired_median_us(
+        lambda: c10.split(3.0), lambda: bb.split(3.0)), f"{err:.1e}", "-",
+        "BeBOT: per-row compiled de Casteljau", Target("ratio", 1.0)))
+    err = np.abs((c10 * o10).cpts - bb.mul(bo)._cpts).max()
+    rows.append(("product (N=10 x 10, 3-D)", *paired_median_us(
+        lambda: c10 * o10, lambda: bb.mul(bo)), f"{err:.1e}", "-",
+        "BeBOT: per-row outer product @ matrix", Target("ratio", 1.0)))
+    arr = np.array(c10.cpts)
+    rows.append(("internal construction (_trusted)", *paired_median_us(
+        lambda: Bernstein._trusted(arr, 0.0, 10.0), lambda: BebotCurve(arr, 0.0, 10.0)),
+        "-", "-", "BeBOT: fields set, no checks", Target("ratio", 1.0)))
+    rows.append(("user construction (validated)", *paired_median_us(
+        lambda: Bernstein(arr, 0.0, 10.0), lambda: BebotCurve(arr, 0.0, 10.0)),
+        "-", "-", "BeBOT: fields set, no checks", None))
+
+    # minimum-distance wrappers against their bare kernels on prepared arguments
+    a = Bernstein(rng.normal(size=(3, 11)) * 4.0, 0.0, 10.0)
+    b = Bernstein(rng.normal(size=(3, 11)) * 4.0 + 6.0, 0.0, 10.0)
+    split_t, basis_t, seed = distance._spatial_tables(10)
+    At, Bt = np.array(a.cpts.T, order="C"), np.array(b.cpts.T, order="C")
+    rows.append(("spatial_distance (3-D, N=10)", *paired_median_us(
+        lambda: spatial_distance(a, b, TOL),
+        lambda: kernels.spatial_search(At, Bt, split_t, split_t, basis_t, seed, basis_t, seed,
+                                       TOL, -inf)),
+        "-", "-", "limit: kernels.spatial_search", Target("overhead", 0.3)))
+    c5 = Bernstein(rng.normal(size=(2, 6)) * 5.0, 0.0, 10.0)
+    p = np.array([1.0, 2.0])
+    tables5 = extrema._norm_tables(5)
+    c5_stack = np.array(c5.cpts)[None]
+    rows.append(("curve_point_distance (2-D, N=5)", *paired_median_us(
+        lambda: curve_point_distance(c5, p, TOL),
+        lambda: kernels.norm_search(c5_stack, p, TOL, 0.0, *tables5)),
+        "-", "-", "limit: kernels.norm_search", Target("overhead", 0.3)))
+    tables10 = extrema._norm_tables(10)
+    diff = np.array(a.cpts - b.cpts)[None]
+    origin = np.zeros(3)
+    rows.append(("temporal_distance (3-D, N=10)", *paired_median_us(
+        lambda: temporal_distance(a, b, TOL),
+        lambda: kernels.norm_search(diff, origin, TOL, 0.0, *tables10)),
+        "-", "-", "limit: kernels.norm_search", Target("overhead", 0.3)))
+    vehicles = fleet(rng)
+    i, j = np.triu_indices(len(vehicles), 1)
+    stacked = np.stack([v.cpts for v in vehicles])
+    pair_diff = stacked[i] - stacked[j]
+    tables8 = extrema._norm_tables(8)
+    rows.append(("pairwise_temporal_distance (11 vehicles)", *paired_median_us(
+        lambda: pairwise_temporal_distance(vehicles, TOL),
+        lambda: kernels.norm_search(pair_diff, origin, TOL, 0.0, *tables8)),
+        "-", "-", "limit: kernels.norm_search, 55 pairs", Target("overhead", 0.3)))
+    return rows
+
+
+def dense_rows(rng: np.random.Generator) -> list[tuple]:
+    """Rows against dense sampling (issue 2)."""
     rows = []
 
     # 1. evaluate 1000 points, N = 10, 3-D (baseline: de Casteljau point by point)
@@ -127,7 +284,7 @@ def main() -> None:
                                   repeat=5)
     err = np.abs(c10(ts) - np.array([c10.de_casteljau(t) for t in ts]).T).max()
     rows.append(("evaluate 1000 pts (N=10, 3-D)", ours, base, f"{err:.1e}", "-",
-                 "de Casteljau per point", 100.0))
+                 "de Casteljau per point", Target("us", 100.0)))
 
     # 2. curve-point distance, 2-D, N = 5
     c5 = Bernstein(rng.normal(size=(2, 6)) * 5.0, 0.0, 10.0)
@@ -141,7 +298,7 @@ def main() -> None:
     rows.append(("curve-point (2-D, N=5)",
                  *paired_median_us(lambda: curve_point_distance(c5, p, TOL), dense_point),
                  f"{res.upper - ref:.1e}", f"{dense_point() - ref:.1e}",
-                 "10^4 samples", 50.0))
+                 "10^4 samples", Target("us", 50.0)))
 
     # 3. curve-curve spatial distance, 3-D, N = 10, tol 1e-6
     a = Bernstein(rng.normal(size=(3, 11)) * 4.0, 0.0, 10.0)
@@ -160,7 +317,7 @@ def main() -> None:
     rows.append(("curve-curve spatial (3-D, N=10)",
                  *paired_median_us(lambda: spatial_distance(a, b, TOL), dense_spatial, repeat=5),
                  f"{res.upper - ref:.1e}",
-                 f"{d_dense - ref:.1e}", "10^4 x 10^4 samples, k-d tree", 500.0))
+                 f"{d_dense - ref:.1e}", "10^4 x 10^4 samples, k-d tree", Target("us", 500.0)))
 
     # 4. all-pairs temporal separation, 11 vehicles, N = 8; E = 60 m (two pairs violate it)
     vehicles = fleet(rng)
@@ -196,26 +353,39 @@ def main() -> None:
     assert collides(c10, far, 1.0) == dense_collides()
     rows.append(("collides, clear by a wide margin",
                  *paired_median_us(lambda: collides(c10, far, 1.0), dense_collides),
-                 "exact", "sampled", "10^4 samples", 20.0))
+                 "exact", "sampled", "10^4 samples", Target("us", 20.0)))
+    return rows
 
-    with tempfile.TemporaryDirectory() as cache_dir:
-        compile_us = first_call_us(cache_dir)
-        load_us = first_call_us(cache_dir)
-    rows.append(("first calls, JIT compile (empty cache)", compile_us, None, "-", "-",
-                 "all kernels, fresh process", None))
-    rows.append(("first calls, load from numba cache", load_us, None, "-", "-",
-                 "all kernels, fresh process", None))
 
-    head = (f"{'operation':40s} {'ours us':>9s} {'dense us':>10s} {'ratio':>7s} "
-            f"{'err ours':>10s} {'err dense':>10s} {'target us':>9s}  baseline")
+def print_table(rows: list[tuple]) -> None:
+    head = (f"{'operation':42s} {'ours us':>9s} {'base us':>9s} {'ratio':>6s} "
+            f"{'err ours':>9s} {'err base':>9s} {'target':>15s} {'status':>6s}  baseline")
     print(head)
     print("-" * len(head))
-    for name, ours_us, base_us, e_ours, e_dense, baseline, target in rows:
-        tgt = "-" if target is None else (f"{target:g} " + ("ok" if ours_us <= target else "MISS"))
+    for name, ours_us, base_us, e_ours, e_base, baseline, target in rows:
+        tgt = "-" if target is None else target.describe()
+        status = "-" if target is None else target.status(ours_us, base_us)
         base = "-" if base_us is None else f"{base_us:.1f}"
-        ratio = "-" if base_us is None else f"{base_us / ours_us:.1f}x"
-        print(f"{name:40s} {ours_us:9.1f} {base:>10s} {ratio:>7s} "
-              f"{e_ours:>10s} {e_dense:>10s} {tgt:>9s}  {baseline}")
+        ratio = "-" if base_us is None else f"{ours_us / base_us:.3g}"
+        print(f"{name:42s} {ours_us:9.1f} {base:>9s} {ratio:>6s} "
+              f"{e_ours:>9s} {e_base:>9s} {tgt:>15s} {status:>6s}  {baseline}")
+
+
+def main() -> None:
+    load_before = os.getloadavg()[0]
+    rng = np.random.default_rng(7)
+    rows = dense_rows(rng) + limit_rows(rng)
+    with tempfile.TemporaryDirectory() as cache_dir:
+        cold = first_calls_s(cache_dir)
+        warm = first_calls_s(cache_dir)
+    load_after = os.getloadavg()[0]
+    print(f"load average (1 min) {load_before:.2f} before, {load_after:.2f} after; "
+          f"{os.cpu_count()} CPUs; ratio column: ours / base")
+    print_table(rows)
+    for label, (wall, cpu) in (("compile (empty numba cache)", cold),
+                               ("load from the numba cache", warm)):
+        print(f"first calls of every kernel, {label}: {wall:6.2f} s wall, {cpu:6.2f} s CPU"
+              " (fresh process, planner.jit.warm_up)")
 
 
 if __name__ == "__main__":

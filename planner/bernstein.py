@@ -61,7 +61,7 @@ class _BasisCache:
         if not np.isfinite(t).all():
             raise ValueError("t must be finite")
         basis = ops.basis_rows(N, (t - t0) / (tf - t0))
-        basis.flags.writeable = False
+        basis.setflags(write=False)
         if key is not None and basis.nbytes <= BASIS_CACHE_BYTES:
             with self._lock:
                 old = self._entries.pop(key, None)
@@ -97,7 +97,7 @@ class Bernstein:
             raise ValueError(f"cpts must have shape (d, N+1), got {np.shape(cpts)}")
         if not np.all(np.isfinite(arr)):
             raise ValueError("cpts must be finite (found NaN or inf)")
-        arr.flags.writeable = False
+        arr.setflags(write=False)
         self._cpts = arr
         self._t0, self._tf = _check_interval(t0, tf)
 
@@ -112,7 +112,7 @@ class Bernstein:
         it goes through `Bernstein(...)`.
         """
         curve = object.__new__(cls)
-        cpts.flags.writeable = False
+        cpts.setflags(write=False)
         curve._cpts = cpts
         curve._t0 = t0
         curve._tf = tf
@@ -170,6 +170,10 @@ class Bernstein:
         """
         if type(t) is np.ndarray and t.ndim == 1 and t.dtype == np.float64:
             return self._cpts @ _BASES.rows(self._cpts.shape[1] - 1, self._t0, self._tf, t)
+        if isinstance(t, Real):
+            t = _check_scalar(t, "t")
+            tau = (t - self._t0) / (self._tf - self._t0)
+            return self._cpts @ ops.basis_vector(self._cpts.shape[1] - 1, tau)
         tau = self._tau(t)
         values = ops.evaluate(self._cpts, tau.ravel())
         return values[:, 0] if tau.ndim == 0 else values

@@ -31,10 +31,22 @@ def _binom_row(n: int) -> np.ndarray:
     return row
 
 
+@lru_cache(maxsize=256)
+def _exponents(N: int) -> np.ndarray:
+    """Column (N+1, 1) of the exponents 0..N."""
+    out = np.arange(N + 1.0)[:, None]
+    out.setflags(write=False)
+    return out
+
+
 def basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
-    """Basis values as rows, shape (N+1, k): powers by running products (np.cumprod down
-    the rows, so a handful of array operations whatever N and k)."""
+    """Basis values as rows, shape (N+1, k), at normalised times tau (k,): for a few
+    times by powers, else by running products (np.cumprod down the rows), a handful of
+    array operations whatever N and k."""
     k = tau.shape[0]
+    if k <= 4:
+        e = _exponents(N)
+        return _binom_row(N)[:, None] * (tau**e) * ((1.0 - tau) ** e[::-1])
     up = np.empty((N + 1, k))
     down = np.empty((N + 1, k))
     up[0] = 1.0
@@ -46,6 +58,11 @@ def basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
     up *= _binom_row(N)[:, None]
     up *= down[::-1]
     return up
+
+
+def basis_vector(N: int, tau: float) -> np.ndarray:
+    """Basis values B_{j,N}(tau) (N+1,) at one normalised time tau (A.2)."""
+    return basis_rows(N, np.array([tau], dtype=float))[:, 0]
 
 
 def basis_matrix(N: int, tau: np.ndarray) -> np.ndarray:

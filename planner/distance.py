@@ -69,7 +69,7 @@ def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
         raise ValueError(f"{name} has dimension {arr.size}, expected {dim}")
     if not all(map(isfinite, arr.tolist())):  # cheaper than np.isfinite for short vectors
         raise ValueError(f"{name} must be finite (found NaN or inf)")
-    arr.flags.writeable = False
+    arr.setflags(write=False)
     return arr
 
 
@@ -164,11 +164,6 @@ def _time(curve: Bernstein, tau: float) -> float:
     return scalar_time(curve.t0, curve.tf, float(tau))
 
 
-def _basis_at(n: int, tau: float) -> np.ndarray:
-    """Basis values B_{j,n}(tau) (n+1,) at one normalised time (A.2)."""
-    return ops.basis_rows(n, np.array([tau]))[:, 0]
-
-
 def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
     """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
     curve = _check_curve(curve, "curve")
@@ -254,7 +249,7 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
     tau, lower, _, _ = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
-    basis = _basis_at(a_c.degree, tau)
+    basis = ops.basis_vector(a_c.degree, tau)
     point_a, point_b = a_c.cpts @ basis, b_c.cpts @ basis
     gap = point_a - point_b
     upper = sqrt(float(gap @ gap))
@@ -364,8 +359,8 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         clear = _clear_level(clearance + 2.0 * _spatial_resolution(A, B))
         if _boxes_apart(A, B.min(axis=1), B.max(axis=1), clear * clear):
             return False
-        if gjk_distance(A.T, B.T).lower_bound >= clear:
-            return False
+        if A.shape[0] in (2, 3) and gjk_distance(A.T, B.T).lower_bound >= clear:
+            return False  # control hulls apart (GJK works in 2-D and 3-D)
         _, _, _, lower, hit, _, _ = _spatial_search(A, B, 0.0, stop_below=clear)
         return hit or lower < clear  # not certified clear counts as a collision
     if spatial:
@@ -404,10 +399,18 @@ def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bern
                 f"expected [{curves[0].t0}, {curves[0].tf}] like curves[0]"
             )
     n = max(c.degree for c in curves)
-    stacked = np.stack([c.cpts if c.degree == n else c.elevate(n - c.degree).cpts
-                        for c in curves])
-    i, j = np.triu_indices(len(curves), 1)
+    stacked = np.stack([c.elevate(n - c.degree).cpts for c in curves])
+    i, j = _pairs(len(curves))
     return i, j, stacked[i] - stacked[j], curves[0]
+
+
+@lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j), i < j < n, read-only (np.triu_indices, cached)."""
+    i, j = np.triu_indices(n, 1)
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
 
 
 def _norm_sq_batch(diff: np.ndarray) -> np.ndarray:

@@ -282,7 +282,7 @@ def min_norm_search(cpts: np.ndarray, center: np.ndarray, tol: float,
     point and dist = |point - center|.
     """
     tau, lower, point, dist = kernels.norm_search(
-        np.array(cpts, dtype=float, order="C")[None], np.array(center, dtype=float),
+        np.array(cpts, dtype=float, order="C", ndmin=3), np.array(center, dtype=float),
         float(tol), float(radius), *_norm_tables(cpts.shape[1] - 1))
     return float(tau[0]), float(lower[0]), point[0], float(dist[0])
 

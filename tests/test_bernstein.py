@@ -206,3 +206,75 @@ def test_is_immutable():
     curve = Bernstein([[0.0, 1.0, 2.0]])
     with pytest.raises(ValueError):
         curve.cpts[0, 0] = 5.0
+
+
+def test_cached_basis_evaluation_equals_uncached():
+    """Sampling at the same times again (the basis is cached per degree, interval and
+    times) gives exactly the uncached values; other intervals, degrees and changed times
+    never reuse a stale basis."""
+    rng = np.random.default_rng(11)
+    curve = Bernstein(rng.normal(size=(3, 9)), 1.0, 4.0)
+
+    def uncached(c, t):
+        return ops.evaluate(c.cpts, (t - c.t0) / c.duration)
+
+    t = np.linspace(1.0, 4.0, 301)
+    first = curve(t)
+    np.testing.assert_array_equal(first, uncached(curve, t))
+    np.testing.assert_array_equal(curve(t.copy()), first)  # equal times, another array
+    close(curve(t), np.array([p(t) for p in power_form(curve)]))
+    same_interval = Bernstein(rng.normal(size=(2, 9)), 1.0, 4.0)
+    np.testing.assert_array_equal(same_interval(t), uncached(same_interval, t))
+    for other in (Bernstein(curve.cpts, 0.0, 5.0), Bernstein(rng.normal(size=(3, 6)), 1.0, 4.0)):
+        np.testing.assert_array_equal(other(t), uncached(other, t))
+    t[100] = 2.5  # the caller changes the times in place
+    np.testing.assert_array_equal(curve(t), uncached(curve, t))
+    t[5] = np.nan
+    with pytest.raises(ValueError, match="t must be finite"):
+        curve(t)
+    for scalar in (2.2, 3, np.float64(1.5)):
+        close(curve(scalar), curve.de_casteljau(float(scalar)), rtol=1e-12)
+
+
+C23 = Bernstein(np.arange(6.0).reshape(2, 3), 0.0, 2.0)
+
+
+@pytest.mark.parametrize(
+    ("call", "name"),
+    [
+        (lambda: C23 + np.nan, "other"),
+        (lambda: C23 - np.inf, "other"),
+        (lambda: np.inf - C23, "other"),
+        (lambda: C23 * np.nan, "other"),
+        (lambda: 2.0 * C23 * np.inf, "other"),
+        (lambda: C23.reparam(0.0, np.nan), "interval"),
+        (lambda: C23.reparam(1.0, 1.0), "tf"),
+        (lambda: C23[2:], "index"),
+        (lambda: C23(np.inf), "t"),
+        (lambda: C23(np.array([0.5, np.nan])), "t"),
+        (lambda: C23.split(np.nan), "t"),
+        (lambda: C23.segment(0.5, np.nan), "interval"),
+        (lambda: C23.elevate(1.5), "r"),
+    ],
+)
+def test_user_input_is_validated_on_internal_construction_paths(call, name):
+    """Operations build their results with the unchecked constructor: the user's part of
+    every such path (scalars, times, intervals, indices) is still checked."""
+    with pytest.raises(ValueError, match=name):
+        call()
+
+
+def test_results_of_operations_are_read_only_and_own_their_data():
+    cpts = np.random.default_rng(12).normal(size=(2, 5))
+    curve = Bernstein(cpts, 0.0, 3.0)
+    cpts[:] = 0.0  # the caller's array is copied
+    assert np.abs(curve.cpts).max() > 0.0
+    results = [curve + 1.0, curve - curve, -curve, 2.0 * curve, curve * curve, curve.dot(curve),
+               curve.diff(), curve.diff_same_degree(2), curve.elevate(2), curve[1], curve[::-1],
+               *curve.split(1.0), curve.segment(0.5, 2.0), curve.reparam(1.0, 2.0)]
+    for res in results:
+        assert res.cpts.flags.c_contiguous and res.cpts.dtype == np.float64
+        with pytest.raises(ValueError):
+            res.cpts[0, 0] = 1.0
+    assert np.abs(curve.cpts).max() > 0.0
+

@@ -221,6 +221,36 @@ def test_collides_far_obstacles_and_zero_clearance():
     assert collides(c, c, 0.0)  # coincident: touching everywhere
 
 
+def test_touching_is_a_collision_at_zero_clearance():
+    """Distance exactly 0 (or exactly the clearance) collides; 1 mm more does not."""
+    gap = 1e-3
+    tangent = Bernstein([[-2.0, 0.0, 2.0], [1.0, 1.0, 1.0]])  # y = 1 touches the unit disc
+    assert collides(tangent, Sphere([0.0, 0.0], 1.0), 0.0)
+    assert not collides(tangent, Sphere([0.0, -gap], 1.0), 0.0)
+    assert collides(tangent, [0.0, 0.0], 1.0)  # at exactly the clearance
+    assert not collides(tangent, [0.0, -gap], 1.0)
+    through = Bernstein([[0.0, 1.0, 3.0, 4.0], [0.0, 2.0, 2.0, 0.0]], 0.0, 3.0)
+    on_curve = through(1.3)
+    assert collides(through, on_curve, 0.0)
+    assert not collides(through, on_curve + [0.0, 2.0 + gap], 0.0)  # above the curve's top
+    # two aircraft at the same place at the same time (t = 0.5) and nowhere else
+    a = Bernstein([[-1.0, 1.0], [0.0, 0.0], [0.0, 0.0]])
+    b = Bernstein([[0.0, 0.0], [-1.0, 1.0], [0.0, 0.0]])
+    lifted = Bernstein(b.cpts + [[0.0], [0.0], [gap]])
+    assert collides(a, b, 0.0) and not collides(a, lifted, 0.0)
+    # paths crossing at different times: only the spatial check sees it
+    late = Bernstein([[0.3, 0.3], [-1.0, 1.0], [0.0, 0.0]])
+    assert collides(a, late, 0.0, spatial=True)
+    assert not collides(a, Bernstein(late.cpts + [[0.0], [0.0], [gap]]), 0.0, spatial=True)
+    square = Polytope([[0.0, 0.0], [1.0, 0.0], [1.0, 1.0], [0.0, 1.0]])
+    along_edge = Bernstein([[-1.0, 2.0], [1.0, 1.0]])  # slides along the top face
+    assert collides(along_edge, square, 0.0)
+    assert not collides(Bernstein(along_edge.cpts + [[0.0], [gap]]), square, 0.0)
+    fleet = [a, b, lifted]
+    hits = pairwise_collisions(fleet, 0.0)
+    assert hits[0, 1] and hits[1, 0] and not hits[0, 2] and not hits[1, 2]
+
+
 def test_pairwise_matches_single_pairs():
     rng = np.random.default_rng(5)
     fleet = [Bernstein(rng.normal(size=(3, 9)) * 3.0, 0.0, 10.0) for _ in range(6)]
