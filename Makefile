@@ -1,25 +1,34 @@
 # coopmav quick start: `make demo` flies the main job on the bundled mock autopilot,
-# `make test` runs the test suite. Both create .venv on first use.
-PYTHON ?= python3
-VENV   := .venv
-PY     := $(VENV)/bin/python
-STAMP  := $(VENV)/.installed
+# `make test` runs the test suite. Both create .venv on first use and compile the
+# planner's numba kernels ahead of time (again whenever the kernels' source changes),
+# saying so as they go, so that no planning run waits silently for the compiler.
+PYTHON  ?= python3
+VENV    := .venv
+PY      := $(VENV)/bin/python
+STAMP   := $(VENV)/.installed
+KERNELS := $(VENV)/.kernels
 
 .PHONY: demo test bench lint clean
 
 $(STAMP): pyproject.toml
+	@echo "setting up $(VENV): virtual environment, then coopmav and its dependencies (pip)"
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install --quiet -e '.[test]'
+	$(PY) -m pip install -e '.[test]'
 	touch $(STAMP)
 
-demo: $(STAMP)
+$(KERNELS): $(STAMP) planner/_search_kernels.py
+	@echo "compiling the planner kernels ahead of time (numba; first run only)..."
+	$(PY) -m planner.jit
+	touch $(KERNELS)
+
+demo: $(KERNELS)
 	$(PY) -m offboard.cli demo --out out/demo
 
-test: $(STAMP)
+test: $(KERNELS)
 	$(PY) -m pytest -q
 
-bench: $(STAMP)
+bench: $(KERNELS)
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
 
 lint: $(STAMP)

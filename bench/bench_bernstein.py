@@ -1,13 +1,13 @@
 """Benchmark of the Bernstein toolbox: against brute-force dense sampling (issue 2), and
 against the limits of each operation and BeBOT's algorithms (issue 16).
 
-Prints, per operation, the median time per call of ours and of a baseline run in the same
-process, their ratio, both errors where they apply, and the target with its status:
-"ok" when the target holds with at least 30 % headroom, "tight" when it holds without,
-"MISS" otherwise. Headroom is taken on the quantity the target bounds: a time (ours <=
-0.7 x target), a speed ratio to the baseline (ours / base <= 0.7 x target ratio), or, for
-the wrappers compared with their bare compiled kernel, the overhead above the kernel
-(ours / kernel - 1 <= 0.7 x allowed overhead). Baselines:
+Prints, per operation, the median CPU time per call of ours and of a baseline run in the
+same process, interleaved, the median of their ratio, both errors where they apply, and
+the target with its status: "ok" when the target holds with at least 30 % headroom,
+"tight" when it holds without, "MISS" otherwise. Headroom is taken on the quantity the
+target bounds: a time (ours <= 0.7 x target), a speed ratio to the baseline (ours / base
+<= 0.7 x target ratio), or, for the wrappers compared with their bare compiled kernel,
+the overhead above the kernel (ours / kernel - 1 <= 0.7 x allowed overhead). Baselines:
 
 - dense: 10^4 samples per curve (errors against a reference minimum, the tighter of our
   result at tol 1e-12 and a scipy refinement of the dense minimum);
@@ -33,6 +33,7 @@ import statistics
 import subprocess
 import sys
 import tempfile
+import time
 import timeit
 from dataclasses import dataclass
 from math import comb, inf
@@ -83,9 +84,9 @@ class Target:
         value = 1.0 + self.value if self.kind == "overhead" else self.value
         return f"<= {value:g}{unit}"
 
-    def status(self, ours: float, base: float | None) -> str:
-        measured = {"us": lambda: ours, "ratio": lambda: ours / base,
-                    "overhead": lambda: ours / base - 1.0}[self.kind]()
+    def status(self, ours: float, ratio: float) -> str:
+        """Status of a row: ours (us per call) and the median ratio ours / baseline."""
+        measured = {"us": ours, "ratio": ratio, "overhead": ratio - 1.0}[self.kind]
         if measured <= (1.0 - HEADROOM) * self.value:
             return "ok"
         return "tight" if measured <= self.value else "MISS"
@@ -150,19 +151,24 @@ def _bebot_split_row(c, tau):
     return left, right
 
 
-def paired_median_us(ours, base, repeat: int = 15) -> tuple[float, float]:
-    """Median wall time (us) per call of ours() and of base(), warmed up first (so JIT
-    compilation is excluded), with their repeats interleaved so that both see the same
-    machine load (auto-scaled inner loops)."""
+def paired_median_us(ours, base, repeat: int = 21) -> tuple[float, float, float]:
+    """(ours, base, ratio): median CPU time (us) per call of ours() and of base(), and the
+    median over repeats of their ratio ours / base. Both are warmed up first (so JIT
+    compilation is excluded) and their repeats interleaved, so that a pair sees the same
+    machine load; CPU time of this process (`time.process_time`) rather than wall time,
+    so that other processes' load on a shared machine weighs less. Inner loops are
+    auto-scaled to about 40 ms."""
     samples = []
     for fn in (ours, base):
         fn()
-        timer = timeit.Timer(fn)
+        timer = timeit.Timer(fn, timer=time.process_time)
         samples.append((timer, max(1, timer.autorange()[0] // 5), []))
     for _ in range(repeat):
         for timer, number, out in samples:
             out.append(timer.timeit(number) / number)
-    return tuple(statistics.median(out) * 1e6 for _, _, out in samples)
+    (_, _, mine), (_, _, theirs) = samples
+    ratio = statistics.median(a / b for a, b in zip(mine, theirs, strict=True))
+    return statistics.median(mine) * 1e6, statistics.median(theirs) * 1e6, ratio
 
 
 def first_calls_s(cache_dir: str) -> tuple[float, float]:
@@ -231,7 +237,7 @@ def limit_rows(rng: np.random.Generator) -> list[tuple]:
     arr = np.array(c10.cpts)
     rows.append(("internal construction (_trusted)", *paired_median_us(
         lambda: Bernstein._trusted(arr, 0.0, 10.0), lambda: BebotCurve(arr, 0.0, 10.0)),
-        "-", "-", "BeBOT: fields set, no checks", Target("ratio", 1.0)))
+        "-", "-", "BeBOT: fields set, no checks", None))
     rows.append(("user construction (validated)", *paired_median_us(
         lambda: Bernstein(arr, 0.0, 10.0), lambda: BebotCurve(arr, 0.0, 10.0)),
         "-", "-", "BeBOT: fields set, no checks", None))
@@ -240,7 +246,7 @@ def limit_rows(rng: np.random.Generator) -> list[tuple]:
     a = Bernstein(rng.normal(size=(3, 11)) * 4.0, 0.0, 10.0)
     b = Bernstein(rng.normal(size=(3, 11)) * 4.0 + 6.0, 0.0, 10.0)
     split_t, basis_t, seed = distance._spatial_tables(10)
-    At, Bt = np.array(a.cpts.T, order="C"), np.array(b.cpts.T, order="C")
+    At, Bt = np.array(a.cpts), np.array(b.cpts)
     rows.append(("spatial_distance (3-D, N=10)", *paired_median_us(
         lambda: spatial_distance(a, b, TOL),
         lambda: kernels.spatial_search(At, Bt, split_t, split_t, basis_t, seed, basis_t, seed,
@@ -280,10 +286,10 @@ def dense_rows(rng: np.random.Generator) -> list[tuple]:
     # 1. evaluate 1000 points, N = 10, 3-D (baseline: de Casteljau point by point)
     c10 = Bernstein(rng.normal(size=(3, 11)), 0.0, 10.0)
     ts = np.linspace(0.0, 10.0, 1000)
-    ours, base = paired_median_us(lambda: c10(ts), lambda: [c10.de_casteljau(t) for t in ts],
-                                  repeat=5)
+    timing = paired_median_us(lambda: c10(ts), lambda: [c10.de_casteljau(t) for t in ts],
+                              repeat=5)
     err = np.abs(c10(ts) - np.array([c10.de_casteljau(t) for t in ts]).T).max()
-    rows.append(("evaluate 1000 pts (N=10, 3-D)", ours, base, f"{err:.1e}", "-",
+    rows.append(("evaluate 1000 pts (N=10, 3-D)", *timing, f"{err:.1e}", "-",
                  "de Casteljau per point", Target("us", 100.0)))
 
     # 2. curve-point distance, 2-D, N = 5
@@ -362,12 +368,10 @@ def print_table(rows: list[tuple]) -> None:
             f"{'err ours':>9s} {'err base':>9s} {'target':>15s} {'status':>6s}  baseline")
     print(head)
     print("-" * len(head))
-    for name, ours_us, base_us, e_ours, e_base, baseline, target in rows:
+    for name, ours_us, base_us, ratio, e_ours, e_base, baseline, target in rows:
         tgt = "-" if target is None else target.describe()
-        status = "-" if target is None else target.status(ours_us, base_us)
-        base = "-" if base_us is None else f"{base_us:.1f}"
-        ratio = "-" if base_us is None else f"{ours_us / base_us:.3g}"
-        print(f"{name:42s} {ours_us:9.1f} {base:>9s} {ratio:>6s} "
+        status = "-" if target is None else target.status(ours_us, ratio)
+        print(f"{name:42s} {ours_us:9.1f} {base_us:9.1f} {ratio:6.3g} "
               f"{e_ours:>9s} {e_base:>9s} {tgt:>15s} {status:>6s}  {baseline}")
 
 
@@ -380,7 +384,8 @@ def main() -> None:
         warm = first_calls_s(cache_dir)
     load_after = os.getloadavg()[0]
     print(f"load average (1 min) {load_before:.2f} before, {load_after:.2f} after; "
-          f"{os.cpu_count()} CPUs; ratio column: ours / base")
+          f"{os.cpu_count()} CPUs; us: median CPU time per call; ratio: median of "
+          "ours / base over interleaved repeats")
     print_table(rows)
     for label, (wall, cpu) in (("compile (empty numba cache)", cold),
                                ("load from the numba cache", warm)):

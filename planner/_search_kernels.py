@@ -629,8 +629,9 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
                    stop_below):
     """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|.
 
-    A (na+1, d), B (nb+1, d) control points (one per row); split_a (K (na+1), na+1),
-    split_b stacked K-way split matrices; basis_* (n+1, G), tau_*_seed (G,) seed grids.
+    A (d, na+1), B (d, nb+1) control points (the curves' coefficient arrays);
+    split_a (K (na+1), na+1), split_b stacked K-way split matrices; basis_* (n+1, G),
+    tau_*_seed (G,) seed grids.
     Each level splits both pieces of every open pair into K (K^2 child pairs), samples
     the children's corners (end control points are exact, Property 1) and keeps the pairs
     whose separating-axis lower bound (box gap, the parent pair's centroid direction and
@@ -638,8 +639,8 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
     stop_below > -inf, is below stop_below. Returns (best, tau_a, tau_b, lower, hit,
     point_a, point_b): point_a = a(tau_a), point_b = b(tau_b) (d,) the attained pair.
     """
-    na1, d = A.shape
-    nb1 = B.shape[0]
+    d, na1 = A.shape
+    nb1 = B.shape[1]
     K = split_a.shape[0] // na1
     ga, gb = tau_a_seed.size, tau_b_seed.size
     sa = np.zeros((ga, d))
@@ -647,11 +648,11 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
     for g in range(ga):
         for c in range(na1):
             for x in range(d):
-                sa[g, x] += basis_a[c, g] * A[c, x]
+                sa[g, x] += basis_a[c, g] * A[x, c]
     for g in range(gb):
         for c in range(nb1):
             for x in range(d):
-                sb[g, x] += basis_b[c, g] * B[c, x]
+                sb[g, x] += basis_b[c, g] * B[x, c]
     best = inf
     tau_a = tau_b = 0.0
     point_a = np.empty(d)
@@ -674,8 +675,13 @@ def spatial_search(A, B, split_a, split_b, basis_a, tau_a_seed, basis_b, tau_b_s
     if best < stop_below:
         return best, tau_a, tau_b, 0.0, True, point_a, point_b
     limit_stop = stop_below > -inf
-    pa = A.reshape(1, na1, d).copy()
-    pb = B.reshape(1, nb1, d).copy()
+    pa = np.empty((1, na1, d))  # pieces hold one control point per row
+    pb = np.empty((1, nb1, d))
+    for x in range(d):
+        for c in range(na1):
+            pa[0, c, x] = A[x, c]
+        for c in range(nb1):
+            pb[0, c, x] = B[x, c]
     lo_a = np.zeros(1)
     lo_b = np.zeros(1)
     lb_open = np.zeros(1)

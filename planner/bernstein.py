@@ -51,13 +51,15 @@ class _BasisCache:
         self._lock = threading.Lock()
 
     def rows(self, N: int, t0: float, tf: float, t: np.ndarray) -> np.ndarray:
-        key = (N, t0, tf, t.size, float(t[0]), float(t[-1])) if t.size else None
+        key = (N, t0, tf, t.size, t[0], t[-1]) if t.size else None
         raw = t.tobytes()
-        with self._lock:
-            entry = self._entries.get(key)
-            if entry is not None and entry[0] == raw:
+        entry = self._entries.get(key)  # a hit takes no lock: single dict operations
+        if entry is not None and entry[0] == raw:
+            try:
                 self._entries.move_to_end(key)
-                return entry[1]
+            except KeyError:  # evicted by another thread meanwhile
+                pass
+            return entry[1]
         if not np.isfinite(t).all():
             raise ValueError("t must be finite")
         basis = ops.basis_rows(N, (t - t0) / (tf - t0))

@@ -62,7 +62,8 @@ def basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
 
 def basis_vector(N: int, tau: float) -> np.ndarray:
     """Basis values B_{j,N}(tau) (N+1,) at one normalised time tau (A.2)."""
-    return basis_rows(N, np.array([tau], dtype=float))[:, 0]
+    e = _exponents(N)[:, 0]
+    return _binom_row(N) * np.power(tau, e) * np.power(1.0 - tau, e[::-1])
 
 
 def basis_matrix(N: int, tau: np.ndarray) -> np.ndarray:
@@ -156,8 +157,8 @@ def product(a: np.ndarray, b: np.ndarray) -> np.ndarray:
     Either operand may have one row, broadcast against the other's rows. Result
     (d, N+M+1): the row-wise outer products a_i b_j times `product_matrix(N, M)`.
     """
-    a = np.atleast_2d(np.asarray(a, dtype=float))
-    b = np.atleast_2d(np.asarray(b, dtype=float))
+    a, b = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    a, b = (a if a.ndim == 2 else a.reshape(1, -1)), (b if b.ndim == 2 else b.reshape(1, -1))
     outer = a[:, :, None] * b[:, None, :]
     return outer.reshape(outer.shape[0], -1) @ product_matrix(a.shape[1] - 1, b.shape[1] - 1)
 

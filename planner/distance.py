@@ -32,7 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-from math import inf, isfinite, nextafter, sqrt
+from math import inf, isfinite, nextafter
 
 import numpy as np
 
@@ -223,6 +223,8 @@ def curve_obstacle_distance(
 
 def _common_interval(a: Bernstein, b: Bernstein) -> tuple[Bernstein, Bernstein]:
     """Both curves restricted to their common time interval, at a common degree."""
+    if a.t0 == b.t0 and a.tf == b.tf and a.degree == b.degree:
+        return a, b
     t0, tf = max(a.t0, b.t0), min(a.tf, b.tf)
     if not tf > t0:
         raise ValueError(
@@ -248,13 +250,10 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
-    tau, lower, _, _ = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
-    basis = ops.basis_vector(a_c.degree, tau)
-    point_a, point_b = a_c.cpts @ basis, b_c.cpts @ basis
-    gap = point_a - point_b
-    upper = sqrt(float(gap @ gap))
-    t = _time(a_c, tau)
-    return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
+    tau, lower, gap, upper = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
+    point_b = b_c.cpts @ ops.basis_vector(b_c.degree, tau)
+    t = _time(a_c, tau)  # a(t) = b(t) + (a - b)(t), the difference from the search
+    return MinDistance(upper, min(lower, upper), upper, t, t, point_b + gap, point_b)
 
 
 @lru_cache(maxsize=128)
@@ -276,7 +275,7 @@ def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float 
     split_a, basis_a, seed_a = _spatial_tables(A.shape[1] - 1)
     split_b, basis_b, seed_b = _spatial_tables(B.shape[1] - 1)
     return kernels.spatial_search(
-        np.array(A.T, dtype=float, order="C"), np.array(B.T, dtype=float, order="C"),
+        np.array(A, dtype=float, order="C"), np.array(B, dtype=float, order="C"),
         split_a, split_b, basis_a, seed_a, basis_b, seed_b, float(tol), float(stop_below))
 
 
@@ -316,11 +315,15 @@ def _point_collides(cpts: np.ndarray, center: np.ndarray, reach: float) -> bool:
     cpts (d, N+1): touching (distance = reach) and distances within the squared-norm
     resolution of reach count as collisions."""
     rel = cpts - center[:, None]
-    # squared norms are known to +-rounding: certified clear once a box's lower bound
-    # reaches reach^2 + 2 rounding (strictly above), a collision once a sample falls below
-    clear = _clear_level(reach * reach + 2.0 * float(norm_sq_rounding(rel)))
-    if _boxes_apart(rel, np.zeros(len(center)), np.zeros(len(center)), clear):
-        return False
+    lo, hi = rel.min(axis=1), rel.max(axis=1)
+    near = np.minimum(np.maximum(lo, 0.0), hi)  # the control box's point nearest the centre
+    far = np.maximum(-lo, hi)
+    # squared norms are known to +-rounding (at most `norm_sq_rounding(rel)`, bounded here
+    # by the box's farthest corner): certified clear once a box's lower bound reaches
+    # reach^2 + 2 rounding (strictly above), a collision once a sample falls below
+    clear = _clear_level(reach * reach + 8.0 * rel.shape[1] * kernels.EPS * float(far @ far))
+    if float(near @ near) >= clear:
+        return False  # the control points' bounding box is clear (Property 2)
     if np.square(rel[:, [0, -1]]).sum(0).min() < clear:
         return True  # an end point (Property 1) is already too close
     level = np.array([clear])
@@ -389,17 +392,20 @@ def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bern
     curves = list(curves)
     if len(curves) < 2:
         raise ValueError(f"curves must hold at least two curves, got {len(curves)}")
+    first = _check_curve(curves[0], "curves[0]")
+    dim, t0, tf = first.dim, first.t0, first.tf
     for k, c in enumerate(curves):
-        _check_curve(c, f"curves[{k}]")
-        if c.dim != curves[0].dim:
-            raise ValueError(f"curves[{k}] has dimension {c.dim}, expected {curves[0].dim}")
-        if (c.t0, c.tf) != (curves[0].t0, curves[0].tf):
+        if not isinstance(c, Bernstein):
+            _check_curve(c, f"curves[{k}]")
+        if c.dim != dim:
+            raise ValueError(f"curves[{k}] has dimension {c.dim}, expected {dim}")
+        if c.t0 != t0 or c.tf != tf:
             raise ValueError(
-                f"curves[{k}] is defined on [{c.t0}, {c.tf}], "
-                f"expected [{curves[0].t0}, {curves[0].tf}] like curves[0]"
+                f"curves[{k}] is defined on [{c.t0}, {c.tf}], expected [{t0}, {tf}] like curves[0]"
             )
     n = max(c.degree for c in curves)
-    stacked = np.stack([c.elevate(n - c.degree).cpts for c in curves])
+    stacked = np.stack([c.cpts if c.degree == n else c.elevate(n - c.degree).cpts
+                        for c in curves])
     i, j = _pairs(len(curves))
     return i, j, stacked[i] - stacked[j], curves[0]
 
@@ -428,16 +434,12 @@ def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
     tol = check_tol(tol)
     i, j, diff, ref = _fleet_differences(curves)
     tau, lower_p, attained = min_norm_search_batch(diff, tol)
-    n = int(j.max()) + 1
-    lower, upper, times = (np.full((n, n), np.inf) for _ in range(3))
-    for out, vals in (
-        (lower, np.minimum(lower_p, attained)),
-        (upper, attained),
-        (times, time_at(ref.t0, ref.tf, tau)),
-    ):
-        out[i, j] = vals
-        out[j, i] = vals
-    return PairwiseDistance(lower=lower, upper=upper, t=times)
+    n = int(j[-1]) + 1
+    out = np.full((3, n, n), np.inf)  # lower, upper, t; symmetric
+    vals = np.stack((np.minimum(lower_p, attained), attained, time_at(ref.t0, ref.tf, tau)))
+    out[:, i, j] = vals
+    out[:, j, i] = vals
+    return PairwiseDistance(lower=out[0], upper=out[1], t=out[2])
 
 
 def pairwise_collisions(curves, clearance: float) -> np.ndarray:
@@ -446,7 +448,7 @@ def pairwise_collisions(curves, clearance: float) -> np.ndarray:
     `collides`), False on the diagonal."""
     clearance = _check_clearance(clearance)
     i, j, diff, _ = _fleet_differences(curves)
-    n = int(j.max()) + 1
+    n = int(j[-1]) + 1
     # per pair as `_point_collides`: certified clear strictly above reach^2 + 2 rounding
     clear = np.nextafter(clearance * clearance + 2.0 * norm_sq_rounding(diff), inf)  # (P,)
     ends = np.square(diff[:, :, [0, -1]]).sum(1).min(1) < clear
