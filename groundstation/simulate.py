@@ -22,7 +22,7 @@ hovers where it is, as PX4's offboard-loss failsafe would; the others drop it af
 neighbour timeout). Offsets may follow an `OffsetSchedule` (on-line phase changes, ch. 7).
 
 `write_run(result, run_dir)` writes the same files a real flight writes (per-vehicle
-`CycleLog` JSON lines, γ histories, run.json), so `offboard.report` treats both alike.
+`CycleLog` JSON lines, γ histories, run.json), so `groundstation.report` treats both alike.
 """
 
 from __future__ import annotations

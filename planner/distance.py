@@ -13,9 +13,10 @@ practice; polytopes need d in {2, 3} for GJK).
 - curve-curve *spatial* distance (independent times t_a, t_b) is a branch and bound over
   pairs of sub-curves, bounded below by separating axes of their control-point hulls
   (box gaps, the current best normal, and the centroid direction);
-- `collides` answers "closer than clearance?" with early exit: a bounding-box rejection,
-  a GJK test on the whole control polygons, then the search stopped at the first
-  violating sample or as soon as every box is certified clear;
+- `collides` answers "within clearance?" (touching counts: with clearance 0 a touching
+  curve collides) with early exit: a bounding-box rejection, a GJK test on the whole
+  control polygons, then the search stopped at the first violating sample or as soon as
+  every box is certified clear;
 - `pairwise_temporal_distance` / `pairwise_collisions` do all pairs of a fleet in one
   compiled call (the separation check of eqs. 2.4/2.5).
 
@@ -31,7 +32,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from functools import lru_cache
-from math import inf, isfinite
+from math import inf, isfinite, nextafter
 
 import numpy as np
 
@@ -68,7 +69,7 @@ def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
         raise ValueError(f"{name} has dimension {arr.size}, expected {dim}")
     if not all(map(isfinite, arr.tolist())):  # cheaper than np.isfinite for short vectors
         raise ValueError(f"{name} must be finite (found NaN or inf)")
-    arr.flags.writeable = False
+    arr.setflags(write=False)
     return arr
 
 
@@ -163,19 +164,13 @@ def _time(curve: Bernstein, tau: float) -> float:
     return scalar_time(curve.t0, curve.tf, float(tau))
 
 
-def _point_at(curve: Bernstein, tau: float) -> tuple[float, np.ndarray]:
-    """(t, curve(t)) at normalised time tau, without re-validating the time."""
-    return _time(curve, tau), ops.evaluate(curve.cpts, np.array([float(tau)]))[:, 0]
-
-
 def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
     """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
     curve = _check_curve(curve, "curve")
     point = _frozen_vector(point, "point", curve.dim)
     tol = check_tol(tol)
     tau, lower, point_a, upper = min_norm_search(curve.cpts, point, tol)
-    return MinDistance(upper, min(lower, upper), upper, _time(curve, tau), None, point_a,
-                       point.copy())
+    return MinDistance(upper, min(lower, upper), upper, _time(curve, tau), None, point_a, point)
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
@@ -228,6 +223,8 @@ def curve_obstacle_distance(
 
 def _common_interval(a: Bernstein, b: Bernstein) -> tuple[Bernstein, Bernstein]:
     """Both curves restricted to their common time interval, at a common degree."""
+    if a.t0 == b.t0 and a.tf == b.tf and a.degree == b.degree:
+        return a, b
     t0, tf = max(a.t0, b.t0), min(a.tf, b.tf)
     if not tf > t0:
         raise ValueError(
@@ -253,10 +250,10 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
-    tau, lower, _, _ = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
-    (t, point_a), (_, point_b) = _point_at(a_c, tau), _point_at(b_c, tau)
-    upper = float(np.linalg.norm(point_a - point_b))
-    return MinDistance(upper, min(lower, upper), upper, t, t, point_a, point_b)
+    tau, lower, gap, upper = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
+    point_b = b_c.cpts @ ops.basis_vector(b_c.degree, tau)
+    t = _time(a_c, tau)  # a(t) = b(t) + (a - b)(t), the difference from the search
+    return MinDistance(upper, min(lower, upper), upper, t, t, point_b + gap, point_b)
 
 
 @lru_cache(maxsize=128)
@@ -274,11 +271,11 @@ def _spatial_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float = -inf):
     """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|, for
     control points A (d, na+1), B (d, nb+1); the compiled `_search_kernels.spatial_search`.
-    Returns (best, tau_a, tau_b, lower, hit)."""
+    Returns (best, tau_a, tau_b, lower, hit, point_a, point_b)."""
     split_a, basis_a, seed_a = _spatial_tables(A.shape[1] - 1)
     split_b, basis_b, seed_b = _spatial_tables(B.shape[1] - 1)
     return kernels.spatial_search(
-        np.array(A.T, dtype=float, order="C"), np.array(B.T, dtype=float, order="C"),
+        np.array(A, dtype=float, order="C"), np.array(B, dtype=float, order="C"),
         split_a, split_b, basis_a, seed_a, basis_b, seed_b, float(tol), float(stop_below))
 
 
@@ -287,10 +284,8 @@ def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistan
     two paths (Property 8), with a certified bracket upper - lower <= tol."""
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
-    best, tau_a, tau_b, lower, _ = _spatial_search(a.cpts, b.cpts, tol)
-    (t_a, pa), (t_b, pb) = _point_at(a, tau_a), _point_at(b, tau_b)
-    upper = float(np.linalg.norm(pa - pb))
-    return MinDistance(upper, min(lower, upper), upper, t_a, t_b, pa, pb)
+    upper, tau_a, tau_b, lower, _, pa, pb = _spatial_search(a.cpts, b.cpts, tol)
+    return MinDistance(upper, min(lower, upper), upper, _time(a, tau_a), _time(b, tau_b), pa, pb)
 
 
 def _check_clearance(clearance: float) -> float:
@@ -303,36 +298,58 @@ def _check_clearance(clearance: float) -> float:
     return clearance
 
 
-def _boxes_apart(cpts: np.ndarray, lo: np.ndarray, hi: np.ndarray, reach: float) -> bool:
-    """True when the bounding box of cpts (d, N+1) is at least `reach` from the box
-    [lo, hi] (d,): then so is the curve (Property 2)."""
+def _clear_level(level: float) -> float:
+    """The smallest float above level: a lower bound >= it proves the value > level."""
+    return nextafter(level, inf)
+
+
+def _boxes_apart(cpts: np.ndarray, lo: np.ndarray, hi: np.ndarray, level_sq: float) -> bool:
+    """True when the squared gap between the bounding box of cpts (d, N+1) and the box
+    [lo, hi] (d,) is at least level_sq: then so is the curve's (Property 2)."""
     gap = np.maximum(np.maximum(cpts.min(axis=1) - hi, lo - cpts.max(axis=1)), 0.0)
-    return float(gap @ gap) >= reach * reach
+    return float(gap @ gap) >= level_sq
 
 
 def _point_collides(cpts: np.ndarray, center: np.ndarray, reach: float) -> bool:
-    """True iff min_tau |c(tau) - center| < reach, for control points cpts (d, N+1)."""
-    if not reach > 0.0 or _boxes_apart(cpts, center, center, reach):
-        return False
+    """True unless min_tau |c(tau) - center| > reach is certified, for control points
+    cpts (d, N+1): touching (distance = reach) and distances within the squared-norm
+    resolution of reach count as collisions."""
     rel = cpts - center[:, None]
-    if np.square(rel[:, [0, -1]]).sum(0).min() < reach * reach:
+    lo, hi = rel.min(axis=1), rel.max(axis=1)
+    near = np.minimum(np.maximum(lo, 0.0), hi)  # the control box's point nearest the centre
+    far = np.maximum(-lo, hi)
+    # squared norms are known to +-rounding (at most `norm_sq_rounding(rel)`, bounded here
+    # by the box's farthest corner): certified clear once a box's lower bound reaches
+    # reach^2 + 2 rounding (strictly above), a collision once a sample falls below
+    clear = _clear_level(reach * reach + 8.0 * rel.shape[1] * kernels.EPS * float(far @ far))
+    if float(near @ near) >= clear:
+        return False  # the control points' bounding box is clear (Property 2)
+    if np.square(rel[:, [0, -1]]).sum(0).min() < clear:
         return True  # an end point (Property 1) is already too close
-    reach_sq = np.array([reach * reach])
-    clear = reach_sq + norm_sq_rounding(rel)  # certified clear above this
-    res = minimize_coefficients(
-        norm_sq_coefficients(rel)[None], fixed_threshold(clear), stop_below=reach_sq
-    )
-    return bool(res.hit[0] or res.lower[0] < clear[0])
+    level = np.array([clear])
+    res = minimize_coefficients(norm_sq_coefficients(rel)[None], fixed_threshold(level),
+                                stop_below=level)
+    return bool(res.hit[0] or res.lower[0] < clear)
+
+
+def _spatial_resolution(A: np.ndarray, B: np.ndarray) -> float:
+    """Rounding margin (metres) of the spatial search's samples and separating-axis bounds
+    for control points A, B (d, n+1): 4 (n+1) eps times the largest coordinate."""
+    n1 = max(A.shape[1], B.shape[1])
+    return 4.0 * n1 * kernels.EPS * max(float(np.abs(A).max()), float(np.abs(B).max()))
 
 
 def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False) -> bool:
-    """True iff `curve` comes closer than `clearance` (metres) to `other`.
+    """True iff `curve` comes within `clearance` (metres) of `other`: touching counts.
 
     other: a point (d,), a `Sphere`, a `Polytope`, or another `Bernstein` curve; for a
     curve the comparison is temporal (same t) unless `spatial=True` (any t_a, t_b).
+    With clearance 0 a curve that touches `other` collides: a distance <= the
+    floating-point resolution of the certificate (about 1e-7 x the coordinates' size for
+    squared norms, 1e-12 x for polytopes) is a collision; so is any curve that cannot be
+    certified farther than `clearance` at that resolution.
     Exits early: bounding boxes and hulls first, then the subdivision search stops at the
-    first sample closer than `clearance` or when every piece is certified clear. A curve
-    that cannot be certified clear to floating-point resolution counts as colliding.
+    first sample within the clearance or when every piece is certified clear.
     """
     curve = _check_curve(curve, "curve")
     clearance = _check_clearance(clearance)
@@ -341,15 +358,14 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         if not spatial:
             a, b = _common_interval(curve, other)
             return _point_collides(a.cpts - b.cpts, np.zeros(curve.dim), clearance)
-        if not clearance > 0.0:
-            return False
         A, B = curve.cpts, other.cpts
-        if _boxes_apart(A, B.min(axis=1), B.max(axis=1), clearance):
+        clear = _clear_level(clearance + 2.0 * _spatial_resolution(A, B))
+        if _boxes_apart(A, B.min(axis=1), B.max(axis=1), clear * clear):
             return False
-        if gjk_distance(A.T, B.T).lower_bound >= clearance:
-            return False
-        _, _, _, lower, hit = _spatial_search(A, B, 0.0, stop_below=clearance)
-        return hit or lower < clearance  # not certified clear counts as a collision
+        if A.shape[0] in (2, 3) and gjk_distance(A.T, B.T).lower_bound >= clear:
+            return False  # control hulls apart (GJK works in 2-D and 3-D)
+        _, _, _, lower, hit, _, _ = _spatial_search(A, B, 0.0, stop_below=clear)
+        return hit or lower < clear  # not certified clear counts as a collision
     if spatial:
         raise ValueError("spatial=True needs other to be a Bernstein curve")
     if isinstance(other, Sphere):
@@ -358,13 +374,15 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
     if isinstance(other, Polytope):
         _check_same_dim(curve, other.dim, "other")
         V = other.vertices
-        if _boxes_apart(curve.cpts, V.min(axis=0), V.max(axis=0), clearance):
+        # GJK values and bounds are known to +-its tolerance (`gjk.gjk_distance`)
+        scale = max(1.0, float(np.abs(curve.cpts).max()), float(np.abs(V).max()))
+        clear = _clear_level(clearance + 2.0 * kernels.GJK_REL_TOL * scale)
+        if _boxes_apart(curve.cpts, V.min(axis=0), V.max(axis=0), clear * clear):
             return False
-        if gjk_distance(curve.cpts.T, V).lower_bound >= clearance:
+        if gjk_distance(curve.cpts.T, V).lower_bound >= clear:
             return False
-        _, _, lower, hit = _polytope_search(curve.cpts, V, fixed_threshold(clearance),
-                                            clearance)
-        return hit or lower < clearance
+        _, _, lower, hit = _polytope_search(curve.cpts, V, fixed_threshold(clear), clear)
+        return hit or lower < clear
     point = _frozen_vector(other, "other", curve.dim)
     return _point_collides(curve.cpts, point, clearance)
 
@@ -374,20 +392,31 @@ def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bern
     curves = list(curves)
     if len(curves) < 2:
         raise ValueError(f"curves must hold at least two curves, got {len(curves)}")
+    first = _check_curve(curves[0], "curves[0]")
+    dim, t0, tf = first.dim, first.t0, first.tf
     for k, c in enumerate(curves):
-        _check_curve(c, f"curves[{k}]")
-        if c.dim != curves[0].dim:
-            raise ValueError(f"curves[{k}] has dimension {c.dim}, expected {curves[0].dim}")
-        if (c.t0, c.tf) != (curves[0].t0, curves[0].tf):
+        if not isinstance(c, Bernstein):
+            _check_curve(c, f"curves[{k}]")
+        if c.dim != dim:
+            raise ValueError(f"curves[{k}] has dimension {c.dim}, expected {dim}")
+        if c.t0 != t0 or c.tf != tf:
             raise ValueError(
-                f"curves[{k}] is defined on [{c.t0}, {c.tf}], "
-                f"expected [{curves[0].t0}, {curves[0].tf}] like curves[0]"
+                f"curves[{k}] is defined on [{c.t0}, {c.tf}], expected [{t0}, {tf}] like curves[0]"
             )
     n = max(c.degree for c in curves)
     stacked = np.stack([c.cpts if c.degree == n else c.elevate(n - c.degree).cpts
                         for c in curves])
-    i, j = np.triu_indices(len(curves), 1)
+    i, j = _pairs(len(curves))
     return i, j, stacked[i] - stacked[j], curves[0]
+
+
+@lru_cache(maxsize=64)
+def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
+    """Index pairs (i, j), i < j < n, read-only (np.triu_indices, cached)."""
+    i, j = np.triu_indices(n, 1)
+    i.setflags(write=False)
+    j.setflags(write=False)
+    return i, j
 
 
 def _norm_sq_batch(diff: np.ndarray) -> np.ndarray:
@@ -405,38 +434,32 @@ def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
     tol = check_tol(tol)
     i, j, diff, ref = _fleet_differences(curves)
     tau, lower_p, attained = min_norm_search_batch(diff, tol)
-    n = int(j.max()) + 1
-    lower, upper, times = (np.full((n, n), np.inf) for _ in range(3))
-    for out, vals in (
-        (lower, np.minimum(lower_p, attained)),
-        (upper, attained),
-        (times, time_at(ref.t0, ref.tf, tau)),
-    ):
-        out[i, j] = vals
-        out[j, i] = vals
-    return PairwiseDistance(lower=lower, upper=upper, t=times)
+    n = int(j[-1]) + 1
+    out = np.full((3, n, n), np.inf)  # lower, upper, t; symmetric
+    vals = np.stack((np.minimum(lower_p, attained), attained, time_at(ref.t0, ref.tf, tau)))
+    out[:, i, j] = vals
+    out[:, j, i] = vals
+    return PairwiseDistance(lower=out[0], upper=out[1], t=out[2])
 
 
 def pairwise_collisions(curves, clearance: float) -> np.ndarray:
-    """(n, n) boolean matrix: True where curves i and j come closer than `clearance` at
-    the same time (temporal separation check of a fleet), False on the diagonal."""
+    """(n, n) boolean matrix: True where curves i and j come within `clearance` of each
+    other at the same time (temporal separation check of a fleet; touching counts, as in
+    `collides`), False on the diagonal."""
     clearance = _check_clearance(clearance)
     i, j, diff, _ = _fleet_differences(curves)
-    n = int(j.max()) + 1
-    hit = np.zeros(len(i), dtype=bool)
-    if clearance > 0.0:
-        reach_sq = clearance * clearance
-        ends = np.square(diff[:, :, [0, -1]]).sum(1).min(1) < reach_sq
-        box_gap = np.maximum(np.maximum(diff.min(2), -diff.max(2)), 0.0)  # (P, d)
-        open_ = ~ends & (np.square(box_gap).sum(1) < reach_sq)  # boxes reach the origin
-        hit |= ends
-        if open_.any():
-            reach = np.full(int(open_.sum()), reach_sq)
-            clear = reach + norm_sq_rounding(diff[open_])  # certified clear above this
-            res = minimize_coefficients(
-                _norm_sq_batch(diff[open_]), fixed_threshold(clear), stop_below=reach
-            )
-            hit[open_] = res.hit | (res.lower < clear)
+    n = int(j[-1]) + 1
+    # per pair as `_point_collides`: certified clear strictly above reach^2 + 2 rounding
+    clear = np.nextafter(clearance * clearance + 2.0 * norm_sq_rounding(diff), inf)  # (P,)
+    ends = np.square(diff[:, :, [0, -1]]).sum(1).min(1) < clear
+    box_gap = np.maximum(np.maximum(diff.min(2), -diff.max(2)), 0.0)  # (P, d)
+    open_ = ~ends & (np.square(box_gap).sum(1) < clear)  # boxes reach the origin
+    hit = ends.copy()
+    if open_.any():
+        level = clear[open_]
+        res = minimize_coefficients(_norm_sq_batch(diff[open_]), fixed_threshold(level),
+                                    stop_below=level)
+        hit[open_] = res.hit | (res.lower < level)
     out = np.zeros((n, n), dtype=bool)
     out[i, j] = hit
     out[j, i] = hit

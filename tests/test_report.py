@@ -1,4 +1,4 @@
-"""Run report from logs (offboard.report) on hand-made logs with known answers."""
+"""Run report from logs (groundstation.report) on hand-made logs with known answers."""
 
 from __future__ import annotations
 
