@@ -53,8 +53,8 @@ class _BasisCache:
     def rows(self, N: int, t0: float, tf: float, t: np.ndarray) -> np.ndarray:
         key = (N, t0, tf, t.size, t[0], t[-1]) if t.size else None
         raw = t.tobytes()
-        entry = self._entries.get(key)  # a hit takes no lock: single dict operations
-        if entry is not None and entry[0] == raw:
+        entry = self._entries.get(key) if key is not None else None  # a hit takes no lock
+        if key is not None and entry is not None and entry[0] == raw:
             try:
                 self._entries.move_to_end(key)
             except KeyError:  # evicted by another thread meanwhile

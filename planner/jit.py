@@ -164,7 +164,7 @@ def warm_up() -> None:
     min_speed(c)
     turn_rate_bounds(Bernstein(c.cpts[:2]))  # scalar_search (ratio)
     curve_obstacle_distance(c, Polytope(np.eye(3) + 5.0))  # scalar_search (polytope), gjk
-    collides(c, Sphere([0.0, 0.0, 9.0], 1.0), 1.0)
+    collides(c, Sphere(np.array([0.0, 0.0, 9.0]), 1.0), 1.0)
     spatial_distance(c, o)  # spatial_search
     collides(c, o, 0.5, spatial=True)
     pairwise_temporal_distance([c, o])
