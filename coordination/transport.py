@@ -54,6 +54,39 @@ class PacketError(ValueError):
         self.kind = kind
 
 
+def decode_frame(mav: mavlink2.MAVLink, frame: bytes | bytearray):
+    """Decode one whole MAVLink frame with ``mav``; raise ``PacketError`` of kind unsigned
+    (``mav`` has a key and the frame is not signed — no message is exempt), forged (bad
+    signature or a replayed signing timestamp) or malformed (header, length, CRC, fields).
+
+    pymavlink records a stream's signing timestamp before it checks the signature, so a
+    forged frame claiming a far-future timestamp would lock the real sender out; it is put
+    back when the signature fails. Shared by the γ transport and ``offboard.link``."""
+    keyed = mav.signing.secret_key is not None
+    signed = frame[0] == mavlink2.PROTOCOL_MARKER_V2 and bool(
+        frame[2] & mavlink2.MAVLINK_IFLAG_SIGNED
+    )
+    if keyed and not signed:
+        raise PacketError("unsigned", "frame is not signed and a key is set")
+    stream = previous = None
+    if keyed and len(frame) > 13:
+        stream = (frame[-13], frame[5], frame[6])  # (link id, sysid, compid)
+        previous = mav.signing.stream_timestamps.get(stream)
+    try:
+        return mav.decode(bytearray(frame))
+    except mavlink2.MAVError as exc:
+        if "signature" in str(exc):
+            if stream is not None:
+                if previous is None:
+                    mav.signing.stream_timestamps.pop(stream, None)
+                else:
+                    mav.signing.stream_timestamps[stream] = previous
+            raise PacketError("forged", str(exc)) from None
+        raise PacketError("malformed", str(exc)) from None
+    except (struct.error, IndexError, ValueError, UnicodeDecodeError) as exc:
+        raise PacketError("malformed", str(exc)) from None
+
+
 @dataclass(frozen=True)
 class GammaMessage:
     """One γ report: vehicle_id (MAVLink sysid 1..255), mission_id (0..255), seq (0..65535),
@@ -187,30 +220,7 @@ class GammaCodec:
             mavlink2.PROTOCOL_MARKER_V2,
         ):
             raise PacketError("malformed", "not a MAVLink frame")
-        signed = datagram[0] == mavlink2.PROTOCOL_MARKER_V2 and bool(
-            datagram[2] & mavlink2.MAVLINK_IFLAG_SIGNED
-        )
-        if self.key is not None and not signed:
-            raise PacketError("unsigned", "frame is not signed and a fleet key is set")
-        stream = previous = None
-        if signed and self.key is not None and len(datagram) > 13:
-            # pymavlink records a stream's signing timestamp before checking the signature,
-            # so a forged frame could lock out the real sender; restore it on failure.
-            stream = (datagram[-13], datagram[5], datagram[6])
-            previous = self._mav.signing.stream_timestamps.get(stream)
-        try:
-            m = self._mav.decode(bytearray(datagram))
-        except mavlink2.MAVError as exc:
-            if "signature" in str(exc):
-                if stream is not None:
-                    if previous is None:
-                        self._mav.signing.stream_timestamps.pop(stream, None)
-                    else:
-                        self._mav.signing.stream_timestamps[stream] = previous
-                raise PacketError("forged", str(exc)) from None
-            raise PacketError("malformed", str(exc)) from None
-        except (struct.error, IndexError, ValueError, UnicodeDecodeError) as exc:
-            raise PacketError("malformed", str(exc)) from None
+        m = decode_frame(self._mav, datagram)
         if m.get_type() != "DEBUG_VECT" or m.name != GAMMA_NAME:
             raise PacketError("other", f"{m.get_type()} is not DEBUG_VECT {GAMMA_NAME!r}")
         z = float(m.z)

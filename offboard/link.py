@@ -8,13 +8,25 @@ the mission's shared ENU frame through the origin's geodetic position (GPS_GLOBA
 HOME_POSITION minus home's local position) and the mission origin, so vehicles started 10 m
 apart come out 10 m apart.
 
-Processing is explicit: `poll()` drains the socket, updates the state, sends our 1 Hz
-HEARTBEAT, resends unanswered commands and detects heartbeat loss. Call it from a loop
-(one thread can serve many links), or let `start()` run it in a background thread. All
-times come from the injected `Clock`. On UDP only the messages the link uses are decoded
-(by pymavlink); the others are recognised from the frame header and dropped, and the
-streams it does not use are switched off at connect (SET_MESSAGE_INTERVAL −1, which PX4's
-`MavlinkReceiver::set_message_interval` takes as "stop the stream").
+Processing is explicit: `poll()` reads what arrived — at most `rx_budget_s` of real time and
+`rx_max_reads` datagrams per call, the rest waits for the next call (and what overflows the
+socket's buffer meanwhile is dropped by the kernel and counted, `rx_overflow`), so no flood
+can hold the caller's control cycle —, updates the state, sends our 1 Hz HEARTBEAT, resends
+unanswered commands and detects heartbeat loss. Call it from a loop (one thread can serve
+many links), or let `start()` run it in a background thread. All times come from the
+injected `Clock`. On UDP only the messages the link uses are decoded; the others are
+recognised from the frame header and dropped, and the streams it does not use are switched
+off at connect (SET_MESSAGE_INTERVAL −1, which PX4's `MavlinkReceiver::set_message_interval`
+takes as "stop the stream").
+
+Only the vehicle is heard (`offboard.ports`): the UDP port is bound exclusively (a second
+bind of it fails) and is locked onto the vehicle's address by the first valid autopilot
+frame — a HEARTBEAT from component 1 of the expected system, validly signed when a key is
+set — after which the kernel delivers that address's datagrams only and everything we send
+goes there only (before the lock nothing is sent). Datagrams from anyone else that were
+already queued are counted (`rx_foreign_source`) and dropped undecoded. With a signing key
+every frame must carry a valid signature: unsigned frames (HEARTBEAT included) are counted
+(`rx_unsigned`) and change nothing; bad signatures and replays are `rx_bad`.
 
 PX4 behaviour followed here (see docs in the module-level constants): modes are
 `custom_mode = main << 16 | sub << 24` with base_mode bit 0; DO_SET_MODE needs param1 bit 0;
@@ -22,18 +34,16 @@ SET_ATTITUDE_TARGET type_mask 128 (attitude ignored, body rates + thrust used) �
 THROTTLE_IGNORE (bit 6), which makes PX4 apply zero thrust; commands are resent with an
 incremented `confirmation` until a COMMAND_ACK arrives.
 
-This module and `sitl_mock.endpoint` are the only importers of `pymavlink.mavutil`.
+pymavlink is the codec only (`pymavlink.dialects.v20.common`, MAVLink 2 from the first
+byte); the link imports nothing that changes process-wide state.
 """
 
 from __future__ import annotations
 
 import collections
 import enum
-import ipaddress
 import math
-import os
 import select
-import socket
 import struct
 import threading
 import time
@@ -42,21 +52,14 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
+from pymavlink.dialects.v20 import common as mavlink
 
-# MAVLink 2 from the first byte (signing needs it; pymavlink otherwise starts in v1 and
-# replaces its parser, dropping the signing setup, when it first hears a v2 frame).
-os.environ["MAVLINK20"] = "1"
-from pymavlink import mavutil  # noqa: E402
-
-if mavutil.mavlink.WIRE_PROTOCOL_VERSION != "2.0":  # mavutil was imported earlier in v1
-    mavutil.set_dialect(mavutil.current_dialect)
-
-from offboard import frames  # noqa: E402
-from offboard.address import parse_address  # noqa: E402
-from offboard.clock import Clock, MonotonicClock  # noqa: E402
-from offboard.frames import GeodeticPoint  # noqa: E402
-
-mavlink = mavutil.mavlink
+from coordination.transport import PacketError, decode_frame, signing_timestamp_from_unix
+from offboard import frames
+from offboard.address import parse_address
+from offboard.clock import Clock, MonotonicClock
+from offboard.frames import GeodeticPoint
+from offboard.ports import StreamPort, UdpPort, open_port
 
 AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1: the only component treated as the autopilot
 _NON_VEHICLE_TYPES = frozenset(
@@ -164,17 +167,26 @@ class LinkEvent:
 @dataclass(frozen=True)
 class LinkStats:
     """Counters since `open()`: decoded messages (`rx_messages`, of which `rx_foreign`
-    came from another system/component), malformed or badly signed frames (`rx_bad`), UDP
-    frames of messages the link does not use, dropped undecoded (`rx_skipped`), and what was
-    sent."""
+    came from another system/component), malformed, badly signed or replayed frames and
+    datagram bytes that are no frame (`rx_bad`), unsigned frames on a signed link
+    (`rx_unsigned`), UDP frames of messages the link does not use, dropped undecoded
+    (`rx_skipped`), datagrams from an address other than the vehicle's (`rx_foreign_source`),
+    polls that ran out of receive budget (`rx_budget_spent`), datagrams the kernel dropped
+    because the socket's buffer was full (`rx_overflow`), and what was sent (`tx_unsent`:
+    frames with nowhere to go before the vehicle was heard, or that the OS refused)."""
 
     rx_messages: int
     rx_bad: int
+    rx_unsigned: int
     rx_foreign: int
+    rx_foreign_source: int
     rx_skipped: int
+    rx_budget_spent: int
+    rx_overflow: int
     tx_setpoints: int
     tx_commands: int
     tx_heartbeats: int
+    tx_unsent: int
 
 
 @dataclass(frozen=True)
@@ -239,6 +251,16 @@ def decode_param_value(value: float, param_type: int) -> float:
     if fmt is None:
         return float(value)
     return float(struct.unpack(fmt, struct.pack("<f", value))[0])
+
+
+class _PortWriter:
+    """The codec's output file: every packed frame goes to the port (the vehicle only)."""
+
+    def __init__(self, port: UdpPort | StreamPort) -> None:
+        self.port = port
+
+    def write(self, data: bytes) -> None:
+        self.port.send(bytes(data))
 
 
 @dataclass
@@ -332,8 +354,10 @@ class VehicleLink:
         target_system: expected vehicle system id (None → first autopilot heard).
         source_system, source_component: our ids (defaults: 245, MAV_COMP_ID_ONBOARD_COMPUTER).
         heartbeat_type: MAV_TYPE of our heartbeat (ONBOARD_CONTROLLER or GCS).
-        signing_key: 32-byte MAVLink 2 signing key; outgoing frames are signed and unsigned
-            incoming frames rejected (PX4 always accepts unsigned HEARTBEAT).
+        signing_key: 32-byte MAVLink 2 signing key: outgoing frames are signed, and every
+            incoming frame must be validly signed (no message is exempt: an unsigned
+            HEARTBEAT is counted and changes nothing).
+        signing_link_id: our signing link id (0..255).
         telemetry_hz: requested LOCAL_POSITION_NED and ATTITUDE_QUATERNION rate (≥ 50).
         heartbeat_timeout_s: silence after which the vehicle is `lost` (MAVSDK uses 3 s).
         ack_timeout_s, retries: command resend period and number of sends (MAVSDK: 0.5, 4).
@@ -341,6 +365,8 @@ class VehicleLink:
         params: parameters read at connect; ones not answered after `retries` requests are
             reported as a "warning" event and left out of `params` (callers use defaults).
         on_event: callback for every `LinkEvent` (called from the polling thread).
+        rx_budget_s, rx_max_reads: receive work one `poll()` may do (real seconds, reads);
+            what is left waits in the socket for the next poll.
     """
 
     def __init__(
@@ -362,9 +388,10 @@ class VehicleLink:
         params: Sequence[str] = DEFAULT_PARAMS,
         quiet_streams: Sequence[str] = DEFAULT_QUIET_STREAMS,
         on_event: Callable[[LinkEvent], None] | None = None,
+        rx_budget_s: float = 0.002,
+        rx_max_reads: int = 256,
     ) -> None:
         self.address = parse_address(url)
-        self._device, self._baud = self.address.pymavlink_device, self.address.baud
         self.url = url
         if target_system is not None and not 1 <= target_system <= 255:
             raise ValueError(f"target_system must be in 1..255, got {target_system}")
@@ -384,6 +411,10 @@ class VehicleLink:
                 raise ValueError(f"{name} must be finite and > 0, got {value}")
         if retries < 1:
             raise ValueError(f"retries must be >= 1, got {retries}")
+        if not (math.isfinite(rx_budget_s) and rx_budget_s > 0.0):
+            raise ValueError(f"rx_budget_s must be finite and > 0, got {rx_budget_s}")
+        if rx_max_reads < 1:
+            raise ValueError(f"rx_max_reads must be >= 1, got {rx_max_reads}")
         self.clock: Clock = clock if clock is not None else MonotonicClock()
         self.mission_origin = mission_origin
         self.target_system = target_system
@@ -394,6 +425,8 @@ class VehicleLink:
         self.heartbeat_timeout_s = float(heartbeat_timeout_s)
         self.ack_timeout_s = float(ack_timeout_s)
         self.retries = int(retries)
+        self.rx_budget_s = float(rx_budget_s)
+        self.rx_max_reads = int(rx_max_reads)
         self.param_names = tuple(params)
         self.quiet_stream_ids = []
         for name in quiet_streams:
@@ -405,9 +438,11 @@ class VehicleLink:
         self._signing_link_id = signing_link_id
         self._on_event = on_event
 
-        self._conn: Any = None  # the pymavlink port (untyped) once open
+        self._port: UdpPort | StreamPort | None = None
+        self._mav: Any = None  # pymavlink codec (untyped): sequence numbers, signing state
+        self._stream_parser: Any = None  # the same, keyless: TCP/serial framing
         self._lock = threading.RLock()  # state, counters, pending commands
-        self._tx_lock = threading.Lock()  # pymavlink's sequence numbers / signing state
+        self._tx_lock = threading.Lock()  # the codec's sequence numbers / signing state
         self._tm = _Telemetry()
         self._identified = False
         self._params: dict[str, float] = {}
@@ -422,8 +457,9 @@ class VehicleLink:
         self._next_heartbeat = -math.inf
         self._t_open = 0.0
         self._counts = dict.fromkeys(
-            ("rx_messages", "rx_bad", "rx_foreign", "rx_skipped", "tx_setpoints", "tx_commands",
-             "tx_heartbeats"), 0)
+            ("rx_messages", "rx_bad", "rx_unsigned", "rx_foreign", "rx_foreign_source",
+             "rx_skipped", "rx_budget_spent", "rx_overflow", "tx_setpoints", "tx_commands",
+             "tx_heartbeats", "tx_unsent"), 0)
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
         self._version = 0  # bumped by every message from the vehicle and by its loss
@@ -433,49 +469,38 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
-        """Open the port (binds/connects the socket). Idempotent."""
-        if self._conn is not None:
+        """Open the port (binds/connects the socket, `offboard.ports`). Idempotent."""
+        if self._port is not None:
             return
         try:
-            conn = mavutil.mavlink_connection(
-                self._device,
-                baud=self._baud or 115200,
-                source_system=self.source_system,
-                source_component=self.source_component,
-                autoreconnect=False,
-            )
+            port = open_port(self.address)
         except (OSError, ValueError) as exc:
             raise LinkError(f"{self.url}: cannot open: {exc}") from exc
-        if self._device.startswith("udpout:"):
-            host = self._device[len("udpout:"):].rpartition(":")[0]
-            try:
-                if ipaddress.ip_address(socket.gethostbyname(host)).is_loopback:
-                    # pymavlink leaves a udpout socket unbound (0.0.0.0 once it sends): to
-                    # a vehicle on this machine, listen on loopback only.
-                    conn.port.bind((host, 0))
-            except OSError as exc:
-                conn.close()
-                raise LinkError(f"{self.url}: cannot open: {exc}") from exc
-        conn.first_byte = False  # already MAVLink 2; never let pymavlink swap the parser
-        conn.mav.robust_parsing = True
+        mav = mavlink.MAVLink(_PortWriter(port), srcSystem=self.source_system,
+                              srcComponent=self.source_component)
+        mav.robust_parsing = True
         if self._signing_key is not None:
-            conn.setup_signing(
-                self._signing_key,
-                sign_outgoing=True,
-                allow_unsigned_callback=_allow_unsigned_heartbeat,
-                link_id=self._signing_link_id,
-            )
-        self._conn = conn
+            mav.signing.secret_key = self._signing_key
+            mav.signing.sign_outgoing = True
+            mav.signing.link_id = self._signing_link_id
+            mav.signing.timestamp = signing_timestamp_from_unix(time.time())
+        self._mav = mav
+        if not port.datagrams:
+            self._stream_parser = mavlink.MAVLink(None)
+            self._stream_parser.robust_parsing = True
+        self._port = port
         self._t_open = self.clock.now()
         self._next_heartbeat = self._t_open
 
     @property
     def local_address(self) -> tuple[str, int] | None:
         """(host, port) our UDP/TCP socket is bound to, once open (useful with port 0)."""
-        port = getattr(self._conn, "port", None)
-        if port is None or not hasattr(port, "getsockname"):
-            return None
-        return port.getsockname()
+        return None if self._port is None else self._port.local_address
+
+    @property
+    def peer_address(self) -> tuple[str, int] | None:
+        """The vehicle's address the link is locked onto (None before it was heard)."""
+        return None if self._port is None else self._port.peer
 
     def connect(self, timeout: float = 10.0, *, background: bool = True) -> VehicleLink:
         """Open, wait for the autopilot heartbeat, request streams, read parameters and the
@@ -546,9 +571,9 @@ class VehicleLink:
         if self._thread is not None:
             self._thread.join(timeout=2.0)
             self._thread = None
-        if self._conn is not None:
-            self._conn.close()
-            self._conn = None
+        if self._port is not None:
+            self._port.close()
+            self._port = None
 
     def __enter__(self) -> VehicleLink:
         return self
@@ -559,76 +584,96 @@ class VehicleLink:
     # ------------------------------------------------------------------ polling
     def fileno(self) -> int:
         """The port's file descriptor (for `select` over many links)."""
-        self._require_open()
-        return self._conn.fd
+        return self._require_open().fileno()
 
     def poll(self, timeout: float = 0.0) -> int:
-        """Process everything received, then housekeeping (heartbeat out, command resends,
-        loss detection). Waits up to `timeout` real seconds for the first datagram.
-        Returns the number of messages processed."""
-        conn = self._require_open()
+        """Process what arrived, within the receive budget, then housekeeping (heartbeat
+        out, command resends, loss detection). Waits up to `timeout` real seconds for the
+        first datagram. Returns the number of messages processed."""
+        port = self._require_open()
         if timeout > 0.0:
             try:
-                select.select([conn.fd], [], [], timeout)
+                select.select([port.fileno()], [], [], timeout)
             except (OSError, ValueError):  # closed under us by close()
                 return 0
-        n = 0
         with self._lock:
-            if self._conn is None:
+            if self._port is None:
                 return 0
-            datagrams = isinstance(conn, mavutil.mavudp)
-            while True:
-                # The port's own recv (it keeps udpin's reply address) + the dialect's
-                # parser, without mavutil's per-message bookkeeping we do not use.
-                try:
-                    data = conn.recv()
-                except OSError:
-                    break
-                if not data:
-                    break
-                n += self._receive_datagram(data) if datagrams else self._parse(data)
+            n = self._receive(port)
             self._housekeeping()
         return n
 
-    def _parse(self, data: bytes) -> int:
-        """Bytes of a stream (TCP, serial) or a datagram's remainder → pymavlink's parser."""
+    def _receive(self, port: UdpPort | StreamPort) -> int:
+        """Read and handle datagrams (or stream chunks) oldest first until none is left,
+        `rx_max_reads` were read or `rx_budget_s` of real time is spent (`rx_budget_spent`);
+        the rest stays queued in the socket for the next poll."""
         n = 0
-        for msg in self._conn.mav.parse_buffer(data) or ():
-            n += 1
-            self._handle(msg)
+        t_end = time.perf_counter() + self.rx_budget_s
+        for _ in range(self.rx_max_reads):
+            item = port.read()
+            if item is None:
+                break
+            data, source = item
+            if not port.datagrams:
+                n += self._parse(data)
+            elif port.peer is not None and source != port.peer:
+                self._counts["rx_foreign_source"] += 1  # queued before the lock
+            else:
+                n += self._receive_datagram(data, source)
+            if time.perf_counter() >= t_end:
+                self._counts["rx_budget_spent"] += 1
+                break
+        else:
+            self._counts["rx_budget_spent"] += 1
+        self._counts["rx_overflow"] = port.dropped()
+        self._counts["tx_unsent"] = port.unsent + port.send_errors
         return n
 
-    def _receive_datagram(self, data: bytes) -> int:
+    def _parse(self, data: bytes) -> int:
+        """Bytes of a stream (TCP, serial): framed by a keyless parser, each frame then
+        decoded (CRC, signature) like a datagram's."""
+        n = 0
+        for msg in self._stream_parser.parse_buffer(data) or ():
+            if msg.get_type() == "BAD_DATA":
+                self._counts["rx_bad"] += 1
+            else:
+                n += self._decode(msg.get_msgbuf(), None)
+        return n
+
+    def _receive_datagram(self, data: bytes, source: tuple[str, int] | None) -> int:
         """One UDP datagram, which carries whole frames. A MAVLink 2 frame of a message the
         link has no handler for is counted (`rx_skipped`) and dropped from its header alone
         (PX4 streams a dozen kinds; parsing them all would cost more than the control law);
-        the others go through pymavlink's `decode` (CRC, signature, fields). MAVLink 1
-        frames, garbage and a truncated frame go to pymavlink's parser."""
-        mav = self._conn.mav
-        frames, rest = split_frames(data)
-        n = len(frames)
-        for frame in frames:
-            if frame[0] != mavlink.PROTOCOL_MARKER_V2:
-                n += self._parse(frame) - 1
-                continue
-            flags = frame[2]
-            if frame[7] | frame[8] << 8 | frame[9] << 16 not in _HANDLED_IDS:
+        the others are decoded (CRC, signature, fields). Bytes that do not start a complete
+        frame (garbage, a truncated frame) are one `rx_bad`: a datagram is never resynced
+        byte by byte, which is what made junk expensive."""
+        frames_, rest = split_frames(data)
+        n = 0
+        for frame in frames_:
+            v2 = frame[0] == mavlink.PROTOCOL_MARKER_V2
+            if v2 and frame[7] | frame[8] << 8 | frame[9] << 16 not in _HANDLED_IDS:
                 self._counts["rx_skipped"] += 1
-            elif flags & ~mavlink.MAVLINK_IFLAG_SIGNED:  # unknown incompat flag: refused
-                self._counts["rx_bad"] += 1
+            elif v2 and frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
+                self._counts["rx_bad"] += 1  # unknown incompat flag: refused
             else:
-                try:
-                    msg = mav.decode(bytearray(frame))
-                except mavlink.MAVError:  # CRC, length or signature
-                    self._counts["rx_bad"] += 1
-                else:
-                    self._handle(msg)
-        return n + (self._parse(rest) if rest else 0)
+                n += self._decode(frame, source)
+        if rest or not data:
+            self._counts["rx_bad"] += 1
+        return n
 
-    def _require_open(self):
-        if self._conn is None:
+    def _decode(self, frame: bytes, source: tuple[str, int] | None) -> int:
+        try:
+            msg = decode_frame(self._mav, frame)
+        except PacketError as exc:
+            self._counts["rx_unsigned" if exc.kind == "unsigned" else "rx_bad"] += 1
+            return 0
+        self._handle(msg, source)
+        return 1
+
+    def _require_open(self) -> UdpPort | StreamPort:
+        if self._port is None:
             raise LinkError(f"{self.url}: link is not open (call connect())")
-        return self._conn
+        return self._port
 
     def _wait(self, predicate: Callable[[], bool], deadline: float, why) -> None:
         while True:
@@ -644,7 +689,7 @@ class VehicleLink:
                 self.poll(0.01)
 
     # ------------------------------------------------------------------ receive side
-    def _handle(self, msg) -> None:
+    def _handle(self, msg, source: tuple[str, int] | None) -> None:
         mtype = msg.get_type()
         if mtype == "BAD_DATA":
             self._counts["rx_bad"] += 1
@@ -652,7 +697,7 @@ class VehicleLink:
         self._counts["rx_messages"] += 1
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if mtype == "HEARTBEAT" and not self._identified:
-            self._identify(msg, src)
+            self._identify(msg, src, source)
         tm = self._tm
         if not self._identified or src != (tm.sysid, tm.compid):
             self._counts["rx_foreign"] += 1
@@ -666,13 +711,21 @@ class VehicleLink:
             except (ValueError, TypeError, OverflowError, UnicodeError):
                 self._counts["rx_bad"] += 1  # a malformed field: count, drop, keep serving
 
-    def _identify(self, msg, src: tuple[int, int]) -> None:
+    def _identify(self, msg, src: tuple[int, int], source: tuple[str, int] | None) -> None:
+        """The first valid autopilot HEARTBEAT (decoded, so validly signed when a key is
+        set) names the vehicle, and its address is the only one heard from then on."""
         if src[1] != AUTOPILOT_COMPID or msg.autopilot == mavlink.MAV_AUTOPILOT_INVALID:
             return
         if msg.type in _NON_VEHICLE_TYPES:
             return
         if self.target_system is not None and src[0] != self.target_system:
             return
+        port = self._port
+        if source is not None and port is not None and port.peer is None:
+            try:
+                port.lock(source)
+            except OSError:
+                return
         self._tm.sysid, self._tm.compid = src
         self._tm.autopilot = msg.autopilot
         self._identified = True
@@ -838,7 +891,7 @@ class VehicleLink:
 
     def _send_heartbeat(self) -> None:
         with self._tx_lock:
-            self._conn.mav.heartbeat_send(
+            self._mav.heartbeat_send(
                 self.heartbeat_type, mavlink.MAV_AUTOPILOT_INVALID, 0, 0,
                 mavlink.MAV_STATE_ACTIVE)
         self._counts["tx_heartbeats"] += 1
@@ -856,7 +909,7 @@ class VehicleLink:
 
     def _send_param_request(self, name: str) -> None:
         with self._tx_lock:
-            self._conn.mav.param_request_read_send(
+            self._mav.param_request_read_send(
                 self._tm.sysid, AUTOPILOT_COMPID, name.encode("ascii"), -1)
 
     @property
@@ -956,13 +1009,13 @@ class VehicleLink:
         thrust_norm = float(thrust_norm)
         if not (math.isfinite(thrust_norm) and 0.0 <= thrust_norm <= 1.0):
             raise ValueError(f"thrust_norm must be in [0, 1], got {thrust_norm}")
-        conn = self._require_open()
+        self._require_open()
         if not self._identified:
             raise LinkError(f"{self.url}: no vehicle identified yet (call connect())")
         roll, pitch, yaw = frames.omega_flu_to_frd(omega_flu).tolist()
         time_boot_ms = int((self.clock.now() - self._t_open) * 1000.0) & 0xFFFFFFFF
         with self._tx_lock:
-            conn.mav.set_attitude_target_send(
+            self._mav.set_attitude_target_send(
                 time_boot_ms, self._tm.sysid, self._tm.compid, RATES_THRUST_TYPE_MASK,
                 _IDENTITY_Q, roll, pitch, yaw, thrust_norm)
         with self._lock:
@@ -989,7 +1042,7 @@ class VehicleLink:
 
     def _transmit_command(self, p: _Pending, now: float) -> None:
         with self._tx_lock:
-            self._conn.mav.command_long_send(
+            self._mav.command_long_send(
                 self._tm.sysid, AUTOPILOT_COMPID, p.command, min(p.attempts, 255), *p.params)
         p.attempts += 1
         p.t_sent = now
@@ -1103,11 +1156,6 @@ def split_frames(data: bytes) -> tuple[list[bytes], bytes]:
         frames.append(data[i:end])
         i = end
     return frames, data[i:]
-
-
-def _allow_unsigned_heartbeat(mav, msg_id: int) -> bool:
-    """Signed links still accept unsigned HEARTBEAT/RADIO_STATUS, as PX4 does."""
-    return msg_id in (mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS)
 
 
 _HANDLERS = {

@@ -9,8 +9,6 @@ import subprocess
 import sys
 from pathlib import Path
 
-import pytest
-
 ROOT = Path(__file__).resolve().parents[1]
 PACKAGES = ("planner", "offboard", "coordination", "sitl_mock", "groundstation", "scenarios")
 
@@ -36,8 +34,6 @@ print(json.dumps({"before": before, "after": state(), "modules": names}))
 """
 
 
-@pytest.mark.xfail(strict=True, reason="offboard/link.py still sets os.environ['MAVLINK20'] "
-                   "and calls mavutil.set_dialect at import; branch wt-seclinks removes both")
 def test_importing_every_module_leaves_environment_and_mavutil_alone():
     env = {k: v for k, v in os.environ.items() if k != "MAVLINK20"}
     env["PYTHONPATH"] = str(ROOT)

@@ -501,13 +501,12 @@ def test_signed_link_signs_setpoints_and_rejects_unsigned_acks():
         assert _until(lambda: peer.of_type("SET_ATTITUDE_TARGET"))
         assert peer.of_type("SET_ATTITUDE_TARGET")[0].get_signed()
         assert peer.bad == 0
-    with FakeVehicle() as unsigned_peer:  # heartbeats pass, an unsigned ACK must not
-        link = _link(unsigned_peer, signing_key=key, params=(), mission_origin=None,
-                     retries=2, ack_timeout_s=0.05)
-        with link.connect(3.0):
-            with pytest.raises(CommandTimeout):
-                link.arm()
-            assert link.stats().rx_bad > 0
+    with FakeVehicle() as unsigned_peer:  # no exemption: not even its HEARTBEAT is heard
+        link = _link(unsigned_peer, signing_key=key, params=(), mission_origin=None)
+        with pytest.raises(ConnectTimeout, match="heartbeat"):
+            link.connect(0.5)
+        assert link.stats().rx_unsigned > 0 and link.stats().rx_messages == 0
+        link.close()
 
 
 def test_clocks():
