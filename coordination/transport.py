@@ -34,16 +34,21 @@ import ipaddress
 import socket
 import struct
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, fields
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
+
+from coordination.law import GammaLimits
 
 GAMMA_NAME = "GAMMA"
 SEQ_MODULO = 1 << 16
 _SIGNING_EPOCH_UNIX_S = 1420070400.0  # 2015-01-01T00:00:00Z, MAVLink signing timestamp origin
 _COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
+_SO_MEMINFO = 55  # Linux <asm-generic/socket.h>: u32 sk_meminfo[SK_MEMINFO_VARS]
+_SK_MEMINFO_DROPS = 8  # index of the drop counter in it (<linux/sock_diag.h>)
+_SK_MEMINFO_VARS = 9
 
 
 class PacketError(ValueError):
@@ -129,10 +134,37 @@ class Neighbour:
 
 
 @dataclass(frozen=True)
+class PeerStats:
+    """What one receiver got from one mission peer: reports accepted, sequence numbers
+    skipped (gaps) and of those how many arrived late (after a newer one; not used), so
+    lost = gaps − late; duplicates; reports rejected as implausible; datagrams that claimed
+    this peer's id but came from another address (spoofed)."""
+
+    accepted: int = 0
+    gaps: int = 0
+    late: int = 0
+    duplicate: int = 0
+    out_of_order: int = 0
+    implausible: int = 0
+    spoofed: int = 0
+
+    @property
+    def lost(self) -> int:
+        return self.gaps - self.late
+
+
+@dataclass(frozen=True)
 class TransportStats:
     """Counters since ``open()``; every received datagram lands in exactly one of
     accepted, stale, duplicate, out_of_order, wrong_mission, malformed, unsigned, forged,
-    other (valid MAVLink but not GAMMA), own (our own multicast echo), dropped_injected."""
+    other (valid MAVLink but not GAMMA), own (our own multicast echo), dropped_injected,
+    spoofed (an id that is not a mission peer, or a peer's id from an address that is not
+    that peer's), implausible (γ, γ̇ or a sequence jump the law or the sender could not
+    produce, `GammaEnvelope`). Besides: gaps (sequence numbers skipped), late (skipped
+    ones that arrived afterwards, counted in out_of_order), lost = gaps − late, expired
+    (neighbours dropped for silence), budget_spent (polls that left datagrams for the next
+    one), overflow (datagrams the kernel dropped at the full socket), and ``peers``: the
+    same per mission peer (`PeerStats`, by vehicle id)."""
 
     sent: int = 0
     send_errors: int = 0
@@ -148,8 +180,104 @@ class TransportStats:
     other: int = 0
     own: int = 0
     dropped_injected: int = 0
+    spoofed: int = 0
+    implausible: int = 0
     gaps: int = 0
+    late: int = 0
     expired: int = 0
+    budget_spent: int = 0
+    overflow: int = 0
+    peers: Mapping[int, PeerStats] = field(default_factory=dict)
+
+    @property
+    def lost(self) -> int:
+        """Reports a peer sent that never arrived (sequence gaps not filled later)."""
+        return self.gaps - self.late
+
+    @property
+    def rejected(self) -> int:
+        """Datagrams dropped for what they said: stale, duplicate, another mission,
+        malformed, not GAMMA, implausible."""
+        return (self.stale + self.duplicate + self.wrong_mission + self.malformed
+                + self.other + self.implausible)
+
+    @property
+    def impostor(self) -> int:
+        """Datagrams that were not what they claimed to be: spoofed, unsigned on a signed
+        mission, forged or replayed signatures."""
+        return self.spoofed + self.unsigned + self.forged
+
+
+@dataclass(frozen=True)
+class GammaEnvelope:
+    """What law (6.5) under the bounds (2.16) can put on the wire, so that a report it could
+    not have produced is rejected (`GammaTransport(envelope=...)`).
+
+    Every vehicle starts coordinating at ``t_start`` (s, mission clock) with γ(t_start) in
+    [gamma0_min, gamma0_max] and reports ξ = γ − offset with its offset in [offset_min,
+    offset_max]; γ̇ stays in [γ̇_min, γ̇_max] (2.16, the law clamps it inside the
+    integration). So at τ = t − t_start ≥ 0 a report must have γ̇ in its bounds and
+
+        ξ ∈ [γ0_min − o_max + γ̇_min τ,  γ0_max − o_min + γ̇_max τ],
+        |ξ_j − ξ_i(t)| ≤ (γ0_max − γ0_min) + (o_max − o_min) + (γ̇_max − γ̇_min) τ
+
+    against one's own ξ_i; ``slack_s`` widens both (an agent begins within a cycle of
+    t_start; float32 on the wire). Nothing is sent before t_start − slack_s.
+    """
+
+    gamma_dot_min: float
+    gamma_dot_max: float
+    t_start: float
+    gamma0_min: float
+    gamma0_max: float
+    offset_min: float = 0.0
+    offset_max: float = 0.0
+    slack_s: float = 0.5
+
+    def __post_init__(self) -> None:
+        for name in ("t_start", "gamma0_min", "gamma0_max", "offset_min", "offset_max",
+                     "slack_s", "gamma_dot_min"):
+            if not np.isfinite(getattr(self, name)):
+                raise ValueError(f"GammaEnvelope.{name} must be finite, got "
+                                 f"{getattr(self, name)}")
+        if not 0.0 <= self.gamma_dot_min <= 1.0 <= self.gamma_dot_max:
+            raise ValueError("GammaEnvelope: need 0 <= gamma_dot_min <= 1 <= gamma_dot_max")
+        if self.gamma0_min > self.gamma0_max or self.offset_min > self.offset_max:
+            raise ValueError("GammaEnvelope: a minimum exceeds its maximum")
+        if self.slack_s < 0.0:
+            raise ValueError(f"GammaEnvelope.slack_s must be >= 0, got {self.slack_s}")
+
+    @classmethod
+    def for_fleet(cls, limits: GammaLimits, t_start: float, gamma0: Sequence[float],
+                  offsets: Sequence[float], slack_s: float) -> GammaEnvelope:
+        """The envelope of a fleet whose vehicles start at ``gamma0`` and use ``offsets``
+        (every offset any vehicle's schedule holds, 0 for a vehicle without one)."""
+        return cls(limits.gamma_dot_min, limits.gamma_dot_max, float(t_start),
+                   float(min(gamma0)), float(max(gamma0)), float(min(offsets, default=0.0)),
+                   float(max(offsets, default=0.0)), float(slack_s))
+
+    def check(self, msg: GammaMessage, own: GammaMessage | None) -> str:
+        """Why ``msg`` is implausible ("" if it is not); ``own`` is the last report we sent."""
+        tol = 1e-6 * max(1.0, abs(msg.gamma_dot))
+        if not self.gamma_dot_min - tol <= msg.gamma_dot <= self.gamma_dot_max + tol:
+            return f"γ̇ = {msg.gamma_dot:g} outside [{self.gamma_dot_min:g}, " \
+                   f"{self.gamma_dot_max:g}]"
+        tau = msg.t - self.t_start
+        if tau < -self.slack_s:
+            return f"sent {-tau:.3g} s before coordination starts"
+        tau = max(tau, 0.0)
+        fast = self.gamma_dot_max * tau if tau > 0.0 else 0.0  # γ̇_max may be inf
+        lo = self.gamma0_min - self.offset_max + self.gamma_dot_min * tau - self.slack_s
+        hi = self.gamma0_max - self.offset_min + fast + self.slack_s
+        if not lo <= msg.gamma <= hi:
+            return f"ξ = {msg.gamma:.6g} outside [{lo:.6g}, {hi:.6g}] at τ = {tau:.3g} s"
+        if own is not None:
+            spread = ((self.gamma0_max - self.gamma0_min) + (self.offset_max - self.offset_min)
+                      + fast - self.gamma_dot_min * tau + self.slack_s)
+            gap = abs(msg.gamma - own.predicted_gamma(msg.t))
+            if gap > spread:
+                return f"ξ {gap:.6g} s from ours, more than {spread:.6g} s"
+        return ""
 
 
 class _Sink:
@@ -248,15 +376,47 @@ def signing_timestamp_from_unix(unix_s: float) -> int:
     return max(0, int((unix_s - _SIGNING_EPOCH_UNIX_S) * 1e5))
 
 
+def socket_drops(sock: socket.socket) -> int:
+    """Datagrams the kernel dropped at ``sock`` since it opened, its full receive buffer
+    among the reasons (Linux SO_MEMINFO, SK_MEMINFO_DROPS); 0 where unknown."""
+    try:
+        raw = sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * _SK_MEMINFO_VARS)
+    except OSError:
+        return 0
+    return struct.unpack(f"{_SK_MEMINFO_VARS}I", raw)[_SK_MEMINFO_DROPS]
+
+
+class _PeerCounts:
+    """Mutable per-peer counters and sequence state (internal)."""
+
+    __slots__ = ("counts", "last", "missing")
+
+    def __init__(self) -> None:
+        self.counts = dict.fromkeys((f.name for f in fields(PeerStats)), 0)
+        self.last: GammaMessage | None = None  # last accepted report (kept past expiry)
+        self.missing: dict[int, None] = {}  # recently skipped seqs, oldest first
+
+
 class GammaTransport:
     """One agent's UDP endpoint for γ: ``send`` to peers, ``poll`` for fresh neighbours.
 
     vehicle_id / mission_id: our identity. bind: local (host, port), port 0 = ephemeral;
-    host must be loopback unless you know why. peers: (host, port) list for unicast;
-    group: (address, port) instead of bind/peers, a multicast group (e.g. 239.255.0.1) or
-    127.255.255.255 — every member hears every other; port 0 lets the first member pick
-    one (read it from ``address``) for the others. now: mission clock (s).
+    host must be loopback unless you know why. peers: the mission's peers for unicast,
+    either {vehicle id: (host, port)} (each id admitted from its own address only) or a
+    (host, port) list (each id is then bound to the first of these addresses it is heard
+    from); peer_ids: the ids admitted (default: the keys of a peers mapping; None = any).
+    A datagram from an address that is no peer's, or with an id that is not admitted, is
+    ``spoofed``. group: (address, port) instead of bind/peers, a multicast group (e.g.
+    239.255.0.1) or 127.255.255.255 — every member hears every other; port 0 lets the first
+    member pick one (read it from ``address``) for the others; members share one source
+    port, so a group tells peers apart by id (and signature) only. now: mission clock (s).
     timeout_s: neighbour expiry and stale-packet age. key/sign: see ``GammaCodec``.
+    envelope: `GammaEnvelope` of the mission (None: values are not checked). max_rate_hz:
+    the fastest a peer sends; a sequence number further ahead than that rate allows since
+    its last report is implausible. rx_max_datagrams / rx_budget_s: receive work one
+    ``receive_all`` may do (datagrams, real seconds; the first 2·peers + 8 datagrams are
+    read whatever the time, so a loaded machine still gets a cycle's traffic through);
+    the rest waits for the next call.
     rx_drop_probability/seed: fault injection, drop incoming datagrams at random.
     wall_time: Unix time source, read once in ``open()`` to seed the signing timestamp.
     The constructor does no I/O; ``open()`` creates the non-blocking socket.
@@ -268,7 +428,7 @@ class GammaTransport:
         now: Callable[[], float],
         mission_id: int = 0,
         bind: tuple[str, int] = ("127.0.0.1", 0),
-        peers: Sequence[tuple[str, int]] = (),
+        peers: Sequence[tuple[str, int]] | Mapping[int, tuple[str, int]] = (),
         group: tuple[str, int] | None = None,
         timeout_s: float = 0.5,
         key: bytes | None = None,
@@ -276,11 +436,20 @@ class GammaTransport:
         rx_drop_probability: float = 0.0,
         seed: int | None = None,
         wall_time: Callable[[], float] = time.time,
+        peer_ids: Iterable[int] | None = None,
+        envelope: GammaEnvelope | None = None,
+        max_rate_hz: float = 250.0,
+        rx_max_datagrams: int = 256,
+        rx_budget_s: float = 0.002,
     ) -> None:
         if not (np.isfinite(timeout_s) and timeout_s > 0.0):
             raise ValueError(f"timeout_s must be finite and > 0, got {timeout_s}")
         if not 0.0 <= rx_drop_probability <= 1.0:
             raise ValueError(f"rx_drop_probability must be in [0, 1], got {rx_drop_probability}")
+        if not (np.isfinite(max_rate_hz) and max_rate_hz > 0.0):
+            raise ValueError(f"max_rate_hz must be finite and > 0, got {max_rate_hz}")
+        if rx_max_datagrams < 1 or not (np.isfinite(rx_budget_s) and rx_budget_s > 0.0):
+            raise ValueError("rx_max_datagrams must be >= 1 and rx_budget_s finite and > 0")
         if group is not None:
             if peers:
                 raise ValueError("give either peers (unicast) or group, not both")
@@ -295,9 +464,12 @@ class GammaTransport:
         self.mission_id = mission_id
         self.now = now
         self.timeout_s = float(timeout_s)
+        self.envelope = envelope
+        self.max_rate_hz = float(max_rate_hz)
+        self.rx_max_datagrams = int(rx_max_datagrams)
+        self.rx_budget_s = float(rx_budget_s)
         self._bind = bind
         self._group = group
-        self._peers: list[tuple[str, int]] = list(peers)
         self._key = key
         self._sign = sign
         self._rx_drop = rx_drop_probability
@@ -306,8 +478,17 @@ class GammaTransport:
         self._sock: socket.socket | None = None
         self._codec: GammaCodec | None = None
         self._seq = 0
+        self._own: GammaMessage | None = None
         self._table: dict[int, Neighbour] = {}
-        self._counts = dict.fromkeys((f.name for f in fields(TransportStats)), 0)
+        self._peer_state: dict[int, _PeerCounts] = {}
+        self._counts = dict.fromkeys(
+            (f.name for f in fields(TransportStats) if f.name != "peers"), 0)
+        self._ids = None if peer_ids is None else frozenset(int(i) for i in peer_ids)
+        self._peers: list[tuple[str, int]] = []
+        self._address_of: dict[int, tuple[str, int]] = {}  # id → its address (bound)
+        self._id_at: dict[tuple[str, int], int | None] = {}  # peer address → id (or unbound)
+        if peers:
+            self.set_peers(peers)
 
     # --- lifecycle ---------------------------------------------------------------------
 
@@ -326,7 +507,7 @@ class GammaTransport:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             if self._group is None:
-                sock.bind(self._bind)
+                sock.bind(self._bind)  # exclusively: no SO_REUSEADDR
             else:
                 address, port = self._group
                 sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
@@ -366,11 +547,26 @@ class GammaTransport:
             raise RuntimeError("transport is not open")
         return self._sock.getsockname()
 
-    def set_peers(self, peers: Sequence[tuple[str, int]]) -> None:
-        """Replace the unicast peer list (e.g. once every endpoint knows its port)."""
+    def set_peers(self, peers: Sequence[tuple[str, int]] | Mapping[int, tuple[str, int]]
+                  ) -> None:
+        """Replace the unicast peers (e.g. once every endpoint knows its port): a mapping
+        id → (host, port) admits each id from its address only (and those ids only, unless
+        ``peer_ids`` says otherwise); a list binds each id to the first address of it it is
+        heard from. Host names are resolved now."""
         if self._group is not None:
             raise ValueError("a group transport sends to its group, not to peers")
-        self._peers = list(peers)
+        by_id = dict(peers) if isinstance(peers, Mapping) else None
+        addresses = list(by_id.values()) if by_id is not None else list(peers)
+        resolved = [(socket.gethostbyname(h), int(p)) for h, p in addresses]
+        self._peers = resolved
+        if by_id is not None:
+            self._address_of = dict(zip(by_id, resolved, strict=True))
+            self._id_at = {a: vid for vid, a in self._address_of.items()}
+            if self._ids is None:
+                self._ids = frozenset(by_id)
+        else:
+            self._address_of = {}
+            self._id_at = dict.fromkeys(resolved)
 
     # --- traffic -----------------------------------------------------------------------
 
@@ -388,6 +584,7 @@ class GammaTransport:
         )
         frame = self._codec.encode(msg)
         self._seq = (self._seq + 1) % SEQ_MODULO
+        self._own = msg
         for peer in self._peers:
             try:
                 self._sock.sendto(frame, peer)
@@ -396,60 +593,122 @@ class GammaTransport:
                 self._counts["send_errors"] += 1
         return msg
 
-    def receive_all(self, max_datagrams: int = 100_000) -> list[GammaMessage]:
-        """Drain the socket without blocking; return the messages accepted, oldest first."""
+    def receive_all(self) -> list[GammaMessage]:
+        """Read what arrived without blocking — at most ``rx_max_datagrams`` datagrams and
+        ``rx_budget_s`` of real time, the rest waits for the next call — and return the
+        messages accepted, oldest first."""
         if self._sock is None:
             raise RuntimeError("transport is not open")
         accepted: list[GammaMessage] = []
-        for _ in range(max_datagrams):
+        t_end = time.perf_counter() + self.rx_budget_s
+        floor = 2 * len(self._peers) + 8  # a cycle's worth of the peers' traffic, always
+        for k in range(self.rx_max_datagrams):
             try:
-                datagram = self._sock.recv(2048)
+                datagram, source = self._sock.recvfrom(2048)
             except (BlockingIOError, InterruptedError):
                 break
             except OSError:  # e.g. ICMP port unreachable reported for an earlier send
                 self._counts["send_errors"] += 1
                 continue
-            msg = self.ingest(datagram)
+            msg = self.ingest(datagram, source)
             if msg is not None:
                 accepted.append(msg)
+            if k >= floor and time.perf_counter() >= t_end:
+                self._counts["budget_spent"] += 1
+                break
+        else:
+            self._counts["budget_spent"] += 1
+        self._counts["overflow"] = socket_drops(self._sock)
         return accepted
 
-    def ingest(self, datagram: bytes) -> GammaMessage | None:
-        """Classify one datagram, update the neighbour table; the accepted message or None."""
+    def ingest(self, datagram: bytes, source: tuple[str, int] | None = None
+               ) -> GammaMessage | None:
+        """Classify one datagram from ``source`` (None: not checked), update the neighbour
+        table; the accepted message or None."""
         assert self._codec is not None
-        self._counts["received"] += 1
+        c = self._counts
+        c["received"] += 1
         if self._rx_drop > 0.0 and self._rng.random() < self._rx_drop:
-            self._counts["dropped_injected"] += 1
+            c["dropped_injected"] += 1
+            return None
+        checked = source is not None and self._group is None and bool(self._id_at)
+        if checked and source not in self._id_at:
+            c["spoofed"] += 1  # not from any peer's address: not even decoded
             return None
         try:
             msg = self._codec.decode(datagram)
         except PacketError as exc:
-            self._counts[exc.kind] += 1
+            c[exc.kind] += 1
             return None
-        now = self.now()
-        if msg.vehicle_id == self.vehicle_id:
-            self._counts["own"] += 1
+        vid = msg.vehicle_id
+        if vid == self.vehicle_id:
+            c["own"] += 1
             return None
         if msg.mission_id != self.mission_id:
-            self._counts["wrong_mission"] += 1
+            c["wrong_mission"] += 1
             return None
+        if self._ids is not None and vid not in self._ids:
+            c["spoofed"] += 1
+            return None
+        peer = self._peer_state.get(vid)
+        if peer is None:
+            peer = self._peer_state[vid] = _PeerCounts()
+        pc = peer.counts
+        if checked and (self._address_of.get(vid, source) != source
+                        or self._id_at[source] not in (None, vid)):
+            c["spoofed"] += 1
+            pc["spoofed"] += 1
+            return None
+        now = self.now()
         if abs(now - msg.t) > self.timeout_s:
-            self._counts["stale"] += 1
+            c["stale"] += 1
+            return None
+        verdict = self._sequence(peer, msg)
+        if not verdict and self.envelope is not None:
+            verdict = "implausible" if self.envelope.check(msg, self._own) else ""
+        if verdict:
+            c[verdict] += 1
+            pc[verdict] += 1
             return None
         self._expire(now)
-        previous = self._table.get(msg.vehicle_id)
-        if previous is not None:
-            ahead = (msg.seq - previous.message.seq) % SEQ_MODULO
-            if ahead == 0:
-                self._counts["duplicate"] += 1
-                return None
-            if ahead >= SEQ_MODULO // 2:
-                self._counts["out_of_order"] += 1
-                return None
-            self._counts["gaps"] += ahead - 1
-        self._table[msg.vehicle_id] = Neighbour(msg, now)
-        self._counts["accepted"] += 1
+        if checked and self._id_at[source] is None:
+            self._id_at[source] = vid  # a listed address: this id's, from now on
+            self._address_of[vid] = source
+        self._table[vid] = Neighbour(msg, now)
+        peer.last = msg
+        c["accepted"] += 1
+        pc["accepted"] += 1
         return msg
+
+    def _sequence(self, peer: _PeerCounts, msg: GammaMessage) -> str:
+        """"" if ``msg`` continues the peer's sequence, else the counter it belongs to; a
+        report that fills an earlier gap is out_of_order and counted late."""
+        last = peer.last
+        # Long silence (beyond what half the sequence space covers at max rate): new stream.
+        if last is None or msg.t - last.t > (SEQ_MODULO // 2 - 2) / self.max_rate_hz:
+            peer.missing.clear()
+            return ""
+        ahead = (msg.seq - last.seq) % SEQ_MODULO
+        if ahead == 0:
+            return "duplicate"
+        if ahead >= SEQ_MODULO // 2:
+            if msg.seq in peer.missing:
+                del peer.missing[msg.seq]
+                self._counts["late"] += 1
+                peer.counts["late"] += 1
+            return "out_of_order"
+        if ahead > self.max_rate_hz * max(msg.t - last.t, 0.0) + 2:
+            return "implausible"  # more reports than the sender can have sent since
+        skipped = ahead - 1
+        if skipped:
+            self._counts["gaps"] += skipped
+            peer.counts["gaps"] += skipped
+            keep = int(self.timeout_s * self.max_rate_hz) + 8  # later ones would be stale
+            for k in range(max(1, ahead - keep), ahead):
+                peer.missing[(last.seq + k) % SEQ_MODULO] = None
+            while len(peer.missing) > keep:
+                del peer.missing[next(iter(peer.missing))]
+        return ""
 
     def _expire(self, now: float) -> None:
         for vid in [v for v, nb in self._table.items() if nb.age(now) > self.timeout_s]:
@@ -468,4 +727,5 @@ class GammaTransport:
 
     @property
     def stats(self) -> TransportStats:
-        return TransportStats(**self._counts)
+        peers = {vid: PeerStats(**p.counts) for vid, p in sorted(self._peer_state.items())}
+        return TransportStats(**self._counts, peers=peers)

@@ -85,6 +85,7 @@ _INT_PARAM_TYPES = {
 # its time parsing them (ATTITUDE alone is 100 Hz).
 DEFAULT_QUIET_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ALTITUDE",
                          "VFR_HUD", "GPS_RAW_INT", "ODOMETRY", "ATTITUDE_TARGET")
+_RX_MIN_READS = 16  # datagrams a poll reads whatever its time budget (PX4 sends ~3 a cycle)
 DEFAULT_PARAMS = ("MPC_THR_HOVER", "THR_MDL_FAC", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 
 
@@ -605,11 +606,12 @@ class VehicleLink:
 
     def _receive(self, port: UdpPort | StreamPort) -> int:
         """Read and handle datagrams (or stream chunks) oldest first until none is left,
-        `rx_max_reads` were read or `rx_budget_s` of real time is spent (`rx_budget_spent`);
-        the rest stays queued in the socket for the next poll."""
+        `rx_max_reads` were read or `rx_budget_s` of real time is spent (`rx_budget_spent`)
+        — but at least `_RX_MIN_READS`, a cycle's telemetry on a loaded machine; the rest
+        stays queued in the socket for the next poll."""
         n = 0
         t_end = time.perf_counter() + self.rx_budget_s
-        for _ in range(self.rx_max_reads):
+        for k in range(self.rx_max_reads):
             item = port.read()
             if item is None:
                 break
@@ -620,7 +622,7 @@ class VehicleLink:
                 self._counts["rx_foreign_source"] += 1  # queued before the lock
             else:
                 n += self._receive_datagram(data, source)
-            if time.perf_counter() >= t_end:
+            if k >= _RX_MIN_READS and time.perf_counter() >= t_end:
                 self._counts["rx_budget_spent"] += 1
                 break
         else:

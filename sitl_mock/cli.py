@@ -19,6 +19,7 @@ from collections.abc import Sequence
 from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
 from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
+from sitl_mock.keyfile import SigningKeys, key_option
 
 
 def _speed(text: str) -> float:
@@ -51,16 +52,6 @@ def _param(text: str) -> tuple[str, float]:
         raise argparse.ArgumentTypeError(f"--param: expected NAME=VALUE, got {text!r}") from None
 
 
-def _key(text: str) -> bytes:
-    try:
-        key = bytes.fromhex(text)
-    except ValueError:
-        key = b""
-    if len(key) != 32:
-        raise argparse.ArgumentTypeError("--signing-key: expected 64 hex digits (32 bytes)")
-    return key
-
-
 def add_arguments(parser: argparse.ArgumentParser) -> None:
     """The ``sim`` options (shared by ``coopmav sim`` and ``python -m sitl_mock``)."""
     parser.add_argument("--vehicles", type=int, default=1, help="number of vehicles (1)")
@@ -79,8 +70,10 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--no-gcs", action="store_true", help="no GCS link")
     parser.add_argument("--param", type=_param, action="append", default=[],
                         metavar="NAME=VALUE", help="PX4 parameter override (repeatable)")
-    parser.add_argument("--signing-key", type=_key, default=None,
-                        help="MAVLink 2 signing key, 64 hex digits")
+    parser.add_argument("--signing-key", type=key_option, action="append", default=[],
+                        metavar="[ID:]FILE",
+                        help="MAVLink 2 signing key file (64 hex digits, chmod 600): every "
+                             "vehicle's, or with ID: vehicle ID's (repeatable)")
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds of sim time")
     parser.add_argument("--px4-framing", action="store_true",
@@ -101,9 +94,11 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
     ports = PortPlan(api_bind_base=args.api_bind_base, api_send_base=args.api_send_base,
                      gcs_bind_base=args.gcs_bind_base, gcs_send_port=args.gcs_port,
                      gcs_link=not args.no_gcs)
+    keys = SigningKeys.from_options(args.signing_key)
     return FleetConfig(n_vehicles=args.vehicles, layout=args.layout, origin=args.origin,
                        ports=ports, speed_factor=args.speed_factor, seed=args.seed,
-                       params=tuple(args.param), signing_key=args.signing_key,
+                       params=tuple(args.param), signing_key=keys.mission,
+                       signing_keys=tuple(sorted(keys.by_vehicle.items())),
                        datagram_bytes=0 if args.px4_framing else PACKED_DATAGRAM_BYTES)
 
 

@@ -6,11 +6,18 @@ px4-rc.mavlink``): instance i binds its offboard/API link to 14580 + i and sends
 socket is on 127.0.0.1. Bases are configurable (``PortPlan.random_free`` for tests; a bind
 base of 0 binds ephemeral ports).
 
-``MavLink`` is one such UDP link (pymavlink ``MAVLink`` codec, peer = whoever sent last, as
-PX4 does, optional MAVLink 2 signing). Messages queued during a tick are packed into as few
-datagrams (≤ ``datagram_bytes``, default 1400) as possible and sent when the fleet flushes at
-the end of the tick. That is a deliberate difference from PX4, which sends one datagram per
-message: its ``Mavlink::send_start``/``send_bytes``/``send_finish`` (``src/modules/mavlink/
+``MavLink`` is one such UDP link (pymavlink ``MAVLink`` codec, optional MAVLink 2 signing).
+Like PX4 it sends to one partner only: the send port until the first frame arrives, then the
+address that frame came from, for good (``MavlinkReceiver::run``, ``src/modules/mavlink/
+mavlink_receiver.cpp``: ``set_client_source_initialized``); frames from anyone else are
+still obeyed — PX4 does the same unless signing is on — but answered to the partner. PX4
+takes the first datagram of any content as its partner; the mock needs a decodable (with a
+key: validly signed) frame, so stray junk does not capture it.
+
+Messages queued during a tick are packed into as few datagrams (≤ ``datagram_bytes``,
+default 1400) as possible and sent when the fleet flushes at the end of the tick. That is a
+deliberate difference from PX4, which sends one datagram per message: its
+``Mavlink::send_start``/``send_bytes``/``send_finish`` (``src/modules/mavlink/
 mavlink_main.cpp``) wrap every single message, and ``_buf`` holds exactly one frame.
 ``datagram_bytes=0`` does that too (about 10 % more CPU at 8 vehicles). MAVLink is a byte
 stream, so pymavlink and MAVSDK parse concatenated frames exactly as separate ones; only a
@@ -31,6 +38,7 @@ byte-identical to pymavlink's own packing (tested).
 from __future__ import annotations
 
 import errno
+import hashlib
 import inspect
 import math
 import operator
@@ -54,7 +62,10 @@ HOST = "127.0.0.1"
 PACKED_DATAGRAM_BYTES = 1400
 """Default datagram budget: frames queued in one tick share datagrams up to this size."""
 _SIGNING_EPOCH_UNIX_S = 1420070400.0   # 2015-01-01, MAVLink 2 signing timestamps
-_SIGNED_EXEMPT = {mavlink.MAVLINK_MSG_ID_HEARTBEAT, mavlink.MAVLINK_MSG_ID_RADIO_STATUS}
+_SIGNED_EXEMPT = {mavlink.MAVLINK_MSG_ID_RADIO_STATUS, mavlink.MAVLINK_MSG_ID_ADSB_VEHICLE,
+                  mavlink.MAVLINK_MSG_ID_COLLISION}
+"""Accepted unsigned on a signed link: PX4's ``unsigned_messages`` (``src/modules/mavlink/
+mavlink_sign_control.cpp``). HEARTBEAT is not among them."""
 
 MAV_PROTOCOL_CAPABILITY_PX4_SITL = (
     mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FLOAT | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
@@ -266,8 +277,23 @@ GCS_RATES_HZ = {
 }
 
 
+class _SignatureFirst(mavlink.MAVLink):
+    """pymavlink's codec, checking a frame's signature before it records the stream's
+    timestamp (pymavlink does it the other way round, so one forged frame with a far-future
+    timestamp would lock the real sender out; PX4's C library checks the signature first,
+    ``mavlink_signature_check`` in ``mavlink_helpers.h``)."""
+
+    def check_signature(self, msgbuf: bytearray, srcSystem: int, srcComponent: int) -> bool:
+        h = hashlib.sha256(self.signing.secret_key)
+        h.update(msgbuf[:-6])
+        if h.digest()[:6] != msgbuf[-6:]:
+            return False
+        return super().check_signature(msgbuf, srcSystem, srcComponent)
+
+
 class MavLink:
-    """One UDP MAVLink 2 link bound to ``HOST:bind_port``, default peer ``HOST:send_port``."""
+    """One UDP MAVLink 2 link bound to ``HOST:bind_port``; it sends to ``HOST:send_port``
+    until the first valid frame arrives and to that frame's source from then on."""
 
     def __init__(self, sysid: int, bind_port: int, send_port: int, rates_hz: dict[str, float],
                  schedule: StreamSchedule, owner: VehicleEndpoint, *,
@@ -279,8 +305,9 @@ class MavLink:
             raise ValueError("signing_key must be 32 bytes")
         self.bind_port = bind_port
         self.peer: tuple[str, int] = (HOST, send_port)
+        self.peer_locked = False
         self.counters = LinkCounters()
-        self.mav = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+        self.mav = _SignatureFirst(None, srcSystem=sysid, srcComponent=1)
         self._src = bytes((sysid, 1))
         self.mav.robust_parsing = True
         if signing_key is not None:
@@ -337,7 +364,8 @@ class MavLink:
                 return out
             msgs = self.decode_datagram(data)
             if msgs:
-                self.peer = (addr[0], addr[1])
+                if not self.peer_locked:
+                    self.peer, self.peer_locked = (addr[0], addr[1]), True
                 out.extend(msgs)
 
     def decode_datagram(self, data: bytes) -> list:

@@ -88,7 +88,9 @@ class FleetConfig:
     into the origin's plane and the vehicle's ground sits at its own home altitude.
     ``params`` are PX4 parameter overrides applied to every vehicle; ``speed_factor`` may be
     ``math.inf``. ``datagram_bytes`` is how far messages of one tick share a UDP datagram
-    (0 = one message per datagram, as PX4 sends them; see ``endpoint``).
+    (0 = one message per datagram, as PX4 sends them; see ``endpoint``). ``signing_key``
+    signs every vehicle's links; ``signing_keys`` ((sysid, key) pairs) gives vehicles keys
+    of their own (a vehicle with neither is unsigned).
     """
 
     n_vehicles: int = 1
@@ -102,6 +104,7 @@ class FleetConfig:
     physics: QuadrotorParams = field(default_factory=QuadrotorParams)
     params: tuple[tuple[str, float], ...] = ()
     signing_key: bytes | None = None
+    signing_keys: tuple[tuple[int, bytes], ...] = ()
     datagram_bytes: int = PACKED_DATAGRAM_BYTES
     physics_rate_hz: float = 250.0
 
@@ -121,6 +124,10 @@ class FleetConfig:
             raise ValueError(f"homes_lla must have {self.n_vehicles} finite (lat, lon, alt)")
         if self.signing_key is not None and len(self.signing_key) != 32:
             raise ValueError("signing_key must be 32 bytes")
+        for sysid, key in self.signing_keys:
+            if not 1 <= sysid <= self.n_vehicles or len(key) != 32:
+                raise ValueError(f"signing_keys: ({sysid}, key) needs a sysid in "
+                                 f"1..{self.n_vehicles} and a 32-byte key")
         if not isinstance(self.datagram_bytes, int) or not 0 <= self.datagram_bytes <= 65507:
             raise ValueError("datagram_bytes must be an int in [0, 65507] (0 = one message "
                              f"per datagram, as PX4), got {self.datagram_bytes!r}")
@@ -167,7 +174,8 @@ class Fleet:
         self._outbox: list[MavLink] = []
         self.endpoints = [
             VehicleEndpoint(c, cfg.ports, self.schedule, outbox=self._outbox,
-                            signing_key=cfg.signing_key, datagram_bytes=cfg.datagram_bytes,
+                            signing_key=dict(cfg.signing_keys).get(c.sysid, cfg.signing_key),
+                            datagram_bytes=cfg.datagram_bytes,
                             unix_time=unix_time,
                             on_param_set=self._physics_setter(c.instance))
             for c in self.commanders

@@ -135,8 +135,9 @@ def test_arbitrary_bytes_are_classified_never_raised(data, signed):
 
 def test_each_kind_of_bad_packet_is_counted_and_ignored():
     clock = _Clock(10.0)
-    a, b = _pair(clock, mission_id=4, timeout_s=0.5)
+    a, b = _pair(clock, mission_id=4, timeout_s=0.5, rx_budget_s=5.0)  # all in one call
     raw = _raw_sender()
+    b.set_peers([raw.getsockname()])  # the test speaks as b's peer
     try:
         codec = GammaCodec(1, mission_id=4)
         good = codec.encode(GammaMessage(1, 4, 100, 10.0, 10.2, 1.0))
@@ -180,11 +181,14 @@ def test_sequence_wraps_without_false_out_of_order():
     tr = GammaTransport(2, clock.now).open()
     try:
         codec = GammaCodec(1)
-        for seq in (SEQ_MODULO - 2, SEQ_MODULO - 1, 0, 1):
-            assert tr.ingest(codec.encode(GammaMessage(1, 0, seq, 1.0, 1.0, 1.0))) is not None
+        for k, seq in enumerate((SEQ_MODULO - 2, SEQ_MODULO - 1, 0, 1)):
+            t = 1.0 + 0.02 * k
+            assert tr.ingest(codec.encode(GammaMessage(1, 0, seq, t, t, 1.0))) is not None
         assert tr.stats.out_of_order == 0 and tr.stats.gaps == 0
-        tr.ingest(codec.encode(GammaMessage(1, 0, 5, 1.0, 1.0, 1.0)))
-        assert tr.stats.gaps == 3
+        tr.ingest(codec.encode(GammaMessage(1, 0, 5, 1.1, 1.1, 1.0)))
+        assert tr.stats.gaps == 3 and tr.stats.lost == 3
+        tr.ingest(codec.encode(GammaMessage(1, 0, 3, 1.06, 1.06, 1.0)))  # one turns up late
+        assert (tr.stats.out_of_order, tr.stats.late, tr.stats.lost) == (1, 1, 2)
     finally:
         tr.close()
 
@@ -217,6 +221,7 @@ def test_signed_link_rejects_unsigned_and_forged_frames():
     clock = _Clock(1.0)
     a, b = _pair(clock, key=KEY)
     raw = _raw_sender()
+    b.set_peers([a.address, raw.getsockname()])  # raw: a listed peer with the wrong key
     try:
         a.send(1.0, 1.0)
         assert [m.vehicle_id for m in b.receive_all()] == [1]

@@ -323,20 +323,20 @@ def test_throttle_ignore_gives_zero_thrust(fleet_factory):
     assert accel > 0.6 * G               # falling (drag 0.9/s slows it a little)
 
 
-def test_replies_follow_the_last_sender(fleet_factory):
+def test_replies_go_to_the_first_partner_only(fleet_factory):
+    """As PX4 (`set_client_source_initialized`): the address of the first frame is the
+    link's partner for good; a second client is obeyed but answered to the partner."""
     fleet, client = fleet_factory()
     client.recv("HEARTBEAT")
+    client.conn.mav.ping_send(1, 1, 0, 0)   # the client speaks first: it is the partner
+    client.recv("PING", cond=lambda m: m.seq == 1)
     other = mavutil.mavlink_connection(f"udpout:127.0.0.1:{fleet.endpoints[0].api.bind_port}",
                                        source_system=254)
     try:
         other.mav.ping_send(42, 9, 0, 0)
-        deadline = time.monotonic() + 10.0
-        while True:
-            msg = other.recv_match(type="PING", blocking=True, timeout=0.5)
-            if msg is not None and msg.seq == 9:
-                break
-            assert time.monotonic() < deadline
-        assert other.recv_match(type="ATTITUDE", blocking=True, timeout=5.0) is not None
+        reply = client.recv("PING", cond=lambda m: m.seq == 9)
+        assert (reply.target_system, reply.time_usec) == (254, 42)
+        assert other.recv_match(blocking=True, timeout=1.0) is None   # nothing to it
     finally:
         other.close()
 
