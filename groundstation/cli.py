@@ -24,6 +24,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from sitl_mock.keyfile import SigningKeys, key_option
+
 #: Subcommands other packages provide through `register(subparsers)`: the one registry of
 #: the command line besides the commands below (an import error here is a bug, not absence).
 EXTERNAL_COMMANDS = ("planner.cli", "sitl_mock.cli")
@@ -40,6 +42,14 @@ def _host_port(text: str) -> tuple[str, int]:
     if not host or not 0 <= value <= 65535:
         raise argparse.ArgumentTypeError(f"expected HOST:PORT, got {text!r}")
     return host, value
+
+
+def _peer(text: str) -> tuple[int | None, tuple[str, int]]:
+    """``ID@HOST:PORT`` (that vehicle's γ address) or ``HOST:PORT`` → (id or None, address)."""
+    vid, sep, rest = text.partition("@")
+    if sep and not (vid.isdigit() and 1 <= int(vid) <= 255):
+        raise argparse.ArgumentTypeError(f"expected ID@HOST:PORT (ID in 1..255), got {text!r}")
+    return (int(vid), _host_port(rest)) if sep else (None, _host_port(text))
 
 
 def _id_value(text: str) -> tuple[int, str]:
@@ -75,6 +85,11 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--hold", type=_positive, default=2.0, help="hover at the end, s (2)")
     p.add_argument("--gamma-loss", type=_fraction, default=0.0,
                    help="drop this fraction of received γ packets (fault injection)")
+    p.add_argument("--signing-key", type=key_option, action="append", default=[],
+                   metavar="[ID:]FILE",
+                   help="MAVLink 2 signing key file (64 hex digits, chmod 600): FILE is the "
+                        "mission key (every vehicle link and γ), ID:FILE vehicle ID's own "
+                        "link key (repeatable); see README 'Signing'")
 
 
 def _flight_config(args, live: bool):
@@ -82,13 +97,15 @@ def _flight_config(args, live: bool):
 
     return FlyConfig(agent=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                      gamma_drop=args.gamma_loss, live=live,
-                     connect_timeout_s=getattr(args, "connect_timeout", 10.0))
+                     connect_timeout_s=getattr(args, "connect_timeout", 10.0),
+                     signing=SigningKeys.from_options(args.signing_key))
 
 
 def _print_summary(summary: dict) -> None:
     keys = ("vehicles", "vehicles_arrived", "arrival_spread_s", "min_separation_m",
             "max_tracking_error_m", "max_coordination_error", "gamma_packets_sent",
-            "gamma_packets_lost")
+            "gamma_packets_lost", "gamma_packets_rejected", "gamma_packets_spoofed",
+            "gamma_packets_out_of_order")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
 
 
@@ -190,7 +207,13 @@ def cmd_agent(args) -> int:
     from coordination.law import CoordinationLaw
     from coordination.transport import GammaTransport
     from groundstation.flight_plan import load_flight_plan
-    from groundstation.fly import AIRFRAME_PARAMS, controller_for, default_agent_config
+    from groundstation.fly import (
+        AIRFRAME_PARAMS,
+        controller_for,
+        default_agent_config,
+        gamma_counts,
+        gamma_envelope,
+    )
     from groundstation.report import RunInfo, write_run_info
     from groundstation.staging import agent_segments, mission_origin
     from groundstation.tlog import TlogRecorder
@@ -204,12 +227,30 @@ def cmd_agent(args) -> int:
     if args.vehicle not in plan.ids:
         raise ValueError(f"agent: --vehicle {args.vehicle}: not in the plan (ids {plan.ids})")
     k = plan.ids.index(args.vehicle)
+    keys = _flight_config(args, live=False).signing
+    tagged = {vid for vid, _ in args.peers}
+    if len(tagged) > 1 and None in tagged:
+        raise ValueError("agent: --peers: give every peer as ID@HOST:PORT or none")
+    others = [vid for vid in plan.ids if vid != args.vehicle]
+    if None in tagged:
+        peers = [address for _, address in args.peers]
+    else:
+        peers = dict(args.peers)
+        if not set(peers) <= set(others):
+            raise ValueError(f"agent: --peers: ids {sorted(set(peers) - set(others))} are "
+                             f"not other vehicles of the plan ({others})")
     clock = EpochClock(args.epoch, args.speed_factor)
     link = VehicleLink(args.connect, clock=clock, mission_origin=mission_origin(plan),
-                       target_system=args.vehicle, params=DEFAULT_PARAMS + AIRFRAME_PARAMS)
-    transport = GammaTransport(args.vehicle, clock.now, bind=args.bind, peers=args.peers,
-                               rx_drop_probability=args.gamma_loss, seed=args.vehicle)
+                       target_system=args.vehicle, params=DEFAULT_PARAMS + AIRFRAME_PARAMS,
+                       signing_key=keys.for_vehicle(args.vehicle))
     law = CoordinationLaw(FLIGHT_GAINS, gamma_limits_for_plan(plan.curves, VehicleCapability()))
+    segments = agent_segments(plan.curves[k], args.rate)
+    envelope = gamma_envelope(law, [agent_segments(c, args.rate) for c in plan.curves],
+                              fp.schedules, args.start_at)
+    transport = GammaTransport(args.vehicle, clock.now, bind=args.bind, peers=peers,
+                               peer_ids=others, rx_drop_probability=args.gamma_loss,
+                               seed=args.vehicle, key=keys.mission, envelope=envelope,
+                               max_rate_hz=2.0 * args.rate)
     coord = ConsensusCoordinator(law, transport, schedule=fp.schedules.get(args.vehicle))
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -223,7 +264,7 @@ def cmd_agent(args) -> int:
             raise ValueError(f"agent: vehicle {args.vehicle} ({args.connect}) not answering: "
                              f"{exc}") from exc
         transport.open()
-        agent = VehicleAgent(link, agent_segments(plan.curves[k], args.rate), clock,
+        agent = VehicleAgent(link, segments, clock,
                              coordinator=coord,
                              controller=controller_for(link.params),
                              config=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
@@ -242,11 +283,10 @@ def cmd_agent(args) -> int:
         link.close()
         if tlog is not None:
             tlog.stop()
-    s = transport.stats
     write_run_info(out, RunInfo(
         kind="agent", mission=plan.mission.name, vehicle_ids=(args.vehicle,),
         separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
-        gamma_packets_sent=s.sent, gamma_packets_lost=max(s.sent - s.accepted, 0),
+        **gamma_counts({args.vehicle: transport.stats}),
         outcomes={args.vehicle: {"phase": report.phase.value, "reason": report.reason}}))
     print(f"vehicle {args.vehicle}: {report.phase.value} ({report.reason})")
     return 0 if report.phase.value == "done" else 1
@@ -347,8 +387,9 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--connect", required=True, metavar="URL", help="vehicle URL")
     p.add_argument("--bind", type=_host_port, default=("127.0.0.1", 0),
                    help="γ transport bind HOST:PORT")
-    p.add_argument("--peers", type=_host_port, nargs="*", default=[],
-                   help="other agents' γ HOST:PORT")
+    p.add_argument("--peers", type=_peer, nargs="*", default=[],
+                   help="other agents' γ addresses, ID@HOST:PORT (each id heard from its "
+                        "own address only) or HOST:PORT (ids from the plan)")
     p.add_argument("--epoch", type=float, required=True,
                    help="Unix time of mission clock zero, shared by every agent")
     p.add_argument("--start-at", type=float, required=True,

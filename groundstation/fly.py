@@ -43,7 +43,7 @@ from coordination.coordinator import (
     gamma_limits_for_plan,
 )
 from coordination.law import CoordinationGains, CoordinationLaw
-from coordination.transport import GammaTransport
+from coordination.transport import GammaEnvelope, GammaTransport, TransportStats
 from groundstation.report import RunInfo, build_report, write_run_info
 from groundstation.staging import (
     PreflightError,
@@ -58,7 +58,9 @@ from offboard.clock import Clock, ScaledClock
 from offboard.control import ControllerConfig, VTController
 from offboard.cycle_log import CycleLog
 from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
+from planner.bernstein import Bernstein
 from planner.plan import Plan
+from sitl_mock.keyfile import SigningKeys
 
 #: Extra parameters read at connect: the SIH airframe (mass, linear drag) when present,
 #: so the VT law compensates the simulated drag; real vehicles simply lack them.
@@ -83,7 +85,9 @@ class FlyConfig:
     start_margin_s: added to the slowest staging estimate to fix the common start time.
     schedules: vehicle id → `OffsetSchedule` (on-line offsets). tlog_port: UDP port of the
     vehicles' GCS stream to record as telemetry.tlog (None: no tlog); gcs_forward: relay
-    that stream to a GCS there (`TlogRecorder`). live: rich table.
+    that stream to a GCS there (`TlogRecorder`). live: rich table. signing: MAVLink 2
+    keys — each vehicle link signed with its vehicle's key (else the mission key), the γ
+    transport with the mission key (`sitl_mock.keyfile.SigningKeys`).
     """
 
     agent: AgentConfig = field(default_factory=default_agent_config)
@@ -98,6 +102,12 @@ class FlyConfig:
     gcs_forward: tuple[str, int] | None = None
     live: bool = False
     seed: int = 0
+    signing: SigningKeys = field(default_factory=SigningKeys)
+
+    def __post_init__(self) -> None:
+        if self.signing.by_vehicle and self.signing.mission is None:
+            raise ValueError("--signing-key: vehicle keys given without the mission key "
+                             "(--signing-key FILE), which signs the γ transport")
 
 
 @dataclass(frozen=True)
@@ -141,9 +151,13 @@ class GroundStation:
     def open_links(self) -> None:
         """Bind every link's port (before a local fleet starts sending to it)."""
         origin = mission_origin(self.plan)
+        # Receive work per link and poll: a quarter of its agent's slot of the round.
+        budget_s = min(0.002, 0.25 / (self.config.agent.rate_hz * len(self.urls)))
         for vid, url in zip(self.plan.ids, self.urls, strict=True):
             link = VehicleLink(url, clock=self.clock, mission_origin=origin, target_system=vid,
-                               params=DEFAULT_PARAMS + AIRFRAME_PARAMS)
+                               params=DEFAULT_PARAMS + AIRFRAME_PARAMS,
+                               signing_key=self.config.signing.for_vehicle(vid),
+                               rx_budget_s=budget_s)
             self.links.append(link)
             try:
                 link.open()
@@ -201,21 +215,25 @@ class GroundStation:
         cfg = self.config
         law = CoordinationLaw(cfg.gains, gamma_limits_for_plan(self.plan.curves,
                                                                cfg.capability))
+        segments = [agent_segments(c, cfg.agent.rate_hz) for c in self.plan.curves]
+        envelope = gamma_envelope(law, segments, cfg.schedules, self.start_t)
         for vid in self.plan.ids:
             tr = GammaTransport(vid, self.clock.now, timeout_s=cfg.gamma_timeout_s,
-                                rx_drop_probability=cfg.gamma_drop, seed=cfg.seed + vid)
+                                rx_drop_probability=cfg.gamma_drop, seed=cfg.seed + vid,
+                                key=cfg.signing.mission, envelope=envelope,
+                                max_rate_hz=2.0 * cfg.agent.rate_hz)
             tr.open()
             self.transports.append(tr)
-        addresses = [tr.address for tr in self.transports]
-        for k, tr in enumerate(self.transports):
-            tr.set_peers([a for j, a in enumerate(addresses) if j != k])
+        addresses = dict(zip(self.plan.ids, (tr.address for tr in self.transports),
+                             strict=True))
+        for vid, tr in zip(self.plan.ids, self.transports, strict=True):
+            tr.set_peers({j: a for j, a in addresses.items() if j != vid})
         for k, (vid, link) in enumerate(zip(self.plan.ids, self.links, strict=True)):
             coord = ConsensusCoordinator(law, self.transports[k],
                                          schedule=cfg.schedules.get(vid))
             self.coordinators.append(coord)
             self.agents.append(VehicleAgent(
-                link, agent_segments(self.plan.curves[k], cfg.agent.rate_hz), self.clock,
-                coordinator=coord,
+                link, segments[k], self.clock, coordinator=coord,
                 controller=controller_for(link.params), config=cfg.agent,
                 log=CycleLog(self.out_dir / f"vehicle_{vid}.jsonl"), start_t=self.start_t))
 
@@ -296,9 +314,6 @@ class GroundStation:
         self.plan.save(self.out_dir / "plan.json")
         for vid, coord in zip(self.plan.ids, self.coordinators, strict=False):
             coord.write_history(self.out_dir / f"gamma_{vid}.jsonl")
-        stats = [tr.stats for tr in self.transports]
-        sent = sum(s.sent for s in stats)
-        accepted = sum(s.accepted for s in stats)
         outcomes = {}
         for vid, rep in zip(self.plan.ids, reports, strict=False):
             outcomes[vid] = {"phase": rep.phase.value, "reason": rep.reason}
@@ -307,13 +322,46 @@ class GroundStation:
         write_run_info(self.out_dir, RunInfo(
             kind="fly", mission=self.plan.mission.name, vehicle_ids=self.plan.ids,
             separation_m=float(self.plan.mission.separation.distance),
-            rate_hz=self.config.agent.rate_hz, gamma_packets_sent=sent,
-            gamma_packets_lost=max(sent - accepted, 0), outcomes=outcomes,
-            notes=tuple(self._notes)))
+            rate_hz=self.config.agent.rate_hz,
+            **gamma_counts(dict(zip(self.plan.ids, (tr.stats for tr in self.transports),
+                                    strict=False))),
+            outcomes=outcomes, notes=tuple(self._notes)))
         try:
             return build_report(self.out_dir)
         except ValueError as exc:  # e.g. nothing flew: keep the logs, say why
             return {"error": str(exc)}
+
+
+def gamma_envelope(law: CoordinationLaw, segments: Sequence[Sequence[Bernstein]],
+                   schedules: Mapping[int, OffsetSchedule], start_t: float) -> GammaEnvelope:
+    """What the fleet's γ reports can be (`GammaEnvelope`): every agent starts coordinating
+    at `start_t` with γ = the start of its first segment, within the law's bounds (2.16),
+    reporting ξ = γ − offset with the offsets its schedule holds (0 without one)."""
+    offsets = [o for sch in schedules.values() for o in sch.offsets]
+    if len(schedules) < len(segments):
+        offsets.append(0.0)
+    return GammaEnvelope.for_fleet(law.limits, start_t, [segs[0].t0 for segs in segments],
+                                   offsets, slack_s=0.5)
+
+
+def gamma_counts(stats: Mapping[int, TransportStats]) -> dict:
+    """run.json's γ counts from each receiver's transport stats (by vehicle id): sent, lost
+    (sequence gaps never filled), rejected, spoofed (impostors), out of order, and per
+    receiver and sender ``gamma_links`` {"rx": {"tx": {accepted, lost, out_of_order,
+    implausible, spoofed}}}."""
+    every = list(stats.values())
+    return {
+        "gamma_packets_sent": sum(s.sent for s in every),
+        "gamma_packets_lost": sum(s.lost for s in every),
+        "gamma_packets_rejected": sum(s.rejected for s in every),
+        "gamma_packets_spoofed": sum(s.impostor for s in every),
+        "gamma_packets_out_of_order": sum(s.out_of_order for s in every),
+        "gamma_links": {str(rx): {str(tx): {"accepted": p.accepted, "lost": p.lost,
+                                            "out_of_order": p.out_of_order,
+                                            "implausible": p.implausible, "spoofed": p.spoofed}
+                                  for tx, p in s.peers.items()}
+                        for rx, s in stats.items()},
+    }
 
 
 def controller_for(params: Mapping[str, float]) -> VTController:
@@ -354,9 +402,13 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     ports = PortPlan(api_bind_base=base.api_bind_base, api_send_base=base.api_send_base,
                      gcs_bind_base=base.gcs_bind_base, gcs_send_port=free_udp_ports(1)[0],
                      api_send_max_offset=None, gcs_link=True)
+    keys = cfg.signing
     fleet = Fleet(FleetConfig(n_vehicles=n, spawn_ne=spawn, origin=GeoOrigin(
         o.lat_deg, o.lon_deg, o.alt_m), ports=ports, speed_factor=speed_factor,
-        physics=physics if physics is not None else QuadrotorParams()))
+        physics=physics if physics is not None else QuadrotorParams(),
+        signing_key=keys.mission, signing_keys=tuple(
+            (k + 1, keys.by_vehicle[vid]) for k, vid in enumerate(plan.ids)
+            if vid in keys.by_vehicle)))
     cfg = dataclasses.replace(cfg, tlog_port=ports.gcs_send_port, gcs_forward=gcs_forward)
     # Mission time is the mock's simulated time: a machine too busy to keep the mock at
     # speed_factor × real time slows the mission with it (loop jitter still shows).

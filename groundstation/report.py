@@ -48,7 +48,12 @@ FLYING = ("transit", "track", "hold")
 @dataclass(frozen=True)
 class RunInfo:
     """run.json: what ran. kind "fly" | "simulate"; outcomes: id → {"phase", "reason"};
-    notes: free-text lines for the report (faults, warnings)."""
+    notes: free-text lines for the report (faults, warnings). γ packets: sent, lost (never
+    arrived: sequence gaps not filled later), rejected (stale, duplicate, malformed, another
+    mission, implausible), spoofed (not from whom they claimed: unknown id or address, bad
+    or missing signature), out of order (arrived after a newer one); gamma_links: the same
+    per receiver and sender, {"rx": {"tx": {accepted, lost, out_of_order, implausible,
+    spoofed}}} (`groundstation.fly.gamma_counts`)."""
 
     kind: str
     mission: str
@@ -59,6 +64,10 @@ class RunInfo:
     gamma_packets_lost: int
     outcomes: Mapping[int, Mapping[str, str]] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
+    gamma_packets_rejected: int = 0
+    gamma_packets_spoofed: int = 0
+    gamma_packets_out_of_order: int = 0
+    gamma_links: Mapping[str, Mapping[str, Mapping[str, int]]] = field(default_factory=dict)
 
 
 def write_run_info(run_dir: str | Path, info: RunInfo) -> None:
@@ -81,6 +90,10 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
                        separation_m=float(d["separation_m"]), rate_hz=float(d["rate_hz"]),
                        gamma_packets_sent=int(d["gamma_packets_sent"]),
                        gamma_packets_lost=int(d["gamma_packets_lost"]),
+                       gamma_packets_rejected=int(d.get("gamma_packets_rejected", 0)),
+                       gamma_packets_spoofed=int(d.get("gamma_packets_spoofed", 0)),
+                       gamma_packets_out_of_order=int(d.get("gamma_packets_out_of_order", 0)),
+                       gamma_links=d.get("gamma_links", {}),
                        outcomes={int(k): v for k, v in d.get("outcomes", {}).items()},
                        notes=tuple(d.get("notes", ())))
     except (KeyError, TypeError, ValueError) as exc:
@@ -283,6 +296,10 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
         "gamma_packets_sent": sent,
         "gamma_packets_lost": lost,
         "gamma_loss_fraction": num(lost / sent) if sent else None,
+        "gamma_packets_rejected": info.gamma_packets_rejected,
+        "gamma_packets_spoofed": info.gamma_packets_spoofed,
+        "gamma_packets_out_of_order": info.gamma_packets_out_of_order,
+        "gamma_links": info.gamma_links,
         "min_mu_hat": num(float(tl.mu_hat[mu_window].min())) if mu_window.any() else None,
         "outcomes": {str(s.vehicle_id): {
             "phase": info.outcomes.get(s.vehicle_id, {}).get("phase", "unknown"),
@@ -395,6 +412,9 @@ def build_report(run_dir: str | Path) -> dict:
         ("loop rate (median)", _fmt(s["loop_rate_hz"], " Hz")),
         ("loop jitter p99", _fmt(s["loop_jitter_p99_s"], " s")),
         ("γ packets sent / lost", f"{s['gamma_packets_sent']} / {s['gamma_packets_lost']}"),
+        ("γ packets rejected / spoofed / out of order",
+         f"{s['gamma_packets_rejected']} / {s['gamma_packets_spoofed']} / "
+         f"{s['gamma_packets_out_of_order']}"),
         ("min μ̂ (while coordinating, T = 1 s)", _fmt(s["min_mu_hat"])),
     ]
     lines = [f"# coopmav {info.kind} report: {info.mission}", "",
@@ -408,6 +428,14 @@ def build_report(run_dir: str | Path) -> dict:
         o = s["outcomes"][str(vid)]
         lines.append(f"| {vid} | {_fmt(None if arr is None else arr - t0)} | {o['phase']} | "
                      f"{o['reason']} |")
+    if info.gamma_links:
+        lines += ["", "## γ links (receiver ← sender)", "",
+                  "| rx ← tx | accepted | lost | out of order | implausible | spoofed |",
+                  "| --- | --- | --- | --- | --- | --- |"]
+        for rx, senders in info.gamma_links.items():
+            for tx, c in senders.items():
+                lines.append(f"| {rx} ← {tx} | {c['accepted']} | {c['lost']} | "
+                             f"{c['out_of_order']} | {c['implausible']} | {c['spoofed']} |")
     if info.notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in info.notes]
     lines += ["", "## Figures", ""]

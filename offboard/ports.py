@@ -23,14 +23,11 @@ from __future__ import annotations
 
 import ipaddress
 import socket
-import struct
 from typing import Any
 
+from coordination.transport import socket_drops
 from offboard.address import MavlinkAddress, Transport
 
-_SO_MEMINFO = 55  # Linux <asm-generic/socket.h>: u32 sk_meminfo[SK_MEMINFO_VARS]
-_SK_MEMINFO_DROPS = 8  # index of the drop counter in it (<linux/sock_diag.h>)
-_SK_MEMINFO_VARS = 9
 _MAX_DATAGRAM = 65535
 
 
@@ -120,13 +117,7 @@ class UdpPort:
 
     def dropped(self) -> int:
         """Datagrams the kernel dropped at this socket since it opened (0 where unknown)."""
-        if self._sock is None:
-            return 0
-        try:
-            raw = self._sock.getsockopt(socket.SOL_SOCKET, _SO_MEMINFO, 4 * _SK_MEMINFO_VARS)
-        except OSError:
-            return 0
-        return struct.unpack(f"{_SK_MEMINFO_VARS}I", raw)[_SK_MEMINFO_DROPS]
+        return 0 if self._sock is None else socket_drops(self._sock)
 
     def close(self) -> None:
         if self._sock is not None:
