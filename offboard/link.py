@@ -457,6 +457,7 @@ class VehicleLink:
         )
         self._next_heartbeat = -math.inf
         self._t_open = 0.0
+        self._backlog_since: float | None = None  # clock time polls began to leave data
         self._counts = dict.fromkeys(
             ("rx_messages", "rx_bad", "rx_unsigned", "rx_foreign", "rx_foreign_source",
              "rx_skipped", "rx_budget_spent", "rx_overflow", "tx_setpoints", "tx_commands",
@@ -610,10 +611,12 @@ class VehicleLink:
         — but at least `_RX_MIN_READS`, a cycle's telemetry on a loaded machine; the rest
         stays queued in the socket for the next poll."""
         n = 0
+        drained = False
         t_end = time.perf_counter() + self.rx_budget_s
         for k in range(self.rx_max_reads):
             item = port.read()
             if item is None:
+                drained = True
                 break
             data, source = item
             if not port.datagrams:
@@ -627,6 +630,10 @@ class VehicleLink:
                 break
         else:
             self._counts["rx_budget_spent"] += 1
+        if drained:
+            self._backlog_since = None
+        elif self._backlog_since is None:
+            self._backlog_since = self.clock.now()
         self._counts["rx_overflow"] = port.dropped()
         self._counts["tx_unsent"] = port.unsent + port.send_errors
         return n
@@ -858,7 +865,11 @@ class VehicleLink:
             self._send_heartbeat()
             self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
         tm = self._tm
+        # Not while unread datagrams may hold the heartbeat (a backlog after a pause or under
+        # a flood), unless the socket has not been emptied for a whole timeout.
+        since = self._backlog_since
         if (self._identified and not tm.lost
+                and (since is None or now - since > self.heartbeat_timeout_s)
                 and now - tm.t_heartbeat > self.heartbeat_timeout_s):
             tm.lost = True
             self._version += 1
