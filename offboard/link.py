@@ -574,6 +574,8 @@ class VehicleLink:
             self._thread.join(timeout=2.0)
             self._thread = None
         if self._port is not None:
+            with self._lock:
+                self._port_counts()
             self._port.close()
             self._port = None
 
@@ -634,9 +636,13 @@ class VehicleLink:
             self._backlog_since = None
         elif self._backlog_since is None:
             self._backlog_since = self.clock.now()
-        self._counts["rx_overflow"] = port.dropped()
-        self._counts["tx_unsent"] = port.unsent + port.send_errors
         return n
+
+    def _port_counts(self) -> None:
+        """Copy what the port counted (kernel drops, frames not sent) into the counters."""
+        if self._port is not None:
+            self._counts["rx_overflow"] = self._port.dropped()
+            self._counts["tx_unsent"] = self._port.unsent + self._port.send_errors
 
     def _parse(self, data: bytes) -> int:
         """Bytes of a stream (TCP, serial): framed by a keyless parser, each frame then
@@ -1009,6 +1015,7 @@ class VehicleLink:
 
     def stats(self) -> LinkStats:
         with self._lock:
+            self._port_counts()
             return LinkStats(**self._counts)
 
     # ------------------------------------------------------------------ setpoints

@@ -9,12 +9,13 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import common as mavlink2
 
-from coordination.coordinator import ConsensusCoordinator
+from coordination.coordinator import ConsensusCoordinator, OffsetSchedule
 from coordination.gamma_sim import CH6_GAMMA0
-from coordination.law import CoordinationGains, CoordinationLaw
+from coordination.law import CoordinationGains, CoordinationLaw, GammaLimits
 from coordination.transport import (
     SEQ_MODULO,
     GammaCodec,
+    GammaEnvelope,
     GammaMessage,
     GammaTransport,
     PacketError,
@@ -408,3 +409,122 @@ def test_constructor_opens_nothing_and_closed_transport_refuses_traffic():
         assert tr.address[0] == "127.0.0.1"
     with pytest.raises(RuntimeError, match="not open"):
         tr.receive_all()
+
+
+# --- who may speak, and what the law can say -------------------------------------------
+
+
+def test_peers_by_id_admit_each_id_from_its_own_address_only():
+    clock = _Clock(1.0)
+    a, b = _pair(clock)
+    three = _raw_sender()  # vehicle 3's socket
+    stranger = _raw_sender()
+    b.set_peers({1: a.address, 3: three.getsockname()})
+    try:
+        def frame(vid, seq):
+            return GammaCodec(vid).encode(GammaMessage(vid, 0, seq, 1.0, 1.0, 1.0))
+
+        three.sendto(frame(3, 0), b.address)  # itself: accepted
+        three.sendto(frame(1, 0), b.address)  # claims to be vehicle 1
+        three.sendto(frame(7, 0), b.address)  # not a mission peer
+        stranger.sendto(frame(3, 1), b.address)  # no peer's address at all
+        a.send(1.0, 1.0)
+        assert sorted(m.vehicle_id for m in b.receive_all()) == [1, 3]
+        s = b.stats
+        assert (s.accepted, s.spoofed, s.impostor) == (2, 3, 3)
+        assert (s.peers[1].spoofed, s.peers[1].accepted, s.peers[3].accepted) == (1, 1, 1)
+    finally:
+        a.close(), b.close(), three.close(), stranger.close()
+
+
+def test_a_listed_address_is_bound_to_the_first_id_heard_from_it():
+    clock = _Clock(1.0)
+    tr = GammaTransport(2, clock.now, peer_ids=[1, 3]).open()
+    one, three = _raw_sender(), _raw_sender()
+    tr.set_peers([one.getsockname(), three.getsockname()])
+    try:
+        def send(sock, vid, seq):
+            sock.sendto(GammaCodec(vid).encode(GammaMessage(vid, 0, seq, 1.0, 1.0, 1.0)),
+                        tr.address)
+
+        send(one, 1, 0)
+        send(three, 1, 1)  # vehicle 1's id from vehicle 3's address
+        send(three, 3, 0)
+        send(one, 3, 1)  # vehicle 3's id from vehicle 1's address
+        assert [m.vehicle_id for m in tr.receive_all()] == [1, 3]
+        assert tr.stats.spoofed == 2
+    finally:
+        tr.close(), one.close(), three.close()
+
+
+def test_sequence_jump_beyond_the_senders_rate_is_implausible():
+    clock = _Clock(1.0)
+    tr = GammaTransport(2, clock.now, max_rate_hz=100.0).open()
+    codec = GammaCodec(1)
+    try:
+        def ingest(seq, t):
+            return tr.ingest(codec.encode(GammaMessage(1, 0, seq, t, t, 1.0)))
+
+        assert ingest(0, 1.0) is not None
+        assert ingest(30000, 1.01) is None  # 30000 reports in 10 ms
+        assert ingest(1, 1.01) is not None  # the real sender goes on
+        assert ingest(5, 1.05) is not None  # 4 reports in 40 ms at ≤ 100 Hz: fine
+        s = tr.stats
+        assert (s.implausible, s.accepted, s.gaps, s.out_of_order) == (1, 3, 3, 0)
+    finally:
+        tr.close()
+
+
+def test_envelope_rejects_what_the_law_cannot_produce():
+    env = GammaEnvelope(gamma_dot_min=0.0, gamma_dot_max=1.25, t_start=10.0, gamma0_min=0.0,
+                        gamma0_max=0.0, offset_min=0.0, offset_max=2.0, slack_s=0.5)
+
+    def msg(t, xi, rate=1.0):
+        return GammaMessage(1, 0, 0, t, xi, rate)
+
+    # τ = 2 s: ξ ∈ [0 − 2 + 0·2 − 0.5, 0 − 0 + 1.25·2 + 0.5] = [−2.5, 3.0]
+    assert env.check(msg(12.0, 2.9), None) == ""
+    assert "outside" in env.check(msg(12.0, 3.1), None)
+    assert "outside" in env.check(msg(12.0, -2.6), None)
+    assert "γ̇" in env.check(msg(12.0, 2.0, 1.3), None)
+    assert env.check(msg(12.0, 2.0, 1.25), None) == ""
+    assert "before" in env.check(msg(9.0, 0.0), None)
+    assert "outside" in env.check(msg(12.0, 12.0 + 1e9), None)
+    # Against our own ξ: at most 2 (offsets) + 1.25·2 + 0.5 = 5 s apart.
+    own = GammaMessage(2, 0, 0, 12.0, 3.0, 1.0)
+    assert env.check(msg(12.0, -1.9), own) == ""
+    assert "from ours" in env.check(msg(12.0, -2.4), own)
+    with pytest.raises(ValueError, match="gamma_dot_min"):
+        GammaEnvelope(1.5, 2.0, 0.0, 0.0, 0.0)
+
+
+def test_envelope_never_rejects_the_law_itself():
+    """Three agents with different γ(0), an offset schedule changed on line, γ̇ saturating
+    at its bounds (2.16): every report stays inside the envelope."""
+    clock = _Clock(0.0)
+    limits = GammaLimits(0.2, 1.25, 0.5)
+    law = CoordinationLaw(CoordinationGains(3.0, 5.0, 5.0), limits)
+    gamma0 = [0.0, -1.5, 2.0]
+    schedule = OffsetSchedule((0.0, 4.0), (0.0, 3.0))
+    env = GammaEnvelope.for_fleet(limits, 0.0, gamma0, [0.0, 3.0], slack_s=0.1)
+    trs = [GammaTransport(k + 1, clock.now, envelope=env, max_rate_hz=100.0).open()
+           for k in range(3)]
+    try:
+        for k, tr in enumerate(trs):
+            tr.set_peers({j + 1: o.address for j, o in enumerate(trs) if j != k})
+        coords = [ConsensusCoordinator(law, trs[0]), ConsensusCoordinator(law, trs[1]),
+                  ConsensusCoordinator(law, trs[2], schedule=schedule)]
+        for c, g0 in zip(coords, gamma0, strict=True):
+            c.start(0.0, g0)
+        for step in range(1, 501):
+            clock.t = step * 0.02
+            for c in coords:
+                c.update(clock.t)
+        for tr in trs:
+            s = tr.stats
+            assert s.implausible == 0 and s.accepted >= 2 * 490, s
+        gd = [rec.gamma_dot for c in coords for rec in c.history]
+        assert max(gd) == pytest.approx(1.25) and min(gd) < 0.9  # the bounds were used
+    finally:
+        for tr in trs:
+            tr.close()

@@ -278,6 +278,66 @@ def test_udpin_link_hears_a_vehicle_that_sends_first():
             np.testing.assert_allclose(link.state().p_enu, [0.0, 1.0, 2.0])
 
 
+def test_udpin_link_locks_onto_the_first_autopilot_and_talks_to_it_only():
+    """Two senders claim to be system 1: the first valid autopilot HEARTBEAT locks the link
+    onto its address; the other is then refused by the kernel and never hears from us."""
+    link = VehicleLink("udpin://127.0.0.1:0", mission_origin=None, params=(), retries=1,
+                       ack_timeout_s=0.05)
+    link.open()
+    link.poll()  # nobody heard yet: our heartbeat goes nowhere
+    assert link.stats().tx_unsent >= 1 and link.peer_address is None
+    with FakeVehicle(1, send_to=link.local_address) as real:
+        assert _until(lambda: link.poll() is not None and link.peer_address is not None)
+        with FakeVehicle(1, send_to=link.local_address, p_ned=(9.0, 9.0, -9.0)) as twin:
+            with link.connect(3.0):
+                assert link.peer_address == ("127.0.0.1", real.port)
+                time.sleep(0.3)
+                np.testing.assert_allclose(link.state().p_ned, [0.0, 0.0, 0.0])
+                link.send_rates_thrust(np.zeros(3), 0.5)
+                assert _until(lambda: real.of_type("SET_ATTITUDE_TARGET"))
+                assert twin.received == []
+    link.close()
+
+
+def test_tcp_link_reads_frames_split_anywhere_in_the_stream():
+    server = socket.socket(socket.AF_INET, socket.SOCK_STREAM)
+    server.bind(("127.0.0.1", 0))
+    server.listen(1)
+    vmav = mavlink.MAVLink(None, srcSystem=4, srcComponent=1)
+    hb = vmav.heartbeat_encode(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                               mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 0x03040000,
+                               mavlink.MAV_STATE_STANDBY).pack(vmav)
+    pos = vmav.local_position_ned_encode(0, 1.0, 2.0, -3.0, 0.0, 0.0, 0.0).pack(vmav)
+    stop = threading.Event()
+
+    def vehicle() -> None:
+        conn, _ = server.accept()
+        with conn:
+            stream = (b"\x00junk" + hb + pos) * 3
+            while not stop.is_set():
+                for cut in (5, 17, len(stream)):  # frames split across segments
+                    try:
+                        conn.sendall(stream[:cut])
+                    except OSError:  # the link closed: done
+                        return
+                    stream = stream[cut:] + stream[:cut]
+                    time.sleep(0.01)
+
+    thread = threading.Thread(target=vehicle, daemon=True)
+    thread.start()
+    link = VehicleLink(f"tcp://127.0.0.1:{server.getsockname()[1]}", mission_origin=None,
+                       params=(), retries=1, ack_timeout_s=0.05)
+    try:
+        with link.connect(3.0):
+            assert link.state().sysid == 4 and link.state().mode is Px4Mode.HOLD
+            assert _until(lambda: link.state().p_ned[2] == -3.0)
+            assert link.stats().rx_bad > 0  # the junk between frames, counted
+    finally:
+        stop.set()
+        thread.join(2.0)
+        server.close()
+
+
 # ---------------------------------------------------------------------------- setpoints
 def test_setpoint_wire_format_and_our_heartbeat():
     clock = ScaledClock(10.0)  # 1 Hz heartbeats in clock time, 10 per real second
