@@ -53,7 +53,7 @@ class LiveView:
             tab.add_row(str(vid), agent.phase.value, st.mode.name, "yes" if st.armed else "no",
                         _f(gamma, ".2f"), _f(last.gamma_dot if last else math.nan, ".3f"),
                         _f(last.e_p_norm if last else math.nan, ".2f"),
-                        _f(st.heartbeat_age(t), ".2f"), str(coord.transport.stats.gaps),
+                        _f(st.heartbeat_age(t), ".2f"), str(coord.transport.stats.lost),
                         str(len(last.neighbours)) if last else "—")
         self._progress.update(self._task, completed=min(lows) if lows else 0.0)
         return tab
