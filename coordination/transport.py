@@ -136,9 +136,10 @@ class Neighbour:
 @dataclass(frozen=True)
 class PeerStats:
     """What one receiver got from one mission peer: reports accepted, sequence numbers
-    skipped (gaps) and of those how many arrived late (after a newer one; not used), so
-    lost = gaps − late; duplicates; reports rejected as implausible; datagrams that claimed
-    this peer's id but came from another address (spoofed)."""
+    skipped (gaps: not there when a newer report came) and of those how many arrived late
+    (not used), so lost = gaps − late counts only reports that never arrived (a stale or
+    implausible one arrived: it is rejected, not lost); duplicates; reports rejected as
+    implausible; datagrams that claimed this peer's id from another address (spoofed)."""
 
     accepted: int = 0
     gaps: int = 0
@@ -389,11 +390,11 @@ def socket_drops(sock: socket.socket) -> int:
 class _PeerCounts:
     """Mutable per-peer counters and sequence state (internal)."""
 
-    __slots__ = ("counts", "last", "missing")
+    __slots__ = ("counts", "seen", "missing")
 
     def __init__(self) -> None:
         self.counts = dict.fromkeys((f.name for f in fields(PeerStats)), 0)
-        self.last: GammaMessage | None = None  # last accepted report (kept past expiry)
+        self.seen: GammaMessage | None = None  # newest in sequence (kept past expiry)
         self.missing: dict[int, None] = {}  # recently skipped seqs, oldest first
 
 
@@ -659,34 +660,35 @@ class GammaTransport:
             c["spoofed"] += 1
             pc["spoofed"] += 1
             return None
+        verdict = self._sequence(peer, msg)  # before the rest: a rejected report is no loss
         now = self.now()
-        if abs(now - msg.t) > self.timeout_s:
-            c["stale"] += 1
-            return None
-        verdict = self._sequence(peer, msg)
+        if not verdict and abs(now - msg.t) > self.timeout_s:
+            verdict = "stale"
         if not verdict and self.envelope is not None:
             verdict = "implausible" if self.envelope.check(msg, self._own) else ""
         if verdict:
             c[verdict] += 1
-            pc[verdict] += 1
+            if verdict in pc:
+                pc[verdict] += 1
             return None
         self._expire(now)
         if checked and self._id_at[source] is None:
             self._id_at[source] = vid  # a listed address: this id's, from now on
             self._address_of[vid] = source
         self._table[vid] = Neighbour(msg, now)
-        peer.last = msg
         c["accepted"] += 1
         pc["accepted"] += 1
         return msg
 
     def _sequence(self, peer: _PeerCounts, msg: GammaMessage) -> str:
-        """"" if ``msg`` continues the peer's sequence, else the counter it belongs to; a
-        report that fills an earlier gap is out_of_order and counted late."""
-        last = peer.last
+        """"" if ``msg`` continues the peer's sequence (it becomes the newest seen; skipped
+        numbers are gaps), else the counter it belongs to: duplicate, out_of_order (counted
+        late too if it fills a gap), implausible (a jump faster than the sender's rate)."""
+        last = peer.seen
         # Long silence (beyond what half the sequence space covers at max rate): new stream.
         if last is None or msg.t - last.t > (SEQ_MODULO // 2 - 2) / self.max_rate_hz:
             peer.missing.clear()
+            peer.seen = msg
             return ""
         ahead = (msg.seq - last.seq) % SEQ_MODULO
         if ahead == 0:
@@ -708,6 +710,7 @@ class GammaTransport:
                 peer.missing[(last.seq + k) % SEQ_MODULO] = None
             while len(peer.missing) > keep:
                 del peer.missing[next(iter(peer.missing))]
+        peer.seen = msg
         return ""
 
     def _expire(self, now: float) -> None:

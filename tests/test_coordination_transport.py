@@ -167,6 +167,7 @@ def test_each_kind_of_bad_packet_is_counted_and_ignored():
         assert [m.seq for m in accepted] == [100]
         s = b.stats
         assert (s.duplicate, s.out_of_order, s.stale, s.wrong_mission) == (1, 1, 1, 1)
+        assert s.lost == 0  # the stale report (seq 101) did arrive: rejected, not lost
         assert (s.other, s.own) == (1, 1)
         assert s.malformed == 3
         assert s.received == 10

@@ -270,7 +270,7 @@ def test_three_vehicle_flight_under_a_junk_flood_at_every_link_port(tmp_path):
     def flood(gs, fleet):
         floods.append(Flood([link.local_address[1] for link in gs.links], seconds=10.0))
 
-    speed = 2.0
+    speed = 1.0
     try:
         result = fly_sim(plan, tmp_path, speed_factor=speed, on_start=flood,
                          config=FlyConfig(agent=default_agent_config(hold_s=0.5)))
@@ -373,7 +373,7 @@ def test_sim_and_fly_fly_signed_from_the_command_line(tmp_path):
     plan = PortPlan.random_free(2)
     sim = subprocess.Popen(
         [sys.executable, "-m", "sitl_mock", "--vehicles", "2", "--no-gcs", "--layout",
-         "line:3", "--speed-factor", "2", "--signing-key", str(key_file),
+         "line:3", "--speed-factor", "1", "--signing-key", str(key_file),
          "--api-bind-base", str(plan.api_bind_base), "--api-send-base",
          str(plan.api_send_base)], cwd=ROOT, stdout=subprocess.PIPE, text=True,
         env=dict(os.environ, PYTHONPATH=str(ROOT)))
@@ -384,7 +384,7 @@ def test_sim_and_fly_fly_signed_from_the_command_line(tmp_path):
         mission.write_text(PAIR_MISSION)
         mission = str(mission)
         common = ["fly", mission, "--connect", urls[0], "--connect", urls[1],
-                  "--speed-factor", "2", "--tlog-port", "0", "--no-live", "--hold", "0.5",
+                  "--speed-factor", "1", "--tlog-port", "0", "--no-live", "--hold", "0.5",
                   "--connect-timeout", "5"]
         # Without the key the signed vehicles are never heard (the issue: no option).
         assert main([*common, "--out", str(tmp_path / "unsigned")]) == 2
