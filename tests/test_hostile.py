@@ -78,6 +78,7 @@ class Flood:
         if self.proc.poll() is None:
             self.proc.kill()
             self.proc.wait()
+        self.proc.stdout.close()
 
 
 @pytest.fixture
@@ -393,6 +394,7 @@ def test_sim_and_fly_fly_signed_from_the_command_line(tmp_path):
     finally:
         sim.terminate()
         sim.wait(timeout=20)
+        sim.stdout.close()
     s = json.loads((tmp_path / "signed" / "summary.json").read_text())
     assert s["vehicles_arrived"] == 2
     assert s["gamma_packets_sent"] > 0 and s["gamma_packets_spoofed"] == 0
