@@ -89,7 +89,7 @@ class Bernstein:
         t0, tf: interval end times in seconds, tf > t0.
     """
 
-    __slots__ = ("_cpts", "_t0", "_tf")
+    __slots__ = ("_cpts", "_t0", "_tf", "_bounds")
 
     def __init__(self, cpts: np.ndarray, t0: float = 0.0, tf: float = 1.0):
         arr = np.array(cpts, dtype=float, order="C")
@@ -102,6 +102,7 @@ class Bernstein:
         arr.setflags(write=False)
         self._cpts = arr
         self._t0, self._tf = _check_interval(t0, tf)
+        self._bounds = None
 
     @classmethod
     def _trusted(cls, cpts: np.ndarray, t0: float, tf: float) -> Bernstein:
@@ -118,6 +119,7 @@ class Bernstein:
         curve._cpts = cpts
         curve._t0 = t0
         curve._tf = tf
+        curve._bounds = None
         return curve
 
     # --- basic attributes -------------------------------------------------------------
@@ -318,8 +320,14 @@ class Bernstein:
 
     # --- bounds (Property 2) ----------------------------------------------------------
     def hull_bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        """Per-axis lower and upper bounds from the convex hull of the control points."""
-        return self._cpts.min(axis=1), self._cpts.max(axis=1)
+        """Per-axis lower and upper bounds (d,) from the convex hull of the control points;
+        read-only, computed once (the curve is immutable)."""
+        if self._bounds is None:
+            lo, hi = self._cpts.min(axis=1), self._cpts.max(axis=1)
+            lo.setflags(write=False)
+            hi.setflags(write=False)
+            self._bounds = (lo, hi)
+        return self._bounds
 
     # --- construction -----------------------------------------------------------------
     @classmethod

@@ -16,8 +16,6 @@ from math import comb
 
 import numpy as np
 
-from planner import _search_kernels as kernels
-
 
 def binom(n: int, k: int) -> int:
     """Binomial coefficient C(n, k); 0 outside 0 <= k <= n."""
@@ -37,6 +35,13 @@ def _exponents(N: int) -> np.ndarray:
     out = np.arange(N + 1.0)[:, None]
     out.setflags(write=False)
     return out
+
+
+@lru_cache(maxsize=256)
+def _vector_tables(N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(C(N, j), j, N - j), each (N+1,), for `basis_vector`."""
+    e = _exponents(N)[:, 0]
+    return _binom_row(N), e, e[::-1]
 
 
 def basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
@@ -62,8 +67,8 @@ def basis_rows(N: int, tau: np.ndarray) -> np.ndarray:
 
 def basis_vector(N: int, tau: float) -> np.ndarray:
     """Basis values B_{j,N}(tau) (N+1,) at one normalised time tau (A.2)."""
-    e = _exponents(N)[:, 0]
-    return _binom_row(N) * np.power(tau, e) * np.power(1.0 - tau, e[::-1])
+    binom, up, down = _vector_tables(N)
+    return binom * np.power(tau, up) * np.power(1.0 - tau, down)
 
 
 def basis_matrix(N: int, tau: np.ndarray) -> np.ndarray:
@@ -84,10 +89,19 @@ def de_casteljau(cpts: np.ndarray, tau: float) -> np.ndarray:
     return c[:, 0]
 
 
+@lru_cache(maxsize=1)
+def _split_kernel():
+    """`_search_kernels.split`, imported on first use: evaluating curves (an agent's
+    whole use of this module) needs neither numba nor its import time and memory."""
+    from planner import _search_kernels
+
+    return _search_kernels.split
+
+
 def split(cpts: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
     """Control points of the pieces on [0, tau] and [tau, 1] (Property 3), each (d, N+1),
     by de Casteljau's algorithm (the compiled `_search_kernels.split`)."""
-    return kernels.split(np.array(cpts, dtype=float, order="C"), float(tau))
+    return _split_kernel()(np.array(cpts, dtype=float, order="C"), float(tau))
 
 
 @lru_cache(maxsize=256)

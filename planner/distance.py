@@ -310,20 +310,26 @@ def _boxes_apart(cpts: np.ndarray, lo: np.ndarray, hi: np.ndarray, level_sq: flo
     return float(gap @ gap) >= level_sq
 
 
-def _point_collides(cpts: np.ndarray, center: np.ndarray, reach: float) -> bool:
+def _point_collides(cpts: np.ndarray, center: np.ndarray, reach: float,
+                    bounds: tuple[np.ndarray, np.ndarray] | None = None) -> bool:
     """True unless min_tau |c(tau) - center| > reach is certified, for control points
     cpts (d, N+1): touching (distance = reach) and distances within the squared-norm
-    resolution of reach count as collisions."""
-    rel = cpts - center[:, None]
-    lo, hi = rel.min(axis=1), rel.max(axis=1)
-    near = np.minimum(np.maximum(lo, 0.0), hi)  # the control box's point nearest the centre
-    far = np.maximum(-lo, hi)
-    # squared norms are known to +-rounding (at most `norm_sq_rounding(rel)`, bounded here
-    # by the box's farthest corner): certified clear once a box's lower bound reaches
+    resolution of reach count as collisions. bounds: the control points' per-axis
+    bounds if known (`Bernstein.hull_bounds`)."""
+    lo, hi = bounds if bounds is not None else (cpts.min(axis=1), cpts.max(axis=1))
+    near_sq = far_sq = 0.0  # the control box's nearest and farthest corner from the centre
+    for low, high, x in zip(lo.tolist(), hi.tolist(), center.tolist(), strict=True):
+        low, high = low - x, high - x  # exact bounds of cpts - x (rounding is monotone)
+        near = low if low > 0.0 else (high if high < 0.0 else 0.0)
+        near_sq += near * near
+        far_sq += max(-low, high) ** 2
+    # squared norms are known to +-rounding (at most `norm_sq_rounding` of cpts - center,
+    # bounded by the farthest corner): certified clear once a box's lower bound reaches
     # reach^2 + 2 rounding (strictly above), a collision once a sample falls below
-    clear = _clear_level(reach * reach + 8.0 * rel.shape[1] * kernels.EPS * float(far @ far))
-    if float(near @ near) >= clear:
+    clear = _clear_level(reach * reach + 8.0 * cpts.shape[1] * kernels.EPS * far_sq)
+    if near_sq >= clear:
         return False  # the control points' bounding box is clear (Property 2)
+    rel = cpts - center[:, None]
     if np.square(rel[:, [0, -1]]).sum(0).min() < clear:
         return True  # an end point (Property 1) is already too close
     level = np.array([clear])
@@ -370,7 +376,8 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         raise ValueError("spatial=True needs other to be a Bernstein curve")
     if isinstance(other, Sphere):
         _check_same_dim(curve, other.dim, "other")
-        return _point_collides(curve.cpts, other.center, clearance + other.radius)
+        return _point_collides(curve.cpts, other.center, clearance + other.radius,
+                               curve.hull_bounds())
     if isinstance(other, Polytope):
         _check_same_dim(curve, other.dim, "other")
         V = other.vertices
@@ -384,7 +391,7 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
         _, _, lower, hit = _polytope_search(curve.cpts, V, fixed_threshold(clear), clear)
         return hit or lower < clear
     point = _frozen_vector(other, "other", curve.dim)
-    return _point_collides(curve.cpts, point, clearance)
+    return _point_collides(curve.cpts, point, clearance, curve.hull_bounds())
 
 
 def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bernstein]:

@@ -27,7 +27,7 @@ from pathlib import Path
 
 #: Cold compile of all kernels, seconds, measured by `bench/bench_bernstein.py` on the
 #: project's 2-core reference machine (the figure quoted in the first-run notice).
-COMPILE_ESTIMATE_S = 15
+COMPILE_ESTIMATE_S = 20
 
 _KERNELS_MODULE = "planner._search_kernels"
 _PACKAGE_CACHE = Path(__file__).resolve().parent / "__pycache__"
@@ -91,8 +91,9 @@ class _CompileNotice:
             if self._depth == 1:
                 if not self._announced:
                     self._announced = True
-                    print(f"compiling planner kernels (first run, ~{COMPILE_ESTIMATE_S} s; "
-                          f"cached in {cache_dir()})...", file=sys.stderr, flush=True)
+                    print(f"compiling planner kernels (first run, ~{COMPILE_ESTIMATE_S} s on an "
+                          f"idle machine; cached in {cache_dir()})...", file=sys.stderr,
+                          flush=True)
                 self._start = time.perf_counter()
             return
         self._depth -= 1
