@@ -1,9 +1,13 @@
 """`coopmav plan MISSION.yaml -o plan.json [--plot DIR] [--allow-uncertified]`.
 
 Plans the mission (flat Bernstein planner, Problem 7), shows IPOPT's progress as it runs,
-certifies the result and prints a summary table. Exit status: 0 when the plan is
-certified (or kept with --allow-uncertified), 1 when it is not certified (the failing
-constraints are named with their margins and no plan is written), 2 for a bad mission.
+certifies the result and prints a summary table, including whether the plan's separation
+margin covers 2ρ, twice Lemma 3's tracking bound for the VT law's gains (the defaults the
+agents fly, or --gains) on a vehicle of --vehicle-mass kg whose autopilot tracks thrust within
+--thrust-error N and body rates within --rate-error rad/s (`offboard.tracking_bounds`).
+Exit status: 0 when the plan is certified (or kept with --allow-uncertified), 1 when it is
+not certified (the failing constraints are named with their margins and no plan is
+written), 2 for a bad mission.
 `register(subparsers)` adds the subcommand to the `coopmav` CLI; `main(argv)` runs it
 alone (`python -m planner`).
 """
@@ -11,7 +15,9 @@ alone (`python -m planner`).
 from __future__ import annotations
 
 import argparse
+import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 
 from rich.console import Console
@@ -35,11 +41,60 @@ def register(subparsers) -> argparse.ArgumentParser:
     p.add_argument("--allow-uncertified", action="store_true",
                    help="write the plan even if some constraint is not certified")
     p.add_argument("-q", "--quiet", action="store_true", help="no progress line")
+    p.add_argument("--gains", type=float, nargs=3, metavar=("KP", "KV", "KR"), default=None,
+                   help="VT law gains for ρ: kp (1/s²), kv (1/s) per unit mass, kR (1/s) "
+                        "(default: ControllerConfig's, the thesis's 3 3 5)")
+    p.add_argument("--vehicle-mass", type=float, default=1.0, metavar="KG",
+                   help="vehicle mass for the tracking bound ρ (default 1 kg, the agent's)")
+    p.add_argument("--thrust-error", type=float, default=None, metavar="N",
+                   help="autopilot thrust tracking bound γ_T (default 0.02 N per kg)")
+    p.add_argument("--rate-error", type=float, default=None, metavar="RAD_S",
+                   help="autopilot body-rate tracking bound γ_ω (default 0.02 rad/s)")
     p.set_defaults(func=run)
     return p
 
 
-def _summary(plan: Plan) -> Table:
+def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[tuple[str, str]]:
+    """Rows for Lemma 3's bound ρ and whether the separation margin covers 2ρ (Remark 12:
+    with the targets E_d ≥ E + 2ρ apart and ‖e_p‖ ≤ ρ, the vehicles stay E apart).
+
+    The only import of `offboard` from `planner`, kept in its command line: the bound is a
+    property of the VT law's gains, which `offboard.control` owns.
+    """
+    from offboard.control import ControllerConfig  # noqa: PLC0415
+    from offboard.tracking_bounds import (  # noqa: PLC0415
+        DEFAULT_RATE_ERROR_RADPS,
+        DEFAULT_THRUST_ERROR_N_PER_KG,
+        VTGains,
+        ultimate_bound,
+    )
+
+    gains = {} if args.gains is None else dict(zip(("kp", "kv", "kR"), args.gains, strict=True))
+    config = ControllerConfig(mass_kg=args.vehicle_mass, **gains)
+    gamma_T = (DEFAULT_THRUST_ERROR_N_PER_KG * args.vehicle_mass if args.thrust_error is None
+               else args.thrust_error)
+    gamma_w = DEFAULT_RATE_ERROR_RADPS if args.rate_error is None else args.rate_error
+    b = ultimate_bound(VTGains.from_config(config), gamma_T, gamma_w)
+    what = (f"kp {config.kp:g}, kv {config.kv:g}, kR {config.kR:g}, m {config.mass_kg:g} kg, "
+            f"γ_T {gamma_T:g} N, γ_ω {gamma_w:g} rad/s")
+    if b.feasible:
+        rho = (f"{b.rho_m:.4g} m ({what}; λ_pf {b.lambda_pf:.3g}/s, from ‖e_p‖ ≤ "
+               f"{b.e_p_max_m:.3g} m)")
+    else:
+        rho = f"[yellow]no guarantee[/]: {b.reason} ({what})"
+    rows = [("tracking bound ρ (Lemma 3)", rho)]
+    certs = [c for c in plan.certificates if c.kind in ("temporal", "spatial")]
+    if certs:
+        worst = min(certs, key=lambda c: c.margin)
+        covered = b.feasible and worst.margin >= 2.0 * b.rho_m
+        verdict = "[green]yes[/]" if covered else "[red]no[/]"
+        two_rho = f"{2.0 * b.rho_m:.3g} m" if b.feasible else "unknown"
+        rows.append(("separation margin covers 2ρ",
+                     f"{verdict} (margin {worst.margin:+.3g} m, 2ρ = {two_rho})"))
+    return rows
+
+
+def _summary(plan: Plan, tracking: Sequence[tuple[str, str]] = ()) -> Table:
     st = plan.solver or {}
     table = Table(title=f"plan {plan.mission.name}", show_header=False)
     table.add_column("item", style="bold")
@@ -62,6 +117,8 @@ def _summary(plan: Plan) -> Table:
         text = worst(kind)
         if text != "-":
             table.add_row(label, text)
+    for label, text in tracking:
+        table.add_row(label, text)
     table.add_row("certified", "[green]yes[/]" if plan.certified else "[red]NO[/]")
     table.add_row("IPOPT", f"{st.get('status')} after {st.get('iterations')} iterations, "
                            f"{st.get('rounds')} round(s)")
@@ -77,6 +134,15 @@ def run(args: argparse.Namespace) -> int:
     """Execute `coopmav plan` with parsed arguments; returns the exit status."""
     out = Console(stderr=False, highlight=False)
     err = Console(stderr=True, highlight=False)
+    checks = [("vehicle-mass", args.vehicle_mass, False), ("thrust-error", args.thrust_error, True),
+              ("rate-error", args.rate_error, True)]
+    checks += [("gains", g, False) for g in args.gains or ()]
+    for name, value, zero_ok in checks:
+        if value is not None and not (math.isfinite(value) and (value > 0.0
+                                                                or zero_ok and value == 0.0)):
+            err.print(f"[red]error:[/] --{name} must be finite and {'>= 0' if zero_ok else '> 0'}"
+                      f", got {value}")
+            return 2
     try:
         import scenarios
 
@@ -98,7 +164,7 @@ def run(args: argparse.Namespace) -> int:
     except ValueError as exc:
         err.print(f"[red]error:[/] {exc}")
         return 2
-    out.print(_summary(plan))
+    out.print(_summary(plan, _tracking_rows(plan, args)))
     solver = plan.solver or {}
     if not solver.get("success", False):
         err.print(f"[yellow]warning:[/] IPOPT did not converge ({solver.get('status')})"
