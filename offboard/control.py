@@ -55,9 +55,13 @@ Which flies: the printed law, everywhere (agent, ground station, `groundstation.
 Staging flies planned transits to the plan's start points, so tracking starts with errors of
 centimetres, inside the radii where the two laws agree; large errors only arise from faults
 (γ offsets, a vehicle pushed away by wind). There the printed law asks for the tilt and
-thrust of a fast recovery: with PX4's rotor limit (thrust_norm ≤ 1, SIH: T_max = 2 m g) the
-thrust clamps while the vehicle tilts over and the 11 m case loses 3 mm of altitude; on a
-real airframe with little thrust margin or near the ground, fly ``law="saturated"``.
+thrust of a fast recovery. With PX4's rotor limit (thrust_norm ≤ 1, SIH: T_max = 2 m g) and
+an ideal inner loop, a target hovering d away is reached at up to 3.3 / 7.5 / 13 / 23 m/s
+and 36° / 62° / 73° / 80° of tilt for d = 5 / 11 / 20 / 40 m, losing 0 / 0 / 0 / 0.76 m of
+altitude while the thrust clamps. That is not safe to stage on a real vehicle with large
+errors — near the ground, in a confined space, or on an airframe with less thrust margin —
+and such a vehicle should fly ``law="saturated"``; it is the default here because staging
+keeps the errors small and the thesis's results (§5.3, Fig. 6.7) are the printed law's.
 
 b̂1r comes from a heading policy (`offboard.yaw`).
 
