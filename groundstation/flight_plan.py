@@ -4,6 +4,7 @@ abreast lines), or planned from a mission file."""
 
 from __future__ import annotations
 
+import dataclasses
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -149,51 +150,93 @@ def plan_from_paths(data: Mapping, source: str = "scenario") -> FlightPlan:
 
 def load_flight_plan(mission_path: str | Path | None, plan_path: str | Path | None = None,
                      *, require_certified: bool = True, progress=None) -> FlightPlan:
-    """The plan to fly: plan.json if given (checked against the mission file's vehicles
-    when both are given), else a prescribed-path scenario, else the planner's solution of
-    the mission (`planner.solve.plan`: flat or general per `solver.method`). With
-    require_certified, a planned mission whose certificates fail raises ValueError naming
-    the worst constraint."""
+    """The plan to fly: plan.json if given (checked against the mission file when both are
+    given, and re-certified: `recertify`), else a prescribed-path scenario, else the
+    planner's solution of the mission (`planner.solve.plan`: flat or general per
+    `solver.method`). With require_certified, a plan whose certificates fail raises
+    ValueError naming the worst constraint."""
     import yaml
 
     import scenarios
-    from planner.mission import load_mission
+    from planner.mission import mission_from_dict
 
     data = None
     if mission_path is not None:
         path = mission_path = scenarios.resolve(mission_path)
         try:
             data = yaml.safe_load(path.read_text())
-        except OSError as exc:
+        except (OSError, UnicodeDecodeError) as exc:
             raise ValueError(f"mission: {path}: cannot read: {exc}") from exc
         except yaml.YAMLError as exc:
             raise ValueError(f"mission: {path}: not valid YAML: {exc}") from exc
+    paths = isinstance(data, Mapping) and data.get("format") == PATHS_FORMAT
     if plan_path is not None:
         try:
             plan = Plan.load(plan_path)
         except OSError as exc:
             raise ValueError(f"plan: {plan_path}: cannot read: {exc}") from exc
-        if (mission_path is not None and isinstance(data, Mapping)
-                and data.get("format") != PATHS_FORMAT):
-            ids = tuple(load_mission(mission_path).vehicles[k].id
-                        for k in range(len(plan.curves)))
-            if ids != plan.ids:
-                raise ValueError(f"plan: {plan_path}: vehicles {plan.ids} do not match the "
-                                 f"mission's {ids}")
         schedules: Mapping[int, OffsetSchedule] = {}
-        if isinstance(data, Mapping) and data.get("format") == PATHS_FORMAT:
+        if paths:
             schedules = plan_from_paths(data, str(mission_path)).schedules
+        elif data is not None:
+            try:
+                mission = mission_from_dict(data)  # parsed once, whatever the fleet size
+            except ValueError as exc:
+                raise ValueError(f"mission: {mission_path}: "
+                                 f"{str(exc).removeprefix('mission: ')}") from exc
+            if tuple(v.id for v in mission.vehicles) != plan.ids:
+                raise ValueError(f"plan: {plan_path}: vehicles {plan.ids} do not match the "
+                                 f"mission's {tuple(v.id for v in mission.vehicles)}")
+            plan = dataclasses.replace(plan, mission=mission)
+        plan = recertify(plan, str(plan_path), require_certified=require_certified)
         return FlightPlan(plan, schedules)
     if data is None or mission_path is None:
         raise ValueError("mission: give a mission file or --plan plan.json")
-    if isinstance(data, Mapping) and data.get("format") == PATHS_FORMAT:
+    if paths:
         return plan_from_paths(data, str(mission_path))
     from planner.solve import plan as plan_mission
 
-    plan = plan_mission(load_mission(mission_path), progress=progress)
+    try:
+        mission = mission_from_dict(data)
+    except ValueError as exc:
+        raise ValueError(f"mission: {mission_path}: "
+                         f"{str(exc).removeprefix('mission: ')}") from exc
+    plan = plan_mission(mission, progress=progress)
     if require_certified and not plan.certified:
         worst = plan.failures()
         why = f"{worst[0].kind} {worst[0].subject}: margin {worst[0].margin:.3g}" if worst \
             else "no certificates"
         raise ValueError(f"plan: {mission_path}: the plan is not certified ({why})")
     return FlightPlan(plan)
+
+
+#: How far (m) a plan curve's end may be from its mission start/goal: the planner pins the
+#: end control points exactly (P1), so only a float round trip separates them.
+ENDPOINT_TOL_M = 1e-6
+
+
+def recertify(plan: Plan, source: str, *, require_certified: bool = True) -> Plan:
+    """`plan` with its certificates recomputed from its curves and mission
+    (`planner.certify.certify_curves`, every constraint on the whole curves, P2), never
+    read from the file, and with every curve checked to start and end where the mission
+    says. With require_certified, ValueError naming `source` and the worst constraint if
+    one fails."""
+    import time
+
+    from planner.certify import certify_curves
+
+    for v, c in zip(plan.mission.vehicles, plan.curves, strict=True):
+        for key, want, got in (("start", v.start, c.start), ("goal", v.goal, c.end)):
+            gap = float(np.linalg.norm(np.asarray(want) - got))
+            if gap > ENDPOINT_TOL_M and require_certified:
+                raise ValueError(f"plan: {source}: vehicle {v.id}: the curve's {key} is "
+                                 f"{gap:.3g} m from the mission's {key}")
+    t0 = time.perf_counter()
+    certificates = certify_curves(plan.mission, plan.curves)
+    plan = dataclasses.replace(plan, certificates=certificates,
+                               certify_time_s=time.perf_counter() - t0)
+    if require_certified and not all(c.ok for c in certificates):
+        worst = plan.failures()[0]
+        raise ValueError(f"plan: {source}: not certified (recomputed, the file's flags are not "
+                         f"trusted): {worst.describe()}")
+    return plan

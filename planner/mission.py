@@ -8,7 +8,9 @@ Positions are local ENU metres (x east, y north, z up) relative to `origin`.
 
 `load_mission(path)` / `mission_from_dict(data)` validate; errors are `ValueError`s naming
 the field path (``vehicles[3].goal``). Unknown keys are rejected. Every default lives in
-`DEFAULTS` below and nowhere else.
+`DEFAULTS` below and nowhere else; every value is range-checked against `RANGES` (and the
+mission's own `altitude_floor` and `timing.t_max`) before anything is planned, so no value
+reaches the solver that it cannot handle (an order of 200, a goal at 1e300, v_max = 1e-6).
 """
 
 from __future__ import annotations
@@ -32,6 +34,8 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "mission": {
         "order": 5,  # Bernstein degree N of every vehicle's flat output
         "altitude": None,  # ENU z (m) given to 2-D start/goal positions of 3-D models
+        # lowest ENU z (m) of a 3-D start, goal and `altitude`: the ground at the origin
+        "altitude_floor": 0.0,
         "obstacle_clearance": 0.0,  # extra margin (m) kept from every obstacle
         # each {center, radius} (circle/sphere), {vertices: [[x, y(, z)], ...]} (a convex
         # polygon/polyhedron: their convex hull) or {box: {min: [...], max: [...]}}
@@ -42,7 +46,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "dynamics": {"model": "integrator", "dim": 2, "order": 1, "fixed_altitude": False},
     "limits": {"v_min": 0.0, "v_max": math.inf, "a_max": math.inf, "omega_max": math.inf},
     "separation": {"kind": "none", "distance": 0.0},
-    "timing": {"kind": "simultaneous", "t_final": None, "offsets": None},
+    # t_max (s): the longest mission accepted — every vehicle's straight line at v_max, and
+    # rest to rest at a_max, must fit in it, as must t_final + offsets (an hour: longer than
+    # a multirotor flies on one battery)
+    "timing": {"kind": "simultaneous", "t_final": None, "offsets": None, "t_max": 3600.0},
     "cost": {"time": 1.0, "energy": 0.0},
     "solver": {
         "max_iter": 500,  # IPOPT iteration cap
@@ -72,6 +79,26 @@ DEFAULTS: dict[str, dict[str, Any]] = {
 }
 
 
+#: Ranges of the values a mission may hold (inclusive); the limits of what the planner and the
+#: flight stack handle, checked at load with the field path.
+RANGES: dict[str, tuple[float, float]] = {
+    "id": (1, 255),                 # MAVLink system ids: at most 255 vehicles
+    "order": (1, 40),               # Bernstein degree N (IPOPT's NLP grows with N²)
+    "coordinate_m": (-1e5, 1e5),    # ENU positions, radii, distances: 100 km, where the
+                                    # local tangent plane of `origin` still holds
+    "speed_mps": (0.0, 1e3),        # finite v_min, v_max, boundary velocities
+    "accel_mps2": (0.0, 1e3),       # finite a_max, boundary accelerations
+    "omega_radps": (0.0, 1e3),      # finite omega_max
+    "lat_deg": (-90.0, 90.0),
+    "lon_deg": (-180.0, 180.0),
+    "alt_m": (-500.0, 9000.0),      # AMSL of the origin: the Dead Sea shore to Everest
+    "solver_count": (1, 100000),    # max_iter
+    "solver_pieces": (1, 64),       # subdivisions, spatial_pieces, obstacle_pieces
+    "solver_rounds": (1, 50),       # max_rounds
+    "elevation": (0, 40),
+}
+
+
 def _fail(path: str, why: str) -> ValueError:
     return ValueError(f"mission: {path}: {why}")
 
@@ -90,7 +117,7 @@ def _check_keys(data: Any, path: str, allowed: AbstractSet[str],
 
 
 def _num(value: Any, path: str, *, lo: float | None = None, allow_inf: bool = False,
-         strict: bool = False) -> float:
+         strict: bool = False, hi: float | None = None) -> float:
     if isinstance(value, str):  # PyYAML reads 1e-6 (no dot) and "inf" as strings
         try:
             value = float(value.strip().lower().replace(".inf", "inf"))
@@ -103,15 +130,31 @@ def _num(value: Any, path: str, *, lo: float | None = None, allow_inf: bool = Fa
         raise _fail(path, f"must be finite, got {value}")
     if lo is not None and (value < lo or (strict and value == lo)):
         raise _fail(path, f"must be {'>' if strict else '>='} {lo}, got {value}")
+    if hi is not None and math.isfinite(value) and value > hi:
+        raise _fail(path, f"must be <= {hi:g}, got {value:g}")
     return value
 
 
-def _int(value: Any, path: str, lo: int) -> int:
+def _ranged(value: Any, path: str, what: str, *, allow_inf: bool = False,
+            strict: bool = False) -> float:
+    """A number within RANGES[what] (inf allowed with allow_inf: unbounded)."""
+    lo, hi = RANGES[what]
+    return _num(value, path, lo=lo, hi=hi, allow_inf=allow_inf, strict=strict)
+
+
+def _int(value: Any, path: str, lo: int, hi: int | None = None) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
         raise _fail(path, f"expected an integer, got {value!r}")
-    if value < lo:
-        raise _fail(path, f"must be >= {lo}, got {value}")
+    if value < lo or (hi is not None and value > hi):
+        raise _fail(path, f"must be >= {lo}" + ("" if hi is None else f" and <= {hi}")
+                    + f", got {value}")
     return value
+
+
+def _int_in(value: Any, path: str, what: str, lo: int | None = None) -> int:
+    """An integer within RANGES[what] (lo overrides its lower end)."""
+    a, b = RANGES[what]
+    return _int(value, path, int(a) if lo is None else lo, int(b))
 
 
 def _choice(value: Any, path: str, options: tuple[str, ...]) -> str:
@@ -120,11 +163,15 @@ def _choice(value: Any, path: str, options: tuple[str, ...]) -> str:
     return value
 
 
-def _vec(value: Any, path: str, dims: tuple[int, ...]) -> tuple[float, ...]:
+def _vec(value: Any, path: str, dims: tuple[int, ...],
+         what: str = "coordinate_m") -> tuple[float, ...]:
+    """A list of len in dims, each component within RANGES[what] (magnitude for speeds
+    and accelerations)."""
     if not isinstance(value, list | tuple) or len(value) not in dims:
         want = " or ".join(str(d) for d in dims)
         raise _fail(path, f"expected a list of {want} numbers, got {value!r}")
-    return tuple(_num(v, f"{path}[{i}]") for i, v in enumerate(value))
+    hi = RANGES[what][1]
+    return tuple(_num(v, f"{path}[{i}]", lo=-hi, hi=hi) for i, v in enumerate(value))
 
 
 def _sec(data: Mapping, key: str) -> dict:
@@ -200,11 +247,13 @@ class Separation:
 @dataclass(frozen=True)
 class Timing:
     """`simultaneous` arrival at a common free t_f (eq. 2.7); `schedule`: vehicle k arrives at
-    t_f + offsets[k]; `fixed`: everyone arrives at the given t_final (s)."""
+    t_f + offsets[k]; `fixed`: everyone arrives at the given t_final (s). t_max (s): the
+    longest mission accepted (see `DEFAULTS['timing']`)."""
 
     kind: str
     t_final: float | None
     offsets: tuple[float, ...] | None
+    t_max: float = DEFAULTS["timing"]["t_max"]
 
 
 @dataclass(frozen=True)
@@ -270,6 +319,7 @@ class Mission:
     polytopes: tuple[PolytopeObstacle, ...] = ()
     altitude: float | None = None
     solver: SolverOptions = field(default_factory=lambda: _solver({}))
+    altitude_floor: float = DEFAULTS["mission"]["altitude_floor"]
 
     @property
     def dim(self) -> int:
@@ -298,10 +348,11 @@ class Mission:
             "limits": {k: inf_safe(v) for k, v in vars(self.limits).items()},
             "separation": vars(self.separation).copy(),
             "timing": {"kind": self.timing.kind, "t_final": self.timing.t_final,
-                       "offsets": vec(self.timing.offsets)},
+                       "offsets": vec(self.timing.offsets), "t_max": self.timing.t_max},
             "cost": vars(self.cost).copy(),
             "order": self.order,
             "altitude": self.altitude,
+            "altitude_floor": self.altitude_floor,
             "obstacle_clearance": self.obstacle_clearance,
             "obstacles": [{"center": list(o.center), "radius": o.radius}
                           for o in self.obstacles]
@@ -323,19 +374,21 @@ def _solver(raw: Mapping) -> SolverOptions:
     if not isinstance(s["verbose"], bool):
         raise _fail("solver.verbose", f"expected true/false, got {s['verbose']!r}")
     return SolverOptions(
-        max_iter=_int(s["max_iter"], "solver.max_iter", 1),
+        max_iter=_int_in(s["max_iter"], "solver.max_iter", "solver_count"),
         tol=_num(s["tol"], "solver.tol", lo=0.0, strict=True),
         constr_tol=_num(s["constr_tol"], "solver.constr_tol", lo=0.0, strict=True),
-        subdivisions=_int(s["subdivisions"], "solver.subdivisions", 1),
-        elevation=_int(s["elevation"], "solver.elevation", 0),
-        spatial_pieces=_int(s["spatial_pieces"], "solver.spatial_pieces", 1),
-        obstacle_pieces=_int(s["obstacle_pieces"], "solver.obstacle_pieces", 1),
-        max_rounds=_int(s["max_rounds"], "solver.max_rounds", 1),
+        subdivisions=_int_in(s["subdivisions"], "solver.subdivisions", "solver_pieces"),
+        elevation=_int_in(s["elevation"], "solver.elevation", "elevation"),
+        spatial_pieces=_int_in(s["spatial_pieces"], "solver.spatial_pieces", "solver_pieces"),
+        obstacle_pieces=_int_in(s["obstacle_pieces"], "solver.obstacle_pieces",
+                                "solver_pieces"),
+        max_rounds=_int_in(s["max_rounds"], "solver.max_rounds", "solver_rounds"),
         regularization=_num(s["regularization"], "solver.regularization", lo=0.0),
         prune_margin=_num(s["prune_margin"], "solver.prune_margin", lo=0.0),
-        t_guess=None if t_guess is None else _num(t_guess, "solver.t_guess", lo=0.0, strict=True),
+        t_guess=None if t_guess is None else _num(t_guess, "solver.t_guess", lo=0.0, strict=True,
+                                                  hi=DEFAULTS["timing"]["t_max"]),
         verbose=s["verbose"],
-        coarse_order=_int(s["coarse_order"], "solver.coarse_order", 2),
+        coarse_order=_int_in(s["coarse_order"], "solver.coarse_order", "order", lo=2),
         method=_choice(s["method"], "solver.method", ("flat", "general")),
         delta_p=_num(s["delta_p"], "solver.delta_p", lo=0.0, strict=True),
     )
@@ -380,16 +433,18 @@ def _vehicle(raw: Any, k: int, dim: int, altitude: float | None) -> VehicleSpec:
             p = (*p, altitude)
         return p
 
-    def velocity(key: str) -> tuple[float, ...] | None:
-        return None if v[key] is None else _vec(v[key], f"{path}.{key}", (dim,))
+    def derivative(key: str, what: str) -> tuple[float, ...] | None:
+        return None if v[key] is None else _vec(v[key], f"{path}.{key}", (dim,), what)
 
-    start_velocity, goal_velocity = velocity("start_velocity"), velocity("goal_velocity")
-    start_accel, goal_accel = velocity("start_acceleration"), velocity("goal_acceleration")
+    start_velocity = derivative("start_velocity", "speed_mps")
+    goal_velocity = derivative("goal_velocity", "speed_mps")
+    start_accel = derivative("start_acceleration", "accel_mps2")
+    goal_accel = derivative("goal_acceleration", "accel_mps2")
     if v["heading"] is not None:
         raise _fail(f"{path}.heading", "not supported by the planner; give start_velocity")
     if v["url"] is not None and not isinstance(v["url"], str):
         raise _fail(f"{path}.url", f"expected a string, got {v['url']!r}")
-    return VehicleSpec(id=_int(v["id"], f"{path}.id", 1), start=position("start"),
+    return VehicleSpec(id=_int_in(v["id"], f"{path}.id", "id"), start=position("start"),
                        goal=position("goal"), start_velocity=start_velocity,
                        goal_velocity=goal_velocity, url=v["url"],
                        start_acceleration=start_accel, goal_acceleration=goal_accel)
@@ -405,17 +460,16 @@ def mission_from_dict(data: Any) -> Mission:
     if not isinstance(m["name"], str) or not m["name"]:
         raise _fail("name", f"expected a non-empty string, got {m['name']!r}")
     o = _sec(data, "origin")
-    origin = Origin(_num(o["lat_deg"], "origin.lat_deg"), _num(o["lon_deg"], "origin.lon_deg"),
-                    _num(o["alt_m"], "origin.alt_m"))
-    if not -90.0 <= origin.lat_deg <= 90.0:
-        raise _fail("origin.lat_deg", f"must be within [-90, 90], got {origin.lat_deg}")
+    origin = Origin(*(_ranged(o[key], f"origin.{key}", key)
+                      for key in ("lat_deg", "lon_deg", "alt_m")))
     dynamics = _dynamics(data)
     li = _sec(data, "limits")
     limits = Limits(
-        v_min=_num(li["v_min"], "limits.v_min", lo=0.0),
-        v_max=_num(li["v_max"], "limits.v_max", lo=0.0, strict=True, allow_inf=True),
-        a_max=_num(li["a_max"], "limits.a_max", lo=0.0, strict=True, allow_inf=True),
-        omega_max=_num(li["omega_max"], "limits.omega_max", lo=0.0, strict=True, allow_inf=True),
+        v_min=_ranged(li["v_min"], "limits.v_min", "speed_mps"),
+        v_max=_ranged(li["v_max"], "limits.v_max", "speed_mps", strict=True, allow_inf=True),
+        a_max=_ranged(li["a_max"], "limits.a_max", "accel_mps2", strict=True, allow_inf=True),
+        omega_max=_ranged(li["omega_max"], "limits.omega_max", "omega_radps", strict=True,
+                          allow_inf=True),
     )
     if limits.v_min >= limits.v_max:
         raise _fail("limits.v_min", f"must be < v_max ({limits.v_max}), got {limits.v_min}")
@@ -423,14 +477,29 @@ def mission_from_dict(data: Any) -> Mission:
         raise _fail("limits.v_min", "a unicycle needs v_min > 0 (turn rate eq. 3.18)")
     se = _sec(data, "separation")
     separation = Separation(_choice(se["kind"], "separation.kind", SEPARATIONS),
-                            _num(se["distance"], "separation.distance", lo=0.0))
+                            _num(se["distance"], "separation.distance", lo=0.0,
+                                 hi=RANGES["coordinate_m"][1]))
     if separation.kind != "none" and separation.distance <= 0.0:
         raise _fail("separation.distance", f"must be > 0 for {separation.kind} separation")
     raw_vehicles = m["vehicles"]
     if not isinstance(raw_vehicles, list) or not raw_vehicles:
         raise _fail("vehicles", "expected a non-empty list of vehicles")
-    altitude = None if m["altitude"] is None else _num(m["altitude"], "altitude")
+    most = int(RANGES["id"][1])
+    if len(raw_vehicles) > most:  # before any per-vehicle work
+        raise _fail("vehicles", f"{len(raw_vehicles)} vehicles: at most {most} (one MAVLink "
+                    "system id each)")
+    floor = _ranged(m["altitude_floor"], "altitude_floor", "coordinate_m")
+    altitude = None if m["altitude"] is None else _ranged(m["altitude"], "altitude",
+                                                          "coordinate_m")
+    if altitude is not None and dynamics.dim == 3 and altitude < floor:
+        raise _fail("altitude", f"must be >= altitude_floor ({floor:g} m), got {altitude:g}")
     vehicles = tuple(_vehicle(v, k, dynamics.dim, altitude) for k, v in enumerate(raw_vehicles))
+    if dynamics.dim == 3:
+        for k, v in enumerate(vehicles):
+            for key in ("start", "goal"):
+                if getattr(v, key)[2] < floor:
+                    raise _fail(f"vehicles[{k}].{key}", f"z = {getattr(v, key)[2]:g} m is below "
+                                f"altitude_floor ({floor:g} m)")
     if dynamics.fixed_altitude:
         for k, v in enumerate(vehicles):
             for key in ("goal", "start_velocity", "goal_velocity", "start_acceleration",
@@ -447,28 +516,31 @@ def mission_from_dict(data: Any) -> Mission:
         seen[v.id] = k
     ti = _sec(data, "timing")
     kind = _choice(ti["kind"], "timing.kind", TIMINGS)
+    t_max = _num(ti["t_max"], "timing.t_max", lo=0.0, strict=True)
     t_final = offsets = None
     if kind == "fixed":
         if ti["t_final"] is None:
             raise _fail("timing.t_final", "required for fixed timing")
-        t_final = _num(ti["t_final"], "timing.t_final", lo=0.0, strict=True)
+        t_final = _num(ti["t_final"], "timing.t_final", lo=0.0, strict=True, hi=t_max)
     elif ti["t_final"] is not None:
         raise _fail("timing.t_final", f"only allowed with fixed timing, not {kind}")
     if kind == "schedule":
         raw_off = ti["offsets"]
         if not isinstance(raw_off, list) or len(raw_off) != len(vehicles):
             raise _fail("timing.offsets", f"expected a list of {len(vehicles)} offsets (s)")
-        offsets = tuple(_num(x, f"timing.offsets[{i}]", lo=0.0) for i, x in enumerate(raw_off))
+        offsets = tuple(_num(x, f"timing.offsets[{i}]", lo=0.0, hi=t_max)
+                        for i, x in enumerate(raw_off))
     elif ti["offsets"] is not None:
         raise _fail("timing.offsets", f"only allowed with schedule timing, not {kind}")
-    timing = Timing(kind, t_final, offsets)
+    timing = Timing(kind, t_final, offsets, t_max)
+    _check_duration(vehicles, limits, t_max)
     co = _sec(data, "cost")
     cost = Cost(_num(co["time"], "cost.time", lo=0.0), _num(co["energy"], "cost.energy", lo=0.0))
     if cost.time == 0.0 and cost.energy == 0.0:
         raise _fail("cost", "time and energy weights are both zero")
     if cost.time == 0.0 and kind != "fixed" and limits.v_min == 0.0:
         raise _fail("cost.time", "an energy-only cost needs fixed timing (or v_min > 0)")
-    order = _int(m["order"], "order", 1)
+    order = _int_in(m["order"], "order", "order")
     if dynamics.order == 2 and order < 3:
         raise _fail("order", "a double integrator/multirotor needs order >= 3 (velocity BCs)")
     if not isinstance(m["obstacles"], list):
@@ -481,8 +553,10 @@ def mission_from_dict(data: Any) -> Mission:
             continue
         _check_keys(ob, path, {"center", "radius", "vertices", "box"}, {"center", "radius"})
         center = _vec(ob["center"], f"{path}.center", (dynamics.dim,))
-        obstacles.append(Obstacle(center, _num(ob["radius"], f"{path}.radius", lo=0.0)))
-    clearance = _num(m["obstacle_clearance"], "obstacle_clearance", lo=0.0)
+        obstacles.append(Obstacle(center, _num(ob["radius"], f"{path}.radius", lo=0.0,
+                                               hi=RANGES["coordinate_m"][1])))
+    clearance = _num(m["obstacle_clearance"], "obstacle_clearance", lo=0.0,
+                     hi=RANGES["coordinate_m"][1])
     if polytopes and clearance == 0.0:
         raise _fail("obstacle_clearance", "polytope obstacles need a clearance > 0 (m), the "
                     "distance every vehicle keeps from them")
@@ -493,8 +567,22 @@ def mission_from_dict(data: Any) -> Mission:
         timing=timing, cost=cost, order=order, vehicles=vehicles, obstacles=tuple(obstacles),
         polytopes=tuple(polytopes),
         obstacle_clearance=clearance,
-        altitude=altitude, solver=_solver(raw_solver),
+        altitude=altitude, solver=_solver(raw_solver), altitude_floor=floor,
     )
+
+
+def _check_duration(vehicles: tuple[VehicleSpec, ...], limits: Limits, t_max: float) -> None:
+    """ValueError when a vehicle's limits cannot bring it to its goal within t_max: the
+    straight line at v_max takes d / v_max, rest to rest at a_max at least 2 sqrt(d / a_max)
+    (half the way accelerating, half braking)."""
+    for v in vehicles:
+        d = math.dist(v.start, v.goal)
+        for key, bound, t_min in (("v_max", limits.v_max, d / limits.v_max),
+                                  ("a_max", limits.a_max, 2.0 * math.sqrt(d / limits.a_max))):
+            if t_min > t_max:
+                raise _fail(f"limits.{key}", f"vehicle {v.id} needs at least {t_min:.3g} s for "
+                            f"its {d:.3g} m at {key} = {bound:g}, more than timing.t_max = "
+                            f"{t_max:g} s")
 
 
 def _polytope(ob: Mapping, path: str, dim: int) -> PolytopeObstacle:

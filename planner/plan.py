@@ -24,7 +24,7 @@ import numpy as np
 
 from planner.bernstein import Bernstein
 from planner.certify import Certificate
-from planner.mission import Mission, mission_from_dict
+from planner.mission import RANGES, Mission, mission_from_dict
 
 FORMAT = "coopmav-plan"
 VERSION = 1
@@ -141,14 +141,39 @@ class Plan:
                 raise ValueError(f"plan: vehicles[{k}].id: expected {spec.id}")
             try:
                 cpts = np.asarray(v["control_points"], dtype=float).T
-                curves.append(Bernstein(cpts, float(v["t0"]), float(v["tf"])))
-            except (KeyError, TypeError, ValueError) as exc:
+                t0, tf = float(v["t0"]), float(v["tf"])
+            except KeyError as exc:
+                raise ValueError(f"plan: vehicles[{k}].{exc.args[0]}: required") from None
+            except (TypeError, ValueError) as exc:
+                raise ValueError(f"plan: vehicles[{k}]: {exc}") from exc
+            if cpts.ndim != 2 or cpts.shape[0] != mission.dim or not np.all(np.isfinite(cpts)):
+                raise ValueError(f"plan: vehicles[{k}].control_points: expected finite points "
+                                 f"of {mission.dim} coordinates")
+            lim = RANGES["coordinate_m"][1]
+            if np.abs(cpts).max() > lim:
+                raise ValueError(f"plan: vehicles[{k}].control_points: beyond {lim:g} m")
+            if not (math.isfinite(t0) and math.isfinite(tf) and t0 < tf
+                    and tf - t0 <= mission.timing.t_max):
+                raise ValueError(f"plan: vehicles[{k}]: t0 = {t0:g}, tf = {tf:g}: need "
+                                 f"t0 < tf, at most timing.t_max = {mission.timing.t_max:g} s")
+            try:
+                curves.append(Bernstein(cpts, t0, tf))
+            except (TypeError, ValueError) as exc:
                 raise ValueError(f"plan: vehicles[{k}]: {exc}") from exc
         certs = data.get("certificates") or {}
+        if not isinstance(certs, dict) or not isinstance(certs.get("items", []), list):
+            raise ValueError("plan: certificates: expected {certified, items: [...]}")
         items = tuple(Certificate.from_dict(c) for c in certs.get("items", []))
-        return cls(mission=mission, curves=tuple(curves), t_final=float(data["t_final"]),
+        t_final = data.get("t_final")
+        if isinstance(t_final, bool) or not isinstance(t_final, int | float):
+            raise ValueError(f"plan: t_final: expected a number (s), got {t_final!r}")
+        try:
+            certify_time_s = float(certs.get("certify_time_s", 0.0))
+        except (TypeError, ValueError):
+            raise ValueError("plan: certificates.certify_time_s: expected a number") from None
+        return cls(mission=mission, curves=tuple(curves), t_final=float(t_final),
                    certificates=items, solver=data.get("solver"),
-                   certify_time_s=float(certs.get("certify_time_s", 0.0)))
+                   certify_time_s=certify_time_s)
 
     def save(self, path: str | Path) -> None:
         """Write plan.json (indented, UTF-8), creating its directory if needed."""
@@ -162,4 +187,9 @@ class Plan:
             data = json.loads(Path(path).read_text())
         except json.JSONDecodeError as exc:
             raise ValueError(f"plan: {path}: not valid JSON: {exc}") from exc
-        return cls.from_dict(data)
+        except UnicodeDecodeError as exc:
+            raise ValueError(f"plan: {path}: not a text file: {exc}") from exc
+        try:
+            return cls.from_dict(data)
+        except ValueError as exc:  # name the file: "plan: FIELD: why" → "plan: FILE: FIELD: why"
+            raise ValueError(f"plan: {path}: {str(exc).removeprefix('plan: ')}") from exc
