@@ -59,6 +59,8 @@ class Coordinator(Protocol):
 
     def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState: ...
 
+    def resume(self, t: float) -> None: ...
+
 
 class OpenLoopCoordinator:
     """γ̇ ≡ 1: γ(t) = γ0 + (t − t_start), the null coordinator (no neighbours)."""
@@ -66,14 +68,21 @@ class OpenLoopCoordinator:
     def __init__(self) -> None:
         self._t0 = math.nan
         self._gamma0 = 0.0
+        self._gamma = 0.0
 
     def start(self, t: float, gamma0: float) -> None:
         self._t0, self._gamma0 = float(t), float(gamma0)
+        self._gamma = self._gamma0
 
     def update(self, t: float, e_p_enu: np.ndarray, pd_prime_enu: np.ndarray) -> GammaState:
         if math.isnan(self._t0):
             raise RuntimeError("OpenLoopCoordinator.update called before start")
-        return GammaState(self._gamma0 + (t - self._t0), 1.0, 0.0)
+        self._gamma = self._gamma0 + (t - self._t0)
+        return GammaState(self._gamma, 1.0, 0.0)
+
+    def resume(self, t: float) -> None:
+        """Go on from the last γ at t: the time since the last update did not pass for γ."""
+        self.start(t, self._gamma)
 
 
 @dataclass(frozen=True)
@@ -150,6 +159,17 @@ class ConsensusCoordinator:
             raise ValueError(f"t must be finite, got {t}")
         self.state = CoordinationState.initial([gamma0], 1.0)
         self._t_last = self._t_start = float(t)
+
+    def resume(self, t: float) -> None:
+        """Go on at clock time t (s) after the vehicle held still since the last update (the
+        agent's STALE/RESUME): γ is kept, γ̇ restarts from the slowest the bounds (2.16)
+        allow — the vehicle is at rest — and the law (6.5) brings it back to the fleet's
+        rate; the gap is not integrated (one Euler step over seconds would jump γ ahead)."""
+        if self.state is None:
+            raise RuntimeError("ConsensusCoordinator.resume called before start")
+        self.state = CoordinationState.initial(self.state.gamma,
+                                               self.law.limits.gamma_dot_min)
+        self._t_last = float(t)
 
     def update(self, t: float, e_p_enu: ArrayLike | None = None,
                pd_prime_enu: ArrayLike | None = None) -> GammaState:

@@ -41,8 +41,9 @@ from offboard.cycle_log import read_cycle_log
 CONVERGED_TOL = 0.1
 #: Window T (s) of the QoS estimate μ̂ (thesis chapter 6 uses T = 1 s).
 QOS_WINDOW_S = 1.0
-#: Phases in which the vehicle flies the mission (separation and paths are taken there).
-FLYING = ("transit", "track", "hold")
+#: Phases in which the vehicle flies the mission (separation and paths are taken there);
+#: "resume" hovers in the air after a telemetry stall (`offboard.agent`).
+FLYING = ("transit", "track", "hold", "resume")
 
 
 @dataclass(frozen=True)

@@ -4,6 +4,7 @@ One `VehicleAgent` drives one `VehicleLink` through phases::
 
     PRESTREAM → OFFBOARD → ARMING → TRANSIT → TRACK → HOLD → LANDING → DONE
                                      (any phase) → FAILSAFE | ABORTED
+              TRANSIT | TRACK | HOLD → STALE → RESUME → (back) | LANDING | FAILSAFE
 
 - PRESTREAM: stream setpoints (the VT law holding the current position) for `prestream_s`
   before asking for OFFBOARD, as PX4 requires a live setpoint stream to enter it.
@@ -19,11 +20,20 @@ One `VehicleAgent` drives one `VehicleLink` through phases::
   `Coordinator` (open loop γ̇ ≡ 1 until the consensus law plugs in), to γ ≥ tf.
 - HOLD: hover at the plan's end for `hold_s`, then AUTO.LAND; setpoints stop once PX4
   shows LAND; LANDING waits for the ground.
-- FAILSAFE: once in OFFBOARD, if the vehicle leaves it on its own (failsafe, pilot), is
-  disarmed, or its heartbeat is lost, the agent stops sending at once, records why and
-  ends — it never fights the autopilot. ABORTED: a staging command was refused, stale
-  telemetry, a timeout or Ctrl-C; setpoints stop and, if flying, PX4 is asked to HOLD
-  (its own offboard-loss failsafe covers a lost command).
+- STALE: in the air, telemetry older than `telemetry_timeout_s` or a lost heartbeat never
+  makes the agent fly blind nor abandon the vehicle: setpoints stop, PX4 is asked to HOLD
+  (it holds on its own estimate; if that command is lost too, PX4's offboard-loss failsafe
+  engages `COM_OF_LOSS_T` later), and the agent waits up to `telemetry_wait_s`. Fresh
+  telemetry with the vehicle still in our HOLD → RESUME: setpoints hovering where it is for
+  `prestream_s`, OFFBOARD again, then the interrupted phase goes on (a transit is re-planned
+  from there, tracking restarts the coordinator at the γ it stopped at; the final hover
+  lands instead). No telemetry within the wait: NAV_LAND is sent; a vehicle that answers
+  is seen down in LANDING, one that does not is a FAILSAFE left to PX4's failsafe.
+- FAILSAFE: once in OFFBOARD, if the vehicle leaves it on its own (failsafe, pilot) or is
+  disarmed, the agent stops sending at once, records why and ends — it never fights the
+  autopilot. ABORTED: a staging command was refused, a timeout or Ctrl-C; setpoints stop
+  and, if flying, PX4 is asked to land where it is (NAV_LAND): an agent that gives up
+  never leaves its vehicle hovering.
 
 `step(t)` runs one cycle and never blocks, so one thread can serve many agents
 (`run_agents`); `run()` paces a single agent on its `Clock`. Every cycle is logged (see
@@ -69,12 +79,15 @@ class Phase(enum.Enum):
     DONE = "done"
     FAILSAFE = "failsafe"
     ABORTED = "aborted"
+    STALE = "stale"
+    RESUME = "resume"
 
 
 _TERMINAL = frozenset({Phase.DONE, Phase.FAILSAFE, Phase.ABORTED})
 _STREAMING = frozenset({Phase.PRESTREAM, Phase.OFFBOARD, Phase.ARMING, Phase.TRANSIT,
-                        Phase.TRACK, Phase.HOLD})
+                        Phase.TRACK, Phase.HOLD, Phase.RESUME})
 _IN_OFFBOARD = frozenset({Phase.TRANSIT, Phase.TRACK, Phase.HOLD})
+_AIRBORNE = _IN_OFFBOARD | {Phase.STALE, Phase.RESUME}  # ours to bring down
 
 
 @dataclass(frozen=True)
@@ -87,9 +100,12 @@ class AgentConfig:
     transit_speed_mps, transit_accel_mps2: bounds on the transit segment (checked on its
     Bernstein derivative control points, P2); transit_min_s: shortest transit.
     hold_s: hover at the plan's end before landing. land_timeout_s: landing must finish.
-    telemetry_timeout_s: no new position/attitude for this long aborts (stops setpoints);
-    counted from the agent's first cycle at the earliest (what arrived while nobody polled
-    the link — staging, a collector pause — is not held against the vehicle).
+    telemetry_timeout_s: no new position/attitude for this long stops the setpoints (on the
+    ground the agent aborts; in the air it goes STALE); counted from the agent's first
+    cycle at the earliest (what arrived while nobody polled the link — staging, a
+    collector pause — is not held against the vehicle).
+    telemetry_wait_s: how long a STALE agent waits (PX4 holding) for telemetry to come
+    back before it lands the vehicle.
     climb_first: from the ground, climb vertically to the plan start's altitude before
     moving sideways (`staging_segments`); off, one `transit_segment` — what a ground
     station that certifies the staging transits beforehand assumes.
@@ -104,12 +120,13 @@ class AgentConfig:
     hold_s: float = 2.0
     land_timeout_s: float = 60.0
     telemetry_timeout_s: float = 0.5
+    telemetry_wait_s: float = 5.0
     climb_first: bool = False
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
                      "transit_accel_mps2", "transit_min_s", "hold_s", "land_timeout_s",
-                     "telemetry_timeout_s"):
+                     "telemetry_timeout_s", "telemetry_wait_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
@@ -138,6 +155,8 @@ class Link(Protocol):
     def set_mode_command(self, mode: Px4Mode) -> PendingCommand: ...
 
     def arm_command(self, arm: bool = True, *, force: bool = False) -> PendingCommand: ...
+
+    def land_now(self) -> PendingCommand: ...
 
 
 def transit_segment(p0_enu: np.ndarray, start: TargetState, t0: float,
@@ -255,6 +274,9 @@ class VehicleAgent:
         self._t_next = math.nan
         self._t_land = math.nan
         self._pending_land = False  # LAND requested: that mode change is ours
+        self._t_stale = math.nan  # telemetry went stale in the air (STALE/RESUME) at
+        self._stale_from = Phase.TRACK  # the phase STALE interrupted
+        self._resume_t_cmd = math.nan  # RESUME asked for OFFBOARD at
 
     # -------------------------------------------------------------- public
     @property
@@ -281,14 +303,14 @@ class VehicleAgent:
                 self.step()
                 self.clock.sleep_until(self._t_next)
         except KeyboardInterrupt:
-            self.abort("interrupted")  # in the air: PX4 is asked to HOLD
+            self.abort("interrupted")  # in the air: PX4 is asked to land
             raise
         finally:
             self.close()
         return self.report()
 
     def abort(self, reason: str) -> None:
-        """Stop sending setpoints now; in the air, ask PX4 to HOLD."""
+        """Stop sending setpoints now; in the air, ask PX4 to land where it is."""
         if not self.done:
             self._stop(Phase.ABORTED, reason)
 
@@ -315,9 +337,17 @@ class VehicleAgent:
         for event in self.link.events():
             self._events.append(event)
             self._log_event(event.t, event.kind, event.detail)
+        stale = self._staleness(t, state)
+        if stale and self.phase in _IN_OFFBOARD:  # in the air: never fly blind, never leave
+            self._hold_for_telemetry(t, stale)
+            return
         self._check_vehicle(t, state)
         if self.done:
             return
+        if self.phase is Phase.STALE:
+            self._wait_for_telemetry(t, state, stale)
+            if self.phase is not Phase.RESUME:
+                return
         if self._hover is None:  # waiting for the first position and attitude
             if (math.isfinite(state.t_attitude) and np.all(np.isfinite(state.p_enu))
                     and np.all(np.isfinite(state.v_enu))):
@@ -332,11 +362,11 @@ class VehicleAgent:
         self._advance(t, state)
         if self.done or self.phase not in _STREAMING:
             return
-        listened = t - self._t_first
-        if (min(state.position_age(t), listened) > self.config.telemetry_timeout_s
-                or min(state.attitude_age(t), listened) > self.config.telemetry_timeout_s):
-            self._stop(Phase.ABORTED, "telemetry stale: position/attitude older than "
-                       f"{self.config.telemetry_timeout_s:g} s")
+        if stale:
+            if self.phase is Phase.RESUME:
+                self._hold_for_telemetry(t, stale)
+            else:  # on the ground, before the vehicle is ours to bring down
+                self._stop(Phase.ABORTED, stale)
             return
         vs = VehicleState(state.p_enu, state.v_enu, state.R_enu_flu, state.omega_flu, t)
         target = self._target(t, state)
@@ -357,9 +387,80 @@ class VehicleAgent:
             self._log_cycle(self.log, t, state, target, cmd, t_sent - t, jitter, t_sent)
 
     # -------------------------------------------------------------- phases
+    def _staleness(self, t: float, state: LinkState) -> str:
+        """Why the vehicle's state cannot be flown on ('' when it can): heartbeat lost, or
+        position/attitude older than telemetry_timeout_s (counted from the first cycle)."""
+        if state.lost:
+            return "heartbeat lost"
+        listened = t - self._t_first
+        limit = self.config.telemetry_timeout_s
+        if min(state.position_age(t), listened) > limit or min(state.attitude_age(t),
+                                                                listened) > limit:
+            return f"telemetry stale: position/attitude older than {limit:g} s"
+        return ""
+
+    def _hold_for_telemetry(self, t: float, why: str) -> None:
+        """STALE: setpoints stop and PX4 is asked to HOLD (unless our LAND is under way)."""
+        if math.isnan(self._t_stale):
+            self._t_stale = t
+        if self.phase in _IN_OFFBOARD:
+            self._stale_from = self.phase
+        self._log_event(t, "stale", f"{why}: holding, waiting up to "
+                        f"{self.config.telemetry_wait_s:g} s")
+        self._pending = None
+        if not self._pending_land:
+            try:
+                self.link.set_mode_command(Px4Mode.HOLD)
+                self._log_event(t, "command", "HOLD")
+            except LinkError as exc:
+                self._log_event(t, "warning", f"HOLD not sent: {exc}")
+        self._enter(Phase.STALE, t)
+
+    def _wait_for_telemetry(self, t: float, state: LinkState, stale: str) -> None:
+        """STALE: resume when the vehicle is back and still in our HOLD; hand over to PX4 if
+        it took the vehicle; land it when the wait is over."""
+        waited = t - self._t_stale
+        if stale:
+            if waited > self.config.telemetry_wait_s:
+                self._land_now(t, state, f"no usable telemetry for {waited:.1f} s ({stale})")
+            return
+        if not state.armed:
+            self._stop(Phase.FAILSAFE, "vehicle disarmed while its telemetry was stale")
+        elif self._pending_land or self._stale_from is Phase.HOLD:
+            # The mission was flown: land where it is (LANDING waits for the ground).
+            self._land_now(t, state, f"telemetry back after {waited:.1f} s at the end of "
+                           "the mission")
+        elif state.mode in (Px4Mode.HOLD, Px4Mode.OFFBOARD):
+            self._hover = TargetState.hover(state.p_enu.copy())
+            self._resume_t_cmd = math.nan
+            self._log_event(t, "resume", f"telemetry back after {waited:.1f} s")
+            self._enter(Phase.RESUME, t)
+        else:
+            self._stop(Phase.FAILSAFE, f"vehicle left OFFBOARD on its own (now "
+                       f"{state.mode.name}) while its telemetry was stale")
+
+    def _land_now(self, t: float, state: LinkState, why: str) -> None:
+        """NAV_LAND where the vehicle is; LANDING if it answers, else a FAILSAFE that leaves
+        the vehicle to PX4 (its offboard-loss failsafe: no setpoints arrive)."""
+        self.reason = why
+        try:
+            self.link.land_now()
+            self._log_event(t, "command", "LAND")
+        except LinkError as exc:
+            self._log_event(t, "warning", f"LAND not sent: {exc}")
+        self._pending = None
+        self._pending_land = True
+        self._t_stale = math.nan
+        if state.lost:
+            self._stop(Phase.FAILSAFE, f"{why}: NAV_LAND sent, no answer: PX4's offboard-loss "
+                       "failsafe is in charge")
+        else:
+            self._log_event(t, "stop", f"{why}: landing")
+            self._enter(Phase.LANDING, t)
+
     def _check_vehicle(self, t: float, state: LinkState) -> None:
         """Never fight the autopilot: leave at once if it took the vehicle from us."""
-        if state.lost:
+        if state.lost and self.phase not in _AIRBORNE:
             self._stop(Phase.FAILSAFE, "heartbeat lost")
         elif (self.phase in _IN_OFFBOARD and state.mode is not Px4Mode.OFFBOARD
               and not (self._pending_land and state.mode is Px4Mode.LAND)):
@@ -410,11 +511,38 @@ class VehicleAgent:
                 elif not self.done and t - self._t_land > c.command_timeout_s:
                     self._stop(Phase.ABORTED, f"LAND not entered within "
                                f"{c.command_timeout_s:g} s")
+        elif self.phase is Phase.RESUME:
+            self._advance_resume(t, state)
         elif self.phase is Phase.LANDING:
             if not state.armed or state.landed_state is LandedState.ON_GROUND:
-                self._stop(Phase.DONE, "landed")
+                self._stop(Phase.DONE, f"landed ({self.reason})" if self.reason else "landed")
             elif t - self._t_phase > c.land_timeout_s:
                 self._stop(Phase.ABORTED, f"not landed within {c.land_timeout_s:g} s")
+
+    def _advance_resume(self, t: float, state: LinkState) -> None:
+        """RESUME: hover setpoints for prestream_s, OFFBOARD, then the interrupted phase."""
+        c = self.config
+        if math.isnan(self._resume_t_cmd):
+            if t - self._t_phase >= c.prestream_s:
+                self._pending = self.link.set_mode_command(Px4Mode.OFFBOARD)
+                self._resume_t_cmd = t
+            return
+        try:
+            accepted = self._pending is None or self._pending.check()
+        except LinkError as exc:
+            self._land_now(t, state, f"OFFBOARD refused on resuming: {exc}")
+            return
+        if accepted and state.mode is Px4Mode.OFFBOARD:
+            self._pending = None
+            self._t_stale = math.nan
+            if self._stale_from is Phase.TRANSIT:
+                self._begin_transit(t, state)  # re-planned from where PX4 held it
+            else:
+                self.coordinator.resume(t)
+                self._enter(Phase.TRACK, t)
+        elif t - self._resume_t_cmd > c.command_timeout_s:
+            self._land_now(t, state, f"OFFBOARD not entered within {c.command_timeout_s:g} s "
+                           "on resuming")
 
     def _command_done(self, t: float, what: str) -> bool:
         """True once the pending command was ACCEPTED; stops the agent on NACK/timeout."""
@@ -468,20 +596,21 @@ class VehicleAgent:
         self._t_phase = t
 
     def _stop(self, phase: Phase, reason: str) -> None:
-        """Terminal phase: no more setpoints from this agent. An abort in the air asks PX4
-        to HOLD (best effort) rather than wait for its offboard-loss failsafe; a FAILSAFE
-        sends nothing at all — the autopilot is in charge."""
+        """Terminal phase: no more setpoints from this agent. An abort in the air lands the
+        vehicle where it is (NAV_LAND, superseding any HOLD in flight; best effort) rather
+        than leave it hovering or wait for PX4's offboard-loss failsafe; a FAILSAFE sends
+        nothing at all — the autopilot is in charge."""
         t = self.clock.now()
-        flying = self.phase in _IN_OFFBOARD
+        flying = self.phase in _AIRBORNE
         self.reason = reason
         self._enter(phase, t)
         self._log_event(t, "stop", reason)
         if phase is Phase.ABORTED and flying:
             try:
-                self.link.set_mode_command(Px4Mode.HOLD)
-                self._log_event(t, "command", "HOLD")
+                self.link.land_now()
+                self._log_event(t, "command", "LAND")
             except LinkError as exc:
-                self._log_event(t, "warning", f"HOLD not sent: {exc}")
+                self._log_event(t, "warning", f"LAND not sent: {exc}")
         self.close()  # nothing more is logged: the file is complete now
 
     # -------------------------------------------------------------- logging
@@ -547,7 +676,7 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
             clock.sleep_until(t_next)
     except KeyboardInterrupt:
         for a in agents:
-            a.abort("interrupted")  # those in the air are asked to HOLD
+            a.abort("interrupted")  # those in the air are asked to land
         raise
     finally:
         gc.unfreeze()

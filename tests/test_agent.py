@@ -1,8 +1,9 @@
 """VehicleAgent staging and safety logic against the scripted MAVLink peer of test_link.
 
 Fast (real sockets, short phases): refused OFFBOARD, arm NACK, an OFFBOARD that never
-shows, heartbeat loss and stale telemetry mid-flight, the pre-stream rule, the transit
-segment's boundary conditions and bounds, and one thread serving several agents.
+shows, heartbeat loss and stale telemetry mid-flight (hold, wait, resume or land — never
+abandon), the pre-stream rule, the transit segment's boundary conditions and bounds, and
+one thread serving several agents.
 """
 
 from __future__ import annotations
@@ -30,7 +31,7 @@ from offboard.agent import (
 from offboard.clock import ManualClock, MonotonicClock
 from offboard.control import TargetState
 from offboard.cycle_log import CycleLog, read_cycle_log
-from offboard.link import VehicleLink
+from offboard.link import Px4Mode, VehicleLink
 from planner.bernstein import Bernstein
 
 FAST = AgentConfig(prestream_s=0.3, command_timeout_s=1.0, transit_min_s=2.0)
@@ -107,19 +108,42 @@ def _fly_to(agent: VehicleAgent, phase: Phase, timeout: float = 5.0) -> None:
         agent.clock.sleep_until(agent.next_cycle_t)
 
 
-def test_heartbeat_loss_in_flight_is_a_failsafe_and_setpoints_stop():
+WAIT = AgentConfig(prestream_s=0.3, command_timeout_s=1.0, transit_min_s=2.0,
+                   telemetry_wait_s=0.6)
+
+
+def _mode_commands(peer: FakeVehicle) -> list[tuple[float, float, float]]:
+    return [(m.param1, m.param2, m.param3)
+            for m in _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)]
+
+
+def test_heartbeat_loss_in_flight_holds_then_lands_never_abandons():
+    """A vehicle lost in the air: setpoints stop at once, PX4 is asked to HOLD, and when
+    nothing came back within telemetry_wait_s NAV_LAND goes out and the agent ends as a
+    FAILSAFE saying PX4's own failsafe is in charge (it was not simply dropped)."""
     with FakeVehicle() as peer:
-        agent = _agent(peer, heartbeat_timeout_s=0.3)
+        agent = _agent(peer, heartbeat_timeout_s=0.3, config=WAIT)
         _fly_to(agent, Phase.TRANSIT)
         peer.heartbeats = False
         t0 = time.monotonic()
-        _fly_to_end(agent)
-        assert agent.phase is Phase.FAILSAFE and agent.reason == "heartbeat lost"
+        _fly_to(agent, Phase.STALE)
         assert time.monotonic() - t0 < 0.3 + 0.15
         n = agent.link.stats().tx_setpoints
-        agent.step()
-        assert agent.link.stats().tx_setpoints == n
+        _fly_to_end(agent)
+        assert agent.link.stats().tx_setpoints == n  # never flown blind
+        assert agent.phase is Phase.FAILSAFE
+        assert "heartbeat lost" in agent.reason and "NAV_LAND sent" in agent.reason
+        assert time.monotonic() - t0 >= WAIT.telemetry_wait_s
+        assert _until(lambda: _commands(peer, mavlink.MAV_CMD_NAV_LAND))
+        assert (1.0, 4.0, 3.0) in _mode_commands(peer)  # HOLD first
         agent.link.close()
+
+
+def _until(predicate, timeout: float = 1.0) -> bool:
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline and not predicate():
+        time.sleep(0.01)
+    return bool(predicate())
 
 
 def _poll_until_position(link: VehicleLink) -> None:
@@ -149,7 +173,7 @@ def test_telemetry_age_counts_from_the_first_cycle_not_from_before_it():
             agent.clock.sleep_until(agent.next_cycle_t)
         assert agent.cycles >= 9  # streaming setpoints, not waiting for a first position
         agent.link.close()
-    # ... and none aborts it telemetry_timeout_s after that first cycle.
+    # ... and none stops its setpoints telemetry_timeout_s after that first cycle.
     with FakeVehicle() as peer:
         agent = _agent(peer, background=False)
         _poll_until_position(agent.link)
@@ -157,14 +181,13 @@ def test_telemetry_age_counts_from_the_first_cycle_not_from_before_it():
         time.sleep(2 * FAST.telemetry_timeout_s)
         t_first = agent.clock.now()
         steps = [t_first]
-        while not agent.done:
+        while agent.phase not in (Phase.STALE, Phase.ABORTED):
             agent.link.poll()
             agent.step()
             steps.append(agent.clock.now())
             agent.clock.sleep_until(agent.next_cycle_t)
-        assert "telemetry stale" in agent.reason
-        # It notices at the first cycle past the timeout: within a period, plus the worst
-        # lateness this loop measured of itself.
+        # It stops the setpoints at the first cycle past the timeout: within a period, plus
+        # the worst lateness this loop measured of itself.
         period = 1.0 / FAST.rate_hz
         waited = steps[-1] - t_first
         assert FAST.telemetry_timeout_s - 1e-6 <= waited
@@ -172,21 +195,66 @@ def test_telemetry_age_counts_from_the_first_cycle_not_from_before_it():
         agent.link.close()
 
 
-def test_stale_telemetry_aborts_instead_of_flying_blind_and_asks_for_hold():
+def test_stale_telemetry_in_flight_holds_then_resumes_where_it_stopped():
+    """Telemetry stalls mid-track (the autopilot process paused): no setpoint is flown on
+    stale data, PX4 is asked to HOLD; when telemetry returns with the vehicle in that HOLD,
+    the agent streams a hover for prestream_s, asks for OFFBOARD again and goes on tracking
+    from the γ it stopped at (the stall did not advance γ)."""
     with FakeVehicle() as peer:
-        agent = _agent(peer)
+        agent = _agent(peer, config=WAIT)
+        _fly_to(agent, Phase.TRACK, timeout=8.0)
+        for _ in range(10):
+            agent.step()
+            agent.clock.sleep_until(agent.next_cycle_t)
+        peer.telemetry = False
+        _fly_to(agent, Phase.STALE)
+        gamma_stop = agent._gamma.gamma
+        n = agent.link.stats().tx_setpoints
+        assert _until(lambda: (1.0, 4.0, 3.0) in _mode_commands(peer))
+        t_stall = agent.clock.now()
+        while agent.clock.now() - t_stall < 0.4:  # within telemetry_wait_s
+            agent.step()
+            agent.clock.sleep_until(agent.next_cycle_t)
+        assert agent.phase is Phase.STALE and agent.link.stats().tx_setpoints == n
+        peer.telemetry = True
+        _fly_to(agent, Phase.RESUME)
+        t_resume = time.monotonic()  # the peer's receive times are time.monotonic()
+        _fly_to(agent, Phase.TRACK)
+        offboard = _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)[-1]
+        assert (offboard.param2, offboard.param3) == (6.0, 0.0)
+        hover = [m for m in peer.of_type("SET_ATTITUDE_TARGET") if m.t_rx < offboard.t_rx]
+        assert offboard.t_rx - t_resume >= WAIT.prestream_s - 0.05 and len(hover) > n
+        agent.step()
+        # γ went on from where it stopped, not from where the clock says it would be.
+        assert agent._gamma.gamma == pytest.approx(gamma_stop, abs=0.05)
+        assert agent.clock.now() - t_stall > 0.7
+        agent.link.close()
+
+
+def test_stale_telemetry_that_does_not_return_lands_the_vehicle():
+    with FakeVehicle() as peer:
+        agent = _agent(peer, config=WAIT)
+        _fly_to(agent, Phase.TRANSIT)
+        peer.telemetry = False  # heartbeats go on: the vehicle hears us
+        _fly_to(agent, Phase.LANDING, timeout=3.0)
+        assert "no usable telemetry" in agent.reason
+        assert _until(lambda: _commands(peer, mavlink.MAV_CMD_NAV_LAND))
+        agent.link.close()
+
+
+def test_vehicle_taken_by_px4_during_a_stall_is_left_to_it():
+    # Telemetry comes back showing a mode we did not ask for (PX4's failsafe, a pilot):
+    # the agent does not fight it.
+    with FakeVehicle() as peer:
+        agent = _agent(peer, config=WAIT)
         _fly_to(agent, Phase.TRANSIT)
         peer.telemetry = False
+        _fly_to(agent, Phase.STALE)
+        peer.results[mavlink.MAV_CMD_DO_SET_MODE] = [None]  # our HOLD never arrives
+        peer.custom_mode = Px4Mode.POSCTL.value[0] << 16
+        peer.telemetry = True
         _fly_to_end(agent)
-        assert agent.phase is Phase.ABORTED and "telemetry stale" in agent.reason
-        # In the air an abort hands the vehicle to PX4's HOLD at once.
-        deadline = time.monotonic() + 1.0
-        while time.monotonic() < deadline and not any(
-                (m.param2, m.param3) == (4.0, 3.0)
-                for m in _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)):
-            time.sleep(0.01)
-        last = _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)[-1]
-        assert (last.param1, last.param2, last.param3) == (1.0, 4.0, 3.0)
+        assert agent.phase is Phase.FAILSAFE and "POSCTL" in agent.reason
         agent.link.close()
 
 
@@ -211,7 +279,7 @@ class _InterruptingClock(MonotonicClock):
         super().sleep_until(t)
 
 
-def test_ctrl_c_in_flight_hands_the_vehicle_to_hold():
+def test_ctrl_c_in_flight_lands_the_vehicle():
     with FakeVehicle() as peer:
         clock = _InterruptingClock(10**9)
         agent = _agent(peer, clock=clock)
@@ -220,9 +288,7 @@ def test_ctrl_c_in_flight_hands_the_vehicle_to_hold():
         with pytest.raises(KeyboardInterrupt):
             agent.run()
         assert agent.phase is Phase.ABORTED and agent.reason == "interrupted"
-        assert time.sleep(0.2) is None and any(
-            (m.param2, m.param3) == (4.0, 3.0) for m in _commands(
-                peer, mavlink.MAV_CMD_DO_SET_MODE))
+        assert _until(lambda: _commands(peer, mavlink.MAV_CMD_NAV_LAND))
         agent.link.close()
 
 
