@@ -443,11 +443,13 @@ class Commander:
     """
 
     def __init__(self, instance: int, table: SetpointTable,
-                 params: dict[str, float] | None = None) -> None:
+                 params: dict[str, float] | None = None, home_alt_m: float = 0.0) -> None:
         if not 0 <= instance < table.n:
             raise ValueError(f"instance must be in [0, {table.n}), got {instance}")
         self.instance = instance
         self.sysid = instance + 1
+        self.home_alt_m = float(home_alt_m)
+        """AMSL of the vehicle's home, the origin of its local frame (NAV_TAKEOFF is AMSL)."""
         self.params = ParamStore({"MAV_SYS_ID": self.sysid, **(params or {})})
         self._table = table
         self.armed = False
@@ -472,6 +474,7 @@ class Commander:
         self._hold_p = (0.0, 0.0, 0.0)
         self._hold_yaw = 0.0
         self._takeoff_z = -2.5
+        self._takeoff_amsl: float | None = None  # NAV_TAKEOFF param7; None: MIS_TAKEOFF_ALT
         self._mode_t0 = 0.0
         self._rtl_landing = False
         self._p = [0.0, 0.0, 0.0]
@@ -563,8 +566,8 @@ class Commander:
     def command(self, command_id: int, p: tuple[float, ...], t_s: float) -> int | None:
         """Handle a COMMAND_LONG/INT (NaN params read as 0); returns MAV_RESULT or None if
         the commander does not know the command (the endpoint answers it then)."""
-        p = tuple(0.0 if not math.isfinite(x) else float(x) for x in p) + (0.0,) * (7 - len(p))
-        p7 = tuple(p[:7])
+        raw = tuple(float(x) for x in p) + (math.nan,) * (7 - len(p))
+        p7 = tuple(0.0 if not math.isfinite(x) else x for x in raw[:7])
         if command_id == MAV_CMD_COMPONENT_ARM_DISARM:
             return self._arm_disarm(p7, t_s)
         if command_id == MAV_CMD_DO_SET_MODE:
@@ -577,8 +580,7 @@ class Commander:
                 return MAV_RESULT_DENIED
             return self._set_mode(main, sub, t_s)
         if command_id == MAV_CMD_NAV_TAKEOFF:
-            # PX4 takes param7 as AMSL altitude; NaN (MAVSDK) means MIS_TAKEOFF_ALT.
-            return self._set_mode(_M_AUTO, _S_TAKEOFF, t_s)
+            return self._takeoff(raw[6], t_s)
         if command_id == MAV_CMD_NAV_LAND:
             # PX4 Commander.cpp: AUTO.LAND where the vehicle is (params unused), with this text.
             result = self._set_mode(_M_AUTO, _S_LAND, t_s)
@@ -593,6 +595,34 @@ class Commander:
                 self._disarm()
             return MAV_RESULT_ACCEPTED
         return None
+
+    def _takeoff(self, alt_amsl: float, t_s: float) -> int:
+        """NAV_TAKEOFF as PX4 reads it (navigator ``navigator_main.cpp`` stores param7 as the
+        takeoff altitude AMSL, ``takeoff.cpp`` ``set_takeoff_position`` applies it): climb
+        where the vehicle is to param7; NaN takes MIS_TAKEOFF_ALT above the current
+        altitude ("Using default takeoff altitude"); below the current altitude it stays
+        there ("Already higher than takeoff altitude"). A repeated command re-targets."""
+        result = self._set_mode(_M_AUTO, _S_TAKEOFF, t_s)
+        if result != MAV_RESULT_ACCEPTED:
+            return result
+        here = self.home_alt_m - self._p[2]
+        if not math.isfinite(alt_amsl):
+            self._takeoff_amsl = None
+            self._say(MAV_SEVERITY_INFO, "Using default takeoff altitude: "
+                      f"{self.params['MIS_TAKEOFF_ALT']:.1f} m")
+        else:
+            self._takeoff_amsl = alt_amsl
+            if alt_amsl < here:
+                self._say(MAV_SEVERITY_CRITICAL, "Already higher than takeoff altitude")
+        self._takeoff_z = self._takeoff_target_z()
+        return result
+
+    def _takeoff_target_z(self) -> float:
+        """Local NED z (down) the takeoff climbs to, from where the vehicle is now."""
+        here = self.home_alt_m - self._p[2]
+        if self._takeoff_amsl is None:
+            return self._p[2] - self.params["MIS_TAKEOFF_ALT"]
+        return self.home_alt_m - max(self._takeoff_amsl, here)
 
     def _arm_disarm(self, p: tuple[float, ...], t_s: float) -> int:
         if p[0] > 0.5:
@@ -638,6 +668,8 @@ class Commander:
                 return MAV_RESULT_TEMPORARILY_REJECTED
         if main == self.main_mode and (main != _M_AUTO or sub == self.sub_mode):
             return MAV_RESULT_ACCEPTED  # duplicates (MAVSDK retries) are idempotent
+        if not (main == _M_AUTO and sub == _S_TAKEOFF):
+            self._takeoff_amsl = None  # a takeoff altitude holds for that takeoff only
         self.main_mode, self.sub_mode = main, sub
         self.failsafe = False
         self._enter_mode_setpoints(t_s)
@@ -648,7 +680,7 @@ class Commander:
         self._hold_p = (self._p[0], self._p[1], self._p[2])
         self._hold_yaw = self._yaw
         self._rtl_landing = False
-        self._takeoff_z = self._p[2] - self.params["MIS_TAKEOFF_ALT"]
+        self._takeoff_z = self._takeoff_target_z()
 
     # ------------------------------------------------------------ offboard setpoints
     def attitude_target(self, type_mask: int, q_wxyz, rates_frd, thrust: float, t_s: float) -> bool:

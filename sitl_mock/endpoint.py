@@ -80,6 +80,17 @@ MAV_PROTOCOL_CAPABILITY_PX4_SITL = (
 FLIGHT_SW_VERSION = (1 << 24) | (16 << 16) | (0 << 8) | 255
 """PX4 v1.16.0 release build: maj << 24 | min << 16 | patch << 8 | type."""
 
+STATUSTEXT_CHUNK_BYTES = 50
+"""STATUSTEXT.text: longer texts go out in chunks sharing an ``id``, ``chunk_seq`` 0, 1, …"""
+STATUSTEXT_MAX_BYTES = 126
+"""PX4's log text (``msg/MavlinkLog.msg`` text[127], NUL-terminated): longer ones are cut."""
+
+# MAVLink FTP (FILE_TRANSFER_PROTOCOL payload, PX4 ``src/modules/mavlink/mavlink_ftp.h``)
+FTP_RSP_ACK, FTP_RSP_NAK = 128, 129
+FTP_CMD_RESET_SESSIONS = 2
+FTP_SESSION_CMDS = frozenset({1, 5, 7, 15})  # terminate, read, write, burst read
+FTP_ERR_INVALID_SESSION, FTP_ERR_FILE_NOT_FOUND = 4, 10
+
 
 @dataclass(frozen=True)
 class PortPlan:
@@ -329,6 +340,8 @@ class MavLink:
         """Links with queued bytes register here once; the owner ``flush``es them."""
         self.datagram_bytes = datagram_bytes
         """Frames share a datagram up to this many bytes; 0 = one frame each, as PX4."""
+        self.statustext_id = 0
+        """Next STATUSTEXT ``id`` on this link (PX4: one counter per link, from 0)."""
         self._schedule = schedule
         self._column = schedule.add(self, owner)
 
@@ -767,6 +780,7 @@ class VehicleEndpoint:
             "PARAM_REQUEST_READ": self._on_param_request_read, "PARAM_SET": self._on_param_set,
             "PING": self._on_ping, "TIMESYNC": self._on_timesync,
             "MISSION_REQUEST_LIST": self._on_mission_request_list,
+            "FILE_TRANSFER_PROTOCOL": self._on_ftp,
         }
 
     def open(self) -> None:
@@ -915,7 +929,7 @@ class VehicleEndpoint:
         try:
             stored = self.commander.set_param(name, value)
         except ValueError as exc:
-            self._status_text(mavlink.MAV_SEVERITY_WARNING, str(exc)[:50])
+            self._status_text(mavlink.MAV_SEVERITY_WARNING, str(exc))
         else:
             if self._param_set_hook is not None:
                 self._param_set_hook(name, stored)
@@ -935,9 +949,41 @@ class VehicleEndpoint:
             link.queue(mavlink.MAVLink_mission_count_message(
                 msg.get_srcSystem(), msg.get_srcComponent(), 0, msg.mission_type))
 
+    def _on_ftp(self, link, msg) -> None:
+        """MAVLink FTP as PX4's ``MavlinkFTP::_process_request`` answers it on a vehicle
+        with nothing to offer (the mock has no file system): ResetSessions is ACKed; what
+        needs an open session NAKs InvalidSession (4); every path NAKs FileNotFound (10).
+        The reply echoes the request with seq + 1, req_opcode = opcode, size 1 and the
+        error in data[0], to the sender's system and component (as PX4 SITL answered
+        MAVProxy here; target_network 0). So MAVProxy's parameter download by FTP fails at
+        once and it falls back to PARAM_REQUEST_LIST, as it does against PX4."""
+        if msg.target_system != self.sysid:
+            return
+        p = bytearray(msg.payload)
+        seq, opcode = p[0] | p[1] << 8, p[3]
+        p[0:2] = ((seq + 1) & 0xFFFF).to_bytes(2, "little")
+        p[5] = opcode
+        if opcode == FTP_CMD_RESET_SESSIONS:
+            p[3], p[4] = FTP_RSP_ACK, 0
+        else:
+            p[3], p[4] = FTP_RSP_NAK, 1
+            p[12] = (FTP_ERR_INVALID_SESSION if opcode in FTP_SESSION_CMDS
+                     else FTP_ERR_FILE_NOT_FOUND)
+        link.queue(mavlink.MAVLink_file_transfer_protocol_message(
+            0, msg.get_srcSystem(), msg.get_srcComponent(), list(p)))
+
     def _status_text(self, severity: int, text: str) -> None:
+        """STATUSTEXT as PX4's ``streams/STATUSTEXT.hpp`` sends it on every link: a text
+        of more than 50 bytes in 50-byte chunks (the last one NUL-padded), all with the
+        link's next ``id`` and ``chunk_seq`` 0, 1, …; one of up to 50 bytes in one."""
+        raw = text.encode()[:STATUSTEXT_MAX_BYTES]
+        n = STATUSTEXT_CHUNK_BYTES
         for link in self.links:
-            link.queue(mavlink.MAVLink_statustext_message(severity, text.encode()[:50]))
+            text_id = link.statustext_id
+            link.statustext_id = (text_id + 1) & 0xFFFF
+            for k in range(max(1, -(-len(raw) // n))):
+                link.queue(mavlink.MAVLink_statustext_message(
+                    severity, raw[k * n:(k + 1) * n], text_id, k))
 
     # ------------------------------------------------------------ telemetry
     def queue_status_texts(self) -> None:

@@ -169,7 +169,11 @@ class Fleet:
         base = {"MPC_THR_HOVER": p.hover_thrust_norm,
                 **{name: getattr(p, field) for name, field in PHYSICS_PARAMS.items()}}
         overrides = {**base, **dict(cfg.params)}
-        self.commanders = [Commander(i, self.table, overrides) for i in range(n)]
+        home_lat, home_lon, _ = cfg.origin.to_geodetic(self.spawn_ned)
+        home_alt = ([h[2] for h in cfg.homes_lla] if cfg.homes_lla is not None
+                    else [cfg.origin.alt_m] * n)
+        self.commanders = [Commander(i, self.table, overrides, home_alt_m=home_alt[i])
+                           for i in range(n)]
         self.schedule = StreamSchedule()
         self._outbox: list[MavLink] = []
         self.endpoints = [
@@ -180,9 +184,6 @@ class Fleet:
                             on_param_set=self._physics_setter(c.instance))
             for c in self.commanders
         ]
-        home_lat, home_lon, _ = cfg.origin.to_geodetic(self.spawn_ned)
-        home_alt = ([h[2] for h in cfg.homes_lla] if cfg.homes_lla is not None
-                    else [cfg.origin.alt_m] * n)
         self._homes = (home_lat.tolist(), home_lon.tolist(), [float(a) for a in home_alt])
         self._max_thrust = np.array([self.sim.params(i).max_thrust_n for i in range(n)])
         self._selector: selectors.BaseSelector | None = None
