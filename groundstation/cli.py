@@ -9,8 +9,12 @@
     coopmav report RUN_DIR                   rebuild report.md / PNGs / summary.json
     coopmav export PLAN --format F [--out D] plan.json as geojson, kml or qgc-plan files
 
-Errors a user can act on (bad files, wrong URL, vehicle not answering) are printed as one
-line and exit with status 2 before anything arms.
+Errors a user can act on (bad files, wrong URL or port, vehicle not answering) are printed
+as one line naming the file, port or field and exit with status 2 before anything arms; an
+unexpected error is one line too (status 3) — `--debug` (anywhere on the line) shows the
+traceback instead. SIGINT, SIGTERM and SIGHUP all stop a flight the same way: every vehicle
+still flying is landed, the run directory is written, and the status is 128 + the signal
+number (130, 143, 129; `groundstation.shutdown`).
 """
 
 from __future__ import annotations
@@ -20,6 +24,7 @@ import importlib
 import json
 import math
 import os
+import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
@@ -69,6 +74,16 @@ def _positive(text: str) -> float:
     return value
 
 
+def _nonnegative(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not (math.isfinite(value) and value >= 0):
+        raise argparse.ArgumentTypeError(f"expected a finite number >= 0, got {text!r}")
+    return value
+
+
 def _fraction(text: str) -> float:
     try:
         value = float(text)
@@ -80,6 +95,8 @@ def _fraction(text: str) -> float:
 
 
 def _add_flight_options(p: argparse.ArgumentParser) -> None:
+    from groundstation.fly import LINK_LOSS_CHOICES
+
     p.add_argument("--out", type=Path, default=Path("out/run"), help="run directory")
     p.add_argument("--rate", type=_positive, default=50.0, help="control rate, Hz (50)")
     p.add_argument("--hold", type=_positive, default=2.0, help="hover at the end, s (2)")
@@ -90,6 +107,12 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key file (64 hex digits, chmod 600): FILE is the "
                         "mission key (every vehicle link and γ), ID:FILE vehicle ID's own "
                         "link key (repeatable); see README 'Signing'")
+    p.add_argument("--link-loss", choices=LINK_LOSS_CHOICES, default="land",
+                   help="land: before arming, make PX4's offboard-loss failsafe land a "
+                        "vehicle whose COM_OBL_RC_ACT would leave it hovering (restored "
+                        "after the flight); keep: leave it (default land)")
+    p.add_argument("--land-wait", type=_nonnegative, default=30.0, metavar="S",
+                   help="on the way out, watch vehicles commanded to land for up to S s (30)")
 
 
 def _flight_config(args, live: bool):
@@ -98,7 +121,8 @@ def _flight_config(args, live: bool):
     return FlyConfig(agent=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                      gamma_drop=args.gamma_loss, live=live,
                      connect_timeout_s=getattr(args, "connect_timeout", 10.0),
-                     signing=SigningKeys.from_options(args.signing_key))
+                     signing=SigningKeys.from_options(args.signing_key),
+                     link_loss=args.link_loss, land_wait_s=args.land_wait)
 
 
 def _print_summary(summary: dict) -> None:
@@ -115,6 +139,7 @@ def cmd_fly(args) -> int:
 
     from groundstation.flight_plan import load_flight_plan
     from groundstation.fly import GroundStation, fly_sim
+    from groundstation.shutdown import Interrupted, describe
 
     fp = load_flight_plan(args.mission, args.plan)
     cfg = dataclasses.replace(_flight_config(args, live=not args.no_live),
@@ -140,10 +165,17 @@ def cmd_fly(args) -> int:
         finally:
             gs.close()
     _print_summary(result.summary)
+    for e in result.exits:
+        if not e.safe:
+            print(f"WARNING: {e.line()}", file=sys.stderr)
     print(f"report: {result.run_dir / 'report.md'}")
     if result.interrupted:
-        return 130
-    return 0 if result.summary.get("vehicles_arrived") == result.summary.get("vehicles") else 1
+        signum = result.signum or signal.SIGINT
+        print(f"coopmav fly: interrupted ({describe(Interrupted(signum))}): the vehicles "
+              "still flying were landed", file=sys.stderr)
+        return 128 + signum
+    arrived = result.summary.get("vehicles_arrived")
+    return 0 if arrived is not None and arrived == result.summary.get("vehicles") else 1
 
 
 #: Largest tracking error (m) the demo accepts: the mock flies with the thesis gains.
@@ -173,6 +205,8 @@ def cmd_demo(args) -> int:
     args.gcs_forward = None
     print(f"planning {mission.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
     code = cmd_fly(args)
+    if code > 128:  # interrupted: the vehicles were landed and the run written
+        return code
     summary = json.loads((args.out / "summary.json").read_text())
     ok = demo_passed(summary)
     print("demo: " + ("PASS" if ok else "FAIL") + f" (8 arrive, spread <= 0.5 s, tracking error "
@@ -213,8 +247,12 @@ def cmd_agent(args) -> int:
         default_agent_config,
         gamma_counts,
         gamma_envelope,
+        land_fleet,
+        offboard_loss_action,
+        secure_link_loss,
     )
     from groundstation.report import RunInfo, write_run_info
+    from groundstation.shutdown import Interrupted, deferred, describe
     from groundstation.staging import agent_segments, mission_origin
     from groundstation.tlog import TlogRecorder
     from offboard.agent import VehicleAgent
@@ -252,43 +290,87 @@ def cmd_agent(args) -> int:
                                seed=args.vehicle, key=keys.mission, envelope=envelope,
                                max_rate_hz=2.0 * args.rate)
     coord = ConsensusCoordinator(law, transport, schedule=fp.schedules.get(args.vehicle))
+    vid = args.vehicle
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     tlog = None
     if args.tlog_port:
-        tlog = TlogRecorder(out / f"telemetry_{args.vehicle}.tlog", args.tlog_port).start()
+        try:
+            tlog = TlogRecorder(out / f"telemetry_{vid}.tlog", args.tlog_port).start()
+        except OSError as exc:
+            raise ValueError(f"agent: --tlog-port {args.tlog_port}: {exc}") from exc
+    agent = None
+    notes: list[str] = []
+    restore = None
+    error: BaseException | None = None
     try:
         try:
             link.connect(10.0)
         except LinkError as exc:
-            raise ValueError(f"agent: vehicle {args.vehicle} ({args.connect}) not answering: "
+            raise ValueError(f"agent: vehicle {vid} ({args.connect}) not answering: "
                              f"{exc}") from exc
-        transport.open()
+        try:
+            transport.open()
+        except OSError as exc:
+            raise ValueError(f"agent: --bind {args.bind[0]}:{args.bind[1]}: {exc}") from exc
+        before = offboard_loss_action(link.params)
+        if args.link_loss == "land":
+            try:
+                restore = secure_link_loss(link)
+            except LinkError as exc:
+                raise ValueError(f"agent: vehicle {vid} ({args.connect}): cannot make a lost "
+                                 f"link land it: {exc}") from exc
+        notes.append(f"offboard-loss failsafe: {before}" + (
+            "" if restore is None else " would leave it in the air on a lost link: set to 4 "
+            "(land) for the flight"))
         agent = VehicleAgent(link, segments, clock,
                              coordinator=coord,
                              controller=controller_for(link.params),
                              config=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
-                             log=CycleLog(out / f"vehicle_{args.vehicle}.jsonl"),
+                             log=CycleLog(out / f"vehicle_{vid}.jsonl"),
                              start_t=args.start_at)
-        try:
-            report = agent.run(timeout_s=args.start_at - clock.now() + 3 * plan.t_final + 90)
-        except KeyboardInterrupt:
-            agent.abort("interrupted (Ctrl-C)")
-            link.land_now()
-            clock.sleep_until(clock.now() + 1.0)
-            raise
-    finally:
-        coord.write_history(out / f"gamma_{args.vehicle}.jsonl")
+        agent.run(timeout_s=args.start_at - clock.now() + 3 * plan.t_final + 90)
+    except BaseException as exc:  # a signal (the agent already sent NAV_LAND), or a fault
+        error = exc
+    with deferred() as late:  # land and write the run whatever arrives now
+        exit_state = None
+        if agent is not None:
+            if error is not None:
+                why = (f"interrupted ({describe(error)})" if isinstance(error, KeyboardInterrupt)
+                       else f"agent error: {type(error).__name__}: {error}")
+                agent.abort(why)
+            exit_state = land_fleet({vid: link}, clock, wait_s=args.land_wait, gcs=tlog)[0]
+            notes.append(exit_state.line())
+            st = link.state()
+            if restore is not None and not st.armed and not st.lost:
+                try:
+                    link.set_param("COM_OBL_RC_ACT", restore)
+                    notes.append(f"COM_OBL_RC_ACT restored to {int(restore)}")
+                except LinkError as exc:
+                    notes.append(f"COM_OBL_RC_ACT not restored: {exc}")
+            elif restore is not None:
+                notes.append("COM_OBL_RC_ACT left at 4 (land): the vehicle was "
+                             + ("unreachable" if st.lost else "not down yet"))
+        coord.write_history(out / f"gamma_{vid}.jsonl")
         transport.close()
         link.close()
         if tlog is not None:
             tlog.stop()
-    write_run_info(out, RunInfo(
-        kind="agent", mission=plan.mission.name, vehicle_ids=(args.vehicle,),
-        separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
-        **gamma_counts({args.vehicle: transport.stats}),
-        outcomes={args.vehicle: {"phase": report.phase.value, "reason": report.reason}}))
-    print(f"vehicle {args.vehicle}: {report.phase.value} ({report.reason})")
+        if agent is not None:
+            report = agent.report()
+            outcome = {"phase": report.phase.value, "reason": report.reason,
+                       "exit": exit_state.detail, "exit_safe": exit_state.safe}
+            write_run_info(out, RunInfo(
+                kind="agent", mission=plan.mission.name, vehicle_ids=(vid,),
+                separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
+                **gamma_counts({vid: transport.stats}),
+                outcomes={vid: outcome}, notes=tuple(notes)))
+            print(f"vehicle {vid}: {report.phase.value} ({report.reason}); at exit: "
+                  f"{exit_state.detail}", flush=True)
+    if error is None and late.signum is not None:
+        error = Interrupted(late.signum)
+    if error is not None:
+        raise error
     return 0 if report.phase.value == "done" else 1
 
 
@@ -351,6 +433,8 @@ def cmd_export(args) -> int:
 # ---------------------------------------------------------------------- parser
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="coopmav", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--debug", action="store_true",
+                        help="show the traceback of an error instead of one line")
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
     for name in EXTERNAL_COMMANDS:
         importlib.import_module(name).register(sub)
@@ -432,23 +516,48 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="rebuild a run's report from its logs")
     p.add_argument("run_dir", type=Path)
     p.set_defaults(func=cmd_report)
+    for p in sub.choices.values():  # `coopmav fly ... --debug` too
+        p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
+                       help="show the traceback of an error instead of one line")
     return parser
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+def _say(text: str) -> None:
+    try:
+        print(text, file=sys.stderr, flush=True)
+    except OSError:  # the terminal is gone (SIGHUP)
+        pass
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `coopmav` console script."""
+    from groundstation.shutdown import ShutdownSignals, describe, exit_code
     from offboard.link import LinkError
 
     parser = build_parser()
     args = parser.parse_args(argv)
+    program = f"coopmav {args.command}"
     try:
-        return int(args.func(args) or 0)
+        with ShutdownSignals(program):
+            return int(args.func(args) or 0)
+    except KeyboardInterrupt as exc:  # SIGINT, SIGTERM, SIGHUP (groundstation.shutdown)
+        _say(f"{program}: interrupted ({describe(exc)})")
+        return exit_code(exc)
     except (ValueError, LinkError, OSError) as exc:
-        print(f"coopmav {args.command}: {exc}", file=sys.stderr)
+        if args.debug:
+            raise
+        _say(f"{program}: {_one_line(exc)}")
         return 2
-    except KeyboardInterrupt:
-        print(f"coopmav {args.command}: interrupted", file=sys.stderr)
-        return 130
+    except Exception as exc:
+        if args.debug:
+            raise
+        _say(f"{program}: unexpected error: {type(exc).__name__}: {_one_line(exc)} (run with "
+             "--debug for the traceback)")
+        return 3
 
 
 if __name__ == "__main__":

@@ -15,8 +15,14 @@ companion computer changes addresses only), serves all agents from one thread
 (`run_agents`), optionally shows the live table, and writes the run directory
 (`groundstation.report`), including a MAVLink telemetry log recorded on the GCS port.
 
-Ctrl-C during a run commands every vehicle still flying to LAND, waits for the command
-acknowledgements, closes every socket and still writes the logs.
+Whatever ends a run — the mission done, a timeout, Ctrl-C / SIGTERM / SIGHUP
+(`groundstation.shutdown`), a fault in the ground station itself — `land_fleet` runs before
+it lets go: every vehicle still armed in the air is commanded to land where it is and
+watched down (bounded), and each one's state at exit is reported (run.json outcomes and the
+report's notes): on the ground, landing, PX4's own failsafe engaged (seen on the offboard
+link or on the GCS stream), or — only if nothing can be known — why not. Before anything
+arms, `run` makes PX4's offboard-loss failsafe land each vehicle (COM_OBL_RC_ACT = 4) if it
+would otherwise hover: with the link cut, that is the only command that can bring it down.
 
 `fly_sim(plan, out_dir, ...)` does the same against an in-process `sitl_mock.Fleet`
 spawned at the plan's start positions (the `--sim` of `coopmav fly` and `coopmav demo`).
@@ -27,6 +33,8 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import signal
+import time
 from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
@@ -45,6 +53,7 @@ from coordination.coordinator import (
 from coordination.law import CoordinationGains, CoordinationLaw
 from coordination.transport import GammaEnvelope, GammaTransport, TransportStats
 from groundstation.report import RunInfo, build_report, write_run_info
+from groundstation.shutdown import Interrupted, deferred, describe
 from groundstation.staging import (
     PreflightError,
     agent_segments,
@@ -57,7 +66,7 @@ from offboard.agent import AgentConfig, AgentReport, Phase, VehicleAgent, run_ag
 from offboard.clock import Clock, ScaledClock
 from offboard.control import ControllerConfig, VTController
 from offboard.cycle_log import CycleLog
-from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
+from offboard.link import DEFAULT_PARAMS, LandedState, LinkError, Px4Mode, VehicleLink
 from planner.bernstein import Bernstein
 from planner.plan import Plan
 from sitl_mock.keyfile import SigningKeys
@@ -88,6 +97,10 @@ class FlyConfig:
     that stream to a GCS there (`TlogRecorder`). live: rich table. signing: MAVLink 2
     keys — each vehicle link signed with its vehicle's key (else the mission key), the γ
     transport with the mission key (`sitl_mock.keyfile.SigningKeys`).
+    link_loss: "land" — before arming, set each vehicle's offboard-loss action
+    (COM_OBL_RC_ACT) to land if it would leave the vehicle in the air (restored after the
+    flight once it is down); "keep" — leave it (the exit report says what PX4 will do).
+    land_wait_s: how long the exit path watches vehicles it commanded to land come down.
     """
 
     agent: AgentConfig = field(default_factory=default_agent_config)
@@ -103,22 +116,162 @@ class FlyConfig:
     live: bool = False
     seed: int = 0
     signing: SigningKeys = field(default_factory=SigningKeys)
+    link_loss: str = "land"
+    land_wait_s: float = 30.0
 
     def __post_init__(self) -> None:
         if self.signing.by_vehicle and self.signing.mission is None:
             raise ValueError("--signing-key: vehicle keys given without the mission key "
                              "(--signing-key FILE), which signs the γ transport")
+        if self.link_loss not in LINK_LOSS_CHOICES:
+            raise ValueError(f"FlyConfig.link_loss must be one of {LINK_LOSS_CHOICES}, got "
+                             f"{self.link_loss!r}")
+        if not (math.isfinite(self.land_wait_s) and self.land_wait_s >= 0.0):
+            raise ValueError(f"FlyConfig.land_wait_s must be finite and >= 0, got "
+                             f"{self.land_wait_s}")
 
 
 @dataclass(frozen=True)
 class FlightResult:
     """How a flight ended: per-vehicle agent reports (mission order), the run directory,
-    the report summary, and whether it was interrupted (Ctrl-C)."""
+    the report summary, whether it was interrupted and by which signal (`signum`: SIGINT
+    for Ctrl-C), and where each vehicle was when the ground station let go (`exits`)."""
 
     reports: tuple[AgentReport, ...]
     run_dir: Path
     summary: dict
     interrupted: bool
+    signum: int | None = None
+    exits: tuple[ExitState, ...] = ()
+
+
+#: PX4's offboard-loss actions, parameter COM_OBL_RC_ACT (`src/modules/commander/
+#: commander_params.c`); 0, 1, 2 and 5 leave the vehicle in the air.
+OFFBOARD_LOSS_ACTIONS = {0: "position hold", 1: "altitude hold", 2: "stabilized", 3: "return",
+                         4: "land", 5: "hold", 6: "terminate", 7: "disarm"}
+LINK_LOSS_LAND = 4
+_HOVERING_ACTIONS = frozenset({0, 1, 2, 5})
+LINK_LOSS_CHOICES = ("land", "keep")
+_DESCENDING_MODES = frozenset({Px4Mode.LAND, Px4Mode.RTL})
+#: A GCS-stream HEARTBEAT older than this (s) says nothing about the vehicle now.
+GCS_HEARTBEAT_FRESH_S = 3.0
+
+
+@dataclass(frozen=True)
+class ExitState:
+    """Where vehicle `vehicle_id` was when the ground station let go of it: `safe` when it
+    is on the ground or coming down under PX4 (our LAND, or PX4's own failsafe, seen),
+    with the evidence in `detail`."""
+
+    vehicle_id: int
+    safe: bool
+    detail: str
+
+    def line(self) -> str:
+        return f"vehicle {self.vehicle_id} at exit: {self.detail}"
+
+
+def offboard_loss_action(params: Mapping[str, float]) -> str:
+    """'COM_OBL_RC_ACT = 4 (land)' — what PX4 does when our setpoints stop arriving."""
+    value = params.get("COM_OBL_RC_ACT")
+    if value is None:
+        return "COM_OBL_RC_ACT unknown"
+    return f"COM_OBL_RC_ACT = {int(value)} ({OFFBOARD_LOSS_ACTIONS.get(int(value), '?')})"
+
+
+def secure_link_loss(link: VehicleLink) -> float | None:
+    """Before arming: make PX4's offboard-loss failsafe land the vehicle (COM_OBL_RC_ACT =
+    4) when its action would leave it in the air (position/altitude hold, stabilized, hold),
+    since with the link cut no command of ours can reach it. Returns the previous value
+    (to restore once the vehicle is down), or None when it already brings it down."""
+    value = link.params.get("COM_OBL_RC_ACT")
+    if value is None or int(value) not in _HOVERING_ACTIONS:
+        return None
+    link.set_param("COM_OBL_RC_ACT", LINK_LOSS_LAND)
+    return value
+
+
+def land_fleet(links: Mapping[int, VehicleLink], clock: Clock, *, wait_s: float,
+               ack_timeout_s: float = 3.0,
+               gcs: TlogRecorder | None = None) -> list[ExitState]:
+    """The exit invariant: no vehicle is left armed in the air without a command that
+    brings it down. Every vehicle (id → link) still armed, off the ground and not already
+    landing or returning is commanded to land where it is (`VehicleLink.land_now`:
+    NAV_LAND, superseding any HOLD in flight); the ACKs are awaited (ack_timeout_s, clock
+    seconds) and the vehicles watched until all are on the ground, lost or wait_s passed.
+    A vehicle lost on its link is judged from the GCS stream (`gcs`, a second path) when it
+    shows a fresh HEARTBEAT. Returns each vehicle's `ExitState`."""
+    landing: dict[int, object] = {}
+    failed: dict[int, str] = {}
+    for vid, link in links.items():
+        try:
+            link.poll()
+            st = link.state()
+            if st.armed and st.landed_state is not LandedState.ON_GROUND and (
+                    st.mode not in _DESCENDING_MODES):
+                landing[vid] = link.land_now()
+        except LinkError as exc:
+            failed[vid] = f"LAND not sent: {exc}"
+    t0 = clock.now()
+    while True:
+        now = clock.now()
+        for link in links.values():
+            try:
+                link.poll(0.01)
+            except LinkError:
+                continue
+        for vid, pending in list(landing.items()):
+            if isinstance(pending, str):
+                continue
+            try:
+                if pending.check():
+                    landing[vid] = "accepted"
+            except LinkError as exc:
+                failed[vid] = str(exc)
+                landing[vid] = "refused"
+        states = {vid: link.state() for vid, link in links.items()}
+        acks_open = any(not isinstance(p, str) for p in landing.values())
+        down = all(not st.armed or st.landed_state is LandedState.ON_GROUND or st.lost
+                   for st in states.values())
+        if (not acks_open or now - t0 >= ack_timeout_s) and (down or now - t0 >= wait_s):
+            break
+        clock.sleep_until(now + 0.05)
+    return [_exit_state(vid, states[vid], links[vid], clock.now(), landing.get(vid),
+                        failed.get(vid), gcs) for vid in links]
+
+
+def _exit_state(vid: int, st, link: VehicleLink, now: float, landing, failed: str | None,
+                gcs: TlogRecorder | None) -> ExitState:
+    ours = " (commanded by the ground station)" if landing == "accepted" else ""
+    if st.lost and not st.armed:  # it cannot take off by itself
+        return ExitState(vid, True, f"on the ground, disarmed when last heard "
+                         f"({st.heartbeat_age(now):.1f} s ago)")
+    if st.lost:
+        seen = gcs.heartbeats.get(st.sysid or vid) if gcs is not None else None
+        action = offboard_loss_action(link.params)
+        if seen is not None and time.time() - seen[0] <= GCS_HEARTBEAT_FRESH_S:
+            _, base_mode, custom_mode, _ = seen
+            mode = Px4Mode.from_custom_mode(custom_mode)
+            armed = bool(base_mode & 0x80)
+            where = f"offboard link lost; on the GCS stream {time.time() - seen[0]:.1f} s ago"
+            if not armed:
+                return ExitState(vid, True, f"on the ground, disarmed ({where})")
+            if mode in _DESCENDING_MODES:
+                return ExitState(vid, True, f"PX4's failsafe engaged: {mode.name} ({where}; "
+                                 f"{action})")
+            return ExitState(vid, False, f"armed in {mode.name} ({where}; {action})")
+        return ExitState(vid, False, f"no contact for {st.heartbeat_age(now):.1f} s and no "
+                         f"GCS stream: PX4's offboard-loss failsafe ({action}) engages "
+                         "COM_OF_LOSS_T after the last setpoint — not observed")
+    if not st.armed:
+        return ExitState(vid, True, "on the ground, disarmed")
+    if st.landed_state is LandedState.ON_GROUND:
+        return ExitState(vid, True, "on the ground, armed (PX4 disarms it after landing)")
+    if st.mode in _DESCENDING_MODES:
+        return ExitState(vid, True, f"{'landing' if st.mode is Px4Mode.LAND else 'returning'}"
+                         f" ({st.mode.name}){ours}")
+    return ExitState(vid, False, f"armed in the air in {st.mode.name}: "
+                     f"{failed or 'LAND not confirmed'}")
 
 
 class GroundStation:
@@ -144,8 +297,10 @@ class GroundStation:
         self.agents: list[VehicleAgent] = []
         self.start_t = math.nan
         self.interrupted = False
+        self.exits: list[ExitState] = []
         self._tlog: TlogRecorder | None = None
         self._notes: list[str] = []
+        self._restore: dict[int, float] = {}  # vehicle id → COM_OBL_RC_ACT before the flight
 
     # ------------------------------------------------------------------ staging
     def open_links(self) -> None:
@@ -239,14 +394,19 @@ class GroundStation:
 
     # ------------------------------------------------------------------ flight
     def run(self, timeout_s: float | None = None) -> FlightResult:
-        """Fly (after `preflight`), then write logs and the report; always cleans up."""
+        """Fly (after `preflight`), then — however the flight ended — land what is still
+        flying (`land_fleet`), close everything and write the logs and the report. An
+        interrupt (Ctrl-C, SIGTERM, SIGHUP) returns an interrupted result; any other
+        exception is raised again once the vehicles are down and the logs written."""
         if math.isnan(self.start_t):
             raise RuntimeError("GroundStation.run called before preflight")
         if timeout_s is None:
             timeout_s = (self.start_t - self.clock.now()) + 3.0 * self.plan.t_final + 90.0
         live = None
         reports: list[AgentReport] = []
+        error: BaseException | None = None
         try:
+            self.secure_link_loss()
             self._build_agents()
             if self.config.live:
                 from groundstation.live import LiveView
@@ -254,47 +414,76 @@ class GroundStation:
                 live = LiveView(self).start()
             reports = run_agents(self.agents, self.clock, rate_hz=self.config.agent.rate_hz,
                                  timeout_s=timeout_s)
-        except KeyboardInterrupt:
-            self.interrupted = True
-            self._notes.append("interrupted (Ctrl-C): every flying vehicle commanded to LAND")
-            self.emergency_land()
-            reports = [a.report() for a in self.agents]
-        finally:
+        except BaseException as exc:  # Ctrl-C / SIGTERM / SIGHUP, or a fault of our own
+            error = exc
+        signum = None
+        with deferred() as late:  # a signal now must not cut the landing or the logs short
+            if error is not None:
+                self.interrupted = isinstance(error, KeyboardInterrupt)
+                signum = error.signum if isinstance(error, Interrupted) else (
+                    signal.SIGINT if self.interrupted else None)
+                why = (f"interrupted ({describe(error)})" if self.interrupted else
+                       f"ground station error: {type(error).__name__}: {error}")
+                self._notes.append(f"{why}: every vehicle still flying commanded to LAND")
+                for agent in self.agents:
+                    agent.abort(why)  # those in the air are sent NAV_LAND
+                reports = [a.report() for a in self.agents]
+            self.land_all()
             if live is not None:
                 live.stop()
             self.close()
-        summary = self.write_run(reports)
-        return FlightResult(tuple(reports), self.out_dir, summary, self.interrupted)
+            if late.signum is not None:
+                self.interrupted, signum = True, late.signum
+                self._notes.append(f"{Interrupted(late.signum).name} during the shutdown: "
+                                   "ignored until every vehicle was handled")
+            summary = self.write_run(reports)
+        if error is not None and not isinstance(error, KeyboardInterrupt):
+            raise error
+        return FlightResult(tuple(reports), self.out_dir, summary, self.interrupted, signum,
+                            tuple(self.exits))
 
-    def emergency_land(self, timeout_s: float = 3.0) -> None:
-        """Stop every agent and land every vehicle still armed where it is; wait (mission
-        time) for the ACKs. The agents' own HOLD requests are superseded (`land_now`)."""
-        pending = []
-        for agent in self.agents:
-            agent.abort("ground station: emergency land")
-        for link in self.links:
+    def secure_link_loss(self) -> None:
+        """With `config.link_loss` "land": `secure_link_loss` on every vehicle (noted);
+        PreflightError if a vehicle does not take it. With "keep": only noted."""
+        for vid, link in zip(self.plan.ids, self.links, strict=True):
+            before = offboard_loss_action(link.params)
+            if self.config.link_loss == "keep":
+                self._notes.append(f"vehicle {vid}: offboard-loss failsafe kept: {before}")
+                continue
             try:
-                link.poll()
-                if link.state().armed:
-                    pending.append(link.land_now())
+                previous = secure_link_loss(link)
             except LinkError as exc:
-                self._notes.append(f"LAND not sent: {exc}")
-        deadline = self.clock.now() + timeout_s
-        while pending and self.clock.now() < deadline:
-            for link in self.links:
-                try:
-                    link.poll(0.01)
-                except LinkError:
-                    continue
-            still = []
-            for p in pending:
-                try:
-                    if not p.check():
-                        still.append(p)
-                except LinkError as exc:
-                    self._notes.append(f"LAND: {exc}")
-            pending = still
-        self._notes.extend(f"LAND: no answer within {timeout_s:g} s ({p.name})" for p in pending)
+                raise PreflightError(f"vehicle {vid} ({link.url}): cannot make a lost link "
+                                     f"land it: {exc}") from exc
+            if previous is not None:
+                self._restore[vid] = previous
+                self._notes.append(f"vehicle {vid}: {before} would leave it in the air on "
+                                   f"a lost link: set to {LINK_LOSS_LAND} (land) for the flight")
+
+    def land_all(self) -> list[ExitState]:
+        """`land_fleet` on every vehicle (the GCS stream as the second path), the exit
+        states noted; then COM_OBL_RC_ACT restored on the vehicles that are down."""
+        if not self.links:
+            return []
+        self.exits = land_fleet(dict(zip(self.plan.ids, self.links, strict=True)), self.clock,
+                                wait_s=self.config.land_wait_s, gcs=self._tlog)
+        self._notes.extend(e.line() for e in self.exits if e.detail != "on the ground, "
+                           "disarmed")
+        if not all(e.safe for e in self.exits):
+            self._notes.append("WARNING: not every vehicle is known to be down or coming down")
+        for vid, link in zip(self.plan.ids, self.links, strict=True):
+            if vid not in self._restore:
+                continue
+            st = link.state()
+            if st.armed or st.lost:
+                self._notes.append(f"vehicle {vid}: COM_OBL_RC_ACT left at {LINK_LOSS_LAND} "
+                                   "(land): the vehicle was not down yet")
+                continue
+            try:
+                link.set_param("COM_OBL_RC_ACT", self._restore.pop(vid))
+            except LinkError as exc:
+                self._notes.append(f"vehicle {vid}: COM_OBL_RC_ACT not restored: {exc}")
+        return self.exits
 
     def close(self) -> None:
         """Close logs, transports, links and the tlog recorder (idempotent)."""
@@ -315,8 +504,12 @@ class GroundStation:
         for vid, coord in zip(self.plan.ids, self.coordinators, strict=False):
             coord.write_history(self.out_dir / f"gamma_{vid}.jsonl")
         outcomes = {}
+        exits = {e.vehicle_id: e for e in self.exits}
         for vid, rep in zip(self.plan.ids, reports, strict=False):
             outcomes[vid] = {"phase": rep.phase.value, "reason": rep.reason}
+            if vid in exits:
+                outcomes[vid]["exit"] = exits[vid].detail
+                outcomes[vid]["exit_safe"] = exits[vid].safe
             if rep.phase is not Phase.DONE:
                 self._notes.append(f"vehicle {vid}: {rep.phase.value}: {rep.reason}")
         write_run_info(self.out_dir, RunInfo(

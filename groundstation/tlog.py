@@ -14,6 +14,27 @@ from typing import cast
 
 from offboard.link import split_frames
 
+_HEARTBEAT = struct.Struct("<IBBBBB")  # custom_mode, type, autopilot, base_mode, status, ver
+_MAV_AUTOPILOT_INVALID = 8
+
+
+def heartbeat_of(frame: bytes) -> tuple[int, int, int, int] | None:
+    """(sysid, base_mode, custom_mode, system_status) of a frame holding an autopilot's
+    HEARTBEAT (component 1, not a GCS's), else None; header fields only, no CRC check."""
+    if len(frame) >= 10 and frame[0] == 0xFD:
+        sysid, compid, msgid, payload = frame[5], frame[6], frame[7:10], frame[10:10 + frame[1]]
+    elif len(frame) >= 6 and frame[0] == 0xFE:
+        sysid, compid, msgid, payload = frame[3], frame[4], frame[5:6], frame[6:6 + frame[1]]
+    else:
+        return None
+    if compid != 1 or any(msgid):
+        return None
+    custom_mode, _, autopilot, base_mode, status, _ = _HEARTBEAT.unpack(
+        payload[:_HEARTBEAT.size].ljust(_HEARTBEAT.size, b"\0"))  # MAVLink 2 trims zeros
+    if autopilot == _MAV_AUTOPILOT_INVALID:
+        return None
+    return sysid, base_mode, custom_mode, status
+
 
 class TlogRecorder:
     """Records the vehicles' GCS stream arriving on a UDP port as a MAVLink .tlog (what
@@ -21,7 +42,9 @@ class TlogRecorder:
     raw MAVLink bytes), optionally relaying it to a GCS at `forward` (MAVSDK, MAVProxy,
     QGroundControl on 14550): each vehicle gets its own relay socket, so the GCS's replies
     go back to the vehicle they answer and are recorded too. Binds in `start()`; a daemon
-    thread does the I/O."""
+    thread does the I/O. `heartbeats` keeps each vehicle's last HEARTBEAT seen on this
+    stream — a second path to the vehicle when its offboard link is cut (the ground
+    station reports PX4's failsafe from it)."""
 
     def __init__(self, path: str | Path, port: int, host: str = "127.0.0.1",
                  forward: tuple[str, int] | None = None,
@@ -31,6 +54,8 @@ class TlogRecorder:
         self.forward = forward
         self.unix_time = unix_time
         self.frames = 0
+        self.heartbeats: dict[int, tuple[float, int, int, int]] = {}
+        """sysid → (Unix time, base_mode, custom_mode, system_status) of its last HEARTBEAT."""
         self._sock: socket.socket | None = None
         self._thread: threading.Thread | None = None
         self._stop = threading.Event()
@@ -75,6 +100,9 @@ class TlogRecorder:
                         for frame in frames + ([rest] if rest else []):
                             f.write(stamp + frame)
                             self.frames += 1
+                            hb = heartbeat_of(frame) if key.data is None else None
+                            if hb is not None:
+                                self.heartbeats[hb[0]] = (self.unix_time(), *hb[1:])
                         try:
                             if key.data is not None:  # GCS reply → its vehicle
                                 sock.sendto(data, key.data)

@@ -447,6 +447,7 @@ class VehicleLink:
         self._tm = _Telemetry()
         self._identified = False
         self._params: dict[str, float] = {}
+        self._param_types: dict[str, int] = {}  # MAV_PARAM_TYPE as the vehicle reported it
         self._param_waiting: set[str] = set()
         self._next_param_request = math.inf
         self._param_tries = 0
@@ -856,6 +857,7 @@ class VehicleLink:
         value = decode_param_value(msg.param_value, msg.param_type)
         if math.isfinite(value):
             self._params[name] = value
+            self._param_types[name] = msg.param_type
             self._param_waiting.discard(name)
 
     def _on_statustext(self, msg, now: float) -> None:
@@ -949,6 +951,39 @@ class VehicleLink:
                 raise LinkError(f"{self.url}: no PARAM_VALUE for {name} after "
                                 f"{self.retries} requests")
             return self._params[name]
+
+    def set_param(self, name: str, value: float, timeout: float = 3.0) -> float:
+        """PARAM_SET a parameter already read (its type is the one the vehicle reported;
+        integers bit-cast into the float field as PX4 expects) and wait for the vehicle's
+        PARAM_VALUE to show it, resending every `ack_timeout_s`. Returns the stored value;
+        LinkError naming the URL if it never shows."""
+        with self._lock:
+            if name not in self._param_types:
+                raise LinkError(f"{self.url}: {name}: read it before setting it")
+            ptype = self._param_types[name]
+        fmt = _INT_PARAM_TYPES.get(ptype)
+        wire = struct.unpack("<f", struct.pack(fmt, int(value)) if fmt is not None
+                             else struct.pack("<f", value))[0]
+        want = float(int(value)) if fmt is not None else wire  # as the vehicle stores it
+        deadline = self.clock.now() + timeout
+        while True:
+            with self._lock:
+                self._params.pop(name, None)
+            with self._tx_lock:
+                self._mav.param_set_send(self._tm.sysid, AUTOPILOT_COMPID,
+                                              name.encode("ascii"), wire, ptype)
+            try:
+                self._wait(lambda: name in self._params,
+                           min(deadline, self.clock.now() + self.ack_timeout_s), "")
+            except ConnectTimeout:
+                pass
+            with self._lock:
+                got = self._params.get(name)
+            if got == want:
+                return got
+            if self.clock.now() >= deadline:
+                raise LinkError(f"{self.url}: {name} = {value:g} not confirmed within "
+                                f"{timeout:g} s (vehicle says {got})")
 
     # ------------------------------------------------------------------ state
     def state(self) -> LinkState:
