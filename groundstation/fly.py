@@ -199,8 +199,9 @@ def land_fleet(links: Mapping[int, VehicleLink], clock: Clock, *, wait_s: float,
     landing or returning is commanded to land where it is (`VehicleLink.land_now`:
     NAV_LAND, superseding any HOLD in flight); the ACKs are awaited (ack_timeout_s, clock
     seconds) and the vehicles watched until all are on the ground, lost or wait_s passed.
-    A vehicle lost on its link is judged from the GCS stream (`gcs`, a second path) when it
-    shows a fresh HEARTBEAT. Returns each vehicle's `ExitState`."""
+    A vehicle counts as down once disarmed (PX4 disarms a landed vehicle by itself after
+    COM_DISARM_LAND). A vehicle lost on its link is judged from the GCS stream (`gcs`, a
+    second path) when it shows a fresh HEARTBEAT. Returns each vehicle's `ExitState`."""
     landing: dict[int, object] = {}
     failed: dict[int, str] = {}
     for vid, link in links.items():
@@ -231,8 +232,7 @@ def land_fleet(links: Mapping[int, VehicleLink], clock: Clock, *, wait_s: float,
                 landing[vid] = "refused"
         states = {vid: link.state() for vid, link in links.items()}
         acks_open = any(not isinstance(p, str) for p in landing.values())
-        down = all(not st.armed or st.landed_state is LandedState.ON_GROUND or st.lost
-                   for st in states.values())
+        down = all(not st.armed or st.lost for st in states.values())  # landed: disarms
         if (not acks_open or now - t0 >= ack_timeout_s) and (down or now - t0 >= wait_s):
             break
         clock.sleep_until(now + 0.05)
@@ -255,7 +255,7 @@ def _exit_state(vid: int, st, link: VehicleLink, now: float, landing, failed: st
             armed = bool(base_mode & 0x80)
             where = f"offboard link lost; on the GCS stream {time.time() - seen[0]:.1f} s ago"
             if not armed:
-                return ExitState(vid, True, f"on the ground, disarmed ({where})")
+                return ExitState(vid, True, f"on the ground, disarmed, in {mode.name} ({where})")
             if mode in _DESCENDING_MODES:
                 return ExitState(vid, True, f"PX4's failsafe engaged: {mode.name} ({where}; "
                                  f"{action})")
@@ -476,11 +476,14 @@ class GroundStation:
                 continue
             st = link.state()
             if st.armed or st.lost:
+                why = "unreachable" if st.lost else "not down yet"
                 self._notes.append(f"vehicle {vid}: COM_OBL_RC_ACT left at {LINK_LOSS_LAND} "
-                                   "(land): the vehicle was not down yet")
+                                   f"(land): the vehicle was {why}")
                 continue
             try:
-                link.set_param("COM_OBL_RC_ACT", self._restore.pop(vid))
+                value = self._restore.pop(vid)
+                link.set_param("COM_OBL_RC_ACT", value)
+                self._notes.append(f"vehicle {vid}: COM_OBL_RC_ACT restored to {int(value)}")
             except LinkError as exc:
                 self._notes.append(f"vehicle {vid}: COM_OBL_RC_ACT not restored: {exc}")
         return self.exits

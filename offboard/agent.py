@@ -302,8 +302,8 @@ class VehicleAgent:
                     break
                 self.step()
                 self.clock.sleep_until(self._t_next)
-        except KeyboardInterrupt:
-            self.abort("interrupted")  # in the air: PX4 is asked to land
+        except KeyboardInterrupt as exc:  # str(exc): the signal's name, if not Ctrl-C
+            self.abort(f"interrupted ({exc})" if str(exc) else "interrupted")  # lands it
             raise
         finally:
             self.close()
@@ -674,9 +674,9 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
             if t_next < now:
                 t_next = now
             clock.sleep_until(t_next)
-    except KeyboardInterrupt:
-        for a in agents:
-            a.abort("interrupted")  # those in the air are asked to land
+    except KeyboardInterrupt as exc:
+        for a in agents:  # those in the air are asked to land
+            a.abort(f"interrupted ({exc})" if str(exc) else "interrupted")
         raise
     finally:
         gc.unfreeze()

@@ -149,7 +149,7 @@ def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
             ext = extrema.Extremum(res.distance, res.t_a, res.lower, res.upper)
             out.append(_min("obstacle", f"{who} / polytope {j}", ext,
                             mission.obstacle_clearance, ids))
-    if not pairs or mission.separation.kind == "none":
+    if not pairs or mission.separation.kind == "none" or len(curves) < 2:
         return tuple(out)
     E = mission.separation.distance
     n = len(curves)

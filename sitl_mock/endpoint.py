@@ -350,9 +350,9 @@ class MavLink:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         try:
             sock.bind((HOST, self.bind_port))
-        except OSError:
+        except OSError as exc:
             sock.close()
-            raise
+            raise OSError(exc.errno, f"UDP {HOST}:{self.bind_port}: {exc.strerror}") from exc
         sock.setblocking(False)
         self.bind_port = sock.getsockname()[1]
         self.sock = sock

@@ -18,8 +18,13 @@ import pytest
 os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 from test_sitl_autopilot import make_fleet, run, texts  # noqa: E402
-from test_sitl_pymavlink import ACCEPTED, CMD_ARM, CMD_SET_MODE, TEMP_REJECTED  # noqa: E402
-from test_sitl_pymavlink import fleet_factory  # noqa: E402, F401
+from test_sitl_pymavlink import (  # noqa: E402
+    ACCEPTED,
+    CMD_ARM,
+    CMD_SET_MODE,
+    TEMP_REJECTED,
+    Client,
+)
 
 from sitl_mock.autopilot import (  # noqa: E402
     MAV_CMD_COMPONENT_ARM_DISARM,
@@ -64,15 +69,26 @@ def test_takeoff_altitude_given_before_arming_is_kept():
     assert -fleet.sim.p_ned[0, 2] == pytest.approx(4.0, abs=0.25)
 
 
+@pytest.fixture
+def client():
+    """A pymavlink client on the API link of a one-vehicle mock fleet."""
+    ports = PortPlan.random_free(1)
+    fleet = Fleet(FleetConfig(n_vehicles=1, ports=ports, speed_factor=4.0)).start()
+    c = Client(ports.api_send(0), 1)
+    yield c
+    c.close()
+    fleet.stop()
+    assert fleet.error is None
+
+
 # ---------------------------------------------------------------------- STATUSTEXT
 def _statustexts(client, n: int) -> list:
     return [client.recv("STATUSTEXT", timeout=10) for _ in range(n)]
 
 
-def test_long_statustext_goes_out_in_chunks_as_px4_sends_it(fleet_factory):
+def test_long_statustext_goes_out_in_chunks_as_px4_sends_it(client):
     """PX4's streams/STATUSTEXT.hpp: 50-byte chunks sharing the message's id, chunk_seq
     0, 1, ..., a link's ids counting from 0; a text of 50 bytes or less is one message."""
-    _fleet, client = fleet_factory()
     client.recv("HEARTBEAT")
     assert client.command(CMD_ARM, 1) == ACCEPTED
     (armed,) = _statustexts(client, 1)
@@ -94,11 +110,10 @@ def _ftp(client, opcode: int, path: bytes = b"", seq: int = 7, session: int = 3)
     return bytes(client.recv("FILE_TRANSFER_PROTOCOL").payload)
 
 
-def test_ftp_is_refused_as_px4_refuses_a_file_it_lacks(fleet_factory):
+def test_ftp_is_refused_as_px4_refuses_a_file_it_lacks(client):
     """MAVProxy first asks for @PARAM/param.pck by FTP; PX4 SITL answered NAK
     FileNotFound (10) to OpenFileRO and InvalidSession (4) to TerminateSession, echoing the
     request with seq + 1 — so MAVProxy falls back to PARAM_REQUEST_LIST at once."""
-    _fleet, client = fleet_factory()
     client.recv("HEARTBEAT")
     nak = _ftp(client, 4, b"@PARAM/param.pck?withdefaults=1")
     assert nak[:6] == bytes([8, 0, 3, 129, 1, 4]) and nak[12] == 10
@@ -113,8 +128,7 @@ def test_ftp_is_refused_as_px4_refuses_a_file_it_lacks(fleet_factory):
 PX4_SENSOR_WORDS = (0x0300402F, 0x0301402F, 0x1320C83F)
 
 
-def test_sys_status_speaks_px4s_sensor_words(fleet_factory):
-    _fleet, client = fleet_factory()
+def test_sys_status_speaks_px4s_sensor_words(client):
     m = client.recv("SYS_STATUS")
     words = (m.onboard_control_sensors_present, m.onboard_control_sensors_enabled,
              m.onboard_control_sensors_health)

@@ -1,0 +1,182 @@
+"""Tools of the fault-exit tests: a three-lane mission and its straight plan, the
+processes (`coopmav sim`, `coopmav fly`), a UDP relay that can cut a vehicle's offboard
+link, and a watcher of the vehicles' GCS stream that sees them land and disarm — after
+the ground station has gone, too."""
+
+from __future__ import annotations
+
+import os
+import selectors
+import socket
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+os.environ["MAVLINK20"] = "1"
+from pymavlink import mavutil  # noqa: E402
+
+from planner.mission import mission_from_dict  # noqa: E402
+from scenarios.generate import straight_plan  # noqa: E402
+
+#: PX4's default home (the mock's default origin, the px4-sitl script's base home).
+HOME = {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
+LANE_M = 4.0  # lanes are this far apart along east: PX4 SITL's default homes, the mock's line:4
+
+
+def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,
+          altitude: float = 2.5) -> tuple[Path, Path]:
+    """mission.yaml and plan.json of n vehicles flying north side by side, LANE_M apart,
+    from above where `coopmav sim --layout line:4` (or PX4 SITL) puts them."""
+    mission = mission_from_dict({
+        "name": f"lanes_{n}", "origin": HOME, "dynamics": {"model": "multirotor"},
+        "separation": {"kind": "temporal", "distance": 1.0},
+        "timing": {"kind": "fixed", "t_final": duration}, "cost": {"time": 0.0, "energy": 1.0},
+        "vehicles": [{"id": k + 1, "start": [LANE_M * k, 0.0, altitude],
+                      "goal": [LANE_M * k, length, altitude]} for k in range(n)]})
+    mission_path, plan_path = tmp_path / "mission.yaml", tmp_path / "plan.json"
+    mission_path.write_text(yaml.safe_dump(mission.to_dict()))
+    straight_plan(mission).save(plan_path)
+    return mission_path, plan_path
+
+
+def coopmav(*args: str, **kw) -> subprocess.Popen:
+    """`python -m groundstation ARGS` from the checkout, pipes for stdout/stderr."""
+    return subprocess.Popen([sys.executable, "-m", "groundstation", *args], cwd=ROOT,
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
+
+
+def wait_for_line(proc: subprocess.Popen, text: str, timeout: float = 30.0) -> None:
+    """Read proc's stdout until a line containing `text` (AssertionError on EOF/timeout)."""
+    deadline = time.monotonic() + timeout
+    while time.monotonic() < deadline:
+        line = proc.stdout.readline()
+        if not line:
+            raise AssertionError(f"process ended before {text!r}: {proc.stderr.read()}")
+        if text in line:
+            return
+    raise AssertionError(f"no {text!r} within {timeout} s")
+
+
+def stop(proc: subprocess.Popen) -> tuple[str, str]:
+    if proc.poll() is None:
+        proc.kill()
+    return proc.communicate(timeout=10)
+
+
+@dataclass
+class Seen:
+    """The last word of one vehicle on the GCS stream."""
+
+    t: float = 0.0
+    armed: bool = False
+    mode: str = ""
+    landed_state: int = 0
+    rel_alt_m: float = float("nan")
+    texts: tuple[str, ...] = ()
+
+
+class GcsWatch:
+    """Listens where the vehicles send their GCS stream (udpin on `port`) in a thread and
+    keeps each autopilot's armed flag, PX4 mode, landed state, height above home and
+    STATUSTEXTs."""
+
+    def __init__(self, port: int) -> None:
+        self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=254)
+        self.vehicles: dict[int, Seen] = {}
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="gcs-watch", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        while not self._stop.is_set():
+            msg = self.conn.recv_match(blocking=True, timeout=0.1)
+            if msg is None or msg.get_srcComponent() != 1:
+                continue
+            s = self.vehicles.setdefault(msg.get_srcSystem(), Seen())
+            kind = msg.get_type()
+            if kind == "HEARTBEAT" and msg.autopilot == mavutil.mavlink.MAV_AUTOPILOT_PX4:
+                s.t = time.monotonic()
+                s.armed = bool(msg.base_mode & mavutil.mavlink.MAV_MODE_FLAG_SAFETY_ARMED)
+                s.mode = mavutil.interpret_px4_mode(msg.base_mode, msg.custom_mode)
+            elif kind == "EXTENDED_SYS_STATE":
+                s.landed_state = msg.landed_state
+            elif kind == "GLOBAL_POSITION_INT":
+                s.rel_alt_m = msg.relative_alt / 1000.0
+            elif kind == "STATUSTEXT":
+                s.texts = (*s.texts, msg.text)
+
+    def wait(self, predicate, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not predicate(self.vehicles):
+            assert time.monotonic() < deadline, f"{what}: not within {timeout} s: {self.vehicles}"
+            time.sleep(0.05)
+
+    def all_flying(self, n: int, height_m: float = 1.0) -> bool:
+        return len(self.vehicles) >= n and all(
+            s.armed and s.mode == "OFFBOARD" and s.rel_alt_m > height_m
+            for s in self.vehicles.values())
+
+    def all_down(self, n: int) -> bool:
+        """Every vehicle heard within 3 s, disarmed and on the ground."""
+        now = time.monotonic()
+        return len(self.vehicles) >= n and all(
+            now - s.t < 3.0 and not s.armed
+            and s.landed_state == mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND
+            for s in self.vehicles.values())
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.conn.close()
+
+
+class Relay:
+    """A UDP cable between a vehicle and its ground-station link that can be cut: the
+    vehicle sends to `vehicle_port` (bound here); datagrams go on to `link_port` (where the
+    link listens, udpin) and the link's replies back to the vehicle."""
+
+    def __init__(self, vehicle_port: int, link_port: int) -> None:
+        self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.vehicle_side.bind(("127.0.0.1", vehicle_port))
+        self.gs_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self.gs_side.bind(("127.0.0.1", 0))
+        self.link_port = link_port
+        self.cut = threading.Event()
+        self._stop = threading.Event()
+        self._vehicle_addr = None
+        self._thread = threading.Thread(target=self._run, name="relay", daemon=True)
+        self._thread.start()
+
+    def _run(self) -> None:
+        sel = selectors.DefaultSelector()
+        sel.register(self.vehicle_side, selectors.EVENT_READ)
+        sel.register(self.gs_side, selectors.EVENT_READ)
+        while not self._stop.is_set():
+            for key, _ in sel.select(0.05):
+                try:
+                    data, addr = key.fileobj.recvfrom(65535)
+                except OSError:
+                    continue
+                if self.cut.is_set():
+                    continue
+                try:
+                    if key.fileobj is self.vehicle_side:
+                        self._vehicle_addr = addr
+                        self.gs_side.sendto(data, ("127.0.0.1", self.link_port))
+                    elif self._vehicle_addr is not None:
+                        self.vehicle_side.sendto(data, self._vehicle_addr)
+                except OSError:  # the link is gone (its process ended)
+                    continue
+        sel.close()
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2.0)
+        self.vehicle_side.close()
+        self.gs_side.close()
