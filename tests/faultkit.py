@@ -17,12 +17,14 @@ from pathlib import Path
 
 import yaml
 
-ROOT = Path(__file__).resolve().parents[1]
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
+import groundstation  # noqa: E402
 from planner.mission import mission_from_dict  # noqa: E402
 from scenarios.generate import straight_plan  # noqa: E402
+
+ROOT = Path(groundstation.__file__).resolve().parents[1]  # the checkout under test
 
 #: PX4's default home (the mock's default origin, the px4-sitl script's base home).
 HOME = {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
@@ -30,14 +32,15 @@ LANE_M = 4.0  # lanes are this far apart along east: PX4 SITL's default homes, t
 
 
 def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,
-          altitude: float = 2.5) -> tuple[Path, Path]:
-    """mission.yaml and plan.json of n vehicles flying north side by side, LANE_M apart,
-    from above where `coopmav sim --layout line:4` (or PX4 SITL) puts them."""
+          altitude: float = 2.5, first_id: int = 1) -> tuple[Path, Path]:
+    """mission.yaml and plan.json of n vehicles (ids first_id, … — their MAVLink system
+    ids) flying north side by side, LANE_M apart, from above where `coopmav sim --layout
+    line:4` (or PX4 SITL) puts them."""
     mission = mission_from_dict({
         "name": f"lanes_{n}", "origin": HOME, "dynamics": {"model": "multirotor"},
         "separation": {"kind": "temporal", "distance": 1.0},
         "timing": {"kind": "fixed", "t_final": duration}, "cost": {"time": 0.0, "energy": 1.0},
-        "vehicles": [{"id": k + 1, "start": [LANE_M * k, 0.0, altitude],
+        "vehicles": [{"id": first_id + k, "start": [LANE_M * k, 0.0, altitude],
                       "goal": [LANE_M * k, length, altitude]} for k in range(n)]})
     mission_path, plan_path = tmp_path / "mission.yaml", tmp_path / "plan.json"
     mission_path.write_text(yaml.safe_dump(mission.to_dict()))
@@ -45,9 +48,11 @@ def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,
     return mission_path, plan_path
 
 
-def coopmav(*args: str, **kw) -> subprocess.Popen:
-    """`python -m groundstation ARGS` from the checkout, pipes for stdout/stderr."""
-    return subprocess.Popen([sys.executable, "-m", "groundstation", *args], cwd=ROOT,
+def coopmav(*args: str, netns: str | None = None, **kw) -> subprocess.Popen:
+    """`python -m groundstation ARGS` from the checkout (inside network namespace `netns`
+    if given), pipes for stdout/stderr."""
+    prefix = ["ip", "netns", "exec", netns] if netns else []
+    return subprocess.Popen([*prefix, sys.executable, "-m", "groundstation", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
