@@ -614,10 +614,15 @@ def _polytope(ob: Mapping, path: str, dim: int) -> PolytopeObstacle:
 
 
 def load_mission(path: str | Path) -> Mission:
-    """Read and validate a mission YAML file."""
+    """Read and validate a mission YAML file; errors name the file and the field."""
     path = Path(path)
     try:
         data = yaml.safe_load(path.read_text())
     except yaml.YAMLError as exc:
         raise ValueError(f"mission: {path}: not valid YAML: {exc}") from exc
-    return mission_from_dict(data)
+    except UnicodeDecodeError as exc:
+        raise ValueError(f"mission: {path}: not a text file: {exc}") from exc
+    try:
+        return mission_from_dict(data)
+    except ValueError as exc:
+        raise ValueError(f"mission: {path}: {str(exc).removeprefix('mission: ')}") from exc
