@@ -4,9 +4,9 @@ subdivision and the branch-and-bound searches.
 Low-level: no validation, no records, no I/O; `planner.bernstein_ops`, `planner.extrema`
 and `planner.distance` own the public API and call these. Arrays are C-contiguous float64.
 All kernels are `@njit(cache=True)`: the first call in a fresh environment compiles them
-and stores the machine code in numba's cache (`planner.jit` picks a writable cache directory before
-this module is imported, announces a compile on stderr, and compiles everything ahead of
-time: `python -m planner.jit`); later processes load it from the cache.
+and stores the machine code in numba's cache (`planner.jit` picks a writable cache
+directory, announces a compile on stderr, and compiles everything ahead of time:
+`python -m planner.jit`); later processes load it from the cache.
 
 Written for a short cold compile as much as for speed (each compiled function costs a
 numba pipeline and an LLVM module of its own, and every caller re-optimises the callees
@@ -35,12 +35,11 @@ from __future__ import annotations
 from math import inf, sqrt
 
 import numpy as np
+from numba import njit
 
 from planner import jit
 
 jit.configure()
-
-from numba import njit  # noqa: E402  (after the cache directory is chosen)
 
 #: Boxes narrower than this (in normalised time) are not split further.
 MIN_WIDTH = 2.0**-50
@@ -63,7 +62,12 @@ THR_FIXED = 1
 THR_NORM = 2
 THR_MAX_NORM = 3
 
-kernel = njit(cache=True, error_model="numpy")
+
+def kernel(fn):
+    """A compiled kernel: `njit(cache=True)` with numpy's error model, cached where
+    `planner.jit` chose."""
+    with jit.cache_location():
+        return njit(cache=True, error_model="numpy")(fn)
 
 
 @kernel

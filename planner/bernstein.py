@@ -90,6 +90,7 @@ class Bernstein:
     """
 
     __slots__ = ("_cpts", "_t0", "_tf", "_bounds")
+    _bounds: tuple[np.ndarray, np.ndarray] | None
 
     def __init__(self, cpts: np.ndarray, t0: float = 0.0, tf: float = 1.0):
         arr = np.array(cpts, dtype=float, order="C")

@@ -4,12 +4,13 @@ The branch-and-bound kernels (`planner._search_kernels`) are numba functions cac
 disk: the first process compiles them (see `COMPILE_ESTIMATE_S`), later ones load the
 machine code (a fraction of a second). This module
 
-- picks a writable cache directory before numba is imported (`configure`): the user's
+- picks a writable cache directory for them (`configure`, `cache_location`): the user's
   NUMBA_CACHE_DIR if set; else numba's default, the package's own __pycache__, when it is
   writable (a source checkout, an editable install); else the user cache directory
   $XDG_CACHE_HOME/coopmav/numba (~/.cache/coopmav/numba) for a read-only install, or a
   per-user directory under the system temp dir if that is not writable either. The last
-  two are set as NUMBA_CACHE_DIR, numba's documented switch, for this process;
+  two are given to numba (its `config.CACHE_DIR`, what NUMBA_CACHE_DIR sets) only while
+  the planner's kernels are decorated: the environment and other numba users keep theirs;
 - says so on stderr whenever a planner kernel really compiles (a cache miss): one line
   "compiling planner kernels (first run, ~N s)..." per process, then one per kernel as it
   finishes. A warm cache prints nothing;
@@ -23,7 +24,10 @@ import os
 import sys
 import tempfile
 import time
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
+from typing import Any
 
 #: Cold compile of all kernels, seconds, measured by `bench/bench_bernstein.py` on the
 #: project's 2-core reference machine (the figure quoted in the first-run notice).
@@ -66,9 +70,30 @@ def choose_cache_dir(package_cache: Path = _PACKAGE_CACHE) -> Path | None:
     )
 
 
+_chosen: Path | None = None  # set by `configure` when numba's default is read-only
+
+
 def cache_dir() -> Path:
     """Root of the directory the kernels are cached in (after `configure`)."""
-    return Path(os.environ.get("NUMBA_CACHE_DIR") or _PACKAGE_CACHE)
+    return _chosen or Path(os.environ.get("NUMBA_CACHE_DIR") or _PACKAGE_CACHE)
+
+
+@contextmanager
+def cache_location() -> Iterator[None]:
+    """Inside: numba caches the functions decorated with cache=True in `cache_dir()`
+    (numba reads its CACHE_DIR when a function is decorated; restored on exit)."""
+    if _chosen is None:
+        yield
+        return
+    from numba.core import config as numba_config
+
+    config: Any = numba_config  # its settings are module globals made from the environment
+    saved = config.CACHE_DIR
+    config.CACHE_DIR = str(_chosen)
+    try:
+        yield
+    finally:
+        config.CACHE_DIR = saved
 
 
 class _CompileNotice:
@@ -107,19 +132,13 @@ _configured = False
 
 
 def configure() -> None:
-    """Choose the cache directory (set NUMBA_CACHE_DIR if numba's default is read-only)
-    and register the compile notice. Called by `planner._search_kernels` before it
-    imports numba; idempotent."""
-    global _configured
+    """Choose the cache directory (`cache_location` applies it) and register the compile
+    notice. Called by `planner._search_kernels` before it decorates its kernels;
+    idempotent."""
+    global _configured, _chosen
     if _configured:
         return
-    chosen = choose_cache_dir()
-    if chosen is not None:
-        os.environ["NUMBA_CACHE_DIR"] = str(chosen)
-        if "numba" in sys.modules:  # imported by someone else first: re-read the variable
-            from numba.core import config
-
-            config.reload_config()
+    _chosen = choose_cache_dir()
     from numba.core import event
 
     notice = _CompileNotice()

@@ -49,11 +49,12 @@ def test_read_only_install_compiles_into_the_user_cache_once(tmp_path):
     (site / "planner" / "__pycache__").write_text("")
     env = {k: v for k, v in os.environ.items() if k != "NUMBA_CACHE_DIR"}
     env.update(PYTHONPATH=str(site), XDG_CACHE_HOME=str(tmp_path / "xdg"))
-    code = ("import numpy as np; from planner import bernstein_ops as ops; "
-            "ops.split(np.eye(3), 0.5); from planner import jit; print(jit.cache_dir())")
+    code = ("import os, numpy as np; from planner import bernstein_ops as ops; "
+            "ops.split(np.eye(3), 0.5); from planner import jit; print(jit.cache_dir()); "
+            "print(os.environ.get('NUMBA_CACHE_DIR'))")
     first = run_python(code, env, tmp_path)
     cache = tmp_path / "xdg" / "coopmav" / "numba"
-    assert first.stdout.strip() == str(cache)
+    assert first.stdout.split() == [str(cache), "None"]  # the environment is left alone
     assert "compiling planner kernels (first run" in first.stderr
     assert "compiled split in" in first.stderr
     assert any(cache.rglob("*split*.nbi")), "no numba index written in the user cache"
