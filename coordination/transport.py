@@ -556,8 +556,11 @@ class GammaTransport:
         heard from. Host names are resolved now."""
         if self._group is not None:
             raise ValueError("a group transport sends to its group, not to peers")
-        by_id = dict(peers) if isinstance(peers, Mapping) else None
-        addresses = list(by_id.values()) if by_id is not None else list(peers)
+        if isinstance(peers, Mapping):
+            by_id: dict[int, tuple[str, int]] | None = dict(peers)
+            addresses = list(peers.values())
+        else:
+            by_id, addresses = None, list(peers)
         resolved = [(socket.gethostbyname(h), int(p)) for h, p in addresses]
         self._peers = resolved
         if by_id is not None:
@@ -632,8 +635,9 @@ class GammaTransport:
         if self._rx_drop > 0.0 and self._rng.random() < self._rx_drop:
             c["dropped_injected"] += 1
             return None
-        checked = source is not None and self._group is None and bool(self._id_at)
-        if checked and source not in self._id_at:
+        if self._group is not None or not self._id_at:
+            source = None  # who sent it cannot be told (a group) or not checked (no peers)
+        elif source is not None and source not in self._id_at:
             c["spoofed"] += 1  # not from any peer's address: not even decoded
             return None
         try:
@@ -655,8 +659,8 @@ class GammaTransport:
         if peer is None:
             peer = self._peer_state[vid] = _PeerCounts()
         pc = peer.counts
-        if checked and (self._address_of.get(vid, source) != source
-                        or self._id_at[source] not in (None, vid)):
+        if source is not None and (self._address_of.get(vid, source) != source
+                                   or self._id_at[source] not in (None, vid)):
             c["spoofed"] += 1
             pc["spoofed"] += 1
             return None
@@ -672,7 +676,7 @@ class GammaTransport:
                 pc[verdict] += 1
             return None
         self._expire(now)
-        if checked and self._id_at[source] is None:
+        if source is not None and self._id_at[source] is None:
             self._id_at[source] = vid  # a listed address: this id's, from now on
             self._address_of[vid] = source
         self._table[vid] = Neighbour(msg, now)

@@ -232,6 +232,7 @@ def cmd_agent(args) -> int:
     if len(tagged) > 1 and None in tagged:
         raise ValueError("agent: --peers: give every peer as ID@HOST:PORT or none")
     others = [vid for vid in plan.ids if vid != args.vehicle]
+    peers: list[tuple[str, int]] | dict[int, tuple[str, int]]
     if None in tagged:
         peers = [address for _, address in args.peers]
     else:

@@ -78,7 +78,8 @@ class SigningKeys:
 
     @classmethod
     def from_options(cls, options: Iterable[tuple[int | None, bytes]]) -> SigningKeys:
-        mission, by_vehicle = None, {}
+        mission: bytes | None = None
+        by_vehicle: dict[int, bytes] = {}
         for target, key in options:
             if target is None:
                 if mission is not None and mission != key:
