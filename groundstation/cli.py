@@ -360,14 +360,15 @@ def cmd_agent(args) -> int:
         if agent is not None:
             report = agent.report()
             outcome = {"phase": report.phase.value, "reason": report.reason,
-                       "exit": exit_state.detail, "exit_safe": exit_state.safe}
+                       "exit": exit_state.detail if exit_state else "",
+                       "exit_safe": exit_state.safe if exit_state else False}
             write_run_info(out, RunInfo(
                 kind="agent", mission=plan.mission.name, vehicle_ids=(vid,),
                 separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
                 **gamma_counts({vid: transport.stats}),
                 outcomes={vid: outcome}, notes=tuple(notes)))
             print(f"vehicle {vid}: {report.phase.value} ({report.reason}); at exit: "
-                  f"{exit_state.detail}", flush=True)
+                  f"{exit_state.detail if exit_state else 'not recorded'}", flush=True)
     if error is None and late.signum is not None:
         error = Interrupted(late.signum)
     if error is not None:

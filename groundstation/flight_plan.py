@@ -176,7 +176,7 @@ def load_flight_plan(mission_path: str | Path | None, plan_path: str | Path | No
         except OSError as exc:
             raise ValueError(f"plan: {plan_path}: cannot read: {exc}") from exc
         schedules: Mapping[int, OffsetSchedule] = {}
-        if paths:
+        if paths and isinstance(data, Mapping):
             schedules = plan_from_paths(data, str(mission_path)).schedules
         elif data is not None:
             try:

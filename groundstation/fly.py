@@ -39,6 +39,7 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 from pymavlink.dialects.v20.common import MAV_STATE_UNINIT
@@ -202,7 +203,7 @@ def land_fleet(links: Mapping[int, VehicleLink], clock: Clock, *, wait_s: float,
     A vehicle counts as down once disarmed (PX4 disarms a landed vehicle by itself after
     COM_DISARM_LAND). A vehicle lost on its link is judged from the GCS stream (`gcs`, a
     second path) when it shows a fresh HEARTBEAT. Returns each vehicle's `ExitState`."""
-    landing: dict[int, object] = {}
+    landing: dict[int, Any] = {}
     failed: dict[int, str] = {}
     for vid, link in links.items():
         try:
@@ -506,7 +507,7 @@ class GroundStation:
         self.plan.save(self.out_dir / "plan.json")
         for vid, coord in zip(self.plan.ids, self.coordinators, strict=False):
             coord.write_history(self.out_dir / f"gamma_{vid}.jsonl")
-        outcomes = {}
+        outcomes: dict[int, dict[str, Any]] = {}
         exits = {e.vehicle_id: e for e in self.exits}
         for vid, rep in zip(self.plan.ids, reports, strict=False):
             outcomes[vid] = {"phase": rep.phase.value, "reason": rep.reason}

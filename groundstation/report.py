@@ -63,7 +63,7 @@ class RunInfo:
     rate_hz: float
     gamma_packets_sent: int
     gamma_packets_lost: int
-    outcomes: Mapping[int, Mapping[str, str]] = field(default_factory=dict)
+    outcomes: Mapping[int, Mapping[str, Any]] = field(default_factory=dict)
     notes: tuple[str, ...] = ()
     gamma_packets_rejected: int = 0
     gamma_packets_spoofed: int = 0

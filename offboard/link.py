@@ -979,7 +979,7 @@ class VehicleLink:
                 pass
             with self._lock:
                 got = self._params.get(name)
-            if got == want:
+            if got is not None and got == want:
                 return got
             if self.clock.now() >= deadline:
                 raise LinkError(f"{self.url}: {name} = {value:g} not confirmed within "

@@ -113,7 +113,7 @@ class _Rates:
 
     def __init__(self, gains: VTGains, c1: FloatArray, c_sq: FloatArray) -> None:
         self.gains, self.c1, self.c_sq = gains, np.asarray(c1, float), np.asarray(c_sq, float)
-        _, W1, W2 = _matrices(gains, self.c1, self.c_sq, 0.0)
+        _, W1, W2 = _matrices(gains, self.c1, self.c_sq, np.zeros(()))
         w1, w2 = np.linalg.eigvalsh(W1), np.linalg.eigvalsh(W2)
         self.ok = w1[..., 0] > 0.0
         # W₂ = L Lᵀ: λ_min(L⁻¹ Q L⁻ᵀ) / 2 is the largest λ with Q − 2λW₂ ⪰ 0
