@@ -26,7 +26,6 @@ import errno
 import json
 import math
 import os
-import shutil
 import socket
 import subprocess
 import sys
@@ -506,8 +505,9 @@ def test_lost_counts_what_never_arrived_not_sent_minus_accepted():
 
 
 # ---------------------------------------------------------------------------- real PX4
-PX4_SITL = Path("/work/shared/px4-sitl/px4-sitl")
-PX4_INSTANCE = 6  # the one this work may use (PX4 keeps /tmp/px4_lock-6 machine-wide)
+# Instance 6 in a network namespace of its own (the instance number this suite was given;
+# PX4 keeps /tmp/px4_lock-6 machine-wide), not px4_sitl.Px4Fleet's private-/tmp instance 0.
+PX4_INSTANCE = 6
 
 # Run inside the network namespace: listen where instance 6 sends (14540 + 6), note whether
 # its frames are signed, provision a key with SETUP_SIGNING (src/modules/mavlink/
@@ -559,23 +559,28 @@ print(json.dumps(result))
 
 
 @pytest.mark.slow
+@pytest.mark.px4
 def test_px4_sitl_setup_signing(tmp_path):
     """Whether the real PX4 SITL honours SETUP_SIGNING, the message coopmav's key files pair
     with (README, Signing). The bundled build (PX4 main of July 2025) predates PX4's
     signing support (src/modules/mavlink/mavlink_sign_control.cpp, PX4 pull request
     #25284): then it keeps sending unsigned and obeys unsigned requests, and this test says
     so and skips; a build with signing must start signing and refuse unsigned requests."""
-    if not PX4_SITL.exists() or shutil.which("ip") is None or os.geteuid() != 0:
-        pytest.skip("needs /work/shared/px4-sitl, iproute2 and root (network namespace)")
+    from px4_sitl import locate_launcher, unavailable_reason
+
+    why = unavailable_reason()
+    if why is not None:
+        pytest.skip(why)
+    launcher = str(locate_launcher())
     netns = f"coopmav-seclinks-{os.getpid()}"
     env = dict(os.environ, PX4_SITL_NETNS=netns, PX4_SITL_STATE=str(tmp_path / "px4"),
                PX4_SITL_FIRST=str(PX4_INSTANCE), PX4_SITL_READY_S="90")
     try:
-        start = subprocess.run([str(PX4_SITL), "start", "1"], env=env, capture_output=True,
+        start = subprocess.run([launcher, "start", "1"], env=env, capture_output=True,
                                text=True, timeout=60)
         if start.returncode != 0:
             pytest.skip(f"PX4 SITL instance {PX4_INSTANCE} did not start: {start.stderr}")
-        subprocess.run([str(PX4_SITL), "wait"], env=env, check=True, timeout=120,
+        subprocess.run([launcher, "wait"], env=env, check=True, timeout=120,
                        capture_output=True)
         probe = subprocess.run(
             ["ip", "netns", "exec", netns, sys.executable, "-c", SETUP_SIGNING_PROBE,
@@ -584,7 +589,7 @@ def test_px4_sitl_setup_signing(tmp_path):
         assert probe.returncode == 0, probe.stderr
         result = json.loads(probe.stdout)
     finally:
-        subprocess.run([str(PX4_SITL), "stop"], env=env, capture_output=True, timeout=60)
+        subprocess.run([launcher, "stop"], env=env, capture_output=True, timeout=60)
         subprocess.run(["ip", "netns", "del", netns], capture_output=True, timeout=30)
     signed_before, total_before = result["before"]
     assert total_before > 50 and signed_before == 0, result  # PX4 unsigned before any key
