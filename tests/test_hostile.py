@@ -15,7 +15,8 @@ and time:
 - γ from a fake vehicle id with lead ±1e9, and an impostor of vehicle 2 with a high
   sequence number: rejected and counted as spoofed, the law unaffected, vehicle 2 still
   heard; lost counts only what never arrived;
-- the real PX4 SITL (instance 6, own network namespace): whether it honours SETUP_SIGNING.
+- the real PX4 SITL (instance 6, own network namespace): the link hears only PX4 (a forged
+  position stream, a second bind), and whether PX4 honours SETUP_SIGNING.
 
 The flood senders run in child processes (a neighbour does not share our interpreter).
 """
@@ -558,14 +559,46 @@ print(json.dumps(result))
 """
 
 
-@pytest.mark.slow
-@pytest.mark.px4
-def test_px4_sitl_setup_signing(tmp_path):
-    """Whether the real PX4 SITL honours SETUP_SIGNING, the message coopmav's key files pair
-    with (README, Signing). The bundled build (PX4 main of July 2025) predates PX4's
-    signing support (src/modules/mavlink/mavlink_sign_control.cpp, PX4 pull request
-    #25284): then it keeps sending unsigned and obeys unsigned requests, and this test says
-    so and skips; a build with signing must start signing and refuse unsigned requests."""
+# Run inside the namespace: a coopmav link to instance 6, a forged LOCAL_POSITION_NED stream
+# 10 m north from another socket, and a second bind of the link's port. Prints JSON.
+LINK_PROBE = r"""
+import errno, json, socket, sys, time
+from pymavlink.dialects.v20 import common as mavlink
+from offboard.link import VehicleLink
+port, sysid = int(sys.argv[1]), int(sys.argv[2])
+link = VehicleLink(f"udpin://127.0.0.1:{port}", target_system=sysid, mission_origin=None)
+link.connect(30.0, background=False)
+north0 = float(link.state().p_ned[0])
+thief = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+thief.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+try:
+    thief.bind(("127.0.0.1", port))
+    second_bind = "bound"
+except OSError as exc:
+    second_bind = errno.errorcode.get(exc.errno, str(exc.errno))
+forger = mavlink.MAVLink(None, srcSystem=sysid, srcComponent=1)
+attacker = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+attacker.bind(("127.0.0.1", 0))
+worst, t_end = 0.0, time.monotonic() + 2.0
+while time.monotonic() < t_end:
+    for _ in range(4):
+        attacker.sendto(forger.local_position_ned_encode(0, north0 + 10.0, 0.0, 0.0, 0.0, 0.0,
+                                                         0.0).pack(forger), ("127.0.0.1", port))
+    link.poll()
+    worst = max(worst, abs(float(link.state().p_ned[0]) - north0))
+    time.sleep(0.02)
+st = link.state()
+print(json.dumps({"sysid": st.sysid, "params": dict(link.params), "second_bind": second_bind,
+                  "north_moved_m": worst, "position_age_s": st.position_age(link.clock.now()),
+                  "lost": st.lost}))
+link.close()
+"""
+
+
+@pytest.fixture(scope="module")
+def px4_instance(tmp_path_factory):
+    """PX4 SITL instance 6 in a network namespace of its own; yields run(code, *args) →
+    stdout of `python -c code args` run inside it (the repository on PYTHONPATH)."""
     from px4_sitl import locate_launcher, unavailable_reason
 
     why = unavailable_reason()
@@ -573,8 +606,16 @@ def test_px4_sitl_setup_signing(tmp_path):
         pytest.skip(why)
     launcher = str(locate_launcher())
     netns = f"coopmav-seclinks-{os.getpid()}"
-    env = dict(os.environ, PX4_SITL_NETNS=netns, PX4_SITL_STATE=str(tmp_path / "px4"),
-               PX4_SITL_FIRST=str(PX4_INSTANCE), PX4_SITL_READY_S="90")
+    env = dict(os.environ, PX4_SITL_NETNS=netns, PX4_SITL_FIRST=str(PX4_INSTANCE),
+               PX4_SITL_STATE=str(tmp_path_factory.mktemp("px4")), PX4_SITL_READY_S="90")
+
+    def run(code: str, *args: str) -> str:
+        proc = subprocess.run(["ip", "netns", "exec", netns, sys.executable, "-c", code,
+                               *args], capture_output=True, text=True, timeout=120,
+                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        assert proc.returncode == 0, proc.stderr
+        return proc.stdout
+
     try:
         start = subprocess.run([launcher, "start", "1"], env=env, capture_output=True,
                                text=True, timeout=60)
@@ -582,15 +623,34 @@ def test_px4_sitl_setup_signing(tmp_path):
             pytest.skip(f"PX4 SITL instance {PX4_INSTANCE} did not start: {start.stderr}")
         subprocess.run([launcher, "wait"], env=env, check=True, timeout=120,
                        capture_output=True)
-        probe = subprocess.run(
-            ["ip", "netns", "exec", netns, sys.executable, "-c", SETUP_SIGNING_PROBE,
-             str(14540 + PX4_INSTANCE), str(PX4_INSTANCE + 1), os.urandom(32).hex()],
-            capture_output=True, text=True, timeout=60)
-        assert probe.returncode == 0, probe.stderr
-        result = json.loads(probe.stdout)
+        yield run
     finally:
         subprocess.run([launcher, "stop"], env=env, capture_output=True, timeout=60)
         subprocess.run(["ip", "netns", "del", netns], capture_output=True, timeout=30)
+
+
+@pytest.mark.slow
+@pytest.mark.px4
+def test_px4_sitl_link_hears_only_px4(px4_instance):
+    """Against the real PX4: the link locks onto PX4's address, a forged position stream
+    from another local socket moves nothing, and its port cannot be bound a second time."""
+    r = json.loads(px4_instance(LINK_PROBE, str(14540 + PX4_INSTANCE), str(PX4_INSTANCE + 1)))
+    assert r["sysid"] == PX4_INSTANCE + 1 and r["params"]["COM_OF_LOSS_T"] > 0, r
+    assert r["second_bind"] == "EADDRINUSE", r
+    assert r["north_moved_m"] < 1.0, r  # EKF2 noise on the ground, not the forged 10 m
+    assert r["position_age_s"] < 0.5 and not r["lost"], r
+
+
+@pytest.mark.slow
+@pytest.mark.px4
+def test_px4_sitl_setup_signing(px4_instance):
+    """Whether the real PX4 SITL honours SETUP_SIGNING, the message coopmav's key files pair
+    with (README, Signing). The bundled build (PX4 main of July 2025) predates PX4's
+    signing support (src/modules/mavlink/mavlink_sign_control.cpp, PX4 pull request
+    #25284): then it keeps sending unsigned and obeys unsigned requests, and this test says
+    so and skips; a build with signing must start signing and refuse unsigned requests."""
+    result = json.loads(px4_instance(SETUP_SIGNING_PROBE, str(14540 + PX4_INSTANCE),
+                                     str(PX4_INSTANCE + 1), os.urandom(32).hex()))
     signed_before, total_before = result["before"]
     assert total_before > 50 and signed_before == 0, result  # PX4 unsigned before any key
     signed_after, total_after = result["after"]
