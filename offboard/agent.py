@@ -420,6 +420,10 @@ class VehicleAgent:
         """STALE: resume when the vehicle is back and still in our HOLD; hand over to PX4 if
         it took the vehicle; land it when the wait is over."""
         waited = t - self._t_stale
+        if not stale and state.heartbeat_age(t) >= waited:
+            # Position telemetry is back but the mode is not: decide on a heartbeat heard
+            # after the stall, or PX4 may have taken the vehicle meanwhile (and we'd fight it).
+            stale = "no heartbeat since telemetry came back"
         if stale:
             if waited > self.config.telemetry_wait_s:
                 self._land_now(t, state, f"no usable telemetry for {waited:.1f} s ({stale})")
