@@ -205,7 +205,14 @@ class Px4Fleet:
 
     def _launcher(self, *args: str, private_tmp: bool = False,
                   timeout: float = 60.0) -> subprocess.CompletedProcess:
-        cmd = [str(self.launcher), *args]
+        launcher = self.launcher
+        if private_tmp and Path("/tmp") in launcher.resolve().parents:
+            # The private tmpfs hides /tmp: run a copy of the launcher kept in the state dir.
+            copy = Path(self.state_dir) / "launcher"
+            if not copy.exists():
+                shutil.copytree(launcher.resolve().parent, copy)
+            launcher = copy / launcher.name
+        cmd = [str(launcher), *args]
         if private_tmp:
             # PX4 and everything it starts live in this mount namespace: its /tmp (lock
             # files, daemon sockets) is a tmpfs of its own.

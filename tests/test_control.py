@@ -188,7 +188,7 @@ def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale, drag, l
     cmd = ctl.step(state(p, v, R=R_c, t=t), target)       # R = R_c ⇒ ω_c = ω_D
     np.testing.assert_allclose(cmd.R_enu_flu_c, R_c, atol=1e-12)
     assert cmd.errors.psi_R == pytest.approx(0.0, abs=1e-12)
-    assert 0.0 < cmd.thrust_n < c.max_thrust_n
+    assert 0.0 < cmd.thrust_n <= c.max_thrust_n  # the printed law may reach the rotors' limit
     omega_fd = omega_d_by_differences(ctl, p, v, R_c, t, target_at)
     np.testing.assert_allclose(cmd.omega_flu, omega_fd, atol=1e-5 * (1 + np.abs(omega_fd).max()))
 

@@ -86,6 +86,7 @@ class MavsdkWatcher(threading.Thread):
 
 @pytest.mark.slow
 def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
+    before = set(threading.enumerate())  # what earlier tests left is not this flight's
     seen = {}
 
     def on_start(gs, fleet):
@@ -143,7 +144,7 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     assert all(f" {vid} " in text for vid in (1, 2, 3)) and "done" in text
     # Nothing is left behind: threads ended, every port can be bound again.
     time.sleep(0.2)
-    left = {t.name for t in threading.enumerate()} - {"MainThread"}
+    left = {t.name for t in set(threading.enumerate()) - before}
     assert not {n for n in left if n.startswith(("sitl_mock", "link", "tlog", "live"))}
     ports = seen["fleet"].config.ports
     assert ports_free([ports.api_send(i) for i in range(3)] + [ports.api_bind(i) for i in range(3)]

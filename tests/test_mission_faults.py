@@ -157,6 +157,7 @@ def test_vehicle_pushed_by_wind_makes_the_others_slow_down(tmp_path):
 
 @pytest.mark.slow
 def test_ctrl_c_lands_every_vehicle_and_leaves_nothing_running(tmp_path):
+    before = set(threading.enumerate())  # what earlier tests left is not this flight's
     seen = {}
 
     def interrupt_later(gs, fleet):
@@ -169,5 +170,5 @@ def test_ctrl_c_lands_every_vehicle_and_leaves_nothing_running(tmp_path):
     assert modes == ["AUTO.LAND"] * 3
     assert all(r.phase is Phase.ABORTED for r in result.reports)
     assert "interrupted" in (tmp_path / "report.md").read_text()
-    left = {t.name for t in threading.enumerate()}
+    left = {t.name for t in set(threading.enumerate()) - before}
     assert not {n for n in left if n.startswith(("sitl_mock", "link", "tlog", "live"))}
