@@ -209,7 +209,10 @@ def build_timeline(series: list[VehicleSeries], rate_hz: float) -> Timeline:
 
 
 def _pairwise_min(p: np.ndarray) -> np.ndarray:
-    """Minimum inter-vehicle distance at each sample of p (K, n, 3), NaN-aware, (K,)."""
+    """Minimum inter-vehicle distance at each sample of p (K, n, 3), NaN-aware, (K,); NaN
+    where fewer than two vehicles have a position (always for a 1-vehicle run)."""
+    if p.shape[1] < 2:
+        return np.full(p.shape[0], np.nan)
     d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)
     n = p.shape[1]
     d[:, np.arange(n), np.arange(n)] = np.nan
