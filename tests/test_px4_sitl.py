@@ -99,7 +99,9 @@ def test_one_vehicle_fly(px4_fleet, tmp_path):
                                "--no-live"], timeout=FLY_TIMEOUT_S)
     assert r.returncode == 0, r.stdout + r.stderr
     run = json.loads((out / "run.json").read_text())
-    assert run["outcomes"]["1"] == {"phase": "done", "reason": "landed"}
+    outcome = run["outcomes"]["1"]
+    assert (outcome["phase"], outcome["reason"]) == ("done", "landed")
+    assert outcome["exit_safe"] is True  # left on the ground, disarmed
     track = load_vehicle(out, 1).cycles
     assert np.any(track["phase"] == "track")
     assert_landed_at(px4_fleet.settle(), {1: goal})
