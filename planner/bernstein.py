@@ -77,6 +77,7 @@ class _BasisCache:
 
 
 _BASES = _BasisCache()
+_FLOAT64 = np.dtype(np.float64)  # a singleton: `t.dtype is _FLOAT64` for native float arrays
 
 
 class Bernstein:
@@ -173,7 +174,7 @@ class Bernstein:
         For a 1-D float array the basis matrix is cached per (degree, interval, times):
         sampling at the same times again costs one matrix product `cpts @ B`.
         """
-        if type(t) is np.ndarray and t.ndim == 1 and t.dtype == np.float64:
+        if type(t) is np.ndarray and t.ndim == 1 and t.dtype is _FLOAT64:
             return self._cpts @ _BASES.rows(self._cpts.shape[1] - 1, self._t0, self._tf, t)
         if isinstance(t, Real):
             t = _check_scalar(t, "t")
