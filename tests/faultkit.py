@@ -1,30 +1,32 @@
-"""Tools of the fault-exit tests: a three-lane mission and its straight plan, the
-processes (`coopmav sim`, `coopmav fly`), a UDP relay that can cut a vehicle's offboard
-link, and a watcher of the vehicles' GCS stream that sees them land and disarm — after
-the ground station has gone, too."""
+"""Tools of the fault-exit tests: a lane mission and its straight plan, the processes
+(`coopmav sim`, `coopmav fly`), a UDP relay that can cut a vehicle's offboard link, and a
+watcher of the vehicles' GCS stream that sees them land and disarm — after the ground
+station has gone, too.
+
+Relay and watcher also run as processes of their own (`RelayProcess`, `WatchProcess`:
+``python tests/faultkit.py relay|watch ...``), so a test can place them inside a PX4
+fleet's network namespace (`px4_sitl.Px4Fleet.exec`)."""
 
 from __future__ import annotations
 
+import dataclasses
+import json
 import os
 import selectors
+import signal
 import socket
 import subprocess
 import sys
 import threading
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
-
-import yaml
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
 
-import groundstation  # noqa: E402
-from planner.mission import mission_from_dict  # noqa: E402
-from scenarios.generate import straight_plan  # noqa: E402
-
-ROOT = Path(groundstation.__file__).resolve().parents[1]  # the checkout under test
+ROOT = Path(__file__).resolve().parents[1]  # the checkout under test
 
 #: PX4's default home (the mock's default origin, the px4-sitl script's base home).
 HOME = {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
@@ -36,6 +38,11 @@ def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,
     """mission.yaml and plan.json of n vehicles (ids first_id, … — their MAVLink system
     ids) flying north side by side, LANE_M apart, from above where `coopmav sim --layout
     line:4` (or PX4 SITL) puts them."""
+    import yaml
+
+    from planner.mission import mission_from_dict
+    from scenarios.generate import straight_plan
+
     mission = mission_from_dict({
         "name": f"lanes_{n}", "origin": HOME, "dynamics": {"model": "multirotor"},
         "separation": {"kind": "temporal", "distance": 1.0},
@@ -48,11 +55,9 @@ def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,
     return mission_path, plan_path
 
 
-def coopmav(*args: str, netns: str | None = None, **kw) -> subprocess.Popen:
-    """`python -m groundstation ARGS` from the checkout (inside network namespace `netns`
-    if given), pipes for stdout/stderr."""
-    prefix = ["ip", "netns", "exec", netns] if netns else []
-    return subprocess.Popen([*prefix, sys.executable, "-m", "groundstation", *args], cwd=ROOT,
+def coopmav(*args: str, **kw) -> subprocess.Popen:
+    """`python -m groundstation ARGS` from the checkout, pipes for stdout/stderr."""
+    return subprocess.Popen([sys.executable, "-m", "groundstation", *args], cwd=ROOT,
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, **kw)
 
 
@@ -86,7 +91,32 @@ class Seen:
     texts: tuple[str, ...] = ()
 
 
-class GcsWatch:
+class Watching:
+    """What a watcher offers a test: `vehicles` (sysid → `Seen`) and waits on them."""
+
+    vehicles: dict[int, Seen]
+
+    def wait(self, predicate, timeout: float, what: str) -> None:
+        deadline = time.monotonic() + timeout
+        while not predicate(self.vehicles):
+            assert time.monotonic() < deadline, f"{what}: not within {timeout} s: {self.vehicles}"
+            time.sleep(0.05)
+
+    def all_flying(self, n: int, height_m: float = 1.0) -> bool:
+        return len(self.vehicles) >= n and all(
+            s.armed and s.mode == "OFFBOARD" and s.rel_alt_m > height_m
+            for s in list(self.vehicles.values()))
+
+    def all_down(self, n: int) -> bool:
+        """Every vehicle heard within 3 s, disarmed and on the ground."""
+        now = time.monotonic()
+        return len(self.vehicles) >= n and all(
+            now - s.t < 3.0 and not s.armed
+            and s.landed_state == mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND
+            for s in list(self.vehicles.values()))
+
+
+class GcsWatch(Watching):
     """Listens where the vehicles send their GCS stream (udpin on `port`) in a thread and
     keeps each autopilot's armed flag, PX4 mode, landed state, height above home and
     STATUSTEXTs."""
@@ -115,25 +145,6 @@ class GcsWatch:
                 s.rel_alt_m = msg.relative_alt / 1000.0
             elif kind == "STATUSTEXT":
                 s.texts = (*s.texts, msg.text)
-
-    def wait(self, predicate, timeout: float, what: str) -> None:
-        deadline = time.monotonic() + timeout
-        while not predicate(self.vehicles):
-            assert time.monotonic() < deadline, f"{what}: not within {timeout} s: {self.vehicles}"
-            time.sleep(0.05)
-
-    def all_flying(self, n: int, height_m: float = 1.0) -> bool:
-        return len(self.vehicles) >= n and all(
-            s.armed and s.mode == "OFFBOARD" and s.rel_alt_m > height_m
-            for s in self.vehicles.values())
-
-    def all_down(self, n: int) -> bool:
-        """Every vehicle heard within 3 s, disarmed and on the ground."""
-        now = time.monotonic()
-        return len(self.vehicles) >= n and all(
-            now - s.t < 3.0 and not s.armed
-            and s.landed_state == mavutil.mavlink.MAV_LANDED_STATE_ON_GROUND
-            for s in self.vehicles.values())
 
     def close(self) -> None:
         self._stop.set()
@@ -185,3 +196,81 @@ class Relay:
         self._thread.join(timeout=2.0)
         self.vehicle_side.close()
         self.gs_side.close()
+
+
+# ---------------------------------------------------------------------- as processes
+def _client_env() -> dict[str, str]:
+    path = os.environ.get("PYTHONPATH")
+    return {**os.environ, "PYTHONPATH": str(ROOT) + (os.pathsep + path if path else "")}
+
+
+class WatchProcess(Watching):
+    """A `GcsWatch` in a process of its own, started with `prefix` (e.g. a network
+    namespace's ``ip netns exec NS``); it prints every vehicle's state each 0.1 s."""
+
+    def __init__(self, port: int, prefix: Sequence[str] = ()) -> None:
+        self.vehicles = {}
+        self.proc = subprocess.Popen([*prefix, sys.executable, __file__, "watch", str(port)],
+                                     stdout=subprocess.PIPE, text=True, env=_client_env())
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+
+    def _read(self) -> None:
+        for line in self.proc.stdout:
+            now = time.monotonic()
+            for sysid, d in json.loads(line).items():
+                age = d.pop("age_s")
+                self.vehicles[int(sysid)] = Seen(t=now - age, **{
+                    **d, "texts": tuple(d["texts"])})
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(10)
+        self._thread.join(5)
+        self.proc.stdout.close()
+
+
+class RelayProcess:
+    """`Relay`s (vehicle port → link port) in a process of its own, started with `prefix`;
+    `cut()` cuts them all (SIGUSR1)."""
+
+    def __init__(self, pairs: Sequence[tuple[int, int]], prefix: Sequence[str] = ()) -> None:
+        self.proc = subprocess.Popen(
+            [*prefix, sys.executable, __file__, "relay", *(f"{v}:{k}" for v, k in pairs)],
+            stdout=subprocess.PIPE, text=True, env=_client_env())
+        wait_for_line(self.proc, "relaying")
+
+    def cut(self) -> None:
+        self.proc.send_signal(signal.SIGUSR1)
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(10)
+        self.proc.stdout.close()
+
+
+def _serve(argv: Sequence[str]) -> int:
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *_: stop.set())
+    if argv[0] == "watch":
+        watch = GcsWatch(int(argv[1]))
+        while not stop.wait(0.1):
+            now = time.monotonic()
+            snapshot = {str(k): {**dataclasses.asdict(v), "age_s": now - v.t}
+                        for k, v in list(watch.vehicles.items())}
+            for d in snapshot.values():
+                del d["t"]
+            print(json.dumps(snapshot), flush=True)
+        watch.close()
+        return 0
+    relays = [Relay(*(int(x) for x in pair.split(":"))) for pair in argv[1:]]
+    signal.signal(signal.SIGUSR1, lambda *_: [r.cut.set() for r in relays])
+    print("relaying", flush=True)
+    stop.wait()
+    for r in relays:
+        r.close()
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(_serve(sys.argv[1:]))
