@@ -34,11 +34,13 @@ BASE = {"name": "m", "dynamics": {"model": "multirotor"}, "altitude": 5.0,
 
 
 def _fly_error(capsys, *argv: str) -> str:
-    """Run `coopmav ARGV`, expect exit 2 and return its one stderr line."""
+    """Run `coopmav ARGV`, expect exit 2 and return its one error line (other stderr lines
+    may be progress, e.g. the planner's first-run kernel compiles, never a traceback)."""
     assert main(list(argv)) == 2
-    err = capsys.readouterr().err.strip()
-    assert len(err.splitlines()) == 1, err
-    return err
+    err = capsys.readouterr().err
+    errors = [line for line in err.splitlines() if line.startswith("coopmav ")]
+    assert len(errors) == 1 and "Traceback" not in err, err
+    return errors[0]
 
 
 # ---------------------------------------------------------------------- forged plans
