@@ -256,39 +256,6 @@ def test_junk_flood_from_the_vehicle_s_own_address_is_bounded_per_poll(mock_vehi
     assert (s1.rx_budget_spent - s0.rx_budget_spent) > 0
 
 
-@pytest.mark.slow
-def test_three_vehicle_flight_under_a_junk_flood_at_every_link_port(tmp_path):
-    """The issue's flood: junk at every link port from the start of staging → all three
-    vehicles in FAILSAFE (a 3.5 s gap in the cycle log against COM_OF_LOSS_T = 1 s). Now
-    they all arrive and no setpoint gap comes near PX4's offboard-loss timeout."""
-    from groundstation.fly import FlyConfig, default_agent_config, fly_sim
-    from groundstation.report import load_vehicle
-    from scenarios.generate import abreast, straight_plan
-
-    plan = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
-    floods = []
-
-    def flood(gs, fleet):
-        floods.append(Flood([link.local_address[1] for link in gs.links], seconds=10.0))
-
-    speed = 1.0
-    try:
-        result = fly_sim(plan, tmp_path, speed_factor=speed, on_start=flood,
-                         config=FlyConfig(agent=default_agent_config(hold_s=0.5)))
-        sent, took = floods[0].result()
-    finally:
-        for f in floods:
-            f.kill()
-    per_port = sent / took / 3
-    assert [r.phase.value for r in result.reports] == ["done"] * 3, (result.reports, per_port)
-    for vid in plan.ids:
-        t = load_vehicle(tmp_path, vid).cycles["t"]  # mission clock = the mock's sim time
-        assert np.diff(t).max() < COM_OF_LOSS_T / 2, (vid, np.diff(t).max(), per_port)
-    s = result.summary
-    assert s["gamma_packets_spoofed"] == 0 and s["gamma_packets_rejected"] == 0
-    assert set(s["gamma_links"]) == {"1", "2", "3"}
-
-
 # ---------------------------------------------------------------------------- signing
 def test_signed_link_ignores_unsigned_heartbeats_even_from_the_vehicle_s_address():
     """PX4 used to exempt HEARTBEAT from signing; a 200 Hz flood of unsigned heartbeats
@@ -351,15 +318,70 @@ def test_keys_come_from_private_files_only(tmp_path):
         SigningKeys.from_options([(2, key), (2, os.urandom(32))])
 
 
-PAIR_MISSION = """format: coopmav-paths
-name: signed_pair
-origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}
-separation: 1.0
-order: 5
-vehicles:
-  - {id: 1, path: {kind: line, start: [0.0, 0.0, 2.0], goal: [0.0, 5.0, 2.0], duration: 5.0}}
-  - {id: 2, path: {kind: line, start: [3.0, 0.0, 2.0], goal: [3.0, 5.0, 2.0], duration: 5.0}}
-"""
+def _lines_mission(n: int) -> str:
+    """n vehicles abreast, 3 m apart east (where `coopmav sim --layout line:3` spawns them),
+    each flying 5 m north in 5 s at 2 m."""
+    lines = "\n".join(
+        f"  - {{id: {k + 1}, path: {{kind: line, start: [{3.0 * k}, 0.0, 2.0], "
+        f"goal: [{3.0 * k}, 5.0, 2.0], duration: 5.0}}}}" for k in range(n))
+    return ("format: coopmav-paths\nname: lines\n"
+            "origin: {lat_deg: 47.397742, lon_deg: 8.545594, alt_m: 488.0}\n"
+            f"separation: 1.0\norder: 5\nvehicles:\n{lines}\n")
+
+
+class SimProcess:
+    """`coopmav sim` (python -m sitl_mock) with n vehicles on free ports, in real time in a
+    process of its own — as PX4 runs, on its own clock; `fly_args` connect to it."""
+
+    def __init__(self, tmp_path: Path, n: int, *extra: str) -> None:
+        self.plan = PortPlan.random_free(n)
+        self.mission = tmp_path / "lines.yaml"
+        self.mission.write_text(_lines_mission(n))
+        self.proc = subprocess.Popen(
+            [sys.executable, "-m", "sitl_mock", "--vehicles", str(n), "--no-gcs", "--layout",
+             "line:3", "--api-bind-base", str(self.plan.api_bind_base), "--api-send-base",
+             str(self.plan.api_send_base), *extra], cwd=ROOT, stdout=subprocess.PIPE,
+            text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
+        assert "vehicle 0" in self.proc.stdout.readline()
+        self.ports = [self.plan.api_send(i) for i in range(n)]
+
+    def fly_args(self, out: Path, *extra: str) -> list[str]:
+        args = ["fly", str(self.mission), "--tlog-port", "0", "--no-live", "--hold", "0.5",
+                "--connect-timeout", "10", "--out", str(out), *extra]
+        for port in self.ports:
+            args += ["--connect", f"udpin://127.0.0.1:{port}"]
+        return args
+
+    def close(self) -> None:
+        self.proc.terminate()
+        self.proc.wait(timeout=20)
+        self.proc.stdout.close()
+
+
+@pytest.mark.slow
+def test_three_vehicle_flight_under_a_junk_flood_at_every_link_port(tmp_path):
+    """The issue's probe: `coopmav fly --connect` ×3 against `coopmav sim`, junk at every
+    link port from before the connect to the landing → all three vehicles in FAILSAFE, a
+    3.5 s gap in the cycle log against COM_OF_LOSS_T = 1 s. Now they all arrive and no
+    setpoint gap comes near PX4's offboard-loss timeout."""
+    from groundstation.cli import main
+    from groundstation.report import load_vehicle
+
+    sim = SimProcess(tmp_path, 3)
+    flood = Flood(sim.ports, seconds=40.0)  # the ports are PX4's: known before we bind
+    try:
+        code = main(sim.fly_args(tmp_path / "run"))
+    finally:
+        flood.kill()
+        sim.close()
+    assert code == 0
+    for vid in (1, 2, 3):
+        t = load_vehicle(tmp_path / "run", vid).cycles["t"]  # mission clock: real time
+        assert np.diff(t).max() < COM_OF_LOSS_T / 2, (vid, np.diff(t).max())
+    s = json.loads((tmp_path / "run" / "summary.json").read_text())
+    assert s["vehicles_arrived"] == 3
+    assert s["gamma_packets_spoofed"] == 0 and s["gamma_packets_rejected"] == 0
+    assert set(s["gamma_links"]) == {"1", "2", "3"}
 
 
 @pytest.mark.slow
@@ -371,30 +393,13 @@ def test_sim_and_fly_fly_signed_from_the_command_line(tmp_path):
     key_file = tmp_path / "fleet.key"
     key_file.write_text(os.urandom(32).hex())
     key_file.chmod(0o600)
-    plan = PortPlan.random_free(2)
-    sim = subprocess.Popen(
-        [sys.executable, "-m", "sitl_mock", "--vehicles", "2", "--no-gcs", "--layout",
-         "line:3", "--speed-factor", "1", "--signing-key", str(key_file),
-         "--api-bind-base", str(plan.api_bind_base), "--api-send-base",
-         str(plan.api_send_base)], cwd=ROOT, stdout=subprocess.PIPE, text=True,
-        env=dict(os.environ, PYTHONPATH=str(ROOT)))
+    sim = SimProcess(tmp_path, 2, "--signing-key", str(key_file))
     try:
-        assert "vehicle 0" in sim.stdout.readline()
-        urls = [plan.client_url(i) for i in range(2)]
-        mission = tmp_path / "pair.yaml"  # two 5 m lines north, 3 m apart: the spawn line
-        mission.write_text(PAIR_MISSION)
-        mission = str(mission)
-        common = ["fly", mission, "--connect", urls[0], "--connect", urls[1],
-                  "--speed-factor", "1", "--tlog-port", "0", "--no-live", "--hold", "0.5",
-                  "--connect-timeout", "5"]
         # Without the key the signed vehicles are never heard (the issue: no option).
-        assert main([*common, "--out", str(tmp_path / "unsigned")]) == 2
-        assert main([*common, "--out", str(tmp_path / "signed"), "--signing-key",
-                     str(key_file)]) == 0
+        assert main(sim.fly_args(tmp_path / "unsigned")) == 2
+        assert main(sim.fly_args(tmp_path / "signed", "--signing-key", str(key_file))) == 0
     finally:
-        sim.terminate()
-        sim.wait(timeout=20)
-        sim.stdout.close()
+        sim.close()
     s = json.loads((tmp_path / "signed" / "summary.json").read_text())
     assert s["vehicles_arrived"] == 2
     assert s["gamma_packets_sent"] > 0 and s["gamma_packets_spoofed"] == 0
