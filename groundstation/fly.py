@@ -56,11 +56,13 @@ from offboard.clock import Clock, ScaledClock
 from offboard.control import ControllerConfig, VTController
 from offboard.cycle_log import CycleLog
 from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
+from offboard.yaw import HoldHeading
 from planner.plan import Plan
 
 #: Extra parameters read at connect: the SIH airframe (mass, linear drag) when present,
-#: so the VT law compensates the simulated drag; real vehicles simply lack them.
-AIRFRAME_PARAMS = ("SIH_MASS", "SIH_KDV")
+#: so the VT law compensates the simulated drag (real vehicles simply lack them), and PX4's
+#: yaw attitude gain, which the law's yaw gain follows (`controller_for`).
+AIRFRAME_PARAMS = ("SIH_MASS", "SIH_KDV", "MC_YAW_P")
 
 
 def default_agent_config(**overrides) -> AgentConfig:
@@ -313,16 +315,38 @@ class GroundStation:
             return {"error": str(exc)}
 
 
+#: Translational gains of the flights (per unit mass: k_p 1/s², k_v 1/s; Lemma 1 levels
+#: s_p m, s_v m/s). The thesis's k_p = k_v = 3 leave a slow disturbance d (m/s²) in p̂ as an
+#: error ≈ d / k_p, and PX4's EKF2 leaves d ≈ 0.2–0.4 m/s² rms with 1 m/s² peaks (attitude
+#: estimate off by 1–2°, velocity estimate errors at the start of a manoeuvre): k_p = 6
+#: halves that error; k_v = 4.5 keeps ζ = k_v / (2 √k_p) ≈ 0.9, the outer loop
+#: (√k_p ≈ 2.4 rad/s) stays 4× below the attitude loop (2 k_R = 10 1/s), and the smaller
+#: s_p, s_v keep Lemma 1's bound g − k_p s_p − k_v s_v = 4.1 m/s² (was 3.8) on ‖p̈_d‖.
+FLIGHT_VT_GAINS = {"kp": 6.0, "kv": 4.5, "s_p": 0.5, "s_v": 0.6}
+
+
 def controller_for(params: Mapping[str, float]) -> VTController:
-    """VT law (5.11)/(5.12) with the vehicle's MPC_THR_HOVER / THR_MDL_FAC and, when the
-    autopilot reports its SIH airframe, the linear drag compensated per unit mass."""
+    """VT law (5.11)/(5.12) with `FLIGHT_VT_GAINS`, the vehicle's MPC_THR_HOVER /
+    THR_MDL_FAC and, when the autopilot reports its SIH airframe, the linear drag
+    compensated per unit mass.
+
+    Yaw: the vehicle keeps its heading (`HoldHeading`: a fleet mission asks for none, and
+    a turn to a new course is a large attitude error), and the yaw gain is PX4's own,
+    2 k_R,yaw = MC_YAW_P (2.8 1/s by default, against the thesis's 2 k_R = 10 1/s): PX4
+    tracks yaw rate far more slowly than roll and pitch rate (SIH: τ ≈ 0.3 s and 0.1 s of
+    delay, against 0.05 s), and at 10 1/s the yaw loop is unstable there (a limit cycle
+    between the ±200°/s rate limits, whose yaw torque saturates the motors)."""
     mass = params.get("SIH_MASS", 1.0)
     drag = params.get("SIH_KDV", 0.0)
-    return VTController(ControllerConfig(
+    config = ControllerConfig(
         mass_kg=mass if mass > 0 else 1.0,
         hover_thrust_norm=params.get("MPC_THR_HOVER", 0.5),
         thrust_model_factor=params.get("THR_MDL_FAC", 0.0),
-        drag_n_s_per_m=max(drag, 0.0)))
+        drag_n_s_per_m=max(drag, 0.0), **FLIGHT_VT_GAINS)
+    yaw_p = params.get("MC_YAW_P", 0.0)
+    if yaw_p > 0.0:
+        config = dataclasses.replace(config, kR_yaw=yaw_p / 2.0)
+    return VTController(config, HoldHeading())
 
 
 def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,

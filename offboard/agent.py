@@ -44,6 +44,7 @@ import numpy as np
 from coordination.coordinator import Coordinator, GammaState, OpenLoopCoordinator
 from offboard.clock import Clock
 from offboard.control import (
+    ConsistentVelocity,
     ControllerConfig,
     RateThrustCommand,
     TargetState,
@@ -92,6 +93,9 @@ class AgentConfig:
     climb_first: from the ground, climb vertically to the plan start's altitude before
     moving sideways (`staging_segments`); off, one `transit_segment` — what a ground
     station that certifies the staging transits beforehand assumes.
+    velocity_blend_rad_s: crossover k (rad/s) of the `ConsistentVelocity` the VT law damps
+    (below it the derivative of the reported position, above it the reported velocity);
+    0 = the reported velocity as it is.
     """
 
     rate_hz: float = 50.0
@@ -104,6 +108,7 @@ class AgentConfig:
     land_timeout_s: float = 60.0
     telemetry_timeout_s: float = 0.5
     climb_first: bool = False
+    velocity_blend_rad_s: float = 3.0
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
@@ -112,6 +117,10 @@ class AgentConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
+        k = self.velocity_blend_rad_s
+        if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
+            raise ValueError(f"AgentConfig.velocity_blend_rad_s must be finite and >= 0, "
+                             f"got {k!r}")
         if not 2.0 < self.rate_hz <= 250.0:
             raise ValueError(f"AgentConfig.rate_hz must be in (2, 250], got {self.rate_hz}")
 
@@ -234,6 +243,7 @@ class VehicleAgent:
                 thrust_model_factor=params.get("THR_MDL_FAC", 0.0)))
         self.controller = controller
         self.config = config if config is not None else AgentConfig()
+        self._velocity = ConsistentVelocity(self.config.velocity_blend_rad_s)
         self.log = log
         self.start_t = start_t
         self.phase = Phase.PRESTREAM
@@ -335,7 +345,8 @@ class VehicleAgent:
             self._stop(Phase.ABORTED, "telemetry stale: position/attitude older than "
                        f"{self.config.telemetry_timeout_s:g} s")
             return
-        vs = VehicleState(state.p_enu, state.v_enu, state.R_enu_flu, state.omega_flu, t)
+        v_enu = self._velocity.update(state.time_boot_ms * 1e-3, state.p_enu, state.v_enu)
+        vs = VehicleState(state.p_enu, v_enu, state.R_enu_flu, state.omega_flu, t)
         target = self._target(t, state)
         cmd = self.controller.step(vs, target)
         try:

@@ -37,7 +37,10 @@ thrust curve T = T_max ((1 − a) u + a u²), a = THR_MDL_FAC, T_max fixed by MP
 Body rates (5.12), with the attitude error R̃ = R_cᵀ R, Ψ(R̃) = ½ tr(I − R̃),
 e_R̃ = ½ (R̃ − R̃ᵀ)^∨ and ω_D the desired angular velocity (Ṙ_c = R_c ω_D^)::
 
-    ω_c = R̃ᵀ ω_D − 2 k_R e_R̃      ⇒   Ψ̇ = −2 k_R ‖e_R̃‖² = −2 k_R Ψ (2 − Ψ)
+    ω_c = R̃ᵀ ω_D − 2 K_R e_R̃      ⇒   Ψ̇ = −2 e_R̃ᵀ K_R e_R̃ ≤ −2 k_min Ψ (2 − Ψ)
+
+with K_R = diag(k_R, k_R, k_R,yaw) (the thesis: one k_R, K_R = k_R I and equality); a yaw
+axis that the inner loop tracks more slowly gets its own, smaller gain.
 
 ω_D is the analytic derivative of R_c: Ḟ = m (k_p σ̇(e_p) + k_v σ̇(e_v) + p⃛_d) + k_d v̇ with
 ė_p = e_v, v̇ = −g e3 + (T/m) R e3 − (k_d/m) v (the model, using the applied thrust) and
@@ -161,7 +164,9 @@ class ControllerConfig:
     mass_kg: vehicle mass. hover_thrust_norm: PX4 ``MPC_THR_HOVER`` (normalised thrust that
     balances gravity). thrust_model_factor: PX4 ``THR_MDL_FAC`` (0 linear, 1 quadratic
     thrust curve). kp (1/s²), kv (1/s): translational gains per unit mass (thesis: 3, 3).
-    kR (1/s): attitude gain (thesis: 5). s_p (m), s_v (m/s): Lemma 1 saturation levels.
+    kR (1/s): attitude gain of the roll and pitch axes (thesis: 5); kR_yaw (1/s): of the yaw
+    axis (the thesis has one k_R; an inner loop that tracks yaw rate more slowly wants less:
+    K_R of (5.12) in the module docstring). s_p (m), s_v (m/s): Lemma 1 saturation levels.
     max_rate_flu: per-axis body-rate limits, rad/s (default PX4 MC_ROLLRATE_MAX /
     MC_PITCHRATE_MAX 220°/s, MC_YAWRATE_MAX 200°/s). g_mps2: gravity.
     drag_n_s_per_m: linear drag coefficient k_d to compensate (N·s/m; 0 = the thesis law;
@@ -174,6 +179,7 @@ class ControllerConfig:
     kp: float = 3.0
     kv: float = 3.0
     kR: float = 5.0
+    kR_yaw: float = 5.0
     s_p: float = 1.0
     s_v: float = 1.0
     max_rate_flu: tuple[float, float, float] = (
@@ -182,7 +188,7 @@ class ControllerConfig:
     drag_n_s_per_m: float = 0.0
 
     def __post_init__(self) -> None:
-        for name in ("mass_kg", "kp", "kv", "kR", "s_p", "s_v", "g_mps2"):
+        for name in ("mass_kg", "kp", "kv", "kR", "kR_yaw", "s_p", "s_v", "g_mps2"):
             value = getattr(self, name)
             if not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
                 raise ValueError(f"ControllerConfig.{name} must be a finite number > 0, "
@@ -310,6 +316,59 @@ class VirtualTarget:
             d2 * gamma_dot**2 + d1 * gamma_ddot,
             d3 * gamma_dot**3 + 3.0 * d2 * gamma_dot * gamma_ddot + d1 * gamma_dddot,
         )
+
+
+# --------------------------------------------------------------------------- measured velocity
+class ConsistentVelocity:
+    """The velocity the law damps, made consistent with the position estimate it tracks.
+
+    An estimator that fuses position and velocity measurements separately (PX4's EKF2 on
+    GNSS: its position and velocity errors are independent Markov processes) reports a v̂
+    that is not the derivative of its p̂; on PX4 SIH they disagree by 0.1–0.26 m/s rms
+    (0.6–0.8 m/s peaks) for seconds. Damping v̂, the law meets that as a force k_v δ that
+    the position loop holds off with a slow error ≈ (k_v/k_p) δ in p̂. The complementary
+    filter
+
+        ẋ = v̂ + k (p̂ − x),   v = ẋ   ⇒   V = s/(s + k) V̂ + k/(s + k) s P̂
+
+    passes d/dt p̂ below k (rad/s), where those errors live, and v̂ above it (no differenced
+    noise). Discrete, per sample: x is predicted by the trapezoid of v̂, the miss
+    e = p̂ − x_pred gives v = v̂ + g e with g = (1 − e^(−k dt))/dt, and x advances by
+    g dt e, i.e. x integrates v; so a v̂ that is p̂'s derivative (an ideal estimate, the
+    mock) comes out unchanged, a constant disagreement δ decays exactly as δ e^(−k t), and
+    v has no residual bias. k = 0 returns v̂ as reported. `update` takes one sample: t in
+    seconds of the estimator's own clock (PX4 time_boot_ms), p, v (3,) ENU; a repeated t
+    returns the last output, a gap over `max_gap_s` or a non-finite sample restarts it.
+    """
+
+    def __init__(self, k_rad_s: float, max_gap_s: float = 0.5) -> None:
+        if not (math.isfinite(k_rad_s) and k_rad_s >= 0.0):
+            raise ValueError(f"ConsistentVelocity k_rad_s must be finite and >= 0, "
+                             f"got {k_rad_s!r}")
+        self.k_rad_s = float(k_rad_s)
+        self.max_gap_s = float(max_gap_s)
+        self._t = math.nan
+        self._x = self._v_in = self._v_out = np.zeros(3)
+
+    def update(self, t: float, p_enu: ArrayLike, v_enu: ArrayLike) -> Array:
+        p, v = np.asarray(p_enu, dtype=float), np.asarray(v_enu, dtype=float)
+        if self.k_rad_s == 0.0:
+            return v
+        dt = t - self._t
+        if dt == 0.0:
+            return self._v_out
+        if not (math.isfinite(t) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+            self._t = math.nan  # no state from a bad sample: restart at the next good one
+            return v
+        if not 0.0 < dt <= self.max_gap_s:
+            self._t, self._x, self._v_in, self._v_out = t, p, v, v  # (re)start at p̂, v̂
+            return v
+        x = self._x + 0.5 * (self._v_in + v) * dt
+        gain = (1.0 - math.exp(-self.k_rad_s * dt)) / dt
+        miss = p - x
+        self._t, self._x, self._v_in = t, x + gain * dt * miss, v
+        self._v_out = v + gain * miss
+        return self._v_out
 
 
 # --------------------------------------------------------------------------- the law
@@ -456,9 +515,9 @@ class VTController:
         e_R = (0.5 * (Rt[2][1] - Rt[1][2]), 0.5 * (Rt[0][2] - Rt[2][0]),
                0.5 * (Rt[1][0] - Rt[0][1]))
         psi = 0.5 * (3.0 - Rt[0][0] - Rt[1][1] - Rt[2][2])
-        k2 = 2.0 * c.kR
+        k2 = (2.0 * c.kR, 2.0 * c.kR, 2.0 * c.kR_yaw)
         omega_c = [Rt[0][i] * omega_d[0] + Rt[1][i] * omega_d[1] + Rt[2][i] * omega_d[2]
-                   - k2 * e_R[i] for i in range(3)]
+                   - k2[i] * e_R[i] for i in range(3)]
         if not math.isfinite(sum(omega_c) + thrust_n):
             return self.hold(state, "non-finite command")
         lim = c.max_rate_flu

@@ -3,11 +3,14 @@
 The desired frame R_c of thesis eq. (5.5) takes its thrust axis b̂3D from the translational
 law and its heading from a reference direction b̂1r (ENU, unit) that must not be parallel to
 b̂3D; the law needs b̂1r's time derivative too, for ω_D (no finite differences). Every
-policy returns ``(b1r_enu, b1r_dot_enu)`` as 3-tuples of floats. Policies are stateless; when their
-geometric reference degenerates (speed or distance below a threshold) they fall back to the
-vehicle's current body x axis with zero derivative, i.e. they stop commanding yaw.
+policy returns ``(b1r_enu, b1r_dot_enu)`` as 3-tuples of floats. Policies are stateless
+(but for `HoldHeading`'s one latch); when their geometric reference degenerates (speed or
+distance below a threshold) they fall back to the vehicle's current body x axis with zero
+derivative, i.e. they stop commanding yaw.
 
 - `FixedHeading(yaw_enu)` — constant heading (ENU yaw: 0 = east, counter-clockwise).
+- `HoldHeading()` — the heading the vehicle has when it is first asked (latched once), so
+  the flight commands no yaw at all.
 - `FaceVelocity()` — face the horizontal velocity of the virtual target.
 - `PointAt(track)` — point b̂1 at a (moving) point, as the thesis §5.3 example points the
   UAV at a ground vehicle; `PointAt.constant_velocity(p0_enu, v_enu)` builds that case.
@@ -67,6 +70,31 @@ class FixedHeading:
         self._b1r: Vec3 = (math.cos(yaw_enu), math.sin(yaw_enu), 0.0)
 
     def heading(self, state: VehicleState, target: TargetState) -> HeadingRef:
+        return self._b1r, _ZERO3
+
+
+class HoldHeading:
+    """Keep the heading the vehicle had at the first call: b̂1r latched from the body x axis
+    (horizontal part) then constant, zero derivative — no yaw motion for the whole flight.
+
+    Why a flight may want it: a heading reference that jumps (`FaceVelocity` turning to a
+    new course as the target starts to move) leaves an attitude error Ψ(R̃) near 2 for a
+    180° turn, outside the region Ψ ≤ c² < 1 of Lemma 3 (5.15), where e_R̃ = ½(R̃ − R̃ᵀ)^∨
+    of a yaw-and-tilt error loses its tilt part (it vanishes at a half-turn) and the thrust
+    axis goes uncorrected; and the turn itself asks a quadrotor's weak yaw torque for
+    seconds (PX4 SIH tracks yaw rate with τ ≈ 0.3 s against 0.05 s on roll and pitch).
+    """
+
+    def __init__(self) -> None:
+        self._b1r: Vec3 | None = None
+
+    def heading(self, state: VehicleState, target: TargetState) -> HeadingRef:
+        if self._b1r is None:
+            bx, by, _ = state.R_enu_flu[:, 0].tolist()
+            n = math.hypot(bx, by)
+            if not (math.isfinite(n) and n > 1e-6):  # no heading to keep yet (pitched 90°)
+                return current_heading(state)
+            self._b1r = (bx / n, by / n, 0.0)
         return self._b1r, _ZERO3
 
 

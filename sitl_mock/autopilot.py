@@ -119,6 +119,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("COM_OBL_RC_ACT", 0, MAV_PARAM_TYPE_INT32, 0, 7),
     ParamSpec("COM_OF_LOSS_T", 1.0, lo=0.0, hi=60.0),
     ParamSpec("MAV_FWDEXTSP", 1, MAV_PARAM_TYPE_INT32, 0, 1),
+    ParamSpec("MC_YAW_P", 2.8, lo=0.0, hi=5.0),
     ParamSpec("MAV_SYS_ID", 1, MAV_PARAM_TYPE_INT32, 1, 250),
     ParamSpec("MIS_TAKEOFF_ALT", 2.5, lo=0.0, hi=80.0),
     ParamSpec("MPC_LAND_SPEED", 0.7, lo=0.3, hi=4.0),

@@ -155,6 +155,9 @@ class Px4Fleet:
         log_dir: where the PX4 console logs are copied when the fleet stops.
         params: extra PX4 parameters NAME → value for every instance.
         ready_s: seconds each instance may take to say "Ready for takeoff".
+        speed_factor: PX4's simulated time per wall second (SIH lockstep,
+            PX4_SIM_SPEED_FACTOR; < 1 gives PX4 and its clients room on a loaded machine;
+            clients then run their mission clock at the same factor, `speed_args`).
 
     The constructor does nothing; `start()` creates the namespace and boots PX4, `stop()`
     stops PX4 and deletes the namespace (always call it: `with Px4Fleet(...)`).
@@ -162,9 +165,12 @@ class Px4Fleet:
 
     def __init__(self, launcher: Path, homes_enu: Sequence[tuple[float, float]],
                  log_dir: Path, *, params: dict[str, float] | None = None,
-                 ready_s: float = 90.0) -> None:
+                 ready_s: float = 90.0, speed_factor: float = 1.0) -> None:
         if not homes_enu:
             raise ValueError("homes_enu: at least one vehicle")
+        if not (math.isfinite(speed_factor) and 0.0 < speed_factor <= 1.0):
+            raise ValueError(f"speed_factor must be in (0, 1], got {speed_factor}")
+        self.speed_factor = float(speed_factor)
         self.launcher = Path(launcher)
         self.homes_enu = tuple((float(e), float(n)) for e, n in homes_enu)
         self.log_dir = Path(log_dir)
@@ -189,6 +195,11 @@ class Px4Fleet:
         """Offboard-link URL of each vehicle, to be used inside the namespace."""
         return [f"udpin://127.0.0.1:{OFFBOARD_PORT + k}" for k in range(self.n)]
 
+    @property
+    def speed_args(self) -> list[str]:
+        """`coopmav fly` / `agent` options that run the mission clock at PX4's speed."""
+        return ["--speed-factor", f"{self.speed_factor:g}"]
+
     def exec(self, cmd: Sequence[str]) -> list[str]:
         """`cmd` run inside the fleet's network namespace."""
         return ["ip", "netns", "exec", self.netns, *map(str, cmd)]
@@ -201,7 +212,8 @@ class Px4Fleet:
                 "PX4_SITL_ALT0": repr(PX4_HOME[2]),
                 "PX4_SITL_HOMES_ENU": ";".join(f"{e:g},{n:g}" for e, n in self.homes_enu),
                 "PX4_SITL_PARAMS": " ".join(f"{k}={v:g}" for k, v in self.params.items()),
-                "PX4_SITL_READY_S": f"{self.ready_s:g}"}
+                "PX4_SITL_READY_S": f"{self.ready_s / self.speed_factor:g}",
+                "PX4_SIM_SPEED_FACTOR": f"{self.speed_factor:g}"}
 
     def _launcher(self, *args: str, private_tmp: bool = False,
                   timeout: float = 60.0) -> subprocess.CompletedProcess:
@@ -251,7 +263,7 @@ class Px4Fleet:
         r = self._launcher("start", str(self.n), private_tmp=True)
         if r.returncode != 0:
             raise Px4SitlError(f"{LAUNCHER} start {self.n}: {r.stderr.strip()}")
-        r = self._launcher("wait", timeout=self.ready_s * self.n + 30.0)
+        r = self._launcher("wait", timeout=self.ready_s / self.speed_factor * self.n + 30.0)
         if r.returncode != 0:
             raise Px4SitlError(f"{LAUNCHER} wait: {r.stdout.strip()[-2000:]} "
                                f"{r.stderr.strip()}")
@@ -306,21 +318,22 @@ class Px4Fleet:
         self.stop()
 
     # ------------------------------------------------------------------ clients
-    def _client_env(self) -> dict[str, str]:
-        # The checkout under test, whatever the environment's editable install points at.
+    def client_env(self) -> dict[str, str]:
+        """The environment for clients: the checkout under test first on PYTHONPATH,
+        whatever the environment's editable install points at."""
         path = os.environ.get("PYTHONPATH")
         return {**os.environ, "PYTHONPATH": str(ROOT) + (os.pathsep + path if path else "")}
 
     def run_coopmav(self, args: Sequence[str], *, timeout: float,
                     cwd: Path | None = None) -> subprocess.CompletedProcess:
         """`coopmav ARGS` inside the namespace; output captured, killed after `timeout` s."""
-        return subprocess.run(self.exec([coopmav_script(), *args]), env=self._client_env(),
+        return subprocess.run(self.exec([coopmav_script(), *args]), env=self.client_env(),
                               cwd=cwd or ROOT, text=True, capture_output=True,
                               timeout=timeout, check=False)
 
     def popen_coopmav(self, args: Sequence[str], *, cwd: Path | None = None) -> subprocess.Popen:
         """`coopmav ARGS` started inside the namespace (stdout/stderr piped)."""
-        return subprocess.Popen(self.exec([coopmav_script(), *args]), env=self._client_env(),
+        return subprocess.Popen(self.exec([coopmav_script(), *args]), env=self.client_env(),
                                 cwd=cwd or ROOT, text=True, stdout=subprocess.PIPE,
                                 stderr=subprocess.PIPE)
 
@@ -328,7 +341,8 @@ class Px4Fleet:
         """Block until every vehicle is disarmed on the ground with its checks passed (PX4
         auto-disarms a few seconds after landing; a vehicle left in OFFBOARD is switched to
         HOLD, see `_settle`); their statuses, by sysid. Raises Px4SitlError with the last
-        statuses seen at the timeout."""
+        statuses seen at the timeout (PX4 seconds)."""
+        timeout /= self.speed_factor
         r = subprocess.run(self.exec([sys.executable, Path(__file__).resolve(), "settle",
                                       str(self.n), f"{timeout:g}"]),
                            capture_output=True, text=True, timeout=timeout + 30.0, check=False)

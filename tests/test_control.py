@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
 from offboard.control import (
+    ConsistentVelocity,
     ControllerConfig,
     RateThrustCommand,
     TargetState,
@@ -18,7 +19,7 @@ from offboard.control import (
     VirtualTarget,
     VTController,
 )
-from offboard.yaw import FaceVelocity, FixedHeading, PointAt
+from offboard.yaw import FaceVelocity, FixedHeading, HoldHeading, PointAt
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams
 
@@ -191,10 +192,12 @@ def test_omega_d_is_the_derivative_of_R_c(seed, policy_index, err_scale, drag):
     np.testing.assert_allclose(cmd.omega_flu, omega_fd, atol=1e-5 * (1 + np.abs(omega_fd).max()))
 
 
+@pytest.mark.parametrize("kR_yaw", [5.0, 1.4], ids=["thesis", "slow-yaw"])
 @pytest.mark.parametrize("rotvec", [(0.3, -0.2, 0.5), (1.2, 0.4, -2.0), (0.0, 0.0, 3.0)])
-def test_commanded_rates_decrease_the_attitude_error(rotvec):
-    """Ψ̇ = e_R̃ · (ω − R̃ᵀ ω_D) = −2 k_R ‖e_R̃‖² for the commanded ω (5.12)."""
-    c = ControllerConfig(mass_kg=1.0, max_rate_flu=BIG_RATES)
+def test_commanded_rates_decrease_the_attitude_error(rotvec, kR_yaw):
+    """Ψ̇ = e_R̃ · (ω − R̃ᵀ ω_D) = −2 e_R̃ᵀ K_R e_R̃ for the commanded ω (5.12), K_R =
+    diag(k_R, k_R, k_R,yaw): −2 k_R ‖e_R̃‖² with the thesis's one gain."""
+    c = ControllerConfig(mass_kg=1.0, max_rate_flu=BIG_RATES, kR_yaw=kR_yaw)
     ctl = VTController(c, PointAt.constant_velocity([4.0, 1.0, 0.0], [0.4, 0.4, 0.0]))
     R = Rotation.from_rotvec(rotvec).as_matrix()
     p, v = np.array([0.2, -0.1, 1.3]), np.array([0.3, 0.2, -0.1])
@@ -213,7 +216,9 @@ def test_commanded_rates_decrease_the_attitude_error(rotvec):
     assert e_R @ e_R == pytest.approx(cmd.errors.psi_R * (2 - cmd.errors.psi_R))
     omega_d = omega_d_by_differences(ctl, p, v, R, 0.0, target_at)
     psi_dot = e_R @ (cmd.omega_flu - R_t.T @ omega_d)
-    assert psi_dot == pytest.approx(-2 * c.kR * (e_R @ e_R), rel=1e-5, abs=1e-9)
+    K = np.diag([c.kR, c.kR, c.kR_yaw])
+    assert psi_dot == pytest.approx(-2 * e_R @ K @ e_R, rel=1e-5, abs=1e-9)
+    assert psi_dot <= -2 * min(c.kR, c.kR_yaw) * (e_R @ e_R) * (1 - 1e-4)  # Ψ̇ ≤ −2 k_min ‖e‖²
 
 
 @settings(max_examples=60, deadline=None)
@@ -398,6 +403,25 @@ def test_point_at_faces_the_target_and_falls_back_when_overhead():
     assert math.atan2(b1[1], b1[0]) == pytest.approx(-1.0)
 
 
+def test_hold_heading_keeps_the_first_heading_and_commands_no_yaw():
+    ctl = VTController(ControllerConfig(mass_kg=1.0), HoldHeading())
+    R0 = Rotation.from_euler("z", 0.7).as_matrix()
+    first = ctl.step(state(R=R0), TargetState.hover([0, 0, 1.0]))
+    b1 = first.R_enu_flu_c[:, 0]
+    assert math.atan2(b1[1], b1[0]) == pytest.approx(0.7)
+    # later, yawed away and with a target racing off sideways: the reference stays at 0.7
+    R1 = Rotation.from_euler("z", 0.2).as_matrix()
+    moving = TargetState(np.array([0.0, 0.0, 1.0]), np.array([-2.0, 1.0, 0.0]),
+                         np.array([0.0, 1.5, 0.0]), np.zeros(3))
+    later = ctl.step(state(R=R1), moving)
+    b1 = later.R_enu_flu_c[:, 0]
+    assert math.atan2(b1[1], b1[0]) == pytest.approx(0.7, abs=0.05)  # tilted R_c: ~ only
+    assert later.omega_flu[2] > 0.0      # yaws back toward 0.7 (counter-clockwise)
+    hold = HoldHeading()
+    b1r, rate = hold.heading(state(R=R0), moving)
+    assert hold.heading(state(R=R1), moving) == (b1r, rate) and rate == (0.0, 0.0, 0.0)
+
+
 @pytest.mark.parametrize(
     ("call", "needle"),
     [
@@ -410,3 +434,56 @@ def test_point_at_faces_the_target_and_falls_back_when_overhead():
 def test_policy_validation(call, needle):
     with pytest.raises(ValueError, match=needle):
         call()
+
+
+# --------------------------------------------------------------------------- measured velocity
+def _samples(dt: float, n: int, p0, v_of_t):
+    """(t, p, v) of a trajectory whose position is the exact integral of v (trapezoid)."""
+    t, p, out = 0.0, np.asarray(p0, float), []
+    for _ in range(n):
+        out.append((t, p.copy(), v_of_t(t)))
+        p = p + 0.5 * (v_of_t(t) + v_of_t(t + dt)) * dt
+        t += dt
+    return out
+
+
+def test_consistent_velocity_passes_a_velocity_that_is_the_positions_derivative():
+    f = ConsistentVelocity(3.0)
+    for t, p, v in _samples(0.02, 300, [1.0, 2.0, 3.0],
+                            lambda t: np.array([math.sin(t), 2.0 - t, 0.3 * t * t])):
+        np.testing.assert_allclose(f.update(t, p, v), v, atol=1e-12)
+
+
+@pytest.mark.parametrize("k", [1.5, 3.0])
+def test_consistent_velocity_removes_a_slow_velocity_error_at_rate_k(k):
+    """v̂ = ṗ + δ with a constant δ (the reported velocity disagrees with the reported
+    position's derivative): the output tends to ṗ, the error decaying as e^(−k t); a fast
+    component of v̂ (ω ≫ k) is passed."""
+    delta = np.array([0.3, -0.2, 0.1])
+    f = ConsistentVelocity(k)
+    ts, errs = [], []
+    for t, p, v in _samples(0.02, 400, [0.0, 0.0, 2.0], lambda t: np.array([1.0, 0.5, 0.0])):
+        ts.append(t)
+        errs.append(f.update(t, p, v + delta) - v)
+    np.testing.assert_allclose(errs, np.exp(-k * np.array(ts))[:, None] * delta, atol=1e-12)
+    fast = ConsistentVelocity(k)
+    w = 60.0  # rad/s: a wiggle in v̂ that p̂ does not show
+    out = [fast.update(t, p, v + 0.1 * math.cos(w * t) * np.array([1, 0, 0]))
+           for t, p, v in _samples(0.005, 800, [0.0, 0.0, 0.0], lambda t: np.zeros(3))]
+    assert np.abs(np.array(out)[400:, 0]).max() > 0.09
+
+
+def test_consistent_velocity_restarts_after_a_gap_or_a_bad_sample():
+    f = ConsistentVelocity(2.0)
+    f.update(0.0, np.zeros(3), np.zeros(3))
+    assert f.update(0.02, np.ones(3), np.zeros(3))[0] > 0.0       # p̂ jumped: pulled
+    v = np.array([0.5, 0.0, 0.0])
+    np.testing.assert_array_equal(f.update(5.0, np.ones(3), v), v)   # 5 s gap: restart
+    np.testing.assert_array_equal(f.update(5.0, np.ones(3), v), v)   # same sample again
+    nan = np.full(3, np.nan)
+    np.testing.assert_array_equal(f.update(5.02, nan, v), v)         # v̂ passed through
+    np.testing.assert_array_equal(f.update(5.04, np.ones(3), v), v)  # restarted there
+    assert np.all(np.isfinite(f.update(5.06, np.ones(3), v)))
+    with pytest.raises(ValueError, match="k_rad_s"):
+        ConsistentVelocity(-1.0)
+    np.testing.assert_array_equal(ConsistentVelocity(0.0).update(1.0, np.ones(3), v), v)

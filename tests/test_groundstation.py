@@ -17,12 +17,13 @@ import pytest
 from rich.console import Console
 
 from coordination.coordinator import OffsetSchedule
-from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+from groundstation.fly import FlyConfig, controller_for, default_agent_config, fly_sim
 from groundstation.live import LiveView
 from groundstation.staging import PreflightError, agent_segments, check_transits, staging_transits
 from offboard.agent import AgentConfig, Phase
 from offboard.clock import EpochClock
 from offboard.control import VirtualTarget
+from offboard.yaw import HoldHeading
 from planner.bernstein import Bernstein
 from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import free_udp_ports, ports_free
@@ -205,3 +206,16 @@ def test_offset_schedule_is_piecewise_constant_and_validated():
     assert [s.at(t) for t in (-1.0, 0.0, 1.9, 2.0, 4.0, 9.0)] == [0.0, 0.0, 0.0, -1.5, -1.5, 1.0]
     with pytest.raises(ValueError, match="increase"):
         OffsetSchedule((0.0, 0.0), (0.0, 1.0))
+
+
+def test_flight_controller_follows_px4s_yaw_gain_and_holds_the_heading():
+    """`controller_for`: PX4's yaw attitude gain MC_YAW_P is 2 k_R,yaw (roll and pitch keep
+    the thesis's k_R), the heading is held, and the flight gains leave Lemma 1 room for the
+    4 m/s² the bundled missions plan (‖F‖ > 0 for any error: g − k_p s_p − k_v s_v > a_max)."""
+    ctl = controller_for({"MC_YAW_P": 2.8, "SIH_MASS": 1.2, "SIH_KDV": 1.0})
+    c = ctl.config
+    assert (c.kR, c.kR_yaw) == (5.0, 1.4)
+    assert isinstance(ctl.yaw, HoldHeading)
+    assert (c.mass_kg, c.drag_n_s_per_m) == (1.2, 1.0)
+    assert c.accel_margin_mps2 > 4.0
+    assert controller_for({}).config.kR_yaw == c.kR  # no MC_YAW_P: the thesis's one gain
