@@ -12,10 +12,10 @@ vehicle / pair) and solved by IPOPT (sparse MUMPS). Pairs that cannot matter are
 certification on all pairs adds back those that fail (`solve_certify_rounds`, shared with
 the general planner of `planner.general`).
 
-Initial guess: the cubic (quintic with pinned end accelerations) Hermite motion along
-the straight line as exact Bernstein coefficients, bent to the right of travel so that
-symmetric crossings (swaps) do not start in a saddle; it meets every boundary condition,
-so IPOPT starts from it exactly. Or a warm start from a previous plan.
+Initial guesses (`planner.guess`): the straight line bent to the right of travel, and
+around obstacles the shortest roadmap paths of several homotopy classes; each meets every
+boundary condition, so IPOPT starts from it exactly. A cold plan may solve several starts
+(`solver.starts`) and keeps the best certified one. Or a warm start from a previous plan.
 """
 
 from __future__ import annotations
@@ -32,14 +32,19 @@ import numpy as np
 from planner import blocknlp, polytopes
 from planner import constraints as cons
 from planner.bernstein import Bernstein
-from planner.bernstein_ops import (
-    approximation_coefficients,
-    basis_matrix,
-    derivative_matrix,
-    elevation_matrix,
-)
+from planner.bernstein_ops import basis_matrix
 from planner.certify import DEFAULT_TOL, certify_curves
 from planner.constraints import sparse_dm
+from planner.guess import (
+    Start,
+    boundary_signature,
+    end_accelerations,
+    free_columns,
+    initial_guess,
+    plan_starts,
+    time_guess,
+    time_lower_bound,
+)
 from planner.mission import Mission
 from planner.plan import Plan
 
@@ -50,40 +55,14 @@ WARM_MU_INIT = 1e-5
 #: Separation constraints to impose: vehicle index pair (a < b) -> spatial sub-squares
 #: (p, q) of the `spatial_pieces` x `spatial_pieces` grid (empty for temporal separation).
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
-#: Fixed-point passes of `initial_guess` between the guess curves and their t_f.
-GUESS_TIME_PASSES = 4
-#: Initial-guess roundabout: vehicles bend right so that at mid-time n of them would sit
-#: on a circle this many E apart (radius spacing * n E / (2 pi)), at most this fraction
-#: of their start-goal length sideways. Half the length lets an antipodal swap's ring be as
-#: wide as its start circle (n E / pi); a quarter left 100 vehicles E apart, every
-#: separation constraint nearly active from the start, and IPOPT crawling (> 10 min).
-GUESS_RING_SPACING, GUESS_BEND_CAP = 2.0, 0.5
 #: Per-vehicle constant vectors hold 6 d-vectors (start, goal, 2 velocities, 2 accelerations).
 _N_CONST = 6
 
 
-def end_accelerations(mission: Mission, k: int) -> tuple[np.ndarray | None, np.ndarray | None]:
-    """Vehicle k's pinned (start, goal) accelerations (ENU m/s^2, (d,)) or None (free).
-
-    A multirotor without given ones starts and ends at hover: zero acceleration, since
-    at rest it cannot accelerate horizontally before tilting (eq. 2.3 flat output)."""
-    v = mission.vehicles[k]
-    hover = np.zeros(mission.dim) if mission.dynamics.model == "multirotor" else None
-    return tuple(hover if a is None else np.asarray(a, dtype=float)
-                 for a in (v.start_acceleration, v.goal_acceleration))
-
-
-def boundary_signature(mission: Mission, k: int) -> tuple[bool, bool, bool, bool]:
-    """Which end conditions vehicle k pins: (v_start, v_goal, a_start, a_goal)."""
-    v = mission.vehicles[k]
-    a0, af = end_accelerations(mission, k)
-    return (v.start_velocity is not None, v.goal_velocity is not None,
-            a0 is not None, af is not None)
-
-
 @dataclass(frozen=True)
 class SolverStats:
-    """What IPOPT did: return status, iterations, wall times (s), problem size."""
+    """What IPOPT did: return status, iterations, wall times (s), problem size; over a
+    multi-start, `starts` solved and the label of the `start` kept (`planner.guess`)."""
 
     status: str
     success: bool
@@ -95,6 +74,8 @@ class SolverStats:
     objective: float
     n_pairs: int
     rounds: int = 1
+    starts: int = 1
+    start: str = ""
 
     def to_dict(self) -> dict:
         return dict(vars(self))
@@ -155,26 +136,31 @@ def solve_nlp(name: str, mission: Mission, built: dict, x0: np.ndarray, lbx: np.
     """Solve a `blocknlp.build` NLP (constraints g >= 10 constr_tol) with IPOPT: exact
     block Jacobian and Hessian, sparse MUMPS, the mission's solver options; `warm`: x0 is a
     previous solution (small fixed barrier), else the adaptive barrier update (copes far
-    better with swaps). `t_build`: perf_counter() when building began. Returns (x, stats)."""
+    better with swaps). The IPOPT instance is kept in `built` for later solves of the same
+    NLP. `t_build`: perf_counter() when building began. Returns (x, stats)."""
     sv = mission.solver
     nx, ng = built["x"].shape[0], built["g"].shape[0]
     lbg, ubg = np.full(ng, 10.0 * sv.constr_tol), np.full(ng, np.inf)
-    opts = {
-        "ipopt.max_iter": sv.max_iter, "ipopt.tol": sv.tol,
-        "ipopt.constr_viol_tol": sv.constr_tol,
-        "ipopt.print_level": 5 if sv.verbose else 0, "ipopt.sb": "yes",
-        "print_time": False, "jac_g": built["jac_g"], "hess_lag": built["hess_lag"],
-    }
-    if warm:
-        opts["ipopt.mu_init"] = WARM_MU_INIT
-    else:
-        opts["ipopt.mu_strategy"] = "adaptive"
-    callback = None
-    if progress is not None:
-        callback = IterationCallback(nx, ng, lbg, ubg, progress)
-        opts["iteration_callback"] = callback
-    solver = ca.nlpsol(name, "ipopt", {"x": built["x"], "f": built["f"], "g": built["g"]},
-                       opts)
+    solvers = built.setdefault("solvers", {})  # reused by later starts and rounds
+    if (warm, progress) not in solvers:
+        opts = {
+            "ipopt.max_iter": sv.max_iter, "ipopt.tol": sv.tol,
+            "ipopt.constr_viol_tol": sv.constr_tol,
+            "ipopt.print_level": 5 if sv.verbose else 0, "ipopt.sb": "yes",
+            "print_time": False, "jac_g": built["jac_g"], "hess_lag": built["hess_lag"],
+        }
+        if warm:
+            opts["ipopt.mu_init"] = WARM_MU_INIT
+        else:
+            opts["ipopt.mu_strategy"] = "adaptive"
+        callback = None
+        if progress is not None:
+            callback = IterationCallback(nx, ng, lbg, ubg, progress)
+            opts["iteration_callback"] = callback
+        solvers[(warm, progress)] = (ca.nlpsol(
+            name, "ipopt", {"x": built["x"], "f": built["f"], "g": built["g"]}, opts),
+            callback)  # the callback must outlive the solver
+    solver = solvers[(warm, progress)][0]
     build_time = time.perf_counter() - t_build
     t0 = time.perf_counter()
     sol = solver(x0=x0, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
@@ -185,131 +171,16 @@ def solve_nlp(name: str, mission: Mission, built: dict, x0: np.ndarray, lbx: np.
         iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
         build_time_s=build_time, n_variables=nx, n_constraints=ng,
         objective=float(sol["f"]), n_pairs=n_pairs)
-    del callback
     return np.asarray(sol["x"]).ravel(), stats
 
 
-def time_lower_bound(mission: Mission) -> float:
-    """A lower bound on t_f (s) from the straight-line distances and v_max / a_max."""
-    lengths = [float(np.linalg.norm(np.subtract(v.goal, v.start))) for v in mission.vehicles]
-    lim = mission.limits
-    bounds = [0.0]
-    for length in lengths:
-        if math.isfinite(lim.v_max):
-            bounds.append(length / lim.v_max)
-        if math.isfinite(lim.a_max) and mission.dynamics.order == 2:
-            bounds.append(2.0 * math.sqrt(length / lim.a_max))
-    return max(bounds)
-
-
-def time_guess(mission: Mission) -> float:
-    """Default t_f guess (s): the fixed t_f, `solver.t_guess`, or 1.3 `time_lower_bound`."""
-    if mission.timing.kind == "fixed":
-        return float(mission.timing.t_final)
-    if mission.solver.t_guess is not None:
-        return mission.solver.t_guess
-    lb = time_lower_bound(mission)
-    if lb <= 0.0:
-        raise ValueError(
-            "mission: limits: a free final time needs a finite v_max (or a_max) to be bounded")
-    return 1.3 * lb
-
-
-def guess_time(mission: Mission, guess: Sequence[np.ndarray],
-               t_min: float | None = None) -> float | None:
-    """t_f (s) at which the guess curves' control polygons already respect v_max and
-    a_max (convex hull, P2), at least `t_min` (default `time_guess`); None for fixed
-    timing."""
-    if mission.timing.kind == "fixed":
-        return None
-    T = time_guess(mission) if t_min is None else t_min
-    lim, N = mission.limits, mission.order
-    for cp, off in zip(guess, mission.arrival_offsets(), strict=True):
-        if math.isfinite(lim.v_max):
-            speed = np.linalg.norm(cp @ derivative_matrix(N, 1.0, 1), axis=0).max()
-            T = max(T, speed / lim.v_max - off)
-        if math.isfinite(lim.a_max) and N >= 2:
-            acc = np.linalg.norm(cp @ derivative_matrix(N, 1.0, 2), axis=0).max()
-            T = max(T, math.sqrt(acc / lim.a_max) - off)
-    return T
-
-
-def _bump(N: int, a: int, b: int) -> np.ndarray | None:
-    """(N+1,) Bernstein coefficients of tau^a (1 - tau)^b / its peak (1 at tau = a/(a+b)):
-    B_a^(a+b) / C(a+b, a) (P1) elevated to degree N (P4); None when a + b > N. Its
-    first a-1 (b-1) derivatives vanish at tau = 0 (1), so adding it keeps pinned ends."""
-    M = a + b
-    if M > N:
-        return None
-    c = np.zeros(M + 1)
-    c[a] = 1.0 / (math.comb(M, a) * (a / M) ** a * (b / M) ** b)
-    return c @ elevation_matrix(M, N - M)
-
-
-def straight_line_guess(mission: Mission, bend: bool = True,
-                        t_final: float | None = None) -> list[np.ndarray]:
-    """Per vehicle (d, N+1) coefficients of the Hermite motion along the straight
-    start-goal line over [0, t_final + offset] (default t_f: `time_guess`), cubic, or
-    quintic where end accelerations are pinned (`end_accelerations`), matching the
-    boundary velocities (a missing one means constant speed) — exact Bernstein
-    coefficients, elevated to N (P4; A.7 approximation if N is lower) — bent to the right
-    of travel by `GUESS_RING_SPACING` n E / (2 pi) (a roundabout of n vehicles a little
-    more than E apart), at most `GUESS_BEND_CAP` of the length, so that symmetric
-    crossings do not start in a saddle.
-
-    The bend is a multiple of `_bump`, flat to the pinned order at both ends, so the
-    guess meets every boundary condition of `FlatProblem` exactly (P1, P6): the solver
-    starts from this very curve, and pair selection, hyperplanes and `guess_time` see it."""
-    N, n = mission.order, len(mission.vehicles)
-    E = mission.separation.distance if mission.separation.kind != "none" else 0.0
-    T = time_guess(mission) if t_final is None else t_final
-    out = []
-    for k, v in enumerate(mission.vehicles):
-        s, g = np.asarray(v.start, dtype=float), np.asarray(v.goal, dtype=float)
-        delta = g - s
-        length = float(np.linalg.norm(delta))
-        Tk = T + mission.arrival_offsets()[k]
-        m0 = delta if v.start_velocity is None else np.asarray(v.start_velocity) * Tk
-        m1 = delta if v.goal_velocity is None else np.asarray(v.goal_velocity) * Tk
-        a0, af = end_accelerations(mission, k)
-        if a0 is None and af is None:  # cubic Hermite as Bernstein coefficients (P6)
-            line = np.column_stack([s, s + m0 / 3, g - m1 / 3, g])
-        else:  # quintic: also y''(0) = a0 Tk^2, y''(1) = af Tk^2 (P6); free ends: line's
-            a0 = np.zeros_like(s) if a0 is None else a0 * Tk**2
-            af = np.zeros_like(s) if af is None else af * Tk**2
-            line = np.column_stack([s, s + m0 / 5, s + 2 * m0 / 5 + a0 / 20,
-                                    g - 2 * m1 / 5 + af / 20, g - m1 / 5, g])
-        deg = line.shape[1] - 1
-        cp = (line @ elevation_matrix(deg, N - deg) if N >= deg
-              else approximation_coefficients(Bernstein(line), N, 0.0, 1.0))
-        sig = boundary_signature(mission, k)
-        bump = _bump(N, 1 + sig[0] + sig[2], 1 + sig[1] + sig[3])
-        if bend and bump is not None and length > 0.0 and np.hypot(*delta[:2]) > 1e-9 * length:
-            right = np.zeros_like(s)
-            right[:2] = np.array([delta[1], -delta[0]]) / np.hypot(delta[0], delta[1])
-            amp = min(max(E, GUESS_RING_SPACING * n * E / (2.0 * math.pi)),
-                      GUESS_BEND_CAP * length)
-            cp = cp + amp * np.outer(right, bump)
-        out.append(cp)
-    return out
-
-
-def initial_guess(mission: Mission) -> tuple[list[np.ndarray], float | None]:
-    """Cold-start guess: (`straight_line_guess` curves, t_f guess (s) or None for fixed
-    timing). t_f is raised until the unbent curves' control polygons respect v_max and
-    a_max (`guess_time`); the bend is a detour for deconfliction the solver shortens, and
-    timing the guess by it starts IPOPT far too slow. Pinned boundary velocities scale
-    the curves with t_f, hence a few fixed-point passes (the curves returned are those of
-    the t_f returned)."""
-    T = time_guess(mission)
-    if mission.timing.kind == "fixed":
-        return straight_line_guess(mission, t_final=T), None
-    for _ in range(GUESS_TIME_PASSES):
-        T_new = guess_time(mission, straight_line_guess(mission, False, T), T)
-        if T_new <= T * (1.0 + 1e-3):
-            break
-        T = T_new
-    return straight_line_guess(mission, t_final=T), T
+def cached_build(cache: dict, selection: Selection, build: Callable[[Selection], dict]) -> dict:
+    """`build(selection)`, kept in `cache` for the starts and rounds that solve the same
+    separation items again (with their IPOPT instances, `solve_nlp`)."""
+    key = tuple(sorted(selection.items()))
+    if key not in cache:
+        cache[key] = build(selection)
+    return cache[key]
 
 
 class FlatProblem:
@@ -330,6 +201,7 @@ class FlatProblem:
         self.Ts = time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
         self.offsets = mission.arrival_offsets()
+        self._built: dict = {}
         self._check_boundaries()
         for k in range(len(mission.vehicles)):
             self._free_columns(self.signature(k))
@@ -367,12 +239,7 @@ class FlatProblem:
 
     def _free_columns(self, sig) -> list[int]:
         """Indices of the control points left free by the end conditions `sig` (P1, P6)."""
-        N = self.mission.order
-        head = [j for j, on in ((1, sig[0]), (2, sig[2])) if on]
-        tail = [j for j, on in ((N - 1, sig[1]), (N - 2, sig[3])) if on]
-        if max(head, default=0) >= min(tail, default=N):
-            raise ValueError(f"mission: order: {N} too low for the boundary conditions")
-        return [j for j in range(1, N) if j not in head + tail]
+        return free_columns(self.mission.order, sig)
 
     def free_shape(self, sig) -> tuple[int, int]:
         """(rows, columns) of a vehicle's free control points for a BC signature."""
@@ -586,7 +453,7 @@ class FlatProblem:
         bent straight line) and `t_guess` (s); `warm`: the guess is a previous solution."""
         m = self.mission
         t_build = time.perf_counter()
-        built = self.build(selection)
+        built = cached_build(self._built, selection, self.build)
         nx = built["x"].shape[0]
         lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
         t_idx = built["t_idx"]
@@ -679,54 +546,20 @@ def failed_blocks(mission: Mission, curves: Sequence[Bernstein], failures) -> Se
     return out
 
 
-def warm_guess(mission: Mission, warm: Sequence[Bernstein]) -> list[np.ndarray]:
-    """A previous plan's curves as (d, N+1) coefficients of the mission's order (P4)."""
-    if len(warm) != len(mission.vehicles):
-        raise ValueError(f"warm_start: {len(warm)} curves for {len(mission.vehicles)} vehicles")
-    out = []
-    for k, c in enumerate(warm):
-        if c.dim != mission.dim or c.degree > mission.order:
-            raise ValueError(f"warm_start: curve {k} has dim {c.dim} / degree {c.degree}; "
-                             f"mission needs dim {mission.dim}, degree <= {mission.order}")
-        out.append(c.elevate(mission.order - c.degree).cpts if c.degree < mission.order
-                   else c.cpts)
-    return out
-
-
-def start_guess(mission: Mission, warm_start: Plan | None
-                ) -> tuple[list[np.ndarray], float]:
-    """(per-vehicle (d, N+1) ENU coefficients, t_f guess s): a previous plan's curves and
-    t_f (`warm_guess`), or the cold `initial_guess`; fixed timing: its t_f."""
-    if warm_start is not None:
-        guess, t_guess = warm_guess(mission, warm_start.curves), warm_start.t_final
-    else:
-        guess, t_guess = initial_guess(mission)
-    if mission.timing.kind == "fixed":
-        t_guess = float(mission.timing.t_final)
-    return guess, t_guess
-
-
 #: solve(selection, guess, t_guess, warm) -> a solution with .curves, .t_final, .stats.
 RoundSolve = Callable[[Selection, Sequence[np.ndarray], float, bool], object]
 
 
-def solve_certify_rounds(mission: Mission, solve: RoundSolve, warm_start: Plan | None,
-                         tol: float = DEFAULT_TOL):
-    """Coarse-to-fine solve-certify rounds, shared by Problems 7 and 9: separation items
-    start with those that can matter near the guess (`start_guess`, `select_pairs`); after
-    each solve the curves are certified on ALL pairs and the failed separation items
-    (`failed_blocks`) are added, then the problem is re-solved from the last solution,
-    for at most `solver.max_rounds` rounds. The first round is warm (small barrier) only
-    from `warm_start`: later rounds start outside the added constraints, where the
-    adaptive barrier does far better. Returns (solution with summed build / solve times,
-    iterations and rounds in its stats, certificates, certification time s)."""
-    guess, t_guess = start_guess(mission, warm_start)
+def _rounds(mission: Mission, solve: RoundSolve, start: Start, warm: bool, tol: float):
+    """Solve-certify rounds from one start; returns (solution, certificates, build s,
+    solve s, certify s, iterations, rounds)."""
+    guess, t_guess = list(start.curves), start.t_guess
     selection = select_pairs(mission, guess, t_guess)
     build = solve_time = cert = 0.0
     iterations = rounds = 0
     while True:
         rounds += 1
-        sol = solve(selection, guess, t_guess, warm_start is not None and rounds == 1)
+        sol = solve(selection, guess, t_guess, warm and rounds == 1)
         build += sol.stats.build_time_s
         solve_time += sol.stats.solve_time_s
         iterations += sol.stats.iterations
@@ -740,8 +573,37 @@ def solve_certify_rounds(mission: Mission, solve: RoundSolve, warm_start: Plan |
         if grown == selection:
             break
         selection, guess, t_guess = grown, [c.cpts for c in sol.curves], sol.t_final
+    return sol, certs, build, solve_time, cert, iterations, rounds
+
+
+def _rank(sol, certs) -> tuple[bool, float]:
+    """Sort key of a start's result: certified plans first, by objective; then the
+    others by their worst certificate violation."""
+    worst = max((-c.margin for c in certs if not c.ok), default=0.0)
+    return (worst > 0.0, worst if worst > 0.0 else sol.stats.objective)
+
+
+def solve_certify_rounds(mission: Mission, solve: RoundSolve, warm_start: Plan | None,
+                         tol: float = DEFAULT_TOL):
+    """Coarse-to-fine solve-certify rounds, shared by Problems 7 and 9, from each start of
+    `guess.plan_starts` (a warm start, or `solver.starts` cold ones): separation items
+    start with those that can matter near the start (`select_pairs`); after each solve
+    the curves are certified on ALL pairs and the failed separation items
+    (`failed_blocks`) are added, then the problem is re-solved from the last solution,
+    for at most `solver.max_rounds` rounds. The first round is warm (small barrier) only
+    from `warm_start`: later rounds start outside the added constraints, where the
+    adaptive barrier does far better. Of several starts the best certified result is kept
+    (lowest objective). Returns (solution with build / solve times, iterations and rounds
+    summed over all starts in its stats, certificates, certification time s)."""
+    starts = plan_starts(mission, warm_start)
+    results = [_rounds(mission, solve, s, warm_start is not None, tol) for s in starts]
+    best = min(range(len(results)), key=lambda i: _rank(*results[i][:2]))
+    sol, certs = results[best][:2]
+    build, solve_time, cert, iterations, rounds = (sum(r[i] for r in results)
+                                                   for i in range(2, 7))
     stats = dataclasses.replace(sol.stats, build_time_s=build, solve_time_s=solve_time,
-                                iterations=iterations, rounds=rounds)
+                                iterations=iterations, rounds=rounds, starts=len(starts),
+                                start=starts[best].label)
     return dataclasses.replace(sol, stats=stats), certs, cert
 
 

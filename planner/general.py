@@ -54,6 +54,7 @@ from planner.flat import (
     Progress,
     Selection,
     SolverStats,
+    cached_build,
     solve_certify_rounds,
     solve_nlp,
     time_lower_bound,
@@ -135,6 +136,7 @@ class GeneralProblem:
                                      "general planner")
         self.mission, self.delta_p = mission, float(delta_p)
         self.flat = FlatProblem(mission)
+        self._built: dict = {}
         self.N, self.d = mission.order, mission.dim
         self.bound = float(self.N) ** (-self.delta_p)
         L, Ts, d = self.flat.L, self.flat.Ts, self.d
@@ -338,7 +340,7 @@ class GeneralProblem:
         `warm`: the guess is a previous solution."""
         m, Ts = self.mission, self.flat.Ts
         t_build = time.perf_counter()
-        built = self.build(selection)
+        built = cached_build(self._built, selection, self.build)
         nx, t_idx = built["x"].shape[0], built["t_idx"]
         lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
         scale = self._extra_u_scale()

@@ -25,6 +25,7 @@ import yaml
 MODELS = ("integrator", "unicycle", "multirotor")
 SEPARATIONS = ("none", "temporal", "spatial")
 TIMINGS = ("simultaneous", "schedule", "fixed")
+SPATIAL_METHODS = ("hyperplanes", "min_distance")
 
 #: The one place mission defaults are documented (section -> key -> value).
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -63,6 +64,14 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         # inputs as Bernstein polynomials, dynamics enforced at the nodes)
         "method": "flat",
         "delta_p": 0.5,  # general: dynamics residual <= N^(-delta_p) at the nodes
+        # initial guesses a cold plan solves, keeping the best certified (planner.guess):
+        # None = 3 when obstacles stand in a vehicle's way (roadmap paths around them),
+        # else 1 (the straight line bent right)
+        "starts": None,
+        # spatial separation: "hyperplanes" (one separating hyperplane per sub-square of
+        # (t_i, t_j), constraints grow with N) or "min_distance" (thesis sec. 3.4: the
+        # certified minimum distance of each pair inside the NLP, one constraint per pair)
+        "spatial_method": "hyperplanes",
     },
     # start/goal_acceleration (ENU m/s^2): pinned end accelerations; a multirotor without
     # them starts and ends at hover (zero acceleration: it cannot accelerate before tilting)
@@ -232,6 +241,8 @@ class SolverOptions:
     coarse_order: int
     method: str
     delta_p: float
+    starts: int | None = None
+    spatial_method: str = "hyperplanes"
 
 
 @dataclass(frozen=True)
@@ -336,6 +347,9 @@ def _solver(raw: Mapping) -> SolverOptions:
         coarse_order=_int(s["coarse_order"], "solver.coarse_order", 2),
         method=_choice(s["method"], "solver.method", ("flat", "general")),
         delta_p=_num(s["delta_p"], "solver.delta_p", lo=0.0, strict=True),
+        starts=None if s["starts"] is None else _int(s["starts"], "solver.starts", 1),
+        spatial_method=_choice(s["spatial_method"], "solver.spatial_method",
+                               SPATIAL_METHODS),
     )
 
 

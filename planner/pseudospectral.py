@@ -21,7 +21,8 @@ from numpy.polynomial import legendre
 from scipy.interpolate import BarycentricInterpolator
 
 from planner.bernstein import Bernstein
-from planner.flat import SolverStats, end_accelerations, straight_line_guess, time_lower_bound
+from planner.flat import SolverStats
+from planner.guess import end_accelerations, straight_line_guess, time_lower_bound
 from planner.mission import Mission
 
 

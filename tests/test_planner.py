@@ -194,7 +194,7 @@ def test_circle_swap_8_as_fast_as_two_vehicles():
     two: the same bang-coast-bang bound binds, so t_f stays near the two-vehicle one (a
     guess that broke the pinned hover conditions once sent IPOPT to its iteration cap,
     t_f about 6 x larger). The initial guess meets every boundary condition exactly."""
-    from planner.flat import initial_guess
+    from planner.guess import initial_guess
 
     m8 = mission_from_dict(circle_swap(8))
     guess, t_guess = initial_guess(m8)
@@ -217,7 +217,7 @@ def test_circle_swap_guess_is_a_roundabout_with_room(n):
     quarter of the path length left 100 vehicles about E apart on the ring (every
     separation constraint nearly active), and IPOPT crawled: > 10 min instead of < 1."""
     from planner.bernstein_ops import basis_matrix
-    from planner.flat import initial_guess
+    from planner.guess import initial_guess
 
     m = mission_from_dict(circle_swap(n))
     guess, _ = initial_guess(m)
