@@ -23,11 +23,17 @@ import scipy.sparse as sp
 @dataclass(frozen=True)
 class Block:
     """fn: SX Function (u (nu,), c (nc,)) -> (g (m,), f scalar); index (items, nu) int
-    positions of u in x; consts (items, nc)."""
+    positions of u in x; consts (items, nc). `derivatives`: given (jac (u, c) -> dg/du
+    (m, nu), hess (u, c, lam_f, lam_g) -> Lagrangian Hessian (nu, nu)) instead of derived
+    from fn, for blocks computed outside CasADi (Callbacks, e.g. `planner.mindistance`;
+    their f must be 0: it is not added, so no CasADi derivative reaches them);
+    `keep`: an object that must live as long as the NLP (the Callbacks)."""
 
     fn: ca.Function
     index: np.ndarray
     consts: np.ndarray
+    derivatives: tuple[ca.Function, ca.Function] | None = None
+    keep: object = None
 
 
 def _local_derivatives(fn: ca.Function) -> tuple[ca.Function, ca.Function]:
@@ -51,15 +57,17 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
     """Expressions and derivative Functions of the NLP
     min linear_cost.x + sum_items f(x[index], c) s.t. g(x[index], c) stacked block by block.
 
-    SX (blocks inlined) unless the blocks' derivatives exceed `INLINE_LIMIT` instructions,
-    then MX (one mapped call per block). Returns {"x", "f", "g", "jac_g", "hess_lag"};
-    pass the last two as nlpsol options.
+    SX (blocks inlined) unless the blocks' derivatives exceed `INLINE_LIMIT` instructions
+    or a block has given `derivatives`, then MX (one mapped call per block). Returns
+    {"x", "f", "g", "jac_g", "hess_lag", "keep"}; pass jac_g and hess_lag as nlpsol
+    options and keep the dict as long as the solver.
     """
     blocks = [b for b in blocks if b.index.shape[0] > 0]
-    derivs = [_local_derivatives(b.fn) for b in blocks]
+    derivs = [b.derivatives or _local_derivatives(b.fn) for b in blocks]
     size = sum(b.index.shape[0] * (j.n_instructions() + h.n_instructions())
-               for b, (j, h) in zip(blocks, derivs, strict=True))
-    X = ca.MX if size > INLINE_LIMIT else ca.SX
+               for b, (j, h) in zip(blocks, derivs, strict=True) if b.derivatives is None)
+    given = any(b.derivatives is not None for b in blocks)
+    X = ca.MX if given or size > INLINE_LIMIT else ca.SX
     x, lam_f = X.sym("x", nx), X.sym("lam_f")
     g_parts, f = [], ca.dot(ca.DM(linear_cost), x)
     rows, cols, jvals, hrows, hcols, hvals = [], [], [], [], [], []
@@ -71,7 +79,8 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         C = ca.DM(blk.consts.T)
         gv, fv = blk.fn.map(items)(U, C)
         g_parts.append(ca.vec(gv))
-        f += ca.sum2(fv)
+        if blk.derivatives is None:  # given-derivative blocks add no cost (f = 0)
+            f += ca.sum2(fv)
         lam = X.sym("lam", m, items)
         lam_parts.append(ca.vec(lam))
         # Jacobian: local (m, nu) blocks -> global rows n_g + k m + r, columns index[k, c]
@@ -81,7 +90,7 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         k = np.repeat(np.arange(items), len(r))
         rows.append(n_g + k * m + np.tile(r, items))
         cols.append(blk.index[k, np.tile(c, items)])
-        jvals.append(J.nz[:] if J.nnz() else X(0, 1))
+        jvals.append(ca.vec(J.nz[:]) if J.nnz() else X(0, 1))
         # Lagrangian Hessian: local (nu, nu) blocks scattered to (index[k, r], index[k, c])
         H = hess.map(items)(U, C, ca.repmat(lam_f, 1, items), lam)
         r, c = hess.sparsity_out(0).get_triplet()
@@ -89,7 +98,7 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         k = np.repeat(np.arange(items), len(r))
         hrows.append(blk.index[k, np.tile(r, items)])
         hcols.append(blk.index[k, np.tile(c, items)])
-        hvals.append(H.nz[:] if H.nnz() else X(0, 1))
+        hvals.append(ca.vec(H.nz[:]) if H.nnz() else X(0, 1))
         n_g += m * items
     g = ca.vertcat(*g_parts) if g_parts else X(0, 1)
     lam_g = ca.vertcat(*lam_parts) if lam_parts else X(0, 1)
@@ -98,7 +107,7 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
     H = _scatter(X, hrows, hcols, hvals, nx, nx)
     H = ca.triu(H)
     return {
-        "x": x, "f": f, "g": g,
+        "x": x, "f": f, "g": g, "keep": [b.keep for b in blocks if b.keep is not None],
         "jac_g": ca.Function("nlp_jac_g", [x, p], [g, Jg], ["x", "p"], ["g", "jac_g_x"]),
         "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H],
                                 ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),

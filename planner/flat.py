@@ -29,7 +29,7 @@ from dataclasses import dataclass
 import casadi as ca
 import numpy as np
 
-from planner import blocknlp, polytopes
+from planner import blocknlp, mindistance, polytopes
 from planner import constraints as cons
 from planner.bernstein import Bernstein
 from planner.bernstein_ops import basis_matrix
@@ -62,7 +62,8 @@ _N_CONST = 6
 @dataclass(frozen=True)
 class SolverStats:
     """What IPOPT did: return status, iterations, wall times (s), problem size; over a
-    multi-start, `starts` solved and the label of the `start` kept (`planner.guess`)."""
+    multi-start, `starts` solved and the label of the `start` kept (`planner.guess`);
+    `n_separation_constraints`: rows of inter-vehicle separation among n_constraints."""
 
     status: str
     success: bool
@@ -76,6 +77,7 @@ class SolverStats:
     rounds: int = 1
     starts: int = 1
     start: str = ""
+    n_separation_constraints: int = 0
 
     def to_dict(self) -> dict:
         return dict(vars(self))
@@ -149,6 +151,9 @@ def solve_nlp(name: str, mission: Mission, built: dict, x0: np.ndarray, lbx: np.
             "ipopt.print_level": 5 if sv.verbose else 0, "ipopt.sb": "yes",
             "print_time": False, "jac_g": built["jac_g"], "hess_lag": built["hess_lag"],
         }
+        if built["keep"]:  # Callback blocks have no CasADi derivatives: only ours are used
+            opts.update({"no_nlp_grad": True, "calc_lam_x": False, "calc_lam_p": False,
+                         "calc_f": False, "calc_g": False})
         if warm:
             opts["ipopt.mu_init"] = WARM_MU_INIT
         else:
@@ -170,8 +175,16 @@ def solve_nlp(name: str, mission: Mission, built: dict, x0: np.ndarray, lbx: np.
         status=str(st.get("return_status", "unknown")), success=bool(st.get("success")),
         iterations=int(st.get("iter_count", -1)), solve_time_s=solve_time,
         build_time_s=build_time, n_variables=nx, n_constraints=ng,
-        objective=float(sol["f"]), n_pairs=n_pairs)
+        objective=float(sol["f"]), n_pairs=n_pairs,
+        n_separation_constraints=int(built.get("n_separation", 0)))
     return np.asarray(sol["x"]).ravel(), stats
+
+
+def min_distance(mission: Mission) -> bool:
+    """True when spatial separation is one minimum-distance constraint per sub-square
+    (`solver.spatial_method`, `planner.mindistance`) instead of a separating hyperplane."""
+    return (mission.separation.kind == "spatial"
+            and mission.solver.spatial_method == "min_distance")
 
 
 def cached_build(cache: dict, selection: Selection, build: Callable[[Selection], dict]) -> dict:
@@ -367,12 +380,30 @@ class FlatProblem:
             g = cons.hyperplane_core(Pa @ Sp, Pb @ Sq, h[:d], h[d], E)
         return ca.Function("pair_block", [u, c], [g, 0])
 
+    def min_distance_block(self, sa, sb) -> mindistance.PairBlock:
+        """Spatial separation of one sub-square (t_a in piece p, t_b in piece q of
+        `spatial_pieces`) by the minimum distance of the two curve pieces (P3; thesis
+        sec. 3.4, `planner.mindistance`): u = [z_a; z_b; T], c = [constants_a;
+        constants_b; S_p; S_q]."""
+        m, N, d = self.mission, self.mission.order, self.mission.dim
+        na, nb = (int(np.prod(self.free_shape(x))) for x in (sa, sb))
+        nv = _N_CONST * d + 1
+        u, c = ca.SX.sym("u", na + nb + 1), ca.SX.sym("c", 2 * nv + 2 * (N + 1) ** 2)
+        Pa, _ = self.control_points(sa, u[:na], u[-1], c[:nv])
+        Pb, _ = self.control_points(sb, u[na:na + nb], u[-1], c[nv:2 * nv])
+        Sp = ca.reshape(c[2 * nv:2 * nv + (N + 1) ** 2], N + 1, N + 1)
+        Sq = ca.reshape(c[2 * nv + (N + 1) ** 2:], N + 1, N + 1)
+        points = ca.Function("pair_points", [u, c],
+                             [ca.vertcat(ca.vec(Pa @ Sp), ca.vec(Pb @ Sq))])
+        return mindistance.PairBlock(points, (d, N + 1), m.separation.distance / self.L)
+
     def build(self, selection: Selection):
         """Block-structured NLP (`planner.blocknlp`) for the separation items in `selection`.
 
         x = [z_0 ... z_{n-1} (free control points), h (one (n, c) per spatial sub-square),
         o (one (n, c) per `planner.polytopes` item), T (t_f / Ts)]; T is fixed at 1 for fixed
-        timing."""
+        timing. Spatial separation by `min_distance`: one minimum-distance constraint per
+        selected sub-square, no h."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
         n = len(m.vehicles)
         sigs = [self.signature(k) for k in range(n)]
@@ -381,8 +412,9 @@ class FlatProblem:
         consts = [self.constants(k) for k in range(n)]
         pairs = sorted(selection)
         items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
+        planes = [] if min_distance(m) else items
         h_off = int(z_off[-1])
-        o_off = h_off + len(items) * (d + 1)
+        o_off = h_off + len(planes) * (d + 1)
         nx = o_off + len(polytopes.items(m)) * (d + 1) + 1
         t_idx = nx - 1
 
@@ -399,25 +431,38 @@ class FlatProblem:
                 groups.setdefault(("t", sigs[a], sigs[b], staggered), []).append(
                     (np.concatenate([zidx(a), zidx(b), [t_idx]]),
                      np.concatenate([consts[a], consts[b]])))
-        S = cons.piece_matrices(N, m.solver.spatial_pieces)
+        S = cons.piece_matrices(N, m.solver.spatial_grid)
         for i, (a, b, p, q) in enumerate(items):
-            hidx = h_off + i * (d + 1) + np.arange(d + 1)
-            groups.setdefault(("h", sigs[a], sigs[b]), []).append(
-                (np.concatenate([zidx(a), zidx(b), hidx, [t_idx]]),
-                 np.concatenate([consts[a], consts[b], S[p].ravel(order="F"),
-                                 S[q].ravel(order="F")])))
+            sub = np.concatenate([consts[a], consts[b], S[p].ravel(order="F"),
+                                  S[q].ravel(order="F")])
+            if planes:
+                hidx = h_off + i * (d + 1) + np.arange(d + 1)
+                groups.setdefault(("h", sigs[a], sigs[b]), []).append(
+                    (np.concatenate([zidx(a), zidx(b), hidx, [t_idx]]), sub))
+            else:
+                groups.setdefault(("d", sigs[a], sigs[b]), []).append(
+                    (np.concatenate([zidx(a), zidx(b), [t_idx]]), sub))
         blocks = polytopes.blocks(self, sigs, [zidx(k) for k in range(n)], consts, o_off, t_idx)
+        n_sep = 0
         for key, rows in groups.items():
-            fn = (self.vehicle_block_fn(key[1]) if key[0] == "v"
-                  else self.pair_block_fn(key[1], key[2], key[0] == "h",
-                                          staggered=key[0] == "t" and key[3]))
-            blocks.append(blocknlp.Block(fn, np.stack([r[0] for r in rows]).astype(int),
-                                         np.stack([r[1] for r in rows])))
+            index = np.stack([r[0] for r in rows]).astype(int)
+            values = np.stack([r[1] for r in rows])
+            if key[0] == "d":
+                pb = self.min_distance_block(key[1], key[2])
+                blk = blocknlp.Block(pb.fn, index, values, (pb.jac, pb.hess), pb)
+            else:
+                fn = (self.vehicle_block_fn(key[1]) if key[0] == "v"
+                      else self.pair_block_fn(key[1], key[2], key[0] == "h",
+                                              staggered=key[0] == "t" and key[3]))
+                blk = blocknlp.Block(fn, index, values)
+            blocks.append(blk)
+            if key[0] != "v":
+                n_sep += len(rows) * blk.fn.size1_out(0)
         cost = np.zeros(nx)
         cost[t_idx] = m.cost.time if not self.fixed_T else 0.0
         nlp = blocknlp.build(nx, blocks, cost)
-        nlp.update(sigs=sigs, z_off=z_off, consts=consts, items=items, o_off=o_off,
-                   t_idx=t_idx)
+        nlp.update(sigs=sigs, z_off=z_off, consts=consts, items=planes, o_off=o_off,
+                   t_idx=t_idx, n_separation=n_sep)
         return nlp
 
     # -- solving -------------------------------------------------------------------------
@@ -437,7 +482,7 @@ class FlatProblem:
     def hyperplane_guess(self, items, guess: Sequence[np.ndarray]) -> np.ndarray:
         """Initial (n, c) of each separating hyperplane: the unit vector between the
         centroids of the two pieces' control points and their midpoint's offset."""
-        K, N = self.mission.solver.spatial_pieces, self.mission.order
+        K, N = self.mission.solver.spatial_grid, self.mission.order
         S = cons.piece_matrices(N, K)
         scaled = [(np.asarray(c, dtype=float) - self.c0[:, None]) / self.L for c in guess]
         out = np.zeros((len(items), self.mission.dim + 1))
@@ -505,7 +550,7 @@ def select_pairs(mission: Mission, curves: Sequence[np.ndarray],
         dist = np.linalg.norm(Y[a_idx] - Y[b_idx], axis=1).min(axis=1)
         return {(int(a), int(b)): () for a, b in zip(a_idx[dist < reach], b_idx[dist < reach],
                                                        strict=True)}
-    K = mission.solver.spatial_pieces
+    K = mission.solver.spatial_grid
     pieces = np.stack([C @ S for S in cons.piece_matrices(N, K)], 1)
     lo, hi = pieces.min(axis=3), pieces.max(axis=3)  # (n, K, d) boxes of the pieces' hulls
     gap = np.maximum(0.0, np.maximum(lo[a_idx][:, :, None] - hi[b_idx][:, None],
@@ -529,7 +574,7 @@ def failed_blocks(mission: Mission, curves: Sequence[Bernstein], failures) -> Se
     """Selection entries for failed separation certificates: the pair, and for spatial
     separation the 3 x 3 sub-squares around the certified argmin (t_i, t_j)."""
     index = {v.id: k for k, v in enumerate(mission.vehicles)}
-    K = mission.solver.spatial_pieces
+    K = mission.solver.spatial_grid
     out: Selection = {}
     for c in failures:
         a, b = index[c.ids[0]], index[c.ids[1]]

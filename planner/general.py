@@ -55,6 +55,7 @@ from planner.flat import (
     Selection,
     SolverStats,
     cached_build,
+    min_distance,
     solve_certify_rounds,
     solve_nlp,
     time_lower_bound,
@@ -258,12 +259,14 @@ class GeneralProblem:
         (n, c) per `planner.polytopes` item), T], w_k =
         [z_k (free position columns), X_extra, U (column-major)]; blocks: the flat vehicle
         constraints on [z_k; T], the dynamics on [w_k; T], and the flat separation blocks
-        of the pairs / sub-squares in `selection` (temporal: [z_a; z_b; T], spatial:
-        [z_a; z_b; h; T] with the sub-square matrices as constants)."""
+        of the pairs / sub-squares in `selection` (temporal: [z_a; z_b; T]; spatial:
+        [z_a; z_b; h; T], or [z_a; z_b; T] by minimum distance, with the sub-square
+        matrices as constants)."""
         m, d = self.mission, self.d
         n = len(m.vehicles)
         pairs = sorted(selection)
-        items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
+        subsquares = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
+        items = [] if min_distance(m) else subsquares  # hyperplanes
         h_off = n * self.nw
         o_off = h_off + len(items) * (d + 1)
         nx = o_off + len(polytopes.items(m)) * (d + 1) + 1
@@ -278,27 +281,38 @@ class GeneralProblem:
                            np.stack([np.r_[w, t_idx] for w in w_idx]), np.stack(consts)),
         ]
         blocks += polytopes.blocks(self.flat, [self.sig] * n, z_idx, consts, o_off, t_idx)
+        sep = []  # separation blocks
         if m.separation.kind == "temporal" and pairs:
             ordered = [self.flat.temporal_order(a, b) for a, b in pairs]
             for staggered in (False, True):
                 group = [(a, b) for a, b, s in ordered if s == staggered]
                 if group:
-                    blocks.append(blocknlp.Block(
+                    sep.append(blocknlp.Block(
                         self.flat.pair_block_fn(self.sig, self.sig, False, staggered),
                         np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b in group]),
                         np.stack([np.r_[consts[a], consts[b]] for a, b in group])))
+        S = cons.piece_matrices(self.N, m.solver.spatial_grid)
+        if min_distance(m) and subsquares:
+            pb = self.flat.min_distance_block(self.sig, self.sig)
+            sep.append(blocknlp.Block(
+                pb.fn, np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b, _, _ in subsquares]),
+                np.stack([np.r_[consts[a], consts[b], S[p].ravel(order="F"),
+                                S[q].ravel(order="F")] for a, b, p, q in subsquares]),
+                (pb.jac, pb.hess), pb))
         if items:
-            S = cons.piece_matrices(self.N, m.solver.spatial_pieces)
-            blocks.append(blocknlp.Block(
+            sep.append(blocknlp.Block(
                 self.flat.pair_block_fn(self.sig, self.sig, True),
                 np.stack([np.r_[z_idx[a], z_idx[b], h_off + i * (d + 1) + np.arange(d + 1),
                                 t_idx] for i, (a, b, _, _) in enumerate(items)]),
                 np.stack([np.r_[consts[a], consts[b], S[p].ravel(order="F"),
                                 S[q].ravel(order="F")] for a, b, p, q in items])))
+        blocks += sep
         cost = np.zeros(nx)
         cost[t_idx] = 0.0 if self.flat.fixed_T else m.cost.time
+        n_sep = sum(b.index.shape[0] * b.fn.size1_out(0) for b in sep)
         nlp = blocknlp.build(nx, blocks, cost)
-        nlp.update(consts=consts, t_idx=t_idx, items=items, h_off=h_off, o_off=o_off)
+        nlp.update(consts=consts, t_idx=t_idx, items=items, h_off=h_off, o_off=o_off,
+                   n_separation=n_sep)
         return nlp
 
     # -- initial guess -----------------------------------------------------------------

@@ -50,7 +50,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "constr_tol": 1e-7,  # IPOPT constraint violation tolerance
         "subdivisions": 2,  # pieces each constraint polynomial is split into (less conservative)
         "elevation": 0,  # extra degree elevation of constraint polynomials
-        "spatial_pieces": 8,  # pieces per parameter of the spatial (t_i, t_j) subdivision
+        # pieces per parameter of the spatial (t_i, t_j) subdivision; None: the spatial
+        # method's SPATIAL_PIECES below
+        "spatial_pieces": None,
         "obstacle_pieces": 8,  # curve pieces, each with its own hyperplane per polytope
         "max_rounds": 4,  # solve-certify rounds adding pair constraints that were pruned
         "regularization": 1e-4,  # weight of sum_i int ||y_i''(tau)||^2 dtau (unique, smooth)
@@ -78,6 +80,11 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     "vehicle": {"url": None, "start_velocity": None, "goal_velocity": None,
                 "start_acceleration": None, "goal_acceleration": None, "heading": None},
 }
+
+#: solver.spatial_pieces by spatial method when not given: hyperplanes 8 (a finer grid
+#: shrinks each sub-square's hull conservatism); min_distance 4 (exact anyway: the pieces
+#: only keep a pair's two near approaches in separate constraints, see planner.mindistance)
+SPATIAL_PIECES = {"hyperplanes": 8, "min_distance": 4}
 
 
 def _fail(path: str, why: str) -> ValueError:
@@ -231,7 +238,7 @@ class SolverOptions:
     constr_tol: float
     subdivisions: int
     elevation: int
-    spatial_pieces: int
+    spatial_pieces: int | None
     obstacle_pieces: int
     max_rounds: int
     regularization: float
@@ -243,6 +250,13 @@ class SolverOptions:
     delta_p: float
     starts: int | None = None
     spatial_method: str = "hyperplanes"
+
+    @property
+    def spatial_grid(self) -> int:
+        """Pieces per parameter of the spatial (t_i, t_j) grid: `spatial_pieces`, or the
+        spatial method's `SPATIAL_PIECES`."""
+        return (SPATIAL_PIECES[self.spatial_method] if self.spatial_pieces is None
+                else self.spatial_pieces)
 
 
 @dataclass(frozen=True)
@@ -337,7 +351,8 @@ def _solver(raw: Mapping) -> SolverOptions:
         constr_tol=_num(s["constr_tol"], "solver.constr_tol", lo=0.0, strict=True),
         subdivisions=_int(s["subdivisions"], "solver.subdivisions", 1),
         elevation=_int(s["elevation"], "solver.elevation", 0),
-        spatial_pieces=_int(s["spatial_pieces"], "solver.spatial_pieces", 1),
+        spatial_pieces=(None if s["spatial_pieces"] is None
+                        else _int(s["spatial_pieces"], "solver.spatial_pieces", 1)),
         obstacle_pieces=_int(s["obstacle_pieces"], "solver.obstacle_pieces", 1),
         max_rounds=_int(s["max_rounds"], "solver.max_rounds", 1),
         regularization=_num(s["regularization"], "solver.regularization", lo=0.0),

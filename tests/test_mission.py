@@ -76,6 +76,9 @@ def test_defaults_apply_and_are_documented_once():
         (["unknown_top"], 1, "unknown_top"),
         (["obstacles"], [{"center": [1.0], "radius": 1.0}], "obstacles[0].center"),
         (["solver"], {"max_iter": "many"}, "solver.max_iter"),
+        (["solver"], {"starts": 0}, "solver.starts"),
+        (["solver"], {"starts": 2.5}, "solver.starts"),
+        (["solver"], {"spatial_method": "gjk"}, "solver.spatial_method"),
     ],
 )
 def test_errors_name_the_field_path(path, value, field):

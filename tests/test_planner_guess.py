@@ -1,0 +1,149 @@
+"""Initial guesses: roadmap paths around obstacles (`planner.roadmap`) and the starts of a
+cold plan (`planner.guess`).
+
+Checked against geometry (the shortest path around a disc is two tangents and an arc),
+against dense sampling of the returned paths and curves, and against the boundary
+conditions every guess must meet exactly (P1, P6) — never against numbers from a run.
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from planner import roadmap
+from planner.bernstein import Bernstein
+from planner.flat import plan_mission
+from planner.guess import clearance_regions, end_accelerations, path_guess, starts
+from planner.mission import load_mission, mission_from_dict
+from planner.scenarios import circle_swap
+
+SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
+
+
+def around_disc(a: float, R: float) -> float:
+    """Shortest path length from (-a, 0) to (a, 0) around a disc of radius R < a at the
+    origin: two tangents sqrt(a^2 - R^2) and the arc between their tangent points."""
+    return 2.0 * math.sqrt(a * a - R * R) + R * (math.pi - 2.0 * math.acos(R / a))
+
+
+def sampled_clearance(points: np.ndarray, center, samples: int = 2001) -> float:
+    """Least distance from `center` to the polyline `points` (m, 2), densely sampled."""
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    arc = np.r_[0.0, np.cumsum(seg)]
+    s = np.linspace(0.0, arc[-1], samples)
+    xy = np.stack([np.interp(s, arc, points[:, i]) for i in range(2)], axis=1)
+    return float(np.linalg.norm(xy - np.asarray(center)[:2], axis=1).min())
+
+
+def test_two_classes_around_one_disc_are_left_and_right_and_near_the_tangent_path():
+    a, R = 100.0, 30.0
+    reg = roadmap.region(np.zeros((1, 2)), R)
+    paths = roadmap.homotopy_paths([-a, 0.0], [a, 0.0], [reg], 4)
+    assert len(paths) >= 2
+    left, right = paths[0], paths[1]
+    assert left.signature != right.signature
+    assert {np.sign(p.points[1:-1, 1]).mean() for p in (left, right)} == {-1.0, 1.0}
+    # around a polygon between the discs of its apothem and of its circumradius
+    grown = R * (1.0 + roadmap.MARGIN)
+    for p in (left, right):
+        assert around_disc(a, grown) - 1e-9 <= p.length
+        assert p.length <= around_disc(a, grown / math.cos(math.pi / roadmap.SIDES)) + 1e-9
+        assert sampled_clearance(p.points, (0.0, 0.0)) >= R
+        assert math.isclose(p.length, np.linalg.norm(np.diff(p.points, axis=0), axis=1).sum())
+    assert left.length == pytest.approx(right.length, rel=1e-9)  # mirror images
+
+
+def test_ch4_roadmap_paths_clear_every_obstacle_in_distinct_classes_shortest_first():
+    m = load_mission(SCENARIOS / "ch4_single_integrator.yaml")
+    v = m.vehicles[0]
+    paths = roadmap.homotopy_paths(v.start, v.goal, clearance_regions(m), 8)
+    assert len(paths) == 8
+    assert len({p.signature for p in paths}) == len(paths)
+    lengths = [p.length for p in paths]
+    assert lengths == sorted(lengths)
+    assert lengths[0] >= math.dist(v.start, v.goal)
+    for p in paths:
+        np.testing.assert_allclose(p.points[[0, -1]], [v.start, v.goal])
+        for ob in m.obstacles:
+            assert sampled_clearance(p.points, ob.center) >= ob.radius + m.obstacle_clearance
+
+
+def test_open_space_has_one_straight_class():
+    (only,) = roadmap.homotopy_paths([0.0, 0.0], [10.0, 5.0], [], 8)
+    assert only.points.shape == (2, 2) and only.length == pytest.approx(math.hypot(10, 5))
+
+
+def test_polyline_distance_is_zero_when_crossing_and_the_gap_otherwise():
+    a = np.array([[0.0, 0.0], [10.0, 0.0]])
+    assert roadmap.polyline_distance(a, np.array([[5.0, -1.0], [5.0, 1.0]])) == 0.0
+    assert roadmap.polyline_distance(a, np.array([[0.0, 3.0], [4.0, 2.0], [9.0, 4.0]])) \
+        == pytest.approx(2.0)
+
+
+def assert_meets_boundary_conditions(m, k: int, cp: np.ndarray, t_guess: float) -> None:
+    v = m.vehicles[k]
+    c = Bernstein(cp, 0.0, t_guess + m.arrival_offsets()[k])
+    np.testing.assert_allclose(c.start, v.start, atol=1e-9)
+    np.testing.assert_allclose(c.end, v.goal, atol=1e-9)
+    if v.start_velocity is not None:
+        np.testing.assert_allclose(c.diff().start, v.start_velocity, atol=1e-9)
+    if v.goal_velocity is not None:
+        np.testing.assert_allclose(c.diff().end, v.goal_velocity, atol=1e-9)
+    a0, af = end_accelerations(m, k)
+    if a0 is not None:
+        np.testing.assert_allclose(c.diff(2).start, a0, atol=1e-9)
+    if af is not None:
+        np.testing.assert_allclose(c.diff(2).end, af, atol=1e-9)
+
+
+@pytest.mark.parametrize("name", ["ch4_single_integrator", "five_unicycles_spatial",
+                                  "cluttered_3", "warehouse_3"])
+def test_every_start_meets_the_boundary_conditions_and_starts_differ(name):
+    m = load_mission(SCENARIOS / f"{name}.yaml")
+    out = starts(m, 8)
+    assert len(out) == 8
+    assert len({s.label for s in out}) == len(out)
+    for s in out:
+        for k, cp in enumerate(s.curves):
+            assert cp.shape == (m.dim, m.order + 1)
+            assert_meets_boundary_conditions(m, k, cp, s.t_guess)
+    for i, s in enumerate(out):
+        for o in out[:i]:
+            assert any(not np.allclose(a, b) for a, b in zip(s.curves, o.curves, strict=True))
+
+
+def test_path_guess_takes_the_side_of_its_path():
+    """A degree-7 curve fitted to each class's path around a disc on the start-goal line
+    passes the disc on that side, where the straight line goes through its centre; a
+    least-squares fit cuts the path's corners, so it keeps most, not all, of the radius."""
+    m = mission_from_dict({
+        "name": "one_disc", "dynamics": {"model": "integrator", "dim": 2, "order": 1},
+        "limits": {"v_max": 10.0}, "order": 7,
+        "obstacles": [{"center": [50.0, 0.0], "radius": 10.0}],
+        "vehicles": [{"id": 1, "start": [0.0, 0.0], "goal": [100.0, 0.0],
+                      "start_velocity": [10.0, 0.0], "goal_velocity": [10.0, 0.0]}]})
+    line = np.column_stack([np.linspace(0.0, 100.0, 8), np.zeros(8)]).T
+    paths = roadmap.homotopy_paths([0.0, 0.0], [100.0, 0.0], clearance_regions(m), 2)
+    tau = np.linspace(0.0, 1.0, 2001)
+    for p in paths:
+        cp = path_guess(m, 0, line, p.points)
+        np.testing.assert_allclose(cp[:, [0, 1, -2, -1]], line[:, [0, 1, -2, -1]])
+        y = Bernstein(cp)(tau)
+        side = np.sign(p.points[1:-1, 1].mean())
+        mid = np.abs(y[0] - 50.0) < 10.0
+        assert np.all(side * y[1, mid] > 0.0)
+        assert np.linalg.norm(y - np.array([[50.0], [0.0]]), axis=0).min() >= 0.9 * 10.0
+
+
+def test_multi_start_only_where_obstacles_stand_in_the_way():
+    """Open space keeps the single bent-line start (no extra cost on easy missions); ch4's
+    obstacles on the line get the roadmap starts."""
+    swap = plan_mission(mission_from_dict(circle_swap(2)))
+    assert swap.solver["starts"] == 1 and swap.solver["start"].startswith("line")
+    m = load_mission(SCENARIOS / "ch4_single_integrator.yaml")
+    assert len(starts(m, 3)) == 3
+    assert all(s.label.startswith("roadmap") for s in starts(m, 3))
