@@ -77,27 +77,25 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         m = blk.fn.size1_out(0)
         U = ca.reshape(x[blk.index.ravel().tolist()], nu, items)  # (nu, items)
         C = ca.DM(blk.consts.T)
-        gv, fv = blk.fn.map(items)(U, C)
+        batched = blk.derivatives is not None
+        gv, fv = (blk.fn if batched else blk.fn.map(items))(U, C)
         g_parts.append(ca.vec(gv))
-        if blk.derivatives is None:  # given-derivative blocks add no cost (f = 0)
+        if not batched:
             f += ca.sum2(fv)
         lam = X.sym("lam", m, items)
         lam_parts.append(ca.vec(lam))
         # Jacobian: local (m, nu) blocks -> global rows n_g + k m + r, columns index[k, c]
-        J = jac.map(items)(U, C)
-        r, c = jac.sparsity_out(0).get_triplet()
-        r, c = np.asarray(r, dtype=int), np.asarray(c, dtype=int)
-        k = np.repeat(np.arange(items), len(r))
-        rows.append(n_g + k * m + np.tile(r, items))
-        cols.append(blk.index[k, np.tile(c, items)])
+        J = (jac if batched else jac.map(items))(U, C)
+        r, c, k = _triplets(jac, items, nu, batched)
+        rows.append(n_g + k * m + r)
+        cols.append(blk.index[k, c])
         jvals.append(ca.vec(J.nz[:]) if J.nnz() else X(0, 1))
         # Lagrangian Hessian: local (nu, nu) blocks scattered to (index[k, r], index[k, c])
-        H = hess.map(items)(U, C, ca.repmat(lam_f, 1, items), lam)
-        r, c = hess.sparsity_out(0).get_triplet()
-        r, c = np.asarray(r, dtype=int), np.asarray(c, dtype=int)
-        k = np.repeat(np.arange(items), len(r))
-        hrows.append(blk.index[k, np.tile(r, items)])
-        hcols.append(blk.index[k, np.tile(c, items)])
+        H = (hess(U, C, lam_f, lam) if batched
+             else hess.map(items)(U, C, ca.repmat(lam_f, 1, items), lam))
+        r, c, k = _triplets(hess, items, nu, batched)
+        hrows.append(blk.index[k, r])
+        hcols.append(blk.index[k, c])
         hvals.append(ca.vec(H.nz[:]) if H.nnz() else X(0, 1))
         n_g += m * items
     g = ca.vertcat(*g_parts) if g_parts else X(0, 1)
@@ -112,6 +110,17 @@ def build(nx: int, blocks: list[Block], linear_cost: np.ndarray) -> dict:
         "hess_lag": ca.Function("nlp_hess_l", [x, p, lam_f, lam_g], [H],
                                 ["x", "p", "lam_f", "lam_g"], ["triu_hess_gamma_x_x"]),
     }
+
+
+def _triplets(fn: ca.Function, items: int, nu: int, batched: bool):
+    """(row, local column, item) of the nonzeros of the items' local blocks, in the
+    nonzero order of the mapped (or batched) output: a per-item Function's pattern is
+    repeated for every item, a batched one's read whole."""
+    r, c = fn.sparsity_out(0).get_triplet()
+    r, c = np.asarray(r, dtype=int), np.asarray(c, dtype=int)
+    if batched:
+        return r, c % nu, c // nu
+    return np.tile(r, items), np.tile(c, items), np.repeat(np.arange(items), len(r))
 
 
 def _scatter(X, rows, cols, vals, n_rows: int, n_cols: int):

@@ -6,7 +6,9 @@ the end coefficients (P1): P_0 = start, P_N = goal, and with a boundary velocity
 P_1 = P_0 + v T / N, P_{N-1} = P_N - v T / N (P6). Speed, acceleration, turn-rate,
 obstacle and separation constraints are whole-curve constraints on coefficients
 (`planner.constraints`); spatial separation uses one separating hyperplane per sub-square
-of (t_i, t_j). The problem is built in scaled units (length L, time Ts) as a
+of (t_i, t_j), or (`solver.spatial_method: min_distance`, thesis sec. 3.4) the certified
+minimum distance of each sub-square's two curve pieces (`planner.mindistance`), one
+constraint per sub-square whatever N. The problem is built in scaled units (length L, time Ts) as a
 block-structured SX NLP (`planner.blocknlp`: exact Jacobians and Hessians assembled per
 vehicle / pair) and solved by IPOPT (sparse MUMPS). Pairs that cannot matter are pruned;
 certification on all pairs adds back those that fail (`solve_certify_rounds`, shared with
@@ -380,11 +382,11 @@ class FlatProblem:
             g = cons.hyperplane_core(Pa @ Sp, Pb @ Sq, h[:d], h[d], E)
         return ca.Function("pair_block", [u, c], [g, 0])
 
-    def min_distance_block(self, sa, sb) -> mindistance.PairBlock:
+    def min_distance_block(self, sa, sb, items: int) -> mindistance.PairBlock:
         """Spatial separation of one sub-square (t_a in piece p, t_b in piece q of
         `spatial_pieces`) by the minimum distance of the two curve pieces (P3; thesis
-        sec. 3.4, `planner.mindistance`): u = [z_a; z_b; T], c = [constants_a;
-        constants_b; S_p; S_q]."""
+        sec. 3.4, `planner.mindistance`), batched over `items` sub-squares: u = [z_a; z_b;
+        T], c = [constants_a; constants_b; S_p; S_q] per sub-square."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
         na, nb = (int(np.prod(self.free_shape(x))) for x in (sa, sb))
         nv = _N_CONST * d + 1
@@ -395,7 +397,8 @@ class FlatProblem:
         Sq = ca.reshape(c[2 * nv + (N + 1) ** 2:], N + 1, N + 1)
         points = ca.Function("pair_points", [u, c],
                              [ca.vertcat(ca.vec(Pa @ Sp), ca.vec(Pb @ Sq))])
-        return mindistance.PairBlock(points, (d, N + 1), m.separation.distance / self.L)
+        return mindistance.PairBlock(points, (d, N + 1), m.separation.distance / self.L,
+                                     items)
 
     def build(self, selection: Selection):
         """Block-structured NLP (`planner.blocknlp`) for the separation items in `selection`.
@@ -448,7 +451,7 @@ class FlatProblem:
             index = np.stack([r[0] for r in rows]).astype(int)
             values = np.stack([r[1] for r in rows])
             if key[0] == "d":
-                pb = self.min_distance_block(key[1], key[2])
+                pb = self.min_distance_block(key[1], key[2], len(rows))
                 blk = blocknlp.Block(pb.fn, index, values, (pb.jac, pb.hess), pb)
             else:
                 fn = (self.vehicle_block_fn(key[1]) if key[0] == "v"

@@ -20,7 +20,8 @@ velocity pins the input (single integrator), the velocity state (double integrat
 heading psi and speed V (unicycle). The position part of x_N gets exactly the flat
 planner's whole-curve constraints (its per-vehicle and pair blocks are reused:
 speed / acceleration / turn rate / obstacles / temporal separation by coefficient products,
-P5, P6, refined by P3/P4; spatial separation by separating hyperplanes per sub-square)
+P5, P6, refined by P3/P4; spatial separation by separating hyperplanes per sub-square, or
+by the minimum distance of each sub-square's pieces, `planner.mindistance`)
 so that the position polynomials certify with `planner.certify.certify_curves` like flat
 plans. Separation items are pruned and re-added by solve-certify rounds as in
 `planner.flat.plan_mission`. Input norm bounds of the integrators are
@@ -293,7 +294,7 @@ class GeneralProblem:
                         np.stack([np.r_[consts[a], consts[b]] for a, b in group])))
         S = cons.piece_matrices(self.N, m.solver.spatial_grid)
         if min_distance(m) and subsquares:
-            pb = self.flat.min_distance_block(self.sig, self.sig)
+            pb = self.flat.min_distance_block(self.sig, self.sig, len(subsquares))
             sep.append(blocknlp.Block(
                 pb.fn, np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b, _, _ in subsquares]),
                 np.stack([np.r_[consts[a], consts[b], S[p].ravel(order="F"),

@@ -60,10 +60,9 @@ AUTO_STARTS = 3
 #: Bend factors of the line starts, in order (1: the roundabout right, -1: left).
 LINE_BENDS = (1.0, -1.0, 0.0, 2.0, 0.5, -2.0, -0.5)
 #: Spatial separation: of this many times the wanted roadmap combinations, those with
-#: the fewest pairs of paths closer than E are kept (paths that cross or squeeze a
-#: neighbour against an obstacle cannot be spatially separated there, eq. 2.5;
-#: five_unicycles_spatial: one vehicle over the big obstacle, 37 m below its neighbour,
-#: never certifies).
+#: the fewest pairs of paths closer than E are kept (paths that cross, or squeeze a
+#: vehicle between a neighbour and an obstacle, cannot be spatially separated there,
+#: eq. 2.5: such starts end in slower basins or do not certify).
 SPATIAL_POOL = 4
 #: Samples per degree of the least-squares fit of a roadmap path.
 FIT_SAMPLES_PER_DEGREE = 8

@@ -29,18 +29,21 @@ then grad D = grad v / D and hess D = hess v / D - grad v grad v^T / D^3. D is n
 differentiable where the minimiser jumps between two near approaches within one
 sub-square or the curves touch (D = 0; crossing paths cannot be spatially separated).
 
-Blocks: `PairBlock` turns an SX Function of the pieces' control points into the
-(fn, jac, hess) Functions of a `planner.blocknlp.Block`; the distance evaluations are
-CasADi Callbacks sharing one cache of minimisers per control-point vector.
+Blocks: `PairBlock` turns an SX Function of the pieces' control points into the batched
+(fn, jac, hess) Functions of a `planner.blocknlp.Block` over all its sub-squares; the
+distance evaluations are CasADi Callbacks, one numpy call per batch (the polishing and
+the derivatives are vectorised over the sub-squares; only the certified search runs per
+sub-square), sharing one cache of minimisers and gradients per control-point vector.
 """
 
 from __future__ import annotations
 
+import math
 from collections import OrderedDict
+from functools import lru_cache
 
 import casadi as ca
 import numpy as np
-from numba import njit
 
 from planner.bernstein import Bernstein
 from planner.distance import spatial_distance
@@ -52,199 +55,238 @@ SEARCH_TOL = 1e-9
 #: Below this distance (scaled) two pieces count as touching: the gradient then pushes
 #: them apart across the first piece's tangent (the distance has no gradient there).
 TOUCH = 1e-12
-#: Projected Newton iterations polishing the search's minimiser.
+#: Projected Newton iterations polishing the search's minimisers.
 POLISH_ITERATIONS = 30
-#: Minimisers kept per block (the current iterate's pairs and a few line-search trials).
+#: Minimisers kept per block (the current iterate's sub-squares and line-search trials).
 CACHE_SIZE = 4096
 
 
-@njit(cache=True)
-def _basis(N: int, t: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(N+1,) coefficients c0, c1, c2 with y(t), y'(t), y''(t) = P c0, P c1, P c2: the
-    basis values B_{j,N}(t) (A.1) by the stable recurrence B_{j,n} = (1 - t) B_{j,n-1}
-    + t B_{j-1,n-1}, and their derivatives by P6 (B'_{j,N} = N (B_{j-1,N-1} -
-    B_{j,N-1}), twice)."""
-    rows = np.zeros((3, N + 1))  # degrees N-2, N-1, N of the recurrence (when >= 0)
-    b = np.zeros(N + 1)
-    b[0] = 1.0
-    for n in range(N + 1):
-        if n > 0:
-            for j in range(n, 0, -1):
-                b[j] = (1.0 - t) * b[j] + t * b[j - 1]
-            b[0] *= 1.0 - t
-        if n >= N - 2:
-            rows[n - N + 2, :] = b
-    c0 = rows[2].copy()
-    c1 = np.zeros(N + 1)
-    c2 = np.zeros(N + 1)
-    for j in range(N):
-        c1[j + 1] += N * rows[1, j]
-        c1[j] -= N * rows[1, j]
-    for j in range(N - 1):
-        w = N * (N - 1) * rows[0, j]
-        c2[j + 2] += w
-        c2[j + 1] -= 2.0 * w
-        c2[j] += w
+@lru_cache(maxsize=64)
+def _tables(N: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Binomials C(N, j) and the exponents j, N - j of the degree-N basis (A.1)."""
+    j = np.arange(N + 1)
+    out = (np.array([math.comb(N, i) for i in j], dtype=float), j, N - j)
+    for arr in out:
+        arr.flags.writeable = False
+    return out
+
+
+def _bernstein(N: int, t: np.ndarray) -> np.ndarray:
+    """(k, N+1) basis values B_{j,N}(t_k) = C(N, j) t^j (1 - t)^(N-j) (A.1), t (k,)."""
+    if N < 0:
+        return np.zeros((t.size, 0))
+    binom, j, rest = _tables(N)
+    return binom * t[:, None] ** j * (1.0 - t[:, None]) ** rest
+
+
+def _basis(N: int, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(k, N+1) coefficients c0, c1, c2 with y(t), y'(t), y''(t) = P c0, P c1, P c2 at
+    t (k,) (A.1; derivatives by P6: B'_{j,N} = N (B_{j-1,N-1} - B_{j,N-1}))."""
+    c0 = _bernstein(N, t)
+    c1, c2 = np.zeros_like(c0), np.zeros_like(c0)
+    if N >= 1:
+        b = N * _bernstein(N - 1, t)
+        c1[:, 1:] += b
+        c1[:, :-1] -= b
+    if N >= 2:
+        b = N * (N - 1) * _bernstein(N - 2, t)
+        c2[:, 2:] += b
+        c2[:, 1:-1] -= 2.0 * b
+        c2[:, :-2] += b
     return c0, c1, c2
 
 
-@njit(cache=True)
-def _local(Pa: np.ndarray, Pb: np.ndarray, s: float, u: float):
-    """f = ||r||^2 / 2 at (s, u), r = y_a(s) - y_b(u), its gradient (2,) and Hessian (2, 2)
-    in (s, u), r and r_s = y_a'(s), r_u = -y_b'(u)."""
-    a0, a1, a2 = _basis(Pa.shape[1] - 1, s)
-    b0, b1, b2 = _basis(Pb.shape[1] - 1, u)
-    r = Pa @ a0 - Pb @ b0
-    rs, ru = Pa @ a1, -(Pb @ b1)
-    g = np.array([r @ rs, r @ ru])
-    cross = rs @ ru
-    H = np.array([[rs @ rs + r @ (Pa @ a2), cross], [cross, ru @ ru - r @ (Pb @ b2)]])
-    return 0.5 * (r @ r), g, H, r, rs, ru
+def _apply(P: np.ndarray, c: np.ndarray) -> np.ndarray:
+    """(k, d): P[k] @ c[k] for control points P (k, d, n), coefficients c (k, n)."""
+    return np.einsum("kdn,kn->kd", P, c)
 
 
-@njit(cache=True)
-def _newton_step(g: np.ndarray, H: np.ndarray, free_s: bool, free_u: bool) -> np.ndarray:
-    """Newton step on the free times (2,), or a gradient step of the curvature's size
+def _dot(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    return np.einsum("kd,kd->k", a, b)
+
+
+def _local(Pa: np.ndarray, Pb: np.ndarray, t: np.ndarray):
+    """For pieces Pa (k, d, na), Pb (k, d, nb) at times t (k, 2): f = ||r||^2 / 2 (k,),
+    r = y_a(s) - y_b(u), its gradient (k, 2) and Hessian (k, 2, 2) in t, and r, r_s =
+    y_a'(s), r_u = -y_b'(u), the basis coefficients (a0, a1, b0, b1)."""
+    a0, a1, a2 = _basis(Pa.shape[2] - 1, t[:, 0])
+    b0, b1, b2 = _basis(Pb.shape[2] - 1, t[:, 1])
+    r = _apply(Pa, a0) - _apply(Pb, b0)
+    rs, ru = _apply(Pa, a1), -_apply(Pb, b1)
+    g = np.stack([_dot(r, rs), _dot(r, ru)], axis=1)
+    cross = _dot(rs, ru)
+    H = np.empty((t.shape[0], 2, 2))
+    H[:, 0, 0] = _dot(rs, rs) + _dot(r, _apply(Pa, a2))
+    H[:, 1, 1] = _dot(ru, ru) - _dot(r, _apply(Pb, b2))
+    H[:, 0, 1] = H[:, 1, 0] = cross
+    return 0.5 * _dot(r, r), g, H, (r, rs, ru, a0, a1, b0, b1)
+
+
+def _newton_steps(t: np.ndarray, g: np.ndarray, H: np.ndarray) -> np.ndarray:
+    """(k, 2) projected Newton steps: times held by their bound (the gradient pushes them
+    out) stay; on the free ones a Newton step, or a gradient step of the curvature's size
     where H is not positive definite there."""
-    step = np.zeros(2)
-    if free_s and free_u:
-        det = H[0, 0] * H[1, 1] - H[0, 1] ** 2
-        if H[0, 0] > 0.0 and det > 1e-14 * (H[0, 0] * H[1, 1] + H[0, 1] ** 2):
-            step[0] = -(H[1, 1] * g[0] - H[0, 1] * g[1]) / det
-            step[1] = -(H[0, 0] * g[1] - H[0, 1] * g[0]) / det
-        else:
-            scale = max(np.abs(H).max(), np.sqrt(g @ g), 1e-300)
-            step[:] = -g / scale
-        return step
-    i = 0 if free_s else 1
-    h = H[i, i]
-    step[i] = -g[i] / h if h > 0.0 else -g[i] / max(abs(h), abs(g[i]), 1e-300)
-    return step
-
-
-@njit(cache=True)
-def _polish(Pa: np.ndarray, Pb: np.ndarray, s: float, u: float, iterations: int):
-    s, u = min(max(s, 0.0), 1.0), min(max(u, 0.0), 1.0)
-    f, g, H, _, _, _ = _local(Pa, Pb, s, u)
-    for _ in range(iterations):
-        free_s = not ((s <= 0.0 and g[0] > 0.0) or (s >= 1.0 and g[0] < 0.0))
-        free_u = not ((u <= 0.0 and g[1] > 0.0) or (u >= 1.0 and g[1] < 0.0))
-        if not (free_s or free_u):
-            break
-        step = _newton_step(g, H, free_s, free_u)
-        ds = min(max(s + step[0], 0.0), 1.0) - s
-        du = min(max(u + step[1], 0.0), 1.0) - u
-        if max(abs(ds), abs(du)) < 1e-13 or -(g[0] * ds + g[1] * du) <= 1e-15 * f:
-            break  # converged to rounding: the predicted decrease is below f's precision
-        alpha = 1.0
-        while True:
-            fn, gn, Hn, _, _, _ = _local(Pa, Pb, s + alpha * ds, u + alpha * du)
-            if fn <= f or alpha < 1e-6:
-                break
-            alpha *= 0.25
-        if fn > f:
-            break
-        s, u, f, g, H = s + alpha * ds, u + alpha * du, fn, gn, Hn
-    return s, u
+    held = ((t <= 0.0) & (g > 0.0)) | ((t >= 1.0) & (g < 0.0))
+    both = ~held.any(axis=1)
+    det = H[:, 0, 0] * H[:, 1, 1] - H[:, 0, 1] ** 2
+    pd = (H[:, 0, 0] > 0.0) & (det > 1e-14 * (H[:, 0, 0] * H[:, 1, 1] + H[:, 0, 1] ** 2))
+    safe = np.where(pd, det, 1.0)
+    newton = -np.stack([H[:, 1, 1] * g[:, 0] - H[:, 0, 1] * g[:, 1],
+                        H[:, 0, 0] * g[:, 1] - H[:, 0, 1] * g[:, 0]], axis=1) / safe[:, None]
+    scale = np.maximum(np.abs(H).reshape(-1, 4).max(axis=1), np.linalg.norm(g, axis=1))
+    gradient = -g / np.maximum(scale, 1e-300)[:, None]
+    step = np.where((both & pd)[:, None], newton, gradient)
+    diag = np.stack([H[:, 0, 0], H[:, 1, 1]], axis=1)
+    single = np.where(diag > 0.0, -g / np.where(diag > 0.0, diag, 1.0),
+                      -g / np.maximum(np.maximum(np.abs(diag), np.abs(g)), 1e-300))
+    step = np.where(both[:, None], step, single)
+    return np.where(held, 0.0, step)
 
 
 def polish(Pa: np.ndarray, Pb: np.ndarray, t: np.ndarray) -> np.ndarray:
-    """Projected Newton descent of ||y_a(s) - y_b(u)||^2 / 2 over [0, 1]^2 from t (2,),
-    with backtracking; the result is never worse than t. A time is held by its bound
-    while the gradient pushes it out."""
-    return np.array(_polish(np.ascontiguousarray(Pa, dtype=float),
-                            np.ascontiguousarray(Pb, dtype=float), float(t[0]), float(t[1]),
-                            POLISH_ITERATIONS))
+    """Projected Newton descent of ||y_a(s) - y_b(u)||^2 / 2 over [0, 1]^2 for each
+    piece pair (Pa (k, d, na), Pb (k, d, nb)) from t (k, 2), with backtracking; no
+    result is worse than its start. Returns (k, 2)."""
+    t = np.clip(np.array(t, dtype=float), 0.0, 1.0)
+    f, g, H, _ = _local(Pa, Pb, t)
+    active = np.ones(t.shape[0], dtype=bool)
+    for _ in range(POLISH_ITERATIONS):
+        step = np.clip(t + _newton_steps(t, g, H), 0.0, 1.0) - t
+        decrease = -np.einsum("ki,ki->k", g, step)
+        # converged to rounding: the predicted decrease is below f's precision
+        active &= (np.abs(step).max(axis=1) >= 1e-13) & (decrease > 1e-15 * f)
+        if not active.any():
+            break
+        k = np.flatnonzero(active)
+        alpha = np.ones(k.size)
+        for _ in range(12):  # backtracking, alpha down to 0.25^11
+            tn = t[k] + alpha[:, None] * step[k]
+            fn, gn, Hn, _ = _local(Pa[k], Pb[k], tn)
+            worse = fn > f[k]
+            if not worse.any() or alpha.min() < 1e-6:
+                break
+            alpha = np.where(worse, 0.25 * alpha, alpha)
+        ok = ~worse
+        active[k[worse]] = False
+        k = k[ok]
+        t[k], f[k], g[k], H[k] = tn[ok], fn[ok], gn[ok], Hn[ok]
+    return t
 
 
-def minimiser(Pa: np.ndarray, Pb: np.ndarray, tol: float = SEARCH_TOL) -> np.ndarray:
-    """(s*, u*) of min ||y_a(s) - y_b(u)|| over [0, 1]^2: the certified search of
-    `planner.distance.spatial_distance` (global to `tol`), then `polish`."""
-    res = spatial_distance(Bernstein(Pa), Bernstein(Pb), tol)
-    return polish(Pa, Pb, np.array([res.t_a, res.t_b]))
+def minimisers(Pa: np.ndarray, Pb: np.ndarray, tol: float = SEARCH_TOL) -> np.ndarray:
+    """(k, 2) minimisers (s*, u*) of ||y_a(s) - y_b(u)|| over [0, 1]^2 for piece pairs
+    Pa (k, d, na), Pb (k, d, nb): the certified search of
+    `planner.distance.spatial_distance` (global to `tol`) for each, then `polish`."""
+    seeds = np.empty((Pa.shape[0], 2))
+    for k in range(Pa.shape[0]):
+        res = spatial_distance(Bernstein(Pa[k]), Bernstein(Pb[k]), tol)
+        seeds[k] = res.t_a, res.t_b
+    return polish(Pa, Pb, seeds)
 
 
 def distance_derivatives(Pa: np.ndarray, Pb: np.ndarray, t: np.ndarray, order: int):
-    """D = ||y_a(s*) - y_b(u*)|| at the minimiser t (2,), with order >= 1 its gradient
-    (n_p,) and order >= 2 its Hessian (n_p, n_p) in p = [vec P_a; vec P_b] (module
-    docstring). r = M p with M^T = w0 (x) I_d, w0 = [a0; -b0] (the basis values), so
-    M^T r = w0 (x) r and M^T M = (w0 w0^T) (x) I_d. Returns (D, grad or None, hess or None)."""
-    d = Pa.shape[0]
-    Pa, Pb = np.ascontiguousarray(Pa, dtype=float), np.ascontiguousarray(Pb, dtype=float)
-    _, _, H, r, rs, ru = _local(Pa, Pb, float(t[0]), float(t[1]))
-    a0, a1, _ = _basis(Pa.shape[1] - 1, float(t[0]))
-    b0, b1, _ = _basis(Pb.shape[1] - 1, float(t[1]))
-    D = float(np.sqrt(r @ r))
+    """D (k,) = ||y_a(s*) - y_b(u*)|| at the minimisers t (k, 2) of piece pairs Pa
+    (k, d, na), Pb (k, d, nb); with order >= 1 the gradients (k, n_p), order >= 2 the
+    Hessians (k, n_p, n_p) in p = [vec P_a; vec P_b] (module docstring). r = M p with
+    M^T = w0 (x) I_d, w0 = [a0; -b0] (the basis values), so M^T r = w0 (x) r and
+    M^T M = (w0 w0^T) (x) I_d. Returns (D, grad or None, hess or None)."""
+    k, d = Pa.shape[0], Pa.shape[1]
+    _, _, H, (r, rs, ru, a0, a1, b0, b1) = _local(Pa, Pb, t)
+    D = np.sqrt(_dot(r, r))
     if order == 0:
         return D, None, None
-    w0 = np.concatenate([a0, -b0])
-    if D < TOUCH:  # touching pieces: push apart across a's tangent, no curvature
-        normal = np.zeros(d)
-        normal[0] = 1.0
-        if d >= 2 and np.any(rs[:2]):
-            normal[:2] = np.array([-rs[1], rs[0]]) / np.hypot(rs[0], rs[1])
-        grad = np.outer(w0, normal).ravel()
-        return D, grad, (None if order == 1 else np.zeros((grad.size, grad.size)))
-    grad_v = np.outer(w0, r).ravel()
-    grad = grad_v / D
+    w0 = np.concatenate([a0, -b0], axis=1)  # (k, n_c)
+    n_p = w0.shape[1] * d
+    touch = D < TOUCH  # touching pieces: push apart across a's tangent, no curvature
+    tangent = np.linalg.norm(rs[:, :2], axis=1)
+    normal = np.zeros((k, d))
+    normal[:, 0] = 1.0
+    turn = touch & (tangent > 0.0)
+    normal[turn, 0] = -rs[turn, 1] / tangent[turn]
+    normal[turn, 1] = rs[turn, 0] / tangent[turn]
+    unit = np.where(touch[:, None], normal, r / np.where(touch, 1.0, D)[:, None])
+    grad = (w0[:, :, None] * unit[:, None, :]).reshape(k, n_p)
     if order == 1:
         return D, grad, None
-    n_p = w0.size * d
-    hess_v = (np.outer(w0, w0)[:, None, :, None] * np.eye(d)[None, :, None, :]).reshape(n_p, n_p)
+    eye = np.eye(d)
+    hess_v = (w0[:, :, None, None, None] * w0[:, None, None, :, None]
+              * eye[None, None, :, None, :]).reshape(k, n_p, n_p)  # (w0 w0^T) (x) I
+    zero_b, zero_a = np.zeros_like(b1), np.zeros_like(a1)
+    Fs = (w0[:, :, None] * rs[:, None, :]
+          + np.concatenate([a1, zero_b], axis=1)[:, :, None] * r[:, None, :]).reshape(k, n_p)
+    Fu = (w0[:, :, None] * ru[:, None, :]
+          - np.concatenate([zero_a, b1], axis=1)[:, :, None] * r[:, None, :]).reshape(k, n_p)
+    F = np.stack([Fs, Fu], axis=2)  # (k, n_p, 2): d(M^T r)/dt
+    # - F_pt F_tt^+ F_tp over the times inside (0, 1) (one held by its bound stays there),
+    # on curvatures > 1e-12 of the largest
     inside = (t > 0.0) & (t < 1.0)
-    if inside.any():
-        zero_a, zero_b = np.zeros(a0.size), np.zeros(b0.size)
-        Fps = np.outer(w0, rs).ravel() + np.outer(np.concatenate([a1, zero_b]), r).ravel()
-        Fpu = np.outer(w0, ru).ravel() + np.outer(np.concatenate([zero_a, -b1]), r).ravel()
-        F = np.column_stack([Fps, Fpu])[:, inside]
-        w, V = np.linalg.eigh(H[np.ix_(inside, inside)])
-        keep = w > 1e-12 * max(np.abs(w).max(), 1e-300)
-        if keep.any():
-            FV = F @ V[:, keep]
-            hess_v -= (FV / w[keep]) @ FV.T
-    hess = hess_v / D - np.outer(grad_v, grad_v) / D**3
+    both = inside.all(axis=1)
+    if both.any():
+        w, V = np.linalg.eigh(H[both])
+        use = w > 1e-12 * np.abs(w).max(axis=1, keepdims=True)
+        FV = F[both] @ V
+        hess_v[both] -= (FV * np.where(use, 1.0 / np.where(use, w, 1.0), 0.0)[:, None, :]
+                         ) @ np.swapaxes(FV, 1, 2)
+    for i in (0, 1):
+        one = inside[:, i] & ~both
+        if one.any():
+            h = H[one, i, i]
+            Fi = F[one, :, i]
+            inv = np.where(h > 0.0, 1.0 / np.where(h > 0.0, h, 1.0), 0.0)
+            hess_v[one] -= inv[:, None, None] * Fi[:, :, None] * Fi[:, None, :]
+    Dsafe = np.where(touch, 1.0, D)[:, None, None]
+    grad_v = grad * Dsafe[:, :, 0]
+    hess = np.where(touch[:, None, None], 0.0,
+                    hess_v / Dsafe - grad_v[:, :, None] * grad_v[:, None, :] / Dsafe**3)
     return D, grad, hess
 
 
 class _Distances:
-    """Minimum distance of a piece pair per control-point vector p: minimiser, value and
+    """Minimum distances of piece pairs by control-point vector p: minimiser, value and
     gradient of the most recent `CACHE_SIZE` vectors (the value, gradient and Hessian
     Callbacks of one iterate share one search per sub-square; the Hessian, asked once
     per iterate, is not kept)."""
 
     def __init__(self, shape_a: tuple[int, int], tol: float):
         self.shape_a, self.tol = shape_a, tol
-        self._cache: OrderedDict[bytes, list] = OrderedDict()
+        self._cache: OrderedDict[bytes, tuple] = OrderedDict()
 
-    def __call__(self, p: np.ndarray, order: int):
-        key = p.tobytes()
-        entry = self._cache.get(key)
-        if entry is None:
-            d, na = self.shape_a
-            Pa, Pb = p[:d * na].reshape(na, d).T, p[d * na:].reshape(-1, d).T
-            t = minimiser(Pa, Pb, self.tol)
-            entry = [Pa, Pb, t, *distance_derivatives(Pa, Pb, t, min(order, 1))[:2]]
-            self._cache[key] = entry
-            if len(self._cache) > CACHE_SIZE:
-                self._cache.popitem(last=False)
-        else:
+    def _split(self, P: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(k, d, na), (k, d, nb) control points of the columns p of P (n_p, k)."""
+        d, na = self.shape_a
+        k = P.shape[1]
+        return (P[:d * na].T.reshape(k, na, d).transpose(0, 2, 1),
+                P[d * na:].T.reshape(k, -1, d).transpose(0, 2, 1))
+
+    def __call__(self, P: np.ndarray, order: int) -> np.ndarray:
+        """Values (k,), gradients (k, n_p) or Hessians (k, n_p, n_p) for the columns of P."""
+        keys = [P[:, j].tobytes() for j in range(P.shape[1])]
+        missing = [j for j, key in enumerate(keys) if key not in self._cache]
+        Pa, Pb = self._split(P)
+        if missing:
+            t = minimisers(Pa[missing], Pb[missing], self.tol)
+            D, grad, _ = distance_derivatives(Pa[missing], Pb[missing], t, 1)
+            for i, j in enumerate(missing):
+                self._cache[keys[j]] = (t[i], D[i], grad[i])
+        for key in keys:
             self._cache.move_to_end(key)
-        Pa, Pb, t, D, grad = entry
+        while len(self._cache) > CACHE_SIZE:
+            self._cache.popitem(last=False)
+        entries = [self._cache[key] for key in keys]
         if order == 0:
-            return D
+            return np.array([e[1] for e in entries])
         if order == 1:
-            if grad is None:
-                grad = entry[4] = distance_derivatives(Pa, Pb, t, 1)[1]
-            return grad
+            return np.stack([e[2] for e in entries])
+        t = np.stack([e[0] for e in entries])
         return distance_derivatives(Pa, Pb, t, 2)[2]
 
 
 class _Output(ca.Callback):
-    """Callback p (n_p,) -> D (1, 1), its gradient (1, n_p) or its Hessian (n_p, n_p)."""
+    """Callback P (n_p, k) -> D (1, k), gradients (n_p, k) or Hessians (n_p, n_p k)."""
 
-    def __init__(self, name: str, distances: _Distances, n_p: int, order: int):
+    def __init__(self, name: str, distances: _Distances, n_p: int, items: int, order: int):
         ca.Callback.__init__(self)
-        self._distances, self._n_p, self._order = distances, n_p, order
+        self._distances, self._n_p, self._items, self._order = distances, n_p, items, order
         self.construct(name, {"enable_fd": False})
 
     def get_n_in(self):
@@ -254,42 +296,51 @@ class _Output(ca.Callback):
         return 1
 
     def get_sparsity_in(self, i):
-        return ca.Sparsity.dense(self._n_p)
+        return ca.Sparsity.dense(self._n_p, self._items)
 
     def get_sparsity_out(self, i):
-        shape = ((1, 1), (1, self._n_p), (self._n_p, self._n_p))[self._order]
-        return ca.Sparsity.dense(*shape)
+        n, k = self._n_p, self._items
+        return ca.Sparsity.dense(*((1, k), (n, k), (n, n * k))[self._order])
 
     def eval(self, arg):
-        out = self._distances(np.asarray(arg[0], dtype=float).ravel(), self._order)
-        return [out[None, :] if self._order == 1 else out]
+        out = self._distances(np.asarray(arg[0], dtype=float), self._order)
+        if self._order == 0:
+            return [out[None, :]]
+        if self._order == 1:
+            return [out.T]
+        return [np.concatenate(list(out), axis=1)]
 
 
 class PairBlock:
-    """fn (u, c) -> (D - E, 0), jac (u, c) -> dg/du (1, n_u) and hess (u, c, lam_f, lam_g)
-    -> lam_g d2g/du2 (n_u, n_u) of the separation g = D(P_a, P_b) - E >= 0 of one pair,
-    for `planner.blocknlp.Block(fn, ..., derivatives=(jac, hess), keep=self)`.
+    """Batched fn (U, C) -> (D - E (1, k), 0), jac (U, C) -> dg/du (1, n_u k) and hess
+    (U, C, lam_f, lam_g (1, k)) -> lam_g d2g/du2 (n_u, n_u k) of the separation
+    g = D(P_a, P_b) - E >= 0 of `items` = k sub-squares (columns of U, C), for
+    `planner.blocknlp.Block(fn, ..., derivatives=(jac, hess), keep=self)`.
 
-    points: SX Function (u, c) -> p = [vec P_a; vec P_b] (column-major, scaled), P_a of
-    shape `shape_a`; distance: E (scaled)."""
+    points: SX Function (u, c) -> p = [vec P_a; vec P_b] (column-major, scaled) of one
+    sub-square's pieces, P_a of shape `shape_a`; distance: E (scaled)."""
 
     def __init__(self, points: ca.Function, shape_a: tuple[int, int], distance: float,
-                 tol: float = SEARCH_TOL):
+                 items: int, tol: float = SEARCH_TOL):
         n_u, n_c, n_p = points.size1_in(0), points.size1_in(1), points.size1_out(0)
         distances = _Distances(shape_a, tol)
-        self._callbacks = [_Output(f"min_distance_{k}", distances, n_p, k) for k in range(3)]
+        self._callbacks = [_Output(f"min_distance_{k}", distances, n_p, items, k)
+                           for k in range(3)]
         value, gradient, hessian = self._callbacks
-        us, cs = ca.SX.sym("u", n_u), ca.SX.sym("c", n_c)
+        us, cs, ws = ca.SX.sym("u", n_u), ca.SX.sym("c", n_c), ca.SX.sym("w", n_p)
         ps = points(us, cs)
-        ws = ca.SX.sym("w", n_p)
-        jp = ca.Function("points_jac", [us, cs], [ca.jacobian(ps, us)])
-        hp = ca.Function("points_hess", [us, cs, ws], [ca.hessian(ca.dot(ws, ps), us)[0]])
-        u, c = ca.MX.sym("u", n_u), ca.MX.sym("c", n_c)
-        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g")
-        p = points(u, c)
-        J = jp(u, c)
-        grad = gradient(p)
-        self.fn = ca.Function("min_distance_block", [u, c], [value(p) - distance, 0])
-        self.jac = ca.Function("min_distance_jac", [u, c], [grad @ J])
-        self.hess = ca.Function("min_distance_hess", [u, c, lam_f, lam_g],
-                                [lam_g * (J.T @ hessian(p) @ J + hp(u, c, grad.T))])
+        J = ca.jacobian(ps, us)
+        Hs = ca.SX.sym("H", n_p, n_p)
+        lam = ca.SX.sym("lam")
+        # per sub-square: dg/du = w^T dp/du; lam (dp/du^T H dp/du + sum_i w_i d2p_i/du2)
+        jac_one = ca.Function("min_distance_jac_one", [us, cs, ws], [ws.T @ J])
+        hess_one = ca.Function("min_distance_hess_one", [us, cs, ws, Hs, lam],
+                               [lam * (J.T @ Hs @ J + ca.hessian(ca.dot(ws, ps), us)[0])])
+        U, C = ca.MX.sym("U", n_u, items), ca.MX.sym("C", n_c, items)
+        lam_f, lam_g = ca.MX.sym("lam_f"), ca.MX.sym("lam_g", 1, items)
+        P = points.map(items)(U, C)
+        G = gradient(P)
+        self.fn = ca.Function("min_distance_block", [U, C], [value(P) - distance, 0])
+        self.jac = ca.Function("min_distance_jac", [U, C], [jac_one.map(items)(U, C, G)])
+        self.hess = ca.Function("min_distance_hess", [U, C, lam_f, lam_g],
+                                [hess_one.map(items)(U, C, G, hessian(P), lam_g)])

@@ -91,6 +91,22 @@ def test_ch4_bernstein_keeps_clearance_for_all_t(ch4_plan):
     assert ch4_plan.t_final >= straight
 
 
+def test_ch4_n5_passes_all_three_obstacles_on_one_side(ch4_plan):
+    """From the straight line through the obstacles IPOPT weaves between them (72.43 s);
+    the roadmap starts around them (`planner.guess`) reach the one-sided optima, which
+    certify at 65.22 s (north) and 65.10 s (south) — issue 12 asks for <= 65.3 s."""
+    assert_certified(ch4_plan)
+    assert ch4_plan.t_final <= 65.3
+    c, sides = ch4_plan.curves[0], []
+    t = np.linspace(c.t0, c.tf, 20001)
+    y, v = c(t), c.diff()(t)
+    for ob in ch4_plan.mission.obstacles:
+        k = int(np.argmin(np.linalg.norm(y - np.asarray(ob.center)[:, None], axis=0)))
+        rel = np.asarray(ob.center) - y[:, k]
+        sides.append(np.sign(v[0, k] * rel[1] - v[1, k] * rel[0]))  # + obstacle on the left
+    assert len(set(sides)) == 1
+
+
 def test_ch4_final_time_does_not_grow_with_order(ch4_plan):
     """A degree-5 plan elevated to degree 8 (P4) is feasible for the degree-8 problem, so
     the warm-started degree-8 optimum is no longer; both stay above the straight-line bound."""

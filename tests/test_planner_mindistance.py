@@ -19,7 +19,7 @@ from planner.bernstein import Bernstein
 from planner.distance import spatial_distance
 from planner.flat import FlatProblem, plan_mission
 from planner.general import plan_mission_general
-from planner.mindistance import distance_derivatives, minimiser
+from planner.mindistance import distance_derivatives, minimisers
 from planner.mission import load_mission
 
 SCENARIOS = Path(__file__).resolve().parents[1] / "scenarios"
@@ -30,6 +30,13 @@ def certified(p: np.ndarray, N: int, d: int = 2) -> float:
     n = d * (N + 1)
     A, B = p[:n].reshape(N + 1, d).T, p[n:].reshape(N + 1, d).T
     return spatial_distance(Bernstein(A), Bernstein(B), 1e-13).distance
+
+
+def derivatives(A: np.ndarray, B: np.ndarray, order: int = 2):
+    """(minimiser (2,), D, gradient, Hessian) of one pair through the batched functions."""
+    t = minimisers(A[None], B[None])
+    D, grad, hess = distance_derivatives(A[None], B[None], t, order)
+    return t[0], D[0], (None if grad is None else grad[0]), (None if hess is None else hess[0])
 
 
 def pair(kind: str, N: int = 5):
@@ -52,10 +59,9 @@ def pair(kind: str, N: int = 5):
 def test_gradient_and_hessian_are_those_of_the_certified_minimum(kind):
     A, B = pair(kind)
     N = A.shape[1] - 1
-    t = minimiser(A, B)
+    t, D, grad, hess = derivatives(A, B)
     inside = (t > 0.0) & (t < 1.0)
     assert inside.sum() == {"inside": 2, "end": 1, "ends": 0}[kind]
-    D, grad, hess = distance_derivatives(A, B, t, 2)
     p = np.r_[A.T.ravel(), B.T.ravel()]
     assert D == pytest.approx(certified(p, N), abs=1e-12)
     h = 1e-6
@@ -66,7 +72,7 @@ def test_gradient_and_hessian_are_those_of_the_certified_minimum(kind):
     def gradient(q):
         n = 2 * (N + 1)
         Aq, Bq = q[:n].reshape(N + 1, 2).T, q[n:].reshape(N + 1, 2).T
-        return distance_derivatives(Aq, Bq, minimiser(Aq, Bq), 1)[1]
+        return derivatives(Aq, Bq, 1)[2]
 
     fd2 = np.array([(gradient(p + h * e) - gradient(p - h * e)) / (2 * h)
                     for e in np.eye(p.size)])
@@ -74,14 +80,19 @@ def test_gradient_and_hessian_are_those_of_the_certified_minimum(kind):
     np.testing.assert_allclose(hess, hess.T, atol=1e-12)
 
 
-def test_minimiser_attains_the_certified_minimum():
+def test_minimisers_attain_the_certified_minimum_one_by_one_or_batched():
     rng = np.random.default_rng(7)
-    for _ in range(20):
-        A = rng.normal(size=(2, 6))
-        B = rng.normal(size=(2, 6)) + np.array([[3.0], [0.0]])
-        res = spatial_distance(Bernstein(A), Bernstein(B), 1e-10)
-        D, _, _ = distance_derivatives(A, B, minimiser(A, B), 0)
-        assert res.lower - 1e-12 <= D <= res.upper + 1e-12
+    A = rng.normal(size=(20, 2, 6))
+    B = rng.normal(size=(20, 2, 6)) + np.array([[3.0], [0.0]])
+    t = minimisers(A, B)
+    D, grad, hess = distance_derivatives(A, B, t, 2)
+    for k in range(20):
+        res = spatial_distance(Bernstein(A[k]), Bernstein(B[k]), 1e-10)
+        assert res.lower - 1e-12 <= D[k] <= res.upper + 1e-12
+        tk, Dk, gk, Hk = derivatives(A[k], B[k])
+        np.testing.assert_allclose(tk, t[k], atol=1e-12)
+        np.testing.assert_allclose(gk, grad[k], atol=1e-12)
+        np.testing.assert_allclose(Hk, hess[k], atol=1e-9)
 
 
 def five(N: int, method: str, **solver):
@@ -136,9 +147,9 @@ def test_cold_min_distance_plan_certifies():
     assert dense_spatial_separation(plan) >= plan.mission.separation.distance - 1e-6
 
 
-def test_general_planner_min_distance_plan_certifies(planes):
-    """Problem 9 with the minimum-distance separation, from the flat plan's positions."""
-    plan = plan_mission_general(five(5, "min_distance"), warm_start=planes)
+def test_general_planner_min_distance_plan_certifies():
+    """Problem 9 with the minimum-distance separation (the same blocks on its positions)."""
+    plan = plan_mission_general(five(5, "min_distance", starts=1))
     assert plan.certified, [c.describe() for c in plan.failures()]
     assert dense_spatial_separation(plan) >= plan.mission.separation.distance - 1e-6
     assert plan.solver["n_separation_constraints"] > 0
