@@ -20,7 +20,8 @@ velocity pins the input (single integrator), the velocity state (double integrat
 heading psi and speed V (unicycle). The position part of x_N gets exactly the flat
 planner's whole-curve constraints (its per-vehicle and pair blocks are reused:
 speed / acceleration / turn rate / obstacles / temporal separation by coefficient products,
-P5, P6, refined by P3/P4; spatial separation by separating hyperplanes per sub-square)
+P5, P6, refined by P3/P4; spatial separation by separating hyperplanes per sub-square, or
+by the minimum distance of each sub-square's pieces, `planner.mindistance`)
 so that the position polynomials certify with `planner.certify.certify_curves` like flat
 plans. Separation items are pruned and re-added by solve-certify rounds as in
 `planner.flat.plan_mission`. Input norm bounds of the integrators are
@@ -54,6 +55,8 @@ from planner.flat import (
     Progress,
     Selection,
     SolverStats,
+    cached_build,
+    min_distance,
     solve_certify_rounds,
     solve_nlp,
     time_lower_bound,
@@ -135,6 +138,7 @@ class GeneralProblem:
                                      "general planner")
         self.mission, self.delta_p = mission, float(delta_p)
         self.flat = FlatProblem(mission)
+        self._built: dict = {}
         self.N, self.d = mission.order, mission.dim
         self.bound = float(self.N) ** (-self.delta_p)
         L, Ts, d = self.flat.L, self.flat.Ts, self.d
@@ -256,12 +260,14 @@ class GeneralProblem:
         (n, c) per `planner.polytopes` item), T], w_k =
         [z_k (free position columns), X_extra, U (column-major)]; blocks: the flat vehicle
         constraints on [z_k; T], the dynamics on [w_k; T], and the flat separation blocks
-        of the pairs / sub-squares in `selection` (temporal: [z_a; z_b; T], spatial:
-        [z_a; z_b; h; T] with the sub-square matrices as constants)."""
+        of the pairs / sub-squares in `selection` (temporal: [z_a; z_b; T]; spatial:
+        [z_a; z_b; h; T], or [z_a; z_b; T] by minimum distance, with the sub-square
+        matrices as constants)."""
         m, d = self.mission, self.d
         n = len(m.vehicles)
         pairs = sorted(selection)
-        items = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
+        subsquares = [(a, b, p, q) for a, b in pairs for p, q in selection[(a, b)]]
+        items = [] if min_distance(m) else subsquares  # hyperplanes
         h_off = n * self.nw
         o_off = h_off + len(items) * (d + 1)
         nx = o_off + len(polytopes.items(m)) * (d + 1) + 1
@@ -276,27 +282,38 @@ class GeneralProblem:
                            np.stack([np.r_[w, t_idx] for w in w_idx]), np.stack(consts)),
         ]
         blocks += polytopes.blocks(self.flat, [self.sig] * n, z_idx, consts, o_off, t_idx)
+        sep = []  # separation blocks
         if m.separation.kind == "temporal" and pairs:
             ordered = [self.flat.temporal_order(a, b) for a, b in pairs]
             for staggered in (False, True):
                 group = [(a, b) for a, b, s in ordered if s == staggered]
                 if group:
-                    blocks.append(blocknlp.Block(
+                    sep.append(blocknlp.Block(
                         self.flat.pair_block_fn(self.sig, self.sig, False, staggered),
                         np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b in group]),
                         np.stack([np.r_[consts[a], consts[b]] for a, b in group])))
+        S = cons.piece_matrices(self.N, m.solver.spatial_grid)
+        if min_distance(m) and subsquares:
+            pb = self.flat.min_distance_block(self.sig, self.sig, len(subsquares))
+            sep.append(blocknlp.Block(
+                pb.fn, np.stack([np.r_[z_idx[a], z_idx[b], t_idx] for a, b, _, _ in subsquares]),
+                np.stack([np.r_[consts[a], consts[b], S[p].ravel(order="F"),
+                                S[q].ravel(order="F")] for a, b, p, q in subsquares]),
+                (pb.jac, pb.hess), pb))
         if items:
-            S = cons.piece_matrices(self.N, m.solver.spatial_pieces)
-            blocks.append(blocknlp.Block(
+            sep.append(blocknlp.Block(
                 self.flat.pair_block_fn(self.sig, self.sig, True),
                 np.stack([np.r_[z_idx[a], z_idx[b], h_off + i * (d + 1) + np.arange(d + 1),
                                 t_idx] for i, (a, b, _, _) in enumerate(items)]),
                 np.stack([np.r_[consts[a], consts[b], S[p].ravel(order="F"),
                                 S[q].ravel(order="F")] for a, b, p, q in items])))
+        blocks += sep
         cost = np.zeros(nx)
         cost[t_idx] = 0.0 if self.flat.fixed_T else m.cost.time
+        n_sep = sum(b.index.shape[0] * b.fn.size1_out(0) for b in sep)
         nlp = blocknlp.build(nx, blocks, cost)
-        nlp.update(consts=consts, t_idx=t_idx, items=items, h_off=h_off, o_off=o_off)
+        nlp.update(consts=consts, t_idx=t_idx, items=items, h_off=h_off, o_off=o_off,
+                   n_separation=n_sep)
         return nlp
 
     # -- initial guess -----------------------------------------------------------------
@@ -338,7 +355,7 @@ class GeneralProblem:
         `warm`: the guess is a previous solution."""
         m, Ts = self.mission, self.flat.Ts
         t_build = time.perf_counter()
-        built = self.build(selection)
+        built = cached_build(self._built, selection, self.build)
         nx, t_idx = built["x"].shape[0], built["t_idx"]
         lbx, ubx = np.full(nx, -np.inf), np.full(nx, np.inf)
         scale = self._extra_u_scale()

@@ -28,6 +28,7 @@ import yaml
 MODELS = ("integrator", "unicycle", "multirotor")
 SEPARATIONS = ("none", "temporal", "spatial")
 TIMINGS = ("simultaneous", "schedule", "fixed")
+SPATIAL_METHODS = ("hyperplanes", "min_distance")
 
 #: The one place mission defaults are documented (section -> key -> value).
 DEFAULTS: dict[str, dict[str, Any]] = {
@@ -57,7 +58,9 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         "constr_tol": 1e-7,  # IPOPT constraint violation tolerance
         "subdivisions": 2,  # pieces each constraint polynomial is split into (less conservative)
         "elevation": 0,  # extra degree elevation of constraint polynomials
-        "spatial_pieces": 8,  # pieces per parameter of the spatial (t_i, t_j) subdivision
+        # pieces per parameter of the spatial (t_i, t_j) subdivision; None: the spatial
+        # method's SPATIAL_PIECES below
+        "spatial_pieces": None,
         "obstacle_pieces": 8,  # curve pieces, each with its own hyperplane per polytope
         "max_rounds": 4,  # solve-certify rounds adding pair constraints that were pruned
         "regularization": 1e-4,  # weight of sum_i int ||y_i''(tau)||^2 dtau (unique, smooth)
@@ -71,12 +74,25 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         # inputs as Bernstein polynomials, dynamics enforced at the nodes)
         "method": "flat",
         "delta_p": 0.5,  # general: dynamics residual <= N^(-delta_p) at the nodes
+        # initial guesses a cold plan solves, keeping the best certified (planner.guess):
+        # None = 3 when obstacles stand in a vehicle's way (roadmap paths around them),
+        # else 1 (the straight line bent right)
+        "starts": None,
+        # spatial separation: "hyperplanes" (one separating hyperplane per sub-square of
+        # (t_i, t_j), constraints grow with N) or "min_distance" (thesis sec. 3.4: the
+        # certified minimum distance of each pair inside the NLP, one constraint per pair)
+        "spatial_method": "hyperplanes",
     },
     # start/goal_acceleration (ENU m/s^2): pinned end accelerations; a multirotor without
     # them starts and ends at hover (zero acceleration: it cannot accelerate before tilting)
     "vehicle": {"url": None, "start_velocity": None, "goal_velocity": None,
                 "start_acceleration": None, "goal_acceleration": None, "heading": None},
 }
+
+#: solver.spatial_pieces by spatial method when not given: hyperplanes 8 (a finer grid
+#: shrinks each sub-square's hull conservatism); min_distance 4 (exact anyway: the pieces
+#: only keep a pair's two near approaches in separate constraints, see planner.mindistance)
+SPATIAL_PIECES = {"hyperplanes": 8, "min_distance": 4}
 
 
 #: Ranges of the values a mission may hold (inclusive); the limits of what the planner and the
@@ -95,6 +111,7 @@ RANGES: dict[str, tuple[float, float]] = {
     "solver_count": (1, 100000),    # max_iter
     "solver_pieces": (1, 64),       # subdivisions, spatial_pieces, obstacle_pieces
     "solver_rounds": (1, 50),       # max_rounds
+    "solver_starts": (1, 64),       # starts (each a full solve-certify run)
     "elevation": (0, 40),
 }
 
@@ -273,7 +290,7 @@ class SolverOptions:
     constr_tol: float
     subdivisions: int
     elevation: int
-    spatial_pieces: int
+    spatial_pieces: int | None
     obstacle_pieces: int
     max_rounds: int
     regularization: float
@@ -283,6 +300,15 @@ class SolverOptions:
     coarse_order: int
     method: str
     delta_p: float
+    starts: int | None = None
+    spatial_method: str = "hyperplanes"
+
+    @property
+    def spatial_grid(self) -> int:
+        """Pieces per parameter of the spatial (t_i, t_j) grid: `spatial_pieces`, or the
+        spatial method's `SPATIAL_PIECES`."""
+        return (SPATIAL_PIECES[self.spatial_method] if self.spatial_pieces is None
+                else self.spatial_pieces)
 
 
 @dataclass(frozen=True)
@@ -379,7 +405,9 @@ def _solver(raw: Mapping) -> SolverOptions:
         constr_tol=_num(s["constr_tol"], "solver.constr_tol", lo=0.0, strict=True),
         subdivisions=_int_in(s["subdivisions"], "solver.subdivisions", "solver_pieces"),
         elevation=_int_in(s["elevation"], "solver.elevation", "elevation"),
-        spatial_pieces=_int_in(s["spatial_pieces"], "solver.spatial_pieces", "solver_pieces"),
+        spatial_pieces=(None if s["spatial_pieces"] is None
+                        else _int_in(s["spatial_pieces"], "solver.spatial_pieces",
+                                     "solver_pieces")),
         obstacle_pieces=_int_in(s["obstacle_pieces"], "solver.obstacle_pieces",
                                 "solver_pieces"),
         max_rounds=_int_in(s["max_rounds"], "solver.max_rounds", "solver_rounds"),
@@ -391,6 +419,10 @@ def _solver(raw: Mapping) -> SolverOptions:
         coarse_order=_int_in(s["coarse_order"], "solver.coarse_order", "order", lo=2),
         method=_choice(s["method"], "solver.method", ("flat", "general")),
         delta_p=_num(s["delta_p"], "solver.delta_p", lo=0.0, strict=True),
+        starts=(None if s["starts"] is None
+                else _int_in(s["starts"], "solver.starts", "solver_starts")),
+        spatial_method=_choice(s["spatial_method"], "solver.spatial_method",
+                               SPATIAL_METHODS),
     )
 
 

@@ -13,9 +13,10 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from end_conditions import assert_end_conditions
 
 from planner.cli import main as cli_main
-from planner.flat import FlatProblem, end_accelerations, plan_mission, time_lower_bound
+from planner.flat import FlatProblem, plan_mission, time_lower_bound
 from planner.mission import load_mission, mission_from_dict
 from planner.plan import Plan
 from planner.plots import write_plots
@@ -58,18 +59,8 @@ def dense_checks(plan: Plan, samples: int = 4001) -> None:
     if m.separation.kind == "temporal":
         a, b = np.triu_indices(len(m.vehicles), 1)
         assert np.linalg.norm(Y[a] - Y[b], axis=1).min() >= m.separation.distance - 1e-6
-    for k, (v, c) in enumerate(zip(m.vehicles, plan.curves, strict=True)):
-        a0, af = end_accelerations(m, k)
-        if a0 is not None:
-            np.testing.assert_allclose(c.diff(2).start, a0, atol=1e-6)
-        if af is not None:
-            np.testing.assert_allclose(c.diff(2).end, af, atol=1e-6)
-        np.testing.assert_allclose(c.start, v.start, atol=1e-9)
-        np.testing.assert_allclose(c.end, v.goal, atol=1e-9)
-        if v.start_velocity is not None:
-            np.testing.assert_allclose(c.diff().start, v.start_velocity, atol=1e-6)
-        if v.goal_velocity is not None:
-            np.testing.assert_allclose(c.diff().end, v.goal_velocity, atol=1e-6)
+    for k, c in enumerate(plan.curves):
+        assert_end_conditions(m, k, c, atol=1e-6)
 
 
 def assert_certified(plan: Plan) -> None:
@@ -89,6 +80,22 @@ def test_ch4_bernstein_keeps_clearance_for_all_t(ch4_plan):
     # minimum time is bounded below by the straight line at full speed: 2022 m / 32 m/s
     straight = math.dist((-500, -900), (1500, -600)) / 32.0
     assert ch4_plan.t_final >= straight
+
+
+def test_ch4_n5_passes_all_three_obstacles_on_one_side(ch4_plan):
+    """From the straight line through the obstacles IPOPT weaves between them (72.43 s);
+    the roadmap starts around them (`planner.guess`) reach the one-sided optima, which
+    certify at 65.22 s (north) and 65.10 s (south) — issue 12 asks for <= 65.3 s."""
+    assert_certified(ch4_plan)
+    assert ch4_plan.t_final <= 65.3
+    c, sides = ch4_plan.curves[0], []
+    t = np.linspace(c.t0, c.tf, 20001)
+    y, v = c(t), c.diff()(t)
+    for ob in ch4_plan.mission.obstacles:
+        k = int(np.argmin(np.linalg.norm(y - np.asarray(ob.center)[:, None], axis=0)))
+        rel = np.asarray(ob.center) - y[:, k]
+        sides.append(np.sign(v[0, k] * rel[1] - v[1, k] * rel[0]))  # + obstacle on the left
+    assert len(set(sides)) == 1
 
 
 def test_ch4_final_time_does_not_grow_with_order(ch4_plan):
@@ -194,7 +201,7 @@ def test_circle_swap_8_as_fast_as_two_vehicles():
     two: the same bang-coast-bang bound binds, so t_f stays near the two-vehicle one (a
     guess that broke the pinned hover conditions once sent IPOPT to its iteration cap,
     t_f about 6 x larger). The initial guess meets every boundary condition exactly."""
-    from planner.flat import initial_guess
+    from planner.guess import initial_guess
 
     m8 = mission_from_dict(circle_swap(8))
     guess, t_guess = initial_guess(m8)
@@ -217,7 +224,7 @@ def test_circle_swap_guess_is_a_roundabout_with_room(n):
     quarter of the path length left 100 vehicles about E apart on the ring (every
     separation constraint nearly active), and IPOPT crawled: > 10 min instead of < 1."""
     from planner.bernstein_ops import basis_matrix
-    from planner.flat import initial_guess
+    from planner.guess import initial_guess
 
     m = mission_from_dict(circle_swap(n))
     guess, _ = initial_guess(m)
