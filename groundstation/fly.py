@@ -590,7 +590,8 @@ def controller_for(params: Mapping[str, float]) -> VTController:
         mass_kg=mass if mass > 0 else 1.0,
         hover_thrust_norm=params.get("MPC_THR_HOVER", 0.5),
         thrust_model_factor=params.get("THR_MDL_FAC", 0.0),
-        drag_n_s_per_m=max(drag, 0.0), **FLIGHT_VT_GAINS)
+        drag_n_s_per_m=max(drag, 0.0), kp=FLIGHT_VT_GAINS["kp"], kv=FLIGHT_VT_GAINS["kv"],
+        kR=FLIGHT_VT_GAINS["kR"])
     yaw_p = params.get("MC_YAW_P", 0.0)
     if yaw_p > 0.0:
         config = dataclasses.replace(config, kR_yaw=yaw_p)
