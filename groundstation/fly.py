@@ -572,6 +572,9 @@ def gamma_counts(stats: Mapping[int, TransportStats]) -> dict:
 #: (√k_p ≈ 2.4 rad/s) 4× below the roll/pitch attitude loop.
 FLIGHT_VT_GAINS = {"kp": 6.0, "kv": 4.5, "kR": 10.0}
 
+#: PX4's default MC_YAW_P (1/s): the yaw gain of a vehicle that does not report its own.
+PX4_MC_YAW_P = 2.8
+
 
 def controller_for(params: Mapping[str, float]) -> VTController:
     """VT law (5.11)/(5.12) with `FLIGHT_VT_GAINS`, the vehicle's MPC_THR_HOVER /
@@ -590,10 +593,10 @@ def controller_for(params: Mapping[str, float]) -> VTController:
         mass_kg=mass if mass > 0 else 1.0,
         hover_thrust_norm=params.get("MPC_THR_HOVER", 0.5),
         thrust_model_factor=params.get("THR_MDL_FAC", 0.0),
-        drag_n_s_per_m=max(drag, 0.0), **FLIGHT_VT_GAINS)
+        drag_n_s_per_m=max(drag, 0.0), kp=FLIGHT_VT_GAINS["kp"], kv=FLIGHT_VT_GAINS["kv"],
+        kR=FLIGHT_VT_GAINS["kR"])
     yaw_p = params.get("MC_YAW_P", 0.0)
-    if yaw_p > 0.0:
-        config = dataclasses.replace(config, kR_yaw=yaw_p)
+    config = dataclasses.replace(config, kR_yaw=yaw_p if yaw_p > 0.0 else PX4_MC_YAW_P)
     return VTController(config, HoldHeading())
 
 

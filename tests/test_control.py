@@ -479,8 +479,8 @@ def test_hold_heading_keeps_the_first_heading_and_commands_no_yaw():
     moving = TargetState(np.array([0.0, 0.0, 1.0]), np.array([-2.0, 1.0, 0.0]),
                          np.array([0.0, 1.5, 0.0]), np.zeros(3))
     later = ctl.step(state(R=R1), moving)
-    b1 = later.R_enu_flu_c[:, 0]
-    assert math.atan2(b1[1], b1[0]) == pytest.approx(0.7, abs=0.05)  # tilted R_c: ~ only
+    b1r_kept = np.array([math.cos(0.7), math.sin(0.7), 0.0])
+    assert later.R_enu_flu_c[:, 1] @ b1r_kept == pytest.approx(0.0, abs=1e-12)  # b̂2D ⟂ b̂1r
     assert later.omega_flu[2] > 0.0      # yaws back toward 0.7 (counter-clockwise)
     hold = HoldHeading()
     b1r, rate = hold.heading(state(R=R0), moving)

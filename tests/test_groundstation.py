@@ -213,13 +213,13 @@ def test_offset_schedule_is_piecewise_constant_and_validated():
 
 
 def test_flight_controller_follows_px4s_yaw_gain_and_holds_the_heading():
-    """`controller_for`: PX4's yaw attitude gain MC_YAW_P is 2 k_R,yaw (roll and pitch keep
-    the thesis's k_R), the heading is held, and the flight gains leave Lemma 1 room for the
-    4 m/s² the bundled missions plan (‖F‖ > 0 for any error: g − k_p s_p − k_v s_v > a_max)."""
+    """`controller_for`: PX4's yaw attitude gain MC_YAW_P is k_R,yaw (roll and pitch fly
+    k_R = 10, the B.3.4 reading), the heading is held, and the flight law leaves Lemma 1
+    room for the 4 m/s² the bundled missions plan (‖p̈_d‖ < accel_margin_mps2)."""
     ctl = controller_for({"MC_YAW_P": 2.8, "SIH_MASS": 1.2, "SIH_KDV": 1.0})
     c = ctl.config
-    assert (c.kR, c.kR_yaw) == (5.0, 1.4)
+    assert (c.kR, c.kR_yaw) == (10.0, 2.8)
     assert isinstance(ctl.yaw, HoldHeading)
     assert (c.mass_kg, c.drag_n_s_per_m) == (1.2, 1.0)
     assert c.accel_margin_mps2 > 4.0
-    assert controller_for({}).config.kR_yaw == c.kR  # no MC_YAW_P: the thesis's one gain
+    assert controller_for({}).config.kR_yaw == 2.8  # no MC_YAW_P: PX4's default
