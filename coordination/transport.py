@@ -33,6 +33,7 @@ from __future__ import annotations
 import ipaddress
 import socket
 import struct
+import sys
 import time
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
@@ -66,7 +67,9 @@ def decode_frame(mav: mavlink2.MAVLink, frame: bytes | bytearray):
 
     pymavlink records a stream's signing timestamp before it checks the signature, so a
     forged frame claiming a far-future timestamp would lock the real sender out; it is put
-    back when the signature fails. Shared by the γ transport and ``offboard.link``."""
+    back when the signature fails. Shared by the γ transport and ``offboard.link`` (which
+    decodes with pymavlink's ``all`` dialect: each dialect module has its own MAVError)."""
+    mav_error = sys.modules[type(mav).__module__].MAVError
     keyed = mav.signing.secret_key is not None
     signed = frame[0] == mavlink2.PROTOCOL_MARKER_V2 and bool(
         frame[2] & mavlink2.MAVLINK_IFLAG_SIGNED
@@ -79,7 +82,7 @@ def decode_frame(mav: mavlink2.MAVLink, frame: bytes | bytearray):
         previous = mav.signing.stream_timestamps.get(stream)
     try:
         return mav.decode(bytearray(frame))
-    except mavlink2.MAVError as exc:
+    except mav_error as exc:
         if "signature" in str(exc):
             if stream is not None:
                 if previous is None:

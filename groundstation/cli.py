@@ -115,22 +115,95 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                    help="on the way out, watch vehicles commanded to land for up to S s (30)")
 
 
+def _add_preflight_options(p: argparse.ArgumentParser) -> None:
+    from groundstation.staging import PreflightLimits
+
+    d = PreflightLimits()
+    p.add_argument("--origin-from-vehicle", type=int, default=None, metavar="ID",
+                   help="take the mission origin from this vehicle's EKF origin (printed) "
+                        "instead of the mission's origin")
+    p.add_argument("--max-transit-m", type=_positive, default=d.max_transit_m,
+                   help="refuse when a vehicle is farther than this from its plan start "
+                        f"(m, {d.max_transit_m:g})")
+    p.add_argument("--max-transit-speed", type=_positive, default=None,
+                   help="refuse a staging transit faster than this (m/s; default: the "
+                        "transit speed bound)")
+    p.add_argument("--origin-tolerance-m", type=_positive, default=d.origin_tolerance_m,
+                   help="refuse when a vehicle's EKF origin is farther than this from the "
+                        f"mission origin (m, {d.origin_tolerance_m:g})")
+    p.add_argument("--min-battery", type=_fraction_pct, default=d.min_battery_pct,
+                   help=f"refuse a vehicle with less charge (%%, {d.min_battery_pct:g})")
+    p.add_argument("--boot-timeout", type=_positive, default=d.boot_timeout_s,
+                   help=f"how long a booting vehicle is waited for (s, {d.boot_timeout_s:g})")
+
+
+def _fraction_pct(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 100.0:
+        raise argparse.ArgumentTypeError(f"expected a percentage in [0, 100], got {text!r}")
+    return value
+
+
 def _flight_config(args, live: bool):
     from groundstation.fly import FlyConfig, default_agent_config
+    from groundstation.staging import PreflightLimits
 
+    limits = PreflightLimits()
+    if hasattr(args, "max_transit_m"):
+        limits = PreflightLimits(
+            max_transit_m=args.max_transit_m, max_transit_speed_mps=args.max_transit_speed,
+            origin_tolerance_m=args.origin_tolerance_m, min_battery_pct=args.min_battery,
+            boot_timeout_s=args.boot_timeout)
     return FlyConfig(agent=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                      gamma_drop=args.gamma_loss, live=live,
                      connect_timeout_s=getattr(args, "connect_timeout", 10.0),
                      signing=SigningKeys.from_options(args.signing_key),
-                     link_loss=args.link_loss, land_wait_s=args.land_wait)
+                     link_loss=args.link_loss, land_wait_s=args.land_wait,
+                     preflight=limits,
+                     origin_from_vehicle=getattr(args, "origin_from_vehicle", None))
+
+
+def _say(text: str) -> None:
+    print(text, flush=True)
 
 
 def _print_summary(summary: dict) -> None:
-    keys = ("vehicles", "vehicles_arrived", "arrival_spread_s", "min_separation_m",
-            "max_tracking_error_m", "max_coordination_error", "gamma_packets_sent",
-            "gamma_packets_lost", "gamma_packets_rejected", "gamma_packets_spoofed",
-            "gamma_packets_out_of_order")
+    keys = ("vehicles", "vehicles_arrived", "vehicles_failsafe", "arrival_spread_s",
+            "min_separation_m", "max_tracking_error_m", "max_coordination_error",
+            "gamma_packets_sent", "gamma_packets_lost", "gamma_packets_rejected",
+            "gamma_packets_spoofed", "gamma_packets_out_of_order", "autopilot_warnings")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
+    if summary.get("mock_fell_behind_real_time"):
+        print(f"the mock autopilot fell behind real time: it kept "
+              f"{summary['mock_min_speed_fraction']:.2f} of the requested speed at worst "
+              "(late heartbeats and telemetry: outcomes may be the mock's, not the flight's)")
+
+
+def _finish(command: str, summary: dict, run_dir: Path) -> int:
+    """Print a run's outcome and return the exit status it deserves: 1 when the report
+    could not be written (the error is printed, no report path is named) or when a vehicle
+    did not arrive on its own (each one's outcome is printed), else 0."""
+    error = summary.get("error")
+    if error is not None:
+        print(f"coopmav {command}: report not written: {error} (logs in {run_dir})",
+              file=sys.stderr)
+        return 1
+    _print_summary(summary)
+    report = Path(run_dir) / "report.md"
+    if report.exists():
+        print(f"report: {report}")
+    if summary.get("vehicles_arrived") == summary.get("vehicles"):
+        return 0
+    for vid, outcome in (summary.get("outcomes") or {}).items():
+        if outcome.get("phase") != "done":
+            px4 = " | ".join(outcome.get("px4") or ())
+            print(f"coopmav {command}: vehicle {vid}: {outcome.get('phase')}: "
+                  f"{outcome.get('reason')}" + (f"; PX4 says: {px4}" if px4 else ""),
+                  file=sys.stderr)
+    return 1
 
 
 # ---------------------------------------------------------------------- fly / demo
@@ -146,7 +219,7 @@ def cmd_fly(args) -> int:
                               schedules=fp.schedules)
     if args.sim:
         result = fly_sim(fp.plan, args.out, speed_factor=args.speed_factor, config=cfg,
-                         free_ports=False,
+                         free_ports=False, say=_say,
                          gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT))
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
@@ -158,24 +231,22 @@ def cmd_fly(args) -> int:
         from offboard.clock import ScaledClock
 
         gs = GroundStation(fp.plan, urls, args.out, config=cfg,
-                           clock=ScaledClock(args.speed_factor))
+                           clock=ScaledClock(args.speed_factor), say=_say)
         try:
             gs.preflight()
             result = gs.run()
         finally:
             gs.close()
-    _print_summary(result.summary)
+    code = _finish("fly", result.summary, result.run_dir)
     for e in result.exits:
         if not e.safe:
             print(f"WARNING: {e.line()}", file=sys.stderr)
-    print(f"report: {result.run_dir / 'report.md'}")
     if result.interrupted:
         signum = result.signum or signal.SIGINT
         print(f"coopmav fly: interrupted ({describe(Interrupted(signum))}): the vehicles "
               "still flying were landed", file=sys.stderr)
         return 128 + signum
-    arrived = result.summary.get("vehicles_arrived")
-    return 0 if arrived is not None and arrived == result.summary.get("vehicles") else 1
+    return code
 
 
 #: Largest tracking error (m) the demo accepts: the mock flies with the thesis gains.
@@ -207,8 +278,9 @@ def cmd_demo(args) -> int:
     code = cmd_fly(args)
     if code > 128:  # interrupted: the vehicles were landed and the run written
         return code
-    summary = json.loads((args.out / "summary.json").read_text())
-    ok = demo_passed(summary)
+    path = args.out / "summary.json"
+    summary = json.loads(path.read_text()) if path.exists() else {}
+    ok = bool(summary) and demo_passed(summary)
     print("demo: " + ("PASS" if ok else "FAIL") + f" (8 arrive, spread <= 0.5 s, tracking error "
           f"<= {DEMO_MAX_TRACKING_M} m, separation >= E - 2 max tracking error)")
     if not ok:
@@ -253,7 +325,7 @@ def cmd_agent(args) -> int:
     )
     from groundstation.report import RunInfo, write_run_info
     from groundstation.shutdown import Interrupted, deferred, describe
-    from groundstation.staging import agent_segments, mission_origin
+    from groundstation.staging import agent_segments, check_origin, mission_origin, px4_words
     from groundstation.tlog import TlogRecorder
     from offboard.agent import VehicleAgent
     from offboard.clock import EpochClock
@@ -264,6 +336,7 @@ def cmd_agent(args) -> int:
     plan = fp.plan
     if args.vehicle not in plan.ids:
         raise ValueError(f"agent: --vehicle {args.vehicle}: not in the plan (ids {plan.ids})")
+    check_origin(plan.mission)
     k = plan.ids.index(args.vehicle)
     keys = _flight_config(args, live=False).signing
     tagged = {vid for vid, _ in args.peers}
@@ -366,8 +439,12 @@ def cmd_agent(args) -> int:
                 kind="agent", mission=plan.mission.name, vehicle_ids=(vid,),
                 separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
                 **gamma_counts({vid: transport.stats}),
-                outcomes={vid: outcome}, notes=tuple(notes)))
-            print(f"vehicle {vid}: {report.phase.value} ({report.reason}); at exit: "
+                outcomes={vid: outcome}, notes=tuple(notes),
+                statustexts={vid: tuple((st.t, st.severity, st.text)
+                                        for st in link.statustexts())}))
+            said = px4_words(link.statustexts(), since=agent.stopped_at - 5.0) \
+                if report.phase.value != "done" else ""
+            print(f"vehicle {vid}: {report.phase.value} ({report.reason}){said}; at exit: "
                   f"{exit_state.detail if exit_state else 'not recorded'}", flush=True)
     if error is None and late.signum is not None:
         error = Interrupted(late.signum)
@@ -404,19 +481,13 @@ def cmd_simulate(args) -> int:
                     schedules=fp.schedules, hold_s=args.hold, seed=args.seed)
     result = simulate_plan(fp.plan, cfg)
     write_run(result, args.out)
-    summary = build_report(args.out)
-    _print_summary(summary)
-    print(f"report: {args.out / 'report.md'}")
-    return 0
+    return _finish("simulate", build_report(args.out), args.out)
 
 
 def cmd_report(args) -> int:
     from groundstation.report import build_report
 
-    summary = build_report(args.run_dir)
-    _print_summary(summary)
-    print(f"report: {Path(args.run_dir) / 'report.md'}")
-    return 0
+    return _finish("report", build_report(args.run_dir), args.run_dir)
 
 
 def cmd_export(args) -> int:
@@ -463,6 +534,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds each vehicle has to answer (10)")
     p.add_argument("--no-live", action="store_true", help="no live table")
     _add_flight_options(p)
+    _add_preflight_options(p)
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("agent", help="one vehicle's agent (companion computer)")

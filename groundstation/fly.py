@@ -4,11 +4,18 @@ The thesis's framework (Figure 2.1) as one object. `GroundStation(plan, urls, ou
 does no I/O; `preflight()` connects one `VehicleLink` per vehicle (mission vehicle order,
 MAVLink system id = vehicle id) with every vehicle's own local origin mapped into the
 mission frame through the mission origin, and refuses to go on — before anything arms —
-when a vehicle does not answer, reports a failed pre-flight (system_status 0), is already
-armed, has no origin, or when the staging transits (each vehicle from where it actually
-is to its plan start, `groundstation.staging`, all ending at one common time) come
-closer than the mission's separation E (certified on the Bernstein curves with
-`planner.distance.pairwise_temporal_distance`). `run()` then gives every vehicle a
+when the mission's origin is left at its default (unless taken from a vehicle,
+`FlyConfig.origin_from_vehicle`), the plan leaves the mission's geofence, a vehicle does
+not answer (a vehicle heard under another system id is named), stays booting
+(system_status UNINIT; a booting vehicle is waited for, and the user told so), is
+unhealthy by what PX4 publishes, is already armed, has an EKF origin far from the mission
+origin or an offboard-loss failsafe that does nothing useful (what PX4 will do is said),
+is too far from its plan start or would transit too fast, or when the staging transits
+(each vehicle from where it actually is to its plan start, all ending at one common time)
+come closer than the mission's separation E (certified on the Bernstein curves with
+`planner.distance.pairwise_temporal_distance`); the checks are `groundstation.staging`'s.
+Every refusal carries PX4's own words (its STATUSTEXTs) next to coopmav's. `run()` then
+gives every vehicle a
 `VehicleAgent` whose γ comes from a `ConsensusCoordinator` over its own UDP
 `GammaTransport` on loopback (agents talk only through the transport, so moving one to a
 companion computer changes addresses only), serves all agents from one thread
@@ -23,6 +30,8 @@ report's notes): on the ground, landing, PX4's own failsafe engaged (seen on the
 link or on the GCS stream), or — only if nothing can be known — why not. Before anything
 arms, `run` makes PX4's offboard-loss failsafe land each vehicle (COM_OBL_RC_ACT = 4) if it
 would otherwise hover: with the link cut, that is the only command that can bring it down.
+What PX4 said during the run (every STATUSTEXT, per vehicle) is kept in run.json for the
+report.
 
 `fly_sim(plan, out_dir, ...)` does the same against an in-process `sitl_mock.Fleet`
 spawned at the plan's start positions (the `--sim` of `coopmav fly` and `coopmav demo`).
@@ -39,10 +48,9 @@ from collections.abc import Callable, Mapping, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-from pymavlink.dialects.v20.common import MAV_STATE_UNINIT
 
 from coordination.coordinator import (
     FLIGHT_GAINS,
@@ -56,25 +64,57 @@ from coordination.transport import GammaEnvelope, GammaTransport, TransportStats
 from groundstation.report import RunInfo, build_report, write_run_info
 from groundstation.shutdown import Interrupted, deferred, describe
 from groundstation.staging import (
+    OFFBOARD_LOSS_ACTIONS,
     PreflightError,
+    PreflightLimits,
     agent_segments,
+    check_ekf_origins,
+    check_geofence,
+    check_origin,
+    check_transit_bounds,
     check_transits,
+    health_problems,
+    mission_geofence,
     mission_origin,
+    offboard_loss_failsafe,
+    px4_words,
     staging_transits,
 )
 from groundstation.tlog import TlogRecorder
-from offboard.agent import AgentConfig, AgentReport, Phase, VehicleAgent, run_agents
+from offboard.agent import (
+    BOOTING_STATES,
+    AgentConfig,
+    AgentReport,
+    Phase,
+    VehicleAgent,
+    run_agents,
+)
 from offboard.clock import Clock, ScaledClock
 from offboard.control import ControllerConfig, VTController
 from offboard.cycle_log import CycleLog
-from offboard.link import DEFAULT_PARAMS, LandedState, LinkError, Px4Mode, VehicleLink
+from offboard.link import (
+    DEFAULT_PARAMS,
+    LandedState,
+    LinkError,
+    Px4Mode,
+    VehicleLink,
+    state_name,
+)
 from planner.bernstein import Bernstein
+from planner.mission import Origin
 from planner.plan import Plan
 from sitl_mock.keyfile import SigningKeys
+
+if TYPE_CHECKING:
+    from sitl_mock.fleet import PaceRecord
 
 #: Extra parameters read at connect: the SIH airframe (mass, linear drag) when present,
 #: so the VT law compensates the simulated drag; real vehicles simply lack them.
 AIRFRAME_PARAMS = ("SIH_MASS", "SIH_KDV")
+#: PX4's data-link-loss failsafe, read to say what happens when our heartbeat stops.
+DATALINK_PARAMS = ("NAV_DLL_ACT", "COM_DL_LOSS_T")
+#: Seconds (mission clock) the links are still heard after a vehicle stopped short.
+LAST_WORDS_S = 0.5
 
 
 def default_agent_config(**overrides) -> AgentConfig:
@@ -102,6 +142,10 @@ class FlyConfig:
     (COM_OBL_RC_ACT) to land if it would leave the vehicle in the air (restored after the
     flight once it is down); "keep" — leave it (the exit report says what PX4 will do).
     land_wait_s: how long the exit path watches vehicles it commanded to land come down.
+    preflight: bounds of the pre-flight checks. require_origin: refuse a mission whose
+    origin is left at its default (real vehicles; a mock fleet spawned in the mission frame
+    needs none). origin_from_vehicle: take the mission origin from this vehicle's EKF
+    origin instead.
     """
 
     agent: AgentConfig = field(default_factory=default_agent_config)
@@ -119,6 +163,9 @@ class FlyConfig:
     signing: SigningKeys = field(default_factory=SigningKeys)
     link_loss: str = "land"
     land_wait_s: float = 30.0
+    preflight: PreflightLimits = field(default_factory=PreflightLimits)
+    require_origin: bool = True
+    origin_from_vehicle: int | None = None
 
     def __post_init__(self) -> None:
         if self.signing.by_vehicle and self.signing.mission is None:
@@ -146,10 +193,8 @@ class FlightResult:
     exits: tuple[ExitState, ...] = ()
 
 
-#: PX4's offboard-loss actions, parameter COM_OBL_RC_ACT (`src/modules/commander/
-#: commander_params.c`); 0, 1, 2 and 5 leave the vehicle in the air.
-OFFBOARD_LOSS_ACTIONS = {0: "position hold", 1: "altitude hold", 2: "stabilized", 3: "return",
-                         4: "land", 5: "hold", 6: "terminate", 7: "disarm"}
+#: PX4's offboard-loss actions (COM_OBL_RC_ACT, `groundstation.staging.OFFBOARD_LOSS_ACTIONS`):
+#: 0, 1, 2 and 5 leave the vehicle in the air.
 LINK_LOSS_LAND = 4
 _HOVERING_ACTIONS = frozenset({0, 1, 2, 5})
 LINK_LOSS_CHOICES = ("land", "keep")
@@ -177,7 +222,9 @@ def offboard_loss_action(params: Mapping[str, float]) -> str:
     value = params.get("COM_OBL_RC_ACT")
     if value is None:
         return "COM_OBL_RC_ACT unknown"
-    return f"COM_OBL_RC_ACT = {int(value)} ({OFFBOARD_LOSS_ACTIONS.get(int(value), '?')})"
+    name = OFFBOARD_LOSS_ACTIONS[int(value)].name if int(value) in OFFBOARD_LOSS_ACTIONS \
+        else "?"
+    return f"COM_OBL_RC_ACT = {int(value)} ({name})"
 
 
 def secure_link_loss(link: VehicleLink) -> float | None:
@@ -280,7 +327,8 @@ class GroundStation:
     module docstring. The constructor does no I/O."""
 
     def __init__(self, plan: Plan, urls: Sequence[str], out_dir: str | Path, *,
-                 config: FlyConfig | None = None, clock: Clock | None = None) -> None:
+                 config: FlyConfig | None = None, clock: Clock | None = None,
+                 say: Callable[[str], None] | None = None) -> None:
         if plan.mission.dim != 3:
             raise ValueError(f"plan: flying needs 3-D (multirotor) curves, got dim "
                              f"{plan.mission.dim}")
@@ -291,6 +339,11 @@ class GroundStation:
         self.urls = list(urls)
         self.out_dir = Path(out_dir)
         self.config = config if config is not None else FlyConfig()
+        if (self.config.origin_from_vehicle is not None
+                and self.config.origin_from_vehicle not in plan.ids):
+            raise ValueError(f"origin_from_vehicle: vehicle {self.config.origin_from_vehicle} "
+                             f"is not in the plan (ids {plan.ids})")
+        self._say = say
         self.clock = clock if clock is not None else ScaledClock(1.0)
         self.links: list[VehicleLink] = []
         self.transports: list[GammaTransport] = []
@@ -302,6 +355,8 @@ class GroundStation:
         self._tlog: TlogRecorder | None = None
         self._notes: list[str] = []
         self._restore: dict[int, float] = {}  # vehicle id → COM_OBL_RC_ACT before the flight
+        self.simulator_pace: Callable[[], PaceRecord] | None = None
+        """For a mock fleet: returns its `sitl_mock.fleet.PaceRecord` (run.json, report)."""
 
     # ------------------------------------------------------------------ staging
     def open_links(self) -> None:
@@ -311,7 +366,7 @@ class GroundStation:
         budget_s = min(0.002, 0.25 / (self.config.agent.rate_hz * len(self.urls)))
         for vid, url in zip(self.plan.ids, self.urls, strict=True):
             link = VehicleLink(url, clock=self.clock, mission_origin=origin, target_system=vid,
-                               params=DEFAULT_PARAMS + AIRFRAME_PARAMS,
+                               params=DEFAULT_PARAMS + AIRFRAME_PARAMS + DATALINK_PARAMS,
                                signing_key=self.config.signing.for_vehicle(vid),
                                rx_budget_s=budget_s)
             self.links.append(link)
@@ -320,8 +375,21 @@ class GroundStation:
             except LinkError as exc:
                 raise PreflightError(f"vehicle {vid}: {exc}") from exc
 
+    def say(self, text: str) -> None:
+        """Tell the user (the `say` callback) and keep it for the report's notes."""
+        self._notes.append(text)
+        if self._say is not None:
+            self._say(text)
+
     def preflight(self) -> None:
-        """Connect and check every vehicle, fix the common start time, check the staging."""
+        """Check the mission, connect and check every vehicle, fix the common start time,
+        check the staging (see the module docstring); PreflightError before anything arms."""
+        cfg = self.config
+        if cfg.require_origin and cfg.origin_from_vehicle is None:
+            check_origin(self.plan.mission)
+        check_geofence(mission_geofence(self.plan.mission),
+                       {vid: [c] for vid, c in zip(self.plan.ids, self.plan.curves,
+                                                   strict=True)})
         self.out_dir.mkdir(parents=True, exist_ok=True)
         if not self.links:
             self.open_links()
@@ -344,28 +412,131 @@ class GroundStation:
                                      f"{error}") from error
             if error is not None:
                 raise error
-        for vid, link in zip(self.plan.ids, self.links, strict=True):
-            st = link.state()
-            if st.system_status == MAV_STATE_UNINIT:
-                raise PreflightError(f"vehicle {vid} ({link.url}): pre-flight checks failed "
-                                     "(system_status MAV_STATE_UNINIT)")
-            if st.armed:
-                raise PreflightError(f"vehicle {vid} ({link.url}): already armed")
-            if not st.origin_known:
-                raise PreflightError(f"vehicle {vid} ({link.url}): no local origin "
-                                     "(GPS_GLOBAL_ORIGIN/HOME_POSITION)")
+        if cfg.origin_from_vehicle is not None:
+            self._take_origin_from(cfg.origin_from_vehicle)
+        self._wait_for_boot()
+        self._check_vehicles()
         for link in self.links:  # drain what arrived while the others connected
             link.poll()
         p0 = np.array([link.state().p_enu for link in self.links])
         if not np.all(np.isfinite(p0)):
             raise PreflightError("staging: a vehicle reports no position")
         t0 = self.clock.now()
-        c = self.config.agent
+        c = cfg.agent
         staging = c.prestream_s + 2.0 * c.command_timeout_s / 3.0
         transits = staging_transits(self.plan, p0, t0 + staging, -math.inf, c)
-        self.start_t = max(s.tf for s in transits) + self.config.start_margin_s
+        lim = cfg.preflight
+        check_transit_bounds(self.plan.ids, p0, transits, lim.max_transit_m,
+                             lim.max_transit_speed_mps or c.transit_speed_mps)
+        self.start_t = max(s.tf for s in transits) + cfg.start_margin_s
         check_transits(self.plan, staging_transits(self.plan, p0, t0 + staging,
                                                    self.start_t, c))
+
+    def _take_origin_from(self, vid: int) -> None:
+        """The mission origin := vehicle vid's EKF origin, said and used by every link."""
+        link = self.links[self.plan.ids.index(vid)]
+        o = link.vehicle_origin
+        if o is None:
+            raise PreflightError(f"vehicle {vid} ({link.url}): no EKF origin to take the "
+                                 "mission origin from (GPS_GLOBAL_ORIGIN / HOME_POSITION)")
+        self.plan = dataclasses.replace(self.plan, mission=dataclasses.replace(
+            self.plan.mission, origin=Origin(o.lat_deg, o.lon_deg, o.alt_m)))
+        for other in self.links:
+            other.set_mission_origin(o)
+        self.say(f"mission origin: vehicle {vid}'s EKF origin, lat {o.lat_deg:.7f}, lon "
+                 f"{o.lon_deg:.7f}, alt {o.alt_m:.2f} m (--origin-from-vehicle {vid})")
+
+    def _poll_all(self, timeout: float = 0.01) -> None:
+        for link in self.links:
+            link.poll(timeout / len(self.links))
+
+    def _wait_for_boot(self) -> None:
+        """Wait (up to the boot timeout, mission clock) while a vehicle reports it is booting
+        (system_status UNINIT/BOOT/CALIBRATING: PX4 until its pre-flight checks first
+        pass), saying so once per vehicle; PreflightError with PX4's words if it stays."""
+        timeout = self.config.preflight.boot_timeout_s
+        deadline = self.clock.now() + timeout
+        told: set[int] = set()
+        while True:
+            booting = [(vid, link) for vid, link in zip(self.plan.ids, self.links, strict=True)
+                       if link.state().system_status in BOOTING_STATES]
+            if not booting:
+                return
+            for vid, link in booting:
+                if vid in told:
+                    continue
+                told.add(vid)
+                st = link.state()
+                if st.mode is Px4Mode.OFFBOARD and not st.armed:
+                    # Left in OFFBOARD: after "Disarmed by landing" PX4 returns to the last
+                    # user mode that allows arming (`src/modules/commander/
+                    # UserModeIntention.cpp` onDisarm), OFFBOARD after an offboard flight.
+                    # With no setpoints its checks for that mode fail, and they would until
+                    # our agents stream. HOLD needs none; the agents ask for OFFBOARD later.
+                    self.say(f"vehicle {vid}: disarmed in OFFBOARD with no setpoints, so PX4 "
+                             "reports UNINIT: switching it to HOLD")
+                    link.set_mode_command(Px4Mode.HOLD)
+                    continue
+                self.say(f"vehicle {vid}: PX4 still booting (system_status "
+                         f"{state_name(st.system_status)}), waiting up to {timeout:g} s")
+            if self.clock.now() >= deadline:
+                vid, link = booting[0]
+                raise PreflightError(
+                    f"vehicle {vid} ({link.url}): not ready after {timeout:g} s (system_status "
+                    f"{state_name(link.state().system_status)}: PX4 is still booting or its "
+                    "pre-flight checks fail)" + px4_words(link.statustexts()))
+            self._poll_all()
+
+    def _check_vehicles(self) -> None:
+        """Health, armed state, EKF origins and failsafe parameters of every vehicle."""
+        lim = self.config.preflight
+        for link in self.links:  # GPS_RAW_INT is off at connect; home may be new since boot
+            link.request_message("GPS_RAW_INT")
+            link.request_message("HOME_POSITION")
+        # PX4 raises the pre-arm bit and its last health bits a moment after it leaves
+        # UNINIT: problems count once they outlast the health timeout.
+        deadline = self.clock.now() + lim.health_timeout_s
+        while self.clock.now() < deadline and any(
+                health_problems(link.health(), lim.min_battery_pct) for link in self.links):
+            self._poll_all()
+        said: dict[str, list[int]] = {}
+        for vid, link in zip(self.plan.ids, self.links, strict=True):
+            st = link.state()
+            if st.armed:
+                raise PreflightError(f"vehicle {vid} ({link.url}): already armed")
+            if not st.origin_known:
+                raise PreflightError(f"vehicle {vid} ({link.url}): no local origin "
+                                     "(GPS_GLOBAL_ORIGIN/HOME_POSITION)")
+            problems = health_problems(link.health(), lim.min_battery_pct)
+            if problems:
+                raise PreflightError(f"vehicle {vid} ({link.url}): not fit to fly: "
+                                     + "; ".join(problems) + px4_words(link.statustexts()))
+            flight = self._flight_params(link.params)
+            text, refused = offboard_loss_failsafe(flight, lim.max_offboard_loss_s)
+            if flight.get("COM_OBL_RC_ACT") != link.params.get("COM_OBL_RC_ACT"):
+                text += (f", set from {offboard_loss_action(link.params)} for the flight "
+                         "(--link-loss land)")
+            if refused:
+                raise PreflightError(f"vehicle {vid} ({link.url}): {refused} ({text})")
+            said.setdefault(text, []).append(vid)
+        origins = {vid: link.vehicle_origin for vid, link in zip(self.plan.ids, self.links,
+                                                                 strict=True)}
+        check_ekf_origins(mission_origin(self.plan),
+                          {vid: o for vid, o in origins.items() if o is not None},
+                          lim.origin_tolerance_m)
+        for text, vids in said.items():
+            self.say(f"vehicle{'s' if len(vids) > 1 else ''} "
+                     f"{', '.join(map(str, vids))}: {text}")
+
+    def _flight_params(self, params: Mapping[str, float]) -> dict[str, float]:
+        """The failsafe parameters the vehicle will fly with: with `link_loss` "land",
+        `secure_link_loss` makes a hovering offboard-loss action land before arming."""
+        out = dict(params)
+        action = out.get("COM_OBL_RC_ACT")
+        if (self.config.link_loss == "land" and action is not None
+                and int(action) in _HOVERING_ACTIONS):
+            out["COM_OBL_RC_ACT"] = LINK_LOSS_LAND
+        return out
 
     def _build_agents(self) -> None:
         cfg = self.config
@@ -415,6 +586,8 @@ class GroundStation:
                 live = LiveView(self).start()
             reports = run_agents(self.agents, self.clock, rate_hz=self.config.agent.rate_hz,
                                  timeout_s=timeout_s)
+            if any(r.phase is not Phase.DONE for r in reports):
+                self._hear_last_words()
         except BaseException as exc:  # Ctrl-C / SIGTERM / SIGHUP, or a fault of our own
             error = exc
         signum = None
@@ -442,6 +615,16 @@ class GroundStation:
             raise error
         return FlightResult(tuple(reports), self.out_dir, summary, self.interrupted, signum,
                             tuple(self.exits))
+
+    def _hear_last_words(self, seconds: float = LAST_WORDS_S) -> None:
+        """Keep polling the links a moment after a vehicle stopped short: PX4 sends its
+        reasons (STATUSTEXT) just after the refusal or failsafe that ended the agent."""
+        deadline = self.clock.now() + seconds
+        while self.clock.now() < deadline:
+            try:
+                self._poll_all()
+            except LinkError:
+                return
 
     def secure_link_loss(self) -> None:
         """With `config.link_loss` "land": `secure_link_loss` on every vehicle (noted);
@@ -516,17 +699,26 @@ class GroundStation:
                 outcomes[vid]["exit_safe"] = exits[vid].safe
             if rep.phase is not Phase.DONE:
                 self._notes.append(f"vehicle {vid}: {rep.phase.value}: {rep.reason}")
+        pace = self.simulator_pace() if self.simulator_pace is not None else None
+        if pace is not None and pace.fell_behind:
+            self._notes.append(f"the mock autopilot fell behind real time: {pace.summary()} "
+                               "(heartbeats and telemetry came late)")
         write_run_info(self.out_dir, RunInfo(
             kind="fly", mission=self.plan.mission.name, vehicle_ids=self.plan.ids,
             separation_m=float(self.plan.mission.separation.distance),
             rate_hz=self.config.agent.rate_hz,
             **gamma_counts(dict(zip(self.plan.ids, (tr.stats for tr in self.transports),
                                     strict=False))),
-            outcomes=outcomes, notes=tuple(self._notes)))
+            outcomes=outcomes, notes=tuple(self._notes),
+            statustexts={vid: tuple((st.t, st.severity, st.text) for st in link.statustexts())
+                         for vid, link in zip(self.plan.ids, self.links, strict=False)},
+            mock_min_speed_fraction=None if pace is None else (
+                pace.min_factor if math.isfinite(pace.min_factor) else None)))
         try:
             return build_report(self.out_dir)
-        except ValueError as exc:  # e.g. nothing flew: keep the logs, say why
-            return {"error": str(exc)}
+        except Exception as exc:  # noqa: BLE001 - the flight is over: a report failure must
+            # not hide how it went; the logs stay, the CLI says why and exits non-zero
+            return {"error": f"{type(exc).__name__}: {exc}"}
 
 
 def gamma_envelope(law: CoordinationLaw, segments: Sequence[Sequence[Bernstein]],
@@ -576,7 +768,9 @@ def controller_for(params: Mapping[str, float]) -> VTController:
 def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             config: FlyConfig | None = None, physics=None,
             gcs_forward: tuple[str, int] | None = None, free_ports: bool = True,
-            on_start: Callable[[GroundStation, object], None] | None = None) -> FlightResult:
+            on_start: Callable[[GroundStation, object], None] | None = None,
+            say: Callable[[str], None] | None = None,
+            fleet_params: Sequence[tuple[str, float]] = ()) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
     speed_factor: mock rate (1 = real time); the mission clock is the mock's simulated
@@ -585,6 +779,9 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     gcs_forward when given (e.g. ("127.0.0.1", 14550) for MAVSDK/MAVProxy/QGC).
     free_ports: random free API ports (tests) instead of PX4's 14540 + i.
     on_start(gs, fleet): called after preflight (fault injection in tests).
+    say: the ground station's messages to the user, and the mock's when it falls behind
+    real time. fleet_params: PX4 parameters of every mock vehicle.
+    The mock is spawned in the mission frame, so a mission without an origin flies.
     """
     from sitl_mock.dynamics import QuadrotorParams
     from sitl_mock.endpoint import PortPlan, free_udp_ports
@@ -605,11 +802,13 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
         physics=physics if physics is not None else QuadrotorParams(),
         signing_key=keys.mission, signing_keys=tuple(
             (k + 1, keys.by_vehicle[vid]) for k, vid in enumerate(plan.ids)
-            if vid in keys.by_vehicle)))
-    cfg = dataclasses.replace(cfg, tlog_port=ports.gcs_send_port, gcs_forward=gcs_forward)
+            if vid in keys.by_vehicle), params=tuple(fleet_params)), on_behind=say)
+    cfg = dataclasses.replace(cfg, tlog_port=ports.gcs_send_port, gcs_forward=gcs_forward,
+                              require_origin=False)
     # Mission time is the mock's simulated time: a machine too busy to keep the mock at
     # speed_factor × real time slows the mission with it (loop jitter still shows).
-    gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg, clock=fleet.clock())
+    gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg, clock=fleet.clock(), say=say)
+    gs.simulator_pace = lambda: fleet.pace
     try:
         gs.open_links()
         fleet.start()

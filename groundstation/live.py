@@ -1,8 +1,11 @@
 """Live terminal view of a flight: a rich table per vehicle and a mission progress bar.
 
 Per vehicle: agent phase, PX4 mode, armed, γ, γ̇, ‖e_p‖, link age (time since the last
-autopilot heartbeat), γ packets lost (sequence gaps seen by its transport) and neighbours
-heard. The bar shows mission completion as the fleet's least γ over the plan's duration.
+autopilot heartbeat), γ packets lost (sequence gaps seen by its transport), neighbours
+heard, and what went wrong: coopmav's reason once the agent stopped and the autopilot's
+last refusal/failsafe/warning (STATUSTEXT). Below the table, the last `MESSAGES` of those,
+fleet-wide, each marked coopmav or PX4. The bar shows mission completion as the fleet's
+least γ over the plan's duration.
 `LiveView(gs).start()` refreshes from a daemon thread (4 Hz) reading the ground station's
 agents, links and coordinators; `stop()` ends it. It only reads, never commands.
 """
@@ -16,6 +19,12 @@ from rich.console import Group
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn
 from rich.table import Table
+from rich.text import Text
+
+from offboard.link import WARNING_SEVERITY, severity_name
+
+#: Lines of fleet-wide messages shown under the table.
+MESSAGES = 6
 
 
 def _f(x: float, fmt: str) -> str:
@@ -41,6 +50,7 @@ class LiveView:
         for col in ("id", "phase", "mode", "armed", "γ", "γ̇", "‖e_p‖ m", "link age s",
                     "γ lost", "nbrs"):
             tab.add_column(col, justify="right", no_wrap=True)
+        tab.add_column("coopmav / PX4 says", justify="left", overflow="fold")
         lows = []
         for vid, agent, link, coord in zip(gs.plan.ids, gs.agents, gs.links, gs.coordinators,
                                            strict=False):
@@ -54,12 +64,39 @@ class LiveView:
                         _f(gamma, ".2f"), _f(last.gamma_dot if last else math.nan, ".3f"),
                         _f(last.e_p_norm if last else math.nan, ".2f"),
                         _f(st.heartbeat_age(t), ".2f"), str(coord.transport.stats.lost),
-                        str(len(last.neighbours)) if last else "—")
+                        str(len(last.neighbours)) if last else "—",
+                        self._said(agent, link))
         self._progress.update(self._task, completed=min(lows) if lows else 0.0)
         return tab
 
+    @staticmethod
+    def _said(agent, link) -> str:
+        """coopmav's reason (once stopped) and the autopilot's last warning, if any."""
+        parts = [f"coopmav: {agent.reason}"] if agent.done and agent.reason else []
+        warnings = [st for st in link.statustexts() if st.severity <= WARNING_SEVERITY]
+        if warnings:
+            parts.append(f"PX4: {warnings[-1].text}")
+        return " — ".join(parts)
+
+    def messages(self) -> list[str]:
+        """The last MESSAGES refusals/failsafes/warnings, fleet-wide, oldest first."""
+        gs = self.gs
+        out = []
+        for vid, agent, link in zip(gs.plan.ids, gs.agents, gs.links, strict=False):
+            for st in link.statustexts():
+                if st.severity <= WARNING_SEVERITY:
+                    out.append((st.t, f"vehicle {vid} PX4 {severity_name(st.severity)}: "
+                                      f"{st.text}"))
+            if agent.done and agent.phase.value != "done":
+                out.append((agent.stopped_at, f"vehicle {vid} coopmav {agent.phase.value}: "
+                                              f"{agent.reason}"))
+        return [text for _, text in sorted(out)[-MESSAGES:]]
+
     def _render(self):
-        return Group(self.table(), self._progress)
+        lines = self.messages()
+        if not lines:
+            return Group(self.table(), self._progress)
+        return Group(self.table(), Text("\n".join(lines), style="yellow"), self._progress)
 
     def start(self) -> LiveView:
         def run() -> None:

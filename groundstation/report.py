@@ -22,6 +22,7 @@ series interpolated inside its own logged span and NaN outside it.
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import warnings
@@ -36,6 +37,7 @@ from coordination.coordinator import read_gamma_history
 from coordination.law import coordination_error
 from coordination.topology import QosEstimator
 from offboard.cycle_log import read_cycle_log
+from offboard.link import WARNING_SEVERITY, severity_name
 
 #: A vehicle counts as converged once |ξ_i − ξ_j| and |γ̇_i − 1| are all below this.
 CONVERGED_TOL = 0.1
@@ -44,6 +46,12 @@ QOS_WINDOW_S = 1.0
 #: Phases in which the vehicle flies the mission (separation and paths are taken there);
 #: "resume" hovers in the air after a telemetry stall (`offboard.agent`).
 FLYING = ("transit", "track", "hold", "resume")
+#: Outcomes of a vehicle whose mission did not end under coopmav's control: it does not
+#: count as arrived whatever phases it reached.
+STOPPED_PHASES = ("failsafe", "aborted")
+#: A mock fleet that kept less than this fraction of its requested speed fell behind real
+#: time (`sitl_mock.fleet.BEHIND_FACTOR`).
+MOCK_BEHIND_FRACTION = 0.9
 
 
 @dataclass(frozen=True)
@@ -54,7 +62,10 @@ class RunInfo:
     mission, implausible), spoofed (not from whom they claimed: unknown id or address, bad
     or missing signature), out of order (arrived after a newer one); gamma_links: the same
     per receiver and sender, {"rx": {"tx": {accepted, lost, out_of_order, implausible,
-    spoofed}}} (`groundstation.fly.gamma_counts`)."""
+    spoofed}}} (`groundstation.fly.gamma_counts`). statustexts: id → what the autopilot
+    said (STATUSTEXT: clock time s, MAV_SEVERITY, text); mock_min_speed_fraction: for a
+    mock fleet, the least fraction of its requested speed it kept (< 0.9: it fell behind
+    real time)."""
 
     kind: str
     mission: str
@@ -69,11 +80,14 @@ class RunInfo:
     gamma_packets_spoofed: int = 0
     gamma_packets_out_of_order: int = 0
     gamma_links: Mapping[str, Mapping[str, Mapping[str, int]]] = field(default_factory=dict)
+    statustexts: Mapping[int, tuple[tuple[float, int, str], ...]] = field(default_factory=dict)
+    mock_min_speed_fraction: float | None = None
 
 
 def write_run_info(run_dir: str | Path, info: RunInfo) -> None:
     d = asdict(info)
     d["outcomes"] = {str(k): dict(v) for k, v in info.outcomes.items()}
+    d["statustexts"] = {str(k): [list(m) for m in v] for k, v in info.statustexts.items()}
     Path(run_dir, "run.json").write_text(json.dumps(d, indent=1))
 
 
@@ -96,7 +110,11 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
                        gamma_packets_out_of_order=int(d.get("gamma_packets_out_of_order", 0)),
                        gamma_links=d.get("gamma_links", {}),
                        outcomes={int(k): v for k, v in d.get("outcomes", {}).items()},
-                       notes=tuple(d.get("notes", ())))
+                       notes=tuple(d.get("notes", ())),
+                       statustexts={int(k): tuple((float(t), int(sev), str(text))
+                                                  for t, sev, text in v)
+                                    for k, v in d.get("statustexts", {}).items()},
+                       mock_min_speed_fraction=d.get("mock_min_speed_fraction"))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"report: {path}: bad field: {exc}") from exc
 
@@ -123,6 +141,28 @@ class VehicleSeries:
             if e["event"] == "stop":
                 return str(e["detail"])
         return ""
+
+    def stop_time(self) -> float:
+        """Clock time the agent stopped (NaN if it never did)."""
+        for e in self.events:
+            if e["event"] == "stop":
+                return float(e["t"])
+        return math.nan
+
+
+#: PX4's words around a vehicle's stop: refusals/warnings (MAV_SEVERITY ≤ WARNING) from this
+#: long before it to this long after it (s) are put next to coopmav's reason.
+PX4_WORDS_BEFORE_S, PX4_WORDS_AFTER_S = 5.0, 2.0
+
+
+def px4_words_at(messages, t_stop: float) -> list[str]:
+    """The autopilot's refusals and warnings around t_stop (see PX4_WORDS_*), in order,
+    repeats once."""
+    if math.isnan(t_stop):
+        return []
+    said = [text for t, sev, text in messages if sev <= WARNING_SEVERITY
+            and t_stop - PX4_WORDS_BEFORE_S <= t <= t_stop + PX4_WORDS_AFTER_S]
+    return list(dict.fromkeys(said))
 
 
 def load_vehicle(run_dir: Path, vid: int) -> VehicleSeries:
@@ -164,17 +204,22 @@ class Timeline:
 
 
 def build_timeline(series: list[VehicleSeries], rate_hz: float) -> Timeline:
-    """Resample every vehicle onto one grid spanning all flying cycles."""
+    """Resample every vehicle onto one grid spanning all flying cycles. When no vehicle
+    flew (refused before taking off), the grid is the single instant of the first thing
+    logged, every series NaN: the report then has outcomes and messages, no figures."""
     spans = []
     for s in series:
         if s.cycles:
             fly = np.isin(s.cycles["phase"], FLYING)
             if fly.any():
                 spans.append((s.cycles["t"][fly][0], s.cycles["t"][fly][-1]))
-    if not spans:
-        raise ValueError("report: no vehicle logged a flying cycle (transit/track/hold)")
-    t0, t1 = min(a for a, _ in spans), max(b for _, b in spans)
-    t = np.arange(t0, t1 + 0.5 / rate_hz, 1.0 / rate_hz)
+    if spans:
+        t0, t1 = min(a for a, _ in spans), max(b for _, b in spans)
+        t = np.arange(t0, t1 + 0.5 / rate_hz, 1.0 / rate_hz)
+    else:
+        logged = [float(e["t"]) for s in series for e in s.events]
+        t = np.array([min(logged, default=0.0)])
+        series = [dataclasses.replace(s, cycles={}) for s in series]
     n, K = len(series), t.size
     p, pd = np.full((K, n, 3), np.nan), np.full((K, n, 3), np.nan)
     g, gd, gdd, off, ep = (np.full((K, n), np.nan) for _ in range(5))
@@ -209,15 +254,19 @@ def build_timeline(series: list[VehicleSeries], rate_hz: float) -> Timeline:
 
 
 def _pairwise_min(p: np.ndarray) -> np.ndarray:
-    """Minimum inter-vehicle distance at each sample of p (K, n, 3), NaN-aware, (K,)."""
-    d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)
+    """Minimum inter-vehicle distance at each sample of p (K, n, 3), NaN-aware, (K,): NaN
+    where fewer than two vehicles have a position (always, for a one-vehicle run)."""
     n = p.shape[1]
+    if n < 2:
+        return np.full(p.shape[0], np.nan)
+    d = np.linalg.norm(p[:, :, None, :] - p[:, None, :, :], axis=-1)
     d[:, np.arange(n), np.arange(n)] = np.nan
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", RuntimeWarning)
         valid = ~np.all(np.isnan(d.reshape(d.shape[0], -1)), axis=1)
         out = np.full(d.shape[0], np.nan)
-        out[valid] = np.nanmin(d[valid].reshape(valid.sum(), -1), axis=1)
+        if valid.any():
+            out[valid] = np.nanmin(d[valid].reshape(valid.sum(), -1), axis=1)
     return out
 
 
@@ -245,7 +294,13 @@ def _spread(tl: Timeline) -> tuple[np.ndarray, np.ndarray]:
 def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
     """The summary.json figures (see module docstring)."""
     arrivals = {s.vehicle_id: s.phase_time("hold") for s in series}
-    arrived = [t for t in arrivals.values() if not math.isnan(t)]
+    phases = {s.vehicle_id: info.outcomes.get(s.vehicle_id, {}).get("phase", "unknown")
+              for s in series}
+    # Arrived on its own: reached its goal (HOLD) and the agent ended the mission itself. A
+    # vehicle whose run ended in a failsafe (PX4 took over, its heartbeat was lost) or an
+    # abort reached HOLD perhaps, but the mission did not finish there under coopmav.
+    arrived = [t for vid, t in arrivals.items()
+               if not math.isnan(t) and phases[vid] not in STOPPED_PHASES]
     track_e = []
     for s in series:
         if s.cycles:
@@ -284,6 +339,8 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
         "mission": info.mission,
         "vehicles": len(info.vehicle_ids),
         "vehicles_arrived": len(arrived),
+        "vehicles_failsafe": sum(p == "failsafe" for p in phases.values()),
+        "vehicles_aborted": sum(p == "aborted" for p in phases.values()),
         "arrival_times_s": {str(k): num(v) for k, v in arrivals.items()},
         "arrival_spread_s": num(max(arrived) - min(arrived)) if arrived else None,
         "track_start_s": num(t_ref),
@@ -304,8 +361,14 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
         "min_mu_hat": num(float(tl.mu_hat[mu_window].min())) if mu_window.any() else None,
         "outcomes": {str(s.vehicle_id): {
             "phase": info.outcomes.get(s.vehicle_id, {}).get("phase", "unknown"),
-            "reason": info.outcomes.get(s.vehicle_id, {}).get("reason", s.stop_reason())}
+            "reason": info.outcomes.get(s.vehicle_id, {}).get("reason", s.stop_reason()),
+            "px4": px4_words_at(info.statustexts.get(s.vehicle_id, ()), s.stop_time())}
             for s in series},
+        "autopilot_warnings": sum(sev <= WARNING_SEVERITY for msgs in info.statustexts.values()
+                                  for _, sev, _ in msgs),
+        "mock_min_speed_fraction": info.mock_min_speed_fraction,
+        "mock_fell_behind_real_time": (None if info.mock_min_speed_fraction is None
+                                      else info.mock_min_speed_fraction < MOCK_BEHIND_FRACTION),
     }
 
 
@@ -381,6 +444,11 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     return out
 
 
+def _cell(text: str) -> str:
+    """Text for a markdown table cell."""
+    return text.replace("|", "\\|").replace("\n", " ")
+
+
 def _fmt(x, unit: str = "") -> str:
     if x is None:
         return "—"
@@ -391,7 +459,7 @@ def _fmt(x, unit: str = "") -> str:
 
 def build_report(run_dir: str | Path) -> dict:
     """Read the logs in `run_dir`, write report.md, the PNGs and summary.json; return the
-    summary dict. ValueError when run_dir is not a run directory or holds no flight."""
+    summary dict. ValueError when run_dir is not a run directory."""
     run_dir = Path(run_dir)
     if not run_dir.is_dir():
         raise ValueError(f"report: {run_dir}: not a directory")
@@ -400,10 +468,13 @@ def build_report(run_dir: str | Path) -> dict:
     tl = build_timeline(series, info.rate_hz)
     summary = summarize(info, series, tl)
     Path(run_dir, "summary.json").write_text(json.dumps(summary, indent=1))
-    figures = _figures(run_dir, info, tl, summary["track_start_s"])
+    flew = bool(np.any(~np.isnan(tl.p_enu)))
+    figures = _figures(run_dir, info, tl, summary["track_start_s"]) if flew else []
     s = summary
     rows = [
         ("vehicles arrived", f"{s['vehicles_arrived']} / {s['vehicles']}"),
+        ("vehicles ended in failsafe / aborted",
+         f"{s['vehicles_failsafe']} / {s['vehicles_aborted']}"),
         ("arrival-time spread", _fmt(s["arrival_spread_s"], " s")),
         ("coordination reached (after tracking began)", _fmt(s["coordination_time_s"], " s")),
         ("max coordination error after convergence (max |ξ_i − ξ_j|)",
@@ -417,18 +488,22 @@ def build_report(run_dir: str | Path) -> dict:
          f"{s['gamma_packets_rejected']} / {s['gamma_packets_spoofed']} / "
          f"{s['gamma_packets_out_of_order']}"),
         ("min μ̂ (while coordinating, T = 1 s)", _fmt(s["min_mu_hat"])),
+        ("autopilot refusals / warnings (STATUSTEXT ≤ WARNING)", _fmt(s["autopilot_warnings"])),
     ]
+    if s["mock_fell_behind_real_time"]:
+        rows.append(("mock autopilot pace (least fraction of the requested speed)",
+                     f"{s['mock_min_speed_fraction']:.2f}: fell behind real time"))
     lines = [f"# coopmav {info.kind} report: {info.mission}", "",
              "| figure | value |", "| --- | --- |"]
     lines += [f"| {a} | {b} |" for a, b in rows]
-    lines += ["", "## Vehicles", "", "| id | arrival (s after tracking began) | outcome | reason |",
-              "| --- | --- | --- | --- |"]
+    lines += ["", "## Vehicles", "", "| id | arrival (s after tracking began) | outcome | "
+              "coopmav's reason | the autopilot said |", "| --- | --- | --- | --- | --- |"]
     t0 = s["track_start_s"]
     for vid in info.vehicle_ids:
         arr = s["arrival_times_s"][str(vid)]
         o = s["outcomes"][str(vid)]
         lines.append(f"| {vid} | {_fmt(None if arr is None else arr - t0)} | {o['phase']} | "
-                     f"{o['reason']} |")
+                     f"{_cell(o['reason'])} | {_cell(' / '.join(o['px4']) or '—')} |")
     if info.gamma_links:
         lines += ["", "## γ links (receiver ← sender)", "",
                   "| rx ← tx | accepted | lost | out of order | implausible | spoofed |",
@@ -439,7 +514,15 @@ def build_report(run_dir: str | Path) -> dict:
                              f"{c['out_of_order']} | {c['implausible']} | {c['spoofed']} |")
     if info.notes:
         lines += ["", "## Notes", ""] + [f"- {n}" for n in info.notes]
+    if any(info.statustexts.values()):
+        lines += ["", "## Autopilot messages (STATUSTEXT)", ""]
+        for vid in info.vehicle_ids:
+            for t, sev, text in info.statustexts.get(vid, ()):
+                lines.append(f"- vehicle {vid}, t = {t - t0:+.2f} s: {severity_name(sev)}: "
+                             f"{text}")
     lines += ["", "## Figures", ""]
+    if not flew:
+        lines += ["No vehicle flew (every one stopped before its transit): no figures."]
     for name, title in figures:
         lines += [f"### {title}", "", f"![{title}]({name})", ""]
     Path(run_dir, "report.md").write_text("\n".join(lines))

@@ -7,7 +7,9 @@ One `VehicleAgent` drives one `VehicleLink` through phases::
               TRANSIT | TRACK | HOLD → STALE → RESUME → (back) | LANDING | FAILSAFE
 
 - PRESTREAM: stream setpoints (the VT law holding the current position) for `prestream_s`
-  before asking for OFFBOARD, as PX4 requires a live setpoint stream to enter it.
+  before asking for OFFBOARD, as PX4 requires a live setpoint stream to enter it; a vehicle
+  still booting (HEARTBEAT system_status UNINIT/BOOT/CALIBRATING, PX4's state until its
+  pre-flight checks first pass) is waited for up to `boot_timeout_s`.
 - OFFBOARD / ARMING: DO_SET_MODE(1, 6, 0), then arm, both awaited without blocking the
   setpoint stream (PX4 refuses OFFBOARD/arming without it: ``src/modules/commander/
   HealthAndArmingChecks/checks/offboardCheck.cpp``, timeout ``COM_OF_LOSS_T``).
@@ -84,6 +86,10 @@ class Phase(enum.Enum):
 
 
 _TERMINAL = frozenset({Phase.DONE, Phase.FAILSAFE, Phase.ABORTED})
+#: HEARTBEAT system_status values (MAV_STATE UNINIT, BOOT, CALIBRATING) of a vehicle that is
+#: not ready yet: PX4 SITL reports UNINIT for its first seconds, until its pre-flight checks
+#: pass (and for as long as they fail).
+BOOTING_STATES = frozenset({0, 1, 2})
 _STREAMING = frozenset({Phase.PRESTREAM, Phase.OFFBOARD, Phase.ARMING, Phase.TRANSIT,
                         Phase.TRACK, Phase.HOLD, Phase.RESUME})
 _IN_OFFBOARD = frozenset({Phase.TRANSIT, Phase.TRACK, Phase.HOLD})
@@ -109,6 +115,7 @@ class AgentConfig:
     climb_first: from the ground, climb vertically to the plan start's altitude before
     moving sideways (`staging_segments`); off, one `transit_segment` — what a ground
     station that certifies the staging transits beforehand assumes.
+    boot_timeout_s: how long a booting vehicle (`BOOTING_STATES`) is waited for.
     """
 
     rate_hz: float = 50.0
@@ -122,11 +129,12 @@ class AgentConfig:
     telemetry_timeout_s: float = 0.5
     telemetry_wait_s: float = 5.0
     climb_first: bool = False
+    boot_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
                      "transit_accel_mps2", "transit_min_s", "hold_s", "land_timeout_s",
-                     "telemetry_timeout_s", "telemetry_wait_s"):
+                     "telemetry_timeout_s", "telemetry_wait_s", "boot_timeout_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
@@ -260,6 +268,7 @@ class VehicleAgent:
         self.start_t = start_t
         self.phase = Phase.PRESTREAM
         self.reason = ""
+        self.stopped_at = math.nan  # clock time of the terminal phase
         self.cycles = 0
         self._t_phase = math.nan
         self._t_first = math.nan  # the first cycle: telemetry ages count from here
@@ -475,7 +484,12 @@ class VehicleAgent:
     def _advance(self, t: float, state: LinkState) -> None:
         c = self.config
         if self.phase is Phase.PRESTREAM:
-            if t - self._t_phase >= c.prestream_s:
+            if state.system_status in BOOTING_STATES:
+                if t - self._t_phase > c.boot_timeout_s:
+                    self._stop(Phase.ABORTED, f"vehicle not ready after {c.boot_timeout_s:g} s "
+                               f"(system_status {state.system_status}: booting or failing "
+                               "its pre-flight checks)")
+            elif t - self._t_phase >= c.prestream_s:
                 self._pending = self.link.set_mode_command(Px4Mode.OFFBOARD)
                 self._enter(Phase.OFFBOARD, t)
         elif self.phase is Phase.OFFBOARD:
@@ -607,6 +621,7 @@ class VehicleAgent:
         t = self.clock.now()
         flying = self.phase in _AIRBORNE
         self.reason = reason
+        self.stopped_at = t
         self._enter(phase, t)
         self._log_event(t, "stop", reason)
         if phase is Phase.ABORTED and flying:
@@ -690,6 +705,6 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
 
 
 __all__ = [
-    "AgentConfig", "AgentReport", "Phase", "VehicleAgent", "run_agents", "staging_segments",
-    "transit_segment",
+    "BOOTING_STATES", "AgentConfig", "AgentReport", "Phase", "VehicleAgent", "run_agents",
+    "staging_segments", "transit_segment",
 ]

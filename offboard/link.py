@@ -34,8 +34,9 @@ SET_ATTITUDE_TARGET type_mask 128 (attitude ignored, body rates + thrust used) �
 THROTTLE_IGNORE (bit 6), which makes PX4 apply zero thrust; commands are resent with an
 incremented `confirmation` until a COMMAND_ACK arrives.
 
-pymavlink is the codec only (`pymavlink.dialects.v20.common`, MAVLink 2 from the first
-byte); the link imports nothing that changes process-wide state.
+pymavlink is the codec only (`pymavlink.dialects.v20.all`, MAVLink 2 from the first byte:
+`common` and the dialects — pymavlink 2.4's `common` module predates CURRENT_MODE, which
+PX4 sends); the link imports nothing that changes process-wide state.
 """
 
 from __future__ import annotations
@@ -52,7 +53,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import all as mavlink
 
 from coordination.transport import PacketError, decode_frame, signing_timestamp_from_unix
 from offboard import frames
@@ -87,6 +88,10 @@ DEFAULT_QUIET_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ALTI
                          "VFR_HUD", "GPS_RAW_INT", "ODOMETRY", "ATTITUDE_TARGET")
 _RX_MIN_READS = 16  # datagrams a poll reads whatever its time budget (PX4 sends ~3 a cycle)
 DEFAULT_PARAMS = ("MPC_THR_HOVER", "THR_MDL_FAC", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
+STATE_STREAM_HZ = 10.0  # CURRENT_MODE / EXTENDED_SYS_STATE rate asked for at connect
+# A heartbeat contradicting an accepted ARM/DISARM this soon after the ACK was sent before
+# the change (PX4 answers the command, then publishes vehicle_status): it is ignored.
+ACK_STATE_GRACE_S = 0.5
 
 
 class Px4Mode(enum.Enum):
@@ -246,6 +251,136 @@ def _age(now: float, t: float) -> float:
     return math.inf if math.isnan(t) else now - t
 
 
+#: MAV_SEVERITY names by value (STATUSTEXT.severity).
+SEVERITY_NAMES = ("EMERGENCY", "ALERT", "CRITICAL", "ERROR", "WARNING", "NOTICE", "INFO",
+                  "DEBUG")
+#: Severities up to this one (MAV_SEVERITY_WARNING) are refusals, failsafes and warnings.
+WARNING_SEVERITY = mavlink.MAV_SEVERITY_WARNING
+_STATUSTEXT_CHUNK = 50  # STATUSTEXT.text is char[50]
+
+
+def state_name(system_status: int) -> str:
+    """HEARTBEAT.system_status (MAV_STATE) as a word ("UNINIT", "STANDBY")."""
+    entry = mavlink.enums["MAV_STATE"].get(system_status)
+    return entry.name.removeprefix("MAV_STATE_") if entry is not None else str(system_status)
+
+
+def severity_name(severity: int) -> str:
+    """MAV_SEVERITY as a word ("CRITICAL"); out-of-range values as "SEVERITY n"."""
+    return SEVERITY_NAMES[severity] if 0 <= severity < len(SEVERITY_NAMES) else \
+        f"SEVERITY {severity}"
+
+
+@dataclass(frozen=True)
+class StatusText:
+    """One (reassembled) STATUSTEXT of the vehicle: clock time of its first chunk, MAV_SEVERITY,
+    text."""
+
+    t: float
+    severity: int
+    text: str
+
+    def __str__(self) -> str:
+        return f"{severity_name(self.severity)}: {self.text}"
+
+
+class StatustextAssembler:
+    """Reassembles MAVLink 2 STATUSTEXT chunks (pure, no I/O).
+
+    A text longer than 50 characters is sent as chunks that share `id`, numbered by
+    `chunk_seq` 0, 1, …; a chunk shorter than 50 characters (NUL-padded) ends it
+    (PX4 `src/modules/mavlink/streams/STATUSTEXT.hpp`; a text of exactly k·50 characters
+    has no shorter chunk after it). `feed` returns the texts it completed; `flush(now)`
+    also gives up on texts whose next chunk has not come within `timeout_s` (a lost chunk,
+    or one of those k·50-character texts), keeping what arrived. A chunk that does not
+    continue its id's text (a gap in chunk_seq, a new chunk 0) completes the old one first.
+    """
+
+    def __init__(self, timeout_s: float = 0.5) -> None:
+        self.timeout_s = timeout_s
+        self._open: dict[int, tuple[float, int, int, list[str]]] = {}  # id → t, sev, seq, parts
+
+    def feed(self, now: float, severity: int, text: str | bytes, msg_id: int = 0,
+             chunk_seq: int = 0) -> list[StatusText]:
+        if isinstance(text, bytes):
+            text = text.decode("utf-8", "replace")
+        text = text.split("\x00", 1)[0]
+        done = self.flush(now)
+        last = len(text) < _STATUSTEXT_CHUNK
+        part = self._open.pop(msg_id, None)
+        if part is not None and chunk_seq != part[2] + 1:
+            done.append(_status_text(part))
+            part = None
+        if part is None:
+            part = (now, int(severity), chunk_seq, [text])
+        else:
+            part = (part[0], part[1], chunk_seq, [*part[3], text])
+        if last:
+            done.append(_status_text(part))
+        else:
+            self._open[msg_id] = part
+        return done
+
+    def flush(self, now: float) -> list[StatusText]:
+        """Texts whose next chunk is overdue (all of them with now = inf)."""
+        stale = [k for k, part in self._open.items() if now - part[0] > self.timeout_s]
+        return [_status_text(self._open.pop(k)) for k in stale]
+
+
+def _status_text(part: tuple[float, int, int, list[str]]) -> StatusText:
+    return StatusText(part[0], part[1], "".join(part[3]).rstrip())
+
+
+#: MAV_SYS_STATUS_SENSOR bits named in pre-flight messages.
+SENSOR_NAMES = {
+    0x01: "gyro", 0x02: "accelerometer", 0x04: "magnetometer", 0x08: "barometer",
+    0x10: "differential pressure", 0x20: "GPS", 0x40: "optical flow", 0x80: "vision position",
+    0x100: "laser position", 0x200: "ground truth", 0x400: "rate control",
+    0x800: "attitude control", 0x1000: "yaw control", 0x2000: "altitude control",
+    0x4000: "position control", 0x8000: "motor outputs", 0x10000: "RC receiver",
+    0x20000: "gyro 2", 0x40000: "accelerometer 2", 0x80000: "magnetometer 2",
+    0x100000: "geofence", 0x200000: "AHRS", 0x400000: "terrain", 0x800000: "reverse motor",
+    0x1000000: "logging", 0x2000000: "battery", 0x4000000: "proximity", 0x8000000: "satcom",
+    0x10000000: "pre-arm checks", 0x20000000: "obstacle avoidance", 0x40000000: "propulsion",
+}
+PREARM_CHECK_BIT = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: PX4's arming checks pass
+
+
+@dataclass(frozen=True)
+class VehicleHealth:
+    """What the vehicle published about its health (None / NaN = never received).
+
+    SYS_STATUS: `sensors_present`, `sensors_enabled`, `sensors_health` (MAV_SYS_STATUS_SENSOR
+    bit masks; PX4 sets `PREARM_CHECK_BIT` in health when its arming checks pass),
+    `battery_remaining_pct` (−1 = unknown), `battery_voltage_v`. GPS_RAW_INT: `gps_fix_type`
+    (GPS_FIX_TYPE, 3 = 3-D), `gps_satellites`. ESTIMATOR_STATUS: `estimator_flags`
+    (ESTIMATOR_STATUS_FLAGS). HOME_POSITION: `home_known`. HEARTBEAT: `system_status`
+    (MAV_STATE). Times are clock seconds of receipt.
+    """
+
+    system_status: int
+    sensors_present: int | None
+    sensors_enabled: int | None
+    sensors_health: int | None
+    battery_remaining_pct: int | None
+    battery_voltage_v: float
+    gps_fix_type: int | None
+    gps_satellites: int | None
+    estimator_flags: int | None
+    home_known: bool
+    t_sys_status: float
+    t_gps: float
+    t_estimator: float
+
+    @property
+    def unhealthy_sensors(self) -> int:
+        """Bits present and enabled but not healthy (how QGC and MAVSDK read SYS_STATUS)."""
+        if self.sensors_present is None or self.sensors_enabled is None \
+                or self.sensors_health is None:
+            return 0
+        return self.sensors_present & self.sensors_enabled & ~self.sensors_health
+
+
 def decode_param_value(value: float, param_type: int) -> float:
     """PARAM_VALUE.param_value → number; integer types are bit-cast into the float field."""
     fmt = _INT_PARAM_TYPES.get(param_type)
@@ -340,6 +475,16 @@ class _Telemetry:
     origin_from_home: bool = False
     pos_seq: int = 0  # LOCAL_POSITION_NED / ATTITUDE_QUATERNION counters (cache keys)
     att_seq: int = 0
+    # (armed, until): the armed state an accepted ARM/DISARM ACK set, and until when (clock
+    # s) a heartbeat saying otherwise is one PX4 sent before the change (stale).
+    armed_ack: tuple[bool, float] | None = None
+    sys_status: tuple[int, int, int, int, float] | None = None  # present, enabled, health, %, V
+    t_sys_status: float = math.nan
+    gps: tuple[int, int] | None = None  # fix type, satellites
+    t_gps: float = math.nan
+    estimator_flags: int | None = None
+    t_estimator: float = math.nan
+    home_known: bool = False
 
 
 class VehicleLink:
@@ -354,7 +499,18 @@ class VehicleLink:
             vehicle's own EKF origin (single-vehicle use).
         target_system: expected vehicle system id (None → first autopilot heard).
         source_system, source_component: our ids (defaults: 245, MAV_COMP_ID_ONBOARD_COMPUTER).
-        heartbeat_type: MAV_TYPE of our heartbeat (ONBOARD_CONTROLLER or GCS).
+        heartbeat_type: MAV_TYPE of our heartbeat, GCS (default) or ONBOARD_CONTROLLER. PX4
+            sends its STATUSTEXTs — every refusal reason, failsafe and warning — only on a
+            link that hears a GCS heartbeat (`src/modules/mavlink/streams/STATUSTEXT.hpp`
+            sends while `is_gcs_connected()`, set by `mavlink_receiver.cpp`'s heartbeat
+            handler for MAV_TYPE_GCS), so the link heartbeats as a GCS. What that implies:
+            PX4 counts this link as its ground-station connection. Its "No connection to
+            the GCS" pre-flight check (NAV_DLL_ACT ≠ 0) passes while we poll, and when our
+            1 Hz heartbeat stops (the process dies or stops polling) PX4 declares the GCS
+            lost after COM_DL_LOSS_T (10 s) and runs its data-link-loss failsafe,
+            NAV_DLL_ACT (0 disabled, 1 hold, 2 return, 3 land, 5 terminate, 6 disarm) — in
+            addition to, and 9 s after, the offboard-loss failsafe that setpoints stopping
+            trigger (COM_OF_LOSS_T 1 s, COM_OBL_RC_ACT).
         signing_key: 32-byte MAVLink 2 signing key: outgoing frames are signed, and every
             incoming frame must be validly signed (no message is exempt: an unsigned
             HEARTBEAT is counted and changes nothing).
@@ -379,7 +535,7 @@ class VehicleLink:
         target_system: int | None = None,
         source_system: int = 245,
         source_component: int = mavlink.MAV_COMP_ID_ONBOARD_COMPUTER,
-        heartbeat_type: int = mavlink.MAV_TYPE_ONBOARD_CONTROLLER,
+        heartbeat_type: int = mavlink.MAV_TYPE_GCS,
         signing_key: bytes | None = None,
         signing_link_id: int = 0,
         telemetry_hz: float = 50.0,
@@ -453,9 +609,9 @@ class VehicleLink:
         self._param_tries = 0
         self._pending: dict[int, collections.deque[_Pending]] = {}  # per command id, FIFO
         self._events: collections.deque[LinkEvent] = collections.deque(maxlen=256)
-        self._statustext: collections.deque[tuple[float, int, str]] = collections.deque(
-            maxlen=64
-        )
+        self._statustext: collections.deque[StatusText] = collections.deque(maxlen=64)
+        self._assembler = StatustextAssembler()
+        self._heard: dict[tuple[int, int], tuple[int, int]] = {}  # (sysid, compid) → type, ap
         self._next_heartbeat = -math.inf
         self._t_open = 0.0
         self._backlog_since: float | None = None  # clock time polls began to leave data
@@ -511,8 +667,7 @@ class VehicleLink:
         naming the URL. With `background`, a daemon thread keeps polling afterwards."""
         self.open()
         deadline = self.clock.now() + timeout
-        self._wait(lambda: self._identified, deadline,
-                   f"no autopilot heartbeat within {timeout:g} s")
+        self._wait(lambda: self._identified, deadline, lambda: self._no_autopilot(timeout))
         self._event("connected", f"sysid {self._tm.sysid} autopilot {self._tm.autopilot}")
         if self._tm.autopilot != mavlink.MAV_AUTOPILOT_PX4:
             self._event("warning", f"autopilot {self._tm.autopilot} is not PX4 (12): modes "
@@ -526,6 +681,7 @@ class VehicleLink:
         ]
         requests += [self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, -1.0))
                      for msg_id in self.quiet_stream_ids]
+        requests += self._state_stream_requests()
         # The origin is always asked for (takeoff needs it); connect waits for it only
         # when positions must be mapped into a mission frame.
         requests += [
@@ -547,6 +703,30 @@ class VehicleLink:
         if background:
             self.start()
         return self
+
+    def _no_autopilot(self, timeout: float) -> str:
+        """Why no vehicle was identified: nothing heard, or heartbeats from others."""
+        text = f"no autopilot heartbeat within {timeout:g} s"
+        with self._lock:
+            heard = sorted(self._heard.items())
+        if not heard:
+            return text
+        who = ", ".join(f"sysid {sysid}, compid {compid}" + (
+            f" (type {hb_type}, a GCS/companion, not a vehicle)"
+            if hb_type in _NON_VEHICLE_TYPES else "") for (sysid, compid), (hb_type, _) in heard)
+        want = (f"the mission's vehicle {self.target_system}" if self.target_system is not None
+                else f"an autopilot (component {AUTOPILOT_COMPID})")
+        return f"{text}: heartbeats arrive from {who} on this link, not {want}"
+
+    def _state_stream_requests(self) -> list[PendingCommand]:
+        """Ask for the fastest sources of mode and landed state: CURRENT_MODE (PX4 sends it
+        when vehicle_status changes, at most at the interval: `streams/CURRENT_MODE.hpp`)
+        and EXTENDED_SYS_STATE at `STATE_STREAM_HZ`. PX4 refuses a faster HEARTBEAT
+        (SET_MESSAGE_INTERVAL answers FAILED), so armed comes from the arm ACK too."""
+        interval_us = 1e6 / STATE_STREAM_HZ
+        return [self.send_command(mavlink.MAV_CMD_SET_MESSAGE_INTERVAL, (msg_id, interval_us))
+                for msg_id in (mavlink.MAVLINK_MSG_ID_CURRENT_MODE,
+                               mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE)]
 
     def _connect_missing(self) -> str:
         missing = []
@@ -713,6 +893,8 @@ class VehicleLink:
         self._counts["rx_messages"] += 1
         src = (msg.get_srcSystem(), msg.get_srcComponent())
         if mtype == "HEARTBEAT" and not self._identified:
+            if len(self._heard) < 16:  # who else talks here, for the connect error
+                self._heard[src] = (msg.type, msg.autopilot)
             self._identify(msg, src, source)
         tm = self._tm
         if not self._identified or src != (tm.sysid, tm.compid):
@@ -752,6 +934,12 @@ class VehicleLink:
         old_mode = self._mode()
         first = math.isnan(tm.t_heartbeat)
         tm.base_mode, tm.custom_mode = msg.base_mode, msg.custom_mode
+        if tm.armed_ack is not None:
+            ack_armed, until = tm.armed_ack
+            if now >= until:
+                tm.armed_ack = None
+            elif bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED) != ack_armed:
+                tm.base_mode ^= mavlink.MAV_MODE_FLAG_SAFETY_ARMED  # stale: sent before the ACK
         tm.system_status = msg.system_status
         tm.t_heartbeat = now
         if tm.lost:
@@ -763,6 +951,43 @@ class VehicleLink:
         mode = self._mode()
         if mode != old_mode or first:
             self._event("mode", mode.name)
+
+    def _on_current_mode(self, msg, now: float) -> None:
+        """CURRENT_MODE.custom_mode is HEARTBEAT's word for the mode PX4 is in, sent when it
+        changes: the mode without waiting for the 1 Hz heartbeat."""
+        tm = self._tm
+        if math.isnan(tm.t_heartbeat) or msg.custom_mode == tm.custom_mode:
+            return
+        old_mode = self._mode()
+        tm.custom_mode = msg.custom_mode
+        tm.base_mode |= mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
+        mode = self._mode()
+        if mode != old_mode:
+            self._event("mode", f"{mode.name} (CURRENT_MODE)")
+
+    def _set_armed_from_ack(self, armed: bool, now: float) -> None:
+        """An accepted ARM/DISARM: PX4 changed state before answering (`Commander.cpp`)."""
+        tm = self._tm
+        tm.armed_ack = (armed, now + ACK_STATE_GRACE_S)
+        if bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED) != armed:
+            tm.base_mode ^= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
+            self._event("armed" if armed else "disarmed", "COMMAND_ACK")
+
+    def _on_sys_status(self, msg, now: float) -> None:
+        tm = self._tm
+        volts = math.nan if msg.voltage_battery == 0xFFFF else msg.voltage_battery / 1000.0
+        tm.sys_status = (msg.onboard_control_sensors_present,
+                         msg.onboard_control_sensors_enabled,
+                         msg.onboard_control_sensors_health, msg.battery_remaining, volts)
+        tm.t_sys_status = now
+
+    def _on_gps_raw_int(self, msg, now: float) -> None:
+        self._tm.gps = (msg.fix_type, msg.satellites_visible)
+        self._tm.t_gps = now
+
+    def _on_estimator_status(self, msg, now: float) -> None:
+        self._tm.estimator_flags = msg.flags
+        self._tm.t_estimator = now
 
     def _mode(self) -> Px4Mode:
         tm = self._tm
@@ -806,6 +1031,7 @@ class VehicleLink:
 
     def _on_home_position(self, msg, now: float) -> None:
         """Origin = home minus home's local NED position (used if no GPS_GLOBAL_ORIGIN)."""
+        self._tm.home_known = True
         if self._tm.origin is not None and not self._tm.origin_from_home:
             return
         def origin() -> GeodeticPoint:
@@ -841,6 +1067,9 @@ class VehicleLink:
             return
         p.result = msg.result
         p.done = True
+        if (p.command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM
+                and msg.result == mavlink.MAV_RESULT_ACCEPTED):
+            self._set_armed_from_ack(p.params[0] > 0.5, now)
         self._next_in_queue(queue, now)
 
     def _next_in_queue(self, queue: collections.deque[_Pending], now: float) -> None:
@@ -861,14 +1090,19 @@ class VehicleLink:
             self._param_waiting.discard(name)
 
     def _on_statustext(self, msg, now: float) -> None:
-        text = msg.text.decode("utf-8", "replace") if isinstance(msg.text, bytes) else msg.text
-        text = text.rstrip("\x00")
-        self._statustext.append((now, int(msg.severity), text))
-        self._event("statustext", f"[{msg.severity}] {text}")
+        for st in self._assembler.feed(now, int(msg.severity), msg.text,
+                                       getattr(msg, "id", 0), getattr(msg, "chunk_seq", 0)):
+            self._add_statustext(st)
+
+    def _add_statustext(self, st: StatusText) -> None:
+        self._statustext.append(st)
+        self._event("statustext", str(st))
 
     # ------------------------------------------------------------------ housekeeping
     def _housekeeping(self) -> None:
         now = self.clock.now()
+        for st in self._assembler.flush(now):
+            self._add_statustext(st)
         if now >= self._next_heartbeat:
             self._send_heartbeat()
             self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
@@ -1043,10 +1277,38 @@ class VehicleLink:
             self._events.clear()
             return out
 
-    def statustexts(self) -> list[tuple[float, int, str]]:
-        """The last STATUSTEXT messages as (t, severity, text)."""
+    def statustexts(self) -> list[StatusText]:
+        """The last 64 (reassembled) STATUSTEXTs of the vehicle, oldest first."""
         with self._lock:
             return list(self._statustext)
+
+    def health(self) -> VehicleHealth:
+        """What the vehicle published about its health so far (`VehicleHealth`)."""
+        with self._lock:
+            tm = self._tm
+            present, enabled, healthy, pct, volts = tm.sys_status or (None, None, None, None,
+                                                                       math.nan)
+            fix, sats = tm.gps or (None, None)
+            return VehicleHealth(
+                system_status=tm.system_status, sensors_present=present,
+                sensors_enabled=enabled, sensors_health=healthy, battery_remaining_pct=pct,
+                battery_voltage_v=volts, gps_fix_type=fix, gps_satellites=sats,
+                estimator_flags=tm.estimator_flags, home_known=tm.home_known,
+                t_sys_status=tm.t_sys_status, t_gps=tm.t_gps, t_estimator=tm.t_estimator)
+
+    def heard_heartbeats(self) -> dict[tuple[int, int], tuple[int, int]]:
+        """(sysid, compid) → (MAV_TYPE, MAV_AUTOPILOT) of every heartbeat heard before the
+        vehicle was identified (at most 16 sources)."""
+        with self._lock:
+            return dict(self._heard)
+
+    def set_mission_origin(self, origin: GeodeticPoint) -> None:
+        """Map positions into the mission frame of `origin` from now on (e.g. an origin
+        taken from a vehicle after connecting)."""
+        with self._lock:
+            self.mission_origin = origin
+            self._pos_cache = (None, None, None)
+            self._version += 1
 
     def stats(self) -> LinkStats:
         with self._lock:
@@ -1109,6 +1371,14 @@ class VehicleLink:
         pending = self.send_command(command, params)
         self._wait(lambda: pending.done, math.inf, "")
         pending.check()
+
+    def request_message(self, name: str) -> PendingCommand:
+        """Non-blocking MAV_CMD_REQUEST_MESSAGE for message `name` ("GPS_RAW_INT"): PX4
+        sends it once, then ACKs (also for a stream switched off at connect)."""
+        msg_id = getattr(mavlink, f"MAVLINK_MSG_ID_{name}", None)
+        if msg_id is None:
+            raise ValueError(f"request_message: unknown MAVLink message {name!r}")
+        return self.send_command(mavlink.MAV_CMD_REQUEST_MESSAGE, (float(msg_id),))
 
     def set_mode_command(self, mode: Px4Mode) -> PendingCommand:
         """Non-blocking DO_SET_MODE(1, main, sub) (PX4 reads the mode only if param1 bit 0)."""
@@ -1223,6 +1493,10 @@ _HANDLERS = {
     "COMMAND_ACK": VehicleLink._on_command_ack,
     "PARAM_VALUE": VehicleLink._on_param_value,
     "STATUSTEXT": VehicleLink._on_statustext,
+    "CURRENT_MODE": VehicleLink._on_current_mode,
+    "SYS_STATUS": VehicleLink._on_sys_status,
+    "GPS_RAW_INT": VehicleLink._on_gps_raw_int,
+    "ESTIMATOR_STATUS": VehicleLink._on_estimator_status,
 }
 _HANDLED_IDS = frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in _HANDLERS)
 _V2_MIN_FRAME_LEN = 12  # MAVLink 2 header (10) + CRC (2), empty payload

@@ -41,7 +41,13 @@ DEFAULTS: dict[str, dict[str, Any]] = {
         # polygon/polyhedron: their convex hull) or {box: {min: [...], max: [...]}}
         "obstacles": [],
     },
+    # left at this default, the mission is nowhere: flying real vehicles needs a real one
     "origin": {"lat_deg": 0.0, "lon_deg": 0.0, "alt_m": 0.0},
+    # where the vehicles may fly (ENU m): the box min..max if given, else the bounding box
+    # of every start, goal and obstacle grown by `margin` on every side; floor / ceiling
+    # (3-D only) replace its lowest / highest z (floor: by default no lower than the
+    # mission's altitude_floor)
+    "geofence": {"margin": 5.0, "min": None, "max": None, "floor": None, "ceiling": None},
     # multirotor: dim 3, order 2; fixed_altitude (3-D only): z stays at the start altitude
     "dynamics": {"model": "integrator", "dim": 2, "order": 1, "fixed_altitude": False},
     "limits": {"v_min": 0.0, "v_max": math.inf, "a_max": math.inf, "omega_max": math.inf},
@@ -193,6 +199,19 @@ class Origin:
 
 
 @dataclass(frozen=True)
+class GeofenceSpec:
+    """The mission's geofence as given (see `DEFAULTS['geofence']`): an explicit box
+    `min`..`max` (ENU m, length dim) or None for the mission's bounding box grown by
+    `margin` (m); `floor` / `ceiling` (ENU z, m) override the box's z limits."""
+
+    margin: float = 5.0
+    min: tuple[float, ...] | None = None
+    max: tuple[float, ...] | None = None
+    floor: float | None = None
+    ceiling: float | None = None
+
+
+@dataclass(frozen=True)
 class Dynamics:
     """Vehicle model: `integrator` (order 1 single / 2 double, dim 2 or 3), `unicycle`
     (2-D flat output (x, y), eq. 3.15/4.13) or `multirotor` (3-D flat output, eq. 2.3).
@@ -320,6 +339,12 @@ class Mission:
     altitude: float | None = None
     solver: SolverOptions = field(default_factory=lambda: _solver({}))
     altitude_floor: float = DEFAULTS["mission"]["altitude_floor"]
+    geofence: GeofenceSpec = field(default_factory=GeofenceSpec)
+
+    @property
+    def origin_is_default(self) -> bool:
+        """True when `origin` was left at its default: the frame is placed nowhere real."""
+        return self.origin == Origin(**DEFAULTS["origin"])
 
     @property
     def dim(self) -> int:
@@ -344,6 +369,8 @@ class Mission:
         return {
             "name": self.name,
             "origin": vars(self.origin).copy(),
+            "geofence": {k: list(v) if isinstance(v, tuple) else v
+                         for k, v in vars(self.geofence).items()},
             "dynamics": vars(self.dynamics).copy(),
             "limits": {k: inf_safe(v) for k, v in vars(self.limits).items()},
             "separation": vars(self.separation).copy(),
@@ -454,7 +481,7 @@ def mission_from_dict(data: Any) -> Mission:
     """Validate plain data (as parsed from YAML; anything but a mapping is refused) into a
     `Mission`; ValueError names the field."""
     top = set(DEFAULTS["mission"]) | {"name", "origin", "dynamics", "limits", "separation",
-                                      "timing", "cost", "solver", "vehicles"}
+                                      "timing", "cost", "solver", "vehicles", "geofence"}
     _check_keys(data, "", top, {"name", "vehicles"})
     m = {**DEFAULTS["mission"], **data}
     if not isinstance(m["name"], str) or not m["name"]:
@@ -568,6 +595,7 @@ def mission_from_dict(data: Any) -> Mission:
         polytopes=tuple(polytopes),
         obstacle_clearance=clearance,
         altitude=altitude, solver=_solver(raw_solver), altitude_floor=floor,
+        geofence=_geofence(data, dynamics.dim),
     )
 
 
@@ -583,6 +611,31 @@ def _check_duration(vehicles: tuple[VehicleSpec, ...], limits: Limits, t_max: fl
                 raise _fail(f"limits.{key}", f"vehicle {v.id} needs at least {t_min:.3g} s for "
                             f"its {d:.3g} m at {key} = {bound:g}, more than timing.t_max = "
                             f"{t_max:g} s")
+
+
+def _geofence(data: Mapping, dim: int) -> GeofenceSpec:
+    raw = _sec(data, "geofence")
+    lo = None if raw["min"] is None else _vec(raw["min"], "geofence.min", (dim,))
+    hi = None if raw["max"] is None else _vec(raw["max"], "geofence.max", (dim,))
+    if lo is None or hi is None:
+        if lo is not None or hi is not None:
+            raise _fail("geofence.min" if lo is None else "geofence.max",
+                        "give both min and max (or neither: the mission's bounding box)")
+    elif any(a >= b for a, b in zip(lo, hi, strict=True)):
+        raise _fail("geofence.max", f"must exceed min {list(lo)} in every coordinate, got "
+                    f"{list(hi)}")
+    z = {}
+    for key in ("floor", "ceiling"):
+        if raw[key] is not None and dim != 3:
+            raise _fail(f"geofence.{key}", "only meaningful for 3-D models")
+        z[key] = None if raw[key] is None else _ranged(raw[key], f"geofence.{key}",
+                                                       "coordinate_m")
+    if z["floor"] is not None and z["ceiling"] is not None and z["floor"] >= z["ceiling"]:
+        raise _fail("geofence.ceiling", f"must exceed the floor ({z['floor']}), got "
+                    f"{z['ceiling']}")
+    return GeofenceSpec(margin=_num(raw["margin"], "geofence.margin", lo=0.0,
+                                    hi=RANGES["coordinate_m"][1]), min=lo,
+                        max=hi, floor=z["floor"], ceiling=z["ceiling"])
 
 
 def _polytope(ob: Mapping, path: str, dim: int) -> PolytopeObstacle:

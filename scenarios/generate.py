@@ -68,19 +68,23 @@ def circle_swap(n: int, order: int = CIRCLE_SWAP_ORDER,
 #: `length` along +x at `altitude`, flown in `duration`, temporal separation `separation`.
 ABREAST = {"spacing": 3.0, "length": 10.0, "duration": 6.0, "altitude": 3.0,
            "separation": 1.0}
+#: Where the abreast missions are: PX4 SITL's default home (PX4_HOME_LAT/LON/ALT), so that
+#: they fly on PX4 SITL (and on the mock, which spawns at the mission origin) as they are.
+PX4_SITL_HOME = {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
 
 
 def abreast(n: int, spacing: float = ABREAST["spacing"], length: float = ABREAST["length"],
             duration: float = ABREAST["duration"], altitude: float = ABREAST["altitude"],
             separation: float = ABREAST["separation"]) -> Mission:
     """Mission of n multirotors abreast: vehicle k (id k + 1) flies from (0, spacing·k,
-    altitude) to (length, spacing·k, altitude) (ENU m), all arriving at the fixed t_final =
-    duration (s), temporal separation E = separation (m). Fly it with `straight_plan`."""
+    altitude) to (length, spacing·k, altitude) (ENU m about `PX4_SITL_HOME`), all arriving
+    at the fixed t_final = duration (s), temporal separation E = separation (m). Fly it
+    with `straight_plan`."""
     if n < 1:
         raise ValueError(f"n: need at least 1 vehicle, got {n}")
     starts = [[0.0, spacing * k, altitude] for k in range(n)]
     return mission_from_dict({
-        "name": f"abreast_{n}", "dynamics": {"model": "multirotor"},
+        "name": f"abreast_{n}", "origin": PX4_SITL_HOME, "dynamics": {"model": "multirotor"},
         "separation": {"kind": "temporal", "distance": separation},
         "timing": {"kind": "fixed", "t_final": duration}, "cost": {"time": 0.0, "energy": 1.0},
         "vehicles": [{"id": k + 1, "start": a, "goal": [a[0] + length, a[1], a[2]]}

@@ -57,6 +57,7 @@ from pymavlink.dialects.v20.common import (
     MAV_STATE_ACTIVE,
     MAV_STATE_CRITICAL,
     MAV_STATE_STANDBY,
+    MAV_STATE_UNINIT,
     POSITION_TARGET_TYPEMASK_VX_IGNORE,
     POSITION_TARGET_TYPEMASK_VY_IGNORE,
     POSITION_TARGET_TYPEMASK_VZ_IGNORE,
@@ -154,6 +155,8 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_LAND_SPEED", 0.7, lo=0.3, hi=4.0),
     ParamSpec("MPC_THR_HOVER", 0.5, lo=0.1, hi=0.8),
     ParamSpec("MPC_TKO_SPEED", 1.5, lo=0.5, hi=5.0),
+    ParamSpec("NAV_DLL_ACT", 0, MAV_PARAM_TYPE_INT32, 0, 6),
+    ParamSpec("COM_DL_LOSS_T", 10.0, lo=5.0, hi=300.0),
     ParamSpec("SIH_KDV", 0.9, lo=0.0, hi=10.0),
     ParamSpec("SIH_MASS", 1.0, lo=0.05, hi=50.0),
     ParamSpec("SIM_DELAY", 0.0, lo=0.0, hi=1.0),
@@ -443,10 +446,17 @@ class Commander:
     """
 
     def __init__(self, instance: int, table: SetpointTable,
-                 params: dict[str, float] | None = None, home_alt_m: float = 0.0) -> None:
+                 params: dict[str, float] | None = None, home_alt_m: float = 0.0, *,
+                 boot_s: float = 0.0) -> None:
         if not 0 <= instance < table.n:
             raise ValueError(f"instance must be in [0, {table.n}), got {instance}")
+        if not (math.isfinite(boot_s) and boot_s >= 0.0):
+            raise ValueError(f"boot_s must be finite and >= 0, got {boot_s}")
         self.instance = instance
+        self.boot_s = boot_s
+        """Sim seconds of boot: PX4 reports system_status UNINIT and refuses to arm until
+        its pre-flight checks first pass (3–5 s on PX4 SITL)."""
+        self.t_s = 0.0
         self.sysid = instance + 1
         self.home_alt_m = float(home_alt_m)
         """AMSL of the vehicle's home, the origin of its local frame (NAV_TAKEOFF is AMSL)."""
@@ -507,11 +517,24 @@ class Commander:
         return mode
 
     @property
+    def booting(self) -> bool:
+        """True until `boot_s` of sim time have passed."""
+        return self.t_s < self.boot_s
+
+    @property
+    def prearm_ok(self) -> bool:
+        """PX4's arming checks pass for the current mode: booted, and not in OFFBOARD
+        without an offboard signal (PX4 SITL left disarmed in OFFBOARD reports UNINIT until
+        setpoints stream or the mode changes)."""
+        return not self.booting and not (self.main_mode == _M_OFFBOARD
+                                         and not self.offboard_signal(self.t_s))
+
+    @property
     def system_status(self) -> int:
-        """MAV_STATE: standby, active, or critical when armed in failsafe (PX4
-        ``HEARTBEAT.hpp``)."""
+        """MAV_STATE: uninit (booting, or disarmed with its arming checks failing), standby,
+        active, or critical when armed in failsafe (PX4 ``HEARTBEAT.hpp``)."""
         if not self.armed:
-            return MAV_STATE_STANDBY
+            return MAV_STATE_STANDBY if self.prearm_ok else MAV_STATE_UNINIT
         return MAV_STATE_CRITICAL if self.failsafe else MAV_STATE_ACTIVE
 
     @property
@@ -628,6 +651,10 @@ class Commander:
         if p[0] > 0.5:
             if self.armed:
                 return MAV_RESULT_ACCEPTED
+            if t_s < self.boot_s:  # PX4 Commander::arm(): the health and arming checks fail
+                self._say(MAV_SEVERITY_CRITICAL,
+                          "Arming denied: Resolve system health failures first")
+                return MAV_RESULT_TEMPORARILY_REJECTED
             if self.main_mode == _M_OFFBOARD and not self.offboard_signal(t_s):
                 self._say(MAV_SEVERITY_CRITICAL, "Arming denied: no offboard signal")
                 return MAV_RESULT_TEMPORARILY_REJECTED
@@ -738,6 +765,7 @@ class Commander:
         ``p_ned`` local NED position (m, 3 numbers), ``yaw_rad`` heading, ``on_ground`` from
         the land detector, ``thrust_frac`` = thrust / max thrust (drives the battery model).
         """
+        self.t_s = t_s
         self._p = p_ned
         self._yaw = yaw_rad
         if on_ground != self.landed:

@@ -3,7 +3,9 @@
     coopmav sim --vehicles 8 --layout square:40 --speed-factor 1.0 --seed 0
 
 prints each vehicle's connection URL (``udpin://127.0.0.1:14540+i``, PX4 SITL's) and
-serves until interrupted (SIGINT or SIGTERM), then closes every socket and exits 0.
+serves until interrupted (SIGINT or SIGTERM), then closes every socket and exits 0. When
+the fleet falls behind real time it prints a warning line on stderr (and every vehicle
+sends it as a STATUSTEXT), and the last line says how well it kept real time.
 ``register(subparsers)`` adds the ``sim`` subcommand to another argparse CLI.
 """
 
@@ -17,7 +19,7 @@ import threading
 from collections.abc import Sequence
 
 from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
-from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
+from sitl_mock.fleet import BOOT_S, DEFAULT_ORIGIN, Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
 from sitl_mock.keyfile import SigningKeys, key_option
 
@@ -76,6 +78,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
                              "vehicle's, or with ID: vehicle ID's (repeatable)")
     parser.add_argument("--duration", type=float, default=None,
                         help="stop after this many seconds of sim time")
+    parser.add_argument("--boot", type=float, default=BOOT_S, metavar="S",
+                        help=f"sim seconds each vehicle boots (UNINIT, arming refused) "
+                             f"({BOOT_S:g}; PX4 SITL: 3-5)")
     parser.add_argument("--px4-framing", action="store_true",
                         help="one MAVLink message per UDP datagram, as PX4 sends (default: "
                              "a tick's messages share datagrams up to 1400 bytes, faster)")
@@ -99,13 +104,15 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                        ports=ports, speed_factor=args.speed_factor, seed=args.seed,
                        params=tuple(args.param), signing_key=keys.mission,
                        signing_keys=tuple(sorted(keys.by_vehicle.items())),
-                       datagram_bytes=0 if args.px4_framing else PACKED_DATAGRAM_BYTES)
+                       datagram_bytes=0 if args.px4_framing else PACKED_DATAGRAM_BYTES,
+                       boot_s=args.boot)
 
 
 def run(args: argparse.Namespace) -> int:
     """Start the fleet, print the URLs, serve until Ctrl-C / SIGTERM / --duration."""
     try:
-        fleet = Fleet(config_from_args(args))
+        fleet = Fleet(config_from_args(args),
+                      on_behind=lambda text: print(text, file=sys.stderr, flush=True))
         fleet.open()
     except (ValueError, OSError) as exc:
         print(f"coopmav sim: {exc}", file=sys.stderr)
@@ -122,7 +129,7 @@ def run(args: argparse.Namespace) -> int:
     finally:
         signal.signal(signal.SIGTERM, previous)
         fleet.close()
-    print(f"stopped at t = {fleet.t_s:.2f} s of sim time", flush=True)
+    print(f"stopped at t = {fleet.t_s:.2f} s of sim time; {fleet.pace.summary()}", flush=True)
     return 0
 
 

@@ -51,7 +51,10 @@ from functools import cached_property
 from typing import Any
 
 import numpy as np
-from pymavlink.dialects.v20 import common as mavlink
+
+# `all` (common + the dialects): pymavlink 2.4's `common` module predates messages PX4
+# sends, such as CURRENT_MODE (436).
+from pymavlink.dialects.v20 import all as mavlink
 from scipy.spatial.transform import Rotation
 
 from sitl_mock.autopilot import Commander, param_from_wire, param_to_wire
@@ -90,6 +93,16 @@ FTP_RSP_ACK, FTP_RSP_NAK = 128, 129
 FTP_CMD_RESET_SESSIONS = 2
 FTP_SESSION_CMDS = frozenset({1, 5, 7, 15})  # terminate, read, write, burst read
 FTP_ERR_INVALID_SESSION, FTP_ERR_FILE_NOT_FOUND = 4, 10
+GCS_HEARTBEAT_TIMEOUT_S = 3.0
+"""A link counts as having a GCS for this long after a MAV_TYPE_GCS heartbeat on it; PX4
+sends STATUSTEXT only then (``src/modules/mavlink/streams/STATUSTEXT.hpp``)."""
+ESTIMATOR_FLAGS_OK = 0x3FF
+"""ESTIMATOR_STATUS.flags of a converged EKF2 on PX4 SITL (attitude, velocities, relative and
+absolute positions, predicted positions)."""
+# SYS_STATUS sensor masks of PX4 SITL (SIH): after boot, and while booting (no GPS, checks
+# not yet passed: no MAV_SYS_STATUS_PREARM_CHECK health bit).
+_SENSORS = (0x0300402F, 0x0301402F, 0x1320C83F)
+_SENSORS_BOOTING = (0x0300400F, 0x0301400F, 0x0320883F)
 
 
 @dataclass(frozen=True)
@@ -279,6 +292,7 @@ API_RATES_HZ = {
     "LOCAL_POSITION_NED": 30.0, "GLOBAL_POSITION_INT": 50.0, "SYS_STATUS": 5.0,
     "EXTENDED_SYS_STATE": 5.0, "TIMESYNC": 10.0, "ALTITUDE": 10.0, "VFR_HUD": 10.0,
     "GPS_RAW_INT": 8.0, "HOME_POSITION": 0.5, "GPS_GLOBAL_ORIGIN": 0.5, "BATTERY_STATUS": 0.5,
+    "ESTIMATOR_STATUS": 1.0, "CURRENT_MODE": 0.5,
 }
 GCS_RATES_HZ = {
     "HEARTBEAT": 1.0, "ATTITUDE": 50.0, "ATTITUDE_QUATERNION": 50.0,
@@ -342,6 +356,8 @@ class MavLink:
         """Frames share a datagram up to this many bytes; 0 = one frame each, as PX4."""
         self.statustext_id = 0
         """Next STATUSTEXT ``id`` on this link (PX4: one counter per link, from 0)."""
+        self.gcs_heard_s = -math.inf
+        """Sim time of the last MAV_TYPE_GCS heartbeat received on this link."""
         self._schedule = schedule
         self._column = schedule.add(self, owner)
 
@@ -769,6 +785,7 @@ class VehicleEndpoint:
             "EXTENDED_SYS_STATE": self._ext_sys_state, "HOME_POSITION": self._home_position,
             "GPS_GLOBAL_ORIGIN": self._gps_origin, "BATTERY_STATUS": self._battery_status,
             "AUTOPILOT_VERSION": self._autopilot_version,
+            "ESTIMATOR_STATUS": self._estimator_status, "CURRENT_MODE": self._current_mode,
         }
         self._ids = {getattr(mavlink, f"MAVLINK_MSG_ID_{name}"): name
                      for name in (*self._builders, *VECTOR_STREAMS)}
@@ -781,6 +798,7 @@ class VehicleEndpoint:
             "PING": self._on_ping, "TIMESYNC": self._on_timesync,
             "MISSION_REQUEST_LIST": self._on_mission_request_list,
             "FILE_TRANSFER_PROTOCOL": self._on_ftp,
+            "HEARTBEAT": self._on_heartbeat,
         }
 
     def open(self) -> None:
@@ -848,6 +866,8 @@ class VehicleEndpoint:
                 return mavlink.MAV_RESULT_ACCEPTED  # disabling a stream the mock never sends
             if name is None or name == "AUTOPILOT_VERSION":
                 return mavlink.MAV_RESULT_DENIED
+            if name == "HEARTBEAT":
+                return mavlink.MAV_RESULT_FAILED  # PX4 keeps its heartbeat at 1 Hz (observed)
             link.set_interval(name, p[1] if math.isfinite(p[1]) else 0.0, t_s)
             return mavlink.MAV_RESULT_ACCEPTED
         if command == mavlink.MAV_CMD_GET_MESSAGE_INTERVAL:
@@ -929,7 +949,7 @@ class VehicleEndpoint:
         try:
             stored = self.commander.set_param(name, value)
         except ValueError as exc:
-            self._status_text(mavlink.MAV_SEVERITY_WARNING, str(exc))
+            self.status_text(mavlink.MAV_SEVERITY_WARNING, str(exc))
         else:
             if self._param_set_hook is not None:
                 self._param_set_hook(name, stored)
@@ -972,13 +992,22 @@ class VehicleEndpoint:
         link.queue(mavlink.MAVLink_file_transfer_protocol_message(
             0, msg.get_srcSystem(), msg.get_srcComponent(), list(p)))
 
-    def _status_text(self, severity: int, text: str) -> None:
-        """STATUSTEXT as PX4's ``streams/STATUSTEXT.hpp`` sends it on every link: a text
-        of more than 50 bytes in 50-byte chunks (the last one NUL-padded), all with the
-        link's next ``id`` and ``chunk_seq`` 0, 1, …; one of up to 50 bytes in one."""
+    def _on_heartbeat(self, link, msg) -> None:
+        if msg.type == mavlink.MAV_TYPE_GCS:
+            link.gcs_heard_s = self._current_frame.t_s
+
+    def status_text(self, severity: int, text: str) -> None:
+        """STATUSTEXT as PX4's ``streams/STATUSTEXT.hpp`` sends it, on every link that
+        heard a GCS heartbeat within `GCS_HEARTBEAT_TIMEOUT_S` (PX4 sends none to a link
+        without a GCS): a text of more than 50 bytes in 50-byte chunks (the last one
+        NUL-padded), all with the link's next ``id`` and ``chunk_seq`` 0, 1, …; one of up to
+        50 bytes in one."""
         raw = text.encode()[:STATUSTEXT_MAX_BYTES]
         n = STATUSTEXT_CHUNK_BYTES
+        t_s = self.commander.t_s
         for link in self.links:
+            if t_s - link.gcs_heard_s > GCS_HEARTBEAT_TIMEOUT_S:
+                continue
             text_id = link.statustext_id
             link.statustext_id = (text_id + 1) & 0xFFFF
             for k in range(max(1, -(-len(raw) // n))):
@@ -989,7 +1018,7 @@ class VehicleEndpoint:
     def queue_status_texts(self) -> None:
         """Queue the commander's pending STATUSTEXTs on every link."""
         for text in self.commander.pop_status_texts():
-            self._status_text(text.severity, text.text)
+            self.status_text(text.severity, text.text)
 
     def queue_stream(self, link: MavLink, name: str, frame: TelemetryFrame) -> None:
         """Queue this vehicle's ``name`` message on ``link``, built from ``frame``."""
@@ -1026,9 +1055,20 @@ class VehicleEndpoint:
 
     def _sys_status(self):
         b = self.commander.battery()
+        c = self.commander
+        sensors = _SENSORS_BOOTING if c.booting else _SENSORS if c.prearm_ok else (
+            *_SENSORS[:2], _SENSORS[2] & ~mavlink.MAV_SYS_STATUS_PREARM_CHECK)
         return mavlink.MAVLink_sys_status_message, (
-            0x0300402F, 0x0301402F, 0x1320C83F, 250, round(b.voltage_v * 1000.0),
+            *sensors, 250, round(b.voltage_v * 1000.0),
             round(b.current_a * 100.0), round(b.remaining * 100.0), 0, 0, 0, 0, 0, 0)
+
+    def _estimator_status(self):
+        return mavlink.MAVLink_estimator_status_message, (
+            self._current_frame.t_us, ESTIMATOR_FLAGS_OK, 0.1, 0.1, 0.1, 0.1, 0.0, 0.0, 0.5, 0.8)
+
+    def _current_mode(self):
+        c = self.commander.custom_mode
+        return mavlink.MAVLink_current_mode_message, (0, c, c)
 
     def _ext_sys_state(self):
         return mavlink.MAVLink_extended_sys_state_message, (

@@ -41,6 +41,43 @@ from sitl_mock.geo import GeoOrigin
 
 DEFAULT_ORIGIN = GeoOrigin(47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (PX4_HOME_LAT/LON/ALT, Zürich)."""
+MAX_VEHICLES = 250
+"""Largest fleet (system ids 1..250, as PX4's MAV_SYS_ID range)."""
+BOOT_S = 2.0
+"""Default boot time (sim s): system_status UNINIT, arming refused. PX4 SITL takes 3–5 s;
+the mock is quicker so that tests stay short."""
+BEHIND_FACTOR = 0.9
+"""The fleet is behind real time over a window when it advanced less than this fraction
+of the sim time its speed factor asks for."""
+BEHIND_WINDOW_S = 1.0
+"""Wall seconds over which the pace is measured."""
+BEHIND_REPEAT_S = 10.0
+"""While behind, the warning is repeated this often (wall s)."""
+
+
+@dataclass
+class PaceRecord:
+    """What the fleet measured of its own pace (`Fleet.pace`): measured windows, those in
+    which it fell behind real time (`BEHIND_FACTOR`), the wall seconds spent behind, the
+    least achieved fraction of the requested speed, and the warnings it gave."""
+
+    windows: int = 0
+    behind_windows: int = 0
+    behind_s: float = 0.0
+    min_factor: float = math.inf
+    warnings: int = 0
+
+    @property
+    def fell_behind(self) -> bool:
+        return self.behind_windows > 0
+
+    def summary(self) -> str:
+        """One line for the user, e.g. "behind real time for 12.0 s, at worst 0.50× the
+        requested speed"."""
+        if not self.fell_behind:
+            return "kept real time"
+        return (f"behind real time for {self.behind_s:.1f} s, at worst "
+                f"{self.min_factor:.2f}x the requested speed")
 
 def layout_offsets(spec: str, n: int) -> list[tuple[float, float]]:
     """Spawn points (north_m, east_m) for ``n`` vehicles from ``"kind:size"``.
@@ -90,7 +127,8 @@ class FleetConfig:
     ``math.inf``. ``datagram_bytes`` is how far messages of one tick share a UDP datagram
     (0 = one message per datagram, as PX4 sends them; see ``endpoint``). ``signing_key``
     signs every vehicle's links; ``signing_keys`` ((sysid, key) pairs) gives vehicles keys
-    of their own (a vehicle with neither is unsigned).
+    of their own (a vehicle with neither is unsigned). ``boot_s``: sim seconds each vehicle
+    reports UNINIT and refuses to arm, as PX4 does while booting.
     """
 
     n_vehicles: int = 1
@@ -107,10 +145,12 @@ class FleetConfig:
     signing_keys: tuple[tuple[int, bytes], ...] = ()
     datagram_bytes: int = PACKED_DATAGRAM_BYTES
     physics_rate_hz: float = 250.0
+    boot_s: float = BOOT_S
 
     def __post_init__(self) -> None:
-        if not isinstance(self.n_vehicles, int) or not 1 <= self.n_vehicles <= 250:
-            raise ValueError(f"n_vehicles must be an int in [1, 250], got {self.n_vehicles!r}")
+        if not isinstance(self.n_vehicles, int) or not 1 <= self.n_vehicles <= MAX_VEHICLES:
+            raise ValueError(f"n_vehicles must be an int in [1, {MAX_VEHICLES}], got "
+                             f"{self.n_vehicles!r}")
         if not (self.speed_factor > 0.0):
             raise ValueError(f"speed_factor must be > 0 (inf = unbounded), got {self.speed_factor}")
         if not (math.isfinite(self.physics_rate_hz) and self.physics_rate_hz >= 250.0):
@@ -132,6 +172,8 @@ class FleetConfig:
             raise ValueError("datagram_bytes must be an int in [0, 65507] (0 = one message "
                              f"per datagram, as PX4), got {self.datagram_bytes!r}")
         layout_offsets(self.layout, self.n_vehicles)   # validates the spec
+        if not (math.isfinite(self.boot_s) and self.boot_s >= 0.0):
+            raise ValueError(f"boot_s must be finite and >= 0, got {self.boot_s}")
 
 
 class Fleet:
@@ -143,8 +185,12 @@ class Fleet:
 
     def __init__(self, config: FleetConfig | None = None, *,
                  wall_clock: Callable[[], float] = time.monotonic,
-                 unix_time: Callable[[], float] = time.time) -> None:
+                 unix_time: Callable[[], float] = time.time,
+                 on_behind: Callable[[str], None] | None = None) -> None:
         self.config = cfg = config if config is not None else FleetConfig()
+        self.pace = PaceRecord()
+        """How the loop kept real time (`run` measures it)."""
+        self._on_behind = on_behind
         n = cfg.n_vehicles
         self.n = n
         self.dt_s = 1.0 / cfg.physics_rate_hz
@@ -172,7 +218,8 @@ class Fleet:
         home_lat, home_lon, _ = cfg.origin.to_geodetic(self.spawn_ned)
         home_alt = ([h[2] for h in cfg.homes_lla] if cfg.homes_lla is not None
                     else [cfg.origin.alt_m] * n)
-        self.commanders = [Commander(i, self.table, overrides, home_alt_m=home_alt[i])
+        self.commanders = [Commander(i, self.table, overrides, home_alt_m=home_alt[i],
+                                     boot_s=cfg.boot_s)
                            for i in range(n)]
         self.schedule = StreamSchedule()
         self._outbox: list[MavLink] = []
@@ -292,10 +339,18 @@ class Fleet:
 
     def run(self, stop: threading.Event, duration_s: float | None = None) -> None:
         """Tick until ``stop`` is set (or ``duration_s`` of sim time passed), paced at
-        ``speed_factor`` × real time; if the CPU falls > 0.5 s behind, pacing restarts."""
+        ``speed_factor`` × real time; if the CPU falls > 0.5 s behind, pacing restarts.
+
+        The pace is measured over every ``BEHIND_WINDOW_S`` of wall time (`pace`); when the
+        fleet advanced less than ``BEHIND_FACTOR`` of the requested sim time it is behind
+        real time: it says so (``on_behind`` and a STATUSTEXT warning from every vehicle,
+        repeated every ``BEHIND_REPEAT_S`` while it lasts) — a mock that falls behind
+        sends heartbeats and telemetry late, and a client must not take that for PX4."""
         speed = self.config.speed_factor
         wall0, sim0 = self._wall_clock(), self.sim.t_s
         self._run_span = (wall0, sim0, wall0, sim0)
+        win_wall, win_sim = wall0, sim0
+        next_warning = -math.inf
         end = math.inf if duration_s is None else sim0 + duration_s
         while not stop.is_set() and self.sim.t_s < end - 1e-9:
             self.tick()
@@ -303,11 +358,38 @@ class Fleet:
             self._run_span = (*self._run_span[:2], wall, self.sim.t_s)
             if math.isinf(speed):
                 continue
+            if wall - win_wall >= BEHIND_WINDOW_S:
+                factor = (self.sim.t_s - win_sim) / speed / (wall - win_wall)
+                if self._record_pace(factor, wall - win_wall) and wall >= next_warning:
+                    self._warn_behind(factor)
+                    next_warning = wall + BEHIND_REPEAT_S
+                win_wall, win_sim = wall, self.sim.t_s
             ahead = (self.sim.t_s - sim0) / speed - (wall - wall0)
             if ahead > 0.0:
                 stop.wait(ahead)
             elif ahead < -0.5:
                 wall0, sim0 = self._wall_clock(), self.sim.t_s
+
+    def _record_pace(self, factor: float, window_s: float) -> bool:
+        """Record one window's achieved fraction of the requested speed; True if behind."""
+        pace = self.pace
+        pace.windows += 1
+        pace.min_factor = min(pace.min_factor, factor)
+        if factor >= BEHIND_FACTOR:
+            return False
+        pace.behind_windows += 1
+        pace.behind_s += window_s
+        return True
+
+    def _warn_behind(self, factor: float) -> None:
+        speed = self.config.speed_factor
+        text = (f"sitl_mock: behind real time: {factor * speed:.2f}x instead of "
+                f"{speed:g}x ({self.n} vehicles)")
+        self.pace.warnings += 1
+        for ep in self.endpoints:
+            ep.status_text(4, text)   # MAV_SEVERITY_WARNING
+        if self._on_behind is not None:
+            self._on_behind(text)
 
     def tick(self) -> None:
         """One physics step of the whole fleet, with MAVLink I/O."""

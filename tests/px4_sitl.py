@@ -42,7 +42,7 @@ import sys
 import tempfile
 import time
 import uuid
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -219,8 +219,10 @@ class Px4Fleet:
             raise Px4SitlError(f"{LAUNCHER} {' '.join(args)}: no answer in {timeout:g} s") \
                 from exc
 
-    def start(self) -> Px4Fleet:
-        """Create the namespace, boot every instance, wait until all are ready."""
+    def start(self, before_boot: Callable[[], None] | None = None) -> Px4Fleet:
+        """Create the namespace, boot every instance, wait until all are ready.
+        before_boot runs once the namespace is up, before PX4 starts (a client that must
+        hear PX4 boot)."""
         if self.state_dir is not None:
             raise Px4SitlError("fleet already started")
         root = Path("/var/tmp") if Path("/var/tmp").is_dir() else Path.home() / ".cache"
@@ -230,6 +232,8 @@ class Px4Fleet:
             self._netns_made = True
             _run(self.exec(["ip", "link", "set", "lo", "up"]))
             self._extract()
+            if before_boot is not None:
+                before_boot()
             self._boot()
         except BaseException:
             self.stop()

@@ -26,7 +26,7 @@ from timing import lateness
 from offboard.agent import AgentConfig, Phase, VehicleAgent
 from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.frames import GeodeticPoint
-from offboard.link import Px4Mode, VehicleLink
+from offboard.link import STATE_STREAM_HZ, Px4Mode, VehicleLink
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import PortPlan
@@ -150,10 +150,14 @@ def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
         assert agent.phase is Phase.FAILSAFE
         assert "left OFFBOARD" in agent.reason and "LAND" in agent.reason
         sent_at_stop = link.stats().tx_setpoints
-        # Heartbeats are 1 Hz: the agent sees the mode PX4 switched to (before it sent the
-        # ACK) within a heartbeat period, plus a cycle and its own worst lateness.
-        assert agent.report().events[-1].kind == "mode"
-        assert steps[-1] - acked[0] <= 1.0 + 1.0 / 50.0 + lateness(steps, 1.0 / 50.0)
+        # CURRENT_MODE (asked for at STATE_STREAM_HZ) tells the mode PX4 switched to (before
+        # it sent the ACK) without waiting for the 1 Hz heartbeat: within one of its periods,
+        # plus a cycle and the agent's own worst lateness. EXTENDED_SYS_STATE may say
+        # LANDING in the same cycle.
+        modes = [e.detail for e in agent.report().events if e.kind == "mode"]
+        assert modes[-1].startswith("LAND")
+        assert steps[-1] - acked[0] <= (1.0 / STATE_STREAM_HZ + 1.0 / 50.0
+                                        + lateness(steps, 1.0 / 50.0))
         agent.step()  # a finished agent sends nothing more
         # PX4 (the mock) lands the vehicle on its own; nobody fights it.
         deadline = clock.now() + 15.0

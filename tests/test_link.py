@@ -359,7 +359,7 @@ def test_setpoint_wire_format_and_our_heartbeat():
         assert boots == sorted(boots) and boots[-1] > boots[0]
         assert _until(lambda: len(peer.of_type("HEARTBEAT")) >= 4, 1.5)
         hb = peer.of_type("HEARTBEAT")[0]
-        assert hb.type == mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+        assert hb.type == mavlink.MAV_TYPE_GCS  # PX4 sends STATUSTEXT only to a GCS
         assert hb.autopilot == mavlink.MAV_AUTOPILOT_INVALID
         assert link.stats().tx_setpoints == 3
 
@@ -588,3 +588,78 @@ def test_clocks():
     assert real.now() - a >= 0.01
     with pytest.raises(ValueError, match="speed_factor"):
         ScaledClock(0.0)
+
+
+# ---------------------------------------------------------------------------- PX4's words
+def test_heartbeats_from_another_system_are_named_in_the_connect_error():
+    """A mission vehicle id that is not the autopilot's MAV_SYS_ID: heartbeats do arrive, and
+    the error says from whom (not just "no heartbeat")."""
+    with FakeVehicle(sysid=1) as peer:
+        link = _link(peer, target_system=2)
+        with pytest.raises(ConnectTimeout, match=r"no autopilot heartbeat within 0\.5 s: "
+                           r"heartbeats arrive from sysid 1, compid 1 on this link, not the "
+                           r"mission's vehicle 2"):
+            link.connect(timeout=0.5)
+        assert link.heard_heartbeats() == {(1, 1): (mavlink.MAV_TYPE_QUADROTOR,
+                                                    mavlink.MAV_AUTOPILOT_PX4)}
+        link.close()
+
+
+def test_chunked_statustexts_reach_the_events_whole():
+    seen = []
+    with FakeVehicle() as peer, _link(peer, on_event=seen.append).connect(3.0) as link:
+        text = b"Arming denied: Resolve system health failures first"
+        peer.mav.statustext_send(mavlink.MAV_SEVERITY_CRITICAL, text[:50], 3, 0)
+        peer.mav.statustext_send(mavlink.MAV_SEVERITY_CRITICAL, text[50:] + b"\t", 3, 1)
+        peer.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, b"Armed by external command", 4, 0)
+        assert _until(lambda: len(link.statustexts()) == 2)
+        first, second = link.statustexts()
+        assert (first.severity, first.text) == (2, text.decode())
+        assert second.text == "Armed by external command"
+        details = [e.detail for e in seen if e.kind == "statustext"]
+        assert details == [f"CRITICAL: {text.decode()}", "INFO: Armed by external command"]
+
+
+def test_armed_and_mode_come_from_the_ack_and_current_mode_not_the_1_hz_heartbeat():
+    """PX4's heartbeat is 1 Hz (it refuses a faster one): the link takes armed from the
+    accepted arm ACK (a heartbeat PX4 sent before the change is not believed) and the mode
+    from CURRENT_MODE, and asks for CURRENT_MODE and EXTENDED_SYS_STATE at 10 Hz."""
+    with FakeVehicle(hb_period=0.5) as peer, _link(peer).connect(3.0) as link:
+        intervals = {int(m.param1): m.param2 for m in peer.of_type("COMMAND_LONG")
+                     if m.command == mavlink.MAV_CMD_SET_MESSAGE_INTERVAL}
+        assert intervals[mavlink.MAVLINK_MSG_ID_CURRENT_MODE] == 1e5
+        assert intervals[mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE] == 1e5
+        peer.heartbeats = False  # from here on, only stale heartbeats
+        pending = link.arm_command(True)
+        assert _until(lambda: pending.done) and pending.check()
+        assert link.state().armed  # at the ACK, no heartbeat since
+        peer.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
+                                mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, peer.custom_mode,
+                                mavlink.MAV_STATE_STANDBY)  # sent before the arm took effect
+        time.sleep(0.1)
+        assert link.state().armed
+        offboard = Px4Mode.OFFBOARD.value[0] << 16
+        peer.mav.current_mode_send(0, offboard, offboard)
+        assert _until(lambda: link.state().mode is Px4Mode.OFFBOARD, 0.3)
+        kinds = [(e.kind, e.detail) for e in link.events()]
+        assert ("armed", "COMMAND_ACK") in kinds and ("mode", "OFFBOARD (CURRENT_MODE)") in kinds
+
+
+def test_health_is_what_sys_status_gps_and_estimator_status_say():
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        h = link.health()
+        assert h.sensors_health is None and h.gps_fix_type is None and not h.home_known
+        peer.mav.sys_status_send(0x0300402F, 0x0301402F, 0x0320883F, 250, 15800, 120, 64,
+                                 0, 0, 0, 0, 0, 0)
+        peer.mav.gps_raw_int_send(0, 2, 473977420, 85455940, 488000, 120, 150, 0, 0, 5)
+        peer.mav.estimator_status_send(0, 0x3FF, 0, 0, 0, 0, 0, 0, 0, 0)
+        peer.mav.home_position_send(473977420, 85455940, 488000, 0, 0, 0, [1, 0, 0, 0], 0, 0,
+                                    0)
+        assert _until(lambda: link.health().estimator_flags is not None
+                      and link.health().home_known and link.health().gps_fix_type is not None)
+        h = link.health()
+        assert (h.sensors_present, h.sensors_enabled, h.sensors_health) == (
+            0x0300402F, 0x0301402F, 0x0320883F)
+        assert h.unhealthy_sensors == 0x4000  # position control (PX4 while booting)
+        assert (h.battery_remaining_pct, h.battery_voltage_v) == (64, 15.8)
+        assert (h.gps_fix_type, h.gps_satellites, h.estimator_flags) == (2, 5, 0x3FF)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 import re
@@ -10,7 +11,7 @@ import numpy as np
 import pytest
 
 from coordination.coordinator import GammaRecord, write_gamma_history
-from groundstation.report import RunInfo, build_report, write_run_info
+from groundstation.report import RunInfo, build_report, read_run_info, write_run_info
 from offboard.cycle_log import CycleLog
 
 RATE = 50.0
@@ -104,3 +105,93 @@ def test_not_a_run_directory_is_a_clear_error(tmp_path):
         build_report(tmp_path)
     with pytest.raises(ValueError, match="not a directory"):
         build_report(tmp_path / "nope")
+
+
+def _rewrite_run(run_dir, **changes):
+    info = dataclasses.replace(read_run_info(run_dir), **changes)
+    write_run_info(run_dir, info)
+
+
+def test_a_vehicle_that_failsafed_after_its_goal_did_not_arrive_on_its_own(tmp_path):
+    """Both vehicles reach HOLD in the logs, but vehicle 2 ended in PX4's failsafe (its
+    heartbeat lost, as under an overloaded mock): it is not counted as arrived, the
+    failsafe is counted, and `coopmav report` exits 1 naming it next to what PX4 said."""
+    write_logs(tmp_path)
+    _rewrite_run(tmp_path, outcomes={1: {"phase": "done", "reason": "landed"},
+                                     2: {"phase": "failsafe", "reason": "heartbeat lost"}},
+                 statustexts={2: ((3.5, 2, "Failsafe activated"), (3.6, 6, "Takeoff"),
+                                  (30.0, 4, "long after"))},
+                 mock_min_speed_fraction=0.5)
+    s = build_report(tmp_path)
+    assert (s["vehicles_arrived"], s["vehicles_failsafe"], s["vehicles_aborted"]) == (1, 1, 0)
+    assert s["arrival_spread_s"] == 0.0  # only vehicle 1 arrived
+    assert s["outcomes"]["2"]["px4"] == []  # no stop event in the hand-made log
+    assert s["mock_fell_behind_real_time"] and s["mock_min_speed_fraction"] == 0.5
+    assert s["autopilot_warnings"] == 2
+    md = (tmp_path / "report.md").read_text()
+    assert "| vehicles arrived | 1 / 2 |" in md
+    assert "| vehicles ended in failsafe / aborted | 1 / 0 |" in md
+    assert "CRITICAL: Failsafe activated" in md
+
+
+def test_report_exit_status_and_printed_paths_tell_the_truth(tmp_path, capsys):
+    from groundstation.cli import main
+
+    write_logs(tmp_path)
+    assert main(["report", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert f"report: {tmp_path / 'report.md'}" in out and (tmp_path / "report.md").exists()
+    _rewrite_run(tmp_path, outcomes={1: {"phase": "done", "reason": "landed"},
+                                     2: {"phase": "failsafe", "reason": "heartbeat lost"}})
+    assert main(["report", str(tmp_path)]) == 1
+    assert "vehicle 2: failsafe: heartbeat lost" in capsys.readouterr().err
+    empty = tmp_path / "empty"
+    empty.mkdir()
+    assert main(["report", str(empty)]) == 2
+    captured = capsys.readouterr()
+    assert "run.json: missing" in captured.err and "report:" not in captured.out
+
+
+def test_finish_prints_a_failed_report_and_names_no_file(tmp_path, capsys):
+    from groundstation.cli import _finish
+
+    assert _finish("fly", {"error": "ValueError: boom"}, tmp_path) == 1
+    captured = capsys.readouterr()
+    assert "report not written: ValueError: boom" in captured.err
+    assert "report:" not in captured.out
+
+
+def test_one_vehicle_run_gets_a_full_report(tmp_path):
+    write_logs(tmp_path)
+    for path in tmp_path.glob("*_2.jsonl"):
+        path.unlink()
+    _rewrite_run(tmp_path, vehicle_ids=(1,), outcomes={1: {"phase": "done",
+                                                           "reason": "landed"}})
+    s = build_report(tmp_path)
+    assert s["vehicles"] == s["vehicles_arrived"] == 1
+    assert s["min_separation_m"] is None and s["max_coordination_error"] is None
+    assert s["max_tracking_error_m"] == pytest.approx(0.1 * np.abs(np.sin(
+        np.arange(0.0, 3.0 - 1e-9, 1.0 / RATE))).max())
+    for png in ("paths_3d.png", "tracking_error.png", "separation.png"):
+        assert (tmp_path / png).stat().st_size > 5000
+
+
+def test_a_run_where_nothing_flew_still_reports_outcomes_and_messages(tmp_path):
+    refused = "arm refused: MAV_RESULT_TEMPORARILY_REJECTED"
+    for vid in (1, 2):
+        log = CycleLog(tmp_path / f"vehicle_{vid}.jsonl")
+        log.event(2.0, "phase", "prestream")
+        log.event(4.1, "stop", refused)
+        log.close()
+    write_run_info(tmp_path, RunInfo(
+        "fly", "refused", (1, 2), 1.0, RATE, 0, 0,
+        {vid: {"phase": "aborted", "reason": refused} for vid in (1, 2)},
+        statustexts={1: ((4.1, 2, "Arm auth: No response"),
+                         (4.15, 2, "Arming denied: Resolve system health failures first"))}))
+    s = build_report(tmp_path)
+    assert s["vehicles_arrived"] == 0 and s["vehicles_aborted"] == 2
+    assert s["min_separation_m"] is None and s["outcomes"]["2"]["px4"] == []
+    assert s["outcomes"]["1"]["px4"] == ["Arm auth: No response",
+                                         "Arming denied: Resolve system health failures first"]
+    md = (tmp_path / "report.md").read_text()
+    assert "arm refused" in md and "Arm auth: No response" in md and "no figures" in md

@@ -3,6 +3,7 @@
 what PX4 SITL (SIH) was observed to do."""
 
 import math
+import threading
 
 import numpy as np
 import pytest
@@ -23,7 +24,13 @@ from sitl_mock.autopilot import (
     param_to_wire,
 )
 from sitl_mock.dynamics import G_MPS2
-from sitl_mock.fleet import Fleet, FleetConfig, layout_offsets
+from sitl_mock.fleet import (
+    BEHIND_REPEAT_S,
+    BEHIND_WINDOW_S,
+    Fleet,
+    FleetConfig,
+    layout_offsets,
+)
 
 ARM = (1.0, 0, 0, 0, 0, 0, 0)
 DISARM = (0.0, 0, 0, 0, 0, 0, 0)
@@ -35,7 +42,8 @@ RATES_ONLY = 128   # SET_ATTITUDE_TARGET: attitude ignored, body rates + thrust 
 
 
 def make_fleet(n=1, **kw):
-    return Fleet(FleetConfig(n_vehicles=n, **kw))
+    """A fleet whose vehicles have booted (the boot rule has a test of its own)."""
+    return Fleet(FleetConfig(n_vehicles=n, **{"boot_s": 0.0, **kw}))
 
 
 def run(fleet, seconds, each_tick=None):
@@ -299,3 +307,54 @@ def test_homes_given_as_lat_lon_alt():
         np.testing.assert_array_equal(frame.p_ned[i], 0.0)
     with pytest.raises(ValueError, match="homes_lla"):
         make_fleet(2, homes_lla=homes[:1])
+
+
+def test_a_booting_vehicle_says_uninit_and_refuses_to_arm_as_px4():
+    """PX4 SITL reports system_status UNINIT (0) for its first seconds, until its pre-flight
+    checks pass, and refuses to arm with "Arming denied: Resolve system health failures
+    first" (PX4 Commander::arm)."""
+    fleet = Fleet(FleetConfig(n_vehicles=1, boot_s=1.0))
+    cmd = fleet.commanders[0]
+    run(fleet, 0.5)
+    assert cmd.booting and cmd.system_status == 0
+    assert cmd.command(MAV_CMD_COMPONENT_ARM_DISARM, ARM, fleet.t_s) == \
+        MAV_RESULT_TEMPORARILY_REJECTED
+    assert texts(cmd) == ["Arming denied: Resolve system health failures first"]
+    run(fleet, 0.6)
+    assert not cmd.booting and cmd.system_status == 3
+    assert cmd.command(MAV_CMD_COMPONENT_ARM_DISARM, ARM, fleet.t_s) == MAV_RESULT_ACCEPTED
+
+
+def _paced_fleet(wall: dict, wall_per_tick: float, **kw):
+    """A fleet whose every tick costs `wall_per_tick` physics steps of (fake) wall time."""
+    fleet = Fleet(FleetConfig(n_vehicles=1), wall_clock=lambda: wall["t"], **kw)
+    real_tick = fleet.tick
+
+    def tick():
+        real_tick()
+        wall["t"] += wall_per_tick * fleet.dt_s
+
+    fleet.tick = tick
+    return fleet
+
+
+def test_the_fleet_says_when_it_falls_behind_real_time():
+    """Every tick costs two physics steps of wall time at speed 1: the fleet keeps half the
+    requested speed, records it, warns once per BEHIND_REPEAT_S and tells its GCSs."""
+    wall = {"t": 0.0}
+    said, queued = [], []
+    fleet = _paced_fleet(wall, 2.0, on_behind=said.append)
+    fleet.endpoints[0].status_text = lambda sev, text: queued.append((sev, text))
+    fleet.run(threading.Event(), duration_s=6.0)
+    pace = fleet.pace
+    assert pace.min_factor == pytest.approx(0.5, abs=0.01)
+    assert pace.behind_windows == pace.windows >= 12 / BEHIND_WINDOW_S - 1
+    assert pace.behind_s == pytest.approx(12.0, abs=BEHIND_WINDOW_S)
+    assert len(said) == pace.warnings == math.ceil(12.0 / BEHIND_REPEAT_S)
+    assert said[0] == "sitl_mock: behind real time: 0.50x instead of 1x (1 vehicles)"
+    assert queued[0] == (4, said[0])   # a STATUSTEXT, MAV_SEVERITY_WARNING
+    assert pace.summary() == (f"behind real time for {pace.behind_s:.1f} s, at worst 0.50x "
+                              "the requested speed")
+    on_time = _paced_fleet(wall, 1.0)
+    on_time.run(threading.Event(), duration_s=3.0)
+    assert not on_time.pace.fell_behind and on_time.pace.summary() == "kept real time"

@@ -2,6 +2,7 @@
 
 import argparse
 import math
+import re
 import signal
 import socket
 import subprocess
@@ -80,4 +81,10 @@ def test_module_prints_urls_serves_and_stops_on_ctrl_c():
             proc.communicate()
         listener.close()
     assert proc.returncode == 0, err
-    assert "stopped at t =" in out
+    # The last line says how well the fleet kept real time; a fleet that fell behind also
+    # warned on stderr while it was behind.
+    pace = re.search(r"stopped at t = [\d.]+ s of sim time; (kept real time|behind real time "
+                     r"for [\d.]+ s, at worst [\d.]+x the requested speed)", out)
+    assert pace, out
+    if pace.group(1) != "kept real time":
+        assert "sitl_mock: behind real time:" in err

@@ -16,14 +16,16 @@ from sitl_mock.endpoint import PortPlan  # noqa: E402
 from sitl_mock.fleet import Fleet, FleetConfig  # noqa: E402
 
 G = 9.80665
-ACCEPTED, TEMP_REJECTED, UNSUPPORTED = 0, 1, 3
+ACCEPTED, TEMP_REJECTED, UNSUPPORTED, FAILED = 0, 1, 3, 4
 MODE_OFFBOARD = 0x00060000
 CMD_ARM, CMD_SET_MODE, CMD_TAKEOFF, CMD_LAND = 400, 176, 22, 21
 CMD_SET_INTERVAL, CMD_REQUEST_MESSAGE = 511, 512
 
 
 class Client:
-    """A ground station on ``udpin://127.0.0.1:port`` talking to system ``sysid``."""
+    """A ground station on ``udpin://127.0.0.1:port`` talking to system ``sysid``; it
+    heartbeats as a GCS (1 Hz, once it heard the vehicle), as PX4 needs before it sends
+    STATUSTEXT."""
 
     def __init__(self, port: int, sysid: int, **kw):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
@@ -31,14 +33,24 @@ class Client:
         self.sysid = sysid
         self.last_ms = 0
         self.seen = collections.deque(maxlen=2000)   # non-telemetry messages, in order
+        self._next_heartbeat = 0.0
+        self.heartbeat_type = mavutil.mavlink.MAV_TYPE_GCS
 
     def close(self):
         self.conn.close()
+
+    def wait_ready(self, timeout=30.0):
+        """Wait for the end of the vehicle's boot (system_status UNINIT → STANDBY)."""
+        return self.recv("HEARTBEAT", timeout, lambda m: m.system_status == 3)
 
     def recv(self, types, timeout=10.0, cond=None):
         deadline = time.monotonic() + timeout
         types = [types] if isinstance(types, str) else list(types)
         while time.monotonic() < deadline:
+            if time.monotonic() >= self._next_heartbeat and self.conn.clients:
+                self.conn.mav.heartbeat_send(self.heartbeat_type,
+                                             mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+                self._next_heartbeat = time.monotonic() + 1.0
             msg = self.conn.recv_match(blocking=True, timeout=0.2)
             if msg is None:
                 continue
@@ -68,12 +80,14 @@ class Client:
 def fleet_factory():
     fleets, clients = [], []
 
-    def make(n=1, instance=0, speed=4.0, **kw):
+    def make(n=1, instance=0, speed=4.0, ready=True, **kw):
         plan = PortPlan.random_free(n)
         fleet = Fleet(FleetConfig(n_vehicles=n, ports=plan, speed_factor=speed, **kw))
         client = Client(plan.api_send(instance), instance + 1)
         clients.append(client)
         fleets.append(fleet.start())
+        if ready:
+            client.wait_ready()
         return fleet, client
 
     yield make
@@ -85,11 +99,25 @@ def fleet_factory():
 
 
 def test_heartbeat_identity_and_default_mode(fleet_factory):
-    _fleet, client = fleet_factory(n=3, instance=2)
+    _fleet, client = fleet_factory(n=3, instance=2, ready=False)
     hb = client.recv("HEARTBEAT")
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (3, 1)
     assert (hb.type, hb.autopilot, hb.mavlink_version) == (2, 12, 3)
+    # Booting, as PX4: UNINIT, pre-arm health bit clear, arming refused with PX4's words.
+    assert (hb.base_mode, hb.custom_mode, hb.system_status) == (0x1D, 0x03040000, 0)
+    status = client.recv("SYS_STATUS")
+    assert not status.onboard_control_sensors_health & 0x10000000
+    assert client.command(CMD_ARM, 1) == TEMP_REJECTED
+    # 51 characters: two chunks of one id, as PX4 sends it (the first one 50 long).
+    first, second = client.recv("STATUSTEXT"), client.recv("STATUSTEXT")
+    assert (first.id, first.chunk_seq, second.id, second.chunk_seq) == (
+        first.id, 0, first.id, 1)
+    assert first.text + second.text == "Arming denied: Resolve system health failures first"
+    hb = client.wait_ready()
     assert (hb.base_mode, hb.custom_mode, hb.system_status) == (0x1D, 0x03040000, 3)
+    status = client.recv("SYS_STATUS")
+    assert status.onboard_control_sensors_health & 0x10000000
+    assert client.command(CMD_ARM, 1) == ACCEPTED
     home = client.recv("HOME_POSITION")
     origin = client.recv("GPS_GLOBAL_ORIGIN")
     assert (home.latitude, home.longitude) == (origin.latitude, origin.longitude)
@@ -286,6 +314,23 @@ def test_arming_in_offboard_refused_without_stream(fleet_factory):
     assert client.command(CMD_ARM, 1) == ACCEPTED
 
 
+def test_statustext_goes_only_to_a_link_that_heard_a_gcs_heartbeat(fleet_factory):
+    """As PX4 (`streams/STATUSTEXT.hpp`): a client heartbeating as an onboard controller
+    hears none of the vehicle's reasons; once it heartbeats as a GCS, it does."""
+    _fleet, client = fleet_factory(ready=False)
+    client.heartbeat_type = mavutil.mavlink.MAV_TYPE_ONBOARD_CONTROLLER
+    client.wait_ready()
+    assert client.command(CMD_SET_MODE, 1, 6, 0) == ACCEPTED
+    assert client.command(CMD_ARM, 1) == TEMP_REJECTED
+    with pytest.raises(AssertionError, match="no"):
+        client.recv("STATUSTEXT", timeout=1.5)
+    client.heartbeat_type = mavutil.mavlink.MAV_TYPE_GCS
+    client.recv("HEARTBEAT")
+    client.recv("HEARTBEAT", timeout=3.0)  # our GCS heartbeat went out meanwhile
+    assert client.command(CMD_ARM, 1) == TEMP_REJECTED
+    assert "offboard" in client.recv("STATUSTEXT").text.lower()
+
+
 def _fly_offboard(client, seconds_wall=1.0):
     _stream_for(client, 0.3, thrust=0.6)
     assert client.command(CMD_SET_MODE, 1, 6, 0) == ACCEPTED
@@ -296,16 +341,19 @@ def _fly_offboard(client, seconds_wall=1.0):
 def test_offboard_loss_failsafe_timing(fleet_factory):
     _fleet, client = fleet_factory(speed=2.0)
     client.recv("HEARTBEAT")
-    assert client.command(CMD_SET_INTERVAL, 0, 20_000) == ACCEPTED   # 50 Hz heartbeats
+    # PX4 keeps HEARTBEAT at 1 Hz (a faster one is refused); CURRENT_MODE carries the mode.
+    assert client.command(CMD_SET_INTERVAL, 0, 20_000) == FAILED
+    assert client.command(CMD_SET_INTERVAL, 436, 20_000) == ACCEPTED  # 50 Hz CURRENT_MODE
     _fly_offboard(client)
     client.attitude_rates((0.0, 0.0, 0.0), 0.5)
     t_last = client.sim_time()            # the vehicle got the setpoint at or before this
     text = client.recv("STATUSTEXT", cond=lambda m: "Failsafe" in m.text)
     assert text.severity == 2
-    hb = client.recv("HEARTBEAT")
+    mode = client.recv("CURRENT_MODE")
     t_fs = client.sim_time()
-    assert hb.custom_mode == 0x00030000 and hb.system_status == 5   # COM_OBL_RC_ACT 0: POSCTL
+    assert mode.custom_mode == 0x00030000   # COM_OBL_RC_ACT 0: POSCTL
     assert 1.0 - 0.05 <= t_fs - t_last <= 1.0 + 0.5
+    assert client.recv("HEARTBEAT").system_status == 5   # armed in failsafe
 
 
 def test_throttle_ignore_gives_zero_thrust(fleet_factory):

@@ -7,7 +7,7 @@ import socket
 import time
 
 import pytest
-from pymavlink.dialects.v20 import common as mavlink
+from pymavlink.dialects.v20 import all as mavlink  # CURRENT_MODE is not in 2.4's common
 
 from sitl_mock.endpoint import API_RATES_HZ, GCS_RATES_HZ, HOST, PortPlan
 from sitl_mock.fleet import Fleet, FleetConfig
