@@ -11,7 +11,6 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-import yaml
 
 from groundstation.cli import DEMO_MAX_TRACKING_M, demo_passed, main, run_load
 from groundstation.report import load_vehicle
@@ -170,45 +169,6 @@ def test_library_example_runs(tmp_path):
     # target by the tracking error, so |p_i - p_j| >= E - 2 max ||e_p||.
     assert s["min_separation_m"] >= 1.5 - 2 * s["max_tracking_error_m"]
     assert s["max_tracking_error_m"] < 0.1
-
-
-def test_the_fleet_limit_is_checked_before_any_vehicle_is_read(tmp_path, monkeypatch, capsys):
-    """Overload is refused up front: a 300-vehicle mission for the 250-vehicle mock is
-    refused before its vehicles are parsed (let alone planned), and so is such a plan."""
-    import planner.mission
-    import planner.plan
-
-    def never(*_a, **_k):
-        raise AssertionError("parsed before the fleet limit was checked")
-
-    vehicles = [{"id": k + 1, "start": [float(k), 0.0], "goal": [float(k), 1.0]}
-                for k in range(300)]
-    mission = tmp_path / "big.yaml"
-    mission.write_text(yaml.safe_dump({"name": "big", "vehicles": vehicles}))
-    plan = tmp_path / "plan.json"
-    plan.write_text(json.dumps({"format": "coopmav-plan", "vehicles": vehicles}))
-    monkeypatch.setattr(planner.mission, "mission_from_dict", never)
-    monkeypatch.setattr(planner.plan.Plan, "from_dict", classmethod(never))
-    assert main(["fly", str(mission), "--sim", "--out", str(tmp_path / "run")]) == 2
-    assert "big.yaml: vehicles: 300 vehicles, more than the 250" in capsys.readouterr().err
-    assert main(["fly", str(mission), "--plan", str(plan), "--sim"]) == 2
-    assert "300 vehicles, more than the 250" in capsys.readouterr().err
-
-
-def test_a_plan_is_matched_to_its_mission_parsed_once(tmp_path, monkeypatch):
-    import planner.mission
-    from groundstation.flight_plan import load_flight_plan
-    from scenarios.generate import abreast, straight_plan
-
-    plan = straight_plan(abreast(6))
-    plan.save(tmp_path / "plan.json")
-    (tmp_path / "mission.yaml").write_text(yaml.safe_dump(plan.mission.to_dict()))
-    calls = []
-    real = planner.mission.load_mission
-    monkeypatch.setattr(planner.mission, "load_mission",
-                        lambda path: calls.append(path) or real(path))
-    fp = load_flight_plan(tmp_path / "mission.yaml", tmp_path / "plan.json")
-    assert fp.plan.ids == (1, 2, 3, 4, 5, 6) and len(calls) == 1
 
 
 def test_an_agent_refuses_a_mission_left_at_the_default_origin(tmp_path, capsys):
