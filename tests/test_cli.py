@@ -169,3 +169,21 @@ def test_library_example_runs(tmp_path):
     # target by the tracking error, so |p_i - p_j| >= E - 2 max ||e_p||.
     assert s["min_separation_m"] >= 1.5 - 2 * s["max_tracking_error_m"]
     assert s["max_tracking_error_m"] < 0.1
+
+
+def test_an_agent_refuses_a_mission_left_at_the_default_origin(tmp_path, capsys):
+    import dataclasses
+
+    from planner.mission import DEFAULTS, Origin
+    from scenarios.generate import abreast, straight_plan
+
+    plan = straight_plan(abreast(1))
+    plan = dataclasses.replace(plan, mission=dataclasses.replace(
+        plan.mission, origin=Origin(**DEFAULTS["origin"])))
+    plan.save(tmp_path / "plan.json")
+    (port,) = free_udp_ports(1)
+    assert main(["agent", "--plan", str(tmp_path / "plan.json"), "--vehicle", "1",
+                 "--connect", f"udpin://127.0.0.1:{port}", "--epoch", "0", "--start-at", "10",
+                 "--out", str(tmp_path / "run")]) == 2
+    assert "origin is left at its default" in capsys.readouterr().err
+    assert not (tmp_path / "run").exists()
