@@ -30,6 +30,7 @@ from sitl_mock.autopilot import (  # noqa: E402
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_NAV_TAKEOFF,
     MAV_RESULT_ACCEPTED,
+    PARAM_SPECS,
 )
 from sitl_mock.endpoint import PortPlan, free_udp_ports  # noqa: E402
 from sitl_mock.fleet import Fleet, FleetConfig  # noqa: E402
@@ -74,7 +75,8 @@ def client():
     """A pymavlink client on the API link of a one-vehicle mock fleet."""
     ports = PortPlan.random_free(1)
     fleet = Fleet(FleetConfig(n_vehicles=1, ports=ports, speed_factor=4.0)).start()
-    c = Client(ports.api_send(0), 1)
+    c = Client(ports.api_send(0), 1, speed=4.0)
+    c.wait_ready()  # past the boot (UNINIT): sensors, GPS fix and pre-arm checks are up
     yield c
     c.close()
     fleet.stop()
@@ -203,7 +205,7 @@ def test_mavproxy_reads_the_mock_as_it_reads_px4(tmp_path):
                                      source_system=245, source_component=191)
     try:
         mp.wait_for("online system 1", 60.0)
-        mp.wait_for("Received 18 parameters", 30.0)
+        mp.wait_for(f"Received {len(PARAM_SPECS)} parameters", 30.0)
         assert not any("FTP: request timed out" in line for line in mp.lines)
         mp.send("arm throttle")
         mp.wait_for("ARMED", 15.0)

@@ -24,16 +24,18 @@ CMD_SET_INTERVAL, CMD_REQUEST_MESSAGE = 511, 512
 
 class Client:
     """A ground station on ``udpin://127.0.0.1:port`` talking to system ``sysid``; it
-    heartbeats as a GCS (1 Hz, once it heard the vehicle), as PX4 needs before it sends
-    STATUSTEXT."""
+    heartbeats as a GCS (1 Hz of the vehicle's clock, once it heard the vehicle), as PX4
+    needs before it sends STATUSTEXT; `speed` is the mock's speed factor (its sim time runs
+    that much faster than ours, and PX4's GCS timeout is on the sim clock)."""
 
-    def __init__(self, port: int, sysid: int, **kw):
+    def __init__(self, port: int, sysid: int, speed: float = 1.0, **kw):
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=255,
                                                source_component=190, **kw)
         self.sysid = sysid
         self.last_ms = 0
         self.seen = collections.deque(maxlen=2000)   # non-telemetry messages, in order
         self._next_heartbeat = 0.0
+        self._heartbeat_period_s = 1.0 / speed
         self.heartbeat_type = mavutil.mavlink.MAV_TYPE_GCS
 
     def close(self):
@@ -50,7 +52,7 @@ class Client:
             if time.monotonic() >= self._next_heartbeat and self.conn.clients:
                 self.conn.mav.heartbeat_send(self.heartbeat_type,
                                              mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4)
-                self._next_heartbeat = time.monotonic() + 1.0
+                self._next_heartbeat = time.monotonic() + self._heartbeat_period_s
             msg = self.conn.recv_match(blocking=True, timeout=0.2)
             if msg is None:
                 continue
@@ -83,7 +85,7 @@ def fleet_factory():
     def make(n=1, instance=0, speed=4.0, ready=True, **kw):
         plan = PortPlan.random_free(n)
         fleet = Fleet(FleetConfig(n_vehicles=n, ports=plan, speed_factor=speed, **kw))
-        client = Client(plan.api_send(instance), instance + 1)
+        client = Client(plan.api_send(instance), instance + 1, speed)
         clients.append(client)
         fleets.append(fleet.start())
         if ready:
@@ -412,7 +414,8 @@ def test_fleet_each_vehicle_on_its_port_with_own_home(fleet_factory):
     """Three vehicles on a 40 m square: own sysid and port, LOCAL_POSITION_NED relative to the
     own home, GLOBAL_POSITION_INT absolute (maps back to the spawn point via PX4's projection)."""
     fleet, first = fleet_factory(n=3, layout="square:40")
-    clients = [first] + [Client(fleet.config.ports.api_send(i), i + 1) for i in (1, 2)]
+    clients = [first] + [Client(fleet.config.ports.api_send(i), i + 1, fleet.config.speed_factor)
+                       for i in (1, 2)]
     try:
         for i, client in enumerate(clients):
             hb = client.recv("HEARTBEAT")
