@@ -1,0 +1,149 @@
+"""The mock against real PX4 SITL on the same missions (issue 11): what a result on the mock
+predicts for PX4.
+
+Missions: the PX4 crossing (`scenarios/px4_crossing_4.yaml`: 6 m circle, antipodes through
+the centre at 3 m, E = 1.5 m) with 1 vehicle (id 1 alone), 2 (ids 1 and 3, head-on) and all 4.
+Each is planned once (`coopmav plan`) and the same plan.json is flown with `coopmav fly`
+on the bundled mock (`--sim`, vehicles spawned at the plan starts) and on a PX4 SITL fleet
+(`tests/px4_sitl.py`: its own network namespace, PX4 homes at the plan starts). Printed per
+mission and target: max and median ‖e_p‖ = ‖p_d − p̂‖ while tracking (worst and best
+vehicle), flown min separation (from the estimates) vs E, arrival spread, max coordination
+error after convergence, loop rate and p99 jitter, and the estimate's inconsistency
+‖v̂ − d/dt p̂‖ rms (p̂, v̂ as reported; the VT law's velocity feedback meets it as a
+force); then the ratio mock / PX4 of each. Needs the PX4 SITL (`$COOPMAV_PX4_SITL`) and root.
+
+    .venv/bin/python bench/bench_px4.py [--missions 1 2 4] [--out out/bench_px4]
+                                        [--speed 1.0]   # PX4 and mission clock speed
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+import yaml
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))  # the PX4 SITL fleet of the test suite
+
+from px4_sitl import Px4Fleet, coopmav_script, locate_launcher, unavailable_reason  # noqa: E402
+
+from groundstation.report import load_vehicle  # noqa: E402
+
+CROSSING = ROOT / "scenarios" / "px4_crossing_4.yaml"
+MISSIONS = {1: (1,), 2: (1, 3), 4: (1, 2, 3, 4)}
+
+
+def mission_file(ids: tuple[int, ...], out: Path) -> Path:
+    """The crossing with only vehicles `ids` (renumbered 1..n: PX4 sysids are 1..n)."""
+    data = yaml.safe_load(CROSSING.read_text())
+    chosen = [v for v in data["vehicles"] if v["id"] in ids]
+    for k, v in enumerate(chosen):
+        v["id"] = k + 1
+    data["vehicles"] = chosen
+    data["name"] = f"{data['name']}_{len(ids)}of4"
+    if len(chosen) == 1:
+        data["separation"] = {"kind": "none"}
+    path = out / f"{data['name']}.yaml"
+    path.write_text(yaml.safe_dump(data, sort_keys=False))
+    return path
+
+
+def coopmav(args: list[str], env: dict, prefix: list[str] = ()) -> None:
+    r = subprocess.run([*prefix, str(coopmav_script()), *args], cwd=ROOT, env=env, text=True,
+                       capture_output=True, check=False)
+    if r.returncode not in (0, 1):
+        raise RuntimeError(f"coopmav {args[0]}: {r.stdout[-2000:]} {r.stderr[-2000:]}")
+
+
+def metrics(run: Path) -> dict:
+    s = json.loads((run / "summary.json").read_text()) if (run / "summary.json").exists() \
+        else {}
+    ids = json.loads((run / "run.json").read_text())["vehicle_ids"]
+    e_max, e_med, incons = [], [], []
+    for vid in ids:
+        c = load_vehicle(run, vid).cycles
+        track = (c["phase"] == "track") & ~c["hold"].astype(bool)
+        e = np.linalg.norm(c["e_p_enu"][track], axis=1)
+        e_max.append(e.max())
+        e_med.append(np.median(e))
+        fly = np.isin(c["phase"], ("transit", "track", "hold"))
+        t, p, v = c["t"][fly], c["p_enu"][fly], c["v_enu"][fly]
+        new = np.flatnonzero(np.any(np.diff(p, axis=0) != 0, axis=1)) + 1  # fresh samples
+        t, p, v = t[new], p[new], v[new]
+        w = 10  # 0.2 s at 50 Hz: d/dt p̂ by central differences over the window
+        dp = (p[2 * w:] - p[:-2 * w]) / (t[2 * w:] - t[:-2 * w])[:, None]
+        incons.append(np.sqrt(np.mean(np.sum((v[w:-w] - dp) ** 2, axis=1))))
+    return {"e_max_worst": max(e_max), "e_max_best": min(e_max), "e_med": float(np.median(e_med)),
+            "sep": s.get("min_separation_m"), "E": s.get("separation_required_m"),
+            "spread": s.get("arrival_spread_s"), "coord": s.get("max_coordination_error"),
+            "rate": s.get("loop_rate_hz"), "jitter": s.get("loop_jitter_p99_s"),
+            "incons": float(np.mean(incons))}
+
+
+def fmt(x, spec=".3f") -> str:
+    return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
+
+
+def main() -> int:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--missions", type=int, nargs="+", default=[1, 2, 4], choices=MISSIONS)
+    ap.add_argument("--out", type=Path, default=None)
+    ap.add_argument("--speed", type=float, default=1.0, help="PX4 / mission clock speed (1)")
+    args = ap.parse_args()
+    reason = unavailable_reason()
+    if reason:
+        print(f"bench_px4: skipped: {reason}")
+        return 0
+    out = args.out or Path(tempfile.mkdtemp(prefix="bench_px4-"))
+    out.mkdir(parents=True, exist_ok=True)
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    speed = ["--speed-factor", f"{args.speed:g}"]
+    rows = []
+    for n in args.missions:
+        ids = MISSIONS[n]
+        mission = mission_file(ids, out)
+        plan = out / f"plan_{n}.json"
+        coopmav(["plan", str(mission), "-o", str(plan), "-q"], env)
+        coopmav(["fly", str(mission), "--plan", str(plan), "--sim", "--no-live",
+                 "--out", str(out / f"mock_{n}"), *speed], env)
+        starts = [v["start"][:2] for v in yaml.safe_load(mission.read_text())["vehicles"]]
+        with Px4Fleet(locate_launcher(), starts, out / f"px4_logs_{n}",
+                      speed_factor=args.speed) as fleet:
+            fleet.settle()
+            coopmav(["fly", str(mission), "--plan", str(plan), "--no-live",
+                     *[a for u in fleet.urls for a in ("--connect", u)],
+                     "--out", str(out / f"px4_{n}"), *speed], fleet.client_env(),
+                    prefix=fleet.exec([]))
+        rows.append((n, metrics(out / f"mock_{n}"), metrics(out / f"px4_{n}")))
+    load = os.getloadavg()
+    print(f"mock vs PX4 SITL (runs in {out}; load average {load[0]:.1f} {load[1]:.1f} "
+          f"{load[2]:.1f} on {os.cpu_count()} cores, speed {args.speed:g})")
+    keys = [("e_max_worst", "max ‖e_p‖ worst vehicle (m)"), ("e_max_best", "… best (m)"),
+            ("e_med", "median ‖e_p‖ (m)"), ("sep", "min separation (m)"),
+            ("spread", "arrival spread (s)"), ("coord", "max coordination error (s)"),
+            ("rate", "loop rate (Hz)"), ("jitter", "loop jitter p99 (s)"),
+            ("incons", "‖v̂ − d/dt p̂‖ rms (m/s)")]
+    print("| vehicles | figure | mock | PX4 | mock / PX4 |")
+    print("| --- | --- | --- | --- | --- |")
+    for n, mock, px4 in rows:
+        for key, label in keys:
+            a, b = mock[key], px4[key]
+            ratio = a / b if a is not None and b not in (None, 0) else None
+            note = f" (E = {px4['E']:g} m)" if key == "sep" and px4["E"] else ""
+            print(f"| {n} | {label}{note} | {fmt(a)} | {fmt(b)} | {fmt(ratio, '.2f')} |")
+    return 0
+
+
+if __name__ == "__main__":
+    t0 = time.monotonic()
+    code = main()
+    print(f"bench_px4: {time.monotonic() - t0:.0f} s")
+    sys.exit(code)
