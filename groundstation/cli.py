@@ -4,6 +4,7 @@
     coopmav sim ...                          (sitl_mock.cli) serve mock PX4 vehicles
     coopmav fly MISSION.yaml [--plan P] (--connect URL ... | --sim) [--out DIR]
     coopmav agent --plan P --vehicle K --connect URL --bind H:P --peers H:P ... --epoch T
+    coopmav clock-server [--bind H:P]        the time agents share (agent --clock-server)
     coopmav simulate MISSION.yaml [--plan P] [--out DIR] [faults]
     coopmav demo [--out out/demo]            8 mock vehicles fly the square swap over MAVLink
     coopmav report RUN_DIR                   rebuild report.md / PNGs / summary.json
@@ -329,7 +330,6 @@ def cmd_agent(args) -> int:
     from groundstation.staging import agent_segments, check_origin, mission_origin, px4_words
     from groundstation.tlog import TlogRecorder
     from offboard.agent import VehicleAgent
-    from offboard.clock import EpochClock
     from offboard.cycle_log import CycleLog
     from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
 
@@ -352,7 +352,7 @@ def cmd_agent(args) -> int:
         if not set(peers) <= set(others):
             raise ValueError(f"agent: --peers: ids {sorted(set(peers) - set(others))} are "
                              f"not other vehicles of the plan ({others})")
-    clock = EpochClock(args.epoch, args.speed_factor)
+    clock, clock_info = _agent_clock(args, keys.mission)
     link = VehicleLink(args.connect, clock=clock, mission_origin=mission_origin(plan),
                        target_system=args.vehicle, params=DEFAULT_PARAMS + AIRFRAME_PARAMS,
                        signing_key=keys.for_vehicle(args.vehicle))
@@ -375,7 +375,7 @@ def cmd_agent(args) -> int:
         except OSError as exc:
             raise ValueError(f"agent: --tlog-port {args.tlog_port}: {exc}") from exc
     agent = None
-    notes: list[str] = []
+    notes: list[str] = [clock_info["line"]]
     restore = None
     error: BaseException | None = None
     try:
@@ -442,7 +442,8 @@ def cmd_agent(args) -> int:
                 **gamma_counts({vid: transport.stats}),
                 outcomes={vid: outcome}, notes=tuple(notes),
                 statustexts={vid: tuple((st.t, st.severity, st.text)
-                                        for st in link.statustexts())}))
+                                        for st in link.statustexts())},
+                clock={k: v for k, v in clock_info.items() if k != "line"}))
             said = px4_words(link.statustexts(), since=agent.stopped_at - 5.0) \
                 if report.phase.value != "done" else ""
             print(f"vehicle {vid}: {report.phase.value} ({report.reason}){said}; at exit: "
@@ -452,6 +453,64 @@ def cmd_agent(args) -> int:
     if error is not None:
         raise error
     return 0 if report.phase.value == "done" else 1
+
+
+def _agent_clock(args, key: bytes | None):
+    """The agent's mission clock (`EpochClock` on --epoch) and how it was set: on this
+    host's Unix time, or — with --clock-server — on it corrected by the measured offset to
+    the server (`coordination.timesync`), refused when the offset or its error bound is
+    over --max-clock-offset / --max-clock-error."""
+    import time
+
+    from coordination.timesync import ClockSyncError, measure_offset
+    from offboard.clock import EpochClock
+
+    if args.clock_server is None:
+        clock = EpochClock(args.epoch, args.speed_factor)
+        line = ("mission clock on this host's clock (no --clock-server): agents on other "
+                "hosts agree only as well as their clocks do")
+        return clock, {"source": "host", "offset_s": 0.0, "error_bound_s": None, "line": line}
+    try:
+        off = measure_offset(args.clock_server, key=key, sysid=args.vehicle)
+    except ClockSyncError as exc:
+        raise ValueError(f"agent: --clock-server: {exc}") from exc
+    _progress(f"vehicle {args.vehicle}: {off.line()}")
+    if off.error_bound_s > args.max_clock_error:
+        raise ValueError(
+            f"agent: {off.line()}: error bound {off.error_bound_s * 1e3:.2f} ms is over "
+            f"--max-clock-error {args.max_clock_error * 1e3:g} ms (a slow or asymmetric path "
+            "to the clock server); the agents could not start together")
+    if abs(off.offset_s) > args.max_clock_offset:
+        raise ValueError(
+            f"agent: {off.line()}: this host's clock is over --max-clock-offset "
+            f"{args.max_clock_offset:g} s off; set it (NTP) first — MAVLink 2 signing "
+            "timestamps from a clock that far off are refused by its peers")
+    clock = EpochClock(args.epoch, args.speed_factor,
+                       unix_time=lambda: time.time() + off.offset_s)
+    return clock, {"source": f"{off.server[0]}:{off.server[1]}", "offset_s": off.offset_s,
+                   "error_bound_s": off.error_bound_s, "line": off.line()}
+
+
+def cmd_clock_server(args) -> int:
+    import time
+
+    from coordination.timesync import ClockServer
+
+    keys = SigningKeys.from_options(args.signing_key)
+    try:
+        server = ClockServer(args.bind, key=keys.mission).start()
+    except OSError as exc:
+        raise ValueError(f"clock-server: --bind {args.bind[0]}:{args.bind[1]}: {exc}") from exc
+    host, port = server.address
+    print(f"clock server: answering TIMESYNC on {host}:{port} with this host's Unix time "
+          f"({time.time():.3f}); Ctrl-C stops", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    finally:
+        server.stop()
+        print(f"clock server: {server.answered} answered, {server.rejected} rejected",
+              flush=True)
 
 
 # ---------------------------------------------------------------------- simulate / report
@@ -556,8 +615,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed-factor", type=_positive, default=1.0)
     p.add_argument("--tlog-port", type=int, default=0,
                    help="record the autopilot's GCS stream arriving here as .tlog (0 = none)")
+    p.add_argument("--clock-server", type=_host_port, default=None, metavar="HOST:PORT",
+                   help="run the mission clock on the time of this `coopmav clock-server` "
+                        "(--epoch is in its time), not on this host's clock")
+    p.add_argument("--max-clock-error", type=_positive, default=0.005, metavar="S",
+                   help="refuse to start when the clock offset is known only to worse than "
+                        "this (0.005 s)")
+    p.add_argument("--max-clock-offset", type=_positive, default=60.0, metavar="S",
+                   help="refuse to start when this host's clock is farther than this from "
+                        "the clock server's (60 s)")
     _add_flight_options(p)
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("clock-server",
+                       help="answer agents' TIMESYNC with this host's time (agents on "
+                            "several hosts: `agent --clock-server`)")
+    p.add_argument("--bind", type=_host_port, default=("127.0.0.1", 14600), metavar="HOST:PORT",
+                   help="UDP address to answer on (127.0.0.1:14600; a LAN address for "
+                        "companion computers)")
+    p.add_argument("--signing-key", type=key_option, action="append", default=[],
+                   metavar="[ID:]FILE", help="sign with the mission key (as the agents)")
+    p.set_defaults(func=cmd_clock_server)
 
     p = sub.add_parser("simulate", help="closed loop in process (dynamics, VT, γ law)")
     p.add_argument("mission")

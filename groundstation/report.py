@@ -65,7 +65,8 @@ class RunInfo:
     spoofed}}} (`groundstation.fly.gamma_counts`). statustexts: id → what the autopilot
     said (STATUSTEXT: clock time s, MAV_SEVERITY, text); mock_min_speed_fraction: for a
     mock fleet, the least fraction of its requested speed it kept (< 0.9: it fell behind
-    real time)."""
+    real time); clock: how an agent set its mission clock (`source` "host" or the clock
+    server's address, `offset_s` and `error_bound_s` to it)."""
 
     kind: str
     mission: str
@@ -82,6 +83,7 @@ class RunInfo:
     gamma_links: Mapping[str, Mapping[str, Mapping[str, int]]] = field(default_factory=dict)
     statustexts: Mapping[int, tuple[tuple[float, int, str], ...]] = field(default_factory=dict)
     mock_min_speed_fraction: float | None = None
+    clock: Mapping[str, Any] = field(default_factory=dict)
 
 
 def write_run_info(run_dir: str | Path, info: RunInfo) -> None:
@@ -114,7 +116,8 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
                        statustexts={int(k): tuple((float(t), int(sev), str(text))
                                                   for t, sev, text in v)
                                     for k, v in d.get("statustexts", {}).items()},
-                       mock_min_speed_fraction=d.get("mock_min_speed_fraction"))
+                       mock_min_speed_fraction=d.get("mock_min_speed_fraction"),
+                       clock=d.get("clock", {}))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"report: {path}: bad field: {exc}") from exc
 

@@ -56,6 +56,12 @@ class ScaledClock:
         """Mission time in seconds since the clock was made."""
         return (time.monotonic() - self._origin) * self.speed_factor
 
+    @property
+    def monotonic_at_zero(self) -> float:
+        """This host's `time.monotonic()` (s) at which `now()` is 0: processes on one host
+        share the monotonic clock, so equal values mean equal mission clocks."""
+        return self._origin
+
     def sleep_until(self, t: float) -> None:
         """Block until `now() >= t` (returns at once if `t` is past)."""
         t = _check_time("t", t)
@@ -106,8 +112,10 @@ class ManualClock:
 
 class EpochClock(ScaledClock):
     """Mission clock shared by processes or hosts: now() = speed_factor × (Unix time −
-    epoch_unix), read from the monotonic clock after one Unix-time reading at creation
-    (hosts need NTP-synchronised clocks; agents on one machine agree exactly)."""
+    epoch_unix), read from the monotonic clock after one Unix-time reading at creation.
+    Agents on one machine agree exactly; on separate hosts as well as their `unix_time`s
+    do — pass this host's Unix time corrected by the offset to a clock server
+    (`coordination.timesync`) rather than trusting the hosts' clocks."""
 
     def __init__(self, epoch_unix: float, speed_factor: float = 1.0,
                  unix_time: Callable[[], float] = time.time) -> None:
