@@ -4,6 +4,7 @@
     coopmav sim ...                          (sitl_mock.cli) serve mock PX4 vehicles
     coopmav fly MISSION.yaml [--plan P] (--connect URL ... | --sim) [--out DIR]
     coopmav agent --plan P --vehicle K --connect URL --bind H:P --peers H:P ... --epoch T
+    coopmav clock-server [--bind H:P]        the time agents share (agent --clock-server)
     coopmav simulate MISSION.yaml [--plan P] [--out DIR] [faults]
     coopmav demo [--out out/demo]            8 mock vehicles fly the square swap over MAVLink
     coopmav report RUN_DIR                   rebuild report.md / PNGs / summary.json
@@ -115,22 +116,96 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                    help="on the way out, watch vehicles commanded to land for up to S s (30)")
 
 
+def _add_preflight_options(p: argparse.ArgumentParser) -> None:
+    from groundstation.staging import PreflightLimits
+
+    d = PreflightLimits()
+    p.add_argument("--origin-from-vehicle", type=int, default=None, metavar="ID",
+                   help="take the mission origin from this vehicle's EKF origin (printed) "
+                        "instead of the mission's origin")
+    p.add_argument("--max-transit-m", type=_positive, default=d.max_transit_m,
+                   help="refuse when a vehicle is farther than this from its plan start "
+                        f"(m, {d.max_transit_m:g})")
+    p.add_argument("--max-transit-speed", type=_positive, default=None,
+                   help="refuse a staging transit faster than this (m/s; default: the "
+                        "transit speed bound)")
+    p.add_argument("--origin-tolerance-m", type=_positive, default=d.origin_tolerance_m,
+                   help="refuse when a vehicle's EKF origin is farther than this from the "
+                        f"mission origin (m, {d.origin_tolerance_m:g})")
+    p.add_argument("--min-battery", type=_fraction_pct, default=d.min_battery_pct,
+                   help=f"refuse a vehicle with less charge (%%, {d.min_battery_pct:g})")
+    p.add_argument("--boot-timeout", type=_positive, default=d.boot_timeout_s,
+                   help=f"how long a booting vehicle is waited for (s, {d.boot_timeout_s:g})")
+
+
+def _fraction_pct(text: str) -> float:
+    try:
+        value = float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a number, got {text!r}") from None
+    if not 0.0 <= value <= 100.0:
+        raise argparse.ArgumentTypeError(f"expected a percentage in [0, 100], got {text!r}")
+    return value
+
+
 def _flight_config(args, live: bool):
     from groundstation.fly import FlyConfig, default_agent_config
+    from groundstation.staging import PreflightLimits
 
+    limits = PreflightLimits()
+    if hasattr(args, "max_transit_m"):
+        limits = PreflightLimits(
+            max_transit_m=args.max_transit_m, max_transit_speed_mps=args.max_transit_speed,
+            origin_tolerance_m=args.origin_tolerance_m, min_battery_pct=args.min_battery,
+            boot_timeout_s=args.boot_timeout)
     return FlyConfig(agent=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
                      gamma_drop=args.gamma_loss, live=live,
                      connect_timeout_s=getattr(args, "connect_timeout", 10.0),
                      signing=SigningKeys.from_options(args.signing_key),
-                     link_loss=args.link_loss, land_wait_s=args.land_wait)
+                     link_loss=args.link_loss, land_wait_s=args.land_wait,
+                     preflight=limits,
+                     origin_from_vehicle=getattr(args, "origin_from_vehicle", None))
+
+
+def _progress(text: str) -> None:
+    """A ground-station message (PX4's words, pre-flight waits) on stdout, as it happens."""
+    print(text, flush=True)
 
 
 def _print_summary(summary: dict) -> None:
-    keys = ("vehicles", "vehicles_arrived", "arrival_spread_s", "min_separation_m",
-            "max_tracking_error_m", "max_coordination_error", "gamma_packets_sent",
-            "gamma_packets_lost", "gamma_packets_rejected", "gamma_packets_spoofed",
-            "gamma_packets_out_of_order")
+    keys = ("vehicles", "vehicles_arrived", "vehicles_failsafe", "arrival_spread_s",
+            "min_separation_m", "max_tracking_error_m", "max_coordination_error",
+            "gamma_packets_sent", "gamma_packets_lost", "gamma_packets_rejected",
+            "gamma_packets_spoofed", "gamma_packets_out_of_order", "autopilot_warnings")
     print(json.dumps({k: summary.get(k) for k in keys}, indent=1))
+    if summary.get("mock_fell_behind_real_time"):
+        print(f"the mock autopilot fell behind real time: it kept "
+              f"{summary['mock_min_speed_fraction']:.2f} of the requested speed at worst "
+              "(late heartbeats and telemetry: outcomes may be the mock's, not the flight's)")
+
+
+def _finish(command: str, summary: dict, run_dir: Path) -> int:
+    """Print a run's outcome and return the exit status it deserves: 1 when the report
+    could not be written (the error is printed, no report path is named) or when a vehicle
+    did not arrive on its own (each one's outcome is printed), else 0."""
+    error = summary.get("error")
+    if error is not None:
+        print(f"coopmav {command}: report not written: {error} (logs in {run_dir})",
+              file=sys.stderr)
+        return 1
+    _print_summary(summary)
+    report = Path(run_dir) / "report.md"
+    if report.exists():
+        print(f"report: {report}")
+    if summary.get("vehicles_arrived") == summary.get("vehicles"):
+        return 0
+    for vid, outcome in (summary.get("outcomes") or {}).items():
+        if outcome.get("phase") != "done":
+            px4 = " | ".join(outcome.get("px4") or ())
+            print(f"coopmav {command}: vehicle {vid}: {outcome.get('phase')}: "
+                  f"{outcome.get('reason')}" + (f"; PX4 says: {px4}" if px4 else ""),
+                  file=sys.stderr)
+    return 1
 
 
 # ---------------------------------------------------------------------- fly / demo
@@ -146,7 +221,7 @@ def cmd_fly(args) -> int:
                               schedules=fp.schedules)
     if args.sim:
         result = fly_sim(fp.plan, args.out, speed_factor=args.speed_factor, config=cfg,
-                         free_ports=False,
+                         free_ports=False, say=_progress,
                          gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT))
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
@@ -158,24 +233,22 @@ def cmd_fly(args) -> int:
         from offboard.clock import ScaledClock
 
         gs = GroundStation(fp.plan, urls, args.out, config=cfg,
-                           clock=ScaledClock(args.speed_factor))
+                           clock=ScaledClock(args.speed_factor), say=_progress)
         try:
             gs.preflight()
             result = gs.run()
         finally:
             gs.close()
-    _print_summary(result.summary)
+    code = _finish("fly", result.summary, result.run_dir)
     for e in result.exits:
         if not e.safe:
             print(f"WARNING: {e.line()}", file=sys.stderr)
-    print(f"report: {result.run_dir / 'report.md'}")
     if result.interrupted:
         signum = result.signum or signal.SIGINT
         print(f"coopmav fly: interrupted ({describe(Interrupted(signum))}): the vehicles "
               "still flying were landed", file=sys.stderr)
         return 128 + signum
-    arrived = result.summary.get("vehicles_arrived")
-    return 0 if arrived is not None and arrived == result.summary.get("vehicles") else 1
+    return code
 
 
 #: Largest tracking error (m) the demo accepts: the mock flies with the thesis gains.
@@ -207,8 +280,9 @@ def cmd_demo(args) -> int:
     code = cmd_fly(args)
     if code > 128:  # interrupted: the vehicles were landed and the run written
         return code
-    summary = json.loads((args.out / "summary.json").read_text())
-    ok = demo_passed(summary)
+    path = args.out / "summary.json"
+    summary = json.loads(path.read_text()) if path.exists() else {}
+    ok = bool(summary) and demo_passed(summary)
     print("demo: " + ("PASS" if ok else "FAIL") + f" (8 arrive, spread <= 0.5 s, tracking error "
           f"<= {DEMO_MAX_TRACKING_M} m, separation >= E - 2 max tracking error)")
     if not ok:
@@ -253,10 +327,9 @@ def cmd_agent(args) -> int:
     )
     from groundstation.report import RunInfo, write_run_info
     from groundstation.shutdown import Interrupted, deferred, describe
-    from groundstation.staging import agent_segments, mission_origin
+    from groundstation.staging import agent_segments, check_origin, mission_origin, px4_words
     from groundstation.tlog import TlogRecorder
     from offboard.agent import VehicleAgent
-    from offboard.clock import EpochClock
     from offboard.cycle_log import CycleLog
     from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
 
@@ -264,6 +337,7 @@ def cmd_agent(args) -> int:
     plan = fp.plan
     if args.vehicle not in plan.ids:
         raise ValueError(f"agent: --vehicle {args.vehicle}: not in the plan (ids {plan.ids})")
+    check_origin(plan.mission)
     k = plan.ids.index(args.vehicle)
     keys = _flight_config(args, live=False).signing
     tagged = {vid for vid, _ in args.peers}
@@ -278,7 +352,7 @@ def cmd_agent(args) -> int:
         if not set(peers) <= set(others):
             raise ValueError(f"agent: --peers: ids {sorted(set(peers) - set(others))} are "
                              f"not other vehicles of the plan ({others})")
-    clock = EpochClock(args.epoch, args.speed_factor)
+    clock, clock_info = _agent_clock(args, keys.mission)
     link = VehicleLink(args.connect, clock=clock, mission_origin=mission_origin(plan),
                        target_system=args.vehicle, params=DEFAULT_PARAMS + AIRFRAME_PARAMS,
                        signing_key=keys.for_vehicle(args.vehicle))
@@ -301,7 +375,7 @@ def cmd_agent(args) -> int:
         except OSError as exc:
             raise ValueError(f"agent: --tlog-port {args.tlog_port}: {exc}") from exc
     agent = None
-    notes: list[str] = []
+    notes: list[str] = [clock_info["line"]]
     restore = None
     error: BaseException | None = None
     try:
@@ -366,14 +440,77 @@ def cmd_agent(args) -> int:
                 kind="agent", mission=plan.mission.name, vehicle_ids=(vid,),
                 separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
                 **gamma_counts({vid: transport.stats}),
-                outcomes={vid: outcome}, notes=tuple(notes)))
-            print(f"vehicle {vid}: {report.phase.value} ({report.reason}); at exit: "
+                outcomes={vid: outcome}, notes=tuple(notes),
+                statustexts={vid: tuple((st.t, st.severity, st.text)
+                                        for st in link.statustexts())},
+                clock={k: v for k, v in clock_info.items() if k != "line"}))
+            said = px4_words(link.statustexts(), since=agent.stopped_at - 5.0) \
+                if report.phase.value != "done" else ""
+            print(f"vehicle {vid}: {report.phase.value} ({report.reason}){said}; at exit: "
                   f"{exit_state.detail if exit_state else 'not recorded'}", flush=True)
     if error is None and late.signum is not None:
         error = Interrupted(late.signum)
     if error is not None:
         raise error
     return 0 if report.phase.value == "done" else 1
+
+
+def _agent_clock(args, key: bytes | None):
+    """The agent's mission clock (`EpochClock` on --epoch) and how it was set: on this
+    host's Unix time, or — with --clock-server — on it corrected by the measured offset to
+    the server (`coordination.timesync`), refused when the offset or its error bound is
+    over --max-clock-offset / --max-clock-error."""
+    import time
+
+    from coordination.timesync import ClockSyncError, measure_offset
+    from offboard.clock import EpochClock
+
+    if args.clock_server is None:
+        clock = EpochClock(args.epoch, args.speed_factor)
+        line = ("mission clock on this host's clock (no --clock-server): agents on other "
+                "hosts agree only as well as their clocks do")
+        return clock, {"source": "host", "offset_s": 0.0, "error_bound_s": None, "line": line}
+    try:
+        off = measure_offset(args.clock_server, key=key, sysid=args.vehicle)
+    except ClockSyncError as exc:
+        raise ValueError(f"agent: --clock-server: {exc}") from exc
+    _progress(f"vehicle {args.vehicle}: {off.line()}")
+    if off.error_bound_s > args.max_clock_error:
+        raise ValueError(
+            f"agent: {off.line()}: error bound {off.error_bound_s * 1e3:.2f} ms is over "
+            f"--max-clock-error {args.max_clock_error * 1e3:g} ms (a slow or asymmetric path "
+            "to the clock server); the agents could not start together")
+    if abs(off.offset_s) > args.max_clock_offset:
+        raise ValueError(
+            f"agent: {off.line()}: this host's clock is over --max-clock-offset "
+            f"{args.max_clock_offset:g} s off; set it (NTP) first — MAVLink 2 signing "
+            "timestamps from a clock that far off are refused by its peers")
+    clock = EpochClock(args.epoch, args.speed_factor,
+                       unix_time=lambda: time.time() + off.offset_s)
+    return clock, {"source": f"{off.server[0]}:{off.server[1]}", "offset_s": off.offset_s,
+                   "error_bound_s": off.error_bound_s, "line": off.line()}
+
+
+def cmd_clock_server(args) -> int:
+    import time
+
+    from coordination.timesync import ClockServer
+
+    keys = SigningKeys.from_options(args.signing_key)
+    try:
+        server = ClockServer(args.bind, key=keys.mission).start()
+    except OSError as exc:
+        raise ValueError(f"clock-server: --bind {args.bind[0]}:{args.bind[1]}: {exc}") from exc
+    host, port = server.address
+    print(f"clock server: answering TIMESYNC on {host}:{port} with this host's Unix time "
+          f"({time.time():.3f}); Ctrl-C stops", flush=True)
+    try:
+        while True:
+            time.sleep(1.0)
+    finally:
+        server.stop()
+        print(f"clock server: {server.answered} answered, {server.rejected} rejected",
+              flush=True)
 
 
 # ---------------------------------------------------------------------- simulate / report
@@ -404,19 +541,13 @@ def cmd_simulate(args) -> int:
                     schedules=fp.schedules, hold_s=args.hold, seed=args.seed)
     result = simulate_plan(fp.plan, cfg)
     write_run(result, args.out)
-    summary = build_report(args.out)
-    _print_summary(summary)
-    print(f"report: {args.out / 'report.md'}")
-    return 0
+    return _finish("simulate", build_report(args.out), args.out)
 
 
 def cmd_report(args) -> int:
     from groundstation.report import build_report
 
-    summary = build_report(args.run_dir)
-    _print_summary(summary)
-    print(f"report: {Path(args.run_dir) / 'report.md'}")
-    return 0
+    return _finish("report", build_report(args.run_dir), args.run_dir)
 
 
 def cmd_export(args) -> int:
@@ -463,6 +594,7 @@ def build_parser() -> argparse.ArgumentParser:
                    help="seconds each vehicle has to answer (10)")
     p.add_argument("--no-live", action="store_true", help="no live table")
     _add_flight_options(p)
+    _add_preflight_options(p)
     p.set_defaults(func=cmd_fly)
 
     p = sub.add_parser("agent", help="one vehicle's agent (companion computer)")
@@ -483,8 +615,27 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--speed-factor", type=_positive, default=1.0)
     p.add_argument("--tlog-port", type=int, default=0,
                    help="record the autopilot's GCS stream arriving here as .tlog (0 = none)")
+    p.add_argument("--clock-server", type=_host_port, default=None, metavar="HOST:PORT",
+                   help="run the mission clock on the time of this `coopmav clock-server` "
+                        "(--epoch is in its time), not on this host's clock")
+    p.add_argument("--max-clock-error", type=_positive, default=0.005, metavar="S",
+                   help="refuse to start when the clock offset is known only to worse than "
+                        "this (0.005 s)")
+    p.add_argument("--max-clock-offset", type=_positive, default=60.0, metavar="S",
+                   help="refuse to start when this host's clock is farther than this from "
+                        "the clock server's (60 s)")
     _add_flight_options(p)
     p.set_defaults(func=cmd_agent)
+
+    p = sub.add_parser("clock-server",
+                       help="answer agents' TIMESYNC with this host's time (agents on "
+                            "several hosts: `agent --clock-server`)")
+    p.add_argument("--bind", type=_host_port, default=("127.0.0.1", 14600), metavar="HOST:PORT",
+                   help="UDP address to answer on (127.0.0.1:14600; a LAN address for "
+                        "companion computers)")
+    p.add_argument("--signing-key", type=key_option, action="append", default=[],
+                   metavar="[ID:]FILE", help="sign with the mission key (as the agents)")
+    p.set_defaults(func=cmd_clock_server)
 
     p = sub.add_parser("simulate", help="closed loop in process (dynamics, VT, γ law)")
     p.add_argument("mission")
