@@ -160,3 +160,30 @@ def test_agents_with_clocks_seconds_apart_start_together_on_the_clock_servers_ti
     s = build_report(run)
     assert s["vehicles_arrived"] == 2
     assert s["arrival_spread_s"] < 0.1
+
+
+def _agent_refusal(tmp_path, capsys, server: tuple[str, int], *extra: str) -> str:
+    from groundstation.cli import main
+
+    plan = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
+    plan.save(tmp_path / "plan.json")
+    (vehicle_port,) = free_udp_ports(1)  # nothing there: the clock is checked first
+    code = main(["agent", "--plan", str(tmp_path / "plan.json"), "--vehicle", "1",
+                 "--connect", f"udpin://127.0.0.1:{vehicle_port}", "--epoch", "0",
+                 "--start-at", "10", "--clock-server", f"{server[0]}:{server[1]}",
+                 "--out", str(tmp_path / "run"), *extra])
+    assert code == 2
+    return capsys.readouterr().err
+
+
+def test_agent_refuses_a_clock_it_cannot_trust(tmp_path, capsys):
+    """No reply from the clock server, a host clock 5 s off with --max-clock-offset 1, or an
+    error bound over --max-clock-error: one line each, before the vehicle is contacted."""
+    (dead,) = free_udp_ports(1)
+    err = _agent_refusal(tmp_path, capsys, ("127.0.0.1", dead))
+    assert f"--clock-server: clock server 127.0.0.1:{dead}: no TIMESYNC reply" in err
+    with ClockServer(unix_time_ns=_skewed(5.0)) as server:
+        err = _agent_refusal(tmp_path, capsys, server.address, "--max-clock-offset", "1")
+        assert "over --max-clock-offset 1 s off" in err and "+5.0" in err
+        err = _agent_refusal(tmp_path, capsys, server.address, "--max-clock-error", "1e-9")
+        assert "over --max-clock-error" in err
