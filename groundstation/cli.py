@@ -439,6 +439,7 @@ def cmd_agent(args) -> int:
             write_run_info(out, RunInfo(
                 kind="agent", mission=plan.mission.name, vehicle_ids=(vid,),
                 separation_m=float(plan.mission.separation.distance), rate_hz=args.rate,
+                tracking_allowance_m=plan.mission.separation.tracking_allowance,
                 **gamma_counts({vid: transport.stats}),
                 outcomes={vid: outcome}, notes=tuple(notes),
                 statustexts={vid: tuple((st.t, st.severity, st.text)

@@ -708,6 +708,7 @@ class GroundStation:
         write_run_info(self.out_dir, RunInfo(
             kind="fly", mission=self.plan.mission.name, vehicle_ids=self.plan.ids,
             separation_m=float(self.plan.mission.separation.distance),
+            tracking_allowance_m=self.plan.mission.separation.tracking_allowance,
             rate_hz=self.config.agent.rate_hz,
             **gamma_counts(dict(zip(self.plan.ids, (tr.stats for tr in self.transports),
                                     strict=False))),

@@ -66,7 +66,8 @@ class RunInfo:
     said (STATUSTEXT: clock time s, MAV_SEVERITY, text); mock_min_speed_fraction: for a
     mock fleet, the least fraction of its requested speed it kept (< 0.9: it fell behind
     real time); clock: how an agent set its mission clock (`source` "host" or the clock
-    server's address, `offset_s` and `error_bound_s` to it)."""
+    server's address, `offset_s` and `error_bound_s` to it); tracking_allowance_m: the
+    plan's `separation.tracking_allowance` (the curves keep separation_m + 2 of it)."""
 
     kind: str
     mission: str
@@ -84,6 +85,7 @@ class RunInfo:
     statustexts: Mapping[int, tuple[tuple[float, int, str], ...]] = field(default_factory=dict)
     mock_min_speed_fraction: float | None = None
     clock: Mapping[str, Any] = field(default_factory=dict)
+    tracking_allowance_m: float = 0.0
 
 
 def write_run_info(run_dir: str | Path, info: RunInfo) -> None:
@@ -117,7 +119,8 @@ def read_run_info(run_dir: str | Path) -> RunInfo:
                                                   for t, sev, text in v)
                                     for k, v in d.get("statustexts", {}).items()},
                        mock_min_speed_fraction=d.get("mock_min_speed_fraction"),
-                       clock=d.get("clock", {}))
+                       clock=d.get("clock", {}),
+                       tracking_allowance_m=float(d.get("tracking_allowance_m", 0.0)))
     except (KeyError, TypeError, ValueError) as exc:
         raise ValueError(f"report: {path}: bad field: {exc}") from exc
 
@@ -351,6 +354,8 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
         "max_coordination_error": num(max_coord),
         "min_separation_m": num(float(np.nanmin(sep))) if np.any(~np.isnan(sep)) else None,
         "separation_required_m": info.separation_m,
+        "separation_planned_m": info.separation_m + 2.0 * info.tracking_allowance_m,
+        "tracking_allowance_m": info.tracking_allowance_m,
         "max_tracking_error_m": num(max(track_e)) if track_e else None,
         "loop_rate_hz": num(float(np.median(rates))) if rates else None,
         "loop_jitter_p99_s": num(max(jitters)) if jitters else None,
@@ -482,7 +487,10 @@ def build_report(run_dir: str | Path) -> dict:
         ("coordination reached (after tracking began)", _fmt(s["coordination_time_s"], " s")),
         ("max coordination error after convergence (max |ξ_i − ξ_j|)",
          _fmt(s["max_coordination_error"], " s")),
-        ("min separation", f"{_fmt(s['min_separation_m'], ' m')} (E = {info.separation_m:g} m)"),
+        ("min separation", f"{_fmt(s['min_separation_m'], ' m')} (E = {info.separation_m:g} m"
+         + (f"; planned {s['separation_planned_m']:g} m with a tracking allowance of "
+            f"{info.tracking_allowance_m:g} m per vehicle)" if info.tracking_allowance_m
+            else ")")),
         ("max tracking error ‖e_p‖ (track)", _fmt(s["max_tracking_error_m"], " m")),
         ("loop rate (median)", _fmt(s["loop_rate_hz"], " Hz")),
         ("loop jitter p99", _fmt(s["loop_jitter_p99_s"], " s")),

@@ -329,6 +329,7 @@ def write_run(result: SimulationResult, run_dir: str | Path) -> Path:
     write_run_info(run_dir, RunInfo(
         kind="simulate", mission=r.plan.mission.name, vehicle_ids=r.ids,
         separation_m=float(r.plan.mission.separation.distance),
+        tracking_allowance_m=r.plan.mission.separation.tracking_allowance,
         rate_hz=r.config.rate_hz, gamma_packets_sent=r.packets_sent,
         gamma_packets_lost=r.packets_sent - r.packets_delivered,
         outcomes={vid: {"phase": p, "reason": why} for vid, (p, why) in outcomes.items()}))

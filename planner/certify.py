@@ -151,7 +151,7 @@ def certify_curves(mission: Mission, curves: tuple[Bernstein, ...],
                             mission.obstacle_clearance, ids))
     if not pairs or mission.separation.kind == "none" or len(curves) < 2:
         return tuple(out)
-    E = mission.separation.distance
+    E = mission.separation.planned_distance
     n = len(curves)
     all_pairs = [(a, b) for a in range(n) for b in range(a + 1, n)]
     same = all(c.t0 == curves[0].t0 and c.tf == curves[0].tf for c in curves)

@@ -85,12 +85,17 @@ def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[tuple[str, str]
     rows = [("tracking bound ρ (Lemma 3)", rho)]
     certs = [c for c in plan.certificates if c.kind in ("temporal", "spatial")]
     if certs:
+        sep = plan.mission.separation
         worst = min(certs, key=lambda c: c.margin)
-        covered = b.feasible and worst.margin >= 2.0 * b.rho_m
+        over_E = worst.margin + 2.0 * sep.tracking_allowance  # certified lower bound − E
+        rows.append(("separation flown / planned",
+                     f"E = {sep.distance:g} m flown; planned {sep.planned_distance:g} m "
+                     f"(tracking allowance {sep.tracking_allowance:g} m per vehicle)"))
+        covered = b.feasible and over_E >= 2.0 * b.rho_m
         verdict = "[green]yes[/]" if covered else "[red]no[/]"
         two_rho = f"{2.0 * b.rho_m:.3g} m" if b.feasible else "unknown"
         rows.append(("separation margin covers 2ρ",
-                     f"{verdict} (margin {worst.margin:+.3g} m, 2ρ = {two_rho})"))
+                     f"{verdict} (margin over E {over_E:+.3g} m, 2ρ = {two_rho})"))
     return rows
 
 

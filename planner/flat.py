@@ -268,7 +268,7 @@ def straight_line_guess(mission: Mission, bend: bool = True,
     guess meets every boundary condition of `FlatProblem` exactly (P1, P6): the solver
     starts from this very curve, and pair selection, hyperplanes and `guess_time` see it."""
     N, n = mission.order, len(mission.vehicles)
-    E = mission.separation.distance if mission.separation.kind != "none" else 0.0
+    E = mission.separation.planned_distance
     T = time_guess(mission) if t_final is None else t_final
     out = []
     for k, v in enumerate(mission.vehicles):
@@ -334,7 +334,7 @@ class FlatProblem:
         self.c0 = pts.mean(axis=0)
         lengths = [float(np.linalg.norm(np.subtract(v.goal, v.start)))
                    for v in mission.vehicles]
-        self.L = float(max(max(lengths), mission.separation.distance, 1e-3))
+        self.L = float(max(max(lengths), mission.separation.planned_distance, 1e-3))
         self.Ts = time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
         self.offsets = mission.arrival_offsets()
@@ -348,7 +348,7 @@ class FlatProblem:
 
     def _check_boundaries(self) -> None:
         m = self.mission
-        E = m.separation.distance
+        E = m.separation.planned_distance
         for k, v in enumerate(m.vehicles):
             for key in ("start", "goal"):
                 p = np.asarray(getattr(v, key))
@@ -480,7 +480,7 @@ class FlatProblem:
         P3, symbolic in T) — both pieces on the same time interval, so the product property
         (P5) applies. Their shared end (b at T_a) is kept; the fixed ends are dropped."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
-        E = m.separation.distance / self.L
+        E = m.separation.planned_distance / self.L
         na, nb = (int(np.prod(self.free_shape(x))) for x in (sa, sb))
         nh = d + 1 if hyperplane else 0
         nv = _N_CONST * d + 1
@@ -629,7 +629,7 @@ def select_pairs(mission: Mission, curves: Sequence[np.ndarray],
     a pair (and a spatial sub-square) is kept when its distance on these curves (temporal:
     at equal times, an early arrival holding its goal) is below E (1 + prune_margin).
     Pruned constraints are re-checked by certification after the solve (`plan_mission`)."""
-    kind, E = mission.separation.kind, mission.separation.distance
+    kind, E = mission.separation.kind, mission.separation.planned_distance
     n = len(curves)
     if kind == "none" or n < 2:
         return {}

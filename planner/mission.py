@@ -51,7 +51,10 @@ DEFAULTS: dict[str, dict[str, Any]] = {
     # multirotor: dim 3, order 2; fixed_altitude (3-D only): z stays at the start altitude
     "dynamics": {"model": "integrator", "dim": 2, "order": 1, "fixed_altitude": False},
     "limits": {"v_min": 0.0, "v_max": math.inf, "a_max": math.inf, "omega_max": math.inf},
-    "separation": {"kind": "none", "distance": 0.0},
+    # tracking_allowance (m): how far each vehicle may be off its curve in flight; the plan
+    # keeps distance + 2 tracking_allowance, so the flown separation is >= distance when
+    # every vehicle tracks within it (and the fleet is coordinated)
+    "separation": {"kind": "none", "distance": 0.0, "tracking_allowance": 0.0},
     # t_max (s): the longest mission accepted — every vehicle's straight line at v_max, and
     # rest to rest at a_max, must fit in it, as must t_final + offsets (an hour: longer than
     # a multirotor flies on one battery)
@@ -257,10 +260,19 @@ class PolytopeObstacle:
 @dataclass(frozen=True)
 class Separation:
     """Inter-vehicle separation: `temporal` ||p_i(t) - p_j(t)|| >= E (eq. 2.4), `spatial`
-    ||p_i(t_i) - p_j(t_j)|| >= E for all t_i, t_j (eq. 2.5), or `none`. E in metres."""
+    ||p_i(t_i) - p_j(t_j)|| >= E for all t_i, t_j (eq. 2.5), or `none`. E = `distance` (m)
+    is what must be flown; the curves are planned and certified with `planned_distance`
+    = E + 2 a, a = `tracking_allowance` (m), so two vehicles each within a of their curves
+    (and coordinated, Remark 12: ||p_i - p_j|| >= E_plan - e_i - e_j - L|γ_i - γ_j|) keep E."""
 
     kind: str
     distance: float
+    tracking_allowance: float = 0.0
+
+    @property
+    def planned_distance(self) -> float:
+        """The separation the curves keep, m: E + 2 tracking_allowance (0 for `none`)."""
+        return self.distance + 2.0 * self.tracking_allowance if self.kind != "none" else 0.0
 
 
 @dataclass(frozen=True)
@@ -505,7 +517,9 @@ def mission_from_dict(data: Any) -> Mission:
     se = _sec(data, "separation")
     separation = Separation(_choice(se["kind"], "separation.kind", SEPARATIONS),
                             _num(se["distance"], "separation.distance", lo=0.0,
-                                 hi=RANGES["coordinate_m"][1]))
+                                 hi=RANGES["coordinate_m"][1]),
+                            _num(se["tracking_allowance"], "separation.tracking_allowance",
+                                 lo=0.0, hi=RANGES["coordinate_m"][1]))
     if separation.kind != "none" and separation.distance <= 0.0:
         raise _fail("separation.distance", f"must be > 0 for {separation.kind} separation")
     raw_vehicles = m["vehicles"]

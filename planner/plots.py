@@ -94,7 +94,7 @@ def plot_separation(plan: Plan, path: Path) -> Path:
     """Temporal: ||p_i(t) - p_j(t)|| for the closest pairs and the minimum over all pairs
     against E. Spatial: each pair's certified minimum distance against E."""
     m = plan.mission
-    E = m.separation.distance
+    E = m.separation.planned_distance
     fig = Figure(figsize=(8, 4))
     ax = fig.add_subplot()
     n = len(plan.curves)

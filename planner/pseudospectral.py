@@ -119,7 +119,7 @@ def solve_pseudospectral(mission: Mission, nodes: int) -> PSSolution:
                 add(ca.sum1((Xk - ca.DM(ob.center) @ ca.DM.ones(1, M + 1)) ** 2), R**2, np.inf)
         weights = ca.DM(lgl_weights(x)).T
         energy += ca.sum2(ca.sum1(A**2) * weights) * T / 2.0
-    E = m.separation.distance
+    E = m.separation.planned_distance
     for a in range(n):
         for b in range(a + 1, n):
             if m.separation.kind == "temporal":
@@ -182,7 +182,7 @@ def continuous_violations(mission: Mission, sol: PSSolution, samples: int = 2000
         R = ob.radius + mission.obstacle_clearance
         clear = np.linalg.norm(Y - np.asarray(ob.center)[None, :, None], axis=1).min()
         out["obstacle"] = max(out["obstacle"], R - clear)
-    E = mission.separation.distance
+    E = mission.separation.planned_distance
     for a in range(n):
         for b in range(a + 1, n):
             if mission.separation.kind == "temporal":

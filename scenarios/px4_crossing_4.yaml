@@ -1,5 +1,7 @@
 # Four multirotors on a 6 m circle cross its centre to the antipodes at 3 m altitude, from
-# hover to hover, temporal separation E = 1.5 m (eq. 2.4), simultaneous arrival (eq. 2.7):
+# hover to hover, temporal separation E = 1.5 m (eq. 2.4) as flown — planned 2.0 m apart,
+# with a tracking allowance of 0.25 m per vehicle (PX4 SIH tracks within it) — and
+# simultaneous arrival (eq. 2.7):
 # the real-PX4 crossing of issue 11 (tests/test_px4_sitl.py, bench/bench_px4.py). The origin
 # is PX4's default home and each vehicle's PX4 home is its start, so the staging is a climb:
 #   PX4_SITL_HOMES_ENU="6,0;0,6;-6,0;0,-6" px4-sitl start 4
@@ -10,7 +12,7 @@ dynamics: {model: multirotor, fixed_altitude: true}
 limits: {v_max: 3.0, a_max: 2.0}
 altitude: 3.0
 order: 7
-separation: {kind: temporal, distance: 1.5}
+separation: {kind: temporal, distance: 1.5, tracking_allowance: 0.25}
 timing: {kind: simultaneous}
 cost: {time: 1.0}
 vehicles:

@@ -204,7 +204,8 @@ def _plan_table(mission, out: Path, capsys, *extra: str) -> str:
 
 
 def _margin(text: str) -> float:
-    return float(text.split("separation margin covers 2ρ │ ")[1].split("margin ")[1].split()[0])
+    return float(text.split("separation margin covers 2ρ │ ")[1].split("margin over E ")[1]
+                 .split()[0])
 
 
 def test_coopmav_plan_reports_rho_and_whether_the_margin_covers_it(mission_file, tmp_path,
@@ -225,3 +226,32 @@ def test_coopmav_plan_reports_rho_and_whether_the_margin_covers_it(mission_file,
         assert (_margin(text) >= 2 * b.rho_m) is covered, text
         assert f"covers 2ρ │ {'yes' if covered else 'no'}" in text
     assert plan_main(["plan", str(mission_file), "-q", "--thrust-error", "-1"]) == 2
+
+
+def test_tracking_allowance_is_planned_and_counted_in_the_margin(mission_file, tmp_path,
+                                                                 capsys):
+    """`separation.tracking_allowance` a: the curves are certified ≥ E + 2a apart (the swap's
+    separation is active, so its certified minimum moves from ≈ E to ≈ E + 2a), the table
+    says what is flown and what planned, and the margin over E counts the allowance."""
+    import yaml
+
+    from planner.plan import Plan
+
+    data = yaml.safe_load(mission_file.read_text())
+    E = float(data["separation"]["distance"])
+    data["separation"]["tracking_allowance"] = 0.25
+    padded = tmp_path / "padded.yaml"
+    padded.write_text(yaml.safe_dump(data))
+    plain_out, padded_out = tmp_path / "plain.json", tmp_path / "padded.json"
+    _plan_table(mission_file, plain_out, capsys)
+    text = _plan_table(padded, padded_out, capsys)
+    assert f"E = {E:g} m flown; planned {E + 0.5:g} m" in text
+    assert "allowance 0.25 m per vehicle" in text
+
+    def closest(path: Path) -> float:
+        plan = Plan.load(path)
+        return min(c.lower for c in plan.certificates if c.kind in ("temporal", "spatial"))
+
+    assert closest(plain_out) < E + 0.1   # active at E without the allowance
+    assert closest(padded_out) >= E + 0.5 - 1e-6  # certified with it
+    assert _margin(text) >= 0.5 - 1e-6

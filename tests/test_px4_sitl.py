@@ -83,9 +83,9 @@ def outward(p_enu, distance: float) -> np.ndarray:
 
 
 def test_four_vehicles_cross_the_middle(px4_fleet, tmp_path):
-    """The 4-vehicle crossing (E = 1.5 m) on PX4: all arrive together, each tracks within
-    TRACKING_BOUND_M, they keep the plan's guarantee ‖p_i − p_j‖ ≥ E − 2 max‖e_p‖, land and
-    are disarmed by PX4 at their goals."""
+    """The 4-vehicle crossing (E = 1.5 m flown, planned with a 0.25 m tracking allowance
+    per vehicle) on PX4: all arrive together, each tracks within its allowance, so the
+    flown separation keeps E; they land and are disarmed by PX4 at their goals."""
     idle_fleet(px4_fleet, at_homes=True)
     r = px4_fleet.run_coopmav(["fly", str(CROSSING), *connect_args(px4_fleet.urls), "--out",
                                str(tmp_path), "--no-live", *px4_fleet.speed_args],
@@ -94,9 +94,10 @@ def test_four_vehicles_cross_the_middle(px4_fleet, tmp_path):
     s = json.loads((tmp_path / "summary.json").read_text())
     assert s["vehicles_arrived"] == 4, s["outcomes"]
     assert s["arrival_spread_s"] <= 0.5
-    assert s["min_separation_m"] >= s["separation_required_m"] - 2 * s["max_tracking_error_m"]
+    assert s["tracking_allowance_m"] == TRACKING_BOUND_M
     errors = max_tracking_errors(tmp_path, px4_fleet.sysids)
     assert max(errors.values()) <= TRACKING_BOUND_M, errors
+    assert s["min_separation_m"] >= s["separation_required_m"], s  # E, as flown
     goals = {v.id: np.asarray(v.goal) for v in load_mission(CROSSING).vehicles}
     assert_landed_at(px4_fleet.settle(), goals)
 
