@@ -217,7 +217,7 @@ class FlatProblem:
         self.c0 = pts.mean(axis=0)
         lengths = [float(np.linalg.norm(np.subtract(v.goal, v.start)))
                    for v in mission.vehicles]
-        self.L = float(max(max(lengths), mission.separation.distance, 1e-3))
+        self.L = float(max(max(lengths), mission.separation.planned_distance, 1e-3))
         self.Ts = time_guess(mission)
         self.fixed_T = mission.timing.kind == "fixed"
         self.offsets = mission.arrival_offsets()
@@ -232,7 +232,7 @@ class FlatProblem:
 
     def _check_boundaries(self) -> None:
         m = self.mission
-        E = m.separation.distance
+        E = m.separation.planned_distance
         for k, v in enumerate(m.vehicles):
             for key in ("start", "goal"):
                 p = np.asarray(getattr(v, key))
@@ -359,7 +359,7 @@ class FlatProblem:
         P3, symbolic in T) — both pieces on the same time interval, so the product property
         (P5) applies. Their shared end (b at T_a) is kept; the fixed ends are dropped."""
         m, N, d = self.mission, self.mission.order, self.mission.dim
-        E = m.separation.distance / self.L
+        E = m.separation.planned_distance / self.L
         na, nb = (int(np.prod(self.free_shape(x))) for x in (sa, sb))
         nh = d + 1 if hyperplane else 0
         nv = _N_CONST * d + 1
@@ -402,8 +402,8 @@ class FlatProblem:
         Sq = ca.reshape(c[2 * nv + (N + 1) ** 2:], N + 1, N + 1)
         points = ca.Function("pair_points", [u, c],
                              [ca.vertcat(ca.vec(Pa @ Sp), ca.vec(Pb @ Sq))])
-        return mindistance.PairBlock(points, (d, N + 1), m.separation.distance / self.L,
-                                     items)
+        return mindistance.PairBlock(points, (d, N + 1),
+                                     m.separation.planned_distance / self.L, items)
 
     def build(self, selection: Selection):
         """Block-structured NLP (`planner.blocknlp`) for the separation items in `selection`.
@@ -541,7 +541,7 @@ def select_pairs(mission: Mission, curves: Sequence[np.ndarray],
     a pair (and a spatial sub-square) is kept when its distance on these curves (temporal:
     at equal times, an early arrival holding its goal) is below E (1 + prune_margin).
     Pruned constraints are re-checked by certification after the solve (`plan_mission`)."""
-    kind, E = mission.separation.kind, mission.separation.distance
+    kind, E = mission.separation.kind, mission.separation.planned_distance
     n = len(curves)
     if kind == "none" or n < 2:
         return {}

@@ -173,7 +173,7 @@ def straight_line_guess(mission: Mission, bend: float = 1.0,
     guess meets every boundary condition of `FlatProblem` exactly (P1, P6): the solver
     starts from this very curve, and pair selection, hyperplanes and `guess_time` see it."""
     N, n = mission.order, len(mission.vehicles)
-    E = mission.separation.distance if mission.separation.kind != "none" else 0.0
+    E = mission.separation.planned_distance
     T = time_guess(mission) if t_final is None else t_final
     out = []
     for k, v in enumerate(mission.vehicles):
@@ -337,7 +337,7 @@ def _roadmap_starts(mission: Mission, count: int) -> list[Start]:
 
     combos = _combinations([[p.length for p in vp] for vp in paths], SPATIAL_POOL * count)
     if mission.separation.kind == "spatial":  # paths closer than E cannot stay so (eq. 2.5)
-        n, E = len(paths), mission.separation.distance
+        n, E = len(paths), mission.separation.planned_distance
 
         def conflicts(combo):
             return sum(roadmap.polyline_distance(paths[a][combo[a]].points,

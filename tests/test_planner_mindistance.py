@@ -137,19 +137,30 @@ def test_min_distance_plan_certifies_and_is_no_slower_than_hyperplanes(planes):
     exact = plan_mission(five(5, "min_distance"), warm_start=planes)
     assert exact.certified, [c.describe() for c in exact.failures()]
     assert exact.t_final <= planes.t_final * (1 + 1e-4)
-    assert dense_spatial_separation(exact) >= exact.mission.separation.distance - 1e-6
+    assert dense_spatial_separation(exact) >= exact.mission.separation.planned_distance - 1e-6
     assert exact.solver["n_separation_constraints"] < planes.solver["n_separation_constraints"]
 
 
 def test_cold_min_distance_plan_certifies():
     plan = plan_mission(five(5, "min_distance", starts=1))
     assert plan.certified, [c.describe() for c in plan.failures()]
-    assert dense_spatial_separation(plan) >= plan.mission.separation.distance - 1e-6
+    assert dense_spatial_separation(plan) >= plan.mission.separation.planned_distance - 1e-6
 
 
 def test_general_planner_min_distance_plan_certifies():
     """Problem 9 with the minimum-distance separation (the same blocks on its positions)."""
     plan = plan_mission_general(five(5, "min_distance", starts=1))
     assert plan.certified, [c.describe() for c in plan.failures()]
-    assert dense_spatial_separation(plan) >= plan.mission.separation.distance - 1e-6
+    assert dense_spatial_separation(plan) >= plan.mission.separation.planned_distance - 1e-6
     assert plan.solver["n_separation_constraints"] > 0
+
+
+def test_min_distance_keeps_the_planned_distance_with_a_tracking_allowance():
+    """With tracking allowance a the curves must keep E + 2 a (`planned_distance`): the
+    minimum-distance constraints use it, not E (there the pair's separation is active)."""
+    m = five(5, "min_distance", starts=1)
+    m = dataclasses.replace(m, separation=dataclasses.replace(m.separation,
+                                                              tracking_allowance=0.5))
+    plan = plan_mission(m)
+    assert plan.certified, [c.describe() for c in plan.failures()]
+    assert dense_spatial_separation(plan) >= m.separation.distance + 1.0 - 1e-6
