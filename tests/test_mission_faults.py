@@ -150,8 +150,15 @@ def test_vehicle_pushed_by_wind_makes_the_others_slow_down(tmp_path):
     s = result.summary
     assert s["vehicles_arrived"] == 3
     assert s["min_separation_m"] >= PLAN.mission.separation.distance
-    others = [load_vehicle(tmp_path, vid).gamma["gamma_dot"] for vid in (2, 3)]
-    assert min(g.min() for g in others) < 0.97  # they waited for vehicle 1
+    # They waited for vehicle 1: after the gust their γ̇ drops below 0.99 (measured 0.976
+    # with the flight gains; in calm air it stays above 0.998 once tracking has begun) —
+    # less than vehicle 1's own, which the tracking error slows first ((6.5)'s ᾱ term).
+    t_gust = s["track_start_s"] + 1.0
+    def slowest(vid: int) -> float:
+        g = load_vehicle(tmp_path, vid).gamma
+        return float(g["gamma_dot"][g["t"] > t_gust].min())
+    assert max(slowest(2), slowest(3)) < 0.99
+    assert slowest(1) < min(slowest(2), slowest(3))
     assert s["arrival_spread_s"] < 0.2 + run_allowances(s, PLAN)[1]
 
 
