@@ -119,7 +119,8 @@ class Watching:
 class GcsWatch(Watching):
     """Listens where the vehicles send their GCS stream (udpin on `port`) in a thread and
     keeps each autopilot's armed flag, PX4 mode, landed state, height above home and
-    STATUSTEXTs."""
+    STATUSTEXTs. It heartbeats as a GCS (2 Hz, to every vehicle heard), as PX4 needs before
+    it sends STATUSTEXT on a link (`streams/STATUSTEXT.hpp`)."""
 
     def __init__(self, port: int) -> None:
         self.conn = mavutil.mavlink_connection(f"udpin:127.0.0.1:{port}", source_system=254)
@@ -129,7 +130,12 @@ class GcsWatch(Watching):
         self._thread.start()
 
     def _run(self) -> None:
+        next_heartbeat = 0.0
         while not self._stop.is_set():
+            if time.monotonic() >= next_heartbeat and self.conn.clients:
+                self.conn.mav.heartbeat_send(mavutil.mavlink.MAV_TYPE_GCS,
+                                             mavutil.mavlink.MAV_AUTOPILOT_INVALID, 0, 0, 4)
+                next_heartbeat = time.monotonic() + 0.5
             msg = self.conn.recv_match(blocking=True, timeout=0.1)
             if msg is None or msg.get_srcComponent() != 1:
                 continue

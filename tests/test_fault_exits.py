@@ -72,7 +72,7 @@ def test_sigterm_to_fly_lands_every_vehicle_and_writes_the_run(tmp_path):
         stop(sim)
         watch.close()
     info = read_run_info(out)
-    assert all(o["exit_safe"] for o in info.outcomes.values()), info.outcomes
+    assert all(o["exit_safe"] for o in info.outcomes.values()), (info.outcomes, info.notes)
     assert any("interrupted (SIGTERM)" in n for n in info.notes)
     assert (out / "summary.json").exists() and "SIGTERM" in (out / "report.md").read_text()
     # Every vehicle was commanded to land where it was: none flew on.
