@@ -294,6 +294,7 @@ class VehicleAgent:
         self._t_land = math.nan
         self._pending_land = False  # LAND requested: that mode change is ours
         self._t_stale = math.nan  # telemetry went stale in the air (STALE/RESUME) at
+        self._t_back = math.nan  # position/attitude telemetry came back (in STALE) at
         self._stale_from = Phase.TRACK  # the phase STALE interrupted
         self._resume_t_cmd = math.nan  # RESUME asked for OFFBOARD at
 
@@ -423,6 +424,7 @@ class VehicleAgent:
         """STALE: setpoints stop and PX4 is asked to HOLD (unless our LAND is under way)."""
         if math.isnan(self._t_stale):
             self._t_stale = t
+        self._t_back = math.nan
         if self.phase in _IN_OFFBOARD:
             self._stale_from = self.phase
         self._log_event(t, "stale", f"{why}: holding, waiting up to "
@@ -440,9 +442,12 @@ class VehicleAgent:
         """STALE: resume when the vehicle is back and still in our HOLD; hand over to PX4 if
         it took the vehicle; land it when the wait is over."""
         waited = t - self._t_stale
-        if not stale and state.heartbeat_age(t) >= waited:
-            # Position telemetry is back but the mode is not: decide on a heartbeat heard
-            # after the stall, or PX4 may have taken the vehicle meanwhile (and we'd fight it).
+        if not stale and math.isnan(self._t_back):
+            self._t_back = t
+        if not stale and state.heartbeat_age(t) >= t - self._t_back:
+            # Position telemetry is back but the mode may not be: decide on a heartbeat heard
+            # after it came back — one sent during the stall can predate PX4 taking the
+            # vehicle (and we would fight it).
             stale = "no heartbeat since telemetry came back"
         if stale:
             if waited > self.config.telemetry_wait_s:
