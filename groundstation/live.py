@@ -8,13 +8,22 @@ fleet-wide, each marked coopmav or PX4. The bar shows mission completion as the 
 least γ over the plan's duration.
 `LiveView(gs).start()` refreshes from a daemon thread (4 Hz) reading the ground station's
 agents, links and coordinators; `stop()` ends it. It only reads, never commands.
+
+`fleet_snapshot(gs)` is that reading, the one snapshot source of every live view (this
+table and the web view, `groundstation.web`): a `FleetSnapshot` of plain values, safe to
+take from any thread while the agents fly (it reads the links' immutable state snapshots
+and the coordinators' latest γ record, and takes no lock of the control loop's).
 """
 
 from __future__ import annotations
 
 import math
 import threading
+from collections.abc import Iterable
+from dataclasses import dataclass
 
+import numpy as np
+from pymavlink.dialects.v20.common import MAV_STATE_CRITICAL
 from rich.console import Group
 from rich.live import Live
 from rich.progress import BarColumn, Progress, TextColumn
@@ -25,6 +34,146 @@ from offboard.link import WARNING_SEVERITY, severity_name
 
 #: Lines of fleet-wide messages shown under the table.
 MESSAGES = 6
+#: Messages a snapshot carries: the fleet's latest, and its latest warnings.
+SNAPSHOT_MESSAGES = 20
+_NAN3 = np.full(3, math.nan)
+
+
+@dataclass(frozen=True)
+class Message:
+    """What a vehicle said at clock time t: PX4's STATUSTEXT (source "PX4", level its
+    MAV_SEVERITY name) or coopmav's reason for stopping it (source "coopmav", level the
+    agent's terminal phase). warning: a refusal, failsafe or warning (severity up to
+    WARNING) or a stop other than done."""
+
+    t: float
+    vehicle_id: int
+    source: str
+    level: str
+    text: str
+    warning: bool
+
+    def line(self) -> str:
+        return f"vehicle {self.vehicle_id} {self.source} {self.level}: {self.text}"
+
+    @classmethod
+    def px4(cls, t: float, vehicle_id: int, severity: int, text: str) -> Message:
+        return cls(t, vehicle_id, "PX4", severity_name(severity), text,
+                   severity <= WARNING_SEVERITY)
+
+    @classmethod
+    def stop(cls, t: float, vehicle_id: int, phase: str, reason: str) -> Message:
+        return cls(t, vehicle_id, "coopmav", phase, reason, True)
+
+
+def latest_messages(messages: Iterable[Message]) -> tuple[Message, ...]:
+    """The last SNAPSHOT_MESSAGES of `messages` and the last SNAPSHOT_MESSAGES warnings
+    among them, oldest first (so a burst of notices never hides a warning)."""
+    ordered = sorted(messages, key=lambda m: m.t)
+    warnings = [m for m in ordered if m.warning][-SNAPSHOT_MESSAGES:]
+    keep = {id(m) for m in ordered[-SNAPSHOT_MESSAGES:]} | {id(m) for m in warnings}
+    return tuple(m for m in ordered if id(m) in keep)
+
+
+@dataclass(frozen=True)
+class VehicleSnapshot:
+    """One vehicle at one instant (NaN = not known yet). phase: the agent's ("waiting"
+    before it exists); mode, armed, lost: PX4's, from its HEARTBEATs; failsafe: PX4 reports
+    itself armed in failsafe (system_status MAV_STATE_CRITICAL) or the agent yielded to it;
+    γ, γ̇ and ‖e_p‖ (m) from the coordinator's latest record; link_age_s: time since the
+    last autopilot heartbeat (live) or position sample (replayed logs); p_enu: where it
+    is, p_d_enu: its virtual target p_d(γ) on the plan (2.13) once γ runs (ENU m);
+    progress: (γ − t0)/(tf − t0) of its curve in [0, 1]; reason: why the agent stopped
+    (once it has); px4_warning: the autopilot's last refusal/failsafe/warning text."""
+
+    vehicle_id: int
+    phase: str
+    mode: str
+    armed: bool
+    failsafe: bool
+    lost: bool
+    gamma: float
+    gamma_dot: float
+    e_p_m: float
+    link_age_s: float
+    gamma_lost: int
+    neighbours: int
+    p_enu: np.ndarray
+    p_d_enu: np.ndarray
+    progress: float
+    reason: str = ""
+    px4_warning: str = ""
+
+    def said(self) -> str:
+        """coopmav's reason (once stopped) and the autopilot's last warning, if any."""
+        parts = [f"coopmav: {self.reason}"] if self.reason else []
+        if self.px4_warning:
+            parts.append(f"PX4: {self.px4_warning}")
+        return " — ".join(parts)
+
+
+@dataclass(frozen=True)
+class FleetSnapshot:
+    """The fleet at mission-clock time t (s): vehicles in plan order, the latest messages
+    (`latest_messages`), oldest first."""
+
+    t: float
+    mission: str
+    vehicles: tuple[VehicleSnapshot, ...]
+    messages: tuple[Message, ...] = ()
+
+    @property
+    def progress(self) -> float:
+        """Mission completion: the least progress of the vehicles whose γ runs (0 before)."""
+        known = [v.progress for v in self.vehicles if math.isfinite(v.progress)]
+        return min(known) if known else 0.0
+
+
+def curve_progress(curve, gamma: float) -> float:
+    """(γ − t0)/(tf − t0) of a plan curve, clipped to [0, 1] (NaN for an unknown γ)."""
+    if not math.isfinite(gamma):
+        return math.nan
+    return min(max((gamma - curve.t0) / (curve.tf - curve.t0), 0.0), 1.0)
+
+
+def fleet_snapshot(gs) -> FleetSnapshot:
+    """Read a `GroundStation` (see the module docstring); vehicles whose link or agent is
+    not built yet show what is known (phase "waiting")."""
+    t = gs.clock.now()
+    agents, links, coords = list(gs.agents), list(gs.links), list(gs.coordinators)
+    vehicles = []
+    messages: list[Message] = []
+    for k, (vid, c) in enumerate(zip(gs.plan.ids, gs.plan.curves, strict=True)):
+        agent = agents[k] if k < len(agents) else None
+        link = links[k] if k < len(links) else None
+        coord = coords[k] if k < len(coords) else None
+        last = coord.history[-1] if coord is not None and coord.history else None
+        st = link.state() if link is not None else None
+        said = [Message.px4(m.t, vid, m.severity, m.text)
+                for m in (link.statustexts() if link is not None else ())]
+        messages += said
+        stopped = agent is not None and agent.done
+        if stopped and agent.phase.value != "done":
+            messages.append(Message.stop(agent.stopped_at, vid, agent.phase.value, agent.reason))
+        warnings = [m.text for m in said if m.warning]
+        gamma = last.gamma if last else math.nan
+        phase = agent.phase.value if agent is not None else "waiting"
+        vehicles.append(VehicleSnapshot(
+            vehicle_id=vid, phase=phase, mode=st.mode.name if st else "UNKNOWN",
+            armed=bool(st and st.armed),
+            failsafe=bool(st and st.system_status == MAV_STATE_CRITICAL) or phase == "failsafe",
+            lost=bool(st and st.lost), gamma=gamma,
+            gamma_dot=last.gamma_dot if last else math.nan,
+            e_p_m=last.e_p_norm if last else math.nan,
+            link_age_s=st.heartbeat_age(t) if st else math.nan,
+            gamma_lost=coord.transport.lost if coord is not None else 0,
+            neighbours=len(last.neighbours) if last else -1,
+            p_enu=st.p_enu if st else _NAN3,
+            p_d_enu=np.asarray(c(min(max(gamma, c.t0), c.tf))) if last else _NAN3,
+            progress=curve_progress(c, gamma),
+            reason=agent.reason if stopped and agent is not None else "",
+            px4_warning=warnings[-1] if warnings else ""))
+    return FleetSnapshot(t, gs.plan.mission.name, tuple(vehicles), latest_messages(messages))
 
 
 def _f(x: float, fmt: str) -> str:
@@ -43,60 +192,32 @@ class LiveView:
                                   TextColumn("{task.percentage:>5.1f} %"))
         self._task = self._progress.add_task("mission", total=1.0)
 
-    def table(self) -> Table:
-        gs = self.gs
-        t = gs.clock.now()
-        tab = Table(title=f"coopmav — {gs.plan.mission.name}   t = {t:7.2f} s")
+    def table(self, snap: FleetSnapshot | None = None) -> Table:
+        snap = snap if snap is not None else fleet_snapshot(self.gs)
+        tab = Table(title=f"coopmav — {snap.mission}   t = {snap.t:7.2f} s")
         for col in ("id", "phase", "mode", "armed", "γ", "γ̇", "‖e_p‖ m", "link age s",
                     "γ lost", "nbrs"):
             tab.add_column(col, justify="right", no_wrap=True)
         tab.add_column("coopmav / PX4 says", justify="left", overflow="fold")
-        lows = []
-        for vid, agent, link, coord in zip(gs.plan.ids, gs.agents, gs.links, gs.coordinators,
-                                           strict=False):
-            st = link.state()
-            last = coord.history[-1] if coord.history else None
-            gamma = last.gamma if last else math.nan
-            c = gs.plan.curve(vid)
-            if last:
-                lows.append(min(max((gamma - c.t0) / (c.tf - c.t0), 0.0), 1.0))
-            tab.add_row(str(vid), agent.phase.value, st.mode.name, "yes" if st.armed else "no",
-                        _f(gamma, ".2f"), _f(last.gamma_dot if last else math.nan, ".3f"),
-                        _f(last.e_p_norm if last else math.nan, ".2f"),
-                        _f(st.heartbeat_age(t), ".2f"), str(coord.transport.stats.lost),
-                        str(len(last.neighbours)) if last else "—",
-                        self._said(agent, link))
-        self._progress.update(self._task, completed=min(lows) if lows else 0.0)
+        for v in snap.vehicles:
+            tab.add_row(str(v.vehicle_id), v.phase, v.mode, "yes" if v.armed else "no",
+                        _f(v.gamma, ".2f"), _f(v.gamma_dot, ".3f"), _f(v.e_p_m, ".2f"),
+                        _f(v.link_age_s, ".2f"), str(v.gamma_lost),
+                        str(v.neighbours) if v.neighbours >= 0 else "—", v.said())
+        self._progress.update(self._task, completed=snap.progress)
         return tab
 
-    @staticmethod
-    def _said(agent, link) -> str:
-        """coopmav's reason (once stopped) and the autopilot's last warning, if any."""
-        parts = [f"coopmav: {agent.reason}"] if agent.done and agent.reason else []
-        warnings = [st for st in link.statustexts() if st.severity <= WARNING_SEVERITY]
-        if warnings:
-            parts.append(f"PX4: {warnings[-1].text}")
-        return " — ".join(parts)
-
-    def messages(self) -> list[str]:
+    def messages(self, snap: FleetSnapshot | None = None) -> list[str]:
         """The last MESSAGES refusals/failsafes/warnings, fleet-wide, oldest first."""
-        gs = self.gs
-        out = []
-        for vid, agent, link in zip(gs.plan.ids, gs.agents, gs.links, strict=False):
-            for st in link.statustexts():
-                if st.severity <= WARNING_SEVERITY:
-                    out.append((st.t, f"vehicle {vid} PX4 {severity_name(st.severity)}: "
-                                      f"{st.text}"))
-            if agent.done and agent.phase.value != "done":
-                out.append((agent.stopped_at, f"vehicle {vid} coopmav {agent.phase.value}: "
-                                              f"{agent.reason}"))
-        return [text for _, text in sorted(out)[-MESSAGES:]]
+        snap = snap if snap is not None else fleet_snapshot(self.gs)
+        return [m.line() for m in snap.messages if m.warning][-MESSAGES:]
 
     def _render(self):
-        lines = self.messages()
+        snap = fleet_snapshot(self.gs)
+        lines = self.messages(snap)
         if not lines:
-            return Group(self.table(), self._progress)
-        return Group(self.table(), Text("\n".join(lines), style="yellow"), self._progress)
+            return Group(self.table(snap), self._progress)
+        return Group(self.table(snap), Text("\n".join(lines), style="yellow"), self._progress)
 
     def start(self) -> LiveView:
         def run() -> None:
