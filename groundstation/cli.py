@@ -8,6 +8,7 @@
     coopmav simulate MISSION.yaml [--plan P] [--out DIR] [faults]
     coopmav demo [--out out/demo]            8 mock vehicles fly the square swap over MAVLink
     coopmav report RUN_DIR                   rebuild report.md / PNGs / summary.json
+    coopmav view RUN_DIR [--port P]          replay a run in the web view (127.0.0.1)
     coopmav export PLAN --format F [--out D] plan.json as geojson, kml or qgc-plan files
 
 Errors a user can act on (bad files, wrong URL or port, vehicle not answering) are printed
@@ -15,7 +16,8 @@ as one line naming the file, port or field and exit with status 2 before anythin
 unexpected error is one line too (status 3) — `--debug` (anywhere on the line) shows the
 traceback instead. SIGINT, SIGTERM and SIGHUP all stop a flight the same way: every vehicle
 still flying is landed, the run directory is written, and the status is 128 + the signal
-number (130, 143, 129; `groundstation.shutdown`).
+number (130, 143, 129; `groundstation.shutdown`). `fly`, `demo` and `simulate` take `--web
+[PORT]`: the web view (`groundstation.web`) on 127.0.0.1, its URL printed at the start.
 """
 
 from __future__ import annotations
@@ -27,6 +29,7 @@ import math
 import os
 import signal
 import sys
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -208,6 +211,74 @@ def _finish(command: str, summary: dict, run_dir: Path) -> int:
     return 1
 
 
+# ---------------------------------------------------------------------- web view
+def _port(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected a port number, got {text!r}") from None
+    if not 0 <= value <= 65535:
+        raise argparse.ArgumentTypeError(f"expected a port in 0..65535, got {text!r}")
+    return value
+
+
+def _add_web_option(p: argparse.ArgumentParser, during: str) -> None:
+    p.add_argument("--web", type=_port, nargs="?", const=0, default=None, metavar="PORT",
+                   help=f"serve the web view on 127.0.0.1:PORT {during} (PORT 0 or none: a "
+                        "free port; the URL is printed at the start)")
+
+
+def _start_web(port: int):
+    from groundstation.web import WebView
+
+    try:
+        web = WebView(port).start()
+    except OSError as exc:
+        raise OSError(f"--web {port}: cannot listen on 127.0.0.1:{port}: {exc}") from exc
+    print(f"web view: {web.url}", flush=True)
+    return web
+
+
+def _with_web(command):
+    """`command(args)` with `args.web_view`: the started `WebView` for --web (else None),
+    stopped when the command ends."""
+    def run(args) -> int:
+        args.web_view = _start_web(args.web) if getattr(args, "web", None) is not None else None
+        try:
+            return command(args)
+        finally:
+            if args.web_view is not None:
+                args.web_view.stop()
+    return run
+
+
+def _serve_replay(web, source) -> None:
+    """Push `source` (a `ReplaySource`) to `web` until Ctrl-C (or SIGTERM/SIGHUP), which
+    ends it normally."""
+    web.show(source.plan)
+    web.follow(source, "replay")
+    print(f"web view: replaying {source.info.mission} ({source.t_end - source.t_start:.1f} s "
+          f"of mission time at {source.speed:g}x, looping) at {web.url} until Ctrl-C",
+          flush=True)
+    try:
+        while True:
+            time.sleep(3600.0)
+    except KeyboardInterrupt:
+        print("web view: stopped", flush=True)
+
+
+def cmd_view(args) -> int:
+    from groundstation.web import ReplaySource
+
+    source = ReplaySource(args.run_dir, speed=args.speed)  # before anything listens
+    web = _start_web(args.port)
+    try:
+        _serve_replay(web, source)
+    finally:
+        web.stop()
+    return 0
+
+
 # ---------------------------------------------------------------------- fly / demo
 def cmd_fly(args) -> int:
     import dataclasses
@@ -219,10 +290,14 @@ def cmd_fly(args) -> int:
     fp = load_flight_plan(args.mission, args.plan)
     cfg = dataclasses.replace(_flight_config(args, live=not args.no_live),
                               schedules=fp.schedules)
+    web = getattr(args, "web_view", None)  # --web: follows the ground station once built
+    if web is not None:
+        web.show(fp.plan)
     if args.sim:
         result = fly_sim(fp.plan, args.out, speed_factor=args.speed_factor, config=cfg,
                          free_ports=False, say=_progress,
-                         gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT))
+                         gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT),
+                         on_start=web.attach if web is not None else None)
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
         if any(u is None for u in urls):
@@ -234,6 +309,8 @@ def cmd_fly(args) -> int:
 
         gs = GroundStation(fp.plan, urls, args.out, config=cfg,
                            clock=ScaledClock(args.speed_factor), say=_progress)
+        if web is not None:
+            web.attach(gs)
         try:
             gs.preflight()
             result = gs.run()
@@ -540,9 +617,16 @@ def cmd_simulate(args) -> int:
                     link_loss_s=floats(args.link_loss, "link-loss"),
                     gamma0=floats(args.gamma0, "gamma0"), wind=tuple(winds),
                     schedules=fp.schedules, hold_s=args.hold, seed=args.seed)
+    if args.web_view is not None:
+        args.web_view.show(fp.plan)
     result = simulate_plan(fp.plan, cfg)
     write_run(result, args.out)
-    return _finish("simulate", build_report(args.out), args.out)
+    code = _finish("simulate", build_report(args.out), args.out)
+    if args.web_view is not None:  # computed faster than real time: shown as a replay
+        from groundstation.web import ReplaySource
+
+        _serve_replay(args.web_view, ReplaySource(args.out))
+    return code
 
 
 def cmd_report(args) -> int:
@@ -596,7 +680,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--no-live", action="store_true", help="no live table")
     _add_flight_options(p)
     _add_preflight_options(p)
-    p.set_defaults(func=cmd_fly)
+    _add_web_option(p, "during the flight")
+    p.set_defaults(func=_with_web(cmd_fly))
 
     p = sub.add_parser("agent", help="one vehicle's agent (companion computer)")
     p.add_argument("--plan", required=True, help="plan.json")
@@ -651,13 +736,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--gamma0", type=_id_value, action="append", default=[], metavar="ID:S")
     p.add_argument("--wind", type=_id_value, action="append", default=[], metavar="ID:E,N,U")
     p.add_argument("--seed", type=int, default=0)
-    p.set_defaults(func=cmd_simulate)
+    _add_web_option(p, "(the run, computed faster than real time, is replayed once written, "
+                       "until Ctrl-C)")
+    p.set_defaults(func=_with_web(cmd_simulate))
 
     p = sub.add_parser("demo", help="8 mock vehicles fly the square swap (make demo)")
     p.add_argument("--speed-factor", type=_positive, default=1.0)
     p.add_argument("--no-live", action="store_true")
     _add_flight_options(p)
-    p.set_defaults(func=cmd_demo, out=Path("out/demo"))
+    _add_web_option(p, "during the flight")
+    p.set_defaults(func=_with_web(cmd_demo), out=Path("out/demo"))
 
     p = sub.add_parser("export", help="a plan as GeoJSON, KML or QGroundControl .plan files")
     p.add_argument("plan", type=Path, help="plan.json (from coopmav plan or a run directory)")
@@ -670,6 +758,12 @@ def build_parser() -> argparse.ArgumentParser:
     p = sub.add_parser("report", help="rebuild a run's report from its logs")
     p.add_argument("run_dir", type=Path)
     p.set_defaults(func=cmd_report)
+
+    p = sub.add_parser("view", help="replay a run's logs in the web view until Ctrl-C")
+    p.add_argument("run_dir", type=Path, help="run directory (fly, demo or simulate --out)")
+    p.add_argument("--port", type=_port, default=0, help="127.0.0.1 port (0: a free one)")
+    p.add_argument("--speed", type=_positive, default=1.0, help="replay speed vs real time (1)")
+    p.set_defaults(func=cmd_view)
     for p in sub.choices.values():  # `coopmav fly ... --debug` too
         p.add_argument("--debug", action="store_true", default=argparse.SUPPRESS,
                        help="show the traceback of an error instead of one line")
