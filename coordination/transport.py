@@ -739,3 +739,8 @@ class GammaTransport:
     def stats(self) -> TransportStats:
         peers = {vid: PeerStats(**p.counts) for vid, p in sorted(self._peer_state.items())}
         return TransportStats(**self._counts, peers=peers)
+
+    @property
+    def lost(self) -> int:
+        """`stats.lost` without building every peer's stats (a live view reads it often)."""
+        return self._counts["gaps"] - self._counts["late"]

@@ -61,8 +61,8 @@ def _num(x: float, digits: int = 3) -> float | None:
 
 
 def _vec(p: np.ndarray) -> list[float] | None:
-    p = np.asarray(p, dtype=float)
-    return [round(float(v), 3) for v in p] if np.all(np.isfinite(p)) else None
+    v = np.asarray(p, dtype=float).tolist()
+    return [round(x, 3) for x in v] if all(map(math.isfinite, v)) else None
 
 
 def plan_geometry(plan: Plan, samples: int = PATH_SAMPLES) -> dict[str, Any]:

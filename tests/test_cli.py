@@ -25,7 +25,7 @@ def test_help_lists_every_subcommand(capsys):
         main(["--help"])
     assert exc.value.code == 0
     out = capsys.readouterr().out
-    for name in ("plan", "sim", "fly", "agent", "simulate", "demo", "report"):
+    for name in ("plan", "sim", "fly", "agent", "simulate", "demo", "report", "view"):
         assert name in out
 
 

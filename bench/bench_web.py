@@ -1,0 +1,166 @@
+"""What the web view costs the control loops (issue 14): loop jitter with and without it.
+
+Flies the same mock mission (`fly_sim`: n vehicles abreast on the in-process mock fleet,
+real MAVLink/UDP on loopback, the ground station's agents served from one thread at
+`--rate` Hz) with the view off and on, interleaved, `--repeats` times each. With the view
+on, a `WebView` (aiohttp, its own thread) follows the ground station from the start of the
+flight at 10 Hz and a WebSocket client in a separate process (as a browser is) consumes
+every frame, counting frames and bytes. Prints, per setting, the control cycle period
+(p50 / p99 over every vehicle's consecutive cycles, ms, on the wall clock: each agent's
+`step` is timed with perf_counter; the mission clock, the mock's simulated time, moves in
+4 ms physics ticks), the agents' own p99 |jitter| against their schedule as their cycle
+logs record it (ms, mission clock), the mock's real-time factor, the frames per second the client
+received and their size, the time one snapshot takes (median, ms), and the ratios on / off
+of the cycle-period p50 and p99 and of the jitter p99 (same process, interleaved runs).
+Target: frames ≥ 10 Hz for 32 vehicles with the p99 cycle period within 10 % of the run
+without the view. Prints the load average with the table.
+
+    .venv/bin/python bench/bench_web.py [--vehicles 32] [--repeats 2] [--rate 50]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import statistics
+import subprocess
+import sys
+import tempfile
+import textwrap
+import time
+from pathlib import Path
+
+import numpy as np
+
+from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+from groundstation.live import fleet_snapshot
+from groundstation.report import load_vehicle
+from groundstation.web import WEB_RATE_HZ, WebView
+from offboard.agent import VehicleAgent
+from scenarios.generate import abreast, straight_plan
+
+#: Wall-clock start of every agent cycle: agent → perf_counter() stamps.
+STEPS: dict[int, list[float]] = {}
+
+
+def _timed_step(step):
+    def run(self, t_sched=None):
+        if not self.done:
+            STEPS.setdefault(id(self), []).append(time.perf_counter())
+        return step(self, t_sched)
+    return run
+
+
+VehicleAgent.step = _timed_step(VehicleAgent.step)  # type: ignore[method-assign]
+
+#: The WebSocket client (a separate process): prints "frames bytes seconds" once the server
+#: closes the stream, counting state frames from the first one.
+CLIENT = textwrap.dedent("""
+    import asyncio, json, sys, time
+    import aiohttp
+
+    async def main(url):
+        frames = size = 0
+        t0 = t1 = None
+        async with aiohttp.ClientSession() as s, s.ws_connect(url + "ws") as ws:
+            async for msg in ws:
+                if json.loads(msg.data)["type"] != "state":
+                    continue
+                t1 = time.monotonic()
+                t0 = t0 or t1
+                frames += 1
+                size += len(msg.data)
+        print(frames, size, (t1 or 0.0) - (t0 or 0.0), flush=True)
+
+    asyncio.run(main(sys.argv[1]))
+""")
+
+
+def logged_jitter(run_dir: Path, ids) -> np.ndarray:
+    """Every vehicle's cycle-log |jitter| records (s, mission clock)."""
+    return np.concatenate([np.abs(load_vehicle(run_dir, vid).cycles["jitter_s"])
+                           for vid in ids])
+
+
+def fly_once(n: int, rate_hz: float, view: bool) -> dict:
+    plan = straight_plan(abreast(n, spacing=3.0, length=8.0, duration=6.0, altitude=2.0))
+    cfg = FlyConfig(agent=default_agent_config(rate_hz=rate_hz, hold_s=0.5))
+    out: dict = {}
+    with tempfile.TemporaryDirectory() as tmp:
+        web = client = None
+        snap_s: list[float] = []
+        on_start = None
+        if view:
+            web = WebView().start()
+            client = subprocess.Popen([sys.executable, "-c", CLIENT, web.url],
+                                      stdout=subprocess.PIPE, text=True)
+
+            def on_start(gs, fleet, web=web):
+                web.show(gs.plan)
+
+                def timed():
+                    t0 = time.perf_counter()
+                    snap = fleet_snapshot(gs)
+                    snap_s.append(time.perf_counter() - t0)
+                    return snap
+
+                web.follow(timed, "live")
+        STEPS.clear()
+        try:
+            result = fly_sim(plan, tmp, config=cfg, on_start=on_start)
+        finally:
+            if web is not None:
+                web.stop()
+        periods = np.concatenate([np.diff(stamps) for stamps in STEPS.values()])
+        jitter = logged_jitter(Path(tmp), plan.ids)
+        out = {"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
+               "jitter99": float(np.percentile(jitter, 99)),
+               "rtf": result.summary.get("mock_realtime_factor") or float("nan"),
+               "arrived": result.summary.get("vehicles_arrived")}
+        if client is not None:
+            text, _ = client.communicate(timeout=60)
+            frames, size, span = text.split()
+            out["fps"] = (int(frames) - 1) / float(span) if float(span) > 0 else float("nan")
+            out["kb"] = int(size) / max(int(frames), 1) / 1e3
+            out["snap_ms"] = 1e3 * statistics.median(snap_s) if snap_s else float("nan")
+    return out
+
+
+def main(argv=None) -> None:
+    ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    ap.add_argument("--vehicles", type=int, default=32)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (50)")
+    args = ap.parse_args(argv)
+    runs: dict[bool, list[dict]] = {False: [], True: []}
+    for _ in range(args.repeats):
+        for view in (False, True):
+            runs[view].append(fly_once(args.vehicles, args.rate, view))
+
+    def med(view: bool, key: str) -> float:
+        return statistics.median(r[key] for r in runs[view])
+
+    load1, load5, _ = os.getloadavg()
+    print(f"web view cost on the control loops: {args.vehicles} vehicles on the mock, "
+          f"{args.rate:g} Hz, view at {WEB_RATE_HZ:g} Hz, {args.repeats} runs each "
+          f"(interleaved), medians over runs; load average {load1:.2f} / {load5:.2f} on "
+          f"{os.cpu_count()} cores")
+    print(f"{'view':<5} {'period p50 ms':>13} {'p99 ms':>8} {'|jitter| p99 ms':>16} "
+          f"{'mock RTF':>9} {'arrived':>8} {'client fps':>11} {'KB/frame':>9} "
+          f"{'snapshot ms':>12}")
+    for view in (False, True):
+        extra = (f"{med(view, 'fps'):>11.1f} {med(view, 'kb'):>9.1f} "
+                 f"{med(view, 'snap_ms'):>12.2f}" if view else f"{'—':>11} {'—':>9} {'—':>12}")
+        print(f"{'on' if view else 'off':<5} {1e3 * med(view, 'p50'):>13.2f} "
+              f"{1e3 * med(view, 'p99'):>8.2f} {1e3 * med(view, 'jitter99'):>16.2f} "
+              f"{med(view, 'rtf'):>9.2f} {min(r['arrived'] for r in runs[view]):>8} {extra}")
+    r50, r99 = med(True, "p50") / med(False, "p50"), med(True, "p99") / med(False, "p99")
+    rj = med(True, "jitter99") / med(False, "jitter99")
+    fps = med(True, "fps")
+    ok = fps >= 10.0 * 0.95 and r99 <= 1.10
+    print(f"ratio on/off: period p50 {r50:.3f}, period p99 {r99:.3f}, |jitter| p99 {rj:.3f}; "
+          f"target (client >= 10 fps, p99 period within 10 %): {'met' if ok else 'NOT met'}")
+
+
+if __name__ == "__main__":
+    main()

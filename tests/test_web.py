@@ -1,0 +1,259 @@
+"""The web view (`groundstation.web`): its JSON and WebSocket endpoints on a replayed run,
+`coopmav view RUN_DIR` as a user runs it, and the page in a real headless browser
+(Debian's chromium driven by Selenium) following a mock flight live."""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import shutil
+import signal
+import socket
+import subprocess
+import sys
+import threading
+import time
+import urllib.error
+import urllib.request
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+from groundstation.report import load_vehicle
+from groundstation.simulate import SimConfig, simulate_plan, write_run
+from groundstation.web import ReplaySource, WebView
+from scenarios.generate import abreast, straight_plan
+
+ROOT = Path(__file__).resolve().parents[1]
+PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
+CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
+
+
+@pytest.fixture(scope="module")
+def run_dir(tmp_path_factory):
+    """A finished 3-vehicle run (the in-process closed loop), as `coopmav simulate` writes."""
+    out = tmp_path_factory.mktemp("run")
+    write_run(simulate_plan(PLAN, SimConfig(hold_s=0.5)), out)
+    return out
+
+
+def get_json(url: str) -> tuple[int, dict]:
+    try:
+        with urllib.request.urlopen(url, timeout=10) as r:
+            return r.status, json.loads(r.read())
+    except urllib.error.HTTPError as exc:
+        return exc.code, json.loads(exc.read())
+
+
+async def ws_messages(url: str, n_states: int) -> list[dict]:
+    """The first messages of /ws up to `n_states` state frames."""
+    import aiohttp
+
+    out: list[dict] = []
+    async with aiohttp.ClientSession() as session, session.ws_connect(url + "ws") as ws:
+        async for msg in ws:
+            out.append(json.loads(msg.data))
+            if sum(m["type"] == "state" for m in out) >= n_states:
+                break
+    return out
+
+
+def test_replay_is_the_logged_flight_and_its_targets_are_the_plan(run_dir):
+    src = ReplaySource(run_dir)
+    assert (src.t_start, src.info.vehicle_ids) == (0.0, PLAN.ids)
+    for t in (1.0, 2.5, 4.0):
+        snap = src.at(t)
+        assert [v.vehicle_id for v in snap.vehicles] == list(PLAN.ids)
+        for v in snap.vehicles:
+            s = load_vehicle(run_dir, v.vehicle_id)
+            k = int(np.searchsorted(s.cycles["t"], t, side="right")) - 1
+            np.testing.assert_array_equal(v.p_enu, s.cycles["p_enu"][k])  # the logged cycle
+            assert v.phase == "track" and v.mode == "OFFBOARD" and v.armed
+            # The virtual target is p_d(γ) of the plan (2.13), γ the coordinator's.
+            c = PLAN.curve(v.vehicle_id)
+            np.testing.assert_allclose(v.p_d_enu, c(v.gamma), atol=1e-9)
+            assert v.progress == pytest.approx((v.gamma - c.t0) / (c.tf - c.t0))
+            # No loss, all-to-all, starting together: γ runs at the nominal rate (6.5).
+            assert v.gamma_dot == pytest.approx(1.0, abs=0.02)
+            assert v.neighbours == 2
+        assert snap.progress == min(v.progress for v in snap.vehicles)
+    end = src.at(src.t_end + 1.0)
+    assert all(v.phase == "hold" and v.progress == 1.0 for v in end.vehicles)
+    before = src.at(-1.0)
+    assert all(v.phase == "waiting" and np.isnan(v.gamma) for v in before.vehicles)
+
+
+def test_server_serves_page_plan_state_and_a_stream(run_dir):
+    with WebView(rate_hz=20.0) as web:
+        # Nothing to show yet: the API says so instead of inventing a state.
+        assert get_json(web.url + "api/state")[0] == 503
+        assert get_json(web.url + "api/plan")[0] == 503
+        src = ReplaySource(run_dir, speed=2.0)
+        web.show(src.plan)
+        web.follow(src, "replay")
+        status, plan = get_json(web.url + "api/plan")
+        assert status == 200 and plan["ids"] == list(PLAN.ids)
+        for v in plan["vehicles"]:  # the Bernstein curve sampled from its start to its goal
+            c = PLAN.curve(v["id"])
+            np.testing.assert_allclose(v["path_enu"][0], c(c.t0), atol=1e-3)
+            np.testing.assert_allclose(v["path_enu"][-1], c(c.tf), atol=1e-3)
+        msgs = asyncio.run(ws_messages(web.url, 6))
+        assert msgs[0]["type"] == "plan" and msgs[0]["plan"] == plan
+        states = [m["state"] for m in msgs if m["type"] == "state"]
+        assert all(s["source"] == "replay" and len(s["vehicles"]) == 3 for s in states)
+        t = [s["t"] for s in states]
+        assert all(b > a for a, b in zip(t, t[1:], strict=False)), t  # the replay moves
+        status, state = get_json(web.url + "api/state")
+        assert status == 200 and state["t"] >= t[-1] and state["mission"] == "abreast_3"
+        with urllib.request.urlopen(web.url, timeout=10) as r:
+            page = r.read().decode()
+        assert "/static/app.js" in page and "://" not in page.replace("http://www.w3.org", "")
+        with urllib.request.urlopen(web.url + "static/app.js", timeout=10) as r:
+            assert b"WebSocket" in r.read()
+        # A second server on the same port is refused with a clear error.
+        with pytest.raises(OSError):
+            WebView(web.port).start()
+    with pytest.raises(ValueError, match="rate_hz"):
+        WebView(rate_hz=0.0)
+
+
+def test_coopmav_view_replays_a_run_until_interrupted(run_dir, tmp_path):
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.Popen([sys.executable, "-m", "groundstation", "view", str(run_dir)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    try:
+        assert proc.stdout is not None
+        url = proc.stdout.readline().split("web view: ")[-1].strip()
+        assert url.startswith("http://127.0.0.1:"), url
+        assert "replaying abreast_3" in proc.stdout.readline()
+        status, state = get_json(url + "api/state")
+        deadline = time.monotonic() + 30.0
+        while status == 503 and time.monotonic() < deadline:  # before the first tick
+            time.sleep(0.1)
+            status, state = get_json(url + "api/state")
+        assert status == 200 and [v["id"] for v in state["vehicles"]] == list(PLAN.ids)
+        proc.send_signal(signal.SIGINT)
+        out, err = proc.communicate(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+            proc.wait()
+    assert proc.returncode == 0, err
+    assert "stopped" in out
+    bad = subprocess.run([sys.executable, "-m", "groundstation", "view", str(tmp_path)],
+                         capture_output=True, text=True, env=env, timeout=60)
+    assert bad.returncode == 2 and "run.json" in bad.stderr and "web view" not in bad.stdout
+
+
+def _free_tcp_port_taken() -> socket.socket:
+    s = socket.socket()
+    s.bind(("127.0.0.1", 0))
+    s.listen()
+    return s
+
+
+def test_web_option_on_a_busy_port_is_a_one_line_error(tmp_path):
+    from groundstation.cli import main
+
+    with _free_tcp_port_taken() as s:
+        port = s.getsockname()[1]
+        code = main(["view", str(tmp_path), "--port", str(port)])
+    assert code == 2  # not a run directory: refused before listening
+    write_run(simulate_plan(PLAN, SimConfig(hold_s=0.2, t_max_s=1.0)), tmp_path)
+    with _free_tcp_port_taken() as s:
+        port = s.getsockname()[1]
+        assert main(["view", str(tmp_path), "--port", str(port)]) == 2
+
+
+# --------------------------------------------------------------------------- browser
+def _browser():
+    from selenium import webdriver
+    from selenium.webdriver.chrome.service import Service
+
+    opts = webdriver.ChromeOptions()
+    opts.binary_location = CHROMIUM
+    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
+                "--window-size=1400,1100"):
+        opts.add_argument(arg)
+    return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
+
+
+@pytest.mark.slow
+@pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
+                    reason="Debian's chromium and chromium-driver are not installed "
+                           "(apt-get install chromium chromium-driver; .ci/run does)")
+def test_browser_follows_a_mock_flight_live(tmp_path):
+    seen: dict = {}
+    web = WebView().start()
+    attached = threading.Event()
+
+    def on_start(gs, fleet):
+        web.attach(gs)
+        seen["gs"] = gs
+        attached.set()
+
+    def watch() -> None:  # the browser, while the flight runs in the test's thread
+        try:
+            attached.wait(120.0)
+            driver = _browser()
+            try:
+                driver.get(web.url)
+                state = "return window.coopmav.state"
+                deadline = time.monotonic() + 120.0
+                while time.monotonic() < deadline:  # until every vehicle tracks its target
+                    s = driver.execute_script(state)
+                    if s and all(v["phase"] == "track" for v in s["vehicles"]):
+                        break
+                    time.sleep(0.1)
+                seen["rows"] = len(driver.find_elements("css selector", "#fleet tbody tr"))
+                seen["paths"] = len(driver.find_elements("css selector", "#paths polyline"))
+                samples = []
+                for _ in range(2):
+                    s = driver.execute_script(state)
+                    cells = [[td.text for td in tr.find_elements("css selector", "td")]
+                             for tr in driver.find_elements("css selector", "#fleet tbody tr")]
+                    shown = driver.find_elements(
+                        "css selector", "#vehicles circle[visibility=visible]")
+                    samples.append((s, cells, len(shown),
+                                    driver.execute_script("return window.coopmav.frames")))
+                    time.sleep(1.0)
+                seen["samples"] = samples
+                driver.save_screenshot(str(tmp_path / "web_view.png"))
+            finally:
+                driver.quit()
+        except Exception as exc:  # reported by the test's thread
+            seen["error"] = exc
+
+    watcher = threading.Thread(target=watch, name="test-browser", daemon=True)
+    watcher.start()
+    cfg = FlyConfig(agent=default_agent_config(hold_s=1.0))
+    try:
+        result = fly_sim(straight_plan(abreast(3, spacing=3.0, length=12.0, duration=8.0,
+                                               altitude=2.0)),
+                         tmp_path, config=cfg, on_start=on_start)
+    finally:
+        watcher.join(timeout=180.0)
+        web.stop()
+    assert "error" not in seen, seen.get("error")
+    assert result.summary["vehicles_arrived"] == 3
+    assert seen["rows"] == 3 and seen["paths"] == 3
+    (s1, cells1, shown1, frames1), (s2, cells2, shown2, frames2) = seen["samples"]
+    assert shown1 == shown2 == 3  # every vehicle drawn where it is
+    assert s1["source"] == "live" and len(s1["vehicles"]) == 3
+    assert s2["t"] > s1["t"] and frames2 > frames1  # the page follows the flight
+    gamma_col = 5  # id, phase, mode, armed, failsafe, γ ...
+    assert all(a[gamma_col] != b[gamma_col] for a, b in zip(cells1, cells2, strict=True))
+    assert [row[2] for row in cells1] == ["OFFBOARD"] * 3 and [row[3] for row in cells1] == [
+        "yes"] * 3
+    # What the page showed is the flight's own γ at that instant (its γ history), within
+    # the snapshot's sampling: one control period plus the loop's measured lateness.
+    tau = 1.0 / cfg.agent.rate_hz + (result.summary["loop_jitter_p99_s"] or 0.0)
+    for s in (s1, s2):
+        for v in s["vehicles"]:
+            g = load_vehicle(tmp_path, v["id"]).gamma
+            assert abs(v["gamma"] - np.interp(s["t"], g["t"], g["gamma"])) < 2.0 * tau + 0.01
+    png = (tmp_path / "web_view.png").read_bytes()
+    assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
