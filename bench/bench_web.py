@@ -10,17 +10,21 @@ every frame, counting frames and bytes. Prints, per setting, the control cycle p
 `step` is timed with perf_counter; the mission clock, the mock's simulated time, moves in
 4 ms physics ticks), the agents' own p99 |jitter| against their schedule as their cycle
 logs record it (ms, mission clock), the mock's real-time factor, the frames per second the client
-received and their size, the time one snapshot takes (median, ms), and the ratios on / off
+received and their size, the server thread's CPU time per frame (median, ms: the snapshot
+and its JSON, which the bench makes twice: the figure is an upper bound), and the ratios on / off
 of the cycle-period p50 and p99 and of the jitter p99 (same process, interleaved runs).
 Target: frames ≥ 10 Hz for 32 vehicles with the p99 cycle period within 10 % of the run
-without the view. Prints the load average with the table.
+without the view; a row also says whether the machine holds n vehicles at all (without
+the view: median period within 5 % of 1/rate, every vehicle arrived). Prints the load
+average with the table.
 
-    .venv/bin/python bench/bench_web.py [--vehicles 32] [--repeats 2] [--rate 50]
+    .venv/bin/python bench/bench_web.py [--vehicles 8 16 32] [--repeats 2] [--rate 50]
 """
 
 from __future__ import annotations
 
 import argparse
+import json
 import os
 import statistics
 import subprocess
@@ -35,7 +39,7 @@ import numpy as np
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
 from groundstation.live import fleet_snapshot
 from groundstation.report import load_vehicle
-from groundstation.web import WEB_RATE_HZ, WebView
+from groundstation.web import WEB_RATE_HZ, WebView, snapshot_dict
 from offboard.agent import VehicleAgent
 from scenarios.generate import abreast, straight_plan
 
@@ -98,10 +102,11 @@ def fly_once(n: int, rate_hz: float, view: bool) -> dict:
             def on_start(gs, fleet, web=web):
                 web.show(gs.plan)
 
-                def timed():
-                    t0 = time.perf_counter()
+                def timed():  # the snapshot and its JSON: the server thread's CPU time
+                    t0 = time.thread_time()
                     snap = fleet_snapshot(gs)
-                    snap_s.append(time.perf_counter() - t0)
+                    json.dumps(snapshot_dict(snap, "live"))
+                    snap_s.append(time.thread_time() - t0)
                     return snap
 
                 web.follow(timed, "live")
@@ -128,38 +133,49 @@ def fly_once(n: int, rate_hz: float, view: bool) -> dict:
 
 def main(argv=None) -> None:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("--vehicles", type=int, default=32)
+    ap.add_argument("--vehicles", type=int, nargs="+", default=[8, 16, 32])
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (50)")
     args = ap.parse_args(argv)
-    runs: dict[bool, list[dict]] = {False: [], True: []}
-    for _ in range(args.repeats):
-        for view in (False, True):
-            runs[view].append(fly_once(args.vehicles, args.rate, view))
-
-    def med(view: bool, key: str) -> float:
-        return statistics.median(r[key] for r in runs[view])
-
-    load1, load5, _ = os.getloadavg()
-    print(f"web view cost on the control loops: {args.vehicles} vehicles on the mock, "
-          f"{args.rate:g} Hz, view at {WEB_RATE_HZ:g} Hz, {args.repeats} runs each "
-          f"(interleaved), medians over runs; load average {load1:.2f} / {load5:.2f} on "
-          f"{os.cpu_count()} cores")
-    print(f"{'view':<5} {'period p50 ms':>13} {'p99 ms':>8} {'|jitter| p99 ms':>16} "
+    load0 = os.getloadavg()[0]
+    print(f"web view cost on the control loops: mock fleet, {args.rate:g} Hz control, view "
+          f"at {WEB_RATE_HZ:g} Hz with a WebSocket client in another process; {args.repeats} "
+          f"runs each, interleaved, medians over runs; {os.cpu_count()} cores, load average "
+          f"{load0:.2f} at the start")
+    print(f"{'n':>3} {'view':<5} {'period p50 ms':>13} {'p99 ms':>8} {'|jitter| p99 ms':>16} "
           f"{'mock RTF':>9} {'arrived':>8} {'client fps':>11} {'KB/frame':>9} "
-          f"{'snapshot ms':>12}")
-    for view in (False, True):
-        extra = (f"{med(view, 'fps'):>11.1f} {med(view, 'kb'):>9.1f} "
-                 f"{med(view, 'snap_ms'):>12.2f}" if view else f"{'—':>11} {'—':>9} {'—':>12}")
-        print(f"{'on' if view else 'off':<5} {1e3 * med(view, 'p50'):>13.2f} "
-              f"{1e3 * med(view, 'p99'):>8.2f} {1e3 * med(view, 'jitter99'):>16.2f} "
-              f"{med(view, 'rtf'):>9.2f} {min(r['arrived'] for r in runs[view]):>8} {extra}")
-    r50, r99 = med(True, "p50") / med(False, "p50"), med(True, "p99") / med(False, "p99")
-    rj = med(True, "jitter99") / med(False, "jitter99")
-    fps = med(True, "fps")
-    ok = fps >= 10.0 * 0.95 and r99 <= 1.10
-    print(f"ratio on/off: period p50 {r50:.3f}, period p99 {r99:.3f}, |jitter| p99 {rj:.3f}; "
-          f"target (client >= 10 fps, p99 period within 10 %): {'met' if ok else 'NOT met'}")
+          f"{'frame CPU ms':>12}")
+    verdicts = []
+    for n in args.vehicles:
+        runs: dict[bool, list[dict]] = {False: [], True: []}
+        for _ in range(args.repeats):
+            for view in (False, True):
+                runs[view].append(fly_once(n, args.rate, view))
+
+        def med(view: bool, key: str, runs=runs) -> float:
+            return statistics.median(r[key] for r in runs[view])
+
+        for view in (False, True):
+            extra = (f"{med(view, 'fps'):>11.1f} {med(view, 'kb'):>9.1f} "
+                     f"{med(view, 'snap_ms'):>12.2f}" if view else
+                     f"{'—':>11} {'—':>9} {'—':>12}")
+            print(f"{n:>3} {'on' if view else 'off':<5} {1e3 * med(view, 'p50'):>13.2f} "
+                  f"{1e3 * med(view, 'p99'):>8.2f} {1e3 * med(view, 'jitter99'):>16.2f} "
+                  f"{med(view, 'rtf'):>9.2f} {min(r['arrived'] for r in runs[view]):>8} "
+                  f"{extra}", flush=True)
+        r50, r99 = med(True, "p50") / med(False, "p50"), med(True, "p99") / med(False, "p99")
+        rj = med(True, "jitter99") / med(False, "jitter99")
+        # The machine holds n when, without the view, the loop keeps its rate (median
+        # period within 5 %) and every vehicle arrives.
+        holds = (med(False, "p50") <= 1.05 / args.rate
+                 and min(r["arrived"] for r in runs[False]) == n)
+        ok = med(True, "fps") >= 0.95 * WEB_RATE_HZ and r99 <= 1.10
+        verdicts.append(f"{n:>3}: ratio on/off period p50 {r50:.3f}, p99 {r99:.3f}, "
+                        f"|jitter| p99 {rj:.3f}; machine holds {n} at {args.rate:g} Hz: "
+                        f"{'yes' if holds else 'NO'}; target (client >= {WEB_RATE_HZ:g} fps, "
+                        f"p99 period within 10 %): {'met' if ok else 'NOT met'}")
+    print("\n".join(verdicts))
+    print(f"load average at the end {os.getloadavg()[0]:.2f}")
 
 
 if __name__ == "__main__":

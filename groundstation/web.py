@@ -113,6 +113,8 @@ class ReplaySource:
             raise ValueError(f"view: {run_dir}: not a directory")
         if not (math.isfinite(speed) and speed > 0.0):
             raise ValueError(f"view: speed must be finite and > 0, got {speed}")
+        if not (math.isfinite(pause_s) and pause_s >= 0.0):
+            raise ValueError(f"view: pause_s must be finite and >= 0, got {pause_s}")
         self.info = read_run_info(run_dir)
         try:
             self.plan = Plan.load(run_dir / "plan.json")
@@ -140,8 +142,9 @@ class ReplaySource:
 
     def __call__(self) -> FleetSnapshot:
         span = self.t_end - self.t_start
-        elapsed = (time.monotonic() - self._wall0) * self.speed % (span + self.pause_s * self.speed)
-        return self.at(self.t_start + min(elapsed, span))
+        cycle = span + self.pause_s * self.speed
+        elapsed = (time.monotonic() - self._wall0) * self.speed
+        return self.at(self.t_start + min(elapsed % cycle if cycle > 0 else 0.0, span))
 
 
 def _latest(t_arr: np.ndarray, t: float) -> int:

@@ -120,21 +120,27 @@ def test_server_serves_page_plan_state_and_a_stream(run_dir):
         WebView(rate_hz=0.0)
 
 
-def test_coopmav_view_replays_a_run_until_interrupted(run_dir, tmp_path):
+def serve_until_interrupted(args: list[str]) -> tuple[dict, str]:
+    """Run `coopmav ARGS` (a command that serves the web view until Ctrl-C): read the URL it
+    prints first, wait for its replay line, fetch /api/state, then SIGINT it; returns the
+    state and what it printed, after asserting it exited 0."""
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    proc = subprocess.Popen([sys.executable, "-m", "groundstation", "view", str(run_dir)],
+    proc = subprocess.Popen([sys.executable, "-m", "groundstation", *args],
                             stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env)
+    lines: list[str] = []
     try:
         assert proc.stdout is not None
-        url = proc.stdout.readline().split("web view: ")[-1].strip()
-        assert url.startswith("http://127.0.0.1:"), url
-        assert "replaying abreast_3" in proc.stdout.readline()
+        while not lines or "replaying" not in lines[-1]:
+            lines.append(proc.stdout.readline())
+            assert lines[-1], (lines, proc.stderr.read() if proc.stderr else "")
+        url = lines[0].split("web view: ")[-1].strip()
+        assert url.startswith("http://127.0.0.1:"), lines  # printed at the start
         status, state = get_json(url + "api/state")
         deadline = time.monotonic() + 30.0
         while status == 503 and time.monotonic() < deadline:  # before the first tick
             time.sleep(0.1)
             status, state = get_json(url + "api/state")
-        assert status == 200 and [v["id"] for v in state["vehicles"]] == list(PLAN.ids)
+        assert status == 200, state
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
     finally:
@@ -142,10 +148,40 @@ def test_coopmav_view_replays_a_run_until_interrupted(run_dir, tmp_path):
             proc.kill()
             proc.wait()
     assert proc.returncode == 0, err
-    assert "stopped" in out
+    assert "web view: stopped" in out
+    return state, "".join(lines) + out
+
+
+def test_coopmav_view_replays_a_run_until_interrupted(run_dir, tmp_path):
+    state, out = serve_until_interrupted(["view", str(run_dir)])
+    assert "replaying abreast_3" in out
+    assert state["source"] == "replay" and [v["id"] for v in state["vehicles"]] == list(PLAN.ids)
     bad = subprocess.run([sys.executable, "-m", "groundstation", "view", str(tmp_path)],
-                         capture_output=True, text=True, env=env, timeout=60)
+                         capture_output=True, text=True, timeout=60,
+                         env={**os.environ, "PYTHONPATH": str(ROOT)})
     assert bad.returncode == 2 and "run.json" in bad.stderr and "web view" not in bad.stdout
+
+
+@pytest.mark.slow
+def test_simulate_with_web_replays_its_run_once_written(tmp_path):
+    mission = ROOT / "scenarios" / "ch7_line_semicircle.yaml"
+    state, out = serve_until_interrupted(["simulate", str(mission), "--out", str(tmp_path),
+                                          "--web"])
+    assert out.index("report:") < out.index("replaying")  # the run was written first
+    assert [v["id"] for v in state["vehicles"]] == [1, 2]
+    assert (tmp_path / "summary.json").exists()
+
+
+def test_web_option_parses_an_optional_port():
+    from groundstation.cli import build_parser
+
+    parser = build_parser()
+    assert parser.parse_args(["demo", "--web"]).web == 0
+    assert parser.parse_args(["demo"]).web is None
+    assert parser.parse_args(["fly", "m.yaml", "--sim", "--web", "8080"]).web == 8080
+    assert parser.parse_args(["simulate", "m.yaml", "--web", "0"]).web == 0
+    with pytest.raises(SystemExit):
+        parser.parse_args(["demo", "--web", "70000"])
 
 
 def _free_tcp_port_taken() -> socket.socket:
