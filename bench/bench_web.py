@@ -1,24 +1,26 @@
 """What the web view costs the control loops (issue 14): loop jitter with and without it.
 
 Flies the same mock mission (`fly_sim`: n vehicles abreast on the in-process mock fleet,
-real MAVLink/UDP on loopback, the ground station's agents served from one thread at
-`--rate` Hz) with the view off and on, interleaved, `--repeats` times each. With the view
-on, a `WebView` (aiohttp, its own thread) follows the ground station from the start of the
-flight at 10 Hz and a WebSocket client in a separate process (as a browser is) consumes
-every frame, counting frames and bytes. Prints, per setting, the control cycle period
-(p50 / p99 over every vehicle's consecutive cycles, ms, on the wall clock: each agent's
-`step` is timed with perf_counter; the mission clock, the mock's simulated time, moves in
-4 ms physics ticks), the agents' own p99 |jitter| against their schedule as their cycle
-logs record it (ms, mission clock), the mock's real-time factor, the frames per second the client
-received and their size, the server thread's CPU time per frame (median, ms: the snapshot
-and its JSON, which the bench makes twice: the figure is an upper bound), and the ratios on / off
-of the cycle-period p50 and p99 and of the jitter p99 (same process, interleaved runs).
-Target: frames ≥ 10 Hz for 32 vehicles with the p99 cycle period within 10 % of the run
-without the view; a row also says whether the machine holds n vehicles at all (without
-the view: median period within 5 % of 1/rate, every vehicle arrived). Prints the load
-average with the table.
+real MAVLink/UDP on loopback, the ground station's agents served from one thread at `--rate`
+Hz) with the view off and on, interleaved, `--repeats` times each. With the view on, a
+`WebView` (aiohttp, its own thread) follows the ground station from the start of the flight
+at 10 Hz and a WebSocket client in a separate process (as a browser is) consumes every
+frame, counting frames and bytes — or, with ``--client browser``, the page itself in
+headless chromium (`headless_browser.py`; its rendering shares this machine's cores).
+Prints, per setting, the control cycle period (p50 / p99 over every vehicle's consecutive
+cycles, ms, on the wall clock: each agent's `step` is timed with perf_counter; the mission
+clock, the mock's simulated time, moves in 4 ms physics ticks), the agents' own p99 |jitter|
+against their schedule as their cycle logs record it (ms, mission clock), the mock's real-
+time factor, the frames per second the client received and their size, the server thread's
+CPU time per frame (median, ms: the snapshot and its JSON, which the bench makes twice: the
+figure is an upper bound), and the ratios on / off of the cycle-period p50 and p99 and of
+the jitter p99 (same process, interleaved runs). Target: frames ≥ 10 Hz for 32 vehicles with
+the p99 cycle period within 10 % of the run without the view; a row also says whether the
+machine holds n vehicles at all (without the view: median period within 5 % of 1/rate, every
+vehicle arrived). Prints the load average with the table.
 
     .venv/bin/python bench/bench_web.py [--vehicles 8 16 32] [--repeats 2] [--rate 50]
+                                           [--client ws|browser]
 """
 
 from __future__ import annotations
@@ -31,6 +33,7 @@ import subprocess
 import sys
 import tempfile
 import textwrap
+import threading
 import time
 from pathlib import Path
 
@@ -42,6 +45,9 @@ from groundstation.report import load_vehicle
 from groundstation.web import WEB_RATE_HZ, WebView, snapshot_dict
 from offboard.agent import VehicleAgent
 from scenarios.generate import abreast, straight_plan
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from headless_browser import chromium  # noqa: E402  (bench/, beside this script)
 
 #: Wall-clock start of every agent cycle: agent → perf_counter() stamps.
 STEPS: dict[int, list[float]] = {}
@@ -80,24 +86,69 @@ CLIENT = textwrap.dedent("""
 """)
 
 
+class WsClient:
+    """The WebSocket client process (`CLIENT`); `result()` once the server has stopped:
+    (frames per second, KB per frame)."""
+
+    def __init__(self, url: str) -> None:
+        self.proc = subprocess.Popen([sys.executable, "-c", CLIENT, url],
+                                     stdout=subprocess.PIPE, text=True)
+
+    def result(self) -> tuple[float, float]:
+        text, _ = self.proc.communicate(timeout=60)
+        frames, size, span = text.split()
+        fps = (int(frames) - 1) / float(span) if float(span) > 0 else float("nan")
+        return fps, int(size) / max(int(frames), 1) / 1e3
+
+
+class BrowserClient:
+    """Headless chromium showing the page (`headless_browser.chromium`), its received
+    frames and bytes (``window.coopmav``) sampled every 0.5 s until `result()`."""
+
+    def __init__(self, url: str) -> None:
+        self.driver = chromium()
+        self.driver.get(url)
+        self.samples: list[tuple[float, int, int]] = []
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._sample, daemon=True)
+        self._thread.start()
+
+    def _sample(self) -> None:
+        while not self._stop.wait(0.5):
+            f, b = self.driver.execute_script(
+                "return [window.coopmav.frames, window.coopmav.bytes]")
+            self.samples.append((time.monotonic(), int(f), int(b)))
+
+    def result(self) -> tuple[float, float]:
+        self._stop.set()
+        self._thread.join()
+        self.driver.quit()
+        live = [s for s in self.samples if s[1] > 0]
+        moving = [s for a, s in zip(live, live[1:], strict=False) if s[1] > a[1]]
+        if not live or not moving:
+            return float("nan"), float("nan")
+        (t0, f0, b0), (t1, f1, b1) = live[0], moving[-1]
+        return (f1 - f0) / (t1 - t0), (b1 - b0) / max(f1 - f0, 1) / 1e3
+
+
 def logged_jitter(run_dir: Path, ids) -> np.ndarray:
     """Every vehicle's cycle-log |jitter| records (s, mission clock)."""
     return np.concatenate([np.abs(load_vehicle(run_dir, vid).cycles["jitter_s"])
                            for vid in ids])
 
 
-def fly_once(n: int, rate_hz: float, view: bool) -> dict:
+def fly_once(n: int, rate_hz: float, view: bool, client_kind: str = "ws") -> dict:
     plan = straight_plan(abreast(n, spacing=3.0, length=8.0, duration=6.0, altitude=2.0))
     cfg = FlyConfig(agent=default_agent_config(rate_hz=rate_hz, hold_s=0.5))
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
-        web = client = None
+        web: WebView | None = None
+        client: WsClient | BrowserClient | None = None
         snap_s: list[float] = []
         on_start = None
         if view:
             web = WebView().start()
-            client = subprocess.Popen([sys.executable, "-c", CLIENT, web.url],
-                                      stdout=subprocess.PIPE, text=True)
+            client = (BrowserClient if client_kind == "browser" else WsClient)(web.url)
 
             def on_start(gs, fleet, web=web):
                 web.show(gs.plan)
@@ -114,19 +165,17 @@ def fly_once(n: int, rate_hz: float, view: bool) -> dict:
         try:
             result = fly_sim(plan, tmp, config=cfg, on_start=on_start)
         finally:
+            if client is not None:
+                out["fps"], out["kb"] = client.result()
             if web is not None:
                 web.stop()
         periods = np.concatenate([np.diff(stamps) for stamps in STEPS.values()])
         jitter = logged_jitter(Path(tmp), plan.ids)
-        out = {"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
+        out |= {"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
                "jitter99": float(np.percentile(jitter, 99)),
                "rtf": result.summary.get("mock_realtime_factor") or float("nan"),
                "arrived": result.summary.get("vehicles_arrived")}
-        if client is not None:
-            text, _ = client.communicate(timeout=60)
-            frames, size, span = text.split()
-            out["fps"] = (int(frames) - 1) / float(span) if float(span) > 0 else float("nan")
-            out["kb"] = int(size) / max(int(frames), 1) / 1e3
+        if view:
             out["snap_ms"] = 1e3 * statistics.median(snap_s) if snap_s else float("nan")
     return out
 
@@ -136,10 +185,15 @@ def main(argv=None) -> None:
     ap.add_argument("--vehicles", type=int, nargs="+", default=[8, 16, 32])
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--rate", type=float, default=50.0, help="control rate, Hz (50)")
+    ap.add_argument("--client", choices=("ws", "browser"), default="ws",
+                    help="what consumes the view: a WebSocket client process (ws) or the "
+                         "page in headless chromium (browser, on this machine's cores too)")
     args = ap.parse_args(argv)
     load0 = os.getloadavg()[0]
+    consumer = ("the page in headless chromium" if args.client == "browser" else
+                "a WebSocket client process")
     print(f"web view cost on the control loops: mock fleet, {args.rate:g} Hz control, view "
-          f"at {WEB_RATE_HZ:g} Hz with a WebSocket client in another process; {args.repeats} "
+          f"at {WEB_RATE_HZ:g} Hz consumed by {consumer}; {args.repeats} "
           f"runs each, interleaved, medians over runs; {os.cpu_count()} cores, load average "
           f"{load0:.2f} at the start")
     print(f"{'n':>3} {'view':<5} {'period p50 ms':>13} {'p99 ms':>8} {'|jitter| p99 ms':>16} "
@@ -150,7 +204,7 @@ def main(argv=None) -> None:
         runs: dict[bool, list[dict]] = {False: [], True: []}
         for _ in range(args.repeats):
             for view in (False, True):
-                runs[view].append(fly_once(n, args.rate, view))
+                runs[view].append(fly_once(n, args.rate, view, args.client))
 
         def med(view: bool, key: str, runs=runs) -> float:
             return statistics.median(r[key] for r in runs[view])

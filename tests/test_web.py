@@ -5,9 +5,9 @@
 from __future__ import annotations
 
 import asyncio
+import importlib.util
 import json
 import os
-import shutil
 import signal
 import socket
 import subprocess
@@ -29,7 +29,11 @@ from scenarios.generate import abreast, straight_plan
 
 ROOT = Path(__file__).resolve().parents[1]
 PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
-CHROMIUM, CHROMEDRIVER = shutil.which("chromium"), shutil.which("chromedriver")
+_spec = importlib.util.spec_from_file_location("headless_browser",
+                                               ROOT / "bench" / "headless_browser.py")
+assert _spec is not None and _spec.loader is not None
+browser = importlib.util.module_from_spec(_spec)  # the bench's chromium, shared
+_spec.loader.exec_module(browser)
 
 
 @pytest.fixture(scope="module")
@@ -205,20 +209,8 @@ def test_web_option_on_a_busy_port_is_a_one_line_error(tmp_path):
 
 
 # --------------------------------------------------------------------------- browser
-def _browser():
-    from selenium import webdriver
-    from selenium.webdriver.chrome.service import Service
-
-    opts = webdriver.ChromeOptions()
-    opts.binary_location = CHROMIUM
-    for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
-                "--window-size=1400,1100"):
-        opts.add_argument(arg)
-    return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)
-
-
 @pytest.mark.slow
-@pytest.mark.skipif(CHROMIUM is None or CHROMEDRIVER is None,
+@pytest.mark.skipif(browser.CHROMIUM is None or browser.CHROMEDRIVER is None,
                     reason="Debian's chromium and chromium-driver are not installed "
                            "(apt-get install chromium chromium-driver; .ci/run does)")
 def test_browser_follows_a_mock_flight_live(tmp_path):
@@ -234,7 +226,7 @@ def test_browser_follows_a_mock_flight_live(tmp_path):
     def watch() -> None:  # the browser, while the flight runs in the test's thread
         try:
             attached.wait(120.0)
-            driver = _browser()
+            driver = browser.chromium()
             try:
                 driver.get(web.url)
                 state = "return window.coopmav.state"

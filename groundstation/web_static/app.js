@@ -6,7 +6,7 @@
   const PLOTS = ["gamma", "gamma_dot", "e_p_m", "link_age_s"];
   const $ = (id) => document.getElementById(id);
   // What the page has received (read by the browser test and handy in the console).
-  const view = window.coopmav = { frames: 0, t: null, plan: null, state: null };
+  const view = window.coopmav = { frames: 0, bytes: 0, t: null, plan: null, state: null };
   let rows = {}, marks = {}, colors = {}, series = {}, drawPending = false;
 
   const color = (i) => `hsl(${(i * 137.508) % 360}, 70%, 45%)`;
@@ -145,6 +145,7 @@
     ws.onopen = () => { $("status").textContent = "connected"; $("status").className = "tag ok"; };
     ws.onmessage = (ev) => {
       const msg = JSON.parse(ev.data);
+      view.bytes += ev.data.length;
       if (msg.type === "plan") showPlan(msg.plan);
       else if (msg.type === "state" && view.plan) showState(msg.state);
     };
