@@ -68,8 +68,8 @@ class Message:
 
 def latest_messages(messages: Iterable[Message]) -> tuple[Message, ...]:
     """The last SNAPSHOT_MESSAGES of `messages` and the last SNAPSHOT_MESSAGES warnings
-    among them, oldest first (so a burst of notices never hides a warning)."""
-    ordered = sorted(messages, key=lambda m: m.t)
+    among them, oldest first (so a burst of notices never hides a warning); each once."""
+    ordered = sorted({id(m): m for m in messages}.values(), key=lambda m: m.t)
     warnings = [m for m in ordered if m.warning][-SNAPSHOT_MESSAGES:]
     keep = {id(m) for m in ordered[-SNAPSHOT_MESSAGES:]} | {id(m) for m in warnings}
     return tuple(m for m in ordered if id(m) in keep)
@@ -152,8 +152,8 @@ def fleet_snapshot(gs) -> FleetSnapshot:
         said = [Message.px4(m.t, vid, m.severity, m.text)
                 for m in (link.statustexts() if link is not None else ())]
         messages += said
-        stopped = agent is not None and agent.done
-        if stopped and agent.phase.value != "done":
+        reason = agent.reason if agent is not None and agent.done else ""
+        if agent is not None and agent.done and agent.phase.value != "done":
             messages.append(Message.stop(agent.stopped_at, vid, agent.phase.value, agent.reason))
         warnings = [m.text for m in said if m.warning]
         gamma = last.gamma if last else math.nan
@@ -171,7 +171,7 @@ def fleet_snapshot(gs) -> FleetSnapshot:
             p_enu=st.p_enu if st else _NAN3,
             p_d_enu=np.asarray(c(min(max(gamma, c.t0), c.tf))) if last else _NAN3,
             progress=curve_progress(c, gamma),
-            reason=agent.reason if stopped and agent is not None else "",
+            reason=reason,
             px4_warning=warnings[-1] if warnings else ""))
     return FleetSnapshot(t, gs.plan.mission.name, tuple(vehicles), latest_messages(messages))
 

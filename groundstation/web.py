@@ -41,9 +41,11 @@ from groundstation.export import obstacle_rings, sampled_path
 from groundstation.live import (
     SNAPSHOT_MESSAGES,
     FleetSnapshot,
+    Message,
     VehicleSnapshot,
     curve_progress,
     fleet_snapshot,
+    latest_messages,
 )
 from groundstation.report import load_vehicle, read_run_info
 from planner.plan import Plan
@@ -88,7 +90,8 @@ def _vehicle_dict(v: VehicleSnapshot) -> dict[str, Any]:
             "link_age_s": _num(v.link_age_s), "gamma_lost": v.gamma_lost,
             "neighbours": v.neighbours if v.neighbours >= 0 else None,
             "p_enu": _vec(v.p_enu), "p_d_enu": _vec(v.p_d_enu),
-            "progress": _num(v.progress, 4), "reason": v.reason}
+            "progress": _num(v.progress, 4), "reason": v.reason,
+            "px4_warning": v.px4_warning}
 
 
 def snapshot_dict(snap: FleetSnapshot, source: str) -> dict[str, Any]:
@@ -96,8 +99,9 @@ def snapshot_dict(snap: FleetSnapshot, source: str) -> dict[str, Any]:
     return {"t": _num(snap.t), "mission": snap.mission, "source": source,
             "progress": _num(snap.progress, 4),
             "vehicles": [_vehicle_dict(v) for v in snap.vehicles],
-            "messages": [{"t": _num(t), "id": vid, "text": text}
-                         for t, vid, text in snap.messages]}
+            "messages": [{"t": _num(m.t), "id": m.vehicle_id, "source": m.source,
+                          "level": m.level, "text": m.text, "warning": m.warning}
+                         for m in snap.messages]}
 
 
 class ReplaySource:
@@ -122,7 +126,8 @@ class ReplaySource:
             raise ValueError(f"view: {run_dir / 'plan.json'}: cannot read: {exc}") from exc
         self.speed, self.pause_s = speed, pause_s
         self._series = [load_vehicle(run_dir, vid) for vid in self.info.vehicle_ids]
-        self._tracks = [_Track(s) for s in self._series]
+        self._tracks = [_Track(s, self.info.statustexts.get(s.vehicle_id, ()))
+                        for s in self._series]
         spans = [(tr.t[0], tr.t[-1]) for tr in self._tracks if tr.t.size]
         if not spans:
             raise ValueError(f"view: {run_dir}: no vehicle logged a cycle")
@@ -132,13 +137,11 @@ class ReplaySource:
 
     def at(self, t: float) -> FleetSnapshot:
         vehicles = []
-        messages: list[tuple[float, int, str]] = []
+        messages: list[Message] = []
         for s, tr in zip(self._series, self._tracks, strict=True):
             vehicles.append(tr.at(t, self.plan.curve(s.vehicle_id)))
-            messages.extend(tr.messages_until(t))
-        messages.sort(key=lambda m: m[0])
-        return FleetSnapshot(t, self.info.mission, tuple(vehicles),
-                             tuple(messages[-SNAPSHOT_MESSAGES:]))
+            messages += tr.messages_until(t)
+        return FleetSnapshot(t, self.info.mission, tuple(vehicles), latest_messages(messages))
 
     def __call__(self) -> FleetSnapshot:
         span = self.t_end - self.t_start
@@ -153,9 +156,10 @@ def _latest(t_arr: np.ndarray, t: float) -> int:
 
 
 class _Track:
-    """One vehicle's logs indexed for lookup by time (`ReplaySource`)."""
+    """One vehicle's logs indexed for lookup by time (`ReplaySource`): its series and
+    what the autopilot said (run.json's statustexts: (t, severity, text))."""
 
-    def __init__(self, s) -> None:
+    def __init__(self, s, statustexts) -> None:
         c = s.cycles
         self.vid = s.vehicle_id
         self.t = c["t"] if c else np.zeros(0)
@@ -181,17 +185,27 @@ class _Track:
         arms.sort(key=lambda r: r[0])
         self.mode = np.array([r[0] for r in modes]), [r[1] for r in modes]
         self.armed = np.array([r[0] for r in arms]), [r[1] for r in arms]
-        self.texts = stamped(("statustext",), lambda e: e["detail"])
+        said = [Message.px4(t, self.vid, sev, text) for t, sev, text in statustexts]
+        said += [Message.stop(t, self.vid, phase, why)
+                 for t, why in zip(self.stop[0].tolist(), self.stop[1], strict=True)
+                 if (phase := self._value(self.phase, t, "")) != "done"]
+        said.sort(key=lambda m: m.t)
+        self.said = np.array([m.t for m in said]), said
+        warned = [m for m in said if m.warning]
+        self.warned = np.array([m.t for m in warned]), warned
 
     @staticmethod
     def _value(stamped, t: float, default):
         k = _latest(stamped[0], t) if len(stamped[1]) else -1
         return stamped[1][k] if k >= 0 else default
 
-    def messages_until(self, t: float) -> list[tuple[float, int, str]]:
-        k = _latest(self.texts[0], t) + 1 if len(self.texts[1]) else 0
-        lo = max(0, k - SNAPSHOT_MESSAGES)
-        return [(float(self.texts[0][j]), self.vid, self.texts[1][j]) for j in range(lo, k)]
+    def messages_until(self, t: float) -> list[Message]:
+        """The last SNAPSHOT_MESSAGES messages and warnings said by time t."""
+        out: list[Message] = []
+        for stamps, items in (self.said, self.warned):
+            k = _latest(stamps, t) + 1 if items else 0
+            out += items[max(0, k - SNAPSHOT_MESSAGES):k]
+        return out
 
     def at(self, t: float, curve) -> VehicleSnapshot:
         nan3 = np.full(3, math.nan)
@@ -211,7 +225,8 @@ class _Track:
             p_enu=self.c["p_enu"][k] if k >= 0 else nan3,
             p_d_enu=self.c["p_d_enu"][k] if k >= 0 and coordinating else nan3,
             progress=curve_progress(curve, gamma),
-            reason=self._value(self.stop, t, ""))
+            reason=self._value(self.stop, t, ""),
+            px4_warning=self._value((self.warned[0], [m.text for m in self.warned[1]]), t, ""))
 
 
 class _Client:

@@ -8,6 +8,7 @@ import asyncio
 import importlib.util
 import json
 import os
+import shutil
 import signal
 import socket
 import subprocess
@@ -88,6 +89,26 @@ def test_replay_is_the_logged_flight_and_its_targets_are_the_plan(run_dir):
     assert all(v.phase == "hold" and v.progress == 1.0 for v in end.vehicles)
     before = src.at(-1.0)
     assert all(v.phase == "waiting" and np.isnan(v.gamma) for v in before.vehicles)
+
+
+def test_replay_says_what_the_autopilot_said_when_it_said_it(run_dir, tmp_path):
+    import dataclasses
+
+    from groundstation.report import read_run_info, write_run_info
+
+    for f in run_dir.iterdir():
+        shutil.copy(f, tmp_path / f.name)
+    said = {1: ((1.0, 6, "Armed by external command"),),
+            2: ((2.0, 2, "Failsafe activated: offboard signal lost"),)}  # INFO, CRITICAL
+    write_run_info(tmp_path, dataclasses.replace(read_run_info(tmp_path), statustexts=said))
+    src = ReplaySource(tmp_path)
+    early, late = src.at(1.5), src.at(3.0)
+    assert [m.line() for m in early.messages] == [
+        "vehicle 1 PX4 INFO: Armed by external command"]
+    assert [(m.vehicle_id, m.warning) for m in late.messages] == [(1, False), (2, True)]
+    assert [v.px4_warning for v in late.vehicles] == [
+        "", "Failsafe activated: offboard signal lost", ""]
+    assert all(v.px4_warning == "" for v in early.vehicles)
 
 
 def test_server_serves_page_plan_state_and_a_stream(run_dir):

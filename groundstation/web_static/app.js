@@ -82,7 +82,8 @@
       cells.forEach((text, k) => { if (tr.cells[k + 1].textContent !== text) tr.cells[k + 1].textContent = text; });
       tr.classList.toggle("failsafe", v.failsafe);
       tr.classList.toggle("lost", v.lost);
-      tr.title = v.reason;
+      tr.title = [v.reason && `coopmav: ${v.reason}`, v.px4_warning && `PX4: ${v.px4_warning}`]
+        .filter(Boolean).join(" — ");
       place(mk.vehicle, v.p_enu, { cx: (p) => p[0], cy: (p) => -p[1] });
       place(mk.target, v.p_d_enu, { cx: (p) => p[0], cy: (p) => -p[1] });
       place(mk.tether, v.p_enu && v.p_d_enu ? [v.p_enu, v.p_d_enu] : null,
@@ -96,7 +97,8 @@
     const ol = $("messages");
     ol.replaceChildren(...s.messages.slice().reverse().map((m) => {
       const li = document.createElement("li");
-      li.textContent = `t ${fmt(m.t, 1)}  #${m.id}  ${m.text}`;
+      li.textContent = `t ${fmt(m.t, 1)}  vehicle ${m.id} ${m.source} ${m.level}: ${m.text}`;
+      if (m.warning) li.className = "warning";
       return li;
     }));
     if (!drawPending) { drawPending = true; requestAnimationFrame(draw); }
