@@ -165,10 +165,10 @@ def fly_once(n: int, rate_hz: float, view: bool, client_kind: str = "ws") -> dic
         try:
             result = fly_sim(plan, tmp, config=cfg, on_start=on_start)
         finally:
+            if web is not None:
+                web.stop()  # ends the stream: the WebSocket client reports
             if client is not None:
                 out["fps"], out["kb"] = client.result()
-            if web is not None:
-                web.stop()
         periods = np.concatenate([np.diff(stamps) for stamps in STEPS.values()])
         jitter = logged_jitter(Path(tmp), plan.ids)
         out |= {"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),

@@ -2,7 +2,8 @@
 
 `CHROMIUM` / `CHROMEDRIVER`: the binaries (None where not installed: `apt-get install
 chromium chromium-driver`); `chromium()` starts a headless browser (no sandbox: CI runs as
-root) with a window large enough for the whole page. Selenium is given both paths, so it
+root) with a window large enough for the whole page, keeping the page's console log
+(`driver.get_log("browser")`). Selenium is given both paths, so it
 never looks for or downloads a browser of its own.
 """
 
@@ -25,4 +26,5 @@ def chromium(width: int = 1400, height: int = 1100):
     for arg in ("--headless=new", "--no-sandbox", "--disable-gpu", "--disable-dev-shm-usage",
                 f"--window-size={width},{height}"):
         opts.add_argument(arg)
+    opts.set_capability("goog:loggingPrefs", {"browser": "ALL"})  # the page's console
     return webdriver.Chrome(service=Service(executable_path=CHROMEDRIVER), options=opts)

@@ -270,6 +270,8 @@ def test_browser_follows_a_mock_flight_live(tmp_path):
                                     driver.execute_script("return window.coopmav.frames")))
                     time.sleep(1.0)
                 seen["samples"] = samples
+                seen["console"] = [e for e in driver.get_log("browser")
+                                   if e["level"] in ("SEVERE", "WARNING")]
                 driver.save_screenshot(str(tmp_path / "web_view.png"))
             finally:
                 driver.quit()
@@ -289,6 +291,7 @@ def test_browser_follows_a_mock_flight_live(tmp_path):
     assert "error" not in seen, seen.get("error")
     assert result.summary["vehicles_arrived"] == 3
     assert seen["rows"] == 3 and seen["paths"] == 3
+    assert seen["console"] == []  # the page ran without a script error
     (s1, cells1, shown1, frames1), (s2, cells2, shown2, frames2) = seen["samples"]
     assert shown1 == shown2 == 3  # every vehicle drawn where it is
     assert s1["source"] == "live" and len(s1["vehicles"]) == 3

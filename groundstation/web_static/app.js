@@ -3,11 +3,13 @@
 (function () {
   const SVG = "http://www.w3.org/2000/svg";
   const WINDOW_S = 60;  // plotted history (s of mission time)
+  const PLOT_PERIOD_MS = 250;  // plots redraw at 4 Hz; numbers and the map at every frame
   const PLOTS = ["gamma", "gamma_dot", "e_p_m", "link_age_s"];
   const $ = (id) => document.getElementById(id);
   // What the page has received (read by the browser test and handy in the console).
   const view = window.coopmav = { frames: 0, bytes: 0, t: null, plan: null, state: null };
-  let rows = {}, marks = {}, colors = {}, series = {}, drawPending = false;
+  let rows = {}, marks = {}, colors = {}, series = {}, drawPending = false, lastDraw = 0;
+  let lastSaid = null;
 
   const color = (i) => `hsl(${(i * 137.508) % 360}, 70%, 45%)`;
   const fmt = (x, d) => (x === null || x === undefined ? "—" : x.toFixed(d));
@@ -94,18 +96,27 @@
       for (const k of PLOTS) h[k].push(v[k]);
       while (h.t.length && h.t[0] < s.t - WINDOW_S) for (const k in h) h[k].shift();
     }
-    const ol = $("messages");
-    ol.replaceChildren(...s.messages.slice().reverse().map((m) => {
+    const newest = s.messages[s.messages.length - 1];
+    const said = newest ? `${s.messages.length} ${newest.t} ${newest.id} ${newest.text}` : "";
+    if (said !== lastSaid) { lastSaid = said; showMessages(s.messages); }
+    if (!drawPending && performance.now() - lastDraw >= PLOT_PERIOD_MS) {
+      drawPending = true;
+      requestAnimationFrame(draw);
+    }
+  }
+
+  function showMessages(messages) {
+    $("messages").replaceChildren(...messages.slice().reverse().map((m) => {
       const li = document.createElement("li");
       li.textContent = `t ${fmt(m.t, 1)}  vehicle ${m.id} ${m.source} ${m.level}: ${m.text}`;
       if (m.warning) li.className = "warning";
       return li;
     }));
-    if (!drawPending) { drawPending = true; requestAnimationFrame(draw); }
   }
 
   function draw() {
     drawPending = false;
+    lastDraw = performance.now();
     for (const key of PLOTS) {
       const cv = $(`plot-${key}`), g = cv.getContext("2d"), W = cv.width, H = cv.height;
       g.clearRect(0, 0, W, H);
