@@ -30,6 +30,8 @@ import sys
 from collections.abc import Sequence
 from pathlib import Path
 
+from groundstation.settings import LINK_LOSS_CHOICES, PreflightLimits
+from offboard.errors import LinkError
 from sitl_mock.keyfile import SigningKeys, key_option
 
 #: Subcommands other packages provide through `register(subparsers)`: the one registry of
@@ -96,8 +98,6 @@ def _fraction(text: str) -> float:
 
 
 def _add_flight_options(p: argparse.ArgumentParser) -> None:
-    from groundstation.fly import LINK_LOSS_CHOICES
-
     p.add_argument("--out", type=Path, default=Path("out/run"), help="run directory")
     p.add_argument("--rate", type=_positive, default=50.0, help="control rate, Hz (50)")
     p.add_argument("--hold", type=_positive, default=2.0, help="hover at the end, s (2)")
@@ -117,8 +117,6 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_preflight_options(p: argparse.ArgumentParser) -> None:
-    from groundstation.staging import PreflightLimits
-
     d = PreflightLimits()
     p.add_argument("--origin-from-vehicle", type=int, default=None, metavar="ID",
                    help="take the mission origin from this vehicle's EKF origin (printed) "
@@ -150,7 +148,6 @@ def _fraction_pct(text: str) -> float:
 
 def _flight_config(args, live: bool):
     from groundstation.fly import FlyConfig, default_agent_config
-    from groundstation.staging import PreflightLimits
 
     limits = PreflightLimits()
     if hasattr(args, "max_transit_m"):
@@ -690,7 +687,6 @@ def _say(text: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `coopmav` console script."""
     from groundstation.shutdown import ShutdownSignals, describe, exit_code
-    from offboard.link import LinkError
 
     parser = build_parser()
     args = parser.parse_args(argv)

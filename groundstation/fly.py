@@ -62,11 +62,11 @@ from coordination.coordinator import (
 from coordination.law import CoordinationGains, CoordinationLaw
 from coordination.transport import GammaEnvelope, GammaTransport, TransportStats
 from groundstation.report import RunInfo, build_report, write_run_info
+from groundstation.settings import LINK_LOSS_CHOICES, PreflightLimits
 from groundstation.shutdown import Interrupted, deferred, describe
 from groundstation.staging import (
     OFFBOARD_LOSS_ACTIONS,
     PreflightError,
-    PreflightLimits,
     agent_segments,
     check_ekf_origins,
     check_geofence,
@@ -199,7 +199,6 @@ class FlightResult:
 #: 0, 1, 2 and 5 leave the vehicle in the air.
 LINK_LOSS_LAND = 4
 _HOVERING_ACTIONS = frozenset({0, 1, 2, 5})
-LINK_LOSS_CHOICES = ("land", "keep")
 _DESCENDING_MODES = frozenset({Px4Mode.LAND, Px4Mode.RTL})
 #: A GCS-stream HEARTBEAT older than this (s) says nothing about the vehicle now.
 GCS_HEARTBEAT_FRESH_S = 3.0

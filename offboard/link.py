@@ -59,6 +59,7 @@ from coordination.transport import PacketError, decode_frame, signing_timestamp_
 from offboard import frames
 from offboard.address import parse_address
 from offboard.clock import Clock, MonotonicClock
+from offboard.errors import LinkError
 from offboard.frames import GeodeticPoint
 from offboard.ports import StreamPort, UdpPort, open_port
 
@@ -136,10 +137,6 @@ class LandedState(enum.IntEnum):
     IN_AIR = mavlink.MAV_LANDED_STATE_IN_AIR
     TAKEOFF = mavlink.MAV_LANDED_STATE_TAKEOFF
     LANDING = mavlink.MAV_LANDED_STATE_LANDING
-
-
-class LinkError(RuntimeError):
-    """A MAVLink link failure a user can act on (the message names the URL / command)."""
 
 
 class ConnectTimeout(LinkError):

@@ -31,11 +31,11 @@ converts a `ControllerConfig` (whose kp, kv are per unit mass).
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
-from scipy.optimize import minimize_scalar
 
 from offboard.control import ControllerConfig
 
@@ -148,6 +148,17 @@ class ConvergenceRate:
     e_p_max_m: float
 
 
+def _bounded_minimum(f: Callable[[float], float], a: float, b: float) -> tuple[float, float]:
+    """(x, f(x)) at the minimum of f on [a, b] to 1e-10 in x (bounded Brent). scipy.optimize
+    is imported here, when a grid minimum is refined, not with the module: it takes longer
+    to import than `coopmav plan` takes to solve (and gains without a solution of (B.25)
+    never get here)."""
+    from scipy.optimize import minimize_scalar
+
+    res = minimize_scalar(f, bounds=(a, b), method="bounded", options={"xatol": 1e-10})
+    return float(res.x), float(res.fun)
+
+
 def _c1_range(gains: VTGains) -> tuple[float, float]:
     """c₁ ∈ (0, √(k_p m)) keeps W₁ positive definite."""
     return 1e-9, math.sqrt(gains.kp_n_per_m * gains.mass_kg) * (1.0 - 1e-9)
@@ -171,8 +182,8 @@ def convergence_rate(gains: VTGains, e_p_max_m: float, c_sq: float) -> Convergen
         return -float(rate(c1)(np.array([e_p_max_m]))[0])
 
     a, b = c1_grid[max(k - 1, 0)], c1_grid[min(k + 1, c1_grid.size - 1)]
-    res = minimize_scalar(neg, bounds=(a, b), method="bounded", options={"xatol": 1e-10})
-    c1 = float(res.x) if -res.fun > lam[k] else float(c1_grid[k])
+    x, f = _bounded_minimum(neg, a, b)
+    c1 = x if -f > lam[k] else float(c1_grid[k])
     cell = rate(c1)
     lam_best = float(cell(np.array([e_p_max_m]))[0])
     if not lam_best > 0.0:
@@ -199,9 +210,8 @@ def min_attitude_gain(gains: VTGains) -> float:
     if not np.isfinite(values).any():
         return math.inf
     k = int(np.argmin(values))
-    res = minimize_scalar(need, bounds=(grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)]),
-                          method="bounded", options={"xatol": 1e-10})
-    return float(min(res.fun, values[k]))
+    _, f = _bounded_minimum(need, grid[max(k - 1, 0)], grid[min(k + 1, grid.size - 1)])
+    return float(min(f, values[k]))
 
 
 @dataclass(frozen=True)

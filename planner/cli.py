@@ -19,13 +19,12 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
+from typing import TYPE_CHECKING
 
-from rich.console import Console
-from rich.table import Table
+if TYPE_CHECKING:  # the command imports what it runs: `coopmav --help` loads none of it
+    from rich.table import Table
 
-from planner.mission import load_mission
-from planner.plan import Plan
-from planner.solve import plan as plan_mission
+    from planner.plan import Plan
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -100,6 +99,8 @@ def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[tuple[str, str]
 
 
 def _summary(plan: Plan, tracking: Sequence[tuple[str, str]] = ()) -> Table:
+    from rich.table import Table  # noqa: PLC0415
+
     st = plan.solver or {}
     table = Table(title=f"plan {plan.mission.name}", show_header=False)
     table.add_column("item", style="bold")
@@ -137,6 +138,12 @@ def _summary(plan: Plan, tracking: Sequence[tuple[str, str]] = ()) -> Table:
 
 def run(args: argparse.Namespace) -> int:
     """Execute `coopmav plan` with parsed arguments; returns the exit status."""
+    from rich.console import Console  # noqa: PLC0415
+
+    from planner.mission import load_mission  # noqa: PLC0415
+    from planner.plan import Plan  # noqa: PLC0415
+    from planner.solve import plan as plan_mission  # noqa: PLC0415
+
     out = Console(stderr=False, highlight=False)
     err = Console(stderr=True, highlight=False)
     checks = [("vehicle-mass", args.vehicle_mass, False), ("thrust-error", args.thrust_error, True),

@@ -31,7 +31,6 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.spatial import ConvexHull
 
 #: Sides of the polygon that stands in for a circular clearance region.
 SIDES = 8
@@ -79,6 +78,8 @@ def region(points: np.ndarray, grow: float) -> Region:
     pts = np.atleast_2d(np.asarray(points, dtype=float))
     if grow > 0.0:
         pts = (pts[:, None, :] + grow * _unit_polygon(SIDES)[None]).reshape(-1, 2)
+    from scipy.spatial import ConvexHull  # slow to import: only for missions with obstacles
+
     hull = ConvexHull(pts)
     verts = pts[hull.vertices]  # counter-clockwise in 2-D
     center = verts.mean(axis=0)

@@ -17,11 +17,14 @@ import signal
 import sys
 import threading
 from collections.abc import Sequence
+from typing import TYPE_CHECKING
 
-from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
-from sitl_mock.fleet import BOOT_S, DEFAULT_ORIGIN, Fleet, FleetConfig
-from sitl_mock.geo import GeoOrigin
+from sitl_mock.defaults import BOOT_S
 from sitl_mock.keyfile import SigningKeys, key_option
+
+if TYPE_CHECKING:  # the command imports the fleet when it runs: `--help` loads none of it
+    from sitl_mock.fleet import FleetConfig
+    from sitl_mock.geo import GeoOrigin
 
 
 def _speed(text: str) -> float:
@@ -37,6 +40,8 @@ def _speed(text: str) -> float:
 
 
 def _origin(text: str) -> GeoOrigin:
+    from sitl_mock.geo import GeoOrigin
+
     try:
         lat, lon, alt = (float(x) for x in text.split(","))
         return GeoOrigin(lat, lon, alt)
@@ -62,7 +67,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--speed-factor", type=_speed, default=1.0,
                         help="sim seconds per wall second; 'inf' = as fast as possible")
     parser.add_argument("--seed", type=int, default=0, help="seed for wind and noise")
-    parser.add_argument("--origin", type=_origin, default=DEFAULT_ORIGIN,
+    parser.add_argument("--origin", type=_origin, default=None,
                         help="fleet origin LAT,LON,ALT (PX4 default home)")
     parser.add_argument("--api-bind-base", type=int, default=14580)
     parser.add_argument("--api-send-base", type=int, default=14540,
@@ -96,11 +101,15 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 
 def config_from_args(args: argparse.Namespace) -> FleetConfig:
+    from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
+    from sitl_mock.fleet import DEFAULT_ORIGIN, FleetConfig
+
     ports = PortPlan(api_bind_base=args.api_bind_base, api_send_base=args.api_send_base,
                      gcs_bind_base=args.gcs_bind_base, gcs_send_port=args.gcs_port,
                      gcs_link=not args.no_gcs)
     keys = SigningKeys.from_options(args.signing_key)
-    return FleetConfig(n_vehicles=args.vehicles, layout=args.layout, origin=args.origin,
+    return FleetConfig(n_vehicles=args.vehicles, layout=args.layout,
+                       origin=DEFAULT_ORIGIN if args.origin is None else args.origin,
                        ports=ports, speed_factor=args.speed_factor, seed=args.seed,
                        params=tuple(args.param), signing_key=keys.mission,
                        signing_keys=tuple(sorted(keys.by_vehicle.items())),
@@ -110,6 +119,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Start the fleet, print the URLs, serve until Ctrl-C / SIGTERM / --duration."""
+    from sitl_mock.fleet import Fleet
+
     try:
         fleet = Fleet(config_from_args(args),
                       on_behind=lambda text: print(text, file=sys.stderr, flush=True))

@@ -28,6 +28,7 @@ from typing import Any
 import numpy as np
 
 from sitl_mock.autopilot import PHYSICS_PARAMS, Commander, FlightControl, SetpointTable
+from sitl_mock.defaults import BOOT_S
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
 from sitl_mock.endpoint import (
     PACKED_DATAGRAM_BYTES,
@@ -43,9 +44,6 @@ DEFAULT_ORIGIN = GeoOrigin(47.397742, 8.545594, 488.0)
 """PX4 SITL's default home (PX4_HOME_LAT/LON/ALT, Zürich)."""
 MAX_VEHICLES = 250
 """Largest fleet (system ids 1..250, as PX4's MAV_SYS_ID range)."""
-BOOT_S = 2.0
-"""Default boot time (sim s): system_status UNINIT, arming refused. PX4 SITL takes 3–5 s;
-the mock is quicker so that tests stay short."""
 BEHIND_FACTOR = 0.9
 """The fleet is behind real time over a window when it advanced less than this fraction
 of the sim time its speed factor asks for."""

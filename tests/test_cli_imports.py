@@ -1,0 +1,53 @@
+"""The command line's help costs no more than Python and argparse: `coopmav --help` and every
+subcommand's `--help` (and `python -m planner plan --help`, `python -m sitl_mock --help`)
+import none of the heavy libraries — each command imports what it runs when it runs
+(issue 16; the latency itself is measured by bench/bench_cli.py)."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+HEAVY = ("numpy", "scipy", "casadi", "numba", "pymavlink", "matplotlib")
+
+_PROBE = r"""
+import contextlib, io, json, sys
+
+from groundstation.cli import build_parser, main
+
+def helps(entry, argv):
+    out = io.StringIO()
+    with contextlib.redirect_stdout(out):
+        try:
+            entry(argv)
+        except SystemExit as exc:
+            assert exc.code == 0, (argv, exc.code)
+    return out.getvalue()
+
+commands = sorted(build_parser()._subparsers._group_actions[0].choices)
+texts = {"coopmav": helps(main, ["--help"])}
+texts.update({name: helps(main, [name, "--help"]) for name in commands})
+import planner.cli, sitl_mock.cli
+texts["python -m planner plan"] = helps(planner.cli.main, ["plan", "--help"])
+texts["python -m sitl_mock"] = helps(sitl_mock.cli.main, ["--help"])
+print(json.dumps({"texts": texts, "modules": sorted(sys.modules)}))
+"""
+
+
+def test_help_of_every_command_imports_no_heavy_library():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    proc = subprocess.run([sys.executable, "-c", _PROBE], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=120, check=True)
+    result = json.loads(proc.stdout)
+    texts = result["texts"]
+    for name in ("plan", "sim", "fly", "agent", "simulate", "demo", "report", "export"):
+        assert name in texts and texts[name].startswith("usage: coopmav "), name
+    assert "--max-transit-m" in texts["fly"] and "--link-loss {land,keep}" in texts["agent"]
+    assert "--boot S" in texts["sim"] and "--boot S" in texts["python -m sitl_mock"]
+    assert "--allow-uncertified" in texts["python -m planner plan"]
+    loaded = {name.partition(".")[0] for name in result["modules"]}
+    assert not loaded & set(HEAVY), f"--help imported {sorted(loaded & set(HEAVY))}"
