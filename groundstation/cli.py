@@ -22,15 +22,13 @@ from __future__ import annotations
 
 import argparse
 import importlib
-import json
 import math
 import os
-import signal
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
-from groundstation.settings import LINK_LOSS_CHOICES, PreflightLimits
+from groundstation import settings
 from offboard.errors import LinkError
 from sitl_mock.keyfile import SigningKeys, key_option
 
@@ -108,7 +106,7 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                    help="MAVLink 2 signing key file (64 hex digits, chmod 600): FILE is the "
                         "mission key (every vehicle link and γ), ID:FILE vehicle ID's own "
                         "link key (repeatable); see README 'Signing'")
-    p.add_argument("--link-loss", choices=LINK_LOSS_CHOICES, default="land",
+    p.add_argument("--link-loss", choices=settings.LINK_LOSS_CHOICES, default="land",
                    help="land: before arming, make PX4's offboard-loss failsafe land a "
                         "vehicle whose COM_OBL_RC_ACT would leave it hovering (restored "
                         "after the flight); keep: leave it (default land)")
@@ -117,23 +115,23 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
 
 
 def _add_preflight_options(p: argparse.ArgumentParser) -> None:
-    d = PreflightLimits()
     p.add_argument("--origin-from-vehicle", type=int, default=None, metavar="ID",
                    help="take the mission origin from this vehicle's EKF origin (printed) "
                         "instead of the mission's origin")
-    p.add_argument("--max-transit-m", type=_positive, default=d.max_transit_m,
+    p.add_argument("--max-transit-m", type=_positive, default=settings.MAX_TRANSIT_M,
                    help="refuse when a vehicle is farther than this from its plan start "
-                        f"(m, {d.max_transit_m:g})")
+                        f"(m, {settings.MAX_TRANSIT_M:g})")
     p.add_argument("--max-transit-speed", type=_positive, default=None,
                    help="refuse a staging transit faster than this (m/s; default: the "
                         "transit speed bound)")
-    p.add_argument("--origin-tolerance-m", type=_positive, default=d.origin_tolerance_m,
+    p.add_argument("--origin-tolerance-m", type=_positive, default=settings.ORIGIN_TOLERANCE_M,
                    help="refuse when a vehicle's EKF origin is farther than this from the "
-                        f"mission origin (m, {d.origin_tolerance_m:g})")
-    p.add_argument("--min-battery", type=_fraction_pct, default=d.min_battery_pct,
-                   help=f"refuse a vehicle with less charge (%%, {d.min_battery_pct:g})")
-    p.add_argument("--boot-timeout", type=_positive, default=d.boot_timeout_s,
-                   help=f"how long a booting vehicle is waited for (s, {d.boot_timeout_s:g})")
+                        f"mission origin (m, {settings.ORIGIN_TOLERANCE_M:g})")
+    p.add_argument("--min-battery", type=_fraction_pct, default=settings.MIN_BATTERY_PCT,
+                   help=f"refuse a vehicle with less charge (%%, {settings.MIN_BATTERY_PCT:g})")
+    p.add_argument("--boot-timeout", type=_positive, default=settings.BOOT_TIMEOUT_S,
+                   help="how long a booting vehicle is waited for "
+                        f"(s, {settings.BOOT_TIMEOUT_S:g})")
 
 
 def _fraction_pct(text: str) -> float:
@@ -148,6 +146,7 @@ def _fraction_pct(text: str) -> float:
 
 def _flight_config(args, live: bool):
     from groundstation.fly import FlyConfig, default_agent_config
+    from groundstation.staging import PreflightLimits
 
     limits = PreflightLimits()
     if hasattr(args, "max_transit_m"):
@@ -170,6 +169,8 @@ def _progress(text: str) -> None:
 
 
 def _print_summary(summary: dict) -> None:
+    import json
+
     keys = ("vehicles", "vehicles_arrived", "vehicles_failsafe", "arrival_spread_s",
             "min_separation_m", "max_tracking_error_m", "max_coordination_error",
             "gamma_packets_sent", "gamma_packets_lost", "gamma_packets_rejected",
@@ -208,6 +209,7 @@ def _finish(command: str, summary: dict, run_dir: Path) -> int:
 # ---------------------------------------------------------------------- fly / demo
 def cmd_fly(args) -> int:
     import dataclasses
+    import signal
 
     from groundstation.flight_plan import load_flight_plan
     from groundstation.fly import GroundStation, fly_sim
@@ -267,6 +269,8 @@ def demo_passed(summary: dict) -> bool:
 
 
 def cmd_demo(args) -> int:
+    import json
+
     import scenarios
 
     mission = scenarios.path(DEMO_SCENARIO)
@@ -562,11 +566,34 @@ def cmd_export(args) -> int:
 
 
 # ---------------------------------------------------------------------- parser
-def build_parser() -> argparse.ArgumentParser:
+class _CommandListing:
+    """Stands in for a subcommand's parser and drops its options: all that `coopmav --help`
+    (or a line naming no command) prints of a subcommand is its name and help, and building
+    every subcommand's parser costs more than argparse takes to start."""
+
+    def __init__(self, **kwargs) -> None:
+        pass
+
+    def add_argument(self, *args, **kwargs) -> None:
+        pass
+
+    def add_mutually_exclusive_group(self, **kwargs) -> _CommandListing:
+        return self
+
+    def set_defaults(self, **kwargs) -> None:
+        pass
+
+
+def build_parser(commands_only: bool = False) -> argparse.ArgumentParser:
+    """The `coopmav` parser; with commands_only, its subcommands have no options (enough
+    to list them, not to parse one)."""
     parser = argparse.ArgumentParser(prog="coopmav", description=__doc__.split("\n\n")[0])
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of an error instead of one line")
-    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
+    listing: type[argparse.ArgumentParser] = _CommandListing  # type: ignore[assignment]
+    sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
+                                parser_class=listing if commands_only
+                                else argparse.ArgumentParser)
     for name in EXTERNAL_COMMANDS:
         importlib.import_module(name).register(sub)
 
@@ -686,10 +713,12 @@ def _say(text: str) -> None:
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `coopmav` console script."""
+    argv = sys.argv[1:] if argv is None else list(argv)
+    # no positional argument: no command is named, so the line can only ask for the list
+    parser = build_parser(commands_only=all(a.startswith("-") for a in argv))
+    args = parser.parse_args(argv)
     from groundstation.shutdown import ShutdownSignals, describe, exit_code
 
-    parser = build_parser()
-    args = parser.parse_args(argv)
     program = f"coopmav {args.command}"
     try:
         with ShutdownSignals(program):

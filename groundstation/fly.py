@@ -62,11 +62,12 @@ from coordination.coordinator import (
 from coordination.law import CoordinationGains, CoordinationLaw
 from coordination.transport import GammaEnvelope, GammaTransport, TransportStats
 from groundstation.report import RunInfo, build_report, write_run_info
-from groundstation.settings import LINK_LOSS_CHOICES, PreflightLimits
+from groundstation.settings import LINK_LOSS_CHOICES
 from groundstation.shutdown import Interrupted, deferred, describe
 from groundstation.staging import (
     OFFBOARD_LOSS_ACTIONS,
     PreflightError,
+    PreflightLimits,
     agent_segments,
     check_ekf_origins,
     check_geofence,

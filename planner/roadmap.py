@@ -71,6 +71,33 @@ def _unit_polygon(sides: int) -> np.ndarray:
     return np.column_stack([np.cos(ang), np.sin(ang)]) / math.cos(math.pi / sides)
 
 
+def convex_hull(points: np.ndarray) -> np.ndarray:
+    """Vertices (m, 2) of the convex hull of points (k, 2), counter-clockwise, without
+    collinear points (Andrew's monotone chain; scipy.spatial's Qhull gives the same set,
+    tests/test_planner_guess.py, but takes longer to import than a plan takes to solve).
+    ValueError when the points span no area."""
+    pts = np.unique(np.asarray(points, dtype=float), axis=0)  # sorted by x, then y
+
+    def chain(seq: np.ndarray) -> list[np.ndarray]:
+        out: list[np.ndarray] = []
+        for p in seq:
+            while len(out) >= 2 and _cross(out[-2], out[-1], p) <= 0.0:
+                out.pop()
+            out.append(p)
+        return out
+
+    lower, upper = chain(pts), chain(pts[::-1])
+    hull = np.array(lower[:-1] + upper[:-1])
+    if len(hull) < 3:
+        raise ValueError(f"convex hull: the {len(pts)} distinct points span no area")
+    return hull
+
+
+def _cross(o: np.ndarray, a: np.ndarray, b: np.ndarray) -> float:
+    """z of (a - o) x (b - o): > 0 when o, a, b turn counter-clockwise."""
+    return float((a[0] - o[0]) * (b[1] - o[1]) - (a[1] - o[1]) * (b[0] - o[0]))
+
+
 def region(points: np.ndarray, grow: float) -> Region:
     """The clearance polygon of the convex hull of `points` (k, 2) grown by `grow` (m)
     (Minkowski sum with the circumscribed `SIDES`-gon of radius grow), times 1 + `MARGIN`
@@ -78,10 +105,7 @@ def region(points: np.ndarray, grow: float) -> Region:
     pts = np.atleast_2d(np.asarray(points, dtype=float))
     if grow > 0.0:
         pts = (pts[:, None, :] + grow * _unit_polygon(SIDES)[None]).reshape(-1, 2)
-    from scipy.spatial import ConvexHull  # slow to import: only for missions with obstacles
-
-    hull = ConvexHull(pts)
-    verts = pts[hull.vertices]  # counter-clockwise in 2-D
+    verts = convex_hull(pts)
     center = verts.mean(axis=0)
     verts = center + (1.0 + MARGIN) * (verts - center)
     edge = np.roll(verts, -1, axis=0) - verts

@@ -13,15 +13,13 @@ from __future__ import annotations
 
 import argparse
 import math
-import signal
 import sys
-import threading
 from collections.abc import Sequence
-from typing import TYPE_CHECKING
 
 from sitl_mock.defaults import BOOT_S
 from sitl_mock.keyfile import SigningKeys, key_option
 
+TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (mypy knows the name)
 if TYPE_CHECKING:  # the command imports the fleet when it runs: `--help` loads none of it
     from sitl_mock.fleet import FleetConfig
     from sitl_mock.geo import GeoOrigin
@@ -119,6 +117,9 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
 
 def run(args: argparse.Namespace) -> int:
     """Start the fleet, print the URLs, serve until Ctrl-C / SIGTERM / --duration."""
+    import signal
+    import threading
+
     from sitl_mock.fleet import Fleet
 
     try:

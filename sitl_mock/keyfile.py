@@ -17,7 +17,6 @@ import argparse
 import os
 import stat
 from collections.abc import Iterable, Mapping
-from dataclasses import dataclass, field
 from pathlib import Path
 
 KEY_BYTES = 32
@@ -68,13 +67,17 @@ def key_option(text: str) -> tuple[int | None, bytes]:
         raise argparse.ArgumentTypeError(str(exc)) from None
 
 
-@dataclass(frozen=True)
 class SigningKeys:
     """The mission key (`mission`, or None) and per-vehicle keys (`by_vehicle`: system id →
-    key) given on a command line."""
+    key) given on a command line. A plain class: the command line imports this module to
+    parse its options, and dataclasses or typing take longer to import than argparse."""
 
-    mission: bytes | None = None
-    by_vehicle: Mapping[int, bytes] = field(default_factory=dict)
+    __slots__ = ("mission", "by_vehicle")
+
+    def __init__(self, mission: bytes | None = None,
+                 by_vehicle: Mapping[int, bytes] | None = None) -> None:
+        self.mission = mission
+        self.by_vehicle: Mapping[int, bytes] = {} if by_vehicle is None else by_vehicle
 
     @classmethod
     def from_options(cls, options: Iterable[tuple[int | None, bytes]]) -> SigningKeys:

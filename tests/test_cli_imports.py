@@ -51,3 +51,9 @@ def test_help_of_every_command_imports_no_heavy_library():
     assert "--allow-uncertified" in texts["python -m planner plan"]
     loaded = {name.partition(".")[0] for name in result["modules"]}
     assert not loaded & set(HEAVY), f"--help imported {sorted(loaded & set(HEAVY))}"
+
+
+def test_command_list_without_options_is_the_full_parsers_help():
+    from groundstation.cli import build_parser
+
+    assert build_parser(commands_only=True).format_help() == build_parser().format_help()

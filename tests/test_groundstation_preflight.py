@@ -16,8 +16,7 @@ from rich.console import Console
 
 from groundstation.fly import FlyConfig, GroundStation, default_agent_config, fly_sim
 from groundstation.live import LiveView
-from groundstation.settings import PreflightLimits
-from groundstation.staging import PreflightError
+from groundstation.staging import PreflightError, PreflightLimits
 from offboard.clock import ScaledClock
 from offboard.cycle_log import read_cycle_log
 from offboard.frames import GeodeticPoint, enu_to_geodetic

@@ -137,3 +137,23 @@ def test_multi_start_only_where_obstacles_stand_in_the_way():
     m = load_mission(SCENARIOS / "ch4_single_integrator.yaml")
     assert len(starts(m, 3)) == 3
     assert all(s.label.startswith("roadmap") for s in starts(m, 3))
+
+
+def test_convex_hull_is_qhulls_counter_clockwise_and_refuses_no_area():
+    from scipy.spatial import ConvexHull
+
+    rng = np.random.default_rng(7)
+    grid = np.array([[x, y] for x in range(4) for y in range(3)], dtype=float)  # collinear
+    octagon = roadmap._unit_polygon(roadmap.SIDES)
+    sets = [rng.normal(size=(n, 2)) * 50.0 for n in (3, 4, 10, 200)]
+    sets += [grid, np.vstack([grid, grid]), octagon, np.vstack([octagon, [[0.0, 0.0]]])]
+    for pts in sets:
+        hull = roadmap.convex_hull(pts)
+        want = pts[ConvexHull(pts).vertices]
+        assert sorted(map(tuple, hull.tolist())) == sorted(map(tuple, want.tolist()))
+        x, y = hull.T
+        area2 = float(np.sum(x * np.roll(y, -1) - np.roll(x, -1) * y))
+        assert area2 == pytest.approx(2.0 * ConvexHull(pts).volume, rel=1e-12)  # ccw: > 0
+    for flat in (np.zeros((1, 2)), np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])):
+        with pytest.raises(ValueError, match="span no area"):
+            roadmap.convex_hull(flat)
