@@ -8,7 +8,8 @@ writes the bytecode caches and loads the planner's kernel cache into the page ca
   `python -c` that imports argparse and prints a parser's help;
 - `coopmav plan` of the thesis's ch. 4 problem (`scenarios/ch4_single_integrator.yaml`)
   against `python -c "import numpy, scipy, casadi"` plus the solve time the plan reports
-  (IPOPT's, summed over its starts and rounds); build and certify times are shown beside it.
+  (IPOPT's, summed over its starts and rounds); build and certify times are shown beside it,
+  and the floor of the libraries planning cannot do without (`LIBRARY_FLOOR`).
 
 Targets: help ≤ 1.2 × its floor; plan ≤ 1.5 × (imports + solve). The load average is printed
 before and after (the figures are only comparable on an idle machine; the ratios are measured
@@ -33,6 +34,11 @@ ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "scenarios" / "ch4_single_integrator.yaml"
 HELP_TARGET = 1.2
 PLAN_TARGET = 1.5
+#: What planning cannot do without beyond the issue's floor: scipy.sparse (the NLP's
+#: sparse blocks), numba and the first kernel loaded from its cache (numba builds its CPU
+#: target then, whichever kernel it is).
+LIBRARY_FLOOR = ("import numpy, scipy, casadi, scipy.sparse; from planner import bernstein_ops; "
+                 "bernstein_ops.split(numpy.ones((1, 3)), 0.5)")
 #: The "time" row of `coopmav plan`'s summary table.
 _TIMES = re.compile(r"build ([\d.]+) s, solve ([\d.]+) s, certify ([\d.]+) s")
 
@@ -67,6 +73,7 @@ def main() -> None:
             "coopmav plan ch4": [py, "-m", "groundstation", "plan", str(MISSION),
                                  "-o", str(cwd / "plan.json"), "-q"],
             "import numpy, scipy, casadi": [py, "-c", "import numpy, scipy, casadi"],
+            "+ scipy.sparse, numba, 1st cached kernel": [py, "-c", LIBRARY_FLOOR],
         }
         walls: dict[str, list[float]] = {name: [] for name in commands}
         times: list[tuple[float, float, float]] = []
@@ -107,8 +114,12 @@ def main() -> None:
             ("coopmav --help / (pass + argparse)", help_ratio, HELP_TARGET),
             ("coopmav plan / (imports + solve)", plan_ratio, PLAN_TARGET)):
         print(f"{label:<52}{ratio:>8.2f}{target:>8.2f}  {'yes' if ratio <= target else 'NO'}")
+    library_ratio = med["coopmav plan ch4"] / (med["+ scipy.sparse, numba, 1st cached kernel"]
+                                               + solve + certify)
     print(f"{'coopmav plan / (imports + build + solve + certify)':<52}{work_ratio:>8.2f}"
           f"{'-':>8}  (for reference)")
+    print(f"{'coopmav plan / (+ sparse, numba, kernel + solve + certify)':<52}"
+          f"{library_ratio:>8.2f}{'-':>8}  (for reference)")
 
 
 if __name__ == "__main__":

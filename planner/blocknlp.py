@@ -18,7 +18,6 @@ from typing import Any
 
 import casadi as ca
 import numpy as np
-import scipy.sparse as sp
 
 
 @dataclass(frozen=True)
@@ -134,8 +133,9 @@ def _scatter(X, rows, cols, vals, n_rows: int, n_cols: int):
     v = ca.vertcat(*vals)
     key = c.astype(np.int64) * n_rows + r
     uniq, inverse = np.unique(key, return_inverse=True)  # sorted: column-major order
-    S = sp.csc_matrix((np.ones(len(key)), (inverse, np.arange(len(key)))),
-                      shape=(len(uniq), len(key)))
+    # S[inverse[k], k] = 1: column k sends triplet k to its unique (row, col) entry
+    S = ca.DM(ca.Sparsity.triplet(len(uniq), len(key), inverse.tolist(),
+                                  list(range(len(key)))), 1.0)
     pattern = ca.Sparsity.triplet(n_rows, n_cols, (uniq % n_rows).tolist(),
                                   (uniq // n_rows).tolist())
-    return X(pattern, ca.DM(S) @ v)
+    return X(pattern, S @ v)

@@ -22,17 +22,20 @@ from functools import lru_cache
 
 import casadi as ca
 import numpy as np
-import scipy.sparse as sp
 
 from planner.bernstein_ops import derivative_matrix, elevation_matrix, product_matrix, split
 
 
-def sparse_dm(matrix) -> ca.DM:
-    """A constant (numpy or scipy.sparse) matrix as a sparse CasADi DM (zeros structural)."""
-    m = sp.csc_matrix(matrix)
-    m.data[np.abs(m.data) < 1e-15] = 0.0
-    m.eliminate_zeros()
-    return ca.DM(m)
+def sparse_dm(matrix: np.ndarray) -> ca.DM:
+    """A constant matrix as a sparse CasADi DM: entries below 1e-15 in magnitude are
+    structural zeros. Built by CasADi from triplets in column-major (its nonzero) order;
+    scipy.sparse would cost `coopmav plan` more to import than IPOPT takes to solve."""
+    m = np.asarray(matrix, dtype=float)
+    if m.ndim != 2:
+        raise ValueError(f"sparse_dm: expected a 2-D matrix, got shape {m.shape}")
+    cols, rows = np.nonzero(~(np.abs(m.T) < 1e-15))  # column-major; NaN stays an entry
+    pattern = ca.Sparsity.triplet(m.shape[0], m.shape[1], rows.tolist(), cols.tolist())
+    return ca.DM(pattern, m[rows, cols])
 
 
 def segment_matrix(M: int, a: float, b: float) -> np.ndarray:

@@ -42,3 +42,22 @@ def test_block_jacobian_and_hessian_match_plain_ad(seed, symbolic, monkeypatch):
                                np.array(ca.Function("g", [x], [nlp["g"]])(xv)).ravel())
     H = nlp["hess_lag"](xv, [], 0.7, lv)
     np.testing.assert_allclose(np.array(H), np.array(H_ref(xv, 0.7, lv)), atol=1e-12)
+
+
+def test_sparse_dm_keeps_every_entry_and_only_those_above_1e_15_in_column_major_order():
+    from planner.constraints import sparse_dm
+
+    rng = np.random.default_rng(3)
+    for shape in [(1, 1), (3, 5), (7, 2), (12, 12), (0, 3)]:
+        m = rng.normal(size=shape) * (rng.random(shape) < 0.4)
+        if m.size:
+            m.flat[0] = 1e-16  # below the threshold: a structural zero
+        dm = sparse_dm(m)
+        kept = np.abs(m) >= 1e-15
+        assert dm.shape == shape and dm.nnz() == int(kept.sum())
+        np.testing.assert_array_equal(np.array(ca.densify(dm)), np.where(kept, m, 0.0))
+        rows, cols = dm.sparsity().get_triplet()
+        assert [(c, r) for r, c in zip(rows, cols, strict=True)] == sorted(
+            zip(*np.nonzero(kept.T), strict=True))
+    with pytest.raises(ValueError, match="2-D"):
+        sparse_dm(np.ones(3))
