@@ -34,10 +34,10 @@ ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "scenarios" / "ch4_single_integrator.yaml"
 HELP_TARGET = 1.2
 PLAN_TARGET = 1.5
-#: What planning cannot do without beyond the issue's floor: scipy.sparse (the NLP's
-#: sparse blocks), numba and the first kernel loaded from its cache (numba builds its CPU
-#: target then, whichever kernel it is).
-LIBRARY_FLOOR = ("import numpy, scipy, casadi, scipy.sparse; from planner import bernstein_ops; "
+#: What planning cannot do without beyond the issue's floor: numba and the first kernel
+#: loaded from its cache (numba builds its CPU target then, whichever kernel it is, and that
+#: imports scipy.linalg for BLAS).
+LIBRARY_FLOOR = ("import numpy, scipy, casadi; from planner import bernstein_ops; "
                  "bernstein_ops.split(numpy.ones((1, 3)), 0.5)")
 #: The "time" row of `coopmav plan`'s summary table.
 _TIMES = re.compile(r"build ([\d.]+) s, solve ([\d.]+) s, certify ([\d.]+) s")
@@ -73,7 +73,7 @@ def main() -> None:
             "coopmav plan ch4": [py, "-m", "groundstation", "plan", str(MISSION),
                                  "-o", str(cwd / "plan.json"), "-q"],
             "import numpy, scipy, casadi": [py, "-c", "import numpy, scipy, casadi"],
-            "+ scipy.sparse, numba, 1st cached kernel": [py, "-c", LIBRARY_FLOOR],
+            "+ numba, its 1st cached kernel": [py, "-c", LIBRARY_FLOOR],
         }
         walls: dict[str, list[float]] = {name: [] for name in commands}
         times: list[tuple[float, float, float]] = []
@@ -114,11 +114,11 @@ def main() -> None:
             ("coopmav --help / (pass + argparse)", help_ratio, HELP_TARGET),
             ("coopmav plan / (imports + solve)", plan_ratio, PLAN_TARGET)):
         print(f"{label:<52}{ratio:>8.2f}{target:>8.2f}  {'yes' if ratio <= target else 'NO'}")
-    library_ratio = med["coopmav plan ch4"] / (med["+ scipy.sparse, numba, 1st cached kernel"]
+    library_ratio = med["coopmav plan ch4"] / (med["+ numba, its 1st cached kernel"]
                                                + solve + certify)
     print(f"{'coopmav plan / (imports + build + solve + certify)':<52}{work_ratio:>8.2f}"
           f"{'-':>8}  (for reference)")
-    print(f"{'coopmav plan / (+ sparse, numba, kernel + solve + certify)':<52}"
+    print(f"{'coopmav plan / (+ numba, kernel + solve + certify)':<52}"
           f"{library_ratio:>8.2f}{'-':>8}  (for reference)")
 
 
