@@ -569,19 +569,15 @@ def cmd_export(args) -> int:
 class _CommandListing:
     """Stands in for a subcommand's parser and drops its options: all that `coopmav --help`
     (or a line naming no command) prints of a subcommand is its name and help, and building
-    every subcommand's parser costs more than argparse takes to start."""
+    every subcommand's parser costs more than argparse takes to start. Every method
+    (add_argument, add_mutually_exclusive_group, set_defaults, ...) does nothing and
+    returns the stand-in."""
 
     def __init__(self, **kwargs) -> None:
         pass
 
-    def add_argument(self, *args, **kwargs) -> None:
-        pass
-
-    def add_mutually_exclusive_group(self, **kwargs) -> _CommandListing:
-        return self
-
-    def set_defaults(self, **kwargs) -> None:
-        pass
+    def __getattr__(self, name: str):
+        return lambda *args, **kwargs: self
 
 
 def build_parser(commands_only: bool = False) -> argparse.ArgumentParser:
