@@ -11,9 +11,10 @@ writes the bytecode caches and loads the planner's kernel cache into the page ca
   (IPOPT's, summed over its starts and rounds); build and certify times are shown beside it,
   and the floor of the libraries planning cannot do without (`LIBRARY_FLOOR`).
 
-Targets: help ≤ 1.2 × its floor; plan ≤ 1.5 × (imports + solve). The load average is printed
-before and after (the figures are only comparable on an idle machine; the ratios are measured
-in the same run).
+Targets: help ≤ 1.2 × its floor; plan ≤ 1.5 × (imports + solve), judged on the ratio of
+medians; the ratio of minima is printed beside it (on a shared machine the least of the runs
+is the least disturbed). The load average is printed before and after (the figures are only
+comparable on an idle machine; the ratios are measured in the same run).
 
     .venv/bin/python bench/bench_cli.py [--repeats 7]
 """
@@ -102,25 +103,27 @@ def main() -> None:
     for label, value in (("plan: build (reported)", build), ("plan: solve (reported)", solve),
                          ("plan: certify (reported)", certify)):
         print(f"{label:<40}{value:>10.3f}")
-    help_floor = med["python -c pass + argparse"]
-    help_ratio = med["coopmav --help"] / help_floor
-    plan_floor = med["import numpy, scipy, casadi"] + solve
-    plan_ratio = med["coopmav plan ch4"] / plan_floor
-    work_ratio = med["coopmav plan ch4"] / (med["import numpy, scipy, casadi"] + build + solve
-                                            + certify)
+    lo = {name: min(w) for name, w in walls.items()}
+    plan, base = "coopmav plan ch4", "import numpy, scipy, casadi"
+    rows = [  # label, numerator row, denominator rows, reported seconds added, target
+        ("coopmav --help / (pass + argparse)", "coopmav --help",
+         ("python -c pass + argparse",), 0.0, HELP_TARGET),
+        ("coopmav plan / (imports + solve)", plan, (base,), solve, PLAN_TARGET),
+        ("coopmav plan / (imports + build + solve + certify)", plan, (base,),
+         build + solve + certify, None),
+        ("coopmav plan / (+ numba, kernel + solve + certify)", plan,
+         ("+ numba, its 1st cached kernel",), solve + certify, None),
+    ]
     print()
-    print(f"{'ratio':<52}{'value':>8}{'target':>8}  met")
-    for label, ratio, target in (
-            ("coopmav --help / (pass + argparse)", help_ratio, HELP_TARGET),
-            ("coopmav plan / (imports + solve)", plan_ratio, PLAN_TARGET)):
-        print(f"{label:<52}{ratio:>8.2f}{target:>8.2f}  {'yes' if ratio <= target else 'NO'}")
-    library_ratio = med["coopmav plan ch4"] / (med["+ numba, its 1st cached kernel"]
-                                               + solve + certify)
-    print(f"{'coopmav plan / (imports + build + solve + certify)':<52}{work_ratio:>8.2f}"
-          f"{'-':>8}  (for reference)")
-    print(f"{'coopmav plan / (+ numba, kernel + solve + certify)':<52}"
-          f"{library_ratio:>8.2f}{'-':>8}  (for reference)")
-
+    print(f"{'ratio (of medians; of minima, less disturbed by load)':<56}{'median':>8}"
+          f"{'min':>7}{'target':>8}  met")
+    for label, num, den, extra, target in rows:
+        r_med = med[num] / (sum(med[d] for d in den) + extra)
+        r_min = lo[num] / (sum(lo[d] for d in den) + extra)
+        verdict = "(for reference)" if target is None else (
+            "yes" if r_med <= target else "NO")
+        print(f"{label:<56}{r_med:>8.2f}{r_min:>7.2f}"
+              f"{'-' if target is None else format(target, '.2f'):>8}  {verdict}")
 
 if __name__ == "__main__":
     main()
