@@ -28,6 +28,7 @@ from typing import NamedTuple
 
 import numpy as np
 
+from groundstation import settings
 from offboard import frames
 from offboard.agent import AgentConfig, transit_segment
 from offboard.control import VirtualTarget
@@ -65,12 +66,12 @@ class PreflightLimits:
     bits a moment after it stops reporting UNINIT).
     """
 
-    max_transit_m: float = 30.0
+    max_transit_m: float = settings.MAX_TRANSIT_M
     max_transit_speed_mps: float | None = None
-    origin_tolerance_m: float = 100.0
-    min_battery_pct: float = 30.0
+    origin_tolerance_m: float = settings.ORIGIN_TOLERANCE_M
+    min_battery_pct: float = settings.MIN_BATTERY_PCT
     max_offboard_loss_s: float = 2.0
-    boot_timeout_s: float = 30.0
+    boot_timeout_s: float = settings.BOOT_TIMEOUT_S
     health_timeout_s: float = 5.0
 
     def __post_init__(self) -> None:
