@@ -35,7 +35,7 @@ from coordination.law import (
     alpha_bar,
     disagreement,
 )
-from coordination.transport import GammaTransport
+from coordination.transport import GammaEndpoint
 from planner import extrema
 from planner.bernstein import Bernstein
 
@@ -124,15 +124,16 @@ class GammaRecord:
 
 
 class ConsensusCoordinator:
-    """Steps (6.5) for one vehicle with neighbours taken from a `GammaTransport`.
+    """Steps (6.5) for one vehicle with neighbours taken from a `GammaEndpoint`.
 
-    law: gains and bounds; transport: an open `GammaTransport` whose peers are set.
+    law: gains and bounds; transport: an open `GammaEndpoint` (UDP `GammaTransport` or
+    `ZenohGammaTransport`) whose peers are set.
     offset: constant schedule offset (s), or schedule: an `OffsetSchedule` (on-line
     offsets; overrides offset). gamma_ref: optional commanded virtual time γ_ref(t) for the
     absolute-time term (its gain is ``law.gains.leader_gain``).
     """
 
-    def __init__(self, law: CoordinationLaw, transport: GammaTransport, *,
+    def __init__(self, law: CoordinationLaw, transport: GammaEndpoint, *,
                  offset: float = 0.0, schedule: OffsetSchedule | None = None,
                  gamma_ref: Callable[[float], float] | None = None) -> None:
         self.law = law

@@ -35,8 +35,9 @@ import socket
 import struct
 import sys
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
+from typing import Any, Self
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
@@ -401,29 +402,28 @@ class _PeerCounts:
         self.missing: dict[int, None] = {}  # recently skipped seqs, oldest first
 
 
-class GammaTransport:
-    """One agent's UDP endpoint for γ: ``send`` to peers, ``poll`` for fresh neighbours.
+Source = Hashable
+"""Where a datagram came from as its carrier tells it: (host, port) for UDP, the key
+expression for Zenoh; compared for equality only."""
 
-    vehicle_id / mission_id: our identity. bind: local (host, port), port 0 = ephemeral;
-    host must be loopback unless you know why. peers: the mission's peers for unicast,
-    either {vehicle id: (host, port)} (each id admitted from its own address only) or a
-    (host, port) list (each id is then bound to the first of these addresses it is heard
-    from); peer_ids: the ids admitted (default: the keys of a peers mapping; None = any).
-    A datagram from an address that is no peer's, or with an id that is not admitted, is
-    ``spoofed``. group: (address, port) instead of bind/peers, a multicast group (e.g.
-    239.255.0.1) or 127.255.255.255 — every member hears every other; port 0 lets the first
-    member pick one (read it from ``address``) for the others; members share one source
-    port, so a group tells peers apart by id (and signature) only. now: mission clock (s).
-    timeout_s: neighbour expiry and stale-packet age. key/sign: see ``GammaCodec``.
-    envelope: `GammaEnvelope` of the mission (None: values are not checked). max_rate_hz:
-    the fastest a peer sends; a sequence number further ahead than that rate allows since
-    its last report is implausible. rx_max_datagrams / rx_budget_s: receive work one
-    ``receive_all`` may do (datagrams, real seconds; the first 2·peers + 8 datagrams are
-    read whatever the time, so a loaded machine still gets a cycle's traffic through);
-    the rest waits for the next call.
-    rx_drop_probability/seed: fault injection, drop incoming datagrams at random.
-    wall_time: Unix time source, read once in ``open()`` to seed the signing timestamp.
-    The constructor does no I/O; ``open()`` creates the non-blocking socket.
+
+class GammaEndpoint:
+    """One agent's end of the γ exchange, whatever carries the frames: the sequence, the
+    signing codec, the classification of what arrives (`ingest`), the neighbour table N_i
+    and the counters. A carrier (`GammaTransport` over UDP, `coordination.zenoh_transport.
+    ZenohGammaTransport` over Zenoh) adds only ``_open_io`` / ``_close_io`` / ``_emit`` /
+    ``_read`` and ``_cycle_peers``; the frames and their classification are the same.
+
+    vehicle_id / mission_id: our identity. now: mission clock (s). timeout_s: neighbour
+    expiry and stale-packet age. key/sign: see ``GammaCodec``. peer_ids: the ids admitted
+    (None = any). envelope: `GammaEnvelope` of the mission (None: values are not checked).
+    max_rate_hz: the fastest a peer sends; a sequence number further ahead than that rate
+    allows since its last report is implausible. rx_max_datagrams / rx_budget_s: receive
+    work one ``receive_all`` may do (datagrams, real seconds; the first 2·peers + 8
+    datagrams are read whatever the time, so a loaded machine still gets a cycle's traffic
+    through); the rest waits for the next call. rx_drop_probability/seed: fault injection,
+    drop incoming datagrams at random. wall_time: Unix time source, read once in ``open()``
+    to seed the signing timestamp. The constructor does no I/O.
     """
 
     def __init__(
@@ -431,9 +431,6 @@ class GammaTransport:
         vehicle_id: int,
         now: Callable[[], float],
         mission_id: int = 0,
-        bind: tuple[str, int] = ("127.0.0.1", 0),
-        peers: Sequence[tuple[str, int]] | Mapping[int, tuple[str, int]] = (),
-        group: tuple[str, int] | None = None,
         timeout_s: float = 0.5,
         key: bytes | None = None,
         sign: bool | None = None,
@@ -454,15 +451,6 @@ class GammaTransport:
             raise ValueError(f"max_rate_hz must be finite and > 0, got {max_rate_hz}")
         if rx_max_datagrams < 1 or not (np.isfinite(rx_budget_s) and rx_budget_s > 0.0):
             raise ValueError("rx_max_datagrams must be >= 1 and rx_budget_s finite and > 0")
-        if group is not None:
-            if peers:
-                raise ValueError("give either peers (unicast) or group, not both")
-            try:
-                ip = ipaddress.IPv4Address(group[0])
-            except (ipaddress.AddressValueError, IndexError, TypeError) as exc:
-                raise ValueError(f"group address {group!r} is not an IPv4 address") from exc
-            if not (ip.is_multicast or str(ip) == "127.255.255.255"):
-                raise ValueError(f"group address {group[0]} must be multicast or 127.255.255.255")
         GammaCodec(vehicle_id, mission_id, key, sign)  # validate identity and key now
         self.vehicle_id = vehicle_id
         self.mission_id = mission_id
@@ -472,14 +460,11 @@ class GammaTransport:
         self.max_rate_hz = float(max_rate_hz)
         self.rx_max_datagrams = int(rx_max_datagrams)
         self.rx_budget_s = float(rx_budget_s)
-        self._bind = bind
-        self._group = group
         self._key = key
         self._sign = sign
         self._rx_drop = rx_drop_probability
         self._rng = np.random.default_rng(seed)
         self._wall_time = wall_time
-        self._sock: socket.socket | None = None
         self._codec: GammaCodec | None = None
         self._seq = 0
         self._own: GammaMessage | None = None
@@ -488,19 +473,20 @@ class GammaTransport:
         self._counts = dict.fromkeys(
             (f.name for f in fields(TransportStats) if f.name != "peers"), 0)
         self._ids = None if peer_ids is None else frozenset(int(i) for i in peer_ids)
-        self._peers: list[tuple[str, int]] = []
-        self._address_of: dict[int, tuple[str, int]] = {}  # id → its address (bound)
-        self._id_at: dict[tuple[str, int], int | None] = {}  # peer address → id (or unbound)
-        if peers:
-            self.set_peers(peers)
+        self._address_of: dict[int, Source] = {}  # id → where it must come from (bound)
+        self._id_at: dict[Source, int | None] = {}  # a peer's source → its id (or unbound)
 
     # --- lifecycle ---------------------------------------------------------------------
 
-    def open(self) -> GammaTransport:
-        """Create and bind the non-blocking UDP socket; returns self."""
-        if self._sock is not None:
+    @property
+    def is_open(self) -> bool:
+        return self._codec is not None
+
+    def open(self) -> Self:
+        """Open the carrier (socket, session); returns self."""
+        if self.is_open:
             raise RuntimeError("transport is already open")
-        self._codec = GammaCodec(
+        codec = GammaCodec(
             self.vehicle_id,
             self.mission_id,
             self._key,
@@ -508,79 +494,54 @@ class GammaTransport:
             signing_timestamp_from_unix(self._wall_time()),
             link_id=self.vehicle_id,
         )
-        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        try:
-            if self._group is None:
-                sock.bind(self._bind)  # exclusively: no SO_REUSEADDR
-            else:
-                address, port = self._group
-                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
-                sock.bind((address, port))
-                if ipaddress.IPv4Address(address).is_multicast:
-                    loopback = socket.inet_aton("127.0.0.1")
-                    membership = socket.inet_aton(address) + loopback
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
-                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
-                else:
-                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
-                self._peers = [sock.getsockname()]
-            sock.setblocking(False)
-        except OSError:
-            sock.close()
-            raise
-        self._sock = sock
+        self._open_io()
+        self._codec = codec
         return self
 
     def close(self) -> None:
-        if self._sock is not None:
-            self._sock.close()
-            self._sock = None
+        if self.is_open:
+            self._close_io()
+            self._codec = None
 
-    def __enter__(self) -> GammaTransport:
-        return self.open() if self._sock is None else self
+    def __enter__(self) -> Self:
+        return self.open() if not self.is_open else self
 
     def __exit__(self, *exc: object) -> None:
         self.close()
 
-    @property
-    def address(self) -> tuple[str, int]:
-        """The bound (host, port) — the address peers must send to."""
-        if self._sock is None:
+    def _require_open(self) -> GammaCodec:
+        if self._codec is None:
             raise RuntimeError("transport is not open")
-        return self._sock.getsockname()
+        return self._codec
 
-    def set_peers(self, peers: Sequence[tuple[str, int]] | Mapping[int, tuple[str, int]]
-                  ) -> None:
-        """Replace the unicast peers (e.g. once every endpoint knows its port): a mapping
-        id → (host, port) admits each id from its address only (and those ids only, unless
-        ``peer_ids`` says otherwise); a list binds each id to the first address of it it is
-        heard from. Host names are resolved now."""
-        if self._group is not None:
-            raise ValueError("a group transport sends to its group, not to peers")
-        if isinstance(peers, Mapping):
-            by_id: dict[int, tuple[str, int]] | None = dict(peers)
-            addresses = list(peers.values())
-        else:
-            by_id, addresses = None, list(peers)
-        resolved = [(socket.gethostbyname(h), int(p)) for h, p in addresses]
-        self._peers = resolved
-        if by_id is not None:
-            self._address_of = dict(zip(by_id, resolved, strict=True))
-            self._id_at = {a: vid for vid, a in self._address_of.items()}
-            if self._ids is None:
-                self._ids = frozenset(by_id)
-        else:
-            self._address_of = {}
-            self._id_at = dict.fromkeys(resolved)
+    # --- what a carrier provides --------------------------------------------------------
+
+    def _open_io(self) -> None:
+        raise NotImplementedError
+
+    def _close_io(self) -> None:
+        raise NotImplementedError
+
+    def _emit(self, frame: bytes) -> None:
+        """Send one frame to every peer, counting sent / send_errors."""
+        raise NotImplementedError
+
+    def _read(self) -> tuple[bytes, Source | None] | None:
+        """The next frame waiting and where it came from, None when nothing waits."""
+        raise NotImplementedError
+
+    def _cycle_peers(self) -> int:
+        """How many peers one cycle of traffic comes from (sizes the rx floor)."""
+        raise NotImplementedError
+
+    def _after_receive(self) -> None:
+        """Update carrier counters (e.g. overflow) after a ``receive_all``."""
 
     # --- traffic -----------------------------------------------------------------------
 
     def send(self, gamma: float, gamma_dot: float, t: float | None = None) -> GammaMessage:
         """Send (γ, γ̇) stamped with t (default now()) to every peer; returns the message."""
-        if self._sock is None or self._codec is None:
-            raise RuntimeError("transport is not open")
+        codec = self._require_open()
         msg = GammaMessage(
             self.vehicle_id,
             self.mission_id,
@@ -589,35 +550,25 @@ class GammaTransport:
             gamma,
             gamma_dot,
         )
-        frame = self._codec.encode(msg)
+        frame = codec.encode(msg)
         self._seq = (self._seq + 1) % SEQ_MODULO
         self._own = msg
-        for peer in self._peers:
-            try:
-                self._sock.sendto(frame, peer)
-                self._counts["sent"] += 1
-            except OSError:
-                self._counts["send_errors"] += 1
+        self._emit(frame)
         return msg
 
     def receive_all(self) -> list[GammaMessage]:
         """Read what arrived without blocking — at most ``rx_max_datagrams`` datagrams and
         ``rx_budget_s`` of real time, the rest waits for the next call — and return the
         messages accepted, oldest first."""
-        if self._sock is None:
-            raise RuntimeError("transport is not open")
+        self._require_open()
         accepted: list[GammaMessage] = []
         t_end = time.perf_counter() + self.rx_budget_s
-        floor = 2 * len(self._peers) + 8  # a cycle's worth of the peers' traffic, always
+        floor = 2 * self._cycle_peers() + 8  # a cycle's worth of the peers' traffic, always
         for k in range(self.rx_max_datagrams):
-            try:
-                datagram, source = self._sock.recvfrom(2048)
-            except (BlockingIOError, InterruptedError):
+            item = self._read()
+            if item is None:
                 break
-            except OSError:  # e.g. ICMP port unreachable reported for an earlier send
-                self._counts["send_errors"] += 1
-                continue
-            msg = self.ingest(datagram, source)
+            msg = self.ingest(*item)
             if msg is not None:
                 accepted.append(msg)
             if k >= floor and time.perf_counter() >= t_end:
@@ -625,26 +576,25 @@ class GammaTransport:
                 break
         else:
             self._counts["budget_spent"] += 1
-        self._counts["overflow"] = socket_drops(self._sock)
+        self._after_receive()
         return accepted
 
-    def ingest(self, datagram: bytes, source: tuple[str, int] | None = None
-               ) -> GammaMessage | None:
+    def ingest(self, datagram: bytes, source: Source | None = None) -> GammaMessage | None:
         """Classify one datagram from ``source`` (None: not checked), update the neighbour
         table; the accepted message or None."""
-        assert self._codec is not None
+        codec = self._require_open()
         c = self._counts
         c["received"] += 1
         if self._rx_drop > 0.0 and self._rng.random() < self._rx_drop:
             c["dropped_injected"] += 1
             return None
-        if self._group is not None or not self._id_at:
+        if not self._id_at:
             source = None  # who sent it cannot be told (a group) or not checked (no peers)
         elif source is not None and source not in self._id_at:
             c["spoofed"] += 1  # not from any peer's address: not even decoded
             return None
         try:
-            msg = self._codec.decode(datagram)
+            msg = codec.decode(datagram)
         except PacketError as exc:
             c[exc.kind] += 1
             return None
@@ -739,3 +689,135 @@ class GammaTransport:
     def stats(self) -> TransportStats:
         peers = {vid: PeerStats(**p.counts) for vid, p in sorted(self._peer_state.items())}
         return TransportStats(**self._counts, peers=peers)
+
+
+class GammaTransport(GammaEndpoint):
+    """One agent's UDP endpoint for γ: ``send`` to peers, ``poll`` for fresh neighbours.
+
+    bind: local (host, port), port 0 = ephemeral; host must be loopback unless you know
+    why. peers: the mission's peers for unicast, either {vehicle id: (host, port)} (each id
+    admitted from its own address only) or a (host, port) list (each id is then bound to
+    the first of these addresses it is heard from); peer_ids: the ids admitted (default:
+    the keys of a peers mapping; None = any). A datagram from an address that is no
+    peer's, or with an id that is not admitted, is ``spoofed``. group: (address, port)
+    instead of bind/peers, a multicast group (e.g. 239.255.0.1) or 127.255.255.255 — every
+    member hears every other; port 0 lets the first member pick one (read it from
+    ``address``) for the others; members share one source port, so a group tells peers
+    apart by id (and signature) only. The other arguments are `GammaEndpoint`'s. The
+    constructor does no I/O; ``open()`` creates the non-blocking socket.
+    """
+
+    def __init__(
+        self,
+        vehicle_id: int,
+        now: Callable[[], float],
+        mission_id: int = 0,
+        bind: tuple[str, int] = ("127.0.0.1", 0),
+        peers: Sequence[tuple[str, int]] | Mapping[int, tuple[str, int]] = (),
+        group: tuple[str, int] | None = None,
+        **kwargs: Any,
+    ) -> None:
+        if group is not None:
+            if peers:
+                raise ValueError("give either peers (unicast) or group, not both")
+            try:
+                ip = ipaddress.IPv4Address(group[0])
+            except (ipaddress.AddressValueError, IndexError, TypeError) as exc:
+                raise ValueError(f"group address {group!r} is not an IPv4 address") from exc
+            if not (ip.is_multicast or str(ip) == "127.255.255.255"):
+                raise ValueError(f"group address {group[0]} must be multicast or 127.255.255.255")
+        super().__init__(vehicle_id, now, mission_id, **kwargs)
+        self._bind = bind
+        self._group = group
+        self._sock: socket.socket | None = None
+        self._peers: list[tuple[str, int]] = []
+        if peers:
+            self.set_peers(peers)
+
+    def _open_io(self) -> None:
+        """Create and bind the non-blocking UDP socket."""
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            if self._group is None:
+                sock.bind(self._bind)  # exclusively: no SO_REUSEADDR
+            else:
+                address, port = self._group
+                sock.setsockopt(socket.SOL_SOCKET, socket.SO_REUSEADDR, 1)
+                sock.bind((address, port))
+                if ipaddress.IPv4Address(address).is_multicast:
+                    loopback = socket.inet_aton("127.0.0.1")
+                    membership = socket.inet_aton(address) + loopback
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_ADD_MEMBERSHIP, membership)
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_IF, loopback)
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_LOOP, 1)
+                    sock.setsockopt(socket.IPPROTO_IP, socket.IP_MULTICAST_TTL, 0)
+                else:
+                    sock.setsockopt(socket.SOL_SOCKET, socket.SO_BROADCAST, 1)
+                self._peers = [sock.getsockname()]
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._sock = sock
+
+    def _close_io(self) -> None:
+        if self._sock is not None:
+            self._sock.close()
+            self._sock = None
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port) — the address peers must send to."""
+        if self._sock is None:
+            raise RuntimeError("transport is not open")
+        return self._sock.getsockname()
+
+    def set_peers(self, peers: Sequence[tuple[str, int]] | Mapping[int, tuple[str, int]]
+                  ) -> None:
+        """Replace the unicast peers (e.g. once every endpoint knows its port): a mapping
+        id → (host, port) admits each id from its address only (and those ids only, unless
+        ``peer_ids`` says otherwise); a list binds each id to the first address of it it is
+        heard from. Host names are resolved now."""
+        if self._group is not None:
+            raise ValueError("a group transport sends to its group, not to peers")
+        if isinstance(peers, Mapping):
+            by_id: dict[int, tuple[str, int]] | None = dict(peers)
+            addresses = list(peers.values())
+        else:
+            by_id, addresses = None, list(peers)
+        resolved = [(socket.gethostbyname(h), int(p)) for h, p in addresses]
+        self._peers = resolved
+        if by_id is not None:
+            self._address_of = dict(zip(by_id, resolved, strict=True))
+            self._id_at = {a: vid for vid, a in self._address_of.items()}
+            if self._ids is None:
+                self._ids = frozenset(by_id)
+        else:
+            self._address_of = {}
+            self._id_at = dict.fromkeys(resolved)
+
+    def _emit(self, frame: bytes) -> None:
+        assert self._sock is not None
+        for peer in self._peers:
+            try:
+                self._sock.sendto(frame, peer)
+                self._counts["sent"] += 1
+            except OSError:
+                self._counts["send_errors"] += 1
+
+    def _read(self) -> tuple[bytes, Source | None] | None:
+        assert self._sock is not None
+        while True:
+            try:
+                return self._sock.recvfrom(2048)
+            except (BlockingIOError, InterruptedError):
+                return None
+            except OSError:  # e.g. ICMP port unreachable reported for an earlier send
+                self._counts["send_errors"] += 1
+
+    def _cycle_peers(self) -> int:
+        return len(self._peers)
+
+    def _after_receive(self) -> None:
+        assert self._sock is not None
+        self._counts["overflow"] = socket_drops(self._sock)
