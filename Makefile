@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml
 	@echo "setting up $(VENV): virtual environment, then coopmav and its dependencies (pip)"
 	$(PYTHON) -m venv $(VENV)
 	$(PY) -m pip install --quiet --upgrade pip
-	$(PY) -m pip install -e '.[test]'
+	$(PY) -m pip install -e '.[test,zenoh]'
 	touch $(STAMP)
 
 $(KERNELS): $(STAMP) planner/_search_kernels.py

@@ -96,7 +96,7 @@ def _fraction(text: str) -> float:
 
 
 def _add_flight_options(p: argparse.ArgumentParser) -> None:
-    from groundstation.fly import LINK_LOSS_CHOICES
+    from groundstation.fly import GAMMA_TRANSPORTS, LINK_LOSS_CHOICES
 
     p.add_argument("--out", type=Path, default=Path("out/run"), help="run directory")
     p.add_argument("--rate", type=_positive, default=50.0, help="control rate, Hz (50)")
@@ -114,6 +114,10 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                         "after the flight); keep: leave it (default land)")
     p.add_argument("--land-wait", type=_nonnegative, default=30.0, metavar="S",
                    help="on the way out, watch vehicles commanded to land for up to S s (30)")
+    p.add_argument("--gamma-transport", choices=GAMMA_TRANSPORTS, default="udp",
+                   help="what carries γ between agents: udp (MAVLink frames in datagrams) "
+                        "or zenoh (the same frames over Zenoh pub/sub, needs "
+                        "coopmav[zenoh]; default udp)")
 
 
 def _add_preflight_options(p: argparse.ArgumentParser) -> None:
@@ -164,7 +168,8 @@ def _flight_config(args, live: bool):
                      signing=SigningKeys.from_options(args.signing_key),
                      link_loss=args.link_loss, land_wait_s=args.land_wait,
                      preflight=limits,
-                     origin_from_vehicle=getattr(args, "origin_from_vehicle", None))
+                     origin_from_vehicle=getattr(args, "origin_from_vehicle", None),
+                     gamma_transport=args.gamma_transport)
 
 
 def _progress(text: str) -> None:
@@ -313,7 +318,7 @@ def cmd_agent(args) -> int:
         gamma_limits_for_plan,
     )
     from coordination.law import CoordinationLaw
-    from coordination.transport import GammaTransport
+    from coordination.transport import GammaEndpoint, GammaTransport
     from groundstation.flight_plan import load_flight_plan
     from groundstation.fly import (
         AIRFRAME_PARAMS,
@@ -360,10 +365,20 @@ def cmd_agent(args) -> int:
     segments = agent_segments(plan.curves[k], args.rate)
     envelope = gamma_envelope(law, [agent_segments(c, args.rate) for c in plan.curves],
                               fp.schedules, args.start_at)
-    transport = GammaTransport(args.vehicle, clock.now, bind=args.bind, peers=peers,
-                               peer_ids=others, rx_drop_probability=args.gamma_loss,
-                               seed=args.vehicle, key=keys.mission, envelope=envelope,
-                               max_rate_hz=2.0 * args.rate)
+    common = dict(peer_ids=others, rx_drop_probability=args.gamma_loss, seed=args.vehicle,
+                  key=keys.mission, envelope=envelope, max_rate_hz=2.0 * args.rate)
+    transport: GammaEndpoint
+    if args.gamma_transport == "zenoh":
+        from coordination.zenoh_transport import ZenohGammaTransport
+
+        transport = ZenohGammaTransport(args.vehicle, clock.now, mode=args.zenoh_mode,
+                                        listen=args.zenoh_listen or None,
+                                        connect=args.zenoh_connect, **common)
+        where = "--zenoh-listen/--zenoh-connect"
+    else:
+        transport = GammaTransport(args.vehicle, clock.now, bind=args.bind, peers=peers,
+                                   **common)
+        where = f"--bind {args.bind[0]}:{args.bind[1]}"
     coord = ConsensusCoordinator(law, transport, schedule=fp.schedules.get(args.vehicle))
     vid = args.vehicle
     out = Path(args.out)
@@ -387,7 +402,7 @@ def cmd_agent(args) -> int:
         try:
             transport.open()
         except OSError as exc:
-            raise ValueError(f"agent: --bind {args.bind[0]}:{args.bind[1]}: {exc}") from exc
+            raise ValueError(f"agent: {where}: {exc}") from exc
         before = offboard_loss_action(link.params)
         if args.link_loss == "land":
             try:
@@ -609,6 +624,16 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--peers", type=_peer, nargs="*", default=[],
                    help="other agents' γ addresses, ID@HOST:PORT (each id heard from its "
                         "own address only) or HOST:PORT (ids from the plan)")
+    p.add_argument("--zenoh-mode", choices=("peer", "client"), default="peer",
+                   help="with --gamma-transport zenoh: peer (meshed with the other agents "
+                        "at --zenoh-connect) or client (of the Zenoh router at "
+                        "--zenoh-connect); default peer")
+    p.add_argument("--zenoh-listen", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint to listen on, e.g. tcp/127.0.0.1:7447 (repeatable; "
+                        "a peer's default tcp/127.0.0.1:0)")
+    p.add_argument("--zenoh-connect", action="append", default=[], metavar="ENDPOINT",
+                   help="Zenoh endpoint of another agent or a router, e.g. "
+                        "tcp/10.0.0.2:7447 (repeatable)")
     p.add_argument("--epoch", type=float, required=True,
                    help="Unix time of mission clock zero, shared by every agent")
     p.add_argument("--start-at", type=float, required=True,

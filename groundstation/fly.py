@@ -60,7 +60,12 @@ from coordination.coordinator import (
     gamma_limits_for_plan,
 )
 from coordination.law import CoordinationGains, CoordinationLaw
-from coordination.transport import GammaEnvelope, GammaTransport, TransportStats
+from coordination.transport import (
+    GammaEndpoint,
+    GammaEnvelope,
+    GammaTransport,
+    TransportStats,
+)
 from groundstation.report import RunInfo, build_report, write_run_info
 from groundstation.shutdown import Interrupted, deferred, describe
 from groundstation.staging import (
@@ -147,7 +152,8 @@ class FlyConfig:
     preflight: bounds of the pre-flight checks. require_origin: refuse a mission whose
     origin is left at its default (real vehicles; a mock fleet spawned in the mission frame
     needs none). origin_from_vehicle: take the mission origin from this vehicle's EKF
-    origin instead.
+    origin instead. gamma_transport: what carries γ between the agents, "udp" (loopback
+    unicast) or "zenoh" (Zenoh peers meshed on loopback, `coordination.zenoh_transport`).
     """
 
     agent: AgentConfig = field(default_factory=default_agent_config)
@@ -168,8 +174,12 @@ class FlyConfig:
     preflight: PreflightLimits = field(default_factory=PreflightLimits)
     require_origin: bool = True
     origin_from_vehicle: int | None = None
+    gamma_transport: str = "udp"
 
     def __post_init__(self) -> None:
+        if self.gamma_transport not in GAMMA_TRANSPORTS:
+            raise ValueError(f"FlyConfig.gamma_transport must be one of {GAMMA_TRANSPORTS}, "
+                             f"got {self.gamma_transport!r}")
         if self.signing.by_vehicle and self.signing.mission is None:
             raise ValueError("--signing-key: vehicle keys given without the mission key "
                              "(--signing-key FILE), which signs the γ transport")
@@ -200,6 +210,7 @@ class FlightResult:
 LINK_LOSS_LAND = 4
 _HOVERING_ACTIONS = frozenset({0, 1, 2, 5})
 LINK_LOSS_CHOICES = ("land", "keep")
+GAMMA_TRANSPORTS = ("udp", "zenoh")
 _DESCENDING_MODES = frozenset({Px4Mode.LAND, Px4Mode.RTL})
 #: A GCS-stream HEARTBEAT older than this (s) says nothing about the vehicle now.
 GCS_HEARTBEAT_FRESH_S = 3.0
@@ -348,7 +359,7 @@ class GroundStation:
         self._say = say
         self.clock = clock if clock is not None else ScaledClock(1.0)
         self.links: list[VehicleLink] = []
-        self.transports: list[GammaTransport] = []
+        self.transports: list[GammaEndpoint] = []
         self.coordinators: list[ConsensusCoordinator] = []
         self.agents: list[VehicleAgent] = []
         self.start_t = math.nan
@@ -546,17 +557,21 @@ class GroundStation:
                                                                cfg.capability))
         segments = [agent_segments(c, cfg.agent.rate_hz) for c in self.plan.curves]
         envelope = gamma_envelope(law, segments, cfg.schedules, self.start_t)
-        for vid in self.plan.ids:
-            tr = GammaTransport(vid, self.clock.now, timeout_s=cfg.gamma_timeout_s,
-                                rx_drop_probability=cfg.gamma_drop, seed=cfg.seed + vid,
-                                key=cfg.signing.mission, envelope=envelope,
-                                max_rate_hz=2.0 * cfg.agent.rate_hz)
-            tr.open()
-            self.transports.append(tr)
-        addresses = dict(zip(self.plan.ids, (tr.address for tr in self.transports),
-                             strict=True))
-        for vid, tr in zip(self.plan.ids, self.transports, strict=True):
-            tr.set_peers({j: a for j, a in addresses.items() if j != vid})
+        if cfg.gamma_transport == "zenoh":
+            self.transports.extend(self._zenoh_transports(envelope))
+        else:
+            udp: list[GammaTransport] = []
+            for vid in self.plan.ids:
+                tr = GammaTransport(vid, self.clock.now, timeout_s=cfg.gamma_timeout_s,
+                                    rx_drop_probability=cfg.gamma_drop, seed=cfg.seed + vid,
+                                    key=cfg.signing.mission, envelope=envelope,
+                                    max_rate_hz=2.0 * cfg.agent.rate_hz)
+                tr.open()
+                udp.append(tr)
+                self.transports.append(tr)
+            addresses = dict(zip(self.plan.ids, (tr.address for tr in udp), strict=True))
+            for vid, tr in zip(self.plan.ids, udp, strict=True):
+                tr.set_peers({j: a for j, a in addresses.items() if j != vid})
         for k, (vid, link) in enumerate(zip(self.plan.ids, self.links, strict=True)):
             coord = ConsensusCoordinator(law, self.transports[k],
                                          schedule=cfg.schedules.get(vid))
@@ -565,6 +580,22 @@ class GroundStation:
                 link, segments[k], self.clock, coordinator=coord,
                 controller=controller_for(link.params), config=cfg.agent,
                 log=CycleLog(self.out_dir / f"vehicle_{vid}.jsonl"), start_t=self.start_t))
+
+    def _zenoh_transports(self, envelope: GammaEnvelope) -> list[GammaEndpoint]:
+        """One Zenoh peer per vehicle, meshed on loopback, each admitting the others' ids
+        (the same settings as the UDP transports)."""
+        from coordination.zenoh_transport import ZenohGammaTransport, open_zenoh_mesh
+
+        cfg, ids = self.config, self.plan.ids
+
+        def make(vid: int, connect: list[str]) -> ZenohGammaTransport:
+            return ZenohGammaTransport(
+                vid, self.clock.now, connect=connect, peer_ids=[j for j in ids if j != vid],
+                timeout_s=cfg.gamma_timeout_s, rx_drop_probability=cfg.gamma_drop,
+                seed=cfg.seed + vid, key=cfg.signing.mission, envelope=envelope,
+                max_rate_hz=2.0 * cfg.agent.rate_hz)
+
+        return list(open_zenoh_mesh(ids, make))
 
     # ------------------------------------------------------------------ flight
     def run(self, timeout_s: float | None = None) -> FlightResult:
