@@ -63,12 +63,13 @@ def gamma_key(mission_id: int, vehicle_id: int | str) -> str:
 
 
 def zenoh_config(mode: str, listen: Sequence[str], connect: Sequence[str]) -> zenoh.Config:
-    """A Zenoh session configuration: ``mode`` (peer / client), exactly these listen and
-    connect endpoints, multicast scouting off, no scouting delay before ``open`` returns,
-    the admin space readable (for ``locators``)."""
+    """A Zenoh session configuration: ``mode`` (peer / client, or router: a session that
+    routes for clients, e.g. a ground station's), exactly these listen and connect
+    endpoints, multicast scouting off, no scouting delay before ``open`` returns, the admin
+    space readable (for `session_locators`)."""
     zenoh = import_zenoh()
-    if mode not in ZENOH_MODES:
-        raise ValueError(f"zenoh mode must be one of {ZENOH_MODES}, got {mode!r}")
+    if mode not in (*ZENOH_MODES, "router"):
+        raise ValueError(f"zenoh mode must be one of {ZENOH_MODES} or router, got {mode!r}")
     for name, endpoints in (("listen", listen), ("connect", connect)):
         for e in endpoints:
             if "/" not in e:
@@ -82,6 +83,15 @@ def zenoh_config(mode: str, listen: Sequence[str], connect: Sequence[str]) -> ze
     config.insert_json5("scouting/delay", "0")
     config.insert_json5("adminspace/enabled", "true")
     return config
+
+
+def session_locators(session: zenoh.Session, mode: str) -> list[str]:
+    """The endpoints a session opened with `zenoh_config` listens on, ports bound (read
+    from its own admin space)."""
+    for reply in session.get(f"@/{session.info.zid()}/{mode}"):
+        if reply.ok is not None:
+            return list(json.loads(reply.ok.payload.to_bytes())["locators"])
+    return []
 
 
 class ZenohGammaTransport(GammaEndpoint):
@@ -158,11 +168,7 @@ class ZenohGammaTransport(GammaEndpoint):
         """The endpoints this session listens on (ports bound), for others' ``connect``."""
         if self._session is None:
             raise RuntimeError("transport is not open")
-        zid = self._session.info.zid()
-        for reply in self._session.get(f"@/{zid}/{self.mode}"):
-            if reply.ok is not None:
-                return list(json.loads(reply.ok.payload.to_bytes())["locators"])
-        return []
+        return session_locators(self._session, self.mode)
 
     def connected(self) -> int:
         """How many Zenoh peers and routers this session has a link with now."""

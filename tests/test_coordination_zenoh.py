@@ -30,7 +30,12 @@ from coordination.zenoh_transport import (  # noqa: E402
     ZenohGammaTransport,
     gamma_key,
     open_zenoh_mesh,
+    session_locators,
+    zenoh_config,
 )
+from groundstation.fly import FlyConfig, default_agent_config, fly_sim  # noqa: E402
+from offboard.agent import Phase  # noqa: E402
+from scenarios.generate import abreast, straight_plan  # noqa: E402
 
 KEY = bytes(range(32))
 WALL_S = 1.8e9
@@ -144,3 +149,146 @@ def test_eight_agents_over_zenoh_with_30_percent_loss_coordinate_as_over_udp():
             assert s.impostor == s.rejected == 0, (kind, s)
     # the same law under the same loss: Zenoh's extra hop costs at most a few cycles
     assert abs(t_c["zenoh"] - t_c["udp"]) < 0.5, t_c
+
+
+def _until(condition, timeout_s: float = 5.0) -> bool:
+    deadline = time.monotonic() + timeout_s
+    while not condition():
+        if time.monotonic() > deadline:
+            return False
+        time.sleep(0.005)
+    return True
+
+
+def _intruder(target: ZenohGammaTransport):
+    """A foreign Zenoh session linked with ``target`` (once it is, its publishers' matching
+    status tells whether ``target``'s subscriber is known)."""
+    session = zenoh.open(zenoh_config("peer", [], target.locators))
+    assert _until(lambda: len(session.info.peers_zid()) >= 1)
+    return session
+
+
+def _receive(tr: ZenohGammaTransport, received: int, timeout_s: float = 5.0) -> list:
+    """What ``tr`` accepts until it has received ``received`` frames in all (or timeout)."""
+    got: list[GammaMessage] = []
+    _until(lambda: got.extend(tr.receive_all()) or tr.stats.received >= received, timeout_s)
+    return got
+
+
+def test_forged_unsigned_and_misplaced_publications_are_counted_and_ignored():
+    """A session on the Zenoh network may publish on any key: only the signature tells the
+    fleet's frames apart; a frame on a key that is no admitted peer's, or whose sysid is not
+    its key's vehicle, is spoofed."""
+    clock = _Clock(1.0)
+    a, b = open_zenoh_mesh([1, 2], lambda vid, connect: ZenohGammaTransport(
+        vid, clock.now, connect=connect, peer_ids=[1, 3] if vid == 2 else [2], key=KEY,
+        wall_time=lambda: WALL_S))
+    intruder = _intruder(b)
+    try:
+        a.send(1.0, 1.0)
+        assert [m.vehicle_id for m in _receive(b, 1)] == [1]
+
+        def frame(vid, seq, **codec):
+            return GammaCodec(vid, **codec).encode(GammaMessage(vid, 0, seq, 1.0, 1.0, 1.0))
+
+        future = SIGN_TS + 10**9  # the forged frame claims a timestamp hours ahead
+        sent = [
+            (1, frame(1, 50)),  # unsigned
+            (1, frame(1, 51, key=bytes(32), signing_timestamp=future, link_id=1)),  # forged
+            (1, b"not a MAVLink frame"),  # malformed
+            # vehicle 1's first frame, replayed on vehicle 3's key
+            (3, frame(1, 0, key=KEY, signing_timestamp=SIGN_TS, link_id=1)),
+            (9, frame(9, 0)),  # not an admitted vehicle's key: not even decoded
+            (2, frame(2, 0)),  # b's own key, from elsewhere
+        ]
+        publishers = {vid: intruder.declare_publisher(gamma_key(0, vid)) for vid, _ in sent}
+        assert _until(lambda: all(p.matching_status for p in publishers.values()))
+        for vid, payload in sent:
+            publishers[vid].put(payload)
+        assert _receive(b, 1 + len(sent)) == []
+        s = b.stats
+        assert (s.unsigned, s.forged, s.malformed, s.spoofed) == (1, 2, 1, 2), s
+        assert s.accepted == 1 and s.impostor == 5
+        # the forged far-future timestamp did not lock the real vehicle 1 out
+        a.send(1.01, 1.0)
+        assert [m.seq for m in _receive(b, 2 + len(sent))] == [1]
+    finally:
+        intruder.close()
+        a.close(), b.close()
+
+
+def test_a_frame_on_another_vehicles_key_is_spoofed():
+    """Without signing, the key expression is all that says who published: a frame whose
+    sysid is not its key's vehicle is spoofed, as a UDP datagram from another's address."""
+    clock = _Clock(1.0)
+    a, b = open_zenoh_mesh([1, 2], lambda vid, connect: ZenohGammaTransport(
+        vid, clock.now, connect=connect, peer_ids=[1, 3] if vid == 2 else [2]))
+    intruder = _intruder(b)
+    try:
+        three = intruder.declare_publisher(gamma_key(0, 3))
+        assert _until(lambda: three.matching_status)
+        for vid in (1, 3):  # vehicle 1's id on vehicle 3's key, then vehicle 3 itself
+            three.put(GammaCodec(vid).encode(GammaMessage(vid, 0, 0, 1.0, 1.0, 1.0)))
+        assert [m.vehicle_id for m in _receive(b, 2)] == [3]
+        assert (b.stats.spoofed, b.stats.peers[1].spoofed, b.stats.peers[3].accepted) == (
+            1, 1, 1)
+    finally:
+        intruder.close()
+        a.close(), b.close()
+
+
+def test_clients_of_a_router_hear_each_other_through_it():
+    """Router mode: three agents are clients of one Zenoh router (here in the test) and
+    talk only through it; each hears the other two, and agrees with them."""
+    clock = _Clock(0.0)
+    router = zenoh.open(zenoh_config("router", ["tcp/127.0.0.1:0"], []))
+    ids = [1, 2, 3]
+    clients: list[ZenohGammaTransport] = []
+    try:
+        endpoint = session_locators(router, "router")
+        assert endpoint and all(e.startswith("tcp/127.0.0.1:") for e in endpoint)
+        clients = [ZenohGammaTransport(vid, clock.now, mode="client", connect=endpoint,
+                                       peer_ids=[j for j in ids if j != vid]).open()
+                   for vid in ids]
+        assert all(tr.connected() == 1 for tr in clients)  # the router, not each other
+        law = CoordinationLaw(CoordinationGains(1.5, 3.6, 3.0))
+        agents = [ConsensusCoordinator(law, tr) for tr in clients]
+        for agent, g0 in zip(agents, (0.0, 1.0, 2.0), strict=True):
+            agent.start(0.0, g0)
+        dt = 0.01
+        for step in _paced(300, dt):
+            clock.t = step * dt
+            for agent in agents:
+                agent.update(clock.t)
+        assert [a.neighbour_ids for a in agents] == [(2, 3), (1, 3), (1, 2)]
+        spread = np.ptp([a.state.gamma[0] for a in agents])
+        assert spread < CONVERGED_S, spread  # from 2 s apart
+        assert all(tr.stats.accepted > 0.9 * 2 * 300 for tr in clients)
+    finally:
+        for tr in clients:
+            tr.close()
+        router.close()
+
+
+PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
+
+
+@pytest.mark.slow
+def test_mock_flight_of_three_vehicles_over_zenoh_arrives_coordinated(tmp_path):
+    """`coopmav fly --sim --gamma-transport zenoh`: the ground station's agents exchange γ
+    as Zenoh peers only, and the fleet flies the mission coordinated."""
+    seen = {}
+    config = FlyConfig(agent=default_agent_config(hold_s=0.5), gamma_transport="zenoh")
+    result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=config,
+                     on_start=lambda gs, fleet: seen.setdefault("gs", gs))
+    assert all(isinstance(tr, ZenohGammaTransport) for tr in seen["gs"].transports)
+    assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
+    s = result.summary
+    assert s["vehicles_arrived"] == 3
+    assert s["max_coordination_error"] < 0.1, s
+    assert s["min_separation_m"] >= PLAN.mission.separation.distance
+    links = json.loads((tmp_path / "run.json").read_text())["gamma_links"]
+    for rx in ("1", "2", "3"):
+        assert set(links[rx]) == {"1", "2", "3"} - {rx}
+        assert all(p["accepted"] > 0 and p["spoofed"] == 0 for p in links[rx].values())
+    assert s["gamma_packets_lost"] == 0  # TCP on loopback: nothing lost
