@@ -1,6 +1,7 @@
 """`coopmav agent` × 2 processes fly the same mission as `coopmav fly`: each process has
 its own MAVLink link and γ transport, a shared mission clock (common Unix epoch) and a
-common tracking start; they coordinate only through UDP."""
+common tracking start; they coordinate only through their γ transport: UDP, or Zenoh as
+clients of a Zenoh router (`--gamma-transport zenoh --zenoh-mode client`)."""
 
 from __future__ import annotations
 
@@ -26,8 +27,27 @@ ROOT = Path(__file__).resolve().parents[1]
 SPEED = 1.0
 
 
+def _gamma_options(gamma: str, gamma_ports: list[int], k: int, router) -> list[str]:
+    if gamma == "udp":
+        return ["--bind", f"127.0.0.1:{gamma_ports[k]}",
+                "--peers", f"127.0.0.1:{gamma_ports[1 - k]}"]
+    from coordination.zenoh_transport import session_locators
+
+    (endpoint,) = session_locators(router, "router")
+    return ["--gamma-transport", "zenoh", "--zenoh-mode", "client", "--zenoh-connect",
+            endpoint]
+
+
 @pytest.mark.slow
-def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
+@pytest.mark.parametrize("gamma", ["udp", "zenoh"])
+def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
+    router = None
+    if gamma == "zenoh":
+        zenoh = pytest.importorskip("zenoh", reason="eclipse-zenoh is not installed "
+                                    "(pip install 'coopmav[zenoh]')")
+        from coordination.zenoh_transport import zenoh_config
+
+        router = zenoh.open(zenoh_config("router", ["tcp/127.0.0.1:0"], []))
     plan = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
     plan.save(tmp_path / "plan.json")
     o = plan.mission.origin
@@ -43,8 +63,8 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
         for k, vid in enumerate(plan.ids):
             cmd = [sys.executable, "-m", "groundstation", "agent", "--plan",
                    str(tmp_path / "plan.json"), "--vehicle", str(vid),
-                   "--connect", fleet.urls()[k], "--bind", f"127.0.0.1:{gamma_ports[k]}",
-                   "--peers", f"127.0.0.1:{gamma_ports[1 - k]}", "--epoch", repr(epoch),
+                   "--connect", fleet.urls()[k], *_gamma_options(gamma, gamma_ports, k, router),
+                   "--epoch", repr(epoch),
                    "--start-at", "14", "--speed-factor", str(SPEED), "--hold", "0.5",
                    "--out", str(tmp_path)]
             procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
@@ -56,6 +76,8 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path):
                 p.kill()
                 p.wait()
         fleet.stop()
+        if router is not None:
+            router.close()
     for p, (out, err) in zip(procs, outs, strict=True):
         assert p.returncode == 0, out + err
         assert "done" in out
