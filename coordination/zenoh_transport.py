@@ -22,7 +22,9 @@ as the UDP socket. A ring, not Zenoh's blocking FifoChannel: a full FifoChannel 
 Zenoh's network thread, which every session of the process shares, so one agent that stops
 polling would stall all the others; a dropped oldest sample shows as a sequence gap (lost),
 the newest report — the one the law uses — is kept. ``overflow`` stays 0 (Zenoh does not
-count ring drops).
+count ring drops). Publications use Zenoh's default congestion control (drop): a sender whose
+queue to a peer is full drops the frame rather than block its control loop, which the
+receivers count as lost (bench/bench_gamma_transport.py shows it under bursts).
 
 Sessions: ``mode="peer"`` listens on ``listen`` (default tcp/127.0.0.1:0, an ephemeral
 loopback port; read the bound ones from ``locators``) and connects to ``connect`` (other
