@@ -27,14 +27,17 @@ def _seen_by_mavproxy(tlog) -> dict[int, dict]:
     heartbeats and its GLOBAL_POSITION_INT fixes (lat, lon in degrees)."""
     seen: dict[int, dict] = {}
     log = mavutil.mavlink_connection(str(tlog))
-    while (m := log.recv_match(type=["HEARTBEAT", "GLOBAL_POSITION_INT"])) is not None:
-        if m.get_srcComponent() != 1:
-            continue
-        v = seen.setdefault(m.get_srcSystem(), {"modes": set(), "fixes": []})
-        if m.get_type() == "HEARTBEAT":
-            v["modes"].add((m.custom_mode >> 16) & 0xFF)
-        else:
-            v["fixes"].append((m.lat * 1e-7, m.lon * 1e-7))
+    try:
+        while (m := log.recv_match(type=["HEARTBEAT", "GLOBAL_POSITION_INT"])) is not None:
+            if m.get_srcComponent() != 1:
+                continue
+            v = seen.setdefault(m.get_srcSystem(), {"modes": set(), "fixes": []})
+            if m.get_type() == "HEARTBEAT":
+                v["modes"].add((m.custom_mode >> 16) & 0xFF)
+            else:
+                v["fixes"].append((m.lat * 1e-7, m.lon * 1e-7))
+    finally:
+        log.close()
     return seen
 
 

@@ -90,14 +90,17 @@ def _statustexts(client, n: int) -> list:
 
 def test_long_statustext_goes_out_in_chunks_as_px4_sends_it(client):
     """PX4's streams/STATUSTEXT.hpp: 50-byte chunks sharing the message's id, chunk_seq
-    0, 1, ..., a link's ids counting from 0; a text of 50 bytes or less is one message."""
+    0, 1, ..., one id per message on a link, counting up (from 0 at boot: a text the
+    vehicle said before this client listened may have taken the first); a text of 50 bytes
+    or less is one message."""
     client.recv("HEARTBEAT")
     assert client.command(CMD_ARM, 1) == ACCEPTED
     (armed,) = _statustexts(client, 1)
-    assert (armed.text, armed.id, armed.chunk_seq) == ("Armed by external command", 0, 0)
+    assert (armed.text, armed.chunk_seq) == ("Armed by external command", 0)
     assert client.command(CMD_SET_MODE, 1, 6, 0) == TEMP_REJECTED  # no setpoint stream
     first, second = _statustexts(client, 2)
-    assert (first.id, first.chunk_seq, second.id, second.chunk_seq) == (1, 0, 1, 1)
+    k = armed.id + 1
+    assert (first.id, first.chunk_seq, second.id, second.chunk_seq) == (k, 0, k, 1)
     assert len(first.text) == 50 and first.text + second.text == LONG_TEXT
     assert first.severity == second.severity == mavutil.mavlink.MAV_SEVERITY_CRITICAL
 
