@@ -4,4 +4,5 @@ import sys
 
 from groundstation.cli import main
 
-sys.exit(main())
+if __name__ == "__main__":  # not when a spawned child (sitl_mock.process) imports it
+    sys.exit(main())

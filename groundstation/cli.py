@@ -301,7 +301,8 @@ def cmd_fly(args) -> int:
         result = fly_sim(fp.plan, args.out, speed_factor=args.speed_factor, config=cfg,
                          free_ports=False, say=_progress,
                          gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT),
-                         on_start=web.attach if web is not None else None)
+                         on_start=web.attach if web is not None else None,
+                         mock_process=args.mock_process)
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
         if any(u is None for u in urls):
@@ -702,6 +703,10 @@ def build_parser(commands_only: bool = False) -> argparse.ArgumentParser:
                              "serial:///dev/X[:BAUD], MAVProxy's udpin:H:P or /dev/X,BAUD)")
     target.add_argument("--sim", action="store_true",
                         help="start bundled mock vehicles at the mission's start positions")
+    p.add_argument("--mock-process", action="store_true",
+                   help="with --sim: serve the mock from a process of its own (a core of its "
+                        "own for a large fleet; the mission runs on real time, not the "
+                        "mock's)")
     p.add_argument("--speed-factor", type=_positive, default=1.0,
                    help="mission clock (and --sim mock) speed vs real time (1)")
     p.add_argument("--tlog-port", type=int, default=GCS_PORT,

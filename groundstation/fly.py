@@ -828,7 +828,8 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             gcs_forward: tuple[str, int] | None = None, free_ports: bool = True,
             on_start: Callable[[GroundStation, object], None] | None = None,
             say: Callable[[str], None] | None = None,
-            fleet_params: Sequence[tuple[str, float]] = ()) -> FlightResult:
+            fleet_params: Sequence[tuple[str, float]] = (),
+            mock_process: bool = False) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
     speed_factor: mock rate (1 = real time); the mission clock is the mock's simulated
@@ -839,12 +840,16 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     on_start(gs, fleet): called after preflight (fault injection in tests).
     say: the ground station's messages to the user, and the mock's when it falls behind
     real time. fleet_params: PX4 parameters of every mock vehicle.
+    mock_process: serve the mock from a child process (`sitl_mock.process.FleetProcess`:
+    its own core for a large fleet); the mission clock is then real time × speed_factor,
+    not the mock's simulated time, and on_start gets that `FleetProcess`.
     The mock is spawned in the mission frame, so a mission without an origin flies.
     """
     from sitl_mock.dynamics import QuadrotorParams
     from sitl_mock.endpoint import PortPlan, free_udp_ports
     from sitl_mock.fleet import Fleet, FleetConfig
     from sitl_mock.geo import GeoOrigin
+    from sitl_mock.process import FleetProcess
 
     cfg = config if config is not None else FlyConfig()
     n = len(plan.curves)
@@ -855,17 +860,25 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
                      gcs_bind_base=base.gcs_bind_base, gcs_send_port=free_udp_ports(1)[0],
                      api_send_max_offset=None, gcs_link=True)
     keys = cfg.signing
-    fleet = Fleet(FleetConfig(n_vehicles=n, spawn_ne=spawn, origin=GeoOrigin(
+    fleet_config = FleetConfig(n_vehicles=n, spawn_ne=spawn, origin=GeoOrigin(
         o.lat_deg, o.lon_deg, o.alt_m), ports=ports, speed_factor=speed_factor,
         physics=physics if physics is not None else QuadrotorParams(),
         signing_key=keys.mission, signing_keys=tuple(
             (k + 1, keys.by_vehicle[vid]) for k, vid in enumerate(plan.ids)
-            if vid in keys.by_vehicle), params=tuple(fleet_params)), on_behind=say)
+            if vid in keys.by_vehicle), params=tuple(fleet_params))
+    fleet: Fleet | FleetProcess
+    clock: Clock
+    if mock_process:
+        fleet = FleetProcess(fleet_config)
+        clock = ScaledClock(speed_factor)
+    else:
+        fleet = Fleet(fleet_config, on_behind=say)
+        # Mission time is the mock's simulated time: a machine too busy to keep the mock
+        # at speed_factor × real time slows the mission with it (loop jitter still shows).
+        clock = fleet.clock()
     cfg = dataclasses.replace(cfg, tlog_port=ports.gcs_send_port, gcs_forward=gcs_forward,
                               require_origin=False)
-    # Mission time is the mock's simulated time: a machine too busy to keep the mock at
-    # speed_factor × real time slows the mission with it (loop jitter still shows).
-    gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg, clock=fleet.clock(), say=say)
+    gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg, clock=clock, say=say)
     gs.simulator_pace = lambda: fleet.pace
     try:
         gs.open_links()

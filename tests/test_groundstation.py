@@ -223,3 +223,21 @@ def test_flight_controller_follows_px4s_yaw_gain_and_holds_the_heading():
     assert (c.mass_kg, c.drag_n_s_per_m) == (1.2, 1.0)
     assert c.accel_margin_mps2 > 4.0
     assert controller_for({}).config.kR_yaw == 2.8  # no MC_YAW_P: PX4's default
+
+
+@pytest.mark.slow
+def test_a_mock_fleet_in_its_own_process_flies_the_mission(tmp_path):
+    """`fly_sim(mock_process=True)` (`fly --sim --mock-process`): the mock runs in a child
+    process at real time, the mission on a real-time clock; the fleet arrives together and
+    the child's pace is reported."""
+    from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+    from scenarios.generate import abreast, straight_plan
+
+    plan = straight_plan(abreast(2, spacing=3.0, length=6.0, duration=4.0, altitude=2.0))
+    result = fly_sim(plan, tmp_path, config=FlyConfig(agent=default_agent_config(hold_s=0.5)),
+                     mock_process=True)
+    s = result.summary
+    assert s["vehicles_arrived"] == 2, s
+    assert s["min_separation_m"] >= plan.mission.separation.distance
+    assert s["mock_realtime_factor"] is not None and s["mock_realtime_factor"] > 0.5
+    assert s["mock_min_speed_fraction"] is not None
