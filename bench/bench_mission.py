@@ -32,7 +32,8 @@ def run(n: int, out: Path, mock_process: bool = False) -> dict:
     wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
     s = result.summary
     return {"n": n, "mock": "process" if mock_process else "thread",
-            "rtf": s.get("mock_realtime_factor"), "wall_s": wall, "cpu": cpu / wall, "rate": s["loop_rate_hz"],
+            "rtf": s.get("mock_realtime_factor"), "wall_s": wall, "cpu": cpu / wall,
+            "rate": s["loop_rate_hz"],
             "jitter": s["loop_jitter_p99_s"], "arrived": s["vehicles_arrived"],
             "spread": s["arrival_spread_s"], "sep": s["min_separation_m"],
             "err": s["max_tracking_error_m"],
@@ -56,8 +57,8 @@ def main() -> int:
         rows += [run(n, out, mock_process=True) for n in args.sizes]
     base = rows[0]
     print(f"mission benchmark (runs in {out}); ratios vs n = {base['n']}")
-    head = ("n", "mock", "mock RTF", "rate Hz", "rate ratio", "jitter p99 ms", "CPU cores", "CPU ratio",
-            "arrived", "spread s", "min sep m", "max e_p m", "γ lost", "wall s")
+    head = ("n", "mock", "mock RTF", "rate Hz", "rate ratio", "jitter p99 ms", "CPU cores",
+            "CPU ratio", "arrived", "spread s", "min sep m", "max e_p m", "γ lost", "wall s")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
     for r in rows:
