@@ -38,6 +38,7 @@ from sitl_mock.endpoint import (
     TelemetryFrame,
     VehicleEndpoint,
 )
+from sitl_mock.estimate import PX4_LIKE, EstimateError, EstimateErrorParams
 from sitl_mock.geo import GeoOrigin
 
 DEFAULT_ORIGIN = GeoOrigin(47.397742, 8.545594, 488.0)
@@ -126,7 +127,9 @@ class FleetConfig:
     (0 = one message per datagram, as PX4 sends them; see ``endpoint``). ``signing_key``
     signs every vehicle's links; ``signing_keys`` ((sysid, key) pairs) gives vehicles keys
     of their own (a vehicle with neither is unsigned). ``boot_s``: sim seconds each vehicle
-    reports UNINIT and refuses to arm, as PX4 does while booting.
+    reports UNINIT and refuses to arm, as PX4 does while booting. ``estimate``: the EKF2-like
+    error of what each vehicle reports and flies on (``estimate.PX4_LIKE``, fitted to PX4
+    SITL; ``estimate.IDEAL`` reports the truth).
     """
 
     n_vehicles: int = 1
@@ -144,6 +147,7 @@ class FleetConfig:
     datagram_bytes: int = PACKED_DATAGRAM_BYTES
     physics_rate_hz: float = 250.0
     boot_s: float = BOOT_S
+    estimate: EstimateErrorParams = PX4_LIKE
 
     def __post_init__(self) -> None:
         if not isinstance(self.n_vehicles, int) or not 1 <= self.n_vehicles <= MAX_VEHICLES:
@@ -205,6 +209,7 @@ class Fleet:
         if not np.all(np.isfinite(self.spawn_ned)):
             raise ValueError("spawn_ne must be finite")
         self.sim = QuadrotorSim(n, cfg.physics, seed=cfg.seed, dt_max_s=self.dt_s)
+        self.estimate = EstimateError(n, cfg.estimate, seed=cfg.seed)
         for i in range(n):
             self.sim.reset(i, self.spawn_ned[i])
         self.table = SetpointTable(n)
@@ -406,9 +411,9 @@ class Fleet:
                             link.counters.handler_errors += 1
                             link.counters.last_error = f"{msg.get_type()}: {exc!r}"
         t = sim.t_s
-        p_loc = sim.p_ned - self.spawn_ned
-        v = sim.v_ned
-        R = sim.R_ned_frd
+        # PX4's commander and controllers run on the estimate, as they do on EKF2's output.
+        p_hat, v, R = self.estimate.apply(sim.p_ned, sim.v_ned, sim.R_ned_frd)
+        p_loc = p_hat - self.spawn_ned
         yaw = np.arctan2(R[:, 1, 0], R[:, 0, 0]).tolist()
         on_ground = sim.on_ground.tolist()
         thrust_frac = (sim.thrust_n / self._max_thrust).tolist()
@@ -417,6 +422,7 @@ class Fleet:
             c.update(t, dt, p_list[i], yaw[i], on_ground[i], thrust_frac[i])
         omega_sp, thrust_sp = self.control.compute(self.table, p_loc, v, R, sim.on_ground, dt)
         sim.step(dt, omega_sp, thrust_sp)
+        self.estimate.step(dt)
         self._frame = None
         for ep in self.endpoints:
             if ep.commander.has_status_texts:
@@ -432,7 +438,10 @@ class Fleet:
     def frame(self) -> TelemetryFrame:
         """Observed states of the fleet now, built once per tick on first use."""
         if self._frame is None:
-            self._frame = TelemetryFrame(self.sim.observe_all(), self.spawn_ned,
+            obs = self.sim.observe_all()
+            p, v, R = self.estimate.apply(obs.p_ned, obs.v_ned, obs.R_ned_frd)
+            self._frame = TelemetryFrame(replace(obs, p_ned=p, v_ned=v, R_ned_frd=R),
+                                         self.spawn_ned,
                                          self.config.origin, self._max_thrust, self._homes)
         return self._frame
 
