@@ -29,6 +29,7 @@ from pathlib import Path
 
 import numpy as np
 import yaml
+from scipy.ndimage import uniform_filter1d
 from scipy.signal import savgol_filter
 from scipy.spatial.transform import Rotation, Slerp
 
@@ -36,7 +37,6 @@ ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # the PX4 SITL fleet of the test suite
 
 from bench_px4 import MISSIONS, coopmav, mission_file  # noqa: E402
-from sitl_mock.estimate import fit_gauss_markov  # noqa: E402
 from px4_sitl import (  # noqa: E402
     GCS_PORT,
     PX4_HOME,
@@ -44,6 +44,8 @@ from px4_sitl import (  # noqa: E402
     locate_launcher,
     unavailable_reason,
 )
+
+from sitl_mock.estimate import fit_gauss_markov  # noqa: E402
 
 MSG_IDS = {"LOCAL_POSITION_NED": 32, "ATTITUDE": 30, "HIL_STATE_QUATERNION": 115}
 
@@ -115,72 +117,75 @@ def listen(out: Path, n: int, rate_hz: float, duration_s: float) -> None:
               f"{len(true)} truths")
 
 
-def fit(out: Path, lag_grid_s: np.ndarray = np.arange(-0.1, 0.205, 0.005)) -> dict:
+DT_S = 0.02
+"""Grid of the fit, s (the 50 Hz of the capture)."""
+LAG_GRID_S = np.arange(-0.1, 0.205, 0.005)
+"""Shifts of the truth tried when matching v̂ (the estimate's lag), s."""
+
+
+def _interp3(t: np.ndarray, tk: np.ndarray, x: np.ndarray) -> np.ndarray:
+    return np.column_stack([np.interp(t, tk, x[:, j]) for j in range(3)])
+
+
+def _errors(c, lag_grid_s: np.ndarray = LAG_GRID_S):
+    """(lag, e_p (k, 3), e_v (k, 3), δ (k, 3)) of one capture on a DT_S grid while airborne
+    (or the whole record if it never left the ground): the truth's velocity from a cubic
+    Savitzky–Golay fit over 0.22 s of its 1.1 cm-quantised positions, the truth shifted by
+    the lag that best matches v̂, δ = rotvec(R_trueᵀ R̂)."""
+    keep = np.concatenate([[True], np.diff(c["t_true_s"]) > 0])
+    t_true, p_true = c["t_true_s"][keep], c["p_true_ned"][keep]
+    air = p_true[:, 2] < p_true[0, 2] - 1.0
+    span = t_true[air] if air.any() else t_true
+    t = np.arange(span[0] + 1.0, span[-1] - 1.0, DT_S)
+    grid = np.arange(t_true[0], t_true[-1], DT_S)
+    p_grid = _interp3(grid, t_true, p_true)
+    v_grid = savgol_filter(p_grid, 11, 3, deriv=1, delta=DT_S, axis=0)
+    v_hat = _interp3(t, c["t_s"], c["v_ned"])
+    cost = [np.mean((v_hat - _interp3(t - d, grid, v_grid)) ** 2) for d in lag_grid_s]
+    lag = float(lag_grid_s[int(np.argmin(cost))])
+    e_p = _interp3(t, c["t_s"], c["p_ned"]) - _interp3(t - lag, grid, p_grid)
+    e_v = v_hat - _interp3(t - lag, grid, v_grid)
+    q = c["q_true_wxyz"][keep]
+    truth = Slerp(t_true, Rotation.from_quat(q[:, [1, 2, 3, 0]]))(t - lag)
+    rpy = _interp3(t, c["t_att_s"], np.unwrap(c["rpy"], axis=0))
+    delta = (truth.inv() * Rotation.from_euler("ZYX", rpy[:, ::-1])).as_rotvec()
+    return lag, e_p, e_v, delta
+
+
+def fit(out: Path) -> dict:
     """The estimate-error model fitted to every ``capture_*.npz`` in `out`: per vehicle the
-    estimate's lag behind the truth (the shift of the truth that best matches v̂), then
-    σ and τ of the lag-corrected errors while airborne (`fit_gauss_markov`); pooled over
-    the axes (x and y together) and the vehicles as rms σ and mean τ."""
+    estimate's lag behind the truth, then σ and τ (`fit_gauss_markov`, the ACF searched up
+    to 30 % of the record) of the lag-corrected errors, pooled over the axes (x and y
+    together) and the vehicles as rms σ and mean τ. The attitude error is averaged over
+    1 s first: the truth is stamped on receipt, and against the ≈ 2 Hz attitude motion of a
+    flight that stamp alone makes a degree of fast, spurious error."""
     per: dict[str, list[tuple[float, float]]] = {}
     lags = []
-    dt = 0.02
     for path in sorted(out.glob("capture_*.npz")):
-        c = np.load(path)
-        z0 = c["p_true_ned"][0, 2]
-        air = c["p_true_ned"][:, 2] < z0 - 1.0
-        t_air = c["t_true_s"][air] if air.any() else c["t_true_s"]   # else: a ground record
-        t = np.arange(t_air[0] + 1.0, t_air[-1] - 1.0, dt)   # uniform grid
-
-        def est(key, tk=c["t_s"]):
-            return np.column_stack([np.interp(t, tk, c[key][:, j]) for j in range(3)])
-
-        keep = np.concatenate([[True], np.diff(c["t_true_s"]) > 0])
-        t_true = c["t_true_s"][keep]
-        p_true = c["p_true_ned"][keep]
-
-        def true(lag):
-            """Truth position and velocity at t − lag: the velocity from a cubic
-            Savitzky–Golay fit over 0.22 s of the 1.1 cm-quantised positions."""
-            grid = np.arange(t_true[0], t_true[-1], dt)
-            p = np.column_stack([np.interp(grid, t_true, p_true[:, j]) for j in range(3)])
-            v = savgol_filter(p, 11, 3, deriv=1, delta=dt, axis=0)
-            return (np.column_stack([np.interp(t - lag, grid, p[:, j]) for j in range(3)]),
-                    np.column_stack([np.interp(t - lag, grid, v[:, j]) for j in range(3)]))
-
-        v_hat = est("v_ned")
-        cost = [np.mean((v_hat - true(d)[1]) ** 2) for d in lag_grid_s]
-        lag = float(lag_grid_s[int(np.argmin(cost))])
+        lag, e_p, e_v, delta = _errors(np.load(path))
         lags.append(lag)
-        p_t, v_t = true(lag)
-        e_p = est("p_ned") - p_t
-        e_v = v_hat - v_t
-        q = c["q_true_wxyz"][keep]
-        # The truth's attitude at the grid by slerp, the estimate's from its Euler angles.
-        slerp = Slerp(t_true, Rotation.from_quat(q[:, [1, 2, 3, 0]]))
-        rpy = np.column_stack([np.interp(t, c["t_att_s"], np.unwrap(c["rpy"][:, j]))
-                               for j in range(3)])
-        R_hat = Rotation.from_euler("ZYX", rpy[:, ::-1])
-        delta = (slerp(t - lag).inv() * R_hat).as_rotvec()
+        delta = uniform_filter1d(delta, round(1.0 / DT_S), axis=0)
         for name, series in (("p_xy", e_p[:, :2]), ("p_z", e_p[:, 2:]), ("v_xy", e_v[:, :2]),
                              ("v_z", e_v[:, 2:]), ("tilt", delta[:, :2]),
                              ("yaw", delta[:, 2:])):
             for j in range(series.shape[1]):
                 try:
-                    per.setdefault(name, []).append(fit_gauss_markov(dt, series[:, j], 0.3))
-                except ValueError:   # correlated beyond a tenth of the record: τ unknown
+                    per.setdefault(name, []).append(fit_gauss_markov(DT_S, series[:, j], 0.3))
+                except ValueError:   # correlated beyond 30 % of the record: τ unknown
                     per[name].append((float(series[:, j].std()), math.nan))
-        print(f"{path.name}: lag {lag * 1e3:.0f} ms, {len(t) * dt:.0f} s airborne, "
+        print(f"{path.name}: lag {lag * 1e3:.0f} ms, {len(e_p) * DT_S:.0f} s, "
               f"max |e_p| {np.abs(e_p - e_p.mean(0)).max():.3f} m, "
-              f"max |e_v| {np.abs(e_v).max():.3f} m/s, "
-              f"max |δ| {np.degrees(np.abs(delta - delta.mean(0)).max()):.2f}°")
-    model = {"lag_s": float(np.mean(lags))}
+              f"max |e_v| {np.abs(e_v).max():.3f} m/s, mean e_v {np.round(e_v.mean(0), 3)}")
+    model: dict[str, object] = {"lag_s": float(np.mean(lags))}
     for name, fits in per.items():
         sig = np.array([f[0] for f in fits])
         tau = np.array([f[1] for f in fits])
-        model[name] = (float(np.sqrt(np.mean(sig ** 2))), float(np.nanmean(tau)))
-        print(f"{name:5s}: σ {model[name][0]:.4f} (per axis/vehicle {sig.min():.4f}–"
-              f"{sig.max():.4f}), τ {model[name][1]:.2f} s ({np.nanmin(tau):.2f}–"
-              f"{np.nanmax(tau):.2f}; {np.isnan(tau).sum()} of {tau.size} beyond a tenth "
-              "of the record)")
+        model[name] = (float(np.sqrt(np.mean(sig ** 2))),
+                       float(np.nanmean(tau)) if np.isfinite(tau).any() else math.nan)
+        known = tau[np.isfinite(tau)]
+        span = f"{known.min():.2f}–{known.max():.2f}" if known.size else "—"
+        print(f"{name:5s}: σ {sig.min():.4f}–{sig.max():.4f} (rms {np.sqrt(np.mean(sig ** 2)):.4f})"
+              f", τ {span} s ({tau.size - known.size} of {tau.size} beyond 30 % of the record)")
     return model
 
 

@@ -104,9 +104,16 @@ truth (HIL_STATE_QUATERNION), 4 vehicles, 50 Hz, with `fit_gauss_markov`.
   ground the same EKF2 is far quieter (p_xy 0.045, p_z 0.069 m, v 0.017–0.024 m/s): the
   error grows with the motion, so the flight values are the ones a mission meets.
 - τ: the flights are too short to resolve them fully (searched up to 30 % of the record they
-  give p_xy 2.1 s, p_z 2.3 s, v_xy 1.7 s, v_z 1.4 s, all biased low by the mean the short
-  record absorbs); 120 s on the ground give p_xy 3.2 s, p_z 5.7 s. Taken: position 3.0 s
-  (xy) and 4.0 s (z), velocity the flight values.
+  give p_xy 2.1 s, p_z 2.3 s, v_xy 1.7 s, v_z 1.4 s, biased low by the mean the short record
+  absorbs); 120 s on the ground give p_xy 3.2 s, p_z 5.7 s. Velocity takes the flight
+  values: their increments match PX4's (rms of e_v(t + h) − e_v(t) over √2 at h = 0.1, 0.4,
+  1, 2 s: PX4 0.057, 0.062, 0.096, 0.14 m/s in xy; the model 0.036, 0.069, 0.100, 0.125).
+  EKF2's position error is smoother than a first-order process: its increments grow
+  linearly with h (0.006, 0.020, 0.043, 0.070 m in xy at h = 0.1, 0.4, 1, 2 s), a
+  first-order process grows as √h. Position takes the σ of the flights and τ = 6 s (xy) and
+  10 s (z), longer than the ground's, so that the increments over the 0.4–2 s the tracking
+  loop reacts to stay near PX4's (the model: 0.012, 0.024, 0.038, 0.051 m); with τ = 3 s
+  the mock tracked twice as badly as PX4 (``bench/bench_px4.py``, 1 vehicle).
 - attitude: the in-flight error averaged over 1 s (the raw error is dominated by the ≈ 2 Hz
   attitude motion against the truth's receive-time stamps) is 0.6–1.2° on roll and pitch,
   1.5–4° on yaw, correlated beyond 1.5 s; on the ground τ is 3.3 s (tilt) and 10 s (yaw).

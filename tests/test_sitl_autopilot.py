@@ -24,6 +24,7 @@ from sitl_mock.autopilot import (
     param_to_wire,
 )
 from sitl_mock.dynamics import G_MPS2
+from sitl_mock.estimate import IDEAL
 from sitl_mock.fleet import (
     BEHIND_REPEAT_S,
     BEHIND_WINDOW_S,
@@ -42,8 +43,10 @@ RATES_ONLY = 128   # SET_ATTITUDE_TARGET: attitude ignored, body rates + thrust 
 
 
 def make_fleet(n=1, **kw):
-    """A fleet whose vehicles have booted (the boot rule has a test of its own)."""
-    return Fleet(FleetConfig(n_vehicles=n, **{"boot_s": 0.0, **kw}))
+    """A fleet whose vehicles have booted (the boot rule has a test of its own) and report
+    their true state (estimate IDEAL): these tests hold the commander and the mock's
+    controllers to exact positions and states, which EKF2-like estimate error would blur."""
+    return Fleet(FleetConfig(n_vehicles=n, **{"boot_s": 0.0, "estimate": IDEAL, **kw}))
 
 
 def run(fleet, seconds, each_tick=None):

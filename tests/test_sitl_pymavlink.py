@@ -13,6 +13,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil  # noqa: E402
 
 from sitl_mock.endpoint import PortPlan  # noqa: E402
+from sitl_mock.estimate import IDEAL  # noqa: E402
 from sitl_mock.fleet import Fleet, FleetConfig  # noqa: E402
 
 G = 9.80665
@@ -101,7 +102,7 @@ def fleet_factory():
 
 
 def test_heartbeat_identity_and_default_mode(fleet_factory):
-    _fleet, client = fleet_factory(n=3, instance=2, ready=False)
+    _fleet, client = fleet_factory(n=3, instance=2, ready=False, estimate=IDEAL)  # home exact
     hb = client.recv("HEARTBEAT")
     assert (hb.get_srcSystem(), hb.get_srcComponent()) == (3, 1)
     assert (hb.type, hb.autopilot, hb.mavlink_version) == (2, 12, 3)
@@ -413,7 +414,7 @@ def test_signing_rejects_unsigned_and_wrong_key(fleet_factory):
 def test_fleet_each_vehicle_on_its_port_with_own_home(fleet_factory):
     """Three vehicles on a 40 m square: own sysid and port, LOCAL_POSITION_NED relative to the
     own home, GLOBAL_POSITION_INT absolute (maps back to the spawn point via PX4's projection)."""
-    fleet, first = fleet_factory(n=3, layout="square:40")
+    fleet, first = fleet_factory(n=3, layout="square:40", estimate=IDEAL)  # exact positions
     clients = [first] + [Client(fleet.config.ports.api_send(i), i + 1, fleet.config.speed_factor)
                        for i in (1, 2)]
     try:

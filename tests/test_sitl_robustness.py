@@ -10,6 +10,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import API_RATES_HZ, HOST, VECTOR_STREAMS, PortPlan
+from sitl_mock.estimate import IDEAL
 from sitl_mock.fleet import Fleet, FleetConfig
 
 N_DATAGRAMS = 10_000
@@ -180,7 +181,7 @@ def test_fast_framing_is_byte_identical_to_pymavlink():
 
 
 def test_vectorised_fields_match_the_states():
-    fleet = Fleet(FleetConfig(n_vehicles=2, layout="line:10"))
+    fleet = Fleet(FleetConfig(n_vehicles=2, layout="line:10", estimate=IDEAL))  # exact fields
     fleet.commanders[1].command(400, (1.0,), 0.0)
     fleet.commanders[1].command(22, (0.0,) * 7, 0.0)
     for _ in range(500):
