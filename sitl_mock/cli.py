@@ -84,6 +84,9 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--boot", type=float, default=BOOT_S, metavar="S",
                         help=f"sim seconds each vehicle boots (UNINIT, arming refused) "
                              f"({BOOT_S:g}; PX4 SITL: 3-5)")
+    parser.add_argument("--estimate", choices=("px4", "ideal"), default="px4",
+                        help="what the vehicles report: 'px4' an EKF2-like estimate error "
+                             "fitted to PX4 SITL (default), 'ideal' the true state")
     parser.add_argument("--px4-framing", action="store_true",
                         help="one MAVLink message per UDP datagram, as PX4 sends (default: "
                              "a tick's messages share datagrams up to 1400 bytes, faster)")
@@ -100,6 +103,7 @@ def register(subparsers) -> argparse.ArgumentParser:
 
 def config_from_args(args: argparse.Namespace) -> FleetConfig:
     from sitl_mock.endpoint import PACKED_DATAGRAM_BYTES, PortPlan
+    from sitl_mock.estimate import IDEAL, PX4_LIKE
     from sitl_mock.fleet import DEFAULT_ORIGIN, FleetConfig
 
     ports = PortPlan(api_bind_base=args.api_bind_base, api_send_base=args.api_send_base,
@@ -112,7 +116,8 @@ def config_from_args(args: argparse.Namespace) -> FleetConfig:
                        params=tuple(args.param), signing_key=keys.mission,
                        signing_keys=tuple(sorted(keys.by_vehicle.items())),
                        datagram_bytes=0 if args.px4_framing else PACKED_DATAGRAM_BYTES,
-                       boot_s=args.boot)
+                       boot_s=args.boot,
+                       estimate=IDEAL if args.estimate == "ideal" else PX4_LIKE)
 
 
 def run(args: argparse.Namespace) -> int:

@@ -30,6 +30,7 @@ from offboard.link import STATE_STREAM_HZ, Px4Mode, VehicleLink
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import PortPlan
+from sitl_mock.estimate import IDEAL, PX4_LIKE
 from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
 
 MISSION_ORIGIN = GeodeticPoint(DEFAULT_ORIGIN.lat_deg, DEFAULT_ORIGIN.lon_deg, DEFAULT_ORIGIN.alt_m)
@@ -50,14 +51,15 @@ def figure(center_enu, radius: float, period: float, climb: float) -> Bernstein:
     return Bernstein.approximate(f, 14, 0.0, period)
 
 
-def _start(speed: float, gcs_port: int | None = None, **link_kw):
+def _start(speed: float, gcs_port: int | None = None, estimate=PX4_LIKE, **link_kw):
     plan = PortPlan.random_free(1, gcs_link=gcs_port is not None)
     if gcs_port is not None:
         plan = PortPlan(api_bind_base=plan.api_bind_base, api_send_base=plan.api_send_base,
                         gcs_bind_base=plan.gcs_bind_base, gcs_send_port=gcs_port,
                         api_send_max_offset=None, gcs_link=True)
     fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=plan,
-                              speed_factor=speed, physics=PHYSICS, origin=DEFAULT_ORIGIN))
+                              speed_factor=speed, physics=PHYSICS, origin=DEFAULT_ORIGIN,
+                              estimate=estimate))
     clock = fleet.clock()
     link = VehicleLink(fleet.urls()[0], clock=clock, mission_origin=MISSION_ORIGIN, **link_kw)
     link.open()  # bind our udpin port before the vehicle starts sending to it
@@ -67,7 +69,7 @@ def _start(speed: float, gcs_port: int | None = None, **link_kw):
 
 @pytest.mark.slow
 def test_flies_a_bernstein_figure_from_takeoff_to_landing_at_1x(tmp_path):
-    fleet, link, clock = _start(1.0)
+    fleet, link, clock = _start(1.0, estimate=IDEAL)  # the home is compared to 5 cm
     try:
         link.connect(5.0)
         home = link.state().p_enu
@@ -296,7 +298,8 @@ def test_two_mock_vehicles_spawned_10_m_apart_are_10_m_apart_in_the_mission_fram
     """Each mock vehicle reports LOCAL_POSITION_NED from its own home, like PX4 SITL
     instances; the links map both into the one mission frame."""
     fleet = Fleet(FleetConfig(n_vehicles=2, spawn_ne=((0.0, 0.0), (0.0, 10.0)),
-                              ports=PortPlan.random_free(2), origin=DEFAULT_ORIGIN))
+                              ports=PortPlan.random_free(2), origin=DEFAULT_ORIGIN,
+                              estimate=IDEAL))   # frames compared to 5 cm, not EKF2
     links = [VehicleLink(url, mission_origin=MISSION_ORIGIN, params=()) for url in fleet.urls()]
     for link in links:
         link.open()

@@ -23,6 +23,7 @@ from offboard.frames import GeodeticPoint, enu_to_geodetic
 from planner.mission import DEFAULTS, Origin
 from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan
+from sitl_mock.estimate import IDEAL, PX4_LIKE
 from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
 
@@ -40,7 +41,7 @@ def _plan(n: int = 2, origin: GeodeticPoint | None = HOME):
 
 @contextlib.contextmanager
 def staged(plan, tmp_path, *, fleet_origin: GeodeticPoint = HOME, spawn_ne=None,
-           urls=None, boot_s: float = 1.0, params=(), **config):
+           urls=None, boot_s: float = 1.0, params=(), estimate=PX4_LIKE, **config):
     """A mock fleet spawned on the plan's starts (ground below them, in the frame of
     fleet_origin) and a ground station for it; yields (gs, fleet, said)."""
     n = len(plan.curves)
@@ -48,7 +49,8 @@ def staged(plan, tmp_path, *, fleet_origin: GeodeticPoint = HOME, spawn_ne=None,
     fleet = Fleet(FleetConfig(n_vehicles=n, spawn_ne=spawn, ports=PortPlan.random_free(n),
                               origin=GeoOrigin(fleet_origin.lat_deg, fleet_origin.lon_deg,
                                                fleet_origin.alt_m),
-                              speed_factor=SPEED, boot_s=boot_s, params=tuple(params)))
+                              speed_factor=SPEED, boot_s=boot_s, params=tuple(params),
+                              estimate=estimate))
     said: list[str] = []
     cfg = FlyConfig(agent=default_agent_config(hold_s=0.5), connect_timeout_s=2.0, **config)
     gs = GroundStation(plan, urls(fleet) if urls else fleet.urls(), tmp_path, config=cfg,
@@ -102,7 +104,8 @@ def test_a_mission_left_at_the_default_origin_is_refused_before_connecting(tmp_p
 
 def test_the_origin_can_be_taken_from_a_vehicle_and_is_said(tmp_path):
     plan = _plan(2, origin=None)
-    with staged(plan, tmp_path, origin_from_vehicle=1) as (gs, fleet, said):
+    # IDEAL: the positions are compared with the plan starts to 5 cm (frames, not EKF2).
+    with staged(plan, tmp_path, origin_from_vehicle=1, estimate=IDEAL) as (gs, fleet, said):
         gs.preflight()
         o = gs.links[0].vehicle_origin
         assert (f"mission origin: vehicle 1's EKF origin, lat {o.lat_deg:.7f}, lon "
