@@ -119,6 +119,9 @@ def listen(out: Path, n: int, rate_hz: float, duration_s: float) -> None:
 
 DT_S = 0.02
 """Grid of the fit, s (the 50 Hz of the capture)."""
+INCREMENT_STEPS = (5, 20, 50, 100)
+"""Lags (grid steps) of the printed increments rms(e(t + h) − e(t)) / √2: for a first-order
+process σ √(1 − exp(−h / τ)), which shows how smooth an error is at each time scale."""
 LAG_GRID_S = np.arange(-0.1, 0.205, 0.005)
 """Shifts of the truth tried when matching v̂ (the estimate's lag), s."""
 
@@ -160,6 +163,7 @@ def fit(out: Path) -> dict:
     1 s first: the truth is stamped on receipt, and against the ≈ 2 Hz attitude motion of a
     flight that stamp alone makes a degree of fast, spurious error."""
     per: dict[str, list[tuple[float, float]]] = {}
+    steps: dict[str, list[np.ndarray]] = {}
     lags = []
     for path in sorted(out.glob("capture_*.npz")):
         lag, e_p, e_v, delta = _errors(np.load(path))
@@ -168,6 +172,8 @@ def fit(out: Path) -> dict:
         for name, series in (("p_xy", e_p[:, :2]), ("p_z", e_p[:, 2:]), ("v_xy", e_v[:, :2]),
                              ("v_z", e_v[:, 2:]), ("tilt", delta[:, :2]),
                              ("yaw", delta[:, 2:])):
+            steps.setdefault(name, []).append(np.array([
+                np.mean((series[k:] - series[:-k]) ** 2) / 2.0 for k in INCREMENT_STEPS]))
             for j in range(series.shape[1]):
                 try:
                     per.setdefault(name, []).append(fit_gauss_markov(DT_S, series[:, j], 0.3))
@@ -185,7 +191,9 @@ def fit(out: Path) -> dict:
         known = tau[np.isfinite(tau)]
         span = f"{known.min():.2f}–{known.max():.2f}" if known.size else "—"
         print(f"{name:5s}: σ {sig.min():.4f}–{sig.max():.4f} (rms {np.sqrt(np.mean(sig ** 2)):.4f})"
-              f", τ {span} s ({tau.size - known.size} of {tau.size} beyond 30 % of the record)")
+              f", τ {span} s ({tau.size - known.size} of {tau.size} beyond 30 % of the record)"
+              f"; increments at h = {[k * DT_S for k in INCREMENT_STEPS]} s: "
+              f"{np.round(np.sqrt(np.mean(steps[name], axis=0)), 4).tolist()}")
     return model
 
 

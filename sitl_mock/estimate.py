@@ -15,8 +15,12 @@ stationary with standard deviation σ and autocorrelation exp(−|Δt| / τ), on
 
 The estimate is reported (and used by the mock's own position controller, as PX4's
 controllers use EKF2's output) as truth + error; nothing is added to the truth itself.
-It is stepped exactly (``e ← φ e + σ √(1 − φ²) n``, φ = exp(−dt / τ)), so the statistics
-do not depend on the physics step. Each vehicle draws from its own
+What the model leaves out: in flight PX4's v̂ was biased against its own d/dt p̂ and
+against the truth by ≈ −0.13 m/s east on all four vehicles (not on the ground), and its
+position error is smoother than first-order (see `PX4_LIKE`).
+
+The errors are stepped exactly (``e ← φ e + σ √(1 − φ²) n``, φ = exp(−dt / τ)), so the
+statistics do not depend on the physics step. Each vehicle draws from its own
 ``numpy.random.default_rng((seed, 2, vehicle))``: a run is the same for the same seed, and
 a vehicle's error does not change when the fleet grows.
 
@@ -90,7 +94,7 @@ IDEAL = EstimateErrorParams()
 """The estimate is the truth (controller proofs, unit tests that need exactness)."""
 
 PX4_LIKE = EstimateErrorParams(
-    sigma_p_xy_m=0.096, tau_p_xy_s=6.0, sigma_p_z_m=0.17, tau_p_z_s=10.0,
+    sigma_p_xy_m=0.096, tau_p_xy_s=9.0, sigma_p_z_m=0.17, tau_p_z_s=15.0,
     sigma_v_xy_mps=0.15, tau_v_xy_s=1.7, sigma_v_z_mps=0.12, tau_v_z_s=1.4,
     sigma_tilt_rad=math.radians(0.8), tau_tilt_s=3.0,
     sigma_yaw_rad=math.radians(2.5), tau_yaw_s=10.0)
@@ -107,17 +111,18 @@ truth (HIL_STATE_QUATERNION), 4 vehicles, 50 Hz, with `fit_gauss_markov`.
   give p_xy 2.1 s, p_z 2.3 s, v_xy 1.7 s, v_z 1.4 s, biased low by the mean the short record
   absorbs); 120 s on the ground give p_xy 3.2 s, p_z 5.7 s. Velocity takes the flight
   values: their increments match PX4's (rms of e_v(t + h) − e_v(t) over √2 at h = 0.1, 0.4,
-  1, 2 s: PX4 0.057, 0.062, 0.096, 0.14 m/s in xy; the model 0.036, 0.069, 0.100, 0.125).
+  1, 2 s: PX4 0.059, 0.064, 0.093, 0.133 m/s in xy; the model 0.036, 0.069, 0.100, 0.125).
   EKF2's position error is smoother than a first-order process: its increments grow
-  linearly with h (0.006, 0.020, 0.043, 0.070 m in xy at h = 0.1, 0.4, 1, 2 s), a
-  first-order process grows as √h. Position takes the σ of the flights and τ = 6 s (xy) and
-  10 s (z), longer than the ground's, so that the increments over the 0.4–2 s the tracking
-  loop reacts to stay near PX4's (the model: 0.012, 0.024, 0.038, 0.051 m); with τ = 3 s
-  the mock tracked twice as badly as PX4 (``bench/bench_px4.py``, 1 vehicle).
+  linearly with h (0.006, 0.021, 0.044, 0.075 m in xy at h = 0.1, 0.4, 1, 2 s; z 0.008,
+  0.028, 0.063, 0.110 m), a first-order process grows as √h, so no one τ matches all h.
+  Position takes the σ of the flights and the τ whose increment at h = 0.4 s — the time
+  scale the tracking loop reacts on — is PX4's: τ = 9 s (xy: 0.010, 0.020, 0.031, 0.043 m)
+  and 15 s (z: 0.028 m at 0.4 s). With the ground's τ = 3 s the increments at 0.4 s were
+  1.7× PX4's and the mock tracked about twice as badly as PX4 (``bench/bench_px4.py``).
 - attitude: the in-flight error averaged over 1 s (the raw error is dominated by the ≈ 2 Hz
-  attitude motion against the truth's receive-time stamps) is 0.6–1.2° on roll and pitch,
-  1.5–4° on yaw, correlated beyond 1.5 s; on the ground τ is 3.3 s (tilt) and 10 s (yaw).
-  Taken: tilt 0.8° / 3 s, yaw 2.5° / 10 s.
+  attitude motion against the truth's receive-time stamps): tilt 0.46–1.1° (rms 0.77°),
+  yaw 1.5–4.0° (rms 2.7°), τ 0.9–4.1 s (tilt) and ≈ 2 s (yaw, the record's limit); on the
+  ground τ is 2.6–5.9 s (tilt) and 10–15 s (yaw). Taken: tilt 0.8° / 3 s, yaw 2.5° / 10 s.
 - lag: the shift of the truth that best matches v̂ was −30…+70 ms across the vehicles,
   inside the uncertainty of the receive-time stamps: no estimate lag is modelled.
 """
