@@ -45,6 +45,7 @@ from offboard.clock import MonotonicClock
 from offboard.frames import GeodeticPoint
 from offboard.link import Px4Mode, VehicleLink
 from sitl_mock.endpoint import PortPlan
+from sitl_mock.estimate import IDEAL
 from sitl_mock.fleet import DEFAULT_ORIGIN, Fleet, FleetConfig
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -83,12 +84,14 @@ class Flood:
 
 @pytest.fixture
 def mock_vehicle():
-    """A one-vehicle mock PX4 and a connected udpin link (PX4 SITL's way round)."""
+    """A one-vehicle mock PX4 and a connected udpin link (PX4 SITL's way round). The
+    vehicle reports its true state (estimate IDEAL): the probes judge what a forged or
+    hostile frame moved to centimetres, which EKF2-like estimate error would blur."""
     made = []
 
     def make():
         ports = PortPlan.random_free(1)
-        fleet = Fleet(FleetConfig(n_vehicles=1, ports=ports))
+        fleet = Fleet(FleetConfig(n_vehicles=1, ports=ports, estimate=IDEAL))
         link = VehicleLink(fleet.urls()[0], mission_origin=ORIGIN, target_system=1)
         link.open()
         fleet.start()

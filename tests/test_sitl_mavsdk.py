@@ -10,6 +10,7 @@ from mavsdk.asyncio.plugins.offboard import AttitudeRate, OffboardAsync
 from mavsdk.asyncio.plugins.telemetry import FlightMode, LandedState, TelemetryAsync
 
 from sitl_mock.endpoint import PortPlan
+from sitl_mock.estimate import IDEAL
 from sitl_mock.fleet import Fleet, FleetConfig
 
 G = 9.80665
@@ -118,7 +119,8 @@ async def _fly(url: str, fleet: Fleet):
 
 def test_mavsdk_arm_takeoff_offboard_rates_hover_land():
     plan = PortPlan.random_free(1)
-    fleet = Fleet(FleetConfig(n_vehicles=1, ports=plan, speed_factor=SPEED))
+    # IDEAL: the flight's positions and altitudes are checked to centimetres.
+    fleet = Fleet(FleetConfig(n_vehicles=1, ports=plan, speed_factor=SPEED, estimate=IDEAL))
     with fleet:
         asyncio.run(_fly(plan.client_url(0), fleet))
     assert fleet.error is None
