@@ -332,7 +332,9 @@ def cmd_fly(args) -> int:
     return code
 
 
-#: Largest tracking error (m) the demo accepts: the mock flies with the thesis gains.
+#: Largest tracking error (m) the demo accepts: the mock flies with the thesis gains on
+#: its EKF2-like estimate (sitl_mock.estimate.PX4_LIKE), on which the 8-vehicle demo tracks
+#: to 0.25 m (PX4 SITL tracks the 4-vehicle crossing to 0.12-0.19 m, bench/bench_px4.py).
 DEMO_MAX_TRACKING_M = 0.3
 
 
