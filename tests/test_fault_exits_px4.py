@@ -84,6 +84,9 @@ def test_cut_links_land_px4_by_its_own_failsafe_and_it_is_reported(tmp_path, px4
     info = read_run_info(out)
     for o in info.outcomes.values():
         assert o["phase"] == "failsafe", o
-        # PX4's failsafe seen on the GCS stream: AUTO.LAND (our NAV_LAND never arrived).
-        assert o["exit_safe"] and "GCS stream" in o["exit"] and "LAND" in o["exit"], o
+        # PX4's failsafe seen on the GCS stream: AUTO.LAND (our NAV_LAND never arrived) — or,
+        # on a loaded machine that saw it late, already down: disarmed on the ground, where
+        # PX4 puts the mode back to the last one the user chose (OFFBOARD).
+        assert o["exit_safe"] and "GCS stream" in o["exit"], o
+        assert "LAND" in o["exit"] or o["exit"].startswith("on the ground, disarmed"), o
     assert sum("set to 4 (land)" in n for n in info.notes) == N
