@@ -3,6 +3,8 @@ plan as a session fixture (several modules fly it; planning it once saves second
 real PX4 SITL fleet of the `px4` tests (`px4_sitl`)."""
 
 import os
+import signal
+import threading
 
 import pytest
 from hypothesis import settings
@@ -43,3 +45,21 @@ def px4_fleet(request, tmp_path_factory):
     with Px4Fleet(locate_launcher(), homes, tmp_path_factory.mktemp("px4-logs"),
                   speed_factor=speed) as fleet:
         yield fleet
+
+
+@pytest.fixture(autouse=True)
+def default_ctrl_c():
+    """Every test starts with Python's own Ctrl-C handling (SIGINT → KeyboardInterrupt, and
+    child processes start with SIGINT at its default), whatever an earlier test or a library
+    left installed; what the test had before is put back afterwards. Tests that simulate
+    Ctrl-C (`_thread.interrupt_main`, SIGINT to a child) depend on it."""
+    if threading.current_thread() is not threading.main_thread():
+        yield
+        return
+    before = signal.getsignal(signal.SIGINT)
+    signal.signal(signal.SIGINT, signal.default_int_handler)
+    try:
+        yield
+    finally:
+        if before is not None:
+            signal.signal(signal.SIGINT, before)
