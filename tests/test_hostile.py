@@ -256,7 +256,12 @@ def test_junk_flood_from_the_vehicle_s_own_address_is_bounded_per_poll(mock_vehi
     assert gaps.max() < COM_OF_LOSS_T / 2, (gaps.max(), rate)
     s1 = link.stats()
     assert s1.rx_bad - s0.rx_bad > 1000, rate  # it did reach the loop, and was counted
-    assert (s1.rx_budget_spent - s0.rx_budget_spent) > 0
+    # What one poll did not read waited for the next (budget spent) or overflowed the socket's
+    # buffer between polls (the kernel dropped it): which of the two depends on how fast this
+    # machine parses junk against how fast the flood fills the buffer; both are counted.
+    waited = s1.rx_budget_spent - s0.rx_budget_spent
+    dropped = s1.rx_overflow - s0.rx_overflow
+    assert waited + dropped > 0, (waited, dropped, rate)
 
 
 # ---------------------------------------------------------------------------- signing
