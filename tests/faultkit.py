@@ -22,6 +22,11 @@ import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:
+    from sitl_mock.endpoint import PortPlan
+    from sitl_mock.fleet import Fleet
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
@@ -55,6 +60,19 @@ def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,
     return mission_path, plan_path
 
 
+def mock_fleet(plan, ports: PortPlan, speed_factor: float = 1.0) -> Fleet:
+    """A mock fleet for `plan`: vehicle k on the ground under curve k's start, in the
+    mission's frame (its origin), on `ports`, at `speed_factor` × real time; not started."""
+    from sitl_mock.fleet import Fleet, FleetConfig
+    from sitl_mock.geo import GeoOrigin
+
+    o = plan.mission.origin
+    return Fleet(FleetConfig(n_vehicles=len(plan.curves),
+                             spawn_ne=tuple((c.start[1], c.start[0]) for c in plan.curves),
+                             origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m), ports=ports,
+                             speed_factor=speed_factor))
+
+
 def coopmav(*args: str, **kw) -> subprocess.Popen:
     """`python -m groundstation ARGS` from the checkout, pipes for stdout/stderr."""
     return subprocess.Popen([sys.executable, "-m", "groundstation", *args], cwd=ROOT,
@@ -77,6 +95,22 @@ def stop(proc: subprocess.Popen) -> tuple[str, str]:
     if proc.poll() is None:
         proc.kill()
     return proc.communicate(timeout=10)
+
+
+def run_all(cmds: Sequence[Sequence[str]], timeout: float) -> list[tuple[int, str, str]]:
+    """Start every command at once (from the checkout, pipes), wait up to `timeout` s for
+    each and return (exit code, stdout, stderr) per command; whatever is still running when
+    this returns or raises is killed."""
+    procs: list[subprocess.Popen] = []
+    try:
+        for cmd in cmds:
+            procs.append(subprocess.Popen(list(cmd), cwd=ROOT, stdout=subprocess.PIPE,
+                                          stderr=subprocess.PIPE, text=True))
+        outs = [p.communicate(timeout=timeout) for p in procs]
+    finally:
+        for p in procs:
+            stop(p)
+    return [(p.returncode, out, err) for p, (out, err) in zip(procs, outs, strict=True)]
 
 
 @dataclass
@@ -161,13 +195,18 @@ class GcsWatch(Watching):
 class Relay:
     """A UDP cable between a vehicle and its ground-station link that can be cut: the
     vehicle sends to `vehicle_port` (bound here); datagrams go on to `link_port` (where the
-    link listens, udpin) and the link's replies back to the vehicle."""
+    link listens, udpin; a free port when none is given) and the link's replies back to the
+    vehicle."""
 
-    def __init__(self, vehicle_port: int, link_port: int) -> None:
+    def __init__(self, vehicle_port: int, link_port: int | None = None) -> None:
         self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.vehicle_side.bind(("127.0.0.1", vehicle_port))
         self.gs_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.gs_side.bind(("127.0.0.1", 0))
+        if link_port is None:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as probe:
+                probe.bind(("127.0.0.1", 0))
+                link_port = probe.getsockname()[1]
         self.link_port = link_port
         self.cut = threading.Event()
         self._stop = threading.Event()

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from faultkit import mock_fleet, run_all
 from timing import run_allowances
 
 from groundstation.report import RunInfo, build_report, write_run_info
@@ -50,36 +51,23 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
         router = zenoh.open(zenoh_config("router", ["tcp/127.0.0.1:0"], []))
     plan = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
     plan.save(tmp_path / "plan.json")
-    o = plan.mission.origin
-    fleet = Fleet(FleetConfig(n_vehicles=2, spawn_ne=tuple((c.start[1], c.start[0])
-                                                          for c in plan.curves),
-                              origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
-                              ports=PortPlan.random_free(2), speed_factor=SPEED))
+    fleet = mock_fleet(plan, PortPlan.random_free(2), SPEED)
     gamma_ports = free_udp_ports(2)
     epoch = time.time()
-    procs = []
+    cmds = [[sys.executable, "-m", "groundstation", "agent", "--plan",
+             str(tmp_path / "plan.json"), "--vehicle", str(vid),
+             "--connect", fleet.urls()[k], *_gamma_options(gamma, gamma_ports, k, router),
+             "--epoch", repr(epoch), "--start-at", "14", "--speed-factor", str(SPEED),
+             "--hold", "0.5", "--out", str(tmp_path)] for k, vid in enumerate(plan.ids)]
     fleet.start()
     try:
-        for k, vid in enumerate(plan.ids):
-            cmd = [sys.executable, "-m", "groundstation", "agent", "--plan",
-                   str(tmp_path / "plan.json"), "--vehicle", str(vid),
-                   "--connect", fleet.urls()[k], *_gamma_options(gamma, gamma_ports, k, router),
-                   "--epoch", repr(epoch),
-                   "--start-at", "14", "--speed-factor", str(SPEED), "--hold", "0.5",
-                   "--out", str(tmp_path)]
-            procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
-                                          stderr=subprocess.PIPE, text=True))
-        outs = [p.communicate(timeout=120) for p in procs]
+        runs = run_all(cmds, timeout=120)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.wait()
         fleet.stop()
         if router is not None:
             router.close()
-    for p, (out, err) in zip(procs, outs, strict=True):
-        assert p.returncode == 0, out + err
+    for code, out, err in runs:
+        assert code == 0, out + err
         assert "done" in out
     write_run_info(tmp_path, RunInfo("agents", plan.mission.name, plan.ids,
                                      plan.mission.separation.distance, 50.0, 0, 0))

@@ -11,12 +11,11 @@ from __future__ import annotations
 
 import _thread
 import dataclasses
-import selectors
-import socket
 import threading
 
 import numpy as np
 import pytest
+from faultkit import Relay, mock_fleet
 from timing import at, run_allowances
 
 from groundstation.fly import FlyConfig, GroundStation, default_agent_config, fly_sim
@@ -25,56 +24,10 @@ from offboard.agent import Phase
 from offboard.frames import enu_to_ned
 from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan
-from sitl_mock.fleet import Fleet, FleetConfig
-from sitl_mock.geo import GeoOrigin
 
 PLAN = straight_plan(abreast(3, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
 FAST = FlyConfig(agent=default_agent_config(hold_s=0.5))
 SPEED = 2.0
-
-
-class Relay:
-    """A UDP cable between one mock vehicle and the ground station's link that can be cut.
-
-    The vehicle sends to `vehicle_side` (its API send port); the relay forwards to the
-    link's udpin port from `gs_side`, and the link's replies back to the vehicle."""
-
-    def __init__(self, vehicle_port: int) -> None:
-        self.vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.vehicle_side.bind(("127.0.0.1", vehicle_port))
-        self.gs_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self.gs_side.bind(("127.0.0.1", 0))
-        probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        probe.bind(("127.0.0.1", 0))
-        self.link_port = probe.getsockname()[1]
-        probe.close()
-        self.cut = threading.Event()
-        self._stop = threading.Event()
-        self._vehicle_addr = None
-        self._thread = threading.Thread(target=self._run, name="relay", daemon=True)
-        self._thread.start()
-
-    def _run(self) -> None:
-        sel = selectors.DefaultSelector()
-        sel.register(self.vehicle_side, selectors.EVENT_READ)
-        sel.register(self.gs_side, selectors.EVENT_READ)
-        while not self._stop.is_set():
-            for key, _ in sel.select(0.05):
-                data, addr = key.fileobj.recvfrom(65535)
-                if self.cut.is_set():
-                    continue
-                if key.fileobj is self.vehicle_side:
-                    self._vehicle_addr = addr
-                    self.gs_side.sendto(data, ("127.0.0.1", self.link_port))
-                elif self._vehicle_addr is not None:
-                    self.vehicle_side.sendto(data, self._vehicle_addr)
-        sel.close()
-
-    def close(self) -> None:
-        self._stop.set()
-        self._thread.join(timeout=2.0)
-        self.vehicle_side.close()
-        self.gs_side.close()
 
 
 def arrivals(result) -> dict[int, float]:
@@ -85,11 +38,7 @@ def arrivals(result) -> dict[int, float]:
 def test_link_dies_mid_mission_vehicle_fails_safe_others_finish(tmp_path):
     n = len(PLAN.curves)
     ports = PortPlan.random_free(n, gcs_link=False)
-    o = PLAN.mission.origin
-    fleet = Fleet(FleetConfig(n_vehicles=n, spawn_ne=tuple((c.start[1], c.start[0])
-                                                          for c in PLAN.curves),
-                              origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m), ports=ports,
-                              speed_factor=SPEED))
+    fleet = mock_fleet(PLAN, ports, SPEED)
     relay = Relay(ports.api_send(1))  # vehicle 2 talks to us through the relay
     urls = fleet.urls()
     urls[1] = f"udpin://127.0.0.1:{relay.link_port}"

@@ -12,6 +12,7 @@ import time
 from pathlib import Path
 
 import pytest
+from faultkit import mock_fleet, run_all
 
 from coordination.timesync import (
     ClockServer,
@@ -23,8 +24,6 @@ from groundstation.report import RunInfo, build_report, read_run_info, write_run
 from offboard.clock import EpochClock
 from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan, free_udp_ports
-from sitl_mock.fleet import Fleet, FleetConfig
-from sitl_mock.geo import GeoOrigin
 
 ROOT = Path(__file__).resolve().parents[1]
 KEY = bytes(range(32))
@@ -110,11 +109,7 @@ def test_agents_with_clocks_seconds_apart_start_together_on_the_clock_servers_ti
     corrected start instants agree within 10 ms)."""
     plan = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
     plan.save(tmp_path / "plan.json")
-    o = plan.mission.origin
-    fleet = Fleet(FleetConfig(n_vehicles=2, spawn_ne=tuple((c.start[1], c.start[0])
-                                                          for c in plan.curves),
-                              origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
-                              ports=PortPlan.random_free(2)))
+    fleet = mock_fleet(plan, PortPlan.random_free(2))
     clock_port, *gamma_ports = free_udp_ports(3)
     server = subprocess.Popen([sys.executable, "-m", "groundstation", "clock-server",
                                "--bind", f"127.0.0.1:{clock_port}"], cwd=ROOT,
@@ -122,29 +117,22 @@ def test_agents_with_clocks_seconds_apart_start_together_on_the_clock_servers_ti
     assert "answering TIMESYNC" in server.stdout.readline()
     epoch = time.time()
     skews = {1: 3.0, 2: -2.0}
-    procs = []
+    cmds = [["faketime", "-f", f"{skews[vid]:+g}s", sys.executable, "-m", "groundstation",
+             "agent", "--plan", str(tmp_path / "plan.json"), "--vehicle", str(vid),
+             "--connect", fleet.urls()[k], "--bind", f"127.0.0.1:{gamma_ports[k]}",
+             "--peers", f"127.0.0.1:{gamma_ports[1 - k]}", "--epoch", repr(epoch),
+             "--start-at", "14", "--hold", "0.5", "--clock-server",
+             f"127.0.0.1:{clock_port}", "--out", str(tmp_path / f"a{vid}")]
+            for k, vid in enumerate(plan.ids)]
     fleet.start()
     try:
-        for k, vid in enumerate(plan.ids):
-            cmd = ["faketime", "-f", f"{skews[vid]:+g}s", sys.executable, "-m", "groundstation",
-                   "agent", "--plan", str(tmp_path / "plan.json"), "--vehicle", str(vid),
-                   "--connect", fleet.urls()[k], "--bind", f"127.0.0.1:{gamma_ports[k]}",
-                   "--peers", f"127.0.0.1:{gamma_ports[1 - k]}", "--epoch", repr(epoch),
-                   "--start-at", "14", "--hold", "0.5", "--clock-server",
-                   f"127.0.0.1:{clock_port}", "--out", str(tmp_path / f"a{vid}")]
-            procs.append(subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE,
-                                          stderr=subprocess.PIPE, text=True))
-        outs = [p.communicate(timeout=150) for p in procs]
+        runs = run_all(cmds, timeout=150)
     finally:
-        for p in procs:
-            if p.poll() is None:
-                p.kill()
-                p.communicate()
         server.terminate()
         served = server.communicate(timeout=10)[0]
         fleet.stop()
-    for p, (out, err) in zip(procs, outs, strict=True):
-        assert p.returncode == 0, out + err
+    for code, out, err in runs:
+        assert code == 0, out + err
     assert "answered, 0 rejected" in served, served
     clocks = {vid: read_run_info(tmp_path / f"a{vid}").clock for vid in plan.ids}
     for vid, c in clocks.items():
