@@ -2,7 +2,11 @@
 subdivision and the branch-and-bound searches.
 
 Low-level: no validation, no records, no I/O; `planner.bernstein_ops`, `planner.extrema`
-and `planner.distance` own the public API and call these. Arrays are C-contiguous float64.
+and `planner.distance` own the public API and call these through `planner.kernels`, which
+serves them from their ahead-of-time build (`planner.aot`) when one of this source is
+present, else from here. Arrays are C-contiguous float64. The constants live in
+`planner.kernels` (numba compiles them in; its cache is keyed on this file only, so after
+changing one there, run `python -m planner.jit` with a fresh cache or touch this file).
 All kernels are `@njit(cache=True)`: the first call in a fresh environment compiles them
 and stores the machine code in numba's cache (`planner.jit` picks a writable cache
 directory, announces a compile on stderr, and compiles everything ahead of time:
@@ -38,29 +42,22 @@ import numpy as np
 from numba import njit
 
 from planner import jit
+from planner.kernels import (  # constants: compiled into the kernels as they are here
+    BOUND_HULL,
+    BOUND_POLYTOPE,
+    BOUND_RATIO,
+    EPS,
+    GJK_MAX_ITER,
+    GJK_REL_TOL,
+    MAX_BOXES,
+    MIN_WIDTH,
+    THR_FIXED,
+    THR_MAX_NORM,
+    THR_NORM,
+    THR_PLAIN,
+)
 
 jit.configure()
-
-#: Boxes narrower than this (in normalised time) are not split further.
-MIN_WIDTH = 2.0**-50
-#: Frontier size at which subdivision stops (a tolerance below rounding resolution);
-#: the bracket stays certified but may be wider than asked.
-MAX_BOXES = 4096
-EPS = float(np.finfo(np.float64).eps)
-
-BOUND_HULL = 0
-BOUND_RATIO = 1
-BOUND_POLYTOPE = 2
-
-#: GJK iteration cap inside the polytope bound (`gjk.gjk_distance`'s default).
-GJK_MAX_ITER = 200
-#: GJK tolerance relative to the largest coordinate magnitude (`gjk.gjk_distance`'s default).
-GJK_REL_TOL = 1e-12
-
-THR_PLAIN = 0
-THR_FIXED = 1
-THR_NORM = 2
-THR_MAX_NORM = 3
 
 
 def kernel(fn):

@@ -16,6 +16,8 @@ from math import comb
 
 import numpy as np
 
+from planner import kernels
+
 
 def binom(n: int, k: int) -> int:
     """Binomial coefficient C(n, k); 0 outside 0 <= k <= n."""
@@ -89,19 +91,11 @@ def de_casteljau(cpts: np.ndarray, tau: float) -> np.ndarray:
     return c[:, 0]
 
 
-@lru_cache(maxsize=1)
-def _split_kernel():
-    """`_search_kernels.split`, imported on first use: evaluating curves (an agent's
-    whole use of this module) needs neither numba nor its import time and memory."""
-    from planner import _search_kernels
-
-    return _search_kernels.split
-
-
 def split(cpts: np.ndarray, tau: float) -> tuple[np.ndarray, np.ndarray]:
     """Control points of the pieces on [0, tau] and [tau, 1] (Property 3), each (d, N+1),
-    by de Casteljau's algorithm (the compiled `_search_kernels.split`)."""
-    return _split_kernel()(np.array(cpts, dtype=float, order="C"), float(tau))
+    by de Casteljau's algorithm (the compiled kernel `planner.kernels.split`, loaded on
+    first use: evaluating curves, an agent's whole use of this module, loads no kernel)."""
+    return kernels.split(np.array(cpts, dtype=float, order="C"), float(tau))
 
 
 @lru_cache(maxsize=256)

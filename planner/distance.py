@@ -36,7 +36,7 @@ from math import inf, isfinite, nextafter
 
 import numpy as np
 
-from planner import _search_kernels as kernels
+from planner import kernels
 from planner import bernstein_ops as ops
 from planner.bernstein import Bernstein
 from planner.extrema import (

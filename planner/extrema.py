@@ -28,7 +28,7 @@ from math import isfinite, sqrt
 
 import numpy as np
 
-from planner import _search_kernels as kernels
+from planner import kernels
 from planner import bernstein_ops as ops
 from planner.bernstein import Bernstein
 

@@ -24,7 +24,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner import _search_kernels as kernels
+from planner import kernels
 
 
 @dataclass(frozen=True, eq=False)  # array fields: identity equality

@@ -15,7 +15,8 @@ machine code (a fraction of a second). This module
   "compiling planner kernels (first run, ~N s)..." per process, then one per kernel as it
   finishes. A warm cache prints nothing;
 - compiles every kernel ahead of time: `python -m planner.jit` (`make` runs it right after
-  installing), so that no planning run waits for the compiler.
+  installing), so that no planning run waits for the compiler: into the JIT cache and into
+  the extension module of `planner.aot`, which planning then loads without numba.
 """
 
 from __future__ import annotations
@@ -54,14 +55,23 @@ def user_cache_dir() -> Path:
     return Path(base) / "coopmav" / "numba"
 
 
+def cache_candidates(package_cache: Path = _PACKAGE_CACHE) -> list[Path]:
+    """The directories the kernels may be cached in, in the order they are tried:
+    NUMBA_CACHE_DIR alone when set; else package_cache (numba's default), the user cache
+    directory, a per-user directory under the system temp dir. Touches no file."""
+    if os.environ.get("NUMBA_CACHE_DIR"):
+        return [Path(os.environ["NUMBA_CACHE_DIR"])]
+    uid = os.getuid() if hasattr(os, "getuid") else "user"
+    return [package_cache, user_cache_dir(), Path(tempfile.gettempdir()) / f"coopmav-numba-{uid}"]
+
+
 def choose_cache_dir(package_cache: Path = _PACKAGE_CACHE) -> Path | None:
     """The directory NUMBA_CACHE_DIR must name for the kernels to be cached, or None when
     numba's default (package_cache, next to the source) is writable or NUMBA_CACHE_DIR is
     already set. Raises OSError if no candidate is writable."""
     if os.environ.get("NUMBA_CACHE_DIR") or _writable(package_cache):
         return None
-    uid = os.getuid() if hasattr(os, "getuid") else "user"
-    for candidate in (user_cache_dir(), Path(tempfile.gettempdir()) / f"coopmav-numba-{uid}"):
+    for candidate in cache_candidates(package_cache)[1:]:
         if _writable(candidate):
             return candidate
     raise OSError(
@@ -194,11 +204,17 @@ def warm_up() -> None:
 
 
 def main() -> None:
-    """`python -m planner.jit`: compile (or load) every kernel and say how long it took."""
+    """`python -m planner.jit`: build the kernels' ahead-of-time extension (`planner.aot`;
+    the numba JIT compiles them on the way), then make the first call of every kernel
+    through the public API (`warm_up`: a smoke test of the build planning will use, or
+    the JIT's compile when there is no extension) and say how long it took."""
+    from planner import aot, kernels
+
     start = time.perf_counter()
+    aot.build()
     warm_up()
-    print(f"planner kernels ready in {time.perf_counter() - start:.1f} s (cache: {cache_dir()})",
-          file=sys.stderr)
+    print(f"planner kernels ready in {time.perf_counter() - start:.1f} s ({kernels.backend()}; "
+          f"cache: {cache_dir()})", file=sys.stderr)
 
 
 if __name__ == "__main__":

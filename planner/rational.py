@@ -17,7 +17,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner._search_kernels import BOUND_RATIO
+from planner.kernels import BOUND_RATIO
 from planner.bernstein import Bernstein
 from planner.extrema import (
     EPS,

@@ -95,5 +95,5 @@ E.plain_threshold(1e-3)(np.array([0.0, 1.0]))
 new = {n: sorted(map(str, set(d.signatures) - before[n])) for n, d in dispatchers.items()}
 print({n: s for n, s in new.items() if s})
 """
-    out = run_python(code, dict(os.environ), REPO)
+    out = run_python(code, {**os.environ, "COOPMAV_KERNELS": "jit"}, REPO)  # not the AOT build
     assert out.stdout.strip() == "{}", out.stdout
