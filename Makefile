@@ -1,7 +1,9 @@
 # coopmav quick start: `make demo` flies the main job on the bundled mock autopilot,
 # `make test` runs the test suite. Both create .venv on first use and compile the
 # planner's numba kernels ahead of time (again whenever the kernels' source changes),
-# saying so as they go, so that no planning run waits silently for the compiler.
+# saying so as they go, so that no planning run waits silently for the compiler: into
+# numba's cache and into an extension module (numba.pycc, gcc) that planning loads
+# without importing numba (planner/aot.py).
 PYTHON  ?= python3
 VENV    := .venv
 PY      := $(VENV)/bin/python
@@ -17,8 +19,8 @@ $(STAMP): pyproject.toml
 	$(PY) -m pip install -e '.[test,zenoh]'
 	touch $(STAMP)
 
-$(KERNELS): $(STAMP) planner/_search_kernels.py
-	@echo "compiling the planner kernels ahead of time (numba; first run only)..."
+$(KERNELS): $(STAMP) planner/_search_kernels.py planner/kernels.py planner/aot.py
+	@echo "compiling the planner kernels ahead of time (numba JIT cache and numba.pycc extension; first run only)..."
 	$(PY) -m planner.jit
 	touch $(KERNELS)
 

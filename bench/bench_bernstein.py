@@ -18,11 +18,15 @@ the overhead above the kernel (ours / kernel - 1 <= 0.7 x allowed overhead). Bas
   split (in place, without BeBOT's per-level allocations: a stronger baseline), per-row
   outer product times the cached product matrix.
 
-The search loops are numba kernels (`planner._search_kernels`): every timed function is
-called once before timing, so JIT compilation is excluded from the medians; the last rows
-report it instead, from fresh subprocesses that make the first call of every kernel
-(`planner.jit.warm_up`) with an empty numba cache (compile) and again with that cache
-filled (load), wall and CPU time. The machine's load average is printed with the table.
+The search loops are numba kernels (`planner._search_kernels`), served by `planner.kernels`
+from their ahead-of-time build when it is fresh, else from numba's JIT (the header says
+which; COOPMAV_KERNELS=jit forces the JIT): every timed function is called once before
+timing, so JIT compilation is excluded from the medians, and the "limit" rows call the same
+build's bare entry point. The last rows report the first calls instead, from fresh
+subprocesses that make the first call of every kernel (`planner.jit.warm_up`) on the JIT
+with an empty numba cache (compile), again with that cache filled (load), and from the
+ahead-of-time build (`python -m planner.jit` makes it), wall and CPU time. The machine's
+load average is printed with the table.
 Run: python bench/bench_bernstein.py
 """
 
@@ -43,9 +47,8 @@ from numba import njit
 from scipy.optimize import minimize
 from scipy.spatial import cKDTree
 
-from planner import _search_kernels as kernels
+from planner import aot, distance, extrema, kernels
 from planner import bernstein_ops as ops
-from planner import distance, extrema
 from planner.bernstein import Bernstein
 from planner.distance import (
     Sphere,
@@ -171,10 +174,13 @@ def paired_median_us(ours, base, repeat: int = 21) -> tuple[float, float, float]
     return statistics.median(mine) * 1e6, statistics.median(theirs) * 1e6, ratio
 
 
-def first_calls_s(cache_dir: str) -> tuple[float, float]:
-    """(wall, CPU) seconds of the first call of every kernel in a fresh interpreter whose
-    numba cache lives in cache_dir (empty: compile; filled: load from the cache)."""
-    env = dict(os.environ, NUMBA_CACHE_DIR=cache_dir)
+def first_calls_s(cache_dir: str | None) -> tuple[float, float]:
+    """(wall, CPU) seconds of the first call of every kernel in a fresh interpreter: on the
+    JIT with its numba cache in cache_dir (empty: compile; filled: load from the cache), or
+    from the ahead-of-time build when cache_dir is None."""
+    env = dict(os.environ, COOPMAV_KERNELS="aot" if cache_dir is None else "jit")
+    if cache_dir is not None:
+        env["NUMBA_CACHE_DIR"] = cache_dir
     out = subprocess.run([sys.executable, "-c", FIRST_CALLS], env=env, check=True,
                          capture_output=True, text=True)
     wall, cpu = out.stdout.split()[-2:]
@@ -382,15 +388,17 @@ def main() -> None:
     with tempfile.TemporaryDirectory() as cache_dir:
         cold = first_calls_s(cache_dir)
         warm = first_calls_s(cache_dir)
+    firsts = [("JIT, compile (empty numba cache)", cold), ("JIT, load from the numba cache", warm)]
+    if aot.find() is not None:
+        firsts.append(("ahead-of-time build", first_calls_s(None)))
     load_after = os.getloadavg()[0]
     print(f"load average (1 min) {load_before:.2f} before, {load_after:.2f} after; "
-          f"{os.cpu_count()} CPUs; us: median CPU time per call; ratio: median of "
-          "ours / base over interleaved repeats")
+          f"{os.cpu_count()} CPUs; kernels: {kernels.backend()}; us: median CPU time per call; "
+          "ratio: median of ours / base over interleaved repeats")
     print_table(rows)
-    for label, (wall, cpu) in (("compile (empty numba cache)", cold),
-                               ("load from the numba cache", warm)):
-        print(f"first calls of every kernel, {label}: {wall:6.2f} s wall, {cpu:6.2f} s CPU"
-              " (fresh process, planner.jit.warm_up)")
+    for label, (wall, cpu) in firsts:
+        print(f"first calls of every kernel, {label + ':':34s} {wall:6.2f} s wall, "
+              f"{cpu:6.2f} s CPU (fresh process, planner.jit.warm_up)")
 
 
 if __name__ == "__main__":

@@ -9,7 +9,9 @@ writes the bytecode caches and loads the planner's kernel cache into the page ca
 - `coopmav plan` of the thesis's ch. 4 problem (`scenarios/ch4_single_integrator.yaml`)
   against `python -c "import numpy, scipy, casadi"` plus the solve time the plan reports
   (IPOPT's, summed over its starts and rounds); build and certify times are shown beside it,
-  and the floor of the libraries planning cannot do without (`LIBRARY_FLOOR`).
+  and, for reference, what numba's JIT costs a process (`JIT_FLOOR`): planning loads the
+  kernels' ahead-of-time build (`planner.aot`, made by `python -m planner.jit`) without
+  numba when it is fresh (the header says which build the plan used), else the JIT.
 
 Targets: help ≤ 1.2 × its floor; plan ≤ 1.5 × (imports + solve), judged on the ratio of
 medians; the ratio of minima is printed beside it (on a shared machine the least of the runs
@@ -35,11 +37,11 @@ ROOT = Path(__file__).resolve().parents[1]
 MISSION = ROOT / "scenarios" / "ch4_single_integrator.yaml"
 HELP_TARGET = 1.2
 PLAN_TARGET = 1.5
-#: What planning cannot do without beyond the issue's floor: numba and the first kernel
-#: loaded from its cache (numba builds its CPU target then, whichever kernel it is, and that
-#: imports scipy.linalg for BLAS).
-LIBRARY_FLOOR = ("import numpy, scipy, casadi; from planner import bernstein_ops; "
-                 "bernstein_ops.split(numpy.ones((1, 3)), 0.5)")
+#: What numba's JIT costs a process: its import and the first kernel loaded from its cache
+#: (numba builds its CPU target then, whichever kernel it is, and that imports scipy.linalg
+#: for BLAS). A plan on the JIT pays it; one on the ahead-of-time build does not.
+JIT_FLOOR = ("import os; os.environ['COOPMAV_KERNELS'] = 'jit'; import numpy, scipy, casadi; "
+             "from planner import bernstein_ops; bernstein_ops.split(numpy.ones((1, 3)), 0.5)")
 #: The "time" row of `coopmav plan`'s summary table.
 _TIMES = re.compile(r"build ([\d.]+) s, solve ([\d.]+) s, certify ([\d.]+) s")
 
@@ -74,7 +76,7 @@ def main() -> None:
             "coopmav plan ch4": [py, "-m", "groundstation", "plan", str(MISSION),
                                  "-o", str(cwd / "plan.json"), "-q"],
             "import numpy, scipy, casadi": [py, "-c", "import numpy, scipy, casadi"],
-            "+ numba, its 1st cached kernel": [py, "-c", LIBRARY_FLOOR],
+            "+ numba, its 1st cached kernel": [py, "-c", JIT_FLOOR],
         }
         walls: dict[str, list[float]] = {name: [] for name in commands}
         times: list[tuple[float, float, float]] = []
@@ -92,11 +94,13 @@ def main() -> None:
                     times.append(tuple(float(x) for x in found.groups()))  # type: ignore[arg-type]
         load_after = os.getloadavg()
 
+    probe = "from planner import kernels; print(kernels.backend())"
+    build_used = _run([py, "-c", probe], ROOT, env)[1].strip()
     med = {name: statistics.median(w) for name, w in walls.items()}
     build, solve, certify = (statistics.median(t[i] for t in times) for i in range(3))
     print(f"coopmav CLI latency: median of {args.repeats} fresh processes per row "
           f"(round-robin), {os.cpu_count()} cores, load average "
-          f"{load_before[0]:.2f} before, {load_after[0]:.2f} after")
+          f"{load_before[0]:.2f} before, {load_after[0]:.2f} after; kernels: {build_used}")
     print(f"{'row':<40}{'median s':>10}{'min s':>9}{'max s':>9}")
     for name, w in walls.items():
         print(f"{name:<40}{med[name]:>10.3f}{min(w):>9.3f}{max(w):>9.3f}")

@@ -52,7 +52,6 @@ from planner.kernels import (  # constants: compiled into the kernels as they ar
     MAX_BOXES,
     MIN_WIDTH,
     THR_FIXED,
-    THR_MAX_NORM,
     THR_NORM,
     THR_PLAIN,
 )

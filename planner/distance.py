@@ -36,8 +36,8 @@ from math import inf, isfinite, nextafter
 
 import numpy as np
 
-from planner import kernels
 from planner import bernstein_ops as ops
+from planner import kernels
 from planner.bernstein import Bernstein
 from planner.extrema import (
     Threshold,

@@ -28,8 +28,8 @@ from math import isfinite, sqrt
 
 import numpy as np
 
-from planner import kernels
 from planner import bernstein_ops as ops
+from planner import kernels
 from planner.bernstein import Bernstein
 
 #: Samples per degree used to seed the best value before branching.

@@ -17,7 +17,6 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from planner.kernels import BOUND_RATIO
 from planner.bernstein import Bernstein
 from planner.extrema import (
     EPS,
@@ -29,6 +28,7 @@ from planner.extrema import (
     plain_threshold,
     time_at,
 )
+from planner.kernels import BOUND_RATIO
 
 #: Relative size below which the denominator counts as vanishing.
 DEN_RELATIVE_FLOOR = 1e-12
