@@ -198,15 +198,20 @@ def min_attitude_gain(gains: VTGains) -> float:
     the Schur complement uᵀA⁻¹u of Q's upper-left block A with its third column u."""
     lo, hi = _c1_range(gains)
 
+    def needs(c1: FloatArray) -> FloatArray:
+        """uᵀA⁻¹u per c₁ (inf where A is not positive definite), batched over c₁."""
+        Q = _matrices(gains, c1, np.zeros(()), np.zeros(()))[0]
+        A, u = Q[..., :2, :2], Q[..., :2, 2]
+        out = np.full(c1.shape, math.inf)
+        pd = np.linalg.eigvalsh(A)[..., 0] > 0.0
+        out[pd] = np.sum(u[pd] * np.linalg.solve(A[pd], u[pd][..., None])[..., 0], axis=-1)
+        return out
+
     def need(c1: float) -> float:
-        Q = lyapunov_matrices(gains, c1, 0.0, 0.0)[0]
-        A, u = Q[:2, :2], Q[:2, 2]
-        if np.linalg.eigvalsh(A)[0] <= 0.0:
-            return math.inf
-        return float(u @ np.linalg.solve(A, u))
+        return float(needs(np.array([c1]))[0])
 
     grid = np.geomspace(lo * 1e3, hi, 400)
-    values = np.array([need(c1) for c1 in grid])
+    values = needs(grid)  # one batched call: `coopmav plan` prints this bound every run
     if not np.isfinite(values).any():
         return math.inf
     k = int(np.argmin(values))
