@@ -76,7 +76,10 @@ def convex_hull(points: np.ndarray) -> np.ndarray:
     collinear points (Andrew's monotone chain; scipy.spatial's Qhull gives the same set,
     tests/test_planner_guess.py, but takes longer to import than a plan takes to solve).
     ValueError when the points span no area."""
-    pts = np.unique(np.asarray(points, dtype=float), axis=0)  # sorted by x, then y
+    pts = np.asarray(points, dtype=float).reshape(-1, 2)
+    pts = pts[np.lexsort((pts[:, 1], pts[:, 0]))]  # sorted by x, then y
+    # distinct rows (np.unique(axis=0) does the same but imports numpy.ma on every plan)
+    pts = pts[np.concatenate(([True], np.any(pts[1:] != pts[:-1], axis=1)))]
 
     def chain(seq: np.ndarray) -> list[np.ndarray]:
         out: list[np.ndarray] = []
