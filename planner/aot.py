@@ -97,13 +97,26 @@ def load() -> ModuleType | None:
     return module
 
 
-def _trampoline(name: str, target) -> object:
-    """A plain function `name(args...)` that calls the JIT dispatcher target: pycc compiles
-    an exported function with its default (Python) error model, the kernels want numpy's,
-    and the dispatcher keeps its own options when called from compiled code."""
-    params = ", ".join(inspect.signature(target.py_func).parameters)
+def _trampoline(name: str, target, entry) -> object:
+    """A plain function `name(*args, *array_results)` that calls the JIT dispatcher target,
+    copies its array results into the caller's arrays and returns its scalar results
+    (`planner.kernels.EntryPoint`). Also, pycc compiles an exported function with its
+    default (Python) error model, the kernels want numpy's: the dispatcher keeps its own
+    options when called from compiled code."""
+    params = list(inspect.signature(target.py_func).parameters)
+    is_array = entry.is_array()
+    outs = [f"_out{i}" for i, a in enumerate(is_array) if a]
+    lines = [f"def {name}({', '.join(params + outs)}):",
+             f"    r = _target({', '.join(params)})"]
+    if not entry.tuple_result:
+        lines.append("    return r")
+    else:
+        lines += [f"    _out{i}[...] = r[{i}]" for i, a in enumerate(is_array) if a]
+        scalars = [f"r[{i}]" for i, a in enumerate(is_array) if not a]
+        if scalars:
+            lines.append(f"    return ({', '.join(scalars)},)")
     namespace = {"_target": target}
-    exec(f"def {name}({params}):\n    return _target({params})\n", namespace)  # noqa: S102
+    exec("\n".join(lines) + "\n", namespace)  # noqa: S102
     return namespace[name]
 
 
@@ -135,7 +148,8 @@ def build(out_dir: Path | None = None) -> Path | None:
             cc.output_dir = tmp
             cc.target_cpu = "host"
             for name, dispatcher in entries.items():
-                cc.export(name, kernels.numba_signature(name))(_trampoline(name, dispatcher))
+                entry = kernels.SIGNATURES[name]
+                cc.export(name, entry.aot_signature())(_trampoline(name, dispatcher, entry))
             cc.compile()
             os.replace(Path(tmp) / file_name(), target)  # atomic: no half-written module
     except Exception as exc:  # pycc, setuptools or the C compiler: planning keeps the JIT

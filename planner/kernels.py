@@ -24,6 +24,7 @@ from __future__ import annotations
 import operator
 import os
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -49,63 +50,110 @@ THR_FIXED = 1
 THR_NORM = 2
 THR_MAX_NORM = 3
 
-#: Entry points: name -> (return type, argument types), numba's type syntax. The JIT
-#: compiles each entry point for exactly these types (its callers pass them); the
-#: ahead-of-time build exports it with them, and its callers' arguments are converted to
-#: them (`_converter`): an extension module does not check the arrays it is given.
-SIGNATURES: dict[str, tuple[str, tuple[str, ...]]] = {
-    "threshold_value": ("f8", ("i8", "f8[::1]", "f8")),
-    "split": ("UniTuple(f8[:, ::1], 2)", ("f8[:, ::1]", "f8")),
-    "gjk": ("Tuple((f8[::1], f8[::1], f8, f8, i8))", ("f8[:, ::1]", "f8[:, ::1]", "f8", "i8")),
-    "scalar_search": (
-        "Tuple((f8[::1], f8[::1], f8[::1], b1[::1]))",
+@dataclass(frozen=True)
+class EntryPoint:
+    """One kernel entry point's types (numba's type syntax).
+
+    args: argument types; the JIT compiles each entry point for exactly these (its callers
+    pass them). results: the result types, a tuple of them unless tuple_result is False.
+    shapes: the shapes of the array results, Python expressions of the arguments a0, a1, ...
+    The ahead-of-time build exports `name(*args, *array_results) -> scalar results`: the
+    caller allocates the arrays (`_checked`), because an extension module built by pycc
+    unpickles the ndarray type for every array it returns (~2 µs each, as long as the
+    small kernels themselves); it also does not check the arrays it is given, so its
+    callers' arguments are converted to the declared types first.
+    """
+
+    args: tuple[str, ...]
+    results: tuple[str, ...]
+    shapes: tuple[str, ...] = ()
+    tuple_result: bool = True
+
+    def is_array(self) -> tuple[bool, ...]:
+        """Per result: an array (allocated by the caller of the ahead-of-time build)."""
+        return tuple("[" in r for r in self.results)
+
+    def aot_signature(self) -> str:
+        """The ahead-of-time export's signature: the arguments, then one output array per
+        array result; returns the scalar results (a tuple, or the one scalar)."""
+        arrays = [r for r, a in zip(self.results, self.is_array(), strict=True) if a]
+        scalars = [r for r, a in zip(self.results, self.is_array(), strict=True) if not a]
+        if not self.tuple_result:
+            ret = scalars[0]
+        else:
+            ret = f"Tuple(({', '.join(scalars)},))" if scalars else "none"
+        return f"{ret}({', '.join(self.args + tuple(arrays))})"
+
+
+#: The entry points of `planner._search_kernels`.
+SIGNATURES: dict[str, EntryPoint] = {
+    "threshold_value": EntryPoint(("i8", "f8[::1]", "f8"), ("f8",), tuple_result=False),
+    "split": EntryPoint(("f8[:, ::1]", "f8"), ("f8[:, ::1]", "f8[:, ::1]"),
+                        ("a0.shape", "a0.shape")),
+    "gjk": EntryPoint(("f8[:, ::1]", "f8[:, ::1]", "f8", "i8"),
+                      ("f8[::1]", "f8[::1]", "f8", "f8", "i8"),
+                      ("a0.shape[:1]", "a1.shape[:1]")),
+    "scalar_search": EntryPoint(
         ("f8[:, :, ::1]", "i8", "i8", "f8[:, ::1]", "f8[::1]", "f8[:, ::1]", "f8[:, ::1]",
-         "f8[::1]", "f8[:, ::1]")),
-    "norm_search": (
-        "Tuple((f8[::1], f8[::1], f8[:, ::1], f8[::1]))",
+         "f8[::1]", "f8[:, ::1]"),
+        ("f8[::1]", "f8[::1]", "f8[::1]", "b1[::1]"),
+        ("a0.shape[:1]",) * 4),
+    "norm_search": EntryPoint(
         ("f8[:, :, ::1]", "f8[::1]", "f8", "f8", "f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]",
-         "f8[::1]")),
-    "spatial_search": (
-        "Tuple((f8, f8, f8, f8, b1, f8[::1], f8[::1]))",
+         "f8[::1]"),
+        ("f8[::1]", "f8[::1]", "f8[:, ::1]", "f8[::1]"),
+        ("a0.shape[:1]", "a0.shape[:1]", "a0.shape[:2]", "a0.shape[:1]")),
+    "spatial_search": EntryPoint(
         ("f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]", "f8[::1]",
-         "f8[:, ::1]", "f8[::1]", "f8", "f8")),
+         "f8[:, ::1]", "f8[::1]", "f8", "f8"),
+        ("f8", "f8", "f8", "f8", "b1", "f8[::1]", "f8[::1]"),
+        ("a0.shape[:1]", "a0.shape[:1]")),
 }
 
-
-def numba_signature(name: str) -> str:
-    """The entry point's signature as numba parses it, e.g. "f8(i8, f8[::1], f8)"."""
-    ret, args = SIGNATURES[name]
-    return f"{ret}({', '.join(args)})"
+_DTYPES = {"f8": "float64", "b1": "bool_", "i8": "int64"}
 
 
-def _array(ndim: int) -> Callable[[Any], np.ndarray]:
-    def convert(a: Any) -> np.ndarray:
-        out = np.ascontiguousarray(a, dtype=np.float64)
-        if out.ndim != ndim:
-            raise TypeError(f"expected a {ndim}-d array, got shape {out.shape}")
-        return out
-    return convert
+def _wrong_ndim(name: str, k: int, a: np.ndarray, ndim: int) -> TypeError:
+    return TypeError(f"{name}: argument {k} must be a {ndim}-d array, got shape {a.shape}")
 
 
-def _converter(arg: str) -> Callable[[Any], Any]:
-    """Conversion of one argument to its declared type: C-contiguous float64 of the
-    declared dimension (a copy only when needed), a float, an exact int."""
-    if "[" in arg:
-        return _array(arg.count(",") + 1)
-    return float if arg == "f8" else operator.index
-
-
-def _checked(fn: Callable[..., Any], args: tuple[str, ...]) -> Callable[..., Any]:
-    """fn called with its arguments converted to the declared types."""
-    convert = tuple(_converter(a) for a in args)
-
-    def call(*values: Any) -> Any:
-        if len(values) != len(convert):
-            raise TypeError(f"{fn.__name__} takes {len(convert)} arguments, got {len(values)}")
-        return fn(*[c(v) for c, v in zip(convert, values, strict=True)])
-
-    call.__name__ = call.__qualname__ = fn.__name__
-    call.__doc__ = fn.__doc__
+def _checked(name: str, fn: Callable[..., Any], entry: EntryPoint) -> Callable[..., Any]:
+    """The ahead-of-time export fn (`EntryPoint.aot_signature`) called as the JIT kernel
+    is: its arguments converted to the declared types (C-contiguous float64 arrays of the
+    declared dimension, copied only when needed; floats; exact ints), its array results
+    allocated here, the results returned in the kernel's order. Generated source: this
+    sits in every kernel call, and the plain statements cost a fraction of the loops'."""
+    params = [f"a{k}" for k in range(len(entry.args))]
+    body = []
+    for k, arg in enumerate(entry.args):
+        if "[" in arg:
+            ndim = arg.count(",") + 1
+            body += [f"a{k} = _asc(a{k}, _np.float64)",
+                     f"if a{k}.ndim != {ndim}: raise _wrong({name!r}, {k}, a{k}, {ndim})"]
+        else:
+            body.append(f"a{k} = {'_float' if arg == 'f8' else '_index'}(a{k})")
+    is_array = entry.is_array()
+    if not entry.tuple_result:
+        body.append(f"return _fn({', '.join(params)})")
+    else:
+        outs, shapes = [], iter(entry.shapes)
+        for i, (res, a) in enumerate(zip(entry.results, is_array, strict=True)):
+            if a:
+                outs.append(f"o{i}")
+                body.append(f"o{i} = _np.empty({next(shapes)}, _np.{_DTYPES[res[:2]]})")
+        body.append(f"s = _fn({', '.join(params + outs)})")
+        n_scalar = 0
+        parts = []
+        for i, a in enumerate(is_array):
+            parts.append(f"o{i}" if a else f"s[{n_scalar}]")
+            n_scalar += not a
+        body.append(f"return ({', '.join(parts)},)")
+    source = f"def {name}({', '.join(params)}):\n" + "".join(f"    {ln}\n" for ln in body)
+    namespace: dict[str, Any] = {"_np": np, "_asc": np.ascontiguousarray, "_float": float,
+                                 "_index": operator.index, "_wrong": _wrong_ndim, "_fn": fn}
+    exec(source, namespace)  # noqa: S102
+    call = namespace[name]
+    call.__doc__ = f"{name}{entry.aot_signature()}: the ahead-of-time build, argument-checked."
     return call
 
 
@@ -124,7 +172,8 @@ def aot_entry_points() -> dict[str, Callable[..., Any]] | None:
     module = aot.load()
     if module is None:
         return None
-    return {name: _checked(getattr(module, name), SIGNATURES[name][1]) for name in SIGNATURES}
+    return {name: _checked(name, getattr(module, name), entry)
+            for name, entry in SIGNATURES.items()}
 
 
 _backend: str | None = None

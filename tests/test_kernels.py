@@ -115,7 +115,7 @@ def test_aot_entry_points_convert_arguments_to_the_declared_types(builds):
         aot_entries["split"](np.ones(4), 0.5)
     with pytest.raises(TypeError):
         aot_entries["threshold_value"](0.5, np.zeros(3), 1.0)  # a float where an int goes
-    with pytest.raises(TypeError, match="takes 2 arguments"):
+    with pytest.raises(TypeError, match="argument"):
         aot_entries["split"](np.ones((1, 2)))
 
 
