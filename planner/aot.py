@@ -18,7 +18,6 @@ runs on the JIT (the `coopmav plan` start-up is then ~1 s longer).
 
 from __future__ import annotations
 
-import hashlib
 import importlib.machinery
 import importlib.util
 import inspect
@@ -28,6 +27,7 @@ import sys
 import tempfile
 import time
 import warnings
+import zlib
 from functools import lru_cache
 from pathlib import Path
 from types import ModuleType
@@ -58,13 +58,14 @@ def _cpu() -> bytes:
 
 @lru_cache(maxsize=1)
 def module_name() -> str:
-    """`_coopmav_kernels_<key>`: the extension's module name for the current sources."""
-    key = hashlib.sha256()
-    for name in _SOURCES:
-        key.update((_HERE / name).read_bytes())
-    key.update(np.__version__.encode())
-    key.update(_cpu())
-    return PREFIX + key.hexdigest()[:16]
+    """`_coopmav_kernels_<key>`: the extension's module name for the current sources. The
+    key is a 64-bit checksum (CRC-32 and Adler-32) of what the build depends on, not a
+    cryptographic hash: it tells builds apart, it does not authenticate one (whoever can
+    write the cache directory can write numba's cache too), and hashlib's OpenSSL load
+    would be a measurable part of `coopmav plan`'s start-up."""
+    data = b"\0".join([*((_HERE / name).read_bytes() for name in _SOURCES),
+                       np.__version__.encode(), _cpu()])
+    return PREFIX + f"{zlib.crc32(data):08x}{zlib.adler32(data):08x}"
 
 
 def file_name() -> str:

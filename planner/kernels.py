@@ -24,8 +24,7 @@ from __future__ import annotations
 import operator
 import os
 from collections.abc import Callable
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 
@@ -50,8 +49,7 @@ THR_FIXED = 1
 THR_NORM = 2
 THR_MAX_NORM = 3
 
-@dataclass(frozen=True)
-class EntryPoint:
+class EntryPoint(NamedTuple):
     """One kernel entry point's types (numba's type syntax).
 
     args: argument types; the JIT compiles each entry point for exactly these (its callers
