@@ -95,3 +95,22 @@ def test_coopmav_demo_help_outside_the_checkout(installed, tmp_path):
                          env=_clean_env(), capture_output=True, text=True, timeout=120)
     assert run.returncode == 0, run.stderr[-3000:]
     assert run.stdout.startswith("usage: coopmav demo")
+
+
+def test_ahead_of_time_build_of_an_installed_wheel_plans_without_numba(installed, tmp_path):
+    """`python -m planner.jit` after installing (what `make` does for a checkout) builds
+    the kernels' extension next to the installed package, saying so; `coopmav plan` then
+    loads it and never imports numba."""
+    build = subprocess.run([str(installed / "python"), "-m", "planner.jit"], cwd=tmp_path,
+                           env=_clean_env(), capture_output=True, text=True, timeout=900)
+    assert build.returncode == 0, build.stderr[-3000:]
+    assert "building the planner kernels ahead of time" in build.stderr, build.stderr
+    assert "(aot; cache:" in build.stderr, build.stderr
+    probe = ("import sys; from groundstation.cli import main; from planner import kernels; "
+             "main(['plan', 'ch4_single_integrator', '-o', 'plan.json', '-q']); "
+             "print(kernels.backend(), 'numba' in sys.modules)")
+    run = subprocess.run([str(installed / "python"), "-c", probe], cwd=tmp_path,
+                         env=_clean_env(), capture_output=True, text=True, timeout=600)
+    assert run.returncode == 0, run.stdout[-3000:] + run.stderr[-3000:]
+    assert run.stdout.split()[-2:] == ["aot", "False"], run.stdout[-3000:]
+    assert Plan.load(tmp_path / "plan.json").certified
