@@ -4,10 +4,11 @@
 `build` (run by `python -m planner.jit`, which `make` runs after installing) writes
 `_coopmav_kernels_<key><ext>` into the kernels' cache directory (`planner.jit`: the
 package's __pycache__ when writable, else the user cache directory); `load` imports it,
-in a millisecond, when one built from the current source is there. The key hashes the
-sources the build depends on (`_SOURCES`), the numpy version (the C API it was built
-against) and the CPU (the code is compiled for the host's instruction set, like numba's
-JIT), so a stale or foreign build is never loaded. Without a fresh build,
+in a millisecond, when one built from the current source is there. The key is a checksum
+of what the build depends on (`_SOURCES`, `planner.kernels`' signatures and constants), the
+numpy version (the C API it was built against) and the CPU (the code is compiled for the
+host's instruction set, like numba's JIT), so a stale or foreign build is never loaded
+(`module_name`). Without a fresh build,
 `planner.kernels` falls back to numba's JIT.
 
 numba.pycc needs setuptools and a C compiler (it compiles a small C glue module and links
@@ -41,8 +42,9 @@ from planner import jit
 BUILD_ESTIMATE_S = 40
 PREFIX = "_coopmav_kernels_"
 _HERE = Path(__file__).resolve().parent
-#: What the compiled code depends on: the kernels, their signatures and constants, this build.
-_SOURCES = ("_search_kernels.py", "kernels.py", "aot.py")
+#: What the compiled code depends on besides `planner.kernels`' constants and signatures
+#: (its upper-case names, keyed by value): the kernels and this build.
+_SOURCES = ("_search_kernels.py", "aot.py")
 
 
 def _cpu() -> bytes:
@@ -63,8 +65,11 @@ def module_name() -> str:
     cryptographic hash: it tells builds apart, it does not authenticate one (whoever can
     write the cache directory can write numba's cache too), and hashlib's OpenSSL load
     would be a measurable part of `coopmav plan`'s start-up."""
+    from planner import kernels
+
+    types = repr(sorted((k, v) for k, v in vars(kernels).items() if k.isupper()))
     data = b"\0".join([*((_HERE / name).read_bytes() for name in _SOURCES),
-                       np.__version__.encode(), _cpu()])
+                       types.encode(), np.__version__.encode(), _cpu()])
     return PREFIX + f"{zlib.crc32(data):08x}{zlib.adler32(data):08x}"
 
 

@@ -7,8 +7,9 @@ ahead-of-time extension, else numba's JIT.
   kernels with `numba.pycc` into a plain CPython extension module that needs numpy only.
   Loading it costs a millisecond; a planning process then never imports numba, whose import
   and CPU-target set-up (~1 s, more than the ch. 4 plan itself) dominated `coopmav plan`
-  (issue 16). The extension is found by a hash of the kernels' source, of this module (the
-  signatures, the constants) and of the numpy version, so a stale build is never used;
+  (issue 16). The extension is found by a checksum of the kernels' source, of this module
+  (the signatures, the constants), of numpy's version and of the CPU, so a stale build is
+  never used;
 - numba JIT with its on-disk cache (`planner.jit`): the fallback when no fresh extension is
   there (an installed wheel before `python -m planner.jit`, a numba without pycc). It
   compiles once, announcing it on stderr, and loads from its cache afterwards.
@@ -48,6 +49,7 @@ THR_PLAIN = 0
 THR_FIXED = 1
 THR_NORM = 2
 THR_MAX_NORM = 3
+
 
 class EntryPoint(NamedTuple):
     """One kernel entry point's types (numba's type syntax).
