@@ -157,8 +157,9 @@ def test_plan_with_the_aot_build_imports_no_numba_and_plans_what_the_jit_plans(
 
 
 def test_a_build_of_other_sources_is_never_loaded(builds, tmp_path):
-    """A copy of the package with the current build beside it loads it; once a kernel's
-    source changes (a comment), the key changes and the build is ignored."""
+    """A copy of the package with the current build beside it loads it, also with
+    `planner.kernels`' docstring edited; once a constant there or the kernels' source
+    changes (a comment), the key changes and the build is ignored."""
     site = tmp_path / "site"
     shutil.copytree(ROOT / "planner", site / "planner",
                     ignore=shutil.ignore_patterns("__pycache__"))
@@ -175,6 +176,14 @@ def test_a_build_of_other_sources_is_never_loaded(builds, tmp_path):
                               capture_output=True, text=True, timeout=120, check=True).stdout
 
     assert loads().strip() == "True"
+    table = site / "planner" / "kernels.py"
+    original = table.read_text()
+    table.write_text(original.replace('"""The planner', '"""Edited: the planner', 1))
+    assert loads().strip() == "True"  # a docstring is not what the build depends on
+    assert "MAX_BOXES = 4096\n" in original
+    table.write_text(original.replace("MAX_BOXES = 4096\n", "MAX_BOXES = 4097\n"))
+    assert loads().strip() == "False"  # a constant compiled into the kernels
+    table.write_text(original)
     source = site / "planner" / "_search_kernels.py"
     source.write_text(source.read_text() + "# changed\n")
     assert loads().strip() == "False"
