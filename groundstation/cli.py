@@ -98,6 +98,17 @@ def _fraction(text: str) -> float:
     return value
 
 
+def _count(text: str) -> int:
+    """An integer >= 1 (argparse type)."""
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer, got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1, got {text!r}")
+    return value
+
+
 def _add_flight_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("out/run"), help="run directory")
     p.add_argument("--rate", type=_positive, default=50.0, help="control rate, Hz (50)")
@@ -168,7 +179,8 @@ def _flight_config(args, live: bool):
                      link_loss=args.link_loss, land_wait_s=args.land_wait,
                      preflight=limits,
                      origin_from_vehicle=getattr(args, "origin_from_vehicle", None),
-                     gamma_transport=args.gamma_transport)
+                     gamma_transport=args.gamma_transport,
+                     agent_processes=getattr(args, "agent_processes", 1))
 
 
 def _progress(text: str) -> None:
@@ -709,6 +721,10 @@ def build_parser(commands_only: bool = False) -> argparse.ArgumentParser:
                    help="with --sim: serve the mock from a process of its own (a core of its "
                         "own for a large fleet; the mission runs on real time, not the "
                         "mock's)")
+    p.add_argument("--agent-processes", type=_count, default=1, metavar="N",
+                   help="serve the agents from N worker processes (a large fleet on several "
+                        "cores; γ over UDP, no live table; with --sim the mock gets a "
+                        "process of its own too); default 1: all in the ground station")
     p.add_argument("--speed-factor", type=_positive, default=1.0,
                    help="mission clock (and --sim mock) speed vs real time (1)")
     p.add_argument("--tlog-port", type=int, default=GCS_PORT,

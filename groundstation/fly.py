@@ -87,6 +87,7 @@ from groundstation.staging import (
     staging_transits,
 )
 from groundstation.tlog import TlogRecorder
+from groundstation.workers import AgentWorkers
 from offboard.agent import (
     BOOTING_STATES,
     AgentConfig,
@@ -155,6 +156,9 @@ class FlyConfig:
     needs none). origin_from_vehicle: take the mission origin from this vehicle's EKF
     origin instead. gamma_transport: what carries γ between the agents, "udp" (loopback
     unicast) or "zenoh" (Zenoh peers meshed on loopback, `coordination.zenoh_transport`).
+    agent_processes: serve the agents from this many worker processes
+    (`groundstation.workers`; UDP γ, no live table, a `ScaledClock` mission clock); 1 = all
+    in the ground station's process.
     """
 
     agent: AgentConfig = field(default_factory=default_agent_config)
@@ -176,8 +180,16 @@ class FlyConfig:
     require_origin: bool = True
     origin_from_vehicle: int | None = None
     gamma_transport: str = "udp"
+    agent_processes: int = 1
 
     def __post_init__(self) -> None:
+        if not (isinstance(self.agent_processes, int) and self.agent_processes >= 1):
+            raise ValueError(f"FlyConfig.agent_processes must be an integer >= 1, got "
+                             f"{self.agent_processes!r}")
+        if self.agent_processes > 1 and self.gamma_transport != "udp":
+            raise ValueError("FlyConfig.agent_processes > 1 carries γ between the workers "
+                             f"over UDP: gamma_transport must be 'udp', got "
+                             f"{self.gamma_transport!r}")
         if self.gamma_transport not in GAMMA_TRANSPORTS:
             raise ValueError(f"FlyConfig.gamma_transport must be one of {GAMMA_TRANSPORTS}, "
                              f"got {self.gamma_transport!r}")
@@ -334,6 +346,79 @@ def _exit_state(vid: int, st, link: VehicleLink, now: float, landing, failed: st
                      f"{failed or 'LAND not confirmed'}")
 
 
+def open_vehicle_link(vid: int, url: str, config: FlyConfig, clock: Clock, origin,
+                      *, served: int) -> VehicleLink:
+    """Vehicle vid's `VehicleLink` at url, opened (its port bound), with the ground
+    station's parameters and the receive budget of a process serving `served` links: a
+    quarter of one agent's slot of the round. PreflightError if the port cannot open."""
+    budget_s = min(0.002, 0.25 / (config.agent.rate_hz * served))
+    link = VehicleLink(url, clock=clock, mission_origin=origin, target_system=vid,
+                       params=DEFAULT_PARAMS + AIRFRAME_PARAMS + DATALINK_PARAMS,
+                       signing_key=config.signing.for_vehicle(vid), rx_budget_s=budget_s)
+    try:
+        link.open()
+    except LinkError as exc:
+        raise PreflightError(f"vehicle {vid}: {exc}") from exc
+    return link
+
+
+def connect_links(ids: Sequence[int], links: Sequence[VehicleLink], timeout_s: float) -> None:
+    """Connect all links at once (each waits for its heartbeat, origin, parameters; polled
+    by the caller afterwards); PreflightError naming the first vehicle that does not answer."""
+    with ThreadPoolExecutor(max_workers=max(1, min(len(links), 32))) as pool:
+        futures = [pool.submit(link.connect, timeout_s, background=False) for link in links]
+        errors = [f.exception() for f in futures]
+    for vid, link, error in zip(ids, links, errors, strict=True):
+        if isinstance(error, LinkError):
+            raise PreflightError(f"vehicle {vid} ({link.url}) not answering: "
+                                 f"{error}") from error
+        if error is not None:
+            raise error
+
+
+def fleet_coordination(plan: Plan, config: FlyConfig, start_t: float
+                       ) -> tuple[CoordinationLaw, list[list[Bernstein]], GammaEnvelope]:
+    """The fleet's γ law (6.5) with its bounds (2.19), each vehicle's agent segments and the
+    `GammaEnvelope` of the fleet's γ reports — the same in every process that flies agents."""
+    law = CoordinationLaw(config.gains, gamma_limits_for_plan(plan.curves, config.capability))
+    segments = [agent_segments(c, config.agent.rate_hz) for c in plan.curves]
+    return law, segments, gamma_envelope(law, segments, config.schedules, start_t)
+
+
+def udp_transports(ids: Sequence[int], config: FlyConfig, clock: Clock,
+                   envelope: GammaEnvelope | None) -> list[GammaTransport]:
+    """One opened UDP `GammaTransport` per vehicle id (loopback, ephemeral port), peers not
+    set yet (`set_gamma_peers` once every vehicle's address is known); an envelope of None
+    is set later (`GammaTransport.envelope`, before any γ flows)."""
+    out = []
+    for vid in ids:
+        tr = GammaTransport(vid, clock.now, timeout_s=config.gamma_timeout_s,
+                            rx_drop_probability=config.gamma_drop, seed=config.seed + vid,
+                            key=config.signing.mission, envelope=envelope,
+                            max_rate_hz=2.0 * config.agent.rate_hz)
+        tr.open()
+        out.append(tr)
+    return out
+
+
+def set_gamma_peers(transports: Sequence[GammaTransport],
+                    addresses: Mapping[int, tuple[str, int]]) -> None:
+    """Every transport's peers: all the fleet's γ addresses (id → address) but its own."""
+    for tr in transports:
+        tr.set_peers({j: a for j, a in addresses.items() if j != tr.vehicle_id})
+
+
+def build_agent(vid: int, link: VehicleLink, transport: GammaEndpoint, law: CoordinationLaw,
+                segments: Sequence[Bernstein], config: FlyConfig, clock: Clock,
+                out_dir: Path, start_t: float) -> tuple[ConsensusCoordinator, VehicleAgent]:
+    """Vehicle vid's coordinator (γ over `transport`) and agent (the flight VT law,
+    `controller_for` its parameters; cycles logged to vehicle_<vid>.jsonl)."""
+    coord = ConsensusCoordinator(law, transport, schedule=config.schedules.get(vid))
+    return coord, VehicleAgent(link, segments, clock, coordinator=coord,
+                               controller=controller_for(link.params), config=config.agent,
+                               log=CycleLog(out_dir / f"vehicle_{vid}.jsonl"), start_t=start_t)
+
+
 class GroundStation:
     """Fly `plan` on the vehicles at `urls` (one per plan vehicle, same order); see the
     module docstring. The constructor does no I/O."""
@@ -369,23 +454,21 @@ class GroundStation:
         self._restore: dict[int, float] = {}  # vehicle id → COM_OBL_RC_ACT before the flight
         self.simulator_pace: Callable[[], PaceRecord] | None = None
         """For a mock fleet: returns its `sitl_mock.fleet.PaceRecord` (run.json, report)."""
+        self.workers: AgentWorkers | None = None  # with config.agent_processes > 1
+        self._workers_ended = False
+        self._gamma_stats: dict[int, TransportStats] = {}  # γ counters, by vehicle id
+        self._worker_statustexts: dict[int, tuple[tuple[float, int, str], ...]] = {}
+        if self.config.agent_processes > 1 and not isinstance(self.clock, ScaledClock):
+            raise ValueError("agent_processes > 1: the workers share the mission clock only "
+                             f"as a ScaledClock, got {type(self.clock).__name__}")
 
     # ------------------------------------------------------------------ staging
     def open_links(self) -> None:
         """Bind every link's port (before a local fleet starts sending to it)."""
         origin = mission_origin(self.plan)
-        # Receive work per link and poll: a quarter of its agent's slot of the round.
-        budget_s = min(0.002, 0.25 / (self.config.agent.rate_hz * len(self.urls)))
         for vid, url in zip(self.plan.ids, self.urls, strict=True):
-            link = VehicleLink(url, clock=self.clock, mission_origin=origin, target_system=vid,
-                               params=DEFAULT_PARAMS + AIRFRAME_PARAMS + DATALINK_PARAMS,
-                               signing_key=self.config.signing.for_vehicle(vid),
-                               rx_budget_s=budget_s)
-            self.links.append(link)
-            try:
-                link.open()
-            except LinkError as exc:
-                raise PreflightError(f"vehicle {vid}: {exc}") from exc
+            self.links.append(open_vehicle_link(vid, url, self.config, self.clock, origin,
+                                                served=len(self.urls)))
 
     def say(self, text: str) -> None:
         """Tell the user (the `say` callback) and keep it for the report's notes."""
@@ -413,17 +496,7 @@ class GroundStation:
             except OSError as exc:
                 self._notes.append(f"no telemetry.tlog: GCS port {self.config.tlog_port} "
                                    f"busy ({exc})")
-        # Connect all vehicles at once (each waits for its heartbeat, origin, parameters).
-        with ThreadPoolExecutor(max_workers=min(len(self.links), 32)) as pool:
-            futures = [pool.submit(link.connect, self.config.connect_timeout_s,
-                                   background=False) for link in self.links]
-            errors = [f.exception() for f in futures]
-        for vid, link, error in zip(self.plan.ids, self.links, errors, strict=True):
-            if isinstance(error, LinkError):
-                raise PreflightError(f"vehicle {vid} ({link.url}) not answering: "
-                                     f"{error}") from error
-            if error is not None:
-                raise error
+        connect_links(self.plan.ids, self.links, self.config.connect_timeout_s)
         if cfg.origin_from_vehicle is not None:
             self._take_origin_from(cfg.origin_from_vehicle)
         self._wait_for_boot()
@@ -552,33 +625,19 @@ class GroundStation:
 
     def _build_agents(self) -> None:
         cfg = self.config
-        law = CoordinationLaw(cfg.gains, gamma_limits_for_plan(self.plan.curves,
-                                                               cfg.capability))
-        segments = [agent_segments(c, cfg.agent.rate_hz) for c in self.plan.curves]
-        envelope = gamma_envelope(law, segments, cfg.schedules, self.start_t)
+        law, segments, envelope = fleet_coordination(self.plan, cfg, self.start_t)
         if cfg.gamma_transport == "zenoh":
             self.transports.extend(self._zenoh_transports(envelope))
         else:
-            udp: list[GammaTransport] = []
-            for vid in self.plan.ids:
-                tr = GammaTransport(vid, self.clock.now, timeout_s=cfg.gamma_timeout_s,
-                                    rx_drop_probability=cfg.gamma_drop, seed=cfg.seed + vid,
-                                    key=cfg.signing.mission, envelope=envelope,
-                                    max_rate_hz=2.0 * cfg.agent.rate_hz)
-                tr.open()
-                udp.append(tr)
-                self.transports.append(tr)
-            addresses = dict(zip(self.plan.ids, (tr.address for tr in udp), strict=True))
-            for vid, tr in zip(self.plan.ids, udp, strict=True):
-                tr.set_peers({j: a for j, a in addresses.items() if j != vid})
+            udp = udp_transports(self.plan.ids, cfg, self.clock, envelope)
+            self.transports.extend(udp)
+            set_gamma_peers(udp, dict(zip(self.plan.ids, (tr.address for tr in udp),
+                                          strict=True)))
         for k, (vid, link) in enumerate(zip(self.plan.ids, self.links, strict=True)):
-            coord = ConsensusCoordinator(law, self.transports[k],
-                                         schedule=cfg.schedules.get(vid))
+            coord, agent = build_agent(vid, link, self.transports[k], law, segments[k], cfg,
+                                       self.clock, self.out_dir, self.start_t)
             self.coordinators.append(coord)
-            self.agents.append(VehicleAgent(
-                link, segments[k], self.clock, coordinator=coord,
-                controller=controller_for(link.params), config=cfg.agent,
-                log=CycleLog(self.out_dir / f"vehicle_{vid}.jsonl"), start_t=self.start_t))
+            self.agents.append(agent)
 
     def _zenoh_transports(self, envelope: GammaEnvelope) -> list[GammaEndpoint]:
         """One Zenoh peer per vehicle, meshed on loopback, each admitting the others' ids
@@ -611,13 +670,16 @@ class GroundStation:
         error: BaseException | None = None
         try:
             self.secure_link_loss()
-            self._build_agents()
-            if self.config.live:
-                from groundstation.live import LiveView
+            if self.config.agent_processes > 1:
+                reports = self._run_workers(timeout_s)
+            else:
+                self._build_agents()
+                if self.config.live:
+                    from groundstation.live import LiveView
 
-                live = LiveView(self).start()
-            reports = run_agents(self.agents, self.clock, rate_hz=self.config.agent.rate_hz,
-                                 timeout_s=timeout_s)
+                    live = LiveView(self).start()
+                reports = run_agents(self.agents, self.clock,
+                                     rate_hz=self.config.agent.rate_hz, timeout_s=timeout_s)
             if any(r.phase is not Phase.DONE for r in reports):
                 self._hear_last_words()
         except BaseException as exc:  # Ctrl-C / SIGTERM / SIGHUP, or a fault of our own
@@ -634,6 +696,8 @@ class GroundStation:
                 for agent in self.agents:
                     agent.abort(why)  # those in the air are sent NAV_LAND
                 reports = [a.report() for a in self.agents]
+                if self.workers is not None:  # each worker aborts its agents likewise
+                    reports = self._end_workers()
             self.land_all()
             if live is not None:
                 live.stop()
@@ -647,6 +711,80 @@ class GroundStation:
             raise error
         return FlightResult(tuple(reports), self.out_dir, summary, self.interrupted, signum,
                             tuple(self.exits))
+
+    # ------------------------------------------------------------------ agent workers
+    def _run_workers(self, timeout_s: float) -> list[AgentReport]:
+        """Fly with the agents in `config.agent_processes` workers (`groundstation.workers`):
+        hand the vehicles over (this process's links closed, the schedule shifted by the
+        hand-over time), serve until every worker reported, landing the vehicles of a worker
+        that dies; then take the links back."""
+        assert isinstance(self.clock, ScaledClock)
+        if self.config.live:
+            self._notes.append("no live table: the agents fly in worker processes")
+        t0 = self.clock.now()
+        for link in self.links:  # the workers bind the same ports
+            link.close()
+        self.workers = AgentWorkers(self.plan, self.urls, self.config,
+                                    clock_zero=self.clock.monotonic_at_zero,
+                                    speed_factor=self.clock.speed_factor, out_dir=self.out_dir,
+                                    processes=self.config.agent_processes)
+        addresses = self.workers.start()
+        # Connecting took the time it took: staging and start shift together, so the
+        # transits checked in preflight are the ones flown.
+        handover = self.clock.now() - t0
+        self.start_t += handover
+        self.workers.go(self.start_t, addresses, timeout_s - handover)
+        self.workers.wait(self._land_lost)
+        return self._end_workers()
+
+    def _end_workers(self) -> list[AgentReport]:
+        """Stop what still runs, keep the workers' words, take the links back."""
+        workers = self.workers
+        assert workers is not None
+        if self._workers_ended:
+            return workers.reports()
+        self._workers_ended = True
+        workers.stop()
+        for why in workers.lost.values():
+            self._notes.append(why)
+        for result in workers.results.values():
+            self._gamma_stats.update(result.gamma_stats)
+            self._worker_statustexts.update(result.statustexts)
+            if result.error is not None:
+                self._notes.append(f"agent worker: {result.error}")
+        self._reopen_links(self.plan.ids)
+        return workers.reports()
+
+    def _land_lost(self, ids: tuple[int, ...], why: str) -> None:
+        """A worker died with its agents unfinished: its vehicles, whose setpoints stopped,
+        are commanded to land from here at once (watched down by `land_all` at the end)."""
+        self.say(f"{why}: its vehicles are commanded to LAND")
+        links = self._reopen_links(ids)
+        land_fleet(links, self.clock, wait_s=0.0, gcs=self._tlog)
+
+    def _reopen_links(self, ids: Sequence[int]) -> dict[int, VehicleLink]:
+        """Open the links of vehicles `ids` again (their worker has let go of the ports)
+        and wait (bounded by the heartbeat timeout) for a heartbeat heard since: the
+        state the link kept is from before the flight."""
+        links = {vid: self.links[self.plan.ids.index(vid)] for vid in ids}
+        t0 = self.clock.now()
+        for vid, link in links.items():
+            try:
+                link.open()
+            except LinkError as exc:
+                self._notes.append(f"vehicle {vid}: link not reopened: {exc}")
+        waiting = dict(links)
+        while waiting:
+            for vid, link in list(waiting.items()):
+                try:
+                    link.poll(0.01 / len(links))
+                except LinkError:
+                    waiting.pop(vid)
+                    continue
+                st = link.state()
+                if st.heartbeat_age(self.clock.now()) <= self.clock.now() - t0 or st.lost:
+                    waiting.pop(vid)
+        return links
 
     def _hear_last_words(self, seconds: float = LAST_WORDS_S) -> None:
         """Keep polling the links a moment after a vehicle stopped short: PX4 sends its
@@ -740,11 +878,13 @@ class GroundStation:
             separation_m=float(self.plan.mission.separation.distance),
             tracking_allowance_m=self.plan.mission.separation.tracking_allowance,
             rate_hz=self.config.agent.rate_hz,
-            **gamma_counts(dict(zip(self.plan.ids, (tr.stats for tr in self.transports),
-                                    strict=False))),
+            **gamma_counts(self._gamma_stats or dict(zip(
+                self.plan.ids, (tr.stats for tr in self.transports), strict=False))),
             outcomes=outcomes, notes=tuple(self._notes),
-            statustexts={vid: tuple((st.t, st.severity, st.text) for st in link.statustexts())
-                         for vid, link in zip(self.plan.ids, self.links, strict=False)},
+            statustexts={vid: tuple(sorted(
+                (*((st.t, st.severity, st.text) for st in link.statustexts()),
+                 *self._worker_statustexts.get(vid, ()))))
+                for vid, link in zip(self.plan.ids, self.links, strict=False)},
             mock_min_speed_fraction=None if pace is None else (
                 pace.min_factor if math.isfinite(pace.min_factor) else None)))
         try:
@@ -842,7 +982,9 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     real time. fleet_params: PX4 parameters of every mock vehicle.
     mock_process: serve the mock from a child process (`sitl_mock.process.FleetProcess`:
     its own core for a large fleet); the mission clock is then real time × speed_factor,
-    not the mock's simulated time, and on_start gets that `FleetProcess`.
+    not the mock's simulated time, and on_start gets that `FleetProcess`. Agents in worker
+    processes (`FlyConfig.agent_processes` > 1) need that clock: the mock then runs in
+    its own process too.
     The mock is spawned in the mission frame, so a mission without an origin flies.
     """
     from sitl_mock.dynamics import QuadrotorParams
@@ -852,6 +994,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     from sitl_mock.process import FleetProcess
 
     cfg = config if config is not None else FlyConfig()
+    mock_process = mock_process or cfg.agent_processes > 1
     n = len(plan.curves)
     o = plan.mission.origin
     spawn = tuple((float(c.start[1]), float(c.start[0])) for c in plan.curves)  # (north, east)

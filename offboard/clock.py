@@ -56,6 +56,14 @@ class ScaledClock:
         """Mission time in seconds since the clock was made."""
         return (time.monotonic() - self._origin) * self.speed_factor
 
+    @classmethod
+    def sharing(cls, monotonic_at_zero: float, speed_factor: float = 1.0) -> ScaledClock:
+        """The clock of another process on this host whose `monotonic_at_zero` is given:
+        both read the same mission time (the host's monotonic clock is shared)."""
+        clock = cls(speed_factor)
+        clock._origin = _check_time("monotonic_at_zero", monotonic_at_zero)
+        return clock
+
     @property
     def monotonic_at_zero(self) -> float:
         """This host's `time.monotonic()` (s) at which `now()` is 0: processes on one host

@@ -1105,11 +1105,13 @@ class VehicleLink:
             self._next_heartbeat = max(self._next_heartbeat + 1.0, now + 0.5)
         tm = self._tm
         # Not while unread datagrams may hold the heartbeat (a backlog after a pause or under
-        # a flood), unless the socket has not been emptied for a whole timeout.
+        # a flood), unless the socket has not been emptied for a whole timeout; silence is
+        # counted from the port's (re)opening at the earliest: a closed port hears nothing
+        # (the ground station closes its links while agent workers fly the vehicles).
         since = self._backlog_since
         if (self._identified and not tm.lost
                 and (since is None or now - since > self.heartbeat_timeout_s)
-                and now - tm.t_heartbeat > self.heartbeat_timeout_s):
+                and now - max(tm.t_heartbeat, self._t_open) > self.heartbeat_timeout_s):
             tm.lost = True
             self._version += 1
             self._event("lost", f"no heartbeat for {now - tm.t_heartbeat:.2f} s")

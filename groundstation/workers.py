@@ -1,0 +1,293 @@
+"""The fleet's agents served by worker processes (`AgentWorkers`, `FlyConfig.agent_processes`).
+
+One Python process stepping every agent of a large fleet runs out of its core (and of
+Python's GIL): the receive and decode of each vehicle's telemetry and of every neighbour's
+γ grows with the fleet. With `agent_processes` = W the ground station, after its
+pre-flight checks, hands the vehicles to W spawned workers (contiguous groups in mission
+order): each opens its vehicles' links on the same URLs (the ground station closed its own
+ports for it), connects them, opens their γ transports and, once every worker told its γ
+addresses, builds the same agents as the in-process path (`groundstation.fly.build_agent`)
+and serves them with `offboard.agent.run_agents`. γ travels between workers as it does
+between agents in one process: over UDP on loopback. Every worker reads the ground station's
+mission clock (`offboard.clock.ScaledClock.sharing`), writes its vehicles' cycle logs and γ
+histories into the run directory and sends back its agents' reports, γ transport counters
+and PX4's words (STATUSTEXTs) heard during the flight.
+
+Safety: the ground station watches every worker. One that exits before its agents finished
+(killed, crashed) leaves its vehicles without setpoints: the ground station reopens their
+links at once and commands every one still armed in the air to land (`on_lost`) — PX4's
+offboard-loss failsafe, set to land before arming, is the second path. Ctrl-C at the
+terminal reaches the workers too, but they ignore SIGINT and leave the decision to the
+ground station, which forwards its interrupt (SIGINT, SIGTERM, SIGHUP) as SIGTERM
+(`stop`): each worker then aborts its agents as `run_agents` does on Ctrl-C (NAV_LAND for
+those in the air) and reports; the ground station then lands and watches down the fleet
+(`groundstation.fly.land_fleet`) on its reopened links.
+"""
+
+from __future__ import annotations
+
+import math
+import multiprocessing
+import signal
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from multiprocessing.connection import Connection, wait
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+from offboard.agent import AgentReport, Phase
+
+if TYPE_CHECKING:
+    from coordination.transport import TransportStats
+    from groundstation.fly import FlyConfig
+    from planner.plan import Plan
+
+#: Seconds a worker may take from its spawn to its vehicles connected (imports included).
+WORKER_START_TIMEOUT_S = 60.0
+#: Seconds a worker told to stop may take to abort its agents and report.
+WORKER_STOP_TIMEOUT_S = 10.0
+
+
+@dataclass(frozen=True)
+class WorkerJob:
+    """What one worker flies: vehicles `ids` (mission order) at `urls`, of `plan` with
+    `config`, on the mission clock that reads 0 at host monotonic time `clock_zero` and runs
+    `speed_factor` × real time, logging into `out_dir`."""
+
+    plan: Plan
+    ids: tuple[int, ...]
+    urls: tuple[str, ...]
+    config: FlyConfig
+    clock_zero: float
+    speed_factor: float
+    out_dir: Path
+
+
+@dataclass(frozen=True)
+class WorkerResult:
+    """A worker's last word: its agents' reports and γ transport counters (by vehicle id),
+    PX4's STATUSTEXTs heard on its links ((t, severity, text) by vehicle id), and why it
+    stopped early, if it did."""
+
+    reports: Mapping[int, AgentReport] = field(default_factory=dict)
+    gamma_stats: Mapping[int, TransportStats] = field(default_factory=dict)
+    statustexts: Mapping[int, tuple[tuple[float, int, str], ...]] = field(default_factory=dict)
+    error: str | None = None
+
+
+def split_fleet(ids: Sequence[int], processes: int) -> list[tuple[int, ...]]:
+    """`processes` contiguous, near-equal groups of `ids` (none empty)."""
+    n = len(ids)
+    w = max(1, min(processes, n))
+    return [tuple(ids[k * n // w:(k + 1) * n // w]) for k in range(w)]
+
+
+def _serve(job: WorkerJob, conn: Connection) -> None:
+    """Worker: connect the vehicles, open the γ transports, fly the agents, report."""
+    from groundstation.fly import (
+        build_agent,
+        connect_links,
+        fleet_coordination,
+        open_vehicle_link,
+        set_gamma_peers,
+        udp_transports,
+    )
+    from groundstation.shutdown import ShutdownSignals
+    from groundstation.staging import mission_origin
+    from offboard.agent import run_agents
+    from offboard.clock import ScaledClock
+
+    links, transports, agents, coordinators = [], [], [], []
+    result = WorkerResult()
+    with ShutdownSignals("coopmav agent worker"):
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # the ground station decides (SIGTERM)
+        try:
+            cfg = job.config
+            clock = ScaledClock.sharing(job.clock_zero, job.speed_factor)
+            origin = mission_origin(job.plan)
+            for vid, url in zip(job.ids, job.urls, strict=True):
+                links.append(open_vehicle_link(vid, url, cfg, clock, origin,
+                                               served=len(job.ids)))
+            connect_links(job.ids, links, cfg.connect_timeout_s)
+            index = [job.plan.ids.index(vid) for vid in job.ids]
+            go: tuple = ()
+            # The envelope depends on start_t, which the ground station fixes once every
+            # worker is ready: the transports open now (their addresses), the law later.
+            transports = udp_transports(job.ids, cfg, clock, envelope=None)
+            conn.send(("ready", {tr.vehicle_id: tr.address for tr in transports}))
+            go = conn.recv()
+            if go[0] != "go":
+                return
+            _, start_t, addresses, timeout_s = go
+            law, segments, envelope = fleet_coordination(job.plan, cfg, start_t)
+            for tr in transports:
+                tr.envelope = envelope
+            set_gamma_peers(transports, addresses)
+            for k, vid, link, tr in zip(index, job.ids, links, transports, strict=True):
+                coord, agent = build_agent(vid, link, tr, law, segments[k], cfg, clock,
+                                           job.out_dir, start_t)
+                coordinators.append(coord)
+                agents.append(agent)
+            reports = run_agents(agents, clock, rate_hz=cfg.agent.rate_hz, timeout_s=timeout_s)
+            result = WorkerResult(reports=dict(zip(job.ids, reports, strict=True)))
+        except KeyboardInterrupt as exc:  # SIGTERM from the ground station: run_agents has
+            # aborted the agents (those in the air were sent NAV_LAND)
+            result = WorkerResult(reports={vid: a.report() for vid, a in
+                                           zip(job.ids, agents, strict=False)},
+                                  error=f"interrupted ({exc})")
+        except (EOFError, OSError) as exc:  # the ground station went away
+            result = WorkerResult(error=f"{type(exc).__name__}: {exc}")
+        except Exception as exc:  # noqa: BLE001 - reported to the ground station, which lands
+            for a in agents:
+                a.abort(f"agent worker error: {type(exc).__name__}: {exc}")
+            result = WorkerResult(reports={vid: a.report() for vid, a in
+                                           zip(job.ids, agents, strict=False)},
+                                  error=f"{type(exc).__name__}: {exc}")
+        finally:
+            for vid, coord in zip(job.ids, coordinators, strict=False):
+                coord.write_history(job.out_dir / f"gamma_{vid}.jsonl")
+            result = WorkerResult(
+                reports=result.reports, error=result.error,
+                gamma_stats={tr.vehicle_id: tr.stats for tr in transports},
+                statustexts={vid: tuple((st.t, st.severity, st.text)
+                                        for st in link.statustexts())
+                             for vid, link in zip(job.ids, links, strict=False)})
+            for a in agents:
+                a.close()
+            for tr in transports:
+                tr.close()
+            for link in links:
+                link.close()
+            try:
+                conn.send(("done", result))
+            except OSError:
+                pass
+
+
+class AgentWorkers:
+    """The fleet's agents in `processes` spawned workers (see the module docstring). The
+    constructor does no I/O; `start()` spawns them and returns once every worker has
+    connected its vehicles; `go()` starts the flight; `wait()` serves until all finished;
+    `stop()` interrupts them; `reports()` in mission order."""
+
+    def __init__(self, plan: Plan, urls: Sequence[str], config: FlyConfig, *,
+                 clock_zero: float, speed_factor: float, out_dir: Path, processes: int,
+                 start_timeout_s: float = WORKER_START_TIMEOUT_S) -> None:
+        by_id = dict(zip(plan.ids, urls, strict=True))
+        self.jobs = [WorkerJob(plan, ids, tuple(by_id[v] for v in ids), config, clock_zero,
+                               speed_factor, out_dir) for ids in split_fleet(plan.ids, processes)]
+        self.plan = plan
+        self.start_timeout_s = start_timeout_s
+        self.results: dict[int, WorkerResult] = {}  # worker index → its last word
+        self.lost: dict[int, str] = {}  # worker index → why it ended without one
+        self._procs: list[multiprocessing.process.BaseProcess] = []
+        self._conns: list[Connection] = []
+
+    def start(self) -> dict[int, tuple[str, int]]:
+        """Spawn the workers; returns every vehicle's γ address once all are ready.
+        RuntimeError (workers stopped) if one cannot connect its vehicles."""
+        ctx = multiprocessing.get_context("spawn")
+        for k, job in enumerate(self.jobs):
+            parent, child = ctx.Pipe()
+            proc = ctx.Process(target=_serve, args=(job, child), name=f"agents-{k}",
+                               daemon=True)
+            proc.start()
+            child.close()
+            self._procs.append(proc)
+            self._conns.append(parent)
+        addresses: dict[int, tuple[str, int]] = {}
+        for k, conn in enumerate(self._conns):
+            kind, detail = self._first_word(k, conn)
+            if kind != "ready":
+                self.stop()
+                raise RuntimeError(f"agent worker {k} (vehicles {self._vids(k)}): {detail}")
+            addresses.update(detail)
+        return addresses
+
+    def _first_word(self, k: int, conn: Connection) -> tuple[str, Any]:
+        if not conn.poll(self.start_timeout_s):
+            return "error", f"not ready within {self.start_timeout_s:g} s"
+        try:
+            kind, detail = conn.recv()
+        except EOFError:
+            return "error", f"exited with code {self._procs[k].exitcode} before it was ready"
+        if kind == "done":
+            self.results[k] = detail
+            return "error", detail.error or "stopped before it was ready"
+        return kind, detail
+
+    def _vids(self, k: int) -> str:
+        return ", ".join(map(str, self.jobs[k].ids))
+
+    def go(self, start_t: float, addresses: Mapping[int, tuple[str, int]],
+           timeout_s: float) -> None:
+        """Start every worker's agents: tracking begins at start_t (mission clock)."""
+        for conn in self._conns:
+            conn.send(("go", start_t, dict(addresses), timeout_s))
+
+    def wait(self, on_lost: Callable[[tuple[int, ...], str], None],
+             poll_s: float = 0.2) -> None:
+        """Serve until every worker has reported or died; `on_lost(ids, why)` at once for
+        the vehicles of a worker that died with its agents unfinished."""
+        while len(self.results) + len(self.lost) < len(self.jobs):
+            pending = [k for k in range(len(self.jobs))
+                       if k not in self.results and k not in self.lost]
+            ready = set(wait([self._conns[k] for k in pending]
+                             + [self._procs[k].sentinel for k in pending], poll_s))
+            for k in pending:
+                conn, proc = self._conns[k], self._procs[k]
+                if conn in ready or proc.sentinel in ready:
+                    self._collect(k, block_s=0.0 if conn in ready else 0.5)
+                    if k not in self.results and not proc.is_alive():
+                        why = (f"agent worker {k} (vehicles {self._vids(k)}) exited with code "
+                               f"{proc.exitcode} before its agents finished")
+                        self.lost[k] = why
+                        on_lost(self.jobs[k].ids, why)
+
+    def _collect(self, k: int, block_s: float) -> None:
+        conn = self._conns[k]
+        try:
+            while conn.poll(block_s):
+                kind, detail = conn.recv()
+                if kind == "done":
+                    self.results[k] = detail
+                    return
+        except (EOFError, OSError):
+            return
+
+    def stop(self) -> None:
+        """Interrupt the workers still flying (SIGTERM: each aborts its agents, landing
+        those in the air) and collect their reports (bounded); then reap every process."""
+        for k, proc in enumerate(self._procs):
+            if k not in self.results and proc.is_alive():
+                proc.terminate()
+        for k, proc in enumerate(self._procs):
+            if k not in self.results and k not in self.lost:
+                self._collect(k, block_s=WORKER_STOP_TIMEOUT_S)
+                if k not in self.results:
+                    self.lost[k] = (f"agent worker {k} (vehicles {self._vids(k)}) did not "
+                                    "report when stopped")
+            proc.join(WORKER_STOP_TIMEOUT_S)
+            if proc.is_alive():
+                proc.kill()
+                proc.join()
+        for conn in self._conns:
+            conn.close()
+
+    def result_of(self, vid: int) -> tuple[WorkerResult | None, str | None]:
+        """(the last word of vehicle vid's worker or None, why it is missing)."""
+        k = next(k for k, job in enumerate(self.jobs) if vid in job.ids)
+        return self.results.get(k), self.lost.get(k)
+
+    def reports(self) -> list[AgentReport]:
+        """Every vehicle's agent report, mission order; an ABORTED one saying why for a
+        vehicle whose worker gave none."""
+        out = []
+        for vid in self.plan.ids:
+            result, why = self.result_of(vid)
+            rep = None if result is None else result.reports.get(vid)
+            if rep is None:
+                rep = AgentReport(Phase.ABORTED, why or (result.error if result else None)
+                                  or "agent worker gave no report", 0, math.nan, ())
+            out.append(rep)
+        return out
