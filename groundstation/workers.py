@@ -204,6 +204,11 @@ class AgentWorkers:
             addresses.update(detail)
         return addresses
 
+    @property
+    def pids(self) -> list[int | None]:
+        """Each worker's process id (fault tests)."""
+        return [proc.pid for proc in self._procs]
+
     def _first_word(self, k: int, conn: Connection) -> tuple[str, Any]:
         if not conn.poll(self.start_timeout_s):
             return "error", f"not ready within {self.start_timeout_s:g} s"

@@ -611,6 +611,7 @@ class VehicleLink:
         self._heard: dict[tuple[int, int], tuple[int, int]] = {}  # (sysid, compid) → type, ap
         self._next_heartbeat = -math.inf
         self._t_open = 0.0
+        self._peer: tuple[str, int] | None = None  # the UDP peer locked onto, kept by close()
         self._backlog_since: float | None = None  # clock time polls began to leave data
         self._counts = dict.fromkeys(
             ("rx_messages", "rx_bad", "rx_unsigned", "rx_foreign", "rx_foreign_source",
@@ -625,7 +626,8 @@ class VehicleLink:
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
-        """Open the port (binds/connects the socket, `offboard.ports`). Idempotent."""
+        """Open the port (binds/connects the socket, `offboard.ports`). Idempotent. Opened
+        again after `close()`, a UDP link stays locked onto the vehicle it identified."""
         if self._port is not None:
             return
         try:
@@ -644,6 +646,12 @@ class VehicleLink:
         if not port.datagrams:
             self._stream_parser = mavlink.MAVLink(None)
             self._stream_parser.robust_parsing = True
+        elif self._identified and self._peer is not None and port.peer is None:
+            try:  # reopened: the vehicle identified before is the only one heard
+                port.lock(self._peer)
+            except OSError as exc:
+                port.close()
+                raise LinkError(f"{self.url}: cannot open: {exc}") from exc
         self._port = port
         self._t_open = self.clock.now()
         self._next_heartbeat = self._t_open
@@ -754,6 +762,8 @@ class VehicleLink:
         if self._port is not None:
             with self._lock:
                 self._port_counts()
+                if self._port.datagrams:
+                    self._peer = self._port.peer
             self._port.close()
             self._port = None
 

@@ -477,6 +477,37 @@ def test_accepted_mode_that_never_shows_raises():
 
 
 # ---------------------------------------------------------------------------- liveness
+def test_reopened_udpin_link_talks_to_its_vehicle_and_counts_silence_from_reopening():
+    """Closed while another process flew the vehicle on its port (agent workers), then
+    opened again: the link stays locked onto the vehicle it identified (commands reach it
+    before anything new was heard), and the silence while it was closed is not a loss."""
+    clock = ManualClock()
+    probe = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    probe.bind(("127.0.0.1", 0))
+    port = probe.getsockname()[1]
+    probe.close()
+    link = VehicleLink(f"udpin://127.0.0.1:{port}", clock=clock, mission_origin=None,
+                       params=())
+    link.open()
+    with FakeVehicle(4, send_to=link.local_address) as peer:
+        link.connect(3.0, background=False)
+        vehicle = link.peer_address
+        link.close()
+        peer.heartbeats = False
+        clock.advance(10.0)  # far beyond the heartbeat timeout
+        link.open()
+        assert link.local_address[1] == port and link.peer_address == vehicle
+        link.poll()
+        assert not link.state().lost
+        link.set_mode_command(Px4Mode.HOLD)
+        assert _until(lambda: any(m.command == mavlink.MAV_CMD_DO_SET_MODE
+                                  for m in peer.of_type("COMMAND_LONG")))
+        clock.advance(link.heartbeat_timeout_s + 0.1)
+        link.poll()
+        assert link.state().lost  # silence since the reopening does count
+    link.close()
+
+
 def test_heartbeat_loss_is_reported_at_once_and_recovery_too():
     seen = []
     with FakeVehicle() as peer:
