@@ -180,6 +180,7 @@ class AgentWorkers:
         self.start_timeout_s = start_timeout_s
         self.results: dict[int, WorkerResult] = {}  # worker index → its last word
         self.lost: dict[int, str] = {}  # worker index → why it ended without one
+        self.flying = False  # go() was sent
         self._procs: list[multiprocessing.process.BaseProcess] = []
         self._conns: list[Connection] = []
 
@@ -229,6 +230,7 @@ class AgentWorkers:
         """Start every worker's agents: tracking begins at start_t (mission clock)."""
         for conn in self._conns:
             conn.send(("go", start_t, dict(addresses), timeout_s))
+        self.flying = True
 
     def wait(self, on_lost: Callable[[tuple[int, ...], str], None],
              poll_s: float = 0.2) -> None:
