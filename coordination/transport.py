@@ -31,6 +31,7 @@ nothing leaves the host) or the loopback broadcast address 127.255.255.255 (SO_B
 from __future__ import annotations
 
 import ipaddress
+import math
 import socket
 import struct
 import sys
@@ -115,10 +116,10 @@ class GammaMessage:
             raise ValueError(f"mission_id must be in 0..255, got {self.mission_id}")
         if not 0 <= self.seq < SEQ_MODULO:
             raise ValueError(f"seq must be in 0..{SEQ_MODULO - 1}, got {self.seq}")
-        if not (np.isfinite(self.t) and self.t >= 0.0):
+        if not (math.isfinite(self.t) and self.t >= 0.0):  # math: n² of these a cycle
             raise ValueError(f"t must be finite and >= 0, got {self.t}")
         for name in ("gamma", "gamma_dot"):
-            if not np.isfinite(getattr(self, name)):
+            if not math.isfinite(getattr(self, name)):
                 raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
 
     def predicted_gamma(self, t: float) -> float:
@@ -353,27 +354,65 @@ class GammaCodec:
             mavlink2.PROTOCOL_MARKER_V2,
         ):
             raise PacketError("malformed", "not a MAVLink frame")
-        m = decode_frame(self._mav, datagram)
-        if m.get_type() != "DEBUG_VECT" or m.name != GAMMA_NAME:
-            raise PacketError("other", f"{m.get_type()} is not DEBUG_VECT {GAMMA_NAME!r}")
-        z = float(m.z)
-        if not (np.isfinite(m.x) and np.isfinite(m.y) and np.isfinite(z)):
+        if self.key is None and datagram[0] == mavlink2.PROTOCOL_MARKER_V2 and not datagram[2]:
+            sysid, time_usec, x, y, z = _unpack_gamma(datagram)
+        else:  # signed (the signature is checked), v1 or with flags: pymavlink decodes it
+            m = decode_frame(self._mav, datagram)
+            if m.get_type() != "DEBUG_VECT" or m.name != GAMMA_NAME:
+                raise PacketError("other", f"{m.get_type()} is not DEBUG_VECT {GAMMA_NAME!r}")
+            sysid, time_usec, x, y, z = m.get_srcSystem(), m.time_usec, m.x, m.y, m.z
+        z = float(z)
+        if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z)):
             raise PacketError("malformed", "non-finite field")
-        if z != np.floor(z) or not 0.0 <= z < 256 * SEQ_MODULO:
+        if z != math.floor(z) or not 0.0 <= z < 256 * SEQ_MODULO:
             raise PacketError("malformed", f"z = {z} is not a mission/sequence word")
         word = int(z)
-        sysid = m.get_srcSystem()
         try:
             return GammaMessage(
                 vehicle_id=sysid,
                 mission_id=word // SEQ_MODULO,
                 seq=word % SEQ_MODULO,
-                t=m.time_usec * 1e-6,
-                gamma=m.time_usec * 1e-6 + float(m.x),
-                gamma_dot=float(m.y),
+                t=time_usec * 1e-6,
+                gamma=time_usec * 1e-6 + float(x),
+                gamma_dot=float(y),
             )
         except ValueError as exc:
             raise PacketError("malformed", str(exc)) from None
+
+
+#: DEBUG_VECT's MAVLink 2 payload (fields by size: time_usec, x, y, z, name[10]), its id
+#: and CRC seed byte, for `_unpack_gamma`.
+_DEBUG_VECT = struct.Struct("<Qfff10s")
+_DEBUG_VECT_ID = mavlink2.MAVLINK_MSG_ID_DEBUG_VECT
+_DEBUG_VECT_CRC_EXTRA = mavlink2.MAVLink_debug_vect_message.crc_extra
+_GAMMA_NAME_FIELD = GAMMA_NAME.encode().ljust(10, b"\0")
+
+
+def _unpack_gamma(frame: bytes) -> tuple[int, int, float, float, float]:
+    """(sysid, time_usec, x, y, z) of an unsigned MAVLink 2 frame (no incompat flags)
+    holding DEBUG_VECT "GAMMA", checked as pymavlink checks it (length, id, CRC with the
+    message's CRC_EXTRA, MAVLink 2 trailing-zero truncation) with one struct unpack: in a
+    large fleet every agent hears every other at the loop rate (n² frames a cycle), and
+    pymavlink's generic decode of each is most of the agents' CPU. PacketError
+    malformed / other."""
+    n = frame[1]
+    if len(frame) != n + 12:
+        raise PacketError("malformed", f"frame of {len(frame)} bytes, header says {n + 12}")
+    if frame[7] | frame[8] << 8 | frame[9] << 16 != _DEBUG_VECT_ID:
+        raise PacketError("other", f"message id {frame[7] | frame[8] << 8 | frame[9] << 16} "
+                          f"is not DEBUG_VECT {GAMMA_NAME!r}")
+    if n > _DEBUG_VECT.size:
+        raise PacketError("malformed", f"DEBUG_VECT payload of {n} bytes")
+    crc = mavlink2.x25crc(frame[1:10 + n])
+    crc.accumulate(bytes((_DEBUG_VECT_CRC_EXTRA,)))
+    if crc.crc != frame[10 + n] | frame[11 + n] << 8:
+        raise PacketError("malformed", "invalid MAVLink CRC")
+    time_usec, x, y, z, name = _DEBUG_VECT.unpack(frame[10:10 + n].ljust(_DEBUG_VECT.size,
+                                                                          b"\0"))
+    if name != _GAMMA_NAME_FIELD:
+        raise PacketError("other", f"DEBUG_VECT {name.rstrip(bytes(1))!r} is not "
+                          f"{GAMMA_NAME!r}")
+    return frame[5], time_usec, x, y, z
 
 
 def signing_timestamp_from_unix(unix_s: float) -> int:

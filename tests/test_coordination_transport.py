@@ -102,6 +102,30 @@ def test_frame_is_a_standard_debug_vect_any_mavlink_parser_reads():
     assert frame[0] == mavlink2.PROTOCOL_MARKER_V2
 
 
+@settings(max_examples=200, deadline=None)
+@given(vehicle=st.integers(1, 255), seq=st.integers(0, SEQ_MODULO - 1),
+       t=st.floats(0.0, 1e5), lead=st.floats(-50.0, 50.0), gamma_dot=st.floats(-3.0, 3.0),
+       flip=st.integers(0, 60))
+def test_unsigned_gamma_decodes_as_pymavlink_decodes_it(vehicle, seq, t, lead, gamma_dot,
+                                                       flip):
+    """The unsigned fast path (one struct unpack, `_unpack_gamma`) gives what pymavlink's
+    decode gives (MAVLink 2 trims trailing zero bytes: short payloads too), and a frame with
+    any byte changed is refused, never decoded to other values."""
+    tx, rx = GammaCodec(vehicle), GammaCodec(256 - vehicle)
+    frame = tx.encode(GammaMessage(vehicle, 0, seq, t, t + lead, gamma_dot))
+    m = mavlink2.MAVLink(None).parse_buffer(frame)[0]
+    got = rx.decode(frame)
+    assert got.vehicle_id == m.get_srcSystem() and got.seq == int(m.z) % SEQ_MODULO
+    assert got.t == m.time_usec * 1e-6 and got.gamma == m.time_usec * 1e-6 + m.x
+    assert got.gamma_dot == m.y
+    k = flip % len(frame)
+    bad = bytearray(frame)
+    bad[k] ^= 0x5A
+    with pytest.raises(PacketError) as refused:  # the CRC covers every byte after the magic
+        rx.decode(bytes(bad))
+    assert refused.value.kind in ("malformed", "other")
+
+
 def test_bad_messages_name_the_field():
     with pytest.raises(ValueError, match="gamma"):
         GammaMessage(1, 0, 0, 1.0, float("nan"), 1.0)
