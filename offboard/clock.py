@@ -42,8 +42,11 @@ class ScaledClock:
     """
 
     # Sleeps shorter than this (real seconds) are finished by spinning: the OS timer slack
-    # (~50-100 us on Linux) would otherwise become loop jitter.
-    _SPIN_S = 200e-6
+    # (Linux: 50 us, /proc/self/timerslack_ns; a sleep returns ~80 us late at the median)
+    # would otherwise become loop jitter. No more than that: `run_agents` waits once per
+    # agent slot, so a fleet of n agents at 50 Hz spins n × 50 times a second — at 200 us,
+    # 32 agents spun a third of a core away from the mock and the other agents.
+    _SPIN_S = 100e-6
 
     def __init__(self, speed_factor: float = 1.0) -> None:
         speed_factor = float(speed_factor)
