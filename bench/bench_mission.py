@@ -10,7 +10,9 @@ abreast, 3 m apart, fly a 10 m rest-to-rest line in 6 s at 3 m altitude
 wall seconds), the control loop rate (median over vehicles of 1/median cycle period, and
 the slowest vehicle's mean rate, cycles over its logged span), p99 loop jitter, CPU of
 the whole run — the ground station and every child process it waited for (mock, workers)
-— in cores (CPU seconds per wall second) and per vehicle, mission success (arrived,
+— in cores (CPU seconds per wall second) and per vehicle, measured and scaled to real
+time (÷ mock RTF: on a shared machine a starved run does its work slower, so the
+measured figure says what it got, the scaled one what the fleet needs), mission success (arrived,
 arrival spread, min separation, max tracking error, γ loss), and the ratio of rate, jitter
 and CPU per vehicle to the first row of the same run; and the machine's load (`uptime`)
 before each row, as the machine is shared.
@@ -61,7 +63,10 @@ def run(n: int, out: Path, mock_process: bool = False, agent_processes: int = 1)
     s = result.summary
     return {"n": n, "mock": layout + (f" ×{agent_processes}" if agent_processes > 1 else ""),
             "rtf": s.get("mock_realtime_factor"), "wall_s": wall, "cpu": cpu / wall,
-            "cpu_vehicle": cpu / wall / n, "rate": s["loop_rate_hz"],
+            "cpu_vehicle": cpu / wall / n,
+            "cpu_vehicle_1x": (cpu / wall / n / s["mock_realtime_factor"]
+                               if s.get("mock_realtime_factor") else None),
+            "rate": s["loop_rate_hz"],
             "rate_min": slowest_rate_hz(run_dir, plan.ids),
             "jitter": s["loop_jitter_p99_s"], "arrived": s["vehicles_arrived"],
             "failsafe": s["vehicles_failsafe"],
@@ -100,7 +105,8 @@ def main() -> int:
     print(f"mission benchmark (runs in {out}; {os.cpu_count()} cores); ratios vs the first "
           "row of each layout")
     head = ("n", "layout", "mock RTF", "rate Hz", "slowest Hz", "rate ratio", "jitter p99 ms",
-            "jitter ratio", "CPU cores", "CPU/vehicle", "CPU/veh ratio", "arrived",
+            "jitter ratio", "CPU cores", "CPU/vehicle", "CPU/veh ratio", "CPU/veh at 1x",
+            "at 1x ratio", "arrived",
             "failsafe", "spread s", "min sep m", "max e_p m", "γ lost", "wall s", "load 1m")
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
@@ -113,6 +119,8 @@ def main() -> int:
             fmt(ratio(r["jitter"], base["jitter"]), ".2f"),
             fmt(r["cpu"], ".2f"), fmt(r["cpu_vehicle"], ".3f"),
             fmt(ratio(r["cpu_vehicle"], base["cpu_vehicle"]), ".2f"),
+            fmt(r["cpu_vehicle_1x"], ".3f"),
+            fmt(ratio(r["cpu_vehicle_1x"], base["cpu_vehicle_1x"]), ".2f"),
             f"{r['arrived']}/{r['n']}", str(r["failsafe"]), fmt(r["spread"], ".3f"),
             fmt(r["sep"], ".2f"), fmt(r["err"], ".2f"), fmt(r["lost"], ".3f"),
             fmt(r["wall_s"], ".1f"), fmt(r["load"], ".2f")]))
