@@ -110,7 +110,6 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                                                served=len(job.ids)))
             connect_links(job.ids, links, cfg.connect_timeout_s)
             index = [job.plan.ids.index(vid) for vid in job.ids]
-            go: tuple = ()
             # The envelope depends on start_t, which the ground station fixes once every
             # worker is ready: the transports open now (their addresses), the law later.
             transports = udp_transports(job.ids, cfg, clock, envelope=None)
@@ -135,9 +134,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
             result = WorkerResult(reports={vid: a.report() for vid, a in
                                            zip(job.ids, agents, strict=False)},
                                   error=f"interrupted ({exc})")
-        except (EOFError, OSError) as exc:  # the ground station went away
-            result = WorkerResult(error=f"{type(exc).__name__}: {exc}")
         except Exception as exc:  # noqa: BLE001 - reported to the ground station, which lands
+            # (EOFError: the ground station went away before the go)
             for a in agents:
                 a.abort(f"agent worker error: {type(exc).__name__}: {exc}")
             result = WorkerResult(reports={vid: a.report() for vid, a in
