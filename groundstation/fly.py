@@ -19,7 +19,9 @@ gives every vehicle a
 `VehicleAgent` whose γ comes from a `ConsensusCoordinator` over its own UDP
 `GammaTransport` on loopback (agents talk only through the transport, so moving one to a
 companion computer changes addresses only), serves all agents from one thread
-(`run_agents`), optionally shows the live table, and writes the run directory
+(`run_agents`) — or, with `FlyConfig.agent_processes` > 1, hands the vehicles to that
+many worker processes flying the same agents (`groundstation.workers`) and takes the
+links back afterwards — optionally shows the live table, and writes the run directory
 (`groundstation.report`), including a MAVLink telemetry log recorded on the GCS port.
 
 Whatever ends a run — the mission done, a timeout, Ctrl-C / SIGTERM / SIGHUP
