@@ -27,8 +27,13 @@ $(KERNELS): $(STAMP) planner/_search_kernels.py planner/kernels.py planner/aot.p
 demo: $(KERNELS)
 	$(PY) -m groundstation demo --out out/demo
 
+# The suite in two runs: everything but the real-PX4 flights on $(TEST_WORKERS) workers
+# (pytest-xdist; most tests wait on flights paced in real time), then the PX4 SITL flights
+# alone, so that PX4's real-time simulator gets the CPU it needs.
+TEST_WORKERS ?= 2
 test: $(KERNELS)
-	$(PY) -m pytest -q
+	$(PY) -m pytest -q -m "not px4" -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q -m px4
 
 bench: $(KERNELS)
 	for b in bench/bench_*.py; do $(PY) $$b || exit 1; done
