@@ -364,11 +364,8 @@ def cmd_demo(args) -> int:
     import scenarios
 
     mission = scenarios.path(DEMO_SCENARIO)
-    args.mission, args.plan, args.sim, args.connect, args.tlog_port = (
-        str(mission), None, True, None, None)
-    args.gcs_forward = None
     print(f"planning {mission.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
-    code = cmd_fly(args)
+    code = cmd_fly(demo_fly_args(args, mission))
     if code > 128:  # interrupted: the vehicles were landed and the run written
         return code
     path = args.out / "summary.json"
@@ -379,6 +376,18 @@ def cmd_demo(args) -> int:
     if not ok:
         print("demo: ran under " + run_load(summary))
     return code if code else (0 if ok else 1)
+
+
+def demo_fly_args(demo_args: argparse.Namespace, mission: Path) -> argparse.Namespace:
+    """The `fly` options the demo flies with: `fly MISSION --sim` with fly's own defaults
+    (so an option added to `fly` needs nothing here), the demo's options over them, no
+    telemetry port and no GCS relay."""
+    args = build_parser().parse_args(["fly", str(mission), "--sim"])
+    for name, value in vars(demo_args).items():
+        if name not in ("command", "func"):
+            setattr(args, name, value)
+    args.tlog_port, args.gcs_forward = None, None
+    return args
 
 
 def run_load(summary: dict) -> str:

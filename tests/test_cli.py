@@ -54,6 +54,26 @@ def test_a_failed_demo_says_how_busy_the_machine_was():
     assert run_load({}).startswith("mock real-time factor n/a, agent loop n/a Hz")
 
 
+def test_demo_flies_with_every_option_of_fly(tmp_path, monkeypatch):
+    """`demo` is `fly --sim` of the demo scenario: every option `fly` reads is there (an
+    option added to `fly` alone made `make demo` fail with an AttributeError), with the
+    demo's own values where it has them."""
+    import argparse
+
+    import groundstation.cli as cli
+
+    flown: list[argparse.Namespace] = []
+    monkeypatch.setattr(cli, "cmd_fly", lambda args: flown.append(args) or 0)
+    main(["demo", "--out", str(tmp_path), "--speed-factor", "2", "--no-live"])
+    (args,) = flown
+    fly = vars(cli.build_parser().parse_args(["fly", "m.yaml", "--sim"]))
+    assert set(fly) - {"func"} <= set(vars(args))
+    assert args.sim and args.connect is None and args.plan is None
+    assert Path(args.mission).stem == cli.DEMO_SCENARIO
+    assert (args.out, args.speed_factor, args.no_live) == (tmp_path, 2.0, True)
+    assert args.tlog_port is None and args.gcs_forward is None
+
+
 def simulate(tmp_path, scenario: str, *extra: str) -> dict:
     """Run `coopmav simulate` (scenario: a file in scenarios/ or a path) into tmp_path."""
     assert main(["simulate", str(SCENARIOS / scenario), "--out", str(tmp_path), *extra]) == 0
