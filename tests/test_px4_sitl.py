@@ -32,8 +32,12 @@ CROSSING = scenario_path("px4_crossing_4")
 #: The crossing's starts are the PX4 homes (east, north metres from PX4's default home).
 PX4_HOMES_ENU = tuple((v.start[0], v.start[1]) for v in load_mission(CROSSING).vehicles)
 #: Where a landed vehicle may stand from its plan's end (m, horizontal): LAND descends where
-#: the vehicle is, and the position is EKF2's estimate (GPS noise of a few decimetres).
-LANDED_TOL_M = 1.0
+#: the vehicle is, and the position is EKF2's estimate. Beyond the tracking error, measured
+#: on this SIH (telemetry.tlog of a 1-vehicle flight): the estimate moves 0.3–0.7 m during
+#: PX4's LAND descent and wanders a few decimetres more once on the ground (EKF2's velocity
+#: estimate off by 0.3–0.5 m/s while the position stood still); 5 of 12 vehicle landings
+#: ended 1.04–1.37 m from the goal. Neighbouring goals are ≥ 4 m apart.
+LANDED_TOL_M = 1.5
 FLY_TIMEOUT_S = 300.0
 #: Bound on ‖e_p‖ = ‖p_d − p̂‖ while tracking on PX4 SITL, per vehicle (m). p̂ is EKF2's
 #: estimate, what the VT law tracks (its own error against SIH's truth, 0.2–0.5 m, is the
