@@ -160,11 +160,14 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("COM_DL_LOSS_T", 10.0, lo=5.0, hi=300.0),
     ParamSpec("SIH_KDV", 0.9, lo=0.0, hi=10.0),
     ParamSpec("SIH_MASS", 1.0, lo=0.05, hi=50.0),
-    ParamSpec("SIM_DELAY", 0.0, lo=0.0, hi=1.0),
+    ParamSpec("SIM_DELAY", 0.032, lo=0.0, hi=1.0),
     ParamSpec("SIM_NOISE_P", 0.0, lo=0.0, hi=10.0),
     ParamSpec("SIM_NOISE_V", 0.0, lo=0.0, hi=10.0),
-    ParamSpec("SIM_RATE_TAU", 0.05, lo=0.001, hi=1.0),
+    ParamSpec("SIM_RATE_TAU", 0.052, lo=0.001, hi=1.0),
+    ParamSpec("SIM_THR_DELAY", 0.012, lo=0.0, hi=1.0),
     ParamSpec("SIM_THR_TAU", 0.03, lo=0.001, hi=1.0),
+    ParamSpec("SIM_YAW_DELAY", 0.12, lo=0.0, hi=1.0),
+    ParamSpec("SIM_YAW_TAU", 0.325, lo=0.001, hi=1.0),
     ParamSpec("THR_MDL_FAC", 0.0, lo=0.0, hi=1.0),
 )
 """Parameters the mock models. ``SIH_*`` as PX4's SIH simulator; ``SIM_*`` are mock-only
@@ -177,7 +180,10 @@ PHYSICS_PARAMS = {
     "SIM_NOISE_P": "noise_p_m",
     "SIM_NOISE_V": "noise_v_mps",
     "SIM_RATE_TAU": "rate_time_constant_s",
+    "SIM_THR_DELAY": "thrust_input_delay_s",
     "SIM_THR_TAU": "thrust_time_constant_s",
+    "SIM_YAW_DELAY": "yaw_input_delay_s",
+    "SIM_YAW_TAU": "yaw_rate_time_constant_s",
     "THR_MDL_FAC": "thrust_model_factor",
 }
 """Parameter name → ``QuadrotorParams`` field it drives."""

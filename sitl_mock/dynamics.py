@@ -5,17 +5,19 @@ Model (thesis eq. 5.1, plus what the thesis leaves to the autopilot):
     ṗ = v
     m v̇ = m g e3 − T R e3 − k_d (v − w)          (NED, thrust along −z of FRD)
     Ṙ = R ω^                                      (R = R_ned_frd maps FRD vectors to NED)
-    ω̇ = (sat(ω_sp) − ω) / τ_ω                     (first-order closed rate loop)
-    Ṫ = (T_sp − T) / τ_T                           (motor / thrust lag)
+    ω̇ = (sat(ω_sp(t − d)) − ω) / τ_ω              (first-order closed rate loop, per axis)
+    Ṫ = (T_sp(t − d) − T) / τ_T                    (motor / thrust lag)
 
 with the PX4 thrust curve ``T_sp = T_max ((1 − a) u + a u²)`` for normalised collective
 thrust ``u ∈ [0, 1]`` (``a`` = ``THR_MDL_FAC``) and ``T_max`` chosen so that ``u =
 hover_thrust_norm`` (PX4 ``MPC_THR_HOVER``) balances gravity. Linear drag ``k_d`` acts on the
 air-relative velocity (wind ``w`` = constant + Ornstein–Uhlenbeck gusts), as PX4's SIH model
 does (``SIH_KDV``). Ground contact: the vehicle cannot sink below z = 0; on the ground it
-rests level with zero velocity and rates until the thrust lifts it. A configurable input
-delay holds commands back by a whole number of physics steps; optional Gaussian noise is
-applied only to the *observed* state (``observe``), never to the truth.
+rests level with zero velocity and rates until the thrust lifts it. The input delay d
+holds commands back by a whole number of physics steps (one d for roll and pitch, one for
+yaw, one for thrust; τ_ω is one for roll and pitch, one for yaw): together they are PX4's
+inner loop as an offboard client meets it (see ``QuadrotorParams``). Optional Gaussian
+noise is applied only to the *observed* state (``observe``), never to the truth.
 
 Integration is fixed-step RK4 at ``1 / dt_max_s`` ≥ 250 Hz, vectorised over ``n``
 vehicles; wind and noise come from ``numpy.random.default_rng(seed)`` so runs are
@@ -33,6 +35,7 @@ Public API::
         .observe(i) -> VehicleState                 truth + sensor noise
         .observe_all() -> FleetObservation          the same for every vehicle (arrays)
         .t_s, .p_ned, .v_ned, .R_ned_frd, .omega_frd, .thrust_n, .on_ground  (arrays)
+    fit_delayed_lag(dt_s, u, y) -> (d, τ, gain, rms)   inner-loop step-response fit
 
 With ``ideal_inner_loop=True`` the commanded body rates and thrust are applied instantly
 (no rate/thrust lag, no delay): the plant becomes exactly eq. 5.1 with ω and T as inputs,
@@ -75,6 +78,29 @@ class QuadrotorParams:
     ``hover_thrust_norm`` = 0.5 (``MPC_THR_HOVER``), and type_mask 128 / zero rates / thrust
     0.75 from the ground climbs to ≈ 5 m/s in ≈ 3 s (net 0.5 g against linear drag
     0.9 N·s/m on 1 kg).
+
+    The inner loop (``rate_time_constant_s``, ``yaw_rate_time_constant_s`` and the three
+    input delays) is PX4's rate controller (``src/modules/mc_rate_control``; SITL defaults
+    MC_ROLLRATE_P 0.15, I 0.2, D 0.003, MC_YAWRATE_P 0.2, I 0.1, K 1) on SIH's motors
+    (SIH_T_TAU 0.05 s, SIH_Q_MAX 0.1 N·m, SIH_L_ROLL 0.2 m, SIH_IXX 0.025, SIH_IZZ 0.03
+    kg·m²) as ``bench/step_px4_rates.py`` measured it end to end: SET_ATTITUDE_TARGET body
+    rates and thrust (type_mask 128) sent → ATTITUDE body rates / HIGHRES_IMU z specific
+    force, ± 1 rad/s rate doublets and ± 0.08 thrust doublets in hover, fitted
+    y = lag_τ(u(t − d)) by `fit_delayed_lag`. PX4 SITL (commit 752ecd3d, SIH quadrotor),
+    3 flights at load 3–5 on 2 cores; the same flight on the mock gives its own d and τ back
+    (d = 0 before these defaults):
+
+    - roll / pitch: d = 28–36 ms, τ = 45–60 ms (gain 1.1: a little overshoot) → 32 ms, 52 ms;
+    - yaw: d = 120–124 ms, τ = 320–330 ms → 120 ms, 325 ms. PX4's yaw is weak: SIH's rotor
+      drag torque (SIH_Q_MAX) is small against its yaw inertia and PX4's allocator gives yaw
+      the lowest priority, so the response is a slow, nearly rate-limited ramp;
+    - thrust: d = 12 ms, τ = 20–30 ms (2 flights; HIGHRES_IMU's noise dominates the fit's
+      residual): 12 ms, and τ stays 30 ms.
+
+    Without the delays the mock's attitude loop had ≈ 20° more phase margin than PX4's at
+    the flight attitude gain (k_R = 10 1/s): PX4's flights show a ≈ 2 Hz attitude
+    oscillation in the commanded rates (94 % of their power in 1.5–3 Hz on the 1-vehicle
+    crossing of ``bench/bench_px4.py``) that the undelayed mock did not have.
     """
 
     mass_kg: float = 1.0
@@ -83,8 +109,10 @@ class QuadrotorParams:
     thrust_model_factor: float = 0.0
     """PX4 ``THR_MDL_FAC``: 0 = linear thrust curve, 1 = quadratic."""
     linear_drag_n_s_per_m: float = 0.9
-    rate_time_constant_s: float = 0.05
-    """Time constant of the closed body-rate loop (first-order response)."""
+    rate_time_constant_s: float = 0.052
+    """Time constant of the closed roll and pitch rate loops (first-order response)."""
+    yaw_rate_time_constant_s: float = 0.325
+    """Time constant of the closed yaw rate loop."""
     thrust_time_constant_s: float = 0.03
     max_rate_frd: tuple[float, float, float] = (
         math.radians(220.0),
@@ -92,8 +120,12 @@ class QuadrotorParams:
         math.radians(200.0),
     )
     """Saturation of commanded body rates, rad/s (PX4 MC_ROLLRATE_MAX/PITCHRATE/YAWRATE)."""
-    input_delay_s: float = 0.0
-    """Transport delay of rate/thrust commands, rounded to whole physics steps."""
+    input_delay_s: float = 0.032
+    """Delay of roll and pitch rate commands, rounded to whole physics steps."""
+    yaw_input_delay_s: float = 0.12
+    """Delay of yaw rate commands, rounded to whole physics steps."""
+    thrust_input_delay_s: float = 0.012
+    """Delay of thrust commands, rounded to whole physics steps."""
     wind_ned: tuple[float, float, float] = (0.0, 0.0, 0.0)
     """Constant wind velocity in NED, m/s."""
     gust_std_mps: float = 0.0
@@ -106,9 +138,10 @@ class QuadrotorParams:
     noise_omega_radps: float = 0.0
 
     def __post_init__(self) -> None:
-        positive = ("mass_kg", "rate_time_constant_s", "thrust_time_constant_s",
-                    "gust_time_constant_s")
-        non_negative = ("linear_drag_n_s_per_m", "input_delay_s", "gust_std_mps",
+        positive = ("mass_kg", "rate_time_constant_s", "yaw_rate_time_constant_s",
+                    "thrust_time_constant_s", "gust_time_constant_s")
+        non_negative = ("linear_drag_n_s_per_m", "input_delay_s", "yaw_input_delay_s",
+                        "thrust_input_delay_s", "gust_std_mps",
                         "noise_p_m", "noise_v_mps", "noise_att_rad", "noise_omega_radps")
         for f in fields(self):
             if f.name in positive + non_negative:
@@ -239,15 +272,16 @@ class QuadrotorSim:
         self.gust_ned = np.zeros((n, 3))
         self._params: list[QuadrotorParams] = []
         self._mass = np.zeros(n)
-        self._tau_w = np.zeros(n)
+        self._tau_w = np.ones((n, 3))
         self._tau_t = np.zeros(n)
         self._max_rate = np.zeros((n, 3))
         self._wind = np.zeros((n, 3))
         self._gust_std = np.zeros(n)
         self._gust_tau = np.ones(n)
-        self._delay_steps = np.zeros(n, dtype=int)
+        self._delay_steps = np.zeros((n, 4), dtype=int)   # roll, pitch, yaw, thrust
         self._drag_per_kg = np.zeros(n)
-        self._rows = np.arange(n)
+        self._rows = np.arange(n)[:, None]
+        self._channels = np.arange(4)[None, :]
         self._M = np.zeros((n, _N_FEAT, 19))
         self._phi = np.zeros((n, _N_FEAT))
         self._phi_outer = self._phi[:, 19:46].reshape(n, 9, 3)   # a view: R ⊗ ω block
@@ -280,13 +314,16 @@ class QuadrotorSim:
 
     def _load_params(self, i: int, p: QuadrotorParams) -> None:
         self._mass[i] = p.mass_kg
-        self._tau_w[i] = p.rate_time_constant_s
+        self._tau_w[i] = (p.rate_time_constant_s, p.rate_time_constant_s,
+                          p.yaw_rate_time_constant_s)
         self._tau_t[i] = p.thrust_time_constant_s
         self._max_rate[i] = p.max_rate_frd
         self._wind[i] = p.wind_ned
         self._gust_std[i] = p.gust_std_mps
         self._gust_tau[i] = p.gust_time_constant_s
-        self._delay_steps[i] = round(p.input_delay_s / self.dt_max_s)
+        d, d_yaw, d_thrust = (round(x / self.dt_max_s) for x in
+                              (p.input_delay_s, p.yaw_input_delay_s, p.thrust_input_delay_s))
+        self._delay_steps[i] = (d, d, d_yaw, d_thrust)
         self._max_thrust[i] = p.max_thrust_n
         self._thr_fac[i] = p.thrust_model_factor
         self._drag_per_kg[i] = p.linear_drag_n_s_per_m / p.mass_kg
@@ -362,12 +399,13 @@ class QuadrotorSim:
     def _system_matrix(self, p: QuadrotorParams) -> NDArray[np.float64]:
         """(49, 19) matrix M with ẋ = φ(x) M + c for one vehicle (see ``_deriv``)."""
         M = np.zeros((_N_FEAT, 19))
+        tau_w = (p.rate_time_constant_s, p.rate_time_constant_s, p.yaw_rate_time_constant_s)
         for j in range(3):
             M[3 + j, j] = 1.0                                         # ṗ = v
             M[3 + j, 3 + j] = -p.linear_drag_n_s_per_m / p.mass_kg    # −k_d v / m
             M[46 + j, 3 + j] = -1.0 / p.mass_kg                       # −(T/m) R e3
             if not self.ideal_inner_loop:
-                M[15 + j, 15 + j] = -1.0 / p.rate_time_constant_s     # −ω / τ_ω
+                M[15 + j, 15 + j] = -1.0 / tau_w[j]                   # −ω / τ_ω
         if not self.ideal_inner_loop:
             M[18, 18] = -1.0 / p.thrust_time_constant_s               # −T / τ_T
         for r in range(3):                                            # Ṙ = R ω^
@@ -431,7 +469,8 @@ class QuadrotorSim:
             self._hist_head = (self._hist_head + 1) % hist.shape[0]
             hist[self._hist_head, :, :3] = omega_cmd
             hist[self._hist_head, :, 3] = thrust_cmd
-            delayed = hist[(self._hist_head - self._delay_steps) % hist.shape[0], self._rows]
+            delayed = hist[(self._hist_head - self._delay_steps) % hist.shape[0], self._rows,
+                           self._channels]
             omega_sp, thrust_sp = delayed[:, :3], delayed[:, 3]
         if self._has_gusts:
             decay = np.exp(-h / self._gust_tau)[:, None]
@@ -445,7 +484,7 @@ class QuadrotorSim:
             self._c_base = c_base
         c = c_base.copy()
         if not self.ideal_inner_loop:
-            c[:, 15:18] = omega_sp / self._tau_w[:, None]
+            c[:, 15:18] = omega_sp / self._tau_w
             c[:, 18] = thrust_sp / self._tau_t
         k1 = self._deriv(x0, c)
         k2 = self._deriv(x0 + (0.5 * h) * k1, c)
@@ -529,3 +568,39 @@ class QuadrotorSim:
         o = self.observe_all()
         return VehicleState(o.t_s, o.p_ned[i], o.v_ned[i], o.R_ned_frd[i], o.omega_frd[i],
                             float(o.thrust_n[i]), o.specific_force_frd[i], bool(o.on_ground[i]))
+
+
+FIT_DELAYS_S = np.arange(0.0, 0.3, 0.004)
+"""Delays `fit_delayed_lag` tries by default, s (one physics step of 250 Hz apart)."""
+FIT_TAUS_S = np.arange(0.005, 0.6, 0.005)
+"""Time constants `fit_delayed_lag` tries by default, s."""
+
+
+def fit_delayed_lag(dt_s: float, u: ArrayLike, y: ArrayLike,
+                    delays_s: ArrayLike = FIT_DELAYS_S, taus_s: ArrayLike = FIT_TAUS_S
+                    ) -> tuple[float, float, float, float]:
+    """(d, τ, gain, rms residual) of y ≈ gain · lag_τ(u(t − d)) + b for a command ``u`` held
+    over each sample and its response ``y``, both (k,) on one grid of step ``dt_s``: the
+    (d, τ) on the grids with the least rms residual, gain and b by least squares. lag_τ is
+    the exact first-order response to a zero-order-held input."""
+    from scipy.signal import lfilter
+
+    u = np.asarray(u, dtype=float)
+    y = np.asarray(y, dtype=float)
+    if u.ndim != 1 or u.shape != y.shape or u.size < 4:
+        raise ValueError("u and y must be 1-D series of one length >= 4")
+    if not (math.isfinite(dt_s) and dt_s > 0.0):
+        raise ValueError(f"dt_s must be > 0, got {dt_s}")
+    best = (math.inf, math.nan, math.nan, math.nan)
+    for d in np.asarray(delays_s, dtype=float):
+        shift = min(round(d / dt_s), u.size - 1)
+        u_d = np.concatenate([np.full(shift, u[0]), u[:u.size - shift]])
+        for tau in np.asarray(taus_s, dtype=float):
+            a = math.exp(-dt_s / tau)
+            x = lfilter([1.0 - a], [1.0, -a], u_d, zi=[a * u_d[0]])[0]
+            A = np.column_stack([x, np.ones_like(x)])
+            coef = np.linalg.lstsq(A, y, rcond=None)[0]
+            cost = float(np.sqrt(np.mean((y - A @ coef) ** 2)))
+            if cost < best[0]:
+                best = (cost, float(d), float(tau), float(coef[0]))
+    return best[1], best[2], best[3], best[0]

@@ -8,7 +8,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
-from sitl_mock.dynamics import G_MPS2, QuadrotorParams, QuadrotorSim
+from sitl_mock.dynamics import G_MPS2, QuadrotorParams, QuadrotorSim, fit_delayed_lag
 from sitl_mock.geo import EARTH_RADIUS_M, GeoOrigin
 
 DT = 1.0 / 250.0
@@ -66,13 +66,20 @@ def test_constant_rate_ideal_integrates_to_exponential():
     np.testing.assert_allclose(sim.state(0).R_ned_frd, expected, atol=1e-9)
 
 
-def test_constant_rate_first_order_loop_lags_by_tau():
-    tau = 0.05
-    sim = QuadrotorSim(1, QuadrotorParams(rate_time_constant_s=tau))
+@pytest.mark.parametrize("axis", [0, 2])
+def test_constant_rate_first_order_loop_lags_by_tau(axis):
+    """Roll/pitch and yaw have their own τ: a rate step integrates to t − τ (1 − e^{−t/τ})."""
+    tau, tau_yaw = 0.05, 0.2
+    sim = QuadrotorSim(1, QuadrotorParams(rate_time_constant_s=tau,
+                                          yaw_rate_time_constant_s=tau_yaw,
+                                          input_delay_s=0.0, yaw_input_delay_s=0.0))
     sim.reset(0, (0.0, 0.0, -50.0))
-    _run(sim, 1.0, [0.0, 0.0, 1.0], 0.5)
-    yaw = Rotation.from_matrix(sim.state(0).R_ned_frd).as_euler("ZYX")[0]
-    assert yaw == pytest.approx(1.0 * (1.0 - tau * (1.0 - math.exp(-1.0 / tau))), abs=1e-6)
+    omega = np.zeros(3)
+    omega[axis] = 0.5
+    _run(sim, 1.0, omega, 0.5)
+    angle = Rotation.from_matrix(sim.state(0).R_ned_frd).as_rotvec()[axis]
+    t = tau_yaw if axis == 2 else tau
+    assert angle == pytest.approx(0.5 * (1.0 - t * (1.0 - math.exp(-1.0 / t))), abs=1e-6)
 
 
 def test_rates_saturate_at_max_rate():
@@ -143,15 +150,72 @@ def test_gusts_are_deterministic_per_seed():
     assert not np.allclose(a[0][0], a[0][1])  # vehicles get independent gusts
 
 
-def test_input_delay_holds_commands_back():
+NO_DELAY = {"input_delay_s": 0.0, "yaw_input_delay_s": 0.0, "thrust_input_delay_s": 0.0}
+
+
+@pytest.mark.parametrize(("field", "channels"), [("input_delay_s", [0, 1]),
+                                                 ("yaw_input_delay_s", [2]),
+                                                 ("thrust_input_delay_s", [3])])
+def test_input_delay_holds_commands_back(field, channels):
+    """Each delay holds back its own commands only (channels roll, pitch, yaw, thrust)."""
     delay = 0.1
-    sim = QuadrotorSim(2, [QuadrotorParams(input_delay_s=delay), QuadrotorParams()])
+    sim = QuadrotorSim(2, [QuadrotorParams(**{**NO_DELAY, field: delay}),
+                           QuadrotorParams(**NO_DELAY)])
     for i in range(2):
         sim.reset(i, (0.0, 0.0, -20.0))
-    _run(sim, delay - DT, [0.0, 0.0, 1.0], 0.5)
-    assert sim.omega_frd[0, 2] == 0.0 < sim.omega_frd[1, 2]
-    _run(sim, 2 * DT, [0.0, 0.0, 1.0], 0.5)
-    assert sim.omega_frd[0, 2] > 0.0
+    omega = np.array([0.3, 0.3, 0.3])
+    thrust = 0.8   # from hover (0.5)
+
+    def response():
+        return np.column_stack([sim.omega_frd, sim.thrust_n - G_MPS2])
+
+    _run(sim, delay - DT, omega, thrust)
+    held = np.isin(np.arange(4), channels)
+    assert np.all(response()[0, held] == 0.0) and np.all(response()[1] > 0.0)
+    assert np.all(response()[0, ~held] > 0.0)
+    _run(sim, 2 * DT, omega, thrust)
+    assert np.all(response()[0] > 0.0)
+
+
+PX4_STEP_RESPONSE = {
+    "roll": ((0.028, 0.036), (0.045, 0.060)),
+    "pitch": ((0.032, 0.036), (0.045, 0.055)),
+    "yaw": ((0.120, 0.124), (0.320, 0.330)),
+    "thrust": ((0.012, 0.012), (0.020, 0.030)),
+}
+"""PX4 SITL's inner loop as bench/step_px4_rates.py measured it (commit 752ecd3d, SIH
+quadrotor, default parameters; 3 flights, thrust 2): ranges over the flights of the fitted
+delay d and time constant τ (s) of ω = lag_τ(ω_sp(t − d)) from SET_ATTITUDE_TARGET body rates
+to ATTITUDE, and of thrust to HIGHRES_IMU's z specific force."""
+
+
+def test_default_inner_loop_has_px4s_measured_step_response():
+    """The default mock's rate and thrust doublets, fitted as the bench fits PX4's, land in
+    PX4's measured ranges (one physics step, 4 ms, of slack on d; 5 ms on τ)."""
+    sim = QuadrotorSim(1)
+    sim.reset(0, (0.0, 0.0, -50.0))
+    hover = sim.params(0).hover_thrust_norm
+    k = round(0.3 / DT)
+    doublet = np.concatenate([np.zeros(k), np.ones(k), -np.ones(k), np.zeros(4 * k)])
+    u = np.zeros((doublet.size, 4))
+    y = np.zeros((doublet.size, 4))
+    for channel in range(4):
+        sim.reset(0, (0.0, 0.0, -50.0))
+        for j, x in enumerate(doublet):
+            cmd = np.zeros(4)
+            cmd[channel] = x
+            cmd[3] = hover + 0.08 * x if channel == 3 else hover
+            sim.step(DT, cmd[:3], cmd[3])
+            u[j, channel] = cmd[channel]
+            y[j, channel] = (sim.specific_force_frd()[0, 2] if channel == 3
+                             else sim.omega_frd[0, channel])
+    for channel, axis in enumerate(("roll", "pitch", "yaw", "thrust")):
+        d, tau, gain, _ = fit_delayed_lag(DT, u[:, channel], y[:, channel])
+        (d_lo, d_hi), (tau_lo, tau_hi) = PX4_STEP_RESPONSE[axis]
+        assert d_lo - DT <= d <= d_hi + DT, (axis, d)
+        assert tau_lo - 0.005 <= tau <= tau_hi + 0.005, (axis, tau)
+        if axis != "thrust":
+            assert gain == pytest.approx(1.0, abs=0.02)
 
 
 def test_substeps_of_long_step_equal_fixed_steps():
