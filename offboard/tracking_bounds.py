@@ -42,11 +42,12 @@ from offboard.control import ControllerConfig
 FloatArray = NDArray[np.float64]
 
 DEFAULT_THRUST_ERROR_N_PER_KG = 0.02
-"""γ_T per kg of vehicle that `coopmav plan` assumes: the mock autopilot's thrust loop
-(30 ms lag) stays below it on smooth plans (tests/test_control_bounds.py)."""
+"""γ_T per kg of vehicle that `coopmav plan` assumes: an undelayed thrust loop (30 ms lag)
+stays below it on smooth plans (tests/test_control_bounds.py)."""
 DEFAULT_RATE_ERROR_RADPS = 0.02
-"""γ_ω that `coopmav plan` assumes: the mock's rate loop (50 ms lag) stays below it on
-smooth plans (tests/test_control_bounds.py). A real PX4 airframe does worse."""
+"""γ_ω that `coopmav plan` assumes: an undelayed rate loop (50 ms lag) stays below it on
+smooth plans (tests/test_control_bounds.py). PX4 SITL's inner loop as measured (the mock's
+default `sitl_mock.dynamics.QuadrotorParams`: 32 ms delay on roll/pitch) does worse."""
 
 
 @dataclass(frozen=True)

@@ -157,10 +157,14 @@ def test_lemma3_bound_holds_with_autopilot_errors_at_the_bound():
 
 def test_cli_defaults_cover_the_mock_autopilot():
     """The disturbance bound `coopmav plan` assumes by default (γ_T = 0.02 N per kg,
-    γ_ω = 0.02 rad/s) is what the mock's inner loop (rate lag 50 ms, thrust lag 30 ms, drag
-    compensated) achieves on smooth plans: |T_c − T| and ‖ω_c − ω‖, the command of one
-    cycle against the state the next cycle measures, stay below it."""
-    params = QuadrotorParams()
+    γ_ω = 0.02 rad/s) is what an undelayed inner loop (rate lag 50 ms on every axis, thrust
+    lag 30 ms, drag compensated — the mock's before it took PX4's measured loop) achieves on
+    smooth plans: |T_c − T| and ‖ω_c − ω‖, the command of one cycle against the state the
+    next cycle measures, stay below it. PX4's measured loop (the mock's defaults: 32 ms
+    delay on roll/pitch, 120 ms + 325 ms lag on yaw) does not: 0.025 N and 0.41 rad/s here
+    with kR_yaw = MC_YAW_P / 2, and the thesis's kR_yaw = 5 1/s limit-cycles in yaw."""
+    params = QuadrotorParams(rate_time_constant_s=0.05, yaw_rate_time_constant_s=0.05,
+                             input_delay_s=0.0, yaw_input_delay_s=0.0, thrust_input_delay_s=0.0)
     cfg = ControllerConfig(mass_kg=params.mass_kg, drag_n_s_per_m=params.linear_drag_n_s_per_m)
     worst_T = worst_w = 0.0
     for seed in range(3):
