@@ -12,8 +12,15 @@ error after convergence, loop rate and p99 jitter, and the estimate's inconsiste
 ‖v̂ − d/dt p̂‖ rms (p̂, v̂ as reported; the VT law's velocity feedback meets it as a
 force); then the ratio mock / PX4 of each. Needs the PX4 SITL (`$COOPMAV_PX4_SITL`) and root.
 
+The mock flies each mission once per `--mock-seeds` seed (`coopmav fly --sim --seed`): its
+estimate errors are a random process (`sitl_mock.estimate`), as EKF2's are, and a maximum
+over one vehicle's few seconds of tracking is one draw of it — on the 1-vehicle crossing
+0.12–0.18 m over seeds 0–5, while three PX4 flights gave 0.11–0.19 m. The mock column is
+the median over the seeds (their range beside it); PX4 is one flight, one draw.
+
     .venv/bin/python bench/bench_px4.py [--missions 1 2 4] [--out out/bench_px4]
                                         [--speed 1.0]   # PX4 and mission clock speed
+                                        [--mock-seeds 0 1 2 3 4]
 """
 
 from __future__ import annotations
@@ -97,6 +104,8 @@ def main() -> int:
     ap.add_argument("--missions", type=int, nargs="+", default=[1, 2, 4], choices=MISSIONS)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--speed", type=float, default=1.0, help="PX4 / mission clock speed (1)")
+    ap.add_argument("--mock-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
+                    help="seeds the mock flies each mission with (0 1 2 3 4)")
     args = ap.parse_args()
     reason = unavailable_reason()
     if reason:
@@ -112,8 +121,10 @@ def main() -> int:
         mission = mission_file(ids, out)
         plan = out / f"plan_{n}.json"
         coopmav(["plan", str(mission), "-o", str(plan), "-q"], env)
-        coopmav(["fly", str(mission), "--plan", str(plan), "--sim", "--no-live",
-                 "--out", str(out / f"mock_{n}"), *speed], env)
+        for seed in args.mock_seeds:
+            coopmav(["fly", str(mission), "--plan", str(plan), "--sim", "--no-live",
+                     "--seed", str(seed), "--out", str(out / f"mock_{n}_seed{seed}"), *speed],
+                    env)
         starts = [v["start"][:2] for v in yaml.safe_load(mission.read_text())["vehicles"]]
         with Px4Fleet(locate_launcher(), starts, out / f"px4_logs_{n}",
                       speed_factor=args.speed) as fleet:
@@ -122,23 +133,29 @@ def main() -> int:
                      *[a for u in fleet.urls for a in ("--connect", u)],
                      "--out", str(out / f"px4_{n}"), *speed], fleet.client_env(),
                     prefix=fleet.exec([]))
-        rows.append((n, metrics(out / f"mock_{n}"), metrics(out / f"px4_{n}")))
+        mocks = [metrics(out / f"mock_{n}_seed{seed}") for seed in args.mock_seeds]
+        rows.append((n, mocks, metrics(out / f"px4_{n}")))
     load = os.getloadavg()
     print(f"mock vs PX4 SITL (runs in {out}; load average {load[0]:.1f} {load[1]:.1f} "
-          f"{load[2]:.1f} on {os.cpu_count()} cores, speed {args.speed:g})")
+          f"{load[2]:.1f} on {os.cpu_count()} cores, speed {args.speed:g}; mock: median over "
+          f"seeds {' '.join(map(str, args.mock_seeds))})")
     keys = [("e_max_worst", "max ‖e_p‖ worst vehicle (m)"), ("e_max_best", "… best (m)"),
             ("e_med", "median ‖e_p‖ (m)"), ("sep", "min separation (m)"),
             ("spread", "arrival spread (s)"), ("coord", "max coordination error (s)"),
             ("rate", "loop rate (Hz)"), ("jitter", "loop jitter p99 (s)"),
             ("incons", "‖v̂ − d/dt p̂‖ rms (m/s)")]
-    print("| vehicles | figure | mock | PX4 | mock / PX4 |")
-    print("| --- | --- | --- | --- | --- |")
-    for n, mock, px4 in rows:
+    print("| vehicles | figure | mock | mock over seeds | PX4 | mock / PX4 |")
+    print("| --- | --- | --- | --- | --- | --- |")
+    for n, mocks, px4 in rows:
         for key, label in keys:
-            a, b = mock[key], px4[key]
+            values = [m[key] for m in mocks if m[key] is not None]
+            a = float(np.median(values)) if values else None
+            span = f"{fmt(min(values))}–{fmt(max(values))}" if values else "—"
+            b = px4[key]
             ratio = a / b if a is not None and b not in (None, 0) else None
             note = f" (E = {px4['E']:g} m)" if key == "sep" and px4["E"] else ""
-            print(f"| {n} | {label}{note} | {fmt(a)} | {fmt(b)} | {fmt(ratio, '.2f')} |")
+            print(f"| {n} | {label}{note} | {fmt(a)} | {span} | {fmt(b)} | "
+                  f"{fmt(ratio, '.2f')} |")
     return 0
 
 

@@ -302,7 +302,7 @@ def cmd_fly(args) -> int:
                          free_ports=False, say=_progress,
                          gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT),
                          on_start=web.attach if web is not None else None,
-                         mock_process=args.mock_process)
+                         mock_process=args.mock_process, seed=args.seed)
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
         if any(u is None for u in urls):
@@ -709,6 +709,8 @@ def build_parser(commands_only: bool = False) -> argparse.ArgumentParser:
                    help="with --sim: serve the mock from a process of its own (a core of its "
                         "own for a large fleet; the mission runs on real time, not the "
                         "mock's)")
+    p.add_argument("--seed", type=int, default=0,
+                   help="with --sim: seed of the mock's estimate errors, wind and noise (0)")
     p.add_argument("--speed-factor", type=_positive, default=1.0,
                    help="mission clock (and --sim mock) speed vs real time (1)")
     p.add_argument("--tlog-port", type=int, default=GCS_PORT,

@@ -829,7 +829,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             on_start: Callable[[GroundStation, object], None] | None = None,
             say: Callable[[str], None] | None = None,
             fleet_params: Sequence[tuple[str, float]] = (),
-            mock_process: bool = False) -> FlightResult:
+            mock_process: bool = False, seed: int = 0) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
     speed_factor: mock rate (1 = real time); the mission clock is the mock's simulated
@@ -843,6 +843,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     mock_process: serve the mock from a child process (`sitl_mock.process.FleetProcess`:
     its own core for a large fleet); the mission clock is then real time × speed_factor,
     not the mock's simulated time, and on_start gets that `FleetProcess`.
+    seed: the mock's seed (its EKF2-like estimate errors, wind and noise).
     The mock is spawned in the mission frame, so a mission without an origin flies.
     """
     from sitl_mock.dynamics import QuadrotorParams
@@ -865,7 +866,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
         physics=physics if physics is not None else QuadrotorParams(),
         signing_key=keys.mission, signing_keys=tuple(
             (k + 1, keys.by_vehicle[vid]) for k, vid in enumerate(plan.ids)
-            if vid in keys.by_vehicle), params=tuple(fleet_params))
+            if vid in keys.by_vehicle), params=tuple(fleet_params), seed=seed)
     fleet: Fleet | FleetProcess
     clock: Clock
     if mock_process:
