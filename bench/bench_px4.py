@@ -46,6 +46,8 @@ from groundstation.report import load_vehicle  # noqa: E402
 
 CROSSING = ROOT / "scenarios" / "px4_crossing_4.yaml"
 MISSIONS = {1: (1,), 2: (1, 3), 4: (1, 2, 3, 4)}
+OWN_NETNS = ["unshare", "--net", "sh", "-c", 'ip link set lo up && exec "$@"', "sh"]
+"""Prefix that runs a command in a new network namespace with only its loopback up."""
 
 
 def mission_file(ids: tuple[int, ...], out: Path) -> Path:
@@ -95,6 +97,27 @@ def metrics(run: Path) -> dict:
             "incons": float(np.mean(incons))}
 
 
+def fly(n: int, args: argparse.Namespace, out: Path, env: dict, speed: list[str]) -> None:
+    """Plan mission `n` and fly it on the mock (once per seed) and on a PX4 SITL fleet."""
+    mission = mission_file(MISSIONS[n], out)
+    plan = out / f"plan_{n}.json"
+    coopmav(["plan", str(mission), "-o", str(plan), "-q"], env)
+    for seed in args.mock_seeds:
+        # The mock binds PX4's ports (14540 + i): a network namespace of its own keeps it
+        # clear of anyone else's fleet on the machine.
+        coopmav(["fly", str(mission), "--plan", str(plan), "--sim", "--no-live",
+                 "--seed", str(seed), "--out", str(out / f"mock_{n}_seed{seed}"), *speed],
+                env, prefix=OWN_NETNS)
+    starts = [v["start"][:2] for v in yaml.safe_load(mission.read_text())["vehicles"]]
+    with Px4Fleet(locate_launcher(), starts, out / f"px4_logs_{n}",
+                  speed_factor=args.speed) as fleet:
+        fleet.settle()
+        coopmav(["fly", str(mission), "--plan", str(plan), "--no-live",
+                 *[a for u in fleet.urls for a in ("--connect", u)],
+                 "--out", str(out / f"px4_{n}"), *speed], fleet.client_env(),
+                prefix=fleet.exec([]))
+
+
 def fmt(x, spec=".3f") -> str:
     return "—" if x is None or (isinstance(x, float) and not np.isfinite(x)) else format(x, spec)
 
@@ -104,10 +127,12 @@ def main() -> int:
     ap.add_argument("--missions", type=int, nargs="+", default=[1, 2, 4], choices=MISSIONS)
     ap.add_argument("--out", type=Path, default=None)
     ap.add_argument("--speed", type=float, default=1.0, help="PX4 / mission clock speed (1)")
+    ap.add_argument("--report", action="store_true",
+                    help="fly nothing: print the table of the runs already in --out")
     ap.add_argument("--mock-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
                     help="seeds the mock flies each mission with (0 1 2 3 4)")
     args = ap.parse_args()
-    reason = unavailable_reason()
+    reason = None if args.report else unavailable_reason()
     if reason:
         print(f"bench_px4: skipped: {reason}")
         return 0
@@ -117,22 +142,8 @@ def main() -> int:
     speed = ["--speed-factor", f"{args.speed:g}"]
     rows = []
     for n in args.missions:
-        ids = MISSIONS[n]
-        mission = mission_file(ids, out)
-        plan = out / f"plan_{n}.json"
-        coopmav(["plan", str(mission), "-o", str(plan), "-q"], env)
-        for seed in args.mock_seeds:
-            coopmav(["fly", str(mission), "--plan", str(plan), "--sim", "--no-live",
-                     "--seed", str(seed), "--out", str(out / f"mock_{n}_seed{seed}"), *speed],
-                    env)
-        starts = [v["start"][:2] for v in yaml.safe_load(mission.read_text())["vehicles"]]
-        with Px4Fleet(locate_launcher(), starts, out / f"px4_logs_{n}",
-                      speed_factor=args.speed) as fleet:
-            fleet.settle()
-            coopmav(["fly", str(mission), "--plan", str(plan), "--no-live",
-                     *[a for u in fleet.urls for a in ("--connect", u)],
-                     "--out", str(out / f"px4_{n}"), *speed], fleet.client_env(),
-                    prefix=fleet.exec([]))
+        if not args.report:
+            fly(n, args, out, env, speed)
         mocks = [metrics(out / f"mock_{n}_seed{seed}") for seed in args.mock_seeds]
         rows.append((n, mocks, metrics(out / f"px4_{n}")))
     load = os.getloadavg()
