@@ -24,6 +24,13 @@ from offboard.yaw import FaceVelocity, FixedHeading, PointAt, YawPolicy
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
 
+SIMPLE_INNER_LOOP = {"rate_time_constant_s": 0.05, "yaw_rate_time_constant_s": 0.05,
+                     "input_delay_s": 0.02, "yaw_input_delay_s": 0.02,
+                     "thrust_input_delay_s": 0.02}
+"""The thesis's "simple inner-loop autopilot" with "transmission delays" (§5.3): 50 ms rate
+lag on every axis (thrust 30 ms, the default) and one 20 ms delay on every command — not
+PX4's measured loop (the mock's defaults), whose yaw the thesis's k_R = 5 1/s destabilises."""
+
 
 @dataclass(frozen=True)
 class Flight:
@@ -141,7 +148,7 @@ def test_non_ideal_inner_loop_with_noise_and_delay_is_ultimately_bounded(gust_st
     bounded (Lemma 3). With gusts the unmodelled gust drag k_d w adds a steady-state error of
     order k_d ‖w‖ / (m k_p); the bound is that budget at 4σ of the gust speed. The measured
     bounds are printed and reported in the assertion message."""
-    params = QuadrotorParams(input_delay_s=0.02, gust_std_mps=gust_std_mps, noise_p_m=0.01,
+    params = QuadrotorParams(**SIMPLE_INNER_LOOP, gust_std_mps=gust_std_mps, noise_p_m=0.01,
                              noise_v_mps=0.03, noise_att_rad=0.005, noise_omega_radps=0.01)
     cfg = ControllerConfig(mass_kg=params.mass_kg, drag_n_s_per_m=params.linear_drag_n_s_per_m)
     budget_p = 0.05 + params.linear_drag_n_s_per_m * 4 * gust_std_mps / (cfg.mass_kg * cfg.kp)
@@ -182,7 +189,7 @@ def _thesis_5_3_flight(ideal: bool, kR: float = 5.0) -> Flight:
     if ideal:   # model (5.1): no drag ("atmospheric forces are negligible", §5.1.1)
         params = QuadrotorParams(linear_drag_n_s_per_m=0.0)
     else:   # "a simple inner-loop autopilot ... measurement noise and transmission delays"
-        params = QuadrotorParams(linear_drag_n_s_per_m=0.0, input_delay_s=0.02,
+        params = QuadrotorParams(linear_drag_n_s_per_m=0.0, **SIMPLE_INNER_LOOP,
                                  noise_p_m=0.01, noise_v_mps=0.03, noise_att_rad=0.005,
                                  noise_omega_radps=0.01)
     sim = start_sim(params, [1.0, 0.0, 0.5], math.pi, ideal=ideal)
