@@ -362,6 +362,7 @@ def cmd_demo(args) -> int:
     args.mission, args.plan, args.sim, args.connect, args.tlog_port = (
         str(mission), None, True, None, None)
     args.gcs_forward = None
+    args.mock_process, args.seed = False, 0   # options of `fly` that `demo` does not offer
     print(f"planning {mission.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
     code = cmd_fly(args)
     if code > 128:  # interrupted: the vehicles were landed and the run written
