@@ -87,14 +87,16 @@ class QuadrotorParams:
     rates and thrust (type_mask 128) sent → ATTITUDE body rates / HIGHRES_IMU z specific
     force, ± 1 rad/s rate doublets and ± 0.08 thrust doublets in hover, fitted
     y = lag_τ(u(t − d)) by `fit_delayed_lag`. PX4 SITL (commit 752ecd3d, SIH quadrotor),
-    3 flights at load 3–5 on 2 cores; the same flight on the mock gives its own d and τ back
-    (d = 0 before these defaults):
+    3 flights at load 3–5 on 2 cores and one with ± 0.3 rad/s doublets at load 8 (the small
+    signal is no faster); the same flight on the mock gives its own d and τ back (d = 0
+    before these defaults):
 
-    - roll / pitch: d = 28–36 ms, τ = 45–60 ms (gain 1.1: a little overshoot) → 32 ms, 52 ms;
-    - yaw: d = 120–124 ms, τ = 320–330 ms → 120 ms, 325 ms. PX4's yaw is weak: SIH's rotor
+    - roll / pitch: d = 28–44 ms, τ = 40–60 ms (gain 1.04–1.1: a little overshoot) →
+      32 ms, 52 ms;
+    - yaw: d = 120–128 ms, τ = 315–330 ms → 120 ms, 325 ms. PX4's yaw is weak: SIH's rotor
       drag torque (SIH_Q_MAX) is small against its yaw inertia and PX4's allocator gives yaw
-      the lowest priority, so the response is a slow, nearly rate-limited ramp;
-    - thrust: d = 12 ms, τ = 20–30 ms (2 flights; HIGHRES_IMU's noise dominates the fit's
+      the lowest priority;
+    - thrust: d = 0–12 ms, τ = 20–40 ms (HIGHRES_IMU's noise dominates the fit's
       residual): 12 ms, and τ stays 30 ms.
 
     Without the delays the mock's attitude loop had ≈ 20° more phase margin than PX4's at

@@ -178,15 +178,16 @@ def test_input_delay_holds_commands_back(field, channels):
 
 
 PX4_STEP_RESPONSE = {
-    "roll": ((0.028, 0.036), (0.045, 0.060)),
+    "roll": ((0.028, 0.044), (0.040, 0.060)),
     "pitch": ((0.032, 0.036), (0.045, 0.055)),
-    "yaw": ((0.120, 0.124), (0.320, 0.330)),
-    "thrust": ((0.012, 0.012), (0.020, 0.030)),
+    "yaw": ((0.120, 0.128), (0.315, 0.330)),
+    "thrust": ((0.0, 0.012), (0.020, 0.040)),
 }
 """PX4 SITL's inner loop as bench/step_px4_rates.py measured it (commit 752ecd3d, SIH
-quadrotor, default parameters; 3 flights, thrust 2): ranges over the flights of the fitted
-delay d and time constant τ (s) of ω = lag_τ(ω_sp(t − d)) from SET_ATTITUDE_TARGET body rates
-to ATTITUDE, and of thrust to HIGHRES_IMU's z specific force."""
+quadrotor, default parameters; 4 flights, 3 with ± 1 rad/s and 1 with ± 0.3 rad/s rate
+doublets; yaw and thrust from the last 3): ranges over the flights of the fitted delay d and
+time constant τ (s) of ω = lag_τ(ω_sp(t − d)) from SET_ATTITUDE_TARGET body rates to
+ATTITUDE, and of thrust to HIGHRES_IMU's z specific force."""
 
 
 def test_default_inner_loop_has_px4s_measured_step_response():
