@@ -53,7 +53,12 @@ CONVERGED_S = 0.05  # coordination error (s) below which the fleet counts as coo
 
 def _quadrotor_tracker(targets: list[VirtualTarget]):
     n = len(targets)
-    params = QuadrotorParams()
+    # The thesis's gains (k_R = 5 1/s on every axis, Chapter 6) on an undelayed inner loop
+    # (50 ms rate lag): PX4's measured loop, the mock's default, limit-cycles in yaw at
+    # k_R,yaw = 5 (sitl_mock.dynamics.QuadrotorParams).
+    params = QuadrotorParams(rate_time_constant_s=0.05, yaw_rate_time_constant_s=0.05,
+                             input_delay_s=0.0, yaw_input_delay_s=0.0,
+                             thrust_input_delay_s=0.0)
     sim = QuadrotorSim(n, params, seed=0)
     for i, vt in enumerate(targets):
         sim.reset(i, frames.enu_to_ned(vt.at(0.0).p_enu), 0.0)
