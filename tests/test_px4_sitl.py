@@ -35,8 +35,8 @@ PX4_HOMES_ENU = tuple((v.start[0], v.start[1]) for v in load_mission(CROSSING).v
 #: the vehicle is, and the position is EKF2's estimate. Beyond the tracking error, measured
 #: on this SIH (telemetry.tlog of a 1-vehicle flight): the estimate moves 0.3–0.7 m during
 #: PX4's LAND descent and wanders a few decimetres more once on the ground (EKF2's velocity
-#: estimate off by 0.3–0.5 m/s while the position stood still); 5 of 12 vehicle landings
-#: ended 1.04–1.37 m from the goal. Neighbouring goals are ≥ 4 m apart.
+#: estimate off by 0.3–0.5 m/s while the position stood still); landings in four test runs
+#: of one day ended 1.04–1.37 m from the goal. Neighbouring goals are ≥ 4 m apart.
 LANDED_TOL_M = 1.5
 FLY_TIMEOUT_S = 300.0
 #: Bound on ‖e_p‖ = ‖p_d − p̂‖ while tracking on PX4 SITL, per vehicle (m). p̂ is EKF2's
