@@ -15,12 +15,14 @@ force); then the ratio mock / PX4 of each. Needs the PX4 SITL (`$COOPMAV_PX4_SIT
 The mock flies each mission once per `--mock-seeds` seed (`coopmav fly --sim --seed`): its
 estimate errors are a random process (`sitl_mock.estimate`), as EKF2's are, and a maximum
 over one vehicle's few seconds of tracking is one draw of it — on the 1-vehicle crossing
-0.12–0.18 m over seeds 0–5, while three PX4 flights gave 0.11–0.19 m. The mock column is
-the median over the seeds (their range beside it); PX4 is one flight, one draw.
+0.12–0.18 m over seeds 0–5, while three PX4 flights gave 0.11–0.19 m. So PX4 too flies
+each mission several times (`--px4-flights`, one fleet booted per mission, rebooted at the
+plan starts between flights as the tests do: `Px4Fleet.idle`), and both columns are the
+median over their runs (the range beside it); the ratio is median / median.
 
     .venv/bin/python bench/bench_px4.py [--missions 1 2 4] [--out out/bench_px4]
                                         [--speed 1.0]   # PX4 and mission clock speed
-                                        [--mock-seeds 0 1 2 3 4]
+                                        [--mock-seeds 0 1 2 3 4] [--px4-flights 3]
 """
 
 from __future__ import annotations
@@ -97,25 +99,33 @@ def metrics(run: Path) -> dict:
             "incons": float(np.mean(incons))}
 
 
+def runs(n: int, args: argparse.Namespace, out: Path) -> dict[str, list[Path]]:
+    """The run directories of mission `n`, per target: one per mock seed, one per PX4
+    flight."""
+    return {"mock": [out / f"mock_{n}_seed{seed}" for seed in args.mock_seeds],
+            "px4": [out / f"px4_{n}_flight{k}" for k in range(args.px4_flights)]}
+
+
 def fly(n: int, args: argparse.Namespace, out: Path, env: dict, speed: list[str]) -> None:
-    """Plan mission `n` and fly it on the mock (once per seed) and on a PX4 SITL fleet."""
+    """Plan mission `n` and fly it on the mock (once per seed) and on a PX4 SITL fleet
+    (`--px4-flights` times, every flight from the plan starts)."""
     mission = mission_file(MISSIONS[n], out)
     plan = out / f"plan_{n}.json"
     coopmav(["plan", str(mission), "-o", str(plan), "-q"], env)
-    for seed in args.mock_seeds:
+    fly_args = ["fly", str(mission), "--plan", str(plan), "--no-live", *speed]
+    dirs = runs(n, args, out)
+    for seed, run in zip(args.mock_seeds, dirs["mock"], strict=True):
         # The mock binds PX4's ports (14540 + i): a network namespace of its own keeps it
         # clear of anyone else's fleet on the machine.
-        coopmav(["fly", str(mission), "--plan", str(plan), "--sim", "--no-live",
-                 "--seed", str(seed), "--out", str(out / f"mock_{n}_seed{seed}"), *speed],
-                env, prefix=OWN_NETNS)
+        coopmav([*fly_args, "--sim", "--seed", str(seed), "--out", str(run)], env,
+                prefix=OWN_NETNS)
     starts = [v["start"][:2] for v in yaml.safe_load(mission.read_text())["vehicles"]]
     with Px4Fleet(locate_launcher(), starts, out / f"px4_logs_{n}",
                   speed_factor=args.speed) as fleet:
-        fleet.settle()
-        coopmav(["fly", str(mission), "--plan", str(plan), "--no-live",
-                 *[a for u in fleet.urls for a in ("--connect", u)],
-                 "--out", str(out / f"px4_{n}"), *speed], fleet.client_env(),
-                prefix=fleet.exec([]))
+        for run in dirs["px4"]:
+            fleet.idle(at_homes=True)  # the last flight left each vehicle at its goal
+            coopmav([*fly_args, *[a for u in fleet.urls for a in ("--connect", u)],
+                     "--out", str(run)], fleet.client_env(), prefix=fleet.exec([]))
 
 
 def fmt(x, spec=".3f") -> str:
@@ -131,6 +141,8 @@ def main() -> int:
                     help="fly nothing: print the table of the runs already in --out")
     ap.add_argument("--mock-seeds", type=int, nargs="+", default=[0, 1, 2, 3, 4],
                     help="seeds the mock flies each mission with (0 1 2 3 4)")
+    ap.add_argument("--px4-flights", type=int, default=3,
+                    help="flights of each mission on PX4 (3)")
     args = ap.parse_args()
     reason = None if args.report else unavailable_reason()
     if reason:
@@ -144,29 +156,34 @@ def main() -> int:
     for n in args.missions:
         if not args.report:
             fly(n, args, out, env, speed)
-        mocks = [metrics(out / f"mock_{n}_seed{seed}") for seed in args.mock_seeds]
-        rows.append((n, mocks, metrics(out / f"px4_{n}")))
+        rows.append((n, {target: [metrics(run) for run in dirs]
+                         for target, dirs in runs(n, args, out).items()}))
     load = os.getloadavg()
     print(f"mock vs PX4 SITL (runs in {out}; load average {load[0]:.1f} {load[1]:.1f} "
           f"{load[2]:.1f} on {os.cpu_count()} cores, speed {args.speed:g}; mock: median over "
-          f"seeds {' '.join(map(str, args.mock_seeds))})")
+          f"seeds {' '.join(map(str, args.mock_seeds))}, PX4: median over "
+          f"{args.px4_flights} flights)")
     keys = [("e_max_worst", "max ‖e_p‖ worst vehicle (m)"), ("e_max_best", "… best (m)"),
             ("e_med", "median ‖e_p‖ (m)"), ("sep", "min separation (m)"),
             ("spread", "arrival spread (s)"), ("coord", "max coordination error (s)"),
             ("rate", "loop rate (Hz)"), ("jitter", "loop jitter p99 (s)"),
             ("incons", "‖v̂ − d/dt p̂‖ rms (m/s)")]
-    print("| vehicles | figure | mock | mock over seeds | PX4 | mock / PX4 |")
-    print("| --- | --- | --- | --- | --- | --- |")
-    for n, mocks, px4 in rows:
+    print("| vehicles | figure | mock | mock over seeds | PX4 | PX4 over flights "
+          "| mock / PX4 |")
+    print("| --- | --- | --- | --- | --- | --- | --- |")
+    for n, targets in rows:
         for key, label in keys:
-            values = [m[key] for m in mocks if m[key] is not None]
-            a = float(np.median(values)) if values else None
-            span = f"{fmt(min(values))}–{fmt(max(values))}" if values else "—"
-            b = px4[key]
+            cells, medians = [], []
+            for target in ("mock", "px4"):
+                values = [m[key] for m in targets[target] if m[key] is not None]
+                medians.append(float(np.median(values)) if values else None)
+                cells += [fmt(medians[-1]),
+                          f"{fmt(min(values))}–{fmt(max(values))}" if values else "—"]
+            a, b = medians
             ratio = a / b if a is not None and b not in (None, 0) else None
-            note = f" (E = {px4['E']:g} m)" if key == "sep" and px4["E"] else ""
-            print(f"| {n} | {label}{note} | {fmt(a)} | {span} | {fmt(b)} | "
-                  f"{fmt(ratio, '.2f')} |")
+            E = targets["px4"][0]["E"]
+            note = f" (E = {E:g} m)" if key == "sep" and E else ""
+            print(f"| {n} | {label}{note} | {' | '.join(cells)} | {fmt(ratio, '.2f')} |")
     return 0
 
 

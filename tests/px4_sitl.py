@@ -368,6 +368,15 @@ class Px4Fleet:
                                f"{timeout:g} s: {statuses}")
         return statuses
 
+    def idle(self, *, at_homes: bool) -> list[VehicleStatus]:
+        """Every vehicle disarmed on the ground (`settle`); with at_homes, the fleet is
+        rebooted first (`restart`) if an earlier flight left a vehicle away from its home."""
+        statuses = self.settle()
+        if at_homes and not self.at_homes(statuses):
+            self.restart()
+            statuses = self.settle()
+        return statuses
+
     def at_homes(self, statuses: Sequence[VehicleStatus], tol_m: float = 1.0) -> bool:
         """True if every vehicle stands within tol_m (horizontally) of its home."""
         return len(statuses) == self.n and all(

@@ -26,9 +26,7 @@ PX4_HOMES_ENU = tuple((LANE_M * k, 0.0) for k in range(N))
 @pytest.fixture
 def px4(px4_fleet):
     """The module's fleet, every vehicle disarmed on the ground at its home."""
-    if not px4_fleet.at_homes(px4_fleet.settle()):
-        px4_fleet.restart()
-        px4_fleet.settle()
+    px4_fleet.idle(at_homes=True)
     return px4_fleet
 
 

@@ -48,16 +48,6 @@ FLY_TIMEOUT_S = 300.0
 TRACKING_BOUND_M = 0.25
 
 
-def idle_fleet(fleet, *, at_homes: bool) -> list[VehicleStatus]:
-    """Every vehicle disarmed on the ground (PX4 disarms a few seconds after landing); with
-    at_homes, the fleet is rebooted first if an earlier flight left a vehicle elsewhere."""
-    statuses = fleet.settle()
-    if at_homes and not fleet.at_homes(statuses):
-        fleet.restart()
-        statuses = fleet.settle()
-    return statuses
-
-
 def connect_args(urls) -> list[str]:
     return [arg for url in urls for arg in ("--connect", url)]
 
@@ -90,7 +80,7 @@ def test_four_vehicles_cross_the_middle(px4_fleet, tmp_path):
     """The 4-vehicle crossing (E = 1.5 m flown, planned with a 0.25 m tracking allowance
     per vehicle) on PX4: all arrive together, each tracks within its allowance, so the
     flown separation keeps E; they land and are disarmed by PX4 at their goals."""
-    idle_fleet(px4_fleet, at_homes=True)
+    px4_fleet.idle(at_homes=True)
     r = px4_fleet.run_coopmav(["fly", str(CROSSING), *connect_args(px4_fleet.urls), "--out",
                                str(tmp_path), "--no-live", *px4_fleet.speed_args],
                               timeout=FLY_TIMEOUT_S / px4_fleet.speed_factor)
@@ -109,7 +99,7 @@ def test_four_vehicles_cross_the_middle(px4_fleet, tmp_path):
 def test_one_vehicle_fly(px4_fleet, tmp_path):
     """`coopmav fly` with one PX4 vehicle: it climbs from where it stands, flies 4 m
     outward at 2.5 m within TRACKING_BOUND_M, lands at the goal and PX4 disarms it."""
-    statuses = idle_fleet(px4_fleet, at_homes=False)
+    statuses = px4_fleet.idle(at_homes=False)
     p0 = statuses[0].p_enu
     goal = outward(p0, 4.0)
     mission = {
@@ -136,7 +126,7 @@ def test_one_vehicle_fly(px4_fleet, tmp_path):
 def test_two_agent_processes(px4_fleet, tmp_path):
     """Two `coopmav agent` processes, one per PX4 vehicle, sharing only a Unix epoch, a
     start time and γ over UDP: both fly 4 m outward abreast in time, arrive together, land."""
-    statuses = idle_fleet(px4_fleet, at_homes=False)
+    statuses = px4_fleet.idle(at_homes=False)
     vids = (2, 3)
     starts = {v: statuses[v - 1].p_enu for v in vids}
     goals = {v: outward(starts[v], 4.0) for v in vids}
