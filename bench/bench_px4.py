@@ -144,6 +144,8 @@ def main() -> int:
     ap.add_argument("--px4-flights", type=int, default=3,
                     help="flights of each mission on PX4 (3)")
     args = ap.parse_args()
+    if args.px4_flights < 1:
+        ap.error("--px4-flights: at least 1")
     reason = None if args.report else unavailable_reason()
     if reason:
         print(f"bench_px4: skipped: {reason}")
