@@ -17,6 +17,7 @@ from rich.console import Console
 from groundstation.fly import FlyConfig, GroundStation, default_agent_config, fly_sim
 from groundstation.live import LiveView
 from groundstation.staging import PreflightError, PreflightLimits
+from offboard.agent import BOOTING_STATES
 from offboard.clock import ScaledClock
 from offboard.cycle_log import read_cycle_log
 from offboard.frames import GeodeticPoint, enu_to_geodetic
@@ -205,6 +206,13 @@ def test_a_vehicle_left_disarmed_in_offboard_is_switched_to_hold(tmp_path):
     so, and goes on."""
     with staged(_plan(1), tmp_path, boot_s=0.0) as (gs, fleet, said):
         assert fleet.commanders[0].command(176, (1.0, 6.0, 0.0), fleet.t_s) == 0
+        # The vehicle has been left so: the link has heard it (on a busy machine the next
+        # heartbeat can come after preflight has begun, which then finds nothing to do).
+        link, deadline = gs.links[0], gs.clock.now() + 10.0
+        while not (link.state().mode.name == "OFFBOARD"
+                   and link.state().system_status in BOOTING_STATES):
+            assert gs.clock.now() < deadline, link.state()
+            link.poll(0.01)
         gs.preflight()
         assert ("vehicle 1: disarmed in OFFBOARD with no setpoints, so PX4 reports UNINIT: "
                 "switching it to HOLD") in said
