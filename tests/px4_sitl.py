@@ -18,7 +18,15 @@ the PX4 tests skip; a COOPMAV_PX4_SITL that names nothing is an error, not a ski
   with a tmpfs on /tmp, so this fleet is instances 0..N-1 — sysids 1..N, clients on
   ``udpin://127.0.0.1:14540+k``, exactly what a user of PX4 SITL types — whatever other
   fleets run on the machine. Its state dir (PID files, logs, PX4 working dirs) is therefore
-  outside /tmp (under /var/tmp), and the PX4 logs are copied to `log_dir` when it stops.
+  outside /tmp (under /var/tmp), and the PX4 logs are copied to `log_dir` when it stops;
+- the machine to itself among fleets: SIH is PX4's real-time simulator, and two fleets on
+  a 2-core machine starve each other's physics and control loops. A fleet holds
+  `MACHINE_LOCK` (flock) from start to stop; another fleet, of this suite or of a second
+  copy of it, waits for it (saying so), up to `lock_wait_s`;
+- priority over other work: PX4 and every client the fleet starts run at nice
+  `FLEET_NICE` (a negative niceness needs root, which the namespaces need anyway), so a
+  busy machine (the rest of a test suite, a build) slows itself, not the simulated
+  vehicles. Elsewhere the PX4 tests would measure the machine's load, not the bridge.
 
 Vehicle k (sysid k + 1) starts at `homes_enu[k]` (east, north metres from `PX4_HOME`, PX4's
 default home and the launcher's base): a mission flown here takes ``origin: PX4_HOME`` so
@@ -45,6 +53,7 @@ import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from typing import TextIO
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV_VAR = "COOPMAV_PX4_SITL"
@@ -63,6 +72,10 @@ PX4_OFFBOARD = 6  # custom main mode (src/modules/commander/px4_custom_mode.h)
 PX4_HOLD = (4, 3)  # AUTO.LOITER (main, sub)
 #: MAV_STATE_STANDBY: HEARTBEAT.system_status once PX4's pre-flight checks pass.
 MAV_STATE_STANDBY = 3
+#: One PX4 fleet at a time on this machine (all copies of the suite, benches included).
+MACHINE_LOCK = Path("/var/tmp/coopmav-px4-fleet.lock")
+#: Niceness of PX4 and the fleet's clients (`nice`): CFS weight 9548 against 1024 at 0.
+FLEET_NICE = -10
 
 
 class Px4SitlError(RuntimeError):
@@ -158,6 +171,7 @@ class Px4Fleet:
         speed_factor: PX4's simulated time per wall second (SIH lockstep,
             PX4_SIM_SPEED_FACTOR; < 1 gives PX4 and its clients room on a loaded machine;
             clients then run their mission clock at the same factor, `speed_args`).
+        lock_wait_s: how long `start()` waits for another fleet to release `MACHINE_LOCK`.
 
     The constructor does nothing; `start()` creates the namespace and boots PX4, `stop()`
     stops PX4 and deletes the namespace (always call it: `with Px4Fleet(...)`).
@@ -165,7 +179,8 @@ class Px4Fleet:
 
     def __init__(self, launcher: Path, homes_enu: Sequence[tuple[float, float]],
                  log_dir: Path, *, params: dict[str, float] | None = None,
-                 ready_s: float = 90.0, speed_factor: float = 1.0) -> None:
+                 ready_s: float = 90.0, speed_factor: float = 1.0,
+                 lock_wait_s: float = 1800.0) -> None:
         if not homes_enu:
             raise ValueError("homes_enu: at least one vehicle")
         if not (math.isfinite(speed_factor) and 0.0 < speed_factor <= 1.0):
@@ -176,6 +191,8 @@ class Px4Fleet:
         self.log_dir = Path(log_dir)
         self.params = dict(params or {})
         self.ready_s = float(ready_s)
+        self.lock_wait_s = float(lock_wait_s)
+        self._lock: TextIO | None = None
         self.netns = f"coopmav-px4-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.state_dir: Path | None = None
         self._netns_made = False
@@ -201,8 +218,9 @@ class Px4Fleet:
         return ["--speed-factor", f"{self.speed_factor:g}"]
 
     def exec(self, cmd: Sequence[str]) -> list[str]:
-        """`cmd` run inside the fleet's network namespace."""
-        return ["ip", "netns", "exec", self.netns, *map(str, cmd)]
+        """`cmd` run inside the fleet's network namespace, at the fleet's priority."""
+        return ["nice", "-n", str(FLEET_NICE), "ip", "netns", "exec", self.netns,
+                *map(str, cmd)]
 
     # ------------------------------------------------------------------ lifecycle
     def _env(self) -> dict[str, str]:
@@ -224,7 +242,7 @@ class Px4Fleet:
             if not copy.exists():
                 shutil.copytree(launcher.resolve().parent, copy)
             launcher = copy / launcher.name
-        cmd = [str(launcher), *args]
+        cmd = ["nice", "-n", str(FLEET_NICE), str(launcher), *args]
         if private_tmp:
             # PX4 and everything it starts live in this mount namespace: its /tmp (lock
             # files, daemon sockets) is a tmpfs of its own.
@@ -244,6 +262,7 @@ class Px4Fleet:
         hear PX4 boot)."""
         if self.state_dir is not None:
             raise Px4SitlError("fleet already started")
+        self._lock = _acquire_machine_lock(self.lock_wait_s)
         root = Path("/var/tmp") if Path("/var/tmp").is_dir() else Path.home() / ".cache"
         self.state_dir = Path(tempfile.mkdtemp(prefix="coopmav-px4-", dir=root))
         try:
@@ -321,6 +340,9 @@ class Px4Fleet:
                     shutil.copytree(logs, self.log_dir, dirs_exist_ok=True)
                 shutil.rmtree(self.state_dir, ignore_errors=True)
                 self.state_dir = None
+            if self._lock is not None:
+                self._lock.close()  # releases the flock
+                self._lock = None
 
     def __enter__(self) -> Px4Fleet:
         return self.start()
@@ -382,6 +404,35 @@ class Px4Fleet:
         return len(statuses) == self.n and all(
             math.hypot(s.p_enu[0] - h[0], s.p_enu[1] - h[1]) <= tol_m
             for s, h in zip(statuses, self.homes_enu, strict=True))
+
+
+def _acquire_machine_lock(wait_s: float) -> TextIO:
+    """`MACHINE_LOCK` held (the open file; closing it releases the lock), waiting up to
+    wait_s for the fleet holding it, whose pid the file names, and saying so on stderr."""
+    lock = open(MACHINE_LOCK, "a+")
+    deadline = time.monotonic() + wait_s
+    said = False
+    while True:
+        try:
+            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            break
+        except BlockingIOError:
+            if time.monotonic() > deadline:
+                lock.close()
+                raise Px4SitlError(f"another PX4 fleet held {MACHINE_LOCK} for over "
+                                   f"{wait_s:g} s") from None
+            if not said:
+                lock.seek(0)
+                holder = lock.read().strip() or "?"
+                print(f"px4_sitl: waiting for the PX4 fleet of pid {holder} on this machine "
+                      f"({MACHINE_LOCK})", file=sys.stderr, flush=True)
+                said = True
+            time.sleep(0.5)
+    lock.seek(0)
+    lock.truncate()
+    lock.write(f"{os.getpid()}\n")
+    lock.flush()
+    return lock
 
 
 def _run(cmd: Sequence[str]) -> None:

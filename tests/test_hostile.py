@@ -15,7 +15,7 @@ and time:
 - γ from a fake vehicle id with lead ±1e9, and an impostor of vehicle 2 with a high
   sequence number: rejected and counted as spoofed, the law unaffected, vehicle 2 still
   heard; lost counts only what never arrived;
-- the real PX4 SITL (instance 6, own network namespace): the link hears only PX4 (a forged
+- the real PX4 SITL (one `px4_sitl.Px4Fleet` vehicle): the link hears only PX4 (a forged
   position stream, a second bind), and whether PX4 honours SETUP_SIGNING.
 
 The flood senders run in child processes (a neighbour does not share our interpreter).
@@ -519,11 +519,11 @@ def test_lost_counts_what_never_arrived_not_sent_minus_accepted():
 
 
 # ---------------------------------------------------------------------------- real PX4
-# Instance 6 in a network namespace of its own (the instance number this suite was given;
-# PX4 keeps /tmp/px4_lock-6 machine-wide), not px4_sitl.Px4Fleet's private-/tmp instance 0.
-PX4_INSTANCE = 6
+# One vehicle of a `px4_sitl.Px4Fleet`: sysid 1, its offboard link on udpin 14540.
+PX4_SYSID = 1
+PX4_PORT = 14540
 
-# Run inside the network namespace: listen where instance 6 sends (14540 + 6), note whether
+# Run inside the network namespace: listen where the vehicle sends (PX4_PORT), note whether
 # its frames are signed, provision a key with SETUP_SIGNING (src/modules/mavlink/
 # mavlink_sign_control.cpp handles it where PX4 has signing), then look again and ask for a
 # message unsigned. Prints JSON.
@@ -572,7 +572,7 @@ print(json.dumps(result))
 """
 
 
-# Run inside the namespace: a coopmav link to instance 6, a forged LOCAL_POSITION_NED stream
+# Run inside the namespace: a coopmav link to the vehicle, a forged LOCAL_POSITION_NED stream
 # 10 m north from another socket, and a second bind of the link's port. Prints JSON.
 LINK_PROBE = r"""
 import errno, json, socket, sys, time
@@ -610,36 +610,24 @@ link.close()
 
 @pytest.fixture(scope="module")
 def px4_instance(tmp_path_factory):
-    """PX4 SITL instance 6 in a network namespace of its own; yields run(code, *args) →
-    stdout of `python -c code args` run inside it (the repository on PYTHONPATH)."""
-    from px4_sitl import locate_launcher, unavailable_reason
+    """One PX4 SITL vehicle (`px4_sitl.Px4Fleet`: its own network namespace and /tmp, the
+    machine's one fleet); yields run(code, *args) → stdout of `python -c code args` run
+    inside its namespace (the repository on PYTHONPATH)."""
+    from px4_sitl import Px4Fleet, locate_launcher, unavailable_reason
 
     why = unavailable_reason()
     if why is not None:
         pytest.skip(why)
-    launcher = str(locate_launcher())
-    netns = f"coopmav-seclinks-{os.getpid()}"
-    env = dict(os.environ, PX4_SITL_NETNS=netns, PX4_SITL_FIRST=str(PX4_INSTANCE),
-               PX4_SITL_STATE=str(tmp_path_factory.mktemp("px4")), PX4_SITL_READY_S="90")
 
-    def run(code: str, *args: str) -> str:
-        proc = subprocess.run(["ip", "netns", "exec", netns, sys.executable, "-c", code,
-                               *args], capture_output=True, text=True, timeout=120,
-                              env=dict(os.environ, PYTHONPATH=str(ROOT)))
-        assert proc.returncode == 0, proc.stderr
-        return proc.stdout
+    with Px4Fleet(locate_launcher(), [(0.0, 0.0)], tmp_path_factory.mktemp("px4-logs")) as fleet:
+        def run(code: str, *args: str) -> str:
+            proc = subprocess.run(fleet.exec([sys.executable, "-c", code, *args]),
+                                  capture_output=True, text=True, timeout=120,
+                                  env=fleet.client_env())
+            assert proc.returncode == 0, proc.stderr
+            return proc.stdout
 
-    try:
-        start = subprocess.run([launcher, "start", "1"], env=env, capture_output=True,
-                               text=True, timeout=60)
-        if start.returncode != 0:
-            pytest.skip(f"PX4 SITL instance {PX4_INSTANCE} did not start: {start.stderr}")
-        subprocess.run([launcher, "wait"], env=env, check=True, timeout=120,
-                       capture_output=True)
         yield run
-    finally:
-        subprocess.run([launcher, "stop"], env=env, capture_output=True, timeout=60)
-        subprocess.run(["ip", "netns", "del", netns], capture_output=True, timeout=30)
 
 
 @pytest.mark.slow
@@ -647,8 +635,8 @@ def px4_instance(tmp_path_factory):
 def test_px4_sitl_link_hears_only_px4(px4_instance):
     """Against the real PX4: the link locks onto PX4's address, a forged position stream
     from another local socket moves nothing, and its port cannot be bound a second time."""
-    r = json.loads(px4_instance(LINK_PROBE, str(14540 + PX4_INSTANCE), str(PX4_INSTANCE + 1)))
-    assert r["sysid"] == PX4_INSTANCE + 1 and r["params"]["COM_OF_LOSS_T"] > 0, r
+    r = json.loads(px4_instance(LINK_PROBE, str(PX4_PORT), str(PX4_SYSID)))
+    assert r["sysid"] == PX4_SYSID and r["params"]["COM_OF_LOSS_T"] > 0, r
     assert r["second_bind"] == "EADDRINUSE", r
     assert r["north_moved_m"] < 1.0, r  # EKF2 noise on the ground, not the forged 10 m
     assert r["position_age_s"] < 0.5 and not r["lost"], r
@@ -662,8 +650,8 @@ def test_px4_sitl_setup_signing(px4_instance):
     signing support (src/modules/mavlink/mavlink_sign_control.cpp, PX4 pull request
     #25284): then it keeps sending unsigned and obeys unsigned requests, and this test says
     so and skips; a build with signing must start signing and refuse unsigned requests."""
-    result = json.loads(px4_instance(SETUP_SIGNING_PROBE, str(14540 + PX4_INSTANCE),
-                                     str(PX4_INSTANCE + 1), os.urandom(32).hex()))
+    result = json.loads(px4_instance(SETUP_SIGNING_PROBE, str(PX4_PORT),
+                                     str(PX4_SYSID), os.urandom(32).hex()))
     signed_before, total_before = result["before"]
     assert total_before > 50 and signed_before == 0, result  # PX4 unsigned before any key
     signed_after, total_after = result["after"]
