@@ -265,10 +265,10 @@ def _serve_replay(web, source) -> None:
     ends it normally."""
     web.show(source.plan)
     web.follow(source, "replay")
-    print(f"web view: replaying {source.info.mission} ({source.t_end - source.t_start:.1f} s "
-          f"of mission time at {source.speed:g}x, looping) at {web.url} until Ctrl-C",
-          flush=True)
-    try:
+    try:  # the line says Ctrl-C is welcome: from its first byte on, it is handled here
+        print(f"web view: replaying {source.info.mission} ({source.t_end - source.t_start:.1f}"
+              f" s of mission time at {source.speed:g}x, looping) at {web.url} until Ctrl-C",
+              flush=True)
         while True:
             time.sleep(3600.0)
     except KeyboardInterrupt:

@@ -304,12 +304,18 @@ def test_one_thread_serves_several_agents(tmp_path):
         cycles, events = read_cycle_log(tmp_path / f"agent{sysid}.jsonl")
         phases = [e["detail"] for e in events if e["event"] == "phase"]
         assert phases[:3] == ["offboard", "arming", "transit"]
-        # ≈ 50 Hz, each agent, from one thread: cycles one period apart, up to the jitter
-        # the loop measured of itself (late ones are skipped, so count only the spacing).
+        # 50 Hz, each agent, from one thread: every cycle was due a whole number of periods
+        # after the one before (a cycle too late for its slot is skipped, so a loaded
+        # machine shows 40 ms steps, never 30), and started when due up to the lateness
+        # the loop measured of itself.
         t, jitter = cycles["t"], cycles["jitter_s"]
         assert len(t) >= 10
+        due_steps = np.diff(t - jitter) / 0.02
+        assert np.all(np.rint(due_steps) >= 1), due_steps
+        assert np.abs(due_steps - np.rint(due_steps)).max() < 1e-6, due_steps
         assert np.median(np.diff(t)) == pytest.approx(
-            0.02, abs=0.003 + float(np.median(np.abs(np.diff(jitter)))))
+            0.02 * np.median(np.rint(due_steps)),
+            abs=0.003 + float(np.median(np.abs(np.diff(jitter)))))
     assert {m.target_system for m in a.of_type("SET_ATTITUDE_TARGET")} == {1}
     assert {m.target_system for m in b.of_type("SET_ATTITUDE_TARGET")} == {2}
 

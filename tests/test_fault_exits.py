@@ -92,9 +92,13 @@ def _tracking(out, vid: int) -> bool:
 def test_sighup_to_fly_sim_lands_the_in_process_fleet_before_it_stops(tmp_path):
     mission, plan = lanes(tmp_path, 2)
     default = PortPlan()  # `fly --sim` serves its mock on PX4's own ports
-    if not ports_free([p for i in range(2) for p in (default.api_bind(i), default.api_send(i),
-                                                      default.gcs_bind(i))]):
-        pytest.skip("PX4's SITL ports are in use on this machine")
+    ports = [p for i in range(2) for p in (default.api_bind(i), default.api_send(i),
+                                            default.gcs_bind(i))]
+    deadline = time.monotonic() + 300.0  # another suite's flight on them ends in < 1 min
+    while not ports_free(ports):
+        if time.monotonic() > deadline:
+            pytest.skip("PX4's SITL ports stayed in use on this machine for 5 min")
+        time.sleep(1.0)
     out = tmp_path / "run"
     (gcs,) = free_udp_ports(1)
     fly = coopmav("fly", str(mission), "--plan", str(plan), "--sim", "--out", str(out),
