@@ -16,15 +16,23 @@ from __future__ import annotations
 
 import argparse
 import math
+import os
 import sys
 from collections.abc import Sequence
 from pathlib import Path
 
 TYPE_CHECKING = False  # typing.TYPE_CHECKING without importing typing (mypy knows the name)
 if TYPE_CHECKING:  # the command imports what it runs: `coopmav --help` loads none of it
-    from rich.table import Table
+    from typing import TextIO
 
     from planner.plan import Plan
+
+#: A summary row: (item, value, colour of the value or ""), colours of `_ANSI`.
+Row = tuple[str, str, str]
+#: SGR codes of the colours the command uses, written only to a terminal (`_Out`).
+_ANSI = {"red": "31", "green": "32", "yellow": "33", "bold": "1"}
+#: Progress line refreshes per second at most (IPOPT calls back every iteration).
+_PROGRESS_HZ = 12.5
 
 
 def register(subparsers) -> argparse.ArgumentParser:
@@ -53,7 +61,7 @@ def register(subparsers) -> argparse.ArgumentParser:
     return p
 
 
-def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[tuple[str, str]]:
+def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[Row]:
     """Rows for Lemma 3's bound ρ and whether the separation margin covers 2ρ (Remark 12:
     with the targets E_d ≥ E + 2ρ apart and ‖e_p‖ ≤ ρ, the vehicles stay E apart).
 
@@ -78,10 +86,10 @@ def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[tuple[str, str]
             f"γ_T {gamma_T:g} N, γ_ω {gamma_w:g} rad/s")
     if b.feasible:
         rho = (f"{b.rho_m:.4g} m ({what}; λ_pf {b.lambda_pf:.3g}/s, from ‖e_p‖ ≤ "
-               f"{b.e_p_max_m:.3g} m)")
+               f"{b.e_p_max_m:.3g} m)", "")
     else:
-        rho = f"[yellow]no guarantee[/]: {b.reason} ({what})"
-    rows = [("tracking bound ρ (Lemma 3)", rho)]
+        rho = (f"no guarantee: {b.reason} ({what})", "yellow")
+    rows = [("tracking bound ρ (Lemma 3)", *rho)]
     certs = [c for c in plan.certificates if c.kind in ("temporal", "spatial")]
     if certs:
         sep = plan.mission.separation
@@ -89,22 +97,19 @@ def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[tuple[str, str]
         over_E = worst.margin + 2.0 * sep.tracking_allowance  # certified lower bound − E
         rows.append(("separation flown / planned",
                      f"E = {sep.distance:g} m flown; planned {sep.planned_distance:g} m "
-                     f"(tracking allowance {sep.tracking_allowance:g} m per vehicle)"))
+                     f"(tracking allowance {sep.tracking_allowance:g} m per vehicle)", ""))
         covered = b.feasible and over_E >= 2.0 * b.rho_m
-        verdict = "[green]yes[/]" if covered else "[red]no[/]"
         two_rho = f"{2.0 * b.rho_m:.3g} m" if b.feasible else "unknown"
         rows.append(("separation margin covers 2ρ",
-                     f"{verdict} (margin over E {over_E:+.3g} m, 2ρ = {two_rho})"))
+                     f"{'yes' if covered else 'no'} (margin over E {over_E:+.3g} m, "
+                     f"2ρ = {two_rho})", "green" if covered else "red"))
     return rows
 
 
-def _summary(plan: Plan, tracking: Sequence[tuple[str, str]] = ()) -> Table:
-    from rich.table import Table  # noqa: PLC0415
-
+def _summary(plan: Plan, tracking: Sequence[Row] = ()) -> list[Row]:
+    """The summary table's rows: what was planned, its worst certified margins, the
+    tracking rows, whether it is certified, and what IPOPT did and took."""
     st = plan.solver or {}
-    table = Table(title=f"plan {plan.mission.name}", show_header=False)
-    table.add_column("item", style="bold")
-    table.add_column("value")
 
     def worst(kind: str) -> str:
         certs = [c for c in plan.certificates if c.kind == kind]
@@ -114,46 +119,120 @@ def _summary(plan: Plan, tracking: Sequence[tuple[str, str]] = ()) -> Table:
         value = c.lower if c.sense == "min" else c.upper
         return f"{value:.4g} (bound {c.bound:.4g}, margin {c.margin:+.3g}, {c.subject})"
 
-    table.add_row("vehicles / order", f"{len(plan.curves)} / {plan.mission.order}")
-    table.add_row("t_f", f"{plan.t_final:.3f} s")
+    rows: list[Row] = [("vehicles / order", f"{len(plan.curves)} / {plan.mission.order}", ""),
+                       ("t_f", f"{plan.t_final:.3f} s", "")]
     for kind, label in (("obstacle", "min obstacle distance"), ("temporal", "min separation"),
                         ("spatial", "min spatial separation"), ("speed_max", "max speed"),
                         ("speed_min", "min speed"), ("accel_max", "max accel"),
                         ("turn_rate", "max |turn rate|")):
         text = worst(kind)
         if text != "-":
-            table.add_row(label, text)
-    for label, text in tracking:
-        table.add_row(label, text)
-    table.add_row("certified", "[green]yes[/]" if plan.certified else "[red]NO[/]")
-    table.add_row("IPOPT", f"{st.get('status')} after {st.get('iterations')} iterations, "
-                           f"{st.get('rounds')} round(s)")
-    table.add_row("size", f"{st.get('n_variables')} variables, "
-                          f"{st.get('n_constraints')} constraints")
-    table.add_row("time", f"build {st.get('build_time_s', 0):.3f} s, solve "
-                          f"{st.get('solve_time_s', 0):.3f} s, certify "
-                          f"{plan.certify_time_s:.3f} s")
-    return table
+            rows.append((label, text, ""))
+    rows += tracking
+    rows += [
+        ("certified", "yes" if plan.certified else "NO", "green" if plan.certified else "red"),
+        ("IPOPT", f"{st.get('status')} after {st.get('iterations')} iterations, "
+                  f"{st.get('rounds')} round(s)", ""),
+        ("size", f"{st.get('n_variables')} variables, {st.get('n_constraints')} constraints",
+         ""),
+        ("time", f"build {st.get('build_time_s', 0):.3f} s, solve "
+                 f"{st.get('solve_time_s', 0):.3f} s, certify {plan.certify_time_s:.3f} s", ""),
+    ]
+    return rows
+
+
+class _Out:
+    """One output stream of the command: plain text, coloured (ANSI SGR) only on a terminal
+    without NO_COLOR (https://no-color.org). The command prints its summary and messages
+    itself rather than through rich, whose import (~30 ms of console, style and table
+    modules) was a tenth of a `coopmav plan` in a fresh process (issue 16)."""
+
+    def __init__(self, stream: TextIO) -> None:
+        self.stream = stream
+        try:
+            tty = stream.isatty()
+        except (AttributeError, ValueError):  # a closed or unusual stream (tests' capture)
+            tty = False
+        self.tty = tty
+        self.color = tty and "NO_COLOR" not in os.environ and os.environ.get("TERM") != "dumb"
+
+    def paint(self, text: str, color: str) -> str:
+        """`text` in `color` (a key of `_ANSI`, or "" for none) when colours are on."""
+        if not (self.color and color):
+            return text
+        return f"\x1b[{_ANSI[color]}m{text}\x1b[0m"
+
+    def print(self, text: str = "", color: str = "") -> None:
+        print(self.paint(text, color), file=self.stream, flush=True)
+
+    def say(self, label: str, color: str, text: str) -> None:
+        """One message line: `label` (e.g. "error:") in `color`, then `text`."""
+        self.print(f"{self.paint(label, color)} {text}")
+
+    def table(self, title: str, rows: Sequence[Row]) -> None:
+        """A boxed two-column table under a centred title, fitted to the terminal's width
+        (COLUMNS, else the terminal's, else 80) by wrapping the values at spaces."""
+        import shutil  # noqa: PLC0415
+        import textwrap  # noqa: PLC0415
+
+        width = shutil.get_terminal_size((80, 24)).columns
+        w_item = max(len(r[0]) for r in rows)
+        w_value = max(len(r[1]) for r in rows)
+        w_value = max(min(w_value, width - w_item - 7), 10)  # 7: the borders and padding
+        inner = w_item + w_value + 5
+        lines = [title.center(inner + 2).rstrip(), f"┌{'─' * (w_item + 2)}┬{'─' * (w_value + 2)}┐"]
+        for item, value, color in rows:
+            parts = textwrap.wrap(value, w_value) or [""]
+            for k, part in enumerate(parts):
+                label = self.paint(f"{item if k == 0 else '':<{w_item}}", "bold")
+                lines.append(f"│ {label} │ {self.paint(f'{part:<{w_value}}', color)} │")
+        lines.append(f"└{'─' * (w_item + 2)}┴{'─' * (w_value + 2)}┘")
+        self.print("\n".join(lines))
+
+
+class _ProgressLine:
+    """IPOPT's progress on one line of a terminal, rewritten in place at most
+    `_PROGRESS_HZ` times a second and erased when planning ends; nothing when the stream
+    is not a terminal (a log or a pipe gets the summary only)."""
+
+    def __init__(self, out: _Out, first: str) -> None:
+        import shutil  # noqa: PLC0415
+        import time  # noqa: PLC0415
+
+        self._out, self._clock, self._next = out, time.monotonic, 0.0
+        self._width = shutil.get_terminal_size((80, 24)).columns - 1  # never wraps
+        self._show(first)
+
+    def _show(self, text: str) -> None:
+        if self._out.tty:
+            self._out.stream.write(f"\r\x1b[K{text[:self._width]}")
+            self._out.stream.flush()
+
+    def update(self, text: str) -> None:
+        now = self._clock()
+        if now >= self._next:
+            self._next = now + 1.0 / _PROGRESS_HZ
+            self._show(text)
+
+    def close(self) -> None:
+        self._show("")
 
 
 def run(args: argparse.Namespace) -> int:
     """Execute `coopmav plan` with parsed arguments; returns the exit status."""
-    from rich.console import Console  # noqa: PLC0415
-
     from planner.mission import load_mission  # noqa: PLC0415
     from planner.plan import Plan  # noqa: PLC0415
     from planner.solve import plan as plan_mission  # noqa: PLC0415
 
-    out = Console(stderr=False, highlight=False)
-    err = Console(stderr=True, highlight=False)
+    out, err = _Out(sys.stdout), _Out(sys.stderr)
     checks = [("vehicle-mass", args.vehicle_mass, False), ("thrust-error", args.thrust_error, True),
               ("rate-error", args.rate_error, True)]
     checks += [("gains", g, False) for g in args.gains or ()]
     for name, value, zero_ok in checks:
         if value is not None and not (math.isfinite(value) and (value > 0.0
                                                                 or zero_ok and value == 0.0)):
-            err.print(f"[red]error:[/] --{name} must be finite and {'>= 0' if zero_ok else '> 0'}"
-                      f", got {value}")
+            err.say("error:", "red", f"--{name} must be finite and "
+                                     f"{'>= 0' if zero_ok else '> 0'}, got {value}")
             return 2
     try:
         import scenarios
@@ -161,30 +240,34 @@ def run(args: argparse.Namespace) -> int:
         mission = load_mission(scenarios.resolve(args.mission))
         warm = Plan.load(args.warm_start) if args.warm_start else None
     except (OSError, ValueError) as exc:
-        err.print(f"[red]error:[/] {exc}")
+        err.say("error:", "red", str(exc))
         return 2
     try:
         if args.quiet:
             plan = plan_mission(mission, warm_start=warm)
         else:
-            with err.status(f"planning {mission.name} ...") as status:
+            status = _ProgressLine(err, f"planning {mission.name} ...")
+            try:
                 def progress(k: int, f: float, viol: float) -> None:
                     status.update(f"planning {mission.name}: IPOPT iteration {k:4d}  "
                                   f"objective {f:.6g}  violation {viol:.2e}")
 
                 plan = plan_mission(mission, warm_start=warm, progress=progress)
+            finally:
+                status.close()
     except ValueError as exc:
-        err.print(f"[red]error:[/] {exc}")
+        err.say("error:", "red", str(exc))
         return 2
-    out.print(_summary(plan, _tracking_rows(plan, args)))
+    out.table(f"plan {plan.mission.name}", _summary(plan, _tracking_rows(plan, args)))
     solver = plan.solver or {}
     if not solver.get("success", False):
-        err.print(f"[yellow]warning:[/] IPOPT did not converge ({solver.get('status')})"
-                  + ("; the problem looks infeasible: relax limits, separation or timing"
-                     if "nfeasible" in str(solver.get("status")) else ""))
+        err.say("warning:", "yellow",
+                f"IPOPT did not converge ({solver.get('status')})"
+                + ("; the problem looks infeasible: relax limits, separation or timing"
+                   if "nfeasible" in str(solver.get("status")) else ""))
     if not plan.certified:
         failures = plan.failures()
-        err.print(f"[red]not certified:[/] {len(failures)} constraint(s) fail:")
+        err.say("not certified:", "red", f"{len(failures)} constraint(s) fail:")
         for c in failures[:20]:
             err.print(f"  {c.describe()}")
         if len(failures) > 20:
