@@ -308,22 +308,33 @@ def _in_the_way(paths: Sequence[Sequence[roadmap.RoadmapPath]]) -> bool:
 def auto_starts(mission: Mission) -> int:
     """How many starts a cold plan solves: `solver.starts`, or by default `AUTO_STARTS`
     when obstacles stand in some vehicle's way (`planner.roadmap`), else 1."""
+    return _auto_starts(mission)[0]
+
+
+def _auto_starts(mission: Mission) -> tuple[int, list[list[roadmap.RoadmapPath]] | None]:
+    """(`auto_starts`, the `_roadmaps(mission, count)` it looked at, or None). Whether some
+    class other than the straight line exists is read off the `AUTO_STARTS` classes that
+    the starts then use: the search finds classes shortest first, so the first two of
+    three are the two it would find alone, and the roadmap is searched once per plan."""
     if mission.solver.starts is not None:
-        return mission.solver.starts
+        return mission.solver.starts, None
     if not (mission.obstacles or mission.polytopes):
-        return 1
-    return AUTO_STARTS if _in_the_way(_roadmaps(mission, 2)) else 1
+        return 1, None
+    paths = _roadmaps(mission, AUTO_STARTS)
+    return (AUTO_STARTS, paths) if _in_the_way(paths) else (1, None)
 
 
-def _roadmap_starts(mission: Mission, count: int) -> list[Start]:
+def _roadmap_starts(mission: Mission, count: int,
+                    paths: list[list[roadmap.RoadmapPath]] | None = None) -> list[Start]:
     """Up to `count` roadmap starts (none when no obstacle stands in a vehicle's way): per
     vehicle a homotopy class's shortest path (`path_guess` onto the unbent line; the
     bent line for a vehicle whose path is straight), fleet combinations in order of total
     path length (spatial separation: of those with the fewest paths closer than E,
-    `SPATIAL_POOL`)."""
+    `SPATIAL_POOL`). `paths`: `_roadmaps(mission, count)` when already searched."""
     if not (mission.obstacles or mission.polytopes):
         return []
-    paths = _roadmaps(mission, count)
+    if paths is None:
+        paths = _roadmaps(mission, count)
     if not _in_the_way(paths):
         return []
 
@@ -360,11 +371,13 @@ def _line_start(mission: Mission, bend: float) -> Start:
     return Start(f"line, bend {bend:g}", tuple(guess), time_guess(mission) if T is None else T)
 
 
-def starts(mission: Mission, count: int) -> list[Start]:
+def starts(mission: Mission, count: int,
+           paths: list[list[roadmap.RoadmapPath]] | None = None) -> list[Start]:
     """Up to `count` distinct cold starts: the first `AUTO_STARTS` roadmap starts, then
     line starts (`LINE_BENDS`) and further roadmap starts in turn; without obstacles in
-    the way, the line starts alone (the first is the bent line)."""
-    road = _roadmap_starts(mission, count) if count > 1 else []
+    the way, the line starts alone (the first is the bent line). `paths`: the roadmap's
+    `count` classes per vehicle when already searched (`_auto_starts`)."""
+    road = _roadmap_starts(mission, count, paths) if count > 1 else []
     out: list[Start] = []
 
     def add(s: Start) -> None:
@@ -403,6 +416,6 @@ def plan_starts(mission: Mission, warm_start: Plan | None) -> list[Start]:
     """The starts a plan solves: a previous plan's curves and t_f (`warm_guess`), or
     `auto_starts` cold `starts`; fixed timing: its t_f."""
     if warm_start is None:
-        return starts(mission, auto_starts(mission))
+        return starts(mission, *_auto_starts(mission))
     t_guess = time_guess(mission) if mission.timing.kind == "fixed" else warm_start.t_final
     return [Start("warm start", tuple(warm_guess(mission, warm_start.curves)), t_guess)]

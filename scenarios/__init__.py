@@ -8,20 +8,27 @@ swap, the abreast line).
 
 from __future__ import annotations
 
-from importlib.resources import files
 from pathlib import Path
+
+
+def _files():
+    """The package's resources (`importlib.resources`, imported only when a bundled
+    scenario is looked up: a mission given as a file path never needs it)."""
+    from importlib.resources import files  # noqa: PLC0415
+
+    return files(__name__)
 
 
 def names() -> list[str]:
     """Names of the bundled mission files, without '.yaml', sorted."""
-    return sorted(p.name[:-5] for p in files(__name__).iterdir() if p.name.endswith(".yaml"))
+    return sorted(p.name[:-5] for p in _files().iterdir() if p.name.endswith(".yaml"))
 
 
 def path(name: str) -> Path:
     """Filesystem path of the bundled mission `name` ('square_swap_8' or 'square_swap_8.yaml');
     ValueError listing the bundled names if there is none."""
     stem = name[:-5] if name.endswith(".yaml") else name
-    resource = files(__name__) / f"{stem}.yaml"
+    resource = _files() / f"{stem}.yaml"
     if not resource.is_file():
         raise ValueError(f"mission: {name}: no such file, nor a bundled scenario "
                          f"({', '.join(names())})")
