@@ -382,7 +382,7 @@ def demo_fly_args(demo_args: argparse.Namespace, mission: Path) -> argparse.Name
     """The `fly` options the demo flies with: `fly MISSION --sim` with fly's own defaults
     (so an option added to `fly` needs nothing here), the demo's options over them, no
     telemetry port and no GCS relay."""
-    args = build_parser().parse_args(["fly", str(mission), "--sim"])
+    args = build_parser(command="fly").parse_args(["fly", str(mission), "--sim"])
     for name, value in vars(demo_args).items():
         if name not in ("command", "func"):
             setattr(args, name, value)
@@ -696,16 +696,24 @@ class _CommandListing:
         return lambda *args, **kwargs: self
 
 
-def build_parser(commands_only: bool = False) -> argparse.ArgumentParser:
+def build_parser(commands_only: bool = False, command: str | None = None
+                 ) -> argparse.ArgumentParser:
     """The `coopmav` parser; with commands_only, its subcommands have no options (enough
-    to list them, not to parse one)."""
+    to list them, not to parse one); with `command`, only that subcommand has its options
+    (enough to parse a line that names it: `main` builds no other command's parser)."""
     parser = argparse.ArgumentParser(prog="coopmav", description=__doc__.split("\n\n")[0])
     parser.add_argument("--debug", action="store_true",
                         help="show the traceback of an error instead of one line")
-    listing: type[argparse.ArgumentParser] = _CommandListing  # type: ignore[assignment]
+
+    def subparser(**kwargs) -> argparse.ArgumentParser:
+        # argparse names a subcommand's parser "coopmav NAME" (its prog) before making it
+        if commands_only or command is not None and kwargs["prog"].split()[-1] != command:
+            return _CommandListing()  # type: ignore[return-value]
+        return argparse.ArgumentParser(**kwargs)
+
+    factory: type[argparse.ArgumentParser] = subparser  # type: ignore[assignment]
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND",
-                                parser_class=listing if commands_only
-                                else argparse.ArgumentParser)
+                                parser_class=factory)
     for name in EXTERNAL_COMMANDS:
         importlib.import_module(name).register(sub)
 
@@ -856,8 +864,10 @@ def _say(text: str) -> None:
 def main(argv: Sequence[str] | None = None) -> int:
     """Entry point of the `coopmav` console script."""
     argv = sys.argv[1:] if argv is None else list(argv)
-    # no positional argument: no command is named, so the line can only ask for the list
-    parser = build_parser(commands_only=all(a.startswith("-") for a in argv))
+    # the first positional argument names the command (the options before it take no
+    # value); none: the line can only ask for the list
+    command = next((a for a in argv if not a.startswith("-")), None)
+    parser = build_parser(commands_only=command is None, command=command)
     args = parser.parse_args(argv)
     from groundstation.shutdown import ShutdownSignals, describe, exit_code
 
