@@ -25,7 +25,6 @@ import inspect
 import os
 import platform
 import sys
-import tempfile
 import time
 import warnings
 import zlib
@@ -80,7 +79,7 @@ def file_name() -> str:
 
 def find() -> Path | None:
     """The fresh build's path in one of the cache directories, or None."""
-    for directory in jit.cache_candidates():
+    for directory in jit.iter_cache_candidates():
         path = directory / file_name()
         if path.is_file():
             return path
@@ -139,6 +138,8 @@ def build(out_dir: Path | None = None) -> Path | None:
           f"an idle machine) into {target}...", file=sys.stderr, flush=True)
     start = time.perf_counter()
     try:
+        import tempfile  # noqa: PLC0415  (not on a plan's path, which only loads the build)
+
         from numba.core.errors import NumbaPendingDeprecationWarning
 
         with warnings.catch_warnings():

@@ -23,9 +23,8 @@ from __future__ import annotations
 
 import os
 import sys
-import tempfile
 import time
-from collections.abc import Iterator
+from collections.abc import Iterable, Iterator
 from contextlib import contextmanager
 from pathlib import Path
 from typing import Any
@@ -41,6 +40,8 @@ _PACKAGE_CACHE = Path(__file__).resolve().parent / "__pycache__"
 def _writable(directory: Path) -> bool:
     """True if directory exists or can be made, and a file can be written in it (numba's
     own test of a cache location)."""
+    import tempfile  # noqa: PLC0415  (with shutil and random: not on a plan's path)
+
     try:
         directory.mkdir(parents=True, exist_ok=True)
         tempfile.TemporaryFile(dir=directory).close()
@@ -58,11 +59,22 @@ def user_cache_dir() -> Path:
 def cache_candidates(package_cache: Path = _PACKAGE_CACHE) -> list[Path]:
     """The directories the kernels may be cached in, in the order they are tried:
     NUMBA_CACHE_DIR alone when set; else package_cache (numba's default), the user cache
-    directory, a per-user directory under the system temp dir. Touches no file."""
+    directory, a per-user directory under the system temp dir. Writes no file."""
+    return list(iter_cache_candidates(package_cache))
+
+
+def iter_cache_candidates(package_cache: Path = _PACKAGE_CACHE) -> Iterable[Path]:
+    """`cache_candidates`, each made when asked for: the temp dir is looked up (tempfile
+    tries to write in its candidates) only when the earlier directories did not do."""
     if os.environ.get("NUMBA_CACHE_DIR"):
-        return [Path(os.environ["NUMBA_CACHE_DIR"])]
+        yield Path(os.environ["NUMBA_CACHE_DIR"])
+        return
+    yield package_cache
+    yield user_cache_dir()
+    import tempfile  # noqa: PLC0415
+
     uid = os.getuid() if hasattr(os, "getuid") else "user"
-    return [package_cache, user_cache_dir(), Path(tempfile.gettempdir()) / f"coopmav-numba-{uid}"]
+    yield Path(tempfile.gettempdir()) / f"coopmav-numba-{uid}"
 
 
 def choose_cache_dir(package_cache: Path = _PACKAGE_CACHE) -> Path | None:
