@@ -861,8 +861,16 @@ def _say(text: str) -> None:
         pass
 
 
+#: Commands whose outputs are all written and closed when they return. Run as the program
+#: (`main()` without argv), they end without the interpreter's final garbage collections
+#: (`gc.freeze`): those pass over every object numpy and CasADi made, ~30 ms at exit of a
+#: `coopmav plan` (issue 16), and there is nothing left for them to finalize.
+QUICK_EXIT = ("plan",)
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """Entry point of the `coopmav` console script."""
+    """Entry point of the `coopmav` console script (argv None: `sys.argv`, as the program)."""
+    as_program = argv is None
     argv = sys.argv[1:] if argv is None else list(argv)
     # the first positional argument names the command (the options before it take no
     # value); none: the line can only ask for the list
@@ -874,7 +882,12 @@ def main(argv: Sequence[str] | None = None) -> int:
     program = f"coopmav {args.command}"
     try:
         with ShutdownSignals(program):
-            return int(args.func(args) or 0)
+            code = int(args.func(args) or 0)
+        if as_program and args.command in QUICK_EXIT:
+            import gc  # noqa: PLC0415
+
+            gc.freeze()
+        return code
     except KeyboardInterrupt as exc:  # SIGINT, SIGTERM, SIGHUP (groundstation.shutdown)
         _say(f"{program}: interrupted ({describe(exc)})")
         return exit_code(exc)
