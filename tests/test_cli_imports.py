@@ -57,3 +57,35 @@ def test_command_list_without_options_is_the_full_parsers_help():
     from groundstation.cli import build_parser
 
     assert build_parser(commands_only=True).format_help() == build_parser().format_help()
+
+
+_PLAN_PROBE = r"""
+import contextlib, io, json, sys
+
+from groundstation.cli import main
+
+with contextlib.redirect_stdout(io.StringIO()):
+    code = main(["plan", sys.argv[1], "-o", sys.argv[2], "-q"])
+from planner import kernels
+print(json.dumps({"code": code, "kernels": kernels.backend(), "modules": sorted(sys.modules)}))
+"""
+
+
+def test_plan_imports_only_what_it_runs(tmp_path):
+    """`coopmav plan` of the ch. 4 problem loads neither a plotting backend, nor rich (its
+    table and progress line are plain text), nor SciPy (no polytope obstacles), nor the
+    Problem 9 transcription it does not use, nor the flight stack; on the kernels'
+    ahead-of-time build, no numba either (issue 16)."""
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    mission = ROOT / "scenarios" / "ch4_single_integrator.yaml"
+    proc = subprocess.run([sys.executable, "-c", _PLAN_PROBE, str(mission),
+                           str(tmp_path / "plan.json")], cwd=ROOT, env=env,
+                          capture_output=True, text=True, timeout=300, check=True)
+    result = json.loads(proc.stdout)
+    assert result["code"] == 0
+    modules = set(result["modules"])
+    loaded = {name.partition(".")[0] for name in modules}
+    assert not loaded & {"rich", "matplotlib", "scipy", "pymavlink"}, sorted(loaded)
+    assert not modules & {"planner.general", "planner.plots", "offboard.agent",
+                          "offboard.link"}
+    assert ("numba" in loaded) is (result["kernels"] == "jit")
