@@ -37,7 +37,7 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from offboard.control import ControllerConfig
+from offboard.controller_config import ControllerConfig
 
 FloatArray = NDArray[np.float64]
 

@@ -68,7 +68,7 @@ def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[Row]:
     The only import of `offboard` from `planner`, kept in its command line: the bound is a
     property of the VT law's gains, which `offboard.control` owns.
     """
-    from offboard.control import ControllerConfig  # noqa: PLC0415
+    from offboard.controller_config import ControllerConfig  # noqa: PLC0415
     from offboard.tracking_bounds import (  # noqa: PLC0415
         DEFAULT_RATE_ERROR_RADPS,
         DEFAULT_THRUST_ERROR_N_PER_KG,
