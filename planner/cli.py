@@ -66,7 +66,7 @@ def _tracking_rows(plan: Plan, args: argparse.Namespace) -> list[Row]:
     with the targets E_d ≥ E + 2ρ apart and ‖e_p‖ ≤ ρ, the vehicles stay E apart).
 
     The only import of `offboard` from `planner`, kept in its command line: the bound is a
-    property of the VT law's gains, which `offboard.control` owns.
+    property of the VT law's gains, which `offboard` owns (`offboard.controller_config`).
     """
     from offboard.controller_config import ControllerConfig  # noqa: PLC0415
     from offboard.tracking_bounds import (  # noqa: PLC0415
@@ -132,9 +132,12 @@ def _summary(plan: Plan, tracking: Sequence[Row] = ()) -> list[Row]:
     rows += [
         ("certified", "yes" if plan.certified else "NO", "green" if plan.certified else "red"),
         ("IPOPT", f"{st.get('status')} after {st.get('iterations')} iterations, "
-                  f"{st.get('rounds')} round(s)", ""),
+                  f"{st.get('rounds')} round(s) over {st.get('starts', 1)} start(s)"
+                  + (f" (kept: {st['start']})" if st.get("starts", 1) > 1 else ""), ""),
         ("size", f"{st.get('n_variables')} variables, {st.get('n_constraints')} constraints",
          ""),
+        # build: every start's NLP and IPOPT set-up; solve: every IPOPT run of every start
+        # and round (what bench/bench_cli.py reads as the plan's solve)
         ("time", f"build {st.get('build_time_s', 0):.3f} s, solve "
                  f"{st.get('solve_time_s', 0):.3f} s, certify {plan.certify_time_s:.3f} s", ""),
     ]
