@@ -861,11 +861,14 @@ def _say(text: str) -> None:
         pass
 
 
-#: Commands whose outputs are all written and closed when they return. Run as the program
-#: (`main()` without argv), they end without the interpreter's final garbage collections
-#: (`gc.freeze`): those pass over every object numpy and CasADi made, ~30 ms at exit of a
-#: `coopmav plan` (issue 16), and there is nothing left for them to finalize.
-QUICK_EXIT = ("plan",)
+#: Short batch commands whose outputs are all written and closed when they return. Run as
+#: the program (`main()` without argv), they collect cyclic garbage rarely (the first
+#: generation every `BATCH_GC_THRESHOLD` allocations instead of 700: their objects are
+#: freed by reference counting, and each full collection passes over every object numpy and
+#: CasADi made, ~20 ms of a `coopmav plan`), and end without the interpreter's final
+#: collections (`gc.freeze`: ~30 ms more, and nothing is left for them to finalize). Issue 16.
+BATCH_COMMANDS = ("plan",)
+BATCH_GC_THRESHOLD = 50_000
 
 
 def main(argv: Sequence[str] | None = None) -> int:
@@ -880,12 +883,15 @@ def main(argv: Sequence[str] | None = None) -> int:
     from groundstation.shutdown import ShutdownSignals, describe, exit_code
 
     program = f"coopmav {args.command}"
+    batch = as_program and args.command in BATCH_COMMANDS
+    if batch:
+        import gc  # noqa: PLC0415
+
+        gc.set_threshold(BATCH_GC_THRESHOLD, *gc.get_threshold()[1:])
     try:
         with ShutdownSignals(program):
             code = int(args.func(args) or 0)
-        if as_program and args.command in QUICK_EXIT:
-            import gc  # noqa: PLC0415
-
+        if batch:
             gc.freeze()
         return code
     except KeyboardInterrupt as exc:  # SIGINT, SIGTERM, SIGHUP (groundstation.shutdown)
