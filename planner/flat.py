@@ -63,6 +63,10 @@ WARM_MU_INIT = 1e-5
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
 #: Per-vehicle constant vectors hold 6 d-vectors (start, goal, 2 velocities, 2 accelerations).
 _N_CONST = 6
+#: A multi-start solves its further starts in forked processes, one per core, when its
+#: first start took at least this long (s, wall): forking a planner process costs some
+#: 10-50 ms, a start of ch. 4 N = 5 about 20 ms, of cluttered_3 0.3-0.6 s.
+PARALLEL_MIN_S = 0.15
 
 
 @dataclass(frozen=True)
@@ -605,11 +609,17 @@ RoundSolution = TypeVar("RoundSolution", "FlatSolution", "GeneralSolution")
 RoundSolve = Callable[[Selection, Sequence[np.ndarray], float, bool], RoundSolution]
 
 
+#: One start's solve-certify result: (solution, certificates, build s, solve s,
+#: certify s, iterations, rounds).
+RoundsResult = tuple[RoundSolution, tuple[Certificate, ...], float, float, float, int, int]
+
+
 def _rounds(mission: Mission, solve: RoundSolve[RoundSolution], start: Start, warm: bool,
-            tol: float
-            ) -> tuple[RoundSolution, tuple[Certificate, ...], float, float, float, int, int]:
+            tol: float, incumbent: float = math.inf) -> RoundsResult[RoundSolution]:
     """Solve-certify rounds from one start; returns (solution, certificates, build s,
-    solve s, certify s, iterations, rounds)."""
+    solve s, certify s, iterations, rounds). `incumbent`: objective of the best certified
+    plan of earlier starts; a round that fails certification with an objective no lower
+    ends this start (the next round only adds constraints to it: it cannot get lower)."""
     guess, t_guess = list(start.curves), start.t_guess
     selection = select_pairs(mission, guess, t_guess)
     build = solve_time = cert = 0.0
@@ -624,7 +634,8 @@ def _rounds(mission: Mission, solve: RoundSolve[RoundSolution], start: Start, wa
         certs = certify_curves(mission, sol.curves, tol=tol)
         cert += time.perf_counter() - t0
         failed = [c for c in certs if not c.ok and c.kind in ("temporal", "spatial")]
-        if not failed or rounds >= mission.solver.max_rounds:
+        if not failed or rounds >= mission.solver.max_rounds \
+                or sol.stats.objective >= incumbent:
             break
         grown = merge_selections(selection, failed_blocks(mission, sol.curves, failed))
         if grown == selection:
@@ -641,9 +652,53 @@ def _rank(sol: FlatSolution | GeneralSolution, certs: Sequence[Certificate]
     return (worst > 0.0, worst if worst > 0.0 else sol.stats.objective)
 
 
+def _certified_objective(result: RoundsResult) -> float:
+    """A start's objective when its plan certified, else inf."""
+    worst, key = _rank(*result[:2])
+    return math.inf if worst else key
+
+
+def _forked(mission: Mission, solve: RoundSolve[RoundSolution], starts: Sequence[Start],
+            warm: bool, tol: float, incumbent: float) -> list[RoundsResult[RoundSolution]]:
+    """`_rounds` of `starts` split between this process and forked children, one per
+    further usable core (`os.sched_getaffinity`): start i runs in worker i mod cores. The
+    children inherit the NLPs built so far (`cached_build`) and return their results
+    through a pipe. Returns the results in the order of `starts`."""
+    import multiprocessing  # only where a start costs PARALLEL_MIN_S (import latency)
+    import os
+
+    workers = min(len(starts), len(os.sched_getaffinity(0)))
+    ctx = multiprocessing.get_context("fork")
+    children = []
+    for w in range(1, workers):
+        receive, send = ctx.Pipe(duplex=False)
+
+        def work(w=w, send=send):
+            send.send([_rounds(mission, solve, s, warm, tol, incumbent)
+                       for s in starts[w::workers]])
+            send.close()
+
+        child = ctx.Process(target=work, daemon=True)
+        child.start()
+        send.close()
+        children.append((w, child, receive))
+    out: list = [None] * len(starts)
+    mine = [_rounds(mission, solve, s, warm, tol, incumbent) for s in starts[::workers]]
+    out[::workers] = mine
+    for w, child, receive in children:
+        try:
+            out[w::workers] = receive.recv()
+        except EOFError:  # the child died: solve its starts here
+            out[w::workers] = [_rounds(mission, solve, s, warm, tol, incumbent)
+                               for s in starts[w::workers]]
+        receive.close()
+        child.join()
+    return out
+
+
 def solve_certify_rounds(
     mission: Mission, solve: RoundSolve[RoundSolution], warm_start: Plan | None,
-    tol: float = DEFAULT_TOL,
+    tol: float = DEFAULT_TOL, parallel: bool = False,
 ) -> tuple[RoundSolution, tuple[Certificate, ...], float]:
     """Coarse-to-fine solve-certify rounds, shared by Problems 7 and 9, from each start of
     `guess.plan_starts` (a warm start, or `solver.starts` cold ones): separation items
@@ -653,10 +708,25 @@ def solve_certify_rounds(
     for at most `solver.max_rounds` rounds. The first round is warm (small barrier) only
     from `warm_start`: later rounds start outside the added constraints, where the
     adaptive barrier does far better. Of several starts the best certified result is kept
-    (lowest objective). Returns (solution with build / solve times, iterations and rounds
-    summed over all starts in its stats, certificates, certification time s)."""
+    (lowest objective); a start's rounds end once its objective cannot beat the best
+    certified one of the starts before it (`_rounds`). `parallel`: when the first start
+    took `PARALLEL_MIN_S` or more, the others are solved in forked processes, one per
+    core (`_forked`; `solve` must then report no progress). Returns (solution with build
+    / solve times, iterations and rounds summed over all starts in its stats,
+    certificates, certification time s)."""
     starts = plan_starts(mission, warm_start)
-    results = [_rounds(mission, solve, s, warm_start is not None, tol) for s in starts]
+    warm = warm_start is not None
+    t0 = time.perf_counter()
+    results = [_rounds(mission, solve, starts[0], warm, tol)]
+    first_s = time.perf_counter() - t0
+    incumbent = _certified_objective(results[0])
+    rest = starts[1:]
+    if parallel and len(rest) > 1 and first_s >= PARALLEL_MIN_S:
+        results += _forked(mission, solve, rest, warm, tol, incumbent)
+    else:
+        for s in rest:
+            results.append(_rounds(mission, solve, s, warm, tol, incumbent))
+            incumbent = min(incumbent, _certified_objective(results[-1]))
     best = min(range(len(results)), key=lambda i: _rank(*results[i][:2]))
     sol, certs = results[best][:2]
     build = sum(r[2] for r in results)
@@ -689,7 +759,8 @@ def plan_mission(mission: Mission, *, warm_start: Plan | None = None,
     def solve(selection, guess, t_guess, warm):
         return problem.solve(selection, guess, t_guess, progress, warm=warm)
 
-    sol, certs, total_cert = solve_certify_rounds(mission, solve, warm_start, tol)
+    sol, certs, total_cert = solve_certify_rounds(mission, solve, warm_start, tol,
+                                                  parallel=progress is None)
     stats = sol.stats
     if coarse is not None:
         coarse_stats = coarse.solver or {}   # plan_mission always records its solver stats

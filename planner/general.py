@@ -416,7 +416,7 @@ def _solve_rounds(mission: Mission, warm_start: Plan | None, progress: Progress 
     def solve(selection, guess, t_guess, warm):
         return problem.solve(selection, guess, t_guess, progress, warm=warm)
 
-    return solve_certify_rounds(mission, solve, warm_start, tol)
+    return solve_certify_rounds(mission, solve, warm_start, tol, parallel=progress is None)
 
 
 def solve_general(mission: Mission, *, warm_start: Plan | None = None,

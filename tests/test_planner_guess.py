@@ -15,8 +15,10 @@ import numpy as np
 import pytest
 from end_conditions import assert_end_conditions
 
+from planner import flat as flat_planner
 from planner import roadmap
 from planner.bernstein import Bernstein
+from planner.certify import DEFAULT_TOL
 from planner.flat import plan_mission
 from planner.guess import clearance_regions, path_guess, starts
 from planner.mission import load_mission, mission_from_dict
@@ -157,3 +159,39 @@ def test_convex_hull_is_qhulls_counter_clockwise_and_refuses_no_area():
     for flat in (np.zeros((1, 2)), np.array([[0.0, 0.0], [1.0, 1.0], [2.0, 2.0]])):
         with pytest.raises(ValueError, match="span no area"):
             roadmap.convex_hull(flat)
+
+
+def test_forked_starts_give_the_sequential_plan(monkeypatch):
+    """Starts solved in forked processes (`flat.PARALLEL_MIN_S` 0: always) return the
+    results of solving them here: same kept start, t_f, iterations over all starts."""
+    m = load_mission(SCENARIOS / "ch4_single_integrator.yaml")
+    monkeypatch.setattr(flat_planner, "PARALLEL_MIN_S", math.inf)
+    here = plan_mission(m)
+    monkeypatch.setattr(flat_planner, "PARALLEL_MIN_S", 0.0)
+    forked = plan_mission(m)
+    assert forked.certified and here.certified
+    assert forked.solver["start"] == here.solver["start"]
+    assert forked.solver["starts"] == here.solver["starts"] == 3
+    assert forked.solver["iterations"] == here.solver["iterations"]
+    assert forked.t_final == pytest.approx(here.t_final, rel=1e-9)
+
+
+def test_a_start_that_cannot_beat_the_incumbent_ends_after_its_first_round():
+    """Rounds only add constraints: once a round's objective is no lower than the best
+    certified one, the start stops there (and without an incumbent it goes on)."""
+    m = load_mission(SCENARIOS / "five_unicycles_spatial.yaml")
+    problem = flat_planner.FlatProblem(m)
+    calls: list[float] = []
+
+    def solve(selection, guess, t_guess, warm):
+        sol = problem.solve(selection, guess, t_guess, None, warm=warm)
+        calls.append(sol.stats.objective)
+        return sol
+
+    start = next(s for s in starts(m, 3) if s.label == "roadmap 1")
+    rounds = flat_planner._rounds(m, solve, start, False, DEFAULT_TOL)[-1]
+    assert rounds >= 2 and len(calls) == rounds  # it fails certification after round 1
+    first = calls[0]
+    calls.clear()
+    assert flat_planner._rounds(m, solve, start, False, DEFAULT_TOL, incumbent=first)[-1] == 1
+    assert calls == [pytest.approx(first)]
