@@ -64,8 +64,9 @@ Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
 #: Per-vehicle constant vectors hold 6 d-vectors (start, goal, 2 velocities, 2 accelerations).
 _N_CONST = 6
 #: A multi-start solves its further starts in forked processes, one per core, when its
-#: first start took at least this long (s, wall): forking a planner process costs some
-#: 10-50 ms, a start of ch. 4 N = 5 about 20 ms, of cluttered_3 0.3-0.6 s.
+#: first start's IPOPT solves took at least this long (s, wall; its NLP build is shared,
+#: the children inherit it): forking a planner process costs some 10-50 ms, a start of
+#: ch. 4 N = 5 about 20 ms of IPOPT, of cluttered_3 0.3-0.6 s.
 PARALLEL_MIN_S = 0.15
 
 
@@ -709,19 +710,17 @@ def solve_certify_rounds(
     from `warm_start`: later rounds start outside the added constraints, where the
     adaptive barrier does far better. Of several starts the best certified result is kept
     (lowest objective); a start's rounds end once its objective cannot beat the best
-    certified one of the starts before it (`_rounds`). `parallel`: when the first start
-    took `PARALLEL_MIN_S` or more, the others are solved in forked processes, one per
-    core (`_forked`; `solve` must then report no progress). Returns (solution with build
-    / solve times, iterations and rounds summed over all starts in its stats,
-    certificates, certification time s)."""
+    certified one of the starts before it (`_rounds`). `parallel`: when the first start's
+    IPOPT solves took `PARALLEL_MIN_S` or more, the others are solved in forked
+    processes, one per core (`_forked`; `solve` must then report no progress). Returns
+    (solution with build / solve times, iterations and rounds summed over all starts in
+    its stats, certificates, certification time s)."""
     starts = plan_starts(mission, warm_start)
     warm = warm_start is not None
-    t0 = time.perf_counter()
     results = [_rounds(mission, solve, starts[0], warm, tol)]
-    first_s = time.perf_counter() - t0
     incumbent = _certified_objective(results[0])
     rest = starts[1:]
-    if parallel and len(rest) > 1 and first_s >= PARALLEL_MIN_S:
+    if parallel and len(rest) > 1 and results[0][3] >= PARALLEL_MIN_S:
         results += _forked(mission, solve, rest, warm, tol, incumbent)
     else:
         for s in rest:

@@ -305,25 +305,29 @@ def _in_the_way(paths: Sequence[Sequence[roadmap.RoadmapPath]]) -> bool:
     return any(len(p) > 1 or len(p[0].points) > 2 for p in paths)
 
 
-def auto_starts(mission: Mission) -> int:
+def auto_starts(mission: Mission,
+                paths: Sequence[Sequence[roadmap.RoadmapPath]] | None = None) -> int:
     """How many starts a cold plan solves: `solver.starts`, or by default `AUTO_STARTS`
-    when obstacles stand in some vehicle's way (`planner.roadmap`), else 1."""
+    when obstacles stand in some vehicle's way (`planner.roadmap`; `paths`: the
+    mission's `_roadmaps` of at least 2 classes when already found), else 1."""
     if mission.solver.starts is not None:
         return mission.solver.starts
     if not (mission.obstacles or mission.polytopes):
         return 1
-    return AUTO_STARTS if _in_the_way(_roadmaps(mission, 2)) else 1
+    return AUTO_STARTS if _in_the_way(_roadmaps(mission, 2) if paths is None else paths) else 1
 
 
-def _roadmap_starts(mission: Mission, count: int) -> list[Start]:
+def _roadmap_starts(mission: Mission, count: int,
+                    paths: Sequence[Sequence[roadmap.RoadmapPath]] | None = None
+                    ) -> list[Start]:
     """Up to `count` roadmap starts (none when no obstacle stands in a vehicle's way): per
     vehicle a homotopy class's shortest path (`path_guess` onto the unbent line; the
     bent line for a vehicle whose path is straight), fleet combinations in order of total
     path length (spatial separation: of those with the fewest paths closer than E,
-    `SPATIAL_POOL`)."""
+    `SPATIAL_POOL`). `paths`: the mission's `_roadmaps` of `count` classes, if found."""
     if not (mission.obstacles or mission.polytopes):
         return []
-    paths = _roadmaps(mission, count)
+    paths = _roadmaps(mission, count) if paths is None else paths
     if not _in_the_way(paths):
         return []
 
@@ -360,11 +364,13 @@ def _line_start(mission: Mission, bend: float) -> Start:
     return Start(f"line, bend {bend:g}", tuple(guess), time_guess(mission) if T is None else T)
 
 
-def starts(mission: Mission, count: int) -> list[Start]:
+def starts(mission: Mission, count: int,
+           paths: Sequence[Sequence[roadmap.RoadmapPath]] | None = None) -> list[Start]:
     """Up to `count` distinct cold starts: the first `AUTO_STARTS` roadmap starts, then
     line starts (`LINE_BENDS`) and further roadmap starts in turn; without obstacles in
-    the way, the line starts alone (the first is the bent line)."""
-    road = _roadmap_starts(mission, count) if count > 1 else []
+    the way, the line starts alone (the first is the bent line). `paths`: the mission's
+    `_roadmaps` of `count` classes, if already found."""
+    road = _roadmap_starts(mission, count, paths) if count > 1 else []
     out: list[Start] = []
 
     def add(s: Start) -> None:
@@ -403,6 +409,9 @@ def plan_starts(mission: Mission, warm_start: Plan | None) -> list[Start]:
     """The starts a plan solves: a previous plan's curves and t_f (`warm_guess`), or
     `auto_starts` cold `starts`; fixed timing: its t_f."""
     if warm_start is None:
+        if mission.solver.starts is None and (mission.obstacles or mission.polytopes):
+            paths = _roadmaps(mission, AUTO_STARTS)  # found once for both
+            return starts(mission, auto_starts(mission, paths), paths)
         return starts(mission, auto_starts(mission))
     t_guess = time_guess(mission) if mission.timing.kind == "fixed" else warm_start.t_final
     return [Start("warm start", tuple(warm_guess(mission, warm_start.curves)), t_guess)]
