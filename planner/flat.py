@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import dataclasses
 import math
+import threading
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
@@ -712,7 +713,8 @@ def solve_certify_rounds(
     (lowest objective); a start's rounds end once its objective cannot beat the best
     certified one of the starts before it (`_rounds`). `parallel`: when the first start's
     IPOPT solves took `PARALLEL_MIN_S` or more, the others are solved in forked
-    processes, one per core (`_forked`; `solve` must then report no progress). Returns
+    processes, one per core (`_forked`; `solve` must then report no progress; not from
+    a process running other threads). Returns
     (solution with build / solve times, iterations and rounds summed over all starts in
     its stats, certificates, certification time s)."""
     starts = plan_starts(mission, warm_start)
@@ -720,7 +722,8 @@ def solve_certify_rounds(
     results = [_rounds(mission, solve, starts[0], warm, tol)]
     incumbent = _certified_objective(results[0])
     rest = starts[1:]
-    if parallel and len(rest) > 1 and results[0][3] >= PARALLEL_MIN_S:
+    if parallel and len(rest) > 1 and results[0][3] >= PARALLEL_MIN_S \
+            and threading.active_count() == 1:  # forking a threaded process can deadlock
         results += _forked(mission, solve, rest, warm, tol, incumbent)
     else:
         for s in rest:
