@@ -168,7 +168,16 @@ def test_forked_starts_give_the_sequential_plan(monkeypatch):
     monkeypatch.setattr(flat_planner, "PARALLEL_MIN_S", math.inf)
     here = plan_mission(m)
     monkeypatch.setattr(flat_planner, "PARALLEL_MIN_S", 0.0)
+    forks = []
+
+    def counted(*args):
+        forks.append(args)
+        return solve_forked(*args)
+
+    solve_forked = flat_planner._forked
+    monkeypatch.setattr(flat_planner, "_forked", counted)
     forked = plan_mission(m)
+    assert len(forks) == 1  # the two further starts went to the forked worker and here
     assert forked.certified and here.certified
     assert forked.solver["start"] == here.solver["start"]
     assert forked.solver["starts"] == here.solver["starts"] == 3
