@@ -64,7 +64,7 @@ WARM_MU_INIT = 1e-5
 Selection = dict[tuple[int, int], tuple[tuple[int, int], ...]]
 #: Per-vehicle constant vectors hold 6 d-vectors (start, goal, 2 velocities, 2 accelerations).
 _N_CONST = 6
-#: A multi-start solves its further starts in forked processes, one per core, when its
+#: A multi-start solves its further starts in forked processes, one per idle core, when its
 #: first start's IPOPT solves took at least this long (s, wall; its NLP build is shared,
 #: the children inherit it): forking a planner process costs some 10-50 ms, a start of
 #: ch. 4 N = 5 about 20 ms of IPOPT, of cluttered_3 0.3-0.6 s.
@@ -660,16 +660,25 @@ def _certified_objective(result: RoundsResult) -> float:
     return math.inf if worst else key
 
 
-def _forked(mission: Mission, solve: RoundSolve[RoundSolution], starts: Sequence[Start],
-            warm: bool, tol: float, incumbent: float) -> list[RoundsResult[RoundSolution]]:
-    """`_rounds` of `starts` split between this process and forked children, one per
-    further usable core (`os.sched_getaffinity`): start i runs in worker i mod cores. The
-    children inherit the NLPs built so far (`cached_build`) and return their results
-    through a pipe. Returns the results in the order of `starts`."""
-    import multiprocessing  # only where a start costs PARALLEL_MIN_S (import latency)
+def spare_cores() -> int:
+    """Cores this process may use (`os.sched_getaffinity`) that the system's 1-minute
+    load average (which counts this process) leaves idle, rounded: a forked start on a
+    busy machine only competes with this one."""
     import os
 
-    workers = min(len(starts), len(os.sched_getaffinity(0)))
+    return max(0, int(len(os.sched_getaffinity(0)) - os.getloadavg()[0] + 0.5))
+
+
+def _forked(mission: Mission, solve: RoundSolve[RoundSolution], starts: Sequence[Start],
+            warm: bool, tol: float, incumbent: float,
+            workers: int) -> list[RoundsResult[RoundSolution]]:
+    """`_rounds` of `starts` split between this process and `workers` - 1 forked
+    children: start i runs in worker i mod workers. The children inherit the NLPs built
+    so far (`cached_build`) and return their results through a pipe. Returns the results
+    in the order of `starts`."""
+    import multiprocessing  # only where a start costs PARALLEL_MIN_S (import latency)
+
+    workers = min(len(starts), workers)
     ctx = multiprocessing.get_context("fork")
     children = []
     for w in range(1, workers):
@@ -712,9 +721,9 @@ def solve_certify_rounds(
     adaptive barrier does far better. Of several starts the best certified result is kept
     (lowest objective); a start's rounds end once its objective cannot beat the best
     certified one of the starts before it (`_rounds`). `parallel`: when the first start's
-    IPOPT solves took `PARALLEL_MIN_S` or more, the others are solved in forked
-    processes, one per core (`_forked`; `solve` must then report no progress; not from
-    a process running other threads). Returns
+    IPOPT solves took `PARALLEL_MIN_S` or more, the others are solved here and in forked
+    processes, one per idle core (`spare_cores`, `_forked`; `solve` must then report no
+    progress; not from a process running other threads). Returns
     (solution with build / solve times, iterations and rounds summed over all starts in
     its stats, certificates, certification time s)."""
     starts = plan_starts(mission, warm_start)
@@ -722,9 +731,12 @@ def solve_certify_rounds(
     results = [_rounds(mission, solve, starts[0], warm, tol)]
     incumbent = _certified_objective(results[0])
     rest = starts[1:]
+    spare = 0
     if parallel and len(rest) > 1 and results[0][3] >= PARALLEL_MIN_S \
             and threading.active_count() == 1:  # forking a threaded process can deadlock
-        results += _forked(mission, solve, rest, warm, tol, incumbent)
+        spare = spare_cores()
+    if spare:
+        results += _forked(mission, solve, rest, warm, tol, incumbent, 1 + spare)
     else:
         for s in rest:
             results.append(_rounds(mission, solve, s, warm, tol, incumbent))

@@ -162,12 +162,13 @@ def test_convex_hull_is_qhulls_counter_clockwise_and_refuses_no_area():
 
 
 def test_forked_starts_give_the_sequential_plan(monkeypatch):
-    """Starts solved in forked processes (`flat.PARALLEL_MIN_S` 0: always) return the
+    """Starts solved in a forked process (`flat.PARALLEL_MIN_S` 0: always) return the
     results of solving them here: same kept start, t_f, iterations over all starts."""
     m = load_mission(SCENARIOS / "ch4_single_integrator.yaml")
     monkeypatch.setattr(flat_planner, "PARALLEL_MIN_S", math.inf)
     here = plan_mission(m)
     monkeypatch.setattr(flat_planner, "PARALLEL_MIN_S", 0.0)
+    monkeypatch.setattr(flat_planner, "spare_cores", lambda: 1)  # however loaded the machine
     forks = []
 
     def counted(*args):
