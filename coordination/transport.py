@@ -36,6 +36,7 @@ import socket
 import struct
 import sys
 import time
+from collections import deque
 from collections.abc import Callable, Hashable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field, fields
 from typing import Any, Self
@@ -415,6 +416,19 @@ def _unpack_gamma(frame: bytes) -> tuple[int, int, float, float, float]:
     return frame[5], time_usec, x, y, z
 
 
+def _recv_datagram(sock: socket.socket, counts: dict[str, int]
+                   ) -> tuple[bytes, tuple[str, int]] | None:
+    """The next datagram waiting at non-blocking ``sock`` and its source, None when none
+    waits; errors an earlier send left on the socket are counted in send_errors."""
+    while True:
+        try:
+            return sock.recvfrom(2048)
+        except (BlockingIOError, InterruptedError):
+            return None
+        except OSError:  # e.g. ICMP port unreachable reported for an earlier send
+            counts["send_errors"] += 1
+
+
 def signing_timestamp_from_unix(unix_s: float) -> int:
     """MAVLink 2 signing timestamp (10 µs units since 2015-01-01) for a Unix time (s)."""
     return max(0, int((unix_s - _SIGNING_EPOCH_UNIX_S) * 1e5))
@@ -508,6 +522,7 @@ class GammaEndpoint:
         self._seq = 0
         self._own: GammaMessage | None = None
         self._table: dict[int, Neighbour] = {}
+        self._oldest_received = math.inf  # ≤ every t_received in the table (`_expire`)
         self._peer_state: dict[int, _PeerCounts] = {}
         self._counts = dict.fromkeys(
             (f.name for f in fields(TransportStats) if f.name != "peers"), 0)
@@ -565,8 +580,9 @@ class GammaEndpoint:
         """Send one frame to every peer, counting sent / send_errors."""
         raise NotImplementedError
 
-    def _read(self) -> tuple[bytes, Source | None] | None:
-        """The next frame waiting and where it came from, None when nothing waits."""
+    def _read(self) -> Any:
+        """The next item waiting, None when nothing waits: for a datagram carrier the
+        frame and where it came from (`_take` classifies it)."""
         raise NotImplementedError
 
     def _cycle_peers(self) -> int:
@@ -607,7 +623,7 @@ class GammaEndpoint:
             item = self._read()
             if item is None:
                 break
-            msg = self.ingest(*item)
+            msg = self._take(item)
             if msg is not None:
                 accepted.append(msg)
             if k >= floor and time.perf_counter() >= t_end:
@@ -618,14 +634,24 @@ class GammaEndpoint:
         self._after_receive()
         return accepted
 
+    def _take(self, item: Any) -> GammaMessage | None:
+        """Classify one item ``_read`` returned: a (datagram, source) pair here."""
+        return self.ingest(*item)
+
+    def _dropped(self) -> bool:
+        """Count one more arrival; True (counted) when fault injection drops it."""
+        self._counts["received"] += 1
+        if self._rx_drop > 0.0 and self._rng.random() < self._rx_drop:
+            self._counts["dropped_injected"] += 1
+            return True
+        return False
+
     def ingest(self, datagram: bytes, source: Source | None = None) -> GammaMessage | None:
         """Classify one datagram from ``source`` (None: not checked), update the neighbour
         table; the accepted message or None."""
         codec = self._require_open()
         c = self._counts
-        c["received"] += 1
-        if self._rx_drop > 0.0 and self._rng.random() < self._rx_drop:
-            c["dropped_injected"] += 1
+        if self._dropped():
             return None
         if not self._id_at:
             source = None  # who sent it cannot be told (a group) or not checked (no peers)
@@ -637,6 +663,14 @@ class GammaEndpoint:
         except PacketError as exc:
             c[exc.kind] += 1
             return None
+        return self._admit(msg, source)
+
+    def _admit(self, msg: GammaMessage, source: Source | None) -> GammaMessage | None:
+        """Classify one decoded report from ``source`` (None: not checked; else one
+        ``ingest`` found among the peers') — ours, another mission's, not a mission peer's,
+        spoofed, out of sequence, stale, implausible — and update the neighbour table; the
+        accepted message or None. A `GammaHub`'s endpoints take what the hub decoded here."""
+        c = self._counts
         vid = msg.vehicle_id
         if vid == self.vehicle_id:
             c["own"] += 1
@@ -672,6 +706,8 @@ class GammaEndpoint:
             self._id_at[source] = vid  # a listed address: this id's, from now on
             self._address_of[vid] = source
         self._table[vid] = Neighbour(msg, now)
+        if now < self._oldest_received:
+            self._oldest_received = now
         c["accepted"] += 1
         pc["accepted"] += 1
         return msg
@@ -710,9 +746,16 @@ class GammaEndpoint:
         return ""
 
     def _expire(self, now: float) -> None:
+        # Called for every accepted report: the table is scanned only once its oldest entry
+        # may have expired (entries are replaced by newer ones, so the oldest arrival known
+        # at the last scan bounds them all until then) — not n² age checks a cycle.
+        if now - self._oldest_received <= self.timeout_s:
+            return
         for vid in [v for v, nb in self._table.items() if nb.age(now) > self.timeout_s]:
             del self._table[vid]
             self._counts["expired"] += 1
+        self._oldest_received = min((nb.t_received for nb in self._table.values()),
+                                    default=math.inf)
 
     def neighbours(self) -> dict[int, Neighbour]:
         """Neighbours heard within timeout_s (N_i), by vehicle id; expired ones are dropped."""
@@ -850,13 +893,7 @@ class GammaTransport(GammaEndpoint):
 
     def _read(self) -> tuple[bytes, Source | None] | None:
         assert self._sock is not None
-        while True:
-            try:
-                return self._sock.recvfrom(2048)
-            except (BlockingIOError, InterruptedError):
-                return None
-            except OSError:  # e.g. ICMP port unreachable reported for an earlier send
-                self._counts["send_errors"] += 1
+        return _recv_datagram(self._sock, self._counts)
 
     def _cycle_peers(self) -> int:
         return len(self._peers)
@@ -864,3 +901,247 @@ class GammaTransport(GammaEndpoint):
     def _after_receive(self) -> None:
         assert self._sock is not None
         self._counts["overflow"] = socket_drops(self._sock)
+
+
+class GammaHub:
+    """The γ exchange of every agent one process flies, over one UDP socket.
+
+    Unicast between n agents is n(n − 1) datagrams a cycle, each received, decoded and
+    classified by its receiver: at 32 agents and 50 Hz about 50 000 sendto and as many
+    decodes a second, more than two cores hold. A hub serves the agents of its process
+    (`endpoint`, one `HubEndpoint` each): a report one of them sends is handed to the
+    others in memory (no frame, no decode) and sent once, as one frame in one datagram
+    like `GammaTransport`'s, to each remote hub; a frame from a remote hub is decoded
+    once — its signature checked once — and handed to every local endpoint. Each endpoint
+    keeps its own sequence, plausibility (envelope), neighbour table and counters
+    (`GammaEndpoint`); the hub keeps only what it rejected before any endpoint saw it.
+
+    Peers (`set_peers`): the mission's γ addresses by vehicle id, every id of a process
+    at its hub's address (ours among them). As for `GammaTransport`, a datagram from an
+    address that is no remote hub's is ``spoofed`` (not decoded), and so is a frame whose
+    id is not one that hub carries; malformed, unsigned, forged (MAVLink 2 signing with
+    the mission key), other, wrong_mission are counted here too (`stats`: a
+    `TransportStats` whose sent / received count datagrams). bind: local (host, port),
+    loopback unless you know why. inbox_frames: reports an endpoint holds for its next
+    poll; more are dropped and counted in its ``overflow`` (a full socket's drop).
+    rx_max_datagrams: datagrams one `pump` reads (the rest wait for the next one). The
+    constructor does no I/O; ``open()`` binds the non-blocking socket.
+    """
+
+    def __init__(self, mission_id: int = 0, bind: tuple[str, int] = ("127.0.0.1", 0), *,
+                 key: bytes | None = None, sign: bool | None = None,
+                 wall_time: Callable[[], float] = time.time, inbox_frames: int = 512,
+                 rx_max_datagrams: int = 512) -> None:
+        if inbox_frames < 1 or rx_max_datagrams < 1:
+            raise ValueError("inbox_frames and rx_max_datagrams must be >= 1")
+        GammaCodec(1, mission_id, key, sign)  # validate mission id and key now
+        self.mission_id = mission_id
+        self.key = key
+        self.sign = sign
+        self.wall_time = wall_time
+        self.inbox_frames = int(inbox_frames)
+        self.rx_max_datagrams = int(rx_max_datagrams)
+        self._bind = bind
+        self._sock: socket.socket | None = None
+        self._codec: GammaCodec | None = None  # decodes (and checks) only: id 1 unused
+        self._local: dict[int, HubEndpoint] = {}
+        self._remote: dict[tuple[str, int], frozenset[int]] = {}  # hub address → its ids
+        self._fanout = 0  # agents the remote hubs carry
+        self._ids: frozenset[int] | None = None  # the mission's ids (set_peers)
+        self._counts = dict.fromkeys(
+            (f.name for f in fields(TransportStats) if f.name != "peers"), 0)
+
+    def open(self) -> Self:
+        if self._sock is not None:
+            raise RuntimeError("hub is already open")
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        try:
+            sock.bind(self._bind)  # exclusively: no SO_REUSEADDR
+            sock.setblocking(False)
+        except OSError:
+            sock.close()
+            raise
+        self._codec = GammaCodec(1, self.mission_id, self.key, sign=False if self.key else None)
+        self._sock = sock
+        return self
+
+    def close(self) -> None:
+        """Close the socket (the endpoints still attached can no longer send or poll)."""
+        if self._sock is not None:
+            self._counts["overflow"] = socket_drops(self._sock)
+            self._sock.close()
+            self._sock = None
+
+    def __enter__(self) -> Self:
+        return self.open() if self._sock is None else self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+    @property
+    def address(self) -> tuple[str, int]:
+        """The bound (host, port): every local agent's γ address for its peers."""
+        if self._sock is None:
+            raise RuntimeError("hub is not open")
+        return self._sock.getsockname()
+
+    def endpoint(self, vehicle_id: int, now: Callable[[], float], **kwargs: Any
+                 ) -> HubEndpoint:
+        """A local agent's endpoint (not open yet): the hub's mission id, key and wall
+        time, the other arguments `GammaEndpoint`'s (timeout_s, envelope, …)."""
+        return HubEndpoint(self, vehicle_id, now, **kwargs)
+
+    def set_peers(self, addresses: Mapping[int, tuple[str, int]]) -> None:
+        """The mission's γ addresses, id → (host, port), this hub's agents at its own
+        address: the remote hubs (address-locked to their ids), and every local
+        endpoint's peers (the mission's ids but its own). Host names are resolved now."""
+        own = self.address
+        remote: dict[tuple[str, int], set[int]] = {}
+        for vid, (host, port) in addresses.items():
+            a = (socket.gethostbyname(host), int(port))
+            if a != own:
+                if vid in self._local:
+                    raise ValueError(f"vehicle {vid} is served here, not at {a}")
+                remote.setdefault(a, set()).add(int(vid))
+        self._remote = {a: frozenset(ids) for a, ids in remote.items()}
+        self._fanout = sum(len(ids) for ids in self._remote.values())
+        self._ids = frozenset(int(v) for v in addresses)
+        for ep in self._local.values():
+            ep.set_mission_ids(self._ids)
+
+    def _attach(self, ep: HubEndpoint) -> None:
+        if self._sock is None:
+            raise RuntimeError("hub is not open")
+        if ep.vehicle_id in self._local:
+            raise ValueError(f"vehicle {ep.vehicle_id} already has an endpoint on this hub")
+        if any(ep.vehicle_id in ids for ids in self._remote.values()):
+            raise ValueError(f"vehicle {ep.vehicle_id} is served by a remote hub")
+        self._local[ep.vehicle_id] = ep
+        if self._ids is not None:
+            ep.set_mission_ids(self._ids)
+
+    def _detach(self, ep: HubEndpoint) -> None:
+        if self._local.get(ep.vehicle_id) is ep:
+            del self._local[ep.vehicle_id]
+
+    def _publish(self, sender: HubEndpoint, msg: GammaMessage, frame: bytes) -> None:
+        """``sender``'s report to every other local endpoint (in memory) and its frame to
+        every remote hub; the sender counts a report per peer reached as sent."""
+        sock = self._sock
+        if sock is None:
+            raise RuntimeError("hub is not open")
+        reached = 0
+        for ep in self._local.values():
+            if ep is not sender:
+                ep._deliver(msg)
+                reached += 1
+        counts = sender._counts
+        for a, ids in self._remote.items():
+            try:
+                sock.sendto(frame, a)
+                self._counts["sent"] += 1
+                reached += len(ids)
+            except OSError:
+                self._counts["send_errors"] += 1
+                counts["send_errors"] += 1
+        counts["sent"] += reached
+
+    def pump(self) -> int:
+        """Read what the remote hubs sent (at most ``rx_max_datagrams`` datagrams), decode
+        each frame once and hand it to every local endpoint; returns the frames handed."""
+        sock, codec = self._sock, self._codec
+        if sock is None or codec is None:
+            raise RuntimeError("hub is not open")
+        c = self._counts
+        handed = 0
+        for _ in range(self.rx_max_datagrams):
+            item = _recv_datagram(sock, c)
+            if item is None:
+                break
+            datagram, source = item
+            c["received"] += 1
+            ids = self._remote.get(source)
+            if ids is None:
+                c["spoofed"] += 1  # not from a remote hub's address: not even decoded
+                continue
+            try:
+                msg = codec.decode(datagram)
+            except PacketError as exc:
+                c[exc.kind] += 1
+                continue
+            if msg.mission_id != self.mission_id:
+                c["wrong_mission"] += 1
+                continue
+            if msg.vehicle_id not in ids:
+                c["spoofed"] += 1  # an id that hub does not carry
+                continue
+            c["accepted"] += 1
+            for ep in self._local.values():
+                ep._deliver(msg)
+            handed += 1
+        else:
+            c["budget_spent"] += 1
+        return handed
+
+    @property
+    def stats(self) -> TransportStats:
+        """What the hub counted: datagrams sent / received, those it rejected before any
+        endpoint saw them, the frames it handed on (accepted), socket drops (overflow)."""
+        if self._sock is not None:
+            self._counts["overflow"] = socket_drops(self._sock)
+        return TransportStats(**self._counts, peers={})
+
+
+class HubEndpoint(GammaEndpoint):
+    """One agent's γ endpoint on a `GammaHub` (made by `GammaHub.endpoint`): ``send``
+    hands the report to the hub, ``poll`` pumps the hub and takes the reports it holds,
+    each classified by `GammaEndpoint` as a datagram a `GammaTransport` receives is (with
+    its source already checked by the hub). ``open()`` attaches it to the open hub,
+    ``close()`` detaches it."""
+
+    def __init__(self, hub: GammaHub, vehicle_id: int, now: Callable[[], float],
+                 **kwargs: Any) -> None:
+        super().__init__(vehicle_id, now, hub.mission_id, key=hub.key, sign=hub.sign,
+                         wall_time=hub.wall_time, **kwargs)
+        self.hub = hub
+        self._inbox: deque[GammaMessage] = deque()
+        self._explicit_ids = self._ids is not None
+
+    def set_mission_ids(self, ids: Iterable[int]) -> None:
+        """Admit the mission's ids but ours (unless peer_ids was given)."""
+        if not self._explicit_ids:
+            self._ids = frozenset(ids) - {self.vehicle_id}
+
+    def _open_io(self) -> None:
+        self._inbox.clear()
+        self.hub._attach(self)
+
+    def _close_io(self) -> None:
+        self.hub._detach(self)
+        self._inbox.clear()
+
+    def _deliver(self, msg: GammaMessage) -> None:
+        if len(self._inbox) >= self.hub.inbox_frames:
+            self._counts["overflow"] += 1
+        else:
+            self._inbox.append(msg)
+
+    def _emit(self, frame: bytes) -> None:
+        assert self._own is not None
+        self.hub._publish(self, self._own, frame)
+
+    def receive_all(self) -> list[GammaMessage]:
+        self._require_open()
+        self.hub.pump()
+        return super().receive_all()
+
+    def _read(self) -> GammaMessage | None:
+        return self._inbox.popleft() if self._inbox else None
+
+    def _take(self, item: Any) -> GammaMessage | None:
+        if self._dropped():
+            return None
+        return self._admit(item, None)
+
+    def _cycle_peers(self) -> int:
+        return len(self._ids) if self._ids is not None else len(self.hub._local) - 1

@@ -16,9 +16,11 @@ come closer than the mission's separation E (certified on the Bernstein curves w
 `planner.distance.pairwise_temporal_distance`); the checks are `groundstation.staging`'s.
 Every refusal carries PX4's own words (its STATUSTEXTs) next to coopmav's. `run()` then
 gives every vehicle a
-`VehicleAgent` whose γ comes from a `ConsensusCoordinator` over its own UDP
-`GammaTransport` on loopback (agents talk only through the transport, so moving one to a
-companion computer changes addresses only), serves all agents from one thread
+`VehicleAgent` whose γ comes from a `ConsensusCoordinator` over its own γ endpoint on
+the process's `GammaHub` (agents in one process hand γ to each other in memory, processes
+over UDP on loopback; agents talk only through the endpoint, so moving one to a companion
+computer — `coopmav agent`, a `GammaTransport` of its own — changes addresses only),
+serves all agents from one thread
 (`run_agents`) — or, with `FlyConfig.agent_processes` > 1, hands the vehicles to that
 many worker processes flying the same agents (`groundstation.workers`) and takes the
 links back afterwards — optionally shows the live table, and writes the run directory
@@ -65,7 +67,8 @@ from coordination.law import CoordinationGains, CoordinationLaw
 from coordination.transport import (
     GammaEndpoint,
     GammaEnvelope,
-    GammaTransport,
+    GammaHub,
+    HubEndpoint,
     TransportStats,
 )
 from groundstation.report import RunInfo, build_report, write_run_info
@@ -387,27 +390,17 @@ def fleet_coordination(plan: Plan, config: FlyConfig, start_t: float
     return law, segments, gamma_envelope(law, segments, config.schedules, start_t)
 
 
-def udp_transports(ids: Sequence[int], config: FlyConfig, clock: Clock,
-                   envelope: GammaEnvelope | None) -> list[GammaTransport]:
-    """One opened UDP `GammaTransport` per vehicle id (loopback, ephemeral port), peers not
-    set yet (`set_gamma_peers` once every vehicle's address is known); an envelope of None
-    is set later (`GammaTransport.envelope`, before any γ flows)."""
-    out = []
-    for vid in ids:
-        tr = GammaTransport(vid, clock.now, timeout_s=config.gamma_timeout_s,
-                            rx_drop_probability=config.gamma_drop, seed=config.seed + vid,
-                            key=config.signing.mission, envelope=envelope,
-                            max_rate_hz=2.0 * config.agent.rate_hz)
-        tr.open()
-        out.append(tr)
-    return out
-
-
-def set_gamma_peers(transports: Sequence[GammaTransport],
-                    addresses: Mapping[int, tuple[str, int]]) -> None:
-    """Every transport's peers: all the fleet's γ addresses (id → address) but its own."""
-    for tr in transports:
-        tr.set_peers({j: a for j, a in addresses.items() if j != tr.vehicle_id})
+def open_gamma_hub(ids: Sequence[int], config: FlyConfig, clock: Clock,
+                   envelope: GammaEnvelope | None) -> tuple[GammaHub, list[HubEndpoint]]:
+    """This process's opened UDP `GammaHub` (loopback, ephemeral port: every id's γ
+    address) and one opened endpoint on it per vehicle id; peers not set yet
+    (`GammaHub.set_peers` once every process's address is known); an envelope of None is
+    set later (`GammaEndpoint.envelope`, before any γ flows)."""
+    hub = GammaHub(key=config.signing.mission).open()
+    return hub, [hub.endpoint(vid, clock.now, timeout_s=config.gamma_timeout_s,
+                              rx_drop_probability=config.gamma_drop, seed=config.seed + vid,
+                              envelope=envelope, max_rate_hz=2.0 * config.agent.rate_hz).open()
+                 for vid in ids]
 
 
 def build_agent(vid: int, link: VehicleLink, transport: GammaEndpoint, law: CoordinationLaw,
@@ -446,6 +439,7 @@ class GroundStation:
         self.clock = clock if clock is not None else ScaledClock(1.0)
         self.links: list[VehicleLink] = []
         self.transports: list[GammaEndpoint] = []
+        self.hub: GammaHub | None = None  # the agents' γ hub when they fly in this process
         self.coordinators: list[ConsensusCoordinator] = []
         self.agents: list[VehicleAgent] = []
         self.start_t = math.nan
@@ -459,6 +453,7 @@ class GroundStation:
         self.workers: AgentWorkers | None = None  # with config.agent_processes > 1
         self._workers_ended = False
         self._gamma_stats: dict[int, TransportStats] = {}  # γ counters, by vehicle id
+        self._hub_stats: list[TransportStats] = []  # the workers' γ hubs' counters
         self._worker_statustexts: dict[int, tuple[tuple[float, int, str], ...]] = {}
         if self.config.agent_processes > 1 and not isinstance(self.clock, ScaledClock):
             raise ValueError("agent_processes > 1: the workers share the mission clock only "
@@ -631,10 +626,9 @@ class GroundStation:
         if cfg.gamma_transport == "zenoh":
             self.transports.extend(self._zenoh_transports(envelope))
         else:
-            udp = udp_transports(self.plan.ids, cfg, self.clock, envelope)
+            self.hub, udp = open_gamma_hub(self.plan.ids, cfg, self.clock, envelope)
             self.transports.extend(udp)
-            set_gamma_peers(udp, dict(zip(self.plan.ids, (tr.address for tr in udp),
-                                          strict=True)))
+            self.hub.set_peers(dict.fromkeys(self.plan.ids, self.hub.address))
         for k, (vid, link) in enumerate(zip(self.plan.ids, self.links, strict=True)):
             coord, agent = build_agent(vid, link, self.transports[k], law, segments[k], cfg,
                                        self.clock, self.out_dir, self.start_t)
@@ -751,6 +745,8 @@ class GroundStation:
             self._notes.append(why)
         for result in workers.results.values():
             self._gamma_stats.update(result.gamma_stats)
+            if result.hub_stats is not None:
+                self._hub_stats.append(result.hub_stats)
             self._worker_statustexts.update(result.statustexts)
             if result.error is not None:
                 self._notes.append(f"agent worker: {result.error}")
@@ -850,6 +846,9 @@ class GroundStation:
             a.close()
         for tr in self.transports:
             tr.close()
+        if self.hub is not None:
+            self._hub_stats = [self.hub.stats]
+            self.hub.close()
         for link in self.links:
             link.close()
         if self._tlog is not None:
@@ -881,7 +880,8 @@ class GroundStation:
             tracking_allowance_m=self.plan.mission.separation.tracking_allowance,
             rate_hz=self.config.agent.rate_hz,
             **gamma_counts(self._gamma_stats or dict(zip(
-                self.plan.ids, (tr.stats for tr in self.transports), strict=False))),
+                self.plan.ids, (tr.stats for tr in self.transports), strict=False)),
+                self._hub_stats),
             outcomes=outcomes, notes=tuple(self._notes),
             statustexts={vid: tuple(sorted(
                 (*((st.t, st.severity, st.text) for st in link.statustexts()),
@@ -908,17 +908,19 @@ def gamma_envelope(law: CoordinationLaw, segments: Sequence[Sequence[Bernstein]]
                                    offsets, slack_s=0.5)
 
 
-def gamma_counts(stats: Mapping[int, TransportStats]) -> dict:
-    """run.json's γ counts from each receiver's transport stats (by vehicle id): sent, lost
-    (sequence gaps never filled), rejected, spoofed (impostors), out of order, and per
+def gamma_counts(stats: Mapping[int, TransportStats],
+                 hubs: Sequence[TransportStats] = ()) -> dict:
+    """run.json's γ counts from each receiver's transport stats (by vehicle id) and what
+    the processes' γ hubs rejected before any receiver saw it (`GammaHub.stats`): sent,
+    lost (sequence gaps never filled), rejected, spoofed (impostors), out of order, and per
     receiver and sender ``gamma_links`` {"rx": {"tx": {accepted, lost, out_of_order,
     implausible, spoofed}}}."""
     every = list(stats.values())
     return {
         "gamma_packets_sent": sum(s.sent for s in every),
         "gamma_packets_lost": sum(s.lost for s in every),
-        "gamma_packets_rejected": sum(s.rejected for s in every),
-        "gamma_packets_spoofed": sum(s.impostor for s in every),
+        "gamma_packets_rejected": sum(s.rejected for s in [*every, *hubs]),
+        "gamma_packets_spoofed": sum(s.impostor for s in [*every, *hubs]),
         "gamma_packets_out_of_order": sum(s.out_of_order for s in every),
         "gamma_links": {str(rx): {str(tx): {"accepted": p.accepted, "lost": p.lost,
                                             "out_of_order": p.out_of_order,

@@ -7,11 +7,13 @@ pre-flight checks, hands the vehicles to W spawned workers (contiguous groups in
 order): each opens its vehicles' links on the same URLs (the ground station closed its own
 ports for it), connects them, opens their γ transports and, once every worker told its γ
 addresses, builds the same agents as the in-process path (`groundstation.fly.build_agent`)
-and serves them with `offboard.agent.run_agents`. γ travels between workers as it does
-between agents in one process: over UDP on loopback. Every worker reads the ground station's
-mission clock (`offboard.clock.ScaledClock.sharing`), writes its vehicles' cycle logs and γ
-histories into the run directory and sends back its agents' reports, γ transport counters
-and PX4's words (STATUSTEXTs) heard during the flight.
+and serves them with `offboard.agent.run_agents`. Each worker's agents share its
+`coordination.transport.GammaHub`, as the in-process agents share the ground station's:
+γ passes between them in memory and between workers over UDP on loopback. Every worker
+reads the ground station's mission clock (`offboard.clock.ScaledClock.sharing`), writes its
+vehicles' cycle logs and γ histories into the run directory and sends back its agents'
+reports, γ counters (its endpoints' and its hub's) and PX4's words (STATUSTEXTs) heard
+during the flight.
 
 Safety: the ground station watches every worker. One that exits before its agents finished
 (killed, crashed) leaves its vehicles without setpoints: the ground station reopens their
@@ -38,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 from offboard.agent import AgentReport, Phase
 
 if TYPE_CHECKING:
-    from coordination.transport import TransportStats
+    from coordination.transport import GammaHub, HubEndpoint, TransportStats
     from groundstation.fly import FlyConfig
     from planner.plan import Plan
 
@@ -65,12 +67,13 @@ class WorkerJob:
 
 @dataclass(frozen=True)
 class WorkerResult:
-    """A worker's last word: its agents' reports and γ transport counters (by vehicle id),
-    PX4's STATUSTEXTs heard on its links ((t, severity, text) by vehicle id), and why it
-    stopped early, if it did."""
+    """A worker's last word: its agents' reports and γ endpoint counters (by vehicle id)
+    and its γ hub's, PX4's STATUSTEXTs heard on its links ((t, severity, text) by vehicle
+    id), and why it stopped early, if it did."""
 
     reports: Mapping[int, AgentReport] = field(default_factory=dict)
     gamma_stats: Mapping[int, TransportStats] = field(default_factory=dict)
+    hub_stats: TransportStats | None = None
     statustexts: Mapping[int, tuple[tuple[float, int, str], ...]] = field(default_factory=dict)
     error: str | None = None
 
@@ -88,16 +91,17 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
         build_agent,
         connect_links,
         fleet_coordination,
+        open_gamma_hub,
         open_vehicle_link,
-        set_gamma_peers,
-        udp_transports,
     )
     from groundstation.shutdown import ShutdownSignals
     from groundstation.staging import mission_origin
     from offboard.agent import run_agents
     from offboard.clock import ScaledClock
 
-    links, transports, agents, coordinators = [], [], [], []
+    links, agents, coordinators = [], [], []
+    transports: list[HubEndpoint] = []
+    hub: GammaHub | None = None
     result = WorkerResult()
     with ShutdownSignals("coopmav agent worker"):
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the ground station decides (SIGTERM)
@@ -112,8 +116,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
             index = [job.plan.ids.index(vid) for vid in job.ids]
             # The envelope depends on start_t, which the ground station fixes once every
             # worker is ready: the transports open now (their addresses), the law later.
-            transports = udp_transports(job.ids, cfg, clock, envelope=None)
-            conn.send(("ready", {tr.vehicle_id: tr.address for tr in transports}))
+            hub, transports = open_gamma_hub(job.ids, cfg, clock, envelope=None)
+            conn.send(("ready", dict.fromkeys(job.ids, hub.address)))
             go = conn.recv()
             if go[0] != "go":
                 return
@@ -121,7 +125,7 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
             law, segments, envelope = fleet_coordination(job.plan, cfg, start_t)
             for tr in transports:
                 tr.envelope = envelope
-            set_gamma_peers(transports, addresses)
+            hub.set_peers(addresses)
             for k, vid, link, tr in zip(index, job.ids, links, transports, strict=True):
                 coord, agent = build_agent(vid, link, tr, law, segments[k], cfg, clock,
                                            job.out_dir, start_t)
@@ -147,6 +151,7 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
             result = WorkerResult(
                 reports=result.reports, error=result.error,
                 gamma_stats={tr.vehicle_id: tr.stats for tr in transports},
+                hub_stats=None if hub is None else hub.stats,
                 statustexts={vid: tuple((st.t, st.severity, st.text)
                                         for st in link.statustexts())
                              for vid, link in zip(job.ids, links, strict=False)})
@@ -154,6 +159,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                 a.close()
             for tr in transports:
                 tr.close()
+            if hub is not None:
+                hub.close()
             for link in links:
                 link.close()
             try:
