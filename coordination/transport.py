@@ -381,35 +381,47 @@ class GammaCodec:
             raise PacketError("malformed", str(exc)) from None
 
 
-#: DEBUG_VECT's MAVLink 2 payload (fields by size: time_usec, x, y, z, name[10]), its id
-#: and CRC seed byte, for `_unpack_gamma`.
-_DEBUG_VECT = struct.Struct("<Qfff10s")
-_DEBUG_VECT_ID = mavlink2.MAVLINK_MSG_ID_DEBUG_VECT
-_DEBUG_VECT_CRC_EXTRA = mavlink2.MAVLink_debug_vect_message.crc_extra
+class UnsignedFrames:
+    """Unsigned MAVLink 2 frames (no incompat flags) of one pymavlink message class,
+    checked as pymavlink checks them (length, id, CRC with the message's CRC_EXTRA,
+    MAVLink 2 trailing-zero truncation) and unpacked with one struct call: pymavlink's
+    generic decode of a frame costs several times that, and a fleet's agents decode
+    thousands a second (every neighbour's γ, their vehicles' attitude and position)."""
+
+    def __init__(self, cls: type) -> None:
+        self.msg_id: int = cls.id  # type: ignore[attr-defined]
+        self.name: str = cls.msgname  # type: ignore[attr-defined]
+        self._crc_extra = bytes((cls.crc_extra,))  # type: ignore[attr-defined]
+        self._struct: struct.Struct = cls.unpacker  # type: ignore[attr-defined]
+
+    def unpack(self, frame: bytes) -> tuple:
+        """The payload's fields in wire order (pymavlink's ``ordered_fieldnames``, arrays
+        flattened); PacketError malformed / other."""
+        n = frame[1]
+        if len(frame) != n + 12:
+            raise PacketError("malformed", f"frame of {len(frame)} bytes, header says {n + 12}")
+        msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
+        if msg_id != self.msg_id:
+            raise PacketError("other", f"message id {msg_id} is not {self.name}")
+        size = self._struct.size
+        if n > size:
+            raise PacketError("malformed", f"{self.name} payload of {n} bytes")
+        crc = mavlink2.x25crc(frame[1:10 + n])
+        crc.accumulate(self._crc_extra)
+        if crc.crc != frame[10 + n] | frame[11 + n] << 8:
+            raise PacketError("malformed", "invalid MAVLink CRC")
+        return self._struct.unpack(frame[10:10 + n].ljust(size, b"\0"))
+
+
+_DEBUG_VECT = UnsignedFrames(mavlink2.MAVLink_debug_vect_message)
 _GAMMA_NAME_FIELD = GAMMA_NAME.encode().ljust(10, b"\0")
 
 
 def _unpack_gamma(frame: bytes) -> tuple[int, int, float, float, float]:
     """(sysid, time_usec, x, y, z) of an unsigned MAVLink 2 frame (no incompat flags)
-    holding DEBUG_VECT "GAMMA", checked as pymavlink checks it (length, id, CRC with the
-    message's CRC_EXTRA, MAVLink 2 trailing-zero truncation) with one struct unpack: in a
-    large fleet every agent hears every other at the loop rate (n² frames a cycle), and
-    pymavlink's generic decode of each is most of the agents' CPU. PacketError
-    malformed / other."""
-    n = frame[1]
-    if len(frame) != n + 12:
-        raise PacketError("malformed", f"frame of {len(frame)} bytes, header says {n + 12}")
-    if frame[7] | frame[8] << 8 | frame[9] << 16 != _DEBUG_VECT_ID:
-        raise PacketError("other", f"message id {frame[7] | frame[8] << 8 | frame[9] << 16} "
-                          f"is not DEBUG_VECT {GAMMA_NAME!r}")
-    if n > _DEBUG_VECT.size:
-        raise PacketError("malformed", f"DEBUG_VECT payload of {n} bytes")
-    crc = mavlink2.x25crc(frame[1:10 + n])
-    crc.accumulate(bytes((_DEBUG_VECT_CRC_EXTRA,)))
-    if crc.crc != frame[10 + n] | frame[11 + n] << 8:
-        raise PacketError("malformed", "invalid MAVLink CRC")
-    time_usec, x, y, z, name = _DEBUG_VECT.unpack(frame[10:10 + n].ljust(_DEBUG_VECT.size,
-                                                                          b"\0"))
+    holding DEBUG_VECT "GAMMA" (`UnsignedFrames`: in a large fleet every agent hears every
+    other at the loop rate). PacketError malformed / other."""
+    time_usec, x, y, z, name = _DEBUG_VECT.unpack(frame)
     if name != _GAMMA_NAME_FIELD:
         raise PacketError("other", f"DEBUG_VECT {name.rstrip(bytes(1))!r} is not "
                           f"{GAMMA_NAME!r}")

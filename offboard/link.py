@@ -55,7 +55,12 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import all as mavlink
 
-from coordination.transport import PacketError, decode_frame, signing_timestamp_from_unix
+from coordination.transport import (
+    PacketError,
+    UnsignedFrames,
+    decode_frame,
+    signing_timestamp_from_unix,
+)
 from offboard import frames
 from offboard.address import parse_address
 from offboard.clock import Clock, MonotonicClock
@@ -590,6 +595,9 @@ class VehicleLink:
             self.quiet_stream_ids.append(msg_id)
         self._signing_key = signing_key
         self._signing_link_id = signing_link_id
+        # Unsigned hot streams decoded without pymavlink; with a key every frame is checked
+        # (an unsigned one refused) by `decode_frame`.
+        self._fast = _FAST_STREAMS if signing_key is None else None
         self._on_event = on_event
 
         self._port: UdpPort | StreamPort | None = None
@@ -858,6 +866,15 @@ class VehicleLink:
                 self._counts["rx_skipped"] += 1
             elif v2 and frame[2] & ~mavlink.MAVLINK_IFLAG_SIGNED:
                 self._counts["rx_bad"] += 1  # unknown incompat flag: refused
+            elif v2 and not frame[2] and self._fast is not None and (
+                    fast := self._fast.get(frame[7] | frame[8] << 8 | frame[9] << 16)):
+                try:
+                    fields = fast[0].unpack(frame)
+                except PacketError:
+                    self._counts["rx_bad"] += 1
+                    continue
+                self._handle(fast[1](*fields, frame[5], frame[6]), source)
+                n += 1
             else:
                 n += self._decode(frame, source)
         if rest or not data:
@@ -1508,5 +1525,38 @@ _HANDLERS = {
     "ESTIMATOR_STATUS": VehicleLink._on_estimator_status,
 }
 _HANDLED_IDS = frozenset(getattr(mavlink, f"MAVLINK_MSG_ID_{name}") for name in _HANDLERS)
+
+
+def _fields_type(cls: type) -> type:
+    """A tuple of a message's fields by name (wire order, an array as name_0, name_1 …)
+    answering what `VehicleLink._handle` asks a pymavlink message (its type and source)."""
+    names = [name if n == 0 else f"{name}_{k}"
+             for name, n in zip(cls.ordered_fieldnames, cls.array_lengths,  # type: ignore
+                                strict=True)
+             for k in range(max(n, 1))]
+    base: Any = collections.namedtuple(cls.msgname.title().replace("_", ""),  # type: ignore
+                                       [*names, "src_system", "src_component"])
+    msgname = cls.msgname  # type: ignore[attr-defined]
+    src = len(names)  # the source system's index, its component's next
+
+    class Fields(base):
+        __slots__ = ()
+
+        def get_type(self) -> str:
+            return msgname
+
+        def get_srcSystem(self) -> int:  # noqa: N802 - pymavlink's name
+            return self[src]
+
+        def get_srcComponent(self) -> int:  # noqa: N802 - pymavlink's name
+            return self[src + 1]
+
+    return Fields
+
+
+#: The streams an agent's link hears at the loop rate, decoded without pymavlink when
+#: unsigned (`UnsignedFrames`): message id → (unpacker, fields type).
+_FAST_STREAMS = {cls.id: (UnsignedFrames(cls), _fields_type(cls)) for cls in (
+    mavlink.MAVLink_attitude_quaternion_message, mavlink.MAVLink_local_position_ned_message)}
 _V2_MIN_FRAME_LEN = 12  # MAVLink 2 header (10) + CRC (2), empty payload
 _V1_MIN_FRAME_LEN = 8  # MAVLink 1 header (6) + CRC (2), empty payload

@@ -18,6 +18,8 @@ import time
 
 import numpy as np
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from pymavlink.dialects.v20 import all as mavlink
 
 from offboard import frames
@@ -694,3 +696,27 @@ def test_health_is_what_sys_status_gps_and_estimator_status_say():
         assert h.unhealthy_sensors == 0x4000  # position control (PX4 while booting)
         assert (h.battery_remaining_pct, h.battery_voltage_v) == (64, 15.8)
         assert (h.gps_fix_type, h.gps_satellites, h.estimator_flags) == (2, 5, 0x3FF)
+
+
+@settings(max_examples=100, deadline=None)
+@given(values=st.lists(st.floats(-1e3, 1e3, width=32) | st.just(0.0), min_size=11,
+                       max_size=11), boot_ms=st.integers(0, 2**32 - 1))
+def test_unsigned_hot_streams_decode_as_pymavlink_decodes_them(values, boot_ms):
+    """Attitude and position frames (trailing zeros truncated by MAVLink 2, so short
+    payloads too) decoded without pymavlink give pymavlink's fields, type and source."""
+    from offboard.link import _FAST_STREAMS
+
+    vmav = mavlink.MAVLink(None, srcSystem=7, srcComponent=1)
+    frames_ = [vmav.attitude_quaternion_encode(boot_ms, *values[:7], values[7:11]).pack(vmav),
+               vmav.local_position_ned_encode(boot_ms, *values[:6]).pack(vmav)]
+    for frame in frames_:
+        unpacker, fields_type = _FAST_STREAMS[frame[7]]
+        fast = fields_type(*unpacker.unpack(bytes(frame)), frame[5], frame[6])
+        slow = mavlink.MAVLink(None).decode(bytearray(frame))
+        assert (fast.get_type(), fast.get_srcSystem(), fast.get_srcComponent()) == (
+            slow.get_type(), 7, 1)
+        for name in slow.get_fieldnames():
+            want = getattr(slow, name)
+            got = ([getattr(fast, f"{name}_{k}") for k in range(len(want))]
+                   if isinstance(want, list) else getattr(fast, name))
+            assert got == want
