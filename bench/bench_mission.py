@@ -8,7 +8,8 @@ abreast, 3 m apart, fly a 10 m rest-to-rest line in 6 s at 3 m altitude
 (--agent-processes W) — the mock in its own process and the agents in W worker processes
 (`groundstation.workers`). Printed per row: the mock's real-time factor (simulated /
 wall seconds), the control loop rate (median over vehicles of 1/median cycle period, and
-the slowest vehicle's mean rate, cycles over its logged span), p99 loop jitter, CPU of
+the slowest vehicle's mean rate, cycles over its logged span, over the flight and while
+tracking — when γ flows between all of them), p99 loop jitter, CPU of
 the whole run — the ground station and every child process it waited for (mock, workers)
 — in cores (CPU seconds per wall second) and per vehicle, measured and scaled to real
 time (÷ mock RTF: on a shared machine a starved run does its work slower, so the
@@ -40,11 +41,15 @@ def _children_cpu_s() -> float:
     return r.ru_utime + r.ru_stime
 
 
-def slowest_rate_hz(run_dir: Path, ids) -> float | None:
-    """The slowest vehicle's mean loop rate: cycles over the span they were logged in."""
+def slowest_rate_hz(run_dir: Path, ids, phase: str | None = None) -> float | None:
+    """The slowest vehicle's mean loop rate: cycles over the span they were logged in (in
+    `phase` only, e.g. "track", when given)."""
     rates = []
     for vid in ids:
-        t = load_vehicle(run_dir, vid).cycles.get("t")
+        cycles = load_vehicle(run_dir, vid).cycles
+        t = cycles.get("t")
+        if t is not None and phase is not None:
+            t = t[cycles["phase"] == phase]
         if t is not None and t.size > 2:
             rates.append((t.size - 1) / float(t[-1] - t[0]))
     return min(rates) if rates else None
@@ -68,6 +73,7 @@ def run(n: int, out: Path, mock_process: bool = False, agent_processes: int = 1)
                                if s.get("mock_realtime_factor") else None),
             "rate": s["loop_rate_hz"],
             "rate_min": slowest_rate_hz(run_dir, plan.ids),
+            "rate_min_track": slowest_rate_hz(run_dir, plan.ids, "track"),
             "jitter": s["loop_jitter_p99_s"], "arrived": s["vehicles_arrived"],
             "failsafe": s["vehicles_failsafe"],
             "spread": s["arrival_spread_s"], "sep": s["min_separation_m"],
@@ -104,7 +110,8 @@ def main() -> int:
     rows = [run(n, out, mock, w) for mock, w in layouts for n in args.sizes]
     print(f"mission benchmark (runs in {out}; {os.cpu_count()} cores); ratios vs the first "
           "row of each layout")
-    head = ("n", "layout", "mock RTF", "rate Hz", "slowest Hz", "rate ratio", "jitter p99 ms",
+    head = ("n", "layout", "mock RTF", "rate Hz", "slowest Hz", "rate ratio", "slowest track Hz",
+            "jitter p99 ms",
             "jitter ratio", "CPU cores", "CPU/vehicle", "CPU/veh ratio", "CPU/veh at 1x",
             "at 1x ratio", "arrived",
             "failsafe", "spread s", "min sep m", "max e_p m", "γ lost", "wall s", "load 1m")
@@ -115,6 +122,7 @@ def main() -> int:
         print(" | ".join([
             str(r["n"]), r["mock"], fmt(r["rtf"], ".3f"), fmt(r["rate"], ".1f"),
             fmt(r["rate_min"], ".1f"), fmt(ratio(r["rate_min"], base["rate_min"]), ".2f"),
+            fmt(r["rate_min_track"], ".1f"),
             fmt(None if r["jitter"] is None else 1e3 * r["jitter"], ".1f"),
             fmt(ratio(r["jitter"], base["jitter"]), ".2f"),
             fmt(r["cpu"], ".2f"), fmt(r["cpu_vehicle"], ".3f"),
