@@ -686,6 +686,9 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
     # Time-triggered rounds: agent k is served in its own slot, k·period/n after the round
     # starts, so its setpoint period does not depend on how long the agents before it took
     # this round (their cost varies with what arrived); the setpoints are spread evenly.
+    # A round that ends late (the process waited for a core, a log flush) is made up by
+    # the next one, started at once, so the loop keeps its rate; one more than a period
+    # behind, the schedule starts again from now (a stall does not become a burst).
     slot = period / len(agents)
     try:
         while not all(a.done for a in agents):
@@ -706,7 +709,7 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
                     a.log.flush()
             t_next += period
             now = clock.now()
-            if t_next < now:
+            if t_next < now - period:
                 t_next = now
             clock.sleep_until(t_next)
     except KeyboardInterrupt as exc:

@@ -362,6 +362,21 @@ def test_run_agents_serves_each_agent_in_its_own_slot():
     np.testing.assert_allclose(t1, [0.012, 0.032, 0.052], atol=1e-9)
 
 
+def test_run_agents_makes_up_a_late_round_and_starts_again_after_a_stall():
+    # A round 5 ms late (a 25 ms step at 50 Hz) is made up: the next starts at once and the
+    # one after is back on the 20 ms grid, no cycle lost.
+    clock = ManualClock(0.0)
+    late = _TimedAgent(clock, [0.001, 0.025, 0.001, 0.001, 0.001], 5)
+    t = np.array(run_agents([late], clock, rate_hz=50.0)[0])[:, 0]
+    np.testing.assert_allclose(t, [0.0, 0.025, 0.04, 0.06, 0.08], atol=1e-9)
+    # A 50 ms stall (more than a period behind): the grid starts again from its end, one
+    # round at once, not a burst of the rounds missed.
+    clock = ManualClock(0.0)
+    stalled = _TimedAgent(clock, [0.001, 0.05, 0.001, 0.001], 4)
+    t = np.array(run_agents([stalled], clock, rate_hz=50.0)[0])[:, 0]
+    np.testing.assert_allclose(t, [0.0, 0.05, 0.07, 0.09], atol=1e-9)
+
+
 vec3 = st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3).map(np.array)
 
 
