@@ -21,8 +21,9 @@ the PX4 tests skip; a COOPMAV_PX4_SITL that names nothing is an error, not a ski
   outside /tmp (under /var/tmp), and the PX4 logs are copied to `log_dir` when it stops;
 - the machine to itself among fleets: SIH is PX4's real-time simulator, and two fleets on
   a 2-core machine starve each other's physics and control loops. A fleet holds
-  `MACHINE_LOCK` (flock) from start to stop; another fleet, of this suite or of a second
-  copy of it, waits for it (saying so), up to `lock_wait_s`;
+  `MACHINE_LOCK` (flock) from start to stop; a fleet of another process (a second copy
+  of the suite, a bench) waits for it, saying so, up to `lock_wait_s` (fleets nested in
+  one process share the lock);
 - priority over other work: PX4 and every client the fleet starts run at nice
   `FLEET_NICE` (a negative niceness needs root, which the namespaces need anyway), so a
   busy machine (the rest of a test suite, a build) slows itself, not the simulated
@@ -192,7 +193,7 @@ class Px4Fleet:
         self.params = dict(params or {})
         self.ready_s = float(ready_s)
         self.lock_wait_s = float(lock_wait_s)
-        self._lock: TextIO | None = None
+        self._locked = False
         self.netns = f"coopmav-px4-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.state_dir: Path | None = None
         self._netns_made = False
@@ -262,7 +263,8 @@ class Px4Fleet:
         hear PX4 boot)."""
         if self.state_dir is not None:
             raise Px4SitlError("fleet already started")
-        self._lock = _acquire_machine_lock(self.lock_wait_s)
+        _MACHINE.acquire(self.lock_wait_s)
+        self._locked = True
         root = Path("/var/tmp") if Path("/var/tmp").is_dir() else Path.home() / ".cache"
         self.state_dir = Path(tempfile.mkdtemp(prefix="coopmav-px4-", dir=root))
         try:
@@ -340,9 +342,9 @@ class Px4Fleet:
                     shutil.copytree(logs, self.log_dir, dirs_exist_ok=True)
                 shutil.rmtree(self.state_dir, ignore_errors=True)
                 self.state_dir = None
-            if self._lock is not None:
-                self._lock.close()  # releases the flock
-                self._lock = None
+            if self._locked:
+                _MACHINE.release()
+                self._locked = False
 
     def __enter__(self) -> Px4Fleet:
         return self.start()
@@ -406,33 +408,56 @@ class Px4Fleet:
             for s, h in zip(statuses, self.homes_enu, strict=True))
 
 
-def _acquire_machine_lock(wait_s: float) -> TextIO:
-    """`MACHINE_LOCK` held (the open file; closing it releases the lock), waiting up to
-    wait_s for the fleet holding it, whose pid the file names, and saying so on stderr."""
-    lock = open(MACHINE_LOCK, "a+")
-    deadline = time.monotonic() + wait_s
-    said = False
-    while True:
-        try:
-            fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
-            break
-        except BlockingIOError:
-            if time.monotonic() > deadline:
-                lock.close()
-                raise Px4SitlError(f"another PX4 fleet held {MACHINE_LOCK} for over "
-                                   f"{wait_s:g} s") from None
-            if not said:
-                lock.seek(0)
-                holder = lock.read().strip() or "?"
-                print(f"px4_sitl: waiting for the PX4 fleet of pid {holder} on this machine "
-                      f"({MACHINE_LOCK})", file=sys.stderr, flush=True)
-                said = True
-            time.sleep(0.5)
-    lock.seek(0)
-    lock.truncate()
-    lock.write(f"{os.getpid()}\n")
-    lock.flush()
-    return lock
+class _MachineLock:
+    """`MACHINE_LOCK`, held by this process while any of its fleets runs: the first
+    `acquire` takes the flock, waiting up to wait_s for the process that holds it (whose
+    pid the file names, said on stderr); fleets nested in this process share it (a test
+    that starts its own fleet beside its module's); the last `release` lets it go."""
+
+    def __init__(self) -> None:
+        self._file: TextIO | None = None
+        self._count = 0
+
+    def acquire(self, wait_s: float) -> None:
+        if self._file is None:
+            self._file = self._take(wait_s)
+        self._count += 1
+
+    def release(self) -> None:
+        self._count -= 1
+        if self._count == 0 and self._file is not None:
+            self._file.close()  # releases the flock
+            self._file = None
+
+    @staticmethod
+    def _take(wait_s: float) -> TextIO:
+        lock = open(MACHINE_LOCK, "a+")
+        deadline = time.monotonic() + wait_s
+        said = False
+        while True:
+            try:
+                fcntl.flock(lock, fcntl.LOCK_EX | fcntl.LOCK_NB)
+                break
+            except BlockingIOError:
+                if time.monotonic() > deadline:
+                    lock.close()
+                    raise Px4SitlError(f"another PX4 fleet held {MACHINE_LOCK} for over "
+                                       f"{wait_s:g} s") from None
+                if not said:
+                    lock.seek(0)
+                    holder = lock.read().strip() or "?"
+                    print(f"px4_sitl: waiting for the PX4 fleet of pid {holder} on this "
+                          f"machine ({MACHINE_LOCK})", file=sys.stderr, flush=True)
+                    said = True
+                time.sleep(0.5)
+        lock.seek(0)
+        lock.truncate()
+        lock.write(f"{os.getpid()}\n")
+        lock.flush()
+        return lock
+
+
+_MACHINE = _MachineLock()
 
 
 def _run(cmd: Sequence[str]) -> None:

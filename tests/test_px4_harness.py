@@ -1,0 +1,70 @@
+"""The PX4 harness's machine lock (`px4_sitl._MachineLock`): one PX4 fleet per machine
+across processes (a second copy of the suite waits), shared by fleets nested in one
+process. No PX4 is started."""
+
+from __future__ import annotations
+
+import os
+import subprocess
+import sys
+import textwrap
+from pathlib import Path
+
+import px4_sitl
+import pytest
+
+HERE = Path(__file__).resolve().parent
+
+OTHER_PROCESS = textwrap.dedent("""
+    import sys, time
+    sys.path.insert(0, sys.argv[1])
+    from pathlib import Path
+    import px4_sitl
+    px4_sitl.MACHINE_LOCK = Path(sys.argv[2])
+    lock = px4_sitl._MachineLock()
+    t0 = time.monotonic()
+    try:
+        lock.acquire(float(sys.argv[3]))
+    except px4_sitl.Px4SitlError as exc:
+        print("refused", exc)
+    else:
+        print("took", time.monotonic() - t0)
+""")
+
+
+def _other(lock_path: Path, wait_s: float) -> subprocess.Popen:
+    return subprocess.Popen([sys.executable, "-c", OTHER_PROCESS, str(HERE), str(lock_path),
+                             str(wait_s)], stdout=subprocess.PIPE, stderr=subprocess.PIPE,
+                            text=True)
+
+
+def test_another_process_waits_for_the_fleet_and_nested_fleets_share_it(tmp_path,
+                                                                         monkeypatch):
+    path = tmp_path / "px4.lock"
+    monkeypatch.setattr(px4_sitl, "MACHINE_LOCK", path)
+    lock = px4_sitl._MachineLock()
+    lock.acquire(1.0)
+    lock.acquire(1.0)  # a fleet nested in this process: no wait on itself
+    out, err = _other(path, 0.5).communicate(timeout=60)
+    assert out.startswith("refused") and "waiting for the PX4 fleet of pid" in err, (out, err)
+    lock.release()  # the nested one ends; the outer still holds the machine
+    out, _ = _other(path, 0.5).communicate(timeout=60)
+    assert out.startswith("refused"), out
+    waiting = _other(path, 60.0)
+    lock.release()
+    out, _ = waiting.communicate(timeout=60)
+    assert out.startswith("took"), out
+
+
+def test_a_fleet_that_cannot_get_the_machine_says_who_has_it(tmp_path, monkeypatch):
+    path = tmp_path / "px4.lock"
+    monkeypatch.setattr(px4_sitl, "MACHINE_LOCK", path)
+    holder = px4_sitl._MachineLock()
+    holder.acquire(1.0)
+    try:
+        assert path.read_text().strip() == str(os.getpid())
+        with pytest.raises(px4_sitl.Px4SitlError, match="held"):
+            # a fresh lock object opens its own file description: flock refuses it too
+            px4_sitl._MachineLock().acquire(0.3)
+    finally:
+        holder.release()
