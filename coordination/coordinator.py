@@ -30,10 +30,9 @@ from coordination.law import (
     CoordinationGains,
     CoordinationLaw,
     CoordinationState,
-    FloatArray,
     GammaLimits,
-    alpha_bar,
-    disagreement,
+    OneStep,
+    alpha_bar_one,
 )
 from coordination.transport import GammaEndpoint
 from planner import extrema
@@ -142,11 +141,22 @@ class ConsensusCoordinator:
         self.gamma_ref = gamma_ref
         self.offset = 0.0
         self.set_offset(schedule.at(0.0) if schedule is not None else offset)
-        self.state: CoordinationState | None = None
+        # The state as plain floats (γ s, γ̇, γ̈ 1/s, saturated): the per-cycle path steps
+        # (6.5) with `CoordinationLaw.step_one`; `state` shows it as a `CoordinationState`.
+        self._one: OneStep | None = None
         self.neighbour_ids: tuple[int, ...] = ()
         self.history: list[GammaRecord] = []
         self._t_last = 0.0
         self._t_start = math.nan
+
+    @property
+    def state(self) -> CoordinationState | None:
+        """The law's state (n = 1) after the last update; None before `start`."""
+        one = self._one
+        if one is None:
+            return None
+        return CoordinationState(np.array([one.gamma]), np.array([one.gamma_dot]),
+                                 np.array([one.gamma_ddot]), np.array([one.saturated]))
 
     def set_offset(self, offset: float) -> None:
         """Change the schedule offset (s); takes effect at the next `update`."""
@@ -158,7 +168,9 @@ class ConsensusCoordinator:
         """Begin at clock time t (s) with γ = gamma0 and γ̇ = 1 (thesis: γ(0) = 0, γ̇(0) = 1)."""
         if not np.isfinite(t):
             raise ValueError(f"t must be finite, got {t}")
-        self.state = CoordinationState.initial([gamma0], 1.0)
+        if not np.isfinite(gamma0):
+            raise ValueError(f"gamma0 must be finite, got {gamma0}")
+        self._one = OneStep(float(gamma0), 1.0, 0.0, False)
         self._t_last = self._t_start = float(t)
 
     def resume(self, t: float) -> None:
@@ -166,10 +178,12 @@ class ConsensusCoordinator:
         agent's STALE/RESUME): γ is kept, γ̇ restarts from the slowest the bounds (2.16)
         allow — the vehicle is at rest — and the law (6.5) brings it back to the fleet's
         rate; the gap is not integrated (one Euler step over seconds would jump γ ahead)."""
-        if self.state is None:
+        if self._one is None:
             raise RuntimeError("ConsensusCoordinator.resume called before start")
-        self.state = CoordinationState.initial(self.state.gamma,
-                                               self.law.limits.gamma_dot_min)
+        gamma_dot_min = self.law.limits.gamma_dot_min
+        if not math.isfinite(gamma_dot_min):
+            raise ValueError(f"gamma_dot must be finite, got {gamma_dot_min}")
+        self._one = OneStep(self._one.gamma, gamma_dot_min, 0.0, False)
         self._t_last = float(t)
 
     def update(self, t: float, e_p_enu: ArrayLike | None = None,
@@ -180,45 +194,64 @@ class ConsensusCoordinator:
         vehicle behind its target slows it; omit both (or pass a non-finite pair, as the
         agent does after a hold cycle) for ideal tracking: no ᾱ. Returns γ, γ̇, γ̈ at t.
         """
-        if self.state is None:
+        one = self._one
+        if one is None:
             raise RuntimeError("ConsensusCoordinator.update called before start")
         if (e_p_enu is None) != (pd_prime_enu is None):
             raise ValueError("give both e_p_enu and pd_prime_enu, or neither")
         if self.schedule is not None:
             self.set_offset(self.schedule.at(t - self._t_start))
-        e_p = None if e_p_enu is None else np.asarray(e_p_enu, dtype=np.float64)
-        pd_prime = None if pd_prime_enu is None else np.asarray(pd_prime_enu, dtype=np.float64)
-        # (e_p, p_d') when they can feed ᾱ; None for ideal tracking.
-        tracking = ((e_p, pd_prime) if e_p is not None and pd_prime is not None
-                    and np.all(np.isfinite(e_p)) and np.all(np.isfinite(pd_prime)) else None)
-        state = self.state
+        e_p = _three("e_p_enu", e_p_enu)
+        pd_prime = _three("pd_prime_enu", pd_prime_enu)
         neighbours = self.transport.poll()
         self.neighbour_ids = tuple(sorted(neighbours))
         dt = t - self._t_last
         if dt > 0.0:
-            xi_self = float(state.gamma[0]) - self.offset
-            xi_others = [nb.message.predicted_gamma(self._t_last) for nb in neighbours.values()]
-            alpha: float | FloatArray = 0.0
-            if tracking is not None:
-                e_p_track, pd_prime_track = tracking
-                alpha = alpha_bar(pd_prime_track * state.gamma_dot[0], e_p_track,
-                                  self.law.gains.delta)
-            ref = self.gamma_ref(self._t_last) if self.gamma_ref is not None else None
-            dis = disagreement(xi_self, xi_others)
-            state = self.law.step(state, dt, dis, alpha, self.offset, ref)
-            self.state = state
+            t_last = self._t_last
+            xi_self = one.gamma - self.offset
+            dis = 0.0
+            for nb in neighbours.values():
+                dis += xi_self - nb.message.predicted_gamma(t_last)
+            alpha = 0.0
+            # ᾱ when (e_p, p_d') can feed it (finite); otherwise ideal tracking.
+            if (e_p is not None and pd_prime is not None
+                    and all(map(math.isfinite, (*e_p, *pd_prime)))):
+                gd = one.gamma_dot
+                alpha = alpha_bar_one((pd_prime[0] * gd, pd_prime[1] * gd, pd_prime[2] * gd),
+                                      e_p, self.law.gains.delta)
+            ref = self.gamma_ref(t_last) if self.gamma_ref is not None else None
+            if ref is not None and not math.isfinite(ref):
+                raise ValueError(f"gamma_ref must be finite, got {ref}")
+            one = self.law.step_one(one.gamma, one.gamma_dot, dt, dis, alpha, self.offset, ref)
+            if not (math.isfinite(one.gamma) and math.isfinite(one.gamma_dot)):
+                raise ValueError(f"coordination state must be finite, got {one}")
+            self._one = one
             self._t_last = float(t)
-        g = GammaState(float(state.gamma[0]), float(state.gamma_dot[0]),
-                       float(state.gamma_ddot[0]))
+        g = GammaState(one.gamma, one.gamma_dot, one.gamma_ddot)
         self.transport.send(g.gamma - self.offset, g.gamma_dot, self._t_last)
         self.history.append(GammaRecord(
             float(t), g.gamma, g.gamma_dot, g.gamma_ddot, self.neighbour_ids,
-            float(np.linalg.norm(e_p)) if e_p is not None else 0.0, self.offset))
+            math.hypot(*e_p) if e_p is not None else 0.0,
+            self.offset))
         return g
 
     def write_history(self, path: str | Path) -> None:
         """Write `history` as JSON lines (fields of `GammaRecord`)."""
         write_gamma_history(path, self.history)
+
+
+def _three(name: str, v: ArrayLike | None) -> tuple[float, float, float] | None:
+    """A (3,) vector as three Python floats (None stays None), or ValueError naming it."""
+    if v is None:
+        return None
+    if isinstance(v, np.ndarray) and v.shape == (3,):
+        x, y, z = v.tolist()
+    else:
+        arr = np.asarray(v, dtype=np.float64)
+        if arr.shape != (3,):
+            raise ValueError(f"{name} must have shape (3,), got {arr.shape}")
+        x, y, z = arr.tolist()
+    return float(x), float(y), float(z)
 
 
 def write_gamma_history(path: str | Path, records: Sequence[GammaRecord]) -> None:

@@ -32,12 +32,18 @@ with v_min = 0 — so a virtual target never reverses along its path, it at most
 
 from __future__ import annotations
 
+import math
+from collections.abc import Callable
 from dataclasses import dataclass
+from typing import Any, NamedTuple, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 FloatArray = NDArray[np.float64]
+
+#: A float or a float array: the equations below are written once for both (operators only).
+_F = TypeVar("_F", float, FloatArray)
 
 
 def _finite_array(name: str, value: ArrayLike, n: int | None = None) -> FloatArray:
@@ -226,6 +232,19 @@ def alpha_bar(p_d_dot_enu: ArrayLike, e_p_enu: ArrayLike, delta: float) -> Float
     return np.einsum("ij,ij->i", v, e) / (np.linalg.norm(v, axis=1) + delta)
 
 
+def alpha_bar_one(p_d_dot_enu: tuple[float, float, float],
+                  e_p_enu: tuple[float, float, float], delta: float) -> float:
+    """ᾱ of (6.5) for one vehicle in plain floats: `alpha_bar` at n = 1, unchecked.
+
+    The per-cycle path of an agent (`coordination.coordinator.ConsensusCoordinator`): the
+    caller has validated delta (`CoordinationGains`) and passes finite components; the
+    test suite pins it to `alpha_bar` on random inputs.
+    """
+    v0, v1, v2 = p_d_dot_enu
+    e0, e1, e2 = e_p_enu
+    return (v0 * e0 + v1 * e1 + v2 * e2) / (math.sqrt(v0 * v0 + v1 * v1 + v2 * v2) + delta)
+
+
 def disagreement(xi_self: float, xi_neighbours: ArrayLike) -> float:
     """Σ_{j∈N_i} (ξ_i − ξ_j) for one vehicle from the neighbours' ξ_j = γ_j − offset_j (s)."""
     xi_n = np.asarray(xi_neighbours, dtype=np.float64).reshape(-1)
@@ -265,7 +284,7 @@ class CoordinationLaw:
         n = state.n
         dis = _finite_array("disagreement_s", disagreement_s, n)
         alpha_arr = _finite_array("alpha", alpha, n)
-        cmd = -self.gains.b * (state.gamma_dot - 1.0) - self.gains.a * dis - alpha_arr
+        cmd = _command(self.gains, state.gamma_dot, dis, alpha_arr)
         if gamma_ref is not None:
             if not np.isfinite(gamma_ref):
                 raise ValueError(f"gamma_ref must be finite, got {gamma_ref}")
@@ -274,8 +293,8 @@ class CoordinationLaw:
             )
             if np.any(c < 0.0):
                 raise ValueError("leader_gain must be >= 0")
-            xi = state.gamma - _finite_array("offset", offset, n)
-            cmd = cmd - c * (xi - gamma_ref)
+            cmd = _leader_term(cmd, c, state.gamma - _finite_array("offset", offset, n),
+                               gamma_ref)
         return cmd
 
     def step(
@@ -292,12 +311,69 @@ class CoordinationLaw:
         if not (np.isfinite(dt) and dt > 0.0):
             raise ValueError(f"dt must be finite and > 0, got {dt}")
         cmd = self.gamma_ddot_command(state, disagreement_s, alpha, offset, gamma_ref, leader_gain)
-        lim = self.limits
-        acc = np.clip(cmd, -lim.gamma_ddot_max, lim.gamma_ddot_max)
-        gamma_dot = np.clip(state.gamma_dot + dt * acc, lim.gamma_dot_min, lim.gamma_dot_max)
-        applied = (gamma_dot - state.gamma_dot) / dt
-        saturated = (acc != cmd) | (np.abs(applied - acc) > 1e-12 * (1.0 + np.abs(acc)))
-        return CoordinationState(state.gamma + dt * gamma_dot, gamma_dot, applied, saturated)
+        gamma, gamma_dot, applied, saturated = _euler(
+            self.limits, state.gamma, state.gamma_dot, cmd, dt, np.clip)
+        return CoordinationState(gamma, gamma_dot, applied, saturated)
+
+    def step_one(
+        self,
+        gamma: float,
+        gamma_dot: float,
+        dt: float,
+        disagreement_s: float,
+        alpha: float = 0.0,
+        offset: float = 0.0,
+        gamma_ref: float | None = None,
+        leader_gain: float | None = None,
+    ) -> OneStep:
+        """``step`` for a single vehicle (n = 1) in plain floats, for an agent's every cycle.
+
+        The same equations — (6.5) via ``_command``/``_leader_term``, the bounds (2.16) via
+        ``_euler`` — on floats instead of (1,) arrays, and unchecked: the caller validates
+        at its boundary (`ConsensusCoordinator.start` and the transport's envelope) and
+        passes finite values with dt > 0. The test suite pins it to ``step``.
+        """
+        cmd = _command(self.gains, gamma_dot, disagreement_s, alpha)
+        if gamma_ref is not None:
+            c = self.gains.leader_gain if leader_gain is None else leader_gain
+            cmd = _leader_term(cmd, c, gamma - offset, gamma_ref)
+        return OneStep(*_euler(self.limits, gamma, gamma_dot, cmd, dt, _clip_float))
+
+
+class OneStep(NamedTuple):
+    """One vehicle's ``CoordinationState`` fields after ``CoordinationLaw.step_one``."""
+
+    gamma: float
+    gamma_dot: float
+    gamma_ddot: float
+    saturated: bool
+
+
+def _command(gains: CoordinationGains, gamma_dot: _F, dis: _F, alpha: _F) -> _F:
+    """γ̈ of (6.5) without the absolute-time term: −b (γ̇ − 1) − a Σ(ξ_i − ξ_j) − ᾱ."""
+    return -gains.b * (gamma_dot - 1.0) - gains.a * dis - alpha
+
+
+def _leader_term(cmd: _F, c: _F, xi: _F, gamma_ref: float) -> _F:
+    """(6.5)'s absolute-time term added to cmd: − c_i (ξ_i − γ_ref(t))."""
+    return cmd - c * (xi - gamma_ref)
+
+
+def _clip_float(x: float, lo: float, hi: float) -> float:
+    """``np.clip`` for one finite float (lo ≤ hi)."""
+    return lo if x < lo else hi if x > hi else x
+
+
+def _euler(lim: GammaLimits, gamma: _F, gamma_dot: _F, cmd: _F, dt: float,
+           clip: Callable[[_F, float, float], _F]) -> tuple[_F, _F, _F, Any]:
+    """Semi-implicit Euler under (2.16) with conditional integration (module docstring):
+    γ̇⁺ = clip(γ̇ + dt·sat(γ̈)), γ⁺ = γ + dt·γ̇⁺. Returns γ⁺, γ̇⁺, the γ̈ applied and whether
+    a bound was active (bool, or a bool array for arrays: hence Any)."""
+    acc = clip(cmd, -lim.gamma_ddot_max, lim.gamma_ddot_max)
+    gamma_dot_new = clip(gamma_dot + dt * acc, lim.gamma_dot_min, lim.gamma_dot_max)
+    applied = (gamma_dot_new - gamma_dot) / dt
+    saturated = (acc != cmd) | (abs(applied - acc) > 1e-12 * (1.0 + abs(acc)))
+    return gamma + dt * gamma_dot_new, gamma_dot_new, applied, saturated
 
 
 def coordination_error(

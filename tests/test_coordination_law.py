@@ -11,6 +11,7 @@ from coordination.law import (
     CoordinationState,
     GammaLimits,
     alpha_bar,
+    alpha_bar_one,
     coordination_error,
     disagreement,
 )
@@ -282,3 +283,45 @@ def test_leader_term_pins_the_fleet_to_the_commanded_clock(graph, leader, gain):
     )
     np.testing.assert_allclose(pinned.gamma, 40.0, atol=1e-2)
     np.testing.assert_allclose(pinned.gamma_dot, 1.0, atol=1e-3)
+
+
+# --- the single-vehicle float path equals the vectorised one --------------------------
+
+_LIMITS = st.sampled_from([
+    GammaLimits.unbounded(),
+    GammaLimits.monotone(),
+    GammaLimits(0.3, 1.4, 0.8),
+    GammaLimits(0.0, 1.0, 0.05),
+])
+_REAL = st.floats(-50.0, 50.0)
+
+
+@settings(max_examples=300, deadline=None)
+@given(limits=_LIMITS, gamma=_REAL, gamma_dot=st.floats(-3.0, 3.0), dt=st.floats(1e-4, 0.5),
+       dis=_REAL, alpha=_REAL, offset=_REAL, gamma_ref=st.none() | _REAL,
+       leader_gain=st.none() | st.floats(0.0, 5.0), c_default=st.floats(0.0, 2.0))
+def test_step_one_equals_vectorised_step(limits, gamma, gamma_dot, dt, dis, alpha, offset,
+                                         gamma_ref, leader_gain, c_default):
+    """`CoordinationLaw.step_one` (floats) and `step` at n = 1 (arrays) agree to 1e-12 on
+    random states, inputs and bounds, saturation flag included."""
+    gamma_dot = min(max(gamma_dot, limits.gamma_dot_min), limits.gamma_dot_max)
+    law = CoordinationLaw(CoordinationGains(a=1.5, b=3.6, delta=3.0, leader_gain=c_default),
+                          limits)
+    state = CoordinationState.initial([gamma], gamma_dot)
+    ref = law.step(state, dt, [dis], [alpha], [offset], gamma_ref,
+                   None if leader_gain is None else [leader_gain])
+    one = law.step_one(gamma, gamma_dot, dt, dis, alpha, offset, gamma_ref, leader_gain)
+    for name in ("gamma", "gamma_dot", "gamma_ddot"):
+        want = float(getattr(ref, name)[0])
+        assert getattr(one, name) == pytest.approx(want, rel=1e-12, abs=1e-12), name
+    assert one.saturated == bool(ref.saturated[0])
+    assert all(type(x) is float for x in one[:3])
+
+
+@settings(max_examples=300, deadline=None)
+@given(v=st.tuples(_REAL, _REAL, _REAL), e=st.tuples(_REAL, _REAL, _REAL),
+       delta=st.floats(0.01, 10.0))
+def test_alpha_bar_one_equals_alpha_bar(v, e, delta):
+    """`alpha_bar_one` (floats) equals `alpha_bar` for one vehicle to 1e-12."""
+    want = float(alpha_bar(np.array(v), np.array(e), delta)[0])
+    assert alpha_bar_one(v, e, delta) == pytest.approx(want, rel=1e-12, abs=1e-12)
