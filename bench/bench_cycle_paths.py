@@ -5,6 +5,8 @@ same process (median µs per call; the machine's load is printed beside the figu
    its validation against `CoordinationLaw.step_one` on floats; ᾱ (6.5) `alpha_bar` against
    `alpha_bar_one`; and a whole `ConsensusCoordinator.update` with 31 neighbours from an
    in-memory endpoint (no sockets: the law's share of the cycle, not the transport's).
+2. The mock's decode of one setpoint datagram (SET_ATTITUDE_TARGET, unsigned):
+   `MavLink.decode_datagram` through pymavlink's parse against the `sitl_mock.wire` path.
 
 Run: .venv/bin/python bench/bench_cycle_paths.py [--repeats N]
 """
@@ -18,6 +20,7 @@ import time
 from collections.abc import Callable
 
 import numpy as np
+from pymavlink.dialects.v20 import all as mavlink
 
 from coordination.coordinator import FLIGHT_GAINS, ConsensusCoordinator
 from coordination.law import (
@@ -28,6 +31,7 @@ from coordination.law import (
     alpha_bar_one,
 )
 from coordination.transport import GammaMessage, Neighbour
+from sitl_mock.fleet import Fleet, FleetConfig
 
 
 def per_call_us(fn: Callable[[], object], calls: int, repeats: int) -> float:
@@ -89,6 +93,16 @@ def main() -> None:
 
     t_up = per_call_us(update, calls, repeats)
     print(f"{'ConsensusCoordinator.update, 31 nb':<34}{'':>10}{t_up:>10.2f}")
+    fleet = Fleet(FleetConfig(n_vehicles=2))
+    fast_link, ref_link = fleet.endpoints[0].api, fleet.endpoints[1].api
+    ref_link.fast_in = False  # pymavlink's parse, as before sitl_mock.wire
+    mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
+    frame = bytes(mav.set_attitude_target_encode(0, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.1, 0.0,
+                                                 0.0, 0.5).pack(mav))
+    t_ref = per_call_us(lambda: ref_link.decode_datagram(frame), calls, repeats)
+    t_fast = per_call_us(lambda: fast_link.decode_datagram(frame), calls, repeats)
+    print(f"{'mock decode SET_ATTITUDE_TARGET':<34}{t_ref:>10.2f}{t_fast:>10.2f}"
+          f"{t_ref / t_fast:>8.1f}")
     print(f"{_load()}")
 
 

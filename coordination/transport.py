@@ -45,6 +45,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink2
 
 from coordination.law import GammaLimits
+from sitl_mock.wire import PacketError, UnsignedFrames
 
 GAMMA_NAME = "GAMMA"
 SEQ_MODULO = 1 << 16
@@ -53,14 +54,6 @@ _COMPONENT_ID = mavlink2.MAV_COMP_ID_ONBOARD_COMPUTER
 _SO_MEMINFO = 55  # Linux <asm-generic/socket.h>: u32 sk_meminfo[SK_MEMINFO_VARS]
 _SK_MEMINFO_DROPS = 8  # index of the drop counter in it (<linux/sock_diag.h>)
 _SK_MEMINFO_VARS = 9
-
-
-class PacketError(ValueError):
-    """A datagram that is not an acceptable GAMMA frame; ``kind`` names the counter."""
-
-    def __init__(self, kind: str, detail: str) -> None:
-        super().__init__(f"{kind} packet: {detail}")
-        self.kind = kind
 
 
 def decode_frame(mav: mavlink2.MAVLink, frame: bytes | bytearray):
@@ -379,38 +372,6 @@ class GammaCodec:
             )
         except ValueError as exc:
             raise PacketError("malformed", str(exc)) from None
-
-
-class UnsignedFrames:
-    """Unsigned MAVLink 2 frames (no incompat flags) of one pymavlink message class,
-    checked as pymavlink checks them (length, id, CRC with the message's CRC_EXTRA,
-    MAVLink 2 trailing-zero truncation) and unpacked with one struct call: pymavlink's
-    generic decode of a frame costs several times that, and a fleet's agents decode
-    thousands a second (every neighbour's γ, their vehicles' attitude and position)."""
-
-    def __init__(self, cls: type) -> None:
-        self.msg_id: int = cls.id  # type: ignore[attr-defined]
-        self.name: str = cls.msgname  # type: ignore[attr-defined]
-        self._crc_extra = bytes((cls.crc_extra,))  # type: ignore[attr-defined]
-        self._struct: struct.Struct = cls.unpacker  # type: ignore[attr-defined]
-
-    def unpack(self, frame: bytes) -> tuple:
-        """The payload's fields in wire order (pymavlink's ``ordered_fieldnames``, arrays
-        flattened); PacketError malformed / other."""
-        n = frame[1]
-        if len(frame) != n + 12:
-            raise PacketError("malformed", f"frame of {len(frame)} bytes, header says {n + 12}")
-        msg_id = frame[7] | frame[8] << 8 | frame[9] << 16
-        if msg_id != self.msg_id:
-            raise PacketError("other", f"message id {msg_id} is not {self.name}")
-        size = self._struct.size
-        if n > size:
-            raise PacketError("malformed", f"{self.name} payload of {n} bytes")
-        crc = mavlink2.x25crc(frame[1:10 + n])
-        crc.accumulate(self._crc_extra)
-        if crc.crc != frame[10 + n] | frame[11 + n] << 8:
-            raise PacketError("malformed", "invalid MAVLink CRC")
-        return self._struct.unpack(frame[10:10 + n].ljust(size, b"\0"))
 
 
 _DEBUG_VECT = UnsignedFrames(mavlink2.MAVLink_debug_vect_message)

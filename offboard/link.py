@@ -55,18 +55,14 @@ from typing import Any
 import numpy as np
 from pymavlink.dialects.v20 import all as mavlink
 
-from coordination.transport import (
-    PacketError,
-    UnsignedFrames,
-    decode_frame,
-    signing_timestamp_from_unix,
-)
+from coordination.transport import decode_frame, signing_timestamp_from_unix
 from offboard import frames
 from offboard.address import parse_address
 from offboard.clock import Clock, MonotonicClock
 from offboard.errors import LinkError
 from offboard.frames import GeodeticPoint
 from offboard.ports import StreamPort, UdpPort, open_port
+from sitl_mock.wire import PacketError, UnsignedFrames
 
 AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1: the only component treated as the autopilot
 _NON_VEHICLE_TYPES = frozenset(

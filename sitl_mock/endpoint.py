@@ -60,6 +60,7 @@ from scipy.spatial.transform import Rotation
 from sitl_mock.autopilot import Commander, param_from_wire, param_to_wire
 from sitl_mock.dynamics import FleetObservation
 from sitl_mock.geo import GeoOrigin
+from sitl_mock.wire import PacketError, UnsignedFrames
 
 HOST = "127.0.0.1"
 PACKED_DATAGRAM_BYTES = 1400
@@ -209,6 +210,11 @@ class LinkCounters:
 
 _CRC = struct.Struct("<H")
 
+#: What the bridge sends a vehicle at the loop rate, decoded without pymavlink when a
+#: datagram holds one unsigned frame (`UnsignedFrames`): message id → decoder.
+_FAST_IN = {cls.id: UnsignedFrames(cls) for cls in (
+    mavlink.MAVLink_set_attitude_target_message, mavlink.MAVLink_heartbeat_message)}
+
 
 class _Framer:
     """Pre-compiled unsigned MAVLink 2 framing of one pymavlink message class.
@@ -344,6 +350,8 @@ class MavLink:
             sig.link_id = link_id
             sig.timestamp = int((unix_time() - _SIGNING_EPOCH_UNIX_S) * 1e5)
             sig.allow_unsigned_callback = lambda _mav, msg_id: msg_id in _SIGNED_EXEMPT
+        self.fast_in = signing_key is None
+        """Unsigned link: a datagram of one setpoint or heartbeat is decoded by `_FAST_IN`."""
         self.fast = signing_key is None and mavlink.mcrf4xx is not None
         """Unsigned link with pymavlink's C CRC available: frames are built directly."""
         self.default_intervals_s = {name: 1.0 / hz for name, hz in rates_hz.items()}
@@ -401,6 +409,16 @@ class MavLink:
         """Decode one datagram on its own (a stream parser would glue truncated frames)."""
         c = self.counters
         c.datagrams += 1
+        if self.fast_in and len(data) >= 12 and data[0] == 0xFD and data[2] == 0:
+            fast = _FAST_IN.get(data[7] | data[8] << 8 | data[9] << 16)
+            if fast is not None:
+                try:
+                    msg = fast.message(data)
+                except PacketError:
+                    pass  # not one whole good frame: pymavlink's parse below counts it
+                else:
+                    c.messages += 1
+                    return [msg]
         dropped_before = c.dropped
         mav = self.mav
         good = []
