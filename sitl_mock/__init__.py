@@ -18,6 +18,9 @@ Modules (numeric cores first, I/O last):
 - ``endpoint`` — ``PortPlan`` (PX4 SITL ports), ``MavLink`` (one UDP link, signing,
   counters), ``VehicleEndpoint`` (dispatch, COMMAND_ACKs, message builders),
   ``StreamSchedule`` (telemetry of every link at PX4 rates, fleet-wide).
+- ``wire`` — ``UnsignedFrames``: pymavlink-equal decode of unsigned MAVLink 2 frames
+  without its byte parser (imports only pymavlink; the bridge's link and γ transport use it
+  too, the one module of this package they import).
 - ``fleet`` — ``FleetConfig``, ``Fleet`` (start/stop N vehicles from Python),
   ``layout_offsets``.
 - ``cli`` — ``register(subparsers)`` for ``coopmav sim`` and ``main`` for
