@@ -266,6 +266,10 @@ def test_two_vehicles_started_10_m_apart_come_out_10_m_apart():
     east = frames.enu_to_geodetic([10.0, 0.0, 0.0], MISSION_ORIGIN)
     with FakeVehicle(1) as a, FakeVehicle(2, origin=east) as b:
         with _link(a).connect(3.0) as la, _link(b).connect(3.0) as lb:
+            # connect waits for heartbeat, parameters and origin; the first position may
+            # come a stream period later (on a loaded machine, after connect returned).
+            assert _until(lambda: np.isfinite(la.state().p_enu).all()
+                          and np.isfinite(lb.state().p_enu).all(), 5.0)
             pa, pb = la.state().p_enu, lb.state().p_enu
             # GPS_GLOBAL_ORIGIN carries degE7: 1e-7° ≈ 1.1 cm of latitude.
             np.testing.assert_allclose(pb - pa, [10.0, 0.0, 0.0], atol=0.011)
