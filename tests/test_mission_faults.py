@@ -65,12 +65,19 @@ def test_link_dies_mid_mission_vehicle_fails_safe_others_finish(tmp_path):
     assert s["vehicles_arrived"] == 2
     assert s["outcomes"]["2"]["phase"] in ("aborted", "failsafe")
     assert "vehicle 2" in (tmp_path / "report.md").read_text()
-    # The others dropped it from coordination within the neighbour timeout.
-    v1 = load_vehicle(tmp_path, 1)
-    t_cut = cut_at + FAST.gamma_timeout_s + 0.6  # + telemetry timeout of the dead agent
+    # The others dropped it from coordination within the neighbour timeout of its last
+    # γ report (its last coordination step: the agent stops once its telemetry is stale),
+    # up to one period plus the lateness vehicle 1's loop measured of itself.
+    v1, v2 = load_vehicle(tmp_path, 1), load_vehicle(tmp_path, 2)
+    t_last = float(v2.gamma["t"].max())
+    assert t_last >= cut_at - 0.1, (t_last, cut_at)  # it coordinated until the cut
+    period = 1.0 / FAST.agent.rate_hz
+    after = v1.cycles["t"] > t_last
+    late_s = float(np.max(v1.cycles["jitter_s"][after], initial=0.0))
+    t_dropped = t_last + FAST.gamma_timeout_s + period + late_s
     late = [nb for t, nb in zip(v1.gamma["t"], v1.gamma["neighbours"], strict=True)
-            if t > t_cut]
-    assert late and all(2 not in nb for nb in late)
+            if t > t_dropped]
+    assert late and all(2 not in nb for nb in late), (t_last, t_dropped)
 
 
 @pytest.mark.slow
