@@ -269,7 +269,9 @@ def test_clients_of_a_router_hear_each_other_through_it():
         assert [a.neighbour_ids for a in agents] == [(2, 3), (1, 3), (1, 2)]
         spread = np.ptp([a.state.gamma[0] for a in agents])
         assert spread < CONVERGED_S, spread  # from 2 s apart
-        assert all(tr.stats.accepted > 0.9 * 2 * 300 for tr in clients)
+        _drain(clients, timeout_s=5.0)  # the router's backlog on a loaded machine lands
+        accepted = [tr.stats.accepted for tr in clients]
+        assert all(a > 0.9 * 2 * 300 for a in accepted), accepted
     finally:
         for tr in clients:
             tr.close()
