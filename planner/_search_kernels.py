@@ -498,22 +498,27 @@ def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_see
 
 
 @kernel
-def norm_search(cpts, center, tol, radius, weights, split_t, basis_seed, tau_seed):
-    """For each control polygon cpts[q] (d, N+1) of cpts (P, d, N+1): min over tau of
-    max(|c(tau) - center| - radius, 0).
+def norm_search(A, B, ia, ib, tol, radius, weights, split_t, basis_seed, tau_seed):
+    """For each problem q: min over tau of max(|a(tau) - b(tau)| - radius, 0), where
+    a = A[ia[q]] (d, N+1) and b = B[ib[q]] (d, N+1) are control polygons on the same
+    normalised time, or b (d, 1) a fixed point (m = 1 column). P = ia.size problems.
 
-    Minimises the squared norm, a degree-2N polynomial with coefficients
-    s_k = sum_{i+j=k} weights[i, j] G_ij (G the Gram matrix of c - center,
-    weights[i, j] = C(N,i) C(N,j) / C(2N,i+j): Property 5), under the rule THR_NORM with
-    the rounding margin 4 (N+1) eps max_i |c_i - center|^2.
-    Returns tau (P,), lower (P,): a certified lower bound of min |c - center| (radius
-    not subtracted), point (P, d) = c(tau) by de Casteljau (Property 3), and
-    dist (P,) = |point - center| (attained).
+    Minimises the squared norm of a - b, a degree-2N polynomial with coefficients
+    s_k = sum_{i+j=k} weights[i, j] G_ij (G the Gram matrix of the control points of
+    a - b, weights[i, j] = C(N,i) C(N,j) / C(2N,i+j): Property 5), under the rule THR_NORM
+    with the rounding margin 4 (N+1) eps max_i |a_i - b_i|^2.
+    Returns tau (P,), lower (P,): a certified lower bound of min |a - b| (radius not
+    subtracted), point_a (P, d) = a(tau), point_b (P, d) = b(tau) by de Casteljau
+    (Property 3; b itself when it is a point) and dist (P,) = |point_a - point_b|
+    (attained).
     """
-    p, d, n1 = cpts.shape
+    p = ia.size
+    d, n1 = A.shape[1], A.shape[2]
+    fixed = B.shape[2] == 1
     tau = np.empty(p)
     lower = np.empty(p)
-    point = np.empty((p, d))
+    point_a = np.empty((p, d))
+    point_b = np.empty((p, d))
     dist = np.empty(p)
     rel = np.empty((d, n1))
     work = np.empty((d, n1))
@@ -521,9 +526,10 @@ def norm_search(cpts, center, tol, radius, weights, split_t, basis_seed, tau_see
     par = np.empty(3)
     no_obstacle = np.empty((0, 3))
     for q in range(p):
+        qa, qb = ia[q], ib[q]
         for x in range(d):
             for c in range(n1):
-                rel[x, c] = cpts[q, x, c] - center[x]
+                rel[x, c] = A[qa, x, c] - B[qb, x, 0 if fixed else c]
         for c in range(2 * n1 - 1):
             coef[0, c] = 0.0
         diag = 0.0
@@ -540,21 +546,28 @@ def norm_search(cpts, center, tol, radius, weights, split_t, basis_seed, tau_see
         # np.int64(...): plain (non-literal) ints, so `_search_one` compiles once for all
         _, t, lower_sq, _ = _search_one(coef, np.int64(BOUND_HULL), np.int64(THR_NORM), par,
                                         -inf, split_t, basis_seed, tau_seed, no_obstacle)
-        for x in range(d):
-            for c in range(n1):
-                work[x, c] = cpts[q, x, c]
-        for level in range(n1 - 1, 0, -1):
-            for c in range(level):
-                for x in range(d):
-                    work[x, c] = (1.0 - t) * work[x, c] + t * work[x, c + 1]
+        for side in range(1 if fixed else 2):  # a(tau), then b(tau) unless b is a point
+            src = A[qa] if side == 0 else B[qb]
+            out = point_a[q] if side == 0 else point_b[q]
+            for x in range(d):
+                for c in range(n1):
+                    work[x, c] = src[x, c]
+            for level in range(n1 - 1, 0, -1):
+                for c in range(level):
+                    for x in range(d):
+                        work[x, c] = (1.0 - t) * work[x, c] + t * work[x, c + 1]
+            for x in range(d):
+                out[x] = work[x, 0]
+        if fixed:
+            for x in range(d):
+                point_b[q, x] = B[qb, x, 0]
         dist_sq = 0.0
         for x in range(d):
-            point[q, x] = work[x, 0]
-            dist_sq += (work[x, 0] - center[x]) ** 2
+            dist_sq += (point_a[q, x] - point_b[q, x]) ** 2
         tau[q] = t
         lower[q] = sqrt(max(lower_sq - rounding, 0.0))
         dist[q] = sqrt(dist_sq)
-    return tau, lower, point, dist
+    return tau, lower, point_a, point_b, dist
 
 
 # ---------------------------------------------------------------- spatial search

@@ -42,15 +42,14 @@ from planner.bernstein import Bernstein
 from planner.extrema import (
     Threshold,
     check_tol,
+    first_indices,
     fixed_threshold,
-    min_norm_search,
-    min_norm_search_batch,
     minimize_coefficients,
+    norm_search,
     norm_sq_coefficients,
     norm_sq_rounding,
     plain_threshold,
     scalar_time,
-    time_at,
     uniform_split,
 )
 from planner.gjk import gjk_distance
@@ -60,17 +59,41 @@ SPATIAL_BRANCHING = 4
 #: Samples per degree per curve seeding the spatial search.
 SPATIAL_SEED_PER_DEGREE = 3
 
+_FLOAT64 = np.dtype(np.float64)  # a singleton: `a.dtype is _FLOAT64` for native float arrays
+#: `norm_search` indices of a single problem: the first polygon of A and of B.
+_FIRST = first_indices(1)
 
-def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
-    arr = np.array(value, dtype=float)
+
+def _vector(value, name: str, dim: int | None = None) -> np.ndarray:
+    """value as a finite float64 vector of shape (d,) (d = dim if given), else ValueError;
+    value itself when it already is a C-contiguous float64 ndarray."""
+    if type(value) is np.ndarray and value.dtype is _FLOAT64:
+        arr = np.ascontiguousarray(value)
+    else:
+        arr = np.array(value, dtype=float)
     if arr.ndim != 1 or arr.size < 1:
         raise ValueError(f"{name} must be a vector of shape (d,), got shape {np.shape(value)}")
     if dim is not None and arr.size != dim:
         raise ValueError(f"{name} has dimension {arr.size}, expected {dim}")
     if not all(map(isfinite, arr.tolist())):  # cheaper than np.isfinite for short vectors
         raise ValueError(f"{name} must be finite (found NaN or inf)")
+    return arr
+
+
+def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
+    """`_vector` as a read-only copy."""
+    arr = _vector(value, name, dim)
+    arr = arr.copy() if arr is value else arr
     arr.setflags(write=False)
     return arr
+
+
+def _point_stack(value, name: str, dim: int) -> np.ndarray:
+    """A user's point (d,), validated by `_vector`, as the read-only point stack (1, d, 1)
+    of `extrema.norm_search` (a view: the kernel only reads it)."""
+    out = _vector(value, name, dim).reshape(1, dim, 1)
+    out.flags.writeable = False
+    return out
 
 
 @dataclass(frozen=True, eq=False)  # array fields: identity equality
@@ -136,6 +159,19 @@ class MinDistance:
     point_b: np.ndarray = field(repr=False)
 
 
+_new = object.__new__
+
+
+def _record(distance: float, lower: float, upper: float, t_a: float, t_b: float | None,
+            point_a: np.ndarray, point_b: np.ndarray) -> MinDistance:
+    """A `MinDistance` of the wrappers' own results, built without the frozen dataclass's
+    per-field `object.__setattr__` (it has no __post_init__ to skip)."""
+    rec = _new(MinDistance)
+    rec.__dict__.update(distance=distance, lower=lower, upper=upper, t_a=t_a, t_b=t_b,
+                        point_a=point_a, point_b=point_b)
+    return rec
+
+
 @dataclass(frozen=True, eq=False)  # array fields: identity equality
 class PairwiseDistance:
     """All-pairs temporal separation of n curves: arrays of shape (n, n), symmetric.
@@ -161,27 +197,29 @@ def _check_same_dim(a: Bernstein, other_dim: int, name: str) -> None:
 
 
 def _time(curve: Bernstein, tau: float) -> float:
-    return scalar_time(curve.t0, curve.tf, float(tau))
+    return scalar_time(curve.t0, curve.tf, tau)
 
 
 def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
     """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
-    curve = _check_curve(curve, "curve")
-    point = _frozen_vector(point, "point", curve.dim)
-    tol = check_tol(tol)
-    tau, lower, point_a, upper = min_norm_search(curve.cpts, point, tol)
-    return MinDistance(upper, min(lower, upper), upper, _time(curve, tau), None, point_a, point)
+    cpts = _check_curve(curve, "curve").cpts
+    center = _point_stack(point, "point", cpts.shape[0])
+    tau, lower, point_a, point_b, dist = norm_search(cpts[None], center, *_FIRST, check_tol(tol))
+    upper = dist.item()
+    return _record(upper, min(lower.item(), upper), upper, _time(curve, tau.item()), None,
+                   point_a[0], point_b[0])
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
     _check_same_dim(curve, sphere.dim, "obstacle")
-    r = sphere.radius
-    tau, lower, point_a, norm = min_norm_search(curve.cpts, sphere.center, tol, r)
-    t = _time(curve, tau)
-    offset = point_a - sphere.center
-    point_b = sphere.center + offset * (r / norm) if norm > r else point_a.copy()
+    r, center = sphere.radius, sphere.center
+    tau, lower, point_a, _, dist = norm_search(curve.cpts[None], center.reshape(1, -1, 1),
+                                               *_FIRST, tol, r)
+    t, point_a, norm = _time(curve, tau.item()), point_a[0], dist.item()
+    offset = point_a - center
+    point_b = center + offset * (r / norm) if norm > r else point_a.copy()
     dist = max(norm - r, 0.0)
-    return MinDistance(dist, min(max(lower - r, 0.0), dist), dist, t, None, point_a, point_b)
+    return _record(dist, min(max(lower.item() - r, 0.0), dist), dist, t, None, point_a, point_b)
 
 
 def _polytope_search(cpts: np.ndarray, V: np.ndarray, threshold: Threshold,
@@ -202,7 +240,7 @@ def _polytope_distance(curve: Bernstein, poly: Polytope, tol: float) -> MinDista
     point_a = curve(t)
     g = gjk_distance(point_a[None, :], poly.vertices)
     upper = min(best, g.distance)
-    return MinDistance(upper, min(lower, upper), upper, t, None, point_a, g.point_b)
+    return _record(upper, min(lower, upper), upper, t, None, point_a, g.point_b)
 
 
 def curve_obstacle_distance(
@@ -250,10 +288,11 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
-    tau, lower, gap, upper = min_norm_search(a_c.cpts - b_c.cpts, np.zeros(a.dim), tol)
-    point_b = b_c.cpts @ ops.basis_vector(b_c.degree, tau)
-    t = _time(a_c, tau)  # a(t) = b(t) + (a - b)(t), the difference from the search
-    return MinDistance(upper, min(lower, upper), upper, t, t, point_b + gap, point_b)
+    tau, lower, point_a, point_b, dist = norm_search(a_c.cpts[None], b_c.cpts[None], *_FIRST,
+                                                     tol)
+    upper = dist.item()
+    t = _time(a_c, tau.item())
+    return _record(upper, min(lower.item(), upper), upper, t, t, point_a[0], point_b[0])
 
 
 @lru_cache(maxsize=128)
@@ -270,13 +309,15 @@ def _spatial_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
 
 def _spatial_search(A: np.ndarray, B: np.ndarray, tol: float, stop_below: float = -inf):
     """Branch and bound over (tau_a, tau_b) in [0, 1]^2 for min |a(tau_a) - b(tau_b)|, for
-    control points A (d, na+1), B (d, nb+1); the compiled `_search_kernels.spatial_search`.
-    Returns (best, tau_a, tau_b, lower, hit, point_a, point_b)."""
+    control points A (d, na+1), B (d, nb+1) (curves' `cpts`: read-only C-contiguous
+    float64, as the kernel takes them), floats tol, stop_below; the compiled
+    `_search_kernels.spatial_search`. Returns (best, tau_a, tau_b, lower, hit, point_a,
+    point_b)."""
     split_a, basis_a, seed_a = _spatial_tables(A.shape[1] - 1)
-    split_b, basis_b, seed_b = _spatial_tables(B.shape[1] - 1)
-    return kernels.spatial_search(
-        np.array(A, dtype=float, order="C"), np.array(B, dtype=float, order="C"),
-        split_a, split_b, basis_a, seed_a, basis_b, seed_b, float(tol), float(stop_below))
+    split_b, basis_b, seed_b = (_spatial_tables(B.shape[1] - 1) if B.shape[1] != A.shape[1]
+                                else (split_a, basis_a, seed_a))
+    return kernels.spatial_search(A, B, split_a, split_b, basis_a, seed_a, basis_b, seed_b, tol,
+                                  stop_below)
 
 
 def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistance:
@@ -285,7 +326,7 @@ def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistan
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     upper, tau_a, tau_b, lower, _, pa, pb = _spatial_search(a.cpts, b.cpts, tol)
-    return MinDistance(upper, min(lower, upper), upper, _time(a, tau_a), _time(b, tau_b), pa, pb)
+    return _record(upper, min(lower, upper), upper, _time(a, tau_a), _time(b, tau_b), pa, pb)
 
 
 def _check_clearance(clearance: float) -> float:
@@ -394,8 +435,9 @@ def collides(curve: Bernstein, other, clearance: float, *, spatial: bool = False
     return _point_collides(curve.cpts, point, clearance, curve.hull_bounds())
 
 
-def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bernstein]:
-    """Pairs (i, j), i < j, and control points (P, d, N+1) of c_i - c_j at a common degree."""
+def _fleet(curves) -> tuple[np.ndarray, Bernstein]:
+    """Read-only control points (n, d, N+1) of n >= 2 curves sharing one interval, at a
+    common degree, and the first curve."""
     curves = list(curves)
     if len(curves) < 2:
         raise ValueError(f"curves must hold at least two curves, got {len(curves)}")
@@ -413,8 +455,15 @@ def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray, Bern
     n = max(c.degree for c in curves)
     stacked = np.stack([c.cpts if c.degree == n else c.elevate(n - c.degree).cpts
                         for c in curves])
-    i, j = _pairs(len(curves))
-    return i, j, stacked[i] - stacked[j], curves[0]
+    stacked.flags.writeable = False
+    return stacked, first
+
+
+def _fleet_differences(curves) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Pairs (i, j), i < j, and control points (P, d, N+1) of c_i - c_j at a common degree."""
+    stacked, _ = _fleet(curves)
+    i, j = _pairs(len(stacked))
+    return i, j, stacked[i] - stacked[j]
 
 
 @lru_cache(maxsize=64)
@@ -436,14 +485,22 @@ def _norm_sq_batch(diff: np.ndarray) -> np.ndarray:
 def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
     """Certified min_t |c_i(t) - c_j(t)| for every pair of curves sharing one interval.
 
-    All pairs are searched in one compiled call (`extrema.min_norm_search_batch`).
+    All pairs are searched in one compiled call (`extrema.norm_search` on the curves'
+    stacked control points and the pairs' indices).
     """
     tol = check_tol(tol)
-    i, j, diff, ref = _fleet_differences(curves)
-    tau, lower_p, attained = min_norm_search_batch(diff, tol)
-    n = int(j[-1]) + 1
-    out = np.full((3, n, n), np.inf)  # lower, upper, t; symmetric
-    vals = np.stack((np.minimum(lower_p, attained), attained, time_at(ref.t0, ref.tf, tau)))
+    stacked, ref = _fleet(curves)
+    n = len(stacked)
+    i, j = _pairs(n)
+    tau, lower, _, _, dist = norm_search(stacked, stacked, i, j, tol)
+    vals = np.empty((3, len(tau)))  # lower, upper, t (`extrema.time_at`, as two ufuncs)
+    t0, tf = ref.t0, ref.tf
+    np.minimum(lower, dist, out=vals[0])
+    vals[1] = dist
+    np.multiply(tau, tf - t0, out=vals[2])
+    vals[2] += t0
+    np.minimum(np.maximum(vals[2], t0, out=vals[2]), tf, out=vals[2])
+    out = np.full((3, n, n), np.inf)  # symmetric
     out[:, i, j] = vals
     out[:, j, i] = vals
     return PairwiseDistance(lower=out[0], upper=out[1], t=out[2])
@@ -454,7 +511,7 @@ def pairwise_collisions(curves, clearance: float) -> np.ndarray:
     other at the same time (temporal separation check of a fleet; touching counts, as in
     `collides`), False on the diagonal."""
     clearance = _check_clearance(clearance)
-    i, j, diff, _ = _fleet_differences(curves)
+    i, j, diff = _fleet_differences(curves)
     n = int(j[-1]) + 1
     # per pair as `_point_collides`: certified clear strictly above reach^2 + 2 rounding
     clear = np.nextafter(clearance * clearance + 2.0 * norm_sq_rounding(diff), inf)  # (P,)

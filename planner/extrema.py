@@ -272,28 +272,55 @@ def _norm_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray
     return weights, _split_rows(2 * n, BRANCHING), basis_t, tau_seed
 
 
-def min_norm_search(cpts: np.ndarray, center: np.ndarray, tol: float,
-                    radius: float = 0.0) -> tuple[float, float, np.ndarray, float]:
-    """min over tau of max(|c(tau) - center| - radius, 0), control points cpts (d, N+1),
-    center (d,), by the compiled `_search_kernels.norm_search` (Properties 2, 3, 5).
+@lru_cache(maxsize=128)
+def first_indices(p: int) -> tuple[np.ndarray, np.ndarray]:
+    """Read-only int64 index arrays (arange(p), zeros(p)) for `norm_search`: problem q
+    takes polygon q of A and the first (only) one of B."""
+    ia, ib = np.arange(p, dtype=np.int64), np.zeros(p, dtype=np.int64)
+    ia.flags.writeable = ib.flags.writeable = False
+    return ia, ib
 
-    Returns (tau, lower, point, dist): `lower` a certified lower bound of
-    min |c - center| (before the radius is subtracted), point = c(tau) (d,) the attained
-    point and dist = |point - center|.
+
+@lru_cache(maxsize=8)
+def origin_stack(d: int) -> np.ndarray:
+    """The origin of R^d as a read-only point stack (1, d, 1) for `norm_search`'s B."""
+    out = np.zeros((1, d, 1))
+    out.flags.writeable = False
+    return out
+
+
+def norm_search(A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray, tol: float,
+                radius: float = 0.0
+                ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Unchecked: min over tau of max(|a(tau) - b(tau)| - radius, 0) for the problems
+    (a, b) = (A[ia[q]], B[ib[q]]) by the compiled `_search_kernels.norm_search`
+    (Properties 2, 3, 5), with the tables of the degree of A.
+
+    Prepared arguments only (callers validate user input first): A (PA, d, N+1) and
+    B (PB, d, N+1) or (PB, d, 1) (points) read-only C-contiguous float64 stacks (read-only
+    for all callers alike, so that the JIT compiles one signature), ia, ib (P,) read-only
+    int64, tol > 0 and radius >= 0 floats.
+    Returns tau, lower (a certified lower bound of min |a - b|, radius not subtracted),
+    point_a = a(tau), point_b = b(tau) (P, d), dist = |point_a - point_b|, each (P,) but
+    the points.
     """
-    tau, lower, point, dist = kernels.norm_search(
-        np.array(cpts, dtype=float, order="C", ndmin=3), np.array(center, dtype=float),
-        float(tol), float(radius), *_norm_tables(cpts.shape[1] - 1))
-    return float(tau[0]), float(lower[0]), point[0], float(dist[0])
+    return kernels.norm_search(A, B, ia, ib, tol, radius, *_norm_tables(A.shape[2] - 1))
+
+
+def _readonly_stack(cpts) -> np.ndarray:
+    """cpts as a read-only C-contiguous float64 array (a view when it already is one)."""
+    arr = np.ascontiguousarray(cpts, dtype=float).view()
+    arr.flags.writeable = False
+    return arr
 
 
 def min_norm_search_batch(cpts: np.ndarray, tol: float
                           ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`min_norm_search` about the origin for P control polygons cpts (P, d, N+1) in one
+    """`norm_search` about the origin for P control polygons cpts (P, d, N+1) in one
     compiled call. Returns (tau, lower, dist), each (P,)."""
-    tau, lower, _, dist = kernels.norm_search(
-        np.array(cpts, dtype=float, order="C"), np.zeros(cpts.shape[1]), float(tol), 0.0,
-        *_norm_tables(cpts.shape[2] - 1))
+    A = _readonly_stack(cpts)
+    tau, lower, _, _, dist = norm_search(A, origin_stack(A.shape[1]), *first_indices(len(A)),
+                                         float(tol))
     return tau, lower, dist
 
 
@@ -306,9 +333,11 @@ def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol
     (to the resolution of `norm_sq_rounding` for minima near zero)."""
     curve, tol = _curve(curve), check_tol(tol)
-    tau, lower, _, value = min_norm_search(curve.cpts, np.zeros(curve.dim), tol)
-    return Extremum(value=value, t=scalar_time(curve.t0, curve.tf, tau),
-                    lower=min(lower, value), upper=value)
+    tau, lower, _, _, dist = norm_search(curve.cpts[None], origin_stack(curve.dim),
+                                         *first_indices(1), tol)
+    value = dist.item()
+    return Extremum(value=value, t=scalar_time(curve.t0, curve.tf, tau.item()),
+                    lower=min(lower.item(), value), upper=value)
 
 
 def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:

@@ -99,10 +99,11 @@ SIGNATURES: dict[str, EntryPoint] = {
         ("f8[::1]", "f8[::1]", "f8[::1]", "b1[::1]"),
         ("a0.shape[:1]",) * 4),
     "norm_search": EntryPoint(
-        ("f8[:, :, ::1]", "f8[::1]", "f8", "f8", "f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]",
-         "f8[::1]"),
-        ("f8[::1]", "f8[::1]", "f8[:, ::1]", "f8[::1]"),
-        ("a0.shape[:1]", "a0.shape[:1]", "a0.shape[:2]", "a0.shape[:1]")),
+        ("f8[:, :, ::1]", "f8[:, :, ::1]", "i8[::1]", "i8[::1]", "f8", "f8", "f8[:, ::1]",
+         "f8[:, ::1]", "f8[:, ::1]", "f8[::1]"),
+        ("f8[::1]", "f8[::1]", "f8[:, ::1]", "f8[:, ::1]", "f8[::1]"),
+        ("a2.shape", "a2.shape", "(a2.shape[0], a0.shape[1])", "(a2.shape[0], a0.shape[1])",
+         "a2.shape")),
     "spatial_search": EntryPoint(
         ("f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]", "f8[:, ::1]", "f8[::1]",
          "f8[:, ::1]", "f8[::1]", "f8", "f8"),
@@ -119,8 +120,8 @@ def _wrong_ndim(name: str, k: int, a: np.ndarray, ndim: int) -> TypeError:
 
 def _checked(name: str, fn: Callable[..., Any], entry: EntryPoint) -> Callable[..., Any]:
     """The ahead-of-time export fn (`EntryPoint.aot_signature`) called as the JIT kernel
-    is: its arguments converted to the declared types (C-contiguous float64 arrays of the
-    declared dimension, copied only when needed; floats; exact ints), its array results
+    is: its arguments converted to the declared types (C-contiguous arrays of the declared
+    dtype and dimension, copied only when needed; floats; exact ints), its array results
     allocated here, the results returned in the kernel's order. Generated source: this
     sits in every kernel call, and the plain statements cost a fraction of the loops'."""
     params = [f"a{k}" for k in range(len(entry.args))]
@@ -128,7 +129,7 @@ def _checked(name: str, fn: Callable[..., Any], entry: EntryPoint) -> Callable[.
     for k, arg in enumerate(entry.args):
         if "[" in arg:
             ndim = arg.count(",") + 1
-            body += [f"a{k} = _asc(a{k}, _np.float64)",
+            body += [f"a{k} = _asc(a{k}, _np.{_DTYPES[arg[:2]]})",
                      f"if a{k}.ndim != {ndim}: raise _wrong({name!r}, {k}, a{k}, {ndim})"]
         else:
             body.append(f"a{k} = {'_float' if arg == 'f8' else '_index'}(a{k})")
