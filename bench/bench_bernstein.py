@@ -13,13 +13,15 @@ the overhead above the kernel (ours / kernel - 1 <= 0.7 x allowed overhead). Bas
   result at tol 1e-12 and a scipy refinement of the dense minimum);
 - limit: the same work with nothing around it: `cpts @ B` with the basis B precomputed
   for evaluation; for the minimum-distance wrappers, the compiled kernel they call
-  (`kernels.norm_search`, `kernels.spatial_search`, through the same build's entry point)
-  on prepared arguments: the very arrays the wrapper hands it (control points as
-  read-only stacks, point stack, pair indices, the cached per-degree tables), built once
-  before timing. The kernel row thus includes the search, the kernel's own forming of
-  a - b from the two curves' control points and its evaluation of the attained points;
-  the wrapper row adds what the wrapper does around it (input validation, the common
-  interval, preparing the arguments, times from tau, the result record);
+  (`kernels.norm_search_one`, `norm_search`, `spatial_search`, through the same build's
+  entry point, argument conversion included) on prepared arguments: the arrays the
+  wrapper hands it (the curves' control points, the point, the other curve's control
+  points flattened, the stacked fleet and its pair indices, the cached per-degree
+  tables), built once before timing. The kernel row thus includes the search and what
+  the kernels do besides it: forming a - b from the two polygons, evaluating both
+  attained points, the time of tau; the wrapper row adds the wrapper's own work (input
+  validation, the common interval, the flattened copy of b for temporal_distance,
+  stacking the fleet, the result record or matrices);
 - BeBOT: the algorithms of BeBOT's `polynomial/bernstein.py` (github.com/caslabuiowa/BeBOT)
   re-implemented here: its plain constructor (no checks), per-row compiled de Casteljau
   split (in place, without BeBOT's per-level allocations: a stronger baseline), per-row
@@ -267,29 +269,26 @@ def limit_rows(rng: np.random.Generator) -> list[tuple]:
         "-", "-", "limit: kernels.spatial_search", Target("overhead", 0.3)))
     c5 = Bernstein(rng.normal(size=(2, 6)) * 5.0, 0.0, 10.0)
     p = np.array([1.0, 2.0])
-    tables5 = extrema._norm_tables(5)
-    first = extrema.first_indices(1)
-    c5_stack, p_stack = c5.cpts[None], p.reshape(1, 2, 1)
-    p_stack.flags.writeable = False
+    tables5 = extrema.norm_tables(5)
     rows.append(("curve_point_distance (2-D, N=5)", *paired_median_us(
         lambda: curve_point_distance(c5, p, TOL),
-        lambda: kernels.norm_search(c5_stack, p_stack, *first, TOL, 0.0, *tables5)),
-        "-", "-", "limit: kernels.norm_search", Target("overhead", 0.3)))
-    tables10 = extrema._norm_tables(10)
-    a_stack, b_stack = a.cpts[None], b.cpts[None]
+        lambda: kernels.norm_search_one(c5.cpts, p, 0.0, 10.0, TOL, 0.0, *tables5)),
+        "-", "-", "limit: kernels.norm_search_one", Target("overhead", 0.3)))
+    tables10 = extrema.norm_tables(10)
+    b_flat = b.cpts.flatten()
     rows.append(("temporal_distance (3-D, N=10)", *paired_median_us(
         lambda: temporal_distance(a, b, TOL),
-        lambda: kernels.norm_search(a_stack, b_stack, *first, TOL, 0.0, *tables10)),
-        "-", "-", "limit: kernels.norm_search", Target("overhead", 0.3)))
+        lambda: kernels.norm_search_one(a.cpts, b_flat, 0.0, 10.0, TOL, 0.0, *tables10)),
+        "-", "-", "limit: kernels.norm_search_one", Target("overhead", 0.3)))
     vehicles = fleet(rng)
     i, j = np.triu_indices(len(vehicles), 1)
     i.flags.writeable = j.flags.writeable = False
     stacked = np.stack([v.cpts for v in vehicles])
     stacked.flags.writeable = False
-    tables8 = extrema._norm_tables(8)
+    tables8 = extrema.norm_tables(8)
     rows.append(("pairwise_temporal_distance (11 vehicles)", *paired_median_us(
         lambda: pairwise_temporal_distance(vehicles, TOL),
-        lambda: kernels.norm_search(stacked, stacked, i, j, TOL, 0.0, *tables8)),
+        lambda: kernels.norm_search(stacked, stacked, i, j, 0.0, 55.0, TOL, 0.0, *tables8)),
         "-", "-", "limit: kernels.norm_search, 55 pairs", Target("overhead", 0.3)))
     return rows
 

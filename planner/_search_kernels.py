@@ -18,7 +18,8 @@ linked into it): few compiled functions, GJK's simplex helpers take and return s
 (index arguments would be specialised per integer literal), no array-into-slice
 assignment (its shape check formats an error message), and numpy's error model
 (divisions are guarded here, so no zero-division checks). Entry points:
-`split`, `scalar_search`, `norm_search`, `spatial_search`, `gjk` and `threshold_value`.
+`split`, `scalar_search`, `norm_search`, `norm_search_one`, `spatial_search`, `gjk` and
+`threshold_value`.
 
 Bounds used (thesis Property 2, convex hull; Property 3, de Casteljau subdivision by a
 precomputed K-way split matrix; Property 1, end coefficients are exact samples):
@@ -498,24 +499,80 @@ def scalar_search(coef, bound, thr_kind, thr_par, stop_below, split_t, basis_see
 
 
 @kernel
-def norm_search(A, B, ia, ib, tol, radius, weights, split_t, basis_seed, tau_seed):
-    """For each problem q: min over tau of max(|a(tau) - b(tau)| - radius, 0), where
-    a = A[ia[q]] (d, N+1) and b = B[ib[q]] (d, N+1) are control polygons on the same
-    normalised time, or b (d, 1) a fixed point (m = 1 column). P = ia.size problems.
+def _time(t0, tf, tau):
+    """Time in [t0, tf] of normalised time tau, clamped against rounding
+    (`extrema.scalar_time`, the same operations)."""
+    return min(max(t0 + tau * (tf - t0), t0), tf)
+
+
+@kernel
+def _norm_pair(a, b, tol, radius, weights, split_t, basis_seed, tau_seed, point_a, point_b,
+               rel, work, coef, par, no_obstacle):
+    """min over tau of max(|a(tau) - b(tau)| - radius, 0) for control polygons a (d, N+1)
+    and b (d, N+1), or b (d, 1) a fixed point, on the same normalised time.
 
     Minimises the squared norm of a - b, a degree-2N polynomial with coefficients
     s_k = sum_{i+j=k} weights[i, j] G_ij (G the Gram matrix of the control points of
     a - b, weights[i, j] = C(N,i) C(N,j) / C(2N,i+j): Property 5), under the rule THR_NORM
     with the rounding margin 4 (N+1) eps max_i |a_i - b_i|^2.
-    Returns tau (P,), lower (P,): a certified lower bound of min |a - b| (radius not
-    subtracted), point_a (P, d) = a(tau), point_b (P, d) = b(tau) by de Casteljau
-    (Property 3; b itself when it is a point) and dist (P,) = |point_a - point_b|
-    (attained).
+    Writes point_a = a(tau), point_b = b(tau) (d,) by de Casteljau (Property 3; b itself
+    when it is a point); rel, work (d, N+1), coef (1, 2N+1), par (3,) are scratch.
+    Returns (tau, lower, dist): dist = |point_a - point_b| (attained), lower <= dist a
+    certified lower bound of min |a - b| (radius not subtracted).
+    """
+    d, n1 = a.shape
+    fixed = b.shape[1] == 1
+    for x in range(d):
+        for c in range(n1):
+            rel[x, c] = a[x, c] - b[x, 0 if fixed else c]
+    for c in range(2 * n1 - 1):
+        coef[0, c] = 0.0
+    diag = 0.0
+    for i in range(n1):
+        for j in range(n1):
+            g = 0.0
+            for x in range(d):
+                g += rel[x, i] * rel[x, j]
+            if i == j:
+                diag = max(diag, g)
+            coef[0, i + j] += g * weights[i, j]
+    rounding = 4.0 * n1 * EPS * diag
+    par[0], par[1], par[2] = tol, radius, rounding
+    # np.int64(...): plain (non-literal) ints, so `_search_one` compiles once for all
+    _, t, lower_sq, _ = _search_one(coef, np.int64(BOUND_HULL), np.int64(THR_NORM), par,
+                                    -inf, split_t, basis_seed, tau_seed, no_obstacle)
+    for side in range(1 if fixed else 2):  # a(tau), then b(tau) unless b is a point
+        src = a if side == 0 else b
+        out = point_a if side == 0 else point_b
+        for x in range(d):
+            for c in range(n1):
+                work[x, c] = src[x, c]
+        for level in range(n1 - 1, 0, -1):
+            for c in range(level):
+                for x in range(d):
+                    work[x, c] = (1.0 - t) * work[x, c] + t * work[x, c + 1]
+        for x in range(d):
+            out[x] = work[x, 0]
+    if fixed:
+        for x in range(d):
+            point_b[x] = b[x, 0]
+    dist_sq = 0.0
+    for x in range(d):
+        dist_sq += (point_a[x] - point_b[x]) ** 2
+    dist = sqrt(dist_sq)
+    return t, min(sqrt(max(lower_sq - rounding, 0.0)), dist), dist
+
+
+@kernel
+def norm_search(A, B, ia, ib, t0, tf, tol, radius, weights, split_t, basis_seed, tau_seed):
+    """`_norm_pair` for P = ia.size problems (a, b) = (A[ia[q]], B[ib[q]]): control
+    polygons A (PA, d, N+1), B (PB, d, N+1) or (PB, d, 1) (points) on the time interval
+    [t0, tf]. Returns t (P,) (`_time`), lower (P,), point_a (P, d), point_b (P, d),
+    dist (P,).
     """
     p = ia.size
     d, n1 = A.shape[1], A.shape[2]
-    fixed = B.shape[2] == 1
-    tau = np.empty(p)
+    t = np.empty(p)
     lower = np.empty(p)
     point_a = np.empty((p, d))
     point_b = np.empty((p, d))
@@ -526,48 +583,29 @@ def norm_search(A, B, ia, ib, tol, radius, weights, split_t, basis_seed, tau_see
     par = np.empty(3)
     no_obstacle = np.empty((0, 3))
     for q in range(p):
-        qa, qb = ia[q], ib[q]
-        for x in range(d):
-            for c in range(n1):
-                rel[x, c] = A[qa, x, c] - B[qb, x, 0 if fixed else c]
-        for c in range(2 * n1 - 1):
-            coef[0, c] = 0.0
-        diag = 0.0
-        for i in range(n1):
-            for j in range(n1):
-                g = 0.0
-                for x in range(d):
-                    g += rel[x, i] * rel[x, j]
-                if i == j:
-                    diag = max(diag, g)
-                coef[0, i + j] += g * weights[i, j]
-        rounding = 4.0 * n1 * EPS * diag
-        par[0], par[1], par[2] = tol, radius, rounding
-        # np.int64(...): plain (non-literal) ints, so `_search_one` compiles once for all
-        _, t, lower_sq, _ = _search_one(coef, np.int64(BOUND_HULL), np.int64(THR_NORM), par,
-                                        -inf, split_t, basis_seed, tau_seed, no_obstacle)
-        for side in range(1 if fixed else 2):  # a(tau), then b(tau) unless b is a point
-            src = A[qa] if side == 0 else B[qb]
-            out = point_a[q] if side == 0 else point_b[q]
-            for x in range(d):
-                for c in range(n1):
-                    work[x, c] = src[x, c]
-            for level in range(n1 - 1, 0, -1):
-                for c in range(level):
-                    for x in range(d):
-                        work[x, c] = (1.0 - t) * work[x, c] + t * work[x, c + 1]
-            for x in range(d):
-                out[x] = work[x, 0]
-        if fixed:
-            for x in range(d):
-                point_b[q, x] = B[qb, x, 0]
-        dist_sq = 0.0
-        for x in range(d):
-            dist_sq += (point_a[q, x] - point_b[q, x]) ** 2
-        tau[q] = t
-        lower[q] = sqrt(max(lower_sq - rounding, 0.0))
-        dist[q] = sqrt(dist_sq)
-    return tau, lower, point_a, point_b, dist
+        tau, lower[q], dist[q] = _norm_pair(
+            A[ia[q]], B[ib[q]], tol, radius, weights, split_t, basis_seed, tau_seed,
+            point_a[q], point_b[q], rel, work, coef, par, no_obstacle)
+        t[q] = _time(t0, tf, tau)
+    return t, lower, point_a, point_b, dist
+
+
+@kernel
+def norm_search_one(a, b, t0, tf, tol, radius, weights, split_t, basis_seed, tau_seed):
+    """`_norm_pair` for one problem, answered in the form a distance record takes:
+    control polygon a (d, N+1), b the other's control points (d, N+1) or a point (d, 1),
+    flattened row-major to (d (N+1),) or (d,); [t0, tf] a's time interval.
+    Returns (t, lower, dist, point_a, point_b): t the time attaining dist (`_time`),
+    points (d,).
+    """
+    d, n1 = a.shape
+    b2 = b.reshape((d, b.size // d))
+    point_a = np.empty(d)
+    point_b = np.empty(d)
+    tau, lower, dist = _norm_pair(a, b2, tol, radius, weights, split_t, basis_seed, tau_seed,
+                                  point_a, point_b, np.empty((d, n1)), np.empty((d, n1)),
+                                  np.empty((1, 2 * n1 - 1)), np.empty(3), np.empty((0, 3)))
+    return _time(t0, tf, tau), lower, dist, point_a, point_b
 
 
 # ---------------------------------------------------------------- spatial search

@@ -42,12 +42,12 @@ from planner.bernstein import Bernstein
 from planner.extrema import (
     Threshold,
     check_tol,
-    first_indices,
     fixed_threshold,
     minimize_coefficients,
     norm_search,
     norm_sq_coefficients,
     norm_sq_rounding,
+    norm_tables,
     plain_threshold,
     scalar_time,
     uniform_split,
@@ -60,13 +60,11 @@ SPATIAL_BRANCHING = 4
 SPATIAL_SEED_PER_DEGREE = 3
 
 _FLOAT64 = np.dtype(np.float64)  # a singleton: `a.dtype is _FLOAT64` for native float arrays
-#: `norm_search` indices of a single problem: the first polygon of A and of B.
-_FIRST = first_indices(1)
 
 
 def _vector(value, name: str, dim: int | None = None) -> np.ndarray:
     """value as a finite float64 vector of shape (d,) (d = dim if given), else ValueError;
-    value itself when it already is a C-contiguous float64 ndarray."""
+    value itself when it already is a C-contiguous float64 ndarray (`_own_vector` copies)."""
     if type(value) is np.ndarray and value.dtype is _FLOAT64:
         arr = np.ascontiguousarray(value)
     else:
@@ -80,20 +78,40 @@ def _vector(value, name: str, dim: int | None = None) -> np.ndarray:
     return arr
 
 
+def _own_vector(value, name: str, dim: int | None = None) -> np.ndarray:
+    """`_vector`, never value itself: a fresh (writable) array."""
+    arr = _vector(value, name, dim)
+    return arr.copy() if arr is value else arr
+
+
 def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
     """`_vector` as a read-only copy."""
-    arr = _vector(value, name, dim)
-    arr = arr.copy() if arr is value else arr
+    arr = _own_vector(value, name, dim)
     arr.setflags(write=False)
     return arr
 
 
-def _point_stack(value, name: str, dim: int) -> np.ndarray:
-    """A user's point (d,), validated by `_vector`, as the read-only point stack (1, d, 1)
-    of `extrema.norm_search` (a view: the kernel only reads it)."""
-    out = _vector(value, name, dim).reshape(1, dim, 1)
-    out.flags.writeable = False
-    return out
+def _point_arg(value, name: str, dim: int) -> np.ndarray:
+    """A user's point (d,) as `kernels.norm_search_one` takes b: value itself when it is a
+    writable C-contiguous float64 vector of shape (d,) (the kernel only reads it), else a
+    validated copy (`_own_vector`). Writable either way, so that the JIT compiles one
+    signature. The caller checks the first kind's finiteness on the result
+    (`_check_point_result`)."""
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (dim,):
+        flags = value.flags
+        if flags.writeable and flags.c_contiguous:
+            return value
+    return _own_vector(value, name, dim)
+
+
+def _check_point_result(point, name: str, dim: int) -> None:
+    """For an attained distance that is not finite: ValueError if the point given to
+    `kernels.norm_search_one` as b was not finite (else the distance overflowed, and the
+    result stands). The distance to a curve with finite control points is finite unless
+    the point is not (or it overflows), so callers test the result instead of the point:
+    one test on a finite answer; the search itself is harmless on NaN or inf (its loops
+    are bounded, it only reads)."""
+    _vector(point, name, dim)
 
 
 @dataclass(frozen=True, eq=False)  # array fields: identity equality
@@ -202,24 +220,27 @@ def _time(curve: Bernstein, tau: float) -> float:
 
 def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDistance:
     """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
-    cpts = _check_curve(curve, "curve").cpts
-    center = _point_stack(point, "point", cpts.shape[0])
-    tau, lower, point_a, point_b, dist = norm_search(cpts[None], center, *_FIRST, check_tol(tol))
-    upper = dist.item()
-    return _record(upper, min(lower.item(), upper), upper, _time(curve, tau.item()), None,
-                   point_a[0], point_b[0])
+    if not isinstance(curve, Bernstein):
+        _check_curve(curve, "curve")
+    a = curve.cpts
+    d, n1 = a.shape
+    b = _point_arg(point, "point", d)
+    t, lower, upper, point_a, point_b = kernels.norm_search_one(
+        a, b, curve.t0, curve.tf, check_tol(tol), 0.0, *norm_tables(n1 - 1))
+    if not isfinite(upper):
+        _check_point_result(point, "point", d)
+    return _record(upper, lower, upper, t, None, point_a, point_b)
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
     _check_same_dim(curve, sphere.dim, "obstacle")
     r, center = sphere.radius, sphere.center
-    tau, lower, point_a, _, dist = norm_search(curve.cpts[None], center.reshape(1, -1, 1),
-                                               *_FIRST, tol, r)
-    t, point_a, norm = _time(curve, tau.item()), point_a[0], dist.item()
+    t, lower, norm, point_a, _ = kernels.norm_search_one(
+        curve.cpts, center.copy(), curve.t0, curve.tf, tol, r, *norm_tables(curve.degree))
     offset = point_a - center
     point_b = center + offset * (r / norm) if norm > r else point_a.copy()
     dist = max(norm - r, 0.0)
-    return _record(dist, min(max(lower.item() - r, 0.0), dist), dist, t, None, point_a, point_b)
+    return _record(dist, max(lower - r, 0.0), dist, t, None, point_a, point_b)
 
 
 def _polytope_search(cpts: np.ndarray, V: np.ndarray, threshold: Threshold,
@@ -285,14 +306,13 @@ def _check_pair(a, b) -> tuple[Bernstein, Bernstein]:
 def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistance:
     """min_t |a(t) - b(t)| over the common time interval (temporal separation, Property 8
     applied to the difference polynomial a - b), with a certified bracket."""
-    a, b = _check_pair(a, b)
+    if not (isinstance(a, Bernstein) and isinstance(b, Bernstein) and a.dim == b.dim):
+        _check_pair(a, b)  # raises
     tol = check_tol(tol)
     a_c, b_c = _common_interval(a, b)
-    tau, lower, point_a, point_b, dist = norm_search(a_c.cpts[None], b_c.cpts[None], *_FIRST,
-                                                     tol)
-    upper = dist.item()
-    t = _time(a_c, tau.item())
-    return _record(upper, min(lower.item(), upper), upper, t, t, point_a[0], point_b[0])
+    t, lower, upper, point_a, point_b = kernels.norm_search_one(  # b flattened: a fresh copy
+        a_c.cpts, b_c.cpts.flatten(), a_c.t0, a_c.tf, tol, 0.0, *norm_tables(a_c.degree))
+    return _record(upper, lower, upper, t, t, point_a, point_b)
 
 
 @lru_cache(maxsize=128)
@@ -442,20 +462,27 @@ def _fleet(curves) -> tuple[np.ndarray, Bernstein]:
     if len(curves) < 2:
         raise ValueError(f"curves must hold at least two curves, got {len(curves)}")
     first = _check_curve(curves[0], "curves[0]")
-    dim, t0, tf = first.dim, first.t0, first.tf
+    (dim, n1), t0, tf = first.cpts.shape, first.t0, first.tf
+    same_degree = True
     for k, c in enumerate(curves):
         if not isinstance(c, Bernstein):
             _check_curve(c, f"curves[{k}]")
-        if c.dim != dim:
-            raise ValueError(f"curves[{k}] has dimension {c.dim}, expected {dim}")
+        shape = c.cpts.shape
+        if shape[0] != dim:
+            raise ValueError(f"curves[{k}] has dimension {shape[0]}, expected {dim}")
         if c.t0 != t0 or c.tf != tf:
             raise ValueError(
                 f"curves[{k}] is defined on [{c.t0}, {c.tf}], expected [{t0}, {tf}] like curves[0]"
             )
-    n = max(c.degree for c in curves)
-    stacked = np.stack([c.cpts if c.degree == n else c.elevate(n - c.degree).cpts
-                        for c in curves])
-    stacked.flags.writeable = False
+        same_degree = same_degree and shape[1] == n1
+    if same_degree:
+        cpts = [c.cpts for c in curves]
+    else:
+        n = max(c.degree for c in curves)
+        cpts = [c.cpts if c.degree == n else c.elevate(n - c.degree).cpts for c in curves]
+    # (n d, N+1) rows to (n, d, N+1): np.stack's result, without its per-array expand_dims
+    stacked = np.concatenate(cpts).reshape(len(cpts), dim, -1)
+    stacked.setflags(write=False)
     return stacked, first
 
 
@@ -475,6 +502,15 @@ def _pairs(n: int) -> tuple[np.ndarray, np.ndarray]:
     return i, j
 
 
+@lru_cache(maxsize=64)
+def _flat_pairs(n: int) -> np.ndarray:
+    """Flat indices into (n, n) of the pairs (i, j), i < j, then of (j, i), read-only."""
+    i, j = _pairs(n)
+    out = np.concatenate((i * n + j, j * n + i))
+    out.setflags(write=False)
+    return out
+
+
 def _norm_sq_batch(diff: np.ndarray) -> np.ndarray:
     """(P, 1, 2N+1) coefficients of |c_p(tau)|^2 for control points diff (P, d, N+1)."""
     n = diff.shape[2] - 1
@@ -492,17 +528,11 @@ def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
     stacked, ref = _fleet(curves)
     n = len(stacked)
     i, j = _pairs(n)
-    tau, lower, _, _, dist = norm_search(stacked, stacked, i, j, tol)
-    vals = np.empty((3, len(tau)))  # lower, upper, t (`extrema.time_at`, as two ufuncs)
-    t0, tf = ref.t0, ref.tf
-    np.minimum(lower, dist, out=vals[0])
-    vals[1] = dist
-    np.multiply(tau, tf - t0, out=vals[2])
-    vals[2] += t0
-    np.minimum(np.maximum(vals[2], t0, out=vals[2]), tf, out=vals[2])
-    out = np.full((3, n, n), np.inf)  # symmetric
-    out[:, i, j] = vals
-    out[:, j, i] = vals
+    t, lower, _, _, dist = norm_search(stacked, stacked, i, j, ref.t0, ref.tf, tol)
+    out = np.full((3, n * n), np.inf)  # lower, upper, t; symmetric
+    vals = np.array((lower, dist, t))
+    out[:, _flat_pairs(n)] = np.concatenate((vals, vals), axis=1)
+    out = out.reshape(3, n, n)
     return PairwiseDistance(lower=out[0], upper=out[1], t=out[2])
 
 

@@ -24,7 +24,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 from functools import lru_cache
-from math import isfinite, sqrt
+from math import inf, isfinite, sqrt
 
 import numpy as np
 
@@ -77,6 +77,8 @@ def time_at(t0: float, tf: float, tau):
 
 def check_tol(tol: float, name: str = "tol") -> float:
     """A positive finite tolerance as float, else ValueError naming it."""
+    if type(tol) is float and 0.0 < tol < inf:  # the common case, in two tests
+        return tol
     try:
         tol = float(tol)
     except (TypeError, ValueError):
@@ -259,8 +261,9 @@ def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:
 
 
 @lru_cache(maxsize=128)
-def _norm_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Read-only tables of `_search_kernels.norm_search` for degree n: product weights
+def norm_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """Read-only tables of `_search_kernels.norm_search` (and `norm_search_one`) for
+    degree n: product weights
     (n+1, n+1) (the nonzeros of `bernstein_ops.product_matrix(n, n)`, Property 5), the
     split matrix, seed basis and seed times of the degree-2n squared norm."""
     idx = np.arange(n + 1)
@@ -289,22 +292,23 @@ def origin_stack(d: int) -> np.ndarray:
     return out
 
 
-def norm_search(A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray, tol: float,
-                radius: float = 0.0
+def norm_search(A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray, t0: float,
+                tf: float, tol: float, radius: float = 0.0
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Unchecked: min over tau of max(|a(tau) - b(tau)| - radius, 0) for the problems
+    """Unchecked: min over t in [t0, tf] of max(|a(t) - b(t)| - radius, 0) for the problems
     (a, b) = (A[ia[q]], B[ib[q]]) by the compiled `_search_kernels.norm_search`
     (Properties 2, 3, 5), with the tables of the degree of A.
 
     Prepared arguments only (callers validate user input first): A (PA, d, N+1) and
     B (PB, d, N+1) or (PB, d, 1) (points) read-only C-contiguous float64 stacks (read-only
     for all callers alike, so that the JIT compiles one signature), ia, ib (P,) read-only
-    int64, tol > 0 and radius >= 0 floats.
-    Returns tau, lower (a certified lower bound of min |a - b|, radius not subtracted),
-    point_a = a(tau), point_b = b(tau) (P, d), dist = |point_a - point_b|, each (P,) but
-    the points.
+    int64, floats t0 < tf, tol > 0 and radius >= 0.
+    Returns t (the time attaining dist, `scalar_time`), lower (<= dist, a certified lower
+    bound of min |a - b|, radius not subtracted), point_a = a(t), point_b = b(t) (P, d),
+    dist = |point_a - point_b|, each (P,) but the points.
     """
-    return kernels.norm_search(A, B, ia, ib, tol, radius, *_norm_tables(A.shape[2] - 1))
+    return kernels.norm_search(A, B, ia, ib, t0, tf, tol, radius,
+                               *norm_tables(A.shape[2] - 1))
 
 
 def _readonly_stack(cpts) -> np.ndarray:
@@ -320,7 +324,7 @@ def min_norm_search_batch(cpts: np.ndarray, tol: float
     compiled call. Returns (tau, lower, dist), each (P,)."""
     A = _readonly_stack(cpts)
     tau, lower, _, _, dist = norm_search(A, origin_stack(A.shape[1]), *first_indices(len(A)),
-                                         float(tol))
+                                         0.0, 1.0, float(tol))  # on [0, 1], t = tau exactly
     return tau, lower, dist
 
 
@@ -333,11 +337,10 @@ def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol
     (to the resolution of `norm_sq_rounding` for minima near zero)."""
     curve, tol = _curve(curve), check_tol(tol)
-    tau, lower, _, _, dist = norm_search(curve.cpts[None], origin_stack(curve.dim),
-                                         *first_indices(1), tol)
-    value = dist.item()
-    return Extremum(value=value, t=scalar_time(curve.t0, curve.tf, tau.item()),
-                    lower=min(lower.item(), value), upper=value)
+    t, lower, value, _, _ = kernels.norm_search_one(curve.cpts, np.zeros(curve.dim), curve.t0,
+                                                    curve.tf, tol, 0.0,
+                                                    *norm_tables(curve.degree))
+    return Extremum(value=value, t=t, lower=min(lower, value), upper=value)
 
 
 def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
