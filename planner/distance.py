@@ -60,6 +60,7 @@ SPATIAL_BRANCHING = 4
 SPATIAL_SEED_PER_DEGREE = 3
 
 _FLOAT64 = np.dtype(np.float64)  # a singleton: `a.dtype is _FLOAT64` for native float arrays
+_UNIT_STRIDE = (_FLOAT64.itemsize,)  # strides of a contiguous float64 vector
 
 
 def _vector(value, name: str, dim: int | None = None) -> np.ndarray:
@@ -89,19 +90,6 @@ def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
     arr = _own_vector(value, name, dim)
     arr.setflags(write=False)
     return arr
-
-
-def _point_arg(value, name: str, dim: int) -> np.ndarray:
-    """A user's point (d,) as `kernels.norm_search_one` takes b: value itself when it is a
-    writable C-contiguous float64 vector of shape (d,) (the kernel only reads it), else a
-    validated copy (`_own_vector`). Writable either way, so that the JIT compiles one
-    signature. The caller checks the first kind's finiteness on the result
-    (`_check_point_result`)."""
-    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.shape == (dim,):
-        flags = value.flags
-        if flags.writeable and flags.c_contiguous:
-            return value
-    return _own_vector(value, name, dim)
 
 
 def _check_point_result(point, name: str, dim: int) -> None:
@@ -224,7 +212,13 @@ def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDista
         _check_curve(curve, "curve")
     a = curve.cpts
     d, n1 = a.shape
-    b = _point_arg(point, "point", d)
+    # the kernel's b: the point itself when it is a writable contiguous float64 (d,) (the
+    # kernel only reads it; its finiteness is tested on the result), else a validated copy;
+    # writable either way, so that the JIT compiles one signature
+    b = point
+    if not (type(b) is np.ndarray and b.dtype is _FLOAT64 and b.shape == (d,)
+            and b.strides == _UNIT_STRIDE and b.flags.writeable):
+        b = _own_vector(point, "point", d)
     t, lower, upper, point_a, point_b = kernels.norm_search_one(
         a, b, curve.t0, curve.tf, check_tol(tol), 0.0, *norm_tables(n1 - 1))
     if not isfinite(upper):
@@ -306,12 +300,16 @@ def _check_pair(a, b) -> tuple[Bernstein, Bernstein]:
 def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistance:
     """min_t |a(t) - b(t)| over the common time interval (temporal separation, Property 8
     applied to the difference polynomial a - b), with a certified bracket."""
-    if not (isinstance(a, Bernstein) and isinstance(b, Bernstein) and a.dim == b.dim):
+    if not (isinstance(a, Bernstein) and isinstance(b, Bernstein)):
         _check_pair(a, b)  # raises
     tol = check_tol(tol)
-    a_c, b_c = _common_interval(a, b)
+    A, B, t0, tf = a.cpts, b.cpts, a.t0, a.tf
+    if A.shape != B.shape or t0 != b.t0 or tf != b.tf:  # else already `_common_interval`'s
+        _check_same_dim(a, b.dim, "b")
+        a, b = _common_interval(a, b)
+        A, B, t0, tf = a.cpts, b.cpts, a.t0, a.tf
     t, lower, upper, point_a, point_b = kernels.norm_search_one(  # b flattened: a fresh copy
-        a_c.cpts, b_c.cpts.flatten(), a_c.t0, a_c.tf, tol, 0.0, *norm_tables(a_c.degree))
+        A, B.flatten(), t0, tf, tol, 0.0, *norm_tables(A.shape[1] - 1))
     return _record(upper, lower, upper, t, t, point_a, point_b)
 
 
