@@ -594,7 +594,9 @@ def norm_search(A, B, ia, ib, t0, tf, tol, radius, weights, split_t, basis_seed,
 def norm_search_one(a, b, t0, tf, tol, radius, weights, split_t, basis_seed, tau_seed):
     """`_norm_pair` for one problem, answered in the form a distance record takes:
     control polygon a (d, N+1), b the other's control points (d, N+1) or a point (d, 1),
-    flattened row-major to (d (N+1),) or (d,); [t0, tf] a's time interval.
+    flattened row-major to (d (N+1),) or (d,); [t0, tf] a's time interval. Callers pass
+    a read-only (a curve's control points) and b writable (a fresh array, or the caller's
+    own writable point): one JIT signature.
     Returns (t, lower, dist, point_a, point_b): t the time attaining dist (`_time`),
     points (d,).
     """

@@ -66,7 +66,7 @@ _UNIT_STRIDE = (_FLOAT64.itemsize,)  # strides of a contiguous float64 vector
 def _vector(value, name: str, dim: int | None = None) -> np.ndarray:
     """value as a finite float64 vector of shape (d,) (d = dim if given), else ValueError;
     value itself when it already is a C-contiguous float64 ndarray (`_own_vector` copies)."""
-    if type(value) is np.ndarray and value.dtype is _FLOAT64:
+    if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.ndim == 1:
         arr = np.ascontiguousarray(value)
     else:
         arr = np.array(value, dtype=float)

@@ -262,10 +262,10 @@ def _curve(curve: Bernstein, name: str = "curve") -> Bernstein:
 
 @lru_cache(maxsize=128)
 def norm_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
-    """Read-only tables of `_search_kernels.norm_search` (and `norm_search_one`) for
-    degree n: product weights
-    (n+1, n+1) (the nonzeros of `bernstein_ops.product_matrix(n, n)`, Property 5), the
-    split matrix, seed basis and seed times of the degree-2n squared norm."""
+    """Read-only tables of `_search_kernels.norm_search` and `norm_search_one` for degree
+    n: product weights (n+1, n+1) (the nonzeros of `bernstein_ops.product_matrix(n, n)`,
+    Property 5), the split matrix, seed basis and seed times of the degree-2n squared
+    norm."""
     idx = np.arange(n + 1)
     weights = np.ascontiguousarray(
         ops.product_matrix(n, n).reshape(n + 1, n + 1, 2 * n + 1)[
@@ -337,10 +337,11 @@ def min_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
     """Certified min over t of |curve(t)| (Euclidean norm), upper - lower <= tol
     (to the resolution of `norm_sq_rounding` for minima near zero)."""
     curve, tol = _curve(curve), check_tol(tol)
+    # the kernel's b, the origin: a fresh (writable) array, as every caller passes b
     t, lower, value, _, _ = kernels.norm_search_one(curve.cpts, np.zeros(curve.dim), curve.t0,
                                                     curve.tf, tol, 0.0,
                                                     *norm_tables(curve.degree))
-    return Extremum(value=value, t=t, lower=min(lower, value), upper=value)
+    return Extremum(value=value, t=t, lower=lower, upper=value)
 
 
 def max_norm(curve: Bernstein, tol: float = 1e-9) -> Extremum:
