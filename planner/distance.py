@@ -527,10 +527,10 @@ def pairwise_temporal_distance(curves, tol: float = 1e-6) -> PairwiseDistance:
     n = len(stacked)
     i, j = _pairs(n)
     t, lower, _, _, dist = norm_search(stacked, stacked, i, j, ref.t0, ref.tf, tol)
-    out = np.full((3, n * n), np.inf)  # lower, upper, t; symmetric
+    flat = np.full((3, n * n), np.inf)  # lower, upper, t; symmetric
     vals = np.array((lower, dist, t))
-    out[:, _flat_pairs(n)] = np.concatenate((vals, vals), axis=1)
-    out = out.reshape(3, n, n)
+    flat[:, _flat_pairs(n)] = np.concatenate((vals, vals), axis=1)
+    out = flat.reshape(3, n, n)
     return PairwiseDistance(lower=out[0], upper=out[1], t=out[2])
 
 
