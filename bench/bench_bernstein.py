@@ -14,14 +14,15 @@ the overhead above the kernel (ours / kernel - 1 <= 0.7 x allowed overhead). Bas
 - limit: the same work with nothing around it: `cpts @ B` with the basis B precomputed
   for evaluation; for the minimum-distance wrappers, the compiled kernel they call
   (`kernels.norm_search_one`, `norm_search`, `spatial_search`, through the same build's
-  entry point, argument conversion included) on prepared arguments: the arrays the
-  wrapper hands it (the curves' control points, the point, the other curve's control
-  points flattened, the stacked fleet and its pair indices, the cached per-degree
-  tables), built once before timing. The kernel row thus includes the search and what
-  the kernels do besides it: forming a - b from the two polygons, evaluating both
-  attained points, the time of tau; the wrapper row adds the wrapper's own work (input
-  validation, the common interval, the flattened copy of b for temporal_distance,
-  stacking the fleet, the result record or matrices);
+  entry point, argument conversion included: in the ahead-of-time build that conversion,
+  `kernels._checked`, is over a third of norm_search_one's time) on prepared arguments:
+  the arrays the wrapper hands it (the curves' control points, the point, the other
+  curve's control points flattened, the stacked fleet and its pair indices, the cached
+  per-degree tables), built once before timing. The kernel row thus includes the search
+  and what the kernels do besides it: forming a - b from the two polygons, evaluating
+  both attained points, the time of tau; the wrapper row adds the wrapper's own work
+  (input validation, the common interval, the flattened copy of b for
+  temporal_distance, stacking the fleet, the result record or matrices);
 - BeBOT: the algorithms of BeBOT's `polynomial/bernstein.py` (github.com/caslabuiowa/BeBOT)
   re-implemented here: its plain constructor (no checks), per-row compiled de Casteljau
   split (in place, without BeBOT's per-level allocations: a stronger baseline), per-row

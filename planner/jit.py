@@ -200,7 +200,7 @@ def warm_up() -> None:
     c = Bernstein(np.array([[0.0, 1.0, 3.0, 4.0], [0.0, 2.0, 2.0, 0.0], [0.0, 1.0, 1.0, 0.0]]))
     o = Bernstein(c.cpts + 3.0)
     c.split(0.5)  # split
-    curve_point_distance(c, np.zeros(3))  # norm_search
+    curve_point_distance(c, np.zeros(3))  # norm_search_one
     temporal_distance(c, o)
     max_speed(c)  # scalar_search (hull)
     min_speed(c)
@@ -209,7 +209,7 @@ def warm_up() -> None:
     collides(c, Sphere(np.array([0.0, 0.0, 9.0]), 1.0), 1.0)
     spatial_distance(c, o)  # spatial_search
     collides(c, o, 0.5, spatial=True)
-    pairwise_temporal_distance([c, o])
+    pairwise_temporal_distance([c, o])  # norm_search
     pairwise_collisions([c, o], 1.0)
     gjk_distance(c.cpts.T, o.cpts.T)
     plain_threshold(1e-6)(0.0)  # threshold_value
