@@ -582,9 +582,16 @@ def norm_search(A, B, ia, ib, t0, tf, tol, radius, weights, split_t, basis_seed,
     coef = np.empty((1, 2 * n1 - 1))
     par = np.empty(3)
     no_obstacle = np.empty((0, 3))
+    m = B.shape[2]
+    # each B[ib[q]] copied: `_norm_pair` takes b writable, as norm_search_one passes it,
+    # so that it compiles once for both
+    b = np.empty((d, m))
     for q in range(p):
+        for x in range(d):
+            for c in range(m):
+                b[x, c] = B[ib[q], x, c]
         tau, lower[q], dist[q] = _norm_pair(
-            A[ia[q]], B[ib[q]], tol, radius, weights, split_t, basis_seed, tau_seed,
+            A[ia[q]], b, tol, radius, weights, split_t, basis_seed, tau_seed,
             point_a[q], point_b[q], rel, work, coef, par, no_obstacle)
         t[q] = _time(t0, tf, tau)
     return t, lower, point_a, point_b, dist
