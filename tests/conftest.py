@@ -34,7 +34,8 @@ def px4_fleet(request, tmp_path_factory):
     own, stopped and removed after the module; skipped where PX4 SITL cannot run
     (`px4_sitl.unavailable_reason`). PX4's console logs land in the module's tmp dir.
     $COOPMAV_PX4_SPEED (default 1) runs PX4's simulated time and the clients' mission clock
-    slower than real time, for a machine too loaded to serve the fleet in real time."""
+    slower than real time. A failed test reports the speed and the load the fleet flew
+    under (`pytest_runtest_makereport`)."""
     reason = unavailable_reason()
     if reason is not None:
         pytest.skip(reason)
@@ -45,6 +46,19 @@ def px4_fleet(request, tmp_path_factory):
     with Px4Fleet(locate_launcher(), homes, tmp_path_factory.mktemp("px4-logs"),
                   speed_factor=speed) as fleet:
         yield fleet
+
+
+@pytest.hookimpl(wrapper=True)
+def pytest_runtest_makereport(item, call):
+    """A failed test that flew on `px4_fleet` reports the load the fleet ran under
+    (`Px4Fleet.load_note`: its speed factor, the idle cores and the fleet's own before each
+    boot and flight, and once more right after the failure)."""
+    report = yield
+    fleet = getattr(item, "funcargs", {}).get("px4_fleet")
+    if report.failed and isinstance(fleet, Px4Fleet):
+        fleet.measure_load("after the failure")
+        report.sections.append(("PX4 fleet load", fleet.load_note()))
+    return report
 
 
 @pytest.fixture(autouse=True)

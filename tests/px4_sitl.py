@@ -77,6 +77,35 @@ MAV_STATE_STANDBY = 3
 MACHINE_LOCK = Path("/var/tmp/coopmav-px4-fleet.lock")
 #: Niceness of PX4 and the fleet's clients (`nice`): CFS weight 9548 against 1024 at 0.
 FLEET_NICE = -10
+#: Wall seconds over which `measure_free_cores` watches the machine.
+LOAD_WINDOW_S = 1.0
+
+
+def cpu_jiffies(stat_text: str) -> tuple[int, int]:
+    """(all, idle) clock ticks of the machine's CPUs since boot from /proc/stat's text (its
+    first, aggregate ``cpu`` line; idle counts iowait too, a core free for work)."""
+    fields = stat_text.split("\n", 1)[0].split()
+    if not fields or fields[0] != "cpu":
+        raise ValueError(f"not /proc/stat: {stat_text[:40]!r}")
+    ticks = [int(f) for f in fields[1:9]]  # user nice system idle iowait irq softirq steal
+    return sum(ticks), ticks[3] + ticks[4]
+
+
+def free_cores(before: tuple[int, int], after: tuple[int, int], cores: int) -> float:
+    """Cores left idle between two `cpu_jiffies` readings: the idle share of the ticks
+    that passed times the number of cores."""
+    total, idle = after[0] - before[0], after[1] - before[1]
+    if total <= 0 or not 0 <= idle <= total:
+        raise ValueError(f"CPU tick counts did not advance: {before} → {after}")
+    return cores * idle / total
+
+
+def measure_free_cores(window_s: float = LOAD_WINDOW_S) -> float:
+    """Cores the machine left idle over the next window_s wall seconds (/proc/stat)."""
+    stat = Path("/proc/stat")
+    before = cpu_jiffies(stat.read_text())
+    time.sleep(window_s)
+    return free_cores(before, cpu_jiffies(stat.read_text()), os.cpu_count() or 1)
 
 
 class Px4SitlError(RuntimeError):
@@ -198,6 +227,9 @@ class Px4Fleet:
         self.state_dir: Path | None = None
         self._netns_made = False
         self.boot_s = math.nan  # wall seconds the last start took to "Ready for takeoff"
+        #: (what, cores left idle, cores the fleet used, 1-minute load average), measured
+        #: over `LOAD_WINDOW_S` before each boot and flight (`measure_load`).
+        self.load: list[tuple[str, float, float, float]] = []
 
     # ------------------------------------------------------------------ addresses
     @property
@@ -222,6 +254,40 @@ class Px4Fleet:
         """`cmd` run inside the fleet's network namespace, at the fleet's priority."""
         return ["nice", "-n", str(FLEET_NICE), "ip", "netns", "exec", self.netns,
                 *map(str, cmd)]
+
+    # ------------------------------------------------------------------ load
+    def measure_load(self, what: str) -> None:
+        """Record the load now, before `what`: the cores the machine leaves idle, those
+        the fleet itself uses meanwhile (its processes, all in its namespace) and the load
+        average (`load`, `load_note`)."""
+        own0 = self._own_ticks()
+        free = measure_free_cores()
+        own = (self._own_ticks() - own0) / os.sysconf("SC_CLK_TCK") / LOAD_WINDOW_S
+        self.load.append((what, free, max(0.0, own), os.getloadavg()[0]))
+
+    def _own_ticks(self) -> int:
+        """CPU clock ticks used so far by the processes in the fleet's namespace."""
+        if not self._netns_made:
+            return 0
+        pids = subprocess.run(["ip", "netns", "pids", self.netns], capture_output=True,
+                              text=True, check=False).stdout.split()
+        ticks = 0
+        for pid in pids:
+            try:
+                fields = Path(f"/proc/{pid}/stat").read_text().rpartition(")")[2].split()
+            except OSError:
+                continue  # ended meanwhile
+            ticks += int(fields[11]) + int(fields[12])  # utime, stime
+        return ticks
+
+    def load_note(self) -> str:
+        """The load this fleet flew under, for a failure report: its speed and, for the
+        last boots and flights, the cores idle and the fleet's own just before, and the
+        load average."""
+        seen = "; ".join(f"{what}: {free:.2f} idle, fleet {own:.2f}, load average {load1:.1f}"
+                         for what, free, own, load1 in self.load[-8:])
+        return (f"PX4 speed factor {self.speed_factor:g}, {os.cpu_count()} cores; "
+                f"{seen or 'no load measured'}")
 
     # ------------------------------------------------------------------ lifecycle
     def _env(self) -> dict[str, str]:
@@ -291,6 +357,7 @@ class Px4Fleet:
             raise Px4SitlError(f"{LAUNCHER} path: {r.stderr.strip() or r.stdout.strip()}")
 
     def _boot(self) -> None:
+        self.measure_load("boot")
         t0 = time.monotonic()
         r = self._launcher("start", str(self.n), private_tmp=True)
         if r.returncode != 0:
@@ -394,11 +461,13 @@ class Px4Fleet:
 
     def idle(self, *, at_homes: bool) -> list[VehicleStatus]:
         """Every vehicle disarmed on the ground (`settle`); with at_homes, the fleet is
-        rebooted first (`restart`) if an earlier flight left a vehicle away from its home."""
+        rebooted first (`restart`) if an earlier flight left a vehicle away from its home.
+        Then the load is measured, for the flight that follows (`measure_load`)."""
         statuses = self.settle()
         if at_homes and not self.at_homes(statuses):
             self.restart()
             statuses = self.settle()
+        self.measure_load("flight")
         return statuses
 
     def at_homes(self, statuses: Sequence[VehicleStatus], tol_m: float = 1.0) -> bool:

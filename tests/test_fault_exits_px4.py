@@ -35,20 +35,21 @@ def _fly(fleet, mission, plan, urls, out, *extra):
             "--hold", "0.5", "--land-wait", "60"]
     for url in urls:
         args += ["--connect", url]
-    return fleet.popen_coopmav([*args, *extra])
+    return fleet.popen_coopmav([*args, *fleet.speed_args, *extra])
 
 
 def test_sigterm_to_fly_lands_both_px4_vehicles(tmp_path, px4):
     mission, plan = lanes(tmp_path, N)
+    slow = 1.0 / px4.speed_factor  # waits below are PX4 seconds
     watch = WatchProcess(GCS_PORT, px4.exec([]))
     out = tmp_path / "run"
     fly = _fly(px4, mission, plan, px4.urls, out, "--tlog-port", "0")
     try:
-        watch.wait(lambda v: watch.all_flying(N), 120.0, "both flying")
+        watch.wait(lambda v: watch.all_flying(N), 120.0 * slow, "both flying")
         fly.send_signal(signal.SIGTERM)
-        out_text, err = fly.communicate(timeout=120)
+        out_text, err = fly.communicate(timeout=120 * slow)
         assert fly.returncode == 143, out_text + err
-        watch.wait(lambda v: watch.all_down(N), 60.0, "both disarmed on the ground")
+        watch.wait(lambda v: watch.all_down(N), 60.0 * slow, "both disarmed on the ground")
     finally:
         stop(fly)
         watch.close()
@@ -60,6 +61,7 @@ def test_sigterm_to_fly_lands_both_px4_vehicles(tmp_path, px4):
 
 def test_cut_links_land_px4_by_its_own_failsafe_and_it_is_reported(tmp_path, px4):
     mission, plan = lanes(tmp_path, N)
+    slow = 1.0 / px4.speed_factor  # waits below are PX4 seconds
     link_ports = free_udp_ports(N + 1)
     forward = link_ports.pop()
     relays = RelayProcess([(OFFBOARD_PORT + k, link_ports[k]) for k in range(N)], px4.exec([]))
@@ -68,13 +70,13 @@ def test_cut_links_land_px4_by_its_own_failsafe_and_it_is_reported(tmp_path, px4
     fly = _fly(px4, mission, plan, [f"udpin://127.0.0.1:{p}" for p in link_ports], out,
                "--tlog-port", str(GCS_PORT), "--gcs-forward", f"127.0.0.1:{forward}")
     try:
-        watch.wait(lambda v: watch.all_flying(N), 120.0, "both flying")
+        watch.wait(lambda v: watch.all_flying(N), 120.0 * slow, "both flying")
         relays.cut()
-        out_text, err = fly.communicate(timeout=180)
+        out_text, err = fly.communicate(timeout=180 * slow)
         assert fly.returncode == 1, out_text + err
         watch.close()
         watch = WatchProcess(GCS_PORT, px4.exec([]))
-        watch.wait(lambda v: watch.all_down(N), 60.0, "both disarmed on the ground")
+        watch.wait(lambda v: watch.all_down(N), 60.0 * slow, "both disarmed on the ground")
     finally:
         stop(fly)
         watch.close()

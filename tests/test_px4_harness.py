@@ -1,6 +1,7 @@
 """The PX4 harness's machine lock (`px4_sitl._MachineLock`): one PX4 fleet per machine
 across processes (a second copy of the suite waits), shared by fleets nested in one
-process. No PX4 is started."""
+process; and the load a fleet records for its failure reports (`Px4Fleet.load_note`).
+No PX4 is started."""
 
 from __future__ import annotations
 
@@ -68,3 +69,30 @@ def test_a_fleet_that_cannot_get_the_machine_says_who_has_it(tmp_path, monkeypat
             px4_sitl._MachineLock().acquire(0.3)
     finally:
         holder.release()
+
+
+STAT = ("cpu  {user} 5 {system} {idle} {iowait} 0 7 0 0 0\n"
+        "cpu0 1 2 3 4 5 6 7 8 0 0\n")
+
+
+def test_free_cores_are_the_idle_share_of_the_ticks_between_readings_times_the_cores():
+    before = px4_sitl.cpu_jiffies(STAT.format(user=100, system=50, idle=800, iowait=40))
+    assert before == (100 + 5 + 50 + 800 + 40 + 7, 840)
+    # 200 ticks pass, 150 of them idle (iowait included): a quarter of the machine is busy
+    after = px4_sitl.cpu_jiffies(STAT.format(user=130, system=70, idle=930, iowait=60))
+    assert px4_sitl.free_cores(before, after, 2) == pytest.approx(1.5)
+    assert px4_sitl.free_cores(before, after, 4) == pytest.approx(3.0)
+    with pytest.raises(ValueError, match="did not advance"):
+        px4_sitl.free_cores(after, after, 2)
+    with pytest.raises(ValueError, match="not /proc/stat"):
+        px4_sitl.cpu_jiffies("intr 1 2 3\n")
+
+
+def test_the_load_note_names_the_speed_and_what_was_measured_before_each_flight():
+    fleet = px4_sitl.Px4Fleet(Path("px4-sitl"), [(0.0, 0.0)], Path("logs"), speed_factor=0.5)
+    assert fleet.load_note().startswith("PX4 speed factor 0.5,")
+    assert "no load measured" in fleet.load_note()
+    fleet.measure_load("flight")  # no namespace yet: the fleet's own share is nil
+    (what, idle, own, _), = fleet.load
+    assert what == "flight" and own == 0.0 and 0.0 <= idle <= (os.cpu_count() or 1)
+    assert f"flight: {idle:.2f} idle, fleet 0.00" in fleet.load_note()

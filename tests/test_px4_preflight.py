@@ -38,7 +38,7 @@ def _mission(tmp: Path, name: str, vid: int, origin: dict | None) -> list[str]:
 
 def _fly(fleet: Px4Fleet, mission: list[str], out: Path, *extra: str) -> list[str]:
     return ["fly", *mission, "--connect", fleet.urls[0], "--tlog-port", "0", "--no-live",
-            "--out", str(out), *extra]
+            "--out", str(out), *fleet.speed_args, *extra]
 
 
 def _px4_log(fleet: Px4Fleet) -> str:
@@ -51,12 +51,13 @@ def _px4_log(fleet: Px4Fleet) -> str:
 def test_no_usable_origin_is_refused_before_anything_arms(px4_fleet, tmp_path):
     """The issue's case: a mission left at the default origin is 5,335 km from PX4's home;
     one whose origin is 1.1 km off is refused by the vehicle's EKF origin; neither arms."""
+    timeout = TIMEOUT_S / px4_fleet.speed_factor
     r = px4_fleet.run_coopmav(_fly(px4_fleet, _mission(tmp_path, "no_origin", 1, None),
-                                   tmp_path / "a"), timeout=TIMEOUT_S)
+                                   tmp_path / "a"), timeout=timeout)
     assert r.returncode == 2 and "origin is left at its default (0, 0, 0)" in r.stderr, r
     off = {**mission_origin(), "lat_deg": mission_origin()["lat_deg"] + 0.01}
     r = px4_fleet.run_coopmav(_fly(px4_fleet, _mission(tmp_path, "far_origin", 1, off),
-                                   tmp_path / "b"), timeout=TIMEOUT_S)
+                                   tmp_path / "b"), timeout=timeout)
     assert r.returncode == 2, r
     assert "vehicle 1: its EKF origin" in r.stderr and "from the mission origin" in r.stderr
     assert "Armed by external command" not in _px4_log(px4_fleet)
@@ -64,7 +65,8 @@ def test_no_usable_origin_is_refused_before_anything_arms(px4_fleet, tmp_path):
 
 def test_a_wrong_system_id_is_named(px4_fleet, tmp_path):
     r = px4_fleet.run_coopmav(_fly(px4_fleet, _mission(tmp_path, "wrong_id", 2, mission_origin()),
-                                   tmp_path, "--connect-timeout", "3"), timeout=TIMEOUT_S)
+                                   tmp_path, "--connect-timeout", "3"),
+                              timeout=TIMEOUT_S / px4_fleet.speed_factor)
     assert r.returncode == 2
     assert ("heartbeats arrive from sysid 1, compid 1 on this link, not the mission's "
             "vehicle 2") in r.stderr, r.stderr
@@ -96,7 +98,7 @@ def test_booting_px4_is_waited_for_and_its_refusal_reason_shown(tmp_path):
 
     try:
         fleet.start(before_boot=listen_first)
-        out, err = procs[0].communicate(timeout=TIMEOUT_S)
+        out, err = procs[0].communicate(timeout=TIMEOUT_S / fleet.speed_factor)
         log = _px4_log(fleet)
     finally:
         for p in procs:
