@@ -28,6 +28,10 @@ the PX4 tests skip; a COOPMAV_PX4_SITL that names nothing is an error, not a ski
   `FLEET_NICE` (a negative niceness needs root, which the namespaces need anyway), so a
   busy machine (the rest of a test suite, a build) slows itself, not the simulated
   vehicles. Elsewhere the PX4 tests would measure the machine's load, not the bridge.
+  (PX4's own module threads — sih, the work queues, mavlink — run real-time, SCHED_FIFO
+  priority 40–99, which PX4 asks for itself and gets as root, ``ps -L`` shows it; the
+  niceness reaches PX4's main thread and the clients.) A failed test reports the load
+  its fleet flew under (`Px4Fleet.load_note`, `measure_load`).
 
 Vehicle k (sysid k + 1) starts at `homes_enu[k]` (east, north metres from `PX4_HOME`, PX4's
 default home and the launcher's base): a mission flown here takes ``origin: PX4_HOME`` so
