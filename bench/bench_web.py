@@ -1,19 +1,30 @@
 """What the web view costs the control loops (issue 14): loop jitter with and without it.
 
-Flies the same mock mission (`fly_sim`: n vehicles abreast on the in-process mock fleet,
-real MAVLink/UDP on loopback, the ground station's agents served from one thread at `--rate`
-Hz) with the view off and on, interleaved, `--repeats` times each. With the view on, a
-`WebView` (aiohttp, its own thread) follows the ground station from the start of the flight
-at 10 Hz and a WebSocket client in a separate process (as a browser is) consumes every
-frame, counting frames and bytes — or, with ``--client browser``, the page itself in
-headless chromium (`headless_browser.py`; its rendering shares this machine's cores).
-Prints, per setting, the control cycle period (p50 / p99 over every vehicle's consecutive
-cycles, ms, on the wall clock: each agent's `step` is timed with perf_counter; the mission
-clock, the mock's simulated time, moves in 4 ms physics ticks), the agents' own p99 |jitter|
+Flies the same mock mission (`fly_sim`: n vehicles abreast on the mock fleet, real
+MAVLink/UDP on loopback, the agents at `--rate` Hz) with the view off and on, interleaved,
+`--repeats` times each, in one of two layouts: ``--layout thread`` (default) — the mock
+fleet in the ground station's process, every agent served from its one thread; ``--layout
+process`` — the layout of large fleets (`coopmav fly --sim --mock-process
+--agent-processes W`): the mock in a process of its own and the agents in W worker
+processes (`--agent-processes`, 3), which report their vehicles to the ground station while
+the view watches (`groundstation.workers`). With the view on, a `WebView` (aiohttp, its own
+thread) follows the ground station from the start of the flight at 10 Hz, as `fly --web`
+does (`WebView.attach`), and a WebSocket client in a separate process (as a browser is)
+consumes every frame, counting frames and bytes — or, with ``--client browser``, the page
+itself in headless chromium (`headless_browser.py`; its rendering shares this machine's
+cores). Prints, per setting, the control cycle period (p50 / p99 over every vehicle's
+consecutive cycles, ms, on the wall clock: in the thread layout each agent's `step` is timed
+with perf_counter, as the mission clock there is the mock's simulated time, moving in 4 ms
+physics ticks; in the process layout the mission clock is the wall clock and the cycle logs'
+times are used), the agents' own p99 |jitter|
 against their schedule as their cycle logs record it (ms, mission clock), the mock's real-
 time factor, the frames per second the client received and their size, the server thread's
 CPU time per frame (median, ms: the snapshot and its JSON, which the bench makes twice: the
-figure is an upper bound), and the ratios on / off of the cycle-period p50 and p99 and of
+figure is an upper bound), in the process layout each worker's CPU time per report of its
+vehicles (its reporting thread's, mean over every report), the CPU of the whole
+run in cores (CPU seconds of the ground station and every child it waited for — mock,
+workers, the WebSocket client — per wall second), the 1-minute load average before the
+run, and the ratios on / off of the cycle-period p50 and p99 and of
 the jitter p99 (same process, interleaved runs). Target: frames ≥ 10 Hz for 32 vehicles with
 the p99 cycle period within 10 % of the run without the view; a row also says whether the
 machine holds n vehicles at all (without the view: median period within 5 % of 1/rate, every
@@ -21,6 +32,7 @@ vehicle arrived). Prints the load average with the table.
 
     .venv/bin/python bench/bench_web.py [--vehicles 8 16 32] [--repeats 2] [--rate 50]
                                            [--client ws|browser]
+                                           [--layout thread|process] [--agent-processes 3]
 """
 
 from __future__ import annotations
@@ -28,6 +40,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import resource
 import statistics
 import subprocess
 import sys
@@ -137,9 +150,23 @@ def logged_jitter(run_dir: Path, ids) -> np.ndarray:
                            for vid in ids])
 
 
-def fly_once(n: int, rate_hz: float, view: bool, client_kind: str = "ws") -> dict:
+def _children_cpu_s() -> float:
+    r = resource.getrusage(resource.RUSAGE_CHILDREN)
+    return r.ru_utime + r.ru_stime
+
+
+def logged_periods(run_dir: Path, ids) -> np.ndarray:
+    """Every vehicle's consecutive cycle periods from its cycle log (s, mission clock)."""
+    return np.concatenate([np.diff(load_vehicle(run_dir, vid).cycles["t"]) for vid in ids])
+
+
+def fly_once(n: int, rate_hz: float, view: bool, client_kind: str = "ws",
+             agent_processes: int = 1) -> dict:
+    """One flight; agent_processes > 1: the process layout (mock and agents in processes
+    of their own), else the thread layout."""
     plan = straight_plan(abreast(n, spacing=3.0, length=8.0, duration=6.0, altitude=2.0))
-    cfg = FlyConfig(agent=default_agent_config(rate_hz=rate_hz, hold_s=0.5))
+    cfg = FlyConfig(agent=default_agent_config(rate_hz=rate_hz, hold_s=0.5),
+                    agent_processes=agent_processes)
     out: dict = {}
     with tempfile.TemporaryDirectory() as tmp:
         web: WebView | None = None
@@ -151,7 +178,8 @@ def fly_once(n: int, rate_hz: float, view: bool, client_kind: str = "ws") -> dic
             client = (BrowserClient if client_kind == "browser" else WsClient)(web.url)
 
             def on_start(gs, fleet, web=web):
-                web.show(gs.plan)
+                stations.append(gs)
+                web.attach(gs)  # as `fly --web` does; then the same source, timed
 
                 def timed():  # the snapshot and its JSON: the server thread's CPU time
                     t0 = time.thread_time()
@@ -162,14 +190,25 @@ def fly_once(n: int, rate_hz: float, view: bool, client_kind: str = "ws") -> dic
 
                 web.follow(timed, "live")
         STEPS.clear()
+        stations: list = []
+        wall0, cpu0, kids0 = time.perf_counter(), time.process_time(), _children_cpu_s()
         try:
-            result = fly_sim(plan, tmp, config=cfg, on_start=on_start)
+            result = fly_sim(plan, tmp, config=cfg, on_start=on_start,
+                             mock_process=agent_processes > 1)
         finally:
             if web is not None:
                 web.stop()  # ends the stream: the WebSocket client reports
             if client is not None:
                 out["fps"], out["kb"] = client.result()
-        periods = np.concatenate([np.diff(stamps) for stamps in STEPS.values()])
+        wall = time.perf_counter() - wall0
+        out["cpu"] = (time.process_time() - cpu0 + _children_cpu_s() - kids0) / wall
+        workers = stations[0].workers if stations else None
+        if view and workers is not None:
+            made = [r for r in workers.results.values() if r.live_reports]
+            out["report_ms"] = (1e3 * sum(r.live_cpu_s for r in made)
+                                / max(sum(r.live_reports for r in made), 1))
+        periods = (logged_periods(Path(tmp), plan.ids) if agent_processes > 1 else
+                   np.concatenate([np.diff(stamps) for stamps in STEPS.values()]))
         jitter = logged_jitter(Path(tmp), plan.ids)
         out |= {"p50": float(np.percentile(periods, 50)), "p99": float(np.percentile(periods, 99)),
                "jitter99": float(np.percentile(jitter, 99)),
@@ -188,35 +227,50 @@ def main(argv=None) -> None:
     ap.add_argument("--client", choices=("ws", "browser"), default="ws",
                     help="what consumes the view: a WebSocket client process (ws) or the "
                          "page in headless chromium (browser, on this machine's cores too)")
+    ap.add_argument("--layout", choices=("thread", "process"), default="thread",
+                    help="thread: mock and agents in the ground station's process (fly_sim's "
+                         "default); process: the mock in its own process and the agents in "
+                         "--agent-processes workers (fly --mock-process --agent-processes W)")
+    ap.add_argument("--agent-processes", type=int, default=3, metavar="W",
+                    help="with --layout process: agent worker processes (3)")
     args = ap.parse_args(argv)
+    if args.layout == "process" and args.agent_processes < 2:
+        ap.error("--layout process needs --agent-processes >= 2")
+    workers = args.agent_processes if args.layout == "process" else 1
     load0 = os.getloadavg()[0]
     consumer = ("the page in headless chromium" if args.client == "browser" else
                 "a WebSocket client process")
-    print(f"web view cost on the control loops: mock fleet, {args.rate:g} Hz control, view "
+    layout = (f"mock and agents in {workers} worker processes" if workers > 1 else
+              "mock and agents in the ground station's process")
+    print(f"web view cost on the control loops: {layout}, {args.rate:g} Hz control, view "
           f"at {WEB_RATE_HZ:g} Hz consumed by {consumer}; {args.repeats} "
           f"runs each, interleaved, medians over runs; {os.cpu_count()} cores, load average "
           f"{load0:.2f} at the start")
     print(f"{'n':>3} {'view':<5} {'period p50 ms':>13} {'p99 ms':>8} {'|jitter| p99 ms':>16} "
-          f"{'mock RTF':>9} {'arrived':>8} {'client fps':>11} {'KB/frame':>9} "
-          f"{'frame CPU ms':>12}")
+          f"{'mock RTF':>9} {'arrived':>8} {'CPU cores':>9} {'client fps':>11} "
+          f"{'KB/frame':>9} {'frame CPU ms':>12} {'report CPU ms':>13} {'load':>5}")
     verdicts = []
     for n in args.vehicles:
         runs: dict[bool, list[dict]] = {False: [], True: []}
         for _ in range(args.repeats):
             for view in (False, True):
-                runs[view].append(fly_once(n, args.rate, view, args.client))
+                load = os.getloadavg()[0]
+                runs[view].append(fly_once(n, args.rate, view, args.client, workers)
+                                  | {"load": load})
 
         def med(view: bool, key: str, runs=runs) -> float:
             return statistics.median(r[key] for r in runs[view])
 
         for view in (False, True):
+            report = (f"{med(view, 'report_ms'):>13.2f}" if view and workers > 1
+                      else f"{'—':>13}")
             extra = (f"{med(view, 'fps'):>11.1f} {med(view, 'kb'):>9.1f} "
-                     f"{med(view, 'snap_ms'):>12.2f}" if view else
-                     f"{'—':>11} {'—':>9} {'—':>12}")
+                     f"{med(view, 'snap_ms'):>12.2f} {report}" if view else
+                     f"{'—':>11} {'—':>9} {'—':>12} {report}")
             print(f"{n:>3} {'on' if view else 'off':<5} {1e3 * med(view, 'p50'):>13.2f} "
                   f"{1e3 * med(view, 'p99'):>8.2f} {1e3 * med(view, 'jitter99'):>16.2f} "
                   f"{med(view, 'rtf'):>9.2f} {min(r['arrived'] for r in runs[view]):>8} "
-                  f"{extra}", flush=True)
+                  f"{med(view, 'cpu'):>9.2f} {extra} {med(view, 'load'):>5.2f}", flush=True)
         r50, r99 = med(True, "p50") / med(False, "p50"), med(True, "p99") / med(False, "p99")
         rj = med(True, "jitter99") / med(False, "jitter99")
         # The machine holds n when, without the view, the loop keeps its rate (median

@@ -162,8 +162,8 @@ class FlyConfig:
     origin instead. gamma_transport: what carries γ between the agents, "udp" (loopback
     unicast) or "zenoh" (Zenoh peers meshed on loopback, `coordination.zenoh_transport`).
     agent_processes: serve the agents from this many worker processes
-    (`groundstation.workers`; UDP γ, no live table, a `ScaledClock` mission clock); 1 = all
-    in the ground station's process.
+    (`groundstation.workers`; UDP γ, a `ScaledClock` mission clock; live views read the
+    workers' reports); 1 = all in the ground station's process.
     """
 
     agent: AgentConfig = field(default_factory=default_agent_config)
@@ -455,9 +455,21 @@ class GroundStation:
         self._gamma_stats: dict[int, TransportStats] = {}  # γ counters, by vehicle id
         self._hub_stats: list[TransportStats] = []  # the workers' γ hubs' counters
         self._worker_statustexts: dict[int, tuple[tuple[float, int, str], ...]] = {}
+        self.live_hz = 0.0  # live views' rate (`watch`): the workers report at it
         if self.config.agent_processes > 1 and not isinstance(self.clock, ScaledClock):
             raise ValueError("agent_processes > 1: the workers share the mission clock only "
                              f"as a ScaledClock, got {type(self.clock).__name__}")
+
+    def watch(self, rate_hz: float) -> None:
+        """A live view reads this ground station `rate_hz` times a second (before `run`):
+        agents flown by worker processes then report their vehicles at least that often."""
+        self.live_hz = max(self.live_hz, float(rate_hz))
+
+    @property
+    def remote(self) -> Mapping[int, Any]:
+        """The vehicles flown by worker processes as last reported, by id
+        (`groundstation.live.RemoteVehicle`; empty in the one-process layout)."""
+        return self.workers.live if self.workers is not None else {}
 
     # ------------------------------------------------------------------ staging
     def open_links(self) -> None:
@@ -666,14 +678,19 @@ class GroundStation:
         error: BaseException | None = None
         try:
             self.secure_link_loss()
+            if self.config.live:
+                from groundstation.live import LiveView
+
+                live = LiveView(self)
+                self.watch(live.refresh_hz)
             if self.config.agent_processes > 1:
+                if live is not None:
+                    live.start()
                 reports = self._run_workers(timeout_s)
             else:
                 self._build_agents()
-                if self.config.live:
-                    from groundstation.live import LiveView
-
-                    live = LiveView(self).start()
+                if live is not None:
+                    live.start()
                 reports = run_agents(self.agents, self.clock,
                                      rate_hz=self.config.agent.rate_hz, timeout_s=timeout_s)
             if any(r.phase is not Phase.DONE for r in reports):
@@ -715,15 +732,14 @@ class GroundStation:
         hand-over time), serve until every worker reported, landing the vehicles of a worker
         that dies; then take the links back."""
         assert isinstance(self.clock, ScaledClock)
-        if self.config.live:
-            self._notes.append("no live table: the agents fly in worker processes")
         t0 = self.clock.now()
         for link in self.links:  # the workers bind the same ports
             link.close()
         self.workers = AgentWorkers(self.plan, self.urls, self.config,
                                     clock_zero=self.clock.monotonic_at_zero,
                                     speed_factor=self.clock.speed_factor, out_dir=self.out_dir,
-                                    processes=self.config.agent_processes)
+                                    processes=self.config.agent_processes,
+                                    live_hz=self.live_hz)
         addresses = self.workers.start()
         # Connecting took the time it took: staging and start shift together, so the
         # transits checked in preflight are the ones flown.

@@ -17,6 +17,7 @@ and the coordinators' latest γ record, and takes no lock of the control loop's)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
 from collections.abc import Iterable
@@ -136,43 +137,94 @@ def curve_progress(curve, gamma: float) -> float:
     return min(max((gamma - curve.t0) / (curve.tf - curve.t0), 0.0), 1.0)
 
 
+def vehicle_snapshot(vid: int, curve, t: float, agent, link, coord
+                     ) -> tuple[VehicleSnapshot, list[Message]]:
+    """Vehicle vid at clock time t as its agent, link and coordinator know it (each may be
+    None: not built yet), and what it said (PX4's STATUSTEXTs, coopmav's stop) — the
+    reading of `fleet_snapshot`, made where the agent flies (a worker process reports it,
+    `groundstation.workers`)."""
+    last = coord.history[-1] if coord is not None and coord.history else None
+    st = link.state() if link is not None else None
+    said = [Message.px4(m.t, vid, m.severity, m.text)
+            for m in (link.statustexts() if link is not None else ())]
+    messages = list(said)
+    reason = agent.reason if agent is not None and agent.done else ""
+    if agent is not None and agent.done and agent.phase.value != "done":
+        messages.append(Message.stop(agent.stopped_at, vid, agent.phase.value, agent.reason))
+    warnings = [m.text for m in said if m.warning]
+    gamma = last.gamma if last else math.nan
+    phase = agent.phase.value if agent is not None else "waiting"
+    c = curve
+    return VehicleSnapshot(
+        vehicle_id=vid, phase=phase, mode=st.mode.name if st else "UNKNOWN",
+        armed=bool(st and st.armed),
+        failsafe=bool(st and st.system_status == MAV_STATE_CRITICAL) or phase == "failsafe",
+        lost=bool(st and st.lost), gamma=gamma,
+        gamma_dot=last.gamma_dot if last else math.nan,
+        e_p_m=last.e_p_norm if last else math.nan,
+        link_age_s=st.heartbeat_age(t) if st else math.nan,
+        gamma_lost=coord.transport.lost if coord is not None else 0,
+        neighbours=len(last.neighbours) if last else -1,
+        p_enu=st.p_enu if st else _NAN3,
+        p_d_enu=np.asarray(c(min(max(gamma, c.t0), c.tf))) if last else _NAN3,
+        progress=curve_progress(c, gamma),
+        reason=reason,
+        px4_warning=warnings[-1] if warnings else ""), messages
+
+
+@dataclass(frozen=True)
+class RemoteVehicle:
+    """A vehicle as the process flying its agent last reported it (`vehicle_snapshot` at
+    clock time t, and its latest messages, `latest_messages`; None on the wire: unchanged
+    since the last report)."""
+
+    t: float
+    snapshot: VehicleSnapshot
+    messages: tuple[Message, ...] | None
+
+
+def _merge_remote(remote: RemoteVehicle, t: float, link) -> tuple[VehicleSnapshot,
+                                                                  list[Message]]:
+    """A worker's report of a vehicle brought to time t: its link age grown by the report's
+    age; its link fields (mode, armed, lost, failsafe, position, link age) taken from the
+    ground station's own `link` instead when that heard the vehicle more recently (before
+    the hand-over to the workers, after they let go); PX4's words of both."""
+    v = remote.snapshot
+    v = dataclasses.replace(v, link_age_s=v.link_age_s + max(t - remote.t, 0.0))
+    messages = list(remote.messages or ())
+    if link is None:
+        return v, messages
+    st = link.state()
+    heard = {(m.t, m.text) for m in messages}
+    messages += [m for m in (Message.px4(s.t, v.vehicle_id, s.severity, s.text)
+                             for s in link.statustexts()) if (m.t, m.text) not in heard]
+    age = st.heartbeat_age(t)
+    if math.isfinite(age) and (age < v.link_age_s or not math.isfinite(v.link_age_s)):
+        v = dataclasses.replace(
+            v, mode=st.mode.name, armed=bool(st.armed), lost=bool(st.lost), link_age_s=age,
+            failsafe=st.system_status == MAV_STATE_CRITICAL or v.phase == "failsafe",
+            p_enu=st.p_enu)
+    return v, messages
+
+
 def fleet_snapshot(gs) -> FleetSnapshot:
     """Read a `GroundStation` (see the module docstring); vehicles whose link or agent is
-    not built yet show what is known (phase "waiting")."""
+    not built yet show what is known (phase "waiting"). Vehicles flown by worker processes
+    (`gs.remote`: their latest `RemoteVehicle` reports, by id) show those reports."""
     t = gs.clock.now()
     agents, links, coords = list(gs.agents), list(gs.links), list(gs.coordinators)
+    remote = getattr(gs, "remote", {})
     vehicles = []
     messages: list[Message] = []
     for k, (vid, c) in enumerate(zip(gs.plan.ids, gs.plan.curves, strict=True)):
-        agent = agents[k] if k < len(agents) else None
         link = links[k] if k < len(links) else None
-        coord = coords[k] if k < len(coords) else None
-        last = coord.history[-1] if coord is not None and coord.history else None
-        st = link.state() if link is not None else None
-        said = [Message.px4(m.t, vid, m.severity, m.text)
-                for m in (link.statustexts() if link is not None else ())]
+        if vid in remote:
+            v, said = _merge_remote(remote[vid], t, link)
+        else:
+            v, said = vehicle_snapshot(vid, c, t, agents[k] if k < len(agents) else None,
+                                       link, coords[k] if k < len(coords) else None)
+        vehicles.append(v)
         messages += said
-        reason = agent.reason if agent is not None and agent.done else ""
-        if agent is not None and agent.done and agent.phase.value != "done":
-            messages.append(Message.stop(agent.stopped_at, vid, agent.phase.value, agent.reason))
-        warnings = [m.text for m in said if m.warning]
-        gamma = last.gamma if last else math.nan
-        phase = agent.phase.value if agent is not None else "waiting"
-        vehicles.append(VehicleSnapshot(
-            vehicle_id=vid, phase=phase, mode=st.mode.name if st else "UNKNOWN",
-            armed=bool(st and st.armed),
-            failsafe=bool(st and st.system_status == MAV_STATE_CRITICAL) or phase == "failsafe",
-            lost=bool(st and st.lost), gamma=gamma,
-            gamma_dot=last.gamma_dot if last else math.nan,
-            e_p_m=last.e_p_norm if last else math.nan,
-            link_age_s=st.heartbeat_age(t) if st else math.nan,
-            gamma_lost=coord.transport.lost if coord is not None else 0,
-            neighbours=len(last.neighbours) if last else -1,
-            p_enu=st.p_enu if st else _NAN3,
-            p_d_enu=np.asarray(c(min(max(gamma, c.t0), c.tf))) if last else _NAN3,
-            progress=curve_progress(c, gamma),
-            reason=reason,
-            px4_warning=warnings[-1] if warnings else ""))
     return FleetSnapshot(t, gs.plan.mission.name, tuple(vehicles), latest_messages(messages))
 
 

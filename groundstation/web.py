@@ -288,7 +288,10 @@ class WebView:
         self._source, self._kind = source, kind
 
     def attach(self, gs, _fleet: object = None) -> None:
-        """Show `gs.plan` and push `fleet_snapshot(gs)` (usable as fly_sim's on_start)."""
+        """Show `gs.plan` and push `fleet_snapshot(gs)` (usable as fly_sim's on_start); the
+        ground station is told it is watched at this view's rate (`GroundStation.watch`:
+        agents in worker processes report that often)."""
+        gs.watch(self.rate_hz)
         self.show(gs.plan)
         self.follow(lambda: fleet_snapshot(gs), "live")
 

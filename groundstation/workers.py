@@ -13,7 +13,11 @@ and serves them with `offboard.agent.run_agents`. Each worker's agents share its
 reads the ground station's mission clock (`offboard.clock.ScaledClock.sharing`), writes its
 vehicles' cycle logs and γ histories into the run directory and sends back its agents'
 reports, γ counters (its endpoints' and its hub's) and PX4's words (STATUSTEXTs) heard
-during the flight.
+during the flight. While a live view watches (`WorkerJob.live_hz` > 0: the terminal table,
+the web view), each worker also reports its vehicles as the ground station's own agents
+would show them (`groundstation.live.vehicle_snapshot`, from a thread of its own at that
+rate; `AgentWorkers.live`), so `groundstation.live.fleet_snapshot` shows the same fleet in
+either layout.
 
 Safety: the ground station watches every worker. One that exits before its agents finished
 (killed, crashed) leaves its vehicles without setpoints: the ground station reopens their
@@ -28,9 +32,12 @@ those in the air) and reports; the ground station then lands and watches down th
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import multiprocessing
 import signal
+import threading
+import time
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
@@ -40,8 +47,13 @@ from typing import TYPE_CHECKING, Any
 from offboard.agent import AgentReport, Phase
 
 if TYPE_CHECKING:
+    from coordination.coordinator import ConsensusCoordinator
     from coordination.transport import GammaHub, HubEndpoint, TransportStats
     from groundstation.fly import FlyConfig
+    from groundstation.live import RemoteVehicle
+    from offboard.agent import VehicleAgent
+    from offboard.clock import Clock
+    from offboard.link import VehicleLink
     from planner.plan import Plan
 
 #: Seconds a worker may take from its spawn to its vehicles connected (imports included).
@@ -54,7 +66,8 @@ WORKER_STOP_TIMEOUT_S = 10.0
 class WorkerJob:
     """What one worker flies: vehicles `ids` (mission order) at `urls`, of `plan` with
     `config`, on the mission clock that reads 0 at host monotonic time `clock_zero` and runs
-    `speed_factor` × real time, logging into `out_dir`."""
+    `speed_factor` × real time, logging into `out_dir`; reporting its vehicles' live state
+    `live_hz` times a second (0: never)."""
 
     plan: Plan
     ids: tuple[int, ...]
@@ -63,19 +76,23 @@ class WorkerJob:
     clock_zero: float
     speed_factor: float
     out_dir: Path
+    live_hz: float = 0.0
 
 
 @dataclass(frozen=True)
 class WorkerResult:
     """A worker's last word: its agents' reports and γ endpoint counters (by vehicle id)
     and its γ hub's, PX4's STATUSTEXTs heard on its links ((t, severity, text) by vehicle
-    id), and why it stopped early, if it did."""
+    id), why it stopped early, if it did, and the live reports it made (`live_reports`) and
+    their CPU time (`live_cpu_s`, its reporting thread's: what a watching view cost it)."""
 
     reports: Mapping[int, AgentReport] = field(default_factory=dict)
     gamma_stats: Mapping[int, TransportStats] = field(default_factory=dict)
     hub_stats: TransportStats | None = None
     statustexts: Mapping[int, tuple[tuple[float, int, str], ...]] = field(default_factory=dict)
     error: str | None = None
+    live_reports: int = 0
+    live_cpu_s: float = 0.0
 
 
 def split_fleet(ids: Sequence[int], processes: int) -> list[tuple[int, ...]]:
@@ -83,6 +100,68 @@ def split_fleet(ids: Sequence[int], processes: int) -> list[tuple[int, ...]]:
     n = len(ids)
     w = max(1, min(processes, n))
     return [tuple(ids[k * n // w:(k + 1) * n // w]) for k in range(w)]
+
+
+class _LiveReporter:
+    """Worker: every 1/`job.live_hz` s (from a thread of its own, reading what the agents
+    publish, as the ground station's live views do) its vehicles' `RemoteVehicle`s sent to
+    the ground station as ("live", {vehicle id: RemoteVehicle}), each vehicle's messages
+    only when they changed (else None: the last ones sent stand); sends hold `lock`.
+    `reports` and `cpu_s` count the reports made and the thread's CPU time for them."""
+
+    def __init__(self, job: WorkerJob, conn: Connection, lock: threading.Lock,
+                 agents: Sequence[VehicleAgent], links: Sequence[VehicleLink],
+                 coordinators: Sequence[ConsensusCoordinator], clock: Clock) -> None:
+        self.job, self.conn, self.lock, self.clock = job, conn, lock, clock
+        self.vehicles = list(zip(job.ids, (job.plan.curve(v) for v in job.ids), agents, links,
+                                 coordinators, strict=True))
+        self._said: dict[int, tuple[int, object]] = {}  # vid → (count, last) of its messages
+        self.reports = 0
+        self.cpu_s = 0.0
+        self._stop = threading.Event()
+        self._thread = threading.Thread(target=self._run, name="live-report", daemon=True)
+
+    def start(self) -> _LiveReporter:
+        self._thread.start()
+        return self
+
+    def stop(self) -> None:
+        """End the thread, then send a last report (the agents' final phases)."""
+        self._stop.set()
+        self._thread.join(timeout=WORKER_STOP_TIMEOUT_S)
+        self._send()
+
+    def report(self) -> dict[int, RemoteVehicle]:
+        from groundstation.live import RemoteVehicle, latest_messages, vehicle_snapshot
+
+        t = self.clock.now()
+        out = {}
+        for vid, curve, agent, link, coord in self.vehicles:
+            snap, messages = vehicle_snapshot(vid, curve, t, agent, link, coord)
+            said = (len(messages), messages[-1] if messages else None)
+            changed = self._said.get(vid) != said
+            self._said[vid] = said
+            out[vid] = RemoteVehicle(t, snap, latest_messages(messages) if changed else None)
+            time.sleep(0)  # let the agents' thread have the GIL between vehicles (~0.1 ms)
+        return out
+
+    def _run(self) -> None:
+        period = 1.0 / self.job.live_hz
+        while not self._stop.wait(period) and self._send():
+            pass
+
+    def _send(self) -> bool:
+        t0 = time.thread_time()
+        report = self.report()
+        try:
+            with self.lock:
+                self.conn.send(("live", report))
+        except OSError:  # the ground station went away
+            return False
+        finally:
+            self.reports += 1
+            self.cpu_s += time.thread_time() - t0
+        return True
 
 
 def _serve(job: WorkerJob, conn: Connection) -> None:
@@ -102,6 +181,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
     links, agents, coordinators = [], [], []
     transports: list[HubEndpoint] = []
     hub: GammaHub | None = None
+    reporter: _LiveReporter | None = None
+    send_lock = threading.Lock()
     result = WorkerResult()
     with ShutdownSignals("coopmav agent worker"):
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the ground station decides (SIGTERM)
@@ -131,6 +212,9 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                                            job.out_dir, start_t)
                 coordinators.append(coord)
                 agents.append(agent)
+            if job.live_hz > 0.0:
+                reporter = _LiveReporter(job, conn, send_lock, agents, links, coordinators,
+                                         clock).start()
             reports = run_agents(agents, clock, rate_hz=cfg.agent.rate_hz, timeout_s=timeout_s)
             result = WorkerResult(reports=dict(zip(job.ids, reports, strict=True)))
         except KeyboardInterrupt as exc:  # SIGTERM from the ground station: run_agents has
@@ -146,6 +230,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                                            zip(job.ids, agents, strict=False)},
                                   error=f"{type(exc).__name__}: {exc}")
         finally:
+            if reporter is not None:
+                reporter.stop()
             for vid, coord in zip(job.ids, coordinators, strict=False):
                 coord.write_history(job.out_dir / f"gamma_{vid}.jsonl")
             result = WorkerResult(
@@ -154,7 +240,9 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                 hub_stats=None if hub is None else hub.stats,
                 statustexts={vid: tuple((st.t, st.severity, st.text)
                                         for st in link.statustexts())
-                             for vid, link in zip(job.ids, links, strict=False)})
+                             for vid, link in zip(job.ids, links, strict=False)},
+                live_reports=reporter.reports if reporter is not None else 0,
+                live_cpu_s=reporter.cpu_s if reporter is not None else 0.0)
             for a in agents:
                 a.close()
             for tr in transports:
@@ -164,7 +252,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
             for link in links:
                 link.close()
             try:
-                conn.send(("done", result))
+                with send_lock:
+                    conn.send(("done", result))
             except OSError:
                 pass
 
@@ -173,14 +262,18 @@ class AgentWorkers:
     """The fleet's agents in `processes` spawned workers (see the module docstring). The
     constructor does no I/O; `start()` spawns them and returns once every worker has
     connected its vehicles; `go()` starts the flight; `wait()` serves until all finished;
-    `stop()` interrupts them; `reports()` in mission order."""
+    `stop()` interrupts them; `reports()` in mission order. With `live_hz` > 0 the workers
+    report their vehicles' live state at that rate: `live`, the latest `RemoteVehicle` by
+    vehicle id (replaced whole on every report: safe to read from any thread)."""
 
     def __init__(self, plan: Plan, urls: Sequence[str], config: FlyConfig, *,
                  clock_zero: float, speed_factor: float, out_dir: Path, processes: int,
-                 start_timeout_s: float = WORKER_START_TIMEOUT_S) -> None:
+                 start_timeout_s: float = WORKER_START_TIMEOUT_S, live_hz: float = 0.0) -> None:
         by_id = dict(zip(plan.ids, urls, strict=True))
         self.jobs = [WorkerJob(plan, ids, tuple(by_id[v] for v in ids), config, clock_zero,
-                               speed_factor, out_dir) for ids in split_fleet(plan.ids, processes)]
+                               speed_factor, out_dir, live_hz)
+                     for ids in split_fleet(plan.ids, processes)]
+        self.live: Mapping[int, RemoteVehicle] = {}
         self.plan = plan
         self.start_timeout_s = start_timeout_s
         self.results: dict[int, WorkerResult] = {}  # worker index → its last word
@@ -261,7 +354,12 @@ class AgentWorkers:
         try:
             while conn.poll(block_s):
                 kind, detail = conn.recv()
-                if kind == "done":
+                if kind == "live":
+                    self.live = {**self.live, **{
+                        vid: r if r.messages is not None or vid not in self.live else
+                        dataclasses.replace(r, messages=self.live[vid].messages)
+                        for vid, r in detail.items()}}
+                elif kind == "done":
                     self.results[k] = detail
                     return
         except (EOFError, OSError):

@@ -7,6 +7,7 @@ from __future__ import annotations
 import asyncio
 import importlib.util
 import json
+import math
 import os
 import shutil
 import signal
@@ -309,3 +310,70 @@ def test_browser_follows_a_mock_flight_live(tmp_path):
             assert abs(v["gamma"] - np.interp(s["t"], g["t"], g["gamma"])) < 2.0 * tau + 0.01
     png = (tmp_path / "web_view.png").read_bytes()
     assert png[:8] == b"\x89PNG\r\n\x1a\n" and len(png) > 10_000
+
+
+@pytest.mark.slow
+def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
+    """`fly --web` with the agents in worker processes: the ground station holds no agent,
+    the workers report their vehicles (`groundstation.workers`), and the view shows the
+    same live fleet as in the one-process layout — every vehicle tracking in OFFBOARD,
+    armed, where it is and its virtual target, γ moving and the flight's own."""
+    from groundstation.live import fleet_snapshot
+
+    plan = straight_plan(abreast(4, spacing=3.0, length=12.0, duration=8.0, altitude=2.0))
+    cfg = FlyConfig(agent=default_agent_config(hold_s=1.0), agent_processes=2)
+    web = WebView().start()
+    seen: dict = {"snaps": [], "states": []}
+    attached = threading.Event()
+
+    def on_start(gs, fleet):
+        web.attach(gs)
+        seen["gs"] = gs
+        attached.set()
+
+    def watch() -> None:
+        try:
+            attached.wait(120.0)
+            gs = seen["gs"]
+            deadline = time.monotonic() + 120.0
+            while time.monotonic() < deadline and len(seen["snaps"]) < 4:
+                before = dict(gs.remote)  # the reports as they were before the snapshot
+                snap = fleet_snapshot(gs)
+                if before and all(v.phase == "track" for v in snap.vehicles):
+                    seen["snaps"].append((before, snap))
+                    seen["states"].append(get_json(web.url + "api/state"))
+                time.sleep(0.5)
+        except Exception as exc:  # reported by the test's thread
+            seen["error"] = exc
+
+    watcher = threading.Thread(target=watch, name="test-view", daemon=True)
+    watcher.start()
+    try:
+        result = fly_sim(plan, tmp_path, config=cfg, on_start=on_start)
+    finally:
+        watcher.join(timeout=180.0)
+        web.stop()
+    assert "error" not in seen, seen.get("error")
+    assert result.summary["vehicles_arrived"] == 4
+    assert seen["gs"].agents == []  # nothing flew in the ground station's process
+    assert len(seen["snaps"]) >= 2, "the view never showed the fleet tracking"
+    tau = 1.0 / cfg.agent.rate_hz + (result.summary["loop_jitter_p99_s"] or 0.0)
+    for before, snap in seen["snaps"]:
+        for v in snap.vehicles:
+            assert (v.mode, v.armed, v.lost) == ("OFFBOARD", True, False)
+            assert np.all(np.isfinite(v.p_enu)) and np.all(np.isfinite(v.p_d_enu))
+            assert v.neighbours == 3 and math.isfinite(v.e_p_m)
+            # γ is the flight's own: what its coordinator recorded between the report
+            # seen before the snapshot (at its time, within a cycle) and the snapshot.
+            g = load_vehicle(tmp_path, v.vehicle_id).gamma
+            lo = np.interp(before[v.vehicle_id].t - 2.0 * tau, g["t"], g["gamma"])
+            hi = np.interp(snap.t, g["t"], g["gamma"])
+            assert lo - 1e-9 <= v.gamma <= hi + 1e-9, (v.vehicle_id, lo, v.gamma, hi)
+    gammas = [[v.gamma for v in snap.vehicles] for _, snap in seen["snaps"]]
+    assert all(b > a for a, b in zip(gammas[0], gammas[-1], strict=True))  # it moves
+    for status, state in seen["states"][1:]:  # what the page receives (the ticker's
+        # snapshot, up to a view period older than the first tracking one)
+        assert status == 200 and state["source"] == "live"
+        assert [v["id"] for v in state["vehicles"]] == list(plan.ids)
+        assert all(v["phase"] == "track" and v["gamma"] is not None and v["p_enu"]
+                   for v in state["vehicles"])
