@@ -2,9 +2,11 @@
 
 Each row flies a real-time mission over MAVLink/UDP on loopback (γ over UDP): n vehicles
 abreast, 3 m apart, fly a 10 m rest-to-rest line in 6 s at 3 m altitude
-(`planner.scenarios.abreast` with its defaults), then hold 1 s and land. Layouts: "thread"
-— the mock fleet in the ground station's process, all agents stepped by one thread at
-50 Hz; "process" (--mock-process) — the mock in a process of its own; "workers"
+(`planner.scenarios.abreast` with its defaults), then hold 1 s and land. Layouts: "auto"
+(the default) — the one `coopmav fly --sim` chooses for the size on this machine
+(`groundstation.layout.choose_layout`, named in the row); "thread" (--thread) — the mock
+fleet in the ground station's process, all agents stepped by one thread at 50 Hz;
+"process" (--mock-process) — the mock in a process of its own; "workers"
 (--agent-processes W) — the mock in its own process and the agents in W worker processes
 (`groundstation.workers`). Printed per row: the mock's real-time factor (simulated /
 wall seconds), the control loop rate (median over vehicles of 1/median cycle period, and
@@ -18,7 +20,7 @@ arrival spread, min separation, max tracking error, γ loss), and the ratio of r
 and CPU per vehicle to the first row of the same run; and the machine's load (`uptime`)
 before each row, as the machine is shared.
 
-    .venv/bin/python bench/bench_mission.py [--sizes 8 16 32] [--mock-process]
+    .venv/bin/python bench/bench_mission.py [--sizes 8 16 32] [--thread] [--mock-process]
         [--agent-processes 2] [--only] [--out out/bench_mission]
 """
 
@@ -32,6 +34,7 @@ import time
 from pathlib import Path
 
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+from groundstation.layout import choose_layout
 from groundstation.report import load_vehicle
 from scenarios.generate import abreast, straight_plan
 
@@ -55,18 +58,26 @@ def slowest_rate_hz(run_dir: Path, ids, phase: str | None = None) -> float | Non
     return min(rates) if rates else None
 
 
-def run(n: int, out: Path, mock_process: bool = False, agent_processes: int = 1) -> dict:
+def run(n: int, out: Path, mock_process: bool = False, agent_processes: int = 1,
+        auto: bool = False) -> dict:
+    """One row; `auto`: in the layout `coopmav fly --sim` chooses for n (mock_process and
+    agent_processes ignored)."""
+    if auto:
+        chosen = choose_layout(n, 50.0, os.cpu_count(), sim=True)
+        mock_process, agent_processes = chosen.mock_process, chosen.agent_processes
     layout = ("workers" if agent_processes > 1 else "process" if mock_process else "thread")
     cfg = FlyConfig(agent=default_agent_config(hold_s=1.0), agent_processes=agent_processes)
     plan = straight_plan(abreast(n))
-    run_dir = out / f"n{n}-{layout}{agent_processes if agent_processes > 1 else ''}"
+    workers = agent_processes if agent_processes > 1 else ""
+    run_dir = out / f"n{n}-{'auto-' if auto else ''}{layout}{workers}"
     load = os.getloadavg()
     wall0, cpu0, kids0 = time.perf_counter(), time.process_time(), _children_cpu_s()
     result = fly_sim(plan, run_dir, speed_factor=1.0, config=cfg, mock_process=mock_process)
     wall = time.perf_counter() - wall0
     cpu = time.process_time() - cpu0 + _children_cpu_s() - kids0
     s = result.summary
-    return {"n": n, "mock": layout + (f" ×{agent_processes}" if agent_processes > 1 else ""),
+    name = layout + (f" ×{agent_processes}" if agent_processes > 1 else "")
+    return {"n": n, "mock": f"auto: {name}" if auto else name, "group": "auto" if auto else name,
             "rtf": s.get("mock_realtime_factor"), "wall_s": wall, "cpu": cpu / wall,
             "cpu_vehicle": cpu / wall / n,
             "cpu_vehicle_1x": (cpu / wall / n / s["mock_realtime_factor"]
@@ -93,21 +104,26 @@ def ratio(a, b) -> float | None:
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     ap.add_argument("--sizes", type=int, nargs="+", default=[8, 16, 32])
+    ap.add_argument("--thread", action="store_true",
+                    help="also fly each size with the mock and the agents in the ground "
+                         "station's process")
     ap.add_argument("--mock-process", action="store_true",
                     help="also fly each size with the mock in a process of its own")
     ap.add_argument("--agent-processes", type=int, default=1, metavar="W",
                     help="also fly each size with the agents in W worker processes")
     ap.add_argument("--only", action="store_true",
-                    help="fly only the layouts asked for (not the in-process one)")
+                    help="fly only the layouts asked for (not the automatic one)")
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_mission_"))
-    layouts = [] if args.only else [(False, 1)]
+    layouts = [] if args.only else [(False, 1, True)]
+    if args.thread:
+        layouts.append((False, 1, False))
     if args.mock_process:
-        layouts.append((True, 1))
+        layouts.append((True, 1, False))
     if args.agent_processes > 1:
-        layouts.append((True, args.agent_processes))
-    rows = [run(n, out, mock, w) for mock, w in layouts for n in args.sizes]
+        layouts.append((True, args.agent_processes, False))
+    rows = [run(n, out, mock, w, auto) for mock, w, auto in layouts for n in args.sizes]
     print(f"mission benchmark (runs in {out}; {os.cpu_count()} cores); ratios vs the first "
           "row of each layout")
     head = ("n", "layout", "mock RTF", "rate Hz", "slowest Hz", "rate ratio", "slowest track Hz",
@@ -118,7 +134,7 @@ def main() -> int:
     print(" | ".join(head))
     print(" | ".join("---" for _ in head))
     for r in rows:
-        base = next(b for b in rows if b["mock"] == r["mock"])
+        base = next(b for b in rows if b["group"] == r["group"])
         print(" | ".join([
             str(r["n"]), r["mock"], fmt(r["rtf"], ".3f"), fmt(r["rate"], ".1f"),
             fmt(r["rate_min"], ".1f"), fmt(ratio(r["rate_min"], base["rate_min"]), ".2f"),

@@ -102,6 +102,11 @@ def _count(text: str) -> int:
     return value
 
 
+def _count_or_auto(text: str) -> int | None:
+    """"auto" (None: `groundstation.layout.choose_layout` decides) or an integer >= 1."""
+    return None if text == "auto" else _count(text)
+
+
 def _add_flight_options(p: argparse.ArgumentParser) -> None:
     p.add_argument("--out", type=Path, default=Path("out/run"), help="run directory")
     p.add_argument("--rate", type=_positive, default=50.0, help="control rate, Hz (50)")
@@ -173,7 +178,7 @@ def _flight_config(args, live: bool):
                      preflight=limits,
                      origin_from_vehicle=getattr(args, "origin_from_vehicle", None),
                      gamma_transport=args.gamma_transport,
-                     agent_processes=getattr(args, "agent_processes", 1))
+                     agent_processes=getattr(args, "agent_processes", None) or 1)
 
 
 def _progress(text: str) -> None:
@@ -294,11 +299,18 @@ def cmd_fly(args) -> int:
 
     from groundstation.flight_plan import load_flight_plan
     from groundstation.fly import GroundStation, fly_sim
+    from groundstation.layout import choose_layout
     from groundstation.shutdown import Interrupted, describe
 
     fp = load_flight_plan(args.mission, args.plan)
+    layout = choose_layout(len(fp.plan.ids), args.rate, os.cpu_count(), sim=args.sim,
+                           agent_processes=args.agent_processes, mock_process=args.mock_process,
+                           gamma_transport=args.gamma_transport)
+    if layout.agent_processes > 1 or layout.mock_process or getattr(
+            args, "say_layout", True):
+        print(layout.line(), flush=True)
     cfg = dataclasses.replace(_flight_config(args, live=not args.no_live),
-                              schedules=fp.schedules)
+                              schedules=fp.schedules, agent_processes=layout.agent_processes)
     web = getattr(args, "web_view", None)  # --web: follows the ground station once built
     if web is not None:
         web.show(fp.plan)
@@ -307,7 +319,7 @@ def cmd_fly(args) -> int:
                          free_ports=False, say=_progress,
                          gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT),
                          on_start=web.attach if web is not None else None,
-                         mock_process=args.mock_process, seed=args.seed)
+                         mock_process=layout.mock_process, seed=args.seed)
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
         if any(u is None for u in urls):
@@ -387,6 +399,7 @@ def demo_fly_args(demo_args: argparse.Namespace, mission: Path) -> argparse.Name
         if name not in ("command", "func"):
             setattr(args, name, value)
     args.tlog_port, args.gcs_forward = None, None
+    args.say_layout = False  # the demo's own lines only, unless its fleet is split
     return args
 
 
@@ -727,14 +740,16 @@ def build_parser(commands_only: bool = False, command: str | None = None
                              "serial:///dev/X[:BAUD], MAVProxy's udpin:H:P or /dev/X,BAUD)")
     target.add_argument("--sim", action="store_true",
                         help="start bundled mock vehicles at the mission's start positions")
-    p.add_argument("--mock-process", action="store_true",
+    p.add_argument("--mock-process", action=argparse.BooleanOptionalAction, default=None,
                    help="with --sim: serve the mock from a process of its own (a core of its "
                         "own for a large fleet; the mission runs on real time, not the "
-                        "mock's)")
-    p.add_argument("--agent-processes", type=_count, default=1, metavar="N",
+                        "mock's); default: when the fleet is more than one process holds")
+    p.add_argument("--agent-processes", type=_count_or_auto, default=None, metavar="N|auto",
                    help="serve the agents from N worker processes (a large fleet on several "
-                        "cores; γ over UDP, no live table; with --sim the mock gets a "
-                        "process of its own too); default 1: all in the ground station")
+                        "cores; γ over UDP; with --sim the mock gets a process of its own "
+                        "too); default auto: 1 (all in the ground station) while one "
+                        "process holds the fleet at --rate, else as many as it needs "
+                        "(groundstation.layout; the choice is printed)")
     p.add_argument("--seed", type=int, default=0,
                    help="with --sim: seed of the mock's estimate errors, wind and noise (0)")
     p.add_argument("--speed-factor", type=_positive, default=1.0,
