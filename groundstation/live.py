@@ -6,8 +6,9 @@ heard, and what went wrong: coopmav's reason once the agent stopped and the auto
 last refusal/failsafe/warning (STATUSTEXT). Below the table, the last `MESSAGES` of those,
 fleet-wide, each marked coopmav or PX4. The bar shows mission completion as the fleet's
 least γ over the plan's duration.
-`LiveView(gs).start()` refreshes from a daemon thread (4 Hz) reading the ground station's
-agents, links and coordinators; `stop()` ends it. It only reads, never commands.
+`LiveView(gs).start()` refreshes from a daemon thread (4 Hz, slower for a fleet whose table
+takes more than `LIVE_CPU_SHARE` of a core to draw) reading the ground station's agents,
+links and coordinators; `stop()` ends it. It only reads, never commands.
 
 `fleet_snapshot(gs)` is that reading, the one snapshot source of every live view (this
 table and the web view, `groundstation.web`): a `FleetSnapshot` of plain values, safe to
@@ -20,6 +21,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import threading
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -35,6 +37,8 @@ from offboard.link import WARNING_SEVERITY, severity_name
 
 #: Lines of fleet-wide messages shown under the table.
 MESSAGES = 6
+#: The most of a core the terminal table may take (its refresh slows down beyond).
+LIVE_CPU_SHARE = 0.05
 #: Messages a snapshot carries: the fleet's latest, and its latest warnings.
 SNAPSHOT_MESSAGES = 20
 _NAN3 = np.full(3, math.nan)
@@ -273,10 +277,16 @@ class LiveView:
 
     def start(self) -> LiveView:
         def run() -> None:
-            with Live(self._render(), refresh_per_second=self.refresh_hz,
-                      transient=False) as live:
-                while not self._stop.wait(1.0 / self.refresh_hz):
-                    live.update(self._render())
+            # Refreshed from here only, each render timed: a large fleet's table (≈ 1.5 ms
+            # of CPU a row) is drawn less often, so the table never takes more than
+            # LIVE_CPU_SHARE of a core from the flight.
+            with Live(self._render(), auto_refresh=False, transient=False) as live:
+                wait = 1.0 / self.refresh_hz
+                while not self._stop.wait(wait):
+                    t0 = time.thread_time()
+                    live.update(self._render(), refresh=True)
+                    wait = max(1.0 / self.refresh_hz,
+                               (time.thread_time() - t0) / LIVE_CPU_SHARE)
 
         self._thread = threading.Thread(target=run, name="live", daemon=True)
         self._thread.start()
