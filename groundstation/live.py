@@ -191,17 +191,21 @@ def _merge_remote(remote: RemoteVehicle, t: float, link) -> tuple[VehicleSnapsho
                                                                   list[Message]]:
     """A worker's report of a vehicle brought to time t: its link age grown by the report's
     age; its link fields (mode, armed, lost, failsafe, position, link age) taken from the
-    ground station's own `link` instead when that heard the vehicle more recently (before
-    the hand-over to the workers, after they let go); PX4's words of both."""
+    ground station's own `link` instead when it is open and heard the vehicle more recently
+    (after the workers let go); PX4's words of both."""
     v = remote.snapshot
     v = dataclasses.replace(v, link_age_s=v.link_age_s + max(t - remote.t, 0.0))
     messages = list(remote.messages or ())
     if link is None:
         return v, messages
+    texts = link.statustexts()
+    if texts:
+        heard = {(m.t, m.text) for m in messages}
+        messages += [Message.px4(s.t, v.vehicle_id, s.severity, s.text) for s in texts
+                     if (s.t, s.text) not in heard]
+    if link.local_address is None:  # closed: a worker holds its port
+        return v, messages
     st = link.state()
-    heard = {(m.t, m.text) for m in messages}
-    messages += [m for m in (Message.px4(s.t, v.vehicle_id, s.severity, s.text)
-                             for s in link.statustexts()) if (m.t, m.text) not in heard]
     age = st.heartbeat_age(t)
     if math.isfinite(age) and (age < v.link_age_s or not math.isfinite(v.link_age_s)):
         v = dataclasses.replace(
