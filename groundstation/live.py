@@ -6,8 +6,9 @@ heard, and what went wrong: coopmav's reason once the agent stopped and the auto
 last refusal/failsafe/warning (STATUSTEXT). Below the table, the last `MESSAGES` of those,
 fleet-wide, each marked coopmav or PX4. The bar shows mission completion as the fleet's
 least γ over the plan's duration.
-`LiveView(gs).start()` refreshes from a daemon thread (4 Hz) reading the ground station's
-agents, links and coordinators; `stop()` ends it. It only reads, never commands.
+`LiveView(gs).start()` refreshes from a daemon thread (4 Hz, slower for a fleet whose table
+takes more than `LIVE_CPU_SHARE` of a core to draw) reading the ground station's agents,
+links and coordinators; `stop()` ends it. It only reads, never commands.
 
 `fleet_snapshot(gs)` is that reading, the one snapshot source of every live view (this
 table and the web view, `groundstation.web`): a `FleetSnapshot` of plain values, safe to
@@ -17,8 +18,10 @@ and the coordinators' latest γ record, and takes no lock of the control loop's)
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import threading
+import time
 from collections.abc import Iterable
 from dataclasses import dataclass
 
@@ -34,6 +37,8 @@ from offboard.link import WARNING_SEVERITY, severity_name
 
 #: Lines of fleet-wide messages shown under the table.
 MESSAGES = 6
+#: The most of a core the terminal table may take (its refresh slows down beyond).
+LIVE_CPU_SHARE = 0.05
 #: Messages a snapshot carries: the fleet's latest, and its latest warnings.
 SNAPSHOT_MESSAGES = 20
 _NAN3 = np.full(3, math.nan)
@@ -136,43 +141,98 @@ def curve_progress(curve, gamma: float) -> float:
     return min(max((gamma - curve.t0) / (curve.tf - curve.t0), 0.0), 1.0)
 
 
+def vehicle_snapshot(vid: int, curve, t: float, agent, link, coord
+                     ) -> tuple[VehicleSnapshot, list[Message]]:
+    """Vehicle vid at clock time t as its agent, link and coordinator know it (each may be
+    None: not built yet), and what it said (PX4's STATUSTEXTs, coopmav's stop) — the
+    reading of `fleet_snapshot`, made where the agent flies (a worker process reports it,
+    `groundstation.workers`)."""
+    last = coord.history[-1] if coord is not None and coord.history else None
+    st = link.state() if link is not None else None
+    said = [Message.px4(m.t, vid, m.severity, m.text)
+            for m in (link.statustexts() if link is not None else ())]
+    messages = list(said)
+    reason = agent.reason if agent is not None and agent.done else ""
+    if agent is not None and agent.done and agent.phase.value != "done":
+        messages.append(Message.stop(agent.stopped_at, vid, agent.phase.value, agent.reason))
+    warnings = [m.text for m in said if m.warning]
+    gamma = last.gamma if last else math.nan
+    phase = agent.phase.value if agent is not None else "waiting"
+    c = curve
+    return VehicleSnapshot(
+        vehicle_id=vid, phase=phase, mode=st.mode.name if st else "UNKNOWN",
+        armed=bool(st and st.armed),
+        failsafe=bool(st and st.system_status == MAV_STATE_CRITICAL) or phase == "failsafe",
+        lost=bool(st and st.lost), gamma=gamma,
+        gamma_dot=last.gamma_dot if last else math.nan,
+        e_p_m=last.e_p_norm if last else math.nan,
+        link_age_s=st.heartbeat_age(t) if st else math.nan,
+        gamma_lost=coord.transport.lost if coord is not None else 0,
+        neighbours=len(last.neighbours) if last else -1,
+        p_enu=st.p_enu if st else _NAN3,
+        p_d_enu=np.asarray(c(min(max(gamma, c.t0), c.tf))) if last else _NAN3,
+        progress=curve_progress(c, gamma),
+        reason=reason,
+        px4_warning=warnings[-1] if warnings else ""), messages
+
+
+@dataclass(frozen=True)
+class RemoteVehicle:
+    """A vehicle as the process flying its agent last reported it (`vehicle_snapshot` at
+    clock time t, and its latest messages, `latest_messages`; None on the wire: unchanged
+    since the last report)."""
+
+    t: float
+    snapshot: VehicleSnapshot
+    messages: tuple[Message, ...] | None
+
+
+def _merge_remote(remote: RemoteVehicle, t: float, link) -> tuple[VehicleSnapshot,
+                                                                  list[Message]]:
+    """A worker's report of a vehicle brought to time t: its link age grown by the report's
+    age; its link fields (mode, armed, lost, failsafe, position, link age) taken from the
+    ground station's own `link` instead when it is open and heard the vehicle more recently
+    (after the workers let go); PX4's words of both."""
+    v = remote.snapshot
+    v = dataclasses.replace(v, link_age_s=v.link_age_s + max(t - remote.t, 0.0))
+    messages = list(remote.messages or ())
+    if link is None:
+        return v, messages
+    texts = link.statustexts()
+    if texts:
+        heard = {(m.t, m.text) for m in messages}
+        messages += [Message.px4(s.t, v.vehicle_id, s.severity, s.text) for s in texts
+                     if (s.t, s.text) not in heard]
+    if link.local_address is None:  # closed: a worker holds its port
+        return v, messages
+    st = link.state()
+    age = st.heartbeat_age(t)
+    if math.isfinite(age) and (age < v.link_age_s or not math.isfinite(v.link_age_s)):
+        v = dataclasses.replace(
+            v, mode=st.mode.name, armed=bool(st.armed), lost=bool(st.lost), link_age_s=age,
+            failsafe=st.system_status == MAV_STATE_CRITICAL or v.phase == "failsafe",
+            p_enu=st.p_enu)
+    return v, messages
+
+
 def fleet_snapshot(gs) -> FleetSnapshot:
     """Read a `GroundStation` (see the module docstring); vehicles whose link or agent is
-    not built yet show what is known (phase "waiting")."""
+    not built yet show what is known (phase "waiting"). Vehicles flown by worker processes
+    (`gs.remote`: their latest `RemoteVehicle` reports, by id) show those reports."""
     t = gs.clock.now()
     agents, links, coords = list(gs.agents), list(gs.links), list(gs.coordinators)
+    remote = getattr(gs, "remote", {})
     vehicles = []
     messages: list[Message] = []
     for k, (vid, c) in enumerate(zip(gs.plan.ids, gs.plan.curves, strict=True)):
-        agent = agents[k] if k < len(agents) else None
         link = links[k] if k < len(links) else None
-        coord = coords[k] if k < len(coords) else None
-        last = coord.history[-1] if coord is not None and coord.history else None
-        st = link.state() if link is not None else None
-        said = [Message.px4(m.t, vid, m.severity, m.text)
-                for m in (link.statustexts() if link is not None else ())]
+        if vid in remote:
+            v, said = _merge_remote(remote[vid], t, link)
+        else:
+            v, said = vehicle_snapshot(vid, c, t, agents[k] if k < len(agents) else None,
+                                       link, coords[k] if k < len(coords) else None)
+        vehicles.append(v)
         messages += said
-        reason = agent.reason if agent is not None and agent.done else ""
-        if agent is not None and agent.done and agent.phase.value != "done":
-            messages.append(Message.stop(agent.stopped_at, vid, agent.phase.value, agent.reason))
-        warnings = [m.text for m in said if m.warning]
-        gamma = last.gamma if last else math.nan
-        phase = agent.phase.value if agent is not None else "waiting"
-        vehicles.append(VehicleSnapshot(
-            vehicle_id=vid, phase=phase, mode=st.mode.name if st else "UNKNOWN",
-            armed=bool(st and st.armed),
-            failsafe=bool(st and st.system_status == MAV_STATE_CRITICAL) or phase == "failsafe",
-            lost=bool(st and st.lost), gamma=gamma,
-            gamma_dot=last.gamma_dot if last else math.nan,
-            e_p_m=last.e_p_norm if last else math.nan,
-            link_age_s=st.heartbeat_age(t) if st else math.nan,
-            gamma_lost=coord.transport.lost if coord is not None else 0,
-            neighbours=len(last.neighbours) if last else -1,
-            p_enu=st.p_enu if st else _NAN3,
-            p_d_enu=np.asarray(c(min(max(gamma, c.t0), c.tf))) if last else _NAN3,
-            progress=curve_progress(c, gamma),
-            reason=reason,
-            px4_warning=warnings[-1] if warnings else ""))
     return FleetSnapshot(t, gs.plan.mission.name, tuple(vehicles), latest_messages(messages))
 
 
@@ -221,10 +281,16 @@ class LiveView:
 
     def start(self) -> LiveView:
         def run() -> None:
-            with Live(self._render(), refresh_per_second=self.refresh_hz,
-                      transient=False) as live:
-                while not self._stop.wait(1.0 / self.refresh_hz):
-                    live.update(self._render())
+            # Refreshed from here only, each render timed: a large fleet's table (≈ 1.5 ms
+            # of CPU a row) is drawn less often, so the table never takes more than
+            # LIVE_CPU_SHARE of a core from the flight.
+            with Live(self._render(), auto_refresh=False, transient=False) as live:
+                wait = 1.0 / self.refresh_hz
+                while not self._stop.wait(wait):
+                    t0 = time.thread_time()
+                    live.update(self._render(), refresh=True)
+                    wait = max(1.0 / self.refresh_hz,
+                               (time.thread_time() - t0) / LIVE_CPU_SHARE)
 
         self._thread = threading.Thread(target=run, name="live", daemon=True)
         self._thread.start()
