@@ -128,6 +128,19 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                    help="what carries γ between agents: udp (MAVLink frames in datagrams) "
                         "or zenoh (the same frames over Zenoh pub/sub, needs "
                         "coopmav[zenoh]; default udp)")
+    p.add_argument("--velocity-blend", type=_nonnegative, default=None, metavar="K",
+                   help="crossover (rad/s) of the velocity the tracking law damps: below K "
+                        "the derivative of the vehicle's reported position, above it its "
+                        "reported velocity; 0 = the reported velocity as it is (default: "
+                        "the agent's, AgentConfig.velocity_blend_rad_s)")
+
+
+def _agent_overrides(args) -> dict[str, float]:
+    """`AgentConfig` fields set by the flight options (`default_agent_config` overrides)."""
+    overrides = {"rate_hz": args.rate, "hold_s": args.hold}
+    if args.velocity_blend is not None:
+        overrides["velocity_blend_rad_s"] = args.velocity_blend
+    return overrides
 
 
 def _add_preflight_options(p: argparse.ArgumentParser) -> None:
@@ -170,7 +183,7 @@ def _flight_config(args, live: bool):
             max_transit_m=args.max_transit_m, max_transit_speed_mps=args.max_transit_speed,
             origin_tolerance_m=args.origin_tolerance_m, min_battery_pct=args.min_battery,
             boot_timeout_s=args.boot_timeout)
-    return FlyConfig(agent=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
+    return FlyConfig(agent=default_agent_config(**_agent_overrides(args)),
                      gamma_drop=args.gamma_loss, live=live,
                      connect_timeout_s=getattr(args, "connect_timeout", 10.0),
                      signing=SigningKeys.from_options(args.signing_key),
@@ -524,7 +537,7 @@ def cmd_agent(args) -> int:
         agent = VehicleAgent(link, segments, clock,
                              coordinator=coord,
                              controller=controller_for(link.params),
-                             config=default_agent_config(rate_hz=args.rate, hold_s=args.hold),
+                             config=default_agent_config(**_agent_overrides(args)),
                              log=CycleLog(out / f"vehicle_{vid}.jsonl"),
                              start_t=args.start_at)
         agent.run(timeout_s=args.start_at - clock.now() + 3 * plan.t_final + 90)

@@ -74,6 +74,27 @@ def test_demo_flies_with_every_option_of_fly(tmp_path, monkeypatch):
     assert args.tlog_port is None and args.gcs_forward is None
 
 
+def test_velocity_blend_option_reaches_the_agents(capsys):
+    """`--velocity-blend K` sets the agents' `AgentConfig.velocity_blend_rad_s` (fly and
+    agent alike); left out, the agent's default stays; a negative K is refused."""
+    from groundstation.cli import _agent_overrides, _flight_config, build_parser
+    from groundstation.fly import default_agent_config
+    from offboard.agent import AgentConfig
+
+    fly = build_parser().parse_args(["fly", "m.yaml", "--sim", "--velocity-blend", "6"])
+    assert _flight_config(fly, live=False).agent.velocity_blend_rad_s == 6.0
+    agent = build_parser().parse_args(["agent", "--plan", "p.json", "--vehicle", "1",
+                                       "--connect", "udp://:14540", "--epoch", "0",
+                                       "--start-at", "1", "--velocity-blend", "0"])
+    assert default_agent_config(**_agent_overrides(agent)).velocity_blend_rad_s == 0.0
+    plain = build_parser().parse_args(["fly", "m.yaml", "--sim"])
+    assert (_flight_config(plain, live=False).agent.velocity_blend_rad_s
+            == AgentConfig().velocity_blend_rad_s)
+    with pytest.raises(SystemExit):
+        build_parser().parse_args(["fly", "m.yaml", "--sim", "--velocity-blend", "-1"])
+    assert "--velocity-blend" in capsys.readouterr().err
+
+
 def simulate(tmp_path, scenario: str, *extra: str) -> dict:
     """Run `coopmav simulate` (scenario: a file in scenarios/ or a path) into tmp_path."""
     assert main(["simulate", str(SCENARIOS / scenario), "--out", str(tmp_path), *extra]) == 0
