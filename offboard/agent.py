@@ -118,7 +118,16 @@ class AgentConfig:
     station that certifies the staging transits beforehand assumes.
     velocity_blend_rad_s: crossover k (rad/s) of the `ConsistentVelocity` the VT law damps
     (below it the derivative of the reported position, above it the reported velocity);
-    0 = the reported velocity as it is.
+    0 = the reported velocity as it is. 10: EKF2's v̂ drifts off d/dt p̂ by 0.3–0.6 m/s for
+    1–3 s, and the part of such a drift faster than k reaches the damped velocity, which
+    the law turns into ≈ (k_v/k_p) × that off the path: at k = 3, 0.1–0.13 m on top of a
+    ~0.1 m baseline (crossing vehicles at 0.25–0.27 m), at 10 about 0.04 m in replays of
+    the flown logs. Flown on PX4 SIH (tests/test_px4_sitl.py, 2 crossings and 2 two-agent
+    flights each, 12 vehicle tracks per k): that leak (0.5 s mean of the damped velocity
+    minus d/dt p̂) median 0.125 → 0.065 m/s, max ‖e_p‖ median 0.129 → 0.108 m, worst
+    0.171 → 0.139 m; the price, differenced position noise let through: the > 5 Hz part of
+    the damped velocity 14 → 16 mm/s, of the thrust command +25 %, of the roll/pitch rate
+    commands unchanged (≈ 0.15 rad/s). 30 is too noisy.
     boot_timeout_s: how long a booting vehicle (`BOOTING_STATES`) is waited for.
     """
 
@@ -133,7 +142,7 @@ class AgentConfig:
     telemetry_timeout_s: float = 0.5
     telemetry_wait_s: float = 5.0
     climb_first: bool = False
-    velocity_blend_rad_s: float = 3.0
+    velocity_blend_rad_s: float = 10.0
     boot_timeout_s: float = 30.0
 
     def __post_init__(self) -> None:

@@ -307,13 +307,14 @@ class ConsistentVelocity:
         ẋ = v̂ + k (p̂ − x),   v = ẋ   ⇒   V = s/(s + k) V̂ + k/(s + k) s P̂
 
     passes d/dt p̂ below k (rad/s), where those errors live, and v̂ above it (no differenced
-    noise). Discrete, per sample: x is predicted by the trapezoid of v̂, the miss
-    e = p̂ − x_pred gives v = v̂ + g e with g = (1 − e^(−k dt))/dt, and x advances by
-    g dt e, i.e. x integrates v; so a v̂ that is p̂'s derivative (an ideal estimate, the
-    mock) comes out unchanged, a constant disagreement δ decays exactly as δ e^(−k t), and
-    v has no residual bias. k = 0 returns v̂ as reported. `update` takes one sample: t in
-    seconds of the estimator's own clock (PX4 time_boot_ms), p, v (3,) ENU; a repeated t
-    returns the last output, a gap over `max_gap_s` or a non-finite sample restarts it.
+    noise; the agent's k, and why: `AgentConfig.velocity_blend_rad_s`). Discrete, per
+    sample: x is predicted by the trapezoid of v̂, the miss e = p̂ − x_pred gives v = v̂ + g
+    e with g = (1 − e^(−k dt))/dt, and x advances by g dt e, i.e. x integrates v; so a v̂
+    that is p̂'s derivative (an ideal estimate, the mock) comes out unchanged, a constant
+    disagreement δ decays exactly as δ e^(−k t), and v has no residual bias. k = 0 returns
+    v̂ as reported. `update` takes one sample: t in seconds of the estimator's own clock
+    (PX4 time_boot_ms), p, v (3,) ENU; a repeated t returns the last output, a gap over
+    `max_gap_s` or a non-finite sample restarts it.
     """
 
     def __init__(self, k_rad_s: float, max_gap_s: float = 0.5) -> None:

@@ -519,7 +519,7 @@ def test_consistent_velocity_passes_a_velocity_that_is_the_positions_derivative(
         np.testing.assert_allclose(f.update(t, p, v), v, atol=1e-12)
 
 
-@pytest.mark.parametrize("k", [1.5, 3.0])
+@pytest.mark.parametrize("k", [1.5, 3.0, 10.0])
 def test_consistent_velocity_removes_a_slow_velocity_error_at_rate_k(k):
     """v̂ = ṗ + δ with a constant δ (the reported velocity disagrees with the reported
     position's derivative): the output tends to ṗ, the error decaying as e^(−k t); a fast
