@@ -42,7 +42,7 @@ FLY_TIMEOUT_S = 300.0
 #: Bound on ‖e_p‖ = ‖p_d − p̂‖ while tracking on PX4 SITL, per vehicle (m). p̂ is EKF2's
 #: estimate, what the VT law tracks (its own error against SIH's truth, 0.2–0.5 m, is the
 #: estimator's, beyond any tracking law). Issue 11 asks 0.2 m: the crossing's vehicles
-#: stayed at 0.08–0.14 m in 8 measured tracks (0.12–0.17 m, at worst 0.27 m, with a
+#: stayed at 0.08–0.14 m in 12 measured tracks (0.12–0.17 m, at worst 0.27 m, with a
 #: velocity blend of 3 rad/s: `AgentConfig.velocity_blend_rad_s`), and an EKF2 position
 #: correction (p̂ moving 0.6 m against the truth in 2–3 s) has taken one of 12 measured
 #: vehicle flights to 0.24 m; the test
