@@ -125,9 +125,10 @@ class AgentConfig:
     the flown logs. Flown on PX4 SIH (tests/test_px4_sitl.py, 2 crossings and 2 two-agent
     flights each, 12 vehicle tracks per k): that leak (0.5 s mean of the damped velocity
     minus d/dt p̂) median 0.125 → 0.065 m/s, max ‖e_p‖ median 0.129 → 0.108 m, worst
-    0.171 → 0.139 m (one later k = 10 agent flight: 0.183 m); the price, differenced position noise let through: the > 5 Hz part of
-    the damped velocity 14 → 16 mm/s, of the thrust command +25 %, of the roll/pitch rate
-    commands unchanged (≈ 0.15 rad/s). 30 is too noisy.
+    0.171 → 0.139 m (one later k = 10 agent flight: 0.183 m); the price, differenced
+    position noise let through: the > 5 Hz part of the damped velocity 14 → 16 mm/s, of
+    the thrust command +25 %, of the roll/pitch rate commands unchanged (≈ 0.15 rad/s).
+    30 is too noisy.
     boot_timeout_s: how long a booting vehicle (`BOOTING_STATES`) is waited for.
     """
 
