@@ -21,7 +21,7 @@ against their schedule as their cycle logs record it (ms, mission clock), the mo
 time factor, the frames per second the client received and their size, the server thread's
 CPU time per frame (median, ms: the snapshot and its JSON, which the bench makes twice: the
 figure is an upper bound), in the process layout each worker's CPU time per report of its
-vehicles (its reporting thread's, mean over every report), the CPU of the whole
+vehicles (the CPU time its agent loop spent on them, mean over every report), the CPU of the whole
 run in cores (CPU seconds of the ground station and every child it waited for — mock,
 workers, the WebSocket client — per wall second), the 1-minute load average before the
 run, and the ratios on / off of the cycle-period p50 and p99 and of

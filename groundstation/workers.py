@@ -15,9 +15,11 @@ vehicles' cycle logs and γ histories into the run directory and sends back its 
 reports, γ counters (its endpoints' and its hub's) and PX4's words (STATUSTEXTs) heard
 during the flight. While a live view watches (`WorkerJob.live_hz` > 0: the terminal table,
 the web view), each worker also reports its vehicles as the ground station's own agents
-would show them (`groundstation.live.vehicle_snapshot`, from a thread of its own at that
-rate; `AgentWorkers.live`), so `groundstation.live.fleet_snapshot` shows the same fleet in
-either layout.
+would show them (`groundstation.live.vehicle_snapshot`, at that rate; `AgentWorkers.live`),
+so `groundstation.live.fleet_snapshot` shows the same fleet in either layout. The reports
+are made in the agent loop's own idle time, between the agents' slots (`IdleReports`, the
+`idle` hook of `run_agents`), not from a second thread: one that held the GIL when an
+agent's slot came would delay its setpoint, and the loop's deadlines come first.
 
 Safety: the ground station watches every worker. One that exits before its agents finished
 (killed, crashed) leaves its vehicles without setpoints: the ground station reopens their
@@ -36,8 +38,8 @@ import dataclasses
 import math
 import multiprocessing
 import signal
-import threading
 import time
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
@@ -84,7 +86,7 @@ class WorkerResult:
     """A worker's last word: its agents' reports and γ endpoint counters (by vehicle id)
     and its γ hub's, PX4's STATUSTEXTs heard on its links ((t, severity, text) by vehicle
     id), why it stopped early, if it did, and the live reports it made (`live_reports`) and
-    their CPU time (`live_cpu_s`, its reporting thread's: what a watching view cost it)."""
+    their CPU time (`live_cpu_s`: what a watching view cost it)."""
 
     reports: Mapping[int, AgentReport] = field(default_factory=dict)
     gamma_stats: Mapping[int, TransportStats] = field(default_factory=dict)
@@ -102,65 +104,112 @@ def split_fleet(ids: Sequence[int], processes: int) -> list[tuple[int, ...]]:
     return [tuple(ids[k * n // w:(k + 1) * n // w]) for k in range(w)]
 
 
-class _LiveReporter:
-    """Worker: every 1/`job.live_hz` s (from a thread of its own, reading what the agents
-    publish, as the ground station's live views do) its vehicles' `RemoteVehicle`s sent to
-    the ground station as ("live", {vehicle id: RemoteVehicle}), each vehicle's messages
-    only when they changed (else None: the last ones sent stand); sends hold `lock`.
-    `reports` and `cpu_s` count the reports made and the thread's CPU time for them."""
+class IdleReports:
+    """Reports made in a loop's idle time, `rate_hz` a second of `clock` (mission time), no
+    thread of their own: `idle(deadline)` is the hook `offboard.agent.run_agents` calls in
+    each gap of its schedule (after an agent's step, before the wait for the next slot or
+    round), and does what fits before `deadline`. A report falls due every 1/`rate_hz` s
+    (the first at once; more than a period behind, the grid starts again from now: no
+    burst); it gathers `n` parts (`part(k)`, k = 0 … n−1, in order) and hands them to
+    `send` (False: nobody listens any more, no report after). A part is taken only while
+    the gap still holds what a part takes (`PART_QUANTILE` of the last parts' durations,
+    measured on `clock`; nothing measured yet: the first part is taken), the send only
+    while it holds what a send takes: what does not fit waits for a later gap — the loop's
+    deadline comes first, and a late round (no gap) gets no report work at all. `final()`
+    makes a whole report at once (after the loop). `reports`, `parts` and `cpu_s` count the
+    reports sent, the parts taken and the thread CPU time spent on them."""
 
-    def __init__(self, job: WorkerJob, conn: Connection, lock: threading.Lock,
-                 agents: Sequence[VehicleAgent], links: Sequence[VehicleLink],
-                 coordinators: Sequence[ConsensusCoordinator], clock: Clock) -> None:
-        self.job, self.conn, self.lock, self.clock = job, conn, lock, clock
+    #: Quantile of the recent parts' (sends') durations a gap must hold for one more.
+    PART_QUANTILE = 0.9
+
+    def __init__(self, clock: Clock, rate_hz: float, n: int, part: Callable[[int], Any],
+                 send: Callable[[list[Any]], bool]) -> None:
+        if rate_hz <= 0.0 or n < 1:
+            raise ValueError(f"IdleReports: rate_hz > 0 and n >= 1 needed, got {rate_hz}, {n}")
+        self.clock, self.period, self.n, self.part, self.send = clock, 1.0 / rate_hz, n, part, send
+        self.reports = self.parts = 0
+        self.cpu_s = 0.0
+        self._t_due = clock.now()
+        self._gathered: list[Any] | None = None  # the report being gathered
+        self._part_s: deque[float] = deque(maxlen=4 * n)
+        self._send_s: deque[float] = deque(maxlen=16)
+        self._open = True
+
+    def _needs(self, durations: deque[float]) -> float:
+        if not durations:
+            return 0.0
+        ordered = sorted(durations)
+        return ordered[min(int(self.PART_QUANTILE * len(ordered)), len(ordered) - 1)]
+
+    def idle(self, deadline: float) -> None:
+        if not self._open:
+            return
+        now = self.clock.now()
+        if self._gathered is None:
+            if now < self._t_due:
+                return
+            self._gathered = []
+            self._t_due += self.period
+            if self._t_due <= now:
+                self._t_due = now + self.period
+        cpu0 = time.thread_time()
+        try:
+            while (len(self._gathered) < self.n
+                   and now + self._needs(self._part_s) <= deadline):
+                self._gathered.append(self.part(len(self._gathered)))
+                t = self.clock.now()
+                self._part_s.append(t - now)
+                self.parts += 1
+                now = t
+            if len(self._gathered) == self.n and now + self._needs(self._send_s) <= deadline:
+                report, self._gathered = self._gathered, None
+                self._open = self.send(report)
+                self._send_s.append(self.clock.now() - now)
+                self.reports += 1
+        finally:
+            self.cpu_s += time.thread_time() - cpu0
+
+    def final(self) -> None:
+        """A whole report at once (the loop has ended: no deadline)."""
+        if self._open:
+            cpu0 = time.thread_time()
+            self._open = self.send([self.part(k) for k in range(self.n)])
+            self.reports += 1
+            self.parts += self.n
+            self.cpu_s += time.thread_time() - cpu0
+
+
+class _LiveVehicles:
+    """Worker: its vehicles as the ground station's live views would read them, one part
+    of an `IdleReports` each — vehicle k's `RemoteVehicle` (`groundstation.live.
+    vehicle_snapshot`) with its messages only when they changed since its last part (else
+    None: the last ones sent stand) — and their send to the ground station as ("live",
+    {vehicle id: RemoteVehicle})."""
+
+    def __init__(self, job: WorkerJob, conn: Connection, agents: Sequence[VehicleAgent],
+                 links: Sequence[VehicleLink], coordinators: Sequence[ConsensusCoordinator],
+                 clock: Clock) -> None:
+        self.conn, self.clock = conn, clock
         self.vehicles = list(zip(job.ids, (job.plan.curve(v) for v in job.ids), agents, links,
                                  coordinators, strict=True))
         self._said: dict[int, tuple[int, object]] = {}  # vid → (count, last) of its messages
-        self.reports = 0
-        self.cpu_s = 0.0
-        self._stop = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="live-report", daemon=True)
 
-    def start(self) -> _LiveReporter:
-        self._thread.start()
-        return self
-
-    def stop(self) -> None:
-        """End the thread, then send a last report (the agents' final phases)."""
-        self._stop.set()
-        self._thread.join(timeout=WORKER_STOP_TIMEOUT_S)
-        self._send()
-
-    def report(self) -> dict[int, RemoteVehicle]:
+    def part(self, k: int) -> tuple[int, RemoteVehicle]:
         from groundstation.live import RemoteVehicle, latest_messages, vehicle_snapshot
 
+        vid, curve, agent, link, coord = self.vehicles[k]
         t = self.clock.now()
-        out = {}
-        for vid, curve, agent, link, coord in self.vehicles:
-            snap, messages = vehicle_snapshot(vid, curve, t, agent, link, coord)
-            said = (len(messages), messages[-1] if messages else None)
-            changed = self._said.get(vid) != said
-            self._said[vid] = said
-            out[vid] = RemoteVehicle(t, snap, latest_messages(messages) if changed else None)
-            time.sleep(0)  # let the agents' thread have the GIL between vehicles (~0.1 ms)
-        return out
+        snap, messages = vehicle_snapshot(vid, curve, t, agent, link, coord)
+        said = (len(messages), messages[-1] if messages else None)
+        changed = self._said.get(vid) != said
+        self._said[vid] = said
+        return vid, RemoteVehicle(t, snap, latest_messages(messages) if changed else None)
 
-    def _run(self) -> None:
-        period = 1.0 / self.job.live_hz
-        while not self._stop.wait(period) and self._send():
-            pass
-
-    def _send(self) -> bool:
-        t0 = time.thread_time()
-        report = self.report()
+    def send(self, parts: list[tuple[int, RemoteVehicle]]) -> bool:
         try:
-            with self.lock:
-                self.conn.send(("live", report))
+            self.conn.send(("live", dict(parts)))
         except OSError:  # the ground station went away
             return False
-        finally:
-            self.reports += 1
-            self.cpu_s += time.thread_time() - t0
         return True
 
 
@@ -181,8 +230,7 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
     links, agents, coordinators = [], [], []
     transports: list[HubEndpoint] = []
     hub: GammaHub | None = None
-    reporter: _LiveReporter | None = None
-    send_lock = threading.Lock()
+    reporter: IdleReports | None = None
     result = WorkerResult()
     with ShutdownSignals("coopmav agent worker"):
         signal.signal(signal.SIGINT, signal.SIG_IGN)  # the ground station decides (SIGTERM)
@@ -213,9 +261,10 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                 coordinators.append(coord)
                 agents.append(agent)
             if job.live_hz > 0.0:
-                reporter = _LiveReporter(job, conn, send_lock, agents, links, coordinators,
-                                         clock).start()
-            reports = run_agents(agents, clock, rate_hz=cfg.agent.rate_hz, timeout_s=timeout_s)
+                live = _LiveVehicles(job, conn, agents, links, coordinators, clock)
+                reporter = IdleReports(clock, job.live_hz, len(agents), live.part, live.send)
+            reports = run_agents(agents, clock, rate_hz=cfg.agent.rate_hz, timeout_s=timeout_s,
+                                 idle=None if reporter is None else reporter.idle)
             result = WorkerResult(reports=dict(zip(job.ids, reports, strict=True)))
         except KeyboardInterrupt as exc:  # SIGTERM from the ground station: run_agents has
             # aborted the agents (those in the air were sent NAV_LAND)
@@ -231,7 +280,7 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                                   error=f"{type(exc).__name__}: {exc}")
         finally:
             if reporter is not None:
-                reporter.stop()
+                reporter.final()  # the agents' final phases
             for vid, coord in zip(job.ids, coordinators, strict=False):
                 coord.write_history(job.out_dir / f"gamma_{vid}.jsonl")
             result = WorkerResult(
@@ -252,8 +301,7 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
             for link in links:
                 link.close()
             try:
-                with send_lock:
-                    conn.send(("done", result))
+                conn.send(("done", result))
             except OSError:
                 pass
 

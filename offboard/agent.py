@@ -48,7 +48,7 @@ import dataclasses
 import enum
 import gc
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
 
@@ -668,10 +668,16 @@ class VehicleAgent:
 
 
 def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float | None = None,
-               timeout_s: float = math.inf) -> list[AgentReport]:
+               timeout_s: float = math.inf, idle: Callable[[float], None] | None = None
+               ) -> list[AgentReport]:
     """Serve many agents from one thread: each cycle polls every agent's link (links
     connected with `background=False`) and steps it, at `rate_hz` (default: the first
-    agent's) on `clock`, until all are done or `timeout_s` passes."""
+    agent's) on `clock`, until all are done or `timeout_s` passes. `idle(deadline)`, if
+    given, is the caller's work done in the loop's idle time, in its thread (the agent
+    workers' live reports, `groundstation.workers.IdleReports`): called after each agent's
+    step when the wait for the next slot or round has not already passed, with the clock
+    time that wait ends; it must return by then (what does not fit waits for a later gap),
+    and a round running late calls it not at all."""
     if not agents:
         return []
     period = 1.0 / (rate_hz if rate_hz is not None else agents[0].config.rate_hz)
@@ -690,6 +696,12 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
     # the next one, started at once, so the loop keeps its rate; one more than a period
     # behind, the schedule starts again from now (a stall does not become a burst).
     slot = period / len(agents)
+
+    def wait(t: float) -> None:
+        if idle is not None and clock.now() < t:
+            idle(t)
+        clock.sleep_until(t)
+
     try:
         while not all(a.done for a in agents):
             if clock.now() >= t_end:
@@ -700,7 +712,7 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
             for k, a in enumerate(agents):
                 t_slot = t_next + k * slot
                 if k:
-                    clock.sleep_until(t_slot)
+                    wait(t_slot)
                 a.link.poll()  # finished agents' links too: heartbeats, HOLD resends
                 a.step(t_slot)
                 # Its setpoint is out: every LOG_FLUSH_ROUNDS rounds, in its own slot,
@@ -711,7 +723,7 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
             now = clock.now()
             if t_next < now - period:
                 t_next = now
-            clock.sleep_until(t_next)
+            wait(t_next)
     except KeyboardInterrupt as exc:
         for a in agents:  # those in the air are asked to land
             a.abort(f"interrupted ({exc})" if str(exc) else "interrupted")

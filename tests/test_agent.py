@@ -383,6 +383,90 @@ def test_run_agents_makes_up_a_late_round_and_starts_again_after_a_stall():
     np.testing.assert_allclose(t, [0.0, 0.05, 0.07, 0.09], atol=1e-9)
 
 
+def test_run_agents_gives_its_idle_time_to_the_hook_and_nothing_of_a_late_round():
+    # 2 agents at 50 Hz (slots 10 ms apart), 1 ms steps, but agent 0's third step takes
+    # 25 ms: that round's gap before agent 1 and its end are late (no call); the round made
+    # up after it starts at once, its gap before agent 1 shorter, but there.
+    clock = ManualClock(0.0)
+    calls: list[tuple[float, float]] = []
+
+    def idle(deadline: float) -> None:
+        calls.append((clock.now(), deadline))
+
+    agents = [_TimedAgent(clock, [0.001, 0.001, 0.001, 0.025], 5),
+              _TimedAgent(clock, [0.001], 5)]
+    run_agents(agents, clock, rate_hz=50.0, idle=idle)
+    assert all(now < deadline for now, deadline in calls)
+    deadlines = [d for _, d in calls]
+    np.testing.assert_allclose(deadlines, [0.01, 0.02, 0.03, 0.04, 0.07, 0.08, 0.09, 0.1],
+                               atol=1e-9)
+    # Every call came after a step, and its deadline is when the next step began (the last:
+    # the end of the last round).
+    starts = sorted(t for a in agents for t, _ in a.seen)
+    for now, deadline in calls[:-1]:
+        assert min(t for t in starts if t > now) == pytest.approx(deadline)
+
+
+def test_run_agents_calls_the_hook_in_every_gap_of_an_on_time_round():
+    clock = ManualClock(0.0)
+    calls: list[float] = []
+    agents = [_TimedAgent(clock, [0.001], 4) for _ in range(4)]
+    run_agents(agents, clock, rate_hz=50.0, idle=calls.append)
+    # 4 gaps a round (3 between the slots, 1 at its end; the last round's end too).
+    assert len(calls) == 4 * 4
+    np.testing.assert_allclose(calls, 0.005 * np.arange(1, 17), atol=1e-9)
+
+
+def test_idle_reports_come_at_their_rate_in_mission_time_and_skip_late_rounds():
+    """The agent workers' live reports (`groundstation.workers.IdleReports`) in run_agents'
+    idle time: 3 agents at 50 Hz, reports of 3 parts (0.2 ms each) at 10 Hz. For 15
+    rounds in the middle agent 0's step takes 19.5 ms: every round is late, no gap, and
+    no report work is done then; before and after, reports start every 0.1 s of mission
+    time (within a slot), and no hook call ever ends past its deadline."""
+    from groundstation.workers import IdleReports
+
+    clock = ManualClock(0.0)
+    parts: list[float] = []  # clock time each part was taken
+    sends: list[tuple[float, list]] = []
+
+    def part(k: int) -> int:
+        parts.append(clock.now())
+        clock.advance(0.0002)
+        return k
+
+    def send(report: list) -> bool:
+        sends.append((clock.now(), report))
+        return True
+
+    reports = IdleReports(clock, 10.0, 3, part, send)
+    overran: list[float] = []
+
+    def idle(deadline: float) -> None:
+        reports.idle(deadline)
+        if clock.now() > deadline + 1e-12:
+            overran.append(clock.now() - deadline)
+
+    costs = [0.001] * 25 + [0.0195] * 15 + [0.001] * 30
+    agents = [_TimedAgent(clock, costs, 70)] + [_TimedAgent(clock, [0.001], 70)
+                                                 for _ in range(2)]
+    run_agents(agents, clock, rate_hz=50.0, idle=idle)
+    assert overran == []
+    assert all(report == [0, 1, 2] for _, report in sends)
+    starts = np.array(parts[::3])  # each report's first part
+    assert len(parts) == 3 * len(sends) and reports.reports == len(sends)
+    # The slow rounds: from agent 0's first slow step (its 25th) to its next fast one.
+    t0 = np.array([t for t, _ in agents[0].seen])
+    slow = (t0[24], t0[39])
+    assert not any(slow[0] <= t < slow[1] for t in parts)
+    before, after = starts[starts < slow[0]], starts[starts >= slow[1]]
+    slot = 0.02 / 3
+    np.testing.assert_allclose(before, 0.1 * np.arange(len(before)), atol=slot)
+    assert len(before) == 5  # 0 … 0.4 s; agent 0's slow steps begin at 0.48 s
+    gaps = np.diff(after)
+    assert len(after) >= 3 and np.all(gaps >= 0.1 - 1e-9) and np.all(gaps <= 0.1 + slot)
+    assert after[0] - slow[1] <= slot  # the report due during the slow rounds comes first
+
+
 vec3 = st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3).map(np.array)
 
 
