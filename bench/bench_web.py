@@ -21,8 +21,9 @@ against their schedule as their cycle logs record it (ms, mission clock), the mo
 time factor, the frames per second the client received and their size, the server thread's
 CPU time per frame (median, ms: the snapshot and its JSON, which the bench makes twice: the
 figure is an upper bound), in the process layout each worker's CPU time per report of its
-vehicles (the CPU time its agent loop spent on them, mean over every report), the CPU of the whole
-run in cores (CPU seconds of the ground station and every child it waited for — mock,
+vehicles (the CPU time its agent loop spent on them, mean over every report) and its
+reports per second of flight (the view's rate when the loop's idle time holds them), the
+CPU of the whole run in cores (CPU seconds of the ground station and every child it waited for — mock,
 workers, the WebSocket client — per wall second), the 1-minute load average before the
 run, and the ratios on / off of the cycle-period p50 and p99 and of
 the jitter p99 (same process, interleaved runs). Target: frames ≥ 10 Hz for 32 vehicles with
@@ -207,6 +208,9 @@ def fly_once(n: int, rate_hz: float, view: bool, client_kind: str = "ws",
             made = [r for r in workers.results.values() if r.live_reports]
             out["report_ms"] = (1e3 * sum(r.live_cpu_s for r in made)
                                 / max(sum(r.live_reports for r in made), 1))
+            t = np.concatenate([load_vehicle(Path(tmp), vid).cycles["t"] for vid in plan.ids])
+            out["report_hz"] = (sum(r.live_reports for r in made) / len(workers.jobs)
+                                / max(float(t.max() - t.min()), 1e-9))
         periods = (logged_periods(Path(tmp), plan.ids) if agent_processes > 1 else
                    np.concatenate([np.diff(stamps) for stamps in STEPS.values()]))
         jitter = logged_jitter(Path(tmp), plan.ids)
@@ -248,7 +252,8 @@ def main(argv=None) -> None:
           f"{load0:.2f} at the start")
     print(f"{'n':>3} {'view':<5} {'period p50 ms':>13} {'p99 ms':>8} {'|jitter| p99 ms':>16} "
           f"{'mock RTF':>9} {'arrived':>8} {'CPU cores':>9} {'client fps':>11} "
-          f"{'KB/frame':>9} {'frame CPU ms':>12} {'report CPU ms':>13} {'load':>5}")
+          f"{'KB/frame':>9} {'frame CPU ms':>12} {'report CPU ms':>13} {'reports/s':>9} "
+          f"{'load':>5}")
     verdicts = []
     for n in args.vehicles:
         runs: dict[bool, list[dict]] = {False: [], True: []}
@@ -262,8 +267,8 @@ def main(argv=None) -> None:
             return statistics.median(r[key] for r in runs[view])
 
         for view in (False, True):
-            report = (f"{med(view, 'report_ms'):>13.2f}" if view and workers > 1
-                      else f"{'—':>13}")
+            report = (f"{med(view, 'report_ms'):>13.2f} {med(view, 'report_hz'):>9.1f}"
+                      if view and workers > 1 else f"{'—':>13} {'—':>9}")
             extra = (f"{med(view, 'fps'):>11.1f} {med(view, 'kb'):>9.1f} "
                      f"{med(view, 'snap_ms'):>12.2f} {report}" if view else
                      f"{'—':>11} {'—':>9} {'—':>12} {report}")

@@ -112,15 +112,20 @@ class IdleReports:
     (the first at once; more than a period behind, the grid starts again from now: no
     burst); it gathers `n` parts (`part(k)`, k = 0 … n−1, in order) and hands them to
     `send` (False: nobody listens any more, no report after). A part is taken only while
-    the gap still holds what a part takes (`PART_QUANTILE` of the last parts' durations,
-    measured on `clock`; nothing measured yet: the first part is taken), the send only
-    while it holds what a send takes: what does not fit waits for a later gap — the loop's
-    deadline comes first, and a late round (no gap) gets no report work at all. `final()`
-    makes a whole report at once (after the loop). `reports`, `parts` and `cpu_s` count the
-    reports sent, the parts taken and the thread CPU time spent on them."""
+    the gap still holds what a part takes (`PART_QUANTILE` of the durations of the last
+    parts, measured on `clock`, from the last `FORGET_PERIODS` report periods: an outlier,
+    a part preempted, does not hold reporting off for longer; none: a part is taken), the
+    send only while it holds what a send takes: what does not fit waits for a later gap —
+    the loop's deadline comes first, and a late round (no gap) gets no report work at all.
+    `whole()` makes a whole report at once, without deadline: before the loop (first
+    calls' costs — imports, caches — paid out of it) and after it (the agents' final
+    phases). `reports`, `parts` and `cpu_s` count the reports sent, the parts taken and the
+    thread CPU time spent on them."""
 
     #: Quantile of the recent parts' (sends') durations a gap must hold for one more.
     PART_QUANTILE = 0.9
+    #: Report periods after which a part's (send's) duration is forgotten.
+    FORGET_PERIODS = 10
 
     def __init__(self, clock: Clock, rate_hz: float, n: int, part: Callable[[int], Any],
                  send: Callable[[list[Any]], bool]) -> None:
@@ -131,14 +136,17 @@ class IdleReports:
         self.cpu_s = 0.0
         self._t_due = clock.now()
         self._gathered: list[Any] | None = None  # the report being gathered
-        self._part_s: deque[float] = deque(maxlen=4 * n)
-        self._send_s: deque[float] = deque(maxlen=16)
+        self._part_s: deque[tuple[float, float]] = deque(maxlen=4 * n)  # (t, duration)
+        self._send_s: deque[tuple[float, float]] = deque(maxlen=16)
         self._open = True
 
-    def _needs(self, durations: deque[float]) -> float:
+    def _needs(self, durations: deque[tuple[float, float]], now: float) -> float:
+        forget = now - self.FORGET_PERIODS * self.period
+        while durations and durations[0][0] < forget:
+            durations.popleft()
         if not durations:
             return 0.0
-        ordered = sorted(durations)
+        ordered = sorted(dt for _, dt in durations)
         return ordered[min(int(self.PART_QUANTILE * len(ordered)), len(ordered) - 1)]
 
     def idle(self, deadline: float) -> None:
@@ -155,22 +163,24 @@ class IdleReports:
         cpu0 = time.thread_time()
         try:
             while (len(self._gathered) < self.n
-                   and now + self._needs(self._part_s) <= deadline):
+                   and now + self._needs(self._part_s, now) <= deadline):
                 self._gathered.append(self.part(len(self._gathered)))
                 t = self.clock.now()
-                self._part_s.append(t - now)
+                self._part_s.append((t, t - now))
                 self.parts += 1
                 now = t
-            if len(self._gathered) == self.n and now + self._needs(self._send_s) <= deadline:
+            if (len(self._gathered) == self.n
+                    and now + self._needs(self._send_s, now) <= deadline):
                 report, self._gathered = self._gathered, None
                 self._open = self.send(report)
-                self._send_s.append(self.clock.now() - now)
+                t = self.clock.now()
+                self._send_s.append((t, t - now))
                 self.reports += 1
         finally:
             self.cpu_s += time.thread_time() - cpu0
 
-    def final(self) -> None:
-        """A whole report at once (the loop has ended: no deadline)."""
+    def whole(self) -> None:
+        """A whole report at once (out of the loop: no deadline)."""
         if self._open:
             cpu0 = time.thread_time()
             self._open = self.send([self.part(k) for k in range(self.n)])
@@ -263,6 +273,7 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
             if job.live_hz > 0.0:
                 live = _LiveVehicles(job, conn, agents, links, coordinators, clock)
                 reporter = IdleReports(clock, job.live_hz, len(agents), live.part, live.send)
+                reporter.whole()  # the fleet at the start, first calls' costs out of the loop
             reports = run_agents(agents, clock, rate_hz=cfg.agent.rate_hz, timeout_s=timeout_s,
                                  idle=None if reporter is None else reporter.idle)
             result = WorkerResult(reports=dict(zip(job.ids, reports, strict=True)))
@@ -280,7 +291,7 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                                   error=f"{type(exc).__name__}: {exc}")
         finally:
             if reporter is not None:
-                reporter.final()  # the agents' final phases
+                reporter.whole()  # the agents' final phases
             for vid, coord in zip(job.ids, coordinators, strict=False):
                 coord.write_history(job.out_dir / f"gamma_{vid}.jsonl")
             result = WorkerResult(

@@ -467,6 +467,31 @@ def test_idle_reports_come_at_their_rate_in_mission_time_and_skip_late_rounds():
     assert after[0] - slow[1] <= slot  # the report due during the slow rounds comes first
 
 
+def test_idle_reports_forget_a_slow_part():
+    # The first part takes 12 ms (a first call, a preemption), more than any gap of 3 agents
+    # at 50 Hz (5.7 ms): parts wait until its duration is forgotten (FORGET_PERIODS report
+    # periods), then reports go on at their rate.
+    from groundstation.workers import IdleReports
+
+    clock = ManualClock(0.0)
+    parts: list[float] = []
+
+    def part(k: int) -> int:
+        parts.append(clock.now())
+        clock.advance(0.012 if len(parts) == 1 else 0.0002)
+        return k
+
+    reports = IdleReports(clock, 10.0, 3, part, lambda report: True)
+    agents = [_TimedAgent(clock, [0.001], 150) for _ in range(3)]
+    run_agents(agents, clock, rate_hz=50.0, idle=reports.idle)
+    forgotten = parts[0] + 0.012 + IdleReports.FORGET_PERIODS * 0.1
+    slot = 0.02 / 3
+    assert forgotten - 1e-9 <= parts[1] <= forgotten + slot  # the first report goes on
+    starts = np.array(parts[3::3])  # the reports after it
+    assert len(parts) % 3 == 0 and reports.reports == len(parts) // 3
+    assert len(starts) >= 3 and np.all(np.diff(starts) <= 0.1 + slot)
+
+
 vec3 = st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3).map(np.array)
 
 
