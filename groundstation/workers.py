@@ -113,8 +113,10 @@ class IdleReports:
     burst); it gathers `n` parts (`part(k)`, k = 0 … n−1, in order) and hands them to
     `send` (False: nobody listens any more, no report after). A part is taken only while
     the gap still holds what a part takes (`PART_QUANTILE` of the durations of the last
-    parts, measured on `clock`, from the last `FORGET_PERIODS` report periods: an outlier,
-    a part preempted, does not hold reporting off for longer; none: a part is taken), the
+    parts, measured on `clock`: the median, as a part preempted by another process measures
+    long, though the loop would have waited as long without it; from the last
+    `FORGET_PERIODS` report periods, so that outliers do not hold reporting off for longer;
+    none: a part is taken), the
     send only while it holds what a send takes: what does not fit waits for a later gap —
     the loop's deadline comes first, and a late round (no gap) gets no report work at all.
     `whole()` makes a whole report at once, without deadline: before the loop (first
@@ -123,7 +125,7 @@ class IdleReports:
     thread CPU time spent on them."""
 
     #: Quantile of the recent parts' (sends') durations a gap must hold for one more.
-    PART_QUANTILE = 0.9
+    PART_QUANTILE = 0.5
     #: Report periods after which a part's (send's) duration is forgotten.
     FORGET_PERIODS = 10
 
