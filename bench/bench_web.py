@@ -23,8 +23,9 @@ CPU time per frame (median, ms: the snapshot and its JSON, which the bench makes
 figure is an upper bound), in the process layout each worker's CPU time per report of its
 vehicles (the CPU time its agent loop spent on them, mean over every report) and its
 reports per second of flight (the view's rate when the loop's idle time holds them), the
-CPU of the whole run in cores (CPU seconds of the ground station and every child it waited for — mock,
-workers, the WebSocket client — per wall second), the 1-minute load average before the
+CPU of the whole run in cores (CPU seconds of the ground station and every child it waited
+for — mock, workers, the WebSocket client — per wall second), the 1-minute load average
+before the
 run, and the ratios on / off of the cycle-period p50 and p99 and of
 the jitter p99 (same process, interleaved runs). Target: frames ≥ 10 Hz for 32 vehicles with
 the p99 cycle period within 10 % of the run without the view; a row also says whether the
