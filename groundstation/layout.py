@@ -8,11 +8,12 @@ function of the fleet size, the control rate and the machine's cores; explicit o
 (`--agent-processes N`, `--mock-process` / `--no-mock-process`) override it.
 
 The budgets are what `bench/bench_mission.py` measured on a 2-core machine at 50 Hz: with
-the mock and every agent in one process, 16 vehicles hold the loop rate and real time and
-24 do not (the mock at 0.65× real time); with the mock in its own process and the agents in
-3 workers, 32 hold (≈ 11 vehicles a worker). The load of a process grows with the
-vehicle-cycles it serves a second (telemetry decoded, γ received from every neighbour,
-setpoints sent), so the budgets are in vehicle-cycles per second.
+the mock and every agent in one process, 12 vehicles hold the loop rate and real time, 16
+hold the loop rate with the mock a little behind (0.98× real time) and 24 do not (0.65×);
+with the mock in its own process and the agents in 3 workers, 32 hold (≈ 11 vehicles a
+worker). The load of a process grows with the vehicle-cycles it serves a second (telemetry
+decoded, γ received from every neighbour, setpoints sent), so the budgets are in
+vehicle-cycles per second.
 """
 
 from __future__ import annotations
@@ -20,9 +21,10 @@ from __future__ import annotations
 import math
 from dataclasses import dataclass
 
-#: Vehicle-cycles per second one process holds with the mock fleet in it: 16 vehicles at
-#: 50 Hz (bench_mission, 2 cores; 24 did not hold).
-ONE_PROCESS_VEHICLE_HZ = 16 * 50.0
+#: Vehicle-cycles per second one process holds with the mock fleet in it: 12 vehicles at
+#: 50 Hz (bench_mission, 2 cores, quiet: 12 at RTF 1.000; 16 at 0.978-0.984, where 2
+#: workers held 1.000 with a quarter of the jitter).
+ONE_PROCESS_VEHICLE_HZ = 12 * 50.0
 #: Vehicle-cycles per second one agent worker holds: 32 vehicles at 50 Hz over 3 workers
 #: held (bench_mission, 2 cores), 11 vehicles at 50 Hz each.
 WORKER_VEHICLE_HZ = 11 * 50.0

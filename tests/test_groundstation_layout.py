@@ -22,7 +22,7 @@ def test_a_fleet_one_process_holds_stays_in_one_process():
 
 
 def test_beyond_one_process_the_mock_and_the_agents_get_processes_by_their_budget():
-    for vehicles, rate in ((32, 50.0), (24, 50.0), (17, 50.0), (16, 100.0), (64, 50.0)):
+    for vehicles, rate in ((32, 50.0), (24, 50.0), (17, 50.0), (13, 50.0), (16, 100.0), (64, 50.0)):
         load = vehicles * rate
         assert load > ONE_PROCESS_VEHICLE_HZ
         lay = choose_layout(vehicles, rate, 2, sim=True)
