@@ -44,6 +44,7 @@ from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from multiprocessing.connection import Connection, wait
 from pathlib import Path
+from statistics import median_high
 from typing import TYPE_CHECKING, Any
 
 from offboard.agent import AgentReport, Phase
@@ -112,20 +113,18 @@ class IdleReports:
     (the first at once; more than a period behind, the grid starts again from now: no
     burst); it gathers `n` parts (`part(k)`, k = 0 … n−1, in order) and hands them to
     `send` (False: nobody listens any more, no report after). A part is taken only while
-    the gap still holds what a part takes (`PART_QUANTILE` of the durations of the last
-    parts, measured on `clock`: the median, as a part preempted by another process measures
-    long, though the loop would have waited as long without it; from the last
-    `FORGET_PERIODS` report periods, so that outliers do not hold reporting off for longer;
-    none: a part is taken), the
-    send only while it holds what a send takes: what does not fit waits for a later gap —
-    the loop's deadline comes first, and a late round (no gap) gets no report work at all.
+    the gap still holds what a part takes, and the send only while it holds what a send
+    takes: the median duration of the recent ones, measured on `clock` (the median, as a
+    part preempted by another process measures long though the loop would have waited as
+    long without it; recent: within the last `FORGET_PERIODS` report periods, so outliers do
+    not hold reporting off for longer; none yet: it is taken). What does not fit waits for a
+    later gap — the loop's deadline comes first, and a late round (no gap) gets no report
+    work at all.
     `whole()` makes a whole report at once, without deadline: before the loop (first
     calls' costs — imports, caches — paid out of it) and after it (the agents' final
     phases). `reports`, `parts` and `cpu_s` count the reports sent, the parts taken and the
     thread CPU time spent on them."""
 
-    #: Quantile of the recent parts' (sends') durations a gap must hold for one more.
-    PART_QUANTILE = 0.5
     #: Report periods after which a part's (send's) duration is forgotten.
     FORGET_PERIODS = 10
 
@@ -146,10 +145,7 @@ class IdleReports:
         forget = now - self.FORGET_PERIODS * self.period
         while durations and durations[0][0] < forget:
             durations.popleft()
-        if not durations:
-            return 0.0
-        ordered = sorted(dt for _, dt in durations)
-        return ordered[min(int(self.PART_QUANTILE * len(ordered)), len(ordered) - 1)]
+        return median_high(dt for _, dt in durations) if durations else 0.0
 
     def idle(self, deadline: float) -> None:
         if not self._open:

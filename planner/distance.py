@@ -165,17 +165,14 @@ class MinDistance:
     point_b: np.ndarray = field(repr=False)
 
 
-_new = object.__new__
-_setattr = object.__setattr__
-
-
 def _record(distance: float, lower: float, upper: float, t_a: float, t_b: float | None,
             point_a: np.ndarray, point_b: np.ndarray) -> MinDistance:
     """A `MinDistance` of the wrappers' own results, built without the frozen dataclass's
     per-field `object.__setattr__` (it has no __post_init__ to skip)."""
-    rec = _new(MinDistance)
-    _setattr(rec, "__dict__", {"distance": distance, "lower": lower, "upper": upper,
-                               "t_a": t_a, "t_b": t_b, "point_a": point_a, "point_b": point_b})
+    rec = object.__new__(MinDistance)
+    object.__setattr__(rec, "__dict__", {"distance": distance, "lower": lower, "upper": upper,
+                                         "t_a": t_a, "t_b": t_b, "point_a": point_a,
+                                         "point_b": point_b})
     return rec
 
 
@@ -220,16 +217,11 @@ def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDista
     if not (type(b) is np.ndarray and b.dtype is _FLOAT64 and b.shape == (d,)
             and b.strides == _UNIT_STRIDE and b.flags.writeable):
         b = _own_vector(point, "point", d)
-    if not (type(tol) is float and 0.0 < tol < inf):  # `check_tol`'s fast path, inline
-        tol = check_tol(tol)
     t, lower, upper, point_a, point_b = kernels.norm_search_one(
-        a, b, curve.t0, curve.tf, tol, 0.0, *norm_tables(n1 - 1))
+        a, b, curve.t0, curve.tf, check_tol(tol), 0.0, *norm_tables(n1 - 1))
     if not isfinite(upper):
         _check_point_result(point, "point", d)
-    rec = _new(MinDistance)  # `_record`, inline: its call is ~5 % of this wrapper
-    _setattr(rec, "__dict__", {"distance": upper, "lower": lower, "upper": upper, "t_a": t,
-                               "t_b": None, "point_a": point_a, "point_b": point_b})
-    return rec
+    return _record(upper, lower, upper, t, None, point_a, point_b)
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
@@ -316,10 +308,7 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
         A, B, t0, tf = a.cpts, b.cpts, a.t0, a.tf
     t, lower, upper, point_a, point_b = kernels.norm_search_one(  # b flattened: a fresh copy
         A, B.flatten(), t0, tf, tol, 0.0, *norm_tables(A.shape[1] - 1))
-    rec = _new(MinDistance)  # `_record`, inline: its call is ~3 % of this wrapper
-    _setattr(rec, "__dict__", {"distance": upper, "lower": lower, "upper": upper, "t_a": t,
-                               "t_b": t, "point_a": point_a, "point_b": point_b})
-    return rec
+    return _record(upper, lower, upper, t, t, point_a, point_b)
 
 
 @lru_cache(maxsize=128)

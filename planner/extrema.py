@@ -275,23 +275,6 @@ def norm_tables(n: int) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]
     return weights, _split_rows(2 * n, BRANCHING), basis_t, tau_seed
 
 
-@lru_cache(maxsize=128)
-def first_indices(p: int) -> tuple[np.ndarray, np.ndarray]:
-    """Read-only int64 index arrays (arange(p), zeros(p)) for `norm_search`: problem q
-    takes polygon q of A and the first (only) one of B."""
-    ia, ib = np.arange(p, dtype=np.int64), np.zeros(p, dtype=np.int64)
-    ia.flags.writeable = ib.flags.writeable = False
-    return ia, ib
-
-
-@lru_cache(maxsize=8)
-def origin_stack(d: int) -> np.ndarray:
-    """The origin of R^d as a read-only point stack (1, d, 1) for `norm_search`'s B."""
-    out = np.zeros((1, d, 1))
-    out.flags.writeable = False
-    return out
-
-
 def norm_search(A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray, t0: float,
                 tf: float, tol: float, radius: float = 0.0
                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
@@ -309,23 +292,6 @@ def norm_search(A: np.ndarray, B: np.ndarray, ia: np.ndarray, ib: np.ndarray, t0
     """
     return kernels.norm_search(A, B, ia, ib, t0, tf, tol, radius,
                                *norm_tables(A.shape[2] - 1))
-
-
-def _readonly_stack(cpts) -> np.ndarray:
-    """cpts as a read-only C-contiguous float64 array (a view when it already is one)."""
-    arr = np.ascontiguousarray(cpts, dtype=float).view()
-    arr.flags.writeable = False
-    return arr
-
-
-def min_norm_search_batch(cpts: np.ndarray, tol: float
-                          ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """`norm_search` about the origin for P control polygons cpts (P, d, N+1) in one
-    compiled call. Returns (tau, lower, dist), each (P,)."""
-    A = _readonly_stack(cpts)
-    tau, lower, _, _, dist = norm_search(A, origin_stack(A.shape[1]), *first_indices(len(A)),
-                                         0.0, 1.0, float(tol))  # on [0, 1], t = tau exactly
-    return tau, lower, dist
 
 
 def scalar_time(t0: float, tf: float, tau: float) -> float:

@@ -15,10 +15,10 @@ from planner.extrema import (
     max_speed,
     maximize,
     min_norm,
-    min_norm_search_batch,
     min_speed,
     minimize,
     minimize_coefficients,
+    norm_search,
     norm_sq_coefficients,
     norm_sq_rounding,
     norm_threshold,
@@ -208,7 +208,12 @@ def test_plain_and_fixed_thresholds_per_problem():
 def test_batch_norm_search_matches_single_searches():
     rng = np.random.default_rng(11)
     cpts = rng.normal(size=(7, 3, 9)) * 3.0
-    tau, lower, dist = min_norm_search_batch(cpts, 1e-7)
+    cpts.flags.writeable = False
+    origin = np.zeros((1, 3, 1))  # B: one point, the origin, for every problem
+    origin.flags.writeable = False
+    ia, ib = np.arange(7), np.zeros(7, dtype=np.int64)
+    ia.flags.writeable = ib.flags.writeable = False
+    tau, lower, _, _, dist = norm_search(cpts, origin, ia, ib, 0.0, 1.0, 1e-7)
     for k in range(7):
         single = min_norm(Bernstein(cpts[k]), 1e-7)
         attained = float(np.linalg.norm(Bernstein(cpts[k])(float(tau[k]))))
