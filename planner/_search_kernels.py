@@ -601,14 +601,19 @@ def norm_search(A, B, ia, ib, t0, tf, tol, radius, weights, split_t, basis_seed,
 def norm_search_one(a, b, t0, tf, tol, radius, weights, split_t, basis_seed, tau_seed):
     """`_norm_pair` for one problem, answered in the form a distance record takes:
     control polygon a (d, N+1), b the other's control points (d, N+1) or a point (d, 1),
-    flattened row-major to (d (N+1),) or (d,); [t0, tf] a's time interval. Callers pass
-    a read-only (a curve's control points) and b writable (a fresh array, or the caller's
-    own writable point): one JIT signature.
+    flattened row-major to (d (N+1),) or (d,); [t0, tf] a's time interval. a is
+    read-only (a curve's control points); b read-only (a view of a curve's) or writable
+    (the caller's point): the JIT compiles this entry for both, and `_norm_pair` once, for
+    the writable copy of b made here.
     Returns (t, lower, dist, point_a, point_b): t the time attaining dist (`_time`),
     points (d,).
     """
     d, n1 = a.shape
-    b2 = b.reshape((d, b.size // d))
+    m = b.size // d
+    b2 = np.empty((d, m))
+    for x in range(d):
+        for c in range(m):
+            b2[x, c] = b[x * m + c]
     point_a = np.empty(d)
     point_b = np.empty(d)
     tau, lower, dist = _norm_pair(a, b2, tol, radius, weights, split_t, basis_seed, tau_seed,

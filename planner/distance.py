@@ -60,12 +60,11 @@ SPATIAL_BRANCHING = 4
 SPATIAL_SEED_PER_DEGREE = 3
 
 _FLOAT64 = np.dtype(np.float64)  # a singleton: `a.dtype is _FLOAT64` for native float arrays
-_UNIT_STRIDE = (_FLOAT64.itemsize,)  # strides of a contiguous float64 vector
 
 
 def _vector(value, name: str, dim: int | None = None) -> np.ndarray:
     """value as a finite float64 vector of shape (d,) (d = dim if given), else ValueError;
-    value itself when it already is a C-contiguous float64 ndarray (`_own_vector` copies)."""
+    value itself when it already is a C-contiguous float64 ndarray."""
     if type(value) is np.ndarray and value.dtype is _FLOAT64 and value.ndim == 1:
         arr = np.ascontiguousarray(value)
     else:
@@ -79,15 +78,10 @@ def _vector(value, name: str, dim: int | None = None) -> np.ndarray:
     return arr
 
 
-def _own_vector(value, name: str, dim: int | None = None) -> np.ndarray:
-    """`_vector`, never value itself: a fresh (writable) array."""
-    arr = _vector(value, name, dim)
-    return arr.copy() if arr is value else arr
-
-
 def _frozen_vector(value, name: str, dim: int | None = None) -> np.ndarray:
-    """`_vector` as a read-only copy."""
-    arr = _own_vector(value, name, dim)
+    """`_vector` as a read-only copy (never value itself)."""
+    arr = _vector(value, name, dim)
+    arr = arr.copy() if arr is value else arr
     arr.setflags(write=False)
     return arr
 
@@ -146,7 +140,7 @@ class Polytope:
         return self.vertices.shape[1]
 
 
-@dataclass(frozen=True, eq=False)  # array fields: identity equality
+@dataclass(eq=False, slots=True)  # array fields: identity equality
 class MinDistance:
     """Certified minimum distance between a curve and another set.
 
@@ -154,6 +148,8 @@ class MinDistance:
     upper - lower <= tol. t_a: time (s) on the first curve where point_a = a(t_a);
     t_b: time on the second curve (equal to t_a for temporal distance, None when the
     other set is a point or an obstacle). point_a, point_b: shape (d,).
+    A plain result record (slots, not frozen: the frozen dataclass's per-field
+    `object.__setattr__` would be a tenth of a small query's time).
     """
 
     distance: float
@@ -163,17 +159,6 @@ class MinDistance:
     t_b: float | None
     point_a: np.ndarray = field(repr=False)
     point_b: np.ndarray = field(repr=False)
-
-
-def _record(distance: float, lower: float, upper: float, t_a: float, t_b: float | None,
-            point_a: np.ndarray, point_b: np.ndarray) -> MinDistance:
-    """A `MinDistance` of the wrappers' own results, built without the frozen dataclass's
-    per-field `object.__setattr__` (it has no __post_init__ to skip)."""
-    rec = object.__new__(MinDistance)
-    object.__setattr__(rec, "__dict__", {"distance": distance, "lower": lower, "upper": upper,
-                                         "t_a": t_a, "t_b": t_b, "point_a": point_a,
-                                         "point_b": point_b})
-    return rec
 
 
 @dataclass(frozen=True, eq=False)  # array fields: identity equality
@@ -208,31 +193,29 @@ def curve_point_distance(curve: Bernstein, point, tol: float = 1e-6) -> MinDista
     """min_t |curve(t) - point| with a certified bracket (Property 8); point (d,)."""
     if not isinstance(curve, Bernstein):
         _check_curve(curve, "curve")
-    a = curve.cpts
+    a = curve._cpts  # the slots, not the properties: a fifth of this wrapper's own time
     d, n1 = a.shape
-    # the kernel's b: the point itself when it is a writable contiguous float64 (d,) (the
-    # kernel only reads it; its finiteness is tested on the result), else a validated copy;
-    # writable either way, so that the JIT compiles one signature
+    # the kernel's b: the point itself when it is a float64 (d,), of any strides (the
+    # kernel copies it; its finiteness is tested on the result), else a validated copy
     b = point
-    if not (type(b) is np.ndarray and b.dtype is _FLOAT64 and b.shape == (d,)
-            and b.strides == _UNIT_STRIDE and b.flags.writeable):
-        b = _own_vector(point, "point", d)
+    if not (type(b) is np.ndarray and b.dtype is _FLOAT64 and b.ndim == 1 and len(b) == d):
+        b = _vector(point, "point", d)
     t, lower, upper, point_a, point_b = kernels.norm_search_one(
-        a, b, curve.t0, curve.tf, check_tol(tol), 0.0, *norm_tables(n1 - 1))
+        a, b, curve._t0, curve._tf, check_tol(tol), 0.0, *norm_tables(n1 - 1))
     if not isfinite(upper):
         _check_point_result(point, "point", d)
-    return _record(upper, lower, upper, t, None, point_a, point_b)
+    return MinDistance(upper, lower, upper, t, None, point_a, point_b)
 
 
 def _sphere_distance(curve: Bernstein, sphere: Sphere, tol: float) -> MinDistance:
     _check_same_dim(curve, sphere.dim, "obstacle")
     r, center = sphere.radius, sphere.center
     t, lower, norm, point_a, _ = kernels.norm_search_one(
-        curve.cpts, center.copy(), curve.t0, curve.tf, tol, r, *norm_tables(curve.degree))
+        curve.cpts, center, curve.t0, curve.tf, tol, r, *norm_tables(curve.degree))
     offset = point_a - center
     point_b = center + offset * (r / norm) if norm > r else point_a.copy()
     dist = max(norm - r, 0.0)
-    return _record(dist, max(lower - r, 0.0), dist, t, None, point_a, point_b)
+    return MinDistance(dist, max(lower - r, 0.0), dist, t, None, point_a, point_b)
 
 
 def _polytope_search(cpts: np.ndarray, V: np.ndarray, threshold: Threshold,
@@ -253,7 +236,7 @@ def _polytope_distance(curve: Bernstein, poly: Polytope, tol: float) -> MinDista
     point_a = curve(t)
     g = gjk_distance(point_a[None, :], poly.vertices)
     upper = min(best, g.distance)
-    return _record(upper, min(lower, upper), upper, t, None, point_a, g.point_b)
+    return MinDistance(upper, min(lower, upper), upper, t, None, point_a, g.point_b)
 
 
 def curve_obstacle_distance(
@@ -306,9 +289,9 @@ def temporal_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDista
         _check_same_dim(a, b.dim, "b")
         a, b = _common_interval(a, b)
         A, B, t0, tf = a.cpts, b.cpts, a.t0, a.tf
-    t, lower, upper, point_a, point_b = kernels.norm_search_one(  # b flattened: a fresh copy
-        A, B.flatten(), t0, tf, tol, 0.0, *norm_tables(A.shape[1] - 1))
-    return _record(upper, lower, upper, t, t, point_a, point_b)
+    t, lower, upper, point_a, point_b = kernels.norm_search_one(  # B.ravel(): a view
+        A, B.ravel(), t0, tf, tol, 0.0, *norm_tables(A.shape[1] - 1))
+    return MinDistance(upper, lower, upper, t, t, point_a, point_b)
 
 
 @lru_cache(maxsize=128)
@@ -342,7 +325,7 @@ def spatial_distance(a: Bernstein, b: Bernstein, tol: float = 1e-6) -> MinDistan
     a, b = _check_pair(a, b)
     tol = check_tol(tol)
     upper, tau_a, tau_b, lower, _, pa, pb = _spatial_search(a.cpts, b.cpts, tol)
-    return _record(upper, min(lower, upper), upper, _time(a, tau_a), _time(b, tau_b), pa, pb)
+    return MinDistance(upper, min(lower, upper), upper, _time(a, tau_a), _time(b, tau_b), pa, pb)
 
 
 def _check_clearance(clearance: float) -> float:

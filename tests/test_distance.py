@@ -81,6 +81,22 @@ def test_curve_point_bracket(c, tol, seed):
     assert res.t_b is None
 
 
+def test_curve_point_takes_the_point_in_any_layout():
+    """The point as a list, an int array, a strided view or a read-only array: the same
+    answer, bit for bit, as for a contiguous float64 copy, and the point is not changed."""
+    c = Bernstein(np.random.default_rng(3).uniform(-5, 5, size=(3, 7)), 1.0, 4.0)
+    want = curve_point_distance(c, np.array([1.0, -2.0, 3.0]))
+    read_only = np.array([1.0, -2.0, 3.0])
+    read_only.flags.writeable = False
+    strided = np.array([[1.0, 9.0], [-2.0, 9.0], [3.0, 9.0]])[:, 0]
+    for point in ([1, -2, 3], np.array([1, -2, 3]), strided, read_only):
+        got = curve_point_distance(c, point)
+        for name in ("distance", "lower", "upper", "t_a", "point_a", "point_b"):
+            assert np.array_equal(getattr(got, name), getattr(want, name)), (point, name)
+        assert got.t_b is None
+        assert np.array_equal(point, [1.0, -2.0, 3.0])
+
+
 @given(curves(), curves(), TOLS, st.floats(-0.5, 0.5))
 def test_temporal_bracket_on_the_common_interval(a, b, tol, shift):
     # b's interval overlaps a's: [t0 + shift * T, tf + shift * T]
@@ -276,6 +292,9 @@ C2 = Bernstein([[0.0, 1.0], [0.0, 1.0]])
     [
         (lambda: curve_point_distance(C2, [0.0, 0.0, 0.0]), "point"),
         (lambda: curve_point_distance(C2, [np.nan, 0.0]), "point"),
+        (lambda: curve_point_distance(C2, np.array([np.inf, 0.0])), "point"),
+        (lambda: curve_point_distance(C2, np.zeros(4)), "point"),  # as long as a segment
+        (lambda: curve_point_distance(C2, np.zeros((2, 1))), "point"),
         (lambda: curve_point_distance(C2, [0.0, 0.0], tol=0.0), "tol"),
         (lambda: curve_point_distance([[0.0, 1.0]], [0.0]), "curve"),
         (lambda: curve_obstacle_distance(C2, "rock"), "obstacle"),
