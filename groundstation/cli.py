@@ -306,7 +306,9 @@ def cmd_view(args) -> int:
 
 
 # ---------------------------------------------------------------------- fly / demo
-def cmd_fly(args) -> int:
+def cmd_fly(args, *, quiet_layout: bool = False) -> int:
+    """`coopmav fly`; `quiet_layout`: say the layout only if it splits the work over
+    processes (the demo's own lines otherwise)."""
     import dataclasses
     import signal
 
@@ -318,9 +320,8 @@ def cmd_fly(args) -> int:
     fp = load_flight_plan(args.mission, args.plan)
     layout = choose_layout(len(fp.plan.ids), args.rate, os.cpu_count(), sim=args.sim,
                            agent_processes=args.agent_processes, mock_process=args.mock_process,
-                           gamma_transport=args.gamma_transport)
-    if layout.agent_processes > 1 or layout.mock_process or getattr(
-            args, "say_layout", True):
+                           gamma_transport=args.gamma_transport, quiet=quiet_layout)
+    if layout.worth_saying:
         print(layout.line(), flush=True)
     cfg = dataclasses.replace(_flight_config(args, live=not args.no_live),
                               schedules=fp.schedules, agent_processes=layout.agent_processes)
@@ -390,7 +391,7 @@ def cmd_demo(args) -> int:
 
     mission = scenarios.path(DEMO_SCENARIO)
     print(f"planning {mission.name} (8 vehicles, Bernstein N = 7, IPOPT) ...", flush=True)
-    code = cmd_fly(demo_fly_args(args, mission))
+    code = cmd_fly(demo_fly_args(args, mission), quiet_layout=True)
     if code > 128:  # interrupted: the vehicles were landed and the run written
         return code
     path = args.out / "summary.json"
@@ -412,7 +413,6 @@ def demo_fly_args(demo_args: argparse.Namespace, mission: Path) -> argparse.Name
         if name not in ("command", "func"):
             setattr(args, name, value)
     args.tlog_port, args.gcs_forward = None, None
-    args.say_layout = False  # the demo's own lines only, unless its fleet is split
     return args
 
 

@@ -5,7 +5,9 @@
 can serve at the control rate; then the mock gets a process of its own and the agents go
 to worker processes (`groundstation.workers`). `choose_layout` is that rule, a pure
 function of the fleet size, the control rate and the machine's cores; explicit options
-(`--agent-processes N`, `--mock-process` / `--no-mock-process`) override it.
+(`--agent-processes N`, `--mock-process` / `--no-mock-process`) override it. The chosen
+layout says whether it is worth a line to the user (`Layout.worth_saying`): always, unless
+the caller asked for quiet (the demo), which still hears of a fleet split over processes.
 
 The budgets are what `bench/bench_mission.py` measured on a 2-core machine at 50 Hz: with
 the mock and every agent in one process, 12 vehicles hold the loop rate and real time, 16
@@ -34,12 +36,20 @@ WORKER_VEHICLE_HZ = 11 * 50.0
 class Layout:
     """The processes of a flight: `agent_processes` serving the agents (1: the ground
     station's own thread), with a mock fleet (`sim`) whether it runs in a process of its
-    own (`mock_process`), and `why`, said to the user."""
+    own (`mock_process`), and `why`, said to the user; `quiet`: the caller says only a
+    split layout (`worth_saying`)."""
 
     agent_processes: int
     mock_process: bool
     sim: bool
     why: str
+    quiet: bool = False
+
+    @property
+    def worth_saying(self) -> bool:
+        """Whether `line` is for the user: always, but with `quiet` only when the work is
+        split over processes (agent workers or the mock's own process)."""
+        return not self.quiet or self.agent_processes > 1 or self.mock_process
 
     def line(self) -> str:
         """One line for the user: the layout chosen and why."""
@@ -53,14 +63,15 @@ class Layout:
 
 def choose_layout(n_vehicles: int, rate_hz: float, cores: int | None, *, sim: bool,
                   agent_processes: int | None = None, mock_process: bool | None = None,
-                  gamma_transport: str = "udp") -> Layout:
+                  gamma_transport: str = "udp", quiet: bool = False) -> Layout:
     """The layout for `n_vehicles` at `rate_hz` on a machine of `cores` (None: unknown, 1
     assumed); `agent_processes` / `mock_process` given (not None) are the user's and kept.
     Auto: one process while n · rate ≤ `ONE_PROCESS_VEHICLE_HZ`; beyond, the mock in its
     own process (with `sim`) and ⌈n · rate / `WORKER_VEHICLE_HZ`⌉ agent workers (at least
     2, at most one per vehicle) — unless the machine has one core (processes would add no
-    CPU) or γ goes over Zenoh (the workers carry γ over UDP). ValueError for a
-    contradiction (agent workers with the mock kept in the ground station's process)."""
+    CPU) or γ goes over Zenoh (the workers carry γ over UDP). `quiet`: the caller wants
+    to hear only of a split layout (`Layout.worth_saying`). ValueError for a contradiction
+    (agent workers with the mock kept in the ground station's process)."""
     if n_vehicles < 1 or not (math.isfinite(rate_hz) and rate_hz > 0.0):
         raise ValueError(f"layout: need n_vehicles >= 1 and a rate > 0, got {n_vehicles}, "
                          f"{rate_hz}")
@@ -72,7 +83,7 @@ def choose_layout(n_vehicles: int, rate_hz: float, cores: int | None, *, sim: bo
                              "process")
         mock = sim and (agent_processes > 1 if mock_process is None else mock_process)
         return Layout(agent_processes, mock, sim,
-                      f"as asked: --agent-processes {agent_processes}")
+                      f"as asked: --agent-processes {agent_processes}", quiet)
     over = load > ONE_PROCESS_VEHICLE_HZ
     fleet = f"{n_vehicles} vehicles at {rate_hz:g} Hz"
     budget = (f"one process holds {ONE_PROCESS_VEHICLE_HZ / rate_hz:.0f} at {rate_hz:g} Hz "
@@ -95,5 +106,5 @@ def choose_layout(n_vehicles: int, rate_hz: float, cores: int | None, *, sim: bo
         if sim and workers > 1 and not mock_process:
             workers = 1
             why += "; --no-mock-process keeps the agents in one process"
-        return Layout(workers, sim and mock_process, sim, why)
-    return Layout(workers, sim and over and (cores or 1) >= 2, sim, why)
+        return Layout(workers, sim and mock_process, sim, why, quiet)
+    return Layout(workers, sim and over and (cores or 1) >= 2, sim, why, quiet)

@@ -62,10 +62,11 @@ def test_demo_flies_with_every_option_of_fly(tmp_path, monkeypatch):
 
     import groundstation.cli as cli
 
-    flown: list[argparse.Namespace] = []
-    monkeypatch.setattr(cli, "cmd_fly", lambda args: flown.append(args) or 0)
+    flown: list[tuple[argparse.Namespace, dict]] = []
+    monkeypatch.setattr(cli, "cmd_fly", lambda args, **kw: flown.append((args, kw)) or 0)
     main(["demo", "--out", str(tmp_path), "--speed-factor", "2", "--no-live"])
-    (args,) = flown
+    ((args, kw),) = flown
+    assert kw == {"quiet_layout": True}  # the demo's own lines, unless its fleet is split
     fly = vars(cli.build_parser().parse_args(["fly", "m.yaml", "--sim"]))
     assert set(fly) - {"func"} <= set(vars(args))
     assert args.sim and args.connect is None and args.plan is None

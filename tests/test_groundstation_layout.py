@@ -76,4 +76,17 @@ def test_fly_defaults_to_auto_and_the_demo_keeps_its_lines():
     assert args.agent_processes is None and args.mock_process is True
     demo = build_parser(command="demo").parse_args(["demo"])
     fly = demo_fly_args(demo, Path("m.yaml"))
-    assert fly.agent_processes is None and fly.say_layout is False
+    assert fly.agent_processes is None and fly.mock_process is None
+
+
+def test_a_quiet_layout_is_said_only_when_it_splits_the_work():
+    """`fly` says every layout; the demo (quiet) hears only of agent workers or the mock's
+    own process."""
+    one = 8
+    split = math.ceil(ONE_PROCESS_VEHICLE_HZ / 50.0) + 1
+    assert choose_layout(one, 50.0, 2, sim=True).worth_saying
+    assert not choose_layout(one, 50.0, 2, sim=True, quiet=True).worth_saying
+    assert choose_layout(split, 50.0, 2, sim=True, quiet=True).worth_saying
+    assert choose_layout(one, 50.0, 2, sim=True, quiet=True, mock_process=True).worth_saying
+    assert choose_layout(one, 50.0, 2, sim=True, quiet=True, agent_processes=2).worth_saying
+    assert not choose_layout(split, 50.0, 1, sim=True, quiet=True).worth_saying  # one core
