@@ -58,13 +58,15 @@ def slowest_rate_hz(run_dir: Path, ids, phase: str | None = None) -> float | Non
     return min(rates) if rates else None
 
 
-def run(n: int, out: Path, mock_process: bool = False, agent_processes: int = 1,
-        auto: bool = False) -> dict:
-    """One row; `auto`: in the layout `coopmav fly --sim` chooses for n (mock_process and
-    agent_processes ignored)."""
-    if auto:
-        chosen = choose_layout(n, 50.0, os.cpu_count(), sim=True)
-        mock_process, agent_processes = chosen.mock_process, chosen.agent_processes
+def run(n: int, out: Path, mock_process: bool | None = None,
+        agent_processes: int | None = None) -> dict:
+    """One row, in the layout `coopmav fly --sim --mock-process/--no-mock-process
+    --agent-processes` gives for n (`choose_layout`): neither given (None), the automatic
+    one ("auto" in the row)."""
+    auto = mock_process is None and agent_processes is None
+    chosen = choose_layout(n, 50.0, os.cpu_count(), sim=True, agent_processes=agent_processes,
+                           mock_process=mock_process)
+    mock_process, agent_processes = chosen.mock_process, chosen.agent_processes
     layout = ("workers" if agent_processes > 1 else "process" if mock_process else "thread")
     cfg = FlyConfig(agent=default_agent_config(hold_s=1.0), agent_processes=agent_processes)
     plan = straight_plan(abreast(n))
@@ -116,14 +118,14 @@ def main() -> int:
     ap.add_argument("--out", type=Path, default=None)
     args = ap.parse_args()
     out = args.out or Path(tempfile.mkdtemp(prefix="bench_mission_"))
-    layouts = [] if args.only else [(False, 1, True)]
+    layouts: list[tuple[bool | None, int | None]] = [] if args.only else [(None, None)]
     if args.thread:
-        layouts.append((False, 1, False))
+        layouts.append((False, 1))
     if args.mock_process:
-        layouts.append((True, 1, False))
+        layouts.append((True, 1))
     if args.agent_processes > 1:
-        layouts.append((True, args.agent_processes, False))
-    rows = [run(n, out, mock, w, auto) for mock, w, auto in layouts for n in args.sizes]
+        layouts.append((True, args.agent_processes))
+    rows = [run(n, out, mock, w) for mock, w in layouts for n in args.sizes]
     print(f"mission benchmark (runs in {out}; {os.cpu_count()} cores); ratios vs the first "
           "row of each layout")
     head = ("n", "layout", "mock RTF", "rate Hz", "slowest Hz", "rate ratio", "slowest track Hz",
