@@ -55,8 +55,8 @@ from pathlib import Path
 import numpy as np
 
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
-from groundstation.live import fleet_snapshot
 from groundstation.report import load_vehicle
+from groundstation.snapshot import fleet_snapshot
 from groundstation.web import WEB_RATE_HZ, WebView, snapshot_dict
 from offboard.agent import VehicleAgent
 from scenarios.generate import abreast, straight_plan

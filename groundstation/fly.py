@@ -468,7 +468,7 @@ class GroundStation:
     @property
     def remote(self) -> Mapping[int, Any]:
         """The vehicles flown by worker processes as last reported, by id
-        (`groundstation.live.RemoteVehicle`; empty in the one-process layout)."""
+        (`groundstation.snapshot.RemoteVehicle`; empty in the one-process layout)."""
         return self.workers.live if self.workers is not None else {}
 
     # ------------------------------------------------------------------ staging

@@ -10,7 +10,7 @@ failsafe and the STATUSTEXT messages; mission progress (the fleet's least γ ove
 
 `WebView` runs an aiohttp server in a thread and event loop of its own. A ticker takes one
 `FleetSnapshot` per period (`rate_hz`, 10 Hz by default) from its source — the same
-`groundstation.live.fleet_snapshot` the terminal table reads, for a live `GroundStation`
+`groundstation.snapshot.fleet_snapshot` the terminal table reads, for a live `GroundStation`
 (`attach`), or a `ReplaySource` over a finished run's logs — encodes it once and offers it
 to every WebSocket client; each client's sender keeps only the newest frame, so a slow
 browser drops frames instead of queueing them, and nothing ever waits on the control loop
@@ -38,7 +38,8 @@ import numpy as np
 from aiohttp import WSMsgType, web
 
 from groundstation.export import obstacle_rings, sampled_path
-from groundstation.live import (
+from groundstation.report import load_vehicle, read_run_info
+from groundstation.snapshot import (
     SNAPSHOT_MESSAGES,
     FleetSnapshot,
     Message,
@@ -47,7 +48,6 @@ from groundstation.live import (
     fleet_snapshot,
     latest_messages,
 )
-from groundstation.report import load_vehicle, read_run_info
 from planner.plan import Plan
 
 #: Snapshots pushed per second.

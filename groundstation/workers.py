@@ -15,11 +15,12 @@ vehicles' cycle logs and γ histories into the run directory and sends back its 
 reports, γ counters (its endpoints' and its hub's) and PX4's words (STATUSTEXTs) heard
 during the flight. While a live view watches (`WorkerJob.live_hz` > 0: the terminal table,
 the web view), each worker also reports its vehicles as the ground station's own agents
-would show them (`groundstation.live.vehicle_snapshot`, at that rate; `AgentWorkers.live`),
-so `groundstation.live.fleet_snapshot` shows the same fleet in either layout. The reports
-are made in the agent loop's own idle time, between the agents' slots (`IdleReports`, the
-`idle` hook of `run_agents`), not from a second thread: one that held the GIL when an
-agent's slot came would delay its setpoint, and the loop's deadlines come first.
+would show them (`groundstation.snapshot.vehicle_snapshot`, at that rate;
+`AgentWorkers.live`), so `groundstation.snapshot.fleet_snapshot` shows the same fleet in
+either layout. The reports are made in the agent loop's own idle time, between the
+agents' slots (`IdleReports`, the `idle` hook of `run_agents`), not from a second thread:
+one that held the GIL when an agent's slot came would delay its setpoint, and the loop's
+deadlines come first.
 
 Safety: the ground station watches every worker. One that exits before its agents finished
 (killed, crashed) leaves its vehicles without setpoints: the ground station reopens their
@@ -47,13 +48,13 @@ from pathlib import Path
 from statistics import median_high
 from typing import TYPE_CHECKING, Any
 
+from groundstation.snapshot import RemoteVehicle, latest_messages, vehicle_snapshot
 from offboard.agent import AgentReport, Phase
 
 if TYPE_CHECKING:
     from coordination.coordinator import ConsensusCoordinator
     from coordination.transport import GammaHub, HubEndpoint, TransportStats
     from groundstation.fly import FlyConfig
-    from groundstation.live import RemoteVehicle
     from offboard.agent import VehicleAgent
     from offboard.clock import Clock
     from offboard.link import VehicleLink
@@ -189,7 +190,7 @@ class IdleReports:
 
 class _LiveVehicles:
     """Worker: its vehicles as the ground station's live views would read them, one part
-    of an `IdleReports` each — vehicle k's `RemoteVehicle` (`groundstation.live.
+    of an `IdleReports` each — vehicle k's `RemoteVehicle` (`groundstation.snapshot.
     vehicle_snapshot`) with its messages only when they changed since its last part (else
     None: the last ones sent stand) — and their send to the ground station as ("live",
     {vehicle id: RemoteVehicle})."""
@@ -203,8 +204,6 @@ class _LiveVehicles:
         self._said: dict[int, tuple[int, object]] = {}  # vid → (count, last) of its messages
 
     def part(self, k: int) -> tuple[int, RemoteVehicle]:
-        from groundstation.live import RemoteVehicle, latest_messages, vehicle_snapshot
-
         vid, curve, agent, link, coord = self.vehicles[k]
         t = self.clock.now()
         snap, messages = vehicle_snapshot(vid, curve, t, agent, link, coord)
