@@ -119,6 +119,7 @@ from planner.plan import Plan
 from sitl_mock.keyfile import SigningKeys
 
 if TYPE_CHECKING:
+    from groundstation.snapshot import RemoteVehicle
     from sitl_mock.fleet import PaceRecord
 
 #: Extra parameters read at connect: the SIH airframe (mass, linear drag) when present,
@@ -466,7 +467,7 @@ class GroundStation:
         self.live_hz = max(self.live_hz, float(rate_hz))
 
     @property
-    def remote(self) -> Mapping[int, Any]:
+    def remote(self) -> Mapping[int, RemoteVehicle]:
         """The vehicles flown by worker processes as last reported, by id
         (`groundstation.snapshot.RemoteVehicle`; empty in the one-process layout)."""
         return self.workers.live if self.workers is not None else {}

@@ -15,11 +15,15 @@ import dataclasses
 import math
 from collections.abc import Iterable
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 from pymavlink.dialects.v20.common import MAV_STATE_CRITICAL
 
 from offboard.link import WARNING_SEVERITY, severity_name
+
+if TYPE_CHECKING:
+    from groundstation.fly import GroundStation
 
 #: Messages a snapshot carries: the fleet's latest, and its latest warnings.
 SNAPSHOT_MESSAGES = 20
@@ -197,13 +201,13 @@ def _merge_remote(remote: RemoteVehicle, t: float, link) -> tuple[VehicleSnapsho
     return v, messages
 
 
-def fleet_snapshot(gs) -> FleetSnapshot:
+def fleet_snapshot(gs: GroundStation) -> FleetSnapshot:
     """Read a `GroundStation` (see the module docstring); vehicles whose link or agent is
     not built yet show what is known (phase "waiting"). Vehicles flown by worker processes
     (`gs.remote`: their latest `RemoteVehicle` reports, by id) show those reports."""
     t = gs.clock.now()
     agents, links, coords = list(gs.agents), list(gs.links), list(gs.coordinators)
-    remote = getattr(gs, "remote", {})
+    remote = gs.remote
     vehicles = []
     messages: list[Message] = []
     for k, (vid, c) in enumerate(zip(gs.plan.ids, gs.plan.curves, strict=True)):
