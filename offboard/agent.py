@@ -57,6 +57,7 @@ import numpy as np
 from coordination.coordinator import Coordinator, GammaState, OpenLoopCoordinator
 from offboard.clock import Clock
 from offboard.control import (
+    AttitudePredictor,
     ConsistentVelocity,
     ControllerConfig,
     RateThrustCommand,
@@ -130,6 +131,15 @@ class AgentConfig:
     the thrust command +25 %, of the roll/pitch rate commands unchanged (≈ 0.15 rad/s).
     30 is too noisy.
     boot_timeout_s: how long a booting vehicle (`BOOTING_STATES`) is waited for.
+    inner_loop_delay_s, inner_loop_tau_s: the autopilot's rate loop as the law meets it,
+    ω = lag_τ(ω_c(t − d)) per FLU axis (roll, pitch, yaw), for the `AttitudePredictor`
+    that feeds the law R(t + d) instead of the attitude last received; None = no
+    prediction (the law reads the attitude as received). The defaults are PX4 SIH's, as
+    ``bench/step_px4_rates.py`` measured them (d 32 / 32 / 120 ms, τ 52 / 52 / 325 ms,
+    ``sitl_mock.dynamics.QuadrotorParams``). Why: with them the attitude loop (gain
+    ≈ k_R + k_v = 14.5 1/s at the flight gains) crosses over at ≈ 2 Hz with ≈ 0–5° of
+    phase margin, and every PX4 flight's rate commands carried a 2 Hz oscillation of
+    0.3–1.2 rad/s rms (docs/thesis.md's deviations table has the A/B figures).
     """
 
     rate_hz: float = 50.0
@@ -145,6 +155,8 @@ class AgentConfig:
     climb_first: bool = False
     velocity_blend_rad_s: float = 10.0
     boot_timeout_s: float = 30.0
+    inner_loop_delay_s: tuple[float, float, float] | None = (0.042, 0.042, 0.13)
+    inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
@@ -157,6 +169,16 @@ class AgentConfig:
         if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
             raise ValueError(f"AgentConfig.velocity_blend_rad_s must be finite and >= 0, "
                              f"got {k!r}")
+        delays = self.inner_loop_delay_s
+        for name, value in (("inner_loop_delay_s", delays), ("inner_loop_tau_s",
+                                                              self.inner_loop_tau_s)):
+            if name == "inner_loop_delay_s" and value is None:
+                continue
+            if not (isinstance(value, tuple) and len(value) == 3 and all(
+                    isinstance(x, (int, float)) and math.isfinite(x) and x >= 0
+                    for x in value)):
+                raise ValueError(f"AgentConfig.{name} must be 3 finite numbers >= 0, "
+                                 f"got {value!r}")
         if not 2.0 < self.rate_hz <= 250.0:
             raise ValueError(f"AgentConfig.rate_hz must be in (2, 250], got {self.rate_hz}")
 
@@ -284,6 +306,9 @@ class VehicleAgent:
         self.controller = controller
         self.config = config if config is not None else AgentConfig()
         self._velocity = ConsistentVelocity(self.config.velocity_blend_rad_s)
+        delays = self.config.inner_loop_delay_s
+        self._attitude = (None if delays is None else AttitudePredictor(
+            delays, self.config.inner_loop_tau_s, self.config.telemetry_timeout_s))
         self.log = log
         self.start_t = start_t
         self.phase = Phase.PRESTREAM
@@ -399,7 +424,10 @@ class VehicleAgent:
                 self._stop(Phase.ABORTED, stale)
             return
         v_enu = self._velocity.update(state.time_boot_ms * 1e-3, state.p_enu, state.v_enu)
-        vs = VehicleState(state.p_enu, v_enu, state.R_enu_flu, state.omega_flu, t)
+        R_enu_flu = (state.R_enu_flu if self._attitude is None
+                     else self._attitude.predict(t, state.R_enu_flu, state.t_attitude,
+                                                 0.5 / self.config.rate_hz))
+        vs = VehicleState(state.p_enu, v_enu, R_enu_flu, state.omega_flu, t)
         target = self._target(t, state)
         cmd = self.controller.step(vs, target)
         try:
@@ -408,6 +436,8 @@ class VehicleAgent:
             self._stop(Phase.ABORTED, f"setpoint not sent: {exc}")
             return
         t_sent = self.clock.now()
+        if self._attitude is not None:
+            self._attitude.sent(t_sent, cmd.omega_flu)
         self.cycles += 1
         e_p = cmd.errors.e_p_enu
         if not cmd.hold:

@@ -347,10 +347,118 @@ class ConsistentVelocity:
         return self._v_out
 
 
+# --------------------------------------------------------------------------- predicted attitude
+Vec3 = tuple[float, float, float]
+
+
+class AttitudePredictor:
+    """The attitude the law answers, predicted over the inner loop's delay (a Smith
+    predictor on the rate commands).
+
+    (5.12) assumes the commanded rates act at once. PX4's rate loop meets them as
+    ω = lag_τ(ω_c(t − d)) per axis (delay d, first-order lag τ: ``bench/step_px4_rates.py``
+    measures both), and the attitude the law reads is older again by its age at use. Closed
+    through that, the attitude loop's gain near crossover (≈ k_R + k_v: the analytic ω_D of
+    (5.12) feeds back the current b̂3 through v̇) meets ≈ 80–90 ms of lag at ≈ 2 Hz and
+    keeps almost no phase margin: a 2 Hz oscillation of the commanded rates. The predictor
+    takes the delay out of the loop and leaves the lag: it runs the undelayed model
+    ω₀ = lag_τ(ω_c) on the commands sent (held between sends) and returns
+
+        R_pred = R_meas · Exp(∫_{t_meas − d}^{t} ω₀ ds)        (body frame, per axis d)
+
+    i.e. R(t + d), the attitude the command computed now will meet — anchored on every
+    measurement, so a model error stays bounded by ‖ω‖ over the horizon and never
+    accumulates. `sent(t, ω_c)` records a command at its send time; `predict(t, R, t_meas)`
+    takes the measured R (FLU → ENU) received at t_meas (all on the agent's clock). With no
+    command in the last `max_horizon_s` (setpoints stopped) the history is dropped and R
+    returned as measured; so is R when delay and τ are all 0 and R is current."""
+
+    def __init__(self, delay_s: Sequence[float], tau_s: Sequence[float],
+                 max_horizon_s: float = 0.5) -> None:
+        d, tau = tuple(float(x) for x in delay_s), tuple(float(x) for x in tau_s)
+        if len(d) != 3 or len(tau) != 3 or not all(
+                math.isfinite(x) and x >= 0.0 for x in (*d, *tau, max_horizon_s)):
+            raise ValueError("AttitudePredictor needs 3 finite delays and 3 finite time "
+                             f"constants >= 0, got {delay_s!r}, {tau_s!r}")
+        self.delay_s, self.tau_s = d, tau
+        self.max_horizon_s = float(max_horizon_s)
+        self._t: list[float] = []        # send times
+        self._u: list[Vec3] = []         # commands
+        self._w0: list[Vec3] = []        # the undelayed model's rate at each send time
+
+    def reset(self) -> None:
+        self._t, self._u, self._w0 = [], [], []
+
+    def sent(self, t: float, omega_flu: ArrayLike) -> None:
+        """Record the command sent at t (clock seconds; non-decreasing)."""
+        u = tuple(float(x) for x in np.asarray(omega_flu, dtype=float).reshape(3))
+        if not all(map(math.isfinite, u)):
+            return
+        if self._t and t < self._t[-1]:
+            self.reset()
+        w0 = self._rate_at(t) if self._t else (0.0, 0.0, 0.0)
+        self._t.append(float(t))
+        self._u.append((u[0], u[1], u[2]))
+        self._w0.append(w0)
+        horizon = max(self.delay_s) + self.max_horizon_s
+        k = bisect_right(self._t, t - horizon) - 1   # the segment holding t − horizon stays
+        if k > 0:
+            del self._t[:k], self._u[:k], self._w0[:k]
+
+    def _rate_at(self, t: float) -> Vec3:
+        """ω₀ at t ≥ the last send (the last command held)."""
+        dt = t - self._t[-1]
+        u, w = self._u[-1], self._w0[-1]
+        return tuple(u[i] + (w[i] - u[i]) * (math.exp(-dt / self.tau_s[i])
+                                                if self.tau_s[i] > 0.0 else 0.0)
+                     for i in range(3))  # type: ignore[return-value]
+
+    def rotation_flu(self, t: float, t_measured: float) -> Vec3:
+        """∫_{t_measured − d}^{t} ω₀ ds per axis, rad (zero before the first command)."""
+        out = [0.0, 0.0, 0.0]
+        n = len(self._t)
+        for i in range(3):
+            a, tau = t_measured - self.delay_s[i], self.tau_s[i]
+            for k in range(bisect_right(self._t, a) - 1 if a > self._t[0] else 0, n):
+                t0 = self._t[k]
+                t1 = self._t[k + 1] if k + 1 < n else t
+                lo, hi = max(a, t0), min(t, t1)
+                if hi <= lo:
+                    continue
+                u, w = self._u[k][i], self._w0[k][i]
+                if tau > 0.0:
+                    out[i] += u * (hi - lo) + (w - u) * tau * (
+                        math.exp(-(lo - t0) / tau) - math.exp(-(hi - t0) / tau))
+                else:
+                    out[i] += u * (hi - lo)
+        return (out[0], out[1], out[2])
+
+    def predict(self, t: float, R_enu_flu: Array, t_measured: float,
+                lead_s: float = 0.0) -> Array:
+        """R_meas · Exp(φ), φ = `rotation_flu(t + lead_s, t_measured)` (Rodrigues): with
+        lead_s, the last command is taken as held for lead_s more (half a control period
+        centres the prediction on the period the next command holds for)."""
+        if not self._t or t - self._t[-1] > self.max_horizon_s or not (
+                math.isfinite(t_measured) and t_measured <= t):
+            if self._t and t - self._t[-1] > self.max_horizon_s:
+                self.reset()
+            return R_enu_flu
+        t_measured = max(t_measured, t - self.max_horizon_s)
+        x, y, z = self.rotation_flu(t + lead_s, t_measured)
+        th2 = x * x + y * y + z * z
+        if th2 < 1e-18:
+            return R_enu_flu
+        th = math.sqrt(th2)
+        s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
+        E = np.array([[1.0 - c1 * (y * y + z * z), c1 * x * y - s * z, c1 * x * z + s * y],
+                      [c1 * x * y + s * z, 1.0 - c1 * (x * x + z * z), c1 * y * z - s * x],
+                      [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 - c1 * (x * x + y * y)]])
+        return R_enu_flu @ E
+
+
 # --------------------------------------------------------------------------- the law
 # The per-cycle arithmetic is on 3-tuples of Python floats: for 3-vectors this is several
 # times faster than numpy's per-call overhead, and keeps `step` well under 50 µs.
-Vec3 = tuple[float, float, float]
 
 
 def _dot(a: Vec3, b: Vec3) -> float:

@@ -8,6 +8,7 @@ one thread serving several agents.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import time
 
@@ -16,6 +17,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 from pymavlink.dialects.v20 import all as mavlink
+from scipy.spatial.transform import Rotation
 from test_link import MISSION_ORIGIN, FakeVehicle
 from timing import lateness
 
@@ -318,6 +320,40 @@ def test_one_thread_serves_several_agents(tmp_path):
             abs=0.003 + float(np.median(np.abs(np.diff(jitter)))))
     assert {m.target_system for m in a.of_type("SET_ATTITUDE_TARGET")} == {1}
     assert {m.target_system for m in b.of_type("SET_ATTITUDE_TARGET")} == {2}
+
+
+def _roll_rates_streamed(config: AgentConfig, cycles: int = 12) -> np.ndarray:
+    """The roll rates an agent streams in PRESTREAM (hovering where it is) at a vehicle
+    that keeps reporting 10° of roll (it never turns: only the commands change)."""
+    with FakeVehicle() as peer:
+        peer.q_wxyz = tuple(Rotation.from_euler("x", 10.0, degrees=True).as_quat()[[3, 0, 1, 2]])
+        agent = _agent(peer, config=config)
+        try:
+            assert _until(lambda: math.isfinite(agent.link.state().t_attitude))
+            for _ in range(cycles):
+                agent.step()
+                time.sleep(1.0 / config.rate_hz)
+            assert _until(lambda: len(peer.of_type("SET_ATTITUDE_TARGET")) >= cycles)
+        finally:
+            agent.abort("test over")
+            agent.link.close()
+        return np.array([m.body_roll_rate for m in peer.of_type("SET_ATTITUDE_TARGET")])
+
+
+def test_agent_answers_the_attitude_predicted_over_the_rate_loop_delay():
+    """The law reads `AttitudePredictor`'s R(t + d), not the attitude as received: the roll
+    rate commanded back towards level shrinks from one cycle to the next as the predicted
+    attitude turns with the commands already sent (the vehicle reports the same 10° all
+    along); without the predictor (inner_loop_delay_s None) every command is the same.
+    The velocity is taken as reported (blend 0), so nothing else changes between cycles."""
+    plain = dataclasses.replace(FAST, velocity_blend_rad_s=0.0)
+    fixed = _roll_rates_streamed(dataclasses.replace(plain, inner_loop_delay_s=None))
+    predicted = _roll_rates_streamed(plain)
+    assert abs(fixed[0]) > 0.3                      # back towards level, FRD roll
+    np.testing.assert_allclose(fixed, fixed[0], rtol=1e-6)
+    assert predicted[0] == pytest.approx(fixed[0], rel=1e-6)   # nothing sent before it
+    assert np.all(np.abs(np.diff(np.abs(predicted[:4]))) > 0)
+    assert abs(predicted[-1]) < 0.9 * abs(fixed[0])
 
 
 class _StubLink:

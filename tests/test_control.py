@@ -10,7 +10,9 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy.spatial.transform import Rotation
 
+from offboard import frames
 from offboard.control import (
+    AttitudePredictor,
     ConsistentVelocity,
     ControllerConfig,
     RateThrustCommand,
@@ -21,7 +23,7 @@ from offboard.control import (
 )
 from offboard.yaw import FaceVelocity, FixedHeading, HoldHeading, PointAt
 from planner.bernstein import Bernstein
-from sitl_mock.dynamics import QuadrotorParams
+from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
 
 E3 = np.array([0.0, 0.0, 1.0])
 BIG_RATES = (1e6, 1e6, 1e6)
@@ -552,3 +554,66 @@ def test_consistent_velocity_restarts_after_a_gap_or_a_bad_sample():
     with pytest.raises(ValueError, match="k_rad_s"):
         ConsistentVelocity(-1.0)
     np.testing.assert_array_equal(ConsistentVelocity(0.0).update(1.0, np.ones(3), v), v)
+
+
+def _angle(R_a, R_b) -> float:
+    return float(Rotation.from_matrix(R_a.T @ R_b).magnitude())
+
+
+def test_attitude_predictor_gives_the_attitude_the_inner_loop_reaches_one_delay_later():
+    """Rate commands held at 50 Hz into the mock's PX4-like inner loop (roll/pitch delay d
+    and lag τ of the `QuadrotorParams` defaults, the same on yaw here so that "the
+    attitude at t + d" is one attitude): R_pred(t) from the attitude at t is the attitude
+    the vehicle reaches at t + d, the rotation over the horizon (up to 0.1 rad) predicted
+    to a few per cent, where the attitude as received is off by all of it."""
+    base = QuadrotorParams()
+    d, tau = base.input_delay_s, base.rate_time_constant_s
+    params = QuadrotorParams(yaw_input_delay_s=d, yaw_rate_time_constant_s=tau)
+    sim = QuadrotorSim(1, params)
+    sim.reset(0, (0.0, 0.0, -20.0))
+    pred = AttitudePredictor((d, d, d), (tau, tau, tau))
+    rng = np.random.default_rng(3)
+    dt, history = 0.02, []
+    for k in range(150):
+        t = float(sim.t_s)
+        R_now = frames.R_enu_flu_from_R_ned_frd(sim.state(0).R_ned_frd)
+        history.append((t, R_now, pred.predict(t, R_now, t)))
+        if k % 5 == 0:   # large rates, a new one every 0.1 s
+            u = rng.uniform(-3.0, 3.0, 3)
+        pred.sent(t, u)
+        sim.step(dt, frames.omega_flu_to_frd(u)[None, :], [0.5])
+    times = np.array([h[0] for h in history])
+    errors, rotations = [], []
+    for t, R_now, R_pred in history[25:-5]:
+        # the attitude at t + d (d is a whole number of 20 ms cycles away: interpolate)
+        k = int(np.searchsorted(times, t + d))
+        a = (t + d - times[k - 1]) / (times[k] - times[k - 1])
+        R_k1, R_k = history[k - 1][1], history[k][1]
+        R_later = R_k1 @ Rotation.from_rotvec(
+            a * Rotation.from_matrix(R_k1.T @ R_k).as_rotvec()).as_matrix()
+        errors.append(_angle(R_pred, R_later))
+        rotations.append(_angle(R_now, R_later))
+    errors, rotations = np.array(errors), np.array(rotations)
+    big = rotations > 0.05
+    assert big.sum() > 20
+    ratio = errors[big] / rotations[big]
+    assert np.median(ratio) < 0.03
+    assert ratio.max() < 0.1
+
+
+def test_attitude_predictor_returns_the_measurement_without_recent_commands():
+    pred = AttitudePredictor((0.03, 0.03, 0.1), (0.05, 0.05, 0.3), max_horizon_s=0.5)
+    R = Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix()
+    assert pred.predict(1.0, R, 1.0) is R                  # nothing sent yet
+    pred.sent(1.0, [0.0, 0.0, 2.0])                         # yaw at 2 rad/s
+    R_pred = pred.predict(1.02, R, 1.02)
+    assert _angle(R, R_pred) > 0.0
+    axis = Rotation.from_matrix(R.T @ R_pred).as_rotvec()  # about the body z axis
+    np.testing.assert_allclose(axis[:2], 0.0, atol=1e-12)
+    assert axis[2] > 0.0
+    assert pred.predict(2.0, R, 2.0) is R                   # setpoints stopped: dropped
+    assert pred.predict(2.02, R, 2.02) is R
+    with pytest.raises(ValueError, match="AttitudePredictor"):
+        AttitudePredictor((0.03, 0.03), (0.05, 0.05, 0.3))
+    with pytest.raises(ValueError, match="AttitudePredictor"):
+        AttitudePredictor((0.03, 0.03, -0.1), (0.05, 0.05, 0.3))

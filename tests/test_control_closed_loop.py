@@ -11,9 +11,14 @@ from dataclasses import dataclass
 
 import numpy as np
 import pytest
+from scipy import signal
 
+from groundstation.fly import controller_for
 from offboard import frames
+from offboard.agent import AgentConfig
 from offboard.control import (
+    AttitudePredictor,
+    ConsistentVelocity,
     ControllerConfig,
     TargetState,
     VehicleState,
@@ -23,6 +28,7 @@ from offboard.control import (
 from offboard.yaw import FaceVelocity, FixedHeading, PointAt, YawPolicy
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams, QuadrotorSim
+from sitl_mock.estimate import PX4_LIKE, EstimateError
 
 SIMPLE_INNER_LOOP = {"rate_time_constant_s": 0.05, "yaw_rate_time_constant_s": 0.05,
                      "input_delay_s": 0.02, "yaw_input_delay_s": 0.02,
@@ -170,6 +176,88 @@ def test_non_ideal_inner_loop_with_noise_and_delay_is_ultimately_bounded(gust_st
         assert bound_p < 0.25 * flight.e_p[0], msg
         # bounded, not drifting: the late window is no worse than the middle one (+ budget)
         assert flight.e_p[late].max() < flight.e_p[middle].max() + 0.5 * budget_p, msg
+
+
+# --------------------------------------------------------------------------- PX4's rate loop
+def _px4_like_flight(config: AgentConfig, seed: int, duration_s: float = 16.0):
+    """The agent's loop on PX4's inner loop as the mock models it (`QuadrotorParams`
+    defaults: roll/pitch rates delayed 32 ms and lagged 52 ms), with EKF2-like estimate
+    errors (`PX4_LIKE`) and the flights' law (`controller_for`, SIH drag): 50 Hz, each
+    cycle reading an estimate 10 ms old (half the 50 Hz telemetry period, what an agent
+    polling at a random phase meets on average), its velocity through `ConsistentVelocity`
+    and its attitude through `AttitudePredictor` as `VehicleAgent.step` does (none if
+    config.inner_loop_delay_s is None). Returns (commanded roll/pitch rates (n, 2), ‖e_p‖
+    against the estimate (n,)) after the first 2 s."""
+    params = QuadrotorParams()
+    rng = np.random.default_rng(seed)
+    curve = smooth_curve(rng, duration_s)
+    sim = start_sim(params, curve(0.0), 0.0, ideal=False, seed=seed)
+    est = EstimateError(1, PX4_LIKE, seed=seed)
+    ctl = controller_for({"SIH_KDV": params.linear_drag_n_s_per_m})
+    vt = VirtualTarget([curve])
+    velocity = ConsistentVelocity(config.velocity_blend_rad_s)
+    delays = config.inner_loop_delay_s
+    predictor = (None if delays is None
+                 else AttitudePredictor(delays, config.inner_loop_tau_s))
+    period, age = 1.0 / config.rate_hz, 0.010
+    rates, errors = [], []
+
+    def observe() -> VehicleState:
+        s = sim.state(0)
+        p, v, R = est.apply(s.p_ned[None], s.v_ned[None], s.R_ned_frd[None])
+        return VehicleState(frames.ned_to_enu(p[0]), frames.ned_to_enu(v[0]),
+                            frames.R_enu_flu_from_R_ned_frd(R[0]),
+                            frames.omega_frd_to_flu(s.omega_frd), s.t_s)
+
+    seen = observe()
+    for _ in range(int(round(duration_s / period))):
+        t = float(sim.t_s)
+        R = (seen.R_enu_flu if predictor is None
+             else predictor.predict(t, seen.R_enu_flu, t, 0.5 * period))
+        state = VehicleState(seen.p_enu, velocity.update(seen.t, seen.p_enu, seen.v_enu), R,
+                             seen.omega_flu, t)
+        cmd = ctl.step(state, vt.at(t))
+        assert not cmd.hold
+        if predictor is not None:
+            predictor.sent(t, cmd.omega_flu)
+        rates.append(cmd.omega_flu[:2])
+        errors.append(float(np.linalg.norm(cmd.errors.e_p_enu)))
+        u = frames.omega_flu_to_frd(cmd.omega_flu)[None, :]
+        sim.step(period - age, u, [cmd.thrust_norm])
+        est.step(period - age)
+        seen = observe()
+        sim.step(age, u, [cmd.thrust_norm])
+        est.step(age)
+    skip = int(round(2.0 / period))
+    return np.array(rates)[skip:], np.array(errors)[skip:]
+
+
+def _band_fraction(x: np.ndarray, fs: float, lo: float, hi: float) -> float:
+    f, pxx = signal.welch(signal.detrend(x, axis=0), fs=fs, nperseg=256, axis=0)
+    total = pxx.sum(axis=1)
+    return float(total[(f >= lo) & (f <= hi)].sum() / total[f > 0.2].sum())
+
+
+@pytest.mark.parametrize("seed", [1, 2])
+def test_predicted_attitude_removes_the_2_hz_oscillation_on_px4s_rate_loop(seed):
+    """On PX4's rate loop (delay + lag ≈ 80 ms at 2 Hz) the flights' attitude loop
+    (k_R = 10 1/s, plus k_v through ω_D) has almost no phase margin: the commanded rates
+    oscillate at ≈ 2 Hz, > 1 rad/s rms with ≥ 85 % of their power in 1–4 Hz, as on every
+    PX4 SIH flight. With the agent's default `AttitudePredictor` (the delay taken out of
+    the loop) the oscillation is gone: rms about half, what remains mostly the law answering
+    the estimate's noise, the 1–4 Hz band a minority; the tracking error (against the
+    estimate) no worse."""
+    fs = AgentConfig().rate_hz
+    w_off, e_off = _px4_like_flight(AgentConfig(inner_loop_delay_s=None), seed)
+    w_on, e_on = _px4_like_flight(AgentConfig(), seed)
+    rms_off, rms_on = (float(np.sqrt(np.mean(w ** 2))) * math.sqrt(2) for w in (w_off, w_on))
+    band_off, band_on = (_band_fraction(w, fs, 1.0, 4.0) for w in (w_off, w_on))
+    msg = (f"seed {seed}: rate rms {rms_off:.2f} -> {rms_on:.2f} rad/s, 1-4 Hz "
+           f"{band_off:.0%} -> {band_on:.0%}, max e_p {e_off.max():.3f} -> {e_on.max():.3f} m")
+    print(msg)
+    assert rms_off > 1.0 and band_off > 0.85, msg        # the oscillation, without
+    assert rms_on < 0.6 * rms_off and band_on < 0.7, msg  # gone, with
+    assert e_on.max() < e_off.max() + 0.01, msg
 
 
 # --------------------------------------------------------------------------- thesis §5.3

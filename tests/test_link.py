@@ -78,6 +78,7 @@ class FakeVehicle:
         self.sysid = sysid
         self.origin = origin
         self.p_ned = np.asarray(p_ned, dtype=float)
+        self.q_wxyz = (1.0, 0.0, 0.0, 0.0)  # the attitude it reports (FRD to NED)
         self.hb_period = hb_period
         self.heartbeats = True
         self.telemetry = True
@@ -122,7 +123,7 @@ class FakeVehicle:
                 n, e, d = self.p_ned
                 self.mav.local_position_ned_send(int(now * 1000) & 0xFFFFFFFF, n, e, d,
                                                  0.5, 0.0, -0.25)
-                self.mav.attitude_quaternion_send(0, 1.0, 0.0, 0.0, 0.0, 0.1, 0.2, 0.3)
+                self.mav.attitude_quaternion_send(0, *self.q_wxyz, 0.1, 0.2, 0.3)
                 self.mav.extended_sys_state_send(0, mavlink.MAV_LANDED_STATE_ON_GROUND)
                 next_pos = now + 0.02
             try:
