@@ -133,13 +133,21 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                         "the derivative of the vehicle's reported position, above it its "
                         "reported velocity; 0 = the reported velocity as it is (default: "
                         "the agent's, AgentConfig.velocity_blend_rad_s)")
+    p.add_argument("--predict-attitude", action="store_true",
+                   help="feed the tracking law the attitude predicted over PX4 SIH's rate-"
+                        "loop delay (AgentConfig.inner_loop_delay_s): removes the 2 Hz "
+                        "rate-command oscillation, costs some tracking (off by default)")
 
 
-def _agent_overrides(args) -> dict[str, float]:
+def _agent_overrides(args) -> dict[str, object]:
     """`AgentConfig` fields set by the flight options (`default_agent_config` overrides)."""
-    overrides = {"rate_hz": args.rate, "hold_s": args.hold}
+    from offboard.agent import PX4_SIH_INNER_LOOP_DELAY_S
+
+    overrides: dict[str, object] = {"rate_hz": args.rate, "hold_s": args.hold}
     if args.velocity_blend is not None:
         overrides["velocity_blend_rad_s"] = args.velocity_blend
+    if args.predict_attitude:
+        overrides["inner_loop_delay_s"] = PX4_SIH_INNER_LOOP_DELAY_S
     return overrides
 
 

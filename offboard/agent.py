@@ -87,6 +87,10 @@ class Phase(enum.Enum):
     RESUME = "resume"
 
 
+PX4_SIH_INNER_LOOP_DELAY_S = (0.042, 0.042, 0.13)
+"""`AgentConfig.inner_loop_delay_s` of PX4 SIH (roll, pitch, yaw; s): the step probe's
+delays plus the 10 ms mean age of a 50 Hz attitude when the agent polls it."""
+
 _TERMINAL = frozenset({Phase.DONE, Phase.FAILSAFE, Phase.ABORTED})
 #: HEARTBEAT system_status values (MAV_STATE UNINIT, BOOT, CALIBRATING) of a vehicle that is
 #: not ready yet: PX4 SITL reports UNINIT for its first seconds, until its pre-flight checks
@@ -132,14 +136,20 @@ class AgentConfig:
     30 is too noisy.
     boot_timeout_s: how long a booting vehicle (`BOOTING_STATES`) is waited for.
     inner_loop_delay_s, inner_loop_tau_s: the autopilot's rate loop as the law meets it,
-    ω = lag_τ(ω_c(t − d)) per FLU axis (roll, pitch, yaw), for the `AttitudePredictor`
-    that feeds the law R(t + d) instead of the attitude last received; None = no
-    prediction (the law reads the attitude as received). The defaults are PX4 SIH's, as
+    ω = lag_τ(ω_c(t − d)) per FLU axis (roll, pitch, yaw), for an `AttitudePredictor`
+    that feeds the law R(t + d) instead of the attitude last received (d counts from the
+    send and includes the attitude's mean age when polled); None (the default) = no
+    prediction. `PX4_SIH_INNER_LOOP_DELAY_S` and the default τ are PX4 SIH's as
     ``bench/step_px4_rates.py`` measured them (d 32 / 32 / 120 ms, τ 52 / 52 / 325 ms,
-    ``sitl_mock.dynamics.QuadrotorParams``). Why: with them the attitude loop (gain
-    ≈ k_R + k_v = 14.5 1/s at the flight gains) crosses over at ≈ 2 Hz with ≈ 0–5° of
-    phase margin, and every PX4 flight's rate commands carried a 2 Hz oscillation of
-    0.3–1.2 rad/s rms (docs/thesis.md's deviations table has the A/B figures).
+    ``sitl_mock.dynamics.QuadrotorParams``) plus 10 ms of age. What it does on PX4 SIH:
+    the flights' attitude loop (≈ k_R + k_v = 14.5 1/s through that loop and 50 Hz
+    sampling) crosses over at ≈ 2 Hz with ≈ 4° of phase margin, and every flight's
+    rate commands carry a 2 Hz oscillation (0.46–0.91 rad/s rms, one track in a 2.1 rad/s
+    limit cycle); the predictor removes it (0.25–0.29 rad/s, no peak; worst max ‖e_p‖
+    0.175 → 0.149 m over 12 tracks each) but the median max ‖e_p‖ rises 0.112 → 0.128 m:
+    the position loop then meets the whole inner-loop delay, and the oscillating loop's
+    resonance had given it less phase lag at 0.5–1 Hz, where EKF2's errors live
+    (docs/thesis.md's deviations table). So it is off unless asked for (`--predict-attitude`).
     """
 
     rate_hz: float = 50.0
@@ -155,7 +165,7 @@ class AgentConfig:
     climb_first: bool = False
     velocity_blend_rad_s: float = 10.0
     boot_timeout_s: float = 30.0
-    inner_loop_delay_s: tuple[float, float, float] | None = (0.042, 0.042, 0.13)
+    inner_loop_delay_s: tuple[float, float, float] | None = None
     inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
 
     def __post_init__(self) -> None:
@@ -307,8 +317,8 @@ class VehicleAgent:
         self.config = config if config is not None else AgentConfig()
         self._velocity = ConsistentVelocity(self.config.velocity_blend_rad_s)
         delays = self.config.inner_loop_delay_s
-        self._attitude = (None if delays is None else AttitudePredictor(
-            delays, self.config.inner_loop_tau_s, self.config.telemetry_timeout_s))
+        self._attitude = (None if delays is None
+                          else AttitudePredictor(delays, self.config.inner_loop_tau_s))
         self.log = log
         self.start_t = start_t
         self.phase = Phase.PRESTREAM
@@ -776,6 +786,6 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
 
 
 __all__ = [
-    "BOOTING_STATES", "AgentConfig", "AgentReport", "Phase", "VehicleAgent", "run_agents",
-    "staging_segments", "transit_segment",
+    "BOOTING_STATES", "PX4_SIH_INNER_LOOP_DELAY_S", "AgentConfig", "AgentReport", "Phase",
+    "VehicleAgent", "run_agents", "staging_segments", "transit_segment",
 ]

@@ -369,19 +369,20 @@ class AttitudePredictor:
     i.e. R(t + d), the attitude the command computed now will meet — anchored on every
     measurement, so a model error stays bounded by ‖ω‖ over the horizon and never
     accumulates. `sent(t, ω_c)` records a command at its send time; `predict(t, R, t_meas)`
-    takes the measured R (FLU → ENU) received at t_meas (all on the agent's clock). With no
-    command in the last `max_horizon_s` (setpoints stopped) the history is dropped and R
-    returned as measured; so is R when delay and τ are all 0 and R is current."""
+    takes the measured R (FLU → ENU) received at t_meas (all on the agent's clock); an
+    older measurement than `max_age_s` is predicted over max_age_s only. With no command
+    in the last max_age_s (setpoints stopped) the history is dropped and R returned as
+    measured; so is R when delay and τ are all 0 and R is current."""
 
     def __init__(self, delay_s: Sequence[float], tau_s: Sequence[float],
-                 max_horizon_s: float = 0.5) -> None:
+                 max_age_s: float = 0.1) -> None:
         d, tau = tuple(float(x) for x in delay_s), tuple(float(x) for x in tau_s)
         if len(d) != 3 or len(tau) != 3 or not all(
-                math.isfinite(x) and x >= 0.0 for x in (*d, *tau, max_horizon_s)):
+                math.isfinite(x) and x >= 0.0 for x in (*d, *tau, max_age_s)):
             raise ValueError("AttitudePredictor needs 3 finite delays and 3 finite time "
                              f"constants >= 0, got {delay_s!r}, {tau_s!r}")
         self.delay_s, self.tau_s = d, tau
-        self.max_horizon_s = float(max_horizon_s)
+        self.max_age_s = float(max_age_s)
         self._t: list[float] = []        # send times
         self._u: list[Vec3] = []         # commands
         self._w0: list[Vec3] = []        # the undelayed model's rate at each send time
@@ -391,27 +392,24 @@ class AttitudePredictor:
 
     def sent(self, t: float, omega_flu: ArrayLike) -> None:
         """Record the command sent at t (clock seconds; non-decreasing)."""
-        u = tuple(float(x) for x in np.asarray(omega_flu, dtype=float).reshape(3))
-        if not all(map(math.isfinite, u)):
+        u0, u1, u2 = np.asarray(omega_flu, dtype=float).reshape(3).tolist()
+        if not math.isfinite(u0 + u1 + u2):
             return
         if self._t and t < self._t[-1]:
             self.reset()
-        w0 = self._rate_at(t) if self._t else (0.0, 0.0, 0.0)
+        if self._t:   # ω₀ at t: the last command held since its send, through the lag
+            dt, (v0, v1, v2), (w0, w1, w2) = t - self._t[-1], self._u[-1], self._w0[-1]
+            f0, f1, f2 = (math.exp(-dt / tau) if tau > 0.0 else 0.0 for tau in self.tau_s)
+            w = (v0 + (w0 - v0) * f0, v1 + (w1 - v1) * f1, v2 + (w2 - v2) * f2)
+        else:
+            w = (0.0, 0.0, 0.0)
         self._t.append(float(t))
-        self._u.append((u[0], u[1], u[2]))
-        self._w0.append(w0)
-        horizon = max(self.delay_s) + self.max_horizon_s
+        self._u.append((u0, u1, u2))
+        self._w0.append(w)
+        horizon = max(self.delay_s) + self.max_age_s
         k = bisect_right(self._t, t - horizon) - 1   # the segment holding t − horizon stays
         if k > 0:
             del self._t[:k], self._u[:k], self._w0[:k]
-
-    def _rate_at(self, t: float) -> Vec3:
-        """ω₀ at t ≥ the last send (the last command held)."""
-        dt = t - self._t[-1]
-        u, w = self._u[-1], self._w0[-1]
-        return tuple(u[i] + (w[i] - u[i]) * (math.exp(-dt / self.tau_s[i])
-                                                if self.tau_s[i] > 0.0 else 0.0)
-                     for i in range(3))  # type: ignore[return-value]
 
     def rotation_flu(self, t: float, t_measured: float) -> Vec3:
         """∫_{t_measured − d}^{t} ω₀ ds per axis, rad (zero before the first command)."""
@@ -438,21 +436,22 @@ class AttitudePredictor:
         """R_meas · Exp(φ), φ = `rotation_flu(t + lead_s, t_measured)` (Rodrigues): with
         lead_s, the last command is taken as held for lead_s more (half a control period
         centres the prediction on the period the next command holds for)."""
-        if not self._t or t - self._t[-1] > self.max_horizon_s or not (
+        if not self._t or t - self._t[-1] > self.max_age_s or not (
                 math.isfinite(t_measured) and t_measured <= t):
-            if self._t and t - self._t[-1] > self.max_horizon_s:
+            if self._t and t - self._t[-1] > self.max_age_s:
                 self.reset()
             return R_enu_flu
-        t_measured = max(t_measured, t - self.max_horizon_s)
+        t_measured = max(t_measured, t - self.max_age_s)
         x, y, z = self.rotation_flu(t + lead_s, t_measured)
         th2 = x * x + y * y + z * z
         if th2 < 1e-18:
             return R_enu_flu
         th = math.sqrt(th2)
         s, c1 = math.sin(th) / th, (1.0 - math.cos(th)) / th2
-        E = np.array([[1.0 - c1 * (y * y + z * z), c1 * x * y - s * z, c1 * x * z + s * y],
-                      [c1 * x * y + s * z, 1.0 - c1 * (x * x + z * z), c1 * y * z - s * x],
-                      [c1 * x * z - s * y, c1 * y * z + s * x, 1.0 - c1 * (x * x + y * y)]])
+        xy, xz, yz = c1 * x * y, c1 * x * z, c1 * y * z
+        E = np.array(((1.0 - c1 * (y * y + z * z), xy - s * z, xz + s * y),
+                      (xy + s * z, 1.0 - c1 * (x * x + z * z), yz - s * x),
+                      (xz - s * y, yz + s * x, 1.0 - c1 * (x * x + y * y))))
         return R_enu_flu @ E
 
 

@@ -23,6 +23,7 @@ from timing import lateness
 
 from coordination.coordinator import OpenLoopCoordinator
 from offboard.agent import (
+    PX4_SIH_INNER_LOOP_DELAY_S,
     AgentConfig,
     Phase,
     VehicleAgent,
@@ -344,11 +345,14 @@ def test_agent_answers_the_attitude_predicted_over_the_rate_loop_delay():
     """The law reads `AttitudePredictor`'s R(t + d), not the attitude as received: the roll
     rate commanded back towards level shrinks from one cycle to the next as the predicted
     attitude turns with the commands already sent (the vehicle reports the same 10° all
-    along); without the predictor (inner_loop_delay_s None) every command is the same.
-    The velocity is taken as reported (blend 0), so nothing else changes between cycles."""
+    along); without the predictor (inner_loop_delay_s None, the default) every command
+    is the same. The velocity is taken as reported (blend 0), so nothing else changes
+    between cycles."""
     plain = dataclasses.replace(FAST, velocity_blend_rad_s=0.0)
-    fixed = _roll_rates_streamed(dataclasses.replace(plain, inner_loop_delay_s=None))
-    predicted = _roll_rates_streamed(plain)
+    assert plain.inner_loop_delay_s is None
+    fixed = _roll_rates_streamed(plain)
+    predicted = _roll_rates_streamed(dataclasses.replace(
+        plain, inner_loop_delay_s=PX4_SIH_INNER_LOOP_DELAY_S))
     assert abs(fixed[0]) > 0.3                      # back towards level, FRD roll
     np.testing.assert_allclose(fixed, fixed[0], rtol=1e-6)
     assert predicted[0] == pytest.approx(fixed[0], rel=1e-6)   # nothing sent before it

@@ -74,6 +74,24 @@ def test_demo_flies_with_every_option_of_fly(tmp_path, monkeypatch):
     assert args.tlog_port is None and args.gcs_forward is None
 
 
+def test_predict_attitude_option_reaches_the_agents():
+    """`--predict-attitude` gives the agents PX4 SIH's inner-loop delays (fly and agent);
+    left out, they fly without the predictor (`AgentConfig` default None)."""
+    from groundstation.cli import _agent_overrides, _flight_config, build_parser
+    from groundstation.fly import default_agent_config
+    from offboard.agent import PX4_SIH_INNER_LOOP_DELAY_S
+
+    fly = build_parser().parse_args(["fly", "m.yaml", "--sim", "--predict-attitude"])
+    assert _flight_config(fly, live=False).agent.inner_loop_delay_s == PX4_SIH_INNER_LOOP_DELAY_S
+    agent = build_parser().parse_args(["agent", "--plan", "p.json", "--vehicle", "1",
+                                       "--connect", "udp://:14540", "--epoch", "0",
+                                       "--start-at", "1", "--predict-attitude"])
+    assert (default_agent_config(**_agent_overrides(agent)).inner_loop_delay_s
+            == PX4_SIH_INNER_LOOP_DELAY_S)
+    plain = build_parser().parse_args(["fly", "m.yaml", "--sim"])
+    assert _flight_config(plain, live=False).agent.inner_loop_delay_s is None
+
+
 def test_velocity_blend_option_reaches_the_agents(capsys):
     """`--velocity-blend K` sets the agents' `AgentConfig.velocity_blend_rad_s` (fly and
     agent alike); left out, the agent's default stays; a negative K is refused."""

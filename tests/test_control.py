@@ -602,7 +602,7 @@ def test_attitude_predictor_gives_the_attitude_the_inner_loop_reaches_one_delay_
 
 
 def test_attitude_predictor_returns_the_measurement_without_recent_commands():
-    pred = AttitudePredictor((0.03, 0.03, 0.1), (0.05, 0.05, 0.3), max_horizon_s=0.5)
+    pred = AttitudePredictor((0.03, 0.03, 0.1), (0.05, 0.05, 0.3), max_age_s=0.5)
     R = Rotation.from_euler("xyz", [0.1, -0.2, 0.3]).as_matrix()
     assert pred.predict(1.0, R, 1.0) is R                  # nothing sent yet
     pred.sent(1.0, [0.0, 0.0, 2.0])                         # yaw at 2 rad/s

@@ -15,7 +15,7 @@ from scipy import signal
 
 from groundstation.fly import controller_for
 from offboard import frames
-from offboard.agent import AgentConfig
+from offboard.agent import PX4_SIH_INNER_LOOP_DELAY_S, AgentConfig
 from offboard.control import (
     AttitudePredictor,
     ConsistentVelocity,
@@ -243,13 +243,14 @@ def test_predicted_attitude_removes_the_2_hz_oscillation_on_px4s_rate_loop(seed)
     """On PX4's rate loop (delay + lag ≈ 80 ms at 2 Hz) the flights' attitude loop
     (k_R = 10 1/s, plus k_v through ω_D) has almost no phase margin: the commanded rates
     oscillate at ≈ 2 Hz, > 1 rad/s rms with ≥ 85 % of their power in 1–4 Hz, as on every
-    PX4 SIH flight. With the agent's default `AttitudePredictor` (the delay taken out of
-    the loop) the oscillation is gone: rms about half, what remains mostly the law answering
-    the estimate's noise, the 1–4 Hz band a minority; the tracking error (against the
-    estimate) no worse."""
+    PX4 SIH flight. With the agent's `AttitudePredictor` at PX4 SIH's delays (the delay
+    taken out of the loop) the oscillation is gone: rms about half, what remains mostly
+    the law answering the estimate's noise, the 1–4 Hz band a minority; the tracking error
+    (against the estimate) no worse here — on PX4 it was not better (docs/thesis.md)."""
     fs = AgentConfig().rate_hz
-    w_off, e_off = _px4_like_flight(AgentConfig(inner_loop_delay_s=None), seed)
-    w_on, e_on = _px4_like_flight(AgentConfig(), seed)
+    w_off, e_off = _px4_like_flight(AgentConfig(), seed)
+    w_on, e_on = _px4_like_flight(AgentConfig(inner_loop_delay_s=PX4_SIH_INNER_LOOP_DELAY_S),
+                                  seed)
     rms_off, rms_on = (float(np.sqrt(np.mean(w ** 2))) * math.sqrt(2) for w in (w_off, w_on))
     band_off, band_on = (_band_fraction(w, fs, 1.0, 4.0) for w in (w_off, w_on))
     msg = (f"seed {seed}: rate rms {rms_off:.2f} -> {rms_on:.2f} rad/s, 1-4 Hz "
