@@ -57,6 +57,7 @@ import numpy as np
 from coordination.coordinator import Coordinator, GammaState, OpenLoopCoordinator
 from offboard.clock import Clock
 from offboard.control import (
+    AttitudePredictor,
     ConsistentVelocity,
     ControllerConfig,
     RateThrustCommand,
@@ -85,6 +86,10 @@ class Phase(enum.Enum):
     STALE = "stale"
     RESUME = "resume"
 
+
+PX4_SIH_INNER_LOOP_DELAY_S = (0.042, 0.042, 0.13)
+"""`AgentConfig.inner_loop_delay_s` of PX4 SIH (roll, pitch, yaw; s): the step probe's
+delays plus the 10 ms mean age of a 50 Hz attitude when the agent polls it."""
 
 _TERMINAL = frozenset({Phase.DONE, Phase.FAILSAFE, Phase.ABORTED})
 #: HEARTBEAT system_status values (MAV_STATE UNINIT, BOOT, CALIBRATING) of a vehicle that is
@@ -130,6 +135,21 @@ class AgentConfig:
     the thrust command +25 %, of the roll/pitch rate commands unchanged (≈ 0.15 rad/s).
     30 is too noisy.
     boot_timeout_s: how long a booting vehicle (`BOOTING_STATES`) is waited for.
+    inner_loop_delay_s, inner_loop_tau_s: the autopilot's rate loop as the law meets it,
+    ω = lag_τ(ω_c(t − d)) per FLU axis (roll, pitch, yaw), for an `AttitudePredictor`
+    that feeds the law R(t + d) instead of the attitude last received (d counts from the
+    send and includes the attitude's mean age when polled); None (the default) = no
+    prediction. `PX4_SIH_INNER_LOOP_DELAY_S` and the default τ are PX4 SIH's as
+    ``bench/step_px4_rates.py`` measured them (d 32 / 32 / 120 ms, τ 52 / 52 / 325 ms,
+    ``sitl_mock.dynamics.QuadrotorParams``) plus 10 ms of age. What it does on PX4 SIH:
+    the flights' attitude loop (≈ k_R + k_v = 14.5 1/s through that loop and 50 Hz
+    sampling) crosses over at ≈ 2 Hz with ≈ 4° of phase margin, and every flight's
+    rate commands carry a 2 Hz oscillation (0.46–0.91 rad/s rms, one track in a 2.1 rad/s
+    limit cycle); the predictor removes it (0.25–0.29 rad/s, no peak; worst max ‖e_p‖
+    0.175 → 0.149 m over 12 tracks each) but the median max ‖e_p‖ rises 0.112 → 0.128 m:
+    the position loop then meets the whole inner-loop delay, and the oscillating loop's
+    resonance had given it less phase lag at 0.5–1 Hz, where EKF2's errors live
+    (docs/thesis.md's deviations table). So it is off unless asked for (`--predict-attitude`).
     """
 
     rate_hz: float = 50.0
@@ -145,6 +165,8 @@ class AgentConfig:
     climb_first: bool = False
     velocity_blend_rad_s: float = 10.0
     boot_timeout_s: float = 30.0
+    inner_loop_delay_s: tuple[float, float, float] | None = None
+    inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
@@ -157,6 +179,16 @@ class AgentConfig:
         if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
             raise ValueError(f"AgentConfig.velocity_blend_rad_s must be finite and >= 0, "
                              f"got {k!r}")
+        delays = self.inner_loop_delay_s
+        for name, value in (("inner_loop_delay_s", delays), ("inner_loop_tau_s",
+                                                              self.inner_loop_tau_s)):
+            if name == "inner_loop_delay_s" and value is None:
+                continue
+            if not (isinstance(value, tuple) and len(value) == 3 and all(
+                    isinstance(x, (int, float)) and math.isfinite(x) and x >= 0
+                    for x in value)):
+                raise ValueError(f"AgentConfig.{name} must be 3 finite numbers >= 0, "
+                                 f"got {value!r}")
         if not 2.0 < self.rate_hz <= 250.0:
             raise ValueError(f"AgentConfig.rate_hz must be in (2, 250], got {self.rate_hz}")
 
@@ -284,6 +316,9 @@ class VehicleAgent:
         self.controller = controller
         self.config = config if config is not None else AgentConfig()
         self._velocity = ConsistentVelocity(self.config.velocity_blend_rad_s)
+        delays = self.config.inner_loop_delay_s
+        self._attitude = (None if delays is None
+                          else AttitudePredictor(delays, self.config.inner_loop_tau_s))
         self.log = log
         self.start_t = start_t
         self.phase = Phase.PRESTREAM
@@ -399,7 +434,10 @@ class VehicleAgent:
                 self._stop(Phase.ABORTED, stale)
             return
         v_enu = self._velocity.update(state.time_boot_ms * 1e-3, state.p_enu, state.v_enu)
-        vs = VehicleState(state.p_enu, v_enu, state.R_enu_flu, state.omega_flu, t)
+        R_enu_flu = (state.R_enu_flu if self._attitude is None
+                     else self._attitude.predict(t, state.R_enu_flu, state.t_attitude,
+                                                 0.5 / self.config.rate_hz))
+        vs = VehicleState(state.p_enu, v_enu, R_enu_flu, state.omega_flu, t)
         target = self._target(t, state)
         cmd = self.controller.step(vs, target)
         try:
@@ -408,6 +446,8 @@ class VehicleAgent:
             self._stop(Phase.ABORTED, f"setpoint not sent: {exc}")
             return
         t_sent = self.clock.now()
+        if self._attitude is not None:
+            self._attitude.sent(t_sent, cmd.omega_flu)
         self.cycles += 1
         e_p = cmd.errors.e_p_enu
         if not cmd.hold:
@@ -746,6 +786,6 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
 
 
 __all__ = [
-    "BOOTING_STATES", "AgentConfig", "AgentReport", "Phase", "VehicleAgent", "run_agents",
-    "staging_segments", "transit_segment",
+    "BOOTING_STATES", "PX4_SIH_INNER_LOOP_DELAY_S", "AgentConfig", "AgentReport", "Phase",
+    "VehicleAgent", "run_agents", "staging_segments", "transit_segment",
 ]
