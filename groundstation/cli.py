@@ -137,6 +137,11 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                    help="feed the tracking law the attitude predicted over PX4 SIH's rate-"
                         "loop delay (AgentConfig.inner_loop_delay_s): removes the 2 Hz "
                         "rate-command oscillation, costs some tracking (off by default)")
+    p.add_argument("--estimate-hover", action=argparse.BooleanOptionalAction, default=None,
+                   help="estimate each vehicle's hover thrust in flight (PX4's hover thrust "
+                        "estimator, fed by the agent) and use it instead of MPC_THR_HOVER "
+                        "in the thrust mapping (default: the agent's, "
+                        "AgentConfig.estimate_hover_thrust)")
 
 
 def _agent_overrides(args) -> dict[str, object]:
@@ -148,6 +153,8 @@ def _agent_overrides(args) -> dict[str, object]:
         overrides["velocity_blend_rad_s"] = args.velocity_blend
     if args.predict_attitude:
         overrides["inner_loop_delay_s"] = PX4_SIH_INNER_LOOP_DELAY_S
+    if args.estimate_hover is not None:
+        overrides["estimate_hover_thrust"] = args.estimate_hover
     return overrides
 
 

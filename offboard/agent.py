@@ -67,6 +67,7 @@ from offboard.control import (
     VTController,
 )
 from offboard.cycle_log import LOG_FLUSH_ROUNDS, CycleLog
+from offboard.hover_thrust import HoverThrustEstimator
 from offboard.link import LandedState, LinkError, LinkEvent, LinkState, PendingCommand, Px4Mode
 from planner.bernstein import Bernstein
 
@@ -150,6 +151,13 @@ class AgentConfig:
     the position loop then meets the whole inner-loop delay, and the oscillating loop's
     resonance had given it less phase lag at 0.5–1 Hz, where EKF2's errors live
     (docs/thesis.md's deviations table). So it is off unless asked for (`--predict-attitude`).
+    estimate_hover_thrust: estimate the hover thrust on line (`offboard.hover_thrust`, PX4's
+    own estimator fed with the thrust the agent commanded and the vertical acceleration
+    of the reported velocity) and use it in the law's thrust mapping instead of
+    MPC_THR_HOVER, while it is valid; fed only in the air (IN_AIR, and in a transit from
+    the ground once 1 m above it) while in TRANSIT, TRACK or HOLD.
+    hover_thrust_range: an estimate further than this from MPC_THR_HOVER is not used (the
+    parameter is kept, and a warning logged once).
     """
 
     rate_hz: float = 50.0
@@ -165,6 +173,8 @@ class AgentConfig:
     climb_first: bool = False
     velocity_blend_rad_s: float = 10.0
     boot_timeout_s: float = 30.0
+    estimate_hover_thrust: bool = False
+    hover_thrust_range: float = 0.15
     inner_loop_delay_s: tuple[float, float, float] | None = None
     inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
 
@@ -189,6 +199,9 @@ class AgentConfig:
                     for x in value)):
                 raise ValueError(f"AgentConfig.{name} must be 3 finite numbers >= 0, "
                                  f"got {value!r}")
+        if not (math.isfinite(self.hover_thrust_range) and 0.0 < self.hover_thrust_range < 1.0):
+            raise ValueError(f"AgentConfig.hover_thrust_range must be in (0, 1), "
+                             f"got {self.hover_thrust_range!r}")
         if not 2.0 < self.rate_hz <= 250.0:
             raise ValueError(f"AgentConfig.rate_hz must be in (2, 250], got {self.rate_hz}")
 
@@ -319,6 +332,15 @@ class VehicleAgent:
         delays = self.config.inner_loop_delay_s
         self._attitude = (None if delays is None
                           else AttitudePredictor(delays, self.config.inner_loop_tau_s))
+        c = self.controller.config
+        self._hover_param = c.hover_thrust_norm  # MPC_THR_HOVER, as the controller has it
+        self._hover_est = (HoverThrustEstimator(min(max(
+            c.thrust_fraction(c.hover_thrust_norm), 0.1), 0.9))
+            if self.config.estimate_hover_thrust else None)
+        self._hover_sample = (math.nan, math.nan, math.nan)  # time_boot s, v_up, thrust_up
+        self._hover_logged = c.hover_thrust_norm
+        self._hover_disagrees = False
+        self._z_ground = math.nan  # where a transit from the ground started (ENU up, m)
         self.log = log
         self.start_t = start_t
         self.phase = Phase.PRESTREAM
@@ -328,7 +350,7 @@ class VehicleAgent:
         self._t_phase = math.nan
         self._t_first = math.nan  # the first cycle: telemetry ages count from here
         self._pending: PendingCommand | None = None
-        self._hover: TargetState | None = None  # the target at rest in PRESTREAM .. ARMING, HOLD
+        self._hover_target: TargetState | None = None  # at rest: PRESTREAM .. ARMING, HOLD
         self._transit: VirtualTarget | None = None
         self._gamma = GammaState(math.nan, 0.0, 0.0)
         self._last_e_p = np.zeros(3)
@@ -413,10 +435,10 @@ class VehicleAgent:
             self._wait_for_telemetry(t, state, stale)
             if self.phase is not Phase.RESUME:
                 return
-        if self._hover is None:  # waiting for the first position and attitude
+        if self._hover_target is None:  # waiting for the first position and attitude
             if (math.isfinite(state.t_attitude) and np.all(np.isfinite(state.p_enu))
                     and np.all(np.isfinite(state.v_enu))):
-                self._hover = TargetState.hover(state.p_enu.copy())
+                self._hover_target = TargetState.hover(state.p_enu.copy())
                 self._t_phase = t  # the pre-stream starts with the first setpoint
             elif t - self._t_phase > self.config.command_timeout_s:
                 self._stop(Phase.ABORTED, "no position/attitude telemetry within "
@@ -448,6 +470,8 @@ class VehicleAgent:
         t_sent = self.clock.now()
         if self._attitude is not None:
             self._attitude.sent(t_sent, cmd.omega_flu)
+        if self._hover_est is not None:
+            self._estimate_hover(t, state, cmd)
         self.cycles += 1
         e_p = cmd.errors.e_p_enu
         if not cmd.hold:
@@ -456,6 +480,53 @@ class VehicleAgent:
             self._max_error_track = max(self._max_error_track, float(np.linalg.norm(e_p)))
         if self.log is not None:
             self._log_cycle(self.log, t, state, target, cmd, t_sent - t, jitter, t_sent)
+
+    def _estimate_hover(self, t: float, state: LinkState, cmd: RateThrustCommand) -> None:
+        """Feed the hover thrust estimator one telemetry sample and apply its estimate.
+
+        The vertical acceleration is the reported velocity's difference over PX4's own
+        sample times (time_boot_ms), paired with the thrust commanded one cycle before the
+        newer sample (what the vehicle flew on in between); the modelled drag k_d v is added
+        back, so that a climb or a descent does not read as a thrust offset."""
+        est = self._hover_est
+        assert est is not None
+        c = self.controller.config
+        t_boot, v_up = state.time_boot_ms * 1e-3, float(state.v_enu[2])
+        thrust_up = c.thrust_fraction(cmd.thrust_norm) * float(state.R_enu_flu[2, 2])
+        t_prev, v_prev, thrust_prev = self._hover_sample
+        if t_boot == t_prev:  # no new velocity sample this cycle
+            self._hover_sample = (t_prev, v_prev, thrust_up)
+            return
+        self._hover_sample = (t_boot, v_up, thrust_up)
+        if not state.armed:
+            est.reset()
+            return
+        airborne = (state.landed_state is LandedState.IN_AIR and (
+            self.phase in (Phase.TRACK, Phase.HOLD)
+            or (self.phase is Phase.TRANSIT
+                and not state.p_enu[2] - self._z_ground <= 1.0)))  # NaN: not from the ground
+        dt = t_boot - t_prev
+        v_mean = 0.5 * (v_up + v_prev)
+        a_up = (v_up - v_prev) / dt + c.drag_n_s_per_m / c.mass_kg * v_mean
+        if not est.update(dt, a_up, thrust_prev, v_mean,
+                          math.hypot(state.v_enu[0], state.v_enu[1]), airborne):
+            return
+        if not est.valid:
+            return
+        u_h = c.thrust_norm_from_fraction(est.hover_thrust)
+        if abs(u_h - self._hover_param) > self.config.hover_thrust_range:
+            if not self._hover_disagrees:
+                self._hover_disagrees = True
+                self._log_event(t, "warning", f"hover thrust estimate {u_h:.3f} is more than "
+                                f"{self.config.hover_thrust_range:g} from MPC_THR_HOVER "
+                                f"{self._hover_param:.3f}: keeping MPC_THR_HOVER")
+            return
+        self._hover_disagrees = False
+        self.controller.set_hover_thrust(u_h)
+        if abs(u_h - self._hover_logged) >= 0.002:
+            self._hover_logged = u_h
+            self._log_event(t, "hover", f"hover thrust {u_h:.4f} (MPC_THR_HOVER "
+                            f"{self._hover_param:.3f}, std {math.sqrt(est.variance):.4f})")
 
     # -------------------------------------------------------------- phases
     def _staleness(self, t: float, state: LinkState) -> str:
@@ -510,7 +581,7 @@ class VehicleAgent:
             self._land_now(t, state, f"telemetry back after {waited:.1f} s at the end of "
                            "the mission")
         elif state.mode in (Px4Mode.HOLD, Px4Mode.OFFBOARD):
-            self._hover = TargetState.hover(state.p_enu.copy())
+            self._hover_target = TargetState.hover(state.p_enu.copy())
             self._resume_t_cmd = math.nan
             self._log_event(t, "resume", f"telemetry back after {waited:.1f} s")
             self._enter(Phase.RESUME, t)
@@ -582,7 +653,7 @@ class VehicleAgent:
                 self._enter(Phase.TRACK, t)
         elif self.phase is Phase.TRACK:
             if self._gamma.gamma >= self.target.t_end:
-                self._hover = TargetState.hover(self.target.at(self.target.t_end).p_enu)
+                self._hover_target = TargetState.hover(self.target.at(self.target.t_end).p_enu)
                 self._enter(Phase.HOLD, t)
         elif self.phase is Phase.HOLD:
             if not self._pending_land and t - self._t_phase >= c.hold_s:
@@ -644,6 +715,8 @@ class VehicleAgent:
 
     def _begin_transit(self, t: float, state: LinkState) -> None:
         start = self.target.at(self.target.t_start + 1e-9)
+        if state.landed_state is not LandedState.IN_AIR and math.isnan(self._z_ground):
+            self._z_ground = float(state.p_enu[2])
         self._transit = VirtualTarget(staging_segments(
             self._rest().p_enu, start, t, self.config, start_t=self.start_t,
             climb_first=(self.config.climb_first
@@ -670,9 +743,9 @@ class VehicleAgent:
 
     def _rest(self) -> TargetState:
         """The target at rest (set once the first position and attitude arrived)."""
-        if self._hover is None:
+        if self._hover_target is None:
             raise RuntimeError(f"agent: no rest target yet in phase {self.phase.value}")
-        return self._hover
+        return self._hover_target
 
     def _enter(self, phase: Phase, t: float) -> None:
         self._log_event(t, "phase", phase.value)

@@ -101,6 +101,7 @@ hold command (zero rates, hover thrust, level desired attitude) and increments
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from bisect import bisect_right
 from collections.abc import Sequence
@@ -529,6 +530,13 @@ class VTController:
     def __post_init__(self) -> None:
         if not isinstance(self.config, ControllerConfig):
             raise ValueError("config must be a ControllerConfig")
+        self._t_max = self.config.max_thrust_n
+
+    def set_hover_thrust(self, hover_thrust_norm: float) -> None:
+        """Use another hover thrust (``ControllerConfig.hover_thrust_norm``, e.g. estimated
+        on line: `offboard.hover_thrust`) in the thrust mapping T_max of (5.11); the law
+        is unchanged. ValueError outside (0, 1)."""
+        self.config = dataclasses.replace(self.config, hover_thrust_norm=hover_thrust_norm)
         self._t_max = self.config.max_thrust_n
 
     def hold(self, state: VehicleState, reason: str) -> RateThrustCommand:

@@ -109,9 +109,18 @@ class ControllerConfig:
         a, uh = self.thrust_model_factor, self.hover_thrust_norm
         return self.mass_kg * self.g_mps2 / ((1.0 - a) * uh + a * uh * uh)
 
+    def thrust_fraction(self, thrust_norm: float) -> float:
+        """T / T_max at normalised thrust u: (1 − a) u + a u² (the force-linear scale)."""
+        a = self.thrust_model_factor
+        return (1.0 - a) * thrust_norm + a * thrust_norm * thrust_norm
+
     def thrust_norm_from_n(self, thrust_n: float) -> float:
         """Invert T = T_max ((1 − a) u + a u²) for u ∈ [0, 1]; thrust_n is clamped first."""
-        x = min(max(thrust_n / self.max_thrust_n, 0.0), 1.0)
+        return self.thrust_norm_from_fraction(thrust_n / self.max_thrust_n)
+
+    def thrust_norm_from_fraction(self, fraction: float) -> float:
+        """Invert x = (1 − a) u + a u² for u ∈ [0, 1]; x is clamped to [0, 1] first."""
+        x = min(max(fraction, 0.0), 1.0)
         a = self.thrust_model_factor
         if a < 1e-9:
             return x
