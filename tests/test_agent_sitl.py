@@ -7,11 +7,15 @@ together, and timing bounds add what the loop measured of its own lateness:
 - a GCS switches the vehicle to LAND mid-flight: the agent stops at once, PX4 lands it;
 - the uplink is cut mid-flight: PX4's offboard-loss failsafe fires after COM_OF_LOSS_T,
   the agent sees the mode change, reports it and sends nothing more;
-- two vehicles spawned 10 m apart come out 10 m apart in the mission frame.
+- two vehicles spawned 10 m apart come out 10 m apart in the mission frame;
+- a vehicle hovering on 0.48 whose MPC_THR_HOVER says 0.5 flies its figure ~6 cm high,
+  unless the agent estimates its hover thrust (then ≤ 1.5 cm), and an estimate the agent
+  must not trust leaves MPC_THR_HOVER in force.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import select
 import socket
@@ -23,10 +27,11 @@ import pytest
 from pymavlink.dialects.v20 import all as mavlink
 from timing import lateness
 
+from groundstation.fly import AIRFRAME_PARAMS, controller_for
 from offboard.agent import AgentConfig, Phase, VehicleAgent
 from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.frames import GeodeticPoint
-from offboard.link import STATE_STREAM_HZ, Px4Mode, VehicleLink
+from offboard.link import DEFAULT_PARAMS, STATE_STREAM_HZ, Px4Mode, VehicleLink
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import PortPlan
@@ -51,15 +56,16 @@ def figure(center_enu, radius: float, period: float, climb: float) -> Bernstein:
     return Bernstein.approximate(f, 14, 0.0, period)
 
 
-def _start(speed: float, gcs_port: int | None = None, estimate=PX4_LIKE, **link_kw):
+def _start(speed: float, gcs_port: int | None = None, estimate=PX4_LIKE, physics=PHYSICS,
+           px4_params: tuple[tuple[str, float], ...] = (), **link_kw):
     plan = PortPlan.random_free(1, gcs_link=gcs_port is not None)
     if gcs_port is not None:
         plan = PortPlan(api_bind_base=plan.api_bind_base, api_send_base=plan.api_send_base,
                         gcs_bind_base=plan.gcs_bind_base, gcs_send_port=gcs_port,
                         api_send_max_offset=None, gcs_link=True)
     fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=plan,
-                              speed_factor=speed, physics=PHYSICS, origin=DEFAULT_ORIGIN,
-                              estimate=estimate))
+                              speed_factor=speed, physics=physics, origin=DEFAULT_ORIGIN,
+                              estimate=estimate, params=px4_params))
     clock = fleet.clock()
     link = VehicleLink(fleet.urls()[0], clock=clock, mission_origin=MISSION_ORIGIN, **link_kw)
     link.open()  # bind our udpin port before the vehicle starts sending to it
@@ -315,3 +321,53 @@ def test_two_mock_vehicles_spawned_10_m_apart_are_10_m_apart_in_the_mission_fram
         for link in links:
             link.close()
         fleet.stop()
+
+
+TRUE_HOVER = 0.48  # the mock vehicle's physics; its MPC_THR_HOVER stays PX4's default 0.5
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("arm", ["param", "estimate", "distrusted"])
+def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
+    """The vehicle hovers on TRUE_HOVER but says MPC_THR_HOVER = 0.5 (PX4 SIH: 0.49 and
+    0.5). The law (5.5) has no integral action: on MPC_THR_HOVER ("param") its thrust
+    mapping is 4 % strong and the vehicle flies its figure high by e_z ≈ −0.04 g / k_p
+    (k_p = 6 1/s² of the ground station's gains: 65 mm). Estimating the hover thrust on
+    line ("estimate", `offboard.hover_thrust`) removes that; an estimate further from
+    MPC_THR_HOVER than the agent's `hover_thrust_range` ("distrusted", 0.01 here) is not
+    used: the parameter stays, with a warning. Flown as `coopmav fly` flies it: the
+    ground station's controller with the airframe's drag (`controller_for`)."""
+    physics = dataclasses.replace(PHYSICS, hover_thrust_norm=TRUE_HOVER)
+    fleet, link, clock = _start(1.0, estimate=IDEAL, physics=physics,
+                                px4_params=(("MPC_THR_HOVER", 0.5),),
+                                params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS)
+    config = AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True,
+                         estimate_hover_thrust=arm != "param",
+                         hover_thrust_range=0.01 if arm == "distrusted" else 0.15)
+    try:
+        link.connect(5.0)
+        assert link.params["MPC_THR_HOVER"] == 0.5
+        home = link.state().p_enu
+        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=10.0, climb=1.0)
+        controller = controller_for(link.params)
+        agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"),
+                             controller=controller, config=config)
+        report = agent.run(timeout_s=60.0)
+        assert report.phase is Phase.DONE, report.reason
+    finally:
+        link.close()
+        fleet.stop()
+    cycles, events = read_cycle_log(tmp_path / "c.jsonl")
+    track = cycles["phase"] == "track"
+    e_z = float(np.mean(cycles["e_p_enu"][track][:, 2]))
+    offset = -(0.5 - TRUE_HOVER) / 0.5 * controller.config.g_mps2 / controller.config.kp
+    warnings = [e["detail"] for e in events if e["event"] == "warning"]
+    if arm == "estimate":
+        assert abs(e_z) <= 0.015, e_z
+        assert controller.config.hover_thrust_norm == pytest.approx(TRUE_HOVER, abs=0.003)
+        assert any(e["event"] == "hover" for e in events) and not warnings
+    else:
+        assert e_z == pytest.approx(offset, abs=0.02)  # ≈ −65 mm
+        assert controller.config.hover_thrust_norm == 0.5
+    if arm == "distrusted":
+        assert len(warnings) == 1 and "keeping MPC_THR_HOVER" in warnings[0], warnings

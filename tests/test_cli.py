@@ -93,6 +93,25 @@ def test_predict_attitude_option_reaches_the_agents():
     assert _flight_config(plain, live=False).agent.inner_loop_delay_s is None
 
 
+def test_estimate_hover_option_reaches_the_agents():
+    """`--estimate-hover` / `--no-estimate-hover` set the agents'
+    `AgentConfig.estimate_hover_thrust` (fly and agent alike); left out, the default stays."""
+    from groundstation.cli import _agent_overrides, _flight_config, build_parser
+    from groundstation.fly import default_agent_config
+    from offboard.agent import AgentConfig
+
+    for flag, want in (("--estimate-hover", True), ("--no-estimate-hover", False)):
+        fly = build_parser().parse_args(["fly", "m.yaml", "--sim", flag])
+        assert _flight_config(fly, live=False).agent.estimate_hover_thrust is want
+        agent = build_parser().parse_args(["agent", "--plan", "p.json", "--vehicle", "1",
+                                           "--connect", "udp://:14540", "--epoch", "0",
+                                           "--start-at", "1", flag])
+        assert default_agent_config(**_agent_overrides(agent)).estimate_hover_thrust is want
+    plain = build_parser().parse_args(["fly", "m.yaml", "--sim"])
+    assert (_flight_config(plain, live=False).agent.estimate_hover_thrust
+            is AgentConfig().estimate_hover_thrust)
+
+
 def test_velocity_blend_option_reaches_the_agents(capsys):
     """`--velocity-blend K` sets the agents' `AgentConfig.velocity_blend_rad_s` (fly and
     agent alike); left out, the agent's default stays; a negative K is refused."""
