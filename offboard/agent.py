@@ -92,6 +92,11 @@ PX4_SIH_INNER_LOOP_DELAY_S = (0.042, 0.042, 0.13)
 """`AgentConfig.inner_loop_delay_s` of PX4 SIH (roll, pitch, yaw; s): the step probe's
 delays plus the 10 ms mean age of a 50 Hz attitude when the agent polls it."""
 
+HOVER_THRUST_STEP = 2e-4
+"""Smallest change of the hover thrust estimate the agent applies: ~0.04 % of the thrust,
+a vertical offset of ≤ 0.4 mm at k_p = 6 1/s²; re-building the controller's config costs
+~30 µs, so it is not done every cycle for changes that fly the same."""
+
 _TERMINAL = frozenset({Phase.DONE, Phase.FAILSAFE, Phase.ABORTED})
 #: HEARTBEAT system_status values (MAV_STATE UNINIT, BOOT, CALIBRATING) of a vehicle that is
 #: not ready yet: PX4 SITL reports UNINIT for its first seconds, until its pre-flight checks
@@ -522,6 +527,8 @@ class VehicleAgent:
                                 f"{self._hover_param:.3f}: keeping MPC_THR_HOVER")
             return
         self._hover_disagrees = False
+        if abs(u_h - c.hover_thrust_norm) < HOVER_THRUST_STEP:
+            return
         self.controller.set_hover_thrust(u_h)
         if abs(u_h - self._hover_logged) >= 0.002:
             self._hover_logged = u_h
@@ -859,6 +866,6 @@ def run_agents(agents: Sequence[VehicleAgent], clock: Clock, *, rate_hz: float |
 
 
 __all__ = [
-    "BOOTING_STATES", "PX4_SIH_INNER_LOOP_DELAY_S", "AgentConfig", "AgentReport", "Phase",
-    "VehicleAgent", "run_agents", "staging_segments", "transit_segment",
+    "BOOTING_STATES", "HOVER_THRUST_STEP", "PX4_SIH_INNER_LOOP_DELAY_S", "AgentConfig",
+    "AgentReport", "Phase", "VehicleAgent", "run_agents", "staging_segments", "transit_segment",
 ]
