@@ -472,7 +472,7 @@ def cmd_agent(args) -> int:
     from groundstation.tlog import TlogRecorder
     from offboard.agent import VehicleAgent
     from offboard.cycle_log import CycleLog
-    from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink
+    from offboard.link import DEFAULT_PARAMS, LinkError, VehicleLink, quiet_streams
 
     fp = load_flight_plan(args.mission, args.plan)
     plan = fp.plan
@@ -496,7 +496,9 @@ def cmd_agent(args) -> int:
     clock, clock_info = _agent_clock(args, keys.mission)
     link = VehicleLink(args.connect, clock=clock, mission_origin=mission_origin(plan),
                        target_system=args.vehicle, params=DEFAULT_PARAMS + AIRFRAME_PARAMS,
-                       signing_key=keys.for_vehicle(args.vehicle))
+                       signing_key=keys.for_vehicle(args.vehicle), quiet_streams=quiet_streams(
+                           imu=default_agent_config(**_agent_overrides(args))
+                           .estimate_hover_thrust))
     law = CoordinationLaw(FLIGHT_GAINS, gamma_limits_for_plan(plan.curves, VehicleCapability()))
     segments = agent_segments(plan.curves[k], args.rate)
     envelope = gamma_envelope(law, [agent_segments(c, args.rate) for c in plan.curves],

@@ -110,6 +110,7 @@ from offboard.link import (
     LinkError,
     Px4Mode,
     VehicleLink,
+    quiet_streams,
     state_name,
 )
 from offboard.yaw import HoldHeading
@@ -360,7 +361,8 @@ def open_vehicle_link(vid: int, url: str, config: FlyConfig, clock: Clock, origi
     budget_s = min(0.002, 0.25 / (config.agent.rate_hz * served))
     link = VehicleLink(url, clock=clock, mission_origin=origin, target_system=vid,
                        params=DEFAULT_PARAMS + AIRFRAME_PARAMS + DATALINK_PARAMS,
-                       signing_key=config.signing.for_vehicle(vid), rx_budget_s=budget_s)
+                       signing_key=config.signing.for_vehicle(vid), rx_budget_s=budget_s,
+                       quiet_streams=quiet_streams(imu=config.agent.estimate_hover_thrust))
     try:
         link.open()
     except LinkError as exc:

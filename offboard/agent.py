@@ -157,9 +157,11 @@ class AgentConfig:
     resonance had given it less phase lag at 0.5–1 Hz, where EKF2's errors live
     (docs/thesis.md's deviations table). So it is off unless asked for (`--predict-attitude`).
     estimate_hover_thrust: estimate the hover thrust on line (`offboard.hover_thrust`, PX4's
-    own estimator fed with the thrust the agent commanded and the vertical acceleration
-    of the reported velocity) and use it in the law's thrust mapping instead of
-    MPC_THR_HOVER, while it is valid; fed only in the air (IN_AIR, and in a transit from
+    own estimator fed with the thrust the agent commanded and the vertical acceleration:
+    PX4's specific force from HIGHRES_IMU when the link hears it — the ground station
+    turns that stream on for this, `offboard.link.quiet_streams` — else the difference of
+    the reported velocity) and use it in the law's thrust mapping instead of
+    MPC_THR_HOVER once it is valid; fed only in the air (IN_AIR, and in a transit from
     the ground once 1 m above it) while in TRANSIT, TRACK or HOLD.
     hover_thrust_range: an estimate further than this from MPC_THR_HOVER is not used (the
     parameter is kept, and a warning logged once).
@@ -487,22 +489,27 @@ class VehicleAgent:
             self._log_cycle(self.log, t, state, target, cmd, t_sent - t, jitter, t_sent)
 
     def _estimate_hover(self, t: float, state: LinkState, cmd: RateThrustCommand) -> None:
-        """Feed the hover thrust estimator one telemetry sample and apply its estimate.
+        """Feed the hover thrust estimator one sample and apply its estimate.
 
-        The vertical acceleration is the reported velocity's difference over PX4's own
-        sample times (time_boot_ms), paired with the thrust commanded one cycle before the
-        newer sample (what the vehicle flew on in between); the modelled drag k_d v is added
-        back, so that a climb or a descent does not read as a thrust offset."""
+        The vertical acceleration: from PX4's specific force (HIGHRES_IMU, when the link
+        hears it: `offboard.link.quiet_streams`), a_up = (R f)·e3 − g, else the reported
+        velocity's difference over PX4's sample times; the modelled drag k_d v/m is added
+        back (so that a climb does not read as a thrust offset), and it is paired with the
+        thrust commanded the cycle before the newer sample (what the vehicle flew on in
+        between). The IMU is the one to use on PX4: EKF2's v̂ drifts off the truth by
+        tenths of m/s over seconds, which a short flight's estimate cannot average away."""
         est = self._hover_est
         assert est is not None
         c = self.controller.config
-        t_boot, v_up = state.time_boot_ms * 1e-3, float(state.v_enu[2])
+        v_up = float(state.v_enu[2])
+        imu = state.imu_time_usec != 0
+        t_sample = state.imu_time_usec * 1e-6 if imu else state.time_boot_ms * 1e-3
         thrust_up = c.thrust_fraction(cmd.thrust_norm) * float(state.R_enu_flu[2, 2])
         t_prev, v_prev, thrust_prev = self._hover_sample
-        if t_boot == t_prev:  # no new velocity sample this cycle
+        if t_sample == t_prev:  # no new sample this cycle
             self._hover_sample = (t_prev, v_prev, thrust_up)
             return
-        self._hover_sample = (t_boot, v_up, thrust_up)
+        self._hover_sample = (t_sample, v_up, thrust_up)
         if not state.armed:
             est.reset()
             return
@@ -510,9 +517,14 @@ class VehicleAgent:
             self.phase in (Phase.TRACK, Phase.HOLD)
             or (self.phase is Phase.TRANSIT
                 and not state.p_enu[2] - self._z_ground <= 1.0)))  # NaN: not from the ground
-        dt = t_boot - t_prev
-        v_mean = 0.5 * (v_up + v_prev)
-        a_up = (v_up - v_prev) / dt + c.drag_n_s_per_m / c.mass_kg * v_mean
+        dt = t_sample - t_prev
+        if imu:
+            v_mean = v_up
+            a_up = float(state.R_enu_flu[2] @ state.f_flu) - c.g_mps2
+        else:
+            v_mean = 0.5 * (v_up + v_prev)
+            a_up = (v_up - v_prev) / dt
+        a_up += c.drag_n_s_per_m / c.mass_kg * v_mean
         if not est.update(dt, a_up, thrust_prev, v_mean,
                           math.hypot(state.v_enu[0], state.v_enu[1]), airborne):
             return

@@ -88,6 +88,13 @@ _INT_PARAM_TYPES = {
 # its time parsing them (ATTITUDE alone is 100 Hz).
 DEFAULT_QUIET_STREAMS = ("ATTITUDE", "HIGHRES_IMU", "GLOBAL_POSITION_INT", "ALTITUDE",
                          "VFR_HUD", "GPS_RAW_INT", "ODOMETRY", "ATTITUDE_TARGET")
+
+
+def quiet_streams(*, imu: bool) -> tuple[str, ...]:
+    """`DEFAULT_QUIET_STREAMS`, keeping HIGHRES_IMU (50 Hz) on when `imu`: its specific
+    force is what the agent's hover thrust estimate measures (`LinkState.f_flu`)."""
+    return tuple(s for s in DEFAULT_QUIET_STREAMS if not (imu and s == "HIGHRES_IMU"))
+
 _RX_MIN_READS = 16  # datagrams a poll reads whatever its time budget (PX4 sends ~3 a cycle)
 DEFAULT_PARAMS = ("MPC_THR_HOVER", "THR_MDL_FAC", "COM_OF_LOSS_T", "COM_OBL_RC_ACT")
 STATE_STREAM_HZ = 10.0  # CURRENT_MODE / EXTENDED_SYS_STATE rate asked for at connect
@@ -202,6 +209,9 @@ class LinkState:
     rates relative to NED, expressed in FRD). Mission frame: `p_enu`, `v_enu` (shared
     mission ENU), `R_enu_flu` (maps FLU vectors to ENU), `omega_flu`; `p_enu` is valid only
     when `origin_known` (or no mission origin was given: then ENU of the vehicle's origin).
+    IMU (HIGHRES_IMU, if its stream is on: `quiet_streams`): `f_flu` the accelerometers'
+    specific force (m/s², FLU; thrust and drag over mass, gravity not included: 9.8 m/s²
+    up at rest), `imu_time_usec` PX4's sample time (0 = never heard), `t_imu` receipt.
     """
 
     sysid: int
@@ -226,6 +236,9 @@ class LinkState:
     v_enu: np.ndarray
     R_enu_flu: np.ndarray
     omega_flu: np.ndarray
+    f_flu: np.ndarray = field(default_factory=lambda: _frozen(np.full(3, np.nan)))
+    imu_time_usec: int = 0
+    t_imu: float = math.nan
 
     def position_age(self, now: float) -> float:
         """Seconds since the last LOCAL_POSITION_NED (inf if never)."""
@@ -469,6 +482,9 @@ class _Telemetry:
     v_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
     q_ned_frd: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
     omega_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    f_flu: np.ndarray = field(default_factory=lambda: _frozen(np.full(3, np.nan)))
+    imu_time_usec: int = 0
+    t_imu: float = math.nan
     origin: GeodeticPoint | None = None
     origin_from_home: bool = False
     pos_seq: int = 0  # LOCAL_POSITION_NED / ATTITUDE_QUATERNION counters (cache keys)
@@ -1036,6 +1052,15 @@ class VehicleLink:
         tm.t_attitude = now
         tm.att_seq += 1
 
+    def _on_highres_imu(self, msg, now: float) -> None:
+        if msg.fields_updated & 0x7 != 0x7:  # HIGHRES_IMU_UPDATED_XACC | _YACC | _ZACC
+            return
+        tm = self._tm
+        tm.f_flu = _frozen(frames.frd_to_flu(np.array([msg.xacc, msg.yacc, msg.zacc],
+                                                      dtype=float)))
+        tm.imu_time_usec = msg.time_usec
+        tm.t_imu = now
+
     def _on_extended_sys_state(self, msg, now: float) -> None:
         try:
             landed = LandedState(msg.landed_state)
@@ -1272,6 +1297,7 @@ class VehicleLink:
                 q_ned_frd=tm.q_ned_frd, omega_frd=tm.omega_frd,
                 p_enu=self._pos_cache[1], v_enu=self._pos_cache[2],
                 R_enu_flu=self._att_cache[1], omega_flu=self._att_cache[2],
+                f_flu=tm.f_flu, imu_time_usec=tm.imu_time_usec, t_imu=tm.t_imu,
             )
             self._snapshot = (self._version, state)
             return state
@@ -1509,6 +1535,7 @@ _HANDLERS = {
     "HEARTBEAT": VehicleLink._on_heartbeat,
     "LOCAL_POSITION_NED": VehicleLink._on_local_position,
     "ATTITUDE_QUATERNION": VehicleLink._on_attitude_quaternion,
+    "HIGHRES_IMU": VehicleLink._on_highres_imu,
     "EXTENDED_SYS_STATE": VehicleLink._on_extended_sys_state,
     "GPS_GLOBAL_ORIGIN": VehicleLink._on_gps_global_origin,
     "HOME_POSITION": VehicleLink._on_home_position,
@@ -1553,6 +1580,7 @@ def _fields_type(cls: type) -> type:
 #: The streams an agent's link hears at the loop rate, decoded without pymavlink when
 #: unsigned (`UnsignedFrames`): message id → (unpacker, fields type).
 _FAST_STREAMS = {cls.id: (UnsignedFrames(cls), _fields_type(cls)) for cls in (
-    mavlink.MAVLink_attitude_quaternion_message, mavlink.MAVLink_local_position_ned_message)}
+    mavlink.MAVLink_attitude_quaternion_message, mavlink.MAVLink_local_position_ned_message,
+    mavlink.MAVLink_highres_imu_message)}
 _V2_MIN_FRAME_LEN = 12  # MAVLink 2 header (10) + CRC (2), empty payload
 _V1_MIN_FRAME_LEN = 8  # MAVLink 1 header (6) + CRC (2), empty payload

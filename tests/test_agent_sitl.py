@@ -31,7 +31,13 @@ from groundstation.fly import AIRFRAME_PARAMS, controller_for
 from offboard.agent import AgentConfig, Phase, VehicleAgent
 from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.frames import GeodeticPoint
-from offboard.link import DEFAULT_PARAMS, STATE_STREAM_HZ, Px4Mode, VehicleLink
+from offboard.link import (
+    DEFAULT_PARAMS,
+    STATE_STREAM_HZ,
+    Px4Mode,
+    VehicleLink,
+    quiet_streams,
+)
 from planner.bernstein import Bernstein
 from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import PortPlan
@@ -340,7 +346,8 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
     physics = dataclasses.replace(PHYSICS, hover_thrust_norm=TRUE_HOVER)
     fleet, link, clock = _start(1.0, estimate=IDEAL, physics=physics,
                                 px4_params=(("MPC_THR_HOVER", 0.5),),
-                                params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS)
+                                params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS,
+                                quiet_streams=quiet_streams(imu=arm != "param"))
     config = AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True,
                          estimate_hover_thrust=arm != "param",
                          hover_thrust_range=0.01 if arm == "distrusted" else 0.15)
@@ -354,6 +361,8 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
                              controller=controller, config=config)
         report = agent.run(timeout_s=60.0)
         assert report.phase is Phase.DONE, report.reason
+        # The estimate measured PX4's specific force (HIGHRES_IMU), not differenced v̂.
+        assert (link.state().imu_time_usec > 0) is (arm != "param")
     finally:
         link.close()
         fleet.stop()

@@ -26,6 +26,7 @@ from offboard import frames
 from offboard.clock import ManualClock, MonotonicClock, ScaledClock
 from offboard.frames import GeodeticPoint
 from offboard.link import (
+    DEFAULT_QUIET_STREAMS,
     RATES_THRUST_TYPE_MASK,
     CommandRejected,
     CommandTimeout,
@@ -34,6 +35,7 @@ from offboard.link import (
     Px4Mode,
     VehicleLink,
     decode_param_value,
+    quiet_streams,
 )
 
 MISSION_ORIGIN = GeodeticPoint(47.397742, 8.545594, 488.0)
@@ -561,6 +563,28 @@ def test_garbage_and_malformed_messages_are_counted_not_fatal():
         np.testing.assert_allclose(np.linalg.det(link.state().R_enu_flu), 1.0)
         link.send_rates_thrust(np.zeros(3), 0.5)  # still serving
 
+
+
+def test_highres_imu_gives_the_specific_force_in_flu_and_needs_its_accel_fields():
+    """HIGHRES_IMU's accelerometers (FRD) come out as `f_flu` with PX4's sample time; a
+    message whose accelerometer fields are not marked updated changes nothing."""
+    with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        assert link.state().imu_time_usec == 0 and np.all(np.isnan(link.state().f_flu))
+        peer.mav.highres_imu_send(123_000, 0.5, -0.25, -9.5, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                  0x1FFF)
+        assert _until(lambda: link.state().imu_time_usec == 123_000)
+        np.testing.assert_allclose(link.state().f_flu, frames.frd_to_flu([0.5, -0.25, -9.5]))
+        np.testing.assert_allclose(link.state().f_flu, [0.5, 0.25, 9.5])
+        peer.mav.highres_imu_send(124_000, 1.0, 1.0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
+                                  0x1FF8)  # gyro, mag, pressure only
+        time.sleep(0.1)
+        assert link.state().imu_time_usec == 123_000
+
+
+def test_quiet_streams_keep_the_imu_only_when_asked():
+    assert "HIGHRES_IMU" in quiet_streams(imu=False) == DEFAULT_QUIET_STREAMS
+    assert "HIGHRES_IMU" not in quiet_streams(imu=True)
+    assert set(quiet_streams(imu=True)) == set(DEFAULT_QUIET_STREAMS) - {"HIGHRES_IMU"}
 
 
 def test_one_datagram_unused_frames_skipped_bad_counted_v1_parsed():
