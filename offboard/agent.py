@@ -161,8 +161,7 @@ class AgentConfig:
     PX4's specific force from HIGHRES_IMU when the link hears it — the ground station
     turns that stream on for this, `offboard.link.quiet_streams` — else the difference of
     the reported velocity) and use it in the law's thrust mapping instead of
-    MPC_THR_HOVER once it is valid; fed only in the air (IN_AIR, and in a transit from
-    the ground once 1 m above it) while in TRANSIT, TRACK or HOLD.
+    MPC_THR_HOVER once it is valid; fed only in the air (IN_AIR) while in TRACK or HOLD.
     hover_thrust_range: an estimate further than this from MPC_THR_HOVER is not used (the
     parameter is kept, and a warning logged once).
     """
@@ -347,7 +346,6 @@ class VehicleAgent:
         self._hover_sample = (math.nan, math.nan, math.nan)  # time_boot s, v_up, thrust_up
         self._hover_logged = c.hover_thrust_norm
         self._hover_disagrees = False
-        self._z_ground = math.nan  # where a transit from the ground started (ENU up, m)
         self.log = log
         self.start_t = start_t
         self.phase = Phase.PRESTREAM
@@ -513,10 +511,11 @@ class VehicleAgent:
         if not state.armed:
             est.reset()
             return
-        airborne = (state.landed_state is LandedState.IN_AIR and (
-            self.phase in (Phase.TRACK, Phase.HOLD)
-            or (self.phase is Phase.TRANSIT
-                and not state.p_enu[2] - self._z_ground <= 1.0)))  # NaN: not from the ground
+        # Tracking or holding only: not on the ground, and not in the staging climb, whose
+        # vertical drag (≈ k_d v, 5–10 % of the weight at 0.5–1 m/s) the estimate would
+        # carry on its compensation's error (on PX4 SIH it drew the estimate 1 % low).
+        airborne = (state.landed_state is LandedState.IN_AIR
+                    and self.phase in (Phase.TRACK, Phase.HOLD))
         dt = t_sample - t_prev
         if imu:
             v_mean = v_up
@@ -734,8 +733,6 @@ class VehicleAgent:
 
     def _begin_transit(self, t: float, state: LinkState) -> None:
         start = self.target.at(self.target.t_start + 1e-9)
-        if state.landed_state is not LandedState.IN_AIR and math.isnan(self._z_ground):
-            self._z_ground = float(state.p_enu[2])
         self._transit = VirtualTarget(staging_segments(
             self._rest().p_enu, start, t, self.config, start_t=self.start_t,
             climb_first=(self.config.climb_first

@@ -9,7 +9,7 @@ together, and timing bounds add what the loop measured of its own lateness:
   the agent sees the mode change, reports it and sends nothing more;
 - two vehicles spawned 10 m apart come out 10 m apart in the mission frame;
 - a vehicle hovering on 0.48 whose MPC_THR_HOVER says 0.5 flies its figure ~6 cm high,
-  unless the agent estimates its hover thrust (then ≤ 1.5 cm), and an estimate the agent
+  unless the agent estimates its hover thrust (then ≤ 1.5 cm once valid), and one the agent
   must not trust leaves MPC_THR_HOVER in force.
 """
 
@@ -355,7 +355,7 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
         link.connect(5.0)
         assert link.params["MPC_THR_HOVER"] == 0.5
         home = link.state().p_enu
-        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=10.0, climb=1.0)
+        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=12.0, climb=1.0)
         controller = controller_for(link.params)
         agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"),
                              controller=controller, config=config)
@@ -367,8 +367,10 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
         link.close()
         fleet.stop()
     cycles, events = read_cycle_log(tmp_path / "c.jsonl")
-    track = cycles["phase"] == "track"
-    e_z = float(np.mean(cycles["e_p_enu"][track][:, 2]))
+    # The estimate is fed from the start of the track and valid 2 s later: the second half.
+    t, track = cycles["t"], cycles["phase"] == "track"
+    settled = track & (t >= t[track][0] + 6.0)
+    e_z = float(np.mean(cycles["e_p_enu"][settled][:, 2]))
     offset = -(0.5 - TRUE_HOVER) / 0.5 * controller.config.g_mps2 / controller.config.kp
     warnings = [e["detail"] for e in events if e["event"] == "warning"]
     if arm == "estimate":
