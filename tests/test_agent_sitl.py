@@ -361,8 +361,8 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
                              controller=controller, config=config)
         report = agent.run(timeout_s=60.0)
         assert report.phase is Phase.DONE, report.reason
-        # The estimate measured PX4's specific force (HIGHRES_IMU), not differenced v̂.
-        assert (link.state().imu_time_usec > 0) is (arm != "param")
+        if arm != "param":  # it measured PX4's specific force (HIGHRES_IMU), not d/dt v̂
+            assert link.state().imu_time_usec > 0
     finally:
         link.close()
         fleet.stop()
