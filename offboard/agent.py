@@ -162,6 +162,16 @@ class AgentConfig:
     turns that stream on for this, `offboard.link.quiet_streams` — else the difference of
     the reported velocity) and use it in the law's thrust mapping instead of
     MPC_THR_HOVER once it is valid; fed only in the air (IN_AIR) while in TRACK or HOLD.
+    Off by default (`--estimate-hover`): on PX4 SIH (MPC_THR_HOVER 0.5, true hover 0.490)
+    it over-corrects. A/B on the crossing (tests/test_px4_sitl.py, speed 0.25, load 7–11
+    on 2 cores), mean e_z over the track −21 mm (12 tracks, MPC_THR_HOVER) against +34 mm
+    (8, differenced v̂, fed from the climb on), +40 mm (8, IMU, from the climb on), and
+    over the last 3.5 s of the track −20 mm against +38 mm (IMU, TRACK/HOLD only): the
+    estimates sit at 0.472–0.499 while the vehicles track (PX4's validity, variance
+    < 0.001, is reached ≈ 2 s into a 7 s track with σ ≈ 0.008, i.e. ± 30 mm of e_z),
+    ≈ 1 % under the 0.490 a fit of the whole flight's motor outputs gives, and max ‖e_p‖
+    median 0.109 → 0.12–0.15 m. On the mock (exact IMU, a 12 s figure) it removes a
+    −65 mm offset to within 15 mm.
     hover_thrust_range: an estimate further than this from MPC_THR_HOVER is not used (the
     parameter is kept, and a warning logged once).
     """
