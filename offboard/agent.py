@@ -162,16 +162,18 @@ class AgentConfig:
     turns that stream on for this, `offboard.link.quiet_streams` — else the difference of
     the reported velocity) and use it in the law's thrust mapping instead of
     MPC_THR_HOVER once it is valid; fed only in the air (IN_AIR) while in TRACK or HOLD.
-    Off by default (`--estimate-hover`): on PX4 SIH (MPC_THR_HOVER 0.5, true hover 0.490)
+    Off by default (`--estimate-hover`): on PX4 SIH (MPC_THR_HOVER 0.5, true hover ≈ 0.490)
     it over-corrects. A/B on the crossing (tests/test_px4_sitl.py, speed 0.25, load 7–11
-    on 2 cores), mean e_z over the track −21 mm (12 tracks, MPC_THR_HOVER) against +34 mm
-    (8, differenced v̂, fed from the climb on), +40 mm (8, IMU, from the climb on), and
-    over the last 3.5 s of the track −20 mm against +38 mm (IMU, TRACK/HOLD only): the
-    estimates sit at 0.472–0.499 while the vehicles track (PX4's validity, variance
-    < 0.001, is reached ≈ 2 s into a 7 s track with σ ≈ 0.008, i.e. ± 30 mm of e_z),
-    ≈ 1 % under the 0.490 a fit of the whole flight's motor outputs gives, and max ‖e_p‖
-    median 0.109 → 0.12–0.15 m. On the mock (exact IMU, a 12 s figure) it removes a
-    −65 mm offset to within 15 mm.
+    on 2 cores, 12 vehicle tracks each): e_z over the last 3.5 s of the 7 s track −19.9 →
+    +28.2 mm (over the whole track −21.0 → +7.7 mm, half of it flown before the estimate
+    is valid), max ‖e_p‖ median 0.109 → 0.120 m, worst 0.161 → 0.171 m. PX4's validity
+    (variance < 0.001) comes ≈ 2 s into the track at σ ≈ 0.008 (± 30 mm of e_z), and the
+    estimates sit at 0.472–0.499 while tracking, ≈ 1 % under what a fit of the whole
+    flight's motor outputs gives (0.490): short windows of the IMU (and of d/dt v̂, which
+    EKF2 integrates from it) carry a bias the estimate cannot average away in 7 s. Fed from
+    the staging climb on it was worse (e_z +34 mm with d/dt v̂, +40 mm with the IMU, 8
+    tracks each). On the mock (exact IMU, a 12 s figure) it removes a −65 mm offset to
+    within 15 mm.
     hover_thrust_range: an estimate further than this from MPC_THR_HOVER is not used (the
     parameter is kept, and a warning logged once).
     """
