@@ -333,23 +333,24 @@ TRUE_HOVER = 0.48  # the mock vehicle's physics; its MPC_THR_HOVER stays PX4's d
 
 
 @pytest.mark.slow
-@pytest.mark.parametrize("arm", ["param", "estimate", "distrusted"])
+@pytest.mark.parametrize("arm", ["estimate", "distrusted"])
 def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
     """The vehicle hovers on TRUE_HOVER but says MPC_THR_HOVER = 0.5 (PX4 SIH: 0.49 and
-    0.5). The law (5.5) has no integral action: on MPC_THR_HOVER ("param") its thrust
+    0.5). The law (5.5) has no integral action: on MPC_THR_HOVER its thrust
     mapping is 4 % strong and the vehicle flies its figure high by e_z ≈ −0.04 g / k_p
     (k_p = 6 1/s² of the ground station's gains: 65 mm). Estimating the hover thrust on
     line ("estimate", `offboard.hover_thrust`) removes that; an estimate further from
     MPC_THR_HOVER than the agent's `hover_thrust_range` ("distrusted", 0.01 here) is not
-    used: the parameter stays, with a warning. Flown as `coopmav fly` flies it: the
-    ground station's controller with the airframe's drag (`controller_for`)."""
+    used: the parameter stays, with a warning, and so does the offset (a flight on the
+    parameter alone would fly the same). Flown as `coopmav fly` flies it: the ground
+    station's controller with the airframe's drag (`controller_for`)."""
     physics = dataclasses.replace(PHYSICS, hover_thrust_norm=TRUE_HOVER)
     fleet, link, clock = _start(1.0, estimate=IDEAL, physics=physics,
                                 px4_params=(("MPC_THR_HOVER", 0.5),),
                                 params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS,
-                                quiet_streams=quiet_streams(imu=arm != "param"))
+                                quiet_streams=quiet_streams(imu=True))
     config = AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True,
-                         estimate_hover_thrust=arm != "param",
+                         estimate_hover_thrust=True,
                          hover_thrust_range=0.01 if arm == "distrusted" else 0.15)
     try:
         link.connect(5.0)
@@ -361,8 +362,7 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
                              controller=controller, config=config)
         report = agent.run(timeout_s=60.0)
         assert report.phase is Phase.DONE, report.reason
-        if arm != "param":  # it measured PX4's specific force (HIGHRES_IMU), not d/dt v̂
-            assert link.state().imu_time_usec > 0
+        assert link.state().imu_time_usec > 0  # it measured PX4's specific force, not d/dt v̂
     finally:
         link.close()
         fleet.stop()
@@ -380,5 +380,4 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
     else:
         assert e_z == pytest.approx(offset, abs=0.02)  # ≈ −65 mm
         assert controller.config.hover_thrust_norm == 0.5
-    if arm == "distrusted":
         assert len(warnings) == 1 and "keeping MPC_THR_HOVER" in warnings[0], warnings
