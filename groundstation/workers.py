@@ -114,12 +114,15 @@ class IdleReports:
     burst); it gathers `n` parts (`part(k)`, k = 0 … n−1, in order) and hands them to
     `send` (False: nobody listens any more, no report after). A part is taken only while
     the gap still holds what a part takes, and the send only while it holds what a send
-    takes: the median duration of the recent ones, measured on `clock` (the median, as a
-    part preempted by another process measures long though the loop would have waited as
-    long without it; recent: within the last `FORGET_PERIODS` report periods, so outliers do
-    not hold reporting off for longer; none yet: it is taken). What does not fit waits for a
-    later gap — the loop's deadline comes first, and a late round (no gap) gets no report
-    work at all.
+    takes: the median duration of the recent ones, measured on `work_clock` (default
+    `clock`). The workers measure their thread's CPU time (in mission seconds): on the
+    mission clock a part preempted by another process — a send above all, which wakes the
+    ground station — measures long though the loop would have waited as long without it,
+    and on a loaded machine (load 10 on 2 cores) such durations outgrew every gap: no
+    report for 1–4 s. Recent: within the last `FORGET_PERIODS` report periods, so
+    outliers do not hold reporting off for longer; none yet: it is taken. What does not
+    fit waits for a later gap — the loop's deadline comes first, and a late round (no gap)
+    gets no report work at all.
     `whole()` makes a whole report at once, without deadline: before the loop (first
     calls' costs — imports, caches — paid out of it) and after it (the agents' final
     phases). `reports`, `parts` and `cpu_s` count the reports sent, the parts taken and the
@@ -129,10 +132,12 @@ class IdleReports:
     FORGET_PERIODS = 10
 
     def __init__(self, clock: Clock, rate_hz: float, n: int, part: Callable[[int], Any],
-                 send: Callable[[list[Any]], bool]) -> None:
+                 send: Callable[[list[Any]], bool],
+                 work_clock: Callable[[], float] | None = None) -> None:
         if rate_hz <= 0.0 or n < 1:
             raise ValueError(f"IdleReports: rate_hz > 0 and n >= 1 needed, got {rate_hz}, {n}")
         self.clock, self.period, self.n, self.part, self.send = clock, 1.0 / rate_hz, n, part, send
+        self.work_clock = work_clock if work_clock is not None else clock.now
         self.reports = self.parts = 0
         self.cpu_s = 0.0
         self._t_due = clock.now()
@@ -162,17 +167,17 @@ class IdleReports:
         try:
             while (len(self._gathered) < self.n
                    and now + self._needs(self._part_s, now) <= deadline):
+                w = self.work_clock()
                 self._gathered.append(self.part(len(self._gathered)))
-                t = self.clock.now()
-                self._part_s.append((t, t - now))
+                now = self.clock.now()
+                self._part_s.append((now, self.work_clock() - w))
                 self.parts += 1
-                now = t
             if (len(self._gathered) == self.n
                     and now + self._needs(self._send_s, now) <= deadline):
                 report, self._gathered = self._gathered, None
+                w = self.work_clock()
                 self._open = self.send(report)
-                t = self.clock.now()
-                self._send_s.append((t, t - now))
+                self._send_s.append((self.clock.now(), self.work_clock() - w))
                 self.reports += 1
         finally:
             self.cpu_s += time.thread_time() - cpu0
@@ -270,7 +275,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                 agents.append(agent)
             if job.live_hz > 0.0:
                 live = _LiveVehicles(job, conn, agents, links, coordinators, clock)
-                reporter = IdleReports(clock, job.live_hz, len(agents), live.part, live.send)
+                reporter = IdleReports(clock, job.live_hz, len(agents), live.part, live.send,
+                                       work_clock=lambda: time.thread_time() * clock.speed_factor)
                 reporter.whole()  # the fleet at the start, first calls' costs out of the loop
             reports = run_agents(agents, clock, rate_hz=cfg.agent.rate_hz, timeout_s=timeout_s,
                                  idle=None if reporter is None else reporter.idle)

@@ -492,6 +492,42 @@ def test_idle_reports_forget_a_slow_part():
     assert len(starts) >= 3 and np.all(np.diff(starts) <= 0.1 + slot)
 
 
+def test_idle_reports_measure_what_a_part_takes_on_their_work_clock():
+    # Every part and send is preempted (a loaded machine; the send wakes the ground
+    # station): 12 ms pass on the mission clock, more than any gap of 3 agents at 50 Hz
+    # (5.7 ms), for 0.2 ms of the thread's work. Measured on the mission clock (the
+    # default) every report after the first waits until those durations are forgotten;
+    # measured on the work clock the reports keep their rate.
+    from groundstation.workers import IdleReports
+
+    def flown(with_work_clock: bool) -> tuple[IdleReports, list[float]]:
+        clock = ManualClock(0.0)
+        work = [0.0]
+        sent: list[float] = []
+
+        def preempted() -> None:
+            clock.advance(0.012)
+            work[0] += 0.0002
+
+        def send(report: list) -> bool:
+            preempted()
+            sent.append(clock.now())
+            return True
+
+        reports = IdleReports(clock, 10.0, 3, lambda k: preempted(), send,
+                              work_clock=(lambda: work[0]) if with_work_clock else None)
+        run_agents([_TimedAgent(clock, [0.001], 150) for _ in range(3)], clock,
+                   rate_hz=50.0, idle=reports.idle)
+        return reports, sent
+
+    on_clock, sent_on_clock = flown(False)
+    on_work, sent_on_work = flown(True)
+    span = sent_on_work[-1] - sent_on_work[0]
+    assert on_work.reports >= 0.9 * span * 10.0 and np.max(np.diff(sent_on_work)) < 0.2, \
+        np.diff(sent_on_work)
+    assert on_clock.reports <= on_work.reports / 3, (on_clock.reports, on_work.reports)
+
+
 vec3 = st.lists(st.floats(-20.0, 20.0), min_size=3, max_size=3).map(np.array)
 
 
