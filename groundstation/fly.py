@@ -989,7 +989,8 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             on_start: Callable[[GroundStation, object], None] | None = None,
             say: Callable[[str], None] | None = None,
             fleet_params: Sequence[tuple[str, float]] = (),
-            mock_process: bool = False, seed: int = 0) -> FlightResult:
+            mock_process: bool = False, mock_nice: int | None = None,
+            seed: int = 0) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
     speed_factor: mock rate (1 = real time); the mission clock is the mock's simulated
@@ -1004,7 +1005,9 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     its own core for a large fleet); the mission clock is then real time × speed_factor,
     not the mock's simulated time, and on_start gets that `FleetProcess`. Agents in worker
     processes (`FlyConfig.agent_processes` > 1) need that clock: the mock then runs in
-    its own process too.
+    its own process too. mock_nice: that process's niceness (`sitl_mock.process.
+    FleetProcess`; None: this one's) — tests give the simulated vehicles priority over
+    other work, so a loaded machine does not starve the mock behind the mission's clock.
     seed: the mock's seed (its EKF2-like estimate errors, wind and noise).
     The mock is spawned in the mission frame, so a mission without an origin flies.
     """
@@ -1033,7 +1036,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     fleet: Fleet | FleetProcess
     clock: Clock
     if mock_process:
-        fleet = FleetProcess(fleet_config)
+        fleet = FleetProcess(fleet_config, nice=mock_nice)
         clock = ScaledClock(speed_factor)
     else:
         fleet = Fleet(fleet_config, on_behind=say)

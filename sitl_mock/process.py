@@ -7,26 +7,37 @@ Unlike an in-process fleet, whose `SimClock` lets the mission run on the mock's 
 time (a slow machine slows both together), a fleet in another process runs at
 speed_factor × real time and the mission clock must be a real-time one
 (`offboard.clock.ScaledClock`): a machine that cannot hold the pace makes the mock fall
-behind the mission, and the mock says so (`pace`, and its STATUSTEXT warnings).
+behind the mission, and the mock says so (`pace`, and its STATUSTEXT warnings). A
+`nice` below 0 gives the child priority over other work (CFS weight 9548 against 1024 at
+-10; it needs root or CAP_SYS_NICE, else the child runs at its parent's): on a loaded
+machine the simulated vehicles then keep real time, as a vehicle's autopilot on its own
+hardware would, and the load slows the ground station and its agents instead.
 """
 
 from __future__ import annotations
 
 import multiprocessing
+import os
 from multiprocessing.connection import Connection
 
 from sitl_mock.fleet import Fleet, FleetConfig, PaceRecord
 
 
-def _serve(config: FleetConfig, conn: Connection) -> None:
-    """Child: run the fleet until told to stop, answering pace requests."""
+def _serve(config: FleetConfig, conn: Connection, nice: int | None = None) -> None:
+    """Child: at niceness `nice` if it may (None: its parent's), run the fleet until told
+    to stop, answering pace requests."""
+    if nice is not None:
+        try:  # before the fleet's thread starts: it inherits the niceness
+            os.setpriority(os.PRIO_PROCESS, 0, nice)
+        except PermissionError:
+            pass
     fleet = Fleet(config)
     try:
         fleet.start()
     except OSError as exc:
         conn.send(("error", f"cannot bind the mock's ports: {exc}"))
         return
-    conn.send(("ready", None))
+    conn.send(("ready", os.getpriority(os.PRIO_PROCESS, 0)))
     try:
         while fleet.error is None:
             if not conn.poll(0.2):
@@ -42,14 +53,18 @@ def _serve(config: FleetConfig, conn: Connection) -> None:
 
 class FleetProcess:
     """`Fleet(config)` served by a child process (spawned: nothing of the parent's threads or
-    sockets is inherited). `start()` returns once its ports are bound; `pace` and
-    `realtime_factor` are asked of the child while it runs and kept from its last word
+    sockets is inherited), at niceness `nice` if it may (None: the parent's; `niceness`:
+    the one it runs at, once started). `start()` returns once its ports are bound; `pace`
+    and `realtime_factor` are asked of the child while it runs and kept from its last word
     after `stop()`; `error` holds what stopped it, if anything did."""
 
-    def __init__(self, config: FleetConfig, start_timeout_s: float = 60.0) -> None:
+    def __init__(self, config: FleetConfig, start_timeout_s: float = 60.0,
+                 nice: int | None = None) -> None:
         self.config = config
         self.n = config.n_vehicles
         self.start_timeout_s = start_timeout_s
+        self.nice = nice
+        self.niceness: int | None = None
         self.error: str | None = None
         self._conn: Connection | None = None
         self._proc: multiprocessing.process.BaseProcess | None = None
@@ -62,8 +77,8 @@ class FleetProcess:
     def start(self) -> FleetProcess:
         ctx = multiprocessing.get_context("spawn")
         parent, child = ctx.Pipe()
-        proc = ctx.Process(target=_serve, args=(self.config, child), name="sitl_mock",
-                           daemon=True)
+        proc = ctx.Process(target=_serve, args=(self.config, child, self.nice),
+                           name="sitl_mock", daemon=True)
         proc.start()
         child.close()
         self._conn, self._proc = parent, proc
@@ -77,6 +92,7 @@ class FleetProcess:
         if kind != "ready":
             self.stop()
             raise RuntimeError(f"sitl_mock process: {detail}")
+        self.niceness = detail
         return self
 
     def _ask(self) -> tuple[PaceRecord, float | None]:

@@ -18,7 +18,7 @@ import signal
 import threading
 
 import pytest
-from timing import run_allowances
+from timing import SIMULATOR_NICE, flown_under, run_allowances
 
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
 from groundstation.workers import split_fleet
@@ -41,15 +41,17 @@ def test_the_fleet_splits_into_contiguous_near_equal_groups():
 
 @pytest.mark.slow
 def test_four_vehicles_over_two_worker_processes_fly_coordinated(tmp_path):
-    result = fly_sim(PLAN, tmp_path, config=SPLIT)
+    result = fly_sim(PLAN, tmp_path, config=SPLIT, mock_nice=SIMULATOR_NICE)
     s = result.summary
+    flown = flown_under(s)
     assert not result.interrupted
-    assert [r.phase for r in result.reports] == [Phase.DONE] * 4, result.reports
-    assert s["vehicles_arrived"] == 4, s
-    assert s["min_separation_m"] >= PLAN.mission.separation.distance
+    assert [r.phase for r in result.reports] == [Phase.DONE] * 4, (result.reports, flown)
+    assert s["vehicles_arrived"] == 4, (s, flown)
+    assert s["min_separation_m"] >= PLAN.mission.separation.distance, flown
     # Coordinated: the abreast line arrives together (the thesis's γ law over UDP between
     # the two processes), within what the loop measured of its own lateness.
-    assert s["arrival_spread_s"] < 0.2 + run_allowances(s, PLAN)[1]
+    spread_s = 0.2 + run_allowances(s, PLAN)[1]
+    assert s["arrival_spread_s"] < spread_s, (s["arrival_spread_s"], spread_s, flown)
     run = json.loads((tmp_path / "run.json").read_text())
     links = run["gamma_links"]
     ids = [str(v) for v in PLAN.ids]
@@ -78,7 +80,8 @@ def test_a_worker_killed_mid_flight_has_its_vehicles_landed_by_the_ground_statio
 
         threading.Thread(target=kill, name="test-kill", daemon=True).start()
 
-    result = fly_sim(PLAN, tmp_path, config=SPLIT, on_start=kill_later)
+    result = fly_sim(PLAN, tmp_path, config=SPLIT, on_start=kill_later,
+                     mock_nice=SIMULATOR_NICE)
     assert "pid" in killed
     first, second = split_fleet(PLAN.ids, 2)
     by_id = dict(zip(PLAN.ids, result.reports, strict=True))
@@ -108,7 +111,8 @@ def test_ctrl_c_reaches_the_workers_and_lands_every_vehicle(tmp_path):
 
         threading.Thread(target=interrupt, name="test-interrupt", daemon=True).start()
 
-    result = fly_sim(PLAN, tmp_path, config=SPLIT, on_start=interrupt_later)
+    result = fly_sim(PLAN, tmp_path, config=SPLIT, on_start=interrupt_later,
+                     mock_nice=SIMULATOR_NICE)
     assert result.interrupted
     assert all(r.phase is Phase.ABORTED for r in result.reports), result.reports
     assert all("interrupted" in r.reason for r in result.reports), result.reports

@@ -9,13 +9,14 @@ from __future__ import annotations
 
 import asyncio
 import dataclasses
+import os
 import threading
 import time
 
 import numpy as np
 import pytest
 from rich.console import Console
-from timing import run_allowances
+from timing import SIMULATOR_NICE, flown_under, run_allowances
 
 from coordination.coordinator import OffsetSchedule
 from groundstation.fly import FlyConfig, controller_for, default_agent_config, fly_sim
@@ -228,16 +229,23 @@ def test_flight_controller_follows_px4s_yaw_gain_and_holds_the_heading():
 @pytest.mark.slow
 def test_a_mock_fleet_in_its_own_process_flies_the_mission(tmp_path):
     """`fly_sim(mock_process=True)` (`fly --sim --mock-process`): the mock runs in a child
-    process at real time, the mission on a real-time clock; the fleet arrives together and
-    the child's pace is reported."""
+    process at real time (at the tests' simulator priority: root may raise it), the
+    mission on a real-time clock; the fleet arrives together and the child's pace is
+    reported."""
     from groundstation.fly import FlyConfig, default_agent_config, fly_sim
     from scenarios.generate import abreast, straight_plan
 
     plan = straight_plan(abreast(2, spacing=3.0, length=6.0, duration=4.0, altitude=2.0))
+    fleets = []
     result = fly_sim(plan, tmp_path, config=FlyConfig(agent=default_agent_config(hold_s=0.5)),
-                     mock_process=True)
+                     mock_process=True, mock_nice=SIMULATOR_NICE,
+                     on_start=lambda gs, fleet: fleets.append(fleet))
+    own = os.getpriority(os.PRIO_PROCESS, 0)  # what a process may not lower without root
+    may = SIMULATOR_NICE if os.geteuid() == 0 else max(own, SIMULATOR_NICE)
+    assert fleets[0].niceness == may, (fleets[0].niceness, may)
     s = result.summary
-    assert s["vehicles_arrived"] == 2, s
+    assert s["vehicles_arrived"] == 2, (s, flown_under(s))
     assert s["min_separation_m"] >= plan.mission.separation.distance
-    assert s["mock_realtime_factor"] is not None and s["mock_realtime_factor"] > 0.5
+    assert s["mock_realtime_factor"] is not None and s["mock_realtime_factor"] > 0.5, \
+        flown_under(s)
     assert s["mock_min_speed_fraction"] is not None

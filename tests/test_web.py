@@ -22,6 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from timing import SIMULATOR_NICE, flown_under
 
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
 from groundstation.report import load_vehicle
@@ -323,8 +324,8 @@ def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
     plan = straight_plan(abreast(4, spacing=3.0, length=12.0, duration=8.0, altitude=2.0))
     cfg = FlyConfig(agent=default_agent_config(hold_s=1.0), agent_processes=2)
     web = WebView().start()
-    seen: dict = {"snaps": [], "states": []}
-    attached = threading.Event()
+    seen: dict = {"snaps": [], "states": [], "reports": []}
+    attached, flown = threading.Event(), threading.Event()
 
     def on_start(gs, fleet):
         web.attach(gs)
@@ -332,47 +333,78 @@ def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
         attached.set()
 
     def watch() -> None:
+        # Snapshots at least spacing_s apart on the mission clock, each once the workers
+        # reported since the last (a condition, not a wall-clock sleep: a loaded machine
+        # slows the reports, not what the view must show), until 4 or the flight ends;
+        # with each, the page's state once the view's ticker has read the fleet since the
+        # first tracking snapshot (a loaded machine delays the ticker too).
+        spacing_s = 0.5
         try:
-            attached.wait(120.0)
+            while not attached.wait(0.05):
+                if flown.is_set():
+                    return
             gs = seen["gs"]
-            deadline = time.monotonic() + 120.0
-            while time.monotonic() < deadline and len(seen["snaps"]) < 4:
+            t_next, last = -math.inf, None
+            while not flown.is_set() and len(seen["snaps"]) < 4:
                 before = dict(gs.remote)  # the reports as they were before the snapshot
+                stamp = tuple(r.t for r in before.values())
+                if stamp != last:
+                    seen["reports"].append(min(stamp, default=math.nan))
+                if stamp == last or gs.clock.now() < t_next:
+                    time.sleep(0.02)
+                    continue
+                last = stamp
                 snap = fleet_snapshot(gs)
                 if before and all(v.phase == "track" for v in snap.vehicles):
                     seen["snaps"].append((before, snap))
-                    seen["states"].append(get_json(web.url + "api/state"))
-                time.sleep(0.5)
+                    t_first = seen["snaps"][0][1].t
+                    state = get_json(web.url + "api/state")
+                    while (state[0] == 200 and state[1]["t"] < t_first
+                           and not flown.is_set()):
+                        time.sleep(1.0 / web.rate_hz)
+                        state = get_json(web.url + "api/state")
+                    seen["states"].append(state)
+                    t_next = snap.t + spacing_s
         except Exception as exc:  # reported by the test's thread
             seen["error"] = exc
 
     watcher = threading.Thread(target=watch, name="test-view", daemon=True)
     watcher.start()
     try:
-        result = fly_sim(plan, tmp_path, config=cfg, on_start=on_start)
+        result = fly_sim(plan, tmp_path, config=cfg, on_start=on_start,
+                         mock_nice=SIMULATOR_NICE)
     finally:
-        watcher.join(timeout=180.0)
+        flown.set()
+        watcher.join(timeout=60.0)
         web.stop()
     assert "error" not in seen, seen.get("error")
-    assert result.summary["vehicles_arrived"] == 4
-    assert seen["gs"].agents == []  # nothing flew in the ground station's process
-    assert len(seen["snaps"]) >= 2, "the view never showed the fleet tracking"
+    gs = seen["gs"]
+    reports = np.unique(np.asarray(seen["reports"]))
+    measured = (f"{len(seen['snaps'])} tracking snapshots; reports seen {reports.size}, "
+                f"largest gap {np.max(np.diff(reports), initial=math.nan):.2f} s; workers' "
+                f"reports {[r.live_reports for r in gs.workers.results.values()]}; "
+                f"{flown_under(result.summary)}")
+    assert result.summary["vehicles_arrived"] == 4, measured
+    assert gs.agents == []  # nothing flew in the ground station's process
+    assert len(seen["snaps"]) >= 2, f"the view never showed the fleet tracking: {measured}"
     tau = 1.0 / cfg.agent.rate_hz + (result.summary["loop_jitter_p99_s"] or 0.0)
     for before, snap in seen["snaps"]:
         for v in snap.vehicles:
-            assert (v.mode, v.armed, v.lost) == ("OFFBOARD", True, False)
+            assert (v.mode, v.armed, v.lost) == ("OFFBOARD", True, False), (v, measured)
             assert np.all(np.isfinite(v.p_enu)) and np.all(np.isfinite(v.p_d_enu))
-            assert v.neighbours == 3 and math.isfinite(v.e_p_m)
+            assert v.neighbours == 3 and math.isfinite(v.e_p_m), (v, measured)
             # γ is the flight's own: what its coordinator recorded between the report
             # seen before the snapshot (at its time, within a cycle) and the snapshot.
             g = load_vehicle(tmp_path, v.vehicle_id).gamma
             lo = np.interp(before[v.vehicle_id].t - 2.0 * tau, g["t"], g["gamma"])
             hi = np.interp(snap.t, g["t"], g["gamma"])
-            assert lo - 1e-9 <= v.gamma <= hi + 1e-9, (v.vehicle_id, lo, v.gamma, hi)
+            assert lo - 1e-9 <= v.gamma <= hi + 1e-9, (v.vehicle_id, lo, v.gamma, hi,
+                                                        measured)
     gammas = [[v.gamma for v in snap.vehicles] for _, snap in seen["snaps"]]
-    assert all(b > a for a, b in zip(gammas[0], gammas[-1], strict=True))  # it moves
-    for status, state in seen["states"][1:]:  # what the page receives (the ticker's
-        # snapshot, up to a view period older than the first tracking one)
+    assert all(b > a for a, b in zip(gammas[0], gammas[-1], strict=True)), (gammas,
+                                                                            measured)  # moves
+    for status, state in seen["states"]:  # what the page receives (the ticker's
+        # snapshot, read since the first tracking one)
         assert status == 200 and state["source"] == "live"
         assert [v["id"] for v in state["vehicles"]] == list(plan.ids)
         assert all(v["phase"] == "track" and v["gamma"] is not None and v["p_enu"]

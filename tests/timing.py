@@ -5,14 +5,25 @@ wall-clock delay converted with the nominal speed factor: a busy machine slows t
 simulated time, and a wall-clock timer would then fire at another point of the flight.
 Margins on timing-sensitive results add what the loop measured of its own lateness
 (`lateness`, or the run summary's ``loop_jitter_p99_s``) instead of assuming an idle CPU.
+A mock fleet in a process of its own must keep real time (the mission clock is real time
+then): tests run it at `SIMULATOR_NICE` (as `px4_sitl` runs PX4), so the load slows the
+flight's own processes, whose lateness the margins take, not the simulated vehicles.
+Failure messages say what the run measured (`flown_under`).
 """
 
 from __future__ import annotations
 
+import math
+import os
 import threading
 from collections.abc import Callable, Sequence
 
 import numpy as np
+from px4_sitl import FLEET_NICE
+
+#: Niceness of a mock fleet's own process in tests (`groundstation.fly.fly_sim`'s
+#: mock_nice): PX4's in the PX4 tests.
+SIMULATOR_NICE = FLEET_NICE
 
 
 def at(clock, t: float, action: Callable[[], object]) -> threading.Thread:
@@ -41,3 +52,13 @@ def run_allowances(summary: dict, plan) -> tuple[float, float]:
     v_max τ further, and an arrival is seen up to τ late on either of two vehicles."""
     tau = summary["loop_jitter_p99_s"] or 0.0
     return max_speed_mps(plan) * tau, 2.0 * tau
+
+
+def flown_under(summary: dict) -> str:
+    """What a flown run measured of its own pace, for a failure message: the loop's rate
+    and p99 jitter, the mock's worst fraction of real time, the load average at the end."""
+    mock = summary.get("mock_min_speed_fraction")
+    return (f"loop {summary.get('loop_rate_hz') or math.nan:.1f} Hz, p99 jitter "
+            f"{summary.get('loop_jitter_p99_s') or math.nan:.3f} s; mock at worst "
+            f"{math.nan if mock is None else mock:.2f}x real time; load average "
+            f"{os.getloadavg()[0]:.1f} on {os.cpu_count()} cores")
