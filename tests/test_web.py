@@ -380,8 +380,9 @@ def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
     assert "error" not in seen, seen.get("error")
     gs = seen["gs"]
     reports = np.unique(np.asarray(seen["reports"]))
+    gap_s = float(np.max(np.diff(reports))) if reports.size > 1 else math.nan
     measured = (f"{len(seen['snaps'])} tracking snapshots; reports seen {reports.size}, "
-                f"largest gap {np.max(np.diff(reports), initial=math.nan):.2f} s; workers' "
+                f"largest gap {gap_s:.2f} s; workers' "
                 f"reports {[r.live_reports for r in gs.workers.results.values()]}; "
                 f"{flown_under(result.summary)}")
     assert result.summary["vehicles_arrived"] == 4, measured
