@@ -335,7 +335,8 @@ def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
     def watch() -> None:
         # Snapshots at least spacing_s apart on the mission clock, each once the workers
         # reported since the last (a condition, not a wall-clock sleep: a loaded machine
-        # slows the reports, not what the view must show), until 4 or the flight ends;
+        # slows the reports, not what the view must show), from a neighbour expiry window
+        # into the tracking until 4 or the flight ends;
         # with each, the page's state once the view's ticker has read the fleet since the
         # first tracking snapshot (a loaded machine delays the ticker too).
         spacing_s = 0.5
@@ -355,7 +356,11 @@ def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
                     continue
                 last = stamp
                 snap = fleet_snapshot(gs)
-                if before and all(v.phase == "track" for v in snap.vehicles):
+                # Reported once every vehicle had a neighbour expiry window of γ exchange
+                # since tracking began (start_t is final once the agents track): before,
+                # a neighbour not heard yet is the start, not a lost link.
+                heard = min(stamp) >= gs.start_t + cfg.gamma_timeout_s if stamp else False
+                if heard and all(v.phase == "track" for v in snap.vehicles):
                     seen["snaps"].append((before, snap))
                     t_first = seen["snaps"][0][1].t
                     state = get_json(web.url + "api/state")
