@@ -398,14 +398,24 @@ def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
         for v in snap.vehicles:
             assert (v.mode, v.armed, v.lost) == ("OFFBOARD", True, False), (v, measured)
             assert np.all(np.isfinite(v.p_enu)) and np.all(np.isfinite(v.p_d_enu))
-            assert v.neighbours == 3 and math.isfinite(v.e_p_m), (v, measured)
-            # γ is the flight's own: what its coordinator recorded between the report
-            # seen before the snapshot (at its time, within a cycle) and the snapshot.
+            assert math.isfinite(v.e_p_m), (v, measured)
+            # γ and the neighbours heard are the flight's own: what its coordinator
+            # recorded between the report seen before the snapshot (at its time, within a
+            # cycle) and the snapshot (a loaded machine may hold a worker's γ past the
+            # neighbour expiry: the view then shows fewer, as the coordinator had them).
             g = load_vehicle(tmp_path, v.vehicle_id).gamma
-            lo = np.interp(before[v.vehicle_id].t - 2.0 * tau, g["t"], g["gamma"])
+            t_lo = before[v.vehicle_id].t - 2.0 * tau
+            lo = np.interp(t_lo, g["t"], g["gamma"])
             hi = np.interp(snap.t, g["t"], g["gamma"])
             assert lo - 1e-9 <= v.gamma <= hi + 1e-9, (v.vehicle_id, lo, v.gamma, hi,
                                                         measured)
+            k0 = max(int(np.searchsorted(g["t"], t_lo, side="right")) - 1, 0)
+            k1 = int(np.searchsorted(g["t"], snap.t, side="right"))
+            heard = {len(n) for n in g["neighbours"][k0:k1]}
+            assert v.neighbours in heard, (v.vehicle_id, v.neighbours, heard, measured)
+    for vid in plan.ids:  # γ crossed between the workers: every agent heard every other
+        heard_ids = set().union(*load_vehicle(tmp_path, vid).gamma["neighbours"])
+        assert heard_ids == set(plan.ids) - {vid}, (vid, heard_ids)
     gammas = [[v.gamma for v in snap.vehicles] for _, snap in seen["snaps"]]
     assert all(b > a for a, b in zip(gammas[0], gammas[-1], strict=True)), (gammas,
                                                                             measured)  # moves
