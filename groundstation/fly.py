@@ -745,10 +745,11 @@ class GroundStation:
                                     live_hz=self.live_hz)
         addresses = self.workers.start()
         # Connecting took the time it took: staging and start shift together, so the
-        # transits checked in preflight are the ones flown.
-        handover = self.clock.now() - t0
-        self.start_t += handover
-        self.workers.go(self.start_t, addresses, timeout_s - handover)
+        # transits checked in preflight are the ones flown; and the agents' timeout counts
+        # from their start, as `run_agents` counts it in one process (the schedule it was
+        # derived from shifted too).
+        self.start_t += self.clock.now() - t0
+        self.workers.go(self.start_t, addresses, timeout_s)
         self.workers.wait(self._land_lost)
         return self._end_workers()
 
