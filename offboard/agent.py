@@ -129,51 +129,23 @@ class AgentConfig:
     station that certifies the staging transits beforehand assumes.
     velocity_blend_rad_s: crossover k (rad/s) of the `ConsistentVelocity` the VT law damps
     (below it the derivative of the reported position, above it the reported velocity);
-    0 = the reported velocity as it is. 10: EKF2's v̂ drifts off d/dt p̂ by 0.3–0.6 m/s for
-    1–3 s, and the part of such a drift faster than k reaches the damped velocity, which
-    the law turns into ≈ (k_v/k_p) × that off the path: at k = 3, 0.1–0.13 m on top of a
-    ~0.1 m baseline (crossing vehicles at 0.25–0.27 m), at 10 about 0.04 m in replays of
-    the flown logs. Flown on PX4 SIH (tests/test_px4_sitl.py, 2 crossings and 2 two-agent
-    flights each, 12 vehicle tracks per k): that leak (0.5 s mean of the damped velocity
-    minus d/dt p̂) median 0.125 → 0.065 m/s, max ‖e_p‖ median 0.129 → 0.108 m, worst
-    0.171 → 0.139 m (one later k = 10 agent flight: 0.183 m); the price, differenced
-    position noise let through: the > 5 Hz part of the damped velocity 14 → 16 mm/s, of
-    the thrust command +25 %, of the roll/pitch rate commands unchanged (≈ 0.15 rad/s).
-    30 is too noisy.
+    0 = the reported velocity as it is. 10: faster drifts of EKF2's v̂ off d/dt p̂ would
+    move the vehicle off the path by ≈ (k_v/k_p) × the drift.
     boot_timeout_s: how long a booting vehicle (`BOOTING_STATES`) is waited for.
     inner_loop_delay_s, inner_loop_tau_s: the autopilot's rate loop as the law meets it,
-    ω = lag_τ(ω_c(t − d)) per FLU axis (roll, pitch, yaw), for an `AttitudePredictor`
-    that feeds the law R(t + d) instead of the attitude last received (d counts from the
-    send and includes the attitude's mean age when polled); None (the default) = no
-    prediction. `PX4_SIH_INNER_LOOP_DELAY_S` and the default τ are PX4 SIH's as
-    ``bench/step_px4_rates.py`` measured them (d 32 / 32 / 120 ms, τ 52 / 52 / 325 ms,
-    ``sitl_mock.dynamics.QuadrotorParams``) plus 10 ms of age. What it does on PX4 SIH:
-    the flights' attitude loop (≈ k_R + k_v = 14.5 1/s through that loop and 50 Hz
-    sampling) crosses over at ≈ 2 Hz with ≈ 4° of phase margin, and every flight's
-    rate commands carry a 2 Hz oscillation (0.46–0.91 rad/s rms, one track in a 2.1 rad/s
-    limit cycle); the predictor removes it (0.25–0.29 rad/s, no peak; worst max ‖e_p‖
-    0.175 → 0.149 m over 12 tracks each) but the median max ‖e_p‖ rises 0.112 → 0.128 m:
-    the position loop then meets the whole inner-loop delay, and the oscillating loop's
-    resonance had given it less phase lag at 0.5–1 Hz, where EKF2's errors live
-    (docs/thesis.md's deviations table). So it is off unless asked for (`--predict-attitude`).
-    estimate_hover_thrust: estimate the hover thrust on line (`offboard.hover_thrust`, PX4's
-    own estimator fed with the thrust the agent commanded and the vertical acceleration:
-    PX4's specific force from HIGHRES_IMU when the link hears it — the ground station
-    turns that stream on for this, `offboard.link.quiet_streams` — else the difference of
-    the reported velocity) and use it in the law's thrust mapping instead of
-    MPC_THR_HOVER once it is valid; fed only in the air (IN_AIR) while in TRACK or HOLD.
-    Off by default (`--estimate-hover`): on PX4 SIH (MPC_THR_HOVER 0.5, true hover ≈ 0.490)
-    it over-corrects. A/B on the crossing (tests/test_px4_sitl.py, speed 0.25, load 7–11
-    on 2 cores, 12 vehicle tracks each): e_z over the last 3.5 s of the 7 s track −19.9 →
-    +28.2 mm (over the whole track −21.0 → +7.7 mm, half of it flown before the estimate
-    is valid), max ‖e_p‖ median 0.109 → 0.120 m, worst 0.161 → 0.171 m. PX4's validity
-    (variance < 0.001) comes ≈ 2 s into the track at σ ≈ 0.008 (± 30 mm of e_z), and the
-    estimates sit at 0.472–0.499 while tracking, ≈ 1 % under what a fit of the whole
-    flight's motor outputs gives (0.490): short windows of the IMU (and of d/dt v̂, which
-    EKF2 integrates from it) carry a bias the estimate cannot average away in 7 s. Fed from
-    the staging climb on it was worse (e_z +34 mm with d/dt v̂, +40 mm with the IMU, 8
-    tracks each). On the mock (exact IMU, a 12 s figure) it removes a −65 mm offset to
-    within 15 mm.
+    ω = lag_τ(ω_c(t − d)) per FLU axis (roll, pitch, yaw; d counts from the send and
+    includes the attitude's mean age when polled), for an `AttitudePredictor` that feeds
+    the law R(t + d) instead of the attitude last received; None (the default) = no
+    prediction (`--predict-attitude`: `PX4_SIH_INNER_LOOP_DELAY_S`). The default τ is PX4
+    SIH's, as ``bench/step_px4_rates.py`` measured it.
+    estimate_hover_thrust: estimate the hover thrust on line (`offboard.hover_thrust`, fed
+    with the thrust commanded and the vertical acceleration: PX4's specific force from
+    HIGHRES_IMU when the link hears it, `offboard.link.quiet_streams`, else the reported
+    velocity's difference) and use it in the law's thrust mapping instead of
+    MPC_THR_HOVER once it is valid; fed only in the air (IN_AIR) in TRACK or HOLD
+    (`--estimate-hover`).
+    Both are off by default: on PX4 SIH neither improved tracking; docs/thesis.md's
+    deviations table ((5.11) T_max, (5.12) ω_c, (5.4) e_v) has the A/B figures and reasons.
     hover_thrust_range: an estimate further than this from MPC_THR_HOVER is not used (the
     parameter is kept, and a warning logged once).
     """
@@ -207,10 +179,9 @@ class AgentConfig:
         if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
             raise ValueError(f"AgentConfig.velocity_blend_rad_s must be finite and >= 0, "
                              f"got {k!r}")
-        delays = self.inner_loop_delay_s
-        for name, value in (("inner_loop_delay_s", delays), ("inner_loop_tau_s",
-                                                              self.inner_loop_tau_s)):
-            if name == "inner_loop_delay_s" and value is None:
+        for name in ("inner_loop_delay_s", "inner_loop_tau_s"):
+            value = getattr(self, name)
+            if value is None and name == "inner_loop_delay_s":
                 continue
             if not (isinstance(value, tuple) and len(value) == 3 and all(
                     isinstance(x, (int, float)) and math.isfinite(x) and x >= 0
