@@ -148,6 +148,9 @@ class AgentConfig:
     deviations table ((5.11) T_max, (5.12) ω_c, (5.4) e_v) has the A/B figures and reasons.
     hover_thrust_range: an estimate further than this from MPC_THR_HOVER is not used (the
     parameter is kept, and a warning logged once).
+    position_prediction_max_s: the law tracks the position at the time it runs: PX4's
+    sample moved on by the velocity over the sample's age (`LinkState.t_position_sampled`),
+    up to this age (s; 0 = the sample as it is).
     """
 
     rate_hz: float = 50.0
@@ -167,6 +170,7 @@ class AgentConfig:
     hover_thrust_range: float = 0.15
     inner_loop_delay_s: tuple[float, float, float] | None = None
     inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
+    position_prediction_max_s: float = 0.1
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
@@ -175,10 +179,10 @@ class AgentConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
-        k = self.velocity_blend_rad_s
-        if not (isinstance(k, (int, float)) and math.isfinite(k) and k >= 0):
-            raise ValueError(f"AgentConfig.velocity_blend_rad_s must be finite and >= 0, "
-                             f"got {k!r}")
+        for name in ("velocity_blend_rad_s", "position_prediction_max_s"):
+            value = getattr(self, name)
+            if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
+                raise ValueError(f"AgentConfig.{name} must be finite and >= 0, got {value!r}")
         for name in ("inner_loop_delay_s", "inner_loop_tau_s"):
             value = getattr(self, name)
             if value is None and name == "inner_loop_delay_s":
@@ -444,10 +448,11 @@ class VehicleAgent:
                 self._stop(Phase.ABORTED, stale)
             return
         v_enu = self._velocity.update(state.time_boot_ms * 1e-3, state.p_enu, state.v_enu)
+        p_enu = self._position_now(t, state, v_enu)
         R_enu_flu = (state.R_enu_flu if self._attitude is None
                      else self._attitude.predict(t, state.R_enu_flu, state.t_attitude,
                                                  0.5 / self.config.rate_hz))
-        vs = VehicleState(state.p_enu, v_enu, R_enu_flu, state.omega_flu, t)
+        vs = VehicleState(p_enu, v_enu, R_enu_flu, state.omega_flu, t)
         target = self._target(t, state)
         cmd = self.controller.step(vs, target)
         try:
@@ -467,7 +472,17 @@ class VehicleAgent:
         if self.phase is Phase.TRACK and not cmd.hold:
             self._max_error_track = max(self._max_error_track, float(np.linalg.norm(e_p)))
         if self.log is not None:
-            self._log_cycle(self.log, t, state, target, cmd, t_sent - t, jitter, t_sent)
+            self._log_cycle(self.log, t, state, vs, target, cmd, t_sent - t, jitter, t_sent)
+
+    def _position_now(self, t: float, state: LinkState, v_enu: np.ndarray) -> np.ndarray:
+        """The position at t, the time the law runs at: PX4's sample moved on by the
+        velocity over its age (`LinkState.t_position_sampled`), at most
+        `AgentConfig.position_prediction_max_s`. A cycle may see a sample 0–1 period old
+        and the next one as old or not, which would move e_p by v·period at once."""
+        age = t - state.t_position_sampled
+        if not age > 0.0:  # NaN: not timed; ≤ 0: taken at t
+            return state.p_enu
+        return state.p_enu + v_enu * min(age, self.config.position_prediction_max_s)
 
     def _estimate_hover(self, t: float, state: LinkState, cmd: RateThrustCommand) -> None:
         """Feed the hover thrust estimator one sample and apply its estimate.
@@ -775,15 +790,15 @@ class VehicleAgent:
         if self.log is not None:
             self.log.event(t, kind, detail)
 
-    def _log_cycle(self, log: CycleLog, t: float, state: LinkState, target: TargetState,
-                   cmd: RateThrustCommand, latency: float, jitter: float,
-                   t_sent: float) -> None:
+    def _log_cycle(self, log: CycleLog, t: float, state: LinkState, vs: VehicleState,
+                   target: TargetState, cmd: RateThrustCommand, latency: float,
+                   jitter: float, t_sent: float) -> None:
         g = self._gamma
         e = cmd.errors
         log.cycle(
             t=t, phase=self.phase.value, gamma=g.gamma, gamma_dot=g.gamma_dot,
             gamma_ddot=g.gamma_ddot, mode=state.mode.name, armed=state.armed,
-            p_enu=state.p_enu, v_enu=state.v_enu, p_d_enu=target.p_enu, v_d_enu=target.v_enu,
+            p_enu=vs.p_enu, v_enu=state.v_enu, p_d_enu=target.p_enu, v_d_enu=target.v_enu,
             e_p_enu=e.e_p_enu, e_v_enu=e.e_v_enu, psi_R=float(e.psi_R), omega_flu=cmd.omega_flu,
             thrust_norm=cmd.thrust_norm, hold=cmd.hold, latency_s=latency, jitter_s=jitter,
             pos_age_s=state.position_age(t_sent))

@@ -62,6 +62,7 @@ from offboard.clock import Clock, MonotonicClock
 from offboard.errors import LinkError
 from offboard.frames import GeodeticPoint
 from offboard.ports import StreamPort, UdpPort, open_port
+from offboard.sample_clock import SampleClock
 from sitl_mock.wire import PacketError, UnsignedFrames
 
 AUTOPILOT_COMPID = 1  # MAV_COMP_ID_AUTOPILOT1: the only component treated as the autopilot
@@ -212,6 +213,8 @@ class LinkState:
     IMU (HIGHRES_IMU, if its stream is on: `quiet_streams`): `f_flu` the accelerometers'
     specific force (m/s², FLU; thrust and drag over mass, gravity not included: 9.8 m/s²
     up at rest), `imu_time_usec` PX4's sample time (0 = never heard), `t_imu` receipt.
+    `t_position_sampled`: when PX4 took the position sample, on this clock (its
+    `time_boot_ms` mapped by `offboard.sample_clock.SampleClock`; ≤ `t_position`).
     """
 
     sysid: int
@@ -239,6 +242,7 @@ class LinkState:
     f_flu: np.ndarray = field(default_factory=lambda: _frozen(np.full(3, np.nan)))
     imu_time_usec: int = 0
     t_imu: float = math.nan
+    t_position_sampled: float = math.nan
 
     def position_age(self, now: float) -> float:
         """Seconds since the last LOCAL_POSITION_NED (inf if never)."""
@@ -476,6 +480,7 @@ class _Telemetry:
     lost: bool = False
     t_heartbeat: float = math.nan
     t_position: float = math.nan
+    t_position_sampled: float = math.nan
     t_attitude: float = math.nan
     time_boot_ms: int = 0
     p_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
@@ -618,6 +623,7 @@ class VehicleLink:
         self._lock = threading.RLock()  # state, counters, pending commands
         self._tx_lock = threading.Lock()  # the codec's sequence numbers / signing state
         self._tm = _Telemetry()
+        self._position_clock = SampleClock()
         self._identified = False
         self._params: dict[str, float] = {}
         self._param_types: dict[str, int] = {}  # MAV_PARAM_TYPE as the vehicle reported it
@@ -1037,6 +1043,7 @@ class VehicleLink:
         tm.v_ned = _frozen(np.array([msg.vx, msg.vy, msg.vz], dtype=float))
         tm.time_boot_ms = msg.time_boot_ms
         tm.t_position = now
+        tm.t_position_sampled = self._position_clock.sample_time(msg.time_boot_ms * 1e-3, now)
         tm.pos_seq += 1
 
     def _on_attitude_quaternion(self, msg, now: float) -> None:
@@ -1292,7 +1299,8 @@ class VehicleLink:
                 mode=self._mode(), custom_mode=tm.custom_mode,
                 system_status=tm.system_status, landed_state=tm.landed_state, lost=tm.lost,
                 origin_known=origin_known, t_heartbeat=tm.t_heartbeat,
-                t_position=tm.t_position, t_attitude=tm.t_attitude,
+                t_position=tm.t_position, t_position_sampled=tm.t_position_sampled,
+                t_attitude=tm.t_attitude,
                 time_boot_ms=tm.time_boot_ms, p_ned=tm.p_ned, v_ned=tm.v_ned,
                 q_ned_frd=tm.q_ned_frd, omega_frd=tm.omega_frd,
                 p_enu=self._pos_cache[1], v_enu=self._pos_cache[2],

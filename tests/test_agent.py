@@ -346,9 +346,9 @@ def test_agent_answers_the_attitude_predicted_over_the_rate_loop_delay():
     rate commanded back towards level shrinks from one cycle to the next as the predicted
     attitude turns with the commands already sent (the vehicle reports the same 10° all
     along); without the predictor (inner_loop_delay_s None, the default) every command
-    is the same. The velocity is taken as reported (blend 0), so nothing else changes
-    between cycles."""
-    plain = dataclasses.replace(FAST, velocity_blend_rad_s=0.0)
+    is the same. The velocity is taken as reported (blend 0) and the position as sampled
+    (no prediction over its age), so nothing else changes between cycles."""
+    plain = dataclasses.replace(FAST, velocity_blend_rad_s=0.0, position_prediction_max_s=0.0)
     assert plain.inner_loop_delay_s is None
     fixed = _roll_rates_streamed(plain)
     predicted = _roll_rates_streamed(dataclasses.replace(
