@@ -133,6 +133,11 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                         "the derivative of the vehicle's reported position, above it its "
                         "reported velocity; 0 = the reported velocity as it is (default: "
                         "the agent's, AgentConfig.velocity_blend_rad_s)")
+    p.add_argument("--position-prediction", type=_nonnegative, default=None, metavar="S",
+                   help="the tracking law takes the vehicle's position at the time it runs: "
+                        "the reported sample moved on by the velocity over its age, up to "
+                        "S s; 0 = the sample as it is (default: the agent's, "
+                        "AgentConfig.position_prediction_max_s)")
     p.add_argument("--predict-attitude", action="store_true",
                    help="feed the tracking law the attitude predicted over PX4 SIH's rate-"
                         "loop delay (AgentConfig.inner_loop_delay_s): removes the 2 Hz "
@@ -151,6 +156,8 @@ def _agent_overrides(args) -> dict[str, object]:
     overrides: dict[str, object] = {"rate_hz": args.rate, "hold_s": args.hold}
     if args.velocity_blend is not None:
         overrides["velocity_blend_rad_s"] = args.velocity_blend
+    if args.position_prediction is not None:
+        overrides["position_prediction_max_s"] = args.position_prediction
     if args.predict_attitude:
         overrides["inner_loop_delay_s"] = PX4_SIH_INNER_LOOP_DELAY_S
     if args.estimate_hover is not None:

@@ -453,6 +453,10 @@ class GroundStation:
         self._restore: dict[int, float] = {}  # vehicle id → COM_OBL_RC_ACT before the flight
         self.simulator_pace: Callable[[], PaceRecord] | None = None
         """For a mock fleet: returns its `sitl_mock.fleet.PaceRecord` (run.json, report)."""
+        self.after_flight: Callable[[], None] | None = None
+        """Called once the vehicles are handled and the links closed, before the run is
+        written (`fly_sim`: stops the mock, whose pace then covers the flight only and
+        which would otherwise fall behind real time beside the report's plots)."""
         self.workers: AgentWorkers | None = None  # with config.agent_processes > 1
         self._workers_ended = False
         self._gamma_stats: dict[int, TransportStats] = {}  # γ counters, by vehicle id
@@ -718,6 +722,8 @@ class GroundStation:
             if live is not None:
                 live.stop()
             self.close()
+            if self.after_flight is not None:
+                self.after_flight()
             if late.signum is not None:
                 self.interrupted, signum = True, late.signum
                 self._notes.append(f"{Interrupted(late.signum).name} during the shutdown: "
@@ -1051,6 +1057,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
                               require_origin=False)
     gs = GroundStation(plan, fleet.urls(), out_dir, config=cfg, clock=clock, say=say)
     gs.simulator_pace = lambda: fleet.pace
+    gs.after_flight = fleet.stop
     try:
         gs.open_links()
         fleet.start()

@@ -94,6 +94,12 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     def on_start(gs, fleet):
         seen["gs"], seen["fleet"] = gs, fleet
         seen["threads"] = {t.name for t in threading.enumerate()}
+        stop_mock = gs.after_flight
+
+        def after_flight():  # the mock stops once the flight is over, before the report
+            seen["after_flight"] = (fleet.running, (tmp_path / "summary.json").exists())
+            stop_mock()
+        gs.after_flight = after_flight
 
     (watch_port,) = free_udp_ports(1)
     watcher = MavsdkWatcher(f"udpin://127.0.0.1:{watch_port}")
@@ -114,6 +120,7 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
         [(round(t - t_fly, 2), what) for t, what in watcher.seen], time.monotonic() - t_fly)
     assert watcher.armed_seen
     assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
+    assert seen["after_flight"] == (True, False) and not seen["fleet"].running
     s = result.summary
     track_m, late_s = run_allowances(s, PLAN)  # what this run's own loop lateness adds
     assert s["vehicles_arrived"] == 3

@@ -120,7 +120,7 @@ def test_link_and_agent_take_a_late_sample_at_the_time_it_was_taken(tmp_path):
     moved = flown(0.1)
     assert len(moved) == 4
     np.testing.assert_allclose(moved[0], 0.0, atol=1e-12)
-    for e, age in zip(moved[1:], (0.015, 0.005, 0.1)):
+    for e, age in zip(moved[1:], (0.015, 0.005, 0.1), strict=True):
         np.testing.assert_allclose(e, [0.0, -2.0 * age, 0.0], atol=1e-9)
     for e in flown(0.0):
         np.testing.assert_allclose(e, 0.0, atol=1e-12)
