@@ -112,25 +112,29 @@ def test_estimate_hover_option_reaches_the_agents():
             is AgentConfig().estimate_hover_thrust)
 
 
-def test_velocity_blend_option_reaches_the_agents(capsys):
-    """`--velocity-blend K` sets the agents' `AgentConfig.velocity_blend_rad_s` (fly and
-    agent alike); left out, the agent's default stays; a negative K is refused."""
+@pytest.mark.parametrize("option, field", [
+    ("--velocity-blend", "velocity_blend_rad_s"),
+    ("--position-prediction", "position_prediction_max_s")])
+def test_agent_tuning_options_reach_the_agents(capsys, option, field):
+    """`--velocity-blend K` and `--position-prediction S` set the agents' `AgentConfig`
+    field (fly and agent alike); left out, the agent's default stays; a negative value is
+    refused."""
     from groundstation.cli import _agent_overrides, _flight_config, build_parser
     from groundstation.fly import default_agent_config
     from offboard.agent import AgentConfig
 
-    fly = build_parser().parse_args(["fly", "m.yaml", "--sim", "--velocity-blend", "6"])
-    assert _flight_config(fly, live=False).agent.velocity_blend_rad_s == 6.0
+    fly = build_parser().parse_args(["fly", "m.yaml", "--sim", option, "0.06"])
+    assert getattr(_flight_config(fly, live=False).agent, field) == 0.06
     agent = build_parser().parse_args(["agent", "--plan", "p.json", "--vehicle", "1",
                                        "--connect", "udp://:14540", "--epoch", "0",
-                                       "--start-at", "1", "--velocity-blend", "0"])
-    assert default_agent_config(**_agent_overrides(agent)).velocity_blend_rad_s == 0.0
+                                       "--start-at", "1", option, "0"])
+    assert getattr(default_agent_config(**_agent_overrides(agent)), field) == 0.0
     plain = build_parser().parse_args(["fly", "m.yaml", "--sim"])
-    assert (_flight_config(plain, live=False).agent.velocity_blend_rad_s
-            == AgentConfig().velocity_blend_rad_s)
+    assert (getattr(_flight_config(plain, live=False).agent, field)
+            == getattr(AgentConfig(), field))
     with pytest.raises(SystemExit):
-        build_parser().parse_args(["fly", "m.yaml", "--sim", "--velocity-blend", "-1"])
-    assert "--velocity-blend" in capsys.readouterr().err
+        build_parser().parse_args(["fly", "m.yaml", "--sim", option, "-1"])
+    assert option in capsys.readouterr().err
 
 
 def simulate(tmp_path, scenario: str, *extra: str) -> dict:
