@@ -27,8 +27,8 @@ import pytest
 from pymavlink.dialects.v20 import all as mavlink
 from timing import lateness
 
-from groundstation.fly import AIRFRAME_PARAMS, controller_for
-from offboard.agent import AgentConfig, Phase, VehicleAgent
+from groundstation.fly import AIRFRAME_PARAMS, controller_for, default_agent_config
+from offboard.agent import AgentConfig, Phase, VehicleAgent, run_agents
 from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.frames import GeodeticPoint
 from offboard.link import (
@@ -332,9 +332,60 @@ def test_two_mock_vehicles_spawned_10_m_apart_are_10_m_apart_in_the_mission_fram
 TRUE_HOVER = 0.48  # the mock vehicle's physics; its MPC_THR_HOVER stays PX4's default 0.5
 
 
+#: The two arms of the hover thrust flight, each a vehicle of one fleet: the agent's
+#: `hover_thrust_range` (the estimate lands 0.02 off MPC_THR_HOVER).
+HOVER_ARMS = {"estimate": 0.15, "distrusted": 0.01}
+
+
+@pytest.fixture(scope="module")
+def hover_flight(tmp_path_factory):
+    """Both arms of `test_hover_thrust_estimate_removes_the_vertical_offset` flown together:
+    two vehicles 10 m apart of one mock fleet, hovering on TRUE_HOVER with MPC_THR_HOVER
+    0.5, served by one `run_agents` loop as `coopmav fly` serves them (its agent settings,
+    `default_agent_config`). Each figure starts straight above its home, so the climb is
+    the whole transit. Per arm: (report, controller, cycles, events, IMU heard)."""
+    tmp = tmp_path_factory.mktemp("hover")
+    physics = dataclasses.replace(PHYSICS, hover_thrust_norm=TRUE_HOVER)
+    spawns = (SPAWN_NE, (SPAWN_NE[0], SPAWN_NE[1] + 10.0))
+    fleet = Fleet(FleetConfig(n_vehicles=len(HOVER_ARMS), spawn_ne=spawns,
+                              ports=PortPlan.random_free(len(HOVER_ARMS)), physics=physics,
+                              origin=DEFAULT_ORIGIN, estimate=IDEAL,
+                              params=(("MPC_THR_HOVER", 0.5),)))
+    clock = fleet.clock()
+    links = [VehicleLink(url, clock=clock, mission_origin=MISSION_ORIGIN,
+                         params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS,
+                         quiet_streams=quiet_streams(imu=True)) for url in fleet.urls()]
+    for link in links:
+        link.open()  # bind our udpin ports before the vehicles start sending to them
+    fleet.start()
+    controllers, agents = [], []
+    try:
+        for link, (arm, hover_range) in zip(links, HOVER_ARMS.items(), strict=True):
+            link.connect(5.0, background=False)
+            assert link.params["MPC_THR_HOVER"] == 0.5
+            curve = figure(link.state().p_enu + [0.0, 0.0, 1.5], radius=1.5, period=12.0,
+                           climb=1.0)
+            controllers.append(controller_for(link.params))
+            agents.append(VehicleAgent(
+                link, curve, clock, log=CycleLog(tmp / f"{arm}.jsonl"),
+                controller=controllers[-1],
+                config=default_agent_config(rate_hz=50.0, hold_s=0.2, climb_first=True,
+                                            estimate_hover_thrust=True,
+                                            hover_thrust_range=hover_range)))
+        reports = run_agents(agents, clock, timeout_s=60.0)
+        imu = [link.state().imu_time_usec > 0 for link in links]
+    finally:
+        for link in links:
+            link.close()
+        fleet.stop()
+    return {arm: (report, controller, *read_cycle_log(tmp / f"{arm}.jsonl"), heard)
+            for arm, report, controller, heard
+            in zip(HOVER_ARMS, reports, controllers, imu, strict=True)}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("arm", ["estimate", "distrusted"])
-def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
+@pytest.mark.parametrize("arm", list(HOVER_ARMS))
+def test_hover_thrust_estimate_removes_the_vertical_offset(hover_flight, arm):
     """The vehicle hovers on TRUE_HOVER but says MPC_THR_HOVER = 0.5 (PX4 SIH: 0.49 and
     0.5). The law (5.5) has no integral action: on MPC_THR_HOVER its thrust
     mapping is 4 % strong and the vehicle flies its figure high by e_z ≈ −0.04 g / k_p
@@ -342,31 +393,11 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
     line ("estimate", `offboard.hover_thrust`) removes that; an estimate further from
     MPC_THR_HOVER than the agent's `hover_thrust_range` ("distrusted", 0.01 here) is not
     used: the parameter stays, with a warning, and so does the offset (a flight on the
-    parameter alone would fly the same). Flown as `coopmav fly` flies it: the ground
-    station's controller with the airframe's drag (`controller_for`)."""
-    physics = dataclasses.replace(PHYSICS, hover_thrust_norm=TRUE_HOVER)
-    fleet, link, clock = _start(1.0, estimate=IDEAL, physics=physics,
-                                px4_params=(("MPC_THR_HOVER", 0.5),),
-                                params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS,
-                                quiet_streams=quiet_streams(imu=True))
-    config = AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True,
-                         estimate_hover_thrust=True,
-                         hover_thrust_range=0.01 if arm == "distrusted" else 0.15)
-    try:
-        link.connect(5.0)
-        assert link.params["MPC_THR_HOVER"] == 0.5
-        home = link.state().p_enu
-        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=12.0, climb=1.0)
-        controller = controller_for(link.params)
-        agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"),
-                             controller=controller, config=config)
-        report = agent.run(timeout_s=60.0)
-        assert report.phase is Phase.DONE, report.reason
-        assert link.state().imu_time_usec > 0  # it measured PX4's specific force, not d/dt v̂
-    finally:
-        link.close()
-        fleet.stop()
-    cycles, events = read_cycle_log(tmp_path / "c.jsonl")
+    parameter alone would fly the same). Flown as `coopmav fly` flies it (`hover_flight`):
+    the ground station's controller with the airframe's drag (`controller_for`)."""
+    report, controller, cycles, events, imu_heard = hover_flight[arm]
+    assert report.phase is Phase.DONE, report.reason
+    assert imu_heard  # it measured PX4's specific force, not d/dt v̂
     # The estimate is fed from the start of the track and valid 2 s later: the second half.
     t, track = cycles["t"], cycles["phase"] == "track"
     settled = track & (t >= t[track][0] + 6.0)
