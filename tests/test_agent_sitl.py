@@ -87,10 +87,13 @@ def test_flies_a_bernstein_figure_from_takeoff_to_landing_at_1x(tmp_path):
         home = link.state().p_enu
         # The vehicle's own local origin is its home: it must appear at its spawn point.
         np.testing.assert_allclose(home[:2], [SPAWN_NE[1], SPAWN_NE[0]], atol=0.05)
-        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=14.0, climb=1.0)
+        # Up first, then aside to the figure's start (two staging segments), at the ground
+        # station's transit bounds (`default_agent_config`).
+        curve = figure(home + [0.5, 0.5, 1.5], radius=1.5, period=14.0, climb=1.0)
         log = CycleLog(tmp_path / "cycles.jsonl")
         agent = VehicleAgent(link, curve, clock, log=log,
-                             config=AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True))
+                             config=default_agent_config(rate_hz=50.0, hold_s=0.2,
+                                                         climb_first=True))
         report = agent.run(timeout_s=60.0)
         assert report.phase is Phase.DONE, report.reason
         st = link.state()
