@@ -403,8 +403,9 @@ def test_sim_and_fly_fly_signed_from_the_command_line(tmp_path):
     key_file.chmod(0o600)
     sim = SimProcess(tmp_path, 2, "--signing-key", str(key_file))
     try:
-        # Without the key the signed vehicles are never heard (the issue: no option).
-        assert main(sim.fly_args(tmp_path / "unsigned")) == 2
+        # Without the key the signed vehicles are never heard (the issue: no option): not in
+        # 3 s, three periods of their 1 Hz heartbeat (signed, they connect at the first).
+        assert main(sim.fly_args(tmp_path / "unsigned", "--connect-timeout", "3")) == 2
         assert main(sim.fly_args(tmp_path / "signed", "--signing-key", str(key_file))) == 0
     finally:
         sim.close()
