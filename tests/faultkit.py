@@ -36,6 +36,10 @@ ROOT = Path(__file__).resolve().parents[1]  # the checkout under test
 #: PX4's default home (the mock's default origin, the px4-sitl script's base home).
 HOME = {"lat_deg": 47.397742, "lon_deg": 8.545594, "alt_m": 488.0}
 LANE_M = 4.0  # lanes are this far apart along east: PX4 SITL's default homes, the mock's line:4
+#: Lane height over mock fleets (m): 1 m lower than `lanes`' default climbs and lands ≈ 2.4 s
+#: sooner (transit bounds, MPC_LAND_SPEED 0.7 m/s); `GcsWatch.all_flying`'s 1 m still
+#: means airborne. The PX4 SITL flights keep the default.
+MOCK_ALTITUDE_M = 1.5
 
 
 def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,

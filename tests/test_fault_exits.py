@@ -19,7 +19,7 @@ import signal
 import time
 
 import pytest
-from faultkit import GcsWatch, Relay, coopmav, lanes, stop, wait_for_line
+from faultkit import MOCK_ALTITUDE_M, GcsWatch, Relay, coopmav, lanes, stop, wait_for_line
 
 from groundstation.report import read_run_info
 from offboard.cycle_log import read_cycle_log
@@ -52,7 +52,7 @@ def _run_json(out) -> dict:
 
 @pytest.mark.slow
 def test_sigterm_to_fly_lands_every_vehicle_and_writes_the_run(tmp_path):
-    mission, plan = lanes(tmp_path, N)
+    mission, plan = lanes(tmp_path, N, altitude=MOCK_ALTITUDE_M)
     ports = PortPlan.random_free(N, gcs_link=True)
     sim = _sim(ports)
     watch = GcsWatch(ports.gcs_send_port)
@@ -90,7 +90,7 @@ def _tracking(out, vid: int) -> bool:
 
 @pytest.mark.slow
 def test_sighup_to_fly_sim_lands_the_in_process_fleet_before_it_stops(tmp_path):
-    mission, plan = lanes(tmp_path, 2)
+    mission, plan = lanes(tmp_path, 2, altitude=MOCK_ALTITUDE_M)
     default = PortPlan()  # `fly --sim` serves its mock on PX4's own ports
     ports = [p for i in range(2) for p in (default.api_bind(i), default.api_send(i),
                                             default.gcs_bind(i))]
@@ -122,7 +122,7 @@ def test_sighup_to_fly_sim_lands_the_in_process_fleet_before_it_stops(tmp_path):
 
 @pytest.mark.slow
 def test_sigterm_to_an_agent_lands_its_vehicle_and_writes_its_run(tmp_path):
-    mission, plan = lanes(tmp_path, 1)
+    mission, plan = lanes(tmp_path, 1, altitude=MOCK_ALTITUDE_M)
     ports = PortPlan.random_free(1, gcs_link=True)
     sim = _sim(ports, "--vehicles", "1")
     watch = GcsWatch(ports.gcs_send_port)
@@ -150,15 +150,17 @@ def test_a_paused_mock_is_waited_for_and_the_mission_resumes(tmp_path):
     """SIGSTOP of the autopilot process for 2 s mid-track (4 × the telemetry timeout):
     every agent stops its setpoints and holds, then resumes when telemetry returns, and
     the mission ends with all vehicles arrived and landed."""
-    mission, plan = lanes(tmp_path, N, duration=8.0)
+    mission, plan = lanes(tmp_path, N, altitude=MOCK_ALTITUDE_M)
     ports = PortPlan.random_free(N, gcs_link=True)
     sim = _sim(ports)
     watch = GcsWatch(ports.gcs_send_port)
     out = tmp_path / "run"
     fly = _fly(mission, plan, [ports.client_url(i) for i in range(N)], out, "--tlog-port", "0")
     try:
-        watch.wait(lambda v: watch.all_flying(N, height_m=2.0), 60.0, "all flying")
-        time.sleep(1.0)  # into the tracking
+        deadline = time.monotonic() + 60.0
+        while not all(_tracking(out, vid) for vid in range(1, N + 1)):
+            assert fly.poll() is None and time.monotonic() < deadline, stop(fly)
+            time.sleep(0.1)
         sim.send_signal(signal.SIGSTOP)
         time.sleep(2.0)
         sim.send_signal(signal.SIGCONT)
@@ -176,7 +178,9 @@ def test_a_paused_mock_is_waited_for_and_the_mission_resumes(tmp_path):
         _, events = read_cycle_log(out / f"vehicle_{vid}.jsonl")
         kinds = [e["event"] for e in events]
         assert "stale" in kinds and "resume" in kinds, kinds
-        assert [e["detail"] for e in events if e["event"] == "phase"][-1] == "done"
+        phases = [e["detail"] for e in events if e["event"] == "phase"]
+        assert phases[phases.index("stale") - 1] == "track", phases  # paused mid-track
+        assert phases[-1] == "done"
 
 
 @pytest.mark.slow
@@ -185,7 +189,7 @@ def test_cut_offboard_links_are_landed_by_px4s_failsafe_and_reported(tmp_path):
     the vehicles; the ground station made PX4's offboard-loss action land before arming
     (COM_OBL_RC_ACT 0 → 4), so they come down by themselves; the ground station sees that
     on the GCS stream (a second path) and reports it per vehicle."""
-    mission, plan = lanes(tmp_path, N)
+    mission, plan = lanes(tmp_path, N, altitude=MOCK_ALTITUDE_M)
     ports = PortPlan.random_free(N, gcs_link=True)
     link_ports = free_udp_ports(N + 1)
     forward = link_ports.pop()

@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from faultkit import coopmav, lanes, stop, wait_for_line
+from faultkit import MOCK_ALTITUDE_M, coopmav, lanes, stop, wait_for_line
 from pymavlink import mavutil
 from test_sitl_mavproxy import MavProxy, _mavproxy_installed
 
@@ -44,7 +44,7 @@ def _seen_by_mavproxy(tlog) -> dict[int, dict]:
 @pytest.mark.slow
 @pytest.mark.skipif(not _mavproxy_installed(), reason="MAVProxy is not installed")
 def test_mavproxy_through_the_relay_sees_every_vehicle_fly(tmp_path):
-    mission, plan_path = lanes(tmp_path, N)
+    mission, plan_path = lanes(tmp_path, N, altitude=MOCK_ALTITUDE_M)
     plan = Plan.load(plan_path)
     ports = PortPlan.random_free(N, gcs_link=True)
     (mavproxy_port,) = free_udp_ports(1)
