@@ -29,10 +29,11 @@ demo: $(KERNELS)
 
 # The suite in two runs: everything but the real-PX4 flights on $(TEST_WORKERS) workers
 # (pytest-xdist; most tests wait on flights paced in real time), then the PX4 SITL flights
-# alone, so that PX4's real-time simulator gets the CPU it needs.
+# alone, so that PX4's real-time simulator gets the CPU it needs. Whole files go to the
+# workers in the order tests/conftest.py collects them (the longest first).
 TEST_WORKERS ?= 2
 test: $(KERNELS)
-	$(PY) -m pytest -q -m "not px4" -n $(TEST_WORKERS) --dist loadfile
+	$(PY) -m pytest -q -m "not px4" -n $(TEST_WORKERS) --dist loadfile --no-loadscope-reorder
 	$(PY) -m pytest -q -m px4
 
 bench: $(KERNELS)

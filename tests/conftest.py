@@ -5,6 +5,7 @@ real PX4 SITL fleet of the `px4` tests (`px4_sitl`)."""
 import os
 import signal
 import threading
+from collections import Counter
 
 import pytest
 from hypothesis import settings
@@ -16,6 +17,18 @@ from planner.solve import plan as plan_mission
 
 settings.register_profile("coopmav", max_examples=40, deadline=None)
 settings.load_profile("coopmav")
+
+
+@pytest.hookimpl(trylast=True)  # after `-m` deselected what this run leaves out
+def pytest_collection_modifyitems(config, items):
+    """The files with the most `slow` tests (flights, builds) first, then by number of
+    tests; each file's tests keep their order. `make test` hands whole files to its workers
+    in this order (`--dist loadfile --no-loadscope-reorder`: xdist's own order, by number
+    of tests only, left the few-test flight files for last), so the longest start first and
+    the short ones at the end let the workers finish together."""
+    slow = Counter(item.path for item in items if item.get_closest_marker("slow"))
+    total = Counter(item.path for item in items)
+    items.sort(key=lambda item: (-slow[item.path], -total[item.path]))
 
 
 @pytest.fixture(scope="session")
