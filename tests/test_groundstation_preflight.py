@@ -190,7 +190,9 @@ def test_a_refused_arm_shows_the_autopilots_words_next_to_coopmavs(tmp_path):
 
 @pytest.mark.slow
 def test_one_vehicle_flies_and_gets_a_full_report(tmp_path):
-    result = fly_sim(_plan(1), tmp_path, speed_factor=1.0,
+    # At the file's SPEED: the mission clock is the in-process mock's simulated time, so a
+    # loaded machine slows both, and nothing here is a tracking bound.
+    result = fly_sim(_plan(1), tmp_path, speed_factor=SPEED,
                      config=FlyConfig(agent=default_agent_config(hold_s=0.5)))
     s = result.summary
     assert "error" not in s, s
