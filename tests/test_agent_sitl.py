@@ -39,6 +39,7 @@ from offboard.link import (
     quiet_streams,
 )
 from planner.bernstein import Bernstein
+from sitl_mock.defaults import BOOT_S
 from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import PortPlan
 from sitl_mock.estimate import IDEAL, PX4_LIKE
@@ -62,8 +63,13 @@ def figure(center_enu, radius: float, period: float, climb: float) -> Bernstein:
     return Bernstein.approximate(f, 14, 0.0, period)
 
 
+#: Boot time (sim s) of the mock in the flights about something other than the start: the
+#: agent's wait for a booting vehicle is flown by the Bernstein figure (the mock's default).
+BOOTED = 0.0
+
+
 def _start(speed: float, gcs_port: int | None = None, estimate=PX4_LIKE, physics=PHYSICS,
-           px4_params: tuple[tuple[str, float], ...] = (), **link_kw):
+           px4_params: tuple[tuple[str, float], ...] = (), boot_s: float = BOOT_S, **link_kw):
     plan = PortPlan.random_free(1, gcs_link=gcs_port is not None)
     if gcs_port is not None:
         plan = PortPlan(api_bind_base=plan.api_bind_base, api_send_base=plan.api_send_base,
@@ -71,7 +77,7 @@ def _start(speed: float, gcs_port: int | None = None, estimate=PX4_LIKE, physics
                         api_send_max_offset=None, gcs_link=True)
     fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=plan,
                               speed_factor=speed, physics=physics, origin=DEFAULT_ORIGIN,
-                              estimate=estimate, params=px4_params))
+                              estimate=estimate, params=px4_params, boot_s=boot_s))
     clock = fleet.clock()
     link = VehicleLink(fleet.urls()[0], clock=clock, mission_origin=MISSION_ORIGIN, **link_kw)
     link.open()  # bind our udpin port before the vehicle starts sending to it
@@ -141,7 +147,7 @@ def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
     # The mock has no THR_MDL_FAC: skip asking for it (the flight test above covers that).
-    fleet, link, clock = _start(1.0, gcs_port=gcs.getsockname()[1],
+    fleet, link, clock = _start(1.0, gcs_port=gcs.getsockname()[1], boot_s=BOOTED,
                                 params=("MPC_THR_HOVER", "COM_OF_LOSS_T"))
     try:
         link.connect(5.0)
@@ -232,7 +238,7 @@ def test_offboard_loss_failsafe_mid_flight_is_detected_and_not_fought():
     """The uplink dies mid-figure (telemetry still arrives): PX4's offboard-loss failsafe
     fires after COM_OF_LOSS_T and switches mode; the agent sees it, reports and stops."""
     fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=PortPlan.random_free(1),
-                              physics=PHYSICS, origin=DEFAULT_ORIGIN))
+                              physics=PHYSICS, origin=DEFAULT_ORIGIN, boot_s=BOOTED))
     fleet.start()
     relay = _UplinkCut(fleet.endpoints[0].api.bind_port)
     clock = fleet.clock()
@@ -352,7 +358,7 @@ def hover_flight(tmp_path_factory):
     spawns = (SPAWN_NE, (SPAWN_NE[0], SPAWN_NE[1] + 10.0))
     fleet = Fleet(FleetConfig(n_vehicles=len(HOVER_ARMS), spawn_ne=spawns,
                               ports=PortPlan.random_free(len(HOVER_ARMS)), physics=physics,
-                              origin=DEFAULT_ORIGIN, estimate=IDEAL,
+                              origin=DEFAULT_ORIGIN, estimate=IDEAL, boot_s=BOOTED,
                               params=(("MPC_THR_HOVER", 0.5),)))
     clock = fleet.clock()
     links = [VehicleLink(url, clock=clock, mission_origin=MISSION_ORIGIN,
