@@ -4,6 +4,7 @@ import asyncio
 import math
 import time
 
+import pytest
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk
 from mavsdk.asyncio.plugins.action import ActionAsync
 from mavsdk.asyncio.plugins.offboard import AttitudeRate, OffboardAsync
@@ -117,6 +118,7 @@ async def _fly(url: str, fleet: Fleet):
             await asyncio.gather(*tasks, return_exceptions=True)
 
 
+@pytest.mark.slow  # a 2x flight: 23 s at load 12
 def test_mavsdk_arm_takeoff_offboard_rates_hover_land():
     plan = PortPlan.random_free(1)
     # IDEAL: the flight's positions and altitudes are checked to centimetres.
