@@ -27,8 +27,8 @@ import pytest
 from pymavlink.dialects.v20 import all as mavlink
 from timing import lateness
 
-from groundstation.fly import AIRFRAME_PARAMS, controller_for
-from offboard.agent import AgentConfig, Phase, VehicleAgent
+from groundstation.fly import AIRFRAME_PARAMS, controller_for, default_agent_config
+from offboard.agent import AgentConfig, Phase, VehicleAgent, run_agents
 from offboard.cycle_log import CycleLog, read_cycle_log
 from offboard.frames import GeodeticPoint
 from offboard.link import (
@@ -39,6 +39,7 @@ from offboard.link import (
     quiet_streams,
 )
 from planner.bernstein import Bernstein
+from sitl_mock.defaults import BOOT_S
 from sitl_mock.dynamics import QuadrotorParams
 from sitl_mock.endpoint import PortPlan
 from sitl_mock.estimate import IDEAL, PX4_LIKE
@@ -62,8 +63,13 @@ def figure(center_enu, radius: float, period: float, climb: float) -> Bernstein:
     return Bernstein.approximate(f, 14, 0.0, period)
 
 
+#: Boot time (sim s) of the mock in the flights about something other than the start: the
+#: agent's wait for a booting vehicle is flown by the Bernstein figure (the mock's default).
+BOOTED = 0.0
+
+
 def _start(speed: float, gcs_port: int | None = None, estimate=PX4_LIKE, physics=PHYSICS,
-           px4_params: tuple[tuple[str, float], ...] = (), **link_kw):
+           px4_params: tuple[tuple[str, float], ...] = (), boot_s: float = BOOT_S, **link_kw):
     plan = PortPlan.random_free(1, gcs_link=gcs_port is not None)
     if gcs_port is not None:
         plan = PortPlan(api_bind_base=plan.api_bind_base, api_send_base=plan.api_send_base,
@@ -71,7 +77,7 @@ def _start(speed: float, gcs_port: int | None = None, estimate=PX4_LIKE, physics
                         api_send_max_offset=None, gcs_link=True)
     fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=plan,
                               speed_factor=speed, physics=physics, origin=DEFAULT_ORIGIN,
-                              estimate=estimate, params=px4_params))
+                              estimate=estimate, params=px4_params, boot_s=boot_s))
     clock = fleet.clock()
     link = VehicleLink(fleet.urls()[0], clock=clock, mission_origin=MISSION_ORIGIN, **link_kw)
     link.open()  # bind our udpin port before the vehicle starts sending to it
@@ -87,10 +93,13 @@ def test_flies_a_bernstein_figure_from_takeoff_to_landing_at_1x(tmp_path):
         home = link.state().p_enu
         # The vehicle's own local origin is its home: it must appear at its spawn point.
         np.testing.assert_allclose(home[:2], [SPAWN_NE[1], SPAWN_NE[0]], atol=0.05)
-        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=14.0, climb=1.0)
+        # Up first, then aside to the figure's start (two staging segments), at the ground
+        # station's transit bounds (`default_agent_config`).
+        curve = figure(home + [0.5, 0.5, 1.5], radius=1.5, period=14.0, climb=1.0)
         log = CycleLog(tmp_path / "cycles.jsonl")
         agent = VehicleAgent(link, curve, clock, log=log,
-                             config=AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True))
+                             config=default_agent_config(rate_hz=50.0, hold_s=0.2,
+                                                         climb_first=True))
         report = agent.run(timeout_s=60.0)
         assert report.phase is Phase.DONE, report.reason
         st = link.state()
@@ -138,7 +147,7 @@ def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
     gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     gcs.bind(("127.0.0.1", 0))
     # The mock has no THR_MDL_FAC: skip asking for it (the flight test above covers that).
-    fleet, link, clock = _start(1.0, gcs_port=gcs.getsockname()[1],
+    fleet, link, clock = _start(1.0, gcs_port=gcs.getsockname()[1], boot_s=BOOTED,
                                 params=("MPC_THR_HOVER", "COM_OF_LOSS_T"))
     try:
         link.connect(5.0)
@@ -229,7 +238,7 @@ def test_offboard_loss_failsafe_mid_flight_is_detected_and_not_fought():
     """The uplink dies mid-figure (telemetry still arrives): PX4's offboard-loss failsafe
     fires after COM_OF_LOSS_T and switches mode; the agent sees it, reports and stops."""
     fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=(SPAWN_NE,), ports=PortPlan.random_free(1),
-                              physics=PHYSICS, origin=DEFAULT_ORIGIN))
+                              physics=PHYSICS, origin=DEFAULT_ORIGIN, boot_s=BOOTED))
     fleet.start()
     relay = _UplinkCut(fleet.endpoints[0].api.bind_port)
     clock = fleet.clock()
@@ -332,9 +341,60 @@ def test_two_mock_vehicles_spawned_10_m_apart_are_10_m_apart_in_the_mission_fram
 TRUE_HOVER = 0.48  # the mock vehicle's physics; its MPC_THR_HOVER stays PX4's default 0.5
 
 
+#: The two arms of the hover thrust flight, each a vehicle of one fleet: the agent's
+#: `hover_thrust_range` (the estimate lands 0.02 off MPC_THR_HOVER).
+HOVER_ARMS = {"estimate": 0.15, "distrusted": 0.01}
+
+
+@pytest.fixture(scope="module")
+def hover_flight(tmp_path_factory):
+    """Both arms of `test_hover_thrust_estimate_removes_the_vertical_offset` flown together:
+    two vehicles 10 m apart of one mock fleet, hovering on TRUE_HOVER with MPC_THR_HOVER
+    0.5, served by one `run_agents` loop as `coopmav fly` serves them (its agent settings,
+    `default_agent_config`). Each figure starts straight above its home, so the climb is
+    the whole transit. Per arm: (report, controller, cycles, events, IMU heard)."""
+    tmp = tmp_path_factory.mktemp("hover")
+    physics = dataclasses.replace(PHYSICS, hover_thrust_norm=TRUE_HOVER)
+    spawns = (SPAWN_NE, (SPAWN_NE[0], SPAWN_NE[1] + 10.0))
+    fleet = Fleet(FleetConfig(n_vehicles=len(HOVER_ARMS), spawn_ne=spawns,
+                              ports=PortPlan.random_free(len(HOVER_ARMS)), physics=physics,
+                              origin=DEFAULT_ORIGIN, estimate=IDEAL, boot_s=BOOTED,
+                              params=(("MPC_THR_HOVER", 0.5),)))
+    clock = fleet.clock()
+    links = [VehicleLink(url, clock=clock, mission_origin=MISSION_ORIGIN,
+                         params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS,
+                         quiet_streams=quiet_streams(imu=True)) for url in fleet.urls()]
+    for link in links:
+        link.open()  # bind our udpin ports before the vehicles start sending to them
+    fleet.start()
+    controllers, agents = [], []
+    try:
+        for link, (arm, hover_range) in zip(links, HOVER_ARMS.items(), strict=True):
+            link.connect(5.0, background=False)
+            assert link.params["MPC_THR_HOVER"] == 0.5
+            curve = figure(link.state().p_enu + [0.0, 0.0, 1.5], radius=1.5, period=12.0,
+                           climb=1.0)
+            controllers.append(controller_for(link.params))
+            agents.append(VehicleAgent(
+                link, curve, clock, log=CycleLog(tmp / f"{arm}.jsonl"),
+                controller=controllers[-1],
+                config=default_agent_config(rate_hz=50.0, hold_s=0.2, climb_first=True,
+                                            estimate_hover_thrust=True,
+                                            hover_thrust_range=hover_range)))
+        reports = run_agents(agents, clock, timeout_s=60.0)
+        imu = [link.state().imu_time_usec > 0 for link in links]
+    finally:
+        for link in links:
+            link.close()
+        fleet.stop()
+    return {arm: (report, controller, *read_cycle_log(tmp / f"{arm}.jsonl"), heard)
+            for arm, report, controller, heard
+            in zip(HOVER_ARMS, reports, controllers, imu, strict=True)}
+
+
 @pytest.mark.slow
-@pytest.mark.parametrize("arm", ["estimate", "distrusted"])
-def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
+@pytest.mark.parametrize("arm", list(HOVER_ARMS))
+def test_hover_thrust_estimate_removes_the_vertical_offset(hover_flight, arm):
     """The vehicle hovers on TRUE_HOVER but says MPC_THR_HOVER = 0.5 (PX4 SIH: 0.49 and
     0.5). The law (5.5) has no integral action: on MPC_THR_HOVER its thrust
     mapping is 4 % strong and the vehicle flies its figure high by e_z ≈ −0.04 g / k_p
@@ -342,31 +402,11 @@ def test_hover_thrust_estimate_removes_the_vertical_offset(tmp_path, arm):
     line ("estimate", `offboard.hover_thrust`) removes that; an estimate further from
     MPC_THR_HOVER than the agent's `hover_thrust_range` ("distrusted", 0.01 here) is not
     used: the parameter stays, with a warning, and so does the offset (a flight on the
-    parameter alone would fly the same). Flown as `coopmav fly` flies it: the ground
-    station's controller with the airframe's drag (`controller_for`)."""
-    physics = dataclasses.replace(PHYSICS, hover_thrust_norm=TRUE_HOVER)
-    fleet, link, clock = _start(1.0, estimate=IDEAL, physics=physics,
-                                px4_params=(("MPC_THR_HOVER", 0.5),),
-                                params=DEFAULT_PARAMS[:1] + AIRFRAME_PARAMS,
-                                quiet_streams=quiet_streams(imu=True))
-    config = AgentConfig(rate_hz=50.0, hold_s=1.0, climb_first=True,
-                         estimate_hover_thrust=True,
-                         hover_thrust_range=0.01 if arm == "distrusted" else 0.15)
-    try:
-        link.connect(5.0)
-        assert link.params["MPC_THR_HOVER"] == 0.5
-        home = link.state().p_enu
-        curve = figure(home + [0.5, 0.5, 2.5], radius=1.5, period=12.0, climb=1.0)
-        controller = controller_for(link.params)
-        agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"),
-                             controller=controller, config=config)
-        report = agent.run(timeout_s=60.0)
-        assert report.phase is Phase.DONE, report.reason
-        assert link.state().imu_time_usec > 0  # it measured PX4's specific force, not d/dt v̂
-    finally:
-        link.close()
-        fleet.stop()
-    cycles, events = read_cycle_log(tmp_path / "c.jsonl")
+    parameter alone would fly the same). Flown as `coopmav fly` flies it (`hover_flight`):
+    the ground station's controller with the airframe's drag (`controller_for`)."""
+    report, controller, cycles, events, imu_heard = hover_flight[arm]
+    assert report.phase is Phase.DONE, report.reason
+    assert imu_heard  # it measured PX4's specific force, not d/dt v̂
     # The estimate is fed from the start of the track and valid 2 s later: the second half.
     t, track = cycles["t"], cycles["phase"] == "track"
     settled = track & (t >= t[track][0] + 6.0)
