@@ -185,6 +185,19 @@ def _link(peer: FakeVehicle, **kw) -> VehicleLink:
     return VehicleLink(f"udpout://127.0.0.1:{peer.port}", **kw)
 
 
+class _TickingClock(ManualClock):
+    """Mission time that moves `step` s at every read: time passes as the code under test
+    looks at it, whatever the machine's load does to its wall-clock pace."""
+
+    def __init__(self, step: float) -> None:
+        super().__init__()
+        self.step = step
+
+    def now(self) -> float:
+        self.advance(self.step)
+        return super().now()
+
+
 def _until(predicate, timeout: float = 2.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -220,11 +233,17 @@ def test_constructor_does_no_io_and_validates():
 
 # ---------------------------------------------------------------------------- connect
 def test_no_heartbeat_times_out_naming_the_url():
-    link = VehicleLink("udpin://127.0.0.1:0")
-    t0 = time.monotonic()
+    # On a clock that moves only as the link reads it, connect gives up once its clock
+    # passed the timeout: not before, and a few reads later at most (opening, the deadline,
+    # the last pass of its loop, ours: 4 today), however long a loaded machine takes over
+    # each read.
+    clock = _TickingClock(0.01)
+    link = VehicleLink("udpin://127.0.0.1:0", clock=clock)
+    t0 = clock.now()
     with pytest.raises(ConnectTimeout, match=r"udpin://127\.0\.0\.1:0.*heartbeat"):
         link.connect(timeout=0.3)
-    assert time.monotonic() - t0 < 1.5
+    waited = clock.now() - t0
+    assert 0.3 <= waited <= 0.3 + 10 * clock.step, waited
     link.close()
 
 
