@@ -207,6 +207,22 @@ def _until(predicate, timeout: float = 2.0) -> bool:
     return predicate()
 
 
+def _record_polls(link: VehicleLink) -> list[tuple[float, float, bool]]:
+    """From now on, every `link.poll()` (its own thread's too) is recorded as (clock at
+    its start, clock at its end, whether it emptied the socket: spent no receive budget)."""
+    polls: list[tuple[float, float, bool]] = []
+    poll = link.poll
+
+    def recorded(timeout: float = 0.0) -> int:
+        t_start, spent = link.clock.now(), link.stats().rx_budget_spent
+        n = poll(timeout)
+        polls.append((t_start, link.clock.now(), link.stats().rx_budget_spent == spent))
+        return n
+
+    link.poll = recorded  # type: ignore[method-assign]
+    return polls
+
+
 # ---------------------------------------------------------------------------- pure parts
 @pytest.mark.parametrize("word, mode", [
     (0x00060000, Px4Mode.OFFBOARD), (0x00030000, Px4Mode.POSCTL),
@@ -537,17 +553,25 @@ def test_reopened_udpin_link_talks_to_its_vehicle_and_counts_silence_from_reopen
 
 
 def test_heartbeat_loss_is_reported_at_once_and_recovery_too():
+    """At once: by the first of the link's polls that ran after the loss was due (its clock
+    past the last heartbeat's receipt + the timeout), unless that poll left datagrams queued
+    (one of them may be a heartbeat). Judged on the polls the link made, not on a wall-clock
+    bound: a loaded machine delays the polls, not the rule."""
     seen = []
     with FakeVehicle() as peer:
         link = _link(peer, heartbeat_timeout_s=0.3, on_event=seen.append)
+        polls = _record_polls(link)
         with link.connect(3.0):
             peer.heartbeats = False
-            t_stop = time.monotonic()
-            assert _until(lambda: link.state().lost, 1.5)
-            assert time.monotonic() - t_stop < 0.3 + 0.2
-            assert any(e.kind == "lost" for e in seen)
+            assert _until(lambda: link.state().lost, 30.0)
+            t_heartbeat, timeout = link.state().t_heartbeat, link.heartbeat_timeout_s
+            due = t_heartbeat + timeout
+            (lost,) = [e for e in seen if e.kind == "lost"]
+            assert lost.t - t_heartbeat > timeout, (lost, t_heartbeat)
+            missed = [p for p in list(polls) if due < p[0] and p[1] < lost.t and p[2]]
+            assert missed == [], (missed, lost, due)
             peer.heartbeats = True
-            assert _until(lambda: not link.state().lost, 1.0)
+            assert _until(lambda: not link.state().lost, 30.0)
             kinds = [e.kind for e in link.events()]
             assert kinds.index("lost") < kinds.index("regained")
 
