@@ -674,7 +674,7 @@ def test_signed_link_signs_setpoints_and_rejects_unsigned_acks():
         link.close()
 
 
-def test_clocks():
+def test_clocks(monkeypatch):
     c = ManualClock(1.0)
     c.sleep_until(3.0)
     c.sleep_until(2.0)
@@ -683,10 +683,32 @@ def test_clocks():
     assert c.now() == 3.5
     with pytest.raises(ValueError, match="dt"):
         c.advance(-1.0)
+    # ScaledClock(50): 50 clock seconds a real second, read between two readings of the
+    # monotonic clock on either side; its sleep returns once the clock reached the time,
+    # never asking the OS for more than the real time left (what the OS then adds is the
+    # machine's load, not the clock's).
     fast = ScaledClock(50.0)
-    t0 = time.monotonic()
-    fast.sleep_until(fast.now() + 1.0)  # one clock second = 20 ms
-    assert 0.015 < time.monotonic() - t0 < 0.2
+    m0 = time.monotonic()
+    f0 = fast.now()
+    m1 = time.monotonic()
+    deadline = fast.monotonic_at_zero + (f0 + 1.0) / 50.0  # in monotonic seconds
+    asked: list[tuple[float, float]] = []  # (sleep asked for, real time left at most)
+    real_sleep, known = time.sleep, [m1]  # a monotonic reading before each sleep
+
+    def sleep(s: float) -> None:
+        asked.append((s, deadline - known[-1]))
+        real_sleep(s)
+        known.append(time.monotonic())
+
+    monkeypatch.setattr("offboard.clock.time.sleep", sleep)
+    fast.sleep_until(f0 + 1.0)  # one clock second = 20 ms
+    m2 = time.monotonic()
+    f1 = fast.now()
+    m3 = time.monotonic()
+    monkeypatch.undo()
+    assert f1 >= f0 + 1.0 and m3 - m0 >= 1.0 / 50.0
+    assert 50.0 * (m2 - m1) <= f1 - f0 <= 50.0 * (m3 - m0)
+    assert asked and all(0.0 < s <= left for s, left in asked), asked
     real = MonotonicClock()
     a = real.now()
     real.sleep_until(a + 0.01)
