@@ -763,11 +763,13 @@ def test_armed_and_mode_come_from_the_ack_and_current_mode_not_the_1_hz_heartbea
         peer.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
                                 mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, peer.custom_mode,
                                 mavlink.MAV_STATE_STANDBY)  # sent before the arm took effect
-        time.sleep(0.1)
+        # Then a STATUSTEXT: once the link has it, it has handled the heartbeat sent before.
+        peer.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, b"after the stale heartbeat", 0, 0)
+        assert _until(lambda: link.statustexts())
         assert link.state().armed
         offboard = Px4Mode.OFFBOARD.value[0] << 16
-        peer.mav.current_mode_send(0, offboard, offboard)
-        assert _until(lambda: link.state().mode is Px4Mode.OFFBOARD, 0.3)
+        peer.mav.current_mode_send(0, offboard, offboard)  # no heartbeat says OFFBOARD
+        assert _until(lambda: link.state().mode is Px4Mode.OFFBOARD)
         kinds = [(e.kind, e.detail) for e in link.events()]
         assert ("armed", "COMMAND_ACK") in kinds and ("mode", "OFFBOARD (CURRENT_MODE)") in kinds
 
