@@ -76,18 +76,22 @@ def _paced(steps: int, dt: float):
         yield k
 
 
-def _drain(transports, timeout_s: float = 2.0) -> None:
-    """Receive until nothing more arrives for 0.5 s (what is in flight lands, on a loaded
-    machine too)."""
-    deadline = time.monotonic() + timeout_s
-    quiet_since = time.monotonic()
-    while time.monotonic() < deadline and time.monotonic() - quiet_since < 0.5:
+def _drain(transports, expected, quiet_steps: int = 100, period_s: float = 0.005) -> None:
+    """Receive until each transport has received the `expected(tr)` frames its peers
+    published — then nothing is in flight — or, where some never come (Zenoh drops at a
+    sender whose queue is full, or from a full ring), until `quiet_steps` passes of this
+    loop (one `period_s` apart on an idle machine) in a row brought nothing. Quiet is
+    counted in the loop's own passes, not in wall time: a machine that holds the loop off
+    holds off Zenoh's delivery threads in this process too."""
+    quiet = 0
+    while quiet < quiet_steps:
         before = sum(tr.stats.received for tr in transports)
         for tr in transports:
             tr.receive_all()
-        if sum(tr.stats.received for tr in transports) != before:
-            quiet_since = time.monotonic()
-        time.sleep(0.005)
+        if all(tr.stats.received + tr.stats.overflow >= expected(tr) for tr in transports):
+            return
+        quiet = 0 if sum(tr.stats.received for tr in transports) != before else quiet + 1
+        time.sleep(period_s)
 
 
 def _eight_agents(kind: str) -> dict:
@@ -110,9 +114,10 @@ def _eight_agents(kind: str) -> dict:
                 agent.update(clock.t)
             history.append((clock.t, [a.state.gamma[0] for a in agents],
                             [a.state.gamma_dot[0] for a in agents]))
-        _drain(transports[:7])
         fanout = 7 if kind == "udp" else 1  # datagrams per report / publications per report
         published = {tr.vehicle_id: tr.stats.sent // fanout for tr in transports}
+        _drain(transports[:7], lambda tr: sum(
+            n for vid, n in published.items() if vid != tr.vehicle_id))
         return {
             "t": np.array([h[0] for h in history]),
             "gamma": np.array([h[1] for h in history]),
@@ -269,7 +274,8 @@ def test_clients_of_a_router_hear_each_other_through_it():
         assert [a.neighbour_ids for a in agents] == [(2, 3), (1, 3), (1, 2)]
         spread = np.ptp([a.state.gamma[0] for a in agents])
         assert spread < CONVERGED_S, spread  # from 2 s apart
-        _drain(clients, timeout_s=5.0)  # the router's backlog on a loaded machine lands
+        _drain(clients, lambda tr: sum(  # the router's backlog on a loaded machine lands
+            o.stats.sent for o in clients if o is not tr))
         accepted = [tr.stats.accepted for tr in clients]
         assert all(a > 0.9 * 2 * 300 for a in accepted), accepted
     finally:
