@@ -124,13 +124,24 @@ def test_heartbeat_loss_in_flight_holds_then_lands_never_abandons():
     """A vehicle lost in the air: setpoints stop at once, PX4 is asked to HOLD, and when
     nothing came back within telemetry_wait_s NAV_LAND goes out and the agent ends as a
     FAILSAFE saying PX4's own failsafe is in charge (it was not simply dropped)."""
+    seen: list = []
     with FakeVehicle() as peer:
-        agent = _agent(peer, heartbeat_timeout_s=0.3, config=WAIT)
+        agent = _agent(peer, heartbeat_timeout_s=0.3, config=WAIT, on_event=seen.append)
         _fly_to(agent, Phase.TRANSIT)
         peer.heartbeats = False
         t0 = time.monotonic()
-        _fly_to(agent, Phase.STALE)
-        assert time.monotonic() - t0 < 0.3 + 0.15
+        steps = []  # when each step began, on the agent's clock
+        deadline = time.monotonic() + 30.0  # a hang guard, not the check
+        while agent.phase is not Phase.STALE:
+            assert not agent.done and time.monotonic() < deadline, (agent.phase, agent.reason)
+            steps.append(agent.clock.now())
+            agent.step()
+            agent.clock.sleep_until(agent.next_cycle_t)
+        # At once: the step that went STALE is the first to begin after the link reported
+        # the loss (the link's own promptness: test_link), whatever the load made of the
+        # cycle's pace.
+        (lost,) = [e.t for e in seen if e.kind == "lost"]
+        assert [t for t in steps[:-1] if t > lost] == [], (lost, steps[-3:])
         n = agent.link.stats().tx_setpoints
         _fly_to_end(agent)
         assert agent.link.stats().tx_setpoints == n  # never flown blind
