@@ -144,10 +144,14 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     console.print(LiveView(seen["gs"]).table())
     text = console.export_text()
     assert all(f" {vid} " in text for vid in (1, 2, 3)) and "done" in text
-    # Nothing is left behind: threads ended, every port can be bound again.
-    time.sleep(0.2)
-    left = {t.name for t in set(threading.enumerate()) - before}
-    assert not {n for n in left if n.startswith(("sitl_mock", "link", "tlog", "live"))}
+    # Nothing is left behind: the flight's threads end (each waited for, up to a hang
+    # guard: a loaded machine may hold one over its last step), every port can be bound
+    # again.
+    ours = [t for t in set(threading.enumerate()) - before
+            if t.name.startswith(("sitl_mock", "link", "tlog", "live"))]
+    for t in ours:
+        t.join(timeout=30.0)
+    assert not [t.name for t in ours if t.is_alive()]
     ports = seen["fleet"].config.ports
     assert ports_free([ports.api_send(i) for i in range(3)] + [ports.api_bind(i) for i in range(3)]
                       + [ports.gcs_send_port])
