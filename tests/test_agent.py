@@ -232,12 +232,14 @@ def test_stale_telemetry_in_flight_holds_then_resumes_where_it_stopped():
         assert agent.phase is Phase.STALE and agent.link.stats().tx_setpoints == n
         peer.telemetry = True
         _fly_to(agent, Phase.RESUME)
-        t_resume = time.monotonic()  # the peer's receive times are time.monotonic()
+        # When it entered RESUME on its own clock, in time.monotonic() (the peer's receive
+        # times): not when this thread got to read the time after the step.
+        t_resume = agent.clock.monotonic_at_zero + agent._t_phase
         _fly_to(agent, Phase.TRACK)
         offboard = _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)[-1]
         assert (offboard.param2, offboard.param3) == (6.0, 0.0)
         hover = [m for m in peer.of_type("SET_ATTITUDE_TARGET") if m.t_rx < offboard.t_rx]
-        assert offboard.t_rx - t_resume >= WAIT.prestream_s - 0.05 and len(hover) > n
+        assert offboard.t_rx - t_resume >= WAIT.prestream_s - 1e-3 and len(hover) > n
         agent.step()
         # γ went on from where it stopped, not from where the clock says it would be.
         assert agent._gamma.gamma == pytest.approx(gamma_stop, abs=0.05)
