@@ -416,8 +416,9 @@ def test_non_finite_or_out_of_range_setpoints_never_reach_the_wire():
             link.send_rates_thrust(np.zeros(3), math.inf)
         with pytest.raises(ValueError, match="thrust_norm"):
             link.send_rates_thrust(np.zeros(3), 1.2)
-        time.sleep(0.05)
-        assert peer.of_type("SET_ATTITUDE_TARGET") == []
+        link.send_rates_thrust(np.zeros(3), 0.25)  # then a valid one: once it is there,
+        assert _until(lambda: peer.of_type("SET_ATTITUDE_TARGET"))  # so would they be
+        assert [m.thrust for m in peer.of_type("SET_ATTITUDE_TARGET")] == [0.25]
 
 
 # ---------------------------------------------------------------------------- commands
@@ -497,14 +498,20 @@ def test_emergency_landing_supersedes_an_unanswered_hold():
     # The Ctrl-C race: an agent's HOLD is still awaiting its ACK when the ground station
     # lands the vehicle. Resent after the landing, HOLD would switch it back to loiter.
     with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        polls = _record_polls(link)
         peer.results[mavlink.MAV_CMD_DO_SET_MODE] = [None]   # HOLD is never answered
         hold = link.set_mode_command(Px4Mode.HOLD)
+        t_budget = link.clock.now() + link.retries * link.ack_timeout_s  # its last resend
         assert _until(lambda: peer.of_type("COMMAND_LONG"))
         land = link.land_now()
         assert _until(lambda: land.done) and land.check()
         with pytest.raises(CommandTimeout, match="cancelled: superseded"):
             hold.check()
-        time.sleep(5 * 0.1)  # ≥ the link's whole HOLD retry budget (4 sends, 0.1 s apart)
+        # Past the HOLD's whole retry budget on the link's clock, a poll (which would have
+        # resent it) ran; a setpoint sent after that reached the peer, and so had any resend.
+        assert _until(lambda: any(p[0] > t_budget for p in list(polls)), 30.0)
+        link.send_rates_thrust(np.zeros(3), 0.5)
+        assert _until(lambda: peer.of_type("SET_ATTITUDE_TARGET"), 30.0)
         cmds = peer.of_type("COMMAND_LONG")
         i_land = [m.command for m in cmds].index(mavlink.MAV_CMD_NAV_LAND)
         assert [m.command for m in cmds[i_land:]] == [mavlink.MAV_CMD_NAV_LAND]
@@ -620,7 +627,8 @@ def test_highres_imu_gives_the_specific_force_in_flu_and_needs_its_accel_fields(
         np.testing.assert_allclose(link.state().f_flu, [0.5, 0.25, 9.5])
         peer.mav.highres_imu_send(124_000, 1.0, 1.0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
                                   0x1FF8)  # gyro, mag, pressure only
-        time.sleep(0.1)
+        peer.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, b"after it", 0, 0)
+        assert _until(lambda: link.statustexts())  # so the link has handled the one before
         assert link.state().imu_time_usec == 123_000
 
 
