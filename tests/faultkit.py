@@ -26,7 +26,7 @@ from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
     from sitl_mock.endpoint import PortPlan
-    from sitl_mock.fleet import Fleet
+    from sitl_mock.fleet import Fleet, FleetConfig
 
 os.environ["MAVLINK20"] = "1"
 from pymavlink import mavutil  # noqa: E402
@@ -60,17 +60,25 @@ def lanes(tmp_path: Path, n: int, *, length: float = 8.0, duration: float = 6.0,
     return mission_path, plan_path
 
 
-def mock_fleet(plan, ports: PortPlan, speed_factor: float = 1.0) -> Fleet:
-    """A mock fleet for `plan`: vehicle k on the ground under curve k's start, in the
-    mission's frame (its origin), on `ports`, at `speed_factor` × real time; not started."""
-    from sitl_mock.fleet import Fleet, FleetConfig
+def mock_fleet_config(plan, ports: PortPlan, speed_factor: float = 1.0) -> FleetConfig:
+    """A mock fleet's configuration for `plan`: vehicle k on the ground under curve k's
+    start, in the mission's frame (its origin), on `ports`, at `speed_factor` × real time
+    (for a `Fleet` here or a `sitl_mock.process.FleetProcess`)."""
+    from sitl_mock.fleet import FleetConfig
     from sitl_mock.geo import GeoOrigin
 
     o = plan.mission.origin
-    return Fleet(FleetConfig(n_vehicles=len(plan.curves),
-                             spawn_ne=tuple((c.start[1], c.start[0]) for c in plan.curves),
-                             origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m), ports=ports,
-                             speed_factor=speed_factor))
+    return FleetConfig(n_vehicles=len(plan.curves),
+                       spawn_ne=tuple((c.start[1], c.start[0]) for c in plan.curves),
+                       origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m), ports=ports,
+                       speed_factor=speed_factor)
+
+
+def mock_fleet(plan, ports: PortPlan, speed_factor: float = 1.0) -> Fleet:
+    """The mock fleet of `mock_fleet_config`, in this process; not started."""
+    from sitl_mock.fleet import Fleet
+
+    return Fleet(mock_fleet_config(plan, ports, speed_factor))
 
 
 def coopmav(*args: str, **kw) -> subprocess.Popen:

@@ -12,19 +12,22 @@ import time
 from pathlib import Path
 
 import pytest
-from faultkit import mock_fleet, run_all
-from timing import run_allowances
+from faultkit import mock_fleet_config, run_all
+from timing import SIMULATOR_NICE, flown_under, run_allowances
 
 from groundstation.report import RunInfo, build_report, write_run_info
 from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan, free_udp_ports
 from sitl_mock.fleet import Fleet, FleetConfig
 from sitl_mock.geo import GeoOrigin
+from sitl_mock.process import FleetProcess
 
 ROOT = Path(__file__).resolve().parents[1]
 # The agents are processes on the wall clock and the mock paces itself to it: at 1× the mock
-# needs half the CPU it would at 2×, so a loaded machine still keeps it at pace (its 1 Hz
-# HEARTBEAT must arrive within the agents' 3 s heartbeat timeout).
+# needs half the CPU it would at 2×. The mock runs in a process of its own at the
+# simulator's priority (`timing.SIMULATOR_NICE`), as PX4 would beside the agents: in
+# pytest's process, a loaded machine held it behind the agents' real-time clock (its 1 Hz
+# HEARTBEAT must arrive within the agents' 3 s heartbeat timeout, its vehicles keep pace).
 SPEED = 1.0
 
 
@@ -51,7 +54,8 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
         router = zenoh.open(zenoh_config("router", ["tcp/127.0.0.1:0"], []))
     plan = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
     plan.save(tmp_path / "plan.json")
-    fleet = mock_fleet(plan, PortPlan.random_free(2), SPEED)
+    fleet = FleetProcess(mock_fleet_config(plan, PortPlan.random_free(2), SPEED),
+                         nice=SIMULATOR_NICE)
     gamma_ports = free_udp_ports(2)
     epoch = time.time()
     cmds = [[sys.executable, "-m", "groundstation", "agent", "--plan",
@@ -66,16 +70,21 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
         fleet.stop()
         if router is not None:
             router.close()
+    pace = fleet.pace
+    mock = f"mock {pace.summary()} (niceness {fleet.niceness})"
     for code, out, err in runs:
-        assert code == 0, out + err
-        assert "done" in out
-    write_run_info(tmp_path, RunInfo("agents", plan.mission.name, plan.ids,
-                                     plan.mission.separation.distance, 50.0, 0, 0))
+        assert code == 0, (out + err, mock)
+        assert "done" in out, mock
+    write_run_info(tmp_path, RunInfo(
+        "agents", plan.mission.name, plan.ids, plan.mission.separation.distance, 50.0, 0, 0,
+        mock_min_speed_fraction=pace.min_factor if pace.windows else None))
     s = build_report(tmp_path)
-    assert s["vehicles_arrived"] == 2
-    assert s["arrival_spread_s"] < 0.1 + run_allowances(s, plan)[1]
-    assert s["min_separation_m"] >= plan.mission.separation.distance
-    assert s["min_mu_hat"] > 0.5  # they heard each other while coordinating
+    flown = flown_under(s)
+    assert s["vehicles_arrived"] == 2, (s, flown)
+    spread_s = 0.1 + run_allowances(s, plan)[1]
+    assert s["arrival_spread_s"] < spread_s, (s["arrival_spread_s"], spread_s, flown)
+    assert s["min_separation_m"] >= plan.mission.separation.distance, flown
+    assert s["min_mu_hat"] > 0.5, flown  # they heard each other while coordinating
 
 
 @pytest.mark.slow
