@@ -12,14 +12,12 @@ import time
 from pathlib import Path
 
 import pytest
-from faultkit import mock_fleet_config, run_all
+from faultkit import GcsWatch, mock_fleet_config, run_all
 from timing import SIMULATOR_NICE, flown_under, run_allowances
 
 from groundstation.report import RunInfo, build_report, write_run_info
 from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan, free_udp_ports
-from sitl_mock.fleet import Fleet, FleetConfig
-from sitl_mock.geo import GeoOrigin
 from sitl_mock.process import FleetProcess
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -90,36 +88,36 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
 @pytest.mark.slow
 def test_ctrl_c_in_an_agent_process_lands_its_vehicle(tmp_path):
     """SIGINT to `coopmav agent` mid-flight: the agent stops streaming and lands the vehicle
-    where it is (NAV_LAND superseding its own HOLD), and the process exits with 130."""
+    where it is (NAV_LAND superseding its own HOLD), and the process exits with 130. The
+    mock (its own process, at the simulator's priority) is watched on its GCS stream."""
     plan = straight_plan(abreast(1, length=8.0, duration=5.0, altitude=2.0))
     plan.save(tmp_path / "plan.json")
-    o = plan.mission.origin
-    fleet = Fleet(FleetConfig(n_vehicles=1, spawn_ne=((plan.curves[0].start[1],
-                                                       plan.curves[0].start[0]),),
-                              origin=GeoOrigin(o.lat_deg, o.lon_deg, o.alt_m),
-                              ports=PortPlan.random_free(1), speed_factor=SPEED))
+    ports = PortPlan.random_free(1, gcs_link=True)
+    fleet = FleetProcess(mock_fleet_config(plan, ports, SPEED), nice=SIMULATOR_NICE)
     (gamma_port,) = free_udp_ports(1)
     cmd = [sys.executable, "-m", "groundstation", "agent", "--plan", str(tmp_path / "plan.json"),
            "--vehicle", str(plan.ids[0]), "--connect", fleet.urls()[0],
            "--bind", f"127.0.0.1:{gamma_port}", "--epoch", repr(time.time()),
            "--start-at", "14", "--speed-factor", str(SPEED), "--out", str(tmp_path)]
-    commander = fleet.commanders[0]
+    watch = GcsWatch(ports.gcs_send_port)
     fleet.start()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
-        deadline = time.monotonic() + 60.0
-        while not (commander.mode_name() == "OFFBOARD" and commander.armed
-                   and -fleet.sim.p_ned[0, 2] > 0.5):
-            assert proc.poll() is None and time.monotonic() < deadline, proc.communicate()
-            time.sleep(0.02)
+        def flying(v) -> bool:
+            assert proc.poll() is None, proc.communicate()
+            return watch.all_flying(1, height_m=0.5)
+
+        watch.wait(flying, 60.0, "flying in OFFBOARD")
         proc.send_signal(signal.SIGINT)
         out, err = proc.communicate(timeout=30)
         assert proc.returncode == 130, out + err
-        assert commander.mode_name() == "AUTO.LAND"
-        assert "Landing at current position" in [t.text for t in commander.status_history]
+        (vid,) = watch.vehicles
+        watch.wait(lambda v: v[vid].mode == "LAND"
+                   and "Landing at current position" in v[vid].texts, 30.0, "landing")
     finally:
         if proc.poll() is None:
             proc.kill()
             proc.wait()
         fleet.stop()
+        watch.close()
