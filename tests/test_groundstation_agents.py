@@ -15,7 +15,7 @@ import pytest
 from faultkit import GcsWatch, mock_fleet_config, run_all
 from timing import SIMULATOR_NICE, flown_under, run_allowances
 
-from groundstation.report import RunInfo, build_report, write_run_info
+from groundstation.report import RunInfo, build_report, load_vehicle, write_run_info
 from scenarios.generate import abreast, straight_plan
 from sitl_mock.endpoint import PortPlan, free_udp_ports
 from sitl_mock.process import FleetProcess
@@ -27,6 +27,9 @@ ROOT = Path(__file__).resolve().parents[1]
 # pytest's process, a loaded machine held it behind the agents' real-time clock (its 1 Hz
 # HEARTBEAT must arrive within the agents' 3 s heartbeat timeout, its vehicles keep pace).
 SPEED = 1.0
+# Mission time at which the agents start tracking together: each must be up (imports, plan,
+# link) and staged (pre-stream, arming, the shortest transit) by then, or it starts late.
+START_AT = 14.0
 
 
 def _gamma_options(gamma: str, gamma_ports: list[int], k: int, router) -> list[str]:
@@ -54,14 +57,14 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
     plan.save(tmp_path / "plan.json")
     fleet = FleetProcess(mock_fleet_config(plan, PortPlan.random_free(2), SPEED),
                          nice=SIMULATOR_NICE)
+    fleet.start()  # before the epoch: the mock's start-up is not the agents' to make up
     gamma_ports = free_udp_ports(2)
     epoch = time.time()
     cmds = [[sys.executable, "-m", "groundstation", "agent", "--plan",
              str(tmp_path / "plan.json"), "--vehicle", str(vid),
              "--connect", fleet.urls()[k], *_gamma_options(gamma, gamma_ports, k, router),
-             "--epoch", repr(epoch), "--start-at", "14", "--speed-factor", str(SPEED),
+             "--epoch", repr(epoch), "--start-at", repr(START_AT), "--speed-factor", str(SPEED),
              "--hold", "0.5", "--out", str(tmp_path)] for k, vid in enumerate(plan.ids)]
-    fleet.start()
     try:
         runs = run_all(cmds, timeout=120)
     finally:
@@ -77,7 +80,8 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
         "agents", plan.mission.name, plan.ids, plan.mission.separation.distance, 50.0, 0, 0,
         mock_min_speed_fraction=pace.min_factor if pace.windows else None))
     s = build_report(tmp_path)
-    flown = flown_under(s)
+    tracked = {vid: round(load_vehicle(tmp_path, vid).phase_time("track"), 2) for vid in plan.ids}
+    flown = f"{flown_under(s)}; tracking began at {tracked} (start-at {START_AT:g})"
     assert s["vehicles_arrived"] == 2, (s, flown)
     spread_s = 0.1 + run_allowances(s, plan)[1]
     assert s["arrival_spread_s"] < spread_s, (s["arrival_spread_s"], spread_s, flown)
@@ -94,13 +98,13 @@ def test_ctrl_c_in_an_agent_process_lands_its_vehicle(tmp_path):
     plan.save(tmp_path / "plan.json")
     ports = PortPlan.random_free(1, gcs_link=True)
     fleet = FleetProcess(mock_fleet_config(plan, ports, SPEED), nice=SIMULATOR_NICE)
+    fleet.start()  # before the epoch: the mock's start-up is not the agent's to make up
     (gamma_port,) = free_udp_ports(1)
     cmd = [sys.executable, "-m", "groundstation", "agent", "--plan", str(tmp_path / "plan.json"),
            "--vehicle", str(plan.ids[0]), "--connect", fleet.urls()[0],
            "--bind", f"127.0.0.1:{gamma_port}", "--epoch", repr(time.time()),
            "--start-at", "14", "--speed-factor", str(SPEED), "--out", str(tmp_path)]
     watch = GcsWatch(ports.gcs_send_port)
-    fleet.start()
     proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE,
                             text=True)
     try:
