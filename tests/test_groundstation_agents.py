@@ -28,7 +28,8 @@ ROOT = Path(__file__).resolve().parents[1]
 # HEARTBEAT must arrive within the agents' 3 s heartbeat timeout, its vehicles keep pace).
 SPEED = 1.0
 # Mission time at which the agents start tracking together: each must be up (imports, plan,
-# link) and staged (pre-stream, arming, the shortest transit) by then, or it starts late.
+# link) and staged (pre-stream, arming, the shortest transit) by then, or it starts late
+# (then the two-agent flight is flown again, on what the machine measured).
 START_AT = 14.0
 
 
@@ -43,6 +44,27 @@ def _gamma_options(gamma: str, gamma_ports: list[int], k: int, router) -> list[s
             endpoint]
 
 
+def _fly_agents(out: Path, plan, gamma: str, router, start_at: float):
+    """Both agents as processes against a mock process at the simulator's priority,
+    tracking from `start_at` on a common epoch; their (exit code, stdout, stderr) and the
+    stopped `FleetProcess` (its pace)."""
+    out.mkdir()
+    fleet = FleetProcess(mock_fleet_config(plan, PortPlan.random_free(2), SPEED),
+                         nice=SIMULATOR_NICE)
+    fleet.start()  # before the epoch: the mock's start-up is not the agents' to make up
+    gamma_ports = free_udp_ports(2)
+    epoch = time.time()
+    cmds = [[sys.executable, "-m", "groundstation", "agent", "--plan", str(out.parent /
+             "plan.json"), "--vehicle", str(vid), "--connect", fleet.urls()[k],
+             *_gamma_options(gamma, gamma_ports, k, router), "--epoch", repr(epoch),
+             "--start-at", repr(start_at), "--speed-factor", str(SPEED), "--hold", "0.5",
+             "--out", str(out)] for k, vid in enumerate(plan.ids)]
+    try:
+        return run_all(cmds, timeout=start_at + 106), fleet
+    finally:
+        fleet.stop()
+
+
 @pytest.mark.slow
 @pytest.mark.parametrize("gamma", ["udp", "zenoh"])
 def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
@@ -55,33 +77,31 @@ def test_two_agent_processes_fly_the_mission_coordinated(tmp_path, gamma):
         router = zenoh.open(zenoh_config("router", ["tcp/127.0.0.1:0"], []))
     plan = straight_plan(abreast(2, spacing=3.0, length=8.0, duration=5.0, altitude=2.0))
     plan.save(tmp_path / "plan.json")
-    fleet = FleetProcess(mock_fleet_config(plan, PortPlan.random_free(2), SPEED),
-                         nice=SIMULATOR_NICE)
-    fleet.start()  # before the epoch: the mock's start-up is not the agents' to make up
-    gamma_ports = free_udp_ports(2)
-    epoch = time.time()
-    cmds = [[sys.executable, "-m", "groundstation", "agent", "--plan",
-             str(tmp_path / "plan.json"), "--vehicle", str(vid),
-             "--connect", fleet.urls()[k], *_gamma_options(gamma, gamma_ports, k, router),
-             "--epoch", repr(epoch), "--start-at", repr(START_AT), "--speed-factor", str(SPEED),
-             "--hold", "0.5", "--out", str(tmp_path)] for k, vid in enumerate(plan.ids)]
     try:
-        runs = run_all(cmds, timeout=120)
+        start_at, out = START_AT, tmp_path / "first"
+        runs, fleet = _fly_agents(out, plan, gamma, router, start_at)
+        tracked = {vid: load_vehicle(out, vid).phase_time("track") for vid in plan.ids}
+        if max(tracked.values()) > start_at + 0.1:
+            # An agent was not up and staged by the common start: the machine's start-up
+            # (imports, plan, link: 17-21 s at load ~10 on 2 cores), not the coordination
+            # under test. Fly again, starting at twice what the slower agent took.
+            start_at, out = 2.0 * max(tracked.values()), tmp_path / "again"
+            runs, fleet = _fly_agents(out, plan, gamma, router, start_at)
+            tracked = {vid: load_vehicle(out, vid).phase_time("track") for vid in plan.ids}
     finally:
-        fleet.stop()
         if router is not None:
             router.close()
     pace = fleet.pace
     mock = f"mock {pace.summary()} (niceness {fleet.niceness})"
-    for code, out, err in runs:
-        assert code == 0, (out + err, mock)
-        assert "done" in out, mock
-    write_run_info(tmp_path, RunInfo(
+    for code, stdout, err in runs:
+        assert code == 0, (stdout + err, mock)
+        assert "done" in stdout, mock
+    write_run_info(out, RunInfo(
         "agents", plan.mission.name, plan.ids, plan.mission.separation.distance, 50.0, 0, 0,
         mock_min_speed_fraction=pace.min_factor if pace.windows else None))
-    s = build_report(tmp_path)
-    tracked = {vid: round(load_vehicle(tmp_path, vid).phase_time("track"), 2) for vid in plan.ids}
-    flown = f"{flown_under(s)}; tracking began at {tracked} (start-at {START_AT:g})"
+    s = build_report(out)
+    flown = (f"{flown_under(s)}; tracking began at "
+             f"{ {vid: round(t, 2) for vid, t in tracked.items()} } (start-at {start_at:g})")
     assert s["vehicles_arrived"] == 2, (s, flown)
     spread_s = 0.1 + run_allowances(s, plan)[1]
     assert s["arrival_spread_s"] < spread_s, (s["arrival_spread_s"], spread_s, flown)
