@@ -124,13 +124,24 @@ def test_heartbeat_loss_in_flight_holds_then_lands_never_abandons():
     """A vehicle lost in the air: setpoints stop at once, PX4 is asked to HOLD, and when
     nothing came back within telemetry_wait_s NAV_LAND goes out and the agent ends as a
     FAILSAFE saying PX4's own failsafe is in charge (it was not simply dropped)."""
+    seen: list = []
     with FakeVehicle() as peer:
-        agent = _agent(peer, heartbeat_timeout_s=0.3, config=WAIT)
+        agent = _agent(peer, heartbeat_timeout_s=0.3, config=WAIT, on_event=seen.append)
         _fly_to(agent, Phase.TRANSIT)
         peer.heartbeats = False
         t0 = time.monotonic()
-        _fly_to(agent, Phase.STALE)
-        assert time.monotonic() - t0 < 0.3 + 0.15
+        steps = []  # when each step began, on the agent's clock
+        deadline = time.monotonic() + 30.0  # a hang guard, not the check
+        while agent.phase is not Phase.STALE:
+            assert not agent.done and time.monotonic() < deadline, (agent.phase, agent.reason)
+            steps.append(agent.clock.now())
+            agent.step()
+            agent.clock.sleep_until(agent.next_cycle_t)
+        # At once: the step that went STALE is the first to begin after the link reported
+        # the loss (the link's own promptness: test_link), whatever the load made of the
+        # cycle's pace.
+        (lost,) = [e.t for e in seen if e.kind == "lost"]
+        assert [t for t in steps[:-1] if t > lost] == [], (lost, steps[-3:])
         n = agent.link.stats().tx_setpoints
         _fly_to_end(agent)
         assert agent.link.stats().tx_setpoints == n  # never flown blind
@@ -221,12 +232,14 @@ def test_stale_telemetry_in_flight_holds_then_resumes_where_it_stopped():
         assert agent.phase is Phase.STALE and agent.link.stats().tx_setpoints == n
         peer.telemetry = True
         _fly_to(agent, Phase.RESUME)
-        t_resume = time.monotonic()  # the peer's receive times are time.monotonic()
+        # When it entered RESUME on its own clock, in time.monotonic() (the peer's receive
+        # times): not when this thread got to read the time after the step.
+        t_resume = agent.clock.monotonic_at_zero + agent._t_phase
         _fly_to(agent, Phase.TRACK)
         offboard = _commands(peer, mavlink.MAV_CMD_DO_SET_MODE)[-1]
         assert (offboard.param2, offboard.param3) == (6.0, 0.0)
         hover = [m for m in peer.of_type("SET_ATTITUDE_TARGET") if m.t_rx < offboard.t_rx]
-        assert offboard.t_rx - t_resume >= WAIT.prestream_s - 0.05 and len(hover) > n
+        assert offboard.t_rx - t_resume >= WAIT.prestream_s - 1e-3 and len(hover) > n
         agent.step()
         # γ went on from where it stopped, not from where the clock says it would be.
         assert agent._gamma.gamma == pytest.approx(gamma_stop, abs=0.05)

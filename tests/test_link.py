@@ -185,6 +185,19 @@ def _link(peer: FakeVehicle, **kw) -> VehicleLink:
     return VehicleLink(f"udpout://127.0.0.1:{peer.port}", **kw)
 
 
+class _TickingClock(ManualClock):
+    """Mission time that moves `step` s at every read: time passes as the code under test
+    looks at it, whatever the machine's load does to its wall-clock pace."""
+
+    def __init__(self, step: float) -> None:
+        super().__init__()
+        self.step = step
+
+    def now(self) -> float:
+        self.advance(self.step)
+        return super().now()
+
+
 def _until(predicate, timeout: float = 2.0) -> bool:
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
@@ -192,6 +205,22 @@ def _until(predicate, timeout: float = 2.0) -> bool:
             return True
         time.sleep(0.005)
     return predicate()
+
+
+def _record_polls(link: VehicleLink) -> list[tuple[float, float, bool]]:
+    """From now on, every `link.poll()` (its own thread's too) is recorded as (clock at
+    its start, clock at its end, whether it emptied the socket: spent no receive budget)."""
+    polls: list[tuple[float, float, bool]] = []
+    poll = link.poll
+
+    def recorded(timeout: float = 0.0) -> int:
+        t_start, spent = link.clock.now(), link.stats().rx_budget_spent
+        n = poll(timeout)
+        polls.append((t_start, link.clock.now(), link.stats().rx_budget_spent == spent))
+        return n
+
+    link.poll = recorded  # type: ignore[method-assign]
+    return polls
 
 
 # ---------------------------------------------------------------------------- pure parts
@@ -220,11 +249,17 @@ def test_constructor_does_no_io_and_validates():
 
 # ---------------------------------------------------------------------------- connect
 def test_no_heartbeat_times_out_naming_the_url():
-    link = VehicleLink("udpin://127.0.0.1:0")
-    t0 = time.monotonic()
+    # On a clock that moves only as the link reads it, connect gives up once its clock
+    # passed the timeout: not before, and a few reads later at most (opening, the deadline,
+    # the last pass of its loop, ours: 4 today), however long a loaded machine takes over
+    # each read.
+    clock = _TickingClock(0.01)
+    link = VehicleLink("udpin://127.0.0.1:0", clock=clock)
+    t0 = clock.now()
     with pytest.raises(ConnectTimeout, match=r"udpin://127\.0\.0\.1:0.*heartbeat"):
         link.connect(timeout=0.3)
-    assert time.monotonic() - t0 < 1.5
+    waited = clock.now() - t0
+    assert 0.3 <= waited <= 0.3 + 10 * clock.step, waited
     link.close()
 
 
@@ -381,8 +416,9 @@ def test_non_finite_or_out_of_range_setpoints_never_reach_the_wire():
             link.send_rates_thrust(np.zeros(3), math.inf)
         with pytest.raises(ValueError, match="thrust_norm"):
             link.send_rates_thrust(np.zeros(3), 1.2)
-        time.sleep(0.05)
-        assert peer.of_type("SET_ATTITUDE_TARGET") == []
+        link.send_rates_thrust(np.zeros(3), 0.25)  # then a valid one: once it is there,
+        assert _until(lambda: peer.of_type("SET_ATTITUDE_TARGET"))  # so would they be
+        assert [m.thrust for m in peer.of_type("SET_ATTITUDE_TARGET")] == [0.25]
 
 
 # ---------------------------------------------------------------------------- commands
@@ -462,14 +498,20 @@ def test_emergency_landing_supersedes_an_unanswered_hold():
     # The Ctrl-C race: an agent's HOLD is still awaiting its ACK when the ground station
     # lands the vehicle. Resent after the landing, HOLD would switch it back to loiter.
     with FakeVehicle() as peer, _link(peer).connect(3.0) as link:
+        polls = _record_polls(link)
         peer.results[mavlink.MAV_CMD_DO_SET_MODE] = [None]   # HOLD is never answered
         hold = link.set_mode_command(Px4Mode.HOLD)
+        t_budget = link.clock.now() + link.retries * link.ack_timeout_s  # its last resend
         assert _until(lambda: peer.of_type("COMMAND_LONG"))
         land = link.land_now()
         assert _until(lambda: land.done) and land.check()
         with pytest.raises(CommandTimeout, match="cancelled: superseded"):
             hold.check()
-        time.sleep(5 * 0.1)  # ≥ the link's whole HOLD retry budget (4 sends, 0.1 s apart)
+        # Past the HOLD's whole retry budget on the link's clock, a poll (which would have
+        # resent it) ran; a setpoint sent after that reached the peer, and so had any resend.
+        assert _until(lambda: any(p[0] > t_budget for p in list(polls)), 30.0)
+        link.send_rates_thrust(np.zeros(3), 0.5)
+        assert _until(lambda: peer.of_type("SET_ATTITUDE_TARGET"), 30.0)
         cmds = peer.of_type("COMMAND_LONG")
         i_land = [m.command for m in cmds].index(mavlink.MAV_CMD_NAV_LAND)
         assert [m.command for m in cmds[i_land:]] == [mavlink.MAV_CMD_NAV_LAND]
@@ -518,17 +560,25 @@ def test_reopened_udpin_link_talks_to_its_vehicle_and_counts_silence_from_reopen
 
 
 def test_heartbeat_loss_is_reported_at_once_and_recovery_too():
+    """At once: by the first of the link's polls that ran after the loss was due (its clock
+    past the last heartbeat's receipt + the timeout), unless that poll left datagrams queued
+    (one of them may be a heartbeat). Judged on the polls the link made, not on a wall-clock
+    bound: a loaded machine delays the polls, not the rule."""
     seen = []
     with FakeVehicle() as peer:
         link = _link(peer, heartbeat_timeout_s=0.3, on_event=seen.append)
+        polls = _record_polls(link)
         with link.connect(3.0):
             peer.heartbeats = False
-            t_stop = time.monotonic()
-            assert _until(lambda: link.state().lost, 1.5)
-            assert time.monotonic() - t_stop < 0.3 + 0.2
-            assert any(e.kind == "lost" for e in seen)
+            assert _until(lambda: link.state().lost, 30.0)
+            t_heartbeat, timeout = link.state().t_heartbeat, link.heartbeat_timeout_s
+            due = t_heartbeat + timeout
+            (lost,) = [e for e in seen if e.kind == "lost"]
+            assert lost.t - t_heartbeat > timeout, (lost, t_heartbeat)
+            missed = [p for p in list(polls) if due < p[0] and p[1] < lost.t and p[2]]
+            assert missed == [], (missed, lost, due)
             peer.heartbeats = True
-            assert _until(lambda: not link.state().lost, 1.0)
+            assert _until(lambda: not link.state().lost, 30.0)
             kinds = [e.kind for e in link.events()]
             assert kinds.index("lost") < kinds.index("regained")
 
@@ -577,7 +627,8 @@ def test_highres_imu_gives_the_specific_force_in_flu_and_needs_its_accel_fields(
         np.testing.assert_allclose(link.state().f_flu, [0.5, 0.25, 9.5])
         peer.mav.highres_imu_send(124_000, 1.0, 1.0, 1.0, 0, 0, 0, 0, 0, 0, 0, 0, 0, 0,
                                   0x1FF8)  # gyro, mag, pressure only
-        time.sleep(0.1)
+        peer.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, b"after it", 0, 0)
+        assert _until(lambda: link.statustexts())  # so the link has handled the one before
         assert link.state().imu_time_usec == 123_000
 
 
@@ -631,7 +682,7 @@ def test_signed_link_signs_setpoints_and_rejects_unsigned_acks():
         link.close()
 
 
-def test_clocks():
+def test_clocks(monkeypatch):
     c = ManualClock(1.0)
     c.sleep_until(3.0)
     c.sleep_until(2.0)
@@ -640,10 +691,32 @@ def test_clocks():
     assert c.now() == 3.5
     with pytest.raises(ValueError, match="dt"):
         c.advance(-1.0)
+    # ScaledClock(50): 50 clock seconds a real second, read between two readings of the
+    # monotonic clock on either side; its sleep returns once the clock reached the time,
+    # never asking the OS for more than the real time left (what the OS then adds is the
+    # machine's load, not the clock's).
     fast = ScaledClock(50.0)
-    t0 = time.monotonic()
-    fast.sleep_until(fast.now() + 1.0)  # one clock second = 20 ms
-    assert 0.015 < time.monotonic() - t0 < 0.2
+    m0 = time.monotonic()
+    f0 = fast.now()
+    m1 = time.monotonic()
+    deadline = fast.monotonic_at_zero + (f0 + 1.0) / 50.0  # in monotonic seconds
+    asked: list[tuple[float, float]] = []  # (sleep asked for, real time left at most)
+    real_sleep, known = time.sleep, [m1]  # a monotonic reading before each sleep
+
+    def sleep(s: float) -> None:
+        asked.append((s, deadline - known[-1]))
+        real_sleep(s)
+        known.append(time.monotonic())
+
+    monkeypatch.setattr("offboard.clock.time.sleep", sleep)
+    fast.sleep_until(f0 + 1.0)  # one clock second = 20 ms
+    m2 = time.monotonic()
+    f1 = fast.now()
+    m3 = time.monotonic()
+    monkeypatch.undo()
+    assert f1 >= f0 + 1.0 and m3 - m0 >= 1.0 / 50.0
+    assert 50.0 * (m2 - m1) <= f1 - f0 <= 50.0 * (m3 - m0)
+    assert asked and all(0.0 < s <= left for s, left in asked), asked
     real = MonotonicClock()
     a = real.now()
     real.sleep_until(a + 0.01)
@@ -698,11 +771,13 @@ def test_armed_and_mode_come_from_the_ack_and_current_mode_not_the_1_hz_heartbea
         peer.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
                                 mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, peer.custom_mode,
                                 mavlink.MAV_STATE_STANDBY)  # sent before the arm took effect
-        time.sleep(0.1)
+        # Then a STATUSTEXT: once the link has it, it has handled the heartbeat sent before.
+        peer.mav.statustext_send(mavlink.MAV_SEVERITY_INFO, b"after the stale heartbeat", 0, 0)
+        assert _until(lambda: link.statustexts())
         assert link.state().armed
         offboard = Px4Mode.OFFBOARD.value[0] << 16
-        peer.mav.current_mode_send(0, offboard, offboard)
-        assert _until(lambda: link.state().mode is Px4Mode.OFFBOARD, 0.3)
+        peer.mav.current_mode_send(0, offboard, offboard)  # no heartbeat says OFFBOARD
+        assert _until(lambda: link.state().mode is Px4Mode.OFFBOARD)
         kinds = [(e.kind, e.detail) for e in link.events()]
         assert ("armed", "COMMAND_ACK") in kinds and ("mode", "OFFBOARD (CURRENT_MODE)") in kinds
 
