@@ -38,6 +38,7 @@ from __future__ import annotations
 import dataclasses
 import math
 import multiprocessing
+import os
 import signal
 import time
 from collections import deque
@@ -64,6 +65,13 @@ if TYPE_CHECKING:
 WORKER_START_TIMEOUT_S = 60.0
 #: Seconds a worker told to stop may take to abort its agents and report.
 WORKER_STOP_TIMEOUT_S = 10.0
+#: How much less nice than the ground station the workers run, if they may (root or
+#: CAP_SYS_NICE; else they keep its niceness): their control loops come before its
+#: bookkeeping (the tlog, the live views) and other work (CFS weight 3121 against 1024).
+#: 32 mock vehicles over 3 workers on 2 cores (bench_mission): the slowest loop at >= 0.98 x
+#: 50 Hz in 7 of 9 flights 5 below (45.3-50.0 Hz, jitter p99 7-30 ms), in 5 of 17 at the
+#: ground station's niceness (43.9-50.0 Hz, 12-38 ms).
+WORKER_PRIORITY = 5
 
 
 @dataclass(frozen=True)
@@ -88,7 +96,8 @@ class WorkerResult:
     """A worker's last word: its agents' reports and γ endpoint counters (by vehicle id)
     and its γ hub's, PX4's STATUSTEXTs heard on its links ((t, severity, text) by vehicle
     id), why it stopped early, if it did, and the live reports it made (`live_reports`) and
-    their CPU time (`live_cpu_s`: what a watching view cost it)."""
+    their CPU time (`live_cpu_s`: what a watching view cost it), and the niceness it flew
+    at (`WORKER_PRIORITY`)."""
 
     reports: Mapping[int, AgentReport] = field(default_factory=dict)
     gamma_stats: Mapping[int, TransportStats] = field(default_factory=dict)
@@ -97,6 +106,7 @@ class WorkerResult:
     error: str | None = None
     live_reports: int = 0
     live_cpu_s: float = 0.0
+    niceness: int | None = None
 
 
 def split_fleet(ids: Sequence[int], processes: int) -> list[tuple[int, ...]]:
@@ -226,7 +236,12 @@ class _LiveVehicles:
 
 
 def _serve(job: WorkerJob, conn: Connection) -> None:
-    """Worker: connect the vehicles, open the γ transports, fly the agents, report."""
+    """Worker: connect the vehicles, open the γ transports, fly the agents, report; at
+    `WORKER_PRIORITY` below the ground station's niceness if it may."""
+    try:  # before any thread starts: they inherit it
+        os.nice(-WORKER_PRIORITY)
+    except PermissionError:
+        pass
     from groundstation.fly import (
         build_agent,
         connect_links,
@@ -305,7 +320,8 @@ def _serve(job: WorkerJob, conn: Connection) -> None:
                                         for st in link.statustexts())
                              for vid, link in zip(job.ids, links, strict=False)},
                 live_reports=reporter.reports if reporter is not None else 0,
-                live_cpu_s=reporter.cpu_s if reporter is not None else 0.0)
+                live_cpu_s=reporter.cpu_s if reporter is not None else 0.0,
+                niceness=os.getpriority(os.PRIO_PROCESS, 0))
             for a in agents:
                 a.close()
             for tr in transports:

@@ -15,13 +15,15 @@ import json
 import multiprocessing
 import os
 import signal
+import subprocess
+import sys
 import threading
 
 import pytest
 from timing import SIMULATOR_NICE, flown_under, run_allowances
 
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
-from groundstation.workers import split_fleet
+from groundstation.workers import WORKER_PRIORITY, split_fleet
 from offboard.agent import Phase
 from scenarios.generate import abreast, straight_plan
 
@@ -41,7 +43,9 @@ def test_the_fleet_splits_into_contiguous_near_equal_groups():
 
 @pytest.mark.slow
 def test_four_vehicles_over_two_worker_processes_fly_coordinated(tmp_path):
-    result = fly_sim(PLAN, tmp_path, config=SPLIT, mock_nice=SIMULATOR_NICE)
+    seen = {}
+    result = fly_sim(PLAN, tmp_path, config=SPLIT, mock_nice=SIMULATOR_NICE,
+                     on_start=lambda gs, fleet: seen.update(gs=gs))
     s = result.summary
     flown = flown_under(s)
     assert not result.interrupted
@@ -63,6 +67,11 @@ def test_four_vehicles_over_two_worker_processes_fly_coordinated(tmp_path):
         assert (tmp_path / f"gamma_{vid}.jsonl").stat().st_size > 0
     assert all(e.safe for e in result.exits)
     assert not any(n.startswith("agent worker") for n in run["notes"]), run["notes"]
+    # The workers' control loops ran before the ground station's work (if they could).
+    ours = os.getpriority(os.PRIO_PROCESS, 0)
+    may = subprocess.run([sys.executable, "-c", "import os; os.nice(-1)"]).returncode == 0
+    want = max(ours - WORKER_PRIORITY, -20) if may else ours
+    assert [r.niceness for r in seen["gs"].workers.results.values()] == [want, want]
 
 
 @pytest.mark.slow
