@@ -69,7 +69,7 @@ WORKER_STOP_TIMEOUT_S = 10.0
 #: CAP_SYS_NICE; else they keep its niceness): their control loops come before its
 #: bookkeeping (the tlog, the live views) and other work (CFS weight 3121 against 1024).
 #: 32 mock vehicles over 3 workers on 2 cores (bench_mission): the slowest loop at >= 0.98 x
-#: 50 Hz in 7 of 9 flights 5 below (45.3-50.0 Hz, jitter p99 7-30 ms), in 5 of 17 at the
+#: 50 Hz in 13 of 15 flights 5 below (45.3-50.0 Hz, jitter p99 7-30 ms), in 5 of 17 at the
 #: ground station's niceness (43.9-50.0 Hz, 12-38 ms).
 WORKER_PRIORITY = 5
 
