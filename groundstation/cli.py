@@ -388,7 +388,7 @@ def cmd_fly(args, *, quiet_layout: bool = False) -> int:
 
 #: Largest tracking error (m) the demo accepts: the mock flies with the thesis gains on
 #: its EKF2-like estimate (sitl_mock.estimate.PX4_LIKE), on which the 8-vehicle demo's
-#: worst vehicle tracks to 0.21-0.26 m at 10 m/s (with the position taken at the law's
+#: worst vehicle tracks to 0.21-0.27 m at 10 m/s (with the position taken at the law's
 #: time, `AgentConfig.position_prediction_max_s`; 0.22-0.32 m without, from one-cycle
 #: jumps of v x 20 ms). PX4 SITL tracks the 4-vehicle crossing to 0.09-0.15 m
 #: (bench/bench_px4.py).
