@@ -119,9 +119,11 @@ class ControllerConfig:
         return self.thrust_norm_from_fraction(thrust_n / self.max_thrust_n)
 
     def thrust_norm_from_fraction(self, fraction: float) -> float:
-        """Invert x = (1 − a) u + a u² for u ∈ [0, 1]; x is clamped to [0, 1] first."""
+        """Invert x = (1 − a) u + a u² for u ∈ [0, 1]; x is clamped to [0, 1] first. The
+        root as 2x / ((1 − a) + √((1 − a)² + 4ax)): no cancellation at small a (a = 0: x;
+        a = 1, x = 0: 0)."""
         x = min(max(fraction, 0.0), 1.0)
         a = self.thrust_model_factor
-        if a < 1e-9:
-            return x
-        return (math.sqrt((1.0 - a) ** 2 + 4.0 * a * x) - (1.0 - a)) / (2.0 * a)
+        b = 1.0 - a
+        denominator = b + math.sqrt(b * b + 4.0 * a * x)
+        return 2.0 * x / denominator if denominator > 0.0 else 0.0
