@@ -152,17 +152,23 @@ def policies():
 
 
 def omega_d_by_differences(ctl, p, v, R, t, target_at, h=1e-4):
-    """(R_cᵀ Ṙ_c)^∨ by central differences of R_c along a motion consistent with the model
-    m v̇ = −m g e3 + T R e3 − k_d v (R held: F and b̂1r do not depend on it, Ṙ does not enter
-    ω_D)."""
+    """(R_cᵀ Ṙ_c)^∨ by Richardson-extrapolated central differences of R_c along a motion
+    consistent with the model m v̇ = −m g e3 + T R e3 − k_d v (R held: F and b̂1r do not
+    depend on it, Ṙ does not enter ω_D)."""
     c = ctl.config
     cmd = ctl.step(state(p, v, R=R, t=t), target_at(0.0))
     v_dot = (cmd.thrust_n * R[:, 2] - c.drag_n_s_per_m * v) / c.mass_kg - c.g_mps2 * E3
-    R_pm = []
-    for k in (1.0, -1.0):
-        s = state(p + k * h * v + 0.5 * h * h * v_dot, v + k * h * v_dot, R=R, t=t + k * h)
-        R_pm.append(ctl.step(s, target_at(k * h)).R_enu_flu_c)
-    return vee(cmd.R_enu_flu_c.T @ (R_pm[0] - R_pm[1]) / (2 * h))
+
+    def central(h):
+        R_pm = []
+        for k in (1.0, -1.0):
+            s = state(p + k * h * v + 0.5 * h * h * v_dot, v + k * h * v_dot, R=R, t=t + k * h)
+            R_pm.append(ctl.step(s, target_at(k * h)).R_enu_flu_c)
+        return vee(cmd.R_enu_flu_c.T @ (R_pm[0] - R_pm[1]) / (2 * h))
+
+    # Richardson: the central difference errs by O(h²), which at a 42 rad/s yaw rate is
+    # 1.5e-3 rad/s at h = 1e-4; combining h and h/2 leaves O(h⁴).
+    return (4.0 * central(h / 2) - central(h)) / 3.0
 
 
 @settings(max_examples=60, deadline=None)
