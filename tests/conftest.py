@@ -6,6 +6,7 @@ import os
 import signal
 import threading
 from collections import Counter
+from functools import partial
 
 import pytest
 from hypothesis import settings
@@ -29,6 +30,10 @@ def pytest_collection_modifyitems(config, items):
     slow = Counter(item.path for item in items if item.get_closest_marker("slow"))
     total = Counter(item.path for item in items)
     items.sort(key=lambda item: (-slow[item.path], -total[item.path]))
+    for item in items:
+        if item.get_closest_marker("px4"):
+            item.add_marker(pytest.mark.flaky(reruns=1, condition=partial(
+                lambda item: bool(getattr(item, "px4_simulator_faults", ())), item)))
 
 
 @pytest.fixture(scope="session")
@@ -65,12 +70,28 @@ def px4_fleet(request, tmp_path_factory):
 def pytest_runtest_makereport(item, call):
     """A failed test that flew on `px4_fleet` reports the load the fleet ran under
     (`Px4Fleet.load_note`: its speed factor, the idle cores and the fleet's own before each
-    boot and flight, and once more right after the failure)."""
+    boot and flight, and once more right after the failure).
+
+    A failed `px4` test on whose fleets (`px4_fleet`, or one it made) PX4's simulated
+    sensors stopped (`Px4Fleet.simulator_faults`) did not test coopmav: it says so, the
+    fleet is rebooted and the test runs once more (pytest-rerunfailures; the condition
+    added in `pytest_collection_modifyitems`). A second failure stands."""
+    if call.when == "setup":
+        item.px4_fleets_before = len(Px4Fleet.made)
     report = yield
     fleet = getattr(item, "funcargs", {}).get("px4_fleet")
     if report.failed and isinstance(fleet, Px4Fleet):
         fleet.measure_load("after the failure")
         report.sections.append(("PX4 fleet load", fleet.load_note()))
+    if report.failed and item.get_closest_marker("px4"):
+        used = Px4Fleet.made[getattr(item, "px4_fleets_before", len(Px4Fleet.made)):]
+        used += [fleet] if isinstance(fleet, Px4Fleet) else []
+        faults = [f for f in used for f in f.simulator_faults()]
+        if faults:
+            item.px4_simulator_faults = faults
+            report.sections.append(("PX4 simulator fault", "\n".join(faults[:6])))
+            if isinstance(fleet, Px4Fleet):
+                fleet.heal()
     return report
 
 

@@ -58,7 +58,7 @@ import uuid
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TextIO
+from typing import ClassVar, TextIO
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV_VAR = "COOPMAV_PX4_SITL"
@@ -83,6 +83,14 @@ MACHINE_LOCK = Path("/var/tmp/coopmav-px4-fleet.lock")
 FLEET_NICE = -10
 #: Wall seconds over which `measure_free_cores` watches the machine.
 LOAD_WINDOW_S = 1.0
+#: What PX4 prints, from then on, once SIH's simulated sensors stop. Its barometer,
+#: magnetometer, GPS and battery simulators all run on PX4's hp_default work queue
+#: (``src/modules/simulation/sensor_baro_sim/SensorBaroSim.cpp``, ``battery_simulator/``, ...),
+#: and once in some twenty suite runs here that queue stopped in one instance mid-flight:
+#: "Preflight Fail: No valid data from Baro 0", "... Compass 0", "Battery unhealthy" until
+#: PX4 exits, its EKF2 drifting metres off. A simulator fault, not coopmav's: the fleet is
+#: rebooted (`idle`) and the flight it spoiled is flown again once (`simulator_faults`).
+SIMULATOR_FAULT = "Preflight Fail: No valid data from"
 
 
 def cpu_jiffies(stat_text: str) -> tuple[int, int]:
@@ -207,9 +215,13 @@ class Px4Fleet:
             clients then run their mission clock at the same factor, `speed_args`).
         lock_wait_s: how long `start()` waits for another fleet to release `MACHINE_LOCK`.
 
-    The constructor does nothing; `start()` creates the namespace and boots PX4, `stop()`
-    stops PX4 and deletes the namespace (always call it: `with Px4Fleet(...)`).
+    The constructor does nothing but join `made`; `start()` creates the namespace and boots
+    PX4, `stop()` stops PX4 and deletes the namespace (always call it: `with Px4Fleet(...)`).
     """
+
+    #: Every fleet this process made, in order (a test's failure report asks the ones it
+    #: used whether PX4's simulator failed under them, `simulator_faults`).
+    made: ClassVar[list[Px4Fleet]] = []
 
     def __init__(self, launcher: Path, homes_enu: Sequence[tuple[float, float]],
                  log_dir: Path, *, params: dict[str, float] | None = None,
@@ -227,6 +239,7 @@ class Px4Fleet:
         self.ready_s = float(ready_s)
         self.lock_wait_s = float(lock_wait_s)
         self._locked = False
+        Px4Fleet.made.append(self)
         self.netns = f"coopmav-px4-{os.getpid()}-{uuid.uuid4().hex[:6]}"
         self.state_dir: Path | None = None
         self._netns_made = False
@@ -463,10 +476,29 @@ class Px4Fleet:
                                f"{timeout:g} s: {statuses}")
         return statuses
 
+    def simulator_faults(self) -> list[str]:
+        """The console lines, since each instance booted, saying SIH's simulated sensors
+        stopped (`SIMULATOR_FAULT`), as "px4_<instance>: <line>"; empty when none did."""
+        logs = self.state_dir / "logs" if self.state_dir is not None else self.log_dir
+        return [f"{log.stem}: {line.strip()}" for log in sorted(logs.glob("px4_*.log"))
+                for line in log.read_text(errors="replace").splitlines()
+                if SIMULATOR_FAULT in line]
+
+    def heal(self) -> str | None:
+        """Reboot the fleet if an instance's simulated sensors stopped (`simulator_faults`);
+        what was seen, or None if nothing was."""
+        faults = self.simulator_faults()
+        if not faults or self.state_dir is None:
+            return None
+        self.restart()
+        return f"PX4 rebooted: its simulated sensors had stopped ({faults[0]})"
+
     def idle(self, *, at_homes: bool) -> list[VehicleStatus]:
-        """Every vehicle disarmed on the ground (`settle`); with at_homes, the fleet is
-        rebooted first (`restart`) if an earlier flight left a vehicle away from its home.
-        Then the load is measured, for the flight that follows (`measure_load`)."""
+        """Every vehicle disarmed on the ground (`settle`), the fleet rebooted first if an
+        instance's simulated sensors stopped (`heal`); with at_homes, rebooted too if an
+        earlier flight left a vehicle away from its home. Then the load is measured, for the
+        flight that follows (`measure_load`)."""
+        self.heal()
         statuses = self.settle()
         if at_homes and not self.at_homes(statuses):
             self.restart()

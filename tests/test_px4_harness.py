@@ -96,3 +96,49 @@ def test_the_load_note_names_the_speed_and_what_was_measured_before_each_flight(
     (what, idle, own, _), = fleet.load
     assert what == "flight" and own == 0.0 and 0.0 <= idle <= (os.cpu_count() or 1)
     assert f"flight: {idle:.2f} idle, fleet 0.00" in fleet.load_note()
+
+
+FAULT = "WARN  [health_and_arming_checks] Preflight Fail: No valid data from Baro 0"
+
+
+def test_a_fleet_names_the_console_lines_saying_its_simulated_sensors_stopped(tmp_path):
+    fleet = px4_sitl.Px4Fleet(Path("px4-sitl"), [(0.0, 0.0), (4.0, 0.0)], tmp_path)
+    (tmp_path / "px4_0.log").write_text("INFO  [commander] Ready for takeoff!\n")
+    assert fleet.simulator_faults() == []
+    (tmp_path / "px4_1.log").write_text(f"INFO  [commander] Takeoff detected\n{FAULT}\n")
+    assert fleet.simulator_faults() == [f"px4_1: {FAULT}"]
+    assert fleet.heal() is None  # not started: nothing to reboot
+
+
+FLIGHTS = textwrap.dedent("""
+    from pathlib import Path
+    import px4_sitl, pytest
+
+    @pytest.mark.px4
+    @pytest.mark.parametrize("fault", ["sensors stop", "none"])
+    def test_flight(fault, tmp_path):
+        runs = Path(__file__).with_name("runs")
+        with runs.open("a") as f:
+            f.write(fault + "\\n")
+        px4_sitl.Px4Fleet(Path("px4-sitl"), [(0.0, 0.0)], tmp_path)
+        if fault != "none" and runs.read_text().count(fault) == 1:
+            (tmp_path / "px4_0.log").write_text(px4_sitl.SIMULATOR_FAULT + " Baro 0\\n")
+        assert fault != "none" and runs.read_text().count(fault) == 2, "tracked to 0.63 m"
+""")
+
+
+def test_a_px4_test_spoiled_by_a_simulator_fault_runs_once_more_and_no_other(tmp_path):
+    """conftest's rerun condition: the flight whose PX4 console says the simulated sensors
+    stopped runs a second time (and passes there); the one that failed without a fault is
+    not rerun."""
+    (tmp_path / "conftest.py").write_text((HERE / "conftest.py").read_text())
+    (tmp_path / "test_flights.py").write_text(FLIGHTS)
+    env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(HERE), str(HERE.parent)])}
+    r = subprocess.run([sys.executable, "-m", "pytest", "-q", "-p", "no:cacheprovider",
+                        "-o", "addopts=", "-W", "ignore::pytest.PytestUnknownMarkWarning",
+                        "test_flights.py"], cwd=tmp_path, env=env, capture_output=True,
+                       text=True, timeout=300)
+    assert "1 failed, 1 passed, 1 rerun" in r.stdout, r.stdout + r.stderr
+    assert "test_flight[none] - AssertionError: tracked to 0.63 m" in r.stdout, r.stdout
+    assert (tmp_path / "runs").read_text().split("\n") == [
+        "sensors stop", "sensors stop", "none", ""]
