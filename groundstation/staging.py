@@ -35,10 +35,10 @@ from offboard.control import VirtualTarget
 from offboard.frames import GeodeticPoint
 from offboard.link import (
     PREARM_CHECK_BIT,
-    SENSOR_NAMES,
     WARNING_SEVERITY,
     StatusText,
     VehicleHealth,
+    sensor_names,
 )
 from planner import extrema
 from planner.bernstein import Bernstein
@@ -318,8 +318,7 @@ def health_problems(h: VehicleHealth, min_battery_pct: float) -> list[str]:
     else:
         bad = h.unhealthy_sensors
         if bad:
-            out.append("unhealthy: " + ", ".join(name for bit, name in SENSOR_NAMES.items()
-                                                 if bad & bit))
+            out.append(f"unhealthy: {sensor_names(bad)}")
         if not h.sensors_health & PREARM_CHECK_BIT:
             out.append("PX4's arming checks do not pass (SYS_STATUS pre-arm bit clear)")
     if h.gps_fix_type is None:

@@ -68,7 +68,16 @@ from offboard.control import (
 )
 from offboard.cycle_log import LOG_FLUSH_ROUNDS, CycleLog
 from offboard.hover_thrust import HoverThrustEstimator
-from offboard.link import LandedState, LinkError, LinkEvent, LinkState, PendingCommand, Px4Mode
+from offboard.link import (
+    NAVIGATION_SENSOR_BITS,
+    LandedState,
+    LinkError,
+    LinkEvent,
+    LinkState,
+    PendingCommand,
+    Px4Mode,
+    sensor_names,
+)
 from planner.bernstein import Bernstein
 
 
@@ -151,6 +160,10 @@ class AgentConfig:
     position_prediction_max_s: the law tracks the position at the time it runs: PX4's
     sample moved on by the velocity over the sample's age (`LinkState.t_position_sampled`),
     up to this age (s; 0 = the sample as it is).
+    sensor_fault_s: how long (s) the autopilot may report a navigation sensor unhealthy
+    (SYS_STATUS, `offboard.link.NAVIGATION_SENSOR_BITS`) while the agent flies the vehicle
+    before it lands it where it is (an abort); None = leave it to PX4's own failsafes.
+    PX4 SITL sends SYS_STATUS at 1 Hz on the offboard link: 1 s is two reports in a row.
     """
 
     rate_hz: float = 50.0
@@ -171,6 +184,7 @@ class AgentConfig:
     inner_loop_delay_s: tuple[float, float, float] | None = None
     inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
     position_prediction_max_s: float = 0.1
+    sensor_fault_s: float | None = 1.0
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
@@ -179,8 +193,10 @@ class AgentConfig:
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
-        for name in ("velocity_blend_rad_s", "position_prediction_max_s"):
+        for name in ("velocity_blend_rad_s", "position_prediction_max_s", "sensor_fault_s"):
             value = getattr(self, name)
+            if value is None and name == "sensor_fault_s":
+                continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"AgentConfig.{name} must be finite and >= 0, got {value!r}")
         for name in ("inner_loop_delay_s", "inner_loop_tau_s"):
@@ -354,6 +370,7 @@ class VehicleAgent:
         self._pending_land = False  # LAND requested: that mode change is ours
         self._t_stale = math.nan  # telemetry went stale in the air (STALE/RESUME) at
         self._t_back = math.nan  # position/attitude telemetry came back (in STALE) at
+        self._t_sensor_fault = math.nan  # a navigation sensor reported unhealthy since
         self._stale_from = Phase.TRACK  # the phase STALE interrupted
         self._resume_t_cmd = math.nan  # RESUME asked for OFFBOARD at
 
@@ -633,6 +650,20 @@ class VehicleAgent:
             self._stop(Phase.FAILSAFE, f"vehicle left OFFBOARD on its own (now {state.mode.name})")
         elif self.phase in _IN_OFFBOARD and not state.armed:
             self._stop(Phase.FAILSAFE, "vehicle disarmed during the mission")
+        elif self.phase in _IN_OFFBOARD and self._sensor_fault_too_long(t, state):
+            self._stop(Phase.ABORTED, f"PX4 reports "
+                       f"{sensor_names(state.unhealthy_sensors & NAVIGATION_SENSOR_BITS)} "
+                       f"unhealthy (for {t - self._t_sensor_fault:.1f} s): landing where it is")
+
+    def _sensor_fault_too_long(self, t: float, state: LinkState) -> bool:
+        """A navigation sensor reported unhealthy without a break for `sensor_fault_s`."""
+        limit = self.config.sensor_fault_s
+        if limit is None or not state.unhealthy_sensors & NAVIGATION_SENSOR_BITS:
+            self._t_sensor_fault = math.nan
+            return False
+        if math.isnan(self._t_sensor_fault):
+            self._t_sensor_fault = t
+        return t - self._t_sensor_fault >= limit
 
     def _advance(self, t: float, state: LinkState) -> None:
         c = self.config

@@ -168,8 +168,9 @@ class CommandTimeout(LinkError):
 @dataclass(frozen=True)
 class LinkEvent:
     """Something the vehicle or link did: `kind` in {"connected", "lost", "regained",
-    "mode", "armed", "disarmed", "landed_state", "origin", "statustext", "warning"};
-    `t` is clock time, `detail` human-readable."""
+    "mode", "armed", "disarmed", "landed_state", "origin", "statustext", "health",
+    "warning"}; `t` is clock time, `detail` human-readable ("health": SYS_STATUS's set of
+    sensors present and enabled but unhealthy changed)."""
 
     t: float
     kind: str
@@ -215,6 +216,8 @@ class LinkState:
     up at rest), `imu_time_usec` PX4's sample time (0 = never heard), `t_imu` receipt.
     `t_position_sampled`: when PX4 took the position sample, on this clock (its
     `time_boot_ms` mapped by `offboard.sample_clock.SampleClock`; ≤ `t_position`).
+    `unhealthy_sensors`: SYS_STATUS sensors present and enabled but not healthy, less the
+    pre-arm bit (MAV_SYS_STATUS_SENSOR bits; 0 = all healthy or never heard).
     """
 
     sysid: int
@@ -243,6 +246,7 @@ class LinkState:
     imu_time_usec: int = 0
     t_imu: float = math.nan
     t_position_sampled: float = math.nan
+    unhealthy_sensors: int = 0
 
     def position_age(self, now: float) -> float:
         """Seconds since the last LOCAL_POSITION_NED (inf if never)."""
@@ -359,6 +363,16 @@ SENSOR_NAMES = {
     0x10000000: "pre-arm checks", 0x20000000: "obstacle avoidance", 0x40000000: "propulsion",
 }
 PREARM_CHECK_BIT = 0x10000000  # MAV_SYS_STATUS_PREARM_CHECK: PX4's arming checks pass
+#: The sensors a multicopter's state estimate rests on (gyros, accelerometers,
+#: magnetometers, barometer, GPS, AHRS): one of them unhealthy in flight and its position
+#: and attitude can no longer be trusted to hold a planned separation.
+NAVIGATION_SENSOR_BITS = 0x01 | 0x02 | 0x04 | 0x08 | 0x20 | 0x20000 | 0x40000 | 0x80000 \
+    | 0x200000
+
+
+def sensor_names(bits: int) -> str:
+    """The MAV_SYS_STATUS_SENSOR bits set in `bits`, named (`SENSOR_NAMES`), comma-joined."""
+    return ", ".join(name for bit, name in SENSOR_NAMES.items() if bits & bit)
 
 
 @dataclass(frozen=True)
@@ -499,6 +513,7 @@ class _Telemetry:
     armed_ack: tuple[bool, float] | None = None
     sys_status: tuple[int, int, int, int, float] | None = None  # present, enabled, health, %, V
     t_sys_status: float = math.nan
+    unhealthy_sensors: int = 0  # of the last SYS_STATUS, less the pre-arm bit
     gps: tuple[int, int] | None = None  # fix type, satellites
     t_gps: float = math.nan
     estimator_flags: int | None = None
@@ -1022,6 +1037,12 @@ class VehicleLink:
                          msg.onboard_control_sensors_enabled,
                          msg.onboard_control_sensors_health, msg.battery_remaining, volts)
         tm.t_sys_status = now
+        bad = (msg.onboard_control_sensors_present & msg.onboard_control_sensors_enabled
+               & ~msg.onboard_control_sensors_health & ~PREARM_CHECK_BIT)
+        if bad != tm.unhealthy_sensors:
+            self._event("health", f"unhealthy: {sensor_names(bad)}" if bad
+                        else f"healthy again: {sensor_names(tm.unhealthy_sensors)}")
+            tm.unhealthy_sensors = bad
 
     def _on_gps_raw_int(self, msg, now: float) -> None:
         self._tm.gps = (msg.fix_type, msg.satellites_visible)
@@ -1306,6 +1327,7 @@ class VehicleLink:
                 p_enu=self._pos_cache[1], v_enu=self._pos_cache[2],
                 R_enu_flu=self._att_cache[1], omega_flu=self._att_cache[2],
                 f_flu=tm.f_flu, imu_time_usec=tm.imu_time_usec, t_imu=tm.t_imu,
+                unhealthy_sensors=tm.unhealthy_sensors,
             )
             self._snapshot = (self._version, state)
             return state

@@ -281,6 +281,49 @@ def _fly_to_end(agent: VehicleAgent, timeout: float = 3.0) -> None:
         agent.clock.sleep_until(agent.next_cycle_t)
 
 
+def test_a_navigation_sensor_unhealthy_in_flight_lands_the_vehicle_where_it_is():
+    """PX4 reports the barometer unhealthy in flight (SYS_STATUS): the link says so at once
+    (a "health" event); a report cleared within sensor_fault_s is ridden out, one that
+    lasts lands the vehicle (NAV_LAND): an abort that names the sensor. A battery fault
+    (not a navigation sensor) is left to PX4."""
+    seen: list = []
+    config = dataclasses.replace(FAST, sensor_fault_s=1.0)
+    with FakeVehicle() as peer:
+        agent = _agent(peer, config=config, on_event=seen.append)
+        _fly_to(agent, Phase.TRANSIT)
+
+        def fly_until(predicate) -> None:
+            deadline = time.monotonic() + 10.0  # a hang guard, not the check
+            while not predicate():
+                assert not agent.done and time.monotonic() < deadline, agent.reason
+                agent.step()
+                agent.clock.sleep_until(agent.next_cycle_t)
+
+        def health() -> list[str]:
+            return [e.detail for e in seen if e.kind == "health"]
+
+        peer.unhealthy = 0x08 | 0x2000000  # barometer, battery
+        fly_until(lambda: len(health()) == 1)
+        peer.unhealthy = 0x2000000
+        fly_until(lambda: len(health()) == 2)
+        assert health() == ["unhealthy: barometer, battery", "unhealthy: battery"]
+        t_bad, t_good = [e.t for e in seen if e.kind == "health"]
+        assert t_good - t_bad < config.sensor_fault_s  # the premise of "ridden out"
+        t_end = agent.clock.now() + 2 * config.sensor_fault_s
+        fly_until(lambda: agent.clock.now() >= t_end)  # the battery alone: flies on
+        assert agent.phase is Phase.TRANSIT
+        peer.unhealthy = 0x08
+        fly_until(lambda: agent.done)
+        assert health()[2:] == ["unhealthy: barometer"]
+        assert agent.phase is Phase.ABORTED
+        assert agent.reason.startswith("PX4 reports barometer unhealthy (for "), agent.reason
+        assert agent.reason.endswith("landing where it is"), agent.reason
+        t_bad = [e.t for e in seen if e.kind == "health"][-1]
+        assert agent.stopped_at - t_bad >= config.sensor_fault_s
+        assert _until(lambda: _commands(peer, mavlink.MAV_CMD_NAV_LAND))
+        agent.link.close()
+
+
 class _InterruptingClock(MonotonicClock):
     """Real time, but the n-th sleep raises KeyboardInterrupt (a Ctrl-C mid-flight)."""
 

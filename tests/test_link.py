@@ -86,6 +86,8 @@ class FakeVehicle:
         self.telemetry = True
         self.custom_mode = Px4Mode.HOLD.value[1] << 24 | Px4Mode.HOLD.value[0] << 16
         self.armed = False
+        # Set: a SYS_STATUS with each heartbeat, these MAV_SYS_STATUS_SENSOR bits unhealthy.
+        self.unhealthy: int | None = None
         self.params = {"MPC_THR_HOVER": (0.42, mavlink.MAV_PARAM_TYPE_REAL32),
                        "THR_MDL_FAC": (0.0, mavlink.MAV_PARAM_TYPE_REAL32),
                        "COM_OF_LOSS_T": (1.0, mavlink.MAV_PARAM_TYPE_REAL32),
@@ -120,6 +122,11 @@ class FakeVehicle:
                     mavlink.MAV_MODE_FLAG_SAFETY_ARMED if self.armed else 0)
                 self.mav.heartbeat_send(mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4,
                                         base, self.custom_mode, mavlink.MAV_STATE_STANDBY)
+                present = 0x0300402F  # PX4 SITL's (SIH): gyro, accel, mag, baro, GPS, ...
+                if self.unhealthy is not None:
+                    self.mav.sys_status_send(present, present, (present & ~self.unhealthy)
+                                             | mavlink.MAV_SYS_STATUS_PREARM_CHECK, 250,
+                                             16200, -1, 100, 0, 0, 0, 0, 0, 0)
                 next_hb = now + self.hb_period
             if self.telemetry and now >= next_pos:
                 n, e, d = self.p_ned
