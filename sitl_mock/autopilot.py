@@ -34,6 +34,7 @@ from pymavlink.dialects.v20.common import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_FLIGHTTERMINATION,
     MAV_CMD_DO_SET_MODE,
+    MAV_CMD_INJECT_FAILURE,
     MAV_CMD_NAV_LAND,
     MAV_CMD_NAV_RETURN_TO_LAUNCH,
     MAV_CMD_NAV_TAKEOFF,
@@ -52,6 +53,7 @@ from pymavlink.dialects.v20.common import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
     MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_RESULT_UNSUPPORTED,
     MAV_SEVERITY_CRITICAL,
     MAV_SEVERITY_INFO,
     MAV_STATE_ACTIVE,
@@ -74,6 +76,10 @@ from sitl_mock.dynamics import G_MPS2
 # MAVLink's own enums are the common dialect's plain ints imported above; what only PX4
 # defines is here.
 FORCE_DISARM_MAGIC = 21196
+#: MAV_CMD_INJECT_FAILURE's sensor units (FAILURE_UNIT: gyro, accelerometer, magnetometer,
+#: barometer, GPS) → the MAV_SYS_STATUS_SENSOR bit that goes unhealthy when it is off.
+FAILURE_UNIT_SENSOR_BITS = {0: 0x01, 1: 0x02, 2: 0x04, 3: 0x08, 4: 0x20}
+_FAILURE_TYPE_OK, _FAILURE_TYPE_OFF = 0, 1
 """param2 of MAV_CMD_COMPONENT_ARM_DISARM that forces a disarm in the air (MAVLink
 ``common.xml`` MAV_CMD_COMPONENT_ARM_DISARM; PX4 ``src/modules/commander/Commander.cpp``
 compares ``param2`` with 21196)."""
@@ -157,6 +163,7 @@ PARAM_SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MPC_THR_HOVER", 0.5, lo=0.1, hi=0.8),
     ParamSpec("MPC_TKO_SPEED", 1.5, lo=0.5, hi=5.0),
     ParamSpec("NAV_DLL_ACT", 0, MAV_PARAM_TYPE_INT32, 0, 6),
+    ParamSpec("SYS_FAILURE_EN", 0, MAV_PARAM_TYPE_INT32, 0, 1),
     ParamSpec("COM_DL_LOSS_T", 10.0, lo=5.0, hi=300.0),
     ParamSpec("SIH_KDV", 0.9, lo=0.0, hi=10.0),
     ParamSpec("SIH_MASS", 1.0, lo=0.05, hi=50.0),
@@ -474,6 +481,9 @@ class Commander:
         self.sub_mode = _S_LOITER
         self.failsafe = False
         self.landed = True
+        self.failed_sensors = 0
+        """MAV_SYS_STATUS_SENSOR bits switched off by MAV_CMD_INJECT_FAILURE: SYS_STATUS
+        reports them unhealthy (the physics and the estimate do not change)."""
         self._texts: list[StatusText] = []
         self.status_history: deque[StatusText] = deque(maxlen=64)
         """The most recent STATUSTEXTs, for inspection (sending drains ``pop_status_texts``)."""
@@ -532,8 +542,8 @@ class Commander:
     def prearm_ok(self) -> bool:
         """PX4's arming checks pass for the current mode: booted, and not in OFFBOARD
         without an offboard signal (PX4 SITL left disarmed in OFFBOARD reports UNINIT until
-        setpoints stream or the mode changes)."""
-        return not self.booting and not (self.main_mode == _M_OFFBOARD
+        setpoints stream or the mode changes), and no sensor switched off."""
+        return not self.booting and not self.failed_sensors and not (self.main_mode == _M_OFFBOARD
                                          and not self.offboard_signal(self.t_s))
 
     @property
@@ -619,12 +629,28 @@ class Commander:
             return result
         if command_id == MAV_CMD_NAV_RETURN_TO_LAUNCH:
             return self._set_mode(_M_AUTO, _S_RTL, t_s)
+        if command_id == MAV_CMD_INJECT_FAILURE:
+            return self._inject_failure(int(p7[0] + 0.5), int(p7[1] + 0.5))
         if command_id == MAV_CMD_DO_FLIGHTTERMINATION:
             if p7[0] > 0.5:
                 self._say(MAV_SEVERITY_CRITICAL, "Flight termination active")
                 self._disarm()
             return MAV_RESULT_ACCEPTED
         return None
+
+    def _inject_failure(self, unit: int, kind: int) -> int:
+        """MAV_CMD_INJECT_FAILURE (param1 unit, param2 type) as PX4 SITL takes it: denied
+        unless SYS_FAILURE_EN (``src/modules/mavlink/mavlink_receiver.cpp``); a sensor
+        switched off or back on (``src/modules/simulation/sensor_baro_sim/SensorBaroSim.cpp``
+        and its siblings: types OFF and OK); other units and types unsupported."""
+        if not self.params["SYS_FAILURE_EN"]:
+            return MAV_RESULT_DENIED
+        bit = FAILURE_UNIT_SENSOR_BITS.get(unit)
+        if bit is None or kind not in (_FAILURE_TYPE_OK, _FAILURE_TYPE_OFF):
+            return MAV_RESULT_UNSUPPORTED
+        self.failed_sensors = self.failed_sensors | bit if kind == _FAILURE_TYPE_OFF \
+            else self.failed_sensors & ~bit
+        return MAV_RESULT_ACCEPTED
 
     def _takeoff(self, alt_amsl: float, t_s: float) -> int:
         """NAV_TAKEOFF as PX4 reads it (navigator ``navigator_main.cpp`` stores param7 as the
@@ -658,7 +684,8 @@ class Commander:
         if p[0] > 0.5:
             if self.armed:
                 return MAV_RESULT_ACCEPTED
-            if t_s < self.boot_s:  # PX4 Commander::arm(): the health and arming checks fail
+            if t_s < self.boot_s or self.failed_sensors:  # PX4 Commander::arm(): the health
+                # and arming checks fail
                 self._say(MAV_SEVERITY_CRITICAL,
                           "Arming denied: Resolve system health failures first")
                 return MAV_RESULT_TEMPORARILY_REJECTED

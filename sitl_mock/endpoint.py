@@ -1077,7 +1077,7 @@ class VehicleEndpoint:
         sensors = _SENSORS_BOOTING if c.booting else _SENSORS if c.prearm_ok else (
             *_SENSORS[:2], _SENSORS[2] & ~mavlink.MAV_SYS_STATUS_PREARM_CHECK)
         return mavlink.MAVLink_sys_status_message, (
-            *sensors, 250, round(b.voltage_v * 1000.0),
+            *sensors[:2], sensors[2] & ~c.failed_sensors, 250, round(b.voltage_v * 1000.0),
             round(b.current_a * 100.0), round(b.remaining * 100.0), 0, 0, 0, 0, 0, 0)
 
     def _estimator_status(self):

@@ -197,6 +197,49 @@ def test_agent_stops_at_once_when_the_vehicle_fails_safe_mid_flight(tmp_path):
     assert any(e["event"] == "stop" and "LAND" in e["detail"] for e in events)
 
 
+@pytest.mark.slow
+def test_a_barometer_failed_mid_flight_lands_the_vehicle_where_it_is(tmp_path):
+    """A GCS switches the barometer off mid-figure (MAV_CMD_INJECT_FAILURE, allowed by
+    SYS_FAILURE_EN as on PX4): SYS_STATUS reports it unhealthy, and once that lasted
+    sensor_fault_s the agent aborts naming it and lands the vehicle where it is."""
+    gcs = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    gcs.bind(("127.0.0.1", 0))
+    fleet, link, clock = _start(1.0, gcs_port=gcs.getsockname()[1], boot_s=BOOTED,
+                                px4_params=(("SYS_FAILURE_EN", 1),),
+                                params=("MPC_THR_HOVER", "COM_OF_LOSS_T"))
+    try:
+        link.connect(5.0)
+        home = link.state().p_enu
+        curve = figure(home + [0.0, 0.0, 1.5], radius=1.0, period=20.0, climb=0.0)
+        config = AgentConfig(prestream_s=0.5, transit_min_s=1.5, sensor_fault_s=0.5)
+        agent = VehicleAgent(link, curve, clock, log=CycleLog(tmp_path / "c.jsonl"),
+                             config=config)
+        while agent.phase is not Phase.TRACK:
+            agent.step()
+            clock.sleep_until(agent.next_cycle_t)
+            assert not agent.done, agent.reason
+        _gcs_command(gcs, mavlink.MAV_CMD_INJECT_FAILURE, 3, 1)  # FAILURE_UNIT_SENSOR_BARO, OFF
+        t_off = clock.now()
+        _step_until_done(agent, clock, t_off + 10.0)
+        assert agent.phase is Phase.ABORTED, agent.reason
+        assert agent.reason.startswith("PX4 reports barometer unhealthy"), agent.reason
+        (t_bad,) = [e.t for e in agent.report().events if e.kind == "health"]
+        assert t_bad >= t_off and agent.stopped_at - t_bad >= config.sensor_fault_s
+        deadline = clock.now() + 15.0
+        while clock.now() < deadline and link.state().landed_state.name != "ON_GROUND":
+            time.sleep(0.05)
+        assert link.state().landed_state.name == "ON_GROUND"
+        landed = link.state().p_enu
+    finally:
+        link.close()
+        fleet.stop()
+        gcs.close()
+    cycles, events = read_cycle_log(tmp_path / "c.jsonl")
+    assert [e["detail"] for e in events if e["event"] == "command"][-1] == "LAND"
+    at_abort = cycles["p_enu"][-1]  # where the last setpoint left it: it came down there
+    assert np.hypot(*(landed - at_abort)[:2]) < 0.5, (landed, at_abort)
+
+
 class _UplinkCut:
     """UDP relay between a link and a vehicle whose uplink (link → vehicle) can be cut
     while telemetry keeps flowing: a one-way radio fault."""
@@ -287,6 +330,12 @@ def _step_until_done(agent: VehicleAgent, clock, deadline: float) -> list[float]
 def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> float:
     """Send DO_SET_MODE from a ground station on the vehicle's GCS link; return the time
     (monotonic) its ACCEPTED COMMAND_ACK arrived."""
+    return _gcs_command(sock, mavlink.MAV_CMD_DO_SET_MODE, 1, *mode.value)
+
+
+def _gcs_command(sock: socket.socket, command: int, *params: float) -> float:
+    """Send COMMAND_LONG from a ground station on the vehicle's GCS link; return the time
+    (monotonic) its ACCEPTED COMMAND_ACK arrived."""
     sock.settimeout(0.05)
     data, addr = sock.recvfrom(65535)  # the GCS link streams to us from boot
     sock.setblocking(False)
@@ -297,8 +346,8 @@ def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> float:
         pass
     sock.settimeout(0.05)
     out = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
-    main, sub = mode.value
-    msg = out.command_long_encode(1, 1, mavlink.MAV_CMD_DO_SET_MODE, 0, 1, main, sub, 0, 0, 0, 0)
+    p7 = (*params, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0)[:7]
+    msg = out.command_long_encode(1, 1, command, 0, *p7)
     sock.sendto(msg.pack(out), addr)
     parser = mavlink.MAVLink(None)
     parser.robust_parsing = True
@@ -309,10 +358,10 @@ def _gcs_set_mode(sock: socket.socket, mode: Px4Mode) -> float:
         except TimeoutError:
             continue
         for m in parser.parse_buffer(data) or []:
-            if m.get_type() == "COMMAND_ACK" and m.command == mavlink.MAV_CMD_DO_SET_MODE:
-                assert m.result == mavlink.MAV_RESULT_ACCEPTED
+            if m.get_type() == "COMMAND_ACK" and m.command == command:
+                assert m.result == mavlink.MAV_RESULT_ACCEPTED, m
                 return time.monotonic()
-    raise AssertionError("no COMMAND_ACK for the GCS mode switch")
+    raise AssertionError(f"no COMMAND_ACK for the GCS's command {command}")
 
 
 def test_two_mock_vehicles_spawned_10_m_apart_are_10_m_apart_in_the_mission_frame():

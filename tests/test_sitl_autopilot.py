@@ -11,6 +11,7 @@ import pytest
 from sitl_mock.autopilot import (
     MAV_CMD_COMPONENT_ARM_DISARM,
     MAV_CMD_DO_SET_MODE,
+    MAV_CMD_INJECT_FAILURE,
     MAV_CMD_NAV_LAND,
     MAV_CMD_NAV_TAKEOFF,
     MAV_LANDED_STATE_IN_AIR,
@@ -19,6 +20,7 @@ from sitl_mock.autopilot import (
     MAV_RESULT_ACCEPTED,
     MAV_RESULT_DENIED,
     MAV_RESULT_TEMPORARILY_REJECTED,
+    MAV_RESULT_UNSUPPORTED,
     ParamStore,
     param_from_wire,
     param_to_wire,
@@ -326,6 +328,29 @@ def test_a_booting_vehicle_says_uninit_and_refuses_to_arm_as_px4():
     run(fleet, 0.6)
     assert not cmd.booting and cmd.system_status == 3
     assert cmd.command(MAV_CMD_COMPONENT_ARM_DISARM, ARM, fleet.t_s) == MAV_RESULT_ACCEPTED
+
+
+def test_a_sensor_is_switched_off_only_where_failure_injection_is_enabled_as_px4():
+    """MAV_CMD_INJECT_FAILURE (unit, type): denied unless SYS_FAILURE_EN; a barometer
+    switched off is unhealthy in SYS_STATUS, fails the pre-flight checks (no arming) until
+    it is switched back on; units and types the mock does not model are unsupported."""
+    fleet = make_fleet()
+    cmd = fleet.commanders[0]
+    baro_off, baro_ok = (3.0, 1.0, 0, 0, 0, 0, 0), (3.0, 0.0, 0, 0, 0, 0, 0)
+    assert cmd.command(MAV_CMD_INJECT_FAILURE, baro_off, 0.0) == MAV_RESULT_DENIED
+    assert cmd.failed_sensors == 0
+    cmd.set_param("SYS_FAILURE_EN", 1)
+    assert cmd.command(MAV_CMD_INJECT_FAILURE, baro_off, 0.0) == MAV_RESULT_ACCEPTED
+    assert cmd.failed_sensors == 0x08 and not cmd.prearm_ok and cmd.system_status == 0
+    assert cmd.command(MAV_CMD_COMPONENT_ARM_DISARM, ARM, 0.0) == \
+        MAV_RESULT_TEMPORARILY_REJECTED
+    assert cmd.command(MAV_CMD_INJECT_FAILURE, (101.0, 1.0, 0, 0, 0, 0, 0), 0.0) == \
+        MAV_RESULT_UNSUPPORTED  # FAILURE_UNIT_SYSTEM_MOTOR
+    assert cmd.command(MAV_CMD_INJECT_FAILURE, (3.0, 2.0, 0, 0, 0, 0, 0), 0.0) == \
+        MAV_RESULT_UNSUPPORTED  # FAILURE_TYPE_STUCK
+    assert cmd.command(MAV_CMD_INJECT_FAILURE, baro_ok, 0.0) == MAV_RESULT_ACCEPTED
+    assert cmd.failed_sensors == 0 and cmd.prearm_ok
+    assert cmd.command(MAV_CMD_COMPONENT_ARM_DISARM, ARM, 0.0) == MAV_RESULT_ACCEPTED
 
 
 def _paced_fleet(wall: dict, wall_per_tick: float, **kw):
