@@ -370,7 +370,8 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
         "outcomes": {str(s.vehicle_id): {
             "phase": info.outcomes.get(s.vehicle_id, {}).get("phase", "unknown"),
             "reason": info.outcomes.get(s.vehicle_id, {}).get("reason", s.stop_reason()),
-            "px4": px4_words_at(info.statustexts.get(s.vehicle_id, ()), s.stop_time())}
+            "px4": px4_words_at(info.statustexts.get(s.vehicle_id, ()), s.stop_time()),
+            "health": [e["detail"] for e in s.events if e["event"] == "health"]}
             for s in series},
         "autopilot_warnings": sum(sev <= WARNING_SEVERITY for msgs in info.statustexts.values()
                                   for _, sev, _ in msgs),
@@ -500,6 +501,9 @@ def build_report(run_dir: str | Path) -> dict:
          f"{s['gamma_packets_out_of_order']}"),
         ("min μ̂ (while coordinating, T = 1 s)", _fmt(s["min_mu_hat"])),
         ("autopilot refusals / warnings (STATUSTEXT ≤ WARNING)", _fmt(s["autopilot_warnings"])),
+        ("sensors the autopilot reported unhealthy (SYS_STATUS)", "; ".join(
+            f"vehicle {vid}: {' → '.join(o['health'])}" for vid, o in s["outcomes"].items()
+            if o["health"]) or "none"),
     ]
     if s["mock_fell_behind_real_time"]:
         rows.append(("mock autopilot pace (least fraction of the requested speed)",

@@ -195,3 +195,21 @@ def test_a_run_where_nothing_flew_still_reports_outcomes_and_messages(tmp_path):
                                          "Arming denied: Resolve system health failures first"]
     md = (tmp_path / "report.md").read_text()
     assert "arm refused" in md and "Arm auth: No response" in md and "no figures" in md
+
+
+def test_sensors_the_autopilot_reported_unhealthy_are_named_per_vehicle(tmp_path):
+    """The link's "health" events (SYS_STATUS's unhealthy set changed) reach the summary per
+    vehicle and the report's figures table; a run without any says "none"."""
+    write_logs(tmp_path)
+    assert build_report(tmp_path)["outcomes"]["1"]["health"] == []
+    assert "| sensors the autopilot reported unhealthy (SYS_STATUS) | none |" in (
+        tmp_path / "report.md").read_text()
+    with (tmp_path / "vehicle_2.jsonl").open("a") as f:
+        for t, detail in ((2.0, "unhealthy: barometer"), (2.5, "unhealthy: barometer, GPS")):
+            f.write(json.dumps({"kind": "event", "t": t, "event": "health", "detail": detail})
+                    + "\n")
+    s = build_report(tmp_path)
+    assert s["outcomes"]["2"]["health"] == ["unhealthy: barometer", "unhealthy: barometer, GPS"]
+    assert s["outcomes"]["1"]["health"] == []
+    assert ("| sensors the autopilot reported unhealthy (SYS_STATUS) | vehicle 2: unhealthy: "
+            "barometer → unhealthy: barometer, GPS |") in (tmp_path / "report.md").read_text()
