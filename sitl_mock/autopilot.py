@@ -639,10 +639,12 @@ class Commander:
         return None
 
     def _inject_failure(self, unit: int, kind: int) -> int:
-        """MAV_CMD_INJECT_FAILURE (param1 unit, param2 type) as PX4 SITL takes it: denied
-        unless SYS_FAILURE_EN (``src/modules/mavlink/mavlink_receiver.cpp``); a sensor
-        switched off or back on (``src/modules/simulation/sensor_baro_sim/SensorBaroSim.cpp``
-        and its siblings: types OFF and OK); other units and types unsupported."""
+        """MAV_CMD_INJECT_FAILURE (param1 unit, param2 type) as PX4 takes it: denied unless
+        SYS_FAILURE_EN (``src/modules/mavlink/mavlink_receiver.cpp``); a sensor switched off
+        or back on as PX4's sensor simulators do it (types OFF and OK,
+        ``src/modules/simulation/sensor_baro_sim/SensorBaroSim.cpp`` and its siblings);
+        other units and types unsupported. (The PX4 SIH build the tests fly answers nothing
+        to it, for any sensor: there its sensors cannot be failed on purpose.)"""
         if not self.params["SYS_FAILURE_EN"]:
             return MAV_RESULT_DENIED
         bit = FAILURE_UNIT_SENSOR_BITS.get(unit)
