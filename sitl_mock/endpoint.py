@@ -106,6 +106,24 @@ _SENSORS = (0x0300402F, 0x0301402F, 0x1320C83F)
 _SENSORS_BOOTING = (0x0300400F, 0x0301400F, 0x0320883F)
 
 
+#: The lowest port `free_udp_ports` and `PortPlan.random_free` hand out.
+SPARE_PORTS_LO = 20000
+
+
+def spare_ports_hi() -> int:
+    """One past the highest port `free_udp_ports` hands out: the kernel's first ephemeral
+    port (Linux ``ip_local_port_range``; 32768 where unreadable). A port of that range that
+    is free now can be taken at any moment by any process's bind(0) or unconnected send: on
+    a busy machine that happened between a test's choice and the mock's bind ("Address
+    already in use")."""
+    try:
+        with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+            first = int(f.read().split()[0])
+    except (OSError, ValueError, IndexError):
+        first = 32768
+    return first if first > SPARE_PORTS_LO + 1000 else 32768
+
+
 @dataclass(frozen=True)
 class PortPlan:
     """UDP ports of a fleet; instance ``i`` uses ``*_base + i``. Defaults are PX4 SITL's.
@@ -129,10 +147,12 @@ class PortPlan:
 
     @classmethod
     def random_free(cls, n: int, *, gcs_link: bool = False, rng: random.Random | None = None,
-                    lo: int = 20000, hi: int = 60000) -> PortPlan:
+                    lo: int = SPARE_PORTS_LO, hi: int | None = None) -> PortPlan:
         """A plan for ``n`` instances whose ports are all free on 127.0.0.1 right now, with
-        random bases in [lo, hi) (for tests that run beside other fleets)."""
+        random bases in [lo, hi) (for tests that run beside other fleets; hi defaults to
+        `spare_ports_hi`, below the ports the kernel hands out by itself)."""
         rng = rng if rng is not None else random.Random()
+        hi = spare_ports_hi() if hi is None else hi
         for _ in range(200):
             bases = [rng.randrange(lo, hi - n) for _ in range(3)]
             plan = cls(api_bind_base=bases[0], api_send_base=bases[1], gcs_bind_base=bases[2],
@@ -160,16 +180,15 @@ class PortPlan:
         return f"udpin://{HOST}:{self.api_send(i)}"
 
 
-def free_udp_ports(n: int) -> list[int]:
-    """``n`` distinct UDP ports free on 127.0.0.1 right now (the OS's ephemeral choice)."""
-    socks = [socket.socket(socket.AF_INET, socket.SOCK_DGRAM) for _ in range(n)]
-    try:
-        for s in socks:
-            s.bind((HOST, 0))
-        return [s.getsockname()[1] for s in socks]
-    finally:
-        for s in socks:
-            s.close()
+def free_udp_ports(n: int, rng: random.Random | None = None) -> list[int]:
+    """``n`` distinct UDP ports free on 127.0.0.1 right now, at random in
+    [SPARE_PORTS_LO, `spare_ports_hi`): outside the kernel's ephemeral range."""
+    rng = rng if rng is not None else random.Random()
+    for _ in range(200):
+        ports = rng.sample(range(SPARE_PORTS_LO, spare_ports_hi()), n)
+        if ports_free(ports):
+            return ports
+    raise OSError(f"no {n} free UDP ports found on 127.0.0.1")
 
 
 def ports_free(ports: list[int]) -> bool:

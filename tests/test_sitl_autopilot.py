@@ -3,6 +3,7 @@
 what PX4 SITL (SIH) was observed to do."""
 
 import math
+import socket
 import threading
 
 import numpy as np
@@ -26,6 +27,13 @@ from sitl_mock.autopilot import (
     param_to_wire,
 )
 from sitl_mock.dynamics import G_MPS2
+from sitl_mock.endpoint import (
+    SPARE_PORTS_LO,
+    PortPlan,
+    free_udp_ports,
+    ports_free,
+    spare_ports_hi,
+)
 from sitl_mock.estimate import IDEAL
 from sitl_mock.fleet import (
     BEHIND_REPEAT_S,
@@ -386,3 +394,22 @@ def test_the_fleet_says_when_it_falls_behind_real_time():
     on_time = _paced_fleet(wall, 1.0)
     on_time.run(threading.Event(), duration_s=3.0)
     assert not on_time.pace.fell_behind and on_time.pace.summary() == "kept real time"
+
+
+def test_test_ports_are_free_and_below_the_kernel_s_own_choices():
+    """`free_udp_ports` and `PortPlan.random_free` pick from [SPARE_PORTS_LO, the first
+    ephemeral port): a port the kernel hands out by itself (bind(0)) never lands there, so
+    another process cannot take it between the choice and the bind."""
+    hi = spare_ports_hi()
+    with open("/proc/sys/net/ipv4/ip_local_port_range") as f:
+        assert hi == int(f.read().split()[0])
+    ports = free_udp_ports(8)
+    assert len(set(ports)) == 8 and all(SPARE_PORTS_LO <= p < hi for p in ports)
+    assert ports_free(ports)
+    plan = PortPlan.random_free(4, gcs_link=True)
+    chosen = [p for i in range(4) for p in (plan.api_bind(i), plan.api_send(i), plan.gcs_bind(i))]
+    assert all(SPARE_PORTS_LO <= p < hi for p in [*chosen, plan.gcs_send_port])
+    s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+    s.bind(("127.0.0.1", 0))
+    assert s.getsockname()[1] >= hi  # where the kernel's own choices go
+    s.close()
