@@ -92,15 +92,16 @@ def coopmav(*args: str, **kw) -> subprocess.Popen:
 
 
 def wait_for_line(proc: subprocess.Popen, text: str, timeout: float = 30.0) -> None:
-    """Read proc's stdout until a line containing `text` (AssertionError on EOF/timeout)."""
+    """Read proc's stdout until a line containing `text`; on EOF or timeout, the process
+    is reaped (killed if need be, its pipes closed) and AssertionError says what it wrote."""
     deadline = time.monotonic() + timeout
     while time.monotonic() < deadline:
         line = proc.stdout.readline()
         if not line:
-            raise AssertionError(f"process ended before {text!r}: {proc.stderr.read()}")
+            raise AssertionError(f"process ended before {text!r}: {stop(proc)[1]}")
         if text in line:
             return
-    raise AssertionError(f"no {text!r} within {timeout} s")
+    raise AssertionError(f"no {text!r} within {timeout} s: {stop(proc)[1]}")
 
 
 def stop(proc: subprocess.Popen) -> tuple[str, str]:
