@@ -87,6 +87,11 @@ def _nonnegative(text: str) -> float:
     return _number(text, lambda v: math.isfinite(v) and v >= 0, "a finite number >= 0")
 
 
+def _seconds_or_off(text: str) -> float:
+    """A finite number of seconds >= 0, or "off" (inf: never) (argparse type)."""
+    return math.inf if text.strip().lower() == "off" else _nonnegative(text)
+
+
 def _fraction(text: str) -> float:
     return _number(text, lambda v: 0.0 <= v <= 1.0, "a fraction in [0, 1]")
 
@@ -147,6 +152,11 @@ def _add_flight_options(p: argparse.ArgumentParser) -> None:
                         "estimator, fed by the agent) and use it instead of MPC_THR_HOVER "
                         "in the thrust mapping (default: the agent's, "
                         "AgentConfig.estimate_hover_thrust)")
+    p.add_argument("--sensor-fault-land", type=_seconds_or_off, default=None, metavar="S",
+                   help="land a vehicle where it is once its autopilot has reported a "
+                        "navigation sensor (gyro, accelerometer, compass, barometer, GPS, "
+                        "AHRS) unhealthy for S s in flight; off = leave it to PX4's own "
+                        "failsafes (default: the agent's, AgentConfig.sensor_fault_s)")
 
 
 def _agent_overrides(args) -> dict[str, object]:
@@ -158,6 +168,8 @@ def _agent_overrides(args) -> dict[str, object]:
         overrides["velocity_blend_rad_s"] = args.velocity_blend
     if args.position_prediction is not None:
         overrides["position_prediction_max_s"] = args.position_prediction
+    if args.sensor_fault_land is not None:
+        overrides["sensor_fault_s"] = args.sensor_fault_land
     if args.predict_attitude:
         overrides["inner_loop_delay_s"] = PX4_SIH_INNER_LOOP_DELAY_S
     if args.estimate_hover is not None:

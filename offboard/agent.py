@@ -162,7 +162,7 @@ class AgentConfig:
     up to this age (s; 0 = the sample as it is).
     sensor_fault_s: how long (s) the autopilot may report a navigation sensor unhealthy
     (SYS_STATUS, `offboard.link.NAVIGATION_SENSOR_BITS`) while the agent flies the vehicle
-    before it lands it where it is (an abort); None = leave it to PX4's own failsafes.
+    before it lands it where it is (an abort); inf = never: leave it to PX4's failsafes.
     PX4 SITL sends SYS_STATUS at 1 Hz on the offboard link: 1 s is two reports in a row.
     """
 
@@ -184,7 +184,7 @@ class AgentConfig:
     inner_loop_delay_s: tuple[float, float, float] | None = None
     inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
     position_prediction_max_s: float = 0.1
-    sensor_fault_s: float | None = 1.0
+    sensor_fault_s: float = 1.0
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
@@ -195,7 +195,7 @@ class AgentConfig:
                 raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
         for name in ("velocity_blend_rad_s", "position_prediction_max_s", "sensor_fault_s"):
             value = getattr(self, name)
-            if value is None and name == "sensor_fault_s":
+            if value == math.inf and name == "sensor_fault_s":
                 continue
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value >= 0):
                 raise ValueError(f"AgentConfig.{name} must be finite and >= 0, got {value!r}")
@@ -657,13 +657,12 @@ class VehicleAgent:
 
     def _sensor_fault_too_long(self, t: float, state: LinkState) -> bool:
         """A navigation sensor reported unhealthy without a break for `sensor_fault_s`."""
-        limit = self.config.sensor_fault_s
-        if limit is None or not state.unhealthy_sensors & NAVIGATION_SENSOR_BITS:
+        if not state.unhealthy_sensors & NAVIGATION_SENSOR_BITS:
             self._t_sensor_fault = math.nan
             return False
         if math.isnan(self._t_sensor_fault):
             self._t_sensor_fault = t
-        return t - self._t_sensor_fault >= limit
+        return t - self._t_sensor_fault >= self.config.sensor_fault_s
 
     def _advance(self, t: float, state: LinkState) -> None:
         c = self.config

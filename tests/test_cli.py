@@ -4,6 +4,7 @@ and the library-API example run as a user runs it."""
 from __future__ import annotations
 
 import json
+import math
 import os
 import subprocess
 import sys
@@ -114,7 +115,8 @@ def test_estimate_hover_option_reaches_the_agents():
 
 @pytest.mark.parametrize("option, field", [
     ("--velocity-blend", "velocity_blend_rad_s"),
-    ("--position-prediction", "position_prediction_max_s")])
+    ("--position-prediction", "position_prediction_max_s"),
+    ("--sensor-fault-land", "sensor_fault_s")])
 def test_agent_tuning_options_reach_the_agents(capsys, option, field):
     """`--velocity-blend K` and `--position-prediction S` set the agents' `AgentConfig`
     field (fly and agent alike); left out, the agent's default stays; a negative value is
@@ -135,6 +137,13 @@ def test_agent_tuning_options_reach_the_agents(capsys, option, field):
     with pytest.raises(SystemExit):
         build_parser().parse_args(["fly", "m.yaml", "--sim", option, "-1"])
     assert option in capsys.readouterr().err
+
+
+def test_sensor_fault_land_off_leaves_sensor_faults_to_px4():
+    from groundstation.cli import _flight_config, build_parser
+
+    fly = build_parser().parse_args(["fly", "m.yaml", "--sim", "--sensor-fault-land", "off"])
+    assert _flight_config(fly, live=False).agent.sensor_fault_s == math.inf
 
 
 def simulate(tmp_path, scenario: str, *extra: str) -> dict:
