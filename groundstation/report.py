@@ -380,23 +380,37 @@ def summarize(info: RunInfo, series: list[VehicleSeries], tl: Timeline) -> dict:
     }
 
 
-def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[tuple[str, str]]:
-    import matplotlib
+#: Resolution of the report's PNGs (dots per inch).
+FIGURE_DPI = 90
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+
+def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[tuple[str, str]]:
+    """Write the report's PNGs (module docstring) into run_dir; (file name, title) each.
+
+    matplotlib's object API (`Figure` on an Agg canvas, no pyplot state), each figure laid
+    out once (`Figure.tight_layout`) and drawn once, straight into its PNG at `FIGURE_DPI`
+    (`FigureCanvasAgg.print_png`): `Figure.savefig` after a tight layout draws it twice, as
+    `tight_layout` leaves a placeholder layout engine, for which `print_figure` first draws
+    the figure to place its artists (matplotlib 3.11; 20-35 % of a report's figures,
+    `bench/bench_report.py`)."""
+    from matplotlib.backends.backend_agg import FigureCanvasAgg
+    from matplotlib.figure import Figure
 
     ids = info.vehicle_ids
     t = tl.t - t_ref  # seconds since tracking began (negative: staging)
     out: list[tuple[str, str]] = []
 
-    def save(fig, name: str, title: str) -> None:
+    def figure(width_in: float, height_in: float) -> Figure:
+        fig = Figure(figsize=(width_in, height_in), dpi=FIGURE_DPI)
+        FigureCanvasAgg(fig)
+        return fig
+
+    def save(fig: Figure, name: str, title: str) -> None:
         fig.tight_layout()
-        fig.savefig(run_dir / name, dpi=90)
-        plt.close(fig)
+        fig.canvas.print_png(run_dir / name)
         out.append((name, title))
 
-    fig = plt.figure(figsize=(7, 6))
+    fig = figure(7, 6)
     ax = fig.add_subplot(projection="3d")
     for i, vid in enumerate(ids):
         (line,) = ax.plot(*tl.p_enu[:, i].T, label=f"{vid}")
@@ -406,7 +420,8 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     ax.set_zlabel("z up (m)")
     ax.legend(fontsize=7, ncol=2)
     save(fig, "paths_3d.png", "Desired (dashed) vs actual paths, 3-D (Fig. 5.3b)")
-    fig, ax = plt.subplots(figsize=(6, 6))
+    fig = figure(6, 6)
+    ax = fig.subplots()
     for i, vid in enumerate(ids):
         (line,) = ax.plot(tl.p_enu[:, i, 0], tl.p_enu[:, i, 1], label=f"{vid}")
         ax.plot(tl.p_d_enu[:, i, 0], tl.p_d_enu[:, i, 1], "--", color=line.get_color(), lw=0.8)
@@ -415,7 +430,8 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     ax.set_ylabel("y north (m)")
     ax.legend(fontsize=7, ncol=2)
     save(fig, "paths_2d.png", "Desired (dashed) vs actual paths, top view (Fig. 6.1)")
-    fig, axes = plt.subplots(3, 1, figsize=(7, 7), sharex=True)
+    fig = figure(7, 7)
+    axes = fig.subplots(3, 1, sharex=True)
     for i, vid in enumerate(ids):
         for ax, y in zip(axes, (tl.gamma, tl.gamma_dot, tl.gamma_ddot), strict=True):
             ax.plot(t, y[:, i], label=f"{vid}")
@@ -430,7 +446,8 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
         ("tracking_error.png", tl.e_p, "‖e_p‖ (m)", "VT tracking error ‖e_p‖ (Figs. 5.5a, 5.8a)"),
         ("mu_hat.png", tl.mu_hat, "μ̂", "QoS estimate μ̂(t), T = 1 s (Assumption 1, Fig. 6.2)"),
     ):
-        fig, ax = plt.subplots(figsize=(7, 3))
+        fig = figure(7, 3)
+        ax = fig.subplots()
         if y.ndim == 2:
             for i, vid in enumerate(ids):
                 ax.plot(t, y[:, i], label=f"{vid}")
@@ -441,7 +458,8 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
         ax.set_ylabel(lab)
         ax.grid(alpha=0.3)
         save(fig, name, title)
-    fig, ax = plt.subplots(figsize=(7, 3))
+    fig = figure(7, 3)
+    ax = fig.subplots()
     ax.plot(t, _pairwise_min(tl.p_enu), label="min ‖p_i − p_j‖")
     ax.axhline(info.separation_m, color="r", ls="--", label=f"E = {info.separation_m:g} m")
     ax.set_xlabel("t since tracking began (s)")
