@@ -401,13 +401,12 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     out: list[tuple[str, str]] = []
 
     def figure(width_in: float, height_in: float) -> Figure:
-        fig = Figure(figsize=(width_in, height_in), dpi=FIGURE_DPI)
-        FigureCanvasAgg(fig)
-        return fig
+        return Figure(figsize=(width_in, height_in), dpi=FIGURE_DPI)
 
     def save(fig: Figure, name: str, title: str) -> None:
+        canvas = FigureCanvasAgg(fig)  # before the layout, whose text extents its renderer measures
         fig.tight_layout()
-        fig.canvas.print_png(run_dir / name)
+        canvas.print_png(run_dir / name)
         out.append((name, title))
 
     fig = figure(7, 6)
