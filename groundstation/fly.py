@@ -131,6 +131,16 @@ AIRFRAME_PARAMS = ("SIH_MASS", "SIH_KDV", "MC_YAW_P")
 DATALINK_PARAMS = ("NAV_DLL_ACT", "COM_DL_LOSS_T")
 #: Seconds (mission clock) the links are still heard after a vehicle stopped short.
 LAST_WORDS_S = 0.5
+#: Command round trips of an agent's staging after its pre-stream: OFFBOARD, then arming,
+#: each awaited until the vehicle shows it (`offboard.agent`).
+STAGING_ROUND_TRIPS = 2
+#: The common start's margin, in the worst command round trip the pre-flight checks
+#: measured (`StagingBudget`), and its least value (s): it takes what the staging does
+#: besides its round trips (the agents built, the collector's pass before their loop, a
+#: thread waiting for a core), which a loaded machine stretches as it stretches the
+#: round trips.
+START_MARGIN_ROUND_TRIPS = 10.0
+START_MARGIN_MIN_S = 0.75
 
 
 def default_agent_config(**overrides) -> AgentConfig:
@@ -148,7 +158,9 @@ class FlyConfig:
     agent: per-agent timing (rate, prestream, hold, timeouts). gains / capability: the γ law
     (6.5) and its bounds (2.19). gamma_timeout_s: neighbour expiry. gamma_drop: injected
     loss of received γ packets (fault tests). connect_timeout_s: per vehicle.
-    start_margin_s: added to the slowest staging estimate to fix the common start time.
+    start_margin_s: added to the slowest staging estimate to fix the common start time;
+    None: derived from the command round trips the pre-flight checks measured
+    (`StagingBudget`).
     schedules: vehicle id → `OffsetSchedule` (on-line offsets). tlog_port: UDP port of the
     vehicles' GCS stream to record as telemetry.tlog (None: no tlog); gcs_forward: relay
     that stream to a GCS there (`TlogRecorder`). live: rich table. signing: MAVLink 2
@@ -174,7 +186,7 @@ class FlyConfig:
     gamma_timeout_s: float = 0.5
     gamma_drop: float = 0.0
     connect_timeout_s: float = 10.0
-    start_margin_s: float = 2.0
+    start_margin_s: float | None = None
     schedules: Mapping[int, OffsetSchedule] = field(default_factory=dict)
     tlog_port: int | None = None
     gcs_forward: tuple[str, int] | None = None
@@ -417,6 +429,42 @@ def build_agent(vid: int, link: VehicleLink, transport: GammaEndpoint, law: Coor
                                log=CycleLog(out_dir / f"vehicle_{vid}.jsonl"), start_t=start_t)
 
 
+@dataclass(frozen=True)
+class StagingBudget:
+    """How long the ground station gives the agents to stage (mission-clock seconds):
+    from the end of the pre-flight checks to every transit's start (`staging_s`), then
+    `margin_s` after the slowest transit to the common start. Derived from `round_trip_s`,
+    the slowest answer (COMMAND_ACK) of any vehicle to the checks' requests: the staging
+    is the agents' pre-stream, then a round trip for each of the `secured` vehicles whose
+    offboard-loss action is set before they start (one PARAM_SET after another,
+    `secure_link_loss`) and `STAGING_ROUND_TRIPS` per agent, each and a control period
+    (an agent sees an answer at its next cycle); the margin
+    `START_MARGIN_ROUND_TRIPS` round trips, at least `START_MARGIN_MIN_S` (or
+    `FlyConfig.start_margin_s`). Without a measured round trip (a vehicle did not answer in
+    time): two thirds of the agents' command timeout for the commands and a margin of 2 s."""
+
+    round_trip_s: float
+    staging_s: float
+    margin_s: float
+
+    @classmethod
+    def derive(cls, round_trip_s: float, secured: int, agent: AgentConfig,
+               margin_s: float | None) -> StagingBudget:
+        if math.isfinite(round_trip_s):
+            commands = (secured + STAGING_ROUND_TRIPS) * (round_trip_s + 1.0 / agent.rate_hz)
+            derived = max(START_MARGIN_MIN_S, START_MARGIN_ROUND_TRIPS * round_trip_s)
+        else:
+            commands, derived = 2.0 * agent.command_timeout_s / 3.0, 2.0
+        return cls(round_trip_s, agent.prestream_s + commands,
+                   derived if margin_s is None else margin_s)
+
+    def line(self) -> str:
+        measured = (f"slowest command round trip {1e3 * self.round_trip_s:.0f} ms"
+                    if math.isfinite(self.round_trip_s) else "no command round trip measured")
+        return (f"staging: {measured}; the transits start {self.staging_s:.2f} s after the "
+                f"checks, the common start {self.margin_s:.2f} s after the slowest")
+
+
 class GroundStation:
     """Fly `plan` on the vehicles at `urls` (one per plan vehicle, same order); see the
     module docstring. The constructor does no I/O."""
@@ -446,6 +494,8 @@ class GroundStation:
         self.coordinators: list[ConsensusCoordinator] = []
         self.agents: list[VehicleAgent] = []
         self.start_t = math.nan
+        self.staging: StagingBudget | None = None  # set by `preflight`
+        self._round_trip_s = math.nan  # the checks' slowest COMMAND_ACK (`_check_vehicles`)
         self.interrupted = False
         self.exits: list[ExitState] = []
         self._tlog: TlogRecorder | None = None
@@ -524,14 +574,23 @@ class GroundStation:
             raise PreflightError("staging: a vehicle reports no position")
         t0 = self.clock.now()
         c = cfg.agent
-        staging = c.prestream_s + 2.0 * c.command_timeout_s / 3.0
+        secured = sum(self._secures(link) for link in self.links)
+        self.staging = StagingBudget.derive(self._round_trip_s, secured, c, cfg.start_margin_s)
+        staging = self.staging.staging_s
         transits = staging_transits(self.plan, p0, t0 + staging, -math.inf, c)
         lim = cfg.preflight
         check_transit_bounds(self.plan.ids, p0, transits, lim.max_transit_m,
                              lim.max_transit_speed_mps or c.transit_speed_mps)
-        self.start_t = max(s.tf for s in transits) + cfg.start_margin_s
+        self.start_t = max(s.tf for s in transits) + self.staging.margin_s
+        self._notes.append(f"{self.staging.line()} (transits from t = {t0 + staging:.2f} s, "
+                           f"common start t = {self.start_t:.2f} s)")
         check_transits(self.plan, staging_transits(self.plan, p0, t0 + staging,
                                                    self.start_t, c))
+
+    def _secures(self, link: VehicleLink) -> bool:
+        """Whether `secure_link_loss` will set this vehicle's offboard-loss action."""
+        action = link.params.get("COM_OBL_RC_ACT")
+        return self._flight_params(link.params).get("COM_OBL_RC_ACT") != action
 
     def _take_origin_from(self, vid: int) -> None:
         """The mission origin := vehicle vid's EKF origin, said and used by every link."""
@@ -591,15 +650,30 @@ class GroundStation:
     def _check_vehicles(self) -> None:
         """Health, armed state, EKF origins and failsafe parameters of every vehicle."""
         lim = self.config.preflight
-        for link in self.links:  # GPS_RAW_INT is off at connect; home may be new since boot
-            link.request_message("GPS_RAW_INT")
-            link.request_message("HOME_POSITION")
+        sent = self.clock.now()
+        # GPS_RAW_INT is off at connect; home may be new since boot. Their answers time
+        # the vehicles' command round trips (`StagingBudget`).
+        asked = [(link.request_message("GPS_RAW_INT"), link.request_message("HOME_POSITION"))
+                 for link in self.links]
+        waiting = dict(enumerate(asked))  # link index → its requests not all answered
+        answered: list[float] = []
         # PX4 raises the pre-arm bit and its last health bits a moment after it leaves
-        # UNINIT: problems count once they outlast the health timeout.
+        # UNINIT: problems count once they outlast the health timeout. The answers are
+        # waited for as long as the agents would wait for a command.
         deadline = self.clock.now() + lim.health_timeout_s
-        while self.clock.now() < deadline and any(
-                health_problems(link.health(), lim.min_battery_pct) for link in self.links):
+        answer_by = sent + self.config.agent.command_timeout_s
+        while True:
+            now = self.clock.now()
+            for k, requests in list(waiting.items()):
+                if all(r.done for r in requests):
+                    answered.append(now - sent)
+                    del waiting[k]
+            unhealthy = any(health_problems(link.health(), lim.min_battery_pct)
+                            for link in self.links)
+            if not ((unhealthy and now < deadline) or (waiting and now < answer_by)):
+                break
             self._poll_all()
+        self._round_trip_s = max(answered) if answered and not waiting else math.nan
         said: dict[str, list[int]] = {}
         for vid, link in zip(self.plan.ids, self.links, strict=True):
             st = link.state()
@@ -754,7 +828,11 @@ class GroundStation:
         # transits checked in preflight are the ones flown; and the agents' timeout counts
         # from their start, as `run_agents` counts it in one process (the schedule it was
         # derived from shifted too).
-        self.start_t += self.clock.now() - t0
+        handover = self.clock.now() - t0
+        self.start_t += handover
+        self._notes.append(f"agent workers: {handover:.2f} s to take the vehicles over; the "
+                           f"staging and the common start moved as much (t = "
+                           f"{self.start_t:.2f} s)")
         self.workers.go(self.start_t, addresses, timeout_s)
         self.workers.wait(self._land_lost)
         return self._end_workers()
