@@ -21,6 +21,12 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from px4_sitl import FLEET_NICE
 
+#: PX4 parameters of a mock fleet whose flight is not a test of how a landing ends: the
+#: mock keeps PX4's COM_DISARM_LAND (2 s from touchdown to the auto disarm), and the ground
+#: station watches every vehicle until it is disarmed (`groundstation.fly.land_fleet`), so
+#: each flight of the suite waited those 2 s; landed and disarmed it still must be.
+QUICK_DISARM = (("COM_DISARM_LAND", 0.2),)
+
 #: Niceness of a mock fleet's own process in tests (`groundstation.fly.fly_sim`'s
 #: mock_nice): PX4's in the PX4 tests.
 SIMULATOR_NICE = FLEET_NICE
