@@ -19,7 +19,14 @@ from rich.console import Console
 from timing import QUICK_DISARM, SIMULATOR_NICE, flown_under, run_allowances
 
 from coordination.coordinator import OffsetSchedule
-from groundstation.fly import FlyConfig, controller_for, default_agent_config, fly_sim
+from groundstation.fly import (
+    START_MARGIN_MIN_S,
+    FlyConfig,
+    StagingBudget,
+    controller_for,
+    default_agent_config,
+    fly_sim,
+)
 from groundstation.live import LiveView
 from groundstation.staging import PreflightError, agent_segments, check_transits, staging_transits
 from offboard.agent import AgentConfig, Phase
@@ -121,6 +128,8 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     assert watcher.armed_seen
     assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
     assert seen["after_flight"] == (True, False) and not seen["fleet"].running
+    budget = seen["gs"].staging  # the pre-flight checks timed every vehicle's answers
+    assert 0.0 < budget.round_trip_s < FAST.agent.command_timeout_s, budget
     s = result.summary
     track_m, late_s = run_allowances(s, PLAN)  # what this run's own loop lateness adds
     assert s["vehicles_arrived"] == 3
@@ -162,6 +171,28 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     ports = seen["fleet"].config.ports
     assert ports_free([ports.api_send(i) for i in range(3)] + [ports.api_bind(i) for i in range(3)]
                       + [ports.gcs_send_port])
+
+
+def test_staging_budget_grows_with_the_round_trips_the_checks_measured():
+    """The staging budget is the pre-stream plus a round trip (and a control period) per
+    vehicle secured before the agents start and per staging command; the margin ten round
+    trips, never below its floor; a vehicle that did not answer falls back to the fixed
+    budget (two thirds of the command timeout, 2 s); a configured margin is kept."""
+    cfg = default_agent_config()
+    period = 1.0 / cfg.rate_hz
+    quiet = StagingBudget.derive(0.01, 3, cfg, None)
+    assert quiet.staging_s == pytest.approx(cfg.prestream_s + 5 * (0.01 + period))
+    assert quiet.margin_s == START_MARGIN_MIN_S
+    loaded = StagingBudget.derive(0.3, 3, cfg, None)
+    assert loaded.staging_s == pytest.approx(cfg.prestream_s + 5 * (0.3 + period))
+    assert loaded.margin_s == pytest.approx(10 * 0.3) and loaded.margin_s > quiet.margin_s
+    assert StagingBudget.derive(0.01, 0, cfg, None).staging_s < quiet.staging_s
+    silent = StagingBudget.derive(float("nan"), 3, cfg, None)
+    assert silent.staging_s == pytest.approx(cfg.prestream_s + 2 * cfg.command_timeout_s / 3)
+    assert silent.margin_s == 2.0
+    assert "no command round trip measured" in silent.line()
+    assert StagingBudget.derive(0.3, 3, cfg, 1.5).margin_s == 1.5
+    assert "slowest command round trip 300 ms" in loaded.line()
 
 
 def test_staging_refuses_transits_that_cross():
