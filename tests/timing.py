@@ -27,6 +27,12 @@ from px4_sitl import FLEET_NICE
 #: each flight of the suite waited those 2 s; landed and disarmed it still must be.
 QUICK_DISARM = (("COM_DISARM_LAND", 0.2),)
 
+
+def param_args(option: str, params: Sequence[tuple[str, float]] = QUICK_DISARM) -> list[str]:
+    """`params` as command-line options: `option` NAME=VALUE each (`coopmav sim --param`,
+    `coopmav fly --sim --mock-param`)."""
+    return [arg for name, value in params for arg in (option, f"{name}={value:g}")]
+
 #: Niceness of a mock fleet's own process in tests (`groundstation.fly.fly_sim`'s
 #: mock_nice): PX4's in the PX4 tests.
 SIMULATOR_NICE = FLEET_NICE
