@@ -830,9 +830,9 @@ class GroundStation:
         # derived from shifted too).
         handover = self.clock.now() - t0
         self.start_t += handover
-        self._notes.append(f"agent workers: {handover:.2f} s to take the vehicles over; the "
-                           f"staging and the common start moved as much (t = "
-                           f"{self.start_t:.2f} s)")
+        self._notes.append(f"worker hand-over: {handover:.2f} s for the agent workers to take "
+                           f"the vehicles over; the staging and the common start moved as much "
+                           f"(t = {self.start_t:.2f} s)")
         self.workers.go(self.start_t, addresses, timeout_s)
         self.workers.wait(self._land_lost)
         return self._end_workers()
@@ -1078,7 +1078,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             say: Callable[[str], None] | None = None,
             fleet_params: Sequence[tuple[str, float]] = (),
             mock_process: bool = False, mock_nice: int | None = None,
-            seed: int = 0) -> FlightResult:
+            seed: int = 0, mock_boot_s: float | None = None) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
     speed_factor: mock rate (1 = real time); the mission clock is the mock's simulated
@@ -1096,9 +1096,12 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     its own process too. mock_nice: that process's niceness (`sitl_mock.process.
     FleetProcess`; None: this one's) — tests give the simulated vehicles priority over
     other work, so a loaded machine does not starve the mock behind the mission's clock.
-    seed: the mock's seed (its EKF2-like estimate errors, wind and noise).
+    seed: the mock's seed (its EKF2-like estimate errors, wind and noise). mock_boot_s:
+    how long each mock vehicle reports it is booting (sim s; None: the mock's default,
+    `sitl_mock.defaults.BOOT_S`), which the pre-flight checks wait out.
     The mock is spawned in the mission frame, so a mission without an origin flies.
     """
+    from sitl_mock.defaults import BOOT_S
     from sitl_mock.dynamics import QuadrotorParams
     from sitl_mock.endpoint import PortPlan, free_udp_ports
     from sitl_mock.fleet import Fleet, FleetConfig
@@ -1120,7 +1123,8 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
         physics=physics if physics is not None else QuadrotorParams(),
         signing_key=keys.mission, signing_keys=tuple(
             (k + 1, keys.by_vehicle[vid]) for k, vid in enumerate(plan.ids)
-            if vid in keys.by_vehicle), params=tuple(fleet_params), seed=seed)
+            if vid in keys.by_vehicle), params=tuple(fleet_params), seed=seed,
+        boot_s=BOOT_S if mock_boot_s is None else mock_boot_s)
     fleet: Fleet | FleetProcess
     clock: Clock
     if mock_process:

@@ -28,6 +28,13 @@ from px4_sitl import FLEET_NICE
 QUICK_DISARM = (("COM_DISARM_LAND", 0.2),)
 
 
+#: `fly_sim`'s mock options for a flight that tests neither the vehicles' boot nor how a
+#: landing ends: QUICK_DISARM, and no boot (the mock reports UNINIT for its first
+#: `sitl_mock.defaults.BOOT_S`, 2 s, as PX4 SITL does for 3-5 s, and the pre-flight checks
+#: wait it out; `test_groundstation_preflight` tests that wait).
+QUICK_MOCK = {"fleet_params": QUICK_DISARM, "mock_boot_s": 0.0}
+
+
 def param_args(option: str, params: Sequence[tuple[str, float]] = QUICK_DISARM) -> list[str]:
     """`params` as command-line options: `option` NAME=VALUE each (`coopmav sim --param`,
     `coopmav fly --sim --mock-param`)."""
