@@ -33,7 +33,6 @@ from pathlib import Path
 
 from groundstation import settings
 from offboard.errors import LinkError
-from sitl_mock.cli import param_option
 from sitl_mock.keyfile import SigningKeys, key_option
 
 #: Subcommands other packages provide through `register(subparsers)`: the one registry of
@@ -356,8 +355,7 @@ def cmd_fly(args, *, quiet_layout: bool = False) -> int:
                          free_ports=False, say=_progress,
                          gcs_forward=args.gcs_forward or ("127.0.0.1", GCS_PORT),
                          on_start=web.attach if web is not None else None,
-                         mock_process=layout.mock_process, seed=args.seed,
-                         fleet_params=tuple(getattr(args, "mock_param", ())))
+                         mock_process=layout.mock_process, seed=args.seed)
     else:
         urls = args.connect or [v.url for v in fp.plan.mission.vehicles]
         if any(u is None for u in urls):
@@ -794,10 +792,6 @@ def build_parser(commands_only: bool = False, command: str | None = None
                         "(groundstation.layout; the choice is printed)")
     p.add_argument("--seed", type=int, default=0,
                    help="with --sim: seed of the mock's estimate errors, wind and noise (0)")
-    p.add_argument("--mock-param", type=param_option, action="append", default=[],
-                   metavar="NAME=VALUE",
-                   help="with --sim: PX4 parameter of every mock vehicle (repeatable; "
-                        "`coopmav sim --param`)")
     p.add_argument("--speed-factor", type=_positive, default=1.0,
                    help="mission clock (and --sim mock) speed vs real time (1)")
     p.add_argument("--tlog-port", type=int, default=GCS_PORT,

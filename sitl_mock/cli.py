@@ -47,16 +47,14 @@ def _origin(text: str) -> GeoOrigin:
         raise argparse.ArgumentTypeError(f"--origin: expected LAT,LON,ALT ({exc})") from None
 
 
-def param_option(text: str) -> tuple[str, float]:
-    """A PX4 parameter override option's NAME=VALUE (`--param`, `coopmav fly --sim
-    --mock-param`)."""
+def _param(text: str) -> tuple[str, float]:
     name, sep, value = text.partition("=")
     try:
         if not sep:
             raise ValueError
         return name.strip(), float(value)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected NAME=VALUE, got {text!r}") from None
+        raise argparse.ArgumentTypeError(f"--param: expected NAME=VALUE, got {text!r}") from None
 
 
 def add_arguments(parser: argparse.ArgumentParser) -> None:
@@ -75,7 +73,7 @@ def add_arguments(parser: argparse.ArgumentParser) -> None:
     parser.add_argument("--gcs-bind-base", type=int, default=18570)
     parser.add_argument("--gcs-port", type=int, default=14550)
     parser.add_argument("--no-gcs", action="store_true", help="no GCS link")
-    parser.add_argument("--param", type=param_option, action="append", default=[],
+    parser.add_argument("--param", type=_param, action="append", default=[],
                         metavar="NAME=VALUE", help="PX4 parameter override (repeatable)")
     parser.add_argument("--signing-key", type=key_option, action="append", default=[],
                         metavar="[ID:]FILE",

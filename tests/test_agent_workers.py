@@ -20,7 +20,7 @@ import sys
 import threading
 
 import pytest
-from timing import QUICK_MOCK, SIMULATOR_NICE, flown_under, run_allowances
+from timing import NO_BOOT, SIMULATOR_NICE, flown_under, run_allowances
 
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
 from groundstation.workers import WORKER_PRIORITY, split_fleet
@@ -45,7 +45,7 @@ def test_the_fleet_splits_into_contiguous_near_equal_groups():
 def test_four_vehicles_over_two_worker_processes_fly_coordinated(tmp_path):
     seen = {}
     result = fly_sim(PLAN, tmp_path, config=SPLIT, mock_nice=SIMULATOR_NICE,
-                     on_start=lambda gs, fleet: seen.update(gs=gs), **QUICK_MOCK)
+                     on_start=lambda gs, fleet: seen.update(gs=gs), **NO_BOOT)
     s = result.summary
     flown = flown_under(s)
     assert not result.interrupted
@@ -90,7 +90,7 @@ def test_a_worker_killed_mid_flight_has_its_vehicles_landed_by_the_ground_statio
         threading.Thread(target=kill, name="test-kill", daemon=True).start()
 
     result = fly_sim(PLAN, tmp_path, config=SPLIT, on_start=kill_later,
-                     mock_nice=SIMULATOR_NICE, **QUICK_MOCK)
+                     mock_nice=SIMULATOR_NICE, **NO_BOOT)
     assert "pid" in killed
     first, second = split_fleet(PLAN.ids, 2)
     by_id = dict(zip(PLAN.ids, result.reports, strict=True))
@@ -121,7 +121,7 @@ def test_ctrl_c_reaches_the_workers_and_lands_every_vehicle(tmp_path):
         threading.Thread(target=interrupt, name="test-interrupt", daemon=True).start()
 
     result = fly_sim(PLAN, tmp_path, config=SPLIT, on_start=interrupt_later,
-                     mock_nice=SIMULATOR_NICE, **QUICK_MOCK)
+                     mock_nice=SIMULATOR_NICE, **NO_BOOT)
     assert result.interrupted
     assert all(r.phase is Phase.ABORTED for r in result.reports), result.reports
     assert all("interrupted" in r.reason for r in result.reports), result.reports

@@ -13,7 +13,7 @@ import time
 
 import numpy as np
 import pytest
-from timing import QUICK_MOCK
+from timing import NO_BOOT
 
 zenoh = pytest.importorskip(
     "zenoh", reason="eclipse-zenoh is not installed (pip install 'coopmav[zenoh]')")
@@ -296,7 +296,7 @@ def test_mock_flight_of_three_vehicles_over_zenoh_arrives_coordinated(tmp_path):
     config = FlyConfig(agent=default_agent_config(hold_s=0.5), gamma_transport="zenoh")
     result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=config,
                      on_start=lambda gs, fleet: seen.setdefault("gs", gs),
-                     **QUICK_MOCK)
+                     **NO_BOOT)
     assert all(isinstance(tr, ZenohGammaTransport) for tr in seen["gs"].transports)
     assert [r.phase for r in result.reports] == [Phase.DONE] * 3, result.reports
     s = result.summary

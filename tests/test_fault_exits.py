@@ -20,7 +20,6 @@ import time
 
 import pytest
 from faultkit import MOCK_ALTITUDE_M, GcsWatch, Relay, coopmav, lanes, stop, wait_for_line
-from timing import param_args
 
 from groundstation.report import read_run_info
 from offboard.cycle_log import read_cycle_log
@@ -34,7 +33,7 @@ def _sim(ports: PortPlan, *extra: str):
                    "--api-bind-base", str(ports.api_bind_base),
                    "--api-send-base", str(ports.api_send_base),
                    "--gcs-bind-base", str(ports.gcs_bind_base),
-                   "--gcs-port", str(ports.gcs_send_port), *param_args("--param"), *extra)
+                   "--gcs-port", str(ports.gcs_send_port), "--boot", "0", *extra)
     wait_for_line(proc, "serving")
     return proc
 
@@ -103,7 +102,7 @@ def test_sighup_to_fly_sim_lands_the_in_process_fleet_before_it_stops(tmp_path):
     out = tmp_path / "run"
     (gcs,) = free_udp_ports(1)
     fly = coopmav("fly", str(mission), "--plan", str(plan), "--sim", "--out", str(out),
-                  "--no-live", "--gcs-forward", f"127.0.0.1:{gcs}", *param_args("--mock-param"))
+                  "--no-live", "--gcs-forward", f"127.0.0.1:{gcs}")
     try:
         deadline = time.monotonic() + 60.0
         while not (_tracking(out, 1) and _tracking(out, 2)):

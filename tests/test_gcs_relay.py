@@ -13,7 +13,6 @@ import pytest
 from faultkit import MOCK_ALTITUDE_M, coopmav, lanes, stop, wait_for_line
 from pymavlink import mavutil
 from test_sitl_mavproxy import MavProxy, _mavproxy_installed
-from timing import param_args
 
 from offboard.frames import GeodeticPoint, geodetic_to_enu
 from planner.plan import Plan
@@ -53,7 +52,7 @@ def test_mavproxy_through_the_relay_sees_every_vehicle_fly(tmp_path):
                   "--api-bind-base", str(ports.api_bind_base),
                   "--api-send-base", str(ports.api_send_base),
                   "--gcs-bind-base", str(ports.gcs_bind_base),
-                  "--gcs-port", str(ports.gcs_send_port), *param_args("--param"))
+                  "--gcs-port", str(ports.gcs_send_port), "--boot", "0")
     mp = MavProxy(mavproxy_port, tmp_path)
     out = tmp_path / "run"
     args = ["fly", str(mission), "--plan", str(plan_path), "--out", str(out), "--no-live",

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 from rich.console import Console
-from timing import QUICK_MOCK, SIMULATOR_NICE, flown_under, run_allowances
+from timing import NO_BOOT, SIMULATOR_NICE, flown_under, run_allowances
 
 from coordination.coordinator import OffsetSchedule
 from groundstation.fly import (
@@ -116,7 +116,7 @@ def test_flies_a_coordinated_mission_and_writes_the_run(tmp_path):
     t_fly = time.monotonic()
     try:
         result = fly_sim(PLAN, tmp_path, speed_factor=2.0, config=FAST, on_start=on_start,
-                         gcs_forward=("127.0.0.1", watch_port), **QUICK_MOCK)
+                         gcs_forward=("127.0.0.1", watch_port), **NO_BOOT)
     finally:
         watcher.stop.set()
         watcher.join(timeout=10.0)
@@ -280,7 +280,7 @@ def test_a_mock_fleet_in_its_own_process_flies_the_mission(tmp_path):
     plan = straight_plan(abreast(2, spacing=3.0, length=6.0, duration=4.0, altitude=2.0))
     fleets = []
     result = fly_sim(plan, tmp_path, config=FlyConfig(agent=default_agent_config(hold_s=0.5)),
-                     mock_process=True, mock_nice=SIMULATOR_NICE, **QUICK_MOCK,
+                     mock_process=True, mock_nice=SIMULATOR_NICE, **NO_BOOT,
                      on_start=lambda gs, fleet: fleets.append(fleet))
     own = os.getpriority(os.PRIO_PROCESS, 0)  # what a process may not lower without root
     may = SIMULATOR_NICE if os.geteuid() == 0 else max(own, SIMULATOR_NICE)

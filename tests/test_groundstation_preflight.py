@@ -13,7 +13,7 @@ import json
 import numpy as np
 import pytest
 from rich.console import Console
-from timing import QUICK_DISARM, QUICK_MOCK
+from timing import NO_BOOT
 
 from groundstation.fly import FlyConfig, GroundStation, default_agent_config, fly_sim
 from groundstation.live import LiveView
@@ -162,7 +162,7 @@ def test_a_refused_arm_shows_the_autopilots_words_next_to_coopmavs(tmp_path):
     said: list[str] = []
     result = fly_sim(_plan(1), tmp_path, speed_factor=SPEED, say=said.append,
                      config=FlyConfig(agent=default_agent_config(hold_s=0.5)),
-                     fleet_params=(("MAV_FWDEXTSP", 0), *QUICK_DISARM), mock_boot_s=0.0,
+                     fleet_params=(("MAV_FWDEXTSP", 0),), **NO_BOOT,
                      on_start=lambda gs, fleet: seen.update(gs=gs))
     (report,) = result.reports
     assert report.phase.value == "aborted" and report.reason.startswith("arm refused")
@@ -193,7 +193,7 @@ def test_a_refused_arm_shows_the_autopilots_words_next_to_coopmavs(tmp_path):
 def test_one_vehicle_flies_and_gets_a_full_report(tmp_path):
     # At the file's SPEED: the mission clock is the in-process mock's simulated time, so a
     # loaded machine slows both, and nothing here is a tracking bound.
-    result = fly_sim(_plan(1), tmp_path, speed_factor=SPEED, **QUICK_MOCK,
+    result = fly_sim(_plan(1), tmp_path, speed_factor=SPEED, **NO_BOOT,
                      config=FlyConfig(agent=default_agent_config(hold_s=0.5)))
     s = result.summary
     assert "error" not in s, s

@@ -339,7 +339,8 @@ def _lines_mission(n: int) -> str:
 
 class SimProcess:
     """`coopmav sim` (python -m sitl_mock) with n vehicles on free ports, in real time in a
-    process of its own — as PX4 runs, on its own clock; `fly_args` connect to it."""
+    process of its own — as PX4 runs, on its own clock; `fly_args` connect to it. Its
+    vehicles need no boot (`coopmav sim --boot 0`)."""
 
     def __init__(self, tmp_path: Path, n: int, *extra: str) -> None:
         self.plan = PortPlan.random_free(n)
@@ -348,7 +349,8 @@ class SimProcess:
         self.proc = subprocess.Popen(
             [sys.executable, "-m", "sitl_mock", "--vehicles", str(n), "--no-gcs", "--layout",
              "line:3", "--api-bind-base", str(self.plan.api_bind_base), "--api-send-base",
-             str(self.plan.api_send_base), *extra], cwd=ROOT, stdout=subprocess.PIPE,
+             str(self.plan.api_send_base), "--boot", "0", *extra],
+            cwd=ROOT, stdout=subprocess.PIPE,
             text=True, env=dict(os.environ, PYTHONPATH=str(ROOT)))
         assert "vehicle 0" in self.proc.stdout.readline()
         self.ports = [self.plan.api_send(i) for i in range(n)]

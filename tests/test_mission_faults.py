@@ -16,7 +16,7 @@ import threading
 import numpy as np
 import pytest
 from faultkit import Relay, mock_fleet
-from timing import QUICK_MOCK, at, run_allowances
+from timing import NO_BOOT, at, run_allowances
 
 from groundstation.fly import FlyConfig, GroundStation, default_agent_config, fly_sim
 from groundstation.report import load_vehicle
@@ -83,7 +83,7 @@ def test_link_dies_mid_mission_vehicle_fails_safe_others_finish(tmp_path):
 @pytest.mark.slow
 def test_thirty_percent_gamma_loss_completes(tmp_path):
     cfg = dataclasses.replace(FAST, gamma_drop=0.3)
-    result = fly_sim(PLAN, tmp_path, speed_factor=SPEED, config=cfg, **QUICK_MOCK)
+    result = fly_sim(PLAN, tmp_path, speed_factor=SPEED, config=cfg, **NO_BOOT)
     s = result.summary
     assert s["vehicles_arrived"] == 3
     assert s["arrival_spread_s"] is not None
@@ -103,7 +103,7 @@ def test_vehicle_pushed_by_wind_makes_the_others_slow_down(tmp_path):
         at(gs.clock, gs.start_t + 1.0, on)
 
     result = fly_sim(PLAN, tmp_path, speed_factor=SPEED, config=FAST, on_start=gust,
-                     **QUICK_MOCK)
+                     **NO_BOOT)
     s = result.summary
     assert s["vehicles_arrived"] == 3
     assert s["min_separation_m"] >= PLAN.mission.separation.distance
@@ -129,7 +129,7 @@ def test_ctrl_c_lands_every_vehicle_and_leaves_nothing_running(tmp_path):
         at(gs.clock, gs.start_t + 1.0, _thread.interrupt_main)
 
     result = fly_sim(PLAN, tmp_path, speed_factor=SPEED, config=FAST, on_start=interrupt_later,
-                     **QUICK_MOCK)
+                     **NO_BOOT)
     assert result.interrupted
     modes = [c.mode_name() for c in seen["fleet"].commanders]
     assert modes == ["AUTO.LAND"] * 3

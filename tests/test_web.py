@@ -22,7 +22,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from timing import QUICK_MOCK, SIMULATOR_NICE, flown_under
+from timing import NO_BOOT, SIMULATOR_NICE, flown_under
 
 from groundstation.fly import FlyConfig, default_agent_config, fly_sim
 from groundstation.report import load_vehicle
@@ -286,7 +286,7 @@ def test_browser_follows_a_mock_flight_live(tmp_path):
     try:
         result = fly_sim(straight_plan(abreast(3, spacing=3.0, length=12.0, duration=8.0,
                                                altitude=2.0)),
-                         tmp_path, config=cfg, on_start=on_start, **QUICK_MOCK)
+                         tmp_path, config=cfg, on_start=on_start, **NO_BOOT)
     finally:
         watcher.join(timeout=180.0)
         web.stop()
@@ -377,7 +377,7 @@ def test_view_follows_a_flight_whose_agents_fly_in_worker_processes(tmp_path):
     watcher.start()
     try:
         result = fly_sim(plan, tmp_path, config=cfg, on_start=on_start,
-                         mock_nice=SIMULATOR_NICE, **QUICK_MOCK)
+                         mock_nice=SIMULATOR_NICE, **NO_BOOT)
     finally:
         flown.set()
         watcher.join(timeout=60.0)

@@ -21,24 +21,13 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from px4_sitl import FLEET_NICE
 
-#: PX4 parameters of a mock fleet whose flight is not a test of how a landing ends: the
-#: mock keeps PX4's COM_DISARM_LAND (2 s from touchdown to the auto disarm), and the ground
-#: station watches every vehicle until it is disarmed (`groundstation.fly.land_fleet`), so
-#: each flight of the suite waited those 2 s; landed and disarmed it still must be.
-QUICK_DISARM = (("COM_DISARM_LAND", 0.2),)
+#: `fly_sim`'s mock option for a flight that does not test the vehicles' boot: the mock
+#: reports UNINIT for its first `sitl_mock.defaults.BOOT_S` (2 s, as PX4 SITL does for 3-5 s)
+#: and the pre-flight checks wait it out (`test_groundstation_preflight` tests that wait).
+#: (Its COM_DISARM_LAND stays PX4's 2 s: a vehicle skimming the ground as its transit
+#: begins, its estimate a few cm off, touches down again, and 0.2 s disarmed one.)
+NO_BOOT = {"mock_boot_s": 0.0}
 
-
-#: `fly_sim`'s mock options for a flight that tests neither the vehicles' boot nor how a
-#: landing ends: QUICK_DISARM, and no boot (the mock reports UNINIT for its first
-#: `sitl_mock.defaults.BOOT_S`, 2 s, as PX4 SITL does for 3-5 s, and the pre-flight checks
-#: wait it out; `test_groundstation_preflight` tests that wait).
-QUICK_MOCK = {"fleet_params": QUICK_DISARM, "mock_boot_s": 0.0}
-
-
-def param_args(option: str, params: Sequence[tuple[str, float]] = QUICK_DISARM) -> list[str]:
-    """`params` as command-line options: `option` NAME=VALUE each (`coopmav sim --param`,
-    `coopmav fly --sim --mock-param`)."""
-    return [arg for name, value in params for arg in (option, f"{name}={value:g}")]
 
 #: Niceness of a mock fleet's own process in tests (`groundstation.fly.fly_sim`'s
 #: mock_nice): PX4's in the PX4 tests.
