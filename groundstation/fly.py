@@ -136,11 +136,13 @@ LAST_WORDS_S = 0.5
 STAGING_ROUND_TRIPS = 2
 #: The common start's margin, in the worst command round trip the pre-flight checks
 #: measured (`StagingBudget`), and its least value (s): it takes what the staging does
-#: besides its round trips (the agents built, the collector's pass before their loop, a
-#: thread waiting for a core), which a loaded machine stretches as it stretches the
-#: round trips.
+#: besides its round trips (the agents built, the collector's full pass before their loop,
+#: a thread waiting for a core), which a loaded machine stretches as it stretches the
+#: round trips. On a real-time mission clock (a mock or PX4 in a process of its own) the
+#: transits of the suite's flights began up to 0.6 s after the budget (load 5-8; never
+#: late on the in-process mock's clock, which stalls with the ground station).
 START_MARGIN_ROUND_TRIPS = 10.0
-START_MARGIN_MIN_S = 0.75
+START_MARGIN_MIN_S = 1.5
 
 
 def default_agent_config(**overrides) -> AgentConfig:
