@@ -391,8 +391,9 @@ def _figures(run_dir: Path, info: RunInfo, tl: Timeline, t_ref: float) -> list[t
     out once (`Figure.tight_layout`) and drawn once, straight into its PNG at `FIGURE_DPI`
     (`FigureCanvasAgg.print_png`): `Figure.savefig` after a tight layout draws it twice, as
     `tight_layout` leaves a placeholder layout engine, for which `print_figure` first draws
-    the figure to place its artists (matplotlib 3.11; 20-35 % of a report's figures,
-    `bench/bench_report.py`)."""
+    the figure to place its artists (matplotlib 3.11). `bench/bench_report.py`, the
+    chapter 6 run: the seven figures 0.87 of the time they took drawn twice (1.05 against
+    1.22 s, load 2.5-3.3), 0.76 on a 180 s flight."""
     from matplotlib.backends.backend_agg import FigureCanvasAgg
     from matplotlib.figure import Figure
 
