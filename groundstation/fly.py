@@ -131,6 +131,18 @@ AIRFRAME_PARAMS = ("SIH_MASS", "SIH_KDV", "MC_YAW_P")
 DATALINK_PARAMS = ("NAV_DLL_ACT", "COM_DL_LOSS_T")
 #: Seconds (mission clock) the links are still heard after a vehicle stopped short.
 LAST_WORDS_S = 0.5
+#: Command round trips of an agent's staging after its pre-stream: OFFBOARD, then arming,
+#: each awaited until the vehicle shows it (`offboard.agent`).
+STAGING_ROUND_TRIPS = 2
+#: The common start's margin, in the worst command round trip the pre-flight checks
+#: measured (`StagingBudget`), and its least value (s): it takes what the staging does
+#: besides its round trips (the agents built, the collector's full pass before their loop,
+#: a thread waiting for a core), which a loaded machine stretches as it stretches the
+#: round trips. On a real-time mission clock (a mock or PX4 in a process of its own) the
+#: transits of the suite's flights began up to 0.6 s after the budget (load 5-8; never
+#: late on the in-process mock's clock, which stalls with the ground station).
+START_MARGIN_ROUND_TRIPS = 10.0
+START_MARGIN_MIN_S = 1.5
 
 
 def default_agent_config(**overrides) -> AgentConfig:
@@ -148,7 +160,9 @@ class FlyConfig:
     agent: per-agent timing (rate, prestream, hold, timeouts). gains / capability: the γ law
     (6.5) and its bounds (2.19). gamma_timeout_s: neighbour expiry. gamma_drop: injected
     loss of received γ packets (fault tests). connect_timeout_s: per vehicle.
-    start_margin_s: added to the slowest staging estimate to fix the common start time.
+    start_margin_s: added to the slowest staging estimate to fix the common start time;
+    None: derived from the command round trips the pre-flight checks measured
+    (`StagingBudget`).
     schedules: vehicle id → `OffsetSchedule` (on-line offsets). tlog_port: UDP port of the
     vehicles' GCS stream to record as telemetry.tlog (None: no tlog); gcs_forward: relay
     that stream to a GCS there (`TlogRecorder`). live: rich table. signing: MAVLink 2
@@ -174,7 +188,7 @@ class FlyConfig:
     gamma_timeout_s: float = 0.5
     gamma_drop: float = 0.0
     connect_timeout_s: float = 10.0
-    start_margin_s: float = 2.0
+    start_margin_s: float | None = None
     schedules: Mapping[int, OffsetSchedule] = field(default_factory=dict)
     tlog_port: int | None = None
     gcs_forward: tuple[str, int] | None = None
@@ -417,6 +431,42 @@ def build_agent(vid: int, link: VehicleLink, transport: GammaEndpoint, law: Coor
                                log=CycleLog(out_dir / f"vehicle_{vid}.jsonl"), start_t=start_t)
 
 
+@dataclass(frozen=True)
+class StagingBudget:
+    """How long the ground station gives the agents to stage (mission-clock seconds):
+    from the end of the pre-flight checks to every transit's start (`staging_s`), then
+    `margin_s` after the slowest transit to the common start. Derived from `round_trip_s`,
+    the slowest answer (COMMAND_ACK) of any vehicle to the checks' requests: the staging
+    is the agents' pre-stream, then a round trip for each of the `secured` vehicles whose
+    offboard-loss action is set before they start (one PARAM_SET after another,
+    `secure_link_loss`) and `STAGING_ROUND_TRIPS` per agent, each and a control period
+    (an agent sees an answer at its next cycle); the margin
+    `START_MARGIN_ROUND_TRIPS` round trips, at least `START_MARGIN_MIN_S` (or
+    `FlyConfig.start_margin_s`). Without a measured round trip (a vehicle did not answer in
+    time): two thirds of the agents' command timeout for the commands and a margin of 2 s."""
+
+    round_trip_s: float
+    staging_s: float
+    margin_s: float
+
+    @classmethod
+    def derive(cls, round_trip_s: float, secured: int, agent: AgentConfig,
+               margin_s: float | None) -> StagingBudget:
+        if math.isfinite(round_trip_s):
+            commands = (secured + STAGING_ROUND_TRIPS) * (round_trip_s + 1.0 / agent.rate_hz)
+            derived = max(START_MARGIN_MIN_S, START_MARGIN_ROUND_TRIPS * round_trip_s)
+        else:
+            commands, derived = 2.0 * agent.command_timeout_s / 3.0, 2.0
+        return cls(round_trip_s, agent.prestream_s + commands,
+                   derived if margin_s is None else margin_s)
+
+    def line(self) -> str:
+        measured = (f"slowest command round trip {1e3 * self.round_trip_s:.0f} ms"
+                    if math.isfinite(self.round_trip_s) else "no command round trip measured")
+        return (f"staging: {measured}; the transits start {self.staging_s:.2f} s after the "
+                f"checks, the common start {self.margin_s:.2f} s after the slowest")
+
+
 class GroundStation:
     """Fly `plan` on the vehicles at `urls` (one per plan vehicle, same order); see the
     module docstring. The constructor does no I/O."""
@@ -446,6 +496,8 @@ class GroundStation:
         self.coordinators: list[ConsensusCoordinator] = []
         self.agents: list[VehicleAgent] = []
         self.start_t = math.nan
+        self.staging: StagingBudget | None = None  # set by `preflight`
+        self._round_trip_s = math.nan  # the checks' slowest COMMAND_ACK (`_check_vehicles`)
         self.interrupted = False
         self.exits: list[ExitState] = []
         self._tlog: TlogRecorder | None = None
@@ -524,14 +576,23 @@ class GroundStation:
             raise PreflightError("staging: a vehicle reports no position")
         t0 = self.clock.now()
         c = cfg.agent
-        staging = c.prestream_s + 2.0 * c.command_timeout_s / 3.0
+        secured = sum(self._secures(link) for link in self.links)
+        self.staging = StagingBudget.derive(self._round_trip_s, secured, c, cfg.start_margin_s)
+        staging = self.staging.staging_s
         transits = staging_transits(self.plan, p0, t0 + staging, -math.inf, c)
         lim = cfg.preflight
         check_transit_bounds(self.plan.ids, p0, transits, lim.max_transit_m,
                              lim.max_transit_speed_mps or c.transit_speed_mps)
-        self.start_t = max(s.tf for s in transits) + cfg.start_margin_s
+        self.start_t = max(s.tf for s in transits) + self.staging.margin_s
+        self._notes.append(f"{self.staging.line()} (transits from t = {t0 + staging:.2f} s, "
+                           f"common start t = {self.start_t:.2f} s)")
         check_transits(self.plan, staging_transits(self.plan, p0, t0 + staging,
                                                    self.start_t, c))
+
+    def _secures(self, link: VehicleLink) -> bool:
+        """Whether `secure_link_loss` will set this vehicle's offboard-loss action."""
+        action = link.params.get("COM_OBL_RC_ACT")
+        return self._flight_params(link.params).get("COM_OBL_RC_ACT") != action
 
     def _take_origin_from(self, vid: int) -> None:
         """The mission origin := vehicle vid's EKF origin, said and used by every link."""
@@ -591,15 +652,30 @@ class GroundStation:
     def _check_vehicles(self) -> None:
         """Health, armed state, EKF origins and failsafe parameters of every vehicle."""
         lim = self.config.preflight
-        for link in self.links:  # GPS_RAW_INT is off at connect; home may be new since boot
-            link.request_message("GPS_RAW_INT")
-            link.request_message("HOME_POSITION")
+        sent = self.clock.now()
+        # GPS_RAW_INT is off at connect; home may be new since boot. Their answers time
+        # the vehicles' command round trips (`StagingBudget`).
+        asked = [(link.request_message("GPS_RAW_INT"), link.request_message("HOME_POSITION"))
+                 for link in self.links]
+        waiting = dict(enumerate(asked))  # link index → its requests not all answered
+        answered: list[float] = []
         # PX4 raises the pre-arm bit and its last health bits a moment after it leaves
-        # UNINIT: problems count once they outlast the health timeout.
+        # UNINIT: problems count once they outlast the health timeout. The answers are
+        # waited for as long as the agents would wait for a command.
         deadline = self.clock.now() + lim.health_timeout_s
-        while self.clock.now() < deadline and any(
-                health_problems(link.health(), lim.min_battery_pct) for link in self.links):
+        answer_by = sent + self.config.agent.command_timeout_s
+        while True:
+            now = self.clock.now()
+            for k, requests in list(waiting.items()):
+                if all(r.done for r in requests):
+                    answered.append(now - sent)
+                    del waiting[k]
+            unhealthy = any(health_problems(link.health(), lim.min_battery_pct)
+                            for link in self.links)
+            if not ((unhealthy and now < deadline) or (waiting and now < answer_by)):
+                break
             self._poll_all()
+        self._round_trip_s = max(answered) if answered and not waiting else math.nan
         said: dict[str, list[int]] = {}
         for vid, link in zip(self.plan.ids, self.links, strict=True):
             st = link.state()
@@ -754,7 +830,11 @@ class GroundStation:
         # transits checked in preflight are the ones flown; and the agents' timeout counts
         # from their start, as `run_agents` counts it in one process (the schedule it was
         # derived from shifted too).
-        self.start_t += self.clock.now() - t0
+        handover = self.clock.now() - t0
+        self.start_t += handover
+        self._notes.append(f"worker hand-over: {handover:.2f} s for the agent workers to take "
+                           f"the vehicles over; the staging and the common start moved as much "
+                           f"(t = {self.start_t:.2f} s)")
         self.workers.go(self.start_t, addresses, timeout_s)
         self.workers.wait(self._land_lost)
         return self._end_workers()
@@ -1000,7 +1080,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             say: Callable[[str], None] | None = None,
             fleet_params: Sequence[tuple[str, float]] = (),
             mock_process: bool = False, mock_nice: int | None = None,
-            seed: int = 0) -> FlightResult:
+            seed: int = 0, mock_boot_s: float | None = None) -> FlightResult:
     """Start an in-process mock fleet at the plan's start positions and fly `plan` on it.
 
     speed_factor: mock rate (1 = real time); the mission clock is the mock's simulated
@@ -1018,9 +1098,12 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     its own process too. mock_nice: that process's niceness (`sitl_mock.process.
     FleetProcess`; None: this one's) — tests give the simulated vehicles priority over
     other work, so a loaded machine does not starve the mock behind the mission's clock.
-    seed: the mock's seed (its EKF2-like estimate errors, wind and noise).
+    seed: the mock's seed (its EKF2-like estimate errors, wind and noise). mock_boot_s:
+    how long each mock vehicle reports it is booting (sim s; None: the mock's default,
+    `sitl_mock.defaults.BOOT_S`), which the pre-flight checks wait out.
     The mock is spawned in the mission frame, so a mission without an origin flies.
     """
+    from sitl_mock.defaults import BOOT_S
     from sitl_mock.dynamics import QuadrotorParams
     from sitl_mock.endpoint import PortPlan, free_udp_ports
     from sitl_mock.fleet import Fleet, FleetConfig
@@ -1042,7 +1125,8 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
         physics=physics if physics is not None else QuadrotorParams(),
         signing_key=keys.mission, signing_keys=tuple(
             (k + 1, keys.by_vehicle[vid]) for k, vid in enumerate(plan.ids)
-            if vid in keys.by_vehicle), params=tuple(fleet_params), seed=seed)
+            if vid in keys.by_vehicle), params=tuple(fleet_params), seed=seed,
+        boot_s=BOOT_S if mock_boot_s is None else mock_boot_s)
     fleet: Fleet | FleetProcess
     clock: Clock
     if mock_process:

@@ -33,7 +33,7 @@ def _sim(ports: PortPlan, *extra: str):
                    "--api-bind-base", str(ports.api_bind_base),
                    "--api-send-base", str(ports.api_send_base),
                    "--gcs-bind-base", str(ports.gcs_bind_base),
-                   "--gcs-port", str(ports.gcs_send_port), *extra)
+                   "--gcs-port", str(ports.gcs_send_port), "--boot", "0", *extra)
     wait_for_line(proc, "serving")
     return proc
 

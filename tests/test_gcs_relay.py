@@ -52,7 +52,7 @@ def test_mavproxy_through_the_relay_sees_every_vehicle_fly(tmp_path):
                   "--api-bind-base", str(ports.api_bind_base),
                   "--api-send-base", str(ports.api_send_base),
                   "--gcs-bind-base", str(ports.gcs_bind_base),
-                  "--gcs-port", str(ports.gcs_send_port))
+                  "--gcs-port", str(ports.gcs_send_port), "--boot", "0")
     mp = MavProxy(mavproxy_port, tmp_path)
     out = tmp_path / "run"
     args = ["fly", str(mission), "--plan", str(plan_path), "--out", str(out), "--no-live",

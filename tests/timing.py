@@ -21,6 +21,14 @@ from collections.abc import Callable, Sequence
 import numpy as np
 from px4_sitl import FLEET_NICE
 
+#: `fly_sim`'s mock option for a flight that does not test the vehicles' boot: the mock
+#: reports UNINIT for its first `sitl_mock.defaults.BOOT_S` (2 s, as PX4 SITL does for 3-5 s)
+#: and the pre-flight checks wait it out (`test_groundstation_preflight` tests that wait).
+#: (Its COM_DISARM_LAND stays PX4's 2 s: a vehicle skimming the ground as its transit
+#: begins, its estimate a few cm off, touches down again, and 0.2 s disarmed one.)
+NO_BOOT = {"mock_boot_s": 0.0}
+
+
 #: Niceness of a mock fleet's own process in tests (`groundstation.fly.fly_sim`'s
 #: mock_nice): PX4's in the PX4 tests.
 SIMULATOR_NICE = FLEET_NICE
