@@ -9,10 +9,11 @@ fleet in the ground station's process, all agents stepped by one thread at 50 Hz
 "process" (--mock-process) — the mock in a process of its own; "workers"
 (--agent-processes W) — the mock in its own process and the agents in W worker processes
 (`groundstation.workers`). Printed per row: the mock's real-time factor (simulated /
-wall seconds), the control loop rate (median over vehicles of 1/median cycle period, and
-the slowest vehicle's mean rate, cycles over its logged span, over the flight and while
-tracking — when γ flows between all of them), p99 loop jitter, CPU of
-the whole run — the ground station and every child process it waited for (mock, workers)
+wall seconds) and the niceness its process ran at (`groundstation.fly.MOCK_PRIORITY`;
+— in the ground station's process), the control loop rate (median over vehicles of
+1/median cycle period, and the slowest vehicle's mean rate, cycles over its logged span,
+over the flight and while tracking — when γ flows between all of them), p99 loop jitter,
+CPU of the whole run — the ground station and every child process it waited for (mock, workers)
 — in cores (CPU seconds per wall second) and per vehicle, measured and scaled to real
 time (÷ mock RTF: on a shared machine a starved run does its work slower, so the
 measured figure says what it got, the scaled one what the fleet needs), mission success (arrived,
@@ -80,7 +81,8 @@ def run(n: int, out: Path, mock_process: bool | None = None,
     s = result.summary
     name = layout + (f" ×{agent_processes}" if agent_processes > 1 else "")
     return {"n": n, "mock": f"auto: {name}" if auto else name, "group": "auto" if auto else name,
-            "rtf": s.get("mock_realtime_factor"), "wall_s": wall, "cpu": cpu / wall,
+            "rtf": s.get("mock_realtime_factor"), "nice": s.get("mock_niceness"),
+            "wall_s": wall, "cpu": cpu / wall,
             "cpu_vehicle": cpu / wall / n,
             "cpu_vehicle_1x": (cpu / wall / n / s["mock_realtime_factor"]
                                if s.get("mock_realtime_factor") else None),
@@ -128,8 +130,8 @@ def main() -> int:
     rows = [run(n, out, mock, w) for mock, w in layouts for n in args.sizes]
     print(f"mission benchmark (runs in {out}; {os.cpu_count()} cores); ratios vs the first "
           "row of each layout")
-    head = ("n", "layout", "mock RTF", "rate Hz", "slowest Hz", "rate ratio", "slowest track Hz",
-            "jitter p99 ms",
+    head = ("n", "layout", "mock RTF", "mock nice", "rate Hz", "slowest Hz", "rate ratio",
+            "slowest track Hz", "jitter p99 ms",
             "jitter ratio", "CPU cores", "CPU/vehicle", "CPU/veh ratio", "CPU/veh at 1x",
             "at 1x ratio", "arrived",
             "failsafe", "spread s", "min sep m", "max e_p m", "γ lost", "wall s", "load 1m")
@@ -138,7 +140,8 @@ def main() -> int:
     for r in rows:
         base = next(b for b in rows if b["group"] == r["group"])
         print(" | ".join([
-            str(r["n"]), r["mock"], fmt(r["rtf"], ".3f"), fmt(r["rate"], ".1f"),
+            str(r["n"]), r["mock"], fmt(r["rtf"], ".3f"), fmt(r["nice"], "d"),
+            fmt(r["rate"], ".1f"),
             fmt(r["rate_min"], ".1f"), fmt(ratio(r["rate_min"], base["rate_min"]), ".2f"),
             fmt(r["rate_min_track"], ".1f"),
             fmt(None if r["jitter"] is None else 1e3 * r["jitter"], ".1f"),

@@ -46,6 +46,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import os
 import signal
 import time
 from collections.abc import Callable, Mapping, Sequence
@@ -993,6 +994,27 @@ def controller_for(params: Mapping[str, float]) -> VTController:
     return VTController(config, HoldHeading())
 
 
+#: How much less nice than the ground station a mock fleet in a process of its own runs,
+#: if it may (root or CAP_SYS_NICE; else it keeps the ground station's niceness): more than
+#: the agent workers (`groundstation.workers.WORKER_PRIORITY`), so on a busy machine the
+#: simulated vehicles keep real time, as autopilots on their own hardware would, and the
+#: load slows the agents, whose loops measure it, not the vehicles (CFS weight 9548 at 10
+#: below, against 3121 for the workers and 1024 for the ground station). 32 mock vehicles
+#: with 3 workers on 2 cores (bench_mission): at the ground station's niceness the mock
+#: kept 0.984x real time in 1 of 15 flights.
+MOCK_PRIORITY = 10
+
+
+def mock_priority_line(niceness: int | None, ours: int) -> str:
+    """What the user hears of the mock process's priority: the `niceness` it runs at
+    against the ground station's (`ours`)."""
+    if niceness is not None and niceness < ours:
+        return (f"mock process at niceness {niceness} ({ours - niceness} below the ground "
+                "station's): the simulated vehicles keep real time before the agents")
+    return (f"mock process at the ground station's niceness ({ours}): not permitted to raise "
+            "its priority (root or CAP_SYS_NICE); a busy machine may slow it behind real time")
+
+
 def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             config: FlyConfig | None = None, physics=None,
             gcs_forward: tuple[str, int] | None = None, free_ports: bool = True,
@@ -1016,8 +1038,10 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     not the mock's simulated time, and on_start gets that `FleetProcess`. Agents in worker
     processes (`FlyConfig.agent_processes` > 1) need that clock: the mock then runs in
     its own process too. mock_nice: that process's niceness (`sitl_mock.process.
-    FleetProcess`; None: this one's) — tests give the simulated vehicles priority over
-    other work, so a loaded machine does not starve the mock behind the mission's clock.
+    FleetProcess`); None: `MOCK_PRIORITY` below this one's if it may (else this one's), said
+    to `say` — the simulated vehicles come before other work, so a loaded machine does not
+    starve the mock behind the mission's clock (tests give their own, `SIMULATOR_NICE`).
+    The niceness it ran at is in the summary (`mock_niceness`; None: no mock process).
     seed: the mock's seed (its EKF2-like estimate errors, wind and noise).
     The mock is spawned in the mission frame, so a mission without an origin flies.
     """
@@ -1045,8 +1069,10 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
             if vid in keys.by_vehicle), params=tuple(fleet_params), seed=seed)
     fleet: Fleet | FleetProcess
     clock: Clock
+    ours = os.getpriority(os.PRIO_PROCESS, 0)
     if mock_process:
-        fleet = FleetProcess(fleet_config, nice=mock_nice)
+        fleet = FleetProcess(fleet_config, nice=mock_nice if mock_nice is not None
+                             else max(ours - MOCK_PRIORITY, -20))
         clock = ScaledClock(speed_factor)
     else:
         fleet = Fleet(fleet_config, on_behind=say)
@@ -1061,6 +1087,8 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
     try:
         gs.open_links()
         fleet.start()
+        if isinstance(fleet, FleetProcess) and say is not None:
+            say(mock_priority_line(fleet.niceness, ours))
         gs.preflight()
         if on_start is not None:
             on_start(gs, fleet)
@@ -1070,5 +1098,7 @@ def fly_sim(plan: Plan, out_dir: str | Path, *, speed_factor: float = 1.0,
         fleet.stop()
     # How well the machine kept the mock at speed_factor (the run's load, for its reader).
     result.summary["mock_realtime_factor"] = fleet.realtime_factor
+    result.summary["mock_niceness"] = (fleet.niceness if isinstance(fleet, FleetProcess)
+                                       else None)
     (result.run_dir / "summary.json").write_text(json.dumps(result.summary, indent=1))
     return result

@@ -16,7 +16,7 @@ import time
 import numpy as np
 import pytest
 from rich.console import Console
-from timing import SIMULATOR_NICE, flown_under, run_allowances
+from timing import flown_under, run_allowances
 
 from coordination.coordinator import OffsetSchedule
 from groundstation.fly import FlyConfig, controller_for, default_agent_config, fly_sim
@@ -240,20 +240,28 @@ def test_flight_controller_follows_px4s_yaw_gain_and_holds_the_heading():
 @pytest.mark.slow
 def test_a_mock_fleet_in_its_own_process_flies_the_mission(tmp_path):
     """`fly_sim(mock_process=True)` (`fly --sim --mock-process`): the mock runs in a child
-    process at real time (at the tests' simulator priority: root may raise it), the
-    mission on a real-time clock; the fleet arrives together and the child's pace is
-    reported."""
-    from groundstation.fly import FlyConfig, default_agent_config, fly_sim
+    process at real time, by default `MOCK_PRIORITY` less nice than the ground station if
+    it may (said to the user, in the summary), the mission on a real-time clock; the fleet
+    arrives together and the child's pace is reported."""
+    import subprocess
+    import sys
+
+    from groundstation.fly import MOCK_PRIORITY, FlyConfig, default_agent_config, fly_sim
     from scenarios.generate import abreast, straight_plan
 
     plan = straight_plan(abreast(2, spacing=3.0, length=6.0, duration=4.0, altitude=2.0))
-    fleets = []
+    fleets, said = [], []
     result = fly_sim(plan, tmp_path, config=FlyConfig(agent=default_agent_config(hold_s=0.5)),
-                     mock_process=True, mock_nice=SIMULATOR_NICE,
+                     mock_process=True, say=said.append,
                      on_start=lambda gs, fleet: fleets.append(fleet))
     own = os.getpriority(os.PRIO_PROCESS, 0)  # what a process may not lower without root
-    may = SIMULATOR_NICE if os.geteuid() == 0 else max(own, SIMULATOR_NICE)
-    assert fleets[0].niceness == may, (fleets[0].niceness, may)
+    may = subprocess.run([sys.executable, "-c", "import os; os.nice(-1)"]).returncode == 0
+    want = max(own - MOCK_PRIORITY, -20) if may else own
+    assert fleets[0].niceness == want, (fleets[0].niceness, want)
+    assert result.summary["mock_niceness"] == want
+    line = (f"mock process at niceness {want} " if may else
+            f"mock process at the ground station's niceness ({own})")
+    assert any(x.startswith(line) for x in said), said
     s = result.summary
     assert s["vehicles_arrived"] == 2, (s, flown_under(s))
     assert s["min_separation_m"] >= plan.mission.separation.distance
