@@ -22,6 +22,9 @@ wire imports nothing of this package); both are checked against what a real PX4 
 
 Vector functions accept one vector (3,) or a stack (..., 3); rotation functions accept (3, 3)
 or (..., 3, 3). Non-finite or mis-shaped input raises ValueError naming the argument.
+The ``*_xyz`` / ``*_rows`` forms take and return one vector's (one attitude's) Python floats
+without checks, for a caller that checked them (the link's receive path, thousands a second:
+a (3,) array's checks and product cost several times the arithmetic).
 """
 
 from __future__ import annotations
@@ -84,6 +87,17 @@ def ned_to_enu(v_ned: ArrayLike) -> Array:
     """World vector(s) NED → ENU: (n, e, d) → (e, n, −d). Shape (3,) or (..., 3)."""
     v = _vectors("v_ned", v_ned)
     return v @ T_NED_ENU.T
+
+
+def ned_to_enu_xyz(n: float, e: float, d: float) -> tuple[float, float, float]:
+    """One world vector NED → ENU on floats (checked finite by the caller): (e, n, −d)."""
+    return e, n, -d
+
+
+def frd_to_flu_xyz(f: float, r: float, d: float) -> tuple[float, float, float]:
+    """One body vector (or angular rate) FRD → FLU on floats (checked finite by the caller):
+    (f, −r, −d)."""
+    return f, -r, -d
 
 
 def flu_to_frd(v_flu: ArrayLike) -> Array:
@@ -186,17 +200,22 @@ def R_enu_flu_from_q_ned_frd(q_ned_frd_wxyz: ArrayLike) -> Array:
     (4,) → (3, 3); (..., 4) → (..., 3, 3).
     """
     q = _quaternions("q_ned_frd_wxyz", q_ned_frd_wxyz)
-    w, x, y, z = q.tolist() if q.ndim == 1 else np.moveaxis(q, -1, 0)
+    if q.ndim == 1:
+        return np.array(R_enu_flu_rows_from_q_ned_frd(*q.tolist()))
+    rows = R_enu_flu_rows_from_q_ned_frd(*np.moveaxis(q, -1, 0))
+    return np.stack([np.stack(r, -1) for r in rows], -2)
+
+
+def R_enu_flu_rows_from_q_ned_frd(w, x, y, z):
+    """`R_enu_flu_from_q_ned_frd`'s closed form on the components (floats, checked by the
+    caller: finite, norm not near zero; or arrays): R_enu_flu's three rows as tuples."""
     s = 2.0 / (w * w + x * x + y * y + z * z)
     xx, yy, zz = s * x * x, s * y * y, s * z * z
     xy, xz, yz = s * x * y, s * x * z, s * y * z
     wx, wy, wz = s * w * x, s * w * y, s * w * z
-    rows = ((xy + wz, xx + zz - 1.0, wx - yz),  # row 1 of R_ned_frd, columns 2 and 3 negated
+    return ((xy + wz, xx + zz - 1.0, wx - yz),  # row 1 of R_ned_frd, columns 2 and 3 negated
             (1.0 - yy - zz, wz - xy, -xz - wy),  # row 0
             (wy - xz, yz + wx, 1.0 - xx - yy))  # −row 2, columns 2 and 3 negated
-    if q.ndim == 1:
-        return np.array(rows)
-    return np.stack([np.stack(r, -1) for r in rows], -2)
 
 
 def R_enu_flu_from_euler_ned_frd(roll: float, pitch: float, yaw: float) -> Array:
@@ -329,10 +348,16 @@ def local_ned_to_mission_enu(
     p = _vectors("p_local_ned", p_local_ned)
     if p.shape != (3,):
         raise ValueError(f"p_local_ned must have shape (3,), got {p.shape}")
-    north, east, down = p.tolist()
+    return np.array(local_ned_to_mission_enu_xyz(*p.tolist(), ekf_origin, mission_origin))
+
+
+def local_ned_to_mission_enu_xyz(north: float, east: float, down: float,
+                                 ekf_origin: GeodeticPoint, mission_origin: GeodeticPoint
+                                 ) -> tuple[float, float, float]:
+    """`local_ned_to_mission_enu` on floats (checked finite by the caller): (e, n, u) m."""
     lat, lon = _reproject(north, east, *_radians(ekf_origin))
     north, east = _project(lat, lon, *_radians(mission_origin))
-    return np.array([east, north, ekf_origin.alt_m - down - mission_origin.alt_m])
+    return east, north, ekf_origin.alt_m - down - mission_origin.alt_m
 
 
 def mission_enu_to_local_ned(

@@ -42,6 +42,7 @@ PX4 sends); the link imports nothing that changes process-wide state.
 from __future__ import annotations
 
 import collections
+import dataclasses
 import enum
 import math
 import select
@@ -258,8 +259,23 @@ class LinkState:
 
 
 def _frozen(a: np.ndarray) -> np.ndarray:
-    a.flags.writeable = False
+    a.setflags(write=False)
     return a
+
+
+_LINK_STATE_FIELDS = frozenset(f.name for f in dataclasses.fields(LinkState))
+
+
+def _snapshot(**values: Any) -> LinkState:
+    """`LinkState(**values)`, every field given, filled at once: a frozen dataclass's
+    `__init__` sets its 26 fields one `object.__setattr__` at a time, a third of a
+    snapshot's cost on the receive path (17 µs of 45 on a 2-core machine). Still frozen."""
+    if values.keys() != _LINK_STATE_FIELDS:
+        raise TypeError(f"LinkState fields: missing {sorted(_LINK_STATE_FIELDS - values.keys())}, "
+                        f"unknown {sorted(values.keys() - _LINK_STATE_FIELDS)}")
+    state = object.__new__(LinkState)
+    state.__dict__.update(values)
+    return state
 
 
 def _age(now: float, t: float) -> float:
@@ -483,10 +499,12 @@ class _Telemetry:
     t_position_sampled: float = math.nan
     t_attitude: float = math.nan
     time_boot_ms: int = 0
-    p_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    v_ned: np.ndarray = field(default_factory=lambda: np.full(3, np.nan))
-    q_ned_frd: np.ndarray = field(default_factory=lambda: np.array([1.0, 0.0, 0.0, 0.0]))
-    omega_frd: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    # The latest samples as floats: arrays are made of them once per sample, when a
+    # snapshot asks (`VehicleLink.state`), not for every message heard.
+    p_ned: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    v_ned: tuple[float, float, float] = (math.nan, math.nan, math.nan)
+    q_ned_frd: tuple[float, float, float, float] = (1.0, 0.0, 0.0, 0.0)  # unit
+    omega_frd: tuple[float, float, float] = (0.0, 0.0, 0.0)
     f_flu: np.ndarray = field(default_factory=lambda: _frozen(np.full(3, np.nan)))
     imu_time_usec: int = 0
     t_imu: float = math.nan
@@ -647,8 +665,8 @@ class VehicleLink:
         self._stop = threading.Event()
         self._version = 0  # bumped by every message from the vehicle and by its loss
         self._snapshot: tuple[int, LinkState] | None = None  # (version, state())
-        self._pos_cache: tuple = (None, None, None)  # (key, p_enu, v_enu)
-        self._att_cache: tuple = (None, None, None)  # (key, R_enu_flu, omega_flu)
+        self._pos_cache: tuple = (None,)  # (key, p_ned, v_ned, p_enu, v_enu)
+        self._att_cache: tuple = (None,)  # (key, q_ned_frd, omega_frd, R_enu_flu, omega_flu)
 
     # ------------------------------------------------------------------ lifecycle
     def open(self) -> None:
@@ -1039,32 +1057,35 @@ class VehicleLink:
 
     def _on_local_position(self, msg, now: float) -> None:
         tm = self._tm
-        tm.p_ned = _frozen(np.array([msg.x, msg.y, msg.z], dtype=float))
-        tm.v_ned = _frozen(np.array([msg.vx, msg.vy, msg.vz], dtype=float))
+        tm.p_ned = (float(msg.x), float(msg.y), float(msg.z))
+        tm.v_ned = (float(msg.vx), float(msg.vy), float(msg.vz))
         tm.time_boot_ms = msg.time_boot_ms
         tm.t_position = now
         tm.t_position_sampled = self._position_clock.sample_time(msg.time_boot_ms * 1e-3, now)
         tm.pos_seq += 1
 
     def _on_attitude_quaternion(self, msg, now: float) -> None:
-        q = (msg.q1, msg.q2, msg.q3, msg.q4)
-        norm = math.sqrt(q[0] * q[0] + q[1] * q[1] + q[2] * q[2] + q[3] * q[3])
-        if not (math.isfinite(norm) and norm > 0.5):
+        w, x, y, z = msg.q1, msg.q2, msg.q3, msg.q4
+        norm = math.sqrt(w * w + x * x + y * y + z * z)
+        omega = (float(msg.rollspeed), float(msg.pitchspeed), float(msg.yawspeed))
+        if not (math.isfinite(norm) and norm > 0.5 and all(map(math.isfinite, omega))):
             self._counts["rx_bad"] += 1
             return
         tm = self._tm
-        tm.q_ned_frd = _frozen(np.array(q, dtype=float) / norm)
-        tm.omega_frd = _frozen(np.array([msg.rollspeed, msg.pitchspeed, msg.yawspeed],
-                                        dtype=float))
+        tm.q_ned_frd = (w / norm, x / norm, y / norm, z / norm)
+        tm.omega_frd = omega
         tm.t_attitude = now
         tm.att_seq += 1
 
     def _on_highres_imu(self, msg, now: float) -> None:
         if msg.fields_updated & 0x7 != 0x7:  # HIGHRES_IMU_UPDATED_XACC | _YACC | _ZACC
             return
+        f_frd = (float(msg.xacc), float(msg.yacc), float(msg.zacc))
+        if not all(map(math.isfinite, f_frd)):
+            self._counts["rx_bad"] += 1
+            return
         tm = self._tm
-        tm.f_flu = _frozen(frames.frd_to_flu(np.array([msg.xacc, msg.yacc, msg.zacc],
-                                                      dtype=float)))
+        tm.f_flu = _frozen(np.array(frames.frd_to_flu_xyz(*f_frd)))
         tm.imu_time_usec = msg.time_usec
         tm.t_imu = now
 
@@ -1286,40 +1307,46 @@ class VehicleLink:
             # Handlers replace these arrays on every message, never mutate them.
             origin = tm.origin
             origin_known = self.mission_origin is None or origin is not None
-            if self._pos_cache[0] != (tm.pos_seq, origin):
-                self._pos_cache = ((tm.pos_seq, origin),
-                                   *self._to_mission(tm.p_ned, tm.v_ned, origin, origin_known))
-            if self._att_cache[0] != tm.att_seq:
-                self._att_cache = (tm.att_seq,
-                                   _frozen(frames.R_enu_flu_from_q_ned_frd(tm.q_ned_frd)),
-                                   _frozen(frames.omega_frd_to_flu(tm.omega_frd)))
-            state = LinkState(
+            pos, att = self._pos_cache, self._att_cache
+            if pos[0] != (tm.pos_seq, origin):
+                pos = self._pos_cache = ((tm.pos_seq, origin), _frozen(np.array(tm.p_ned)),
+                                         _frozen(np.array(tm.v_ned)),
+                                         *self._to_mission(tm.p_ned, tm.v_ned, origin,
+                                                           origin_known))
+            if att[0] != tm.att_seq:
+                att = self._att_cache = (
+                    tm.att_seq, _frozen(np.array(tm.q_ned_frd)), _frozen(np.array(tm.omega_frd)),
+                    _frozen(np.array(frames.R_enu_flu_rows_from_q_ned_frd(*tm.q_ned_frd))),
+                    _frozen(np.array(frames.frd_to_flu_xyz(*tm.omega_frd))))
+            state = _snapshot(
                 sysid=tm.sysid, compid=tm.compid, autopilot=tm.autopilot,
                 armed=bool(tm.base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED),
                 mode=self._mode(), custom_mode=tm.custom_mode,
                 system_status=tm.system_status, landed_state=tm.landed_state, lost=tm.lost,
                 origin_known=origin_known, t_heartbeat=tm.t_heartbeat,
-                t_position=tm.t_position, t_position_sampled=tm.t_position_sampled,
-                t_attitude=tm.t_attitude,
-                time_boot_ms=tm.time_boot_ms, p_ned=tm.p_ned, v_ned=tm.v_ned,
-                q_ned_frd=tm.q_ned_frd, omega_frd=tm.omega_frd,
-                p_enu=self._pos_cache[1], v_enu=self._pos_cache[2],
-                R_enu_flu=self._att_cache[1], omega_flu=self._att_cache[2],
+                t_position=tm.t_position, t_attitude=tm.t_attitude,
+                time_boot_ms=tm.time_boot_ms, p_ned=pos[1], v_ned=pos[2],
+                q_ned_frd=att[1], omega_frd=att[2],
+                p_enu=pos[3], v_enu=pos[4], R_enu_flu=att[3], omega_flu=att[4],
                 f_flu=tm.f_flu, imu_time_usec=tm.imu_time_usec, t_imu=tm.t_imu,
+                t_position_sampled=tm.t_position_sampled,
             )
             self._snapshot = (self._version, state)
             return state
 
-    def _to_mission(self, p_ned, v_ned, origin, origin_known) -> tuple[np.ndarray, np.ndarray]:
+    def _to_mission(self, p_ned: tuple[float, float, float], v_ned: tuple[float, float, float],
+                    origin: GeodeticPoint | None, origin_known: bool
+                    ) -> tuple[np.ndarray, np.ndarray]:
         """Local NED of the vehicle's EKF origin → mission ENU (position, velocity)."""
-        if not (origin_known and all(map(math.isfinite, [*p_ned.tolist(), *v_ned.tolist()]))):
+        if not (origin_known and all(map(math.isfinite, (*p_ned, *v_ned)))):
             nan = _frozen(np.full(3, np.nan))
             return nan, nan
         if self.mission_origin is None:
-            p_enu = frames.ned_to_enu(p_ned)
+            p_enu = frames.ned_to_enu_xyz(*p_ned)
         else:
-            p_enu = frames.local_ned_to_mission_enu(p_ned, origin, self.mission_origin)
-        return _frozen(p_enu), _frozen(frames.ned_to_enu(v_ned))
+            assert origin is not None  # origin_known
+            p_enu = frames.local_ned_to_mission_enu_xyz(*p_ned, origin, self.mission_origin)
+        return _frozen(np.array(p_enu)), _frozen(np.array(frames.ned_to_enu_xyz(*v_ned)))
 
     @property
     def vehicle_origin(self) -> GeodeticPoint | None:
@@ -1585,10 +1612,19 @@ def _fields_type(cls: type) -> type:
     return Fields
 
 
-#: The streams an agent's link hears at the loop rate, decoded without pymavlink when
-#: unsigned (`UnsignedFrames`): message id → (unpacker, fields type).
+#: The streams an agent's link hears, decoded without pymavlink when unsigned
+#: (`UnsignedFrames`): message id → (unpacker, fields type). At the loop rate the
+#: telemetry; between, the state streams (CURRENT_MODE and EXTENDED_SYS_STATE at
+#: `STATE_STREAM_HZ`, SYS_STATUS at 5 Hz: a fifth of the frames a vehicle sends at 50 Hz,
+#: and pymavlink decodes one in about three times a fast frame's time) and the other
+#: periodic ones. Their handlers read scalar fields only (arrays come flattened, strings
+#: unstripped: STATUSTEXT, PARAM_VALUE and COMMAND_ACK stay with pymavlink).
 _FAST_STREAMS = {cls.id: (UnsignedFrames(cls), _fields_type(cls)) for cls in (
     mavlink.MAVLink_attitude_quaternion_message, mavlink.MAVLink_local_position_ned_message,
-    mavlink.MAVLink_highres_imu_message)}
+    mavlink.MAVLink_highres_imu_message, mavlink.MAVLink_heartbeat_message,
+    mavlink.MAVLink_current_mode_message, mavlink.MAVLink_extended_sys_state_message,
+    mavlink.MAVLink_sys_status_message, mavlink.MAVLink_estimator_status_message,
+    mavlink.MAVLink_gps_raw_int_message, mavlink.MAVLink_gps_global_origin_message,
+    mavlink.MAVLink_home_position_message)}
 _V2_MIN_FRAME_LEN = 12  # MAVLink 2 header (10) + CRC (2), empty payload
 _V1_MIN_FRAME_LEN = 8  # MAVLink 1 header (6) + CRC (2), empty payload
