@@ -334,7 +334,8 @@ class ConsistentVelocity:
         dt = t - self._t
         if dt == 0.0:
             return self._v_out
-        if not (math.isfinite(t) and np.all(np.isfinite(p)) and np.all(np.isfinite(v))):
+        if not (math.isfinite(t)  # on Python floats: a (3,) array's np.all costs more
+                and all(map(math.isfinite, (*p.ravel().tolist(), *v.ravel().tolist())))):
             self._t = math.nan  # no state from a bad sample: restart at the next good one
             return v
         if not 0.0 < dt <= self.max_gap_s:

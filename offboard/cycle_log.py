@@ -87,7 +87,7 @@ _FIELD_SET = frozenset(CYCLE_FIELDS)
 def _plain(value):
     """JSON-ready: numpy arrays and scalars as lists / Python numbers."""
     if isinstance(value, np.ndarray):
-        return value.astype(float).tolist()
+        return (value if value.dtype == np.float64 else value.astype(float)).tolist()
     if isinstance(value, np.generic):
         return value.item()
     return value

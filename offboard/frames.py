@@ -94,6 +94,12 @@ def ned_to_enu_xyz(n: float, e: float, d: float) -> tuple[float, float, float]:
     return e, n, -d
 
 
+def flu_to_frd_xyz(f: float, l: float, u: float) -> tuple[float, float, float]:  # noqa: E741
+    """One body vector (or angular rate) FLU → FRD on floats (checked finite by the caller):
+    (f, −l, −u)."""
+    return f, -l, -u
+
+
 def frd_to_flu_xyz(f: float, r: float, d: float) -> tuple[float, float, float]:
     """One body vector (or angular rate) FRD → FLU on floats (checked finite by the caller):
     (f, −r, −d)."""

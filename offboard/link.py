@@ -1404,7 +1404,7 @@ class VehicleLink:
         sent as FRD) and collective thrust in [0, 1]; type_mask 128 (attitude ignored),
         addressed to the vehicle's sysid/compid. Raises ValueError on NaN/inf or range."""
         omega_flu = np.asarray(omega_flu, dtype=float)
-        if omega_flu.shape != (3,) or not all(map(math.isfinite, omega_flu.tolist())):
+        if omega_flu.shape != (3,) or not all(map(math.isfinite, w := omega_flu.tolist())):
             raise ValueError(f"omega_flu must be a finite (3,) vector, got {omega_flu!r}")
         thrust_norm = float(thrust_norm)
         if not (math.isfinite(thrust_norm) and 0.0 <= thrust_norm <= 1.0):
@@ -1412,7 +1412,7 @@ class VehicleLink:
         self._require_open()
         if not self._identified:
             raise LinkError(f"{self.url}: no vehicle identified yet (call connect())")
-        roll, pitch, yaw = frames.omega_flu_to_frd(omega_flu).tolist()
+        roll, pitch, yaw = frames.flu_to_frd_xyz(*w)
         time_boot_ms = int((self.clock.now() - self._t_open) * 1000.0) & 0xFFFFFFFF
         with self._tx_lock:
             self._mav.set_attitude_target_send(
