@@ -264,3 +264,17 @@ def test_local_to_mission_equals_reproject_then_project(ekf_origin, p_local_enu,
                                       mission_origin)
     np.testing.assert_allclose(frames.local_ned_to_mission_enu(p_ned, ekf_origin, mission_origin),
                                expected, rtol=0, atol=1e-8)
+
+
+@given(vec3, unit_quat, geo, offset)
+def test_float_forms_equal_the_array_forms(v, q, origin, d_enu):
+    """The receive path's float forms (`*_xyz`, `*_rows`) give the array forms' values."""
+    n, e, d = v.tolist()
+    assert frames.ned_to_enu_xyz(n, e, d) == tuple(frames.ned_to_enu(v).tolist())
+    assert frames.frd_to_flu_xyz(n, e, d) == tuple(frames.frd_to_flu(v).tolist())
+    assert frames.flu_to_frd_xyz(n, e, d) == tuple(frames.flu_to_frd(v).tolist())
+    R = np.array(frames.R_enu_flu_rows_from_q_ned_frd(*q.tolist()))
+    np.testing.assert_array_equal(R, frames.R_enu_flu_from_q_ned_frd(q))
+    ekf = frames.enu_to_geodetic(d_enu, origin)
+    assert frames.local_ned_to_mission_enu_xyz(n, e, d, ekf, origin) == tuple(
+        frames.local_ned_to_mission_enu(v, ekf, origin).tolist())
