@@ -5,11 +5,14 @@ datagram of LOCAL_POSITION_NED + ATTITUDE_QUATERNION (sample values change every
 waiting in the socket, read and decoded by `VehicleLink.poll()`, then the snapshot converted
 to the mission frame (`VehicleLink.state()`: ENU position and velocity, R_enu_flu, ω_FLU);
 and the state streams heard between (EXTENDED_SYS_STATE + CURRENT_MODE at 10 Hz, SYS_STATUS
-at 5 Hz, `offboard.link.STATE_STREAM_HZ`), one datagram of the three, through `poll()`.
-Baseline: pymavlink parsing the same datagram (`MAVLink.parse_buffer`: CRC, fields, message
-objects) with nothing of the link's handling or frame conversions. Printed: median µs per
-call over `--repeats` batches (each batch's median), its ratio to the baseline of the same
-datagram, and the machine's load (`uptime`) before the run, as the machine is shared.
+at 5 Hz, `offboard.link.STATE_STREAM_HZ`), one datagram of the three, through `poll()`;
+and the cycle's setpoint out (`VehicleLink.send_rates_thrust`: checks, FLU → FRD, pack,
+send). Baseline: pymavlink parsing the same datagram (`MAVLink.parse_buffer`: CRC, fields,
+message objects) with nothing of the link's handling or frame conversions; for the
+setpoint, pymavlink packing the same SET_ATTITUDE_TARGET (no checks, conversion or send).
+Printed: median µs per call over `--repeats` batches (each batch's median), its ratio to
+the baseline of the same datagram, and the machine's load (`uptime`) before the run, as
+the machine is shared.
 
     .venv/bin/python bench/bench_link_receive.py [--calls 2000] [--repeats 7]
 """
@@ -25,6 +28,7 @@ import time
 from collections.abc import Callable
 from pathlib import Path
 
+import numpy as np
 from pymavlink.dialects.v20 import all as mavlink
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
@@ -97,11 +101,28 @@ def main() -> int:
         base = _median_us(by_pymavlink(make), args.calls, args.repeats)
         ours = _median_us(through_link(make, snapshot), args.calls, args.repeats)
         rows.append((name, ours, base))
+    mav = mavlink.MAVLink(None, srcSystem=245, srcComponent=191)
+
+    def pack(k: int) -> float:
+        t0 = time.perf_counter()
+        mav.set_attitude_target_encode(k, 1, 1, 128, [1.0, 0.0, 0.0, 0.0], 0.1, -0.2,
+                                       0.3 + 1e-4 * k, 0.55).pack(mav)
+        return time.perf_counter() - t0
+
+    def send(k: int) -> float:
+        omega = np.array([0.1, 0.2, 0.3 + 1e-4 * k])
+        t0 = time.perf_counter()
+        link.send_rates_thrust(omega, 0.55)
+        return time.perf_counter() - t0
+
+    rows.append(("SET_ATTITUDE_TARGET out: send_rates_thrust()",
+                 _median_us(send, args.calls, args.repeats),
+                 _median_us(pack, args.calls, args.repeats)))
     peer.close()
     print(f"link receive path (median µs per call, {args.repeats} × {args.calls} calls; "
           f"load {load[0]:.2f} {load[1]:.2f} {load[2]:.2f}, {os.cpu_count()} cores)")
-    print("datagram: what the link does | link µs | pymavlink parse_buffer µs (baseline) | "
-          "ratio")
+    print("datagram: what the link does | link µs | pymavlink parse_buffer (pack) µs "
+          "(baseline) | ratio")
     print("--- | --- | --- | ---")
     for name, ours, base in rows:
         print(f"{name} | {ours:.1f} | {base:.1f} | {ours / base:.2f}")
