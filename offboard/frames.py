@@ -354,7 +354,8 @@ def local_ned_to_mission_enu(
     p = _vectors("p_local_ned", p_local_ned)
     if p.shape != (3,):
         raise ValueError(f"p_local_ned must have shape (3,), got {p.shape}")
-    return np.array(local_ned_to_mission_enu_xyz(*p.tolist(), ekf_origin, mission_origin))
+    north, east, down = p.tolist()
+    return np.array(local_ned_to_mission_enu_xyz(north, east, down, ekf_origin, mission_origin))
 
 
 def local_ned_to_mission_enu_xyz(north: float, east: float, down: float,
