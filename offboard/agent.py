@@ -48,6 +48,7 @@ import dataclasses
 import enum
 import gc
 import math
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Protocol
@@ -164,6 +165,11 @@ class AgentConfig:
     (SYS_STATUS, `offboard.link.NAVIGATION_SENSOR_BITS`) while the agent flies the vehicle
     before it lands it where it is (an abort); inf = never: leave it to PX4's failsafes.
     PX4 SITL sends SYS_STATUS at 1 Hz on the offboard link: 1 s is two reports in a row.
+    min_loop_fraction, loop_window_s: the agent lands the vehicle where it is (an abort)
+    when its own control loop ran fewer than min_loop_fraction × rate_hz cycles per second
+    over the last loop_window_s while it flew the vehicle (0 = never). A starved loop sends
+    late setpoints the vehicle still flies on: 32 mock vehicles kept at real time beside
+    agents starved to 5–20 Hz tracked to 2–14 m and came within 0.11 m of each other.
     """
 
     rate_hz: float = 50.0
@@ -185,11 +191,14 @@ class AgentConfig:
     inner_loop_tau_s: tuple[float, float, float] = (0.052, 0.052, 0.325)
     position_prediction_max_s: float = 0.1
     sensor_fault_s: float = 1.0
+    min_loop_fraction: float = 0.4
+    loop_window_s: float = 2.0
 
     def __post_init__(self) -> None:
         for name in ("rate_hz", "prestream_s", "command_timeout_s", "transit_speed_mps",
                      "transit_accel_mps2", "transit_min_s", "hold_s", "land_timeout_s",
-                     "telemetry_timeout_s", "telemetry_wait_s", "boot_timeout_s"):
+                     "telemetry_timeout_s", "telemetry_wait_s", "boot_timeout_s",
+                     "loop_window_s"):
             value = getattr(self, name)
             if not (isinstance(value, (int, float)) and math.isfinite(value) and value > 0):
                 raise ValueError(f"AgentConfig.{name} must be a finite number > 0, got {value!r}")
@@ -208,6 +217,9 @@ class AgentConfig:
                     for x in value)):
                 raise ValueError(f"AgentConfig.{name} must be 3 finite numbers >= 0, "
                                  f"got {value!r}")
+        if not (math.isfinite(self.min_loop_fraction) and 0.0 <= self.min_loop_fraction < 1.0):
+            raise ValueError(f"AgentConfig.min_loop_fraction must be in [0, 1), "
+                             f"got {self.min_loop_fraction!r}")
         if not (math.isfinite(self.hover_thrust_range) and 0.0 < self.hover_thrust_range < 1.0):
             raise ValueError(f"AgentConfig.hover_thrust_range must be in (0, 1), "
                              f"got {self.hover_thrust_range!r}")
@@ -371,6 +383,7 @@ class VehicleAgent:
         self._t_stale = math.nan  # telemetry went stale in the air (STALE/RESUME) at
         self._t_back = math.nan  # position/attitude telemetry came back (in STALE) at
         self._t_sensor_fault = math.nan  # a navigation sensor reported unhealthy since
+        self._flying_steps: deque[float] = deque()  # step times while flying the vehicle
         self._stale_from = Phase.TRACK  # the phase STALE interrupted
         self._resume_t_cmd = math.nan  # RESUME asked for OFFBOARD at
 
@@ -643,6 +656,8 @@ class VehicleAgent:
 
     def _check_vehicle(self, t: float, state: LinkState) -> None:
         """Never fight the autopilot: leave at once if it took the vehicle from us."""
+        if self.phase not in _IN_OFFBOARD:
+            self._flying_steps.clear()
         if state.lost and self.phase not in _AIRBORNE:
             self._stop(Phase.FAILSAFE, "heartbeat lost")
         elif (self.phase in _IN_OFFBOARD and state.mode is not Px4Mode.OFFBOARD
@@ -650,10 +665,28 @@ class VehicleAgent:
             self._stop(Phase.FAILSAFE, f"vehicle left OFFBOARD on its own (now {state.mode.name})")
         elif self.phase in _IN_OFFBOARD and not state.armed:
             self._stop(Phase.FAILSAFE, "vehicle disarmed during the mission")
+        elif self.phase in _IN_OFFBOARD and self._loop_starved(t):
+            c = self.config
+            rate = (len(self._flying_steps) - 1) / c.loop_window_s
+            self._stop(Phase.ABORTED, f"control loop at {rate:.1f} Hz over the last "
+                       f"{c.loop_window_s:g} s (fewer than {c.min_loop_fraction * c.rate_hz:g}"
+                       f" of {c.rate_hz:g}): landing where it is")
         elif self.phase in _IN_OFFBOARD and self._sensor_fault_too_long(t, state):
             self._stop(Phase.ABORTED, f"PX4 reports "
                        f"{sensor_names(state.unhealthy_sensors & NAVIGATION_SENSOR_BITS)} "
                        f"unhealthy (for {t - self._t_sensor_fault:.1f} s): landing where it is")
+
+    def _loop_starved(self, t: float) -> bool:
+        """This step and those before it since the agent last took the vehicle (TRANSIT,
+        TRACK, HOLD without a break) came fewer than min_loop_fraction × rate_hz a second
+        over the last loop_window_s."""
+        c, steps = self.config, self._flying_steps
+        steps.append(t)
+        if t - steps[0] < c.loop_window_s:
+            return False  # not flown that long yet
+        while steps[0] < t - c.loop_window_s:
+            steps.popleft()
+        return len(steps) - 1 < c.min_loop_fraction * c.rate_hz * c.loop_window_s
 
     def _sensor_fault_too_long(self, t: float, state: LinkState) -> bool:
         """A navigation sensor reported unhealthy without a break for `sensor_fault_s`."""

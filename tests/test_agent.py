@@ -324,6 +324,32 @@ def test_a_navigation_sensor_unhealthy_in_flight_lands_the_vehicle_where_it_is()
         agent.link.close()
 
 
+def test_a_starved_control_loop_lands_the_vehicle_where_it_is():
+    """The agent's own loop runs at 10 Hz of its 50 (a starved machine) while it flies the
+    vehicle: once that lasted loop_window_s it lands the vehicle (NAV_LAND), an abort that
+    says the rate it measured; before the window is full it flies on."""
+    config = dataclasses.replace(FAST, loop_window_s=1.0)
+    with FakeVehicle() as peer:
+        agent = _agent(peer, config=config)
+        _fly_to(agent, Phase.TRANSIT)
+        t0 = agent.clock.now()
+        deadline = time.monotonic() + 10.0  # a hang guard, not the check
+        while not agent.done:
+            assert time.monotonic() < deadline
+            if agent.clock.now() - t0 < config.loop_window_s - 0.15:
+                assert agent.phase is Phase.TRANSIT
+            agent.step()
+            time.sleep(0.1)
+        assert agent.phase is Phase.ABORTED
+        assert agent.stopped_at - t0 >= config.loop_window_s - 0.1  # a late first slow step
+        assert agent.reason.startswith("control loop at ") and agent.reason.endswith(
+            " Hz over the last 1 s (fewer than 20 of 50): landing where it is"), agent.reason
+        rate = float(agent.reason.split()[3])
+        assert rate < 20.0
+        assert _until(lambda: _commands(peer, mavlink.MAV_CMD_NAV_LAND))
+        agent.link.close()
+
+
 class _InterruptingClock(MonotonicClock):
     """Real time, but the n-th sleep raises KeyboardInterrupt (a Ctrl-C mid-flight)."""
 
