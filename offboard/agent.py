@@ -665,9 +665,9 @@ class VehicleAgent:
             self._stop(Phase.FAILSAFE, f"vehicle left OFFBOARD on its own (now {state.mode.name})")
         elif self.phase in _IN_OFFBOARD and not state.armed:
             self._stop(Phase.FAILSAFE, "vehicle disarmed during the mission")
-        elif self.phase in _IN_OFFBOARD and self._loop_starved(t):
+        elif self.phase in _IN_OFFBOARD and (rate := self._loop_rate(t)) < (
+                self.config.min_loop_fraction * self.config.rate_hz):
             c = self.config
-            rate = (len(self._flying_steps) - 1) / c.loop_window_s
             self._stop(Phase.ABORTED, f"control loop at {rate:.1f} Hz over the last "
                        f"{c.loop_window_s:g} s (fewer than {c.min_loop_fraction * c.rate_hz:g}"
                        f" of {c.rate_hz:g}): landing where it is")
@@ -676,17 +676,17 @@ class VehicleAgent:
                        f"{sensor_names(state.unhealthy_sensors & NAVIGATION_SENSOR_BITS)} "
                        f"unhealthy (for {t - self._t_sensor_fault:.1f} s): landing where it is")
 
-    def _loop_starved(self, t: float) -> bool:
-        """This step and those before it since the agent last took the vehicle (TRANSIT,
-        TRACK, HOLD without a break) came fewer than min_loop_fraction × rate_hz a second
-        over the last loop_window_s."""
-        c, steps = self.config, self._flying_steps
+    def _loop_rate(self, t: float) -> float:
+        """Cycles a second over the last loop_window_s of this step and those before it
+        since the agent last took the vehicle (TRANSIT, TRACK, HOLD without a break); NaN
+        until it flew the vehicle that long."""
+        window, steps = self.config.loop_window_s, self._flying_steps
         steps.append(t)
-        if t - steps[0] < c.loop_window_s:
-            return False  # not flown that long yet
-        while steps[0] < t - c.loop_window_s:
+        if t - steps[0] < window:
+            return math.nan
+        while steps[0] < t - window:
             steps.popleft()
-        return len(steps) - 1 < c.min_loop_fraction * c.rate_hz * c.loop_window_s
+        return (len(steps) - 1) / window
 
     def _sensor_fault_too_long(self, t: float, state: LinkState) -> bool:
         """A navigation sensor reported unhealthy without a break for `sensor_fault_s`."""

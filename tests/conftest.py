@@ -84,14 +84,14 @@ def pytest_runtest_makereport(item, call):
         fleet.measure_load("after the failure")
         report.sections.append(("PX4 fleet load", fleet.load_note()))
     if report.failed and item.get_closest_marker("px4"):
-        used = Px4Fleet.made[getattr(item, "px4_fleets_before", len(Px4Fleet.made)):]
-        used += [fleet] if isinstance(fleet, Px4Fleet) else []
-        faults = [f for f in used for f in f.simulator_faults()]
+        made = Px4Fleet.made[getattr(item, "px4_fleets_before", len(Px4Fleet.made)):]
+        used = [*made, fleet] if isinstance(fleet, Px4Fleet) and fleet not in made else made
+        faults = [line for one in used for line in one.simulator_faults()]
         if faults:
             item.px4_simulator_faults = faults
-            report.sections.append(("PX4 simulator fault", "\n".join(faults[:6])))
-            if isinstance(fleet, Px4Fleet):
-                fleet.heal()
+            healed = fleet.heal() if isinstance(fleet, Px4Fleet) else None
+            report.sections.append(("PX4 simulator fault", "\n".join(
+                [*faults[:6], healed or "the test's own fleet: stopped with the test"])))
     return report
 
 
