@@ -164,7 +164,8 @@ class AgentConfig:
     sensor_fault_s: how long (s) the autopilot may report a navigation sensor unhealthy
     (SYS_STATUS, `offboard.link.NAVIGATION_SENSOR_BITS`) while the agent flies the vehicle
     before it lands it where it is (an abort); inf = never: leave it to PX4's failsafes.
-    PX4 SITL sends SYS_STATUS at 1 Hz on the offboard link: 1 s is two reports in a row.
+    PX4 sends SYS_STATUS at 5 Hz on the offboard link (1 Hz on its GCS link): 1 s is
+    five reports in a row.
     min_loop_fraction, loop_window_s: the agent lands the vehicle where it is (an abort)
     when its own control loop ran fewer than min_loop_fraction × rate_hz cycles per second
     over the last loop_window_s while it flew the vehicle (0 = never). A starved loop sends
